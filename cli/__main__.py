@@ -1,0 +1,7 @@
+"""python -m ccert"""
+
+import sys
+
+from ccert.cli import main
+
+sys.exit(main())

@@ -1,0 +1,68 @@
+"""Controller sets: ``{"controllers": [entry, ...]}``.
+
+An entry is a bare system or ``{"id": str, "system": <system>}``; bare
+systems are named by their ``name`` or by their position.  This is the same
+list a campaign uses.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from .lti import System
+
+
+class ControllerEntry(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    id: str = Field(min_length=1)
+    system: System
+
+
+class ControllerSet(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    version: int = 1
+    controllers: list[ControllerEntry] = Field(min_length=1)
+
+    @model_validator(mode="before")
+    @classmethod
+    def _normalize(cls, data: Any) -> Any:
+        if not isinstance(data, dict) or not isinstance(data.get("controllers"), list):
+            return data
+        entries = []
+        for k, e in enumerate(data["controllers"]):
+            if isinstance(e, dict) and "system" in e:
+                entries.append(e)
+            elif isinstance(e, dict):
+                name = e.get("name")
+                entries.append({"id": name if isinstance(name, str) and name else str(k),
+                                "system": e})
+            else:
+                entries.append(e)
+        return {**data, "controllers": entries}
+
+    @model_validator(mode="after")
+    def _consistent(self) -> ControllerSet:
+        seen: set[str] = set()
+        for e in self.controllers:
+            if e.id in seen:
+                raise ValueError(f"duplicate controller id {e.id!r}")
+            seen.add(e.id)
+        sizes = {_size(e) for e in self.controllers}
+        if len(sizes) > 1:
+            raise ValueError("controllers of different sizes in one set: "
+                             + ", ".join(f"{p}x{m}" for p, m in sorted(sizes)))
+        dts = {e.system.dt for e in self.controllers}
+        if len(dts) > 1:
+            raise ValueError("mixed dt in one controller set: "
+                             + ", ".join(sorted("null" if d is None else repr(d) for d in dts)))
+        return self
+
+
+def _size(e: ControllerEntry) -> tuple[int, int]:
+    if e.system.type == "tf":
+        return (1, 1)
+    return (len(e.system.D), len(e.system.D[0]))

@@ -1,0 +1,139 @@
+"""Reading system and controller-set files: JSON, YAML and MATLAB .mat.
+
+Every failure is a :class:`SchemaError` with a one-line message that names
+the file and the offending field.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Any, TypeVar
+
+import yaml
+from ccert.workers.lti import StateSpace
+from pydantic import BaseModel, TypeAdapter, ValidationError
+
+from .controllers import ControllerSet
+from .lti import SSSystem, System, TFSystem
+
+
+class SchemaError(ValueError):
+    """Bad input: the message is one line and names what is wrong."""
+
+
+M = TypeVar("M", bound=BaseModel)
+
+_system_adapter: TypeAdapter[SSSystem | TFSystem] = TypeAdapter(System)
+
+
+def format_validation_error(err: ValidationError, source: str) -> str:
+    """One line: ``source: field.path: message`` (first error, count of the rest)."""
+    errors = err.errors(include_url=False)
+    first = errors[0]
+    loc = ".".join(str(x) for x in first["loc"] if not _is_union_tag(x))
+    msg = first["msg"]
+    for prefix in ("Value error, ", "Assertion failed, "):
+        if msg.startswith(prefix):
+            msg = msg[len(prefix):]
+    more = f" (and {len(errors) - 1} more)" if len(errors) > 1 else ""
+    where = f"{source}: " if source else ""
+    return f"{where}{loc + ': ' if loc else ''}{msg}{more}"
+
+
+def _is_union_tag(x: object) -> bool:
+    return x in ("ss", "tf", "function-after[_shapes(), SSSystem]",
+                 "function-after[_proper(), TFSystem]")
+
+
+def _reject_nonfinite(token: str) -> float:
+    raise SchemaError(f"non-finite number {token} is not allowed")
+
+
+def read_document(path: str | Path) -> Any:
+    """Parse a JSON or YAML file into plain Python data."""
+    p = Path(path)
+    try:
+        text = p.read_text()
+    except OSError as exc:
+        raise SchemaError(f"{p}: cannot read file: {exc.strerror}") from None
+    if p.suffix.lower() == ".json":
+        try:
+            return json.loads(text, parse_constant=_reject_nonfinite)
+        except SchemaError as exc:
+            raise SchemaError(f"{p}: {exc}") from None
+        except json.JSONDecodeError as exc:
+            raise SchemaError(f"{p}: invalid JSON at line {exc.lineno}: {exc.msg}") from None
+    try:
+        return yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f" at line {mark.line + 1}" if mark is not None else ""
+        raise SchemaError(f"{p}: invalid YAML{where}") from None
+
+
+def parse_system(data: Any, source: str = "") -> StateSpace:
+    """Validate wire data as an lti/1 system and return its state space."""
+    if not isinstance(data, dict):
+        raise SchemaError(f"{source + ': ' if source else ''}a system must be a JSON object")
+    if "type" not in data:
+        raise SchemaError(f"{source + ': ' if source else ''}type: missing "
+                          "(expected \"ss\" or \"tf\")")
+    try:
+        model = _system_adapter.validate_python(data)
+    except ValidationError as err:
+        raise SchemaError(format_validation_error(err, source)) from None
+    return model.to_state_space()
+
+
+def load_system(path: str | Path) -> StateSpace:
+    """A system from .json, .yaml/.yml or a MATLAB .mat file."""
+    p = Path(path)
+    if p.suffix.lower() == ".mat":
+        return _load_mat(p)
+    return parse_system(read_document(p), str(p))
+
+
+def load_controller_set(path: str | Path) -> tuple[list[str], list[StateSpace]]:
+    """Ids and state spaces of a ``{"controllers": [...]}`` file."""
+    p = Path(path)
+    data = read_document(p)
+    try:
+        cs = ControllerSet.model_validate(data)
+    except ValidationError as err:
+        raise SchemaError(format_validation_error(err, str(p))) from None
+    return [e.id for e in cs.controllers], [e.system.to_state_space() for e in cs.controllers]
+
+
+def _load_mat(p: Path) -> StateSpace:
+    """MATLAB .mat with variables A, B, C, D and optionally Ts (0: continuous)."""
+    import numpy as np
+    import scipy.io
+
+    try:
+        raw = scipy.io.loadmat(p)
+    except (OSError, ValueError, NotImplementedError) as exc:
+        raise SchemaError(f"{p}: cannot read MATLAB file: {exc}") from None
+    missing = [k for k in ("D",) if k not in raw]
+    if missing:
+        raise SchemaError(f"{p}: variable D missing (expected A, B, C, D and optionally Ts)")
+    data: dict[str, Any] = {"type": "ss"}
+    for k in ("A", "B", "C", "D"):
+        if k in raw:
+            v = np.asarray(raw[k])
+            if not np.issubdtype(v.dtype, np.number) or np.iscomplexobj(v):
+                raise SchemaError(f"{p}: {k}: must be a real numeric matrix")
+            data[k] = np.atleast_2d(v.astype(float)).tolist() if v.size else []
+    if "A" not in data:
+        data["A"] = []
+    ts = raw.get("Ts")
+    if ts is not None:
+        tsv = float(np.asarray(ts, dtype=float).ravel()[0])
+        if tsv == -1.0:
+            raise SchemaError(f"{p}: Ts: -1 (unspecified sample time) is not accepted; "
+                              "give the sample time in seconds")
+        data["dt"] = None if tsv == 0.0 else tsv
+        if not math.isfinite(tsv):
+            data["dt"] = tsv
+    return parse_system(data, str(p))

@@ -1,0 +1,1 @@
+"""Coordinator service (HTTP API, database, job queue, scheduler); see issue 6."""

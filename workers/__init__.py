@@ -1,0 +1,1 @@
+"""Numerics (pure functions, no I/O) and, later, the Zenoh worker process."""

@@ -1,0 +1,113 @@
+"""Normalized coprime factorizations (graph symbols), DESIGN §2.2.1.
+
+For G = (A, B, C, D) the normalized right graph symbol is the stable inner
+system Γ = [N; M] with G = N M⁻¹ and Γ~Γ = I.  With R = I + DᵀD:
+
+continuous:  X solves AᵀX + XA − (XB + CᵀD) R⁻¹ (BᵀX + DᵀC) + CᵀC = 0,
+             F = −R⁻¹(BᵀX + DᵀC),  Γ = (A + BF, B R^{-1/2}, [C + DF; F], [D; I] R^{-1/2});
+discrete:    X solves the DARE with the same Q = CᵀC, S = CᵀD, R,
+             H = R + BᵀXB,  F = −H⁻¹(BᵀXA + DᵀC),
+             Γ = (A + BF, B H^{-1/2}, [C + DF; F], [D; I] H^{-1/2}).
+
+The left symbol Γ̃ = [−M̃, Ñ] (G = M̃⁻¹Ñ, Γ̃Γ̃~ = I) is obtained from the
+right symbol of Gᵀ.  Both are finite on the boundary even where G has poles
+on it (integrators), which is why all pointwise quantities use them.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.linalg as sla
+
+from .hinf import NumericalError, stability
+from .lti import FloatArray, StateSpace, transpose
+
+
+def _inv_sqrt_spd(R: FloatArray) -> FloatArray:
+    w, V = np.linalg.eigh(R)
+    return np.asarray((V / np.sqrt(w)) @ V.T, dtype=float)
+
+
+def _riccati_feedback(G: StateSpace) -> tuple[FloatArray, FloatArray]:
+    """(F, R^{-1/2}) or (F, H^{-1/2}) of the normalized factorization."""
+    A, B, C, D = G.A, G.B, G.C, G.D
+    m = G.n_inputs
+    R = np.eye(m) + D.T @ D
+    Q = C.T @ C
+    S = C.T @ D
+    if G.dt is None:
+        X = sla.solve_continuous_are(A, B, Q, R, s=S)
+        F = -np.linalg.solve(R, B.T @ X + D.T @ C)
+        return F, _inv_sqrt_spd(R)
+    X = sla.solve_discrete_are(A, B, Q, R, s=S)
+    H = R + B.T @ X @ B
+    F = -np.linalg.solve(H, B.T @ X @ A + D.T @ C)
+    return F, _inv_sqrt_spd(H)
+
+
+def _minimal(G: StateSpace) -> StateSpace:
+    import control  # deferred: python-control is only needed for this fallback
+
+    sys = control.ss(G.A, G.B, G.C, G.D, 0 if G.dt is None else G.dt)
+    r = control.minreal(sys, verbose=False)
+    return StateSpace(np.asarray(r.A, float).reshape(r.nstates, r.nstates),
+                      np.asarray(r.B, float).reshape(r.nstates, G.n_inputs),
+                      np.asarray(r.C, float).reshape(G.n_outputs, r.nstates),
+                      np.asarray(r.D, float).reshape(G.n_outputs, G.n_inputs), G.dt, G.name)
+
+
+def right_graph_symbol(G: StateSpace) -> StateSpace:
+    """Γ = [N; M]: stable, inner, (p+m)×m, with G = N M⁻¹."""
+    p, m = G.n_outputs, G.n_inputs
+    if G.n_states == 0:
+        R = np.eye(m) + G.D.T @ G.D
+        Dg = np.vstack([G.D, np.eye(m)]) @ _inv_sqrt_spd(R)
+        return StateSpace(np.zeros((0, 0)), np.zeros((0, m)), np.zeros((p + m, 0)), Dg, G.dt)
+    try:
+        F, Rh = _riccati_feedback(G)
+    except (np.linalg.LinAlgError, ValueError):
+        # A realization with hidden boundary modes (e.g. an unobservable
+        # integrator) has no stabilizing Riccati solution; its minimal
+        # realization has the same graph.
+        Gm = _minimal(G)
+        if Gm.n_states == G.n_states:
+            raise NumericalError(
+                "no normalized coprime factorization: the system has modes on the "
+                "stability boundary that are uncontrollable or unobservable") from None
+        return right_graph_symbol(Gm)
+    Af = G.A + G.B @ F
+    if not stability(Af, G.dt).stable:
+        raise NumericalError("normalized coprime factorization is not stable (Riccati failed)")
+    Bf = G.B @ Rh
+    Cf = np.vstack([G.C + G.D @ F, F])
+    Df = np.vstack([G.D, np.eye(m)]) @ Rh
+    return StateSpace(Af, Bf, Cf, Df, G.dt)
+
+
+def left_graph_symbol(G: StateSpace) -> StateSpace:
+    """Γ̃ = [−M̃, Ñ]: stable, co-inner, p×(p+m), with Γ̃ Γ = 0 for G's right symbol."""
+    m = G.n_inputs
+    Gd = right_graph_symbol(transpose(G))  # [N_d; M_d], rows: m then p
+    Gt = transpose(Gd)  # columns: Ñ (m) then M̃ (p)
+    B = np.hstack([-Gt.B[:, m:], Gt.B[:, :m]])
+    D = np.hstack([-Gt.D[:, m:], Gt.D[:, :m]])
+    return StateSpace(Gt.A, B, Gt.C, D, G.dt)
+
+
+def bilinear_to_continuous(G: StateSpace) -> StateSpace:
+    """G_c(s) = G((1 + s)/(1 − s)): maps the unit disc onto the left half-plane.
+
+    Needs no eigenvalue of A at z = −1; graph symbols are stable, so this
+    always holds for them.  Values on the boundary are preserved
+    (G_c(jν) = G(e^{jθ}) with ν = tan(θ/2)), hence H∞ norms and winding
+    numbers are too.
+    """
+    n = G.n_states
+    if n == 0:
+        return StateSpace(G.A, G.B, G.C, G.D, None)
+    Api = G.A + np.eye(n)
+    Ac = np.linalg.solve(Api, G.A - np.eye(n))
+    Bc = np.sqrt(2.0) * np.linalg.solve(Api, G.B)
+    Cc = np.sqrt(2.0) * np.linalg.solve(Api.T, G.C.T).T
+    Dc = G.D - G.C @ np.linalg.solve(Api, G.B)
+    return StateSpace(np.asarray(Ac, dtype=np.float64), Bc, Cc, Dc, None)

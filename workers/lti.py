@@ -1,0 +1,173 @@
+"""State-space systems and the elementary operations on them.
+
+A system is a real quadruple (A, B, C, D) with a time base ``dt``: ``None``
+for continuous time, a positive sample time for discrete time (DESIGN §1).
+Transfer functions are an input format only (see ``ccert.schemas``).
+
+Everything here is a pure function on small immutable objects.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+FloatArray = NDArray[np.float64]
+ComplexArray = NDArray[np.complex128]
+
+
+class IncompatibleSystemsError(ValueError):
+    """Two systems cannot be combined (time base or dimensions)."""
+
+
+@dataclass(frozen=True)
+class StateSpace:
+    """x' = A x + B u, y = C x + D u (x[k+1] in discrete time)."""
+
+    A: FloatArray
+    B: FloatArray
+    C: FloatArray
+    D: FloatArray
+    dt: float | None = None
+    name: str | None = None
+
+    def __post_init__(self) -> None:
+        n = self.A.shape[0]
+        p, m = self.D.shape
+        if self.A.shape != (n, n) or self.B.shape != (n, m) or self.C.shape != (p, n):
+            raise ValueError(
+                f"inconsistent shapes A{self.A.shape} B{self.B.shape} "
+                f"C{self.C.shape} D{self.D.shape}"
+            )
+        if self.dt is not None and not self.dt > 0:
+            raise ValueError(f"dt must be positive or None, got {self.dt}")
+
+    @property
+    def n_states(self) -> int:
+        return int(self.A.shape[0])
+
+    @property
+    def n_inputs(self) -> int:
+        return int(self.D.shape[1])
+
+    @property
+    def n_outputs(self) -> int:
+        return int(self.D.shape[0])
+
+    @property
+    def is_discrete(self) -> bool:
+        return self.dt is not None
+
+
+def ss(
+    A: object, B: object, C: object, D: object, dt: float | None = None, name: str | None = None
+) -> StateSpace:
+    """Build a StateSpace from array-likes, inferring empty shapes for static gains."""
+    D_ = np.atleast_2d(np.asarray(D, dtype=float))
+    p, m = D_.shape
+    A_ = np.asarray(A, dtype=float)
+    n = A_.shape[0] if A_.size else 0
+    A_ = A_.reshape(n, n)
+    B_ = np.asarray(B, dtype=float).reshape(n, m)
+    C_ = np.asarray(C, dtype=float).reshape(p, n)
+    return StateSpace(A_, B_, C_, D_, dt, name)
+
+
+def static_gain(K: object, dt: float | None = None) -> StateSpace:
+    """A memoryless system y = K u."""
+    K_ = np.atleast_2d(np.asarray(K, dtype=float))
+    return ss(np.zeros((0, 0)), np.zeros((0, K_.shape[1])), np.zeros((K_.shape[0], 0)), K_, dt)
+
+
+def common_dt(*systems: StateSpace) -> float | None:
+    """The shared time base of ``systems``; mixing time bases is an error."""
+    dts = {s.dt for s in systems}
+    if len(dts) > 1:
+        shown = ", ".join("continuous" if d is None else f"dt={d:g}" for d in sorted(
+            dts, key=lambda d: -1.0 if d is None else d))
+        raise IncompatibleSystemsError(f"mixed time bases in one computation: {shown}")
+    return dts.pop() if dts else None
+
+
+def transpose(G: StateSpace) -> StateSpace:
+    """Gᵀ(s) = Bᵀ(sI − Aᵀ)⁻¹Cᵀ + Dᵀ."""
+    return StateSpace(G.A.T.copy(), G.C.T.copy(), G.B.T.copy(), G.D.T.copy(), G.dt)
+
+
+def series(G2: StateSpace, G1: StateSpace) -> StateSpace:
+    """The product G2·G1 (G1 acts first)."""
+    dt = common_dt(G1, G2)
+    if G2.n_inputs != G1.n_outputs:
+        raise IncompatibleSystemsError(
+            f"series: {G2.n_inputs} inputs cannot follow {G1.n_outputs} outputs")
+    n1, n2 = G1.n_states, G2.n_states
+    A = np.block([[G1.A, np.zeros((n1, n2))], [G2.B @ G1.C, G2.A]])
+    B = np.vstack([G1.B, G2.B @ G1.D])
+    C = np.hstack([G2.D @ G1.C, G2.C])
+    D = G2.D @ G1.D
+    return StateSpace(A, B, C, D, dt)
+
+
+def scale(G: StateSpace, W_left: FloatArray | None, W_right: FloatArray | None) -> StateSpace:
+    """W_left · G · W_right for constant real matrices (None means identity)."""
+    B, C, D = G.B, G.C, G.D
+    if W_left is not None:
+        C, D = W_left @ C, W_left @ D
+    if W_right is not None:
+        B, D = B @ W_right, D @ W_right
+    return StateSpace(G.A, B, C, D, G.dt, G.name)
+
+
+def boundary_points(omega: FloatArray, dt: float | None) -> ComplexArray:
+    """s = jω (continuous) or z = e^{jωdt} (discrete) for each ω in rad/s."""
+    w = np.asarray(omega, dtype=float)
+    if dt is None:
+        return 1j * w
+    return np.exp(1j * w * dt)
+
+
+def freqresp(G: StateSpace, omega: FloatArray) -> ComplexArray:
+    """G evaluated on the stability boundary: an array of shape (len(ω), p, m).
+
+    Uses a Hessenberg-free batched solve; fine for the small orders of
+    controllers and plants.  Raises if ω hits a pole.
+    """
+    pts = boundary_points(omega, G.dt)
+    p, m = G.D.shape
+    n = G.n_states
+    out = np.broadcast_to(G.D.astype(complex), (pts.size, p, m)).copy()
+    if n == 0:
+        return out
+    M = pts[:, None, None] * np.eye(n)[None] - G.A[None]
+    X = np.linalg.solve(M, np.broadcast_to(G.B.astype(complex), (pts.size, n, m)))
+    out += G.C[None] @ X
+    return out
+
+
+def default_grid(systems: list[StateSpace], n_points: int = 400) -> FloatArray:
+    """A log-spaced frequency grid covering the dynamics of all ``systems``.
+
+    Spans two decades beyond the slowest and fastest natural frequencies
+    (ω = 0 included).  In discrete time it ends at the Nyquist frequency.
+    The grid only guides; nothing computed on it certifies (DESIGN §2.3).
+    """
+    dt = common_dt(*systems)
+    mags: list[float] = []
+    for s in systems:
+        if s.n_states:
+            ev = np.linalg.eigvals(s.A)
+            if dt is not None:
+                ev = ev[np.abs(ev) > 1e-12]  # z = 0 has no continuous-time equivalent
+                ev = np.log(ev.astype(complex)) / dt
+            mags.extend(float(x) for x in np.abs(ev) if np.isfinite(x) and x > 0)
+    lo = min(mags) / 100 if mags else 1e-3
+    hi = max(mags) * 100 if mags else 1e3
+    if dt is not None:
+        hi = np.pi / dt
+        lo = min(lo, hi / 1e4)
+    grid = np.concatenate([[0.0], np.logspace(np.log10(lo), np.log10(hi), n_points - 1)])
+    if dt is not None:
+        grid[-1] = np.pi / dt
+    return np.asarray(grid, dtype=float)

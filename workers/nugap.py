@@ -1,0 +1,250 @@
+"""Vinnicombe's ν-gap δν(G0, G1), Park Def. 2.2.1–2.2.3, DESIGN §2.2.
+
+With normalized right graph symbols Γ0, Γ1 and the left symbol Γ̃1:
+
+    κ(G0, G1)(ω) = σ̄(Γ̃1 Γ0)(jω)                             Park (2.2)
+    δν(G0, G1) = ‖Γ̃1 Γ0‖∞ if the WNC holds, else 1.          Park (2.3)
+
+The winding-number condition (Park (2.1)) is decided by counting, not by
+unwrapping a phase on a grid: Θ = Γ1~ Γ0 is square with Γ0 stable and Γ1~
+anti-stable, det Θ(s) = det D_Θ · Π(s − zᵢ)/Π(s − pᵢ) with zᵢ the
+eigenvalues of A_Θ − B_Θ D_Θ⁻¹ C_Θ, so wno det Θ = #RHP zeros − order(Γ1)
+and the WNC holds iff det Θ has no zero on the boundary (ω = ∞ included:
+D_Θ nonsingular) and #RHP zeros = order(Γ1).  A zero inside an explicit
+boundary band, or a nearly singular D_Θ, is "indeterminate" and treated as
+a failure, which only ever makes δν larger (the safe side).
+
+Discrete-time symbols are mapped to continuous time by the bilinear
+transform for the count (zeros and winding are preserved); norms are
+computed in the native time base.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .coprime import bilinear_to_continuous, left_graph_symbol, right_graph_symbol
+from .hinf import HinfNorm, hinf_norm
+from .lti import (
+    ComplexArray,
+    FloatArray,
+    IncompatibleSystemsError,
+    StateSpace,
+    common_dt,
+    freqresp,
+    series,
+)
+from .margin import scale_controller, scale_plant
+
+# A zero z of det Θ is "on the boundary" if |Re z| ≤ WNC_BAND·(|z| + ‖A_Θ‖ + 1).
+WNC_BAND = 1e-8
+# D_Θ with σ_min below this (relative to σ̄) counts as singular at ω = ∞.
+WNC_DINF_RTOL = 1e-10
+
+Role = Literal["controller", "plant"]
+WncStatus = Literal["holds", "fails", "indeterminate"]
+
+
+@dataclass(frozen=True)
+class WncResult:
+    """Outcome of the winding-number condition, with the counts behind it."""
+
+    status: WncStatus
+    rhp_zeros: int
+    required: int
+    boundary_zeros: int
+    sigma_min_inf: float
+    reason: str
+
+    @property
+    def holds(self) -> bool:
+        return self.status == "holds"
+
+
+@dataclass(frozen=True)
+class NugapResult:
+    """δν with the WNC outcome and κ-sup reported separately.
+
+    ``kappa_max`` = sup_ω κ(ω) = ‖Γ̃1Γ0‖∞ (exact); ``nugap`` is kappa_max
+    if the WNC holds, else 1.  ``nugap_upper`` is a guaranteed upper bound
+    (the H∞ tolerance added).  ``omega_peak`` is where κ peaks.
+    """
+
+    nugap: float
+    nugap_upper: float
+    wnc: WncResult
+    kappa_max: float
+    omega_peak: float | None
+    bound_kind: str = "exact"
+
+
+def _check_pair(G0: StateSpace, G1: StateSpace) -> None:
+    common_dt(G0, G1)
+    if (G0.n_outputs, G0.n_inputs) != (G1.n_outputs, G1.n_inputs):
+        raise IncompatibleSystemsError(
+            f"ν-gap needs systems of equal size, got {G0.n_outputs}x{G0.n_inputs} "
+            f"and {G1.n_outputs}x{G1.n_inputs}")
+
+
+def _scaled(G: StateSpace, W_i: FloatArray | None, W_o: FloatArray | None,
+            role: Role) -> StateSpace:
+    if W_i is None and W_o is None:
+        return G
+    return scale_controller(G, W_i, W_o) if role == "controller" else scale_plant(G, W_i, W_o)
+
+
+def conj_system(G: StateSpace) -> StateSpace:
+    """G~(s) = G(−s)ᵀ = (−Aᵀ, −Cᵀ, Bᵀ, Dᵀ) for continuous time."""
+    return StateSpace(-G.A.T, -G.C.T, G.B.T.copy(), G.D.T.copy(), None)
+
+
+WNC_HOLDS, WNC_FAILS, WNC_INDETERMINATE = 1, 0, -1
+
+
+def _T(X: FloatArray) -> FloatArray:
+    """Transpose of the last two axes."""
+    return np.swapaxes(X, -1, -2)
+
+
+def wnc_batch(
+    A0: FloatArray, B0: FloatArray, C0: FloatArray, D0: FloatArray,
+    A1: FloatArray, B1: FloatArray, C1: FloatArray, D1: FloatArray,
+) -> tuple[NDArray[np.int8], NDArray[np.int64], FloatArray]:
+    """The WNC for a batch of pairs of continuous-time graph symbols.
+
+    Arrays carry a leading batch axis; all pairs in a batch share orders.
+    Returns (status, rhp_zero_count, σ_min(D_Θ)) with status WNC_HOLDS,
+    WNC_FAILS or WNC_INDETERMINATE.  Θ = Γ1~ Γ0 with Γ1~ = (−A1ᵀ, −C1ᵀ, B1ᵀ, D1ᵀ).
+    """
+    nb, k0, k1 = A0.shape[0], A0.shape[1], A1.shape[1]
+    Dth = _T(D1) @ D0
+    sv = np.linalg.svd(Dth, compute_uv=False)
+    smin = np.asarray(sv[:, -1], dtype=np.float64)
+    status = np.full(nb, WNC_HOLDS, dtype=np.int8)
+    rhp = np.zeros(nb, dtype=np.int64)
+    at_inf = smin <= WNC_DINF_RTOL * np.maximum(1.0, sv[:, 0])
+    status[at_inf] = WNC_FAILS
+    ok = ~at_inf
+    if k0 + k1 == 0 or not np.any(ok):
+        return status, rhp, smin
+    A0, B0, C0, D0 = A0[ok], B0[ok], C0[ok], D0[ok]
+    A1, B1, C1, D1 = A1[ok], B1[ok], C1[ok], D1[ok]
+    nok = A0.shape[0]
+    Ath = np.zeros((nok, k0 + k1, k0 + k1))
+    Ath[:, :k0, :k0] = A0
+    Ath[:, k0:, :k0] = -_T(C1) @ C0
+    Ath[:, k0:, k0:] = -_T(A1)
+    Bth = np.concatenate([B0, -_T(C1) @ D0], axis=1)
+    Cth = np.concatenate([_T(D1) @ C0, _T(B1)], axis=2)
+    Az = Ath - Bth @ np.linalg.solve(Dth[ok], Cth)
+    z = np.linalg.eigvals(Az)
+    scale = np.linalg.norm(Ath, axis=(1, 2))[:, None] + 1.0
+    band = WNC_BAND * (np.abs(z) + scale)
+    n_boundary = np.sum(np.abs(z.real) <= band, axis=1)
+    n_rhp = np.sum(z.real > band, axis=1)
+    st = np.where(n_boundary > 0, WNC_INDETERMINATE,
+                  np.where(n_rhp == k1, WNC_HOLDS, WNC_FAILS)).astype(np.int8)
+    status[ok] = st
+    rhp[ok] = n_rhp
+    return status, rhp, smin
+
+
+def as_continuous_symbol(Gamma: StateSpace) -> StateSpace:
+    """The symbol itself, or its bilinear image for discrete time."""
+    return Gamma if Gamma.dt is None else bilinear_to_continuous(Gamma)
+
+
+def wnc_from_symbols(Gamma0: StateSpace, Gamma1: StateSpace) -> WncResult:
+    """The WNC for two normalized right graph symbols (any time base)."""
+    S0, S1 = as_continuous_symbol(Gamma0), as_continuous_symbol(Gamma1)
+    st, rhp_a, smin_a = wnc_batch(S0.A[None], S0.B[None], S0.C[None], S0.D[None],
+                                  S1.A[None], S1.B[None], S1.C[None], S1.D[None])
+    status, rhp, smin = int(st[0]), int(rhp_a[0]), float(smin_a[0])
+    required = S1.n_states
+    if status == WNC_HOLDS:
+        return WncResult("holds", rhp, required, 0, smin, "winding number 0")
+    if status == WNC_INDETERMINATE:
+        return WncResult("indeterminate", rhp, required, 1, smin,
+                         "a zero of det(I + G1* G0) lies within the boundary band")
+    if smin <= WNC_DINF_RTOL:
+        return WncResult("fails", -1, required, 0, smin,
+                         "det(I + G1* G0) vanishes at ω = ∞")
+    return WncResult("fails", rhp, required, 0, smin,
+                     f"winding number {rhp - required} ≠ 0 "
+                     f"({rhp} RHP zeros against {required} anti-stable poles)")
+
+
+def wnc(G0: StateSpace, G1: StateSpace, *, W_i: FloatArray | None = None,
+        W_o: FloatArray | None = None, role: Role = "controller") -> WncResult:
+    """Park Def. 2.2.1 for (scaled) G0, G1."""
+    _check_pair(G0, G1)
+    return wnc_from_symbols(right_graph_symbol(_scaled(G0, W_i, W_o, role)),
+                            right_graph_symbol(_scaled(G1, W_i, W_o, role)))
+
+
+def nugap(
+    G0: StateSpace,
+    G1: StateSpace,
+    *,
+    W_i: FloatArray | None = None,
+    W_o: FloatArray | None = None,
+    role: Role = "controller",
+) -> NugapResult:
+    """δν(G0, G1) exactly in state space, Park (2.3).
+
+    With scalings, controllers are compared as W_i⁻¹ C W_o⁻¹ (role
+    "controller") and plants as W_o P W_i (role "plant"), Park (3.1).
+    """
+    _check_pair(G0, G1)
+    S0 = _scaled(G0, W_i, W_o, role)
+    S1 = _scaled(G1, W_i, W_o, role)
+    Gamma0 = right_graph_symbol(S0)
+    Gamma1 = right_graph_symbol(S1)
+    Psi = series(left_graph_symbol(S1), Gamma0)
+    h: HinfNorm = hinf_norm(Psi)
+    kmax = min(1.0, h.value)
+    w = wnc_from_symbols(Gamma0, Gamma1)
+    if w.holds and kmax < 1.0:
+        return NugapResult(kmax, min(1.0, h.upper), w, kmax, h.omega_peak)
+    return NugapResult(1.0, 1.0, w, kmax, h.omega_peak)
+
+
+def graph_basis(G: StateSpace, omega: FloatArray) -> ComplexArray:
+    """Orthonormal basis of the graph of G at each ω: shape (F, p+m, m).
+
+    Γ(jω) of the normalized symbol already has orthonormal columns; a QR
+    step removes rounding so that κ stays accurate near 0.
+    """
+    Q = freqresp(right_graph_symbol(G), omega)
+    Qr, _ = np.linalg.qr(Q)
+    return np.asarray(Qr, dtype=complex)
+
+
+def kappa_from_bases(Q0: ComplexArray, Q1: ComplexArray) -> FloatArray:
+    """κ = σ̄((I − Q1Q1ᴴ)Q0): the sine of the largest principal angle.
+
+    Computed from the projection residual, not as sqrt(1 − σ_min²), so
+    small distances keep their relative accuracy.
+    """
+    R = Q0 - Q1 @ (np.conj(np.swapaxes(Q1, -1, -2)) @ Q0)
+    return np.asarray(np.minimum(1.0, np.linalg.norm(R, ord=2, axis=(-2, -1))), dtype=float)
+
+
+def kappa(
+    G0: StateSpace,
+    G1: StateSpace,
+    omega: FloatArray,
+    *,
+    W_i: FloatArray | None = None,
+    W_o: FloatArray | None = None,
+    role: Role = "controller",
+) -> FloatArray:
+    """Pointwise chordal distance κ(G0, G1)(ω), Park (2.2) at each ω."""
+    _check_pair(G0, G1)
+    om = np.asarray(omega, dtype=float)
+    return kappa_from_bases(graph_basis(_scaled(G0, W_i, W_o, role), om),
+                            graph_basis(_scaled(G1, W_i, W_o, role), om))
