@@ -19,6 +19,11 @@ from ccert.schemas.io import SchemaError, load_controller_set, load_system
 from ccert.workers.hinf import NumericalError
 from ccert.workers.lti import IncompatibleSystemsError
 
+# Further subcommands live in their own modules (cli/cmd_*.py).  Each has
+# register(subparsers), and sets defaults func(args) -> dict (the --json
+# output) and optionally human(out) -> None (the plain-text output).
+_COMMAND_MODULES: list[Any] = []
+
 EXIT_BAD_INPUT = 2
 EXIT_NUMERICAL = 3
 
@@ -83,7 +88,12 @@ def _stderr_console() -> Any:
     return Console(stderr=True)
 
 
-def _print_human(command: str, out: dict[str, Any]) -> None:
+def _print_human(args: argparse.Namespace, out: dict[str, Any]) -> None:
+    human: Callable[[dict[str, Any]], None] | None = getattr(args, "human", None)
+    if human is not None:
+        human(out)
+        return
+    command = args.command
     if command == "margin":
         state = "stable" if out["stable"] else "NOT stable (b = 0)"
         peak = "ω = ∞" if out["omega_peak"] is None else f"ω = {out['omega_peak']:.6g} rad/s"
@@ -126,6 +136,8 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--plant", help="plant model: also compute b(P̂,C_i) and prune the WNC")
     t.add_argument("--json", action="store_true")
     t.set_defaults(func=cmd_gaps)
+    for module in _COMMAND_MODULES:
+        module.register(sub)
     return ap
 
 
@@ -150,7 +162,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             json.dump(out, sys.stdout, allow_nan=False)
             sys.stdout.write("\n")
         else:
-            _print_human(args.command, out)
+            _print_human(args, out)
         sys.stdout.flush()
     except BrokenPipeError:
         # the reader went away (e.g. `| head`); not an error of ours
