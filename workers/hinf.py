@@ -90,10 +90,23 @@ class HinfNorm:
     omega_peak: float | None
 
 
-def hinf_norm(G: StateSpace, *, tol: float = HINF_TOL, verify: bool = True) -> HinfNorm:
-    """Exact H∞ norm of a stable system (SLICOT AB13DD), verified.
+# An AB13DD result γ is accepted only if the Hamiltonian at γ·(1 + HAM_RTOL)
+# has no imaginary-axis eigenvalue, which certifies ‖G‖∞ < γ·(1 + HAM_RTOL).
+HAM_RTOL = 1e-6
+# AB13DD tolerances tried in turn; a tight tolerance can fail when the lower
+# bound equals σ̄(D) (the Hamiltonian is then nearly singular).
+AB13DD_TOLS = (HINF_TOL, 1e-7, 1e-5)
 
-    Raises NumericalError if G is not stable or verification fails.
+
+def hinf_norm(G: StateSpace, *, verify: bool = True) -> HinfNorm:
+    """Exact H∞ norm of a stable system (SLICOT AB13DD), independently certified.
+
+    Each AB13DD value γ is checked three ways: σ̄ at the reported peak
+    reproduces γ (γ is attained, so a lower bound); no grid value exceeds
+    γ; and the Hamiltonian test at γ·(1 + HAM_RTOL) shows no imaginary
+    eigenvalue (so ``upper`` = γ·(1 + HAM_RTOL) is a certified upper bound).
+    If a tolerance fails the checks, a looser one is tried; if all fail,
+    NumericalError is raised rather than a number returned.
     """
     st = stability(G.A, G.dt)
     if not st.stable:
@@ -103,23 +116,32 @@ def hinf_norm(G: StateSpace, *, tol: float = HINF_TOL, verify: bool = True) -> H
         g = float(np.linalg.norm(G.D, 2)) if G.D.size else 0.0
         return HinfNorm(g, g, None)
     dico = "D" if G.dt is not None else "C"
-    try:
-        gpeak, fpeak = slycot.ab13dd(
-            dico, "I", "S", "D", n, m, p, G.A, np.eye(n), G.B, G.C, G.D, tol)
-    except Exception as exc:  # slycot raises its own error hierarchy
-        raise NumericalError(f"AB13DD failed: {exc}") from exc
-    gpeak = float(gpeak)
-    fpeak = float(fpeak)
-    if G.dt is not None:
-        omega_peak: float | None = fpeak / G.dt
-    else:
-        omega_peak = fpeak if np.isfinite(fpeak) and fpeak < 1e300 else None
-    if verify:
-        _verify_peak(G, gpeak, omega_peak)
-    return HinfNorm(gpeak, gpeak * (1.0 + 2.0 * tol), omega_peak)
+    failures: list[str] = []
+    for tol in AB13DD_TOLS:
+        try:
+            gpeak, fpeak = slycot.ab13dd(
+                dico, "I", "S", "D", n, m, p, G.A, np.eye(n), G.B, G.C, G.D, tol)
+        except Exception as exc:  # slycot raises its own error hierarchy
+            failures.append(f"AB13DD(tol={tol:g}) failed: {exc}")
+            continue
+        g, f = float(gpeak), float(fpeak)
+        if G.dt is not None:
+            omega_peak: float | None = f / G.dt
+        else:
+            omega_peak = f if np.isfinite(f) and f < 1e300 else None
+        if not verify:
+            return HinfNorm(g, g * (1.0 + 2.0 * tol), omega_peak)
+        problem = _verify_peak(G, g, omega_peak)
+        if problem is None:
+            upper = g * (1.0 + max(HAM_RTOL, 2.0 * tol))
+            if not _hamiltonian_has_imaginary_eig(G, upper):
+                return HinfNorm(g, upper, omega_peak)
+            problem = f"Hamiltonian at {upper:.12g} still has imaginary-axis eigenvalues"
+        failures.append(f"AB13DD(tol={tol:g}) → {g:.12g}: {problem}")
+    raise NumericalError("H∞ norm could not be certified: " + "; ".join(failures))
 
 
-def _verify_peak(G: StateSpace, gpeak: float, omega_peak: float | None) -> None:
+def _verify_peak(G: StateSpace, gpeak: float, omega_peak: float | None) -> str | None:
     """Direct evaluation must reproduce the peak and never exceed it."""
     slack = VERIFY_RTOL * max(gpeak, 1e-300) + 1e-14
     if omega_peak is None:
@@ -127,12 +149,36 @@ def _verify_peak(G: StateSpace, gpeak: float, omega_peak: float | None) -> None:
     else:
         at_peak = float(sigma_max(G, np.array([omega_peak]))[0])
     if abs(at_peak - gpeak) > slack:
-        raise NumericalError(
-            f"H∞ verification failed: σ̄ at the reported peak is {at_peak:.12g}, "
-            f"AB13DD claims {gpeak:.12g}")
+        return f"σ̄ at the reported peak is {at_peak:.12g}"
     grid = default_grid([G], 200)
     gmax = float(np.max(sigma_max(G, grid)))
     if gmax > gpeak + slack:
-        raise NumericalError(
-            f"H∞ verification failed: σ̄ on the grid reaches {gmax:.12g} "
-            f"above the claimed norm {gpeak:.12g}")
+        return f"σ̄ on the grid reaches {gmax:.12g}"
+    return None
+
+
+def _hamiltonian_has_imaginary_eig(G: StateSpace, gamma: float) -> bool:
+    """Bruinsma–Steinbuch level test: does σ̄(G(jω)) = γ for some ω?
+
+    For γ > σ̄(D), σ̄(G(jω)) = γ iff jω is an eigenvalue of
+        H = [[A − B R⁻¹DᵀC, −γ B R⁻¹Bᵀ], [γ CᵀS⁻¹C, −Aᵀ + CᵀD R⁻¹Bᵀ]],
+    R = DᵀD − γ²I, S = DDᵀ − γ²I.  Discrete systems are mapped by the
+    bilinear transform, which preserves boundary values.  Eigenvalues
+    within a generous band of the axis count as imaginary (safe side).
+    """
+    from .coprime import bilinear_to_continuous
+
+    Gc = bilinear_to_continuous(G) if G.dt is not None else G
+    A, B, C, D = Gc.A, Gc.B, Gc.C, Gc.D
+    if np.linalg.norm(D, 2) >= gamma:
+        return True
+    R = D.T @ D - gamma**2 * np.eye(D.shape[1])
+    S = D @ D.T - gamma**2 * np.eye(D.shape[0])
+    RiB = np.linalg.solve(R, B.T)
+    H = np.block([
+        [A - B @ np.linalg.solve(R, D.T @ C), -gamma * B @ RiB],
+        [gamma * C.T @ np.linalg.solve(S, C), -A.T + C.T @ D @ RiB],
+    ])
+    ev = np.linalg.eigvals(H)
+    band = 1e-9 * np.linalg.norm(H, 1) + 1e-7 * np.abs(ev)
+    return bool(np.any(np.abs(ev.real) <= band))
