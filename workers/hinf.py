@@ -131,14 +131,46 @@ def hinf_norm(G: StateSpace, *, verify: bool = True) -> HinfNorm:
             omega_peak = f if np.isfinite(f) and f < 1e300 else None
         if not verify:
             return HinfNorm(g, g * (1.0 + 2.0 * tol), omega_peak)
+        if g <= 1e4 * _rounding_floor(G):
+            # A norm at rounding level (e.g. δν(G, G) through a non-minimal
+            # realization): direct evaluation and the Hamiltonian test are
+            # noise there; the Hankel bound ‖G‖∞ ≤ ‖D‖ + 2Σσᵢ still holds.
+            return HinfNorm(g, max(g, _hankel_upper(G)), omega_peak)
         problem = _verify_peak(G, g, omega_peak)
         if problem is None:
-            upper = g * (1.0 + max(HAM_RTOL, 2.0 * tol))
+            upper = max(g * (1.0 + max(HAM_RTOL, 2.0 * tol)), _rounding_floor(G))
             if not _hamiltonian_has_imaginary_eig(G, upper):
                 return HinfNorm(g, upper, omega_peak)
             problem = f"Hamiltonian at {upper:.12g} still has imaginary-axis eigenvalues"
         failures.append(f"AB13DD(tol={tol:g}) → {g:.12g}: {problem}")
     raise NumericalError("H∞ norm could not be certified: " + "; ".join(failures))
+
+
+def _hankel_upper(G: StateSpace) -> float:
+    """‖G‖∞ ≤ σ̄(D) + 2 Σ σᵢ(Hankel), from the controllability/observability Gramians."""
+    import scipy.linalg as sla
+
+    if G.dt is None:
+        Wc = sla.solve_continuous_lyapunov(G.A, -G.B @ G.B.T)
+        Wo = sla.solve_continuous_lyapunov(G.A.T, -G.C.T @ G.C)
+    else:
+        Wc = sla.solve_discrete_lyapunov(G.A, G.B @ G.B.T)
+        Wo = sla.solve_discrete_lyapunov(G.A.T, G.C.T @ G.C)
+    hsv = np.sqrt(np.abs(np.linalg.eigvals(Wc @ Wo)))
+    return float(np.linalg.norm(G.D, 2) + 2.0 * np.sum(hsv))
+
+
+def _rounding_floor(G: StateSpace) -> float:
+    """Gains below this are rounding noise for G's realization (e.g. δν(G, G)).
+
+    The typical gain ‖B‖‖C‖/‖A‖ + ‖D‖ times 1e-10: a norm this small cannot
+    be certified more tightly than that in floating point.
+    """
+    if G.n_states == 0:
+        return 1e-10 * float(np.linalg.norm(G.D, 2))
+    nA = max(float(np.linalg.norm(G.A, 2)), 1e-300)
+    typical = float(np.linalg.norm(G.B, 2) * np.linalg.norm(G.C, 2)) / nA
+    return 1e-10 * (typical + float(np.linalg.norm(G.D, 2)))
 
 
 def _verify_peak(G: StateSpace, gpeak: float, omega_peak: float | None) -> str | None:
@@ -180,5 +212,7 @@ def _hamiltonian_has_imaginary_eig(G: StateSpace, gamma: float) -> bool:
         [gamma * C.T @ np.linalg.solve(S, C), -A.T + C.T @ D @ RiB],
     ])
     ev = np.linalg.eigvals(H)
-    band = 1e-9 * np.linalg.norm(H, 1) + 1e-7 * np.abs(ev)
+    # numerically on the axis: relative to |λ|, plus the eigenvalue error
+    # scale eps·‖H‖ (‖H‖ grows like 1/(γ² − σ̄(D)²) near a peak at ω = ∞)
+    band = 1e-7 * np.abs(ev) + 1e3 * np.finfo(float).eps * np.linalg.norm(H, 1)
     return bool(np.any(np.abs(ev.real) <= band))

@@ -1,0 +1,125 @@
+"""Gap tables: agreement with the exact routine, flags, WNC pruning, margins."""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import pytest
+import scipy.signal as sig
+
+from ccert.schemas.io import load_controller_set
+from ccert.workers.gaptable import WNC_SRC_COUNTED, WNC_SRC_LEMMA, gap_table
+from ccert.workers.lti import ss
+from ccert.workers.margin import b_margin
+from ccert.workers.nugap import nugap
+from tests.conftest import EXAMPLES, example
+
+
+def tf(num, den, dt=None):
+    A, B, C, D = sig.tf2ss(num, den)
+    return ss(A, B, C, D, dt)
+
+
+@pytest.fixture(scope="module")
+def park_siso():
+    ids, ctrls = load_controller_set(EXAMPLES / "park_siso_controllers.json")
+    plant = example("park_siso_plant_model.json")
+    return ids, ctrls, plant, gap_table(ctrls, ids=ids, plant=plant)
+
+
+def test_table_is_symmetric_with_zero_diagonal(park_siso):
+    _, _, _, t = park_siso
+    assert np.array_equal(t.nugap, t.nugap.T)
+    assert np.all(np.diag(t.nugap) == 0) and np.all(np.diag(t.exact))
+    assert np.array_equal(t.wnc, t.wnc.T) and np.array_equal(t.exact, t.exact.T)
+    assert np.all((t.nugap >= 0) & (t.nugap <= 1))
+
+
+def test_entries_are_lower_bounds_of_exact_gaps(park_siso):
+    _, ctrls, _, t = park_siso
+    rng = np.random.default_rng(0)
+    pairs = [tuple(rng.choice(len(ctrls), 2, replace=False)) for _ in range(40)]
+    for i, j in pairs:
+        r = nugap(ctrls[i], ctrls[j])
+        # a grid entry never exceeds the exact value (by more than rounding)
+        assert t.nugap[i, j] <= r.nugap_upper + 1e-12
+        assert t.kappa_grid[i, j] <= r.kappa_max * (1 + 1e-9) + 1e-12
+        # a counted WNC agrees with the exact routine
+        if t.wnc_source[i, j] == WNC_SRC_COUNTED:
+            assert (t.wnc[i, j] == 1) == r.wnc.holds
+        if t.exact[i, j]:
+            assert t.nugap[i, j] == pytest.approx(r.nugap, abs=1e-9)
+
+
+def test_lemma_pruning_agrees_with_counting(park_siso):
+    _, ctrls, plant, t = park_siso
+    by_lemma = np.argwhere(np.triu(t.wnc_source == WNC_SRC_LEMMA, 1))
+    assert len(by_lemma) > 0, "the plant should let Lemma 3.3.1 settle some pairs"
+    t2 = gap_table(ctrls)  # no plant: every pair counted
+    assert np.all(t2.wnc_source[np.triu_indices(len(ctrls), 1)] == WNC_SRC_COUNTED)
+    for i, j in by_lemma:
+        assert t2.wnc[i, j] == 1  # Lemma 3.3.1 claims the WNC; counting confirms
+    np.testing.assert_allclose(t.kappa_grid, t2.kappa_grid, atol=1e-14)
+
+
+def test_margins_in_the_same_pass(park_siso):
+    _, ctrls, plant, t = park_siso
+    assert t.b_model is not None and t.margins is not None
+    for k in (0, 7, 24, 48):
+        assert t.b_model[k] == pytest.approx(b_margin(plant, ctrls[k]).b, rel=1e-12)
+
+
+def test_exact_gap_turns_entry_exact(park_siso):
+    _, ctrls, _, t = park_siso
+    i, j = 3, 30
+    r = t.exact_gap(i, j)
+    assert t.exact[i, j] and t.exact[j, i]
+    assert t.nugap[i, j] == t.nugap[j, i] == pytest.approx(r.nugap_upper)
+    assert r.nugap == pytest.approx(nugap(ctrls[i], ctrls[j]).nugap)
+
+
+def test_wnc_failure_is_exact_one():
+    C0, C1 = example("wnc_fail_C0.json"), example("wnc_fail_C1.json")
+    C2 = tf([-1.0], [1.0, 7.0])
+    t = gap_table([C0, C1, C2], ids=["a", "b", "c"])
+    assert t.nugap[0, 1] == 1.0 and t.exact[0, 1] and t.wnc[0, 1] == 0
+    assert t.kappa_grid[0, 1] < 0.25  # κ-sup alone would have been small
+    assert t.wnc[1, 2] == 1 and not t.exact[1, 2]  # a grid lower bound
+    assert t.nugap[1, 2] <= t.exact_gap(1, 2).nugap_upper
+
+
+def test_mimo_f100_corner_gaps_and_progress():
+    ids, ctrls = load_controller_set(EXAMPLES / "f100_controllers.json")
+    sub = [0, 8, 72, 80, 40]  # the four ±30 % corners, then the nominal
+    calls = []
+    t = gap_table([ctrls[k] for k in sub], ids=[ids[k] for k in sub],
+                  plant=example("f100_plant.json"),
+                  progress=lambda d, n: calls.append((d, n)))
+    assert calls and calls[-1][0] == calls[-1][1]
+    # DESIGN §5: unscaled gaps from the nominal to the ±30 % corners ≈ 0.026
+    for k in range(4):
+        exact = t.exact_gap(4, k).nugap
+        assert exact == pytest.approx(0.026, abs=0.003)
+        assert t.kappa_grid[4, k] <= exact * (1 + 1e-9)
+    assert np.all(t.b_model > 0)
+
+
+def test_scaled_table_matches_scaled_exact():
+    C0, C1 = example("park_mimo_C0.json"), example("park_mimo_C1.json")
+    W_i, W_o = np.diag([0.5, 2.0]), np.diag([3.0, 0.7])
+    t = gap_table([C0, C1], W_i=W_i, W_o=W_o, n_omega=800)
+    r = nugap(C0, C1, W_i=W_i, W_o=W_o)
+    assert t.nugap[0, 1] <= r.nugap_upper
+    assert t.nugap[0, 1] == pytest.approx(r.nugap, rel=1e-3)
+    assert t.exact_gap(0, 1).nugap == pytest.approx(r.nugap, rel=1e-12)
+
+
+def test_discrete_set_with_unit_circle_poles():
+    ctrls = [tf([k, 0.0], [1.0, -1.0], 1.0) for k in (0.1, 0.2, 0.4)]
+    ctrls.append(tf([0.3, 0.0], [1.0, 0.5], 1.0))
+    t = gap_table(ctrls)
+    for i, j in itertools.combinations(range(4), 2):
+        r = nugap(ctrls[i], ctrls[j])
+        assert t.nugap[i, j] <= r.nugap_upper + 1e-12
+        assert (t.wnc[i, j] == 1) == r.wnc.holds
