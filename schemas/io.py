@@ -12,8 +12,9 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 import yaml
-from ccert.workers.lti import StateSpace
 from pydantic import BaseModel, TypeAdapter, ValidationError
+
+from ccert.workers.lti import StateSpace
 
 from .controllers import ControllerSet
 from .lti import SSSystem, System, TFSystem
@@ -33,6 +34,8 @@ def format_validation_error(err: ValidationError, source: str) -> str:
     errors = err.errors(include_url=False)
     first = errors[0]
     loc = ".".join(str(x) for x in first["loc"] if not _is_union_tag(x))
+    if first["type"] in ("union_tag_invalid", "union_tag_not_found"):
+        loc = f"{loc}.type" if loc else "type"
     msg = first["msg"]
     for prefix in ("Value error, ", "Assertion failed, "):
         if msg.startswith(prefix):
@@ -113,7 +116,7 @@ def _load_mat(p: Path) -> StateSpace:
 
     try:
         raw = scipy.io.loadmat(p)
-    except (OSError, ValueError, NotImplementedError) as exc:
+    except (OSError, ValueError, NotImplementedError, scipy.io.matlab.MatReadError) as exc:
         raise SchemaError(f"{p}: cannot read MATLAB file: {exc}") from None
     missing = [k for k in ("D",) if k not in raw]
     if missing:

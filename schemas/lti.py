@@ -16,8 +16,9 @@ import math
 from typing import Annotated, Any, Literal
 
 import numpy as np
-from ccert.workers.lti import StateSpace
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+from ccert.workers.lti import StateSpace
 
 SCHEMA_VERSION = 1
 

@@ -53,7 +53,7 @@ def test_entries_are_lower_bounds_of_exact_gaps(park_siso):
 
 
 def test_lemma_pruning_agrees_with_counting(park_siso):
-    _, ctrls, plant, t = park_siso
+    _, ctrls, _plant, t = park_siso
     by_lemma = np.argwhere(np.triu(t.wnc_source == WNC_SRC_LEMMA, 1))
     assert len(by_lemma) > 0, "the plant should let Lemma 3.3.1 settle some pairs"
     t2 = gap_table(ctrls)  # no plant: every pair counted
