@@ -83,30 +83,39 @@ def sigma_max(G: StateSpace, omega: FloatArray) -> FloatArray:
 
 @dataclass(frozen=True)
 class HinfNorm:
-    """‖G‖∞ with γ ≤ ‖G‖∞ ≤ upper; omega_peak in rad/s (None: at ω = ∞)."""
+    """‖G‖∞ ≈ value (attained at omega_peak, rad/s; None means ω = ∞).
+
+    ``upper`` is a certified upper bound when ``certified``; otherwise it
+    is +inf and callers must fall back to the trivial bound.
+    """
 
     value: float
     upper: float
     omega_peak: float | None
+    certified: bool = True
+    note: str = ""
 
 
-# An AB13DD result γ is accepted only if the Hamiltonian at γ·(1 + HAM_RTOL)
-# has no imaginary-axis eigenvalue, which certifies ‖G‖∞ < γ·(1 + HAM_RTOL).
-HAM_RTOL = 1e-6
+# An AB13DD result γ gets a certified upper bound γ·(1 + r) from the first r
+# in HAM_RTOLS at which the Hamiltonian has no imaginary-axis eigenvalue.
+# Larger r are needed when the peak is at ω = ∞ (γ ≈ σ̄(D) makes the
+# Hamiltonian ill-conditioned close to γ).
+HAM_RTOLS = (1e-6, 1e-5, 1e-4, 1e-3)
 # AB13DD tolerances tried in turn; a tight tolerance can fail when the lower
 # bound equals σ̄(D) (the Hamiltonian is then nearly singular).
 AB13DD_TOLS = (HINF_TOL, 1e-7, 1e-5)
 
 
 def hinf_norm(G: StateSpace, *, verify: bool = True) -> HinfNorm:
-    """Exact H∞ norm of a stable system (SLICOT AB13DD), independently certified.
+    """Exact H∞ norm of a stable system (SLICOT AB13DD), independently checked.
 
     Each AB13DD value γ is checked three ways: σ̄ at the reported peak
     reproduces γ (γ is attained, so a lower bound); no grid value exceeds
-    γ; and the Hamiltonian test at γ·(1 + HAM_RTOL) shows no imaginary
-    eigenvalue (so ``upper`` = γ·(1 + HAM_RTOL) is a certified upper bound).
-    If a tolerance fails the checks, a looser one is tried; if all fail,
-    NumericalError is raised rather than a number returned.
+    γ; and the Hamiltonian level test at γ·(1 + r) finds no imaginary
+    eigenvalue (so ``upper`` = γ·(1 + r) is certified).  If the lower-bound
+    checks fail for every tolerance, NumericalError is raised rather than a
+    number returned; if only the upper-bound certificate fails, the result
+    says so (``certified=False``, ``upper=inf``).
     """
     st = stability(G.A, G.dt)
     if not st.stable:
@@ -117,6 +126,7 @@ def hinf_norm(G: StateSpace, *, verify: bool = True) -> HinfNorm:
         return HinfNorm(g, g, None)
     dico = "D" if G.dt is not None else "C"
     failures: list[str] = []
+    uncertified: HinfNorm | None = None
     for tol in AB13DD_TOLS:
         try:
             gpeak, fpeak = slycot.ab13dd(
@@ -130,20 +140,28 @@ def hinf_norm(G: StateSpace, *, verify: bool = True) -> HinfNorm:
         else:
             omega_peak = f if np.isfinite(f) and f < 1e300 else None
         if not verify:
-            return HinfNorm(g, g * (1.0 + 2.0 * tol), omega_peak)
+            return HinfNorm(g, g * (1.0 + 2.0 * tol), omega_peak, False, "not verified")
         if g <= 1e4 * _rounding_floor(G):
             # A norm at rounding level (e.g. δν(G, G) through a non-minimal
             # realization): direct evaluation and the Hamiltonian test are
             # noise there; the Hankel bound ‖G‖∞ ≤ ‖D‖ + 2Σσᵢ still holds.
-            return HinfNorm(g, max(g, _hankel_upper(G)), omega_peak)
+            return HinfNorm(g, max(g, _hankel_upper(G)), omega_peak, True, "Hankel bound")
         problem = _verify_peak(G, g, omega_peak)
-        if problem is None:
-            upper = max(g * (1.0 + max(HAM_RTOL, 2.0 * tol)), _rounding_floor(G))
+        if problem is not None:
+            failures.append(f"AB13DD(tol={tol:g}) → {g:.12g}: {problem}")
+            continue
+        floor = _rounding_floor(G)
+        for r in HAM_RTOLS:
+            upper = max(g * (1.0 + max(r, 2.0 * tol)), floor)
             if not _hamiltonian_has_imaginary_eig(G, upper):
                 return HinfNorm(g, upper, omega_peak)
-            problem = f"Hamiltonian at {upper:.12g} still has imaginary-axis eigenvalues"
-        failures.append(f"AB13DD(tol={tol:g}) → {g:.12g}: {problem}")
-    raise NumericalError("H∞ norm could not be certified: " + "; ".join(failures))
+        failures.append(f"AB13DD(tol={tol:g}) → {g:.12g}: no Hamiltonian certificate "
+                        f"up to {g * (1 + HAM_RTOLS[-1]):.12g}")
+        if uncertified is None:
+            uncertified = HinfNorm(g, np.inf, omega_peak, False, failures[-1])
+    if uncertified is not None:
+        return uncertified
+    raise NumericalError("H∞ norm could not be verified: " + "; ".join(failures))
 
 
 def _hankel_upper(G: StateSpace) -> float:

@@ -73,7 +73,8 @@ class MarginResult:
     """b(P, C) and how it was obtained.
 
     ``b`` is exact up to the relative tolerance of the H∞ routine;
-    ``b_lower`` = 1/upper(‖T‖∞) is a guaranteed lower bound (kind "exact").
+    ``b_lower`` = 1/upper(‖T‖∞) is a guaranteed lower bound (kind "exact");
+    it is 0 if the H∞ upper bound could not be certified (see ``hinf``).
     Both are 0 for an unstable loop.
     """
 
@@ -100,7 +101,9 @@ def b_margin(
         return MarginResult(0.0, 0.0, False, None, st, None)
     h = hinf_norm(T)
     b = min(1.0, 1.0 / h.value)
-    return MarginResult(b, min(1.0, 1.0 / h.upper), True, h.omega_peak, st, h)
+    # without a certified upper bound on ‖T‖∞ the only safe lower bound is 0
+    b_lower = min(1.0, 1.0 / h.upper) if h.certified else 0.0
+    return MarginResult(b, b_lower, True, h.omega_peak, st, h)
 
 
 def b_margin_freq(

@@ -71,7 +71,7 @@ class NugapResult:
 
     ``kappa_max`` = sup_ω κ(ω) = ‖Γ̃1Γ0‖∞ (exact); ``nugap`` is kappa_max
     if the WNC holds, else 1.  ``nugap_upper`` is a guaranteed upper bound
-    (the H∞ tolerance added).  ``omega_peak`` is where κ peaks.
+    (the certified H∞ bound, or 1 if none).  ``omega_peak`` is where κ peaks.
     """
 
     nugap: float
@@ -209,7 +209,9 @@ def nugap(
     kmax = min(1.0, h.value)
     w = wnc_from_symbols(Gamma0, Gamma1)
     if w.holds and kmax < 1.0:
-        return NugapResult(kmax, min(1.0, h.upper), w, kmax, h.omega_peak)
+        # without a certified upper bound on ‖Ψ‖∞ only δν ≤ 1 is safe
+        upper = min(1.0, h.upper) if h.certified else 1.0
+        return NugapResult(kmax, upper, w, kmax, h.omega_peak)
     return NugapResult(1.0, 1.0, w, kmax, h.omega_peak)
 
 
