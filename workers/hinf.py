@@ -234,3 +234,85 @@ def _hamiltonian_has_imaginary_eig(G: StateSpace, gamma: float) -> bool:
     # scale eps·‖H‖ (‖H‖ grows like 1/(γ² − σ̄(D)²) near a peak at ω = ∞)
     band = 1e-7 * np.abs(ev) + 1e3 * np.finfo(float).eps * np.linalg.norm(H, 1)
     return bool(np.any(np.abs(ev.real) <= band))
+
+
+def _imaginary_crossings(G: StateSpace, gamma: float) -> tuple[bool, FloatArray]:
+    """Frequencies ν ≥ 0 (continuous time) where σ̄(G(jν)) = γ, from the Hamiltonian.
+
+    The equivalence holds whenever γ is not a singular value of D (R and S
+    invertible), also below σ̄(D).  Returns (reliable, crossings);
+    ``reliable`` is False when γ is too close to a singular value of D.
+    """
+    A, B, C, D = G.A, G.B, G.C, G.D
+    sv = np.linalg.svd(D, compute_uv=False)
+    if sv.size and np.min(np.abs(sv - gamma)) <= 1e-8 * gamma:
+        return False, np.zeros(0)
+    R = D.T @ D - gamma**2 * np.eye(D.shape[1])
+    S = D @ D.T - gamma**2 * np.eye(D.shape[0])
+    RiB = np.linalg.solve(R, B.T)
+    H = np.block([
+        [A - B @ np.linalg.solve(R, D.T @ C), -gamma * B @ RiB],
+        [gamma * C.T @ np.linalg.solve(S, C), -A.T + C.T @ D @ RiB],
+    ])
+    ev = np.linalg.eigvals(H)
+    band = 1e-7 * np.abs(ev) + 1e3 * np.finfo(float).eps * np.linalg.norm(H, 1)
+    on_axis = ev[np.abs(ev.real) <= band]
+    return True, np.unique(np.abs(on_axis.imag))
+
+
+def band_sup(G: StateSpace, lo: float, hi: float, *, rtol: float = 1e-6,
+             max_iter: int = 60) -> float:
+    """Certified upper bound on sup σ̄(G(jω)) over ω ∈ [lo, hi] (rad/s; hi may be inf).
+
+    A band-limited Bruinsma–Steinbuch iteration (AB13DD has no band
+    option, hence hand-written): the level γ is raised to the largest σ̄ at
+    the midpoints between level crossings inside the band until the
+    Hamiltonian at γ·(1 + rtol) has no crossing inside the band and σ̄ at
+    the band edges is below it.  Discrete systems are mapped by the
+    bilinear transform (ν = tan(ω·dt/2)).  Raises NumericalError if it does
+    not converge; never returns a value below a computed σ̄ in the band.
+    """
+    from .coprime import bilinear_to_continuous
+
+    if not stability(G.A, G.dt).stable:
+        raise NumericalError("band_sup needs a stable system")
+    if G.dt is not None:
+        nyq = np.pi / G.dt
+        hi = min(hi, nyq)
+        Gc = bilinear_to_continuous(G)
+        a, b = np.tan(lo * G.dt / 2), (np.inf if hi >= nyq else np.tan(hi * G.dt / 2))
+    else:
+        Gc, a, b = G, lo, hi
+    if not a <= b:
+        raise ValueError(f"empty band [{lo}, {hi}]")
+
+    def smax(nu: FloatArray) -> FloatArray:
+        vals = sigma_max(Gc, np.where(np.isinf(nu), 0.0, nu))
+        if np.any(np.isinf(nu)):
+            vals = np.where(np.isinf(nu), float(np.linalg.norm(Gc.D, 2)), vals)
+        return vals
+
+    probe = np.array([a, b]) if np.isfinite(b) else np.array([a, np.inf])
+    inner_hi = b if np.isfinite(b) else max(10.0 * max(a, 1.0), 1e6)
+    probe = np.concatenate([probe, np.linspace(a, inner_hi, 9)[1:-1]])
+    gamma = float(np.max(smax(probe)))
+    for _ in range(max_iter):
+        level = max(gamma * (1.0 + rtol), _rounding_floor(Gc), 1e-300)
+        ok, cross = _imaginary_crossings(Gc, level)
+        if not ok:  # level at a singular value of D: test slightly above it
+            gamma = gamma * (1.0 + 10 * rtol)
+            continue
+        inside = cross[(cross >= a) & (cross <= b)]
+        if inside.size == 0:
+            return level
+        pts = np.unique(np.concatenate([[a], inside, [b] if np.isfinite(b) else []]))
+        mids = (pts[:-1] + pts[1:]) / 2 if pts.size > 1 else pts
+        if not np.isfinite(b):
+            mids = np.concatenate([mids, [pts[-1] * 2 + 1.0]])
+        new = float(np.max(smax(np.concatenate([mids, inside]))))
+        if new <= gamma * (1.0 + rtol / 10):
+            # crossings without a higher value: numerically tangent; step up
+            gamma = gamma * (1.0 + 10 * rtol)
+        else:
+            gamma = new
+    raise NumericalError(f"band_sup did not converge on [{lo}, {hi}]")

@@ -66,3 +66,26 @@ def test_lightly_damped_mode():
     expected = 1 / (2 * z * np.sqrt(1 - z**2))  # exact resonant peak of a 2nd-order system
     assert h.value == pytest.approx(expected, rel=1e-8) and h.certified
     assert sigma_max(G, np.logspace(-1, 2, 300)).max() < h.value  # a coarse grid is below
+
+
+@pytest.mark.parametrize("lo,hi", [(0.0, 5.0), (5.0, 9.9), (9.0, 11.0), (11.0, np.inf), (20.0, 30.0)])
+def test_band_sup_bounds_dense_grid_tightly(lo, hi):
+    from ccert.workers.hinf import band_sup
+
+    wn, z = 10.0, 1e-2
+    G = ss([[0.0, 1.0], [-wn**2, -2 * z * wn]], [[0.0], [wn**2]], [[1.0, 0.0]], [[0.0]])
+    w = np.linspace(lo, min(hi, 1e4), 200_001)
+    dense = sigma_max(G, w).max()
+    ub = band_sup(G, lo, hi)
+    assert dense <= ub <= dense * (1 + 1e-4) + 1e-12
+
+
+def test_band_sup_discrete_below_sigma_of_d():
+    from ccert.workers.hinf import band_sup
+
+    # (z − 1)/(z + 0.5): small at low frequency, 4 at Nyquist (= σ̄ of the bilinear D)
+    G = ss([[-0.5]], [[1.0]], [[-1.5]], [[1.0]], dt=0.1)
+    for lo, hi in [(0.0, 10.0), (3.0, 20.0), (10.0, np.inf)]:
+        w = np.linspace(lo, min(hi, np.pi / 0.1), 20_001)
+        dense = sigma_max(G, w).max()
+        assert dense <= band_sup(G, lo, hi) <= dense * (1 + 1e-4)
