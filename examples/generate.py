@@ -59,6 +59,21 @@ def park_siso_controller(rho1: float, rho2: float) -> dict[str, object]:
             "name": f"rho=({rho1:g},{rho2:g})"}
 
 
+def park_siso_grid() -> list[dict[str, object]]:
+    """Grid points of Park (2.17) that stabilize P̂ (checked with ccert's exact margin)."""
+    from ccert.schemas.io import load_system, parse_system
+    from ccert.workers.margin import b_margin
+
+    model = load_system(HERE / "park_siso_plant_model.json")
+    out = []
+    for r1 in np.round(np.arange(-0.5, 2.01, 0.25), 4):
+        for r2 in np.round(np.arange(-0.75, 0.76, 0.25), 4):
+            sysd = park_siso_controller(float(r1), float(r2))
+            if b_margin(model, parse_system(sysd)).stable:
+                out.append({"id": f"rho=({r1:g},{r2:g})", "system": sysd})
+    return out
+
+
 def f100_family(span: float = 0.3, points: int = 9) -> list[dict[str, object]]:
     """Park §2.6.2: ±30 % on K_P(1,1) and K_I(2,2), a 9×9 grid (81 controllers)."""
     out = []
@@ -86,10 +101,14 @@ def main() -> None:
     write("park_siso_plant_model.json", {
         "type": "tf", "name": "P̂(z), Park (2.19)", "dt": 1.0,
         "num": [0.002985, 0.08012, 0.1259], "den": [1, -1.123, 1.014, -0.394]})
-    grid = [(r1, r2) for r1 in np.linspace(-0.6, 0.6, 7) for r2 in np.linspace(-0.6, 0.6, 7)]
-    write("park_siso_controllers.json", {"controllers": [
-        {"id": f"c{k:02d}", "system": park_siso_controller(round(a, 4), round(b, 4))}
-        for k, (a, b) in enumerate(grid)]})
+    # Park §2.6.1 publishes no grid: we use ρ₁ ∈ {−0.5, −0.25, …, 2}, ρ₂ ∈ {−0.75, …, 0.75}
+    # and keep the 72 points whose loop with P̂ is stable (Park: 74 points).
+    siso = park_siso_grid()
+    write("park_siso_controllers.json", {"controllers": siso})
+    write("park_siso_campaign.json", {
+        "name": "Park §2.6.1 SISO example", "plant": json.loads(
+            (HERE / "park_siso_plant_model.json").read_text()),
+        "controllers": siso, "alpha": 0.0, "strategy": "ccert"})
     # Park §3.5
     write("park_mimo_plant.json", {
         "type": "ss", "name": "P̂, Park §3.5",

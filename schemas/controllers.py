@@ -32,17 +32,7 @@ class ControllerSet(BaseModel):
     def _normalize(cls, data: Any) -> Any:
         if not isinstance(data, dict) or not isinstance(data.get("controllers"), list):
             return data
-        entries = []
-        for k, e in enumerate(data["controllers"]):
-            if isinstance(e, dict) and "system" in e:
-                entries.append(e)
-            elif isinstance(e, dict):
-                name = e.get("name")
-                entries.append({"id": name if isinstance(name, str) and name else str(k),
-                                "system": e})
-            else:
-                entries.append(e)
-        return {**data, "controllers": entries}
+        return {**data, "controllers": normalize_entries(data["controllers"])}
 
     @model_validator(mode="after")
     def _consistent(self) -> ControllerSet:
@@ -66,3 +56,17 @@ def _size(e: ControllerEntry) -> tuple[int, int]:
     if e.system.type == "tf":
         return (1, 1)
     return (len(e.system.D), len(e.system.D[0]))
+
+
+def normalize_entries(entries: list[Any]) -> list[Any]:
+    """Bare systems become ``{"id": name-or-position, "system": ...}`` entries."""
+    out = []
+    for k, e in enumerate(entries):
+        if isinstance(e, dict) and "system" in e:
+            out.append(e)
+        elif isinstance(e, dict):
+            name = e.get("name")
+            out.append({"id": name if isinstance(name, str) and name else str(k), "system": e})
+        else:
+            out.append(e)
+    return out

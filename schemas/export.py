@@ -13,6 +13,7 @@ from typing import Any
 
 from pydantic import TypeAdapter
 
+from .campaign import Campaign
 from .controllers import ControllerSet
 from .lti import System
 
@@ -32,7 +33,10 @@ def schemas() -> dict[str, dict[str, Any]]:
                   {k: v for k, v in system_ref.items() if k != "title"}]}
     cs["$schema"] = "https://json-schema.org/draft/2020-12/schema"
     cs["title"] = "ccert controller set (v1)"
-    return {"lti-system.v1.json": lti, "controller-set.v1.json": cs}
+    camp = Campaign.model_json_schema()
+    camp["$schema"] = "https://json-schema.org/draft/2020-12/schema"
+    camp["title"] = "ccert campaign (campaign/1)"
+    return {"lti-system.v1.json": lti, "controller-set.v1.json": cs, "campaign.v1.json": camp}
 
 
 def render(doc: dict[str, Any]) -> str:

@@ -16,6 +16,7 @@ from pydantic import BaseModel, TypeAdapter, ValidationError
 
 from ccert.workers.lti import StateSpace
 
+from .campaign import Campaign
 from .controllers import ControllerSet
 from .lti import SSSystem, System, TFSystem
 
@@ -140,3 +141,21 @@ def _load_mat(p: Path) -> StateSpace:
         if not math.isfinite(tsv):
             data["dt"] = tsv
     return parse_system(data, str(p))
+
+
+def load_campaign(path: str | Path) -> Campaign:
+    """A campaign specification from JSON or YAML (validated, families expanded lazily)."""
+    p = Path(path)
+    data = read_document(p)
+    return parse_campaign(data, str(p))
+
+
+def parse_campaign(data: Any, source: str = "") -> Campaign:
+    if not isinstance(data, dict):
+        raise SchemaError(f"{source + ': ' if source else ''}a campaign must be a JSON object")
+    try:
+        c = Campaign.model_validate(data)
+        c.controller_set()  # ids unique, sizes and dt consistent, family expandable
+    except ValidationError as err:
+        raise SchemaError(format_validation_error(err, source)) from None
+    return c

@@ -249,11 +249,14 @@ def _imaginary_crossings(G: StateSpace, gamma: float) -> tuple[bool, FloatArray]
         return False, np.zeros(0)
     R = D.T @ D - gamma**2 * np.eye(D.shape[1])
     S = D @ D.T - gamma**2 * np.eye(D.shape[0])
-    RiB = np.linalg.solve(R, B.T)
-    H = np.block([
-        [A - B @ np.linalg.solve(R, D.T @ C), -gamma * B @ RiB],
-        [gamma * C.T @ np.linalg.solve(S, C), -A.T + C.T @ D @ RiB],
-    ])
+    try:
+        RiB = np.linalg.solve(R, B.T)
+        H = np.block([
+            [A - B @ np.linalg.solve(R, D.T @ C), -gamma * B @ RiB],
+            [gamma * C.T @ np.linalg.solve(S, C), -A.T + C.T @ D @ RiB],
+        ])
+    except np.linalg.LinAlgError:
+        return False, np.zeros(0)
     ev = np.linalg.eigvals(H)
     band = 1e-7 * np.abs(ev) + 1e3 * np.finfo(float).eps * np.linalg.norm(H, 1)
     on_axis = ev[np.abs(ev.real) <= band]
@@ -296,6 +299,10 @@ def band_sup(G: StateSpace, lo: float, hi: float, *, rtol: float = 1e-6,
     inner_hi = b if np.isfinite(b) else max(10.0 * max(a, 1.0), 1e6)
     probe = np.concatenate([probe, np.linspace(a, inner_hi, 9)[1:-1]])
     gamma = float(np.max(smax(probe)))
+    if gamma <= 1e4 * _rounding_floor(Gc):
+        # rounding-level gains (e.g. κ between identical controllers): the
+        # level test is noise; the Hankel bound holds on every band
+        return max(gamma, _hankel_upper(Gc) if Gc.n_states else float(np.linalg.norm(Gc.D, 2)))
     for _ in range(max_iter):
         level = max(gamma * (1.0 + rtol), _rounding_floor(Gc), 1e-300)
         ok, cross = _imaginary_crossings(Gc, level)

@@ -100,7 +100,7 @@ def test_bad_files(tmp_path: Path):
 
 def test_controller_sets(tmp_path: Path):
     ids, ctrls = load_controller_set(EXAMPLES / "park_siso_controllers.json")
-    assert len(ids) == len(ctrls) == 49 and len(set(ids)) == 49
+    assert len(ids) == len(ctrls) == 72 and len(set(ids)) == 72
     bare = {"controllers": [SS, {"id": "two", "system": SS}, dict(SS, name="three")]}
     (tmp_path / "c.json").write_text(json.dumps(bare))
     assert load_controller_set(tmp_path / "c.json")[0] == ["0", "two", "three"]
@@ -124,8 +124,10 @@ def test_exported_json_schema_is_current_and_validates_examples():
             f"schemas/json/{name} is stale: run python -m ccert.schemas.export"
     lti = json.loads((JSON_DIR / "lti-system.v1.json").read_text())
     cs = json.loads((JSON_DIR / "controller-set.v1.json").read_text())
+    camp = json.loads((JSON_DIR / "campaign.v1.json").read_text())
     for f in EXAMPLES.glob("*.json"):
         data = json.loads(f.read_text())
-        jsonschema.validate(data, cs if "controllers" in data else lti)
+        schema = camp if "plant" in data else cs if "controllers" in data else lti
+        jsonschema.validate(data, schema)
     with pytest.raises(jsonschema.ValidationError):
         jsonschema.validate({"type": "tf", "num": [1], "den": [1], "oops": 1}, lti)

@@ -1,0 +1,237 @@
+"""Campaign specification (``campaign/1``), JSON or YAML.
+
+The minimal form always works::
+
+    {"plant": <system>, "controllers": [{"id": str, "system": <system>}, ...],
+     "alpha": float, "strategy": "park" | "ccert"}
+
+Optional: ``"scaling": "none" | "diagonal"`` or explicit diagonal weights
+``{"W_i": [...], "W_o": [...]}``; a rejection level ``beta`` or a band
+``delta_alpha`` (certify at α − Δα, reject at α + Δα, Park §2.5.2); which
+bound kinds a decision may rest on (deterministic only by default);
+priors for test-data bounds; and, instead of an explicit list, a
+controller family over a parameter grid:
+
+* ``{"family": "tf", "num": [..], "den": [..], "dt": .., "grid": {"rho1": [..], ...}}``
+  — coefficients are numbers or parameter names, e.g. Park (2.17)
+  ``num: ["rho1", 0], den: [1, "rho2"]``;
+* ``{"family": "pi", "kp": [[..]], "ki": [[..]], "vary": [{"gain": "kp",
+  "entry": [0, 0], "span": 0.3, "points": 9}, ...]}`` — C(s) = K_P + K_I/s
+  with chosen entries varied by ±span (Park §2.6.2).
+"""
+
+from __future__ import annotations
+
+import itertools
+from typing import Any, Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+from .controllers import ControllerEntry, ControllerSet, normalize_entries
+from .lti import SSSystem, System, TFSystem
+
+Coefficient = float | str
+
+
+class TFFamily(BaseModel):
+    """SISO transfer functions whose coefficients are parameters on a grid."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    family: Literal["tf"]
+    num: list[Coefficient]
+    den: list[Coefficient]
+    dt: float | None = None
+    grid: dict[str, list[float]] = Field(min_length=1)
+
+    @model_validator(mode="after")
+    def _names(self) -> TFFamily:
+        used = {c for c in [*self.num, *self.den] if isinstance(c, str)}
+        unknown = used - set(self.grid)
+        if unknown:
+            raise ValueError(f"coefficient parameter(s) {sorted(unknown)} have no grid")
+        for k, v in self.grid.items():
+            if not v:
+                raise ValueError(f"grid.{k} is empty")
+        return self
+
+    def expand(self) -> list[ControllerEntry]:
+        names = list(self.grid)
+        out = []
+        for values in itertools.product(*(self.grid[k] for k in names)):
+            env = dict(zip(names, values, strict=True))
+
+            def ev(c: Coefficient, env: dict[str, float] = env) -> float:
+                return env[c] if isinstance(c, str) else float(c)
+
+            cid = ",".join(f"{k}={env[k]:g}" for k in names)
+            system = TFSystem(type="tf", num=[ev(c) for c in self.num],
+                              den=[ev(c) for c in self.den], dt=self.dt, name=cid)
+            out.append(ControllerEntry(id=cid, system=system))
+        return out
+
+    def parameters(self) -> list[dict[str, float]]:
+        names = list(self.grid)
+        return [dict(zip(names, v, strict=True))
+                for v in itertools.product(*(self.grid[k] for k in names))]
+
+
+class GainVariation(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    gain: Literal["kp", "ki"]
+    entry: tuple[int, int]
+    span: float = Field(gt=0, lt=1)
+    points: int = Field(ge=1, le=1000)
+
+
+class PIFamily(BaseModel):
+    """C(s) = K_P + K_I/s with chosen gain entries varied by ±span on a grid."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    family: Literal["pi"]
+    kp: list[list[float]]
+    ki: list[list[float]]
+    vary: list[GainVariation] = Field(min_length=1)
+
+    @model_validator(mode="after")
+    def _shapes(self) -> PIFamily:
+        kp, ki = np.asarray(self.kp, dtype=float), np.asarray(self.ki, dtype=float)
+        if kp.ndim != 2 or kp.shape != ki.shape or 0 in kp.shape:
+            raise ValueError(f"kp {kp.shape} and ki {ki.shape} must be equal, non-empty matrices")
+        if not (np.all(np.isfinite(kp)) and np.all(np.isfinite(ki))):
+            raise ValueError("kp and ki must be finite")
+        for v in self.vary:
+            r, c = v.entry
+            if not (0 <= r < kp.shape[0] and 0 <= c < kp.shape[1]):
+                raise ValueError(f"vary entry {v.entry} is outside the {kp.shape} gain matrix")
+        return self
+
+    def parameters(self) -> list[dict[str, float]]:
+        axes = [np.linspace(1 - v.span, 1 + v.span, v.points) if v.points > 1 else np.ones(1)
+                for v in self.vary]
+        keys = [f"{v.gain}{v.entry[0] + 1}{v.entry[1] + 1}" for v in self.vary]
+        return [dict(zip(keys, (float(x) for x in f), strict=True))
+                for f in itertools.product(*axes)]
+
+    def expand(self) -> list[ControllerEntry]:
+        out = []
+        m, p = len(self.kp), len(self.kp[0])
+        for params in self.parameters():
+            kp, ki = np.array(self.kp, dtype=float), np.array(self.ki, dtype=float)
+            for v, factor in zip(self.vary, params.values(), strict=True):
+                (kp if v.gain == "kp" else ki)[v.entry] *= factor
+            cid = ",".join(f"{k}x{f:.4g}" for k, f in params.items())
+            # x' = e (p integrator states), u = K_I x + K_P e
+            system = SSSystem(type="ss", A=np.zeros((p, p)).tolist(), B=np.eye(p).tolist(),
+                              C=ki.tolist(), D=kp.tolist(), dt=None, name=cid)
+            if m != ki.shape[0]:
+                raise ValueError("kp and ki shapes differ")
+            out.append(ControllerEntry(id=cid, system=system))
+        return out
+
+
+class DiagonalScaling(BaseModel):
+    """Explicit constant diagonal scalings W_i (plant inputs), W_o (plant outputs)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    W_i: list[float] = Field(min_length=1)
+    W_o: list[float] = Field(min_length=1)
+
+    @field_validator("W_i", "W_o")
+    @classmethod
+    def _positive(cls, v: list[float]) -> list[float]:
+        if not all(np.isfinite(x) and x > 0 for x in v):
+            raise ValueError("diagonal scalings must be finite and positive")
+        return v
+
+
+class Priors(BaseModel):
+    """Park's priors for the deterministic ETFE bound: M̃, ρ̃, ū, u_max, V̄."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    M: float | None = Field(default=None, gt=0)
+    rho: float | None = Field(default=None, gt=0, lt=1)
+    u_bar: float | None = Field(default=None, gt=0)
+    u_max: float | None = Field(default=None, gt=0)
+    noise_bound: float | None = Field(default=None, ge=0)
+    from_model_safety: float | None = Field(
+        default=None, ge=1, description="derive the priors from T(P̂, C) with this factor")
+
+
+class Campaign(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    version: Literal[1] = 1
+    name: str | None = None
+    plant: System
+    controllers: list[ControllerEntry | System] | TFFamily | PIFamily
+    alpha: float
+    beta: float | None = None
+    delta_alpha: float | None = Field(default=None, ge=0)
+    strategy: Literal["park", "ccert"] = "ccert"
+    scaling: Literal["none", "diagonal"] | DiagonalScaling = "none"
+    allow_statistical: bool = False
+    priors: Priors | None = None
+
+    @field_validator("alpha")
+    @classmethod
+    def _alpha(cls, v: float) -> float:
+        if not (np.isfinite(v) and 0.0 <= v < 1.0):
+            raise ValueError(f"alpha must be in [0, 1), got {v!r}")
+        return v
+
+    @field_validator("beta")
+    @classmethod
+    def _beta(cls, v: float | None) -> float | None:
+        if v is not None and not (np.isfinite(v) and 0.0 <= v < 1.0):
+            raise ValueError(f"beta must be in [0, 1), got {v!r}")
+        return v
+
+    @model_validator(mode="before")
+    @classmethod
+    def _bare_entries(cls, data: Any) -> Any:
+        if isinstance(data, dict) and isinstance(data.get("controllers"), list):
+            # the controller-set normalization: bare systems get ids
+            return {**data, "controllers": normalize_entries(data["controllers"])}
+        return data
+
+    @model_validator(mode="after")
+    def _levels(self) -> Campaign:
+        if self.beta is not None and self.delta_alpha is not None:
+            raise ValueError("give either beta or delta_alpha, not both")
+        if self.delta_alpha is not None and self.alpha - self.delta_alpha < 0:
+            raise ValueError("alpha - delta_alpha must be ≥ 0")
+        if self.delta_alpha is not None and self.alpha + self.delta_alpha >= 1:
+            raise ValueError("alpha + delta_alpha must be < 1")
+        return self
+
+    @property
+    def certify_level(self) -> float:
+        return self.alpha - (self.delta_alpha or 0.0)
+
+    @property
+    def reject_level(self) -> float:
+        if self.beta is not None:
+            return self.beta
+        return self.alpha + (self.delta_alpha or 0.0)
+
+    def controller_entries(self) -> list[ControllerEntry]:
+        if isinstance(self.controllers, TFFamily | PIFamily):
+            return self.controllers.expand()
+        return [e if isinstance(e, ControllerEntry) else ControllerEntry(id=str(k), system=e)
+                for k, e in enumerate(self.controllers)]
+
+    def controller_set(self) -> ControllerSet:
+        """The expanded, validated controller list (ids unique, sizes and dt consistent)."""
+        return ControllerSet(controllers=self.controller_entries())
+
+    def family_parameters(self) -> list[dict[str, float]] | None:
+        """Parameter values of each controller for a family (for maps), else None."""
+        if isinstance(self.controllers, TFFamily | PIFamily):
+            return self.controllers.parameters()
+        return None
