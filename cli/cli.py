@@ -19,10 +19,14 @@ from ccert.schemas.io import SchemaError, load_controller_set, load_system
 from ccert.workers.hinf import NumericalError
 from ccert.workers.lti import IncompatibleSystemsError
 
+
 # Further subcommands live in their own modules (cli/cmd_*.py).  Each has
 # register(subparsers), and sets defaults func(args) -> dict (the --json
 # output) and optionally human(out) -> None (the plain-text output).
-_COMMAND_MODULES: list[Any] = []
+def _command_modules() -> list[Any]:
+    from ccert import cmd_certify
+
+    return [cmd_certify]
 
 EXIT_BAD_INPUT = 2
 EXIT_NUMERICAL = 3
@@ -136,7 +140,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--plant", help="plant model: also compute b(P̂,C_i) and prune the WNC")
     t.add_argument("--json", action="store_true")
     t.set_defaults(func=cmd_gaps)
-    for module in _COMMAND_MODULES:
+    for module in _command_modules():
         module.register(sub)
     return ap
 
@@ -157,6 +161,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if os.environ.get("CCERT_DEBUG"):
             raise
         return _fail(f"internal error ({type(exc).__name__}): {exc}", 1)
+    code = int(out.pop("_exit", 0))
     try:
         if args.json:
             json.dump(out, sys.stdout, allow_nan=False)
@@ -168,7 +173,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         # the reader went away (e.g. `| head`); not an error of ours
         devnull = os.open(os.devnull, os.O_WRONLY)
         os.dup2(devnull, sys.stdout.fileno())
-    return 0
+    return code
 
 
 def _fail(message: str, code: int) -> int:

@@ -66,7 +66,7 @@ def park_siso_grid() -> list[dict[str, object]]:
 
     model = load_system(HERE / "park_siso_plant_model.json")
     out = []
-    for r1 in np.round(np.arange(-0.5, 2.01, 0.25), 4):
+    for r1 in np.round(np.arange(-0.625, 2.2, 0.25), 4):
         for r2 in np.round(np.arange(-0.75, 0.76, 0.25), 4):
             sysd = park_siso_controller(float(r1), float(r2))
             if b_margin(model, parse_system(sysd)).stable:
@@ -101,8 +101,9 @@ def main() -> None:
     write("park_siso_plant_model.json", {
         "type": "tf", "name": "P̂(z), Park (2.19)", "dt": 1.0,
         "num": [0.002985, 0.08012, 0.1259], "den": [1, -1.123, 1.014, -0.394]})
-    # Park §2.6.1 publishes no grid: we use ρ₁ ∈ {−0.5, −0.25, …, 2}, ρ₂ ∈ {−0.75, …, 0.75}
-    # and keep the 72 points whose loop with P̂ is stable (Park: 74 points).
+    # Park §2.6.1 publishes no grid: we use ρ₁ ∈ {−0.625, −0.375, …, 2.125} (12 values,
+    # avoiding ρ₁ = 0 where every ρ₂ gives C = 0), ρ₂ ∈ {−0.75, −0.5, …, 0.75} (7 values)
+    # and keep the 73 points whose loop with P̂ is stable (Park: 74 points).
     siso = park_siso_grid()
     write("park_siso_controllers.json", {"controllers": siso})
     write("park_siso_campaign.json", {

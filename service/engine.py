@@ -294,8 +294,11 @@ def _certify_pointwise(f: Facts, hopeful: Sequence[TestFact], j: int) -> Decisio
         j, "certified", tuple(used),
         "pointwise Vinnicombe: min_k max_i sin(arcsin β_ik − arcsin κ⁺_ijk) > α",
         _weakest([t.kind for t in hopeful if t.test_id in used]),
-        {"stability_test": stab.test_id, "b_lower_implied": float(np.sin(np.min(best))),
+        {"stability_test": stab.test_id,
+         "stability_nugap_upper": f.exact_gaps[_key(stab.controller, j)][0],
+         "b_lower_implied": float(np.sin(np.min(best))),
          "band_tests": [hopeful[int(k)].test_id for k in which],
+         "kappa_bands": {t: [float(x) for x in f.kappa_bands[(t, j)]] for t in used},
          "certify_level": a_c})
 
 

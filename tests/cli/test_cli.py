@@ -54,7 +54,7 @@ def test_gaps_json_with_plant():
     assert p.returncode == 0, p.stderr
     out = json.loads(p.stdout)
     n = len(out["nugap"])
-    assert n == 72 and len(out["exact"]) == n and len(out["b_model"]) == n
+    assert n == 73 and len(out["exact"]) == n and len(out["b_model"]) == n
     assert all(out["nugap"][i][i] == 0.0 and out["exact"][i][i] for i in range(n))
     assert p.stderr == ""  # no progress bar when --json / not a TTY
 

@@ -100,7 +100,7 @@ def test_bad_files(tmp_path: Path):
 
 def test_controller_sets(tmp_path: Path):
     ids, ctrls = load_controller_set(EXAMPLES / "park_siso_controllers.json")
-    assert len(ids) == len(ctrls) == 72 and len(set(ids)) == 72
+    assert len(ids) == len(ctrls) == 73 and len(set(ids)) == 73
     bare = {"controllers": [SS, {"id": "two", "system": SS}, dict(SS, name="three")]}
     (tmp_path / "c.json").write_text(json.dumps(bare))
     assert load_controller_set(tmp_path / "c.json")[0] == ["0", "two", "three"]

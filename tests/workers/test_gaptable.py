@@ -66,7 +66,7 @@ def test_lemma_pruning_agrees_with_counting(park_siso):
 def test_margins_in_the_same_pass(park_siso):
     _, ctrls, plant, t = park_siso
     assert t.b_model is not None and t.margins is not None
-    for k in (0, 7, 24, 71):
+    for k in (0, 7, 24, 72):
         assert t.b_model[k] == pytest.approx(b_margin(plant, ctrls[k]).b, rel=1e-12)
 
 

@@ -1,0 +1,264 @@
+"""Certificates: self-contained JSON evidence of every decision, and their verification.
+
+``build_certificate`` writes the systems, the scaling, the test-derived
+bounds (with what they were derived from), the decisions with their
+evidence, and software versions.  ``verify_certificate`` recomputes every
+number a decision rests on from the stored systems and test evidence —
+exact ν-gaps, pointwise and band-wise κ, the test bounds — and re-checks
+every inequality with the recomputed numbers.  Any mismatch fails.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+from dataclasses import dataclass, field
+from importlib import metadata
+from typing import Any
+
+import numpy as np
+
+from ccert.schemas.campaign import Campaign
+from ccert.schemas.io import parse_system
+from ccert.schemas.lti import SSSystem, TFSystem, from_state_space
+from ccert.workers.lti import StateSpace
+from ccert.workers.margin import scale_controller, scale_plant
+from ccert.workers.nugap import kappa, nugap
+
+from .runner import CampaignRun, TruthLab, band_points, kappa_band_sups
+
+FORMAT = "ccert-certificate/1"
+# stored vs recomputed numbers must agree this closely (relative, plus absolute)
+RTOL, ATOL = 1e-6, 1e-9
+
+
+def _versions() -> dict[str, str]:
+    out = {}
+    for pkg in ("ccert", "numpy", "scipy", "slycot", "control", "pydantic"):
+        try:
+            out[pkg] = metadata.version(pkg)
+        except metadata.PackageNotFoundError:
+            out[pkg] = "unknown"
+    return out
+
+
+def _enc(x: float) -> float | str:
+    return x if math.isfinite(x) else ("inf" if x > 0 else "-inf")
+
+
+def _dec(x: float | str) -> float:
+    return float(x)
+
+
+def digest(doc: dict[str, Any]) -> str:
+    body = {k: v for k, v in doc.items() if k != "digest"}
+    return hashlib.sha256(json.dumps(body, sort_keys=True, ensure_ascii=False).encode()).hexdigest()
+
+
+def build_certificate(run: CampaignRun, campaign: Campaign, truth: StateSpace) -> dict[str, Any]:
+    """The certificate of a finished offline run (tests from the simulated truth)."""
+    cs = campaign.controller_set()
+    by_test = {t.test_id: t for t in run.facts.tests}
+    assert run.facts.band_edges is not None
+    plant = campaign.plant
+    assert isinstance(plant, SSSystem | TFSystem)
+    tests = []
+    for t in run.facts.tests:
+        tests.append({
+            "test_id": t.test_id, "controller": run.ids[t.controller], "kind": t.kind,
+            "stable": t.stable, "b_lower": t.b_lower, "b_upper": t.b_upper,
+            "band_lower": None if t.band_lower is None else [float(x) for x in t.band_lower],
+            "points": None if t.points is None else [float(x) for x in t.points],
+            "point_upper": None if t.point_upper is None else [float(x) for x in t.point_upper],
+            "derived_from": {"type": "simulated_truth",
+                             "truth": from_state_space(truth).model_dump(mode="json")},
+        })
+    decisions = []
+    for j in sorted(run.final.decisions):
+        d = run.final.decisions[j]
+        decisions.append({"controller": run.ids[j], "status": d.status, "tests": list(d.tests),
+                          "inequality": d.inequality, "bound": d.bound_kind,
+                          "evidence": _jsonable(d.evidence)})
+        for tid in d.tests:
+            assert tid in by_test
+    doc: dict[str, Any] = {
+        "format": FORMAT,
+        "software": _versions(),
+        "campaign": {"name": campaign.name, "alpha": campaign.alpha,
+                     "certify_level": campaign.certify_level,
+                     "reject_level": campaign.reject_level, "strategy": run.facts.strategy,
+                     "allow_statistical": campaign.allow_statistical},
+        "scaling": {"W_i": None if run.W_i is None else np.diag(run.W_i).tolist(),
+                    "W_o": None if run.W_o is None else np.diag(run.W_o).tolist()},
+        "plant_model": plant.model_dump(mode="json"),
+        "controllers": [{"id": e.id, "system": e.system.model_dump(mode="json")}
+                        for e in cs.controllers],
+        "band_edges": [_enc(float(x)) for x in run.facts.band_edges],
+        "tests": tests,
+        "decisions": decisions,
+        "summary": {k: v for k, v in run.summary().items() if k != "controllers"},
+    }
+    doc["digest"] = digest(doc)
+    return doc
+
+
+def _jsonable(x: Any) -> Any:
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, np.generic):
+        return x.item()
+    if isinstance(x, float) and not math.isfinite(x):
+        return _enc(x)
+    return x
+
+
+@dataclass
+class VerifyReport:
+    ok: bool = True
+    checked: int = 0
+    failures: list[str] = field(default_factory=list)
+
+    def fail(self, msg: str) -> None:
+        self.ok = False
+        self.failures.append(msg)
+
+    def same(self, what: str, stored: float, recomputed: float) -> None:
+        self.checked += 1
+        if not math.isclose(stored, recomputed, rel_tol=RTOL, abs_tol=ATOL):
+            self.fail(f"{what}: stored {stored!r}, recomputed {recomputed!r}")
+
+    def holds(self, what: str, condition: bool) -> None:
+        self.checked += 1
+        if not condition:
+            self.fail(f"{what}: inequality does not hold")
+
+
+def verify_certificate(doc: dict[str, Any]) -> VerifyReport:
+    """Recompute every number and inequality in a certificate."""
+    rep = VerifyReport()
+    try:
+        _verify(doc, rep)
+    except (KeyError, TypeError, ValueError, IndexError) as exc:
+        rep.fail(f"malformed certificate: {type(exc).__name__}: {exc}")
+    return rep
+
+
+def _verify(doc: dict[str, Any], rep: VerifyReport) -> None:
+    if doc.get("format") != FORMAT:
+        rep.fail(f"format is {doc.get('format')!r}, expected {FORMAT!r}")
+        return
+    if doc.get("digest") != digest(doc):
+        rep.fail("digest mismatch: the document was modified after it was issued")
+    camp = doc["campaign"]
+    a_c, a_r = float(camp["certify_level"]), float(camp["reject_level"])
+    alpha = float(camp["alpha"])
+    if not 0 <= alpha < 1 or a_c > alpha + 1e-15 or a_r < alpha - 1e-15:
+        rep.fail(f"levels inconsistent: alpha={alpha}, certify={a_c}, reject={a_r}")
+    W_i = None if doc["scaling"]["W_i"] is None else np.diag(doc["scaling"]["W_i"])
+    W_o = None if doc["scaling"]["W_o"] is None else np.diag(doc["scaling"]["W_o"])
+    ids = [c["id"] for c in doc["controllers"]]
+    index = {cid: k for k, cid in enumerate(ids)}
+    ctrls = [scale_controller(parse_system(c["system"], f"controller {c['id']}"), W_i, W_o)
+             for c in doc["controllers"]]
+    edges = np.array([_dec(x) for x in doc["band_edges"]])
+    tests = {t["test_id"]: t for t in doc["tests"]}
+
+    # 1. every test's bounds, recomputed from what they were derived from
+    for t in doc["tests"]:
+        src = t["derived_from"]
+        if src["type"] != "simulated_truth":
+            rep.fail(f"{t['test_id']}: cannot verify evidence of type {src['type']!r}")
+            continue
+        truth = scale_plant(parse_system(src["truth"], "truth"), W_i, W_o)
+        lab = TruthLab(truth, edges, band_points(edges))
+        again = lab.run_test(t["test_id"], ctrls[index[t["controller"]]], index[t["controller"]])
+        rep.holds(f"{t['test_id']} stability", again.stable == t["stable"])
+        rep.same(f"{t['test_id']} b_lower", t["b_lower"], again.b_lower)
+        rep.same(f"{t['test_id']} b_upper", t["b_upper"], again.b_upper)
+        rep.holds(f"{t['test_id']} b_lower ≤ b_upper", t["b_lower"] <= t["b_upper"])
+        for name in ("band_lower", "point_upper"):
+            stored, new = t[name], getattr(again, name)
+            if stored is None:
+                continue
+            for k, (x, y) in enumerate(zip(stored, new, strict=True)):
+                rep.same(f"{t['test_id']} {name}[{k}]", x, float(y))
+
+    # 2. every decision, its numbers recomputed and its inequality re-checked
+    for d in doc["decisions"]:
+        j = index[d["controller"]]
+        ev = d["evidence"]
+        kinds = {tests[tid]["kind"] for tid in d["tests"]}
+        rep.holds(f"{d['controller']}: bound kind {d['bound']}",
+                  d["bound"] in ("exact", "deterministic", "statistical")
+                  and (camp["allow_statistical"] or "statistical" not in kinds))
+        ineq = d["inequality"]
+        asin = math.asin
+        if ineq.startswith("tested"):
+            t = tests[d["tests"][0]]
+            rep.holds(f"{d['controller']} is the tested controller",
+                      t["controller"] == d["controller"])
+            if d["status"] == "certified":
+                rep.holds(f"{d['controller']}: b⁻ > α", t["stable"] and t["b_lower"] > a_c)
+            else:
+                rep.holds(f"{d['controller']}: b⁺ ≤ β", t["b_upper"] <= a_r)
+        elif ineq in ("Park (2.16)", "Park (2.14)"):
+            t = tests[d["tests"][0]]
+            i = index[t["controller"]]
+            r = nugap(ctrls[i], ctrls[j])
+            rep.same(f"{d['controller']}: δν⁺({t['controller']}, ·)", ev["nugap_upper"],
+                     r.nugap_upper)
+            gap = max(ev["nugap_upper"], r.nugap_upper)
+            if ineq == "Park (2.16)":
+                rep.holds(f"{d['controller']}: Park (2.16)",
+                          t["stable"] and asin(min(gap, 1)) < asin(t["b_lower"]) - asin(a_c))
+            else:
+                rep.holds(f"{d['controller']}: Park (2.14)", t["b_upper"] <= a_r and
+                          asin(min(gap, 1)) <= asin(a_r) - asin(t["b_upper"]))
+        elif ineq.startswith("pointwise Vinnicombe: arcsin b⁺_i"):
+            t = tests[d["tests"][0]]
+            i = index[t["controller"]]
+            w0 = float(ev["omega"])
+            k = t["points"].index(w0)
+            kap = float(kappa(ctrls[i], ctrls[j], np.array([w0]))[0])
+            rep.same(f"{d['controller']}: κ at ω={w0:g}", ev["kappa_at_omega"], kap)
+            rep.holds(f"{d['controller']}: pointwise rejection",
+                      asin(min(t["point_upper"][k], 1)) + asin(min(kap, 1)) <= asin(a_r))
+        elif ineq.startswith("pointwise Vinnicombe: min_k"):
+            _verify_frequency_wise(d, ev, tests, index, ctrls, edges, a_c, rep)
+        else:
+            rep.fail(f"{d['controller']}: unknown inequality {ineq!r}")
+
+    # 3. the summary agrees with the decisions
+    s = doc["summary"]
+    cert = sorted(d["controller"] for d in doc["decisions"] if d["status"] == "certified")
+    rej = sorted(d["controller"] for d in doc["decisions"] if d["status"] == "rejected")
+    rep.holds("summary certified list", sorted(s["certified"]) == cert)
+    rep.holds("summary rejected list", sorted(s["rejected"]) == rej)
+    rep.holds("summary test count", s["tests"] == len(doc["tests"]))
+
+
+def _verify_frequency_wise(d: dict[str, Any], ev: dict[str, Any], tests: dict[str, Any],
+                           index: dict[str, int], ctrls: list[StateSpace], edges: np.ndarray,
+                           a_c: float, rep: VerifyReport) -> None:
+    j = index[d["controller"]]
+    name = d["controller"]
+    per_test = []
+    for tid, stored in ev["kappa_bands"].items():
+        t = tests[tid]
+        i = index[t["controller"]]
+        again = kappa_band_sups(ctrls[i], ctrls[j], edges)
+        for k, (x, y) in enumerate(zip(stored, again, strict=True)):
+            rep.same(f"{name}: κ⁺ band {k} vs {tid}", x, float(y))
+        kb = np.maximum(np.array(stored), again)
+        per_test.append(np.arcsin(np.clip(t["band_lower"], 0, 1)) - np.arcsin(np.minimum(kb, 1)))
+        if tid == ev["stability_test"]:
+            r = nugap(ctrls[i], ctrls[j])
+            rep.holds(f"{name}: WNC with {tid}", r.wnc.holds)
+            rep.holds(f"{name}: κ⁺ < β in every band ({tid})",
+                      t["stable"] and bool(np.all(kb < np.array(t["band_lower"]))))
+    best = np.max(np.array(per_test), axis=0)
+    rep.holds(f"{name}: frequency-wise level", float(np.min(best)) > math.asin(a_c))
+    rep.same(f"{name}: implied b⁻", ev["b_lower_implied"], float(np.sin(np.min(best))))
