@@ -60,6 +60,8 @@ class TestFact:
     band partition; ``point_upper[k]`` ≥ b(P, C_i)(ω) at ``points[k]``.
     """
 
+    __test__ = False  # not a pytest test class
+
     test_id: str
     controller: int
     b_lower: float

@@ -1,0 +1,291 @@
+"""``ccert excite``, ``ccert simulate`` and ``ccert estimate`` (issue 4).
+
+* excite: an excitation design for measuring T(P, C) (Park's standard signal or
+  Regan's zippered multisine), written as JSON (optionally also the time series).
+* simulate: run the design on a truth plant and controller (the rig) into an NPZ record.
+* estimate: the margin b(P, C) with bounds from a record.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+from pathlib import Path
+from typing import Any
+
+from ccert.schemas.io import SchemaError, load_system, read_document
+
+
+def register(sub: Any) -> None:
+    e = sub.add_parser("excite", help="design an excitation for measuring T(P,C)")
+    e.add_argument("--plant", required=True)
+    e.add_argument("--controller", required=True)
+    e.add_argument("--method", choices=["standard", "zippered"], default="standard")
+    e.add_argument("--samples", type=int, default=1024, help="samples per period N")
+    e.add_argument("--pre", type=int, default=None, help="pre-experiment N_r (default N/2)")
+    e.add_argument("--periods", type=int, default=2)
+    e.add_argument("--amplitude", type=float, default=1.0)
+    e.add_argument("--dt", type=float, default=None, help="sample time for continuous systems")
+    e.add_argument("--band", type=float, nargs=2, metavar=("LOW", "HIGH"), default=None,
+                   help="excited band in rad/s")
+    e.add_argument("--max-bins", type=int, default=None)
+    e.add_argument("--timeseries", default=None, help="also write the time series (.npz/.csv)")
+    e.add_argument("--out", required=True)
+    e.add_argument("--json", action="store_true")
+    e.set_defaults(func=cmd_excite, human=print_excite)
+
+    s = sub.add_parser("simulate", help="run a design on the simulated test rig")
+    s.add_argument("--plant", required=True)
+    s.add_argument("--controller", required=True)
+    s.add_argument("--design", required=True)
+    s.add_argument("--noise", type=float, default=0.0, help="noise level (std or bound)")
+    s.add_argument("--noise-kind", choices=["gaussian", "uniform"], default="gaussian")
+    s.add_argument("--noise-color", type=float, default=0.0)
+    s.add_argument("--initial", choices=["rest", "consecutive", "random"], default="rest")
+    s.add_argument("--saturation", type=float, default=None)
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--controller-id", default=None)
+    s.add_argument("--out", required=True)
+    s.add_argument("--json", action="store_true")
+    s.set_defaults(func=cmd_simulate, human=print_simulate)
+
+    t = sub.add_parser("estimate", help="b(P,C) with bounds from a test record")
+    t.add_argument("record")
+    g = t.add_mutually_exclusive_group()
+    g.add_argument("--priors", default=None, help='{"M","rho","u_bar","u_max","noise_bound"}')
+    g.add_argument("--priors-from-model", default=None, help="model plant P̂ for the priors")
+    t.add_argument("--controller", default=None, help="controller (with --priors-from-model)")
+    t.add_argument("--safety", type=float, default=2.0)
+    t.add_argument("--confidence", type=float, default=0.95)
+    t.add_argument("--plot", default=None, help="write a σ̄(T̂) plot with its bound (PNG)")
+    t.add_argument("--json", action="store_true")
+    t.set_defaults(func=cmd_estimate, human=print_estimate)
+
+
+def _sample_time(P: Any, C: Any, dt: float | None) -> float:
+    if P.dt is not None or C.dt is not None:
+        if P.dt != C.dt:
+            raise SchemaError("plant and controller have different sample times")
+        if dt is not None and abs(dt - float(P.dt)) > 1e-12 * float(P.dt):
+            raise SchemaError(f"--dt {dt:g} differs from the systems' sample time {P.dt:g}")
+        return float(P.dt)
+    if dt is None:
+        raise SchemaError("--dt: required for continuous-time systems")
+    if not (math.isfinite(dt) and dt > 0):
+        raise SchemaError(f"--dt: must be positive, got {dt}")
+    return dt
+
+
+def cmd_excite(args: argparse.Namespace) -> dict[str, Any]:
+    from ccert.schemas.excitation_design import design_summary, design_to_model
+    from ccert.schemas.record_io import save_design, save_design_timeseries
+    from ccert.workers.excitation import DesignError, standard_design, zippered_design
+
+    P = load_system(args.plant)
+    C = load_system(args.controller)
+    if C.n_inputs != P.n_outputs or C.n_outputs != P.n_inputs:
+        raise SchemaError(f"controller is {C.n_outputs}x{C.n_inputs}, plant is "
+                          f"{P.n_outputs}x{P.n_inputs}")
+    dt = _sample_time(P, C, args.dt)
+    p, m = P.n_outputs, P.n_inputs
+    names = tuple([f"r{i + 1}" for i in range(p)] + [f"d{j + 1}" for j in range(m)])
+    N = args.samples
+    pre = N // 2 if args.pre is None else args.pre
+    band = tuple(args.band) if args.band else None
+    try:
+        if args.method == "standard":
+            d = standard_design(dt=dt, n_inputs=p + m, n_period=N, periods=args.periods,
+                                n_pre=pre, amplitude=args.amplitude, band=band,
+                                max_bins=args.max_bins, channel_names=names)
+        else:
+            d = zippered_design(dt=dt, n_inputs=p + m, n_period=N, periods=args.periods,
+                                n_pre=pre, amplitude=args.amplitude, band=band,
+                                channel_names=names)
+    except DesignError as exc:
+        raise SchemaError(f"design refused: {exc}") from None
+    model = design_to_model(d, plant_outputs=p)
+    save_design(model, args.out)
+    if args.timeseries:
+        save_design_timeseries(model, args.timeseries)
+    out = design_summary(model)
+    out["out"] = str(args.out)
+    return out
+
+
+def print_excite(out: dict[str, Any]) -> None:
+    print(f"{out['method']} design: {out['n_inputs']} inputs, {out['n_experiments']} "
+          f"experiment(s), N = {out['n_period']}, K = {out['periods']}, N_r = {out['n_pre']}, "
+          f"dt = {out['dt']:g} s")
+    print(f"{out['n_bins']} excited bins, {out['null_bins']} null bins; Q: {out['q_kind']}, "
+          f"cond(Q) = {out['cond_Q']:.4g}; peak factor {out['peak_factor']:.3f}")
+    print(f"written to {out['out']}")
+
+
+def cmd_simulate(args: argparse.Namespace) -> dict[str, Any]:
+    import numpy as np
+
+    from ccert.schemas.record_io import load_design, make_record, save_record
+    from ccert.schemas.test_record import RecordMeta
+    from ccert.workers.rig import simulate
+
+    P = load_system(args.plant)
+    C = load_system(args.controller)
+    dm = load_design(args.design)
+    d = dm.to_design()
+    p, m = P.n_outputs, P.n_inputs
+    if d.n_inputs != p + m:
+        raise SchemaError(f"{args.design}: design has {d.n_inputs} channels, T(P,C) needs "
+                          f"{p + m}")
+    if P.dt is not None and abs(P.dt - d.dt) > 1e-12 * d.dt:
+        raise SchemaError(f"design dt {d.dt:g} differs from the plant's {P.dt:g}")
+    if not (math.isfinite(args.noise) and args.noise >= 0):
+        raise SchemaError("--noise: must be a non-negative number")
+    out = simulate(P, C, d, rng=np.random.default_rng(args.seed), noise=args.noise,
+                   noise_kind=args.noise_kind, noise_color=args.noise_color,
+                   initial=args.initial, u_bar=max(d.u_max), saturation=args.saturation)
+    cid = args.controller_id or C.name or Path(args.controller).stem
+    meta = RecordMeta(dt=d.dt, controller_id=cid,
+                      output_names=[f"y{i + 1}" for i in range(p)],
+                      input_names=[f"u{j + 1}" for j in range(m)],
+                      injected_names=list(d.channel_names), design=dm,
+                      actuator_limit=args.saturation,
+                      notes=f"simulated: noise {args.noise_kind} {args.noise:g}, seed {args.seed}")
+    rec = make_record(meta, out.injected, out.measured[:, :, :p], out.measured[:, :, p:])
+    save_record(rec, args.out)
+    return {"out": str(args.out), "experiments": int(out.injected.shape[0]),
+            "samples": int(out.injected.shape[1]), "saturated_fraction": out.saturated_fraction,
+            "controller_id": cid}
+
+
+def print_simulate(out: dict[str, Any]) -> None:
+    print(f"{out['experiments']} experiment(s) × {out['samples']} samples written to "
+          f"{out['out']} (controller {out['controller_id']}; saturated "
+          f"{100 * out['saturated_fraction']:.2f}% of samples)")
+
+
+def _load_priors(path: str) -> Any:
+    from ccert.workers.error_bounds import Priors
+
+    raw = read_document(path)
+    if not isinstance(raw, dict):
+        raise SchemaError(f"{path}: priors must be a JSON object")
+    allowed = {"M", "rho", "u_bar", "u_max", "noise_bound"}
+    extra = set(raw) - allowed
+    if extra:
+        raise SchemaError(f"{path}: {sorted(extra)[0]}: unknown field (allowed: "
+                          f"{', '.join(sorted(allowed))})")
+    for k in ("M", "rho", "u_bar", "u_max"):
+        v = raw.get(k)
+        if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+            raise SchemaError(f"{path}: {k}: must be a finite number")
+    nb = raw.get("noise_bound")
+    if nb is not None and (isinstance(nb, bool) or not isinstance(nb, int | float)):
+        raise SchemaError(f"{path}: noise_bound: must be a number or null")
+    try:
+        return Priors(M=float(raw["M"]), rho=float(raw["rho"]), u_bar=float(raw["u_bar"]),
+                      u_max=float(raw["u_max"]),
+                      noise_bound=None if nb is None else float(nb))
+    except ValueError as exc:
+        raise SchemaError(f"{path}: {exc}") from None
+
+
+def _clean(x: float | None) -> float | None:
+    return None if x is None or not math.isfinite(x) else float(x)
+
+
+def cmd_estimate(args: argparse.Namespace) -> dict[str, Any]:
+    from ccert.schemas.record_io import load_record
+    from ccert.workers.error_bounds import priors_from_model
+    from ccert.workers.etfe import EstimationError
+    from ccert.workers.margin_estimate import estimate_margin
+    from ccert.workers.rig import true_loop
+
+    rec = load_record(args.record)
+    d = rec.meta.design.to_design()
+    p = len(rec.meta.output_names)
+    priors = None
+    if args.priors:
+        priors = _load_priors(args.priors)
+    elif args.priors_from_model:
+        if not args.controller:
+            raise SchemaError("--priors-from-model needs --controller (the tested controller)")
+        Pm = load_system(args.priors_from_model)
+        Cm = load_system(args.controller)
+        try:
+            Tm = true_loop(Pm, Cm, d.dt)
+            priors = priors_from_model(Tm, safety=args.safety, u_max=max(d.u_max))
+        except ValueError as exc:
+            raise SchemaError(f"priors from model: {exc}") from None
+    if not 0 < args.confidence < 1:
+        raise SchemaError("--confidence: must be in (0, 1)")
+    try:
+        est = estimate_margin(rec.injected, rec.measured, d, n_outputs=p, priors=priors,
+                              confidence=args.confidence,
+                              actuator_limit=rec.meta.actuator_limit)
+    except (EstimationError, ValueError) as exc:
+        raise SchemaError(f"{args.record}: {exc}") from None
+    b = est.bound
+    out: dict[str, Any] = {
+        "b_lower": b.b_lower, "b_upper": b.b_upper, "b_nominal": b.b_nominal,
+        "bound": b.kind, "confidence": b.confidence, "omega_peak": b.omega_peak,
+        "warnings": list(est.warnings), "noise_source": b.noise_source,
+        "controller_id": rec.meta.controller_id, "n_bins": int(b.omega.size),
+        "growth_ratio": _clean(est.growth_ratio),
+        "frequency_wise": {"omega": b.omega.tolist(), "b_lower": b.b_lower_bins.tolist(),
+                           "b_upper": b.b_upper_bins.tolist()},
+    }
+    if est.priors is not None:
+        pr = est.priors
+        out["priors"] = {"M": pr.M, "rho": pr.rho, "u_bar": pr.u_bar, "u_max": pr.u_max,
+                         "noise_bound": _clean(b.details.get("noise_bound")),
+                         "source": pr.source, "safety": pr.safety, "rho_model": pr.rho_model}
+    if est.statistical is not None and est.statistical is not b:
+        s = est.statistical
+        out["statistical"] = {"b_lower": s.b_lower, "b_upper": s.b_upper,
+                              "confidence": s.confidence}
+    if est.kappa is not None:
+        k = est.kappa
+        out["kappa"] = {"kappa_ns": k.kappa_ns, "omega_ns": k.omega_ns,
+                        "kappa_rs_u": k.kappa_rs_u, "kappa_rs_s": k.kappa_rs_s,
+                        "kind": k.kind, "confidence": k.confidence}
+    if args.plot:
+        _plot(b, args.plot)
+        out["plot"] = str(args.plot)
+    return out
+
+
+def _plot(b: Any, path: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    fig, ax = plt.subplots(figsize=(7, 4))
+    ax.semilogx(b.omega, 20 * np.log10(b.sigma_hat), label="σ̄(T̂)")
+    ax.semilogx(b.omega, 20 * np.log10(b.sigma_hat + b.eps), "--", label="upper bound (bins)")
+    lo = np.maximum(b.sigma_hat - b.eps, 1e-12)
+    ax.semilogx(b.omega, 20 * np.log10(lo), ":", label="lower bound (bins)")
+    ax.set_xlabel("ω (rad/s)")
+    ax.set_ylabel("dB")
+    ax.set_title(f"b ∈ [{b.b_lower:.4g}, {b.b_upper:.4g}] ({b.kind})")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def print_estimate(out: dict[str, Any]) -> None:
+    conf = f", confidence {out['confidence']:g}" if out.get("confidence") else ""
+    print(f"b(P,C) ∈ [{out['b_lower']:.6f}, {out['b_upper']:.6f}]  ({out['bound']}{conf})")
+    print(f"nominal b = {out['b_nominal']:.6f}; peak of σ̄(T̂) at ω = {out['omega_peak']:.6g} rad/s")
+    if "statistical" in out:
+        s = out["statistical"]
+        print(f"statistical alternative: [{s['b_lower']:.6f}, {s['b_upper']:.6f}] at "
+              f"{s['confidence']:g}")
+    if "kappa" in out:
+        k = out["kappa"]
+        print(f"κ_NS = {k['kappa_ns']:.4f} at ω = {k['omega_ns']:.4g} rad/s; κ_RS_U = "
+              f"{k['kappa_rs_u']:.4f}, κ_RS_S = {k['kappa_rs_s']:.4f} ({k['kind']})")
+    for w in out["warnings"]:
+        print(f"WARNING: {w}")

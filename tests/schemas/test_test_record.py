@@ -1,0 +1,99 @@
+"""Test-record and excitation-design formats: round trips and clear refusals."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from pydantic import ValidationError
+
+from ccert.schemas.excitation_design import ExcitationDesignModel, design_to_model
+from ccert.schemas.io import SchemaError
+from ccert.schemas.record_io import (
+    load_design,
+    load_record,
+    load_record_csv,
+    make_record,
+    save_design,
+    save_record,
+    save_record_csv,
+)
+from ccert.schemas.test_record import RecordMeta
+from ccert.workers.excitation import signals, standard_design
+
+
+def _meta_and_arrays() -> tuple[RecordMeta, np.ndarray, np.ndarray, np.ndarray]:
+    d = standard_design(dt=0.5, n_inputs=2, n_period=64, periods=2, n_pre=8, max_bins=6)
+    dm = design_to_model(d, plant_outputs=1)
+    meta = RecordMeta(dt=0.5, controller_id="c0", output_names=["y1"], input_names=["u1"],
+                      injected_names=["r1", "d1"], design=dm)
+    w = signals(d, include_pre=False)
+    rng = np.random.default_rng(0)
+    return meta, w, rng.standard_normal((2, 128, 1)), rng.standard_normal((2, 128, 1))
+
+
+def test_design_roundtrip_regenerates_identical_signals(tmp_path: Path) -> None:
+    d = standard_design(dt=0.5, n_inputs=3, n_period=64, periods=2, n_pre=8, max_bins=6)
+    save_design(design_to_model(d), tmp_path / "d.json")
+    d2 = load_design(tmp_path / "d.json").to_design()
+    np.testing.assert_array_equal(signals(d), signals(d2))
+    assert d2.cond_Q == pytest.approx(d.cond_Q)
+
+
+def test_record_roundtrip_npz_and_csv(tmp_path: Path) -> None:
+    meta, w, y, u = _meta_and_arrays()
+    rec = make_record(meta, w, y, u)
+    save_record(rec, tmp_path / "r.npz")
+    r2 = load_record(tmp_path / "r.npz")
+    np.testing.assert_array_equal(r2.injected, w)
+    np.testing.assert_array_equal(r2.measured, np.concatenate([y, u], axis=2))
+    save_record_csv(rec, tmp_path / "r.csv")
+    r3 = load_record_csv(tmp_path / "r.csv")
+    np.testing.assert_allclose(r3.y, y, rtol=0, atol=0)
+
+
+def test_validation_errors_are_one_line_and_name_the_field(tmp_path: Path) -> None:
+    meta, w, y, u = _meta_and_arrays()
+    with pytest.raises(SchemaError, match="y: 100 samples"):
+        make_record(meta, w, y[:, :100], u)
+    bad = y.copy()
+    bad[0, 3, 0] = np.nan
+    with pytest.raises(SchemaError, match="non-finite"):
+        make_record(meta, w, bad, u)
+    with pytest.raises(SchemaError, match="no energy"):
+        make_record(meta, np.zeros_like(w) + w * [1, 0], y, u)
+    with pytest.raises(SchemaError, match="experiments"):
+        make_record(meta, w[:1], y[:1], u[:1])
+    with pytest.raises(ValidationError, match="differs from the design"):
+        RecordMeta(dt=0.25, controller_id="c0", output_names=["y1"], input_names=["u1"],
+                   injected_names=["r1", "d1"], design=meta.design)
+    with pytest.raises(ValidationError, match="injected_names"):
+        RecordMeta(dt=0.5, controller_id="c0", output_names=["y1"], input_names=["u1"],
+                   injected_names=["r1"], design=meta.design)
+
+
+def test_design_model_refuses_overlap_and_nyquist() -> None:
+    d = standard_design(dt=1.0, n_inputs=2, n_period=64, periods=1, max_bins=4)
+    raw = design_to_model(d).model_dump()
+    raw["method"] = "zippered"
+    with pytest.raises(ValidationError, match="disjoint"):
+        ExcitationDesignModel.model_validate(raw)
+    raw = design_to_model(d).model_dump()
+    raw["channels"][0]["bins"][-1] = 40
+    raw["channels"][1]["bins"][-1] = 40
+    with pytest.raises(ValidationError, match="Nyquist"):
+        ExcitationDesignModel.model_validate(raw)
+    raw = design_to_model(d).model_dump()
+    raw["bogus"] = 1
+    with pytest.raises(ValidationError):
+        ExcitationDesignModel.model_validate(raw)
+
+
+def test_nothing_half_stored_on_failure(tmp_path: Path) -> None:
+    meta, w, y, u = _meta_and_arrays()
+    target = tmp_path / "r.npz"
+    with pytest.raises(SchemaError):
+        save_record(make_record(meta, w, y[:, :10], u), target)
+    assert not target.exists()
+    assert list(tmp_path.iterdir()) == []

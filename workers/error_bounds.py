@@ -1,0 +1,451 @@
+"""Guaranteed and statistical bounds on b(P, C) from an ETFE (Park §4.2–4.3).
+
+Deterministic bound.  With the priors
+
+* σ̄(H(n)) ≤ M̃ ρ̃ⁿ for the impulse response of the tested (discrete) T (Park (4.17)),
+* per-channel injected amplitude |s_j(t)| ≤ u_max in the record and ≤ ū before
+  the pre-experiment (Park Thm 4.2.2, injected matrix diag(s(t))·Q),
+* σ̄(𝕍^l) ≤ V̄ for the noise DFT matrix (Park Thm 4.2.2),
+
+the bin error is (Park (4.19), with the index slip of Park (4.32) corrected:
+the transient sum runs over t = 0 … N−1, which gives ρ̃^{N_r+1}, not ρ̃^{N_r+2})
+
+    ε_l = σ̄(Q)(u_max + ū) M̃ ρ̃^{N_r+1} (1 − ρ̃^N) / ((1 − ρ̃)² √N σ_min(𝕌^l))
+          + V̄ / σ_min(𝕌^l),
+
+where N is the record length K·N_p and σ_min(𝕌^l) = σ_min(Q)|U_N^l| for the
+standard design.  Between frequencies, σ̄(T) is Lipschitz in θ = ω·dt with
+constant Λ = M̃ρ̃/(1 − ρ̃)² (Park (4.20)), and σ̄(T) ≤ M̃/(1 − ρ̃) everywhere.
+Hence (Park Cor. 4.2.1 and Thm 4.3.1, generalized to bins that are not
+adjacent)
+
+    ‖T‖∞ ≤ sup_θ min( M̃/(1−ρ̃), min_k σ̄(T̂_k) + ε_k + Λ|θ − θ_k| )  ⇒  b_lower,
+    ‖T‖∞ ≥ max_k σ̄(T̂_k) − ε_k                                      ⇒  b_upper.
+
+With every bin of a K·N record excited the sup reduces to Park's
+max_k [σ̄(T̂_k) + ΔT_k] with interpolation term Λπ/N.  All of this assumes
+the tested loop is stable (ρ̃ < 1): data cannot prove that (DESIGN §2.5).
+
+Statistical bound.  From the scatter of the per-period estimates (Steinert
+§3.5, Pintelon–Schoukens), pooled over neighbouring bins: element radii
+W_ij at confidence c (F distribution, Regan's element-wise W), and a matrix
+radius from a χ² bound with Bonferroni over bins.  Labelled "statistical".
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.linalg as sla
+import scipy.stats as st
+
+from .etfe import ComplexArray, Etfe, FloatArray, sigma_max_bins
+from .lti import StateSpace
+
+# Allowance for floating-point rounding in the DFTs and the solve (relative).
+ROUNDING_RTOL = 1e-10
+
+
+@dataclass(frozen=True)
+class Priors:
+    """Park's M̃, ρ̃, ū, u_max and V̄; where they came from."""
+
+    M: float
+    rho: float
+    u_bar: float
+    u_max: float
+    noise_bound: float | None  # None: estimate from the data
+    source: str = "request"  # "request" | "model"
+    safety: float | None = None
+    rho_model: float | None = None
+
+    def __post_init__(self) -> None:
+        if not (self.M > 0 and math.isfinite(self.M)):
+            raise ValueError(f"M must be positive and finite, got {self.M}")
+        if not 0 < self.rho < 1:
+            raise ValueError(f"rho must be in (0, 1), got {self.rho}")
+        if not (self.u_bar >= 0 and self.u_max >= 0):
+            raise ValueError("u_bar and u_max must be non-negative")
+        if self.noise_bound is not None and not self.noise_bound >= 0:
+            raise ValueError("noise_bound must be non-negative or None")
+
+    @property
+    def lipschitz(self) -> float:
+        """Λ = M̃ρ̃/(1 − ρ̃)², Park (4.20)."""
+        return self.M * self.rho / (1 - self.rho) ** 2
+
+    @property
+    def hinf_cap(self) -> float:
+        """Σ M̃ρ̃ⁿ = M̃/(1 − ρ̃) ≥ ‖T‖∞."""
+        return self.M / (1 - self.rho)
+
+
+# --------------------------------------------------------------------------- envelopes
+
+
+def _tail_constant(A: FloatArray, r: float) -> float:
+    """c with ‖Aᵏ‖₂ ≤ c·rᵏ for all k ≥ 0 (discrete Lyapunov for A/r), or inf."""
+    n = A.shape[0]
+    if n == 0:
+        return 0.0
+    As = A / r
+    if np.max(np.abs(np.linalg.eigvals(As))) >= 1:
+        return math.inf
+    X = sla.solve_discrete_lyapunov(As.T, np.eye(n))
+    X = (X + X.T) / 2
+    ev = np.linalg.eigvalsh(X)
+    if ev[0] <= 0:
+        return math.inf
+    return float(math.sqrt(ev[-1] / ev[0]))
+
+
+def envelope_M(T: StateSpace, rho: float, max_steps: int = 200000) -> float:
+    """The least M with σ̄(H(n)) ≤ M ρⁿ for all n ≥ 0 (rigorous tail), inf if none.
+
+    H(0) = D, H(n) = C Aⁿ⁻¹ B.  Terms are evaluated until a Lyapunov tail
+    bound ‖C‖‖B‖ c r^{n−1}/ρⁿ (r between the spectral radius and ρ) is below
+    the running maximum.
+    """
+    A, B, C, D = T.A, T.B, T.C, T.D
+    n = A.shape[0]
+    best = float(np.linalg.norm(D, 2)) if D.size else 0.0
+    if n == 0:
+        return best
+    srad = float(np.max(np.abs(np.linalg.eigvals(A))))
+    if srad >= rho:
+        return math.inf
+    r = (srad + rho) / 2
+    c = _tail_constant(A, r) * float(np.linalg.norm(C, 2) * np.linalg.norm(B, 2))
+    As = A / rho
+    X = B / rho  # X_k = A^{k-1} B / ρ^k, kept scaled to avoid underflow
+    q = r / rho
+    tail = c / rho
+    for _k in range(1, max_steps):
+        best = max(best, float(np.linalg.norm(C @ X, 2)))
+        tail *= q  # bound on σ̄(H(n))/ρⁿ for every n > k, decreasing in n
+        if tail <= best:
+            return best
+        X = As @ X
+    return math.inf
+
+
+def envelope_holds(T: StateSpace, M: float, rho: float) -> bool:
+    """True iff σ̄(H(n)) ≤ M ρⁿ for every n (checked rigorously)."""
+    return envelope_M(T, rho) <= M
+
+
+def priors_from_model(
+    T_model: StateSpace, *, safety: float, u_max: float, u_bar: float | None = None,
+    noise_bound: float | None = None, n_candidates: int = 24,
+) -> Priors:
+    """M̃, ρ̃ derived from the model loop T(P̂, C) (discrete) with a safety factor S ≥ 1.
+
+    ρ₀ minimizes Λ(ρ) = M(ρ)ρ/(1−ρ)² over ρ ∈ (ρ_model, 1) with M(ρ) the model's
+    least envelope; then ρ̃ = 1 − (1 − ρ₀)/S and M̃ = S·M_model(ρ̃).  The priors
+    hold for the truth only if it is within that margin of the model: the
+    certificate records S and the model's spectral radius.  ū defaults to u_max
+    (consecutive experiments, Park §4.5.3).
+    """
+    if T_model.dt is None:
+        raise ValueError("priors_from_model needs the discrete loop (ZOH at the sample time)")
+    if not safety >= 1:
+        raise ValueError(f"safety factor must be ≥ 1, got {safety}")
+    n = T_model.n_states
+    srad = float(np.max(np.abs(np.linalg.eigvals(T_model.A)))) if n else 0.0
+    if srad >= 1:
+        raise ValueError(f"the model loop is not stable (spectral radius {srad:.6g})")
+    best: tuple[float, float] | None = None
+    for f in np.linspace(0.05, 0.95, n_candidates):
+        rho = srad + (1 - srad) * float(f)
+        if rho <= 0:
+            continue
+        M = envelope_M(T_model, rho)
+        if not math.isfinite(M):
+            continue
+        lam = M * rho / (1 - rho) ** 2
+        if best is None or lam < best[0]:
+            best = (lam, rho)
+    if best is None:
+        raise ValueError("no impulse-response envelope found for the model loop")
+    rho_t = 1 - (1 - best[1]) / safety
+    M_t = safety * envelope_M(T_model, rho_t)
+    return Priors(M=M_t, rho=rho_t, u_bar=u_max if u_bar is None else u_bar, u_max=u_max,
+                  noise_bound=noise_bound, source="model", safety=safety, rho_model=srad)
+
+
+def noise_bound_from_amplitude(v_max: float, n_record: int, n_out: int, n_exp: int) -> float:
+    """Deterministic V̄ for noise with |v_i(t)| ≤ v_max: σ̄(𝕍) ≤ ‖𝕍‖_F ≤ √(p·q)·√N·v_max."""
+    return float(v_max * math.sqrt(n_out * n_exp) * math.sqrt(n_record))
+
+
+# --------------------------------------------------------------------------- bounds
+
+
+@dataclass(frozen=True)
+class MarginBound:
+    """Bounds on b(P, C) and b(P, C)(ω) from one test record.
+
+    ``kind``: "deterministic" (holds whenever the priors hold) or
+    "statistical" (holds with probability ≥ ``confidence``).
+    ``b_lower_bins``/``b_upper_bins``: bounds on b(ω_k) = 1/σ̄(T(ω_k)).
+    """
+
+    kind: str
+    confidence: float | None
+    b_lower: float
+    b_upper: float
+    b_nominal: float
+    omega_peak: float
+    omega: FloatArray
+    sigma_hat: FloatArray
+    eps: FloatArray
+    b_lower_bins: FloatArray
+    b_upper_bins: FloatArray
+    bias_term: float
+    interpolation_vacuous: bool
+    noise_source: str
+    details: dict[str, float] = field(default_factory=dict)
+
+    def sigma_upper_at(self, omega: FloatArray, lipschitz: float, cap: float) -> FloatArray:
+        """Upper bound on σ̄(T(e^{jω dt})) at any ω (Park (4.20) cones, capped)."""
+        dt = self.details.get("dt", 1.0)
+        th = np.abs(np.asarray(omega, dtype=float)) * dt
+        thk = self.omega * dt
+        cones = (self.sigma_hat + self.eps)[None, :] + lipschitz * np.abs(th[:, None] - thk)
+        mirror = (self.sigma_hat + self.eps)[None, :] + lipschitz * np.abs(th[:, None] + thk)
+        m = np.minimum(cones.min(axis=1), mirror.min(axis=1))
+        return np.asarray(np.minimum(m, cap), dtype=float)
+
+
+def _sup_of_cones(theta: FloatArray, top: FloatArray, lam: float) -> float:
+    """sup over θ ∈ [0, π] of min_k (top_k + Λ|θ − θ_k|), bins mirrored at 0 and π."""
+    order = np.argsort(theta)
+    th = np.concatenate([[-theta[order][0]], theta[order], [2 * np.pi - theta[order][-1]]])
+    v = np.concatenate([[top[order][0]], top[order], [top[order][-1]]])
+    best = float(np.max(top))
+    a, b = v[:-1], v[1:]
+    gap = th[1:] - th[:-1]
+    # the meeting point of two cones inside a gap: (a + b + Λ·gap)/2 if it lies inside
+    meet = (a + b + lam * gap) / 2
+    inside = np.abs(a - b) <= lam * gap
+    cand = np.where(inside, meet, np.maximum(a, b))
+    return max(best, float(np.max(cand)))
+
+
+def _bias(priors: Priors, e: Etfe, q_sigma_max: float) -> float:
+    """Transient term of Park (4.19) before division by σ_min(𝕌) (slip of (4.32) fixed)."""
+    N = e.n_record
+    rho = priors.rho
+    return float(q_sigma_max * (priors.u_max + priors.u_bar) * priors.M
+                 * rho ** (e.n_pre + 1) * (1 - rho**N) / ((1 - rho) ** 2 * math.sqrt(N)))
+
+
+def _zippered_assemble(e: Etfe, eps_col: FloatArray, lam: float
+                       ) -> tuple[ComplexArray, FloatArray]:
+    """Full matrices at every excited bin from the nearest bin of each column.
+
+    Error at θ_k: sqrt(Σ_j (ε_j + Λ|θ_k − θ_{l_j}|)²) (columns are Λ-Lipschitz too).
+    """
+    assert e.column is not None
+    th = e.theta
+    nb, nout, nin = e.T.shape
+    Tm = np.zeros((nb, nout, nin), dtype=np.complex128)
+    err2 = np.zeros(nb)
+    for j in range(nin):
+        idx = np.flatnonzero(e.column == j)
+        if idx.size == 0:
+            raise ValueError(f"zippered record: column {j + 1} was never excited")
+        d = np.abs(th[:, None] - th[idx][None, :])
+        near = idx[np.argmin(d, axis=1)]
+        Tm[:, :, j] = e.T[near, :, j]
+        err2 += (eps_col[near] + lam * np.abs(th - th[near])) ** 2
+    return Tm, np.sqrt(err2)
+
+
+def full_matrices(e: Etfe, eps_col: FloatArray | None = None, lam: float = 0.0
+                  ) -> tuple[ComplexArray, FloatArray]:
+    """T̂ as full matrices at each excited bin and the error radius (0 if not given)."""
+    if eps_col is None:
+        eps_col = np.zeros(e.bins.size)
+    if e.method == "zippered":
+        return _zippered_assemble(e, eps_col, lam)
+    return e.T, eps_col
+
+
+def deterministic_bound(e: Etfe, priors: Priors, q_sigma_max: float, *,
+                        noise_bound: float | None = None, noise_source: str = "prior",
+                        kind: str = "deterministic", confidence: float | None = None
+                        ) -> MarginBound:
+    """Park Thm 4.3.1 (with Cor. 4.2.1 and (4.19)): b_lower ≤ b(P, C) ≤ b_upper.
+
+    ``q_sigma_max``: σ̄(Q) of the design (√n_inputs for the zippered column of ones).
+    ``noise_bound`` overrides ``priors.noise_bound`` (e.g. estimated from the data,
+    in which case pass kind="statistical" and its confidence).
+    """
+    V = priors.noise_bound if noise_bound is None else noise_bound
+    if V is None:
+        raise ValueError("no noise bound: give one in the priors or estimate it from the data")
+    beta = _bias(priors, e, q_sigma_max)
+    lam_theta = priors.lipschitz
+    eps_col = (beta + V) / e.s_min_U
+    Tm, eps = full_matrices(e, eps_col, lam_theta)
+    s = sigma_max_bins(Tm)
+    eps = eps + ROUNDING_RTOL * (s + 1.0)
+    top = s + eps
+    sup = _sup_of_cones(e.theta, top, lam_theta)
+    cap = priors.hinf_cap
+    upper_norm = min(sup, cap)
+    vacuous = sup >= cap
+    b_lower = min(1.0, 1.0 / upper_norm)
+    low_norm = float(np.max(s - eps))
+    b_upper = 1.0 if low_norm <= 1.0 else 1.0 / low_norm
+    kpk = int(np.argmax(s))
+    with np.errstate(divide="ignore"):
+        bl_bins = np.minimum(1.0, 1.0 / top)
+        bu_bins = np.where(s - eps > 1.0, 1.0 / np.maximum(s - eps, 1e-300), 1.0)
+    return MarginBound(
+        kind=kind, confidence=confidence, b_lower=float(b_lower), b_upper=float(b_upper),
+        b_nominal=float(min(1.0, 1.0 / s[kpk])), omega_peak=float(e.omega[kpk]),
+        omega=e.omega, sigma_hat=s, eps=eps, b_lower_bins=np.asarray(bl_bins, dtype=float),
+        b_upper_bins=np.asarray(bu_bins, dtype=float), bias_term=float(np.max(beta / e.s_min_U)),
+        interpolation_vacuous=bool(vacuous), noise_source=noise_source,
+        details={"dt": e.dt, "lipschitz": lam_theta, "hinf_cap": cap,
+                 "hinf_upper": upper_norm, "noise_bound": float(V)})
+
+
+# --------------------------------------------------------------------------- noise and statistics
+
+
+def _pool(x: FloatArray, half: int) -> FloatArray:
+    """Moving average along axis 0 (bins) over ±half neighbours (edge-truncated)."""
+    if half <= 0:
+        return x
+    c = np.cumsum(np.concatenate([np.zeros((1, *x.shape[1:])), x], axis=0), axis=0)
+    n = x.shape[0]
+    lo = np.clip(np.arange(n) - half, 0, n)
+    hi = np.clip(np.arange(n) + half + 1, 0, n)
+    cnt = (hi - lo).reshape((-1,) + (1,) * (x.ndim - 1))
+    return np.asarray((c[hi] - c[lo]) / cnt, dtype=float)
+
+
+@dataclass(frozen=True)
+class ScatterStats:
+    """Per-element variance of the period-mean estimate, pooled over bins."""
+
+    var_mean: FloatArray  # (nb, nout, nin): estimated Var(T̂_ij) of the K-period mean
+    dof: int  # real degrees of freedom of each variance estimate
+
+
+def period_scatter(e: Etfe, pool_half: int = 4) -> ScatterStats:
+    """Sample variance of the per-period ETFEs (Steinert (2.104)), pooled over ±pool_half bins."""
+    K = e.periods
+    if K < 2:
+        raise ValueError("period scatter needs at least 2 periods")
+    d = e.T_periods - e.T[None]
+    s2 = np.sum(np.abs(d) ** 2, axis=0) / (K - 1)  # per-period variance
+    s2p = _pool(s2, pool_half)
+    n_pool = min(2 * pool_half + 1, e.bins.size)
+    return ScatterStats(np.asarray(s2p / K, dtype=float), 2 * (K - 1) * n_pool)
+
+
+def element_radii(stats: ScatterStats, confidence: float) -> FloatArray:
+    """Regan-style element-wise W: |T_ij − T̂_ij| ≤ W_ij with probability ≈ confidence.
+
+    For circular complex Gaussian errors, |ē|²/ŝ² ~ F(2, ν) (ν = dof), so
+    W = sqrt(F_c(2, ν) · ŝ²) with ŝ² the estimated variance of the mean.
+    """
+    f = float(st.f.ppf(confidence, 2, stats.dof))
+    return np.asarray(np.sqrt(f * stats.var_mean), dtype=float)
+
+
+def statistical_bound(e: Etfe, confidence: float, *, priors: Priors | None = None,
+                      q_sigma_max: float = 1.0, pool_half: int = 4) -> MarginBound:
+    """Period-variance confidence bound on b(P, C), probability ≥ confidence (approx.).
+
+    Matrix radius at each bin: σ̄(E) ≤ ‖E‖_F with ‖E‖_F² ≤ σ²_max χ²_{2n}/2,
+    σ²_max an upper confidence limit of the largest element variance; Bonferroni
+    over bins and over the two steps.  If priors are given, Park's transient
+    term is added (deterministic part) and the Λ interpolation is used for
+    b_lower; without priors b_lower only covers the excited bins' maximum.
+    """
+    if not 0 < confidence < 1:
+        raise ValueError("confidence must be in (0, 1)")
+    stats = period_scatter(e, pool_half)
+    nb = e.bins.size
+    alpha = (1 - confidence) / (2 * nb)
+    nel = int(np.prod(e.T.shape[1:])) if e.method == "standard" else e.T.shape[1]
+    vmax = stats.var_mean.reshape(nb, -1).max(axis=1)
+    if e.method == "zippered":
+        assert e.column is not None
+        vmax = np.array([stats.var_mean[k, :, e.column[k]].max() for k in range(nb)])
+    nu = stats.dof
+    v_up = vmax * nu / float(st.chi2.ppf(alpha, nu))
+    rad = np.sqrt(v_up * float(st.chi2.ppf(1 - alpha, 2 * nel)) / 2)
+    beta = 0.0
+    lam = 0.0
+    cap = math.inf
+    if priors is not None:
+        beta = _bias(priors, e, q_sigma_max)
+        lam = priors.lipschitz
+        cap = priors.hinf_cap
+    eps_col = rad + beta / e.s_min_U
+    Tm, eps = full_matrices(e, eps_col, lam)
+    s = sigma_max_bins(Tm)
+    top = s + eps
+    sup = _sup_of_cones(e.theta, top, lam) if priors is not None else float(np.max(top))
+    upper_norm = min(sup, cap)
+    low_norm = float(np.max(s - eps))
+    kpk = int(np.argmax(s))
+    with np.errstate(divide="ignore"):
+        bu_bins = np.where(s - eps > 1.0, 1.0 / np.maximum(s - eps, 1e-300), 1.0)
+    return MarginBound(
+        kind="statistical", confidence=confidence, b_lower=float(min(1.0, 1.0 / upper_norm)),
+        b_upper=float(1.0 if low_norm <= 1.0 else 1.0 / low_norm),
+        b_nominal=float(min(1.0, 1.0 / s[kpk])), omega_peak=float(e.omega[kpk]),
+        omega=e.omega, sigma_hat=s, eps=eps,
+        b_lower_bins=np.asarray(np.minimum(1.0, 1.0 / top), dtype=float),
+        b_upper_bins=np.asarray(bu_bins, dtype=float), bias_term=float(np.max(beta / e.s_min_U)),
+        interpolation_vacuous=bool(priors is not None and sup >= cap),
+        noise_source="period_scatter",
+        details={"dt": e.dt, "lipschitz": lam, "hinf_cap": cap, "hinf_upper": upper_norm,
+                 "dof": float(nu), "covers_between_bins": float(priors is not None)})
+
+
+def noise_bound_from_data(measured: FloatArray, e: Etfe, null_bins: tuple[int, ...],
+                          confidence: float, n_exp: int) -> tuple[float, str]:
+    """A V̄ (bound on σ̄(𝕍^l), K·N-record DFT) at ``confidence``, from non-excited bins.
+
+    Non-excited bins of the K·N record (bins that are not multiples of K, and the
+    design's null bins) carry only noise and transients (Regan §2.2).  Per output
+    channel the mean |Z|² over those bins estimates E|V|²; σ̄(𝕍) ≤ ‖𝕍‖_F and
+    ‖𝕍‖_F² ≤ σ²_max χ²_{2·p·q}/2 with Bonferroni over the excited bins and an
+    upper confidence limit on σ²_max.  Transient energy only inflates it.
+    """
+    z = np.asarray(measured, dtype=float)
+    _, L, nout = z.shape
+    Zf = np.fft.rfft(z, axis=1) / np.sqrt(L)  # (e, F, nout)
+    K = e.periods
+    F = Zf.shape[1]
+    idx = np.arange(1, F - 1)
+    excited = set(int(b) * K for b in e.bins)
+    mask = np.array([(i % K != 0) and (i not in excited) for i in idx]) if K > 1 else \
+        np.zeros(idx.size, dtype=bool)
+    source = "period_null_bins"
+    if null_bins:
+        nb_full = {int(b) * K for b in null_bins}
+        mask = mask | np.array([i in nb_full for i in idx])
+        source = "null_bins"
+    if not np.any(mask):
+        raise ValueError("no null bins in the record (one period, no null bins): "
+                         "give a noise bound or record more periods")
+    sel = idx[mask]
+    p2 = np.abs(Zf[:, sel, :]) ** 2  # (e, nsel, nout)
+    var = p2.mean(axis=(0, 1))  # per channel E|V|²
+    nu = 2 * p2.shape[0] * p2.shape[1]
+    nb = e.bins.size
+    alpha = (1 - confidence) / (2 * nb)
+    v_up = float(var.max()) * nu / float(st.chi2.ppf(alpha, nu))
+    V = math.sqrt(v_up * float(st.chi2.ppf(1 - alpha, 2 * nout * n_exp)) / 2)
+    return V, source

@@ -1,0 +1,194 @@
+"""b(P, C) from a closed-loop test record: ETFE, bounds, κ margins and warnings.
+
+This is the pure function behind ``ccert estimate``.  It never returns a
+margin silently when the data contradict the assumptions: growth over the
+record (instability), leakage on the input, energy at non-excited bins
+(nonlinearity or saturation), low SNR and inconsistent priors all produce
+warnings, and a contradiction between the priors and the data sets the
+guaranteed lower bound to 0.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .closed_loop_margins import KappaResult, input_sensitivity, kappa_summary
+from .error_bounds import (
+    MarginBound,
+    Priors,
+    deterministic_bound,
+    element_radii,
+    full_matrices,
+    noise_bound_from_data,
+    period_scatter,
+    statistical_bound,
+)
+from .etfe import EstimationError, Etfe, FloatArray, estimate
+from .excitation import ExcitationDesign
+
+GROWTH_RATIO = 2.0
+LEAKAGE_RTOL = 1e-6
+LOW_SNR = 0.25
+
+
+@dataclass(frozen=True)
+class MarginEstimate:
+    """Everything ``ccert estimate`` reports."""
+
+    bound: MarginBound  # the primary bound (deterministic if all priors are priors)
+    statistical: MarginBound | None
+    etfe: Etfe
+    priors: Priors | None
+    kappa: KappaResult | None
+    warnings: tuple[str, ...]
+    growth_ratio: float
+
+
+def q_sigma_max(design: ExcitationDesign) -> float:
+    """σ̄(Q) (√n for the zippered column of ones)."""
+    return float(np.linalg.svd(design.Q, compute_uv=False)[0])
+
+
+def check_growth(measured: FloatArray, periods: int) -> float:
+    """RMS of the last period (or quarter) over the first: ≫ 1 suggests instability."""
+    z = np.asarray(measured, dtype=float)
+    L = z.shape[1]
+    seg = L // periods if periods >= 2 else max(L // 4, 1)
+    first = float(np.sqrt(np.mean(z[:, :seg] ** 2)))
+    last = float(np.sqrt(np.mean(z[:, -seg:] ** 2)))
+    if not math.isfinite(last):
+        return math.inf
+    return last / first if first > 0 else (math.inf if last > 0 else 1.0)
+
+
+def _leakage(injected: FloatArray, design: ExcitationDesign) -> float:
+    """Fraction of injected energy outside the excited bins of the record."""
+    w = np.asarray(injected, dtype=float)
+    Wf = np.abs(np.fft.rfft(w, axis=1)) ** 2
+    K = design.periods
+    exc = np.zeros(Wf.shape[1], dtype=bool)
+    for b in design.excited_bins():
+        exc[b * K] = True
+    tot = float(Wf.sum())
+    return float(Wf[:, ~exc, :].sum() / tot) if tot > 0 else 0.0
+
+
+def _distortion_ratio(measured: FloatArray, design: ExcitationDesign) -> float | None:
+    """Mean output power on periodic non-excited bins over that on noise-only bins."""
+    K = design.periods
+    z = np.asarray(measured, dtype=float)
+    Zf = np.abs(np.fft.rfft(z, axis=1)) ** 2
+    F = Zf.shape[1]
+    exc = {b * K for b in design.excited_bins()}
+    per = [i for i in range(1, F - 1) if i % K == 0 and i not in exc]
+    if design.null_bins:
+        per = sorted(set(per) | {b * K for b in design.null_bins})
+    noise = [i for i in range(1, F - 1) if i % K != 0]
+    if len(per) < 3:
+        return None
+    pn = float(Zf[:, noise, :].mean()) if noise else 0.0
+    pp = float(Zf[:, per, :].mean())
+    if pn <= 0:
+        return math.inf if pp > 1e-20 * float(Zf.mean()) else None
+    return pp / pn
+
+
+def estimate_margin(
+    injected: FloatArray, measured: FloatArray, design: ExcitationDesign, *, n_outputs: int,
+    priors: Priors | None, confidence: float = 0.95, actuator_limit: float | None = None,
+    kappa: bool = True,
+) -> MarginEstimate:
+    """ETFE (Park (4.18)), bound (Park Thm 4.3.1 or statistical), κ margins, warnings.
+
+    ``priors=None``: only the statistical bound (needs ≥ 2 periods).
+    ``priors.noise_bound=None``: V̄ estimated from non-excited bins at
+    ``confidence``; the bound is then labelled statistical.
+    """
+    warnings: list[str] = []
+    w = np.asarray(injected, dtype=float)
+    z = np.asarray(measured, dtype=float)
+    if not (np.all(np.isfinite(w)) and np.all(np.isfinite(z))):
+        raise EstimationError("the record contains non-finite samples")
+    growth = check_growth(z, design.periods)
+    if growth > GROWTH_RATIO:
+        warnings.append(
+            f"output growth: RMS of the last period is {growth:.3g}× the first; the loop may be "
+            "unstable and the margin bound (which assumes stability) is not valid")
+    leak = _leakage(w, design)
+    if leak > LEAKAGE_RTOL:
+        warnings.append(f"leakage: {100 * leak:.3g}% of the injected energy is outside the "
+                        "excited bins (record not an integer number of periods?)")
+    dist = _distortion_ratio(z, design)
+    if dist is not None and dist > 10.0:
+        warnings.append(f"nonlinearity: output power on periodic non-excited bins is {dist:.3g}× "
+                        "the noise floor (saturation or distortion)")
+    if actuator_limit is not None:
+        u = z[:, :, n_outputs:]
+        frac = float(np.mean(np.abs(u) >= 0.999 * actuator_limit))
+        if frac > 0:
+            warnings.append(f"saturation: the plant input is at its limit ±{actuator_limit:g} in "
+                            f"{100 * frac:.3g}% of the samples; the loop was not linear")
+    e = estimate(w, z, design)
+    qs = q_sigma_max(design)
+    if priors is not None:
+        amp = float(np.max(np.abs(w) / np.maximum(np.abs(design.Q.T[:, None, :]), 1e-300)))
+        if amp > priors.u_max * (1 + 1e-9):
+            raise EstimationError(
+                f"prior u_max = {priors.u_max:g} is below the recorded per-channel amplitude "
+                f"{amp:.6g}; the deterministic bound would not hold")
+    stat: MarginBound | None = None
+    if design.periods >= 2:
+        stat = statistical_bound(e, confidence, priors=priors, q_sigma_max=qs)
+    if priors is not None:
+        if priors.noise_bound is not None:
+            bound = deterministic_bound(e, priors, qs)
+        else:
+            V, src = noise_bound_from_data(z, e, design.null_bins, confidence,
+                                           design.n_experiments)
+            bound = deterministic_bound(e, priors, qs, noise_bound=V, noise_source=src,
+                                        kind="statistical", confidence=confidence)
+        if bound.interpolation_vacuous:
+            warnings.append("the guaranteed lower bound is limited by the impulse-response "
+                            "envelope (interpolation term too large): record longer periods "
+                            "or sharpen M̃, ρ̃")
+        if bound.b_upper < bound.b_lower:
+            warnings.append("the data contradict the priors (b_upper < b_lower): the lower bound "
+                            "is withdrawn (set to 0)")
+            bound = _withdraw(bound)
+    elif stat is not None:
+        bound = stat
+    else:
+        raise EstimationError("no priors and a single period: no bound can be given "
+                              "(give priors or record at least 2 periods)")
+    kpk = int(np.argmax(bound.sigma_hat))
+    noise_part = bound.details.get("noise_bound", 0.0) / float(e.s_min_U[kpk]) \
+        if "noise_bound" in bound.details else float(bound.eps[kpk])
+    if noise_part > LOW_SNR * float(bound.sigma_hat[kpk]):
+        warnings.append(f"low SNR: the noise term at the peak is {noise_part:.3g}, "
+                        f"{100 * noise_part / float(bound.sigma_hat[kpk]):.3g}% of σ̄(T̂); "
+                        "raise the amplitude or record more periods")
+    kap: KappaResult | None = None
+    if kappa:
+        kap = _kappa(e, n_outputs, bound, confidence)
+    return MarginEstimate(bound, stat, e, priors, kap, tuple(warnings), growth)
+
+
+def _withdraw(b: MarginBound) -> MarginBound:
+    from dataclasses import replace
+
+    return replace(b, b_lower=0.0, b_lower_bins=np.zeros_like(b.b_lower_bins))
+
+
+def _kappa(e: Etfe, p: int, bound: MarginBound, confidence: float) -> KappaResult | None:
+    """Regan κ margins of the input sensitivity; W from the period scatter if possible."""
+    Tm, _ = full_matrices(e)
+    S = input_sensitivity(Tm, p)
+    if e.periods >= 2 and e.method == "standard":
+        W = element_radii(period_scatter(e), confidence)[:, p:, p:]
+        return kappa_summary(e.omega, S, W, kind="statistical", confidence=confidence)
+    # deterministic element radius: every |E_ij| ≤ σ̄(E) ≤ ε_k
+    W = np.broadcast_to(bound.eps[:, None, None], S.shape).astype(float)
+    return kappa_summary(e.omega, S, W, kind=bound.kind, confidence=bound.confidence)
