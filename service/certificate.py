@@ -194,6 +194,15 @@ def _verify(doc: dict[str, Any], rep: VerifyReport) -> None:
         rep.holds(f"{d['controller']}: bound kind {d['bound']}",
                   d["bound"] in ("exact", "deterministic", "statistical")
                   and (camp["allow_statistical"] or "statistical" not in kinds))
+        # evidence copies of stored facts must be those facts
+        first = tests[d["tests"][0]]
+        for key, value in (("certify_level", a_c), ("reject_level", a_r),
+                           ("b_lower", first["b_lower"]), ("b_upper", first["b_upper"])):
+            if key in ev:
+                rep.same(f"{d['controller']}: evidence {key}", ev[key], value)
+        if "tested" in ev:
+            rep.holds(f"{d['controller']}: evidence names the tested controller",
+                      ev["tested"] == first["controller"])
         ineq = d["inequality"]
         asin = math.asin
         if ineq.startswith("tested"):

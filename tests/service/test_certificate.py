@@ -1,0 +1,141 @@
+"""Certificates: every produced certificate verifies; any altered number is caught."""
+
+from __future__ import annotations
+
+import copy
+import json
+import random
+
+import pytest
+
+from ccert.schemas.io import load_campaign, load_system
+from ccert.service.certificate import build_certificate, digest, verify_certificate
+from ccert.service.runner import run_campaign
+from tests.conftest import EXAMPLES
+
+
+@pytest.fixture(scope="module")
+def cert():
+    campaign = load_campaign(EXAMPLES / "park_siso_campaign.json").model_copy(
+        update={"alpha": 0.3})
+    truth = load_system(EXAMPLES / "park_siso_plant_true.json")
+    run = run_campaign(campaign, truth)
+    doc = build_certificate(run, campaign, truth)
+    return json.loads(json.dumps(doc))  # exactly what a file holds
+
+
+def test_certificate_verifies(cert):
+    rep = verify_certificate(cert)
+    assert rep.ok, rep.failures[:5]
+    assert rep.checked > 100
+    kinds = {d["inequality"].split(":")[0] for d in cert["decisions"]}
+    assert "Park (2.16)" in kinds  # sup-based certifications are present
+
+
+def _numeric_paths(x, path=()):
+    if isinstance(x, bool):
+        return
+    if isinstance(x, int | float):
+        yield path
+    elif isinstance(x, dict):
+        for k, v in x.items():
+            if k not in ("software",):
+                yield from _numeric_paths(v, (*path, k))
+    elif isinstance(x, list):
+        for k, v in enumerate(x):
+            yield from _numeric_paths(v, (*path, k))
+
+
+def _get(doc, path):
+    for p in path:
+        doc = doc[p]
+    return doc
+
+
+def _set(doc, path, value):
+    for p in path[:-1]:
+        doc = doc[p]
+    doc[path[-1]] = value
+
+
+def _alter(v):
+    return v * 1.01 + 1e-3 if isinstance(v, float) else v + 1
+
+
+def test_any_altered_number_is_rejected(cert):
+    paths = list(_numeric_paths(cert))
+    rng = random.Random(7)
+    for path in rng.sample(paths, 40):
+        doc = copy.deepcopy(cert)
+        _set(doc, path, _alter(_get(doc, path)))
+        assert not verify_certificate(doc).ok, path
+
+
+EVIDENCE = ["b_lower", "b_upper", "nugap_upper", "kappa_at_omega", "band_lower",
+            "point_upper", "certify_level", "reject_level", "alpha", "b_lower_implied"]
+
+
+def test_altered_evidence_fails_recomputation_even_if_resealed(cert):
+    """Recomputation, not only the digest, catches altered evidence."""
+    paths = [p for p in _numeric_paths(cert)
+             if any(str(k) in EVIDENCE for k in p) or p[:1] == ("controllers",)]
+    rng = random.Random(11)
+    checked = 0
+    for path in rng.sample(paths, min(60, len(paths))):
+        doc = copy.deepcopy(cert)
+        old = _get(doc, path)
+        _set(doc, path, _alter(old))
+        doc["digest"] = digest(doc)
+        rep = verify_certificate(doc)
+        # an altered controller coefficient only matters if a decision used it
+        if path[0] == "controllers":
+            cid = cert["controllers"][path[1]]["id"]
+            used = any(cid == d["controller"] or cid in json.dumps(d["evidence"])
+                       for d in cert["decisions"]) or any(
+                cid == t["controller"] for t in cert["tests"])
+            if not used:
+                continue
+        assert not rep.ok, path
+        checked += 1
+    assert checked >= 20
+
+
+def test_altered_status_or_inequality_is_rejected(cert):
+    doc = copy.deepcopy(cert)
+    d = next(d for d in doc["decisions"] if d["status"] == "rejected")
+    d["status"] = "certified"
+    doc["digest"] = digest(doc)
+    assert not verify_certificate(doc).ok
+    doc = copy.deepcopy(cert)
+    doc["decisions"][0]["inequality"] = "trust me"
+    doc["digest"] = digest(doc)
+    assert not verify_certificate(doc).ok
+    doc = copy.deepcopy(cert)
+    doc["format"] = "other"
+    assert not verify_certificate(doc).ok
+
+
+def test_cli_certify_and_verify(tmp_path):
+    import subprocess
+    import sys
+
+    out = tmp_path / "cert.json"
+    p = subprocess.run([sys.executable, "-m", "ccert", "certify",
+                        str(EXAMPLES / "park_siso_campaign.json"), "--simulate-truth",
+                        str(EXAMPLES / "park_siso_plant_true.json"), "--strategy", "park",
+                        "--certificate", str(out), "--json"], capture_output=True, text=True,
+                       timeout=300)
+    assert p.returncode == 0, p.stderr
+    s = json.loads(p.stdout)
+    assert set(s) >= {"tests", "tested", "certified", "rejected", "undecided", "alpha", "strategy"}
+    assert s["strategy"] == "park" and s["tests"] == len(s["tested"])
+    assert all("b_lower" in v and "status" in v for v in s["controllers"].values())
+    v = subprocess.run([sys.executable, "-m", "ccert", "verify", str(out), "--json"],
+                       capture_output=True, text=True, timeout=300)
+    assert v.returncode == 0 and json.loads(v.stdout)["verified"] is True
+    doc = json.loads(out.read_text())
+    doc["tests"][0]["b_lower"] *= 1.5
+    out.write_text(json.dumps(doc))
+    v = subprocess.run([sys.executable, "-m", "ccert", "verify", str(out)],
+                       capture_output=True, text=True, timeout=300)
+    assert v.returncode != 0 and "REJECTED" in v.stdout
