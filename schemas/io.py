@@ -33,7 +33,10 @@ _system_adapter: TypeAdapter[SSSystem | TFSystem] = TypeAdapter(System)
 def format_validation_error(err: ValidationError, source: str) -> str:
     """One line: ``source: field.path: message`` (first error, count of the rest)."""
     errors = err.errors(include_url=False)
-    first = errors[0]
+    # In a union the first branch's complaint is often irrelevant ("should be
+    # 'none'"); our own validators' messages (value_error) say what is wrong.
+    ours = [e for e in errors if e["type"] == "value_error"]
+    first = ours[0] if ours else errors[0]
     loc = ".".join(str(x) for x in first["loc"] if not _is_union_tag(x))
     if first["type"] in ("union_tag_invalid", "union_tag_not_found"):
         loc = f"{loc}.type" if loc else "type"
@@ -46,9 +49,13 @@ def format_validation_error(err: ValidationError, source: str) -> str:
     return f"{where}{loc + ': ' if loc else ''}{msg}{more}"
 
 
+_MODEL_NAMES = {"SSSystem", "TFSystem", "ControllerEntry", "TFFamily", "PIFamily",
+                "DiagonalScaling", "ss", "tf"}
+
+
 def _is_union_tag(x: object) -> bool:
-    return x in ("ss", "tf", "function-after[_shapes(), SSSystem]",
-                 "function-after[_proper(), TFSystem]")
+    """Location parts pydantic adds for union branches, not fields the user wrote."""
+    return isinstance(x, str) and (x in _MODEL_NAMES or "[" in x)
 
 
 def _reject_nonfinite(token: str) -> float:

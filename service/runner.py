@@ -138,6 +138,9 @@ class CampaignRun:
             "certify_level": self.facts.certify_level,
             "reject_level": self.facts.reject_level,
             "strategy": self.facts.strategy,
+            # controllers whose loop with the model is unstable: kept, never proposed
+            "model_unstable": [c for j, c in enumerate(self.ids)
+                               if self.facts.b_model[j] == 0.0],
             "controllers": status,
         }
 
