@@ -67,7 +67,7 @@ def test_park_alpha0_decides_everything_and_first_test_covers_most(park_runs):
 
 def test_park_strategy_follows_step1_exactly(park_runs):
     """The first proposal is the argmax of Park (2.15) with ties on the larger b(P̂,C)."""
-    c, run = park_runs[(0.3, "park")]
+    _c, run = park_runs[(0.3, "park")]
     t = run.table
     b = t.b_model
     r = np.sin(np.arcsin(b) - np.arcsin(0.3))
@@ -80,7 +80,7 @@ def test_park_strategy_follows_step1_exactly(park_runs):
 def test_every_decision_has_evidence_and_undecided_have_reasons(park_runs):
     _, run = park_runs[(0.3, "ccert")]
     s = run.summary()
-    for cid, st in s["controllers"].items():
+    for _cid, st in s["controllers"].items():
         if st["status"] == "undecided":
             assert st["reason"]
         else:
