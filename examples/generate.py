@@ -136,6 +136,22 @@ def main() -> None:
     write("f100_controller_nominal.json",
           pi_controller(F100_KP, F100_KI, "F100 nominal PI (Park App. 2.9.2)"))
     write("f100_controllers.json", {"controllers": f100_family()})
+    # Park §2.6.2: a 2nd-order model by balanced truncation of the full model
+    import control
+
+    full = control.ss(np.array(F100_A), np.array(F100_B), np.array(F100_C), np.array(F100_D))
+    red = control.balred(full, 2, method="truncate")
+    model = {"type": "ss", "name": "F100 2-state model (balanced truncation)",
+             "A": np.asarray(red.A).tolist(), "B": np.asarray(red.B).tolist(),
+             "C": np.asarray(red.C).tolist(), "D": np.asarray(red.D).tolist(), "dt": None}
+    write("f100_plant_model_2state.json", model)
+    write("f100_campaign.json", {
+        "name": "F100 §2.6.2: 81 PI controllers, ±30 % on K_P(1,1) and K_I(2,2)",
+        "plant": model,
+        "controllers": {"family": "pi", "kp": F100_KP, "ki": F100_KI, "vary": [
+            {"gain": "kp", "entry": [0, 0], "span": 0.3, "points": 9},
+            {"gain": "ki", "entry": [1, 1], "span": 0.3, "points": 9}]},
+        "alpha": 0.0, "strategy": "ccert", "scaling": "diagonal"})
 
 
 if __name__ == "__main__":

@@ -152,12 +152,17 @@ def resolve_scaling(campaign: Campaign, plant: StateSpace, controllers: list[Sta
     if s == "none":
         return None, None, "none"
     if s == "diagonal":
-        try:
-            from ccert.workers.scaling import constant_diagonal_for_set  # type: ignore[attr-defined]
-        except ImportError as exc:  # pragma: no cover - depends on the scaling module
-            raise CampaignError("scaling 'diagonal' is not available in this build") from exc
-        W_i, W_o = constant_diagonal_for_set(plant, controllers)
-        return W_i, W_o, "diagonal (optimized)"
+        from ccert.workers.scaling import b_scaling_diagonal
+
+        # one constant diagonal scaling for the whole set (Park §2.6.2), optimized for
+        # the controller with the largest unscaled model margin; any fixed choice is
+        # sound, since every margin and gap is then computed under that same scaling
+        margins = [b_margin(plant, c).b for c in controllers]
+        ref = int(np.argmax(margins))
+        if margins[ref] <= 0:
+            raise CampaignError("scaling 'diagonal': no controller stabilizes the model")
+        r = b_scaling_diagonal(plant, controllers[ref])
+        return r.W_i, r.W_o, f"diagonal (optimized for controller {ref}, b = {r.b:.4g})"
     W_i, W_o = np.diag(s.W_i), np.diag(s.W_o)
     if W_i.shape[0] != plant.n_inputs or W_o.shape[0] != plant.n_outputs:
         raise CampaignError(f"scaling: W_i needs {plant.n_inputs} and W_o {plant.n_outputs} "
