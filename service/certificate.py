@@ -71,8 +71,8 @@ def build_certificate(run: CampaignRun, campaign: Campaign, truth: StateSpace) -
             "band_lower": None if t.band_lower is None else [float(x) for x in t.band_lower],
             "points": None if t.points is None else [float(x) for x in t.points],
             "point_upper": None if t.point_upper is None else [float(x) for x in t.point_upper],
-            "derived_from": {"type": "simulated_truth",
-                             "truth": from_state_space(truth).model_dump(mode="json")},
+            "confidence": t.confidence,
+            "derived_from": _derivation(run, t.test_id, truth),
         })
     decisions = []
     for j in sorted(run.final.decisions):
@@ -101,6 +101,18 @@ def build_certificate(run: CampaignRun, campaign: Campaign, truth: StateSpace) -
     }
     doc["digest"] = digest(doc)
     return doc
+
+
+def _derivation(run: CampaignRun, test_id: str, truth: StateSpace) -> dict[str, Any]:
+    """What a test's bounds were derived from, enough to recompute them."""
+    truth_doc = from_state_space(truth).model_dump(mode="json")
+    recipes = getattr(run.lab, "recipes", None)
+    if recipes is not None and test_id in recipes:
+        record = getattr(run.lab, "records", {}).get(test_id, {})
+        violation = record.get("violation") if isinstance(record, dict) else None
+        return {"type": "simulated_rig", "truth": truth_doc, "recipe": recipes[test_id],
+                "prior_violation": None if violation is None else str(violation)}
+    return {"type": "simulated_truth", "truth": truth_doc}
 
 
 def _jsonable(x: Any) -> Any:
@@ -169,10 +181,18 @@ def _verify(doc: dict[str, Any], rep: VerifyReport) -> None:
     # 1. every test's bounds, recomputed from what they were derived from
     for t in doc["tests"]:
         src = t["derived_from"]
+        truth = scale_plant(parse_system(src["truth"], "truth"), W_i, W_o)
+        if src["type"] == "simulated_rig":
+            from .rig_lab import verify_rig_test
+
+            rep.checked += 1
+            for msg in verify_rig_test(t, truth, ctrls[index[t["controller"]]], edges,
+                                       np.array(t["points"]), src["recipe"]):
+                rep.fail(f"{t['test_id']}: {msg}")
+            continue
         if src["type"] != "simulated_truth":
             rep.fail(f"{t['test_id']}: cannot verify evidence of type {src['type']!r}")
             continue
-        truth = scale_plant(parse_system(src["truth"], "truth"), W_i, W_o)
         lab = TruthLab(truth, edges, band_points(edges))
         again = lab.run_test(t["test_id"], ctrls[index[t["controller"]]], index[t["controller"]])
         rep.holds(f"{t['test_id']} stability", again.stable == t["stable"])
@@ -247,6 +267,10 @@ def _verify(doc: dict[str, Any], rep: VerifyReport) -> None:
     rep.holds("summary certified list", sorted(s["certified"]) == cert)
     rep.holds("summary rejected list", sorted(s["rejected"]) == rej)
     rep.holds("summary test count", s["tests"] == len(doc["tests"]))
+    rep.holds("summary tested list", s["tested"] == [t["controller"] for t in doc["tests"]])
+    for key in ("alpha", "certify_level", "reject_level"):
+        rep.same(f"summary {key}", s[key], float(camp[key]))
+    rep.holds("summary strategy", s["strategy"] == camp["strategy"])
 
 
 def _verify_frequency_wise(d: dict[str, Any], ev: dict[str, Any], tests: dict[str, Any],

@@ -305,28 +305,49 @@ def _certify_pointwise(f: Facts, hopeful: Sequence[TestFact], j: int) -> Decisio
 
 
 def _rank(f: Facts, tests: Sequence[TestFact], decisions: Mapping[int, Decision]) -> list[Proposal]:
-    """Park Step 1 (strategy park) or its data-informed version (ccert)."""
+    """Park Step 1 (strategy park) or its data-informed version (ccert).
+
+    Both consider the same candidates: undecided, untested controllers with
+    b(P̂,C) > α (Park's loop condition).  Park counts the undecided C_j
+    within the certification radius of b(P̂,C_i), Park (2.15), ties on the
+    larger b(P̂,C_i).  ccert uses the data-informed prediction b̃ of
+    b(P,C_i) once a test exists; a candidate predicted to fail is scored by
+    the controllers its test would reject, Park (2.14); before the first
+    test, ties go to the most central candidate, whose count survives a
+    true margin below the model's.
+    """
     n = len(f.ids)
-    a_c = f.certify_level
+    a_c, a_r = f.certify_level, f.reject_level
     tested = {t.controller for t in tests}
     undecided = np.array([j not in decisions for j in range(n)])
-    pred = f.b_model if (f.strategy == "park" or f.predicted is None) else f.predicted
-    # Park's loop runs while an undecided controller with b(P̂,C) > α remains; ccert
-    # also requires the data-informed prediction to exceed α (it only narrows).
-    cand = [i for i in range(n) if undecided[i] and i not in tested
-            and f.b_model[i] > a_c and pred[i] > a_c]
+    informed = f.strategy == "ccert" and f.predicted is not None
+    pred = f.predicted if (informed and f.predicted is not None) else f.b_model
+    cand = [i for i in range(n) if undecided[i] and i not in tested and f.b_model[i] > a_c]
     if not cand:
         return []
     idx = np.array(cand)
-    radius = np.sin(np.maximum(_asin(pred[idx]) - _asin(a_c), 0.0))
-    # Park (2.15): count undecided C_j within the certification radius (table values)
-    within = (f.gap_table[idx] < radius[:, None]) & undecided[None, :]
+    p = pred[idx]
+    certify_r = np.sin(np.maximum(_asin(p) - _asin(a_c), 0.0))
+    within = (f.gap_table[idx] < certify_r[:, None]) & undecided[None, :]
+    if f.strategy == "ccert":
+        fails = p <= a_c
+        reject_r = np.sin(np.maximum(_asin(a_r) - _asin(np.minimum(p, a_r)), 0.0))
+        within_rej = (f.gap_table[idx] <= reject_r[:, None]) & undecided[None, :]
+        within = np.where(fails[:, None], within_rej, within)
     score = within.sum(axis=1)
-    order = np.lexsort((-pred[idx], -score))  # most first, ties: larger b
-    label = "b(P̂,C)" if pred is f.b_model else "predicted b(P,C)"
-    return [Proposal(int(idx[k]), int(score[k]), float(pred[idx[k]]),
-                     f"would certify {int(score[k])} undecided controllers if b(P,C) ≈ "
-                     f"{label} = {pred[idx[k]]:.4f}") for k in order]
+    if f.strategy == "park" or informed:
+        order = np.lexsort((-p, -score))  # most first, ties: larger b
+    else:
+        cover = np.where(within, f.gap_table[idx], 0.0).max(axis=1)
+        order = np.lexsort((-p, cover, -score))
+    label = "predicted b(P,C)" if informed else "b(P̂,C)"
+    out = []
+    for k in order:
+        verb = "reject" if f.strategy == "ccert" and p[k] <= a_c else "certify"
+        out.append(Proposal(int(idx[k]), int(score[k]), float(p[k]),
+                            f"would {verb} {int(score[k])} undecided controllers if b(P,C) ≈ "
+                            f"{label} = {p[k]:.4f}"))
+    return out
 
 
 def _why_undecided(f: Facts, tests: Sequence[TestFact], j: int) -> str:

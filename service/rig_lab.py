@@ -588,7 +588,9 @@ def verify_rig_test(stored_test: dict[str, Any], truth: StateSpace, controller: 
             recipe_v = {**recipe, "on_prior_violation": "withdraw", "check_priors": True}
             again, info = execute_recipe(recipe_v, truth, controller, band_edges, points,
                                          test_id=tid)
-            if info["violation"] is not None:
+            # a violated prior is a failure unless the test was withdrawn to trivial
+            # bounds (then the comparison below checks that the stored bounds are those)
+            if info["violation"] is not None and recipe.get("on_prior_violation") != "withdraw":
                 msgs.append(f"{tid}: prior violation: {info['violation']}")
         except (KeyError, TypeError, ValueError) as exc:
             return [*msgs, f"{tid}: cannot re-run the recipe: {type(exc).__name__}: {exc}"]

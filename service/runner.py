@@ -104,6 +104,7 @@ class CampaignRun:
     W_o: FloatArray | None
     log: list[dict[str, Any]]
     alpha: float
+    lab: Any = None
 
     def summary(self) -> dict[str, Any]:
         dec = self.final.decisions
@@ -175,7 +176,7 @@ def run_campaign(
     truth: StateSpace,
     *,
     strategy: str | None = None,
-    lab_factory: Callable[[StateSpace, FloatArray, FloatArray], Lab] | None = None,
+    lab_factory: Callable[[StateSpace, FloatArray, FloatArray, StateSpace], Lab] | None = None,
     n_bands: int = 24,
     max_tests: int | None = None,
     progress: Callable[[str], None] | None = None,
@@ -209,7 +210,7 @@ def run_campaign(
     dt = P_hat.dt
     edges = band_partition(table.omega, n_bands, dt)
     points = band_points(edges)
-    lab: Lab = (lab_factory or (lambda tr, e, p_: TruthLab(tr, e, p_)))(Ts, edges, points)
+    lab: Lab = (lab_factory or (lambda tr, e, p_, _m: TruthLab(tr, e, p_)))(Ts, edges, points, Ps)
     bases_pts = [graph_basis(c, points) for c in Cs]
     strat = strategy or campaign.strategy
 
@@ -247,14 +248,16 @@ def run_campaign(
         tested.append(ids[nxt.controller])
         Qi = bases_pts[nxt.controller]
         kappa_points[test_id] = np.stack([kappa_from_bases(Qi, Q) for Q in bases_pts])
-        if isinstance(lab, TruthLab):
-            frf[test_id] = lab.frf[test_id]
+        lab_frf = getattr(lab, "frf", {})
+        if test_id in lab_frf:  # the plant response the test revealed (ranking only)
+            frf[test_id] = lab_frf[test_id]
         predicted = _predict(Cs, points, frf, table.b_model)
         log.append({"test": test_id, "score": nxt.score, "predicted_b": nxt.predicted_b,
                     "b_lower": t.b_lower, "b_upper": t.b_upper})
         if progress is not None:
             progress(f"{test_id}: b in [{t.b_lower:.4f}, {t.b_upper:.4f}]")
-    return CampaignRun(ids, Cs, Ps, table, facts(), pl, tested, W_i, W_o, log, campaign.alpha)
+    return CampaignRun(ids, Cs, Ps, table, facts(), pl, tested, W_i, W_o, log, campaign.alpha,
+                       lab)
 
 
 def kappa_band_sups(Ci: StateSpace, Cj: StateSpace, edges: FloatArray) -> FloatArray:
@@ -269,7 +272,8 @@ def _predict(Cs: list[StateSpace], points: FloatArray, frf: dict[str, np.ndarray
     """Data-informed b(P, C_j): min over the probe points of 1/σ̄(T(P̃, C_j)); ranking only."""
     if not frf:
         return None
-    Pt = next(iter(frf.values()))  # every test reveals the same plant FRF at the points
+    # every test reveals the plant FRF at the probe points; average what they saw
+    Pt = np.mean(np.stack(list(frf.values())), axis=0)
     pred = np.empty(len(Cs))
     for j, C in enumerate(Cs):
         Cw = freqresp(C, points)

@@ -269,8 +269,10 @@ def test_run_campaign_with_rig_lab_park_siso_alpha_03() -> None:
     cfg = RigConfig(n_period=8192, noise=1e-4, seed=11, safety=3.0,
                     on_prior_violation="withdraw")
 
-    def factory(truth: StateSpace, edges: FloatArray, points: FloatArray) -> RigLab:
-        labs.append(RigLab(truth, edges, points, cfg, model=Ph))
+    def factory(truth: StateSpace, edges: FloatArray, points: FloatArray,
+                model: StateSpace) -> RigLab:
+        assert np.array_equal(model.A, Ph.A)  # scaling "none": the scaled model is P̂
+        labs.append(RigLab(truth, edges, points, cfg, model=model))
         return labs[-1]
 
     run = run_campaign(camp, P, lab_factory=factory)
@@ -290,3 +292,13 @@ def test_run_campaign_with_rig_lab_park_siso_alpha_03() -> None:
           f"{len(s['certified'])} certified, {len(s['rejected'])} rejected, "
           f"{len(s['undecided'])} undecided; prior violations: {labs[0].violations}")
     assert s["tests"] >= 1 and len(s["certified"]) >= 10
+    # the certificate re-simulates and re-estimates every rig test
+    from ccert.service.certificate import build_certificate, digest, verify_certificate
+
+    cert = json.loads(json.dumps(build_certificate(run, camp, P)))
+    assert all(t["derived_from"]["type"] == "simulated_rig" for t in cert["tests"])
+    rep = verify_certificate(cert)
+    assert rep.ok, rep.failures[:3]
+    cert["tests"][0]["b_lower"] *= 0.5
+    cert["digest"] = digest(cert)
+    assert not verify_certificate(cert).ok
