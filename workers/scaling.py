@@ -1,0 +1,909 @@
+"""Input/output scaling of the margin b(P̂, C), Park ch.3 (DESIGN §2.4).
+
+Scaled loop, Park (3.1): the plant is W_o P̂ W_i, the controller
+W_i⁻¹ C W_o⁻¹, and pointwise
+
+    T(W_o P̂ W_i, W_i⁻¹ C W_o⁻¹)(jω) = D T(P̂, C)(jω) D⁻¹,   D = diag(W_o, W_i⁻¹).
+
+With X_o = W_o*W_o and Y_i = (W_i W_i*)⁻¹, σ̄(D T D⁻¹) < γ iff
+
+    γ² diag(X_o, Y_i) − T* diag(X_o, Y_i) T ≻ 0                 Park (3.3)
+
+and, with X_i = W_i W_i*, Y_o = X_o⁻¹, iff
+
+    γ² diag(Y_o, X_i) − T diag(Y_o, X_i) T* ≻ 0                 Park (3.5).
+
+Both are generalized eigenvalue problems in γ²; we solve them by bisection
+on γ over SDP feasibility problems (cvxpy, Clarabel by default).  Constant
+scalings over all frequencies come either from a frequency grid (positive
+diagonal W_i, W_o; the practical choice) with an exact state-space check, or
+from the KYP form of Park Cor. 3.2.1, (3.6)/(3.7).
+
+Verification rule: a bound the solver claims is never reported as such.
+Every result carries the claimed bound and the value obtained by direct
+evaluation with the returned W (σ̄ of the scaled closed-loop response at ω,
+or the exact H∞ norm in state space for constant scalings); ``b`` is the
+verified value, and ``consistent`` says whether it confirms the claim to
+``VERIFY_RTOL``.
+
+Notes on the thesis text (checked against the derivation):
+- in (3.7) the off-diagonal blocks print as "PB" and "Q* P̂"; the KYP lemma
+  (Rantzer 1996) gives QB and BᵀQ, which is what is implemented;
+- T(P̂, C) is idempotent (T² = T), so σ̄(T) ≥ 1 and b ≤ 1 under every scaling;
+  block-diagonal structure of D is essential (a full D makes b = 1).
+"""
+
+from __future__ import annotations
+
+import time
+import warnings
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import cvxpy as _cvxpy
+import numpy as np
+
+from .coprime import right_graph_symbol
+from .hinf import NumericalError, stability
+from .lti import ComplexArray, FloatArray, StateSpace, default_grid, freqresp
+from .margin import b_margin, closed_loop, scale_controller, scale_plant
+from .nugap import WNC_BAND, WNC_DINF_RTOL, WncResult, as_continuous_symbol, kappa_from_bases
+
+# cvxpy's re-exported names are not visible to mypy; use it untyped.
+cp: Any = _cvxpy
+
+DEFAULT_SOLVER = "CLARABEL"
+# A claimed bound is confirmed if the directly evaluated value is within this
+# relative distance of it (or better).
+VERIFY_RTOL = 1e-6
+# Bisection stops when γ_hi/γ_lo − 1 is below this.
+BISECTION_RTOL = 1e-9
+# If the optimal diag(X_o, Y_i) of one SDP has a condition number above
+# MAX_COND/10, the responses are re-centred by it and the SDP re-solved.
+MAX_COND = 1e4
+# ... but never beyond this total condition number of diag(X_o, Y_i).
+MAX_TOTAL_COND = 1e12
+# A closed-loop response with σ̄(T) above this is treated as ill-conditioned.
+ILL_CONDITIONED = 1e10
+
+Structure = Literal["full", "diagonal"]
+Form = Literal["3.3", "3.5"]
+Mode = Literal["none", "diagonal", "frequency"]
+
+
+class ScalingError(NumericalError):
+    """A scaling problem could not be solved or its result not verified."""
+
+
+# ---------------------------------------------------------------------------
+# small linear algebra
+
+
+def hermitian_part(X: ComplexArray) -> ComplexArray:
+    """(X + X*)/2."""
+    return np.asarray(0.5 * (X + X.conj().T), dtype=complex)
+
+
+def hermitian_power(X: ComplexArray, power: float, *, what: str = "matrix") -> ComplexArray:
+    """X^power for Hermitian positive definite X (eigen-decomposition).
+
+    Raises ScalingError if X is not positive definite.
+    """
+    w, V = np.linalg.eigh(hermitian_part(np.asarray(X, dtype=complex)))
+    if not (w[0] > 0 and np.all(np.isfinite(w))):
+        raise ScalingError(f"{what} is not positive definite (λ_min = {w[0]:.3g})")
+    return np.asarray((V * w**power) @ V.conj().T, dtype=complex)
+
+
+def _blockdiag(A: ComplexArray, B: ComplexArray) -> ComplexArray:
+    p, m = A.shape[0], B.shape[0]
+    out = np.zeros((p + m, p + m), dtype=complex)
+    out[:p, :p] = A
+    out[p:, p:] = B
+    return out
+
+
+def weights_from_x_o_y_i(X_o: ComplexArray, Y_i: ComplexArray) -> tuple[ComplexArray,
+                                                                         ComplexArray]:
+    """(W_i, W_o) = (Y_i^{-1/2}, X_o^{1/2}): X_o = W_o*W_o, Y_i = (W_iW_i*)⁻¹, Park Thm 3.2.1."""
+    return (hermitian_power(Y_i, -0.5, what="Y_i"), hermitian_power(X_o, 0.5, what="X_o"))
+
+
+def weights_from_x(X_i: ComplexArray, X_o: ComplexArray) -> tuple[ComplexArray, ComplexArray]:
+    """(W_i, W_o) = (X_i^{1/2}, X_o^{1/2}): X_i = W_iW_i*, X_o = W_o*W_o (X branch)."""
+    return (hermitian_power(X_i, 0.5, what="X_i"), hermitian_power(X_o, 0.5, what="X_o"))
+
+
+def weights_from_y(Y_i: ComplexArray, Y_o: ComplexArray) -> tuple[ComplexArray, ComplexArray]:
+    """(W_i, W_o) = (Y_i^{-1/2}, Y_o^{-1/2}) (Y branch of Park Thm 3.4.1)."""
+    return (hermitian_power(Y_i, -0.5, what="Y_i"), hermitian_power(Y_o, -0.5, what="Y_o"))
+
+
+def _as_c(W: object | None, k: int) -> ComplexArray:
+    if W is None:
+        return np.eye(k, dtype=complex)
+    return np.atleast_2d(np.asarray(W, dtype=complex))
+
+
+# ---------------------------------------------------------------------------
+# pointwise evaluation with complex scalings
+
+
+def closed_loop_response(P: StateSpace, C: StateSpace, omega: FloatArray) -> ComplexArray:
+    """T(P, C)(jω) for each ω, shape (F, p+m, p+m), from the closed-loop realization.
+
+    Raises ScalingError if the loop is not internally stable (then b = 0
+    under every scaling, and no scaling problem is meaningful) or if T is
+    ill-conditioned.
+    """
+    Tss = closed_loop(P, C)
+    st = stability(Tss.A, Tss.dt)
+    if not st.stable:
+        raise ScalingError("the loop (P, C) is not internally stable: b = 0 under every scaling")
+    try:
+        T = freqresp(Tss, np.atleast_1d(np.asarray(omega, dtype=float)))
+    except np.linalg.LinAlgError as exc:
+        raise ScalingError(f"closed-loop response is singular: {exc}") from None
+    big = float(np.max(np.abs(T))) if T.size else 0.0
+    if not np.isfinite(big) or big > ILL_CONDITIONED:
+        raise ScalingError(
+            f"closed-loop response is ill-conditioned (|T| up to {big:.3g}); "
+            "no scaling bound is reported")
+    return T
+
+
+def scale_response(T: ComplexArray, W_i: ComplexArray, W_o: ComplexArray) -> ComplexArray:
+    """D T D⁻¹ with D = diag(W_o, W_i⁻¹): the scaled loop at ω, Park (3.1)."""
+    p = W_o.shape[0]
+    Wi_inv = np.linalg.inv(W_i)
+    S = np.asarray(T, dtype=complex).copy()
+    S[..., :p, :] = W_o @ S[..., :p, :]
+    S[..., p:, :] = Wi_inv @ S[..., p:, :]
+    S[..., :, :p] = S[..., :, :p] @ np.linalg.inv(W_o)
+    S[..., :, p:] = S[..., :, p:] @ W_i
+    return S
+
+
+def scaled_b_from_response(T: ComplexArray, W_i: ComplexArray | None,
+                           W_o: ComplexArray | None, p: int) -> float:
+    """b(W_o P̂ W_i, W_i⁻¹ C W_o⁻¹)(ω) = 1/σ̄(D T D⁻¹) for one response matrix T."""
+    m = T.shape[-1] - p
+    S = scale_response(T, _as_c(W_i, m), _as_c(W_o, p))
+    smax = float(np.linalg.norm(S, 2))
+    return min(1.0, 1.0 / smax) if smax > 0 else 1.0
+
+
+def scaled_b_point(P: StateSpace, C: StateSpace, omega: float, *,
+                   W_i: ComplexArray | None = None, W_o: ComplexArray | None = None) -> float:
+    """Pointwise scaled margin at ω by direct evaluation (complex W allowed)."""
+    T = closed_loop_response(P, C, np.array([omega]))[0]
+    return scaled_b_from_response(T, W_i, W_o, P.n_outputs)
+
+
+def scaled_graph_basis(G: StateSpace, omega: FloatArray, W_i: ComplexArray | None,
+                       W_o: ComplexArray | None) -> ComplexArray:
+    """Orthonormal graph basis of the controller W_i⁻¹ G W_o⁻¹ at each ω.
+
+    G maps p (plant outputs) to m (plant inputs); its normalized symbol
+    [N; M] is mapped to [W_i⁻¹N; W_oM], a right coprime factorization of the
+    scaled controller, and re-orthonormalized.
+    """
+    m, p = G.n_outputs, G.n_inputs
+    Gam = freqresp(right_graph_symbol(G), np.atleast_1d(np.asarray(omega, dtype=float)))
+    S = _blockdiag(np.asarray(np.linalg.inv(_as_c(W_i, m)), dtype=complex), _as_c(W_o, p))
+    Q, _ = np.linalg.qr(S @ Gam)
+    return np.asarray(Q, dtype=complex)
+
+
+def scaled_kappa_point(C0: StateSpace, C1: StateSpace, omega: float, *,
+                       W_i: ComplexArray | None = None,
+                       W_o: ComplexArray | None = None) -> float:
+    """κ(W_i⁻¹C0W_o⁻¹, W_i⁻¹C1W_o⁻¹)(ω), Park (3.14) at one ω, by direct evaluation."""
+    w = np.array([float(omega)])
+    return float(kappa_from_bases(scaled_graph_basis(C0, w, W_i, W_o),
+                                  scaled_graph_basis(C1, w, W_i, W_o))[0])
+
+
+def scaled_wnc(C0: StateSpace, C1: StateSpace, *, W_i: ComplexArray | None = None,
+               W_o: ComplexArray | None = None) -> WncResult:
+    """The WNC (Park (2.1)) for constant, possibly complex, scalings of two controllers.
+
+    The scaled controllers W_i⁻¹C_kW_o⁻¹ have the (non-normalized) right
+    coprime factors diag(W_i⁻¹, W_o)Γ_k, so the WNC is that of
+    Θ = Γ1~ Q Γ0 with Q = diag(Y_i, X_o), Y_i = (W_iW_i*)⁻¹, X_o = W_o*W_o
+    (normalization multiplies det Θ by units, which do not wind).  It is
+    decided by counting zeros of det Θ exactly as ``nugap.wnc`` does, in
+    complex arithmetic.  Q = I reproduces the unscaled WNC.
+    """
+    m, p = C0.n_outputs, C0.n_inputs
+    Wi, Wo = _as_c(W_i, m), _as_c(W_o, p)
+    Wi_inv = np.linalg.inv(Wi)
+    Q = _blockdiag(Wi_inv.conj().T @ Wi_inv, Wo.conj().T @ Wo)
+    S0 = as_continuous_symbol(right_graph_symbol(C0))
+    S1 = as_continuous_symbol(right_graph_symbol(C1))
+    k0, k1 = S0.n_states, S1.n_states
+    D = S1.D.T @ Q @ S0.D
+    sv = np.linalg.svd(D, compute_uv=False)
+    smin = float(sv[-1])
+    if smin <= WNC_DINF_RTOL * max(1.0, float(sv[0])):
+        return WncResult("fails", -1, k1, 0, smin, "det(I + G1* G0) vanishes at ω = ∞")
+    if k0 + k1 == 0:
+        return WncResult("holds", 0, 0, 0, smin, "winding number 0")
+    A = np.zeros((k0 + k1, k0 + k1), dtype=complex)
+    A[:k0, :k0] = S0.A
+    A[k0:, :k0] = -S1.C.T @ Q @ S0.C
+    A[k0:, k0:] = -S1.A.T
+    B = np.vstack([S0.B.astype(complex), -S1.C.T @ Q @ S0.D])
+    Cm = np.hstack([S1.D.T @ Q @ S0.C, S1.B.T.astype(complex)])
+    z = np.linalg.eigvals(A - B @ np.linalg.solve(D, Cm))
+    band = WNC_BAND * (np.abs(z) + np.linalg.norm(A) + 1.0)
+    n_boundary = int(np.sum(np.abs(z.real) <= band))
+    n_rhp = int(np.sum(z.real > band))
+    if n_boundary:
+        return WncResult("indeterminate", n_rhp, k1, n_boundary, smin,
+                         "a zero of det(I + G1* G0) lies within the boundary band")
+    if n_rhp == k1:
+        return WncResult("holds", n_rhp, k1, 0, smin, "winding number 0")
+    return WncResult("fails", n_rhp, k1, 0, smin,
+                     f"winding number {n_rhp - k1} ≠ 0 "
+                     f"({n_rhp} RHP zeros against {k1} anti-stable poles)")
+
+
+# ---------------------------------------------------------------------------
+# the pointwise GEVP (3.3) by bisection
+
+
+@dataclass(frozen=True)
+class _Gevp:
+    """Outcome of a bisection: best verified M and its directly evaluated γ."""
+
+    M: ComplexArray
+    gamma_claimed: float  # the γ at which the SDP returned M (solver's claim σ̄ < γ)
+    gamma_eval: float  # max_k σ̄(M^{1/2} T_k M^{-1/2}) evaluated directly
+    gamma_lower: float  # bisection lower end (solver infeasibility; never reported)
+    iterations: int
+    status: str
+    solve_time: float
+
+
+class BScalingSDP:
+    """The feasibility SDP of (3.3) for fixed responses T_k, compiled once per T.
+
+    For fixed γ (a cvxpy Parameter, so the bisection re-uses the compiled
+    problem) it maximizes t subject to
+
+        γ²M − T_k* M T_k ⪰ tI  (every k),   tr M = p + m,
+
+    with M = diag(X_o, Y_i) (Hermitian blocks) or a positive diagonal.  (3.3)
+    is homogeneous in M, the trace fixes the free scale, and t > 0 certifies
+    strict feasibility and M ≻ 0 (cond M ≤ (p+m)γ²/t).  Several responses
+    constrained together give one M for all: a constant scaling on a grid.
+    cvxpy hands Clarabel the real form of these complex LMIs.
+    """
+
+    def __init__(self, Ts: ComplexArray, p: int, *, structure: Structure = "full",
+                 solver: str = DEFAULT_SOLVER) -> None:
+        Ts = np.asarray(Ts, dtype=complex)
+        if Ts.ndim == 2:
+            Ts = Ts[None]
+        self.Ts = Ts
+        n = Ts.shape[-1]
+        m = n - p
+        self.p, self.m, self.n = p, m, n
+        self.structure = structure
+        self.solver = solver
+        self.g2 = cp.Parameter(nonneg=True, value=1.0)
+        self.d: Any = None
+        self.X: Any = None
+        self.Y: Any = None
+        self.t = cp.Variable()
+        cons: list[Any] = []
+        if structure == "diagonal":
+            self.d = cp.Variable(n)
+            M = cp.diag(self.d)
+            cons.append(cp.sum(self.d) == float(n))
+            for T in Ts:
+                # T*MT = Σ_k d_k t_kᴴ t_k with t_k the rows of T
+                TMT = sum((self.d[k] * np.outer(T[k].conj(), T[k]) for k in range(n)),
+                          start=cp.Constant(np.zeros((n, n), dtype=complex)))
+                cons.append(self.g2 * M - TMT >> self.t * np.eye(n))
+        else:
+            self.X = cp.Variable((p, p), hermitian=True)
+            self.Y = cp.Variable((m, m), hermitian=True)
+            M = cp.bmat([[self.X, np.zeros((p, m))], [np.zeros((m, p)), self.Y]])
+            cons.append(cp.real(cp.trace(self.X) + cp.trace(self.Y)) == float(n))
+            for T in Ts:
+                cons.append(self.g2 * M - T.conj().T @ M @ T >> self.t * np.eye(n))
+        self.problem = cp.Problem(cp.Maximize(self.t), cons)
+        self.last_failed = 0
+
+    def M_value(self) -> ComplexArray | None:
+        if self.structure == "diagonal":
+            if self.d.value is None:
+                return None
+            return np.diag(np.asarray(self.d.value, dtype=float)).astype(complex)
+        if self.X.value is None or self.Y.value is None:
+            return None
+        return _blockdiag(np.asarray(self.X.value, dtype=complex),
+                          np.asarray(self.Y.value, dtype=complex))
+
+    def solve(self, gamma: float) -> tuple[str, float | None, ComplexArray | None]:
+        """(status, t, M) at γ; status is the solver's, or 'solver_error: ...'."""
+        self.g2.value = gamma * gamma
+        self.last_failed = 0
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", UserWarning)
+                # no solver warm start: data updates of a cached Clarabel
+                # instance were observed to fail on these problems
+                self.problem.solve(solver=self.solver, warm_start=False)
+        except cp.error.SolverError as exc:
+            self.last_failed = 1
+            first = str(exc).splitlines()[0] if str(exc) else "failed"
+            return f"solver_error: {first}", None, None
+        status = str(self.problem.status)
+        if status not in ("optimal", "optimal_inaccurate", "infeasible", "unbounded"):
+            self.last_failed = 1
+        tv = self.t.value
+        return status, (None if tv is None else float(tv)), self.M_value()
+
+    def accept(self, gamma: float) -> tuple[float, ComplexArray] | None:
+        """Solve at γ; (verified γ, M) if t > 0 and direct evaluation confirms σ̄ ≤ γ."""
+        status, t, M = self.solve(gamma)
+        if status not in ("optimal", "optimal_inaccurate") or t is None or t <= 0 or M is None:
+            return None
+        try:
+            ge = gamma_of_M(self.Ts, M)
+        except ScalingError:
+            return None
+        return (ge, M) if ge <= gamma * (1.0 + 1e-12) else None
+
+
+def gamma_of_M(Ts: ComplexArray, M: ComplexArray) -> float:
+    """max_k σ̄(M^{1/2} T_k M^{-1/2}): the exact scaled σ̄ at the given responses."""
+    H = hermitian_power(M, 0.5, what="diag(X_o, Y_i)")
+    Hi = hermitian_power(M, -0.5, what="diag(X_o, Y_i)")
+    S = H[None] @ np.asarray(Ts, dtype=complex).reshape(-1, *M.shape) @ Hi[None]
+    return float(np.max(np.linalg.norm(S, ord=2, axis=(1, 2))))
+
+
+def _bisect(sdp: BScalingSDP, *, gamma_lo: float, gamma_hi: float, M_hi: ComplexArray,
+            rtol: float = BISECTION_RTOL, max_iter: int = 80) -> _Gevp:
+    """Bisection on γ in log scale; every accepted step is verified directly.
+
+    gamma_hi must be a verified value for M_hi.  A step at γ counts as
+    feasible only if the solver reports t > 0 *and* direct evaluation of its
+    M gives σ̄ ≤ γ; the upper end of the bracket then moves to that
+    evaluated value, so it is always a verified value.  Rejected steps
+    (infeasible, or a solver failure near the optimum) move the lower end,
+    which is never reported as a bound.  A final polish re-solves just above
+    the best verified value so that the claim of the returned M (the γ it was
+    solved at) matches its evaluation.
+    """
+    t0 = time.perf_counter()
+    best_M, best_eval, claim = M_hi, gamma_hi, gamma_hi
+    failures = 0
+    it = 0
+    lo, hi = gamma_lo, gamma_hi
+    while hi / lo - 1.0 > rtol and it < max_iter:
+        it += 1
+        g = float(np.sqrt(lo * hi))
+        acc = sdp.accept(g)
+        if acc is None:
+            failures += sdp.last_failed
+            lo = g
+            continue
+        ge, M = acc
+        hi = ge
+        if ge <= best_eval:
+            best_eval, best_M, claim = ge, M, g
+    for delta in (0.1, 0.3, 0.6, 0.9):
+        if claim <= best_eval * (1.0 + VERIFY_RTOL):
+            break
+        it += 1
+        g = best_eval * (1.0 + delta * VERIFY_RTOL)
+        acc = sdp.accept(g)
+        if acc is None:
+            failures += sdp.last_failed
+            continue
+        ge, M = acc
+        if ge <= best_eval * (1.0 + 1e-12):
+            best_eval, best_M, claim = min(ge, best_eval), M, g
+    if it and failures == it:
+        status = f"no SDP step succeeded ({failures} solver failures); starting point kept"
+    elif failures:
+        status = f"optimal ({failures} failed steps rejected)"
+    else:
+        status = "optimal"
+    return _Gevp(best_M, claim, best_eval, lo, it, status, time.perf_counter() - t0)
+
+
+def osborne_balance(Ts: ComplexArray, *, iters: int = 30, max_cond: float = 1e8) -> FloatArray:
+    """Positive diagonal d making d_k-scaled rows and columns of Σ|T|² balanced.
+
+    Osborne's iteration (minimizes the Frobenius norm of D T D⁻¹ over
+    diagonal D); used only as a starting point: every bound is from the SDP
+    and direct evaluation.  Returns d with D = diag(d).
+    """
+    A = np.sum(np.abs(np.asarray(Ts).reshape(-1, *np.asarray(Ts).shape[-2:])) ** 2, axis=0)
+    n = A.shape[0]
+    A = A - np.diag(np.diag(A))
+    d = np.ones(n)
+    for _ in range(iters):
+        for k in range(n):
+            r = float(np.sum(A[k, :] * d[k] ** 2 / d**2))
+            c = float(np.sum(A[:, k] * d**2 / d[k] ** 2))
+            if r > 0 and c > 0:
+                d[k] *= (c / r) ** 0.25
+        d = np.clip(d / np.exp(np.mean(np.log(d))), max_cond**-0.5, max_cond**0.5)
+    return d
+
+
+def _solve_gevp(Ts: ComplexArray, p: int, *, structure: Structure, solver: str,
+                rtol: float = BISECTION_RTOL, hint: float | None = None,
+                max_rounds: int = 6, balance: bool = True) -> tuple[ComplexArray, _Gevp]:
+    """min over block-diagonal M of max_k σ̄(M^{1/2}T_kM^{-1/2}), Park (3.3), by bisection.
+
+    The responses are first Osborne-balanced (a diagonal, hence admissible,
+    scaling).  When the optimal M of one round is badly conditioned the
+    responses are re-centred by it and the problem solved again, so badly
+    scaled data (engineering units) is handled.  ``hint`` (warm start) is a
+    nearby previous optimum: the bracket starts around it and is widened to
+    the full one if the optimum lies below it.
+    Returns (M, result) with M the total scaling of the original ``Ts``.
+    """
+    Ts = np.asarray(Ts, dtype=complex)
+    n = Ts.shape[-1]
+    # ρ(DTD⁻¹) = ρ(T) ≤ σ̄(DTD⁻¹) for every D; ρ(T) = 1 as T(P̂, C) is idempotent.
+    rho = max(1.0, float(np.max(np.abs(np.linalg.eigvals(Ts)))))
+    D_tot = np.eye(n, dtype=complex)
+    if balance:
+        dbal = osborne_balance(Ts)
+        Tb = dbal[None, :, None] * Ts / dbal[None, None, :]
+        if np.max(np.linalg.norm(Tb, ord=2, axis=(1, 2))) < np.max(
+                np.linalg.norm(Ts, ord=2, axis=(1, 2))):
+            D_tot = np.diag(dbal).astype(complex)
+    Tc = D_tot[None] @ Ts @ np.linalg.inv(D_tot)[None]
+    total_it, total_time, status = 0, 0.0, "optimal"
+    res: _Gevp | None = None
+    for _rnd in range(max_rounds):
+        sdp = BScalingSDP(Tc, p, structure=structure, solver=solver)
+        g_hi = float(np.max(np.linalg.norm(Tc, ord=2, axis=(1, 2))))
+        M_hi = np.eye(n, dtype=complex)
+        lo, assumed = rho, False
+        if hint is not None:
+            h = min(hint * (1.0 + 1e-3), g_hi)
+            if h > rho * (1.0 + rtol):
+                acc = sdp.accept(h)
+                total_it += 1
+                if acc is not None:
+                    g_hi, M_hi = acc
+                lo_try = hint / (1.0 + 1e-3)
+                if rho < lo_try < g_hi:
+                    lo, assumed = lo_try, True
+        if g_hi / rho - 1.0 <= rtol:
+            r = _Gevp(M_hi, g_hi, g_hi, rho, 0, "optimal", 0.0)
+        else:
+            r = _bisect(sdp, gamma_lo=lo, gamma_hi=g_hi, M_hi=M_hi, rtol=rtol)
+            if assumed and r.gamma_claimed <= lo * (1.0 + 4.0 * rtol):
+                total_it += r.iterations
+                total_time += r.solve_time
+                r = _bisect(sdp, gamma_lo=rho, gamma_hi=r.gamma_eval, M_hi=r.M, rtol=rtol)
+        total_it += r.iterations
+        total_time += r.solve_time
+        status = r.status
+        M = r.M / float(np.min(np.linalg.eigvalsh(hermitian_part(r.M))))
+        cond = float(np.linalg.cond(M))
+        H = hermitian_power(M, 0.5)
+        D_tot = H @ D_tot
+        res = _Gevp(D_tot.conj().T @ D_tot, r.gamma_claimed, r.gamma_eval, r.gamma_lower,
+                    total_it, status, total_time)
+        if (cond < 0.1 * MAX_COND or r.iterations == 0
+                or np.linalg.cond(res.M) > MAX_TOTAL_COND):
+            break
+        # badly conditioned optimum: re-centre and solve again around it
+        Tc = H[None] @ Tc @ np.linalg.inv(H)[None]
+        hint = r.gamma_eval
+    assert res is not None
+    M_tot = res.M.copy()
+    p_ = p
+    M_tot[:p_, p_:] = 0  # exact block-diagonal structure (rounding only)
+    M_tot[p_:, :p_] = 0
+    return hermitian_part(M_tot), res
+
+
+@dataclass(frozen=True)
+class BScalingResult:
+    """A frequency-wise scaling of b at ω (Park Thm 3.2.1).
+
+    ``bound_claimed`` = γ₁⁻¹ from the bisection, ``b`` the verified value
+    1/σ̄(D T D⁻¹) with the returned W; ``consistent`` is True when b
+    confirms the claim to VERIFY_RTOL (b ≥ claim·(1 − rtol)).
+    """
+
+    mode: str
+    omega: float | None
+    W_i: ComplexArray
+    W_o: ComplexArray
+    bound_claimed: float
+    b: float
+    b_unscaled: float
+    solver: str
+    status: str
+    formulation: str
+    structure: str
+    consistent: bool
+    iterations: int
+    solve_time: float
+    flags: tuple[str, ...] = field(default_factory=tuple)
+
+
+def b_scaling_at_response(T: ComplexArray, p: int, *, form: Form = "3.3",
+                          structure: Structure = "full", solver: str = DEFAULT_SOLVER,
+                          omega: float | None = None,
+                          hint: float | None = None) -> BScalingResult:
+    """Optimal scaling of one response matrix T = T(P̂, C)(jω), Park (3.3) or (3.5).
+
+    (3.5) is (3.3) applied to T*: its variable is diag(Y_o, X_i) and
+    W_o = Y_o^{-1/2}, W_i = X_i^{1/2}.
+    """
+    T = np.asarray(T, dtype=complex)
+    if not np.all(np.isfinite(T)):
+        raise ScalingError("closed-loop response is not finite")
+    if form == "3.3":
+        M, g = _solve_gevp(T[None], p, structure=structure, solver=solver, hint=hint)
+        W_i, W_o = weights_from_x_o_y_i(M[:p, :p], M[p:, p:])
+    elif form == "3.5":
+        M, g = _solve_gevp(T.conj().T[None], p, structure=structure, solver=solver,
+                           hint=hint)
+        W_o = hermitian_power(M[:p, :p], -0.5, what="Y_o")
+        W_i = hermitian_power(M[p:, p:], 0.5, what="X_i")
+    else:
+        raise ValueError(f"unknown form {form!r}")
+    # normalize so that the smallest singular value of W_o is 1 (scale-free)
+    # D = diag(W_o, W_i⁻¹) matters up to one common factor (it cancels in
+    # D T D⁻¹ and in W_i⁻¹CW_o⁻¹): normalize σ_min(W_o) = 1.
+    s = float(np.linalg.svd(W_o, compute_uv=False)[-1])
+    W_i, W_o = W_i * s, W_o / s
+    b = scaled_b_from_response(T, W_i, W_o, p)
+    claimed = min(1.0, 1.0 / g.gamma_claimed)
+    consistent = b >= claimed * (1.0 - VERIFY_RTOL)
+    flags: tuple[str, ...] = () if consistent else (
+        f"claimed bound {claimed:.9g} not confirmed by evaluation ({b:.9g})",)
+    return BScalingResult("frequency", omega, W_i, W_o, claimed, b,
+                          min(1.0, 1.0 / float(np.linalg.norm(T, 2))), solver, g.status,
+                          f"Park ({form})", structure, consistent, g.iterations, g.solve_time,
+                          flags)
+
+
+def b_scaling_freq(P: StateSpace, C: StateSpace, omega: float, *, form: Form = "3.3",
+                   structure: Structure = "full",
+                   solver: str = DEFAULT_SOLVER) -> BScalingResult:
+    """Frequency-wise scaling of b(P̂, C) at ω, Park Thm 3.2.1 ((3.3) or (3.5)).
+
+    W_i, W_o are Hermitian positive definite (``structure="full"``) or positive
+    diagonal; the returned b is 1/σ̄(T(W_oP̂W_i, W_i⁻¹CW_o⁻¹)(jω)) evaluated
+    directly, and is a lower bound ≥ the claimed γ₁⁻¹ (up to VERIFY_RTOL).
+    """
+    T = closed_loop_response(P, C, np.array([float(omega)]))[0]
+    return b_scaling_at_response(T, P.n_outputs, form=form, structure=structure,
+                                 solver=solver, omega=float(omega))
+
+
+def b_scaling_freq_grid(P: StateSpace, C: StateSpace, omega: FloatArray, *,
+                        structure: Structure = "diagonal", solver: str = DEFAULT_SOLVER,
+                        warm: bool = True) -> list[BScalingResult]:
+    """Frequency-wise optimal scaling at every ω of a grid.
+
+    ``warm``: each bisection starts from the previous frequency's optimum
+    (the responses change smoothly), widening to the full bracket when the
+    optimum lies below it.  ``min(r.b for r in result)`` over the grid is, for diagonal
+    structure, an upper limit (up to grid resolution) on the margin any
+    constant diagonal scaling can reach.
+    """
+    om = np.asarray(omega, dtype=float)
+    Ts = closed_loop_response(P, C, om)
+    p = P.n_outputs
+    out: list[BScalingResult] = []
+    prev: BScalingResult | None = None
+    for w, T in zip(om, Ts, strict=True):
+        hint = 1.0 / prev.b if (warm and prev is not None) else None
+        r = b_scaling_at_response(T, p, structure=structure, solver=solver, omega=float(w),
+                                  hint=hint)
+        out.append(r)
+        prev = r
+    return out
+
+
+# ---------------------------------------------------------------------------
+# constant scalings over all frequencies
+
+
+@dataclass(frozen=True)
+class ConstantScalingResult:
+    """A constant real scaling over all ω, checked exactly in state space.
+
+    ``bound_claimed`` is the LMI's γ₁⁻¹: on a grid (method "grid") it is only
+    the grid value; for KYP (method "kyp") a claimed lower bound.  ``b`` is
+    the exact b(W_oP̂W_i, W_i⁻¹CW_o⁻¹) from ``margin.b_margin`` (H∞ norm in
+    state space), ``b_lower`` its guaranteed lower bound.
+    """
+
+    mode: str
+    omega: None
+    W_i: FloatArray
+    W_o: FloatArray
+    bound_claimed: float
+    b: float
+    b_lower: float
+    b_unscaled: float
+    solver: str
+    status: str
+    method: str
+    structure: str
+    consistent: bool
+    omega_peak: float | None
+    grid_size: int
+    rounds: int
+    solve_time: float
+    flags: tuple[str, ...] = field(default_factory=tuple)
+
+
+def _normalize_diag(d_o: FloatArray, d_i: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Fix the common factor: geometric mean of (W_o, W_i⁻¹) diagonals equal to 1."""
+    c = float(np.exp(np.mean(np.log(np.concatenate([d_o, 1.0 / d_i])))))
+    return d_o / c, d_i * c
+
+
+def b_scaling_diagonal(P: StateSpace, C: StateSpace, *, omega: FloatArray | None = None,
+                       n_grid: int = 400, n_active: int = 12, solver: str = DEFAULT_SOLVER,
+                       max_rounds: int = 12, rtol: float = VERIFY_RTOL) -> ConstantScalingResult:
+    """Constant positive diagonal W_o, W_i maximizing b(W_oP̂W_i, W_i⁻¹CW_o⁻¹), Park §3.2.2.
+
+    (3.3) with M = diag(d) is imposed at a set of grid frequencies (one M for
+    all).  Active set: the LMIs are imposed only where the currently scaled
+    σ̄(T(jω)) is largest on the dense grid (``n_active`` local maxima at a
+    time), and at the exact H∞ peak of the scaled loop, which is computed in
+    state space after every solve.  Rounds continue until the exact margin
+    confirms the grid claim to ``rtol`` (cutting planes).  The reported b is
+    always the exact state-space value; a remaining gap is flagged.
+    """
+    t0 = time.perf_counter()
+    p, m = P.n_outputs, P.n_inputs
+    n = p + m
+    base = b_margin(P, C)
+    if not base.stable:
+        raise ScalingError("the loop (P, C) is not internally stable: b = 0 under every scaling")
+    dense = np.asarray(omega, dtype=float) if omega is not None else default_grid([P, C], n_grid)
+    T_dense = closed_loop_response(P, C, dense)
+    extra: list[float] = [] if base.omega_peak is None else [float(base.omega_peak)]
+    d = np.ones(n)
+    active: set[int] = set()
+    best: tuple[float, FloatArray, Any, float] | None = None
+    status = "optimal"
+    rounds = 0
+    for rounds in range(1, max_rounds + 1):  # noqa: B007
+        # scaled σ̄ on the dense grid with the current d: add its largest local maxima
+        Dh = np.sqrt(d)
+        sig = np.linalg.norm(Dh[None, :, None] * T_dense / Dh[None, None, :], ord=2,
+                             axis=(1, 2))
+        peaks = [k for k in range(len(sig)) if (k == 0 or sig[k] >= sig[k - 1])
+                 and (k == len(sig) - 1 or sig[k] >= sig[k + 1])]
+        peaks.sort(key=lambda k: -sig[k])
+        active.update(k for k in peaks[:n_active] if sig[k] >= 0.5 * sig[peaks[0]])
+        om = np.unique(np.concatenate([dense[sorted(active)], np.asarray(extra)]))
+        Ts = closed_loop_response(P, C, om)
+        Tc = Dh[None, :, None] * Ts / Dh[None, None, :]
+        Mr, g = _solve_gevp(Tc, p, structure="diagonal", solver=solver, rtol=0.1 * rtol,
+                            balance=False)
+        status = g.status
+        d = d * np.real(np.diag(Mr))
+        d = d / float(np.exp(np.mean(np.log(d))))
+        claimed = min(1.0, 1.0 / g.gamma_claimed)
+        w = np.sqrt(d)
+        d_o, d_i = _normalize_diag(w[:p], 1.0 / w[p:])
+        r = b_margin(P, C, W_i=np.diag(d_i), W_o=np.diag(d_o))
+        if not r.stable:
+            raise ScalingError("scaled loop reported unstable: scaling must not change stability")
+        cur = (r.b, np.concatenate([d_o, d_i]), r, claimed)
+        if r.b >= claimed * (1.0 - rtol):
+            # confirmed: report this round (its exact value is within rtol of
+            # the best seen, or better)
+            if best is None or r.b >= best[0] * (1.0 - rtol):
+                best = cur
+            break
+        if best is None or r.b > best[0]:
+            best = cur
+        if r.omega_peak is not None:
+            extra.append(float(r.omega_peak))
+    assert best is not None
+    b_exact, dd, r, claimed_best = best
+    consistent = b_exact >= claimed_best * (1.0 - rtol)
+    flags: tuple[str, ...] = () if consistent else (
+        f"grid claim {claimed_best:.9g} above the exact scaled margin {b_exact:.9g}",)
+    return ConstantScalingResult(
+        "diagonal", None, np.diag(dd[p:]), np.diag(dd[:p]), claimed_best, b_exact,
+        r.b_lower, base.b, solver, status, "grid", "diagonal", consistent, r.omega_peak,
+        len(active) + len(extra), rounds, time.perf_counter() - t0, flags)
+
+
+def b_scaling_kyp(P: StateSpace, C: StateSpace, *, structure: Structure = "full",
+                  solver: str = DEFAULT_SOLVER, rtol: float = 1e-7,
+                  W_i0: FloatArray | None = None,
+                  W_o0: FloatArray | None = None) -> ConstantScalingResult:
+    """Constant scaling over all ω by the KYP form, Park Cor. 3.2.1 (3.6)/(3.7).
+
+    With (A, B, C, D) a realization of T(P̂, C) and M = diag(X_o, Y_i) real,
+    find Q = Qᵀ with
+
+        [[AᵀQ + QA + CᵀMC, QB + CᵀMD], [BᵀQ + DᵀMC, DᵀMD − γ²M]] ≺ 0     (3.7)
+
+    (thesis prints PB and Q*P̂ for the off-diagonal blocks; QB and BᵀQ are
+    correct).  Bisection on γ with tr M = p + m and maximal margin t; each
+    accepted step is verified exactly in state space with ``b_margin``.
+    ``W_i0, W_o0``: an initial constant scaling (e.g. the diagonal one) the
+    KYP problem refines; it improves the conditioning for badly scaled
+    units.  The realization is balanced first.  Continuous time only.
+    """
+    import scipy.linalg as sla
+
+    t0 = time.perf_counter()
+    if P.dt is not None:
+        raise ScalingError("the KYP form (3.7) is implemented for continuous time only")
+    p, m = P.n_outputs, P.n_inputs
+    n = p + m
+    Wi0 = np.eye(m) if W_i0 is None else np.asarray(W_i0, dtype=float)
+    Wo0 = np.eye(p) if W_o0 is None else np.asarray(W_o0, dtype=float)
+    base = b_margin(P, C)
+    start = b_margin(P, C, W_i=Wi0, W_o=Wo0)
+    if not base.stable:
+        raise ScalingError("the loop (P, C) is not internally stable: b = 0 under every scaling")
+    Tss = closed_loop(scale_plant(P, Wi0, Wo0), scale_controller(C, Wi0, Wo0))
+    Ab, (sc, _perm) = sla.matrix_balance(Tss.A, permute=False, separate=True)
+    A = np.asarray(Ab, dtype=float)
+    B = Tss.B / sc[:, None]
+    Cc = Tss.C * sc[None, :]
+    D = Tss.D
+    k = A.shape[0]
+    g2 = cp.Parameter(nonneg=True)
+    Qv = cp.Variable((k, k), symmetric=True)
+    if structure == "diagonal":
+        dv = cp.Variable(n)
+        M = cp.diag(dv)
+    else:
+        Xo = cp.Variable((p, p), symmetric=True)
+        Yi = cp.Variable((m, m), symmetric=True)
+        M = cp.bmat([[Xo, np.zeros((p, m))], [np.zeros((m, p)), Yi]])
+    t = cp.Variable()
+    L = cp.bmat([[A.T @ Qv + Qv @ A + Cc.T @ M @ Cc, Qv @ B + Cc.T @ M @ D],
+                 [B.T @ Qv + D.T @ M @ Cc, D.T @ M @ D - g2 * M]])
+    L = 0.5 * (L + L.T)
+    prob = cp.Problem(cp.Maximize(t), [L << -t * np.eye(k + n), cp.trace(M) == float(n)])
+
+    def exact(Mv: FloatArray) -> tuple[float, Any, FloatArray, FloatArray]:
+        Mv = 0.5 * (Mv + Mv.T)
+        Mc = Mv.astype(complex)
+        W_o = np.real(hermitian_power(Mc[:p, :p], 0.5, what="X_o")) @ Wo0
+        W_i = Wi0 @ np.real(hermitian_power(Mc[p:, p:], -0.5, what="Y_i"))
+        r = b_margin(P, C, W_i=W_i, W_o=W_o)
+        return r.b, r, W_i, W_o
+
+    lo, hi = 1.0, 1.0 / start.b
+    best: tuple[float, Any, FloatArray, FloatArray] = (start.b, start, Wi0, Wo0)
+    claimed_gamma = hi
+    n_fail = 0
+    it = 0
+    while hi / lo - 1.0 > rtol and it < 80:
+        it += 1
+        g = float(np.sqrt(lo * hi))
+        g2.value = g * g
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", UserWarning)
+                prob.solve(solver=solver, warm_start=False)
+            st = str(prob.status)
+        except cp.error.SolverError:
+            st = "solver_error"
+            n_fail += 1
+        ok = False
+        if st in ("optimal", "optimal_inaccurate") and t.value is not None and float(t.value) > 0:
+            try:
+                bx, r, W_i, W_o = exact(np.asarray(M.value, dtype=float))
+                if bx >= (1.0 / g) * (1.0 - 1e-12):
+                    ok = True
+                    hi = 1.0 / bx
+                    if bx > best[0]:
+                        best = (bx, r, W_i, W_o)
+                        claimed_gamma = g
+            except NumericalError:
+                ok = False
+        if not ok:
+            lo = g
+    # polish: re-solve just above the best exact value so that the claim of
+    # the returned scaling matches its exact margin
+    for delta in (0.1, 0.3, 0.6, 0.9):
+        if claimed_gamma * best[0] <= 1.0 + VERIFY_RTOL:
+            break
+        g = (1.0 / best[0]) * (1.0 + delta * VERIFY_RTOL)
+        g2.value = g * g
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", UserWarning)
+                prob.solve(solver=solver, warm_start=False)
+        except cp.error.SolverError:
+            continue
+        if (str(prob.status) in ("optimal", "optimal_inaccurate") and t.value is not None
+                and float(t.value) > 0):
+            try:
+                bx, r, W_i, W_o = exact(np.asarray(M.value, dtype=float))
+            except NumericalError:
+                continue
+            if bx >= best[0] * (1.0 - 1e-12):
+                best = (bx, r, W_i, W_o)
+                claimed_gamma = g
+    status = "optimal" if not n_fail else f"optimal ({n_fail} failed steps rejected)"
+    if it and n_fail == it:
+        status = "no SDP step succeeded; starting scaling kept"
+    b_exact, r, W_i, W_o = best
+    claimed = min(1.0, 1.0 / claimed_gamma)
+    consistent = b_exact >= claimed * (1.0 - VERIFY_RTOL)
+    flags: tuple[str, ...] = () if consistent else (
+        f"KYP claim {claimed:.9g} not confirmed by the exact margin {b_exact:.9g}",)
+    return ConstantScalingResult(
+        "kyp", None, W_i, W_o, claimed, b_exact, r.b_lower, base.b, solver, status, "kyp",
+        structure, consistent, r.omega_peak, 0, it, time.perf_counter() - t0, flags)
+
+
+# ---------------------------------------------------------------------------
+# scaling modes (issue item 5)
+
+
+@dataclass(frozen=True)
+class ScalingChoice:
+    """The scaling to use for margins, gap tables and certification, with its record.
+
+    mode "none": W_i = W_o = None.  "diagonal": constant real positive
+    diagonal W_i, W_o (pass them to ``b_margin``/``nugap``/``gap_table``).
+    "frequency": per-frequency Hermitian W_i(ω_k), W_o(ω_k) on ``omega``
+    (shape (F, m, m) and (F, p, p)), meaningful pointwise only.
+    """
+
+    mode: Mode
+    W_i: FloatArray | ComplexArray | None
+    W_o: FloatArray | ComplexArray | None
+    omega: FloatArray | None
+    record: dict[str, Any]
+
+
+def scaling_for_mode(P: StateSpace, C: StateSpace, mode: Mode, *,
+                     omega: FloatArray | None = None,
+                     solver: str = DEFAULT_SOLVER) -> ScalingChoice:
+    """Compute the scaling for ``mode`` ("none" | "diagonal" | "frequency").
+
+    The record states what was used (mode, solver, claimed and verified b,
+    the kind of the bound), to be stored with every margin and gap computed
+    under it (DESIGN §1).
+    """
+    if mode == "none":
+        return ScalingChoice("none", None, None, None,
+                             {"mode": "none", "W_i": None, "W_o": None})
+    if mode == "diagonal":
+        r = b_scaling_diagonal(P, C, omega=omega, solver=solver)
+        return ScalingChoice("diagonal", r.W_i, r.W_o, None, {
+            "mode": "diagonal", "W_i": np.diag(r.W_i).tolist(), "W_o": np.diag(r.W_o).tolist(),
+            "solver": r.solver, "status": r.status, "b_claimed": r.bound_claimed,
+            "b_exact": r.b, "b_unscaled": r.b_unscaled, "bound_kind": "exact",
+            "consistent": r.consistent, "flags": list(r.flags)})
+    if mode == "frequency":
+        if omega is None:
+            raise ValueError("mode 'frequency' needs a frequency grid")
+        om = np.asarray(omega, dtype=float)
+        rs = b_scaling_freq_grid(P, C, om, structure="full", solver=solver)
+        Wi = np.stack([r.W_i for r in rs])
+        Wo = np.stack([r.W_o for r in rs])
+        return ScalingChoice("frequency", Wi, Wo, om, {
+            "mode": "frequency", "omega": om.tolist(), "solver": solver,
+            "b_pointwise": [r.b for r in rs], "bound_kind": "pointwise",
+            "consistent": all(r.consistent for r in rs),
+            "flags": [f for r in rs for f in r.flags]})
+    raise ValueError(f"unknown scaling mode {mode!r}")
