@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ccert.schemas.io import SchemaError, load_campaign, parse_campaign
+from ccert.schemas.io import SchemaError, parse_campaign
 from ccert.service.runner import CampaignError, run_campaign
 from ccert.workers.lti import ss
 from tests.conftest import EXAMPLES
