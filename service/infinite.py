@@ -1,0 +1,260 @@
+"""Certification of an infinite SISO controller set by k-cells, Park §2.7.2.
+
+The parameter box Θ is divided into k-cells (squares for k = 2).  Step 1
+picks, among undecided cells whose centre has b(P̂, C) > α, the centre
+with the largest planned radius (Park (2.28) with b(P̂, C)); Step 2 tests
+it; Step 3 certifies every undecided cell whose vertices all lie strictly
+inside the radius computed from the tested margin (every θ in a convex cell
+is then within the radius, so δν < γ and Park (2.16) holds); Step 4 splits
+the tested cell into 2^k cells if it was not covered, and excludes cells
+smaller than ``min_size``.  The radius is that of ``workers.kcell``
+(certified H∞ norms; Park's slips corrected there).
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from ccert.schemas.campaign import TFFamily
+from ccert.workers.kcell import CellRadius, certification_radius
+from ccert.workers.lti import FloatArray, StateSpace
+from ccert.workers.margin import b_margin
+
+
+@dataclass(eq=False)
+class Cell:
+    center: FloatArray
+    half: float
+    status: str = "undecided"  # undecided | certified | excluded | untestable
+    by_test: int | None = None
+
+    @property
+    def radius(self) -> float:
+        """Half-diagonal: the distance from the centre to a vertex."""
+        return float(self.half * np.sqrt(self.center.size))
+
+    def vertices(self) -> FloatArray:
+        k = self.center.size
+        corners = np.array(list(itertools.product((-1.0, 1.0), repeat=k)))
+        return np.asarray(self.center[None, :] + self.half * corners, dtype=float)
+
+    def split(self) -> list[Cell]:
+        k = self.center.size
+        h = self.half / 2
+        return [Cell(self.center + h * np.array(s), h)
+                for s in itertools.product((-1.0, 1.0), repeat=k)]
+
+
+@dataclass
+class InfiniteTest:
+    theta: FloatArray
+    b_lower: float
+    radius: float
+    planned_radius: float
+    certified_cells: int
+
+
+@dataclass
+class InfiniteResult:
+    names: list[str]
+    cells: list[Cell]
+    tests: list[InfiniteTest]
+    alpha: float
+    box: list[tuple[float, float]]
+    log: list[str] = field(default_factory=list)
+
+    def summary(self) -> dict[str, Any]:
+        area = {s: sum((2 * c.half) ** len(self.names) for c in self.cells if c.status == s)
+                for s in ("certified", "excluded", "undecided", "untestable")}
+        return {"tests": len(self.tests),
+                "tested": [dict(zip(self.names, (float(x) for x in t.theta), strict=True))
+                           for t in self.tests],
+                "radii": [t.radius for t in self.tests], "area": area, "alpha": self.alpha}
+
+
+class FamilyCoefficients:
+    """n(θ), d(θ) in powers of z⁻¹ and their θ-derivatives, for a TF family."""
+
+    def __init__(self, fam: TFFamily):
+        if fam.dt is None:
+            raise ValueError("k-cell certification (Park §2.7) is for discrete-time families")
+        self.fam = fam
+        self.names = list(fam.grid)
+        L = len(fam.den)
+        if len(fam.num) > L:
+            raise ValueError("improper family")
+        # descending powers of z, aligned: index i is the coefficient of z^{-i}
+        self.num = [0.0] * (L - len(fam.num)) + list(fam.num)
+        self.den = list(fam.den)
+
+    def _eval(self, coeffs: list[float | str], theta: FloatArray) -> FloatArray:
+        env = dict(zip(self.names, theta, strict=True))
+        return np.array([env[c] if isinstance(c, str) else float(c) for c in coeffs])
+
+    def _deriv(self, coeffs: list[float | str]) -> FloatArray:
+        return np.array([[1.0 if c == name else 0.0 for c in coeffs] for name in self.names])
+
+    def at(self, theta: FloatArray) -> tuple[FloatArray, FloatArray]:
+        return self._eval(self.num, theta), self._eval(self.den, theta)
+
+    def system(self, theta: FloatArray) -> StateSpace:
+        from ccert.schemas.lti import TFSystem
+
+        n, d = self.at(theta)
+        return TFSystem(type="tf", num=n.tolist(), den=d.tolist(),
+                        dt=self.fam.dt).to_state_space()
+
+    def radius(self, plant: StateSpace, theta: FloatArray, b: float, alpha: float) -> CellRadius:
+        n, d = self.at(theta)
+        return certification_radius(plant, n, d, self._deriv(self.num), self._deriv(self.den),
+                                    b, alpha)
+
+
+def certify_infinite(
+    fam: TFFamily,
+    box: list[tuple[float, float]],
+    plant: StateSpace,
+    truth: StateSpace,
+    alpha: float,
+    *,
+    cell: float,
+    min_radius: float,
+    max_tests: int = 50,
+    strategy: str = "park",
+) -> InfiniteResult:
+    """Park §2.7.2 on the box Θ = Π [lo_k, hi_k] with initial cells of side ``cell``.
+
+    Cells whose radius (half-diagonal) falls below ``min_radius`` are excluded
+    (Park: "cells with radius < 0.03 are excluded").  Tests are simulated
+    exactly on ``truth`` (b(P, C) and its certified lower bound).
+    """
+    coeffs = FamilyCoefficients(fam)
+    k = len(coeffs.names)
+    if len(box) != k:
+        raise ValueError(f"box has {len(box)} ranges for {k} parameters")
+    axes = [np.arange(lo + cell / 2, hi, cell) for lo, hi in box]
+    cells = [Cell(np.array(c, dtype=float), cell / 2) for c in itertools.product(*axes)]
+    res = InfiniteResult(coeffs.names, cells, [], alpha, box)
+    planned: dict[tuple[float, ...], float] = {}
+
+    def plan_radius(c: Cell) -> float:
+        key = tuple(np.round(c.center, 12))
+        if key not in planned:
+            m = b_margin(plant, coeffs.system(c.center))
+            planned[key] = coeffs.radius(plant, c.center, m.b_lower, alpha).radius \
+                if m.b_lower > alpha else -1.0
+        return planned[key]
+
+    while len(res.tests) < max_tests:
+        for c in res.cells:  # Step 4: cells below the minimum size are excluded
+            if c.status == "undecided" and c.radius < min_radius:
+                c.status = "excluded"
+        open_cells = [c for c in res.cells if c.status == "undecided"]
+        scored = [(plan_radius(c), i) for i, c in enumerate(res.cells) if c.status == "undecided"]
+        scored = [(r, i) for r, i in scored if r > 0]
+        for c in open_cells:
+            if plan_radius(c) <= 0:
+                c.status = "untestable"  # b(P̂, C(centre)) ≤ α: Park's loop skips it
+        if not scored:
+            break
+        if strategy == "ccert":
+            # the centre whose planned ball would certify the most undecided area
+            und = [c for c in res.cells if c.status == "undecided"]
+            best_key: tuple[float, float] | None = None
+            for r_c, i_c in scored:
+                ctr = res.cells[i_c].center
+                area = sum((2 * u.half) ** k for u in und
+                           if np.all(np.linalg.norm(u.vertices() - ctr[None, :], axis=1) < r_c))
+                if best_key is None or (area, r_c) > best_key:
+                    best_key, r_plan, i = (area, r_c), r_c, i_c
+        else:
+            r_plan, i = max(scored)  # Park Step 1: the largest radius
+        c = res.cells[i]
+        C = coeffs.system(c.center)
+        m = b_margin(truth, C)  # Step 2 (simulated: exact truth)
+        r = coeffs.radius(plant, c.center, m.b_lower, alpha).radius if m.b_lower > alpha else 0.0
+        n_cert = 0
+        new_cells: list[Cell] = []
+        for other in res.cells:
+            if other.status != "undecided" or other is c:
+                new_cells.append(other)
+                continue
+            # cells the ball covers in part are refined, so the covered part is kept
+            # (an extension of Park's Step 4, which refines only the tested cell)
+            pieces = _cover(other, c.center, r, min_radius, len(res.tests))
+            n_cert += sum(p.status == "certified" for p in pieces)
+            new_cells.extend(pieces)
+        if c.status == "undecided":
+            dist = np.linalg.norm(c.vertices() - c.center[None, :], axis=1)
+            if np.all(dist < r):
+                c.status, c.by_test = "certified", len(res.tests)
+                n_cert += 1
+        res.cells = new_cells
+        res.tests.append(InfiniteTest(c.center.copy(), m.b_lower, r, r_plan, n_cert))
+        res.log.append(f"test {len(res.tests)} at {c.center.tolist()}: b = {m.b_lower:.4f}, "
+                       f"radius {r:.4f} (planned {r_plan:.4f}), {n_cert} cells certified")
+        if c.status == "undecided":  # Step 4: refine the tested cell
+            res.cells.remove(c)
+            res.cells.extend(c.split())
+    for c in res.cells:
+        if c.status == "undecided" and c.radius < min_radius:
+            c.status = "excluded"
+    return res
+
+
+def _cover(cell: Cell, center: FloatArray, r: float, min_radius: float,
+           test: int) -> list[Cell]:
+    """Split ``cell`` until each piece is inside the ball (certified) or not refinable."""
+    dist = np.linalg.norm(cell.vertices() - center[None, :], axis=1)
+    if np.all(dist < r):
+        cell.status, cell.by_test = "certified", test
+        return [cell]
+    # distance from the ball's centre to the nearest point of the cell
+    gap = np.linalg.norm(np.maximum(np.abs(cell.center - center) - cell.half, 0.0))
+    if gap >= r:  # disjoint from the ball
+        return [cell]
+    if cell.radius / 2 < min_radius:  # its pieces would be below the minimum size
+        return [cell]
+    out: list[Cell] = []
+    for sub in cell.split():
+        out.extend(_cover(sub, center, r, min_radius, test))
+    return out
+
+
+def plot_cover(res: InfiniteResult, path: str) -> None:
+    """The k-cell cover in the style of Park Fig. 2.14 (2 parameters)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.patches import Circle, Rectangle
+
+    if len(res.names) != 2:
+        raise ValueError("the cover plot needs a 2-parameter family")
+    fig, ax = plt.subplots(figsize=(6, 6))
+    colors = {"certified": "0.7", "excluded": "white", "undecided": "white",
+              "untestable": "mistyrose"}
+    for c in res.cells:
+        x, y = c.center - c.half
+        ax.add_patch(Rectangle((x, y), 2 * c.half, 2 * c.half, facecolor=colors[c.status],
+                               edgecolor="0.3", linewidth=0.6,
+                               hatch="xx" if c.status == "excluded" else None))
+    for k, t in enumerate(res.tests):
+        ax.plot(*t.theta, "ko", ms=4)
+        ax.add_patch(Circle(tuple(t.theta), t.radius, fill=False,
+                            linestyle="-" if k == 0 else "--", linewidth=0.8))
+        ax.annotate(str(k + 1), t.theta, textcoords="offset points", xytext=(3, 3), fontsize=7)
+    (x0, x1), (y0, y1) = res.box
+    ax.set_xlim(x0, x1)
+    ax.set_ylim(y0, y1)
+    ax.set_aspect("equal")
+    ax.set_xlabel(res.names[0])
+    ax.set_ylabel(res.names[1])
+    ax.set_title(f"k-cell certification cover, α = {res.alpha:g}: {len(res.tests)} tests "
+                 "(grey: certified, red: b(P̂,C) ≤ α, hatched: below min size)", fontsize=8)
+    fig.savefig(path, dpi=120, bbox_inches="tight")
+    plt.close(fig)
