@@ -18,6 +18,12 @@ def register(sub: Any) -> None:
                    help="truth plant standing in for the lab")
     c.add_argument("--strategy", choices=["park", "ccert"], help="override the campaign's")
     c.add_argument("--certificate", metavar="OUT.json", help="write the certificate here")
+    c.add_argument("--lab", choices=["truth", "rig"], default="truth",
+                   help="truth: evaluate the truth exactly (Park's simulated tests); rig: "
+                   "simulate the closed-loop test and bound b from the data (ETFE, Park ch.4)")
+    c.add_argument("--noise", type=float, default=1e-4, help="rig: noise level (uniform)")
+    c.add_argument("--samples", type=int, default=8192, help="rig: samples per period")
+    c.add_argument("--seed", type=int, default=0, help="rig: random seed")
     c.add_argument("--json", action="store_true")
     c.set_defaults(func=cmd_certify, human=print_certify)
     v = sub.add_parser("verify", help="recompute every inequality of a certificate")
@@ -33,8 +39,9 @@ def cmd_certify(args: argparse.Namespace) -> dict[str, Any]:
     campaign = load_campaign(args.campaign)
     truth = load_system(args.simulate_truth)
     show = not args.json and sys.stderr.isatty()
+    factory = _rig_factory(args, campaign) if args.lab == "rig" else None
     try:
-        run = run_campaign(campaign, truth, strategy=args.strategy,
+        run = run_campaign(campaign, truth, strategy=args.strategy, lab_factory=factory,
                            progress=(lambda m: print(m, file=sys.stderr)) if show else None)
     except CampaignError as exc:
         raise SchemaError(f"{args.campaign}: {exc}") from None
@@ -44,6 +51,30 @@ def cmd_certify(args: argparse.Namespace) -> dict[str, Any]:
         Path(args.certificate).write_text(json.dumps(cert, indent=1, ensure_ascii=False) + "\n")
         out["certificate"] = str(args.certificate)
     return out
+
+
+def _rig_factory(args: argparse.Namespace, campaign: Any) -> Any:
+    """RigLab from the campaign's priors (explicit M̃, ρ̃, or from the model with a safety)."""
+    from ccert.service.rig_lab import RigConfig, RigLab
+    from ccert.workers.error_bounds import Priors
+
+    if campaign.plant.dt is None:
+        # the rig's bounds are on the sampled loop; the engine combines them with
+        # continuous-time κ(ω), which is not valid in general (see docs/certification.md)
+        raise SchemaError(f"{args.campaign}: --lab rig needs a discrete-time campaign; "
+                          "use --lab truth for continuous-time plants")
+    if args.samples < 64 or args.noise < 0:
+        raise SchemaError("--samples must be ≥ 64 and --noise ≥ 0")
+    pr = campaign.priors
+    explicit = None
+    safety = 3.0
+    if pr is not None and pr.M is not None and pr.rho is not None:
+        explicit = Priors(M=pr.M, rho=pr.rho, u_bar=0.0, u_max=1.0, noise_bound=None)
+    elif pr is not None and pr.from_model_safety is not None:
+        safety = pr.from_model_safety
+    cfg = RigConfig(n_period=args.samples, noise=args.noise, seed=args.seed, priors=explicit,
+                    safety=safety, on_prior_violation="withdraw")
+    return lambda truth, edges, points, model: RigLab(truth, edges, points, cfg, model=model)
 
 
 def print_certify(out: dict[str, Any]) -> None:

@@ -57,8 +57,9 @@ def check_growth(measured: FloatArray, periods: int) -> float:
     z = np.asarray(measured, dtype=float)
     L = z.shape[1]
     seg = L // periods if periods >= 2 else max(L // 4, 1)
-    first = float(np.sqrt(np.mean(z[:, :seg] ** 2)))
-    last = float(np.sqrt(np.mean(z[:, -seg:] ** 2)))
+    with np.errstate(over="ignore", invalid="ignore"):  # a diverging record is the point
+        first = float(np.sqrt(np.mean(z[:, :seg] ** 2)))
+        last = float(np.sqrt(np.mean(z[:, -seg:] ** 2)))
     if not math.isfinite(last):
         return math.inf
     return last / first if first > 0 else (math.inf if last > 0 else 1.0)
@@ -80,7 +81,8 @@ def _distortion_ratio(measured: FloatArray, design: ExcitationDesign) -> float |
     """Mean output power on periodic non-excited bins over that on noise-only bins."""
     K = design.periods
     z = np.asarray(measured, dtype=float)
-    Zf = np.abs(np.fft.rfft(z, axis=1)) ** 2
+    with np.errstate(over="ignore", invalid="ignore"):
+        Zf = np.abs(np.fft.rfft(z, axis=1)) ** 2
     F = Zf.shape[1]
     exc = {b * K for b in design.excited_bins()}
     per = [i for i in range(1, F - 1) if i % K == 0 and i not in exc]

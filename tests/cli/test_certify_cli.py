@@ -1,0 +1,45 @@
+"""ccert certify with the simulated rig, and its refusals."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+from ccert.schemas.io import load_system
+from ccert.workers.margin import b_margin
+from tests.conftest import EXAMPLES
+
+
+def run(*args):
+    return subprocess.run([sys.executable, "-m", "ccert", *args], capture_output=True,
+                          text=True, timeout=600)
+
+
+def test_certify_with_rig_lab_is_sound_and_verifiable(tmp_path):
+    cert = tmp_path / "cert.json"
+    p = run("certify", str(EXAMPLES / "park_siso_campaign.json"), "--simulate-truth",
+            str(EXAMPLES / "park_siso_plant_true.json"), "--lab", "rig", "--samples", "2048",
+            "--noise", "1e-4", "--certificate", str(cert), "--json")
+    assert p.returncode == 0, p.stderr
+    assert p.stderr == ""  # no warnings leak to the user
+    s = json.loads(p.stdout)
+    truth = load_system(EXAMPLES / "park_siso_plant_true.json")
+    from ccert.schemas.io import load_controller_set
+
+    ids, ctrls = load_controller_set(EXAMPLES / "park_siso_controllers.json")
+    for cid in s["certified"]:
+        assert b_margin(truth, ctrls[ids.index(cid)]).b > 0.0
+        assert s["controllers"][cid]["bound"] == "deterministic"
+    for cid in s["rejected"]:
+        assert b_margin(truth, ctrls[ids.index(cid)]).b <= 0.0
+    doc = json.loads(cert.read_text())
+    assert {t["derived_from"]["type"] for t in doc["tests"]} == {"simulated_rig"}
+    v = run("verify", str(cert))
+    assert v.returncode == 0, v.stdout
+
+
+def test_rig_refuses_continuous_time_campaigns():
+    p = run("certify", str(EXAMPLES / "f100_campaign.json"), "--simulate-truth",
+            str(EXAMPLES / "f100_plant.json"), "--lab", "rig")
+    assert p.returncode == 2 and "discrete-time" in p.stderr and "Traceback" not in p.stderr
