@@ -1,0 +1,207 @@
+"""Campaign reports: the HTML embeds its figures and its tables match the run."""
+
+from __future__ import annotations
+
+import argparse
+import html
+import re
+import struct
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from ccert.schemas.campaign import Campaign, TFFamily
+from ccert.schemas.controllers import ControllerEntry
+from ccert.schemas.io import load_campaign, load_system
+from ccert.service.infinite import Cell, InfiniteResult, InfiniteTest
+from ccert.service.report import (
+    NO_MAP_TEXT,
+    b_bound,
+    controller_parameters,
+    map_categories,
+    write_report,
+)
+from ccert.service.runner import CampaignRun, run_campaign
+from tests.conftest import EXAMPLES
+
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+def png_size(data: bytes) -> tuple[int, int]:
+    assert data[:8] == PNG_SIGNATURE
+    assert data[12:16] == b"IHDR"
+    w, h = struct.unpack(">II", data[16:24])
+    return w, h
+
+
+def embedded_images(text: str) -> list[str]:
+    return re.findall(r"src='data:image/png;base64,([A-Za-z0-9+/=]+)'", text)
+
+
+def rows(text: str) -> dict[str, str]:
+    return {html.unescape(cid): st
+            for cid, st in re.findall(r"data-id='([^']*)' data-status='(\w+)'", text)}
+
+
+def count(text: str, key: str) -> int:
+    m = re.search(rf"id='count-{key}'>(\d+)<", text)
+    assert m is not None, key
+    return int(m.group(1))
+
+
+@pytest.fixture(scope="module")
+def park() -> tuple[Campaign, Any]:
+    campaign = load_campaign(EXAMPLES / "park_siso_campaign.json")
+    truth = load_system(EXAMPLES / "park_siso_plant_true.json")
+    return campaign.model_copy(update={"alpha": 0.3}), truth
+
+
+@pytest.fixture(scope="module")
+def park_run(park: tuple[Campaign, Any]) -> CampaignRun:
+    campaign, truth = park
+    return run_campaign(campaign, truth)
+
+
+@pytest.fixture(scope="module")
+def park_report(park: tuple[Campaign, Any], park_run: CampaignRun,
+                tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return write_report(park_run, park[0], tmp_path_factory.mktemp("park_report"))
+
+
+def test_report_embeds_figures_and_writes_valid_pngs(park_report: Path):
+    assert park_report.name == "report.html" and park_report.is_file()
+    text = park_report.read_text(encoding="utf-8")
+    imgs = embedded_images(text)
+    assert len(imgs) >= 4
+    import base64
+
+    for b64 in imgs:
+        w, h = png_size(base64.b64decode(b64))
+        assert 300 <= w <= 5000 and 200 <= h <= 5000
+    pngs = sorted(park_report.parent.glob("*.png"))
+    assert {p.name for p in pngs} >= {"map.png", "tests.png", "sigma_1.png", "nugap.png"}
+    assert len(pngs) == len(imgs)  # every PNG beside the report is embedded, and only those
+    for p in pngs:
+        w, h = png_size(p.read_bytes())
+        assert 300 <= w <= 5000 and 200 <= h <= 5000, p.name
+        assert p.stat().st_size > 5000, p.name  # not a blank image
+
+
+def test_report_tables_match_the_run(park_report: Path, park_run: CampaignRun,
+                                     park: tuple[Campaign, Any]):
+    text = park_report.read_text(encoding="utf-8")
+    s = park_run.summary()
+    for cid in park_run.ids:
+        assert html.escape(cid) in text
+    assert count(text, "certified") == len(s["certified"]) > 0
+    assert count(text, "rejected") == len(s["rejected"]) > 0
+    assert count(text, "undecided") == len(s["undecided"])
+    assert count(text, "tests") == s["tests"] == len(park_run.tested)
+    assert count(text, "controllers") == len(park_run.ids)
+    # the per-controller table: one row each, with the run's status
+    assert rows(text) == {cid: c["status"] for cid, c in s["controllers"].items()}
+    # the sequence of tests: one row per test, in order
+    assert re.findall(r"data-test='([^']*)'", text) == [t.test_id for t in park_run.facts.tests]
+    assert "α" in text and "0.3" in text and s["strategy"] in text
+    assert park[0].name is not None and html.escape(park[0].name) in text
+    assert NO_MAP_TEXT not in text
+
+
+def test_map_categories_and_bounds_follow_the_decisions(park_run: CampaignRun):
+    cats = map_categories(park_run)
+    s = park_run.summary()
+    tested = set(park_run.tested)
+    for j, cid in enumerate(park_run.ids):
+        st = s["controllers"][cid]["status"]
+        expected = {("certified", True): "tested_certified", ("certified", False): "certified",
+                    ("rejected", True): "tested_rejected", ("rejected", False): "rejected"}
+        if st != "undecided":
+            assert cats[j] == expected[(st, cid in tested)]
+            bound = b_bound(park_run, j, s["controllers"][cid]["b_lower"])
+            value = float(bound.split()[-1])
+            if st == "certified":
+                assert bound.startswith("b ≥") and value > park_run.facts.certify_level
+            else:
+                assert bound.startswith("b ≤") and value <= park_run.facts.reject_level + 1e-9
+        else:
+            assert cats[j] in {"untested", "tested_undecided", "model_unstable"}
+    assert "tested_certified" in cats and "certified" in cats and "tested_rejected" in cats
+
+
+def test_parameters_from_ids_and_from_a_family(park: tuple[Campaign, Any],
+                                               park_run: CampaignRun):
+    got = controller_parameters(park[0], park_run.ids)
+    assert got is not None
+    names, theta = got
+    assert names == ["rho1", "rho2"] and theta.shape == (len(park_run.ids), 2)
+    assert tuple(theta[0]) == (-0.625, -0.5)
+    fam = TFFamily(family="tf", num=["rho1", 0], den=[1, "rho2"], dt=1.0,
+                   grid={"rho1": [0.1, 0.2], "rho2": [-0.5, 0.0, 0.5]})
+    c = park[0].model_copy(update={"controllers": fam})
+    ids = [e.id for e in c.controller_entries()]
+    got = controller_parameters(c, ids)
+    assert got is not None and got[0] == ["rho1", "rho2"] and got[1].shape == (6, 2)
+    assert controller_parameters(park[0], ["K0", "K1"]) is None
+    assert controller_parameters(park[0], ["a=1,b=2", "a=1,c=2"]) is None
+    one = TFFamily(family="tf", num=["k", 0], den=[1, -0.5], dt=1.0, grid={"k": [0.1, 0.2]})
+    assert controller_parameters(park[0].model_copy(update={"controllers": one}),
+                                 ["k=0.1", "k=0.2"]) is None
+
+
+def test_set_without_two_parameters_has_no_map_and_says_so(park: tuple[Campaign, Any],
+                                                           tmp_path: Path):
+    campaign, truth = park
+    entries = campaign.controller_entries()[10:22]
+    c = campaign.model_copy(update={
+        "name": "renamed subset",
+        "controllers": [ControllerEntry(id=f"K{k}", system=e.system)
+                        for k, e in enumerate(entries)]})
+    run = run_campaign(c, truth)
+    inf = InfiniteResult(
+        names=["rho1", "rho2"],
+        cells=[Cell(np.array([-0.25, 0.0]), 0.25, "certified", 0),
+               Cell(np.array([0.25, 0.0]), 0.25, "excluded")],
+        tests=[InfiniteTest(np.array([-0.25, 0.0]), 0.6, 0.4, 0.4, 1)],
+        alpha=0.3, box=[(-0.5, 0.5), (-0.25, 0.25)])
+    path = write_report(run, c, tmp_path / "sub", infinite=inf)
+    text = path.read_text(encoding="utf-8")
+    assert NO_MAP_TEXT in text and "2-parameter structure" in text
+    assert not (path.parent / "map.png").exists()
+    assert (path.parent / "kcell_cover.png").is_file()
+    png_size((path.parent / "kcell_cover.png").read_bytes())
+    assert len(embedded_images(text)) == len(list(path.parent.glob("*.png")))
+    assert rows(text) == {cid: v["status"] for cid, v in run.summary()["controllers"].items()}
+
+
+def test_report_command(tmp_path: Path, capsys: pytest.CaptureFixture[str]):
+    from ccert import cmd_report
+
+    parser = argparse.ArgumentParser()
+    cmd_report.register(parser.add_subparsers(dest="command"))
+    args = parser.parse_args(["report", str(EXAMPLES / "park_siso_campaign.json"),
+                              "--simulate-truth", str(EXAMPLES / "park_siso_plant_true.json"),
+                              "--out", str(tmp_path / "rep"), "--strategy", "park", "--json"])
+    out = args.func(args)
+    assert Path(out["report"]) == tmp_path / "rep" / "report.html"
+    assert Path(out["report"]).is_file()
+    assert out["strategy"] == "park" and out["tests"] >= 1
+    assert out["certified"] + out["rejected"] + out["undecided"] == 73
+    text = Path(out["report"]).read_text(encoding="utf-8")
+    assert count(text, "certified") == out["certified"]
+    args.human(out)
+    assert capsys.readouterr().out.strip().endswith(out["report"])
+
+
+def test_report_command_bad_input_is_a_schema_error(tmp_path: Path):
+    from ccert import cmd_report
+    from ccert.schemas.io import SchemaError
+
+    parser = argparse.ArgumentParser()
+    cmd_report.register(parser.add_subparsers(dest="command"))
+    args = parser.parse_args(["report", str(EXAMPLES / "park_siso_campaign.json"),
+                              "--simulate-truth", str(EXAMPLES / "f100_plant.json"),
+                              "--out", str(tmp_path / "rep")])
+    with pytest.raises(SchemaError):
+        args.func(args)
