@@ -69,7 +69,7 @@ def hstack(systems: list[StateSpace]) -> StateSpace:
 
 def inverse(G: StateSpace) -> StateSpace:
     """G⁻¹ for a square system with invertible D."""
-    Di = np.linalg.inv(G.D)
+    Di = np.asarray(np.linalg.inv(G.D), dtype=np.float64)
     return StateSpace(G.A - G.B @ Di @ G.C, G.B @ Di, -Di @ G.C, Di, G.dt)
 
 
