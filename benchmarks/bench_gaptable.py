@@ -64,12 +64,13 @@ TARGET_F100_S = 5.0
 # Runs under 2 s are repeated this many times and the best is kept (1 in --quick).
 MIN_REPEATS = 3
 
-# ---- flop and byte counts of the inner κ kernel (gaptable._kappa_block), per pair per ω ----
+# ---- flop and byte counts of the inner κ kernel (gaptable._kappa_sup), per pair per ω ----
 # SISO closed form κ_ij = |a_i b_j − b_i a_j| (a, b the two entries of the graph basis):
 #   two complex products (6 flops each) + one complex subtraction (2) + |·| (3 flops and a
 #   sqrt, counted as 1) + the running max (1)  =  19 real flops.
 SISO_FLOPS = 19
-# numpy evaluates that expression as separate passes over n×n temporaries:
+# numpy evaluates that expression as separate passes over temporaries (since the
+# blocked kernel: rows × n blocks reused in place, so mostly cache, not DRAM, traffic):
 #   a⊗b (write 16 B), b⊗a (write 16 B), subtraction (read 32, write 16), abs (read 16,
 #   write 8), running max (read 16, write 8), Lemma mask kf < b (read 8, write 1) and
 #   lemma &= (read 1, write 1)  ≈  139 bytes moved per pair per frequency.
@@ -255,18 +256,22 @@ def print_comparison(c: Comparison) -> None:
 
 
 def kernel_time(ctrls: Sequence[StateSpace], omega: np.ndarray[Any, Any]) -> float:
-    """Time of the κ loop alone (all frequencies, running max), on the table's own grid."""
+    """Time of the table's κ pass alone (``gaptable._kappa_sup``: graph bases per block of
+    frequencies, then the blocked kernel over the upper triangle with its running max; no
+    Lemma mask), on the table's own grid."""
     symbols = [right_graph_symbol(c) for c in ctrls]
-    Q, Qc = gt._graph_bases(symbols, omega)
     n = len(ctrls)
 
     def run() -> None:
-        kmax = np.zeros((n, n))
-        for f in range(omega.size):
-            kf = gt._kappa_block(Q[:, f], Qc[:, f], kmax)
-            np.maximum(kmax, kf, out=kmax)
+        gt._kappa_sup(symbols, omega)
 
     return best_of(run, MIN_REPEATS if n <= 300 else 1)
+
+
+def kernel_pairs(n: int) -> int:
+    """Pairs the κ kernel evaluates per frequency: the upper triangle in row blocks, i.e.
+    n(n+1)/2 (each block also covers its own diagonal square; that excess is ignored)."""
+    return n * (n + 1) // 2
 
 
 # ---------------------------------------------------------------- main
@@ -362,7 +367,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     k_ctrls = tables[n_k].controllers
     F_siso = tables[n_k].omega.size
     tk_siso = kernel_time(k_ctrls, tables[n_k].omega)
-    work = n_k * n_k * F_siso  # the kernel evaluates all n² ordered pairs at each ω
+    work = kernel_pairs(n_k) * F_siso  # the kernel evaluates the upper triangle at each ω
     gf = work * SISO_FLOPS / tk_siso / 1e9
     t_bw = work * SISO_BYTES_NUMPY / (bw * 1e9)
     t_min = work * SISO_BYTES_MIN / (bw * 1e9)
@@ -376,7 +381,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     q = f100[0].n_outputs + f100[0].n_inputs
     r, c = f100[0].n_outputs, f100[0].n_inputs
     tk_f100 = kernel_time(f100, t_f100.omega)
-    work_f = len(f100) ** 2 * t_f100.omega.size
+    work_f = kernel_pairs(len(f100)) * t_f100.omega.size
     fl = mimo_flops(q, r, c)
     gf_f = work_f * fl / tk_f100 / 1e9
     print(f"  F100 n={len(f100)}, {t_f100.omega.size} freqs: kernel {tk_f100:.3f} s of the "

@@ -3,9 +3,11 @@
 The table engine never loops over pairs in Python:
 
 1. each controller's orthonormal graph basis Q_i(ω) and its orthogonal
-   complement Q̃_i(ω) are computed once on a frequency grid;
-2. κ_ij(ω) = σ̄(Q̃_jᴴ Q_i) for all pairs at a frequency comes from one
-   matrix product (a closed form for SISO), with a running max over ω;
+   complement Q̃_i(ω) are computed once on a frequency grid, one block of
+   frequencies at a time;
+2. κ_ij(ω) = σ̄(Q̃_jᴴ Q_i) for a block of rows of the upper triangle at a
+   frequency comes from one matrix product (a closed form for SISO, with
+   the loop over ω inside each row block), with a running max over ω;
 3. the WNC is settled by Park Lemma 3.3.1 on the grid where a plant model
    is given (both loops stable and κ_ij(ω) < b(P̂,C_i)(ω) at every grid
    point), and by batched zero counting (``nugap.wnc_batch``) for the rest.
@@ -16,12 +18,18 @@ failure), i.e. usable as an upper bound.  ``exact_gap(i, j)`` turns any
 entry into an exact value on demand; the scheduler uses it for every
 decision.  The Lemma 3.3.1 shortcut is itself grid-based, so it only ever
 labels entries that stay flagged as grid lower bounds.
+
+Memory: besides the n×n result arrays and O(n·F) per-controller data, every
+block of the computation (bases, κ kernel, WNC batches) is sized to stay
+within ``max_block_bytes`` (256 MiB by default); the block sizes change no
+result beyond rounding.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -50,6 +58,23 @@ ProgressFn = Callable[[int, int], None]
 
 # WNC provenance codes in GapTable.wnc_source
 WNC_SRC_NONE, WNC_SRC_COUNTED, WNC_SRC_LEMMA = 0, 1, 2
+
+# Default bound on the working memory of one block of the table computation.
+DEFAULT_MAX_BLOCK_BYTES = 256 * 2**20
+# SISO kernel: rows per block (at most) and working bytes per entry of a block
+# (two complex temporaries, κ, its running max, two Lemma masks and a scratch mask).
+SISO_BLOCK_ROWS = 64
+SISO_BYTES_PER_ENTRY = 2 * 16 + 2 * 8 + 3
+# MIMO kernel: rows per block (at most).  Blocks of the upper triangle halve the
+# GEMM work; about 32 rows measured fastest for the F100 set (81 controllers).
+MIMO_BLOCK_ROWS = 32
+# Working bytes per pair of a WNC batch, in units of (k0 + k1 + m)² (measured about
+# 25 for the F100 symbols; 64 leaves room).
+WNC_BYTES_PER_PAIR_SCALE = 64
+# Frequencies per block of graph bases (at most): larger blocks only cost memory.
+BASIS_BLOCK_FREQS = 32
+# How often (in frequencies) a kernel checks whether any Lemma 3.3.1 candidate is left.
+LEMMA_CHECK_EVERY = 16
 
 
 @dataclass
@@ -118,55 +143,264 @@ def _stack_by_order(symbols: Sequence[StateSpace]
     return order, pos, stacks
 
 
-def _graph_bases(symbols: Sequence[StateSpace], omega: FloatArray
+def _complete_bases(order: NDArray[np.intp], stacks: dict[int, list[FloatArray]],
+                    pts: ComplexArray, q: int, c: int) -> ComplexArray:
+    """Complete unitary factors (n, len(pts), q, q) of the graph symbols at the points ``pts``.
+
+    The first c columns span the graph, the remaining q − c its orthogonal complement.
+    """
+    n = order.size
+    H = np.empty((n, pts.size, q, c), dtype=complex)
+    for k, (A, B, C, D) in stacks.items():
+        members = np.flatnonzero(order == k)
+        Hk = np.broadcast_to(D[:, None].astype(complex), (members.size, pts.size, q, c)).copy()
+        if k:
+            # one batched solve per order group: (zI − A)⁻¹B for all members and points
+            M = pts[None, :, None, None] * np.eye(k) - A[:, None]
+            X = np.linalg.solve(M, np.broadcast_to(B[:, None].astype(complex),
+                                                   (members.size, pts.size, k, c)))
+            Hk += C[:, None] @ X
+        H[members] = Hk
+    full, _ = np.linalg.qr(H, mode="complete")
+    return np.asarray(full, dtype=complex)
+
+
+def _bases_blocks(symbols: Sequence[StateSpace], omega: FloatArray,
+                  max_block_bytes: int = DEFAULT_MAX_BLOCK_BYTES
+                  ) -> Iterator[tuple[int, int, ComplexArray, ComplexArray]]:
+    """(f0, f1, Q, Q̃) for consecutive blocks of frequencies omega[f0:f1].
+
+    Q is (n, f1 − f0, q, c), Q̃ (n, f1 − f0, q, q − c); a block's working set
+    (responses, solves, complete QR) stays within about ``max_block_bytes``.
+    """
+    n = len(symbols)
+    q, c = symbols[0].D.shape
+    pts = boundary_points(omega, symbols[0].dt)
+    order, _, stacks = _stack_by_order(symbols)
+    k = int(order.max()) if n else 0
+    per_freq = 16 * n * (3 * q * q + 2 * q * c + k * k + 2 * k * c + 8)
+    fb = max(1, min(omega.size, BASIS_BLOCK_FREQS, max_block_bytes // max(per_freq, 1)))
+    for f0 in range(0, omega.size, fb):
+        f1 = min(omega.size, f0 + fb)
+        full = _complete_bases(order, stacks, pts[f0:f1], q, c)
+        yield f0, f1, full[..., :c], full[..., c:]
+
+
+def _graph_bases(symbols: Sequence[StateSpace], omega: FloatArray,
+                 max_block_bytes: int = DEFAULT_MAX_BLOCK_BYTES
                  ) -> tuple[ComplexArray, ComplexArray]:
-    """Q (n, F, q, c) orthonormal graph bases and Q̃ (n, F, q, q−c) complements."""
+    """Q (n, F, q, c) orthonormal graph bases and Q̃ (n, F, q, q−c) complements, whole grid.
+
+    Holds everything at once; the table engine itself streams ``_bases_blocks``.
+    """
     n = len(symbols)
     q, c = symbols[0].D.shape
     Q = np.empty((n, omega.size, q, c), dtype=complex)
-    pts = boundary_points(omega, symbols[0].dt)
-    order, _, stacks = _stack_by_order(symbols)
-    for k, (A, B, C, D) in stacks.items():
-        members = np.flatnonzero(order == k)
-        H = np.broadcast_to(D[:, None].astype(complex), (members.size, omega.size, q, c)).copy()
-        if k:
-            # one batched solve per order group: (zI − A)⁻¹B for all members and ω
-            M = pts[None, :, None, None] * np.eye(k) - A[:, None]
-            X = np.linalg.solve(M, np.broadcast_to(B[:, None].astype(complex),
-                                                   (members.size, omega.size, k, c)))
-            H += C[:, None] @ X
-        Q[members] = H
-    full, _ = np.linalg.qr(Q, mode="complete")
-    return full[..., :c], full[..., c:]
+    Qc = np.empty((n, omega.size, q, q - c), dtype=complex)
+    for f0, f1, Qb, Qcb in _bases_blocks(symbols, omega, max_block_bytes):
+        Q[:, f0:f1] = Qb
+        Qc[:, f0:f1] = Qcb
+    return Q, Qc
+
+
+def _mimo_kappa(Qf: ComplexArray, Qcf: ComplexArray, rows: slice, cols: slice,
+                skip_below: FloatArray | None = None) -> FloatArray:
+    """κ_ij = σ̄(Q̃_jᴴ Q_i) at one frequency for i in ``rows``, j in ``cols`` → array [i, j].
+
+    Where the Frobenius norm (an upper bound on σ̄) is ≤ skip_below[i, j],
+    that bound is returned instead of σ̄; the caller only uses such entries
+    where an upper bound suffices (the running max is already above them).
+    """
+    q, c = Qf.shape[1], Qf.shape[2]
+    r = Qcf.shape[2]
+    Qi, Qj = Qf[rows], Qcf[cols]
+    ni, nj = Qi.shape[0], Qj.shape[0]
+    # M[j, :, i, :] = Q̃_jᴴ Q_i, one GEMM for the whole block of pairs
+    M = (np.conj(Qj).transpose(0, 2, 1).reshape(nj * r, q)
+         @ Qi.transpose(1, 0, 2).reshape(q, ni * c)).reshape(nj, r, ni, c)
+    P = M.real**2 + M.imag**2
+    frob = np.sqrt(P.sum(axis=3).sum(axis=1)).T  # [i, j]
+    del P
+    if min(r, c) == 1:
+        return np.ascontiguousarray(frob, dtype=float)
+    out = np.array(frob, dtype=float)
+    need = np.ones_like(out, dtype=bool) if skip_below is None else out > skip_below
+    ii, jj = np.nonzero(need)
+    if ii.size:
+        Mn = M[jj, :, ii, :]  # (pairs, r, c)
+        G = (np.conj(np.swapaxes(Mn, -1, -2)) @ Mn if c <= r
+             else Mn @ np.conj(np.swapaxes(Mn, -1, -2)))
+        lam = np.linalg.eigvalsh(G)[..., -1]
+        out[ii, jj] = np.sqrt(np.maximum(lam, 0.0))
+    return out
 
 
 def _kappa_block(Qf: ComplexArray, Qcf: ComplexArray,
                  skip_below: FloatArray | None = None) -> FloatArray:
-    """κ_ij at one frequency for all pairs: σ̄(Q̃_jᴴ Q_i) → array [i, j].
+    """κ_ij at one frequency for all ordered pairs: σ̄(Q̃_jᴴ Q_i) → array [i, j].
 
-    MIMO: where the Frobenius norm (an upper bound on σ̄) is ≤ skip_below,
-    that bound is returned instead of σ̄; the caller only uses such entries
-    where an upper bound suffices (the running max is already above them).
+    A whole-set reference kernel (benchmarks, tests); the table engine works
+    on row blocks of the upper triangle instead (``_kappa_sup``).
     """
-    n, q, c = Qf.shape
+    n, _, c = Qf.shape
     r = Qcf.shape[2]
     if c == 1 and r == 1:
         # SISO closed form: |det [Q_i Q_j]| = sine of the angle between the lines
         a, b = Qf[:, 0, 0], Qf[:, 1, 0]
         return np.asarray(np.abs(a[:, None] * b[None, :] - b[:, None] * a[None, :]), dtype=float)
-    # M[j, :, i, :] = Q̃_jᴴ Q_i, one GEMM for all pairs
-    M = (np.conj(Qcf).transpose(0, 2, 1).reshape(n * r, q)
-         @ Qf.transpose(1, 0, 2).reshape(q, n * c))
-    M = M.reshape(n, r, n, c).transpose(2, 0, 1, 3)  # [i, j, r, c]
-    frob = np.asarray(np.sqrt(np.sum(M.real**2 + M.imag**2, axis=(2, 3))), dtype=float)
-    if min(r, c) == 1:
-        return frob
-    out = frob.copy()
-    need = np.ones((n, n), dtype=bool) if skip_below is None else frob > skip_below
-    Mn = M[need]
-    G = np.conj(np.swapaxes(Mn, -1, -2)) @ Mn if c <= r else Mn @ np.conj(np.swapaxes(Mn, -1, -2))
-    lam = np.linalg.eigvalsh(G)[..., -1]
-    out[need] = np.sqrt(np.maximum(lam, 0.0))
+    return _mimo_kappa(Qf, Qcf, slice(0, n), slice(0, n), skip_below)
+
+
+def _block_rows(n: int, bytes_per_entry: int, max_block_bytes: int, cap: int) -> int:
+    """Rows per block so that a (rows × n) block of entries fits in max_block_bytes."""
+    return int(max(1, min(cap, n, max_block_bytes // max(1, bytes_per_entry * n))))
+
+
+def _siso_sup(a: ComplexArray, b: ComplexArray, bT: FloatArray | None, kup: FloatArray,
+              lemma: NDArray[np.bool_] | None, max_block_bytes: int,
+              tick: Callable[[int, int], None]) -> None:
+    """SISO κ-sup (and Lemma 3.3.1 masks) over the upper triangle, row block by row block.
+
+    a, b: (F, n) entries of the graph bases, frequency-major.  For each row
+    block i ∈ [i0, i1) and columns j ≥ i0 the loop over frequencies runs
+    inside the block, so every temporary is a small (rows × n) array reused
+    in place.  κ_ij = |a_i b_j − b_i a_j| is evaluated exactly as the
+    whole-set closed form.  ``lemma[i, j]`` (i < j) becomes
+    [∀ω κ_ij < b_i(ω)] or [∀ω κ_ij < b_j(ω)], with bT (F, n) = b(P̂, C_i)(ω).
+    """
+    F, n = a.shape
+    rows = _block_rows(n, SISO_BYTES_PER_ENTRY, max_block_bytes, SISO_BLOCK_ROWS)
+    for i0 in range(0, n, rows):
+        i1 = min(n, i0 + rows)
+        h, m = i1 - i0, n - i0
+        det = np.empty((h, m), dtype=complex)
+        tmp = np.empty((h, m), dtype=complex)
+        kf = np.empty((h, m))
+        km = np.zeros((h, m))
+        alive = bT is not None and lemma is not None
+        shape = (h, m) if alive else (0, 0)
+        # candidates: the pairs j > i of the block (so that dead blocks are seen as dead)
+        Li = (np.arange(i0, n)[None, :] > np.arange(i0, i1)[:, None]) if alive \
+            else np.zeros(shape, dtype=bool)
+        Lj = Li.copy()
+        tb = np.empty(shape, dtype=bool)
+        for f in range(F):
+            af, bf = a[f], b[f]
+            np.multiply(af[i0:i1, None], bf[None, i0:], out=det)
+            np.multiply(bf[i0:i1, None], af[None, i0:], out=tmp)
+            np.subtract(det, tmp, out=det)
+            np.abs(det, out=kf)
+            np.maximum(km, kf, out=km)
+            if alive and bT is not None:
+                np.less(kf, bT[f, i0:i1, None], out=tb)
+                np.logical_and(Li, tb, out=Li)
+                np.less(kf, bT[f, None, i0:], out=tb)
+                np.logical_and(Lj, tb, out=Lj)
+                if f % LEMMA_CHECK_EVERY == LEMMA_CHECK_EVERY - 1:
+                    alive = bool(Li.any() or Lj.any())
+        kup[i0:i1, i0:] = km
+        if lemma is not None:
+            lemma[i0:i1, i0:] = (Li | Lj) if alive else False
+        tick(i1 * n - (i1 * (i1 - 1)) // 2, n * (n + 1) // 2)  # pairs done, upper triangle
+
+
+def _mimo_sup(symbols: Sequence[StateSpace], omega: FloatArray, b_freq: FloatArray | None,
+              kup: FloatArray, lemma: NDArray[np.bool_] | None, max_block_bytes: int,
+              tick: Callable[[int, int], None]) -> None:
+    """MIMO κ-sup (and Lemma 3.3.1 masks) over the upper triangle.
+
+    Frequencies in natural order, bases computed per frequency block, pairs
+    in row blocks of the upper triangle so that the GEMM block and its
+    temporaries stay within ``max_block_bytes``.  The running max decides
+    the Frobenius skip exactly as the whole-set kernel does.
+    """
+    n = len(symbols)
+    q, c = symbols[0].D.shape
+    r = q - c
+    rows = _block_rows(n, 16 * (4 * r * c + 2 * c * c) + 64, max_block_bytes, MIMO_BLOCK_ROWS)
+    Li = Lj = None
+    if lemma is not None and b_freq is not None:
+        Li = np.triu(np.ones((n, n), dtype=bool), 1)  # candidates: the pairs i < j
+        Lj = Li.copy()
+    alive = Li is not None
+    for f0, f1, Qb, Qcb in _bases_blocks(symbols, omega, max_block_bytes):
+        for f in range(f0, f1):
+            Qf, Qcf = Qb[:, f - f0], Qcb[:, f - f0]
+            for i0 in range(0, n, rows):
+                i1 = min(n, i0 + rows)
+                km = kup[i0:i1, i0:]
+                kf = _mimo_kappa(Qf, Qcf, slice(i0, i1), slice(i0, n), km)
+                np.maximum(km, kf, out=km)
+                if alive and Li is not None and Lj is not None and b_freq is not None:
+                    Li[i0:i1, i0:] &= kf < b_freq[i0:i1, f, None]
+                    Lj[i0:i1, i0:] &= kf < b_freq[None, i0:, f]
+            if alive and Li is not None and Lj is not None and f % LEMMA_CHECK_EVERY == 0:
+                alive = bool(Li.any() or Lj.any())
+            tick(f + 1, omega.size)
+    if lemma is not None:
+        if alive and Li is not None and Lj is not None:
+            np.logical_or(Li, Lj, out=lemma)
+        else:
+            lemma[...] = False
+
+
+def _kappa_sup(symbols: Sequence[StateSpace], omega: FloatArray,
+               b_freq: FloatArray | None = None, *,
+               max_block_bytes: int = DEFAULT_MAX_BLOCK_BYTES,
+               tick: Callable[[int, int], None] | None = None,
+               ) -> tuple[FloatArray, NDArray[np.bool_] | None]:
+    """Grid max of κ_ij over ω for all pairs, and the Park Lemma 3.3.1 mask.
+
+    Returns (kmax, lemma): kmax symmetric, clipped to [0, 1], zero diagonal;
+    lemma[i, j] for i < j (None without b_freq) is True where κ_ij(ω) <
+    b_i(ω) at every grid point or κ_ij(ω) < b_j(ω) at every grid point.
+    ``tick(done, total)`` reports progress.
+    """
+    n = len(symbols)
+    q, c = symbols[0].D.shape
+    step: Callable[[int, int], None] = tick if tick is not None else (lambda d, t: None)
+    if c == 1 and q == 2:
+        a = np.empty((omega.size, n), dtype=complex)
+        b = np.empty((omega.size, n), dtype=complex)
+        for f0, f1, Qb, _ in _bases_blocks(symbols, omega, max_block_bytes):
+            a[f0:f1] = Qb[:, :, 0, 0].T
+            b[f0:f1] = Qb[:, :, 1, 0].T
+        bT = None if b_freq is None else np.ascontiguousarray(b_freq.T)
+        kup = np.zeros((n, n))
+        lemma = np.zeros((n, n), dtype=bool) if b_freq is not None else None
+        _siso_sup(a, b, bT, kup, lemma, max_block_bytes, step)
+    else:
+        kup = np.zeros((n, n))
+        lemma = np.zeros((n, n), dtype=bool) if b_freq is not None else None
+        _mimo_sup(symbols, omega, b_freq, kup, lemma, max_block_bytes, step)
+    _mirror_upper(kup, max_block_bytes)
+    np.minimum(kup, 1.0, out=kup)
+    np.fill_diagonal(kup, 0.0)
+    return kup, lemma
+
+
+def _mirror_upper(X: NDArray[Any], max_block_bytes: int = DEFAULT_MAX_BLOCK_BYTES) -> None:
+    """X[j, i] = X[i, j] for i < j, in place, one block of rows at a time."""
+    n = X.shape[0]
+    rows = _block_rows(n, 2 * X.itemsize + 2, max_block_bytes, n)
+    for i0 in range(0, n, rows):
+        i1 = min(n, i0 + rows)
+        lower = np.arange(n)[None, :] < np.arange(i0, i1)[:, None]
+        np.copyto(X[i0:i1], X[:, i0:i1].T, where=lower)
+
+
+def _b_freq(Ps: StateSpace, scaled: Sequence[StateSpace], omega: FloatArray,
+            stable: NDArray[np.bool_]) -> FloatArray:
+    """b(P̂, C_i)(ω) for all controllers, (n, F); −inf where (P̂, C_i) is unstable.
+
+    An unstable loop never satisfies Lemma 3.3.1, so its row is −inf, which
+    no κ is below, and its response is not computed.  (Batching the stable
+    loops by state order, as ``_complete_bases`` does, was measured no
+    faster: the cost is the per-matrix solves and SVDs either way.)
+    """
+    out = np.full((len(scaled), omega.size), -np.inf)
+    for k in np.flatnonzero(stable):
+        out[k] = b_margin_freq(Ps, scaled[int(k)], omega)
     return out
 
 
@@ -181,17 +415,23 @@ def gap_table(
     n_omega: int = 256,
     wnc_chunk: int = 50_000,
     progress: ProgressFn | None = None,
+    max_block_bytes: int = DEFAULT_MAX_BLOCK_BYTES,
 ) -> GapTable:
     """The ν-gap table of a controller set (and b(P̂, C_i) if ``plant`` is given).
 
     Scalings follow Park (3.1): controllers enter as W_i⁻¹ C W_o⁻¹ and the
     plant as W_o P̂ W_i.  ``progress(done, total)`` is called as frequencies
-    and WNC chunks complete.
+    (or, for SISO sets, blocks of rows) and WNC chunks complete.
+    ``max_block_bytes`` bounds the working memory of each block of the
+    computation (bases, κ kernel, WNC batches) beyond the n×n result arrays
+    and O(n·F) per-controller data; it changes no result.
     """
     ctrls = list(controllers)
     n = len(ctrls)
     if n == 0:
         raise ValueError("gap_table needs at least one controller")
+    if max_block_bytes < 1:
+        raise ValueError("max_block_bytes must be positive")
     names = list(ids) if ids is not None else [str(k) for k in range(n)]
     common_dt(*ctrls, *([plant] if plant is not None else []))
     scaled = [scale_controller(c, W_i, W_o) for c in ctrls]
@@ -203,68 +443,92 @@ def gap_table(
     margins: list[MarginResult] | None = None
     b_model: FloatArray | None = None
     b_freq: FloatArray | None = None
+    stable: NDArray[np.bool_] | None = None
     if plant is not None:
         margins = [b_margin(plant, c, W_i=W_i, W_o=W_o) for c in ctrls]
         b_model = np.array([r.b for r in margins])
-        Ps = scale_plant(plant, W_i, W_o)
-        b_freq = np.stack([b_margin_freq(Ps, c, om) for c in scaled])  # (n, F)
+        stable = np.array([r.stable for r in margins], dtype=bool)
+        b_freq = _b_freq(scale_plant(plant, W_i, W_o), scaled, om, stable)  # (n, F)
 
-    Q, Qc = _graph_bases(symbols, om)
-    kmax = np.zeros((n, n))
-    lemma = np.ones((n, n), dtype=bool) if b_freq is not None else None
     total = om.size + 1
-    for f in range(om.size):
-        kf = _kappa_block(Q[:, f], Qc[:, f], kmax)
-        np.maximum(kmax, kf, out=kmax)
-        if lemma is not None and b_freq is not None:
-            lemma &= kf < b_freq[:, f][:, None]
+
+    def tick(done: int, of: int) -> None:
         if progress is not None:
-            progress(f + 1, total)
-    kmax = np.minimum(np.maximum(kmax, kmax.T), 1.0)  # symmetrize rounding
-    np.fill_diagonal(kmax, 0.0)
+            progress(min(om.size, (done * om.size) // max(of, 1)), total)
+
+    kmax, lemma = _kappa_sup(symbols, om, b_freq, max_block_bytes=max_block_bytes, tick=tick)
 
     wnc = np.full((n, n), WNC_INDETERMINATE, dtype=np.int8)
     src = np.zeros((n, n), dtype=np.int8)
     np.fill_diagonal(wnc, WNC_HOLDS)
     np.fill_diagonal(src, WNC_SRC_COUNTED)
-    iu, ju = np.triu_indices(n, 1)
-    todo = np.ones(iu.size, dtype=bool)
-    if lemma is not None and margins is not None:
-        stable = np.array([r.stable for r in margins])
-        # Park Lemma 3.3.1: (P̂,C_i) stable, κ_ij(ω) < b(P̂,C_i)(ω) ∀ω, (P̂,C_j) stable ⇒ WNC.
-        by_lemma = stable[iu] & stable[ju] & (lemma[iu, ju] | lemma[ju, iu])
-        wnc[iu[by_lemma], ju[by_lemma]] = WNC_HOLDS
-        src[iu[by_lemma], ju[by_lemma]] = WNC_SRC_LEMMA
-        todo &= ~by_lemma
-    _count_wnc(symbols, iu[todo], ju[todo], wnc, src, wnc_chunk)
+    _settle_wnc(symbols, lemma, stable, wnc, src, wnc_chunk, max_block_bytes)
     # only the upper triangle was filled; mirror it
-    wnc = np.triu(wnc, 1) + np.triu(wnc, 1).T + np.diag(np.diag(wnc))
-    src = np.triu(src, 1) + np.triu(src, 1).T + np.diag(np.diag(src))
+    _mirror_upper(wnc, max_block_bytes)
+    _mirror_upper(src, max_block_bytes)
     if progress is not None:
         progress(total, total)
 
-    values = np.where(wnc == WNC_HOLDS, kmax, 1.0)
+    values = kmax.copy()
+    values[wnc != WNC_HOLDS] = 1.0
     np.fill_diagonal(values, 0.0)
     exact = (wnc == WNC_FAILS) & (src == WNC_SRC_COUNTED)
     np.fill_diagonal(exact, True)
-    return GapTable(names, ctrls, om, values, exact, kmax, wnc.astype(np.int8),
-                    src.astype(np.int8), b_model, margins, W_i, W_o)
+    return GapTable(names, ctrls, om, values, exact, kmax, wnc, src, b_model, margins, W_i, W_o)
 
 
-def _count_wnc(symbols: Sequence[StateSpace], I: NDArray[np.intp], J: NDArray[np.intp],
-               wnc: NDArray[np.int8], src: NDArray[np.int8], chunk: int) -> None:
-    """Explicit WNC by zero counting for pairs (I, J), batched by symbol orders."""
-    if I.size == 0:
+def _settle_wnc(symbols: Sequence[StateSpace], lemma: NDArray[np.bool_] | None,
+                stable: NDArray[np.bool_] | None, wnc: NDArray[np.int8],
+                src: NDArray[np.int8], chunk: int,
+                max_block_bytes: int = DEFAULT_MAX_BLOCK_BYTES) -> None:
+    """The WNC for every pair i < j: Park Lemma 3.3.1 where it applies, else counted.
+
+    Lemma 3.3.1: (P̂,C_i) stable, κ_ij(ω) < b(P̂,C_i)(ω) ∀ω, (P̂,C_j) stable ⇒ WNC
+    (``lemma`` holds the κ < b part, either way round).  Pairs go row block by
+    row block, about ``chunk`` pairs at a time, so no O(n²) index arrays exist.
+    """
+    n = len(symbols)
+    if n < 2:
         return
     order, pos, stacks = _stack_by_order([as_continuous_symbol(g) for g in symbols])
+    rows = max(1, min(n, chunk // n))
+    cols = np.arange(n)
+    for i0 in range(0, n - 1, rows):
+        i1 = min(n - 1, i0 + rows)
+        upper = cols[None, :] > np.arange(i0, i1)[:, None]
+        if lemma is not None and stable is not None:
+            by_lemma = upper & lemma[i0:i1] & stable[i0:i1, None] & stable[None, :]
+            wnc[i0:i1][by_lemma] = WNC_HOLDS
+            src[i0:i1][by_lemma] = WNC_SRC_LEMMA
+            upper &= ~by_lemma
+        I, J = np.nonzero(upper)
+        _count_wnc(order, pos, stacks, I + i0, J, wnc, src, chunk, max_block_bytes)
+
+
+def _count_wnc(order: NDArray[np.intp], pos: NDArray[np.intp],
+               stacks: dict[int, list[FloatArray]], I: NDArray[np.intp], J: NDArray[np.intp],
+               wnc: NDArray[np.int8], src: NDArray[np.int8], chunk: int,
+               max_block_bytes: int = DEFAULT_MAX_BLOCK_BYTES) -> None:
+    """Explicit WNC by zero counting for pairs (I, J), batched by symbol orders.
+
+    (order, pos, stacks) are ``_stack_by_order`` of the continuous-time symbols.
+    A batch holds at most ``chunk`` pairs, fewer if its working set (about
+    WNC_BYTES_PER_PAIR_SCALE·(k0 + k1 + m)² bytes per pair) would exceed
+    ``max_block_bytes``.
+    """
+    if I.size == 0:
+        return
     for k0 in np.unique(order[I]):
         for k1 in np.unique(order[J]):
             sel = (order[I] == k0) & (order[J] == k1)
             if not np.any(sel):
                 continue
             Ig, Jg = I[sel], J[sel]
-            for s in range(0, Ig.size, chunk):
-                Ic, Jc = Ig[s:s + chunk], Jg[s:s + chunk]
+            m = stacks[int(k0)][3].shape[2]
+            per_pair = WNC_BYTES_PER_PAIR_SCALE * (int(k0) + int(k1) + m) ** 2
+            step = max(1, min(chunk, max_block_bytes // per_pair))
+            for s in range(0, Ig.size, step):
+                Ic, Jc = Ig[s:s + step], Jg[s:s + step]
                 st, _, _ = wnc_batch(*(X[pos[Ic]] for X in stacks[int(k0)]),
                                      *(X[pos[Jc]] for X in stacks[int(k1)]))
                 wnc[Ic, Jc] = st
