@@ -1,0 +1,348 @@
+"""Durable job queue in the database (issue 6; ZENOH-QUEUE.md "The queue pattern").
+
+A job row carries status (queued | running | done | failed), attempts, max_attempts, the
+lease (owner, expiry) and a fencing token that is incremented on every claim.  Delivery is
+at-least-once; the effect is exactly-once because :meth:`JobQueue.complete` commits the
+result in the same transaction that marks the job done, and only for the current token.
+
+Claiming: PostgreSQL uses ``SELECT … FOR UPDATE SKIP LOCKED``.  SQLite has no SKIP LOCKED, so
+all queue writes in this process go through one lock per database and ``BEGIN IMMEDIATE``
+(the coordinator is the single writer).
+
+Every state change writes an ``audit_log`` row in the same transaction.  Time comes from an
+injectable clock (aware UTC datetimes).
+"""
+
+from __future__ import annotations
+
+import threading
+import weakref
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager, nullcontext
+from dataclasses import dataclass
+from datetime import UTC, datetime, timedelta
+from typing import Any
+
+from sqlalchemy import Engine, and_, or_, select
+from sqlalchemy.exc import IntegrityError
+from sqlalchemy.orm import Session, sessionmaker
+
+from ccert.service.db.models import Job, Worker, audit
+from ccert.service.db.session import begin_immediate
+
+Clock = Callable[[], datetime]
+ResultWriter = Callable[[Session, Job], "dict[str, Any] | None"]
+
+QUEUED, RUNNING, DONE, FAILED = "queued", "running", "done", "failed"
+
+
+class QueueError(RuntimeError):
+    """Base class of job-queue refusals."""
+
+
+class JobNotFoundError(QueueError):
+    pass
+
+
+class StaleLeaseError(QueueError):
+    """The caller's fencing token is not the job's current lease (expired, revoked, re-claimed
+    or never held): its result or status change is refused."""
+
+
+class DuplicateCompletionError(QueueError):
+    """The job was already completed with this same token (a retried submission)."""
+
+
+class DedupConflictError(QueueError):
+    """A job with this dedup key exists with a different kind or payload."""
+
+
+@dataclass(frozen=True)
+class ClaimedJob:
+    id: int
+    kind: str
+    payload: dict[str, Any]
+    fencing_token: int
+    attempt: int
+    max_attempts: int
+    lease_expires_at: datetime
+    campaign_id: int | None
+
+
+def _utcnow() -> datetime:
+    return datetime.now(UTC)
+
+
+def _state(job: Job) -> dict[str, Any]:
+    return {"status": job.status, "attempts": job.attempts, "fencing_token": job.fencing_token,
+            "lease_owner": job.lease_owner}
+
+
+_sqlite_locks: weakref.WeakKeyDictionary[Engine, threading.Lock] = weakref.WeakKeyDictionary()
+_sqlite_locks_guard = threading.Lock()
+
+
+def _writer_lock(engine: Engine) -> threading.Lock:
+    with _sqlite_locks_guard:
+        lock = _sqlite_locks.get(engine)
+        if lock is None:
+            lock = _sqlite_locks[engine] = threading.Lock()
+        return lock
+
+
+class JobQueue:
+    """The queue over a session factory.
+
+    ``backoff_base`` / ``backoff_max`` (seconds): after the k-th failed attempt the job waits
+    ``min(backoff_base · 2^(k-1), backoff_max)`` before it can be claimed again.
+    """
+
+    def __init__(self, session_factory: sessionmaker[Session], *, clock: Clock = _utcnow,
+                 backoff_base: float = 2.0, backoff_max: float = 600.0) -> None:
+        self._sf = session_factory
+        self._clock = clock
+        self.backoff_base = backoff_base
+        self.backoff_max = backoff_max
+        engine = session_factory.kw.get("bind")
+        if not isinstance(engine, Engine):
+            raise TypeError("session_factory must be bound to an Engine")
+        self._sqlite = engine.dialect.name == "sqlite"
+        self._lock: threading.Lock | None = _writer_lock(engine) if self._sqlite else None
+
+    # ------------------------------------------------------------------ plumbing
+
+    def now(self) -> datetime:
+        t = self._clock()
+        if t.tzinfo is None:
+            raise ValueError("the queue clock must return aware UTC datetimes")
+        return t
+
+    @contextmanager
+    def _write(self) -> Iterator[Session]:
+        """One write transaction: serialized in-process + BEGIN IMMEDIATE on SQLite."""
+        with self._lock or nullcontext(), self._sf() as s, s.begin():
+            begin_immediate(s)
+            yield s
+
+    def _locked_job(self, s: Session, job_id: int) -> Job:
+        job = s.scalars(select(Job).where(Job.id == job_id).with_for_update()).first()
+        if job is None:
+            raise JobNotFoundError(f"job {job_id} does not exist")
+        return job
+
+    def _check_lease(self, job: Job, token: int, what: str) -> None:
+        if job.status == DONE and job.completed_token == token:
+            raise DuplicateCompletionError(
+                f"job {job.id} was already completed with fencing token {token}")
+        if job.status != RUNNING or job.fencing_token != token:
+            raise StaleLeaseError(
+                f"{what} refused: job {job.id} is {job.status} with fencing token "
+                f"{job.fencing_token}, not leased under token {token}")
+
+    # ------------------------------------------------------------------ API
+
+    def enqueue(self, kind: str, payload: dict[str, Any], *, priority: int = 0,
+                max_attempts: int = 5, dedup_key: str | None = None,
+                campaign_id: int | None = None, actor: str = "coordinator") -> int:
+        """Add a job; with ``dedup_key``, an existing job with that key is returned instead."""
+        if max_attempts < 1:
+            raise ValueError("max_attempts must be at least 1")
+        with self._write() as s:
+            if dedup_key is not None:
+                found = self._by_dedup(s, dedup_key, kind, payload)
+                if found is not None:
+                    return found
+            now = self.now()
+            job = Job(kind=kind, payload=payload, priority=priority, max_attempts=max_attempts,
+                      dedup_key=dedup_key, campaign_id=campaign_id, status=QUEUED,
+                      run_after=now, created_at=now, updated_at=now)
+            try:
+                with s.begin_nested():
+                    s.add(job)
+            except IntegrityError:
+                if dedup_key is None:
+                    raise
+                found = self._by_dedup(s, dedup_key, kind, payload)
+                if found is None:
+                    raise
+                return found
+            audit(s, actor=actor, action="job.enqueue", entity="job", entity_id=job.id,
+                  after={**_state(job), "kind": kind, "priority": priority}, at=now)
+            return job.id
+
+    def _by_dedup(self, s: Session, key: str, kind: str, payload: dict[str, Any]) -> int | None:
+        job = s.scalars(select(Job).where(Job.dedup_key == key)).first()
+        if job is None:
+            return None
+        if job.kind != kind or job.payload != payload:
+            raise DedupConflictError(
+                f"dedup key {key!r} already names job {job.id} ({job.kind}) "
+                "with a different kind or payload")
+        return job.id
+
+    def claim(self, worker_id: str, kinds: Sequence[str] | None = None,
+              lease_seconds: float = 30.0) -> ClaimedJob | None:
+        """Lease the highest-priority ready job (FIFO within a priority), or ``None``.
+
+        Ready: queued and past its backoff, or running with an expired lease and attempts
+        left.  The fencing token is incremented.
+        """
+        with self._write() as s:
+            now = self.now()
+            ready = or_(
+                and_(Job.status == QUEUED, Job.run_after <= now),
+                and_(Job.status == RUNNING, Job.lease_expires_at < now,
+                     Job.attempts < Job.max_attempts))
+            q = select(Job).where(ready)
+            if kinds is not None:
+                q = q.where(Job.kind.in_(list(kinds)))
+            q = q.order_by(Job.priority.desc(), Job.id).limit(1).with_for_update(
+                skip_locked=True)
+            job = s.scalars(q).first()
+            if job is None:
+                return None
+            before = _state(job)
+            job.status = RUNNING
+            job.attempts += 1
+            job.fencing_token += 1
+            job.lease_owner = worker_id
+            expires = job.lease_expires_at = now + timedelta(seconds=lease_seconds)
+            job.updated_at = now
+            audit(s, actor=worker_id, action="job.claim", entity="job", entity_id=job.id,
+                  before=before, after=_state(job), at=now)
+            return ClaimedJob(id=job.id, kind=job.kind, payload=job.payload,
+                              fencing_token=job.fencing_token, attempt=job.attempts,
+                              max_attempts=job.max_attempts,
+                              lease_expires_at=expires,
+                              campaign_id=job.campaign_id)
+
+    def heartbeat(self, job_id: int, fencing_token: int, lease_seconds: float = 30.0) -> datetime:
+        """Extend the lease (fenced); returns the new expiry."""
+        with self._write() as s:
+            job = self._locked_job(s, job_id)
+            self._check_lease(job, fencing_token, "heartbeat")
+            now = self.now()
+            expires = job.lease_expires_at = now + timedelta(seconds=lease_seconds)
+            job.updated_at = now
+            if job.lease_owner is not None:
+                w = s.get(Worker, job.lease_owner)
+                if w is not None:
+                    w.last_seen_at = now
+            return expires
+
+    def complete(self, job_id: int, fencing_token: int,
+                 result_writer: ResultWriter | None = None) -> None:
+        """Mark the job done and commit its result in the same transaction.
+
+        ``result_writer(session, job)`` stores the result rows and may return a JSON summary
+        kept in ``jobs.result``.  If it raises, nothing is committed and the job stays
+        running.  Raises :class:`StaleLeaseError` for a token that is not the current lease
+        and :class:`DuplicateCompletionError` for a repeated completion.
+        """
+        with self._write() as s:
+            job = self._locked_job(s, job_id)
+            self._check_lease(job, fencing_token, "completion")
+            before = _state(job)
+            summary = result_writer(s, job) if result_writer is not None else None
+            now = self.now()
+            job.status = DONE
+            job.result = summary
+            job.completed_token = fencing_token
+            job.finished_at = job.updated_at = now
+            job.lease_expires_at = None
+            audit(s, actor=job.lease_owner or "unknown", action="job.complete", entity="job",
+                  entity_id=job.id, before=before, after=_state(job), at=now)
+
+    def fail(self, job_id: int, fencing_token: int, error: str) -> str:
+        """Record a failed attempt: back to the queue with backoff, or ``failed`` once
+        ``max_attempts`` is reached.  Returns the new status."""
+        with self._write() as s:
+            job = self._locked_job(s, job_id)
+            self._check_lease(job, fencing_token, "failure report")
+            now = self.now()
+            before = _state(job)
+            self._retry_or_fail(job, now, error, backoff=True)
+            audit(s, actor=job.lease_owner or "unknown", action="job.fail", entity="job",
+                  entity_id=job.id, before=before, after={**_state(job), "error": error},
+                  at=now)
+            return job.status
+
+    def release(self, job_id: int, fencing_token: int) -> None:
+        """Give a job back without counting the attempt (clean worker shutdown)."""
+        with self._write() as s:
+            job = self._locked_job(s, job_id)
+            self._check_lease(job, fencing_token, "release")
+            now = self.now()
+            before = _state(job)
+            job.status, job.attempts = QUEUED, job.attempts - 1
+            job.lease_owner, job.lease_expires_at = None, None
+            job.run_after = job.updated_at = now
+            audit(s, actor=before["lease_owner"] or "unknown", action="job.release",
+                  entity="job", entity_id=job.id, before=before, after=_state(job), at=now)
+
+    def expire_leases(self, now: datetime | None = None) -> list[int]:
+        """Return running jobs whose lease has expired to the queue (or fail them when out of
+        attempts).  Returns the affected job ids."""
+        with self._write() as s:
+            now = now or self.now()
+            jobs = s.scalars(select(Job).where(Job.status == RUNNING, Job.lease_expires_at < now)
+                             .order_by(Job.id).with_for_update(skip_locked=True)).all()
+            for job in jobs:
+                before = _state(job)
+                self._retry_or_fail(job, now, f"lease of {job.lease_owner} expired "
+                                    f"(attempt {job.attempts} of {job.max_attempts})",
+                                    backoff=False)
+                audit(s, actor="coordinator", action="job.lease_expired", entity="job",
+                      entity_id=job.id, before=before, after=_state(job), at=now)
+            return [j.id for j in jobs]
+
+    def revoke_worker(self, worker_id: str, reason: str = "worker revoked") -> list[int]:
+        """Revoke every lease ``worker_id`` holds (e.g. its liveliness token vanished) and
+        mark the worker revoked.  Returns the affected job ids."""
+        with self._write() as s:
+            now = self.now()
+            jobs = s.scalars(select(Job).where(Job.status == RUNNING,
+                                               Job.lease_owner == worker_id)
+                             .order_by(Job.id).with_for_update()).all()
+            for job in jobs:
+                before = _state(job)
+                self._retry_or_fail(job, now, f"{reason}: {worker_id} (attempt {job.attempts} "
+                                    f"of {job.max_attempts})", backoff=False)
+                audit(s, actor="coordinator", action="job.lease_revoked", entity="job",
+                      entity_id=job.id, before=before, after=_state(job), at=now)
+            w = s.get(Worker, worker_id)
+            if w is not None and w.status != "revoked":
+                audit(s, actor="coordinator", action="worker.revoke", entity="worker",
+                      entity_id=worker_id, before={"status": w.status},
+                      after={"status": "revoked", "reason": reason}, at=now)
+                w.status = "revoked"
+            return [j.id for j in jobs]
+
+    def _retry_or_fail(self, job: Job, now: datetime, error: str, *, backoff: bool) -> None:
+        job.last_error = error
+        job.lease_owner, job.lease_expires_at = None, None
+        job.updated_at = now
+        if job.attempts >= job.max_attempts:
+            job.status = FAILED
+            job.finished_at = now
+        else:
+            job.status = QUEUED
+            delay = min(self.backoff_base * 2 ** (job.attempts - 1), self.backoff_max) \
+                if backoff else 0.0
+            job.run_after = now + timedelta(seconds=delay)
+
+    def get(self, job_id: int) -> Job:
+        """A detached snapshot of the job row."""
+        with self._sf() as s:
+            job = s.get(Job, job_id)
+            if job is None:
+                raise JobNotFoundError(f"job {job_id} does not exist")
+            s.expunge(job)
+            return job
+
+    def counts(self) -> dict[str, int]:
+        from sqlalchemy import func
+
+        with self._sf() as s:
+            rows = s.execute(select(Job.status, func.count()).group_by(Job.status)).all()
+            return {str(st): int(n) for st, n in rows}

@@ -1,0 +1,323 @@
+"""Database layer: migrations on SQLite and PostgreSQL, the migrated-check, the models.
+
+Every test runs against a temporary SQLite file and a real PostgreSQL.  The PostgreSQL
+server is the one named by CCERT_TEST_DATABASE_URL (default: trust auth on 127.0.0.1:5432,
+database ``test``); each test session creates its own ``ccert_test_<random>`` databases and
+drops them at the end.  The PostgreSQL variants are skipped only if the server is unreachable.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import os
+import uuid
+from collections.abc import Callable, Iterator
+from datetime import UTC, datetime, timedelta
+
+import numpy as np
+import pytest
+from alembic.autogenerate import compare_metadata
+from alembic.runtime.migration import MigrationContext
+from sqlalchemy import Engine, func, inspect, select, text
+from sqlalchemy.engine import make_url
+from sqlalchemy.exc import IntegrityError
+from sqlalchemy.orm import Session, sessionmaker
+
+from ccert.schemas.io import SchemaError
+from ccert.service.db import (
+    AuditLog,
+    Base,
+    Campaign,
+    Controller,
+    GapTableChunk,
+    Job,
+    NotMigratedError,
+    TestBlob,
+    TestRecord,
+    current_revision,
+    ensure_migrated,
+    hash_token,
+    head_revision,
+    make_engine,
+    make_session_factory,
+    store_test_record,
+    upgrade,
+)
+from ccert.service.db.models import ApiToken
+
+PG_ADMIN_URL = os.environ.get("CCERT_TEST_DATABASE_URL",
+                              "postgresql+psycopg://postgres@127.0.0.1:5432/test")
+BACKENDS = ["sqlite", "postgresql"]
+
+
+# --------------------------------------------------------------------------- fixtures
+
+
+class PgServer:
+    """Creates throw-away databases on the test server; drops them all at the end."""
+
+    def __init__(self, admin_url: str) -> None:
+        import psycopg
+
+        self._url = make_url(admin_url).set(drivername="postgresql+psycopg")
+        self._psycopg = psycopg
+        self._created: list[str] = []
+        self._prefix = f"ccert_test_{uuid.uuid4().hex[:10]}"
+
+    def _admin(self):  # type: ignore[no-untyped-def]
+        u = self._url
+        return self._psycopg.connect(host=u.host or "127.0.0.1", port=u.port or 5432,
+                                     user=u.username or "postgres", password=u.password,
+                                     dbname=u.database or "postgres", autocommit=True,
+                                     connect_timeout=3)
+
+    def create(self) -> str:
+        name = f"{self._prefix}_{len(self._created)}"
+        with self._admin() as conn:
+            conn.execute(f'CREATE DATABASE "{name}"')
+        self._created.append(name)
+        return self._url.set(database=name).render_as_string(hide_password=False)
+
+    def drop_all(self) -> None:
+        with self._admin() as conn:
+            for name in self._created:
+                conn.execute(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
+
+
+@pytest.fixture(scope="session")
+def pg_server() -> Iterator[PgServer]:
+    try:
+        server = PgServer(PG_ADMIN_URL)
+        server._admin().close()
+    except Exception as exc:
+        pytest.skip(f"PostgreSQL not reachable at {PG_ADMIN_URL}: {exc}")
+    yield server
+    server.drop_all()
+
+
+@pytest.fixture(scope="session")
+def pg_migrated_url(pg_server: PgServer) -> str:
+    url = pg_server.create()
+    engine = make_engine(url)
+    upgrade(engine)
+    engine.dispose()
+    return url
+
+
+def _truncate_all(engine: Engine) -> None:
+    names = ", ".join(f'"{t.name}"' for t in Base.metadata.sorted_tables)
+    with engine.begin() as conn:
+        conn.execute(text(f"TRUNCATE {names} RESTART IDENTITY CASCADE"))
+
+
+@pytest.fixture(params=BACKENDS)
+def backend(request: pytest.FixtureRequest) -> str:
+    return str(request.param)
+
+
+@pytest.fixture
+def empty_url(backend: str, request: pytest.FixtureRequest, tmp_path) -> str:  # type: ignore[no-untyped-def]
+    """A URL of a fresh, empty (un-migrated) database."""
+    if backend == "sqlite":
+        return f"sqlite:///{tmp_path / 'empty.db'}"
+    server: PgServer = request.getfixturevalue("pg_server")
+    return server.create()
+
+
+@pytest.fixture
+def engine(backend: str, request: pytest.FixtureRequest, tmp_path) -> Iterator[Engine]:  # type: ignore[no-untyped-def]
+    """A migrated, empty database (SQLite: a new file; PostgreSQL: truncated)."""
+    if backend == "sqlite":
+        eng = make_engine(f"sqlite:///{tmp_path / 'ccert.db'}")
+        upgrade(eng)
+    else:
+        eng = make_engine(request.getfixturevalue("pg_migrated_url"))
+        _truncate_all(eng)
+    yield eng
+    eng.dispose()
+
+
+@pytest.fixture
+def sessions(engine: Engine) -> sessionmaker[Session]:
+    return make_session_factory(engine)
+
+
+def make_campaign(sf: Callable[[], Session], n_controllers: int = 2) -> tuple[int, list[int]]:
+    with sf() as s, s.begin():
+        c = Campaign(name="park-siso", spec={"alpha": 0.1}, alpha=0.1, strategy="park")
+        s.add(c)
+        s.flush()
+        ctrls = [Controller(campaign_id=c.id, name=f"C{i}", index=i,
+                            system={"A": [[-1.0]], "B": [[1.0]], "C": [[1.0]], "D": [[0.0]]})
+                 for i in range(n_controllers)]
+        s.add_all(ctrls)
+        s.flush()
+        return c.id, [k.id for k in ctrls]
+
+
+# --------------------------------------------------------------------------- migrations
+
+
+def test_migrations_upgrade_an_empty_database_and_match_the_models(empty_url: str) -> None:
+    eng = make_engine(empty_url)
+    try:
+        assert current_revision(eng) is None
+        upgrade(eng)
+        assert current_revision(eng) == head_revision()
+        tables = set(inspect(eng).get_table_names())
+        assert {t.name for t in Base.metadata.sorted_tables} <= tables
+        # `alembic check`: no drift between the head schema and the models
+        with eng.connect() as conn:
+            ctx = MigrationContext.configure(conn, opts={"compare_type": True})
+            assert compare_metadata(ctx, Base.metadata) == []
+        upgrade(eng)  # idempotent
+        assert ensure_migrated(eng) == head_revision()
+    finally:
+        eng.dispose()
+
+
+def test_unmigrated_database_is_refused_with_a_clear_error(empty_url: str) -> None:
+    eng = make_engine(empty_url)
+    try:
+        with pytest.raises(NotMigratedError, match=r"empty .*ccert db upgrade"):
+            ensure_migrated(eng)
+        with eng.begin() as conn:  # a database at an unknown revision is refused too
+            conn.execute(text("CREATE TABLE alembic_version (version_num VARCHAR(32))"))
+            conn.execute(text("INSERT INTO alembic_version VALUES ('deadbeef')"))
+        with pytest.raises(NotMigratedError, match="at deadbeef"):
+            ensure_migrated(eng)
+    finally:
+        eng.dispose()
+
+
+def test_sqlite_connections_use_wal_and_foreign_keys(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    eng = make_engine(f"sqlite:///{tmp_path / 'x.db'}")
+    with eng.connect() as conn:
+        assert conn.exec_driver_sql("PRAGMA journal_mode").scalar() == "wal"
+        assert conn.exec_driver_sql("PRAGMA foreign_keys").scalar() == 1
+    eng.dispose()
+
+
+def test_begin_immediate_takes_the_sqlite_write_lock_up_front(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    import sqlite3
+
+    from ccert.service.db import begin_immediate
+
+    path = tmp_path / "lock.db"
+    eng = make_engine(f"sqlite:///{path}")
+    upgrade(eng)
+    sf = make_session_factory(eng)
+    with sf() as s, s.begin():
+        begin_immediate(s)
+        s.execute(select(func.count()).select_from(Job))  # a read only, yet the lock is held
+        other = sqlite3.connect(path, timeout=0, isolation_level=None)
+        with pytest.raises(sqlite3.OperationalError, match="locked"):
+            other.execute("BEGIN IMMEDIATE")
+        other.close()
+    eng.dispose()
+
+
+# --------------------------------------------------------------------------- CLI
+
+
+def _run_cli(*argv: str) -> dict:  # type: ignore[type-arg]
+    from ccert import cmd_db
+
+    ap = argparse.ArgumentParser()
+    cmd_db.register(ap.add_subparsers(dest="command"))
+    args = ap.parse_args(list(argv))
+    out: dict = args.func(args)  # type: ignore[type-arg]
+    args.human(dict(out))  # the plain-text printer accepts it
+    return out
+
+
+def test_cli_db_check_and_upgrade(empty_url: str) -> None:
+    out = _run_cli("db", "check", "--url", empty_url)
+    assert out["current"] is None and out["at_head"] is False and out["_exit"] == 4
+    out = _run_cli("db", "upgrade", "--url", empty_url)
+    assert out["changed"] and out["from"] is None and out["to"] == head_revision()
+    out = _run_cli("db", "upgrade", "--url", empty_url)
+    assert not out["changed"] and out["at_head"]
+    out = _run_cli("db", "check", "--url", empty_url)
+    assert out["at_head"] and out["_exit"] == 0
+
+
+@pytest.mark.parametrize("url", ["mysql://x@y/z", "not a url", "sqlite:////nonexistent/dir/x.db",
+                                 "postgresql+psycopg://postgres@127.0.0.1:1/nope"])
+def test_cli_db_bad_url_is_a_one_line_schema_error(url: str) -> None:
+    with pytest.raises(SchemaError) as ei:
+        _run_cli("db", "check", "--url", url)
+    assert "\n" not in str(ei.value) and str(ei.value)
+
+
+# --------------------------------------------------------------------------- models
+
+
+def test_test_records_are_stored_once_by_sha256(sessions: sessionmaker[Session]) -> None:
+    cid, (k0, _k1) = make_campaign(sessions)
+    raw = os.urandom(4096)
+    with sessions() as s, s.begin():
+        r1, new1 = store_test_record(s, campaign_id=cid, controller_id=k0, raw=raw,
+                                     meta={"samples": 2048}, idempotency_key="upload-1")
+    with sessions() as s, s.begin():  # the same bytes uploaded again
+        r2, new2 = store_test_record(s, campaign_id=cid, controller_id=k0, raw=raw)
+    with sessions() as s, s.begin():  # the same idempotency key, even with other bytes
+        r3, new3 = store_test_record(s, campaign_id=cid, controller_id=k0, raw=b"other",
+                                     idempotency_key="upload-1")
+    assert new1 and not new2 and not new3 and r1.id == r2.id == r3.id
+    cid2, (k2, _) = make_campaign(sessions)
+    with sessions() as s, s.begin():  # another campaign: a new record, the same blob
+        r4, new4 = store_test_record(s, campaign_id=cid2, controller_id=k2, raw=raw)
+    assert new4 and r4.id != r1.id
+    with sessions() as s:
+        assert s.scalar(select(func.count()).select_from(TestBlob)) == 1
+        assert s.scalar(select(func.count()).select_from(TestRecord)) == 2
+        blob = s.get(TestBlob, hashlib.sha256(raw).hexdigest())
+        assert blob is not None and blob.content == raw and blob.size == 4096
+        n_audit = s.scalar(select(func.count()).select_from(AuditLog)
+                           .where(AuditLog.action == "test_record.create"))
+        assert n_audit == 2
+
+
+def test_gap_table_chunk_round_trips_values_and_exact_flags(
+        sessions: sessionmaker[Session]) -> None:
+    cid, _ = make_campaign(sessions)
+    rng = np.random.default_rng(0)
+    vals = rng.random((37, 53))
+    vals[3, 4] = np.nan
+    exact = rng.random((37, 53)) < 0.1
+    with sessions() as s, s.begin():
+        s.add(GapTableChunk.pack(campaign_id=cid, row_start=0, col_start=53, values=vals,
+                                 exact=exact))
+    with sessions() as s:
+        ch = s.scalars(select(GapTableChunk)).one()
+        v, e = ch.unpack()
+    assert (ch.row_stop, ch.col_stop) == (37, 106)
+    np.testing.assert_array_equal(v, vals)
+    np.testing.assert_array_equal(e, exact)
+    assert len(ch.exact_flags) == (37 * 53 + 7) // 8  # one bit per pair
+    with pytest.raises(IntegrityError), sessions() as s, s.begin():  # one row per block
+        s.add(GapTableChunk.pack(campaign_id=cid, row_start=0, col_start=53, values=vals,
+                                 exact=exact))
+
+
+def test_foreign_keys_are_enforced(sessions: sessionmaker[Session]) -> None:
+    with pytest.raises(IntegrityError), sessions() as s, s.begin():
+        s.add(Controller(campaign_id=999, name="C", index=0, system={}))
+
+
+def test_datetimes_are_aware_utc_and_json_round_trips(sessions: sessionmaker[Session]) -> None:
+    t = datetime(2024, 5, 1, 12, 0, 0, 123456, tzinfo=UTC)
+    spec = {"alpha": 0.1, "controllers": ["C0", "C1"], "nested": {"x": [1.5, None, True]}}
+    with sessions() as s, s.begin():
+        c = Campaign(name="x", spec=spec, created_at=t + timedelta(hours=0))
+        s.add(c)
+        s.add(ApiToken(token_hash=hash_token("secret"), role="team"))
+    with sessions() as s:
+        got = s.scalars(select(Campaign)).one()
+        assert got.created_at == t and got.created_at.tzinfo is not None
+        assert got.spec == spec
+        tok = s.scalars(select(ApiToken)).one()
+        assert tok.token_hash == hashlib.sha256(b"secret").hexdigest() and "secret" not in str(
+            tok.token_hash)
