@@ -1,0 +1,327 @@
+"""Zenoh transport of the coordinator: config builders and the job :class:`Dispatcher`.
+
+Facts this relies on (../shared/design/ZENOH-QUEUE.md, measured on eclipse-zenoh 1.10.2):
+config values are JSON5 text; multicast scouting is off and endpoints are explicit; no
+Zenoh calls or blocking work run in Zenoh callbacks — every entity is declared with a
+``FifoChannel`` that one of our own threads drains; replies go on concrete keys; sessions are
+closed explicitly; nothing here may be used across ``fork``.
+
+Key expressions (one deployment, :class:`ccert.schemas.messages.Keys`):
+
+- ``ccert/<deployment>/claim``   queryable: :class:`ClaimRequest` → :class:`ClaimReply`
+- ``ccert/<deployment>/result``  queryable: :class:`ResultSubmission` → :class:`ResultAck`
+- ``ccert/<deployment>/workers/<id>``  liveliness tokens of the workers
+
+A worker is served only while its liveliness token is present.  When a token disappears
+(DELETE) the worker's leases are revoked at once (``queue.revoke_worker``); a reaper thread
+calls ``queue.expire_leases`` periodically as the backstop for hung workers.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+from collections.abc import Callable, Sequence
+from datetime import datetime
+from typing import Any, Protocol
+
+import zenoh
+from pydantic import TypeAdapter, ValidationError
+from sqlalchemy.orm import Session
+
+from ccert.schemas.messages import (
+    JOB_KINDS,
+    ClaimReply,
+    ClaimRequest,
+    ErrorInfo,
+    JobAssignment,
+    JobPayload,
+    JobResult,
+    Keys,
+    MessageError,
+    ResultAck,
+    ResultSubmission,
+    decode,
+    encode,
+)
+from ccert.service.db.models import Job
+from ccert.service.queue import (
+    ClaimedJob,
+    DuplicateCompletionError,
+    JobNotFoundError,
+    StaleLeaseError,
+)
+from ccert.workers.worker import client_config
+
+__all__ = ["Dispatcher", "JobQueueLike", "ResultKindError", "client_config",
+           "default_store_result", "router_config"]
+
+log = logging.getLogger("ccert.dispatcher")
+
+_payload_adapter: TypeAdapter[Any] = TypeAdapter(JobPayload)
+
+
+# --------------------------------------------------------------------------- config
+
+
+def router_config(listen: Sequence[str], *, connect: Sequence[str] = (),
+                  scouting_delay_ms: int | None = None) -> zenoh.Config:
+    """An in-process Zenoh *router* listening on explicit endpoints, multicast scouting off.
+
+    ``scouting_delay_ms=0`` opens the router in milliseconds instead of about 0.5 s (tests).
+    ``connect`` links it to other routers.
+    """
+    if not listen:
+        raise ValueError("at least one listen endpoint is required")
+    cfg = zenoh.Config()
+    cfg.insert_json5("mode", '"router"')
+    cfg.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    if connect:
+        cfg.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    cfg.insert_json5("scouting/multicast/enabled", "false")
+    if scouting_delay_ms is not None:
+        cfg.insert_json5("scouting/delay", str(int(scouting_delay_ms)))
+    return cfg
+
+
+# --------------------------------------------------------------------------- queue
+
+
+class JobQueueLike(Protocol):
+    """What the dispatcher needs of :class:`ccert.service.queue.JobQueue`."""
+
+    def claim(self, worker_id: str, kinds: Sequence[str] | None = None,
+              lease_seconds: float = 30.0) -> ClaimedJob | None: ...
+
+    def complete(self, job_id: int, fencing_token: int,
+                 result_writer: Callable[[Session, Job], dict[str, Any] | None] | None = None
+                 ) -> None: ...
+
+    def fail(self, job_id: int, fencing_token: int, error: str) -> str: ...
+
+    def revoke_worker(self, worker_id: str, reason: str = "worker revoked") -> list[int]: ...
+
+    def expire_leases(self, now: datetime | None = None) -> list[int]: ...
+
+
+StoreResult = Callable[[Session, Job, JobResult], "dict[str, Any] | None"]
+
+
+class ResultKindError(ValueError):
+    """A submitted result does not fit its job."""
+
+
+def default_store_result(session: Session, job: Job, result: JobResult) -> dict[str, Any]:
+    """Keep the result as the job's JSON summary (``jobs.result``), in the completing
+    transaction.  Campaign-specific writers (margins, gap-table chunks) replace this."""
+    if result.kind != job.kind:
+        raise ResultKindError(f"job {job.id} is a {job.kind!r} job, the result is a "
+                              f"{result.kind!r} result")
+    return result.model_dump(mode="json")
+
+
+# --------------------------------------------------------------------------- dispatcher
+
+
+class Dispatcher:
+    """Serves claims and results for one deployment over an open session, delegating to the
+    durable queue.  ``start()`` declares the entities and starts the drain threads;
+    ``stop()`` undeclares them and joins the threads (the session stays open: the caller
+    owns and closes it)."""
+
+    def __init__(self, session: zenoh.Session, queue: JobQueueLike, keys: Keys, *,
+                 lease_seconds: float = 30.0, store_result: StoreResult = default_store_result,
+                 reap_interval: float | None = 5.0, channel_size: int = 256) -> None:
+        self.session = session
+        self.queue = queue
+        self.keys = keys
+        self.lease_seconds = lease_seconds
+        self.store_result = store_result
+        self.reap_interval = reap_interval
+        self.channel_size = channel_size
+        self._alive: set[str] = set()
+        self._alive_lock = threading.Lock()
+        self._stop = threading.Event()
+        self._entities: list[Any] = []
+        self._threads: list[threading.Thread] = []
+        self._started = False
+
+    # ------------------------------------------------------------------ lifecycle
+
+    def start(self) -> Dispatcher:
+        if self._started:
+            raise RuntimeError("dispatcher already started")
+        self._started = True
+        fifo = zenoh.handlers.FifoChannel
+        # presence first, so claims from already-connected workers are recognized
+        live = self.session.liveliness().declare_subscriber(
+            self.keys.workers, fifo(self.channel_size), history=True)
+        claim = self.session.declare_queryable(self.keys.claim, fifo(self.channel_size),
+                                               complete=True)
+        result = self.session.declare_queryable(self.keys.result, fifo(self.channel_size),
+                                                complete=True)
+        self._entities = [claim, result, live]
+        self._spawn("liveliness", self._drain, live.handler, self._on_liveliness)
+        self._spawn("claim", self._drain, claim.handler, self._on_claim)
+        self._spawn("result", self._drain, result.handler, self._on_result)
+        if self.reap_interval is not None:
+            self._spawn("reaper", self._reap)
+        return self
+
+    def stop(self) -> None:
+        """Undeclare the entities (their channels close, the drain threads end) and join."""
+        self._stop.set()
+        for ent in self._entities:
+            try:
+                ent.undeclare()
+            except zenoh.ZError:  # the session was closed first
+                pass
+        self._entities = []
+        for t in self._threads:
+            t.join(timeout=10)
+        self._threads = []
+
+    def __enter__(self) -> Dispatcher:
+        return self.start()
+
+    def __exit__(self, *_exc: object) -> None:
+        self.stop()
+
+    def alive_workers(self) -> set[str]:
+        """Workers whose liveliness token is present now."""
+        with self._alive_lock:
+            return set(self._alive)
+
+    def _spawn(self, name: str, target: Callable[..., None], *args: Any) -> None:
+        t = threading.Thread(target=target, args=args, name=f"ccert-dispatch-{name}",
+                             daemon=True)
+        t.start()
+        self._threads.append(t)
+
+    def _drain(self, handler: Any, handle: Callable[[Any], None]) -> None:
+        while True:
+            try:
+                item = handler.recv()
+            except zenoh.ZError:  # channel closed: undeclared or session closed
+                return
+            try:
+                handle(item)
+            except Exception:
+                log.exception("dispatcher: unhandled error")
+
+    def _reap(self) -> None:
+        assert self.reap_interval is not None
+        while not self._stop.wait(self.reap_interval):
+            try:
+                expired = self.queue.expire_leases()
+                if expired:
+                    log.info("leases expired: jobs %s", expired)
+            except Exception:
+                log.exception("dispatcher: expire_leases failed")
+
+    # ------------------------------------------------------------------ liveliness
+
+    def _on_liveliness(self, sample: zenoh.Sample) -> None:
+        wid = self.keys.worker_id_of(str(sample.key_expr))
+        if wid is None:
+            return
+        if sample.kind == zenoh.SampleKind.PUT:
+            with self._alive_lock:
+                self._alive.add(wid)
+            log.info("worker %s present", wid)
+            return
+        with self._alive_lock:
+            self._alive.discard(wid)
+        revoked = self.queue.revoke_worker(wid, "liveliness token vanished")
+        log.info("worker %s gone; revoked leases of jobs %s", wid, revoked)
+
+    def _is_alive(self, wid: str) -> bool:
+        with self._alive_lock:
+            return wid in self._alive
+
+    # ------------------------------------------------------------------ claims
+
+    def _on_claim(self, query: zenoh.Query) -> None:
+        with query:
+            reply = self._claim(query.payload.to_bytes() if query.payload is not None else None)
+            query.reply(self.keys.claim, encode(reply))
+
+    def _claim(self, data: bytes | None) -> ClaimReply:
+        try:
+            req = decode(data, ClaimRequest)
+        except MessageError as exc:
+            log.warning("bad claim request: %s", exc)
+            return ClaimReply(status="error", error=exc.info())
+        if not self._is_alive(req.worker_id):
+            return ClaimReply(status="error", error=ErrorInfo(
+                code="unknown-worker",
+                message=f"no liveliness token {self.keys.worker(req.worker_id)}: declare it "
+                        "before claiming"))
+        kinds = list(req.kinds) if req.kinds is not None else list(JOB_KINDS)
+        jobs: list[JobAssignment] = []
+        try:
+            while len(jobs) < req.capacity:
+                c = self.queue.claim(req.worker_id, kinds, self.lease_seconds)
+                if c is None:
+                    break
+                try:
+                    payload = _payload_adapter.validate_python(c.payload)
+                except ValidationError as err:
+                    self.queue.fail(c.id, c.fencing_token,
+                                    f"invalid job payload: {err.errors(include_url=False)[:3]}")
+                    continue
+                jobs.append(JobAssignment(job_id=c.id, lease_token=c.fencing_token,
+                                          attempt=c.attempt, lease_expires_at=c.lease_expires_at,
+                                          payload=payload))
+        except Exception as exc:
+            log.exception("claim for %s failed", req.worker_id)
+            if not jobs:
+                return ClaimReply(status="error", error=ErrorInfo(
+                    code="internal", message=f"claim failed: {type(exc).__name__}"))
+        if jobs and not self._is_alive(req.worker_id):
+            # the token vanished while we claimed: do not leave a lease with a dead worker
+            self.queue.revoke_worker(req.worker_id, "liveliness token vanished during claim")
+            return ClaimReply(status="error", error=ErrorInfo(
+                code="unknown-worker", message="liveliness token vanished during the claim"))
+        return ClaimReply(status="job", jobs=jobs) if jobs else ClaimReply(status="no-job")
+
+    # ------------------------------------------------------------------ results
+
+    def _on_result(self, query: zenoh.Query) -> None:
+        with query:
+            ack = self._result(query.payload.to_bytes() if query.payload is not None else None)
+            query.reply(self.keys.result, encode(ack))
+
+    def _result(self, data: bytes | None) -> ResultAck:
+        try:
+            sub = decode(data, ResultSubmission)
+        except MessageError as exc:
+            log.warning("bad result submission: %s", exc)
+            return ResultAck(status="error", error=exc.info())
+        jid, token = sub.job_id, sub.lease_token
+        try:
+            if sub.result is None:
+                status = self.queue.fail(jid, token, f"{sub.worker_id}: {sub.error}")
+                return ResultAck(job_id=jid, status="accepted", job_status=status)
+            result = sub.result
+
+            def writer(session: Session, job: Job) -> dict[str, Any] | None:
+                return self.store_result(session, job, result)
+
+            self.queue.complete(jid, token, writer)
+            return ResultAck(job_id=jid, status="accepted", job_status="done")
+        except StaleLeaseError as exc:
+            return ResultAck(job_id=jid, status="stale", detail=str(exc))
+        except DuplicateCompletionError as exc:
+            return ResultAck(job_id=jid, status="duplicate", job_status="done", detail=str(exc))
+        except JobNotFoundError as exc:
+            return ResultAck(job_id=jid, status="error",
+                             error=ErrorInfo(code="not-found", message=str(exc)))
+        except ResultKindError as exc:
+            return ResultAck(job_id=jid, status="error",
+                             error=ErrorInfo(code="invalid", message=str(exc)))
+        except Exception as exc:
+            log.exception("result for job %d failed", jid)
+            return ResultAck(job_id=jid, status="error", error=ErrorInfo(
+                code="internal", message=f"storing the result failed: {type(exc).__name__}"))

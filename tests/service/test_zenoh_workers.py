@@ -1,0 +1,437 @@
+"""Zenoh transport and worker processes (issue 6, item 3 and the worker side).
+
+Real Zenoh sessions on loopback with explicit endpoints (a free port per test, multicast
+off), a real in-process router running the Dispatcher, the real durable JobQueue on a
+migrated SQLite file, and real worker processes (``python -m ccert.workers.worker``, started
+with subprocess: a fresh interpreter, never a fork of this one).  Readiness is polled.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+import zenoh
+from sqlalchemy import func, select
+
+from ccert.schemas.io import load_controller_set
+from ccert.schemas.lti import from_state_space
+from ccert.schemas.messages import (
+    PROTOCOL_VERSION,
+    ClaimReply,
+    ClaimRequest,
+    GapChunkJob,
+    Keys,
+    MarginJob,
+    NugapJob,
+    ResultAck,
+    ResultSubmission,
+    SleepJob,
+    decode,
+    encode,
+)
+from ccert.service.db import AuditLog, Job, make_engine, make_session_factory, upgrade
+from ccert.service.queue import JobQueue
+from ccert.service.zenoh_transport import Dispatcher, client_config, router_config
+from ccert.workers.jobs import run_job
+from ccert.workers.worker import Worker
+from ccert.workers.worker import main as worker_main
+from tests.conftest import EXAMPLES, example
+
+REPO = Path(__file__).resolve().parents[2]
+DEPLOYMENT = "test"
+KEYS = Keys(DEPLOYMENT)
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def wait_until(pred: Callable[[], Any], timeout: float = 15.0, what: str = "condition") -> Any:
+    deadline = time.monotonic() + timeout
+    while True:
+        value = pred()
+        if value:
+            return value
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+        time.sleep(0.01)
+
+
+def sys_json(G: Any) -> dict[str, Any]:
+    return from_state_space(G).model_dump(mode="json")
+
+
+class Coordinator:
+    def __init__(self, tmp_path: Path, lease_seconds: float) -> None:
+        self.port = free_port()
+        self.endpoint = f"tcp/127.0.0.1:{self.port}"
+        self.engine = make_engine(f"sqlite:///{tmp_path / 'ccert.db'}")
+        upgrade(self.engine)
+        self.sessions = make_session_factory(self.engine)
+        self.queue = JobQueue(self.sessions)
+        self.session = zenoh.open(router_config([self.endpoint], scouting_delay_ms=0))
+        self.dispatcher = Dispatcher(self.session, self.queue, KEYS,
+                                     lease_seconds=lease_seconds, reap_interval=0.5).start()
+        self.procs: list[subprocess.Popen[bytes]] = []
+        self.logs = tmp_path
+
+    def spawn_worker(self, wid: str, *extra: str) -> subprocess.Popen[bytes]:
+        env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+        with open(self.logs / f"{wid}.log", "wb") as log:  # the child keeps its own fd
+            p = subprocess.Popen(
+                [sys.executable, "-m", "ccert.workers.worker", "--connect", self.endpoint,
+                 "--deployment", DEPLOYMENT, "--worker-id", wid, "--idle-max", "0.05", "-v",
+                 *extra], stdout=log, stderr=subprocess.STDOUT, env=env, cwd=REPO)
+        self.procs.append(p)
+        return p
+
+    def worker_log(self, wid: str) -> str:
+        return (self.logs / f"{wid}.log").read_text(errors="replace")
+
+    def wait_alive(self, *wids: str) -> None:
+        wait_until(lambda: set(wids) <= self.dispatcher.alive_workers(), 30,
+                   f"liveliness tokens of {wids}")
+
+    def job(self, jid: int) -> Job:
+        return self.queue.get(jid)
+
+    def completions(self, jid: int) -> int:
+        with self.sessions() as s:
+            return int(s.scalar(select(func.count()).select_from(AuditLog).where(
+                AuditLog.action == "job.complete", AuditLog.entity_id == str(jid))) or 0)
+
+    def close(self) -> None:
+        for p in self.procs:
+            if p.poll() is None:
+                p.kill()
+            p.wait(timeout=10)
+        self.dispatcher.stop()
+        self.session.close()
+        self.engine.dispose()
+
+
+@pytest.fixture
+def coord(tmp_path: Path) -> Iterator[Coordinator]:
+    c = Coordinator(tmp_path, lease_seconds=60.0)
+    try:
+        yield c
+    finally:
+        c.close()
+
+
+class Client:
+    """A worker impersonated in the test process (a Zenoh client session)."""
+
+    def __init__(self, endpoint: str) -> None:
+        self.session = zenoh.open(client_config([endpoint]))
+
+    def raw(self, key: str, payload: bytes) -> bytes:
+        replies = list(self.session.get(key, payload=payload, timeout=5.0,
+                                        consolidation=zenoh.ConsolidationMode.NONE))
+        assert len(replies) == 1, f"expected one reply, got {len(replies)}"
+        assert replies[0].ok is not None, replies[0].err
+        return replies[0].ok.payload.to_bytes()
+
+    def claim(self, wid: str) -> ClaimReply:
+        return decode(self.raw(KEYS.claim, encode(ClaimRequest(worker_id=wid))), ClaimReply)
+
+    def submit(self, sub: ResultSubmission) -> ResultAck:
+        return decode(self.raw(KEYS.result, encode(sub)), ResultAck)
+
+    def close(self) -> None:
+        self.session.close()
+
+
+@pytest.fixture
+def client(coord: Coordinator) -> Iterator[Client]:
+    c = Client(coord.endpoint)
+    try:
+        yield c
+    finally:
+        c.close()
+
+
+def _jobs() -> list[Any]:
+    P, C0, C1 = (example(n) for n in ("park_mimo_plant.json", "park_mimo_C0.json",
+                                      "park_mimo_C1.json"))
+    Pf, Cf = example("f100_plant.json"), example("f100_controller_nominal.json")
+    W0, W1 = example("wnc_fail_C0.json"), example("wnc_fail_C1.json")
+    _, siso = load_controller_set(EXAMPLES / "park_siso_controllers.json")
+    siso = siso[:6]
+    return [
+        MarginJob(plant=sys_json(P), controller=sys_json(C0)),
+        MarginJob(plant=sys_json(P), controller=sys_json(C1), W_i=[2.0, 0.5], W_o=[1.0, 3.0]),
+        MarginJob(plant=sys_json(Pf), controller=sys_json(Cf)),
+        NugapJob(systems=(sys_json(C0), sys_json(C1))),
+        NugapJob(systems=(sys_json(W0), sys_json(W1))),
+        GapChunkJob(controllers=[sys_json(c) for c in siso], pairs=[(0, 1), (2, 5), (3, 4)]),
+        GapChunkJob(controllers=[sys_json(c) for c in siso], pairs=[(0, 5), (1, 2)],
+                    method="grid", n_omega=64),
+    ]
+
+
+# --------------------------------------------------------------------------- (a)
+
+
+def test_two_worker_processes_complete_every_job_once_with_the_direct_results(
+        coord: Coordinator) -> None:
+    coord.spawn_worker("w1")
+    coord.spawn_worker("w2")
+    coord.wait_alive("w1", "w2")
+    payloads = [SleepJob(seconds=0.3), SleepJob(seconds=0.3), *_jobs()]
+    ids = [coord.queue.enqueue(p.kind, p.model_dump(mode="json")) for p in payloads]
+
+    wait_until(lambda: coord.queue.counts() == {"done": len(ids)}, 40, "all jobs done")
+    for jid, payload in zip(ids, payloads, strict=True):
+        job = coord.job(jid)
+        assert job.result == run_job(payload).model_dump(mode="json"), payload.kind
+        assert coord.completions(jid) == 1
+        assert job.completed_token == job.fencing_token == job.attempts == 1
+    with coord.sessions() as s:
+        claimers = set(s.scalars(select(AuditLog.actor).where(AuditLog.action == "job.claim")))
+    assert claimers == {"w1", "w2"}  # the 0.3 s jobs force both workers to take work
+    # workers stop cleanly on SIGTERM (token undeclared, session closed): exit code 0
+    for p in coord.procs:
+        p.send_signal(signal.SIGTERM)
+    assert [p.wait(timeout=15) for p in coord.procs] == [0, 0]
+    wait_until(lambda: not coord.dispatcher.alive_workers(), 10, "tokens gone")
+
+
+# --------------------------------------------------------------------------- (b)
+
+
+def test_sigkilled_worker_is_revoked_by_liveliness_and_another_completes_the_job(
+        coord: Coordinator) -> None:
+    a = coord.spawn_worker("wa")
+    coord.wait_alive("wa")
+    jid = coord.queue.enqueue("sleep", SleepJob(seconds=2.0).model_dump(mode="json"))
+    wait_until(lambda: coord.job(jid).lease_owner == "wa", 15, "wa holds the job")
+    coord.spawn_worker("wb")
+    coord.wait_alive("wb")
+
+    a.send_signal(signal.SIGKILL)
+    killed = time.monotonic()
+    wait_until(lambda: coord.job(jid).lease_owner == "wb", 10, "wb re-claims the job")
+    # the lease is 60 s: only the liveliness DELETE can explain so fast a re-claim
+    assert time.monotonic() - killed < 5.0
+    assert a.wait(timeout=5) == -signal.SIGKILL
+    wait_until(lambda: coord.job(jid).status == "done", 15, "job done")
+    job = coord.job(jid)
+    assert (job.attempts, job.fencing_token, job.completed_token) == (2, 2, 2)
+    assert job.result == {"kind": "sleep", "seconds": 2.0}
+    assert coord.completions(jid) == 1
+    with coord.sessions() as s:
+        revoked = s.scalars(select(AuditLog).where(AuditLog.action == "job.lease_revoked",
+                                                   AuditLog.entity_id == str(jid))).all()
+    assert len(revoked) == 1 and revoked[0].before is not None
+    assert revoked[0].before["lease_owner"] == "wa"
+    assert "wa" not in coord.dispatcher.alive_workers()
+
+
+# --------------------------------------------------------------------------- (c)
+
+
+def test_stale_and_duplicate_submissions_are_refused(coord: Coordinator, client: Client) -> None:
+    P, C0 = example("park_mimo_plant.json"), example("park_mimo_C0.json")
+    payload = MarginJob(plant=sys_json(P), controller=sys_json(C0))
+    jid = coord.queue.enqueue("margin", payload.model_dump(mode="json"))
+    result = run_job(payload)
+
+    # not yet present: a claim without a liveliness token is refused
+    refused = client.claim("t1")
+    assert refused.status == "error" and refused.error is not None
+    assert refused.error.code == "unknown-worker"
+
+    token = client.session.liveliness().declare_token(KEYS.worker("t1"))
+    coord.wait_alive("t1")
+    first = client.claim("t1")
+    assert first.status == "job" and first.jobs[0].job_id == jid
+    old = first.jobs[0].lease_token
+
+    # the token vanishes (as if t1 died): its lease is revoked, t2 re-claims the job
+    token.undeclare()
+    wait_until(lambda: coord.job(jid).status == "queued", 10, "lease revoked")
+    token2 = client.session.liveliness().declare_token(KEYS.worker("t2"))
+    coord.wait_alive("t2")
+    second = client.claim("t2")
+    assert second.status == "job" and second.jobs[0].job_id == jid
+    new = second.jobs[0].lease_token
+    assert new > old
+
+    late = client.submit(ResultSubmission(job_id=jid, lease_token=old, worker_id="t1",
+                                          result=result))
+    assert late.status == "stale" and late.detail
+    sub = ResultSubmission(job_id=jid, lease_token=new, worker_id="t2", result=result)
+    assert client.submit(sub).status == "accepted"
+    again = client.submit(sub)  # a retried submission (the ack was "lost")
+    assert again.status == "duplicate"
+    assert client.submit(ResultSubmission(job_id=jid, lease_token=old, worker_id="t1",
+                                          result=result)).status == "stale"
+    assert coord.completions(jid) == 1
+    assert coord.job(jid).result == result.model_dump(mode="json")
+    assert client.claim("t2").status == "no-job"
+    token2.undeclare()
+
+
+def test_a_wrong_result_kind_or_unknown_job_is_an_error_and_changes_nothing(
+        coord: Coordinator, client: Client) -> None:
+    jid = coord.queue.enqueue("sleep", SleepJob(seconds=0).model_dump(mode="json"))
+    token = client.session.liveliness().declare_token(KEYS.worker("t1"))
+    coord.wait_alive("t1")
+    lease = client.claim("t1").jobs[0].lease_token
+    wrong = run_job(NugapJob(systems=(sys_json(example("park_mimo_C0.json")),) * 2))
+    ack = client.submit(ResultSubmission(job_id=jid, lease_token=lease, worker_id="t1",
+                                         result=wrong))
+    assert ack.status == "error" and ack.error is not None and ack.error.code == "invalid"
+    assert coord.job(jid).status == "running"
+    ack = client.submit(ResultSubmission(job_id=jid + 100, lease_token=1, worker_id="t1",
+                                         error="boom"))
+    assert ack.status == "error" and ack.error is not None and ack.error.code == "not-found"
+    # a reported failure is accepted and the job goes back to the queue (with backoff)
+    ack = client.submit(ResultSubmission(job_id=jid, lease_token=lease, worker_id="t1",
+                                         error="ValueError: boom"))
+    assert (ack.status, ack.job_status) == ("accepted", "queued")
+    assert "boom" in (coord.job(jid).last_error or "")
+    token.undeclare()
+
+
+# --------------------------------------------------------------------------- (d)
+
+
+@pytest.mark.parametrize("key", [KEYS.claim, KEYS.result])
+def test_bad_messages_get_an_error_reply_and_the_dispatcher_keeps_serving(
+        coord: Coordinator, client: Client, key: str) -> None:
+    reply_type = ClaimReply if key == KEYS.claim else ResultAck
+    good: dict[str, Any] = (
+        {"protocol": PROTOCOL_VERSION, "type": "claim", "worker_id": "t1"} if key == KEYS.claim
+        else {"protocol": PROTOCOL_VERSION, "type": "result", "job_id": 1, "lease_token": 1,
+              "worker_id": "t1", "error": "x"})
+    cases: list[tuple[bytes, str]] = [
+        (b"{not json", "malformed"),
+        (b"", "malformed"),
+        (b"[1, 2]", "malformed"),
+        (b'{"protocol": NaN}', "malformed"),
+        (json.dumps({**good, "protocol": 99}).encode(), "protocol"),
+        (json.dumps({k: v for k, v in good.items() if k != "protocol"}).encode(), "protocol"),
+        (json.dumps({**good, "worker_id": "a/b*"}).encode(), "invalid"),
+        (json.dumps({**good, "surprise": 1}).encode(), "invalid"),
+    ]
+    for payload, code in cases:
+        reply = decode(client.raw(key, payload), reply_type)
+        assert reply.status == "error" and reply.error is not None, payload
+        assert reply.error.code == code, (payload, reply.error)
+        if code == "protocol":
+            assert "protocol version mismatch" in reply.error.message
+    # still serving
+    if key == KEYS.claim:
+        assert client.claim("t1").error is not None  # unknown-worker, a proper reply
+    else:
+        ack = client.submit(ResultSubmission(job_id=1, lease_token=1, worker_id="t1",
+                                             error="x"))
+        assert ack.error is not None and ack.error.code == "not-found"
+
+
+def test_worker_refused_for_a_protocol_mismatch_exits_with_a_clear_message(
+        capsys: pytest.CaptureFixture[str]) -> None:
+    """The worker side of the handshake: a coordinator speaking another version."""
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    router = zenoh.open(router_config([endpoint], scouting_delay_ms=0))
+    fake = router.declare_queryable(KEYS.claim, zenoh.handlers.FifoChannel(16), complete=True)
+
+    def serve() -> None:
+        handler = fake.handler
+        while True:
+            try:
+                q = handler.recv()
+            except zenoh.ZError:
+                return
+            with q:
+                q.reply(KEYS.claim, json.dumps({"protocol": PROTOCOL_VERSION + 1,
+                                                "type": "claim_reply", "status": "no-job"}))
+
+    t = threading.Thread(target=serve, daemon=True)
+    t.start()
+    try:
+        rc = worker_main(["--connect", endpoint, "--deployment", DEPLOYMENT,
+                          "--worker-id", "old", "--once"])
+    finally:
+        fake.undeclare()
+        t.join(5)
+        router.close()
+    assert rc == 2
+    err = capsys.readouterr().err
+    assert "refused by the coordinator" in err and "protocol version mismatch" in err
+
+
+def test_worker_retries_the_same_submission_until_it_is_acknowledged() -> None:
+    """No reply (a lost query or a coordinator restart) → the identical submission again."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    router = zenoh.open(router_config([endpoint], scouting_delay_ms=0))
+    seen: list[bytes] = []
+    fake = router.declare_queryable(KEYS.result, zenoh.handlers.FifoChannel(16), complete=True)
+
+    def serve() -> None:
+        handler = fake.handler
+        while True:
+            try:
+                q = handler.recv()
+            except zenoh.ZError:
+                return
+            with q:
+                assert q.payload is not None
+                seen.append(q.payload.to_bytes())
+                if len(seen) >= 3:  # the first two are dropped unanswered
+                    q.reply(KEYS.result, encode(ResultAck(job_id=7, status="accepted",
+                                                          job_status="done")))
+
+    t = threading.Thread(target=serve, daemon=True)
+    t.start()
+    session = zenoh.open(client_config([endpoint]))
+    try:
+        w = Worker(session, KEYS, "w1", query_timeout=1.0, idle_min=0.01, idle_max=0.05)
+        sub = ResultSubmission(job_id=7, lease_token=3, worker_id="w1",
+                               result=run_job(SleepJob(seconds=0)))
+        ack = w.submit(sub)
+    finally:
+        session.close()
+        fake.undeclare()
+        t.join(5)
+        router.close()
+    assert ack is not None and ack.status == "accepted"
+    assert seen == [encode(sub)] * 3
+
+
+def test_keys_and_configs_are_explicit() -> None:
+    assert (KEYS.claim, KEYS.result, KEYS.workers) == (
+        "ccert/test/claim", "ccert/test/result", "ccert/test/workers/*")
+    assert KEYS.worker_id_of(KEYS.worker("w-1.a")) == "w-1.a"
+    assert KEYS.worker_id_of("ccert/other/workers/w1") is None
+    with pytest.raises(ValueError):
+        Keys("a/b")
+    with pytest.raises(ValueError):
+        KEYS.worker("*")
+    r = router_config(["tcp/127.0.0.1:7447"], scouting_delay_ms=0)
+    assert json.loads(r.get_json("scouting/multicast/enabled")) is False
+    assert json.loads(r.get_json("listen/endpoints")) == ["tcp/127.0.0.1:7447"]
+    c = client_config(["tcp/127.0.0.1:7447"], lease_ms=3000)
+    assert json.loads(c.get_json("mode")) == "client"
+    assert json.loads(c.get_json("connect/endpoints")) == ["tcp/127.0.0.1:7447"]
+    assert json.loads(c.get_json("scouting/multicast/enabled")) is False
+    assert json.loads(c.get_json("transport/link/tx/lease")) == 3000
