@@ -15,7 +15,10 @@ from pydantic import TypeAdapter
 
 from .campaign import Campaign
 from .controllers import ControllerSet
+from .excitation_design import ExcitationDesignModel
 from .lti import System
+from .messages import ClaimReply, ClaimRequest, ResultAck, ResultSubmission
+from .test_record import RecordMeta
 
 JSON_DIR = Path(__file__).resolve().parent / "json"
 
@@ -36,7 +39,16 @@ def schemas() -> dict[str, dict[str, Any]]:
     camp = Campaign.model_json_schema()
     camp["$schema"] = "https://json-schema.org/draft/2020-12/schema"
     camp["title"] = "ccert campaign (campaign/1)"
-    return {"lti-system.v1.json": lti, "controller-set.v1.json": cs, "campaign.v1.json": camp}
+    out = {"lti-system.v1.json": lti, "controller-set.v1.json": cs, "campaign.v1.json": camp}
+    # wire messages between coordinator and workers, and the test-data formats
+    for name, model in (("claim-request", ClaimRequest), ("claim-reply", ClaimReply),
+                        ("result-submission", ResultSubmission), ("result-ack", ResultAck),
+                        ("test-record-meta", RecordMeta),
+                        ("excitation-design", ExcitationDesignModel)):
+        doc = model.model_json_schema()
+        doc["$schema"] = "https://json-schema.org/draft/2020-12/schema"
+        out[f"{name}.v1.json"] = doc
+    return out
 
 
 def render(doc: dict[str, Any]) -> str:
