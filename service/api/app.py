@@ -1,0 +1,167 @@
+"""``create_app(settings) -> FastAPI``: the coordinator's HTTP API, versioned under /api/v1.
+
+The lifespan opens the database and refuses to start unless it is at the Alembic head
+(``ensure_migrated``), stores the bootstrap admin token, and in embedded mode starts the
+in-process executor of campaign jobs.  Errors are JSON ``{"error": "<one line>"}``:
+400 malformed JSON, 401/403 auth, 404 unknown, 409 wrong state, 413 body too large,
+422 invalid content (naming the field), 503 a computation failed; never a traceback.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import AsyncIterator, Awaitable, Callable, MutableMapping
+from contextlib import asynccontextmanager
+from typing import Any
+
+from fastapi import FastAPI, Request
+from fastapi.encoders import jsonable_encoder
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from ccert.service.campaigns import CampaignService, ServiceError
+from ccert.service.db.session import (
+    DatabaseError,
+    ensure_migrated,
+    make_engine,
+    make_session_factory,
+)
+from ccert.service.queue import JobQueue
+from ccert.service.settings import Settings
+
+from .routers import campaigns, health, tokens
+
+log = logging.getLogger("ccert.api")
+
+Scope = MutableMapping[str, Any]
+Message = MutableMapping[str, Any]
+Receive = Callable[[], Awaitable[Message]]
+Send = Callable[[Message], Awaitable[None]]
+ASGIApp = Callable[[Scope, Receive, Send], Awaitable[None]]
+
+
+class BodyTooLarge(Exception):
+    def __init__(self, limit: int) -> None:
+        super().__init__(f"request body exceeds the limit of {limit} bytes")
+        self.limit = limit
+
+
+class BodyLimit:
+    """413 for a declared Content-Length over the limit; a streamed body is counted and cut
+    off at the limit (raising :class:`BodyTooLarge` inside the app)."""
+
+    def __init__(self, app: ASGIApp, limit: int) -> None:
+        self.app, self.limit = app, limit
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        for k, v in scope.get("headers", []):
+            if k == b"content-length":
+                try:
+                    declared = int(v)
+                except ValueError:
+                    declared = -1
+                if declared > self.limit or declared < 0:
+                    resp = JSONResponse(status_code=413 if declared > 0 else 400, content={
+                        "error": f"request body exceeds the limit of {self.limit} bytes"
+                        if declared > 0 else "invalid Content-Length"})
+                    await resp(scope, receive, send)
+                    return
+        seen = 0
+
+        async def counted() -> Message:
+            nonlocal seen
+            msg = await receive()
+            if msg["type"] == "http.request":
+                seen += len(msg.get("body", b""))
+                if seen > self.limit:
+                    raise BodyTooLarge(self.limit)
+            return msg
+
+        await self.app(scope, counted, send)
+
+
+def _one_line(errors: list[dict[str, Any]]) -> str:
+    first = errors[0]
+    loc = ".".join(str(x) for x in first.get("loc", ()) if x != "body")
+    more = f" (and {len(errors) - 1} more)" if len(errors) > 1 else ""
+    return f"{loc + ': ' if loc else ''}{first.get('msg', 'invalid')}{more}"
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    settings = settings or Settings.from_env()
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        if settings.database_url is None:
+            settings.data_dir.mkdir(parents=True, exist_ok=True)
+        engine = make_engine(settings.url)
+        try:
+            try:
+                ensure_migrated(engine)  # refuses an empty or outdated database
+            except DatabaseError as exc:
+                app.state.startup_error = str(exc)
+                log.error("refusing to start: %s", exc)
+                raise
+            sf = make_session_factory(engine)
+            service = CampaignService(sf, n_bands=settings.n_bands)
+            if settings.admin_token:
+                service.ensure_token(settings.admin_token, "admin", "bootstrap")
+            app.state.service = service
+            app.state.settings = settings
+            if settings.embedded:
+                # leases of a previous coordinator process go back to the queue at once
+                JobQueue(sf).revoke_worker("embedded", "coordinator restarted")
+                service.executor.start()
+            try:
+                yield
+            finally:
+                service.executor.stop()
+        finally:
+            engine.dispose()
+
+    app = FastAPI(
+        title="ccert coordinator", version="1",
+        description="Certification campaigns: create a campaign, follow the proposed next "
+        "test, upload test results, read decisions and the certificate. Every endpoint "
+        "except /healthz needs `Authorization: Bearer <token>` (roles team, worker, admin).",
+        lifespan=lifespan)
+
+    @app.exception_handler(ServiceError)
+    async def _service_error(_r: Request, exc: ServiceError) -> JSONResponse:
+        return JSONResponse(status_code=exc.status, content={"error": exc.message})
+
+    @app.exception_handler(RequestValidationError)
+    async def _validation(_r: Request, exc: RequestValidationError) -> JSONResponse:
+        errors = list(exc.errors())
+        if errors and errors[0].get("type") == "json_invalid":
+            return JSONResponse(status_code=400, content={
+                "error": f"malformed JSON: {errors[0].get('ctx', {}).get('error', 'invalid')}"})
+        return JSONResponse(status_code=422, content={
+            "error": _one_line(errors),
+            "detail": jsonable_encoder([{k: e[k] for k in ("type", "loc", "msg") if k in e}
+                                        for e in errors])})
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http(_r: Request, exc: StarletteHTTPException) -> JSONResponse:
+        return JSONResponse(status_code=exc.status_code, content={"error": str(exc.detail)},
+                            headers=getattr(exc, "headers", None))
+
+    @app.exception_handler(BodyTooLarge)
+    async def _too_large(_r: Request, exc: BodyTooLarge) -> JSONResponse:
+        return JSONResponse(status_code=413, content={"error": str(exc)})
+
+    @app.exception_handler(Exception)
+    async def _internal(_r: Request, exc: Exception) -> JSONResponse:
+        log.exception("internal error", exc_info=exc)
+        return JSONResponse(status_code=500, content={
+            "error": f"internal error ({type(exc).__name__}); see the coordinator log"})
+
+    app.include_router(health.router)
+    app.include_router(campaigns.router, prefix="/api/v1")
+    app.include_router(tokens.router, prefix="/api/v1")
+    app.add_middleware(BodyLimit, limit=settings.max_body_bytes)
+    return app

@@ -1,0 +1,1 @@
+"""Thin routers: they translate HTTP to the service layer (ccert.service.campaigns)."""

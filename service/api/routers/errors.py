@@ -1,0 +1,23 @@
+"""The documented error responses (every error body is ``{"error": "<one line>"}``)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from pydantic import BaseModel
+
+
+class ErrorOut(BaseModel):
+    error: str
+    detail: list[Any] | None = None
+
+
+def responses(*codes: int) -> dict[int | str, dict[str, Any]]:
+    what = {400: "malformed JSON", 401: "missing or unknown token", 403: "wrong role",
+            404: "unknown campaign", 409: "conflicting state", 413: "body too large",
+            422: "invalid content (the message names the field)",
+            503: "a computation failed"}
+    return {c: {"model": ErrorOut, "description": what[c]} for c in codes}
+
+
+AUTH = (401, 403)

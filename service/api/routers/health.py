@@ -1,0 +1,14 @@
+"""``GET /healthz``: liveness, without a token."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from fastapi import APIRouter
+
+router = APIRouter(tags=["health"])
+
+
+@router.get("/healthz", summary="liveness (no token needed)")
+def healthz() -> dict[str, Any]:
+    return {"ok": True}

@@ -1,0 +1,34 @@
+"""``POST /tokens`` (admin): create an API token for a role."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from fastapi import APIRouter
+from pydantic import BaseModel, ConfigDict, Field
+
+from ..deps import Admin, Service
+from .errors import AUTH, responses
+
+router = APIRouter(tags=["tokens"])
+
+
+class TokenIn(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    role: Literal["team", "worker", "admin"]
+    label: str | None = Field(default=None, max_length=200)
+
+
+class TokenOut(BaseModel):
+    id: int
+    role: str
+    label: str | None
+    token: str = Field(description="shown once; only its hash is stored")
+
+
+@router.post("/tokens", status_code=201, response_model=TokenOut,
+             responses=responses(400, *AUTH, 413, 422), summary="create an API token (admin)")
+def create_token(body: TokenIn, who: Admin,
+                 service: Service) -> TokenOut:
+    return TokenOut(**service.create_token(body.role, body.label, who.actor))

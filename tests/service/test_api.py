@@ -1,0 +1,455 @@
+"""The HTTP API against a real uvicorn server (a thread, socket on port 0), on SQLite and on
+a real PostgreSQL, driven only through an HTTP client.
+
+The vertical slice: Park's SISO campaign at α = 0.3 is created, precomputed in embedded
+mode, and run to the end by a client that simulates each proposed test with ``TruthLab``;
+its decisions must equal the offline ``run_campaign``'s and its certificate must verify.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import socket
+import threading
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import httpx
+import numpy as np
+import pytest
+import uvicorn
+from sqlalchemy import func, select
+
+from ccert.schemas.io import load_campaign, load_system
+from ccert.service.api import create_app
+from ccert.service.certificate import verify_certificate
+from ccert.service.db import (
+    AuditLog,
+    Campaign,
+    Controller,
+    Decision,
+    Estimate,
+    Job,
+    ModelMargin,
+    TestBlob,
+    TestRecord,
+    make_engine,
+    make_session_factory,
+    upgrade,
+)
+from ccert.service.runner import TruthLab, run_campaign
+from ccert.service.settings import Settings
+from ccert.workers.margin import scale_controller, scale_plant
+from tests.conftest import EXAMPLES
+from tests.service.test_db import PgServer, pg_server  # noqa: F401  (fixture)
+
+ADMIN = "admin-secret-token"
+ALPHA = 0.3
+API = "/api/v1"
+
+
+# --------------------------------------------------------------------------- server
+
+
+@dataclass
+class Live:
+    base: str
+    db_url: str
+    server: uvicorn.Server
+    thread: threading.Thread
+    app: Any
+
+    def client(self, token: str | None) -> httpx.Client:
+        headers = {} if token is None else {"Authorization": f"Bearer {token}"}
+        return httpx.Client(base_url=self.base + API, headers=headers, timeout=60.0)
+
+    def stop(self) -> None:
+        self.server.should_exit = True
+        self.thread.join(timeout=30)
+
+
+def start_server(settings: Settings, timeout: float = 30.0) -> Live:
+    sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    sock.bind(("127.0.0.1", 0))
+    port = sock.getsockname()[1]
+    app = create_app(settings)
+    config = uvicorn.Config(app, log_level="warning", lifespan="on", log_config=None)
+    server = uvicorn.Server(config)
+
+    def run() -> None:
+        try:
+            server.run(sockets=[sock])
+        except SystemExit:  # uvicorn exits on a failed lifespan start-up
+            pass
+        finally:
+            sock.close()
+
+    thread = threading.Thread(target=run, daemon=True)
+    thread.start()
+    deadline = time.monotonic() + timeout
+    while not server.started and thread.is_alive() and time.monotonic() < deadline:
+        time.sleep(0.02)
+    return Live(f"http://127.0.0.1:{port}", settings.url, server, thread, app)
+
+
+def migrated_url(backend: str, tmp: Path, pg: PgServer | None) -> str:
+    url = f"sqlite:///{tmp / 'ccert.db'}" if backend == "sqlite" else pg.create()  # type: ignore[union-attr]
+    engine = make_engine(url)
+    upgrade(engine)
+    engine.dispose()
+    return url
+
+
+@pytest.fixture(scope="module", params=["sqlite", "postgresql"])
+def live(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory
+         ) -> Iterator[Live]:
+    pg = request.getfixturevalue("pg_server") if request.param == "postgresql" else None
+    url = migrated_url(request.param, tmp_path_factory.mktemp("api"), pg)
+    srv = start_server(Settings(database_url=url, admin_token=ADMIN,
+                                max_body_bytes=1024 * 1024))
+    assert srv.server.started, "server did not start"
+    yield srv
+    srv.stop()
+
+
+@pytest.fixture(scope="module")
+def tokens(live: Live) -> dict[str, str]:
+    out = {"admin": ADMIN}
+    with live.client(ADMIN) as c:
+        for role in ("team", "worker"):
+            r = c.post("/tokens", json={"role": role, "label": f"test-{role}"})
+            assert r.status_code == 201, r.text
+            out[role] = r.json()["token"]
+    return out
+
+
+def row_counts(db_url: str) -> dict[str, int]:
+    engine = make_engine(db_url)
+    try:
+        with make_session_factory(engine)() as s:
+            return {m.__tablename__: int(s.scalar(select(func.count()).select_from(m)) or 0)
+                    for m in (Campaign, Controller, Job, TestRecord, TestBlob, Estimate,
+                              Decision, AuditLog)}
+    finally:
+        engine.dispose()
+
+
+def park_spec() -> dict[str, Any]:
+    spec = json.loads((EXAMPLES / "park_siso_campaign.json").read_text())
+    spec["alpha"] = ALPHA
+    return spec
+
+
+def wait_ready(c: httpx.Client, cid: int, timeout: float = 60.0) -> dict[str, Any]:
+    deadline = time.monotonic() + timeout
+    while True:
+        st = c.get(f"/campaigns/{cid}").json()
+        if st["status"] != "precomputing" or time.monotonic() > deadline:
+            return st  # type: ignore[no-any-return]
+        time.sleep(0.1)
+
+
+def edges_of(st: dict[str, Any]) -> np.ndarray:
+    return np.array([float(x) for x in st["band_edges"]])
+
+
+# --------------------------------------------------------------------------- the slice
+
+
+@pytest.fixture(scope="module")
+def finished(live: Live, tokens: dict[str, str]) -> dict[str, Any]:
+    """Park's SISO campaign run to the end through the API (create → next → test → post)."""
+    truth_doc = json.loads((EXAMPLES / "park_siso_plant_true.json").read_text())
+    truth = load_system(EXAMPLES / "park_siso_plant_true.json")
+    campaign = load_campaign(EXAMPLES / "park_siso_campaign.json")
+    ctrls = {e.id: e.system.to_state_space() for e in campaign.controller_set().controllers}
+    posted: list[dict[str, Any]] = []
+    with live.client(tokens["team"]) as c:
+        r = c.post("/campaigns", json=park_spec())
+        assert r.status_code == 201, r.text
+        cid = r.json()["id"]
+        assert r.json()["status"] == "precomputing"
+        st = wait_ready(c, cid)
+        assert st["status"] == "ready", st
+        scaling = st["scaling"]
+        W_i = None if scaling["W_i"] is None else np.diag(scaling["W_i"])
+        W_o = None if scaling["W_o"] is None else np.diag(scaling["W_o"])
+        lab = TruthLab(scale_plant(truth, W_i, W_o), edges_of(st), np.array(st["points"]))
+        index = {cid_: k for k, cid_ in enumerate(st["controller_ids"])}
+        for k in range(1, 40):
+            nxt = c.get(f"/campaigns/{cid}/next").json()
+            if nxt["done"]:
+                break
+            name = nxt["controller"]
+            test_id = f"T{k}:{name}"
+            t = lab.run_test(test_id, scale_controller(ctrls[name], W_i, W_o), index[name])
+            frf = lab.frf[test_id]
+            body = {"controller_id": name, "b_lower": t.b_lower, "b_upper": t.b_upper,
+                    "kind": t.kind, "stable": t.stable,
+                    "band_lower": None if t.band_lower is None else t.band_lower.tolist(),
+                    "points": None if t.points is None else t.points.tolist(),
+                    "point_upper": None if t.point_upper is None else t.point_upper.tolist(),
+                    "plant_frf": {"re": frf.real.tolist(), "im": frf.imag.tolist()},
+                    "evidence": {"truth": truth_doc}}
+            r = c.post(f"/campaigns/{cid}/tests", json=body)
+            assert r.status_code == 201, r.text
+            assert r.json()["test_id"] == test_id and not r.json()["duplicate"]
+            posted.append(body)
+        status = c.get(f"/campaigns/{cid}").json()
+        decisions = c.get(f"/campaigns/{cid}/decisions").json()
+        cert = c.get(f"/campaigns/{cid}/certificate")
+    return {"id": cid, "status": status, "decisions": decisions, "posted": posted,
+            "certificate": cert, "nexts": nxt}
+
+
+@pytest.fixture(scope="module")
+def offline() -> dict[str, Any]:
+    c = load_campaign(EXAMPLES / "park_siso_campaign.json").model_copy(update={"alpha": ALPHA})
+    return run_campaign(c, load_system(EXAMPLES / "park_siso_plant_true.json")).summary()
+
+
+def test_park_siso_through_the_api_matches_offline_run(finished: dict[str, Any],
+                                                       offline: dict[str, Any]) -> None:
+    st, dec = finished["status"], finished["decisions"]
+    assert st["status"] == "done" and finished["nexts"]["done"] is True
+    by = {s: sorted(d["controller"] for d in dec["controllers"] if d["outcome"] == s)
+          for s in ("certified", "rejected")}
+    assert by["certified"] == sorted(offline["certified"])
+    assert by["rejected"] == sorted(offline["rejected"])
+    assert [b["controller_id"] for b in finished["posted"]] == offline["tested"]
+    assert st["counts"] == {"controllers": 73, "tests": offline["tests"],
+                            "certified": len(offline["certified"]),
+                            "rejected": len(offline["rejected"]),
+                            "undecided": len(offline["undecided"])}
+    assert dec["counts"]["certified"] == len(offline["certified"]) > 0
+    # every decision carries its evidence
+    for d in dec["controllers"]:
+        if d["outcome"] is not None:
+            assert d["tests"] and d["inequality"] and d["bound"] == "exact"
+
+
+def test_certificate_verifies(finished: dict[str, Any]) -> None:
+    r = finished["certificate"]
+    assert r.status_code == 200, r.text
+    doc = r.json()
+    rep = verify_certificate(doc)
+    assert rep.ok, rep.failures[:5]
+    assert rep.checked > 50
+    assert doc["summary"]["tests"] == len(finished["posted"])
+
+
+def test_reupload_is_idempotent(live: Live, tokens: dict[str, str],
+                                finished: dict[str, Any]) -> None:
+    before = row_counts(live.db_url)
+    cid, body = finished["id"], finished["posted"][0]
+    with live.client(tokens["team"]) as c:
+        r = c.post(f"/campaigns/{cid}/tests", json=body)
+        assert r.status_code == 200, r.text
+        assert r.json()["duplicate"] is True
+        assert r.json()["test_id"] == f"T1:{body['controller_id']}"
+        # same content with the keys in another order and an Idempotency-Key: still one
+        r2 = c.post(f"/campaigns/{cid}/tests", content=json.dumps(dict(reversed(body.items()))),
+                    headers={"Content-Type": "application/json", "Idempotency-Key": "k1"})
+        assert r2.status_code == 200 and r2.json()["test_record_id"] == r.json()["test_record_id"]
+    after = row_counts(live.db_url)
+    for t in ("test_records", "test_blobs", "estimates", "decisions"):
+        assert after[t] == before[t], t
+
+
+def test_every_state_change_is_audited_with_its_actor(live: Live,
+                                                      finished: dict[str, Any]) -> None:
+    engine = make_engine(live.db_url)
+    with make_session_factory(engine)() as s:
+        rows = s.execute(select(AuditLog.action, AuditLog.actor)).all()
+    engine.dispose()
+    actions = {a for a, _ in rows}
+    assert {"token.create", "campaign.create", "campaign.ready", "campaign.done",
+            "test_record.create", "estimate.create", "decision.create", "job.enqueue",
+            "job.claim", "job.complete"} <= actions
+    actors = {a: who for a, who in rows}
+    assert actors["campaign.create"] == "team:test-team"
+    assert actors["token.create"] in ("bootstrap", "admin:bootstrap")
+    assert actors["test_record.create"] == "team:test-team"
+
+
+# --------------------------------------------------------------------------- auth
+
+
+def test_auth_missing_unknown_and_wrong_role(live: Live, tokens: dict[str, str]) -> None:
+    with live.client(None) as c:
+        r = c.get("/campaigns")
+        assert r.status_code == 401 and "bearer token" in r.json()["error"]
+        assert r.headers["www-authenticate"] == "Bearer"
+    with live.client("not-a-token") as c:
+        assert c.get("/campaigns").status_code == 401
+    with live.client(tokens["worker"]) as c:
+        assert c.get("/campaigns").status_code == 200  # reading is allowed to every role
+        r = c.post("/campaigns", json=park_spec())
+        assert r.status_code == 403 and "'worker' token" in r.json()["error"]
+    with live.client(tokens["team"]) as c:
+        r = c.post("/tokens", json={"role": "admin"})
+        assert r.status_code == 403
+    with httpx.Client(base_url=live.base) as c:
+        assert c.get("/healthz").json() == {"ok": True}
+
+
+# --------------------------------------------------------------------------- bad input
+
+
+def test_bad_campaigns_are_refused_and_store_nothing(live: Live, tokens: dict[str, str]
+                                                     ) -> None:
+    before = row_counts(live.db_url)
+    spec = park_spec()
+    with live.client(tokens["team"]) as c:
+        r = c.post("/campaigns", json={**spec, "alpha": 1.5})
+        assert r.status_code == 422 and r.json()["error"] == \
+            "campaign: alpha: alpha must be in [0, 1), got 1.5"
+        r = c.post("/campaigns", json={k: v for k, v in spec.items() if k != "plant"})
+        assert r.status_code == 422 and "plant" in r.json()["error"]
+        bad = {**spec, "controllers": [*spec["controllers"][:2],
+                                       {"id": "x", "system": {"type": "tf", "num": [1],
+                                                              "den": [1, 0.5], "dt": None}}]}
+        r = c.post("/campaigns", json=bad)
+        assert r.status_code == 422 and "campaign" in r.json()["error"]
+        raw = json.dumps(spec).replace('"alpha": 0.3', '"alpha": NaN')
+        r = c.post("/campaigns", content=raw, headers={"Content-Type": "application/json"})
+        assert r.status_code == 422 and "non-finite" in r.json()["error"]
+        r = c.post("/campaigns", content=b'{"plant": ', headers={
+            "Content-Type": "application/json"})
+        assert r.status_code == 400 and r.json()["error"].startswith("malformed JSON")
+        r = c.post("/campaigns", content=b"[" + b"1," * 600_000 + b"1]",
+                   headers={"Content-Type": "application/json"})
+        assert r.status_code == 413 and "limit" in r.json()["error"]
+        r = c.post("/campaigns", json=[1, 2])
+        assert r.status_code == 422
+        for r in (c.get("/campaigns/999999"), c.get("/campaigns/999999/next")):
+            assert r.status_code == 404 and "does not exist" in r.json()["error"]
+    assert row_counts(live.db_url) == before
+
+
+def test_bad_test_results_are_refused_and_store_nothing(live: Live, tokens: dict[str, str],
+                                                        finished: dict[str, Any]) -> None:
+    cid, good = finished["id"], finished["posted"][0]
+    before = row_counts(live.db_url)
+    cases = [
+        ({**good, "controller_id": "nope"}, 422, "controller_id"),
+        ({**good, "b_lower": 0.9, "b_upper": 0.1}, 422, "exceeds b_upper"),
+        ({**good, "band_lower": [0.5]}, 422, "band_lower"),
+        ({**good, "kind": "guess"}, 422, "kind"),
+        ({**good, "evidence": {"x": float("nan")}}, 422, "non-finite"),
+        ({**good, "plant_frf": {"re": [[[1.0]]], "im": [[[0.0]]]}}, 422, "plant_frf"),
+        ({k: v for k, v in good.items() if k != "stable"}, 422, "stable"),
+    ]
+    with live.client(tokens["team"]) as c:
+        for body, code, word in cases:
+            raw = json.dumps(body)  # allows NaN, as a careless client would send it
+            r = c.post(f"/campaigns/{cid}/tests", content=raw,
+                       headers={"Content-Type": "application/json"})
+            assert r.status_code == code, (word, r.text)
+            assert word in r.json()["error"], (word, r.json())
+            assert "Traceback" not in r.text
+        r = c.post("/campaigns/999999/tests", json=good)
+        assert r.status_code == 404
+    with live.client(tokens["worker"]) as c:
+        assert c.post(f"/campaigns/{cid}/tests", json=good).status_code == 403
+    assert row_counts(live.db_url) == before
+
+
+def test_openapi_documents_the_endpoints(live: Live) -> None:
+    with httpx.Client(base_url=live.base) as c:
+        doc = c.get("/openapi.json").json()
+    paths = doc["paths"]
+    for p in ("/campaigns", "/campaigns/{campaign_id}", "/campaigns/{campaign_id}/next",
+              "/campaigns/{campaign_id}/tests", "/campaigns/{campaign_id}/decisions",
+              "/campaigns/{campaign_id}/certificate", "/tokens"):
+        assert API + p in paths
+    post = paths[API + "/campaigns/{campaign_id}/tests"]["post"]
+    assert {"400", "401", "403", "404", "413", "422"} <= set(post["responses"])
+
+
+# --------------------------------------------------------------------------- start-up
+
+
+@pytest.mark.parametrize("backend", ["sqlite", "postgresql"])
+def test_unmigrated_database_refuses_to_start(backend: str, tmp_path: Path,
+                                              request: pytest.FixtureRequest,
+                                              caplog: pytest.LogCaptureFixture) -> None:
+    if backend == "sqlite":
+        url = f"sqlite:///{tmp_path / 'empty.db'}"
+    else:
+        url = request.getfixturevalue("pg_server").create()
+    with caplog.at_level(logging.ERROR):
+        srv = start_server(Settings(database_url=url, admin_token=ADMIN))
+        srv.thread.join(timeout=30)
+    assert not srv.server.started
+    assert not srv.thread.is_alive()
+    error = srv.app.state.startup_error
+    assert "is empty (no migrations applied), not at the schema head" in error
+    assert "ccert db upgrade" in error
+    assert "refusing to start" in caplog.text
+
+
+@pytest.mark.parametrize("backend", ["sqlite", "postgresql"])
+def test_restart_mid_campaign_loses_nothing(backend: str, tmp_path: Path,
+                                            request: pytest.FixtureRequest) -> None:
+    """A coordinator that died holding the precompute lease: the restarted one revokes the
+    stale lease, finishes the job once, and the campaign continues where it was."""
+    from ccert.service.queue import JobQueue
+
+    pg = request.getfixturevalue("pg_server") if backend == "postgresql" else None
+    url = migrated_url(backend, tmp_path, pg)
+    # 1. a coordinator without the embedded executor accepts the campaign, then "dies"
+    #    while its embedded worker holds the precompute job (claimed, never completed)
+    srv = start_server(Settings(database_url=url, admin_token=ADMIN, embedded=False))
+    with srv.client(ADMIN) as c:
+        cid = c.post("/campaigns", json=park_spec()).json()["id"]
+    srv.stop()
+    engine = make_engine(url)
+    claimed = JobQueue(make_session_factory(engine)).claim("embedded", lease_seconds=3600)
+    assert claimed is not None and claimed.campaign_id == cid
+    # 2. restart: the campaign is precomputed once and runs on
+    srv = start_server(Settings(database_url=url, admin_token=ADMIN))
+    try:
+        with srv.client(ADMIN) as c:
+            st = wait_ready(c, cid)
+            assert st["status"] == "ready", st
+            assert st["precompute"]["attempts"] == 2 and st["jobs"] == {"done": 1}
+            first = c.get(f"/campaigns/{cid}/next").json()
+    finally:
+        srv.stop()
+    # 3. and again: the same proposal from the stored facts, nothing duplicated
+    srv = start_server(Settings(database_url=url, admin_token=ADMIN))
+    try:
+        with srv.client(ADMIN) as c:
+            assert c.get(f"/campaigns/{cid}/next").json() == first
+            assert c.get(f"/campaigns/{cid}").json()["counts"]["controllers"] == 73
+    finally:
+        srv.stop()
+    with make_session_factory(engine)() as s:
+        assert s.scalar(select(func.count()).select_from(Controller)) == 73
+        n_pre = s.scalar(select(func.count()).select_from(Job)
+                         .where(Job.kind == "campaign.precompute"))
+        assert n_pre == 1
+        assert s.scalar(select(func.count()).select_from(ModelMargin)) == 73
+    engine.dispose()
+
+
+def test_python_client(live: Live, tokens: dict[str, str], finished: dict[str, Any]) -> None:
+    from ccert.client import ApiError, Client
+
+    cid = finished["id"]
+    with Client(live.base, tokens["team"]) as cl:
+        assert any(c["id"] == cid for c in cl.campaigns())
+        assert cl.wait_ready(cid)["status"] == "done"
+        assert cl.next(cid)["done"] is True
+        assert cl.upload(cid, finished["posted"][0])["duplicate"] is True
+        assert cl.decisions(cid)["counts"] == finished["decisions"]["counts"]
+        assert verify_certificate(cl.certificate(cid)).ok
+        with pytest.raises(ApiError) as err:
+            cl.status(999999)
+        assert err.value.status == 404 and "does not exist" in err.value.message
