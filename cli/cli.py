@@ -24,9 +24,17 @@ from ccert.workers.lti import IncompatibleSystemsError
 # register(subparsers), and sets defaults func(args) -> dict (the --json
 # output) and optionally human(out) -> None (the plain-text output).
 def _command_modules() -> list[Any]:
-    from ccert import cmd_certify, cmd_db, cmd_estimate, cmd_report, cmd_scale, cmd_serve
+    from ccert import (
+        cmd_certify,
+        cmd_db,
+        cmd_demo,
+        cmd_estimate,
+        cmd_report,
+        cmd_scale,
+        cmd_serve,
+    )
 
-    return [cmd_certify, cmd_estimate, cmd_scale, cmd_report, cmd_db, cmd_serve]
+    return [cmd_certify, cmd_estimate, cmd_scale, cmd_report, cmd_db, cmd_serve, cmd_demo]
 
 EXIT_BAD_INPUT = 2
 EXIT_NUMERICAL = 3

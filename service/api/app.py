@@ -164,4 +164,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(campaigns.router, prefix="/api/v1")
     app.include_router(tokens.router, prefix="/api/v1")
     app.add_middleware(BodyLimit, limit=settings.max_body_bytes)
+    from .dashboard import mount_dashboard
+
+    mount_dashboard(app)  # the static dashboard at / (its data calls carry the token)
     return app

@@ -19,7 +19,17 @@ DEFAULT_URL = "sqlite:///ccert.db"
 SQLITE_BUSY_TIMEOUT_MS = 30_000
 _BEGIN_OPTION = "ccert_sqlite_begin"
 
-MIGRATIONS_DIR = Path(__file__).resolve().parents[2] / "migrations"
+def _migrations_dir() -> Path:
+    """The Alembic scripts: shipped as the package ccert.migrations (migrations/ in the tree)."""
+    try:
+        import ccert.migrations as shipped
+
+        return Path(shipped.__file__).resolve().parent
+    except ImportError:  # running from a source tree without the package mapping
+        return Path(__file__).resolve().parents[2] / "migrations"
+
+
+MIGRATIONS_DIR = _migrations_dir()
 
 
 class DatabaseError(RuntimeError):

@@ -1,0 +1,431 @@
+"""``ccert demo``: the whole system end to end on one machine, in one command.
+
+    ccert demo [--json] [--campaign FILE --truth FILE] [--alpha A] [--out DIR] [--keep]
+
+It starts the embedded coordinator (SQLite in a temporary directory, migrations applied,
+a real uvicorn server on 127.0.0.1 on a free port, precompute jobs run by the embedded
+executor in-process; no Zenoh workers are started), creates the campaign through the HTTP
+API with a team token, waits for the precomputation and then plays the test team: it asks
+for the next test, simulates it against the truth plant (``TruthLab``), uploads the
+result, and repeats until the campaign is done.  It ends with a summary, the report
+directory and the result of verifying the certificate fetched from the API.
+
+The report is regenerated offline (``run_campaign`` on the same campaign, α and truth);
+its decisions are compared with the API's (``offline_match``).  Default: Park's SISO
+campaign (examples/park_siso_campaign.json) at α = 0.3 with its truth plant.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import socket
+import sys
+import tempfile
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from ccert.schemas.io import SchemaError, load_system, parse_campaign, read_document
+
+DEFAULT_ALPHA = 0.3
+DEFAULT_CAMPAIGN = "park_siso_campaign.json"
+DEFAULT_TRUTH = "park_siso_plant_true.json"
+EXECUTOR = "embedded executor (no remote workers)"
+PRECOMPUTE_TIMEOUT = 110.0
+
+
+def register(sub: Any) -> None:
+    d = sub.add_parser("demo", help="run a whole campaign end to end through the embedded "
+                       "service (HTTP API, simulated lab, report, certificate check)")
+    d.add_argument("--campaign", metavar="FILE",
+                   help=f"campaign file (default: examples/{DEFAULT_CAMPAIGN})")
+    d.add_argument("--truth", metavar="FILE",
+                   help="truth plant standing in for the lab (required with --campaign)")
+    d.add_argument("--alpha", type=float,
+                   help=f"override the campaign's α (default campaign: {DEFAULT_ALPHA})")
+    d.add_argument("--out", default="ccert-demo-report", metavar="DIR",
+                   help="report directory (default ./ccert-demo-report)")
+    d.add_argument("--keep", action="store_true",
+                   help="leave the service running afterwards and print its URL and token")
+    d.add_argument("--json", action="store_true")
+    d.set_defaults(func=cmd_demo, human=print_demo)
+
+
+# --------------------------------------------------------------------------- inputs
+
+
+def _examples_dir() -> Path:
+    for base in (Path(__file__).resolve().parents[1], Path.cwd()):
+        if (base / "examples" / DEFAULT_CAMPAIGN).is_file():
+            return base / "examples"
+    raise SchemaError(f"cannot find examples/{DEFAULT_CAMPAIGN}; pass --campaign and --truth")
+
+
+def _inputs(args: argparse.Namespace
+            ) -> tuple[str, dict[str, Any], Any, Any, dict[str, Any]]:
+    """(campaign path, its data with α applied, the Campaign, truth system, truth doc)."""
+    if args.campaign is None:
+        if args.truth is not None:
+            raise SchemaError("--truth needs --campaign")
+        ex = _examples_dir()
+        cpath, tpath = str(ex / DEFAULT_CAMPAIGN), str(ex / DEFAULT_TRUTH)
+        alpha: float | None = DEFAULT_ALPHA if args.alpha is None else args.alpha
+    else:
+        if args.truth is None:
+            raise SchemaError("--campaign needs --truth (the plant standing in for the lab)")
+        cpath, tpath, alpha = args.campaign, args.truth, args.alpha
+    data = read_document(cpath)
+    if not isinstance(data, dict):
+        raise SchemaError(f"{cpath}: a campaign must be a JSON object")
+    if alpha is not None:
+        if not 0.0 < alpha < 1.0:
+            raise SchemaError(f"--alpha: {alpha:g} is not in (0, 1)")
+        data = {**data, "alpha": alpha}
+    campaign = parse_campaign(data, cpath)
+    truth = load_system(tpath)
+    truth_doc = read_document(tpath)
+    if not isinstance(truth_doc, dict):
+        raise SchemaError(f"{tpath}: a system must be a JSON object")
+    return cpath, data, campaign, truth, truth_doc
+
+
+# --------------------------------------------------------------------------- server
+
+
+class _Server:
+    """A real uvicorn server in a daemon thread, on a socket bound to 127.0.0.1:0."""
+
+    def __init__(self, settings: Any) -> None:
+        import uvicorn
+
+        from ccert.service.api import create_app
+
+        self._sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        self._sock.bind(("127.0.0.1", 0))
+        self.port = int(self._sock.getsockname()[1])
+        self.url = f"http://127.0.0.1:{self.port}"
+        config = uvicorn.Config(create_app(settings), log_level="warning", lifespan="on",
+                                log_config=None)
+        self.server = uvicorn.Server(config)
+        self.thread = threading.Thread(target=self._run, name="ccert-demo-api", daemon=True)
+
+    def _run(self) -> None:
+        try:
+            self.server.run(sockets=[self._sock])
+        except SystemExit:  # uvicorn exits on a failed lifespan start-up
+            pass
+        finally:
+            self._sock.close()
+
+    def start(self, timeout: float = 30.0) -> None:
+        self.thread.start()
+        deadline = time.monotonic() + timeout
+        while (not self.server.started and self.thread.is_alive()
+               and time.monotonic() < deadline):
+            time.sleep(0.02)
+        if not self.server.started:
+            self.stop()
+            raise RuntimeError("the demo's API server did not start")
+
+    def stop(self) -> None:
+        self.server.should_exit = True
+        if self.thread.is_alive():
+            self.thread.join(timeout=30)
+
+
+def _prepare_db(data_dir: Path) -> tuple[Any, str]:
+    """Settings for SQLite under data_dir, migrations applied, and a new team token."""
+    from ccert.service.campaigns import CampaignService
+    from ccert.service.db.session import (
+        ensure_migrated,
+        make_engine,
+        make_session_factory,
+        upgrade,
+    )
+    from ccert.service.settings import Settings
+
+    settings = Settings(data_dir=data_dir)
+    engine = make_engine(settings.url)
+    try:
+        upgrade(engine)
+        ensure_migrated(engine)
+        token = CampaignService(make_session_factory(engine)).create_token(
+            "team", "ccert demo", "cli:demo")["token"]
+    finally:
+        engine.dispose()
+    return settings, str(token)
+
+
+# --------------------------------------------------------------------------- progress
+
+
+class _Progress:
+    """Live progress on stderr (rich) when shown; otherwise silent."""
+
+    def __init__(self, show: bool) -> None:
+        self.show = show
+        self._bar: Any = None
+        self._task: Any = None
+
+    def __enter__(self) -> _Progress:
+        if self.show:
+            from rich.console import Console
+            from rich.progress import (
+                BarColumn,
+                MofNCompleteColumn,
+                Progress,
+                SpinnerColumn,
+                TextColumn,
+                TimeElapsedColumn,
+            )
+
+            self._bar = Progress(SpinnerColumn(), TextColumn("{task.description}"),
+                                 BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                                 console=Console(stderr=True), transient=True)
+            self._bar.__enter__()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self._bar is not None:
+            self._bar.__exit__(*exc)
+
+    def line(self, text: str) -> None:
+        if self._bar is not None:
+            self._bar.console.print(text, highlight=False)
+
+    def phase(self, text: str, total: int | None) -> None:
+        if self._bar is None:
+            return
+        if self._task is not None:
+            self._bar.remove_task(self._task)
+        self._task = self._bar.add_task(text, total=total)
+
+    def update(self, text: str, completed: int) -> None:
+        if self._bar is not None and self._task is not None:
+            self._bar.update(self._task, description=text, completed=completed)
+
+
+# --------------------------------------------------------------------------- the demo
+
+
+def _counts_text(counts: dict[str, Any]) -> str:
+    return (f"certified {counts['certified']}, rejected {counts['rejected']}, "
+            f"undecided {counts['undecided']}")
+
+
+def _lab_loop(c: Any, cid: int, st: dict[str, Any], campaign: Any, truth: Any,
+              truth_doc: dict[str, Any], prog: _Progress) -> list[dict[str, Any]]:
+    """next → TruthLab test → upload, until the API says done.  Returns the tests run."""
+    import numpy as np
+
+    from ccert.service.runner import TruthLab
+    from ccert.workers.margin import scale_controller, scale_plant
+
+    ctrls = {e.id: e.system.to_state_space() for e in campaign.controller_set().controllers}
+    sc = st["scaling"] or {"W_i": None, "W_o": None}
+    W_i = None if sc["W_i"] is None else np.diag(sc["W_i"])
+    W_o = None if sc["W_o"] is None else np.diag(sc["W_o"])
+    edges = np.array([float(x) for x in st["band_edges"]])
+    lab = TruthLab(scale_plant(truth, W_i, W_o), edges, np.array(st["points"]))
+    index = {name: k for k, name in enumerate(st["controller_ids"])}
+    n = len(index)
+    prog.phase(f"tests: {_counts_text(st['counts'])}", n)
+    done_tests: list[dict[str, Any]] = []
+    for k in range(1, n + 2):
+        nxt = c.next(cid)
+        if nxt["done"]:
+            return done_tests
+        name = nxt["controller"]
+        test_id = f"T{k}:{name}"
+        t = lab.run_test(test_id, scale_controller(ctrls[name], W_i, W_o), index[name])
+        frf = lab.frf[test_id]
+        body = {"controller_id": name, "b_lower": t.b_lower, "b_upper": t.b_upper,
+                "kind": t.kind, "stable": t.stable,
+                "band_lower": None if t.band_lower is None else t.band_lower.tolist(),
+                "points": None if t.points is None else t.points.tolist(),
+                "point_upper": None if t.point_upper is None else t.point_upper.tolist(),
+                "plant_frf": {"re": frf.real.tolist(), "im": frf.imag.tolist()},
+                "evidence": {"truth": truth_doc}}
+        c.upload(cid, body, idempotency_key=f"demo-{cid}-{test_id}")
+        counts = c.status(cid)["counts"]
+        done_tests.append({"test": test_id, "controller": name, "b_lower": t.b_lower,
+                           "b_upper": t.b_upper})
+        prog.line(f"  {test_id}  b ∈ [{t.b_lower:.4f}, {t.b_upper:.4f}]  →  certified "
+                  f"{counts['certified']}, rejected {counts['rejected']}")
+        prog.update(f"tests: {_counts_text(counts)}",
+                    counts["certified"] + counts["rejected"])
+    raise RuntimeError(f"campaign {cid} not done after {n + 1} tests")
+
+
+def _run(args: argparse.Namespace, show: bool) -> dict[str, Any]:
+    from ccert.client import ApiError, Client
+    from ccert.service.certificate import verify_certificate
+    from ccert.service.report import write_report
+    from ccert.service.runner import CampaignError, run_campaign
+
+    cpath, data, campaign, truth, truth_doc = _inputs(args)
+    t0 = time.monotonic()
+    tmp = Path(tempfile.mkdtemp(prefix="ccert-demo-"))
+    server: _Server | None = None
+    keep_dir = False
+    try:
+        with _Progress(show) as prog:
+            prog.line(f"ccert demo: {campaign.name or cpath}, α = {campaign.alpha:g}")
+            prog.line(f"  database: SQLite in {tmp} (migrations applied)")
+            settings, token = _prepare_db(tmp)
+            server = _Server(settings)
+            server.start()
+            prog.line(f"  API: {server.url}/api/v1  ·  jobs: {EXECUTOR}")
+            with Client(server.url, token) as c:
+                try:
+                    cid = c.create_campaign(data)
+                except ApiError as exc:
+                    raise SchemaError(f"{cpath}: the API refused the campaign: "
+                                      f"{exc.message}") from None
+                prog.line(f"  campaign {cid} created; precomputing (ν-gap table, model "
+                          "margins, bands)")
+                prog.phase("precompute", None)
+                t_pre = time.monotonic()
+                try:
+                    st = c.wait_ready(cid, timeout=PRECOMPUTE_TIMEOUT, poll=0.1)
+                except ApiError as exc:
+                    raise SchemaError(f"{cpath}: precomputation failed: {exc.message}"
+                                      ) from None
+                pre_s = time.monotonic() - t_pre
+                prog.line(f"  precompute done in {pre_s:.1f} s: jobs {st['jobs']}")
+                tests = _lab_loop(c, cid, st, campaign, truth, truth_doc, prog)
+                st = c.status(cid)
+                decisions = c.decisions(cid)
+                cert = c.certificate(cid)
+            prog.line(f"  campaign {st['status']} after {len(tests)} tests; "
+                      "verifying the certificate")
+            rep = verify_certificate(cert)
+            prog.phase("report (regenerated offline from the same inputs)", None)
+            try:
+                run = run_campaign(campaign, truth, n_bands=settings.n_bands)
+            except CampaignError as exc:
+                raise SchemaError(f"{cpath}: {exc}") from None
+            out_dir = Path(args.out)
+            try:
+                report = write_report(run, campaign, out_dir)
+                (out_dir / "certificate.json").write_text(
+                    json.dumps(cert, indent=1, ensure_ascii=False) + "\n")
+            except OSError as exc:
+                raise SchemaError(f"{args.out}: cannot write the report: {exc.strerror}"
+                                  ) from None
+        off = run.summary()
+        api_by = {s: sorted(d["controller"] for d in decisions["controllers"]
+                            if d["outcome"] == s) for s in ("certified", "rejected")}
+        counts = st["counts"]
+        out: dict[str, Any] = {
+            "campaign": campaign.name or cpath, "campaign_id": cid,
+            "alpha": campaign.alpha, "strategy": st["strategy"],
+            "controllers": counts["controllers"], "tests": counts["tests"],
+            "certified": counts["certified"], "rejected": counts["rejected"],
+            "undecided": counts["undecided"], "status": st["status"],
+            "tested": [t["controller"] for t in tests],
+            "verified": rep.ok, "checked": rep.checked, "verify_failures": rep.failures[:20],
+            "report": str(report.resolve()), "certificate": str(
+                (out_dir / "certificate.json").resolve()),
+            "report_source": "regenerated offline (run_campaign) from the same campaign, "
+                             "alpha and truth",
+            "offline_match": (api_by["certified"] == sorted(off["certified"])
+                              and api_by["rejected"] == sorted(off["rejected"])
+                              and [t["controller"] for t in tests] == off["tested"]),
+            "executor": EXECUTOR, "precompute_seconds": round(pre_s, 2),
+            "seconds": round(time.monotonic() - t0, 2),
+        }
+        if args.keep:
+            keep_dir = True
+            out["url"] = server.url + "/api/v1"
+            out["token"] = token
+            out["data_dir"] = str(tmp)
+            _keep_serving(args, out)
+        out["_exit"] = 0 if rep.ok else 4
+        return out
+    finally:
+        if server is not None:
+            server.stop()
+        if not keep_dir:
+            shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _keep_serving(args: argparse.Namespace, out: dict[str, Any]) -> None:
+    """Print the result now, then serve until Ctrl-C (main() then prints one line)."""
+    if args.json:
+        json.dump(out, sys.stdout, allow_nan=False)
+        sys.stdout.write("\n")
+    else:
+        print_demo(out)
+    print(f"service kept running: {out['url']}  (docs: {out['url'][:-len('/api/v1')]}/docs)",
+          file=sys.stderr)
+    print(f"team token: {out['token']}", file=sys.stderr)
+    print(f"data directory (kept): {out['data_dir']}", file=sys.stderr)
+    print("press Ctrl-C (or send SIGTERM) to stop", file=sys.stderr)
+    sys.stdout.flush()
+    import signal
+
+    def _term(_sig: int, _frame: object) -> None:
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, _term)  # `kill` stops it like Ctrl-C
+    try:
+        while True:
+            time.sleep(3600)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    # the result was printed above; after the stop, print only a short line
+    args.json = False
+    args.human = _print_stopped
+
+
+def _print_stopped(_out: dict[str, Any]) -> None:
+    print("service stopped", file=sys.stderr)
+
+
+def cmd_demo(args: argparse.Namespace) -> dict[str, Any]:
+    show = not args.json and sys.stderr.isatty()
+    return _run(args, show)
+
+
+def print_demo(out: dict[str, Any]) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(title=f"ccert demo: {out['campaign']} (α = {out['alpha']:g}, "
+                  f"strategy {out['strategy']})")
+    table.add_column("", style="bold")
+    table.add_column("", justify="right")
+    rows: list[tuple[str, str]] = [
+        ("controllers", str(out["controllers"])),
+        ("tests", str(out["tests"])),
+        ("certified", str(out["certified"])),
+        ("rejected", str(out["rejected"])),
+        ("undecided", str(out["undecided"])),
+        ("campaign status", str(out["status"])),
+        ("jobs", str(out["executor"])),
+        ("same decisions as offline run", "yes" if out["offline_match"] else "NO"),
+        ("time", f"{out['seconds']:.1f} s"),
+    ]
+    for k, v in rows:
+        table.add_row(k, v)
+    table.show_header = False
+    Console(soft_wrap=True).print(table)
+    print(f"tested: {', '.join(out['tested']) or 'none'}")
+    print(f"report: {out['report']}  ({out['report_source']})")
+    print(f"certificate: {out['certificate']}")
+    show: Callable[[str], None] = print
+    if out["verified"]:
+        show(f"ccert verify: certificate verified ({out['checked']} numbers and inequalities "
+             "recomputed)")
+    else:
+        show(f"ccert verify: certificate REJECTED ({len(out['verify_failures'])} failures)")
+        for f in out["verify_failures"]:
+            show(f"  {f}")

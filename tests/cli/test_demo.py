@@ -1,0 +1,75 @@
+"""``ccert demo`` end to end: a real server, the simulated lab loop through the HTTP API, the
+report and the certificate check, in a subprocess from a clean temporary directory."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from ccert.schemas.io import load_campaign, load_system
+from ccert.service.runner import run_campaign
+from tests.conftest import EXAMPLES
+
+ALPHA = 0.3
+
+
+def demo(*args: str, cwd: Path) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "ccert", "demo", *args], capture_output=True,
+                          text=True, timeout=180, cwd=cwd)
+
+
+@pytest.fixture(scope="module")
+def offline() -> dict:
+    c = load_campaign(EXAMPLES / "park_siso_campaign.json").model_copy(update={"alpha": ALPHA})
+    assert c.strategy == "ccert"
+    return run_campaign(c, load_system(EXAMPLES / "park_siso_plant_true.json"),
+                        strategy="ccert").summary()
+
+
+def test_demo_runs_end_to_end_and_matches_the_offline_run(tmp_path, offline):
+    out = tmp_path / "report"
+    p = demo("--json", "--out", str(out), cwd=tmp_path)
+    assert p.returncode == 0, p.stderr
+    s = json.loads(p.stdout)
+    for key, kind in (("tests", int), ("certified", int), ("rejected", int),
+                      ("undecided", int), ("verified", bool), ("report", str)):
+        assert isinstance(s[key], kind), key
+    assert s["verified"] is True and s["checked"] > 50 and s["verify_failures"] == []
+    assert s["status"] == "done" and s["alpha"] == ALPHA
+    report = Path(s["report"])
+    assert report.is_file() and report.name == "report.html"
+    assert report.parent == out.resolve()
+    assert "data:image/png;base64," in report.read_text()
+    assert json.loads((out / "certificate.json").read_text())["summary"]["tests"] == s["tests"]
+    assert s["tests"] == offline["tests"] > 0
+    assert s["tested"] == offline["tested"]
+    assert s["certified"] == len(offline["certified"]) > 0
+    assert s["rejected"] == len(offline["rejected"])
+    assert s["undecided"] == len(offline["undecided"])
+    assert s["offline_match"] is True
+    assert s["executor"] == "embedded executor (no remote workers)"
+    # clean shutdown: no database left behind, nothing written outside --out
+    assert [x.name for x in tmp_path.iterdir()] == ["report"]
+    assert "url" not in s and "token" not in s
+
+
+def test_demo_bad_campaign_path_is_a_one_line_error(tmp_path):
+    p = demo("--campaign", str(tmp_path / "missing.json"), "--truth",
+             str(EXAMPLES / "park_siso_plant_true.json"), "--out", str(tmp_path / "r"),
+             cwd=tmp_path)
+    assert p.returncode == 2, p.stderr
+    assert p.stdout == ""
+    lines = p.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("ccert: error:")
+    assert "missing.json" in lines[0]
+    assert not (tmp_path / "r").exists()
+
+
+def test_demo_campaign_without_truth_is_refused(tmp_path):
+    p = demo("--campaign", str(EXAMPLES / "park_siso_campaign.json"), cwd=tmp_path)
+    assert p.returncode == 2
+    assert "--truth" in p.stderr and len(p.stderr.strip().splitlines()) == 1
