@@ -253,7 +253,8 @@ def _verify(doc: dict[str, Any], rep: VerifyReport) -> None:
             k = t["points"].index(w0)
             kap = float(kappa(ctrls[i], ctrls[j], np.array([w0]))[0])
             rep.same(f"{d['controller']}: κ at ω={w0:g}", ev["kappa_at_omega"], kap)
-            rep.holds(f"{d['controller']}: pointwise rejection",
+            rep.holds(f"{d['controller']}: pointwise rejection (stable tested loop)",
+                      bool(t["stable"]) and
                       asin(min(t["point_upper"][k], 1)) + asin(min(kap, 1)) <= asin(a_r))
         elif ineq.startswith("pointwise Vinnicombe: min_k"):
             _verify_frequency_wise(d, ev, tests, index, ctrls, edges, a_c, rep)

@@ -26,7 +26,8 @@ Inequalities used (levels a_c = certify level, a_r = reject level):
     (the infimum over ω taken after the pointwise difference, tests combined);
 * ccert only — pointwise rejection: b(P, C_j) ≤ b_j(ω₀) and
   arcsin b_j(ω₀) ≤ arcsin b⁺_i(ω₀) + arcsin κ_ij(ω₀); so
-  arcsin b⁺_i(ω₀) + arcsin κ_ij(ω₀) ≤ arcsin a_r at any single ω₀ rejects.
+  arcsin b⁺_i(ω₀) + arcsin κ_ij(ω₀) ≤ arcsin a_r at any single ω₀ rejects
+  (b⁺_i(ω₀) must bound the pointwise margin, so only stable tested loops).
 
 δν⁺ and κ⁺ are exact upper bounds (never grid values); b⁻/b⁺ carry their
 bound kind; statistical bounds are used only when the campaign opts in.
@@ -210,7 +211,10 @@ def _pointwise_rejections(f: Facts, tests: Sequence[TestFact],
                           decisions: dict[int, Decision]) -> None:
     a_r = f.reject_level
     for t in tests:
-        if t.point_upper is None or t.points is None or t.test_id not in f.kappa_points:
+        # only a stable tested loop: the data of an unstable one say nothing about
+        # its pointwise b(ω), which need not be small (b(P,C) = 0 is not b(ω) = 0)
+        if (not t.stable or t.point_upper is None or t.points is None
+                or t.test_id not in f.kappa_points):
             continue
         kp = f.kappa_points[t.test_id]  # (n, K)
         lhs = _asin(t.point_upper)[None, :] + _asin(kp)

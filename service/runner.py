@@ -78,11 +78,13 @@ class TruthLab:
     def run_test(self, test_id: str, controller: StateSpace, index: int) -> TestFact:
         m = b_margin(self.truth, controller)
         self.frf[test_id] = freqresp(self.truth, self.points)  # what T̂ would reveal of P
-        if not m.stable:
-            zeros = np.zeros(self.band_edges.size - 1)
-            return TestFact(test_id, index, 0.0, 0.0, "exact", False, None, zeros,
-                            self.points, np.zeros(self.points.size))
         T = closed_loop(self.truth, controller)
+        if not m.stable:
+            # b = 0; the pointwise b(ω) of an unstable loop is still 1/σ̄(T(jω))
+            zeros = np.zeros(self.band_edges.size - 1)
+            pointwise = np.minimum(1.0, 1.0 / sigma_max(T, self.points)) * (1 + 1e-12)
+            return TestFact(test_id, index, 0.0, 0.0, "exact", False, None, zeros,
+                            self.points, pointwise)
         bands = np.array([1.0 / band_sup(T, lo, hi)
                           for lo, hi in itertools.pairwise(self.band_edges)])
         point_upper = np.minimum(1.0, 1.0 / sigma_max(T, self.points)) * (1 + 1e-12)

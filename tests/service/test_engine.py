@@ -129,3 +129,14 @@ def test_frequency_wise_certification_needs_band_facts_and_wnc():
     assert 1 not in plan(facts(g, [0.5, 0.5], [t], kappa_bands=kb, **nowpc)).decisions
     # park never uses band facts
     assert 1 not in plan(facts(g, [0.5, 0.5], [t], kappa_bands=kb, strategy="park", **base)).decisions
+
+
+def test_pointwise_rejection_never_from_an_unstable_tested_loop():
+    # an unstable loop has b = 0 but its pointwise b(ω) need not be small: a small
+    # "point_upper" from such a test must not reject anything
+    pts = np.array([1.0])
+    t = TestFact("T1", 0, 0.0, 0.0, "exact", False, None, None, pts, np.array([0.01]))
+    kp = {"T1": np.array([[0.0], [0.05]])}
+    g = [[0, 0.6], [0.6, 0]]
+    pl = plan(facts(g, [0.5, 0.5], [t], kappa_points=kp, exact_gaps={(0, 1): (0.6, True)}))
+    assert 1 not in pl.decisions
