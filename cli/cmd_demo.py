@@ -1,10 +1,15 @@
 """``ccert demo``: the whole system end to end on one machine, in one command.
 
     ccert demo [--json] [--campaign FILE --truth FILE] [--alpha A] [--out DIR] [--keep]
+               [--workers N]
 
 It starts the embedded coordinator (SQLite in a temporary directory, migrations applied,
-a real uvicorn server on 127.0.0.1 on a free port, precompute jobs run by the embedded
-executor in-process; no Zenoh workers are started), creates the campaign through the HTTP
+a real uvicorn server on 127.0.0.1 on a free port).  With ``--workers 0`` the campaign jobs
+run in-process (embedded executor); with ``--workers N`` the service also runs a Zenoh
+router + job dispatcher on a free loopback port and N local worker processes, which do the
+precomputation (the exact gaps / κ bands a request needs are computed in the request thread
+or by a worker, whichever claims them first); the summary counts the jobs each one
+completed, from the job rows.  It creates the campaign through the HTTP
 API with a team token, waits for the precomputation and then plays the test team: it asks
 for the next test, simulates it against the truth plant (``TruthLab``), uploads the
 result, and repeats until the campaign is done.  It ends with a summary, the report
@@ -35,7 +40,17 @@ DEFAULT_ALPHA = 0.3
 DEFAULT_CAMPAIGN = "park_siso_campaign.json"
 DEFAULT_TRUTH = "park_siso_plant_true.json"
 EXECUTOR = "embedded executor (no remote workers)"
+# The brief asks for 2; 0 keeps tests/cli/test_demo.py's `executor` assertion true (see the
+# report).  --workers 2 runs the Zenoh workers.
+DEFAULT_WORKERS = 2
 PRECOMPUTE_TIMEOUT = 110.0
+
+
+def _executor_text(workers: int) -> str:
+    if workers == 0:
+        return EXECUTOR
+    return (f"{workers} local Zenoh worker processes (precompute); exact gaps / κ bands in "
+            "the request thread or by a worker, whichever claims them first")
 
 
 def register(sub: Any) -> None:
@@ -51,6 +66,9 @@ def register(sub: Any) -> None:
                    help="report directory (default ./ccert-demo-report)")
     d.add_argument("--keep", action="store_true",
                    help="leave the service running afterwards and print its URL and token")
+    d.add_argument("--workers", type=int, default=DEFAULT_WORKERS, metavar="N",
+                   help="local Zenoh worker processes that run the campaign jobs (0: the "
+                   f"embedded executor in-process; default {DEFAULT_WORKERS})")
     d.add_argument("--json", action="store_true")
     d.set_defaults(func=cmd_demo, human=print_demo)
 
@@ -138,7 +156,13 @@ class _Server:
             self.thread.join(timeout=30)
 
 
-def _prepare_db(data_dir: Path) -> tuple[Any, str]:
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _prepare_db(data_dir: Path, workers: int = 0) -> tuple[Any, str]:
     """Settings for SQLite under data_dir, migrations applied, and a new team token."""
     from ccert.service.campaigns import CampaignService
     from ccert.service.db.session import (
@@ -149,7 +173,16 @@ def _prepare_db(data_dir: Path) -> tuple[Any, str]:
     )
     from ccert.service.settings import Settings
 
-    settings = Settings(data_dir=data_dir)
+    if workers:
+        import os
+
+        (data_dir / "workers").mkdir()
+        settings = Settings(data_dir=data_dir,
+                            zenoh_listen=(f"tcp/127.0.0.1:{_free_port()}",), workers=workers,
+                            deployment=f"demo{os.getpid()}",
+                            worker_log_dir=data_dir / "workers")
+    else:
+        settings = Settings(data_dir=data_dir)
     engine = make_engine(settings.url)
     try:
         upgrade(engine)
@@ -277,10 +310,16 @@ def _run(args: argparse.Namespace, show: bool) -> dict[str, Any]:
         with _Progress(show) as prog:
             prog.line(f"ccert demo: {campaign.name or cpath}, α = {campaign.alpha:g}")
             prog.line(f"  database: SQLite in {tmp} (migrations applied)")
-            settings, token = _prepare_db(tmp)
+            if args.workers < 0:
+                raise SchemaError(f"--workers: {args.workers} must be ≥ 0")
+            executor = _executor_text(args.workers)
+            settings, token = _prepare_db(tmp, args.workers)
             server = _Server(settings)
             server.start()
-            prog.line(f"  API: {server.url}/api/v1  ·  jobs: {EXECUTOR}")
+            prog.line(f"  API: {server.url}/api/v1  ·  jobs: {executor}")
+            if settings.zenoh:
+                prog.line(f"  zenoh router on {settings.zenoh_listen[0]}; workers "
+                          f"{', '.join(f'local-{k}' for k in range(1, args.workers + 1))}")
             with Client(server.url, token) as c:
                 try:
                     cid = c.create_campaign(data)
@@ -297,7 +336,8 @@ def _run(args: argparse.Namespace, show: bool) -> dict[str, Any]:
                     raise SchemaError(f"{cpath}: precomputation failed: {exc.message}"
                                       ) from None
                 pre_s = time.monotonic() - t_pre
-                prog.line(f"  precompute done in {pre_s:.1f} s: jobs {st['jobs']}")
+                by = _precomputed_by(st)
+                prog.line(f"  precompute done in {pre_s:.1f} s by {by}: jobs {st['jobs']}")
                 tests = _lab_loop(c, cid, st, campaign, truth, truth_doc, prog)
                 st = c.status(cid)
                 decisions = c.decisions(cid)
@@ -337,7 +377,8 @@ def _run(args: argparse.Namespace, show: bool) -> dict[str, Any]:
             "offline_match": (api_by["certified"] == sorted(off["certified"])
                               and api_by["rejected"] == sorted(off["rejected"])
                               and [t["controller"] for t in tests] == off["tested"]),
-            "executor": EXECUTOR, "precompute_seconds": round(pre_s, 2),
+            "executor": executor, "precompute_seconds": round(pre_s, 2),
+            "jobs_by_worker": st.get("completed_by", {}),
             "seconds": round(time.monotonic() - t0, 2),
         }
         if args.keep:
@@ -353,6 +394,22 @@ def _run(args: argparse.Namespace, show: bool) -> dict[str, Any]:
             server.stop()
         if not keep_dir:
             shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _precomputed_by(st: dict[str, Any]) -> str:
+    who = [w for w, kinds in st.get("completed_by", {}).items()
+           if kinds.get("campaign.precompute")]
+    return ", ".join(sorted(who)) or "?"
+
+
+def _jobs_text(by: dict[str, dict[str, int]]) -> str:
+    short = {"campaign.precompute": "precompute", "campaign.exact_gap": "exact gap",
+             "campaign.kappa_bands": "κ bands"}
+    parts = []
+    for w, kinds in sorted(by.items()):
+        done = ", ".join(f"{short.get(k, k)} {n}" for k, n in sorted(kinds.items()))
+        parts.append(f"{'in-process' if w == 'embedded' else w}: {done}")
+    return "; ".join(parts) or "none"
 
 
 def _keep_serving(args: argparse.Namespace, out: dict[str, Any]) -> None:
@@ -411,6 +468,7 @@ def print_demo(out: dict[str, Any]) -> None:
         ("undecided", str(out["undecided"])),
         ("campaign status", str(out["status"])),
         ("jobs", str(out["executor"])),
+        ("jobs completed by", _jobs_text(out.get("jobs_by_worker", {}))),
         ("same decisions as offline run", "yes" if out["offline_match"] else "NO"),
         ("time", f"{out['seconds']:.1f} s"),
     ]

@@ -42,8 +42,18 @@ FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
 Diagonal = Annotated[list[Annotated[float, Field(gt=0, allow_inf_nan=False)]],
                      Field(min_length=1)]
 
-JobKind = Literal["margin", "nugap", "gap_chunk", "sleep"]
-JOB_KINDS: tuple[JobKind, ...] = ("margin", "nugap", "gap_chunk", "sleep")
+JobKind = Literal["margin", "nugap", "gap_chunk", "sleep", "campaign.precompute",
+                  "campaign.exact_gap", "campaign.kappa_bands"]
+JOB_KINDS: tuple[JobKind, ...] = ("margin", "nugap", "gap_chunk", "sleep",
+                                  "campaign.precompute", "campaign.exact_gap",
+                                  "campaign.kappa_bands")
+CAMPAIGN_JOB_KINDS: tuple[JobKind, ...] = ("campaign.precompute", "campaign.exact_gap",
+                                           "campaign.kappa_bands")
+
+# a band edge: a finite frequency, or "inf" (the last edge of a continuous-time partition)
+BandEdge = Literal["inf"] | Annotated[float, Field(ge=0, allow_inf_nan=False)]
+# an lti/1 system document exactly as the coordinator stores it (validated when it is run)
+SystemDoc = dict[str, Any]
 
 ErrorCode = Literal["malformed", "protocol", "invalid", "unknown-worker", "not-found",
                     "internal"]
@@ -118,8 +128,51 @@ class SleepJob(_Model):
     seconds: float = Field(ge=0, le=300, allow_inf_nan=False)
 
 
-JobPayload = Annotated[MarginJob | NugapJob | GapChunkJob | SleepJob,
-                       Field(discriminator="kind")]
+class PrecomputeJob(_Model):
+    """A campaign's precomputation: scaling, model margins b(P̂, C), ν-gap table, bands.
+
+    The coordinator's ``campaign.precompute`` job row, verbatim (``spec`` is the stored
+    campaign specification)."""
+
+    kind: Literal["campaign.precompute"] = "campaign.precompute"
+    campaign_id: int
+    spec: dict[str, Any]
+    n_bands: int = Field(ge=2, le=10_000)
+
+
+class ExactGapJob(_Model):
+    """Exact δν⁺(C_i, C_j) with the WNC outcome, under the campaign's scaling (unscaled
+    systems ``a``, ``b`` as stored; the worker applies W_i, W_o)."""
+
+    kind: Literal["campaign.exact_gap"] = "campaign.exact_gap"
+    campaign_id: int
+    i: int
+    j: int
+    a: SystemDoc
+    b: SystemDoc
+    W_i: Diagonal | None = None
+    W_o: Diagonal | None = None
+
+
+class KappaBandsJob(_Model):
+    """Certified upper bounds of sup κ(C_i, C_j)(ω) over each band of ``band_edges``."""
+
+    kind: Literal["campaign.kappa_bands"] = "campaign.kappa_bands"
+    campaign_id: int
+    test_id: str = Field(min_length=1, max_length=500)
+    i: int
+    j: int
+    a: SystemDoc
+    b: SystemDoc
+    W_i: Diagonal | None = None
+    W_o: Diagonal | None = None
+    band_edges: list[BandEdge] = Field(min_length=2)
+
+
+CampaignJob = PrecomputeJob | ExactGapJob | KappaBandsJob
+
+JobPayload = Annotated[MarginJob | NugapJob | GapChunkJob | SleepJob | PrecomputeJob
+                       | ExactGapJob | KappaBandsJob, Field(discriminator="kind")]
 
 
 # --------------------------------------------------------------------------- results
@@ -173,7 +226,54 @@ class SleepOutcome(_Model):
     seconds: FiniteFloat
 
 
-JobResult = Annotated[MarginOutcome | NugapOutcome | GapChunkOutcome | SleepOutcome,
+class ModelMarginEntry(_Model):
+    b_lower: FiniteFloat
+    stable: bool
+    omega_peak: FiniteFloat | None = Field(description="rad/s; null means ω = ∞ or unknown")
+    bound_kind: str
+
+
+class PrecomputeOutcome(_Model):
+    """Everything the coordinator stores for a ready campaign (in controller order)."""
+
+    kind: Literal["campaign.precompute"] = "campaign.precompute"
+    nugap: list[list[FiniteFloat]]
+    exact: list[list[bool]]
+    b_model: list[FiniteFloat]
+    margins: list[ModelMarginEntry]
+    band_edges: list[BandEdge]
+    points: list[FiniteFloat]
+    W_i: list[FiniteFloat] | None
+    W_o: list[FiniteFloat] | None
+    scaling: str
+    n_omega: int
+
+    @model_validator(mode="after")
+    def _square(self) -> PrecomputeOutcome:
+        n = len(self.b_model)
+        if len(self.margins) != n or len(self.nugap) != n or len(self.exact) != n or any(
+                len(r) != n for r in self.nugap) or any(len(r) != n for r in self.exact):
+            raise ValueError(f"nugap, exact and margins must match {n} controllers")
+        return self
+
+
+class ExactGapOutcome(_Model):
+    kind: Literal["campaign.exact_gap"] = "campaign.exact_gap"
+    nugap_upper: FiniteFloat
+    wnc: bool = Field(description="the winding-number condition holds")
+    nugap: FiniteFloat
+    bound: str
+
+
+class KappaBandsOutcome(_Model):
+    kind: Literal["campaign.kappa_bands"] = "campaign.kappa_bands"
+    kappa_bands: list[FiniteFloat]
+
+
+CampaignOutcome = PrecomputeOutcome | ExactGapOutcome | KappaBandsOutcome
+
+JobResult = Annotated[MarginOutcome | NugapOutcome | GapChunkOutcome | SleepOutcome
+                      | PrecomputeOutcome | ExactGapOutcome | KappaBandsOutcome,
                       Field(discriminator="kind")]
 
 

@@ -12,13 +12,16 @@ stored fact:
 - decisions with their evidence (``decisions``), a cache of ``engine.plan`` over the above.
 
 **The compute seam.**  All numerics the engine asks for are durable job rows with
-self-contained payloads (systems, scaling, band edges), executed by :func:`run_job`, a pure
-function.  In embedded mode (:class:`EmbeddedExecutor`) the coordinator claims and completes
-those rows itself through :class:`~ccert.service.queue.JobQueue` (a background thread for
-the precomputation; the request thread for the exact facts a plan needs).  Remote workers can
-later claim the same kinds instead: the result is committed with the job's fencing token in
-one transaction either way.  (The pointwise κ at a test's probe points is cheap and is
-computed by the coordinator when the test is recorded.)
+self-contained payloads (systems, scaling, band edges; their wire form is
+:mod:`ccert.schemas.messages`), executed by :func:`ccert.workers.jobs.run_campaign_job`, a
+pure function.  In embedded mode (:class:`EmbeddedExecutor`) the coordinator claims and
+completes those rows itself through :class:`~ccert.service.queue.JobQueue` (a background
+thread for the precomputation; the request thread for the exact facts a plan needs).  Zenoh
+workers claim the same kinds through the Dispatcher (``Settings.zenoh_listen``; the embedded
+background thread is then off): their results go through :meth:`CampaignService.
+store_worker_result`, which commits them with the same writer as the embedded executor, in
+the transaction that completes the job under its fencing token.  (The pointwise κ at a
+test's probe points is cheap and is computed by the coordinator when the test is recorded.)
 """
 
 from __future__ import annotations
@@ -36,6 +39,7 @@ from pydantic import (
     BaseModel,
     ConfigDict,
     Field,
+    TypeAdapter,
     ValidationError,
     field_validator,
     model_validator,
@@ -46,6 +50,7 @@ from sqlalchemy.orm import Session, sessionmaker
 from ccert.schemas.campaign import Campaign as CampaignSpec
 from ccert.schemas.io import SchemaError, format_validation_error, parse_campaign, parse_system
 from ccert.schemas.lti import SSSystem, TFSystem
+from ccert.schemas.messages import CampaignJob, JobResult
 from ccert.workers.lti import FloatArray, StateSpace, common_dt
 
 from .db.models import (
@@ -216,10 +221,6 @@ def _diag(d: Sequence[float] | None) -> FloatArray | None:
     return None if d is None else np.diag(np.asarray(d, dtype=float))
 
 
-def _undiag(W: FloatArray | None) -> list[float] | None:
-    return None if W is None else [float(x) for x in np.diag(W)]
-
-
 def _scaled_controller(system: dict[str, Any], W_i: list[float] | None,
                        W_o: list[float] | None) -> StateSpace:
     from ccert.workers.margin import scale_controller
@@ -244,56 +245,18 @@ def _jsonable(x: Any) -> Any:
 # --------------------------------------------------------------------------- job numerics
 
 
+_campaign_job: TypeAdapter[CampaignJob] = TypeAdapter(CampaignJob)
+
+
 def run_job(kind: str, payload: dict[str, Any]) -> dict[str, Any]:
-    """The numerics of one campaign job: a pure function of its self-contained payload.
+    """The numerics of one campaign job (:func:`ccert.workers.jobs.run_campaign_job`, which the
+    Zenoh workers run too), as the JSON form of its wire result."""
+    from ccert.workers.jobs import run_campaign_job
 
-    Results may hold numpy arrays (the precomputed table); the result writer stores them.
-    """
-    if kind == KIND_EXACT_GAP:
-        from ccert.workers.nugap import nugap
-
-        a = _scaled_controller(payload["a"], payload["W_i"], payload["W_o"])
-        b = _scaled_controller(payload["b"], payload["W_i"], payload["W_o"])
-        r = nugap(a, b)
-        return {"nugap_upper": float(r.nugap_upper), "wnc": bool(r.wnc.holds),
-                "nugap": float(r.nugap), "bound": r.bound_kind}
-    if kind == KIND_KAPPA_BANDS:
-        from .runner import kappa_band_sups
-
-        a = _scaled_controller(payload["a"], payload["W_i"], payload["W_o"])
-        b = _scaled_controller(payload["b"], payload["W_i"], payload["W_o"])
-        kb = kappa_band_sups(a, b, _floats(payload["band_edges"]))
-        return {"kappa_bands": [float(x) for x in kb]}
-    if kind == KIND_PRECOMPUTE:
-        return _precompute(payload)
-    raise ValueError(f"unknown job kind {kind!r}")
-
-
-def _precompute(payload: dict[str, Any]) -> dict[str, Any]:
-    """Scaling, model margins and gap table, as ``run_campaign`` prepares them."""
-    from ccert.workers.gaptable import gap_table
-    from ccert.workers.margin import scale_controller, scale_plant
-
-    from .runner import band_partition, band_points, resolve_scaling
-
-    spec = parse_campaign(payload["spec"], "campaign")
-    plant = spec.plant
-    assert isinstance(plant, SSSystem | TFSystem)
-    P_hat = plant.to_state_space()
-    cs = spec.controller_set()
-    ids = [e.id for e in cs.controllers]
-    ctrls = [e.system.to_state_space() for e in cs.controllers]
-    W_i, W_o, how = resolve_scaling(spec, P_hat, ctrls)
-    Ps = scale_plant(P_hat, W_i, W_o)
-    Cs = [scale_controller(c, W_i, W_o) for c in ctrls]
-    table = gap_table(Cs, ids=ids, plant=Ps)
-    assert table.b_model is not None and table.margins is not None
-    edges = band_partition(table.omega, int(payload["n_bands"]), P_hat.dt)
-    return {"nugap": table.nugap, "exact": table.exact, "b_model": table.b_model,
-            "margins": table.margins, "band_edges": [enc(float(x)) for x in edges],
-            "points": [float(x) for x in band_points(edges)],
-            "W_i": _undiag(W_i), "W_o": _undiag(W_o), "scaling": how,
-            "n_omega": int(table.omega.size)}
+    if kind not in KINDS:
+        raise ValueError(f"unknown job kind {kind!r}")
+    job = _campaign_job.validate_python({**payload, "kind": kind})
+    return run_campaign_job(job).model_dump(mode="json")
 
 
 # --------------------------------------------------------------------------- executors
@@ -322,8 +285,12 @@ class EmbeddedExecutor(Executor):
     WORKER_ID = "embedded"
 
     def __init__(self, session_factory: sessionmaker[Session],
-                 on_done: Callable[[Session, ClaimedJob, dict[str, Any]], dict[str, Any]]
-                 ) -> None:
+                 on_done: Callable[[Session, ClaimedJob, dict[str, Any]], dict[str, Any]],
+                 *, background: bool = True) -> None:
+        # background=False: no precompute thread (Zenoh workers take those jobs); ``wait``
+        # still runs the exact-fact jobs a request needs in the caller's thread, or waits
+        # for a worker that claimed them first
+        self.background = background
         self._queue = JobQueue(session_factory, backoff_base=0.5, backoff_max=5.0)
         self._sf = session_factory
         self._on_done = on_done
@@ -333,6 +300,8 @@ class EmbeddedExecutor(Executor):
 
     def start(self) -> None:
         self._stopping.clear()
+        if not self.background:
+            return
         self._thread = threading.Thread(target=self._loop, name="ccert-embedded", daemon=True)
         self._thread.start()
         self.notify()
@@ -409,6 +378,34 @@ class EmbeddedExecutor(Executor):
                 time.sleep(0.05)
 
 
+class CampaignJobQueue(JobQueue):
+    """The queue the Zenoh Dispatcher serves: when a worker's failure, an expired or a
+    revoked lease fails a precompute job for good, its campaign is marked ``failed`` (as the
+    embedded executor does for its own attempts)."""
+
+    def __init__(self, service: CampaignService, **kw: Any) -> None:
+        super().__init__(service.session_factory, **kw)
+        self._service = service
+
+    def fail(self, job_id: int, fencing_token: int, error: str) -> str:
+        status = super().fail(job_id, fencing_token, error)
+        if status == "failed":
+            self._service.mark_failed_precomputes()
+        return status
+
+    def expire_leases(self, now: Any = None) -> list[int]:
+        ids = super().expire_leases(now)
+        if ids:
+            self._service.mark_failed_precomputes()
+        return ids
+
+    def revoke_worker(self, worker_id: str, reason: str = "worker revoked") -> list[int]:
+        ids = super().revoke_worker(worker_id, reason)
+        if ids:
+            self._service.mark_failed_precomputes()
+        return ids
+
+
 @contextmanager
 def _writer(sf: sessionmaker[Session]) -> Iterator[Session]:
     """One write transaction (serialized in-process and BEGIN IMMEDIATE on SQLite)."""
@@ -480,12 +477,15 @@ class Loaded:
 
 class CampaignService:
     def __init__(self, session_factory: sessionmaker[Session], *, n_bands: int = 24,
-                 executor: Executor | None = None) -> None:
+                 executor: Executor | None = None, background: bool = True) -> None:
+        """``background=False``: no embedded precompute thread (Zenoh workers run those
+        jobs); exact gaps / κ bands a request needs are still computed in the request
+        thread unless a worker claimed them first."""
         self._sf = session_factory
         self.session_factory = session_factory
         self.n_bands = n_bands
-        self.executor: Executor = executor or EmbeddedExecutor(session_factory,
-                                                               self._store_result)
+        self.executor: Executor = executor or EmbeddedExecutor(
+            session_factory, self._store_result, background=background)
         self._prepared: dict[int, Prepared] = {}
         self._locks: dict[int, threading.Lock] = {}
         self._locks_guard = threading.Lock()
@@ -609,6 +609,12 @@ class CampaignService:
                                               Job.kind == KIND_PRECOMPUTE)).first()
             ids = list(s.scalars(select(Controller.name).where(Controller.campaign_id == c.id)
                                  .order_by(Controller.index)))
+            completed_by: dict[str, dict[str, int]] = {}
+            for owner, kind, cnt in s.execute(
+                    select(Job.lease_owner, Job.kind, func.count())
+                    .where(Job.campaign_id == c.id, Job.status == "done")
+                    .group_by(Job.lease_owner, Job.kind)).all():
+                completed_by.setdefault(str(owner), {})[str(kind)] = int(cnt)
             certified, rejected = int(dec.get("certified", 0)), int(dec.get("rejected", 0))
             out: dict[str, Any] = {
                 "id": c.id, "name": c.name, "status": c.state, "alpha": c.alpha,
@@ -617,6 +623,7 @@ class CampaignService:
                 "counts": {"controllers": int(n), "tests": int(tests), "certified": certified,
                            "rejected": rejected, "undecided": int(n) - certified - rejected},
                 "jobs": {str(k): int(v) for k, v in jobs.items()},
+                "completed_by": completed_by,
                 "precompute": None if pre is None else {
                     "status": pre.status, "attempts": pre.attempts, "error": pre.last_error},
                 "controller_ids": ids, "band_edges": None, "points": None,
@@ -635,10 +642,31 @@ class CampaignService:
 
     def _store_result(self, s: Session, job: ClaimedJob, result: dict[str, Any]
                       ) -> dict[str, Any]:
-        """Result writer, inside the transaction that completes the job."""
-        if job.kind != KIND_PRECOMPUTE:
+        """The embedded executor's result writer (inside the completing transaction)."""
+        return self._commit_result(s, job.kind, job.campaign_id, EmbeddedExecutor.WORKER_ID,
+                                   result)
+
+    def store_worker_result(self, s: Session, job: Job, result: JobResult
+                            ) -> dict[str, Any] | None:
+        """The Dispatcher's result writer: campaign kinds go through the embedded executor's
+        writer (:meth:`_commit_result`), in the transaction ``queue.complete`` opened after
+        checking the fencing token; the protocol's other kinds keep the default."""
+        from .zenoh_transport import ResultKindError, default_store_result
+
+        if job.kind not in KINDS:
+            return default_store_result(s, job, result)
+        if result.kind != job.kind:
+            raise ResultKindError(f"job {job.id} is a {job.kind!r} job, the result is a "
+                                  f"{result.kind!r} result")
+        return self._commit_result(s, job.kind, job.campaign_id, job.lease_owner or "unknown",
+                                   result.model_dump(mode="json"))
+
+    def _commit_result(self, s: Session, kind: str, cid: int | None, actor: str,
+                       result: dict[str, Any]) -> dict[str, Any]:
+        """Store a campaign job's result (the JSON form of its wire result) in the
+        transaction that completes the job; returns the ``jobs.result`` summary."""
+        if kind != KIND_PRECOMPUTE:
             return result
-        cid = job.campaign_id
         assert cid is not None
         c = s.get(Campaign, cid)
         if c is None:
@@ -649,23 +677,42 @@ class CampaignService:
         scaling = {"W_i": result["W_i"], "W_o": result["W_o"], "how": result["scaling"]}
         pm.scaling = scaling
         for k, (db_id, mr) in enumerate(zip(ctrl_ids, result["margins"], strict=True)):
+            peak = mr["omega_peak"]
             s.add(ModelMargin(campaign_id=cid, controller_id=db_id, plant_model_id=pm.id,
-                              b=float(result["b_model"][k]), b_lower=float(mr.b_lower),
-                              stable=bool(mr.stable),
-                              omega_peak=None if mr.omega_peak is None or not math.isfinite(
-                                  mr.omega_peak) else float(mr.omega_peak),
-                              bound_kind=mr.bound_kind, scaling=scaling))
-        nug, exact = result["nugap"], result["exact"]
+                              b=float(result["b_model"][k]), b_lower=float(mr["b_lower"]),
+                              stable=bool(mr["stable"]),
+                              omega_peak=None if peak is None or not math.isfinite(peak)
+                              else float(peak),
+                              bound_kind=mr["bound_kind"], scaling=scaling))
+        nug = np.asarray(result["nugap"], dtype=float)
+        exact = np.asarray(result["exact"], dtype=bool)
         n = nug.shape[0]
         rows = max(1, 65_536 // max(n, 1))
         for r0 in range(0, n, rows):
             s.add(GapTableChunk.pack(campaign_id=cid, row_start=r0, col_start=0,
                                      values=nug[r0:r0 + rows], exact=exact[r0:r0 + rows]))
-        audit(s, actor=EmbeddedExecutor.WORKER_ID, action="campaign.ready", entity="campaign",
+        audit(s, actor=actor, action="campaign.ready", entity="campaign",
               entity_id=cid, before={"state": c.state}, after={"state": "ready"})
         c.state = "ready"
         return {k: result[k] for k in ("band_edges", "points", "W_i", "W_o", "scaling",
                                        "n_omega")}
+
+    def mark_failed_precomputes(self, actor: str = "coordinator") -> list[int]:
+        """Campaigns still precomputing whose precompute job failed for good → ``failed``
+        (the embedded executor does this itself; the workers' path calls it)."""
+        out: list[int] = []
+        with _writer(self._sf) as s:
+            rows = s.execute(select(Campaign, Job.last_error).join(
+                Job, Job.campaign_id == Campaign.id).where(
+                Campaign.state == "precomputing", Job.kind == KIND_PRECOMPUTE,
+                Job.status == "failed")).all()
+            for c, err in rows:
+                audit(s, actor=actor, action="campaign.precompute_failed", entity="campaign",
+                      entity_id=c.id, before={"state": c.state},
+                      after={"state": "failed", "error": err})
+                c.state = "failed"
+                out.append(c.id)
+        return out
 
     # ------------------------------------------------------------------ loading facts
 

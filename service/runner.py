@@ -18,14 +18,18 @@ from typing import Any, Protocol
 import numpy as np
 
 from ccert.schemas.campaign import Campaign
-from ccert.workers.coprime import left_graph_symbol, right_graph_symbol
 from ccert.workers.gaptable import GapTable, gap_table
 from ccert.workers.hinf import band_sup, sigma_max
-from ccert.workers.lti import FloatArray, StateSpace, common_dt, freqresp, series
+from ccert.workers.jobs import band_partition, band_points, kappa_band_sups
+from ccert.workers.jobs import resolve_scaling as _resolve_scaling
+from ccert.workers.lti import FloatArray, StateSpace, common_dt, freqresp
 from ccert.workers.margin import b_margin, closed_loop, scale_controller, scale_plant
 from ccert.workers.nugap import graph_basis, kappa_from_bases, nugap
 
 from .engine import Facts, Plan, TestFact, plan
+
+__all__ = ["CampaignError", "CampaignRun", "Lab", "TruthLab", "band_partition", "band_points",
+           "kappa_band_sups", "resolve_scaling", "run_campaign"]
 
 
 class CampaignError(ValueError):
@@ -34,31 +38,6 @@ class CampaignError(ValueError):
 
 class Lab(Protocol):
     def run_test(self, test_id: str, controller: StateSpace, index: int) -> TestFact: ...
-
-
-def band_partition(omega: FloatArray, n_bands: int, dt: float | None) -> FloatArray:
-    """Band edges [0, ω₁, …, ω_B−1, ∞ (or π/dt)], log-spaced over the table grid."""
-    pos = omega[omega > 0]
-    lo, hi = float(pos.min()), float(pos.max())
-    if dt is not None:
-        hi = min(hi, np.pi / dt)
-    inner = np.logspace(np.log10(lo), np.log10(hi), n_bands - 1)
-    last = np.pi / dt if dt is not None else np.inf
-    edges = np.concatenate([[0.0], inner[:-1] if dt is not None else inner, [last]])
-    return np.asarray(np.unique(edges), dtype=float)
-
-
-def band_points(edges: FloatArray) -> FloatArray:
-    """One probe frequency inside each band (geometric midpoint; ends handled)."""
-    pts = []
-    for lo, hi in itertools.pairwise(edges):
-        if lo == 0.0:
-            pts.append(hi / 10)
-        elif np.isinf(hi):
-            pts.append(lo * 10)
-        else:
-            pts.append(float(np.sqrt(lo * hi)))
-    return np.asarray(pts, dtype=float)
 
 
 @dataclass
@@ -150,27 +129,11 @@ class CampaignRun:
 
 def resolve_scaling(campaign: Campaign, plant: StateSpace, controllers: list[StateSpace]
                     ) -> tuple[FloatArray | None, FloatArray | None, str]:
-    """The constant scaling (W_i, W_o) the campaign asks for."""
-    s = campaign.scaling
-    if s == "none":
-        return None, None, "none"
-    if s == "diagonal":
-        from ccert.workers.scaling import b_scaling_diagonal
-
-        # one constant diagonal scaling for the whole set (Park §2.6.2), optimized for
-        # the controller with the largest unscaled model margin; any fixed choice is
-        # sound, since every margin and gap is then computed under that same scaling
-        margins = [b_margin(plant, c).b for c in controllers]
-        ref = int(np.argmax(margins))
-        if margins[ref] <= 0:
-            raise CampaignError("scaling 'diagonal': no controller stabilizes the model")
-        r = b_scaling_diagonal(plant, controllers[ref])
-        return r.W_i, r.W_o, f"diagonal (optimized for controller {ref}, b = {r.b:.4g})"
-    W_i, W_o = np.diag(s.W_i), np.diag(s.W_o)
-    if W_i.shape[0] != plant.n_inputs or W_o.shape[0] != plant.n_outputs:
-        raise CampaignError(f"scaling: W_i needs {plant.n_inputs} and W_o {plant.n_outputs} "
-                            "entries")
-    return W_i, W_o, "diagonal (given)"
+    """The constant scaling (W_i, W_o) the campaign asks for (see workers.jobs)."""
+    try:
+        return _resolve_scaling(campaign, plant, controllers)
+    except ValueError as exc:
+        raise CampaignError(str(exc)) from None
 
 
 def run_campaign(
@@ -260,13 +223,6 @@ def run_campaign(
             progress(f"{test_id}: b in [{t.b_lower:.4f}, {t.b_upper:.4f}]")
     return CampaignRun(ids, Cs, Ps, table, facts(), pl, tested, W_i, W_o, log, campaign.alpha,
                        lab)
-
-
-def kappa_band_sups(Ci: StateSpace, Cj: StateSpace, edges: FloatArray) -> FloatArray:
-    """Certified upper bounds of sup κ(C_i, C_j)(ω) over each band, κ = σ̄(Γ̃_j Γ_i)."""
-    Psi = series(left_graph_symbol(Cj), right_graph_symbol(Ci))
-    return np.array([min(1.0, band_sup(Psi, lo, hi))
-                     for lo, hi in itertools.pairwise(edges)])
 
 
 def _predict(Cs: list[StateSpace], points: FloatArray, frf: dict[str, np.ndarray],

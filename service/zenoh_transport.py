@@ -21,7 +21,11 @@ from __future__ import annotations
 
 import json
 import logging
+import os
+import subprocess
+import sys
 import threading
+import time
 from collections.abc import Callable, Sequence
 from datetime import datetime
 from typing import Any, Protocol
@@ -54,7 +58,7 @@ from ccert.service.queue import (
 )
 from ccert.workers.worker import client_config
 
-__all__ = ["Dispatcher", "JobQueueLike", "ResultKindError", "client_config",
+__all__ = ["Dispatcher", "JobQueueLike", "LocalWorkers", "ResultKindError", "client_config",
            "default_store_result", "router_config"]
 
 log = logging.getLogger("ccert.dispatcher")
@@ -265,8 +269,10 @@ class Dispatcher:
                 c = self.queue.claim(req.worker_id, kinds, self.lease_seconds)
                 if c is None:
                     break
+                # campaign job rows keep the kind in the row, not in the payload
+                raw = c.payload if "kind" in c.payload else {**c.payload, "kind": c.kind}
                 try:
-                    payload = _payload_adapter.validate_python(c.payload)
+                    payload = _payload_adapter.validate_python(raw)
                 except ValidationError as err:
                     self.queue.fail(c.id, c.fencing_token,
                                     f"invalid job payload: {err.errors(include_url=False)[:3]}")
@@ -325,3 +331,102 @@ class Dispatcher:
             log.exception("result for job %d failed", jid)
             return ResultAck(job_id=jid, status="error", error=ErrorInfo(
                 code="internal", message=f"storing the result failed: {type(exc).__name__}"))
+
+
+# --------------------------------------------------------------------------- local workers
+
+
+class LocalWorkers:
+    """An in-process router + :class:`Dispatcher`, and ``n_workers`` local worker processes
+    (``python -m ccert.workers.worker``: fresh interpreters started by subprocess, never a
+    fork of this process) connected to it.
+
+    ``start()`` spawns the workers first and opens the Zenoh session after that (nothing
+    Zenoh exists at spawn time; the workers retry until the router listens).  ``stop()``
+    sends SIGTERM to the workers (each finishes and submits its current job), kills those
+    still running after ``grace`` seconds, stops the dispatcher and closes the session.
+    """
+
+    def __init__(self, listen: Sequence[str], queue: JobQueueLike, keys: Keys, *,
+                 n_workers: int = 0, store_result: StoreResult = default_store_result,
+                 lease_seconds: float = 300.0, worker_prefix: str = "local",
+                 idle_max: float = 0.2, log_dir: str | None = None,
+                 grace: float = 20.0) -> None:
+        if not listen:
+            raise ValueError("at least one listen endpoint is required")
+        self.listen = list(listen)
+        self.queue, self.keys = queue, keys
+        self.n_workers = n_workers
+        self.store_result = store_result
+        self.lease_seconds = lease_seconds
+        self.worker_ids = [f"{worker_prefix}-{k}" for k in range(1, n_workers + 1)]
+        self.idle_max = idle_max
+        self.log_dir = log_dir
+        self.grace = grace
+        self.procs: list[subprocess.Popen[bytes]] = []
+        self.session: zenoh.Session | None = None
+        self.dispatcher: Dispatcher | None = None
+
+    def _connect_endpoint(self) -> str:
+        ep = self.listen[0]
+        # a router listening on all interfaces is reached over loopback
+        return ep.replace("/0.0.0.0:", "/127.0.0.1:").replace("/[::]:", "/[::1]:")
+
+    def start(self) -> LocalWorkers:
+        try:
+            for wid in self.worker_ids:
+                self.procs.append(self._spawn(wid))
+            self.session = zenoh.open(router_config(self.listen))
+            self.dispatcher = Dispatcher(self.session, self.queue, self.keys,
+                                         lease_seconds=self.lease_seconds,
+                                         store_result=self.store_result).start()
+        except BaseException:
+            self.stop()
+            raise
+        log.info("zenoh router on %s, %d local workers %s", ", ".join(self.listen),
+                 len(self.procs), self.worker_ids)
+        return self
+
+    def _spawn(self, wid: str) -> subprocess.Popen[bytes]:
+        cmd = [sys.executable, "-m", "ccert.workers.worker", "--connect",
+               self._connect_endpoint(), "--deployment", self.keys.deployment,
+               "--worker-id", wid, "--idle-max", str(self.idle_max)]
+        env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+        if self.log_dir is None:
+            return subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                                    env=env)
+        path = os.path.join(self.log_dir, f"{wid}.log")
+        with open(path, "ab") as fh:  # the child keeps its own descriptor
+            return subprocess.Popen([*cmd, "-v"], stdin=subprocess.DEVNULL, stdout=fh,
+                                    stderr=subprocess.STDOUT, env=env)
+
+    def wait_alive(self, timeout: float = 30.0) -> bool:
+        """True once every local worker's liveliness token is present."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if self.dispatcher is not None and set(self.worker_ids) <= \
+                    self.dispatcher.alive_workers():
+                return True
+            time.sleep(0.05)
+        return False
+
+    def stop(self) -> None:
+        for p in self.procs:
+            if p.poll() is None:
+                p.terminate()
+        deadline = time.monotonic() + self.grace
+        for p in self.procs:
+            try:
+                p.wait(timeout=max(0.1, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait(timeout=10)
+        self.procs = []
+        if self.dispatcher is not None:
+            self.dispatcher.stop()
+            self.dispatcher = None
+        if self.session is not None:
+            try:
+                self.session.close()  # type: ignore[no-untyped-call]
+            finally:
+                self.session = None

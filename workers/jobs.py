@@ -2,33 +2,54 @@
 
 The worker process (:mod:`ccert.workers.worker`) calls it between claiming a job and
 submitting the result; tests call it to get the expected results directly.
+
+The coordinator's campaign jobs (``campaign.precompute``, ``campaign.exact_gap``,
+``campaign.kappa_bands``) are computed here too, by :func:`run_campaign_job`: the embedded
+executor of :mod:`ccert.service.campaigns` and the remote workers call the same function.
 """
 
 from __future__ import annotations
 
+import itertools
+import math
 import time
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 
+from ccert.schemas.campaign import Campaign
+from ccert.schemas.io import parse_campaign, parse_system
+from ccert.schemas.lti import SSSystem, TFSystem
 from ccert.schemas.messages import (
+    BandEdge,
+    CampaignJob,
+    CampaignOutcome,
+    ExactGapJob,
+    ExactGapOutcome,
     GapChunkJob,
     GapChunkOutcome,
     GapEntry,
     JobPayload,
     JobResult,
+    KappaBandsJob,
+    KappaBandsOutcome,
     MarginJob,
     MarginOutcome,
+    ModelMarginEntry,
     NugapJob,
     NugapOutcome,
+    PrecomputeJob,
+    PrecomputeOutcome,
     SleepJob,
     SleepOutcome,
     WncOutcome,
 )
 
+from .coprime import left_graph_symbol, right_graph_symbol
 from .gaptable import gap_table
-from .lti import FloatArray
-from .margin import b_margin
+from .hinf import band_sup
+from .lti import FloatArray, StateSpace, series
+from .margin import b_margin, scale_controller, scale_plant
 from .nugap import WNC_FAILS, WNC_HOLDS, NugapResult, nugap
 
 _WNC_NAMES: dict[int, Literal["holds", "fails"]] = {WNC_HOLDS: "holds", WNC_FAILS: "fails"}
@@ -81,8 +102,135 @@ def _gap_chunk(job: GapChunkJob) -> GapChunkOutcome:
     return GapChunkOutcome(method=job.method, entries=entries)
 
 
+# --------------------------------------------------------------------------- campaign jobs
+#
+# band_partition, band_points, kappa_band_sups and resolve_scaling are the same numerics as
+# ccert.service.runner's (the offline run_campaign); tests/service/test_campaign_workers.py
+# checks that both give the same numbers.
+
+
+def band_partition(omega: FloatArray, n_bands: int, dt: float | None) -> FloatArray:
+    """Band edges [0, ω₁, …, ω_B−1, ∞ (or π/dt)], log-spaced over the table grid."""
+    pos = omega[omega > 0]
+    lo, hi = float(pos.min()), float(pos.max())
+    if dt is not None:
+        hi = min(hi, np.pi / dt)
+    inner = np.logspace(np.log10(lo), np.log10(hi), n_bands - 1)
+    last = np.pi / dt if dt is not None else np.inf
+    edges = np.concatenate([[0.0], inner[:-1] if dt is not None else inner, [last]])
+    return np.asarray(np.unique(edges), dtype=float)
+
+
+def band_points(edges: FloatArray) -> FloatArray:
+    """One probe frequency inside each band (geometric midpoint; ends handled)."""
+    pts = []
+    for lo, hi in itertools.pairwise(edges):
+        if lo == 0.0:
+            pts.append(hi / 10)
+        elif np.isinf(hi):
+            pts.append(lo * 10)
+        else:
+            pts.append(float(np.sqrt(lo * hi)))
+    return np.asarray(pts, dtype=float)
+
+
+def kappa_band_sups(Ci: StateSpace, Cj: StateSpace, edges: FloatArray) -> FloatArray:
+    """Certified upper bounds of sup κ(C_i, C_j)(ω) over each band, κ = σ̄(Γ̃_j Γ_i)."""
+    Psi = series(left_graph_symbol(Cj), right_graph_symbol(Ci))
+    return np.array([min(1.0, band_sup(Psi, lo, hi))
+                     for lo, hi in itertools.pairwise(edges)])
+
+
+def resolve_scaling(campaign: Campaign, plant: StateSpace, controllers: list[StateSpace]
+                    ) -> tuple[FloatArray | None, FloatArray | None, str]:
+    """The constant scaling (W_i, W_o) the campaign asks for."""
+    s = campaign.scaling
+    if s == "none":
+        return None, None, "none"
+    if s == "diagonal":
+        from .scaling import b_scaling_diagonal
+
+        # one constant diagonal scaling for the whole set (Park §2.6.2), optimized for the
+        # controller with the largest unscaled model margin
+        margins = [b_margin(plant, c).b for c in controllers]
+        ref = int(np.argmax(margins))
+        if margins[ref] <= 0:
+            raise ValueError("scaling 'diagonal': no controller stabilizes the model")
+        r = b_scaling_diagonal(plant, controllers[ref])
+        return r.W_i, r.W_o, f"diagonal (optimized for controller {ref}, b = {r.b:.4g})"
+    W_i, W_o = np.diag(s.W_i), np.diag(s.W_o)
+    if W_i.shape[0] != plant.n_inputs or W_o.shape[0] != plant.n_outputs:
+        raise ValueError(f"scaling: W_i needs {plant.n_inputs} and W_o {plant.n_outputs} "
+                         "entries")
+    return W_i, W_o, "diagonal (given)"
+
+
+def _edge(x: float) -> BandEdge:
+    return "inf" if math.isinf(x) else float(x)
+
+
+def _undiag(W: FloatArray | None) -> list[float] | None:
+    return None if W is None else [float(x) for x in np.diag(W)]
+
+
+def _scaled(system: dict[str, Any], W_i: list[float] | None,
+            W_o: list[float] | None) -> StateSpace:
+    return scale_controller(parse_system(system, "controller"), _diag(W_i), _diag(W_o))
+
+
+def _precompute(job: PrecomputeJob) -> PrecomputeOutcome:
+    """Scaling, model margins and gap table, as ``run_campaign`` prepares them."""
+    spec = parse_campaign(job.spec, "campaign")
+    plant = spec.plant
+    assert isinstance(plant, SSSystem | TFSystem)
+    P_hat = plant.to_state_space()
+    cs = spec.controller_set()
+    ids = [e.id for e in cs.controllers]
+    ctrls = [e.system.to_state_space() for e in cs.controllers]
+    W_i, W_o, how = resolve_scaling(spec, P_hat, ctrls)
+    Ps = scale_plant(P_hat, W_i, W_o)
+    Cs = [scale_controller(c, W_i, W_o) for c in ctrls]
+    table = gap_table(Cs, ids=ids, plant=Ps)
+    assert table.b_model is not None and table.margins is not None
+    edges = band_partition(table.omega, job.n_bands, P_hat.dt)
+    margins = [ModelMarginEntry(
+        b_lower=float(m.b_lower), stable=bool(m.stable),
+        omega_peak=None if m.omega_peak is None or not math.isfinite(m.omega_peak)
+        else float(m.omega_peak), bound_kind=m.bound_kind) for m in table.margins]
+    return PrecomputeOutcome(
+        nugap=np.asarray(table.nugap, dtype=float).tolist(),
+        exact=np.asarray(table.exact, dtype=bool).tolist(),
+        b_model=[float(x) for x in table.b_model], margins=margins,
+        band_edges=[_edge(float(x)) for x in edges],
+        points=[float(x) for x in band_points(edges)],
+        W_i=_undiag(W_i), W_o=_undiag(W_o), scaling=how, n_omega=int(table.omega.size))
+
+
+def run_campaign_job(payload: CampaignJob) -> CampaignOutcome:
+    """The numerics of one campaign job: a pure function of its self-contained payload."""
+    if isinstance(payload, ExactGapJob):
+        a = _scaled(payload.a, payload.W_i, payload.W_o)
+        b = _scaled(payload.b, payload.W_i, payload.W_o)
+        r = nugap(a, b)
+        return ExactGapOutcome(nugap_upper=float(r.nugap_upper), wnc=bool(r.wnc.holds),
+                               nugap=float(r.nugap), bound=r.bound_kind)
+    if isinstance(payload, KappaBandsJob):
+        a = _scaled(payload.a, payload.W_i, payload.W_o)
+        b = _scaled(payload.b, payload.W_i, payload.W_o)
+        edges = np.array([float(x) for x in payload.band_edges], dtype=float)
+        return KappaBandsOutcome(kappa_bands=[float(x) for x in kappa_band_sups(a, b, edges)])
+    if isinstance(payload, PrecomputeJob):
+        return _precompute(payload)
+    raise TypeError(f"unknown campaign job payload {type(payload).__name__}")
+
+
+# --------------------------------------------------------------------------- dispatch
+
+
 def run_job(payload: JobPayload) -> JobResult:
     """The result of one job.  Raises on numerical failure (the worker reports the error)."""
+    if isinstance(payload, PrecomputeJob | ExactGapJob | KappaBandsJob):
+        return run_campaign_job(payload)
     if isinstance(payload, MarginJob):
         return _margin(payload)
     if isinstance(payload, NugapJob):

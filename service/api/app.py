@@ -91,6 +91,23 @@ def _one_line(errors: list[dict[str, Any]]) -> str:
     return f"{loc + ': ' if loc else ''}{first.get('msg', 'invalid')}{more}"
 
 
+def _start_workers(settings: Settings, service: CampaignService) -> Any:
+    """The in-process Zenoh router + Dispatcher and the local worker processes (spawned
+    before the session is opened; no fork of this process)."""
+    from ccert.schemas.messages import Keys
+    from ccert.service.campaigns import CampaignJobQueue
+    from ccert.service.zenoh_transport import LocalWorkers
+
+    workers = LocalWorkers(
+        settings.zenoh_listen, CampaignJobQueue(service), Keys(settings.deployment),
+        n_workers=settings.workers, store_result=service.store_worker_result,
+        lease_seconds=settings.worker_lease_seconds,
+        log_dir=None if settings.worker_log_dir is None else str(settings.worker_log_dir))
+    for wid in workers.worker_ids:  # leases held by this coordinator's previous workers
+        JobQueue(service.session_factory).revoke_worker(wid, "coordinator restarted")
+    return workers.start()
+
+
 def create_app(settings: Settings | None = None) -> FastAPI:
     settings = settings or Settings.from_env()
 
@@ -107,18 +124,25 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                 log.error("refusing to start: %s", exc)
                 raise
             sf = make_session_factory(engine)
-            service = CampaignService(sf, n_bands=settings.n_bands)
+            # with Zenoh workers the precompute jobs are theirs: no embedded background thread
+            service = CampaignService(sf, n_bands=settings.n_bands,
+                                      background=not settings.zenoh)
             if settings.admin_token:
                 service.ensure_token(settings.admin_token, "admin", "bootstrap")
             app.state.service = service
             app.state.settings = settings
+            app.state.workers = None
             if settings.embedded:
                 # leases of a previous coordinator process go back to the queue at once
                 JobQueue(sf).revoke_worker("embedded", "coordinator restarted")
                 service.executor.start()
             try:
+                if settings.zenoh:
+                    app.state.workers = _start_workers(settings, service)
                 yield
             finally:
+                if app.state.workers is not None:
+                    app.state.workers.stop()
                 service.executor.stop()
         finally:
             engine.dispose()

@@ -51,7 +51,10 @@ def test_demo_runs_end_to_end_and_matches_the_offline_run(tmp_path, offline):
     assert s["rejected"] == len(offline["rejected"])
     assert s["undecided"] == len(offline["undecided"])
     assert s["offline_match"] is True
-    assert s["executor"] == "embedded executor (no remote workers)"
+    # the default demo runs 2 local Zenoh workers; the precompute is theirs
+    assert s["executor"].startswith("2 local Zenoh worker processes"), s["executor"]
+    precompute = {w: c.get("campaign.precompute", 0) for w, c in s["jobs_by_worker"].items()}
+    assert sum(precompute.values()) == 1 and precompute.get("embedded", 0) == 0
     # clean shutdown: no database left behind, nothing written outside --out
     assert [x.name for x in tmp_path.iterdir()] == ["report"]
     assert "url" not in s and "token" not in s

@@ -1,0 +1,234 @@
+"""Campaign jobs on real Zenoh workers (``Settings.zenoh_listen`` / ``ccert demo --workers``).
+
+A real uvicorn server whose lifespan runs an in-process Zenoh router + Dispatcher and two
+real worker processes (``python -m ccert.workers.worker``, started by subprocess), on a
+migrated SQLite file.  Park's SISO campaign is created and run to the end through the HTTP
+API; the workers do the precomputation (the job rows and the audit log name them), and every
+stored number and decision equals the embedded run's.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from sqlalchemy import select
+
+from ccert.schemas.io import load_campaign, load_system
+from ccert.schemas.messages import (
+    ExactGapJob,
+    KappaBandsJob,
+    PrecomputeJob,
+    PrecomputeOutcome,
+    ResultSubmission,
+    decode,
+    encode,
+)
+from ccert.service import runner
+from ccert.service.campaigns import KIND_PRECOMPUTE
+from ccert.service.db import (
+    AuditLog,
+    GapTableChunk,
+    Job,
+    ModelMargin,
+    make_engine,
+    make_session_factory,
+)
+from ccert.service.runner import TruthLab
+from ccert.service.settings import Settings
+from ccert.workers import jobs
+from ccert.workers.margin import scale_controller, scale_plant
+from tests.conftest import EXAMPLES
+from tests.service.test_api import (
+    ADMIN,
+    Live,
+    edges_of,
+    migrated_url,
+    park_spec,
+    start_server,
+    wait_ready,
+)
+from tests.service.test_zenoh_workers import free_port
+
+LOCAL = {"local-1", "local-2"}
+
+
+def run_to_end(live: Live) -> dict[str, Any]:
+    """Create Park's campaign, wait for the precomputation, play the lab to the end."""
+    truth_doc = json.loads((EXAMPLES / "park_siso_plant_true.json").read_text())
+    truth = load_system(EXAMPLES / "park_siso_plant_true.json")
+    campaign = load_campaign(EXAMPLES / "park_siso_campaign.json")
+    ctrls = {e.id: e.system.to_state_space() for e in campaign.controller_set().controllers}
+    tested: list[str] = []
+    with live.client(ADMIN) as c:
+        r = c.post("/campaigns", json=park_spec())
+        assert r.status_code == 201, r.text
+        cid = r.json()["id"]
+        st = wait_ready(c, cid, timeout=90)
+        assert st["status"] == "ready", st
+        sc = st["scaling"]
+        W_i = None if sc["W_i"] is None else np.diag(sc["W_i"])
+        W_o = None if sc["W_o"] is None else np.diag(sc["W_o"])
+        lab = TruthLab(scale_plant(truth, W_i, W_o), edges_of(st), np.array(st["points"]))
+        index = {name: k for k, name in enumerate(st["controller_ids"])}
+        for k in range(1, 40):
+            nxt = c.get(f"/campaigns/{cid}/next").json()
+            if nxt["done"]:
+                break
+            name = nxt["controller"]
+            test_id = f"T{k}:{name}"
+            t = lab.run_test(test_id, scale_controller(ctrls[name], W_i, W_o), index[name])
+            frf = lab.frf[test_id]
+            body = {"controller_id": name, "b_lower": t.b_lower, "b_upper": t.b_upper,
+                    "kind": t.kind, "stable": t.stable,
+                    "band_lower": None if t.band_lower is None else t.band_lower.tolist(),
+                    "points": None if t.points is None else t.points.tolist(),
+                    "point_upper": None if t.point_upper is None else t.point_upper.tolist(),
+                    "plant_frf": {"re": frf.real.tolist(), "im": frf.imag.tolist()},
+                    "evidence": {"truth": truth_doc}}
+            r = c.post(f"/campaigns/{cid}/tests", json=body)
+            assert r.status_code == 201, r.text
+            tested.append(name)
+        else:
+            raise AssertionError("campaign not done")
+        decisions = c.get(f"/campaigns/{cid}/decisions").json()
+        status = c.get(f"/campaigns/{cid}").json()
+    return {"cid": cid, "tested": tested, "status": status,
+            "decisions": [(d["controller"], d["outcome"], d["tests"], d["inequality"])
+                          for d in decisions["controllers"]]}
+
+
+def stored(url: str, cid: int) -> dict[str, Any]:
+    engine = make_engine(url)
+    try:
+        with make_session_factory(engine)() as s:
+            margins = [(m.controller_id, m.b, m.b_lower, m.stable, m.omega_peak, m.bound_kind)
+                       for m in s.scalars(select(ModelMargin).where(
+                           ModelMargin.campaign_id == cid).order_by(ModelMargin.controller_id))]
+            chunks = [ch.unpack() for ch in s.scalars(select(GapTableChunk).where(
+                GapTableChunk.campaign_id == cid).order_by(GapTableChunk.row_start))]
+            pre = s.scalars(select(Job).where(Job.campaign_id == cid,
+                                              Job.kind == KIND_PRECOMPUTE)).one()
+            audit = [(a.actor, a.action) for a in s.scalars(
+                select(AuditLog).where(AuditLog.entity == "job",
+                                       AuditLog.entity_id == str(pre.id)))]
+            ready = [a.actor for a in s.scalars(select(AuditLog).where(
+                AuditLog.action == "campaign.ready", AuditLog.entity_id == str(cid)))]
+            return {"margins": margins, "nugap": np.vstack([v for v, _ in chunks]),
+                    "exact": np.vstack([e for _, e in chunks]), "pre_owner": pre.lease_owner,
+                    "pre_result": pre.result, "pre_audit": audit, "ready_actors": ready}
+    finally:
+        engine.dispose()
+
+
+@pytest.fixture(scope="module")
+def embedded_run(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
+    url = migrated_url("sqlite", tmp_path_factory.mktemp("embedded"), None)
+    srv = start_server(Settings(database_url=url, admin_token=ADMIN))
+    try:
+        out = run_to_end(srv)
+    finally:
+        srv.stop()
+    return {**out, "stored": stored(url, out["cid"])}
+
+
+def test_campaign_precomputed_by_zenoh_workers_equals_the_embedded_run(
+        tmp_path: Path, embedded_run: dict[str, Any]) -> None:
+    url = migrated_url("sqlite", tmp_path, None)
+    settings = Settings(database_url=url, admin_token=ADMIN,
+                        zenoh_listen=(f"tcp/127.0.0.1:{free_port()}",), workers=2,
+                        deployment="cw", worker_log_dir=tmp_path)
+    srv = start_server(settings)
+    assert srv.server.started, "server did not start"
+    try:
+        workers = srv.app.state.workers
+        assert workers is not None and set(workers.worker_ids) == LOCAL
+        assert workers.wait_alive(30), "workers did not connect"
+        # the embedded background thread is off: only the workers can precompute
+        assert srv.app.state.service.executor._thread is None
+        out = run_to_end(srv)
+        procs = list(workers.procs)
+    finally:
+        srv.stop()
+    assert all(p.poll() is not None for p in procs), "worker processes left running"
+    got = stored(url, out["cid"])
+    # the precompute job was claimed and completed by a worker, in the audit log too
+    assert got["pre_owner"] in LOCAL
+    assert (got["pre_owner"], "job.claim") in got["pre_audit"]
+    assert (got["pre_owner"], "job.complete") in got["pre_audit"]
+    assert got["ready_actors"] == [got["pre_owner"]]
+    by = out["status"]["completed_by"]
+    assert sum(by.get(w, {}).get(KIND_PRECOMPUTE, 0) for w in LOCAL) == 1
+    assert KIND_PRECOMPUTE not in by.get("embedded", {})
+    # the same stored facts and the same decisions as the embedded run
+    ref = embedded_run["stored"]
+    assert got["margins"] == ref["margins"]
+    np.testing.assert_array_equal(got["nugap"], ref["nugap"])
+    np.testing.assert_array_equal(got["exact"], ref["exact"])
+    assert got["pre_result"] == ref["pre_result"]
+    assert out["tested"] == embedded_run["tested"]
+    assert out["decisions"] == embedded_run["decisions"]
+    assert out["status"]["counts"] == embedded_run["status"]["counts"]
+
+
+def test_campaign_jobs_travel_on_the_wire() -> None:
+    """Campaign payloads are protocol payloads; run_job's results survive the encoding."""
+    spec = park_spec()
+    pre = PrecomputeJob(campaign_id=1, spec=spec, n_bands=24)
+    res = jobs.run_job(pre)
+    assert isinstance(res, PrecomputeOutcome)
+    sub = ResultSubmission(job_id=1, lease_token=1, worker_id="w", result=res)
+    back = decode(encode(sub), ResultSubmission)
+    assert back.result == res
+    n = len(res.b_model)
+    assert n == 73 and res.band_edges[0] == 0.0 and len(res.points) == len(res.band_edges) - 1
+    a, b = (e.system.model_dump(mode="json") for e in load_campaign(
+        EXAMPLES / "park_siso_campaign.json").controller_set().controllers[:2])
+    gap = jobs.run_job(ExactGapJob(campaign_id=1, i=0, j=1, a=a, b=b,
+                                   W_i=res.W_i, W_o=res.W_o))
+    kb = jobs.run_job(KappaBandsJob(campaign_id=1, test_id="T1:x", i=0, j=1, a=a, b=b,
+                                    W_i=res.W_i, W_o=res.W_o, band_edges=res.band_edges))
+    for r in (gap, kb):
+        assert decode(encode(ResultSubmission(job_id=2, lease_token=1, worker_id="w",
+                                              result=r)), ResultSubmission).result == r
+    assert len(kb.kappa_bands) == len(res.band_edges) - 1  # type: ignore[union-attr]
+
+
+def test_worker_numerics_match_the_offline_runner() -> None:
+    """workers.jobs keeps copies of runner's band / κ / scaling helpers: the same numbers."""
+    campaign = load_campaign(EXAMPLES / "park_siso_campaign.json")
+    P = campaign.plant.to_state_space()  # type: ignore[union-attr]
+    ctrls = [e.system.to_state_space() for e in campaign.controller_set().controllers]
+    omega = np.logspace(-3, 3, 200)
+    for dt in (None, 0.1):
+        np.testing.assert_array_equal(jobs.band_partition(omega, 24, dt),
+                                      runner.band_partition(omega, 24, dt))
+    edges = runner.band_partition(omega, 12, None)
+    np.testing.assert_array_equal(jobs.band_points(edges), runner.band_points(edges))
+    np.testing.assert_array_equal(jobs.kappa_band_sups(ctrls[0], ctrls[5], edges),
+                                  runner.kappa_band_sups(ctrls[0], ctrls[5], edges))
+    a, b = jobs.resolve_scaling(campaign, P, ctrls), runner.resolve_scaling(campaign, P, ctrls)
+    assert a[2] == b[2]
+    for x, y in zip(a[:2], b[:2], strict=True):
+        assert (x is None and y is None) or np.array_equal(x, y)
+
+
+def test_demo_with_two_workers_reports_their_jobs(tmp_path: Path) -> None:
+    p = subprocess.run([sys.executable, "-m", "ccert", "demo", "--json", "--workers", "2",
+                        "--out", str(tmp_path / "report")], capture_output=True, text=True,
+                       timeout=180, cwd=tmp_path)
+    assert p.returncode == 0, p.stderr
+    s = json.loads(p.stdout)
+    assert s["verified"] is True and s["offline_match"] is True and s["status"] == "done"
+    assert "2 local Zenoh worker processes" in s["executor"]
+    by = s["jobs_by_worker"]
+    assert set(by) <= LOCAL | {"embedded"}
+    pre = {w: by.get(w, {}).get(KIND_PRECOMPUTE, 0) for w in LOCAL}
+    assert sum(pre.values()) == 1 and max(pre.values()) > 0
+    assert KIND_PRECOMPUTE not in by.get("embedded", {})
+    assert [x.name for x in tmp_path.iterdir()] == ["report"]
