@@ -61,3 +61,46 @@ def test_random_campaigns_are_sound(block):
             assert_sound(run, truth, campaign)
         ran += 1
     assert ran == 9  # 54 random campaigns over the 6 blocks, each run by both strategies
+
+
+def unstable_heavy_campaign(seed: int):
+    """Families spread widely around the nominal, so that many tested loops are unstable."""
+    rng = np.random.default_rng(10_000 + seed)
+    dt = [None, 0.5][seed % 2]
+    truth = random_system(rng, 2, 1, 1, dt, unstable=False)
+    model = perturb(truth, rng, float(rng.uniform(0.2, 0.5)))  # a poor model
+    for _ in range(300):
+        C0 = random_system(rng, 1, 1, 1, dt, False)
+        g = float(rng.uniform(0.2, 3.0))
+        C0 = type(C0)(C0.A, C0.B, g * C0.C, g * C0.D, C0.dt)
+        if b_margin(model, C0).b > 0.1:
+            break
+    else:
+        return None
+    ctrls = [C0] + [perturb(C0, rng, float(rng.uniform(0.3, 2.0))) for _ in range(11)]
+    spec = {"plant": from_state_space(model).model_dump(),
+            "controllers": [{"id": f"k{k}", "system": from_state_space(c).model_dump()}
+                            for k, c in enumerate(ctrls)],
+            "alpha": float(rng.choice([0.05, 0.15, 0.3])), "strategy": "ccert"}
+    return Campaign.model_validate(spec), truth
+
+
+def test_campaigns_with_many_unstable_tested_loops_are_sound():
+    """Targets the rejections: pointwise and (2.14) rejections near destabilizing tests."""
+    ran = unstable_tests = 0
+    for seed in range(80):
+        made = unstable_heavy_campaign(seed)
+        if made is None:
+            continue
+        campaign, truth = made
+        # small α: rejections of good controllers next to a destabilizing test would show
+        # (this caught pointwise rejections from unstable tested loops, since fixed)
+        for alpha in (0.02, 0.05):
+            c = campaign.model_copy(update={"alpha": alpha})
+            run = run_campaign(c, truth, strategy="ccert", n_bands=12)
+            assert_sound(run, truth, c)
+            unstable_tests += sum(not t.stable for t in run.facts.tests)
+        ran += 1
+        if ran == 12:
+            break
+    assert ran == 12 and unstable_tests >= 3  # the scenario really exercises unstable tests
