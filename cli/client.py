@@ -83,3 +83,24 @@ class Client:
 
     def certificate(self, campaign_id: int) -> dict[str, Any]:
         return dict(self._call("GET", f"/campaigns/{campaign_id}/certificate"))
+
+
+def upload_body(fact: Any, frf: Any | None = None,
+                     evidence: dict[str, Any] | None = None) -> dict[str, Any]:
+    """The POST /campaigns/{id}/tests body for a test fact (engine ``TestFact``).
+
+    ``frf`` is the plant response the test revealed at the fact's points (complex
+    array, ranking only); ``evidence`` what the bounds were derived from.
+    """
+
+    def arr(x: Any) -> list[Any] | None:
+        return None if x is None else x.tolist()
+
+    body: dict[str, Any] = {
+        "controller_id": None, "b_lower": fact.b_lower, "b_upper": fact.b_upper,
+        "kind": fact.kind, "stable": fact.stable, "band_lower": arr(fact.band_lower),
+        "points": arr(fact.points), "point_upper": arr(fact.point_upper),
+        "evidence": evidence or {}}
+    if frf is not None:
+        body["plant_frf"] = {"re": frf.real.tolist(), "im": frf.imag.tolist()}
+    return body

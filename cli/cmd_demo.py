@@ -28,7 +28,6 @@ import shutil
 import socket
 import sys
 import tempfile
-import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -112,48 +111,6 @@ def _inputs(args: argparse.Namespace
 
 
 # --------------------------------------------------------------------------- server
-
-
-class _Server:
-    """A real uvicorn server in a daemon thread, on a socket bound to 127.0.0.1:0."""
-
-    def __init__(self, settings: Any) -> None:
-        import uvicorn
-
-        from ccert.service.api import create_app
-
-        self._sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-        self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        self._sock.bind(("127.0.0.1", 0))
-        self.port = int(self._sock.getsockname()[1])
-        self.url = f"http://127.0.0.1:{self.port}"
-        config = uvicorn.Config(create_app(settings), log_level="warning", lifespan="on",
-                                log_config=None)
-        self.server = uvicorn.Server(config)
-        self.thread = threading.Thread(target=self._run, name="ccert-demo-api", daemon=True)
-
-    def _run(self) -> None:
-        try:
-            self.server.run(sockets=[self._sock])
-        except SystemExit:  # uvicorn exits on a failed lifespan start-up
-            pass
-        finally:
-            self._sock.close()
-
-    def start(self, timeout: float = 30.0) -> None:
-        self.thread.start()
-        deadline = time.monotonic() + timeout
-        while (not self.server.started and self.thread.is_alive()
-               and time.monotonic() < deadline):
-            time.sleep(0.02)
-        if not self.server.started:
-            self.stop()
-            raise RuntimeError("the demo's API server did not start")
-
-    def stop(self) -> None:
-        self.server.should_exit = True
-        if self.thread.is_alive():
-            self.thread.join(timeout=30)
 
 
 def _free_port() -> int:
@@ -256,6 +213,7 @@ def _lab_loop(c: Any, cid: int, st: dict[str, Any], campaign: Any, truth: Any,
     """next → TruthLab test → upload, until the API says done.  Returns the tests run."""
     import numpy as np
 
+    from ccert.client import upload_body
     from ccert.service.runner import TruthLab
     from ccert.workers.margin import scale_controller, scale_plant
 
@@ -276,14 +234,8 @@ def _lab_loop(c: Any, cid: int, st: dict[str, Any], campaign: Any, truth: Any,
         name = nxt["controller"]
         test_id = f"T{k}:{name}"
         t = lab.run_test(test_id, scale_controller(ctrls[name], W_i, W_o), index[name])
-        frf = lab.frf[test_id]
-        body = {"controller_id": name, "b_lower": t.b_lower, "b_upper": t.b_upper,
-                "kind": t.kind, "stable": t.stable,
-                "band_lower": None if t.band_lower is None else t.band_lower.tolist(),
-                "points": None if t.points is None else t.points.tolist(),
-                "point_upper": None if t.point_upper is None else t.point_upper.tolist(),
-                "plant_frf": {"re": frf.real.tolist(), "im": frf.imag.tolist()},
-                "evidence": {"truth": truth_doc}}
+        body = upload_body(t, lab.frf[test_id], {"truth": truth_doc})
+        body["controller_id"] = name
         c.upload(cid, body, idempotency_key=f"demo-{cid}-{test_id}")
         counts = c.status(cid)["counts"]
         done_tests.append({"test": test_id, "controller": name, "b_lower": t.b_lower,
@@ -297,6 +249,8 @@ def _lab_loop(c: Any, cid: int, st: dict[str, Any], campaign: Any, truth: Any,
 
 def _run(args: argparse.Namespace, show: bool) -> dict[str, Any]:
     from ccert.client import ApiError, Client
+    from ccert.service.api import create_app
+    from ccert.service.api.server import ThreadedServer
     from ccert.service.certificate import verify_certificate
     from ccert.service.report import write_report
     from ccert.service.runner import CampaignError, run_campaign
@@ -304,7 +258,7 @@ def _run(args: argparse.Namespace, show: bool) -> dict[str, Any]:
     cpath, data, campaign, truth, truth_doc = _inputs(args)
     t0 = time.monotonic()
     tmp = Path(tempfile.mkdtemp(prefix="ccert-demo-"))
-    server: _Server | None = None
+    server: ThreadedServer | None = None
     keep_dir = False
     try:
         with _Progress(show) as prog:
@@ -314,8 +268,10 @@ def _run(args: argparse.Namespace, show: bool) -> dict[str, Any]:
                 raise SchemaError(f"--workers: {args.workers} must be ≥ 0")
             executor = _executor_text(args.workers)
             settings, token = _prepare_db(tmp, args.workers)
-            server = _Server(settings)
-            server.start()
+            server = ThreadedServer(create_app(settings), name="ccert-demo-api")
+            if not server.start():
+                server.stop()
+                raise RuntimeError("the demo's API server did not start")
             prog.line(f"  API: {server.url}/api/v1  ·  jobs: {executor}")
             if settings.zenoh:
                 prog.line(f"  zenoh router on {settings.zenoh_listen[0]}; workers "

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import json
 import logging
-import socket
 import threading
 import time
 from collections.abc import Iterator
@@ -24,8 +23,10 @@ import pytest
 import uvicorn
 from sqlalchemy import func, select
 
+from ccert.client import upload_body
 from ccert.schemas.io import load_campaign, load_system
 from ccert.service.api import create_app
+from ccert.service.api.server import ThreadedServer
 from ccert.service.certificate import verify_certificate
 from ccert.service.db import (
     AuditLog,
@@ -73,28 +74,10 @@ class Live:
 
 
 def start_server(settings: Settings, timeout: float = 30.0) -> Live:
-    sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-    sock.bind(("127.0.0.1", 0))
-    port = sock.getsockname()[1]
     app = create_app(settings)
-    config = uvicorn.Config(app, log_level="warning", lifespan="on", log_config=None)
-    server = uvicorn.Server(config)
-
-    def run() -> None:
-        try:
-            server.run(sockets=[sock])
-        except SystemExit:  # uvicorn exits on a failed lifespan start-up
-            pass
-        finally:
-            sock.close()
-
-    thread = threading.Thread(target=run, daemon=True)
-    thread.start()
-    deadline = time.monotonic() + timeout
-    while not server.started and thread.is_alive() and time.monotonic() < deadline:
-        time.sleep(0.02)
-    return Live(f"http://127.0.0.1:{port}", settings.url, server, thread, app)
+    srv = ThreadedServer(app)
+    srv.start(timeout)
+    return Live(srv.url, settings.url, srv.server, srv.thread, app)
 
 
 def migrated_url(backend: str, tmp: Path, pg: PgServer | None) -> str:
@@ -188,14 +171,8 @@ def finished(live: Live, tokens: dict[str, str]) -> dict[str, Any]:
             name = nxt["controller"]
             test_id = f"T{k}:{name}"
             t = lab.run_test(test_id, scale_controller(ctrls[name], W_i, W_o), index[name])
-            frf = lab.frf[test_id]
-            body = {"controller_id": name, "b_lower": t.b_lower, "b_upper": t.b_upper,
-                    "kind": t.kind, "stable": t.stable,
-                    "band_lower": None if t.band_lower is None else t.band_lower.tolist(),
-                    "points": None if t.points is None else t.points.tolist(),
-                    "point_upper": None if t.point_upper is None else t.point_upper.tolist(),
-                    "plant_frf": {"re": frf.real.tolist(), "im": frf.imag.tolist()},
-                    "evidence": {"truth": truth_doc}}
+            body = upload_body(t, lab.frf[test_id], {"truth": truth_doc})
+            body["controller_id"] = name
             r = c.post(f"/campaigns/{cid}/tests", json=body)
             assert r.status_code == 201, r.text
             assert r.json()["test_id"] == test_id and not r.json()["duplicate"]

@@ -19,6 +19,7 @@ import numpy as np
 import pytest
 from sqlalchemy import select
 
+from ccert.client import upload_body
 from ccert.schemas.io import load_campaign, load_system
 from ccert.schemas.messages import (
     ExactGapJob,
@@ -83,14 +84,8 @@ def run_to_end(live: Live) -> dict[str, Any]:
             name = nxt["controller"]
             test_id = f"T{k}:{name}"
             t = lab.run_test(test_id, scale_controller(ctrls[name], W_i, W_o), index[name])
-            frf = lab.frf[test_id]
-            body = {"controller_id": name, "b_lower": t.b_lower, "b_upper": t.b_upper,
-                    "kind": t.kind, "stable": t.stable,
-                    "band_lower": None if t.band_lower is None else t.band_lower.tolist(),
-                    "points": None if t.points is None else t.points.tolist(),
-                    "point_upper": None if t.point_upper is None else t.point_upper.tolist(),
-                    "plant_frf": {"re": frf.real.tolist(), "im": frf.imag.tolist()},
-                    "evidence": {"truth": truth_doc}}
+            body = upload_body(t, lab.frf[test_id], {"truth": truth_doc})
+            body["controller_id"] = name
             r = c.post(f"/campaigns/{cid}/tests", json=body)
             assert r.status_code == 201, r.text
             tested.append(name)

@@ -17,7 +17,6 @@ import shutil
 import socket
 import struct
 import subprocess
-import threading
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -26,10 +25,10 @@ from urllib.parse import urlparse
 
 import httpx
 import pytest
-import uvicorn
 
 from ccert.service.api import create_app
 from ccert.service.api.dashboard import mount_dashboard
+from ccert.service.api.server import ThreadedServer
 from ccert.service.settings import Settings
 from tests.service.test_api import ADMIN, API, Live, migrated_url, park_spec, wait_ready
 
@@ -40,30 +39,12 @@ CHROMIUM = os.environ.get("CCERT_CHROMIUM", "/usr/bin/chromium")
 
 
 def start_dashboard_server(settings: Settings, timeout: float = 30.0) -> Live:
-    sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-    sock.bind(("127.0.0.1", 0))
-    port = sock.getsockname()[1]
     app = create_app(settings)
     mount_dashboard(app)
-    mount_dashboard(app)  # idempotent: the lead's create_app may call it too
-    server = uvicorn.Server(uvicorn.Config(app, log_level="warning", lifespan="on",
-                                           log_config=None))
-
-    def run() -> None:
-        try:
-            server.run(sockets=[sock])
-        except SystemExit:
-            pass
-        finally:
-            sock.close()
-
-    thread = threading.Thread(target=run, daemon=True)
-    thread.start()
-    deadline = time.monotonic() + timeout
-    while not server.started and thread.is_alive() and time.monotonic() < deadline:
-        time.sleep(0.02)
-    return Live(f"http://127.0.0.1:{port}", settings.url, server, thread, app)
+    mount_dashboard(app)  # idempotent: create_app already mounts it
+    srv = ThreadedServer(app)
+    srv.start(timeout)
+    return Live(srv.url, settings.url, srv.server, srv.thread, app)
 
 
 @pytest.fixture(scope="module")
