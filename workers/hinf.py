@@ -13,6 +13,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.linalg
 import slycot
 
 from .lti import FloatArray, StateSpace, default_grid, freqresp
@@ -35,35 +36,42 @@ class Stability:
     """Eigenvalue test of x' = A x (or x[k+1] = A x[k]).
 
     ``abscissa`` is max Re λ (continuous) or max |λ| (discrete);
-    the system is stable iff abscissa < boundary − tol.
+    the system is stable iff abscissa < boundary − tol.  ``ambiguous``: the abscissa is
+    within ``tol`` of the boundary, so rounding cannot tell a stable system from an
+    unstable one (a pole on or next to the boundary); it is then reported unstable,
+    the safe side, and callers should say so rather than claim instability.
     """
 
     stable: bool
     abscissa: float
     tol: float
     discrete: bool
+    ambiguous: bool = False
 
 
 def stability(A: FloatArray, dt: float | None) -> Stability:
     """Decide asymptotic stability with a scale-aware tolerance.
 
-    The tolerance scales with ‖A‖₁ because eigenvalues of A are computed
-    with an absolute error of order eps·‖A‖; a fixed absolute threshold
-    would be wrong for fast (large ‖A‖) or slow (small ‖A‖) systems.
+    The tolerance scales with ‖A‖₁ because eigenvalues of A are computed with an absolute
+    error of order eps·‖A‖; a fixed absolute threshold would be wrong for fast (large ‖A‖)
+    or slow (small ‖A‖) systems.  A is balanced first (exact diagonal similarity by
+    powers of 2, LAPACK gebal): the eigenvalues are unchanged and their error is of order
+    eps·‖balanced A‖, which for a badly scaled realization is far smaller than eps·‖A‖.
     """
     n = A.shape[0]
     discrete = dt is not None
     if n == 0:
         return Stability(True, 0.0 if discrete else -np.inf, 0.0, discrete)
-    ev = np.linalg.eigvals(A)
-    normA = float(np.linalg.norm(A, 1))
+    Ab, _ = scipy.linalg.matrix_balance(A, permute=False)
+    ev = np.linalg.eigvals(Ab)
+    normA = float(np.linalg.norm(Ab, 1))
     if discrete:
         tol = STABILITY_RTOL * max(1.0, normA)
         rho = float(np.max(np.abs(ev)))
-        return Stability(rho < 1.0 - tol, rho, tol, True)
+        return Stability(rho < 1.0 - tol, rho, tol, True, abs(rho - 1.0) <= tol)
     tol = STABILITY_RTOL * normA
     alpha = float(np.max(ev.real))
-    return Stability(alpha < -tol, alpha, tol, False)
+    return Stability(alpha < -tol, alpha, tol, False, abs(alpha) <= tol)
 
 
 def sigma_max(G: StateSpace, omega: FloatArray) -> FloatArray:
@@ -161,7 +169,9 @@ def hinf_norm(G: StateSpace, *, verify: bool = True) -> HinfNorm:
             uncertified = HinfNorm(g, np.inf, omega_peak, False, failures[-1])
     if uncertified is not None:
         return uncertified
-    raise NumericalError("H∞ norm could not be verified: " + "; ".join(failures))
+    # one line: SLICOT's messages span several
+    raise NumericalError("H∞ norm could not be verified: "
+                         + " ".join("; ".join(failures).split()))
 
 
 def _hankel_upper(G: StateSpace) -> float:
