@@ -17,8 +17,16 @@ from .campaign import Campaign
 from .controllers import ControllerSet
 from .excitation_design import ExcitationDesignModel
 from .lti import System
-from .messages import ClaimReply, ClaimRequest, ResultAck, ResultSubmission
+from .messages import (
+    ClaimReply,
+    ClaimRequest,
+    HeartbeatReply,
+    HeartbeatRequest,
+    ResultAck,
+    ResultSubmission,
+)
 from .test_record import RecordMeta
+from .test_upload import TestUpload
 
 JSON_DIR = Path(__file__).resolve().parent / "json"
 
@@ -43,7 +51,9 @@ def schemas() -> dict[str, dict[str, Any]]:
     # wire messages between coordinator and workers, and the test-data formats
     for name, model in (("claim-request", ClaimRequest), ("claim-reply", ClaimReply),
                         ("result-submission", ResultSubmission), ("result-ack", ResultAck),
-                        ("test-record-meta", RecordMeta),
+                        ("heartbeat-request", HeartbeatRequest),
+                        ("heartbeat-reply", HeartbeatReply),
+                        ("test-record-meta", RecordMeta), ("test-upload", TestUpload),
                         ("excitation-design", ExcitationDesignModel)):
         doc = model.model_json_schema()
         doc["$schema"] = "https://json-schema.org/draft/2020-12/schema"

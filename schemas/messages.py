@@ -12,7 +12,16 @@ Exchanges (workers pull; the reply is the acknowledgement):
   (``job`` with up to ``capacity`` leased jobs, ``no-job``, or ``error``).
 - ``ccert/<deployment>/result``: :class:`ResultSubmission` → :class:`ResultAck`
   (``accepted``, ``stale``, ``duplicate`` or ``error``).
+- ``ccert/<deployment>/heartbeat``: :class:`HeartbeatRequest` → :class:`HeartbeatReply`
+  (``extended``, ``released``, ``stale`` or ``error``): a worker extends the lease of a job it
+  is computing every ``lease_seconds / 3``; ``stale`` tells it the lease is lost (expired,
+  revoked, re-claimed) and it must abandon the job without submitting.  ``release`` gives a
+  job back (clean shutdown).
 - ``ccert/<deployment>/workers/<worker_id>``: the worker's liveliness token.
+
+Protocol 2 added the heartbeat exchange, ``JobAssignment.lease_seconds`` and
+``ClaimRequest.info`` (a protocol-1 worker sends no heartbeats and would lose every job longer
+than the lease, so it is refused by the version check).
 
 Systems travel in the ``lti/1`` format (:mod:`ccert.schemas.lti`); scalings W_i, W_o as
 positive diagonals.  Numbers must be finite (NaN/Infinity are refused on both sides).
@@ -20,18 +29,23 @@ positive diagonals.  Numbers must be finite (NaN/Infinity are refused on both si
 
 from __future__ import annotations
 
+import base64
+import binascii
 import json
 import re
 from dataclasses import dataclass
 from datetime import datetime
 from typing import Annotated, Any, Literal, TypeVar
 
+import numpy as np
+from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from .io import format_validation_error
 from .lti import System
+from .test_upload import EstimatePriors, RecordDoc
 
-PROTOCOL_VERSION = 1
+PROTOCOL_VERSION = 2
 
 # one key-expression chunk: no '/', no wildcards or '$' / '?' / '#'
 _CHUNK = r"[A-Za-z0-9][A-Za-z0-9_.\-]{0,127}"
@@ -43,12 +57,15 @@ Diagonal = Annotated[list[Annotated[float, Field(gt=0, allow_inf_nan=False)]],
                      Field(min_length=1)]
 
 JobKind = Literal["margin", "nugap", "gap_chunk", "sleep", "campaign.precompute",
-                  "campaign.exact_gap", "campaign.kappa_bands"]
+                  "campaign.exact_gap", "campaign.kappa_bands", "campaign.estimate",
+                  "campaign.margins", "campaign.gap_chunk"]
 JOB_KINDS: tuple[JobKind, ...] = ("margin", "nugap", "gap_chunk", "sleep",
                                   "campaign.precompute", "campaign.exact_gap",
-                                  "campaign.kappa_bands")
+                                  "campaign.kappa_bands", "campaign.estimate",
+                                  "campaign.margins", "campaign.gap_chunk")
 CAMPAIGN_JOB_KINDS: tuple[JobKind, ...] = ("campaign.precompute", "campaign.exact_gap",
-                                           "campaign.kappa_bands")
+                                           "campaign.kappa_bands", "campaign.estimate",
+                                           "campaign.margins", "campaign.gap_chunk")
 
 # a band edge: a finite frequency, or "inf" (the last edge of a continuous-time partition)
 BandEdge = Literal["inf"] | Annotated[float, Field(ge=0, allow_inf_nan=False)]
@@ -129,15 +146,63 @@ class SleepJob(_Model):
 
 
 class PrecomputeJob(_Model):
-    """A campaign's precomputation: scaling, model margins b(P̂, C), ν-gap table, bands.
+    """A campaign's precomputation: scaling, frequency grid and bands, and either the whole
+    ν-gap table with the model margins b(P̂, C) (a table of one chunk) or the layout of the
+    ``campaign.margins`` / ``campaign.gap_chunk`` jobs that compute them.
 
     The coordinator's ``campaign.precompute`` job row, verbatim (``spec`` is the stored
-    campaign specification)."""
+    campaign specification).  ``chunk_entries``: target SISO-equivalent entries per table
+    chunk (null: the default, ``ccert.workers.gaptable.DEFAULT_CHUNK_ENTRIES``)."""
 
     kind: Literal["campaign.precompute"] = "campaign.precompute"
     campaign_id: int
     spec: dict[str, Any]
     n_bands: int = Field(ge=2, le=10_000)
+    chunk_entries: int | None = Field(default=None, ge=1, le=2**26)
+    margin_block: int | None = Field(default=None, ge=1, le=100_000)
+
+
+class MarginsJob(_Model):
+    """Exact model margins b(P̂, C_k) for the controllers ``start`` … ``start + len − 1`` of a
+    campaign, under its scaling (unscaled systems as stored; the worker applies W_i, W_o)."""
+
+    kind: Literal["campaign.margins"] = "campaign.margins"
+    campaign_id: int
+    start: int = Field(ge=0)
+    plant: SystemDoc
+    controllers: list[SystemDoc] = Field(min_length=1)
+    W_i: Diagonal | None = None
+    W_o: Diagonal | None = None
+
+
+class TableChunkJob(_Model):
+    """Rows [row_start, row_stop) of a campaign's n×n ν-gap table against its columns
+    [row_start, n), exactly as the whole-table engine gives them.
+
+    Self-contained: ``controllers`` are the unscaled systems of controllers row_start … n − 1
+    (the rows and the columns), ``plant`` the model P̂ (for the Park Lemma 3.3.1 pruning of
+    the WNC), W_i / W_o the scaling and ``omega`` the table's grid (rad/s)."""
+
+    kind: Literal["campaign.gap_chunk"] = "campaign.gap_chunk"
+    campaign_id: int
+    row_start: int = Field(ge=0)
+    row_stop: int = Field(ge=1)
+    n: int = Field(ge=1)
+    plant: SystemDoc
+    controllers: list[SystemDoc] = Field(min_length=1)
+    W_i: Diagonal | None = None
+    W_o: Diagonal | None = None
+    omega: list[Annotated[float, Field(ge=0, allow_inf_nan=False)]] = Field(min_length=2)
+
+    @model_validator(mode="after")
+    def _ranges(self) -> TableChunkJob:
+        if not self.row_start < self.row_stop <= self.n:
+            raise ValueError(f"rows [{self.row_start}, {self.row_stop}) are not a non-empty "
+                             f"range of the {self.n} rows")
+        if len(self.controllers) != self.n - self.row_start:
+            raise ValueError(f"{len(self.controllers)} controllers, the columns "
+                             f"[{self.row_start}, {self.n}) need {self.n - self.row_start}")
+        return self
 
 
 class ExactGapJob(_Model):
@@ -169,10 +234,35 @@ class KappaBandsJob(_Model):
     band_edges: list[BandEdge] = Field(min_length=2)
 
 
-CampaignJob = PrecomputeJob | ExactGapJob | KappaBandsJob
+class EstimateJob(_Model):
+    """A raw test record's fact (Park Thm 4.3.1 with the campaign's band and probe facts),
+    :func:`ccert.workers.record_estimate.run_estimate_job`.
+
+    ``record`` is the canonical record (:mod:`ccert.schemas.test_upload`, sha256 ``sha256``);
+    ``controller`` (and ``model``, the campaign's P̂, when the envelope is derived from the
+    model loop) are unscaled as stored: the worker applies W_i, W_o."""
+
+    kind: Literal["campaign.estimate"] = "campaign.estimate"
+    campaign_id: int
+    test_id: str = Field(min_length=1, max_length=500)
+    sha256: str = Field(pattern=r"^[0-9a-f]{64}$")
+    record: RecordDoc
+    controller: SystemDoc
+    model: SystemDoc | None = None
+    W_i: Diagonal | None = None
+    W_o: Diagonal | None = None
+    priors: EstimatePriors
+    band_edges: list[BandEdge] = Field(min_length=2)
+    points: list[Annotated[float, Field(ge=0, allow_inf_nan=False)]]
+    dt: float = Field(gt=0, allow_inf_nan=False)
+
+
+CampaignJob = (PrecomputeJob | ExactGapJob | KappaBandsJob | EstimateJob | MarginsJob
+               | TableChunkJob)
 
 JobPayload = Annotated[MarginJob | NugapJob | GapChunkJob | SleepJob | PrecomputeJob
-                       | ExactGapJob | KappaBandsJob, Field(discriminator="kind")]
+                       | ExactGapJob | KappaBandsJob | EstimateJob | MarginsJob
+                       | TableChunkJob, Field(discriminator="kind")]
 
 
 # --------------------------------------------------------------------------- results
@@ -233,27 +323,156 @@ class ModelMarginEntry(_Model):
     bound_kind: str
 
 
+Ranges = list[tuple[Annotated[int, Field(ge=0)], Annotated[int, Field(ge=1)]]]
+
+
+def _covers(ranges: Ranges, n: int, what: str) -> None:
+    at = 0
+    for a, b in ranges:
+        if a != at or b <= a:
+            raise ValueError(f"{what} must cover 0 … {n - 1} in consecutive ranges")
+        at = b
+    if at != n:
+        raise ValueError(f"{what} must cover 0 … {n - 1} in consecutive ranges")
+
+
 class PrecomputeOutcome(_Model):
-    """Everything the coordinator stores for a ready campaign (in controller order)."""
+    """Everything the coordinator stores for a campaign (in controller order).
+
+    A table of one chunk comes whole: ``nugap``, ``exact``, ``b_model``, ``margins``.  A
+    larger one comes as a layout: ``chunks`` (row ranges of ``campaign.gap_chunk`` jobs),
+    ``margin_blocks`` (controller ranges of ``campaign.margins`` jobs) and the grid
+    ``omega`` the chunks use; the table fields are then null."""
 
     kind: Literal["campaign.precompute"] = "campaign.precompute"
-    nugap: list[list[FiniteFloat]]
-    exact: list[list[bool]]
-    b_model: list[FiniteFloat]
-    margins: list[ModelMarginEntry]
+    nugap: list[list[FiniteFloat]] | None = None
+    exact: list[list[bool]] | None = None
+    b_model: list[FiniteFloat] | None = None
+    margins: list[ModelMarginEntry] | None = None
     band_edges: list[BandEdge]
     points: list[FiniteFloat]
     W_i: list[FiniteFloat] | None
     W_o: list[FiniteFloat] | None
     scaling: str
     n_omega: int
+    n_controllers: int | None = Field(default=None, ge=1)
+    chunks: Ranges | None = None
+    margin_blocks: Ranges | None = None
+    omega: list[FiniteFloat] | None = None
+
+    @property
+    def chunked(self) -> bool:
+        return self.chunks is not None
 
     @model_validator(mode="after")
     def _square(self) -> PrecomputeOutcome:
-        n = len(self.b_model)
-        if len(self.margins) != n or len(self.nugap) != n or len(self.exact) != n or any(
-                len(r) != n for r in self.nugap) or any(len(r) != n for r in self.exact):
-            raise ValueError(f"nugap, exact and margins must match {n} controllers")
+        table = (self.nugap, self.exact, self.b_model, self.margins)
+        layout = (self.chunks, self.margin_blocks, self.omega, self.n_controllers)
+        if all(x is None for x in layout):
+            if self.nugap is None or self.exact is None or self.b_model is None \
+                    or self.margins is None:
+                raise ValueError("nugap, exact, b_model and margins are required without a "
+                                 "chunk layout")
+            n = len(self.b_model)
+            if len(self.margins) != n or len(self.nugap) != n or len(self.exact) != n or any(
+                    len(r) != n for r in self.nugap) or any(len(r) != n for r in self.exact):
+                raise ValueError(f"nugap, exact and margins must match {n} controllers")
+            return self
+        if any(x is None for x in layout) or any(x is not None for x in table):
+            raise ValueError("a chunk layout needs chunks, margin_blocks, omega and "
+                             "n_controllers, and no table fields")
+        assert self.chunks is not None and self.margin_blocks is not None
+        assert self.n_controllers is not None and self.omega is not None
+        _covers(self.chunks, self.n_controllers, "chunks")
+        _covers(self.margin_blocks, self.n_controllers, "margin_blocks")
+        if len(self.omega) != self.n_omega:
+            raise ValueError(f"omega has {len(self.omega)} points, n_omega is {self.n_omega}")
+        return self
+
+
+class MarginsOutcome(_Model):
+    """b(P̂, C_k) for the controllers ``start`` … of a ``campaign.margins`` job."""
+
+    kind: Literal["campaign.margins"] = "campaign.margins"
+    start: int = Field(ge=0)
+    b: list[Annotated[float, Field(ge=0, le=1, allow_inf_nan=False)]] = Field(min_length=1)
+    margins: list[ModelMarginEntry]
+
+    @model_validator(mode="after")
+    def _lengths(self) -> MarginsOutcome:
+        if len(self.margins) != len(self.b):
+            raise ValueError(f"{len(self.b)} margins b, {len(self.margins)} margin entries")
+        return self
+
+
+GAP_CHUNK_ENCODING = "f8le-rowmajor+bits"
+
+
+class TableChunkOutcome(_Model):
+    """One chunk of a ν-gap table: rows [row_start, row_stop) × columns [col_start, col_stop).
+
+    ``values``: base64 of the float64 little-endian row-major values (each in [0, 1]);
+    ``exact``: base64 of one bit per entry (numpy ``packbits``, big bit order), set where the
+    value is an exact δν (usable as an upper bound) rather than a grid lower bound.  This is
+    ``GapTableChunk``'s stored encoding, so the bytes are stored as they arrive.
+    ``lemma_pairs`` / ``counted_pairs``: how the WNC was settled for the chunk's pairs."""
+
+    kind: Literal["campaign.gap_chunk"] = "campaign.gap_chunk"
+    row_start: int = Field(ge=0)
+    row_stop: int = Field(ge=1)
+    col_start: int = Field(ge=0)
+    col_stop: int = Field(ge=1)
+    encoding: Literal["f8le-rowmajor+bits"] = "f8le-rowmajor+bits"
+    values: str
+    exact: str
+    lemma_pairs: int = Field(default=0, ge=0)
+    counted_pairs: int = Field(default=0, ge=0)
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return (self.row_stop - self.row_start, self.col_stop - self.col_start)
+
+    def value_bytes(self) -> bytes:
+        return base64.b64decode(self.values, validate=True)
+
+    def exact_bytes(self) -> bytes:
+        return base64.b64decode(self.exact, validate=True)
+
+    def arrays(self) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
+        """(values, exact) as (rows, cols) arrays."""
+        h, w = self.shape
+        v = np.frombuffer(self.value_bytes(), dtype="<f8").reshape(h, w).astype(np.float64)
+        e = np.unpackbits(np.frombuffer(self.exact_bytes(), dtype=np.uint8), count=h * w)
+        return v, e.astype(bool).reshape(h, w)
+
+    @classmethod
+    def pack(cls, *, row_start: int, col_start: int, values: NDArray[np.float64],
+             exact: NDArray[np.bool_], lemma_pairs: int = 0,
+             counted_pairs: int = 0) -> TableChunkOutcome:
+        v = np.ascontiguousarray(values, dtype="<f8")
+        e = np.asarray(exact, dtype=bool)
+        if v.ndim != 2 or v.shape != e.shape:
+            raise ValueError("values and exact must be 2-D arrays of the same shape")
+        return cls(row_start=row_start, row_stop=row_start + v.shape[0], col_start=col_start,
+                   col_stop=col_start + v.shape[1],
+                   values=base64.b64encode(v.tobytes(order="C")).decode(),
+                   exact=base64.b64encode(np.packbits(e.ravel()).tobytes()).decode(),
+                   lemma_pairs=lemma_pairs, counted_pairs=counted_pairs)
+
+    @model_validator(mode="after")
+    def _decodes(self) -> TableChunkOutcome:
+        h, w = self.shape
+        if h < 1 or w < 1:
+            raise ValueError("rows and columns must be non-empty ranges")
+        try:
+            vb, eb = self.value_bytes(), self.exact_bytes()
+        except (binascii.Error, ValueError):
+            raise ValueError("values and exact must be base64") from None
+        if len(vb) != 8 * h * w or len(eb) != (h * w + 7) // 8:
+            raise ValueError(f"values / exact do not hold {h}×{w} entries")
+        v = np.frombuffer(vb, dtype="<f8")
+        if not np.all(np.isfinite(v)) or np.any(v < 0.0) or np.any(v > 1.0):
+            raise ValueError("values must be finite ν-gaps in [0, 1]")
         return self
 
 
@@ -270,10 +489,53 @@ class KappaBandsOutcome(_Model):
     kappa_bands: list[FiniteFloat]
 
 
-CampaignOutcome = PrecomputeOutcome | ExactGapOutcome | KappaBandsOutcome
+Unit = Annotated[float, Field(ge=0, le=1, allow_inf_nan=False)]
+
+
+class EstimateOutcome(_Model):
+    """The fact of one test record: bounds of kind ``bound_kind`` on the sampled loop.
+
+    ``status`` "ok": from Park's bound; otherwise the bounds are the trivial ones
+    (b ∈ [0, 1], not known stable) and ``reason`` says why.  ``plant_frf_re/_im``: the plant
+    response seen at the probe points (ranking only)."""
+
+    kind: Literal["campaign.estimate"] = "campaign.estimate"
+    b_lower: Unit
+    b_upper: Unit
+    bound_kind: Literal["deterministic"]
+    stable: bool
+    band_lower: list[Unit]
+    points: list[FiniteFloat]
+    point_upper: list[Unit]
+    plant_frf_re: list[list[list[FiniteFloat]]] | None = None
+    plant_frf_im: list[list[list[FiniteFloat]]] | None = None
+    status: Literal["ok", "estimation_failed", "withdrawn", "saturated", "leakage",
+                    "no_priors"]
+    reason: str | None = None
+    warnings: list[str] = Field(default_factory=list)
+    growth_ratio: FiniteFloat | None = None
+    b_nominal: FiniteFloat | None = None
+    omega_peak: FiniteFloat | None = None
+    estimate_b_lower: FiniteFloat | None = None
+    estimate_b_upper: FiniteFloat | None = None
+    n_bins: int | None = None
+    priors_used: dict[str, Any] | None = None
+
+    @model_validator(mode="after")
+    def _ordered(self) -> EstimateOutcome:
+        if self.b_lower > self.b_upper:
+            raise ValueError(f"b_lower {self.b_lower} exceeds b_upper {self.b_upper}")
+        if len(self.points) != len(self.point_upper):
+            raise ValueError("points and point_upper differ in length")
+        return self
+
+
+CampaignOutcome = (PrecomputeOutcome | ExactGapOutcome | KappaBandsOutcome | EstimateOutcome
+                   | MarginsOutcome | TableChunkOutcome)
 
 JobResult = Annotated[MarginOutcome | NugapOutcome | GapChunkOutcome | SleepOutcome
-                      | PrecomputeOutcome | ExactGapOutcome | KappaBandsOutcome,
+                      | PrecomputeOutcome | ExactGapOutcome | KappaBandsOutcome
+                      | EstimateOutcome | MarginsOutcome | TableChunkOutcome,
                       Field(discriminator="kind")]
 
 
@@ -285,7 +547,20 @@ class JobAssignment(_Model):
     lease_token: int = Field(description="the fencing token; submit the result with it")
     attempt: int
     lease_expires_at: datetime
+    lease_seconds: float | None = Field(
+        default=None, gt=0, allow_inf_nan=False,
+        description="the lease length; heartbeat every lease_seconds / 3 (null: derive it "
+                    "from lease_expires_at)")
     payload: JobPayload
+
+
+class WorkerInfo(_Model):
+    """What a worker tells the coordinator about itself (kept in the ``workers`` table)."""
+
+    host: str = Field(max_length=200)
+    pid: int = Field(ge=0)
+    concurrency: int = Field(default=1, ge=1, le=64)
+    version: str | None = Field(default=None, max_length=64, description="ccert version")
 
 
 class ClaimRequest(_Message):
@@ -293,6 +568,7 @@ class ClaimRequest(_Message):
     worker_id: WorkerId
     kinds: list[JobKind] | None = Field(default=None, description="null: any kind")
     capacity: int = Field(default=1, ge=1, le=64, description="at most this many jobs")
+    info: WorkerInfo | None = None
 
 
 class ClaimReply(_Message):
@@ -343,6 +619,37 @@ class ResultAck(_Message):
     def _consistent(self) -> ResultAck:
         if (self.status == "error") != (self.error is not None):
             raise ValueError("error must be set exactly when status is 'error'")
+        return self
+
+
+class HeartbeatRequest(_Message):
+    """``extend``: the worker is still computing ``job_id`` under ``lease_token``; ``release``:
+    it gives the job back without counting the attempt (clean shutdown)."""
+
+    type: Literal["heartbeat"] = "heartbeat"
+    worker_id: WorkerId
+    job_id: int
+    lease_token: int
+    action: Literal["extend", "release"] = "extend"
+
+
+class HeartbeatReply(_Message):
+    """``extended`` (the new ``lease_expires_at``), ``released``, ``stale`` (the lease is not
+    this worker's any more: abandon the job, do not submit) or ``error``."""
+
+    type: Literal["heartbeat_reply"] = "heartbeat_reply"
+    job_id: int | None = None
+    status: Literal["extended", "released", "stale", "error"]
+    lease_expires_at: datetime | None = None
+    detail: str | None = None
+    error: ErrorInfo | None = None
+
+    @model_validator(mode="after")
+    def _consistent(self) -> HeartbeatReply:
+        if (self.status == "error") != (self.error is not None):
+            raise ValueError("error must be set exactly when status is 'error'")
+        if (self.status == "extended") != (self.lease_expires_at is not None):
+            raise ValueError("lease_expires_at must be set exactly when status is 'extended'")
         return self
 
 
@@ -423,6 +730,10 @@ class Keys:
     @property
     def result(self) -> str:
         return f"{self.prefix}/result"
+
+    @property
+    def heartbeat(self) -> str:
+        return f"{self.prefix}/heartbeat"
 
     @property
     def workers(self) -> str:

@@ -23,11 +23,16 @@ Memory: besides the n×n result arrays and O(n·F) per-controller data, every
 block of the computation (bases, κ kernel, WNC batches) is sized to stay
 within ``max_block_bytes`` (256 MiB by default); the block sizes change no
 result beyond rounding.
+
+Chunks: ``gap_block`` computes rows [r0, r1) of the table against its columns
+[r0, n) with the same kernels and row blocks, so that a table assembled from chunks
+(``table_chunks`` lays them out; the coordinator's ``campaign.gap_chunk`` jobs) is the
+one ``gap_table`` gives, value for value and flag for flag.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -35,6 +40,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .coprime import right_graph_symbol
+from .hinf import stability
 from .lti import (
     ComplexArray,
     FloatArray,
@@ -43,7 +49,14 @@ from .lti import (
     common_dt,
     default_grid,
 )
-from .margin import MarginResult, b_margin, b_margin_freq, scale_controller, scale_plant
+from .margin import (
+    MarginResult,
+    b_margin,
+    b_margin_freq,
+    closed_loop,
+    scale_controller,
+    scale_plant,
+)
 from .nugap import (
     WNC_FAILS,
     WNC_HOLDS,
@@ -55,12 +68,17 @@ from .nugap import (
 )
 
 ProgressFn = Callable[[int, int], None]
+# (f0, f1, Q, Q̃) for consecutive frequency blocks, as ``_bases_blocks`` yields them
+BasesBlocks = Iterable[tuple[int, int, "ComplexArray", "ComplexArray"]]
 
 # WNC provenance codes in GapTable.wnc_source
 WNC_SRC_NONE, WNC_SRC_COUNTED, WNC_SRC_LEMMA = 0, 1, 2
 
 # Default bound on the working memory of one block of the table computation.
 DEFAULT_MAX_BLOCK_BYTES = 256 * 2**20
+# Default grid size and WNC batch of ``gap_table``.
+DEFAULT_N_OMEGA = 256
+DEFAULT_WNC_CHUNK = 50_000
 # SISO kernel: rows per block (at most) and working bytes per entry of a block
 # (two complex temporaries, κ, its running max, two Lemma masks and a scratch mask).
 SISO_BLOCK_ROWS = 64
@@ -256,9 +274,22 @@ def _block_rows(n: int, bytes_per_entry: int, max_block_bytes: int, cap: int) ->
     return int(max(1, min(cap, n, max_block_bytes // max(1, bytes_per_entry * n))))
 
 
+def kernel_rows(n: int, q: int, c: int, max_block_bytes: int = DEFAULT_MAX_BLOCK_BYTES) -> int:
+    """Rows per block of the κ kernel of an n-controller table of q×c graph bases.
+
+    ``gap_table`` runs its kernel on row blocks of this size; a chunk of the table
+    (``gap_block``) uses the same size so that its blocks are the same computations.
+    """
+    if c == 1 and q == 2:
+        return _block_rows(n, SISO_BYTES_PER_ENTRY, max_block_bytes, SISO_BLOCK_ROWS)
+    r = q - c
+    return _block_rows(n, 16 * (4 * r * c + 2 * c * c) + 64, max_block_bytes, MIMO_BLOCK_ROWS)
+
+
 def _siso_sup(a: ComplexArray, b: ComplexArray, bT: FloatArray | None, kup: FloatArray,
               lemma: NDArray[np.bool_] | None, max_block_bytes: int,
-              tick: Callable[[int, int], None]) -> None:
+              tick: Callable[[int, int], None], row_stop: int | None = None,
+              rows: int | None = None) -> None:
     """SISO κ-sup (and Lemma 3.3.1 masks) over the upper triangle, row block by row block.
 
     a, b: (F, n) entries of the graph bases, frequency-major.  For each row
@@ -267,11 +298,16 @@ def _siso_sup(a: ComplexArray, b: ComplexArray, bT: FloatArray | None, kup: Floa
     in place.  κ_ij = |a_i b_j − b_i a_j| is evaluated exactly as the
     whole-set closed form.  ``lemma[i, j]`` (i < j) becomes
     [∀ω κ_ij < b_i(ω)] or [∀ω κ_ij < b_j(ω)], with bT (F, n) = b(P̂, C_i)(ω).
+
+    ``row_stop``: only the rows i < row_stop (kup, lemma are then (row_stop, n));
+    ``rows``: the row-block size (default: ``kernel_rows`` of n).
     """
     F, n = a.shape
-    rows = _block_rows(n, SISO_BYTES_PER_ENTRY, max_block_bytes, SISO_BLOCK_ROWS)
-    for i0 in range(0, n, rows):
-        i1 = min(n, i0 + rows)
+    stop = n if row_stop is None else row_stop
+    if rows is None:
+        rows = kernel_rows(n, 2, 1, max_block_bytes)
+    for i0 in range(0, stop, rows):
+        i1 = min(stop, i0 + rows)
         h, m = i1 - i0, n - i0
         det = np.empty((h, m), dtype=complex)
         tmp = np.empty((h, m), dtype=complex)
@@ -306,28 +342,34 @@ def _siso_sup(a: ComplexArray, b: ComplexArray, bT: FloatArray | None, kup: Floa
 
 def _mimo_sup(symbols: Sequence[StateSpace], omega: FloatArray, b_freq: FloatArray | None,
               kup: FloatArray, lemma: NDArray[np.bool_] | None, max_block_bytes: int,
-              tick: Callable[[int, int], None]) -> None:
+              tick: Callable[[int, int], None], row_stop: int | None = None,
+              rows: int | None = None, bases: BasesBlocks | None = None) -> None:
     """MIMO κ-sup (and Lemma 3.3.1 masks) over the upper triangle.
 
     Frequencies in natural order, bases computed per frequency block, pairs
     in row blocks of the upper triangle so that the GEMM block and its
     temporaries stay within ``max_block_bytes``.  The running max decides
     the Frobenius skip exactly as the whole-set kernel does.
+
+    ``row_stop``, ``rows``: as for ``_siso_sup``; ``bases``: the (f0, f1, Q, Q̃)
+    frequency blocks when they are computed already (default ``_bases_blocks``).
     """
     n = len(symbols)
     q, c = symbols[0].D.shape
-    r = q - c
-    rows = _block_rows(n, 16 * (4 * r * c + 2 * c * c) + 64, max_block_bytes, MIMO_BLOCK_ROWS)
+    stop = n if row_stop is None else row_stop
+    if rows is None:
+        rows = kernel_rows(n, q, c, max_block_bytes)
     Li = Lj = None
     if lemma is not None and b_freq is not None:
-        Li = np.triu(np.ones((n, n), dtype=bool), 1)  # candidates: the pairs i < j
+        Li = np.triu(np.ones((stop, n), dtype=bool), 1)  # candidates: the pairs i < j
         Lj = Li.copy()
     alive = Li is not None
-    for f0, f1, Qb, Qcb in _bases_blocks(symbols, omega, max_block_bytes):
+    blocks = bases if bases is not None else _bases_blocks(symbols, omega, max_block_bytes)
+    for f0, f1, Qb, Qcb in blocks:
         for f in range(f0, f1):
             Qf, Qcf = Qb[:, f - f0], Qcb[:, f - f0]
-            for i0 in range(0, n, rows):
-                i1 = min(n, i0 + rows)
+            for i0 in range(0, stop, rows):
+                i1 = min(stop, i0 + rows)
                 km = kup[i0:i1, i0:]
                 kf = _mimo_kappa(Qf, Qcf, slice(i0, i1), slice(i0, n), km)
                 np.maximum(km, kf, out=km)
@@ -348,6 +390,8 @@ def _kappa_sup(symbols: Sequence[StateSpace], omega: FloatArray,
                b_freq: FloatArray | None = None, *,
                max_block_bytes: int = DEFAULT_MAX_BLOCK_BYTES,
                tick: Callable[[int, int], None] | None = None,
+               row_stop: int | None = None, rows: int | None = None,
+               bases: BasesBlocks | None = None,
                ) -> tuple[FloatArray, NDArray[np.bool_] | None]:
     """Grid max of κ_ij over ω for all pairs, and the Park Lemma 3.3.1 mask.
 
@@ -355,25 +399,31 @@ def _kappa_sup(symbols: Sequence[StateSpace], omega: FloatArray,
     lemma[i, j] for i < j (None without b_freq) is True where κ_ij(ω) <
     b_i(ω) at every grid point or κ_ij(ω) < b_j(ω) at every grid point.
     ``tick(done, total)`` reports progress.
+
+    ``row_stop``: only rows i < row_stop, (row_stop, n) arrays whose left square
+    is mirrored; ``rows``, ``bases``: see ``_mimo_sup``.
     """
     n = len(symbols)
     q, c = symbols[0].D.shape
+    stop = n if row_stop is None else row_stop
     step: Callable[[int, int], None] = tick if tick is not None else (lambda d, t: None)
+    blocks = bases if bases is not None else _bases_blocks(symbols, omega, max_block_bytes)
     if c == 1 and q == 2:
         a = np.empty((omega.size, n), dtype=complex)
         b = np.empty((omega.size, n), dtype=complex)
-        for f0, f1, Qb, _ in _bases_blocks(symbols, omega, max_block_bytes):
+        for f0, f1, Qb, _ in blocks:
             a[f0:f1] = Qb[:, :, 0, 0].T
             b[f0:f1] = Qb[:, :, 1, 0].T
         bT = None if b_freq is None else np.ascontiguousarray(b_freq.T)
-        kup = np.zeros((n, n))
-        lemma = np.zeros((n, n), dtype=bool) if b_freq is not None else None
-        _siso_sup(a, b, bT, kup, lemma, max_block_bytes, step)
+        kup = np.zeros((stop, n))
+        lemma = np.zeros((stop, n), dtype=bool) if b_freq is not None else None
+        _siso_sup(a, b, bT, kup, lemma, max_block_bytes, step, stop, rows)
     else:
-        kup = np.zeros((n, n))
-        lemma = np.zeros((n, n), dtype=bool) if b_freq is not None else None
-        _mimo_sup(symbols, omega, b_freq, kup, lemma, max_block_bytes, step)
-    _mirror_upper(kup, max_block_bytes)
+        kup = np.zeros((stop, n))
+        lemma = np.zeros((stop, n), dtype=bool) if b_freq is not None else None
+        _mimo_sup(symbols, omega, b_freq, kup, lemma, max_block_bytes, step, stop, rows,
+                  blocks)
+    _mirror_upper(kup if stop == n else kup[:, :stop], max_block_bytes)
     np.minimum(kup, 1.0, out=kup)
     np.fill_diagonal(kup, 0.0)
     return kup, lemma
@@ -412,8 +462,8 @@ def gap_table(
     W_i: FloatArray | None = None,
     W_o: FloatArray | None = None,
     omega: FloatArray | None = None,
-    n_omega: int = 256,
-    wnc_chunk: int = 50_000,
+    n_omega: int = DEFAULT_N_OMEGA,
+    wnc_chunk: int = DEFAULT_WNC_CHUNK,
     progress: ProgressFn | None = None,
     max_block_bytes: int = DEFAULT_MAX_BLOCK_BYTES,
 ) -> GapTable:
@@ -477,24 +527,211 @@ def gap_table(
     return GapTable(names, ctrls, om, values, exact, kmax, wnc, src, b_model, margins, W_i, W_o)
 
 
+# --------------------------------------------------------------------------- table chunks
+#
+# A table can be computed as row blocks ("chunks") of its upper triangle, each by its own job
+# (the coordinator's ``campaign.gap_chunk``).  ``gap_block`` computes one: rows
+# [r0, r1) against the columns [r0, n), with the same kernels, row blocks and per-entry
+# operations as ``gap_table``, so every value and exact flag is the one ``gap_table`` gives.
+# The per-controller part (graph symbols, bases on the grid, stability and b(P̂, C_i)(ω)) is
+# ``controller_data``: a caller running many chunks of one table computes it once per
+# controller and reuses it.
+
+# Target entries per chunk: about 1 s of SISO work (~5–10 µs per entry with the Lemma masks
+# and WNC counting on 2 cores) and an 8 B value per entry, so a result stays about 1 MiB.
+DEFAULT_CHUNK_ENTRIES = 131_072
+# Controllers per model-margin job (exact b(P̂, C): ~2–4 ms per SISO controller).
+MARGIN_JOB_CONTROLLERS = 256
+
+
+@dataclass(frozen=True)
+class ControllerData:
+    """What the table needs of one controller (scaled as in ``gap_table``) on one grid.
+
+    symbol      normalized right graph symbol of the controller
+    continuous  its continuous-time form (WNC zero counting)
+    Q, Qc       (F, q, c) graph basis and (F, q, q − c) complement on the grid
+    stable      (P̂, C) internally stable (None without a plant)
+    b_freq      b(P̂, C)(ω) on the grid, −inf where unstable (None without a plant)
+    """
+
+    symbol: StateSpace
+    continuous: StateSpace
+    Q: ComplexArray
+    Qc: ComplexArray
+    stable: bool | None
+    b_freq: FloatArray | None
+
+    @property
+    def nbytes(self) -> int:
+        extra = 0 if self.b_freq is None else int(self.b_freq.nbytes)
+        sys_bytes = sum(int(getattr(g, a).nbytes) for g in (self.symbol, self.continuous)
+                        for a in "ABCD")
+        return int(self.Q.nbytes + self.Qc.nbytes) + extra + sys_bytes + 512
+
+
+def controller_data(controllers: Sequence[StateSpace], omega: FloatArray, *,
+                    plant: StateSpace | None = None, W_i: FloatArray | None = None,
+                    W_o: FloatArray | None = None,
+                    max_block_bytes: int = DEFAULT_MAX_BLOCK_BYTES) -> list[ControllerData]:
+    """Per-controller data of ``gap_table(controllers, plant=plant, W_i=W_i, W_o=W_o)``.
+
+    The same functions on the same inputs as ``gap_table`` (stability as in ``b_margin``,
+    b(P̂, C)(ω) as in its Lemma pass, bases as its kernel streams them), so the values are
+    identical for any subset of a set.
+    """
+    scaled = [scale_controller(c, W_i, W_o) for c in controllers]
+    symbols = [right_graph_symbol(c) for c in scaled]
+    om = np.asarray(omega, dtype=float)
+    Q, Qc = _graph_bases(symbols, om, max_block_bytes)
+    stable: list[bool | None] = [None] * len(scaled)
+    bf: FloatArray | None = None
+    if plant is not None:
+        Ps = scale_plant(plant, W_i, W_o)
+        # as b_margin decides it: the eigenvalues of the scaled closed loop
+        st = np.array([stability(T.A, T.dt).stable for T in (closed_loop(Ps, c) for c in scaled)],
+                      dtype=bool)
+        bf = _b_freq(Ps, scaled, om, st)
+        stable = [bool(x) for x in st]
+    return [ControllerData(g, as_continuous_symbol(g), np.ascontiguousarray(Q[k]),
+                           np.ascontiguousarray(Qc[k]), stable[k],
+                           None if bf is None else np.ascontiguousarray(bf[k]))
+            for k, g in enumerate(symbols)]
+
+
+@dataclass
+class GapBlock:
+    """Rows [row_start, row_start + h) of a gap table against its columns
+    [row_start, row_start + m), as ``gap_table`` gives them (fields as in ``GapTable``;
+    the entries left of the diagonal are the mirror of the block's own upper part)."""
+
+    row_start: int
+    nugap: FloatArray
+    exact: NDArray[np.bool_]
+    kappa_grid: FloatArray
+    wnc: NDArray[np.int8]
+    wnc_source: NDArray[np.int8]
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return (int(self.nugap.shape[0]), int(self.nugap.shape[1]))
+
+
+def gap_block(data: Sequence[ControllerData], omega: FloatArray, *, rows: int, n: int,
+              row_start: int = 0, wnc_chunk: int = DEFAULT_WNC_CHUNK,
+              max_block_bytes: int = DEFAULT_MAX_BLOCK_BYTES) -> GapBlock:
+    """One chunk of an n-controller table: rows [row_start, row_start + rows) against the
+    columns [row_start, n), from ``controller_data`` of controllers row_start … n − 1.
+
+    Equal, value for value and flag for flag, to that block of ``gap_table`` over the whole
+    set with the same grid, plant and scaling (the kernels run the same row blocks,
+    ``kernel_rows(n, …)``; a MIMO chunk must start on a multiple of it, see
+    ``table_chunks``).
+    """
+    m = len(data)
+    if m != n - row_start:
+        raise ValueError(f"gap_block: {m} controllers for the columns [{row_start}, {n})")
+    if not 0 < rows <= m:
+        raise ValueError(f"gap_block: rows must be in 1..{m}, got {rows}")
+    om = np.asarray(omega, dtype=float)
+    symbols = [d.symbol for d in data]
+    q, c = symbols[0].D.shape
+    with_plant = all(d.b_freq is not None and d.stable is not None for d in data)
+    b_freq = np.stack([np.asarray(d.b_freq) for d in data]) if with_plant else None
+    stable = np.array([bool(d.stable) for d in data], dtype=bool) if with_plant else None
+
+    def bases() -> Iterator[tuple[int, int, ComplexArray, ComplexArray]]:
+        for f0 in range(0, om.size, BASIS_BLOCK_FREQS):
+            f1 = min(om.size, f0 + BASIS_BLOCK_FREQS)
+            yield (f0, f1, np.stack([d.Q[f0:f1] for d in data]),
+                   np.stack([d.Qc[f0:f1] for d in data]))
+
+    kmax, lemma = _kappa_sup(symbols, om, b_freq, max_block_bytes=max_block_bytes,
+                             row_stop=rows, rows=kernel_rows(n, q, c, max_block_bytes),
+                             bases=bases())
+    wnc = np.full((rows, m), WNC_INDETERMINATE, dtype=np.int8)
+    src = np.zeros((rows, m), dtype=np.int8)
+    np.fill_diagonal(wnc, WNC_HOLDS)
+    np.fill_diagonal(src, WNC_SRC_COUNTED)
+    _settle_wnc(symbols, lemma, stable, wnc, src, wnc_chunk, max_block_bytes, row_stop=rows,
+                continuous=[d.continuous for d in data])
+    _mirror_upper(wnc[:, :rows], max_block_bytes)
+    _mirror_upper(src[:, :rows], max_block_bytes)
+    values = kmax.copy()
+    values[wnc != WNC_HOLDS] = 1.0
+    np.fill_diagonal(values, 0.0)
+    exact = (wnc == WNC_FAILS) & (src == WNC_SRC_COUNTED)
+    np.fill_diagonal(exact, True)
+    return GapBlock(row_start, values, exact, kmax, wnc, src)
+
+
+def entry_weight(q: int, c: int) -> int:
+    """Work per table entry relative to a SISO entry (the κ GEMM's flops per pair and
+    frequency, 8·q·r·c + 4·r·c, against ~50 for the SISO closed form with its masks;
+    measured ≈ 40 for F100's 10×5 bases)."""
+    if c == 1 and q == 2:
+        return 1
+    r = q - c
+    return max(1, (8 * q * r * c + 4 * r * c) // 50)
+
+
+def table_chunks(n: int, q: int, c: int, target_entries: int = DEFAULT_CHUNK_ENTRIES,
+                 max_block_bytes: int = DEFAULT_MAX_BLOCK_BYTES) -> list[tuple[int, int]]:
+    """Row ranges [r0, r1) covering an n-controller table's upper triangle, each with at
+    most about ``target_entries`` SISO-equivalent entries (``entry_weight``) and at least
+    one row block.
+
+    SISO chunks start anywhere (the closed-form kernel is elementwise); MIMO chunks start on
+    multiples of ``kernel_rows`` so that their GEMM blocks are those of ``gap_table``.
+    """
+    if n < 1:
+        raise ValueError("table_chunks needs n ≥ 1")
+    align = 1 if (c == 1 and q == 2) else kernel_rows(n, q, c, max_block_bytes)
+    target = max(1, target_entries // entry_weight(q, c))
+
+    def entries(r0: int, r1: int) -> int:
+        return (r1 - r0) * (2 * n - r0 - r1 + 1) // 2
+
+    out: list[tuple[int, int]] = []
+    r0 = 0
+    while r0 < n:
+        r1 = min(n, r0 + align)
+        while r1 < n and entries(r0, min(n, r1 + align)) <= target:
+            r1 = min(n, r1 + align)
+        out.append((r0, r1))
+        r0 = r1
+    return out
+
+
+def margin_blocks(n: int, per_job: int = MARGIN_JOB_CONTROLLERS) -> list[tuple[int, int]]:
+    """Controller ranges [k0, k1) of at most ``per_job`` controllers covering 0 … n − 1."""
+    step = max(1, per_job)
+    return [(k, min(n, k + step)) for k in range(0, n, step)]
+
+
 def _settle_wnc(symbols: Sequence[StateSpace], lemma: NDArray[np.bool_] | None,
                 stable: NDArray[np.bool_] | None, wnc: NDArray[np.int8],
                 src: NDArray[np.int8], chunk: int,
-                max_block_bytes: int = DEFAULT_MAX_BLOCK_BYTES) -> None:
+                max_block_bytes: int = DEFAULT_MAX_BLOCK_BYTES, row_stop: int | None = None,
+                continuous: Sequence[StateSpace] | None = None) -> None:
     """The WNC for every pair i < j: Park Lemma 3.3.1 where it applies, else counted.
 
     Lemma 3.3.1: (P̂,C_i) stable, κ_ij(ω) < b(P̂,C_i)(ω) ∀ω, (P̂,C_j) stable ⇒ WNC
     (``lemma`` holds the κ < b part, either way round).  Pairs go row block by
     row block, about ``chunk`` pairs at a time, so no O(n²) index arrays exist.
+    ``row_stop``: only the rows i < row_stop ((row_stop, n) arrays); ``continuous``:
+    the symbols' ``as_continuous_symbol`` forms when they are known already.
     """
     n = len(symbols)
     if n < 2:
         return
-    order, pos, stacks = _stack_by_order([as_continuous_symbol(g) for g in symbols])
+    cont = continuous if continuous is not None else [as_continuous_symbol(g) for g in symbols]
+    order, pos, stacks = _stack_by_order(cont)
     rows = max(1, min(n, chunk // n))
     cols = np.arange(n)
-    for i0 in range(0, n - 1, rows):
-        i1 = min(n - 1, i0 + rows)
+    last = n - 1 if row_stop is None else min(row_stop, n - 1)
+    for i0 in range(0, last, rows):
+        i1 = min(last, i0 + rows)
         upper = cols[None, :] > np.arange(i0, i1)[:, None]
         if lemma is not None and stable is not None:
             by_lemma = upper & lemma[i0:i1] & stable[i0:i1, None] & stable[None, :]

@@ -6,13 +6,20 @@ submitting the result; tests call it to get the expected results directly.
 The coordinator's campaign jobs (``campaign.precompute``, ``campaign.exact_gap``,
 ``campaign.kappa_bands``) are computed here too, by :func:`run_campaign_job`: the embedded
 executor of :mod:`ccert.service.campaigns` and the remote workers call the same function.
+A large campaign's table and model margins come from ``campaign.gap_chunk`` and
+``campaign.margins`` jobs (the layout is the precompute job's result): each computes
+exactly its part of what the one-shot ``gap_table`` gives.
 """
 
 from __future__ import annotations
 
+import hashlib
 import itertools
+import json
 import math
+import threading
 import time
+from collections import OrderedDict
 from typing import Any, Literal
 
 import numpy as np
@@ -24,6 +31,7 @@ from ccert.schemas.messages import (
     BandEdge,
     CampaignJob,
     CampaignOutcome,
+    EstimateJob,
     ExactGapJob,
     ExactGapOutcome,
     GapChunkJob,
@@ -35,6 +43,8 @@ from ccert.schemas.messages import (
     KappaBandsOutcome,
     MarginJob,
     MarginOutcome,
+    MarginsJob,
+    MarginsOutcome,
     ModelMarginEntry,
     NugapJob,
     NugapOutcome,
@@ -42,14 +52,29 @@ from ccert.schemas.messages import (
     PrecomputeOutcome,
     SleepJob,
     SleepOutcome,
+    TableChunkJob,
+    TableChunkOutcome,
     WncOutcome,
 )
 
 from .coprime import left_graph_symbol, right_graph_symbol
-from .gaptable import gap_table
+from .gaptable import (
+    DEFAULT_CHUNK_ENTRIES,
+    DEFAULT_N_OMEGA,
+    MARGIN_JOB_CONTROLLERS,
+    WNC_SRC_COUNTED,
+    WNC_SRC_LEMMA,
+    ControllerData,
+    controller_data,
+    entry_weight,
+    gap_block,
+    gap_table,
+    margin_blocks,
+    table_chunks,
+)
 from .hinf import band_sup
-from .lti import FloatArray, StateSpace, series
-from .margin import b_margin, scale_controller, scale_plant
+from .lti import FloatArray, StateSpace, common_dt, default_grid, series
+from .margin import MarginResult, b_margin, scale_controller, scale_plant
 from .nugap import WNC_FAILS, WNC_HOLDS, NugapResult, nugap
 
 _WNC_NAMES: dict[int, Literal["holds", "fails"]] = {WNC_HOLDS: "holds", WNC_FAILS: "fails"}
@@ -178,8 +203,17 @@ def _scaled(system: dict[str, Any], W_i: list[float] | None,
     return scale_controller(parse_system(system, "controller"), _diag(W_i), _diag(W_o))
 
 
+def _margin_entry(m: MarginResult) -> ModelMarginEntry:
+    return ModelMarginEntry(
+        b_lower=float(m.b_lower), stable=bool(m.stable),
+        omega_peak=None if m.omega_peak is None or not math.isfinite(m.omega_peak)
+        else float(m.omega_peak), bound_kind=m.bound_kind)
+
+
 def _precompute(job: PrecomputeJob) -> PrecomputeOutcome:
-    """Scaling, model margins and gap table, as ``run_campaign`` prepares them."""
+    """Scaling, grid and bands, as ``run_campaign`` prepares them; then the whole gap table
+    and the model margins if the table is one chunk, else the layout of the chunk and
+    margin jobs that compute them (``_table_chunk``, ``_margins``)."""
     spec = parse_campaign(job.spec, "campaign")
     plant = spec.plant
     assert isinstance(plant, SSSystem | TFSystem)
@@ -190,20 +224,125 @@ def _precompute(job: PrecomputeJob) -> PrecomputeOutcome:
     W_i, W_o, how = resolve_scaling(spec, P_hat, ctrls)
     Ps = scale_plant(P_hat, W_i, W_o)
     Cs = [scale_controller(c, W_i, W_o) for c in ctrls]
+    n, c_in = len(Cs), Cs[0].n_inputs
+    q = Cs[0].n_outputs + c_in  # the controllers' graph bases are q × c_in
+    chunks = table_chunks(n, q, c_in, job.chunk_entries or DEFAULT_CHUNK_ENTRIES)
+    if len(chunks) > 1:
+        common_dt(*Cs, Ps)
+        om = default_grid([*Cs, Ps], DEFAULT_N_OMEGA)  # the grid gap_table(Cs, plant=Ps) uses
+        edges = band_partition(om, job.n_bands, P_hat.dt)
+        per_job = job.margin_block or (MARGIN_JOB_CONTROLLERS if entry_weight(q, c_in) == 1
+                                       else MARGIN_JOB_CONTROLLERS // 4)
+        return PrecomputeOutcome(
+            band_edges=[_edge(float(x)) for x in edges],
+            points=[float(x) for x in band_points(edges)],
+            W_i=_undiag(W_i), W_o=_undiag(W_o), scaling=how, n_omega=int(om.size),
+            n_controllers=n, chunks=chunks, margin_blocks=margin_blocks(n, per_job),
+            omega=[float(x) for x in om])
     table = gap_table(Cs, ids=ids, plant=Ps)
     assert table.b_model is not None and table.margins is not None
     edges = band_partition(table.omega, job.n_bands, P_hat.dt)
-    margins = [ModelMarginEntry(
-        b_lower=float(m.b_lower), stable=bool(m.stable),
-        omega_peak=None if m.omega_peak is None or not math.isfinite(m.omega_peak)
-        else float(m.omega_peak), bound_kind=m.bound_kind) for m in table.margins]
     return PrecomputeOutcome(
         nugap=np.asarray(table.nugap, dtype=float).tolist(),
         exact=np.asarray(table.exact, dtype=bool).tolist(),
-        b_model=[float(x) for x in table.b_model], margins=margins,
+        b_model=[float(x) for x in table.b_model],
+        margins=[_margin_entry(m) for m in table.margins],
         band_edges=[_edge(float(x)) for x in edges],
         points=[float(x) for x in band_points(edges)],
         W_i=_undiag(W_i), W_o=_undiag(W_o), scaling=how, n_omega=int(table.omega.size))
+
+
+def _margins(job: MarginsJob) -> MarginsOutcome:
+    """b(P̂, C_k) exactly as the whole-table precomputation gets them (scaled plant and
+    controllers, ``b_margin``)."""
+    Ps = scale_plant(parse_system(job.plant, "plant"), _diag(job.W_i), _diag(job.W_o))
+    res = [b_margin(Ps, _scaled(doc, job.W_i, job.W_o)) for doc in job.controllers]
+    return MarginsOutcome(start=job.start, b=[float(r.b) for r in res],
+                          margins=[_margin_entry(r) for r in res])
+
+
+class _DataCache:
+    """A bounded LRU of :class:`~ccert.workers.gaptable.ControllerData` by content.
+
+    A chunk job needs the per-controller data (graph symbol, bases on the grid, stability and
+    b(P̂, C)(ω)) of every column controller, and the chunks of one table share most of their
+    columns; a worker (or the embedded executor) computes it once per controller and table.
+    Memoization only: the key is the content of everything the data depends on (controller
+    and plant documents, scaling, grid), so a chunk's result is the same with or without it.
+    """
+
+    def __init__(self, max_bytes: int) -> None:
+        self.max_bytes = max_bytes
+        self._items: OrderedDict[tuple[str, str], ControllerData] = OrderedDict()
+        self._bytes = 0
+        self._lock = threading.Lock()
+        self.hits = self.misses = 0
+
+    def get(self, key: tuple[str, str]) -> ControllerData | None:
+        with self._lock:
+            got = self._items.get(key)
+            if got is None:
+                self.misses += 1
+                return None
+            self._items.move_to_end(key)
+            self.hits += 1
+            return got
+
+    def put(self, key: tuple[str, str], value: ControllerData) -> None:
+        size = value.nbytes
+        if size > self.max_bytes:
+            return
+        with self._lock:
+            old = self._items.pop(key, None)
+            if old is not None:
+                self._bytes -= old.nbytes
+            self._items[key] = value
+            self._bytes += size
+            while self._bytes > self.max_bytes:
+                _, dropped = self._items.popitem(last=False)
+                self._bytes -= dropped.nbytes
+
+    def clear(self) -> None:
+        with self._lock:
+            self._items.clear()
+            self._bytes = 0
+            self.hits = self.misses = 0
+
+
+# per process: about 18 KiB per SISO controller on a 256-point grid, 410 KiB for F100
+CONTROLLER_CACHE = _DataCache(256 * 2**20)
+
+
+def _digest(obj: Any, extra: bytes = b"") -> str:
+    h = hashlib.sha256(json.dumps(obj, sort_keys=True, separators=(",", ":")).encode())
+    h.update(extra)
+    return h.hexdigest()
+
+
+def _table_chunk(job: TableChunkJob) -> TableChunkOutcome:
+    """Rows [row_start, row_stop) × columns [row_start, n) of the table ``gap_table(Cs,
+    plant=Ps)`` of the campaign's scaled controllers and plant (``gaptable.gap_block``)."""
+    P_hat = parse_system(job.plant, "plant")
+    Ps = scale_plant(P_hat, _diag(job.W_i), _diag(job.W_o))
+    om = np.array(job.omega, dtype=float)
+    context = _digest([job.plant, job.W_i, job.W_o], om.tobytes())
+    keys = [(context, _digest(doc)) for doc in job.controllers]
+    data: list[ControllerData | None] = [CONTROLLER_CACHE.get(k) for k in keys]
+    missing = [k for k, d in enumerate(data) if d is None]
+    if missing:
+        Cs = [_scaled(job.controllers[k], job.W_i, job.W_o) for k in missing]
+        common_dt(*Cs, Ps)
+        for k, d in zip(missing, controller_data(Cs, om, plant=Ps), strict=True):
+            data[k] = d
+            CONTROLLER_CACHE.put(keys[k], d)
+    full = [d for d in data if d is not None]
+    h = job.row_stop - job.row_start
+    blk = gap_block(full, om, rows=h, n=job.n, row_start=job.row_start)
+    upper = np.arange(blk.shape[1])[None, :] > np.arange(h)[:, None]
+    return TableChunkOutcome.pack(
+        row_start=job.row_start, col_start=job.row_start, values=blk.nugap, exact=blk.exact,
+        lemma_pairs=int(np.count_nonzero(upper & (blk.wnc_source == WNC_SRC_LEMMA))),
+        counted_pairs=int(np.count_nonzero(upper & (blk.wnc_source == WNC_SRC_COUNTED))))
 
 
 def run_campaign_job(payload: CampaignJob) -> CampaignOutcome:
@@ -221,6 +360,14 @@ def run_campaign_job(payload: CampaignJob) -> CampaignOutcome:
         return KappaBandsOutcome(kappa_bands=[float(x) for x in kappa_band_sups(a, b, edges)])
     if isinstance(payload, PrecomputeJob):
         return _precompute(payload)
+    if isinstance(payload, MarginsJob):
+        return _margins(payload)
+    if isinstance(payload, TableChunkJob):
+        return _table_chunk(payload)
+    if isinstance(payload, EstimateJob):
+        from .record_estimate import run_estimate_job
+
+        return run_estimate_job(payload)
     raise TypeError(f"unknown campaign job payload {type(payload).__name__}")
 
 
@@ -229,7 +376,8 @@ def run_campaign_job(payload: CampaignJob) -> CampaignOutcome:
 
 def run_job(payload: JobPayload) -> JobResult:
     """The result of one job.  Raises on numerical failure (the worker reports the error)."""
-    if isinstance(payload, PrecomputeJob | ExactGapJob | KappaBandsJob):
+    if isinstance(payload, PrecomputeJob | ExactGapJob | KappaBandsJob | EstimateJob
+                  | MarginsJob | TableChunkJob):
         return run_campaign_job(payload)
     if isinstance(payload, MarginJob):
         return _margin(payload)

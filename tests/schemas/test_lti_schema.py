@@ -125,9 +125,11 @@ def test_exported_json_schema_is_current_and_validates_examples():
     lti = json.loads((JSON_DIR / "lti-system.v1.json").read_text())
     cs = json.loads((JSON_DIR / "controller-set.v1.json").read_text())
     camp = json.loads((JSON_DIR / "campaign.v1.json").read_text())
+    design = json.loads((JSON_DIR / "excitation-design.v1.json").read_text())
     for f in EXAMPLES.glob("*.json"):
         data = json.loads(f.read_text())
-        schema = camp if "plant" in data else cs if "controllers" in data else lti
+        schema = (design if data.get("format") == "excitation/1" else camp if "plant" in data
+                  else cs if "controllers" in data else lti)
         jsonschema.validate(data, schema)
     with pytest.raises(jsonschema.ValidationError):
         jsonschema.validate({"type": "tf", "num": [1], "den": [1], "oops": 1}, lti)

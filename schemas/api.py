@@ -1,0 +1,188 @@
+"""Reply bodies of the coordinator's HTTP API under ``/api/v1``.
+
+One definition for both ends: the server declares them as FastAPI ``response_model`` (so
+they are the OpenAPI document) and :class:`ccert.client.Client` returns them, typed.  Every
+model accepts and keeps fields it does not declare (``extra="allow"``): a field the service
+adds reaches old clients unharmed instead of being dropped or refused.
+"""
+
+from __future__ import annotations
+
+from datetime import datetime
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+JobStatus = Literal["queued", "running", "done", "failed"]
+JOB_STATUSES: tuple[JobStatus, ...] = ("queued", "running", "done", "failed")
+Outcome = Literal["certified", "rejected", "undecided"]
+OUTCOMES: tuple[Outcome, ...] = ("certified", "rejected", "undecided")
+
+
+class _Reply(BaseModel):
+    model_config = ConfigDict(extra="allow")
+
+
+# --------------------------------------------------------------------------- campaigns
+
+
+class CampaignCreated(_Reply):
+    id: int
+    status: str
+    name: str
+    controllers: int
+
+
+class CampaignSummary(_Reply):
+    """One row of ``GET /campaigns``."""
+
+    id: int
+    name: str
+    status: str
+    alpha: float | None
+    strategy: str | None
+
+
+class StatusCounts(_Reply):
+    controllers: int
+    tests: int
+    certified: int
+    rejected: int
+    undecided: int
+
+
+class PrecomputeState(_Reply):
+    status: str
+    attempts: int
+    error: str | None
+
+
+class ScalingUsed(_Reply):
+    W_i: list[float] | None
+    W_o: list[float] | None
+    how: str
+
+
+class CampaignStatus(_Reply):
+    """``GET /campaigns/{id}``: state, counts, and what a lab needs to build test results
+    (band edges, probe points, scaling), set once the precomputation is done."""
+
+    id: int
+    name: str
+    status: str = Field(description="precomputing | ready | done | failed")
+    alpha: float | None
+    strategy: str | None
+    certify_level: float | None
+    reject_level: float | None
+    counts: StatusCounts
+    jobs: dict[str, int] = Field(description="the campaign's jobs by status")
+    completed_by: dict[str, dict[str, int]] = Field(
+        description="done jobs by worker id and kind")
+    precompute: PrecomputeState | None
+    controller_ids: list[str]
+    band_edges: list[float | Literal["inf"]] | None
+    points: list[float] | None
+    scaling: ScalingUsed | None
+
+
+class RankedCandidate(_Reply):
+    controller: str
+    score: int
+    predicted_b: float | None
+
+
+class NextTest(_Reply):
+    """``GET /campaigns/{id}/next``: the proposed test, or ``done``."""
+
+    done: bool
+    controller: str | None
+    reason: str
+    score: int | None
+    index: int | None = None
+    predicted_b: float | None = None
+    ranked: list[RankedCandidate] | None = None
+
+
+class DecisionCounts(_Reply):
+    certified: int
+    rejected: int
+    undecided: int
+
+
+class ControllerDecision(_Reply):
+    controller: str
+    status: str = Field(description="undecided | tested | certified | rejected")
+    outcome: Literal["certified", "rejected"] | None
+    tests: list[str] | None = Field(description="the tests the decision rests on")
+    inequality: str | None
+    bound: str | None = Field(description="the bound kind the decision rests on")
+    evidence: dict[str, Any] | None
+
+
+class Decisions(_Reply):
+    """``GET /campaigns/{id}/decisions`` and ``/controllers``: status and evidence per
+    controller; ``counts`` are always the whole campaign's."""
+
+    campaign: int
+    counts: DecisionCounts
+    controllers: list[ControllerDecision]
+
+
+# --------------------------------------------------------------------------- jobs, workers
+
+
+class JobInfo(_Reply):
+    id: int
+    kind: str
+    status: str = Field(description="queued | running | done | failed")
+    priority: int
+    attempts: int
+    max_attempts: int
+    campaign_id: int | None
+    lease_owner: str | None = Field(description="the worker holding (or that completed) it")
+    lease_expires_at: datetime | None
+    last_error: str | None
+    created_at: datetime
+    updated_at: datetime
+    finished_at: datetime | None
+
+
+class JobCounts(_Reply):
+    queued: int = 0
+    running: int = 0
+    done: int = 0
+    failed: int = 0
+
+
+class JobList(_Reply):
+    """``GET /jobs``: newest first; ``counts`` cover every job matching the campaign and
+    kind filters (not only the ``limit`` listed)."""
+
+    jobs: list[JobInfo]
+    counts: JobCounts
+
+
+class WorkerInfo(_Reply):
+    id: str
+    status: str = Field(description="alive | revoked from the worker registry, or "
+                        "unregistered: a lease owner with no registry row (e.g. embedded)")
+    host: str | None
+    protocol_version: str | None
+    registered_at: datetime | None
+    last_seen_at: datetime | None
+    running_jobs: list[int] = Field(description="ids of the jobs it holds a lease on")
+    jobs_done: int
+
+
+class WorkerList(_Reply):
+    workers: list[WorkerInfo]
+
+
+# --------------------------------------------------------------------------- tokens
+
+
+class TokenCreated(_Reply):
+    id: int
+    role: str
+    label: str | None
+    token: str = Field(description="shown once; only its hash is stored")

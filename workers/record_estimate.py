@@ -1,0 +1,412 @@
+"""A closed-loop test record → the campaign fact it proves (pure; the ``campaign.estimate`` job).
+
+:func:`estimate_record` is what happens after the experiment, whether the record comes from
+the simulated rig (:class:`ccert.service.rig_lab.RigLab`) or is uploaded by a test team
+(``POST /campaigns/{id}/tests`` with a raw record): the MIMO ETFE (Park (4.18)), Park's
+deterministic bound (Park (4.19), Cor. 4.2.1, Thm 4.3.1, in
+:func:`ccert.workers.margin_estimate.estimate_margin`), and the frequency-wise numbers the
+engine uses.  :func:`run_estimate_job` is the job: a pure function of its self-contained
+payload (record, priors, the campaign's scaling, band edges, probe points); the coordinator
+is not needed to compute it.
+
+What each number is, and why it holds whenever the priors hold (M̃, ρ̃: σ̄(H(n)) ≤ M̃ρ̃ⁿ
+for the tested discrete loop; u_max, ū; V̄ ≥ σ̄(𝕍^l)):
+
+* ``b_lower``/``b_upper``: the estimate's guaranteed bounds (Park Thm 4.3.1).
+* ``band_lower[k]`` ≤ inf over band k of b(ω).  At each excited bin θ_l = ω_l·dt,
+  σ̄(T(θ_l)) ≤ σ̂_l + ε_l (Park (4.19)); σ̄(T(e^{jθ})) is Λ-Lipschitz in θ with
+  Λ = M̃ρ̃/(1 − ρ̃)² (Park (4.20)), even in θ and 2π-periodic, and ≤ M̃/(1 − ρ̃).
+  Hence on the band's θ-set Θ_k (folded into [0, π])
+  sup_{θ∈Θ_k} σ̄(T) ≤ min(M̃/(1−ρ̃), sup_{θ∈Θ_k} min_l (σ̂_l + ε_l + Λ|θ − φ_l|)),
+  φ_l ranging over θ_l, −θ_l and 2π − θ_l.  The inner sup is computed exactly
+  (min of a rising and a falling line on each gap between centres), and
+  band_lower[k] = min(1, 1/that) (b(ω) ≤ 1 always), never below ``b_lower``.
+* ``point_upper[k]`` ≥ b(points[k]): by the same Lipschitz bound from below,
+  σ̄(T(θ)) ≥ max_l (σ̂_l − ε_l − Λ|θ − φ_l|), and σ̄(T) ≥ 1 always, so
+  b(θ) ≤ 1/max(1, ·).  If that leaves nothing, the value is the trivial 1.0.
+* ``stable``: data cannot prove stability (DESIGN §2.5).  Convention: a growth warning ⇒
+  ``stable=False``, b_lower = 0, band_lower = 0; b_upper and point_upper stay (valid when
+  the loop is stable, trivially so when it is not, b = 0).
+
+Only trivial bounds (b ∈ [0, 1], not known stable) are returned, with the reason, when the
+estimate cannot be formed, when the data contradict the priors (the estimate withdraws its
+lower bound: some prior is false, so no number of the test can be trusted), when the
+recorded plant input sat at the actuator limit (the loop was not linear), or when the
+injected signal is not periodic on the design's bins (leakage: Park Thm 4.2.2 assumes the
+standard test signal).
+
+Every bound is on the sampled loop T_d(e^{jω·dt}) the record measures.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+
+from ccert.schemas.io import parse_system
+from ccert.schemas.messages import EstimateJob, EstimateOutcome
+from ccert.schemas.test_upload import decode_record
+
+from .error_bounds import MarginBound, Priors, priors_from_model
+from .etfe import ComplexArray, EstimationError, FloatArray
+from .excitation import ExcitationDesign
+from .margin import scale_controller, scale_plant
+from .margin_estimate import MarginEstimate, estimate_margin
+from .rig import true_loop
+
+# relative allowance on the cone sums (a few roundings; the bin radii already
+# carry the ETFE's own rounding allowance)
+CONE_RTOL = 1e-10
+THETA_ATOL = 1e-14  # |θ_l − 2πl/N| from rounding ω_l·dt, times Λ
+TWO_PI = 2 * math.pi
+
+Kind = Literal["deterministic", "statistical"]
+Status = Literal["ok", "estimation_failed", "withdrawn", "saturated", "leakage", "no_priors"]
+
+
+# --------------------------------------------------------------------------- frequency geometry
+
+
+def fold_interval(ta: float, tb: float) -> list[tuple[float, float]]:
+    """The θ-intervals in [0, π] that [ta, tb] (θ ≥ 0, tb may be inf) covers modulo 2π and ±."""
+    if tb < ta:
+        raise ValueError(f"empty interval [{ta}, {tb}]")
+    if not math.isfinite(tb) or tb - ta >= TWO_PI:
+        return [(0.0, math.pi)]
+    k = math.floor(ta / TWO_PI)
+    x, y = ta - TWO_PI * k, tb - TWO_PI * k  # 0 ≤ x < 2π, y < x + 2π < 4π
+    out: list[tuple[float, float]] = []
+    for j in range(4):
+        lo, hi = max(x, j * math.pi), min(y, (j + 1) * math.pi)
+        if lo > hi:
+            continue
+        if j % 2 == 0:
+            a, b = lo - j * math.pi, hi - j * math.pi
+        else:
+            a, b = (j + 1) * math.pi - hi, (j + 1) * math.pi - lo
+        out.append((max(0.0, a), min(math.pi, b)))
+    return out
+
+
+def fold_point(theta: float) -> float:
+    """θ folded into [0, π] (σ̄(T(e^{jθ})) is even and 2π-periodic)."""
+    t = math.fmod(abs(theta), TWO_PI)
+    return TWO_PI - t if t > math.pi else t
+
+
+def _mirrored(theta: FloatArray, val: FloatArray) -> tuple[FloatArray, FloatArray]:
+    phi = np.concatenate([theta, -theta, TWO_PI - theta])
+    v = np.concatenate([val, val, val])
+    order = np.argsort(phi, kind="stable")
+    return phi[order], v[order]
+
+
+def sup_upper_cones(theta: FloatArray, top: FloatArray, lam: float,
+                    intervals: list[tuple[float, float]]) -> float:
+    """sup over the intervals of g(θ) = min_l (top_l + Λ|θ − φ_l|), centres mirrored.
+
+    Between two consecutive centres, the cones centred left of θ are rising
+    lines and those right of it falling lines, so g = min(Λθ + A, −Λθ + B)
+    with A, B prefix/suffix minima; its max on a sub-interval is at the
+    clipped crossing (B − A)/(2Λ).  Exact up to rounding.
+    """
+    phi, v = _mirrored(np.asarray(theta, dtype=float), np.asarray(top, dtype=float))
+    n = phi.size
+    A = np.minimum.accumulate(v - lam * phi)  # A[i] = min_{c ≤ i} (v_c − Λφ_c)
+    B = np.minimum.accumulate((v + lam * phi)[::-1])[::-1]  # B[i] = min_{c ≥ i}
+    # segment s (s = 0 … n) is [φ_{s−1}, φ_s] with φ_{−1} = −∞, φ_n = +∞
+    seg_lo = np.concatenate([[-np.inf], phi])
+    seg_hi = np.concatenate([phi, [np.inf]])
+    seg_A = np.concatenate([[np.inf], A])
+    seg_B = np.concatenate([B, [np.inf]])
+    best = -np.inf
+    for a, b in intervals:
+        lo = np.maximum(seg_lo, a)
+        hi = np.minimum(seg_hi, b)
+        ok = lo <= hi
+        if not np.any(ok):
+            continue
+        sA, sB, lo, hi = seg_A[ok], seg_B[ok], lo[ok], hi[ok]
+        with np.errstate(invalid="ignore"):
+            star = (sB - sA) / (2 * lam)
+        star = np.where(np.isnan(star), lo, star)
+        t = np.clip(star, lo, hi)
+        g = np.minimum(lam * t + sA, -lam * t + sB)
+        best = max(best, float(np.max(g)))
+    if n == 0 or not math.isfinite(best):
+        return math.inf
+    return float(best)
+
+
+def lower_cone_at(theta: FloatArray, low: FloatArray, lam: float, point: float) -> float:
+    """max_l (low_l − Λ|θ − φ_l|) at one folded point, centres mirrored (σ̄ from below)."""
+    phi, v = _mirrored(np.asarray(theta, dtype=float), np.asarray(low, dtype=float))
+    return float(np.max(v - lam * np.abs(point - phi)))
+
+
+# --------------------------------------------------------------------------- fact numbers
+
+
+@dataclass(frozen=True)
+class FactNumbers:
+    """The numbers of one test fact (the engine's ``TestFact`` without its ids)."""
+
+    b_lower: float
+    b_upper: float
+    kind: Kind
+    stable: bool
+    confidence: float | None
+    band_lower: FloatArray
+    points: FloatArray
+    point_upper: FloatArray
+
+
+def trivial_numbers(band_edges: FloatArray, points: FloatArray, kind: Kind = "deterministic",
+                    confidence: float | None = None) -> FactNumbers:
+    """Bounds that hold whatever the truth: b ∈ [0, 1], not known stable."""
+    return FactNumbers(0.0, 1.0, kind, False, confidence, np.zeros(len(band_edges) - 1),
+                       np.asarray(points, dtype=float), np.ones(len(points)))
+
+
+def numbers_from_bound(b: MarginBound, pr: Priors, growth: bool, band_edges: FloatArray,
+                       points: FloatArray, kind: Kind = "deterministic") -> FactNumbers:
+    """b bounds, band-wise lower and pointwise upper bounds of a bound (module docstring)."""
+    dt = float(b.details["dt"])
+    lam = pr.lipschitz
+    cap = pr.hinf_cap
+    theta = np.asarray(b.omega, dtype=float) * dt
+    top = np.asarray(b.sigma_hat + b.eps, dtype=float)
+    low = np.asarray(b.sigma_hat - b.eps, dtype=float)
+    stable = not growth
+    b_lower = 0.0 if growth else float(b.b_lower)
+    bands = np.zeros(len(band_edges) - 1)
+    if stable:
+        for k, (lo, hi) in enumerate(itertools.pairwise(band_edges)):
+            sup = sup_upper_cones(theta, top, lam, fold_interval(lo * dt, hi * dt))
+            s = min(cap, sup * (1 + CONE_RTOL) + lam * THETA_ATOL)
+            bands[k] = max(b_lower, min(1.0, 1.0 / s))
+    pu = np.ones(len(points))
+    for k, w in enumerate(points):
+        L = lower_cone_at(theta, low, lam, fold_point(float(w) * dt)) * (1 - CONE_RTOL) \
+            - lam * THETA_ATOL
+        pu[k] = 1.0 if L <= 1.0 else 1.0 / L
+    return FactNumbers(b_lower, float(b.b_upper), kind, stable,
+                       b.confidence if kind == "statistical" else None, bands,
+                       np.asarray(points, dtype=float), pu)
+
+
+def plant_frf(T: ComplexArray, omega: FloatArray, dt: float, points: FloatArray,
+              p: int) -> ComplexArray | None:
+    """P̃ = T₁₂ T₂₂⁻¹ (T₁₂ = P S_i, T₂₂ = S_i) at the bin nearest each probe point; ranking only."""
+    th = np.asarray(omega, dtype=float) * dt
+    out = []
+    for w in points:
+        k = int(np.argmin(np.abs(th - fold_point(float(w) * dt))))
+        T12, T22 = T[k, :p, p:], T[k, p:, p:]
+        try:
+            out.append(T12 @ np.linalg.inv(T22))
+        except np.linalg.LinAlgError:
+            return None
+    return np.asarray(out, dtype=np.complex128)
+
+
+def recorded_amplitude(injected: FloatArray, design: ExcitationDesign) -> float:
+    """max_j,t |s_j(t)| of the record, injected_e,j(t) = Q[j, e]·s_j(t) (Park Thm 4.2.2);
+    the deterministic bound needs u_max at least this (``estimate_margin`` refuses less)."""
+    w = np.asarray(injected, dtype=float)
+    return float(np.max(np.abs(w) / np.maximum(np.abs(design.Q.T[:, None, :]), 1e-300)))
+
+
+# --------------------------------------------------------------------------- the estimate
+
+
+@dataclass(frozen=True)
+class RecordEstimate:
+    """A record's fact and how it was derived.
+
+    ``status`` "ok": the numbers come from the bound; otherwise they are trivial and
+    ``reason`` says why.  ``warnings`` are the estimate's own (``estimate_margin``).
+    """
+
+    numbers: FactNumbers
+    status: Status
+    reason: str | None
+    warnings: tuple[str, ...]
+    growth: bool
+    growth_ratio: float | None
+    frf: ComplexArray | None
+    estimate: MarginEstimate | None
+
+
+def estimate_record(injected: FloatArray, measured: FloatArray, design: ExcitationDesign, *,
+                    n_outputs: int, priors: Priors, band_edges: FloatArray,
+                    points: FloatArray, statistical: bool = False, confidence: float = 0.95,
+                    actuator_limit: float | None = None) -> RecordEstimate:
+    """ETFE, Park's bound and the fact numbers of one record (module docstring).
+
+    ``statistical``: label the fact "statistical" at ``confidence`` (V̄ estimated from the
+    data: ``priors.noise_bound`` is None).
+    """
+    kind: Kind = "statistical" if statistical else "deterministic"
+    conf = confidence if statistical else None
+    trivial = trivial_numbers(band_edges, points, kind, conf)
+    try:
+        est = estimate_margin(injected, measured, design, n_outputs=n_outputs, priors=priors,
+                              confidence=confidence, actuator_limit=actuator_limit,
+                              kappa=False)
+    except EstimationError as exc:
+        return RecordEstimate(trivial, "estimation_failed", str(exc), (), False, None, None,
+                              None)
+    warnings = tuple(est.warnings)
+    growth = any("output growth" in w for w in warnings)
+    ratio = est.growth_ratio if math.isfinite(est.growth_ratio) else None
+    b = est.bound
+    status: Status = "ok"
+    reason = None
+    if b.b_lower == 0.0:
+        status, reason = "withdrawn", "the data contradict the priors (b_upper < b_lower): " \
+            "some prior is false, so no number of this test can be trusted"
+    elif any(w.startswith("saturation") for w in warnings):
+        status, reason = "saturated", "the plant input sat at the actuator limit: the loop " \
+            "was not linear, Park's bound does not apply"
+    elif any(w.startswith("leakage") for w in warnings):
+        status, reason = "leakage", "the injected signal is not periodic on the design's " \
+            "bins: Park Thm 4.2.2 needs the standard test signal"
+    if status != "ok":
+        return RecordEstimate(trivial, status, reason, warnings, growth, ratio, None, est)
+    numbers = numbers_from_bound(b, priors, growth, band_edges, points, kind)
+    frf = plant_frf(est.etfe.T, b.omega, design.dt, points, n_outputs)
+    return RecordEstimate(numbers, "ok", None, warnings, growth, ratio, frf, est)
+
+
+# --------------------------------------------------------------------------- the job
+
+
+def _diag(d: list[float] | None) -> FloatArray | None:
+    return None if d is None else np.diag(np.asarray(d, dtype=float))
+
+
+def job_priors(job: EstimateJob) -> tuple[Priors | None, str | None]:
+    """The priors of an estimate job (derived from the scaled model loop when asked), or
+    (None, why not)."""
+    pr = job.priors
+    if pr.envelope == "explicit":
+        assert pr.M is not None and pr.rho is not None
+        return Priors(M=pr.M, rho=pr.rho, u_bar=pr.u_bar, u_max=pr.u_max,
+                      noise_bound=pr.noise_bound, source="request"), None
+    if job.model is None or pr.safety is None:
+        return None, "priors from the model: the job carries no model or safety factor"
+    W_i, W_o = _diag(job.W_i), _diag(job.W_o)
+    model = scale_plant(parse_system(job.model, "model"), W_i, W_o)
+    ctrl = scale_controller(parse_system(job.controller, "controller"), W_i, W_o)
+    try:
+        return priors_from_model(true_loop(model, ctrl, job.dt), safety=pr.safety,
+                                 u_max=pr.u_max, u_bar=pr.u_bar,
+                                 noise_bound=pr.noise_bound), None
+    except ValueError as exc:
+        return None, f"no priors for this loop: {exc}"
+
+
+def run_estimate_job(job: EstimateJob) -> EstimateOutcome:
+    """The ``campaign.estimate`` job: the record's fact, a pure function of the payload."""
+    rec = decode_record(job.record)
+    design = rec.meta.design.to_design()
+    if abs(design.dt - job.dt) > 1e-12 * job.dt:
+        raise ValueError(f"record dt {design.dt:g} differs from the campaign's {job.dt:g}")
+    edges = np.array([float(x) for x in job.band_edges], dtype=float)
+    points = np.asarray(job.points, dtype=float)
+    p = len(rec.meta.output_names)
+    priors, why = job_priors(job)
+    if priors is None:
+        t = trivial_numbers(edges, points)
+        return _outcome(t, "no_priors", why, (), None, None, None, None)
+    r = estimate_record(rec.injected, rec.measured, design, n_outputs=p, priors=priors,
+                        band_edges=edges, points=points,
+                        actuator_limit=rec.meta.actuator_limit)
+    return _outcome(r.numbers, r.status, r.reason, r.warnings, r.growth_ratio, r.frf,
+                    r.estimate, priors)
+
+
+def _finite(x: float) -> float | None:
+    return float(x) if math.isfinite(x) else None
+
+
+def _outcome(n: FactNumbers, status: Status, reason: str | None, warnings: tuple[str, ...],
+             growth_ratio: float | None, frf: ComplexArray | None,
+             est: MarginEstimate | None, priors: Priors | None) -> EstimateOutcome:
+    b = None if est is None else est.bound
+    if frf is not None and not np.all(np.isfinite(frf)):
+        frf = None  # a near-singular T₂₂: no plant response to rank with
+    return EstimateOutcome(
+        b_lower=n.b_lower, b_upper=n.b_upper, bound_kind="deterministic", stable=n.stable,
+        band_lower=[float(x) for x in n.band_lower], points=[float(x) for x in n.points],
+        point_upper=[float(x) for x in n.point_upper],
+        plant_frf_re=None if frf is None else frf.real.tolist(),
+        plant_frf_im=None if frf is None else frf.imag.tolist(),
+        status=status, reason=reason, warnings=list(warnings), growth_ratio=growth_ratio,
+        b_nominal=None if b is None else _finite(b.b_nominal),
+        omega_peak=None if b is None else _finite(b.omega_peak),
+        estimate_b_lower=None if b is None else _finite(b.b_lower),
+        estimate_b_upper=None if b is None else _finite(b.b_upper),
+        n_bins=None if b is None else int(b.omega.size),
+        priors_used=None if priors is None else {
+            "M": priors.M, "rho": priors.rho, "u_bar": priors.u_bar, "u_max": priors.u_max,
+            "noise_bound": priors.noise_bound, "source": priors.source,
+            "safety": priors.safety, "rho_model": priors.rho_model,
+            "lipschitz": priors.lipschitz, "hinf_cap": priors.hinf_cap})
+
+
+# --------------------------------------------------------------------------- verification
+
+
+def verify_record_fact(stored: dict[str, object], job: EstimateJob,
+                       rtol: float = 1e-6, atol: float = 1e-12) -> list[str]:
+    """Re-run an estimate job and compare with a stored fact; the mismatches (empty: OK).
+
+    ``stored`` has the fact's ``stable``, ``kind``, ``b_lower``, ``b_upper``, ``band_lower``,
+    ``point_upper`` (as a certificate lists them).  The record's sha256 is checked against
+    its canonical bytes.  The priors themselves are assumptions of the bound (data cannot
+    prove them); what is checked is that the stored numbers follow from record and priors.
+    """
+    import hashlib
+
+    from ccert.schemas.test_upload import record_bytes
+
+    tid = str(stored.get("test_id", job.test_id))
+    msgs: list[str] = []
+    sha = hashlib.sha256(record_bytes(job.record)).hexdigest()
+    if sha != job.sha256:
+        msgs.append(f"{tid}: the record's sha256 is {sha}, not the stated {job.sha256}")
+    try:
+        again = run_estimate_job(job)
+    except (ValueError, TypeError, KeyError) as exc:
+        return [*msgs, f"{tid}: cannot re-run the estimate: {type(exc).__name__}: {exc}"]
+
+    def close(a: float, b: float) -> bool:
+        return abs(a - b) <= atol + rtol * max(abs(a), abs(b))
+
+    if "stable" in stored and bool(stored["stable"]) != again.stable:
+        msgs.append(f"{tid}: stable {stored['stable']} vs {again.stable} re-run")
+    if "kind" in stored and stored["kind"] != again.bound_kind:
+        msgs.append(f"{tid}: kind {stored['kind']!r} vs {again.bound_kind!r} re-run")
+    for name in ("b_lower", "b_upper"):
+        x = stored.get(name)
+        y = float(getattr(again, name))
+        if isinstance(x, int | float) and not close(float(x), y):
+            msgs.append(f"{tid}: {name} {x!r} vs {y!r} re-run")
+    for name in ("band_lower", "point_upper"):
+        xs = stored.get(name)
+        ys = [float(v) for v in getattr(again, name)]
+        if xs is None:
+            continue
+        if not isinstance(xs, list) or len(xs) != len(ys):
+            msgs.append(f"{tid}: {name} does not have the re-run's {len(ys)} entries")
+            continue
+        for k, (x, y) in enumerate(zip(xs, ys, strict=True)):
+            if not close(float(x), y):
+                msgs.append(f"{tid}: {name}[{k}] {x!r} vs {y!r} re-run")
+    return msgs
