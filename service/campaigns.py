@@ -5,10 +5,17 @@ stored fact:
 
 - the spec, plant model and controllers (``campaigns``, ``plant_models``, ``controllers``);
 - the model margins b(P̂, C) (``model_margins``) and the gap table (``gap_table_chunks``),
-  written by the ``campaign.precompute`` job;
+  written by the ``campaign.precompute`` job, or for a table of more than one chunk by the
+  ``campaign.margins`` and ``campaign.gap_chunk`` jobs its result enqueues (row blocks of the
+  upper triangle, each equal to that block of the one-shot table; the campaign is ready in
+  the transaction that stores the last of them);
 - exact ν-gaps δν⁺ with their WNC outcome and band-wise κ⁺, written as the results of
   ``campaign.exact_gap`` / ``campaign.kappa_bands`` jobs (``jobs.result``);
-- test results (``test_records`` content-addressed by sha256, with an ``estimates`` row);
+- test results (``test_records`` content-addressed by sha256, with an ``estimates`` row):
+  precomputed bounds are stored at once; a raw record (``test-upload/1``) is stored with a
+  ``campaign.estimate`` job (priority 30) whose result, Park's deterministic bound and the
+  band / point facts of ``ccert.workers.record_estimate``, becomes the ``estimates`` row in
+  the transaction that completes the job;
 - decisions with their evidence (``decisions``), a cache of ``engine.plan`` over the above.
 
 **The compute seam.**  All numerics the engine asks for are durable job rows with
@@ -26,10 +33,11 @@ test's probe points is cheap and is computed by the coordinator when the test is
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import threading
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from contextlib import contextmanager, nullcontext
 from dataclasses import dataclass
 from typing import Any, Literal, cast
@@ -45,12 +53,13 @@ from pydantic import (
     model_validator,
 )
 from sqlalchemy import Engine, func, select
-from sqlalchemy.orm import Session, sessionmaker
+from sqlalchemy.orm import Session, defer, sessionmaker
 
 from ccert.schemas.campaign import Campaign as CampaignSpec
 from ccert.schemas.io import SchemaError, format_validation_error, parse_campaign, parse_system
 from ccert.schemas.lti import SSSystem, TFSystem
-from ccert.schemas.messages import CampaignJob, JobResult
+from ccert.schemas.messages import CampaignJob, EstimateJob, JobResult
+from ccert.schemas.test_upload import TestUpload
 from ccert.workers.lti import FloatArray, StateSpace, common_dt
 
 from .db.models import (
@@ -75,8 +84,25 @@ from .queue import ClaimedJob, JobQueue, QueueError, _writer_lock
 KIND_PRECOMPUTE = "campaign.precompute"
 KIND_EXACT_GAP = "campaign.exact_gap"
 KIND_KAPPA_BANDS = "campaign.kappa_bands"
-KINDS = (KIND_PRECOMPUTE, KIND_EXACT_GAP, KIND_KAPPA_BANDS)
+KIND_ESTIMATE = "campaign.estimate"
+KIND_MARGINS = "campaign.margins"
+KIND_GAP_CHUNK = "campaign.gap_chunk"
+KINDS = (KIND_PRECOMPUTE, KIND_EXACT_GAP, KIND_KAPPA_BANDS, KIND_ESTIMATE, KIND_MARGINS,
+         KIND_GAP_CHUNK)
+# the precomputation: the precompute job, then (for a table of more than one chunk) the
+# model-margin and gap-table chunk jobs its result enqueues; the campaign is ready once all
+# are stored and failed if one of them fails for good
+PRECOMPUTE_KINDS = (KIND_PRECOMPUTE, KIND_MARGINS, KIND_GAP_CHUNK)
+# claim priority of the bulk precompute jobs (margins, chunks): below everything a request
+# or the planner waits for
+PRIORITY_BULK = 0
 FACT_KINDS = (KIND_EXACT_GAP, KIND_KAPPA_BANDS)
+# what a request that waits for facts may run itself: the exact facts, and the estimates of
+# uploaded records (the next plan must see them)
+WAIT_KINDS = (*FACT_KINDS, KIND_ESTIMATE)
+# claim order: estimates of uploaded records (the test team waits) ahead of the planner's
+# exact facts (20), the precomputation (10) and bulk work (0)
+PRIORITY_ESTIMATE = 30
 
 MAX_CONTROLLERS = 20_000
 MAX_NAME = 200
@@ -203,6 +229,27 @@ def parse_test_result(data: Any) -> TestResultIn:
         return TestResultIn.model_validate(data)
     except ValidationError as err:
         raise BadInput(format_validation_error(err, "test result")) from None
+
+
+def parse_test_upload(data: Any) -> TestUpload:
+    """A raw-record upload (``test-upload/1``); NaN/inf are refused outside the arrays here
+    and inside them by the record's validation (naming the array)."""
+    if isinstance(data, TestUpload):
+        return data
+    if isinstance(data, dict):
+        reject_nonfinite({k: v for k, v in data.items() if k != "record"}, "test record")
+        rec = data.get("record")
+        if isinstance(rec, dict):
+            reject_nonfinite(rec.get("meta"), "test record: record.meta")
+    try:
+        return TestUpload.model_validate(data)
+    except ValidationError as err:
+        raise BadInput(format_validation_error(err, "test record")) from None
+
+
+def is_record_upload(data: Any) -> bool:
+    """Does a ``POST /campaigns/{id}/tests`` body carry a raw record (not bounds)?"""
+    return isinstance(data, TestUpload) or (isinstance(data, dict) and "record" in data)
 
 
 # --------------------------------------------------------------------------- helpers
@@ -338,7 +385,7 @@ class EmbeddedExecutor(Executor):
             msg = f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"
             try:
                 self._queue.fail(job.id, job.fencing_token, msg)
-                if job.kind == KIND_PRECOMPUTE and job.attempt >= job.max_attempts:
+                if job.kind in PRECOMPUTE_KINDS and job.attempt >= job.max_attempts:
                     self._mark_failed(job, msg)
             except QueueError:
                 pass
@@ -358,7 +405,8 @@ class EmbeddedExecutor(Executor):
             if c is not None and c.state == "precomputing":
                 audit(s, actor=self.WORKER_ID, action="campaign.precompute_failed",
                       entity="campaign", entity_id=c.id, before={"state": c.state},
-                      after={"state": "failed", "error": msg})
+                      after={"state": "failed", "error": msg, "job": job.id,
+                             "kind": job.kind})
                 c.state = "failed"
 
     def wait(self, job_ids: Sequence[int], timeout: float = 600.0) -> None:
@@ -372,7 +420,7 @@ class EmbeddedExecutor(Executor):
             pending = {i for i, st in rows if st not in ("done", "failed")}
             if not pending:
                 return
-            if not self.run_one(FACT_KINDS):
+            if not self.run_one(WAIT_KINDS):
                 if time.monotonic() > deadline:
                     raise ComputeFailed(f"{len(pending)} computations did not finish in time")
                 time.sleep(0.05)
@@ -415,6 +463,36 @@ def _writer(sf: sessionmaker[Session]) -> Iterator[Session]:
     with lock or nullcontext(), sf() as s, s.begin():
         begin_immediate(s)
         yield s
+
+
+def _failure(job: Job) -> str:
+    """A failed precompute-stage job's error, naming the part for margins and chunks."""
+    err = job.last_error or "unknown error"
+    p = job.payload or {}
+    if job.kind == KIND_GAP_CHUNK:
+        return f"gap-table chunk rows [{p.get('row_start')}, {p.get('row_stop')}): {err}"
+    if job.kind == KIND_MARGINS:
+        k0 = int(p.get("start", 0))
+        return (f"model margins of controllers [{k0}, {k0 + len(p.get('controllers', []))}): "
+                f"{err}")
+    return err
+
+
+def assemble_table(n: int, chunks: Iterable[GapTableChunk]) -> FloatArray:
+    """The full n×n ν-gap table from its stored chunks: each block where it was computed,
+    the rest of the symmetric table from the transpose (a chunked table stores row blocks of
+    its upper triangle).  Raises if an entry is missing."""
+    table = np.full((n, n), np.nan)
+    for ch in chunks:
+        v, _e = ch.unpack()
+        table[ch.row_start:ch.row_stop, ch.col_start:ch.col_stop] = v
+    missing = np.isnan(table)
+    if missing.any():
+        table[missing] = table.T[missing]
+        if np.isnan(table).any():
+            raise ComputeFailed(f"the gap table has {int(np.isnan(table).sum())} missing "
+                                "entries")
+    return table
 
 
 # --------------------------------------------------------------------------- prepared data
@@ -477,16 +555,25 @@ class Loaded:
 
 class CampaignService:
     def __init__(self, session_factory: sessionmaker[Session], *, n_bands: int = 24,
-                 executor: Executor | None = None, background: bool = True) -> None:
+                 executor: Executor | None = None, background: bool = True,
+                 chunk_entries: int | None = None, margin_block: int | None = None) -> None:
         """``background=False``: no embedded precompute thread (Zenoh workers run those
         jobs); exact gaps / κ bands a request needs are still computed in the request
-        thread unless a worker claimed them first."""
+        thread unless a worker claimed them first.
+
+        ``chunk_entries``: target (SISO-equivalent) entries per gap-table chunk job, and
+        ``margin_block``: controllers per model-margin job (None: the workers' defaults,
+        ``ccert.workers.gaptable.DEFAULT_CHUNK_ENTRIES`` / ``MARGIN_JOB_CONTROLLERS``).  A
+        table of one chunk is computed by the precompute job itself."""
         self._sf = session_factory
         self.session_factory = session_factory
         self.n_bands = n_bands
+        self.chunk_entries = chunk_entries
+        self.margin_block = margin_block
         self.executor: Executor = executor or EmbeddedExecutor(
             session_factory, self._store_result, background=background)
         self._prepared: dict[int, Prepared] = {}
+        self._levels: dict[int, tuple[float, float]] = {}  # certify/reject levels by campaign
         self._locks: dict[int, threading.Lock] = {}
         self._locks_guard = threading.Lock()
 
@@ -563,9 +650,11 @@ class CampaignService:
             s.add_all([Controller(campaign_id=c.id, name=e.id, index=k,
                                   system=e.system.model_dump(mode="json"))
                        for k, e in enumerate(entries)])
+            layout = {k: v for k, v in (("chunk_entries", self.chunk_entries),
+                                        ("margin_block", self.margin_block)) if v is not None}
             job = Job(kind=KIND_PRECOMPUTE, status="queued", priority=10,
                       payload={"campaign_id": c.id, "spec": stored_spec,
-                               "n_bands": self.n_bands},
+                               "n_bands": self.n_bands, **layout},
                       dedup_key=f"campaign:{c.id}:precompute", campaign_id=c.id,
                       max_attempts=2)
             s.add(job)
@@ -594,7 +683,11 @@ class CampaignService:
 
     def status(self, campaign_id: int) -> dict[str, Any]:
         with self._sf() as s:
-            c = self._campaign(s, campaign_id)
+            # the spec (all controller systems) is loaded only the first time: its levels are
+            # cached, the spec never changes
+            c = s.get(Campaign, campaign_id, options=[defer(Campaign.spec)])
+            if c is None:
+                raise NotFound(f"campaign {campaign_id} does not exist")
             n = s.scalar(select(func.count()).select_from(Controller)
                          .where(Controller.campaign_id == c.id)) or 0
             dec = dict(s.execute(select(Decision.outcome, func.count())
@@ -606,7 +699,9 @@ class CampaignService:
                                   .where(Job.campaign_id == c.id)
                                   .group_by(Job.status)).all())
             pre = s.scalars(select(Job).where(Job.campaign_id == c.id,
-                                              Job.kind == KIND_PRECOMPUTE)).first()
+                                              Job.kind == KIND_PRECOMPUTE)
+                            .options(defer(Job.payload))).first()  # the payload is the spec
+            progress = self._precompute_progress(s, c) if pre is not None else {}
             ids = list(s.scalars(select(Controller.name).where(Controller.campaign_id == c.id)
                                  .order_by(Controller.index)))
             completed_by: dict[str, dict[str, int]] = {}
@@ -625,12 +720,16 @@ class CampaignService:
                 "jobs": {str(k): int(v) for k, v in jobs.items()},
                 "completed_by": completed_by,
                 "precompute": None if pre is None else {
-                    "status": pre.status, "attempts": pre.attempts, "error": pre.last_error},
+                    "status": pre.status, "attempts": pre.attempts, "error": pre.last_error,
+                    **progress},
                 "controller_ids": ids, "band_edges": None, "points": None,
                 "scaling": None,
             }
-            spec = CampaignSpec.model_validate(c.spec)
-            out["certify_level"], out["reject_level"] = spec.certify_level, spec.reject_level
+            levels = self._levels.get(c.id)
+            if levels is None:
+                spec = CampaignSpec.model_validate(c.spec)
+                levels = self._levels[c.id] = (spec.certify_level, spec.reject_level)
+            out["certify_level"], out["reject_level"] = levels
             if pre is not None and pre.status == "done" and pre.result is not None:
                 out["band_edges"] = pre.result["band_edges"]
                 out["points"] = pre.result["points"]
@@ -643,8 +742,11 @@ class CampaignService:
     def _store_result(self, s: Session, job: ClaimedJob, result: dict[str, Any]
                       ) -> dict[str, Any]:
         """The embedded executor's result writer (inside the completing transaction)."""
+        if job.kind == KIND_ESTIMATE:
+            return self._commit_estimate(s, job.id, job.payload, EmbeddedExecutor.WORKER_ID,
+                                         result)
         return self._commit_result(s, job.kind, job.campaign_id, EmbeddedExecutor.WORKER_ID,
-                                   result)
+                                   result, job_id=job.id, payload=job.payload)
 
     def store_worker_result(self, s: Session, job: Job, result: JobResult
                             ) -> dict[str, Any] | None:
@@ -658,13 +760,24 @@ class CampaignService:
         if result.kind != job.kind:
             raise ResultKindError(f"job {job.id} is a {job.kind!r} job, the result is a "
                                   f"{result.kind!r} result")
+        if job.kind == KIND_ESTIMATE:
+            return self._commit_estimate(s, job.id, job.payload, job.lease_owner or "unknown",
+                                         result.model_dump(mode="json"))
         return self._commit_result(s, job.kind, job.campaign_id, job.lease_owner or "unknown",
-                                   result.model_dump(mode="json"))
+                                   result.model_dump(mode="json"), job_id=job.id,
+                                   payload=job.payload)
 
     def _commit_result(self, s: Session, kind: str, cid: int | None, actor: str,
-                       result: dict[str, Any]) -> dict[str, Any]:
+                       result: dict[str, Any], *, job_id: int | None = None,
+                       payload: dict[str, Any] | None = None) -> dict[str, Any]:
         """Store a campaign job's result (the JSON form of its wire result) in the
-        transaction that completes the job; returns the ``jobs.result`` summary."""
+        transaction that completes the job; returns the ``jobs.result`` summary.
+
+        The queue runs this only for the job's current lease and only once (a stale or
+        duplicate submission is refused before), so every stored row exists exactly once."""
+        if kind in (KIND_MARGINS, KIND_GAP_CHUNK):
+            assert cid is not None and job_id is not None and payload is not None
+            return self._commit_part(s, kind, cid, actor, result, job_id, payload)
         if kind != KIND_PRECOMPUTE:
             return result
         assert cid is not None
@@ -676,6 +789,8 @@ class CampaignService:
         pm = s.scalars(select(PlantModel).where(PlantModel.campaign_id == cid)).one()
         scaling = {"W_i": result["W_i"], "W_o": result["W_o"], "how": result["scaling"]}
         pm.scaling = scaling
+        if result.get("chunks") is not None:
+            return self._enqueue_parts(s, c, pm, len(ctrl_ids), actor, result)
         for k, (db_id, mr) in enumerate(zip(ctrl_ids, result["margins"], strict=True)):
             peak = mr["omega_peak"]
             s.add(ModelMargin(campaign_id=cid, controller_id=db_id, plant_model_id=pm.id,
@@ -697,19 +812,165 @@ class CampaignService:
         return {k: result[k] for k in ("band_edges", "points", "W_i", "W_o", "scaling",
                                        "n_omega")}
 
+    # ------------------------------------------------------------------ chunked precompute
+
+    def _enqueue_parts(self, s: Session, c: Campaign, pm: PlantModel, n: int, actor: str,
+                       result: dict[str, Any]) -> dict[str, Any]:
+        """A chunked precompute result: enqueue its ``campaign.margins`` and
+        ``campaign.gap_chunk`` jobs (self-contained payloads, dedup keys
+        ``campaign:<id>:margins:<k0>`` / ``campaign:<id>:chunk:<r0>:<c0>``) in the transaction
+        that completes the precompute job."""
+        from .zenoh_transport import ResultKindError
+
+        if result.get("n_controllers") != n:
+            raise ResultKindError(f"campaign {c.id} has {n} controllers, the precompute "
+                                  f"result lays out {result.get('n_controllers')}")
+        systems = [x.system for x in s.scalars(select(Controller).where(
+            Controller.campaign_id == c.id).order_by(Controller.index))]
+        common = {"campaign_id": c.id, "plant": pm.system, "W_i": result["W_i"],
+                  "W_o": result["W_o"]}
+        have = set(s.scalars(select(Job.dedup_key).where(Job.campaign_id == c.id)))
+        jobs: list[Job] = []
+        for k0, k1 in result["margin_blocks"]:
+            jobs.append(Job(kind=KIND_MARGINS, payload={**common, "start": k0,
+                                                        "controllers": systems[k0:k1]},
+                            dedup_key=f"campaign:{c.id}:margins:{k0}"))
+        for r0, r1 in result["chunks"]:
+            jobs.append(Job(kind=KIND_GAP_CHUNK, payload={
+                **common, "row_start": r0, "row_stop": r1, "n": n,
+                "controllers": systems[r0:], "omega": result["omega"]},
+                dedup_key=f"campaign:{c.id}:chunk:{r0}:{r0}"))
+        for job in jobs:
+            if job.dedup_key in have:
+                continue
+            job.status, job.priority, job.campaign_id, job.max_attempts = (
+                "queued", PRIORITY_BULK, c.id, 3)
+            s.add(job)
+            s.flush()
+            audit(s, actor=actor, action="job.enqueue", entity="job", entity_id=job.id,
+                  after={"kind": job.kind, "status": "queued", "priority": job.priority})
+        self.executor.notify()
+        return {**{k: result[k] for k in ("band_edges", "points", "W_i", "W_o", "scaling",
+                                          "n_omega")},
+                "layout": {"chunks": result["chunks"], "margin_blocks": result["margin_blocks"]}}
+
+    def _commit_part(self, s: Session, kind: str, cid: int, actor: str, result: dict[str, Any],
+                     job_id: int, payload: dict[str, Any]) -> dict[str, Any]:
+        """Store a ``campaign.margins`` or ``campaign.gap_chunk`` result; the transaction that
+        stores the campaign's last part makes it ``ready``."""
+        from ccert.schemas.messages import MarginsOutcome, TableChunkOutcome
+
+        from .zenoh_transport import ResultKindError
+
+        # serializes the parts of one campaign (PostgreSQL; SQLite has one writer), so that
+        # exactly one transaction sees the last part stored
+        c = s.scalars(select(Campaign).where(Campaign.id == cid).with_for_update()).first()
+        if c is None:
+            raise QueueError(f"campaign {cid} vanished")
+        if kind == KIND_MARGINS:
+            mo = MarginsOutcome.model_validate(result)
+            k0, count = int(payload["start"]), len(payload["controllers"])
+            if mo.start != k0 or len(mo.b) != count:
+                raise ResultKindError(f"job {job_id} computes the margins of controllers "
+                                      f"{k0}…{k0 + count - 1}, the result has {len(mo.b)} "
+                                      f"from {mo.start}")
+            pm = s.scalars(select(PlantModel).where(PlantModel.campaign_id == cid)).one()
+            ctrl_ids = list(s.scalars(select(Controller.id).where(
+                Controller.campaign_id == cid, Controller.index >= k0,
+                Controller.index < k0 + count).order_by(Controller.index)))
+            stored = set(s.scalars(select(ModelMargin.controller_id).where(
+                ModelMargin.campaign_id == cid, ModelMargin.controller_id.in_(ctrl_ids))))
+            for db_id, b, mr in zip(ctrl_ids, mo.b, mo.margins, strict=True):
+                if db_id in stored:
+                    continue
+                s.add(ModelMargin(campaign_id=cid, controller_id=db_id, plant_model_id=pm.id,
+                                  b=float(b), b_lower=float(mr.b_lower), stable=bool(mr.stable),
+                                  omega_peak=mr.omega_peak, bound_kind=mr.bound_kind,
+                                  scaling=pm.scaling))
+            summary: dict[str, Any] = {"start": k0, "stop": k0 + count}
+        else:
+            co = TableChunkOutcome.model_validate(result)
+            r0, r1, n = int(payload["row_start"]), int(payload["row_stop"]), int(payload["n"])
+            if (co.row_start, co.row_stop, co.col_start, co.col_stop) != (r0, r1, r0, n):
+                raise ResultKindError(
+                    f"job {job_id} computes rows [{r0}, {r1}) × columns [{r0}, {n}), the "
+                    f"result has [{co.row_start}, {co.row_stop}) × [{co.col_start}, "
+                    f"{co.col_stop})")
+            found = s.scalars(select(GapTableChunk.id).where(
+                GapTableChunk.campaign_id == cid, GapTableChunk.row_start == r0,
+                GapTableChunk.col_start == r0)).first()
+            if found is None:
+                s.add(GapTableChunk(campaign_id=cid, row_start=r0, row_stop=r1, col_start=r0,
+                                    col_stop=n, encoding=GapTableChunk.ENCODING,
+                                    values=co.value_bytes(), exact_flags=co.exact_bytes(),
+                                    job_id=job_id))
+            summary = {"row_start": r0, "row_stop": r1, "col_start": r0, "col_stop": n,
+                       "lemma_pairs": co.lemma_pairs, "counted_pairs": co.counted_pairs}
+        s.flush()
+        self._ready_if_complete(s, c, actor)
+        return summary
+
+    @staticmethod
+    def _ready_if_complete(s: Session, c: Campaign, actor: str) -> None:
+        """``ready`` once every chunk job's chunk and every controller's margin is stored."""
+        if c.state != "precomputing":
+            return
+
+        def count(q: Any) -> int:
+            return int(s.scalar(q) or 0)
+
+        n = count(select(func.count()).select_from(Controller)
+                  .where(Controller.campaign_id == c.id))
+        chunk_jobs = count(select(func.count()).select_from(Job).where(
+            Job.campaign_id == c.id, Job.kind == KIND_GAP_CHUNK))
+        chunks = count(select(func.count()).select_from(GapTableChunk)
+                       .where(GapTableChunk.campaign_id == c.id))
+        margins = count(select(func.count()).select_from(ModelMargin)
+                        .where(ModelMargin.campaign_id == c.id))
+        if chunk_jobs and chunks == chunk_jobs and margins == n:
+            audit(s, actor=actor, action="campaign.ready", entity="campaign", entity_id=c.id,
+                  before={"state": c.state}, after={"state": "ready"})
+            c.state = "ready"
+
+    @staticmethod
+    def _precompute_progress(s: Session, c: Campaign) -> dict[str, Any]:
+        """Progress of the precomputation's jobs (precompute, margins, table chunks)."""
+        by = dict(s.execute(select(Job.status, func.count()).where(
+            Job.campaign_id == c.id, Job.kind.in_(PRECOMPUTE_KINDS))
+            .group_by(Job.status)).all())
+        chunks = int(s.scalar(select(func.count()).select_from(Job).where(
+            Job.campaign_id == c.id, Job.kind == KIND_GAP_CHUNK)) or 0)
+        stored = int(s.scalar(select(func.count()).select_from(GapTableChunk).where(
+            GapTableChunk.campaign_id == c.id, GapTableChunk.job_id.is_not(None))) or 0)
+        out: dict[str, Any] = {
+            "jobs_total": int(sum(by.values())), "jobs_done": int(by.get("done", 0)),
+            "jobs_failed": int(by.get("failed", 0)), "jobs_running": int(by.get("running", 0)),
+            "chunks_total": chunks, "chunks_stored": stored}
+        if c.state == "failed":
+            bad = s.scalars(select(Job).where(
+                Job.campaign_id == c.id, Job.kind.in_(PRECOMPUTE_KINDS),
+                Job.status == "failed").order_by(Job.finished_at, Job.id)).first()
+            if bad is not None:
+                out["error"] = _failure(bad)
+        return out
+
     def mark_failed_precomputes(self, actor: str = "coordinator") -> list[int]:
-        """Campaigns still precomputing whose precompute job failed for good → ``failed``
-        (the embedded executor does this itself; the workers' path calls it)."""
+        """Campaigns still precomputing one of whose precompute, margin or table-chunk jobs
+        failed for good → ``failed`` with that job's error (the embedded executor does this
+        itself; the workers' path calls it)."""
         out: list[int] = []
         with _writer(self._sf) as s:
-            rows = s.execute(select(Campaign, Job.last_error).join(
+            rows = s.execute(select(Campaign, Job).join(
                 Job, Job.campaign_id == Campaign.id).where(
-                Campaign.state == "precomputing", Job.kind == KIND_PRECOMPUTE,
-                Job.status == "failed")).all()
-            for c, err in rows:
+                Campaign.state == "precomputing", Job.kind.in_(PRECOMPUTE_KINDS),
+                Job.status == "failed").order_by(Campaign.id, Job.finished_at, Job.id)).all()
+            for c, job in rows:
+                if c.id in out:
+                    continue
                 audit(s, actor=actor, action="campaign.precompute_failed", entity="campaign",
                       entity_id=c.id, before={"state": c.state},
-                      after={"state": "failed", "error": err})
+                      after={"state": "failed", "error": job.last_error, "job": job.id,
+                             "kind": job.kind})
                 c.state = "failed"
                 out.append(c.id)
         return out
@@ -726,10 +987,14 @@ class CampaignService:
                 raise Conflict(f"campaign {campaign_id} is still precomputing; poll "
                                f"GET /campaigns/{campaign_id} until its status is ready")
             if c.state == "failed":
-                pre = s.scalars(select(Job).where(Job.campaign_id == c.id,
-                                                  Job.kind == KIND_PRECOMPUTE)).first()
+                bad = s.scalars(select(Job).where(
+                    Job.campaign_id == c.id, Job.kind.in_(PRECOMPUTE_KINDS),
+                    Job.status == "failed").order_by(Job.finished_at, Job.id)).first()
+                if bad is None:
+                    bad = s.scalars(select(Job).where(Job.campaign_id == c.id,
+                                                      Job.kind == KIND_PRECOMPUTE)).first()
                 raise Conflict(f"campaign {campaign_id}: precomputation failed: "
-                               f"{pre.last_error if pre else 'unknown error'}")
+                               f"{_failure(bad) if bad else 'unknown error'}")
             spec = CampaignSpec.model_validate(c.spec)
             ctrl = s.scalars(select(Controller).where(Controller.campaign_id == c.id)
                              .order_by(Controller.index)).all()
@@ -739,10 +1004,8 @@ class CampaignService:
             margins = {m.controller_id: m.b for m in s.scalars(
                 select(ModelMargin).where(ModelMargin.campaign_id == c.id))}
             n = len(ctrl)
-            table = np.full((n, n), np.nan)
-            for ch in s.scalars(select(GapTableChunk).where(GapTableChunk.campaign_id == c.id)):
-                v, _e = ch.unpack()
-                table[ch.row_start:ch.row_stop, ch.col_start:ch.col_stop] = v
+            table = assemble_table(n, s.scalars(select(GapTableChunk).where(
+                GapTableChunk.campaign_id == c.id)))
         W_i, W_o = res.get("W_i"), res.get("W_o")
         systems = [x.system for x in ctrl]
         prepared = Prepared(
@@ -833,7 +1096,9 @@ class CampaignService:
 
     def _plan(self, campaign_id: int, actor: str) -> tuple[Loaded, Plan]:
         """Plan over the stored facts, computing the exact facts it asks for, then store the
-        decisions it proves."""
+        decisions it proves.  Estimates of uploaded records still queued or running are
+        waited for first (run here unless a worker has claimed them)."""
+        self._await_estimates(campaign_id)
         with self._lock(campaign_id):
             for _round in range(100):
                 loaded = self._load(campaign_id)
@@ -977,6 +1242,277 @@ class CampaignService:
         out["next"] = self._next_out(loaded, pl)
         return out, new
 
+    # ------------------------------------------------------------------ raw test records
+
+    def upload_record(self, campaign_id: int, data: Any, actor: str,
+                      idempotency_key: str | None = None) -> tuple[dict[str, Any], bool]:
+        """Store a raw test record (``test-upload/1``) and queue its ``campaign.estimate``
+        job; returns the response and whether the record is new.
+
+        The record is validated completely first (a refused record stores nothing); its
+        canonical bytes are stored content-addressed (``test_blobs``) with the test record
+        row and the job, in one transaction.  Idempotent on the content and on
+        ``idempotency_key``: a repeat with the same controller and priors returns the
+        original test and job (and queues that job again if it failed for good); the same
+        record (or key) with anything else is a conflict.
+        """
+        from ccert.schemas.test_record import RecordError
+        from ccert.schemas.test_upload import (
+            PriorsError,
+            canonical_record,
+            decode_record,
+            record_bytes,
+            resolve_priors,
+        )
+        from ccert.workers.nugap import graph_basis, kappa_from_bases
+        from ccert.workers.record_estimate import recorded_amplitude
+
+        body = parse_test_upload(data)
+        p = self._prepare(campaign_id)
+        dt = p.spec.plant.dt
+        if dt is None:
+            raise BadInput(
+                f"test record: campaign {campaign_id} is continuous-time: a record bounds the "
+                "sampled loop T_d(e^{jω·dt}), which the engine cannot combine with the "
+                "continuous-time κ(ω) of this campaign; upload precomputed bounds of the "
+                "continuous loop instead")
+        name = body.controller
+        idx = p.index.get(name)
+        if idx is None:
+            raise BadInput(f"test record: controller_id: {name!r} is not a controller of "
+                           f"campaign {campaign_id}")
+        try:
+            rec = decode_record(body.record)
+        except RecordError as exc:
+            raise BadInput(f"test record: {exc}") from None
+        meta = rec.meta
+        if abs(meta.dt - dt) > 1e-12 * dt:
+            raise BadInput(f"test record: record.meta.dt: {meta.dt:g} s differs from the "
+                           f"campaign's sample time {dt:g} s")
+        ny, nu = p.controllers[0].n_inputs, p.controllers[0].n_outputs
+        for field_name, got, want in (("output_names", len(meta.output_names), ny),
+                                      ("input_names", len(meta.input_names), nu)):
+            if got != want:
+                raise BadInput(f"test record: record.meta.{field_name}: {got} channels, the "
+                               f"campaign's plant has {want}")
+        try:
+            priors = resolve_priors(body.priors, p.spec.priors, rec)
+        except PriorsError as exc:
+            raise BadInput(f"test record: {exc}") from None
+        amp = recorded_amplitude(rec.injected, meta.design.to_design())
+        if amp > priors.u_max * (1 + 1e-9):
+            raise BadInput(f"test record: priors.u_max: {priors.u_max:g} is below the recorded "
+                           f"per-channel amplitude {amp:.6g}; the deterministic bound would "
+                           "not hold")
+        doc = canonical_record(rec)
+        raw = record_bytes(doc)
+        Qi = graph_basis(p.controllers[idx], p.points)
+        kp = np.stack([kappa_from_bases(Qi, Q) for Q in p.bases()])
+        request = {"controller_id": name,
+                   "priors": body.priors.model_dump(mode="json", exclude_none=True)}
+        requeued = False
+        with self._lock(campaign_id):
+            with _writer(self._sf) as s:
+                c = self._campaign(s, campaign_id)
+                k = (s.scalar(select(func.count()).select_from(TestRecord)
+                              .where(TestRecord.campaign_id == c.id)) or 0) + 1
+                test_id = f"T{k}:{name}"
+                row, new = store_test_record(
+                    s, campaign_id=c.id, controller_id=p.db_ids[idx], raw=raw,
+                    meta={"test_id": test_id, "index": idx, "kind": "deterministic",
+                          "source": "record", "request": request,
+                          "priors": priors.model_dump(mode="json"),
+                          "kappa_points": kp.tolist()},
+                    idempotency_key=idempotency_key, actor=actor)
+                if not new:
+                    m = row.meta or {}
+                    if m.get("source") != "record" or m.get("request") != request or \
+                            row.sha256 != hashlib.sha256(raw).hexdigest():
+                        what = "Idempotency-Key" if row.sha256 != hashlib.sha256(
+                            raw).hexdigest() else "record"
+                        raise Conflict(
+                            f"test record: this {what} was uploaded before as test "
+                            f"{m.get('test_id')!r} with a different record, controller or "
+                            "priors; a record is estimated once (upload a new record for new "
+                            "priors)")
+                    job_id = m.get("job_id")
+                    test_id = str(m["test_id"])
+                    requeued = self._requeue_failed_estimate(s, job_id, row.id, actor)
+                else:
+                    payload = EstimateJob(
+                        campaign_id=c.id, test_id=test_id, sha256=row.sha256, record=doc,
+                        controller=p.systems[idx],
+                        model=c.spec["plant"] if priors.envelope == "model" else None,
+                        W_i=p.W_i, W_o=p.W_o, priors=priors,
+                        band_edges=[cast(Any, enc(float(x))) for x in p.band_edges],
+                        points=[float(x) for x in p.points], dt=float(dt)
+                    ).model_dump(mode="json", exclude={"kind"})
+                    job = Job(kind=KIND_ESTIMATE, status="queued", priority=PRIORITY_ESTIMATE,
+                              payload=payload, campaign_id=c.id, max_attempts=3,
+                              dedup_key=f"campaign:{c.id}:estimate:{row.sha256}")
+                    s.add(job)
+                    s.flush()
+                    row.meta = {**(row.meta or {}), "job_id": job.id}
+                    audit(s, actor=actor, action="job.enqueue", entity="job", entity_id=job.id,
+                          after={"kind": job.kind, "status": "queued",
+                                 "priority": job.priority, "test_id": test_id})
+                    job_id = job.id
+                out = {"test_id": test_id, "test_record_id": row.id, "job_id": job_id,
+                       "sha256": row.sha256, "duplicate": not new}
+        if new or requeued:
+            out["status"] = "estimating"
+            self.executor.notify()
+        else:
+            out["status"] = self.test(campaign_id, test_id)["status"]
+        if requeued:
+            out["requeued"] = True
+        return out, new
+
+    @staticmethod
+    def _requeue_failed_estimate(s: Session, job_id: Any, record_id: int, actor: str) -> bool:
+        """A repeated upload of a record whose estimate job failed for good (e.g. its workers
+        died) queues that job again; nothing else changes."""
+        from .db.models import utcnow
+
+        job = None if job_id is None else s.get(Job, int(job_id))
+        if job is None or job.status != "failed" or s.scalars(
+                select(Estimate.id).where(Estimate.test_record_id == record_id)).first():
+            return False
+        before = {"status": job.status, "attempts": job.attempts, "error": job.last_error}
+        job.status, job.attempts, job.run_after = "queued", 0, utcnow()
+        job.lease_owner = job.lease_expires_at = job.finished_at = None
+        audit(s, actor=actor, action="job.requeue", entity="job", entity_id=job.id,
+              before=before, after={"status": "queued", "attempts": 0})
+        return True
+
+    def _await_estimates(self, campaign_id: int) -> None:
+        with self._sf() as s:
+            ids = list(s.scalars(select(Job.id).where(
+                Job.campaign_id == campaign_id, Job.kind == KIND_ESTIMATE,
+                Job.status.in_(("queued", "running")))))
+        if ids:
+            self.executor.notify()
+            self.executor.wait(ids)
+
+    def _commit_estimate(self, s: Session, job_id: int, payload: dict[str, Any], actor: str,
+                         result: dict[str, Any]) -> dict[str, Any]:
+        """Store an estimate job's fact as an ``Estimate`` (with the detail ``_load`` reads), in
+        the transaction that completes the job; a second completion stores nothing."""
+        from ccert.schemas.messages import EstimateOutcome
+
+        cid, sha, tid = int(payload["campaign_id"]), str(payload["sha256"]), payload["test_id"]
+        row = s.scalars(select(TestRecord).where(TestRecord.campaign_id == cid,
+                                                 TestRecord.sha256 == sha)).first()
+        if row is None:
+            raise QueueError(f"estimate job {job_id}: test record {sha[:12]} of campaign "
+                             f"{cid} does not exist")
+        if s.scalars(select(Estimate.id).where(Estimate.test_record_id == row.id)).first():
+            return {**result, "stored": False}
+        try:
+            out = EstimateOutcome.model_validate(result)
+        except ValidationError as err:
+            raise QueueError(format_validation_error(err, f"estimate job {job_id} result")
+                             ) from None
+        if len(out.band_lower) != len(payload["band_edges"]) - 1 or \
+                out.points != payload["points"]:
+            raise QueueError(f"estimate job {job_id}: the result's bands or points are not "
+                             "the campaign's")
+        meta = row.meta or {}
+        frf = None if out.plant_frf_re is None or out.plant_frf_im is None else {
+            "re": out.plant_frf_re, "im": out.plant_frf_im}
+        evidence = {
+            "source": "record", "sha256": sha, "record_format": "test-record/1",
+            "loop": f"sampled discrete T(P, C) at dt = {payload['dt']:g} s",
+            "bound": "deterministic",
+            "derivation": "ETFE Park (4.18); bin error Park (4.19) (transient term "
+                          "ρ̃^{N_r+1}); Lipschitz cones Park (4.20) / Cor. 4.2.1 / Thm 4.3.1 "
+                          "for b_lower and the bands; ccert.workers.record_estimate",
+            "priors": payload["priors"], "priors_used": out.priors_used,
+            "status": out.status, "reason": out.reason, "warnings": out.warnings,
+            "growth_ratio": out.growth_ratio, "b_nominal": out.b_nominal,
+            "omega_peak": out.omega_peak, "estimate_b_lower": out.estimate_b_lower,
+            "estimate_b_upper": out.estimate_b_upper, "n_bins": out.n_bins,
+            "job_id": job_id, "computed_by": actor}
+        est = Estimate(
+            campaign_id=cid, controller_id=row.controller_id, test_record_id=row.id,
+            b_lower=out.b_lower, b_upper=out.b_upper, bound_kind=out.bound_kind,
+            confidence=None, job_id=job_id,
+            detail={"test_id": tid, "index": int(meta["index"]), "stable": out.stable,
+                    "band_lower": out.band_lower, "points": out.points,
+                    "point_upper": out.point_upper, "kappa_points": meta.get("kappa_points"),
+                    "plant_frf": frf, "warnings": out.warnings, "evidence": evidence})
+        s.add(est)
+        s.flush()
+        audit(s, actor=actor, action="estimate.create", entity="estimate", entity_id=est.id,
+              after={"test_id": tid, "b_lower": out.b_lower, "b_upper": out.b_upper,
+                     "kind": out.bound_kind, "status": out.status, "job_id": job_id})
+        return {k: v for k, v in result.items() if k not in ("plant_frf_re", "plant_frf_im")}
+
+    # ------------------------------------------------------------------ reading tests
+
+    def _test_views(self, campaign_id: int, test_id: str | None = None
+                    ) -> list[dict[str, Any]]:
+        with self._sf() as s:
+            self._campaign(s, campaign_id)
+            rows = s.execute(
+                select(TestRecord, Controller.name, Estimate)
+                .join(Controller, Controller.id == TestRecord.controller_id)
+                .join(Estimate, Estimate.test_record_id == TestRecord.id, isouter=True)
+                .where(TestRecord.campaign_id == campaign_id).order_by(TestRecord.id)).all()
+            if test_id is not None:
+                rows = [r for r in rows if (r[0].meta or {}).get("test_id") == test_id] or \
+                    [r for r in rows if test_id.isdigit() and r[0].id == int(test_id)]
+                if not rows:
+                    raise NotFound(f"campaign {campaign_id} has no test {test_id!r}")
+            job_ids = [int(j) for r in rows if (j := (r[0].meta or {}).get("job_id"))]
+            jobs = {j.id: j for j in s.scalars(select(Job).where(Job.id.in_(job_ids)))} \
+                if job_ids else {}
+            out = []
+            for rec, name, est in rows:
+                m = rec.meta or {}
+                job = jobs.get(int(m["job_id"])) if m.get("job_id") else None
+                status = "done" if est is not None else \
+                    "failed" if job is not None and job.status == "failed" else "estimating"
+                v: dict[str, Any] = {
+                    "test_id": m.get("test_id"), "test_record_id": rec.id, "controller": name,
+                    "sha256": rec.sha256, "source": m.get("source", "result"),
+                    "status": status, "job_id": None if job is None else job.id,
+                    "kind": est.bound_kind if est is not None else m.get("kind"),
+                    "b_lower": None if est is None else est.b_lower,
+                    "b_upper": None if est is None else est.b_upper,
+                    "confidence": None if est is None else est.confidence,
+                    "created_at": rec.created_at.isoformat()}
+                if test_id is not None:
+                    d = (est.detail or {}) if est is not None else {}
+                    ev = d.get("evidence") or {}
+                    v.update({
+                        "stable": d.get("stable"), "band_lower": d.get("band_lower"),
+                        "points": d.get("points"), "point_upper": d.get("point_upper"),
+                        "warnings": d.get("warnings", ev.get("warnings", [])),
+                        "estimate_status": ev.get("status"), "reason": ev.get("reason"),
+                        "priors": m.get("priors"), "evidence": _jsonable(ev),
+                        "job": None if job is None else {
+                            "id": job.id, "kind": job.kind, "status": job.status,
+                            "priority": job.priority, "attempts": job.attempts,
+                            "max_attempts": job.max_attempts, "worker": job.lease_owner,
+                            "error": job.last_error},
+                        "error": job.last_error if job is not None and status == "failed"
+                        else None})
+                out.append(v)
+            return out
+
+    def tests(self, campaign_id: int) -> dict[str, Any]:
+        """The campaign's tests: uploaded results and records, their status and bounds."""
+        views = self._test_views(campaign_id)
+        counts = {"estimating": 0, "done": 0, "failed": 0}
+        for v in views:
+            counts[v["status"]] += 1
+        return {"campaign": campaign_id, "counts": counts, "tests": views}
+
+    def test(self, campaign_id: int, test_id: str) -> dict[str, Any]:
+        """One test: its estimate and bounds, warnings, and the estimate job."""
+        return self._test_views(campaign_id, test_id)[0]
+
     def decisions(self, campaign_id: int) -> dict[str, Any]:
         with self._sf() as s:
             c = self._campaign(s, campaign_id)
@@ -1001,28 +1537,51 @@ class CampaignService:
     def certificate(self, campaign_id: int, actor: str) -> dict[str, Any]:
         """The certificate of the stored facts (``service.certificate`` format).
 
-        Supported only when every test is of kind ``exact`` and carries the simulated
-        truth system in ``evidence.truth`` (the same for all tests): the verifier recomputes
-        those bounds from the truth.  Data-derived bounds have no verifiable derivation
-        stored yet."""
-        from .certificate import build_certificate
+        Every test must have a derivation the verifier can recompute: kind ``exact`` with
+        the simulated truth in ``evidence.truth`` (the same truth for all such tests), or an
+        uploaded raw record (its canonical record and priors go into the certificate, and
+        ``ccert verify`` re-runs the estimate).  Precomputed data-derived bounds have no
+        verifiable derivation and are refused (409)."""
+        from .certificate import build_certificate, record_derivation
         from .runner import CampaignRun
 
         loaded, pl = self._plan(campaign_id, actor)
         if not loaded.tests:
             raise Conflict(f"campaign {campaign_id} has no tests yet: nothing to certify")
-        truths = {json.dumps(t, sort_keys=True) if t is not None else None
-                  for t in loaded.truths.values()}
-        bad = [t.test_id for t in loaded.tests
+        derivations = self._record_derivations(campaign_id, record_derivation)
+        exact = [t for t in loaded.tests if t.test_id not in derivations]
+        truths = {json.dumps(loaded.truths.get(t.test_id), sort_keys=True) for t in exact}
+        bad = [t.test_id for t in exact
                if t.kind != "exact" or loaded.truths.get(t.test_id) is None]
-        if bad or len(truths) != 1:
-            raise Conflict("certificate: supported only when every test is of kind 'exact' "
-                           "with the same simulated truth system in evidence.truth; "
+        if bad or len(truths) > 1:
+            raise Conflict("certificate: every test must be an uploaded record or of kind "
+                           "'exact' with the same simulated truth system in evidence.truth; "
                            f"not so for {', '.join(bad) or 'tests with differing truths'}")
-        truth = parse_system(loaded.truths[loaded.tests[0].test_id], "evidence.truth")
+        truth = parse_system(loaded.truths[exact[0].test_id], "evidence.truth") \
+            if exact else None
         p = loaded.prepared
         run = CampaignRun(
             ids=p.ids, controllers=p.controllers, plant=cast(Any, None), table=cast(Any, None),
             facts=loaded.facts(), final=pl, tested=[p.ids[t.controller] for t in loaded.tests],
             W_i=_diag(p.W_i), W_o=_diag(p.W_o), log=[], alpha=p.spec.alpha, lab=None)
-        return build_certificate(run, p.spec, truth)
+        return build_certificate(run, p.spec, truth, derivations)
+
+    def _record_derivations(self, campaign_id: int,
+                            derive: Callable[[dict[str, Any], dict[str, Any]], dict[str, Any]]
+                            ) -> dict[str, dict[str, Any]]:
+        """test_id → derivation of every estimate made from an uploaded record."""
+        from .db.models import TestBlob
+
+        out: dict[str, dict[str, Any]] = {}
+        with self._sf() as s:
+            rows = s.execute(select(Estimate, Job.payload, TestBlob.content)
+                             .join(Job, Job.id == Estimate.job_id)
+                             .join(TestRecord, TestRecord.id == Estimate.test_record_id)
+                             .join(TestBlob, TestBlob.sha256 == TestRecord.sha256)
+                             .where(Estimate.campaign_id == campaign_id,
+                                    Job.kind == KIND_ESTIMATE)).all()
+            for est, payload, content in rows:
+                d = est.detail or {}
+                if (d.get("evidence") or {}).get("source") == "record":
+                    out[str(d["test_id"])] = derive(payload, json.loads(content))
+        return out

@@ -56,8 +56,13 @@ def digest(doc: dict[str, Any]) -> str:
     return hashlib.sha256(json.dumps(body, sort_keys=True, ensure_ascii=False).encode()).hexdigest()
 
 
-def build_certificate(run: CampaignRun, campaign: Campaign, truth: StateSpace) -> dict[str, Any]:
-    """The certificate of a finished offline run (tests from the simulated truth)."""
+def build_certificate(run: CampaignRun, campaign: Campaign, truth: StateSpace | None,
+                      derivations: dict[str, dict[str, Any]] | None = None) -> dict[str, Any]:
+    """The certificate of a finished run (tests from the simulated truth).
+
+    ``derivations``: what a test's bounds were derived from when it is not the simulated
+    truth (e.g. ``{"type": "test_record", ...}``: the record and its priors, see
+    :func:`record_derivation`); ``truth`` may then be None."""
     cs = campaign.controller_set()
     by_test = {t.test_id: t for t in run.facts.tests}
     assert run.facts.band_edges is not None
@@ -72,7 +77,8 @@ def build_certificate(run: CampaignRun, campaign: Campaign, truth: StateSpace) -
             "points": None if t.points is None else [float(x) for x in t.points],
             "point_upper": None if t.point_upper is None else [float(x) for x in t.point_upper],
             "confidence": t.confidence,
-            "derived_from": _derivation(run, t.test_id, truth),
+            "derived_from": (derivations or {}).get(t.test_id)
+            or _derivation(run, t.test_id, truth),
         })
     decisions = []
     for j in sorted(run.final.decisions):
@@ -103,8 +109,41 @@ def build_certificate(run: CampaignRun, campaign: Campaign, truth: StateSpace) -
     return doc
 
 
-def _derivation(run: CampaignRun, test_id: str, truth: StateSpace) -> dict[str, Any]:
+def record_derivation(job_payload: dict[str, Any], record: dict[str, Any]) -> dict[str, Any]:
+    """The derivation of a test estimated from an uploaded record: the canonical record
+    (sha256), the resolved priors and the sample time; ``verify`` re-runs the estimate job
+    with the certificate's controllers, scaling, plant model and band edges.  The priors
+    are the bound's assumptions: data cannot prove them (Park Thm 4.2.2)."""
+    return {"type": "test_record", "sha256": job_payload["sha256"], "record": record,
+            "priors": job_payload["priors"], "dt": job_payload["dt"],
+            "assumes": "the priors hold for the tested (sampled) loop: σ̄(H(n)) ≤ M̃ρ̃ⁿ, "
+                       "|s(t)| ≤ u_max (ū before the pre-experiment), σ̄(𝕍) ≤ V̄"}
+
+
+def _verify_record_test(t: dict[str, Any], src: dict[str, Any], doc: dict[str, Any],
+                        rep: VerifyReport) -> None:
+    from ccert.schemas.messages import EstimateJob
+    from ccert.workers.record_estimate import verify_record_fact
+
+    ctrl = next((c for c in doc["controllers"] if c["id"] == t["controller"]), None)
+    if ctrl is None:
+        rep.fail(f"{t['test_id']}: controller {t['controller']!r} is not in the certificate")
+        return
+    job = EstimateJob.model_validate({
+        "campaign_id": 0, "test_id": t["test_id"], "sha256": src["sha256"],
+        "record": src["record"], "controller": ctrl["system"],
+        "model": doc["plant_model"] if src["priors"].get("envelope") == "model" else None,
+        "W_i": doc["scaling"]["W_i"], "W_o": doc["scaling"]["W_o"], "priors": src["priors"],
+        "band_edges": doc["band_edges"], "points": t["points"], "dt": src["dt"]})
+    rep.checked += 1
+    for msg in verify_record_fact(t, job):
+        rep.fail(msg)
+
+
+def _derivation(run: CampaignRun, test_id: str, truth: StateSpace | None) -> dict[str, Any]:
     """What a test's bounds were derived from, enough to recompute them."""
+    if truth is None:
+        raise ValueError(f"test {test_id}: no derivation given and no truth to derive it from")
     truth_doc = from_state_space(truth).model_dump(mode="json")
     recipes = getattr(run.lab, "recipes", None)
     if recipes is not None and test_id in recipes:
@@ -181,6 +220,9 @@ def _verify(doc: dict[str, Any], rep: VerifyReport) -> None:
     # 1. every test's bounds, recomputed from what they were derived from
     for t in doc["tests"]:
         src = t["derived_from"]
+        if src["type"] == "test_record":
+            _verify_record_test(t, src, doc, rep)
+            continue
         truth = scale_plant(parse_system(src["truth"], "truth"), W_i, W_o)
         if src["type"] == "simulated_rig":
             from .rig_lab import verify_rig_test

@@ -9,8 +9,19 @@ Claiming: PostgreSQL uses ``SELECT … FOR UPDATE SKIP LOCKED``.  SQLite has no 
 all queue writes in this process go through one lock per database and ``BEGIN IMMEDIATE``
 (the coordinator is the single writer).
 
-Every state change writes an ``audit_log`` row in the same transaction.  Time comes from an
-injectable clock (aware UTC datetimes).
+Every state change writes an ``audit_log`` row in the same transaction.
+
+Time: by default the *database's* clock, read at the start of each write transaction
+(PostgreSQL ``statement_timestamp()``, SQLite ``strftime('%f', 'now')``), so several
+coordinators on one PostgreSQL compare leases against one clock, not their own.  The value
+is read once and used in Python (expiry = now + lease), which keeps the SQL identical on both
+backends.  Tests inject a clock (aware UTC datetimes) instead.  Caveat: rows written outside
+this class (e.g. ``jobs.run_after`` defaulted by the ORM) carry the coordinator's clock; on
+one machine the two agree.
+
+Workers: :meth:`JobQueue.register_worker` / :meth:`touch_worker` keep the ``workers`` table
+(status alive | revoked | gone, host, protocol version, info, last_seen_at) for the
+dispatcher; :meth:`heartbeat` extends a lease under its fencing token.
 """
 
 from __future__ import annotations
@@ -23,7 +34,7 @@ from dataclasses import dataclass
 from datetime import UTC, datetime, timedelta
 from typing import Any
 
-from sqlalchemy import Engine, and_, or_, select
+from sqlalchemy import Engine, and_, or_, select, text
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
@@ -34,6 +45,7 @@ Clock = Callable[[], datetime]
 ResultWriter = Callable[[Session, Job], "dict[str, Any] | None"]
 
 QUEUED, RUNNING, DONE, FAILED = "queued", "running", "done", "failed"
+ALIVE, REVOKED, GONE = "alive", "revoked", "gone"
 
 
 class QueueError(RuntimeError):
@@ -69,10 +81,6 @@ class ClaimedJob:
     campaign_id: int | None
 
 
-def _utcnow() -> datetime:
-    return datetime.now(UTC)
-
-
 def _state(job: Job) -> dict[str, Any]:
     return {"status": job.status, "attempts": job.attempts, "fencing_token": job.fencing_token,
             "lease_owner": job.lease_owner}
@@ -97,7 +105,7 @@ class JobQueue:
     ``min(backoff_base · 2^(k-1), backoff_max)`` before it can be claimed again.
     """
 
-    def __init__(self, session_factory: sessionmaker[Session], *, clock: Clock = _utcnow,
+    def __init__(self, session_factory: sessionmaker[Session], *, clock: Clock | None = None,
                  backoff_base: float = 2.0, backoff_max: float = 600.0) -> None:
         self._sf = session_factory
         self._clock = clock
@@ -112,10 +120,26 @@ class JobQueue:
     # ------------------------------------------------------------------ plumbing
 
     def now(self) -> datetime:
+        """The queue's time: the injected clock, or the database's clock."""
+        if self._clock is None:
+            with self._sf() as s:
+                return self._now(s)
         t = self._clock()
         if t.tzinfo is None:
             raise ValueError("the queue clock must return aware UTC datetimes")
         return t
+
+    def _now(self, s: Session) -> datetime:
+        """The time inside the transaction of ``s`` (the database clock unless injected)."""
+        if self._clock is not None:
+            return self.now()
+        if self._sqlite:
+            raw = s.execute(text("SELECT strftime('%Y-%m-%d %H:%M:%f', 'now')")).scalar_one()
+            return datetime.strptime(str(raw), "%Y-%m-%d %H:%M:%S.%f").replace(tzinfo=UTC)
+        value = s.execute(text("SELECT statement_timestamp()")).scalar_one()
+        if not isinstance(value, datetime) or value.tzinfo is None:
+            raise TypeError(f"statement_timestamp() returned {value!r}")
+        return value.astimezone(UTC)
 
     @contextmanager
     def _write(self) -> Iterator[Session]:
@@ -152,7 +176,7 @@ class JobQueue:
                 found = self._by_dedup(s, dedup_key, kind, payload)
                 if found is not None:
                     return found
-            now = self.now()
+            now = self._now(s)
             job = Job(kind=kind, payload=payload, priority=priority, max_attempts=max_attempts,
                       dedup_key=dedup_key, campaign_id=campaign_id, status=QUEUED,
                       run_after=now, created_at=now, updated_at=now)
@@ -188,7 +212,7 @@ class JobQueue:
         left.  The fencing token is incremented.
         """
         with self._write() as s:
-            now = self.now()
+            now = self._now(s)
             ready = or_(
                 and_(Job.status == QUEUED, Job.run_after <= now),
                 and_(Job.status == RUNNING, Job.lease_expires_at < now,
@@ -221,7 +245,7 @@ class JobQueue:
         with self._write() as s:
             job = self._locked_job(s, job_id)
             self._check_lease(job, fencing_token, "heartbeat")
-            now = self.now()
+            now = self._now(s)
             expires = job.lease_expires_at = now + timedelta(seconds=lease_seconds)
             job.updated_at = now
             if job.lease_owner is not None:
@@ -244,7 +268,7 @@ class JobQueue:
             self._check_lease(job, fencing_token, "completion")
             before = _state(job)
             summary = result_writer(s, job) if result_writer is not None else None
-            now = self.now()
+            now = self._now(s)
             job.status = DONE
             job.result = summary
             job.completed_token = fencing_token
@@ -259,7 +283,7 @@ class JobQueue:
         with self._write() as s:
             job = self._locked_job(s, job_id)
             self._check_lease(job, fencing_token, "failure report")
-            now = self.now()
+            now = self._now(s)
             before = _state(job)
             self._retry_or_fail(job, now, error, backoff=True)
             audit(s, actor=job.lease_owner or "unknown", action="job.fail", entity="job",
@@ -272,7 +296,7 @@ class JobQueue:
         with self._write() as s:
             job = self._locked_job(s, job_id)
             self._check_lease(job, fencing_token, "release")
-            now = self.now()
+            now = self._now(s)
             before = _state(job)
             job.status, job.attempts = QUEUED, job.attempts - 1
             job.lease_owner, job.lease_expires_at = None, None
@@ -284,7 +308,7 @@ class JobQueue:
         """Return running jobs whose lease has expired to the queue (or fail them when out of
         attempts).  Returns the affected job ids."""
         with self._write() as s:
-            now = now or self.now()
+            now = now or self._now(s)
             jobs = s.scalars(select(Job).where(Job.status == RUNNING, Job.lease_expires_at < now)
                              .order_by(Job.id).with_for_update(skip_locked=True)).all()
             for job in jobs:
@@ -300,7 +324,7 @@ class JobQueue:
         """Revoke every lease ``worker_id`` holds (e.g. its liveliness token vanished) and
         mark the worker revoked.  Returns the affected job ids."""
         with self._write() as s:
-            now = self.now()
+            now = self._now(s)
             jobs = s.scalars(select(Job).where(Job.status == RUNNING,
                                                Job.lease_owner == worker_id)
                              .order_by(Job.id).with_for_update()).all()
@@ -317,6 +341,81 @@ class JobQueue:
                       after={"status": "revoked", "reason": reason}, at=now)
                 w.status = "revoked"
             return [j.id for j in jobs]
+
+    # ------------------------------------------------------------------ worker registry
+
+    def register_worker(self, worker_id: str, *, host: str | None = None,
+                        protocol_version: str | None = None,
+                        info: dict[str, Any] | None = None) -> str:
+        """The worker is present (its liveliness token appeared): create its row, or mark it
+        alive again.  Returns the previous status (``"new"`` for a new row)."""
+        with self._write() as s:
+            now = self._now(s)
+            w, created = self._worker_row(s, worker_id, now)
+            before = "new" if created else w.status
+            w.status, w.last_seen_at = ALIVE, now
+            self._update_worker(w, host, protocol_version, info)
+            if before != ALIVE:
+                audit(s, actor=worker_id, action="worker.register" if created
+                      else "worker.alive", entity="worker", entity_id=worker_id,
+                      before=None if created else {"status": before},
+                      after={"status": ALIVE, "host": w.host}, at=now)
+            return before
+
+    def touch_worker(self, worker_id: str, *, host: str | None = None,
+                     protocol_version: str | None = None,
+                     info: dict[str, Any] | None = None) -> None:
+        """The worker was heard from (a claim): ``last_seen_at`` and what it says of itself.
+        A missing row is created alive (its token may predate this coordinator)."""
+        with self._write() as s:
+            now = self._now(s)
+            w, created = self._worker_row(s, worker_id, now)
+            if created:
+                audit(s, actor=worker_id, action="worker.register", entity="worker",
+                      entity_id=worker_id, after={"status": ALIVE, "host": host}, at=now)
+            w.last_seen_at = now
+            self._update_worker(w, host, protocol_version, info)
+
+    def mark_gone_workers(self, stale_seconds: float) -> list[str]:
+        """Workers still marked alive but not heard from for ``stale_seconds`` → ``gone``
+        (e.g. a previous coordinator died without seeing their tokens vanish)."""
+        with self._write() as s:
+            now = self._now(s)
+            rows = s.scalars(select(Worker).where(
+                Worker.status == ALIVE,
+                Worker.last_seen_at < now - timedelta(seconds=stale_seconds))
+                .order_by(Worker.id).with_for_update()).all()
+            for w in rows:
+                audit(s, actor="coordinator", action="worker.gone", entity="worker",
+                      entity_id=w.id, before={"status": w.status},
+                      after={"status": GONE, "last_seen_at": w.last_seen_at.isoformat()},
+                      at=now)
+                w.status = GONE
+            return [w.id for w in rows]
+
+    def _worker_row(self, s: Session, worker_id: str, now: datetime) -> tuple[Worker, bool]:
+        """The locked row of ``worker_id`` and whether it was created now."""
+        q = select(Worker).where(Worker.id == worker_id).with_for_update()
+        w = s.scalars(q).first()
+        if w is not None:
+            return w, False
+        w = Worker(id=worker_id, status=ALIVE, registered_at=now, last_seen_at=now)
+        try:
+            with s.begin_nested():  # a concurrent registration (PostgreSQL) collides here
+                s.add(w)
+        except IntegrityError:
+            return s.scalars(q).one(), False
+        return w, True
+
+    @staticmethod
+    def _update_worker(w: Worker, host: str | None, protocol_version: str | None,
+                       info: dict[str, Any] | None) -> None:
+        if host is not None:
+            w.host = host
+        if protocol_version is not None:
+            w.protocol_version = protocol_version
+        if info is not None and info != w.info:
+            w.info = info
 
     def _retry_or_fail(self, job: Job, now: datetime, error: str, *, backoff: bool) -> None:
         job.last_error = error

@@ -1,19 +1,24 @@
-"""Campaign reports: one self-contained HTML file with the PNGs beside it.
+"""Campaign reports: ``report.html`` (self-contained), ``report.pdf`` and the PNGs beside them.
 
-``write_report(run, campaign, out_dir)`` turns a finished offline campaign
-(``runner.CampaignRun``) into ``out_dir/report.html``.  Every figure is also
-written as a PNG next to it and embedded in the HTML as base64, so the HTML
-alone can be handed to a reviewer.  Figures (matplotlib, Agg backend, no LaTeX):
+:func:`render_report` draws a :class:`ccert.schemas.report.ReportData` document — the
+coordinator's ``GET /campaigns/{id}/report-data``, or the same document built from an
+offline run (:func:`write_report`, via :mod:`ccert.service.report_data`).  Nothing here
+computes a margin, a gap or a decision: every number drawn or printed is a field of that
+document.  Figures (matplotlib, Agg backend, mathtext only, no LaTeX):
 
-* the certification map for 2-parameter sets, Park Fig. 2.6 style;
-* the sequence of tests: b bounds per test and the decisions citing each;
-* per tested controller, σ̄(T(P, C)) as the test bounds it (band-wise upper
-  envelope 1/β_k, point lower bounds 1/b⁺(ω_k)) against σ̄(T(P̂, C));
-* the ν-gap heatmap of the set, exact entries marked;
-* the k-cell cover (Park Fig. 2.14) when an infinite-set result is given.
+* the certification map for 2-parameter sets, Park Fig. 2.6 style (□ untested, ○ certified,
+  ● tested & certified, ▲ tested & rejected, plus ccert's rejected-by-inference,
+  tested-undecided and model-unstable markers);
+* the sequence of tests: b bounds per test with their kind, and the decisions citing each;
+* per tested controller, σ̄(T(P, C)) as the test bounds it (band-wise upper envelope 1/β_k,
+  point lower bounds 1/b⁺(ω_k)), the estimate σ̄(T̂) with its error band when the stored
+  estimate has one, the simulated truth for exact tests, against σ̄(T(P̂, C));
+* the ν-gap heatmap (exact entries marked; decimated for large sets, and said so);
+* the k-cell cover (Park Fig. 2.14, :func:`ccert.service.infinite.plot_cover`) for an
+  infinite set.
 
-Everything drawn is read from the run's facts and decisions; nothing here
-decides anything.
+The HTML embeds every PNG as a data URI; the PDF (``PdfPages``) holds a summary page, the
+figures, and the test and per-controller tables.
 """
 
 from __future__ import annotations
@@ -21,6 +26,7 @@ from __future__ import annotations
 import base64
 import html
 import itertools
+import math
 import re
 from dataclasses import dataclass
 from pathlib import Path
@@ -28,10 +34,9 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from ccert.schemas.campaign import Campaign, DiagonalScaling
-from ccert.workers.hinf import sigma_max
-from ccert.workers.lti import FloatArray, StateSpace
-from ccert.workers.margin import closed_loop
+from ccert.schemas.campaign import Campaign
+from ccert.schemas.report import ReportData, TestRow
+from ccert.workers.lti import FloatArray
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
@@ -39,8 +44,8 @@ if TYPE_CHECKING:
     from .infinite import InfiniteResult
     from .runner import CampaignRun
 
-# Map categories: (key, label, marker, filled).  Park Fig. 2.6: □ untested,
-# ○ certified, ● tested & certified, ▲ tested & rejected; ccert adds the rest.
+# Map categories: (key, label, marker, filled).  Park Fig. 2.6: □ untested, ○ certified,
+# ● tested & certified, ▲ tested & rejected; ccert adds the rest.
 MAP_CATEGORIES: list[tuple[str, str, str, bool]] = [
     ("untested", "untested, undecided", "s", False),
     ("certified", "certified (by inference)", "o", False),
@@ -52,28 +57,22 @@ MAP_CATEGORIES: list[tuple[str, str, str, bool]] = [
 ]
 
 NO_MAP_TEXT = "No certification map"
+SIGMA_PER_FIGURE = 12
+PDF_TABLE_ROWS = 30
+KIND_COLORS = {"exact": "k", "deterministic": "tab:blue", "statistical": "tab:orange"}
 
 _NUM = r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?"
 _TUPLE_ID = re.compile(rf"^\s*([A-Za-z_]\w*)\s*=\s*\(\s*({_NUM})\s*,\s*({_NUM})\s*\)\s*$")
 _PAIR = re.compile(rf"^\s*([A-Za-z_]\w*)\s*=\s*({_NUM})\s*$")
 
 
-@dataclass(frozen=True)
-class Figure_:
-    """One written figure: its file name (beside the HTML) and its bytes."""
-
-    name: str
-    png: bytes
-    caption: str
-
-
 def controller_parameters(campaign: Campaign, ids: list[str]
                           ) -> tuple[list[str], FloatArray] | None:
     """Each controller's two parameter values (n × 2) and their names, or None.
 
-    From the campaign's family when it has one; otherwise parsed from ids of
-    the form ``rho=(a,b)`` (Park's explicit list) or ``p=a,q=b``.  None when
-    the set has no 2-parameter structure.
+    From the campaign's family when it has one; otherwise parsed from ids of the form
+    ``rho=(a,b)`` (Park's explicit list) or ``p=a,q=b``.  None when the set has no
+    2-parameter structure.
     """
     fam = campaign.family_parameters()
     if fam is not None:
@@ -93,7 +92,8 @@ def controller_parameters(campaign: Campaign, ids: list[str]
             if len(parts) != 2 or any(p is None for p in parts):
                 return None
             names = [p.group(1) for p in parts if p is not None]
-            vals = tuple(float(p.group(2)) for p in parts if p is not None)  # type: ignore[assignment]
+            a, b = (float(p.group(2)) for p in parts if p is not None)
+            vals = (a, b)
         if names_seen is None:
             names_seen = names
         elif names != names_seen:
@@ -104,25 +104,7 @@ def controller_parameters(campaign: Campaign, ids: list[str]
     return names_seen, np.array(values, dtype=float)
 
 
-def map_categories(run: CampaignRun) -> list[str]:
-    """The map category (a key of MAP_CATEGORIES) of each controller."""
-    tested = set(run.tested)
-    out = []
-    for j, cid in enumerate(run.ids):
-        d = run.final.decisions.get(j)
-        t = cid in tested
-        if d is None:
-            if t:
-                out.append("tested_undecided")
-            elif run.facts.b_model[j] == 0.0:
-                out.append("model_unstable")
-            else:
-                out.append("untested")
-        elif d.status == "certified":
-            out.append("tested_certified" if t else "certified")
-        else:
-            out.append("tested_rejected" if t else "rejected")
-    return out
+# --------------------------------------------------------------------------- figures
 
 
 def _plt() -> Any:
@@ -131,18 +113,25 @@ def _plt() -> Any:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    plt.rcParams["text.usetex"] = False
     return plt
 
 
-def _save(fig: Figure, path: Path) -> bytes:
-    fig.savefig(path, dpi=110, bbox_inches="tight")
-    _plt().close(fig)
-    return path.read_bytes()
+def _arr(xs: list[float | None] | None) -> FloatArray:
+    return np.array([np.nan if x is None else x for x in (xs or [])], dtype=float)
 
 
-def _plot_map(run: CampaignRun, names: list[str], theta: FloatArray, path: Path) -> bytes:
+def _edges(data: ReportData) -> FloatArray:
+    return np.array([math.inf if e == "inf" else float(e) for e in data.band_edges])
+
+
+def fig_map(data: ReportData) -> Figure | None:
+    if data.parameters is None:
+        return None
     plt = _plt()
-    cats = map_categories(run)
+    names, theta = data.parameters.names, np.array(data.parameters.values, dtype=float)
+    cats = [r.map_category for r in data.controllers]
+    fig: Figure
     fig, ax = plt.subplots(figsize=(6.4, 5.6))
     for key, label, marker, filled in MAP_CATEGORIES:
         sel = [j for j, c in enumerate(cats) if c == key]
@@ -156,59 +145,52 @@ def _plot_map(run: CampaignRun, names: list[str], theta: FloatArray, path: Path)
             ax.scatter(pts[:, 0], pts[:, 1], marker=marker, s=70 if filled else 60,
                        facecolors="k" if filled else "none", edgecolors="k", linewidths=1.1,
                        label=f"{label} ({len(sel)})")
-    index = {cid: j for j, cid in enumerate(run.ids)}
-    for k, cid in enumerate(run.tested):
-        ax.annotate(str(k + 1), theta[index[cid]], textcoords="offset points", xytext=(5, 5),
+    for t in data.tests:
+        ax.annotate(str(t.number), theta[t.index], textcoords="offset points", xytext=(5, 5),
                     fontsize=8, color="tab:blue", fontweight="bold")
     ax.set_xlabel(names[0])
     ax.set_ylabel(names[1])
-    pad_x = 0.08 * (np.ptp(theta[:, 0]) or 1.0)
-    pad_y = 0.08 * (np.ptp(theta[:, 1]) or 1.0)
+    pad_x = 0.08 * (float(np.ptp(theta[:, 0])) or 1.0)
+    pad_y = 0.08 * (float(np.ptp(theta[:, 1])) or 1.0)
     ax.set_xlim(theta[:, 0].min() - pad_x, theta[:, 0].max() + pad_x)
     ax.set_ylim(theta[:, 1].min() - pad_y, theta[:, 1].max() + 3 * pad_y)
-    ax.set_title(f"Certification map, α = {run.alpha:g} ({run.facts.strategy}); "
+    ax.set_title(f"Certification map, α = {data.alpha:g} ({data.strategy}); "
                  "numbers: test order", fontsize=9)
     ax.legend(fontsize=7, loc="upper center", ncol=2, framealpha=0.9)
     ax.grid(alpha=0.25)
-    return _save(fig, path)
+    return fig
 
 
-def decisions_per_test(run: CampaignRun) -> dict[str, dict[str, int]]:
-    """Per test id: how many certified / rejected decisions cite it."""
-    out = {t.test_id: {"certified": 0, "rejected": 0} for t in run.facts.tests}
-    for d in run.final.decisions.values():
-        for tid in d.tests:
-            if tid in out:
-                out[tid][d.status] += 1
-    return out
-
-
-def _plot_sequence(run: CampaignRun, path: Path) -> bytes:
+def fig_tests(data: ReportData) -> Figure:
     plt = _plt()
-    tests = list(run.facts.tests)
-    counts = decisions_per_test(run)
+    tests = data.tests
     k = np.arange(1, len(tests) + 1)
+    fig: Figure
     fig, (ax, ax2) = plt.subplots(2, 1, figsize=(7.0, 5.2), sharex=True,
                                   gridspec_kw={"height_ratios": [3, 2]})
-    lo = np.array([t.b_lower for t in tests])
-    hi = np.array([t.b_upper for t in tests])
-    ax.vlines(k, lo, hi, color="k", linewidth=3)
-    ax.plot(k, lo, "k_", ms=10, label="b⁻ … b⁺ (test)")
-    pred = [e.get("predicted_b") for e in run.log]
-    if len(pred) == len(tests) and all(p is not None for p in pred):
-        ax.plot(k, pred, "o", mfc="none", color="tab:blue", label="predicted b (ranking)")
-    ax.axhline(run.facts.certify_level, color="tab:green", linestyle="--",
-               label=f"certify level {run.facts.certify_level:g}")
-    if run.facts.reject_level != run.facts.certify_level:
-        ax.axhline(run.facts.reject_level, color="tab:red", linestyle=":",
-                   label=f"reject level {run.facts.reject_level:g}")
+    for kind, color in KIND_COLORS.items():
+        sel = [i for i, t in enumerate(tests) if t.kind == kind]
+        if not sel:
+            continue
+        lo = np.array([tests[i].b_lower for i in sel])
+        hi = np.array([tests[i].b_upper for i in sel])
+        ax.vlines(k[sel], lo, hi, color=color, linewidth=3)
+        ax.plot(k[sel], lo, "_", color=color, ms=10, label=f"b⁻ … b⁺ ({kind})")
+    unstable = [i for i, t in enumerate(tests) if not t.stable]
+    if unstable:
+        ax.plot(k[unstable], [0.0] * len(unstable), "rx", ms=8, label="tested loop unstable")
+    ax.axhline(data.certify_level, color="tab:green", linestyle="--",
+               label=f"certify level {data.certify_level:g}")
+    if data.reject_level != data.certify_level:
+        ax.axhline(data.reject_level, color="tab:red", linestyle=":",
+                   label=f"reject level {data.reject_level:g}")
     ax.set_ylabel("b(P, C) of the tested loop")
     ax.set_ylim(0, 1.02)
     ax.legend(fontsize=7, loc="upper right")
     ax.set_title(f"Sequence of tests ({len(tests)})", fontsize=9)
     ax.grid(alpha=0.25)
-    cert = np.array([counts[t.test_id]["certified"] for t in tests])
-    rej = np.array([counts[t.test_id]["rejected"] for t in tests])
+    cert = np.array([t.certified_citing for t in tests])
+    rej = np.array([t.rejected_citing for t in tests])
     ax2.bar(k, cert, color="tab:green", label="certified")
     ax2.bar(k, rej, bottom=cert, color="tab:red", label="rejected")
     ax2.set_ylim(0, 1.15 * max(1, int((cert + rej).max(initial=0))))
@@ -217,63 +199,71 @@ def _plot_sequence(run: CampaignRun, path: Path) -> bytes:
     ax2.set_xticks(k)
     ax2.legend(fontsize=7)
     ax2.grid(alpha=0.25, axis="y")
-    return _save(fig, path)
+    return fig
 
 
-def _freq_grid(run: CampaignRun) -> FloatArray:
-    """Log grid over the table's positive frequencies and every test's probe points."""
-    w = run.table.omega[run.table.omega > 0]
-    lo, hi = float(w.min()), float(w.max())
-    for t in run.facts.tests:
-        if t.points is not None and t.points.size:
-            lo, hi = min(lo, float(t.points.min())), max(hi, float(t.points.max()))
-    return np.asarray(np.geomspace(lo, hi, 400), dtype=float)
-
-
-def _sigma(P: StateSpace, C: StateSpace, w: FloatArray) -> FloatArray:
-    with np.errstate(all="ignore"):
-        return sigma_max(closed_loop(P, C), w)
-
-
-def _plot_sigma(run: CampaignRun, tests: list[Any], path: Path) -> bytes:
+def fig_sigma(data: ReportData, tests: list[TestRow]) -> Figure:
     plt = _plt()
-    from matplotlib.ticker import LogLocator, NullFormatter, ScalarFormatter
+    from matplotlib.ticker import LogLocator, NullFormatter, NullLocator, ScalarFormatter
 
-    w = _freq_grid(run)
-    wmin, wmax = float(w.min()), float(w.max())
-    edges = run.facts.band_edges
-    truth: StateSpace | None = getattr(run.lab, "truth", None)
+    edges = _edges(data)
     ncols = min(3, len(tests))
     nrows = -(-len(tests) // ncols)
+    fig: Figure
     fig, axes = plt.subplots(nrows, ncols, figsize=(4.3 * ncols, 3.2 * nrows), squeeze=False,
                              layout="constrained")
     for ax in axes.flat[len(tests):]:
         ax.set_visible(False)
+    labels: dict[str, Any] = {}
     for ax, t in zip(axes.flat, tests, strict=False):
-        C = run.controllers[t.controller]
-        ax.loglog(w, _sigma(run.plant, C, w), color="tab:blue", label=r"$\bar\sigma(T(\hat P,C))$")
-        if truth is not None:
-            ax.loglog(w, _sigma(truth, C, w), color="0.5", linestyle="--", linewidth=0.9,
-                      label=r"$\bar\sigma(T(P,C))$ (simulated truth)")
-        if t.stable and t.band_lower is not None and edges is not None:
-            first = True
-            for (lo, hi), beta in zip(itertools.pairwise(edges), t.band_lower, strict=False):
-                if beta <= 0:
+        sg = t.sigma
+        if sg is None:
+            ax.text(0.5, 0.5, "no σ̄ data", ha="center", transform=ax.transAxes)
+            continue
+        w = np.array(sg.omega, dtype=float)
+        wmin, wmax = float(w.min()), float(w.max())
+        ax.loglog(w, _arr(sg.model), color="tab:blue", label=r"$\bar\sigma(T(\hat P,C))$ model")
+        if sg.truth is not None:
+            ax.loglog(w, _arr(sg.truth), color="0.5", linestyle="--", linewidth=0.9,
+                      label=r"$\bar\sigma(T(P,C))$ simulated truth")
+        est = sg.estimate
+        if est is not None:
+            we = np.array(est.omega, dtype=float)
+            hat = _arr(est.sigma_hat) if est.sigma_hat is not None else None
+            if hat is not None:
+                ax.loglog(we, hat, color="tab:purple", linewidth=1.1,
+                          label=r"$\bar\sigma(\hat T)$ estimate")
+            if est.sigma_upper is not None:
+                up = _arr(est.sigma_upper)
+                lo = _arr(est.sigma_lower) if est.sigma_lower is not None else (
+                    hat if hat is not None else np.full_like(up, 1e-12))
+                ax.fill_between(we, np.nan_to_num(lo, nan=1e-12), up, color="tab:purple",
+                                alpha=0.2, linewidth=0,
+                                label=f"estimate error band ({est.kind})")
+        if sg.band_upper is not None and edges.size:
+            bx: list[float] = []
+            by: list[float] = []
+            for (lo_e, hi_e), inv_beta in zip(itertools.pairwise(edges), sg.band_upper,
+                                              strict=False):
+                a, b = max(float(lo_e), wmin), min(float(hi_e), wmax)
+                if inv_beta is None or a >= b:
                     continue
-                a, b = max(float(lo), wmin), min(float(hi), wmax)
-                if a >= b:
-                    continue
-                ax.fill_between([a, b], [1e-12, 1e-12], [1 / beta, 1 / beta], color="tab:orange",
+                # one segment per band, NaN between bands: one line and one fill in all
+                bx += [a, b, b]
+                by += [inv_beta, inv_beta, np.nan]
+            if bx:
+                xa, ya = np.array(bx), np.array(by)
+                ax.fill_between(xa, 1e-12, ya, where=np.isfinite(ya), color="tab:orange",
                                 alpha=0.12, linewidth=0)
-                ax.hlines(1 / beta, a, b, color="tab:orange", linewidth=1.4,
-                          label=r"test: band upper bound $1/\beta_k$" if first else None)
-                first = False
-        if t.stable and t.points is not None and t.point_upper is not None:
-            ok = t.point_upper > 0
-            ax.plot(t.points[ok], 1 / t.point_upper[ok], "v", color="tab:red", ms=4,
+                ax.plot(xa, ya, color="tab:orange", linewidth=1.4,
+                        label=r"test: band upper bound $1/\beta_k$")
+        if sg.points is not None and sg.point_lower is not None:
+            pl = _arr(sg.point_lower)
+            ok = np.isfinite(pl)
+            ax.plot(np.array(sg.points)[ok], pl[ok], "v", color="tab:red", ms=4,
                     label=r"test: point lower bound $1/b^+(\omega_k)$")
-        if run.facts.certify_level > 0:
-            ax.axhline(1 / run.facts.certify_level, color="tab:green", linestyle=":",
+        if data.certify_level > 0:
+            ax.axhline(1 / data.certify_level, color="tab:green", linestyle=":",
                        linewidth=1, label=r"$1/\alpha$")
         state = "" if t.stable else " — tested loop UNSTABLE"
         ax.set_title(f"{t.test_id}: b ∈ [{t.b_lower:.4g}, {t.b_upper:.4g}] ({t.kind}){state}",
@@ -284,230 +274,408 @@ def _plot_sigma(run: CampaignRun, tests: list[Any], path: Path) -> bytes:
         ys = np.concatenate([np.asarray(ln.get_ydata(), dtype=float) for ln in ax.get_lines()]
                             + [np.array([1.0])])
         top = float(np.max(ys[np.isfinite(ys)]))
-        if t.stable and t.band_lower is not None and np.any(t.band_lower > 0):
-            top = max(top, float(1 / t.band_lower[t.band_lower > 0].min()))
+        if sg.band_upper is not None:
+            finite = [x for x in sg.band_upper if x is not None]
+            if finite:
+                top = max(top, min(finite))
         ax.set_ylim(0.5, min(max(2 * top, 4.0), 1e6))
         ax.yaxis.set_major_locator(LogLocator(base=10, subs=(1.0, 2.0, 5.0)))
         ax.yaxis.set_major_formatter(ScalarFormatter())
         ax.yaxis.set_minor_formatter(NullFormatter())
+        ax.yaxis.set_minor_locator(NullLocator())  # minor ticks on log axes cost seconds
+        ax.xaxis.set_minor_locator(NullLocator())
         ax.tick_params(labelsize=7)
-        ax.grid(alpha=0.25, which="both")
-    handles, labels = axes.flat[0].get_legend_handles_labels()
-    fig.legend(handles, labels, loc="outside lower center", ncol=3, fontsize=7)
-    return _save(fig, path)
+        ax.grid(alpha=0.25, which="major")
+        for h, lab in zip(*ax.get_legend_handles_labels(), strict=True):
+            labels.setdefault(lab, h)
+    fig.legend(list(labels.values()), list(labels.keys()), loc="outside lower center",
+               ncol=ncols, fontsize=7)
+    return fig
 
 
-def _plot_heatmap(run: CampaignRun, path: Path) -> bytes:
+def fig_heatmap(data: ReportData) -> Figure | None:
+    g = data.nugap
+    if g.omitted or not g.indices:
+        return None
     plt = _plt()
-    t = run.table
-    n = t.n
+    vals = np.array(g.values, dtype=float)
+    exact = np.array(g.exact, dtype=bool)
+    m = vals.shape[0]
+    fig: Figure
     fig, ax = plt.subplots(figsize=(6.6, 5.8))
-    im = ax.imshow(t.nugap, vmin=0.0, vmax=1.0, cmap="viridis", interpolation="nearest")
+    im = ax.imshow(vals, vmin=0.0, vmax=1.0, cmap="viridis", interpolation="nearest")
     fig.colorbar(im, ax=ax, label="δν (grid lower bound unless exact)")
-    ii, jj = np.nonzero(t.exact & ~np.eye(n, dtype=bool))
-    ms = max(1.0, 60.0 / n)
+    ii, jj = np.nonzero(exact & ~np.eye(m, dtype=bool))
+    ms = max(1.0, 60.0 / m)
     ax.plot(jj, ii, ".", color="white", ms=ms, label=f"exact in table ({ii.size})")
-    if run.facts.exact_gaps:
-        keys = np.array(list(run.facts.exact_gaps), dtype=int)
-        ax.plot(np.r_[keys[:, 1], keys[:, 0]], np.r_[keys[:, 0], keys[:, 1]], "x",
-                color="tab:red", ms=ms + 1.5, mew=0.8,
-                label=f"exact, computed in campaign ({len(keys)})")
-    if n <= 30:
-        ax.set_xticks(range(n), run.ids, rotation=90, fontsize=6)
-        ax.set_yticks(range(n), run.ids, fontsize=6)
+    pos = {idx: k for k, idx in enumerate(g.indices)}
+    shown = [(pos[e.i], pos[e.j]) for e in g.campaign_exact if e.i in pos and e.j in pos]
+    if shown:
+        a = np.array(shown, dtype=int)
+        ax.plot(np.r_[a[:, 1], a[:, 0]], np.r_[a[:, 0], a[:, 1]], "x", color="tab:red",
+                ms=ms + 1.5, mew=0.8,
+                label=f"exact δν⁺ computed in the campaign ({len(g.campaign_exact)})")
+    ids = [data.controllers[i].id for i in g.indices]
+    if m <= 30:
+        ax.set_xticks(range(m), ids, rotation=90, fontsize=6)
+        ax.set_yticks(range(m), ids, fontsize=6)
     else:
         ax.set_xlabel("controller # (see table)")
         ax.set_ylabel("controller #")
-    ax.set_title(f"ν-gap table of the set ({n} controllers)", fontsize=9)
+        step = max(1, m // 8)
+        ax.set_xticks(range(0, m, step), [str(g.indices[k]) for k in range(0, m, step)])
+        ax.set_yticks(range(0, m, step), [str(g.indices[k]) for k in range(0, m, step)])
+    dec = f"; decimated to {m} of {g.n} rows/columns" if g.decimated else ""
+    ax.set_title(f"ν-gap table of the set ({g.n} controllers{dec})", fontsize=9)
     ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.12), ncol=2)
-    return _save(fig, path)
+    return fig
 
 
-def b_bound(run: CampaignRun, j: int, b_lower: float | None) -> str:
-    """The bound on b(P, C_j) a decision rests on: "b ≥ x" (certified), "b ≤ y" (rejected)."""
-    d = run.final.decisions.get(j)
-    if d is None:
-        return "—"
-    if d.status == "certified":
-        return "—" if b_lower is None else f"b ≥ {b_lower:.4g}"
-    ev = d.evidence
-    asin = np.arcsin
-    if "nugap_upper" in ev and "b_upper" in ev:  # Park (2.14)
-        up = float(np.sin(min(np.pi / 2, asin(ev["b_upper"]) + asin(ev["nugap_upper"]))))
-    elif "b_upper_at_omega" in ev:  # pointwise rejection at ω₀
-        up = float(np.sin(min(np.pi / 2, asin(ev["b_upper_at_omega"])
-                              + asin(ev["kappa_at_omega"]))))
-    elif "b_upper" in ev:  # tested
-        up = float(ev["b_upper"])
-    else:
-        return "b ≤ β"
-    return f"b ≤ {up:.4g}"
+# --------------------------------------------------------------------------- tables
 
 
 def _fmt(x: float | None, spec: str = ".4g") -> str:
     return "—" if x is None else format(x, spec)
 
 
-def _scaling_text(run: CampaignRun, campaign: Campaign) -> str:
-    s = campaign.scaling
-    if isinstance(s, DiagonalScaling):
-        how = "diagonal (given)"
+def _bbound_text(b: Any) -> str:
+    if b is None:
+        return "—"
+    return f"b {'≥' if b.side == 'lower' else '≤'} {b.value:.4g}"
+
+
+CONTROLLER_COLUMNS = [("index", "#"), ("id", "id"), ("status", "status"),
+                      ("state", "state"), ("tests", "deciding test(s)"),
+                      ("inequality", "inequality"), ("bbound", "b bound"),
+                      ("kind", "bound kind"), ("bmodel", "b(P̂,C) (exact)"),
+                      ("reason", "reason if undecided")]
+
+
+# PDF column widths (fraction of the page) and the characters that fit
+PDF_WIDTHS = {"index": (0.03, 5), "id": (0.13, 26), "status": (0.06, 10),
+              "state": (0.06, 10), "tests": (0.13, 28), "inequality": (0.24, 52),
+              "bbound": (0.07, 12), "kind": (0.06, 13), "bmodel": (0.06, 8),
+              "reason": (0.16, 34)}
+
+
+def _cut(text: str, n: int) -> str:
+    return text if len(text) <= n else text[:n - 1] + "…"
+
+
+def controller_cells(data: ReportData) -> list[dict[str, str]]:
+    """The per-controller table, one dict of column key → text per controller."""
+    out = []
+    for r in data.controllers:
+        out.append({"index": str(r.index), "id": r.id, "status": r.status, "state": r.state,
+                    "tests": ", ".join(r.tests) if r.tests else "—",
+                    "inequality": r.inequality or "—", "bbound": _bbound_text(r.b_bound),
+                    "kind": r.bound or "—", "bmodel": _fmt(r.b_model),
+                    "reason": r.reason or ""})
+    return out
+
+
+def _summary_rows(data: ReportData) -> list[tuple[str, str, str]]:
+    c = data.counts
+    sc = data.scaling
+    scaling = "none" if sc is None else sc.how
+    if sc is not None and sc.W_i is not None and sc.W_o is not None:
+        scaling += (f"; W_i = diag({', '.join(f'{x:.3g}' for x in sc.W_i)}), "
+                    f"W_o = diag({', '.join(f'{x:.3g}' for x in sc.W_o)})")
+    src = ("coordinator campaign " + str(data.campaign_id) if data.source == "coordinator"
+           else "offline run")
+    return [
+        ("campaign", data.name, "name"),
+        ("source", src, "source"),
+        ("status", data.status, "status"),
+        ("α", f"{data.alpha:g}", "alpha"),
+        ("certify level", f"{data.certify_level:g}", "certify-level"),
+        ("reject level", f"{data.reject_level:g}", "reject-level"),
+        ("strategy", data.strategy, "strategy"),
+        ("scaling", scaling, "scaling"),
+        ("statistical bounds allowed", "yes" if data.allow_statistical else "no",
+         "statistical"),
+        ("time base", "continuous" if data.dt is None else f"discrete, dt = {data.dt:g}",
+         "dt"),
+        ("controllers", str(c.controllers), "count-controllers"),
+        ("tests used", str(c.tests), "count-tests"),
+        ("certified", str(c.certified), "count-certified"),
+        ("rejected", str(c.rejected), "count-rejected"),
+        ("undecided", str(c.undecided), "count-undecided"),
+        ("model loop unstable (never proposed)", str(c.model_unstable),
+         "count-model-unstable"),
+    ]
+
+
+# --------------------------------------------------------------------------- rendering
+
+
+@dataclass(frozen=True)
+class ReportFiles:
+    html: Path
+    pdf: Path
+    pngs: list[Path]
+    pdf_pages: int
+
+
+@dataclass(frozen=True)
+class _Fig:
+    name: str
+    png: bytes
+    caption: str
+    section: str
+
+
+def pdf_page_count(data: ReportData) -> int:
+    """Pages :func:`render_report` writes into report.pdf."""
+    n_fig = (data.parameters is not None) + (bool(data.tests)) \
+        + -(-len(data.tests) // SIGMA_PER_FIGURE) \
+        + (not data.nugap.omitted and bool(data.nugap.indices)) + (data.kcell is not None)
+    n_tab = -(-len(data.tests) // PDF_TABLE_ROWS) + max(
+        1, -(-len(data.controllers) // PDF_TABLE_ROWS))
+    return 1 + n_fig + n_tab
+
+
+def _pdf_text_page(pdf: Any, title: str, rows: list[tuple[str, str]], notes: list[str]
+                   ) -> None:
+    plt = _plt()
+    fig = plt.figure(figsize=(11.69, 8.27))
+    fig.text(0.05, 0.94, title, fontsize=14, fontweight="bold")
+    y = 0.88
+    for k, v in rows:
+        fig.text(0.07, y, k, fontsize=9, fontweight="bold")
+        fig.text(0.36, y, v[:150], fontsize=9)
+        y -= 0.035
+    for note in notes:
+        fig.text(0.07, y, note[:170], fontsize=7.5, style="italic", color="0.35")
+        y -= 0.03
+    pdf.savefig(fig)
+    plt.close(fig)
+
+
+def _pdf_table_pages(pdf: Any, title: str, header: list[str], rows: list[list[str]],
+                     widths: list[float]) -> None:
+    plt = _plt()
+    chunks = [rows[k:k + PDF_TABLE_ROWS] for k in range(0, len(rows), PDF_TABLE_ROWS)] or [[]]
+    for page, chunk in enumerate(chunks):
+        fig = plt.figure(figsize=(11.69, 8.27))
+        fig.text(0.03, 0.96, f"{title} ({page + 1}/{len(chunks)})", fontsize=11,
+                 fontweight="bold")
+        ax = fig.add_axes((0.02, 0.02, 0.96, 0.91))
+        ax.axis("off")
+        if chunk:
+            tab = ax.table(cellText=chunk, colLabels=header, colWidths=widths,
+                           loc="upper center", cellLoc="left")
+            tab.auto_set_font_size(False)
+            tab.set_fontsize(6)
+            tab.scale(1.0, 1.25)
+        else:
+            ax.text(0.5, 0.9, "none", ha="center")
+        pdf.savefig(fig)
+        plt.close(fig)
+
+
+def _pdf_png_page(pdf: Any, png: Path) -> None:
+    plt = _plt()
+    img = plt.imread(str(png))
+    h, w = img.shape[:2]
+    fig = plt.figure(figsize=(11.69, 8.27))
+    ax = fig.add_axes((0.02, 0.02, 0.96, 0.96))
+    ax.imshow(img)
+    ax.set_aspect("equal")
+    ax.axis("off")
+    ax.set_xlim(0, w)
+    ax.set_ylim(h, 0)
+    pdf.savefig(fig)
+    plt.close(fig)
+
+
+def render_report(data: ReportData, out_dir: str | Path) -> ReportFiles:
+    """Write report.html, report.pdf and the PNGs for ``data`` into ``out_dir``."""
+    from matplotlib.backends.backend_pdf import PdfPages
+
+    plt = _plt()
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    esc = html.escape
+    figs: list[_Fig] = []
+    pdf_path = out / "report.pdf"
+    with PdfPages(pdf_path, metadata={"Title": f"{data.name} — ccert report",
+                                      "Creator": "ccert"}) as pdf:
+        _pdf_text_page(pdf, f"{data.name} — certification report",
+                       [(k, v) for k, v, _ in _summary_rows(data)], data.notes)
+
+        def add(name: str, fig: Figure | None, caption: str, section: str) -> None:
+            if fig is None:
+                return
+            path = out / name
+            # drawn once: the PNG, which the PDF page then shows (a second vector drawing
+            # of the σ̄ grids costs seconds per figure)
+            tight = fig.get_layout_engine() is None  # constrained layout needs no 2nd pass
+            fig.savefig(path, dpi=110, bbox_inches="tight" if tight else None)
+            plt.close(fig)
+            _pdf_png_page(pdf, path)
+            figs.append(_Fig(name, path.read_bytes(), caption, section))
+
+        add("map.png", fig_map(data),
+            "Certification map (Park Fig. 2.6 style): □ untested, ○ certified by inference, "
+            "● tested & certified, ▲ tested & rejected, △ rejected by inference, "
+            "◆ tested & undecided, × model loop unstable. Blue numbers: test order.", "map")
+        if data.tests:
+            add("tests.png", fig_tests(data),
+                "Tested loops' b bounds in test order (colour: bound kind), and the decisions "
+                "citing each test.", "tests")
+            for k in range(0, len(data.tests), SIGMA_PER_FIGURE):
+                add(f"sigma_{k // SIGMA_PER_FIGURE + 1}.png",
+                    fig_sigma(data, data.tests[k:k + SIGMA_PER_FIGURE]),
+                    "σ̄(T(P,C)) as bounded by each test (orange: band-wise upper envelope "
+                    "1/β_k, allowed region shaded; red ▽: lower bounds 1/b⁺(ω_k) at the probe "
+                    "frequencies; purple: the estimate σ̄(T̂) with its error band, when the "
+                    "stored estimate has one) against σ̄(T(P̂,C)) of the model (blue); dashed "
+                    "grey: σ̄(T(P,C)) of the simulated truth (exact tests).", "sigma")
+        add("nugap.png", fig_heatmap(data),
+            "ν-gap table: white dots mark exact entries of the table, red × exact gaps δν⁺ "
+            "computed during the campaign; other entries are grid lower bounds."
+            + (" Decimated: evenly spaced rows/columns only." if data.nugap.decimated else ""),
+            "nugap")
+        if data.kcell is not None:
+            from .infinite import plot_cover
+            from .report_data import kcell_result
+
+            try:
+                path = out / "kcell_cover.png"
+                plot_cover(kcell_result(data.kcell), str(path))
+                _pdf_png_page(pdf, path)
+                figs.append(_Fig("kcell_cover.png", path.read_bytes(),
+                                 "k-cell cover of the infinite set (Park Fig. 2.14 style).",
+                                 "kcell"))
+            except ValueError:
+                pass
+        test_header = ["#", "test", "controller", "b⁻", "b⁺", "kind", "stable",
+                       "certified citing", "rejected citing"]
+        test_rows = [[str(t.number), t.test_id, t.controller, f"{t.b_lower:.6g}",
+                      f"{t.b_upper:.6g}", t.kind + ("" if t.confidence is None
+                                                     else f" ({t.confidence:g})"),
+                      "yes" if t.stable else "NO", str(t.certified_citing),
+                      str(t.rejected_citing)] for t in data.tests]
+        if test_rows:
+            _pdf_table_pages(pdf, "Tests", test_header,
+                             [[_cut(c, 40) for c in row] for row in test_rows],
+                             [0.04, 0.2, 0.2, 0.08, 0.08, 0.12, 0.06, 0.1, 0.1])
+        cells = controller_cells(data)
+        _pdf_table_pages(pdf, "Controllers (full text in report.html)",
+                         [h for _, h in CONTROLLER_COLUMNS],
+                         [[_cut(c[k], PDF_WIDTHS[k][1]) for k, _ in CONTROLLER_COLUMNS]
+                          for c in cells],
+                         [PDF_WIDTHS[k][0] for k, _ in CONTROLLER_COLUMNS])
+        pages = int(pdf.get_pagecount())
+
+    def img(f: _Fig) -> str:
+        b64 = base64.b64encode(f.png).decode("ascii")
+        return (f"<figure><img alt='{esc(f.name)}' src='data:image/png;base64,{b64}'>"
+                f"<figcaption>{esc(f.caption)} ({esc(f.name)})</figcaption></figure>")
+
+    def section(key: str) -> list[str]:
+        return [img(f) for f in figs if f.section == key]
+
+    parts: list[str] = [
+        "<!DOCTYPE html><html lang='en'><head><meta charset='utf-8'>",
+        f"<title>{esc(data.name)} — ccert report</title><style>{_CSS}</style></head><body>",
+        f"<h1>{esc(data.name)} — certification report</h1>",
+        "<h2 id='summary'>Summary</h2><table id='summary-table'>",
+        *(f"<tr><th>{esc(k)}</th><td id='{i}'>{esc(v)}</td></tr>"
+          for k, v, i in _summary_rows(data)),
+        "</table>",
+        "<p class='note'>Kinds of numbers: b(P̂,C) and exact δν⁺ are exact (Hamiltonian H∞ "
+        "norms); ν-gap table entries are grid lower bounds unless flagged exact; test bounds "
+        "are exact (simulated truth), deterministic (ETFE bound with priors) or statistical "
+        "(with a confidence), as each row says; a decision's b bound has its decision's "
+        "kind.</p>",
+        *(f"<p class='note'>{esc(n)}</p>" for n in data.notes),
+        "<h2 id='map'>Certification map</h2>",
+    ]
+    if data.parameters is not None:
+        parts.extend(section("map"))
     else:
-        how = s
-    if run.W_i is not None and run.W_o is not None:
-        how += (f"; W_i = diag({', '.join(f'{x:.3g}' for x in np.diag(run.W_i))}), "
-                f"W_o = diag({', '.join(f'{x:.3g}' for x in np.diag(run.W_o))})")
-    return how
+        parts.append(f"<p class='note' id='no-map'>{NO_MAP_TEXT}: the controller set has no "
+                     "2-parameter structure (no 2-parameter family, and the ids are not of "
+                     "the form <code>rho=(a,b)</code> or <code>p=a,q=b</code>).</p>")
+    parts.append("<h2 id='tests'>Sequence of tests</h2>")
+    if data.tests:
+        parts.extend(section("tests"))
+        parts.append("<table id='test-table'><tr>"
+                     + "".join(f"<th>{esc(h)}</th>" for h in test_header) + "</tr>")
+        for t, row in zip(data.tests, test_rows, strict=True):
+            parts.append(f"<tr data-test='{esc(t.test_id)}' data-kind='{t.kind}'>"
+                         + "".join(f"<td>{esc(c)}</td>" for c in row) + "</tr>")
+        parts.append("</table>")
+        parts.append("<h2 id='sigma'>Tested loops: σ̄(T(P,C)) and σ̄(T(P̂,C))</h2>")
+        parts.extend(section("sigma"))
+        notes = [f"{t.test_id}: {n}" for t in data.tests if t.sigma for n in t.sigma.notes]
+        parts.extend(f"<p class='note'>{esc(n)}</p>" for n in notes)
+    else:
+        parts.append("<p class='note'>No tests were run.</p>")
+    g = data.nugap
+    parts.append("<h2 id='nugap'>ν-gap table</h2>")
+    if g.omitted:
+        parts.append("<p class='note' id='nugap-omitted'>The ν-gap table was not requested "
+                     "(max_gap = 0).</p>")
+    else:
+        parts.extend(section("nugap"))
+        if g.decimated:
+            parts.append(f"<p class='note' id='nugap-decimated'>Decimated: {len(g.indices)} "
+                         f"of {g.n} rows/columns shown (max_gap = {g.max_gap}).</p>")
+    parts.append(f"<p>{g.n_exact_offdiag} exact off-diagonal entries in the table; "
+                 f"{len(g.campaign_exact)} exact gaps δν⁺ computed during the campaign.</p>")
+    if data.kcell is not None:
+        parts.append("<h2 id='kcell'>Infinite set: k-cell cover</h2>")
+        area: dict[str, float] = {}
+        for c in data.kcell.cells:
+            area[c.status] = area.get(c.status, 0.0) + (2 * c.half) ** len(data.kcell.names)
+        parts.append(f"<p>Infinite set: {len(data.kcell.tests)} tests; cell area by status: "
+                     + ", ".join(f"{esc(k)} {v:.4g}" for k, v in sorted(area.items()))
+                     + "</p>")
+        parts.extend(section("kcell"))
+    edges = _edges(data)
+    if edges.size > 1:
+        parts.append("<h2 id='bands'>Frequency bands</h2><p class='note'>Band k is "
+                     "[ω_k, ω_k+1] (rad/s); the probe point of each band is where the tests' "
+                     "pointwise facts are taken.</p><table id='band-table'><tr><th>k</th>"
+                     "<th>from</th><th>to</th><th>probe point</th></tr>")
+        for k, (lo, hi) in enumerate(itertools.pairwise(edges)):
+            pt = data.points[k] if k < len(data.points) else None
+            parts.append(f"<tr><td>{k}</td><td>{lo:.4g}</td><td>{hi:.4g}</td>"
+                         f"<td>{_fmt(pt)}</td></tr>")
+        parts.append("</table>")
+    parts.append("<h2 id='controllers'>Controllers</h2><table id='controller-table'><tr>"
+                 + "".join(f"<th class='c-{k}'>{esc(h)}</th>" for k, h in CONTROLLER_COLUMNS)
+                 + "</tr>")
+    for r, cell in zip(data.controllers, cells, strict=True):
+        parts.append(f"<tr class='{r.status}' data-id='{esc(r.id)}' data-status='{r.status}' "
+                     f"data-category='{r.map_category}'>"
+                     + "".join(f"<td class='c-{k}'>{esc(cell[k])}</td>"
+                               for k, _ in CONTROLLER_COLUMNS) + "</tr>")
+    parts.append("</table>")
+    parts.append("<p class='note'>Files beside this report: report.pdf, "
+                 + ", ".join(esc(f.name) for f in figs) + ".</p></body></html>")
+    html_path = out / "report.html"
+    html_path.write_text("\n".join(parts), encoding="utf-8")
+    return ReportFiles(html_path, pdf_path, [out / f.name for f in figs], pages)
 
 
 _CSS = """
 body{font-family:system-ui,sans-serif;margin:2em;max-width:1200px;color:#222}
 h1{font-size:1.5em}h2{font-size:1.2em;margin-top:1.6em;border-bottom:1px solid #ccc}
 table{border-collapse:collapse;font-size:.85em}td,th{border:1px solid #ccc;padding:2px 6px}
-th{background:#f3f3f3}tr.certified td.status{color:#176117}tr.rejected td.status{color:#a11}
-tr.undecided td.status{color:#777}img{max-width:100%}figure{margin:1em 0}
+th{background:#f3f3f3}tr.certified td.c-status{color:#176117}
+tr.rejected td.c-status{color:#a11}tr.undecided td.c-status{color:#777}
+img{max-width:100%}figure{margin:1em 0}
 figcaption{font-size:.85em;color:#555}.note{color:#555;font-style:italic}
 """
 
 
 def write_report(run: CampaignRun, campaign: Campaign, out_dir: str | Path, *,
                  infinite: InfiniteResult | None = None) -> Path:
-    """Write ``out_dir/report.html`` and its PNGs; return the HTML path."""
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    s = run.summary()
-    esc = html.escape
-    figs: dict[str, Figure_] = {}
+    """An offline run's report (report.html, report.pdf, PNGs); returns the HTML path."""
+    from .report_data import from_run
 
-    def fig(name: str, png: bytes, caption: str) -> None:
-        figs[name] = Figure_(name, png, caption)
-
-    params = controller_parameters(campaign, run.ids)
-    if params is not None:
-        names, theta = params
-        fig("map.png", _plot_map(run, names, theta, out / "map.png"),
-            "Certification map (Park Fig. 2.6 style): □ untested, ○ certified by inference, "
-            "● tested & certified, ▲ tested & rejected, △ rejected by inference, "
-            "◆ tested & undecided, × model loop unstable. Blue numbers: test order.")
-    tests = list(run.facts.tests)
-    if tests:
-        fig("tests.png", _plot_sequence(run, out / "tests.png"),
-            "Tested loops' b bounds in test order, and the decisions citing each test.")
-        per = 12
-        for k in range(0, len(tests), per):
-            name = f"sigma_{k // per + 1}.png"
-            fig(name, _plot_sigma(run, tests[k:k + per], out / name),
-                "σ̄(T(P,C)) as bounded by each test (orange: band-wise upper envelope "
-                "1/β_k with the allowed region shaded; red ▽: lower bounds 1/b⁺(ω_k) at the "
-                "probe frequencies) against σ̄(T(P̂,C)) of the model (blue); dashed grey: "
-                "the simulated truth (offline runs only).")
-    fig("nugap.png", _plot_heatmap(run, out / "nugap.png"),
-        "ν-gap table: white dots mark exact entries of the table, red × exact gaps computed "
-        "during the campaign; other entries are grid lower bounds.")
-    inf_html = ""
-    if infinite is not None:
-        from .infinite import plot_cover
-
-        try:
-            plot_cover(infinite, str(out / "kcell_cover.png"))
-            fig("kcell_cover.png", (out / "kcell_cover.png").read_bytes(),
-                "k-cell cover of the infinite set (Park Fig. 2.14 style).")
-            inf = infinite.summary()
-            inf_html = (f"<p>Infinite set: {inf['tests']} tests; cell area by status: "
-                        + ", ".join(f"{esc(k)} {v:.4g}" for k, v in inf["area"].items())
-                        + "</p>")
-        except ValueError as exc:
-            inf_html = f"<p class='note'>No k-cell cover: {esc(str(exc))}.</p>"
-
-    def img(name: str) -> str:
-        f = figs[name]
-        b64 = base64.b64encode(f.png).decode("ascii")
-        return (f"<figure><img alt='{esc(name)}' src='data:image/png;base64,{b64}'>"
-                f"<figcaption>{esc(f.caption)} ({esc(name)})</figcaption></figure>")
-
-    n_c, n_r, n_u = len(s["certified"]), len(s["rejected"]), len(s["undecided"])
-    title = campaign.name or "ccert campaign"
-    rows_summary = [
-        ("campaign", esc(title), "name"),
-        ("α", f"{run.alpha:g}", "alpha"),
-        ("certify level", f"{s['certify_level']:g}", "certify-level"),
-        ("reject level", f"{s['reject_level']:g}", "reject-level"),
-        ("strategy", esc(str(s["strategy"])), "strategy"),
-        ("scaling", esc(_scaling_text(run, campaign)), "scaling"),
-        ("statistical bounds allowed", "yes" if campaign.allow_statistical else "no",
-         "statistical"),
-        ("controllers", str(len(run.ids)), "count-controllers"),
-        ("tests used", str(s["tests"]), "count-tests"),
-        ("certified", str(n_c), "count-certified"),
-        ("rejected", str(n_r), "count-rejected"),
-        ("undecided", str(n_u), "count-undecided"),
-        ("model loop unstable (never proposed)", str(len(s["model_unstable"])),
-         "count-model-unstable"),
-    ]
-    parts: list[str] = [
-        "<!DOCTYPE html><html lang='en'><head><meta charset='utf-8'>",
-        f"<title>{esc(title)} — ccert report</title><style>{_CSS}</style></head><body>",
-        f"<h1>{esc(title)} — certification report</h1>",
-        "<h2 id='summary'>Summary</h2><table>",
-        *(f"<tr><th>{k}</th><td id='{i}'>{v}</td></tr>" for k, v, i in rows_summary),
-        "</table>",
-        "<h2 id='map'>Certification map</h2>",
-    ]
-    if "map.png" in figs:
-        parts.append(img("map.png"))
-    else:
-        parts.append(f"<p class='note' id='no-map'>{NO_MAP_TEXT}: the controller set has no "
-                     "2-parameter structure (no 2-parameter family, and the ids are not of "
-                     "the form <code>rho=(a,b)</code> or <code>p=a,q=b</code>).</p>")
-
-    counts = decisions_per_test(run)
-    parts.append("<h2 id='tests'>Sequence of tests</h2>")
-    if tests:
-        parts.append(img("tests.png"))
-        parts.append("<table id='test-table'><tr><th>#</th><th>test</th><th>controller</th>"
-                     "<th>b⁻</th><th>b⁺</th><th>kind</th><th>stable</th><th>score</th>"
-                     "<th>certified citing it</th><th>rejected citing it</th></tr>")
-        for k, t in enumerate(tests):
-            score = run.log[k].get("score") if k < len(run.log) else None
-            c = counts[t.test_id]
-            parts.append(
-                f"<tr data-test='{esc(t.test_id)}'><td>{k + 1}</td><td>{esc(t.test_id)}</td>"
-                f"<td>{esc(run.ids[t.controller])}</td><td>{t.b_lower:.6g}</td>"
-                f"<td>{t.b_upper:.6g}</td><td>{esc(t.kind)}</td>"
-                f"<td>{'yes' if t.stable else 'NO'}</td><td>{_fmt(score, 'd')}</td>"
-                f"<td>{c['certified']}</td><td>{c['rejected']}</td></tr>")
-        parts.append("</table>")
-        parts.append("<h2 id='sigma'>Tested loops: σ̄(T(P,C)) and σ̄(T(P̂,C))</h2>")
-        parts.extend(img(n) for n in figs if n.startswith("sigma_"))
-    else:
-        parts.append("<p class='note'>No tests were run.</p>")
-
-    parts.append("<h2 id='nugap'>ν-gap table</h2>")
-    parts.append(img("nugap.png"))
-
-    if "kcell_cover.png" in figs or inf_html:
-        parts.append("<h2 id='kcell'>Infinite set: k-cell cover</h2>")
-        parts.append(inf_html)
-        if "kcell_cover.png" in figs:
-            parts.append(img("kcell_cover.png"))
-
-    parts.append("<h2 id='controllers'>Controllers</h2><table id='controller-table'>"
-                 "<tr><th>#</th><th>id</th><th>status</th><th>deciding test(s)</th>"
-                 "<th>inequality</th><th>b bound</th><th>bound kind</th>"
-                 "<th>b(P̂,C)</th><th>reason if undecided</th></tr>")
-    for j, cid in enumerate(run.ids):
-        c = s["controllers"][cid]
-        st = c["status"]
-        parts.append(
-            f"<tr class='{st}' data-id='{esc(cid)}' data-status='{st}'><td>{j}</td>"
-            f"<td>{esc(cid)}</td><td class='status'>{st}</td>"
-            f"<td>{esc(', '.join(c['decided_by'] or [])) or '—'}</td>"
-            f"<td>{esc(c['inequality'] or '—')}</td><td>{esc(b_bound(run, j, c['b_lower']))}</td>"
-            f"<td>{esc(c['bound'] or '—')}</td><td>{_fmt(c['b_model'])}</td>"
-            f"<td>{esc(c['reason'] or '')}</td></tr>")
-    parts.append("</table>")
-    parts.append("<p class='note'>Files beside this report: "
-                 + ", ".join(esc(n) for n in figs) + ".</p></body></html>")
-    path = out / "report.html"
-    path.write_text("\n".join(parts), encoding="utf-8")
-    return path
+    return render_report(from_run(run, campaign, infinite=infinite), out_dir).html

@@ -44,11 +44,14 @@ whose record shows growth is not a violation (the test revealed it).
 
 Every test is reproducible from ``lab.recipes[test_id]`` (JSON); see
 :func:`verify_rig_test`.
+
+The numerics after the simulation (and the geometry above) live in
+:mod:`ccert.workers.record_estimate`: the ``campaign.estimate`` job runs the same
+:func:`~ccert.workers.record_estimate.estimate_record` on a record a test team uploads.
 """
 
 from __future__ import annotations
 
-import itertools
 import math
 from dataclasses import dataclass, field
 from typing import Any, Literal
@@ -64,21 +67,28 @@ from ccert.workers.error_bounds import (
     noise_bound_from_amplitude,
     priors_from_model,
 )
-from ccert.workers.etfe import EstimationError
 from ccert.workers.excitation import DesignError, ExcitationDesign, standard_design
 from ccert.workers.lti import FloatArray, StateSpace
-from ccert.workers.margin_estimate import estimate_margin
-from ccert.workers.rig import simulate, true_loop
+from ccert.workers.record_estimate import (  # noqa: F401  (re-exported: the lab's geometry)
+    CONE_RTOL,
+    THETA_ATOL,
+    TWO_PI,
+    FactNumbers,
+    estimate_record,
+    fold_interval,
+    fold_point,
+    lower_cone_at,
+    numbers_from_bound,
+    plant_frf,
+    sup_upper_cones,
+    trivial_numbers,
+)
+from ccert.workers.rig import RigOutput, simulate, true_loop
 
 from .engine import TestFact
 
 RECIPE_FORMAT = "ccert-rig-recipe/1"
-# relative allowance on the cone sums (a few roundings; the bin radii already
-# carry the ETFE's own rounding allowance)
-CONE_RTOL = 1e-10
-THETA_ATOL = 1e-14  # |θ_l − 2πl/N| from rounding ω_l·dt, times Λ
 VERIFY_RTOL, VERIFY_ATOL = 1e-6, 1e-12
-TWO_PI = 2 * math.pi
 
 
 class PriorViolation(ValueError):
@@ -126,86 +136,6 @@ class RigConfig:
     confidence: float = 0.95
     check_priors: bool = True
     on_prior_violation: Literal["raise", "withdraw"] = "raise"
-
-
-# --------------------------------------------------------------------------- frequency geometry
-
-
-def fold_interval(ta: float, tb: float) -> list[tuple[float, float]]:
-    """The θ-intervals in [0, π] that [ta, tb] (θ ≥ 0, tb may be inf) covers modulo 2π and ±."""
-    if tb < ta:
-        raise ValueError(f"empty interval [{ta}, {tb}]")
-    if not math.isfinite(tb) or tb - ta >= TWO_PI:
-        return [(0.0, math.pi)]
-    k = math.floor(ta / TWO_PI)
-    x, y = ta - TWO_PI * k, tb - TWO_PI * k  # 0 ≤ x < 2π, y < x + 2π < 4π
-    out: list[tuple[float, float]] = []
-    for j in range(4):
-        lo, hi = max(x, j * math.pi), min(y, (j + 1) * math.pi)
-        if lo > hi:
-            continue
-        if j % 2 == 0:
-            a, b = lo - j * math.pi, hi - j * math.pi
-        else:
-            a, b = (j + 1) * math.pi - hi, (j + 1) * math.pi - lo
-        out.append((max(0.0, a), min(math.pi, b)))
-    return out
-
-
-def fold_point(theta: float) -> float:
-    """θ folded into [0, π] (σ̄(T(e^{jθ})) is even and 2π-periodic)."""
-    t = math.fmod(abs(theta), TWO_PI)
-    return TWO_PI - t if t > math.pi else t
-
-
-def _mirrored(theta: FloatArray, val: FloatArray) -> tuple[FloatArray, FloatArray]:
-    phi = np.concatenate([theta, -theta, TWO_PI - theta])
-    v = np.concatenate([val, val, val])
-    order = np.argsort(phi, kind="stable")
-    return phi[order], v[order]
-
-
-def sup_upper_cones(theta: FloatArray, top: FloatArray, lam: float,
-                    intervals: list[tuple[float, float]]) -> float:
-    """sup over the intervals of g(θ) = min_l (top_l + Λ|θ − φ_l|), centres mirrored.
-
-    Between two consecutive centres, the cones centred left of θ are rising
-    lines and those right of it falling lines, so g = min(Λθ + A, −Λθ + B)
-    with A, B prefix/suffix minima; its max on a sub-interval is at the
-    clipped crossing (B − A)/(2Λ).  Exact up to rounding.
-    """
-    phi, v = _mirrored(np.asarray(theta, dtype=float), np.asarray(top, dtype=float))
-    n = phi.size
-    A = np.minimum.accumulate(v - lam * phi)  # A[i] = min_{c ≤ i} (v_c − Λφ_c)
-    B = np.minimum.accumulate((v + lam * phi)[::-1])[::-1]  # B[i] = min_{c ≥ i}
-    # segment s (s = 0 … n) is [φ_{s−1}, φ_s] with φ_{−1} = −∞, φ_n = +∞
-    seg_lo = np.concatenate([[-np.inf], phi])
-    seg_hi = np.concatenate([phi, [np.inf]])
-    seg_A = np.concatenate([[np.inf], A])
-    seg_B = np.concatenate([B, [np.inf]])
-    best = -np.inf
-    for a, b in intervals:
-        lo = np.maximum(seg_lo, a)
-        hi = np.minimum(seg_hi, b)
-        ok = lo <= hi
-        if not np.any(ok):
-            continue
-        sA, sB, lo, hi = seg_A[ok], seg_B[ok], lo[ok], hi[ok]
-        with np.errstate(invalid="ignore"):
-            star = (sB - sA) / (2 * lam)
-        star = np.where(np.isnan(star), lo, star)
-        t = np.clip(star, lo, hi)
-        g = np.minimum(lam * t + sA, -lam * t + sB)
-        best = max(best, float(np.max(g)))
-    if n == 0 or not math.isfinite(best):
-        return math.inf
-    return best
-
-
-def lower_cone_at(theta: FloatArray, low: FloatArray, lam: float, point: float) -> float:
-    """max_l (low_l − Λ|θ − φ_l|) at one folded point, centres mirrored (σ̄ from below)."""
-    phi, v = _mirrored(np.asarray(theta, dtype=float), np.asarray(low, dtype=float))
-    return float(np.max(v - lam * np.abs(point - phi)))
 
 
 # --------------------------------------------------------------------------- the lab
@@ -263,9 +193,13 @@ def trivial_fact(test_id: str, index: int, band_edges: FloatArray, points: Float
                  kind: Literal["deterministic", "statistical"] = "deterministic",
                  confidence: float | None = None) -> TestFact:
     """Bounds that hold whatever the truth: b ∈ [0, 1], not known stable."""
-    return TestFact(test_id, index, 0.0, 1.0, kind, False, confidence,
-                    np.zeros(len(band_edges) - 1), np.asarray(points, dtype=float),
-                    np.ones(len(points)))
+    return to_fact(trivial_numbers(band_edges, points, kind, confidence), test_id, index)
+
+
+def to_fact(n: FactNumbers, test_id: str, index: int) -> TestFact:
+    """The engine's fact of a record's numbers (:mod:`ccert.workers.record_estimate`)."""
+    return TestFact(test_id, index, n.b_lower, n.b_upper, n.kind, n.stable, n.confidence,
+                    n.band_lower, n.points, n.point_upper)
 
 
 def _sample_time(config: RigConfig, controller: StateSpace, truth: StateSpace) -> float:
@@ -436,22 +370,35 @@ def check_priors_against_truth(truth: StateSpace, controller: StateSpace, dt: fl
     return out
 
 
-def execute_recipe(recipe: dict[str, Any], truth: StateSpace, controller: StateSpace,
-                   band_edges: FloatArray, points: FloatArray, *, test_id: str = "T",
-                   index: int = 0) -> tuple[TestFact, dict[str, Any]]:
-    """Simulate, estimate and bound one test exactly as the recipe says."""
+def simulate_recipe(recipe: dict[str, Any], truth: StateSpace, controller: StateSpace
+                    ) -> tuple[ExcitationDesign, RigOutput]:
+    """The record of one test exactly as the recipe says: the design and the rig's output
+    (what a lab would record, plus the noise it added)."""
     if recipe.get("format") != RECIPE_FORMAT:
         raise ValueError(f"recipe format {recipe.get('format')!r}, expected {RECIPE_FORMAT!r}")
-    p, m = truth.n_outputs, truth.n_inputs
-    dt = float(recipe["dt"])
-    design = _design_of(recipe, p + m)
-    pr = _priors_from(recipe["priors"])
-    est_cfg = recipe["estimate"]
+    design = _design_of(recipe, truth.n_outputs + truth.n_inputs)
     nz = recipe["noise"]
     out = simulate(truth, controller, design, rng=np.random.default_rng(int(recipe["seed"])),
                    noise=float(nz["level"]), noise_kind=str(nz["kind"]),
                    noise_color=float(nz["color"]), initial=str(recipe["initial"]["mode"]),
                    u_bar=float(recipe["initial"]["u_bar"]))
+    return design, out
+
+
+def execute_recipe(recipe: dict[str, Any], truth: StateSpace, controller: StateSpace,
+                   band_edges: FloatArray, points: FloatArray, *, test_id: str = "T",
+                   index: int = 0) -> tuple[TestFact, dict[str, Any]]:
+    """Simulate, estimate and bound one test exactly as the recipe says.
+
+    After the simulation this is :func:`ccert.workers.record_estimate.estimate_record`, the
+    same function a ``campaign.estimate`` job runs on an uploaded record; the lab adds the
+    check of the priors against the truth it knows.
+    """
+    design, out = simulate_recipe(recipe, truth, controller)
+    p = truth.n_outputs
+    dt = float(recipe["dt"])
+    pr = _priors_from(recipe["priors"])
+    est_cfg = recipe["estimate"]
     info: dict[str, Any] = {"recipe": recipe, "warnings": [], "violation": None,
                             "prior_check": None, "frf": None}
     check = None
@@ -462,17 +409,16 @@ def execute_recipe(recipe: dict[str, Any], truth: StateSpace, controller: StateS
     conf = float(est_cfg["confidence"])
     kind: Literal["deterministic", "statistical"] = "statistical" if statistical \
         else "deterministic"
-    try:
-        est = estimate_margin(out.injected, out.measured, design, n_outputs=p, priors=pr,
-                              confidence=conf, kappa=False)
-    except EstimationError as exc:
-        info["warnings"] = [f"estimation failed: {exc}"]
+    r = estimate_record(out.injected, out.measured, design, n_outputs=p, priors=pr,
+                        band_edges=band_edges, points=points, statistical=statistical,
+                        confidence=conf)
+    if r.status == "estimation_failed":
+        info["warnings"] = [f"estimation failed: {r.reason}"]
         return trivial_fact(test_id, index, band_edges, points, kind,
                             conf if statistical else None), info
-    info["warnings"] = list(est.warnings)
-    info["growth_ratio"] = est.growth_ratio
-    b = est.bound
-    growth = any("output growth" in w for w in est.warnings)
+    info["warnings"] = list(r.warnings)
+    info["growth_ratio"] = r.growth_ratio if r.growth_ratio is not None else math.inf
+    growth = r.growth
     if check is not None:
         problems = []
         if not check["envelope_ok"] and not (not check["truth_stable"] and growth):
@@ -492,59 +438,32 @@ def execute_recipe(recipe: dict[str, Any], truth: StateSpace, controller: StateS
                 raise PriorViolation(f"{test_id}: prior violation: {msg}")
             return trivial_fact(test_id, index, band_edges, points, kind,
                                 conf if statistical else None), info
-    if b.b_lower == 0.0:
+    if r.status == "withdrawn":
         # the data contradict the priors (b_upper < b_lower, the estimate withdrew its
         # lower bound): some prior is false, so no number of this test can be trusted
         info["warnings"].append("data contradict the priors: only trivial bounds returned")
         return trivial_fact(test_id, index, band_edges, points, kind,
                             conf if statistical else None), info
-    fact = fact_from_bound(b, pr, growth, band_edges, points, test_id=test_id, index=index,
-                           kind=kind)
-    info["frf"] = _plant_frf(est.etfe.T, b.omega, dt, points, p)
-    return fact, info
+    if r.status != "ok":  # saturation or leakage: Park's bound does not apply
+        info["warnings"].append(f"{r.reason}: only trivial bounds returned")
+        return trivial_fact(test_id, index, band_edges, points, kind,
+                            conf if statistical else None), info
+    info["frf"] = r.frf
+    return to_fact(r.numbers, test_id, index), info
 
 
 def fact_from_bound(b: MarginBound, pr: Priors, growth: bool, band_edges: FloatArray,
                     points: FloatArray, *, test_id: str, index: int,
                     kind: Literal["deterministic", "statistical"] = "deterministic") -> TestFact:
-    """The TestFact of a bound: b bounds, band-wise lower and pointwise upper bounds."""
-    dt = float(b.details["dt"])
-    lam = pr.lipschitz
-    cap = pr.hinf_cap
-    theta = np.asarray(b.omega, dtype=float) * dt
-    top = np.asarray(b.sigma_hat + b.eps, dtype=float)
-    low = np.asarray(b.sigma_hat - b.eps, dtype=float)
-    stable = not growth
-    b_lower = 0.0 if growth else float(b.b_lower)
-    bands = np.zeros(len(band_edges) - 1)
-    if stable:
-        for k, (lo, hi) in enumerate(itertools.pairwise(band_edges)):
-            sup = sup_upper_cones(theta, top, lam, fold_interval(lo * dt, hi * dt))
-            s = min(cap, sup * (1 + CONE_RTOL) + lam * THETA_ATOL)
-            bands[k] = max(b_lower, min(1.0, 1.0 / s))
-    pu = np.ones(len(points))
-    for k, w in enumerate(points):
-        L = lower_cone_at(theta, low, lam, fold_point(float(w) * dt)) * (1 - CONE_RTOL) \
-            - lam * THETA_ATOL
-        pu[k] = 1.0 if L <= 1.0 else 1.0 / L
-    return TestFact(test_id, index, b_lower, float(b.b_upper), kind, stable,
-                    b.confidence if kind == "statistical" else None, bands,
-                    np.asarray(points, dtype=float), pu)
+    """The TestFact of a bound: b bounds, band-wise lower and pointwise upper bounds
+    (:func:`ccert.workers.record_estimate.numbers_from_bound`)."""
+    return to_fact(numbers_from_bound(b, pr, growth, band_edges, points, kind), test_id, index)
 
 
 def _plant_frf(T: np.ndarray, omega: FloatArray, dt: float, points: FloatArray,
                p: int) -> np.ndarray | None:
-    """P̃ = T₁₂ T₂₂⁻¹ (T₁₂ = P S_i, T₂₂ = S_i) at the bin nearest each probe point; ranking only."""
-    th = np.asarray(omega, dtype=float) * dt
-    out = []
-    for w in points:
-        k = int(np.argmin(np.abs(th - fold_point(float(w) * dt))))
-        T12, T22 = T[k, :p, p:], T[k, p:, p:]
-        try:
-            out.append(T12 @ np.linalg.inv(T22))
-        except np.linalg.LinAlgError:
-            return None
-    return np.asarray(out)
+    """P̃ = T₁₂ T₂₂⁻¹ at the bin nearest each probe point; ranking only (``plant_frf``)."""
+    return plant_frf(T, omega, dt, points, p)
 
 
 # --------------------------------------------------------------------------- verification

@@ -10,11 +10,19 @@ Key expressions (one deployment, :class:`ccert.schemas.messages.Keys`):
 
 - ``ccert/<deployment>/claim``   queryable: :class:`ClaimRequest` → :class:`ClaimReply`
 - ``ccert/<deployment>/result``  queryable: :class:`ResultSubmission` → :class:`ResultAck`
+- ``ccert/<deployment>/heartbeat``  queryable: :class:`HeartbeatRequest` → :class:`HeartbeatReply`
 - ``ccert/<deployment>/workers/<id>``  liveliness tokens of the workers
 
 A worker is served only while its liveliness token is present.  When a token disappears
 (DELETE) the worker's leases are revoked at once (``queue.revoke_worker``); a reaper thread
-calls ``queue.expire_leases`` periodically as the backstop for hung workers.
+calls ``queue.expire_leases`` periodically as the backstop for hung workers (a stopped or
+stuck process keeps its token but sends no heartbeats, so its lease runs out).
+
+Worker registry (the ``workers`` table, read by ``GET /workers``): a token appearing
+registers the worker alive, a claim refreshes ``last_seen_at`` and its host / pid /
+concurrency (at most every ``touch_interval`` seconds per worker), a heartbeat refreshes
+``last_seen_at`` in the lease transaction, a vanished token marks it ``revoked``, and the
+reaper marks ``gone`` the rows still alive that nobody heard from for ``gone_after`` seconds.
 """
 
 from __future__ import annotations
@@ -39,6 +47,8 @@ from ccert.schemas.messages import (
     ClaimReply,
     ClaimRequest,
     ErrorInfo,
+    HeartbeatReply,
+    HeartbeatRequest,
     JobAssignment,
     JobPayload,
     JobResult,
@@ -56,10 +66,10 @@ from ccert.service.queue import (
     JobNotFoundError,
     StaleLeaseError,
 )
-from ccert.workers.worker import client_config
+from ccert.workers.worker import client_config, worker_env
 
 __all__ = ["Dispatcher", "JobQueueLike", "LocalWorkers", "ResultKindError", "client_config",
-           "default_store_result", "router_config"]
+           "coordinator_config", "default_store_result", "router_config"]
 
 log = logging.getLogger("ccert.dispatcher")
 
@@ -89,6 +99,26 @@ def router_config(listen: Sequence[str], *, connect: Sequence[str] = (),
     return cfg
 
 
+def coordinator_config(*, listen: Sequence[str] = (), connect: Sequence[str] = (),
+                       config_file: str | os.PathLike[str] | None = None) -> zenoh.Config:
+    """The coordinator's session: an in-process router on ``listen`` (linked to the
+    routers on ``connect``, if any), or with no ``listen`` a client of the external router on
+    ``connect``.  ``config_file`` (JSON5, e.g. deploy/zenoh/router-site.json5 with auth and
+    access control) is the base; explicit endpoints override its own."""
+    if config_file is None:
+        if listen:
+            return router_config(listen, connect=connect)
+        return client_config(connect)
+    cfg = zenoh.Config.from_file(str(config_file))
+    if listen:
+        cfg.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    if connect:
+        cfg.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    if json.loads(cfg.get_json("scouting/multicast/enabled")) is None:
+        cfg.insert_json5("scouting/multicast/enabled", "false")  # containers, CI
+    return cfg
+
+
 # --------------------------------------------------------------------------- queue
 
 
@@ -107,6 +137,21 @@ class JobQueueLike(Protocol):
     def revoke_worker(self, worker_id: str, reason: str = "worker revoked") -> list[int]: ...
 
     def expire_leases(self, now: datetime | None = None) -> list[int]: ...
+
+    def heartbeat(self, job_id: int, fencing_token: int,
+                  lease_seconds: float = 30.0) -> datetime: ...
+
+    def release(self, job_id: int, fencing_token: int) -> None: ...
+
+    def register_worker(self, worker_id: str, *, host: str | None = None,
+                        protocol_version: str | None = None,
+                        info: dict[str, Any] | None = None) -> str: ...
+
+    def touch_worker(self, worker_id: str, *, host: str | None = None,
+                     protocol_version: str | None = None,
+                     info: dict[str, Any] | None = None) -> None: ...
+
+    def mark_gone_workers(self, stale_seconds: float) -> list[str]: ...
 
 
 StoreResult = Callable[[Session, Job, JobResult], "dict[str, Any] | None"]
@@ -136,7 +181,8 @@ class Dispatcher:
 
     def __init__(self, session: zenoh.Session, queue: JobQueueLike, keys: Keys, *,
                  lease_seconds: float = 30.0, store_result: StoreResult = default_store_result,
-                 reap_interval: float | None = 5.0, channel_size: int = 256) -> None:
+                 reap_interval: float | None = 5.0, channel_size: int = 256,
+                 touch_interval: float = 5.0, gone_after: float | None = None) -> None:
         self.session = session
         self.queue = queue
         self.keys = keys
@@ -144,8 +190,12 @@ class Dispatcher:
         self.store_result = store_result
         self.reap_interval = reap_interval
         self.channel_size = channel_size
+        self.touch_interval = touch_interval
+        # long enough that an idle live worker (claims every ≤ 1 s) is never marked gone
+        self.gone_after = gone_after if gone_after is not None else max(60.0, 3 * lease_seconds)
         self._alive: set[str] = set()
         self._alive_lock = threading.Lock()
+        self._touched: dict[str, tuple[float, Any]] = {}  # worker → (monotonic, info) written
         self._stop = threading.Event()
         self._entities: list[Any] = []
         self._threads: list[threading.Thread] = []
@@ -165,10 +215,14 @@ class Dispatcher:
                                                complete=True)
         result = self.session.declare_queryable(self.keys.result, fifo(self.channel_size),
                                                 complete=True)
-        self._entities = [claim, result, live]
+        # heartbeats have their own queue and thread: never stuck behind a slow claim
+        beat = self.session.declare_queryable(self.keys.heartbeat, fifo(self.channel_size),
+                                              complete=True)
+        self._entities = [claim, result, beat, live]
         self._spawn("liveliness", self._drain, live.handler, self._on_liveliness)
         self._spawn("claim", self._drain, claim.handler, self._on_claim)
         self._spawn("result", self._drain, result.handler, self._on_result)
+        self._spawn("heartbeat", self._drain, beat.handler, self._on_heartbeat)
         if self.reap_interval is not None:
             self._spawn("reaper", self._reap)
         return self
@@ -221,6 +275,9 @@ class Dispatcher:
                 expired = self.queue.expire_leases()
                 if expired:
                     log.info("leases expired: jobs %s", expired)
+                gone = self.queue.mark_gone_workers(self.gone_after)
+                if gone:
+                    log.info("workers not heard from for %.0f s: %s", self.gone_after, gone)
             except Exception:
                 log.exception("dispatcher: expire_leases failed")
 
@@ -234,15 +291,34 @@ class Dispatcher:
             with self._alive_lock:
                 self._alive.add(wid)
             log.info("worker %s present", wid)
+            self._touched.pop(wid, None)  # its first claim refreshes host / pid / concurrency
+            self.queue.register_worker(wid)
             return
         with self._alive_lock:
             self._alive.discard(wid)
+        self._touched.pop(wid, None)
         revoked = self.queue.revoke_worker(wid, "liveliness token vanished")
         log.info("worker %s gone; revoked leases of jobs %s", wid, revoked)
 
     def _is_alive(self, wid: str) -> bool:
         with self._alive_lock:
             return wid in self._alive
+
+    def _touch(self, req: ClaimRequest) -> None:
+        """Refresh the worker's row: at most every ``touch_interval`` s unless its info
+        changed (a claim arrives every idle pause; the row need not)."""
+        info = None if req.info is None else req.info.model_dump(mode="json")
+        last = self._touched.get(req.worker_id)
+        now = time.monotonic()
+        if last is not None and last[1] == info and now - last[0] < self.touch_interval:
+            return
+        try:
+            self.queue.touch_worker(req.worker_id, host=None if req.info is None
+                                    else req.info.host, protocol_version=str(req.protocol),
+                                    info=info)
+            self._touched[req.worker_id] = (now, info)
+        except Exception:  # the registry is informational: never refuse a claim for it
+            log.exception("worker registry update for %s failed", req.worker_id)
 
     # ------------------------------------------------------------------ claims
 
@@ -262,6 +338,7 @@ class Dispatcher:
                 code="unknown-worker",
                 message=f"no liveliness token {self.keys.worker(req.worker_id)}: declare it "
                         "before claiming"))
+        self._touch(req)
         kinds = list(req.kinds) if req.kinds is not None else list(JOB_KINDS)
         jobs: list[JobAssignment] = []
         try:
@@ -279,7 +356,7 @@ class Dispatcher:
                     continue
                 jobs.append(JobAssignment(job_id=c.id, lease_token=c.fencing_token,
                                           attempt=c.attempt, lease_expires_at=c.lease_expires_at,
-                                          payload=payload))
+                                          lease_seconds=self.lease_seconds, payload=payload))
         except Exception as exc:
             log.exception("claim for %s failed", req.worker_id)
             if not jobs:
@@ -333,41 +410,91 @@ class Dispatcher:
                 code="internal", message=f"storing the result failed: {type(exc).__name__}"))
 
 
+    # ------------------------------------------------------------------ heartbeats
+
+    def _on_heartbeat(self, query: zenoh.Query) -> None:
+        with query:
+            reply = self._heartbeat(query.payload.to_bytes() if query.payload is not None
+                                    else None)
+            query.reply(self.keys.heartbeat, encode(reply))
+
+    def _heartbeat(self, data: bytes | None) -> HeartbeatReply:
+        try:
+            req = decode(data, HeartbeatRequest)
+        except MessageError as exc:
+            log.warning("bad heartbeat: %s", exc)
+            return HeartbeatReply(status="error", error=exc.info())
+        jid = req.job_id
+        try:
+            if req.action == "release":
+                self.queue.release(jid, req.lease_token)
+                log.info("job %d released by %s", jid, req.worker_id)
+                return HeartbeatReply(job_id=jid, status="released")
+            expires = self.queue.heartbeat(jid, req.lease_token, self.lease_seconds)
+            return HeartbeatReply(job_id=jid, status="extended", lease_expires_at=expires)
+        except (StaleLeaseError, DuplicateCompletionError) as exc:
+            # the lease is not this worker's any more: it must abandon the job
+            return HeartbeatReply(job_id=jid, status="stale", detail=str(exc))
+        except JobNotFoundError as exc:
+            return HeartbeatReply(job_id=jid, status="error",
+                                  error=ErrorInfo(code="not-found", message=str(exc)))
+        except Exception as exc:
+            log.exception("heartbeat for job %d failed", jid)
+            return HeartbeatReply(job_id=jid, status="error", error=ErrorInfo(
+                code="internal", message=f"heartbeat failed: {type(exc).__name__}"))
+
+
 # --------------------------------------------------------------------------- local workers
 
 
 class LocalWorkers:
-    """An in-process router + :class:`Dispatcher`, and ``n_workers`` local worker processes
-    (``python -m ccert.workers.worker``: fresh interpreters started by subprocess, never a
-    fork of this process) connected to it.
+    """The coordinator's Zenoh session + :class:`Dispatcher`, and ``n_workers`` local worker
+    processes (``python -m ccert.workers.worker``: fresh interpreters started by subprocess,
+    never a fork of this process) connected to it.
+
+    The session is an in-process router on ``listen`` or, with ``connect``, a client of an
+    external router (``zenoh_config``: a JSON5 base config, e.g. with credentials / TLS;
+    ``worker_config`` is the local workers' own client config file).
 
     ``start()`` spawns the workers first and opens the Zenoh session after that (nothing
-    Zenoh exists at spawn time; the workers retry until the router listens).  ``stop()``
-    sends SIGTERM to the workers (each finishes and submits its current job), kills those
+    Zenoh exists at spawn time; the workers retry until the router listens).  The workers are
+    told this process's pid and exit when it dies (no orphan survives a SIGKILLed
+    coordinator, and none reconnects to its successor under the same worker id).  ``stop()``
+    sends SIGTERM to the workers (each finishes or releases its current job), kills those
     still running after ``grace`` seconds, stops the dispatcher and closes the session.
     """
 
     def __init__(self, listen: Sequence[str], queue: JobQueueLike, keys: Keys, *,
                  n_workers: int = 0, store_result: StoreResult = default_store_result,
-                 lease_seconds: float = 300.0, worker_prefix: str = "local",
+                 lease_seconds: float = 30.0, worker_prefix: str = "local",
                  idle_max: float = 0.2, log_dir: str | None = None,
-                 grace: float = 20.0) -> None:
-        if not listen:
-            raise ValueError("at least one listen endpoint is required")
+                 grace: float = 20.0, connect: Sequence[str] = (),
+                 zenoh_config: str | None = None, worker_config: str | None = None,
+                 reap_interval: float = 5.0) -> None:
+        if not listen and not connect:
+            raise ValueError("a listen endpoint (in-process router) or a connect endpoint "
+                             "(external router) is required")
         self.listen = list(listen)
+        self.connect = list(connect)
+        self.zenoh_config = zenoh_config
+        self.worker_config = worker_config
         self.queue, self.keys = queue, keys
         self.n_workers = n_workers
         self.store_result = store_result
         self.lease_seconds = lease_seconds
+        self.reap_interval = reap_interval
         self.worker_ids = [f"{worker_prefix}-{k}" for k in range(1, n_workers + 1)]
         self.idle_max = idle_max
         self.log_dir = log_dir
+        # the workers' own grace (finish or release the current job) fits inside ours
         self.grace = grace
         self.procs: list[subprocess.Popen[bytes]] = []
         self.session: zenoh.Session | None = None
         self.dispatcher: Dispatcher | None = None
 
     def _connect_endpoint(self) -> str:
+        if not self.listen:
+            return self.connect[0]
         ep = self.listen[0]
         # a router listening on all interfaces is reached over loopback
         return ep.replace("/0.0.0.0:", "/127.0.0.1:").replace("/[::]:", "/[::1]:")
@@ -376,22 +503,28 @@ class LocalWorkers:
         try:
             for wid in self.worker_ids:
                 self.procs.append(self._spawn(wid))
-            self.session = zenoh.open(router_config(self.listen))
+            self.session = zenoh.open(coordinator_config(
+                listen=self.listen, connect=self.connect, config_file=self.zenoh_config))
             self.dispatcher = Dispatcher(self.session, self.queue, self.keys,
                                          lease_seconds=self.lease_seconds,
-                                         store_result=self.store_result).start()
+                                         store_result=self.store_result,
+                                         reap_interval=self.reap_interval).start()
         except BaseException:
             self.stop()
             raise
-        log.info("zenoh router on %s, %d local workers %s", ", ".join(self.listen),
-                 len(self.procs), self.worker_ids)
+        where = (f"router on {', '.join(self.listen)}" if self.listen
+                 else f"client of the router at {', '.join(self.connect)}")
+        log.info("zenoh %s, %d local workers %s", where, len(self.procs), self.worker_ids)
         return self
 
     def _spawn(self, wid: str) -> subprocess.Popen[bytes]:
         cmd = [sys.executable, "-m", "ccert.workers.worker", "--connect",
                self._connect_endpoint(), "--deployment", self.keys.deployment,
-               "--worker-id", wid, "--idle-max", str(self.idle_max)]
-        env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+               "--worker-id", wid, "--idle-max", str(self.idle_max),
+               "--parent-pid", str(os.getpid()), "--grace", str(max(1.0, self.grace / 2))]
+        if self.worker_config is not None:
+            cmd += ["--config", self.worker_config]
+        env = worker_env()
         if self.log_dir is None:
             return subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
                                     env=env)

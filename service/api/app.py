@@ -18,7 +18,9 @@ from fastapi import FastAPI, Request
 from fastapi.encoders import jsonable_encoder
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
+from sqlalchemy.exc import OperationalError
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.routing import Match
 
 from ccert.service.campaigns import CampaignService, ServiceError
 from ccert.service.db.session import (
@@ -30,7 +32,7 @@ from ccert.service.db.session import (
 from ccert.service.queue import JobQueue
 from ccert.service.settings import Settings
 
-from .routers import campaigns, health, tokens
+from .routers import campaigns, health, inspection, reports, tokens
 
 log = logging.getLogger("ccert.api")
 
@@ -98,14 +100,29 @@ def _start_workers(settings: Settings, service: CampaignService) -> Any:
     from ccert.service.campaigns import CampaignJobQueue
     from ccert.service.zenoh_transport import LocalWorkers
 
+    def path(p: Any) -> str | None:
+        return None if p is None else str(p)
+
     workers = LocalWorkers(
         settings.zenoh_listen, CampaignJobQueue(service), Keys(settings.deployment),
         n_workers=settings.workers, store_result=service.store_worker_result,
-        lease_seconds=settings.worker_lease_seconds,
-        log_dir=None if settings.worker_log_dir is None else str(settings.worker_log_dir))
+        lease_seconds=settings.worker_lease_seconds, log_dir=path(settings.worker_log_dir),
+        connect=settings.zenoh_connect, zenoh_config=path(settings.zenoh_config),
+        worker_config=path(settings.worker_zenoh_config),
+        reap_interval=min(5.0, settings.worker_lease_seconds / 3))
     for wid in workers.worker_ids:  # leases held by this coordinator's previous workers
         JobQueue(service.session_factory).revoke_worker(wid, "coordinator restarted")
     return workers.start()
+
+
+def _allowed_methods(app: FastAPI, request: Request) -> list[str]:
+    """Every method some route serves at the request's path (for a 405's Allow header)."""
+    methods: set[str] = set()
+    for route in app.router.routes:
+        match, _child = route.matches(request.scope)
+        if match != Match.NONE:
+            methods |= set(getattr(route, "methods", None) or ())
+    return sorted(methods)
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:
@@ -138,7 +155,13 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                 service.executor.start()
             try:
                 if settings.zenoh:
-                    app.state.workers = _start_workers(settings, service)
+                    try:
+                        app.state.workers = _start_workers(settings, service)
+                    except Exception as exc:  # e.g. the Zenoh port is taken: say so, in one line
+                        app.state.startup_error = (f"Zenoh: {type(exc).__name__}: "
+                                                   f"{str(exc).split(' at /')[0]}")
+                        log.error("refusing to start: %s", app.state.startup_error)
+                        raise
                 yield
             finally:
                 if app.state.workers is not None:
@@ -170,13 +193,25 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                                         for e in errors])})
 
     @app.exception_handler(StarletteHTTPException)
-    async def _http(_r: Request, exc: StarletteHTTPException) -> JSONResponse:
+    async def _http(r: Request, exc: StarletteHTTPException) -> JSONResponse:
+        headers = dict(getattr(exc, "headers", None) or {})
+        if exc.status_code == 405:
+            # Starlette's Allow names only the first route matching the path; list them all
+            headers["Allow"] = ", ".join(_allowed_methods(app, r))
         return JSONResponse(status_code=exc.status_code, content={"error": str(exc.detail)},
-                            headers=getattr(exc, "headers", None))
+                            headers=headers or None)
 
     @app.exception_handler(BodyTooLarge)
     async def _too_large(_r: Request, exc: BodyTooLarge) -> JSONResponse:
         return JSONResponse(status_code=413, content={"error": str(exc)})
+
+    @app.exception_handler(OperationalError)
+    async def _db_down(_r: Request, exc: OperationalError) -> JSONResponse:
+        # the database is unreachable or restarting (the pool reconnects by pre-ping):
+        # nothing was committed, the client should retry
+        log.warning("database unavailable: %s", str(exc).splitlines()[0])
+        return JSONResponse(status_code=503, headers={"Retry-After": "2"}, content={
+            "error": "database unavailable; nothing was changed, retry shortly"})
 
     @app.exception_handler(Exception)
     async def _internal(_r: Request, exc: Exception) -> JSONResponse:
@@ -187,6 +222,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(health.router)
     app.include_router(campaigns.router, prefix="/api/v1")
     app.include_router(tokens.router, prefix="/api/v1")
+    app.include_router(inspection.router, prefix="/api/v1")
+    app.include_router(reports.router, prefix="/api/v1")
     app.add_middleware(BodyLimit, limit=settings.max_body_bytes)
     from .dashboard import mount_dashboard
 

@@ -10,7 +10,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Annotated
 
-from fastapi import Depends, HTTPException, Request
+from fastapi import Depends, HTTPException, Path, Request
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from sqlalchemy import select
 
@@ -72,3 +72,7 @@ AnyRole = Annotated[Principal, Depends(any_role)]
 Team = Annotated[Principal, Depends(team)]
 Admin = Annotated[Principal, Depends(admin)]
 Service = Annotated[CampaignService, Depends(get_service)]
+
+# Row ids are 32-bit integers on both backends; a larger id is refused (422), not a 500.
+MAX_ID = 2**31 - 1
+CampaignId = Annotated[int, Path(ge=1, le=MAX_ID, description="a campaign id")]

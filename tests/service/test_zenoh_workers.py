@@ -31,16 +31,20 @@ from ccert.schemas.messages import (
     ClaimReply,
     ClaimRequest,
     GapChunkJob,
+    HeartbeatReply,
+    HeartbeatRequest,
     Keys,
     MarginJob,
     NugapJob,
     ResultAck,
     ResultSubmission,
     SleepJob,
+    WorkerInfo,
     decode,
     encode,
 )
 from ccert.service.db import AuditLog, Job, make_engine, make_session_factory, upgrade
+from ccert.service.db.models import Worker as WorkerRow
 from ccert.service.queue import JobQueue
 from ccert.service.zenoh_transport import Dispatcher, client_config, router_config
 from ccert.workers.jobs import run_job
@@ -219,11 +223,15 @@ def test_two_worker_processes_complete_every_job_once_with_the_direct_results(
 def test_sigkilled_worker_is_revoked_by_liveliness_and_another_completes_the_job(
         coord: Coordinator) -> None:
     a = coord.spawn_worker("wa")
-    coord.wait_alive("wa")
-    jid = coord.queue.enqueue("sleep", SleepJob(seconds=2.0).model_dump(mode="json"))
-    wait_until(lambda: coord.job(jid).lease_owner == "wa", 15, "wa holds the job")
-    coord.spawn_worker("wb")
-    coord.wait_alive("wb")
+    b = coord.spawn_worker("wb")  # up before the job (a spawn can outlast a 2 s job)
+    coord.wait_alive("wa", "wb")
+    b.send_signal(signal.SIGSTOP)  # so that wa takes the job
+    try:
+        time.sleep(0.5)  # a claim wb sent just before it stopped is answered (no-job) by now
+        jid = coord.queue.enqueue("sleep", SleepJob(seconds=2.0).model_dump(mode="json"))
+        wait_until(lambda: coord.job(jid).lease_owner == "wa", 15, "wa holds the job")
+    finally:
+        b.send_signal(signal.SIGCONT)
 
     a.send_signal(signal.SIGKILL)
     killed = time.monotonic()
@@ -435,3 +443,211 @@ def test_keys_and_configs_are_explicit() -> None:
     assert json.loads(c.get_json("connect/endpoints")) == ["tcp/127.0.0.1:7447"]
     assert json.loads(c.get_json("scouting/multicast/enabled")) is False
     assert json.loads(c.get_json("transport/link/tx/lease")) == 3000
+
+
+# --------------------------------------------------------------------------- heartbeats
+
+
+def _beat(client: Client, wid: str, jid: int, token: int, action: str = "extend"
+          ) -> HeartbeatReply:
+    req = HeartbeatRequest(worker_id=wid, job_id=jid, lease_token=token,
+                           action="release" if action == "release" else "extend")
+    return decode(client.raw(KEYS.heartbeat, encode(req)), HeartbeatReply)
+
+
+def test_heartbeats_extend_a_fenced_lease_and_tell_a_stale_holder(
+        coord: Coordinator, client: Client) -> None:
+    jid = coord.queue.enqueue("sleep", SleepJob(seconds=0).model_dump(mode="json"))
+    token = client.session.liveliness().declare_token(KEYS.worker("t1"))
+    coord.wait_alive("t1")
+    job = client.claim("t1").jobs[0]
+    assert job.lease_seconds == 60.0  # the worker heartbeats every third of it
+    first = coord.job(jid).lease_expires_at
+    time.sleep(0.05)
+    hb = _beat(client, "t1", jid, job.lease_token)
+    assert hb.status == "extended" and hb.lease_expires_at is not None
+    assert hb.lease_expires_at > first and coord.job(jid).lease_expires_at == hb.lease_expires_at
+    # released: back to the queue, the attempt not counted, and the old token is stale
+    assert _beat(client, "t1", jid, job.lease_token, "release").status == "released"
+    row = coord.job(jid)
+    assert (row.status, row.attempts, row.lease_owner) == ("queued", 0, None)
+    stale = _beat(client, "t1", jid, job.lease_token)
+    assert stale.status == "stale" and stale.detail and "fencing token" in stale.detail
+    again = client.claim("t1").jobs[0]
+    assert again.lease_token == job.lease_token + 1
+    assert _beat(client, "t1", jid, job.lease_token).status == "stale"
+    assert _beat(client, "t1", jid, again.lease_token).status == "extended"
+    missing = _beat(client, "t1", jid + 99, 1)
+    assert missing.status == "error" and missing.error is not None
+    assert missing.error.code == "not-found"
+    for bad, code in ((b"{", "malformed"),
+                      (json.dumps({"protocol": 1, "type": "heartbeat"}).encode(), "protocol")):
+        reply = decode(client.raw(KEYS.heartbeat, bad), HeartbeatReply)
+        assert reply.status == "error" and reply.error is not None
+        assert reply.error.code == code
+    token.undeclare()
+
+
+def test_worker_registry_rows_follow_liveliness_and_claims(
+        coord: Coordinator, client: Client) -> None:
+    def row(wid: str) -> WorkerRow | None:
+        with coord.sessions() as s:
+            return s.get(WorkerRow, wid)
+
+    token = client.session.liveliness().declare_token(KEYS.worker("r1"))
+    coord.wait_alive("r1")
+    w = wait_until(lambda: row("r1"), 10, "registered")
+    assert w.status == "alive" and w.info is None
+    info = WorkerInfo(host="lab-7", pid=4242, concurrency=3, version="x")
+    reply = decode(client.raw(KEYS.claim, encode(ClaimRequest(worker_id="r1", info=info))),
+                   ClaimReply)
+    assert reply.status == "no-job"
+    w = row("r1")
+    assert w is not None and (w.host, w.protocol_version) == ("lab-7", str(PROTOCOL_VERSION))
+    assert w.info == info.model_dump(mode="json") and w.last_seen_at >= w.registered_at
+    token.undeclare()
+    wait_until(lambda: (r := row("r1")) is not None and r.status == "revoked", 10, "revoked")
+    # back again: alive; not heard from for a while (the reaper's rule): gone
+    token = client.session.liveliness().declare_token(KEYS.worker("r1"))
+    wait_until(lambda: (r := row("r1")) is not None and r.status == "alive", 10, "alive again")
+    assert coord.queue.mark_gone_workers(3600) == []
+    assert coord.queue.mark_gone_workers(0) == ["r1"]
+    assert row("r1").status == "gone"  # type: ignore[union-attr]
+    with coord.sessions() as s:
+        trail = [(a.action, (a.after or {}).get("status")) for a in s.scalars(
+            select(AuditLog).where(AuditLog.entity == "worker", AuditLog.entity_id == "r1")
+            .order_by(AuditLog.id))]
+    assert trail == [("worker.register", "alive"), ("worker.revoke", "revoked"),
+                     ("worker.alive", "alive"), ("worker.gone", "gone")]
+    token.undeclare()
+
+
+def _environ(pid: int) -> dict[str, str]:
+    with open(f"/proc/{pid}/environ", "rb") as fh:
+        items = fh.read().split(b"\0")
+    return dict(x.decode(errors="replace").split("=", 1) for x in items if b"=" in x)
+
+
+def _children(pid: int) -> list[int]:
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            if int(stat.read_text().rsplit(")", 1)[1].split()[1]) == pid:
+                out.append(int(stat.parent.name))
+        except (OSError, ValueError, IndexError):
+            pass
+    return out
+
+
+def test_ccert_worker_with_concurrency_runs_jobs_at_once_in_spawned_processes(
+        coord: Coordinator) -> None:
+    """``ccert worker --concurrency 2``: two claim loops under one id, the numerics in two
+    spawned pool processes with one BLAS thread each; SIGTERM → exit 0, token gone."""
+    env = {k: v for k, v in os.environ.items() if not k.endswith("_NUM_THREADS")}
+    with open(coord.logs / "cc.log", "wb") as log:
+        p = subprocess.Popen([sys.executable, "-m", "ccert", "worker", "--connect",
+                              coord.endpoint, "--deployment", DEPLOYMENT, "--worker-id", "cc",
+                              "--concurrency", "2", "--idle-max", "0.05", "-v"],
+                             stdout=log, stderr=subprocess.STDOUT, env=env, cwd=REPO)
+    coord.procs.append(p)
+    coord.wait_alive("cc")
+    ids = [coord.queue.enqueue("sleep", SleepJob(seconds=2.0).model_dump(mode="json"))
+           for _ in range(2)]
+    wait_until(lambda: all(coord.job(j).status == "running" for j in ids), 30, "both running")
+    assert {coord.job(j).lease_owner for j in ids} == {"cc"}
+    pool = wait_until(lambda: len(k := _children(p.pid)) >= 2 and k, 30, "pool processes")
+    # exec'd in place (one pid), with one BLAS thread in itself and in its pool processes
+    for pid in [p.pid, *pool]:
+        assert _environ(pid).get("OPENBLAS_NUM_THREADS") == "1", pid
+    wait_until(lambda: all(coord.job(j).status == "done" for j in ids), 30, "both done")
+    for j in ids:
+        job = coord.job(j)
+        assert (job.attempts, job.completed_token) == (1, 1)
+        assert job.result == {"kind": "sleep", "seconds": 2.0}
+    with coord.sessions() as s:
+        w = s.get(WorkerRow, "cc")
+        assert w is not None and w.info is not None
+        assert (w.info["concurrency"], w.info["pid"]) == (2, p.pid)
+    p.send_signal(signal.SIGTERM)
+    assert p.wait(timeout=30) == 0
+    wait_until(lambda: "cc" not in coord.dispatcher.alive_workers(), 10, "token gone")
+    wait_until(lambda: all(not Path(f"/proc/{k}").exists() or
+                           "Z" in Path(f"/proc/{k}/stat").read_text().rsplit(")", 1)[1][:3]
+                           for k in pool), 10, "pool processes gone")
+
+
+def test_sigterm_releases_a_job_that_outlasts_the_grace(coord: Coordinator) -> None:
+    p = coord.spawn_worker("g1", "--grace", "0.5")
+    coord.wait_alive("g1")
+    jid = coord.queue.enqueue("sleep", SleepJob(seconds=60).model_dump(mode="json"))
+    wait_until(lambda: f"job {jid} (sleep) attempt 1: start" in coord.worker_log("g1"), 15,
+               "g1 computing")
+    p.send_signal(signal.SIGTERM)
+    t = time.monotonic()
+    assert p.wait(timeout=20) == 0
+    assert time.monotonic() - t < 10  # not the 60 s of the job
+    job = coord.job(jid)
+    assert (job.status, job.attempts, job.lease_owner, job.completed_token) == (
+        "queued", 0, None, None)
+    with coord.sessions() as s:
+        actions = list(s.scalars(select(AuditLog.action).where(
+            AuditLog.entity == "job", AuditLog.entity_id == str(jid)).order_by(AuditLog.id)))
+    assert actions == ["job.enqueue", "job.claim", "job.release"]
+    assert "not finished within the 0.5 s grace; release: released" in coord.worker_log("g1")
+
+
+def test_sigterm_finishes_a_short_job_first(coord: Coordinator) -> None:
+    p = coord.spawn_worker("g2")
+    coord.wait_alive("g2")
+    jid = coord.queue.enqueue("sleep", SleepJob(seconds=1.5).model_dump(mode="json"))
+    wait_until(lambda: f"job {jid} (sleep) attempt 1: start" in coord.worker_log("g2"), 15,
+               "g2 computing")
+    p.send_signal(signal.SIGTERM)
+    assert p.wait(timeout=20) == 0
+    job = coord.job(jid)
+    assert (job.status, job.attempts, job.completed_token) == ("done", 1, 1)
+
+
+def test_a_worker_whose_parent_dies_exits(coord: Coordinator) -> None:
+    """The local workers of a coordinator (``--parent-pid``) do not outlive it."""
+    launcher = subprocess.Popen(
+        [sys.executable, "-c", "import os, subprocess, sys, time\n"
+         "p = subprocess.Popen([sys.executable, '-m', 'ccert.workers.worker', '--connect', "
+         f"{coord.endpoint!r}, '--deployment', {DEPLOYMENT!r}, '--worker-id', 'orphan', "
+         "'--parent-pid', str(os.getpid())])\n"
+         "print(p.pid, flush=True)\n"
+         "time.sleep(120)\n"], stdout=subprocess.PIPE, cwd=REPO)
+    assert launcher.stdout is not None
+    child = int(launcher.stdout.readline())
+    try:
+        coord.wait_alive("orphan")
+        jid = coord.queue.enqueue("sleep", SleepJob(seconds=60).model_dump(mode="json"))
+        wait_until(lambda: coord.job(jid).lease_owner == "orphan", 15, "orphan holds the job")
+        launcher.kill()
+        launcher.wait(timeout=10)
+        # it notices, abandons the job (nobody to release it to) and exits; its token goes
+        wait_until(lambda: not Path(f"/proc/{child}").exists() or "Z" in Path(
+            f"/proc/{child}/stat").read_text().rsplit(")", 1)[1][:3], 10, "the orphan exits")
+        wait_until(lambda: coord.job(jid).status == "queued", 10, "its lease revoked")
+    finally:
+        launcher.kill()
+        try:
+            os.kill(child, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+
+
+def test_worker_client_config_from_a_file(tmp_path: Path) -> None:
+    """A client config file is the base; --connect overrides its endpoints and the retry
+    settings fill what it leaves unset."""
+    f = tmp_path / "w.json5"
+    f.write_text('{mode: "client", connect: {endpoints: ["tcp/10.0.0.1:7447"]},\n'
+                 ' scouting: {multicast: {enabled: false}}}')
+    cfg = client_config([], config_file=f)
+    assert json.loads(cfg.get_json("connect/endpoints")) == ["tcp/10.0.0.1:7447"]
+    assert json.loads(cfg.get_json("connect/exit_on_failure")) is False
+    cfg = client_config(["tcp/127.0.0.1:1"], config_file=f)
+    assert json.loads(cfg.get_json("connect/endpoints")) == ["tcp/127.0.0.1:1"]
+    (tmp_path / "none.json5").write_text('{mode: "client"}')
+    with pytest.raises(ValueError, match="no connect/endpoints"):
+        client_config([], config_file=tmp_path / "none.json5")

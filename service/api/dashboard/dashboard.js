@@ -5,10 +5,13 @@
   const API = "/api/v1";
   const TOKEN_KEY = "ccert.token";
   const POLL_MS = 3000;
+  const JOBS_POLL_MS = 2000;  // the jobs and workers panel
+  const JOBS_SHOWN = 15;
   const SVG_NS = "http://www.w3.org/2000/svg";
   const $ = (id) => document.getElementById(id);
 
-  const state = { selected: null, next: null, status: null, timer: null, busy: false };
+  const state = { selected: null, next: null, status: null, timer: null, busy: false,
+    jobsTimer: null, jobsBusy: false };
 
   // ------------------------------------------------------------------ helpers
   function el(tag, attrs, ...children) {
@@ -79,16 +82,20 @@
     $("app").hidden = false;
     $("logout").hidden = false;
     await refresh();
+    refreshJobs();
     startPolling();
   }
 
   function startPolling() {
     stopPolling();
     state.timer = setInterval(refresh, POLL_MS);
+    state.jobsTimer = setInterval(refreshJobs, JOBS_POLL_MS);
   }
   function stopPolling() {
     if (state.timer !== null) clearInterval(state.timer);
+    if (state.jobsTimer !== null) clearInterval(state.jobsTimer);
     state.timer = null;
+    state.jobsTimer = null;
   }
 
   function authFailed(e) {
@@ -143,6 +150,7 @@
     $("upload-reply").textContent = "";
     $("upload-status").textContent = "";
     refresh();
+    refreshJobs();
   }
 
   async function refreshDetail(id) {
@@ -232,6 +240,53 @@
     dl.appendChild(el("dd", {}, p ? p.status + " (attempts " + p.attempts + ")" +
       (p.error ? " — " + p.error : "") : "–"));
     box.appendChild(dl);
+  }
+
+  // the selected campaign's latest jobs and every worker (GET /jobs, GET /workers)
+  async function refreshJobs() {
+    const id = state.selected;
+    if (state.jobsBusy || !token() || id === null) return;
+    state.jobsBusy = true;
+    try {
+      const jobs = (await api("/jobs?campaign=" + id + "&limit=" + JOBS_SHOWN)).body;
+      const workers = (await api("/workers")).body;
+      if (state.selected !== id) return;  // another campaign was picked meanwhile
+      $("jobs-error").textContent = "";
+      renderJobTable(jobs);
+      renderWorkers(workers);
+    } catch (e) {
+      if (!authFailed(e)) $("jobs-error").textContent = e.message;
+    } finally {
+      state.jobsBusy = false;
+    }
+  }
+
+  function renderJobTable(out) {
+    const tb = clear($("jobs-table").tBodies[0]);
+    for (const j of out.jobs) {
+      tb.appendChild(el("tr", { "data-job": String(j.id) }, el("td", {}, j.id),
+        el("td", {}, j.kind), el("td", { class: "st-" + j.status }, j.status),
+        el("td", {}, j.attempts + "/" + j.max_attempts), el("td", {}, j.lease_owner || "–"),
+        el("td", {}, j.last_error || "")));
+    }
+    if (!out.jobs.length) {
+      tb.appendChild(el("tr", {}, el("td", { colspan: "6", class: "muted" }, "no jobs")));
+    }
+  }
+
+  function renderWorkers(out) {
+    const tb = clear($("workers-table").tBodies[0]);
+    for (const w of out.workers) {
+      tb.appendChild(el("tr", { "data-worker": w.id }, el("td", {}, w.id),
+        el("td", {}, w.status + (w.host ? " on " + w.host : "")),
+        el("td", {}, w.running_jobs.length ? w.running_jobs.join(", ") : "–"),
+        el("td", {}, w.jobs_done),
+        el("td", {}, w.last_seen_at ? new Date(w.last_seen_at).toLocaleTimeString() : "–")));
+    }
+    if (!out.workers.length) {
+      tb.appendChild(el("tr", {}, el("td", { colspan: "5", class: "muted" },
+        "no workers yet")));
+    }
   }
 
   // controller ids like "rho=(a,b)" give the 2-D certification map (Park Fig. 2.6)

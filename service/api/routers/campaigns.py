@@ -7,29 +7,20 @@ from typing import Annotated, Any
 from fastapi import APIRouter, Body, Header, Response
 from pydantic import BaseModel
 
-from ccert.service.campaigns import TestResultIn
+from ccert.schemas.api import (
+    CampaignCreated,
+    CampaignStatus,
+    CampaignSummary,
+    Decisions,
+    NextTest,
+)
+from ccert.schemas.test_upload import TestUpload
+from ccert.service.campaigns import TestResultIn, is_record_upload
 
-from ..deps import AnyRole, Service, Team
+from ..deps import AnyRole, CampaignId, Service, Team
 from .errors import AUTH, responses
 
 router = APIRouter(tags=["campaigns"])
-
-
-class CampaignCreated(BaseModel):
-    id: int
-    status: str
-    name: str
-    controllers: int
-
-
-class NextTest(BaseModel):
-    done: bool
-    controller: str | None
-    reason: str
-    score: int | None
-    index: int | None = None
-    predicted_b: float | None = None
-    ranked: list[dict[str, Any]] | None = None
 
 
 CAMPAIGN_BODY = Body(description="a campaign/1 spec (schemas/json/campaign.v1.json): plant, "
@@ -48,16 +39,18 @@ def create_campaign(spec: Annotated[dict[str, Any], CAMPAIGN_BODY], who: Team,
     return CampaignCreated(**service.create_campaign(spec, who.actor))
 
 
-@router.get("/campaigns", responses=responses(*AUTH), summary="list campaigns")
+@router.get("/campaigns", response_model=list[CampaignSummary], responses=responses(*AUTH),
+            summary="list campaigns")
 def list_campaigns(_who: AnyRole,
                    service: Service) -> list[dict[str, Any]]:
     return service.list_campaigns()
 
 
-@router.get("/campaigns/{campaign_id}", responses=responses(*AUTH, 404),
+@router.get("/campaigns/{campaign_id}", response_model=CampaignStatus,
+            responses=responses(*AUTH, 404),
             summary="status (precomputing | ready | done | failed), counts, band edges and "
             "probe points for building test results")
-def get_campaign(campaign_id: int, _who: AnyRole,
+def get_campaign(campaign_id: CampaignId, _who: AnyRole,
                  service: Service) -> dict[str, Any]:
     return service.status(campaign_id)
 
@@ -65,20 +58,54 @@ def get_campaign(campaign_id: int, _who: AnyRole,
 @router.get("/campaigns/{campaign_id}/next", response_model=NextTest,
             responses=responses(*AUTH, 404, 409, 503),
             summary="the proposed next test (engine.plan over the stored facts)")
-def next_test(campaign_id: int, who: AnyRole,
+def next_test(campaign_id: CampaignId, who: AnyRole,
               service: Service) -> NextTest:
     return NextTest(**service.next_test(campaign_id, who.actor))
 
 
+def _inline(model: type[BaseModel]) -> dict[str, Any]:
+    """A model's JSON Schema with its $defs inlined (an OpenAPI request body cannot carry
+    $defs of its own)."""
+    doc = model.model_json_schema()
+    defs = doc.pop("$defs", {})
+
+    def walk(x: Any) -> Any:
+        if isinstance(x, dict):
+            ref = x.get("$ref")
+            if isinstance(ref, str) and ref.startswith("#/$defs/"):
+                return walk(defs[ref.removeprefix("#/$defs/")])
+            return {k: walk(v) for k, v in x.items()}
+        if isinstance(x, list):
+            return [walk(v) for v in x]
+        return x
+
+    out: dict[str, Any] = walk(doc)
+    return out
+
+
+TESTS_BODY = {"requestBody": {"required": True, "content": {"application/json": {"schema": {
+    "oneOf": [_inline(TestResultIn), _inline(TestUpload)]}}}}}
+
+
 @router.post("/campaigns/{campaign_id}/tests", status_code=201,
-             responses={200: {"description": "the same result was uploaded before; the "
-                              "original is returned"},
+             responses={200: {"description": "the same result or record was uploaded before; "
+                              "the original is returned"},
+                        201: {"description": "bounds recorded (precomputed-bounds body)"},
+                        202: {"description": "raw record stored; its campaign.estimate job "
+                              "is queued: {test_id, job_id, status: estimating, sha256}"},
                         **responses(400, *AUTH, 404, 409, 413, 422, 503)},
-             summary="record a test result (idempotent on its content and Idempotency-Key)")
-def record_test(campaign_id: int, body: TestResultIn, response: Response, who: Team,
-                service: Service,
+             openapi_extra=TESTS_BODY,
+             summary="record a test: precomputed bounds (TestResultIn, 201) or a raw test "
+             "record with its priors (test-upload/1, 202 with the estimate job); idempotent "
+             "on the content and on Idempotency-Key")
+def record_test(campaign_id: CampaignId, body: Annotated[dict[str, Any], Body()],
+                response: Response, who: Team, service: Service,
                 idempotency_key: Annotated[str | None, Header(max_length=200)] = None
                 ) -> dict[str, Any]:
+    if is_record_upload(body):
+        out, new = service.upload_record(campaign_id, body, who.actor, idempotency_key)
+        response.status_code = 202 if new else 200
+        return out
     out, new = service.record_test(campaign_id, body, who.actor,
                                    idempotency_key)
     if not new:
@@ -86,16 +113,33 @@ def record_test(campaign_id: int, body: TestResultIn, response: Response, who: T
     return out
 
 
-@router.get("/campaigns/{campaign_id}/decisions", responses=responses(*AUTH, 404),
+@router.get("/campaigns/{campaign_id}/tests", responses=responses(*AUTH, 404),
+            summary="the campaign's tests: controller, sha256, status (estimating | done | "
+            "failed), bounds and their kind when done")
+def list_tests(campaign_id: CampaignId, _who: AnyRole, service: Service) -> dict[str, Any]:
+    return service.tests(campaign_id)
+
+
+@router.get("/campaigns/{campaign_id}/tests/{test_id:path}", responses=responses(*AUTH, 404),
+            summary="one test (by test id, e.g. T3:C7, or test record id): its estimate, "
+            "bounds and kind, warnings, and the estimate job's status and error")
+def get_test(campaign_id: CampaignId, test_id: str, _who: AnyRole,
+             service: Service) -> dict[str, Any]:
+    return service.test(campaign_id, test_id)
+
+
+@router.get("/campaigns/{campaign_id}/decisions", response_model=Decisions,
+            responses=responses(*AUTH, 404),
             summary="status and evidence per controller")
-def decisions(campaign_id: int, _who: AnyRole,
+def decisions(campaign_id: CampaignId, _who: AnyRole,
               service: Service) -> dict[str, Any]:
     return service.decisions(campaign_id)
 
 
 @router.get("/campaigns/{campaign_id}/certificate", responses=responses(*AUTH, 404, 409, 503),
-            summary="the certificate (ccert verify recomputes it); needs tests of kind "
-            "exact with evidence.truth")
-def certificate(campaign_id: int, who: AnyRole,
+            summary="the certificate (ccert verify recomputes it); needs every test to be "
+            "an uploaded raw record (verify re-runs its estimate) or of kind exact with "
+            "evidence.truth")
+def certificate(campaign_id: CampaignId, who: AnyRole,
                 service: Service) -> dict[str, Any]:
     return service.certificate(campaign_id, who.actor)

@@ -7,6 +7,8 @@ from typing import Literal
 from fastapi import APIRouter
 from pydantic import BaseModel, ConfigDict, Field
 
+from ccert.schemas.api import TokenCreated
+
 from ..deps import Admin, Service
 from .errors import AUTH, responses
 
@@ -20,15 +22,8 @@ class TokenIn(BaseModel):
     label: str | None = Field(default=None, max_length=200)
 
 
-class TokenOut(BaseModel):
-    id: int
-    role: str
-    label: str | None
-    token: str = Field(description="shown once; only its hash is stored")
-
-
-@router.post("/tokens", status_code=201, response_model=TokenOut,
+@router.post("/tokens", status_code=201, response_model=TokenCreated,
              responses=responses(400, *AUTH, 413, 422), summary="create an API token (admin)")
 def create_token(body: TokenIn, who: Admin,
-                 service: Service) -> TokenOut:
-    return TokenOut(**service.create_token(body.role, body.label, who.actor))
+                 service: Service) -> TokenCreated:
+    return TokenCreated(**service.create_token(body.role, body.label, who.actor))
