@@ -1,7 +1,9 @@
 """The ``ccert`` command line.
 
 Every user-facing failure is one line on stderr and a non-zero exit:
-2 for bad input, 3 for a numerical failure, 1 for anything unexpected.
+2 for bad input, 3 for a numerical failure, 1 for anything unexpected;
+the HTTP client commands (``ccert campaign``) also exit 2 when the coordinator refuses a
+request (4xx), 5 when it cannot be reached or fails, 6 when a wait times out.
 No traceback reaches the user (set CCERT_DEBUG=1 to see one).
 """
 
@@ -15,6 +17,7 @@ import sys
 from collections.abc import Callable, Sequence
 from typing import Any
 
+from ccert.client import ClientError
 from ccert.schemas.io import SchemaError, load_controller_set, load_system
 from ccert.workers.hinf import NumericalError
 from ccert.workers.lti import IncompatibleSystemsError
@@ -25,6 +28,7 @@ from ccert.workers.lti import IncompatibleSystemsError
 # output) and optionally human(out) -> None (the plain-text output).
 def _command_modules() -> list[Any]:
     from ccert import (
+        cmd_campaign,
         cmd_certify,
         cmd_db,
         cmd_demo,
@@ -32,9 +36,13 @@ def _command_modules() -> list[Any]:
         cmd_report,
         cmd_scale,
         cmd_serve,
+        cmd_site,
+        cmd_token,
+        cmd_worker,
     )
 
-    return [cmd_certify, cmd_estimate, cmd_scale, cmd_report, cmd_db, cmd_serve, cmd_demo]
+    return [cmd_certify, cmd_estimate, cmd_scale, cmd_report, cmd_db, cmd_serve, cmd_demo,
+            cmd_campaign, cmd_token, cmd_worker, cmd_site]
 
 EXIT_BAD_INPUT = 2
 EXIT_NUMERICAL = 3
@@ -53,7 +61,8 @@ def cmd_margin(args: argparse.Namespace) -> dict[str, Any]:
     C = load_system(args.controller)
     r = b_margin(P, C)
     return {"b": r.b, "stable": r.stable, "omega_peak": _num(r.omega_peak),
-            "b_lower": r.b_lower, "bound": r.bound_kind}
+            "b_lower": r.b_lower, "bound": r.bound_kind,
+            "stability_ambiguous": r.stability.ambiguous}
 
 
 def cmd_nugap(args: argparse.Namespace) -> dict[str, Any]:
@@ -108,8 +117,14 @@ def _print_human(args: argparse.Namespace, out: dict[str, Any]) -> None:
     command = args.command
     if command == "margin":
         state = "stable" if out["stable"] else "NOT stable (b = 0)"
+        if out.get("stability_ambiguous"):
+            state = ("NOT shown stable (b = 0): a closed-loop pole lies within rounding of "
+                     "the stability boundary")
         peak = "ω = ∞" if out["omega_peak"] is None else f"ω = {out['omega_peak']:.6g} rad/s"
         print(f"b(P,C) = {out['b']:.6f}  ({state}; peak of ‖T‖ at {peak}; exact)")
+        if out["stable"] and out["b_lower"] < out["b"] * (1 - 1e-3):
+            print(f"guaranteed: b(P,C) ≥ {out['b_lower']:.6f} (the H∞ norm's upper bound "
+                  "could not be certified tighter)")
     elif command == "nugap":
         peak = "ω = ∞" if out["omega_peak"] is None else f"ω = {out['omega_peak']:.6g} rad/s"
         print(f"δν = {out['nugap']:.6f}  (exact)")
@@ -163,6 +178,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         return _fail(str(exc), EXIT_BAD_INPUT)
     except NumericalError as exc:
         return _fail(f"numerical failure: {exc}", EXIT_NUMERICAL)
+    except ClientError as exc:  # the coordinator refused, failed or did not answer
+        return _fail(str(exc), exc.exit_code)
     except KeyboardInterrupt:
         return _fail("interrupted", 130)
     except Exception as exc:

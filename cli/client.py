@@ -1,31 +1,79 @@
 """``ccert.client.Client(url, token)``: a small HTTP client of the coordinator API for
-test-team scripts (campaigns, next, upload, wait, decisions, certificate).
+test-team scripts (campaigns, next, upload, wait, decisions, jobs, workers, certificate).
 
-Errors from the API raise :class:`ApiError` with the status and the server's one-line
-message.
+Failures raise :class:`ClientError` subclasses with a one-line message: :class:`ApiError`
+(the server refused: its status and one-line ``error``), :class:`Unreachable` (no answer)
+and :class:`WaitTimeout`.  ``exit_code`` is what the ``ccert`` CLI exits with for each.
+The older methods return the decoded JSON; the inspection methods return the typed models
+of :mod:`ccert.schemas.api`.  httpx is imported on first use, so importing this module
+(the CLI does, for the error types) stays cheap.
 """
 
 from __future__ import annotations
 
 import time
-from typing import Any
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Any, TypeVar
 
-import httpx
+from pydantic import BaseModel, ValidationError
+
+from ccert.schemas.api import CampaignCreated, Decisions, JobList, WorkerList
+from ccert.schemas.io import format_validation_error
+
+if TYPE_CHECKING:
+    import httpx
+
+    from ccert.schemas.report import ReportData
+
+M = TypeVar("M", bound=BaseModel)
+
+EXIT_REFUSED = 2  # a 4xx: bad input, unknown id, wrong token or role, wrong state
+EXIT_UNAVAILABLE = 5  # no answer, or the server failed (5xx)
+EXIT_TIMEOUT = 6  # a wait ran out of time
 
 
-class ApiError(RuntimeError):
+class ClientError(RuntimeError):
+    """A failed call to the coordinator; ``str()`` is one line."""
+
+    exit_code = EXIT_UNAVAILABLE
+
+    def __init__(self, message: str) -> None:
+        super().__init__(message)
+        self.message = message
+
+
+class ApiError(ClientError):
+    """The server answered with an error: ``status`` and its one-line ``message``."""
+
     def __init__(self, status: int, message: str) -> None:
         super().__init__(f"HTTP {status}: {message}")
         self.status, self.message = status, message
+        self.exit_code = EXIT_REFUSED if 400 <= status < 500 else EXIT_UNAVAILABLE
+
+
+class Unreachable(ClientError):
+    """No HTTP answer (connection refused, DNS, timeout) or an answer that is not JSON."""
+
+
+class WaitTimeout(ClientError, TimeoutError):
+    exit_code = EXIT_TIMEOUT
+
+
+def _first_line(text: str) -> str:
+    lines = text.strip().splitlines()
+    return lines[0][:300] if lines else ""
 
 
 class Client:
     def __init__(self, url: str, token: str, *, timeout: float = 120.0) -> None:
+        import httpx
+
         base = url.rstrip("/")
         if not base.endswith("/api/v1"):
             base += "/api/v1"
-        self._http = httpx.Client(base_url=base, timeout=timeout,
-                                  headers={"Authorization": f"Bearer {token}"})
+        self.base_url = base
+        self._http: httpx.Client = httpx.Client(
+            base_url=base, timeout=timeout, headers={"Authorization": f"Bearer {token}"})
 
     def __enter__(self) -> Client:
         return self
@@ -37,17 +85,52 @@ class Client:
         self._http.close()
 
     def _call(self, method: str, path: str, **kw: Any) -> Any:
-        r = self._http.request(method, path, **kw)
+        import httpx
+
+        try:
+            r = self._http.request(method, path, **kw)
+        except httpx.TimeoutException:
+            raise Unreachable(f"{method} {self.base_url}{path}: no answer within "
+                              f"{self._http.timeout.read} s") from None
+        except httpx.TransportError as exc:
+            why = _first_line(str(exc)) or type(exc).__name__
+            raise Unreachable(f"cannot reach the coordinator at {self.base_url}: {why}"
+                              ) from None
         if r.status_code >= 400:
             try:
-                msg = str(r.json().get("error", r.text))
+                body = r.json()
+                msg = str(body.get("error", r.text)) if isinstance(body, dict) else r.text
             except ValueError:
                 msg = r.text
-            raise ApiError(r.status_code, msg)
-        return r.json()
+            raise ApiError(r.status_code, _first_line(msg) or r.reason_phrase)
+        try:
+            return r.json()
+        except ValueError:
+            raise Unreachable(f"{method} {self.base_url}{path}: the reply is not JSON "
+                              f"(HTTP {r.status_code}): is this a ccert coordinator?") from None
+
+    def _typed(self, model: type[M], path: str, params: dict[str, Any] | None = None) -> M:
+        data = self._call("GET", path, params={k: v for k, v in (params or {}).items()
+                                               if v is not None})
+        return self._model(model, data, f"GET {path}")
+
+    @staticmethod
+    def _model(model: type[M], data: Any, what: str) -> M:
+        try:
+            return model.model_validate(data)
+        except ValidationError as exc:
+            raise Unreachable(format_validation_error(exc, f"{what}: unexpected reply")
+                              ) from None
+
+    # ------------------------------------------------------------------ campaigns
 
     def create_campaign(self, spec: dict[str, Any]) -> int:
         return int(self._call("POST", "/campaigns", json=spec)["id"])
+
+    def create(self, spec: dict[str, Any]) -> CampaignCreated:
+        """Create a campaign; the whole typed reply (``create_campaign`` gives the id)."""
+        return self._model(CampaignCreated, self._call("POST", "/campaigns", json=spec),
+                           "POST /campaigns")
 
     def campaigns(self) -> list[dict[str, Any]]:
         return list(self._call("GET", "/campaigns"))
@@ -58,15 +141,28 @@ class Client:
     def wait_ready(self, campaign_id: int, timeout: float = 300.0,
                    poll: float = 0.2) -> dict[str, Any]:
         """Poll until the precomputation is over; raises ApiError if it failed."""
+        return self._wait(campaign_id, lambda s: s != "precomputing", "still precomputing",
+                          timeout, poll)
+
+    def wait_done(self, campaign_id: int, timeout: float = 300.0,
+                  poll: float = 0.5) -> dict[str, Any]:
+        """Poll until every controller is decided (someone else uploads the tests)."""
+        return self._wait(campaign_id, lambda s: s == "done", "not done", timeout, poll)
+
+    def _wait(self, campaign_id: int, ok: Callable[[str], bool], what: str, timeout: float,
+              poll: float) -> dict[str, Any]:
         deadline = time.monotonic() + timeout
         while True:
             st = self.status(campaign_id)
             if st["status"] == "failed":
-                raise ApiError(409, f"campaign {campaign_id} failed: {st['precompute']}")
-            if st["status"] != "precomputing":
+                pre = st.get("precompute") or {}
+                raise ApiError(409, f"campaign {campaign_id} failed: "
+                               f"{pre.get('error') or pre}")
+            if ok(st["status"]):
                 return st
             if time.monotonic() > deadline:
-                raise TimeoutError(f"campaign {campaign_id} still precomputing")
+                raise WaitTimeout(f"campaign {campaign_id} {what} after {timeout:g} s "
+                                  f"(status {st['status']})")
             time.sleep(poll)
 
     def next(self, campaign_id: int) -> dict[str, Any]:
@@ -78,11 +174,70 @@ class Client:
         return dict(self._call("POST", f"/campaigns/{campaign_id}/tests", json=result,
                                headers=headers))
 
+    # ------------------------------------------------------------------ raw test records
+
+    def upload_record(self, campaign_id: int, upload: dict[str, Any],
+                      idempotency_key: str | None = None) -> dict[str, Any]:
+        """Upload a raw test record with its priors (a ``test-upload/1`` body, e.g. from
+        :func:`ccert.schemas.test_upload.make_upload`).  The coordinator stores it and queues
+        its estimate: ``{test_id, job_id, status: "estimating", sha256, duplicate}`` (a repeat
+        returns the original test and job); follow it with :meth:`test` / :meth:`wait_test`."""
+        if "record" not in upload:
+            raise ValueError("upload_record needs a test-upload/1 body with a 'record'")
+        return self.upload(campaign_id, upload, idempotency_key)
+
+    def tests(self, campaign_id: int) -> dict[str, Any]:
+        """The campaign's tests: status (estimating | done | failed), bounds when done."""
+        return dict(self._call("GET", f"/campaigns/{campaign_id}/tests"))
+
+    def test(self, campaign_id: int, test_id: str) -> dict[str, Any]:
+        """One test: its estimate, bounds and kind, warnings, the estimate job."""
+        from urllib.parse import quote
+
+        return dict(self._call("GET", f"/campaigns/{campaign_id}/tests/"
+                                      f"{quote(str(test_id), safe='')}"))
+
+    def wait_test(self, campaign_id: int, test_id: str, timeout: float = 300.0,
+                  poll: float = 0.2) -> dict[str, Any]:
+        """Poll until the test's estimate is done or failed."""
+        deadline = time.monotonic() + timeout
+        while True:
+            t = self.test(campaign_id, test_id)
+            if t["status"] != "estimating":
+                return t
+            if time.monotonic() > deadline:
+                raise WaitTimeout(f"test {test_id} of campaign {campaign_id} still estimating "
+                                  f"after {timeout:g} s")
+            time.sleep(poll)
+
     def decisions(self, campaign_id: int) -> dict[str, Any]:
         return dict(self._call("GET", f"/campaigns/{campaign_id}/decisions"))
 
+    def controllers(self, campaign_id: int, status: str | None = None) -> Decisions:
+        """Status and evidence per controller; ``status`` certified | rejected | undecided."""
+        return self._typed(Decisions, f"/campaigns/{campaign_id}/controllers",
+                           {"status": status})
+
     def certificate(self, campaign_id: int) -> dict[str, Any]:
         return dict(self._call("GET", f"/campaigns/{campaign_id}/certificate"))
+
+    def report_data(self, campaign_id: int, max_gap: int | None = None) -> ReportData:
+        """Everything the campaign report draws (``report-data/1``, schemas/report.py)."""
+        from ccert.schemas.report import ReportData
+
+        return self._typed(ReportData, f"/campaigns/{campaign_id}/report-data",
+                           {"max_gap": max_gap})
+
+    # ------------------------------------------------------------------ jobs, workers
+
+    def jobs(self, campaign: int | None = None, status: str | None = None,
+             kind: str | None = None, limit: int | None = None) -> JobList:
+        """Jobs newest first (the server's default limit 100, at most 1000)."""
+        return self._typed(JobList, "/jobs", {"campaign": campaign, "status": status,
+                                              "kind": kind, "limit": limit})
+
+    def workers(self) -> WorkerList:
+        return self._typed(WorkerList, "/workers")
 
 
 def upload_body(fact: Any, frf: Any | None = None,

@@ -1,6 +1,6 @@
 """``ccert demo``: the whole system end to end on one machine, in one command.
 
-    ccert demo [--json] [--campaign FILE --truth FILE] [--alpha A] [--out DIR] [--keep]
+    ccert demo [--json] [--campaign FILE [--truth FILE]] [--alpha A] [--out DIR] [--keep]
                [--workers N]
 
 It starts the embedded coordinator (SQLite in a temporary directory, migrations applied,
@@ -15,9 +15,16 @@ for the next test, simulates it against the truth plant (``TruthLab``), uploads 
 result, and repeats until the campaign is done.  It ends with a summary, the report
 directory and the result of verifying the certificate fetched from the API.
 
-The report is regenerated offline (``run_campaign`` on the same campaign, α and truth);
-its decisions are compared with the API's (``offline_match``).  Default: Park's SISO
-campaign (examples/park_siso_campaign.json) at α = 0.3 with its truth plant.
+The report is drawn from the coordinator's stored facts of the campaign just run
+(``GET /campaigns/{id}/report-data``, the same document ``ccert report ID`` renders):
+report.html, report.pdf and the PNGs in ``--out``, with the certificate beside them.  As a
+cross-check of the service (not used by the report) the same campaign is also run offline
+(``run_campaign``) and its decisions compared with the API's (``offline_match``; skip it with
+``--no-offline-check``).
+Default: Park's SISO campaign (examples/park_siso_campaign.json) at α = 0.3 with its truth
+plant.  ``--campaign FILE`` without ``--truth`` takes the truth from ``FILE``'s sibling
+``<stem>.truth.yaml`` (or ``.yml``/``.json``) when there is one (examples/f100.yaml,
+examples/regan_2x2.yaml); a ``kcell-campaign/1`` file runs its finite grid.
 """
 
 from __future__ import annotations
@@ -68,6 +75,9 @@ def register(sub: Any) -> None:
     d.add_argument("--workers", type=int, default=DEFAULT_WORKERS, metavar="N",
                    help="local Zenoh worker processes that run the campaign jobs (0: the "
                    f"embedded executor in-process; default {DEFAULT_WORKERS})")
+    d.add_argument("--no-offline-check", dest="offline_check", action="store_false",
+                   help="skip the cross-check of the API's decisions against an offline run "
+                   "of the same campaign (offline_match)")
     d.add_argument("--json", action="store_true")
     d.set_defaults(func=cmd_demo, human=print_demo)
 
@@ -82,9 +92,24 @@ def _examples_dir() -> Path:
     raise SchemaError(f"cannot find examples/{DEFAULT_CAMPAIGN}; pass --campaign and --truth")
 
 
+TRUTH_SUFFIXES = (".yaml", ".yml", ".json")
+
+
+def sibling_truth(campaign: str | Path) -> Path | None:
+    """``<stem>.truth.yaml`` (or .yml/.json) beside a campaign file, if there is one."""
+    p = Path(campaign)
+    for suffix in TRUTH_SUFFIXES:
+        q = p.with_name(f"{p.stem}.truth{suffix}")
+        if q.is_file():
+            return q
+    return None
+
+
 def _inputs(args: argparse.Namespace
             ) -> tuple[str, dict[str, Any], Any, Any, dict[str, Any]]:
     """(campaign path, its data with α applied, the Campaign, truth system, truth doc)."""
+    from ccert.schemas.kcell import is_kcell_document
+
     if args.campaign is None:
         if args.truth is not None:
             raise SchemaError("--truth needs --campaign")
@@ -92,10 +117,20 @@ def _inputs(args: argparse.Namespace
         cpath, tpath = str(ex / DEFAULT_CAMPAIGN), str(ex / DEFAULT_TRUTH)
         alpha: float | None = DEFAULT_ALPHA if args.alpha is None else args.alpha
     else:
-        if args.truth is None:
-            raise SchemaError("--campaign needs --truth (the plant standing in for the lab)")
-        cpath, tpath, alpha = args.campaign, args.truth, args.alpha
+        cpath, alpha = args.campaign, args.alpha
+        if args.truth is not None:
+            tpath = args.truth
+        else:
+            found = sibling_truth(cpath)
+            if found is None:
+                raise SchemaError(f"--campaign needs --truth (the plant standing in for the "
+                                  f"lab), or a {Path(cpath).stem}.truth.yaml beside {cpath}")
+            tpath = str(found)
     data = read_document(cpath)
+    if is_kcell_document(data):  # the finite grid of a k-cell campaign
+        from ccert.schemas.kcell import parse_kcell_campaign
+
+        data = parse_kcell_campaign(data, cpath).campaign.model_dump(mode="json")
     if not isinstance(data, dict):
         raise SchemaError(f"{cpath}: a campaign must be a JSON object")
     if alpha is not None:
@@ -252,8 +287,7 @@ def _run(args: argparse.Namespace, show: bool) -> dict[str, Any]:
     from ccert.service.api import create_app
     from ccert.service.api.server import ThreadedServer
     from ccert.service.certificate import verify_certificate
-    from ccert.service.report import write_report
-    from ccert.service.runner import CampaignError, run_campaign
+    from ccert.service.report import render_report
 
     cpath, data, campaign, truth, truth_doc = _inputs(args)
     t0 = time.monotonic()
@@ -296,27 +330,26 @@ def _run(args: argparse.Namespace, show: bool) -> dict[str, Any]:
                 prog.line(f"  precompute done in {pre_s:.1f} s by {by}: jobs {st['jobs']}")
                 tests = _lab_loop(c, cid, st, campaign, truth, truth_doc, prog)
                 st = c.status(cid)
-                decisions = c.decisions(cid)
                 cert = c.certificate(cid)
-            prog.line(f"  campaign {st['status']} after {len(tests)} tests; "
-                      "verifying the certificate")
-            rep = verify_certificate(cert)
-            prog.phase("report (regenerated offline from the same inputs)", None)
-            try:
-                run = run_campaign(campaign, truth, n_bands=settings.n_bands)
-            except CampaignError as exc:
-                raise SchemaError(f"{cpath}: {exc}") from None
+                prog.line(f"  campaign {st['status']} after {len(tests)} tests; "
+                          "verifying the certificate")
+                rep = verify_certificate(cert)
+                prog.phase("report (from the coordinator's report-data)", None)
+                report_data = c.report_data(cid)
+                decisions = c.decisions(cid)
             out_dir = Path(args.out)
             try:
-                report = write_report(run, campaign, out_dir)
+                files = render_report(report_data, out_dir)
                 (out_dir / "certificate.json").write_text(
                     json.dumps(cert, indent=1, ensure_ascii=False) + "\n")
             except OSError as exc:
                 raise SchemaError(f"{args.out}: cannot write the report: {exc.strerror}"
                                   ) from None
-        off = run.summary()
-        api_by = {s: sorted(d["controller"] for d in decisions["controllers"]
-                            if d["outcome"] == s) for s in ("certified", "rejected")}
+            offline_match = None
+            if args.offline_check:
+                prog.phase("cross-check: the same campaign offline (run_campaign)", None)
+                offline_match = _offline_match(campaign, truth, settings.n_bands, decisions,
+                                               [t["controller"] for t in tests], cpath)
         counts = st["counts"]
         out: dict[str, Any] = {
             "campaign": campaign.name or cpath, "campaign_id": cid,
@@ -326,13 +359,13 @@ def _run(args: argparse.Namespace, show: bool) -> dict[str, Any]:
             "undecided": counts["undecided"], "status": st["status"],
             "tested": [t["controller"] for t in tests],
             "verified": rep.ok, "checked": rep.checked, "verify_failures": rep.failures[:20],
-            "report": str(report.resolve()), "certificate": str(
+            "report": str(files.html.resolve()), "pdf": str(files.pdf.resolve()),
+            "pdf_pages": files.pdf_pages, "certificate": str(
                 (out_dir / "certificate.json").resolve()),
-            "report_source": "regenerated offline (run_campaign) from the same campaign, "
-                             "alpha and truth",
-            "offline_match": (api_by["certified"] == sorted(off["certified"])
-                              and api_by["rejected"] == sorted(off["rejected"])
-                              and [t["controller"] for t in tests] == off["tested"]),
+            "report_source": f"the coordinator's stored facts: GET /api/v1/campaigns/{cid}"
+                             "/report-data",
+            "report_counts": report_data.counts.model_dump(),
+            "offline_match": offline_match,
             "executor": executor, "precompute_seconds": round(pre_s, 2),
             "jobs_by_worker": st.get("completed_by", {}),
             "seconds": round(time.monotonic() - t0, 2),
@@ -350,6 +383,22 @@ def _run(args: argparse.Namespace, show: bool) -> dict[str, Any]:
             server.stop()
         if not keep_dir:
             shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _offline_match(campaign: Any, truth: Any, n_bands: int, decisions: dict[str, Any],
+                   tested: list[str], cpath: str) -> bool:
+    """Do the API's decisions and tests equal an offline ``run_campaign`` of the same inputs?
+    (A cross-check of the service; the report does not use the offline run.)"""
+    from ccert.service.runner import CampaignError, run_campaign
+
+    try:
+        off = run_campaign(campaign, truth, n_bands=n_bands).summary()
+    except CampaignError as exc:
+        raise SchemaError(f"{cpath}: {exc}") from None
+    api_by = {s: sorted(d["controller"] for d in decisions["controllers"]
+                        if d["outcome"] == s) for s in ("certified", "rejected")}
+    return (api_by["certified"] == sorted(off["certified"])
+            and api_by["rejected"] == sorted(off["rejected"]) and tested == off["tested"])
 
 
 def _precomputed_by(st: dict[str, Any]) -> str:
@@ -425,7 +474,8 @@ def print_demo(out: dict[str, Any]) -> None:
         ("campaign status", str(out["status"])),
         ("jobs", str(out["executor"])),
         ("jobs completed by", _jobs_text(out.get("jobs_by_worker", {}))),
-        ("same decisions as offline run", "yes" if out["offline_match"] else "NO"),
+        ("same decisions as offline run", {True: "yes", False: "NO", None: "not checked"}[
+            out["offline_match"]]),
         ("time", f"{out['seconds']:.1f} s"),
     ]
     for k, v in rows:
@@ -433,7 +483,8 @@ def print_demo(out: dict[str, Any]) -> None:
     table.show_header = False
     Console(soft_wrap=True).print(table)
     print(f"tested: {', '.join(out['tested']) or 'none'}")
-    print(f"report: {out['report']}  ({out['report_source']})")
+    print(f"report: {out['report']}  (from {out['report_source']})")
+    print(f"PDF: {out['pdf']} ({out['pdf_pages']} pages)")
     print(f"certificate: {out['certificate']}")
     show: Callable[[str], None] = print
     if out["verified"]:

@@ -2,15 +2,26 @@
 
 Run ``python examples/generate.py`` to regenerate; the outputs are
 committed.  Values are transcribed from ../shared/seeds/003 (Park 2008):
-§2.6.1 (2.17)–(2.19), §3.5, Appendix 2.9.1–2.9.2.
+§2.6.1 (2.17)–(2.19), §2.7.2, §3.5, Appendix 2.9.1–2.9.2, and from
+../shared/seeds/000 (Regan 2022): Table 2.2 and Table 4.2 (§2.4, §4.5).
+
+``main(out)`` writes into another directory (tests/test_examples.py regenerates
+into a temporary one and compares); ``f100_scaling`` skips the ~30 s diagonal
+scaling optimization by passing the weights.
 """
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
+import sys
+import tempfile
 from pathlib import Path
+from typing import Any
 
 import numpy as np
+import yaml
 
 HERE = Path(__file__).resolve().parent
 
@@ -59,12 +70,12 @@ def park_siso_controller(rho1: float, rho2: float) -> dict[str, object]:
             "name": f"rho=({rho1:g},{rho2:g})"}
 
 
-def park_siso_grid() -> list[dict[str, object]]:
+def park_siso_grid(out: Path = HERE) -> list[dict[str, object]]:
     """Grid points of Park (2.17) that stabilize P̂ (checked with ccert's exact margin)."""
     from ccert.schemas.io import load_system, parse_system
     from ccert.workers.margin import b_margin
 
-    model = load_system(HERE / "park_siso_plant_model.json")
+    model = load_system(out / "park_siso_plant_model.json")
     out = []
     for r1 in np.round(np.arange(-0.625, 2.2, 0.25), 4):
         for r2 in np.round(np.arange(-0.75, 0.76, 0.25), 4):
@@ -88,11 +99,27 @@ def f100_family(span: float = 0.3, points: int = 9) -> list[dict[str, object]]:
     return out
 
 
+OUT = HERE
+
+
 def write(name: str, obj: object) -> None:
-    (HERE / name).write_text(json.dumps(obj, indent=1) + "\n")
+    (OUT / name).write_text(json.dumps(obj, indent=1) + "\n")
 
 
-def main() -> None:
+def write_yaml(name: str, obj: object, header: str) -> None:
+    """YAML with a comment header (what the file is, its sources and assumptions)."""
+    lines = "".join(f"# {x}".rstrip() + "\n" for x in header.strip().splitlines())
+    obj = json.loads(json.dumps(obj, default=float))  # plain floats (no numpy scalars)
+    body = yaml.safe_dump(obj, sort_keys=False, default_flow_style=None, allow_unicode=True,
+                          width=100)
+    (OUT / name).write_text(lines + body)
+
+
+def main(out: Path = HERE, *, f100_scaling: tuple[list[float], list[float]] | None = None
+         ) -> None:
+    global OUT
+    OUT = Path(out)
+    OUT.mkdir(parents=True, exist_ok=True)
     # Park §2.6.1
     write("park_siso_plant_true.json", {
         "type": "tf", "name": "P(z), Park (2.18)", "dt": 1.0,
@@ -104,11 +131,11 @@ def main() -> None:
     # Park §2.6.1 publishes no grid: we use ρ₁ ∈ {−0.625, −0.375, …, 2.125} (12 values,
     # avoiding ρ₁ = 0 where every ρ₂ gives C = 0), ρ₂ ∈ {−0.75, −0.5, …, 0.75} (7 values)
     # and keep the 73 points whose loop with P̂ is stable (Park: 74 points).
-    siso = park_siso_grid()
+    siso = park_siso_grid(OUT)
     write("park_siso_controllers.json", {"controllers": siso})
     write("park_siso_campaign.json", {
         "name": "Park §2.6.1 SISO example", "plant": json.loads(
-            (HERE / "park_siso_plant_model.json").read_text()),
+            (OUT / "park_siso_plant_model.json").read_text()),
         "controllers": siso, "alpha": 0.0, "strategy": "ccert"})
     # Park §3.5
     write("park_mimo_plant.json", {
@@ -152,7 +179,230 @@ def main() -> None:
             {"gain": "kp", "entry": [0, 0], "span": 0.3, "points": 9},
             {"gain": "ki", "entry": [1, 1], "span": 0.3, "points": 9}]},
         "alpha": 0.0, "strategy": "ccert", "scaling": "diagonal"})
+    f100_yaml(model, f100_scaling)
+    park_infinite()
+    regan_2x2()
+    park_siso_record()
+
+
+# --------------------------------------------------------------------------- F100 (YAML)
+
+
+def f100_yaml(model: dict[str, Any], scaling: tuple[list[float], list[float]] | None) -> None:
+    """examples/f100.yaml: Park's 81 F100 controllers at α = 0.02 with the scaling fixed.
+
+    The campaign format holds systems, not file references, so the 2-state model is
+    embedded (it is f100_plant_model_2state.json); the truth (the full 4-state model,
+    f100_plant.json) is f100.truth.yaml beside it, where ``ccert demo --campaign`` finds
+    it.  The constant diagonal scaling is the one ``scaling: diagonal`` optimizes on the
+    model (as f100_campaign.json asks), computed once here and stored, as a site would;
+    this saves the coordinator's precompute about 30 s.
+    """
+    from ccert.schemas.io import parse_campaign
+    from ccert.workers.jobs import resolve_scaling
+
+    family = {"family": "pi", "kp": F100_KP, "ki": F100_KI, "vary": [
+        {"gain": "kp", "entry": [0, 0], "span": 0.3, "points": 9},
+        {"gain": "ki", "entry": [1, 1], "span": 0.3, "points": 9}]}
+    spec: dict[str, Any] = {
+        "name": "F100 (Park §2.6.2, App. 2.9): 81 PI controllers, ±30 % on K_P(1,1) and "
+                "K_I(2,2), 2-state model, fixed diagonal scaling, α = 0.02",
+        "plant": model, "controllers": family, "alpha": 0.02, "strategy": "ccert"}
+    if scaling is None:
+        c = parse_campaign({**spec, "scaling": "diagonal"}, "f100")
+        ctrls = [e.system.to_state_space() for e in c.controller_set().controllers]
+        W_i, W_o, _how = resolve_scaling(c, c.plant.to_state_space(), ctrls)  # type: ignore[union-attr]
+        assert W_i is not None and W_o is not None
+        scaling = ([float(x) for x in np.diag(W_i)], [float(x) for x in np.diag(W_o)])
+    spec["scaling"] = {"W_i": list(scaling[0]), "W_o": list(scaling[1])}
+    write_yaml("f100.yaml", spec, """
+F100 engine campaign, campaign/1 (Park 2008 §2.6.2, Appendix 2.9.1-2.9.2).
+Plant model P̂: the 2-state balanced truncation of the full model (= f100_plant_model_2state.json).
+Controllers: C(s) = K_P + K_I/s, Park's gains with K_P(1,1) and K_I(2,2) varied by ±30 % on a
+9 x 9 grid (81 controllers, ids kp11x…,ki22x…).
+Truth for simulated tests: f100.truth.yaml (the full 4-state model, = f100_plant.json);
+`ccert demo --campaign examples/f100.yaml` finds it beside this file.
+Scaling: the constant diagonal W_i, W_o that `scaling: diagonal` optimizes on the model,
+computed once by examples/generate.py and fixed here (saves ~30 s of precompute).
+α = 0.02: Park's α = 0.2 results are out of reach with the published data (DESIGN §5); with
+this scaling the truth margins are ≈ 0.04.
+Generated by examples/generate.py; do not edit by hand.""")
+    write_yaml("f100.truth.yaml", json.loads((OUT / "f100_plant.json").read_text()), """
+The truth plant of examples/f100.yaml: the full F100 model, SLS PLA 36° (Park App. 2.9.1).
+Generated by examples/generate.py (= f100_plant.json).""")
+
+
+# --------------------------------------------------------------------------- Park §2.7.2
+
+
+PARK_INFINITE_BOX = [(-0.5, 0.25), (-0.25, 0.5)]
+PARK_INFINITE_CELL = 0.25
+
+
+def park_infinite() -> None:
+    """examples/park_infinite.yaml: Park's continuously parametrized set, k-cell mode."""
+    box, cell = PARK_INFINITE_BOX, PARK_INFINITE_CELL
+    centres = [[float(x) for x in np.arange(lo + cell / 2, hi, cell)] for lo, hi in box]
+    model = json.loads((OUT / "park_siso_plant_model.json").read_text())
+    doc = {"format": "kcell-campaign/1",
+           "campaign": {"name": "Park §2.7.2: C = ρ₁z/(z + ρ₂) on a parameter box, k-cells",
+                        "plant": model,
+                        "controllers": {"family": "tf", "num": ["rho1", 0.0],
+                                        "den": [1.0, "rho2"], "dt": 1.0,
+                                        "grid": {"rho1": centres[0], "rho2": centres[1]}},
+                        "alpha": 0.3, "strategy": "park"},
+           "kcell": {"box": [list(b) for b in box], "cell": cell, "min_radius": 0.03,
+                     "max_tests": 40}}
+    write_yaml("park_infinite.yaml", doc, """
+Park 2008 §2.7.2: the infinite set C(ρ) = ρ₁z/(z + ρ₂), ρ in a box, certified by k-cells at
+α = 0.3 (kcell-campaign/1, see schemas/kcell.py).  Plant model P̂ and truth P as §2.6.1.
+Park gives no box: this one has 0.25-cells centred at Park's first two test points
+(−0.125, 0.125) and (−0.125, 0.375); cells with radius < 0.03 are excluded (Park).
+campaign.controllers.grid holds the initial cell centres: the finite set a coordinator runs
+(`ccert demo --campaign examples/park_infinite.yaml`); the k-cell mode certifies the box:
+  ccert report examples/park_infinite.yaml \\
+      --simulate-truth examples/park_siso_plant_true.json --out DIR
+Truth: park_infinite.truth.yaml (= park_siso_plant_true.json).
+Generated by examples/generate.py; do not edit by hand.""")
+    write_yaml("park_infinite.truth.yaml",
+               json.loads((OUT / "park_siso_plant_true.json").read_text()), """
+The truth plant of examples/park_infinite.yaml: Park (2.18), as park_siso_plant_true.json.
+Generated by examples/generate.py.""")
+
+
+# --------------------------------------------------------------------------- Regan §4.5
+
+# Regan 2022, Table 2.2: G_{j→i}(s) = k ω² / (s² + 2ζω s + ω²), ω = 2π f: (k, f [Hz], ζ)
+# of the element from input j to output i; z = G u (Eq. 2.34).
+REGAN_G = {(0, 0): (1.0, 3.0, 0.2), (0, 1): (0.5, 5.0, 0.3),
+           (1, 0): (0.25, 4.0, 0.1), (1, 1): (1.0, 6.0, 0.4)}
+# Table 4.2: K_ij(s) = k_ij / (τ s + 1), τ = 0.053 s; u = K e, e = r − z (negative feedback)
+REGAN_K = {(0, 0): 0.75, (0, 1): 0.25, (1, 0): 0.25, (1, 1): 0.5}
+REGAN_TAU = 0.053
+# Assumptions (Regan gives one plant and one controller, no model error and no set):
+REGAN_MODEL_FREQ = 1.03  # P̂: every natural frequency 3 % high …
+REGAN_MODEL_DAMP = 1.15  # … and every damping ratio 15 % high
+REGAN_SPAN, REGAN_POINTS = 0.25, 7  # k11, k22 varied by ±25 % on a 7 × 7 grid
+REGAN_ALPHA = 0.15
+
+
+def regan_plant(freq: float = 1.0, damp: float = 1.0) -> dict[str, Any]:
+    """The 2×2 plant as one 8-state ss (one 2nd-order block per element)."""
+    A = np.zeros((8, 8))
+    B = np.zeros((8, 2))
+    C = np.zeros((2, 8))
+    for n, ((i, j), (k, f, z)) in enumerate(sorted(REGAN_G.items())):
+        w = 2 * np.pi * f * freq
+        s = slice(2 * n, 2 * n + 2)
+        A[s, s] = [[0.0, 1.0], [-w * w, -2 * z * damp * w]]
+        B[2 * n + 1, j] = k * w * w
+        C[i, 2 * n] = 1.0
+    return {"type": "ss", "A": A.tolist(), "B": B.tolist(), "C": C.tolist(),
+            "D": np.zeros((2, 2)).tolist(), "dt": None}
+
+
+def regan_controller(k: dict[tuple[int, int], float], name: str) -> dict[str, Any]:
+    """K(s) = [k_ij/(τs + 1)]: x' = (−x + e)/τ (2 states), u = [k_ij] x."""
+    Km = [[k[(0, 0)], k[(0, 1)]], [k[(1, 0)], k[(1, 1)]]]
+    return {"type": "ss", "name": name, "A": (-np.eye(2) / REGAN_TAU).tolist(),
+            "B": (np.eye(2) / REGAN_TAU).tolist(), "C": Km, "D": np.zeros((2, 2)).tolist(),
+            "dt": None}
+
+
+def regan_2x2() -> None:
+    from ccert.schemas.io import parse_system
+    from ccert.workers.lti import freqresp
+
+    truth = {**regan_plant(), "name": "Regan 2022 Table 2.2 plant G(s)"}
+    model = {**regan_plant(REGAN_MODEL_FREQ, REGAN_MODEL_DAMP),
+             "name": f"P̂: Regan's G with natural frequencies x{REGAN_MODEL_FREQ:g}, damping "
+                     f"ratios x{REGAN_MODEL_DAMP:g} (assumed model error)"}
+    # check against Regan §4.5: κ_NS = σ_min(I + L_i) = 0.37 at 3.45 Hz with L_i = K G
+    P, K = parse_system(truth), parse_system(regan_controller(REGAN_K, "K"))
+    w = 2 * np.pi * np.linspace(0.05, 10.0, 4000)
+    L = np.einsum("kij,kjl->kil", freqresp(K, w), freqresp(P, w))
+    kns = np.array([np.linalg.svd(np.eye(2) + x, compute_uv=False).min() for x in L])
+    kmin, fmin = float(kns.min()), float(w[np.argmin(kns)] / (2 * np.pi))
+    assert abs(kmin - 0.37) < 0.01 and abs(fmin - 3.45) < 0.05, (kmin, fmin)
+    ctrls = []
+    for a in np.linspace(1 - REGAN_SPAN, 1 + REGAN_SPAN, REGAN_POINTS):
+        for c in np.linspace(1 - REGAN_SPAN, 1 + REGAN_SPAN, REGAN_POINTS):
+            k = {**REGAN_K, (0, 0): float(REGAN_K[(0, 0)] * a),
+                 (1, 1): float(REGAN_K[(1, 1)] * c)}
+            cid = f"k11={k[(0, 0)]:.4g},k22={k[(1, 1)]:.4g}"
+            ctrls.append({"id": cid, "system": regan_controller(k, cid)})
+    assumed = f"""
+Assumed (Regan gives one plant and one controller, no model error and no controller set):
+- the truth P is Regan's plant (Table 2.2, z = G u, G_{{j→i}} = k ω²/(s² + 2ζωs + ω²),
+  ω = 2π f): G11 (k 1, 3 Hz, ζ 0.2), G12 = G_{{2→1}} (k 0.5, 5 Hz, ζ 0.3),
+  G21 = G_{{1→2}} (k 0.25, 4 Hz, ζ 0.1), G22 (k 1, 6 Hz, ζ 0.4); the disturbance N is left out;
+- the model P̂ is the same structure with every natural frequency x{REGAN_MODEL_FREQ:g} and
+  every damping ratio x{REGAN_MODEL_DAMP:g};
+- the controllers are Regan's K_ij = k_ij/(0.053 s + 1) (Table 4.2; u = K e, e = r − z, i.e.
+  ccert's u = −C y) with k11 = 0.75 and k22 = 0.5 each varied by ±{100 * REGAN_SPAN:g} % on a
+  {REGAN_POINTS} x {REGAN_POINTS} grid, k12 = k21 = 0.25 fixed;
+- α = {REGAN_ALPHA:g}: the truth margins b(P, C) of this set are about 0.11-0.22.
+Check (examples/generate.py): with the nominal K, min σ_min(I + K G) = {kmin:.3f} at
+{fmin:.2f} Hz; Regan §4.5 reports κ_NS = 0.37 at 3.45 Hz."""
+    write_yaml("regan_2x2.truth.yaml", truth, """
+Regan 2022 §2.4 / §4.5: the 2×2 plant G(s) of Table 2.2 (8 states, continuous time), the truth
+of examples/regan_2x2.yaml.  Generated by examples/generate.py.""")
+    write_yaml("regan_2x2_model.yaml", model, """
+The plant model P̂ of examples/regan_2x2.yaml (an assumed model error, see there).
+Generated by examples/generate.py.""")
+    write_yaml("regan_2x2_controllers.yaml", {"controllers": ctrls}, f"""
+Controller set of examples/regan_2x2.yaml: Regan's K (Table 4.2) with k11, k22 varied.
+{assumed}
+Generated by examples/generate.py.""")
+    write_yaml("regan_2x2.yaml", {
+        "name": "Regan §4.5 closed-loop 2×2: 49 controllers, k11 and k22 ±25 %, α = 0.15",
+        "plant": model, "controllers": ctrls, "alpha": REGAN_ALPHA, "strategy": "ccert"},
+        f"""
+Regan 2022 §4.5 closed-loop 2×2 example as a ccert campaign (campaign/1).  The campaign
+format holds systems, not file references: the model (= regan_2x2_model.yaml) and the
+controllers (= regan_2x2_controllers.yaml) are embedded; the truth is regan_2x2.truth.yaml,
+where `ccert demo --campaign examples/regan_2x2.yaml` finds it.
+{assumed}
+Generated by examples/generate.py; do not edit by hand.""")
+
+
+# --------------------------------------------------------------------------- a test record
+
+
+RECORD_CONTROLLER = (-0.125, 0.5)  # Park §2.6.1 grid point, the first test of the demo
+
+
+def _cli(*argv: str) -> None:
+    from ccert.cli import main as ccert_main
+
+    with contextlib.redirect_stdout(io.StringIO()):
+        code = ccert_main(list(argv))
+    if code != 0:
+        raise RuntimeError(f"ccert {' '.join(argv)} failed ({code})")
+
+
+def park_siso_record() -> None:
+    """A test-record/1 (NPZ) of one simulated closed-loop test, made by the CLI:
+
+    ccert excite --plant park_siso_plant_model.json --controller park_siso_record_controller.json
+        --samples 256 --periods 2 --out park_siso_record_design.json
+    ccert simulate --plant park_siso_plant_true.json --controller park_siso_record_controller.json
+        --design park_siso_record_design.json --noise 0.001 --seed 0 --out park_siso_record.npz
+    """
+    r1, r2 = RECORD_CONTROLLER
+    ctrl = park_siso_controller(r1, r2)
+    write("park_siso_record_controller.json", ctrl)
+    with tempfile.TemporaryDirectory() as tmp:
+        design = Path(tmp) / "design.json"
+        _cli("excite", "--plant", str(OUT / "park_siso_plant_model.json"), "--controller",
+             str(OUT / "park_siso_record_controller.json"), "--samples", "256", "--periods",
+             "2", "--out", str(design), "--json")
+        (OUT / "park_siso_record_design.json").write_text(design.read_text())
+        _cli("simulate", "--plant", str(OUT / "park_siso_plant_true.json"), "--controller",
+             str(OUT / "park_siso_record_controller.json"), "--design", str(design),
+             "--noise", "0.001", "--seed", "0", "--controller-id", str(ctrl["name"]),
+             "--out", str(OUT / "park_siso_record.npz"), "--json")
 
 
 if __name__ == "__main__":
-    main()
+    main(Path(sys.argv[1]) if len(sys.argv) > 1 else HERE)

@@ -1,9 +1,11 @@
 """``ccert demo`` end to end: a real server, the simulated lab loop through the HTTP API, the
-report and the certificate check, in a subprocess from a clean temporary directory."""
+report (drawn from the API's report-data) and the certificate check, in a subprocess from a
+clean temporary directory."""
 
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -43,7 +45,17 @@ def test_demo_runs_end_to_end_and_matches_the_offline_run(tmp_path, offline):
     report = Path(s["report"])
     assert report.is_file() and report.name == "report.html"
     assert report.parent == out.resolve()
-    assert "data:image/png;base64," in report.read_text()
+    text = report.read_text()
+    assert "data:image/png;base64," in text
+    # the report is the coordinator's: its counts and source are the API's
+    assert "/report-data" in s["report_source"] and "offline" not in s["report_source"]
+    assert s["report_counts"]["certified"] == s["certified"]
+    assert s["report_counts"]["rejected"] == s["rejected"]
+    assert s["report_counts"]["tests"] == s["tests"]
+    assert f"coordinator campaign {s['campaign_id']}" in text
+    pdf = Path(s["pdf"])
+    assert pdf.parent == out.resolve() and pdf.read_bytes().startswith(b"%PDF-")
+    assert len(re.findall(rb"/Type\s*/Page[^s]", pdf.read_bytes())) == s["pdf_pages"] >= 6
     assert json.loads((out / "certificate.json").read_text())["summary"]["tests"] == s["tests"]
     assert s["tests"] == offline["tests"] > 0
     assert s["tested"] == offline["tested"]
@@ -76,3 +88,22 @@ def test_demo_campaign_without_truth_is_refused(tmp_path):
     p = demo("--campaign", str(EXAMPLES / "park_siso_campaign.json"), cwd=tmp_path)
     assert p.returncode == 2
     assert "--truth" in p.stderr and len(p.stderr.strip().splitlines()) == 1
+
+
+@pytest.mark.slow
+def test_demo_f100_yaml_finds_its_truth_and_runs(tmp_path):
+    """examples/f100.yaml (its truth f100.truth.yaml beside it): Park's 81 F100 controllers at
+    α = 0.02 through the API; the soundness of these decisions is tests/service/test_f100.py."""
+    out = tmp_path / "report"
+    # the offline cross-check would double the time; the verified certificate proves every
+    # decision from the stored systems, and test_f100.py checks the offline runs' soundness
+    p = demo("--campaign", str(EXAMPLES / "f100.yaml"), "--json", "--out", str(out),
+             "--no-offline-check", cwd=tmp_path)
+    assert p.returncode == 0, p.stderr
+    s = json.loads(p.stdout)
+    assert s["verified"] is True and s["status"] == "done" and s["alpha"] == 0.02
+    assert s["controllers"] == 81 and s["tests"] >= 1
+    assert s["certified"] + s["rejected"] + s["undecided"] == 81
+    assert s["offline_match"] is None and s["checked"] > 100
+    assert (out / "report.html").is_file() and (out / "report.pdf").is_file()
+    assert (out / "map.png").is_file()  # the PI family's two varied gains

@@ -1,0 +1,462 @@
+"""``ccert campaign …``: a test team's client of a running coordinator, over HTTP.
+
+    ccert campaign create FILE            a campaign/1 spec (JSON or YAML)
+    ccert campaign list
+    ccert campaign status ID
+    ccert campaign wait ID [--until ready|done] [--timeout S]
+    ccert campaign next ID                the proposed next test
+    ccert campaign upload ID RESULT.json [--idempotency-key K]
+    ccert campaign upload-record ID RECORD.npz --priors PRIORS.json [--meta META.json] [--wait]
+    ccert campaign tests ID [TEST_ID]     uploaded tests, their estimates and jobs
+    ccert campaign controllers ID [--status certified|rejected|undecided]
+    ccert campaign certificate ID [--out FILE]
+    ccert campaign jobs [ID] [--status S] [--kind K] [--limit N]
+    ccert campaign workers                the coordinator's workers and their jobs
+
+Where the coordinator is: ``--url`` / ``--token``, else ``$CCERT_URL`` / ``$CCERT_TOKEN``,
+else the JSON file ``{"url": …, "token": …}`` at ``$CCERT_CONFIG`` or
+``~/.config/ccert/client.json`` (each of url and token is taken from the first place that
+has it).  ``--json`` prints the server's JSON reply (a list comes as ``{"campaigns": […]}``
+and so on); the default output is short.  Exit codes: 2 the request was refused (4xx) or
+the input is bad, 5 the coordinator cannot be reached or failed, 6 a wait timed out.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+from pathlib import Path
+from typing import Any
+
+from ccert.schemas.io import SchemaError
+
+OUTCOMES = ("certified", "rejected", "undecided")
+JOB_STATUSES = ("queued", "running", "done", "failed")
+
+
+def register(sub: Any) -> None:
+    conn = argparse.ArgumentParser(add_help=False)
+    conn.add_argument("--url", help="coordinator URL, e.g. http://127.0.0.1:8000 (default: "
+                      "$CCERT_URL, else the config file)")
+    conn.add_argument("--token", help="API token (default: $CCERT_TOKEN, else the config "
+                      "file; prefer those: a command-line token is visible to other users)")
+    conn.add_argument("--json", action="store_true", help="print the server's JSON reply")
+    c = sub.add_parser("campaign", help="create and follow campaigns on a coordinator (HTTP)",
+                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    cs = c.add_subparsers(dest="campaign_command", required=True, metavar="COMMAND")
+
+    def cmd(name: str, help_: str, func: Any, human: Any) -> argparse.ArgumentParser:
+        p = cs.add_parser(name, help=help_, parents=[conn])
+        p.set_defaults(func=func, human=human)
+        return p
+
+    p = cmd("create", "create a campaign from a spec file (JSON or YAML)", cmd_create,
+            print_created)
+    p.add_argument("file", help="campaign/1 spec: plant, controllers, alpha, strategy, …")
+    cmd("list", "list the campaigns", cmd_list, print_list)
+    p = cmd("status", "a campaign's state and counts", cmd_status, print_status)
+    p.add_argument("id", type=int)
+    p = cmd("wait", "wait until the precomputation is over (or every controller is decided)",
+            cmd_wait, print_status)
+    p.add_argument("id", type=int)
+    p.add_argument("--until", choices=("ready", "done"), default="ready",
+                   help="ready: precomputed (default); done: every controller decided")
+    p.add_argument("--timeout", type=float, default=600.0, metavar="S",
+                   help="give up after S seconds (exit 6; default 600)")
+    p = cmd("next", "the proposed next test", cmd_next, print_next)
+    p.add_argument("id", type=int)
+    p = cmd("upload", "upload a test result file (JSON or YAML)", cmd_upload, print_upload)
+    p.add_argument("id", type=int)
+    p.add_argument("result", help="a test result (controller_id, b_lower, b_upper, kind, …) "
+                   "or a raw test record with its priors (test-upload/1)")
+    p.add_argument("--idempotency-key", metavar="K",
+                   help="resending with the same key records the result once")
+    p = cmd("upload-record", "upload a raw test record with its priors (the coordinator "
+            "estimates it)", cmd_upload_record, print_upload_record)
+    p.add_argument("id", type=int)
+    p.add_argument("record", help="NPZ test record (as `ccert simulate` writes it, metadata "
+                   "inside), or NPZ arrays injected, y, u with --meta")
+    p.add_argument("--meta", metavar="META.json", help="test-record/1 metadata (RecordMeta)")
+    p.add_argument("--priors", required=True, metavar="PRIORS.json",
+                   help='{"M", "rho" | "from_model_safety", "u_max", "u_bar", '
+                   '"noise_bound" | "noise_amplitude"} (missing ones: the campaign\'s)')
+    p.add_argument("--controller-id", default=None, help="default: the record's")
+    p.add_argument("--idempotency-key", metavar="K",
+                   help="resending with the same key stores the record once")
+    p.add_argument("--wait", action="store_true", help="wait for the estimate")
+    p.add_argument("--timeout", type=float, default=600.0, metavar="S",
+                   help="with --wait: give up after S seconds (exit 6; default 600)")
+    p = cmd("tests", "the campaign's tests (or one test): status, bounds, estimate job",
+            cmd_tests, print_tests)
+    p.add_argument("id", type=int)
+    p.add_argument("test_id", nargs="?", help="one test (e.g. T3:C7)")
+    p = cmd("controllers", "status and evidence per controller", cmd_controllers,
+            print_controllers)
+    p.add_argument("id", type=int)
+    p.add_argument("--status", choices=OUTCOMES, help="only controllers with this outcome")
+    p = cmd("certificate", "the campaign's certificate (check it with `ccert verify`)",
+            cmd_certificate, print_certificate)
+    p.add_argument("id", type=int)
+    p.add_argument("--out", metavar="FILE", help="write it to FILE (default: stdout)")
+    p = cmd("jobs", "the coordinator's jobs, newest first", cmd_jobs, print_jobs)
+    p.add_argument("id", type=int, nargs="?", help="only this campaign's jobs")
+    p.add_argument("--status", choices=JOB_STATUSES)
+    p.add_argument("--kind", help="e.g. campaign.precompute")
+    p.add_argument("--limit", type=int, default=None, metavar="N",
+                   help="at most N jobs (server default 100, at most 1000)")
+    cmd("workers", "the coordinator's workers and the jobs they hold or did", cmd_workers,
+        print_workers)
+
+
+# --------------------------------------------------------------------------- connection
+
+
+def config_path() -> tuple[Path, bool]:
+    """The client config file, and whether it was named explicitly ($CCERT_CONFIG)."""
+    named = os.environ.get("CCERT_CONFIG")
+    if named:
+        return Path(named).expanduser(), True
+    base = os.environ.get("XDG_CONFIG_HOME") or str(Path.home() / ".config")
+    return Path(base) / "ccert" / "client.json", False
+
+
+def read_config(path: Path, required: bool) -> dict[str, Any]:
+    if not path.exists() and not required:
+        return {}
+    try:
+        data = json.loads(path.read_text())
+    except OSError as exc:
+        raise SchemaError(f"{path}: cannot read the client config: {exc.strerror}") from None
+    except json.JSONDecodeError as exc:
+        raise SchemaError(f"{path}: invalid JSON at line {exc.lineno}: {exc.msg}") from None
+    if not isinstance(data, dict):
+        raise SchemaError(f'{path}: the client config must be a JSON object '
+                          '{"url": …, "token": …}')
+    for k in ("url", "token"):
+        if k in data and not isinstance(data[k], str):
+            raise SchemaError(f"{path}: {k}: must be a string")
+    return data
+
+
+def connection(args: argparse.Namespace) -> tuple[str, str]:
+    """URL and token: the flags, else the environment, else the config file."""
+    url = args.url or os.environ.get("CCERT_URL") or None
+    token = args.token or os.environ.get("CCERT_TOKEN") or None
+    path, named = config_path()
+    if url is None or token is None:
+        cfg = read_config(path, named)
+        url = url or cfg.get("url") or None
+        token = token or cfg.get("token") or None
+    where = f'write {{"url": …, "token": …}} to {path}'
+    if url is None:
+        raise SchemaError(f"no coordinator URL: give --url, set CCERT_URL or {where}")
+    if token is None:
+        raise SchemaError(f"no API token: give --token, set CCERT_TOKEN or {where} "
+                          "(`ccert token create --role team` makes one)")
+    if not url.startswith(("http://", "https://")):
+        raise SchemaError(f"coordinator URL {url!r}: must start with http:// or https://")
+    return url, token
+
+
+def _client(args: argparse.Namespace) -> Any:
+    from ccert.client import Client
+
+    url, token = connection(args)
+    return Client(url, token)
+
+
+def _document(path: str, what: str) -> dict[str, Any]:
+    from ccert.schemas.io import read_document
+
+    data = read_document(path)
+    if not isinstance(data, dict):
+        raise SchemaError(f"{path}: {what} must be a JSON object")
+    stack: list[tuple[Any, str]] = [(data, "")]
+    while stack:  # YAML may hold .nan / .inf, which JSON (and the API) cannot carry
+        x, where = stack.pop()
+        if isinstance(x, float) and not math.isfinite(x):
+            raise SchemaError(f"{path}: {where.lstrip('.')}: non-finite number {x} is not "
+                              "allowed")
+        if isinstance(x, dict):
+            stack.extend((v, f"{where}.{k}") for k, v in x.items())
+        elif isinstance(x, list):
+            stack.extend((v, f"{where}[{k}]") for k, v in enumerate(x))
+    return data
+
+
+# --------------------------------------------------------------------------- commands
+
+
+def cmd_create(args: argparse.Namespace) -> dict[str, Any]:
+    from ccert.schemas.io import parse_campaign
+
+    data = _document(args.file, "a campaign")
+    parse_campaign(data, args.file)  # refuse a bad file here, naming it, before any call
+    with _client(args) as c:
+        return dict(c.create(data).model_dump(mode="json"))
+
+
+def cmd_list(args: argparse.Namespace) -> dict[str, Any]:
+    with _client(args) as c:
+        return {"campaigns": c.campaigns()}
+
+
+def cmd_status(args: argparse.Namespace) -> dict[str, Any]:
+    with _client(args) as c:
+        return c.status(args.id)
+
+
+def cmd_wait(args: argparse.Namespace) -> dict[str, Any]:
+    if not args.timeout > 0:
+        raise SchemaError(f"--timeout: {args.timeout:g} must be > 0")
+    with _client(args) as c:
+        if args.until == "done":
+            return c.wait_done(args.id, timeout=args.timeout)
+        return c.wait_ready(args.id, timeout=args.timeout)
+
+
+def cmd_next(args: argparse.Namespace) -> dict[str, Any]:
+    with _client(args) as c:
+        return c.next(args.id)
+
+
+def cmd_upload(args: argparse.Namespace) -> dict[str, Any]:
+    body = _document(args.result, "a test result")
+    with _client(args) as c:
+        return c.upload(args.id, body, idempotency_key=args.idempotency_key)
+
+
+def _record_upload(args: argparse.Namespace) -> dict[str, Any]:
+    """The test-upload/1 body of a record file and a priors file (validated here)."""
+    import numpy as np
+    from pydantic import ValidationError
+
+    from ccert.schemas.io import format_validation_error
+    from ccert.schemas.record_io import load_record, make_record
+    from ccert.schemas.test_record import RecordMeta
+    from ccert.schemas.test_upload import UploadPriors, make_upload
+
+    try:
+        priors = UploadPriors.model_validate(_document(args.priors, "priors"))
+    except ValidationError as err:
+        raise SchemaError(format_validation_error(err, args.priors)) from None
+    if args.meta is None:
+        rec = load_record(args.record)
+    else:
+        try:
+            meta = RecordMeta.model_validate(_document(args.meta, "record metadata"))
+        except ValidationError as err:
+            raise SchemaError(format_validation_error(err, args.meta)) from None
+        try:
+            with np.load(args.record, allow_pickle=False) as z:
+                missing = [k for k in ("injected", "y", "u") if k not in z.files]
+                if missing:
+                    raise SchemaError(f"{args.record}: missing array(s) {', '.join(missing)}")
+                arrs = {k: np.asarray(z[k], dtype=float) for k in ("injected", "y", "u")}
+        except (OSError, ValueError) as exc:
+            if isinstance(exc, SchemaError):
+                raise
+            raise SchemaError(f"{args.record}: cannot read NPZ arrays: {exc}") from None
+        try:
+            rec = make_record(meta, arrs["injected"], arrs["y"], arrs["u"])
+        except SchemaError as exc:
+            raise SchemaError(f"{args.record}: {exc}") from None
+    return make_upload(rec.meta, rec.injected, rec.y, rec.u, priors,
+                       controller_id=args.controller_id)
+
+
+def cmd_upload_record(args: argparse.Namespace) -> dict[str, Any]:
+    if args.wait and not args.timeout > 0:
+        raise SchemaError(f"--timeout: {args.timeout:g} must be > 0")
+    body = _record_upload(args)
+    with _client(args) as c:
+        out = c.upload_record(args.id, body, idempotency_key=args.idempotency_key)
+        if args.wait:
+            out["test"] = c.wait_test(args.id, out["test_id"], timeout=args.timeout)
+    return out
+
+
+def cmd_tests(args: argparse.Namespace) -> dict[str, Any]:
+    with _client(args) as c:
+        if args.test_id is not None:
+            return c.test(args.id, args.test_id)
+        return c.tests(args.id)
+
+
+def cmd_controllers(args: argparse.Namespace) -> dict[str, Any]:
+    with _client(args) as c:
+        return dict(c.controllers(args.id, args.status).model_dump(mode="json"))
+
+
+def cmd_certificate(args: argparse.Namespace) -> dict[str, Any]:
+    with _client(args) as c:
+        doc = c.certificate(args.id)
+    if args.out is None:
+        args.human = print_document  # the document itself, to stdout
+        return doc
+    try:
+        Path(args.out).write_text(json.dumps(doc, indent=1, ensure_ascii=False) + "\n")
+    except OSError as exc:
+        raise SchemaError(f"{args.out}: cannot write the certificate: {exc.strerror}") from None
+    return {"campaign": args.id, "certificate": str(Path(args.out).resolve()),
+            "summary": doc.get("summary")}
+
+
+def cmd_jobs(args: argparse.Namespace) -> dict[str, Any]:
+    if args.limit is not None and not 1 <= args.limit <= 1000:
+        raise SchemaError(f"--limit: {args.limit} must be between 1 and 1000")
+    with _client(args) as c:
+        return dict(c.jobs(args.id, args.status, args.kind, args.limit).model_dump(mode="json"))
+
+
+def cmd_workers(args: argparse.Namespace) -> dict[str, Any]:
+    with _client(args) as c:
+        return dict(c.workers().model_dump(mode="json"))
+
+
+# --------------------------------------------------------------------------- human output
+
+
+def _f(x: Any, digits: int = 4) -> str:
+    return "–" if x is None else f"{x:.{digits}g}" if isinstance(x, float) else str(x)
+
+
+def print_created(out: dict[str, Any]) -> None:
+    print(f"campaign {out['id']} created: {out['name']!r}, {out['controllers']} controllers, "
+          f"{out['status']} (`ccert campaign wait {out['id']}`)")
+
+
+def print_list(out: dict[str, Any]) -> None:
+    rows = out["campaigns"]
+    if not rows:
+        print("no campaigns")
+        return
+    print(f"{'id':>5}  {'status':<12} {'alpha':>6}  {'strategy':<8}  name")
+    for c in rows:
+        print(f"{c['id']:>5}  {c['status']:<12} {_f(c.get('alpha')):>6}  "
+              f"{c.get('strategy') or '–':<8}  {c['name']}")
+
+
+def print_status(out: dict[str, Any]) -> None:
+    n = out["counts"]
+    print(f"campaign {out['id']} {out['name']!r}: {out['status']}")
+    print(f"  α = {_f(out.get('alpha'))}, strategy {out.get('strategy')}; certify level "
+          f"{_f(out.get('certify_level'))}, reject level {_f(out.get('reject_level'))}")
+    print(f"  {n['controllers']} controllers, {n['tests']} tests: {n['certified']} certified, "
+          f"{n['rejected']} rejected, {n['undecided']} undecided")
+    jobs = out.get("jobs") or {}
+    print("  jobs: " + (", ".join(f"{v} {k}" for k, v in sorted(jobs.items())) or "none"))
+    pre = out.get("precompute")
+    if pre:
+        err = f" — {pre['error']}" if pre.get("error") else ""
+        print(f"  precompute: {pre['status']} (attempts {pre['attempts']}){err}")
+
+
+def print_next(out: dict[str, Any]) -> None:
+    if out["done"]:
+        print(f"done: {out['reason']}")
+        return
+    print(f"next test: {out['controller']} — {out['reason']} (score {_f(out.get('score'))}, "
+          f"predicted b {_f(out.get('predicted_b'))})")
+
+
+def print_upload(out: dict[str, Any]) -> None:
+    what = "already recorded as" if out.get("duplicate") else "recorded"
+    if out.get("job_id") is not None:  # a raw record: its estimate is a queued job
+        print(f"{what} {out.get('test_id')}: {out.get('status')}, estimate job "
+              f"{out['job_id']}")
+    else:
+        print(f"{what} {out.get('test_id')} (test record {out.get('test_record_id')})")
+    d = out.get("decisions")
+    if d:
+        print(f"  certified {d['certified']}, rejected {d['rejected']}, "
+              f"undecided {d['undecided']}")
+    nxt = out.get("next")
+    if nxt:
+        print("  next: " + ("done" if nxt["done"] else str(nxt["controller"])))
+
+
+def _bounds(t: dict[str, Any]) -> str:
+    if t.get("b_lower") is None:
+        return t["status"]
+    return f"b ∈ [{t['b_lower']:.4g}, {t['b_upper']:.4g}] ({t.get('kind')})"
+
+
+def print_upload_record(out: dict[str, Any]) -> None:
+    what = "already uploaded as" if out.get("duplicate") else "stored as"
+    print(f"record {what} {out['test_id']} (sha256 {out['sha256'][:12]}…), estimate job "
+          f"{out['job_id']}: {out['status']}")
+    t = out.get("test")
+    if t:
+        print(f"  {t['test_id']}: {_bounds(t)}" + ("" if t.get("stable") is not False
+                                                   else ", not known stable"))
+        for w in t.get("warnings") or []:
+            print(f"  WARNING: {w}")
+        if t.get("error"):
+            print(f"  estimate failed: {t['error']}")
+
+
+def print_tests(out: dict[str, Any]) -> None:
+    if "tests" not in out:  # one test
+        print(f"{out['test_id']} ({out['controller']}, {out['source']}): {_bounds(out)}")
+        job = out.get("job")
+        if job:
+            print(f"  estimate job {job['id']}: {job['status']} (attempts {job['attempts']}/"
+                  f"{job['max_attempts']}, worker {job['worker'] or '–'})")
+        for w in out.get("warnings") or []:
+            print(f"  WARNING: {w}")
+        if out.get("reason"):
+            print(f"  trivial bounds: {out['reason']}")
+        if out.get("error"):
+            print(f"  error: {out['error']}")
+        return
+    n = out["counts"]
+    print(f"campaign {out['campaign']}: {n['done']} done, {n['estimating']} estimating, "
+          f"{n['failed']} failed")
+    for t in out["tests"]:
+        print(f"  {t['test_id']:<28} {t['controller']:<20} {t['source']:<7} {_bounds(t)}")
+
+
+def print_controllers(out: dict[str, Any]) -> None:
+    n = out["counts"]
+    print(f"campaign {out['campaign']}: {n['certified']} certified, {n['rejected']} rejected, "
+          f"{n['undecided']} undecided")
+    for c in out["controllers"]:
+        st = c["outcome"] or c["status"]
+        tests = ", ".join(c["tests"] or []) or "–"
+        print(f"  {c['controller']:<24} {st:<10} {c['bound'] or '–':<13} {tests}")
+
+
+def print_certificate(out: dict[str, Any]) -> None:
+    s = out.get("summary") or {}
+    brief = ", ".join(f"{k} {v}" for k, v in s.items() if isinstance(v, int | float))
+    print(f"certificate of campaign {out['campaign']} written to {out['certificate']}"
+          + (f" ({brief})" if brief else ""))
+
+
+def print_document(out: dict[str, Any]) -> None:
+    print(json.dumps(out, indent=1, ensure_ascii=False))
+
+
+def print_jobs(out: dict[str, Any]) -> None:
+    n = out["counts"]
+    print(", ".join(f"{v} {k}" for k, v in n.items()))
+    for j in out["jobs"]:
+        owner = j["lease_owner"] or "–"
+        camp = "–" if j["campaign_id"] is None else j["campaign_id"]
+        err = f"  {j['last_error']}" if j["last_error"] else ""
+        print(f"  {j['id']:>6} {j['kind']:<24} {j['status']:<8} {j['attempts']}/"
+              f"{j['max_attempts']}  campaign {camp}  {owner}{err}")
+
+
+def print_workers(out: dict[str, Any]) -> None:
+    if not out["workers"]:
+        print("no workers (none registered, and no job was leased yet)")
+        return
+    for w in out["workers"]:
+        run = ", ".join(str(i) for i in w["running_jobs"]) or "none"
+        host = f" on {w['host']}" if w["host"] else ""
+        print(f"  {w['id']:<20} {w['status']:<12}{host}  running: {run}; done: "
+              f"{w['jobs_done']}; last seen {w['last_seen_at'] or '–'}")

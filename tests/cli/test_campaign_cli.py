@@ -1,0 +1,399 @@
+"""``ccert campaign …`` and ``ccert token create``, run as subprocesses against real servers.
+
+The headline (issue 6): Park's SISO campaign at α = 0.3 driven only through the CLI against
+a real ``python -m ccert serve`` with two Zenoh worker processes, on SQLite and on
+PostgreSQL: the token comes from ``ccert token create`` on the same database, the lab is
+simulated here (``TruthLab``) and every test result travels as a file through ``ccert
+campaign upload``; the decisions must equal the offline ``run_campaign``'s and ``ccert
+verify`` must accept the downloaded certificate.  The error paths run against an
+in-process server: one line on stderr, the documented exit code, nothing stored.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import httpx
+import numpy as np
+import pytest
+import yaml
+from sqlalchemy import inspect as sa_inspect
+from sqlalchemy import select
+
+from ccert import cmd_token
+from ccert.client import Client, upload_body
+from ccert.schemas.io import load_campaign, load_system
+from ccert.service.campaigns import ROLES
+from ccert.service.db import ApiToken, AuditLog, hash_token, make_engine, make_session_factory
+from ccert.service.db.session import current_revision
+from ccert.service.runner import TruthLab
+from ccert.service.settings import Settings
+from ccert.workers.margin import scale_controller, scale_plant
+from tests.conftest import EXAMPLES
+from tests.service.test_api import (
+    ADMIN,
+    Live,
+    migrated_url,
+    offline,  # noqa: F401  (fixture)
+    park_spec,
+    row_counts,
+    start_server,
+)
+from tests.service.test_db import PgServer, pg_server  # noqa: F401  (fixture)
+from tests.service.test_zenoh_workers import free_port
+
+LOCAL = {"local-1", "local-2"}
+
+
+def clean_env(tmp: Path, **extra: str) -> dict[str, str]:
+    """This environment without any ccert setting, and a HOME with no client config."""
+    env = {k: v for k, v in os.environ.items()
+           if not k.startswith("CCERT_") and k != "XDG_CONFIG_HOME"}
+    env["HOME"] = str(tmp)
+    env.update(extra)
+    return env
+
+
+def ccert(env: dict[str, str], *args: str, code: int = 0, usage: bool = False,
+          timeout: float = 180) -> subprocess.CompletedProcess[str]:
+    """Run ``python -m ccert ARGS``; expect exit ``code`` and, on failure, one line on
+    stderr (``usage``: argparse's usage lines and its one error line)."""
+    p = subprocess.run([sys.executable, "-m", "ccert", *args], capture_output=True, text=True,
+                       env=env, timeout=timeout)
+    assert p.returncode == code, (args, p.returncode, p.stdout[-2000:], p.stderr[-2000:])
+    assert "Traceback" not in p.stderr, p.stderr
+    if code and usage:
+        assert p.stderr.startswith("usage: ccert "), p.stderr
+    elif code:
+        lines = p.stderr.strip().splitlines()
+        assert len(lines) == 1 and lines[0].startswith("ccert: error: "), p.stderr
+    return p
+
+
+def as_json(p: subprocess.CompletedProcess[str]) -> Any:
+    return json.loads(p.stdout)
+
+
+# --------------------------------------------------------------------------- a real serve
+
+
+class Served:
+    """``python -m ccert serve`` with Zenoh workers, as a subprocess (killed at the end)."""
+
+    def __init__(self, url: str, tmp: Path, name: str) -> None:
+        self.port = free_port()
+        self.base = f"http://127.0.0.1:{self.port}"
+        self.log = tmp / "serve.log"
+        with self.log.open("w") as log:
+            self.proc = subprocess.Popen(
+                [sys.executable, "-m", "ccert", "serve", "--db", url, "--upgrade",
+                 "--port", str(self.port), "--zenoh-listen",
+                 f"tcp/127.0.0.1:{free_port()}", "--workers", "2",
+                 "--deployment", f"cli{os.getpid()}{name}"],
+                stdout=log, stderr=subprocess.STDOUT, env=clean_env(tmp), cwd=tmp,
+                start_new_session=True)
+
+    def wait_up(self, timeout: float = 90.0) -> None:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if self.proc.poll() is not None:
+                pytest.fail(f"ccert serve exited {self.proc.returncode}: "
+                            f"{self.log.read_text()[-3000:]}")
+            try:
+                if httpx.get(self.base + "/healthz", timeout=2).status_code == 200:
+                    return
+            except httpx.TransportError:
+                pass
+            time.sleep(0.2)
+        pytest.fail(f"ccert serve did not answer: {self.log.read_text()[-3000:]}")
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGINT)
+            try:
+                self.proc.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                os.killpg(self.proc.pid, signal.SIGKILL)  # its own session: serve + workers
+                self.proc.wait(timeout=10)
+
+
+def lab_for(st: dict[str, Any]) -> tuple[TruthLab, Any, Any, dict[str, int]]:
+    truth = load_system(EXAMPLES / "park_siso_plant_true.json")
+    sc = st["scaling"]
+    W_i = None if sc["W_i"] is None else np.diag(sc["W_i"])
+    W_o = None if sc["W_o"] is None else np.diag(sc["W_o"])
+    edges = np.array([float(x) for x in st["band_edges"]])
+    lab = TruthLab(scale_plant(truth, W_i, W_o), edges, np.array(st["points"]))
+    return lab, W_i, W_o, {name: k for k, name in enumerate(st["controller_ids"])}
+
+
+@pytest.mark.parametrize("backend", ["sqlite", "postgresql"])
+def test_park_siso_campaign_through_the_cli_only(backend: str, tmp_path: Path,
+                                                 request: pytest.FixtureRequest) -> None:
+    if backend == "sqlite":
+        url = f"sqlite:///{tmp_path / 'coordinator.db'}"
+    else:
+        url = request.getfixturevalue("pg_server").create()
+    env = clean_env(tmp_path)
+    ref: dict[str, Any] = request.getfixturevalue("offline")  # run_campaign's summary
+    served = Served(url, tmp_path, backend)
+    try:
+        served.wait_up()
+        token = ccert(env, "token", "create", "--role", "team", "--label", "cli-test",
+                      "--database-url", url).stdout.strip()
+        (tmp_path / "client.json").write_text(json.dumps({"url": served.base,
+                                                          "token": token}))
+        env["CCERT_CONFIG"] = str(tmp_path / "client.json")
+        (tmp_path / "campaign.yaml").write_text(yaml.safe_dump(park_spec()))
+        created = as_json(ccert(env, "campaign", "create", str(tmp_path / "campaign.yaml"),
+                                "--json"))
+        cid = created["id"]
+        assert created["controllers"] == 73 and created["status"] == "precomputing"
+        st = as_json(ccert(env, "campaign", "wait", str(cid), "--timeout", "120", "--json"))
+        assert st["status"] == "ready", st
+        lab, W_i, W_o, index = lab_for(st)
+        truth_doc = json.loads((EXAMPLES / "park_siso_plant_true.json").read_text())
+        ctrls = {e.id: e.system.to_state_space() for e in load_campaign(
+            EXAMPLES / "park_siso_campaign.json").controller_set().controllers}
+        result = tmp_path / "result.json"
+        tested: list[str] = []
+        for k in range(1, 40):
+            nxt = as_json(ccert(env, "campaign", "next", str(cid), "--json"))
+            if nxt["done"]:
+                break
+            name = nxt["controller"]
+            t = lab.run_test(f"T{k}:{name}", scale_controller(ctrls[name], W_i, W_o),
+                             index[name])
+            body = upload_body(t, lab.frf[f"T{k}:{name}"], {"truth": truth_doc})
+            body["controller_id"] = name
+            result.write_text(json.dumps(body))
+            up = ccert(env, "campaign", "upload", str(cid), str(result),
+                       "--idempotency-key", f"cli-{k}").stdout
+            assert up.startswith(f"recorded T{k}:{name} "), up
+            tested.append(name)
+        else:
+            pytest.fail("campaign not done after 39 tests")
+        # the last upload again, same key: recorded once
+        again = ccert(env, "campaign", "upload", str(cid), str(result),
+                      "--idempotency-key", f"cli-{len(tested)}").stdout
+        assert again.startswith(f"already recorded as T{len(tested)}:{tested[-1]} "), again
+        assert tested == ref["tested"]
+        st = as_json(ccert(env, "campaign", "status", str(cid), "--json"))
+        assert st["status"] == "done" and st["counts"]["tests"] == len(tested)
+        dec = as_json(ccert(env, "campaign", "controllers", str(cid), "--json"))
+        by = {s: sorted(c["controller"] for c in dec["controllers"] if c["outcome"] == s)
+              for s in ("certified", "rejected")}
+        assert by["certified"] == sorted(ref["certified"])
+        assert by["rejected"] == sorted(ref["rejected"])
+        with Client(served.base, token) as c:  # the filter, on a decided campaign
+            only = c.controllers(cid, "rejected")
+        assert sorted(x.controller for x in only.controllers) == by["rejected"]
+        # the precomputation ran on a Zenoh worker, as the job list and worker list say
+        jobs = as_json(ccert(env, "campaign", "jobs", str(cid), "--kind",
+                             "campaign.precompute", "--json"))
+        (pre,) = jobs["jobs"]
+        assert pre["status"] == "done" and pre["lease_owner"] in LOCAL
+        workers = {w["id"]: w for w in as_json(ccert(env, "campaign", "workers",
+                                                     "--json"))["workers"]}
+        assert workers[pre["lease_owner"]]["jobs_done"] >= 1
+        cert = tmp_path / "cert.json"
+        out = ccert(env, "campaign", "certificate", str(cid), "--out", str(cert)).stdout
+        assert out.startswith(f"certificate of campaign {cid} written to "), out
+        v = ccert(env, "verify", str(cert))
+        assert v.stdout.startswith("certificate verified"), v.stdout
+    finally:
+        served.stop()
+    assert served.proc.returncode is not None
+
+
+# --------------------------------------------------------------------------- error paths
+# In-process (``ccert.cli.main``, the same code as the console script) where only the exit
+# code and the messages matter: a subprocess per case would cost its start-up each time.
+
+
+class Cli:
+    """``ccert ARGS`` in this process, with a clean environment (no ccert settings, an empty
+    HOME); ``run`` checks the exit code and that a failure is one line on stderr."""
+
+    def __init__(self, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str],
+                 home: Path) -> None:
+        for k in list(os.environ):
+            if k.startswith("CCERT_") or k == "XDG_CONFIG_HOME":
+                monkeypatch.delenv(k)
+        monkeypatch.setenv("HOME", str(home))
+        self.env, self.capsys = monkeypatch, capsys
+
+    def run(self, *args: str, code: int = 0) -> tuple[str, str]:
+        from ccert.cli import main
+
+        self.capsys.readouterr()
+        try:
+            got = main(list(args))
+        except SystemExit as exc:  # argparse
+            got = int(exc.code or 0)
+        out, err = self.capsys.readouterr()
+        assert got == code, (args, got, out[-2000:], err[-2000:])
+        assert "Traceback" not in err, err
+        if code and not err.startswith("usage: ccert "):
+            lines = err.strip().splitlines()
+            assert len(lines) == 1 and lines[0].startswith("ccert: error: "), err
+        return out, err
+
+
+@pytest.fixture
+def cli(monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str],
+        tmp_path: Path) -> Cli:
+    return Cli(monkeypatch, capsys, tmp_path)
+
+
+@pytest.fixture(scope="module")
+def light(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Live, Path]]:
+    """An in-process server on SQLite without an executor (campaigns stay precomputing)."""
+    tmp = tmp_path_factory.mktemp("cli-light")
+    url = migrated_url("sqlite", tmp, None)  # tmp/ccert.db, so --data-dir tmp finds it
+    live = start_server(Settings(database_url=url, admin_token=ADMIN, embedded=False))
+    assert live.server.started, "server did not start"
+    yield live, tmp
+    live.stop()
+
+
+def test_token_create_prints_only_the_token(light: tuple[Live, Path], tmp_path: Path,
+                                            cli: Cli) -> None:
+    live, data_dir = light
+    p = ccert(clean_env(tmp_path), "token", "create", "--role", "worker", "--label", "rig 7",
+              "--data-dir", str(data_dir))
+    token = p.stdout.removesuffix("\n")
+    assert p.stdout == token + "\n" and p.stderr == ""
+    assert len(token) >= 40 and token.isascii() and " " not in token
+    engine = make_engine(live.db_url)
+    with make_session_factory(engine)() as s:
+        row = s.scalars(select(ApiToken).where(ApiToken.token_hash == hash_token(token))).one()
+        assert (row.role, row.label) == ("worker", "rig 7")
+        actor = s.scalars(select(AuditLog.actor).where(
+            AuditLog.action == "token.create", AuditLog.entity_id == str(row.id))).one()
+    engine.dispose()
+    assert actor.startswith("cli:")
+    assert cmd_token.ROLES == ROLES
+    # the token works against the server on that database, with its role
+    with live.client(token) as c:
+        assert c.get("/campaigns").status_code == 200
+        assert c.post("/campaigns", json=park_spec()).status_code == 403
+    out, _ = cli.run("token", "create", "--role", "admin", "--json",
+                     "--database-url", live.db_url)
+    j = json.loads(out)
+    assert j["role"] == "admin" and j["label"] is None and len(j["token"]) >= 40
+
+
+@pytest.mark.parametrize("backend", ["sqlite", "postgresql"])
+def test_token_create_refuses_an_unmigrated_database(backend: str, tmp_path: Path,
+                                                     request: pytest.FixtureRequest,
+                                                     cli: Cli) -> None:
+    if backend == "sqlite":
+        empty = tmp_path / "data"
+        empty.mkdir()
+        _, err = cli.run("token", "create", "--role", "team", "--data-dir", str(empty), code=2)
+        assert "no database at" in err and "ccert db upgrade" in err
+        assert list(empty.iterdir()) == []  # no empty database file left behind
+        url = f"sqlite:///{tmp_path / 'empty.db'}"
+        make_engine(url).connect().close()  # an existing file with no schema
+    else:
+        url = request.getfixturevalue("pg_server").create()
+    _, err = cli.run("token", "create", "--role", "team", "--database-url", url, code=2)
+    assert "is empty (no migrations applied)" in err and "ccert db upgrade" in err
+    engine = make_engine(url)
+    assert current_revision(engine) is None and sa_inspect(engine).get_table_names() == []
+    engine.dispose()
+    _, err = cli.run("token", "create", "--role", "root", "--database-url", url, code=2)
+    assert "invalid choice: 'root'" in err
+    _, err = cli.run("token", "create", "--role", "team", "--label", "x" * 201,
+                     "--database-url", url, code=2)
+    assert "--label" in err
+
+
+def test_client_configuration_and_unreachable_server(tmp_path: Path, cli: Cli) -> None:
+    _, err = cli.run("campaign", "list", code=2)
+    assert "no coordinator URL" in err and "client.json" in err
+    cfg = tmp_path / ".config" / "ccert" / "client.json"  # the default place, under HOME
+    cfg.parent.mkdir(parents=True)
+    cfg.write_text('{"url": "http://127.0.0.1:1"')
+    _, err = cli.run("campaign", "list", code=2)
+    assert str(cfg) in err and "invalid JSON" in err
+    cfg.write_text(json.dumps({"url": f"http://127.0.0.1:{free_port()}"}))
+    _, err = cli.run("campaign", "list", code=2)
+    assert "no API token" in err and "ccert token create" in err
+    cfg.write_text(json.dumps({"url": f"http://127.0.0.1:{free_port()}", "token": "t"}))
+    # nobody listens there: exit 5, also from the console script
+    p = ccert(clean_env(tmp_path), "campaign", "list", code=5)
+    assert "cannot reach the coordinator at http://127.0.0.1:" in p.stderr
+    cli.env.setenv("CCERT_CONFIG", str(tmp_path / "missing.json"))
+    _, err = cli.run("campaign", "list", code=2)
+    assert "missing.json: cannot read the client config" in err
+    _, err = cli.run("campaign", "status", "1", "--url", "127.0.0.1:8000", "--token", "t",
+                     code=2)
+    assert "must start with http://" in err
+
+
+def test_refused_requests_exit_2_and_store_nothing(light: tuple[Live, Path], tmp_path: Path,
+                                                   cli: Cli) -> None:
+    live, _ = light
+    with live.client(ADMIN) as c:
+        team = c.post("/tokens", json={"role": "team"}).json()["token"]
+        cid = c.post("/campaigns", json=park_spec()).json()["id"]
+    # the environment names the server; flags override it
+    cli.env.setenv("CCERT_URL", live.base)
+    cli.env.setenv("CCERT_TOKEN", team)
+    before = row_counts(live.db_url)
+    _, err = cli.run("campaign", "list", "--token", "not-a-token", code=2)
+    assert "HTTP 401: unknown or revoked token" in err
+    _, err = cli.run("campaign", "status", "999999", code=2)
+    assert "HTTP 404: campaign 999999 does not exist" in err
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({**park_spec(), "alpha": 1.5}))
+    _, err = cli.run("campaign", "create", str(bad), code=2)
+    assert f"{bad}: alpha: alpha must be in [0, 1), got 1.5" in err
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("plant: [1, 2")
+    _, err = cli.run("campaign", "create", str(bad), code=2)
+    assert "invalid YAML" in err
+    nan = tmp_path / "result.yaml"
+    nan.write_text("controller_id: x\nb_lower: .nan\nb_upper: 0.2\nkind: exact\n"
+                   "stable: true\n")
+    _, err = cli.run("campaign", "upload", str(cid), str(nan), code=2)
+    assert "result.yaml: b_lower: non-finite number nan" in err
+    result = tmp_path / "result.json"
+    result.write_text('{"controller_id": "x", ')
+    _, err = cli.run("campaign", "upload", str(cid), str(result), code=2)
+    assert "result.json: invalid JSON" in err
+    result.write_text(json.dumps({"controller_id": "x", "b_lower": 0.5, "b_upper": 0.1,
+                                  "kind": "exact", "stable": True}))
+    _, err = cli.run("campaign", "upload", str(cid), str(result), code=2)
+    assert "HTTP 422" in err and "exceeds b_upper" in err
+    _, err = cli.run("campaign", "next", str(cid), code=2)
+    assert "HTTP 409" in err and "still precomputing" in err
+    _, err = cli.run("campaign", "jobs", "--limit", "0", code=2)
+    assert "--limit" in err
+    _, err = cli.run("campaign", "controllers", str(cid), "--status", "maybe", code=2)
+    assert "invalid choice: 'maybe'" in err
+    _, err = cli.run("campaign", "wait", str(cid), "--timeout", "0.5", code=6)
+    assert f"campaign {cid} still precomputing after 0.5 s" in err
+    assert row_counts(live.db_url) == before
+    # and the reads that work, in human form and as JSON
+    out, _ = cli.run("campaign", "status", str(cid))
+    assert out.startswith(f"campaign {cid} ") and "precomputing" in out
+    out, _ = cli.run("campaign", "jobs", str(cid), "--url", live.base)
+    assert out.splitlines()[0] == "1 queued, 0 running, 0 done, 0 failed"
+    assert "campaign.precompute" in out
+    out, _ = cli.run("campaign", "controllers", str(cid), "--status", "undecided", "--json")
+    assert len(json.loads(out)["controllers"]) == 73
+    out, _ = cli.run("campaign", "list", "--json")
+    assert cid in [c["id"] for c in json.loads(out)["campaigns"]]
+    out, _ = cli.run("campaign", "list")
+    assert any(line.split()[:2] == [str(cid), "precomputing"] for line in out.splitlines())
