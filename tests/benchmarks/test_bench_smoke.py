@@ -29,3 +29,69 @@ def test_bench_gaptable_quick_runs() -> None:
     lines = proc.stdout.splitlines()
     for prefix in SUMMARY_PREFIXES:
         assert any(ln.startswith(prefix) for ln in lines), f"missing {prefix!r}\n{proc.stdout}"
+
+
+BENCH_SERVICE = BENCH.parent / "bench_service.py"
+
+SERVICE_TABLES = (
+    "## small jobs (sleep 0 s)",
+    "## API under load:",
+    "## precompute of a ",
+)
+SERVICE_SUMMARY_PREFIXES = ("SUMMARY jobs:", "SUMMARY api:", "SUMMARY precompute:")
+
+
+def test_bench_service_quick_runs() -> None:
+    """bench_service.py --quick: real workers, a real API server and a chunked precompute
+    run end to end and print their tables (the times themselves are not checked)."""
+    proc = subprocess.run([sys.executable, str(BENCH_SERVICE), "--quick"], capture_output=True,
+                          text=True, timeout=600, cwd=BENCH.parents[1])
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    out = proc.stdout
+    for head in SERVICE_TABLES:
+        assert head in out, f"missing table {head!r}\n{out}"
+    lines = out.splitlines()
+    for prefix in SERVICE_SUMMARY_PREFIXES:
+        assert any(ln.startswith(prefix) for ln in lines), f"missing {prefix!r}\n{out}"
+    # the distributed precompute reproduced the one-shot table
+    assert "bit for bit: True" in out, out
+
+
+def test_bench_service_ladder_and_worker_counts_quick() -> None:
+    """The load parts of bench_service.py (issue 8): the API ladder (status read and the
+    idempotent re-upload) and job throughput with 1, 2 and 4 workers run and print their
+    tables; the knee is reported, the times are not checked."""
+    proc = subprocess.run([sys.executable, str(BENCH_SERVICE), "--quick", "--skip",
+                           "precompute,api"], capture_output=True, text=True, timeout=600,
+                          cwd=BENCH.parents[1])
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    out = proc.stdout
+    for head in ("## job throughput by worker count:",
+                 "## API ladder: GET /api/v1/campaigns/{id}",
+                 "## API ladder: POST /api/v1/campaigns/{id}/tests, idempotent re-upload"):
+        assert head in out, f"missing table {head!r}\n{out}"
+    assert out.count("**knee**") == 2, out
+    lines = out.splitlines()
+    for prefix in ("SUMMARY workers: 1 worker", "SUMMARY ladder read: knee at",
+                   "SUMMARY ladder write: knee at"):
+        assert any(ln.startswith(prefix) for ln in lines), f"missing {prefix!r}\n{out}"
+    workers = next(ln for ln in lines if ln.startswith("SUMMARY workers:"))
+    assert "4 workers" in workers, workers
+
+
+SOAK = BENCH.parent / "soak.py"
+
+
+def test_soak_short_run_passes_its_integrity_check() -> None:
+    """soak.py for 18 s: campaigns through the API, small jobs, the last of 3 workers
+    SIGKILLed every 6 s and restarted; it must end with the zero-loss check passed."""
+    proc = subprocess.run([sys.executable, str(SOAK), "--minutes", "0.3"], capture_output=True,
+                          text=True, timeout=600, cwd=BENCH.parents[1])
+    out = proc.stdout
+    assert proc.returncode == 0, out[-4000:] + proc.stderr[-3000:]
+    for head in ("## memory (RSS, MB)", "## activity"):
+        assert head in out, f"missing table {head!r}\n{out}"
+    assert "SOAK PASS" in out and "SOAK FAIL" not in out, out
+    summary = next(ln for ln in out.splitlines() if ln.startswith("SUMMARY soak:"))
+    assert "loss: none" in summary and " 0 kills" not in summary, summary
+    assert "| unexpected worker exits | none |" in out, out
