@@ -6,6 +6,8 @@ import json
 import subprocess
 import sys
 
+import pytest
+
 from ccert.schemas.io import load_system
 from ccert.workers.margin import b_margin
 from tests.conftest import EXAMPLES
@@ -16,6 +18,7 @@ def run(*args):
                           text=True, timeout=600)
 
 
+@pytest.mark.slow
 def test_certify_with_rig_lab_is_sound_and_verifiable(tmp_path):
     cert = tmp_path / "cert.json"
     p = run("certify", str(EXAMPLES / "park_siso_campaign.json"), "--simulate-truth",

@@ -19,6 +19,8 @@ from ccert.workers.margin import b_margin, scale_plant
 from tests.conftest import EXAMPLES
 from tests.service.test_campaigns import assert_sound
 
+pytestmark = pytest.mark.slow  # the F100 campaigns take about a minute
+
 
 @pytest.fixture(scope="module")
 def f100():
