@@ -668,6 +668,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                     "precompute parts use 1 and 2)")
     ap.add_argument("--skip", default="", help="comma-separated parts to skip: "
                     "jobs, api, ladder, precompute")
+    ap.add_argument("--json-out", type=Path, default=None,
+                    help="also write the ladder and worker-count numbers as JSON (for "
+                    "tests/fault/report.py --load)")
     args = ap.parse_args(argv)
     n_jobs = args.jobs or (30 if args.quick else 400)
     api_s = args.api_seconds or (1.0 if args.quick else 20.0)
@@ -691,6 +694,9 @@ def main(argv: Sequence[str] | None = None) -> int:
           f"{version('eclipse-zenoh')}; load average at start {loadavg()}")
     summary: list[str] = []
     phases: list[tuple[str, float]] = []
+    facts: dict[str, Any] = {"bench": "bench_service", "quick": args.quick,
+                             "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+                             "cpus": os.cpu_count(), "load_at_start": loadavg()}
     with tempfile.TemporaryDirectory(prefix="ccert-bench-") as tmpdir:
         tmp = Path(tmpdir)
         spec = park_grid_spec(n_ctrl)
@@ -744,6 +750,11 @@ def main(argv: Sequence[str] | None = None) -> int:
                   ["workers", "small jobs/s", "/ 1 worker", "small p50 ms", "small p99 ms",
                    "medium jobs/s", "/ 1 worker", "medium ideal jobs/s", "medium p50 ms",
                    "medium p99 ms"], rows)
+            facts["workers"] = {str(w): {
+                "small_per_s": results[w]["jobs"].per_s, "small_p99_s": results[w]["jobs"].p99,
+                "medium_per_s": medium[w].per_s, "medium_ideal_per_s": w / MEDIUM_S}
+                for w in worker_counts}
+            facts["jobs"] = {"small": n_jobs, "medium": n_medium, "medium_seconds": MEDIUM_S}
             summary.append("SUMMARY workers: " + "; ".join(
                 f"{w} worker{'s' if w > 1 else ''} {results[w]['jobs'].per_s:.0f} small "
                 f"({ratio(results[w]['jobs'].per_s, j1.per_s)}), {medium[w].per_s:.1f} medium "
@@ -779,6 +790,13 @@ def main(argv: Sequence[str] | None = None) -> int:
                 top = max(rungs, key=lambda r: r.stats.rps)
                 at32 = next((r for r in rungs if r.clients == 32), rungs[-1])
                 errs = sum(r.stats.errors for r in rungs)
+                facts.setdefault("ladder", {})[short] = {
+                    "endpoint": name, "seconds_per_rung": rung_s, "knee_clients":
+                    rungs[k].clients, "rungs": [
+                        {"clients": r.clients, "p50_s": r.stats.p50, "p99_s": r.stats.p99,
+                         "rps": r.stats.rps, "requests": r.stats.requests,
+                         "errors": r.stats.errors, "server_cores": r.server_cpu,
+                         "client_cores": r.client_cpu} for r in rungs]}
                 summary.append(
                     f"SUMMARY ladder {short}: knee at {rungs[k].clients} clients "
                     f"({rungs[k].stats.rps:.1f} req/s, p99 {ms(rungs[k].stats.p99)} ms); "
@@ -828,6 +846,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(f"\nload average at end {loadavg()}\n")
     for line in summary:
         print(line)
+    if args.json_out is not None:
+        facts["load_at_end"] = loadavg()
+        args.json_out.write_text(json.dumps(facts, indent=1))
     return 0
 
 

@@ -37,6 +37,7 @@ import hashlib
 import json
 import math
 import threading
+from collections import OrderedDict
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from contextlib import contextmanager, nullcontext
 from dataclasses import dataclass
@@ -111,6 +112,8 @@ ROLES = ("team", "worker", "admin")
 
 # --------------------------------------------------------------------------- errors
 
+
+PREPARED_CACHE = 16  # campaigns whose prepared data (systems, gap table) stay in memory
 
 class ServiceError(Exception):
     """A refused request: ``status`` is the HTTP status, the message one line."""
@@ -572,7 +575,10 @@ class CampaignService:
         self.margin_block = margin_block
         self.executor: Executor = executor or EmbeddedExecutor(
             session_factory, self._store_result, background=background)
-        self._prepared: dict[int, Prepared] = {}
+        # ready campaigns' prepared data (immutable once ready), least recently used last out:
+        # unbounded, a long-running coordinator grew by megabytes per campaign
+        self._prepared: OrderedDict[int, Prepared] = OrderedDict()
+        self._prepared_guard = threading.Lock()
         self._levels: dict[int, tuple[float, float]] = {}  # certify/reject levels by campaign
         self._locks: dict[int, threading.Lock] = {}
         self._locks_guard = threading.Lock()
@@ -978,9 +984,11 @@ class CampaignService:
     # ------------------------------------------------------------------ loading facts
 
     def _prepare(self, campaign_id: int) -> Prepared:
-        got = self._prepared.get(campaign_id)
-        if got is not None:
-            return got
+        with self._prepared_guard:
+            got = self._prepared.get(campaign_id)
+            if got is not None:
+                self._prepared.move_to_end(campaign_id)
+                return got
         with self._sf() as s:
             c = self._campaign(s, campaign_id)
             if c.state == "precomputing":
@@ -1014,7 +1022,10 @@ class CampaignService:
             db_ids=[x.id for x in ctrl], W_i=W_i, W_o=W_o,
             b_model=np.array([margins[x.id] for x in ctrl], dtype=float), nugap=table,
             band_edges=_floats(res["band_edges"]), points=_floats(res["points"]))
-        self._prepared[campaign_id] = prepared
+        with self._prepared_guard:
+            self._prepared[campaign_id] = prepared
+            while len(self._prepared) > PREPARED_CACHE:
+                self._prepared.popitem(last=False)
         return prepared
 
     def _load(self, campaign_id: int) -> Loaded:

@@ -9,6 +9,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 BENCH = Path(__file__).resolve().parents[2] / "benchmarks" / "bench_gaptable.py"
 
 SUMMARY_PREFIXES = (
@@ -57,6 +59,7 @@ def test_bench_service_quick_runs() -> None:
     assert "bit for bit: True" in out, out
 
 
+@pytest.mark.slow  # starts a server and several workers
 def test_bench_service_ladder_and_worker_counts_quick() -> None:
     """The load parts of bench_service.py (issue 8): the API ladder (status read and the
     idempotent re-upload) and job throughput with 1, 2 and 4 workers run and print their
@@ -82,6 +85,7 @@ def test_bench_service_ladder_and_worker_counts_quick() -> None:
 SOAK = BENCH.parent / "soak.py"
 
 
+@pytest.mark.slow  # starts a server and several workers
 def test_soak_short_run_passes_its_integrity_check() -> None:
     """soak.py for 18 s: campaigns through the API, small jobs, the last of 3 workers
     SIGKILLed every 6 s and restarted; it must end with the zero-loss check passed."""

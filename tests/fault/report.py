@@ -7,6 +7,15 @@ The JSON (written by tests/fault/conftest.py) holds the run's conditions, one ro
 scenario (scenario, fault injected, outcome, data loss, recovery time) and the known bugs
 (strict xfail tests).  Nothing in the document is typed by hand: rerun both commands to
 refresh it.
+
+The "Load" section comes from the load benchmarks' JSON when given (``--load``, repeatable):
+
+    python benchmarks/bench_service.py --skip precompute --json-out /tmp/bench.json
+    python benchmarks/soak.py --minutes 10 --json-out /tmp/soak.json
+    python tests/fault/report.py /tmp/reliability.json --load /tmp/bench.json \
+        --load /tmp/soak.json --out docs/reliability.md
+
+Without ``--load`` it is a pointer to benchmarks/README.md.
 """
 
 from __future__ import annotations
@@ -107,23 +116,97 @@ def render(doc: dict[str, Any]) -> str:
     if notes:
         lines += ["", "Observations (no data lost, but worth knowing):", ""]
         lines += [f"- {n}" for n in notes]
-    lines += [
-        "",
-        "## Load",
-        "",
-        "Throughput and latency under load are measured by the benchmarks, not here: see "
-        "`benchmarks/` (benchmarks/README.md).",
-        "",
-    ]
+    lines += ["", "## Load", ""]
+    load = doc.get("load") or []
+    if not load:
+        lines += [
+            "Throughput and latency under load are measured by the benchmarks, not here: see "
+            "`benchmarks/` (benchmarks/README.md).",
+            "",
+        ]
+    else:
+        lines += [*render_load(load), ""]
     return "\n".join(lines)
+
+
+def _ms(x: float) -> str:
+    return f"{1e3 * x:.0f} ms" if x >= 0.01 else f"{1e3 * x:.1f} ms"
+
+
+def render_load(load: list[dict[str, Any]]) -> list[str]:
+    """The Load section from benchmarks/bench_service.py and benchmarks/soak.py JSON."""
+    lines = ["The load held on loopback (real uvicorn, Zenoh router and worker processes, "
+             "SQLite), from `benchmarks/bench_service.py` and `benchmarks/soak.py` "
+             "(numbers, conditions and how to read them: benchmarks/README.md).  Every "
+             "ratio is against a baseline measured in the same run; nothing here is a "
+             "timed assertion.", ""]
+    for d in load:
+        if d.get("bench") == "bench_service":
+            lines.append(f"- bench_service run: {d.get('date', '?')}, {d.get('cpus', '?')} "
+                         f"CPUs, load average {d.get('load_at_start', '?')} at start, "
+                         f"{d.get('load_at_end', '?')} at end")
+            for short, lad in (d.get("ladder") or {}).items():
+                rungs = lad["rungs"]
+                base = rungs[0]
+                top = max(rungs, key=lambda r: r["rps"])
+                at32 = next((r for r in rungs if r["clients"] == 32), rungs[-1])
+                errs = sum(r["errors"] for r in rungs)
+                n = sum(r["requests"] for r in rungs)
+                lines.append(
+                    f"- API {short} ladder, `{_cell(lad['endpoint'])}`, "
+                    f"{', '.join(str(r['clients']) for r in rungs)} clients × "
+                    f"{lad['seconds_per_rung']:g} s: saturation throughput "
+                    f"{top['rps']:.0f} req/s ({top['rps'] / base['rps']:.2f}× 1 client, "
+                    f"knee at {lad['knee_clients']} client(s)); p99 at {at32['clients']} "
+                    f"clients {_ms(at32['p99_s'])} against {_ms(base['p99_s'])} with 1 "
+                    f"client; {errs} errors in {n} requests")
+            w = d.get("workers") or {}
+            if w:
+                one = w.get("1") or next(iter(w.values()))
+                jobs = d.get("jobs", {})
+                lines.append(
+                    "- jobs/s with " + " / ".join(w) + " workers: small (sleep 0 s) "
+                    + " / ".join(f"{v['small_per_s']:.0f}" for v in w.values())
+                    + " (" + " / ".join(f"{v['small_per_s'] / one['small_per_s']:.2f}×"
+                                        for v in w.values()) + f"); medium (sleep "
+                    f"{jobs.get('medium_seconds', 0.05):g} s) "
+                    + " / ".join(f"{v['medium_per_s']:.1f}" for v in w.values())
+                    + " (" + " / ".join(f"{v['medium_per_s'] / one['medium_per_s']:.2f}×"
+                                        for v in w.values()) + ")")
+        elif d.get("bench") == "soak":
+            mem = d.get("memory", {})
+            co = mem.get("coordinator", {})
+            ws = "; ".join(f"{k} {v['first_mb']:.0f} → {v['last_mb']:.0f} MB "
+                           f"({v['slope_mb_per_min']:+.2f} MB/min)"
+                           for k, v in mem.items() if k != "coordinator")
+            loss = "none" if d.get("passed") else "**FAILED**: " + "; ".join(
+                _cell(f) for f in d.get("failures", []))
+            lines.append(
+                f"- soak ({d.get('date', '?')}): {d['minutes']:.1f} min, {d['workers']} "
+                f"workers, {d['kills']} SIGKILLs of one worker survived ({d['kills_mid_job']}"
+                f" while it held a job), {d['campaigns']} campaigns run to the end "
+                f"({d['tests']} tests, decisions as offline), {d['small_done']}/"
+                f"{d['small_jobs']} small jobs done, {d['jobs']} jobs in all "
+                f"({d.get('reclaimed')} re-claimed); loss: {loss}")
+            if co:
+                lines.append(
+                    f"- soak memory (RSS, mean of the first vs the last "
+                    f"{d.get('window_s', 60):.0f} s, least-squares slope): coordinator "
+                    f"{co['first_mb']:.0f} → {co['last_mb']:.0f} MB "
+                    f"({co['slope_mb_per_min']:+.2f} MB/min); {ws}")
+    return lines
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("json", type=Path)
     ap.add_argument("--out", type=Path, default=None, help="default: stdout")
+    ap.add_argument("--load", type=Path, action="append", default=[],
+                    help="a load benchmark's --json-out file (bench_service.py, soak.py)")
     args = ap.parse_args(argv)
     doc = json.loads(args.json.read_text())
+    if args.load:
+        doc["load"] = [json.loads(p.read_text()) for p in args.load]
     text = render(doc)
     if args.out is None:
         sys.stdout.write(text)
