@@ -21,6 +21,11 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator, model_valida
 from ccert.workers.lti import StateSpace
 
 SCHEMA_VERSION = 1
+# Largest order accepted: the exact H∞ and ν-gap computations are O(n³) on 2n×2n
+# Hamiltonians of the closed loop (plant + controller), minutes beyond this; a larger system
+# is refused with a clear message instead of tying up a worker for hours.
+MAX_STATES = 1000
+MAX_CHANNELS = 100  # inputs or outputs
 
 Matrix = list[list[float]]
 
@@ -99,6 +104,11 @@ class SSSystem(_SystemBase):
         if nA != nA2:
             raise ValueError(f"A must be square, got {nA}x{nA2}")
         n = nA
+        if n > MAX_STATES:
+            raise ValueError(f"A has {n} states; at most {MAX_STATES} are supported")
+        if p > MAX_CHANNELS or m > MAX_CHANNELS:
+            raise ValueError(f"D is {p}x{m}; at most {MAX_CHANNELS} outputs and inputs are "
+                             "supported")
         nB, mB = _shape(self.B)
         if n == 0 and nB == 0:
             pass
@@ -145,6 +155,9 @@ class TFSystem(_SystemBase):
             raise ValueError("den is empty or all zeros")
         if not num:
             num = [0.0]
+        if len(den) - 1 > MAX_STATES:
+            raise ValueError(f"den has degree {len(den) - 1}; at most {MAX_STATES} is "
+                             "supported")
         if len(num) > len(den):
             raise ValueError(
                 f"improper transfer function: numerator degree {len(num) - 1} "

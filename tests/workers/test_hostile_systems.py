@@ -103,3 +103,26 @@ def test_extreme_magnitudes_give_a_result_or_a_clear_error(scale: float) -> None
             assert r.b_lower <= ref_b * (1 + 1e-6)
         else:  # a gap upper bound must not be below the true gap
             assert r.nugap_upper >= ref_gap.nugap * (1 - 1e-6)
+
+
+def test_huge_orders_are_refused_with_a_clear_message() -> None:
+    from ccert.schemas.io import SchemaError, parse_system
+    from ccert.schemas.lti import MAX_STATES
+
+    n = MAX_STATES + 1
+    doc = {"type": "ss", "A": np.diag(-np.arange(1.0, n + 1)).tolist(),
+           "B": np.ones((n, 1)).tolist(), "C": np.ones((1, n)).tolist(), "D": [[0.0]]}
+    with pytest.raises(SchemaError, match=f"A has {n} states; at most {MAX_STATES}") as e:
+        parse_system(doc, "big")
+    assert "\n" not in str(e.value)
+    with pytest.raises(SchemaError, match="degree"):
+        parse_system({"type": "tf", "num": [1.0], "den": [1.0] * (n + 1)}, "big tf")
+
+
+def test_a_large_allowed_order_is_computed_soundly() -> None:
+    rng = np.random.default_rng(7)
+    P = random_system(rng, 120, 2, 2, None, unstable=False)
+    C = ss(np.zeros((0, 0)), np.zeros((0, 2)), np.zeros((2, 0)), 0.05 * np.eye(2))
+    r = b_margin(P, C)
+    if r.stable:
+        assert 0.0 <= r.b_lower <= dense_b_upper(P, C) * (1 + 1e-6)
