@@ -14,7 +14,7 @@ from collections.abc import AsyncIterator, Awaitable, Callable, MutableMapping
 from contextlib import asynccontextmanager
 from typing import Any
 
-from fastapi import FastAPI, Request
+from fastapi import Depends, FastAPI, Request
 from fastapi.encoders import jsonable_encoder
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
@@ -32,6 +32,7 @@ from ccert.service.db.session import (
 from ccert.service.queue import JobQueue
 from ccert.service.settings import Settings
 
+from .deps import no_unknown_query
 from .routers import campaigns, health, inspection, reports, tokens
 
 log = logging.getLogger("ccert.api")
@@ -219,11 +220,12 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         return JSONResponse(status_code=500, content={
             "error": f"internal error ({type(exc).__name__}); see the coordinator log"})
 
-    app.include_router(health.router)
-    app.include_router(campaigns.router, prefix="/api/v1")
-    app.include_router(tokens.router, prefix="/api/v1")
-    app.include_router(inspection.router, prefix="/api/v1")
-    app.include_router(reports.router, prefix="/api/v1")
+    strict_query = [Depends(no_unknown_query)]
+    app.include_router(health.router, dependencies=strict_query)
+    app.include_router(campaigns.router, prefix="/api/v1", dependencies=strict_query)
+    app.include_router(tokens.router, prefix="/api/v1", dependencies=strict_query)
+    app.include_router(inspection.router, prefix="/api/v1", dependencies=strict_query)
+    app.include_router(reports.router, prefix="/api/v1", dependencies=strict_query)
     app.add_middleware(BodyLimit, limit=settings.max_body_bytes)
     from .dashboard import mount_dashboard
 

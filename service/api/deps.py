@@ -76,3 +76,23 @@ Service = Annotated[CampaignService, Depends(get_service)]
 # Row ids are 32-bit integers on both backends; a larger id is refused (422), not a 500.
 MAX_ID = 2**31 - 1
 CampaignId = Annotated[int, Path(ge=1, le=MAX_ID, description="a campaign id")]
+
+
+def no_unknown_query(request: Request) -> None:
+    """422 for a query parameter the route does not declare: a misspelt filter
+    (``/jobs?campain=3``) must not silently return everything."""
+    route = request.scope.get("route")
+    dependant = getattr(route, "dependant", None)
+    if dependant is None or not request.query_params:
+        return
+    known: set[str] = set()
+    stack = [dependant]
+    while stack:  # the route's own parameters and those of its dependencies
+        d = stack.pop()
+        known |= {p.alias for p in d.query_params}
+        stack.extend(d.dependencies)
+    unknown = sorted(set(request.query_params.keys()) - known)
+    if unknown:
+        raise HTTPException(status_code=422, detail=(
+            f"unknown query parameter(s): {', '.join(repr(k) for k in unknown)}; this "
+            f"endpoint takes {', '.join(sorted(known)) or 'none'}"))

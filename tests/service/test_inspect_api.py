@@ -126,7 +126,9 @@ def test_bad_job_queries_are_refused_and_change_nothing(world: World) -> None:
     cases = [({"status": "lost"}, 422, "status"), ({"limit": 0}, 422, "limit"),
              ({"limit": 1001}, 422, "limit"), ({"limit": "many"}, 422, "limit"),
              ({"campaign": "x"}, 422, "campaign"), ({"campaign": 2**40}, 422, "campaign"),
-             ({"campaign": 999999}, 404, "campaign 999999 does not exist")]
+             ({"campaign": 999999}, 404, "campaign 999999 does not exist"),
+             # a misspelt filter must not silently list every job
+             ({"campain": 1}, 422, "unknown query parameter(s): 'campain'")]
     for params, code, word in cases:
         r = get(world, "/jobs", **params)
         assert r.status_code == code, (params, r.text)
