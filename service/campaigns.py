@@ -279,6 +279,7 @@ def _scaled_controller(system: dict[str, Any], W_i: list[float] | None,
 
 
 def _jsonable(x: Any) -> Any:
+    """Evidence as plain JSON: numpy values unwrapped, ±inf as "inf"/"-inf", NaN as null."""
     if isinstance(x, dict):
         return {str(k): _jsonable(v) for k, v in x.items()}
     if isinstance(x, list | tuple):
@@ -287,6 +288,8 @@ def _jsonable(x: Any) -> Any:
         return _jsonable(x.tolist())
     if isinstance(x, np.generic):
         return _jsonable(x.item())
+    if isinstance(x, float) and math.isnan(x):
+        return None  # enc would call it -inf
     if isinstance(x, float) and not math.isfinite(x):
         return enc(x)
     return x

@@ -45,6 +45,7 @@ from ccert.schemas.report import (
 )
 from ccert.workers.lti import FloatArray, StateSpace
 
+from .campaigns import _jsonable
 from .engine import TestFact
 
 if TYPE_CHECKING:
@@ -76,20 +77,6 @@ def _inv(xs: Any) -> list[float | None]:
     """1/x elementwise; None where x ≤ 0 (no bound)."""
     a = np.asarray(xs, dtype=float).ravel()
     return [None if not (math.isfinite(v) and v > 0) else 1.0 / v for v in a]
-
-
-def _jsonable(x: Any) -> Any:
-    if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, list | tuple):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return _jsonable(x.tolist())
-    if isinstance(x, np.generic):
-        return _jsonable(x.item())
-    if isinstance(x, float) and not math.isfinite(x):
-        return "inf" if x > 0 else ("-inf" if x < 0 else None)
-    return x
 
 
 def _asin(x: float) -> float:
