@@ -43,6 +43,7 @@ import scipy.stats as st
 
 from .etfe import ComplexArray, Etfe, FloatArray, sigma_max_bins
 from .lti import StateSpace
+from .periodic_interpolation import PeriodicEnvelope, fill_bins, periodic_envelope
 
 # Allowance for floating-point rounding in the DFTs and the solve (relative).
 ROUNDING_RTOL = 1e-10
@@ -207,6 +208,18 @@ class MarginBound:
     interpolation_vacuous: bool
     noise_source: str
     details: dict[str, float] = field(default_factory=dict)
+    # the periodic-interpolation envelope (standard designs), None for Park's cones only
+    periodic: PeriodicEnvelope | None = None
+
+    @property
+    def interpolation(self) -> str:
+        """Which between-bin bound gave ``b_lower``: "periodic", "lipschitz" or "cap"."""
+        d = self.details
+        park, per = d.get("hinf_upper_lipschitz", math.inf), d.get("hinf_upper_periodic",
+                                                                   math.inf)
+        if min(park, per) >= d.get("hinf_cap", math.inf):
+            return "cap"
+        return "periodic" if per < park else "lipschitz"
 
     def sigma_upper_at(self, omega: FloatArray, lipschitz: float, cap: float) -> FloatArray:
         """Upper bound on σ̄(T(e^{jω dt})) at any ω (Park (4.20) cones, capped)."""
@@ -274,6 +287,31 @@ def full_matrices(e: Etfe, eps_col: FloatArray | None = None, lam: float = 0.0
     return e.T, eps_col
 
 
+def periodic_bound(e: Etfe, eps: FloatArray, priors: Priors) -> PeriodicEnvelope | None:
+    """The periodic-interpolation envelope of the bins (standard designs; None otherwise).
+
+    ``eps``: the guaranteed σ̄ error at each excited bin (Park (4.19)).  A zippered record
+    sees each column at different bins, so its missing columns would have to be filled
+    by Park's Lipschitz step, which gains nothing: it keeps Park's bound alone.
+    """
+    if e.method != "standard":
+        return None
+    filled = fill_bins(e.bins, e.T, eps, n_period=e.n_period, M=priors.M, rho=priors.rho)
+    return periodic_envelope(filled, M=priors.M, rho=priors.rho)
+
+
+def _combined_norm_bounds(theta: FloatArray, s: FloatArray, eps: FloatArray, lam: float,
+                          cap: float, env: PeriodicEnvelope | None
+                          ) -> tuple[float, float, dict[str, float]]:
+    """(upper, lower) bounds on ‖T‖∞ from Park's cones and the periodic envelope."""
+    park = min(_sup_of_cones(theta, s + eps, lam), cap) if lam > 0 else float(np.max(s + eps))
+    per = env.sup if env is not None else math.inf
+    low = float(np.max(s - eps))
+    if env is not None:
+        low = max(low, env.max_lower())
+    return min(park, per, cap), low, {"hinf_upper_lipschitz": park, "hinf_upper_periodic": per}
+
+
 def deterministic_bound(e: Etfe, priors: Priors, q_sigma_max: float, *,
                         noise_bound: float | None = None, noise_source: str = "prior",
                         kind: str = "deterministic", confidence: float | None = None
@@ -294,12 +332,11 @@ def deterministic_bound(e: Etfe, priors: Priors, q_sigma_max: float, *,
     s = sigma_max_bins(Tm)
     eps = eps + ROUNDING_RTOL * (s + 1.0)
     top = s + eps
-    sup = _sup_of_cones(e.theta, top, lam_theta)
     cap = priors.hinf_cap
-    upper_norm = min(sup, cap)
-    vacuous = sup >= cap
+    env = periodic_bound(e, eps, priors)
+    upper_norm, low_norm, norms = _combined_norm_bounds(e.theta, s, eps, lam_theta, cap, env)
+    vacuous = upper_norm >= cap
     b_lower = min(1.0, 1.0 / upper_norm)
-    low_norm = float(np.max(s - eps))
     b_upper = 1.0 if low_norm <= 1.0 else 1.0 / low_norm
     kpk = int(np.argmax(s))
     with np.errstate(divide="ignore"):
@@ -312,7 +349,8 @@ def deterministic_bound(e: Etfe, priors: Priors, q_sigma_max: float, *,
         b_upper_bins=np.asarray(bu_bins, dtype=float), bias_term=float(np.max(beta / e.s_min_U)),
         interpolation_vacuous=bool(vacuous), noise_source=noise_source,
         details={"dt": e.dt, "lipschitz": lam_theta, "hinf_cap": cap,
-                 "hinf_upper": upper_norm, "noise_bound": float(V)})
+                 "hinf_upper": upper_norm, "noise_bound": float(V), **norms},
+        periodic=env)
 
 
 # --------------------------------------------------------------------------- noise and statistics
@@ -361,14 +399,16 @@ def element_radii(stats: ScatterStats, confidence: float) -> FloatArray:
 
 
 def statistical_bound(e: Etfe, confidence: float, *, priors: Priors | None = None,
-                      q_sigma_max: float = 1.0, pool_half: int = 4) -> MarginBound:
+                      q_sigma_max: float = 1.0, pool_half: int = 4,
+                      periodic: bool = True) -> MarginBound:
     """Period-variance confidence bound on b(P, C), probability ≥ confidence (approx.).
 
     Matrix radius at each bin: σ̄(E) ≤ ‖E‖_F with ‖E‖_F² ≤ σ²_max χ²_{2n}/2,
     σ²_max an upper confidence limit of the largest element variance; Bonferroni
     over bins and over the two steps.  If priors are given, Park's transient
-    term is added (deterministic part) and the Λ interpolation is used for
-    b_lower; without priors b_lower only covers the excited bins' maximum.
+    term is added (deterministic part) and the between-bin bounds (Park's Λ cones and,
+    with ``periodic``, the periodic interpolation) are used for b_lower; without priors
+    b_lower only covers the excited bins' maximum.
     """
     if not 0 < confidence < 1:
         raise ValueError("confidence must be in (0, 1)")
@@ -394,9 +434,11 @@ def statistical_bound(e: Etfe, confidence: float, *, priors: Priors | None = Non
     Tm, eps = full_matrices(e, eps_col, lam)
     s = sigma_max_bins(Tm)
     top = s + eps
-    sup = _sup_of_cones(e.theta, top, lam) if priors is not None else float(np.max(top))
-    upper_norm = min(sup, cap)
-    low_norm = float(np.max(s - eps))
+    env = periodic_bound(e, eps, priors) if priors is not None and periodic else None
+    if priors is not None:
+        upper_norm, low_norm, norms = _combined_norm_bounds(e.theta, s, eps, lam, cap, env)
+    else:
+        upper_norm, low_norm, norms = float(np.max(top)), float(np.max(s - eps)), {}
     kpk = int(np.argmax(s))
     with np.errstate(divide="ignore"):
         bu_bins = np.where(s - eps > 1.0, 1.0 / np.maximum(s - eps, 1e-300), 1.0)
@@ -407,10 +449,11 @@ def statistical_bound(e: Etfe, confidence: float, *, priors: Priors | None = Non
         omega=e.omega, sigma_hat=s, eps=eps,
         b_lower_bins=np.asarray(np.minimum(1.0, 1.0 / top), dtype=float),
         b_upper_bins=np.asarray(bu_bins, dtype=float), bias_term=float(np.max(beta / e.s_min_U)),
-        interpolation_vacuous=bool(priors is not None and sup >= cap),
+        interpolation_vacuous=bool(priors is not None and upper_norm >= cap),
         noise_source="period_scatter",
         details={"dt": e.dt, "lipschitz": lam, "hinf_cap": cap, "hinf_upper": upper_norm,
-                 "dof": float(nu), "covers_between_bins": float(priors is not None)})
+                 "dof": float(nu), "covers_between_bins": float(priors is not None), **norms},
+        periodic=env)
 
 
 def noise_bound_from_data(measured: FloatArray, e: Etfe, null_bins: tuple[int, ...],

@@ -143,7 +143,10 @@ def estimate_margin(
                 f"{amp:.6g}; the deterministic bound would not hold")
     stat: MarginBound | None = None
     if design.periods >= 2:
-        stat = statistical_bound(e, confidence, priors=priors, q_sigma_max=qs)
+        # the secondary statistical bound keeps Park's cones only (speed): the primary
+        # bound below is the one decisions use
+        stat = statistical_bound(e, confidence, priors=priors, q_sigma_max=qs,
+                                 periodic=priors is None)
     if priors is not None:
         if priors.noise_bound is not None:
             bound = deterministic_bound(e, priors, qs)

@@ -21,9 +21,15 @@ for the tested discrete loop; u_max, ū; V̄ ≥ σ̄(𝕍^l)):
   φ_l ranging over θ_l, −θ_l and 2π − θ_l.  The inner sup is computed exactly
   (min of a rising and a falling line on each gap between centres), and
   band_lower[k] = min(1, 1/that) (b(ω) ≤ 1 always), never below ``b_lower``.
+  For a standard design the periodic-interpolation envelope
+  (:mod:`ccert.workers.periodic_interpolation`) bounds the same sup too; the band takes
+  the smaller of the two and ``band_interpolation[k]`` records which ("periodic",
+  "lipschitz" or "cap").
 * ``point_upper[k]`` ≥ b(points[k]): by the same Lipschitz bound from below,
-  σ̄(T(θ)) ≥ max_l (σ̂_l − ε_l − Λ|θ − φ_l|), and σ̄(T) ≥ 1 always, so
-  b(θ) ≤ 1/max(1, ·).  If that leaves nothing, the value is the trivial 1.0.
+  σ̄(T(θ)) ≥ max_l (σ̂_l − ε_l − Λ|θ − φ_l|), or the periodic envelope's
+  σ̄(P̂(θ)) − L(θ) − 2M̃ρ̃ᴺ/(1 − ρ̃) evaluated exactly at the point (the larger of the two),
+  and σ̄(T) ≥ 1 always, so b(θ) ≤ 1/max(1, ·).  If that leaves nothing, the value is the
+  trivial 1.0.
 * ``stable``: data cannot prove stability (DESIGN §2.5).  Convention: a growth warning ⇒
   ``stable=False``, b_lower = 0, band_lower = 0; b_upper and point_upper stay (valid when
   the loop is stable, trivially so when it is not, b = 0).
@@ -163,6 +169,9 @@ class FactNumbers:
     band_lower: FloatArray
     points: FloatArray
     point_upper: FloatArray
+    # which between-bin bound gave each band_lower: "periodic", "lipschitz" or "cap"
+    # (empty when no bound was used: trivial numbers, or an unstable record)
+    band_interpolation: tuple[str, ...] = ()
 
 
 def trivial_numbers(band_edges: FloatArray, points: FloatArray, kind: Kind = "deterministic",
@@ -174,29 +183,46 @@ def trivial_numbers(band_edges: FloatArray, points: FloatArray, kind: Kind = "de
 
 def numbers_from_bound(b: MarginBound, pr: Priors, growth: bool, band_edges: FloatArray,
                        points: FloatArray, kind: Kind = "deterministic") -> FactNumbers:
-    """b bounds, band-wise lower and pointwise upper bounds of a bound (module docstring)."""
+    """b bounds, band-wise lower and pointwise upper bounds of a bound (module docstring).
+
+    Each band takes the tighter of Park's Lipschitz cones and the periodic-interpolation
+    envelope (:mod:`ccert.workers.periodic_interpolation`, standard designs), and records
+    which; each point takes the larger of the two lower bounds on σ̄(T).
+    """
     dt = float(b.details["dt"])
     lam = pr.lipschitz
     cap = pr.hinf_cap
+    env = b.periodic
     theta = np.asarray(b.omega, dtype=float) * dt
     top = np.asarray(b.sigma_hat + b.eps, dtype=float)
     low = np.asarray(b.sigma_hat - b.eps, dtype=float)
     stable = not growth
     b_lower = 0.0 if growth else float(b.b_lower)
     bands = np.zeros(len(band_edges) - 1)
+    methods: list[str] = []
     if stable:
         for k, (lo, hi) in enumerate(itertools.pairwise(band_edges)):
-            sup = sup_upper_cones(theta, top, lam, fold_interval(lo * dt, hi * dt))
-            s = min(cap, sup * (1 + CONE_RTOL) + lam * THETA_ATOL)
+            intervals = fold_interval(lo * dt, hi * dt)
+            sup = sup_upper_cones(theta, top, lam, intervals)
+            s = sup * (1 + CONE_RTOL) + lam * THETA_ATOL
+            method = "lipschitz" if s < cap else "cap"
+            s = min(s, cap)
+            if env is not None:
+                s_per = env.sup_over(intervals)
+                if s_per < s:
+                    s, method = s_per, "periodic"
             bands[k] = max(b_lower, min(1.0, 1.0 / s))
+            methods.append(method)
     pu = np.ones(len(points))
     for k, w in enumerate(points):
-        L = lower_cone_at(theta, low, lam, fold_point(float(w) * dt)) * (1 - CONE_RTOL) \
-            - lam * THETA_ATOL
+        th = fold_point(float(w) * dt)
+        L = lower_cone_at(theta, low, lam, th) * (1 - CONE_RTOL) - lam * THETA_ATOL
+        if env is not None:
+            L = max(L, env.lower_at(th))
         pu[k] = 1.0 if L <= 1.0 else 1.0 / L
     return FactNumbers(b_lower, float(b.b_upper), kind, stable,
                        b.confidence if kind == "statistical" else None, bands,
-                       np.asarray(points, dtype=float), pu)
+                       np.asarray(points, dtype=float), pu, tuple(methods))
 
 
 def plant_frf(T: ComplexArray, omega: FloatArray, dt: float, points: FloatArray,
