@@ -490,6 +490,7 @@ class KappaBandsOutcome(_Model):
 
 
 Unit = Annotated[float, Field(ge=0, le=1, allow_inf_nan=False)]
+Interpolation = Literal["periodic", "lipschitz", "cap"]
 
 
 class EstimateOutcome(_Model):
@@ -520,6 +521,11 @@ class EstimateOutcome(_Model):
     estimate_b_upper: FiniteFloat | None = None
     n_bins: int | None = None
     priors_used: dict[str, Any] | None = None
+    interpolation: Interpolation | None = Field(
+        default=None, description="the between-bin bound that gave b_lower")
+    band_interpolation: list[Interpolation] = Field(
+        default_factory=list, description="the between-bin bound that gave each band_lower "
+        "(periodic interpolation, Park's Lipschitz cones, or the envelope cap M̃/(1−ρ̃))")
 
     @model_validator(mode="after")
     def _ordered(self) -> EstimateOutcome:

@@ -1439,8 +1439,12 @@ class CampaignService:
             "loop": f"sampled discrete T(P, C) at dt = {payload['dt']:g} s",
             "bound": "deterministic",
             "derivation": "ETFE Park (4.18); bin error Park (4.19) (transient term "
-                          "ρ̃^{N_r+1}); Lipschitz cones Park (4.20) / Cor. 4.2.1 / Thm 4.3.1 "
-                          "for b_lower and the bands; ccert.workers.record_estimate",
+                          "ρ̃^{N_r+1}); between the bins the tighter of Park's Lipschitz "
+                          "cones (4.20) / Cor. 4.2.1 / Thm 4.3.1 and the periodic "
+                          "interpolation bound (docs/estimation.md), per band; "
+                          "ccert.workers.record_estimate",
+            "interpolation": out.interpolation,
+            "band_interpolation": out.band_interpolation,
             "priors": payload["priors"], "priors_used": out.priors_used,
             "status": out.status, "reason": out.reason, "warnings": out.warnings,
             "growth_ratio": out.growth_ratio, "b_nominal": out.b_nominal,
@@ -1596,6 +1600,11 @@ class CampaignService:
                                     Job.kind == KIND_ESTIMATE)).all()
             for est, payload, content in rows:
                 d = est.detail or {}
-                if (d.get("evidence") or {}).get("source") == "record":
-                    out[str(d["test_id"])] = derive(payload, json.loads(content))
+                ev = d.get("evidence") or {}
+                if ev.get("source") == "record":
+                    out[str(d["test_id"])] = {
+                        **derive(payload, json.loads(content)),
+                        "priors_used": ev.get("priors_used"),
+                        "interpolation": ev.get("interpolation"),
+                        "band_interpolation": ev.get("band_interpolation", [])}
         return out

@@ -248,28 +248,36 @@ def _noise_bound(config: RigConfig, n_record: int, n_channels: int, n_exp: int) 
 def _priors_dict(p: Priors) -> dict[str, Any]:
     return {"M": p.M, "rho": p.rho, "u_bar": p.u_bar, "u_max": p.u_max,
             "noise_bound": p.noise_bound, "source": p.source, "safety": p.safety,
-            "rho_model": p.rho_model}
+            "rho_model": p.rho_model, "noise_amplitude": p.noise_amplitude}
 
 
 def _priors_from(d: dict[str, Any]) -> Priors:
     return Priors(M=float(d["M"]), rho=float(d["rho"]), u_bar=float(d["u_bar"]),
                   u_max=float(d["u_max"]),
                   noise_bound=None if d["noise_bound"] is None else float(d["noise_bound"]),
-                  source=str(d["source"]), safety=d["safety"], rho_model=d["rho_model"])
+                  source=str(d["source"]), safety=d["safety"], rho_model=d["rho_model"],
+                  noise_amplitude=d.get("noise_amplitude"))
+
+
+def _noise_amplitude(config: RigConfig) -> float | None:
+    """v with |v(t)| ≤ v when V̄ comes from the uniform noise's amplitude, else None."""
+    if config.statistical or config.noise_bound is not None or config.noise_kind != "uniform":
+        return None
+    return float(config.noise)
 
 
 def _derive_priors(source: str, model: StateSpace | None, controller: StateSpace, dt: float,
                    safety: float | None, explicit: Priors | None, u_max: float, u_bar: float,
-                   V: float | None) -> Priors:
+                   V: float | None, amplitude: float | None = None) -> Priors:
     if source == "model":
         if model is None:
             raise ValueError("priors from the model: the lab needs the scaled model P̂")
         assert safety is not None
         return priors_from_model(true_loop(model, controller, dt), safety=safety, u_max=u_max,
-                                 u_bar=u_bar, noise_bound=V)
+                                 u_bar=u_bar, noise_bound=V, noise_amplitude=amplitude)
     assert explicit is not None
     return Priors(M=explicit.M, rho=explicit.rho, u_bar=u_bar, u_max=u_max, noise_bound=V,
-                  source="request")
+                  source="request", noise_amplitude=amplitude)
 
 
 def make_recipe(config: RigConfig, truth: StateSpace, controller: StateSpace,
@@ -290,7 +298,7 @@ def make_recipe(config: RigConfig, truth: StateSpace, controller: StateSpace,
         raise ValueError("priors from the model: RigLab needs the scaled model P̂ (model=...)")
     try:
         pr = _derive_priors(source, model, controller, dt, config.safety, config.priors,
-                            float(config.amplitude), u_bar, V)
+                            float(config.amplitude), u_bar, V, _noise_amplitude(config))
     except ValueError as exc:
         return None, f"no priors for this loop: {exc}"
     recipe: dict[str, Any] = {
@@ -498,7 +506,8 @@ def verify_rig_test(stored_test: dict[str, Any], truth: StateSpace, controller: 
                     ctrl_dt = float(recipe["dt"])
                     re = priors_from_model(true_loop(model, controller, ctrl_dt),
                                            safety=float(pr.safety or 1.0), u_max=pr.u_max,
-                                           u_bar=pr.u_bar, noise_bound=pr.noise_bound)
+                                           u_bar=pr.u_bar, noise_bound=pr.noise_bound,
+                                           noise_amplitude=pr.noise_amplitude)
                     for name in ("M", "rho"):
                         if not _close(getattr(re, name), getattr(pr, name)):
                             msgs.append(f"{tid}: prior {name} = {getattr(pr, name)!r} is not "

@@ -51,7 +51,13 @@ ROUNDING_RTOL = 1e-10
 
 @dataclass(frozen=True)
 class Priors:
-    """Park's M̃, ρ̃, ū, u_max and V̄; where they came from."""
+    """Park's M̃, ρ̃, ū, u_max and V̄; where they came from.
+
+    ``noise_amplitude``: v with |v_i(t)| ≤ v on every measured channel, when V̄ was derived
+    from it (:func:`noise_bound_from_amplitude`).  That stronger, time-domain prior lets the
+    periodic interpolation bound its noise part without the Lebesgue factor
+    (docs/estimation.md).
+    """
 
     M: float
     rho: float
@@ -61,6 +67,7 @@ class Priors:
     source: str = "request"  # "request" | "model"
     safety: float | None = None
     rho_model: float | None = None
+    noise_amplitude: float | None = None
 
     def __post_init__(self) -> None:
         if not (self.M > 0 and math.isfinite(self.M)):
@@ -71,6 +78,9 @@ class Priors:
             raise ValueError("u_bar and u_max must be non-negative")
         if self.noise_bound is not None and not self.noise_bound >= 0:
             raise ValueError("noise_bound must be non-negative or None")
+        if self.noise_amplitude is not None and not (
+                self.noise_amplitude >= 0 and math.isfinite(self.noise_amplitude)):
+            raise ValueError("noise_amplitude must be non-negative and finite, or None")
 
     @property
     def lipschitz(self) -> float:
@@ -123,12 +133,20 @@ def envelope_M(T: StateSpace, rho: float, max_steps: int = 200000) -> float:
     X = B / rho  # X_k = A^{k-1} B / ρ^k, kept scaled to avoid underflow
     q = r / rho
     tail = c / rho
-    for _k in range(1, max_steps):
-        best = max(best, float(np.linalg.norm(C @ X, 2)))
-        tail *= q  # bound on σ̄(H(n))/ρⁿ for every n > k, decreasing in n
-        if tail <= best:
-            return best
-        X = As @ X
+    k = 1
+    block = 64  # σ̄ of a block of impulse-response samples in one batched call
+    while k < max_steps:
+        Xs = []
+        for _ in range(block):
+            Xs.append(X)
+            X = As @ X
+        sig = sigma_max_bins(C @ np.stack(Xs))
+        for j in range(block):
+            best = max(best, float(sig[j]))
+            tail *= q  # bound on σ̄(H(n))/ρⁿ for every n > k + j, decreasing in n
+            if tail <= best:
+                return best
+        k += block
     return math.inf
 
 
@@ -140,6 +158,7 @@ def envelope_holds(T: StateSpace, M: float, rho: float) -> bool:
 def priors_from_model(
     T_model: StateSpace, *, safety: float, u_max: float, u_bar: float | None = None,
     noise_bound: float | None = None, n_candidates: int = 24,
+    noise_amplitude: float | None = None,
 ) -> Priors:
     """M̃, ρ̃ derived from the model loop T(P̂, C) (discrete) with a safety factor S ≥ 1.
 
@@ -173,7 +192,8 @@ def priors_from_model(
     rho_t = 1 - (1 - best[1]) / safety
     M_t = safety * envelope_M(T_model, rho_t)
     return Priors(M=M_t, rho=rho_t, u_bar=u_max if u_bar is None else u_bar, u_max=u_max,
-                  noise_bound=noise_bound, source="model", safety=safety, rho_model=srad)
+                  noise_bound=noise_bound, source="model", safety=safety, rho_model=srad,
+                  noise_amplitude=noise_amplitude)
 
 
 def noise_bound_from_amplitude(v_max: float, n_record: int, n_out: int, n_exp: int) -> float:
@@ -287,17 +307,32 @@ def full_matrices(e: Etfe, eps_col: FloatArray | None = None, lam: float = 0.0
     return e.T, eps_col
 
 
-def periodic_bound(e: Etfe, eps: FloatArray, priors: Priors) -> PeriodicEnvelope | None:
+def periodic_bound(e: Etfe, eps: FloatArray, priors: Priors, *,
+                   noise_eps: FloatArray | None = None) -> PeriodicEnvelope | None:
     """The periodic-interpolation envelope of the bins (standard designs; None otherwise).
 
-    ``eps``: the guaranteed σ̄ error at each excited bin (Park (4.19)).  A zippered record
-    sees each column at different bins, so its missing columns would have to be filled
-    by Park's Lipschitz step, which gains nothing: it keeps Park's bound alone.
+    ``eps``: the guaranteed σ̄ error at each excited bin (Park (4.19)); ``noise_eps`` its
+    noise part V̄/σ_min(𝕌_l).  With an amplitude prior (``priors.noise_amplitude``) the noise
+    part of the interpolation error is at most V̄_v/min_l σ_min(𝕌_l) at every θ, V̄_v the
+    amplitude's V̄ (docs/estimation.md, "noise between the bins"); each cell takes the
+    smaller of that and the Lebesgue sum of the whole ``eps``.  Non-finite or huge bins (a
+    diverged record) leave Park's bound alone.  A zippered record sees each column at
+    different bins, so its missing columns would have to be filled by Park's Lipschitz
+    step, which gains nothing: it keeps Park's bound alone as well.
     """
-    if e.method != "standard":
+    if e.method != "standard" or not (np.all(np.isfinite(e.T)) and np.all(np.isfinite(eps))):
         return None
-    filled = fill_bins(e.bins, e.T, eps, n_period=e.n_period, M=priors.M, rho=priors.rho)
-    return periodic_envelope(filled, M=priors.M, rho=priors.rho)
+    uniform = math.inf
+    if priors.noise_amplitude is not None and noise_eps is not None:
+        V_v = noise_bound_from_amplitude(priors.noise_amplitude, e.n_record, e.T.shape[1],
+                                         e.n_experiments)
+        uniform = V_v / float(np.min(e.s_min_U)) * (1 + ROUNDING_RTOL)
+    filled = fill_bins(e.bins, e.T, eps, n_period=e.n_period, M=priors.M, rho=priors.rho,
+                       noise_eps=noise_eps, noise_uniform=uniform)
+    try:
+        return periodic_envelope(filled, M=priors.M, rho=priors.rho)
+    except ValueError:  # bins beyond the arithmetic's range: only a diverged record has them
+        return None
 
 
 def _combined_norm_bounds(theta: FloatArray, s: FloatArray, eps: FloatArray, lam: float,
@@ -333,7 +368,8 @@ def deterministic_bound(e: Etfe, priors: Priors, q_sigma_max: float, *,
     eps = eps + ROUNDING_RTOL * (s + 1.0)
     top = s + eps
     cap = priors.hinf_cap
-    env = periodic_bound(e, eps, priors)
+    noise_eps = V / e.s_min_U if e.method == "standard" else None
+    env = periodic_bound(e, eps, priors, noise_eps=noise_eps if noise_bound is None else None)
     upper_norm, low_norm, norms = _combined_norm_bounds(e.theta, s, eps, lam_theta, cap, env)
     vacuous = upper_norm >= cap
     b_lower = min(1.0, 1.0 / upper_norm)

@@ -58,6 +58,7 @@ class Etfe:
     n_pre: int
     dt: float
     n_record: int
+    n_experiments: int = 1
 
     @property
     def theta(self) -> FloatArray:
@@ -135,7 +136,8 @@ def estimate(injected: FloatArray, measured: FloatArray, design: ExcitationDesig
     omega = design.omega(bins)
     return Etfe(design.method, bins, omega, np.asarray(T, dtype=np.complex128),
                 np.asarray(smin, dtype=float), np.asarray(smax, dtype=float), column,
-                np.asarray(T_per, dtype=np.complex128), N, K, design.n_pre, design.dt, N * K)
+                np.asarray(T_per, dtype=np.complex128), N, K, design.n_pre, design.dt, N * K,
+                design.n_experiments)
 
 
 def naive_etfe(injected: FloatArray, measured: FloatArray, design: ExcitationDesign
@@ -164,6 +166,15 @@ def sigma_max_bins(T: ComplexArray) -> FloatArray:
     √λ_max has a relative error of a few ulps: well inside the bounds' rounding allowance.
     It is about 1.5× faster than a batched SVD for the small matrices here.
     """
-    Th = np.conj(np.swapaxes(T, 1, 2))
-    gram = Th @ T if T.shape[2] <= T.shape[1] else T @ Th
-    return np.asarray(np.sqrt(np.maximum(np.linalg.eigvalsh(gram)[:, -1], 0.0)), dtype=float)
+    T = np.asarray(T)
+    if T.shape[0] == 0:
+        return np.zeros(0)
+    scale = np.max(np.abs(T), axis=(1, 2))
+    if not np.all(np.isfinite(scale)):  # a diverged record: let the SVD say what it can
+        return np.asarray(np.linalg.svd(T, compute_uv=False)[:, 0], dtype=float)
+    scale = np.where(scale > 0, scale, 1.0)  # scaled to max |T_ij| = 1: no overflow in TᴴT
+    Ts = T / scale[:, None, None]
+    Th = np.conj(np.swapaxes(Ts, 1, 2))
+    gram = Th @ Ts if T.shape[2] <= T.shape[1] else Ts @ Th
+    lam = np.maximum(np.linalg.eigvalsh(gram)[:, -1], 0.0)
+    return np.asarray(scale * np.sqrt(lam), dtype=float)

@@ -18,6 +18,12 @@ derivation, step by step, is in docs/estimation.md ("Between the bins"); in shor
    satisfies σ̄(P̂(θ) − P(θ)) ≤ L(θ) = (1/N) Σ_l r_l |D(θ − θ_l)|, a weighted Lebesgue
    function, bounded on each cell of a fine grid by one FFT convolution with
    |D(x)|/N ≤ min(1, 1/(N|sin(x/2)|)).
+   2b. *Noise under an amplitude prior.*  If |v_i(t)| ≤ v on every measured channel, the
+   noise part Σ_l V_l 𝕌_l⁻¹ D(θ − θ_l)/N is, for any unit x and channel c, a sum over the
+   samples of v(t) against an exponential sum z whose ℓ2 norm is fixed by Parseval and
+   Σ_l |D(θ − θ_l)|² = N²; with ‖z‖₁ ≤ √(KN)‖z‖₂ this gives, at every θ,
+   σ̄ ≤ v·√(channels·experiments·K·N)/min_l σ_min(𝕌_l) — the single-bin noise bound,
+   without the Lebesgue factor ≈ (2/π)ln N.
 3. **Between grid points.**  f(θ) = σ̄(P̂(θ)) is sampled on a grid of spacing h = 2π/(N·R)
    (one zero-padded FFT).  For unit u, v the scalar g = Re uᴴP̂v has |g''| ≤ C₂, so on a
    cell [a, b] f ≤ max(f(a), f(b)) + C₂h²/8 (g lies below its chord plus C₂(x − a)(b − x)/2;
@@ -72,6 +78,10 @@ class FilledBins:
     G: ComplexArray  # (N, p, m), conjugate-symmetric
     radius: FloatArray  # (N,)
     method: NDArray[np.int8]
+    # the noise part of each measured bin's radius (0 elsewhere), and the bound on its
+    # interpolation at every θ under an amplitude prior (step 2b; inf without one)
+    noise_part: FloatArray | None = None
+    noise_uniform: float = math.inf
 
 
 FILL_NAMES = {0: "measured", 1: "lipschitz", 2: "cap", 3: "tail"}
@@ -102,6 +112,8 @@ class PeriodicEnvelope:
     f_exact: FloatArray  # (cells + 1,) σ̄(P̂) where computed, else NaN (a cache)
     h_tilde: FloatArray  # (p·m, N) coefficients of P̂, flattened
     radius: FloatArray  # (N,) bin radii r_l
+    radius_rest: FloatArray  # (N,) the radii without their noise part (step 2b)
+    noise_uniform: float  # bound on the interpolated noise part (inf: no amplitude prior)
     fill: NDArray[np.int8]
 
     @property
@@ -138,9 +150,11 @@ class PeriodicEnvelope:
             j = int(np.argmax(cu))
             if known[j]:
                 return float(cu[j])
+            # every cell that could still hold the maximum gets its exact σ̄ (in batches,
+            # largest first); each pass makes at least the argmax cell known
             floor = float(np.max(cu[known])) if np.any(known) else -math.inf
             cand = np.flatnonzero((cu >= floor) & ~known)
-            cand = cand[np.argsort(-cu[cand])][:512] + lo
+            cand = cand[np.argsort(-cu[cand])][:4096] + lo
             self._exact(np.unique(np.concatenate([cand, cand + 1])))
 
     @property
@@ -173,7 +187,9 @@ class PeriodicEnvelope:
         P = (self.h_tilde @ e).reshape(self.shape)
         f = float(np.linalg.svd(P, compute_uv=False)[0])
         x = theta - TWO_PI * np.arange(N) / N
-        L = float(np.sum(self.radius * _dirichlet_abs(x, N)) / N) * (1 + ROUNDING_RTOL * N)
+        d = _dirichlet_abs(x, N) / N
+        L = min(float(np.sum(self.radius * d)),
+                float(np.sum(self.radius_rest * d)) + self.noise_uniform) * (1 + ROUNDING_RTOL * N)
         return f - L - self.alias - self._slack()
 
 
@@ -205,11 +221,15 @@ def _circular_distance(a: FloatArray, b: float) -> FloatArray:
 
 
 def fill_bins(bins: IntArray, T_hat: ComplexArray, eps: FloatArray, *, n_period: int,
-              M: float, rho: float) -> FilledBins:
+              M: float, rho: float, noise_eps: FloatArray | None = None,
+              noise_uniform: float = math.inf) -> FilledBins:
     """The whole circle of bin values from the measured bins (module docstring, step 4).
 
     ``bins``: measured bins in 1 … N/2 (no DC, not beyond Nyquist); ``T_hat[k]`` the full
-    matrix at ``bins[k]`` with σ̄ error at most ``eps[k]``.
+    matrix at ``bins[k]`` with σ̄ error at most ``eps[k]``, of which ``noise_eps[k]`` is
+    noise.  ``noise_uniform`` (an amplitude prior, step 2b): for any weights g_l,
+    σ̄(Σ_l (noise error)_l g_l) ≤ noise_uniform·‖g‖₂ — used for the interpolation and for the
+    tail estimate of missing bins.
     """
     N = int(n_period)
     b = np.asarray(bins, dtype=np.int64)
@@ -227,11 +247,18 @@ def fill_bins(bins: IntArray, T_hat: ComplexArray, eps: FloatArray, *, n_period:
     r[(N - b) % N] = eps
     method[b] = 0
     method[(N - b) % N] = 0
+    noise_part: FloatArray | None = None
+    if noise_eps is not None and math.isfinite(noise_uniform):
+        noise_part = np.zeros(N)
+        noise_part[b] = noise_eps
+        noise_part[(N - b) % N] = noise_eps
+    else:
+        noise_uniform = math.inf
     if 2 * b[-1] == N:  # a measured Nyquist bin: G is real there
         G[N // 2] = G[N // 2].real
     missing = np.flatnonzero(method < 0)
     if missing.size == 0:
-        return FilledBins(G, r, method)
+        return FilledBins(G, r, method, noise_part, noise_uniform)
     lam = M * rho / (1 - rho) ** 2
     cap = M / (1 - rho)
     theta_all = TWO_PI * np.arange(N) / N
@@ -246,18 +273,24 @@ def fill_bins(bins: IntArray, T_hat: ComplexArray, eps: FloatArray, *, n_period:
         else:
             G[u], r[u], method[u] = 0.0, cap, 2
     if missing.size <= MAX_TAIL_UNKNOWNS:
-        _tail_fill(G, r, method, missing, measured, N, M, rho)
+        _tail_fill(G, r, method, missing, measured, N, M, rho, noise_part, noise_uniform)
     # the truth is real at DC and Nyquist; Re(X) − G = Re(X − G) has σ̄ ≤ σ̄(X − G)
     G[0] = G[0].real
     if N % 2 == 0:
         G[N // 2] = G[N // 2].real
-    return FilledBins(G, r, method)
+    return FilledBins(G, r, method, noise_part, noise_uniform)
 
 
 def _tail_fill(G: ComplexArray, r: FloatArray, method: NDArray[np.int8], missing: IntArray,
-               measured: IntArray, N: int, M: float, rho: float) -> None:
+               measured: IntArray, N: int, M: float, rho: float,
+               noise_part: FloatArray | None, noise_uniform: float) -> None:
     """Least-squares values of the missing bins from h̃(k) ≈ 0 on a tail (step 4), in place
-    wherever its radius beats the one already there."""
+    wherever its radius beats the one already there.
+
+    The noise part of X̂_u's error is Σ_l (noise)_l g_u(l), bounded by Σ_l r_l|g_u(l)| or,
+    under an amplitude prior, by noise_uniform·‖g_u‖₂ with ‖g_u‖₂² = (1/N)Σ_k |W_uk|²
+    (Parseval); the radius takes the smaller.
+    """
     Gk = G.copy()
     Gk[missing] = 0.0
     c = _coefficients(Gk)  # ĉ_k = (1/N) Σ_{measured} Ĝ_l e^{jθ_l k}, (p·m, N), real
@@ -281,7 +314,12 @@ def _tail_fill(G: ComplexArray, r: FloatArray, method: NDArray[np.int8], missing
         Wfull = np.zeros((missing.size, N), dtype=np.complex128)
         Wfull[:, ks] = W
         g = np.fft.ifft(Wfull, axis=1)  # (1/N) Σ_k W_uk e^{+j2πlk/N}
-        rad = np.abs(g) @ r_meas + np.abs(W) @ tau[ks]
+        tail_term = np.abs(W) @ tau[ks]
+        rad = np.abs(g) @ r_meas + tail_term
+        if noise_part is not None:
+            g2 = np.sqrt(np.sum(np.abs(W) ** 2, axis=1) / N)
+            rad = np.minimum(rad, np.abs(g) @ np.maximum(r_meas - noise_part, 0.0)
+                             + noise_uniform * g2 + tail_term)
         rad = rad * (1 + ROUNDING_RTOL * N)
         better = rad < best_r
         best_r = np.where(better, rad, best_r)
@@ -295,10 +333,23 @@ def _tail_fill(G: ComplexArray, r: FloatArray, method: NDArray[np.int8], missing
 
 def periodic_envelope(filled: FilledBins, *, M: float, rho: float,
                       oversample: int = DEFAULT_OVERSAMPLE) -> PeriodicEnvelope:
-    """Cell-wise upper bounds on σ̄(T) over [0, π] (module docstring, steps 1–3)."""
+    """Cell-wise upper bounds on σ̄(T) over [0, π] (module docstring, steps 1–3).
+
+    With an amplitude prior (``filled.noise_part``) each cell takes min(Lebesgue sum of
+    the radii, Lebesgue sum of the radii without their noise part + noise_uniform), the
+    noise part of the interpolation being at most noise_uniform·(Σ_l |D|²/N²)^{1/2} ≤
+    noise_uniform everywhere (step 2b).
+
+    Raises ValueError when the bins are too large for the arithmetic (a diverged record).
+    """
     if oversample < 2:
         raise ValueError("oversample must be at least 2")
     G, r = filled.G, filled.radius
+    noise_part, noise_uniform = filled.noise_part, filled.noise_uniform
+    if not (np.all(np.isfinite(G)) and np.all(np.isfinite(r))):
+        raise ValueError("non-finite bin values or radii")
+    if float(np.max(np.abs(G))) > 1e100:  # far beyond any cap M̃/(1 − ρ̃) worth using
+        raise ValueError("bin values too large for the curvature sums")
     N, p, m = G.shape
     NR = N * oversample
     h = TWO_PI / NR
@@ -325,20 +376,30 @@ def periodic_envelope(filled: FilledBins, *, M: float, rho: float,
     split = (float(head_c2[K0]) + (N - 1) ** 2 * s_tail) * h * h / 8
     curvature = min(split, centred)
     # Lebesgue term on cells (step 2): min over the cell of the distance to each bin
-    rad_up = np.zeros(NR)
-    rad_up[::oversample] = r
     o = np.arange(NR)
     o = np.where(o > NR // 2, o - NR, o)  # offset j − i of cell j from fine index i
     dist = np.where(o >= 1, o, np.where(o <= -2, -o - 1, 0)).astype(float) * h
     dist = np.minimum(dist, math.pi)
     with np.errstate(divide="ignore"):
         kern = np.minimum(1.0, 1.0 / (N * np.sin(dist / 2)))
-    Lc = np.fft.irfft(np.fft.rfft(rad_up) * np.fft.rfft(kern), n=NR)
-    Lc = np.maximum(Lc, 0.0) + ROUNDING_RTOL * float(np.sum(r)) * math.log2(NR)
+    kern_f = np.fft.rfft(kern)
+
+    def lebesgue(radii: FloatArray) -> FloatArray:
+        up = np.zeros(NR)
+        up[::oversample] = radii
+        out = np.fft.irfft(np.fft.rfft(up) * kern_f, n=NR)
+        return np.maximum(out, 0.0) + ROUNDING_RTOL * float(np.sum(radii)) * math.log2(NR)
+
+    Lc = lebesgue(r)
+    r_rest = r
+    if noise_part is not None:
+        r_rest = np.maximum(r - noise_part, 0.0)
+        Lc = np.minimum(Lc, lebesgue(r_rest) + noise_uniform)
     alias = 2 * M * rho**N / (1 - rho)
     n_grid = NR // 2 + 1
     return PeriodicEnvelope(N, oversample, float(alias), float(curvature),
                             np.asarray(Lc[: NR // 2], dtype=float), P, (p, m),
                             np.asarray(f_fro, dtype=float), np.full(n_grid, np.nan),
-                            flat, np.asarray(r, dtype=float),
+                            flat, np.asarray(r, dtype=float), np.asarray(r_rest, dtype=float),
+                            float(noise_uniform if noise_part is not None else math.inf),
                             filled.method)

@@ -323,7 +323,8 @@ def job_priors(job: EstimateJob) -> tuple[Priors | None, str | None]:
     if pr.envelope == "explicit":
         assert pr.M is not None and pr.rho is not None
         return Priors(M=pr.M, rho=pr.rho, u_bar=pr.u_bar, u_max=pr.u_max,
-                      noise_bound=pr.noise_bound, source="request"), None
+                      noise_bound=pr.noise_bound, source="request",
+                      noise_amplitude=pr.noise_amplitude), None
     if job.model is None or pr.safety is None:
         return None, "priors from the model: the job carries no model or safety factor"
     W_i, W_o = _diag(job.W_i), _diag(job.W_o)
@@ -332,7 +333,8 @@ def job_priors(job: EstimateJob) -> tuple[Priors | None, str | None]:
     try:
         return priors_from_model(true_loop(model, ctrl, job.dt), safety=pr.safety,
                                  u_max=pr.u_max, u_bar=pr.u_bar,
-                                 noise_bound=pr.noise_bound), None
+                                 noise_bound=pr.noise_bound,
+                                 noise_amplitude=pr.noise_amplitude), None
     except ValueError as exc:
         return None, f"no priors for this loop: {exc}"
 
@@ -379,10 +381,12 @@ def _outcome(n: FactNumbers, status: Status, reason: str | None, warnings: tuple
         estimate_b_lower=None if b is None else _finite(b.b_lower),
         estimate_b_upper=None if b is None else _finite(b.b_upper),
         n_bins=None if b is None else int(b.omega.size),
+        interpolation=None if b is None or status != "ok" else b.interpolation,
+        band_interpolation=list(n.band_interpolation),
         priors_used=None if priors is None else {
             "M": priors.M, "rho": priors.rho, "u_bar": priors.u_bar, "u_max": priors.u_max,
-            "noise_bound": priors.noise_bound, "source": priors.source,
-            "safety": priors.safety, "rho_model": priors.rho_model,
+            "noise_bound": priors.noise_bound, "noise_amplitude": priors.noise_amplitude,
+            "source": priors.source, "safety": priors.safety, "rho_model": priors.rho_model,
             "lipschitz": priors.lipschitz, "hinf_cap": priors.hinf_cap})
 
 
@@ -424,6 +428,20 @@ def verify_record_fact(stored: dict[str, object], job: EstimateJob,
         y = float(getattr(again, name))
         if isinstance(x, int | float) and not close(float(x), y):
             msgs.append(f"{tid}: {name} {x!r} vs {y!r} re-run")
+    src = stored.get("derived_from")
+    used = src.get("priors_used") if isinstance(src, dict) else None
+    if isinstance(used, dict) and again.priors_used is not None:
+        # the resolved M̃, ρ̃ (from the model with the stated safety, or explicit) must be
+        # the ones the certificate states: the numbers alone may not show a changed prior
+        for name in ("M", "rho", "u_max", "u_bar", "noise_bound"):
+            x, y = used.get(name), again.priors_used.get(name)
+            if isinstance(x, int | float) and isinstance(y, int | float) and not close(x, y):
+                msgs.append(f"{tid}: prior {name} {x!r} vs {y!r} re-derived")
+            elif (x is None) != (y is None):
+                msgs.append(f"{tid}: prior {name} {x!r} vs {y!r} re-derived")
+    if isinstance(src, dict) and "band_interpolation" in src and \
+            list(src["band_interpolation"]) != list(again.band_interpolation):
+        msgs.append(f"{tid}: band_interpolation differs from the re-run's")
     for name in ("band_lower", "point_upper"):
         xs = stored.get(name)
         ys = [float(v) for v in getattr(again, name)]

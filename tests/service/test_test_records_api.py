@@ -31,10 +31,17 @@ from ccert.schemas.test_upload import MAX_RECORD_VALUES, make_upload
 from ccert.service.certificate import digest, verify_certificate
 from ccert.service.db import AuditLog, Job, make_engine, make_session_factory
 from ccert.service.queue import JobQueue
-from ccert.service.rig_lab import RigConfig, RigLab, make_recipe, simulate_recipe
+from ccert.service.rig_lab import (
+    RigConfig,
+    RigLab,
+    execute_recipe,
+    make_recipe,
+    simulate_recipe,
+)
 from ccert.service.runner import run_campaign
 from ccert.service.settings import Settings
 from ccert.workers.excitation import standard_design
+from ccert.workers.lti import StateSpace
 from ccert.workers.margin import b_margin, scale_controller, scale_plant
 from ccert.workers.record_estimate import run_estimate_job
 from tests.conftest import EXAMPLES
@@ -203,7 +210,6 @@ def check_against_offline(got: dict[str, Any], offline: dict[str, Any]) -> None:
     assert sorted(c for c, v in dec.items() if v[0] == "certified") == sorted(s["certified"])
     assert sorted(c for c, v in dec.items() if v[0] == "rejected") == sorted(s["rejected"])
     assert s["certified"] and s["rejected"]  # the subset decides both ways
-    assert any(not u["test"]["stable"] for u in got["uploads"])  # a growth-flagged record
     listed = got["tests"]
     assert listed["counts"] == {"estimating": 0, "done": len(got["uploads"]), "failed": 0}
     assert [x["test_id"] for x in listed["tests"]] == [u["test"]["test_id"]
@@ -249,6 +255,39 @@ def test_uploaded_records_give_riglab_facts_and_offline_decisions(
     assert len(jobs) == len(embedded["uploads"])
     assert all(j.status == "done" and j.priority == 30 and j.lease_owner == "embedded"
                for j in jobs)
+
+
+def test_a_diverging_record_is_not_stable_and_matches_the_rig(live: Live) -> None:
+    """A record of a loop that diverged (the rig's plant gain far off, or its sign wrong):
+    growth ⇒ stable False, b_lower 0, the same numbers as RigLab's offline fact for it."""
+    with live.client(ADMIN) as c:
+        r = c.post("/campaigns", json=small_spec())
+        assert r.status_code == 201, r.text
+        cid = r.json()["id"]
+        st = wait_ready(c, cid, timeout=90)
+        team = RigTeam(st)
+        T = team.truth
+        name, team.truth = next(
+            (n, G) for g in (-1.0, 2.0, -2.0, 4.0, -4.0, 8.0) for n in SUBSET
+            if b_margin(G := StateSpace(T.A, T.B, g * T.C, g * T.D, T.dt), team.ctrls[n]).b
+            == 0.0)
+        team.count = 100  # a seed no campaign test used
+        body = team.record(name)
+        r = c.post(f"/campaigns/{cid}/tests", json=body)
+        assert r.status_code == 202, r.text
+        t = wait_test(c, cid, r.json()["test_id"])
+    assert t["status"] == "done", t
+    assert t["stable"] is False and t["b_lower"] == 0.0
+    assert any("output growth" in w for w in t["warnings"]), t["warnings"]
+    seed = int(np.random.SeedSequence([CFG.seed, 100]).generate_state(1)[0])
+    recipe, _ = make_recipe(CFG, team.truth, team.ctrls[name], team.points, team.model, seed)
+    assert recipe is not None
+    edges = edges_of(st)
+    ref, _ = execute_recipe(recipe, team.truth, team.ctrls[name], edges, team.points)
+    assert ref.stable is False
+    np.testing.assert_allclose([t["b_lower"], t["b_upper"]], [ref.b_lower, ref.b_upper],
+                               rtol=0, atol=1e-12)
+    np.testing.assert_allclose(t["point_upper"], ref.point_upper, rtol=0, atol=1e-12)
 
 
 def test_estimate_job_is_a_pure_function_of_its_payload(embedded: dict[str, Any],
