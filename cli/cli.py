@@ -32,6 +32,7 @@ def _command_modules() -> list[Any]:
         cmd_certify,
         cmd_db,
         cmd_demo,
+        cmd_discretize,
         cmd_estimate,
         cmd_report,
         cmd_scale,
@@ -42,7 +43,7 @@ def _command_modules() -> list[Any]:
     )
 
     return [cmd_certify, cmd_estimate, cmd_scale, cmd_report, cmd_db, cmd_serve, cmd_demo,
-            cmd_campaign, cmd_token, cmd_worker, cmd_site]
+            cmd_campaign, cmd_token, cmd_worker, cmd_site, cmd_discretize]
 
 EXIT_BAD_INPUT = 2
 EXIT_NUMERICAL = 3

@@ -22,7 +22,9 @@ def register(sub: Any) -> None:
                    help="truth: evaluate the truth exactly (Park's simulated tests); rig: "
                    "simulate the closed-loop test and bound b from the data (ETFE, Park ch.4)")
     c.add_argument("--noise", type=float, default=1e-4, help="rig: noise level (uniform)")
-    c.add_argument("--samples", type=int, default=8192, help="rig: samples per period")
+    c.add_argument("--samples", type=int, default=2048,
+                   help="rig: samples per period (a shorter period has fewer bins to share the "
+                   "amplitude, so a smaller deterministic noise term; see `ccert excite --plan`)")
     c.add_argument("--seed", type=int, default=0, help="rig: random seed")
     c.add_argument("--json", action="store_true")
     c.set_defaults(func=cmd_certify, human=print_certify)
@@ -61,8 +63,12 @@ def _rig_factory(args: argparse.Namespace, campaign: Any) -> Any:
     if campaign.plant.dt is None:
         # the rig's bounds are on the sampled loop; the engine combines them with
         # continuous-time κ(ω), which is not valid in general (see docs/certification.md)
-        raise SchemaError(f"{args.campaign}: --lab rig needs a discrete-time campaign; "
-                          "use --lab truth for continuous-time plants")
+        raise SchemaError(
+            f"{args.campaign}: --lab rig bounds the sampled loop the test measures, so the "
+            "campaign must be discrete at the test's sample time: run `ccert discretize "
+            f"{args.campaign} --dt DT -o CAMPAIGN_d.json` and `ccert discretize "
+            f"{args.simulate_truth} --dt DT -o TRUTH_d.json` (ZOH of the plant and of every "
+            "controller as it runs in the lab), then certify those; or use --lab truth")
     if args.samples < 64 or args.noise < 0:
         raise SchemaError("--samples must be ≥ 64 and --noise ≥ 0")
     pr = campaign.priors

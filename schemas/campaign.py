@@ -163,6 +163,18 @@ class Priors(BaseModel):
         default=None, ge=1, description="derive the priors from T(P̂, C) with this factor")
 
 
+class SampledFrom(BaseModel):
+    """A campaign that is the sampled version of a continuous-time one (``ccert discretize``):
+    the plant model and every controller ZOH-discretized at ``dt``."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    dt: float = Field(gt=0, allow_inf_nan=False)
+    method: Literal["zoh"] = "zoh"
+    loop: str = Field(default="T(P_d, C_d): plant and controllers ZOH-discretized at dt",
+                      max_length=500)
+
+
 class Campaign(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
@@ -177,6 +189,7 @@ class Campaign(BaseModel):
     scaling: Literal["none", "diagonal"] | DiagonalScaling = "none"
     allow_statistical: bool = False
     priors: Priors | None = None
+    sampled: SampledFrom | None = None
 
     @field_validator("alpha")
     @classmethod

@@ -53,7 +53,7 @@ from pydantic import (
     field_validator,
     model_validator,
 )
-from sqlalchemy import Engine, func, select
+from sqlalchemy import Engine, event, func, select
 from sqlalchemy.orm import Session, defer, sessionmaker
 
 from ccert.schemas.campaign import Campaign as CampaignSpec
@@ -81,6 +81,7 @@ from .db.models import (
 from .db.session import begin_immediate
 from .engine import Facts, Plan, TestFact, plan
 from .queue import ClaimedJob, JobQueue, QueueError, _writer_lock
+from .replanner import Replanner
 
 KIND_PRECOMPUTE = "campaign.precompute"
 KIND_EXACT_GAP = "campaign.exact_gap"
@@ -585,6 +586,8 @@ class CampaignService:
         self._levels: dict[int, tuple[float, float]] = {}  # certify/reject levels by campaign
         self._locks: dict[int, threading.Lock] = {}
         self._locks_guard = threading.Lock()
+        # decisions of an uploaded record's estimate are stored when its job commits
+        self.replanner = Replanner(lambda cid: self._plan(cid, "coordinator"))
 
     def _lock(self, campaign_id: int) -> threading.Lock:
         with self._locks_guard:
@@ -691,6 +694,7 @@ class CampaignService:
         return c
 
     def status(self, campaign_id: int) -> dict[str, Any]:
+        self.replanner.settle(campaign_id)  # include the decisions of committed estimates
         with self._sf() as s:
             # the spec (all controller systems) is loaded only the first time: its levels are
             # cached, the spec never changes
@@ -1464,6 +1468,8 @@ class CampaignService:
         audit(s, actor=actor, action="estimate.create", entity="estimate", entity_id=est.id,
               after={"test_id": tid, "b_lower": out.b_lower, "b_upper": out.b_upper,
                      "kind": out.bound_kind, "status": out.status, "job_id": job_id})
+        # the decisions this estimate proves are stored once the estimate is committed
+        event.listen(s, "after_commit", lambda _s: self.replanner.mark(cid), once=True)
         return {k: v for k, v in result.items() if k not in ("plant_frf_re", "plant_frf_im")}
 
     # ------------------------------------------------------------------ reading tests
@@ -1532,6 +1538,7 @@ class CampaignService:
         return self._test_views(campaign_id, test_id)[0]
 
     def decisions(self, campaign_id: int) -> dict[str, Any]:
+        self.replanner.settle(campaign_id)  # include the decisions of committed estimates
         with self._sf() as s:
             c = self._campaign(s, campaign_id)
             rows = s.execute(select(Controller.name, Controller.status, Decision.outcome,

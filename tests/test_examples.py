@@ -42,6 +42,8 @@ def kind_of(path: Path) -> str:
         return "design"
     if "type" in doc:
         return "system"
+    if "noise_amplitude" in doc or "noise_bound" in doc:
+        return "priors"
     raise AssertionError(f"{path.name}: not a known example format")
 
 
@@ -70,6 +72,10 @@ def test_every_example_parses(path: Path):
         assert len(ids) == len(ctrls) >= 1
     elif kind == "design":
         load_design(path)
+    elif kind == "priors":
+        from ccert.schemas.test_upload import UploadPriors
+
+        UploadPriors.model_validate(read_document(path))
     else:
         load_system(path)
 

@@ -154,6 +154,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                 # leases of a previous coordinator process go back to the queue at once
                 JobQueue(sf).revoke_worker("embedded", "coordinator restarted")
                 service.executor.start()
+            service.replanner.start()
             try:
                 if settings.zenoh:
                     try:
@@ -167,6 +168,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             finally:
                 if app.state.workers is not None:
                     app.state.workers.stop()
+                service.replanner.stop()
                 service.executor.stop()
         finally:
             engine.dispose()
