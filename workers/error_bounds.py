@@ -349,13 +349,14 @@ def _combined_norm_bounds(theta: FloatArray, s: FloatArray, eps: FloatArray, lam
 
 def deterministic_bound(e: Etfe, priors: Priors, q_sigma_max: float, *,
                         noise_bound: float | None = None, noise_source: str = "prior",
-                        kind: str = "deterministic", confidence: float | None = None
-                        ) -> MarginBound:
+                        kind: str = "deterministic", confidence: float | None = None,
+                        periodic: bool = True) -> MarginBound:
     """Park Thm 4.3.1 (with Cor. 4.2.1 and (4.19)): b_lower ≤ b(P, C) ≤ b_upper.
 
     ``q_sigma_max``: σ̄(Q) of the design (√n_inputs for the zippered column of ones).
     ``noise_bound`` overrides ``priors.noise_bound`` (e.g. estimated from the data,
-    in which case pass kind="statistical" and its confidence).
+    in which case pass kind="statistical" and its confidence).  ``periodic=False``: Park's
+    Lipschitz cones alone (benchmarks compare the two).
     """
     V = priors.noise_bound if noise_bound is None else noise_bound
     if V is None:
@@ -369,7 +370,8 @@ def deterministic_bound(e: Etfe, priors: Priors, q_sigma_max: float, *,
     top = s + eps
     cap = priors.hinf_cap
     noise_eps = V / e.s_min_U if e.method == "standard" else None
-    env = periodic_bound(e, eps, priors, noise_eps=noise_eps if noise_bound is None else None)
+    env = periodic_bound(e, eps, priors, noise_eps=noise_eps if noise_bound is None else None) \
+        if periodic else None
     upper_norm, low_norm, norms = _combined_norm_bounds(e.theta, s, eps, lam_theta, cap, env)
     vacuous = upper_norm >= cap
     b_lower = min(1.0, 1.0 / upper_norm)

@@ -101,13 +101,14 @@ def _distortion_ratio(measured: FloatArray, design: ExcitationDesign) -> float |
 def estimate_margin(
     injected: FloatArray, measured: FloatArray, design: ExcitationDesign, *, n_outputs: int,
     priors: Priors | None, confidence: float = 0.95, actuator_limit: float | None = None,
-    kappa: bool = True,
+    kappa: bool = True, periodic: bool = True,
 ) -> MarginEstimate:
     """ETFE (Park (4.18)), bound (Park Thm 4.3.1 or statistical), κ margins, warnings.
 
     ``priors=None``: only the statistical bound (needs ≥ 2 periods).
     ``priors.noise_bound=None``: V̄ estimated from non-excited bins at
-    ``confidence``; the bound is then labelled statistical.
+    ``confidence``; the bound is then labelled statistical.  ``periodic=False``: Park's
+    between-bin bound alone (for comparisons).
     """
     warnings: list[str] = []
     w = np.asarray(injected, dtype=float)
@@ -149,12 +150,13 @@ def estimate_margin(
                                  periodic=priors is None)
     if priors is not None:
         if priors.noise_bound is not None:
-            bound = deterministic_bound(e, priors, qs)
+            bound = deterministic_bound(e, priors, qs, periodic=periodic)
         else:
             V, src = noise_bound_from_data(z, e, design.null_bins, confidence,
                                            design.n_experiments)
             bound = deterministic_bound(e, priors, qs, noise_bound=V, noise_source=src,
-                                        kind="statistical", confidence=confidence)
+                                        kind="statistical", confidence=confidence,
+                                        periodic=periodic)
         if bound.interpolation_vacuous:
             warnings.append("the guaranteed lower bound is limited by the impulse-response "
                             "envelope (interpolation term too large): record longer periods "

@@ -99,3 +99,12 @@ def test_soak_short_run_passes_its_integrity_check() -> None:
     summary = next(ln for ln in out.splitlines() if ln.startswith("SUMMARY soak:"))
     assert "loss: none" in summary and " 0 kills" not in summary, summary
     assert "| unexpected worker exits | none |" in out, out
+
+
+def test_bench_bounds_quick_prints_both_columns() -> None:
+    bench = BENCH.parent / "bench_bounds.py"
+    proc = subprocess.run([sys.executable, str(bench), "--quick"], capture_output=True,
+                          text=True, timeout=300, cwd=BENCH.parents[1])
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    summary = [ln for ln in proc.stdout.splitlines() if ln.startswith("SUMMARY noise ")]
+    assert len(summary) == 2 and all("(Park)" in ln and "periodic" in ln for ln in summary)
