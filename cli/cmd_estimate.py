@@ -30,6 +30,19 @@ def register(sub: Any) -> None:
                    help="excited band in rad/s")
     e.add_argument("--max-bins", type=int, default=None)
     e.add_argument("--timeseries", default=None, help="also write the time series (.npz/.csv)")
+    e.add_argument("--plan", action="store_true",
+                   help="choose N, N_r and K: the shortest standard design whose predicted "
+                   "deterministic b⁻ reaches --target·b(P̂,C), or certifies at --alpha when "
+                   "b ≥ α + --margin (needs --noise-amplitude; priors from the model loop "
+                   "with --safety)")
+    e.add_argument("--noise-amplitude", type=float, default=None,
+                   help="plan: |v(t)| ≤ this on every measured channel")
+    e.add_argument("--target", type=float, default=0.95, help="plan: b⁻/b(P̂,C) to reach")
+    e.add_argument("--alpha", type=float, default=None,
+                   help="plan: certify at α when b ≥ α + --margin (instead of --target)")
+    e.add_argument("--margin", type=float, default=0.02, help="plan: see --alpha")
+    e.add_argument("--safety", type=float, default=3.0,
+                   help="plan: safety factor of the envelope from the model loop")
     e.add_argument("--out", required=True)
     e.add_argument("--json", action="store_true")
     e.set_defaults(func=cmd_excite, human=print_excite)
@@ -52,10 +65,14 @@ def register(sub: Any) -> None:
     t = sub.add_parser("estimate", help="b(P,C) with bounds from a test record")
     t.add_argument("record")
     g = t.add_mutually_exclusive_group()
-    g.add_argument("--priors", default=None, help='{"M","rho","u_bar","u_max","noise_bound"}')
+    g.add_argument("--priors", default=None, help='{"M", "rho", "u_bar", "u_max", '
+                   '"noise_bound" | "noise_amplitude"} (the upload API\'s priors schema)')
     g.add_argument("--priors-from-model", default=None, help="model plant P̂ for the priors")
     t.add_argument("--controller", default=None, help="controller (with --priors-from-model)")
     t.add_argument("--safety", type=float, default=2.0)
+    t.add_argument("--noise-amplitude", type=float, default=None,
+                   help="with --priors-from-model: |v(t)| ≤ this on every measured channel "
+                   "(else V̄ is estimated from the data: a statistical bound)")
     t.add_argument("--confidence", type=float, default=0.95)
     t.add_argument("--plot", default=None, help="write a σ̄(T̂) plot with its bound (PNG)")
     t.add_argument("--json", action="store_true")
@@ -92,6 +109,14 @@ def cmd_excite(args: argparse.Namespace) -> dict[str, Any]:
     N = args.samples
     pre = N // 2 if args.pre is None else args.pre
     band = tuple(args.band) if args.band else None
+    plan_out = None
+    if args.plan:
+        if args.method != "standard":
+            raise SchemaError("--plan designs Park's standard test signal: drop "
+                              "--method zippered")
+        plan = _plan(args, P, C, dt)
+        N, pre, args.periods = plan.best.n_period, plan.best.n_pre, plan.best.periods
+        plan_out = _plan_dict(plan)
     try:
         if args.method == "standard":
             d = standard_design(dt=dt, n_inputs=p + m, n_period=N, periods=args.periods,
@@ -109,10 +134,62 @@ def cmd_excite(args: argparse.Namespace) -> dict[str, Any]:
         save_design_timeseries(model, args.timeseries)
     out = design_summary(model)
     out["out"] = str(args.out)
+    if plan_out is not None:
+        out["plan"] = plan_out
     return out
 
 
+def _plan(args: argparse.Namespace, P: Any, C: Any, dt: float) -> Any:
+    from ccert.workers.error_bounds import priors_from_model
+    from ccert.workers.experiment_planner import PlanPriors, plan_test
+    from ccert.workers.margin import b_margin
+    from ccert.workers.rig import true_loop, zoh
+
+    v = args.noise_amplitude
+    if v is None or not (math.isfinite(v) and v >= 0):
+        raise SchemaError("--plan needs --noise-amplitude v ≥ 0 (|v(t)| ≤ v on every "
+                          "measured channel)")
+    if not (math.isfinite(args.amplitude) and args.amplitude > 0):
+        raise SchemaError("--amplitude: must be positive")
+    if not args.safety >= 1:
+        raise SchemaError("--safety: must be ≥ 1")
+    Pd = P if P.dt is not None else zoh(P, dt)
+    Cd = C if C.dt is not None else zoh(C, dt)
+    b = b_margin(Pd, Cd).b
+    if b <= 0:
+        raise SchemaError("--plan: the controller does not stabilize the model: no test "
+                          "length can certify it")
+    try:
+        pm = priors_from_model(true_loop(P, C, dt), safety=args.safety, u_max=args.amplitude,
+                               u_bar=0.0)
+        return plan_test(PlanPriors(pm.M, pm.rho, 0.0, v, P.n_outputs + P.n_inputs), b,
+                         amplitude=args.amplitude,
+                         target_ratio=None if args.alpha is not None else args.target,
+                         alpha=args.alpha, margin=args.margin)
+    except ValueError as exc:
+        raise SchemaError(f"--plan: {exc}") from None
+
+
+def _plan_dict(plan: Any) -> dict[str, Any]:
+    def row(c: Any) -> dict[str, Any]:
+        return {"n_period": c.n_period, "n_pre": c.n_pre, "periods": c.periods,
+                "samples": c.samples, "predicted_b_lower": c.b_lower, "ratio": c.ratio,
+                "interpolation": c.interpolation, "eps_noise": c.eps_noise,
+                "eps_transient": c.eps_transient}
+
+    return {"target": plan.target, "reached": plan.reached, "best": row(plan.best),
+            "candidates": [row(c) for c in plan.candidates],
+            "kind": "prediction (the certifying bound is computed from the record)"}
+
+
 def print_excite(out: dict[str, Any]) -> None:
+    if "plan" in out:
+        pl = out["plan"]
+        b = pl["best"]
+        print(f"plan ({pl['target']}): {'reached' if pl['reached'] else 'NOT reached'} by "
+              f"N = {b['n_period']}, N_r = {b['n_pre']}, K = {b['periods']} "
+              f"({b['samples']} samples in all): predicted b⁻ = {b['predicted_b_lower']:.4f} "
+              f"({100 * b['ratio']:.1f} % of b(P̂,C), {b['interpolation']} between bins)")
     print(f"{out['method']} design: {out['n_inputs']} inputs, {out['n_experiments']} "
           f"experiment(s), N = {out['n_period']}, K = {out['periods']}, N_r = {out['n_pre']}, "
           f"dt = {out['dt']:g} s")
@@ -163,28 +240,40 @@ def print_simulate(out: dict[str, Any]) -> None:
           f"{100 * out['saturated_fraction']:.2f}% of samples)")
 
 
-def _load_priors(path: str) -> Any:
-    from ccert.workers.error_bounds import Priors
+def _load_priors(path: str, design: Any, n_channels: int) -> Any:
+    """The priors file in the one priors schema (``UploadPriors``, as the upload API takes
+    it): M and rho, u_bar, u_max (default: the design's), noise_bound V̄ or noise_amplitude v
+    (neither: V̄ estimated from the data, a statistical bound)."""
+    from pydantic import ValidationError
+
+    from ccert.schemas.test_upload import UploadPriors
+    from ccert.workers.error_bounds import Priors, noise_bound_from_amplitude
 
     raw = read_document(path)
     if not isinstance(raw, dict):
         raise SchemaError(f"{path}: priors must be a JSON object")
-    allowed = {"M", "rho", "u_bar", "u_max", "noise_bound"}
-    extra = set(raw) - allowed
-    if extra:
-        raise SchemaError(f"{path}: {sorted(extra)[0]}: unknown field (allowed: "
-                          f"{', '.join(sorted(allowed))})")
-    for k in ("M", "rho", "u_bar", "u_max"):
-        v = raw.get(k)
-        if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
-            raise SchemaError(f"{path}: {k}: must be a finite number")
-    nb = raw.get("noise_bound")
-    if nb is not None and (isinstance(nb, bool) or not isinstance(nb, int | float)):
-        raise SchemaError(f"{path}: noise_bound: must be a number or null")
     try:
-        return Priors(M=float(raw["M"]), rho=float(raw["rho"]), u_bar=float(raw["u_bar"]),
-                      u_max=float(raw["u_max"]),
-                      noise_bound=None if nb is None else float(nb))
+        up = UploadPriors.model_validate(raw)
+    except ValidationError as err:
+        e = err.errors()[0]
+        where = ".".join(str(x) for x in e["loc"]) or "priors"
+        raise SchemaError(f"{path}: {where}: {e['msg']}") from None
+    if up.from_model_safety is not None:
+        raise SchemaError(f"{path}: from_model_safety: use --priors-from-model P̂ --controller "
+                          "C --safety S for priors from the model loop")
+    if up.M is None or up.rho is None:
+        raise SchemaError(f"{path}: M, rho: the envelope σ̄(H(n)) ≤ M̃ρ̃ⁿ is needed")
+    if up.u_bar is None:
+        raise SchemaError(f"{path}: u_bar: needed (the injected amplitude before the "
+                          "pre-experiment; 0 if the loop was at rest)")
+    u_max = up.u_max if up.u_max is not None else max(design.u_max)
+    V = up.noise_bound
+    if up.noise_amplitude is not None:
+        V = noise_bound_from_amplitude(up.noise_amplitude, design.n_record, n_channels,
+                                       design.n_experiments)
+    try:
+        return Priors(M=up.M, rho=up.rho, u_bar=up.u_bar, u_max=u_max, noise_bound=V,
+                      noise_amplitude=up.noise_amplitude)
     except ValueError as exc:
         raise SchemaError(f"{path}: {exc}") from None
 
@@ -195,7 +284,7 @@ def _clean(x: float | None) -> float | None:
 
 def cmd_estimate(args: argparse.Namespace) -> dict[str, Any]:
     from ccert.schemas.record_io import load_record
-    from ccert.workers.error_bounds import priors_from_model
+    from ccert.workers.error_bounds import noise_bound_from_amplitude, priors_from_model
     from ccert.workers.etfe import EstimationError
     from ccert.workers.margin_estimate import estimate_margin
     from ccert.workers.rig import true_loop
@@ -205,7 +294,8 @@ def cmd_estimate(args: argparse.Namespace) -> dict[str, Any]:
     p = len(rec.meta.output_names)
     priors = None
     if args.priors:
-        priors = _load_priors(args.priors)
+        priors = _load_priors(args.priors, d, len(rec.meta.output_names)
+                              + len(rec.meta.input_names))
     elif args.priors_from_model:
         if not args.controller:
             raise SchemaError("--priors-from-model needs --controller (the tested controller)")
@@ -213,7 +303,13 @@ def cmd_estimate(args: argparse.Namespace) -> dict[str, Any]:
         Cm = load_system(args.controller)
         try:
             Tm = true_loop(Pm, Cm, d.dt)
-            priors = priors_from_model(Tm, safety=args.safety, u_max=max(d.u_max))
+            amp = args.noise_amplitude
+            if amp is not None and not (math.isfinite(amp) and amp >= 0):
+                raise ValueError("--noise-amplitude must be ≥ 0")
+            V = None if amp is None else noise_bound_from_amplitude(
+                amp, d.n_record, p + len(rec.meta.input_names), d.n_experiments)
+            priors = priors_from_model(Tm, safety=args.safety, u_max=max(d.u_max),
+                                       noise_bound=V, noise_amplitude=amp)
         except ValueError as exc:
             raise SchemaError(f"priors from model: {exc}") from None
     if not 0 < args.confidence < 1:

@@ -78,7 +78,13 @@ class ExcitationDesignModel(BaseModel):
             phases=[c.phases for c in self.channels])
         Q = np.asarray(self.Q, dtype=float)
         s = np.linalg.svd(Q, compute_uv=False)
-        if s[-1] <= 1e-12 * s[0] or Q.shape[1] < Q.shape[0]:
+        if self.method == "zippered":
+            # one experiment, every channel on its own bins: Q is the n×1 column of ones
+            # (Regan §2.1), the channels are told apart by their bins, not by Q
+            if Q.shape[1] != 1 or not np.all(Q == 1.0):
+                raise DesignError("a zippered design has one experiment: Q must be a column "
+                                  "of ones")
+        elif s[-1] <= 1e-12 * s[0] or Q.shape[1] < Q.shape[0]:
             raise DesignError("Q is singular or has fewer experiments than inputs")
         return ExcitationDesign(
             method=self.method, dt=self.dt, n_period=self.n_period, periods=self.periods,
