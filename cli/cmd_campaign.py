@@ -360,6 +360,15 @@ def print_next(out: dict[str, Any]) -> None:
         return
     print(f"next test: {out['controller']} — {out['reason']} (score {_f(out.get('score'))}, "
           f"predicted b {_f(out.get('predicted_b'))})")
+    td = out.get("test_design")
+    if td and td.get("available"):
+        print(f"  test length: N = {td['n_period']}, N_r = {td['n_pre']}, K = {td['periods']} "
+              f"({td['samples']} samples): predicted b⁻ {_f(td['predicted_b_lower'])} "
+              f"({td['target']}{'' if td['reached'] else ', not reached'}; "
+              f"{'enough' if td['certifies_at_level'] else 'not enough'} to certify it at the "
+              f"campaign's level)")
+    elif td:
+        print(f"  test length: {td['reason']}")
 
 
 def print_upload(out: dict[str, Any]) -> None:
@@ -373,6 +382,8 @@ def print_upload(out: dict[str, Any]) -> None:
     if d:
         print(f"  certified {d['certified']}, rejected {d['rejected']}, "
               f"undecided {d['undecided']}")
+    for w in out.get("warnings") or []:
+        print(f"  warning: {w}")
     nxt = out.get("next")
     if nxt:
         print("  next: " + ("done" if nxt["done"] else str(nxt["controller"])))

@@ -100,6 +100,10 @@ class NextTest(_Reply):
     score: int | None
     index: int | None = None
     predicted_b: float | None = None
+    test_design: dict[str, Any] | None = Field(
+        default=None, description="the recommended test length for the proposal (a "
+        "prediction of the deterministic b⁻ from the campaign's priors: ccert excite --plan), "
+        "or why there is none")
     ranked: list[RankedCandidate] | None = None
 
 

@@ -150,17 +150,26 @@ class DiagonalScaling(BaseModel):
 
 
 class Priors(BaseModel):
-    """Park's priors for the deterministic ETFE bound: M̃, ρ̃, ū, u_max, V̄."""
+    """Park's priors for the deterministic ETFE bound: M̃, ρ̃, ū, u_max, V̄ or v (the same
+    fields as an upload's priors, which override these)."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
     M: float | None = Field(default=None, gt=0)
     rho: float | None = Field(default=None, gt=0, lt=1)
-    u_bar: float | None = Field(default=None, gt=0)
+    u_bar: float | None = Field(default=None, ge=0, description="0: at rest before the test")
     u_max: float | None = Field(default=None, gt=0)
     noise_bound: float | None = Field(default=None, ge=0)
+    noise_amplitude: float | None = Field(
+        default=None, ge=0, description="|v_i(t)| ≤ this on every measured channel")
     from_model_safety: float | None = Field(
         default=None, ge=1, description="derive the priors from T(P̂, C) with this factor")
+
+    @model_validator(mode="after")
+    def _one_noise(self) -> Priors:
+        if self.noise_bound is not None and self.noise_amplitude is not None:
+            raise ValueError("give either noise_bound or noise_amplitude, not both")
+        return self
 
 
 class SampledFrom(BaseModel):

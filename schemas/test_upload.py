@@ -306,11 +306,14 @@ def resolve_priors(upload: UploadPriors, campaign: CampaignPriors | None,
     V: float
     if upload.noise_bound is not None:
         V, src["noise_bound"] = upload.noise_bound, "upload"
-    elif upload.noise_amplitude is not None:
-        amp = upload.noise_amplitude
+    elif upload.noise_amplitude is not None or c.noise_amplitude is not None:
+        amp = upload.noise_amplitude if upload.noise_amplitude is not None \
+            else c.noise_amplitude
+        assert amp is not None
         channels = len(rec.meta.output_names) + len(rec.meta.input_names)
         V = noise_bound_from_amplitude(amp, d.n_period * d.periods, channels, len(d.Q[0]))
-        src["noise_bound"] = "upload noise_amplitude"
+        src["noise_bound"] = "upload noise_amplitude" if upload.noise_amplitude is not None \
+            else "campaign noise_amplitude"
     elif c.noise_bound is not None:
         V, src["noise_bound"] = c.noise_bound, "campaign"
     else:

@@ -80,6 +80,7 @@ from .db.models import (
 )
 from .db.session import begin_immediate
 from .engine import Facts, Plan, TestFact, plan
+from .planning import proposal_design
 from .queue import ClaimedJob, JobQueue, QueueError, _writer_lock
 from .replanner import Replanner
 
@@ -586,6 +587,8 @@ class CampaignService:
         self._levels: dict[int, tuple[float, float]] = {}  # certify/reject levels by campaign
         self._locks: dict[int, threading.Lock] = {}
         self._locks_guard = threading.Lock()
+        # the recommended test length of a proposal (campaign, controller) → test_design
+        self._designs: dict[tuple[int, int], dict[str, Any]] = {}
         # decisions of an uploaded record's estimate are stored when its job commits
         self.replanner = Replanner(lambda cid: self._plan(cid, "coordinator"))
 
@@ -1162,15 +1165,19 @@ class CampaignService:
                       entity_id=c.id, before={"state": c.state}, after={"state": state})
                 c.state = state
 
-    @staticmethod
-    def _next_out(loaded: Loaded, pl: Plan) -> dict[str, Any]:
+    def _next_out(self, loaded: Loaded, pl: Plan) -> dict[str, Any]:
         if not pl.proposals:
             return {"done": True, "controller": None, "reason": "no undecided candidate "
                     "with b(P̂,C) above the certify level remains", "score": None}
         ids = loaded.prepared.ids
         top = pl.proposals[0]
+        key = (loaded.prepared.campaign_id, top.controller)
+        design = self._designs.get(key)
+        if design is None:
+            design = self._designs[key] = proposal_design(loaded.prepared, top.controller)
         return {"done": False, "controller": ids[top.controller], "index": top.controller,
                 "reason": top.reason, "score": top.score, "predicted_b": top.predicted_b,
+                "test_design": design,
                 "ranked": [{"controller": ids[q.controller], "score": q.score,
                             "predicted_b": q.predicted_b} for q in pl.proposals[:10]]}
 
@@ -1258,6 +1265,11 @@ class CampaignService:
         counts["undecided"] = len(p.ids) - counts["certified"] - counts["rejected"]
         out["decisions"] = counts
         out["next"] = self._next_out(loaded, pl)
+        if body.band_lower is None and p.spec.strategy == "ccert":
+            out["warnings"] = [
+                "no band facts (band_lower, points, point_upper): the ccert strategy can use "
+                "only this test's b bounds, as Park's ranking does; upload the frequency-wise "
+                "bounds (or the raw record) for the frequency-wise inference"]
         return out, new
 
     # ------------------------------------------------------------------ raw test records
@@ -1436,6 +1448,15 @@ class CampaignService:
             raise QueueError(f"estimate job {job_id}: the result's bands or points are not "
                              "the campaign's")
         meta = row.meta or {}
+        warnings = list(out.warnings)
+        level = float(CampaignSpec.model_validate(
+            self._campaign(s, cid).spec).certify_level)
+        if out.status == "ok" and out.stable and out.b_lower < level <= (out.b_nominal or 0.0):
+            warnings.append(
+                f"record too short to certify at the campaign's level {level:g}: b⁻ = "
+                f"{out.b_lower:.4g} although the data's nominal b is {out.b_nominal:.4g}; "
+                "a longer pre-experiment, more periods, a larger amplitude or a shorter "
+                "period tightens the bound (ccert excite --plan; GET /next's test_design)")
         frf = None if out.plant_frf_re is None or out.plant_frf_im is None else {
             "re": out.plant_frf_re, "im": out.plant_frf_im}
         evidence = {
@@ -1450,7 +1471,7 @@ class CampaignService:
             "interpolation": out.interpolation,
             "band_interpolation": out.band_interpolation,
             "priors": payload["priors"], "priors_used": out.priors_used,
-            "status": out.status, "reason": out.reason, "warnings": out.warnings,
+            "status": out.status, "reason": out.reason, "warnings": warnings,
             "growth_ratio": out.growth_ratio, "b_nominal": out.b_nominal,
             "omega_peak": out.omega_peak, "estimate_b_lower": out.estimate_b_lower,
             "estimate_b_upper": out.estimate_b_upper, "n_bins": out.n_bins,
@@ -1462,7 +1483,7 @@ class CampaignService:
             detail={"test_id": tid, "index": int(meta["index"]), "stable": out.stable,
                     "band_lower": out.band_lower, "points": out.points,
                     "point_upper": out.point_upper, "kappa_points": meta.get("kappa_points"),
-                    "plant_frf": frf, "warnings": out.warnings, "evidence": evidence})
+                    "plant_frf": frf, "warnings": warnings, "evidence": evidence})
         s.add(est)
         s.flush()
         audit(s, actor=actor, action="estimate.create", entity="estimate", entity_id=est.id,

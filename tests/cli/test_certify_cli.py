@@ -45,4 +45,7 @@ def test_certify_with_rig_lab_is_sound_and_verifiable(tmp_path):
 def test_rig_refuses_continuous_time_campaigns():
     p = run("certify", str(EXAMPLES / "f100_campaign.json"), "--simulate-truth",
             str(EXAMPLES / "f100_plant.json"), "--lab", "rig")
-    assert p.returncode == 2 and "discrete-time" in p.stderr and "Traceback" not in p.stderr
+    assert p.returncode == 2 and "Traceback" not in p.stderr
+    # the refusal says exactly how to make the campaign discrete
+    assert "must be discrete" in p.stderr and "ccert discretize" in p.stderr and \
+        "f100_plant.json --dt DT" in p.stderr

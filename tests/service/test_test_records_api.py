@@ -562,3 +562,59 @@ def test_records_estimated_by_zenoh_workers(tmp_path: Path, offline: dict[str, A
     # queued after them, claimed before the two bulk jobs still waiting (priority 30 > 20 > 0)
     assert first_estimate < claims.index(bulk[2]) and first_estimate < claims.index(bulk[3])
     assert claims.index(bulk[3]) < claims.index(bulk[2])
+
+
+def test_next_recommends_a_test_length_from_the_campaign_priors(live: Live) -> None:
+    """``GET /next`` says how long the proposed test should be (the planner's prediction
+    from the campaign's priors), or what the priors lack for that."""
+    spec = small_spec()
+    with live.client(ADMIN) as c:
+        bare = c.post("/campaigns", json=spec).json()["id"]
+        spec["priors"] = {"from_model_safety": 3.0, "u_bar": 0.0, "noise_amplitude": 1e-4}
+        cid = c.post("/campaigns", json=spec).json()["id"]
+        for k in (bare, cid):
+            assert wait_ready(c, k, timeout=90)["status"] == "ready"
+        missing = c.get(f"/campaigns/{bare}/next").json()["test_design"]
+        assert missing["available"] is False and "noise_amplitude" in missing["reason"]
+        nxt = c.get(f"/campaigns/{cid}/next").json()
+    td = nxt["test_design"]
+    assert td["available"] is True and td["kind"] == "prediction" and td["reached"] is True
+    assert td["n_period"] >= 64 and td["samples"] == 2 * (td["n_pre"] + td["periods"] *
+                                                          td["n_period"])
+    b_model = TRUE_B  # the proposal's b(P̂, C) is what the prediction is relative to
+    assert 0 < td["predicted_b_lower"] <= 1 and nxt["controller"] in b_model
+    assert "ccert excite --plan" in td["command"]
+
+
+def test_uploads_that_cannot_do_their_job_say_so(live: Live) -> None:
+    """Exact results without band facts under the ccert strategy, and a record too short
+    (or too noisy) to certify its own controller at the campaign's level, are stored with a
+    warning that says why and what to do."""
+    import dataclasses
+
+    with live.client(ADMIN) as c:
+        cid = c.post("/campaigns", json=small_spec()).json()["id"]
+        st = wait_ready(c, cid, timeout=90)
+        name = SUBSET[0]
+        r = c.post(f"/campaigns/{cid}/tests", json={
+            "controller_id": name, "b_lower": 0.5, "b_upper": 0.9, "kind": "exact",
+            "stable": True})
+        assert r.status_code == 201, r.text
+        assert any("no band facts" in w for w in r.json()["warnings"])
+        team = RigTeam(st)
+        short = dataclasses.replace(CFG, n_period=64, n_pre=0, noise=0.02)
+        recipe, _ = make_recipe(short, team.truth, team.ctrls[SUBSET[1]], team.points,
+                                team.model, 5)
+        assert recipe is not None
+        design, out = simulate_recipe(recipe, team.truth, team.ctrls[SUBSET[1]])
+        meta = RecordMeta(dt=design.dt, controller_id=SUBSET[1], output_names=["y1"],
+                          input_names=["u1"], injected_names=list(design.channel_names),
+                          design=design_to_model(design, plant_outputs=1))
+        body = make_upload(meta, out.injected, out.measured[:, :, :1], out.measured[:, :, 1:],
+                           {**PRIORS, "noise_amplitude": 0.02})
+        r = c.post(f"/campaigns/{cid}/tests", json=body)
+        assert r.status_code == 202, r.text
+        t = wait_test(c, cid, r.json()["test_id"])
+    assert t["status"] == "done" and t["b_lower"] < ALPHA < TRUE_B[SUBSET[1]]
+    assert any("record too short to certify" in w and "ccert excite --plan" in w
+               for w in t["warnings"]), t["warnings"]
