@@ -159,14 +159,14 @@ def naive_etfe(injected: FloatArray, measured: FloatArray, design: ExcitationDes
     return np.asarray(out, dtype=np.complex128)
 
 
-def sigma_max_bins(T: ComplexArray) -> FloatArray:
+def sigma_max_bins(T: ComplexArray | FloatArray) -> FloatArray:
     """σ̄ of each matrix in a stack (n, a, b): √λ_max of the smaller Gram matrix.
 
     The largest eigenvalue of TᴴT is perturbed by at most a few ulps of ‖T‖² (Weyl), so
     √λ_max has a relative error of a few ulps: well inside the bounds' rounding allowance.
     It is about 1.5× faster than a batched SVD for the small matrices here.
     """
-    T = np.asarray(T)
+    T = np.asarray(T, dtype=np.complex128)
     if T.shape[0] == 0:
         return np.zeros(0)
     scale = np.max(np.abs(T), axis=(1, 2))

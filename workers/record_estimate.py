@@ -433,12 +433,13 @@ def verify_record_fact(stored: dict[str, object], job: EstimateJob,
     if isinstance(used, dict) and again.priors_used is not None:
         # the resolved M̃, ρ̃ (from the model with the stated safety, or explicit) must be
         # the ones the certificate states: the numbers alone may not show a changed prior
-        for name in ("M", "rho", "u_max", "u_bar", "noise_bound"):
-            x, y = used.get(name), again.priors_used.get(name)
-            if isinstance(x, int | float) and isinstance(y, int | float) and not close(x, y):
-                msgs.append(f"{tid}: prior {name} {x!r} vs {y!r} re-derived")
-            elif (x is None) != (y is None):
-                msgs.append(f"{tid}: prior {name} {x!r} vs {y!r} re-derived")
+        for key in ("M", "rho", "u_max", "u_bar", "noise_bound"):
+            px, py = used.get(key), again.priors_used.get(key)
+            if isinstance(px, int | float) and isinstance(py, int | float):
+                if not close(float(px), float(py)):
+                    msgs.append(f"{tid}: prior {key} {px!r} vs {py!r} re-derived")
+            elif (px is None) != (py is None):
+                msgs.append(f"{tid}: prior {key} {px!r} vs {py!r} re-derived")
     if isinstance(src, dict) and "band_interpolation" in src and \
             list(src["band_interpolation"]) != list(again.band_interpolation):
         msgs.append(f"{tid}: band_interpolation differs from the re-run's")
