@@ -1304,8 +1304,10 @@ class CampaignService:
             raise BadInput(
                 f"test record: campaign {campaign_id} is continuous-time: a record bounds the "
                 "sampled loop T_d(e^{jω·dt}), which the engine cannot combine with the "
-                "continuous-time κ(ω) of this campaign; upload precomputed bounds of the "
-                "continuous loop instead")
+                "continuous-time κ(ω) of this campaign; create the campaign discretized at "
+                "the record's sample time (`ccert discretize CAMPAIGN --dt DT -o OUT.json`: "
+                "ZOH of P̂ and every controller) and upload the record there, or upload "
+                "precomputed bounds of the continuous loop")
         name = body.controller
         idx = p.index.get(name)
         if idx is None:
