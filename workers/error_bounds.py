@@ -314,7 +314,7 @@ def periodic_bound(e: Etfe, eps: FloatArray, priors: Priors, *,
     ``eps``: the guaranteed σ̄ error at each excited bin (Park (4.19)); ``noise_eps`` its
     noise part V̄/σ_min(𝕌_l).  With an amplitude prior (``priors.noise_amplitude``) the noise
     part of the interpolation error is at most V̄_v/min_l σ_min(𝕌_l) at every θ, V̄_v the
-    amplitude's V̄ (docs/estimation.md, "noise between the bins"); each cell takes the
+    amplitude's V̄ (docs/estimation.md, step 2b); each cell takes the
     smaller of that and the Lebesgue sum of the whole ``eps``.  Non-finite or huge bins (a
     diverged record) leave Park's bound alone.  A zippered record sees each column at
     different bins, so its missing columns would have to be filled by Park's Lipschitz
@@ -327,11 +327,11 @@ def periodic_bound(e: Etfe, eps: FloatArray, priors: Priors, *,
         V_v = noise_bound_from_amplitude(priors.noise_amplitude, e.n_record, e.T.shape[1],
                                          e.n_experiments)
         uniform = V_v / float(np.min(e.s_min_U)) * (1 + ROUNDING_RTOL)
-    filled = fill_bins(e.bins, e.T, eps, n_period=e.n_period, M=priors.M, rho=priors.rho,
-                       noise_eps=noise_eps, noise_uniform=uniform)
     try:
+        filled = fill_bins(e.bins, e.T, eps, n_period=e.n_period, M=priors.M, rho=priors.rho,
+                           noise_eps=noise_eps, noise_uniform=uniform)
         return periodic_envelope(filled, M=priors.M, rho=priors.rho)
-    except ValueError:  # bins beyond the arithmetic's range: only a diverged record has them
+    except ValueError:  # bins beyond the arithmetic's range (a diverged record), or none
         return None
 
 
