@@ -136,8 +136,9 @@ def _start(argv: list[str], tmp: Path, name: str) -> tuple[subprocess.Popen[byte
     with open(err, "wb") as fh:
         p = subprocess.Popen([sys.executable, "-m", "ccert", "serve", *argv],
                              stdout=subprocess.DEVNULL, stderr=fh, env=_env(), cwd=tmp)
-    wait_until(lambda: p.poll() is not None or "client config:" in err.read_text(), 90,
-               "serve printed its URL")
+    # the start-up lines are printed one after another: wait for the last of them
+    wait_until(lambda: p.poll() is not None or "\nzenoh: " in err.read_text(), 90,
+               "serve printed its URL and Zenoh line")
     assert p.poll() is None, err.read_text()
     return p, err
 
