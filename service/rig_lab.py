@@ -2,33 +2,17 @@
 
 ``RigLab`` implements the runner's ``Lab`` protocol with the estimation stack
 of issue 4: design Park's standard test signal for the loop, simulate it on
-the (scaled) truth with measurement noise, form the ETFE and Park's
-deterministic bound (Thm 4.3.1), and turn the bound into a ``TestFact``.
+the (scaled) truth with measurement noise, form the ETFE and the deterministic
+bound (Park Thm 4.3.1 with the tighter between-bin bound), and turn the bound
+into a ``TestFact``.
 
-What each number of the fact is, and why it holds whenever the priors hold
-(M̃, ρ̃: σ̄(H(n)) ≤ M̃ρ̃ⁿ for the tested discrete loop; u_max, ū; V̄ ≥ σ̄(𝕍^l)):
-
-* ``b_lower``/``b_upper``: the estimate's guaranteed bounds (Park Thm 4.3.1).
-* ``band_lower[k]`` ≤ inf over band k of b(ω).  At each excited bin θ_l = ω_l·dt,
-  σ̄(T(θ_l)) ≤ σ̂_l + ε_l (Park (4.19)); σ̄(T(e^{jθ})) is Λ-Lipschitz in θ with
-  Λ = M̃ρ̃/(1 − ρ̃)² (Park (4.20)), even in θ and 2π-periodic, and ≤ M̃/(1 − ρ̃).
-  Hence on the band's θ-set Θ_k (folded into [0, π])
-  sup_{θ∈Θ_k} σ̄(T) ≤ min(M̃/(1−ρ̃), sup_{θ∈Θ_k} min_l (σ̂_l + ε_l + Λ|θ − φ_l|)),
-  φ_l ranging over θ_l, −θ_l and 2π − θ_l.  The inner sup is computed exactly
-  (min of a rising and a falling line on each gap between centres), and
-  band_lower[k] = min(1, 1/that) (b(ω) ≤ 1 always), never below ``b_lower``.
-* ``point_upper[k]`` ≥ b(points[k]): by the same Lipschitz bound from below,
-  σ̄(T(θ)) ≥ max_l (σ̂_l − ε_l − Λ|θ − φ_l|), and σ̄(T) ≥ 1 always, so
-  b(θ) ≤ 1/max(1, ·).  Exact at an excited bin (then it is the bin's
-  b_upper); the design always excites the two bins next to every probe point,
-  so off-bin points pay at most Λπ/N.  If that leaves nothing, the value is the
-  trivial 1.0.  (Probe points are chosen by the runner; they are not on the
-  DFT grid in general.)
-* ``stable``: data cannot prove stability (DESIGN §2.5).  Convention of the
-  estimate: a growth warning ⇒ ``stable=False``, b_lower = 0, band_lower = 0;
-  b_upper and point_upper stay (valid when the loop is stable, trivially so
-  when it is not, b = 0).  If the data contradict the priors (the estimate
-  withdraws its lower bound) every number is replaced by the trivial ones.
+What each number of the fact is, and why it holds whenever the priors hold, is in
+:mod:`ccert.workers.record_estimate` (the same numbers a ``campaign.estimate`` job computes
+from an uploaded record): b bounds (Park Thm 4.3.1), band-wise lower bounds from the tighter
+of Park's Lipschitz cones and the periodic-interpolation envelope, pointwise upper bounds,
+and ``stable`` (a growth warning ⇒ not stable; data cannot prove stability).  The design
+always excites the two bins next to every probe point, so off-bin points pay at most Park's
+Λπ/N.  If the data contradict the priors every number is replaced by the trivial ones.
 
 Continuous time: the rig samples the loop at ``dt`` (DAC hold, exact ZOH of
 T(P, C)); every bound above is on the sampled loop T_d the rig measures,
