@@ -439,7 +439,18 @@ def test_client_methods_and_certificate(live: Live, embedded: dict[str, Any]) ->
     bad = json.loads(json.dumps(cert))
     bad["tests"][0]["derived_from"]["priors"]["safety"] = 1.0
     bad["digest"] = digest(bad)
-    assert not verify_certificate(bad).ok
+    assert any("prior" in f for f in verify_certificate(bad).failures)
+    # which between-bin bound each band used is part of the evidence, and re-derived
+    src = cert["tests"][0]["derived_from"]
+    assert src["interpolation"] in ("periodic", "lipschitz", "cap")
+    assert len(src["band_interpolation"]) == len(cert["band_edges"]) - 1
+    assert "periodic" in src["band_interpolation"]
+    bad = json.loads(json.dumps(cert))
+    flip = {"periodic": "lipschitz", "lipschitz": "periodic", "cap": "periodic"}
+    bad["tests"][0]["derived_from"]["band_interpolation"] = [
+        flip[x] for x in src["band_interpolation"]]
+    bad["digest"] = digest(bad)
+    assert any("band_interpolation" in f for f in verify_certificate(bad).failures)
 
 
 def test_cli_upload_record_and_tests(live: Live, embedded: dict[str, Any],
