@@ -126,10 +126,13 @@ def test_exported_json_schema_is_current_and_validates_examples():
     cs = json.loads((JSON_DIR / "controller-set.v1.json").read_text())
     camp = json.loads((JSON_DIR / "campaign.v1.json").read_text())
     design = json.loads((JSON_DIR / "excitation-design.v1.json").read_text())
+    upload = json.loads((JSON_DIR / "test-upload.v1.json").read_text())
+    priors = {"$defs": upload["$defs"], "$ref": "#/$defs/UploadPriors"}
     for f in EXAMPLES.glob("*.json"):
         data = json.loads(f.read_text())
         schema = (design if data.get("format") == "excitation/1" else camp if "plant" in data
-                  else cs if "controllers" in data else lti)
+                  else cs if "controllers" in data
+                  else priors if "noise_amplitude" in data or "noise_bound" in data else lti)
         jsonschema.validate(data, schema)
     with pytest.raises(jsonschema.ValidationError):
         jsonschema.validate({"type": "tf", "num": [1], "den": [1], "oops": 1}, lti)
