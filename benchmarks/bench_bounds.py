@@ -34,20 +34,25 @@ from ccert.workers.rig import simulate, true_loop
 
 def _random_stable(rng: np.random.Generator, n: int, p: int, m: int) -> StateSpace:
     """Random discrete (A, B, C, D) with eigenvalues e^{(−a ± jw)} inside the unit disc."""
-    ev = np.exp(-rng.uniform(0.02, 1.5, n) + 1j * rng.uniform(0, 2.5, n) * (rng.random(n) < .5))
+    ev = np.exp(-rng.uniform(0.02, 1.5, n) + 1j * rng.uniform(0, 2.5, n) * (rng.random(n) < 0.5))
     A = np.zeros((n, n))
     k = 0
     while k < n:  # real blocks for complex pairs
         if abs(ev[k].imag) > 1e-9 and k + 1 < n:
-            A[k:k + 2, k:k + 2] = [[ev[k].real, ev[k].imag], [-ev[k].imag, ev[k].real]]
+            A[k : k + 2, k : k + 2] = [[ev[k].real, ev[k].imag], [-ev[k].imag, ev[k].real]]
             k += 2
         else:
             A[k, k] = abs(ev[k])
             k += 1
     V = rng.standard_normal((n, n))
     A = V @ A @ np.linalg.inv(V)
-    return ss(A, rng.standard_normal((n, m)), rng.standard_normal((p, n)),
-              0.5 * rng.standard_normal((p, m)), 1.0)
+    return ss(
+        A,
+        rng.standard_normal((n, m)),
+        rng.standard_normal((p, n)),
+        0.5 * rng.standard_normal((p, m)),
+        1.0,
+    )
 
 
 def random_loop(rng: np.random.Generator, p: int) -> tuple[StateSpace, StateSpace, float]:
@@ -95,11 +100,15 @@ def main() -> None:
             b = b_margin(P, C).b
             ok_park += park.b_lower >= 0.95 * b
             ok_new += new.b_lower >= 0.95 * b
-            print(f"{p:2d} {r:6.3f} {b:8.4f} {park.b_lower:8.4f} {new.b_lower:8.4f} "
-                  f"{new.interpolation:>10}")
-        print(f"SUMMARY noise {v:g}: b⁻ ≥ 0.95·b in {ok_park}/{runs} (Park) and "
-              f"{ok_new}/{runs} (with the periodic bound); estimate time "
-              f"{t_new / t_park:.2f}× Park-only")
+            print(
+                f"{p:2d} {r:6.3f} {b:8.4f} {park.b_lower:8.4f} {new.b_lower:8.4f} "
+                f"{new.interpolation:>10}"
+            )
+        print(
+            f"SUMMARY noise {v:g}: b⁻ ≥ 0.95·b in {ok_park}/{runs} (Park) and "
+            f"{ok_new}/{runs} (with the periodic bound); estimate time "
+            f"{t_new / t_park:.2f}× Park-only"
+        )
 
 
 if __name__ == "__main__":

@@ -53,8 +53,17 @@ def main() -> None:
     exact = {}
     rows = []
     for n_tests in (0, 1, 5):
-        tests = [TestFact(f"T{k}", int(k * 97 % n), float(b[k * 97 % n]) * 0.9,
-                          float(b[k * 97 % n]) * 0.9, "exact", True) for k in range(n_tests)]
+        tests = [
+            TestFact(
+                f"T{k}",
+                int(k * 97 % n),
+                float(b[k * 97 % n]) * 0.9,
+                float(b[k * 97 % n]) * 0.9,
+                "exact",
+                True,
+            )
+            for k in range(n_tests)
+        ]
         for strategy in ("park", "ccert"):
             f = Facts(ids, b, gaps, tests, alpha, alpha, strategy, False, exact)
             t0 = time.perf_counter()
@@ -71,14 +80,20 @@ def main() -> None:
     base = baseline_step1(gaps, b, alpha, limit=20 if not args.quick else 50)
     print(f"n = {n} controllers ({n * (n - 1) // 2:,} pairs)")
     print(f"baseline: Park Step 1 as a Python pair loop ≈ {base:.2f} s (extrapolated)")
-    print(f"{'tests':>5} {'strategy':>8} {'plan s':>8} {'replan s':>9} {'decided':>8} "
-          f"{'ranked':>7} {'vs baseline':>12}")
+    print(
+        f"{'tests':>5} {'strategy':>8} {'plan s':>8} {'replan s':>9} {'decided':>8} "
+        f"{'ranked':>7} {'vs baseline':>12}"
+    )
     for n_tests, strategy, el, el2, dec, props in rows:
-        print(f"{n_tests:>5} {strategy:>8} {el:8.3f} {el2:9.3f} {dec:8d} {props:7d} "
-              f"{base / max(el2, 1e-9):11.0f}x")
+        print(
+            f"{n_tests:>5} {strategy:>8} {el:8.3f} {el2:9.3f} {dec:8d} {props:7d} "
+            f"{base / max(el2, 1e-9):11.0f}x"
+        )
     worst = max(max(r[2], r[3]) for r in rows)
-    print(f"slowest decision: {worst:.3f} s (target < 1 s for n = 6196): "
-          f"{'PASS' if worst < 1 or n != 6196 else 'MISS'}")
+    print(
+        f"slowest decision: {worst:.3f} s (target < 1 s for n = 6196): "
+        f"{'PASS' if worst < 1 or n != 6196 else 'MISS'}"
+    )
 
 
 if __name__ == "__main__":

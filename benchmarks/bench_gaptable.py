@@ -110,8 +110,11 @@ def blas_threads() -> str:
         libs = []
     for path in libs:
         lib = ctypes.CDLL(path)
-        for sym in ("scipy_openblas_get_num_threads64_", "openblas_get_num_threads64_",
-                    "openblas_get_num_threads"):
+        for sym in (
+            "scipy_openblas_get_num_threads64_",
+            "openblas_get_num_threads64_",
+            "openblas_get_num_threads",
+        ):
             if hasattr(lib, sym):
                 n = int(getattr(lib, sym)())
                 return f"OpenBLAS {n} threads (via {sym}; threadpoolctl not installed)"
@@ -175,8 +178,9 @@ def park_family(n: int, rng: np.random.Generator) -> list[StateSpace]:
     return out
 
 
-def sample_pairs(n: int, k: int | None, rng: np.random.Generator
-                 ) -> tuple[np.ndarray[Any, Any], np.ndarray[Any, Any]]:
+def sample_pairs(
+    n: int, k: int | None, rng: np.random.Generator
+) -> tuple[np.ndarray[Any, Any], np.ndarray[Any, Any]]:
     """All pairs i < j, or a random sample of k of them (without replacement)."""
     iu, ju = np.triu_indices(n, 1)
     if k is None or k >= iu.size:
@@ -214,8 +218,13 @@ class Comparison:
         return self.t_loop / self.t_table
 
 
-def compare(label: str, ctrls: Sequence[StateSpace], plant: StateSpace | None,
-            n_sample: int | None, rng: np.random.Generator) -> tuple[Comparison, gt.GapTable]:
+def compare(
+    label: str,
+    ctrls: Sequence[StateSpace],
+    plant: StateSpace | None,
+    n_sample: int | None,
+    rng: np.random.Generator,
+) -> tuple[Comparison, gt.GapTable]:
     """gap_table against the per-pair exact loop, with the sanity check on the sampled pairs."""
     n = len(ctrls)
     table, t_table = timed(partial(gt.gap_table, ctrls, plant=plant))
@@ -243,16 +252,22 @@ def compare(label: str, ctrls: Sequence[StateSpace], plant: StateSpace | None,
 
 
 def print_comparison(c: Comparison) -> None:
-    how = ("all pairs" if c.sampled == c.pairs else
-           f"extrapolated from {c.sampled} random pairs of {c.pairs}")
+    how = (
+        "all pairs"
+        if c.sampled == c.pairs
+        else f"extrapolated from {c.sampled} random pairs of {c.pairs}"
+    )
     print(f"  gap_table          {c.t_table:9.3f} s   {c.pairs / c.t_table:12,.0f} pairs/s")
-    print(f"  per-pair nugap     {c.t_loop:9.3f} s   {1.0 / c.t_pair:12,.0f} pairs/s"
-          f"   ({how}; {1e3 * c.t_pair:.2f} ms/pair"
-          + (f", + {c.t_margins:.2f} s of b_margin for {c.n} controllers)" if c.t_margins
-             else ")"))
+    print(
+        f"  per-pair nugap     {c.t_loop:9.3f} s   {1.0 / c.t_pair:12,.0f} pairs/s"
+        f"   ({how}; {1e3 * c.t_pair:.2f} ms/pair"
+        + (f", + {c.t_margins:.2f} s of b_margin for {c.n} controllers)" if c.t_margins else ")")
+    )
     print(f"  ratio              {c.ratio:9.1f}x  (per-pair loop / gap_table)")
-    print(f"  sanity ({c.sampled} sampled pairs vs exact nugap): grid <= exact+{GRID_TOL:g}: "
-          f"{c.grid_ok}/{c.sampled}; WNC agrees: {c.wnc_ok}/{c.sampled}")
+    print(
+        f"  sanity ({c.sampled} sampled pairs vs exact nugap): grid <= exact+{GRID_TOL:g}: "
+        f"{c.grid_ok}/{c.sampled}; WNC agrees: {c.wnc_ok}/{c.sampled}"
+    )
 
 
 def kernel_time(ctrls: Sequence[StateSpace], omega: np.ndarray[Any, Any]) -> float:
@@ -280,8 +295,11 @@ def kernel_pairs(n: int) -> int:
 def main(argv: Sequence[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="small smoke-test version (< 30 s)")
-    ap.add_argument("--full", action="store_true",
-                    help="run the per-pair baseline over every pair (no sampling)")
+    ap.add_argument(
+        "--full",
+        action="store_true",
+        help="run the per-pair baseline over every pair (no sampling)",
+    )
     ap.add_argument("--seed", type=int, default=2026)
     args = ap.parse_args(argv)
     quick: bool = args.quick
@@ -296,10 +314,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     gemm_n = 400 if quick else 1500
     copy_bytes = (64 if quick else 512) * 2**20
 
-    print(f"ccert gap-table benchmark  {datetime.datetime.now().isoformat(timespec='seconds')}"
-          f"{'  (--quick)' if quick else ''}")
-    print(f"python {platform.python_version()}, numpy {np.__version__}, scipy {scipy.__version__},"
-          f" {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.2f}")
+    print(
+        f"ccert gap-table benchmark  {datetime.datetime.now().isoformat(timespec='seconds')}"
+        f"{'  (--quick)' if quick else ''}"
+    )
+    print(
+        f"python {platform.python_version()}, numpy {np.__version__}, scipy {scipy.__version__},"
+        f" {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.2f}"
+    )
     print(f"BLAS threads: {blas_threads()}")
 
     plant_siso = load_system(EXAMPLES / "park_siso_plant_model.json")
@@ -327,16 +349,21 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     # 4 (its n = 1000 point is target 3)
     print("\n[4] scaling over n (SISO with plant model)")
-    print(f"  {'n':>6} {'pairs':>9} {'time s':>9} {'time/n^2 us':>12} {'pairs/s':>12}"
-          f" {'local exp':>10}")
+    print(
+        f"  {'n':>6} {'pairs':>9} {'time s':>9} {'time/n^2 us':>12} {'pairs/s':>12}"
+        f" {'local exp':>10}"
+    )
     times: list[float] = []
     tables: dict[int, gt.GapTable] = {}
     for n in scaling_ns:
         ctrls = park_family(n, rng)
         tab, t = timed(partial(gt.gap_table, ctrls, plant=plant_siso))
         pairs = n * (n - 1) // 2
-        local = (f"{math.log(t / times[-1]) / math.log(n / scaling_ns[len(times) - 1]):10.2f}"
-                 if times else f"{'':10}")
+        local = (
+            f"{math.log(t / times[-1]) / math.log(n / scaling_ns[len(times) - 1]):10.2f}"
+            if times
+            else f"{'':10}"
+        )
         times.append(t)
         tables[n] = tab
         print(f"  {n:6d} {pairs:9d} {t:9.3f} {1e6 * t / n**2:12.3f} {pairs / t:12,.0f} {local}")
@@ -344,9 +371,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     ts = np.asarray(times)
     slope = float(np.polyfit(np.log(ns), np.log(ts), 1)[0])
     slope_hi = float(np.polyfit(np.log(ns[-3:]), np.log(ts[-3:]), 1)[0])
-    print(f"  log-log slope: {slope:.2f} over all n, {slope_hi:.2f} over the last three "
-          f"(2 = pure pair cost; lower at small n where the O(n) per-controller work "
-          f"-- factorizations, exact margins -- still counts)")
+    print(
+        f"  log-log slope: {slope:.2f} over all n, {slope_hi:.2f} over the last three "
+        f"(2 = pure pair cost; lower at small n where the O(n) per-controller work "
+        f"-- factorizations, exact margins -- still counts)"
+    )
 
     # 3
     print("\n[3] targets")
@@ -371,39 +400,57 @@ def main(argv: Sequence[str] | None = None) -> int:
     gf = work * SISO_FLOPS / tk_siso / 1e9
     t_bw = work * SISO_BYTES_NUMPY / (bw * 1e9)
     t_min = work * SISO_BYTES_MIN / (bw * 1e9)
-    print(f"  SISO n={n_k}, {F_siso} freqs: kernel {tk_siso:.3f} s of the "
-          f"{times[scaling_ns.index(n_k)]:.3f} s table; {work / tk_siso / 1e6:,.0f} M pair-freqs/s")
-    print(f"    flops: {SISO_FLOPS}/pair/freq -> {gf:.2f} GFLOP/s = "
-          f"{100 * gf / zgemm:.1f}% of the measured GEMM rate")
-    print(f"    bytes: ~{SISO_BYTES_NUMPY}/pair/freq as numpy streams it -> {t_bw:.3f} s at "
-          f"{bw:.1f} GB/s ({100 * t_bw / tk_siso:.0f}% of the kernel time is that traffic); "
-          f"an unfused kernel's floor ({SISO_BYTES_MIN} B) is {t_min:.3f} s")
+    print(
+        f"  SISO n={n_k}, {F_siso} freqs: kernel {tk_siso:.3f} s of the "
+        f"{times[scaling_ns.index(n_k)]:.3f} s table; {work / tk_siso / 1e6:,.0f} M pair-freqs/s"
+    )
+    print(
+        f"    flops: {SISO_FLOPS}/pair/freq -> {gf:.2f} GFLOP/s = "
+        f"{100 * gf / zgemm:.1f}% of the measured GEMM rate"
+    )
+    print(
+        f"    bytes: ~{SISO_BYTES_NUMPY}/pair/freq as numpy streams it -> {t_bw:.3f} s at "
+        f"{bw:.1f} GB/s ({100 * t_bw / tk_siso:.0f}% of the kernel time is that traffic); "
+        f"an unfused kernel's floor ({SISO_BYTES_MIN} B) is {t_min:.3f} s"
+    )
     q = f100[0].n_outputs + f100[0].n_inputs
     r, c = f100[0].n_outputs, f100[0].n_inputs
     tk_f100 = kernel_time(f100, t_f100.omega)
     work_f = kernel_pairs(len(f100)) * t_f100.omega.size
     fl = mimo_flops(q, r, c)
     gf_f = work_f * fl / tk_f100 / 1e9
-    print(f"  F100 n={len(f100)}, {t_f100.omega.size} freqs: kernel {tk_f100:.3f} s of the "
-          f"{c_f100.t_table:.3f} s table; {work_f / tk_f100 / 1e6:,.2f} M pair-freqs/s")
-    print(f"    flops: {fl}/pair/freq (GEMM + Frobenius, sigma_max refinement not counted) -> "
-          f"{gf_f:.2f} GFLOP/s = {100 * gf_f / zgemm:.1f}% of the measured GEMM rate")
+    print(
+        f"  F100 n={len(f100)}, {t_f100.omega.size} freqs: kernel {tk_f100:.3f} s of the "
+        f"{c_f100.t_table:.3f} s table; {work_f / tk_f100 / 1e6:,.2f} M pair-freqs/s"
+    )
+    print(
+        f"    flops: {fl}/pair/freq (GEMM + Frobenius, sigma_max refinement not counted) -> "
+        f"{gf_f:.2f} GFLOP/s = {100 * gf_f / zgemm:.1f}% of the measured GEMM rate"
+    )
 
     print("\nSUMMARY")
     for cmp in (c_siso, c_f100):
-        print(f"SUMMARY {cmp.label} n={cmp.n}: gap_table {cmp.t_table:.3f} s, per-pair loop "
-              f"{cmp.t_loop:.2f} s, ratio {cmp.ratio:.1f}x, "
-              f"{cmp.pairs / cmp.t_table:,.0f} vs {1.0 / cmp.t_pair:,.0f} pairs/s")
+        print(
+            f"SUMMARY {cmp.label} n={cmp.n}: gap_table {cmp.t_table:.3f} s, per-pair loop "
+            f"{cmp.t_loop:.2f} s, ratio {cmp.ratio:.1f}x, "
+            f"{cmp.pairs / cmp.t_table:,.0f} vs {1.0 / cmp.t_pair:,.0f} pairs/s"
+        )
     print(f"SUMMARY target siso1000: {siso_target}")
     print(f"SUMMARY target f100: {f100_target}")
-    print(f"SUMMARY scaling: slope {slope:.2f} (last three n: {slope_hi:.2f}), "
-          f"time/n^2 at n={scaling_ns[-1]}: {1e6 * times[-1] / scaling_ns[-1] ** 2:.2f} us")
-    print(f"SUMMARY machine: GEMM {zgemm:.1f} GFLOP/s, copy {bw:.1f} GB/s; kappa kernel "
-          f"SISO {gf:.2f} GFLOP/s ({100 * gf / zgemm:.1f}%), F100 {gf_f:.2f} GFLOP/s "
-          f"({100 * gf_f / zgemm:.1f}%)")
+    print(
+        f"SUMMARY scaling: slope {slope:.2f} (last three n: {slope_hi:.2f}), "
+        f"time/n^2 at n={scaling_ns[-1]}: {1e6 * times[-1] / scaling_ns[-1] ** 2:.2f} us"
+    )
+    print(
+        f"SUMMARY machine: GEMM {zgemm:.1f} GFLOP/s, copy {bw:.1f} GB/s; kappa kernel "
+        f"SISO {gf:.2f} GFLOP/s ({100 * gf / zgemm:.1f}%), F100 {gf_f:.2f} GFLOP/s "
+        f"({100 * gf_f / zgemm:.1f}%)"
+    )
     n_s = c_siso.sampled + c_f100.sampled
-    print(f"SUMMARY sanity: grid <= exact+{GRID_TOL:g} {c_siso.grid_ok + c_f100.grid_ok}/{n_s}, "
-          f"WNC agrees {c_siso.wnc_ok + c_f100.wnc_ok}/{n_s}")
+    print(
+        f"SUMMARY sanity: grid <= exact+{GRID_TOL:g} {c_siso.grid_ok + c_f100.grid_ok}/{n_s}, "
+        f"WNC agrees {c_siso.wnc_ok + c_f100.wnc_ok}/{n_s}"
+    )
     return 0
 
 

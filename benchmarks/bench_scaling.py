@@ -43,23 +43,31 @@ def main() -> None:
     for _ in range(reps):
         r = b_scaling_freq(P, C0, 0.1)
     dt = (time.perf_counter() - t) / reps
-    print(f"frequency-wise (3.3), §3.5 at ω=0.1: {dt * 1e3:.1f} ms per solve "
-          f"({r.iterations} SDPs, b {r.b_unscaled:.4f} -> {r.b:.4f})")
+    print(
+        f"frequency-wise (3.3), §3.5 at ω=0.1: {dt * 1e3:.1f} ms per solve "
+        f"({r.iterations} SDPs, b {r.b_unscaled:.4f} -> {r.b:.4f})"
+    )
 
     t = time.perf_counter()
     d = b_scaling_diagonal(F, FC)
-    print(f"F100 constant diagonal scaling: {time.perf_counter() - t:.2f} s "
-          f"(b {d.b_unscaled:.6f} -> {d.b:.6f} exact, {d.rounds} rounds, "
-          f"{d.grid_size} active frequencies)")
+    print(
+        f"F100 constant diagonal scaling: {time.perf_counter() - t:.2f} s "
+        f"(b {d.b_unscaled:.6f} -> {d.b:.6f} exact, {d.rounds} rounds, "
+        f"{d.grid_size} active frequencies)"
+    )
 
     t = time.perf_counter()
     s = simultaneous_scaling_park(P, C0, C1, 0.1)
-    print(f"simultaneous, Park XY-centring on §3.5: {time.perf_counter() - t:.2f} s "
-          f"({s.iterations} iterations, implied b(P̂,C1) > {s.implied_b:.4f}, branch {s.branch})")
+    print(
+        f"simultaneous, Park XY-centring on §3.5: {time.perf_counter() - t:.2f} s "
+        f"({s.iterations} iterations, implied b(P̂,C1) > {s.implied_b:.4f}, branch {s.branch})"
+    )
     t = time.perf_counter()
     s2 = simultaneous_scaling_local(P, C0, C1, 0.1)
-    print(f"simultaneous, local method on §3.5: {time.perf_counter() - t:.2f} s "
-          f"(implied b(P̂,C1) > {s2.implied_b:.4f})")
+    print(
+        f"simultaneous, local method on §3.5: {time.perf_counter() - t:.2f} s "
+        f"(implied b(P̂,C1) > {s2.implied_b:.4f})"
+    )
 
     om = np.logspace(-2.5, 0.5, 8 if args.quick else 30)
     t = time.perf_counter()
@@ -69,10 +77,12 @@ def main() -> None:
     warm = b_scaling_freq_grid(F, FC, om, structure="diagonal", warm=True)
     t_warm = time.perf_counter() - t
     diff = max(abs(a.b - b.b) / b.b for a, b in zip(warm, cold, strict=True))
-    print(f"F100 frequency-wise diagonal on {om.size} frequencies: cold {t_cold:.2f} s, "
-          f"warm {t_warm:.2f} s, ratio cold/warm = {t_cold / t_warm:.2f} "
-          f"(SDPs {sum(r.iterations for r in cold)} vs {sum(r.iterations for r in warm)}; "
-          f"max rel. difference of the optima {diff:.1e})")
+    print(
+        f"F100 frequency-wise diagonal on {om.size} frequencies: cold {t_cold:.2f} s, "
+        f"warm {t_warm:.2f} s, ratio cold/warm = {t_cold / t_warm:.2f} "
+        f"(SDPs {sum(r.iterations for r in cold)} vs {sum(r.iterations for r in warm)}; "
+        f"max rel. difference of the optima {diff:.1e})"
+    )
 
 
 if __name__ == "__main__":

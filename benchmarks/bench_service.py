@@ -118,11 +118,25 @@ def park_grid_spec(n: int) -> dict[str, Any]:
     for a in r1s:
         for b in r2s:
             if len(ctrls) < n:
-                ctrls.append({"id": f"rho=({a:.4f},{b:.4f})", "system": {
-                    "type": "tf", "num": [float(a), 0.0], "den": [1.0, float(b)], "dt": 1.0}})
+                ctrls.append(
+                    {
+                        "id": f"rho=({a:.4f},{b:.4f})",
+                        "system": {
+                            "type": "tf",
+                            "num": [float(a), 0.0],
+                            "den": [1.0, float(b)],
+                            "dt": 1.0,
+                        },
+                    }
+                )
     plant = json.loads((EXAMPLES / "park_siso_plant_model.json").read_text())
-    return {"name": f"bench: {len(ctrls)} SISO controllers", "plant": plant,
-            "controllers": ctrls, "alpha": 0.3, "strategy": "ccert"}
+    return {
+        "name": f"bench: {len(ctrls)} SISO controllers",
+        "plant": plant,
+        "controllers": ctrls,
+        "alpha": 0.3,
+        "strategy": "ccert",
+    }
 
 
 # --------------------------------------------------------------------------- coordinator
@@ -139,8 +153,9 @@ def timed_queue_class() -> type:
             self.claimed: dict[int, float] = {}
             self.completed: dict[int, float] = {}
 
-        def claim(self, worker_id: str, kinds: Sequence[str] | None = None,
-                  lease_seconds: float = 30.0) -> Any:
+        def claim(
+            self, worker_id: str, kinds: Sequence[str] | None = None, lease_seconds: float = 30.0
+        ) -> Any:
             c = super().claim(worker_id, kinds, lease_seconds)
             if c is not None:
                 self.claimed[c.id] = time.perf_counter()
@@ -177,9 +192,15 @@ def coordinator(tmp: Path, n_workers: int, **service_kw: Any) -> Iterator[Coordi
     svc = CampaignService(make_session_factory(engine), background=False, **service_kw)
     queue = timed_queue_class()(svc)
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    workers = LocalWorkers([endpoint], queue, Keys(DEPLOYMENT), n_workers=n_workers,
-                           store_result=svc.store_worker_result, lease_seconds=60.0,
-                           log_dir=str(tmp))
+    workers = LocalWorkers(
+        [endpoint],
+        queue,
+        Keys(DEPLOYMENT),
+        n_workers=n_workers,
+        store_result=svc.store_worker_result,
+        lease_seconds=60.0,
+        log_dir=str(tmp),
+    )
     workers.start()
     try:
         if not workers.wait_alive(60):
@@ -276,8 +297,7 @@ def zenoh_floor(n: int) -> tuple[float, float]:
     router = zenoh.open(router_config([ep], scouting_delay_ms=0))
     stop = threading.Event()
     try:
-        qbl = router.declare_queryable("bench/echo", zenoh.handlers.FifoChannel(256),
-                                       complete=True)
+        qbl = router.declare_queryable("bench/echo", zenoh.handlers.FifoChannel(256), complete=True)
 
         def serve() -> None:
             while not stop.is_set():
@@ -325,9 +345,16 @@ class ApiStats:
     requests: int
 
 
-async def _load(url: str, headers: dict[str, str], clients: int, seconds: float, *,
-                method: str = "GET", content: bytes | None = None,
-                ok_status: tuple[int, ...] = (200,)) -> ApiStats:
+async def _load(
+    url: str,
+    headers: dict[str, str],
+    clients: int,
+    seconds: float,
+    *,
+    method: str = "GET",
+    content: bytes | None = None,
+    ok_status: tuple[int, ...] = (200,),
+) -> ApiStats:
     """``clients`` keep-alive connections, each sending ``method url`` back to back for
     ``seconds`` (a request in flight at the end is waited for and counted)."""
     import httpx
@@ -373,13 +400,32 @@ def api_server(tmp: Path) -> Iterator[ApiServer]:
     tmp.mkdir(parents=True, exist_ok=True)
     url = migrated_sqlite(tmp / "ccert.db")
     port = free_port()
-    env = {**os.environ, "CCERT_DATABASE_URL": url, "CCERT_ADMIN_TOKEN": ADMIN,
-           "PYTHONUNBUFFERED": "1"}
+    env = {
+        **os.environ,
+        "CCERT_DATABASE_URL": url,
+        "CCERT_ADMIN_TOKEN": ADMIN,
+        "PYTHONUNBUFFERED": "1",
+    }
     log = open(tmp / "server.log", "wb")  # closed in finally
     proc = subprocess.Popen(
-        [sys.executable, "-m", "uvicorn", "--factory", "ccert.service.api.app:create_app",
-         "--host", "127.0.0.1", "--port", str(port), "--log-level", "warning"],
-        stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT, env=env)
+        [
+            sys.executable,
+            "-m",
+            "uvicorn",
+            "--factory",
+            "ccert.service.api.app:create_app",
+            "--host",
+            "127.0.0.1",
+            "--port",
+            str(port),
+            "--log-level",
+            "warning",
+        ],
+        stdin=subprocess.DEVNULL,
+        stdout=log,
+        stderr=subprocess.STDOUT,
+        env=env,
+    )
     base = f"http://127.0.0.1:{port}"
     try:
         deadline = time.monotonic() + 60
@@ -397,8 +443,12 @@ def api_server(tmp: Path) -> Iterator[ApiServer]:
         r = httpx.post(f"{base}/api/v1/campaigns", json=spec, headers=headers, timeout=60)
         r.raise_for_status()
         cid = int(r.json()["id"])
-        while httpx.get(f"{base}/api/v1/campaigns/{cid}", headers=headers,
-                        timeout=10).json()["status"] == "precomputing":
+        while (
+            httpx.get(f"{base}/api/v1/campaigns/{cid}", headers=headers, timeout=10).json()[
+                "status"
+            ]
+            == "precomputing"
+        ):
             if time.monotonic() > deadline + 60:
                 raise RuntimeError("the Park campaign did not become ready")
             time.sleep(0.1)
@@ -417,8 +467,9 @@ def api_load(tmp: Path, clients: int, seconds: float) -> tuple[ApiStats, ApiStat
     """(healthz, campaign status, campaign id) under the same load, server in a subprocess."""
     with api_server(tmp) as srv:
         health = asyncio.run(_load(f"{srv.base}/healthz", {}, clients, seconds))
-        status = asyncio.run(_load(f"{srv.base}/api/v1/campaigns/{srv.cid}", srv.headers,
-                                   clients, seconds))
+        status = asyncio.run(
+            _load(f"{srv.base}/api/v1/campaigns/{srv.cid}", srv.headers, clients, seconds)
+        )
         return health, status, srv.cid
 
 
@@ -438,17 +489,20 @@ class ApiLab:
         self.truth_doc = json.loads((EXAMPLES / "park_siso_plant_true.json").read_text())
         truth = load_system(EXAMPLES / "park_siso_plant_true.json")
         campaign = load_campaign(EXAMPLES / "park_siso_campaign.json")
-        self.ctrls = {e.id: e.system.to_state_space()
-                      for e in campaign.controller_set().controllers}
+        self.ctrls = {
+            e.id: e.system.to_state_space() for e in campaign.controller_set().controllers
+        }
         st = self.status()
         if st["status"] not in ("ready", "done"):
             raise RuntimeError(f"campaign {cid} is {st['status']}")
         sc = st["scaling"]
         self.W_i = None if sc["W_i"] is None else np.diag(sc["W_i"])
         self.W_o = None if sc["W_o"] is None else np.diag(sc["W_o"])
-        self.lab = TruthLab(scale_plant(truth, self.W_i, self.W_o),
-                            np.array([float(x) for x in st["band_edges"]]),
-                            np.array(st["points"]))
+        self.lab = TruthLab(
+            scale_plant(truth, self.W_i, self.W_o),
+            np.array([float(x) for x in st["band_edges"]]),
+            np.array(st["points"]),
+        )
         self.index = {name: k for k, name in enumerate(st["controller_ids"])}
         self.n_tests = 0
 
@@ -470,8 +524,9 @@ class ApiLab:
         name = nxt["controller"]
         self.n_tests += 1
         test_id = f"T{self.n_tests}:{name}"
-        t = self.lab.run_test(test_id, scale_controller(self.ctrls[name], self.W_i, self.W_o),
-                              self.index[name])
+        t = self.lab.run_test(
+            test_id, scale_controller(self.ctrls[name], self.W_i, self.W_o), self.index[name]
+        )
         body: dict[str, Any] = upload_body(t, self.lab.frf[test_id], {"truth": self.truth_doc})
         body["controller_id"] = name
         return body
@@ -489,20 +544,18 @@ def knee(rungs: Sequence[Rung], grow: float = 1.10) -> int:
     """Index of the first rung after which throughput never again grows by ``grow``×: more
     clients from there on only queue (p99 climbs with the clients, by Little's law)."""
     for k, r in enumerate(rungs):
-        if all(o.stats.rps < grow * r.stats.rps for o in rungs[k + 1:]):
+        if all(o.stats.rps < grow * r.stats.rps for o in rungs[k + 1 :]):
             return k
     return len(rungs) - 1
 
 
-def ladder(tmp: Path, levels: Sequence[int], seconds: float
-           ) -> tuple[list[Rung], list[Rung]]:
+def ladder(tmp: Path, levels: Sequence[int], seconds: float) -> tuple[list[Rung], list[Rung]]:
     """The status read and an idempotent re-upload (200, ``duplicate``: the write lock,
     BEGIN IMMEDIATE and the re-plan) at each concurrency, on one server."""
     import httpx
 
     with api_server(tmp) as srv:
-        with httpx.Client(base_url=f"{srv.base}/api/v1", headers=srv.headers,
-                          timeout=60) as http:
+        with httpx.Client(base_url=f"{srv.base}/api/v1", headers=srv.headers, timeout=60) as http:
             lab = ApiLab(http, srv.cid)
             body = lab.next_body()
             assert body is not None
@@ -510,26 +563,31 @@ def ladder(tmp: Path, levels: Sequence[int], seconds: float
             if r.status_code != 201:
                 raise RuntimeError(f"first upload: {r.status_code} {r.text}")
             content = json.dumps(body).encode()
-            again = http.post(f"/campaigns/{srv.cid}/tests", content=content,
-                              headers={"Content-Type": "application/json"})
+            again = http.post(
+                f"/campaigns/{srv.cid}/tests",
+                content=content,
+                headers={"Content-Type": "application/json"},
+            )
             if again.status_code != 200 or not again.json()["duplicate"]:
-                raise RuntimeError(f"re-upload not idempotent: {again.status_code} "
-                                   f"{again.text}")
+                raise RuntimeError(f"re-upload not idempotent: {again.status_code} {again.text}")
         out: tuple[list[Rung], list[Rung]] = ([], [])
-        jobs = ((f"{srv.base}/api/v1/campaigns/{srv.cid}", "GET", None, srv.headers),
-                (f"{srv.base}/api/v1/campaigns/{srv.cid}/tests", "POST", content,
-                 {**srv.headers, "Content-Type": "application/json"}))
+        jobs = (
+            (f"{srv.base}/api/v1/campaigns/{srv.cid}", "GET", None, srv.headers),
+            (
+                f"{srv.base}/api/v1/campaigns/{srv.cid}/tests",
+                "POST",
+                content,
+                {**srv.headers, "Content-Type": "application/json"},
+            ),
+        )
         for (url, method, data, headers), rungs in zip(jobs, out, strict=True):
             for c in levels:
                 s0, c0, t0 = process_cpu(srv.pid), own_cpu(), time.perf_counter()
-                st = asyncio.run(_load(url, headers, c, seconds, method=method,
-                                       content=data))
+                st = asyncio.run(_load(url, headers, c, seconds, method=method, content=data))
                 dt = time.perf_counter() - t0
-                rungs.append(Rung(c, st, (process_cpu(srv.pid) - s0) / dt,
-                                  (own_cpu() - c0) / dt))
+                rungs.append(Rung(c, st, (process_cpu(srv.pid) - s0) / dt, (own_cpu() - c0) / dt))
         # the write rungs stored nothing new: still one test record
-        with httpx.Client(base_url=f"{srv.base}/api/v1", headers=srv.headers,
-                          timeout=60) as http:
+        with httpx.Client(base_url=f"{srv.base}/api/v1", headers=srv.headers, timeout=60) as http:
             tests = http.get(f"/campaigns/{srv.cid}/tests").json()
         n = len(tests["tests"])
         if n != 1:
@@ -543,14 +601,38 @@ def ladder_table(name: str, rungs: Sequence[Rung], seconds: float) -> int:
     rows = []
     for i, r in enumerate(rungs):
         a = r.stats
-        rows.append([r.clients, ms(a.p50), ms(a.p99), f"{a.rps:.1f}", ratio(a.rps, base.rps),
-                     ratio(a.p99, base.p99), a.requests,
-                     f"{a.errors} ({100 * a.errors / max(1, a.requests):.2f} %)",
-                     f"{r.server_cpu:.2f}", f"{r.client_cpu:.2f}",
-                     "**knee**" if i == k else ""])
-    table(f"API ladder: {name}, {seconds:g} s per rung (baseline = 1 client)",
-          ["clients", "p50 ms", "p99 ms", "requests/s", "req/s / 1 client",
-           "p99 / 1 client", "requests", "errors", "server cores", "client cores", ""], rows)
+        rows.append(
+            [
+                r.clients,
+                ms(a.p50),
+                ms(a.p99),
+                f"{a.rps:.1f}",
+                ratio(a.rps, base.rps),
+                ratio(a.p99, base.p99),
+                a.requests,
+                f"{a.errors} ({100 * a.errors / max(1, a.requests):.2f} %)",
+                f"{r.server_cpu:.2f}",
+                f"{r.client_cpu:.2f}",
+                "**knee**" if i == k else "",
+            ]
+        )
+    table(
+        f"API ladder: {name}, {seconds:g} s per rung (baseline = 1 client)",
+        [
+            "clients",
+            "p50 ms",
+            "p99 ms",
+            "requests/s",
+            "req/s / 1 client",
+            "p99 / 1 client",
+            "requests",
+            "errors",
+            "server cores",
+            "client cores",
+            "",
+        ],
+        rows,
+    )
     return k
 
 
@@ -622,8 +704,9 @@ def own_cpu() -> float:
     return t.user + t.system
 
 
-def workers_precompute(co: Coordinator, spec: dict[str, Any]
-                       ) -> tuple[float, dict[str, Any], Any, list[float], float]:
+def workers_precompute(
+    co: Coordinator, spec: dict[str, Any]
+) -> tuple[float, dict[str, Any], Any, list[float], float]:
     """(wall s, status, assembled table, CPU s of each worker, CPU s of this process)."""
     cpu0 = [process_cpu(p.pid) for p in co.workers.procs]
     own0 = own_cpu()
@@ -648,29 +731,54 @@ def by_worker(st: dict[str, Any]) -> str:
 
 def main(argv: Sequence[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--quick", action="store_true",
-                    help="about a second of each part and a 150-controller campaign")
+    ap.add_argument(
+        "--quick",
+        action="store_true",
+        help="about a second of each part and a 150-controller campaign",
+    )
     ap.add_argument("--jobs", type=int, default=None, help="small jobs per setup (400)")
     ap.add_argument("--api-seconds", type=float, default=None, help="load duration (20 s)")
     ap.add_argument("--api-clients", type=int, default=32, help="concurrent clients (32)")
-    ap.add_argument("--controllers", type=int, default=None,
-                    help="controllers of the precompute campaign (2000)")
-    ap.add_argument("--chunk-entries", type=int, default=None,
-                    help="entries per gap-table chunk (default: the service's)")
-    ap.add_argument("--ladder", default=None,
-                    help="client counts of the API ladder (1,2,4,8,16,32,64,128)")
-    ap.add_argument("--ladder-seconds", type=float, default=None,
-                    help="seconds per ladder rung (4 s)")
-    ap.add_argument("--medium-jobs", type=int, default=None,
-                    help="medium (sleep 0.05 s) jobs per worker setup (200)")
-    ap.add_argument("--workers", default="1,2,4",
-                    help="worker counts of the throughput part (1,2,4; the round-trip and "
-                    "precompute parts use 1 and 2)")
-    ap.add_argument("--skip", default="", help="comma-separated parts to skip: "
-                    "jobs, api, ladder, precompute")
-    ap.add_argument("--json-out", type=Path, default=None,
-                    help="also write the ladder and worker-count numbers as JSON (for "
-                    "tests/fault/report.py --load)")
+    ap.add_argument(
+        "--controllers",
+        type=int,
+        default=None,
+        help="controllers of the precompute campaign (2000)",
+    )
+    ap.add_argument(
+        "--chunk-entries",
+        type=int,
+        default=None,
+        help="entries per gap-table chunk (default: the service's)",
+    )
+    ap.add_argument(
+        "--ladder", default=None, help="client counts of the API ladder (1,2,4,8,16,32,64,128)"
+    )
+    ap.add_argument(
+        "--ladder-seconds", type=float, default=None, help="seconds per ladder rung (4 s)"
+    )
+    ap.add_argument(
+        "--medium-jobs",
+        type=int,
+        default=None,
+        help="medium (sleep 0.05 s) jobs per worker setup (200)",
+    )
+    ap.add_argument(
+        "--workers",
+        default="1,2,4",
+        help="worker counts of the throughput part (1,2,4; the round-trip and "
+        "precompute parts use 1 and 2)",
+    )
+    ap.add_argument(
+        "--skip", default="", help="comma-separated parts to skip: jobs, api, ladder, precompute"
+    )
+    ap.add_argument(
+        "--json-out",
+        type=Path,
+        default=None,
+        help="also write the ladder and worker-count numbers as JSON (for "
+        "tests/fault/report.py --load)",
+    )
     args = ap.parse_args(argv)
     n_jobs = args.jobs or (30 if args.quick else 400)
     api_s = args.api_seconds or (1.0 if args.quick else 20.0)
@@ -678,8 +786,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     n_ctrl = args.controllers or (150 if args.quick else 2000)
     chunk_entries = args.chunk_entries or (1500 if args.quick else None)
     skip = {s.strip() for s in args.skip.split(",") if s.strip()}
-    levels = [int(x) for x in (args.ladder or ("1,2,4,8" if args.quick else
-                                               "1,2,4,8,16,32,64,128")).split(",")]
+    levels = [
+        int(x)
+        for x in (args.ladder or ("1,2,4,8" if args.quick else "1,2,4,8,16,32,64,128")).split(",")
+    ]
     rung_s = args.ladder_seconds or (0.5 if args.quick else 4.0)
     n_medium = args.medium_jobs or (12 if args.quick else 200)
     worker_counts = sorted({1, 2} | {int(x) for x in args.workers.split(",")})
@@ -689,14 +799,20 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(f"# bench_service{' --quick' if args.quick else ''}")
     from importlib.metadata import version
 
-    print(f"\nmachine: {platform.machine()}, {os.cpu_count()} CPUs, Python "
-          f"{platform.python_version()}, numpy {np.__version__}, eclipse-zenoh "
-          f"{version('eclipse-zenoh')}; load average at start {loadavg()}")
+    print(
+        f"\nmachine: {platform.machine()}, {os.cpu_count()} CPUs, Python "
+        f"{platform.python_version()}, numpy {np.__version__}, eclipse-zenoh "
+        f"{version('eclipse-zenoh')}; load average at start {loadavg()}"
+    )
     summary: list[str] = []
     phases: list[tuple[str, float]] = []
-    facts: dict[str, Any] = {"bench": "bench_service", "quick": args.quick,
-                             "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
-                             "cpus": os.cpu_count(), "load_at_start": loadavg()}
+    facts: dict[str, Any] = {
+        "bench": "bench_service",
+        "quick": args.quick,
+        "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+        "cpus": os.cpu_count(),
+        "load_at_start": loadavg(),
+    }
     with tempfile.TemporaryDirectory(prefix="ccert-bench-") as tmpdir:
         tmp = Path(tmpdir)
         spec = park_grid_spec(n_ctrl)
@@ -712,8 +828,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                     t0 = time.perf_counter()
                     results.setdefault(w, {})["jobs"] = zenoh_small_jobs(co, n_jobs)
                     medium[w] = zenoh_small_jobs(co, n_medium, seconds=MEDIUM_S)
-                    phases.append((f"small + medium jobs, {w} worker(s)",
-                                   time.perf_counter() - t0))
+                    phases.append((f"small + medium jobs, {w} worker(s)", time.perf_counter() - t0))
                 if "precompute" not in skip and w <= 2:
                     results.setdefault(w, {})["pre"] = workers_precompute(co, spec)
                 t0 = time.perf_counter()
@@ -722,81 +837,175 @@ def main(argv: Sequence[str] | None = None) -> int:
         if "jobs" not in skip:
             base = inprocess_small_jobs(tmp / "inprocess", n_jobs)
             f50, f99 = zenoh_floor(max(100, n_jobs))
-            rows = [["in-process claim → run → complete (no Zenoh), baseline", ms(base.p50),
-                     ms(base.p99), "1.00×", f"{base.per_s:.0f}", "1.00×"],
-                    ["bare Zenoh get → reply (transport floor)", ms(f50), ms(f99),
-                     ratio(f50, base.p50), "", ""]]
+            rows = [
+                [
+                    "in-process claim → run → complete (no Zenoh), baseline",
+                    ms(base.p50),
+                    ms(base.p99),
+                    "1.00×",
+                    f"{base.per_s:.0f}",
+                    "1.00×",
+                ],
+                [
+                    "bare Zenoh get → reply (transport floor)",
+                    ms(f50),
+                    ms(f99),
+                    ratio(f50, base.p50),
+                    "",
+                    "",
+                ],
+            ]
             for w in (1, 2):
                 j = results[w]["jobs"]
-                rows.append([f"{w} Zenoh worker{'s' if w > 1 else ''}: claim → result accepted",
-                             ms(j.p50), ms(j.p99), ratio(j.p50, base.p50), f"{j.per_s:.0f}",
-                             ratio(j.per_s, base.per_s)])
-            table(f"small jobs (sleep 0 s), {n_jobs} per setup",
-                  ["setup", "p50 ms", "p99 ms", "p50 / baseline", "jobs/s",
-                   "jobs/s / baseline"], rows)
+                rows.append(
+                    [
+                        f"{w} Zenoh worker{'s' if w > 1 else ''}: claim → result accepted",
+                        ms(j.p50),
+                        ms(j.p99),
+                        ratio(j.p50, base.p50),
+                        f"{j.per_s:.0f}",
+                        ratio(j.per_s, base.per_s),
+                    ]
+                )
+            table(
+                f"small jobs (sleep 0 s), {n_jobs} per setup",
+                ["setup", "p50 ms", "p99 ms", "p50 / baseline", "jobs/s", "jobs/s / baseline"],
+                rows,
+            )
             j1, j2 = results[1]["jobs"], results[2]["jobs"]
-            summary.append(f"SUMMARY jobs: round trip p50 {ms(j1.p50)} / {ms(j2.p50)} ms, "
-                           f"p99 {ms(j1.p99)} / {ms(j2.p99)} ms, {j1.per_s:.0f} / "
-                           f"{j2.per_s:.0f} jobs/s with 1 / 2 workers; in-process "
-                           f"{base.per_s:.0f} jobs/s")
+            summary.append(
+                f"SUMMARY jobs: round trip p50 {ms(j1.p50)} / {ms(j2.p50)} ms, "
+                f"p99 {ms(j1.p99)} / {ms(j2.p99)} ms, {j1.per_s:.0f} / "
+                f"{j2.per_s:.0f} jobs/s with 1 / 2 workers; in-process "
+                f"{base.per_s:.0f} jobs/s"
+            )
             rows = []
             for w in worker_counts:
                 sm, md = results[w]["jobs"], medium[w]
-                rows.append([str(w), f"{sm.per_s:.0f}", ratio(sm.per_s, j1.per_s), ms(sm.p50),
-                             ms(sm.p99), f"{md.per_s:.1f}", ratio(md.per_s, medium[1].per_s),
-                             f"{w / MEDIUM_S:.0f}", ms(md.p50), ms(md.p99)])
-            table(f"job throughput by worker count: {n_jobs} small (sleep 0 s) and {n_medium} "
-                  f"medium (sleep {MEDIUM_S:g} s) jobs per setup (baseline = 1 worker)",
-                  ["workers", "small jobs/s", "/ 1 worker", "small p50 ms", "small p99 ms",
-                   "medium jobs/s", "/ 1 worker", "medium ideal jobs/s", "medium p50 ms",
-                   "medium p99 ms"], rows)
-            facts["workers"] = {str(w): {
-                "small_per_s": results[w]["jobs"].per_s, "small_p99_s": results[w]["jobs"].p99,
-                "medium_per_s": medium[w].per_s, "medium_ideal_per_s": w / MEDIUM_S}
-                for w in worker_counts}
+                rows.append(
+                    [
+                        str(w),
+                        f"{sm.per_s:.0f}",
+                        ratio(sm.per_s, j1.per_s),
+                        ms(sm.p50),
+                        ms(sm.p99),
+                        f"{md.per_s:.1f}",
+                        ratio(md.per_s, medium[1].per_s),
+                        f"{w / MEDIUM_S:.0f}",
+                        ms(md.p50),
+                        ms(md.p99),
+                    ]
+                )
+            table(
+                f"job throughput by worker count: {n_jobs} small (sleep 0 s) and {n_medium} "
+                f"medium (sleep {MEDIUM_S:g} s) jobs per setup (baseline = 1 worker)",
+                [
+                    "workers",
+                    "small jobs/s",
+                    "/ 1 worker",
+                    "small p50 ms",
+                    "small p99 ms",
+                    "medium jobs/s",
+                    "/ 1 worker",
+                    "medium ideal jobs/s",
+                    "medium p50 ms",
+                    "medium p99 ms",
+                ],
+                rows,
+            )
+            facts["workers"] = {
+                str(w): {
+                    "small_per_s": results[w]["jobs"].per_s,
+                    "small_p99_s": results[w]["jobs"].p99,
+                    "medium_per_s": medium[w].per_s,
+                    "medium_ideal_per_s": w / MEDIUM_S,
+                }
+                for w in worker_counts
+            }
             facts["jobs"] = {"small": n_jobs, "medium": n_medium, "medium_seconds": MEDIUM_S}
-            summary.append("SUMMARY workers: " + "; ".join(
-                f"{w} worker{'s' if w > 1 else ''} {results[w]['jobs'].per_s:.0f} small "
-                f"({ratio(results[w]['jobs'].per_s, j1.per_s)}), {medium[w].per_s:.1f} medium "
-                f"({ratio(medium[w].per_s, medium[1].per_s)}) jobs/s" for w in worker_counts))
+            summary.append(
+                "SUMMARY workers: "
+                + "; ".join(
+                    f"{w} worker{'s' if w > 1 else ''} {results[w]['jobs'].per_s:.0f} small "
+                    f"({ratio(results[w]['jobs'].per_s, j1.per_s)}), {medium[w].per_s:.1f} medium "
+                    f"({ratio(medium[w].per_s, medium[1].per_s)}) jobs/s"
+                    for w in worker_counts
+                )
+            )
 
         if "api" not in skip:
             t0 = time.perf_counter()
             health, status, _cid = api_load(tmp / "api", clients, api_s)
-            phases.append(("API (server start, Park campaign, 2 loads)",
-                           time.perf_counter() - t0))
+            phases.append(("API (server start, Park campaign, 2 loads)", time.perf_counter() - t0))
             rows = []
-            for name, a in (("GET /healthz (baseline)", health),
-                            ("GET /api/v1/campaigns/{id}", status)):
-                rows.append([name, ms(a.p50), ms(a.p99), f"{a.rps:.0f}", a.requests,
-                             f"{a.errors} ({100 * a.errors / max(1, a.requests):.2f} %)",
-                             ratio(a.p50, health.p50)])
-            table(f"API under load: {clients} concurrent clients for {api_s:g} s each",
-                  ["endpoint", "p50 ms", "p99 ms", "requests/s", "requests", "errors",
-                   "p50 / baseline"], rows)
-            summary.append(f"SUMMARY api: status p50 {ms(status.p50)} ms, p99 "
-                           f"{ms(status.p99)} ms, {status.rps:.0f} req/s, error rate "
-                           f"{status.errors / max(1, status.requests):.4f} ({clients} clients)")
+            for name, a in (
+                ("GET /healthz (baseline)", health),
+                ("GET /api/v1/campaigns/{id}", status),
+            ):
+                rows.append(
+                    [
+                        name,
+                        ms(a.p50),
+                        ms(a.p99),
+                        f"{a.rps:.0f}",
+                        a.requests,
+                        f"{a.errors} ({100 * a.errors / max(1, a.requests):.2f} %)",
+                        ratio(a.p50, health.p50),
+                    ]
+                )
+            table(
+                f"API under load: {clients} concurrent clients for {api_s:g} s each",
+                [
+                    "endpoint",
+                    "p50 ms",
+                    "p99 ms",
+                    "requests/s",
+                    "requests",
+                    "errors",
+                    "p50 / baseline",
+                ],
+                rows,
+            )
+            summary.append(
+                f"SUMMARY api: status p50 {ms(status.p50)} ms, p99 "
+                f"{ms(status.p99)} ms, {status.rps:.0f} req/s, error rate "
+                f"{status.errors / max(1, status.requests):.4f} ({clients} clients)"
+            )
 
         if "ladder" not in skip:
             t0 = time.perf_counter()
             reads, writes = ladder(tmp / "ladder", levels, rung_s)
             phases.append(("API ladder", time.perf_counter() - t0))
             for name, rungs, short in (
-                    ("GET /api/v1/campaigns/{id}", reads, "read"),
-                    ("POST /api/v1/campaigns/{id}/tests, idempotent re-upload (200, "
-                     "duplicate)", writes, "write")):
+                ("GET /api/v1/campaigns/{id}", reads, "read"),
+                (
+                    "POST /api/v1/campaigns/{id}/tests, idempotent re-upload (200, duplicate)",
+                    writes,
+                    "write",
+                ),
+            ):
                 k = ladder_table(name, rungs, rung_s)
                 top = max(rungs, key=lambda r: r.stats.rps)
                 at32 = next((r for r in rungs if r.clients == 32), rungs[-1])
                 errs = sum(r.stats.errors for r in rungs)
                 facts.setdefault("ladder", {})[short] = {
-                    "endpoint": name, "seconds_per_rung": rung_s, "knee_clients":
-                    rungs[k].clients, "rungs": [
-                        {"clients": r.clients, "p50_s": r.stats.p50, "p99_s": r.stats.p99,
-                         "rps": r.stats.rps, "requests": r.stats.requests,
-                         "errors": r.stats.errors, "server_cores": r.server_cpu,
-                         "client_cores": r.client_cpu} for r in rungs]}
+                    "endpoint": name,
+                    "seconds_per_rung": rung_s,
+                    "knee_clients": rungs[k].clients,
+                    "rungs": [
+                        {
+                            "clients": r.clients,
+                            "p50_s": r.stats.p50,
+                            "p99_s": r.stats.p99,
+                            "rps": r.stats.rps,
+                            "requests": r.stats.requests,
+                            "errors": r.stats.errors,
+                            "server_cores": r.server_cpu,
+                            "client_cores": r.client_cpu,
+                        }
+                        for r in rungs
+                    ],
+                }
                 summary.append(
                     f"SUMMARY ladder {short}: knee at {rungs[k].clients} clients "
                     f"({rungs[k].stats.rps:.1f} req/s, p99 {ms(rungs[k].stats.p99)} ms); "
@@ -804,44 +1013,80 @@ def main(argv: Sequence[str] | None = None) -> int:
                     f"({ratio(top.stats.rps, rungs[0].stats.rps)} 1 client); p99 at "
                     f"{at32.clients} clients {ms(at32.stats.p99)} ms "
                     f"({ratio(at32.stats.p99, rungs[0].stats.p99)} 1 client); "
-                    f"{errs} errors in {sum(r.stats.requests for r in rungs)} requests")
+                    f"{errs} errors in {sum(r.stats.requests for r in rungs)} requests"
+                )
 
         if "precompute" not in skip:
             c0 = own_cpu()
             t_one, ref = one_shot(spec)
             cpu_one = own_cpu() - c0
             c0 = own_cpu()
-            t_emb, st_emb = embedded_chunked(tmp / "embedded", spec,
-                                             chunk_entries=chunk_entries)
+            t_emb, st_emb = embedded_chunked(tmp / "embedded", spec, chunk_entries=chunk_entries)
             cpu_emb = own_cpu() - c0
             pre = st_emb["precompute"]
             n = len(spec["controllers"])
-            rows = [["one-shot gap_table precompute in this process (baseline)",
-                     f"{t_one:.2f}", "1.00×", "", f"{cpu_one:.1f}", "", "1 job"],
-                    ["chunked, embedded executor (this process, 1 thread)", f"{t_emb:.2f}",
-                     ratio(t_emb, t_one), "", f"{cpu_emb:.1f}", "",
-                     f"{pre['jobs_total']} jobs ({pre['chunks_total']} chunks)"]]
+            rows = [
+                [
+                    "one-shot gap_table precompute in this process (baseline)",
+                    f"{t_one:.2f}",
+                    "1.00×",
+                    "",
+                    f"{cpu_one:.1f}",
+                    "",
+                    "1 job",
+                ],
+                [
+                    "chunked, embedded executor (this process, 1 thread)",
+                    f"{t_emb:.2f}",
+                    ratio(t_emb, t_one),
+                    "",
+                    f"{cpu_emb:.1f}",
+                    "",
+                    f"{pre['jobs_total']} jobs ({pre['chunks_total']} chunks)",
+                ],
+            ]
             same = True
             for w in (1, 2):
                 wall, st, nug, wcpu, ccpu = results[w]["pre"]
                 same = same and bool(np.array_equal(nug, np.array(ref.nugap)))
-                rows.append([f"chunked, {w} Zenoh worker{'s' if w > 1 else ''}", f"{wall:.2f}",
-                             ratio(wall, t_one), ratio(results[1]["pre"][0], wall),
-                             " + ".join(f"{x:.1f}" for x in wcpu), f"{ccpu:.1f}",
-                             by_worker(st)])
+                rows.append(
+                    [
+                        f"chunked, {w} Zenoh worker{'s' if w > 1 else ''}",
+                        f"{wall:.2f}",
+                        ratio(wall, t_one),
+                        ratio(results[1]["pre"][0], wall),
+                        " + ".join(f"{x:.1f}" for x in wcpu),
+                        f"{ccpu:.1f}",
+                        by_worker(st),
+                    ]
+                )
             chunks = gt.table_chunks(n, 2, 1, chunk_entries or gt.DEFAULT_CHUNK_ENTRIES)
-            table(f"precompute of a {n}-controller SISO campaign (create → ready); "
-                  f"{len(chunks)} chunks of ≤ {chunk_entries or gt.DEFAULT_CHUNK_ENTRIES} "
-                  "entries",
-                  ["setup", "wall s", "time / one-shot", "speedup vs 1 worker",
-                   "compute CPU s", "coordinator CPU s", "jobs done by"], rows)
+            table(
+                f"precompute of a {n}-controller SISO campaign (create → ready); "
+                f"{len(chunks)} chunks of ≤ {chunk_entries or gt.DEFAULT_CHUNK_ENTRIES} "
+                "entries",
+                [
+                    "setup",
+                    "wall s",
+                    "time / one-shot",
+                    "speedup vs 1 worker",
+                    "compute CPU s",
+                    "coordinator CPU s",
+                    "jobs done by",
+                ],
+                rows,
+            )
             print(f"\nworker tables equal to the one-shot table bit for bit: {same}")
-            print("(compute CPU: this process for the first two rows, each worker process for "
-                  "the others; wall ≫ CPU means the process waited for a core)")
+            print(
+                "(compute CPU: this process for the first two rows, each worker process for "
+                "the others; wall ≫ CPU means the process waited for a core)"
+            )
             w1, w2 = results[1]["pre"][0], results[2]["pre"][0]
-            summary.append(f"SUMMARY precompute: n={n} one-shot {t_one:.2f} s, embedded "
-                           f"chunked {t_emb:.2f} s, 1 worker {w1:.2f} s, 2 workers {w2:.2f} s, "
-                           f"speedup {w1 / w2:.2f}x, equal={same}")
+            summary.append(
+                f"SUMMARY precompute: n={n} one-shot {t_one:.2f} s, embedded "
+                f"chunked {t_emb:.2f} s, 1 worker {w1:.2f} s, 2 workers {w2:.2f} s, "
+                f"speedup {w1 / w2:.2f}x, equal={same}"
+            )
     print("\nphases: " + ", ".join(f"{k} {v:.1f} s" for k, v in phases))
     print(f"\nload average at end {loadavg()}\n")
     for line in summary:

@@ -93,12 +93,36 @@ class Coordinator:
         self.zenoh_port = free_port()
         self.log_path = tmp / "serve.log"
         self.log = open(self.log_path, "wb")  # closed in stop()
-        argv = [sys.executable, "-m", "ccert", "serve", "--data-dir", str(self.data),
-                "--database-url", db_url, "--host", "127.0.0.1", "--http-port",
-                str(self.http_port), "--zenoh-port", str(self.zenoh_port), "--workers", "0",
-                "--deployment", DEPLOYMENT, "--worker-lease", str(lease)]
-        self.proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=self.log,
-                                     stderr=subprocess.STDOUT, env=child_env(), cwd=tmp)
+        argv = [
+            sys.executable,
+            "-m",
+            "ccert",
+            "serve",
+            "--data-dir",
+            str(self.data),
+            "--database-url",
+            db_url,
+            "--host",
+            "127.0.0.1",
+            "--http-port",
+            str(self.http_port),
+            "--zenoh-port",
+            str(self.zenoh_port),
+            "--workers",
+            "0",
+            "--deployment",
+            DEPLOYMENT,
+            "--worker-lease",
+            str(lease),
+        ]
+        self.proc = subprocess.Popen(
+            argv,
+            stdin=subprocess.DEVNULL,
+            stdout=self.log,
+            stderr=subprocess.STDOUT,
+            env=child_env(),
+            cwd=tmp,
+        )
         self.base = f"http://127.0.0.1:{self.http_port}"
         self.token = ""
 
@@ -154,10 +178,25 @@ class Workers:
         log = open(self.tmp / f"{wid}.log", "wb")  # closed in stop()
         self.logs.append(log)
         slot.proc = subprocess.Popen(
-            [sys.executable, "-m", "ccert.workers.worker", "--connect", self.endpoint,
-             "--deployment", DEPLOYMENT, "--worker-id", wid, "--idle-max", "0.2"],
-            stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT, env=child_env(),
-            cwd=ROOT)
+            [
+                sys.executable,
+                "-m",
+                "ccert.workers.worker",
+                "--connect",
+                self.endpoint,
+                "--deployment",
+                DEPLOYMENT,
+                "--worker-id",
+                wid,
+                "--idle-max",
+                "0.2",
+            ],
+            stdin=subprocess.DEVNULL,
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            env=child_env(),
+            cwd=ROOT,
+        )
 
     def start(self) -> None:
         for s in self.slots:
@@ -218,8 +257,9 @@ def park_spec(alpha: float) -> dict[str, Any]:
     return spec
 
 
-def run_one_campaign(http: Any, alpha: float, rng: random.Random,
-                     timeout: float = 600.0) -> CampaignRun:
+def run_one_campaign(
+    http: Any, alpha: float, rng: random.Random, timeout: float = 600.0
+) -> CampaignRun:
     t0 = time.monotonic()
     r = http.post("/campaigns", json=park_spec(alpha))
     if r.status_code != 201:
@@ -242,25 +282,32 @@ def run_one_campaign(http: Any, alpha: float, rng: random.Random,
             break
         r = http.post(f"/campaigns/{run.cid}/tests", json=body)
         if r.status_code != 201 or r.json().get("duplicate"):
-            run.problems.append(f"campaign {run.cid} upload {len(run.bodies) + 1}: "
-                                f"{r.status_code} {r.text[:300]}")
+            run.problems.append(
+                f"campaign {run.cid} upload {len(run.bodies) + 1}: {r.status_code} {r.text[:300]}"
+            )
             break
         run.bodies.append(body)
         rep = r.json()
         run.acknowledged.append((int(rep["test_record_id"]), str(rep["sha256"])))
         if len(run.bodies) % 3 == 0:  # the same result again: must be recognized
             again = http.post(f"/campaigns/{run.cid}/tests", json=body)
-            if again.status_code == 200 and again.json()["duplicate"] and \
-                    again.json()["test_record_id"] == rep["test_record_id"]:
+            if (
+                again.status_code == 200
+                and again.json()["duplicate"]
+                and again.json()["test_record_id"] == rep["test_record_id"]
+            ):
                 run.duplicates_ok += 1
             else:
-                run.problems.append(f"campaign {run.cid}: re-upload {again.status_code} "
-                                    f"{again.text[:300]}")
+                run.problems.append(
+                    f"campaign {run.cid}: re-upload {again.status_code} {again.text[:300]}"
+                )
         if rng.random() < 0.5:
             http.get(f"/campaigns/{run.cid}/controllers").raise_for_status()
     dec = http.get(f"/campaigns/{run.cid}/decisions").json()
-    run.decisions = [(d["controller"], d["outcome"] or "undecided", list(d["tests"] or []),
-                      d["inequality"]) for d in dec["controllers"]]
+    run.decisions = [
+        (d["controller"], d["outcome"] or "undecided", list(d["tests"] or []), d["inequality"])
+        for d in dec["controllers"]
+    ]
     run.status = http.get(f"/campaigns/{run.cid}").json()["status"]
     run.seconds = time.monotonic() - t0
     return run
@@ -275,10 +322,10 @@ def offline(alpha: float) -> dict[str, Any]:
         from ccert.schemas.io import load_campaign, load_system
         from ccert.service.runner import run_campaign
 
-        c = load_campaign(EXAMPLES / "park_siso_campaign.json").model_copy(
-            update={"alpha": alpha})
+        c = load_campaign(EXAMPLES / "park_siso_campaign.json").model_copy(update={"alpha": alpha})
         _OFFLINE[alpha] = run_campaign(
-            c, load_system(EXAMPLES / "park_siso_plant_true.json")).summary()
+            c, load_system(EXAMPLES / "park_siso_plant_true.json")
+        ).summary()
     return _OFFLINE[alpha]
 
 
@@ -300,14 +347,20 @@ def compare_offline(run: CampaignRun) -> tuple[list[str], int]:
     want = {name: c["status"] for name, c in ref["controllers"].items()}
     got = {d[0]: d[1] for d in run.decisions or []}
     if got != want:
-        diff = sorted((k, got.get(k), want.get(k)) for k in set(got) | set(want)
-                      if got.get(k) != want.get(k))
-        out.append(f"campaign {run.cid}: {len(diff)} outcomes differ from the offline run "
-                   f"(controller, here, offline), e.g. {diff[:3]}")
-    evidence = {name: (list(c["decided_by"] or []), c["inequality"])
-                for name, c in ref["controllers"].items()}
-    n_ev = sum(1 for d in run.decisions or [] if d[1] != "undecided"
-               and evidence.get(d[0]) != (d[2], d[3]))
+        diff = sorted(
+            (k, got.get(k), want.get(k)) for k in set(got) | set(want) if got.get(k) != want.get(k)
+        )
+        out.append(
+            f"campaign {run.cid}: {len(diff)} outcomes differ from the offline run "
+            f"(controller, here, offline), e.g. {diff[:3]}"
+        )
+    evidence = {
+        name: (list(c["decided_by"] or []), c["inequality"])
+        for name, c in ref["controllers"].items()
+    }
+    n_ev = sum(
+        1 for d in run.decisions or [] if d[1] != "undecided" and evidence.get(d[0]) != (d[2], d[3])
+    )
     return out, n_ev
 
 
@@ -351,18 +404,31 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--minutes", type=float, default=10.0, help="duration of the load (10)")
     ap.add_argument("--workers", type=int, default=3, help="worker processes (3)")
-    ap.add_argument("--kill-every", type=float, default=None,
-                    help="seconds between SIGKILLs of the last worker (60; a third of the "
-                    "duration if that is shorter)")
+    ap.add_argument(
+        "--kill-every",
+        type=float,
+        default=None,
+        help="seconds between SIGKILLs of the last worker (60; a third of the "
+        "duration if that is shorter)",
+    )
     ap.add_argument("--job-rate", type=float, default=5.0, help="small jobs per second (5)")
-    ap.add_argument("--sample-every", type=float, default=None,
-                    help="RSS sampling period in s (10; 2 for runs under 2 minutes)")
+    ap.add_argument(
+        "--sample-every",
+        type=float,
+        default=None,
+        help="RSS sampling period in s (10; 2 for runs under 2 minutes)",
+    )
     ap.add_argument("--lease", type=float, default=10.0, help="job lease of the workers (10 s)")
     ap.add_argument("--seed", type=int, default=8)
-    ap.add_argument("--json-out", type=Path, default=None,
-                    help="also write the result as JSON (for tests/fault/report.py --load)")
-    ap.add_argument("--keep", type=Path, default=None,
-                    help="keep the database and logs in this directory")
+    ap.add_argument(
+        "--json-out",
+        type=Path,
+        default=None,
+        help="also write the result as JSON (for tests/fault/report.py --load)",
+    )
+    ap.add_argument(
+        "--keep", type=Path, default=None, help="keep the database and logs in this directory"
+    )
     args = ap.parse_args(argv)
     duration = 60.0 * args.minutes
     kill_every = args.kill_every or min(60.0, max(5.0, duration / 3))
@@ -378,10 +444,14 @@ def main(argv: list[str] | None = None) -> int:
     from ccert.service.queue import JobQueue
     from tests.fault.integrity import check_integrity
 
-    print(f"# soak: {args.minutes:g} min, {args.workers} workers, SIGKILL every "
-          f"{kill_every:g} s, {args.job_rate:g} small jobs/s")
-    print(f"\nmachine: {os.cpu_count()} CPUs, Python {sys.version.split()[0]}; load average "
-          f"at start {loadavg()}")
+    print(
+        f"# soak: {args.minutes:g} min, {args.workers} workers, SIGKILL every "
+        f"{kill_every:g} s, {args.job_rate:g} small jobs/s"
+    )
+    print(
+        f"\nmachine: {os.cpu_count()} CPUs, Python {sys.version.split()[0]}; load average "
+        f"at start {loadavg()}"
+    )
     for a in ALPHAS:
         offline(a)  # before the clock starts
     tmpdir = None if args.keep else tempfile.TemporaryDirectory(prefix="ccert-soak-")
@@ -406,26 +476,34 @@ def main(argv: list[str] | None = None) -> int:
     try:
         coord.wait_ready()
         workers.start()
-        http = httpx.Client(base_url=f"{coord.base}/api/v1", timeout=120,
-                            headers={"Authorization": f"Bearer {coord.token}"})
+        http = httpx.Client(
+            base_url=f"{coord.base}/api/v1",
+            timeout=120,
+            headers={"Authorization": f"Bearer {coord.token}"},
+        )
         t_start = time.monotonic()
 
         def enqueue() -> None:
-            small.append(queue.enqueue("sleep", {"seconds": round(rng.uniform(0, 0.05), 3)},
-                                       max_attempts=5))
+            small.append(
+                queue.enqueue("sleep", {"seconds": round(rng.uniform(0, 0.05), 3)}, max_attempts=5)
+            )
             stop_load.wait(rng.expovariate(args.job_rate))
 
         def campaign() -> None:
-            run = run_one_campaign(http, ALPHAS[len(runs) % len(ALPHAS)],
-                                   random.Random(len(runs)))
+            run = run_one_campaign(http, ALPHAS[len(runs) % len(ALPHAS)], random.Random(len(runs)))
             runs.append(run)
             if stop_load.is_set():
                 stop_all.set()  # the last campaign is finished: the driver ends
 
         def holding(wid: str) -> bool:
             with sf() as s:
-                return bool(s.scalar(select(func.count()).select_from(Job).where(
-                    Job.status == "running", Job.lease_owner == wid)))
+                return bool(
+                    s.scalar(
+                        select(func.count())
+                        .select_from(Job)
+                        .where(Job.status == "running", Job.lease_owner == wid)
+                    )
+                )
 
         def killer() -> None:
             if stop_load.wait(kill_every):
@@ -449,8 +527,12 @@ def main(argv: list[str] | None = None) -> int:
             workers.check()
             stop_all.wait(sample_every)
 
-        loops = [Loop("enqueue", enqueue, stop_load), Loop("killer", killer, stop_load),
-                 Loop("campaigns", campaign, stop_all), Loop("sampler", sampler, stop_all)]
+        loops = [
+            Loop("enqueue", enqueue, stop_load),
+            Loop("killer", killer, stop_load),
+            Loop("campaigns", campaign, stop_all),
+            Loop("sampler", sampler, stop_all),
+        ]
         for lp in loops:
             lp.start()
         while time.monotonic() - t_start < duration:
@@ -470,8 +552,14 @@ def main(argv: list[str] | None = None) -> int:
         deadline = time.monotonic() + 300
         while True:
             with sf() as s:
-                busy = s.scalar(select(func.count()).select_from(Job).where(
-                    Job.status.in_(("queued", "running")))) or 0
+                busy = (
+                    s.scalar(
+                        select(func.count())
+                        .select_from(Job)
+                        .where(Job.status.in_(("queued", "running")))
+                    )
+                    or 0
+                )
             if not busy or time.monotonic() > deadline:
                 break
             time.sleep(0.5)
@@ -489,18 +577,30 @@ def main(argv: list[str] | None = None) -> int:
         dbv.sf = sf  # type: ignore[attr-defined]
         integ = None
         try:
-            integ = check_integrity(dbv, acknowledged=acknowledged,  # type: ignore[arg-type]
-                                    expect_done=False)
+            integ = check_integrity(
+                dbv,
+                acknowledged=acknowledged,  # type: ignore[arg-type]
+                expect_done=False,
+            )
         except AssertionError as exc:
             failures.append(f"integrity: {exc}")
         with sf() as s:
-            rows = {j.id: (j.status, j.last_error) for j in s.scalars(
-                select(Job).where(Job.id.in_(small)))}
-            per_campaign = dict(s.execute(
-                select(Job.campaign_id, func.count()).where(Job.campaign_id.is_not(None))
-                .group_by(Job.campaign_id)).all())
-            records = dict(s.execute(select(TestRecord.campaign_id, func.count())
-                                     .group_by(TestRecord.campaign_id)).all())
+            rows = {
+                j.id: (j.status, j.last_error)
+                for j in s.scalars(select(Job).where(Job.id.in_(small)))
+            }
+            per_campaign = dict(
+                s.execute(
+                    select(Job.campaign_id, func.count())
+                    .where(Job.campaign_id.is_not(None))
+                    .group_by(Job.campaign_id)
+                ).all()
+            )
+            records = dict(
+                s.execute(
+                    select(TestRecord.campaign_id, func.count()).group_by(TestRecord.campaign_id)
+                ).all()
+            )
         missing = [i for i in small if i not in rows]
         if missing:
             failures.append(f"{len(missing)} enqueued small jobs missing, e.g. {missing[:5]}")
@@ -516,67 +616,130 @@ def main(argv: list[str] | None = None) -> int:
                 failures += bad
                 evidence_differs += n_ev
             if records.get(r.cid, 0) != len(r.bodies):
-                failures.append(f"campaign {r.cid}: {records.get(r.cid, 0)} test records "
-                                f"stored, {len(r.bodies)} uploaded")
+                failures.append(
+                    f"campaign {r.cid}: {records.get(r.cid, 0)} test records "
+                    f"stored, {len(r.bodies)} uploaded"
+                )
         if not runs:
             failures.append("no campaign finished")
         died = [d for s in workers.slots for d in s.died]
 
         # report
-        table("memory (RSS, MB)", ["process", "samples", f"first {window:.0f} s",
-                                   f"last {window:.0f} s", "growth", "slope MB/min"],
-              [[k, len(v), f"{a:.1f}", f"{b:.1f}", f"{b - a:+.1f}", f"{sl:+.2f}"]
-               for k, v in mem.items() for a, b, sl in [growth(v, window)]])
+        table(
+            "memory (RSS, MB)",
+            [
+                "process",
+                "samples",
+                f"first {window:.0f} s",
+                f"last {window:.0f} s",
+                "growth",
+                "slope MB/min",
+            ],
+            [
+                [k, len(v), f"{a:.1f}", f"{b:.1f}", f"{b - a:+.1f}", f"{sl:+.2f}"]
+                for k, v in mem.items()
+                for a, b, sl in [growth(v, window)]
+            ],
+        )
         jobs_total = integ.jobs if integ else len(rows)
-        table("activity", ["quantity", "value"], [
-            ["load duration", f"{t_load:.0f} s (drained at {t_end:.0f} s)"],
-            ["campaigns run to the end", f"{len(runs)} ({', '.join(str(r.cid) for r in runs)})"],
-            ["tests uploaded / duplicate re-uploads recognized",
-             f"{sum(len(r.bodies) for r in runs)} / {sum(r.duplicates_ok for r in runs)}"],
-            ["campaign jobs", str(sum(per_campaign.values()))],
-            ["small jobs enqueued / done / failed with a reason",
-             f"{len(small)} / {small_done} / {len(small_failed)}"],
-            ["all jobs: done once / failed / re-claimed",
-             "n/a" if integ is None else f"{integ.done} / {integ.failed} / {integ.reclaimed} "
-             f"({integ.claims} claims for {jobs_total} jobs)"],
-            ["worker SIGKILLs survived", f"{len(kills)} (at "
-             f"{', '.join(f'{t:.0f}' for t in kills)} s), {sum(mid_job)} of them while it "
-             "held a job"],
-            ["unexpected worker exits", ", ".join(died) or "none"],
-            ["campaign wall time (s)", ", ".join(f"{r.seconds:.0f}" for r in runs)],
-            ["decided controllers whose stored evidence (tests, inequality) differs from the "
-             "offline summary's (outcome equal)", str(evidence_differs)],
-        ])
+        table(
+            "activity",
+            ["quantity", "value"],
+            [
+                ["load duration", f"{t_load:.0f} s (drained at {t_end:.0f} s)"],
+                [
+                    "campaigns run to the end",
+                    f"{len(runs)} ({', '.join(str(r.cid) for r in runs)})",
+                ],
+                [
+                    "tests uploaded / duplicate re-uploads recognized",
+                    f"{sum(len(r.bodies) for r in runs)} / {sum(r.duplicates_ok for r in runs)}",
+                ],
+                ["campaign jobs", str(sum(per_campaign.values()))],
+                [
+                    "small jobs enqueued / done / failed with a reason",
+                    f"{len(small)} / {small_done} / {len(small_failed)}",
+                ],
+                [
+                    "all jobs: done once / failed / re-claimed",
+                    "n/a"
+                    if integ is None
+                    else f"{integ.done} / {integ.failed} / {integ.reclaimed} "
+                    f"({integ.claims} claims for {jobs_total} jobs)",
+                ],
+                [
+                    "worker SIGKILLs survived",
+                    f"{len(kills)} (at "
+                    f"{', '.join(f'{t:.0f}' for t in kills)} s), {sum(mid_job)} of them while it "
+                    "held a job",
+                ],
+                ["unexpected worker exits", ", ".join(died) or "none"],
+                ["campaign wall time (s)", ", ".join(f"{r.seconds:.0f}" for r in runs)],
+                [
+                    "decided controllers whose stored evidence (tests, inequality) differs from "
+                    "the offline summary's (outcome equal)",
+                    str(evidence_differs),
+                ],
+            ],
+        )
         print(f"\nload average at end {loadavg()}\n")
         co = growth(mem.get("coordinator", []), window)
-        print(f"SUMMARY soak: {t_load / 60:.1f} min, {len(kills)} kills, {len(runs)} "
-              f"campaigns, {sum(len(r.bodies) for r in runs)} tests, {small_done}/{len(small)} "
-              f"small jobs done, {jobs_total} jobs in all; coordinator RSS {co[0]:.0f} → "
-              f"{co[1]:.0f} MB ({co[2]:+.2f} MB/min); loss: "
-              f"{'none' if not failures else 'SEE FAILURES'}")
+        print(
+            f"SUMMARY soak: {t_load / 60:.1f} min, {len(kills)} kills, {len(runs)} "
+            f"campaigns, {sum(len(r.bodies) for r in runs)} tests, {small_done}/{len(small)} "
+            f"small jobs done, {jobs_total} jobs in all; coordinator RSS {co[0]:.0f} → "
+            f"{co[1]:.0f} MB ({co[2]:+.2f} MB/min); loss: "
+            f"{'none' if not failures else 'SEE FAILURES'}"
+        )
         if args.json_out is not None:
-            args.json_out.write_text(json.dumps({
-                "bench": "soak", "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
-                "cpus": os.cpu_count(), "minutes": t_load / 60, "workers": args.workers,
-                "kill_every_s": kill_every, "kills": len(kills), "kills_mid_job": sum(mid_job),
-                "campaigns": len(runs), "tests": sum(len(r.bodies) for r in runs),
-                "duplicates_recognized": sum(r.duplicates_ok for r in runs),
-                "jobs": jobs_total, "small_jobs": len(small), "small_done": small_done,
-                "reclaimed": None if integ is None else integ.reclaimed,
-                "failed_with_reason": None if integ is None else integ.failed,
-                "evidence_differs": evidence_differs, "unexpected_exits": died,
-                "memory": {k: dict(zip(("first_mb", "last_mb", "slope_mb_per_min"),
-                                       growth(v, window), strict=True))
-                           for k, v in mem.items()},
-                "window_s": window, "failures": failures, "passed": not failures,
-                "load_at_end": loadavg()}, indent=1))
+            args.json_out.write_text(
+                json.dumps(
+                    {
+                        "bench": "soak",
+                        "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+                        "cpus": os.cpu_count(),
+                        "minutes": t_load / 60,
+                        "workers": args.workers,
+                        "kill_every_s": kill_every,
+                        "kills": len(kills),
+                        "kills_mid_job": sum(mid_job),
+                        "campaigns": len(runs),
+                        "tests": sum(len(r.bodies) for r in runs),
+                        "duplicates_recognized": sum(r.duplicates_ok for r in runs),
+                        "jobs": jobs_total,
+                        "small_jobs": len(small),
+                        "small_done": small_done,
+                        "reclaimed": None if integ is None else integ.reclaimed,
+                        "failed_with_reason": None if integ is None else integ.failed,
+                        "evidence_differs": evidence_differs,
+                        "unexpected_exits": died,
+                        "memory": {
+                            k: dict(
+                                zip(
+                                    ("first_mb", "last_mb", "slope_mb_per_min"),
+                                    growth(v, window),
+                                    strict=True,
+                                )
+                            )
+                            for k, v in mem.items()
+                        },
+                        "window_s": window,
+                        "failures": failures,
+                        "passed": not failures,
+                        "load_at_end": loadavg(),
+                    },
+                    indent=1,
+                )
+            )
         if failures:
             print("\nSOAK FAIL")
             for f in failures:
                 print(f"- {f}")
             return 1
-        print("\nSOAK PASS: no job lost or done twice, every test stored once, every "
-              "campaign decided as offline")
+        print(
+            "\nSOAK PASS: no job lost or done twice, every test stored once, every "
+            "campaign decided as offline"
+        )
         return 0
     finally:
         stop_load.set()

@@ -42,8 +42,21 @@ def _command_modules() -> list[Any]:
         cmd_worker,
     )
 
-    return [cmd_certify, cmd_estimate, cmd_scale, cmd_report, cmd_db, cmd_serve, cmd_demo,
-            cmd_campaign, cmd_token, cmd_worker, cmd_site, cmd_discretize]
+    return [
+        cmd_certify,
+        cmd_estimate,
+        cmd_scale,
+        cmd_report,
+        cmd_db,
+        cmd_serve,
+        cmd_demo,
+        cmd_campaign,
+        cmd_token,
+        cmd_worker,
+        cmd_site,
+        cmd_discretize,
+    ]
+
 
 EXIT_BAD_INPUT = 2
 EXIT_NUMERICAL = 3
@@ -61,9 +74,14 @@ def cmd_margin(args: argparse.Namespace) -> dict[str, Any]:
     P = load_system(args.plant)
     C = load_system(args.controller)
     r = b_margin(P, C)
-    return {"b": r.b, "stable": r.stable, "omega_peak": _num(r.omega_peak),
-            "b_lower": r.b_lower, "bound": r.bound_kind,
-            "stability_ambiguous": r.stability.ambiguous}
+    return {
+        "b": r.b,
+        "stable": r.stable,
+        "omega_peak": _num(r.omega_peak),
+        "b_lower": r.b_lower,
+        "bound": r.bound_kind,
+        "stability_ambiguous": r.stability.ambiguous,
+    }
 
 
 def cmd_nugap(args: argparse.Namespace) -> dict[str, Any]:
@@ -72,9 +90,16 @@ def cmd_nugap(args: argparse.Namespace) -> dict[str, Any]:
     G0 = load_system(args.a)
     G1 = load_system(args.b)
     r = nugap(G0, G1)
-    return {"nugap": r.nugap, "wnc": r.wnc.holds, "kappa_max": r.kappa_max,
-            "omega_peak": _num(r.omega_peak), "wnc_status": r.wnc.status,
-            "wnc_reason": r.wnc.reason, "nugap_upper": r.nugap_upper, "bound": r.bound_kind}
+    return {
+        "nugap": r.nugap,
+        "wnc": r.wnc.holds,
+        "kappa_max": r.kappa_max,
+        "omega_peak": _num(r.omega_peak),
+        "wnc_status": r.wnc.status,
+        "wnc_reason": r.wnc.reason,
+        "nugap_upper": r.nugap_upper,
+        "bound": r.bound_kind,
+    }
 
 
 def cmd_gaps(args: argparse.Namespace) -> dict[str, Any]:
@@ -119,13 +144,17 @@ def _print_human(args: argparse.Namespace, out: dict[str, Any]) -> None:
     if command == "margin":
         state = "stable" if out["stable"] else "NOT stable (b = 0)"
         if out.get("stability_ambiguous"):
-            state = ("NOT shown stable (b = 0): a closed-loop pole lies within rounding of "
-                     "the stability boundary")
+            state = (
+                "NOT shown stable (b = 0): a closed-loop pole lies within rounding of "
+                "the stability boundary"
+            )
         peak = "ω = ∞" if out["omega_peak"] is None else f"ω = {out['omega_peak']:.6g} rad/s"
         print(f"b(P,C) = {out['b']:.6f}  ({state}; peak of ‖T‖ at {peak}; exact)")
         if out["stable"] and out["b_lower"] < out["b"] * (1 - 1e-3):
-            print(f"guaranteed: b(P,C) ≥ {out['b_lower']:.6f} (the H∞ norm's upper bound "
-                  "could not be certified tighter)")
+            print(
+                f"guaranteed: b(P,C) ≥ {out['b_lower']:.6f} (the H∞ norm's upper bound "
+                "could not be certified tighter)"
+            )
     elif command == "nugap":
         peak = "ω = ∞" if out["omega_peak"] is None else f"ω = {out['omega_peak']:.6g} rad/s"
         print(f"δν = {out['nugap']:.6f}  (exact)")
@@ -135,15 +164,19 @@ def _print_human(args: argparse.Namespace, out: dict[str, Any]) -> None:
         ids = out["ids"]
         n = len(ids)
         n_exact = sum(bool(x) for row in out["exact"] for x in row) - n
-        print(f"{n} controllers, {n * (n - 1) // 2} pairs on {out['n_omega']} frequencies; "
-              f"{n_exact // 2} pairs exact, the rest grid lower bounds")
+        print(
+            f"{n} controllers, {n * (n - 1) // 2} pairs on {out['n_omega']} frequencies; "
+            f"{n_exact // 2} pairs exact, the rest grid lower bounds"
+        )
         if n <= 12:
             print("      " + " ".join(f"{i[:7]:>7}" for i in ids))
             for i, row in zip(ids, out["nugap"], strict=True):
                 print(f"{i[:6]:>6}" + " ".join(f"{x:7.4f}" for x in row))
         if out["b_model"] is not None:
-            print("b(P̂,C_i): " + ", ".join(f"{i}={b:.4f}" for i, b in
-                                          zip(ids, out["b_model"], strict=True)))
+            print(
+                "b(P̂,C_i): "
+                + ", ".join(f"{i}={b:.4f}" for i, b in zip(ids, out["b_model"], strict=True))
+            )
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -73,7 +73,8 @@ class Client:
             base += "/api/v1"
         self.base_url = base
         self._http: httpx.Client = httpx.Client(
-            base_url=base, timeout=timeout, headers={"Authorization": f"Bearer {token}"})
+            base_url=base, timeout=timeout, headers={"Authorization": f"Bearer {token}"}
+        )
 
     def __enter__(self) -> Client:
         return self
@@ -90,12 +91,12 @@ class Client:
         try:
             r = self._http.request(method, path, **kw)
         except httpx.TimeoutException:
-            raise Unreachable(f"{method} {self.base_url}{path}: no answer within "
-                              f"{self._http.timeout.read} s") from None
+            raise Unreachable(
+                f"{method} {self.base_url}{path}: no answer within {self._http.timeout.read} s"
+            ) from None
         except httpx.TransportError as exc:
             why = _first_line(str(exc)) or type(exc).__name__
-            raise Unreachable(f"cannot reach the coordinator at {self.base_url}: {why}"
-                              ) from None
+            raise Unreachable(f"cannot reach the coordinator at {self.base_url}: {why}") from None
         if r.status_code >= 400:
             try:
                 body = r.json()
@@ -106,12 +107,15 @@ class Client:
         try:
             return r.json()
         except ValueError:
-            raise Unreachable(f"{method} {self.base_url}{path}: the reply is not JSON "
-                              f"(HTTP {r.status_code}): is this a ccert coordinator?") from None
+            raise Unreachable(
+                f"{method} {self.base_url}{path}: the reply is not JSON "
+                f"(HTTP {r.status_code}): is this a ccert coordinator?"
+            ) from None
 
     def _typed(self, model: type[M], path: str, params: dict[str, Any] | None = None) -> M:
-        data = self._call("GET", path, params={k: v for k, v in (params or {}).items()
-                                               if v is not None})
+        data = self._call(
+            "GET", path, params={k: v for k, v in (params or {}).items() if v is not None}
+        )
         return self._model(model, data, f"GET {path}")
 
     @staticmethod
@@ -119,8 +123,7 @@ class Client:
         try:
             return model.model_validate(data)
         except ValidationError as exc:
-            raise Unreachable(format_validation_error(exc, f"{what}: unexpected reply")
-                              ) from None
+            raise Unreachable(format_validation_error(exc, f"{what}: unexpected reply")) from None
 
     # ------------------------------------------------------------------ campaigns
 
@@ -129,8 +132,9 @@ class Client:
 
     def create(self, spec: dict[str, Any]) -> CampaignCreated:
         """Create a campaign; the whole typed reply (``create_campaign`` gives the id)."""
-        return self._model(CampaignCreated, self._call("POST", "/campaigns", json=spec),
-                           "POST /campaigns")
+        return self._model(
+            CampaignCreated, self._call("POST", "/campaigns", json=spec), "POST /campaigns"
+        )
 
     def campaigns(self) -> list[dict[str, Any]]:
         return list(self._call("GET", "/campaigns"))
@@ -138,46 +142,53 @@ class Client:
     def status(self, campaign_id: int) -> dict[str, Any]:
         return dict(self._call("GET", f"/campaigns/{campaign_id}"))
 
-    def wait_ready(self, campaign_id: int, timeout: float = 300.0,
-                   poll: float = 0.2) -> dict[str, Any]:
+    def wait_ready(
+        self, campaign_id: int, timeout: float = 300.0, poll: float = 0.2
+    ) -> dict[str, Any]:
         """Poll until the precomputation is over; raises ApiError if it failed."""
-        return self._wait(campaign_id, lambda s: s != "precomputing", "still precomputing",
-                          timeout, poll)
+        return self._wait(
+            campaign_id, lambda s: s != "precomputing", "still precomputing", timeout, poll
+        )
 
-    def wait_done(self, campaign_id: int, timeout: float = 300.0,
-                  poll: float = 0.5) -> dict[str, Any]:
+    def wait_done(
+        self, campaign_id: int, timeout: float = 300.0, poll: float = 0.5
+    ) -> dict[str, Any]:
         """Poll until every controller is decided (someone else uploads the tests)."""
         return self._wait(campaign_id, lambda s: s == "done", "not done", timeout, poll)
 
-    def _wait(self, campaign_id: int, ok: Callable[[str], bool], what: str, timeout: float,
-              poll: float) -> dict[str, Any]:
+    def _wait(
+        self, campaign_id: int, ok: Callable[[str], bool], what: str, timeout: float, poll: float
+    ) -> dict[str, Any]:
         deadline = time.monotonic() + timeout
         while True:
             st = self.status(campaign_id)
             if st["status"] == "failed":
                 pre = st.get("precompute") or {}
-                raise ApiError(409, f"campaign {campaign_id} failed: "
-                               f"{pre.get('error') or pre}")
+                raise ApiError(409, f"campaign {campaign_id} failed: {pre.get('error') or pre}")
             if ok(st["status"]):
                 return st
             if time.monotonic() > deadline:
-                raise WaitTimeout(f"campaign {campaign_id} {what} after {timeout:g} s "
-                                  f"(status {st['status']})")
+                raise WaitTimeout(
+                    f"campaign {campaign_id} {what} after {timeout:g} s (status {st['status']})"
+                )
             time.sleep(poll)
 
     def next(self, campaign_id: int) -> dict[str, Any]:
         return dict(self._call("GET", f"/campaigns/{campaign_id}/next"))
 
-    def upload(self, campaign_id: int, result: dict[str, Any],
-               idempotency_key: str | None = None) -> dict[str, Any]:
+    def upload(
+        self, campaign_id: int, result: dict[str, Any], idempotency_key: str | None = None
+    ) -> dict[str, Any]:
         headers = {} if idempotency_key is None else {"Idempotency-Key": idempotency_key}
-        return dict(self._call("POST", f"/campaigns/{campaign_id}/tests", json=result,
-                               headers=headers))
+        return dict(
+            self._call("POST", f"/campaigns/{campaign_id}/tests", json=result, headers=headers)
+        )
 
     # ------------------------------------------------------------------ raw test records
 
-    def upload_record(self, campaign_id: int, upload: dict[str, Any],
-                      idempotency_key: str | None = None) -> dict[str, Any]:
+    def upload_record(
+        self, campaign_id: int, upload: dict[str, Any], idempotency_key: str | None = None
+    ) -> dict[str, Any]:
         """Upload a raw test record with its priors (a ``test-upload/1`` body, e.g. from
         :func:`ccert.schemas.test_upload.make_upload`).  The coordinator stores it and queues
         its estimate: ``{test_id, job_id, status: "estimating", sha256, duplicate}`` (a repeat
@@ -194,11 +205,13 @@ class Client:
         """One test: its estimate, bounds and kind, warnings, the estimate job."""
         from urllib.parse import quote
 
-        return dict(self._call("GET", f"/campaigns/{campaign_id}/tests/"
-                                      f"{quote(str(test_id), safe='')}"))
+        return dict(
+            self._call("GET", f"/campaigns/{campaign_id}/tests/{quote(str(test_id), safe='')}")
+        )
 
-    def wait_test(self, campaign_id: int, test_id: str, timeout: float = 300.0,
-                  poll: float = 0.2) -> dict[str, Any]:
+    def wait_test(
+        self, campaign_id: int, test_id: str, timeout: float = 300.0, poll: float = 0.2
+    ) -> dict[str, Any]:
         """Poll until the test's estimate is done or failed."""
         deadline = time.monotonic() + timeout
         while True:
@@ -206,8 +219,9 @@ class Client:
             if t["status"] != "estimating":
                 return t
             if time.monotonic() > deadline:
-                raise WaitTimeout(f"test {test_id} of campaign {campaign_id} still estimating "
-                                  f"after {timeout:g} s")
+                raise WaitTimeout(
+                    f"test {test_id} of campaign {campaign_id} still estimating after {timeout:g} s"
+                )
             time.sleep(poll)
 
     def decisions(self, campaign_id: int) -> dict[str, Any]:
@@ -215,8 +229,7 @@ class Client:
 
     def controllers(self, campaign_id: int, status: str | None = None) -> Decisions:
         """Status and evidence per controller; ``status`` certified | rejected | undecided."""
-        return self._typed(Decisions, f"/campaigns/{campaign_id}/controllers",
-                           {"status": status})
+        return self._typed(Decisions, f"/campaigns/{campaign_id}/controllers", {"status": status})
 
     def certificate(self, campaign_id: int) -> dict[str, Any]:
         return dict(self._call("GET", f"/campaigns/{campaign_id}/certificate"))
@@ -225,23 +238,31 @@ class Client:
         """Everything the campaign report draws (``report-data/1``, schemas/report.py)."""
         from ccert.schemas.report import ReportData
 
-        return self._typed(ReportData, f"/campaigns/{campaign_id}/report-data",
-                           {"max_gap": max_gap})
+        return self._typed(
+            ReportData, f"/campaigns/{campaign_id}/report-data", {"max_gap": max_gap}
+        )
 
     # ------------------------------------------------------------------ jobs, workers
 
-    def jobs(self, campaign: int | None = None, status: str | None = None,
-             kind: str | None = None, limit: int | None = None) -> JobList:
+    def jobs(
+        self,
+        campaign: int | None = None,
+        status: str | None = None,
+        kind: str | None = None,
+        limit: int | None = None,
+    ) -> JobList:
         """Jobs newest first (the server's default limit 100, at most 1000)."""
-        return self._typed(JobList, "/jobs", {"campaign": campaign, "status": status,
-                                              "kind": kind, "limit": limit})
+        return self._typed(
+            JobList, "/jobs", {"campaign": campaign, "status": status, "kind": kind, "limit": limit}
+        )
 
     def workers(self) -> WorkerList:
         return self._typed(WorkerList, "/workers")
 
 
-def upload_body(fact: Any, frf: Any | None = None,
-                     evidence: dict[str, Any] | None = None) -> dict[str, Any]:
+def upload_body(
+    fact: Any, frf: Any | None = None, evidence: dict[str, Any] | None = None
+) -> dict[str, Any]:
     """The POST /campaigns/{id}/tests body for a test fact (engine ``TestFact``).
 
     ``frf`` is the plant response the test revealed at the fact's points (complex
@@ -252,10 +273,16 @@ def upload_body(fact: Any, frf: Any | None = None,
         return None if x is None else x.tolist()
 
     body: dict[str, Any] = {
-        "controller_id": None, "b_lower": fact.b_lower, "b_upper": fact.b_upper,
-        "kind": fact.kind, "stable": fact.stable, "band_lower": arr(fact.band_lower),
-        "points": arr(fact.points), "point_upper": arr(fact.point_upper),
-        "evidence": evidence or {}}
+        "controller_id": None,
+        "b_lower": fact.b_lower,
+        "b_upper": fact.b_upper,
+        "kind": fact.kind,
+        "stable": fact.stable,
+        "band_lower": arr(fact.band_lower),
+        "points": arr(fact.points),
+        "point_upper": arr(fact.point_upper),
+        "evidence": evidence or {},
+    }
     if frf is not None:
         body["plant_frf"] = {"re": frf.real.tolist(), "im": frf.imag.tolist()}
     return body

@@ -38,13 +38,23 @@ JOB_STATUSES = ("queued", "running", "done", "failed")
 
 def register(sub: Any) -> None:
     conn = argparse.ArgumentParser(add_help=False)
-    conn.add_argument("--url", help="coordinator URL, e.g. http://127.0.0.1:8000 (default: "
-                      "$CCERT_URL, else the config file)")
-    conn.add_argument("--token", help="API token (default: $CCERT_TOKEN, else the config "
-                      "file; prefer those: a command-line token is visible to other users)")
+    conn.add_argument(
+        "--url",
+        help="coordinator URL, e.g. http://127.0.0.1:8000 (default: "
+        "$CCERT_URL, else the config file)",
+    )
+    conn.add_argument(
+        "--token",
+        help="API token (default: $CCERT_TOKEN, else the config "
+        "file; prefer those: a command-line token is visible to other users)",
+    )
     conn.add_argument("--json", action="store_true", help="print the server's JSON reply")
-    c = sub.add_parser("campaign", help="create and follow campaigns on a coordinator (HTTP)",
-                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    c = sub.add_parser(
+        "campaign",
+        help="create and follow campaigns on a coordinator (HTTP)",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     cs = c.add_subparsers(dest="campaign_command", required=True, metavar="COMMAND")
 
     def cmd(name: str, help_: str, func: Any, human: Any) -> argparse.ArgumentParser:
@@ -52,62 +62,113 @@ def register(sub: Any) -> None:
         p.set_defaults(func=func, human=human)
         return p
 
-    p = cmd("create", "create a campaign from a spec file (JSON or YAML)", cmd_create,
-            print_created)
+    p = cmd(
+        "create", "create a campaign from a spec file (JSON or YAML)", cmd_create, print_created
+    )
     p.add_argument("file", help="campaign/1 spec: plant, controllers, alpha, strategy, …")
     cmd("list", "list the campaigns", cmd_list, print_list)
     p = cmd("status", "a campaign's state and counts", cmd_status, print_status)
     p.add_argument("id", type=int)
-    p = cmd("wait", "wait until the precomputation is over (or every controller is decided)",
-            cmd_wait, print_status)
+    p = cmd(
+        "wait",
+        "wait until the precomputation is over (or every controller is decided)",
+        cmd_wait,
+        print_status,
+    )
     p.add_argument("id", type=int)
-    p.add_argument("--until", choices=("ready", "done"), default="ready",
-                   help="ready: precomputed (default); done: every controller decided")
-    p.add_argument("--timeout", type=float, default=600.0, metavar="S",
-                   help="give up after S seconds (exit 6; default 600)")
+    p.add_argument(
+        "--until",
+        choices=("ready", "done"),
+        default="ready",
+        help="ready: precomputed (default); done: every controller decided",
+    )
+    p.add_argument(
+        "--timeout",
+        type=float,
+        default=600.0,
+        metavar="S",
+        help="give up after S seconds (exit 6; default 600)",
+    )
     p = cmd("next", "the proposed next test", cmd_next, print_next)
     p.add_argument("id", type=int)
     p = cmd("upload", "upload a test result file (JSON or YAML)", cmd_upload, print_upload)
     p.add_argument("id", type=int)
-    p.add_argument("result", help="a test result (controller_id, b_lower, b_upper, kind, …) "
-                   "or a raw test record with its priors (test-upload/1)")
-    p.add_argument("--idempotency-key", metavar="K",
-                   help="resending with the same key records the result once")
-    p = cmd("upload-record", "upload a raw test record with its priors (the coordinator "
-            "estimates it)", cmd_upload_record, print_upload_record)
+    p.add_argument(
+        "result",
+        help="a test result (controller_id, b_lower, b_upper, kind, …) "
+        "or a raw test record with its priors (test-upload/1)",
+    )
+    p.add_argument(
+        "--idempotency-key", metavar="K", help="resending with the same key records the result once"
+    )
+    p = cmd(
+        "upload-record",
+        "upload a raw test record with its priors (the coordinator estimates it)",
+        cmd_upload_record,
+        print_upload_record,
+    )
     p.add_argument("id", type=int)
-    p.add_argument("record", help="NPZ test record (as `ccert simulate` writes it, metadata "
-                   "inside), or NPZ arrays injected, y, u with --meta")
+    p.add_argument(
+        "record",
+        help="NPZ test record (as `ccert simulate` writes it, metadata "
+        "inside), or NPZ arrays injected, y, u with --meta",
+    )
     p.add_argument("--meta", metavar="META.json", help="test-record/1 metadata (RecordMeta)")
-    p.add_argument("--priors", required=True, metavar="PRIORS.json",
-                   help='{"M", "rho" | "from_model_safety", "u_max", "u_bar", '
-                   '"noise_bound" | "noise_amplitude"} (missing ones: the campaign\'s)')
+    p.add_argument(
+        "--priors",
+        required=True,
+        metavar="PRIORS.json",
+        help='{"M", "rho" | "from_model_safety", "u_max", "u_bar", '
+        '"noise_bound" | "noise_amplitude"} (missing ones: the campaign\'s)',
+    )
     p.add_argument("--controller-id", default=None, help="default: the record's")
-    p.add_argument("--idempotency-key", metavar="K",
-                   help="resending with the same key stores the record once")
+    p.add_argument(
+        "--idempotency-key", metavar="K", help="resending with the same key stores the record once"
+    )
     p.add_argument("--wait", action="store_true", help="wait for the estimate")
-    p.add_argument("--timeout", type=float, default=600.0, metavar="S",
-                   help="with --wait: give up after S seconds (exit 6; default 600)")
-    p = cmd("tests", "the campaign's tests (or one test): status, bounds, estimate job",
-            cmd_tests, print_tests)
+    p.add_argument(
+        "--timeout",
+        type=float,
+        default=600.0,
+        metavar="S",
+        help="with --wait: give up after S seconds (exit 6; default 600)",
+    )
+    p = cmd(
+        "tests",
+        "the campaign's tests (or one test): status, bounds, estimate job",
+        cmd_tests,
+        print_tests,
+    )
     p.add_argument("id", type=int)
     p.add_argument("test_id", nargs="?", help="one test (e.g. T3:C7)")
-    p = cmd("controllers", "status and evidence per controller", cmd_controllers,
-            print_controllers)
+    p = cmd("controllers", "status and evidence per controller", cmd_controllers, print_controllers)
     p.add_argument("id", type=int)
     p.add_argument("--status", choices=OUTCOMES, help="only controllers with this outcome")
-    p = cmd("certificate", "the campaign's certificate (check it with `ccert verify`)",
-            cmd_certificate, print_certificate)
+    p = cmd(
+        "certificate",
+        "the campaign's certificate (check it with `ccert verify`)",
+        cmd_certificate,
+        print_certificate,
+    )
     p.add_argument("id", type=int)
     p.add_argument("--out", metavar="FILE", help="write it to FILE (default: stdout)")
     p = cmd("jobs", "the coordinator's jobs, newest first", cmd_jobs, print_jobs)
     p.add_argument("id", type=int, nargs="?", help="only this campaign's jobs")
     p.add_argument("--status", choices=JOB_STATUSES)
     p.add_argument("--kind", help="e.g. campaign.precompute")
-    p.add_argument("--limit", type=int, default=None, metavar="N",
-                   help="at most N jobs (server default 100, at most 1000)")
-    cmd("workers", "the coordinator's workers and the jobs they hold or did", cmd_workers,
-        print_workers)
+    p.add_argument(
+        "--limit",
+        type=int,
+        default=None,
+        metavar="N",
+        help="at most N jobs (server default 100, at most 1000)",
+    )
+    cmd(
+        "workers",
+        "the coordinator's workers and the jobs they hold or did",
+        cmd_workers,
+        print_workers,
+    )
 
 
 # --------------------------------------------------------------------------- connection
@@ -132,8 +193,9 @@ def read_config(path: Path, required: bool) -> dict[str, Any]:
     except json.JSONDecodeError as exc:
         raise SchemaError(f"{path}: invalid JSON at line {exc.lineno}: {exc.msg}") from None
     if not isinstance(data, dict):
-        raise SchemaError(f'{path}: the client config must be a JSON object '
-                          '{"url": …, "token": …}')
+        raise SchemaError(
+            f'{path}: the client config must be a JSON object {{"url": …, "token": …}}'
+        )
     for k in ("url", "token"):
         if k in data and not isinstance(data[k], str):
             raise SchemaError(f"{path}: {k}: must be a string")
@@ -153,8 +215,10 @@ def connection(args: argparse.Namespace) -> tuple[str, str]:
     if url is None:
         raise SchemaError(f"no coordinator URL: give --url, set CCERT_URL or {where}")
     if token is None:
-        raise SchemaError(f"no API token: give --token, set CCERT_TOKEN or {where} "
-                          "(`ccert token create --role team` makes one)")
+        raise SchemaError(
+            f"no API token: give --token, set CCERT_TOKEN or {where} "
+            "(`ccert token create --role team` makes one)"
+        )
     if not url.startswith(("http://", "https://")):
         raise SchemaError(f"coordinator URL {url!r}: must start with http:// or https://")
     return url, token
@@ -177,8 +241,7 @@ def _document(path: str, what: str) -> dict[str, Any]:
     while stack:  # YAML may hold .nan / .inf, which JSON (and the API) cannot carry
         x, where = stack.pop()
         if isinstance(x, float) and not math.isfinite(x):
-            raise SchemaError(f"{path}: {where.lstrip('.')}: non-finite number {x} is not "
-                              "allowed")
+            raise SchemaError(f"{path}: {where.lstrip('.')}: non-finite number {x} is not allowed")
         if isinstance(x, dict):
             stack.extend((v, f"{where}.{k}") for k, v in x.items())
         elif isinstance(x, list):
@@ -263,8 +326,9 @@ def _record_upload(args: argparse.Namespace) -> dict[str, Any]:
             rec = make_record(meta, arrs["injected"], arrs["y"], arrs["u"])
         except SchemaError as exc:
             raise SchemaError(f"{args.record}: {exc}") from None
-    return make_upload(rec.meta, rec.injected, rec.y, rec.u, priors,
-                       controller_id=args.controller_id)
+    return make_upload(
+        rec.meta, rec.injected, rec.y, rec.u, priors, controller_id=args.controller_id
+    )
 
 
 def cmd_upload_record(args: argparse.Namespace) -> dict[str, Any]:
@@ -300,8 +364,11 @@ def cmd_certificate(args: argparse.Namespace) -> dict[str, Any]:
         Path(args.out).write_text(json.dumps(doc, indent=1, ensure_ascii=False) + "\n")
     except OSError as exc:
         raise SchemaError(f"{args.out}: cannot write the certificate: {exc.strerror}") from None
-    return {"campaign": args.id, "certificate": str(Path(args.out).resolve()),
-            "summary": doc.get("summary")}
+    return {
+        "campaign": args.id,
+        "certificate": str(Path(args.out).resolve()),
+        "summary": doc.get("summary"),
+    }
 
 
 def cmd_jobs(args: argparse.Namespace) -> dict[str, Any]:
@@ -324,8 +391,10 @@ def _f(x: Any, digits: int = 4) -> str:
 
 
 def print_created(out: dict[str, Any]) -> None:
-    print(f"campaign {out['id']} created: {out['name']!r}, {out['controllers']} controllers, "
-          f"{out['status']} (`ccert campaign wait {out['id']}`)")
+    print(
+        f"campaign {out['id']} created: {out['name']!r}, {out['controllers']} controllers, "
+        f"{out['status']} (`ccert campaign wait {out['id']}`)"
+    )
 
 
 def print_list(out: dict[str, Any]) -> None:
@@ -335,17 +404,23 @@ def print_list(out: dict[str, Any]) -> None:
         return
     print(f"{'id':>5}  {'status':<12} {'alpha':>6}  {'strategy':<8}  name")
     for c in rows:
-        print(f"{c['id']:>5}  {c['status']:<12} {_f(c.get('alpha')):>6}  "
-              f"{c.get('strategy') or '–':<8}  {c['name']}")
+        print(
+            f"{c['id']:>5}  {c['status']:<12} {_f(c.get('alpha')):>6}  "
+            f"{c.get('strategy') or '–':<8}  {c['name']}"
+        )
 
 
 def print_status(out: dict[str, Any]) -> None:
     n = out["counts"]
     print(f"campaign {out['id']} {out['name']!r}: {out['status']}")
-    print(f"  α = {_f(out.get('alpha'))}, strategy {out.get('strategy')}; certify level "
-          f"{_f(out.get('certify_level'))}, reject level {_f(out.get('reject_level'))}")
-    print(f"  {n['controllers']} controllers, {n['tests']} tests: {n['certified']} certified, "
-          f"{n['rejected']} rejected, {n['undecided']} undecided")
+    print(
+        f"  α = {_f(out.get('alpha'))}, strategy {out.get('strategy')}; certify level "
+        f"{_f(out.get('certify_level'))}, reject level {_f(out.get('reject_level'))}"
+    )
+    print(
+        f"  {n['controllers']} controllers, {n['tests']} tests: {n['certified']} certified, "
+        f"{n['rejected']} rejected, {n['undecided']} undecided"
+    )
     jobs = out.get("jobs") or {}
     print("  jobs: " + (", ".join(f"{v} {k}" for k, v in sorted(jobs.items())) or "none"))
     pre = out.get("precompute")
@@ -358,15 +433,19 @@ def print_next(out: dict[str, Any]) -> None:
     if out["done"]:
         print(f"done: {out['reason']}")
         return
-    print(f"next test: {out['controller']} — {out['reason']} (score {_f(out.get('score'))}, "
-          f"predicted b {_f(out.get('predicted_b'))})")
+    print(
+        f"next test: {out['controller']} — {out['reason']} (score {_f(out.get('score'))}, "
+        f"predicted b {_f(out.get('predicted_b'))})"
+    )
     td = out.get("test_design")
     if td and td.get("available"):
-        print(f"  test length: N = {td['n_period']}, N_r = {td['n_pre']}, K = {td['periods']} "
-              f"({td['samples']} samples): predicted b⁻ {_f(td['predicted_b_lower'])} "
-              f"({td['target']}{'' if td['reached'] else ', not reached'}; "
-              f"{'enough' if td['certifies_at_level'] else 'not enough'} to certify it at the "
-              f"campaign's level)")
+        print(
+            f"  test length: N = {td['n_period']}, N_r = {td['n_pre']}, K = {td['periods']} "
+            f"({td['samples']} samples): predicted b⁻ {_f(td['predicted_b_lower'])} "
+            f"({td['target']}{'' if td['reached'] else ', not reached'}; "
+            f"{'enough' if td['certifies_at_level'] else 'not enough'} to certify it at the "
+            f"campaign's level)"
+        )
     elif td:
         print(f"  test length: {td['reason']}")
 
@@ -374,14 +453,12 @@ def print_next(out: dict[str, Any]) -> None:
 def print_upload(out: dict[str, Any]) -> None:
     what = "already recorded as" if out.get("duplicate") else "recorded"
     if out.get("job_id") is not None:  # a raw record: its estimate is a queued job
-        print(f"{what} {out.get('test_id')}: {out.get('status')}, estimate job "
-              f"{out['job_id']}")
+        print(f"{what} {out.get('test_id')}: {out.get('status')}, estimate job {out['job_id']}")
     else:
         print(f"{what} {out.get('test_id')} (test record {out.get('test_record_id')})")
     d = out.get("decisions")
     if d:
-        print(f"  certified {d['certified']}, rejected {d['rejected']}, "
-              f"undecided {d['undecided']}")
+        print(f"  certified {d['certified']}, rejected {d['rejected']}, undecided {d['undecided']}")
     for w in out.get("warnings") or []:
         print(f"  warning: {w}")
     nxt = out.get("next")
@@ -397,12 +474,16 @@ def _bounds(t: dict[str, Any]) -> str:
 
 def print_upload_record(out: dict[str, Any]) -> None:
     what = "already uploaded as" if out.get("duplicate") else "stored as"
-    print(f"record {what} {out['test_id']} (sha256 {out['sha256'][:12]}…), estimate job "
-          f"{out['job_id']}: {out['status']}")
+    print(
+        f"record {what} {out['test_id']} (sha256 {out['sha256'][:12]}…), estimate job "
+        f"{out['job_id']}: {out['status']}"
+    )
     t = out.get("test")
     if t:
-        print(f"  {t['test_id']}: {_bounds(t)}" + ("" if t.get("stable") is not False
-                                                   else ", not known stable"))
+        print(
+            f"  {t['test_id']}: {_bounds(t)}"
+            + ("" if t.get("stable") is not False else ", not known stable")
+        )
         for w in t.get("warnings") or []:
             print(f"  WARNING: {w}")
         if t.get("error"):
@@ -414,8 +495,10 @@ def print_tests(out: dict[str, Any]) -> None:
         print(f"{out['test_id']} ({out['controller']}, {out['source']}): {_bounds(out)}")
         job = out.get("job")
         if job:
-            print(f"  estimate job {job['id']}: {job['status']} (attempts {job['attempts']}/"
-                  f"{job['max_attempts']}, worker {job['worker'] or '–'})")
+            print(
+                f"  estimate job {job['id']}: {job['status']} (attempts {job['attempts']}/"
+                f"{job['max_attempts']}, worker {job['worker'] or '–'})"
+            )
         for w in out.get("warnings") or []:
             print(f"  WARNING: {w}")
         if out.get("reason"):
@@ -424,16 +507,20 @@ def print_tests(out: dict[str, Any]) -> None:
             print(f"  error: {out['error']}")
         return
     n = out["counts"]
-    print(f"campaign {out['campaign']}: {n['done']} done, {n['estimating']} estimating, "
-          f"{n['failed']} failed")
+    print(
+        f"campaign {out['campaign']}: {n['done']} done, {n['estimating']} estimating, "
+        f"{n['failed']} failed"
+    )
     for t in out["tests"]:
         print(f"  {t['test_id']:<28} {t['controller']:<20} {t['source']:<7} {_bounds(t)}")
 
 
 def print_controllers(out: dict[str, Any]) -> None:
     n = out["counts"]
-    print(f"campaign {out['campaign']}: {n['certified']} certified, {n['rejected']} rejected, "
-          f"{n['undecided']} undecided")
+    print(
+        f"campaign {out['campaign']}: {n['certified']} certified, {n['rejected']} rejected, "
+        f"{n['undecided']} undecided"
+    )
     for c in out["controllers"]:
         st = c["outcome"] or c["status"]
         tests = ", ".join(c["tests"] or []) or "–"
@@ -443,8 +530,10 @@ def print_controllers(out: dict[str, Any]) -> None:
 def print_certificate(out: dict[str, Any]) -> None:
     s = out.get("summary") or {}
     brief = ", ".join(f"{k} {v}" for k, v in s.items() if isinstance(v, int | float))
-    print(f"certificate of campaign {out['campaign']} written to {out['certificate']}"
-          + (f" ({brief})" if brief else ""))
+    print(
+        f"certificate of campaign {out['campaign']} written to {out['certificate']}"
+        + (f" ({brief})" if brief else "")
+    )
 
 
 def print_document(out: dict[str, Any]) -> None:
@@ -458,8 +547,10 @@ def print_jobs(out: dict[str, Any]) -> None:
         owner = j["lease_owner"] or "–"
         camp = "–" if j["campaign_id"] is None else j["campaign_id"]
         err = f"  {j['last_error']}" if j["last_error"] else ""
-        print(f"  {j['id']:>6} {j['kind']:<24} {j['status']:<8} {j['attempts']}/"
-              f"{j['max_attempts']}  campaign {camp}  {owner}{err}")
+        print(
+            f"  {j['id']:>6} {j['kind']:<24} {j['status']:<8} {j['attempts']}/"
+            f"{j['max_attempts']}  campaign {camp}  {owner}{err}"
+        )
 
 
 def print_workers(out: dict[str, Any]) -> None:
@@ -469,5 +560,7 @@ def print_workers(out: dict[str, Any]) -> None:
     for w in out["workers"]:
         run = ", ".join(str(i) for i in w["running_jobs"]) or "none"
         host = f" on {w['host']}" if w["host"] else ""
-        print(f"  {w['id']:<20} {w['status']:<12}{host}  running: {run}; done: "
-              f"{w['jobs_done']}; last seen {w['last_seen_at'] or '–'}")
+        print(
+            f"  {w['id']:<20} {w['status']:<12}{host}  running: {run}; done: "
+            f"{w['jobs_done']}; last seen {w['last_seen_at'] or '–'}"
+        )

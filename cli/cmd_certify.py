@@ -14,17 +14,29 @@ from ccert.schemas.io import SchemaError, load_campaign, load_system
 def register(sub: Any) -> None:
     c = sub.add_parser("certify", help="run a campaign offline against a simulated truth plant")
     c.add_argument("campaign", help="campaign file (.json/.yaml)")
-    c.add_argument("--simulate-truth", required=True, metavar="P.json",
-                   help="truth plant standing in for the lab")
+    c.add_argument(
+        "--simulate-truth",
+        required=True,
+        metavar="P.json",
+        help="truth plant standing in for the lab",
+    )
     c.add_argument("--strategy", choices=["park", "ccert"], help="override the campaign's")
     c.add_argument("--certificate", metavar="OUT.json", help="write the certificate here")
-    c.add_argument("--lab", choices=["truth", "rig"], default="truth",
-                   help="truth: evaluate the truth exactly (Park's simulated tests); rig: "
-                   "simulate the closed-loop test and bound b from the data (ETFE, Park ch.4)")
+    c.add_argument(
+        "--lab",
+        choices=["truth", "rig"],
+        default="truth",
+        help="truth: evaluate the truth exactly (Park's simulated tests); rig: "
+        "simulate the closed-loop test and bound b from the data (ETFE, Park ch.4)",
+    )
     c.add_argument("--noise", type=float, default=1e-4, help="rig: noise level (uniform)")
-    c.add_argument("--samples", type=int, default=2048,
-                   help="rig: samples per period (a shorter period has fewer bins to share the "
-                   "amplitude, so a smaller deterministic noise term; see `ccert excite --plan`)")
+    c.add_argument(
+        "--samples",
+        type=int,
+        default=2048,
+        help="rig: samples per period (a shorter period has fewer bins to share the "
+        "amplitude, so a smaller deterministic noise term; see `ccert excite --plan`)",
+    )
     c.add_argument("--seed", type=int, default=0, help="rig: random seed")
     c.add_argument("--json", action="store_true")
     c.set_defaults(func=cmd_certify, human=print_certify)
@@ -43,8 +55,13 @@ def cmd_certify(args: argparse.Namespace) -> dict[str, Any]:
     show = not args.json and sys.stderr.isatty()
     factory = _rig_factory(args, campaign) if args.lab == "rig" else None
     try:
-        run = run_campaign(campaign, truth, strategy=args.strategy, lab_factory=factory,
-                           progress=(lambda m: print(m, file=sys.stderr)) if show else None)
+        run = run_campaign(
+            campaign,
+            truth,
+            strategy=args.strategy,
+            lab_factory=factory,
+            progress=(lambda m: print(m, file=sys.stderr)) if show else None,
+        )
     except CampaignError as exc:
         raise SchemaError(f"{args.campaign}: {exc}") from None
     out = run.summary()
@@ -68,7 +85,8 @@ def _rig_factory(args: argparse.Namespace, campaign: Any) -> Any:
             "campaign must be discrete at the test's sample time: run `ccert discretize "
             f"{args.campaign} --dt DT -o CAMPAIGN_d.json` and `ccert discretize "
             f"{args.simulate_truth} --dt DT -o TRUTH_d.json` (ZOH of the plant and of every "
-            "controller as it runs in the lab), then certify those; or use --lab truth")
+            "controller as it runs in the lab), then certify those; or use --lab truth"
+        )
     if args.samples < 64 or args.noise < 0:
         raise SchemaError("--samples must be ≥ 64 and --noise ≥ 0")
     pr = campaign.priors
@@ -78,16 +96,26 @@ def _rig_factory(args: argparse.Namespace, campaign: Any) -> Any:
         explicit = Priors(M=pr.M, rho=pr.rho, u_bar=0.0, u_max=1.0, noise_bound=None)
     elif pr is not None and pr.from_model_safety is not None:
         safety = pr.from_model_safety
-    cfg = RigConfig(n_period=args.samples, noise=args.noise, seed=args.seed, priors=explicit,
-                    safety=safety, on_prior_violation="withdraw")
+    cfg = RigConfig(
+        n_period=args.samples,
+        noise=args.noise,
+        seed=args.seed,
+        priors=explicit,
+        safety=safety,
+        on_prior_violation="withdraw",
+    )
     return lambda truth, edges, points, model: RigLab(truth, edges, points, cfg, model=model)
 
 
 def print_certify(out: dict[str, Any]) -> None:
-    print(f"strategy {out['strategy']}, α = {out['alpha']:g}: {out['tests']} tests "
-          f"({', '.join(out['tested']) or 'none'})")
-    print(f"certified {len(out['certified'])}, rejected {len(out['rejected'])}, "
-          f"undecided {len(out['undecided'])}")
+    print(
+        f"strategy {out['strategy']}, α = {out['alpha']:g}: {out['tests']} tests "
+        f"({', '.join(out['tested']) or 'none'})"
+    )
+    print(
+        f"certified {len(out['certified'])}, rejected {len(out['rejected'])}, "
+        f"undecided {len(out['undecided'])}"
+    )
     for cid in out["undecided"][:20]:
         print(f"  undecided {cid}: {out['controllers'][cid]['reason']}")
     if out.get("certificate"):
@@ -106,8 +134,12 @@ def cmd_verify(args: argparse.Namespace) -> dict[str, Any]:
     if not isinstance(doc, dict):
         raise SchemaError(f"{args.certificate}: a certificate must be a JSON object")
     rep = verify_certificate(doc)
-    return {"verified": rep.ok, "checked": rep.checked, "failures": rep.failures,
-            "_exit": 0 if rep.ok else 4}
+    return {
+        "verified": rep.ok,
+        "checked": rep.checked,
+        "failures": rep.failures,
+        "_exit": 0 if rep.ok else 4,
+    }
 
 
 def print_verify(out: dict[str, Any]) -> None:

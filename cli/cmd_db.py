@@ -12,8 +12,10 @@ from ccert.schemas.io import SchemaError
 def register(sub: Any) -> None:
     d = sub.add_parser("db", help="database schema: upgrade to the current version, or check it")
     dsub = d.add_subparsers(dest="db_command", required=True, metavar="{upgrade,check}")
-    help_url = ("database URL (default: $CCERT_DATABASE_URL or sqlite:///ccert.db), e.g. "
-                "postgresql+psycopg://user@host/db")
+    help_url = (
+        "database URL (default: $CCERT_DATABASE_URL or sqlite:///ccert.db), e.g. "
+        "postgresql+psycopg://user@host/db"
+    )
     u = dsub.add_parser("upgrade", help="apply all migrations (to the Alembic head)")
     u.add_argument("--url", help=help_url)
     u.add_argument("--json", action="store_true")
@@ -62,8 +64,14 @@ def cmd_upgrade(args: argparse.Namespace) -> dict[str, Any]:
         raise _unreachable(engine, exc) from None
     finally:
         engine.dispose()
-    return {"url": _shown(engine), "from": before, "to": after, "head": head_revision(),
-            "at_head": after == head_revision(), "changed": before != after}
+    return {
+        "url": _shown(engine),
+        "from": before,
+        "to": after,
+        "head": head_revision(),
+        "at_head": after == head_revision(),
+        "changed": before != after,
+    }
 
 
 def cmd_check(args: argparse.Namespace) -> dict[str, Any]:
@@ -79,8 +87,13 @@ def cmd_check(args: argparse.Namespace) -> dict[str, Any]:
     finally:
         engine.dispose()
     head = head_revision()
-    return {"url": _shown(engine), "current": current, "head": head,
-            "at_head": current == head, "_exit": 0 if current == head else 4}
+    return {
+        "url": _shown(engine),
+        "current": current,
+        "head": head,
+        "at_head": current == head,
+        "_exit": 0 if current == head else 4,
+    }
 
 
 def print_db(out: dict[str, Any]) -> None:
@@ -92,5 +105,7 @@ def print_db(out: dict[str, Any]) -> None:
     elif out["at_head"]:
         print(f"{out['url']}: schema at head {out['head']}")
     else:
-        print(f"{out['url']}: schema {out['current'] or 'empty'} is not at head "
-              f"{out['head']}: run `ccert db upgrade`")
+        print(
+            f"{out['url']}: schema {out['current'] or 'empty'} is not at head "
+            f"{out['head']}: run `ccert db upgrade`"
+        )

@@ -55,29 +55,55 @@ PRECOMPUTE_TIMEOUT = 110.0
 def _executor_text(workers: int) -> str:
     if workers == 0:
         return EXECUTOR
-    return (f"{workers} local Zenoh worker processes (precompute); exact gaps / κ bands in "
-            "the request thread or by a worker, whichever claims them first")
+    return (
+        f"{workers} local Zenoh worker processes (precompute); exact gaps / κ bands in "
+        "the request thread or by a worker, whichever claims them first"
+    )
 
 
 def register(sub: Any) -> None:
-    d = sub.add_parser("demo", help="run a whole campaign end to end through the embedded "
-                       "service (HTTP API, simulated lab, report, certificate check)")
-    d.add_argument("--campaign", metavar="FILE",
-                   help=f"campaign file (default: examples/{DEFAULT_CAMPAIGN})")
-    d.add_argument("--truth", metavar="FILE",
-                   help="truth plant standing in for the lab (required with --campaign)")
-    d.add_argument("--alpha", type=float,
-                   help=f"override the campaign's α (default campaign: {DEFAULT_ALPHA})")
-    d.add_argument("--out", default="ccert-demo-report", metavar="DIR",
-                   help="report directory (default ./ccert-demo-report)")
-    d.add_argument("--keep", action="store_true",
-                   help="leave the service running afterwards and print its URL and token")
-    d.add_argument("--workers", type=int, default=DEFAULT_WORKERS, metavar="N",
-                   help="local Zenoh worker processes that run the campaign jobs (0: the "
-                   f"embedded executor in-process; default {DEFAULT_WORKERS})")
-    d.add_argument("--no-offline-check", dest="offline_check", action="store_false",
-                   help="skip the cross-check of the API's decisions against an offline run "
-                   "of the same campaign (offline_match)")
+    d = sub.add_parser(
+        "demo",
+        help="run a whole campaign end to end through the embedded "
+        "service (HTTP API, simulated lab, report, certificate check)",
+    )
+    d.add_argument(
+        "--campaign", metavar="FILE", help=f"campaign file (default: examples/{DEFAULT_CAMPAIGN})"
+    )
+    d.add_argument(
+        "--truth",
+        metavar="FILE",
+        help="truth plant standing in for the lab (required with --campaign)",
+    )
+    d.add_argument(
+        "--alpha", type=float, help=f"override the campaign's α (default campaign: {DEFAULT_ALPHA})"
+    )
+    d.add_argument(
+        "--out",
+        default="ccert-demo-report",
+        metavar="DIR",
+        help="report directory (default ./ccert-demo-report)",
+    )
+    d.add_argument(
+        "--keep",
+        action="store_true",
+        help="leave the service running afterwards and print its URL and token",
+    )
+    d.add_argument(
+        "--workers",
+        type=int,
+        default=DEFAULT_WORKERS,
+        metavar="N",
+        help="local Zenoh worker processes that run the campaign jobs (0: the "
+        f"embedded executor in-process; default {DEFAULT_WORKERS})",
+    )
+    d.add_argument(
+        "--no-offline-check",
+        dest="offline_check",
+        action="store_false",
+        help="skip the cross-check of the API's decisions against an offline run "
+        "of the same campaign (offline_match)",
+    )
     d.add_argument("--json", action="store_true")
     d.set_defaults(func=cmd_demo, human=print_demo)
 
@@ -105,8 +131,7 @@ def sibling_truth(campaign: str | Path) -> Path | None:
     return None
 
 
-def _inputs(args: argparse.Namespace
-            ) -> tuple[str, dict[str, Any], Any, Any, dict[str, Any]]:
+def _inputs(args: argparse.Namespace) -> tuple[str, dict[str, Any], Any, Any, dict[str, Any]]:
     """(campaign path, its data with α applied, the Campaign, truth system, truth doc)."""
     from ccert.schemas.kcell import is_kcell_document
 
@@ -123,8 +148,10 @@ def _inputs(args: argparse.Namespace
         else:
             found = sibling_truth(cpath)
             if found is None:
-                raise SchemaError(f"--campaign needs --truth (the plant standing in for the "
-                                  f"lab), or a {Path(cpath).stem}.truth.yaml beside {cpath}")
+                raise SchemaError(
+                    f"--campaign needs --truth (the plant standing in for the "
+                    f"lab), or a {Path(cpath).stem}.truth.yaml beside {cpath}"
+                )
             tpath = str(found)
     data = read_document(cpath)
     if is_kcell_document(data):  # the finite grid of a k-cell campaign
@@ -169,10 +196,13 @@ def _prepare_db(data_dir: Path, workers: int = 0) -> tuple[Any, str]:
         import os
 
         (data_dir / "workers").mkdir()
-        settings = Settings(data_dir=data_dir,
-                            zenoh_listen=(f"tcp/127.0.0.1:{_free_port()}",), workers=workers,
-                            deployment=f"demo{os.getpid()}",
-                            worker_log_dir=data_dir / "workers")
+        settings = Settings(
+            data_dir=data_dir,
+            zenoh_listen=(f"tcp/127.0.0.1:{_free_port()}",),
+            workers=workers,
+            deployment=f"demo{os.getpid()}",
+            worker_log_dir=data_dir / "workers",
+        )
     else:
         settings = Settings(data_dir=data_dir)
     engine = make_engine(settings.url)
@@ -180,7 +210,8 @@ def _prepare_db(data_dir: Path, workers: int = 0) -> tuple[Any, str]:
         upgrade(engine)
         ensure_migrated(engine)
         token = CampaignService(make_session_factory(engine)).create_token(
-            "team", "ccert demo", "cli:demo")["token"]
+            "team", "ccert demo", "cli:demo"
+        )["token"]
     finally:
         engine.dispose()
     return settings, str(token)
@@ -209,9 +240,15 @@ class _Progress:
                 TimeElapsedColumn,
             )
 
-            self._bar = Progress(SpinnerColumn(), TextColumn("{task.description}"),
-                                 BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                                 console=Console(stderr=True), transient=True)
+            self._bar = Progress(
+                SpinnerColumn(),
+                TextColumn("{task.description}"),
+                BarColumn(),
+                MofNCompleteColumn(),
+                TimeElapsedColumn(),
+                console=Console(stderr=True),
+                transient=True,
+            )
             self._bar.__enter__()
         return self
 
@@ -239,12 +276,21 @@ class _Progress:
 
 
 def _counts_text(counts: dict[str, Any]) -> str:
-    return (f"certified {counts['certified']}, rejected {counts['rejected']}, "
-            f"undecided {counts['undecided']}")
+    return (
+        f"certified {counts['certified']}, rejected {counts['rejected']}, "
+        f"undecided {counts['undecided']}"
+    )
 
 
-def _lab_loop(c: Any, cid: int, st: dict[str, Any], campaign: Any, truth: Any,
-              truth_doc: dict[str, Any], prog: _Progress) -> list[dict[str, Any]]:
+def _lab_loop(
+    c: Any,
+    cid: int,
+    st: dict[str, Any],
+    campaign: Any,
+    truth: Any,
+    truth_doc: dict[str, Any],
+    prog: _Progress,
+) -> list[dict[str, Any]]:
     """next → TruthLab test → upload, until the API says done.  Returns the tests run."""
     import numpy as np
 
@@ -273,12 +319,14 @@ def _lab_loop(c: Any, cid: int, st: dict[str, Any], campaign: Any, truth: Any,
         body["controller_id"] = name
         c.upload(cid, body, idempotency_key=f"demo-{cid}-{test_id}")
         counts = c.status(cid)["counts"]
-        done_tests.append({"test": test_id, "controller": name, "b_lower": t.b_lower,
-                           "b_upper": t.b_upper})
-        prog.line(f"  {test_id}  b ∈ [{t.b_lower:.4f}, {t.b_upper:.4f}]  →  certified "
-                  f"{counts['certified']}, rejected {counts['rejected']}")
-        prog.update(f"tests: {_counts_text(counts)}",
-                    counts["certified"] + counts["rejected"])
+        done_tests.append(
+            {"test": test_id, "controller": name, "b_lower": t.b_lower, "b_upper": t.b_upper}
+        )
+        prog.line(
+            f"  {test_id}  b ∈ [{t.b_lower:.4f}, {t.b_upper:.4f}]  →  certified "
+            f"{counts['certified']}, rejected {counts['rejected']}"
+        )
+        prog.update(f"tests: {_counts_text(counts)}", counts["certified"] + counts["rejected"])
     raise RuntimeError(f"campaign {cid} not done after {n + 1} tests")
 
 
@@ -308,31 +356,35 @@ def _run(args: argparse.Namespace, show: bool) -> dict[str, Any]:
                 raise RuntimeError("the demo's API server did not start")
             prog.line(f"  API: {server.url}/api/v1  ·  jobs: {executor}")
             if settings.zenoh:
-                prog.line(f"  zenoh router on {settings.zenoh_listen[0]}; workers "
-                          f"{', '.join(f'local-{k}' for k in range(1, args.workers + 1))}")
+                prog.line(
+                    f"  zenoh router on {settings.zenoh_listen[0]}; workers "
+                    f"{', '.join(f'local-{k}' for k in range(1, args.workers + 1))}"
+                )
             with Client(server.url, token) as c:
                 try:
                     cid = c.create_campaign(data)
                 except ApiError as exc:
-                    raise SchemaError(f"{cpath}: the API refused the campaign: "
-                                      f"{exc.message}") from None
-                prog.line(f"  campaign {cid} created; precomputing (ν-gap table, model "
-                          "margins, bands)")
+                    raise SchemaError(
+                        f"{cpath}: the API refused the campaign: {exc.message}"
+                    ) from None
+                prog.line(
+                    f"  campaign {cid} created; precomputing (ν-gap table, model margins, bands)"
+                )
                 prog.phase("precompute", None)
                 t_pre = time.monotonic()
                 try:
                     st = c.wait_ready(cid, timeout=PRECOMPUTE_TIMEOUT, poll=0.1)
                 except ApiError as exc:
-                    raise SchemaError(f"{cpath}: precomputation failed: {exc.message}"
-                                      ) from None
+                    raise SchemaError(f"{cpath}: precomputation failed: {exc.message}") from None
                 pre_s = time.monotonic() - t_pre
                 by = _precomputed_by(st)
                 prog.line(f"  precompute done in {pre_s:.1f} s by {by}: jobs {st['jobs']}")
                 tests = _lab_loop(c, cid, st, campaign, truth, truth_doc, prog)
                 st = c.status(cid)
                 cert = c.certificate(cid)
-                prog.line(f"  campaign {st['status']} after {len(tests)} tests; "
-                          "verifying the certificate")
+                prog.line(
+                    f"  campaign {st['status']} after {len(tests)} tests; verifying the certificate"
+                )
                 rep = verify_certificate(cert)
                 prog.phase("report (from the coordinator's report-data)", None)
                 report_data = c.report_data(cid)
@@ -341,32 +393,47 @@ def _run(args: argparse.Namespace, show: bool) -> dict[str, Any]:
             try:
                 files = render_report(report_data, out_dir)
                 (out_dir / "certificate.json").write_text(
-                    json.dumps(cert, indent=1, ensure_ascii=False) + "\n")
+                    json.dumps(cert, indent=1, ensure_ascii=False) + "\n"
+                )
             except OSError as exc:
-                raise SchemaError(f"{args.out}: cannot write the report: {exc.strerror}"
-                                  ) from None
+                raise SchemaError(f"{args.out}: cannot write the report: {exc.strerror}") from None
             offline_match = None
             if args.offline_check:
                 prog.phase("cross-check: the same campaign offline (run_campaign)", None)
-                offline_match = _offline_match(campaign, truth, settings.n_bands, decisions,
-                                               [t["controller"] for t in tests], cpath)
+                offline_match = _offline_match(
+                    campaign,
+                    truth,
+                    settings.n_bands,
+                    decisions,
+                    [t["controller"] for t in tests],
+                    cpath,
+                )
         counts = st["counts"]
         out: dict[str, Any] = {
-            "campaign": campaign.name or cpath, "campaign_id": cid,
-            "alpha": campaign.alpha, "strategy": st["strategy"],
-            "controllers": counts["controllers"], "tests": counts["tests"],
-            "certified": counts["certified"], "rejected": counts["rejected"],
-            "undecided": counts["undecided"], "status": st["status"],
+            "campaign": campaign.name or cpath,
+            "campaign_id": cid,
+            "alpha": campaign.alpha,
+            "strategy": st["strategy"],
+            "controllers": counts["controllers"],
+            "tests": counts["tests"],
+            "certified": counts["certified"],
+            "rejected": counts["rejected"],
+            "undecided": counts["undecided"],
+            "status": st["status"],
             "tested": [t["controller"] for t in tests],
-            "verified": rep.ok, "checked": rep.checked, "verify_failures": rep.failures[:20],
-            "report": str(files.html.resolve()), "pdf": str(files.pdf.resolve()),
-            "pdf_pages": files.pdf_pages, "certificate": str(
-                (out_dir / "certificate.json").resolve()),
+            "verified": rep.ok,
+            "checked": rep.checked,
+            "verify_failures": rep.failures[:20],
+            "report": str(files.html.resolve()),
+            "pdf": str(files.pdf.resolve()),
+            "pdf_pages": files.pdf_pages,
+            "certificate": str((out_dir / "certificate.json").resolve()),
             "report_source": f"the coordinator's stored facts: GET /api/v1/campaigns/{cid}"
-                             "/report-data",
+            "/report-data",
             "report_counts": report_data.counts.model_dump(),
             "offline_match": offline_match,
-            "executor": executor, "precompute_seconds": round(pre_s, 2),
+            "executor": executor,
+            "precompute_seconds": round(pre_s, 2),
             "jobs_by_worker": st.get("completed_by", {}),
             "seconds": round(time.monotonic() - t0, 2),
         }
@@ -385,8 +452,14 @@ def _run(args: argparse.Namespace, show: bool) -> dict[str, Any]:
             shutil.rmtree(tmp, ignore_errors=True)
 
 
-def _offline_match(campaign: Any, truth: Any, n_bands: int, decisions: dict[str, Any],
-                   tested: list[str], cpath: str) -> bool:
+def _offline_match(
+    campaign: Any,
+    truth: Any,
+    n_bands: int,
+    decisions: dict[str, Any],
+    tested: list[str],
+    cpath: str,
+) -> bool:
     """Do the API's decisions and tests equal an offline ``run_campaign`` of the same inputs?
     (A cross-check of the service; the report does not use the offline run.)"""
     from ccert.service.runner import CampaignError, run_campaign
@@ -395,21 +468,28 @@ def _offline_match(campaign: Any, truth: Any, n_bands: int, decisions: dict[str,
         off = run_campaign(campaign, truth, n_bands=n_bands).summary()
     except CampaignError as exc:
         raise SchemaError(f"{cpath}: {exc}") from None
-    api_by = {s: sorted(d["controller"] for d in decisions["controllers"]
-                        if d["outcome"] == s) for s in ("certified", "rejected")}
-    return (api_by["certified"] == sorted(off["certified"])
-            and api_by["rejected"] == sorted(off["rejected"]) and tested == off["tested"])
+    api_by = {
+        s: sorted(d["controller"] for d in decisions["controllers"] if d["outcome"] == s)
+        for s in ("certified", "rejected")
+    }
+    return (
+        api_by["certified"] == sorted(off["certified"])
+        and api_by["rejected"] == sorted(off["rejected"])
+        and tested == off["tested"]
+    )
 
 
 def _precomputed_by(st: dict[str, Any]) -> str:
-    who = [w for w, kinds in st.get("completed_by", {}).items()
-           if kinds.get("campaign.precompute")]
+    who = [w for w, kinds in st.get("completed_by", {}).items() if kinds.get("campaign.precompute")]
     return ", ".join(sorted(who)) or "?"
 
 
 def _jobs_text(by: dict[str, dict[str, int]]) -> str:
-    short = {"campaign.precompute": "precompute", "campaign.exact_gap": "exact gap",
-             "campaign.kappa_bands": "κ bands"}
+    short = {
+        "campaign.precompute": "precompute",
+        "campaign.exact_gap": "exact gap",
+        "campaign.kappa_bands": "κ bands",
+    }
     parts = []
     for w, kinds in sorted(by.items()):
         done = ", ".join(f"{short.get(k, k)} {n}" for k, n in sorted(kinds.items()))
@@ -424,8 +504,10 @@ def _keep_serving(args: argparse.Namespace, out: dict[str, Any]) -> None:
         sys.stdout.write("\n")
     else:
         print_demo(out)
-    print(f"service kept running: {out['url']}  (docs: {out['url'][:-len('/api/v1')]}/docs)",
-          file=sys.stderr)
+    print(
+        f"service kept running: {out['url']}  (docs: {out['url'][: -len('/api/v1')]}/docs)",
+        file=sys.stderr,
+    )
     print(f"team token: {out['token']}", file=sys.stderr)
     print(f"data directory (kept): {out['data_dir']}", file=sys.stderr)
     print("press Ctrl-C (or send SIGTERM) to stop", file=sys.stderr)
@@ -461,8 +543,9 @@ def print_demo(out: dict[str, Any]) -> None:
     from rich.console import Console
     from rich.table import Table
 
-    table = Table(title=f"ccert demo: {out['campaign']} (α = {out['alpha']:g}, "
-                  f"strategy {out['strategy']})")
+    table = Table(
+        title=f"ccert demo: {out['campaign']} (α = {out['alpha']:g}, strategy {out['strategy']})"
+    )
     table.add_column("", style="bold")
     table.add_column("", justify="right")
     rows: list[tuple[str, str]] = [
@@ -474,8 +557,10 @@ def print_demo(out: dict[str, Any]) -> None:
         ("campaign status", str(out["status"])),
         ("jobs", str(out["executor"])),
         ("jobs completed by", _jobs_text(out.get("jobs_by_worker", {}))),
-        ("same decisions as offline run", {True: "yes", False: "NO", None: "not checked"}[
-            out["offline_match"]]),
+        (
+            "same decisions as offline run",
+            {True: "yes", False: "NO", None: "not checked"}[out["offline_match"]],
+        ),
         ("time", f"{out['seconds']:.1f} s"),
     ]
     for k, v in rows:
@@ -488,8 +573,10 @@ def print_demo(out: dict[str, Any]) -> None:
     print(f"certificate: {out['certificate']}")
     show: Callable[[str], None] = print
     if out["verified"]:
-        show(f"ccert verify: certificate verified ({out['checked']} numbers and inequalities "
-             "recomputed)")
+        show(
+            f"ccert verify: certificate verified ({out['checked']} numbers and inequalities "
+            "recomputed)"
+        )
     else:
         show(f"ccert verify: certificate REJECTED ({len(out['verify_failures'])} failures)")
         for f in out["verify_failures"]:

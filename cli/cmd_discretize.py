@@ -18,8 +18,11 @@ from ccert.schemas.io import SchemaError, load_campaign, load_system
 
 
 def register(sub: Any) -> None:
-    p = sub.add_parser("discretize", help="ZOH-discretize a continuous-time campaign or system "
-                       "at the test's sample time (test data bound the sampled loop)")
+    p = sub.add_parser(
+        "discretize",
+        help="ZOH-discretize a continuous-time campaign or system "
+        "at the test's sample time (test data bound the sampled loop)",
+    )
     p.add_argument("input", help="campaign or system file (.json/.yaml)")
     p.add_argument("--dt", type=float, required=True, help="sample time of the tests, s")
     p.add_argument("-o", "--out", required=True, help="output file (JSON)")
@@ -56,10 +59,18 @@ def cmd_discretize(args: argparse.Namespace) -> dict[str, Any]:
     except ValueError as exc:
         raise SchemaError(f"{args.input}: {exc}") from None
     Path(args.out).write_text(json.dumps(doc, indent=1, ensure_ascii=False) + "\n")
-    return {"input": args.input, "output": args.out, "kind": kind, "dt": args.dt,
-            "systems": n + (1 if kind == "campaign" else 0), "method": "zoh"}
+    return {
+        "input": args.input,
+        "output": args.out,
+        "kind": kind,
+        "dt": args.dt,
+        "systems": n + (1 if kind == "campaign" else 0),
+        "method": "zoh",
+    }
 
 
 def print_discretize(out: dict[str, Any]) -> None:
-    print(f"{out['kind']} {out['input']} sampled at dt = {out['dt']:g} s (ZOH, "
-          f"{out['systems']} systems) → {out['output']}")
+    print(
+        f"{out['kind']} {out['input']} sampled at dt = {out['dt']:g} s (ZOH, "
+        f"{out['systems']} systems) → {out['output']}"
+    )

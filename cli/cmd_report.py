@@ -22,23 +22,42 @@ from ccert.schemas.io import SchemaError, load_system, parse_campaign, read_docu
 
 
 def register(sub: Any) -> None:
-    r = sub.add_parser("report", help="write a campaign report (HTML, PDF, PNGs) from a "
-                       "coordinator's stored facts, or from an offline run",
-                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    r.add_argument("campaign", metavar="CAMPAIGN",
-                   help="a coordinator campaign id, or a campaign file (.json/.yaml) with "
-                   "--simulate-truth")
-    r.add_argument("--out", required=True, metavar="DIR",
-                   help="directory for report.html, report.pdf and the PNGs (created)")
+    r = sub.add_parser(
+        "report",
+        help="write a campaign report (HTML, PDF, PNGs) from a "
+        "coordinator's stored facts, or from an offline run",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    r.add_argument(
+        "campaign",
+        metavar="CAMPAIGN",
+        help="a coordinator campaign id, or a campaign file (.json/.yaml) with --simulate-truth",
+    )
+    r.add_argument(
+        "--out",
+        required=True,
+        metavar="DIR",
+        help="directory for report.html, report.pdf and the PNGs (created)",
+    )
     r.add_argument("--url", help="coordinator URL (default: $CCERT_URL, else the config file)")
     r.add_argument("--token", help="API token (default: $CCERT_TOKEN, else the config file)")
-    r.add_argument("--max-gap", type=int, default=None, metavar="N",
-                   help="at most N rows/columns of the ν-gap table (decimated beyond; 0: "
-                   "none; default: the server's)")
-    r.add_argument("--simulate-truth", metavar="P.json",
-                   help="offline: run the campaign file against this truth plant")
-    r.add_argument("--strategy", choices=["park", "ccert"],
-                   help="offline: override the campaign's strategy")
+    r.add_argument(
+        "--max-gap",
+        type=int,
+        default=None,
+        metavar="N",
+        help="at most N rows/columns of the ν-gap table (decimated beyond; 0: "
+        "none; default: the server's)",
+    )
+    r.add_argument(
+        "--simulate-truth",
+        metavar="P.json",
+        help="offline: run the campaign file against this truth plant",
+    )
+    r.add_argument(
+        "--strategy", choices=["park", "ccert"], help="offline: override the campaign's strategy"
+    )
     r.add_argument("--json", action="store_true")
     r.set_defaults(func=cmd_report, human=print_report)
 
@@ -53,11 +72,21 @@ def _campaign_id(text: str) -> int | None:
 
 def _files_out(files: Any, data: Any) -> dict[str, Any]:
     c = data.counts
-    return {"report": str(files.html), "pdf": str(files.pdf),
-            "pngs": [str(p) for p in files.pngs], "pdf_pages": files.pdf_pages,
-            "source": data.source, "campaign_id": data.campaign_id, "status": data.status,
-            "tests": c.tests, "certified": c.certified, "rejected": c.rejected,
-            "undecided": c.undecided, "strategy": data.strategy, "alpha": data.alpha}
+    return {
+        "report": str(files.html),
+        "pdf": str(files.pdf),
+        "pngs": [str(p) for p in files.pngs],
+        "pdf_pages": files.pdf_pages,
+        "source": data.source,
+        "campaign_id": data.campaign_id,
+        "status": data.status,
+        "tests": c.tests,
+        "certified": c.certified,
+        "rejected": c.rejected,
+        "undecided": c.undecided,
+        "strategy": data.strategy,
+        "alpha": data.alpha,
+    }
 
 
 def _render(data: Any, out: str) -> Any:
@@ -76,8 +105,10 @@ def cmd_report(args: argparse.Namespace) -> dict[str, Any]:
         return _offline(args)
     cid = _campaign_id(args.campaign)
     if cid is None:
-        raise SchemaError(f"{args.campaign}: not a campaign id; a campaign file needs "
-                          "--simulate-truth P (an offline run)")
+        raise SchemaError(
+            f"{args.campaign}: not a campaign id; a campaign file needs "
+            "--simulate-truth P (an offline run)"
+        )
     if cid < 1:
         raise SchemaError(f"campaign id {cid}: must be ≥ 1")
     from ccert.client import Client
@@ -113,10 +144,17 @@ def _offline(args: argparse.Namespace) -> dict[str, Any]:
         assert isinstance(plant, SSSystem | TFSystem)
         o = kc.kcell
         try:
-            infinite = certify_infinite(kc.family, list(o.box), plant.to_state_space(), truth,
-                                        campaign.alpha, cell=o.cell, min_radius=o.min_radius,
-                                        max_tests=o.max_tests,
-                                        strategy=args.strategy or campaign.strategy)
+            infinite = certify_infinite(
+                kc.family,
+                list(o.box),
+                plant.to_state_space(),
+                truth,
+                campaign.alpha,
+                cell=o.cell,
+                min_radius=o.min_radius,
+                max_tests=o.max_tests,
+                strategy=args.strategy or campaign.strategy,
+            )
         except ValueError as exc:
             raise SchemaError(f"{args.campaign}: k-cell certification: {exc}") from None
     data = from_run(run, campaign, infinite=infinite, max_gap=args.max_gap)
@@ -128,14 +166,21 @@ def _offline(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def print_report(out: dict[str, Any]) -> None:
-    where = (f"campaign {out['campaign_id']} ({out['status']})"
-             if out["source"] == "coordinator" else "offline run")
-    print(f"{where}: strategy {out['strategy']}, α = {out['alpha']:g}: {out['tests']} tests; "
-          f"certified {out['certified']}, rejected {out['rejected']}, "
-          f"undecided {out['undecided']}")
+    where = (
+        f"campaign {out['campaign_id']} ({out['status']})"
+        if out["source"] == "coordinator"
+        else "offline run"
+    )
+    print(
+        f"{where}: strategy {out['strategy']}, α = {out['alpha']:g}: {out['tests']} tests; "
+        f"certified {out['certified']}, rejected {out['rejected']}, "
+        f"undecided {out['undecided']}"
+    )
     if "kcell" in out:
         area = ", ".join(f"{k} {v:.4g}" for k, v in out["kcell"]["area"].items())
         print(f"k-cell cover: {out['kcell']['tests']} tests; area {area}")
-    print(f"PDF: {out['pdf']} ({out['pdf_pages']} pages); PNGs beside it: "
-          f"{', '.join(Path(p).name for p in out['pngs'])}")
+    print(
+        f"PDF: {out['pdf']} ({out['pdf_pages']} pages); PNGs beside it: "
+        f"{', '.join(Path(p).name for p in out['pngs'])}"
+    )
     print(out["report"])

@@ -48,49 +48,104 @@ DEFAULT_LOCAL_WORKERS = 2
 
 
 def register(sub: Any) -> None:
-    s = sub.add_parser("serve", help="run the coordinator: HTTP API, Zenoh router and "
-                       "local workers")
-    s.add_argument("--config", metavar="FILE",
-                   help="settings file, JSON or TOML (keys as in service/settings.py)")
-    s.add_argument("--site", metavar="DIR",
-                   help="a real site (a directory made by `ccert site init`): its router "
-                   "with user/password authentication, access control and TLS, no local "
-                   "workers; needs an explicit --database-url")
-    s.add_argument("--data-dir", default=None,
-                   help="data directory: the embedded SQLite database, client.json, worker "
-                   "logs (default: $CCERT_DATA_DIR or ccert-data)")
-    s.add_argument("--database-url", "--db", dest="db", metavar="URL",
-                   help="database URL, e.g. postgresql+psycopg://user@host/db (default: "
-                   "$CCERT_DATABASE_URL or SQLite under --data-dir)")
-    s.add_argument("--upgrade", action="store_true",
-                   help="apply the database migrations before starting (automatic for the "
-                   "embedded SQLite default)")
+    s = sub.add_parser(
+        "serve", help="run the coordinator: HTTP API, Zenoh router and local workers"
+    )
+    s.add_argument(
+        "--config",
+        metavar="FILE",
+        help="settings file, JSON or TOML (keys as in service/settings.py)",
+    )
+    s.add_argument(
+        "--site",
+        metavar="DIR",
+        help="a real site (a directory made by `ccert site init`): its router "
+        "with user/password authentication, access control and TLS, no local "
+        "workers; needs an explicit --database-url",
+    )
+    s.add_argument(
+        "--data-dir",
+        default=None,
+        help="data directory: the embedded SQLite database, client.json, worker "
+        "logs (default: $CCERT_DATA_DIR or ccert-data)",
+    )
+    s.add_argument(
+        "--database-url",
+        "--db",
+        dest="db",
+        metavar="URL",
+        help="database URL, e.g. postgresql+psycopg://user@host/db (default: "
+        "$CCERT_DATABASE_URL or SQLite under --data-dir)",
+    )
+    s.add_argument(
+        "--upgrade",
+        action="store_true",
+        help="apply the database migrations before starting (automatic for the "
+        "embedded SQLite default)",
+    )
     s.add_argument("--host", default=None, help="HTTP address (default 127.0.0.1)")
-    s.add_argument("--http-port", "--port", dest="port", type=int, default=None,
-                   metavar="N", help="HTTP port (default 8000; 0: any free port)")
-    s.add_argument("--zenoh-port", type=int, default=None, metavar="N",
-                   help=f"in-process Zenoh router on tcp/127.0.0.1:N (default "
-                   f"{DEFAULT_ZENOH_PORT})")
-    s.add_argument("--zenoh-listen", action="append", metavar="ENDPOINT",
-                   help="in-process router endpoint instead, e.g. tcp/0.0.0.0:7447 "
-                   "(repeatable)")
-    s.add_argument("--zenoh-connect", action="append", metavar="ENDPOINT",
-                   help="use the external router at ENDPOINT instead of an in-process one "
-                   "(repeatable)")
-    s.add_argument("--zenoh-config", metavar="FILE",
-                   help="Zenoh JSON5 config of the coordinator's session (auth, TLS, access "
-                   "control; e.g. deploy/zenoh/router-site.json5)")
-    s.add_argument("--no-zenoh", action="store_true",
-                   help="no Zenoh and no workers: every job runs in this process")
-    s.add_argument("--workers", type=int, default=None, metavar="N",
-                   help=f"local worker processes (default {DEFAULT_LOCAL_WORKERS}; 0: none, "
-                   "the workers connect from elsewhere)")
-    s.add_argument("--worker-config", metavar="FILE",
-                   help="Zenoh client config of the local workers (credentials)")
-    s.add_argument("--worker-lease", type=float, default=None, metavar="S",
-                   help="job lease of the Zenoh workers in seconds (default 30)")
-    s.add_argument("--deployment", default=None,
-                   help="Zenoh key prefix ccert/<deployment>/ (default: default)")
+    s.add_argument(
+        "--http-port",
+        "--port",
+        dest="port",
+        type=int,
+        default=None,
+        metavar="N",
+        help="HTTP port (default 8000; 0: any free port)",
+    )
+    s.add_argument(
+        "--zenoh-port",
+        type=int,
+        default=None,
+        metavar="N",
+        help=f"in-process Zenoh router on tcp/127.0.0.1:N (default {DEFAULT_ZENOH_PORT})",
+    )
+    s.add_argument(
+        "--zenoh-listen",
+        action="append",
+        metavar="ENDPOINT",
+        help="in-process router endpoint instead, e.g. tcp/0.0.0.0:7447 (repeatable)",
+    )
+    s.add_argument(
+        "--zenoh-connect",
+        action="append",
+        metavar="ENDPOINT",
+        help="use the external router at ENDPOINT instead of an in-process one (repeatable)",
+    )
+    s.add_argument(
+        "--zenoh-config",
+        metavar="FILE",
+        help="Zenoh JSON5 config of the coordinator's session (auth, TLS, access "
+        "control; e.g. deploy/zenoh/router-site.json5)",
+    )
+    s.add_argument(
+        "--no-zenoh",
+        action="store_true",
+        help="no Zenoh and no workers: every job runs in this process",
+    )
+    s.add_argument(
+        "--workers",
+        type=int,
+        default=None,
+        metavar="N",
+        help=f"local worker processes (default {DEFAULT_LOCAL_WORKERS}; 0: none, "
+        "the workers connect from elsewhere)",
+    )
+    s.add_argument(
+        "--worker-config",
+        metavar="FILE",
+        help="Zenoh client config of the local workers (credentials)",
+    )
+    s.add_argument(
+        "--worker-lease",
+        type=float,
+        default=None,
+        metavar="S",
+        help="job lease of the Zenoh workers in seconds (default 30)",
+    )
+    s.add_argument(
+        "--deployment", default=None, help="Zenoh key prefix ccert/<deployment>/ (default: default)"
+    )
     s.add_argument("--json", action="store_true")
     s.set_defaults(func=cmd_serve, human=_print_stopped)
 
@@ -113,8 +168,9 @@ def resolve_settings(args: argparse.Namespace) -> Any:
         raise SchemaError(f"--workers: {args.workers} must be ≥ 0")
     if args.zenoh_port is not None and args.zenoh_listen:
         raise SchemaError("give --zenoh-port or --zenoh-listen, not both")
-    if args.no_zenoh and (args.zenoh_port is not None or args.zenoh_listen
-                          or args.zenoh_connect or args.workers):
+    if args.no_zenoh and (
+        args.zenoh_port is not None or args.zenoh_listen or args.zenoh_connect or args.workers
+    ):
         raise SchemaError("--no-zenoh excludes the Zenoh options and --workers N")
     if args.deployment is not None:
         from ccert.schemas.messages import check_key_chunk
@@ -126,11 +182,17 @@ def resolve_settings(args: argparse.Namespace) -> Any:
     site = None if getattr(args, "site", None) is None else Path(args.site).absolute()
     config = args.config
     if site is not None:
-        for given, flag in ((args.config, "--config"), (args.zenoh_connect, "--zenoh-connect"),
-                            (args.no_zenoh, "--no-zenoh"), (args.zenoh_port, "--zenoh-port")):
+        for given, flag in (
+            (args.config, "--config"),
+            (args.zenoh_connect, "--zenoh-connect"),
+            (args.no_zenoh, "--no-zenoh"),
+            (args.zenoh_port, "--zenoh-port"),
+        ):
             if given:
-                raise SchemaError(f"--site excludes {flag} (the site's router runs in this "
-                                  "process; its settings are DIR/ccert.json)")
+                raise SchemaError(
+                    f"--site excludes {flag} (the site's router runs in this "
+                    "process; its settings are DIR/ccert.json)"
+                )
         from ccert.cmd_site import SITE_SETTINGS, site_settings
 
         site_settings(site)  # a one-line refusal if it is not a site directory
@@ -139,31 +201,42 @@ def resolve_settings(args: argparse.Namespace) -> Any:
         chosen = set(Settings.env_values())
         if config is not None:
             chosen |= set(Settings.read_file(config))
-        listen = ((f"tcp/127.0.0.1:{args.zenoh_port}",) if args.zenoh_port is not None
-                  else tuple(args.zenoh_listen) if args.zenoh_listen else None)
+        listen = (
+            (f"tcp/127.0.0.1:{args.zenoh_port}",)
+            if args.zenoh_port is not None
+            else tuple(args.zenoh_listen)
+            if args.zenoh_listen
+            else None
+        )
         flags: dict[str, Any] = {
-            "database_url": args.db, "host": args.host, "port": args.port,
+            "database_url": args.db,
+            "host": args.host,
+            "port": args.port,
             "data_dir": None if args.data_dir is None else Path(args.data_dir),
             "zenoh_listen": listen,
             "zenoh_connect": tuple(args.zenoh_connect) if args.zenoh_connect else None,
             "zenoh_config": None if args.zenoh_config is None else Path(args.zenoh_config),
-            "worker_zenoh_config": None if args.worker_config is None
-            else Path(args.worker_config),
-            "worker_lease_seconds": args.worker_lease, "workers": args.workers,
-            "deployment": args.deployment}
+            "worker_zenoh_config": None if args.worker_config is None else Path(args.worker_config),
+            "worker_lease_seconds": args.worker_lease,
+            "workers": args.workers,
+            "deployment": args.deployment,
+        }
         chosen |= {k for k, v in flags.items() if v is not None}
         if site is not None:
-            for key, value in (("zenoh_config", site / "router.json5"),
-                               ("worker_zenoh_config", site / "worker.json5"),
-                               ("data_dir", site / "data")):
+            for key, value in (
+                ("zenoh_config", site / "router.json5"),
+                ("worker_zenoh_config", site / "worker.json5"),
+                ("data_dir", site / "data"),
+            ):
                 if key not in chosen:
                     flags[key] = value
         if args.no_zenoh:
             flags.update(zenoh_listen=(), zenoh_connect=(), workers=0)
         else:
             if not chosen & {"zenoh_listen", "zenoh_connect"}:
-                flags.update(_zenoh_endpoints(flags["zenoh_config"] or Settings.load(
-                    config).zenoh_config))
+                flags.update(
+                    _zenoh_endpoints(flags["zenoh_config"] or Settings.load(config).zenoh_config)
+                )
             if "workers" not in chosen:
                 flags["workers"] = 0 if site is not None else DEFAULT_LOCAL_WORKERS
         settings = Settings.load(config, **flags)
@@ -182,40 +255,50 @@ def check_site(settings: Any) -> list[str]:
     from ccert.cmd_site import check_router
 
     if settings.database_url is None:
-        raise SchemaError("--site needs an explicit database: --database-url "
-                          "postgresql+psycopg://USER@HOST/DB (or sqlite:////PATH/ccert.db for "
-                          "a trial), $CCERT_DATABASE_URL or database_url in the site's "
-                          "ccert.json")
+        raise SchemaError(
+            "--site needs an explicit database: --database-url "
+            "postgresql+psycopg://USER@HOST/DB (or sqlite:////PATH/ccert.db for "
+            "a trial), $CCERT_DATABASE_URL or database_url in the site's "
+            "ccert.json"
+        )
     if settings.zenoh_connect or not settings.zenoh_listen:
-        raise SchemaError("--site runs the site's router in this process: it needs listen "
-                          "endpoints and no --zenoh-connect")
+        raise SchemaError(
+            "--site runs the site's router in this process: it needs listen "
+            "endpoints and no --zenoh-connect"
+        )
     if settings.zenoh_config is None:
         raise SchemaError("--site: no zenoh_config (the site's router.json5)")
     found = check_router(settings.zenoh_config, settings.deployment, settings.zenoh_listen)
     if settings.workers:
         cfg = settings.worker_zenoh_config
         if cfg is None or not os.access(cfg, os.R_OK):
-            raise SchemaError(f"--workers {settings.workers}: the local workers' config "
-                              f"{cfg} (worker_zenoh_config, with the worker credential) is "
-                              "missing or unreadable")
+            raise SchemaError(
+                f"--workers {settings.workers}: the local workers' config "
+                f"{cfg} (worker_zenoh_config, with the worker credential) is "
+                "missing or unreadable"
+            )
     notes = []
     if settings.url.startswith("sqlite"):
-        notes.append(f"warning: SQLite database ({_shown_url(settings.url)}): fine for a "
-                     "trial; a site wants PostgreSQL (--database-url postgresql+psycopg://…)")
+        notes.append(
+            f"warning: SQLite database ({_shown_url(settings.url)}): fine for a "
+            "trial; a site wants PostgreSQL (--database-url postgresql+psycopg://…)"
+        )
     if not found["tls"]:
-        notes.append("warning: TLS off (no tls/ endpoint): passwords are checked, but the "
-                     "Zenoh traffic is not encrypted")
+        notes.append(
+            "warning: TLS off (no tls/ endpoint): passwords are checked, but the "
+            "Zenoh traffic is not encrypted"
+        )
     if found["users_file_loose"]:
-        notes.append(f"warning: the users file {found['users_file']} is readable by others "
-                     "(chmod 600 it)")
+        notes.append(
+            f"warning: the users file {found['users_file']} is readable by others (chmod 600 it)"
+        )
     return notes
 
 
 def _zenoh_endpoints(config_file: Path | None) -> dict[str, tuple[str, ...]]:
     """No endpoint chosen: those of the Zenoh config file (a router listens, a client
     connects), else the embedded default router on 127.0.0.1:7447."""
-    default: dict[str, tuple[str, ...]] = {
-        "zenoh_listen": (f"tcp/127.0.0.1:{DEFAULT_ZENOH_PORT}",)}
+    default: dict[str, tuple[str, ...]] = {"zenoh_listen": (f"tcp/127.0.0.1:{DEFAULT_ZENOH_PORT}",)}
     if config_file is None:
         return default
     import json
@@ -225,8 +308,7 @@ def _zenoh_endpoints(config_file: Path | None) -> dict[str, tuple[str, ...]]:
     try:
         cfg = zenoh.Config.from_file(str(config_file))
     except zenoh.ZError as exc:
-        raise ValueError(f"--zenoh-config {config_file}: {str(exc).split(' at /')[0]}"
-                         ) from None
+        raise ValueError(f"--zenoh-config {config_file}: {str(exc).split(' at /')[0]}") from None
     if json.loads(cfg.get_json("mode")) == "client":
         got = tuple(json.loads(cfg.get_json("connect/endpoints")) or ())
         return {"zenoh_connect": got, "zenoh_listen": ()} if got else default
@@ -263,8 +345,11 @@ def _prepare_database(settings: Any, upgrade_explicit: bool) -> str:
             ensure_migrated(engine)
         except DatabaseError as exc:
             raise SchemaError(f"{exc} (or start with --upgrade)") from None
-        return str(CampaignService(make_session_factory(engine)).create_token(
-            "team", "ccert serve", "cli:serve")["token"])
+        return str(
+            CampaignService(make_session_factory(engine)).create_token(
+                "team", "ccert serve", "cli:serve"
+            )["token"]
+        )
     except DatabaseError as exc:
         raise SchemaError(str(exc)) from None
     finally:
@@ -318,8 +403,7 @@ def cmd_serve(args: argparse.Namespace) -> dict[str, Any]:
             signal.signal(s, h)
 
 
-def _serve(args: argparse.Namespace, pending: list[int], holder: dict[str, Any]
-           ) -> dict[str, Any]:
+def _serve(args: argparse.Namespace, pending: list[int], holder: dict[str, Any]) -> dict[str, Any]:
     import signal
 
     import uvicorn
@@ -345,17 +429,26 @@ def _serve(args: argparse.Namespace, pending: list[int], holder: dict[str, Any]
     print(f"client config: {client_json}  (export CCERT_CONFIG={client_json})", file=err)
     print(f"database: {_shown_url(settings.url)}", file=err)
     if settings.zenoh:
-        where = (f"router on {', '.join(settings.zenoh_listen)}" if settings.zenoh_listen
-                 else f"client of the router at {', '.join(settings.zenoh_connect)}")
-        print(f"zenoh: {where} (deployment {settings.deployment}), {settings.workers} local "
-              f"workers (logs in {settings.worker_log_dir}); precompute jobs run on the "
-              "workers", file=err)
+        where = (
+            f"router on {', '.join(settings.zenoh_listen)}"
+            if settings.zenoh_listen
+            else f"client of the router at {', '.join(settings.zenoh_connect)}"
+        )
+        print(
+            f"zenoh: {where} (deployment {settings.deployment}), {settings.workers} local "
+            f"workers (logs in {settings.worker_log_dir}); precompute jobs run on the "
+            "workers",
+            file=err,
+        )
     else:
         print("zenoh: off; every job runs in this process", file=err)
     if notes is not None:
-        print(f"site {args.site}: user/password authentication and access control on, TLS "
-              f"{'on' if settings.zenoh_listen[0].startswith('tls/') else 'off'}, multicast "
-              f"scouting off (router config {settings.zenoh_config})", file=err)
+        print(
+            f"site {args.site}: user/password authentication and access control on, TLS "
+            f"{'on' if settings.zenoh_listen[0].startswith('tls/') else 'off'}, multicast "
+            f"scouting off (router config {settings.zenoh_config})",
+            file=err,
+        )
         for note in notes:
             print(note, file=err)
     err.flush()
@@ -367,17 +460,21 @@ def _serve(args: argparse.Namespace, pending: list[int], holder: dict[str, Any]
             return out
         app = create_app(settings)
         server = holder["server"] = _make_server(
-            uvicorn.Config(app, log_level="warning", lifespan="on"))
+            uvicorn.Config(app, log_level="warning", lifespan="on")
+        )
         if pending:
             server.should_exit = True  # uvicorn then starts up and shuts down at once
         server.run(sockets=[sock])
     finally:
         sock.close()
     if not server.started:
-        raise SchemaError(getattr(app.state, "startup_error", None)
-                          or "the coordinator did not start (see the log above)")
-    stopped_by = server.stopped_by if server.stopped_by is not None else (
-        pending[0] if pending else None)
+        raise SchemaError(
+            getattr(app.state, "startup_error", None)
+            or "the coordinator did not start (see the log above)"
+        )
+    stopped_by = (
+        server.stopped_by if server.stopped_by is not None else (pending[0] if pending else None)
+    )
     if stopped_by is not None:
         out["signal"] = signal.Signals(stopped_by).name
     return out

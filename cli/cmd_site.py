@@ -152,26 +152,48 @@ _WORKER_TEMPLATE = """\
 
 
 def register(sub: Any) -> None:
-    s = sub.add_parser("site", help="make a site directory (Zenoh users, access control, "
-                       "TLS) for serve --site / worker --site")
+    s = sub.add_parser(
+        "site",
+        help="make a site directory (Zenoh users, access control, "
+        "TLS) for serve --site / worker --site",
+    )
     ssub = s.add_subparsers(dest="site_command", required=True)
     i = ssub.add_parser("init", help="create a site directory")
     i.add_argument("dir", metavar="DIR", help="the site directory (must not exist or be empty)")
-    i.add_argument("--deployment", required=True,
-                   help="the deployment name: Zenoh keys ccert/<deployment>/")
-    i.add_argument("--host", action="append", metavar="HOST",
-                   help="the coordinator's name as the workers reach it (repeatable; in the "
-                   "certificate; the first is the workers' connect endpoint; default: this "
-                   "host's name)")
-    i.add_argument("--port", type=int, default=DEFAULT_PORT, metavar="N",
-                   help=f"the router's port (default {DEFAULT_PORT})")
-    i.add_argument("--bind", default="0.0.0.0", metavar="ADDR",
-                   help="the router's listen address (default 0.0.0.0)")
-    i.add_argument("--database-url", metavar="URL",
-                   help="written into ccert.json (else give serve --database-url)")
-    i.add_argument("--no-tls", action="store_true",
-                   help="plain TCP (authentication and access control stay on; the traffic "
-                   "is not encrypted)")
+    i.add_argument(
+        "--deployment", required=True, help="the deployment name: Zenoh keys ccert/<deployment>/"
+    )
+    i.add_argument(
+        "--host",
+        action="append",
+        metavar="HOST",
+        help="the coordinator's name as the workers reach it (repeatable; in the "
+        "certificate; the first is the workers' connect endpoint; default: this "
+        "host's name)",
+    )
+    i.add_argument(
+        "--port",
+        type=int,
+        default=DEFAULT_PORT,
+        metavar="N",
+        help=f"the router's port (default {DEFAULT_PORT})",
+    )
+    i.add_argument(
+        "--bind",
+        default="0.0.0.0",
+        metavar="ADDR",
+        help="the router's listen address (default 0.0.0.0)",
+    )
+    i.add_argument(
+        "--database-url",
+        metavar="URL",
+        help="written into ccert.json (else give serve --database-url)",
+    )
+    i.add_argument(
+        "--no-tls",
+        action="store_true",
+        help="plain TCP (authentication and access control stay on; the traffic is not encrypted)",
+    )
     i.add_argument("--json", action="store_true")
     i.set_defaults(func=cmd_site_init, human=_print_init)
 
@@ -193,17 +215,56 @@ def openssl_commands(tls_dir: Path, hosts: Sequence[str]) -> list[list[str]]:
     names = [f"IP:{h}" if _is_ip(h) else f"DNS:{h}" for h in hosts]
     if "IP:127.0.0.1" not in names:
         names.append("IP:127.0.0.1")  # the local workers of `serve --site --workers N`
-    ext = f"subjectAltName={','.join(names)}\nbasicConstraints=CA:FALSE\n" \
-          "extendedKeyUsage=serverAuth\n"
+    ext = (
+        f"subjectAltName={','.join(names)}\nbasicConstraints=CA:FALSE\n"
+        "extendedKeyUsage=serverAuth\n"
+    )
     ec = ["-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1", "-nodes"]
     return [
-        ["openssl", "req", "-x509", *ec, "-days", "3650", "-subj", "/CN=ccert site CA",
-         "-keyout", "ca.key", "-out", "ca.pem"],
-        ["openssl", "req", *ec, "-subj", f"/CN={hosts[0]}", "-keyout", "router.key",
-         "-out", "router.csr"],
+        [
+            "openssl",
+            "req",
+            "-x509",
+            *ec,
+            "-days",
+            "3650",
+            "-subj",
+            "/CN=ccert site CA",
+            "-keyout",
+            "ca.key",
+            "-out",
+            "ca.pem",
+        ],
+        [
+            "openssl",
+            "req",
+            *ec,
+            "-subj",
+            f"/CN={hosts[0]}",
+            "-keyout",
+            "router.key",
+            "-out",
+            "router.csr",
+        ],
         ["sh", "-c", f"printf {shlex.quote(ext)} > ext.cnf"],
-        ["openssl", "x509", "-req", "-in", "router.csr", "-CA", "ca.pem", "-CAkey", "ca.key",
-         "-CAcreateserial", "-days", "825", "-extfile", "ext.cnf", "-out", "router.pem"],
+        [
+            "openssl",
+            "x509",
+            "-req",
+            "-in",
+            "router.csr",
+            "-CA",
+            "ca.pem",
+            "-CAkey",
+            "ca.key",
+            "-CAcreateserial",
+            "-days",
+            "825",
+            "-extfile",
+            "ext.cnf",
+            "-out",
+            "router.pem",
+        ],
         ["chmod", "600", "ca.key", "router.key"],
     ]
 
@@ -237,8 +298,10 @@ def cmd_site_init(args: argparse.Namespace) -> dict[str, Any]:
             raise SchemaError(f"--host: {h!r} is not a host name or address")
     site = Path(args.dir).absolute()
     if site.exists() and (not site.is_dir() or any(site.iterdir())):
-        raise SchemaError(f"{site}: exists and is not an empty directory (a site is made "
-                          "once; remove it or choose another)")
+        raise SchemaError(
+            f"{site}: exists and is not an empty directory (a site is made "
+            "once; remove it or choose another)"
+        )
     try:
         site.mkdir(parents=True, exist_ok=True)
         os.chmod(site, 0o700)
@@ -272,33 +335,64 @@ def _init(site: Path, args: argparse.Namespace, hosts: list[str]) -> dict[str, A
     j = json.dumps
     worker_keys = j([f"ccert/{dep}/{k}" for k in ("claim", "result", "heartbeat")])
     router = site / ROUTER_FILE
-    router.write_text(_ROUTER_TEMPLATE.format(
-        deployment=dep, site=site, router=router,
-        listen=j([_endpoint(proto, args.bind, args.port)]), users=j(str(users)),
-        worker_keys=worker_keys,
-        tls=_ROUTER_TLS.format(hosts=", ".join(hosts), cert=j(str(tls_dir / "router.pem")),
-                               key=j(str(tls_dir / "router.key"))) if tls else ""))
+    router.write_text(
+        _ROUTER_TEMPLATE.format(
+            deployment=dep,
+            site=site,
+            router=router,
+            listen=j([_endpoint(proto, args.bind, args.port)]),
+            users=j(str(users)),
+            worker_keys=worker_keys,
+            tls=_ROUTER_TLS.format(
+                hosts=", ".join(hosts),
+                cert=j(str(tls_dir / "router.pem")),
+                key=j(str(tls_dir / "router.key")),
+            )
+            if tls
+            else "",
+        )
+    )
     os.chmod(router, 0o644)
     worker = site / WORKER_FILE
-    worker_tls = (f"      tls: {{ root_ca_certificate: {j(str(tls_dir / 'ca.pem'))} }},\n"
-                  if tls else "")
-    _write_secret(worker, _WORKER_TEMPLATE.format(
-        deployment=dep, site=site, worker=worker, ca_note=" and tls/ca.pem" if tls else "",
-        connect=j([_endpoint(proto, hosts[0], args.port)]), tls=worker_tls,
-        password=j(passwords["worker"])))
-    settings: dict[str, Any] = {"deployment": dep, "zenoh_config": str(router),
-                                "worker_zenoh_config": str(worker), "workers": 0,
-                                "data_dir": str(site / "data")}
+    worker_tls = (
+        f"      tls: {{ root_ca_certificate: {j(str(tls_dir / 'ca.pem'))} }},\n" if tls else ""
+    )
+    _write_secret(
+        worker,
+        _WORKER_TEMPLATE.format(
+            deployment=dep,
+            site=site,
+            worker=worker,
+            ca_note=" and tls/ca.pem" if tls else "",
+            connect=j([_endpoint(proto, hosts[0], args.port)]),
+            tls=worker_tls,
+            password=j(passwords["worker"]),
+        ),
+    )
+    settings: dict[str, Any] = {
+        "deployment": dep,
+        "zenoh_config": str(router),
+        "worker_zenoh_config": str(worker),
+        "workers": 0,
+        "data_dir": str(site / "data"),
+    }
     if args.database_url:
         settings["database_url"] = args.database_url
     settings_file = site / SITE_SETTINGS
     _write_secret(settings_file, json.dumps(settings, indent=2) + "\n")
     out: dict[str, Any] = {
-        "site": str(site), "deployment": dep, "settings": str(settings_file),
-        "router_config": str(router), "users_file": str(users),
-        "worker_config": str(worker), "tls": tls, "tls_dir": str(tls_dir) if tls else None,
-        "certificates_made": made_certs, "database_url_set": bool(args.database_url),
-        "worker_endpoint": _endpoint(proto, hosts[0], args.port)}
+        "site": str(site),
+        "deployment": dep,
+        "settings": str(settings_file),
+        "router_config": str(router),
+        "users_file": str(users),
+        "worker_config": str(worker),
+        "tls": tls,
+        "tls_dir": str(tls_dir) if tls else None,
+        "certificates_made": made_certs,
+        "database_url_set": bool(args.database_url),
+        "worker_endpoint": _endpoint(proto, hosts[0], args.port),
+    }
     if tls and not made_certs:
         out["openssl_commands"] = [shlex.join(c) for c in commands]
     return out
@@ -307,23 +401,30 @@ def _init(site: Path, args: argparse.Namespace, hosts: list[str]) -> dict[str, A
 def _print_init(out: dict[str, Any]) -> None:
     site = out["site"]
     print(f"site {out['deployment']!r} in {site}:")
-    for label, key in (("settings", "settings"), ("router config", "router_config"),
-                       ("users (coordinator, worker; 0600)", "users_file"),
-                       ("worker config (0600)", "worker_config")):
+    for label, key in (
+        ("settings", "settings"),
+        ("router config", "router_config"),
+        ("users (coordinator, worker; 0600)", "users_file"),
+        ("worker config (0600)", "worker_config"),
+    ):
         print(f"  {label}: {out[key]}")
     if not out["tls"]:
         print("  TLS: off (--no-tls): passwords are checked, the traffic is not encrypted")
     elif out["certificates_made"]:
-        print(f"  TLS: CA and router certificate in {out['tls_dir']} (copy ca.pem, never "
-              "ca.key, to the worker machines)")
+        print(
+            f"  TLS: CA and router certificate in {out['tls_dir']} (copy ca.pem, never "
+            "ca.key, to the worker machines)"
+        )
     else:
         print(f"  TLS: no openssl here; make the certificates in {out['tls_dir']} with:")
         for c in out["openssl_commands"]:
             print(f"      {c}")
     db = "" if out["database_url_set"] else " --database-url postgresql+psycopg://…"
     print(f"start the coordinator:  ccert serve --site {site}{db} --upgrade")
-    print(f"start a worker:         ccert worker --site {site}   (connects to "
-          f"{out['worker_endpoint']})")
+    print(
+        f"start a worker:         ccert worker --site {site}   (connects to "
+        f"{out['worker_endpoint']})"
+    )
 
 
 # --------------------------------------------------------------------------- checks
@@ -355,8 +456,7 @@ def read_users(path: Path, where: Path) -> dict[str, str]:
     return users
 
 
-def check_router(config_file: Path, deployment: str, listen: Sequence[str]
-                 ) -> dict[str, Any]:
+def check_router(config_file: Path, deployment: str, listen: Sequence[str]) -> dict[str, Any]:
     """Refuse (SchemaError, one line) a site router config that would run open: no readable
     users file, no access control with default deny, a ``worker`` user with rights outside
     ``ccert/<deployment>/``, multicast scouting on, or ``tls/`` endpoints (or TLS
@@ -372,37 +472,49 @@ def check_router(config_file: Path, deployment: str, listen: Sequence[str]
         return json.loads(cfg.get_json(key))
 
     if get("mode") != "router":
-        raise SchemaError(f"{config_file}: --site needs a router config (mode: \"router\")")
+        raise SchemaError(f'{config_file}: --site needs a router config (mode: "router")')
     if get("scouting/multicast/enabled") is not False:
-        raise SchemaError(f"{config_file}: multicast scouting must be off for --site "
-                          "(scouting: { multicast: { enabled: false } })")
-    users_file = _readable(get("transport/auth/usrpwd/dictionary_file"),
-                           "users file (transport/auth/usrpwd/dictionary_file)", config_file)
+        raise SchemaError(
+            f"{config_file}: multicast scouting must be off for --site "
+            "(scouting: { multicast: { enabled: false } })"
+        )
+    users_file = _readable(
+        get("transport/auth/usrpwd/dictionary_file"),
+        "users file (transport/auth/usrpwd/dictionary_file)",
+        config_file,
+    )
     users = read_users(users_file, config_file)
     loose = stat.S_IMODE(users_file.stat().st_mode) & 0o077
     acl = get("access_control") or {}
     if acl.get("enabled") is not True or acl.get("default_permission") != "deny":
-        raise SchemaError(f"{config_file}: --site needs access_control enabled with "
-                          "default_permission \"deny\"")
+        raise SchemaError(
+            f'{config_file}: --site needs access_control enabled with default_permission "deny"'
+        )
     prefix = f"ccert/{deployment}/"
     subjects = {s.get("id"): s for s in acl.get("subjects") or []}
     rules = {r.get("id"): r for r in acl.get("rules") or []}
     worker_rules = 0
     for pol in acl.get("policies") or []:
-        if not any("worker" in (subjects.get(s) or {}).get("usernames", [])
-                   for s in pol.get("subjects", [])):
+        if not any(
+            "worker" in (subjects.get(s) or {}).get("usernames", [])
+            for s in pol.get("subjects", [])
+        ):
             continue
         for rid in pol.get("rules", []):
             worker_rules += 1
             rule = rules.get(rid) or {}
             outside = [k for k in rule.get("key_exprs", []) if not k.startswith(prefix)]
             if rule.get("permission") == "allow" and outside:
-                raise SchemaError(f"{config_file}: access-control rule {rid!r} gives the "
-                                  f"worker user {outside[0]!r}, outside {prefix} (the "
-                                  f"deployment {deployment!r})")
+                raise SchemaError(
+                    f"{config_file}: access-control rule {rid!r} gives the "
+                    f"worker user {outside[0]!r}, outside {prefix} (the "
+                    f"deployment {deployment!r})"
+                )
     if not worker_rules:
-        raise SchemaError(f"{config_file}: the access-control list has no rules for the "
-                          "worker user (its workers could do nothing)")
+        raise SchemaError(
+            f"{config_file}: the access-control list has no rules for the "
+            "worker user (its workers could do nothing)"
+        )
     if "worker" not in users:
         raise SchemaError(f"users file {users_file}: no worker user")
     tls_keys = ("listen_certificate", "listen_private_key", "root_ca_certificate")
@@ -411,15 +523,21 @@ def check_router(config_file: Path, deployment: str, listen: Sequence[str]
     certs = {k: tls_cfg.get(k) for k in tls_keys if tls_cfg.get(k)}
     if certs and len(tls_eps) != len(listen):
         plain = next(e for e in listen if not e.startswith("tls/"))
-        raise SchemaError(f"{config_file} configures TLS certificates but the router would "
-                          f"also listen on {plain} (use tls/ endpoints)")
+        raise SchemaError(
+            f"{config_file} configures TLS certificates but the router would "
+            f"also listen on {plain} (use tls/ endpoints)"
+        )
     if tls_eps:
         for k in tls_keys[:2]:
             _readable(tls_cfg.get(k), f"TLS {k} (transport/link/tls/{k})", config_file)
         if "root_ca_certificate" in certs:
             _readable(certs["root_ca_certificate"], "TLS root_ca_certificate", config_file)
-    return {"users_file": str(users_file), "users": sorted(users),
-            "users_file_loose": bool(loose), "tls": bool(tls_eps)}
+    return {
+        "users_file": str(users_file),
+        "users": sorted(users),
+        "users_file_loose": bool(loose),
+        "tls": bool(tls_eps),
+    }
 
 
 def site_settings(site: Path) -> dict[str, Any]:
@@ -427,12 +545,16 @@ def site_settings(site: Path) -> dict[str, Any]:
     from ccert.service.settings import Settings
 
     if not site.is_dir():
-        raise SchemaError(f"--site {site}: no such directory (make one with ccert site init "
-                          f"{site} --deployment NAME)")
+        raise SchemaError(
+            f"--site {site}: no such directory (make one with ccert site init "
+            f"{site} --deployment NAME)"
+        )
     f = site / SITE_SETTINGS
     if not f.is_file():
-        raise SchemaError(f"--site {site}: no {SITE_SETTINGS} (not a site directory; make one "
-                          f"with ccert site init)")
+        raise SchemaError(
+            f"--site {site}: no {SITE_SETTINGS} (not a site directory; make one "
+            f"with ccert site init)"
+        )
     try:
         values = Settings.read_file(f)
     except ValueError as exc:

@@ -28,14 +28,24 @@ def register(sub: Any) -> None:
     c.add_argument("--role", required=True, choices=ROLES)
     c.add_argument("--label", help="who or what it is for (kept in the audit log)")
     where = c.add_mutually_exclusive_group()
-    where.add_argument("--database-url", "--db", dest="db", metavar="URL",
-                       help="database URL (default: $CCERT_DATABASE_URL, else SQLite under "
-                       "the data dir)")
-    where.add_argument("--data-dir", metavar="DIR",
-                       help="data directory of the embedded SQLite database (default: "
-                       "$CCERT_DATA_DIR or ccert-data)")
-    c.add_argument("--json", action="store_true",
-                   help="print {id, role, label, token} instead of the token alone")
+    where.add_argument(
+        "--database-url",
+        "--db",
+        dest="db",
+        metavar="URL",
+        help="database URL (default: $CCERT_DATABASE_URL, else SQLite under the data dir)",
+    )
+    where.add_argument(
+        "--data-dir",
+        metavar="DIR",
+        help="data directory of the embedded SQLite database (default: "
+        "$CCERT_DATA_DIR or ccert-data)",
+    )
+    c.add_argument(
+        "--json",
+        action="store_true",
+        help="print {id, role, label, token} instead of the token alone",
+    )
     c.set_defaults(func=cmd_create, human=print_token)
 
 
@@ -71,8 +81,14 @@ def _store(engine: Any, role: str, label: str | None, actor: str) -> dict[str, A
         row = ApiToken(token_hash=hash_token(token), role=role, label=label)
         s.add(row)
         s.flush()
-        audit(s, actor=actor, action="token.create", entity="api_token", entity_id=row.id,
-              after={"role": role, "label": label})
+        audit(
+            s,
+            actor=actor,
+            action="token.create",
+            entity="api_token",
+            entity_id=row.id,
+            after={"role": role, "label": label},
+        )
         return {"id": row.id, "role": role, "label": label, "token": token}
 
 
@@ -93,10 +109,16 @@ def cmd_create(args: argparse.Namespace) -> dict[str, Any]:
     shown = engine.url.render_as_string(hide_password=True)
     try:
         path = engine.url.database
-        if engine.dialect.name == "sqlite" and path and path != ":memory:" \
-                and not Path(path).exists():  # connecting would create an empty file
-            raise SchemaError(f"no database at {path}: create it with `ccert db upgrade "
-                              f"--url {shown}` (or `ccert serve --upgrade`)")
+        if (
+            engine.dialect.name == "sqlite"
+            and path
+            and path != ":memory:"
+            and not Path(path).exists()
+        ):  # connecting would create an empty file
+            raise SchemaError(
+                f"no database at {path}: create it with `ccert db upgrade "
+                f"--url {shown}` (or `ccert serve --upgrade`)"
+            )
         try:
             ensure_migrated(engine)
             return _store(engine, args.role, args.label, _actor())

@@ -28,30 +28,57 @@ from ccert.schemas.io import SchemaError
 
 
 def register(sub: Any) -> None:
-    w = sub.add_parser("worker", help="a Zenoh worker: pull jobs from a coordinator, compute, "
-                       "return the results")
-    w.add_argument("--connect", action="append", metavar="ENDPOINT",
-                   help="the router, e.g. tcp/coordinator:7447 (repeatable; default: the "
-                   "endpoints of --config)")
-    w.add_argument("--config", metavar="FILE",
-                   help="Zenoh client config (JSON5), e.g. deploy/zenoh/worker.json5")
-    w.add_argument("--site", metavar="DIR",
-                   help="a site directory (ccert site init): its worker.json5 (the worker "
-                   "credential, the CA) and its deployment")
-    w.add_argument("--deployment", default=None,
-                   help="key prefix ccert/<deployment>/ (default: $CCERT_DEPLOYMENT or "
-                   "default)")
+    w = sub.add_parser(
+        "worker", help="a Zenoh worker: pull jobs from a coordinator, compute, return the results"
+    )
+    w.add_argument(
+        "--connect",
+        action="append",
+        metavar="ENDPOINT",
+        help="the router, e.g. tcp/coordinator:7447 (repeatable; default: the "
+        "endpoints of --config)",
+    )
+    w.add_argument(
+        "--config",
+        metavar="FILE",
+        help="Zenoh client config (JSON5), e.g. deploy/zenoh/worker.json5",
+    )
+    w.add_argument(
+        "--site",
+        metavar="DIR",
+        help="a site directory (ccert site init): its worker.json5 (the worker "
+        "credential, the CA) and its deployment",
+    )
+    w.add_argument(
+        "--deployment",
+        default=None,
+        help="key prefix ccert/<deployment>/ (default: $CCERT_DEPLOYMENT or default)",
+    )
     w.add_argument("--worker-id", default=None, help="unique id (default: <host>-<pid>)")
-    w.add_argument("--concurrency", type=int, default=1, metavar="N",
-                   help="jobs computed at once (default 1)")
+    w.add_argument(
+        "--concurrency", type=int, default=1, metavar="N", help="jobs computed at once (default 1)"
+    )
     w.add_argument("--kinds", default=None, help="comma-separated job kinds (default: all)")
-    w.add_argument("--grace", type=float, default=None, metavar="S",
-                   help="on SIGTERM, finish the current job within S seconds or release it "
-                   "(default 10)")
-    w.add_argument("--lease-ms", type=int, default=None,
-                   help="Zenoh link lease in ms (how soon a hung worker's token drops)")
-    w.add_argument("--idle-max", type=float, default=None, metavar="S",
-                   help="longest pause between claims when there is no job")
+    w.add_argument(
+        "--grace",
+        type=float,
+        default=None,
+        metavar="S",
+        help="on SIGTERM, finish the current job within S seconds or release it (default 10)",
+    )
+    w.add_argument(
+        "--lease-ms",
+        type=int,
+        default=None,
+        help="Zenoh link lease in ms (how soon a hung worker's token drops)",
+    )
+    w.add_argument(
+        "--idle-max",
+        type=float,
+        default=None,
+        metavar="S",
+        help="longest pause between claims when there is no job",
+    )
     w.add_argument("--once", action="store_true", help="exit after one job")
     w.add_argument("-v", "--verbose", action="store_true")
     w.add_argument("--json", action="store_true", help=argparse.SUPPRESS)
@@ -63,17 +90,24 @@ def worker_argv(args: argparse.Namespace) -> list[str]:
     if getattr(args, "site", None) is not None:
         _use_site(args)
     if not args.connect and not args.config:
-        raise SchemaError("give --connect tcp/HOST:PORT (or --config with connect endpoints, "
-                          "or --site DIR)")
+        raise SchemaError(
+            "give --connect tcp/HOST:PORT (or --config with connect endpoints, or --site DIR)"
+        )
     if not 1 <= args.concurrency <= 64:
         raise SchemaError(f"--concurrency: {args.concurrency} is not in 1..64")
     out: list[str] = []
     for ep in args.connect or []:
         out += ["--connect", ep]
-    options = (("--config", args.config), ("--deployment", args.deployment),
-               ("--worker-id", args.worker_id), ("--concurrency", args.concurrency),
-               ("--kinds", args.kinds), ("--grace", args.grace),
-               ("--lease-ms", args.lease_ms), ("--idle-max", args.idle_max))
+    options = (
+        ("--config", args.config),
+        ("--deployment", args.deployment),
+        ("--worker-id", args.worker_id),
+        ("--concurrency", args.concurrency),
+        ("--kinds", args.kinds),
+        ("--grace", args.grace),
+        ("--lease-ms", args.lease_ms),
+        ("--idle-max", args.idle_max),
+    )
     for flag, value in options:
         if value is not None:
             out += [flag, str(value)]
@@ -101,8 +135,9 @@ def _use_site(args: argparse.Namespace) -> None:
     site = Path(args.site).absolute()
     deployment = str(site_settings(site)["deployment"])
     if args.deployment is not None and args.deployment != deployment:
-        raise SchemaError(f"--deployment {args.deployment}: the site {site} is deployment "
-                          f"{deployment!r}")
+        raise SchemaError(
+            f"--deployment {args.deployment}: the site {site} is deployment {deployment!r}"
+        )
     cfg_file = site / WORKER_FILE
     try:
         cfg = zenoh.Config.from_file(str(cfg_file))

@@ -76,8 +76,7 @@ class CampaignStatus(_Reply):
     reject_level: float | None
     counts: StatusCounts
     jobs: dict[str, int] = Field(description="the campaign's jobs by status")
-    completed_by: dict[str, dict[str, int]] = Field(
-        description="done jobs by worker id and kind")
+    completed_by: dict[str, dict[str, int]] = Field(description="done jobs by worker id and kind")
     precompute: PrecomputeState | None
     controller_ids: list[str]
     band_edges: list[float | Literal["inf"]] | None
@@ -101,9 +100,11 @@ class NextTest(_Reply):
     index: int | None = None
     predicted_b: float | None = None
     test_design: dict[str, Any] | None = Field(
-        default=None, description="the recommended test length for the proposal (a "
+        default=None,
+        description="the recommended test length for the proposal (a "
         "prediction of the deterministic b⁻ from the campaign's priors: ccert excite --plan), "
-        "or why there is none")
+        "or why there is none",
+    )
     ranked: list[RankedCandidate] | None = None
 
 
@@ -168,8 +169,10 @@ class JobList(_Reply):
 
 class WorkerInfo(_Reply):
     id: str
-    status: str = Field(description="alive | revoked from the worker registry, or "
-                        "unregistered: a lease owner with no registry row (e.g. embedded)")
+    status: str = Field(
+        description="alive | revoked from the worker registry, or "
+        "unregistered: a lease owner with no registry row (e.g. embedded)"
+    )
     host: str | None
     protocol_version: str | None
     registered_at: datetime | None

@@ -66,15 +66,22 @@ class TFFamily(BaseModel):
                 return env[c] if isinstance(c, str) else float(c)
 
             cid = ",".join(f"{k}={env[k]:g}" for k in names)
-            system = TFSystem(type="tf", num=[ev(c) for c in self.num],
-                              den=[ev(c) for c in self.den], dt=self.dt, name=cid)
+            system = TFSystem(
+                type="tf",
+                num=[ev(c) for c in self.num],
+                den=[ev(c) for c in self.den],
+                dt=self.dt,
+                name=cid,
+            )
             out.append(ControllerEntry(id=cid, system=system))
         return out
 
     def parameters(self) -> list[dict[str, float]]:
         names = list(self.grid)
-        return [dict(zip(names, v, strict=True))
-                for v in itertools.product(*(self.grid[k] for k in names))]
+        return [
+            dict(zip(names, v, strict=True))
+            for v in itertools.product(*(self.grid[k] for k in names))
+        ]
 
 
 class GainVariation(BaseModel):
@@ -110,11 +117,14 @@ class PIFamily(BaseModel):
         return self
 
     def parameters(self) -> list[dict[str, float]]:
-        axes = [np.linspace(1 - v.span, 1 + v.span, v.points) if v.points > 1 else np.ones(1)
-                for v in self.vary]
+        axes = [
+            np.linspace(1 - v.span, 1 + v.span, v.points) if v.points > 1 else np.ones(1)
+            for v in self.vary
+        ]
         keys = [f"{v.gain}{v.entry[0] + 1}{v.entry[1] + 1}" for v in self.vary]
-        return [dict(zip(keys, (float(x) for x in f), strict=True))
-                for f in itertools.product(*axes)]
+        return [
+            dict(zip(keys, (float(x) for x in f), strict=True)) for f in itertools.product(*axes)
+        ]
 
     def expand(self) -> list[ControllerEntry]:
         out = []
@@ -125,8 +135,15 @@ class PIFamily(BaseModel):
                 (kp if v.gain == "kp" else ki)[v.entry] *= factor
             cid = ",".join(f"{k}x{f:.4g}" for k, f in params.items())
             # x' = e (p integrator states), u = K_I x + K_P e
-            system = SSSystem(type="ss", A=np.zeros((p, p)).tolist(), B=np.eye(p).tolist(),
-                              C=ki.tolist(), D=kp.tolist(), dt=None, name=cid)
+            system = SSSystem(
+                type="ss",
+                A=np.zeros((p, p)).tolist(),
+                B=np.eye(p).tolist(),
+                C=ki.tolist(),
+                D=kp.tolist(),
+                dt=None,
+                name=cid,
+            )
             if m != ki.shape[0]:
                 raise ValueError("kp and ki shapes differ")
             out.append(ControllerEntry(id=cid, system=system))
@@ -161,9 +178,11 @@ class Priors(BaseModel):
     u_max: float | None = Field(default=None, gt=0)
     noise_bound: float | None = Field(default=None, ge=0)
     noise_amplitude: float | None = Field(
-        default=None, ge=0, description="|v_i(t)| ≤ this on every measured channel")
+        default=None, ge=0, description="|v_i(t)| ≤ this on every measured channel"
+    )
     from_model_safety: float | None = Field(
-        default=None, ge=1, description="derive the priors from T(P̂, C) with this factor")
+        default=None, ge=1, description="derive the priors from T(P̂, C) with this factor"
+    )
 
     @model_validator(mode="after")
     def _one_noise(self) -> Priors:
@@ -180,8 +199,9 @@ class SampledFrom(BaseModel):
 
     dt: float = Field(gt=0, allow_inf_nan=False)
     method: Literal["zoh"] = "zoh"
-    loop: str = Field(default="T(P_d, C_d): plant and controllers ZOH-discretized at dt",
-                      max_length=500)
+    loop: str = Field(
+        default="T(P_d, C_d): plant and controllers ZOH-discretized at dt", max_length=500
+    )
 
 
 class Campaign(BaseModel):
@@ -245,8 +265,10 @@ class Campaign(BaseModel):
     def controller_entries(self) -> list[ControllerEntry]:
         if isinstance(self.controllers, TFFamily | PIFamily):
             return self.controllers.expand()
-        return [e if isinstance(e, ControllerEntry) else ControllerEntry(id=str(k), system=e)
-                for k, e in enumerate(self.controllers)]
+        return [
+            e if isinstance(e, ControllerEntry) else ControllerEntry(id=str(k), system=e)
+            for k, e in enumerate(self.controllers)
+        ]
 
     def controller_set(self) -> ControllerSet:
         """The expanded, validated controller list (ids unique, sizes and dt consistent)."""

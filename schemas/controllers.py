@@ -43,12 +43,16 @@ class ControllerSet(BaseModel):
             seen.add(e.id)
         sizes = {_size(e) for e in self.controllers}
         if len(sizes) > 1:
-            raise ValueError("controllers of different sizes in one set: "
-                             + ", ".join(f"{p}x{m}" for p, m in sorted(sizes)))
+            raise ValueError(
+                "controllers of different sizes in one set: "
+                + ", ".join(f"{p}x{m}" for p, m in sorted(sizes))
+            )
         dts = {e.system.dt for e in self.controllers}
         if len(dts) > 1:
-            raise ValueError("mixed dt in one controller set: "
-                             + ", ".join(sorted("null" if d is None else repr(d) for d in dts)))
+            raise ValueError(
+                "mixed dt in one controller set: "
+                + ", ".join(sorted("null" if d is None else repr(d) for d in dts))
+            )
         return self
 
 

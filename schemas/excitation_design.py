@@ -71,47 +71,89 @@ class ExcitationDesignModel(BaseModel):
 
     def to_design(self) -> ExcitationDesign:
         d = make_design(
-            method=self.method, dt=self.dt, n_period=self.n_period, periods=self.periods,
-            n_pre=self.n_pre, bins=[c.bins for c in self.channels],
+            method=self.method,
+            dt=self.dt,
+            n_period=self.n_period,
+            periods=self.periods,
+            n_pre=self.n_pre,
+            bins=[c.bins for c in self.channels],
             amplitude=[max(c.amplitudes) if c.amplitudes else 1.0 for c in self.channels],
-            null_bins=self.null_bins, channel_names=tuple(c.name for c in self.channels),
-            phases=[c.phases for c in self.channels])
+            null_bins=self.null_bins,
+            channel_names=tuple(c.name for c in self.channels),
+            phases=[c.phases for c in self.channels],
+        )
         Q = np.asarray(self.Q, dtype=float)
         s = np.linalg.svd(Q, compute_uv=False)
         if self.method == "zippered":
             # one experiment, every channel on its own bins: Q is the n×1 column of ones
             # (Regan §2.1), the channels are told apart by their bins, not by Q
             if Q.shape[1] != 1 or not np.all(Q == 1.0):
-                raise DesignError("a zippered design has one experiment: Q must be a column "
-                                  "of ones")
+                raise DesignError(
+                    "a zippered design has one experiment: Q must be a column of ones"
+                )
         elif s[-1] <= 1e-12 * s[0] or Q.shape[1] < Q.shape[0]:
             raise DesignError("Q is singular or has fewer experiments than inputs")
         return ExcitationDesign(
-            method=self.method, dt=self.dt, n_period=self.n_period, periods=self.periods,
-            n_pre=self.n_pre, channel_names=d.channel_names, bins=d.bins,
+            method=self.method,
+            dt=self.dt,
+            n_period=self.n_period,
+            periods=self.periods,
+            n_pre=self.n_pre,
+            channel_names=d.channel_names,
+            bins=d.bins,
             amplitudes=tuple(tuple(c.amplitudes) for c in self.channels),
-            phases=tuple(tuple(c.phases) for c in self.channels), Q=Q, q_kind=self.q_kind,
-            cond_Q=float(s[0] / s[-1]), null_bins=tuple(self.null_bins),
-            peak_factor=tuple(self.peak_factor), u_max=tuple(self.u_max))
+            phases=tuple(tuple(c.phases) for c in self.channels),
+            Q=Q,
+            q_kind=self.q_kind,
+            cond_Q=float(s[0] / s[-1]),
+            null_bins=tuple(self.null_bins),
+            peak_factor=tuple(self.peak_factor),
+            u_max=tuple(self.u_max),
+        )
 
 
-def design_to_model(d: ExcitationDesign, *, plant_outputs: int | None = None,
-                    controller_id: str | None = None) -> ExcitationDesignModel:
+def design_to_model(
+    d: ExcitationDesign, *, plant_outputs: int | None = None, controller_id: str | None = None
+) -> ExcitationDesignModel:
     return ExcitationDesignModel(
         method="zippered" if d.method == "zippered" else "standard",
-        dt=d.dt, n_period=d.n_period, periods=d.periods, n_pre=d.n_pre,
-        channels=[ChannelSpec(name=d.channel_names[j], bins=list(d.bins[j]),
-                              amplitudes=list(d.amplitudes[j]), phases=list(d.phases[j]))
-                  for j in range(d.n_inputs)],
-        Q=d.Q.tolist(), q_kind=d.q_kind, cond_Q=d.cond_Q, null_bins=list(d.null_bins),
-        peak_factor=list(d.peak_factor), u_max=list(d.u_max), plant_outputs=plant_outputs,
-        controller_id=controller_id)
+        dt=d.dt,
+        n_period=d.n_period,
+        periods=d.periods,
+        n_pre=d.n_pre,
+        channels=[
+            ChannelSpec(
+                name=d.channel_names[j],
+                bins=list(d.bins[j]),
+                amplitudes=list(d.amplitudes[j]),
+                phases=list(d.phases[j]),
+            )
+            for j in range(d.n_inputs)
+        ],
+        Q=d.Q.tolist(),
+        q_kind=d.q_kind,
+        cond_Q=d.cond_Q,
+        null_bins=list(d.null_bins),
+        peak_factor=list(d.peak_factor),
+        u_max=list(d.u_max),
+        plant_outputs=plant_outputs,
+        controller_id=controller_id,
+    )
 
 
 def design_summary(m: ExcitationDesignModel) -> dict[str, Any]:
     """A short description for humans and the CLI."""
-    return {"method": m.method, "dt": m.dt, "n_period": m.n_period, "periods": m.periods,
-            "n_pre": m.n_pre, "n_inputs": len(m.channels), "n_experiments": len(m.Q[0]),
-            "q_kind": m.q_kind, "cond_Q": m.cond_Q,
-            "n_bins": sum(len(c.bins) for c in m.channels), "null_bins": len(m.null_bins),
-            "peak_factor": max(m.peak_factor)}
+    return {
+        "method": m.method,
+        "dt": m.dt,
+        "n_period": m.n_period,
+        "periods": m.periods,
+        "n_pre": m.n_pre,
+        "n_inputs": len(m.channels),
+        "n_experiments": len(m.Q[0]),
+        "q_kind": m.q_kind,
+        "cond_Q": m.cond_Q,
+        "n_bins": sum(len(c.bins) for c in m.channels),
+        "null_bins": len(m.null_bins),
+        "peak_factor": max(m.peak_factor),
+    }

@@ -40,8 +40,11 @@ def schemas() -> dict[str, dict[str, Any]]:
     # an entry may also be a bare system (named by its "name" or position)
     system_ref = cs["$defs"]["ControllerEntry"]["properties"]["system"]
     cs["properties"]["controllers"]["items"] = {
-        "anyOf": [{"$ref": "#/$defs/ControllerEntry"},
-                  {k: v for k, v in system_ref.items() if k != "title"}]}
+        "anyOf": [
+            {"$ref": "#/$defs/ControllerEntry"},
+            {k: v for k, v in system_ref.items() if k != "title"},
+        ]
+    }
     cs["$schema"] = "https://json-schema.org/draft/2020-12/schema"
     cs["title"] = "ccert controller set (v1)"
     camp = Campaign.model_json_schema()
@@ -49,12 +52,17 @@ def schemas() -> dict[str, dict[str, Any]]:
     camp["title"] = "ccert campaign (campaign/1)"
     out = {"lti-system.v1.json": lti, "controller-set.v1.json": cs, "campaign.v1.json": camp}
     # wire messages between coordinator and workers, and the test-data formats
-    for name, model in (("claim-request", ClaimRequest), ("claim-reply", ClaimReply),
-                        ("result-submission", ResultSubmission), ("result-ack", ResultAck),
-                        ("heartbeat-request", HeartbeatRequest),
-                        ("heartbeat-reply", HeartbeatReply),
-                        ("test-record-meta", RecordMeta), ("test-upload", TestUpload),
-                        ("excitation-design", ExcitationDesignModel)):
+    for name, model in (
+        ("claim-request", ClaimRequest),
+        ("claim-reply", ClaimReply),
+        ("result-submission", ResultSubmission),
+        ("result-ack", ResultAck),
+        ("heartbeat-request", HeartbeatRequest),
+        ("heartbeat-reply", HeartbeatReply),
+        ("test-record-meta", RecordMeta),
+        ("test-upload", TestUpload),
+        ("excitation-design", ExcitationDesignModel),
+    ):
         doc = model.model_json_schema()
         doc["$schema"] = "https://json-schema.org/draft/2020-12/schema"
         out[f"{name}.v1.json"] = doc

@@ -43,14 +43,22 @@ def format_validation_error(err: ValidationError, source: str) -> str:
     msg = first["msg"]
     for prefix in ("Value error, ", "Assertion failed, "):
         if msg.startswith(prefix):
-            msg = msg[len(prefix):]
+            msg = msg[len(prefix) :]
     more = f" (and {len(errors) - 1} more)" if len(errors) > 1 else ""
     where = f"{source}: " if source else ""
     return f"{where}{loc + ': ' if loc else ''}{msg}{more}"
 
 
-_MODEL_NAMES = {"SSSystem", "TFSystem", "ControllerEntry", "TFFamily", "PIFamily",
-                "DiagonalScaling", "ss", "tf"}
+_MODEL_NAMES = {
+    "SSSystem",
+    "TFSystem",
+    "ControllerEntry",
+    "TFFamily",
+    "PIFamily",
+    "DiagonalScaling",
+    "ss",
+    "tf",
+}
 
 
 def _is_union_tag(x: object) -> bool:
@@ -89,8 +97,7 @@ def parse_system(data: Any, source: str = "") -> StateSpace:
     if not isinstance(data, dict):
         raise SchemaError(f"{source + ': ' if source else ''}a system must be a JSON object")
     if "type" not in data:
-        raise SchemaError(f"{source + ': ' if source else ''}type: missing "
-                          "(expected \"ss\" or \"tf\")")
+        raise SchemaError(f'{source + ": " if source else ""}type: missing (expected "ss" or "tf")')
     try:
         model = _system_adapter.validate_python(data)
     except ValidationError as err:
@@ -142,8 +149,10 @@ def _load_mat(p: Path) -> StateSpace:
     if ts is not None:
         tsv = float(np.asarray(ts, dtype=float).ravel()[0])
         if tsv == -1.0:
-            raise SchemaError(f"{p}: Ts: -1 (unspecified sample time) is not accepted; "
-                              "give the sample time in seconds")
+            raise SchemaError(
+                f"{p}: Ts: -1 (unspecified sample time) is not accepted; "
+                "give the sample time in seconds"
+            )
         data["dt"] = None if tsv == 0.0 else tsv
         if not math.isfinite(tsv):
             data["dt"] = tsv

@@ -28,8 +28,9 @@ class KCellOptions(BaseModel):
 
     box: list[tuple[float, float]] = Field(min_length=1, description="[lo, hi] per parameter")
     cell: float = Field(gt=0, description="side of the initial cells")
-    min_radius: float = Field(gt=0, description="cells with a smaller half-diagonal are "
-                              "excluded (Park: 0.03)")
+    min_radius: float = Field(
+        gt=0, description="cells with a smaller half-diagonal are excluded (Park: 0.03)"
+    )
     max_tests: int = Field(default=50, ge=1, le=10_000)
 
     @model_validator(mode="after")
@@ -55,11 +56,13 @@ class KCellCampaign(BaseModel):
         if not isinstance(fam, TFFamily):
             raise ValueError("campaign.controllers: the k-cell mode needs a tf family")
         if fam.dt is None:
-            raise ValueError("campaign.controllers.dt: the k-cell mode (Park §2.7) is for "
-                             "discrete-time families")
+            raise ValueError(
+                "campaign.controllers.dt: the k-cell mode (Park §2.7) is for discrete-time families"
+            )
         if len(self.kcell.box) != len(fam.grid):
-            raise ValueError(f"kcell.box: {len(self.kcell.box)} ranges for "
-                             f"{len(fam.grid)} parameters")
+            raise ValueError(
+                f"kcell.box: {len(self.kcell.box)} ranges for {len(fam.grid)} parameters"
+            )
         return self
 
     @property
@@ -78,8 +81,9 @@ def parse_kcell_campaign(data: Any, source: str = "") -> KCellCampaign:
     from .io import SchemaError, format_validation_error
 
     if not isinstance(data, dict):
-        raise SchemaError(f"{source + ': ' if source else ''}a k-cell campaign must be a "
-                          "JSON object")
+        raise SchemaError(
+            f"{source + ': ' if source else ''}a k-cell campaign must be a JSON object"
+        )
     try:
         kc = KCellCampaign.model_validate(data)
         kc.campaign.controller_set()

@@ -68,7 +68,8 @@ class _SystemBase(BaseModel):
     version: Literal[1] = 1
     name: str | None = None
     dt: float | None = Field(
-        default=None, description="null for continuous time, else the sample time in seconds")
+        default=None, description="null for continuous time, else the sample time in seconds"
+    )
 
     @field_validator("dt", mode="before")
     @classmethod
@@ -107,8 +108,9 @@ class SSSystem(_SystemBase):
         if n > MAX_STATES:
             raise ValueError(f"A has {n} states; at most {MAX_STATES} are supported")
         if p > MAX_CHANNELS or m > MAX_CHANNELS:
-            raise ValueError(f"D is {p}x{m}; at most {MAX_CHANNELS} outputs and inputs are "
-                             "supported")
+            raise ValueError(
+                f"D is {p}x{m}; at most {MAX_CHANNELS} outputs and inputs are supported"
+            )
         nB, mB = _shape(self.B)
         if n == 0 and nB == 0:
             pass
@@ -156,12 +158,12 @@ class TFSystem(_SystemBase):
         if not num:
             num = [0.0]
         if len(den) - 1 > MAX_STATES:
-            raise ValueError(f"den has degree {len(den) - 1}; at most {MAX_STATES} is "
-                             "supported")
+            raise ValueError(f"den has degree {len(den) - 1}; at most {MAX_STATES} is supported")
         if len(num) > len(den):
             raise ValueError(
                 f"improper transfer function: numerator degree {len(num) - 1} "
-                f"exceeds denominator degree {len(den) - 1}")
+                f"exceeds denominator degree {len(den) - 1}"
+            )
         return self
 
     def to_state_space(self) -> StateSpace:
@@ -170,14 +172,24 @@ class TFSystem(_SystemBase):
         num = _strip(self.num)
         den = _strip(self.den)
         if not num:  # the zero transfer function is the static gain 0
-            return StateSpace(np.zeros((0, 0)), np.zeros((0, 1)), np.zeros((1, 0)),
-                              np.zeros((1, 1)), self.dt, self.name)
+            return StateSpace(
+                np.zeros((0, 0)),
+                np.zeros((0, 1)),
+                np.zeros((1, 0)),
+                np.zeros((1, 1)),
+                self.dt,
+                self.name,
+            )
         A, B, C, D = tf2ss(num, den)
         n = A.shape[0]
         return StateSpace(
-            np.asarray(A, float).reshape(n, n), np.asarray(B, float).reshape(n, 1),
-            np.asarray(C, float).reshape(1, n), np.asarray(D, float).reshape(1, 1),
-            self.dt, self.name)
+            np.asarray(A, float).reshape(n, n),
+            np.asarray(B, float).reshape(n, 1),
+            np.asarray(C, float).reshape(1, n),
+            np.asarray(D, float).reshape(1, 1),
+            self.dt,
+            self.name,
+        )
 
 
 def _strip(c: list[float]) -> list[float]:
@@ -193,5 +205,11 @@ System = Annotated[SSSystem | TFSystem, Field(discriminator="type")]
 def from_state_space(G: StateSpace, name: str | None = None) -> SSSystem:
     """The wire form of a StateSpace."""
     return SSSystem(
-        type="ss", A=G.A.tolist(), B=G.B.tolist(), C=G.C.tolist(), D=G.D.tolist(),
-        dt=G.dt, name=name if name is not None else G.name)
+        type="ss",
+        A=G.A.tolist(),
+        B=G.B.tolist(),
+        C=G.C.tolist(),
+        D=G.D.tolist(),
+        dt=G.dt,
+        name=name if name is not None else G.name,
+    )

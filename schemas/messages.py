@@ -53,27 +53,47 @@ _CHUNK_RE = re.compile(rf"^{_CHUNK}$")
 
 WorkerId = Annotated[str, Field(pattern=rf"^{_CHUNK}$")]
 FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
-Diagonal = Annotated[list[Annotated[float, Field(gt=0, allow_inf_nan=False)]],
-                     Field(min_length=1)]
+Diagonal = Annotated[list[Annotated[float, Field(gt=0, allow_inf_nan=False)]], Field(min_length=1)]
 
-JobKind = Literal["margin", "nugap", "gap_chunk", "sleep", "campaign.precompute",
-                  "campaign.exact_gap", "campaign.kappa_bands", "campaign.estimate",
-                  "campaign.margins", "campaign.gap_chunk"]
-JOB_KINDS: tuple[JobKind, ...] = ("margin", "nugap", "gap_chunk", "sleep",
-                                  "campaign.precompute", "campaign.exact_gap",
-                                  "campaign.kappa_bands", "campaign.estimate",
-                                  "campaign.margins", "campaign.gap_chunk")
-CAMPAIGN_JOB_KINDS: tuple[JobKind, ...] = ("campaign.precompute", "campaign.exact_gap",
-                                           "campaign.kappa_bands", "campaign.estimate",
-                                           "campaign.margins", "campaign.gap_chunk")
+JobKind = Literal[
+    "margin",
+    "nugap",
+    "gap_chunk",
+    "sleep",
+    "campaign.precompute",
+    "campaign.exact_gap",
+    "campaign.kappa_bands",
+    "campaign.estimate",
+    "campaign.margins",
+    "campaign.gap_chunk",
+]
+JOB_KINDS: tuple[JobKind, ...] = (
+    "margin",
+    "nugap",
+    "gap_chunk",
+    "sleep",
+    "campaign.precompute",
+    "campaign.exact_gap",
+    "campaign.kappa_bands",
+    "campaign.estimate",
+    "campaign.margins",
+    "campaign.gap_chunk",
+)
+CAMPAIGN_JOB_KINDS: tuple[JobKind, ...] = (
+    "campaign.precompute",
+    "campaign.exact_gap",
+    "campaign.kappa_bands",
+    "campaign.estimate",
+    "campaign.margins",
+    "campaign.gap_chunk",
+)
 
 # a band edge: a finite frequency, or "inf" (the last edge of a continuous-time partition)
 BandEdge = Literal["inf"] | Annotated[float, Field(ge=0, allow_inf_nan=False)]
 # an lti/1 system document exactly as the coordinator stores it (validated when it is run)
 SystemDoc = dict[str, Any]
 
-ErrorCode = Literal["malformed", "protocol", "invalid", "unknown-worker", "not-found",
-                    "internal"]
+ErrorCode = Literal["malformed", "protocol", "invalid", "unknown-worker", "not-found", "internal"]
 
 
 class _Model(BaseModel):
@@ -133,8 +153,7 @@ class GapChunkJob(_Model):
         n = len(self.controllers)
         for k, (i, j) in enumerate(self.pairs):
             if not (0 <= i < n and 0 <= j < n):
-                raise ValueError(f"pairs[{k}] = ({i}, {j}) is out of range for "
-                                 f"{n} controllers")
+                raise ValueError(f"pairs[{k}] = ({i}, {j}) is out of range for {n} controllers")
         return self
 
 
@@ -197,11 +216,15 @@ class TableChunkJob(_Model):
     @model_validator(mode="after")
     def _ranges(self) -> TableChunkJob:
         if not self.row_start < self.row_stop <= self.n:
-            raise ValueError(f"rows [{self.row_start}, {self.row_stop}) are not a non-empty "
-                             f"range of the {self.n} rows")
+            raise ValueError(
+                f"rows [{self.row_start}, {self.row_stop}) are not a non-empty "
+                f"range of the {self.n} rows"
+            )
         if len(self.controllers) != self.n - self.row_start:
-            raise ValueError(f"{len(self.controllers)} controllers, the columns "
-                             f"[{self.row_start}, {self.n}) need {self.n - self.row_start}")
+            raise ValueError(
+                f"{len(self.controllers)} controllers, the columns "
+                f"[{self.row_start}, {self.n}) need {self.n - self.row_start}"
+            )
         return self
 
 
@@ -257,12 +280,21 @@ class EstimateJob(_Model):
     dt: float = Field(gt=0, allow_inf_nan=False)
 
 
-CampaignJob = (PrecomputeJob | ExactGapJob | KappaBandsJob | EstimateJob | MarginsJob
-               | TableChunkJob)
+CampaignJob = PrecomputeJob | ExactGapJob | KappaBandsJob | EstimateJob | MarginsJob | TableChunkJob
 
-JobPayload = Annotated[MarginJob | NugapJob | GapChunkJob | SleepJob | PrecomputeJob
-                       | ExactGapJob | KappaBandsJob | EstimateJob | MarginsJob
-                       | TableChunkJob, Field(discriminator="kind")]
+JobPayload = Annotated[
+    MarginJob
+    | NugapJob
+    | GapChunkJob
+    | SleepJob
+    | PrecomputeJob
+    | ExactGapJob
+    | KappaBandsJob
+    | EstimateJob
+    | MarginsJob
+    | TableChunkJob,
+    Field(discriminator="kind"),
+]
 
 
 # --------------------------------------------------------------------------- results
@@ -300,7 +332,8 @@ class GapEntry(_Model):
     j: int
     nugap: FiniteFloat
     nugap_upper: FiniteFloat | None = Field(
-        description="a guaranteed upper bound on δν, or null if the value is a grid lower bound")
+        description="a guaranteed upper bound on δν, or null if the value is a grid lower bound"
+    )
     exact: bool
     wnc: Literal["holds", "fails", "indeterminate"]
 
@@ -369,18 +402,30 @@ class PrecomputeOutcome(_Model):
         table = (self.nugap, self.exact, self.b_model, self.margins)
         layout = (self.chunks, self.margin_blocks, self.omega, self.n_controllers)
         if all(x is None for x in layout):
-            if self.nugap is None or self.exact is None or self.b_model is None \
-                    or self.margins is None:
-                raise ValueError("nugap, exact, b_model and margins are required without a "
-                                 "chunk layout")
+            if (
+                self.nugap is None
+                or self.exact is None
+                or self.b_model is None
+                or self.margins is None
+            ):
+                raise ValueError(
+                    "nugap, exact, b_model and margins are required without a chunk layout"
+                )
             n = len(self.b_model)
-            if len(self.margins) != n or len(self.nugap) != n or len(self.exact) != n or any(
-                    len(r) != n for r in self.nugap) or any(len(r) != n for r in self.exact):
+            if (
+                len(self.margins) != n
+                or len(self.nugap) != n
+                or len(self.exact) != n
+                or any(len(r) != n for r in self.nugap)
+                or any(len(r) != n for r in self.exact)
+            ):
                 raise ValueError(f"nugap, exact and margins must match {n} controllers")
             return self
         if any(x is None for x in layout) or any(x is not None for x in table):
-            raise ValueError("a chunk layout needs chunks, margin_blocks, omega and "
-                             "n_controllers, and no table fields")
+            raise ValueError(
+                "a chunk layout needs chunks, margin_blocks, omega and "
+                "n_controllers, and no table fields"
+            )
         assert self.chunks is not None and self.margin_blocks is not None
         assert self.n_controllers is not None and self.omega is not None
         _covers(self.chunks, self.n_controllers, "chunks")
@@ -446,18 +491,30 @@ class TableChunkOutcome(_Model):
         return v, e.astype(bool).reshape(h, w)
 
     @classmethod
-    def pack(cls, *, row_start: int, col_start: int, values: NDArray[np.float64],
-             exact: NDArray[np.bool_], lemma_pairs: int = 0,
-             counted_pairs: int = 0) -> TableChunkOutcome:
+    def pack(
+        cls,
+        *,
+        row_start: int,
+        col_start: int,
+        values: NDArray[np.float64],
+        exact: NDArray[np.bool_],
+        lemma_pairs: int = 0,
+        counted_pairs: int = 0,
+    ) -> TableChunkOutcome:
         v = np.ascontiguousarray(values, dtype="<f8")
         e = np.asarray(exact, dtype=bool)
         if v.ndim != 2 or v.shape != e.shape:
             raise ValueError("values and exact must be 2-D arrays of the same shape")
-        return cls(row_start=row_start, row_stop=row_start + v.shape[0], col_start=col_start,
-                   col_stop=col_start + v.shape[1],
-                   values=base64.b64encode(v.tobytes(order="C")).decode(),
-                   exact=base64.b64encode(np.packbits(e.ravel()).tobytes()).decode(),
-                   lemma_pairs=lemma_pairs, counted_pairs=counted_pairs)
+        return cls(
+            row_start=row_start,
+            row_stop=row_start + v.shape[0],
+            col_start=col_start,
+            col_stop=col_start + v.shape[1],
+            values=base64.b64encode(v.tobytes(order="C")).decode(),
+            exact=base64.b64encode(np.packbits(e.ravel()).tobytes()).decode(),
+            lemma_pairs=lemma_pairs,
+            counted_pairs=counted_pairs,
+        )
 
     @model_validator(mode="after")
     def _decodes(self) -> TableChunkOutcome:
@@ -510,8 +567,7 @@ class EstimateOutcome(_Model):
     point_upper: list[Unit]
     plant_frf_re: list[list[list[FiniteFloat]]] | None = None
     plant_frf_im: list[list[list[FiniteFloat]]] | None = None
-    status: Literal["ok", "estimation_failed", "withdrawn", "saturated", "leakage",
-                    "no_priors"]
+    status: Literal["ok", "estimation_failed", "withdrawn", "saturated", "leakage", "no_priors"]
     reason: str | None = None
     warnings: list[str] = Field(default_factory=list)
     growth_ratio: FiniteFloat | None = None
@@ -522,10 +578,13 @@ class EstimateOutcome(_Model):
     n_bins: int | None = None
     priors_used: dict[str, Any] | None = None
     interpolation: Interpolation | None = Field(
-        default=None, description="the between-bin bound that gave b_lower")
+        default=None, description="the between-bin bound that gave b_lower"
+    )
     band_interpolation: list[Interpolation] = Field(
-        default_factory=list, description="the between-bin bound that gave each band_lower "
-        "(periodic interpolation, Park's Lipschitz cones, or the envelope cap M̃/(1−ρ̃))")
+        default_factory=list,
+        description="the between-bin bound that gave each band_lower "
+        "(periodic interpolation, Park's Lipschitz cones, or the envelope cap M̃/(1−ρ̃))",
+    )
 
     @model_validator(mode="after")
     def _ordered(self) -> EstimateOutcome:
@@ -536,13 +595,28 @@ class EstimateOutcome(_Model):
         return self
 
 
-CampaignOutcome = (PrecomputeOutcome | ExactGapOutcome | KappaBandsOutcome | EstimateOutcome
-                   | MarginsOutcome | TableChunkOutcome)
+CampaignOutcome = (
+    PrecomputeOutcome
+    | ExactGapOutcome
+    | KappaBandsOutcome
+    | EstimateOutcome
+    | MarginsOutcome
+    | TableChunkOutcome
+)
 
-JobResult = Annotated[MarginOutcome | NugapOutcome | GapChunkOutcome | SleepOutcome
-                      | PrecomputeOutcome | ExactGapOutcome | KappaBandsOutcome
-                      | EstimateOutcome | MarginsOutcome | TableChunkOutcome,
-                      Field(discriminator="kind")]
+JobResult = Annotated[
+    MarginOutcome
+    | NugapOutcome
+    | GapChunkOutcome
+    | SleepOutcome
+    | PrecomputeOutcome
+    | ExactGapOutcome
+    | KappaBandsOutcome
+    | EstimateOutcome
+    | MarginsOutcome
+    | TableChunkOutcome,
+    Field(discriminator="kind"),
+]
 
 
 # --------------------------------------------------------------------------- exchanges
@@ -554,9 +628,12 @@ class JobAssignment(_Model):
     attempt: int
     lease_expires_at: datetime
     lease_seconds: float | None = Field(
-        default=None, gt=0, allow_inf_nan=False,
+        default=None,
+        gt=0,
+        allow_inf_nan=False,
         description="the lease length; heartbeat every lease_seconds / 3 (null: derive it "
-                    "from lease_expires_at)")
+        "from lease_expires_at)",
+    )
     payload: JobPayload
 
 
@@ -700,7 +777,8 @@ def decode(data: bytes | None, cls: type[M]) -> M:
             "protocol",
             f"protocol version mismatch: this side speaks ccert wire protocol "
             f"{PROTOCOL_VERSION}, the message has {version!r}; run the same ccert version on "
-            "the coordinator and the workers")
+            "the coordinator and the workers",
+        )
     try:
         return cls.model_validate(obj)
     except ValidationError as err:
@@ -753,5 +831,5 @@ class Keys:
         head = f"{self.prefix}/workers/"
         if not key.startswith(head):
             return None
-        rest = key[len(head):]
+        rest = key[len(head) :]
         return rest if _CHUNK_RE.match(rest) else None

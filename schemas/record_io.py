@@ -37,14 +37,12 @@ class TestRecord:
         return np.asarray(np.concatenate([self.y, self.u], axis=2), dtype=float)
 
 
-def make_record(meta: RecordMeta, injected: FloatArray, y: FloatArray, u: FloatArray
-                ) -> TestRecord:
+def make_record(meta: RecordMeta, injected: FloatArray, y: FloatArray, u: FloatArray) -> TestRecord:
     try:
         validate_arrays(meta, injected, y, u)
     except RecordError as exc:
         raise SchemaError(str(exc)) from None
-    return TestRecord(meta, np.asarray(injected, float), np.asarray(y, float),
-                      np.asarray(u, float))
+    return TestRecord(meta, np.asarray(injected, float), np.asarray(y, float), np.asarray(u, float))
 
 
 def _atomic_write(path: Path, write: object) -> None:
@@ -67,8 +65,14 @@ def save_record(rec: TestRecord, path: str | Path) -> None:
 
     def w(tmp: str) -> None:
         with open(tmp, "wb") as f:
-            np.savez(f, injected=rec.injected, y=rec.y, u=rec.u, time=t,
-                     meta=np.array(rec.meta.model_dump_json()))
+            np.savez(
+                f,
+                injected=rec.injected,
+                y=rec.y,
+                u=rec.u,
+                time=t,
+                meta=np.array(rec.meta.model_dump_json()),
+            )
 
     _atomic_write(Path(path), w)
 
@@ -107,16 +111,22 @@ def save_record_csv(rec: TestRecord, path: str | Path) -> None:
     for e in range(q):
         rows.append(np.column_stack([np.full(L, e), t, rec.injected[e], rec.y[e], rec.u[e]]))
     data = np.vstack(rows)
-    names = ["experiment", "time", *rec.meta.injected_names, *rec.meta.output_names,
-             *rec.meta.input_names]
+    names = [
+        "experiment",
+        "time",
+        *rec.meta.injected_names,
+        *rec.meta.output_names,
+        *rec.meta.input_names,
+    ]
 
     def w(tmp: str) -> None:
-        np.savetxt(tmp, data, delimiter=",", header=",".join(names), comments="",
-                   fmt="%.17g")
+        np.savetxt(tmp, data, delimiter=",", header=",".join(names), comments="", fmt="%.17g")
 
     _atomic_write(p, w)
-    _atomic_write(p.with_suffix(p.suffix + ".json"),
-                  lambda tmp: Path(tmp).write_text(rec.meta.model_dump_json(indent=1)))
+    _atomic_write(
+        p.with_suffix(p.suffix + ".json"),
+        lambda tmp: Path(tmp).write_text(rec.meta.model_dump_json(indent=1)),
+    )
 
 
 def load_record_csv(path: str | Path) -> TestRecord:
@@ -138,9 +148,9 @@ def load_record_csv(path: str | Path) -> TestRecord:
     if len({b.shape[0] for b in blocks}) != 1:
         raise SchemaError(f"{p}: experiments have different lengths")
     arr = np.stack(blocks)
-    w = arr[:, :, 2:2 + p_ + m_]
-    y = arr[:, :, 2 + p_ + m_:2 + 2 * p_ + m_]
-    u = arr[:, :, 2 + 2 * p_ + m_:]
+    w = arr[:, :, 2 : 2 + p_ + m_]
+    y = arr[:, :, 2 + p_ + m_ : 2 + 2 * p_ + m_]
+    u = arr[:, :, 2 + 2 * p_ + m_ :]
     try:
         validate_arrays(meta, w, y, u, arr[0, :, 1])
     except RecordError as exc:
@@ -173,12 +183,23 @@ def save_design_timeseries(m: ExcitationDesignModel, path: str | Path) -> None:
     if p.suffix.lower() == ".csv":
         rows = [np.column_stack([np.full(t.size, e), t, s[e]]) for e in range(s.shape[0])]
         hdr = ",".join(["experiment", "time", *names])
-        _atomic_write(p, lambda tmp: np.savetxt(tmp, np.vstack(rows), delimiter=",",
-                                                header=hdr, comments="", fmt="%.17g"))
+        _atomic_write(
+            p,
+            lambda tmp: np.savetxt(
+                tmp, np.vstack(rows), delimiter=",", header=hdr, comments="", fmt="%.17g"
+            ),
+        )
     else:
+
         def w(tmp: str) -> None:
             with open(tmp, "wb") as f:
-                np.savez(f, time=t, signals=s, channel_names=np.array(names),
-                         dt=np.array(d.dt), design=np.array(json.dumps(m.model_dump())))
+                np.savez(
+                    f,
+                    time=t,
+                    signals=s,
+                    channel_names=np.array(names),
+                    dt=np.array(d.dt),
+                    design=np.array(json.dumps(m.model_dump())),
+                )
 
         _atomic_write(p, w)

@@ -28,8 +28,15 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 BoundKind = Literal["exact", "deterministic", "statistical"]
 Outcome = Literal["certified", "rejected"]
 Status = Literal["certified", "rejected", "undecided"]
-MapCategory = Literal["untested", "certified", "tested_certified", "tested_rejected",
-                      "rejected", "tested_undecided", "model_unstable"]
+MapCategory = Literal[
+    "untested",
+    "certified",
+    "tested_certified",
+    "tested_rejected",
+    "rejected",
+    "tested_undecided",
+    "model_unstable",
+]
 Edge = float | Literal["inf"]
 
 REPORT_FORMAT: Literal["report-data/1"] = "report-data/1"
@@ -67,8 +74,9 @@ class BBound(_Model):
 class ControllerRow(_Model):
     index: int = Field(ge=0)
     id: str
-    state: str = Field(description="the coordinator's controller status (certified, "
-                       "rejected, tested, undecided)")
+    state: str = Field(
+        description="the coordinator's controller status (certified, rejected, tested, undecided)"
+    )
     outcome: Outcome | None = Field(description="the stored decision, if any")
     status: Status
     tested: bool
@@ -224,8 +232,7 @@ class ReportData(_Model):
         if self.counts.controllers != n or self.nugap.n != n:
             raise ValueError(f"counts/nugap disagree with the {n} controller rows")
         if self.parameters is not None and len(self.parameters.values) != n:
-            raise ValueError(f"parameters: {len(self.parameters.values)} rows for {n} "
-                             "controllers")
+            raise ValueError(f"parameters: {len(self.parameters.values)} rows for {n} controllers")
         for k, row in enumerate(self.controllers):
             if row.index != k:
                 raise ValueError(f"controllers[{k}]: index {row.index}, expected {k}")

@@ -51,11 +51,14 @@ class RecordMeta(BaseModel):
         if p == 0 or m == 0:
             raise ValueError("output_names and input_names must be non-empty")
         if len(self.injected_names) != p + m:
-            raise ValueError(f"injected_names: {len(self.injected_names)} names, T(P,C) has "
-                             f"{p + m} inputs [r; d]")
+            raise ValueError(
+                f"injected_names: {len(self.injected_names)} names, T(P,C) has "
+                f"{p + m} inputs [r; d]"
+            )
         if len(self.design.channels) != p + m:
-            raise ValueError(f"design has {len(self.design.channels)} channels, the record "
-                             f"needs {p + m}")
+            raise ValueError(
+                f"design has {len(self.design.channels)} channels, the record needs {p + m}"
+            )
         for nm, u in (("output_units", self.output_units), ("input_units", self.input_units)):
             want = p if nm == "output_units" else m
             if u is not None and len(u) != want:
@@ -67,8 +70,13 @@ class RecordError(ValueError):
     """A test record is refused; one line, names the field."""
 
 
-def validate_arrays(meta: RecordMeta, injected: FloatArray, y: FloatArray, u: FloatArray,
-                    time: FloatArray | None = None) -> None:
+def validate_arrays(
+    meta: RecordMeta,
+    injected: FloatArray,
+    y: FloatArray,
+    u: FloatArray,
+    time: FloatArray | None = None,
+) -> None:
     """Check the arrays against the metadata; raise RecordError on the first problem."""
     d = meta.design
     p, m = len(meta.output_names), len(meta.input_names)
@@ -76,8 +84,9 @@ def validate_arrays(meta: RecordMeta, injected: FloatArray, y: FloatArray, u: Fl
     L = d.n_period * d.periods
     for name, arr, ch in (("injected", injected, p + m), ("y", y, p), ("u", u, m)):
         if arr.ndim != 3:
-            raise RecordError(f"{name}: expected (experiments, samples, channels), got shape "
-                              f"{arr.shape}")
+            raise RecordError(
+                f"{name}: expected (experiments, samples, channels), got shape {arr.shape}"
+            )
         if arr.shape[0] != q:
             raise RecordError(f"{name}: {arr.shape[0]} experiments, the design has {q}")
         if arr.shape[2] != ch:
@@ -85,8 +94,10 @@ def validate_arrays(meta: RecordMeta, injected: FloatArray, y: FloatArray, u: Fl
         if arr.shape[1] < L:
             raise RecordError(f"{name}: {arr.shape[1]} samples, the design needs K·N = {L}")
         if arr.shape[1] != L:
-            raise RecordError(f"{name}: {arr.shape[1]} samples, expected exactly K·N = {L} "
-                              "(trim the pre-experiment)")
+            raise RecordError(
+                f"{name}: {arr.shape[1]} samples, expected exactly K·N = {L} "
+                "(trim the pre-experiment)"
+            )
         if not np.all(np.isfinite(arr)):
             raise RecordError(f"{name}: contains non-finite values")
     if time is not None:
@@ -105,5 +116,7 @@ def validate_arrays(meta: RecordMeta, injected: FloatArray, y: FloatArray, u: Fl
         ref = float(W[:, :, j].max())
         if ref == 0 or np.any(e < 1e-6 * ref):
             bad = c.bins[int(np.argmin(e))]
-            raise RecordError(f"injected channel {c.name}: excited bin {bad} has no energy in "
-                              "the data (wrong design or not the recorded signal)")
+            raise RecordError(
+                f"injected channel {c.name}: excited bin {bad} has no energy in "
+                "the data (wrong design or not the recorded signal)"
+            )

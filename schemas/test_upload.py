@@ -91,8 +91,10 @@ class RecordDoc(BaseModel):
         if isinstance(design, dict):
             n, k = design.get("n_period"), design.get("periods")
             if isinstance(n, int) and isinstance(k, int) and n * k > MAX_RECORD_VALUES:
-                raise ValueError(f"meta.design: K·N = {k}·{n} samples per experiment, at most "
-                                 f"{MAX_RECORD_VALUES} are accepted")
+                raise ValueError(
+                    f"meta.design: K·N = {k}·{n} samples per experiment, at most "
+                    f"{MAX_RECORD_VALUES} are accepted"
+                )
         return data
 
 
@@ -104,16 +106,22 @@ class UploadPriors(BaseModel):
     M: float | None = Field(default=None, gt=0, description="M̃ of σ̄(H(n)) ≤ M̃ρ̃ⁿ")
     rho: float | None = Field(default=None, gt=0, lt=1, description="ρ̃ of σ̄(H(n)) ≤ M̃ρ̃ⁿ")
     from_model_safety: float | None = Field(
-        default=None, ge=1, description="derive M̃, ρ̃ from the model loop T(P̂, C) with this "
-        "safety factor")
-    u_max: float | None = Field(default=None, gt=0,
-                                description="|s_j(t)| ≤ u_max during the experiment")
-    u_bar: float | None = Field(default=None, ge=0,
-                                description="|s_j(t)| ≤ ū before the pre-experiment")
-    noise_bound: float | None = Field(default=None, ge=0,
-                                      description="V̄ ≥ σ̄ of the noise DFT matrix")
+        default=None,
+        ge=1,
+        description="derive M̃, ρ̃ from the model loop T(P̂, C) with this safety factor",
+    )
+    u_max: float | None = Field(
+        default=None, gt=0, description="|s_j(t)| ≤ u_max during the experiment"
+    )
+    u_bar: float | None = Field(
+        default=None, ge=0, description="|s_j(t)| ≤ ū before the pre-experiment"
+    )
+    noise_bound: float | None = Field(
+        default=None, ge=0, description="V̄ ≥ σ̄ of the noise DFT matrix"
+    )
     noise_amplitude: float | None = Field(
-        default=None, ge=0, description="|v_i(t)| ≤ this on every measured channel")
+        default=None, ge=0, description="|v_i(t)| ≤ this on every measured channel"
+    )
 
     @model_validator(mode="after")
     def _consistent(self) -> UploadPriors:
@@ -133,16 +141,19 @@ class TestUpload(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
     format: Literal["test-upload/1"] = FORMAT
-    controller_id: str | None = Field(default=None, min_length=1, max_length=200,
-                                      description="default: record.meta.controller_id")
+    controller_id: str | None = Field(
+        default=None, min_length=1, max_length=200, description="default: record.meta.controller_id"
+    )
     record: RecordDoc
     priors: UploadPriors = Field(default_factory=UploadPriors)
 
     @model_validator(mode="after")
     def _controller(self) -> TestUpload:
         if self.controller_id is not None and self.controller_id != self.record.meta.controller_id:
-            raise ValueError(f"controller_id {self.controller_id!r} differs from "
-                             f"record.meta.controller_id {self.record.meta.controller_id!r}")
+            raise ValueError(
+                f"controller_id {self.controller_id!r} differs from "
+                f"record.meta.controller_id {self.record.meta.controller_id!r}"
+            )
         return self
 
     @property
@@ -181,8 +192,11 @@ def encode_array(x: FloatArray) -> EncodedArray:
     a = np.ascontiguousarray(np.asarray(x, dtype="<f8"))
     if a.ndim != 3:
         raise ValueError(f"expected a 3-D array, got shape {a.shape}")
-    return EncodedArray(encoding="f8le-base64", shape=(a.shape[0], a.shape[1], a.shape[2]),
-                        data=base64.b64encode(a.tobytes(order="C")).decode("ascii"))
+    return EncodedArray(
+        encoding="f8le-base64",
+        shape=(a.shape[0], a.shape[1], a.shape[2]),
+        data=base64.b64encode(a.tobytes(order="C")).decode("ascii"),
+    )
 
 
 def _size(a: ArrayIn) -> int:
@@ -199,17 +213,20 @@ def _decode(name: str, a: ArrayIn) -> FloatArray:
             raise RecordError(f"record.{name}: data is not valid base64") from None
         n = math.prod(a.shape)
         if len(raw) != 8 * n:
-            raise RecordError(f"record.{name}: {len(raw)} bytes of data, shape "
-                              f"{list(a.shape)} needs {8 * n}")
+            raise RecordError(
+                f"record.{name}: {len(raw)} bytes of data, shape {list(a.shape)} needs {8 * n}"
+            )
         return np.frombuffer(raw, dtype="<f8").reshape(a.shape).astype(np.float64)
     try:
         arr = np.asarray(a, dtype=np.float64)
     except ValueError:
-        raise RecordError(f"record.{name}: ragged nested lists (expected experiments × "
-                          "samples × channels)") from None
+        raise RecordError(
+            f"record.{name}: ragged nested lists (expected experiments × samples × channels)"
+        ) from None
     if arr.ndim != 3:
-        raise RecordError(f"record.{name}: expected (experiments, samples, channels), got "
-                          f"shape {arr.shape}")
+        raise RecordError(
+            f"record.{name}: expected (experiments, samples, channels), got shape {arr.shape}"
+        )
     return arr
 
 
@@ -217,8 +234,10 @@ def decode_record(doc: RecordDoc) -> TestRecord:
     """The validated record of a wire record; :class:`RecordError` names the field."""
     total = sum(_size(a) for a in (doc.injected, doc.y, doc.u))
     if total > MAX_RECORD_VALUES:
-        raise RecordError(f"record: {total} samples in injected, y and u, at most "
-                          f"{MAX_RECORD_VALUES} are accepted")
+        raise RecordError(
+            f"record: {total} samples in injected, y and u, at most "
+            f"{MAX_RECORD_VALUES} are accepted"
+        )
     arrs = {name: _decode(name, getattr(doc, name)) for name in ("injected", "y", "u")}
     try:
         validate_arrays(doc.meta, arrs["injected"], arrs["y"], arrs["u"])
@@ -229,19 +248,35 @@ def decode_record(doc: RecordDoc) -> TestRecord:
 
 def canonical_record(rec: TestRecord) -> RecordDoc:
     """The stored form: every array base64-encoded."""
-    return RecordDoc(meta=rec.meta, injected=encode_array(rec.injected),
-                     y=encode_array(rec.y), u=encode_array(rec.u))
+    return RecordDoc(
+        meta=rec.meta,
+        injected=encode_array(rec.injected),
+        y=encode_array(rec.y),
+        u=encode_array(rec.u),
+    )
 
 
 def record_bytes(doc: RecordDoc) -> bytes:
     """Canonical JSON bytes of a (canonical) record: what is hashed and stored."""
-    return json.dumps(doc.model_dump(mode="json"), sort_keys=True, separators=(",", ":"),
-                      ensure_ascii=False, allow_nan=False).encode()
+    return json.dumps(
+        doc.model_dump(mode="json"),
+        sort_keys=True,
+        separators=(",", ":"),
+        ensure_ascii=False,
+        allow_nan=False,
+    ).encode()
 
 
-def make_upload(meta: RecordMeta, injected: FloatArray, y: FloatArray, u: FloatArray,
-                priors: UploadPriors | dict[str, Any], *, controller_id: str | None = None,
-                lists: bool = False) -> dict[str, Any]:
+def make_upload(
+    meta: RecordMeta,
+    injected: FloatArray,
+    y: FloatArray,
+    u: FloatArray,
+    priors: UploadPriors | dict[str, Any],
+    *,
+    controller_id: str | None = None,
+    lists: bool = False,
+) -> dict[str, Any]:
     """The JSON body of an upload (arrays base64-encoded, or nested lists with ``lists``)."""
     pr = priors if isinstance(priors, UploadPriors) else UploadPriors.model_validate(priors)
 
@@ -251,9 +286,15 @@ def make_upload(meta: RecordMeta, injected: FloatArray, y: FloatArray, u: FloatA
         return encode_array(x).model_dump(mode="json")
 
     body: dict[str, Any] = {
-        "format": FORMAT, "record": {"meta": meta.model_dump(mode="json"),
-                                     "injected": arr(injected), "y": arr(y), "u": arr(u)},
-        "priors": pr.model_dump(mode="json", exclude_none=True)}
+        "format": FORMAT,
+        "record": {
+            "meta": meta.model_dump(mode="json"),
+            "injected": arr(injected),
+            "y": arr(y),
+            "u": arr(u),
+        },
+        "priors": pr.model_dump(mode="json", exclude_none=True),
+    }
     if controller_id is not None:
         body["controller_id"] = controller_id
     return body
@@ -266,8 +307,9 @@ class PriorsError(ValueError):
     """A prior is missing or inconsistent; one line, names the field."""
 
 
-def resolve_priors(upload: UploadPriors, campaign: CampaignPriors | None,
-                   rec: TestRecord) -> EstimatePriors:
+def resolve_priors(
+    upload: UploadPriors, campaign: CampaignPriors | None, rec: TestRecord
+) -> EstimatePriors:
     """The upload's priors, completed from the campaign's; :class:`PriorsError` if one is
     still missing (module docstring)."""
     c = campaign or CampaignPriors()
@@ -285,16 +327,20 @@ def resolve_priors(upload: UploadPriors, campaign: CampaignPriors | None,
     elif c.from_model_safety is not None:
         envelope, safety, src["envelope"] = "model", c.from_model_safety, "campaign"
     else:
-        raise PriorsError("priors.M: the envelope σ̄(H(n)) ≤ M̃ρ̃ⁿ of the tested loop is "
-                          "needed: give M and rho, or from_model_safety, in the upload or "
-                          "the campaign's priors")
+        raise PriorsError(
+            "priors.M: the envelope σ̄(H(n)) ≤ M̃ρ̃ⁿ of the tested loop is "
+            "needed: give M and rho, or from_model_safety, in the upload or "
+            "the campaign's priors"
+        )
     if upload.u_bar is not None:
         u_bar, src["u_bar"] = upload.u_bar, "upload"
     elif c.u_bar is not None:
         u_bar, src["u_bar"] = c.u_bar, "campaign"
     else:
-        raise PriorsError("priors.u_bar: needed: the bound on the injected amplitude before "
-                          "the pre-experiment (0 if the loop was at rest)")
+        raise PriorsError(
+            "priors.u_bar: needed: the bound on the injected amplitude before "
+            "the pre-experiment (0 if the loop was at rest)"
+        )
     if upload.u_max is not None:
         u_max, src["u_max"] = upload.u_max, "upload"
     elif c.u_max is not None:
@@ -307,18 +353,31 @@ def resolve_priors(upload: UploadPriors, campaign: CampaignPriors | None,
     if upload.noise_bound is not None:
         V, src["noise_bound"] = upload.noise_bound, "upload"
     elif upload.noise_amplitude is not None or c.noise_amplitude is not None:
-        amp = upload.noise_amplitude if upload.noise_amplitude is not None \
-            else c.noise_amplitude
+        amp = upload.noise_amplitude if upload.noise_amplitude is not None else c.noise_amplitude
         assert amp is not None
         channels = len(rec.meta.output_names) + len(rec.meta.input_names)
         V = noise_bound_from_amplitude(amp, d.n_period * d.periods, channels, len(d.Q[0]))
-        src["noise_bound"] = "upload noise_amplitude" if upload.noise_amplitude is not None \
+        src["noise_bound"] = (
+            "upload noise_amplitude"
+            if upload.noise_amplitude is not None
             else "campaign noise_amplitude"
+        )
     elif c.noise_bound is not None:
         V, src["noise_bound"] = c.noise_bound, "campaign"
     else:
-        raise PriorsError("priors.noise_bound: needed: V̄ ≥ σ̄ of the noise DFT matrix, or "
-                          "noise_amplitude v with |v(t)| ≤ v on every measured channel (a "
-                          "bound estimated from the data would only be statistical)")
-    return EstimatePriors(envelope=envelope, M=M, rho=rho, safety=safety, u_max=u_max,
-                          u_bar=u_bar, noise_bound=V, noise_amplitude=amp, sources=src)
+        raise PriorsError(
+            "priors.noise_bound: needed: V̄ ≥ σ̄ of the noise DFT matrix, or "
+            "noise_amplitude v with |v(t)| ≤ v on every measured channel (a "
+            "bound estimated from the data would only be statistical)"
+        )
+    return EstimatePriors(
+        envelope=envelope,
+        M=M,
+        rho=rho,
+        safety=safety,
+        u_max=u_max,
+        u_bar=u_bar,
+        noise_bound=V,
+        noise_amplitude=amp,
+        sources=src,
+    )

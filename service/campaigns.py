@@ -90,8 +90,14 @@ KIND_KAPPA_BANDS = "campaign.kappa_bands"
 KIND_ESTIMATE = "campaign.estimate"
 KIND_MARGINS = "campaign.margins"
 KIND_GAP_CHUNK = "campaign.gap_chunk"
-KINDS = (KIND_PRECOMPUTE, KIND_EXACT_GAP, KIND_KAPPA_BANDS, KIND_ESTIMATE, KIND_MARGINS,
-         KIND_GAP_CHUNK)
+KINDS = (
+    KIND_PRECOMPUTE,
+    KIND_EXACT_GAP,
+    KIND_KAPPA_BANDS,
+    KIND_ESTIMATE,
+    KIND_MARGINS,
+    KIND_GAP_CHUNK,
+)
 # the precomputation: the precompute job, then (for a table of more than one chunk) the
 # model-margin and gap-table chunk jobs its result enqueues; the campaign is ready once all
 # are stored and failed if one of them fails for good
@@ -116,6 +122,7 @@ ROLES = ("team", "worker", "admin")
 
 
 PREPARED_CACHE = 16  # campaigns whose prepared data (systems, gap table) stay in memory
+
 
 class ServiceError(Exception):
     """A refused request: ``status`` is the HTTP status, the message one line."""
@@ -161,24 +168,31 @@ class TestResultIn(BaseModel):
     __test__ = False
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
-    controller_id: str = Field(min_length=1, max_length=MAX_NAME,
-                               description="the controller's id in the campaign")
+    controller_id: str = Field(
+        min_length=1, max_length=MAX_NAME, description="the controller's id in the campaign"
+    )
     b_lower: float = Field(ge=0.0, le=1.0, description="b⁻ ≤ b(P, C)")
     b_upper: float = Field(ge=0.0, le=1.0, description="b(P, C) ≤ b⁺")
     kind: Literal["exact", "deterministic", "statistical"]
     stable: bool
     confidence: float | None = Field(default=None, gt=0.0, lt=1.0)
     band_lower: list[float] | None = Field(
-        default=None, description="β_k ≤ b(P,C)(ω) on band k of the campaign's band_edges")
+        default=None, description="β_k ≤ b(P,C)(ω) on band k of the campaign's band_edges"
+    )
     points: list[float] | None = Field(default=None, description="probe frequencies (rad/s)")
     point_upper: list[float] | None = Field(
-        default=None, description="b(P,C)(ω) ≤ point_upper[k] at points[k]")
+        default=None, description="b(P,C)(ω) ≤ point_upper[k] at points[k]"
+    )
     plant_frf: PlantFRF | None = Field(
-        default=None, description="plant response seen by the test at the campaign's points; "
-        "ranks the next tests only, never decides")
+        default=None,
+        description="plant response seen by the test at the campaign's points; "
+        "ranks the next tests only, never decides",
+    )
     evidence: dict[str, Any] = Field(
-        default_factory=dict, description="what the bounds were derived from; "
-        "{'truth': <lti system>} for simulated exact tests (needed for a certificate)")
+        default_factory=dict,
+        description="what the bounds were derived from; "
+        "{'truth': <lti system>} for simulated exact tests (needed for a certificate)",
+    )
 
     @field_validator("evidence")
     @classmethod
@@ -210,8 +224,13 @@ class TestResultIn(BaseModel):
 
     def canonical(self) -> bytes:
         """Canonical JSON: the content that is hashed and stored."""
-        return json.dumps(self.model_dump(mode="json"), sort_keys=True, separators=(",", ":"),
-                          ensure_ascii=False, allow_nan=False).encode()
+        return json.dumps(
+            self.model_dump(mode="json"),
+            sort_keys=True,
+            separators=(",", ":"),
+            ensure_ascii=False,
+            allow_nan=False,
+        ).encode()
 
 
 def reject_nonfinite(data: Any, where: str) -> None:
@@ -220,8 +239,9 @@ def reject_nonfinite(data: Any, where: str) -> None:
     while stack:
         x, path = stack.pop()
         if isinstance(x, float) and not math.isfinite(x):
-            raise BadInput(f"{where}: {path.lstrip('.') or 'value'}: non-finite number {x} "
-                           "is not allowed")
+            raise BadInput(
+                f"{where}: {path.lstrip('.') or 'value'}: non-finite number {x} is not allowed"
+            )
         if isinstance(x, dict):
             stack.extend((v, f"{path}.{k}") for k, v in x.items())
         elif isinstance(x, list):
@@ -273,8 +293,9 @@ def _diag(d: Sequence[float] | None) -> FloatArray | None:
     return None if d is None else np.diag(np.asarray(d, dtype=float))
 
 
-def _scaled_controller(system: dict[str, Any], W_i: list[float] | None,
-                       W_o: list[float] | None) -> StateSpace:
+def _scaled_controller(
+    system: dict[str, Any], W_i: list[float] | None, W_o: list[float] | None
+) -> StateSpace:
     from ccert.workers.margin import scale_controller
 
     return scale_controller(parse_system(system, "controller"), _diag(W_i), _diag(W_o))
@@ -339,9 +360,13 @@ class EmbeddedExecutor(Executor):
 
     WORKER_ID = "embedded"
 
-    def __init__(self, session_factory: sessionmaker[Session],
-                 on_done: Callable[[Session, ClaimedJob, dict[str, Any]], dict[str, Any]],
-                 *, background: bool = True) -> None:
+    def __init__(
+        self,
+        session_factory: sessionmaker[Session],
+        on_done: Callable[[Session, ClaimedJob, dict[str, Any]], dict[str, Any]],
+        *,
+        background: bool = True,
+    ) -> None:
         # background=False: no precompute thread (Zenoh workers take those jobs); ``wait``
         # still runs the exact-fact jobs a request needs in the caller's thread, or waits
         # for a worker that claimed them first
@@ -399,8 +424,9 @@ class EmbeddedExecutor(Executor):
                 pass
             return True
         try:
-            self._queue.complete(job.id, job.fencing_token,
-                                 lambda s, _row: self._on_done(s, job, result))
+            self._queue.complete(
+                job.id, job.fencing_token, lambda s, _row: self._on_done(s, job, result)
+            )
         except QueueError:  # our lease was lost (expired and re-claimed): the other run wins
             pass
         return True
@@ -411,10 +437,15 @@ class EmbeddedExecutor(Executor):
         with _writer(self._sf) as s:
             c = s.get(Campaign, job.campaign_id)
             if c is not None and c.state == "precomputing":
-                audit(s, actor=self.WORKER_ID, action="campaign.precompute_failed",
-                      entity="campaign", entity_id=c.id, before={"state": c.state},
-                      after={"state": "failed", "error": msg, "job": job.id,
-                             "kind": job.kind})
+                audit(
+                    s,
+                    actor=self.WORKER_ID,
+                    action="campaign.precompute_failed",
+                    entity="campaign",
+                    entity_id=c.id,
+                    before={"state": c.state},
+                    after={"state": "failed", "error": msg, "job": job.id, "kind": job.kind},
+                )
                 c.state = "failed"
 
     def wait(self, job_ids: Sequence[int], timeout: float = 600.0) -> None:
@@ -481,8 +512,7 @@ def _failure(job: Job) -> str:
         return f"gap-table chunk rows [{p.get('row_start')}, {p.get('row_stop')}): {err}"
     if job.kind == KIND_MARGINS:
         k0 = int(p.get("start", 0))
-        return (f"model margins of controllers [{k0}, {k0 + len(p.get('controllers', []))}): "
-                f"{err}")
+        return f"model margins of controllers [{k0}, {k0 + len(p.get('controllers', []))}): {err}"
     return err
 
 
@@ -493,13 +523,12 @@ def assemble_table(n: int, chunks: Iterable[GapTableChunk]) -> FloatArray:
     table = np.full((n, n), np.nan)
     for ch in chunks:
         v, _e = ch.unpack()
-        table[ch.row_start:ch.row_stop, ch.col_start:ch.col_stop] = v
+        table[ch.row_start : ch.row_stop, ch.col_start : ch.col_stop] = v
     missing = np.isnan(table)
     if missing.any():
         table[missing] = table.T[missing]
         if np.isnan(table).any():
-            raise ComputeFailed(f"the gap table has {int(np.isnan(table).sum())} missing "
-                                "entries")
+            raise ComputeFailed(f"the gap table has {int(np.isnan(table).sum())} missing entries")
     return table
 
 
@@ -550,21 +579,38 @@ class Loaded:
         from .runner import _predict
 
         p = self.prepared
-        predicted = (_predict(p.controllers, p.points, self.frf, p.b_model)
-                     if self.frf else None)
-        return Facts(p.ids, p.b_model, p.nugap, self.tests, p.spec.certify_level,
-                     p.spec.reject_level, p.spec.strategy, p.spec.allow_statistical,
-                     self.exact_gaps, p.band_edges, self.kappa_bands, self.kappa_points,
-                     predicted)
+        predicted = _predict(p.controllers, p.points, self.frf, p.b_model) if self.frf else None
+        return Facts(
+            p.ids,
+            p.b_model,
+            p.nugap,
+            self.tests,
+            p.spec.certify_level,
+            p.spec.reject_level,
+            p.spec.strategy,
+            p.spec.allow_statistical,
+            self.exact_gaps,
+            p.band_edges,
+            self.kappa_bands,
+            self.kappa_points,
+            predicted,
+        )
 
 
 # --------------------------------------------------------------------------- the service
 
 
 class CampaignService:
-    def __init__(self, session_factory: sessionmaker[Session], *, n_bands: int = 24,
-                 executor: Executor | None = None, background: bool = True,
-                 chunk_entries: int | None = None, margin_block: int | None = None) -> None:
+    def __init__(
+        self,
+        session_factory: sessionmaker[Session],
+        *,
+        n_bands: int = 24,
+        executor: Executor | None = None,
+        background: bool = True,
+        chunk_entries: int | None = None,
+        margin_block: int | None = None,
+    ) -> None:
         """``background=False``: no embedded precompute thread (Zenoh workers run those
         jobs); exact gaps / κ bands a request needs are still computed in the request
         thread unless a worker claimed them first.
@@ -579,7 +625,8 @@ class CampaignService:
         self.chunk_entries = chunk_entries
         self.margin_block = margin_block
         self.executor: Executor = executor or EmbeddedExecutor(
-            session_factory, self._store_result, background=background)
+            session_factory, self._store_result, background=background
+        )
         # ready campaigns' prepared data (immutable once ready), least recently used last out:
         # unbounded, a long-running coordinator grew by megabytes per campaign
         self._prepared: OrderedDict[int, Prepared] = OrderedDict()
@@ -608,8 +655,14 @@ class CampaignService:
             row = ApiToken(token_hash=hash_token(token), role=role, label=label)
             s.add(row)
             s.flush()
-            audit(s, actor=actor, action="token.create", entity="api_token", entity_id=row.id,
-                  after={"role": role, "label": label})
+            audit(
+                s,
+                actor=actor,
+                action="token.create",
+                entity="api_token",
+                entity_id=row.id,
+                after={"role": role, "label": label},
+            )
         return {"id": row.id, "role": role, "label": label, "token": token}
 
     def ensure_token(self, token: str, role: str, label: str, actor: str = "bootstrap") -> None:
@@ -620,8 +673,14 @@ class CampaignService:
                 row = ApiToken(token_hash=h, role=role, label=label)
                 s.add(row)
                 s.flush()
-                audit(s, actor=actor, action="token.create", entity="api_token",
-                      entity_id=row.id, after={"role": role, "label": label})
+                audit(
+                    s,
+                    actor=actor,
+                    action="token.create",
+                    entity="api_token",
+                    entity_id=row.id,
+                    after={"role": role, "label": label},
+                )
 
     # ------------------------------------------------------------------ campaigns
 
@@ -636,15 +695,18 @@ class CampaignService:
         assert isinstance(plant, SSSystem | TFSystem)
         entries = spec.controller_entries()
         if len(entries) > MAX_CONTROLLERS:
-            raise BadInput(f"campaign: controllers: {len(entries)} controllers, at most "
-                           f"{MAX_CONTROLLERS} allowed")
+            raise BadInput(
+                f"campaign: controllers: {len(entries)} controllers, at most "
+                f"{MAX_CONTROLLERS} allowed"
+            )
         name = spec.name or "campaign"
         if len(name) > MAX_NAME:
             raise BadInput(f"campaign: name: longer than {MAX_NAME} characters")
         long = next((e.id for e in entries if len(e.id) > MAX_NAME), None)
         if long is not None:
-            raise BadInput(f"campaign: controllers: id {long[:40]!r}… is longer than "
-                           f"{MAX_NAME} characters")
+            raise BadInput(
+                f"campaign: controllers: id {long[:40]!r}… is longer than {MAX_NAME} characters"
+            )
         P_hat = plant.to_state_space()
         ctrls = [e.system.to_state_space() for e in entries]
         try:
@@ -653,42 +715,96 @@ class CampaignService:
             raise BadInput(f"campaign: {exc}") from None
         p, m = P_hat.n_outputs, P_hat.n_inputs
         if (ctrls[0].n_outputs, ctrls[0].n_inputs) != (m, p):
-            raise BadInput(f"campaign: controllers are {ctrls[0].n_outputs}x"
-                           f"{ctrls[0].n_inputs}, the {p}x{m} plant needs {m}x{p}")
+            raise BadInput(
+                f"campaign: controllers are {ctrls[0].n_outputs}x"
+                f"{ctrls[0].n_inputs}, the {p}x{m} plant needs {m}x{p}"
+            )
         stored_spec = spec.model_dump(mode="json")
         with _writer(self._sf) as s:
-            c = Campaign(name=name, state="precomputing", alpha=spec.alpha,
-                         strategy=spec.strategy, spec=stored_spec)
+            c = Campaign(
+                name=name,
+                state="precomputing",
+                alpha=spec.alpha,
+                strategy=spec.strategy,
+                spec=stored_spec,
+            )
             s.add(c)
             s.flush()
             s.add(PlantModel(campaign_id=c.id, name="model", system=plant.model_dump(mode="json")))
-            s.add_all([Controller(campaign_id=c.id, name=e.id, index=k,
-                                  system=e.system.model_dump(mode="json"))
-                       for k, e in enumerate(entries)])
-            layout = {k: v for k, v in (("chunk_entries", self.chunk_entries),
-                                        ("margin_block", self.margin_block)) if v is not None}
-            job = Job(kind=KIND_PRECOMPUTE, status="queued", priority=10,
-                      payload={"campaign_id": c.id, "spec": stored_spec,
-                               "n_bands": self.n_bands, **layout},
-                      dedup_key=f"campaign:{c.id}:precompute", campaign_id=c.id,
-                      max_attempts=2)
+            s.add_all(
+                [
+                    Controller(
+                        campaign_id=c.id,
+                        name=e.id,
+                        index=k,
+                        system=e.system.model_dump(mode="json"),
+                    )
+                    for k, e in enumerate(entries)
+                ]
+            )
+            layout = {
+                k: v
+                for k, v in (
+                    ("chunk_entries", self.chunk_entries),
+                    ("margin_block", self.margin_block),
+                )
+                if v is not None
+            }
+            job = Job(
+                kind=KIND_PRECOMPUTE,
+                status="queued",
+                priority=10,
+                payload={
+                    "campaign_id": c.id,
+                    "spec": stored_spec,
+                    "n_bands": self.n_bands,
+                    **layout,
+                },
+                dedup_key=f"campaign:{c.id}:precompute",
+                campaign_id=c.id,
+                max_attempts=2,
+            )
             s.add(job)
             s.flush()
-            audit(s, actor=actor, action="campaign.create", entity="campaign", entity_id=c.id,
-                  after={"name": name, "controllers": len(entries), "alpha": spec.alpha,
-                         "strategy": spec.strategy, "state": "precomputing"})
-            audit(s, actor=actor, action="job.enqueue", entity="job", entity_id=job.id,
-                  after={"kind": job.kind, "status": "queued", "priority": job.priority})
+            audit(
+                s,
+                actor=actor,
+                action="campaign.create",
+                entity="campaign",
+                entity_id=c.id,
+                after={
+                    "name": name,
+                    "controllers": len(entries),
+                    "alpha": spec.alpha,
+                    "strategy": spec.strategy,
+                    "state": "precomputing",
+                },
+            )
+            audit(
+                s,
+                actor=actor,
+                action="job.enqueue",
+                entity="job",
+                entity_id=job.id,
+                after={"kind": job.kind, "status": "queued", "priority": job.priority},
+            )
             cid = c.id
         self.executor.notify()
-        return {"id": cid, "status": "precomputing", "name": name,
-                "controllers": len(entries)}
+        return {"id": cid, "status": "precomputing", "name": name, "controllers": len(entries)}
 
     def list_campaigns(self) -> list[dict[str, Any]]:
         with self._sf() as s:
             rows = s.scalars(select(Campaign).order_by(Campaign.id)).all()
-            return [{"id": c.id, "name": c.name, "status": c.state, "alpha": c.alpha,
-                     "strategy": c.strategy} for c in rows]
+            return [
+                {
+                    "id": c.id,
+                    "name": c.name,
+                    "status": c.state,
+                    "alpha": c.alpha,
+                    "strategy": c.strategy,
+                }
+                for c in rows
+            ]
 
     def _campaign(self, s: Session, campaign_id: int) -> Campaign:
         c = s.get(Campaign, campaign_id)
@@ -704,41 +820,83 @@ class CampaignService:
             c = s.get(Campaign, campaign_id, options=[defer(Campaign.spec)])
             if c is None:
                 raise NotFound(f"campaign {campaign_id} does not exist")
-            n = s.scalar(select(func.count()).select_from(Controller)
-                         .where(Controller.campaign_id == c.id)) or 0
-            dec = dict(s.execute(select(Decision.outcome, func.count())
-                                 .where(Decision.campaign_id == c.id)
-                                 .group_by(Decision.outcome)).all())
-            tests = s.scalar(select(func.count()).select_from(Estimate)
-                             .where(Estimate.campaign_id == c.id)) or 0
-            jobs = dict(s.execute(select(Job.status, func.count())
-                                  .where(Job.campaign_id == c.id)
-                                  .group_by(Job.status)).all())
-            pre = s.scalars(select(Job).where(Job.campaign_id == c.id,
-                                              Job.kind == KIND_PRECOMPUTE)
-                            .options(defer(Job.payload))).first()  # the payload is the spec
+            n = (
+                s.scalar(
+                    select(func.count())
+                    .select_from(Controller)
+                    .where(Controller.campaign_id == c.id)
+                )
+                or 0
+            )
+            dec = dict(
+                s.execute(
+                    select(Decision.outcome, func.count())
+                    .where(Decision.campaign_id == c.id)
+                    .group_by(Decision.outcome)
+                ).all()
+            )
+            tests = (
+                s.scalar(
+                    select(func.count()).select_from(Estimate).where(Estimate.campaign_id == c.id)
+                )
+                or 0
+            )
+            jobs = dict(
+                s.execute(
+                    select(Job.status, func.count())
+                    .where(Job.campaign_id == c.id)
+                    .group_by(Job.status)
+                ).all()
+            )
+            pre = s.scalars(
+                select(Job)
+                .where(Job.campaign_id == c.id, Job.kind == KIND_PRECOMPUTE)
+                .options(defer(Job.payload))
+            ).first()  # the payload is the spec
             progress = self._precompute_progress(s, c) if pre is not None else {}
-            ids = list(s.scalars(select(Controller.name).where(Controller.campaign_id == c.id)
-                                 .order_by(Controller.index)))
+            ids = list(
+                s.scalars(
+                    select(Controller.name)
+                    .where(Controller.campaign_id == c.id)
+                    .order_by(Controller.index)
+                )
+            )
             completed_by: dict[str, dict[str, int]] = {}
             for owner, kind, cnt in s.execute(
-                    select(Job.lease_owner, Job.kind, func.count())
-                    .where(Job.campaign_id == c.id, Job.status == "done")
-                    .group_by(Job.lease_owner, Job.kind)).all():
+                select(Job.lease_owner, Job.kind, func.count())
+                .where(Job.campaign_id == c.id, Job.status == "done")
+                .group_by(Job.lease_owner, Job.kind)
+            ).all():
                 completed_by.setdefault(str(owner), {})[str(kind)] = int(cnt)
             certified, rejected = int(dec.get("certified", 0)), int(dec.get("rejected", 0))
             out: dict[str, Any] = {
-                "id": c.id, "name": c.name, "status": c.state, "alpha": c.alpha,
+                "id": c.id,
+                "name": c.name,
+                "status": c.state,
+                "alpha": c.alpha,
                 "strategy": c.strategy,
-                "certify_level": None, "reject_level": None,
-                "counts": {"controllers": int(n), "tests": int(tests), "certified": certified,
-                           "rejected": rejected, "undecided": int(n) - certified - rejected},
+                "certify_level": None,
+                "reject_level": None,
+                "counts": {
+                    "controllers": int(n),
+                    "tests": int(tests),
+                    "certified": certified,
+                    "rejected": rejected,
+                    "undecided": int(n) - certified - rejected,
+                },
                 "jobs": {str(k): int(v) for k, v in jobs.items()},
                 "completed_by": completed_by,
-                "precompute": None if pre is None else {
-                    "status": pre.status, "attempts": pre.attempts, "error": pre.last_error,
-                    **progress},
-                "controller_ids": ids, "band_edges": None, "points": None,
+                "precompute": None
+                if pre is None
+                else {
+                    "status": pre.status,
+                    "attempts": pre.attempts,
+                    "error": pre.last_error,
+                    **progress,
+                },
+                "controller_ids": ids,
+                "band_edges": None,
+                "points": None,
                 "scaling": None,
             }
             levels = self._levels.get(c.id)
@@ -749,23 +907,30 @@ class CampaignService:
             if pre is not None and pre.status == "done" and pre.result is not None:
                 out["band_edges"] = pre.result["band_edges"]
                 out["points"] = pre.result["points"]
-                out["scaling"] = {"W_i": pre.result["W_i"], "W_o": pre.result["W_o"],
-                                  "how": pre.result["scaling"]}
+                out["scaling"] = {
+                    "W_i": pre.result["W_i"],
+                    "W_o": pre.result["W_o"],
+                    "how": pre.result["scaling"],
+                }
             return out
 
     # ------------------------------------------------------------------ precompute results
 
-    def _store_result(self, s: Session, job: ClaimedJob, result: dict[str, Any]
-                      ) -> dict[str, Any]:
+    def _store_result(self, s: Session, job: ClaimedJob, result: dict[str, Any]) -> dict[str, Any]:
         """The embedded executor's result writer (inside the completing transaction)."""
         if job.kind == KIND_ESTIMATE:
-            return self._commit_estimate(s, job.id, job.payload, EmbeddedExecutor.WORKER_ID,
-                                         result)
-        return self._commit_result(s, job.kind, job.campaign_id, EmbeddedExecutor.WORKER_ID,
-                                   result, job_id=job.id, payload=job.payload)
+            return self._commit_estimate(s, job.id, job.payload, EmbeddedExecutor.WORKER_ID, result)
+        return self._commit_result(
+            s,
+            job.kind,
+            job.campaign_id,
+            EmbeddedExecutor.WORKER_ID,
+            result,
+            job_id=job.id,
+            payload=job.payload,
+        )
 
-    def store_worker_result(self, s: Session, job: Job, result: JobResult
-                            ) -> dict[str, Any] | None:
+    def store_worker_result(self, s: Session, job: Job, result: JobResult) -> dict[str, Any] | None:
         """The Dispatcher's result writer: campaign kinds go through the embedded executor's
         writer (:meth:`_commit_result`), in the transaction ``queue.complete`` opened after
         checking the fencing token; the protocol's other kinds keep the default."""
@@ -774,18 +939,34 @@ class CampaignService:
         if job.kind not in KINDS:
             return default_store_result(s, job, result)
         if result.kind != job.kind:
-            raise ResultKindError(f"job {job.id} is a {job.kind!r} job, the result is a "
-                                  f"{result.kind!r} result")
+            raise ResultKindError(
+                f"job {job.id} is a {job.kind!r} job, the result is a {result.kind!r} result"
+            )
         if job.kind == KIND_ESTIMATE:
-            return self._commit_estimate(s, job.id, job.payload, job.lease_owner or "unknown",
-                                         result.model_dump(mode="json"))
-        return self._commit_result(s, job.kind, job.campaign_id, job.lease_owner or "unknown",
-                                   result.model_dump(mode="json"), job_id=job.id,
-                                   payload=job.payload)
+            return self._commit_estimate(
+                s, job.id, job.payload, job.lease_owner or "unknown", result.model_dump(mode="json")
+            )
+        return self._commit_result(
+            s,
+            job.kind,
+            job.campaign_id,
+            job.lease_owner or "unknown",
+            result.model_dump(mode="json"),
+            job_id=job.id,
+            payload=job.payload,
+        )
 
-    def _commit_result(self, s: Session, kind: str, cid: int | None, actor: str,
-                       result: dict[str, Any], *, job_id: int | None = None,
-                       payload: dict[str, Any] | None = None) -> dict[str, Any]:
+    def _commit_result(
+        self,
+        s: Session,
+        kind: str,
+        cid: int | None,
+        actor: str,
+        result: dict[str, Any],
+        *,
+        job_id: int | None = None,
+        payload: dict[str, Any] | None = None,
+    ) -> dict[str, Any]:
         """Store a campaign job's result (the JSON form of its wire result) in the
         transaction that completes the job; returns the ``jobs.result`` summary.
 
@@ -800,8 +981,13 @@ class CampaignService:
         c = s.get(Campaign, cid)
         if c is None:
             raise QueueError(f"campaign {cid} vanished")
-        ctrl_ids = list(s.scalars(select(Controller.id).where(Controller.campaign_id == cid)
-                                  .order_by(Controller.index)))
+        ctrl_ids = list(
+            s.scalars(
+                select(Controller.id)
+                .where(Controller.campaign_id == cid)
+                .order_by(Controller.index)
+            )
+        )
         pm = s.scalars(select(PlantModel).where(PlantModel.campaign_id == cid)).one()
         scaling = {"W_i": result["W_i"], "W_o": result["W_o"], "how": result["scaling"]}
         pm.scaling = scaling
@@ -809,29 +995,50 @@ class CampaignService:
             return self._enqueue_parts(s, c, pm, len(ctrl_ids), actor, result)
         for k, (db_id, mr) in enumerate(zip(ctrl_ids, result["margins"], strict=True)):
             peak = mr["omega_peak"]
-            s.add(ModelMargin(campaign_id=cid, controller_id=db_id, plant_model_id=pm.id,
-                              b=float(result["b_model"][k]), b_lower=float(mr["b_lower"]),
-                              stable=bool(mr["stable"]),
-                              omega_peak=None if peak is None or not math.isfinite(peak)
-                              else float(peak),
-                              bound_kind=mr["bound_kind"], scaling=scaling))
+            s.add(
+                ModelMargin(
+                    campaign_id=cid,
+                    controller_id=db_id,
+                    plant_model_id=pm.id,
+                    b=float(result["b_model"][k]),
+                    b_lower=float(mr["b_lower"]),
+                    stable=bool(mr["stable"]),
+                    omega_peak=None if peak is None or not math.isfinite(peak) else float(peak),
+                    bound_kind=mr["bound_kind"],
+                    scaling=scaling,
+                )
+            )
         nug = np.asarray(result["nugap"], dtype=float)
         exact = np.asarray(result["exact"], dtype=bool)
         n = nug.shape[0]
         rows = max(1, 65_536 // max(n, 1))
         for r0 in range(0, n, rows):
-            s.add(GapTableChunk.pack(campaign_id=cid, row_start=r0, col_start=0,
-                                     values=nug[r0:r0 + rows], exact=exact[r0:r0 + rows]))
-        audit(s, actor=actor, action="campaign.ready", entity="campaign",
-              entity_id=cid, before={"state": c.state}, after={"state": "ready"})
+            s.add(
+                GapTableChunk.pack(
+                    campaign_id=cid,
+                    row_start=r0,
+                    col_start=0,
+                    values=nug[r0 : r0 + rows],
+                    exact=exact[r0 : r0 + rows],
+                )
+            )
+        audit(
+            s,
+            actor=actor,
+            action="campaign.ready",
+            entity="campaign",
+            entity_id=cid,
+            before={"state": c.state},
+            after={"state": "ready"},
+        )
         c.state = "ready"
-        return {k: result[k] for k in ("band_edges", "points", "W_i", "W_o", "scaling",
-                                       "n_omega")}
+        return {k: result[k] for k in ("band_edges", "points", "W_i", "W_o", "scaling", "n_omega")}
 
     # ------------------------------------------------------------------ chunked precompute
 
-    def _enqueue_parts(self, s: Session, c: Campaign, pm: PlantModel, n: int, actor: str,
-                       result: dict[str, Any]) -> dict[str, Any]:
+    def _enqueue_parts(
+        self, s: Session, c: Campaign, pm: PlantModel, n: int, actor: str, result: dict[str, Any]
+    ) -> dict[str, Any]:
         """A chunked precompute result: enqueue its ``campaign.margins`` and
         ``campaign.gap_chunk`` jobs (self-contained payloads, dedup keys
         ``campaign:<id>:margins:<k0>`` / ``campaign:<id>:chunk:<r0>:<c0>``) in the transaction
@@ -839,39 +1046,82 @@ class CampaignService:
         from .zenoh_transport import ResultKindError
 
         if result.get("n_controllers") != n:
-            raise ResultKindError(f"campaign {c.id} has {n} controllers, the precompute "
-                                  f"result lays out {result.get('n_controllers')}")
-        systems = [x.system for x in s.scalars(select(Controller).where(
-            Controller.campaign_id == c.id).order_by(Controller.index))]
-        common = {"campaign_id": c.id, "plant": pm.system, "W_i": result["W_i"],
-                  "W_o": result["W_o"]}
+            raise ResultKindError(
+                f"campaign {c.id} has {n} controllers, the precompute "
+                f"result lays out {result.get('n_controllers')}"
+            )
+        systems = [
+            x.system
+            for x in s.scalars(
+                select(Controller).where(Controller.campaign_id == c.id).order_by(Controller.index)
+            )
+        ]
+        common = {
+            "campaign_id": c.id,
+            "plant": pm.system,
+            "W_i": result["W_i"],
+            "W_o": result["W_o"],
+        }
         have = set(s.scalars(select(Job.dedup_key).where(Job.campaign_id == c.id)))
         jobs: list[Job] = []
         for k0, k1 in result["margin_blocks"]:
-            jobs.append(Job(kind=KIND_MARGINS, payload={**common, "start": k0,
-                                                        "controllers": systems[k0:k1]},
-                            dedup_key=f"campaign:{c.id}:margins:{k0}"))
+            jobs.append(
+                Job(
+                    kind=KIND_MARGINS,
+                    payload={**common, "start": k0, "controllers": systems[k0:k1]},
+                    dedup_key=f"campaign:{c.id}:margins:{k0}",
+                )
+            )
         for r0, r1 in result["chunks"]:
-            jobs.append(Job(kind=KIND_GAP_CHUNK, payload={
-                **common, "row_start": r0, "row_stop": r1, "n": n,
-                "controllers": systems[r0:], "omega": result["omega"]},
-                dedup_key=f"campaign:{c.id}:chunk:{r0}:{r0}"))
+            jobs.append(
+                Job(
+                    kind=KIND_GAP_CHUNK,
+                    payload={
+                        **common,
+                        "row_start": r0,
+                        "row_stop": r1,
+                        "n": n,
+                        "controllers": systems[r0:],
+                        "omega": result["omega"],
+                    },
+                    dedup_key=f"campaign:{c.id}:chunk:{r0}:{r0}",
+                )
+            )
         for job in jobs:
             if job.dedup_key in have:
                 continue
             job.status, job.priority, job.campaign_id, job.max_attempts = (
-                "queued", PRIORITY_BULK, c.id, 3)
+                "queued",
+                PRIORITY_BULK,
+                c.id,
+                3,
+            )
             s.add(job)
             s.flush()
-            audit(s, actor=actor, action="job.enqueue", entity="job", entity_id=job.id,
-                  after={"kind": job.kind, "status": "queued", "priority": job.priority})
+            audit(
+                s,
+                actor=actor,
+                action="job.enqueue",
+                entity="job",
+                entity_id=job.id,
+                after={"kind": job.kind, "status": "queued", "priority": job.priority},
+            )
         self.executor.notify()
-        return {**{k: result[k] for k in ("band_edges", "points", "W_i", "W_o", "scaling",
-                                          "n_omega")},
-                "layout": {"chunks": result["chunks"], "margin_blocks": result["margin_blocks"]}}
+        return {
+            **{k: result[k] for k in ("band_edges", "points", "W_i", "W_o", "scaling", "n_omega")},
+            "layout": {"chunks": result["chunks"], "margin_blocks": result["margin_blocks"]},
+        }
 
-    def _commit_part(self, s: Session, kind: str, cid: int, actor: str, result: dict[str, Any],
-                     job_id: int, payload: dict[str, Any]) -> dict[str, Any]:
+    def _commit_part(
+        self,
+        s: Session,
+        kind: str,
+        cid: int,
+        actor: str,
+        result: dict[str, Any],
+        job_id: int,
+        payload: dict[str, Any],
+    ) -> dict[str, Any]:
         """Store a ``campaign.margins`` or ``campaign.gap_chunk`` result; the transaction that
         stores the campaign's last part makes it ``ready``."""
         from ccert.schemas.messages import MarginsOutcome, TableChunkOutcome
@@ -887,22 +1137,46 @@ class CampaignService:
             mo = MarginsOutcome.model_validate(result)
             k0, count = int(payload["start"]), len(payload["controllers"])
             if mo.start != k0 or len(mo.b) != count:
-                raise ResultKindError(f"job {job_id} computes the margins of controllers "
-                                      f"{k0}…{k0 + count - 1}, the result has {len(mo.b)} "
-                                      f"from {mo.start}")
+                raise ResultKindError(
+                    f"job {job_id} computes the margins of controllers "
+                    f"{k0}…{k0 + count - 1}, the result has {len(mo.b)} "
+                    f"from {mo.start}"
+                )
             pm = s.scalars(select(PlantModel).where(PlantModel.campaign_id == cid)).one()
-            ctrl_ids = list(s.scalars(select(Controller.id).where(
-                Controller.campaign_id == cid, Controller.index >= k0,
-                Controller.index < k0 + count).order_by(Controller.index)))
-            stored = set(s.scalars(select(ModelMargin.controller_id).where(
-                ModelMargin.campaign_id == cid, ModelMargin.controller_id.in_(ctrl_ids))))
+            ctrl_ids = list(
+                s.scalars(
+                    select(Controller.id)
+                    .where(
+                        Controller.campaign_id == cid,
+                        Controller.index >= k0,
+                        Controller.index < k0 + count,
+                    )
+                    .order_by(Controller.index)
+                )
+            )
+            stored = set(
+                s.scalars(
+                    select(ModelMargin.controller_id).where(
+                        ModelMargin.campaign_id == cid, ModelMargin.controller_id.in_(ctrl_ids)
+                    )
+                )
+            )
             for db_id, b, mr in zip(ctrl_ids, mo.b, mo.margins, strict=True):
                 if db_id in stored:
                     continue
-                s.add(ModelMargin(campaign_id=cid, controller_id=db_id, plant_model_id=pm.id,
-                                  b=float(b), b_lower=float(mr.b_lower), stable=bool(mr.stable),
-                                  omega_peak=mr.omega_peak, bound_kind=mr.bound_kind,
-                                  scaling=pm.scaling))
+                s.add(
+                    ModelMargin(
+                        campaign_id=cid,
+                        controller_id=db_id,
+                        plant_model_id=pm.id,
+                        b=float(b),
+                        b_lower=float(mr.b_lower),
+                        stable=bool(mr.stable),
+                        omega_peak=mr.omega_peak,
+                        bound_kind=mr.bound_kind,
+                        scaling=pm.scaling,
+                    )
+                )
             summary: dict[str, Any] = {"start": k0, "stop": k0 + count}
         else:
             co = TableChunkOutcome.model_validate(result)
@@ -911,17 +1185,37 @@ class CampaignService:
                 raise ResultKindError(
                     f"job {job_id} computes rows [{r0}, {r1}) × columns [{r0}, {n}), the "
                     f"result has [{co.row_start}, {co.row_stop}) × [{co.col_start}, "
-                    f"{co.col_stop})")
-            found = s.scalars(select(GapTableChunk.id).where(
-                GapTableChunk.campaign_id == cid, GapTableChunk.row_start == r0,
-                GapTableChunk.col_start == r0)).first()
+                    f"{co.col_stop})"
+                )
+            found = s.scalars(
+                select(GapTableChunk.id).where(
+                    GapTableChunk.campaign_id == cid,
+                    GapTableChunk.row_start == r0,
+                    GapTableChunk.col_start == r0,
+                )
+            ).first()
             if found is None:
-                s.add(GapTableChunk(campaign_id=cid, row_start=r0, row_stop=r1, col_start=r0,
-                                    col_stop=n, encoding=GapTableChunk.ENCODING,
-                                    values=co.value_bytes(), exact_flags=co.exact_bytes(),
-                                    job_id=job_id))
-            summary = {"row_start": r0, "row_stop": r1, "col_start": r0, "col_stop": n,
-                       "lemma_pairs": co.lemma_pairs, "counted_pairs": co.counted_pairs}
+                s.add(
+                    GapTableChunk(
+                        campaign_id=cid,
+                        row_start=r0,
+                        row_stop=r1,
+                        col_start=r0,
+                        col_stop=n,
+                        encoding=GapTableChunk.ENCODING,
+                        values=co.value_bytes(),
+                        exact_flags=co.exact_bytes(),
+                        job_id=job_id,
+                    )
+                )
+            summary = {
+                "row_start": r0,
+                "row_stop": r1,
+                "col_start": r0,
+                "col_stop": n,
+                "lemma_pairs": co.lemma_pairs,
+                "counted_pairs": co.counted_pairs,
+            }
         s.flush()
         self._ready_if_complete(s, c, actor)
         return summary
@@ -935,37 +1229,74 @@ class CampaignService:
         def count(q: Any) -> int:
             return int(s.scalar(q) or 0)
 
-        n = count(select(func.count()).select_from(Controller)
-                  .where(Controller.campaign_id == c.id))
-        chunk_jobs = count(select(func.count()).select_from(Job).where(
-            Job.campaign_id == c.id, Job.kind == KIND_GAP_CHUNK))
-        chunks = count(select(func.count()).select_from(GapTableChunk)
-                       .where(GapTableChunk.campaign_id == c.id))
-        margins = count(select(func.count()).select_from(ModelMargin)
-                        .where(ModelMargin.campaign_id == c.id))
+        n = count(
+            select(func.count()).select_from(Controller).where(Controller.campaign_id == c.id)
+        )
+        chunk_jobs = count(
+            select(func.count())
+            .select_from(Job)
+            .where(Job.campaign_id == c.id, Job.kind == KIND_GAP_CHUNK)
+        )
+        chunks = count(
+            select(func.count()).select_from(GapTableChunk).where(GapTableChunk.campaign_id == c.id)
+        )
+        margins = count(
+            select(func.count()).select_from(ModelMargin).where(ModelMargin.campaign_id == c.id)
+        )
         if chunk_jobs and chunks == chunk_jobs and margins == n:
-            audit(s, actor=actor, action="campaign.ready", entity="campaign", entity_id=c.id,
-                  before={"state": c.state}, after={"state": "ready"})
+            audit(
+                s,
+                actor=actor,
+                action="campaign.ready",
+                entity="campaign",
+                entity_id=c.id,
+                before={"state": c.state},
+                after={"state": "ready"},
+            )
             c.state = "ready"
 
     @staticmethod
     def _precompute_progress(s: Session, c: Campaign) -> dict[str, Any]:
         """Progress of the precomputation's jobs (precompute, margins, table chunks)."""
-        by = dict(s.execute(select(Job.status, func.count()).where(
-            Job.campaign_id == c.id, Job.kind.in_(PRECOMPUTE_KINDS))
-            .group_by(Job.status)).all())
-        chunks = int(s.scalar(select(func.count()).select_from(Job).where(
-            Job.campaign_id == c.id, Job.kind == KIND_GAP_CHUNK)) or 0)
-        stored = int(s.scalar(select(func.count()).select_from(GapTableChunk).where(
-            GapTableChunk.campaign_id == c.id, GapTableChunk.job_id.is_not(None))) or 0)
+        by = dict(
+            s.execute(
+                select(Job.status, func.count())
+                .where(Job.campaign_id == c.id, Job.kind.in_(PRECOMPUTE_KINDS))
+                .group_by(Job.status)
+            ).all()
+        )
+        chunks = int(
+            s.scalar(
+                select(func.count())
+                .select_from(Job)
+                .where(Job.campaign_id == c.id, Job.kind == KIND_GAP_CHUNK)
+            )
+            or 0
+        )
+        stored = int(
+            s.scalar(
+                select(func.count())
+                .select_from(GapTableChunk)
+                .where(GapTableChunk.campaign_id == c.id, GapTableChunk.job_id.is_not(None))
+            )
+            or 0
+        )
         out: dict[str, Any] = {
-            "jobs_total": int(sum(by.values())), "jobs_done": int(by.get("done", 0)),
-            "jobs_failed": int(by.get("failed", 0)), "jobs_running": int(by.get("running", 0)),
-            "chunks_total": chunks, "chunks_stored": stored}
+            "jobs_total": int(sum(by.values())),
+            "jobs_done": int(by.get("done", 0)),
+            "jobs_failed": int(by.get("failed", 0)),
+            "jobs_running": int(by.get("running", 0)),
+            "chunks_total": chunks,
+            "chunks_stored": stored,
+        }
         if c.state == "failed":
-            bad = s.scalars(select(Job).where(
-                Job.campaign_id == c.id, Job.kind.in_(PRECOMPUTE_KINDS),
-                Job.status == "failed").order_by(Job.finished_at, Job.id)).first()
+            bad = s.scalars(
+                select(Job)
+                .where(
+                    Job.campaign_id == c.id, Job.kind.in_(PRECOMPUTE_KINDS), Job.status == "failed"
+                )
+                .order_by(Job.finished_at, Job.id)
+            ).first()
             if bad is not None:
                 out["error"] = _failure(bad)
         return out
@@ -976,17 +1307,33 @@ class CampaignService:
         itself; the workers' path calls it)."""
         out: list[int] = []
         with _writer(self._sf) as s:
-            rows = s.execute(select(Campaign, Job).join(
-                Job, Job.campaign_id == Campaign.id).where(
-                Campaign.state == "precomputing", Job.kind.in_(PRECOMPUTE_KINDS),
-                Job.status == "failed").order_by(Campaign.id, Job.finished_at, Job.id)).all()
+            rows = s.execute(
+                select(Campaign, Job)
+                .join(Job, Job.campaign_id == Campaign.id)
+                .where(
+                    Campaign.state == "precomputing",
+                    Job.kind.in_(PRECOMPUTE_KINDS),
+                    Job.status == "failed",
+                )
+                .order_by(Campaign.id, Job.finished_at, Job.id)
+            ).all()
             for c, job in rows:
                 if c.id in out:
                     continue
-                audit(s, actor=actor, action="campaign.precompute_failed", entity="campaign",
-                      entity_id=c.id, before={"state": c.state},
-                      after={"state": "failed", "error": job.last_error, "job": job.id,
-                             "kind": job.kind})
+                audit(
+                    s,
+                    actor=actor,
+                    action="campaign.precompute_failed",
+                    entity="campaign",
+                    entity_id=c.id,
+                    before={"state": c.state},
+                    after={
+                        "state": "failed",
+                        "error": job.last_error,
+                        "job": job.id,
+                        "kind": job.kind,
+                    },
+                )
                 c.state = "failed"
                 out.append(c.id)
         return out
@@ -1002,36 +1349,60 @@ class CampaignService:
         with self._sf() as s:
             c = self._campaign(s, campaign_id)
             if c.state == "precomputing":
-                raise Conflict(f"campaign {campaign_id} is still precomputing; poll "
-                               f"GET /campaigns/{campaign_id} until its status is ready")
+                raise Conflict(
+                    f"campaign {campaign_id} is still precomputing; poll "
+                    f"GET /campaigns/{campaign_id} until its status is ready"
+                )
             if c.state == "failed":
-                bad = s.scalars(select(Job).where(
-                    Job.campaign_id == c.id, Job.kind.in_(PRECOMPUTE_KINDS),
-                    Job.status == "failed").order_by(Job.finished_at, Job.id)).first()
+                bad = s.scalars(
+                    select(Job)
+                    .where(
+                        Job.campaign_id == c.id,
+                        Job.kind.in_(PRECOMPUTE_KINDS),
+                        Job.status == "failed",
+                    )
+                    .order_by(Job.finished_at, Job.id)
+                ).first()
                 if bad is None:
-                    bad = s.scalars(select(Job).where(Job.campaign_id == c.id,
-                                                      Job.kind == KIND_PRECOMPUTE)).first()
-                raise Conflict(f"campaign {campaign_id}: precomputation failed: "
-                               f"{_failure(bad) if bad else 'unknown error'}")
+                    bad = s.scalars(
+                        select(Job).where(Job.campaign_id == c.id, Job.kind == KIND_PRECOMPUTE)
+                    ).first()
+                raise Conflict(
+                    f"campaign {campaign_id}: precomputation failed: "
+                    f"{_failure(bad) if bad else 'unknown error'}"
+                )
             spec = CampaignSpec.model_validate(c.spec)
-            ctrl = s.scalars(select(Controller).where(Controller.campaign_id == c.id)
-                             .order_by(Controller.index)).all()
-            pre = s.scalars(select(Job).where(Job.campaign_id == c.id,
-                                              Job.kind == KIND_PRECOMPUTE)).one()
+            ctrl = s.scalars(
+                select(Controller).where(Controller.campaign_id == c.id).order_by(Controller.index)
+            ).all()
+            pre = s.scalars(
+                select(Job).where(Job.campaign_id == c.id, Job.kind == KIND_PRECOMPUTE)
+            ).one()
             res = pre.result or {}
-            margins = {m.controller_id: m.b for m in s.scalars(
-                select(ModelMargin).where(ModelMargin.campaign_id == c.id))}
+            margins = {
+                m.controller_id: m.b
+                for m in s.scalars(select(ModelMargin).where(ModelMargin.campaign_id == c.id))
+            }
             n = len(ctrl)
-            table = assemble_table(n, s.scalars(select(GapTableChunk).where(
-                GapTableChunk.campaign_id == c.id)))
+            table = assemble_table(
+                n, s.scalars(select(GapTableChunk).where(GapTableChunk.campaign_id == c.id))
+            )
         W_i, W_o = res.get("W_i"), res.get("W_o")
         systems = [x.system for x in ctrl]
         prepared = Prepared(
-            campaign_id=campaign_id, spec=spec, ids=[x.name for x in ctrl], systems=systems,
+            campaign_id=campaign_id,
+            spec=spec,
+            ids=[x.name for x in ctrl],
+            systems=systems,
             controllers=[_scaled_controller(sy, W_i, W_o) for sy in systems],
-            db_ids=[x.id for x in ctrl], W_i=W_i, W_o=W_o,
-            b_model=np.array([margins[x.id] for x in ctrl], dtype=float), nugap=table,
-            band_edges=_floats(res["band_edges"]), points=_floats(res["points"]))
+            db_ids=[x.id for x in ctrl],
+            W_i=W_i,
+            W_o=W_o,
+            b_model=np.array([margins[x.id] for x in ctrl], dtype=float),
+            nugap=table,
+            band_edges=_floats(res["band_edges"]),
+            points=_floats(res["points"]),
+        )
         with self._prepared_guard:
             self._prepared[campaign_id] = prepared
             while len(self._prepared) > PREPARED_CACHE:
@@ -1047,32 +1418,45 @@ class CampaignService:
         exact_gaps: dict[tuple[int, int], tuple[float, bool]] = {}
         kappa_bands: dict[tuple[str, int], FloatArray] = {}
         with self._sf() as s:
-            for e in s.scalars(select(Estimate).where(Estimate.campaign_id == campaign_id)
-                               .order_by(Estimate.id)):
+            for e in s.scalars(
+                select(Estimate).where(Estimate.campaign_id == campaign_id).order_by(Estimate.id)
+            ):
                 d = e.detail or {}
                 tid = d["test_id"]
-                tests.append(TestFact(
-                    tid, int(d["index"]), float(e.b_lower or 0.0), float(e.b_upper or 0.0),
-                    cast(Any, e.bound_kind), bool(d["stable"]), e.confidence,
-                    None if d.get("band_lower") is None else _floats(d["band_lower"]),
-                    None if d.get("points") is None else _floats(d["points"]),
-                    None if d.get("point_upper") is None else _floats(d["point_upper"])))
+                tests.append(
+                    TestFact(
+                        tid,
+                        int(d["index"]),
+                        float(e.b_lower or 0.0),
+                        float(e.b_upper or 0.0),
+                        cast(Any, e.bound_kind),
+                        bool(d["stable"]),
+                        e.confidence,
+                        None if d.get("band_lower") is None else _floats(d["band_lower"]),
+                        None if d.get("points") is None else _floats(d["points"]),
+                        None if d.get("point_upper") is None else _floats(d["point_upper"]),
+                    )
+                )
                 if d.get("kappa_points") is not None:
                     kappa_points[tid] = np.array(d["kappa_points"], dtype=float)
                 if d.get("plant_frf") is not None:
-                    frf[tid] = (np.array(d["plant_frf"]["re"], dtype=float)
-                                + 1j * np.array(d["plant_frf"]["im"], dtype=float))
+                    frf[tid] = np.array(d["plant_frf"]["re"], dtype=float) + 1j * np.array(
+                        d["plant_frf"]["im"], dtype=float
+                    )
                 truths[tid] = d.get("evidence", {}).get("truth")
-            jobs = s.execute(select(Job.kind, Job.payload, Job.result).where(
-                Job.campaign_id == campaign_id, Job.status == "done",
-                Job.kind.in_(FACT_KINDS))).all()
+            jobs = s.execute(
+                select(Job.kind, Job.payload, Job.result).where(
+                    Job.campaign_id == campaign_id, Job.status == "done", Job.kind.in_(FACT_KINDS)
+                )
+            ).all()
         for kind, payload, result in jobs:
             if kind == KIND_EXACT_GAP:
-                exact_gaps[(payload["i"], payload["j"])] = (float(result["nugap_upper"]),
-                                                            bool(result["wnc"]))
+                exact_gaps[(payload["i"], payload["j"])] = (
+                    float(result["nugap_upper"]),
+                    bool(result["wnc"]),
+                )
             else:
-                kappa_bands[(payload["test_id"], payload["j"])] = _floats(
-                    result["kappa_bands"])
+                kappa_bands[(payload["test_id"], payload["j"])] = _floats(result["kappa_bands"])
         return Loaded(p, tests, exact_gaps, kappa_bands, kappa_points, frf, truths)
 
     # ------------------------------------------------------------------ planning
@@ -1082,17 +1466,32 @@ class CampaignService:
         common = {"campaign_id": p.campaign_id, "W_i": p.W_i, "W_o": p.W_o}
         out = []
         for i, j in pl.need_exact_gaps:
-            out.append(Job(kind=KIND_EXACT_GAP, priority=20,
-                           payload={**common, "i": i, "j": j, "a": p.systems[i],
-                                    "b": p.systems[j]},
-                           dedup_key=f"campaign:{p.campaign_id}:gap:{i}:{j}"))
+            out.append(
+                Job(
+                    kind=KIND_EXACT_GAP,
+                    priority=20,
+                    payload={**common, "i": i, "j": j, "a": p.systems[i], "b": p.systems[j]},
+                    dedup_key=f"campaign:{p.campaign_id}:gap:{i}:{j}",
+                )
+            )
         for tid, j in pl.need_kappa_bands:
             i = by_test[tid].controller
-            out.append(Job(kind=KIND_KAPPA_BANDS, priority=20,
-                           payload={**common, "test_id": tid, "i": i, "j": j,
-                                    "a": p.systems[i], "b": p.systems[j],
-                                    "band_edges": [enc(float(x)) for x in p.band_edges]},
-                           dedup_key=f"campaign:{p.campaign_id}:kappa:{tid}:{j}"))
+            out.append(
+                Job(
+                    kind=KIND_KAPPA_BANDS,
+                    priority=20,
+                    payload={
+                        **common,
+                        "test_id": tid,
+                        "i": i,
+                        "j": j,
+                        "a": p.systems[i],
+                        "b": p.systems[j],
+                        "band_edges": [enc(float(x)) for x in p.band_edges],
+                    },
+                    dedup_key=f"campaign:{p.campaign_id}:kappa:{tid}:{j}",
+                )
+            )
         return out
 
     def _enqueue(self, jobs: list[Job], actor: str) -> list[int]:
@@ -1102,16 +1501,23 @@ class CampaignService:
                 found = s.scalars(select(Job).where(Job.dedup_key == job.dedup_key)).first()
                 if found is not None:
                     if found.status == "failed":
-                        raise ComputeFailed(f"computation {job.dedup_key} failed: "
-                                            f"{found.last_error}")
+                        raise ComputeFailed(
+                            f"computation {job.dedup_key} failed: {found.last_error}"
+                        )
                     ids.append(found.id)
                     continue
                 job.status, job.campaign_id = "queued", job.payload["campaign_id"]
                 job.max_attempts = 3
                 s.add(job)
                 s.flush()
-                audit(s, actor=actor, action="job.enqueue", entity="job", entity_id=job.id,
-                      after={"kind": job.kind, "status": "queued", "priority": job.priority})
+                audit(
+                    s,
+                    actor=actor,
+                    action="job.enqueue",
+                    entity="job",
+                    entity_id=job.id,
+                    after={"kind": job.kind, "status": "queued", "priority": job.priority},
+                )
                 ids.append(job.id)
         return ids
 
@@ -1139,21 +1545,45 @@ class CampaignService:
         tested = {t.controller for t in loaded.tests}
         with _writer(self._sf) as s:
             c = self._campaign(s, p.campaign_id)
-            have = set(s.scalars(select(Decision.controller_id)
-                                 .where(Decision.campaign_id == p.campaign_id)))
-            ctrl = {x.id: x for x in s.scalars(select(Controller).where(
-                Controller.campaign_id == p.campaign_id))}
+            have = set(
+                s.scalars(
+                    select(Decision.controller_id).where(Decision.campaign_id == p.campaign_id)
+                )
+            )
+            ctrl = {
+                x.id: x
+                for x in s.scalars(
+                    select(Controller).where(Controller.campaign_id == p.campaign_id)
+                )
+            }
             for j, d in sorted(pl.decisions.items()):
                 db_id = p.db_ids[j]
                 if db_id in have:
                     continue
-                ev = {"tests": list(d.tests), "inequality": d.inequality,
-                      "bound": d.bound_kind, **_jsonable(d.evidence)}
-                s.add(Decision(campaign_id=p.campaign_id, controller_id=db_id,
-                               outcome=d.status, alpha=p.spec.alpha, evidence=ev))
-                audit(s, actor=actor, action="decision.create", entity="controller",
-                      entity_id=db_id, before={"status": ctrl[db_id].status},
-                      after={"status": d.status, "tests": list(d.tests)})
+                ev = {
+                    "tests": list(d.tests),
+                    "inequality": d.inequality,
+                    "bound": d.bound_kind,
+                    **_jsonable(d.evidence),
+                }
+                s.add(
+                    Decision(
+                        campaign_id=p.campaign_id,
+                        controller_id=db_id,
+                        outcome=d.status,
+                        alpha=p.spec.alpha,
+                        evidence=ev,
+                    )
+                )
+                audit(
+                    s,
+                    actor=actor,
+                    action="decision.create",
+                    entity="controller",
+                    entity_id=db_id,
+                    before={"status": ctrl[db_id].status},
+                    after={"status": d.status, "tests": list(d.tests)},
+                )
                 ctrl[db_id].status = d.status
             for j in tested:
                 row = ctrl[p.db_ids[j]]
@@ -1161,25 +1591,44 @@ class CampaignService:
                     row.status = "tested"
             state = "done" if pl.done else "ready"
             if c.state != state:
-                audit(s, actor=actor, action=f"campaign.{state}", entity="campaign",
-                      entity_id=c.id, before={"state": c.state}, after={"state": state})
+                audit(
+                    s,
+                    actor=actor,
+                    action=f"campaign.{state}",
+                    entity="campaign",
+                    entity_id=c.id,
+                    before={"state": c.state},
+                    after={"state": state},
+                )
                 c.state = state
 
     def _next_out(self, loaded: Loaded, pl: Plan) -> dict[str, Any]:
         if not pl.proposals:
-            return {"done": True, "controller": None, "reason": "no undecided candidate "
-                    "with b(P̂,C) above the certify level remains", "score": None}
+            return {
+                "done": True,
+                "controller": None,
+                "reason": "no undecided candidate with b(P̂,C) above the certify level remains",
+                "score": None,
+            }
         ids = loaded.prepared.ids
         top = pl.proposals[0]
         key = (loaded.prepared.campaign_id, top.controller)
         design = self._designs.get(key)
         if design is None:
             design = self._designs[key] = proposal_design(loaded.prepared, top.controller)
-        return {"done": False, "controller": ids[top.controller], "index": top.controller,
-                "reason": top.reason, "score": top.score, "predicted_b": top.predicted_b,
-                "test_design": design,
-                "ranked": [{"controller": ids[q.controller], "score": q.score,
-                            "predicted_b": q.predicted_b} for q in pl.proposals[:10]]}
+        return {
+            "done": False,
+            "controller": ids[top.controller],
+            "index": top.controller,
+            "reason": top.reason,
+            "score": top.score,
+            "predicted_b": top.predicted_b,
+            "test_design": design,
+            "ranked": [
+                {"controller": ids[q.controller], "score": q.score, "predicted_b": q.predicted_b}
+                for q in pl.proposals[:10]
+            ],
+        }
 
     def next_test(self, campaign_id: int, actor: str) -> dict[str, Any]:
         loaded, pl = self._plan(campaign_id, actor)
@@ -1187,8 +1636,9 @@ class CampaignService:
 
     # ------------------------------------------------------------------ tests
 
-    def record_test(self, campaign_id: int, data: Any, actor: str,
-                    idempotency_key: str | None = None) -> tuple[dict[str, Any], bool]:
+    def record_test(
+        self, campaign_id: int, data: Any, actor: str, idempotency_key: str | None = None
+    ) -> tuple[dict[str, Any], bool]:
         """Store a test result (idempotent on its content and on ``idempotency_key``), then
         re-plan.  Returns the response and whether the result is new."""
         from ccert.workers.nugap import graph_basis, kappa_from_bases
@@ -1197,19 +1647,25 @@ class CampaignService:
         p = self._prepare(campaign_id)
         idx = p.index.get(body.controller_id)
         if idx is None:
-            raise BadInput(f"test result: controller_id: {body.controller_id!r} is not a "
-                           f"controller of campaign {campaign_id}")
+            raise BadInput(
+                f"test result: controller_id: {body.controller_id!r} is not a "
+                f"controller of campaign {campaign_id}"
+            )
         nb = p.band_edges.size - 1
         if body.band_lower is not None and len(body.band_lower) != nb:
-            raise BadInput(f"test result: band_lower: {len(body.band_lower)} values, the "
-                           f"campaign has {nb} bands (see band_edges)")
+            raise BadInput(
+                f"test result: band_lower: {len(body.band_lower)} values, the "
+                f"campaign has {nb} bands (see band_edges)"
+            )
         if body.plant_frf is not None:
             shape = np.shape(body.plant_frf.re)
             ny, nu = p.controllers[0].n_inputs, p.controllers[0].n_outputs
             want = (p.points.size, ny, nu)
             if shape != want or np.shape(body.plant_frf.im) != want:
-                raise BadInput(f"test result: plant_frf: shape {shape}, expected {want} "
-                               "(campaign points × outputs × inputs)")
+                raise BadInput(
+                    f"test result: plant_frf: shape {shape}, expected {want} "
+                    "(campaign points × outputs × inputs)"
+                )
         if "truth" in body.evidence:
             try:
                 parse_system(body.evidence["truth"], "test result: evidence.truth")
@@ -1226,38 +1682,77 @@ class CampaignService:
         with self._lock(campaign_id):
             with _writer(self._sf) as s:
                 c = self._campaign(s, campaign_id)
-                k = (s.scalar(select(func.count()).select_from(TestRecord)
-                              .where(TestRecord.campaign_id == c.id)) or 0) + 1
+                k = (
+                    s.scalar(
+                        select(func.count())
+                        .select_from(TestRecord)
+                        .where(TestRecord.campaign_id == c.id)
+                    )
+                    or 0
+                ) + 1
                 test_id = f"T{k}:{body.controller_id}"
                 rec, new = store_test_record(
-                    s, campaign_id=c.id, controller_id=p.db_ids[idx], raw=raw,
-                    meta={"test_id": test_id, "kind": body.kind}, idempotency_key=idempotency_key,
-                    actor=actor)
+                    s,
+                    campaign_id=c.id,
+                    controller_id=p.db_ids[idx],
+                    raw=raw,
+                    meta={"test_id": test_id, "kind": body.kind},
+                    idempotency_key=idempotency_key,
+                    actor=actor,
+                )
                 if new:
                     est = Estimate(
-                        campaign_id=c.id, controller_id=p.db_ids[idx], test_record_id=rec.id,
-                        b_lower=body.b_lower, b_upper=body.b_upper, bound_kind=body.kind,
+                        campaign_id=c.id,
+                        controller_id=p.db_ids[idx],
+                        test_record_id=rec.id,
+                        b_lower=body.b_lower,
+                        b_upper=body.b_upper,
+                        bound_kind=body.kind,
                         confidence=body.confidence,
-                        detail={"test_id": test_id, "index": idx, "stable": body.stable,
-                                "band_lower": body.band_lower, "points": body.points,
-                                "point_upper": body.point_upper,
-                                "kappa_points": None if kp is None else kp.tolist(),
-                                "plant_frf": None if body.plant_frf is None
-                                else body.plant_frf.model_dump(),
-                                "evidence": body.evidence})
+                        detail={
+                            "test_id": test_id,
+                            "index": idx,
+                            "stable": body.stable,
+                            "band_lower": body.band_lower,
+                            "points": body.points,
+                            "point_upper": body.point_upper,
+                            "kappa_points": None if kp is None else kp.tolist(),
+                            "plant_frf": None
+                            if body.plant_frf is None
+                            else body.plant_frf.model_dump(),
+                            "evidence": body.evidence,
+                        },
+                    )
                     s.add(est)
                     s.flush()
-                    audit(s, actor=actor, action="estimate.create", entity="estimate",
-                          entity_id=est.id, after={"test_id": test_id, "b_lower": body.b_lower,
-                                                   "b_upper": body.b_upper, "kind": body.kind})
+                    audit(
+                        s,
+                        actor=actor,
+                        action="estimate.create",
+                        entity="estimate",
+                        entity_id=est.id,
+                        after={
+                            "test_id": test_id,
+                            "b_lower": body.b_lower,
+                            "b_upper": body.b_upper,
+                            "kind": body.kind,
+                        },
+                    )
                 else:
-                    est = s.scalars(select(Estimate).where(
-                        Estimate.test_record_id == rec.id)).one()
+                    est = s.scalars(select(Estimate).where(Estimate.test_record_id == rec.id)).one()
                     test_id = (est.detail or {})["test_id"]
-                out = {"test_id": test_id, "test_record_id": rec.id, "sha256": rec.sha256,
-                       "duplicate": not new,
-                       "estimate": {"b_lower": est.b_lower, "b_upper": est.b_upper,
-                                    "kind": est.bound_kind, "confidence": est.confidence}}
+                out = {
+                    "test_id": test_id,
+                    "test_record_id": rec.id,
+                    "sha256": rec.sha256,
+                    "duplicate": not new,
+                    "estimate": {
+                        "b_lower": est.b_lower,
+                        "b_upper": est.b_upper,
+                        "kind": est.bound_kind,
+                        "confidence": est.confidence,
+                    },
+                }
         loaded, pl = self._plan(campaign_id, actor)
         counts = {"certified": 0, "rejected": 0}
         for d in pl.decisions.values():
@@ -1269,13 +1764,15 @@ class CampaignService:
             out["warnings"] = [
                 "no band facts (band_lower, points, point_upper): the ccert strategy can use "
                 "only this test's b bounds, as Park's ranking does; upload the frequency-wise "
-                "bounds (or the raw record) for the frequency-wise inference"]
+                "bounds (or the raw record) for the frequency-wise inference"
+            ]
         return out, new
 
     # ------------------------------------------------------------------ raw test records
 
-    def upload_record(self, campaign_id: int, data: Any, actor: str,
-                      idempotency_key: str | None = None) -> tuple[dict[str, Any], bool]:
+    def upload_record(
+        self, campaign_id: int, data: Any, actor: str, idempotency_key: str | None = None
+    ) -> tuple[dict[str, Any], bool]:
         """Store a raw test record (``test-upload/1``) and queue its ``campaign.estimate``
         job; returns the response and whether the record is new.
 
@@ -1307,90 +1804,153 @@ class CampaignService:
                 "continuous-time κ(ω) of this campaign; create the campaign discretized at "
                 "the record's sample time (`ccert discretize CAMPAIGN --dt DT -o OUT.json`: "
                 "ZOH of P̂ and every controller) and upload the record there, or upload "
-                "precomputed bounds of the continuous loop")
+                "precomputed bounds of the continuous loop"
+            )
         name = body.controller
         idx = p.index.get(name)
         if idx is None:
-            raise BadInput(f"test record: controller_id: {name!r} is not a controller of "
-                           f"campaign {campaign_id}")
+            raise BadInput(
+                f"test record: controller_id: {name!r} is not a controller of "
+                f"campaign {campaign_id}"
+            )
         try:
             rec = decode_record(body.record)
         except RecordError as exc:
             raise BadInput(f"test record: {exc}") from None
         meta = rec.meta
         if abs(meta.dt - dt) > 1e-12 * dt:
-            raise BadInput(f"test record: record.meta.dt: {meta.dt:g} s differs from the "
-                           f"campaign's sample time {dt:g} s")
+            raise BadInput(
+                f"test record: record.meta.dt: {meta.dt:g} s differs from the "
+                f"campaign's sample time {dt:g} s"
+            )
         ny, nu = p.controllers[0].n_inputs, p.controllers[0].n_outputs
-        for field_name, got, want in (("output_names", len(meta.output_names), ny),
-                                      ("input_names", len(meta.input_names), nu)):
+        for field_name, got, want in (
+            ("output_names", len(meta.output_names), ny),
+            ("input_names", len(meta.input_names), nu),
+        ):
             if got != want:
-                raise BadInput(f"test record: record.meta.{field_name}: {got} channels, the "
-                               f"campaign's plant has {want}")
+                raise BadInput(
+                    f"test record: record.meta.{field_name}: {got} channels, the "
+                    f"campaign's plant has {want}"
+                )
         try:
             priors = resolve_priors(body.priors, p.spec.priors, rec)
         except PriorsError as exc:
             raise BadInput(f"test record: {exc}") from None
         amp = recorded_amplitude(rec.injected, meta.design.to_design())
         if amp > priors.u_max * (1 + 1e-9):
-            raise BadInput(f"test record: priors.u_max: {priors.u_max:g} is below the recorded "
-                           f"per-channel amplitude {amp:.6g}; the deterministic bound would "
-                           "not hold")
+            raise BadInput(
+                f"test record: priors.u_max: {priors.u_max:g} is below the recorded "
+                f"per-channel amplitude {amp:.6g}; the deterministic bound would "
+                "not hold"
+            )
         doc = canonical_record(rec)
         raw = record_bytes(doc)
         Qi = graph_basis(p.controllers[idx], p.points)
         kp = np.stack([kappa_from_bases(Qi, Q) for Q in p.bases()])
-        request = {"controller_id": name,
-                   "priors": body.priors.model_dump(mode="json", exclude_none=True)}
+        request = {
+            "controller_id": name,
+            "priors": body.priors.model_dump(mode="json", exclude_none=True),
+        }
         requeued = False
         with self._lock(campaign_id):
             with _writer(self._sf) as s:
                 c = self._campaign(s, campaign_id)
-                k = (s.scalar(select(func.count()).select_from(TestRecord)
-                              .where(TestRecord.campaign_id == c.id)) or 0) + 1
+                k = (
+                    s.scalar(
+                        select(func.count())
+                        .select_from(TestRecord)
+                        .where(TestRecord.campaign_id == c.id)
+                    )
+                    or 0
+                ) + 1
                 test_id = f"T{k}:{name}"
                 row, new = store_test_record(
-                    s, campaign_id=c.id, controller_id=p.db_ids[idx], raw=raw,
-                    meta={"test_id": test_id, "index": idx, "kind": "deterministic",
-                          "source": "record", "request": request,
-                          "priors": priors.model_dump(mode="json"),
-                          "kappa_points": kp.tolist()},
-                    idempotency_key=idempotency_key, actor=actor)
+                    s,
+                    campaign_id=c.id,
+                    controller_id=p.db_ids[idx],
+                    raw=raw,
+                    meta={
+                        "test_id": test_id,
+                        "index": idx,
+                        "kind": "deterministic",
+                        "source": "record",
+                        "request": request,
+                        "priors": priors.model_dump(mode="json"),
+                        "kappa_points": kp.tolist(),
+                    },
+                    idempotency_key=idempotency_key,
+                    actor=actor,
+                )
                 if not new:
                     m = row.meta or {}
-                    if m.get("source") != "record" or m.get("request") != request or \
-                            row.sha256 != hashlib.sha256(raw).hexdigest():
-                        what = "Idempotency-Key" if row.sha256 != hashlib.sha256(
-                            raw).hexdigest() else "record"
+                    if (
+                        m.get("source") != "record"
+                        or m.get("request") != request
+                        or row.sha256 != hashlib.sha256(raw).hexdigest()
+                    ):
+                        what = (
+                            "Idempotency-Key"
+                            if row.sha256 != hashlib.sha256(raw).hexdigest()
+                            else "record"
+                        )
                         raise Conflict(
                             f"test record: this {what} was uploaded before as test "
                             f"{m.get('test_id')!r} with a different record, controller or "
                             "priors; a record is estimated once (upload a new record for new "
-                            "priors)")
+                            "priors)"
+                        )
                     job_id = m.get("job_id")
                     test_id = str(m["test_id"])
                     requeued = self._requeue_failed_estimate(s, job_id, row.id, actor)
                 else:
                     payload = EstimateJob(
-                        campaign_id=c.id, test_id=test_id, sha256=row.sha256, record=doc,
+                        campaign_id=c.id,
+                        test_id=test_id,
+                        sha256=row.sha256,
+                        record=doc,
                         controller=p.systems[idx],
                         model=c.spec["plant"] if priors.envelope == "model" else None,
-                        W_i=p.W_i, W_o=p.W_o, priors=priors,
+                        W_i=p.W_i,
+                        W_o=p.W_o,
+                        priors=priors,
                         band_edges=[cast(Any, enc(float(x))) for x in p.band_edges],
-                        points=[float(x) for x in p.points], dt=float(dt)
+                        points=[float(x) for x in p.points],
+                        dt=float(dt),
                     ).model_dump(mode="json", exclude={"kind"})
-                    job = Job(kind=KIND_ESTIMATE, status="queued", priority=PRIORITY_ESTIMATE,
-                              payload=payload, campaign_id=c.id, max_attempts=3,
-                              dedup_key=f"campaign:{c.id}:estimate:{row.sha256}")
+                    job = Job(
+                        kind=KIND_ESTIMATE,
+                        status="queued",
+                        priority=PRIORITY_ESTIMATE,
+                        payload=payload,
+                        campaign_id=c.id,
+                        max_attempts=3,
+                        dedup_key=f"campaign:{c.id}:estimate:{row.sha256}",
+                    )
                     s.add(job)
                     s.flush()
                     row.meta = {**(row.meta or {}), "job_id": job.id}
-                    audit(s, actor=actor, action="job.enqueue", entity="job", entity_id=job.id,
-                          after={"kind": job.kind, "status": "queued",
-                                 "priority": job.priority, "test_id": test_id})
+                    audit(
+                        s,
+                        actor=actor,
+                        action="job.enqueue",
+                        entity="job",
+                        entity_id=job.id,
+                        after={
+                            "kind": job.kind,
+                            "status": "queued",
+                            "priority": job.priority,
+                            "test_id": test_id,
+                        },
+                    )
                     job_id = job.id
-                out = {"test_id": test_id, "test_record_id": row.id, "job_id": job_id,
-                       "sha256": row.sha256, "duplicate": not new}
+                out = {
+                    "test_id": test_id,
+                    "test_record_id": row.id,
+                    "job_id": job_id,
+                    "sha256": row.sha256,
+                    "duplicate": not new,
+                }
         if new or requeued:
             out["status"] = "estimating"
             self.executor.notify()
@@ -1407,144 +1967,233 @@ class CampaignService:
         from .db.models import utcnow
 
         job = None if job_id is None else s.get(Job, int(job_id))
-        if job is None or job.status != "failed" or s.scalars(
-                select(Estimate.id).where(Estimate.test_record_id == record_id)).first():
+        if (
+            job is None
+            or job.status != "failed"
+            or s.scalars(select(Estimate.id).where(Estimate.test_record_id == record_id)).first()
+        ):
             return False
         before = {"status": job.status, "attempts": job.attempts, "error": job.last_error}
         job.status, job.attempts, job.run_after = "queued", 0, utcnow()
         job.lease_owner = job.lease_expires_at = job.finished_at = None
-        audit(s, actor=actor, action="job.requeue", entity="job", entity_id=job.id,
-              before=before, after={"status": "queued", "attempts": 0})
+        audit(
+            s,
+            actor=actor,
+            action="job.requeue",
+            entity="job",
+            entity_id=job.id,
+            before=before,
+            after={"status": "queued", "attempts": 0},
+        )
         return True
 
     def _await_estimates(self, campaign_id: int) -> None:
         with self._sf() as s:
-            ids = list(s.scalars(select(Job.id).where(
-                Job.campaign_id == campaign_id, Job.kind == KIND_ESTIMATE,
-                Job.status.in_(("queued", "running")))))
+            ids = list(
+                s.scalars(
+                    select(Job.id).where(
+                        Job.campaign_id == campaign_id,
+                        Job.kind == KIND_ESTIMATE,
+                        Job.status.in_(("queued", "running")),
+                    )
+                )
+            )
         if ids:
             self.executor.notify()
             self.executor.wait(ids)
 
-    def _commit_estimate(self, s: Session, job_id: int, payload: dict[str, Any], actor: str,
-                         result: dict[str, Any]) -> dict[str, Any]:
+    def _commit_estimate(
+        self, s: Session, job_id: int, payload: dict[str, Any], actor: str, result: dict[str, Any]
+    ) -> dict[str, Any]:
         """Store an estimate job's fact as an ``Estimate`` (with the detail ``_load`` reads), in
         the transaction that completes the job; a second completion stores nothing."""
         from ccert.schemas.messages import EstimateOutcome
 
         cid, sha, tid = int(payload["campaign_id"]), str(payload["sha256"]), payload["test_id"]
-        row = s.scalars(select(TestRecord).where(TestRecord.campaign_id == cid,
-                                                 TestRecord.sha256 == sha)).first()
+        row = s.scalars(
+            select(TestRecord).where(TestRecord.campaign_id == cid, TestRecord.sha256 == sha)
+        ).first()
         if row is None:
-            raise QueueError(f"estimate job {job_id}: test record {sha[:12]} of campaign "
-                             f"{cid} does not exist")
+            raise QueueError(
+                f"estimate job {job_id}: test record {sha[:12]} of campaign {cid} does not exist"
+            )
         if s.scalars(select(Estimate.id).where(Estimate.test_record_id == row.id)).first():
             return {**result, "stored": False}
         try:
             out = EstimateOutcome.model_validate(result)
         except ValidationError as err:
-            raise QueueError(format_validation_error(err, f"estimate job {job_id} result")
-                             ) from None
-        if len(out.band_lower) != len(payload["band_edges"]) - 1 or \
-                out.points != payload["points"]:
-            raise QueueError(f"estimate job {job_id}: the result's bands or points are not "
-                             "the campaign's")
+            raise QueueError(
+                format_validation_error(err, f"estimate job {job_id} result")
+            ) from None
+        if len(out.band_lower) != len(payload["band_edges"]) - 1 or out.points != payload["points"]:
+            raise QueueError(
+                f"estimate job {job_id}: the result's bands or points are not the campaign's"
+            )
         meta = row.meta or {}
         warnings = list(out.warnings)
-        level = float(CampaignSpec.model_validate(
-            self._campaign(s, cid).spec).certify_level)
+        level = float(CampaignSpec.model_validate(self._campaign(s, cid).spec).certify_level)
         if out.status == "ok" and out.stable and out.b_lower < level <= (out.b_nominal or 0.0):
             warnings.append(
                 f"record too short to certify at the campaign's level {level:g}: b⁻ = "
                 f"{out.b_lower:.4g} although the data's nominal b is {out.b_nominal:.4g}; "
                 "a longer pre-experiment, more periods, a larger amplitude or a shorter "
-                "period tightens the bound (ccert excite --plan; GET /next's test_design)")
-        frf = None if out.plant_frf_re is None or out.plant_frf_im is None else {
-            "re": out.plant_frf_re, "im": out.plant_frf_im}
+                "period tightens the bound (ccert excite --plan; GET /next's test_design)"
+            )
+        frf = (
+            None
+            if out.plant_frf_re is None or out.plant_frf_im is None
+            else {"re": out.plant_frf_re, "im": out.plant_frf_im}
+        )
         evidence = {
-            "source": "record", "sha256": sha, "record_format": "test-record/1",
+            "source": "record",
+            "sha256": sha,
+            "record_format": "test-record/1",
             "loop": f"sampled discrete T(P, C) at dt = {payload['dt']:g} s",
             "bound": "deterministic",
             "derivation": "ETFE Park (4.18); bin error Park (4.19) (transient term "
-                          "ρ̃^{N_r+1}); between the bins the tighter of Park's Lipschitz "
-                          "cones (4.20) / Cor. 4.2.1 / Thm 4.3.1 and the periodic "
-                          "interpolation bound (docs/estimation.md), per band; "
-                          "ccert.workers.record_estimate",
+            "ρ̃^{N_r+1}); between the bins the tighter of Park's Lipschitz "
+            "cones (4.20) / Cor. 4.2.1 / Thm 4.3.1 and the periodic "
+            "interpolation bound (docs/estimation.md), per band; "
+            "ccert.workers.record_estimate",
             "interpolation": out.interpolation,
             "band_interpolation": out.band_interpolation,
-            "priors": payload["priors"], "priors_used": out.priors_used,
-            "status": out.status, "reason": out.reason, "warnings": warnings,
-            "growth_ratio": out.growth_ratio, "b_nominal": out.b_nominal,
-            "omega_peak": out.omega_peak, "estimate_b_lower": out.estimate_b_lower,
-            "estimate_b_upper": out.estimate_b_upper, "n_bins": out.n_bins,
-            "job_id": job_id, "computed_by": actor}
+            "priors": payload["priors"],
+            "priors_used": out.priors_used,
+            "status": out.status,
+            "reason": out.reason,
+            "warnings": warnings,
+            "growth_ratio": out.growth_ratio,
+            "b_nominal": out.b_nominal,
+            "omega_peak": out.omega_peak,
+            "estimate_b_lower": out.estimate_b_lower,
+            "estimate_b_upper": out.estimate_b_upper,
+            "n_bins": out.n_bins,
+            "job_id": job_id,
+            "computed_by": actor,
+        }
         est = Estimate(
-            campaign_id=cid, controller_id=row.controller_id, test_record_id=row.id,
-            b_lower=out.b_lower, b_upper=out.b_upper, bound_kind=out.bound_kind,
-            confidence=None, job_id=job_id,
-            detail={"test_id": tid, "index": int(meta["index"]), "stable": out.stable,
-                    "band_lower": out.band_lower, "points": out.points,
-                    "point_upper": out.point_upper, "kappa_points": meta.get("kappa_points"),
-                    "plant_frf": frf, "warnings": warnings, "evidence": evidence})
+            campaign_id=cid,
+            controller_id=row.controller_id,
+            test_record_id=row.id,
+            b_lower=out.b_lower,
+            b_upper=out.b_upper,
+            bound_kind=out.bound_kind,
+            confidence=None,
+            job_id=job_id,
+            detail={
+                "test_id": tid,
+                "index": int(meta["index"]),
+                "stable": out.stable,
+                "band_lower": out.band_lower,
+                "points": out.points,
+                "point_upper": out.point_upper,
+                "kappa_points": meta.get("kappa_points"),
+                "plant_frf": frf,
+                "warnings": warnings,
+                "evidence": evidence,
+            },
+        )
         s.add(est)
         s.flush()
-        audit(s, actor=actor, action="estimate.create", entity="estimate", entity_id=est.id,
-              after={"test_id": tid, "b_lower": out.b_lower, "b_upper": out.b_upper,
-                     "kind": out.bound_kind, "status": out.status, "job_id": job_id})
+        audit(
+            s,
+            actor=actor,
+            action="estimate.create",
+            entity="estimate",
+            entity_id=est.id,
+            after={
+                "test_id": tid,
+                "b_lower": out.b_lower,
+                "b_upper": out.b_upper,
+                "kind": out.bound_kind,
+                "status": out.status,
+                "job_id": job_id,
+            },
+        )
         # the decisions this estimate proves are stored once the estimate is committed
         event.listen(s, "after_commit", lambda _s: self.replanner.mark(cid), once=True)
         return {k: v for k, v in result.items() if k not in ("plant_frf_re", "plant_frf_im")}
 
     # ------------------------------------------------------------------ reading tests
 
-    def _test_views(self, campaign_id: int, test_id: str | None = None
-                    ) -> list[dict[str, Any]]:
+    def _test_views(self, campaign_id: int, test_id: str | None = None) -> list[dict[str, Any]]:
         with self._sf() as s:
             self._campaign(s, campaign_id)
             rows = s.execute(
                 select(TestRecord, Controller.name, Estimate)
                 .join(Controller, Controller.id == TestRecord.controller_id)
                 .join(Estimate, Estimate.test_record_id == TestRecord.id, isouter=True)
-                .where(TestRecord.campaign_id == campaign_id).order_by(TestRecord.id)).all()
+                .where(TestRecord.campaign_id == campaign_id)
+                .order_by(TestRecord.id)
+            ).all()
             if test_id is not None:
-                rows = [r for r in rows if (r[0].meta or {}).get("test_id") == test_id] or \
-                    [r for r in rows if test_id.isdigit() and r[0].id == int(test_id)]
+                rows = [r for r in rows if (r[0].meta or {}).get("test_id") == test_id] or [
+                    r for r in rows if test_id.isdigit() and r[0].id == int(test_id)
+                ]
                 if not rows:
                     raise NotFound(f"campaign {campaign_id} has no test {test_id!r}")
             job_ids = [int(j) for r in rows if (j := (r[0].meta or {}).get("job_id"))]
-            jobs = {j.id: j for j in s.scalars(select(Job).where(Job.id.in_(job_ids)))} \
-                if job_ids else {}
+            jobs = (
+                {j.id: j for j in s.scalars(select(Job).where(Job.id.in_(job_ids)))}
+                if job_ids
+                else {}
+            )
             out = []
             for rec, name, est in rows:
                 m = rec.meta or {}
                 job = jobs.get(int(m["job_id"])) if m.get("job_id") else None
-                status = "done" if est is not None else \
-                    "failed" if job is not None and job.status == "failed" else "estimating"
+                status = (
+                    "done"
+                    if est is not None
+                    else "failed"
+                    if job is not None and job.status == "failed"
+                    else "estimating"
+                )
                 v: dict[str, Any] = {
-                    "test_id": m.get("test_id"), "test_record_id": rec.id, "controller": name,
-                    "sha256": rec.sha256, "source": m.get("source", "result"),
-                    "status": status, "job_id": None if job is None else job.id,
+                    "test_id": m.get("test_id"),
+                    "test_record_id": rec.id,
+                    "controller": name,
+                    "sha256": rec.sha256,
+                    "source": m.get("source", "result"),
+                    "status": status,
+                    "job_id": None if job is None else job.id,
                     "kind": est.bound_kind if est is not None else m.get("kind"),
                     "b_lower": None if est is None else est.b_lower,
                     "b_upper": None if est is None else est.b_upper,
                     "confidence": None if est is None else est.confidence,
-                    "created_at": rec.created_at.isoformat()}
+                    "created_at": rec.created_at.isoformat(),
+                }
                 if test_id is not None:
                     d = (est.detail or {}) if est is not None else {}
                     ev = d.get("evidence") or {}
-                    v.update({
-                        "stable": d.get("stable"), "band_lower": d.get("band_lower"),
-                        "points": d.get("points"), "point_upper": d.get("point_upper"),
-                        "warnings": d.get("warnings", ev.get("warnings", [])),
-                        "estimate_status": ev.get("status"), "reason": ev.get("reason"),
-                        "priors": m.get("priors"), "evidence": _jsonable(ev),
-                        "job": None if job is None else {
-                            "id": job.id, "kind": job.kind, "status": job.status,
-                            "priority": job.priority, "attempts": job.attempts,
-                            "max_attempts": job.max_attempts, "worker": job.lease_owner,
-                            "error": job.last_error},
-                        "error": job.last_error if job is not None and status == "failed"
-                        else None})
+                    v.update(
+                        {
+                            "stable": d.get("stable"),
+                            "band_lower": d.get("band_lower"),
+                            "points": d.get("points"),
+                            "point_upper": d.get("point_upper"),
+                            "warnings": d.get("warnings", ev.get("warnings", [])),
+                            "estimate_status": ev.get("status"),
+                            "reason": ev.get("reason"),
+                            "priors": m.get("priors"),
+                            "evidence": _jsonable(ev),
+                            "job": None
+                            if job is None
+                            else {
+                                "id": job.id,
+                                "kind": job.kind,
+                                "status": job.status,
+                                "priority": job.priority,
+                                "attempts": job.attempts,
+                                "max_attempts": job.max_attempts,
+                                "worker": job.lease_owner,
+                                "error": job.last_error,
+                            },
+                            "error": job.last_error
+                            if job is not None and status == "failed"
+                            else None,
+                        }
+                    )
                 out.append(v)
             return out
 
@@ -1564,20 +2213,27 @@ class CampaignService:
         self.replanner.settle(campaign_id)  # include the decisions of committed estimates
         with self._sf() as s:
             c = self._campaign(s, campaign_id)
-            rows = s.execute(select(Controller.name, Controller.status, Decision.outcome,
-                                    Decision.evidence)
-                             .join(Decision, Decision.controller_id == Controller.id,
-                                   isouter=True)
-                             .where(Controller.campaign_id == c.id)
-                             .order_by(Controller.index)).all()
+            rows = s.execute(
+                select(Controller.name, Controller.status, Decision.outcome, Decision.evidence)
+                .join(Decision, Decision.controller_id == Controller.id, isouter=True)
+                .where(Controller.campaign_id == c.id)
+                .order_by(Controller.index)
+            ).all()
         out = []
         counts = {"certified": 0, "rejected": 0, "undecided": 0}
         for name, status, outcome, ev in rows:
             counts[outcome or "undecided"] += 1
-            out.append({"controller": name, "status": status, "outcome": outcome,
-                        "tests": None if ev is None else ev.get("tests"),
-                        "inequality": None if ev is None else ev.get("inequality"),
-                        "bound": None if ev is None else ev.get("bound"), "evidence": ev})
+            out.append(
+                {
+                    "controller": name,
+                    "status": status,
+                    "outcome": outcome,
+                    "tests": None if ev is None else ev.get("tests"),
+                    "inequality": None if ev is None else ev.get("inequality"),
+                    "bound": None if ev is None else ev.get("bound"),
+                    "evidence": ev,
+                }
+            )
         return {"campaign": campaign_id, "counts": counts, "controllers": out}
 
     # ------------------------------------------------------------------ certificate
@@ -1599,35 +2255,48 @@ class CampaignService:
         derivations = self._record_derivations(campaign_id, record_derivation)
         exact = [t for t in loaded.tests if t.test_id not in derivations]
         truths = {json.dumps(loaded.truths.get(t.test_id), sort_keys=True) for t in exact}
-        bad = [t.test_id for t in exact
-               if t.kind != "exact" or loaded.truths.get(t.test_id) is None]
+        bad = [
+            t.test_id for t in exact if t.kind != "exact" or loaded.truths.get(t.test_id) is None
+        ]
         if bad or len(truths) > 1:
-            raise Conflict("certificate: every test must be an uploaded record or of kind "
-                           "'exact' with the same simulated truth system in evidence.truth; "
-                           f"not so for {', '.join(bad) or 'tests with differing truths'}")
-        truth = parse_system(loaded.truths[exact[0].test_id], "evidence.truth") \
-            if exact else None
+            raise Conflict(
+                "certificate: every test must be an uploaded record or of kind "
+                "'exact' with the same simulated truth system in evidence.truth; "
+                f"not so for {', '.join(bad) or 'tests with differing truths'}"
+            )
+        truth = parse_system(loaded.truths[exact[0].test_id], "evidence.truth") if exact else None
         p = loaded.prepared
         run = CampaignRun(
-            ids=p.ids, controllers=p.controllers, plant=cast(Any, None), table=cast(Any, None),
-            facts=loaded.facts(), final=pl, tested=[p.ids[t.controller] for t in loaded.tests],
-            W_i=_diag(p.W_i), W_o=_diag(p.W_o), log=[], alpha=p.spec.alpha, lab=None)
+            ids=p.ids,
+            controllers=p.controllers,
+            plant=cast(Any, None),
+            table=cast(Any, None),
+            facts=loaded.facts(),
+            final=pl,
+            tested=[p.ids[t.controller] for t in loaded.tests],
+            W_i=_diag(p.W_i),
+            W_o=_diag(p.W_o),
+            log=[],
+            alpha=p.spec.alpha,
+            lab=None,
+        )
         return build_certificate(run, p.spec, truth, derivations)
 
-    def _record_derivations(self, campaign_id: int,
-                            derive: Callable[[dict[str, Any], dict[str, Any]], dict[str, Any]]
-                            ) -> dict[str, dict[str, Any]]:
+    def _record_derivations(
+        self, campaign_id: int, derive: Callable[[dict[str, Any], dict[str, Any]], dict[str, Any]]
+    ) -> dict[str, dict[str, Any]]:
         """test_id → derivation of every estimate made from an uploaded record."""
         from .db.models import TestBlob
 
         out: dict[str, dict[str, Any]] = {}
         with self._sf() as s:
-            rows = s.execute(select(Estimate, Job.payload, TestBlob.content)
-                             .join(Job, Job.id == Estimate.job_id)
-                             .join(TestRecord, TestRecord.id == Estimate.test_record_id)
-                             .join(TestBlob, TestBlob.sha256 == TestRecord.sha256)
-                             .where(Estimate.campaign_id == campaign_id,
-                                    Job.kind == KIND_ESTIMATE)).all()
+            rows = s.execute(
+                select(Estimate, Job.payload, TestBlob.content)
+                .join(Job, Job.id == Estimate.job_id)
+                .join(TestRecord, TestRecord.id == Estimate.test_record_id)
+                .join(TestBlob, TestBlob.sha256 == TestRecord.sha256)
+                .where(Estimate.campaign_id == campaign_id, Job.kind == KIND_ESTIMATE)
+            ).all()
             for est, payload, content in rows:
                 d = est.detail or {}
                 ev = d.get("evidence") or {}
@@ -1636,5 +2305,6 @@ class CampaignService:
                         **derive(payload, json.loads(content)),
                         "priors_used": ev.get("priors_used"),
                         "interpolation": ev.get("interpolation"),
-                        "band_interpolation": ev.get("band_interpolation", [])}
+                        "band_interpolation": ev.get("band_interpolation", []),
+                    }
         return out

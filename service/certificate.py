@@ -56,8 +56,12 @@ def digest(doc: dict[str, Any]) -> str:
     return hashlib.sha256(json.dumps(body, sort_keys=True, ensure_ascii=False).encode()).hexdigest()
 
 
-def build_certificate(run: CampaignRun, campaign: Campaign, truth: StateSpace | None,
-                      derivations: dict[str, dict[str, Any]] | None = None) -> dict[str, Any]:
+def build_certificate(
+    run: CampaignRun,
+    campaign: Campaign,
+    truth: StateSpace | None,
+    derivations: dict[str, dict[str, Any]] | None = None,
+) -> dict[str, Any]:
     """The certificate of a finished run (tests from the simulated truth).
 
     ``derivations``: what a test's bounds were derived from when it is not the simulated
@@ -70,36 +74,56 @@ def build_certificate(run: CampaignRun, campaign: Campaign, truth: StateSpace | 
     assert isinstance(plant, SSSystem | TFSystem)
     tests = []
     for t in run.facts.tests:
-        tests.append({
-            "test_id": t.test_id, "controller": run.ids[t.controller], "kind": t.kind,
-            "stable": t.stable, "b_lower": t.b_lower, "b_upper": t.b_upper,
-            "band_lower": None if t.band_lower is None else [float(x) for x in t.band_lower],
-            "points": None if t.points is None else [float(x) for x in t.points],
-            "point_upper": None if t.point_upper is None else [float(x) for x in t.point_upper],
-            "confidence": t.confidence,
-            "derived_from": (derivations or {}).get(t.test_id)
-            or _derivation(run, t.test_id, truth),
-        })
+        tests.append(
+            {
+                "test_id": t.test_id,
+                "controller": run.ids[t.controller],
+                "kind": t.kind,
+                "stable": t.stable,
+                "b_lower": t.b_lower,
+                "b_upper": t.b_upper,
+                "band_lower": None if t.band_lower is None else [float(x) for x in t.band_lower],
+                "points": None if t.points is None else [float(x) for x in t.points],
+                "point_upper": None if t.point_upper is None else [float(x) for x in t.point_upper],
+                "confidence": t.confidence,
+                "derived_from": (derivations or {}).get(t.test_id)
+                or _derivation(run, t.test_id, truth),
+            }
+        )
     decisions = []
     for j in sorted(run.final.decisions):
         d = run.final.decisions[j]
-        decisions.append({"controller": run.ids[j], "status": d.status, "tests": list(d.tests),
-                          "inequality": d.inequality, "bound": d.bound_kind,
-                          "evidence": _jsonable(d.evidence)})
+        decisions.append(
+            {
+                "controller": run.ids[j],
+                "status": d.status,
+                "tests": list(d.tests),
+                "inequality": d.inequality,
+                "bound": d.bound_kind,
+                "evidence": _jsonable(d.evidence),
+            }
+        )
         for tid in d.tests:
             assert tid in by_test
     doc: dict[str, Any] = {
         "format": FORMAT,
         "software": _versions(),
-        "campaign": {"name": campaign.name, "alpha": campaign.alpha,
-                     "certify_level": campaign.certify_level,
-                     "reject_level": campaign.reject_level, "strategy": run.facts.strategy,
-                     "allow_statistical": campaign.allow_statistical},
-        "scaling": {"W_i": None if run.W_i is None else np.diag(run.W_i).tolist(),
-                    "W_o": None if run.W_o is None else np.diag(run.W_o).tolist()},
+        "campaign": {
+            "name": campaign.name,
+            "alpha": campaign.alpha,
+            "certify_level": campaign.certify_level,
+            "reject_level": campaign.reject_level,
+            "strategy": run.facts.strategy,
+            "allow_statistical": campaign.allow_statistical,
+        },
+        "scaling": {
+            "W_i": None if run.W_i is None else np.diag(run.W_i).tolist(),
+            "W_o": None if run.W_o is None else np.diag(run.W_o).tolist(),
+        },
         "plant_model": plant.model_dump(mode="json"),
-        "controllers": [{"id": e.id, "system": e.system.model_dump(mode="json")}
-                        for e in cs.controllers],
+        "controllers": [
+            {"id": e.id, "system": e.system.model_dump(mode="json")} for e in cs.controllers
+        ],
         "band_edges": [_enc(float(x)) for x in run.facts.band_edges],
         "tests": tests,
         "decisions": decisions,
@@ -114,14 +138,20 @@ def record_derivation(job_payload: dict[str, Any], record: dict[str, Any]) -> di
     (sha256), the resolved priors and the sample time; ``verify`` re-runs the estimate job
     with the certificate's controllers, scaling, plant model and band edges.  The priors
     are the bound's assumptions: data cannot prove them (Park Thm 4.2.2)."""
-    return {"type": "test_record", "sha256": job_payload["sha256"], "record": record,
-            "priors": job_payload["priors"], "dt": job_payload["dt"],
-            "assumes": "the priors hold for the tested (sampled) loop: σ̄(H(n)) ≤ M̃ρ̃ⁿ, "
-                       "|s(t)| ≤ u_max (ū before the pre-experiment), σ̄(𝕍) ≤ V̄"}
+    return {
+        "type": "test_record",
+        "sha256": job_payload["sha256"],
+        "record": record,
+        "priors": job_payload["priors"],
+        "dt": job_payload["dt"],
+        "assumes": "the priors hold for the tested (sampled) loop: σ̄(H(n)) ≤ M̃ρ̃ⁿ, "
+        "|s(t)| ≤ u_max (ū before the pre-experiment), σ̄(𝕍) ≤ V̄",
+    }
 
 
-def _verify_record_test(t: dict[str, Any], src: dict[str, Any], doc: dict[str, Any],
-                        rep: VerifyReport) -> None:
+def _verify_record_test(
+    t: dict[str, Any], src: dict[str, Any], doc: dict[str, Any], rep: VerifyReport
+) -> None:
     from ccert.schemas.messages import EstimateJob
     from ccert.workers.record_estimate import verify_record_fact
 
@@ -129,12 +159,22 @@ def _verify_record_test(t: dict[str, Any], src: dict[str, Any], doc: dict[str, A
     if ctrl is None:
         rep.fail(f"{t['test_id']}: controller {t['controller']!r} is not in the certificate")
         return
-    job = EstimateJob.model_validate({
-        "campaign_id": 0, "test_id": t["test_id"], "sha256": src["sha256"],
-        "record": src["record"], "controller": ctrl["system"],
-        "model": doc["plant_model"] if src["priors"].get("envelope") == "model" else None,
-        "W_i": doc["scaling"]["W_i"], "W_o": doc["scaling"]["W_o"], "priors": src["priors"],
-        "band_edges": doc["band_edges"], "points": t["points"], "dt": src["dt"]})
+    job = EstimateJob.model_validate(
+        {
+            "campaign_id": 0,
+            "test_id": t["test_id"],
+            "sha256": src["sha256"],
+            "record": src["record"],
+            "controller": ctrl["system"],
+            "model": doc["plant_model"] if src["priors"].get("envelope") == "model" else None,
+            "W_i": doc["scaling"]["W_i"],
+            "W_o": doc["scaling"]["W_o"],
+            "priors": src["priors"],
+            "band_edges": doc["band_edges"],
+            "points": t["points"],
+            "dt": src["dt"],
+        }
+    )
     rep.checked += 1
     for msg in verify_record_fact(t, job):
         rep.fail(msg)
@@ -149,8 +189,12 @@ def _derivation(run: CampaignRun, test_id: str, truth: StateSpace | None) -> dic
     if recipes is not None and test_id in recipes:
         record = getattr(run.lab, "records", {}).get(test_id, {})
         violation = record.get("violation") if isinstance(record, dict) else None
-        return {"type": "simulated_rig", "truth": truth_doc, "recipe": recipes[test_id],
-                "prior_violation": None if violation is None else str(violation)}
+        return {
+            "type": "simulated_rig",
+            "truth": truth_doc,
+            "recipe": recipes[test_id],
+            "prior_violation": None if violation is None else str(violation),
+        }
     return {"type": "simulated_truth", "truth": truth_doc}
 
 
@@ -212,8 +256,10 @@ def _verify(doc: dict[str, Any], rep: VerifyReport) -> None:
     W_o = None if doc["scaling"]["W_o"] is None else np.diag(doc["scaling"]["W_o"])
     ids = [c["id"] for c in doc["controllers"]]
     index = {cid: k for k, cid in enumerate(ids)}
-    ctrls = [scale_controller(parse_system(c["system"], f"controller {c['id']}"), W_i, W_o)
-             for c in doc["controllers"]]
+    ctrls = [
+        scale_controller(parse_system(c["system"], f"controller {c['id']}"), W_i, W_o)
+        for c in doc["controllers"]
+    ]
     edges = np.array([_dec(x) for x in doc["band_edges"]])
     tests = {t["test_id"]: t for t in doc["tests"]}
 
@@ -228,8 +274,9 @@ def _verify(doc: dict[str, Any], rep: VerifyReport) -> None:
             from .rig_lab import verify_rig_test
 
             rep.checked += 1
-            for msg in verify_rig_test(t, truth, ctrls[index[t["controller"]]], edges,
-                                       np.array(t["points"]), src["recipe"]):
+            for msg in verify_rig_test(
+                t, truth, ctrls[index[t["controller"]]], edges, np.array(t["points"]), src["recipe"]
+            ):
                 rep.fail(f"{t['test_id']}: {msg}")
             continue
         if src["type"] != "simulated_truth":
@@ -253,24 +300,33 @@ def _verify(doc: dict[str, Any], rep: VerifyReport) -> None:
         j = index[d["controller"]]
         ev = d["evidence"]
         kinds = {tests[tid]["kind"] for tid in d["tests"]}
-        rep.holds(f"{d['controller']}: bound kind {d['bound']}",
-                  d["bound"] in ("exact", "deterministic", "statistical")
-                  and (camp["allow_statistical"] or "statistical" not in kinds))
+        rep.holds(
+            f"{d['controller']}: bound kind {d['bound']}",
+            d["bound"] in ("exact", "deterministic", "statistical")
+            and (camp["allow_statistical"] or "statistical" not in kinds),
+        )
         # evidence copies of stored facts must be those facts
         first = tests[d["tests"][0]]
-        for key, value in (("certify_level", a_c), ("reject_level", a_r),
-                           ("b_lower", first["b_lower"]), ("b_upper", first["b_upper"])):
+        for key, value in (
+            ("certify_level", a_c),
+            ("reject_level", a_r),
+            ("b_lower", first["b_lower"]),
+            ("b_upper", first["b_upper"]),
+        ):
             if key in ev:
                 rep.same(f"{d['controller']}: evidence {key}", ev[key], value)
         if "tested" in ev:
-            rep.holds(f"{d['controller']}: evidence names the tested controller",
-                      ev["tested"] == first["controller"])
+            rep.holds(
+                f"{d['controller']}: evidence names the tested controller",
+                ev["tested"] == first["controller"],
+            )
         ineq = d["inequality"]
         asin = math.asin
         if ineq.startswith("tested"):
             t = tests[d["tests"][0]]
-            rep.holds(f"{d['controller']} is the tested controller",
-                      t["controller"] == d["controller"])
+            rep.holds(
+                f"{d['controller']} is the tested controller", t["controller"] == d["controller"]
+            )
             if d["status"] == "certified":
                 rep.holds(f"{d['controller']}: b⁻ > α", t["stable"] and t["b_lower"] > a_c)
             else:
@@ -279,15 +335,20 @@ def _verify(doc: dict[str, Any], rep: VerifyReport) -> None:
             t = tests[d["tests"][0]]
             i = index[t["controller"]]
             r = nugap(ctrls[i], ctrls[j])
-            rep.same(f"{d['controller']}: δν⁺({t['controller']}, ·)", ev["nugap_upper"],
-                     r.nugap_upper)
+            rep.same(
+                f"{d['controller']}: δν⁺({t['controller']}, ·)", ev["nugap_upper"], r.nugap_upper
+            )
             gap = max(ev["nugap_upper"], r.nugap_upper)
             if ineq == "Park (2.16)":
-                rep.holds(f"{d['controller']}: Park (2.16)",
-                          t["stable"] and asin(min(gap, 1)) < asin(t["b_lower"]) - asin(a_c))
+                rep.holds(
+                    f"{d['controller']}: Park (2.16)",
+                    t["stable"] and asin(min(gap, 1)) < asin(t["b_lower"]) - asin(a_c),
+                )
             else:
-                rep.holds(f"{d['controller']}: Park (2.14)", t["b_upper"] <= a_r and
-                          asin(min(gap, 1)) <= asin(a_r) - asin(t["b_upper"]))
+                rep.holds(
+                    f"{d['controller']}: Park (2.14)",
+                    t["b_upper"] <= a_r and asin(min(gap, 1)) <= asin(a_r) - asin(t["b_upper"]),
+                )
         elif ineq.startswith("pointwise Vinnicombe: arcsin b⁺_i"):
             t = tests[d["tests"][0]]
             i = index[t["controller"]]
@@ -295,9 +356,11 @@ def _verify(doc: dict[str, Any], rep: VerifyReport) -> None:
             k = t["points"].index(w0)
             kap = float(kappa(ctrls[i], ctrls[j], np.array([w0]))[0])
             rep.same(f"{d['controller']}: κ at ω={w0:g}", ev["kappa_at_omega"], kap)
-            rep.holds(f"{d['controller']}: pointwise rejection (stable tested loop)",
-                      bool(t["stable"]) and
-                      asin(min(t["point_upper"][k], 1)) + asin(min(kap, 1)) <= asin(a_r))
+            rep.holds(
+                f"{d['controller']}: pointwise rejection (stable tested loop)",
+                bool(t["stable"])
+                and asin(min(t["point_upper"][k], 1)) + asin(min(kap, 1)) <= asin(a_r),
+            )
         elif ineq.startswith("pointwise Vinnicombe: min_k"):
             _verify_frequency_wise(d, ev, tests, index, ctrls, edges, a_c, rep)
         else:
@@ -316,9 +379,16 @@ def _verify(doc: dict[str, Any], rep: VerifyReport) -> None:
     rep.holds("summary strategy", s["strategy"] == camp["strategy"])
 
 
-def _verify_frequency_wise(d: dict[str, Any], ev: dict[str, Any], tests: dict[str, Any],
-                           index: dict[str, int], ctrls: list[StateSpace], edges: np.ndarray,
-                           a_c: float, rep: VerifyReport) -> None:
+def _verify_frequency_wise(
+    d: dict[str, Any],
+    ev: dict[str, Any],
+    tests: dict[str, Any],
+    index: dict[str, int],
+    ctrls: list[StateSpace],
+    edges: np.ndarray,
+    a_c: float,
+    rep: VerifyReport,
+) -> None:
     j = index[d["controller"]]
     name = d["controller"]
     per_test = []
@@ -333,8 +403,10 @@ def _verify_frequency_wise(d: dict[str, Any], ev: dict[str, Any], tests: dict[st
         if tid == ev["stability_test"]:
             r = nugap(ctrls[i], ctrls[j])
             rep.holds(f"{name}: WNC with {tid}", r.wnc.holds)
-            rep.holds(f"{name}: κ⁺ < β in every band ({tid})",
-                      t["stable"] and bool(np.all(kb < np.array(t["band_lower"]))))
+            rep.holds(
+                f"{name}: κ⁺ < β in every band ({tid})",
+                t["stable"] and bool(np.all(kb < np.array(t["band_lower"]))),
+            )
     best = np.max(np.array(per_test), axis=0)
     rep.holds(f"{name}: frequency-wise level", float(np.min(best)) > math.asin(a_c))
     rep.same(f"{name}: implied b⁻", ev["b_lower_implied"], float(np.sin(np.min(best))))

@@ -57,6 +57,9 @@ def discretize_campaign(campaign: Campaign, dt: float) -> Campaign:
     spec["controllers"] = entries
     name = campaign.name or "campaign"
     spec["name"] = f"{name} — sampled at dt = {dt:g} s (ZOH of P̂ and every controller)"
-    spec["sampled"] = {"dt": dt, "method": "zoh",
-                       "loop": "T(P_d, C_d): plant and controllers ZOH-discretized at dt"}
+    spec["sampled"] = {
+        "dt": dt,
+        "method": "zoh",
+        "loop": "T(P_d, C_d): plant and controllers ZOH-discretized at dt",
+    }
     return Campaign.model_validate(spec)

@@ -158,14 +158,26 @@ def plan(f: Facts) -> Plan:
 
     # direct evidence: the tested controller itself
     for t in tests:
-        base = {"b_lower": t.b_lower, "b_upper": t.b_upper, "certify_level": a_c,
-                "reject_level": a_r}
+        base = {
+            "b_lower": t.b_lower,
+            "b_upper": t.b_upper,
+            "certify_level": a_c,
+            "reject_level": a_r,
+        }
         if t.stable and t.b_lower > a_c + SAFETY:
-            decide(t.controller, Decision(t.controller, "certified", (t.test_id,),
-                                          "tested: b⁻(P,C) > α", t.kind, base))
+            decide(
+                t.controller,
+                Decision(
+                    t.controller, "certified", (t.test_id,), "tested: b⁻(P,C) > α", t.kind, base
+                ),
+            )
         elif t.b_upper <= a_r:
-            decide(t.controller, Decision(t.controller, "rejected", (t.test_id,),
-                                          "tested: b⁺(P,C) ≤ β", t.kind, base))
+            decide(
+                t.controller,
+                Decision(
+                    t.controller, "rejected", (t.test_id,), "tested: b⁺(P,C) ≤ β", t.kind, base
+                ),
+            )
 
     # sup-based inference, Park (2.16) and (2.14)
     for t in tests:
@@ -190,13 +202,39 @@ def plan(f: Facts) -> Plan:
                 continue
             gap, _wnc = ex
             if certify and _asin(gap) < _asin(t.b_lower) - _asin(a_c) - SAFETY:
-                decide(j, Decision(j, "certified", (t.test_id,), "Park (2.16)", t.kind,
-                                   {"tested": f.ids[i], "nugap_upper": gap,
-                                    "b_lower": t.b_lower, "certify_level": a_c}))
+                decide(
+                    j,
+                    Decision(
+                        j,
+                        "certified",
+                        (t.test_id,),
+                        "Park (2.16)",
+                        t.kind,
+                        {
+                            "tested": f.ids[i],
+                            "nugap_upper": gap,
+                            "b_lower": t.b_lower,
+                            "certify_level": a_c,
+                        },
+                    ),
+                )
             elif reject and _asin(gap) <= _asin(a_r) - _asin(t.b_upper) - SAFETY:
-                decide(j, Decision(j, "rejected", (t.test_id,), "Park (2.14)", t.kind,
-                                   {"tested": f.ids[i], "nugap_upper": gap,
-                                    "b_upper": t.b_upper, "reject_level": a_r}))
+                decide(
+                    j,
+                    Decision(
+                        j,
+                        "rejected",
+                        (t.test_id,),
+                        "Park (2.14)",
+                        t.kind,
+                        {
+                            "tested": f.ids[i],
+                            "nugap_upper": gap,
+                            "b_upper": t.b_upper,
+                            "reject_level": a_r,
+                        },
+                    ),
+                )
 
     if f.strategy == "ccert":
         _pointwise_rejections(f, tests, decisions)
@@ -207,14 +245,19 @@ def plan(f: Facts) -> Plan:
     return Plan(decisions, sorted(need_exact), sorted(need_bands), proposals, undecided)
 
 
-def _pointwise_rejections(f: Facts, tests: Sequence[TestFact],
-                          decisions: dict[int, Decision]) -> None:
+def _pointwise_rejections(
+    f: Facts, tests: Sequence[TestFact], decisions: dict[int, Decision]
+) -> None:
     a_r = f.reject_level
     for t in tests:
         # only a stable tested loop: the data of an unstable one say nothing about
         # its pointwise b(ω), which need not be small (b(P,C) = 0 is not b(ω) = 0)
-        if (not t.stable or t.point_upper is None or t.points is None
-                or t.test_id not in f.kappa_points):
+        if (
+            not t.stable
+            or t.point_upper is None
+            or t.points is None
+            or t.test_id not in f.kappa_points
+        ):
             continue
         kp = f.kappa_points[t.test_id]  # (n, K)
         lhs = _asin(t.point_upper)[None, :] + _asin(kp)
@@ -225,17 +268,28 @@ def _pointwise_rejections(f: Facts, tests: Sequence[TestFact],
                 continue
             k = int(np.argmax(ok[j]))
             decisions[j] = Decision(
-                j, "rejected", (t.test_id,), "pointwise Vinnicombe: arcsin b⁺_i(ω₀) + "
-                "arcsin κ_ij(ω₀) ≤ arcsin β", t.kind,
-                {"tested": f.ids[t.controller], "omega": float(t.points[k]),
-                 "b_upper_at_omega": float(t.point_upper[k]), "kappa_at_omega": float(kp[j, k]),
-                 "reject_level": a_r})
+                j,
+                "rejected",
+                (t.test_id,),
+                "pointwise Vinnicombe: arcsin b⁺_i(ω₀) + arcsin κ_ij(ω₀) ≤ arcsin β",
+                t.kind,
+                {
+                    "tested": f.ids[t.controller],
+                    "omega": float(t.points[k]),
+                    "b_upper_at_omega": float(t.point_upper[k]),
+                    "kappa_at_omega": float(kp[j, k]),
+                    "reject_level": a_r,
+                },
+            )
 
 
-def _frequency_wise_certifications(f: Facts, tests: Sequence[TestFact],
-                                   decisions: dict[int, Decision],
-                                   need_exact: set[tuple[int, int]],
-                                   need_bands: set[tuple[str, int]]) -> None:
+def _frequency_wise_certifications(
+    f: Facts,
+    tests: Sequence[TestFact],
+    decisions: dict[int, Decision],
+    need_exact: set[tuple[int, int]],
+    need_bands: set[tuple[str, int]],
+) -> None:
     banded = [t for t in tests if t.stable and t.band_lower is not None and t.b_lower > 0]
     if not banded or f.band_edges is None:
         return
@@ -248,8 +302,11 @@ def _frequency_wise_certifications(f: Facts, tests: Sequence[TestFact],
         if not hopeful:
             continue
         missing = [(t.test_id, j) for t in hopeful if (t.test_id, j) not in f.kappa_bands]
-        gaps_missing = [_key(t.controller, j) for t in hopeful
-                        if t.controller != j and _key(t.controller, j) not in f.exact_gaps]
+        gaps_missing = [
+            _key(t.controller, j)
+            for t in hopeful
+            if t.controller != j and _key(t.controller, j) not in f.exact_gaps
+        ]
         if missing or gaps_missing:
             need_bands.update(missing)
             need_exact.update(gaps_missing)
@@ -264,8 +321,9 @@ def _could_certify(f: Facts, t: TestFact, j: int) -> bool:
     kp = f.kappa_points.get(t.test_id)
     if kp is None or t.band_lower is None or t.points is None or f.band_edges is None:
         return False
-    band_of_point = np.clip(np.searchsorted(f.band_edges, t.points, side="right") - 1, 0,
-                            t.band_lower.size - 1)
+    band_of_point = np.clip(
+        np.searchsorted(f.band_edges, t.points, side="right") - 1, 0, t.band_lower.size - 1
+    )
     beta = t.band_lower[band_of_point]
     return bool(np.all(_asin(beta) - _asin(kp[j]) > _asin(f.certify_level)))
 
@@ -297,15 +355,20 @@ def _certify_pointwise(f: Facts, hopeful: Sequence[TestFact], j: int) -> Decisio
     which = np.argmax(np.array(per_test), axis=0)
     used = sorted({hopeful[int(k)].test_id for k in which} | {stab.test_id})
     return Decision(
-        j, "certified", tuple(used),
+        j,
+        "certified",
+        tuple(used),
         "pointwise Vinnicombe: min_k max_i sin(arcsin β_ik − arcsin κ⁺_ijk) > α",
         _weakest([t.kind for t in hopeful if t.test_id in used]),
-        {"stability_test": stab.test_id,
-         "stability_nugap_upper": f.exact_gaps[_key(stab.controller, j)][0],
-         "b_lower_implied": float(np.sin(np.min(best))),
-         "band_tests": [hopeful[int(k)].test_id for k in which],
-         "kappa_bands": {t: [float(x) for x in f.kappa_bands[(t, j)]] for t in used},
-         "certify_level": a_c})
+        {
+            "stability_test": stab.test_id,
+            "stability_nugap_upper": f.exact_gaps[_key(stab.controller, j)][0],
+            "b_lower_implied": float(np.sin(np.min(best))),
+            "band_tests": [hopeful[int(k)].test_id for k in which],
+            "kappa_bands": {t: [float(x) for x in f.kappa_bands[(t, j)]] for t in used},
+            "certify_level": a_c,
+        },
+    )
 
 
 def _rank(f: Facts, tests: Sequence[TestFact], decisions: Mapping[int, Decision]) -> list[Proposal]:
@@ -348,9 +411,15 @@ def _rank(f: Facts, tests: Sequence[TestFact], decisions: Mapping[int, Decision]
     out = []
     for k in order:
         verb = "reject" if f.strategy == "ccert" and p[k] <= a_c else "certify"
-        out.append(Proposal(int(idx[k]), int(score[k]), float(p[k]),
-                            f"would {verb} {int(score[k])} undecided controllers if b(P,C) ≈ "
-                            f"{label} = {p[k]:.4f}"))
+        out.append(
+            Proposal(
+                int(idx[k]),
+                int(score[k]),
+                float(p[k]),
+                f"would {verb} {int(score[k])} undecided controllers if b(P,C) ≈ "
+                f"{label} = {p[k]:.4f}",
+            )
+        )
     return out
 
 
@@ -359,8 +428,10 @@ def _why_undecided(f: Facts, tests: Sequence[TestFact], j: int) -> str:
     own = [t for t in tests if t.controller == j]
     if own:
         t = own[-1]
-        return (f"tested: {t.b_lower:.4f} ≤ b(P,C) ≤ {t.b_upper:.4f} straddles the levels "
-                f"({a_c:g} / {f.reject_level:g})")
+        return (
+            f"tested: {t.b_lower:.4f} ≤ b(P,C) ≤ {t.b_upper:.4f} straddles the levels "
+            f"({a_c:g} / {f.reject_level:g})"
+        )
     pred = f.b_model if (f.strategy == "park" or f.predicted is None) else f.predicted
     if f.b_model[j] == 0.0:
         return "does not stabilize the model P̂ (b(P̂,C) = 0); never proposed"
@@ -370,12 +441,12 @@ def _why_undecided(f: Facts, tests: Sequence[TestFact], j: int) -> str:
     for t in tests:
         if t.stable and t.b_lower > a_c:
             need = float(np.sin(_asin(t.b_lower) - _asin(a_c)))
-            gap = f.exact_gaps.get(_key(t.controller, j), (float(f.gap_table[t.controller, j]),
-                                                          True))[0]
+            gap = f.exact_gaps.get(
+                _key(t.controller, j), (float(f.gap_table[t.controller, j]), True)
+            )[0]
             if best is None or gap - need < best[0]:
                 best = (gap - need, t, gap, need)
     if best is None:
         return "not yet reached by any certifying test"
     _, t, gap, need = best
-    return (f"nearest certifying test {f.ids[t.controller]}: δν = {gap:.4f}, "
-            f"needs < {need:.4f}")
+    return f"nearest certifying test {f.ids[t.controller]}: δν = {gap:.4f}, needs < {need:.4f}"

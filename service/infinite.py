@@ -45,8 +45,9 @@ class Cell:
     def split(self) -> list[Cell]:
         k = self.center.size
         h = self.half / 2
-        return [Cell(self.center + h * np.array(s), h)
-                for s in itertools.product((-1.0, 1.0), repeat=k)]
+        return [
+            Cell(self.center + h * np.array(s), h) for s in itertools.product((-1.0, 1.0), repeat=k)
+        ]
 
 
 @dataclass
@@ -68,12 +69,19 @@ class InfiniteResult:
     log: list[str] = field(default_factory=list)
 
     def summary(self) -> dict[str, Any]:
-        area = {s: sum((2 * c.half) ** len(self.names) for c in self.cells if c.status == s)
-                for s in ("certified", "excluded", "undecided", "untestable")}
-        return {"tests": len(self.tests),
-                "tested": [dict(zip(self.names, (float(x) for x in t.theta), strict=True))
-                           for t in self.tests],
-                "radii": [t.radius for t in self.tests], "area": area, "alpha": self.alpha}
+        area = {
+            s: sum((2 * c.half) ** len(self.names) for c in self.cells if c.status == s)
+            for s in ("certified", "excluded", "undecided", "untestable")
+        }
+        return {
+            "tests": len(self.tests),
+            "tested": [
+                dict(zip(self.names, (float(x) for x in t.theta), strict=True)) for t in self.tests
+            ],
+            "radii": [t.radius for t in self.tests],
+            "area": area,
+            "alpha": self.alpha,
+        }
 
 
 class FamilyCoefficients:
@@ -105,13 +113,13 @@ class FamilyCoefficients:
         from ccert.schemas.lti import TFSystem
 
         n, d = self.at(theta)
-        return TFSystem(type="tf", num=n.tolist(), den=d.tolist(),
-                        dt=self.fam.dt).to_state_space()
+        return TFSystem(type="tf", num=n.tolist(), den=d.tolist(), dt=self.fam.dt).to_state_space()
 
     def radius(self, plant: StateSpace, theta: FloatArray, b: float, alpha: float) -> CellRadius:
         n, d = self.at(theta)
-        return certification_radius(plant, n, d, self._deriv(self.num), self._deriv(self.den),
-                                    b, alpha)
+        return certification_radius(
+            plant, n, d, self._deriv(self.num), self._deriv(self.den), b, alpha
+        )
 
 
 def certify_infinite(
@@ -145,8 +153,11 @@ def certify_infinite(
         key = tuple(np.round(c.center, 12))
         if key not in planned:
             m = b_margin(plant, coeffs.system(c.center))
-            planned[key] = coeffs.radius(plant, c.center, m.b_lower, alpha).radius \
-                if m.b_lower > alpha else -1.0
+            planned[key] = (
+                coeffs.radius(plant, c.center, m.b_lower, alpha).radius
+                if m.b_lower > alpha
+                else -1.0
+            )
         return planned[key]
 
     while len(res.tests) < max_tests:
@@ -167,8 +178,11 @@ def certify_infinite(
             best_key: tuple[float, float] | None = None
             for r_c, i_c in scored:
                 ctr = res.cells[i_c].center
-                area = sum((2 * u.half) ** k for u in und
-                           if np.all(np.linalg.norm(u.vertices() - ctr[None, :], axis=1) < r_c))
+                area = sum(
+                    (2 * u.half) ** k
+                    for u in und
+                    if np.all(np.linalg.norm(u.vertices() - ctr[None, :], axis=1) < r_c)
+                )
                 if best_key is None or (area, r_c) > best_key:
                     best_key, r_plan, i = (area, r_c), r_c, i_c
         else:
@@ -195,8 +209,10 @@ def certify_infinite(
                 n_cert += 1
         res.cells = new_cells
         res.tests.append(InfiniteTest(c.center.copy(), m.b_lower, r, r_plan, n_cert))
-        res.log.append(f"test {len(res.tests)} at {c.center.tolist()}: b = {m.b_lower:.4f}, "
-                       f"radius {r:.4f} (planned {r_plan:.4f}), {n_cert} cells certified")
+        res.log.append(
+            f"test {len(res.tests)} at {c.center.tolist()}: b = {m.b_lower:.4f}, "
+            f"radius {r:.4f} (planned {r_plan:.4f}), {n_cert} cells certified"
+        )
         if c.status == "undecided":  # Step 4: refine the tested cell
             res.cells.remove(c)
             res.cells.extend(c.split())
@@ -206,8 +222,7 @@ def certify_infinite(
     return res
 
 
-def _cover(cell: Cell, center: FloatArray, r: float, min_radius: float,
-           test: int) -> list[Cell]:
+def _cover(cell: Cell, center: FloatArray, r: float, min_radius: float, test: int) -> list[Cell]:
     """Split ``cell`` until each piece is inside the ball (certified) or not refinable."""
     dist = np.linalg.norm(cell.vertices() - center[None, :], axis=1)
     if np.all(dist < r):
@@ -236,17 +251,36 @@ def plot_cover(res: InfiniteResult, path: str) -> None:
     if len(res.names) != 2:
         raise ValueError("the cover plot needs a 2-parameter family")
     fig, ax = plt.subplots(figsize=(6, 6))
-    colors = {"certified": "0.7", "excluded": "white", "undecided": "white",
-              "untestable": "mistyrose"}
+    colors = {
+        "certified": "0.7",
+        "excluded": "white",
+        "undecided": "white",
+        "untestable": "mistyrose",
+    }
     for c in res.cells:
         x, y = c.center - c.half
-        ax.add_patch(Rectangle((x, y), 2 * c.half, 2 * c.half, facecolor=colors[c.status],
-                               edgecolor="0.3", linewidth=0.6,
-                               hatch="xx" if c.status == "excluded" else None))
+        ax.add_patch(
+            Rectangle(
+                (x, y),
+                2 * c.half,
+                2 * c.half,
+                facecolor=colors[c.status],
+                edgecolor="0.3",
+                linewidth=0.6,
+                hatch="xx" if c.status == "excluded" else None,
+            )
+        )
     for k, t in enumerate(res.tests):
         ax.plot(*t.theta, "ko", ms=4)
-        ax.add_patch(Circle(tuple(t.theta), t.radius, fill=False,
-                            linestyle="-" if k == 0 else "--", linewidth=0.8))
+        ax.add_patch(
+            Circle(
+                tuple(t.theta),
+                t.radius,
+                fill=False,
+                linestyle="-" if k == 0 else "--",
+                linewidth=0.8,
+            )
+        )
         ax.annotate(str(k + 1), t.theta, textcoords="offset points", xytext=(3, 3), fontsize=7)
     (x0, x1), (y0, y1) = res.box
     ax.set_xlim(x0, x1)
@@ -254,7 +288,10 @@ def plot_cover(res: InfiniteResult, path: str) -> None:
     ax.set_aspect("equal")
     ax.set_xlabel(res.names[0])
     ax.set_ylabel(res.names[1])
-    ax.set_title(f"k-cell certification cover, α = {res.alpha:g}: {len(res.tests)} tests "
-                 "(grey: certified, red: b(P̂,C) ≤ α, hatched: below min size)", fontsize=8)
+    ax.set_title(
+        f"k-cell certification cover, α = {res.alpha:g}: {len(res.tests)} tests "
+        "(grey: certified, red: b(P̂,C) ≤ α, hatched: below min size)",
+        fontsize=8,
+    )
     fig.savefig(path, dpi=120, bbox_inches="tight")
     plt.close(fig)

@@ -31,14 +31,31 @@ from .db.models import Campaign, Job, Worker
 DEFAULT_JOB_LIMIT = 100
 MAX_JOB_LIMIT = 1000
 
-_JOB_COLUMNS = (Job.id, Job.kind, Job.status, Job.priority, Job.attempts, Job.max_attempts,
-                Job.campaign_id, Job.lease_owner, Job.lease_expires_at, Job.last_error,
-                Job.created_at, Job.updated_at, Job.finished_at)
+_JOB_COLUMNS = (
+    Job.id,
+    Job.kind,
+    Job.status,
+    Job.priority,
+    Job.attempts,
+    Job.max_attempts,
+    Job.campaign_id,
+    Job.lease_owner,
+    Job.lease_expires_at,
+    Job.last_error,
+    Job.created_at,
+    Job.updated_at,
+    Job.finished_at,
+)
 
 
-def list_jobs(sf: sessionmaker[Session], *, campaign_id: int | None = None,
-              status: str | None = None, kind: str | None = None,
-              limit: int = DEFAULT_JOB_LIMIT) -> JobList:
+def list_jobs(
+    sf: sessionmaker[Session],
+    *,
+    campaign_id: int | None = None,
+    status: str | None = None,
+    kind: str | None = None,
+    limit: int = DEFAULT_JOB_LIMIT,
+) -> JobList:
     """Jobs newest first, filtered; counts by status over the campaign / kind filter."""
     if status is not None and status not in JOB_STATUSES:
         raise BadInput(f"status: must be one of {', '.join(JOB_STATUSES)}, got {status!r}")
@@ -53,14 +70,17 @@ def list_jobs(sf: sessionmaker[Session], *, campaign_id: int | None = None,
         if campaign_id is not None and s.get(Campaign, campaign_id) is None:
             raise NotFound(f"campaign {campaign_id} does not exist")
         listed = [*conds, *([] if status is None else [Job.status == status])]
-        rows = s.execute(select(*_JOB_COLUMNS).where(*listed)
-                         .order_by(Job.id.desc()).limit(limit)).all()
-        counts = dict(s.execute(select(Job.status, func.count()).where(*conds)
-                                .group_by(Job.status)).all())
+        rows = s.execute(
+            select(*_JOB_COLUMNS).where(*listed).order_by(Job.id.desc()).limit(limit)
+        ).all()
+        counts = dict(
+            s.execute(select(Job.status, func.count()).where(*conds).group_by(Job.status)).all()
+        )
     names = [c.key for c in _JOB_COLUMNS]
-    return JobList(jobs=[JobInfo.model_validate(dict(zip(names, r, strict=True)))
-                         for r in rows],
-                   counts=JobCounts.model_validate({str(k): int(v) for k, v in counts.items()}))
+    return JobList(
+        jobs=[JobInfo.model_validate(dict(zip(names, r, strict=True))) for r in rows],
+        counts=JobCounts.model_validate({str(k): int(v) for k, v in counts.items()}),
+    )
 
 
 def list_workers(sf: sessionmaker[Session]) -> WorkerList:
@@ -70,40 +90,64 @@ def list_workers(sf: sessionmaker[Session]) -> WorkerList:
         registered = s.scalars(select(Worker).order_by(Worker.id)).all()
         running: dict[str, list[int]] = {}
         for owner, job_id in s.execute(
-                select(Job.lease_owner, Job.id)
-                .where(Job.status == "running", Job.lease_owner.is_not(None))
-                .order_by(Job.id)).all():
+            select(Job.lease_owner, Job.id)
+            .where(Job.status == "running", Job.lease_owner.is_not(None))
+            .order_by(Job.id)
+        ).all():
             running.setdefault(str(owner), []).append(int(job_id))
-        done = {str(o): int(n) for o, n in s.execute(
-            select(Job.lease_owner, func.count())
-            .where(Job.status == "done", Job.lease_owner.is_not(None))
-            .group_by(Job.lease_owner)).all()}
+        done = {
+            str(o): int(n)
+            for o, n in s.execute(
+                select(Job.lease_owner, func.count())
+                .where(Job.status == "done", Job.lease_owner.is_not(None))
+                .group_by(Job.lease_owner)
+            ).all()
+        }
         # a lease owner's last activity: its latest job update
-        touched: dict[str, datetime] = {str(o): t for o, t in s.execute(
-            select(Job.lease_owner, func.max(Job.updated_at))
-            .where(Job.lease_owner.is_not(None))
-            .group_by(Job.lease_owner)).all()}
-    out = [WorkerInfo(id=w.id, status=w.status, host=w.host,
-                      protocol_version=w.protocol_version, registered_at=w.registered_at,
-                      last_seen_at=w.last_seen_at, running_jobs=running.get(w.id, []),
-                      jobs_done=done.get(w.id, 0)) for w in registered]
+        touched: dict[str, datetime] = {
+            str(o): t
+            for o, t in s.execute(
+                select(Job.lease_owner, func.max(Job.updated_at))
+                .where(Job.lease_owner.is_not(None))
+                .group_by(Job.lease_owner)
+            ).all()
+        }
+    out = [
+        WorkerInfo(
+            id=w.id,
+            status=w.status,
+            host=w.host,
+            protocol_version=w.protocol_version,
+            registered_at=w.registered_at,
+            last_seen_at=w.last_seen_at,
+            running_jobs=running.get(w.id, []),
+            jobs_done=done.get(w.id, 0),
+        )
+        for w in registered
+    ]
     known = {w.id for w in registered}
     for owner in sorted((set(running) | set(done)) - known):
-        out.append(WorkerInfo(id=owner, status="unregistered", host=None,
-                              protocol_version=None, registered_at=None,
-                              last_seen_at=touched.get(owner), running_jobs=running.get(owner, []),
-                              jobs_done=done.get(owner, 0)))
+        out.append(
+            WorkerInfo(
+                id=owner,
+                status="unregistered",
+                host=None,
+                protocol_version=None,
+                registered_at=None,
+                last_seen_at=touched.get(owner),
+                running_jobs=running.get(owner, []),
+                jobs_done=done.get(owner, 0),
+            )
+        )
     return WorkerList(workers=out)
 
 
-def controllers(service: CampaignService, campaign_id: int,
-                status: str | None = None) -> Decisions:
+def controllers(service: CampaignService, campaign_id: int, status: str | None = None) -> Decisions:
     """Status and evidence per controller (the content of ``/decisions``), optionally only
     those whose outcome is ``status`` (``undecided``: no decision yet)."""
     if status is not None and status not in OUTCOMES:
         raise BadInput(f"status: must be one of {', '.join(OUTCOMES)}, got {status!r}")
     out = Decisions.model_validate(service.decisions(campaign_id))
     if status is not None:
-        out.controllers = [c for c in out.controllers
-                           if (c.outcome or "undecided") == status]
+        out.controllers = [c for c in out.controllers if (c.outcome or "undecided") == status]
     return out

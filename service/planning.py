@@ -28,13 +28,22 @@ def proposal_design(p: Prepared, index: int) -> dict[str, Any]:
     pr = spec.priors
     model = spec.plant.to_state_space()
     if model.dt is None:
-        return {"available": False, "reason": "continuous-time campaign: discretize it at "
-                "the test's sample time (ccert discretize) to plan tests from data"}
-    if pr is None or pr.noise_amplitude is None or (
-            pr.from_model_safety is None and (pr.M is None or pr.rho is None)):
-        return {"available": False, "reason": "give the campaign's priors an envelope (M and "
-                "rho, or from_model_safety) and noise_amplitude to get a recommended test "
-                "length (ccert excite --plan)"}
+        return {
+            "available": False,
+            "reason": "continuous-time campaign: discretize it at "
+            "the test's sample time (ccert discretize) to plan tests from data",
+        }
+    if (
+        pr is None
+        or pr.noise_amplitude is None
+        or (pr.from_model_safety is None and (pr.M is None or pr.rho is None))
+    ):
+        return {
+            "available": False,
+            "reason": "give the campaign's priors an envelope (M and "
+            "rho, or from_model_safety) and noise_amplitude to get a recommended test "
+            "length (ccert excite --plan)",
+        }
     W_i = None if p.W_i is None else np.diag(p.W_i)
     W_o = None if p.W_o is None else np.diag(p.W_o)
     b = float(p.b_model[index])
@@ -51,16 +60,23 @@ def proposal_design(p: Prepared, index: int) -> dict[str, Any]:
             env = priors_from_model(T, safety=pr.from_model_safety, u_max=u_max, u_bar=u_bar)
             M, rho = env.M, env.rho
         n_ch = model.n_outputs + model.n_inputs
-        plan = plan_test(PlanPriors(M, rho, u_bar, pr.noise_amplitude, n_ch), b,
-                         amplitude=u_max)
+        plan = plan_test(PlanPriors(M, rho, u_bar, pr.noise_amplitude, n_ch), b, amplitude=u_max)
     except ValueError as exc:
         return {"available": False, "reason": f"no plan: {exc}"}
     c = plan.best
-    return {"available": True, "kind": "prediction", "target": plan.target,
-            "reached": plan.reached, "n_period": c.n_period, "n_pre": c.n_pre,
-            "periods": c.periods, "amplitude": c.amplitude, "samples": c.samples,
-            "predicted_b_lower": c.b_lower,
-            "certifies_at_level": bool(c.b_lower >= spec.certify_level),
-            "command": f"ccert excite --plan --noise-amplitude {pr.noise_amplitude:g} "
-                       f"--amplitude {u_max:g} (or --samples {c.n_period} --pre {c.n_pre} "
-                       f"--periods {c.periods})"}
+    return {
+        "available": True,
+        "kind": "prediction",
+        "target": plan.target,
+        "reached": plan.reached,
+        "n_period": c.n_period,
+        "n_pre": c.n_pre,
+        "periods": c.periods,
+        "amplitude": c.amplitude,
+        "samples": c.samples,
+        "predicted_b_lower": c.b_lower,
+        "certifies_at_level": bool(c.b_lower >= spec.certify_level),
+        "command": f"ccert excite --plan --noise-amplitude {pr.noise_amplitude:g} "
+        f"--amplitude {u_max:g} (or --samples {c.n_period} --pre {c.n_pre} "
+        f"--periods {c.periods})",
+    }

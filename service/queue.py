@@ -82,8 +82,12 @@ class ClaimedJob:
 
 
 def _state(job: Job) -> dict[str, Any]:
-    return {"status": job.status, "attempts": job.attempts, "fencing_token": job.fencing_token,
-            "lease_owner": job.lease_owner}
+    return {
+        "status": job.status,
+        "attempts": job.attempts,
+        "fencing_token": job.fencing_token,
+        "lease_owner": job.lease_owner,
+    }
 
 
 _sqlite_locks: weakref.WeakKeyDictionary[Engine, threading.Lock] = weakref.WeakKeyDictionary()
@@ -105,8 +109,14 @@ class JobQueue:
     ``min(backoff_base · 2^(k-1), backoff_max)`` before it can be claimed again.
     """
 
-    def __init__(self, session_factory: sessionmaker[Session], *, clock: Clock | None = None,
-                 backoff_base: float = 2.0, backoff_max: float = 600.0) -> None:
+    def __init__(
+        self,
+        session_factory: sessionmaker[Session],
+        *,
+        clock: Clock | None = None,
+        backoff_base: float = 2.0,
+        backoff_max: float = 600.0,
+    ) -> None:
         self._sf = session_factory
         self._clock = clock
         self.backoff_base = backoff_base
@@ -157,17 +167,27 @@ class JobQueue:
     def _check_lease(self, job: Job, token: int, what: str) -> None:
         if job.status == DONE and job.completed_token == token:
             raise DuplicateCompletionError(
-                f"job {job.id} was already completed with fencing token {token}")
+                f"job {job.id} was already completed with fencing token {token}"
+            )
         if job.status != RUNNING or job.fencing_token != token:
             raise StaleLeaseError(
                 f"{what} refused: job {job.id} is {job.status} with fencing token "
-                f"{job.fencing_token}, not leased under token {token}")
+                f"{job.fencing_token}, not leased under token {token}"
+            )
 
     # ------------------------------------------------------------------ API
 
-    def enqueue(self, kind: str, payload: dict[str, Any], *, priority: int = 0,
-                max_attempts: int = 5, dedup_key: str | None = None,
-                campaign_id: int | None = None, actor: str = "coordinator") -> int:
+    def enqueue(
+        self,
+        kind: str,
+        payload: dict[str, Any],
+        *,
+        priority: int = 0,
+        max_attempts: int = 5,
+        dedup_key: str | None = None,
+        campaign_id: int | None = None,
+        actor: str = "coordinator",
+    ) -> int:
         """Add a job; with ``dedup_key``, an existing job with that key is returned instead."""
         if max_attempts < 1:
             raise ValueError("max_attempts must be at least 1")
@@ -177,9 +197,18 @@ class JobQueue:
                 if found is not None:
                     return found
             now = self._now(s)
-            job = Job(kind=kind, payload=payload, priority=priority, max_attempts=max_attempts,
-                      dedup_key=dedup_key, campaign_id=campaign_id, status=QUEUED,
-                      run_after=now, created_at=now, updated_at=now)
+            job = Job(
+                kind=kind,
+                payload=payload,
+                priority=priority,
+                max_attempts=max_attempts,
+                dedup_key=dedup_key,
+                campaign_id=campaign_id,
+                status=QUEUED,
+                run_after=now,
+                created_at=now,
+                updated_at=now,
+            )
             try:
                 with s.begin_nested():
                     s.add(job)
@@ -190,8 +219,15 @@ class JobQueue:
                 if found is None:
                     raise
                 return found
-            audit(s, actor=actor, action="job.enqueue", entity="job", entity_id=job.id,
-                  after={**_state(job), "kind": kind, "priority": priority}, at=now)
+            audit(
+                s,
+                actor=actor,
+                action="job.enqueue",
+                entity="job",
+                entity_id=job.id,
+                after={**_state(job), "kind": kind, "priority": priority},
+                at=now,
+            )
             return job.id
 
     def _by_dedup(self, s: Session, key: str, kind: str, payload: dict[str, Any]) -> int | None:
@@ -201,11 +237,13 @@ class JobQueue:
         if job.kind != kind or job.payload != payload:
             raise DedupConflictError(
                 f"dedup key {key!r} already names job {job.id} ({job.kind}) "
-                "with a different kind or payload")
+                "with a different kind or payload"
+            )
         return job.id
 
-    def claim(self, worker_id: str, kinds: Sequence[str] | None = None,
-              lease_seconds: float = 30.0) -> ClaimedJob | None:
+    def claim(
+        self, worker_id: str, kinds: Sequence[str] | None = None, lease_seconds: float = 30.0
+    ) -> ClaimedJob | None:
         """Lease the highest-priority ready job (FIFO within a priority), or ``None``.
 
         Ready: queued and past its backoff, or running with an expired lease and attempts
@@ -215,13 +253,16 @@ class JobQueue:
             now = self._now(s)
             ready = or_(
                 and_(Job.status == QUEUED, Job.run_after <= now),
-                and_(Job.status == RUNNING, Job.lease_expires_at < now,
-                     Job.attempts < Job.max_attempts))
+                and_(
+                    Job.status == RUNNING,
+                    Job.lease_expires_at < now,
+                    Job.attempts < Job.max_attempts,
+                ),
+            )
             q = select(Job).where(ready)
             if kinds is not None:
                 q = q.where(Job.kind.in_(list(kinds)))
-            q = q.order_by(Job.priority.desc(), Job.id).limit(1).with_for_update(
-                skip_locked=True)
+            q = q.order_by(Job.priority.desc(), Job.id).limit(1).with_for_update(skip_locked=True)
             job = s.scalars(q).first()
             if job is None:
                 return None
@@ -232,13 +273,26 @@ class JobQueue:
             job.lease_owner = worker_id
             expires = job.lease_expires_at = now + timedelta(seconds=lease_seconds)
             job.updated_at = now
-            audit(s, actor=worker_id, action="job.claim", entity="job", entity_id=job.id,
-                  before=before, after=_state(job), at=now)
-            return ClaimedJob(id=job.id, kind=job.kind, payload=job.payload,
-                              fencing_token=job.fencing_token, attempt=job.attempts,
-                              max_attempts=job.max_attempts,
-                              lease_expires_at=expires,
-                              campaign_id=job.campaign_id)
+            audit(
+                s,
+                actor=worker_id,
+                action="job.claim",
+                entity="job",
+                entity_id=job.id,
+                before=before,
+                after=_state(job),
+                at=now,
+            )
+            return ClaimedJob(
+                id=job.id,
+                kind=job.kind,
+                payload=job.payload,
+                fencing_token=job.fencing_token,
+                attempt=job.attempts,
+                max_attempts=job.max_attempts,
+                lease_expires_at=expires,
+                campaign_id=job.campaign_id,
+            )
 
     def heartbeat(self, job_id: int, fencing_token: int, lease_seconds: float = 30.0) -> datetime:
         """Extend the lease (fenced); returns the new expiry."""
@@ -254,8 +308,9 @@ class JobQueue:
                     w.last_seen_at = now
             return expires
 
-    def complete(self, job_id: int, fencing_token: int,
-                 result_writer: ResultWriter | None = None) -> None:
+    def complete(
+        self, job_id: int, fencing_token: int, result_writer: ResultWriter | None = None
+    ) -> None:
         """Mark the job done and commit its result in the same transaction.
 
         ``result_writer(session, job)`` stores the result rows and may return a JSON summary
@@ -274,8 +329,16 @@ class JobQueue:
             job.completed_token = fencing_token
             job.finished_at = job.updated_at = now
             job.lease_expires_at = None
-            audit(s, actor=job.lease_owner or "unknown", action="job.complete", entity="job",
-                  entity_id=job.id, before=before, after=_state(job), at=now)
+            audit(
+                s,
+                actor=job.lease_owner or "unknown",
+                action="job.complete",
+                entity="job",
+                entity_id=job.id,
+                before=before,
+                after=_state(job),
+                at=now,
+            )
 
     def fail(self, job_id: int, fencing_token: int, error: str) -> str:
         """Record a failed attempt: back to the queue with backoff, or ``failed`` once
@@ -286,9 +349,16 @@ class JobQueue:
             now = self._now(s)
             before = _state(job)
             self._retry_or_fail(job, now, error, backoff=True)
-            audit(s, actor=job.lease_owner or "unknown", action="job.fail", entity="job",
-                  entity_id=job.id, before=before, after={**_state(job), "error": error},
-                  at=now)
+            audit(
+                s,
+                actor=job.lease_owner or "unknown",
+                action="job.fail",
+                entity="job",
+                entity_id=job.id,
+                before=before,
+                after={**_state(job), "error": error},
+                at=now,
+            )
             return job.status
 
     def release(self, job_id: int, fencing_token: int) -> None:
@@ -301,23 +371,47 @@ class JobQueue:
             job.status, job.attempts = QUEUED, job.attempts - 1
             job.lease_owner, job.lease_expires_at = None, None
             job.run_after = job.updated_at = now
-            audit(s, actor=before["lease_owner"] or "unknown", action="job.release",
-                  entity="job", entity_id=job.id, before=before, after=_state(job), at=now)
+            audit(
+                s,
+                actor=before["lease_owner"] or "unknown",
+                action="job.release",
+                entity="job",
+                entity_id=job.id,
+                before=before,
+                after=_state(job),
+                at=now,
+            )
 
     def expire_leases(self, now: datetime | None = None) -> list[int]:
         """Return running jobs whose lease has expired to the queue (or fail them when out of
         attempts).  Returns the affected job ids."""
         with self._write() as s:
             now = now or self._now(s)
-            jobs = s.scalars(select(Job).where(Job.status == RUNNING, Job.lease_expires_at < now)
-                             .order_by(Job.id).with_for_update(skip_locked=True)).all()
+            jobs = s.scalars(
+                select(Job)
+                .where(Job.status == RUNNING, Job.lease_expires_at < now)
+                .order_by(Job.id)
+                .with_for_update(skip_locked=True)
+            ).all()
             for job in jobs:
                 before = _state(job)
-                self._retry_or_fail(job, now, f"lease of {job.lease_owner} expired "
-                                    f"(attempt {job.attempts} of {job.max_attempts})",
-                                    backoff=False)
-                audit(s, actor="coordinator", action="job.lease_expired", entity="job",
-                      entity_id=job.id, before=before, after=_state(job), at=now)
+                self._retry_or_fail(
+                    job,
+                    now,
+                    f"lease of {job.lease_owner} expired "
+                    f"(attempt {job.attempts} of {job.max_attempts})",
+                    backoff=False,
+                )
+                audit(
+                    s,
+                    actor="coordinator",
+                    action="job.lease_expired",
+                    entity="job",
+                    entity_id=job.id,
+                    before=before,
+                    after=_state(job),
+                    at=now,
+                )
             return [j.id for j in jobs]
 
     def revoke_worker(self, worker_id: str, reason: str = "worker revoked") -> list[int]:
@@ -325,28 +419,55 @@ class JobQueue:
         mark the worker revoked.  Returns the affected job ids."""
         with self._write() as s:
             now = self._now(s)
-            jobs = s.scalars(select(Job).where(Job.status == RUNNING,
-                                               Job.lease_owner == worker_id)
-                             .order_by(Job.id).with_for_update()).all()
+            jobs = s.scalars(
+                select(Job)
+                .where(Job.status == RUNNING, Job.lease_owner == worker_id)
+                .order_by(Job.id)
+                .with_for_update()
+            ).all()
             for job in jobs:
                 before = _state(job)
-                self._retry_or_fail(job, now, f"{reason}: {worker_id} (attempt {job.attempts} "
-                                    f"of {job.max_attempts})", backoff=False)
-                audit(s, actor="coordinator", action="job.lease_revoked", entity="job",
-                      entity_id=job.id, before=before, after=_state(job), at=now)
+                self._retry_or_fail(
+                    job,
+                    now,
+                    f"{reason}: {worker_id} (attempt {job.attempts} of {job.max_attempts})",
+                    backoff=False,
+                )
+                audit(
+                    s,
+                    actor="coordinator",
+                    action="job.lease_revoked",
+                    entity="job",
+                    entity_id=job.id,
+                    before=before,
+                    after=_state(job),
+                    at=now,
+                )
             w = s.get(Worker, worker_id)
             if w is not None and w.status != "revoked":
-                audit(s, actor="coordinator", action="worker.revoke", entity="worker",
-                      entity_id=worker_id, before={"status": w.status},
-                      after={"status": "revoked", "reason": reason}, at=now)
+                audit(
+                    s,
+                    actor="coordinator",
+                    action="worker.revoke",
+                    entity="worker",
+                    entity_id=worker_id,
+                    before={"status": w.status},
+                    after={"status": "revoked", "reason": reason},
+                    at=now,
+                )
                 w.status = "revoked"
             return [j.id for j in jobs]
 
     # ------------------------------------------------------------------ worker registry
 
-    def register_worker(self, worker_id: str, *, host: str | None = None,
-                        protocol_version: str | None = None,
-                        info: dict[str, Any] | None = None) -> str:
+    def register_worker(
+        self,
+        worker_id: str,
+        *,
+        host: str | None = None,
+        protocol_version: str | None = None,
+        info: dict[str, Any] | None = None,
+    ) -> str:
         """The worker is present (its liveliness token appeared): create its row, or mark it
         alive again.  Returns the previous status (``"new"`` for a new row)."""
         with self._write() as s:
@@ -356,23 +477,41 @@ class JobQueue:
             w.status, w.last_seen_at = ALIVE, now
             self._update_worker(w, host, protocol_version, info)
             if before != ALIVE:
-                audit(s, actor=worker_id, action="worker.register" if created
-                      else "worker.alive", entity="worker", entity_id=worker_id,
-                      before=None if created else {"status": before},
-                      after={"status": ALIVE, "host": w.host}, at=now)
+                audit(
+                    s,
+                    actor=worker_id,
+                    action="worker.register" if created else "worker.alive",
+                    entity="worker",
+                    entity_id=worker_id,
+                    before=None if created else {"status": before},
+                    after={"status": ALIVE, "host": w.host},
+                    at=now,
+                )
             return before
 
-    def touch_worker(self, worker_id: str, *, host: str | None = None,
-                     protocol_version: str | None = None,
-                     info: dict[str, Any] | None = None) -> None:
+    def touch_worker(
+        self,
+        worker_id: str,
+        *,
+        host: str | None = None,
+        protocol_version: str | None = None,
+        info: dict[str, Any] | None = None,
+    ) -> None:
         """The worker was heard from (a claim): ``last_seen_at`` and what it says of itself.
         A missing row is created alive (its token may predate this coordinator)."""
         with self._write() as s:
             now = self._now(s)
             w, created = self._worker_row(s, worker_id, now)
             if created:
-                audit(s, actor=worker_id, action="worker.register", entity="worker",
-                      entity_id=worker_id, after={"status": ALIVE, "host": host}, at=now)
+                audit(
+                    s,
+                    actor=worker_id,
+                    action="worker.register",
+                    entity="worker",
+                    entity_id=worker_id,
+                    after={"status": ALIVE, "host": host},
+                    at=now,
+                )
             w.last_seen_at = now
             self._update_worker(w, host, protocol_version, info)
 
@@ -381,15 +520,26 @@ class JobQueue:
         (e.g. a previous coordinator died without seeing their tokens vanish)."""
         with self._write() as s:
             now = self._now(s)
-            rows = s.scalars(select(Worker).where(
-                Worker.status == ALIVE,
-                Worker.last_seen_at < now - timedelta(seconds=stale_seconds))
-                .order_by(Worker.id).with_for_update()).all()
+            rows = s.scalars(
+                select(Worker)
+                .where(
+                    Worker.status == ALIVE,
+                    Worker.last_seen_at < now - timedelta(seconds=stale_seconds),
+                )
+                .order_by(Worker.id)
+                .with_for_update()
+            ).all()
             for w in rows:
-                audit(s, actor="coordinator", action="worker.gone", entity="worker",
-                      entity_id=w.id, before={"status": w.status},
-                      after={"status": GONE, "last_seen_at": w.last_seen_at.isoformat()},
-                      at=now)
+                audit(
+                    s,
+                    actor="coordinator",
+                    action="worker.gone",
+                    entity="worker",
+                    entity_id=w.id,
+                    before={"status": w.status},
+                    after={"status": GONE, "last_seen_at": w.last_seen_at.isoformat()},
+                    at=now,
+                )
                 w.status = GONE
             return [w.id for w in rows]
 
@@ -408,8 +558,9 @@ class JobQueue:
         return w, True
 
     @staticmethod
-    def _update_worker(w: Worker, host: str | None, protocol_version: str | None,
-                       info: dict[str, Any] | None) -> None:
+    def _update_worker(
+        w: Worker, host: str | None, protocol_version: str | None, info: dict[str, Any] | None
+    ) -> None:
         if host is not None:
             w.host = host
         if protocol_version is not None:
@@ -426,8 +577,11 @@ class JobQueue:
             job.finished_at = now
         else:
             job.status = QUEUED
-            delay = min(self.backoff_base * 2 ** (job.attempts - 1), self.backoff_max) \
-                if backoff else 0.0
+            delay = (
+                min(self.backoff_base * 2 ** (job.attempts - 1), self.backoff_max)
+                if backoff
+                else 0.0
+            )
             job.run_after = now + timedelta(seconds=delay)
 
     def get(self, job_id: int) -> Job:

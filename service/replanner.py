@@ -56,8 +56,8 @@ class Replanner:
             if self._thread is None:
                 return True
             return self._cv.wait_for(
-                lambda: campaign_id not in self._pending and self._busy != campaign_id,
-                timeout)
+                lambda: campaign_id not in self._pending and self._busy != campaign_id, timeout
+            )
 
     def _loop(self) -> None:
         while True:

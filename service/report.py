@@ -66,8 +66,9 @@ _TUPLE_ID = re.compile(rf"^\s*([A-Za-z_]\w*)\s*=\s*\(\s*({_NUM})\s*,\s*({_NUM})\
 _PAIR = re.compile(rf"^\s*([A-Za-z_]\w*)\s*=\s*({_NUM})\s*$")
 
 
-def controller_parameters(campaign: Campaign, ids: list[str]
-                          ) -> tuple[list[str], FloatArray] | None:
+def controller_parameters(
+    campaign: Campaign, ids: list[str]
+) -> tuple[list[str], FloatArray] | None:
     """Each controller's two parameter values (n × 2) and their names, or None.
 
     From the campaign's family when it has one; otherwise parsed from ids of the form
@@ -139,23 +140,39 @@ def fig_map(data: ReportData) -> Figure | None:
             continue
         pts = theta[sel]
         if marker == "x":
-            ax.scatter(pts[:, 0], pts[:, 1], marker="x", c="0.45", s=40,
-                       label=f"{label} ({len(sel)})")
+            ax.scatter(
+                pts[:, 0], pts[:, 1], marker="x", c="0.45", s=40, label=f"{label} ({len(sel)})"
+            )
         else:
-            ax.scatter(pts[:, 0], pts[:, 1], marker=marker, s=70 if filled else 60,
-                       facecolors="k" if filled else "none", edgecolors="k", linewidths=1.1,
-                       label=f"{label} ({len(sel)})")
+            ax.scatter(
+                pts[:, 0],
+                pts[:, 1],
+                marker=marker,
+                s=70 if filled else 60,
+                facecolors="k" if filled else "none",
+                edgecolors="k",
+                linewidths=1.1,
+                label=f"{label} ({len(sel)})",
+            )
     for t in data.tests:
-        ax.annotate(str(t.number), theta[t.index], textcoords="offset points", xytext=(5, 5),
-                    fontsize=8, color="tab:blue", fontweight="bold")
+        ax.annotate(
+            str(t.number),
+            theta[t.index],
+            textcoords="offset points",
+            xytext=(5, 5),
+            fontsize=8,
+            color="tab:blue",
+            fontweight="bold",
+        )
     ax.set_xlabel(names[0])
     ax.set_ylabel(names[1])
     pad_x = 0.08 * (float(np.ptp(theta[:, 0])) or 1.0)
     pad_y = 0.08 * (float(np.ptp(theta[:, 1])) or 1.0)
     ax.set_xlim(theta[:, 0].min() - pad_x, theta[:, 0].max() + pad_x)
     ax.set_ylim(theta[:, 1].min() - pad_y, theta[:, 1].max() + 3 * pad_y)
-    ax.set_title(f"Certification map, α = {data.alpha:g} ({data.strategy}); "
-                 "numbers: test order", fontsize=9)
+    ax.set_title(
+        f"Certification map, α = {data.alpha:g} ({data.strategy}); numbers: test order", fontsize=9
+    )
     ax.legend(fontsize=7, loc="upper center", ncol=2, framealpha=0.9)
     ax.grid(alpha=0.25)
     return fig
@@ -166,8 +183,9 @@ def fig_tests(data: ReportData) -> Figure:
     tests = data.tests
     k = np.arange(1, len(tests) + 1)
     fig: Figure
-    fig, (ax, ax2) = plt.subplots(2, 1, figsize=(7.0, 5.2), sharex=True,
-                                  gridspec_kw={"height_ratios": [3, 2]})
+    fig, (ax, ax2) = plt.subplots(
+        2, 1, figsize=(7.0, 5.2), sharex=True, gridspec_kw={"height_ratios": [3, 2]}
+    )
     for kind, color in KIND_COLORS.items():
         sel = [i for i, t in enumerate(tests) if t.kind == kind]
         if not sel:
@@ -179,11 +197,19 @@ def fig_tests(data: ReportData) -> Figure:
     unstable = [i for i, t in enumerate(tests) if not t.stable]
     if unstable:
         ax.plot(k[unstable], [0.0] * len(unstable), "rx", ms=8, label="tested loop unstable")
-    ax.axhline(data.certify_level, color="tab:green", linestyle="--",
-               label=f"certify level {data.certify_level:g}")
+    ax.axhline(
+        data.certify_level,
+        color="tab:green",
+        linestyle="--",
+        label=f"certify level {data.certify_level:g}",
+    )
     if data.reject_level != data.certify_level:
-        ax.axhline(data.reject_level, color="tab:red", linestyle=":",
-                   label=f"reject level {data.reject_level:g}")
+        ax.axhline(
+            data.reject_level,
+            color="tab:red",
+            linestyle=":",
+            label=f"reject level {data.reject_level:g}",
+        )
     ax.set_ylabel("b(P, C) of the tested loop")
     ax.set_ylim(0, 1.02)
     ax.legend(fontsize=7, loc="upper right")
@@ -210,9 +236,10 @@ def fig_sigma(data: ReportData, tests: list[TestRow]) -> Figure:
     ncols = min(3, len(tests))
     nrows = -(-len(tests) // ncols)
     fig: Figure
-    fig, axes = plt.subplots(nrows, ncols, figsize=(4.3 * ncols, 3.2 * nrows), squeeze=False,
-                             layout="constrained")
-    for ax in axes.flat[len(tests):]:
+    fig, axes = plt.subplots(
+        nrows, ncols, figsize=(4.3 * ncols, 3.2 * nrows), squeeze=False, layout="constrained"
+    )
+    for ax in axes.flat[len(tests) :]:
         ax.set_visible(False)
     labels: dict[str, Any] = {}
     for ax, t in zip(axes.flat, tests, strict=False):
@@ -224,27 +251,48 @@ def fig_sigma(data: ReportData, tests: list[TestRow]) -> Figure:
         wmin, wmax = float(w.min()), float(w.max())
         ax.loglog(w, _arr(sg.model), color="tab:blue", label=r"$\bar\sigma(T(\hat P,C))$ model")
         if sg.truth is not None:
-            ax.loglog(w, _arr(sg.truth), color="0.5", linestyle="--", linewidth=0.9,
-                      label=r"$\bar\sigma(T(P,C))$ simulated truth")
+            ax.loglog(
+                w,
+                _arr(sg.truth),
+                color="0.5",
+                linestyle="--",
+                linewidth=0.9,
+                label=r"$\bar\sigma(T(P,C))$ simulated truth",
+            )
         est = sg.estimate
         if est is not None:
             we = np.array(est.omega, dtype=float)
             hat = _arr(est.sigma_hat) if est.sigma_hat is not None else None
             if hat is not None:
-                ax.loglog(we, hat, color="tab:purple", linewidth=1.1,
-                          label=r"$\bar\sigma(\hat T)$ estimate")
+                ax.loglog(
+                    we,
+                    hat,
+                    color="tab:purple",
+                    linewidth=1.1,
+                    label=r"$\bar\sigma(\hat T)$ estimate",
+                )
             if est.sigma_upper is not None:
                 up = _arr(est.sigma_upper)
-                lo = _arr(est.sigma_lower) if est.sigma_lower is not None else (
-                    hat if hat is not None else np.full_like(up, 1e-12))
-                ax.fill_between(we, np.nan_to_num(lo, nan=1e-12), up, color="tab:purple",
-                                alpha=0.2, linewidth=0,
-                                label=f"estimate error band ({est.kind})")
+                lo = (
+                    _arr(est.sigma_lower)
+                    if est.sigma_lower is not None
+                    else (hat if hat is not None else np.full_like(up, 1e-12))
+                )
+                ax.fill_between(
+                    we,
+                    np.nan_to_num(lo, nan=1e-12),
+                    up,
+                    color="tab:purple",
+                    alpha=0.2,
+                    linewidth=0,
+                    label=f"estimate error band ({est.kind})",
+                )
         if sg.band_upper is not None and edges.size:
             bx: list[float] = []
             by: list[float] = []
-            for (lo_e, hi_e), inv_beta in zip(itertools.pairwise(edges), sg.band_upper,
-                                              strict=False):
+            for (lo_e, hi_e), inv_beta in zip(
+                itertools.pairwise(edges), sg.band_upper, strict=False
+            ):
                 a, b = max(float(lo_e), wmin), min(float(hi_e), wmax)
                 if inv_beta is None or a >= b:
                     continue
@@ -253,26 +301,51 @@ def fig_sigma(data: ReportData, tests: list[TestRow]) -> Figure:
                 by += [inv_beta, inv_beta, np.nan]
             if bx:
                 xa, ya = np.array(bx), np.array(by)
-                ax.fill_between(xa, 1e-12, ya, where=np.isfinite(ya), color="tab:orange",
-                                alpha=0.12, linewidth=0)
-                ax.plot(xa, ya, color="tab:orange", linewidth=1.4,
-                        label=r"test: band upper bound $1/\beta_k$")
+                ax.fill_between(
+                    xa,
+                    1e-12,
+                    ya,
+                    where=np.isfinite(ya),
+                    color="tab:orange",
+                    alpha=0.12,
+                    linewidth=0,
+                )
+                ax.plot(
+                    xa,
+                    ya,
+                    color="tab:orange",
+                    linewidth=1.4,
+                    label=r"test: band upper bound $1/\beta_k$",
+                )
         if sg.points is not None and sg.point_lower is not None:
             pl = _arr(sg.point_lower)
             ok = np.isfinite(pl)
-            ax.plot(np.array(sg.points)[ok], pl[ok], "v", color="tab:red", ms=4,
-                    label=r"test: point lower bound $1/b^+(\omega_k)$")
+            ax.plot(
+                np.array(sg.points)[ok],
+                pl[ok],
+                "v",
+                color="tab:red",
+                ms=4,
+                label=r"test: point lower bound $1/b^+(\omega_k)$",
+            )
         if data.certify_level > 0:
-            ax.axhline(1 / data.certify_level, color="tab:green", linestyle=":",
-                       linewidth=1, label=r"$1/\alpha$")
+            ax.axhline(
+                1 / data.certify_level,
+                color="tab:green",
+                linestyle=":",
+                linewidth=1,
+                label=r"$1/\alpha$",
+            )
         state = "" if t.stable else " — tested loop UNSTABLE"
-        ax.set_title(f"{t.test_id}: b ∈ [{t.b_lower:.4g}, {t.b_upper:.4g}] ({t.kind}){state}",
-                     fontsize=7.5)
+        ax.set_title(
+            f"{t.test_id}: b ∈ [{t.b_lower:.4g}, {t.b_upper:.4g}] ({t.kind}){state}", fontsize=7.5
+        )
         ax.set_xlabel("ω (rad/s)", fontsize=8)
         ax.set_ylabel(r"$\bar\sigma(T)$", fontsize=8)
         ax.set_xlim(wmin, wmax)
-        ys = np.concatenate([np.asarray(ln.get_ydata(), dtype=float) for ln in ax.get_lines()]
-                            + [np.array([1.0])])
+        ys = np.concatenate(
+            [np.asarray(ln.get_ydata(), dtype=float) for ln in ax.get_lines()] + [np.array([1.0])]
+        )
         top = float(np.max(ys[np.isfinite(ys)]))
         if sg.band_upper is not None:
             finite = [x for x in sg.band_upper if x is not None]
@@ -288,8 +361,13 @@ def fig_sigma(data: ReportData, tests: list[TestRow]) -> Figure:
         ax.grid(alpha=0.25, which="major")
         for h, lab in zip(*ax.get_legend_handles_labels(), strict=True):
             labels.setdefault(lab, h)
-    fig.legend(list(labels.values()), list(labels.keys()), loc="outside lower center",
-               ncol=ncols, fontsize=7)
+    fig.legend(
+        list(labels.values()),
+        list(labels.keys()),
+        loc="outside lower center",
+        ncol=ncols,
+        fontsize=7,
+    )
     return fig
 
 
@@ -312,9 +390,15 @@ def fig_heatmap(data: ReportData) -> Figure | None:
     shown = [(pos[e.i], pos[e.j]) for e in g.campaign_exact if e.i in pos and e.j in pos]
     if shown:
         a = np.array(shown, dtype=int)
-        ax.plot(np.r_[a[:, 1], a[:, 0]], np.r_[a[:, 0], a[:, 1]], "x", color="tab:red",
-                ms=ms + 1.5, mew=0.8,
-                label=f"exact δν⁺ computed in the campaign ({len(g.campaign_exact)})")
+        ax.plot(
+            np.r_[a[:, 1], a[:, 0]],
+            np.r_[a[:, 0], a[:, 1]],
+            "x",
+            color="tab:red",
+            ms=ms + 1.5,
+            mew=0.8,
+            label=f"exact δν⁺ computed in the campaign ({len(g.campaign_exact)})",
+        )
     ids = [data.controllers[i].id for i in g.indices]
     if m <= 30:
         ax.set_xticks(range(m), ids, rotation=90, fontsize=6)
@@ -344,33 +428,57 @@ def _bbound_text(b: Any) -> str:
     return f"b {'≥' if b.side == 'lower' else '≤'} {b.value:.4g}"
 
 
-CONTROLLER_COLUMNS = [("index", "#"), ("id", "id"), ("status", "status"),
-                      ("state", "state"), ("tests", "deciding test(s)"),
-                      ("inequality", "inequality"), ("bbound", "b bound"),
-                      ("kind", "bound kind"), ("bmodel", "b(P̂,C) (exact)"),
-                      ("reason", "reason if undecided")]
+CONTROLLER_COLUMNS = [
+    ("index", "#"),
+    ("id", "id"),
+    ("status", "status"),
+    ("state", "state"),
+    ("tests", "deciding test(s)"),
+    ("inequality", "inequality"),
+    ("bbound", "b bound"),
+    ("kind", "bound kind"),
+    ("bmodel", "b(P̂,C) (exact)"),
+    ("reason", "reason if undecided"),
+]
 
 
 # PDF column widths (fraction of the page) and the characters that fit
-PDF_WIDTHS = {"index": (0.03, 5), "id": (0.13, 26), "status": (0.06, 10),
-              "state": (0.06, 10), "tests": (0.13, 28), "inequality": (0.24, 52),
-              "bbound": (0.07, 12), "kind": (0.06, 13), "bmodel": (0.06, 8),
-              "reason": (0.16, 34)}
+PDF_WIDTHS = {
+    "index": (0.03, 5),
+    "id": (0.13, 26),
+    "status": (0.06, 10),
+    "state": (0.06, 10),
+    "tests": (0.13, 28),
+    "inequality": (0.24, 52),
+    "bbound": (0.07, 12),
+    "kind": (0.06, 13),
+    "bmodel": (0.06, 8),
+    "reason": (0.16, 34),
+}
 
 
 def _cut(text: str, n: int) -> str:
-    return text if len(text) <= n else text[:n - 1] + "…"
+    return text if len(text) <= n else text[: n - 1] + "…"
 
 
 def controller_cells(data: ReportData) -> list[dict[str, str]]:
     """The per-controller table, one dict of column key → text per controller."""
     out = []
     for r in data.controllers:
-        out.append({"index": str(r.index), "id": r.id, "status": r.status, "state": r.state,
-                    "tests": ", ".join(r.tests) if r.tests else "—",
-                    "inequality": r.inequality or "—", "bbound": _bbound_text(r.b_bound),
-                    "kind": r.bound or "—", "bmodel": _fmt(r.b_model),
-                    "reason": r.reason or ""})
+        out.append(
+            {
+                "index": str(r.index),
+                "id": r.id,
+                "status": r.status,
+                "state": r.state,
+                "tests": ", ".join(r.tests) if r.tests else "—",
+                "inequality": r.inequality or "—",
+                "bbound": _bbound_text(r.b_bound),
+                "kind": r.bound or "—",
+                "bmodel": _fmt(r.b_model),
+                "reason": r.reason or "",
+            }
+        )
     return out
 
 
@@ -379,10 +487,15 @@ def _summary_rows(data: ReportData) -> list[tuple[str, str, str]]:
     sc = data.scaling
     scaling = "none" if sc is None else sc.how
     if sc is not None and sc.W_i is not None and sc.W_o is not None:
-        scaling += (f"; W_i = diag({', '.join(f'{x:.3g}' for x in sc.W_i)}), "
-                    f"W_o = diag({', '.join(f'{x:.3g}' for x in sc.W_o)})")
-    src = ("coordinator campaign " + str(data.campaign_id) if data.source == "coordinator"
-           else "offline run")
+        scaling += (
+            f"; W_i = diag({', '.join(f'{x:.3g}' for x in sc.W_i)}), "
+            f"W_o = diag({', '.join(f'{x:.3g}' for x in sc.W_o)})"
+        )
+    src = (
+        "coordinator campaign " + str(data.campaign_id)
+        if data.source == "coordinator"
+        else "offline run"
+    )
     return [
         ("campaign", data.name, "name"),
         ("source", src, "source"),
@@ -392,17 +505,14 @@ def _summary_rows(data: ReportData) -> list[tuple[str, str, str]]:
         ("reject level", f"{data.reject_level:g}", "reject-level"),
         ("strategy", data.strategy, "strategy"),
         ("scaling", scaling, "scaling"),
-        ("statistical bounds allowed", "yes" if data.allow_statistical else "no",
-         "statistical"),
-        ("time base", "continuous" if data.dt is None else f"discrete, dt = {data.dt:g}",
-         "dt"),
+        ("statistical bounds allowed", "yes" if data.allow_statistical else "no", "statistical"),
+        ("time base", "continuous" if data.dt is None else f"discrete, dt = {data.dt:g}", "dt"),
         ("controllers", str(c.controllers), "count-controllers"),
         ("tests used", str(c.tests), "count-tests"),
         ("certified", str(c.certified), "count-certified"),
         ("rejected", str(c.rejected), "count-rejected"),
         ("undecided", str(c.undecided), "count-undecided"),
-        ("model loop unstable (never proposed)", str(c.model_unstable),
-         "count-model-unstable"),
+        ("model loop unstable (never proposed)", str(c.model_unstable), "count-model-unstable"),
     ]
 
 
@@ -427,16 +537,20 @@ class _Fig:
 
 def pdf_page_count(data: ReportData) -> int:
     """Pages :func:`render_report` writes into report.pdf."""
-    n_fig = (data.parameters is not None) + (bool(data.tests)) \
-        + -(-len(data.tests) // SIGMA_PER_FIGURE) \
-        + (not data.nugap.omitted and bool(data.nugap.indices)) + (data.kcell is not None)
+    n_fig = (
+        (data.parameters is not None)
+        + (bool(data.tests))
+        + -(-len(data.tests) // SIGMA_PER_FIGURE)
+        + (not data.nugap.omitted and bool(data.nugap.indices))
+        + (data.kcell is not None)
+    )
     n_tab = -(-len(data.tests) // PDF_TABLE_ROWS) + max(
-        1, -(-len(data.controllers) // PDF_TABLE_ROWS))
+        1, -(-len(data.controllers) // PDF_TABLE_ROWS)
+    )
     return 1 + n_fig + n_tab
 
 
-def _pdf_text_page(pdf: Any, title: str, rows: list[tuple[str, str]], notes: list[str]
-                   ) -> None:
+def _pdf_text_page(pdf: Any, title: str, rows: list[tuple[str, str]], notes: list[str]) -> None:
     plt = _plt()
     fig = plt.figure(figsize=(11.69, 8.27))
     fig.text(0.05, 0.94, title, fontsize=14, fontweight="bold")
@@ -452,19 +566,24 @@ def _pdf_text_page(pdf: Any, title: str, rows: list[tuple[str, str]], notes: lis
     plt.close(fig)
 
 
-def _pdf_table_pages(pdf: Any, title: str, header: list[str], rows: list[list[str]],
-                     widths: list[float]) -> None:
+def _pdf_table_pages(
+    pdf: Any, title: str, header: list[str], rows: list[list[str]], widths: list[float]
+) -> None:
     plt = _plt()
-    chunks = [rows[k:k + PDF_TABLE_ROWS] for k in range(0, len(rows), PDF_TABLE_ROWS)] or [[]]
+    chunks = [rows[k : k + PDF_TABLE_ROWS] for k in range(0, len(rows), PDF_TABLE_ROWS)] or [[]]
     for page, chunk in enumerate(chunks):
         fig = plt.figure(figsize=(11.69, 8.27))
-        fig.text(0.03, 0.96, f"{title} ({page + 1}/{len(chunks)})", fontsize=11,
-                 fontweight="bold")
+        fig.text(0.03, 0.96, f"{title} ({page + 1}/{len(chunks)})", fontsize=11, fontweight="bold")
         ax = fig.add_axes((0.02, 0.02, 0.96, 0.91))
         ax.axis("off")
         if chunk:
-            tab = ax.table(cellText=chunk, colLabels=header, colWidths=widths,
-                           loc="upper center", cellLoc="left")
+            tab = ax.table(
+                cellText=chunk,
+                colLabels=header,
+                colWidths=widths,
+                loc="upper center",
+                cellLoc="left",
+            )
             tab.auto_set_font_size(False)
             tab.set_fontsize(6)
             tab.scale(1.0, 1.25)
@@ -499,10 +618,15 @@ def render_report(data: ReportData, out_dir: str | Path) -> ReportFiles:
     esc = html.escape
     figs: list[_Fig] = []
     pdf_path = out / "report.pdf"
-    with PdfPages(pdf_path, metadata={"Title": f"{data.name} — ccert report",
-                                      "Creator": "ccert"}) as pdf:
-        _pdf_text_page(pdf, f"{data.name} — certification report",
-                       [(k, v) for k, v, _ in _summary_rows(data)], data.notes)
+    with PdfPages(
+        pdf_path, metadata={"Title": f"{data.name} — ccert report", "Creator": "ccert"}
+    ) as pdf:
+        _pdf_text_page(
+            pdf,
+            f"{data.name} — certification report",
+            [(k, v) for k, v, _ in _summary_rows(data)],
+            data.notes,
+        )
 
         def add(name: str, fig: Figure | None, caption: str, section: str) -> None:
             if fig is None:
@@ -516,27 +640,41 @@ def render_report(data: ReportData, out_dir: str | Path) -> ReportFiles:
             _pdf_png_page(pdf, path)
             figs.append(_Fig(name, path.read_bytes(), caption, section))
 
-        add("map.png", fig_map(data),
+        add(
+            "map.png",
+            fig_map(data),
             "Certification map (Park Fig. 2.6 style): □ untested, ○ certified by inference, "
             "● tested & certified, ▲ tested & rejected, △ rejected by inference, "
-            "◆ tested & undecided, × model loop unstable. Blue numbers: test order.", "map")
+            "◆ tested & undecided, × model loop unstable. Blue numbers: test order.",
+            "map",
+        )
         if data.tests:
-            add("tests.png", fig_tests(data),
+            add(
+                "tests.png",
+                fig_tests(data),
                 "Tested loops' b bounds in test order (colour: bound kind), and the decisions "
-                "citing each test.", "tests")
+                "citing each test.",
+                "tests",
+            )
             for k in range(0, len(data.tests), SIGMA_PER_FIGURE):
-                add(f"sigma_{k // SIGMA_PER_FIGURE + 1}.png",
-                    fig_sigma(data, data.tests[k:k + SIGMA_PER_FIGURE]),
+                add(
+                    f"sigma_{k // SIGMA_PER_FIGURE + 1}.png",
+                    fig_sigma(data, data.tests[k : k + SIGMA_PER_FIGURE]),
                     "σ̄(T(P,C)) as bounded by each test (orange: band-wise upper envelope "
                     "1/β_k, allowed region shaded; red ▽: lower bounds 1/b⁺(ω_k) at the probe "
                     "frequencies; purple: the estimate σ̄(T̂) with its error band, when the "
                     "stored estimate has one) against σ̄(T(P̂,C)) of the model (blue); dashed "
-                    "grey: σ̄(T(P,C)) of the simulated truth (exact tests).", "sigma")
-        add("nugap.png", fig_heatmap(data),
+                    "grey: σ̄(T(P,C)) of the simulated truth (exact tests).",
+                    "sigma",
+                )
+        add(
+            "nugap.png",
+            fig_heatmap(data),
             "ν-gap table: white dots mark exact entries of the table, red × exact gaps δν⁺ "
             "computed during the campaign; other entries are grid lower bounds."
             + (" Decimated: evenly spaced rows/columns only." if data.nugap.decimated else ""),
-            "nugap")
+            "nugap",
+        )
         if data.kcell is not None:
             from .infinite import plot_cover
             from .report_data import kcell_result
@@ -545,34 +683,65 @@ def render_report(data: ReportData, out_dir: str | Path) -> ReportFiles:
                 path = out / "kcell_cover.png"
                 plot_cover(kcell_result(data.kcell), str(path))
                 _pdf_png_page(pdf, path)
-                figs.append(_Fig("kcell_cover.png", path.read_bytes(),
-                                 "k-cell cover of the infinite set (Park Fig. 2.14 style).",
-                                 "kcell"))
+                figs.append(
+                    _Fig(
+                        "kcell_cover.png",
+                        path.read_bytes(),
+                        "k-cell cover of the infinite set (Park Fig. 2.14 style).",
+                        "kcell",
+                    )
+                )
             except ValueError:
                 pass
-        test_header = ["#", "test", "controller", "b⁻", "b⁺", "kind", "stable",
-                       "certified citing", "rejected citing"]
-        test_rows = [[str(t.number), t.test_id, t.controller, f"{t.b_lower:.6g}",
-                      f"{t.b_upper:.6g}", t.kind + ("" if t.confidence is None
-                                                     else f" ({t.confidence:g})"),
-                      "yes" if t.stable else "NO", str(t.certified_citing),
-                      str(t.rejected_citing)] for t in data.tests]
+        test_header = [
+            "#",
+            "test",
+            "controller",
+            "b⁻",
+            "b⁺",
+            "kind",
+            "stable",
+            "certified citing",
+            "rejected citing",
+        ]
+        test_rows = [
+            [
+                str(t.number),
+                t.test_id,
+                t.controller,
+                f"{t.b_lower:.6g}",
+                f"{t.b_upper:.6g}",
+                t.kind + ("" if t.confidence is None else f" ({t.confidence:g})"),
+                "yes" if t.stable else "NO",
+                str(t.certified_citing),
+                str(t.rejected_citing),
+            ]
+            for t in data.tests
+        ]
         if test_rows:
-            _pdf_table_pages(pdf, "Tests", test_header,
-                             [[_cut(c, 40) for c in row] for row in test_rows],
-                             [0.04, 0.2, 0.2, 0.08, 0.08, 0.12, 0.06, 0.1, 0.1])
+            _pdf_table_pages(
+                pdf,
+                "Tests",
+                test_header,
+                [[_cut(c, 40) for c in row] for row in test_rows],
+                [0.04, 0.2, 0.2, 0.08, 0.08, 0.12, 0.06, 0.1, 0.1],
+            )
         cells = controller_cells(data)
-        _pdf_table_pages(pdf, "Controllers (full text in report.html)",
-                         [h for _, h in CONTROLLER_COLUMNS],
-                         [[_cut(c[k], PDF_WIDTHS[k][1]) for k, _ in CONTROLLER_COLUMNS]
-                          for c in cells],
-                         [PDF_WIDTHS[k][0] for k, _ in CONTROLLER_COLUMNS])
+        _pdf_table_pages(
+            pdf,
+            "Controllers (full text in report.html)",
+            [h for _, h in CONTROLLER_COLUMNS],
+            [[_cut(c[k], PDF_WIDTHS[k][1]) for k, _ in CONTROLLER_COLUMNS] for c in cells],
+            [PDF_WIDTHS[k][0] for k, _ in CONTROLLER_COLUMNS],
+        )
         pages = int(pdf.get_pagecount())
 
     def img(f: _Fig) -> str:
         b64 = base64.b64encode(f.png).decode("ascii")
-        return (f"<figure><img alt='{esc(f.name)}' src='data:image/png;base64,{b64}'>"
-                f"<figcaption>{esc(f.caption)} ({esc(f.name)})</figcaption></figure>")
+        return (
+            f"<figure><img alt='{esc(f.name)}' src='data:image/png;base64,{b64}'>"
+            f"<figcaption>{esc(f.caption)} ({esc(f.name)})</figcaption></figure>"
+        )
 
     def section(key: str) -> list[str]:
         return [img(f) for f in figs if f.section == key]
@@ -582,8 +751,10 @@ def render_report(data: ReportData, out_dir: str | Path) -> ReportFiles:
         f"<title>{esc(data.name)} — ccert report</title><style>{_CSS}</style></head><body>",
         f"<h1>{esc(data.name)} — certification report</h1>",
         "<h2 id='summary'>Summary</h2><table id='summary-table'>",
-        *(f"<tr><th>{esc(k)}</th><td id='{i}'>{esc(v)}</td></tr>"
-          for k, v, i in _summary_rows(data)),
+        *(
+            f"<tr><th>{esc(k)}</th><td id='{i}'>{esc(v)}</td></tr>"
+            for k, v, i in _summary_rows(data)
+        ),
         "</table>",
         "<p class='note'>Kinds of numbers: b(P̂,C) and exact δν⁺ are exact (Hamiltonian H∞ "
         "norms); ν-gap table entries are grid lower bounds unless flagged exact; test bounds "
@@ -596,17 +767,25 @@ def render_report(data: ReportData, out_dir: str | Path) -> ReportFiles:
     if data.parameters is not None:
         parts.extend(section("map"))
     else:
-        parts.append(f"<p class='note' id='no-map'>{NO_MAP_TEXT}: the controller set has no "
-                     "2-parameter structure (no 2-parameter family, and the ids are not of "
-                     "the form <code>rho=(a,b)</code> or <code>p=a,q=b</code>).</p>")
+        parts.append(
+            f"<p class='note' id='no-map'>{NO_MAP_TEXT}: the controller set has no "
+            "2-parameter structure (no 2-parameter family, and the ids are not of "
+            "the form <code>rho=(a,b)</code> or <code>p=a,q=b</code>).</p>"
+        )
     parts.append("<h2 id='tests'>Sequence of tests</h2>")
     if data.tests:
         parts.extend(section("tests"))
-        parts.append("<table id='test-table'><tr>"
-                     + "".join(f"<th>{esc(h)}</th>" for h in test_header) + "</tr>")
+        parts.append(
+            "<table id='test-table'><tr>"
+            + "".join(f"<th>{esc(h)}</th>" for h in test_header)
+            + "</tr>"
+        )
         for t, row in zip(data.tests, test_rows, strict=True):
-            parts.append(f"<tr data-test='{esc(t.test_id)}' data-kind='{t.kind}'>"
-                         + "".join(f"<td>{esc(c)}</td>" for c in row) + "</tr>")
+            parts.append(
+                f"<tr data-test='{esc(t.test_id)}' data-kind='{t.kind}'>"
+                + "".join(f"<td>{esc(c)}</td>" for c in row)
+                + "</tr>"
+            )
         parts.append("</table>")
         parts.append("<h2 id='sigma'>Tested loops: σ̄(T(P,C)) and σ̄(T(P̂,C))</h2>")
         parts.extend(section("sigma"))
@@ -617,46 +796,64 @@ def render_report(data: ReportData, out_dir: str | Path) -> ReportFiles:
     g = data.nugap
     parts.append("<h2 id='nugap'>ν-gap table</h2>")
     if g.omitted:
-        parts.append("<p class='note' id='nugap-omitted'>The ν-gap table was not requested "
-                     "(max_gap = 0).</p>")
+        parts.append(
+            "<p class='note' id='nugap-omitted'>The ν-gap table was not requested "
+            "(max_gap = 0).</p>"
+        )
     else:
         parts.extend(section("nugap"))
         if g.decimated:
-            parts.append(f"<p class='note' id='nugap-decimated'>Decimated: {len(g.indices)} "
-                         f"of {g.n} rows/columns shown (max_gap = {g.max_gap}).</p>")
-    parts.append(f"<p>{g.n_exact_offdiag} exact off-diagonal entries in the table; "
-                 f"{len(g.campaign_exact)} exact gaps δν⁺ computed during the campaign.</p>")
+            parts.append(
+                f"<p class='note' id='nugap-decimated'>Decimated: {len(g.indices)} "
+                f"of {g.n} rows/columns shown (max_gap = {g.max_gap}).</p>"
+            )
+    parts.append(
+        f"<p>{g.n_exact_offdiag} exact off-diagonal entries in the table; "
+        f"{len(g.campaign_exact)} exact gaps δν⁺ computed during the campaign.</p>"
+    )
     if data.kcell is not None:
         parts.append("<h2 id='kcell'>Infinite set: k-cell cover</h2>")
         area: dict[str, float] = {}
         for c in data.kcell.cells:
             area[c.status] = area.get(c.status, 0.0) + (2 * c.half) ** len(data.kcell.names)
-        parts.append(f"<p>Infinite set: {len(data.kcell.tests)} tests; cell area by status: "
-                     + ", ".join(f"{esc(k)} {v:.4g}" for k, v in sorted(area.items()))
-                     + "</p>")
+        parts.append(
+            f"<p>Infinite set: {len(data.kcell.tests)} tests; cell area by status: "
+            + ", ".join(f"{esc(k)} {v:.4g}" for k, v in sorted(area.items()))
+            + "</p>"
+        )
         parts.extend(section("kcell"))
     edges = _edges(data)
     if edges.size > 1:
-        parts.append("<h2 id='bands'>Frequency bands</h2><p class='note'>Band k is "
-                     "[ω_k, ω_k+1] (rad/s); the probe point of each band is where the tests' "
-                     "pointwise facts are taken.</p><table id='band-table'><tr><th>k</th>"
-                     "<th>from</th><th>to</th><th>probe point</th></tr>")
+        parts.append(
+            "<h2 id='bands'>Frequency bands</h2><p class='note'>Band k is "
+            "[ω_k, ω_k+1] (rad/s); the probe point of each band is where the tests' "
+            "pointwise facts are taken.</p><table id='band-table'><tr><th>k</th>"
+            "<th>from</th><th>to</th><th>probe point</th></tr>"
+        )
         for k, (lo, hi) in enumerate(itertools.pairwise(edges)):
             pt = data.points[k] if k < len(data.points) else None
-            parts.append(f"<tr><td>{k}</td><td>{lo:.4g}</td><td>{hi:.4g}</td>"
-                         f"<td>{_fmt(pt)}</td></tr>")
+            parts.append(
+                f"<tr><td>{k}</td><td>{lo:.4g}</td><td>{hi:.4g}</td><td>{_fmt(pt)}</td></tr>"
+            )
         parts.append("</table>")
-    parts.append("<h2 id='controllers'>Controllers</h2><table id='controller-table'><tr>"
-                 + "".join(f"<th class='c-{k}'>{esc(h)}</th>" for k, h in CONTROLLER_COLUMNS)
-                 + "</tr>")
+    parts.append(
+        "<h2 id='controllers'>Controllers</h2><table id='controller-table'><tr>"
+        + "".join(f"<th class='c-{k}'>{esc(h)}</th>" for k, h in CONTROLLER_COLUMNS)
+        + "</tr>"
+    )
     for r, cell in zip(data.controllers, cells, strict=True):
-        parts.append(f"<tr class='{r.status}' data-id='{esc(r.id)}' data-status='{r.status}' "
-                     f"data-category='{r.map_category}'>"
-                     + "".join(f"<td class='c-{k}'>{esc(cell[k])}</td>"
-                               for k, _ in CONTROLLER_COLUMNS) + "</tr>")
+        parts.append(
+            f"<tr class='{r.status}' data-id='{esc(r.id)}' data-status='{r.status}' "
+            f"data-category='{r.map_category}'>"
+            + "".join(f"<td class='c-{k}'>{esc(cell[k])}</td>" for k, _ in CONTROLLER_COLUMNS)
+            + "</tr>"
+        )
     parts.append("</table>")
-    parts.append("<p class='note'>Files beside this report: report.pdf, "
-                 + ", ".join(esc(f.name) for f in figs) + ".</p></body></html>")
+    parts.append(
+        "<p class='note'>Files beside this report: report.pdf, "
+        + ", ".join(esc(f.name) for f in figs)
+        + ".</p></body></html>"
+    )
     html_path = out / "report.html"
     html_path.write_text("\n".join(parts), encoding="utf-8")
     return ReportFiles(html_path, pdf_path, [out / f.name for f in figs], pages)
@@ -673,8 +870,13 @@ figcaption{font-size:.85em;color:#555}.note{color:#555;font-style:italic}
 """
 
 
-def write_report(run: CampaignRun, campaign: Campaign, out_dir: str | Path, *,
-                 infinite: InfiniteResult | None = None) -> Path:
+def write_report(
+    run: CampaignRun,
+    campaign: Campaign,
+    out_dir: str | Path,
+    *,
+    infinite: InfiniteResult | None = None,
+) -> Path:
     """An offline run's report (report.html, report.pdf, PNGs); returns the HTML path."""
     from .report_data import from_run
 

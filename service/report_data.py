@@ -83,11 +83,11 @@ def _asin(x: float) -> float:
     return float(np.arcsin(min(max(float(x), 0.0), 1.0)))
 
 
-def decision_bound(outcome: str | None, kind: str | None,
-                   evidence: Mapping[str, Any] | None) -> BBound | None:
+def decision_bound(
+    outcome: str | None, kind: str | None, evidence: Mapping[str, Any] | None
+) -> BBound | None:
     """The bound on b(P, C_j) that a decision's inequality gives from its stored evidence."""
-    if outcome is None or evidence is None or kind not in ("exact", "deterministic",
-                                                           "statistical"):
+    if outcome is None or evidence is None or kind not in ("exact", "deterministic", "statistical"):
         return None
     ev = evidence
 
@@ -96,28 +96,36 @@ def decision_bound(outcome: str | None, kind: str | None,
 
     if outcome == "certified":
         if has("b_lower_implied"):  # pointwise Vinnicombe, tests combined
-            return BBound(side="lower", value=float(ev["b_lower_implied"]), kind=kind,
-                          how="min_k max_i sin(arcsin β_ik − arcsin κ⁺_ijk)")
+            return BBound(
+                side="lower",
+                value=float(ev["b_lower_implied"]),
+                kind=kind,
+                how="min_k max_i sin(arcsin β_ik − arcsin κ⁺_ijk)",
+            )
         if has("b_lower", "nugap_upper"):  # Park (2.16)
             v = math.sin(max(_asin(ev["b_lower"]) - _asin(ev["nugap_upper"]), 0.0))
-            return BBound(side="lower", value=v, kind=kind,
-                          how="sin(arcsin b⁻(P,C_i) − arcsin δν⁺(C_i,C_j))")
+            return BBound(
+                side="lower", value=v, kind=kind, how="sin(arcsin b⁻(P,C_i) − arcsin δν⁺(C_i,C_j))"
+            )
         if has("b_lower"):  # the tested controller itself
-            return BBound(side="lower", value=float(ev["b_lower"]), kind=kind,
-                          how="b⁻(P,C) of its test")
+            return BBound(
+                side="lower", value=float(ev["b_lower"]), kind=kind, how="b⁻(P,C) of its test"
+            )
         return None
     if has("b_upper_at_omega", "kappa_at_omega"):  # pointwise rejection at ω₀
-        v = math.sin(min(math.pi / 2, _asin(ev["b_upper_at_omega"])
-                         + _asin(ev["kappa_at_omega"])))
-        return BBound(side="upper", value=v, kind=kind,
-                      how="sin(arcsin b⁺_i(ω₀) + arcsin κ_ij(ω₀))")
+        v = math.sin(min(math.pi / 2, _asin(ev["b_upper_at_omega"]) + _asin(ev["kappa_at_omega"])))
+        return BBound(
+            side="upper", value=v, kind=kind, how="sin(arcsin b⁺_i(ω₀) + arcsin κ_ij(ω₀))"
+        )
     if has("b_upper", "nugap_upper"):  # Park (2.14)
         v = math.sin(min(math.pi / 2, _asin(ev["b_upper"]) + _asin(ev["nugap_upper"])))
-        return BBound(side="upper", value=v, kind=kind,
-                      how="sin(arcsin b⁺(P,C_i) + arcsin δν⁺(C_i,C_j))")
+        return BBound(
+            side="upper", value=v, kind=kind, how="sin(arcsin b⁺(P,C_i) + arcsin δν⁺(C_i,C_j))"
+        )
     if has("b_upper"):
-        return BBound(side="upper", value=float(ev["b_upper"]), kind=kind,
-                      how="b⁺(P,C) of its test")
+        return BBound(
+            side="upper", value=float(ev["b_upper"]), kind=kind, how="b⁺(P,C) of its test"
+        )
     return None
 
 
@@ -177,23 +185,28 @@ def _curve_arrays(d: Mapping[str, Any]) -> tuple[Any, Any, Any, Any] | None:
 
     b_lo, b_hi, b_nom = arr("b_lower"), arr("b_upper"), arr("b_nominal")
     s_hat = arr("sigma_hat")
-    err = next((a for a in (arr(k) for k in ("eps", "delta_T", "error")) if a is not None),
-               None)
+    err = next((a for a in (arr(k) for k in ("eps", "delta_T", "error")) if a is not None), None)
     with np.errstate(divide="ignore", invalid="ignore"):
         if s_hat is None and b_nom is not None:
             s_hat = np.where(b_nom > 0, 1.0 / b_nom, np.nan)
-        upper = (np.where(b_lo > 0, 1.0 / b_lo, np.nan) if b_lo is not None
-                 else (s_hat + err if s_hat is not None and err is not None else None))
-        lower = (np.where(b_hi > 0, 1.0 / b_hi, np.nan) if b_hi is not None
-                 else (np.maximum(s_hat - err, 0.0) if s_hat is not None and err is not None
-                       else None))
+        upper = (
+            np.where(b_lo > 0, 1.0 / b_lo, np.nan)
+            if b_lo is not None
+            else (s_hat + err if s_hat is not None and err is not None else None)
+        )
+        lower = (
+            np.where(b_hi > 0, 1.0 / b_hi, np.nan)
+            if b_hi is not None
+            else (np.maximum(s_hat - err, 0.0) if s_hat is not None and err is not None else None)
+        )
     if s_hat is None and upper is None and lower is None:
         return None
     return w, s_hat, upper, lower
 
 
-def estimate_curve(detail: Mapping[str, Any] | None, kind: str) -> tuple[EstimateCurve | None,
-                                                                         str | None]:
+def estimate_curve(
+    detail: Mapping[str, Any] | None, kind: str
+) -> tuple[EstimateCurve | None, str | None]:
     """The σ̄(T̂) curve with its error band a stored estimate carries, if any.
 
     Looked for (first found wins) in ``detail``, ``detail["frequency_wise"]``,
@@ -225,7 +238,10 @@ def estimate_curve(detail: Mapping[str, Any] | None, kind: str) -> tuple[Estimat
             omega=[float(x) for x in w],
             sigma_hat=None if s_hat is None else _nums(s_hat),
             sigma_upper=None if up is None else _nums(up),
-            sigma_lower=None if lo is None else _nums(lo), kind=kind, source=name), None
+            sigma_lower=None if lo is None else _nums(lo),
+            kind=kind,
+            source=name,
+        ), None
     return None, None
 
 
@@ -234,14 +250,29 @@ def estimate_curve(detail: Mapping[str, Any] | None, kind: str) -> tuple[Estimat
 
 def kcell_data(res: InfiniteResult) -> KCellData:
     return KCellData(
-        names=list(res.names), box=[(float(a), float(b)) for a, b in res.box],
+        names=list(res.names),
+        box=[(float(a), float(b)) for a, b in res.box],
         alpha=float(res.alpha),
-        cells=[KCellCell(center=[float(x) for x in c.center], half=float(c.half),
-                         status=c.status,
-                         by_test=c.by_test) for c in res.cells],
-        tests=[KCellTest(theta=[float(x) for x in t.theta], b_lower=float(t.b_lower),
-                         radius=float(t.radius), planned_radius=float(t.planned_radius),
-                         certified_cells=int(t.certified_cells)) for t in res.tests])
+        cells=[
+            KCellCell(
+                center=[float(x) for x in c.center],
+                half=float(c.half),
+                status=c.status,
+                by_test=c.by_test,
+            )
+            for c in res.cells
+        ],
+        tests=[
+            KCellTest(
+                theta=[float(x) for x in t.theta],
+                b_lower=float(t.b_lower),
+                radius=float(t.radius),
+                planned_radius=float(t.planned_radius),
+                certified_cells=int(t.certified_cells),
+            )
+            for t in res.tests
+        ],
+    )
 
 
 def kcell_result(data: KCellData) -> InfiniteResult:
@@ -249,11 +280,22 @@ def kcell_result(data: KCellData) -> InfiniteResult:
 
     return InfiniteResult(
         names=list(data.names),
-        cells=[Cell(np.array(c.center, dtype=float), c.half, c.status, c.by_test)
-               for c in data.cells],
-        tests=[InfiniteTest(np.array(t.theta, dtype=float), t.b_lower, t.radius,
-                            t.planned_radius, t.certified_cells) for t in data.tests],
-        alpha=data.alpha, box=[(a, b) for a, b in data.box])
+        cells=[
+            Cell(np.array(c.center, dtype=float), c.half, c.status, c.by_test) for c in data.cells
+        ],
+        tests=[
+            InfiniteTest(
+                np.array(t.theta, dtype=float),
+                t.b_lower,
+                t.radius,
+                t.planned_radius,
+                t.certified_cells,
+            )
+            for t in data.tests
+        ],
+        alpha=data.alpha,
+        box=[(a, b) for a, b in data.box],
+    )
 
 
 # --------------------------------------------------------------------------- assembly
@@ -295,11 +337,22 @@ def _gap_table(inp: Inputs, max_gap: int | None) -> GapTable:
     n = len(inp.ids)
     exact = np.asarray(inp.exact, dtype=bool)
     off = int(np.count_nonzero(exact & ~np.eye(n, dtype=bool))) if n else 0
-    camp = [ExactGap(i=int(i), j=int(j), nugap_upper=float(g), wnc=bool(w))
-            for (i, j), (g, w) in sorted(inp.exact_gaps.items())]
+    camp = [
+        ExactGap(i=int(i), j=int(j), nugap_upper=float(g), wnc=bool(w))
+        for (i, j), (g, w) in sorted(inp.exact_gaps.items())
+    ]
     if max_gap is not None and max_gap == 0:
-        return GapTable(n=n, omitted=True, decimated=False, max_gap=0, indices=[], values=[],
-                        exact=[], n_exact_offdiag=off, campaign_exact=camp)
+        return GapTable(
+            n=n,
+            omitted=True,
+            decimated=False,
+            max_gap=0,
+            indices=[],
+            values=[],
+            exact=[],
+            n_exact_offdiag=off,
+            campaign_exact=camp,
+        )
     if max_gap is not None and n > max_gap:
         idx = np.unique(np.round(np.linspace(0, n - 1, max_gap)).astype(int))
         decimated = True
@@ -308,13 +361,20 @@ def _gap_table(inp: Inputs, max_gap: int | None) -> GapTable:
         decimated = False
     sub = np.asarray(inp.nugap, dtype=float)[np.ix_(idx, idx)]
     if not np.all(np.isfinite(sub)):
-        raise ValueError(f"the stored ν-gap table has {int(np.sum(~np.isfinite(sub)))} "
-                         "missing entries")
-    return GapTable(n=n, omitted=False, decimated=decimated, max_gap=max_gap,
-                    indices=[int(i) for i in idx],
-                    values=[[float(x) for x in row] for row in sub],
-                    exact=[[bool(x) for x in row] for row in exact[np.ix_(idx, idx)]],
-                    n_exact_offdiag=off, campaign_exact=camp)
+        raise ValueError(
+            f"the stored ν-gap table has {int(np.sum(~np.isfinite(sub)))} missing entries"
+        )
+    return GapTable(
+        n=n,
+        omitted=False,
+        decimated=decimated,
+        max_gap=max_gap,
+        indices=[int(i) for i in idx],
+        values=[[float(x) for x in row] for row in sub],
+        exact=[[bool(x) for x in row] for row in exact[np.ix_(idx, idx)]],
+        n_exact_offdiag=off,
+        campaign_exact=camp,
+    )
 
 
 def _sigma_curves(inp: Inputs, t: TestFact, w: FloatArray) -> SigmaCurves:
@@ -340,14 +400,20 @@ def _sigma_curves(inp: Inputs, t: TestFact, w: FloatArray) -> SigmaCurves:
         notes.append(note)
     if truth is None and est is None and band_upper is None and point_lower is None:
         notes.append("the stored estimate has no frequency-wise data")
-    return SigmaCurves(omega=[float(x) for x in w], model=model, truth=truth_curve,
-                       points=None if pts is None else [float(x) for x in pts],
-                       truth_points=truth_points, band_upper=band_upper,
-                       point_lower=point_lower, estimate=est, notes=notes)
+    return SigmaCurves(
+        omega=[float(x) for x in w],
+        model=model,
+        truth=truth_curve,
+        points=None if pts is None else [float(x) for x in pts],
+        truth_points=truth_points,
+        band_upper=band_upper,
+        point_lower=point_lower,
+        estimate=est,
+        notes=notes,
+    )
 
 
-def assemble(inp: Inputs, *, max_gap: int | None = None, n_omega: int = N_OMEGA
-             ) -> ReportData:
+def assemble(inp: Inputs, *, max_gap: int | None = None, n_omega: int = N_OMEGA) -> ReportData:
     from .report import controller_parameters
 
     spec = inp.spec
@@ -360,47 +426,84 @@ def assemble(inp: Inputs, *, max_gap: int | None = None, n_omega: int = N_OMEGA
         for tid in r.get("tests") or []:
             if outcome in ("certified", "rejected") and tid in citing:
                 citing[tid][outcome] += 1
-        rows.append(ControllerRow(
-            index=j, id=cid, state=str(r.get("state") or (outcome or "undecided")),
-            outcome=outcome, status=outcome or "undecided", tested=j in tested,
-            tests=r.get("tests"), inequality=r.get("inequality"), bound=r.get("bound"),
-            b_bound=decision_bound(outcome, r.get("bound"), r.get("evidence")),
-            b_model=float(inp.b_model[j]), b_model_lower=inp.b_model_lower[j],
-            model_stable=bool(inp.model_stable[j]),
-            map_category=map_category(outcome, j in tested, float(inp.b_model[j])),
-            reason=None if outcome is not None else inp.reasons.get(j),
-            evidence=None if r.get("evidence") is None else _jsonable(r["evidence"])))
+        rows.append(
+            ControllerRow(
+                index=j,
+                id=cid,
+                state=str(r.get("state") or (outcome or "undecided")),
+                outcome=outcome,
+                status=outcome or "undecided",
+                tested=j in tested,
+                tests=r.get("tests"),
+                inequality=r.get("inequality"),
+                bound=r.get("bound"),
+                b_bound=decision_bound(outcome, r.get("bound"), r.get("evidence")),
+                b_model=float(inp.b_model[j]),
+                b_model_lower=inp.b_model_lower[j],
+                model_stable=bool(inp.model_stable[j]),
+                map_category=map_category(outcome, j in tested, float(inp.b_model[j])),
+                reason=None if outcome is not None else inp.reasons.get(j),
+                evidence=None if r.get("evidence") is None else _jsonable(r["evidence"]),
+            )
+        )
     w = sigma_grid(inp.band_edges, inp.points, n_omega)
-    tests = [TestRow(number=k + 1, test_id=t.test_id, controller=inp.ids[t.controller],
-                     index=t.controller, b_lower=float(t.b_lower), b_upper=float(t.b_upper),
-                     kind=t.kind, confidence=t.confidence, stable=bool(t.stable),
-                     certified_citing=citing[t.test_id]["certified"],
-                     rejected_citing=citing[t.test_id]["rejected"],
-                     sigma=_sigma_curves(inp, t, w))
-             for k, t in enumerate(inp.tests)]
+    tests = [
+        TestRow(
+            number=k + 1,
+            test_id=t.test_id,
+            controller=inp.ids[t.controller],
+            index=t.controller,
+            b_lower=float(t.b_lower),
+            b_upper=float(t.b_upper),
+            kind=t.kind,
+            confidence=t.confidence,
+            stable=bool(t.stable),
+            certified_citing=citing[t.test_id]["certified"],
+            rejected_citing=citing[t.test_id]["rejected"],
+            sigma=_sigma_curves(inp, t, w),
+        )
+        for k, t in enumerate(inp.tests)
+    ]
     params = controller_parameters(spec, inp.ids)
     parameters = None
     if params is not None:
         names, theta = params
-        parameters = Parameters(names=names, values=[[float(a), float(b)] for a, b in theta],
-                                source="family" if spec.family_parameters() is not None
-                                else "ids")
+        parameters = Parameters(
+            names=names,
+            values=[[float(a), float(b)] for a, b in theta],
+            source="family" if spec.family_parameters() is not None else "ids",
+        )
     by = {s: sum(r.status == s for r in rows) for s in ("certified", "rejected", "undecided")}
     plant_dt = inp.plant.dt
     return ReportData(
         source=inp.source,
-        campaign_id=inp.campaign_id, name=inp.name, status=inp.status,
-        alpha=float(spec.alpha), certify_level=float(spec.certify_level),
-        reject_level=float(spec.reject_level), strategy=str(inp.strategy or spec.strategy),
+        campaign_id=inp.campaign_id,
+        name=inp.name,
+        status=inp.status,
+        alpha=float(spec.alpha),
+        certify_level=float(spec.certify_level),
+        reject_level=float(spec.reject_level),
+        strategy=str(inp.strategy or spec.strategy),
         allow_statistical=bool(spec.allow_statistical),
-        dt=None if plant_dt is None else float(plant_dt), scaling=inp.scaling,
-        counts=Counts(controllers=n, tests=len(inp.tests), certified=by["certified"],
-                      rejected=by["rejected"], undecided=by["undecided"],
-                      model_unstable=int(np.count_nonzero(inp.b_model == 0.0))),
-        parameters=parameters, controllers=rows, tests=tests,
+        dt=None if plant_dt is None else float(plant_dt),
+        scaling=inp.scaling,
+        counts=Counts(
+            controllers=n,
+            tests=len(inp.tests),
+            certified=by["certified"],
+            rejected=by["rejected"],
+            undecided=by["undecided"],
+            model_unstable=int(np.count_nonzero(inp.b_model == 0.0)),
+        ),
+        parameters=parameters,
+        controllers=rows,
+        tests=tests,
         band_edges=[float(x) if math.isfinite(x) else "inf" for x in inp.band_edges],
-        points=[float(x) for x in inp.points], nugap=_gap_table(inp, max_gap),
-        kcell=inp.kcell, notes=list(inp.notes))
+        points=[float(x) for x in inp.points],
+        nugap=_gap_table(inp, max_gap),
+        kcell=inp.kcell,
+        notes=list(inp.notes),
+    )
 
 
 # --------------------------------------------------------------------------- sources
@@ -410,8 +513,13 @@ def _diag(d: Sequence[float] | None) -> FloatArray | None:
     return None if d is None else np.diag(np.asarray(d, dtype=float))
 
 
-def from_service(service: CampaignService, campaign_id: int, *, max_gap: int | None = None,
-                 n_omega: int = N_OMEGA) -> ReportData:
+def from_service(
+    service: CampaignService,
+    campaign_id: int,
+    *,
+    max_gap: int | None = None,
+    n_omega: int = N_OMEGA,
+) -> ReportData:
     """The report data of a coordinator campaign, read from its stored facts (read only).
 
     Raises the service's NotFound (unknown id) or Conflict (still precomputing, failed)."""
@@ -436,8 +544,10 @@ def from_service(service: CampaignService, campaign_id: int, *, max_gap: int | N
     if names != p.ids:  # pragma: no cover - both are ordered by Controller.index
         raise RuntimeError("controllers and decisions disagree")
     with service.session_factory() as s:
-        margins = {m.controller_id: m for m in s.scalars(
-            select(ModelMargin).where(ModelMargin.campaign_id == campaign_id))}
+        margins = {
+            m.controller_id: m
+            for m in s.scalars(select(ModelMargin).where(ModelMargin.campaign_id == campaign_id))
+        }
         pm = s.scalars(select(PlantModel).where(PlantModel.campaign_id == campaign_id)).one()
         plant_doc = dict(pm.system)
         # the exact flags of the stored chunks; where a chunked table stores only its upper
@@ -445,15 +555,15 @@ def from_service(service: CampaignService, campaign_id: int, *, max_gap: int | N
         n = len(p.ids)
         exact = np.zeros((n, n), dtype=bool)
         covered = np.zeros((n, n), dtype=bool)
-        for ch in s.scalars(select(GapTableChunk).where(
-                GapTableChunk.campaign_id == campaign_id)):
+        for ch in s.scalars(select(GapTableChunk).where(GapTableChunk.campaign_id == campaign_id)):
             _v, e = ch.unpack()
-            exact[ch.row_start:ch.row_stop, ch.col_start:ch.col_stop] = e
-            covered[ch.row_start:ch.row_stop, ch.col_start:ch.col_stop] = True
+            exact[ch.row_start : ch.row_stop, ch.col_start : ch.col_stop] = e
+            covered[ch.row_start : ch.row_stop, ch.col_start : ch.col_stop] = True
         exact[~covered] = exact.T[~covered]
         details: dict[str, dict[str, Any]] = {}
-        for est in s.scalars(select(Estimate).where(Estimate.campaign_id == campaign_id)
-                             .order_by(Estimate.id)):
+        for est in s.scalars(
+            select(Estimate).where(Estimate.campaign_id == campaign_id).order_by(Estimate.id)
+        ):
             d = dict(est.detail or {})
             if "test_id" in d:
                 details[str(d["test_id"])] = d
@@ -472,32 +582,64 @@ def from_service(service: CampaignService, campaign_id: int, *, max_gap: int | N
             truths[t.test_id] = None
             notes.append(f"{t.test_id}: evidence.truth not drawn ({exc})")
     pl = plan(loaded.facts())
-    rows = [{"state": d["status"], "outcome": d["outcome"], "tests": d["tests"],
-             "inequality": d["inequality"], "bound": d["bound"], "evidence": d["evidence"]}
-            for d in dec["controllers"]]
+    rows = [
+        {
+            "state": d["status"],
+            "outcome": d["outcome"],
+            "tests": d["tests"],
+            "inequality": d["inequality"],
+            "bound": d["bound"],
+            "evidence": d["evidence"],
+        }
+        for d in dec["controllers"]
+    ]
     mm = [margins.get(db_id) for db_id in p.db_ids]
     sc = st.get("scaling")
-    scaling = None if sc is None else ScalingInfo(W_i=sc["W_i"], W_o=sc["W_o"],
-                                                  how=str(sc["how"]))
+    scaling = None if sc is None else ScalingInfo(W_i=sc["W_i"], W_o=sc["W_o"], how=str(sc["how"]))
     if isinstance(p.spec.controllers, TFFamily):
-        notes.append("k-cell covers of infinite sets come from offline runs (ccert report "
-                     "FILE --simulate-truth P); the coordinator certifies the finite set it "
-                     "stores")
+        notes.append(
+            "k-cell covers of infinite sets come from offline runs (ccert report "
+            "FILE --simulate-truth P); the coordinator certifies the finite set it "
+            "stores"
+        )
     inp = Inputs(
-        source="coordinator", campaign_id=campaign_id, name=str(st["name"]),
-        status=str(st["status"]), spec=p.spec, ids=list(p.ids), b_model=p.b_model,
+        source="coordinator",
+        campaign_id=campaign_id,
+        name=str(st["name"]),
+        status=str(st["status"]),
+        spec=p.spec,
+        ids=list(p.ids),
+        b_model=p.b_model,
         b_model_lower=[None if m is None else _num(m.b_lower) for m in mm],
-        model_stable=[bool(m.stable) if m is not None else bool(p.b_model[k] > 0)
-                      for k, m in enumerate(mm)],
-        rows=rows, tests=list(loaded.tests), truths=truths, details=details, plant=plant,
-        controllers=list(p.controllers), nugap=np.asarray(p.nugap, dtype=float), exact=exact,
-        exact_gaps=loaded.exact_gaps, band_edges=p.band_edges, points=p.points,
-        reasons=pl.undecided, scaling=scaling, notes=notes)
+        model_stable=[
+            bool(m.stable) if m is not None else bool(p.b_model[k] > 0) for k, m in enumerate(mm)
+        ],
+        rows=rows,
+        tests=list(loaded.tests),
+        truths=truths,
+        details=details,
+        plant=plant,
+        controllers=list(p.controllers),
+        nugap=np.asarray(p.nugap, dtype=float),
+        exact=exact,
+        exact_gaps=loaded.exact_gaps,
+        band_edges=p.band_edges,
+        points=p.points,
+        reasons=pl.undecided,
+        scaling=scaling,
+        notes=notes,
+    )
     return assemble(inp, max_gap=max_gap, n_omega=n_omega)
 
 
-def from_run(run: CampaignRun, campaign: Campaign, *, infinite: InfiniteResult | None = None,
-             max_gap: int | None = None, n_omega: int = N_OMEGA) -> ReportData:
+def from_run(
+    run: CampaignRun,
+    campaign: Campaign,
+    *,
+    infinite: InfiniteResult | None = None,
+    max_gap: int | None = None,
+    n_omega: int = N_OMEGA,
+) -> ReportData:
     """The report data of an offline run (its facts, final plan and simulated lab)."""
     ids = list(run.ids)
     tested = {t.controller for t in run.facts.tests}
@@ -505,37 +647,76 @@ def from_run(run: CampaignRun, campaign: Campaign, *, infinite: InfiniteResult |
     for j in range(len(ids)):
         d = run.final.decisions.get(j)
         if d is None:
-            rows.append({"state": "tested" if j in tested else "undecided", "outcome": None,
-                         "tests": None, "inequality": None, "bound": None, "evidence": None})
+            rows.append(
+                {
+                    "state": "tested" if j in tested else "undecided",
+                    "outcome": None,
+                    "tests": None,
+                    "inequality": None,
+                    "bound": None,
+                    "evidence": None,
+                }
+            )
             continue
-        ev = {"tests": list(d.tests), "inequality": d.inequality, "bound": d.bound_kind,
-              **_jsonable(d.evidence)}
-        rows.append({"state": d.status, "outcome": d.status, "tests": list(d.tests),
-                     "inequality": d.inequality, "bound": d.bound_kind, "evidence": ev})
+        ev = {
+            "tests": list(d.tests),
+            "inequality": d.inequality,
+            "bound": d.bound_kind,
+            **_jsonable(d.evidence),
+        }
+        rows.append(
+            {
+                "state": d.status,
+                "outcome": d.status,
+                "tests": list(d.tests),
+                "inequality": d.inequality,
+                "bound": d.bound_kind,
+                "evidence": ev,
+            }
+        )
     truth: StateSpace | None = getattr(run.lab, "truth", None)
     points = getattr(run.lab, "points", None)
     if points is None:
-        points = next((t.points for t in run.facts.tests if t.points is not None),
-                      np.zeros(0))
+        points = next((t.points for t in run.facts.tests if t.points is not None), np.zeros(0))
     edges = run.facts.band_edges if run.facts.band_edges is not None else np.zeros(0)
-    how = ({"none": "none", "diagonal": "diagonal (optimized on the model)"}
-           .get(campaign.scaling, "diagonal") if isinstance(campaign.scaling, str)
-           else "diagonal (given)")
+    how = (
+        {"none": "none", "diagonal": "diagonal (optimized on the model)"}.get(
+            campaign.scaling, "diagonal"
+        )
+        if isinstance(campaign.scaling, str)
+        else "diagonal (given)"
+    )
     scaling = ScalingInfo(
         W_i=None if run.W_i is None else [float(x) for x in np.diag(run.W_i)],
-        W_o=None if run.W_o is None else [float(x) for x in np.diag(run.W_o)], how=how)
+        W_o=None if run.W_o is None else [float(x) for x in np.diag(run.W_o)],
+        how=how,
+    )
     b_model = np.asarray(run.facts.b_model, dtype=float)
     inp = Inputs(
-        source="offline", campaign_id=None, name=campaign.name or "campaign",
-        status="done" if run.final.done else "ready", spec=campaign, ids=ids,
-        b_model=b_model, b_model_lower=[None] * len(ids),
-        model_stable=[bool(b > 0) for b in b_model], rows=rows, tests=list(run.facts.tests),
-        truths={t.test_id: truth for t in run.facts.tests}, details={}, plant=run.plant,
-        controllers=list(run.controllers), nugap=np.asarray(run.table.nugap, dtype=float),
-        exact=np.asarray(run.table.exact, dtype=bool), exact_gaps=run.facts.exact_gaps,
-        band_edges=np.asarray(edges, dtype=float), points=np.asarray(points, dtype=float),
-        reasons=run.final.undecided, scaling=scaling,
+        source="offline",
+        campaign_id=None,
+        name=campaign.name or "campaign",
+        status="done" if run.final.done else "ready",
+        spec=campaign,
+        ids=ids,
+        b_model=b_model,
+        b_model_lower=[None] * len(ids),
+        model_stable=[bool(b > 0) for b in b_model],
+        rows=rows,
+        tests=list(run.facts.tests),
+        truths={t.test_id: truth for t in run.facts.tests},
+        details={},
+        plant=run.plant,
+        controllers=list(run.controllers),
+        nugap=np.asarray(run.table.nugap, dtype=float),
+        exact=np.asarray(run.table.exact, dtype=bool),
+        exact_gaps=run.facts.exact_gaps,
+        band_edges=np.asarray(edges, dtype=float),
+        points=np.asarray(points, dtype=float),
+        reasons=run.final.undecided,
+        scaling=scaling,
         kcell=None if infinite is None else kcell_data(infinite),
         notes=["offline run: tests simulated on the truth plant (kind exact)"],
-        strategy=str(run.facts.strategy))
+        strategy=str(run.facts.strategy),
+    )
     return assemble(inp, max_gap=max_gap, n_omega=n_omega)

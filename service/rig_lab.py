@@ -153,15 +153,23 @@ class RigLab:
     def run_test(self, test_id: str, controller: StateSpace, index: int) -> TestFact:
         seed = int(np.random.SeedSequence([self.config.seed, self._count]).generate_state(1)[0])
         self._count += 1
-        recipe, reason = make_recipe(self.config, self.truth, controller, self.points,
-                                     self.model, seed)
+        recipe, reason = make_recipe(
+            self.config, self.truth, controller, self.points, self.model, seed
+        )
         if recipe is None:
             fact = trivial_fact(test_id, index, self.band_edges, self.points)
             self.records[test_id] = {"recipe": None, "skipped": reason}
             self.recipes[test_id] = {"format": RECIPE_FORMAT, "skipped": reason}
             return fact
-        fact, info = execute_recipe(recipe, self.truth, controller, self.band_edges,
-                                    self.points, test_id=test_id, index=index)
+        fact, info = execute_recipe(
+            recipe,
+            self.truth,
+            controller,
+            self.band_edges,
+            self.points,
+            test_id=test_id,
+            index=index,
+        )
         self.recipes[test_id] = recipe
         self.records[test_id] = info
         if info["frf"] is not None:
@@ -173,17 +181,32 @@ class RigLab:
         return fact
 
 
-def trivial_fact(test_id: str, index: int, band_edges: FloatArray, points: FloatArray,
-                 kind: Literal["deterministic", "statistical"] = "deterministic",
-                 confidence: float | None = None) -> TestFact:
+def trivial_fact(
+    test_id: str,
+    index: int,
+    band_edges: FloatArray,
+    points: FloatArray,
+    kind: Literal["deterministic", "statistical"] = "deterministic",
+    confidence: float | None = None,
+) -> TestFact:
     """Bounds that hold whatever the truth: b ∈ [0, 1], not known stable."""
     return to_fact(trivial_numbers(band_edges, points, kind, confidence), test_id, index)
 
 
 def to_fact(n: FactNumbers, test_id: str, index: int) -> TestFact:
     """The engine's fact of a record's numbers (:mod:`ccert.workers.record_estimate`)."""
-    return TestFact(test_id, index, n.b_lower, n.b_upper, n.kind, n.stable, n.confidence,
-                    n.band_lower, n.points, n.point_upper)
+    return TestFact(
+        test_id,
+        index,
+        n.b_lower,
+        n.b_upper,
+        n.kind,
+        n.stable,
+        n.confidence,
+        n.band_lower,
+        n.points,
+        n.point_upper,
+    )
 
 
 def _sample_time(config: RigConfig, controller: StateSpace, truth: StateSpace) -> float:
@@ -225,22 +248,38 @@ def _noise_bound(config: RigConfig, n_record: int, n_channels: int, n_exp: int) 
         return float(config.noise_bound)
     if config.noise_kind == "uniform":
         return noise_bound_from_amplitude(float(config.noise), n_record, n_channels, n_exp)
-    raise ValueError("gaussian noise has no deterministic bound: give RigConfig.noise_bound "
-                     "(checked against the realized noise) or set statistical=True")
+    raise ValueError(
+        "gaussian noise has no deterministic bound: give RigConfig.noise_bound "
+        "(checked against the realized noise) or set statistical=True"
+    )
 
 
 def _priors_dict(p: Priors) -> dict[str, Any]:
-    return {"M": p.M, "rho": p.rho, "u_bar": p.u_bar, "u_max": p.u_max,
-            "noise_bound": p.noise_bound, "source": p.source, "safety": p.safety,
-            "rho_model": p.rho_model, "noise_amplitude": p.noise_amplitude}
+    return {
+        "M": p.M,
+        "rho": p.rho,
+        "u_bar": p.u_bar,
+        "u_max": p.u_max,
+        "noise_bound": p.noise_bound,
+        "source": p.source,
+        "safety": p.safety,
+        "rho_model": p.rho_model,
+        "noise_amplitude": p.noise_amplitude,
+    }
 
 
 def _priors_from(d: dict[str, Any]) -> Priors:
-    return Priors(M=float(d["M"]), rho=float(d["rho"]), u_bar=float(d["u_bar"]),
-                  u_max=float(d["u_max"]),
-                  noise_bound=None if d["noise_bound"] is None else float(d["noise_bound"]),
-                  source=str(d["source"]), safety=d["safety"], rho_model=d["rho_model"],
-                  noise_amplitude=d.get("noise_amplitude"))
+    return Priors(
+        M=float(d["M"]),
+        rho=float(d["rho"]),
+        u_bar=float(d["u_bar"]),
+        u_max=float(d["u_max"]),
+        noise_bound=None if d["noise_bound"] is None else float(d["noise_bound"]),
+        source=str(d["source"]),
+        safety=d["safety"],
+        rho_model=d["rho_model"],
+        noise_amplitude=d.get("noise_amplitude"),
+    )
 
 
 def _noise_amplitude(config: RigConfig) -> float | None:
@@ -250,23 +289,50 @@ def _noise_amplitude(config: RigConfig) -> float | None:
     return float(config.noise)
 
 
-def _derive_priors(source: str, model: StateSpace | None, controller: StateSpace, dt: float,
-                   safety: float | None, explicit: Priors | None, u_max: float, u_bar: float,
-                   V: float | None, amplitude: float | None = None) -> Priors:
+def _derive_priors(
+    source: str,
+    model: StateSpace | None,
+    controller: StateSpace,
+    dt: float,
+    safety: float | None,
+    explicit: Priors | None,
+    u_max: float,
+    u_bar: float,
+    V: float | None,
+    amplitude: float | None = None,
+) -> Priors:
     if source == "model":
         if model is None:
             raise ValueError("priors from the model: the lab needs the scaled model P̂")
         assert safety is not None
-        return priors_from_model(true_loop(model, controller, dt), safety=safety, u_max=u_max,
-                                 u_bar=u_bar, noise_bound=V, noise_amplitude=amplitude)
+        return priors_from_model(
+            true_loop(model, controller, dt),
+            safety=safety,
+            u_max=u_max,
+            u_bar=u_bar,
+            noise_bound=V,
+            noise_amplitude=amplitude,
+        )
     assert explicit is not None
-    return Priors(M=explicit.M, rho=explicit.rho, u_bar=u_bar, u_max=u_max, noise_bound=V,
-                  source="request", noise_amplitude=amplitude)
+    return Priors(
+        M=explicit.M,
+        rho=explicit.rho,
+        u_bar=u_bar,
+        u_max=u_max,
+        noise_bound=V,
+        source="request",
+        noise_amplitude=amplitude,
+    )
 
 
-def make_recipe(config: RigConfig, truth: StateSpace, controller: StateSpace,
-                points: FloatArray, model: StateSpace | None, seed: int
-                ) -> tuple[dict[str, Any] | None, str | None]:
+def make_recipe(
+    config: RigConfig,
+    truth: StateSpace,
+    controller: StateSpace,
+    points: FloatArray,
+    model: StateSpace | None,
+    seed: int,
+) -> tuple[dict[str, Any] | None, str | None]:
     """The JSON recipe of one test (design, seed, noise, priors), or (None, reason)."""
     dt = _sample_time(config, controller, truth)
     p, m = truth.n_outputs, truth.n_inputs
@@ -281,27 +347,50 @@ def make_recipe(config: RigConfig, truth: StateSpace, controller: StateSpace,
     if source == "model" and model is None:
         raise ValueError("priors from the model: RigLab needs the scaled model P̂ (model=...)")
     try:
-        pr = _derive_priors(source, model, controller, dt, config.safety, config.priors,
-                            float(config.amplitude), u_bar, V, _noise_amplitude(config))
+        pr = _derive_priors(
+            source,
+            model,
+            controller,
+            dt,
+            config.safety,
+            config.priors,
+            float(config.amplitude),
+            u_bar,
+            V,
+            _noise_amplitude(config),
+        )
     except ValueError as exc:
         return None, f"no priors for this loop: {exc}"
     recipe: dict[str, Any] = {
         "format": RECIPE_FORMAT,
         "dt": dt,
-        "loop": "discrete T(P, C)" if truth.dt is not None and controller.dt is not None
+        "loop": "discrete T(P, C)"
+        if truth.dt is not None and controller.dt is not None
         else f"sampled loop: exact ZOH of the continuous T(P, C) at dt = {dt:g} s",
-        "design": {"method": "standard", "n_period": config.n_period,
-                   "periods": config.periods, "n_pre": n_pre,
-                   "amplitude": float(config.amplitude), "bins": _runs(bins)},
+        "design": {
+            "method": "standard",
+            "n_period": config.n_period,
+            "periods": config.periods,
+            "n_pre": n_pre,
+            "amplitude": float(config.amplitude),
+            "bins": _runs(bins),
+        },
         "seed": seed,
         "initial": {"mode": config.initial, "u_bar": u_bar},
-        "noise": {"level": float(config.noise), "kind": config.noise_kind,
-                  "color": float(config.noise_color), "bound": V},
+        "noise": {
+            "level": float(config.noise),
+            "kind": config.noise_kind,
+            "color": float(config.noise_color),
+            "bound": V,
+        },
         "priors": _priors_dict(pr),
-        "model": None if source == "request" or model is None
+        "model": None
+        if source == "request" or model is None
         else from_state_space(model).model_dump(mode="json"),
-        "estimate": {"statistical": bool(config.statistical),
-                     "confidence": float(config.confidence)},
+        "estimate": {
+            "statistical": bool(config.statistical),
+            "confidence": float(config.confidence),
+        },
         "check_priors": bool(config.check_priors),
         "on_prior_violation": config.on_prior_violation,
     }
@@ -312,10 +401,15 @@ def _design_of(recipe: dict[str, Any], n_inputs: int) -> ExcitationDesign:
     d = recipe["design"]
     if d["method"] != "standard":
         raise DesignError(f"recipe design method {d['method']!r} is not supported")
-    return standard_design(dt=float(recipe["dt"]), n_inputs=n_inputs,
-                           n_period=int(d["n_period"]), periods=int(d["periods"]),
-                           n_pre=int(d["n_pre"]), amplitude=float(d["amplitude"]),
-                           bins=_unruns(d["bins"]))
+    return standard_design(
+        dt=float(recipe["dt"]),
+        n_inputs=n_inputs,
+        n_period=int(d["n_period"]),
+        periods=int(d["periods"]),
+        n_pre=int(d["n_pre"]),
+        amplitude=float(d["amplitude"]),
+        bins=_unruns(d["bins"]),
+    )
 
 
 def _runs(bins: list[int]) -> list[list[int]]:
@@ -343,16 +437,24 @@ def realized_noise_bound(noise: FloatArray, design: ExcitationDesign) -> float:
     return float(np.max(np.linalg.svd(M, compute_uv=False)[:, 0]))
 
 
-def check_priors_against_truth(truth: StateSpace, controller: StateSpace, dt: float,
-                               pr: Priors, noise: FloatArray | None,
-                               design: ExcitationDesign) -> dict[str, Any]:
+def check_priors_against_truth(
+    truth: StateSpace,
+    controller: StateSpace,
+    dt: float,
+    pr: Priors,
+    noise: FloatArray | None,
+    design: ExcitationDesign,
+) -> dict[str, Any]:
     """Envelope and noise priors checked on the tested (sampled) truth loop."""
     Td = true_loop(truth, controller, dt)
     srad = float(np.max(np.abs(np.linalg.eigvals(Td.A)))) if Td.n_states else 0.0
     M_true = envelope_M(Td, pr.rho) if srad < 1 else math.inf
-    out: dict[str, Any] = {"spectral_radius": srad, "truth_stable": srad < 1,
-                           "envelope_M_truth": M_true if math.isfinite(M_true) else "inf",
-                           "envelope_ok": bool(M_true <= pr.M)}
+    out: dict[str, Any] = {
+        "spectral_radius": srad,
+        "truth_stable": srad < 1,
+        "envelope_M_truth": M_true if math.isfinite(M_true) else "inf",
+        "envelope_ok": bool(M_true <= pr.M),
+    }
     if pr.noise_bound is not None and noise is not None:
         Vr = realized_noise_bound(noise, design)
         out["noise_realized"] = Vr
@@ -362,24 +464,39 @@ def check_priors_against_truth(truth: StateSpace, controller: StateSpace, dt: fl
     return out
 
 
-def simulate_recipe(recipe: dict[str, Any], truth: StateSpace, controller: StateSpace
-                    ) -> tuple[ExcitationDesign, RigOutput]:
+def simulate_recipe(
+    recipe: dict[str, Any], truth: StateSpace, controller: StateSpace
+) -> tuple[ExcitationDesign, RigOutput]:
     """The record of one test exactly as the recipe says: the design and the rig's output
     (what a lab would record, plus the noise it added)."""
     if recipe.get("format") != RECIPE_FORMAT:
         raise ValueError(f"recipe format {recipe.get('format')!r}, expected {RECIPE_FORMAT!r}")
     design = _design_of(recipe, truth.n_outputs + truth.n_inputs)
     nz = recipe["noise"]
-    out = simulate(truth, controller, design, rng=np.random.default_rng(int(recipe["seed"])),
-                   noise=float(nz["level"]), noise_kind=str(nz["kind"]),
-                   noise_color=float(nz["color"]), initial=str(recipe["initial"]["mode"]),
-                   u_bar=float(recipe["initial"]["u_bar"]))
+    out = simulate(
+        truth,
+        controller,
+        design,
+        rng=np.random.default_rng(int(recipe["seed"])),
+        noise=float(nz["level"]),
+        noise_kind=str(nz["kind"]),
+        noise_color=float(nz["color"]),
+        initial=str(recipe["initial"]["mode"]),
+        u_bar=float(recipe["initial"]["u_bar"]),
+    )
     return design, out
 
 
-def execute_recipe(recipe: dict[str, Any], truth: StateSpace, controller: StateSpace,
-                   band_edges: FloatArray, points: FloatArray, *, test_id: str = "T",
-                   index: int = 0) -> tuple[TestFact, dict[str, Any]]:
+def execute_recipe(
+    recipe: dict[str, Any],
+    truth: StateSpace,
+    controller: StateSpace,
+    band_edges: FloatArray,
+    points: FloatArray,
+    *,
+    test_id: str = "T",
+    index: int = 0,
+) -> tuple[TestFact, dict[str, Any]]:
     """Simulate, estimate and bound one test exactly as the recipe says.
 
     After the simulation this is :func:`ccert.workers.record_estimate.estimate_record`, the
@@ -391,69 +508,102 @@ def execute_recipe(recipe: dict[str, Any], truth: StateSpace, controller: StateS
     dt = float(recipe["dt"])
     pr = _priors_from(recipe["priors"])
     est_cfg = recipe["estimate"]
-    info: dict[str, Any] = {"recipe": recipe, "warnings": [], "violation": None,
-                            "prior_check": None, "frf": None}
+    info: dict[str, Any] = {
+        "recipe": recipe,
+        "warnings": [],
+        "violation": None,
+        "prior_check": None,
+        "frf": None,
+    }
     check = None
     if recipe["check_priors"]:
         check = check_priors_against_truth(truth, controller, dt, pr, out.noise, design)
         info["prior_check"] = check
     statistical = bool(est_cfg["statistical"])
     conf = float(est_cfg["confidence"])
-    kind: Literal["deterministic", "statistical"] = "statistical" if statistical \
-        else "deterministic"
-    r = estimate_record(out.injected, out.measured, design, n_outputs=p, priors=pr,
-                        band_edges=band_edges, points=points, statistical=statistical,
-                        confidence=conf)
+    kind: Literal["deterministic", "statistical"] = (
+        "statistical" if statistical else "deterministic"
+    )
+    r = estimate_record(
+        out.injected,
+        out.measured,
+        design,
+        n_outputs=p,
+        priors=pr,
+        band_edges=band_edges,
+        points=points,
+        statistical=statistical,
+        confidence=conf,
+    )
     if r.status == "estimation_failed":
         info["warnings"] = [f"estimation failed: {r.reason}"]
-        return trivial_fact(test_id, index, band_edges, points, kind,
-                            conf if statistical else None), info
+        return trivial_fact(
+            test_id, index, band_edges, points, kind, conf if statistical else None
+        ), info
     info["warnings"] = list(r.warnings)
     info["growth_ratio"] = r.growth_ratio if r.growth_ratio is not None else math.inf
     growth = r.growth
     if check is not None:
         problems = []
         if not check["envelope_ok"] and not (not check["truth_stable"] and growth):
-            what = "the tested loop is unstable but the record shows no growth" \
-                if not check["truth_stable"] else \
-                f"σ̄(H(n)) ≤ M̃ρ̃ⁿ fails: least M for ρ̃ = {pr.rho:.6g} is " \
+            what = (
+                "the tested loop is unstable but the record shows no growth"
+                if not check["truth_stable"]
+                else f"σ̄(H(n)) ≤ M̃ρ̃ⁿ fails: least M for ρ̃ = {pr.rho:.6g} is "
                 f"{check['envelope_M_truth']}, prior M̃ = {pr.M:.6g}"
-            problems.append(f"envelope prior ({pr.source}"
-                            f"{'' if pr.safety is None else f', safety {pr.safety:g}'}): {what}")
+            )
+            problems.append(
+                f"envelope prior ({pr.source}"
+                f"{'' if pr.safety is None else f', safety {pr.safety:g}'}): {what}"
+            )
         if not check["noise_ok"]:
-            problems.append(f"noise prior: realized σ̄(𝕍) = {check['noise_realized']:.6g} > "
-                            f"V̄ = {pr.noise_bound:.6g}")
+            problems.append(
+                f"noise prior: realized σ̄(𝕍) = {check['noise_realized']:.6g} > "
+                f"V̄ = {pr.noise_bound:.6g}"
+            )
         if problems:
             msg = "; ".join(problems)
             info["violation"] = msg
             if recipe["on_prior_violation"] == "raise":
                 raise PriorViolation(f"{test_id}: prior violation: {msg}")
-            return trivial_fact(test_id, index, band_edges, points, kind,
-                                conf if statistical else None), info
+            return trivial_fact(
+                test_id, index, band_edges, points, kind, conf if statistical else None
+            ), info
     if r.status == "withdrawn":
         # the data contradict the priors (b_upper < b_lower, the estimate withdrew its
         # lower bound): some prior is false, so no number of this test can be trusted
         info["warnings"].append("data contradict the priors: only trivial bounds returned")
-        return trivial_fact(test_id, index, band_edges, points, kind,
-                            conf if statistical else None), info
+        return trivial_fact(
+            test_id, index, band_edges, points, kind, conf if statistical else None
+        ), info
     if r.status != "ok":  # saturation or leakage: Park's bound does not apply
         info["warnings"].append(f"{r.reason}: only trivial bounds returned")
-        return trivial_fact(test_id, index, band_edges, points, kind,
-                            conf if statistical else None), info
+        return trivial_fact(
+            test_id, index, band_edges, points, kind, conf if statistical else None
+        ), info
     info["frf"] = r.frf
     return to_fact(r.numbers, test_id, index), info
 
 
-def fact_from_bound(b: MarginBound, pr: Priors, growth: bool, band_edges: FloatArray,
-                    points: FloatArray, *, test_id: str, index: int,
-                    kind: Literal["deterministic", "statistical"] = "deterministic") -> TestFact:
+def fact_from_bound(
+    b: MarginBound,
+    pr: Priors,
+    growth: bool,
+    band_edges: FloatArray,
+    points: FloatArray,
+    *,
+    test_id: str,
+    index: int,
+    kind: Literal["deterministic", "statistical"] = "deterministic",
+) -> TestFact:
     """The TestFact of a bound: b bounds, band-wise lower and pointwise upper bounds
     (:func:`ccert.workers.record_estimate.numbers_from_bound`)."""
     return to_fact(numbers_from_bound(b, pr, growth, band_edges, points, kind), test_id, index)
 
 
-def _plant_frf(T: np.ndarray, omega: FloatArray, dt: float, points: FloatArray,
-               p: int) -> np.ndarray | None:
+def _plant_frf(
+    T: np.ndarray, omega: FloatArray, dt: float, points: FloatArray, p: int
+) -> np.ndarray | None:
     """P̃ = T₁₂ T₂₂⁻¹ at the bin nearest each probe point; ranking only (``plant_frf``)."""
     return plant_frf(T, omega, dt, points, p)
 
@@ -465,9 +615,14 @@ def _close(a: float, b: float) -> bool:
     return abs(a - b) <= VERIFY_ATOL + VERIFY_RTOL * max(abs(a), abs(b))
 
 
-def verify_rig_test(stored_test: dict[str, Any], truth: StateSpace, controller: StateSpace,
-                    band_edges: FloatArray, points: FloatArray, recipe: dict[str, Any]
-                    ) -> list[str]:
+def verify_rig_test(
+    stored_test: dict[str, Any],
+    truth: StateSpace,
+    controller: StateSpace,
+    band_edges: FloatArray,
+    points: FloatArray,
+    recipe: dict[str, Any],
+) -> list[str]:
     """Re-simulate and re-estimate a stored test from its recipe; the mismatches (empty: OK).
 
     ``truth`` and ``controller`` are the scaled systems the lab saw.  Model-derived
@@ -488,18 +643,25 @@ def verify_rig_test(stored_test: dict[str, Any], truth: StateSpace, controller: 
                 else:
                     model = parse_system(recipe["model"], "recipe model")
                     ctrl_dt = float(recipe["dt"])
-                    re = priors_from_model(true_loop(model, controller, ctrl_dt),
-                                           safety=float(pr.safety or 1.0), u_max=pr.u_max,
-                                           u_bar=pr.u_bar, noise_bound=pr.noise_bound,
-                                           noise_amplitude=pr.noise_amplitude)
+                    re = priors_from_model(
+                        true_loop(model, controller, ctrl_dt),
+                        safety=float(pr.safety or 1.0),
+                        u_max=pr.u_max,
+                        u_bar=pr.u_bar,
+                        noise_bound=pr.noise_bound,
+                        noise_amplitude=pr.noise_amplitude,
+                    )
                     for name in ("M", "rho"):
                         if not _close(getattr(re, name), getattr(pr, name)):
-                            msgs.append(f"{tid}: prior {name} = {getattr(pr, name)!r} is not "
-                                        f"what the model gives ({getattr(re, name)!r})")
+                            msgs.append(
+                                f"{tid}: prior {name} = {getattr(pr, name)!r} is not "
+                                f"what the model gives ({getattr(re, name)!r})"
+                            )
             # the verifier knows the truth: it always checks the priors against it
             recipe_v = {**recipe, "on_prior_violation": "withdraw", "check_priors": True}
-            again, info = execute_recipe(recipe_v, truth, controller, band_edges, points,
-                                         test_id=tid)
+            again, info = execute_recipe(
+                recipe_v, truth, controller, band_edges, points, test_id=tid
+            )
             # a violated prior is a failure unless the test was withdrawn to trivial
             # bounds (then the comparison below checks that the stored bounds are those)
             if info["violation"] is not None and recipe.get("on_prior_violation") != "withdraw":
@@ -520,8 +682,10 @@ def verify_rig_test(stored_test: dict[str, Any], truth: StateSpace, controller: 
         if stored is None:
             continue
         if new is None or len(stored) != len(new):
-            msgs.append(f"{tid}: {name} has {len(stored)} entries, re-run has "
-                        f"{0 if new is None else len(new)}")
+            msgs.append(
+                f"{tid}: {name} has {len(stored)} entries, re-run has "
+                f"{0 if new is None else len(new)}"
+            )
             continue
         for k, (x, y) in enumerate(zip(stored, new, strict=True)):
             if not _close(float(x), float(y)):

@@ -28,8 +28,17 @@ from ccert.workers.nugap import graph_basis, kappa_from_bases, nugap
 
 from .engine import Facts, Plan, TestFact, plan
 
-__all__ = ["CampaignError", "CampaignRun", "Lab", "TruthLab", "band_partition", "band_points",
-           "kappa_band_sups", "resolve_scaling", "run_campaign"]
+__all__ = [
+    "CampaignError",
+    "CampaignRun",
+    "Lab",
+    "TruthLab",
+    "band_partition",
+    "band_points",
+    "kappa_band_sups",
+    "resolve_scaling",
+    "run_campaign",
+]
 
 
 class CampaignError(ValueError):
@@ -62,14 +71,26 @@ class TruthLab:
             # b = 0; the pointwise b(ω) of an unstable loop is still 1/σ̄(T(jω))
             zeros = np.zeros(self.band_edges.size - 1)
             pointwise = np.minimum(1.0, 1.0 / sigma_max(T, self.points)) * (1 + 1e-12)
-            return TestFact(test_id, index, 0.0, 0.0, "exact", False, None, zeros,
-                            self.points, pointwise)
-        bands = np.array([1.0 / band_sup(T, lo, hi)
-                          for lo, hi in itertools.pairwise(self.band_edges)])
+            return TestFact(
+                test_id, index, 0.0, 0.0, "exact", False, None, zeros, self.points, pointwise
+            )
+        bands = np.array(
+            [1.0 / band_sup(T, lo, hi) for lo, hi in itertools.pairwise(self.band_edges)]
+        )
         point_upper = np.minimum(1.0, 1.0 / sigma_max(T, self.points)) * (1 + 1e-12)
         b_upper = min(1.0, m.b * (1 + 1e-12))
-        return TestFact(test_id, index, m.b_lower, b_upper, "exact", True, None,
-                        np.minimum(bands, 1.0), self.points, point_upper)
+        return TestFact(
+            test_id,
+            index,
+            m.b_lower,
+            b_upper,
+            "exact",
+            True,
+            None,
+            np.minimum(bands, 1.0),
+            self.points,
+            point_upper,
+        )
 
 
 @dataclass
@@ -99,8 +120,11 @@ class CampaignRun:
             if d is not None and d.status == "certified" and b_lower is None:
                 b_lower = d.evidence.get("b_lower_implied")
                 if b_lower is None and "nugap_upper" in d.evidence:
-                    b_lower = float(np.sin(np.arcsin(d.evidence["b_lower"])
-                                           - np.arcsin(d.evidence["nugap_upper"])))
+                    b_lower = float(
+                        np.sin(
+                            np.arcsin(d.evidence["b_lower"]) - np.arcsin(d.evidence["nugap_upper"])
+                        )
+                    )
             status[cid] = {
                 "status": "undecided" if d is None else d.status,
                 "decided_by": None if d is None else list(d.tests),
@@ -121,14 +145,14 @@ class CampaignRun:
             "reject_level": self.facts.reject_level,
             "strategy": self.facts.strategy,
             # controllers whose loop with the model is unstable: kept, never proposed
-            "model_unstable": [c for j, c in enumerate(self.ids)
-                               if self.facts.b_model[j] == 0.0],
+            "model_unstable": [c for j, c in enumerate(self.ids) if self.facts.b_model[j] == 0.0],
             "controllers": status,
         }
 
 
-def resolve_scaling(campaign: Campaign, plant: StateSpace, controllers: list[StateSpace]
-                    ) -> tuple[FloatArray | None, FloatArray | None, str]:
+def resolve_scaling(
+    campaign: Campaign, plant: StateSpace, controllers: list[StateSpace]
+) -> tuple[FloatArray | None, FloatArray | None, str]:
     """The constant scaling (W_i, W_o) the campaign asks for (see workers.jobs)."""
     try:
         return _resolve_scaling(campaign, plant, controllers)
@@ -161,11 +185,11 @@ def run_campaign(
         raise CampaignError(str(exc)) from None
     p, m = P_hat.n_outputs, P_hat.n_inputs
     if (truth.n_outputs, truth.n_inputs) != (p, m):
-        raise CampaignError(f"truth plant is {truth.n_outputs}x{truth.n_inputs}, "
-                            f"model is {p}x{m}")
+        raise CampaignError(f"truth plant is {truth.n_outputs}x{truth.n_inputs}, model is {p}x{m}")
     if (ctrls[0].n_outputs, ctrls[0].n_inputs) != (m, p):
-        raise CampaignError(f"controllers are {ctrls[0].n_outputs}x{ctrls[0].n_inputs}, "
-                            f"the plant needs {m}x{p}")
+        raise CampaignError(
+            f"controllers are {ctrls[0].n_outputs}x{ctrls[0].n_inputs}, the plant needs {m}x{p}"
+        )
     W_i, W_o, _how = resolve_scaling(campaign, P_hat, ctrls)
     Ps = scale_plant(P_hat, W_i, W_o)
     Ts = scale_plant(truth, W_i, W_o)
@@ -189,10 +213,21 @@ def run_campaign(
     frf: dict[str, np.ndarray] = {}
 
     def facts() -> Facts:
-        return Facts(ids, table.b_model if table.b_model is not None else np.zeros(len(ids)),
-                     table.nugap, tests, campaign.certify_level, campaign.reject_level,
-                     strat, campaign.allow_statistical, exact_gaps, edges,  # type: ignore[arg-type]
-                     kappa_bands, kappa_points, predicted)
+        return Facts(
+            ids,
+            table.b_model if table.b_model is not None else np.zeros(len(ids)),
+            table.nugap,
+            tests,
+            campaign.certify_level,
+            campaign.reject_level,
+            strat,
+            campaign.allow_statistical,
+            exact_gaps,
+            edges,  # type: ignore[arg-type]
+            kappa_bands,
+            kappa_points,
+            predicted,
+        )
 
     while True:
         pl = plan(facts())
@@ -217,16 +252,23 @@ def run_campaign(
         if test_id in lab_frf:  # the plant response the test revealed (ranking only)
             frf[test_id] = lab_frf[test_id]
         predicted = _predict(Cs, points, frf, table.b_model)
-        log.append({"test": test_id, "score": nxt.score, "predicted_b": nxt.predicted_b,
-                    "b_lower": t.b_lower, "b_upper": t.b_upper})
+        log.append(
+            {
+                "test": test_id,
+                "score": nxt.score,
+                "predicted_b": nxt.predicted_b,
+                "b_lower": t.b_lower,
+                "b_upper": t.b_upper,
+            }
+        )
         if progress is not None:
             progress(f"{test_id}: b in [{t.b_lower:.4f}, {t.b_upper:.4f}]")
-    return CampaignRun(ids, Cs, Ps, table, facts(), pl, tested, W_i, W_o, log, campaign.alpha,
-                       lab)
+    return CampaignRun(ids, Cs, Ps, table, facts(), pl, tested, W_i, W_o, log, campaign.alpha, lab)
 
 
-def _predict(Cs: list[StateSpace], points: FloatArray, frf: dict[str, np.ndarray],
-             b_model: FloatArray) -> FloatArray | None:
+def _predict(
+    Cs: list[StateSpace], points: FloatArray, frf: dict[str, np.ndarray], b_model: FloatArray
+) -> FloatArray | None:
     """Data-informed b(P, C_j): min over the probe points of 1/σ̄(T(P̃, C_j)); ranking only."""
     if not frf:
         return None

@@ -79,8 +79,7 @@ class Settings:
         if self.workers < 0:
             raise ValueError("workers must be ≥ 0")
         if self.workers and not self.zenoh:
-            raise ValueError("local workers need a Zenoh endpoint (zenoh_listen or "
-                             "zenoh_connect)")
+            raise ValueError("local workers need a Zenoh endpoint (zenoh_listen or zenoh_connect)")
         if not self.worker_lease_seconds > 0:
             raise ValueError("worker_lease_seconds must be > 0")
         if not 0 <= self.port <= 65535:
@@ -106,8 +105,9 @@ class Settings:
         out: dict[str, Any] = {}
         for k, v in values.items():
             if k not in known:
-                raise ValueError(f"{where}: unknown setting {k!r} (known: "
-                                 f"{', '.join(sorted(known))})")
+                raise ValueError(
+                    f"{where}: unknown setting {k!r} (known: {', '.join(sorted(known))})"
+                )
             if v is None:
                 out[k] = None
             elif k in _ENDPOINTS:
@@ -142,8 +142,9 @@ class Settings:
         try:
             data = tomllib.loads(text) if p.suffix == ".toml" else json.loads(text)
         except (ValueError, tomllib.TOMLDecodeError) as exc:
-            raise ValueError(f"{p}: not valid {'TOML' if p.suffix == '.toml' else 'JSON'}: "
-                             f"{exc}") from None
+            raise ValueError(
+                f"{p}: not valid {'TOML' if p.suffix == '.toml' else 'JSON'}: {exc}"
+            ) from None
         if not isinstance(data, dict):
             raise ValueError(f"{p}: the settings must be an object / table")
         return cls.coerce(data, str(p))
@@ -153,20 +154,25 @@ class Settings:
         """The settings the environment sets (unset and empty variables are left out)."""
         env = os.environ if env is None else env
         names = {
-            "database_url": "CCERT_DATABASE_URL", "data_dir": "CCERT_DATA_DIR",
-            "admin_token": "CCERT_ADMIN_TOKEN", "max_body_bytes": "CCERT_MAX_BODY_BYTES",
-            "zenoh_listen": "CCERT_ZENOH_LISTEN", "zenoh_connect": "CCERT_ZENOH_CONNECT",
-            "zenoh_config": "CCERT_ZENOH_CONFIG", "workers": "CCERT_WORKERS",
+            "database_url": "CCERT_DATABASE_URL",
+            "data_dir": "CCERT_DATA_DIR",
+            "admin_token": "CCERT_ADMIN_TOKEN",
+            "max_body_bytes": "CCERT_MAX_BODY_BYTES",
+            "zenoh_listen": "CCERT_ZENOH_LISTEN",
+            "zenoh_connect": "CCERT_ZENOH_CONNECT",
+            "zenoh_config": "CCERT_ZENOH_CONFIG",
+            "workers": "CCERT_WORKERS",
             "worker_zenoh_config": "CCERT_WORKER_ZENOH_CONFIG",
             "worker_lease_seconds": "CCERT_WORKER_LEASE_SECONDS",
-            "deployment": "CCERT_DEPLOYMENT", "host": "CCERT_HOST", "port": "CCERT_PORT",
+            "deployment": "CCERT_DEPLOYMENT",
+            "host": "CCERT_HOST",
+            "port": "CCERT_PORT",
         }
         raw = {k: env[v] for k, v in names.items() if env.get(v)}
         return Settings.coerce(raw, "environment")
 
     @classmethod
-    def load(cls, file: str | os.PathLike[str] | None = None, **overrides: object
-             ) -> Settings:
+    def load(cls, file: str | os.PathLike[str] | None = None, **overrides: object) -> Settings:
         """Defaults < ``file`` < environment < ``overrides`` (``None`` overrides nothing)."""
         values: dict[str, Any] = cls.read_file(file) if file is not None else {}
         values.update(cls.env_values())

@@ -68,8 +68,16 @@ from ccert.service.queue import (
 )
 from ccert.workers.worker import client_config, worker_env
 
-__all__ = ["Dispatcher", "JobQueueLike", "LocalWorkers", "ResultKindError", "client_config",
-           "coordinator_config", "default_store_result", "router_config"]
+__all__ = [
+    "Dispatcher",
+    "JobQueueLike",
+    "LocalWorkers",
+    "ResultKindError",
+    "client_config",
+    "coordinator_config",
+    "default_store_result",
+    "router_config",
+]
 
 log = logging.getLogger("ccert.dispatcher")
 
@@ -79,8 +87,9 @@ _payload_adapter: TypeAdapter[Any] = TypeAdapter(JobPayload)
 # --------------------------------------------------------------------------- config
 
 
-def router_config(listen: Sequence[str], *, connect: Sequence[str] = (),
-                  scouting_delay_ms: int | None = None) -> zenoh.Config:
+def router_config(
+    listen: Sequence[str], *, connect: Sequence[str] = (), scouting_delay_ms: int | None = None
+) -> zenoh.Config:
     """An in-process Zenoh *router* listening on explicit endpoints, multicast scouting off.
 
     ``scouting_delay_ms=0`` opens the router in milliseconds instead of about 0.5 s (tests).
@@ -99,8 +108,12 @@ def router_config(listen: Sequence[str], *, connect: Sequence[str] = (),
     return cfg
 
 
-def coordinator_config(*, listen: Sequence[str] = (), connect: Sequence[str] = (),
-                       config_file: str | os.PathLike[str] | None = None) -> zenoh.Config:
+def coordinator_config(
+    *,
+    listen: Sequence[str] = (),
+    connect: Sequence[str] = (),
+    config_file: str | os.PathLike[str] | None = None,
+) -> zenoh.Config:
     """The coordinator's session: an in-process router on ``listen`` (linked to the
     routers on ``connect``, if any), or with no ``listen`` a client of the external router on
     ``connect``.  ``config_file`` (JSON5, e.g. deploy/zenoh/router-site.json5 with auth and
@@ -125,12 +138,16 @@ def coordinator_config(*, listen: Sequence[str] = (), connect: Sequence[str] = (
 class JobQueueLike(Protocol):
     """What the dispatcher needs of :class:`ccert.service.queue.JobQueue`."""
 
-    def claim(self, worker_id: str, kinds: Sequence[str] | None = None,
-              lease_seconds: float = 30.0) -> ClaimedJob | None: ...
+    def claim(
+        self, worker_id: str, kinds: Sequence[str] | None = None, lease_seconds: float = 30.0
+    ) -> ClaimedJob | None: ...
 
-    def complete(self, job_id: int, fencing_token: int,
-                 result_writer: Callable[[Session, Job], dict[str, Any] | None] | None = None
-                 ) -> None: ...
+    def complete(
+        self,
+        job_id: int,
+        fencing_token: int,
+        result_writer: Callable[[Session, Job], dict[str, Any] | None] | None = None,
+    ) -> None: ...
 
     def fail(self, job_id: int, fencing_token: int, error: str) -> str: ...
 
@@ -138,18 +155,29 @@ class JobQueueLike(Protocol):
 
     def expire_leases(self, now: datetime | None = None) -> list[int]: ...
 
-    def heartbeat(self, job_id: int, fencing_token: int,
-                  lease_seconds: float = 30.0) -> datetime: ...
+    def heartbeat(
+        self, job_id: int, fencing_token: int, lease_seconds: float = 30.0
+    ) -> datetime: ...
 
     def release(self, job_id: int, fencing_token: int) -> None: ...
 
-    def register_worker(self, worker_id: str, *, host: str | None = None,
-                        protocol_version: str | None = None,
-                        info: dict[str, Any] | None = None) -> str: ...
+    def register_worker(
+        self,
+        worker_id: str,
+        *,
+        host: str | None = None,
+        protocol_version: str | None = None,
+        info: dict[str, Any] | None = None,
+    ) -> str: ...
 
-    def touch_worker(self, worker_id: str, *, host: str | None = None,
-                     protocol_version: str | None = None,
-                     info: dict[str, Any] | None = None) -> None: ...
+    def touch_worker(
+        self,
+        worker_id: str,
+        *,
+        host: str | None = None,
+        protocol_version: str | None = None,
+        info: dict[str, Any] | None = None,
+    ) -> None: ...
 
     def mark_gone_workers(self, stale_seconds: float) -> list[str]: ...
 
@@ -165,8 +193,9 @@ def default_store_result(session: Session, job: Job, result: JobResult) -> dict[
     """Keep the result as the job's JSON summary (``jobs.result``), in the completing
     transaction.  Campaign-specific writers (margins, gap-table chunks) replace this."""
     if result.kind != job.kind:
-        raise ResultKindError(f"job {job.id} is a {job.kind!r} job, the result is a "
-                              f"{result.kind!r} result")
+        raise ResultKindError(
+            f"job {job.id} is a {job.kind!r} job, the result is a {result.kind!r} result"
+        )
     return result.model_dump(mode="json")
 
 
@@ -179,10 +208,19 @@ class Dispatcher:
     ``stop()`` undeclares them and joins the threads (the session stays open: the caller
     owns and closes it)."""
 
-    def __init__(self, session: zenoh.Session, queue: JobQueueLike, keys: Keys, *,
-                 lease_seconds: float = 30.0, store_result: StoreResult = default_store_result,
-                 reap_interval: float | None = 5.0, channel_size: int = 256,
-                 touch_interval: float = 5.0, gone_after: float | None = None) -> None:
+    def __init__(
+        self,
+        session: zenoh.Session,
+        queue: JobQueueLike,
+        keys: Keys,
+        *,
+        lease_seconds: float = 30.0,
+        store_result: StoreResult = default_store_result,
+        reap_interval: float | None = 5.0,
+        channel_size: int = 256,
+        touch_interval: float = 5.0,
+        gone_after: float | None = None,
+    ) -> None:
         self.session = session
         self.queue = queue
         self.keys = keys
@@ -210,14 +248,18 @@ class Dispatcher:
         fifo = zenoh.handlers.FifoChannel
         # presence first, so claims from already-connected workers are recognized
         live = self.session.liveliness().declare_subscriber(
-            self.keys.workers, fifo(self.channel_size), history=True)
-        claim = self.session.declare_queryable(self.keys.claim, fifo(self.channel_size),
-                                               complete=True)
-        result = self.session.declare_queryable(self.keys.result, fifo(self.channel_size),
-                                                complete=True)
+            self.keys.workers, fifo(self.channel_size), history=True
+        )
+        claim = self.session.declare_queryable(
+            self.keys.claim, fifo(self.channel_size), complete=True
+        )
+        result = self.session.declare_queryable(
+            self.keys.result, fifo(self.channel_size), complete=True
+        )
         # heartbeats have their own queue and thread: never stuck behind a slow claim
-        beat = self.session.declare_queryable(self.keys.heartbeat, fifo(self.channel_size),
-                                              complete=True)
+        beat = self.session.declare_queryable(
+            self.keys.heartbeat, fifo(self.channel_size), complete=True
+        )
         self._entities = [claim, result, beat, live]
         self._spawn("liveliness", self._drain, live.handler, self._on_liveliness)
         self._spawn("claim", self._drain, claim.handler, self._on_claim)
@@ -252,8 +294,7 @@ class Dispatcher:
             return set(self._alive)
 
     def _spawn(self, name: str, target: Callable[..., None], *args: Any) -> None:
-        t = threading.Thread(target=target, args=args, name=f"ccert-dispatch-{name}",
-                             daemon=True)
+        t = threading.Thread(target=target, args=args, name=f"ccert-dispatch-{name}", daemon=True)
         t.start()
         self._threads.append(t)
 
@@ -313,9 +354,12 @@ class Dispatcher:
         if last is not None and last[1] == info and now - last[0] < self.touch_interval:
             return
         try:
-            self.queue.touch_worker(req.worker_id, host=None if req.info is None
-                                    else req.info.host, protocol_version=str(req.protocol),
-                                    info=info)
+            self.queue.touch_worker(
+                req.worker_id,
+                host=None if req.info is None else req.info.host,
+                protocol_version=str(req.protocol),
+                info=info,
+            )
             self._touched[req.worker_id] = (now, info)
         except Exception:  # the registry is informational: never refuse a claim for it
             log.exception("worker registry update for %s failed", req.worker_id)
@@ -334,10 +378,14 @@ class Dispatcher:
             log.warning("bad claim request: %s", exc)
             return ClaimReply(status="error", error=exc.info())
         if not self._is_alive(req.worker_id):
-            return ClaimReply(status="error", error=ErrorInfo(
-                code="unknown-worker",
-                message=f"no liveliness token {self.keys.worker(req.worker_id)}: declare it "
-                        "before claiming"))
+            return ClaimReply(
+                status="error",
+                error=ErrorInfo(
+                    code="unknown-worker",
+                    message=f"no liveliness token {self.keys.worker(req.worker_id)}: declare it "
+                    "before claiming",
+                ),
+            )
         self._touch(req)
         kinds = list(req.kinds) if req.kinds is not None else list(JOB_KINDS)
         jobs: list[JobAssignment] = []
@@ -351,22 +399,38 @@ class Dispatcher:
                 try:
                     payload = _payload_adapter.validate_python(raw)
                 except ValidationError as err:
-                    self.queue.fail(c.id, c.fencing_token,
-                                    f"invalid job payload: {err.errors(include_url=False)[:3]}")
+                    self.queue.fail(
+                        c.id,
+                        c.fencing_token,
+                        f"invalid job payload: {err.errors(include_url=False)[:3]}",
+                    )
                     continue
-                jobs.append(JobAssignment(job_id=c.id, lease_token=c.fencing_token,
-                                          attempt=c.attempt, lease_expires_at=c.lease_expires_at,
-                                          lease_seconds=self.lease_seconds, payload=payload))
+                jobs.append(
+                    JobAssignment(
+                        job_id=c.id,
+                        lease_token=c.fencing_token,
+                        attempt=c.attempt,
+                        lease_expires_at=c.lease_expires_at,
+                        lease_seconds=self.lease_seconds,
+                        payload=payload,
+                    )
+                )
         except Exception as exc:
             log.exception("claim for %s failed", req.worker_id)
             if not jobs:
-                return ClaimReply(status="error", error=ErrorInfo(
-                    code="internal", message=f"claim failed: {type(exc).__name__}"))
+                return ClaimReply(
+                    status="error",
+                    error=ErrorInfo(code="internal", message=f"claim failed: {type(exc).__name__}"),
+                )
         if jobs and not self._is_alive(req.worker_id):
             # the token vanished while we claimed: do not leave a lease with a dead worker
             self.queue.revoke_worker(req.worker_id, "liveliness token vanished during claim")
-            return ClaimReply(status="error", error=ErrorInfo(
-                code="unknown-worker", message="liveliness token vanished during the claim"))
+            return ClaimReply(
+                status="error",
+                error=ErrorInfo(
+                    code="unknown-worker", message="liveliness token vanished during the claim"
+                ),
+            )
         return ClaimReply(status="job", jobs=jobs) if jobs else ClaimReply(status="no-job")
 
     # ------------------------------------------------------------------ results
@@ -399,23 +463,28 @@ class Dispatcher:
         except DuplicateCompletionError as exc:
             return ResultAck(job_id=jid, status="duplicate", job_status="done", detail=str(exc))
         except JobNotFoundError as exc:
-            return ResultAck(job_id=jid, status="error",
-                             error=ErrorInfo(code="not-found", message=str(exc)))
+            return ResultAck(
+                job_id=jid, status="error", error=ErrorInfo(code="not-found", message=str(exc))
+            )
         except ResultKindError as exc:
-            return ResultAck(job_id=jid, status="error",
-                             error=ErrorInfo(code="invalid", message=str(exc)))
+            return ResultAck(
+                job_id=jid, status="error", error=ErrorInfo(code="invalid", message=str(exc))
+            )
         except Exception as exc:
             log.exception("result for job %d failed", jid)
-            return ResultAck(job_id=jid, status="error", error=ErrorInfo(
-                code="internal", message=f"storing the result failed: {type(exc).__name__}"))
-
+            return ResultAck(
+                job_id=jid,
+                status="error",
+                error=ErrorInfo(
+                    code="internal", message=f"storing the result failed: {type(exc).__name__}"
+                ),
+            )
 
     # ------------------------------------------------------------------ heartbeats
 
     def _on_heartbeat(self, query: zenoh.Query) -> None:
         with query:
-            reply = self._heartbeat(query.payload.to_bytes() if query.payload is not None
-                                    else None)
+            reply = self._heartbeat(query.payload.to_bytes() if query.payload is not None else None)
             query.reply(self.keys.heartbeat, encode(reply))
 
     def _heartbeat(self, data: bytes | None) -> HeartbeatReply:
@@ -436,12 +505,16 @@ class Dispatcher:
             # the lease is not this worker's any more: it must abandon the job
             return HeartbeatReply(job_id=jid, status="stale", detail=str(exc))
         except JobNotFoundError as exc:
-            return HeartbeatReply(job_id=jid, status="error",
-                                  error=ErrorInfo(code="not-found", message=str(exc)))
+            return HeartbeatReply(
+                job_id=jid, status="error", error=ErrorInfo(code="not-found", message=str(exc))
+            )
         except Exception as exc:
             log.exception("heartbeat for job %d failed", jid)
-            return HeartbeatReply(job_id=jid, status="error", error=ErrorInfo(
-                code="internal", message=f"heartbeat failed: {type(exc).__name__}"))
+            return HeartbeatReply(
+                job_id=jid,
+                status="error",
+                error=ErrorInfo(code="internal", message=f"heartbeat failed: {type(exc).__name__}"),
+            )
 
 
 # --------------------------------------------------------------------------- local workers
@@ -464,16 +537,29 @@ class LocalWorkers:
     still running after ``grace`` seconds, stops the dispatcher and closes the session.
     """
 
-    def __init__(self, listen: Sequence[str], queue: JobQueueLike, keys: Keys, *,
-                 n_workers: int = 0, store_result: StoreResult = default_store_result,
-                 lease_seconds: float = 30.0, worker_prefix: str = "local",
-                 idle_max: float = 0.2, log_dir: str | None = None,
-                 grace: float = 20.0, connect: Sequence[str] = (),
-                 zenoh_config: str | None = None, worker_config: str | None = None,
-                 reap_interval: float = 5.0) -> None:
+    def __init__(
+        self,
+        listen: Sequence[str],
+        queue: JobQueueLike,
+        keys: Keys,
+        *,
+        n_workers: int = 0,
+        store_result: StoreResult = default_store_result,
+        lease_seconds: float = 30.0,
+        worker_prefix: str = "local",
+        idle_max: float = 0.2,
+        log_dir: str | None = None,
+        grace: float = 20.0,
+        connect: Sequence[str] = (),
+        zenoh_config: str | None = None,
+        worker_config: str | None = None,
+        reap_interval: float = 5.0,
+    ) -> None:
         if not listen and not connect:
-            raise ValueError("a listen endpoint (in-process router) or a connect endpoint "
-                             "(external router) is required")
+            raise ValueError(
+                "a listen endpoint (in-process router) or a connect endpoint "
+                "(external router) is required"
+            )
         self.listen = list(listen)
         self.connect = list(connect)
         self.zenoh_config = zenoh_config
@@ -503,42 +589,69 @@ class LocalWorkers:
         try:
             for wid in self.worker_ids:
                 self.procs.append(self._spawn(wid))
-            self.session = zenoh.open(coordinator_config(
-                listen=self.listen, connect=self.connect, config_file=self.zenoh_config))
-            self.dispatcher = Dispatcher(self.session, self.queue, self.keys,
-                                         lease_seconds=self.lease_seconds,
-                                         store_result=self.store_result,
-                                         reap_interval=self.reap_interval).start()
+            self.session = zenoh.open(
+                coordinator_config(
+                    listen=self.listen, connect=self.connect, config_file=self.zenoh_config
+                )
+            )
+            self.dispatcher = Dispatcher(
+                self.session,
+                self.queue,
+                self.keys,
+                lease_seconds=self.lease_seconds,
+                store_result=self.store_result,
+                reap_interval=self.reap_interval,
+            ).start()
         except BaseException:
             self.stop()
             raise
-        where = (f"router on {', '.join(self.listen)}" if self.listen
-                 else f"client of the router at {', '.join(self.connect)}")
+        where = (
+            f"router on {', '.join(self.listen)}"
+            if self.listen
+            else f"client of the router at {', '.join(self.connect)}"
+        )
         log.info("zenoh %s, %d local workers %s", where, len(self.procs), self.worker_ids)
         return self
 
     def _spawn(self, wid: str) -> subprocess.Popen[bytes]:
-        cmd = [sys.executable, "-m", "ccert.workers.worker", "--connect",
-               self._connect_endpoint(), "--deployment", self.keys.deployment,
-               "--worker-id", wid, "--idle-max", str(self.idle_max),
-               "--parent-pid", str(os.getpid()), "--grace", str(max(1.0, self.grace / 2))]
+        cmd = [
+            sys.executable,
+            "-m",
+            "ccert.workers.worker",
+            "--connect",
+            self._connect_endpoint(),
+            "--deployment",
+            self.keys.deployment,
+            "--worker-id",
+            wid,
+            "--idle-max",
+            str(self.idle_max),
+            "--parent-pid",
+            str(os.getpid()),
+            "--grace",
+            str(max(1.0, self.grace / 2)),
+        ]
         if self.worker_config is not None:
             cmd += ["--config", self.worker_config]
         env = worker_env()
         if self.log_dir is None:
-            return subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
-                                    env=env)
+            return subprocess.Popen(
+                cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, env=env
+            )
         path = os.path.join(self.log_dir, f"{wid}.log")
         with open(path, "ab") as fh:  # the child keeps its own descriptor
-            return subprocess.Popen([*cmd, "-v"], stdin=subprocess.DEVNULL, stdout=fh,
-                                    stderr=subprocess.STDOUT, env=env)
+            return subprocess.Popen(
+                [*cmd, "-v"], stdin=subprocess.DEVNULL, stdout=fh, stderr=subprocess.STDOUT, env=env
+            )
 
     def wait_alive(self, timeout: float = 30.0) -> bool:
         """True once every local worker's liveliness token is present."""
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
-            if self.dispatcher is not None and set(self.worker_ids) <= \
-                    self.dispatcher.alive_workers():
+            if (
+                self.dispatcher is not None
+                and set(self.worker_ids) <= self.dispatcher.alive_workers()
+            ):
                 return True
             time.sleep(0.05)
         return False

@@ -23,8 +23,7 @@ from ccert.schemas.kcell import is_kcell_document, parse_kcell_campaign
 from ccert.schemas.record_io import load_design, load_record
 from tests.conftest import EXAMPLES
 
-FILES = sorted(p for p in EXAMPLES.iterdir()
-               if p.suffix in (".json", ".yaml", ".yml", ".npz"))
+FILES = sorted(p for p in EXAMPLES.iterdir() if p.suffix in (".json", ".yaml", ".yml", ".npz"))
 
 
 def kind_of(path: Path) -> str:
@@ -49,10 +48,18 @@ def kind_of(path: Path) -> str:
 
 def test_the_examples_are_there():
     names = {p.name for p in FILES}
-    assert {"park_siso_campaign.json", "park_infinite.yaml", "f100.yaml", "f100.truth.yaml",
-            "regan_2x2.yaml", "regan_2x2.truth.yaml", "regan_2x2_model.yaml",
-            "regan_2x2_controllers.yaml", "park_siso_record.npz",
-            "park_siso_record_design.json"} <= names
+    assert {
+        "park_siso_campaign.json",
+        "park_infinite.yaml",
+        "f100.yaml",
+        "f100.truth.yaml",
+        "regan_2x2.yaml",
+        "regan_2x2.truth.yaml",
+        "regan_2x2_model.yaml",
+        "regan_2x2_controllers.yaml",
+        "park_siso_record.npz",
+        "park_siso_record_design.json",
+    } <= names
 
 
 @pytest.mark.parametrize("path", FILES, ids=lambda p: p.name)
@@ -87,14 +94,20 @@ def test_campaigns_and_their_truths_fit(name: str):
     from ccert.cmd_demo import sibling_truth
 
     doc = read_document(EXAMPLES / name)
-    c = parse_kcell_campaign(doc).campaign if is_kcell_document(doc) else load_campaign(
-        EXAMPLES / name)
+    c = (
+        parse_kcell_campaign(doc).campaign
+        if is_kcell_document(doc)
+        else load_campaign(EXAMPLES / name)
+    )
     truth_path = sibling_truth(EXAMPLES / name)
     assert truth_path is not None and truth_path.name == name.replace(".yaml", ".truth.yaml")
     truth = load_system(truth_path)
     model = parse_system(c.plant.model_dump(mode="json"))
-    assert (truth.n_outputs, truth.n_inputs, truth.dt) == (model.n_outputs, model.n_inputs,
-                                                           model.dt)
+    assert (truth.n_outputs, truth.n_inputs, truth.dt) == (
+        model.n_outputs,
+        model.n_inputs,
+        model.dt,
+    )
 
 
 def test_the_record_estimate_contains_the_true_margin():
@@ -108,13 +121,23 @@ def test_the_record_estimate_contains_the_true_margin():
 
     buf = io.StringIO()
     with contextlib.redirect_stdout(buf):
-        code = main(["estimate", str(EXAMPLES / "park_siso_record.npz"), "--priors-from-model",
-                     str(EXAMPLES / "park_siso_plant_model.json"), "--controller",
-                     str(EXAMPLES / "park_siso_record_controller.json"), "--json"])
+        code = main(
+            [
+                "estimate",
+                str(EXAMPLES / "park_siso_record.npz"),
+                "--priors-from-model",
+                str(EXAMPLES / "park_siso_plant_model.json"),
+                "--controller",
+                str(EXAMPLES / "park_siso_record_controller.json"),
+                "--json",
+            ]
+        )
     assert code == 0
     out = json.loads(buf.getvalue())
-    b = b_margin(load_system(EXAMPLES / "park_siso_plant_true.json"),
-                 load_system(EXAMPLES / "park_siso_record_controller.json")).b
+    b = b_margin(
+        load_system(EXAMPLES / "park_siso_plant_true.json"),
+        load_system(EXAMPLES / "park_siso_record_controller.json"),
+    ).b
     assert out["b_lower"] <= b <= out["b_upper"]
     assert out["controller_id"] == "rho=(-0.125,0.5)"
 
@@ -142,8 +165,9 @@ def _same(a: Any, b: Any, where: str) -> None:
 def test_generate_reproduces_the_examples(tmp_path: Path):
     """examples/generate.py into a temporary directory gives the committed files (the F100
     scaling, a ~30 s optimization, is passed in from f100.yaml)."""
-    spec = importlib.util.spec_from_file_location("ccert_examples_generate",
-                                                  EXAMPLES / "generate.py")
+    spec = importlib.util.spec_from_file_location(
+        "ccert_examples_generate", EXAMPLES / "generate.py"
+    )
     assert spec is not None and spec.loader is not None
     gen = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(gen)

@@ -27,8 +27,9 @@ def _tool(name: str) -> list[str]:
 
 
 def test_ruff_clean():
-    p = subprocess.run([*_tool("ruff"), "check", "--no-cache", str(ROOT)], capture_output=True,
-                       text=True, cwd=ROOT)
+    p = subprocess.run(
+        [*_tool("ruff"), "check", "--no-cache", str(ROOT)], capture_output=True, text=True, cwd=ROOT
+    )
     assert p.returncode == 0, p.stdout + p.stderr
 
 
@@ -39,8 +40,20 @@ def test_mypy_strict_on_workers_and_schemas(tmp_path: Path):
     for sub in ("workers", "schemas"):
         (pkg / sub).symlink_to(ROOT / sub, target_is_directory=True)
     p = subprocess.run(
-        [*_tool("mypy"), "--config-file", str(ROOT / "pyproject.toml"),
-         "--cache-dir", str(tmp_path / ".mypy_cache"), "-p", "ccert.workers", "-p", "ccert.schemas"],
-        capture_output=True, text=True, cwd=tmp_path, env={"MYPYPATH": str(tmp_path),
-                                                           "PATH": "/usr/bin:/bin"})
+        [
+            *_tool("mypy"),
+            "--config-file",
+            str(ROOT / "pyproject.toml"),
+            "--cache-dir",
+            str(tmp_path / ".mypy_cache"),
+            "-p",
+            "ccert.workers",
+            "-p",
+            "ccert.schemas",
+        ],
+        capture_output=True,
+        text=True,
+        cwd=tmp_path,
+        env={"MYPYPATH": str(tmp_path), "PATH": "/usr/bin:/bin"},
+    )
     assert p.returncode == 0, p.stdout + p.stderr

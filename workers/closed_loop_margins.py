@@ -92,8 +92,9 @@ class KappaResult:
     confidence: float | None
 
 
-def kappa_summary(omega: FloatArray, S: ComplexArray, W: FloatArray, *, kind: str,
-                  confidence: float | None) -> KappaResult:
+def kappa_summary(
+    omega: FloatArray, S: ComplexArray, W: FloatArray, *, kind: str, confidence: float | None
+) -> KappaResult:
     """κ_NS, κ_RS_U, κ_RS_S minimized over the given frequencies.
 
     κ_RS_S ≥ κ_RS_U pointwise, so κ_RS_S is evaluated in order of increasing
@@ -106,12 +107,20 @@ def kappa_summary(omega: FloatArray, S: ComplexArray, W: FloatArray, *, kind: st
     best, kbest = np.inf, int(order[0])
     chunk = 32
     for start in range(0, order.size, chunk):
-        idx = order[start:start + chunk]
+        idx = order[start : start + chunk]
         if ku[idx[0]] > best:
             break
         ks = kappa_rs_s(S[idx], W[idx])
         m = int(np.argmin(ks))
         if ks[m] < best:
             best, kbest = float(ks[m]), int(idx[m])
-    return KappaResult(float(kn[i]), float(omega[i]), float(ku[j]), float(omega[j]),
-                       best, float(omega[kbest]), kind, confidence)
+    return KappaResult(
+        float(kn[i]),
+        float(omega[i]),
+        float(ku[j]),
+        float(omega[j]),
+        best,
+        float(omega[kbest]),
+        kind,
+        confidence,
+    )

@@ -50,10 +50,14 @@ def _minimal(G: StateSpace) -> StateSpace:
 
     sys = control.ss(G.A, G.B, G.C, G.D, 0 if G.dt is None else G.dt)
     r = control.minreal(sys, verbose=False)
-    return StateSpace(np.asarray(r.A, float).reshape(r.nstates, r.nstates),
-                      np.asarray(r.B, float).reshape(r.nstates, G.n_inputs),
-                      np.asarray(r.C, float).reshape(G.n_outputs, r.nstates),
-                      np.asarray(r.D, float).reshape(G.n_outputs, G.n_inputs), G.dt, G.name)
+    return StateSpace(
+        np.asarray(r.A, float).reshape(r.nstates, r.nstates),
+        np.asarray(r.B, float).reshape(r.nstates, G.n_inputs),
+        np.asarray(r.C, float).reshape(G.n_outputs, r.nstates),
+        np.asarray(r.D, float).reshape(G.n_outputs, G.n_inputs),
+        G.dt,
+        G.name,
+    )
 
 
 def right_graph_symbol(G: StateSpace) -> StateSpace:
@@ -73,7 +77,8 @@ def right_graph_symbol(G: StateSpace) -> StateSpace:
         if Gm.n_states == G.n_states:
             raise NumericalError(
                 "no normalized coprime factorization: the system has modes on the "
-                "stability boundary that are uncontrollable or unobservable") from None
+                "stability boundary that are uncontrollable or unobservable"
+            ) from None
         return right_graph_symbol(Gm)
     Af = G.A + G.B @ F
     if not stability(Af, G.dt).stable:

@@ -79,7 +79,8 @@ class Priors:
         if self.noise_bound is not None and not self.noise_bound >= 0:
             raise ValueError("noise_bound must be non-negative or None")
         if self.noise_amplitude is not None and not (
-                self.noise_amplitude >= 0 and math.isfinite(self.noise_amplitude)):
+            self.noise_amplitude >= 0 and math.isfinite(self.noise_amplitude)
+        ):
             raise ValueError("noise_amplitude must be non-negative and finite, or None")
 
     @property
@@ -156,8 +157,13 @@ def envelope_holds(T: StateSpace, M: float, rho: float) -> bool:
 
 
 def priors_from_model(
-    T_model: StateSpace, *, safety: float, u_max: float, u_bar: float | None = None,
-    noise_bound: float | None = None, n_candidates: int = 24,
+    T_model: StateSpace,
+    *,
+    safety: float,
+    u_max: float,
+    u_bar: float | None = None,
+    noise_bound: float | None = None,
+    n_candidates: int = 24,
     noise_amplitude: float | None = None,
 ) -> Priors:
     """M̃, ρ̃ derived from the model loop T(P̂, C) (discrete) with a safety factor S ≥ 1.
@@ -191,9 +197,17 @@ def priors_from_model(
         raise ValueError("no impulse-response envelope found for the model loop")
     rho_t = 1 - (1 - best[1]) / safety
     M_t = safety * envelope_M(T_model, rho_t)
-    return Priors(M=M_t, rho=rho_t, u_bar=u_max if u_bar is None else u_bar, u_max=u_max,
-                  noise_bound=noise_bound, source="model", safety=safety, rho_model=srad,
-                  noise_amplitude=noise_amplitude)
+    return Priors(
+        M=M_t,
+        rho=rho_t,
+        u_bar=u_max if u_bar is None else u_bar,
+        u_max=u_max,
+        noise_bound=noise_bound,
+        source="model",
+        safety=safety,
+        rho_model=srad,
+        noise_amplitude=noise_amplitude,
+    )
 
 
 def noise_bound_from_amplitude(v_max: float, n_record: int, n_out: int, n_exp: int) -> float:
@@ -235,8 +249,7 @@ class MarginBound:
     def interpolation(self) -> str:
         """Which between-bin bound gave ``b_lower``: "periodic", "lipschitz" or "cap"."""
         d = self.details
-        park, per = d.get("hinf_upper_lipschitz", math.inf), d.get("hinf_upper_periodic",
-                                                                   math.inf)
+        park, per = d.get("hinf_upper_lipschitz", math.inf), d.get("hinf_upper_periodic", math.inf)
         if min(park, per) >= d.get("hinf_cap", math.inf):
             return "cap"
         return "periodic" if per < park else "lipschitz"
@@ -271,12 +284,17 @@ def _bias(priors: Priors, e: Etfe, q_sigma_max: float) -> float:
     """Transient term of Park (4.19) before division by σ_min(𝕌) (slip of (4.32) fixed)."""
     N = e.n_record
     rho = priors.rho
-    return float(q_sigma_max * (priors.u_max + priors.u_bar) * priors.M
-                 * rho ** (e.n_pre + 1) * (1 - rho**N) / ((1 - rho) ** 2 * math.sqrt(N)))
+    return float(
+        q_sigma_max
+        * (priors.u_max + priors.u_bar)
+        * priors.M
+        * rho ** (e.n_pre + 1)
+        * (1 - rho**N)
+        / ((1 - rho) ** 2 * math.sqrt(N))
+    )
 
 
-def _zippered_assemble(e: Etfe, eps_col: FloatArray, lam: float
-                       ) -> tuple[ComplexArray, FloatArray]:
+def _zippered_assemble(e: Etfe, eps_col: FloatArray, lam: float) -> tuple[ComplexArray, FloatArray]:
     """Full matrices at every excited bin from the nearest bin of each column.
 
     Error at θ_k: sqrt(Σ_j (ε_j + Λ|θ_k − θ_{l_j}|)²) (columns are Λ-Lipschitz too).
@@ -297,8 +315,9 @@ def _zippered_assemble(e: Etfe, eps_col: FloatArray, lam: float
     return Tm, np.sqrt(err2)
 
 
-def full_matrices(e: Etfe, eps_col: FloatArray | None = None, lam: float = 0.0
-                  ) -> tuple[ComplexArray, FloatArray]:
+def full_matrices(
+    e: Etfe, eps_col: FloatArray | None = None, lam: float = 0.0
+) -> tuple[ComplexArray, FloatArray]:
     """T̂ as full matrices at each excited bin and the error radius (0 if not given)."""
     if eps_col is None:
         eps_col = np.zeros(e.bins.size)
@@ -307,8 +326,9 @@ def full_matrices(e: Etfe, eps_col: FloatArray | None = None, lam: float = 0.0
     return e.T, eps_col
 
 
-def periodic_bound(e: Etfe, eps: FloatArray, priors: Priors, *,
-                   noise_eps: FloatArray | None = None) -> PeriodicEnvelope | None:
+def periodic_bound(
+    e: Etfe, eps: FloatArray, priors: Priors, *, noise_eps: FloatArray | None = None
+) -> PeriodicEnvelope | None:
     """The periodic-interpolation envelope of the bins (standard designs; None otherwise).
 
     ``eps``: the guaranteed σ̄ error at each excited bin (Park (4.19)); ``noise_eps`` its
@@ -324,20 +344,34 @@ def periodic_bound(e: Etfe, eps: FloatArray, priors: Priors, *,
         return None
     uniform = math.inf
     if priors.noise_amplitude is not None and noise_eps is not None:
-        V_v = noise_bound_from_amplitude(priors.noise_amplitude, e.n_record, e.T.shape[1],
-                                         e.n_experiments)
+        V_v = noise_bound_from_amplitude(
+            priors.noise_amplitude, e.n_record, e.T.shape[1], e.n_experiments
+        )
         uniform = V_v / float(np.min(e.s_min_U)) * (1 + ROUNDING_RTOL)
     try:
-        filled = fill_bins(e.bins, e.T, eps, n_period=e.n_period, M=priors.M, rho=priors.rho,
-                           noise_eps=noise_eps, noise_uniform=uniform)
+        filled = fill_bins(
+            e.bins,
+            e.T,
+            eps,
+            n_period=e.n_period,
+            M=priors.M,
+            rho=priors.rho,
+            noise_eps=noise_eps,
+            noise_uniform=uniform,
+        )
         return periodic_envelope(filled, M=priors.M, rho=priors.rho)
     except ValueError:  # bins beyond the arithmetic's range (a diverged record), or none
         return None
 
 
-def _combined_norm_bounds(theta: FloatArray, s: FloatArray, eps: FloatArray, lam: float,
-                          cap: float, env: PeriodicEnvelope | None
-                          ) -> tuple[float, float, dict[str, float]]:
+def _combined_norm_bounds(
+    theta: FloatArray,
+    s: FloatArray,
+    eps: FloatArray,
+    lam: float,
+    cap: float,
+    env: PeriodicEnvelope | None,
+) -> tuple[float, float, dict[str, float]]:
     """(upper, lower) bounds on ‖T‖∞ from Park's cones and the periodic envelope."""
     park = min(_sup_of_cones(theta, s + eps, lam), cap) if lam > 0 else float(np.max(s + eps))
     per = env.sup if env is not None else math.inf
@@ -347,10 +381,17 @@ def _combined_norm_bounds(theta: FloatArray, s: FloatArray, eps: FloatArray, lam
     return min(park, per, cap), low, {"hinf_upper_lipschitz": park, "hinf_upper_periodic": per}
 
 
-def deterministic_bound(e: Etfe, priors: Priors, q_sigma_max: float, *,
-                        noise_bound: float | None = None, noise_source: str = "prior",
-                        kind: str = "deterministic", confidence: float | None = None,
-                        periodic: bool = True) -> MarginBound:
+def deterministic_bound(
+    e: Etfe,
+    priors: Priors,
+    q_sigma_max: float,
+    *,
+    noise_bound: float | None = None,
+    noise_source: str = "prior",
+    kind: str = "deterministic",
+    confidence: float | None = None,
+    periodic: bool = True,
+) -> MarginBound:
     """Park Thm 4.3.1 (with Cor. 4.2.1 and (4.19)): b_lower ≤ b(P, C) ≤ b_upper.
 
     ``q_sigma_max``: σ̄(Q) of the design (√n_inputs for the zippered column of ones).
@@ -370,8 +411,11 @@ def deterministic_bound(e: Etfe, priors: Priors, q_sigma_max: float, *,
     top = s + eps
     cap = priors.hinf_cap
     noise_eps = V / e.s_min_U if e.method == "standard" else None
-    env = periodic_bound(e, eps, priors, noise_eps=noise_eps if noise_bound is None else None) \
-        if periodic else None
+    env = (
+        periodic_bound(e, eps, priors, noise_eps=noise_eps if noise_bound is None else None)
+        if periodic
+        else None
+    )
     upper_norm, low_norm, norms = _combined_norm_bounds(e.theta, s, eps, lam_theta, cap, env)
     vacuous = upper_norm >= cap
     b_lower = min(1.0, 1.0 / upper_norm)
@@ -381,14 +425,30 @@ def deterministic_bound(e: Etfe, priors: Priors, q_sigma_max: float, *,
         bl_bins = np.minimum(1.0, 1.0 / top)
         bu_bins = np.where(s - eps > 1.0, 1.0 / np.maximum(s - eps, 1e-300), 1.0)
     return MarginBound(
-        kind=kind, confidence=confidence, b_lower=float(b_lower), b_upper=float(b_upper),
-        b_nominal=float(min(1.0, 1.0 / s[kpk])), omega_peak=float(e.omega[kpk]),
-        omega=e.omega, sigma_hat=s, eps=eps, b_lower_bins=np.asarray(bl_bins, dtype=float),
-        b_upper_bins=np.asarray(bu_bins, dtype=float), bias_term=float(np.max(beta / e.s_min_U)),
-        interpolation_vacuous=bool(vacuous), noise_source=noise_source,
-        details={"dt": e.dt, "lipschitz": lam_theta, "hinf_cap": cap,
-                 "hinf_upper": upper_norm, "noise_bound": float(V), **norms},
-        periodic=env)
+        kind=kind,
+        confidence=confidence,
+        b_lower=float(b_lower),
+        b_upper=float(b_upper),
+        b_nominal=float(min(1.0, 1.0 / s[kpk])),
+        omega_peak=float(e.omega[kpk]),
+        omega=e.omega,
+        sigma_hat=s,
+        eps=eps,
+        b_lower_bins=np.asarray(bl_bins, dtype=float),
+        b_upper_bins=np.asarray(bu_bins, dtype=float),
+        bias_term=float(np.max(beta / e.s_min_U)),
+        interpolation_vacuous=bool(vacuous),
+        noise_source=noise_source,
+        details={
+            "dt": e.dt,
+            "lipschitz": lam_theta,
+            "hinf_cap": cap,
+            "hinf_upper": upper_norm,
+            "noise_bound": float(V),
+            **norms,
+        },
+        periodic=env,
+    )
 
 
 # --------------------------------------------------------------------------- noise and statistics
@@ -436,9 +496,15 @@ def element_radii(stats: ScatterStats, confidence: float) -> FloatArray:
     return np.asarray(np.sqrt(f * stats.var_mean), dtype=float)
 
 
-def statistical_bound(e: Etfe, confidence: float, *, priors: Priors | None = None,
-                      q_sigma_max: float = 1.0, pool_half: int = 4,
-                      periodic: bool = True) -> MarginBound:
+def statistical_bound(
+    e: Etfe,
+    confidence: float,
+    *,
+    priors: Priors | None = None,
+    q_sigma_max: float = 1.0,
+    pool_half: int = 4,
+    periodic: bool = True,
+) -> MarginBound:
     """Period-variance confidence bound on b(P, C), probability ≥ confidence (approx.).
 
     Matrix radius at each bin: σ̄(E) ≤ ‖E‖_F with ‖E‖_F² ≤ σ²_max χ²_{2n}/2,
@@ -481,21 +547,36 @@ def statistical_bound(e: Etfe, confidence: float, *, priors: Priors | None = Non
     with np.errstate(divide="ignore"):
         bu_bins = np.where(s - eps > 1.0, 1.0 / np.maximum(s - eps, 1e-300), 1.0)
     return MarginBound(
-        kind="statistical", confidence=confidence, b_lower=float(min(1.0, 1.0 / upper_norm)),
+        kind="statistical",
+        confidence=confidence,
+        b_lower=float(min(1.0, 1.0 / upper_norm)),
         b_upper=float(1.0 if low_norm <= 1.0 else 1.0 / low_norm),
-        b_nominal=float(min(1.0, 1.0 / s[kpk])), omega_peak=float(e.omega[kpk]),
-        omega=e.omega, sigma_hat=s, eps=eps,
+        b_nominal=float(min(1.0, 1.0 / s[kpk])),
+        omega_peak=float(e.omega[kpk]),
+        omega=e.omega,
+        sigma_hat=s,
+        eps=eps,
         b_lower_bins=np.asarray(np.minimum(1.0, 1.0 / top), dtype=float),
-        b_upper_bins=np.asarray(bu_bins, dtype=float), bias_term=float(np.max(beta / e.s_min_U)),
+        b_upper_bins=np.asarray(bu_bins, dtype=float),
+        bias_term=float(np.max(beta / e.s_min_U)),
         interpolation_vacuous=bool(priors is not None and upper_norm >= cap),
         noise_source="period_scatter",
-        details={"dt": e.dt, "lipschitz": lam, "hinf_cap": cap, "hinf_upper": upper_norm,
-                 "dof": float(nu), "covers_between_bins": float(priors is not None), **norms},
-        periodic=env)
+        details={
+            "dt": e.dt,
+            "lipschitz": lam,
+            "hinf_cap": cap,
+            "hinf_upper": upper_norm,
+            "dof": float(nu),
+            "covers_between_bins": float(priors is not None),
+            **norms,
+        },
+        periodic=env,
+    )
 
 
-def noise_bound_from_data(measured: FloatArray, e: Etfe, null_bins: tuple[int, ...],
-                          confidence: float, n_exp: int) -> tuple[float, str]:
+def noise_bound_from_data(
+    measured: FloatArray, e: Etfe, null_bins: tuple[int, ...], confidence: float, n_exp: int
+) -> tuple[float, str]:
     """A V̄ (bound on σ̄(𝕍^l), K·N-record DFT) at ``confidence``, from non-excited bins.
 
     Non-excited bins of the K·N record (bins that are not multiples of K, and the
@@ -511,16 +592,21 @@ def noise_bound_from_data(measured: FloatArray, e: Etfe, null_bins: tuple[int, .
     F = Zf.shape[1]
     idx = np.arange(1, F - 1)
     excited = set(int(b) * K for b in e.bins)
-    mask = np.array([(i % K != 0) and (i not in excited) for i in idx]) if K > 1 else \
-        np.zeros(idx.size, dtype=bool)
+    mask = (
+        np.array([(i % K != 0) and (i not in excited) for i in idx])
+        if K > 1
+        else np.zeros(idx.size, dtype=bool)
+    )
     source = "period_null_bins"
     if null_bins:
         nb_full = {int(b) * K for b in null_bins}
         mask = mask | np.array([i in nb_full for i in idx])
         source = "null_bins"
     if not np.any(mask):
-        raise ValueError("no null bins in the record (one period, no null bins): "
-                         "give a noise bound or record more periods")
+        raise ValueError(
+            "no null bins in the record (one period, no null bins): "
+            "give a noise bound or record more periods"
+        )
     sel = idx[mask]
     p2 = np.abs(Zf[:, sel, :]) ** 2  # (e, nsel, nout)
     var = p2.mean(axis=(0, 1))  # per channel E|V|²

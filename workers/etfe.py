@@ -70,8 +70,10 @@ def period_dfts(x: FloatArray, n_period: int, periods: int) -> ComplexArray:
     """Per-period DFTs with 1/√N: shape (n_exp, K, N//2 + 1, channels)."""
     n_exp, L, ch = x.shape
     if L != n_period * periods:
-        raise EstimationError(f"record has {L} samples, the design needs K·N = "
-                              f"{periods}·{n_period} = {n_period * periods}")
+        raise EstimationError(
+            f"record has {L} samples, the design needs K·N = "
+            f"{periods}·{n_period} = {n_period * periods}"
+        )
     xr = x.reshape(n_exp, periods, n_period, ch)
     return np.asarray(np.fft.rfft(xr, axis=2) / np.sqrt(n_period), dtype=np.complex128)
 
@@ -81,8 +83,10 @@ def estimate(injected: FloatArray, measured: FloatArray, design: ExcitationDesig
     w = np.asarray(injected, dtype=float)
     z = np.asarray(measured, dtype=float)
     if w.ndim != 3 or z.ndim != 3 or w.shape[:2] != z.shape[:2]:
-        raise EstimationError(f"injected {w.shape} and measured {z.shape} must be "
-                              "(experiments, samples, channels) with equal leading sizes")
+        raise EstimationError(
+            f"injected {w.shape} and measured {z.shape} must be "
+            "(experiments, samples, channels) with equal leading sizes"
+        )
     if w.shape[2] != design.n_inputs:
         raise EstimationError(f"{w.shape[2]} injected channels, design has {design.n_inputs}")
     if w.shape[0] != design.n_experiments:
@@ -134,14 +138,27 @@ def estimate(injected: FloatArray, measured: FloatArray, design: ExcitationDesig
     else:
         raise EstimationError(f"unknown design method {design.method!r}")
     omega = design.omega(bins)
-    return Etfe(design.method, bins, omega, np.asarray(T, dtype=np.complex128),
-                np.asarray(smin, dtype=float), np.asarray(smax, dtype=float), column,
-                np.asarray(T_per, dtype=np.complex128), N, K, design.n_pre, design.dt, N * K,
-                design.n_experiments)
+    return Etfe(
+        design.method,
+        bins,
+        omega,
+        np.asarray(T, dtype=np.complex128),
+        np.asarray(smin, dtype=float),
+        np.asarray(smax, dtype=float),
+        column,
+        np.asarray(T_per, dtype=np.complex128),
+        N,
+        K,
+        design.n_pre,
+        design.dt,
+        N * K,
+        design.n_experiments,
+    )
 
 
-def naive_etfe(injected: FloatArray, measured: FloatArray, design: ExcitationDesign
-               ) -> ComplexArray:
+def naive_etfe(
+    injected: FloatArray, measured: FloatArray, design: ExcitationDesign
+) -> ComplexArray:
     """Reference: Park (4.18) with one explicit DFT sum per bin (standard design only).
 
     Slow on purpose (the benchmark's baseline); same result as :func:`estimate`.

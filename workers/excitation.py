@@ -79,7 +79,7 @@ def _paley2(p: int) -> NDArray[np.int64]:
     for i in range(n):
         for j in range(n):
             blk = B if S[i, j] == 0 else S[i, j] * A
-            out[2 * i:2 * i + 2, 2 * j:2 * j + 2] = blk
+            out[2 * i : 2 * i + 2, 2 * j : 2 * j + 2] = blk
     return out
 
 
@@ -194,24 +194,35 @@ class ExcitationDesign:
         return np.asarray(bins, dtype=float) * 2 * np.pi / (self.n_period * self.dt)
 
 
-def multisine(bins: IntArray, amps: FloatArray, phases: FloatArray, n_period: int,
-              t: IntArray) -> FloatArray:
+def multisine(
+    bins: IntArray, amps: FloatArray, phases: FloatArray, n_period: int, t: IntArray
+) -> FloatArray:
     """Σ_k a_k cos(2π l_k t / N + φ_k) at integer times t (any sign)."""
     if len(bins) == 0:
         return np.zeros(len(t))
     X = np.zeros(n_period // 2 + 1, dtype=np.complex128)
     b = np.asarray(bins, dtype=np.int64)
-    np.add.at(X, b, 0.5 * n_period * np.asarray(amps, dtype=float)
-              * np.exp(1j * np.asarray(phases, dtype=float)))
+    np.add.at(
+        X,
+        b,
+        0.5
+        * n_period
+        * np.asarray(amps, dtype=float)
+        * np.exp(1j * np.asarray(phases, dtype=float)),
+    )
     one = np.fft.irfft(X, n=n_period)
     return np.asarray(one[np.mod(np.asarray(t, dtype=np.int64), n_period)], dtype=float)
 
 
 def channel_signal(design: ExcitationDesign, j: int, t: IntArray) -> FloatArray:
     """s_j(t), the base multisine of channel j."""
-    return multisine(np.asarray(design.bins[j], dtype=np.int64),
-                     np.asarray(design.amplitudes[j], dtype=float),
-                     np.asarray(design.phases[j], dtype=float), design.n_period, t)
+    return multisine(
+        np.asarray(design.bins[j], dtype=np.int64),
+        np.asarray(design.amplitudes[j], dtype=float),
+        np.asarray(design.phases[j], dtype=float),
+        design.n_period,
+        t,
+    )
 
 
 def signals(design: ExcitationDesign, *, include_pre: bool = True) -> FloatArray:
@@ -239,8 +250,9 @@ def peak_factor(x: FloatArray) -> float:
     return float(np.max(np.abs(x)) / rms) if rms > 0 else float("inf")
 
 
-def optimize_phases(bins: IntArray, amps: FloatArray, phases: FloatArray, n_period: int,
-                    iterations: int = 200) -> FloatArray:
+def optimize_phases(
+    bins: IntArray, amps: FloatArray, phases: FloatArray, n_period: int, iterations: int = 200
+) -> FloatArray:
     """Lower the peak factor by iterative clipping (Van der Ouderaa et al.).
 
     Clip the time signal at a fraction of its peak, keep the phases of its DFT at
@@ -263,8 +275,9 @@ def optimize_phases(bins: IntArray, amps: FloatArray, phases: FloatArray, n_peri
     return np.asarray(best, dtype=float)
 
 
-def _band_bins(n_period: int, dt: float, band: tuple[float, float] | None,
-               max_bins: int | None) -> list[int]:
+def _band_bins(
+    n_period: int, dt: float, band: tuple[float, float] | None, max_bins: int | None
+) -> list[int]:
     """Bins 1 … N/2 − 1 inside the band (rad/s), thinned to at most max_bins."""
     nyq = n_period // 2
     w_bin = 2 * np.pi / (n_period * dt)
@@ -276,22 +289,25 @@ def _band_bins(n_period: int, dt: float, band: tuple[float, float] | None,
             raise DesignError(f"band must be 0 ≤ low < high, got ({lo}, {hi}) rad/s")
         if hi > np.pi / dt * (1 + 1e-12):
             raise DesignError(
-                f"band upper edge {hi:g} rad/s is above the Nyquist frequency {np.pi / dt:g} rad/s")
+                f"band upper edge {hi:g} rad/s is above the Nyquist frequency {np.pi / dt:g} rad/s"
+            )
         lo_b = max(1, int(np.ceil(lo / w_bin - 1e-9)))
         hi_b = min(nyq - 1 if n_period % 2 == 0 else nyq, int(np.floor(hi / w_bin + 1e-9)))
     out = list(range(lo_b, hi_b + 1))
     if not out:
         raise DesignError(
             f"no DFT bin of the period (spacing {w_bin:g} rad/s) lies inside the band; "
-            "lengthen the period or widen the band")
+            "lengthen the period or widen the band"
+        )
     if max_bins is not None and len(out) > max_bins:
         idx = np.unique(np.round(np.linspace(0, len(out) - 1, max_bins)).astype(int))
         out = [out[i] for i in idx]
     return out
 
 
-def _check_common(dt: float, n_period: int, periods: int, n_pre: int, n_inputs: int,
-                  amplitude: object) -> FloatArray:
+def _check_common(
+    dt: float, n_period: int, periods: int, n_pre: int, n_inputs: int, amplitude: object
+) -> FloatArray:
     if not (np.isfinite(dt) and dt > 0):
         raise DesignError(f"sample time must be positive, got {dt}")
     if n_period < 4:
@@ -316,8 +332,9 @@ def _names(n: int, names: tuple[str, ...] | None) -> tuple[str, ...]:
     return tuple(names)
 
 
-def _scale_to_peak(bins: list[int], phases: FloatArray, n_period: int, peak: float
-                   ) -> tuple[FloatArray, float, float]:
+def _scale_to_peak(
+    bins: list[int], phases: FloatArray, n_period: int, peak: float
+) -> tuple[FloatArray, float, float]:
     """Equal amplitudes scaled so max|s(t)| = peak; returns (amps, peak factor, max)."""
     b = np.asarray(bins, dtype=np.int64)
     ones = np.ones(len(bins))
@@ -327,10 +344,18 @@ def _scale_to_peak(bins: list[int], phases: FloatArray, n_period: int, peak: flo
 
 
 def standard_design(
-    *, dt: float, n_inputs: int, n_period: int, periods: int = 1, n_pre: int = 0,
-    amplitude: float | list[float] = 1.0, band: tuple[float, float] | None = None,
-    max_bins: int | None = None, bins: list[int] | None = None,
-    channel_names: tuple[str, ...] | None = None, optimize: bool = False,
+    *,
+    dt: float,
+    n_inputs: int,
+    n_period: int,
+    periods: int = 1,
+    n_pre: int = 0,
+    amplitude: float | list[float] = 1.0,
+    band: tuple[float, float] | None = None,
+    max_bins: int | None = None,
+    bins: list[int] | None = None,
+    channel_names: tuple[str, ...] | None = None,
+    optimize: bool = False,
 ) -> ExcitationDesign:
     """Park's standard test signal (Def. 4.2.1) with q = n_inputs experiments (Thm 4.2.2).
 
@@ -350,14 +375,22 @@ def standard_design(
     a1, pf, _ = _scale_to_peak(bl, ph, n_period, 1.0)
     qm = experiment_matrix(n_inputs)
     return ExcitationDesign(
-        method="standard", dt=float(dt), n_period=n_period, periods=periods, n_pre=n_pre,
+        method="standard",
+        dt=float(dt),
+        n_period=n_period,
+        periods=periods,
+        n_pre=n_pre,
         channel_names=_names(n_inputs, channel_names),
         bins=tuple(tuple(bl) for _ in range(n_inputs)),
         amplitudes=tuple(tuple(float(x) for x in a1 * amp[j]) for j in range(n_inputs)),
         phases=tuple(tuple(float(x) for x in ph) for _ in range(n_inputs)),
-        Q=qm.Q, q_kind=qm.kind, cond_Q=qm.cond, null_bins=(),
+        Q=qm.Q,
+        q_kind=qm.kind,
+        cond_Q=qm.cond,
+        null_bins=(),
         peak_factor=tuple(pf for _ in range(n_inputs)),
-        u_max=tuple(float(a) for a in amp))
+        u_max=tuple(float(a) for a in amp),
+    )
 
 
 def _validate_bins(bins: list[int], n_period: int) -> list[int]:
@@ -375,9 +408,16 @@ def _validate_bins(bins: list[int], n_period: int) -> list[int]:
 
 
 def zippered_design(
-    *, dt: float, n_inputs: int, n_period: int, periods: int = 2, n_pre: int = 0,
-    amplitude: float | list[float] = 1.0, band: tuple[float, float] | None = None,
-    null_every: int = 1, optimize: bool = True,
+    *,
+    dt: float,
+    n_inputs: int,
+    n_period: int,
+    periods: int = 2,
+    n_pre: int = 0,
+    amplitude: float | list[float] = 1.0,
+    band: tuple[float, float] | None = None,
+    null_every: int = 1,
+    optimize: bool = True,
     channel_names: tuple[str, ...] | None = None,
 ) -> ExcitationDesign:
     """Regan's single-experiment zippered multisine (Regan §2.1).
@@ -405,15 +445,32 @@ def zippered_design(
         if null_every and rounds % null_every == 0 and k < len(allb):
             nulls.append(allb[k])
             k += 1
-    return make_design(method="zippered", dt=dt, n_period=n_period, periods=periods,
-                       n_pre=n_pre, bins=per_ch, amplitude=list(amp), null_bins=nulls,
-                       optimize=optimize, channel_names=channel_names)
+    return make_design(
+        method="zippered",
+        dt=dt,
+        n_period=n_period,
+        periods=periods,
+        n_pre=n_pre,
+        bins=per_ch,
+        amplitude=list(amp),
+        null_bins=nulls,
+        optimize=optimize,
+        channel_names=channel_names,
+    )
 
 
 def make_design(
-    *, method: str, dt: float, n_period: int, periods: int, n_pre: int,
-    bins: list[list[int]], amplitude: list[float], null_bins: list[int] | None = None,
-    optimize: bool = False, channel_names: tuple[str, ...] | None = None,
+    *,
+    method: str,
+    dt: float,
+    n_period: int,
+    periods: int,
+    n_pre: int,
+    bins: list[list[int]],
+    amplitude: list[float],
+    null_bins: list[int] | None = None,
+    optimize: bool = False,
+    channel_names: tuple[str, ...] | None = None,
     phases: list[list[float]] | None = None,
 ) -> ExcitationDesign:
     """A design from explicit bins per channel; refuses off-bin, above-Nyquist, overlap.
@@ -440,7 +497,8 @@ def make_design(
                 if x in seen:
                     raise DesignError(
                         f"bin {x} is excited on both channel {seen[x] + 1} and channel {j + 1}: "
-                        "zippered bin sets must be disjoint")
+                        "zippered bin sets must be disjoint"
+                    )
                 seen[x] = j
         for x in nulls:
             if x in seen:
@@ -467,25 +525,40 @@ def make_design(
         phs.append(tuple(float(x) for x in ph))
         pfs.append(pf)
     return ExcitationDesign(
-        method=method, dt=float(dt), n_period=n_period, periods=periods, n_pre=n_pre,
-        channel_names=_names(n, channel_names), bins=tuple(tuple(b) for b in bl),
-        amplitudes=tuple(amps), phases=tuple(phs), Q=qm.Q, q_kind=qm.kind, cond_Q=qm.cond,
-        null_bins=tuple(nulls), peak_factor=tuple(pfs), u_max=tuple(float(a) for a in amp))
+        method=method,
+        dt=float(dt),
+        n_period=n_period,
+        periods=periods,
+        n_pre=n_pre,
+        channel_names=_names(n, channel_names),
+        bins=tuple(tuple(b) for b in bl),
+        amplitudes=tuple(amps),
+        phases=tuple(phs),
+        Q=qm.Q,
+        q_kind=qm.kind,
+        cond_Q=qm.cond,
+        null_bins=tuple(nulls),
+        peak_factor=tuple(pfs),
+        u_max=tuple(float(a) for a in amp),
+    )
 
 
-def frequencies_to_bins(freqs_rad_s: list[float], n_period: int, dt: float,
-                        rtol: float = 1e-9) -> list[int]:
+def frequencies_to_bins(
+    freqs_rad_s: list[float], n_period: int, dt: float, rtol: float = 1e-9
+) -> list[int]:
     """Map frequencies (rad/s) to bins of the period; refuse off-bin or above-Nyquist ones."""
     w_bin = 2 * np.pi / (n_period * dt)
     out = []
     for w in freqs_rad_s:
         if w >= np.pi / dt:
-            raise DesignError(f"frequency {w:g} rad/s is at or above the Nyquist frequency "
-                              f"{np.pi / dt:g} rad/s")
+            raise DesignError(
+                f"frequency {w:g} rad/s is at or above the Nyquist frequency {np.pi / dt:g} rad/s"
+            )
         x = w / w_bin
         if abs(x - round(x)) > rtol * max(1.0, abs(x)):
             raise DesignError(
                 f"frequency {w:g} rad/s is off the DFT grid: it is {x:.4f} bins "
-                f"(bin spacing {w_bin:g} rad/s); the record would leak")
+                f"(bin spacing {w_bin:g} rad/s); the record would leak"
+            )
         out.append(round(x))
     return out

@@ -64,17 +64,25 @@ class DesignPrediction:
 
 def _min_bin_amplitude(N: int, amplitude: float, n_inputs: int) -> tuple[float, float, float]:
     """min_l |U_l| (1/√N DFT of one period), σ̄(Q), σ_min(Q) of Park's standard design."""
-    d: ExcitationDesign = standard_design(dt=1.0, n_inputs=n_inputs, n_period=N,
-                                          amplitude=amplitude)
+    d: ExcitationDesign = standard_design(
+        dt=1.0, n_inputs=n_inputs, n_period=N, amplitude=amplitude
+    )
     u = channel_signal(d, 0, np.arange(N))
     U = np.abs(np.fft.rfft(u) / math.sqrt(N))[np.asarray(d.bins[0])]
     q = experiment_matrix(n_inputs)
     return float(np.min(U)), q.sigma_max, q.sigma_min
 
 
-def predict(pr: PlanPriors, b_model: float, *, n_period: int, n_pre: int, periods: int,
-            amplitude: float, _bins: tuple[float, float, float] | None = None
-            ) -> DesignPrediction:
+def predict(
+    pr: PlanPriors,
+    b_model: float,
+    *,
+    n_period: int,
+    n_pre: int,
+    periods: int,
+    amplitude: float,
+    _bins: tuple[float, float, float] | None = None,
+) -> DesignPrediction:
     """The predicted b⁻ of one standard design (module docstring)."""
     if not 0 < pr.rho < 1 or pr.M <= 0:
         raise ValueError("priors: need M̃ > 0 and 0 < ρ̃ < 1")
@@ -85,8 +93,14 @@ def predict(pr: PlanPriors, b_model: float, *, n_period: int, n_pre: int, period
     smin = qmin * math.sqrt(K) * Umin
     rho, M = pr.rho, pr.M
     u_max = amplitude
-    eps_tr = (qmax * (u_max + pr.u_bar) * M * rho ** (n_pre + 1) * (1 - rho ** (K * N))
-              / ((1 - rho) ** 2 * math.sqrt(K * N) * smin))
+    eps_tr = (
+        qmax
+        * (u_max + pr.u_bar)
+        * M
+        * rho ** (n_pre + 1)
+        * (1 - rho ** (K * N))
+        / ((1 - rho) ** 2 * math.sqrt(K * N) * smin)
+    )
     eps_v = pr.noise_amplitude * math.sqrt(q * q * K * N) / smin
     lam = M * rho / (1 - rho) ** 2
     park = eps_tr + eps_v + lam * math.pi / N
@@ -94,9 +108,19 @@ def predict(pr: PlanPriors, b_model: float, *, n_period: int, n_pre: int, period
     periodic = 2.5 * eps_v + lebesgue * eps_tr + 2 * M * rho**N / (1 - rho)
     err = min(park, periodic, M / (1 - rho))
     b_lo = min(1.0, 1.0 / (1.0 / b_model + err))
-    return DesignPrediction(N, n_pre, K, amplitude, q * (n_pre + K * N), eps_tr, eps_v, err,
-                            "periodic" if periodic < park else "lipschitz", b_lo,
-                            b_lo / b_model)
+    return DesignPrediction(
+        N,
+        n_pre,
+        K,
+        amplitude,
+        q * (n_pre + K * N),
+        eps_tr,
+        eps_v,
+        err,
+        "periodic" if periodic < park else "lipschitz",
+        b_lo,
+        b_lo / b_model,
+    )
 
 
 @dataclass(frozen=True)
@@ -109,9 +133,16 @@ class Plan:
     candidates: tuple[DesignPrediction, ...]
 
 
-def plan_test(pr: PlanPriors, b_model: float, *, amplitude: float = 1.0,
-              target_ratio: float | None = 0.95, alpha: float | None = None,
-              margin: float = 0.02, max_period: int = 16384) -> Plan:
+def plan_test(
+    pr: PlanPriors,
+    b_model: float,
+    *,
+    amplitude: float = 1.0,
+    target_ratio: float | None = 0.95,
+    alpha: float | None = None,
+    margin: float = 0.02,
+    max_period: int = 16384,
+) -> Plan:
     """The shortest standard design (fewest samples) whose predicted b⁻ reaches the target.
 
     Target: ``b⁻ ≥ target_ratio·b̂`` or, with ``alpha``, "certifies at α whenever the true
@@ -134,14 +165,26 @@ def plan_test(pr: PlanPriors, b_model: float, *, amplitude: float = 1.0,
         bins = _min_bin_amplitude(N, amplitude, pr.n_channels)
         for K in PERIODS:
             for f in PRE_FRACTIONS:
-                out.append(predict(pr, b_ref, n_period=N, n_pre=int(f * N), periods=K,
-                                   amplitude=amplitude, _bins=bins))
+                out.append(
+                    predict(
+                        pr,
+                        b_ref,
+                        n_period=N,
+                        n_pre=int(f * N),
+                        periods=K,
+                        amplitude=amplitude,
+                        _bins=bins,
+                    )
+                )
         N *= 2
     ok = [c for c in out if c.b_lower >= goal]
     if ok:
         best = min(ok, key=lambda c: (c.samples, -c.b_lower))
     else:
         best = max(out, key=lambda c: (c.b_lower, -c.samples))
-    ranked = sorted(ok, key=lambda c: c.samples)[:10] if ok else \
-        sorted(out, key=lambda c: -c.b_lower)[:10]
+    ranked = (
+        sorted(ok, key=lambda c: c.samples)[:10]
+        if ok
+        else sorted(out, key=lambda c: -c.b_lower)[:10]
+    )
     return Plan(target, bool(ok), best, tuple(ranked))

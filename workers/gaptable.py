@@ -135,8 +135,9 @@ class GapTable:
         if i == j:
             r = nugap(self.controllers[i], self.controllers[i], W_i=self.W_i, W_o=self.W_o)
         else:
-            r = nugap(self.controllers[key[0]], self.controllers[key[1]],
-                      W_i=self.W_i, W_o=self.W_o)
+            r = nugap(
+                self.controllers[key[0]], self.controllers[key[1]], W_i=self.W_i, W_o=self.W_o
+            )
         self.exact_results[key] = r
         value = 0.0 if i == j else r.nugap_upper
         self.nugap[i, j] = self.nugap[j, i] = value
@@ -147,8 +148,9 @@ class GapTable:
         return r
 
 
-def _stack_by_order(symbols: Sequence[StateSpace]
-                    ) -> tuple[NDArray[np.intp], NDArray[np.intp], dict[int, list[FloatArray]]]:
+def _stack_by_order(
+    symbols: Sequence[StateSpace],
+) -> tuple[NDArray[np.intp], NDArray[np.intp], dict[int, list[FloatArray]]]:
     """Group symbols by state order: (order, position in group, {order: [A, B, C, D] stacks})."""
     order = np.array([g.n_states for g in symbols], dtype=np.intp)
     pos = np.zeros(len(symbols), dtype=np.intp)
@@ -156,13 +158,13 @@ def _stack_by_order(symbols: Sequence[StateSpace]
     for k in np.unique(order):
         members = np.flatnonzero(order == k)
         pos[members] = np.arange(members.size)
-        stacks[int(k)] = [np.stack([getattr(symbols[int(i)], a) for i in members])
-                          for a in "ABCD"]
+        stacks[int(k)] = [np.stack([getattr(symbols[int(i)], a) for i in members]) for a in "ABCD"]
     return order, pos, stacks
 
 
-def _complete_bases(order: NDArray[np.intp], stacks: dict[int, list[FloatArray]],
-                    pts: ComplexArray, q: int, c: int) -> ComplexArray:
+def _complete_bases(
+    order: NDArray[np.intp], stacks: dict[int, list[FloatArray]], pts: ComplexArray, q: int, c: int
+) -> ComplexArray:
     """Complete unitary factors (n, len(pts), q, q) of the graph symbols at the points ``pts``.
 
     The first c columns span the graph, the remaining q − c its orthogonal complement.
@@ -175,17 +177,18 @@ def _complete_bases(order: NDArray[np.intp], stacks: dict[int, list[FloatArray]]
         if k:
             # one batched solve per order group: (zI − A)⁻¹B for all members and points
             M = pts[None, :, None, None] * np.eye(k) - A[:, None]
-            X = np.linalg.solve(M, np.broadcast_to(B[:, None].astype(complex),
-                                                   (members.size, pts.size, k, c)))
+            X = np.linalg.solve(
+                M, np.broadcast_to(B[:, None].astype(complex), (members.size, pts.size, k, c))
+            )
             Hk += C[:, None] @ X
         H[members] = Hk
     full, _ = np.linalg.qr(H, mode="complete")
     return np.asarray(full, dtype=complex)
 
 
-def _bases_blocks(symbols: Sequence[StateSpace], omega: FloatArray,
-                  max_block_bytes: int = DEFAULT_MAX_BLOCK_BYTES
-                  ) -> Iterator[tuple[int, int, ComplexArray, ComplexArray]]:
+def _bases_blocks(
+    symbols: Sequence[StateSpace], omega: FloatArray, max_block_bytes: int = DEFAULT_MAX_BLOCK_BYTES
+) -> Iterator[tuple[int, int, ComplexArray, ComplexArray]]:
     """(f0, f1, Q, Q̃) for consecutive blocks of frequencies omega[f0:f1].
 
     Q is (n, f1 − f0, q, c), Q̃ (n, f1 − f0, q, q − c); a block's working set
@@ -204,9 +207,9 @@ def _bases_blocks(symbols: Sequence[StateSpace], omega: FloatArray,
         yield f0, f1, full[..., :c], full[..., c:]
 
 
-def _graph_bases(symbols: Sequence[StateSpace], omega: FloatArray,
-                 max_block_bytes: int = DEFAULT_MAX_BLOCK_BYTES
-                 ) -> tuple[ComplexArray, ComplexArray]:
+def _graph_bases(
+    symbols: Sequence[StateSpace], omega: FloatArray, max_block_bytes: int = DEFAULT_MAX_BLOCK_BYTES
+) -> tuple[ComplexArray, ComplexArray]:
     """Q (n, F, q, c) orthonormal graph bases and Q̃ (n, F, q, q−c) complements, whole grid.
 
     Holds everything at once; the table engine itself streams ``_bases_blocks``.
@@ -221,8 +224,13 @@ def _graph_bases(symbols: Sequence[StateSpace], omega: FloatArray,
     return Q, Qc
 
 
-def _mimo_kappa(Qf: ComplexArray, Qcf: ComplexArray, rows: slice, cols: slice,
-                skip_below: FloatArray | None = None) -> FloatArray:
+def _mimo_kappa(
+    Qf: ComplexArray,
+    Qcf: ComplexArray,
+    rows: slice,
+    cols: slice,
+    skip_below: FloatArray | None = None,
+) -> FloatArray:
     """κ_ij = σ̄(Q̃_jᴴ Q_i) at one frequency for i in ``rows``, j in ``cols`` → array [i, j].
 
     Where the Frobenius norm (an upper bound on σ̄) is ≤ skip_below[i, j],
@@ -234,8 +242,9 @@ def _mimo_kappa(Qf: ComplexArray, Qcf: ComplexArray, rows: slice, cols: slice,
     Qi, Qj = Qf[rows], Qcf[cols]
     ni, nj = Qi.shape[0], Qj.shape[0]
     # M[j, :, i, :] = Q̃_jᴴ Q_i, one GEMM for the whole block of pairs
-    M = (np.conj(Qj).transpose(0, 2, 1).reshape(nj * r, q)
-         @ Qi.transpose(1, 0, 2).reshape(q, ni * c)).reshape(nj, r, ni, c)
+    M = (
+        np.conj(Qj).transpose(0, 2, 1).reshape(nj * r, q) @ Qi.transpose(1, 0, 2).reshape(q, ni * c)
+    ).reshape(nj, r, ni, c)
     P = M.real**2 + M.imag**2
     frob = np.sqrt(P.sum(axis=3).sum(axis=1)).T  # [i, j]
     del P
@@ -246,15 +255,19 @@ def _mimo_kappa(Qf: ComplexArray, Qcf: ComplexArray, rows: slice, cols: slice,
     ii, jj = np.nonzero(need)
     if ii.size:
         Mn = M[jj, :, ii, :]  # (pairs, r, c)
-        G = (np.conj(np.swapaxes(Mn, -1, -2)) @ Mn if c <= r
-             else Mn @ np.conj(np.swapaxes(Mn, -1, -2)))
+        G = (
+            np.conj(np.swapaxes(Mn, -1, -2)) @ Mn
+            if c <= r
+            else Mn @ np.conj(np.swapaxes(Mn, -1, -2))
+        )
         lam = np.linalg.eigvalsh(G)[..., -1]
         out[ii, jj] = np.sqrt(np.maximum(lam, 0.0))
     return out
 
 
-def _kappa_block(Qf: ComplexArray, Qcf: ComplexArray,
-                 skip_below: FloatArray | None = None) -> FloatArray:
+def _kappa_block(
+    Qf: ComplexArray, Qcf: ComplexArray, skip_below: FloatArray | None = None
+) -> FloatArray:
     """κ_ij at one frequency for all ordered pairs: σ̄(Q̃_jᴴ Q_i) → array [i, j].
 
     A whole-set reference kernel (benchmarks, tests); the table engine works
@@ -286,10 +299,17 @@ def kernel_rows(n: int, q: int, c: int, max_block_bytes: int = DEFAULT_MAX_BLOCK
     return _block_rows(n, 16 * (4 * r * c + 2 * c * c) + 64, max_block_bytes, MIMO_BLOCK_ROWS)
 
 
-def _siso_sup(a: ComplexArray, b: ComplexArray, bT: FloatArray | None, kup: FloatArray,
-              lemma: NDArray[np.bool_] | None, max_block_bytes: int,
-              tick: Callable[[int, int], None], row_stop: int | None = None,
-              rows: int | None = None) -> None:
+def _siso_sup(
+    a: ComplexArray,
+    b: ComplexArray,
+    bT: FloatArray | None,
+    kup: FloatArray,
+    lemma: NDArray[np.bool_] | None,
+    max_block_bytes: int,
+    tick: Callable[[int, int], None],
+    row_stop: int | None = None,
+    rows: int | None = None,
+) -> None:
     """SISO κ-sup (and Lemma 3.3.1 masks) over the upper triangle, row block by row block.
 
     a, b: (F, n) entries of the graph bases, frequency-major.  For each row
@@ -316,8 +336,11 @@ def _siso_sup(a: ComplexArray, b: ComplexArray, bT: FloatArray | None, kup: Floa
         alive = bT is not None and lemma is not None
         shape = (h, m) if alive else (0, 0)
         # candidates: the pairs j > i of the block (so that dead blocks are seen as dead)
-        Li = (np.arange(i0, n)[None, :] > np.arange(i0, i1)[:, None]) if alive \
+        Li = (
+            (np.arange(i0, n)[None, :] > np.arange(i0, i1)[:, None])
+            if alive
             else np.zeros(shape, dtype=bool)
+        )
         Lj = Li.copy()
         tb = np.empty(shape, dtype=bool)
         for f in range(F):
@@ -340,10 +363,18 @@ def _siso_sup(a: ComplexArray, b: ComplexArray, bT: FloatArray | None, kup: Floa
         tick(i1 * n - (i1 * (i1 - 1)) // 2, n * (n + 1) // 2)  # pairs done, upper triangle
 
 
-def _mimo_sup(symbols: Sequence[StateSpace], omega: FloatArray, b_freq: FloatArray | None,
-              kup: FloatArray, lemma: NDArray[np.bool_] | None, max_block_bytes: int,
-              tick: Callable[[int, int], None], row_stop: int | None = None,
-              rows: int | None = None, bases: BasesBlocks | None = None) -> None:
+def _mimo_sup(
+    symbols: Sequence[StateSpace],
+    omega: FloatArray,
+    b_freq: FloatArray | None,
+    kup: FloatArray,
+    lemma: NDArray[np.bool_] | None,
+    max_block_bytes: int,
+    tick: Callable[[int, int], None],
+    row_stop: int | None = None,
+    rows: int | None = None,
+    bases: BasesBlocks | None = None,
+) -> None:
     """MIMO κ-sup (and Lemma 3.3.1 masks) over the upper triangle.
 
     Frequencies in natural order, bases computed per frequency block, pairs
@@ -386,13 +417,17 @@ def _mimo_sup(symbols: Sequence[StateSpace], omega: FloatArray, b_freq: FloatArr
             lemma[...] = False
 
 
-def _kappa_sup(symbols: Sequence[StateSpace], omega: FloatArray,
-               b_freq: FloatArray | None = None, *,
-               max_block_bytes: int = DEFAULT_MAX_BLOCK_BYTES,
-               tick: Callable[[int, int], None] | None = None,
-               row_stop: int | None = None, rows: int | None = None,
-               bases: BasesBlocks | None = None,
-               ) -> tuple[FloatArray, NDArray[np.bool_] | None]:
+def _kappa_sup(
+    symbols: Sequence[StateSpace],
+    omega: FloatArray,
+    b_freq: FloatArray | None = None,
+    *,
+    max_block_bytes: int = DEFAULT_MAX_BLOCK_BYTES,
+    tick: Callable[[int, int], None] | None = None,
+    row_stop: int | None = None,
+    rows: int | None = None,
+    bases: BasesBlocks | None = None,
+) -> tuple[FloatArray, NDArray[np.bool_] | None]:
     """Grid max of κ_ij over ω for all pairs, and the Park Lemma 3.3.1 mask.
 
     Returns (kmax, lemma): kmax symmetric, clipped to [0, 1], zero diagonal;
@@ -421,8 +456,7 @@ def _kappa_sup(symbols: Sequence[StateSpace], omega: FloatArray,
     else:
         kup = np.zeros((stop, n))
         lemma = np.zeros((stop, n), dtype=bool) if b_freq is not None else None
-        _mimo_sup(symbols, omega, b_freq, kup, lemma, max_block_bytes, step, stop, rows,
-                  blocks)
+        _mimo_sup(symbols, omega, b_freq, kup, lemma, max_block_bytes, step, stop, rows, blocks)
     _mirror_upper(kup if stop == n else kup[:, :stop], max_block_bytes)
     np.minimum(kup, 1.0, out=kup)
     np.fill_diagonal(kup, 0.0)
@@ -439,8 +473,9 @@ def _mirror_upper(X: NDArray[Any], max_block_bytes: int = DEFAULT_MAX_BLOCK_BYTE
         np.copyto(X[i0:i1], X[:, i0:i1].T, where=lower)
 
 
-def _b_freq(Ps: StateSpace, scaled: Sequence[StateSpace], omega: FloatArray,
-            stable: NDArray[np.bool_]) -> FloatArray:
+def _b_freq(
+    Ps: StateSpace, scaled: Sequence[StateSpace], omega: FloatArray, stable: NDArray[np.bool_]
+) -> FloatArray:
     """b(P̂, C_i)(ω) for all controllers, (n, F); −inf where (P̂, C_i) is unstable.
 
     An unstable loop never satisfies Lemma 3.3.1, so its row is −inf, which
@@ -486,9 +521,12 @@ def gap_table(
     common_dt(*ctrls, *([plant] if plant is not None else []))
     scaled = [scale_controller(c, W_i, W_o) for c in ctrls]
     symbols = [right_graph_symbol(c) for c in scaled]
-    om = np.asarray(omega if omega is not None else
-                    default_grid(scaled + ([plant] if plant is not None else []), n_omega),
-                    dtype=float)
+    om = np.asarray(
+        omega
+        if omega is not None
+        else default_grid(scaled + ([plant] if plant is not None else []), n_omega),
+        dtype=float,
+    )
 
     margins: list[MarginResult] | None = None
     b_model: FloatArray | None = None
@@ -565,15 +603,21 @@ class ControllerData:
     @property
     def nbytes(self) -> int:
         extra = 0 if self.b_freq is None else int(self.b_freq.nbytes)
-        sys_bytes = sum(int(getattr(g, a).nbytes) for g in (self.symbol, self.continuous)
-                        for a in "ABCD")
+        sys_bytes = sum(
+            int(getattr(g, a).nbytes) for g in (self.symbol, self.continuous) for a in "ABCD"
+        )
         return int(self.Q.nbytes + self.Qc.nbytes) + extra + sys_bytes + 512
 
 
-def controller_data(controllers: Sequence[StateSpace], omega: FloatArray, *,
-                    plant: StateSpace | None = None, W_i: FloatArray | None = None,
-                    W_o: FloatArray | None = None,
-                    max_block_bytes: int = DEFAULT_MAX_BLOCK_BYTES) -> list[ControllerData]:
+def controller_data(
+    controllers: Sequence[StateSpace],
+    omega: FloatArray,
+    *,
+    plant: StateSpace | None = None,
+    W_i: FloatArray | None = None,
+    W_o: FloatArray | None = None,
+    max_block_bytes: int = DEFAULT_MAX_BLOCK_BYTES,
+) -> list[ControllerData]:
     """Per-controller data of ``gap_table(controllers, plant=plant, W_i=W_i, W_o=W_o)``.
 
     The same functions on the same inputs as ``gap_table`` (stability as in ``b_margin``,
@@ -589,14 +633,22 @@ def controller_data(controllers: Sequence[StateSpace], omega: FloatArray, *,
     if plant is not None:
         Ps = scale_plant(plant, W_i, W_o)
         # as b_margin decides it: the eigenvalues of the scaled closed loop
-        st = np.array([stability(T.A, T.dt).stable for T in (closed_loop(Ps, c) for c in scaled)],
-                      dtype=bool)
+        st = np.array(
+            [stability(T.A, T.dt).stable for T in (closed_loop(Ps, c) for c in scaled)], dtype=bool
+        )
         bf = _b_freq(Ps, scaled, om, st)
         stable = [bool(x) for x in st]
-    return [ControllerData(g, as_continuous_symbol(g), np.ascontiguousarray(Q[k]),
-                           np.ascontiguousarray(Qc[k]), stable[k],
-                           None if bf is None else np.ascontiguousarray(bf[k]))
-            for k, g in enumerate(symbols)]
+    return [
+        ControllerData(
+            g,
+            as_continuous_symbol(g),
+            np.ascontiguousarray(Q[k]),
+            np.ascontiguousarray(Qc[k]),
+            stable[k],
+            None if bf is None else np.ascontiguousarray(bf[k]),
+        )
+        for k, g in enumerate(symbols)
+    ]
 
 
 @dataclass
@@ -617,9 +669,16 @@ class GapBlock:
         return (int(self.nugap.shape[0]), int(self.nugap.shape[1]))
 
 
-def gap_block(data: Sequence[ControllerData], omega: FloatArray, *, rows: int, n: int,
-              row_start: int = 0, wnc_chunk: int = DEFAULT_WNC_CHUNK,
-              max_block_bytes: int = DEFAULT_MAX_BLOCK_BYTES) -> GapBlock:
+def gap_block(
+    data: Sequence[ControllerData],
+    omega: FloatArray,
+    *,
+    rows: int,
+    n: int,
+    row_start: int = 0,
+    wnc_chunk: int = DEFAULT_WNC_CHUNK,
+    max_block_bytes: int = DEFAULT_MAX_BLOCK_BYTES,
+) -> GapBlock:
     """One chunk of an n-controller table: rows [row_start, row_start + rows) against the
     columns [row_start, n), from ``controller_data`` of controllers row_start … n − 1.
 
@@ -643,18 +702,37 @@ def gap_block(data: Sequence[ControllerData], omega: FloatArray, *, rows: int, n
     def bases() -> Iterator[tuple[int, int, ComplexArray, ComplexArray]]:
         for f0 in range(0, om.size, BASIS_BLOCK_FREQS):
             f1 = min(om.size, f0 + BASIS_BLOCK_FREQS)
-            yield (f0, f1, np.stack([d.Q[f0:f1] for d in data]),
-                   np.stack([d.Qc[f0:f1] for d in data]))
+            yield (
+                f0,
+                f1,
+                np.stack([d.Q[f0:f1] for d in data]),
+                np.stack([d.Qc[f0:f1] for d in data]),
+            )
 
-    kmax, lemma = _kappa_sup(symbols, om, b_freq, max_block_bytes=max_block_bytes,
-                             row_stop=rows, rows=kernel_rows(n, q, c, max_block_bytes),
-                             bases=bases())
+    kmax, lemma = _kappa_sup(
+        symbols,
+        om,
+        b_freq,
+        max_block_bytes=max_block_bytes,
+        row_stop=rows,
+        rows=kernel_rows(n, q, c, max_block_bytes),
+        bases=bases(),
+    )
     wnc = np.full((rows, m), WNC_INDETERMINATE, dtype=np.int8)
     src = np.zeros((rows, m), dtype=np.int8)
     np.fill_diagonal(wnc, WNC_HOLDS)
     np.fill_diagonal(src, WNC_SRC_COUNTED)
-    _settle_wnc(symbols, lemma, stable, wnc, src, wnc_chunk, max_block_bytes, row_stop=rows,
-                continuous=[d.continuous for d in data])
+    _settle_wnc(
+        symbols,
+        lemma,
+        stable,
+        wnc,
+        src,
+        wnc_chunk,
+        max_block_bytes,
+        row_stop=rows,
+        continuous=[d.continuous for d in data],
+    )
     _mirror_upper(wnc[:, :rows], max_block_bytes)
     _mirror_upper(src[:, :rows], max_block_bytes)
     values = kmax.copy()
@@ -675,8 +753,13 @@ def entry_weight(q: int, c: int) -> int:
     return max(1, (8 * q * r * c + 4 * r * c) // 50)
 
 
-def table_chunks(n: int, q: int, c: int, target_entries: int = DEFAULT_CHUNK_ENTRIES,
-                 max_block_bytes: int = DEFAULT_MAX_BLOCK_BYTES) -> list[tuple[int, int]]:
+def table_chunks(
+    n: int,
+    q: int,
+    c: int,
+    target_entries: int = DEFAULT_CHUNK_ENTRIES,
+    max_block_bytes: int = DEFAULT_MAX_BLOCK_BYTES,
+) -> list[tuple[int, int]]:
     """Row ranges [r0, r1) covering an n-controller table's upper triangle, each with at
     most about ``target_entries`` SISO-equivalent entries (``entry_weight``) and at least
     one row block.
@@ -709,11 +792,17 @@ def margin_blocks(n: int, per_job: int = MARGIN_JOB_CONTROLLERS) -> list[tuple[i
     return [(k, min(n, k + step)) for k in range(0, n, step)]
 
 
-def _settle_wnc(symbols: Sequence[StateSpace], lemma: NDArray[np.bool_] | None,
-                stable: NDArray[np.bool_] | None, wnc: NDArray[np.int8],
-                src: NDArray[np.int8], chunk: int,
-                max_block_bytes: int = DEFAULT_MAX_BLOCK_BYTES, row_stop: int | None = None,
-                continuous: Sequence[StateSpace] | None = None) -> None:
+def _settle_wnc(
+    symbols: Sequence[StateSpace],
+    lemma: NDArray[np.bool_] | None,
+    stable: NDArray[np.bool_] | None,
+    wnc: NDArray[np.int8],
+    src: NDArray[np.int8],
+    chunk: int,
+    max_block_bytes: int = DEFAULT_MAX_BLOCK_BYTES,
+    row_stop: int | None = None,
+    continuous: Sequence[StateSpace] | None = None,
+) -> None:
     """The WNC for every pair i < j: Park Lemma 3.3.1 where it applies, else counted.
 
     Lemma 3.3.1: (P̂,C_i) stable, κ_ij(ω) < b(P̂,C_i)(ω) ∀ω, (P̂,C_j) stable ⇒ WNC
@@ -742,10 +831,17 @@ def _settle_wnc(symbols: Sequence[StateSpace], lemma: NDArray[np.bool_] | None,
         _count_wnc(order, pos, stacks, I + i0, J, wnc, src, chunk, max_block_bytes)
 
 
-def _count_wnc(order: NDArray[np.intp], pos: NDArray[np.intp],
-               stacks: dict[int, list[FloatArray]], I: NDArray[np.intp], J: NDArray[np.intp],
-               wnc: NDArray[np.int8], src: NDArray[np.int8], chunk: int,
-               max_block_bytes: int = DEFAULT_MAX_BLOCK_BYTES) -> None:
+def _count_wnc(
+    order: NDArray[np.intp],
+    pos: NDArray[np.intp],
+    stacks: dict[int, list[FloatArray]],
+    I: NDArray[np.intp],
+    J: NDArray[np.intp],
+    wnc: NDArray[np.int8],
+    src: NDArray[np.int8],
+    chunk: int,
+    max_block_bytes: int = DEFAULT_MAX_BLOCK_BYTES,
+) -> None:
     """Explicit WNC by zero counting for pairs (I, J), batched by symbol orders.
 
     (order, pos, stacks) are ``_stack_by_order`` of the continuous-time symbols.
@@ -765,8 +861,9 @@ def _count_wnc(order: NDArray[np.intp], pos: NDArray[np.intp],
             per_pair = WNC_BYTES_PER_PAIR_SCALE * (int(k0) + int(k1) + m) ** 2
             step = max(1, min(chunk, max_block_bytes // per_pair))
             for s in range(0, Ig.size, step):
-                Ic, Jc = Ig[s:s + step], Jg[s:s + step]
-                st, _, _ = wnc_batch(*(X[pos[Ic]] for X in stacks[int(k0)]),
-                                     *(X[pos[Jc]] for X in stacks[int(k1)]))
+                Ic, Jc = Ig[s : s + step], Jg[s : s + step]
+                st, _, _ = wnc_batch(
+                    *(X[pos[Ic]] for X in stacks[int(k0)]), *(X[pos[Jc]] for X in stacks[int(k1)])
+                )
                 wnc[Ic, Jc] = st
                 src[Ic, Jc] = WNC_SRC_COUNTED

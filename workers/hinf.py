@@ -138,7 +138,8 @@ def hinf_norm(G: StateSpace, *, verify: bool = True) -> HinfNorm:
     for tol in AB13DD_TOLS:
         try:
             gpeak, fpeak = slycot.ab13dd(
-                dico, "I", "S", "D", n, m, p, G.A, np.eye(n), G.B, G.C, G.D, tol)
+                dico, "I", "S", "D", n, m, p, G.A, np.eye(n), G.B, G.C, G.D, tol
+            )
         except Exception as exc:  # slycot raises its own error hierarchy
             failures.append(f"AB13DD(tol={tol:g}) failed: {exc}")
             continue
@@ -163,15 +164,16 @@ def hinf_norm(G: StateSpace, *, verify: bool = True) -> HinfNorm:
             upper = max(g * (1.0 + max(r, 2.0 * tol)), floor)
             if not _hamiltonian_has_imaginary_eig(G, upper):
                 return HinfNorm(g, upper, omega_peak)
-        failures.append(f"AB13DD(tol={tol:g}) → {g:.12g}: no Hamiltonian certificate "
-                        f"up to {g * (1 + HAM_RTOLS[-1]):.12g}")
+        failures.append(
+            f"AB13DD(tol={tol:g}) → {g:.12g}: no Hamiltonian certificate "
+            f"up to {g * (1 + HAM_RTOLS[-1]):.12g}"
+        )
         if uncertified is None:
             uncertified = HinfNorm(g, np.inf, omega_peak, False, failures[-1])
     if uncertified is not None:
         return uncertified
     # one line: SLICOT's messages span several
-    raise NumericalError("H∞ norm could not be verified: "
-                         + " ".join("; ".join(failures).split()))
+    raise NumericalError("H∞ norm could not be verified: " + " ".join("; ".join(failures).split()))
 
 
 def _hankel_upper(G: StateSpace) -> float:
@@ -235,10 +237,12 @@ def _hamiltonian_has_imaginary_eig(G: StateSpace, gamma: float) -> bool:
     R = D.T @ D - gamma**2 * np.eye(D.shape[1])
     S = D @ D.T - gamma**2 * np.eye(D.shape[0])
     RiB = np.linalg.solve(R, B.T)
-    H = np.block([
-        [A - B @ np.linalg.solve(R, D.T @ C), -gamma * B @ RiB],
-        [gamma * C.T @ np.linalg.solve(S, C), -A.T + C.T @ D @ RiB],
-    ])
+    H = np.block(
+        [
+            [A - B @ np.linalg.solve(R, D.T @ C), -gamma * B @ RiB],
+            [gamma * C.T @ np.linalg.solve(S, C), -A.T + C.T @ D @ RiB],
+        ]
+    )
     ev = np.linalg.eigvals(H)
     # numerically on the axis: relative to |λ|, plus the eigenvalue error
     # scale eps·‖H‖ (‖H‖ grows like 1/(γ² − σ̄(D)²) near a peak at ω = ∞)
@@ -261,10 +265,12 @@ def _imaginary_crossings(G: StateSpace, gamma: float) -> tuple[bool, FloatArray]
     S = D @ D.T - gamma**2 * np.eye(D.shape[0])
     try:
         RiB = np.linalg.solve(R, B.T)
-        H = np.block([
-            [A - B @ np.linalg.solve(R, D.T @ C), -gamma * B @ RiB],
-            [gamma * C.T @ np.linalg.solve(S, C), -A.T + C.T @ D @ RiB],
-        ])
+        H = np.block(
+            [
+                [A - B @ np.linalg.solve(R, D.T @ C), -gamma * B @ RiB],
+                [gamma * C.T @ np.linalg.solve(S, C), -A.T + C.T @ D @ RiB],
+            ]
+        )
     except np.linalg.LinAlgError:
         return False, np.zeros(0)
     ev = np.linalg.eigvals(H)
@@ -273,8 +279,9 @@ def _imaginary_crossings(G: StateSpace, gamma: float) -> tuple[bool, FloatArray]
     return True, np.unique(np.abs(on_axis.imag))
 
 
-def band_sup(G: StateSpace, lo: float, hi: float, *, rtol: float = 1e-6,
-             max_iter: int = 60) -> float:
+def band_sup(
+    G: StateSpace, lo: float, hi: float, *, rtol: float = 1e-6, max_iter: int = 60
+) -> float:
     """Certified upper bound on sup σ̄(G(jω)) over ω ∈ [lo, hi] (rad/s; hi may be inf).
 
     A band-limited Bruinsma–Steinbuch iteration (AB13DD has no band

@@ -87,23 +87,36 @@ def _diag(d: list[float] | None) -> FloatArray | None:
 def _nugap_outcome(r: NugapResult) -> NugapOutcome:
     w = r.wnc
     return NugapOutcome(
-        nugap=r.nugap, nugap_upper=r.nugap_upper, kappa_max=r.kappa_max,
-        omega_peak=r.omega_peak, bound_kind=r.bound_kind,
-        wnc=WncOutcome(status=w.status, rhp_zeros=w.rhp_zeros, required=w.required,
-                       boundary_zeros=w.boundary_zeros, reason=w.reason))
+        nugap=r.nugap,
+        nugap_upper=r.nugap_upper,
+        kappa_max=r.kappa_max,
+        omega_peak=r.omega_peak,
+        bound_kind=r.bound_kind,
+        wnc=WncOutcome(
+            status=w.status,
+            rhp_zeros=w.rhp_zeros,
+            required=w.required,
+            boundary_zeros=w.boundary_zeros,
+            reason=w.reason,
+        ),
+    )
 
 
 def _margin(job: MarginJob) -> MarginOutcome:
-    r = b_margin(job.plant.to_state_space(), job.controller.to_state_space(),
-                 W_i=_diag(job.W_i), W_o=_diag(job.W_o))
-    return MarginOutcome(b=r.b, b_lower=r.b_lower, stable=r.stable, omega_peak=r.omega_peak,
-                         bound_kind=r.bound_kind)
+    r = b_margin(
+        job.plant.to_state_space(),
+        job.controller.to_state_space(),
+        W_i=_diag(job.W_i),
+        W_o=_diag(job.W_o),
+    )
+    return MarginOutcome(
+        b=r.b, b_lower=r.b_lower, stable=r.stable, omega_peak=r.omega_peak, bound_kind=r.bound_kind
+    )
 
 
 def _nugap(job: NugapJob) -> NugapOutcome:
     g0, g1 = (s.to_state_space() for s in job.systems)
-    return _nugap_outcome(nugap(g0, g1, W_i=_diag(job.W_i), W_o=_diag(job.W_o),
-                                role=job.role))
+    return _nugap_outcome(nugap(g0, g1, W_i=_diag(job.W_i), W_o=_diag(job.W_o), role=job.role))
 
 
 def _gap_chunk(job: GapChunkJob) -> GapChunkOutcome:
@@ -113,17 +126,27 @@ def _gap_chunk(job: GapChunkJob) -> GapChunkOutcome:
     if job.method == "exact":
         for i, j in job.pairs:
             r = nugap(ctrls[i], ctrls[j], W_i=W_i, W_o=W_o)
-            entries.append(GapEntry(i=i, j=j, nugap=r.nugap, nugap_upper=r.nugap_upper,
-                                    exact=True, wnc=r.wnc.status))
+            entries.append(
+                GapEntry(
+                    i=i, j=j, nugap=r.nugap, nugap_upper=r.nugap_upper, exact=True, wnc=r.wnc.status
+                )
+            )
     else:
         t = gap_table(ctrls, W_i=W_i, W_o=W_o, n_omega=job.n_omega)
         for i, j in job.pairs:
             wnc = _WNC_NAMES.get(int(t.wnc[i, j]), "indeterminate")
             exact = bool(t.exact[i, j])
             value = float(t.nugap[i, j])
-            entries.append(GapEntry(i=i, j=j, nugap=value,
-                                    nugap_upper=value if exact else None,
-                                    exact=exact, wnc=wnc))
+            entries.append(
+                GapEntry(
+                    i=i,
+                    j=j,
+                    nugap=value,
+                    nugap_upper=value if exact else None,
+                    exact=exact,
+                    wnc=wnc,
+                )
+            )
     return GapChunkOutcome(method=job.method, entries=entries)
 
 
@@ -162,12 +185,12 @@ def band_points(edges: FloatArray) -> FloatArray:
 def kappa_band_sups(Ci: StateSpace, Cj: StateSpace, edges: FloatArray) -> FloatArray:
     """Certified upper bounds of sup κ(C_i, C_j)(ω) over each band, κ = σ̄(Γ̃_j Γ_i)."""
     Psi = series(left_graph_symbol(Cj), right_graph_symbol(Ci))
-    return np.array([min(1.0, band_sup(Psi, lo, hi))
-                     for lo, hi in itertools.pairwise(edges)])
+    return np.array([min(1.0, band_sup(Psi, lo, hi)) for lo, hi in itertools.pairwise(edges)])
 
 
-def resolve_scaling(campaign: Campaign, plant: StateSpace, controllers: list[StateSpace]
-                    ) -> tuple[FloatArray | None, FloatArray | None, str]:
+def resolve_scaling(
+    campaign: Campaign, plant: StateSpace, controllers: list[StateSpace]
+) -> tuple[FloatArray | None, FloatArray | None, str]:
     """The constant scaling (W_i, W_o) the campaign asks for."""
     s = campaign.scaling
     if s == "none":
@@ -185,8 +208,7 @@ def resolve_scaling(campaign: Campaign, plant: StateSpace, controllers: list[Sta
         return r.W_i, r.W_o, f"diagonal (optimized for controller {ref}, b = {r.b:.4g})"
     W_i, W_o = np.diag(s.W_i), np.diag(s.W_o)
     if W_i.shape[0] != plant.n_inputs or W_o.shape[0] != plant.n_outputs:
-        raise ValueError(f"scaling: W_i needs {plant.n_inputs} and W_o {plant.n_outputs} "
-                         "entries")
+        raise ValueError(f"scaling: W_i needs {plant.n_inputs} and W_o {plant.n_outputs} entries")
     return W_i, W_o, "diagonal (given)"
 
 
@@ -198,16 +220,19 @@ def _undiag(W: FloatArray | None) -> list[float] | None:
     return None if W is None else [float(x) for x in np.diag(W)]
 
 
-def _scaled(system: dict[str, Any], W_i: list[float] | None,
-            W_o: list[float] | None) -> StateSpace:
+def _scaled(system: dict[str, Any], W_i: list[float] | None, W_o: list[float] | None) -> StateSpace:
     return scale_controller(parse_system(system, "controller"), _diag(W_i), _diag(W_o))
 
 
 def _margin_entry(m: MarginResult) -> ModelMarginEntry:
     return ModelMarginEntry(
-        b_lower=float(m.b_lower), stable=bool(m.stable),
-        omega_peak=None if m.omega_peak is None or not math.isfinite(m.omega_peak)
-        else float(m.omega_peak), bound_kind=m.bound_kind)
+        b_lower=float(m.b_lower),
+        stable=bool(m.stable),
+        omega_peak=None
+        if m.omega_peak is None or not math.isfinite(m.omega_peak)
+        else float(m.omega_peak),
+        bound_kind=m.bound_kind,
+    )
 
 
 def _precompute(job: PrecomputeJob) -> PrecomputeOutcome:
@@ -231,14 +256,21 @@ def _precompute(job: PrecomputeJob) -> PrecomputeOutcome:
         common_dt(*Cs, Ps)
         om = default_grid([*Cs, Ps], DEFAULT_N_OMEGA)  # the grid gap_table(Cs, plant=Ps) uses
         edges = band_partition(om, job.n_bands, P_hat.dt)
-        per_job = job.margin_block or (MARGIN_JOB_CONTROLLERS if entry_weight(q, c_in) == 1
-                                       else MARGIN_JOB_CONTROLLERS // 4)
+        per_job = job.margin_block or (
+            MARGIN_JOB_CONTROLLERS if entry_weight(q, c_in) == 1 else MARGIN_JOB_CONTROLLERS // 4
+        )
         return PrecomputeOutcome(
             band_edges=[_edge(float(x)) for x in edges],
             points=[float(x) for x in band_points(edges)],
-            W_i=_undiag(W_i), W_o=_undiag(W_o), scaling=how, n_omega=int(om.size),
-            n_controllers=n, chunks=chunks, margin_blocks=margin_blocks(n, per_job),
-            omega=[float(x) for x in om])
+            W_i=_undiag(W_i),
+            W_o=_undiag(W_o),
+            scaling=how,
+            n_omega=int(om.size),
+            n_controllers=n,
+            chunks=chunks,
+            margin_blocks=margin_blocks(n, per_job),
+            omega=[float(x) for x in om],
+        )
     table = gap_table(Cs, ids=ids, plant=Ps)
     assert table.b_model is not None and table.margins is not None
     edges = band_partition(table.omega, job.n_bands, P_hat.dt)
@@ -249,7 +281,11 @@ def _precompute(job: PrecomputeJob) -> PrecomputeOutcome:
         margins=[_margin_entry(m) for m in table.margins],
         band_edges=[_edge(float(x)) for x in edges],
         points=[float(x) for x in band_points(edges)],
-        W_i=_undiag(W_i), W_o=_undiag(W_o), scaling=how, n_omega=int(table.omega.size))
+        W_i=_undiag(W_i),
+        W_o=_undiag(W_o),
+        scaling=how,
+        n_omega=int(table.omega.size),
+    )
 
 
 def _margins(job: MarginsJob) -> MarginsOutcome:
@@ -257,8 +293,9 @@ def _margins(job: MarginsJob) -> MarginsOutcome:
     controllers, ``b_margin``)."""
     Ps = scale_plant(parse_system(job.plant, "plant"), _diag(job.W_i), _diag(job.W_o))
     res = [b_margin(Ps, _scaled(doc, job.W_i, job.W_o)) for doc in job.controllers]
-    return MarginsOutcome(start=job.start, b=[float(r.b) for r in res],
-                          margins=[_margin_entry(r) for r in res])
+    return MarginsOutcome(
+        start=job.start, b=[float(r.b) for r in res], margins=[_margin_entry(r) for r in res]
+    )
 
 
 class _DataCache:
@@ -340,9 +377,13 @@ def _table_chunk(job: TableChunkJob) -> TableChunkOutcome:
     blk = gap_block(full, om, rows=h, n=job.n, row_start=job.row_start)
     upper = np.arange(blk.shape[1])[None, :] > np.arange(h)[:, None]
     return TableChunkOutcome.pack(
-        row_start=job.row_start, col_start=job.row_start, values=blk.nugap, exact=blk.exact,
+        row_start=job.row_start,
+        col_start=job.row_start,
+        values=blk.nugap,
+        exact=blk.exact,
         lemma_pairs=int(np.count_nonzero(upper & (blk.wnc_source == WNC_SRC_LEMMA))),
-        counted_pairs=int(np.count_nonzero(upper & (blk.wnc_source == WNC_SRC_COUNTED))))
+        counted_pairs=int(np.count_nonzero(upper & (blk.wnc_source == WNC_SRC_COUNTED))),
+    )
 
 
 def run_campaign_job(payload: CampaignJob) -> CampaignOutcome:
@@ -351,8 +392,12 @@ def run_campaign_job(payload: CampaignJob) -> CampaignOutcome:
         a = _scaled(payload.a, payload.W_i, payload.W_o)
         b = _scaled(payload.b, payload.W_i, payload.W_o)
         r = nugap(a, b)
-        return ExactGapOutcome(nugap_upper=float(r.nugap_upper), wnc=bool(r.wnc.holds),
-                               nugap=float(r.nugap), bound=r.bound_kind)
+        return ExactGapOutcome(
+            nugap_upper=float(r.nugap_upper),
+            wnc=bool(r.wnc.holds),
+            nugap=float(r.nugap),
+            bound=r.bound_kind,
+        )
     if isinstance(payload, KappaBandsJob):
         a = _scaled(payload.a, payload.W_i, payload.W_o)
         b = _scaled(payload.b, payload.W_i, payload.W_o)
@@ -376,8 +421,10 @@ def run_campaign_job(payload: CampaignJob) -> CampaignOutcome:
 
 def run_job(payload: JobPayload) -> JobResult:
     """The result of one job.  Raises on numerical failure (the worker reports the error)."""
-    if isinstance(payload, PrecomputeJob | ExactGapJob | KappaBandsJob | EstimateJob
-                  | MarginsJob | TableChunkJob):
+    if isinstance(
+        payload,
+        PrecomputeJob | ExactGapJob | KappaBandsJob | EstimateJob | MarginsJob | TableChunkJob,
+    ):
         return run_campaign_job(payload)
     if isinstance(payload, MarginJob):
         return _margin(payload)

@@ -38,8 +38,7 @@ def fir(c: FloatArray, dt: float) -> StateSpace:
     c = np.atleast_1d(np.asarray(c, dtype=float))
     n = c.size - 1
     if n == 0:
-        return StateSpace(np.zeros((0, 0)), np.zeros((0, 1)), np.zeros((1, 0)),
-                          c.reshape(1, 1), dt)
+        return StateSpace(np.zeros((0, 0)), np.zeros((0, 1)), np.zeros((1, 0)), c.reshape(1, 1), dt)
     A = np.eye(n, k=-1)
     B = np.zeros((n, 1))
     B[0, 0] = 1.0
@@ -58,10 +57,10 @@ def hstack(systems: list[StateSpace]) -> StateSpace:
     D = np.zeros((p, m))
     i = j = 0
     for s in systems:
-        A[i:i + s.n_states, i:i + s.n_states] = s.A
-        B[i:i + s.n_states, j:j + s.n_inputs] = s.B
-        C[:, i:i + s.n_states] = s.C
-        D[:, j:j + s.n_inputs] = s.D
+        A[i : i + s.n_states, i : i + s.n_states] = s.A
+        B[i : i + s.n_states, j : j + s.n_inputs] = s.B
+        C[:, i : i + s.n_states] = s.C
+        D[:, j : j + s.n_inputs] = s.D
         i += s.n_states
         j += s.n_inputs
     return StateSpace(A, B, C, D, dt)
@@ -119,11 +118,15 @@ def certification_radius(
         raise ValueError("(P̂, C(θ₀)) is not stable: U₀ is not a unit")
     U0i = inverse(U0)
     K = dnum.shape[0]
-    sc = [fir(np.convolve(n0, _pad(dden[k], L)) - np.convolve(d0, _pad(dnum[k], L)), dt)
-          for k in range(K)]
+    sc = [
+        fir(np.convolve(n0, _pad(dden[k], L)) - np.convolve(d0, _pad(dnum[k], L)), dt)
+        for k in range(K)
+    ]
     H1 = series(U0i, series(U0i, hstack(sc)))
-    sp = [series(hstack([fir(_pad(dnum[k], L), dt), fir(_pad(dden[k], L), dt)]), Gam)
-          for k in range(K)]
+    sp = [
+        series(hstack([fir(_pad(dnum[k], L), dt), fir(_pad(dden[k], L), dt)]), Gam)
+        for k in range(K)
+    ]
     H2 = series(U0i, hstack(sp))
     n1, n2 = hinf_norm(H1), hinf_norm(H2)
     if not (n1.certified and n2.certified):
@@ -131,10 +134,16 @@ def certification_radius(
     return CellRadius(float(gamma / (n1.upper + gamma * n2.upper)), gamma, n1.upper, n2.upper)
 
 
-def park_siso_radius(plant: StateSpace, rho1: float, rho2: float, b: float,
-                     alpha: float) -> CellRadius:
+def park_siso_radius(
+    plant: StateSpace, rho1: float, rho2: float, b: float, alpha: float
+) -> CellRadius:
     """Park (2.17) C(z) = ρ₁z/(z + ρ₂) = ρ₁/(1 + ρ₂z⁻¹), θ = (ρ₁, ρ₂)."""
     return certification_radius(
-        plant, np.array([rho1]), np.array([1.0, rho2]),
+        plant,
+        np.array([rho1]),
+        np.array([1.0, rho2]),
         dnum=np.array([[1.0, 0.0], [0.0, 0.0]]),
-        dden=np.array([[0.0, 0.0], [0.0, 1.0]]), b=b, alpha=alpha)
+        dden=np.array([[0.0, 0.0], [0.0, 1.0]]),
+        b=b,
+        alpha=alpha,
+    )

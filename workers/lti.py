@@ -85,8 +85,10 @@ def common_dt(*systems: StateSpace) -> float | None:
     """The shared time base of ``systems``; mixing time bases is an error."""
     dts = {s.dt for s in systems}
     if len(dts) > 1:
-        shown = ", ".join("continuous" if d is None else f"dt={d:g}" for d in sorted(
-            dts, key=lambda d: -1.0 if d is None else d))
+        shown = ", ".join(
+            "continuous" if d is None else f"dt={d:g}"
+            for d in sorted(dts, key=lambda d: -1.0 if d is None else d)
+        )
         raise IncompatibleSystemsError(f"mixed time bases in one computation: {shown}")
     return dts.pop() if dts else None
 
@@ -101,7 +103,8 @@ def series(G2: StateSpace, G1: StateSpace) -> StateSpace:
     dt = common_dt(G1, G2)
     if G2.n_inputs != G1.n_outputs:
         raise IncompatibleSystemsError(
-            f"series: {G2.n_inputs} inputs cannot follow {G1.n_outputs} outputs")
+            f"series: {G2.n_inputs} inputs cannot follow {G1.n_outputs} outputs"
+        )
     n1, n2 = G1.n_states, G2.n_states
     A = np.block([[G1.A, np.zeros((n1, n2))], [G2.B @ G1.C, G2.A]])
     B = np.vstack([G1.B, G2.B @ G1.D])

@@ -45,7 +45,8 @@ def closed_loop(P: StateSpace, C: StateSpace) -> StateSpace:
     if C.n_inputs != p or C.n_outputs != m:
         raise IncompatibleSystemsError(
             f"controller is {C.n_outputs}x{C.n_inputs} but the plant is {p}x{m}: "
-            f"the controller must be {m}x{p}")
+            f"the controller must be {m}x{p}"
+        )
     E = np.eye(m) + C.D @ P.D
     if np.linalg.cond(E) > 1.0 / WELLPOSED_RTOL:
         raise IncompatibleSystemsError("feedback loop is not well posed: I + D_C D_P is singular")

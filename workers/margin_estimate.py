@@ -99,9 +99,16 @@ def _distortion_ratio(measured: FloatArray, design: ExcitationDesign) -> float |
 
 
 def estimate_margin(
-    injected: FloatArray, measured: FloatArray, design: ExcitationDesign, *, n_outputs: int,
-    priors: Priors | None, confidence: float = 0.95, actuator_limit: float | None = None,
-    kappa: bool = True, periodic: bool = True,
+    injected: FloatArray,
+    measured: FloatArray,
+    design: ExcitationDesign,
+    *,
+    n_outputs: int,
+    priors: Priors | None,
+    confidence: float = 0.95,
+    actuator_limit: float | None = None,
+    kappa: bool = True,
+    periodic: bool = True,
 ) -> MarginEstimate:
     """ETFE (Park (4.18)), bound (Park Thm 4.3.1 or statistical), κ margins, warnings.
 
@@ -119,21 +126,28 @@ def estimate_margin(
     if growth > GROWTH_RATIO:
         warnings.append(
             f"output growth: RMS of the last period is {growth:.3g}× the first; the loop may be "
-            "unstable and the margin bound (which assumes stability) is not valid")
+            "unstable and the margin bound (which assumes stability) is not valid"
+        )
     leak = _leakage(w, design)
     if leak > LEAKAGE_RTOL:
-        warnings.append(f"leakage: {100 * leak:.3g}% of the injected energy is outside the "
-                        "excited bins (record not an integer number of periods?)")
+        warnings.append(
+            f"leakage: {100 * leak:.3g}% of the injected energy is outside the "
+            "excited bins (record not an integer number of periods?)"
+        )
     dist = _distortion_ratio(z, design)
     if dist is not None and dist > 10.0:
-        warnings.append(f"nonlinearity: output power on periodic non-excited bins is {dist:.3g}× "
-                        "the noise floor (saturation or distortion)")
+        warnings.append(
+            f"nonlinearity: output power on periodic non-excited bins is {dist:.3g}× "
+            "the noise floor (saturation or distortion)"
+        )
     if actuator_limit is not None:
         u = z[:, :, n_outputs:]
         frac = float(np.mean(np.abs(u) >= 0.999 * actuator_limit))
         if frac > 0:
-            warnings.append(f"saturation: the plant input is at its limit ±{actuator_limit:g} in "
-                            f"{100 * frac:.3g}% of the samples; the loop was not linear")
+            warnings.append(
+                f"saturation: the plant input is at its limit ±{actuator_limit:g} in "
+                f"{100 * frac:.3g}% of the samples; the loop was not linear"
+            )
     e = estimate(w, z, design)
     qs = q_sigma_max(design)
     if priors is not None:
@@ -141,42 +155,61 @@ def estimate_margin(
         if amp > priors.u_max * (1 + 1e-9):
             raise EstimationError(
                 f"prior u_max = {priors.u_max:g} is below the recorded per-channel amplitude "
-                f"{amp:.6g}; the deterministic bound would not hold")
+                f"{amp:.6g}; the deterministic bound would not hold"
+            )
     stat: MarginBound | None = None
     if design.periods >= 2:
         # the secondary statistical bound keeps Park's cones only (speed): the primary
         # bound below is the one decisions use
-        stat = statistical_bound(e, confidence, priors=priors, q_sigma_max=qs,
-                                 periodic=priors is None)
+        stat = statistical_bound(
+            e, confidence, priors=priors, q_sigma_max=qs, periodic=priors is None
+        )
     if priors is not None:
         if priors.noise_bound is not None:
             bound = deterministic_bound(e, priors, qs, periodic=periodic)
         else:
-            V, src = noise_bound_from_data(z, e, design.null_bins, confidence,
-                                           design.n_experiments)
-            bound = deterministic_bound(e, priors, qs, noise_bound=V, noise_source=src,
-                                        kind="statistical", confidence=confidence,
-                                        periodic=periodic)
+            V, src = noise_bound_from_data(z, e, design.null_bins, confidence, design.n_experiments)
+            bound = deterministic_bound(
+                e,
+                priors,
+                qs,
+                noise_bound=V,
+                noise_source=src,
+                kind="statistical",
+                confidence=confidence,
+                periodic=periodic,
+            )
         if bound.interpolation_vacuous:
-            warnings.append("the guaranteed lower bound is limited by the impulse-response "
-                            "envelope (interpolation term too large): record longer periods "
-                            "or sharpen M̃, ρ̃")
+            warnings.append(
+                "the guaranteed lower bound is limited by the impulse-response "
+                "envelope (interpolation term too large): record longer periods "
+                "or sharpen M̃, ρ̃"
+            )
         if bound.b_upper < bound.b_lower:
-            warnings.append("the data contradict the priors (b_upper < b_lower): the lower bound "
-                            "is withdrawn (set to 0)")
+            warnings.append(
+                "the data contradict the priors (b_upper < b_lower): the lower bound "
+                "is withdrawn (set to 0)"
+            )
             bound = _withdraw(bound)
     elif stat is not None:
         bound = stat
     else:
-        raise EstimationError("no priors and a single period: no bound can be given "
-                              "(give priors or record at least 2 periods)")
+        raise EstimationError(
+            "no priors and a single period: no bound can be given "
+            "(give priors or record at least 2 periods)"
+        )
     kpk = int(np.argmax(bound.sigma_hat))
-    noise_part = bound.details.get("noise_bound", 0.0) / float(e.s_min_U[kpk]) \
-        if "noise_bound" in bound.details else float(bound.eps[kpk])
+    noise_part = (
+        bound.details.get("noise_bound", 0.0) / float(e.s_min_U[kpk])
+        if "noise_bound" in bound.details
+        else float(bound.eps[kpk])
+    )
     if noise_part > LOW_SNR * float(bound.sigma_hat[kpk]):
-        warnings.append(f"low SNR: the noise term at the peak is {noise_part:.3g}, "
-                        f"{100 * noise_part / float(bound.sigma_hat[kpk]):.3g}% of σ̄(T̂); "
-                        "raise the amplitude or record more periods")
+        warnings.append(
+            f"low SNR: the noise term at the peak is {noise_part:.3g}, "
+            f"{100 * noise_part / float(bound.sigma_hat[kpk]):.3g}% of σ̄(T̂); "
+            "raise the amplitude or record more periods"
+        )
     kap: KappaResult | None = None
     if kappa:
         kap = _kappa(e, n_outputs, bound, confidence)

@@ -87,11 +87,13 @@ def _check_pair(G0: StateSpace, G1: StateSpace) -> None:
     if (G0.n_outputs, G0.n_inputs) != (G1.n_outputs, G1.n_inputs):
         raise IncompatibleSystemsError(
             f"ν-gap needs systems of equal size, got {G0.n_outputs}x{G0.n_inputs} "
-            f"and {G1.n_outputs}x{G1.n_inputs}")
+            f"and {G1.n_outputs}x{G1.n_inputs}"
+        )
 
 
-def _scaled(G: StateSpace, W_i: FloatArray | None, W_o: FloatArray | None,
-            role: Role) -> StateSpace:
+def _scaled(
+    G: StateSpace, W_i: FloatArray | None, W_o: FloatArray | None, role: Role
+) -> StateSpace:
     if W_i is None and W_o is None:
         return G
     return scale_controller(G, W_i, W_o) if role == "controller" else scale_plant(G, W_i, W_o)
@@ -111,8 +113,14 @@ def _T(X: FloatArray) -> FloatArray:
 
 
 def wnc_batch(
-    A0: FloatArray, B0: FloatArray, C0: FloatArray, D0: FloatArray,
-    A1: FloatArray, B1: FloatArray, C1: FloatArray, D1: FloatArray,
+    A0: FloatArray,
+    B0: FloatArray,
+    C0: FloatArray,
+    D0: FloatArray,
+    A1: FloatArray,
+    B1: FloatArray,
+    C1: FloatArray,
+    D1: FloatArray,
 ) -> tuple[NDArray[np.int8], NDArray[np.int64], FloatArray]:
     """The WNC for a batch of pairs of continuous-time graph symbols.
 
@@ -146,8 +154,9 @@ def wnc_batch(
     band = WNC_BAND * (np.abs(z) + scale)
     n_boundary = np.sum(np.abs(z.real) <= band, axis=1)
     n_rhp = np.sum(z.real > band, axis=1)
-    st = np.where(n_boundary > 0, WNC_INDETERMINATE,
-                  np.where(n_rhp == k1, WNC_HOLDS, WNC_FAILS)).astype(np.int8)
+    st = np.where(
+        n_boundary > 0, WNC_INDETERMINATE, np.where(n_rhp == k1, WNC_HOLDS, WNC_FAILS)
+    ).astype(np.int8)
     status[ok] = st
     rhp[ok] = n_rhp
     return status, rhp, smin
@@ -161,29 +170,56 @@ def as_continuous_symbol(Gamma: StateSpace) -> StateSpace:
 def wnc_from_symbols(Gamma0: StateSpace, Gamma1: StateSpace) -> WncResult:
     """The WNC for two normalized right graph symbols (any time base)."""
     S0, S1 = as_continuous_symbol(Gamma0), as_continuous_symbol(Gamma1)
-    st, rhp_a, smin_a = wnc_batch(S0.A[None], S0.B[None], S0.C[None], S0.D[None],
-                                  S1.A[None], S1.B[None], S1.C[None], S1.D[None])
+    st, rhp_a, smin_a = wnc_batch(
+        S0.A[None],
+        S0.B[None],
+        S0.C[None],
+        S0.D[None],
+        S1.A[None],
+        S1.B[None],
+        S1.C[None],
+        S1.D[None],
+    )
     status, rhp, smin = int(st[0]), int(rhp_a[0]), float(smin_a[0])
     required = S1.n_states
     if status == WNC_HOLDS:
         return WncResult("holds", rhp, required, 0, smin, "winding number 0")
     if status == WNC_INDETERMINATE:
-        return WncResult("indeterminate", rhp, required, 1, smin,
-                         "a zero of det(I + G1* G0) lies within the boundary band")
+        return WncResult(
+            "indeterminate",
+            rhp,
+            required,
+            1,
+            smin,
+            "a zero of det(I + G1* G0) lies within the boundary band",
+        )
     if smin <= WNC_DINF_RTOL:
-        return WncResult("fails", -1, required, 0, smin,
-                         "det(I + G1* G0) vanishes at ω = ∞")
-    return WncResult("fails", rhp, required, 0, smin,
-                     f"winding number {rhp - required} ≠ 0 "
-                     f"({rhp} RHP zeros against {required} anti-stable poles)")
+        return WncResult("fails", -1, required, 0, smin, "det(I + G1* G0) vanishes at ω = ∞")
+    return WncResult(
+        "fails",
+        rhp,
+        required,
+        0,
+        smin,
+        f"winding number {rhp - required} ≠ 0 "
+        f"({rhp} RHP zeros against {required} anti-stable poles)",
+    )
 
 
-def wnc(G0: StateSpace, G1: StateSpace, *, W_i: FloatArray | None = None,
-        W_o: FloatArray | None = None, role: Role = "controller") -> WncResult:
+def wnc(
+    G0: StateSpace,
+    G1: StateSpace,
+    *,
+    W_i: FloatArray | None = None,
+    W_o: FloatArray | None = None,
+    role: Role = "controller",
+) -> WncResult:
     """Park Def. 2.2.1 for (scaled) G0, G1."""
     _check_pair(G0, G1)
-    return wnc_from_symbols(right_graph_symbol(_scaled(G0, W_i, W_o, role)),
-                            right_graph_symbol(_scaled(G1, W_i, W_o, role)))
+    return wnc_from_symbols(
+        right_graph_symbol(_scaled(G0, W_i, W_o, role)),
+        right_graph_symbol(_scaled(G1, W_i, W_o, role)),
+    )
 
 
 def nugap(
@@ -248,5 +284,6 @@ def kappa(
     """Pointwise chordal distance κ(G0, G1)(ω), Park (2.2) at each ω."""
     _check_pair(G0, G1)
     om = np.asarray(omega, dtype=float)
-    return kappa_from_bases(graph_basis(_scaled(G0, W_i, W_o, role), om),
-                            graph_basis(_scaled(G1, W_i, W_o, role), om))
+    return kappa_from_bases(
+        graph_basis(_scaled(G0, W_i, W_o, role), om), graph_basis(_scaled(G1, W_i, W_o, role), om)
+    )

@@ -134,10 +134,18 @@ class PeriodicEnvelope:
             self.f_exact[todo] = np.linalg.svd(mats, compute_uv=False)[:, 0]
 
     def _cells(self, lo: int, hi: int) -> FloatArray:
-        f = np.where(np.isnan(self.f_exact[lo:hi + 1]), self.f_fro[lo:hi + 1],
-                     self.f_exact[lo:hi + 1]) + self._slack()
-        return np.asarray(np.maximum(f[:-1], f[1:]) + self.curvature + self.lebesgue[lo:hi]
-                          + self.alias, dtype=float)
+        f = (
+            np.where(
+                np.isnan(self.f_exact[lo : hi + 1]),
+                self.f_fro[lo : hi + 1],
+                self.f_exact[lo : hi + 1],
+            )
+            + self._slack()
+        )
+        return np.asarray(
+            np.maximum(f[:-1], f[1:]) + self.curvature + self.lebesgue[lo:hi] + self.alias,
+            dtype=float,
+        )
 
     def sup_cells(self, lo: int, hi: int) -> float:
         """≥ sup of σ̄(T) over cells lo … hi − 1."""
@@ -146,7 +154,7 @@ class PeriodicEnvelope:
             return -math.inf
         while True:
             cu = self._cells(lo, hi)
-            known = ~np.isnan(self.f_exact[lo:hi]) & ~np.isnan(self.f_exact[lo + 1:hi + 1])
+            known = ~np.isnan(self.f_exact[lo:hi]) & ~np.isnan(self.f_exact[lo + 1 : hi + 1])
             j = int(np.argmax(cu))
             if known[j]:
                 return float(cu[j])
@@ -175,8 +183,9 @@ class PeriodicEnvelope:
     def max_lower(self) -> float:
         """≤ ‖T‖∞: the largest lower bound at the grid points where σ̄(P̂) is known exactly."""
         self.sup_cells(0, self.n_cells)  # makes the peak region exact
-        L = np.minimum(np.concatenate([[math.inf], self.lebesgue]),
-                       np.concatenate([self.lebesgue, [math.inf]]))
+        L = np.minimum(
+            np.concatenate([[math.inf], self.lebesgue]), np.concatenate([self.lebesgue, [math.inf]])
+        )
         low = self.f_exact - self._slack() - L - self.alias
         return float(np.nanmax(low))
 
@@ -188,8 +197,9 @@ class PeriodicEnvelope:
         f = float(np.linalg.svd(P, compute_uv=False)[0])
         x = theta - TWO_PI * np.arange(N) / N
         d = _dirichlet_abs(x, N) / N
-        L = min(float(np.sum(self.radius * d)),
-                float(np.sum(self.radius_rest * d)) + self.noise_uniform) * (1 + ROUNDING_RTOL * N)
+        L = min(
+            float(np.sum(self.radius * d)), float(np.sum(self.radius_rest * d)) + self.noise_uniform
+        ) * (1 + ROUNDING_RTOL * N)
         return f - L - self.alias - self._slack()
 
 
@@ -202,8 +212,10 @@ def _coefficients(G: ComplexArray) -> FloatArray:
 
 def _column_norms(X: ComplexArray) -> FloatArray:
     """‖X[:, j]‖₂ of every column (the Frobenius norm of each flattened matrix)."""
-    return np.asarray(np.sqrt(np.einsum("ij,ij->j", X.real, X.real)
-                              + np.einsum("ij,ij->j", X.imag, X.imag)), dtype=float)
+    return np.asarray(
+        np.sqrt(np.einsum("ij,ij->j", X.real, X.real) + np.einsum("ij,ij->j", X.imag, X.imag)),
+        dtype=float,
+    )
 
 
 def _dirichlet_abs(x: FloatArray, N: int) -> FloatArray:
@@ -211,8 +223,7 @@ def _dirichlet_abs(x: FloatArray, N: int) -> FloatArray:
     s = np.sin(np.asarray(x, dtype=float) / 2)
     with np.errstate(divide="ignore", invalid="ignore"):
         d = np.abs(np.sin(N * np.asarray(x, dtype=float) / 2) / s)
-    return np.asarray(np.where(np.abs(s) < 1e-300, float(N), np.minimum(d, float(N))),
-                      dtype=float)
+    return np.asarray(np.where(np.abs(s) < 1e-300, float(N), np.minimum(d, float(N))), dtype=float)
 
 
 def _circular_distance(a: FloatArray, b: float) -> FloatArray:
@@ -220,9 +231,17 @@ def _circular_distance(a: FloatArray, b: float) -> FloatArray:
     return np.asarray(np.minimum(d, TWO_PI - d), dtype=float)
 
 
-def fill_bins(bins: IntArray, T_hat: ComplexArray, eps: FloatArray, *, n_period: int,
-              M: float, rho: float, noise_eps: FloatArray | None = None,
-              noise_uniform: float = math.inf) -> FilledBins:
+def fill_bins(
+    bins: IntArray,
+    T_hat: ComplexArray,
+    eps: FloatArray,
+    *,
+    n_period: int,
+    M: float,
+    rho: float,
+    noise_eps: FloatArray | None = None,
+    noise_uniform: float = math.inf,
+) -> FilledBins:
     """The whole circle of bin values from the measured bins (module docstring, step 4).
 
     ``bins``: measured bins in 1 … N/2 (no DC, not beyond Nyquist); ``T_hat[k]`` the full
@@ -281,9 +300,18 @@ def fill_bins(bins: IntArray, T_hat: ComplexArray, eps: FloatArray, *, n_period:
     return FilledBins(G, r, method, noise_part, noise_uniform)
 
 
-def _tail_fill(G: ComplexArray, r: FloatArray, method: NDArray[np.int8], missing: IntArray,
-               measured: IntArray, N: int, M: float, rho: float,
-               noise_part: FloatArray | None, noise_uniform: float) -> None:
+def _tail_fill(
+    G: ComplexArray,
+    r: FloatArray,
+    method: NDArray[np.int8],
+    missing: IntArray,
+    measured: IntArray,
+    N: int,
+    M: float,
+    rho: float,
+    noise_part: FloatArray | None,
+    noise_uniform: float,
+) -> None:
     """Least-squares values of the missing bins from h̃(k) ≈ 0 on a tail (step 4), in place
     wherever its radius beats the one already there.
 
@@ -309,7 +337,7 @@ def _tail_fill(G: ComplexArray, r: FloatArray, method: NDArray[np.int8], missing
         A = np.exp(1j * np.outer(ks, theta_u)) / N  # (L, |U|)
         W = np.linalg.pinv(A)  # (|U|, L)
         # X̂ = −W ĉ_S  (per matrix element)
-        X = -(c[:, N - L:] @ W.T).T.reshape(missing.size, p, m)
+        X = -(c[:, N - L :] @ W.T).T.reshape(missing.size, p, m)
         # Σ_l r_l |(1/N) Σ_k W_uk e^{jθ_l k}|: an N-point inverse DFT of W placed on S
         Wfull = np.zeros((missing.size, N), dtype=np.complex128)
         Wfull[:, ks] = W
@@ -318,8 +346,10 @@ def _tail_fill(G: ComplexArray, r: FloatArray, method: NDArray[np.int8], missing
         rad = np.abs(g) @ r_meas + tail_term
         if noise_part is not None:
             g2 = np.sqrt(np.sum(np.abs(W) ** 2, axis=1) / N)
-            rad = np.minimum(rad, np.abs(g) @ np.maximum(r_meas - noise_part, 0.0)
-                             + noise_uniform * g2 + tail_term)
+            rad = np.minimum(
+                rad,
+                np.abs(g) @ np.maximum(r_meas - noise_part, 0.0) + noise_uniform * g2 + tail_term,
+            )
         rad = rad * (1 + ROUNDING_RTOL * N)
         better = rad < best_r
         best_r = np.where(better, rad, best_r)
@@ -331,8 +361,9 @@ def _tail_fill(G: ComplexArray, r: FloatArray, method: NDArray[np.int8], missing
     method[missing[improved]] = 3
 
 
-def periodic_envelope(filled: FilledBins, *, M: float, rho: float,
-                      oversample: int = DEFAULT_OVERSAMPLE) -> PeriodicEnvelope:
+def periodic_envelope(
+    filled: FilledBins, *, M: float, rho: float, oversample: int = DEFAULT_OVERSAMPLE
+) -> PeriodicEnvelope:
     """Cell-wise upper bounds on σ̄(T) over [0, π] (module docstring, steps 1–3).
 
     With an amplitude prior (``filled.noise_part``) each cell takes min(Lebesgue sum of
@@ -371,8 +402,10 @@ def periodic_envelope(filled: FilledBins, *, M: float, rho: float,
         tail = flat.copy()
         tail[:, :K0] = 0.0
         kt = ((N - K0) / 2) ** 2 * h * h / 8  # centred Bernstein for the sup of the tail
-        s_tail = min(s_tail, (float(np.max(_column_norms(np.fft.rfft(tail, n=NR, axis=1))))
-                              + slack) / (1 - kt))
+        s_tail = min(
+            s_tail,
+            (float(np.max(_column_norms(np.fft.rfft(tail, n=NR, axis=1)))) + slack) / (1 - kt),
+        )
     split = (float(head_c2[K0]) + (N - 1) ** 2 * s_tail) * h * h / 8
     curvature = min(split, centred)
     # Lebesgue term on cells (step 2): min over the cell of the distance to each bin
@@ -397,9 +430,19 @@ def periodic_envelope(filled: FilledBins, *, M: float, rho: float,
         Lc = np.minimum(Lc, lebesgue(r_rest) + noise_uniform)
     alias = 2 * M * rho**N / (1 - rho)
     n_grid = NR // 2 + 1
-    return PeriodicEnvelope(N, oversample, float(alias), float(curvature),
-                            np.asarray(Lc[: NR // 2], dtype=float), P, (p, m),
-                            np.asarray(f_fro, dtype=float), np.full(n_grid, np.nan),
-                            flat, np.asarray(r, dtype=float), np.asarray(r_rest, dtype=float),
-                            float(noise_uniform if noise_part is not None else math.inf),
-                            filled.method)
+    return PeriodicEnvelope(
+        N,
+        oversample,
+        float(alias),
+        float(curvature),
+        np.asarray(Lc[: NR // 2], dtype=float),
+        P,
+        (p, m),
+        np.asarray(f_fro, dtype=float),
+        np.full(n_grid, np.nan),
+        flat,
+        np.asarray(r, dtype=float),
+        np.asarray(r_rest, dtype=float),
+        float(noise_uniform if noise_part is not None else math.inf),
+        filled.method,
+    )

@@ -111,8 +111,9 @@ def _mirrored(theta: FloatArray, val: FloatArray) -> tuple[FloatArray, FloatArra
     return phi[order], v[order]
 
 
-def sup_upper_cones(theta: FloatArray, top: FloatArray, lam: float,
-                    intervals: list[tuple[float, float]]) -> float:
+def sup_upper_cones(
+    theta: FloatArray, top: FloatArray, lam: float, intervals: list[tuple[float, float]]
+) -> float:
     """sup over the intervals of g(θ) = min_l (top_l + Λ|θ − φ_l|), centres mirrored.
 
     Between two consecutive centres, the cones centred left of θ are rising
@@ -174,15 +175,33 @@ class FactNumbers:
     band_interpolation: tuple[str, ...] = ()
 
 
-def trivial_numbers(band_edges: FloatArray, points: FloatArray, kind: Kind = "deterministic",
-                    confidence: float | None = None) -> FactNumbers:
+def trivial_numbers(
+    band_edges: FloatArray,
+    points: FloatArray,
+    kind: Kind = "deterministic",
+    confidence: float | None = None,
+) -> FactNumbers:
     """Bounds that hold whatever the truth: b ∈ [0, 1], not known stable."""
-    return FactNumbers(0.0, 1.0, kind, False, confidence, np.zeros(len(band_edges) - 1),
-                       np.asarray(points, dtype=float), np.ones(len(points)))
+    return FactNumbers(
+        0.0,
+        1.0,
+        kind,
+        False,
+        confidence,
+        np.zeros(len(band_edges) - 1),
+        np.asarray(points, dtype=float),
+        np.ones(len(points)),
+    )
 
 
-def numbers_from_bound(b: MarginBound, pr: Priors, growth: bool, band_edges: FloatArray,
-                       points: FloatArray, kind: Kind = "deterministic") -> FactNumbers:
+def numbers_from_bound(
+    b: MarginBound,
+    pr: Priors,
+    growth: bool,
+    band_edges: FloatArray,
+    points: FloatArray,
+    kind: Kind = "deterministic",
+) -> FactNumbers:
     """b bounds, band-wise lower and pointwise upper bounds of a bound (module docstring).
 
     Each band takes the tighter of Park's Lipschitz cones and the periodic-interpolation
@@ -220,13 +239,22 @@ def numbers_from_bound(b: MarginBound, pr: Priors, growth: bool, band_edges: Flo
         if env is not None:
             L = max(L, env.lower_at(th))
         pu[k] = 1.0 if L <= 1.0 else 1.0 / L
-    return FactNumbers(b_lower, float(b.b_upper), kind, stable,
-                       b.confidence if kind == "statistical" else None, bands,
-                       np.asarray(points, dtype=float), pu, tuple(methods))
+    return FactNumbers(
+        b_lower,
+        float(b.b_upper),
+        kind,
+        stable,
+        b.confidence if kind == "statistical" else None,
+        bands,
+        np.asarray(points, dtype=float),
+        pu,
+        tuple(methods),
+    )
 
 
-def plant_frf(T: ComplexArray, omega: FloatArray, dt: float, points: FloatArray,
-              p: int) -> ComplexArray | None:
+def plant_frf(
+    T: ComplexArray, omega: FloatArray, dt: float, points: FloatArray, p: int
+) -> ComplexArray | None:
     """P̃ = T₁₂ T₂₂⁻¹ (T₁₂ = P S_i, T₂₂ = S_i) at the bin nearest each probe point; ranking only."""
     th = np.asarray(omega, dtype=float) * dt
     out = []
@@ -268,10 +296,19 @@ class RecordEstimate:
     estimate: MarginEstimate | None
 
 
-def estimate_record(injected: FloatArray, measured: FloatArray, design: ExcitationDesign, *,
-                    n_outputs: int, priors: Priors, band_edges: FloatArray,
-                    points: FloatArray, statistical: bool = False, confidence: float = 0.95,
-                    actuator_limit: float | None = None) -> RecordEstimate:
+def estimate_record(
+    injected: FloatArray,
+    measured: FloatArray,
+    design: ExcitationDesign,
+    *,
+    n_outputs: int,
+    priors: Priors,
+    band_edges: FloatArray,
+    points: FloatArray,
+    statistical: bool = False,
+    confidence: float = 0.95,
+    actuator_limit: float | None = None,
+) -> RecordEstimate:
     """ETFE, Park's bound and the fact numbers of one record (module docstring).
 
     ``statistical``: label the fact "statistical" at ``confidence`` (V̄ estimated from the
@@ -281,12 +318,18 @@ def estimate_record(injected: FloatArray, measured: FloatArray, design: Excitati
     conf = confidence if statistical else None
     trivial = trivial_numbers(band_edges, points, kind, conf)
     try:
-        est = estimate_margin(injected, measured, design, n_outputs=n_outputs, priors=priors,
-                              confidence=confidence, actuator_limit=actuator_limit,
-                              kappa=False)
+        est = estimate_margin(
+            injected,
+            measured,
+            design,
+            n_outputs=n_outputs,
+            priors=priors,
+            confidence=confidence,
+            actuator_limit=actuator_limit,
+            kappa=False,
+        )
     except EstimationError as exc:
-        return RecordEstimate(trivial, "estimation_failed", str(exc), (), False, None, None,
-                              None)
+        return RecordEstimate(trivial, "estimation_failed", str(exc), (), False, None, None, None)
     warnings = tuple(est.warnings)
     growth = any("output growth" in w for w in warnings)
     ratio = est.growth_ratio if math.isfinite(est.growth_ratio) else None
@@ -294,14 +337,23 @@ def estimate_record(injected: FloatArray, measured: FloatArray, design: Excitati
     status: Status = "ok"
     reason = None
     if b.b_lower == 0.0:
-        status, reason = "withdrawn", "the data contradict the priors (b_upper < b_lower): " \
-            "some prior is false, so no number of this test can be trusted"
+        status, reason = (
+            "withdrawn",
+            "the data contradict the priors (b_upper < b_lower): "
+            "some prior is false, so no number of this test can be trusted",
+        )
     elif any(w.startswith("saturation") for w in warnings):
-        status, reason = "saturated", "the plant input sat at the actuator limit: the loop " \
-            "was not linear, Park's bound does not apply"
+        status, reason = (
+            "saturated",
+            "the plant input sat at the actuator limit: the loop "
+            "was not linear, Park's bound does not apply",
+        )
     elif any(w.startswith("leakage") for w in warnings):
-        status, reason = "leakage", "the injected signal is not periodic on the design's " \
-            "bins: Park Thm 4.2.2 needs the standard test signal"
+        status, reason = (
+            "leakage",
+            "the injected signal is not periodic on the design's "
+            "bins: Park Thm 4.2.2 needs the standard test signal",
+        )
     if status != "ok":
         return RecordEstimate(trivial, status, reason, warnings, growth, ratio, None, est)
     numbers = numbers_from_bound(b, priors, growth, band_edges, points, kind)
@@ -322,19 +374,29 @@ def job_priors(job: EstimateJob) -> tuple[Priors | None, str | None]:
     pr = job.priors
     if pr.envelope == "explicit":
         assert pr.M is not None and pr.rho is not None
-        return Priors(M=pr.M, rho=pr.rho, u_bar=pr.u_bar, u_max=pr.u_max,
-                      noise_bound=pr.noise_bound, source="request",
-                      noise_amplitude=pr.noise_amplitude), None
+        return Priors(
+            M=pr.M,
+            rho=pr.rho,
+            u_bar=pr.u_bar,
+            u_max=pr.u_max,
+            noise_bound=pr.noise_bound,
+            source="request",
+            noise_amplitude=pr.noise_amplitude,
+        ), None
     if job.model is None or pr.safety is None:
         return None, "priors from the model: the job carries no model or safety factor"
     W_i, W_o = _diag(job.W_i), _diag(job.W_o)
     model = scale_plant(parse_system(job.model, "model"), W_i, W_o)
     ctrl = scale_controller(parse_system(job.controller, "controller"), W_i, W_o)
     try:
-        return priors_from_model(true_loop(model, ctrl, job.dt), safety=pr.safety,
-                                 u_max=pr.u_max, u_bar=pr.u_bar,
-                                 noise_bound=pr.noise_bound,
-                                 noise_amplitude=pr.noise_amplitude), None
+        return priors_from_model(
+            true_loop(model, ctrl, job.dt),
+            safety=pr.safety,
+            u_max=pr.u_max,
+            u_bar=pr.u_bar,
+            noise_bound=pr.noise_bound,
+            noise_amplitude=pr.noise_amplitude,
+        ), None
     except ValueError as exc:
         return None, f"no priors for this loop: {exc}"
 
@@ -352,30 +414,52 @@ def run_estimate_job(job: EstimateJob) -> EstimateOutcome:
     if priors is None:
         t = trivial_numbers(edges, points)
         return _outcome(t, "no_priors", why, (), None, None, None, None)
-    r = estimate_record(rec.injected, rec.measured, design, n_outputs=p, priors=priors,
-                        band_edges=edges, points=points,
-                        actuator_limit=rec.meta.actuator_limit)
-    return _outcome(r.numbers, r.status, r.reason, r.warnings, r.growth_ratio, r.frf,
-                    r.estimate, priors)
+    r = estimate_record(
+        rec.injected,
+        rec.measured,
+        design,
+        n_outputs=p,
+        priors=priors,
+        band_edges=edges,
+        points=points,
+        actuator_limit=rec.meta.actuator_limit,
+    )
+    return _outcome(
+        r.numbers, r.status, r.reason, r.warnings, r.growth_ratio, r.frf, r.estimate, priors
+    )
 
 
 def _finite(x: float) -> float | None:
     return float(x) if math.isfinite(x) else None
 
 
-def _outcome(n: FactNumbers, status: Status, reason: str | None, warnings: tuple[str, ...],
-             growth_ratio: float | None, frf: ComplexArray | None,
-             est: MarginEstimate | None, priors: Priors | None) -> EstimateOutcome:
+def _outcome(
+    n: FactNumbers,
+    status: Status,
+    reason: str | None,
+    warnings: tuple[str, ...],
+    growth_ratio: float | None,
+    frf: ComplexArray | None,
+    est: MarginEstimate | None,
+    priors: Priors | None,
+) -> EstimateOutcome:
     b = None if est is None else est.bound
     if frf is not None and not np.all(np.isfinite(frf)):
         frf = None  # a near-singular T₂₂: no plant response to rank with
     return EstimateOutcome(
-        b_lower=n.b_lower, b_upper=n.b_upper, bound_kind="deterministic", stable=n.stable,
-        band_lower=[float(x) for x in n.band_lower], points=[float(x) for x in n.points],
+        b_lower=n.b_lower,
+        b_upper=n.b_upper,
+        bound_kind="deterministic",
+        stable=n.stable,
+        band_lower=[float(x) for x in n.band_lower],
+        points=[float(x) for x in n.points],
         point_upper=[float(x) for x in n.point_upper],
         plant_frf_re=None if frf is None else frf.real.tolist(),
         plant_frf_im=None if frf is None else frf.imag.tolist(),
-        status=status, reason=reason, warnings=list(warnings), growth_ratio=growth_ratio,
+        status=status,
+        reason=reason,
+        warnings=list(warnings),
+        growth_ratio=growth_ratio,
         b_nominal=None if b is None else _finite(b.b_nominal),
         omega_peak=None if b is None else _finite(b.omega_peak),
         estimate_b_lower=None if b is None else _finite(b.b_lower),
@@ -383,18 +467,30 @@ def _outcome(n: FactNumbers, status: Status, reason: str | None, warnings: tuple
         n_bins=None if b is None else int(b.omega.size),
         interpolation=None if b is None or status != "ok" else b.interpolation,
         band_interpolation=list(n.band_interpolation),
-        priors_used=None if priors is None else {
-            "M": priors.M, "rho": priors.rho, "u_bar": priors.u_bar, "u_max": priors.u_max,
-            "noise_bound": priors.noise_bound, "noise_amplitude": priors.noise_amplitude,
-            "source": priors.source, "safety": priors.safety, "rho_model": priors.rho_model,
-            "lipschitz": priors.lipschitz, "hinf_cap": priors.hinf_cap})
+        priors_used=None
+        if priors is None
+        else {
+            "M": priors.M,
+            "rho": priors.rho,
+            "u_bar": priors.u_bar,
+            "u_max": priors.u_max,
+            "noise_bound": priors.noise_bound,
+            "noise_amplitude": priors.noise_amplitude,
+            "source": priors.source,
+            "safety": priors.safety,
+            "rho_model": priors.rho_model,
+            "lipschitz": priors.lipschitz,
+            "hinf_cap": priors.hinf_cap,
+        },
+    )
 
 
 # --------------------------------------------------------------------------- verification
 
 
-def verify_record_fact(stored: dict[str, object], job: EstimateJob,
-                       rtol: float = 1e-6, atol: float = 1e-12) -> list[str]:
+def verify_record_fact(
+    stored: dict[str, object], job: EstimateJob, rtol: float = 1e-6, atol: float = 1e-12
+) -> list[str]:
     """Re-run an estimate job and compare with a stored fact; the mismatches (empty: OK).
 
     ``stored`` has the fact's ``stable``, ``kind``, ``b_lower``, ``b_upper``, ``band_lower``,
@@ -440,8 +536,11 @@ def verify_record_fact(stored: dict[str, object], job: EstimateJob,
                     msgs.append(f"{tid}: prior {key} {px!r} vs {py!r} re-derived")
             elif (px is None) != (py is None):
                 msgs.append(f"{tid}: prior {key} {px!r} vs {py!r} re-derived")
-    if isinstance(src, dict) and "band_interpolation" in src and \
-            list(src["band_interpolation"]) != list(again.band_interpolation):
+    if (
+        isinstance(src, dict)
+        and "band_interpolation" in src
+        and list(src["band_interpolation"]) != list(again.band_interpolation)
+    ):
         msgs.append(f"{tid}: band_interpolation differs from the re-run's")
     for name in ("band_lower", "point_upper"):
         xs = stored.get(name)

@@ -71,8 +71,13 @@ class RigOutput:
     initial: str
 
 
-def _noise(rng: np.random.Generator, shape: tuple[int, int, int], level: FloatArray,
-           kind: str, color: float) -> FloatArray:
+def _noise(
+    rng: np.random.Generator,
+    shape: tuple[int, int, int],
+    level: FloatArray,
+    kind: str,
+    color: float,
+) -> FloatArray:
     """Measurement noise: 'gaussian' (std = level) or 'uniform' (|v| ≤ level), AR(1) colored.
 
     Coloring v[t] = c v[t−1] + (1 − |c|) e[t] keeps uniform noise within ±level.
@@ -109,10 +114,19 @@ def _simulate_linear(T: StateSpace, w: FloatArray, x0: FloatArray) -> FloatArray
 
 
 def simulate(
-    P: StateSpace, C: StateSpace, design: ExcitationDesign, *,
-    rng: np.random.Generator, noise: float | list[float] = 0.0, noise_kind: str = "gaussian",
-    noise_color: float = 0.0, initial: str = "rest", u_bar: float = 0.0, n_history: int = 200,
-    saturation: float | None = None, substeps: int = 8,
+    P: StateSpace,
+    C: StateSpace,
+    design: ExcitationDesign,
+    *,
+    rng: np.random.Generator,
+    noise: float | list[float] = 0.0,
+    noise_kind: str = "gaussian",
+    noise_color: float = 0.0,
+    initial: str = "rest",
+    u_bar: float = 0.0,
+    n_history: int = 200,
+    saturation: float | None = None,
+    substeps: int = 8,
 ) -> RigOutput:
     """Run the design on the loop (P, C); return injected and measured signals.
 
@@ -143,7 +157,7 @@ def simulate(
             z_list = []
             x = np.zeros((1, T.n_states))
             for i in range(n_exp):
-                wi = w_full[i:i + 1]
+                wi = w_full[i : i + 1]
                 zi = _simulate_linear(T, wi, x)
                 x = _final_state(T, wi, x)
                 z_list.append(zi)
@@ -156,8 +170,11 @@ def simulate(
         z, sat_frac = _simulate_saturated(P, C, w_full, dt, saturation, substeps)
     z = z[:, npre:, :]
     w = w_full[:, npre:, :]
-    v = _noise(rng, z.shape, level, noise_kind, noise_color) if np.any(level > 0) else \
-        np.zeros_like(z)
+    v = (
+        _noise(rng, z.shape, level, noise_kind, noise_color)
+        if np.any(level > 0)
+        else np.zeros_like(z)
+    )
     return RigOutput(w, z + v, v, dt, p, sat_frac, initial)
 
 
@@ -169,8 +186,9 @@ def _final_state(T: StateSpace, w: FloatArray, x0: FloatArray) -> FloatArray:
     return np.asarray(x, dtype=float)
 
 
-def _simulate_saturated(P: StateSpace, C: StateSpace, w: FloatArray, dt: float, limit: float,
-                        substeps: int) -> tuple[FloatArray, float]:
+def _simulate_saturated(
+    P: StateSpace, C: StateSpace, w: FloatArray, dt: float, limit: float, substeps: int
+) -> tuple[FloatArray, float]:
     """Nonlinear loop u = sat(−C y + d); continuous parts at a fine internal step."""
     p, m = P.n_outputs, P.n_inputs
     if P.dt is None:

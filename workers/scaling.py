@@ -103,8 +103,7 @@ def _blockdiag(A: ComplexArray, B: ComplexArray) -> ComplexArray:
     return out
 
 
-def weights_from_x_o_y_i(X_o: ComplexArray, Y_i: ComplexArray) -> tuple[ComplexArray,
-                                                                         ComplexArray]:
+def weights_from_x_o_y_i(X_o: ComplexArray, Y_i: ComplexArray) -> tuple[ComplexArray, ComplexArray]:
     """(W_i, W_o) = (Y_i^{-1/2}, X_o^{1/2}): X_o = W_o*W_o, Y_i = (W_iW_i*)⁻¹, Park Thm 3.2.1."""
     return (hermitian_power(Y_i, -0.5, what="Y_i"), hermitian_power(X_o, 0.5, what="X_o"))
 
@@ -148,7 +147,8 @@ def closed_loop_response(P: StateSpace, C: StateSpace, omega: FloatArray) -> Com
     if not np.isfinite(big) or big > ILL_CONDITIONED:
         raise ScalingError(
             f"closed-loop response is ill-conditioned (|T| up to {big:.3g}); "
-            "no scaling bound is reported")
+            "no scaling bound is reported"
+        )
     return T
 
 
@@ -164,8 +164,9 @@ def scale_response(T: ComplexArray, W_i: ComplexArray, W_o: ComplexArray) -> Com
     return S
 
 
-def scaled_b_from_response(T: ComplexArray, W_i: ComplexArray | None,
-                           W_o: ComplexArray | None, p: int) -> float:
+def scaled_b_from_response(
+    T: ComplexArray, W_i: ComplexArray | None, W_o: ComplexArray | None, p: int
+) -> float:
     """b(W_o P̂ W_i, W_i⁻¹ C W_o⁻¹)(ω) = 1/σ̄(D T D⁻¹) for one response matrix T."""
     m = T.shape[-1] - p
     S = scale_response(T, _as_c(W_i, m), _as_c(W_o, p))
@@ -173,15 +174,22 @@ def scaled_b_from_response(T: ComplexArray, W_i: ComplexArray | None,
     return min(1.0, 1.0 / smax) if smax > 0 else 1.0
 
 
-def scaled_b_point(P: StateSpace, C: StateSpace, omega: float, *,
-                   W_i: ComplexArray | None = None, W_o: ComplexArray | None = None) -> float:
+def scaled_b_point(
+    P: StateSpace,
+    C: StateSpace,
+    omega: float,
+    *,
+    W_i: ComplexArray | None = None,
+    W_o: ComplexArray | None = None,
+) -> float:
     """Pointwise scaled margin at ω by direct evaluation (complex W allowed)."""
     T = closed_loop_response(P, C, np.array([omega]))[0]
     return scaled_b_from_response(T, W_i, W_o, P.n_outputs)
 
 
-def scaled_graph_basis(G: StateSpace, omega: FloatArray, W_i: ComplexArray | None,
-                       W_o: ComplexArray | None) -> ComplexArray:
+def scaled_graph_basis(
+    G: StateSpace, omega: FloatArray, W_i: ComplexArray | None, W_o: ComplexArray | None
+) -> ComplexArray:
     """Orthonormal graph basis of the controller W_i⁻¹ G W_o⁻¹ at each ω.
 
     G maps p (plant outputs) to m (plant inputs); its normalized symbol
@@ -195,17 +203,30 @@ def scaled_graph_basis(G: StateSpace, omega: FloatArray, W_i: ComplexArray | Non
     return np.asarray(Q, dtype=complex)
 
 
-def scaled_kappa_point(C0: StateSpace, C1: StateSpace, omega: float, *,
-                       W_i: ComplexArray | None = None,
-                       W_o: ComplexArray | None = None) -> float:
+def scaled_kappa_point(
+    C0: StateSpace,
+    C1: StateSpace,
+    omega: float,
+    *,
+    W_i: ComplexArray | None = None,
+    W_o: ComplexArray | None = None,
+) -> float:
     """κ(W_i⁻¹C0W_o⁻¹, W_i⁻¹C1W_o⁻¹)(ω), Park (3.14) at one ω, by direct evaluation."""
     w = np.array([float(omega)])
-    return float(kappa_from_bases(scaled_graph_basis(C0, w, W_i, W_o),
-                                  scaled_graph_basis(C1, w, W_i, W_o))[0])
+    return float(
+        kappa_from_bases(scaled_graph_basis(C0, w, W_i, W_o), scaled_graph_basis(C1, w, W_i, W_o))[
+            0
+        ]
+    )
 
 
-def scaled_wnc(C0: StateSpace, C1: StateSpace, *, W_i: ComplexArray | None = None,
-               W_o: ComplexArray | None = None) -> WncResult:
+def scaled_wnc(
+    C0: StateSpace,
+    C1: StateSpace,
+    *,
+    W_i: ComplexArray | None = None,
+    W_o: ComplexArray | None = None,
+) -> WncResult:
     """The WNC (Park (2.1)) for constant, possibly complex, scalings of two controllers.
 
     The scaled controllers W_i⁻¹C_kW_o⁻¹ have the (non-normalized) right
@@ -240,13 +261,24 @@ def scaled_wnc(C0: StateSpace, C1: StateSpace, *, W_i: ComplexArray | None = Non
     n_boundary = int(np.sum(np.abs(z.real) <= band))
     n_rhp = int(np.sum(z.real > band))
     if n_boundary:
-        return WncResult("indeterminate", n_rhp, k1, n_boundary, smin,
-                         "a zero of det(I + G1* G0) lies within the boundary band")
+        return WncResult(
+            "indeterminate",
+            n_rhp,
+            k1,
+            n_boundary,
+            smin,
+            "a zero of det(I + G1* G0) lies within the boundary band",
+        )
     if n_rhp == k1:
         return WncResult("holds", n_rhp, k1, 0, smin, "winding number 0")
-    return WncResult("fails", n_rhp, k1, 0, smin,
-                     f"winding number {n_rhp - k1} ≠ 0 "
-                     f"({n_rhp} RHP zeros against {k1} anti-stable poles)")
+    return WncResult(
+        "fails",
+        n_rhp,
+        k1,
+        0,
+        smin,
+        f"winding number {n_rhp - k1} ≠ 0 ({n_rhp} RHP zeros against {k1} anti-stable poles)",
+    )
 
 
 # ---------------------------------------------------------------------------
@@ -281,8 +313,14 @@ class BScalingSDP:
     cvxpy hands Clarabel the real form of these complex LMIs.
     """
 
-    def __init__(self, Ts: ComplexArray, p: int, *, structure: Structure = "full",
-                 solver: str = DEFAULT_SOLVER) -> None:
+    def __init__(
+        self,
+        Ts: ComplexArray,
+        p: int,
+        *,
+        structure: Structure = "full",
+        solver: str = DEFAULT_SOLVER,
+    ) -> None:
         Ts = np.asarray(Ts, dtype=complex)
         if Ts.ndim == 2:
             Ts = Ts[None]
@@ -304,8 +342,10 @@ class BScalingSDP:
             cons.append(cp.sum(self.d) == float(n))
             for T in Ts:
                 # T*MT = Σ_k d_k t_kᴴ t_k with t_k the rows of T
-                TMT = sum((self.d[k] * np.outer(T[k].conj(), T[k]) for k in range(n)),
-                          start=cp.Constant(np.zeros((n, n), dtype=complex)))
+                TMT = sum(
+                    (self.d[k] * np.outer(T[k].conj(), T[k]) for k in range(n)),
+                    start=cp.Constant(np.zeros((n, n), dtype=complex)),
+                )
                 cons.append(self.g2 * M - TMT >> self.t * np.eye(n))
         else:
             self.X = cp.Variable((p, p), hermitian=True)
@@ -324,8 +364,9 @@ class BScalingSDP:
             return np.diag(np.asarray(self.d.value, dtype=float)).astype(complex)
         if self.X.value is None or self.Y.value is None:
             return None
-        return _blockdiag(np.asarray(self.X.value, dtype=complex),
-                          np.asarray(self.Y.value, dtype=complex))
+        return _blockdiag(
+            np.asarray(self.X.value, dtype=complex), np.asarray(self.Y.value, dtype=complex)
+        )
 
     def solve(self, gamma: float) -> tuple[str, float | None, ComplexArray | None]:
         """(status, t, M) at γ; status is the solver's, or 'solver_error: ...'."""
@@ -367,8 +408,15 @@ def gamma_of_M(Ts: ComplexArray, M: ComplexArray) -> float:
     return float(np.max(np.linalg.norm(S, ord=2, axis=(1, 2))))
 
 
-def _bisect(sdp: BScalingSDP, *, gamma_lo: float, gamma_hi: float, M_hi: ComplexArray,
-            rtol: float = BISECTION_RTOL, max_iter: int = 80) -> _Gevp:
+def _bisect(
+    sdp: BScalingSDP,
+    *,
+    gamma_lo: float,
+    gamma_hi: float,
+    M_hi: ComplexArray,
+    rtol: float = BISECTION_RTOL,
+    max_iter: int = 80,
+) -> _Gevp:
     """Bisection on γ in log scale; every accepted step is verified directly.
 
     gamma_hi must be a verified value for M_hi.  A step at γ counts as
@@ -439,9 +487,17 @@ def osborne_balance(Ts: ComplexArray, *, iters: int = 30, max_cond: float = 1e8)
     return d
 
 
-def _solve_gevp(Ts: ComplexArray, p: int, *, structure: Structure, solver: str,
-                rtol: float = BISECTION_RTOL, hint: float | None = None,
-                max_rounds: int = 6, balance: bool = True) -> tuple[ComplexArray, _Gevp]:
+def _solve_gevp(
+    Ts: ComplexArray,
+    p: int,
+    *,
+    structure: Structure,
+    solver: str,
+    rtol: float = BISECTION_RTOL,
+    hint: float | None = None,
+    max_rounds: int = 6,
+    balance: bool = True,
+) -> tuple[ComplexArray, _Gevp]:
     """min over block-diagonal M of max_k σ̄(M^{1/2}T_kM^{-1/2}), Park (3.3), by bisection.
 
     The responses are first Osborne-balanced (a diagonal, hence admissible,
@@ -461,7 +517,8 @@ def _solve_gevp(Ts: ComplexArray, p: int, *, structure: Structure, solver: str,
         dbal = osborne_balance(Ts)
         Tb = dbal[None, :, None] * Ts / dbal[None, None, :]
         if np.max(np.linalg.norm(Tb, ord=2, axis=(1, 2))) < np.max(
-                np.linalg.norm(Ts, ord=2, axis=(1, 2))):
+            np.linalg.norm(Ts, ord=2, axis=(1, 2))
+        ):
             D_tot = np.diag(dbal).astype(complex)
     Tc = D_tot[None] @ Ts @ np.linalg.inv(D_tot)[None]
     total_it, total_time, status = 0, 0.0, "optimal"
@@ -496,10 +553,16 @@ def _solve_gevp(Ts: ComplexArray, p: int, *, structure: Structure, solver: str,
         cond = float(np.linalg.cond(M))
         H = hermitian_power(M, 0.5)
         D_tot = H @ D_tot
-        res = _Gevp(D_tot.conj().T @ D_tot, r.gamma_claimed, r.gamma_eval, r.gamma_lower,
-                    total_it, status, total_time)
-        if (cond < 0.1 * MAX_COND or r.iterations == 0
-                or np.linalg.cond(res.M) > MAX_TOTAL_COND):
+        res = _Gevp(
+            D_tot.conj().T @ D_tot,
+            r.gamma_claimed,
+            r.gamma_eval,
+            r.gamma_lower,
+            total_it,
+            status,
+            total_time,
+        )
+        if cond < 0.1 * MAX_COND or r.iterations == 0 or np.linalg.cond(res.M) > MAX_TOTAL_COND:
             break
         # badly conditioned optimum: re-centre and solve again around it
         Tc = H[None] @ Tc @ np.linalg.inv(H)[None]
@@ -538,10 +601,16 @@ class BScalingResult:
     flags: tuple[str, ...] = field(default_factory=tuple)
 
 
-def b_scaling_at_response(T: ComplexArray, p: int, *, form: Form = "3.3",
-                          structure: Structure = "full", solver: str = DEFAULT_SOLVER,
-                          omega: float | None = None,
-                          hint: float | None = None) -> BScalingResult:
+def b_scaling_at_response(
+    T: ComplexArray,
+    p: int,
+    *,
+    form: Form = "3.3",
+    structure: Structure = "full",
+    solver: str = DEFAULT_SOLVER,
+    omega: float | None = None,
+    hint: float | None = None,
+) -> BScalingResult:
     """Optimal scaling of one response matrix T = T(P̂, C)(jω), Park (3.3) or (3.5).
 
     (3.5) is (3.3) applied to T*: its variable is diag(Y_o, X_i) and
@@ -554,8 +623,7 @@ def b_scaling_at_response(T: ComplexArray, p: int, *, form: Form = "3.3",
         M, g = _solve_gevp(T[None], p, structure=structure, solver=solver, hint=hint)
         W_i, W_o = weights_from_x_o_y_i(M[:p, :p], M[p:, p:])
     elif form == "3.5":
-        M, g = _solve_gevp(T.conj().T[None], p, structure=structure, solver=solver,
-                           hint=hint)
+        M, g = _solve_gevp(T.conj().T[None], p, structure=structure, solver=solver, hint=hint)
         W_o = hermitian_power(M[:p, :p], -0.5, what="Y_o")
         W_i = hermitian_power(M[p:, p:], 0.5, what="X_i")
     else:
@@ -568,17 +636,39 @@ def b_scaling_at_response(T: ComplexArray, p: int, *, form: Form = "3.3",
     b = scaled_b_from_response(T, W_i, W_o, p)
     claimed = min(1.0, 1.0 / g.gamma_claimed)
     consistent = b >= claimed * (1.0 - VERIFY_RTOL)
-    flags: tuple[str, ...] = () if consistent else (
-        f"claimed bound {claimed:.9g} not confirmed by evaluation ({b:.9g})",)
-    return BScalingResult("frequency", omega, W_i, W_o, claimed, b,
-                          min(1.0, 1.0 / float(np.linalg.norm(T, 2))), solver, g.status,
-                          f"Park ({form})", structure, consistent, g.iterations, g.solve_time,
-                          flags)
+    flags: tuple[str, ...] = (
+        ()
+        if consistent
+        else (f"claimed bound {claimed:.9g} not confirmed by evaluation ({b:.9g})",)
+    )
+    return BScalingResult(
+        "frequency",
+        omega,
+        W_i,
+        W_o,
+        claimed,
+        b,
+        min(1.0, 1.0 / float(np.linalg.norm(T, 2))),
+        solver,
+        g.status,
+        f"Park ({form})",
+        structure,
+        consistent,
+        g.iterations,
+        g.solve_time,
+        flags,
+    )
 
 
-def b_scaling_freq(P: StateSpace, C: StateSpace, omega: float, *, form: Form = "3.3",
-                   structure: Structure = "full",
-                   solver: str = DEFAULT_SOLVER) -> BScalingResult:
+def b_scaling_freq(
+    P: StateSpace,
+    C: StateSpace,
+    omega: float,
+    *,
+    form: Form = "3.3",
+    structure: Structure = "full",
+    solver: str = DEFAULT_SOLVER,
+) -> BScalingResult:
     """Frequency-wise scaling of b(P̂, C) at ω, Park Thm 3.2.1 ((3.3) or (3.5)).
 
     W_i, W_o are Hermitian positive definite (``structure="full"``) or positive
@@ -586,13 +676,20 @@ def b_scaling_freq(P: StateSpace, C: StateSpace, omega: float, *, form: Form = "
     directly, and is a lower bound ≥ the claimed γ₁⁻¹ (up to VERIFY_RTOL).
     """
     T = closed_loop_response(P, C, np.array([float(omega)]))[0]
-    return b_scaling_at_response(T, P.n_outputs, form=form, structure=structure,
-                                 solver=solver, omega=float(omega))
+    return b_scaling_at_response(
+        T, P.n_outputs, form=form, structure=structure, solver=solver, omega=float(omega)
+    )
 
 
-def b_scaling_freq_grid(P: StateSpace, C: StateSpace, omega: FloatArray, *,
-                        structure: Structure = "diagonal", solver: str = DEFAULT_SOLVER,
-                        warm: bool = True) -> list[BScalingResult]:
+def b_scaling_freq_grid(
+    P: StateSpace,
+    C: StateSpace,
+    omega: FloatArray,
+    *,
+    structure: Structure = "diagonal",
+    solver: str = DEFAULT_SOLVER,
+    warm: bool = True,
+) -> list[BScalingResult]:
     """Frequency-wise optimal scaling at every ω of a grid.
 
     ``warm``: each bisection starts from the previous frequency's optimum
@@ -608,8 +705,9 @@ def b_scaling_freq_grid(P: StateSpace, C: StateSpace, omega: FloatArray, *,
     prev: BScalingResult | None = None
     for w, T in zip(om, Ts, strict=True):
         hint = 1.0 / prev.b if (warm and prev is not None) else None
-        r = b_scaling_at_response(T, p, structure=structure, solver=solver, omega=float(w),
-                                  hint=hint)
+        r = b_scaling_at_response(
+            T, p, structure=structure, solver=solver, omega=float(w), hint=hint
+        )
         out.append(r)
         prev = r
     return out
@@ -655,9 +753,17 @@ def _normalize_diag(d_o: FloatArray, d_i: FloatArray) -> tuple[FloatArray, Float
     return d_o / c, d_i * c
 
 
-def b_scaling_diagonal(P: StateSpace, C: StateSpace, *, omega: FloatArray | None = None,
-                       n_grid: int = 400, n_active: int = 12, solver: str = DEFAULT_SOLVER,
-                       max_rounds: int = 12, rtol: float = VERIFY_RTOL) -> ConstantScalingResult:
+def b_scaling_diagonal(
+    P: StateSpace,
+    C: StateSpace,
+    *,
+    omega: FloatArray | None = None,
+    n_grid: int = 400,
+    n_active: int = 12,
+    solver: str = DEFAULT_SOLVER,
+    max_rounds: int = 12,
+    rtol: float = VERIFY_RTOL,
+) -> ConstantScalingResult:
     """Constant positive diagonal W_o, W_i maximizing b(W_oP̂W_i, W_i⁻¹CW_o⁻¹), Park §3.2.2.
 
     (3.3) with M = diag(d) is imposed at a set of grid frequencies (one M for
@@ -685,17 +791,20 @@ def b_scaling_diagonal(P: StateSpace, C: StateSpace, *, omega: FloatArray | None
     for rounds in range(1, max_rounds + 1):  # noqa: B007
         # scaled σ̄ on the dense grid with the current d: add its largest local maxima
         Dh = np.sqrt(d)
-        sig = np.linalg.norm(Dh[None, :, None] * T_dense / Dh[None, None, :], ord=2,
-                             axis=(1, 2))
-        peaks = [k for k in range(len(sig)) if (k == 0 or sig[k] >= sig[k - 1])
-                 and (k == len(sig) - 1 or sig[k] >= sig[k + 1])]
+        sig = np.linalg.norm(Dh[None, :, None] * T_dense / Dh[None, None, :], ord=2, axis=(1, 2))
+        peaks = [
+            k
+            for k in range(len(sig))
+            if (k == 0 or sig[k] >= sig[k - 1]) and (k == len(sig) - 1 or sig[k] >= sig[k + 1])
+        ]
         peaks.sort(key=lambda k: -sig[k])
         active.update(k for k in peaks[:n_active] if sig[k] >= 0.5 * sig[peaks[0]])
         om = np.unique(np.concatenate([dense[sorted(active)], np.asarray(extra)]))
         Ts = closed_loop_response(P, C, om)
         Tc = Dh[None, :, None] * Ts / Dh[None, None, :]
-        Mr, g = _solve_gevp(Tc, p, structure="diagonal", solver=solver, rtol=0.1 * rtol,
-                            balance=False)
+        Mr, g = _solve_gevp(
+            Tc, p, structure="diagonal", solver=solver, rtol=0.1 * rtol, balance=False
+        )
         status = g.status
         d = d * np.real(np.diag(Mr))
         d = d / float(np.exp(np.mean(np.log(d))))
@@ -719,18 +828,43 @@ def b_scaling_diagonal(P: StateSpace, C: StateSpace, *, omega: FloatArray | None
     assert best is not None
     b_exact, dd, r, claimed_best = best
     consistent = b_exact >= claimed_best * (1.0 - rtol)
-    flags: tuple[str, ...] = () if consistent else (
-        f"grid claim {claimed_best:.9g} above the exact scaled margin {b_exact:.9g}",)
+    flags: tuple[str, ...] = (
+        ()
+        if consistent
+        else (f"grid claim {claimed_best:.9g} above the exact scaled margin {b_exact:.9g}",)
+    )
     return ConstantScalingResult(
-        "diagonal", None, np.diag(dd[p:]), np.diag(dd[:p]), claimed_best, b_exact,
-        r.b_lower, base.b, solver, status, "grid", "diagonal", consistent, r.omega_peak,
-        len(active) + len(extra), rounds, time.perf_counter() - t0, flags)
+        "diagonal",
+        None,
+        np.diag(dd[p:]),
+        np.diag(dd[:p]),
+        claimed_best,
+        b_exact,
+        r.b_lower,
+        base.b,
+        solver,
+        status,
+        "grid",
+        "diagonal",
+        consistent,
+        r.omega_peak,
+        len(active) + len(extra),
+        rounds,
+        time.perf_counter() - t0,
+        flags,
+    )
 
 
-def b_scaling_kyp(P: StateSpace, C: StateSpace, *, structure: Structure = "full",
-                  solver: str = DEFAULT_SOLVER, rtol: float = 1e-7,
-                  W_i0: FloatArray | None = None,
-                  W_o0: FloatArray | None = None) -> ConstantScalingResult:
+def b_scaling_kyp(
+    P: StateSpace,
+    C: StateSpace,
+    *,
+    structure: Structure = "full",
+    solver: str = DEFAULT_SOLVER,
+    rtol: float = 1e-7,
+    W_i0: FloatArray | None = None,
+    W_o0: FloatArray | None = None,
+) -> ConstantScalingResult:
     """Constant scaling over all ω by the KYP form, Park Cor. 3.2.1 (3.6)/(3.7).
 
     With (A, B, C, D) a realization of T(P̂, C) and M = diag(X_o, Y_i) real,
@@ -775,8 +909,12 @@ def b_scaling_kyp(P: StateSpace, C: StateSpace, *, structure: Structure = "full"
         Yi = cp.Variable((m, m), symmetric=True)
         M = cp.bmat([[Xo, np.zeros((p, m))], [np.zeros((m, p)), Yi]])
     t = cp.Variable()
-    L = cp.bmat([[A.T @ Qv + Qv @ A + Cc.T @ M @ Cc, Qv @ B + Cc.T @ M @ D],
-                 [B.T @ Qv + D.T @ M @ Cc, D.T @ M @ D - g2 * M]])
+    L = cp.bmat(
+        [
+            [A.T @ Qv + Qv @ A + Cc.T @ M @ Cc, Qv @ B + Cc.T @ M @ D],
+            [B.T @ Qv + D.T @ M @ Cc, D.T @ M @ D - g2 * M],
+        ]
+    )
     L = 0.5 * (L + L.T)
     prob = cp.Problem(cp.Maximize(t), [L << -t * np.eye(k + n), cp.trace(M) == float(n)])
 
@@ -832,8 +970,11 @@ def b_scaling_kyp(P: StateSpace, C: StateSpace, *, structure: Structure = "full"
                 prob.solve(solver=solver, warm_start=False)
         except cp.error.SolverError:
             continue
-        if (str(prob.status) in ("optimal", "optimal_inaccurate") and t.value is not None
-                and float(t.value) > 0):
+        if (
+            str(prob.status) in ("optimal", "optimal_inaccurate")
+            and t.value is not None
+            and float(t.value) > 0
+        ):
             try:
                 bx, r, W_i, W_o = exact(np.asarray(M.value, dtype=float))
             except NumericalError:
@@ -847,11 +988,31 @@ def b_scaling_kyp(P: StateSpace, C: StateSpace, *, structure: Structure = "full"
     b_exact, r, W_i, W_o = best
     claimed = min(1.0, 1.0 / claimed_gamma)
     consistent = b_exact >= claimed * (1.0 - VERIFY_RTOL)
-    flags: tuple[str, ...] = () if consistent else (
-        f"KYP claim {claimed:.9g} not confirmed by the exact margin {b_exact:.9g}",)
+    flags: tuple[str, ...] = (
+        ()
+        if consistent
+        else (f"KYP claim {claimed:.9g} not confirmed by the exact margin {b_exact:.9g}",)
+    )
     return ConstantScalingResult(
-        "kyp", None, W_i, W_o, claimed, b_exact, r.b_lower, base.b, solver, status, "kyp",
-        structure, consistent, r.omega_peak, 0, it, time.perf_counter() - t0, flags)
+        "kyp",
+        None,
+        W_i,
+        W_o,
+        claimed,
+        b_exact,
+        r.b_lower,
+        base.b,
+        solver,
+        status,
+        "kyp",
+        structure,
+        consistent,
+        r.omega_peak,
+        0,
+        it,
+        time.perf_counter() - t0,
+        flags,
+    )
 
 
 # ---------------------------------------------------------------------------
@@ -875,9 +1036,14 @@ class ScalingChoice:
     record: dict[str, Any]
 
 
-def scaling_for_mode(P: StateSpace, C: StateSpace, mode: Mode, *,
-                     omega: FloatArray | None = None,
-                     solver: str = DEFAULT_SOLVER) -> ScalingChoice:
+def scaling_for_mode(
+    P: StateSpace,
+    C: StateSpace,
+    mode: Mode,
+    *,
+    omega: FloatArray | None = None,
+    solver: str = DEFAULT_SOLVER,
+) -> ScalingChoice:
     """Compute the scaling for ``mode`` ("none" | "diagonal" | "frequency").
 
     The record states what was used (mode, solver, claimed and verified b,
@@ -885,15 +1051,28 @@ def scaling_for_mode(P: StateSpace, C: StateSpace, mode: Mode, *,
     under it (DESIGN §1).
     """
     if mode == "none":
-        return ScalingChoice("none", None, None, None,
-                             {"mode": "none", "W_i": None, "W_o": None})
+        return ScalingChoice("none", None, None, None, {"mode": "none", "W_i": None, "W_o": None})
     if mode == "diagonal":
         r = b_scaling_diagonal(P, C, omega=omega, solver=solver)
-        return ScalingChoice("diagonal", r.W_i, r.W_o, None, {
-            "mode": "diagonal", "W_i": np.diag(r.W_i).tolist(), "W_o": np.diag(r.W_o).tolist(),
-            "solver": r.solver, "status": r.status, "b_claimed": r.bound_claimed,
-            "b_exact": r.b, "b_unscaled": r.b_unscaled, "bound_kind": "exact",
-            "consistent": r.consistent, "flags": list(r.flags)})
+        return ScalingChoice(
+            "diagonal",
+            r.W_i,
+            r.W_o,
+            None,
+            {
+                "mode": "diagonal",
+                "W_i": np.diag(r.W_i).tolist(),
+                "W_o": np.diag(r.W_o).tolist(),
+                "solver": r.solver,
+                "status": r.status,
+                "b_claimed": r.bound_claimed,
+                "b_exact": r.b,
+                "b_unscaled": r.b_unscaled,
+                "bound_kind": "exact",
+                "consistent": r.consistent,
+                "flags": list(r.flags),
+            },
+        )
     if mode == "frequency":
         if omega is None:
             raise ValueError("mode 'frequency' needs a frequency grid")
@@ -901,9 +1080,19 @@ def scaling_for_mode(P: StateSpace, C: StateSpace, mode: Mode, *,
         rs = b_scaling_freq_grid(P, C, om, structure="full", solver=solver)
         Wi = np.stack([r.W_i for r in rs])
         Wo = np.stack([r.W_o for r in rs])
-        return ScalingChoice("frequency", Wi, Wo, om, {
-            "mode": "frequency", "omega": om.tolist(), "solver": solver,
-            "b_pointwise": [r.b for r in rs], "bound_kind": "pointwise",
-            "consistent": all(r.consistent for r in rs),
-            "flags": [f for r in rs for f in r.flags]})
+        return ScalingChoice(
+            "frequency",
+            Wi,
+            Wo,
+            om,
+            {
+                "mode": "frequency",
+                "omega": om.tolist(),
+                "solver": solver,
+                "b_pointwise": [r.b for r in rs],
+                "bound_kind": "pointwise",
+                "consistent": all(r.consistent for r in rs),
+                "flags": [f for r in rs for f in r.flags],
+            },
+        )
     raise ValueError(f"unknown scaling mode {mode!r}")

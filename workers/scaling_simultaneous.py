@@ -131,8 +131,10 @@ def _point(P: StateSpace, C_i: StateSpace, C_j: StateSpace, omega: float) -> _Po
         Ci = freqresp(C_i, w)[0]
         Cj = freqresp(C_j, w)[0]
     except np.linalg.LinAlgError:
-        raise ScalingError(f"a controller has a pole at ω = {omega:g}: (3.10) is not "
-                           "defined there; choose another frequency") from None
+        raise ScalingError(
+            f"a controller has a pole at ω = {omega:g}: (3.10) is not "
+            "defined there; choose another frequency"
+        ) from None
     if not (np.all(np.isfinite(Ci)) and np.all(np.isfinite(Cj))):
         raise ScalingError(f"controller response is not finite at ω = {omega:g}")
     Gi = freqresp(right_graph_symbol(C_i), w)[0]
@@ -143,13 +145,14 @@ def _point(P: StateSpace, C_i: StateSpace, C_j: StateSpace, omega: float) -> _Po
 def omega_phi(pt: _Point, X_o: ComplexArray, Y_i: ComplexArray) -> float:
     """Ω_φ = min{γ1 : φ(Y_i, X_o, γ1) ⪰ 0} = σ̄(M^{1/2}TM^{-1/2}), M = diag(X_o, Y_i)."""
     M = np.zeros((pt.p + pt.m,) * 2, dtype=complex)
-    M[:pt.p, :pt.p] = X_o
-    M[pt.p:, pt.p:] = Y_i
+    M[: pt.p, : pt.p] = X_o
+    M[pt.p :, pt.p :] = Y_i
     return gamma_of_M(pt.T[None], M)
 
 
-def omega_psi(pt: _Point, X_i: ComplexArray, Y_i: ComplexArray, X_o: ComplexArray,
-              Y_o: ComplexArray) -> float:
+def omega_psi(
+    pt: _Point, X_i: ComplexArray, Y_i: ComplexArray, X_o: ComplexArray, Y_o: ComplexArray
+) -> float:
     """Ω_ψ = min{γ2 : ψ ⪰ 0} = σ̄(A^{-1/2} ΔC B^{-1/2}), Park (3.15)–(3.16).
 
     A = X_i + C_jY_oC_j*, B = X_o + C_i*Y_iC_i, ΔC = C_j − C_i.
@@ -157,8 +160,11 @@ def omega_psi(pt: _Point, X_i: ComplexArray, Y_i: ComplexArray, X_o: ComplexArra
     A = X_i + pt.Cj @ Y_o @ pt.Cj.conj().T
     B = X_o + pt.Ci.conj().T @ Y_i @ pt.Ci
     dC = pt.Cj - pt.Ci
-    S = hermitian_power(A, -0.5, what="X_i + C_j Y_o C_j*") @ dC @ hermitian_power(
-        B, -0.5, what="X_o + C_i* Y_i C_i")
+    S = (
+        hermitian_power(A, -0.5, what="X_i + C_j Y_o C_j*")
+        @ dC
+        @ hermitian_power(B, -0.5, what="X_o + C_i* Y_i C_i")
+    )
     return float(np.linalg.norm(S, 2))
 
 
@@ -171,8 +177,12 @@ def _phi_expr(pt: _Point, g1: float, X_o: Any, Y_i: Any) -> Any:
 
 def _psi_expr(pt: _Point, g2: float, X_i: Any, Y_i: Any, X_o: Any, Y_o: Any) -> Any:
     dC = pt.Cj - pt.Ci
-    E = cp.bmat([[g2 * g2 * (X_i + pt.Cj @ Y_o @ pt.Cj.conj().T), dC],
-                 [dC.conj().T, X_o + pt.Ci.conj().T @ Y_i @ pt.Ci]])
+    E = cp.bmat(
+        [
+            [g2 * g2 * (X_i + pt.Cj @ Y_o @ pt.Cj.conj().T), dC],
+            [dC.conj().T, X_o + pt.Ci.conj().T @ Y_i @ pt.Ci],
+        ]
+    )
     return 0.5 * (E + E.H)
 
 
@@ -184,9 +194,17 @@ def _const(X: ComplexArray) -> Any:
     return cp.Constant(hermitian_part(X))
 
 
-def _analytic_centre(pt: _Point, fixed_i: ComplexArray, fixed_o: ComplexArray, g1: float,
-                     g2: float, alpha: float, beta: float, which: str,
-                     solver: str) -> tuple[ComplexArray, ComplexArray]:
+def _analytic_centre(
+    pt: _Point,
+    fixed_i: ComplexArray,
+    fixed_o: ComplexArray,
+    g1: float,
+    g2: float,
+    alpha: float,
+    beta: float,
+    which: str,
+    solver: str,
+) -> tuple[ComplexArray, ComplexArray]:
     """Step 3: the analytic centre over (X_i, X_o) with Y fixed ('X'), or over (Y_i, Y_o)."""
     p, m = pt.p, pt.m
     Vi = cp.Variable((m, m), hermitian=True)
@@ -196,8 +214,10 @@ def _analytic_centre(pt: _Point, fixed_i: ComplexArray, fixed_o: ComplexArray, g
     aFi = np.asarray(alpha * Fi_inv, dtype=complex)
     bFo = np.asarray(beta * Fo_inv, dtype=complex)
     terms = [
-        _hlogdet(Vi - _const(Fi_inv)), _hlogdet(_const(aFi) - Vi),
-        _hlogdet(Vo - _const(Fo_inv)), _hlogdet(_const(bFo) - Vo),
+        _hlogdet(Vi - _const(Fi_inv)),
+        _hlogdet(_const(aFi) - Vi),
+        _hlogdet(Vo - _const(Fo_inv)),
+        _hlogdet(_const(bFo) - Vo),
     ]
     if which == "X":  # variables X_i, X_o; fixed Y_i, Y_o
         terms.append(cp.log_det(_phi_expr(pt, g1, Vo, _const(fixed_i))))
@@ -214,17 +234,26 @@ def _analytic_centre(pt: _Point, fixed_i: ComplexArray, fixed_o: ComplexArray, g
         raise ScalingError(f"analytic centre ({which} step) failed: {exc}") from None
     if prob.status not in ("optimal", "optimal_inaccurate") or Vi.value is None:
         raise ScalingError(f"analytic centre ({which} step): solver status {prob.status}")
-    return (hermitian_part(np.asarray(Vi.value, dtype=complex)),
-            hermitian_part(np.asarray(Vo.value, dtype=complex)))
+    return (
+        hermitian_part(np.asarray(Vi.value, dtype=complex)),
+        hermitian_part(np.asarray(Vo.value, dtype=complex)),
+    )
 
 
-def _evaluate(P: StateSpace, C_i: StateSpace, C_j: StateSpace, omega: float, pt: _Point,
-              W_i: ComplexArray, W_o: ComplexArray) -> tuple[float, float]:
+def _evaluate(
+    P: StateSpace,
+    C_i: StateSpace,
+    C_j: StateSpace,
+    omega: float,
+    pt: _Point,
+    W_i: ComplexArray,
+    W_o: ComplexArray,
+) -> tuple[float, float]:
     """Directly evaluated scaled b(P̂, C_i)(ω) and κ(C_i, C_j)(ω) (as scaled_kappa_point)."""
     b = scaled_b_from_response(pt.T, W_i, W_o, pt.p)
     S = np.zeros((pt.m + pt.p,) * 2, dtype=complex)
-    S[:pt.m, :pt.m] = np.linalg.inv(W_i)
-    S[pt.m:, pt.m:] = W_o
+    S[: pt.m, : pt.m] = np.linalg.inv(W_i)
+    S[pt.m :, pt.m :] = W_o
     Qi, _ = np.linalg.qr(S @ pt.Gi)
     Qj, _ = np.linalg.qr(S @ pt.Gj)
     k = float(kappa_from_bases(Qi[None], Qj[None])[0])
@@ -236,10 +265,20 @@ def _lam_max(X: ComplexArray, Y: ComplexArray) -> float:
 
 
 def simultaneous_scaling_park(
-    P: StateSpace, C_i: StateSpace, C_j: StateSpace, omega: float, *,
-    theta_lambda: float = 0.3, theta_gamma: float = 0.7, alpha0: float = 1.5,
-    beta0: float = 1.5, gamma1_0: float | None = None, gamma2_0: float | None = None,
-    eps: float = 1e-4, max_iter: int = 60, max_retries: int = 5,
+    P: StateSpace,
+    C_i: StateSpace,
+    C_j: StateSpace,
+    omega: float,
+    *,
+    theta_lambda: float = 0.3,
+    theta_gamma: float = 0.7,
+    alpha0: float = 1.5,
+    beta0: float = 1.5,
+    gamma1_0: float | None = None,
+    gamma2_0: float | None = None,
+    eps: float = 1e-4,
+    max_iter: int = 60,
+    max_retries: int = 5,
     solver: str = DEFAULT_SOLVER,
 ) -> SimultaneousResult:
     """Park's XY-centring algorithm for simultaneous scaling (§3.4.1, Thm 3.4.1).
@@ -262,8 +301,9 @@ def simultaneous_scaling_park(
     Xi, Yi = np.eye(m, dtype=complex), np.eye(m, dtype=complex)
     Xo, Yo = np.eye(p, dtype=complex), np.eye(p, dtype=complex)
     alpha, beta = alpha0, beta0
-    best: tuple[float, str, ComplexArray, ComplexArray, float, float, float, float,
-                WncResult] | None = None
+    best: (
+        tuple[float, str, ComplexArray, ComplexArray, float, float, float, float, WncResult] | None
+    ) = None
     history: list[tuple[float, float, float, float]] = [(g1, g2, alpha, beta)]
     status = "max_iter"
     it = 0
@@ -309,19 +349,39 @@ def simultaneous_scaling_park(
             beta = (1 - theta_lambda) * _lam_max(Xo, Yo_n) + theta_lambda * beta
         Yi, Yo = Yi_n, Yo_n
         history.append((g1, g2, alpha, beta))
-        if (alpha - 1 < eps and beta - 1 < eps and abs(g1 - g1_old) < eps
-                and abs(g2 - g2_old) < eps):
+        if alpha - 1 < eps and beta - 1 < eps and abs(g1 - g1_old) < eps and abs(g2 - g2_old) < eps:
             status = "converged"
             break
     if best is None:
-        raise ScalingError("simultaneous scaling found no branch satisfying Step 4 "
-                           "(both bounds and the scaled WNC)")
+        raise ScalingError(
+            "simultaneous scaling found no branch satisfying Step 4 "
+            "(both bounds and the scaled WNC)"
+        )
     f, name, W_i, W_o, b, k, b_cl, k_cl, w = best
     consistent = b >= b_cl * (1 - VERIFY_RTOL) and k <= k_cl * (1 + VERIFY_RTOL)
     return SimultaneousResult(
-        "simultaneous", "park-xy", float(omega), W_i, W_o, name, b_cl, k_cl, b, k, f, b0, k0,
-        implied_margin(b0, k0), w, solver, status, consistent, it,
-        time.perf_counter() - t0, tuple(history))
+        "simultaneous",
+        "park-xy",
+        float(omega),
+        W_i,
+        W_o,
+        name,
+        b_cl,
+        k_cl,
+        b,
+        k,
+        f,
+        b0,
+        k0,
+        implied_margin(b0, k0),
+        w,
+        solver,
+        status,
+        consistent,
+        it,
+        time.perf_counter() - t0,
+        tuple(history),
+    )
 
 
 # ---------------------------------------------------------------------------
@@ -333,7 +393,7 @@ def _herm_from_params(x: FloatArray, k: int) -> ComplexArray:
     L = np.diag(np.exp(x[:k])).astype(complex)
     idx = np.tril_indices(k, -1)
     nl = len(idx[0])
-    L[idx] = x[k:k + nl] + 1j * x[k + nl:k + 2 * nl]
+    L[idx] = x[k : k + nl] + 1j * x[k + nl : k + 2 * nl]
     return np.asarray(L @ L.conj().T, dtype=complex)
 
 
@@ -347,8 +407,13 @@ def _params_from_herm(X: ComplexArray) -> FloatArray:
 
 
 def simultaneous_scaling_local(
-    P: StateSpace, C_i: StateSpace, C_j: StateSpace, omega: float, *,
-    starts: list[tuple[ComplexArray, ComplexArray]] | None = None, max_iter: int = 4000,
+    P: StateSpace,
+    C_i: StateSpace,
+    C_j: StateSpace,
+    omega: float,
+    *,
+    starts: list[tuple[ComplexArray, ComplexArray]] | None = None,
+    max_iter: int = 4000,
 ) -> SimultaneousResult:
     """Maximize arcsin b − arcsin κ over Hermitian W_i, W_o directly (local method).
 
@@ -388,9 +453,12 @@ def simultaneous_scaling_local(
     for x0 in x_starts:
         x = x0
         for _ in range(3):  # restarts refresh the simplex
-            r = sopt.minimize(objective, x, method="Nelder-Mead",
-                              options={"maxiter": max_iter, "xatol": 1e-10, "fatol": 1e-12,
-                                       "adaptive": True})
+            r = sopt.minimize(
+                objective,
+                x,
+                method="Nelder-Mead",
+                options={"maxiter": max_iter, "xatol": 1e-10, "fatol": 1e-12, "adaptive": True},
+            )
             n_eval += int(r.nfev)
             x = np.asarray(r.x, dtype=float)
             if float(r.fun) < best_f - 1e-12:
@@ -405,14 +473,40 @@ def simultaneous_scaling_local(
     w = scaled_wnc(C_i, C_j, W_i=W_i, W_o=W_o)
     flags: tuple[str, ...] = () if w.holds else (f"scaled WNC {w.status}: not usable",)
     return SimultaneousResult(
-        "simultaneous", "local", float(omega), W_i, W_o, "local", b, k, b, k,
-        implied_margin(b, k), b0, k0, implied_margin(b0, k0), w, "scipy Nelder-Mead",
-        "converged", True, n_eval, time.perf_counter() - t0, (), flags)
+        "simultaneous",
+        "local",
+        float(omega),
+        W_i,
+        W_o,
+        "local",
+        b,
+        k,
+        b,
+        k,
+        implied_margin(b, k),
+        b0,
+        k0,
+        implied_margin(b0, k0),
+        w,
+        "scipy Nelder-Mead",
+        "converged",
+        True,
+        n_eval,
+        time.perf_counter() - t0,
+        (),
+        flags,
+    )
 
 
-def simultaneous_scaling(P: StateSpace, C_i: StateSpace, C_j: StateSpace, omega: float, *,
-                         method: str = "best", solver: str = DEFAULT_SOLVER
-                         ) -> SimultaneousResult:
+def simultaneous_scaling(
+    P: StateSpace,
+    C_i: StateSpace,
+    C_j: StateSpace,
+    omega: float,
+    *,
+    method: str = "best",
+    solver: str = DEFAULT_SOLVER,
+) -> SimultaneousResult:
     """Simultaneous scaling at ω by ``method``: "park-xy", "local", or "best".
 
     "best" runs Park's algorithm, then the local method started from Park's

@@ -83,9 +83,14 @@ log = logging.getLogger("ccert.worker")
 # One BLAS thread per worker process: the parallelism is processes; under CPU contention two
 # BLAS threads make small LAPACK calls 5–10× slower.  Effective only in the environment of a
 # process *before* it imports numpy (LocalWorkers, `ccert worker` and the pool set it there).
-BLAS_ENV = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
-            "BLIS_NUM_THREADS": "1", "VECLIB_MAXIMUM_THREADS": "1",
-            "NUMEXPR_NUM_THREADS": "1"}
+BLAS_ENV = {
+    "OPENBLAS_NUM_THREADS": "1",
+    "OMP_NUM_THREADS": "1",
+    "MKL_NUM_THREADS": "1",
+    "BLIS_NUM_THREADS": "1",
+    "VECLIB_MAXIMUM_THREADS": "1",
+    "NUMEXPR_NUM_THREADS": "1",
+}
 
 _payload_adapter: TypeAdapter[Any] = TypeAdapter(JobPayload)
 _result_adapter: TypeAdapter[Any] = TypeAdapter(JobResult)
@@ -113,9 +118,13 @@ class ProtocolRefused(RuntimeError):
 # --------------------------------------------------------------------------- config
 
 
-def client_config(connect: Sequence[str], *, open_timeout_ms: int = 1000,
-                  lease_ms: int | None = None,
-                  config_file: str | os.PathLike[str] | None = None) -> zenoh.Config:
+def client_config(
+    connect: Sequence[str],
+    *,
+    open_timeout_ms: int = 1000,
+    lease_ms: int | None = None,
+    config_file: str | os.PathLike[str] | None = None,
+) -> zenoh.Config:
     """A Zenoh client config with explicit ``connect`` endpoints and multicast scouting off.
 
     ``config_file`` (JSON5: credentials, TLS, …) is the base; ``connect`` overrides its
@@ -135,11 +144,13 @@ def client_config(connect: Sequence[str], *, open_timeout_ms: int = 1000,
         cfg.insert_json5("connect/endpoints", json.dumps(list(connect)))
     elif not json.loads(cfg.get_json("connect/endpoints")):
         raise ValueError(f"{config_file}: no connect/endpoints (give --connect)")
-    defaults = {"scouting/multicast/enabled": "false",
-                "connect/timeout_ms": str(int(open_timeout_ms)),
-                "connect/exit_on_failure": "false",
-                "connect/retry": '{"period_init_ms": 100, "period_max_ms": 2000, '
-                                 '"period_increase_factor": 2}'}
+    defaults = {
+        "scouting/multicast/enabled": "false",
+        "connect/timeout_ms": str(int(open_timeout_ms)),
+        "connect/exit_on_failure": "false",
+        "connect/retry": '{"period_init_ms": 100, "period_max_ms": 2000, '
+        '"period_increase_factor": 2}',
+    }
     for key, value in defaults.items():
         if config_file is None or json.loads(cfg.get_json(key)) is None:
             cfg.insert_json5(key, value)
@@ -148,8 +159,9 @@ def client_config(connect: Sequence[str], *, open_timeout_ms: int = 1000,
     return cfg
 
 
-def open_session(make_config: Callable[[], zenoh.Config], stop: threading.Event,
-                 deadline: float | None = None) -> zenoh.Session | None:
+def open_session(
+    make_config: Callable[[], zenoh.Config], stop: threading.Event, deadline: float | None = None
+) -> zenoh.Session | None:
     """Open a client session, retrying until it connects, ``stop`` is set (→ None) or the
     monotonic ``deadline`` passes (→ the last error is raised).
 
@@ -238,8 +250,9 @@ class PoolCompute:
     def __init__(self, n: int) -> None:
         for k, v in BLAS_ENV.items():  # inherited by the spawned interpreters
             os.environ.setdefault(k, v)
-        self._pool = ProcessPoolExecutor(max_workers=n, initializer=_pool_init,
-                                         mp_context=multiprocessing.get_context("spawn"))
+        self._pool = ProcessPoolExecutor(
+            max_workers=n, initializer=_pool_init, mp_context=multiprocessing.get_context("spawn")
+        )
         self._pending: set[Future[Any]] = set()
         self._lock = threading.Lock()
 
@@ -284,13 +297,24 @@ class Worker:
     ``abort``: abandon them at once (no coordinator left to talk to).
     """
 
-    def __init__(self, session: zenoh.Session, keys: Keys, worker_id: str, *,
-                 kinds: Sequence[JobKind] | None = None, stop: threading.Event | None = None,
-                 abort: threading.Event | None = None, query_timeout: float = 5.0,
-                 idle_min: float = 0.02, idle_max: float = 1.0,
-                 submit_deadline: float = 120.0, grace: float = 10.0,
-                 compute: Compute | None = None, concurrency: int = 1,
-                 tick: float = 0.1) -> None:
+    def __init__(
+        self,
+        session: zenoh.Session,
+        keys: Keys,
+        worker_id: str,
+        *,
+        kinds: Sequence[JobKind] | None = None,
+        stop: threading.Event | None = None,
+        abort: threading.Event | None = None,
+        query_timeout: float = 5.0,
+        idle_min: float = 0.02,
+        idle_max: float = 1.0,
+        submit_deadline: float = 120.0,
+        grace: float = 10.0,
+        compute: Compute | None = None,
+        concurrency: int = 1,
+        tick: float = 0.1,
+    ) -> None:
         self.session = session
         self.keys = keys
         self.worker_id = check_key_chunk(worker_id, "worker id")
@@ -304,8 +328,12 @@ class Worker:
         self.compute: Compute = compute or ThreadCompute()
         self.concurrency = concurrency
         self.tick = tick
-        self.info = WorkerInfo(host=socket.gethostname()[:200], pid=os.getpid(),
-                               concurrency=concurrency, version=__version__)
+        self.info = WorkerInfo(
+            host=socket.gethostname()[:200],
+            pid=os.getpid(),
+            concurrency=concurrency,
+            version=__version__,
+        )
         self.jobs_done = 0
         self.outcomes: dict[str, int] = {}
         self._count_lock = threading.Lock()
@@ -315,9 +343,12 @@ class Worker:
 
     def _query(self, key: str, payload: bytes, timeout: float | None = None) -> bytes | None:
         """One get; the first ok reply's payload, or None (no coordinator, timeout, error)."""
-        replies = self.session.get(key, payload=payload,
-                                   timeout=self.query_timeout if timeout is None else timeout,
-                                   consolidation=zenoh.ConsolidationMode.NONE)
+        replies = self.session.get(
+            key,
+            payload=payload,
+            timeout=self.query_timeout if timeout is None else timeout,
+            consolidation=zenoh.ConsolidationMode.NONE,
+        )
         got: bytes | None = None
         for reply in replies:
             if reply.ok is not None:
@@ -328,8 +359,7 @@ class Worker:
         return got
 
     def claim(self) -> ClaimReply | None:
-        req = ClaimRequest(worker_id=self.worker_id, kinds=self.kinds, capacity=1,
-                           info=self.info)
+        req = ClaimRequest(worker_id=self.worker_id, kinds=self.kinds, capacity=1, info=self.info)
         raw = self._query(self.keys.claim, encode(req))
         if raw is None:
             return None
@@ -347,12 +377,16 @@ class Worker:
             return None
         return reply
 
-    def heartbeat(self, job: JobAssignment, action: str = "extend",
-                  timeout: float | None = None) -> HeartbeatReply | None:
+    def heartbeat(
+        self, job: JobAssignment, action: str = "extend", timeout: float | None = None
+    ) -> HeartbeatReply | None:
         """Extend (or release) the job's lease; None if no usable reply came."""
-        req = HeartbeatRequest(worker_id=self.worker_id, job_id=job.job_id,
-                               lease_token=job.lease_token,
-                               action="release" if action == "release" else "extend")
+        req = HeartbeatRequest(
+            worker_id=self.worker_id,
+            job_id=job.job_id,
+            lease_token=job.lease_token,
+            action="release" if action == "release" else "extend",
+        )
         raw = self._query(self.keys.heartbeat, encode(req), timeout)
         if raw is None:
             return None
@@ -380,14 +414,19 @@ class Worker:
                     return None
                 # "internal": the coordinator could not store it now (e.g. its database is
                 # restarting); the result is still good, so it is sent again like a lost reply
-                if not (ack.status == "error" and ack.error is not None
-                        and ack.error.code == "internal"):
+                if not (
+                    ack.status == "error" and ack.error is not None and ack.error.code == "internal"
+                ):
                     return ack
-                log.info("job %d: coordinator error (%s); retrying the submission",
-                         sub.job_id, ack.error.message)
+                log.info(
+                    "job %d: coordinator error (%s); retrying the submission",
+                    sub.job_id,
+                    ack.error.message,
+                )
             if time.monotonic() > deadline or self.abort.is_set() or self._grace_over():
-                log.warning("job %d: no acknowledgement; giving up (the lease will expire)",
-                            sub.job_id)
+                log.warning(
+                    "job %d: no acknowledgement; giving up (the lease will expire)", sub.job_id
+                )
                 return None
             time.sleep(delay)
             delay = min(2 * delay, self.idle_max)
@@ -426,8 +465,12 @@ class Worker:
                 return self._count("abandoned")
             if self._grace_over():
                 hb = self.heartbeat(job, "release", timeout=2.0)
-                log.warning("job %d: not finished within the %g s grace; release: %s",
-                            job.job_id, self.grace, "no reply" if hb is None else hb.status)
+                log.warning(
+                    "job %d: not finished within the %g s grace; release: %s",
+                    job.job_id,
+                    self.grace,
+                    "no reply" if hb is None else hb.status,
+                )
                 return self._count("released")
             if time.monotonic() >= next_beat:
                 # a result that is just arriving (e.g. after SIGCONT) goes before a heartbeat
@@ -437,29 +480,47 @@ class Worker:
                 hb = self.heartbeat(job, timeout=min(self.query_timeout, max(0.5, interval)))
                 next_beat = time.monotonic() + interval
                 if hb is not None and hb.status == "stale":
-                    log.warning("job %d: lease lost (%s); abandoned without submitting",
-                                job.job_id, hb.detail)
+                    log.warning(
+                        "job %d: lease lost (%s); abandoned without submitting",
+                        job.job_id,
+                        hb.detail,
+                    )
                     return self._count("abandoned")
                 if hb is not None and hb.status == "error" and hb.error is not None:
-                    log.info("job %d: heartbeat error %s: %s", job.job_id, hb.error.code,
-                             hb.error.message)
+                    log.info(
+                        "job %d: heartbeat error %s: %s",
+                        job.job_id,
+                        hb.error.code,
+                        hb.error.message,
+                    )
         exc = fut.exception()
         if exc is None:
-            sub = ResultSubmission(job_id=job.job_id, lease_token=job.lease_token,
-                                   worker_id=self.worker_id, result=fut.result())
+            sub = ResultSubmission(
+                job_id=job.job_id,
+                lease_token=job.lease_token,
+                worker_id=self.worker_id,
+                result=fut.result(),
+            )
         else:  # numerics failed: report it, the queue retries or fails it
             log.warning("job %d failed: %s: %s", job.job_id, type(exc).__name__, exc)
-            sub = ResultSubmission(job_id=job.job_id, lease_token=job.lease_token,
-                                   worker_id=self.worker_id,
-                                   error=f"{type(exc).__name__}: {exc}"[:20_000])
+            sub = ResultSubmission(
+                job_id=job.job_id,
+                lease_token=job.lease_token,
+                worker_id=self.worker_id,
+                error=f"{type(exc).__name__}: {exc}"[:20_000],
+            )
         ack = self.submit(sub)
         if ack is None:
             return self._count("unacknowledged")
         if ack.status == "stale":
             log.warning("job %d: result refused as stale (%s)", job.job_id, ack.detail)
         else:
-            log.info("job %d: %s%s", job.job_id, ack.status,
-                     f" ({ack.error.message})" if ack.error is not None else "")
+            log.info(
+                "job %d: %s%s",
+                job.job_id,
+                ack.status,
+                f" ({ack.error.message})" if ack.error is not None else "",
+            )
         return self._count(ack.status)
 
     def _count(self, outcome: str) -> str:
@@ -499,8 +560,10 @@ class Worker:
                 errors.append(exc)
                 self.stop.set()
 
-        threads = [threading.Thread(target=loop, name=f"ccert-claim-{k}", daemon=True)
-                   for k in range(self.concurrency)]
+        threads = [
+            threading.Thread(target=loop, name=f"ccert-claim-{k}", daemon=True)
+            for k in range(self.concurrency)
+        ]
         for t in threads:
             t.start()
         for t in threads:
@@ -513,8 +576,9 @@ class Worker:
 # --------------------------------------------------------------------------- process
 
 
-def watch_parent(pid: int, stop: threading.Event, abort: threading.Event,
-                 period: float = 0.25) -> threading.Thread:
+def watch_parent(
+    pid: int, stop: threading.Event, abort: threading.Event, period: float = 0.25
+) -> threading.Thread:
     """Set ``abort`` and ``stop`` once ``pid`` is no longer our parent (it died: we were
     re-parented)."""
 
@@ -543,8 +607,9 @@ def _parse_kinds(text: str | None) -> list[JobKind] | None:
                 out.append(known)
                 break
         else:
-            raise argparse.ArgumentTypeError(f"unknown job kind {k!r} (known: "
-                                             f"{', '.join(JOB_KINDS)})")
+            raise argparse.ArgumentTypeError(
+                f"unknown job kind {k!r} (known: {', '.join(JOB_KINDS)})"
+            )
     return out
 
 
@@ -557,33 +622,63 @@ def _concurrency(text: str) -> int:
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """The worker's options (shared with ``ccert worker``)."""
-    p.add_argument("--connect", action="append", metavar="ENDPOINT",
-                   help="Zenoh router endpoint, e.g. tcp/127.0.0.1:7447 (repeatable; "
-                   "default: the endpoints of --config)")
-    p.add_argument("--config", metavar="FILE",
-                   help="Zenoh client config (JSON5: credentials, TLS), "
-                   "e.g. deploy/zenoh/worker.json5")
-    p.add_argument("--deployment", default=os.environ.get("CCERT_DEPLOYMENT", "default"),
-                   help="key prefix ccert/<deployment>/ (default: $CCERT_DEPLOYMENT or "
-                   "default)")
-    p.add_argument("--worker-id", default=None,
-                   help="unique worker id (default: <host>-<pid>)")
-    p.add_argument("--concurrency", type=_concurrency, default=1, metavar="N",
-                   help="claim loops, i.e. jobs computed at once (N > 1: a pool of spawned "
-                   "processes)")
-    p.add_argument("--kinds", type=_parse_kinds, default=None,
-                   help="comma-separated job kinds to accept (default: all)")
+    p.add_argument(
+        "--connect",
+        action="append",
+        metavar="ENDPOINT",
+        help="Zenoh router endpoint, e.g. tcp/127.0.0.1:7447 (repeatable; "
+        "default: the endpoints of --config)",
+    )
+    p.add_argument(
+        "--config",
+        metavar="FILE",
+        help="Zenoh client config (JSON5: credentials, TLS), e.g. deploy/zenoh/worker.json5",
+    )
+    p.add_argument(
+        "--deployment",
+        default=os.environ.get("CCERT_DEPLOYMENT", "default"),
+        help="key prefix ccert/<deployment>/ (default: $CCERT_DEPLOYMENT or default)",
+    )
+    p.add_argument("--worker-id", default=None, help="unique worker id (default: <host>-<pid>)")
+    p.add_argument(
+        "--concurrency",
+        type=_concurrency,
+        default=1,
+        metavar="N",
+        help="claim loops, i.e. jobs computed at once (N > 1: a pool of spawned processes)",
+    )
+    p.add_argument(
+        "--kinds",
+        type=_parse_kinds,
+        default=None,
+        help="comma-separated job kinds to accept (default: all)",
+    )
     p.add_argument("--once", action="store_true", help="exit after one job")
-    p.add_argument("--grace", type=float, default=10.0,
-                   help="on SIGTERM, how long to finish the current job before releasing it "
-                   "(s, default 10)")
-    p.add_argument("--lease-ms", type=int, default=None,
-                   help="Zenoh link lease (how soon a hung worker's token drops)")
+    p.add_argument(
+        "--grace",
+        type=float,
+        default=10.0,
+        help="on SIGTERM, how long to finish the current job before releasing it (s, default 10)",
+    )
+    p.add_argument(
+        "--lease-ms",
+        type=int,
+        default=None,
+        help="Zenoh link lease (how soon a hung worker's token drops)",
+    )
     p.add_argument("--query-timeout", type=float, default=5.0)
-    p.add_argument("--idle-max", type=float, default=1.0,
-                   help="longest pause between claims when there is no job (s)")
-    p.add_argument("--parent-pid", type=int, default=None,
-                   help="stop when this process dies (local workers of a coordinator)")
+    p.add_argument(
+        "--idle-max",
+        type=float,
+        default=1.0,
+        help="longest pause between claims when there is no job (s)",
+    )
+    p.add_argument(
+        "--parent-pid",
+        type=int,
+        default=None,
+        help="stop when this process dies (local workers of a coordinator)",
+    )
     p.add_argument("-v", "--verbose", action="store_true")
 
 
@@ -596,9 +691,11 @@ def build_parser() -> argparse.ArgumentParser:
 def run(args: argparse.Namespace) -> tuple[int, bool]:
     """Run a worker with parsed ``args``; returns (exit code, compute still busy)."""
     worker_id = args.worker_id or default_worker_id()
-    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
-                        stream=sys.stderr,
-                        format=f"%(asctime)s worker {worker_id}: %(message)s")
+    logging.basicConfig(
+        level=logging.INFO if args.verbose else logging.WARNING,
+        stream=sys.stderr,
+        format=f"%(asctime)s worker {worker_id}: %(message)s",
+    )
     try:
         keys = Keys(args.deployment)
         token_key = keys.worker(worker_id)
@@ -619,20 +716,32 @@ def run(args: argparse.Namespace) -> tuple[int, bool]:
         previous = {s: signal.signal(s, _on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
     if args.parent_pid is not None:
         watch_parent(args.parent_pid, stop, abort)
-    compute: Compute = ThreadCompute() if args.concurrency == 1 else PoolCompute(
-        args.concurrency)
+    compute: Compute = ThreadCompute() if args.concurrency == 1 else PoolCompute(args.concurrency)
     session: zenoh.Session | None = None
     try:
-        session = open_session(lambda: client_config(args.connect or [], lease_ms=args.lease_ms,
-                                                     config_file=args.config), stop)
+        session = open_session(
+            lambda: client_config(
+                args.connect or [], lease_ms=args.lease_ms, config_file=args.config
+            ),
+            stop,
+        )
         if session is None:
             return 0, False
         token = session.liveliness().declare_token(token_key)
         try:
-            worker = Worker(session, keys, worker_id, kinds=args.kinds, stop=stop,
-                            abort=abort, query_timeout=args.query_timeout,
-                            idle_max=args.idle_max, grace=args.grace, compute=compute,
-                            concurrency=args.concurrency)
+            worker = Worker(
+                session,
+                keys,
+                worker_id,
+                kinds=args.kinds,
+                stop=stop,
+                abort=abort,
+                query_timeout=args.query_timeout,
+                idle_max=args.idle_max,
+                grace=args.grace,
+                compute=compute,
+                concurrency=args.concurrency,
+            )
             if args.once:
                 worker.run(once=True)
             else:
@@ -641,8 +750,7 @@ def run(args: argparse.Namespace) -> tuple[int, bool]:
             token.undeclare()  # type: ignore[no-untyped-call]
         return 0, compute.busy()
     except ProtocolRefused as exc:
-        print(f"ccert worker {worker_id}: refused by the coordinator: {exc}",
-              file=sys.stderr)
+        print(f"ccert worker {worker_id}: refused by the coordinator: {exc}", file=sys.stderr)
         return 2, compute.busy()
     finally:
         compute.close()

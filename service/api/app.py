@@ -68,9 +68,14 @@ class BodyLimit:
                 except ValueError:
                     declared = -1
                 if declared > self.limit or declared < 0:
-                    resp = JSONResponse(status_code=413 if declared > 0 else 400, content={
-                        "error": f"request body exceeds the limit of {self.limit} bytes"
-                        if declared > 0 else "invalid Content-Length"})
+                    resp = JSONResponse(
+                        status_code=413 if declared > 0 else 400,
+                        content={
+                            "error": f"request body exceeds the limit of {self.limit} bytes"
+                            if declared > 0
+                            else "invalid Content-Length"
+                        },
+                    )
                     await resp(scope, receive, send)
                     return
         seen = 0
@@ -105,12 +110,18 @@ def _start_workers(settings: Settings, service: CampaignService) -> Any:
         return None if p is None else str(p)
 
     workers = LocalWorkers(
-        settings.zenoh_listen, CampaignJobQueue(service), Keys(settings.deployment),
-        n_workers=settings.workers, store_result=service.store_worker_result,
-        lease_seconds=settings.worker_lease_seconds, log_dir=path(settings.worker_log_dir),
-        connect=settings.zenoh_connect, zenoh_config=path(settings.zenoh_config),
+        settings.zenoh_listen,
+        CampaignJobQueue(service),
+        Keys(settings.deployment),
+        n_workers=settings.workers,
+        store_result=service.store_worker_result,
+        lease_seconds=settings.worker_lease_seconds,
+        log_dir=path(settings.worker_log_dir),
+        connect=settings.zenoh_connect,
+        zenoh_config=path(settings.zenoh_config),
         worker_config=path(settings.worker_zenoh_config),
-        reap_interval=min(5.0, settings.worker_lease_seconds / 3))
+        reap_interval=min(5.0, settings.worker_lease_seconds / 3),
+    )
     for wid in workers.worker_ids:  # leases held by this coordinator's previous workers
         JobQueue(service.session_factory).revoke_worker(wid, "coordinator restarted")
     return workers.start()
@@ -143,8 +154,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                 raise
             sf = make_session_factory(engine)
             # with Zenoh workers the precompute jobs are theirs: no embedded background thread
-            service = CampaignService(sf, n_bands=settings.n_bands,
-                                      background=not settings.zenoh)
+            service = CampaignService(sf, n_bands=settings.n_bands, background=not settings.zenoh)
             if settings.admin_token:
                 service.ensure_token(settings.admin_token, "admin", "bootstrap")
             app.state.service = service
@@ -160,8 +170,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                     try:
                         app.state.workers = _start_workers(settings, service)
                     except Exception as exc:  # e.g. the Zenoh port is taken: say so, in one line
-                        app.state.startup_error = (f"Zenoh: {type(exc).__name__}: "
-                                                   f"{str(exc).split(' at /')[0]}")
+                        app.state.startup_error = (
+                            f"Zenoh: {type(exc).__name__}: {str(exc).split(' at /')[0]}"
+                        )
                         log.error("refusing to start: %s", app.state.startup_error)
                         raise
                 yield
@@ -174,11 +185,13 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             engine.dispose()
 
     app = FastAPI(
-        title="ccert coordinator", version="1",
+        title="ccert coordinator",
+        version="1",
         description="Certification campaigns: create a campaign, follow the proposed next "
         "test, upload test results, read decisions and the certificate. Every endpoint "
         "except /healthz needs `Authorization: Bearer <token>` (roles team, worker, admin).",
-        lifespan=lifespan)
+        lifespan=lifespan,
+    )
 
     @app.exception_handler(ServiceError)
     async def _service_error(_r: Request, exc: ServiceError) -> JSONResponse:
@@ -188,12 +201,21 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     async def _validation(_r: Request, exc: RequestValidationError) -> JSONResponse:
         errors = list(exc.errors())
         if errors and errors[0].get("type") == "json_invalid":
-            return JSONResponse(status_code=400, content={
-                "error": f"malformed JSON: {errors[0].get('ctx', {}).get('error', 'invalid')}"})
-        return JSONResponse(status_code=422, content={
-            "error": _one_line(errors),
-            "detail": jsonable_encoder([{k: e[k] for k in ("type", "loc", "msg") if k in e}
-                                        for e in errors])})
+            return JSONResponse(
+                status_code=400,
+                content={
+                    "error": f"malformed JSON: {errors[0].get('ctx', {}).get('error', 'invalid')}"
+                },
+            )
+        return JSONResponse(
+            status_code=422,
+            content={
+                "error": _one_line(errors),
+                "detail": jsonable_encoder(
+                    [{k: e[k] for k in ("type", "loc", "msg") if k in e} for e in errors]
+                ),
+            },
+        )
 
     @app.exception_handler(StarletteHTTPException)
     async def _http(r: Request, exc: StarletteHTTPException) -> JSONResponse:
@@ -201,8 +223,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         if exc.status_code == 405:
             # Starlette's Allow names only the first route matching the path; list them all
             headers["Allow"] = ", ".join(_allowed_methods(app, r))
-        return JSONResponse(status_code=exc.status_code, content={"error": str(exc.detail)},
-                            headers=headers or None)
+        return JSONResponse(
+            status_code=exc.status_code, content={"error": str(exc.detail)}, headers=headers or None
+        )
 
     @app.exception_handler(BodyTooLarge)
     async def _too_large(_r: Request, exc: BodyTooLarge) -> JSONResponse:
@@ -213,14 +236,19 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         # the database is unreachable or restarting (the pool reconnects by pre-ping):
         # nothing was committed, the client should retry
         log.warning("database unavailable: %s", str(exc).splitlines()[0])
-        return JSONResponse(status_code=503, headers={"Retry-After": "2"}, content={
-            "error": "database unavailable; nothing was changed, retry shortly"})
+        return JSONResponse(
+            status_code=503,
+            headers={"Retry-After": "2"},
+            content={"error": "database unavailable; nothing was changed, retry shortly"},
+        )
 
     @app.exception_handler(Exception)
     async def _internal(_r: Request, exc: Exception) -> JSONResponse:
         log.exception("internal error", exc_info=exc)
-        return JSONResponse(status_code=500, content={
-            "error": f"internal error ({type(exc).__name__}); see the coordinator log"})
+        return JSONResponse(
+            status_code=500,
+            content={"error": f"internal error ({type(exc).__name__}); see the coordinator log"},
+        )
 
     strict_query = [Depends(no_unknown_query)]
     app.include_router(health.router, dependencies=strict_query)

@@ -44,21 +44,26 @@ def require(*roles: str) -> Callable[..., Principal]:
     """A dependency admitting tokens with one of ``roles`` (and ``admin``)."""
     allowed = set(roles) | {"admin"}
 
-    def dep(request: Request,
-            cred: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer)]
-            ) -> Principal:
+    def dep(
+        request: Request, cred: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer)]
+    ) -> Principal:
         if cred is None or cred.scheme.lower() != "bearer" or not cred.credentials:
             raise _unauthorized("missing bearer token: send 'Authorization: Bearer <token>'")
         service = get_service(request)
         with service.session_factory() as s:
-            row = s.scalars(select(ApiToken).where(
-                ApiToken.token_hash == hash_token(cred.credentials))).first()
+            row = s.scalars(
+                select(ApiToken).where(ApiToken.token_hash == hash_token(cred.credentials))
+            ).first()
         if row is None or row.revoked_at is not None:
             raise _unauthorized("unknown or revoked token")
         if row.role not in allowed:
-            raise HTTPException(status_code=403, detail=(
-                f"a {row.role!r} token may not do this; needs role "
-                f"{' or '.join(sorted(allowed))}"))
+            raise HTTPException(
+                status_code=403,
+                detail=(
+                    f"a {row.role!r} token may not do this; needs role "
+                    f"{' or '.join(sorted(allowed))}"
+                ),
+            )
         return Principal(row.id, row.role, row.label)
 
     return dep
@@ -93,6 +98,10 @@ def no_unknown_query(request: Request) -> None:
         stack.extend(d.dependencies)
     unknown = sorted(set(request.query_params.keys()) - known)
     if unknown:
-        raise HTTPException(status_code=422, detail=(
-            f"unknown query parameter(s): {', '.join(repr(k) for k in unknown)}; this "
-            f"endpoint takes {', '.join(sorted(known)) or 'none'}"))
+        raise HTTPException(
+            status_code=422,
+            detail=(
+                f"unknown query parameter(s): {', '.join(repr(k) for k in unknown)}; this "
+                f"endpoint takes {', '.join(sorted(known)) or 'none'}"
+            ),
+        )

@@ -22,8 +22,9 @@ class ThreadedServer:
         self._sock.bind(("127.0.0.1", 0))
         self.port = int(self._sock.getsockname()[1])
         self.url = f"http://127.0.0.1:{self.port}"
-        self.server = uvicorn.Server(uvicorn.Config(app, log_level="warning", lifespan="on",
-                                                    log_config=None))
+        self.server = uvicorn.Server(
+            uvicorn.Config(app, log_level="warning", lifespan="on", log_config=None)
+        )
         self.thread = threading.Thread(target=self._run, name=name, daemon=True)
 
     def _run(self) -> None:
@@ -38,8 +39,7 @@ class ThreadedServer:
         """Start and wait until serving; False if it stopped or timed out first."""
         self.thread.start()
         deadline = time.monotonic() + timeout
-        while (not self.server.started and self.thread.is_alive()
-               and time.monotonic() < deadline):
+        while not self.server.started and self.thread.is_alive() and time.monotonic() < deadline:
             time.sleep(0.02)
         return bool(self.server.started)
 

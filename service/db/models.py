@@ -81,7 +81,9 @@ class UTCDateTime(TypeDecorator[datetime]):
 class Base(DeclarativeBase):
     metadata = MetaData(naming_convention=NAMING_CONVENTION)
     type_annotation_map: ClassVar[dict[Any, Any]] = {
-        datetime: UTCDateTime(), dict[str, Any]: JSONType}
+        datetime: UTCDateTime(),
+        dict[str, Any]: JSONType,
+    }
 
 
 def _fk(target: str, *, nullable: bool = False, ondelete: str | None = "CASCADE") -> Any:
@@ -148,7 +150,8 @@ class ModelMargin(Base):
     scaling: Mapped[dict[str, Any] | None] = mapped_column(JSONType)
     detail: Mapped[dict[str, Any] | None] = mapped_column(JSONType)
     job_id: Mapped[int | None] = mapped_column(
-        ForeignKey("jobs.id", ondelete="SET NULL"), unique=True)
+        ForeignKey("jobs.id", ondelete="SET NULL"), unique=True
+    )
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
 
 
@@ -162,8 +165,11 @@ class GapTableChunk(Base):
     """
 
     __tablename__ = "gap_table_chunks"
-    __table_args__ = (UniqueConstraint("campaign_id", "scaling_key", "row_start", "col_start",
-                                       name="uq_gap_table_chunks_block"),)
+    __table_args__ = (
+        UniqueConstraint(
+            "campaign_id", "scaling_key", "row_start", "col_start", name="uq_gap_table_chunks_block"
+        ),
+    )
 
     ENCODING = "f8le-rowmajor+bits"
 
@@ -178,22 +184,38 @@ class GapTableChunk(Base):
     values: Mapped[bytes] = mapped_column(LargeBinary)
     exact_flags: Mapped[bytes] = mapped_column(LargeBinary)
     job_id: Mapped[int | None] = mapped_column(
-        ForeignKey("jobs.id", ondelete="SET NULL"), unique=True)
+        ForeignKey("jobs.id", ondelete="SET NULL"), unique=True
+    )
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
 
     @classmethod
-    def pack(cls, *, campaign_id: int, row_start: int, col_start: int,
-             values: NDArray[np.float64], exact: NDArray[np.bool_],
-             scaling_key: str = "unscaled", job_id: int | None = None) -> GapTableChunk:
+    def pack(
+        cls,
+        *,
+        campaign_id: int,
+        row_start: int,
+        col_start: int,
+        values: NDArray[np.float64],
+        exact: NDArray[np.bool_],
+        scaling_key: str = "unscaled",
+        job_id: int | None = None,
+    ) -> GapTableChunk:
         v = np.asarray(values, dtype="<f8")
         e = np.asarray(exact, dtype=bool)
         if v.ndim != 2 or v.shape != e.shape:
             raise ValueError("values and exact must be 2-D arrays of the same shape")
-        return cls(campaign_id=campaign_id, scaling_key=scaling_key,
-                   row_start=row_start, row_stop=row_start + v.shape[0],
-                   col_start=col_start, col_stop=col_start + v.shape[1],
-                   encoding=cls.ENCODING, values=v.tobytes(order="C"),
-                   exact_flags=np.packbits(e.ravel()).tobytes(), job_id=job_id)
+        return cls(
+            campaign_id=campaign_id,
+            scaling_key=scaling_key,
+            row_start=row_start,
+            row_stop=row_start + v.shape[0],
+            col_start=col_start,
+            col_stop=col_start + v.shape[1],
+            encoding=cls.ENCODING,
+            values=v.tobytes(order="C"),
+            exact_flags=np.packbits(e.ravel()).tobytes(),
+            job_id=job_id,
+        )
 
     def unpack(self) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
         if self.encoding != self.ENCODING:
@@ -223,14 +245,17 @@ class TestBlob(Base):
 class TestRecord(Base):
     __tablename__ = "test_records"
     __test__ = False
-    __table_args__ = (UniqueConstraint("campaign_id", "sha256"),
-                      UniqueConstraint("campaign_id", "idempotency_key"))
+    __table_args__ = (
+        UniqueConstraint("campaign_id", "sha256"),
+        UniqueConstraint("campaign_id", "idempotency_key"),
+    )
 
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
     campaign_id: Mapped[int] = _fk("campaigns.id")
     controller_id: Mapped[int] = _fk("controllers.id")
     sha256: Mapped[str] = mapped_column(
-        ForeignKey("test_blobs.sha256", ondelete="RESTRICT"), index=True)
+        ForeignKey("test_blobs.sha256", ondelete="RESTRICT"), index=True
+    )
     idempotency_key: Mapped[str | None] = mapped_column(String(200))
     meta: Mapped[dict[str, Any] | None] = mapped_column(JSONType)
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
@@ -251,7 +276,8 @@ class Estimate(Base):
     confidence: Mapped[float | None] = mapped_column(Float)
     detail: Mapped[dict[str, Any] | None] = mapped_column(JSONType)
     job_id: Mapped[int | None] = mapped_column(
-        ForeignKey("jobs.id", ondelete="SET NULL"), unique=True)
+        ForeignKey("jobs.id", ondelete="SET NULL"), unique=True
+    )
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
 
 
@@ -344,19 +370,41 @@ def hash_token(token: str) -> str:
     return hashlib.sha256(token.encode()).hexdigest()
 
 
-def audit(session: Session, *, actor: str, action: str, entity: str, entity_id: object,
-          before: dict[str, Any] | None = None, after: dict[str, Any] | None = None,
-          at: datetime | None = None) -> AuditLog:
+def audit(
+    session: Session,
+    *,
+    actor: str,
+    action: str,
+    entity: str,
+    entity_id: object,
+    before: dict[str, Any] | None = None,
+    after: dict[str, Any] | None = None,
+    at: datetime | None = None,
+) -> AuditLog:
     """Add an audit row to the caller's transaction (committed with the change itself)."""
-    row = AuditLog(actor=actor, action=action, entity=entity, entity_id=str(entity_id),
-                   before=before, after=after, at=at or utcnow())
+    row = AuditLog(
+        actor=actor,
+        action=action,
+        entity=entity,
+        entity_id=str(entity_id),
+        before=before,
+        after=after,
+        at=at or utcnow(),
+    )
     session.add(row)
     return row
 
 
-def store_test_record(session: Session, *, campaign_id: int, controller_id: int, raw: bytes,
-                      meta: dict[str, Any] | None = None, idempotency_key: str | None = None,
-                      actor: str = "system") -> tuple[TestRecord, bool]:
+def store_test_record(
+    session: Session,
+    *,
+    campaign_id: int,
+    controller_id: int,
+    raw: bytes,
+    meta: dict[str, Any] | None = None,
+    idempotency_key: str | None = None,
+    actor: str = "system",
+) -> tuple[TestRecord, bool]:
     """Store a test record; the raw bytes go to ``test_blobs`` once, keyed by sha256.
 
     Idempotent: the same content (or the same idempotency key) in the same campaign returns
@@ -367,8 +415,9 @@ def store_test_record(session: Session, *, campaign_id: int, controller_id: int,
     if idempotency_key is not None:
         conds.append(TestRecord.idempotency_key == idempotency_key)
     for cond in conds:
-        found = session.scalars(select(TestRecord).where(
-            TestRecord.campaign_id == campaign_id, cond)).first()
+        found = session.scalars(
+            select(TestRecord).where(TestRecord.campaign_id == campaign_id, cond)
+        ).first()
         if found is not None:
             return found, False
     if session.get(TestBlob, digest) is None:
@@ -377,11 +426,21 @@ def store_test_record(session: Session, *, campaign_id: int, controller_id: int,
                 session.add(TestBlob(sha256=digest, size=len(raw), content=raw))
         except IntegrityError:  # stored concurrently by another transaction
             pass
-    rec = TestRecord(campaign_id=campaign_id, controller_id=controller_id, sha256=digest,
-                     idempotency_key=idempotency_key, meta=meta)
+    rec = TestRecord(
+        campaign_id=campaign_id,
+        controller_id=controller_id,
+        sha256=digest,
+        idempotency_key=idempotency_key,
+        meta=meta,
+    )
     session.add(rec)
     session.flush()
-    audit(session, actor=actor, action="test_record.create", entity="test_record",
-          entity_id=rec.id, after={"sha256": digest, "controller_id": controller_id,
-                                   "size": len(raw)})
+    audit(
+        session,
+        actor=actor,
+        action="test_record.create",
+        entity="test_record",
+        entity_id=rec.id,
+        after={"sha256": digest, "controller_id": controller_id, "size": len(raw)},
+    )
     return rec, True

@@ -19,6 +19,7 @@ DEFAULT_URL = "sqlite:///ccert.db"
 SQLITE_BUSY_TIMEOUT_MS = 30_000
 _BEGIN_OPTION = "ccert_sqlite_begin"
 
+
 def _migrations_dir() -> Path:
     """The Alembic scripts: shipped as the package ccert.migrations (migrations/ in the tree)."""
     try:
@@ -144,12 +145,16 @@ def ensure_migrated(engine: Engine) -> str:
     try:
         current = current_revision(engine)
     except Exception as exc:  # unreachable server, unreadable file
-        raise DatabaseError(f"cannot read the database {_safe_url(engine)}: "
-                            f"{type(exc).__name__}: {str(exc).splitlines()[0]}") from exc
+        raise DatabaseError(
+            f"cannot read the database {_safe_url(engine)}: "
+            f"{type(exc).__name__}: {str(exc).splitlines()[0]}"
+        ) from exc
     if current != head:
         state = "empty (no migrations applied)" if current is None else f"at {current}"
-        raise NotMigratedError(f"database {_safe_url(engine)} is {state}, not at the schema "
-                               f"head {head}: run `ccert db upgrade --url URL` first")
+        raise NotMigratedError(
+            f"database {_safe_url(engine)} is {state}, not at the schema "
+            f"head {head}: run `ccert db upgrade --url URL` first"
+        )
     return head
 
 

@@ -25,8 +25,13 @@ SUMMARY_PREFIXES = (
 
 
 def test_bench_gaptable_quick_runs() -> None:
-    proc = subprocess.run([sys.executable, str(BENCH), "--quick"], capture_output=True,
-                          text=True, timeout=120, cwd=BENCH.parents[1])
+    proc = subprocess.run(
+        [sys.executable, str(BENCH), "--quick"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=BENCH.parents[1],
+    )
     assert proc.returncode == 0, proc.stderr[-2000:]
     lines = proc.stdout.splitlines()
     for prefix in SUMMARY_PREFIXES:
@@ -46,8 +51,13 @@ SERVICE_SUMMARY_PREFIXES = ("SUMMARY jobs:", "SUMMARY api:", "SUMMARY precompute
 def test_bench_service_quick_runs() -> None:
     """bench_service.py --quick: real workers, a real API server and a chunked precompute
     run end to end and print their tables (the times themselves are not checked)."""
-    proc = subprocess.run([sys.executable, str(BENCH_SERVICE), "--quick"], capture_output=True,
-                          text=True, timeout=600, cwd=BENCH.parents[1])
+    proc = subprocess.run(
+        [sys.executable, str(BENCH_SERVICE), "--quick"],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        cwd=BENCH.parents[1],
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     out = proc.stdout
     for head in SERVICE_TABLES:
@@ -64,19 +74,28 @@ def test_bench_service_ladder_and_worker_counts_quick() -> None:
     """The load parts of bench_service.py (issue 8): the API ladder (status read and the
     idempotent re-upload) and job throughput with 1, 2 and 4 workers run and print their
     tables; the knee is reported, the times are not checked."""
-    proc = subprocess.run([sys.executable, str(BENCH_SERVICE), "--quick", "--skip",
-                           "precompute,api"], capture_output=True, text=True, timeout=600,
-                          cwd=BENCH.parents[1])
+    proc = subprocess.run(
+        [sys.executable, str(BENCH_SERVICE), "--quick", "--skip", "precompute,api"],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        cwd=BENCH.parents[1],
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     out = proc.stdout
-    for head in ("## job throughput by worker count:",
-                 "## API ladder: GET /api/v1/campaigns/{id}",
-                 "## API ladder: POST /api/v1/campaigns/{id}/tests, idempotent re-upload"):
+    for head in (
+        "## job throughput by worker count:",
+        "## API ladder: GET /api/v1/campaigns/{id}",
+        "## API ladder: POST /api/v1/campaigns/{id}/tests, idempotent re-upload",
+    ):
         assert head in out, f"missing table {head!r}\n{out}"
     assert out.count("**knee**") == 2, out
     lines = out.splitlines()
-    for prefix in ("SUMMARY workers: 1 worker", "SUMMARY ladder read: knee at",
-                   "SUMMARY ladder write: knee at"):
+    for prefix in (
+        "SUMMARY workers: 1 worker",
+        "SUMMARY ladder read: knee at",
+        "SUMMARY ladder write: knee at",
+    ):
         assert any(ln.startswith(prefix) for ln in lines), f"missing {prefix!r}\n{out}"
     workers = next(ln for ln in lines if ln.startswith("SUMMARY workers:"))
     assert "4 workers" in workers, workers
@@ -89,8 +108,13 @@ SOAK = BENCH.parent / "soak.py"
 def test_soak_short_run_passes_its_integrity_check() -> None:
     """soak.py for 18 s: campaigns through the API, small jobs, the last of 3 workers
     SIGKILLed every 6 s and restarted; it must end with the zero-loss check passed."""
-    proc = subprocess.run([sys.executable, str(SOAK), "--minutes", "0.3"], capture_output=True,
-                          text=True, timeout=600, cwd=BENCH.parents[1])
+    proc = subprocess.run(
+        [sys.executable, str(SOAK), "--minutes", "0.3"],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        cwd=BENCH.parents[1],
+    )
     out = proc.stdout
     assert proc.returncode == 0, out[-4000:] + proc.stderr[-3000:]
     for head in ("## memory (RSS, MB)", "## activity"):
@@ -103,8 +127,13 @@ def test_soak_short_run_passes_its_integrity_check() -> None:
 
 def test_bench_bounds_quick_prints_both_columns() -> None:
     bench = BENCH.parent / "bench_bounds.py"
-    proc = subprocess.run([sys.executable, str(bench), "--quick"], capture_output=True,
-                          text=True, timeout=300, cwd=BENCH.parents[1])
+    proc = subprocess.run(
+        [sys.executable, str(bench), "--quick"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=BENCH.parents[1],
+    )
     assert proc.returncode == 0, proc.stderr[-2000:]
     summary = [ln for ln in proc.stdout.splitlines() if ln.startswith("SUMMARY noise ")]
     assert len(summary) == 2 and all("(Park)" in ln and "periodic" in ln for ln in summary)

@@ -55,19 +55,26 @@ LOCAL = {"local-1", "local-2"}
 
 def clean_env(tmp: Path, **extra: str) -> dict[str, str]:
     """This environment without any ccert setting, and a HOME with no client config."""
-    env = {k: v for k, v in os.environ.items()
-           if not k.startswith("CCERT_") and k != "XDG_CONFIG_HOME"}
+    env = {
+        k: v for k, v in os.environ.items() if not k.startswith("CCERT_") and k != "XDG_CONFIG_HOME"
+    }
     env["HOME"] = str(tmp)
     env.update(extra)
     return env
 
 
-def ccert(env: dict[str, str], *args: str, code: int = 0, usage: bool = False,
-          timeout: float = 180) -> subprocess.CompletedProcess[str]:
+def ccert(
+    env: dict[str, str], *args: str, code: int = 0, usage: bool = False, timeout: float = 180
+) -> subprocess.CompletedProcess[str]:
     """Run ``python -m ccert ARGS``; expect exit ``code`` and, on failure, one line on
     stderr (``usage``: argparse's usage lines and its one error line)."""
-    p = subprocess.run([sys.executable, "-m", "ccert", *args], capture_output=True, text=True,
-                       env=env, timeout=timeout)
+    p = subprocess.run(
+        [sys.executable, "-m", "ccert", *args],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=timeout,
+    )
     assert p.returncode == code, (args, p.returncode, p.stdout[-2000:], p.stderr[-2000:])
     assert "Traceback" not in p.stderr, p.stderr
     if code and usage:
@@ -94,19 +101,37 @@ class Served:
         self.log = tmp / "serve.log"
         with self.log.open("w") as log:
             self.proc = subprocess.Popen(
-                [sys.executable, "-m", "ccert", "serve", "--db", url, "--upgrade",
-                 "--port", str(self.port), "--zenoh-listen",
-                 f"tcp/127.0.0.1:{free_port()}", "--workers", "2",
-                 "--deployment", f"cli{os.getpid()}{name}"],
-                stdout=log, stderr=subprocess.STDOUT, env=clean_env(tmp), cwd=tmp,
-                start_new_session=True)
+                [
+                    sys.executable,
+                    "-m",
+                    "ccert",
+                    "serve",
+                    "--db",
+                    url,
+                    "--upgrade",
+                    "--port",
+                    str(self.port),
+                    "--zenoh-listen",
+                    f"tcp/127.0.0.1:{free_port()}",
+                    "--workers",
+                    "2",
+                    "--deployment",
+                    f"cli{os.getpid()}{name}",
+                ],
+                stdout=log,
+                stderr=subprocess.STDOUT,
+                env=clean_env(tmp),
+                cwd=tmp,
+                start_new_session=True,
+            )
 
     def wait_up(self, timeout: float = 90.0) -> None:
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
             if self.proc.poll() is not None:
-                pytest.fail(f"ccert serve exited {self.proc.returncode}: "
-                            f"{self.log.read_text()[-3000:]}")
+                pytest.fail(
+                    f"ccert serve exited {self.proc.returncode}: {self.log.read_text()[-3000:]}"
+                )
             try:
                 if httpx.get(self.base + "/healthz", timeout=2).status_code == 200:
                     return
@@ -136,8 +161,9 @@ def lab_for(st: dict[str, Any]) -> tuple[TruthLab, Any, Any, dict[str, int]]:
 
 
 @pytest.mark.parametrize("backend", ["sqlite", "postgresql"])
-def test_park_siso_campaign_through_the_cli_only(backend: str, tmp_path: Path,
-                                                 request: pytest.FixtureRequest) -> None:
+def test_park_siso_campaign_through_the_cli_only(
+    backend: str, tmp_path: Path, request: pytest.FixtureRequest
+) -> None:
     if backend == "sqlite":
         url = f"sqlite:///{tmp_path / 'coordinator.db'}"
     else:
@@ -147,22 +173,27 @@ def test_park_siso_campaign_through_the_cli_only(backend: str, tmp_path: Path,
     served = Served(url, tmp_path, backend)
     try:
         served.wait_up()
-        token = ccert(env, "token", "create", "--role", "team", "--label", "cli-test",
-                      "--database-url", url).stdout.strip()
-        (tmp_path / "client.json").write_text(json.dumps({"url": served.base,
-                                                          "token": token}))
+        token = ccert(
+            env, "token", "create", "--role", "team", "--label", "cli-test", "--database-url", url
+        ).stdout.strip()
+        (tmp_path / "client.json").write_text(json.dumps({"url": served.base, "token": token}))
         env["CCERT_CONFIG"] = str(tmp_path / "client.json")
         (tmp_path / "campaign.yaml").write_text(yaml.safe_dump(park_spec()))
-        created = as_json(ccert(env, "campaign", "create", str(tmp_path / "campaign.yaml"),
-                                "--json"))
+        created = as_json(
+            ccert(env, "campaign", "create", str(tmp_path / "campaign.yaml"), "--json")
+        )
         cid = created["id"]
         assert created["controllers"] == 73 and created["status"] == "precomputing"
         st = as_json(ccert(env, "campaign", "wait", str(cid), "--timeout", "120", "--json"))
         assert st["status"] == "ready", st
         lab, W_i, W_o, index = lab_for(st)
         truth_doc = json.loads((EXAMPLES / "park_siso_plant_true.json").read_text())
-        ctrls = {e.id: e.system.to_state_space() for e in load_campaign(
-            EXAMPLES / "park_siso_campaign.json").controller_set().controllers}
+        ctrls = {
+            e.id: e.system.to_state_space()
+            for e in load_campaign(EXAMPLES / "park_siso_campaign.json")
+            .controller_set()
+            .controllers
+        }
         result = tmp_path / "result.json"
         tested: list[str] = []
         for k in range(1, 40):
@@ -170,39 +201,50 @@ def test_park_siso_campaign_through_the_cli_only(backend: str, tmp_path: Path,
             if nxt["done"]:
                 break
             name = nxt["controller"]
-            t = lab.run_test(f"T{k}:{name}", scale_controller(ctrls[name], W_i, W_o),
-                             index[name])
+            t = lab.run_test(f"T{k}:{name}", scale_controller(ctrls[name], W_i, W_o), index[name])
             body = upload_body(t, lab.frf[f"T{k}:{name}"], {"truth": truth_doc})
             body["controller_id"] = name
             result.write_text(json.dumps(body))
-            up = ccert(env, "campaign", "upload", str(cid), str(result),
-                       "--idempotency-key", f"cli-{k}").stdout
+            up = ccert(
+                env, "campaign", "upload", str(cid), str(result), "--idempotency-key", f"cli-{k}"
+            ).stdout
             assert up.startswith(f"recorded T{k}:{name} "), up
             tested.append(name)
         else:
             pytest.fail("campaign not done after 39 tests")
         # the last upload again, same key: recorded once
-        again = ccert(env, "campaign", "upload", str(cid), str(result),
-                      "--idempotency-key", f"cli-{len(tested)}").stdout
+        again = ccert(
+            env,
+            "campaign",
+            "upload",
+            str(cid),
+            str(result),
+            "--idempotency-key",
+            f"cli-{len(tested)}",
+        ).stdout
         assert again.startswith(f"already recorded as T{len(tested)}:{tested[-1]} "), again
         assert tested == ref["tested"]
         st = as_json(ccert(env, "campaign", "status", str(cid), "--json"))
         assert st["status"] == "done" and st["counts"]["tests"] == len(tested)
         dec = as_json(ccert(env, "campaign", "controllers", str(cid), "--json"))
-        by = {s: sorted(c["controller"] for c in dec["controllers"] if c["outcome"] == s)
-              for s in ("certified", "rejected")}
+        by = {
+            s: sorted(c["controller"] for c in dec["controllers"] if c["outcome"] == s)
+            for s in ("certified", "rejected")
+        }
         assert by["certified"] == sorted(ref["certified"])
         assert by["rejected"] == sorted(ref["rejected"])
         with Client(served.base, token) as c:  # the filter, on a decided campaign
             only = c.controllers(cid, "rejected")
         assert sorted(x.controller for x in only.controllers) == by["rejected"]
         # the precomputation ran on a Zenoh worker, as the job list and worker list say
-        jobs = as_json(ccert(env, "campaign", "jobs", str(cid), "--kind",
-                             "campaign.precompute", "--json"))
+        jobs = as_json(
+            ccert(env, "campaign", "jobs", str(cid), "--kind", "campaign.precompute", "--json")
+        )
         (pre,) = jobs["jobs"]
         assert pre["status"] == "done" and pre["lease_owner"] in LOCAL
-        workers = {w["id"]: w for w in as_json(ccert(env, "campaign", "workers",
-                                                     "--json"))["workers"]}
+        workers = {
+            w["id"]: w for w in as_json(ccert(env, "campaign", "workers", "--json"))["workers"]
+        }
         assert workers[pre["lease_owner"]]["jobs_done"] >= 1
         cert = tmp_path / "cert.json"
         out = ccert(env, "campaign", "certificate", str(cid), "--out", str(cert)).stdout
@@ -223,8 +265,9 @@ class Cli:
     """``ccert ARGS`` in this process, with a clean environment (no ccert settings, an empty
     HOME); ``run`` checks the exit code and that a failure is one line on stderr."""
 
-    def __init__(self, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str],
-                 home: Path) -> None:
+    def __init__(
+        self, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str], home: Path
+    ) -> None:
         for k in list(os.environ):
             if k.startswith("CCERT_") or k == "XDG_CONFIG_HOME":
                 monkeypatch.delenv(k)
@@ -249,8 +292,7 @@ class Cli:
 
 
 @pytest.fixture
-def cli(monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str],
-        tmp_path: Path) -> Cli:
+def cli(monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str], tmp_path: Path) -> Cli:
     return Cli(monkeypatch, capsys, tmp_path)
 
 
@@ -265,11 +307,21 @@ def light(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Live, Path
     live.stop()
 
 
-def test_token_create_prints_only_the_token(light: tuple[Live, Path], tmp_path: Path,
-                                            cli: Cli) -> None:
+def test_token_create_prints_only_the_token(
+    light: tuple[Live, Path], tmp_path: Path, cli: Cli
+) -> None:
     live, data_dir = light
-    p = ccert(clean_env(tmp_path), "token", "create", "--role", "worker", "--label", "rig 7",
-              "--data-dir", str(data_dir))
+    p = ccert(
+        clean_env(tmp_path),
+        "token",
+        "create",
+        "--role",
+        "worker",
+        "--label",
+        "rig 7",
+        "--data-dir",
+        str(data_dir),
+    )
     token = p.stdout.removesuffix("\n")
     assert p.stdout == token + "\n" and p.stderr == ""
     assert len(token) >= 40 and token.isascii() and " " not in token
@@ -277,8 +329,11 @@ def test_token_create_prints_only_the_token(light: tuple[Live, Path], tmp_path: 
     with make_session_factory(engine)() as s:
         row = s.scalars(select(ApiToken).where(ApiToken.token_hash == hash_token(token))).one()
         assert (row.role, row.label) == ("worker", "rig 7")
-        actor = s.scalars(select(AuditLog.actor).where(
-            AuditLog.action == "token.create", AuditLog.entity_id == str(row.id))).one()
+        actor = s.scalars(
+            select(AuditLog.actor).where(
+                AuditLog.action == "token.create", AuditLog.entity_id == str(row.id)
+            )
+        ).one()
     engine.dispose()
     assert actor.startswith("cli:")
     assert cmd_token.ROLES == ROLES
@@ -286,16 +341,15 @@ def test_token_create_prints_only_the_token(light: tuple[Live, Path], tmp_path: 
     with live.client(token) as c:
         assert c.get("/campaigns").status_code == 200
         assert c.post("/campaigns", json=park_spec()).status_code == 403
-    out, _ = cli.run("token", "create", "--role", "admin", "--json",
-                     "--database-url", live.db_url)
+    out, _ = cli.run("token", "create", "--role", "admin", "--json", "--database-url", live.db_url)
     j = json.loads(out)
     assert j["role"] == "admin" and j["label"] is None and len(j["token"]) >= 40
 
 
 @pytest.mark.parametrize("backend", ["sqlite", "postgresql"])
-def test_token_create_refuses_an_unmigrated_database(backend: str, tmp_path: Path,
-                                                     request: pytest.FixtureRequest,
-                                                     cli: Cli) -> None:
+def test_token_create_refuses_an_unmigrated_database(
+    backend: str, tmp_path: Path, request: pytest.FixtureRequest, cli: Cli
+) -> None:
     if backend == "sqlite":
         empty = tmp_path / "data"
         empty.mkdir()
@@ -313,8 +367,9 @@ def test_token_create_refuses_an_unmigrated_database(backend: str, tmp_path: Pat
     engine.dispose()
     _, err = cli.run("token", "create", "--role", "root", "--database-url", url, code=2)
     assert "invalid choice: 'root'" in err
-    _, err = cli.run("token", "create", "--role", "team", "--label", "x" * 201,
-                     "--database-url", url, code=2)
+    _, err = cli.run(
+        "token", "create", "--role", "team", "--label", "x" * 201, "--database-url", url, code=2
+    )
     assert "--label" in err
 
 
@@ -336,13 +391,13 @@ def test_client_configuration_and_unreachable_server(tmp_path: Path, cli: Cli) -
     cli.env.setenv("CCERT_CONFIG", str(tmp_path / "missing.json"))
     _, err = cli.run("campaign", "list", code=2)
     assert "missing.json: cannot read the client config" in err
-    _, err = cli.run("campaign", "status", "1", "--url", "127.0.0.1:8000", "--token", "t",
-                     code=2)
+    _, err = cli.run("campaign", "status", "1", "--url", "127.0.0.1:8000", "--token", "t", code=2)
     assert "must start with http://" in err
 
 
-def test_refused_requests_exit_2_and_store_nothing(light: tuple[Live, Path], tmp_path: Path,
-                                                   cli: Cli) -> None:
+def test_refused_requests_exit_2_and_store_nothing(
+    light: tuple[Live, Path], tmp_path: Path, cli: Cli
+) -> None:
     live, _ = light
     with live.client(ADMIN) as c:
         team = c.post("/tokens", json={"role": "team"}).json()["token"]
@@ -364,16 +419,18 @@ def test_refused_requests_exit_2_and_store_nothing(light: tuple[Live, Path], tmp
     _, err = cli.run("campaign", "create", str(bad), code=2)
     assert "invalid YAML" in err
     nan = tmp_path / "result.yaml"
-    nan.write_text("controller_id: x\nb_lower: .nan\nb_upper: 0.2\nkind: exact\n"
-                   "stable: true\n")
+    nan.write_text("controller_id: x\nb_lower: .nan\nb_upper: 0.2\nkind: exact\nstable: true\n")
     _, err = cli.run("campaign", "upload", str(cid), str(nan), code=2)
     assert "result.yaml: b_lower: non-finite number nan" in err
     result = tmp_path / "result.json"
     result.write_text('{"controller_id": "x", ')
     _, err = cli.run("campaign", "upload", str(cid), str(result), code=2)
     assert "result.json: invalid JSON" in err
-    result.write_text(json.dumps({"controller_id": "x", "b_lower": 0.5, "b_upper": 0.1,
-                                  "kind": "exact", "stable": True}))
+    result.write_text(
+        json.dumps(
+            {"controller_id": "x", "b_lower": 0.5, "b_upper": 0.1, "kind": "exact", "stable": True}
+        )
+    )
     _, err = cli.run("campaign", "upload", str(cid), str(result), code=2)
     assert "HTTP 422" in err and "exceeds b_upper" in err
     _, err = cli.run("campaign", "next", str(cid), code=2)

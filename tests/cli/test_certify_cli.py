@@ -14,16 +14,29 @@ from tests.conftest import EXAMPLES
 
 
 def run(*args):
-    return subprocess.run([sys.executable, "-m", "ccert", *args], capture_output=True,
-                          text=True, timeout=600)
+    return subprocess.run(
+        [sys.executable, "-m", "ccert", *args], capture_output=True, text=True, timeout=600
+    )
 
 
 @pytest.mark.slow
 def test_certify_with_rig_lab_is_sound_and_verifiable(tmp_path):
     cert = tmp_path / "cert.json"
-    p = run("certify", str(EXAMPLES / "park_siso_campaign.json"), "--simulate-truth",
-            str(EXAMPLES / "park_siso_plant_true.json"), "--lab", "rig", "--samples", "2048",
-            "--noise", "1e-4", "--certificate", str(cert), "--json")
+    p = run(
+        "certify",
+        str(EXAMPLES / "park_siso_campaign.json"),
+        "--simulate-truth",
+        str(EXAMPLES / "park_siso_plant_true.json"),
+        "--lab",
+        "rig",
+        "--samples",
+        "2048",
+        "--noise",
+        "1e-4",
+        "--certificate",
+        str(cert),
+        "--json",
+    )
     assert p.returncode == 0, p.stderr
     assert p.stderr == ""  # no warnings leak to the user
     s = json.loads(p.stdout)
@@ -43,9 +56,18 @@ def test_certify_with_rig_lab_is_sound_and_verifiable(tmp_path):
 
 
 def test_rig_refuses_continuous_time_campaigns():
-    p = run("certify", str(EXAMPLES / "f100_campaign.json"), "--simulate-truth",
-            str(EXAMPLES / "f100_plant.json"), "--lab", "rig")
+    p = run(
+        "certify",
+        str(EXAMPLES / "f100_campaign.json"),
+        "--simulate-truth",
+        str(EXAMPLES / "f100_plant.json"),
+        "--lab",
+        "rig",
+    )
     assert p.returncode == 2 and "Traceback" not in p.stderr
     # the refusal says exactly how to make the campaign discrete
-    assert "must be discrete" in p.stderr and "ccert discretize" in p.stderr and \
-        "f100_plant.json --dt DT" in p.stderr
+    assert (
+        "must be discrete" in p.stderr
+        and "ccert discretize" in p.stderr
+        and "f100_plant.json --dt DT" in p.stderr
+    )

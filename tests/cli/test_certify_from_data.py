@@ -22,17 +22,31 @@ CASES = [  # (campaign, truth, α): Park §2.6.1 at α = 0.3, and the sampled Re
 
 
 def certify(campaign: Path, truth: Path, *extra: str) -> dict[str, object]:
-    p = subprocess.run([sys.executable, "-m", "ccert", "certify", str(campaign),
-                        "--simulate-truth", str(truth), "--json", *extra],
-                       capture_output=True, text=True, timeout=900)
+    p = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "ccert",
+            "certify",
+            str(campaign),
+            "--simulate-truth",
+            str(truth),
+            "--json",
+            *extra,
+        ],
+        capture_output=True,
+        text=True,
+        timeout=900,
+    )
     assert p.returncode == 0, p.stderr
     return json.loads(p.stdout)  # type: ignore[no-any-return]
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize(("campaign", "truth", "alpha"), CASES)
-def test_rig_data_certify_nearly_what_the_truth_does(tmp_path: Path, campaign: str,
-                                                      truth: str, alpha: float | None) -> None:
+def test_rig_data_certify_nearly_what_the_truth_does(
+    tmp_path: Path, campaign: str, truth: str, alpha: float | None
+) -> None:
     path = EXAMPLES / campaign
     if alpha is not None:
         doc = json.loads(path.read_text())
@@ -40,11 +54,21 @@ def test_rig_data_certify_nearly_what_the_truth_does(tmp_path: Path, campaign: s
         path = tmp_path / campaign
         path.write_text(json.dumps(doc))
     exact = certify(path, EXAMPLES / truth, "--lab", "truth")
-    rig = certify(path, EXAMPLES / truth, "--lab", "rig", "--noise", "1e-4",
-                  "--certificate", str(tmp_path / "cert.json"))
+    rig = certify(
+        path,
+        EXAMPLES / truth,
+        "--lab",
+        "rig",
+        "--noise",
+        "1e-4",
+        "--certificate",
+        str(tmp_path / "cert.json"),
+    )
     n_truth, n_rig = len(exact["certified"]), len(rig["certified"])  # type: ignore[arg-type]
-    print(f"{campaign}: truth {exact['tests']} tests, {n_truth} certified; rig "
-          f"{rig['tests']} tests, {n_rig} certified")
+    print(
+        f"{campaign}: truth {exact['tests']} tests, {n_truth} certified; rig "
+        f"{rig['tests']} tests, {n_rig} certified"
+    )
     assert n_truth > 0
     assert n_rig >= 0.9 * n_truth
     assert rig["tests"] <= 1.5 * exact["tests"]  # type: ignore[operator]
@@ -56,6 +80,10 @@ def test_rig_data_certify_nearly_what_the_truth_does(tmp_path: Path, campaign: s
         assert b_margin(P, ctrls[cid]).b >= c.alpha, cid
     for cid in rig["rejected"]:  # type: ignore[attr-defined]
         assert b_margin(P, ctrls[cid]).b < c.alpha, cid
-    v = subprocess.run([sys.executable, "-m", "ccert", "verify", str(tmp_path / "cert.json")],
-                       capture_output=True, text=True, timeout=900)
+    v = subprocess.run(
+        [sys.executable, "-m", "ccert", "verify", str(tmp_path / "cert.json")],
+        capture_output=True,
+        text=True,
+        timeout=900,
+    )
     assert v.returncode == 0 and "certificate verified" in v.stdout, v.stdout + v.stderr

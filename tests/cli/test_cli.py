@@ -13,8 +13,9 @@ from tests.conftest import EXAMPLES
 
 
 def run(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", "ccert", *args], capture_output=True,
-                          text=True, timeout=120, cwd=cwd)
+    return subprocess.run(
+        [sys.executable, "-m", "ccert", *args], capture_output=True, text=True, timeout=120, cwd=cwd
+    )
 
 
 def ex(name: str) -> str:
@@ -22,8 +23,14 @@ def ex(name: str) -> str:
 
 
 def test_margin_json_f100():
-    p = run("margin", "--plant", ex("f100_plant.json"),
-            "--controller", ex("f100_controller_nominal.json"), "--json")
+    p = run(
+        "margin",
+        "--plant",
+        ex("f100_plant.json"),
+        "--controller",
+        ex("f100_controller_nominal.json"),
+        "--json",
+    )
     assert p.returncode == 0, p.stderr
     out = json.loads(p.stdout)
     assert set(out) >= {"b", "stable", "omega_peak"}
@@ -32,8 +39,9 @@ def test_margin_json_f100():
 
 
 def test_margin_human_output():
-    p = run("margin", "--plant", ex("park_mimo_plant.json"),
-            "--controller", ex("park_mimo_C0.json"))
+    p = run(
+        "margin", "--plant", ex("park_mimo_plant.json"), "--controller", ex("park_mimo_C0.json")
+    )
     assert p.returncode == 0 and "b(P,C) =" in p.stdout and "stable" in p.stdout
 
 
@@ -49,8 +57,13 @@ def test_nugap_json_park_siso_and_wnc_failure():
 
 
 def test_gaps_json_with_plant():
-    p = run("gaps", ex("park_siso_controllers.json"), "--plant",
-            ex("park_siso_plant_model.json"), "--json")
+    p = run(
+        "gaps",
+        ex("park_siso_controllers.json"),
+        "--plant",
+        ex("park_siso_plant_model.json"),
+        "--json",
+    )
     assert p.returncode == 0, p.stderr
     out = json.loads(p.stdout)
     n = len(out["nugap"])
@@ -60,9 +73,12 @@ def test_gaps_json_with_plant():
 
 
 def test_gaps_human_small_set_no_plant(tmp_path: Path):
-    data = {"controllers": [json.loads(Path(ex("park_mimo_C0.json")).read_text()),
-                            {"id": "C1", "system": json.loads(
-                                Path(ex("park_mimo_C1.json")).read_text())}]}
+    data = {
+        "controllers": [
+            json.loads(Path(ex("park_mimo_C0.json")).read_text()),
+            {"id": "C1", "system": json.loads(Path(ex("park_mimo_C1.json")).read_text())},
+        ]
+    }
     (tmp_path / "set.json").write_text(json.dumps(data))
     p = run("gaps", str(tmp_path / "set.json"))
     assert p.returncode == 0, p.stderr
@@ -91,8 +107,10 @@ BAD_SYSTEMS = {
 def test_bad_input_gives_one_line_error_and_exit_2(tmp_path: Path, name: str):
     content, message = BAD_SYSTEMS[name]
     bad = _bad(tmp_path, name, content)
-    for args in (["margin", "--plant", bad, "--controller", ex("park_mimo_C0.json")],
-                 ["nugap", bad, ex("park_mimo_C0.json"), "--json"]):
+    for args in (
+        ["margin", "--plant", bad, "--controller", ex("park_mimo_C0.json")],
+        ["nugap", bad, ex("park_mimo_C0.json"), "--json"],
+    ):
         p = run(*args)
         assert p.returncode == 2, (args, p.stdout, p.stderr)
         assert "Traceback" not in p.stderr and p.stdout == ""
@@ -101,8 +119,13 @@ def test_bad_input_gives_one_line_error_and_exit_2(tmp_path: Path, name: str):
 
 
 def test_mixed_dt_and_size_mismatch_are_input_errors():
-    p = run("margin", "--plant", ex("park_siso_plant_model.json"),
-            "--controller", ex("park_mimo_C0.json"))
+    p = run(
+        "margin",
+        "--plant",
+        ex("park_siso_plant_model.json"),
+        "--controller",
+        ex("park_mimo_C0.json"),
+    )
     assert p.returncode == 2 and "mixed time bases" in p.stderr and "Traceback" not in p.stderr
     p = run("margin", "--plant", ex("f100_plant.json"), "--controller", ex("park_mimo_C0.json"))
     assert p.returncode == 2 and "controller is 2x2" in p.stderr

@@ -17,8 +17,9 @@ from ccert import cmd_scale
 from ccert.schemas.io import SchemaError
 
 EX = Path(__file__).resolve().parents[2] / "examples"
-PLANT, C0, C1 = (str(EX / f) for f in ("park_mimo_plant.json", "park_mimo_C0.json",
-                                        "park_mimo_C1.json"))
+PLANT, C0, C1 = (
+    str(EX / f) for f in ("park_mimo_plant.json", "park_mimo_C0.json", "park_mimo_C1.json")
+)
 
 
 def _parse(argv: list[str]) -> argparse.Namespace:
@@ -29,16 +30,39 @@ def _parse(argv: list[str]) -> argparse.Namespace:
 
 def _check_schema(out: dict) -> None:
     json.dumps(out, allow_nan=False)
-    for key in ("mode", "omega", "b_unscaled", "b_scaled", "nugap_unscaled", "nugap_scaled",
-                "W_i", "W_o", "solver"):
+    for key in (
+        "mode",
+        "omega",
+        "b_unscaled",
+        "b_scaled",
+        "nugap_unscaled",
+        "nugap_scaled",
+        "W_i",
+        "W_o",
+        "solver",
+    ):
         assert key in out
     for key in ("W_i", "W_o"):
         assert all(len(z) == 2 for row in out[key] for z in row)
 
 
 def test_frequency_mode_table31() -> None:
-    out = cmd_scale.handler(_parse(["--plant", PLANT, "--controller", C0, "--pair", C1,
-                                    "--omega", "0.1", "--mode", "frequency"]))
+    out = cmd_scale.handler(
+        _parse(
+            [
+                "--plant",
+                PLANT,
+                "--controller",
+                C0,
+                "--pair",
+                C1,
+                "--omega",
+                "0.1",
+                "--mode",
+                "frequency",
+            ]
+        )
+    )
     _check_schema(out)
     assert out["mode"] == "frequency" and out["omega"] == 0.1 and out["solver"] == "CLARABEL"
     assert out["b_unscaled"] == pytest.approx(0.5495, abs=0.002)
@@ -48,8 +72,22 @@ def test_frequency_mode_table31() -> None:
 
 @pytest.mark.slow
 def test_simultaneous_mode() -> None:
-    out = cmd_scale.handler(_parse(["--plant", PLANT, "--controller", C0, "--pair", C1,
-                                    "--omega", "0.1", "--mode", "simultaneous"]))
+    out = cmd_scale.handler(
+        _parse(
+            [
+                "--plant",
+                PLANT,
+                "--controller",
+                C0,
+                "--pair",
+                C1,
+                "--omega",
+                "0.1",
+                "--mode",
+                "simultaneous",
+            ]
+        )
+    )
     _check_schema(out)
     assert out["implied_b"] > 0.2188 and out["wnc_scaled"] == "holds"
 
@@ -62,29 +100,36 @@ def test_diagonal_mode_exact() -> None:
     assert all(z[1] == 0.0 for row in out["W_i"] for z in row)
 
 
-@pytest.mark.parametrize("argv, msg", [
-    (["--mode", "frequency"], "needs --omega"),
-    (["--mode", "simultaneous", "--omega", "0.1"], "needs --pair"),
-    (["--mode", "diagonal", "--omega", "0.1"], "frequency-wise"),
-    (["--omega", "-1"], "finite frequency"),
-])
+@pytest.mark.parametrize(
+    "argv, msg",
+    [
+        (["--mode", "frequency"], "needs --omega"),
+        (["--mode", "simultaneous", "--omega", "0.1"], "needs --pair"),
+        (["--mode", "diagonal", "--omega", "0.1"], "frequency-wise"),
+        (["--omega", "-1"], "finite frequency"),
+    ],
+)
 def test_bad_input(argv: list[str], msg: str) -> None:
     with pytest.raises(SchemaError, match=msg):
         cmd_scale.handler(_parse(["--plant", PLANT, "--controller", C0, *argv]))
 
 
-def test_main_in_process(monkeypatch: pytest.MonkeyPatch,
-                         capsys: pytest.CaptureFixture[str]) -> None:
+def test_main_in_process(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
     """Through cli.main() with the module appended (as the lead will wire it)."""
     if not _wired():
         mods = _modules()
         monkeypatch.setattr(cli_main, "_command_modules", lambda: [*mods, cmd_scale])
-    assert cli_main.main(["scale", "--plant", PLANT, "--controller", C0, "--omega", "0.1",
-                          "--json"]) == 0
+    assert (
+        cli_main.main(["scale", "--plant", PLANT, "--controller", C0, "--omega", "0.1", "--json"])
+        == 0
+    )
     out = json.loads(capsys.readouterr().out)
     assert out["b_scaled"] >= 0.9964 and out["nugap_scaled"] is None
-    assert cli_main.main(["scale", "--plant", PLANT, "--controller", C0,
-                          "--mode", "frequency"]) == 2
+    assert (
+        cli_main.main(["scale", "--plant", PLANT, "--controller", C0, "--mode", "frequency"]) == 2
+    )
     assert "needs --omega" in capsys.readouterr().err
     assert cli_main.main(["scale", "--plant", PLANT, "--controller", C0, "--omega", "0.1"]) == 0
     assert "b scaled" in capsys.readouterr().out
@@ -101,9 +146,27 @@ def _wired() -> bool:
 
 @pytest.mark.skipif(not _wired(), reason="cmd_scale not yet wired into cli.py")
 def test_end_to_end_json() -> None:
-    r = subprocess.run([sys.executable, "-m", "ccert", "scale", "--plant", PLANT,
-                        "--controller", C0, "--pair", C1, "--omega", "0.1", "--json"],
-                       capture_output=True, text=True, timeout=120, check=False)
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "ccert",
+            "scale",
+            "--plant",
+            PLANT,
+            "--controller",
+            C0,
+            "--pair",
+            C1,
+            "--omega",
+            "0.1",
+            "--json",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=False,
+    )
     assert r.returncode == 0, r.stderr
     out = json.loads(r.stdout)
     _check_schema(out)
@@ -112,8 +175,23 @@ def test_end_to_end_json() -> None:
 
 @pytest.mark.skipif(not _wired(), reason="cmd_scale not yet wired into cli.py")
 def test_end_to_end_error_is_one_line() -> None:
-    r = subprocess.run([sys.executable, "-m", "ccert", "scale", "--plant", PLANT,
-                        "--controller", C0, "--mode", "frequency"],
-                       capture_output=True, text=True, timeout=120, check=False)
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "ccert",
+            "scale",
+            "--plant",
+            PLANT,
+            "--controller",
+            C0,
+            "--mode",
+            "frequency",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=False,
+    )
     assert r.returncode == 2
     assert r.stderr.count("\n") == 1 and "needs --omega" in r.stderr

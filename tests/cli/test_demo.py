@@ -20,16 +20,22 @@ ALPHA = 0.3
 
 
 def demo(*args: str, cwd: Path) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", "ccert", "demo", *args], capture_output=True,
-                          text=True, timeout=180, cwd=cwd)
+    return subprocess.run(
+        [sys.executable, "-m", "ccert", "demo", *args],
+        capture_output=True,
+        text=True,
+        timeout=180,
+        cwd=cwd,
+    )
 
 
 @pytest.fixture(scope="module")
 def offline() -> dict:
     c = load_campaign(EXAMPLES / "park_siso_campaign.json").model_copy(update={"alpha": ALPHA})
     assert c.strategy == "ccert"
-    return run_campaign(c, load_system(EXAMPLES / "park_siso_plant_true.json"),
-                        strategy="ccert").summary()
+    return run_campaign(
+        c, load_system(EXAMPLES / "park_siso_plant_true.json"), strategy="ccert"
+    ).summary()
 
 
 def test_demo_runs_end_to_end_and_matches_the_offline_run(tmp_path, offline):
@@ -37,8 +43,14 @@ def test_demo_runs_end_to_end_and_matches_the_offline_run(tmp_path, offline):
     p = demo("--json", "--out", str(out), cwd=tmp_path)
     assert p.returncode == 0, p.stderr
     s = json.loads(p.stdout)
-    for key, kind in (("tests", int), ("certified", int), ("rejected", int),
-                      ("undecided", int), ("verified", bool), ("report", str)):
+    for key, kind in (
+        ("tests", int),
+        ("certified", int),
+        ("rejected", int),
+        ("undecided", int),
+        ("verified", bool),
+        ("report", str),
+    ):
         assert isinstance(s[key], kind), key
     assert s["verified"] is True and s["checked"] > 50 and s["verify_failures"] == []
     assert s["status"] == "done" and s["alpha"] == ALPHA
@@ -73,9 +85,15 @@ def test_demo_runs_end_to_end_and_matches_the_offline_run(tmp_path, offline):
 
 
 def test_demo_bad_campaign_path_is_a_one_line_error(tmp_path):
-    p = demo("--campaign", str(tmp_path / "missing.json"), "--truth",
-             str(EXAMPLES / "park_siso_plant_true.json"), "--out", str(tmp_path / "r"),
-             cwd=tmp_path)
+    p = demo(
+        "--campaign",
+        str(tmp_path / "missing.json"),
+        "--truth",
+        str(EXAMPLES / "park_siso_plant_true.json"),
+        "--out",
+        str(tmp_path / "r"),
+        cwd=tmp_path,
+    )
     assert p.returncode == 2, p.stderr
     assert p.stdout == ""
     lines = p.stderr.strip().splitlines()
@@ -97,8 +115,15 @@ def test_demo_f100_yaml_finds_its_truth_and_runs(tmp_path):
     out = tmp_path / "report"
     # the offline cross-check would double the time; the verified certificate proves every
     # decision from the stored systems, and test_f100.py checks the offline runs' soundness
-    p = demo("--campaign", str(EXAMPLES / "f100.yaml"), "--json", "--out", str(out),
-             "--no-offline-check", cwd=tmp_path)
+    p = demo(
+        "--campaign",
+        str(EXAMPLES / "f100.yaml"),
+        "--json",
+        "--out",
+        str(out),
+        "--no-offline-check",
+        cwd=tmp_path,
+    )
     assert p.returncode == 0, p.stderr
     s = json.loads(p.stdout)
     assert s["verified"] is True and s["status"] == "done" and s["alpha"] == 0.02

@@ -38,12 +38,28 @@ def test_the_readme_tour_runs_as_written(tmp_path: Path) -> None:
     (tmp_path / "examples").symlink_to(EXAMPLES, target_is_directory=True)
     err = tmp_path / "serve.err"
     with open(err, "wb") as fh:
-        serve = subprocess.Popen([sys.executable, "-m", "ccert", "serve", "--http-port", "0",
-                                  "--zenoh-port", str(free_port())],
-                                 stdout=subprocess.DEVNULL, stderr=fh, env=env, cwd=tmp_path)
+        serve = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "ccert",
+                "serve",
+                "--http-port",
+                "0",
+                "--zenoh-port",
+                str(free_port()),
+            ],
+            stdout=subprocess.DEVNULL,
+            stderr=fh,
+            env=env,
+            cwd=tmp_path,
+        )
     try:
-        wait_until(lambda: serve.poll() is not None or "client config:" in err.read_text(),
-                   90, "serve printed its client config")
+        wait_until(
+            lambda: serve.poll() is not None or "client config:" in err.read_text(),
+            90,
+            "serve printed its client config",
+        )
         assert serve.poll() is None, err.read_text()
         env["CCERT_CONFIG"] = cmds[1].split("=", 1)[1].split()[0]
         outputs: dict[str, str] = {}
@@ -51,16 +67,27 @@ def test_the_readme_tour_runs_as_written(tmp_path: Path) -> None:
             for cmd in line.split("&&"):
                 argv = shlex.split(cmd)
                 assert argv[0] == "ccert", cmd
-                p = subprocess.run([sys.executable, "-m", "ccert", *argv[1:]], cwd=tmp_path,
-                                   env=env, capture_output=True, text=True, timeout=300)
+                p = subprocess.run(
+                    [sys.executable, "-m", "ccert", *argv[1:]],
+                    cwd=tmp_path,
+                    env=env,
+                    capture_output=True,
+                    text=True,
+                    timeout=300,
+                )
                 assert p.returncode == 0, (cmd, p.stdout, p.stderr)
                 assert "Traceback" not in p.stderr, (cmd, p.stderr)
                 outputs[argv[1] + " " + (argv[2] if len(argv) > 2 else "")] = p.stdout
         # the upload's decisions are stored when its estimate commits: `controllers` right
         # after the upload (no `next` in between) shows them
-        dec = subprocess.run([sys.executable, "-m", "ccert", "campaign", "controllers", "1",
-                              "--json"], cwd=tmp_path, env=env, capture_output=True,
-                             text=True, timeout=60)
+        dec = subprocess.run(
+            [sys.executable, "-m", "ccert", "campaign", "controllers", "1", "--json"],
+            cwd=tmp_path,
+            env=env,
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
         assert dec.returncode == 0, dec.stderr
         doc = json.loads(dec.stdout)
         certified = [c for c in doc["controllers"] if c["outcome"] == "certified"]

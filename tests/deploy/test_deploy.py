@@ -51,8 +51,9 @@ PASSWORDS = {"worker": "w-secret-1", "coordinator": "c-secret-2"}
 # --------------------------------------------------------------------------- configs
 
 
-@pytest.mark.parametrize("name", ["router.json5", "router-site.json5", "worker.json5",
-                                  "coordinator.json5"])
+@pytest.mark.parametrize(
+    "name", ["router.json5", "router-site.json5", "worker.json5", "coordinator.json5"]
+)
 def test_every_shipped_zenoh_config_loads_with_explicit_endpoints(name: str) -> None:
     cfg = zenoh.Config.from_file(str(ZENOH / name))
 
@@ -101,27 +102,73 @@ def tls(tmp_path_factory: pytest.TempPathFactory) -> Tls:
     def run(*args: str) -> None:
         subprocess.run(["openssl", *args], cwd=d, check=True, capture_output=True)
 
-    run("req", "-x509", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1", "-nodes",
-        "-days", "30", "-subj", "/CN=ccert test CA", "-keyout", "ca.key", "-out", "ca.pem")
-    run("req", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1", "-nodes",
-        "-subj", "/CN=localhost", "-keyout", "router.key", "-out", "router.csr")
-    (d / "ext.cnf").write_text("subjectAltName=DNS:localhost,IP:127.0.0.1\n"
-                               "basicConstraints=CA:FALSE\nextendedKeyUsage=serverAuth\n")
-    run("x509", "-req", "-in", "router.csr", "-CA", "ca.pem", "-CAkey", "ca.key",
-        "-CAcreateserial", "-days", "30", "-extfile", "ext.cnf", "-out", "router.pem")
+    run(
+        "req",
+        "-x509",
+        "-newkey",
+        "ec",
+        "-pkeyopt",
+        "ec_paramgen_curve:prime256v1",
+        "-nodes",
+        "-days",
+        "30",
+        "-subj",
+        "/CN=ccert test CA",
+        "-keyout",
+        "ca.key",
+        "-out",
+        "ca.pem",
+    )
+    run(
+        "req",
+        "-newkey",
+        "ec",
+        "-pkeyopt",
+        "ec_paramgen_curve:prime256v1",
+        "-nodes",
+        "-subj",
+        "/CN=localhost",
+        "-keyout",
+        "router.key",
+        "-out",
+        "router.csr",
+    )
+    (d / "ext.cnf").write_text(
+        "subjectAltName=DNS:localhost,IP:127.0.0.1\n"
+        "basicConstraints=CA:FALSE\nextendedKeyUsage=serverAuth\n"
+    )
+    run(
+        "x509",
+        "-req",
+        "-in",
+        "router.csr",
+        "-CA",
+        "ca.pem",
+        "-CAkey",
+        "ca.key",
+        "-CAcreateserial",
+        "-days",
+        "30",
+        "-extfile",
+        "ext.cnf",
+        "-out",
+        "router.pem",
+    )
     return Tls(d / "ca.pem", d / "router.pem", d / "router.key")
 
 
 def _site_text(name: str, tmp: Path, tls: Tls, port: int) -> Path:
     """The shipped file with this machine's paths, port and passwords substituted."""
     text = (ZENOH / name).read_text()
-    for old, new in (("/etc/ccert/tls/ca.pem", str(tls.ca)),
-                     ("/etc/ccert/tls/router.pem", str(tls.cert)),
-                     ("/etc/ccert/tls/router.key", str(tls.key)),
-                     ("/etc/ccert/zenoh-users.txt", str(tmp / "zenoh-users.txt")),
-                     ("tls/0.0.0.0:7447", f"tls/127.0.0.1:{port}"),
-                     ("tls/coordinator.example.org:7447", f"tls/localhost:{port}"),
-                     ("tls/router.example.org:7447", f"tls/localhost:{port}")):
+    for old, new in (
+        ("/etc/ccert/tls/ca.pem", str(tls.ca)),
+        ("/etc/ccert/tls/router.pem", str(tls.cert)),
+        ("/etc/ccert/tls/router.key", str(tls.key)),
+        ("/etc/ccert/zenoh-users.txt", str(tmp / "zenoh-users.txt")),
+        ("tls/0.0.0.0:7447", f"tls/127.0.0.1:{port}"),
+        ("tls/coordinator.example.org:7447", f"tls/localhost:{port}"),
+        ("tls/router.example.org:7447", f"tls/localhost:{port}"),
+    ):
         text = text.replace(old, new)
     user = name.split(".")[0]
     text = text.replace('"CHANGE-ME"', json.dumps(PASSWORDS.get(user, "")))
@@ -139,8 +186,7 @@ class Site:
     def __init__(self, tmp: Path, tls: Tls, mode: str) -> None:
         self.tmp, self.tls = tmp, tls
         self.port = free_port()
-        (tmp / "zenoh-users.txt").write_text(
-            "".join(f"{u}:{p}\n" for u, p in PASSWORDS.items()))
+        (tmp / "zenoh-users.txt").write_text("".join(f"{u}:{p}\n" for u, p in PASSWORDS.items()))
         os.chmod(tmp / "zenoh-users.txt", 0o600)
         self.router_file = _site_text("router-site.json5", tmp, tls, self.port)
         self.worker_file = _site_text("worker.json5", tmp, tls, self.port)
@@ -151,20 +197,24 @@ class Site:
         self.coord_session = self.router
         if mode == "external":
             cfile = _site_text("coordinator.json5", tmp, tls, self.port)
-            self.coord_session = zenoh.open(coordinator_config(
-                connect=[self.endpoint], config_file=cfile))
+            self.coord_session = zenoh.open(
+                coordinator_config(connect=[self.endpoint], config_file=cfile)
+            )
         self.engine = make_engine(f"sqlite:///{tmp / 'ccert.db'}")
         upgrade(self.engine)
         self.sessions = make_session_factory(self.engine)
         self.queue = JobQueue(self.sessions)
-        self.dispatcher = Dispatcher(self.coord_session, self.queue, SITE, lease_seconds=1.5,
-                                     reap_interval=0.5).start()
+        self.dispatcher = Dispatcher(
+            self.coord_session, self.queue, SITE, lease_seconds=1.5, reap_interval=0.5
+        ).start()
         self.opened: list[zenoh.Session] = []
 
     def client(self, user: str | None, password: str | None = None) -> zenoh.Session:
         cfg = zenoh.Config.from_file(str(self.worker_file))
-        cfg.insert_json5("transport/auth/usrpwd", json.dumps(
-            {"user": user, "password": password if user else None}))
+        cfg.insert_json5(
+            "transport/auth/usrpwd",
+            json.dumps({"user": user, "password": password if user else None}),
+        )
         s = zenoh.open(cfg)
         self.opened.append(s)
         return s
@@ -190,14 +240,19 @@ def site(request: pytest.FixtureRequest, tmp_path: Path, tls: Tls) -> Iterator[S
 
 def test_site_router_refuses_sessions_without_the_right_credentials(site: Site) -> None:
     site.client("worker", PASSWORDS["worker"])  # the same config with the right password
-    for user, password in ((None, None), ("worker", "wrong"), ("intruder", "x"),
-                           ("coordinator", PASSWORDS["worker"])):
+    for user, password in (
+        (None, None),
+        ("worker", "wrong"),
+        ("intruder", "x"),
+        ("coordinator", PASSWORDS["worker"]),
+    ):
         with pytest.raises(zenoh.ZError):
             site.client(user, password)
     # and TLS is required: the plain tcp port of the same address is not a Zenoh router
     cfg = client_config([f"tcp/127.0.0.1:{site.port}"])
-    cfg.insert_json5("transport/auth/usrpwd", json.dumps(
-        {"user": "worker", "password": PASSWORDS["worker"]}))
+    cfg.insert_json5(
+        "transport/auth/usrpwd", json.dumps({"user": "worker", "password": PASSWORDS["worker"]})
+    )
     with pytest.raises(zenoh.ZError):
         zenoh.open(cfg)
 
@@ -208,13 +263,32 @@ def test_a_worker_process_with_the_site_credentials_completes_a_job(site: Site) 
     jid = site.queue.enqueue("sleep", SleepJob(seconds=2.5).model_dump(mode="json"))
     log = site.tmp / "site-w1.log"
     with open(log, "wb") as fh:
-        p = subprocess.Popen([sys.executable, "-m", "ccert", "worker", "--config",
-                              str(site.worker_file), "--deployment", SITE.deployment,
-                              "--worker-id", "site-w1", "--idle-max", "0.1", "-v"],
-                             stdout=fh, stderr=subprocess.STDOUT, cwd=REPO)
+        p = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "ccert",
+                "worker",
+                "--config",
+                str(site.worker_file),
+                "--deployment",
+                SITE.deployment,
+                "--worker-id",
+                "site-w1",
+                "--idle-max",
+                "0.1",
+                "-v",
+            ],
+            stdout=fh,
+            stderr=subprocess.STDOUT,
+            cwd=REPO,
+        )
     try:
-        wait_until(lambda: site.queue.get(jid).status == "done", 60,
-                   f"the job done by the site worker:\n{log.read_text()}")
+        wait_until(
+            lambda: site.queue.get(jid).status == "done",
+            60,
+            f"the job done by the site worker:\n{log.read_text()}",
+        )
         job = site.queue.get(jid)
         assert (job.attempts, job.completed_token, job.lease_owner) == (1, 1, "site-w1")
         assert job.result == {"kind": "sleep", "seconds": 2.5}
@@ -223,8 +297,7 @@ def test_a_worker_process_with_the_site_credentials_completes_a_job(site: Site) 
             assert w is not None and w.status == "alive" and w.info is not None
         p.send_signal(signal.SIGTERM)
         assert p.wait(timeout=30) == 0
-        wait_until(lambda: "site-w1" not in site.dispatcher.alive_workers(), 10,
-                   "token withdrawn")
+        wait_until(lambda: "site-w1" not in site.dispatcher.alive_workers(), 10, "token withdrawn")
     finally:
         if p.poll() is None:
             p.kill()
@@ -238,14 +311,14 @@ def _drain(handler: Any) -> list[str]:
     return out
 
 
-def test_the_worker_credential_is_confined_to_its_deployment_s_worker_keys(
-        site: Site) -> None:
+def test_the_worker_credential_is_confined_to_its_deployment_s_worker_keys(site: Site) -> None:
     fifo = zenoh.handlers.FifoChannel
     # listeners on the router's own session: every put under ccert/, every token of any
     # deployment, and a query key of another deployment
     seen = site.router.declare_subscriber("ccert/**", fifo(256))
-    tokens = site.router.liveliness().declare_subscriber("ccert/*/workers/*", fifo(64),
-                                                         history=True)
+    tokens = site.router.liveliness().declare_subscriber(
+        "ccert/*/workers/*", fifo(64), history=True
+    )
     other_claim = site.router.declare_queryable("ccert/other/claim", fifo(16), complete=True)
     served: list[str] = []
 
@@ -273,8 +346,14 @@ def test_the_worker_credential_is_confined_to_its_deployment_s_worker_keys(
         # what it may not do: publish anywhere (even on its own keys), subscribe (to read
         # others' results), declare another deployment's token, query another deployment,
         # serve a key of its deployment
-        for key in ("ccert/site/team/campaigns", "ccert/site/claim", "ccert/site/result",
-                    "ccert/other/claim", "ccert/other/workers/x", "ccert/site/workers/good"):
+        for key in (
+            "ccert/site/team/campaigns",
+            "ccert/site/claim",
+            "ccert/site/result",
+            "ccert/other/claim",
+            "ccert/other/workers/x",
+            "ccert/site/workers/good",
+        ):
             w.put(key, b"forged")
         eavesdrop = w.declare_subscriber("ccert/**", fifo(64))
         intruder = w.liveliness().declare_token("ccert/other/workers/intruder")
@@ -286,13 +365,17 @@ def test_the_worker_credential_is_confined_to_its_deployment_s_worker_keys(
         assert evil.handler.try_recv() is None
         assert _drain(seen.handler) == []
         assert sorted(str(x.key_expr) for x in iter(tokens.handler.try_recv, None)) == [
-            "ccert/site/workers/good"]
+            "ccert/site/workers/good"
+        ]
 
         # controls: a put of the coordinator user reaches the router's subscriber but not
         # the worker's; the other deployment's queryable answers a (local) query
         c.put("ccert/site/team/campaigns", b"ok")
-        wait_until(lambda: _drain(seen.handler) == ["ccert/site/team/campaigns"], 5,
-                   "the coordinator's put")
+        wait_until(
+            lambda: _drain(seen.handler) == ["ccert/site/team/campaigns"],
+            5,
+            "the coordinator's put",
+        )
         assert eavesdrop.handler.try_recv() is None
         got = list(site.router.get("ccert/other/claim", payload=b"{}", timeout=3.0))
         assert [r.ok is not None for r in got] == [True] and served == ["ccert/other/claim"]
@@ -312,7 +395,7 @@ def _ccert_args(command: list[str]) -> list[str]:
     """The arguments after the ccert executable (or `python -m ccert`)."""
     for k, word in enumerate(command):
         if word.endswith("/ccert") or word == "ccert":
-            return command[k + 1:]
+            return command[k + 1 :]
     raise AssertionError(f"no ccert command in {command}")
 
 
@@ -355,14 +438,24 @@ def test_compose_runs_postgres_a_coordinator_and_two_workers() -> None:
 def test_run_local_starts_a_coordinator_and_n_workers_and_stops_them(tmp_path: Path) -> None:
     http, zport = free_port(), free_port()
     env = {k: v for k, v in os.environ.items() if not k.startswith("CCERT_")}
-    env.update(CCERT_DATA_DIR=str(tmp_path / "data"), CCERT_PORT=str(http),
-               CCERT_ZENOH_PORT=str(zport), CCERT_DEPLOYMENT=f"runlocal{os.getpid()}",
-               CCERT=f"{sys.executable} -m ccert")
+    env.update(
+        CCERT_DATA_DIR=str(tmp_path / "data"),
+        CCERT_PORT=str(http),
+        CCERT_ZENOH_PORT=str(zport),
+        CCERT_DEPLOYMENT=f"runlocal{os.getpid()}",
+        CCERT=f"{sys.executable} -m ccert",
+    )
     with open(tmp_path / "run.log", "wb") as fh:
-        p = subprocess.Popen(["bash", str(DEPLOY / "run-local.sh"), "2"], env=env,
-                             stdout=fh, stderr=subprocess.STDOUT, cwd=tmp_path,
-                             start_new_session=True)
+        p = subprocess.Popen(
+            ["bash", str(DEPLOY / "run-local.sh"), "2"],
+            env=env,
+            stdout=fh,
+            stderr=subprocess.STDOUT,
+            cwd=tmp_path,
+            start_new_session=True,
+        )
     try:
+
         def healthy() -> bool:
             assert p.poll() is None, (tmp_path / "run.log").read_text()
             try:
@@ -373,10 +466,13 @@ def test_run_local_starts_a_coordinator_and_n_workers_and_stops_them(tmp_path: P
         wait_until(healthy, 60, "the coordinator")
         engine = make_engine(f"sqlite:///{tmp_path / 'data' / 'ccert.db'}")
         try:
+
             def alive() -> set[str]:
                 with make_session_factory(engine)() as s:
-                    return {w.id for w in s.scalars(select(WorkerRow).where(
-                        WorkerRow.status == "alive"))}
+                    return {
+                        w.id
+                        for w in s.scalars(select(WorkerRow).where(WorkerRow.status == "alive"))
+                    }
 
             got = wait_until(lambda: len(a := alive()) == 2 and a, 60, "2 workers")
             assert all(w.endswith(("-w1", "-w2")) for w in got), got

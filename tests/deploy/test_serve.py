@@ -36,8 +36,9 @@ def _args(*argv: str) -> object:
     return build_parser().parse_args(["serve", *argv])
 
 
-def test_settings_defaults_file_environment_flags(tmp_path: Path,
-                                                  monkeypatch: pytest.MonkeyPatch) -> None:
+def test_settings_defaults_file_environment_flags(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     for k in list(os.environ):
         if k.startswith("CCERT_"):
             monkeypatch.delenv(k)
@@ -48,17 +49,32 @@ def test_settings_defaults_file_environment_flags(tmp_path: Path,
     assert s.url.startswith("sqlite:///") and s.url.endswith("ccert-data/ccert.db")
 
     f = tmp_path / "settings.json"
-    f.write_text(json.dumps({"deployment": "fromfile", "workers": 0, "port": 9001,
-                             "zenoh_listen": ["tcp/0.0.0.0:7500"], "worker_lease_seconds": 12}))
+    f.write_text(
+        json.dumps(
+            {
+                "deployment": "fromfile",
+                "workers": 0,
+                "port": 9001,
+                "zenoh_listen": ["tcp/0.0.0.0:7500"],
+                "worker_lease_seconds": 12,
+            }
+        )
+    )
     s = resolve_settings(_args("--config", str(f)))
     assert (s.deployment, s.workers, s.port, s.zenoh_listen, s.worker_lease_seconds) == (
-        "fromfile", 0, 9001, ("tcp/0.0.0.0:7500",), 12.0)
+        "fromfile",
+        0,
+        9001,
+        ("tcp/0.0.0.0:7500",),
+        12.0,
+    )
     monkeypatch.setenv("CCERT_DEPLOYMENT", "fromenv")
     monkeypatch.setenv("CCERT_ZENOH_CONNECT", "tcp/router:7447")
     s = resolve_settings(_args("--config", str(f)))
     assert s.deployment == "fromenv" and s.zenoh_connect == ("tcp/router:7447",)
-    s = resolve_settings(_args("--config", str(f), "--deployment", "fromflag", "--port", "81",
-                               "--workers", "3"))
+    s = resolve_settings(
+        _args("--config", str(f), "--deployment", "fromflag", "--port", "81", "--workers", "3")
+    )
     assert (s.deployment, s.port, s.workers) == ("fromflag", 81, 3)
     monkeypatch.delenv("CCERT_ZENOH_CONNECT")
     # an external router replaces the default in-process one
@@ -69,11 +85,13 @@ def test_settings_defaults_file_environment_flags(tmp_path: Path,
     # a Zenoh config file and no endpoint flag: the file's endpoints
     s = resolve_settings(_args("--zenoh-config", str(REPO / "deploy/zenoh/router-site.json5")))
     assert (s.zenoh_listen, s.zenoh_connect) == (("tls/0.0.0.0:7447",), ())
-    s = resolve_settings(_args("--zenoh-config", str(REPO / "deploy/zenoh/coordinator.json5"),
-                               "--workers", "0"))
+    s = resolve_settings(
+        _args("--zenoh-config", str(REPO / "deploy/zenoh/coordinator.json5"), "--workers", "0")
+    )
     assert (s.zenoh_listen, s.zenoh_connect) == ((), ("tls/router.example.org:7447",))
-    s = resolve_settings(_args("--zenoh-config", str(REPO / "deploy/zenoh/router.json5"),
-                               "--zenoh-port", "7999"))
+    s = resolve_settings(
+        _args("--zenoh-config", str(REPO / "deploy/zenoh/router.json5"), "--zenoh-port", "7999")
+    )
     assert s.zenoh_listen == ("tcp/127.0.0.1:7999",)  # a flag wins over the file
     toml = tmp_path / "s.toml"
     toml.write_text('deployment = "t"\nzenoh_listen = "tcp/127.0.0.1:7600,tcp/[::1]:7600"\n')
@@ -81,18 +99,23 @@ def test_settings_defaults_file_environment_flags(tmp_path: Path,
     assert s.zenoh_listen == ("tcp/127.0.0.1:7600", "tcp/[::1]:7600")
 
     bad = tmp_path / "bad.json"
-    for content, word in (('{"prot": 1}', "unknown setting 'prot'"),
-                          ('{"workers": "many"}', "workers must be an integer"),
-                          ("[1]", "must be an object"), ("{", "not valid JSON")):
+    for content, word in (
+        ('{"prot": 1}', "unknown setting 'prot'"),
+        ('{"workers": "many"}', "workers must be an integer"),
+        ("[1]", "must be an object"),
+        ("{", "not valid JSON"),
+    ):
         bad.write_text(content)
         with pytest.raises(SchemaError, match=re.escape(word)):
             resolve_settings(_args("--config", str(bad)))
-    for argv, word in ((["--zenoh-port", "0"], "fixed port"),
-                       (["--no-zenoh", "--workers", "2"], "--no-zenoh"),
-                       (["--workers", "-1"], "must be ≥ 0"),
-                       (["--http-port", "70000"], "not a TCP port"),
-                       (["--zenoh-port", "1", "--zenoh-listen", "tcp/a:1"], "not both"),
-                       (["--deployment", "a/b"], "one key-expression chunk")):
+    for argv, word in (
+        (["--zenoh-port", "0"], "fixed port"),
+        (["--no-zenoh", "--workers", "2"], "--no-zenoh"),
+        (["--workers", "-1"], "must be ≥ 0"),
+        (["--http-port", "70000"], "not a TCP port"),
+        (["--zenoh-port", "1", "--zenoh-listen", "tcp/a:1"], "not both"),
+        (["--deployment", "a/b"], "one key-expression chunk"),
+    ):
         with pytest.raises(SchemaError, match=re.escape(word)):
             resolve_settings(_args(*argv))
     assert Settings.load(None).workers == 0  # the library default has no local workers
@@ -100,9 +123,26 @@ def test_settings_defaults_file_environment_flags(tmp_path: Path,
 
 def test_serve_refuses_an_unmigrated_explicit_database_unless_upgrade(tmp_path: Path) -> None:
     url = f"sqlite:///{tmp_path / 'site.db'}"
-    p = subprocess.run([sys.executable, "-m", "ccert", "serve", "--database-url", url,
-                        "--data-dir", str(tmp_path / "d"), "--http-port", "0", "--no-zenoh"],
-                       capture_output=True, text=True, timeout=120, env=_env(), cwd=tmp_path)
+    p = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "ccert",
+            "serve",
+            "--database-url",
+            url,
+            "--data-dir",
+            str(tmp_path / "d"),
+            "--http-port",
+            "0",
+            "--no-zenoh",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env=_env(),
+        cwd=tmp_path,
+    )
     assert p.returncode == 2, p.stderr
     lines = p.stderr.strip().splitlines()
     assert len(lines) == 1 and "not at the schema head" in lines[0] and "--upgrade" in lines[0]
@@ -134,17 +174,26 @@ def _children(pid: int) -> list[int]:
 def _start(argv: list[str], tmp: Path, name: str) -> tuple[subprocess.Popen[bytes], Path]:
     err = tmp / f"{name}.err"
     with open(err, "wb") as fh:
-        p = subprocess.Popen([sys.executable, "-m", "ccert", "serve", *argv],
-                             stdout=subprocess.DEVNULL, stderr=fh, env=_env(), cwd=tmp)
+        p = subprocess.Popen(
+            [sys.executable, "-m", "ccert", "serve", *argv],
+            stdout=subprocess.DEVNULL,
+            stderr=fh,
+            env=_env(),
+            cwd=tmp,
+        )
     # the start-up lines are printed one after another: wait for the last of them
-    wait_until(lambda: p.poll() is not None or "\nzenoh: " in err.read_text(), 90,
-               "serve printed its URL and Zenoh line")
+    wait_until(
+        lambda: p.poll() is not None or "\nzenoh: " in err.read_text(),
+        90,
+        "serve printed its URL and Zenoh line",
+    )
     assert p.poll() is None, err.read_text()
     return p, err
 
 
 def test_serve_embedded_default_prints_url_token_and_client_config_and_stops_on_sigint(
-        tmp_path: Path) -> None:
+    tmp_path: Path,
+) -> None:
     """No database, data-dir or worker flags: SQLite migrated automatically, 2 workers; the
     ports are made free ones (7447 / 8000 would collide with parallel runs)."""
     zport = free_port()
@@ -154,33 +203,40 @@ def test_serve_embedded_default_prints_url_token_and_client_config_and_stops_on_
         url = re.search(r"ccert API: (http://127\.0\.0\.1:\d+)/api/v1", text)
         token = re.search(r"team token: (\S+)", text)
         assert url and token, text
-        assert f"zenoh: router on tcp/127.0.0.1:{zport} (deployment default), 2 local " \
-               "workers" in text
+        assert (
+            f"zenoh: router on tcp/127.0.0.1:{zport} (deployment default), 2 local workers" in text
+        )
         cfg_path = tmp_path / "ccert-data" / "client.json"
         assert f"client config: {cfg_path}" in text
         assert stat.S_IMODE(cfg_path.stat().st_mode) == 0o600
-        assert json.loads(cfg_path.read_text()) == {"url": url.group(1),
-                                                    "token": token.group(1)}
+        assert json.loads(cfg_path.read_text()) == {"url": url.group(1), "token": token.group(1)}
         engine = make_engine(f"sqlite:///{tmp_path / 'ccert-data' / 'ccert.db'}")
         try:
             assert current_revision(engine) == head_revision()
         finally:
             engine.dispose()
         wait_until(lambda: _healthy(url.group(1)), 30, "HTTP")
-        with httpx.Client(base_url=url.group(1) + "/api/v1", headers={
-                "Authorization": f"Bearer {token.group(1)}"}, timeout=30) as c:
+        with httpx.Client(
+            base_url=url.group(1) + "/api/v1",
+            headers={"Authorization": f"Bearer {token.group(1)}"},
+            timeout=30,
+        ) as c:
             assert c.get("/campaigns").status_code == 200
         logs = tmp_path / "ccert-data" / "logs"
-        wait_until(lambda: all((logs / f"local-{k}.log").exists() for k in (1, 2)), 30,
-                   "worker logs")
+        wait_until(
+            lambda: all((logs / f"local-{k}.log").exists() for k in (1, 2)), 30, "worker logs"
+        )
         workers = _children(p.pid)
         assert len(workers) == 2
         p.send_signal(signal.SIGINT)
         assert p.wait(timeout=60) == 0
         assert err.read_text().rstrip().endswith("service stopped")
         time.sleep(0.5)
-        assert all(not Path(f"/proc/{w}").exists() or "Z" in Path(
-            f"/proc/{w}/stat").read_text().rsplit(")", 1)[1][:3] for w in workers)
+        assert all(
+            not Path(f"/proc/{w}").exists()
+            or "Z" in Path(f"/proc/{w}/stat").read_text().rsplit(")", 1)[1][:3]
+            for w in workers
+        )
     finally:
         if p.poll() is None:
             p.kill()
@@ -190,14 +246,23 @@ def test_serve_embedded_default_prints_url_token_and_client_config_and_stops_on_
 def test_serve_from_a_settings_file_with_no_local_workers(tmp_path: Path) -> None:
     zport = free_port()
     f = tmp_path / "coordinator.json"
-    f.write_text(json.dumps({"deployment": "cfgfile", "workers": 0, "port": 0,
-                             "zenoh_listen": [f"tcp/127.0.0.1:{zport}"],
-                             "data_dir": str(tmp_path / "site")}))
+    f.write_text(
+        json.dumps(
+            {
+                "deployment": "cfgfile",
+                "workers": 0,
+                "port": 0,
+                "zenoh_listen": [f"tcp/127.0.0.1:{zport}"],
+                "data_dir": str(tmp_path / "site"),
+            }
+        )
+    )
     p, err = _start(["--config", str(f)], tmp_path, "cfg")
     try:
         text = err.read_text()
-        assert f"zenoh: router on tcp/127.0.0.1:{zport} (deployment cfgfile), 0 local " \
-               "workers" in text
+        assert (
+            f"zenoh: router on tcp/127.0.0.1:{zport} (deployment cfgfile), 0 local workers" in text
+        )
         url = json.loads((tmp_path / "site" / "client.json").read_text())["url"]
         wait_until(lambda: _healthy(url), 60, "HTTP")
         assert _children(p.pid) == []

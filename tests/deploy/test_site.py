@@ -48,8 +48,7 @@ from tests.service.test_zenoh_workers import free_port, wait_until
 REPO = Path(__file__).resolve().parents[2]
 SHIPPED_ROUTER = REPO / "deploy" / "zenoh" / "router-site.json5"
 
-pytestmark = pytest.mark.skipif(shutil.which("openssl") is None,
-                                reason="openssl is not installed")
+pytestmark = pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl is not installed")
 
 
 def _env() -> dict[str, str]:
@@ -57,8 +56,25 @@ def _env() -> dict[str, str]:
 
 
 def _init(site: Path, deployment: str, port: int, *extra: str) -> None:
-    assert main(["site", "init", str(site), "--deployment", deployment, "--host", "localhost",
-                 "--port", str(port), "--bind", "127.0.0.1", *extra]) == 0
+    assert (
+        main(
+            [
+                "site",
+                "init",
+                str(site),
+                "--deployment",
+                deployment,
+                "--host",
+                "localhost",
+                "--port",
+                str(port),
+                "--bind",
+                "127.0.0.1",
+                *extra,
+            ]
+        )
+        == 0
+    )
 
 
 def _users(site: Path) -> dict[str, str]:
@@ -72,13 +88,18 @@ def _json(cfg: zenoh.Config, key: str) -> Any:
 # --------------------------------------------------------------------------- init, refusals
 
 
-def test_site_init_writes_the_shipped_router_config_and_private_credentials(
-        tmp_path: Path) -> None:
+def test_site_init_writes_the_shipped_router_config_and_private_credentials(tmp_path: Path) -> None:
     site = tmp_path / "site"
     _init(site, "site", 7999)  # deployment `site`: the name in the shipped file
-    for name, mode in (("zenoh-users.txt", 0o600), ("worker.json5", 0o600),
-                       ("ccert.json", 0o600), ("tls/ca.key", 0o600), ("tls/router.key", 0o600),
-                       ("router.json5", 0o644), ("tls/ca.pem", 0o644)):
+    for name, mode in (
+        ("zenoh-users.txt", 0o600),
+        ("worker.json5", 0o600),
+        ("ccert.json", 0o600),
+        ("tls/ca.key", 0o600),
+        ("tls/router.key", 0o600),
+        ("router.json5", 0o644),
+        ("tls/ca.pem", 0o644),
+    ):
         assert stat.S_IMODE((site / name).stat().st_mode) == mode, name
     users = _users(site)
     assert sorted(users) == ["coordinator", "worker"]
@@ -90,8 +111,10 @@ def test_site_init_writes_the_shipped_router_config_and_private_credentials(
     assert _json(ours, "listen/endpoints") == ["tls/127.0.0.1:7999"]
     assert _json(ours, "transport/auth/usrpwd/dictionary_file") == str(site / "zenoh-users.txt")
     worker = zenoh.Config.from_file(str(site / "worker.json5"))
-    assert (_json(worker, "transport/auth/usrpwd/user"),
-            _json(worker, "transport/auth/usrpwd/password")) == ("worker", users["worker"])
+    assert (
+        _json(worker, "transport/auth/usrpwd/user"),
+        _json(worker, "transport/auth/usrpwd/password"),
+    ) == ("worker", users["worker"])
     assert _json(worker, "connect/endpoints") == ["tls/localhost:7999"]
     settings = json.loads((site / "ccert.json").read_text())
     assert settings["deployment"] == "site" and settings["workers"] == 0
@@ -103,14 +126,18 @@ def test_site_init_writes_the_shipped_router_config_and_private_credentials(
     assert argv[argv.index("--config") + 1] == str(site / "worker.json5")
     assert argv[argv.index("--deployment") + 1] == "site"
     with pytest.raises(SchemaError, match=r"the site .* is deployment 'site'"):
-        worker_argv(build_parser().parse_args(["worker", "--site", str(site),
-                                               "--deployment", "other"]))
+        worker_argv(
+            build_parser().parse_args(["worker", "--site", str(site), "--deployment", "other"])
+        )
 
 
 def _refusal(site: Path, db: str, *extra: str) -> str:
     with pytest.raises(SchemaError) as info:
-        resolve_settings(build_parser().parse_args(["serve", "--site", str(site), *extra]
-                                                   + (["--database-url", db] if db else [])))
+        resolve_settings(
+            build_parser().parse_args(
+                ["serve", "--site", str(site), *extra] + (["--database-url", db] if db else [])
+            )
+        )
     return str(info.value)
 
 
@@ -118,8 +145,9 @@ def test_serve_site_refuses_to_run_open(tmp_path: Path) -> None:
     site = tmp_path / "site"
     _init(site, "lab", free_port())
     db = f"sqlite:///{tmp_path / 'ccert.db'}"
-    s = resolve_settings(build_parser().parse_args(["serve", "--site", str(site),
-                                                    "--database-url", db]))
+    s = resolve_settings(
+        build_parser().parse_args(["serve", "--site", str(site), "--database-url", db])
+    )
     assert (s.workers, s.deployment, s.zenoh_config) == (0, "lab", site / "router.json5")
     assert s.zenoh_listen[0].startswith("tls/127.0.0.1:")
     assert "explicit database" in _refusal(site, "")
@@ -128,12 +156,12 @@ def test_serve_site_refuses_to_run_open(tmp_path: Path) -> None:
     router = site / "router.json5"
     text = router.read_text()
     for old, new, word in (
-            ("enabled: true,", "enabled: false,", "access_control enabled"),
-            ('"ccert/lab/workers/*"', '"ccert/**"', "outside ccert/lab/"),
-            ("multicast: { enabled: false }", "multicast: { enabled: true }", "multicast"),
-            (str(site / "tls" / "router.key"), str(site / "tls" / "gone.key"),
-             "listen_private_key"),
-            (str(site / "zenoh-users.txt"), str(site / "tls"), "Is a directory")):
+        ("enabled: true,", "enabled: false,", "access_control enabled"),
+        ('"ccert/lab/workers/*"', '"ccert/**"', "outside ccert/lab/"),
+        ("multicast: { enabled: false }", "multicast: { enabled: true }", "multicast"),
+        (str(site / "tls" / "router.key"), str(site / "tls" / "gone.key"), "listen_private_key"),
+        (str(site / "zenoh-users.txt"), str(site / "tls"), "Is a directory"),
+    ):
         router.write_text(text.replace(old, new))
         assert word in _refusal(site, db), word
     router.write_text(text)
@@ -144,9 +172,26 @@ def test_serve_site_refuses_to_run_open(tmp_path: Path) -> None:
 
     # as a process: the users file gone → one line, exit 2, no database made
     (site / "zenoh-users.txt").unlink()
-    p = subprocess.run([sys.executable, "-m", "ccert", "serve", "--site", str(site),
-                        "--database-url", db, "--upgrade", "--http-port", "0"],
-                       capture_output=True, text=True, timeout=60, env=_env(), cwd=tmp_path)
+    p = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "ccert",
+            "serve",
+            "--site",
+            str(site),
+            "--database-url",
+            db,
+            "--upgrade",
+            "--http-port",
+            "0",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        env=_env(),
+        cwd=tmp_path,
+    )
     assert p.returncode == 2, p.stderr
     lines = p.stderr.strip().splitlines()
     assert len(lines) == 1 and "users file" in lines[0] and "No such file" in lines[0], lines
@@ -183,23 +228,48 @@ def running(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Running]:
     with open(site / "zenoh-users.txt", "a") as fh:
         fh.write(f"auditor:{auditor}\n")
     router = site / "router.json5"
-    router.write_text(router.read_text()
-                      .replace("    rules: [\n", "    rules: [\n" + AUDITOR_RULE, 1)
-                      .replace("    subjects: [\n",
-                               '    subjects: [\n      { id: "auditors", usernames: '
-                               '["auditor"] },\n', 1)
-                      .replace("    policies: [\n",
-                               '    policies: [\n      { rules: ["auditor-all"], subjects: '
-                               '["auditors"] },\n', 1))
+    router.write_text(
+        router.read_text()
+        .replace("    rules: [\n", "    rules: [\n" + AUDITOR_RULE, 1)
+        .replace(
+            "    subjects: [\n",
+            '    subjects: [\n      { id: "auditors", usernames: ["auditor"] },\n',
+            1,
+        )
+        .replace(
+            "    policies: [\n",
+            '    policies: [\n      { rules: ["auditor-all"], subjects: ["auditors"] },\n',
+            1,
+        )
+    )
     db_url = f"sqlite:///{tmp / 'site.db'}"
     err = tmp / "serve.err"
     with open(err, "wb") as fh:
-        p = subprocess.Popen([sys.executable, "-m", "ccert", "serve", "--site", str(site),
-                              "--database-url", db_url, "--upgrade", "--http-port", "0"],
-                             stdout=subprocess.DEVNULL, stderr=fh, env=_env(), cwd=tmp)
+        p = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "ccert",
+                "serve",
+                "--site",
+                str(site),
+                "--database-url",
+                db_url,
+                "--upgrade",
+                "--http-port",
+                "0",
+            ],
+            stdout=subprocess.DEVNULL,
+            stderr=fh,
+            env=_env(),
+            cwd=tmp,
+        )
     try:
-        wait_until(lambda: p.poll() is not None or "client config:" in err.read_text(), 90,
-                   "serve --site started")
+        wait_until(
+            lambda: p.poll() is not None or "client config:" in err.read_text(),
+            90,
+            "serve --site started",
+        )
         assert p.poll() is None, err.read_text()
         yield Running(site, dep, f"tls/localhost:{port}", db_url, p, err, auditor)
     finally:
@@ -214,22 +284,41 @@ def running(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Running]:
 
 def test_serve_site_reports_what_is_on(running: Running) -> None:
     text = running.err.read_text()
-    assert f"zenoh: router on tls/127.0.0.1:{running.endpoint.rsplit(':', 1)[1]} " \
-           f"(deployment {running.deployment}), 0 local workers" in text
-    assert "user/password authentication and access control on, TLS on, multicast " \
-           "scouting off" in text
+    assert (
+        f"zenoh: router on tls/127.0.0.1:{running.endpoint.rsplit(':', 1)[1]} "
+        f"(deployment {running.deployment}), 0 local workers" in text
+    )
+    assert (
+        "user/password authentication and access control on, TLS on, multicast scouting off" in text
+    )
     assert re.search(r"^warning: SQLite database .*PostgreSQL", text, re.M), text
 
 
-def _worker(running: Running, wid: str, config: Path | None, log: Path
-            ) -> subprocess.Popen[bytes]:
-    where = (["--site", str(running.site)] if config is None
-             else ["--config", str(config), "--deployment", running.deployment])
+def _worker(running: Running, wid: str, config: Path | None, log: Path) -> subprocess.Popen[bytes]:
+    where = (
+        ["--site", str(running.site)]
+        if config is None
+        else ["--config", str(config), "--deployment", running.deployment]
+    )
     with open(log, "wb") as fh:
-        return subprocess.Popen([sys.executable, "-m", "ccert", "worker", *where,
-                                 "--worker-id", wid, "--idle-max", "0.2", "-v"],
-                                stdout=fh, stderr=subprocess.STDOUT, env=_env(),
-                                cwd=running.site.parent)
+        return subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "ccert",
+                "worker",
+                *where,
+                "--worker-id",
+                wid,
+                "--idle-max",
+                "0.2",
+                "-v",
+            ],
+            stdout=fh,
+            stderr=subprocess.STDOUT,
+            env=_env(),
+            cwd=running.site.parent,
+        )
 
 
 def test_only_the_site_credential_connects_and_completes_a_job(running: Running) -> None:
@@ -240,23 +329,32 @@ def test_only_the_site_credential_connects_and_completes_a_job(running: Running)
     nocred = tmp / "nocred.json5"
     nocred.write_text(re.sub(r"\n\s*auth: \{.*\},\n", "\n", text))
     assert "usrpwd" not in nocred.read_text()
-    procs = {"site-good": _worker(running, "site-good", None, tmp / "good.log"),
-             "site-wrong": _worker(running, "site-wrong", wrong, tmp / "wrong.log"),
-             "site-nocred": _worker(running, "site-nocred", nocred, tmp / "nocred.log")}
+    procs = {
+        "site-good": _worker(running, "site-good", None, tmp / "good.log"),
+        "site-wrong": _worker(running, "site-wrong", wrong, tmp / "wrong.log"),
+        "site-nocred": _worker(running, "site-nocred", nocred, tmp / "nocred.log"),
+    }
     engine = make_engine(running.db_url)
     try:
         sessions = make_session_factory(engine)
         queue = JobQueue(sessions)
         jid = queue.enqueue("sleep", SleepJob(seconds=1.0).model_dump(mode="json"))
-        wait_until(lambda: queue.get(jid).status == "done", 60,
-                   f"the site worker's job:\n{(tmp / 'good.log').read_text()}")
+        wait_until(
+            lambda: queue.get(jid).status == "done",
+            60,
+            f"the site worker's job:\n{(tmp / 'good.log').read_text()}",
+        )
         job = queue.get(jid)
-        assert (job.lease_owner, job.result) == ("site-good", {"kind": "sleep",
-                                                               "seconds": 1.0})
+        assert (job.lease_owner, job.result) == ("site-good", {"kind": "sleep", "seconds": 1.0})
         # the others keep retrying (each attempt fails after connect/timeout_ms)
         for wid in ("site-wrong", "site-nocred"):
-            wait_until(lambda w=wid: (tmp / f"{w[5:]}.log").read_text().count(
-                "no router reachable yet") >= 3, 30, f"{wid} retrying")
+            wait_until(
+                lambda w=wid: (
+                    (tmp / f"{w[5:]}.log").read_text().count("no router reachable yet") >= 3
+                ),
+                30,
+                f"{wid} retrying",
+            )
             assert procs[wid].poll() is None
         with sessions() as s:
             assert [w.id for w in s.scalars(select(WorkerRow))] == ["site-good"]
@@ -276,8 +374,7 @@ def test_only_the_site_credential_connects_and_completes_a_job(running: Running)
 
 def _session(running: Running, user: str, password: str) -> zenoh.Session:
     cfg = zenoh.Config.from_file(str(running.site / "worker.json5"))
-    cfg.insert_json5("transport/auth/usrpwd", json.dumps({"user": user,
-                                                          "password": password}))
+    cfg.insert_json5("transport/auth/usrpwd", json.dumps({"user": user, "password": password}))
     return zenoh.open(cfg)
 
 
@@ -288,15 +385,16 @@ def _samples(handler: Any) -> list[tuple[str, bytes]]:
     return out
 
 
-def test_the_worker_credential_cannot_publish_outside_its_worker_keys(
-        running: Running) -> None:
+def test_the_worker_credential_cannot_publish_outside_its_worker_keys(running: Running) -> None:
     dep, users = running.deployment, _users(running.site)
     fifo = zenoh.handlers.FifoChannel
-    sessions = [_session(running, "worker", users["worker"]),
-                _session(running, "coordinator", users["coordinator"]),
-                _session(running, "coordinator", users["coordinator"]),
-                _session(running, "auditor", running.auditor),
-                _session(running, "auditor", running.auditor)]
+    sessions = [
+        _session(running, "worker", users["worker"]),
+        _session(running, "coordinator", users["coordinator"]),
+        _session(running, "coordinator", users["coordinator"]),
+        _session(running, "auditor", running.auditor),
+        _session(running, "auditor", running.auditor),
+    ]
     w, c1, c2, a1, a2 = sessions
     try:
         team = f"ccert/{dep}/team/campaigns"
@@ -317,13 +415,21 @@ def test_the_worker_credential_cannot_publish_outside_its_worker_keys(
             time.sleep(0.05)
             coord, audit = received()
             return (team, b"control") in coord and {
-                (team, b"control"), ("ccert/other/claim", b"control")} <= audit
+                (team, b"control"),
+                ("ccert/other/claim", b"control"),
+            } <= audit
 
         wait_until(control, 10, "the controls at both subscribers")
 
-        forged = [team, f"ccert/{dep}/claim", f"ccert/{dep}/result",
-                  f"ccert/{dep}/workers/x", "ccert/other/claim", "ccert/other/team/campaigns",
-                  "ccert/default/claim"]
+        forged = [
+            team,
+            f"ccert/{dep}/claim",
+            f"ccert/{dep}/result",
+            f"ccert/{dep}/workers/x",
+            "ccert/other/claim",
+            "ccert/other/team/campaigns",
+            "ccert/default/claim",
+        ]
         for key in forged:
             w.put(key, b"forged")
         evil = w.declare_queryable(f"ccert/{dep}/team/serve", fifo(16), complete=True)
@@ -333,9 +439,15 @@ def test_the_worker_credential_cannot_publish_outside_its_worker_keys(
         # controls again, sent after the forged puts: these arrive, the worker's did not
         c2.put(team, b"control-2")
         a2.put("ccert/other/team/campaigns", b"control-2")
-        wait_until(lambda: (team, b"control-2") in received()[0] and {
-            (team, b"control-2"), ("ccert/other/team/campaigns", b"control-2")
-        } <= received()[1], 10, "the second controls")
+        wait_until(
+            lambda: (
+                (team, b"control-2") in received()[0]
+                and {(team, b"control-2"), ("ccert/other/team/campaigns", b"control-2")}
+                <= received()[1]
+            ),
+            10,
+            "the second controls",
+        )
         time.sleep(0.2)
         coord, audit = received()
         assert {p for _k, p in coord} == {b"control", b"control-2"}, coord

@@ -43,8 +43,9 @@ API = "/api/v1"
 PG_BIN = Path(os.environ.get("CCERT_PG_BIN", "/usr/lib/postgresql/15/bin"))
 
 
-def wait_until(pred: Callable[[], Any], timeout: float = 30.0, what: str = "condition",
-               period: float = 0.05) -> Any:
+def wait_until(
+    pred: Callable[[], Any], timeout: float = 30.0, what: str = "condition", period: float = 0.05
+) -> Any:
     deadline = time.monotonic() + timeout
     while True:
         value = pred()
@@ -93,9 +94,13 @@ class Db:
 
     def audit(self, jid: int) -> list[AuditLog]:
         with self.sf() as s:
-            rows = list(s.scalars(select(AuditLog).where(
-                AuditLog.entity == "job", AuditLog.entity_id == str(jid)).order_by(
-                AuditLog.id)))
+            rows = list(
+                s.scalars(
+                    select(AuditLog)
+                    .where(AuditLog.entity == "job", AuditLog.entity_id == str(jid))
+                    .order_by(AuditLog.id)
+                )
+            )
             for r in rows:
                 s.expunge(r)
             return rows
@@ -103,8 +108,7 @@ class Db:
     def alive(self) -> set[str]:
         """Workers the coordinator registered alive (their liveliness token appeared)."""
         with self.sf() as s:
-            return {w.id for w in s.scalars(select(WorkerRow).where(
-                WorkerRow.status == "alive"))}
+            return {w.id for w in s.scalars(select(WorkerRow).where(WorkerRow.status == "alive"))}
 
     def last_seen(self) -> dict[str, datetime]:
         with self.sf() as s:
@@ -118,8 +122,12 @@ class Db:
         coordinator wrongly believes gone, or one that stopped claiming, never gets there."""
         since = self.queue.now()
         wids = set(wids)
-        wait_until(lambda: all(self.last_seen().get(w, since) > since for w in wids),
-                   timeout, f"claims of {sorted(wids)} served", period=0.2)
+        wait_until(
+            lambda: all(self.last_seen().get(w, since) > since for w in wids),
+            timeout,
+            f"claims of {sorted(wids)} served",
+            period=0.2,
+        )
 
     def counts(self, ids: list[int]) -> dict[str, int]:
         out: dict[str, int] = {}
@@ -150,26 +158,36 @@ class PgCluster:
         self.sock.mkdir(exist_ok=True)
         shutil.chown(root, "postgres", "postgres")
         shutil.chown(self.sock, "postgres", "postgres")
-        self._run("initdb", "-D", str(self.data), "-A", "trust", "-U", "postgres",
-                  "--no-sync", "-E", "UTF8")
+        self._run(
+            "initdb",
+            "-D",
+            str(self.data),
+            "-A",
+            "trust",
+            "-U",
+            "postgres",
+            "--no-sync",
+            "-E",
+            "UTF8",
+        )
         with open(self.data / "postgresql.conf", "a") as fh:
-            fh.write(f"\nlisten_addresses = ''\nport = {self.port}\n"
-                     f"unix_socket_directories = '{self.sock}'\nfsync = off\n"
-                     "synchronous_commit = off\nfull_page_writes = off\n"
-                     "max_connections = 60\nshared_buffers = 32MB\n")
+            fh.write(
+                f"\nlisten_addresses = ''\nport = {self.port}\n"
+                f"unix_socket_directories = '{self.sock}'\nfsync = off\n"
+                "synchronous_commit = off\nfull_page_writes = off\n"
+                "max_connections = 60\nshared_buffers = 32MB\n"
+            )
         self.running = False
 
     def _run(self, tool: str, *args: str, timeout: float = 120) -> str:
         cmd = ["runuser", "-u", "postgres", "--", str(PG_BIN / tool), *args]
-        p = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout,
-                           cwd=self.root)
+        p = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, cwd=self.root)
         if p.returncode != 0:
             raise RuntimeError(f"{tool} {' '.join(args)} failed: {p.stderr or p.stdout}")
         return p.stdout
 
     def start(self) -> None:
-        self._run("pg_ctl", "-D", str(self.data), "-l", str(self.log), "-w", "-t", "60",
-                  "start")
+        self._run("pg_ctl", "-D", str(self.data), "-l", str(self.log), "-w", "-t", "60", "start")
         self.running = True
 
     def stop(self, mode: str = "fast") -> None:
@@ -201,8 +219,7 @@ class PgCluster:
 class Serve:
     """``ccert serve`` in the coordinator namespace; restartable on the same database."""
 
-    def __init__(self, cluster: Cluster, db_url: str, *, lease: float,
-                 deployment: str) -> None:
+    def __init__(self, cluster: Cluster, db_url: str, *, lease: float, deployment: str) -> None:
         self.cluster = cluster
         self.net = cluster.net
         self.db_url = db_url
@@ -220,14 +237,37 @@ class Serve:
 
     def spawn(self) -> None:
         self.starts += 1
-        argv = [sys.executable, "-m", "ccert", "serve", "--data-dir", str(self.data),
-                "--database-url", self.db_url, "--upgrade", "--host", "127.0.0.1",
-                "--http-port", str(HTTP_PORT), "--zenoh-listen",
-                f"tcp/{COORD_IP}:{ZENOH_PORT}", "--workers", "0", "--deployment",
-                self.deployment, "--worker-lease", str(self.lease)]
-        self.proc = self.net.popen(self.net.coord, argv, self.log.name,
-                                   env=clean_env(), stdout=subprocess.DEVNULL,
-                                   cwd=self.cluster.tmp)
+        argv = [
+            sys.executable,
+            "-m",
+            "ccert",
+            "serve",
+            "--data-dir",
+            str(self.data),
+            "--database-url",
+            self.db_url,
+            "--upgrade",
+            "--host",
+            "127.0.0.1",
+            "--http-port",
+            str(HTTP_PORT),
+            "--zenoh-listen",
+            f"tcp/{COORD_IP}:{ZENOH_PORT}",
+            "--workers",
+            "0",
+            "--deployment",
+            self.deployment,
+            "--worker-lease",
+            str(self.lease),
+        ]
+        self.proc = self.net.popen(
+            self.net.coord,
+            argv,
+            self.log.name,
+            env=clean_env(),
+            stdout=subprocess.DEVNULL,
+            cwd=self.cluster.tmp,
+        )
 
     def wait_ready(self, timeout: float = 90.0) -> None:
         """Until /healthz answers in the coordinator namespace (and read the team token)."""
@@ -237,15 +277,17 @@ class Serve:
 
         def healthy() -> bool:
             try:
-                return httpx.get(f"http://127.0.0.1:{HTTP_PORT}/healthz",
-                                 timeout=2).status_code == 200
+                return (
+                    httpx.get(f"http://127.0.0.1:{HTTP_PORT}/healthz", timeout=2).status_code == 200
+                )
             except httpx.HTTPError:
                 return False
 
         while not th.call(healthy):
             assert self.proc.poll() is None, f"ccert serve exited:\n{self.log.read_text()}"
-            assert time.monotonic() < deadline, f"ccert serve did not start:\n" \
-                f"{self.log.read_text()}"
+            assert time.monotonic() < deadline, (
+                f"ccert serve did not start:\n{self.log.read_text()}"
+            )
             time.sleep(0.1)
         text = self.log.read_text()
         tokens = re.findall(r"team token: (\S+)", text)
@@ -253,9 +295,13 @@ class Serve:
         self.token = tokens[-1]
         if self.http is not None:
             self.http.close()
-        self.http = th.call(lambda: httpx.Client(
-            base_url=f"http://127.0.0.1:{HTTP_PORT}{API}", timeout=120,
-            headers={"Authorization": f"Bearer {self.token}"}))
+        self.http = th.call(
+            lambda: httpx.Client(
+                base_url=f"http://127.0.0.1:{HTTP_PORT}{API}",
+                timeout=120,
+                headers={"Authorization": f"Bearer {self.token}"},
+            )
+        )
 
     def start(self, timeout: float = 90.0) -> None:
         self.spawn()
@@ -314,11 +360,22 @@ class Cluster:
 
     def worker(self, k: int, wid: str, *extra: str) -> subprocess.Popen[bytes]:
         """A worker process in worker namespace k (1-based)."""
-        argv = [sys.executable, "-m", "ccert.workers.worker", "--connect",
-                f"tcp/{COORD_IP}:{ZENOH_PORT}", "--deployment", self.deployment,
-                "--worker-id", wid, "--idle-max", "0.2", "-v", *extra]
-        p = self.net.popen(self.net.workers[k - 1], argv, f"{wid}.log", env=clean_env(),
-                           cwd=REPO)
+        argv = [
+            sys.executable,
+            "-m",
+            "ccert.workers.worker",
+            "--connect",
+            f"tcp/{COORD_IP}:{ZENOH_PORT}",
+            "--deployment",
+            self.deployment,
+            "--worker-id",
+            wid,
+            "--idle-max",
+            "0.2",
+            "-v",
+            *extra,
+        ]
+        p = self.net.popen(self.net.workers[k - 1], argv, f"{wid}.log", env=clean_env(), cwd=REPO)
         self.workers[wid] = p
         return p
 
@@ -350,11 +407,20 @@ class ZClient:
     """:mod:`tests.fault.zclient` (a raw Zenoh session) in worker namespace k."""
 
     def __init__(self, cluster: Cluster, k: int, name: str = "zclient") -> None:
-        argv = [sys.executable, str(Path(__file__).with_name("zclient.py")), "--connect",
-                f"tcp/{COORD_IP}:{ZENOH_PORT}"]
-        self.proc = cluster.net.popen(cluster.net.workers[k - 1], argv, f"{name}.log",
-                                      env=clean_env(), stdin=subprocess.PIPE,
-                                      stdout=subprocess.PIPE)
+        argv = [
+            sys.executable,
+            str(Path(__file__).with_name("zclient.py")),
+            "--connect",
+            f"tcp/{COORD_IP}:{ZENOH_PORT}",
+        ]
+        self.proc = cluster.net.popen(
+            cluster.net.workers[k - 1],
+            argv,
+            f"{name}.log",
+            env=clean_env(),
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+        )
         assert json.loads(self._line()) == {"ready": True}
 
     def _line(self) -> str:
@@ -379,10 +445,16 @@ class ZClient:
         assert not out["err"], out["err"]
         return [p.encode() for p in out["ok"]]
 
-    def burst(self, key: str, payloads: list[bytes], threads: int = 8,
-              timeout: float = 20.0) -> list[list[bytes]]:
-        out = self.call(op="burst", key=key, payloads=[p.decode() for p in payloads],
-                        threads=threads, timeout=timeout)
+    def burst(
+        self, key: str, payloads: list[bytes], threads: int = 8, timeout: float = 20.0
+    ) -> list[list[bytes]]:
+        out = self.call(
+            op="burst",
+            key=key,
+            payloads=[p.decode() for p in payloads],
+            threads=threads,
+            timeout=timeout,
+        )
         for r in out["results"]:
             assert not r["err"], r["err"]
         return [[p.encode() for p in r["ok"]] for r in out["results"]]

@@ -57,8 +57,24 @@ def _netem_available() -> bool:
     if subprocess.run(["ip", "netns", "add", name], capture_output=True).returncode != 0:
         return False
     try:
-        p = subprocess.run(["ip", "netns", "exec", name, "tc", "qdisc", "add", "dev", "lo",
-                            "root", "netem", "loss", "100%"], capture_output=True)
+        p = subprocess.run(
+            [
+                "ip",
+                "netns",
+                "exec",
+                name,
+                "tc",
+                "qdisc",
+                "add",
+                "dev",
+                "lo",
+                "root",
+                "netem",
+                "loss",
+                "100%",
+            ],
+            capture_output=True,
+        )
         return p.returncode == 0
     except FileNotFoundError:
         return False
@@ -78,13 +94,29 @@ class Reliability:
         self.notes: list[str] = []
         self.started = time.monotonic()
 
-    def record(self, *, scenario: str, fault: str, outcome: str, data_loss: str,
-               recovery_s: float | None, detail: str = "", test: str = "") -> None:
-        self.results.append({"scenario": scenario, "fault": fault, "outcome": outcome,
-                             "data_loss": data_loss,
-                             "recovery_s": None if recovery_s is None
-                             else round(recovery_s, 2),
-                             "detail": detail, "test": test, "status": "passed"})
+    def record(
+        self,
+        *,
+        scenario: str,
+        fault: str,
+        outcome: str,
+        data_loss: str,
+        recovery_s: float | None,
+        detail: str = "",
+        test: str = "",
+    ) -> None:
+        self.results.append(
+            {
+                "scenario": scenario,
+                "fault": fault,
+                "outcome": outcome,
+                "data_loss": data_loss,
+                "recovery_s": None if recovery_s is None else round(recovery_s, 2),
+                "detail": detail,
+                "test": test,
+                "status": "passed",
+            }
+        )
         self.write()
 
     def note(self, text: str) -> None:
@@ -95,8 +127,12 @@ class Reliability:
 
     def write(self) -> None:
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        doc = {"conditions": self.conditions, "results": self.results,
-               "findings": self.findings, "notes": self.notes}
+        doc = {
+            "conditions": self.conditions,
+            "results": self.results,
+            "findings": self.findings,
+            "notes": self.notes,
+        }
         self.path.write_text(json.dumps(doc, indent=2) + "\n")
 
 
@@ -111,19 +147,20 @@ def _versions() -> dict[str, str]:
 
 
 @pytest.fixture(scope="session")
-def reliability(netns: str, tmp_path_factory: pytest.TempPathFactory
-                ) -> Iterator[Reliability]:
+def reliability(netns: str, tmp_path_factory: pytest.TempPathFactory) -> Iterator[Reliability]:
     out = os.environ.get(RELIABILITY_ENV)
     path = Path(out) if out else tmp_path_factory.getbasetemp() / "reliability.json"
     rel = Reliability(path)
     rel.conditions = {
         "date": datetime.now(UTC).strftime("%Y-%m-%d %H:%M UTC"),
-        "host": socket.gethostname(), "kernel": f"{platform.system()} {platform.release()}",
-        "cpus": os.cpu_count(), "load_at_start": [round(x, 2) for x in os.getloadavg()],
+        "host": socket.gethostname(),
+        "kernel": f"{platform.system()} {platform.release()}",
+        "cpus": os.cpu_count(),
+        "load_at_start": [round(x, 2) for x in os.getloadavg()],
         "versions": _versions(),
         "netem": _netem_available(),
         "partition": "ip link set <coordinator-side veth> down / up (a bridge port in the "
-                     "coordinator namespace); packets dropped both ways, sockets kept",
+        "coordinator namespace); packets dropped both ways, sockets kept",
         "command": " ".join([Path(sys.executable).name, "-m", "pytest", *sys.argv[1:]]),
     }
     yield rel
@@ -133,8 +170,9 @@ def reliability(netns: str, tmp_path_factory: pytest.TempPathFactory
 
 
 @pytest.hookimpl(wrapper=True, tryfirst=True)
-def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo[None]
-                              ) -> Generator[None, pytest.TestReport, pytest.TestReport]:
+def pytest_runtest_makereport(
+    item: pytest.Item, call: pytest.CallInfo[None]
+) -> Generator[None, pytest.TestReport, pytest.TestReport]:
     rep = yield
     setattr(item, f"rep_{rep.when}", rep)  # read by _record_failures
     return rep
@@ -153,20 +191,33 @@ def _record_failures(request: pytest.FixtureRequest) -> Iterator[None]:
     rep = getattr(request.node, "rep_call", None)
     xfail = request.node.get_closest_marker("xfail")
     if rep is not None and xfail is not None:
-        rel.findings.append({"test": request.node.nodeid,
-                             "reason": str(xfail.kwargs.get("reason", "")),
-                             "outcome": "xfailed: the bug is present" if rep.skipped
-                             else "XPASS: the test passes now (fixed? remove the xfail)"})
+        rel.findings.append(
+            {
+                "test": request.node.nodeid,
+                "reason": str(xfail.kwargs.get("reason", "")),
+                "outcome": "xfailed: the bug is present"
+                if rep.skipped
+                else "XPASS: the test passes now (fixed? remove the xfail)",
+            }
+        )
         rel.write()
         return
     if rep is not None and rep.failed and len(rel.results) == before:
         crash = getattr(rep.longrepr, "reprcrash", None)
         text = crash.message if crash is not None else str(rep.longrepr)
         first = (text.strip().splitlines() or [""])[0]
-        rel.results.append({"scenario": request.node.name, "fault": "", "outcome": "FAILED",
-                            "data_loss": "see the test failure", "recovery_s": None,
-                            "detail": first[:300],
-                            "test": request.node.nodeid, "status": "failed"})
+        rel.results.append(
+            {
+                "scenario": request.node.name,
+                "fault": "",
+                "outcome": "FAILED",
+                "data_loss": "see the test failure",
+                "recovery_s": None,
+                "detail": first[:300],
+                "test": request.node.nodeid,
+                "status": "failed",
+            }
+        )
         rel.write()
 
 
@@ -193,8 +244,9 @@ def sqlite_url(tmp: Path) -> str:
 
 
 @pytest.fixture(scope="session")
-def reference(netns: str, reliability: Reliability,
-              tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
+def reference(
+    netns: str, reliability: Reliability, tmp_path_factory: pytest.TempPathFactory
+) -> dict[str, Any]:
     """Park's SISO campaign run fault-free on the namespaces (cached for the session)."""
     tmp = tmp_path_factory.mktemp("reference")
     cluster = Cluster(Net(2, tmp), tmp, DEPLOYMENT)
@@ -212,9 +264,11 @@ def reference(netns: str, reliability: Reliability,
         lab.run_to_end()
         out = lab.outcome()
         took = time.monotonic() - t0
-        wait_until(lambda: not db.counts([j.id for j in db.jobs()]).keys() - {"done",
-                                                                              "failed"},
-                   60, "reference jobs drained")
+        wait_until(
+            lambda: not db.counts([j.id for j in db.jobs()]).keys() - {"done", "failed"},
+            60,
+            "reference jobs drained",
+        )
         got = check_integrity(db, campaign_id=lab.cid, acknowledged=lab.acknowledged())
         assert out["status"] == "done", out
         assert srv.stop() == 0
@@ -222,10 +276,15 @@ def reference(netns: str, reliability: Reliability,
     finally:
         cluster.close()
     rel = reliability
-    rel.record(scenario="reference", fault="none (fault-free run, the baseline)",
-               outcome=f"campaign done: {len(out['tested'])} tests, "
-                       f"{out['counts']['certified']} certified, "
-                       f"{out['counts']['rejected']} rejected; {got.summary()}",
-               data_loss="none", recovery_s=None,
-               detail=f"campaign ran in {took:.1f} s", test="reference fixture")
+    rel.record(
+        scenario="reference",
+        fault="none (fault-free run, the baseline)",
+        outcome=f"campaign done: {len(out['tested'])} tests, "
+        f"{out['counts']['certified']} certified, "
+        f"{out['counts']['rejected']} rejected; {got.summary()}",
+        data_loss="none",
+        recovery_s=None,
+        detail=f"campaign ran in {took:.1f} s",
+        test="reference fixture",
+    )
     return out

@@ -38,8 +38,14 @@ from ccert.service.db import (
 from .cluster import Db
 
 KEYS = ("status", "attempts", "fencing_token", "lease_owner")
-JOB_ACTIONS = {"job.claim", "job.complete", "job.fail", "job.release", "job.lease_expired",
-               "job.lease_revoked"}
+JOB_ACTIONS = {
+    "job.claim",
+    "job.complete",
+    "job.fail",
+    "job.release",
+    "job.lease_expired",
+    "job.lease_revoked",
+}
 
 
 @dataclass
@@ -64,10 +70,14 @@ class Integrity:
         return out
 
 
-def check_integrity(db: Db, *, job_ids: Iterable[int] | None = None,
-                    campaign_id: int | None = None,
-                    acknowledged: Iterable[tuple[int, str]] = (),
-                    expect_done: bool = True) -> Integrity:
+def check_integrity(
+    db: Db,
+    *,
+    job_ids: Iterable[int] | None = None,
+    campaign_id: int | None = None,
+    acknowledged: Iterable[tuple[int, str]] = (),
+    expect_done: bool = True,
+) -> Integrity:
     """``acknowledged``: (test_record_id, sha256) of every upload the client got a 2xx for.
     ``expect_done``: no job may have failed (a scenario where every job must complete)."""
     ids = None if job_ids is None else sorted(set(job_ids))
@@ -82,8 +92,7 @@ def check_integrity(db: Db, *, job_ids: Iterable[int] | None = None,
         if ids is not None:
             assert [j.id for j in jobs] == ids, f"jobs missing: {set(ids) - {j.id for j in jobs}}"
         trail: dict[str, list[AuditLog]] = {}
-        for a in s.scalars(select(AuditLog).where(AuditLog.entity == "job")
-                           .order_by(AuditLog.id)):
+        for a in s.scalars(select(AuditLog).where(AuditLog.entity == "job").order_by(AuditLog.id)):
             trail.setdefault(a.entity_id, []).append(a)
         for job in jobs:
             _check_job(job, trail.get(str(job.id), []), out)
@@ -102,12 +111,18 @@ def check_integrity(db: Db, *, job_ids: Iterable[int] | None = None,
         blobs = Counter(s.scalars(select(TestBlob.sha256).where(TestBlob.sha256.in_(shas))))
         assert set(blobs) == shas and all(n == 1 for n in blobs.values()), "test blobs"
         rec_ids = {str(r.id) for r in records}
-        created = Counter(s.scalars(select(AuditLog.entity_id).where(
-            AuditLog.action == "test_record.create")))
+        created = Counter(
+            s.scalars(select(AuditLog.entity_id).where(AuditLog.action == "test_record.create"))
+        )
         for rid in rec_ids:
             assert created[rid] == 1, f"test record {rid}: {created[rid]} create audit rows"
-        est = Counter(s.scalars(select(Estimate.test_record_id).where(
-            Estimate.test_record_id.in_([r.id for r in records]))))
+        est = Counter(
+            s.scalars(
+                select(Estimate.test_record_id).where(
+                    Estimate.test_record_id.in_([r.id for r in records])
+                )
+            )
+        )
         assert all(n == 1 for n in est.values()), f"estimates per record: {est}"
         by_id = {r.id: r.sha256 for r in records}
         for rec_id, sha in acknowledged:
@@ -130,8 +145,12 @@ def _check_job(job: Job, rows: list[AuditLog], out: Integrity) -> None:
     where = f"job {job.id} ({job.kind})"
     assert job.status in ("done", "failed"), f"{where} is {job.status}: lost"
     assert rows and rows[0].action == "job.enqueue", f"{where}: {[r.action for r in rows]}"
-    state: dict[str, Any] = {"status": "queued", "attempts": 0, "fencing_token": 0,
-                             "lease_owner": None}
+    state: dict[str, Any] = {
+        "status": "queued",
+        "attempts": 0,
+        "fencing_token": 0,
+        "lease_owner": None,
+    }
     completes: list[AuditLog] = []
     claims = releases = 0
     for r in rows[1:]:
@@ -144,14 +163,16 @@ def _check_job(job: Job, rows: list[AuditLog], out: Integrity) -> None:
         if r.action == "job.complete":
             completes.append(r)
     assert state == {k: getattr(job, k) for k in KEYS}, f"{where}: trail ≠ row"
-    assert claims == job.fencing_token == job.attempts + releases, \
+    assert claims == job.fencing_token == job.attempts + releases, (
         f"{where}: {claims} claims, token {job.fencing_token}, attempts {job.attempts}"
+    )
     out.claims += claims
     out.reclaimed += claims > 1
     if job.status == "done":
         assert len(completes) == 1, f"{where}: {len(completes)} job.complete audit rows"
-        assert job.completed_token is not None and job.completed_token == job.fencing_token, \
+        assert job.completed_token is not None and job.completed_token == job.fencing_token, (
             f"{where}: completed_token {job.completed_token}, token {job.fencing_token}"
+        )
         assert completes[0].after is not None
         assert completes[0].after["fencing_token"] == job.completed_token
         assert completes[0].actor == job.lease_owner

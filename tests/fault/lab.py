@@ -36,8 +36,9 @@ class Lab:
         self.truth_doc = json.loads((EXAMPLES / "park_siso_plant_true.json").read_text())
         self.truth = load_system(EXAMPLES / "park_siso_plant_true.json")
         campaign = load_campaign(EXAMPLES / "park_siso_campaign.json")
-        self.ctrls = {e.id: e.system.to_state_space()
-                      for e in campaign.controller_set().controllers}
+        self.ctrls = {
+            e.id: e.system.to_state_space() for e in campaign.controller_set().controllers
+        }
         r = srv.post("/campaigns", json=park_spec())
         assert r.status_code == 201, r.text
         self.cid = int(r.json()["id"])
@@ -60,9 +61,11 @@ class Lab:
         sc = st["scaling"]
         self.W_i = None if sc["W_i"] is None else np.diag(sc["W_i"])
         self.W_o = None if sc["W_o"] is None else np.diag(sc["W_o"])
-        self.lab = TruthLab(scale_plant(self.truth, self.W_i, self.W_o),
-                            np.array([float(x) for x in st["band_edges"]]),
-                            np.array(st["points"]))
+        self.lab = TruthLab(
+            scale_plant(self.truth, self.W_i, self.W_o),
+            np.array([float(x) for x in st["band_edges"]]),
+            np.array(st["points"]),
+        )
         self.index = {name: k for k, name in enumerate(st["controller_ids"])}
 
     def next_body(self) -> dict[str, Any] | None:
@@ -75,8 +78,9 @@ class Lab:
             return None
         name = nxt["controller"]
         test_id = f"T{len(self.posted) + 1}:{name}"
-        t = self.lab.run_test(test_id, scale_controller(self.ctrls[name], self.W_i, self.W_o),
-                              self.index[name])
+        t = self.lab.run_test(
+            test_id, scale_controller(self.ctrls[name], self.W_i, self.W_o), self.index[name]
+        )
         body: dict[str, Any] = upload_body(t, self.lab.frf[test_id], {"truth": self.truth_doc})
         body["controller_id"] = name
         return body
@@ -104,12 +108,16 @@ class Lab:
         dec = self.srv.get(f"/campaigns/{self.cid}/decisions")
         assert dec.status_code == 200, dec.text
         st = self.status()
-        return {"status": st["status"], "counts": st["counts"],
-                "tested": [b["controller_id"] for b, _ in self.posted],
-                "decisions": [(d["controller"], d["outcome"], d["tests"], d["inequality"])
-                              for d in dec.json()["controllers"]]}
+        return {
+            "status": st["status"],
+            "counts": st["counts"],
+            "tested": [b["controller_id"] for b, _ in self.posted],
+            "decisions": [
+                (d["controller"], d["outcome"], d["tests"], d["inequality"])
+                for d in dec.json()["controllers"]
+            ],
+        }
 
     def acknowledged(self) -> list[tuple[int, str]]:
         """(test_record_id, sha256) of every acknowledged upload (for the integrity check)."""
-        return [(int(reply["test_record_id"]), str(reply["sha256"])) for _b, reply in
-                self.posted]
+        return [(int(reply["test_record_id"]), str(reply["sha256"])) for _b, reply in self.posted]

@@ -82,8 +82,9 @@ class NetnsThread:
 
     def __init__(self, ns: str) -> None:
         self.ns = ns
-        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"netns-{ns}",
-                                        initializer=self._enter)
+        self._pool = ThreadPoolExecutor(
+            max_workers=1, thread_name_prefix=f"netns-{ns}", initializer=self._enter
+        )
         self._entered = False
         self.call(lambda: None)
         if not self._entered:
@@ -144,8 +145,9 @@ class Net:
             self._created.append(ns)
             _ip("-n", ns, "link", "set", "lo", "up")
             # created from inside the coordinator namespace, the peer placed straight in ns
-            _ip("-n", c, "link", "add", f"v{k}", "type", "veth", "peer", "name", "eth0",
-                "netns", ns)
+            _ip(
+                "-n", c, "link", "add", f"v{k}", "type", "veth", "peer", "name", "eth0", "netns", ns
+            )
             _ip("-n", c, "link", "set", f"v{k}", "master", "br0", "up")
             _ip("-n", ns, "addr", "add", f"{self.worker_ip(k)}/24", "dev", "eth0")
             _ip("-n", ns, "link", "set", "eth0", "up")
@@ -177,16 +179,28 @@ class Net:
 
     # ------------------------------------------------------------------ processes
 
-    def popen(self, ns: str, argv: Sequence[str], log: str, *,
-              env: dict[str, str] | None = None, stdin: int | None = subprocess.DEVNULL,
-              stdout: int | IO[bytes] | None = None,
-              cwd: Path | None = None) -> subprocess.Popen[bytes]:
+    def popen(
+        self,
+        ns: str,
+        argv: Sequence[str],
+        log: str,
+        *,
+        env: dict[str, str] | None = None,
+        stdin: int | None = subprocess.DEVNULL,
+        stdout: int | IO[bytes] | None = None,
+        cwd: Path | None = None,
+    ) -> subprocess.Popen[bytes]:
         """``argv`` in namespace ``ns``; stderr (and stdout unless given) to ``log``."""
         path = self.log_dir / log
         with open(path, "ab") as fh:  # the child keeps its own descriptor
-            p = subprocess.Popen(["ip", "netns", "exec", ns, *argv], stdin=stdin,
-                                 stdout=fh if stdout is None else stdout, stderr=fh,
-                                 env=env, cwd=cwd)
+            p = subprocess.Popen(
+                ["ip", "netns", "exec", ns, *argv],
+                stdin=stdin,
+                stdout=fh if stdout is None else stdout,
+                stderr=fh,
+                env=env,
+                cwd=cwd,
+            )
         self.procs.append(p)
         return p
 

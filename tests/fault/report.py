@@ -93,10 +93,15 @@ def render(doc: dict[str, Any]) -> str:
     ]
     for r in rows:
         rec = "—" if r.get("recovery_s") is None else f"{r['recovery_s']:.1f}"
-        outcome = r["outcome"] if r.get("status") == "passed" else \
-            f"**{r['outcome']}**: {r.get('detail', '')}"
-        lines.append(f"| {_cell(r['scenario'])} | {_cell(r['fault'])} | {_cell(outcome)} | "
-                     f"{_cell(r['data_loss'])} | {rec} |")
+        outcome = (
+            r["outcome"]
+            if r.get("status") == "passed"
+            else f"**{r['outcome']}**: {r.get('detail', '')}"
+        )
+        lines.append(
+            f"| {_cell(r['scenario'])} | {_cell(r['fault'])} | {_cell(outcome)} | "
+            f"{_cell(r['data_loss'])} | {rec} |"
+        )
     lines += ["", "How each recovery time was measured:", ""]
     for r in rows:
         if r.get("detail") and r.get("status") == "passed":
@@ -107,8 +112,7 @@ def render(doc: dict[str, Any]) -> str:
     if not findings and not failed:
         lines.append("No check failed in this run.")
     if findings:
-        lines += ["Bugs, each pinned by a strict-xfail test (it fails while the bug is there):",
-                  ""]
+        lines += ["Bugs, each pinned by a strict-xfail test (it fails while the bug is there):", ""]
     for f in findings:
         lines.append(f"- `{f['test']}` — {f['outcome']}. {f['reason']}")
     for r in failed:
@@ -135,16 +139,21 @@ def _ms(x: float) -> str:
 
 def render_load(load: list[dict[str, Any]]) -> list[str]:
     """The Load section from benchmarks/bench_service.py and benchmarks/soak.py JSON."""
-    lines = ["The load held on loopback (real uvicorn, Zenoh router and worker processes, "
-             "SQLite), from `benchmarks/bench_service.py` and `benchmarks/soak.py` "
-             "(numbers, conditions and how to read them: benchmarks/README.md).  Every "
-             "ratio is against a baseline measured in the same run; nothing here is a "
-             "timed assertion.", ""]
+    lines = [
+        "The load held on loopback (real uvicorn, Zenoh router and worker processes, "
+        "SQLite), from `benchmarks/bench_service.py` and `benchmarks/soak.py` "
+        "(numbers, conditions and how to read them: benchmarks/README.md).  Every "
+        "ratio is against a baseline measured in the same run; nothing here is a "
+        "timed assertion.",
+        "",
+    ]
     for d in load:
         if d.get("bench") == "bench_service":
-            lines.append(f"- bench_service run: {d.get('date', '?')}, {d.get('cpus', '?')} "
-                         f"CPUs, load average {d.get('load_at_start', '?')} at start, "
-                         f"{d.get('load_at_end', '?')} at end")
+            lines.append(
+                f"- bench_service run: {d.get('date', '?')}, {d.get('cpus', '?')} "
+                f"CPUs, load average {d.get('load_at_start', '?')} at start, "
+                f"{d.get('load_at_end', '?')} at end"
+            )
             for short, lad in (d.get("ladder") or {}).items():
                 rungs = lad["rungs"]
                 base = rungs[0]
@@ -159,41 +168,59 @@ def render_load(load: list[dict[str, Any]]) -> list[str]:
                     f"{top['rps']:.0f} req/s ({top['rps'] / base['rps']:.2f}× 1 client, "
                     f"knee at {lad['knee_clients']} client(s)); p99 at {at32['clients']} "
                     f"clients {_ms(at32['p99_s'])} against {_ms(base['p99_s'])} with 1 "
-                    f"client; {errs} errors in {n} requests")
+                    f"client; {errs} errors in {n} requests"
+                )
             w = d.get("workers") or {}
             if w:
                 one = w.get("1") or next(iter(w.values()))
                 jobs = d.get("jobs", {})
                 lines.append(
-                    "- jobs/s with " + " / ".join(w) + " workers: small (sleep 0 s) "
+                    "- jobs/s with "
+                    + " / ".join(w)
+                    + " workers: small (sleep 0 s) "
                     + " / ".join(f"{v['small_per_s']:.0f}" for v in w.values())
-                    + " (" + " / ".join(f"{v['small_per_s'] / one['small_per_s']:.2f}×"
-                                        for v in w.values()) + f"); medium (sleep "
+                    + " ("
+                    + " / ".join(
+                        f"{v['small_per_s'] / one['small_per_s']:.2f}×" for v in w.values()
+                    )
+                    + f"); medium (sleep "
                     f"{jobs.get('medium_seconds', 0.05):g} s) "
                     + " / ".join(f"{v['medium_per_s']:.1f}" for v in w.values())
-                    + " (" + " / ".join(f"{v['medium_per_s'] / one['medium_per_s']:.2f}×"
-                                        for v in w.values()) + ")")
+                    + " ("
+                    + " / ".join(
+                        f"{v['medium_per_s'] / one['medium_per_s']:.2f}×" for v in w.values()
+                    )
+                    + ")"
+                )
         elif d.get("bench") == "soak":
             mem = d.get("memory", {})
             co = mem.get("coordinator", {})
-            ws = "; ".join(f"{k} {v['first_mb']:.0f} → {v['last_mb']:.0f} MB "
-                           f"({v['slope_mb_per_min']:+.2f} MB/min)"
-                           for k, v in mem.items() if k != "coordinator")
-            loss = "none" if d.get("passed") else "**FAILED**: " + "; ".join(
-                _cell(f) for f in d.get("failures", []))
+            ws = "; ".join(
+                f"{k} {v['first_mb']:.0f} → {v['last_mb']:.0f} MB "
+                f"({v['slope_mb_per_min']:+.2f} MB/min)"
+                for k, v in mem.items()
+                if k != "coordinator"
+            )
+            loss = (
+                "none"
+                if d.get("passed")
+                else "**FAILED**: " + "; ".join(_cell(f) for f in d.get("failures", []))
+            )
             lines.append(
                 f"- soak ({d.get('date', '?')}): {d['minutes']:.1f} min, {d['workers']} "
                 f"workers, {d['kills']} SIGKILLs of one worker survived ({d['kills_mid_job']}"
                 f" while it held a job), {d['campaigns']} campaigns run to the end "
                 f"({d['tests']} tests, decisions as offline), {d['small_done']}/"
                 f"{d['small_jobs']} small jobs done, {d['jobs']} jobs in all "
-                f"({d.get('reclaimed')} re-claimed); loss: {loss}")
+                f"({d.get('reclaimed')} re-claimed); loss: {loss}"
+            )
             if co:
                 lines.append(
                     f"- soak memory (RSS, mean of the first vs the last "
                     f"{d.get('window_s', 60):.0f} s, least-squares slope): coordinator "
                     f"{co['first_mb']:.0f} → {co['last_mb']:.0f} MB "
-                    f"({co['slope_mb_per_min']:+.2f} MB/min); {ws}")
+                    f"({co['slope_mb_per_min']:+.2f} MB/min); {ws}"
+                )
     return lines
 
 
@@ -201,8 +228,13 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("json", type=Path)
     ap.add_argument("--out", type=Path, default=None, help="default: stdout")
-    ap.add_argument("--load", type=Path, action="append", default=[],
-                    help="a load benchmark's --json-out file (bench_service.py, soak.py)")
+    ap.add_argument(
+        "--load",
+        type=Path,
+        action="append",
+        default=[],
+        help="a load benchmark's --json-out file (bench_service.py, soak.py)",
+    )
     args = ap.parse_args(argv)
     doc = json.loads(args.json.read_text())
     if args.load:

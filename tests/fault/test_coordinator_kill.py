@@ -34,8 +34,11 @@ KILL_AFTER = 15  # sleep jobs done before the kill
 
 
 def test_coordinator_sigkill_during_result_burst_loses_nothing(
-        make_cluster: Callable[[int], Cluster], reliability: Reliability,
-        reference: dict[str, Any], request: pytest.FixtureRequest) -> None:
+    make_cluster: Callable[[int], Cluster],
+    reliability: Reliability,
+    reference: dict[str, Any],
+    request: pytest.FixtureRequest,
+) -> None:
     cluster = make_cluster(3)
     db = cluster.db(sqlite_url(cluster.tmp))
     srv = cluster.serve(db.url, lease=6.0)
@@ -51,10 +54,18 @@ def test_coordinator_sigkill_during_result_burst_loses_nothing(
     last_body, last_reply = lab.posted[-1]
 
     rng = random.Random(5)
-    burst = [db.queue.enqueue("sleep", SleepJob(seconds=round(rng.uniform(0.02, 0.2), 3))
-                              .model_dump(mode="json")) for _ in range(N_BURST)]
-    wait_until(lambda: db.counts(burst).get("done", 0) >= KILL_AFTER, 60,
-               f"{KILL_AFTER} burst jobs done", period=0.01)
+    burst = [
+        db.queue.enqueue(
+            "sleep", SleepJob(seconds=round(rng.uniform(0.02, 0.2), 3)).model_dump(mode="json")
+        )
+        for _ in range(N_BURST)
+    ]
+    wait_until(
+        lambda: db.counts(burst).get("done", 0) >= KILL_AFTER,
+        60,
+        f"{KILL_AFTER} burst jobs done",
+        period=0.01,
+    )
     srv.kill()
     t_kill = time.monotonic()
     at_kill = db.counts(burst)
@@ -67,13 +78,19 @@ def test_coordinator_sigkill_during_result_burst_loses_nothing(
 
     def completed_after_restart() -> bool:
         with db.sf() as s:
-            return bool(s.scalar(select(func.count()).select_from(AuditLog).where(
-                AuditLog.id > last_audit, AuditLog.action == "job.complete")))
+            return bool(
+                s.scalar(
+                    select(func.count())
+                    .select_from(AuditLog)
+                    .where(AuditLog.id > last_audit, AuditLog.action == "job.complete")
+                )
+            )
 
     wait_until(completed_after_restart, 60, "a job completed after the restart")
     t_zenoh = time.monotonic() - t_kill
-    wait_until(lambda: db.counts(burst) == {"done": N_BURST}, 120, "every burst job done",
-               period=0.1)
+    wait_until(
+        lambda: db.counts(burst) == {"done": N_BURST}, 120, "every burst job done", period=0.1
+    )
     t_drain = time.monotonic() - t_kill
     db.wait_served(["k1", "k2", "k3"])  # all three reconnected and are served
 
@@ -88,8 +105,9 @@ def test_coordinator_sigkill_during_result_burst_loses_nothing(
 
     def drained() -> bool:
         with db.sf() as s:
-            return not s.scalar(select(func.count()).select_from(Job).where(
-                Job.status.in_(("queued", "running"))))
+            return not s.scalar(
+                select(func.count()).select_from(Job).where(Job.status.in_(("queued", "running")))
+            )
 
     wait_until(drained, 60, "no job queued or running")
     got = check_integrity(db, acknowledged=lab.acknowledged())
@@ -105,14 +123,16 @@ def test_coordinator_sigkill_during_result_burst_loses_nothing(
     reliability.record(
         scenario="coordinator SIGKILL mid-burst",
         fault=f"`ccert serve` SIGKILLed after {at_kill.get('done', 0)} of {N_BURST} sleep "
-              f"jobs (3 workers submitting every few 10 ms), "
-              "mid-campaign; restarted on the same SQLite database",
+        f"jobs (3 workers submitting every few 10 ms), "
+        "mid-campaign; restarted on the same SQLite database",
         outcome=f"workers reconnected; of the {len(inflight)} jobs leased at the kill, "
-                f"{kept} completed under the same lease by the restarted coordinator, the "
-                f"others re-run; {stale} resubmission(s) refused as stale; last upload "
-                f"deduplicated; "
-                f"campaign finished with the reference decisions; {got.summary()}",
-        data_loss="none", recovery_s=t_zenoh,
+        f"{kept} completed under the same lease by the restarted coordinator, the "
+        f"others re-run; {stale} resubmission(s) refused as stale; last upload "
+        f"deduplicated; "
+        f"campaign finished with the reference decisions; {got.summary()}",
+        data_loss="none",
+        recovery_s=t_zenoh,
         detail=f"recovery = kill → first job completed by the restarted coordinator "
-               f"(HTTP serving after {t_http:.1f} s; burst drained after {t_drain:.1f} s)",
-        test=request.node.nodeid)
+        f"(HTTP serving after {t_http:.1f} s; burst drained after {t_drain:.1f} s)",
+        test=request.node.nodeid,
+    )

@@ -44,8 +44,14 @@ LEASE = 1.5  # job lease: heartbeats every 0.5 s, so a 1.5–2 s outage can cost
 SEED = 20261214
 
 
-def _flap(net: Any, k: int, rng: random.Random, until: float, log: list[tuple[int, str]],
-          stop: threading.Event) -> None:
+def _flap(
+    net: Any,
+    k: int,
+    rng: random.Random,
+    until: float,
+    log: list[tuple[int, str]],
+    stop: threading.Event,
+) -> None:
     while time.monotonic() < until and not stop.is_set():
         net.partition(k)
         log.append((k, "down"))
@@ -56,8 +62,8 @@ def _flap(net: Any, k: int, rng: random.Random, until: float, log: list[tuple[in
 
 
 def test_flapping_links_every_job_done_exactly_once(
-        make_cluster: Callable[[int], Cluster], reliability: Reliability,
-        request: pytest.FixtureRequest) -> None:
+    make_cluster: Callable[[int], Cluster], reliability: Reliability, request: pytest.FixtureRequest
+) -> None:
     cluster = make_cluster(3)
     db = cluster.db(sqlite_url(cluster.tmp))
     srv = cluster.serve(db.url, lease=LEASE)
@@ -69,31 +75,44 @@ def test_flapping_links_every_job_done_exactly_once(
     wait_until(lambda: {"f1", "f2", "f3"} <= db.alive(), 60, "3 workers present")
 
     rng = random.Random(SEED)
-    P, C0, C1 = (example(n) for n in ("park_mimo_plant.json", "park_mimo_C0.json",
-                                      "park_mimo_C1.json"))
+    P, C0, C1 = (
+        example(n) for n in ("park_mimo_plant.json", "park_mimo_C0.json", "park_mimo_C1.json")
+    )
     Pf, Cf = example("f100_plant.json"), example("f100_controller_nominal.json")
-    doc = {k: from_state_space(G) for k, G in
-           {"P": P, "C0": C0, "C1": C1, "Pf": Pf, "Cf": Cf}.items()}
-    payloads: list[Any] = [SleepJob(seconds=round(rng.uniform(0.5, 3.0), 2))
-                           for _ in range(N_SLEEP)]
-    payloads += [MarginJob(plant=doc["P"], controller=doc["C0"]),
-                 MarginJob(plant=doc["P"], controller=doc["C1"], W_i=[2.0, 0.5],
-                           W_o=[1.0, 3.0]),
-                 MarginJob(plant=doc["Pf"], controller=doc["Cf"])]
+    doc = {
+        k: from_state_space(G) for k, G in {"P": P, "C0": C0, "C1": C1, "Pf": Pf, "Cf": Cf}.items()
+    }
+    payloads: list[Any] = [
+        SleepJob(seconds=round(rng.uniform(0.5, 3.0), 2)) for _ in range(N_SLEEP)
+    ]
+    payloads += [
+        MarginJob(plant=doc["P"], controller=doc["C0"]),
+        MarginJob(plant=doc["P"], controller=doc["C1"], W_i=[2.0, 0.5], W_o=[1.0, 3.0]),
+        MarginJob(plant=doc["Pf"], controller=doc["Cf"]),
+    ]
     rng.shuffle(payloads)
     # (run_job of a sleep job would sleep: its result is its duration)
-    results = [p.model_dump(mode="json") if isinstance(p, SleepJob)
-               else run_job(p).model_dump(mode="json") for p in payloads]
-    ids = [db.queue.enqueue(p.kind, p.model_dump(mode="json"), max_attempts=MAX_ATTEMPTS)
-           for p in payloads]
+    results = [
+        p.model_dump(mode="json") if isinstance(p, SleepJob) else run_job(p).model_dump(mode="json")
+        for p in payloads
+    ]
+    ids = [
+        db.queue.enqueue(p.kind, p.model_dump(mode="json"), max_attempts=MAX_ATTEMPTS)
+        for p in payloads
+    ]
     expected = dict(zip(ids, results, strict=True))
 
     stop = threading.Event()
     events: list[tuple[int, str]] = []
     t0 = time.monotonic()
-    threads = [threading.Thread(target=_flap, args=(cluster.net, k, random.Random(SEED + k),
-                                                    t0 + FLAP_SECONDS, events, stop),
-                                daemon=True) for k in (1, 2, 3)]
+    threads = [
+        threading.Thread(
+            target=_flap,
+            args=(cluster.net, k, random.Random(SEED + k), t0 + FLAP_SECONDS, events, stop),
+            daemon=True,
+        )
+        for k in (1, 2, 3)
+    ]
     for t in threads:
         t.start()
     try:
@@ -104,11 +123,16 @@ def test_flapping_links_every_job_done_exactly_once(
         cluster.net.heal_all()
     t_heal = time.monotonic()
     done_during = db.counts(ids).get("done", 0)
-    wait_until(lambda: not db.counts(ids).keys() - {"done", "failed"}, 120,
-               "every job finished after the links healed", period=0.2)
+    wait_until(
+        lambda: not db.counts(ids).keys() - {"done", "failed"},
+        120,
+        "every job finished after the links healed",
+        period=0.2,
+    )
     drain = time.monotonic() - t_heal
     assert db.counts(ids) == {"done": len(ids)}, [
-        (j.id, j.attempts, j.last_error) for j in db.jobs(ids) if j.status != "done"]
+        (j.id, j.attempts, j.last_error) for j in db.jobs(ids) if j.status != "done"
+    ]
 
     for jid in ids:
         assert db.job(jid).result == expected[jid], jid
@@ -127,30 +151,33 @@ def test_flapping_links_every_job_done_exactly_once(
         "then fails the campaign).  Seen in a run of the flapping scenario with the "
         "default budget: one 2 s job lost its 1.5 s lease 5 times in 11 s and ended "
         f"failed.  In this run (budget {MAX_ATTEMPTS}) the busiest job used {most} "
-        f"attempts; {over} of {len(ids)} would have failed with the default.")
+        f"attempts; {over} of {len(ids)} would have failed with the default."
+    )
     actions: dict[str, int] = {}
     for jid in ids:
         for r in db.audit(jid):
             actions[r.action] = actions.get(r.action, 0) + 1
-    stale = sum(cluster.worker_log(w).count("result refused as stale")
-                for w in ("f1", "f2", "f3"))
+    stale = sum(cluster.worker_log(w).count("result refused as stale") for w in ("f1", "f2", "f3"))
     abandoned = sum(cluster.worker_log(w).count("lease lost") for w in ("f1", "f2", "f3"))
     downs = sum(1 for _, e in events if e == "down")
     with db.sf() as s:
-        revokes = s.scalar(select(func.count()).select_from(AuditLog).where(
-            AuditLog.action == "worker.revoke"))
+        revokes = s.scalar(
+            select(func.count()).select_from(AuditLog).where(AuditLog.action == "worker.revoke")
+        )
     assert srv.stop() == 0
     reliability.record(
         scenario="flapping links",
         fault=f"3 worker links down/up at random (0.5–2 s each way, {downs} outages) for "
-              f"{FLAP_SECONDS:.0f} s during {len(ids)} jobs (job lease {LEASE} s; worker 1 with "
-              "a 1 s Zenoh lease)",
+        f"{FLAP_SECONDS:.0f} s during {len(ids)} jobs (job lease {LEASE} s; worker 1 with "
+        "a 1 s Zenoh lease)",
         outcome=f"{got.summary()}; {done_during} done while flapping; "
-                f"{revokes} worker sessions dropped (liveliness), "
-                f"{actions.get('job.lease_revoked', 0)} leases revoked, "
-                f"{actions.get('job.lease_expired', 0)} expired; {stale} late results "
-                f"refused as stale, {abandoned} jobs abandoned on a stale heartbeat; at most "
-                f"{most} attempts for one job",
-        data_loss="none", recovery_s=drain,
+        f"{revokes} worker sessions dropped (liveliness), "
+        f"{actions.get('job.lease_revoked', 0)} leases revoked, "
+        f"{actions.get('job.lease_expired', 0)} expired; {stale} late results "
+        f"refused as stale, {abandoned} jobs abandoned on a stale heartbeat; at most "
+        f"{most} attempts for one job",
+        data_loss="none",
+        recovery_s=drain,
         detail="recovery = links healed → last job done",
-        test=request.node.nodeid)
+        test=request.node.nodeid,
+    )

@@ -27,8 +27,8 @@ JOB_SECONDS = 3.0
 
 
 def test_sigstopped_worker_job_moves_on_after_lease_expiry(
-        make_cluster: Callable[[int], Cluster], reliability: Reliability,
-        request: pytest.FixtureRequest) -> None:
+    make_cluster: Callable[[int], Cluster], reliability: Reliability, request: pytest.FixtureRequest
+) -> None:
     cluster = make_cluster(2)
     db = cluster.db(sqlite_url(cluster.tmp))
     srv = cluster.serve(db.url, lease=LEASE)
@@ -40,8 +40,11 @@ def test_sigstopped_worker_job_moves_on_after_lease_expiry(
     cluster.net.partition(2)  # so that the job is certainly ha's
     try:
         jid = db.queue.enqueue("sleep", SleepJob(seconds=JOB_SECONDS).model_dump(mode="json"))
-        wait_until(lambda: f"job {jid} (sleep) attempt 1: start" in cluster.worker_log("ha"),
-                   30, "ha computing the job")
+        wait_until(
+            lambda: f"job {jid} (sleep) attempt 1: start" in cluster.worker_log("ha"),
+            30,
+            "ha computing the job",
+        )
     finally:
         cluster.net.heal(2)
 
@@ -61,11 +64,18 @@ def test_sigstopped_worker_job_moves_on_after_lease_expiry(
         cluster.signal("ha", signal.SIGCONT)
     assert LEASE * 0.5 < t_moved < LEASE + 5.0, t_moved
 
-    wait_until(lambda: f"job {jid}: result refused as stale" in cluster.worker_log("ha"), 60,
-               "ha's late result refused")
+    wait_until(
+        lambda: f"job {jid}: result refused as stale" in cluster.worker_log("ha"),
+        60,
+        "ha's late result refused",
+    )
     after = db.job(jid)
     assert (after.status, after.completed_token, after.result, after.finished_at) == (
-        "done", 2, {"kind": "sleep", "seconds": JOB_SECONDS}, done.finished_at)
+        "done",
+        2,
+        {"kind": "sleep", "seconds": JOB_SECONDS},
+        done.finished_at,
+    )
     assert [(r.action, r.actor) for r in db.audit(jid)] == trail
     assert not any(a == "job.lease_revoked" for a, _ in trail), trail
     # resumed, ha is served again
@@ -78,10 +88,12 @@ def test_sigstopped_worker_job_moves_on_after_lease_expiry(
     reliability.record(
         scenario="worker hang (SIGSTOP)",
         fault=f"worker SIGSTOPped {t_done:.1f} s while holding a {JOB_SECONDS:.0f} s job "
-              f"(job lease {LEASE:.0f} s; Zenoh lease 10 s: its token stays)",
+        f"(job lease {LEASE:.0f} s; Zenoh lease 10 s: its token stays)",
         outcome=f"lease expired, job moved to the other namespace's worker after "
-                f"{t_moved:.1f} s; late result after SIGCONT refused as stale; "
-                f"{got.summary()}",
-        data_loss="none", recovery_s=t_done,
+        f"{t_moved:.1f} s; late result after SIGCONT refused as stale; "
+        f"{got.summary()}",
+        data_loss="none",
+        recovery_s=t_done,
         detail="recovery = SIGSTOP → job completed by the other worker",
-        test=request.node.nodeid)
+        test=request.node.nodeid,
+    )

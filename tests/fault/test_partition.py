@@ -33,8 +33,11 @@ JOB_SECONDS = 3.0
 
 @pytest.mark.parametrize("how", ["liveliness", "lease-expiry"])
 def test_partitioned_worker_loses_the_job_and_its_late_result_is_refused(
-        how: str, make_cluster: Callable[[int], Cluster], reliability: Reliability,
-        request: pytest.FixtureRequest) -> None:
+    how: str,
+    make_cluster: Callable[[int], Cluster],
+    reliability: Reliability,
+    request: pytest.FixtureRequest,
+) -> None:
     cluster = make_cluster(2)
     db = cluster.db(sqlite_url(cluster.tmp))
     lease = 30.0 if how == "liveliness" else 2.0
@@ -50,8 +53,11 @@ def test_partitioned_worker_loses_the_job_and_its_late_result_is_refused(
     cluster.net.partition(2)
     try:
         jid = db.queue.enqueue("sleep", SleepJob(seconds=JOB_SECONDS).model_dump(mode="json"))
-        wait_until(lambda: f"job {jid} (sleep) attempt 1: start" in cluster.worker_log("wa"),
-                   30, "wa computing the job")
+        wait_until(
+            lambda: f"job {jid} (sleep) attempt 1: start" in cluster.worker_log("wa"),
+            30,
+            "wa computing the job",
+        )
     finally:
         cluster.net.heal(2)
     assert db.job(jid).lease_owner == "wa"
@@ -70,11 +76,18 @@ def test_partitioned_worker_loses_the_job_and_its_late_result_is_refused(
     t_heal = time.monotonic() - t_fault
 
     # A finished its computation while cut off; its submission under token 1 is refused
-    wait_until(lambda: f"job {jid}: result refused as stale" in cluster.worker_log("wa"), 60,
-               "wa's late submission refused")
+    wait_until(
+        lambda: f"job {jid}: result refused as stale" in cluster.worker_log("wa"),
+        60,
+        "wa's late submission refused",
+    )
     after = db.job(jid)
     assert (after.status, after.completed_token, after.result, after.finished_at) == (
-        "done", done.completed_token, done.result, done.finished_at)
+        "done",
+        done.completed_token,
+        done.result,
+        done.finished_at,
+    )
     assert after.result == {"kind": "sleep", "seconds": JOB_SECONDS}
     assert (after.attempts, after.fencing_token, after.completed_token) == (2, 2, 2)
     assert [(r.action, r.actor) for r in db.audit(jid)] == trail_at_done  # nothing more
@@ -100,12 +113,13 @@ def test_partitioned_worker_loses_the_job_and_its_late_result_is_refused(
     reliability.record(
         scenario=f"partition mid-job ({how})",
         fault=f"worker link down {t_heal:.1f} s while it holds a {JOB_SECONDS:.0f} s job "
-              f"(job lease {lease:.0f} s"
-              + (", worker Zenoh lease 2 s)" if how == "liveliness" else
-                 ", Zenoh lease 10 s)"),
+        f"(job lease {lease:.0f} s"
+        + (", worker Zenoh lease 2 s)" if how == "liveliness" else ", Zenoh lease 10 s)"),
         outcome=f"lease {'revoked by liveliness' if how == 'liveliness' else 'expired'}, "
-                f"re-claimed after {t_reclaim:.1f} s; other worker completed it; late result "
-                f"refused as stale; {got.summary()}",
-        data_loss="none", recovery_s=t_done,
+        f"re-claimed after {t_reclaim:.1f} s; other worker completed it; late result "
+        f"refused as stale; {got.summary()}",
+        data_loss="none",
+        recovery_s=t_done,
         detail="recovery = partition → job completed by the other worker",
-        test=request.node.nodeid)
+        test=request.node.nodeid,
+    )

@@ -37,7 +37,7 @@ DOWN_SECONDS = 3.0
 @pytest.fixture
 def pg(reliability: Reliability) -> Iterator[PgCluster]:
     root = Path(tempfile.mkdtemp(prefix="ccf-pg-"))  # not under pytest's 0700 tmp: the
-    try:                                              # server runs as the postgres user
+    try:  # server runs as the postgres user
         cluster = PgCluster(root)
     except (FileNotFoundError, RuntimeError, LookupError) as exc:
         shutil.rmtree(root, ignore_errors=True)
@@ -51,8 +51,12 @@ def pg(reliability: Reliability) -> Iterator[PgCluster]:
 
 
 def test_postgres_restart_mid_campaign_the_coordinator_reconnects(
-        make_cluster: Callable[[int], Cluster], pg: PgCluster, reliability: Reliability,
-        reference: dict[str, Any], request: pytest.FixtureRequest) -> None:
+    make_cluster: Callable[[int], Cluster],
+    pg: PgCluster,
+    reliability: Reliability,
+    reference: dict[str, Any],
+    request: pytest.FixtureRequest,
+) -> None:
     cluster = make_cluster(2)
     db = cluster.db(pg.createdb("ccert"))
     srv = cluster.serve(db.url, lease=4.0)
@@ -67,8 +71,9 @@ def test_postgres_restart_mid_campaign_the_coordinator_reconnects(
         assert lab.step()
     body = lab.next_body()  # the next test, run on the rig; uploaded during the outage
     assert body is not None
-    sleeps = [db.queue.enqueue("sleep", SleepJob(seconds=1.0).model_dump(mode="json"))
-              for _ in range(6)]
+    sleeps = [
+        db.queue.enqueue("sleep", SleepJob(seconds=1.0).model_dump(mode="json")) for _ in range(6)
+    ]
     wait_until(lambda: db.counts(sleeps).get("running", 0) >= 1, 30, "workers computing")
 
     pg.stop("fast")
@@ -90,8 +95,12 @@ def test_postgres_restart_mid_campaign_the_coordinator_reconnects(
     t_serving = time.monotonic()
     r = lab.upload(body)  # the retried upload
     assert r.status_code == 201, r.text
-    wait_until(lambda: db.counts(sleeps) == {"done": len(sleeps)}, 90,
-               "the sleep jobs done after the restart", period=0.1)
+    wait_until(
+        lambda: db.counts(sleeps) == {"done": len(sleeps)},
+        90,
+        "the sleep jobs done after the restart",
+        period=0.1,
+    )
     t_jobs = time.monotonic()
     db.wait_served(["p1", "p2"])
     lab.ready()
@@ -100,8 +109,9 @@ def test_postgres_restart_mid_campaign_the_coordinator_reconnects(
 
     def drained() -> bool:
         with db.sf() as s:
-            return not s.scalar(select(func.count()).select_from(Job).where(
-                Job.status.in_(("queued", "running"))))
+            return not s.scalar(
+                select(func.count()).select_from(Job).where(Job.status.in_(("queued", "running")))
+            )
 
     wait_until(drained, 60, "no job queued or running")
     got = check_integrity(db, acknowledged=lab.acknowledged())
@@ -109,26 +119,28 @@ def test_postgres_restart_mid_campaign_the_coordinator_reconnects(
     assert out["tested"] == reference["tested"]
     assert out["decisions"] == reference["decisions"]
     assert out["counts"] == reference["counts"]
-    dropped = sum(cluster.worker_log(w).count("storing the result failed")
-                  for w in ("p1", "p2"))
+    dropped = sum(cluster.worker_log(w).count("storing the result failed") for w in ("p1", "p2"))
     assert srv.stop() == 0
     reliability.record(
         scenario="PostgreSQL restart mid-campaign",
         fault=f"private PostgreSQL stopped (-m fast) for {t_up - t_fault:.1f} s mid-campaign "
-              f"with {len(sleeps)} 1 s jobs in progress; an upload during the outage",
+        f"with {len(sleeps)} 1 s jobs in progress; an upload during the outage",
         outcome=f"upload refused with {refused.status_code} during the outage, accepted on "
-                f"retry; coordinator reconnected (pool_pre_ping); {dropped} result(s) "
-                f"submitted during the outage got an error ack and were recomputed after "
-                f"lease expiry (see known issues); campaign finished with the reference decisions; "
-                f"{got.summary()}",
-        data_loss="none", recovery_s=t_serving - t_fault,
+        f"retry; coordinator reconnected (pool_pre_ping); {dropped} result(s) "
+        f"submitted during the outage got an error ack and were recomputed after "
+        f"lease expiry (see known issues); campaign finished with the reference decisions; "
+        f"{got.summary()}",
+        data_loss="none",
+        recovery_s=t_serving - t_fault,
         detail=f"recovery = stop → API serving again ({t_serving - t_up:.1f} s after the "
-               f"start); jobs done {t_jobs - t_fault:.1f} s after the stop",
-        test=request.node.nodeid)
+        f"start); jobs done {t_jobs - t_fault:.1f} s after the stop",
+        test=request.node.nodeid,
+    )
 
 
 def test_a_result_submitted_while_postgres_is_down_is_stored_once_it_is_back(
-        make_cluster: Callable[[int], Cluster], pg: PgCluster) -> None:
+    make_cluster: Callable[[int], Cluster], pg: PgCluster
+) -> None:
     cluster = make_cluster(1)
     db = cluster.db(pg.createdb("ccert"))
     lease = 20.0
@@ -138,21 +150,30 @@ def test_a_result_submitted_while_postgres_is_down_is_stored_once_it_is_back(
     srv.wait_ready()
     wait_until(lambda: "q1" in db.alive(), 60, "q1 present")
     jid = db.queue.enqueue("sleep", SleepJob(seconds=1.5).model_dump(mode="json"))
-    wait_until(lambda: f"job {jid} (sleep) attempt 1: start" in cluster.worker_log("q1"), 30,
-               "q1 computing")
+    wait_until(
+        lambda: f"job {jid} (sleep) attempt 1: start" in cluster.worker_log("q1"),
+        30,
+        "q1 computing",
+    )
     pg.stop("fast")
     try:
         # the job ends during the outage: its submission reaches the coordinator, which
         # cannot store it
-        wait_until(lambda: f"job {jid}: coordinator error" in cluster.worker_log("q1"), 30,
-                   "q1's submission answered with an error")
+        wait_until(
+            lambda: f"job {jid}: coordinator error" in cluster.worker_log("q1"),
+            30,
+            "q1's submission answered with an error",
+        )
     finally:
         pg.start()
     t_up = time.monotonic()
     # the database is back well inside the lease: the result q1 holds can be stored now
     try:
-        wait_until(lambda: db.job(jid).status == "done", lease / 2,
-                   "the job completed from its first computation")
+        wait_until(
+            lambda: db.job(jid).status == "done",
+            lease / 2,
+            "the job completed from its first computation",
+        )
     finally:
         assert srv.stop() == 0
     assert time.monotonic() - t_up < lease / 2

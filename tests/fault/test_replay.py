@@ -48,8 +48,8 @@ KEYS = Keys(DEPLOYMENT)
 
 
 def test_replayed_duplicate_reordered_and_late_results_are_refused_or_idempotent(
-        make_cluster: Callable[[int], Cluster], reliability: Reliability,
-        request: pytest.FixtureRequest) -> None:
+    make_cluster: Callable[[int], Cluster], reliability: Reliability, request: pytest.FixtureRequest
+) -> None:
     cluster = make_cluster(1)
     db = cluster.db(sqlite_url(cluster.tmp))
     srv = cluster.serve(db.url, lease=30.0)
@@ -66,12 +66,22 @@ def _ack(raw: list[bytes]) -> ResultAck:
     return decode(raw[0], ResultAck)
 
 
-def _scenario(cluster: Cluster, db: Db, srv: Any, zc: ZClient, reliability: Reliability,
-              request: pytest.FixtureRequest) -> None:
+def _scenario(
+    cluster: Cluster,
+    db: Db,
+    srv: Any,
+    zc: ZClient,
+    reliability: Reliability,
+    request: pytest.FixtureRequest,
+) -> None:
     P, C0 = example("park_mimo_plant.json"), example("park_mimo_C0.json")
     margin = MarginJob(plant=from_state_space(P), controller=from_state_space(C0))
-    payloads: list[Any] = [margin, SleepJob(seconds=0.0), SleepJob(seconds=0.5),
-                           SleepJob(seconds=0.25)]
+    payloads: list[Any] = [
+        margin,
+        SleepJob(seconds=0.0),
+        SleepJob(seconds=0.5),
+        SleepJob(seconds=0.25),
+    ]
     ids = [db.queue.enqueue(p.kind, p.model_dump(mode="json")) for p in payloads]
     by_id = dict(zip(ids, payloads, strict=True))
     j1, j2, j3, j4 = ids
@@ -87,12 +97,13 @@ def _scenario(cluster: Cluster, db: Db, srv: Any, zc: ZClient, reliability: Reli
         assert len(raw) == 1, raw
         return decode(raw[0], ClaimReply)
 
-    computed = {jid: run_job(p) if isinstance(p, MarginJob) else SleepOutcome(
-        seconds=p.seconds) for jid, p in by_id.items()}
+    computed = {
+        jid: run_job(p) if isinstance(p, MarginJob) else SleepOutcome(seconds=p.seconds)
+        for jid, p in by_id.items()
+    }
 
     def result(jid: int, token: int, wid: str) -> ResultSubmission:
-        return ResultSubmission(job_id=jid, lease_token=token, worker_id=wid,
-                                result=computed[jid])
+        return ResultSubmission(job_id=jid, lease_token=token, worker_id=wid, result=computed[jid])
 
     zc.token(KEYS.worker("r1"))
     wait_until(lambda: "r1" in db.alive(), 30, "r1 present")
@@ -116,8 +127,9 @@ def _scenario(cluster: Cluster, db: Db, srv: Any, zc: ZClient, reliability: Reli
     forged = s1.model_copy(update={"result": SleepOutcome(seconds=0.0)})
     assert submit(forged).status == "duplicate"
     # a late failure report after the success: refused as a duplicate, the job stays done
-    late_fail = ResultSubmission(job_id=j1, lease_token=1, worker_id="r1",
-                                 error="RuntimeError: late")
+    late_fail = ResultSubmission(
+        job_id=j1, lease_token=1, worker_id="r1", error="RuntimeError: late"
+    )
     assert submit(late_fail).status == "duplicate"
     assert (db.job(j1).status, db.job(j1).result) == ("done", stored[j1])
 
@@ -145,7 +157,10 @@ def _scenario(cluster: Cluster, db: Db, srv: Any, zc: ZClient, reliability: Reli
     assert row.lease_expires_at == expires
     s2b = result(j2, t2, "r2")
     assert (submit(s2b).status, submit(s2b).status, submit(s2).status) == (
-        "accepted", "duplicate", "stale")
+        "accepted",
+        "duplicate",
+        "stale",
+    )
     stored[j2] = db.job(j2).result
     # a token from the future, a job that does not exist
     assert submit(s1.model_copy(update={"lease_token": 99})).status == "stale"
@@ -155,8 +170,12 @@ def _scenario(cluster: Cluster, db: Db, srv: Any, zc: ZClient, reliability: Reli
 
     # every captured message, 4 times, shuffled, concurrently
     captured = [s1, s2, s3, s2b, forged, late_fail, stale_fail]
-    want = {id(m): ("duplicate" if (m.job_id, m.lease_token) in
-                    {(j1, 1), (j3, 1), (j2, 2)} else "stale") for m in captured}
+    want = {
+        id(m): (
+            "duplicate" if (m.job_id, m.lease_token) in {(j1, 1), (j3, 1), (j2, 2)} else "stale"
+        )
+        for m in captured
+    }
     burst = captured * 4
     random.Random(8).shuffle(burst)
 
@@ -184,8 +203,11 @@ def _scenario(cluster: Cluster, db: Db, srv: Any, zc: ZClient, reliability: Reli
 
     # and the last job is still served normally
     # (r2's session reconnected on its own, its token reappeared at the new coordinator)
-    last = wait_until(lambda: (c := claim("r2")).status == "job" and c, 30,
-                      "r2 served by the restarted coordinator")
+    last = wait_until(
+        lambda: (c := claim("r2")).status == "job" and c,
+        30,
+        "r2 served by the restarted coordinator",
+    )
     assert last.jobs[0].job_id == j4, last
     assert submit(result(j4, last.jobs[0].lease_token, "r2")).status == "accepted"
     for jid in ids:
@@ -200,15 +222,17 @@ def _scenario(cluster: Cluster, db: Db, srv: Any, zc: ZClient, reliability: Reli
     reliability.record(
         scenario="duplicate / reordered / late messages",
         fault=f"{n} ResultSubmissions (+2 heartbeats) from a raw Zenoh session in a worker "
-              "namespace: duplicates, out of order, same token other content, failure after "
-              "success, after revocation and re-claim (with a late heartbeat and release), "
-              "future token, unknown job, a "
-              f"concurrent burst of {len(burst)} before and after a coordinator restart",
+        "namespace: duplicates, out of order, same token other content, failure after "
+        "success, after revocation and re-claim (with a late heartbeat and release), "
+        "future token, unknown job, a "
+        f"concurrent burst of {len(burst)} before and after a coordinator restart",
         outcome=f"none accepted twice: burst {first_burst} both times; stored results "
-                f"unchanged; {got.summary()}",
-        data_loss="none", recovery_s=None,
+        f"unchanged; {got.summary()}",
+        data_loss="none",
+        recovery_s=None,
         detail=f"coordinator restart → results served again: {t_restart:.1f} s",
-        test=request.node.nodeid)
+        test=request.node.nodeid,
+    )
 
 
 def _serving(zc: ZClient) -> bool:

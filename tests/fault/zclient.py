@@ -26,8 +26,9 @@ import zenoh
 def get(session: zenoh.Session, key: str, payload: str, timeout: float) -> dict[str, Any]:
     ok: list[str] = []
     err: list[str] = []
-    for reply in session.get(key, payload=payload.encode(), timeout=timeout,
-                             consolidation=zenoh.ConsolidationMode.NONE):
+    for reply in session.get(
+        key, payload=payload.encode(), timeout=timeout, consolidation=zenoh.ConsolidationMode.NONE
+    ):
         if reply.ok is not None:
             ok.append(reply.ok.payload.to_bytes().decode())
         elif reply.err is not None:
@@ -64,9 +65,10 @@ def main() -> int:
                 out = get(session, cmd["key"], cmd["payload"], float(cmd.get("timeout", 10)))
             elif op == "burst":
                 with ThreadPoolExecutor(max_workers=int(cmd.get("threads", 8))) as pool:
-                    futs = [pool.submit(get, session, cmd["key"], p,
-                                        float(cmd.get("timeout", 10)))
-                            for p in cmd["payloads"]]
+                    futs = [
+                        pool.submit(get, session, cmd["key"], p, float(cmd.get("timeout", 10)))
+                        for p in cmd["payloads"]
+                    ]
                     out = {"results": [f.result() for f in futs]}
             else:
                 out = {"error": f"unknown op {op!r}"}

@@ -22,9 +22,15 @@ def sys_tf(r1, r2):
     return {"type": "tf", "num": [r1, 0.0], "den": [1.0, r2], "dt": 1.0}
 
 
-MINIMAL = {"plant": PLANT, "controllers": [{"id": "a", "system": sys_tf(0.2, 0.1)},
-                                           {"id": "b", "system": sys_tf(0.3, 0.1)}],
-           "alpha": 0.2, "strategy": "park"}
+MINIMAL = {
+    "plant": PLANT,
+    "controllers": [
+        {"id": "a", "system": sys_tf(0.2, 0.1)},
+        {"id": "b", "system": sys_tf(0.3, 0.1)},
+    ],
+    "alpha": 0.2,
+    "strategy": "park",
+}
 
 
 def test_minimal_form_and_defaults():
@@ -37,8 +43,13 @@ def test_minimal_form_and_defaults():
 
 
 def test_tf_family_matches_park_2_17():
-    fam = {"family": "tf", "num": ["rho1", 0], "den": [1, "rho2"], "dt": 1.0,
-           "grid": {"rho1": [-0.125, 0.125], "rho2": [0.0, 0.25, 0.5]}}
+    fam = {
+        "family": "tf",
+        "num": ["rho1", 0],
+        "den": [1, "rho2"],
+        "dt": 1.0,
+        "grid": {"rho1": [-0.125, 0.125], "rho2": [0.0, 0.25, 0.5]},
+    }
     c = parse_campaign(dict(MINIMAL, controllers=fam))
     entries = c.controller_entries()
     assert len(entries) == 6 and entries[0].id == "rho1=-0.125,rho2=0"
@@ -49,11 +60,22 @@ def test_tf_family_matches_park_2_17():
 def test_pi_family_matches_f100_grid():
     kp = np.eye(2).tolist()
     ki = (0.1 * np.eye(2)).tolist()
-    fam = {"family": "pi", "kp": kp, "ki": ki,
-           "vary": [{"gain": "kp", "entry": [0, 0], "span": 0.3, "points": 3},
-                    {"gain": "ki", "entry": [1, 1], "span": 0.3, "points": 3}]}
-    plant = {"type": "ss", "A": [[-1, 0], [0, -2]], "B": [[1, 0], [0, 1]],
-             "C": [[1, 0], [0, 1]], "D": [[0, 0], [0, 0]]}
+    fam = {
+        "family": "pi",
+        "kp": kp,
+        "ki": ki,
+        "vary": [
+            {"gain": "kp", "entry": [0, 0], "span": 0.3, "points": 3},
+            {"gain": "ki", "entry": [1, 1], "span": 0.3, "points": 3},
+        ],
+    }
+    plant = {
+        "type": "ss",
+        "A": [[-1, 0], [0, -2]],
+        "B": [[1, 0], [0, 1]],
+        "C": [[1, 0], [0, 1]],
+        "D": [[0, 0], [0, 0]],
+    }
     c = parse_campaign({"plant": plant, "controllers": fam, "alpha": 0.0, "strategy": "ccert"})
     e = c.controller_entries()
     assert len(e) == 9
@@ -67,20 +89,79 @@ BAD = [
     (dict(MINIMAL, controllers=[]), "controllers"),
     (dict(MINIMAL, strategy="fast"), "strategy"),
     (dict(MINIMAL, beta=0.3, delta_alpha=0.1), "either beta or delta_alpha"),
-    (dict(MINIMAL, controllers=[{"id": "a", "system": sys_tf(0.2, 0.1)},
-                                {"id": "a", "system": sys_tf(0.3, 0.1)}]), "duplicate"),
-    (dict(MINIMAL, controllers={"family": "tf", "num": ["k", 0, 0], "den": [1, "p"], "dt": 1.0,
-                                "grid": {"k": [1.0], "p": [0.5]}}), "improper"),
-    (dict(MINIMAL, controllers={"family": "tf", "num": ["k"], "den": [1, "q"], "dt": 1.0,
-                                "grid": {"k": [1.0]}}), "have no grid"),
-    (dict(MINIMAL, controllers={"family": "tf", "num": ["k"], "den": ["k", 0], "dt": 1.0,
-                                "grid": {"k": [0.0]}}), "den is empty or all zeros"),
-    (dict(MINIMAL, controllers={"family": "pi", "kp": [[1]], "ki": [[1, 2]],
-                                "vary": [{"gain": "kp", "entry": [0, 0], "span": 0.3,
-                                          "points": 3}]}), "must be equal"),
-    (dict(MINIMAL, controllers={"family": "pi", "kp": [[1]], "ki": [[1]],
-                                "vary": [{"gain": "kp", "entry": [2, 0], "span": 0.3,
-                                          "points": 3}]}), "outside"),
+    (
+        dict(
+            MINIMAL,
+            controllers=[
+                {"id": "a", "system": sys_tf(0.2, 0.1)},
+                {"id": "a", "system": sys_tf(0.3, 0.1)},
+            ],
+        ),
+        "duplicate",
+    ),
+    (
+        dict(
+            MINIMAL,
+            controllers={
+                "family": "tf",
+                "num": ["k", 0, 0],
+                "den": [1, "p"],
+                "dt": 1.0,
+                "grid": {"k": [1.0], "p": [0.5]},
+            },
+        ),
+        "improper",
+    ),
+    (
+        dict(
+            MINIMAL,
+            controllers={
+                "family": "tf",
+                "num": ["k"],
+                "den": [1, "q"],
+                "dt": 1.0,
+                "grid": {"k": [1.0]},
+            },
+        ),
+        "have no grid",
+    ),
+    (
+        dict(
+            MINIMAL,
+            controllers={
+                "family": "tf",
+                "num": ["k"],
+                "den": ["k", 0],
+                "dt": 1.0,
+                "grid": {"k": [0.0]},
+            },
+        ),
+        "den is empty or all zeros",
+    ),
+    (
+        dict(
+            MINIMAL,
+            controllers={
+                "family": "pi",
+                "kp": [[1]],
+                "ki": [[1, 2]],
+                "vary": [{"gain": "kp", "entry": [0, 0], "span": 0.3, "points": 3}],
+            },
+        ),
+        "must be equal",
+    ),
+    (
+        dict(
+            MINIMAL,
+            controllers={
+                "family": "pi",
+                "kp": [[1]],
+                "ki": [[1]],
+                "vary": [{"gain": "kp", "entry": [2, 0], "span": 0.3, "points": 3}],
+            },
+        ),
+        "outside",
+    ),
     (dict(MINIMAL, scaling={"W_i": [1.0], "W_o": [-1.0]}), "positive"),
     (dict(MINIMAL, plant={"type": "tf", "num": [1], "den": [1, 0.5], "dt": -1}), "dt"),
 ]
@@ -102,8 +183,15 @@ def test_mismatched_dimensions_and_time_bases_refused():
 
 
 def test_non_stabilizing_controllers_are_flagged_not_dropped():
-    c = parse_campaign(dict(MINIMAL, controllers=[{"id": "ok", "system": sys_tf(0.2, 0.1)},
-                                                  {"id": "bad", "system": sys_tf(5.0, 0.1)}]))
+    c = parse_campaign(
+        dict(
+            MINIMAL,
+            controllers=[
+                {"id": "ok", "system": sys_tf(0.2, 0.1)},
+                {"id": "bad", "system": sys_tf(5.0, 0.1)},
+            ],
+        )
+    )
     from ccert.schemas.io import load_system
 
     run = run_campaign(c, load_system(EXAMPLES / "park_siso_plant_true.json"))
@@ -116,13 +204,35 @@ def test_non_stabilizing_controllers_are_flagged_not_dropped():
 def test_cli_certify_bad_input(tmp_path: Path):
     f = tmp_path / "c.json"
     f.write_text(json.dumps(dict(MINIMAL, alpha=2)))
-    p = subprocess.run([sys.executable, "-m", "ccert", "certify", str(f), "--simulate-truth",
-                        str(EXAMPLES / "park_siso_plant_true.json")], capture_output=True,
-                       text=True, timeout=120)
+    p = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "ccert",
+            "certify",
+            str(f),
+            "--simulate-truth",
+            str(EXAMPLES / "park_siso_plant_true.json"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert p.returncode == 2 and "alpha must be in [0, 1)" in p.stderr
     assert "Traceback" not in p.stderr and len(p.stderr.strip().splitlines()) == 1
     f.write_text(json.dumps(MINIMAL))
-    p = subprocess.run([sys.executable, "-m", "ccert", "certify", str(f), "--simulate-truth",
-                        str(EXAMPLES / "park_mimo_plant.json")], capture_output=True,
-                       text=True, timeout=120)
+    p = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "ccert",
+            "certify",
+            str(f),
+            "--simulate-truth",
+            str(EXAMPLES / "park_mimo_plant.json"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert p.returncode == 2 and "Traceback" not in p.stderr

@@ -29,11 +29,20 @@ from tests.conftest import EXAMPLES
 
 FUZZ = settings(max_examples=200, deadline=None)
 
-json_leaf = (st.none() | st.booleans() | st.integers(-10**30, 10**30)
-             | st.floats(allow_nan=True, allow_infinity=True) | st.text(max_size=20))
+json_leaf = (
+    st.none()
+    | st.booleans()
+    | st.integers(-(10**30), 10**30)
+    | st.floats(allow_nan=True, allow_infinity=True)
+    | st.text(max_size=20)
+)
 json_value = st.recursive(
-    json_leaf, lambda inner: st.lists(inner, max_size=6)
-    | st.dictionaries(st.text(max_size=10), inner, max_size=6), max_leaves=40)
+    json_leaf,
+    lambda inner: (
+        st.lists(inner, max_size=6) | st.dictionaries(st.text(max_size=10), inner, max_size=6)
+    ),
+    max_leaves=40,
+)
 
 
 def _paths(doc: Any, prefix: tuple[Any, ...] = ()) -> list[tuple[Any, ...]]:
@@ -76,8 +85,10 @@ def _one_line(exc: Exception) -> None:
     assert msg and "\n" not in msg and "Traceback" not in msg, repr(msg)
 
 
-SYSTEM_DOCS = [json.loads((EXAMPLES / f).read_text()) for f in (
-    "park_siso_plant_true.json", "park_mimo_plant.json", "f100_plant_model_2state.json")]
+SYSTEM_DOCS = [
+    json.loads((EXAMPLES / f).read_text())
+    for f in ("park_siso_plant_true.json", "park_mimo_plant.json", "f100_plant_model_2state.json")
+]
 CAMPAIGN_DOC = json.loads((EXAMPLES / "park_siso_campaign.json").read_text())
 
 
@@ -118,9 +129,17 @@ def test_campaign_parser(doc: Any) -> None:
         _one_line(exc)
 
 
-RESULT_DOC = {"controller_id": "c0", "b_lower": 0.1, "b_upper": 0.2, "kind": "exact",
-              "stable": True, "band_lower": [0.1, 0.1], "points": [0.0, 1.0],
-              "point_upper": [0.3, 0.4], "evidence": {"truth": SYSTEM_DOCS[0]}}
+RESULT_DOC = {
+    "controller_id": "c0",
+    "b_lower": 0.1,
+    "b_upper": 0.2,
+    "kind": "exact",
+    "stable": True,
+    "band_lower": [0.1, 0.1],
+    "points": [0.0, 1.0],
+    "point_upper": [0.3, 0.4],
+    "evidence": {"truth": SYSTEM_DOCS[0]},
+}
 
 
 @FUZZ
@@ -136,8 +155,14 @@ def test_test_result_parser(doc: Any) -> None:
 
 def _valid_record() -> tuple[dict[str, Any], np.ndarray]:
     d = standard_design(dt=0.5, n_inputs=2, n_period=64, periods=2, n_pre=8, max_bins=6)
-    meta = RecordMeta(dt=0.5, controller_id="c0", output_names=["y1"], input_names=["u1"],
-                      injected_names=["r1", "d1"], design=design_to_model(d, plant_outputs=1))
+    meta = RecordMeta(
+        dt=0.5,
+        controller_id="c0",
+        output_names=["y1"],
+        input_names=["u1"],
+        injected_names=["r1", "d1"],
+        design=design_to_model(d, plant_outputs=1),
+    )
     return meta.model_dump(mode="json"), signals(d, include_pre=False)
 
 
@@ -145,11 +170,15 @@ META_DOC, INJECTED = _valid_record()
 
 
 @FUZZ
-@given(doc=st.one_of(json_value, mutated(META_DOC)),
-       cut=st.integers(0, 130), extra_axis=st.booleans(),
-       fill=st.sampled_from([None, 0.0, np.nan, np.inf]))
-def test_record_metadata_and_arrays(doc: Any, cut: int, extra_axis: bool,
-                                    fill: float | None) -> None:
+@given(
+    doc=st.one_of(json_value, mutated(META_DOC)),
+    cut=st.integers(0, 130),
+    extra_axis=st.booleans(),
+    fill=st.sampled_from([None, 0.0, np.nan, np.inf]),
+)
+def test_record_metadata_and_arrays(
+    doc: Any, cut: int, extra_axis: bool, fill: float | None
+) -> None:
     try:
         meta = RecordMeta.model_validate(doc)
     except ValidationError as err:

@@ -17,8 +17,14 @@ from ccert.schemas.lti import from_state_space
 from ccert.workers.lti import freqresp
 from tests.conftest import EXAMPLES
 
-SS = {"type": "ss", "A": [[-1.0, 0.0], [1.0, -2.0]], "B": [[1.0], [0.0]],
-      "C": [[0.0, 1.0]], "D": [[0.5]], "dt": None}
+SS = {
+    "type": "ss",
+    "A": [[-1.0, 0.0], [1.0, -2.0]],
+    "B": [[1.0], [0.0]],
+    "C": [[0.0, 1.0]],
+    "D": [[0.5]],
+    "dt": None,
+}
 
 
 def test_ss_and_tf_forms_agree():
@@ -56,12 +62,24 @@ BAD = [
     ({"type": "ss", "A": [[1, 2]], "B": [[1]], "C": [[1]], "D": [[0]]}, "A must be square"),
     ({"type": "ss", "A": [[1]], "B": [[1]], "C": [[1]], "D": [["x"]]}, "D[0][0] is not a number"),
     ({"type": "ss", "A": [[1]], "B": [[True]], "C": [[1]], "D": [[0]]}, "B[0][0] is not a number"),
-    ({"type": "ss", "A": [[float("nan")]], "B": [[1]], "C": [[1]], "D": [[0]]}, "A[0][0] is not finite"),
-    ({"type": "ss", "A": [[1]], "B": [[1]], "C": [[1]], "D": [[0]], "dt": -1}, "dt must be positive"),
-    ({"type": "ss", "A": [[1]], "B": [[1]], "C": [[1]], "D": [[0]], "dt": 0}, "dt must be positive"),
+    (
+        {"type": "ss", "A": [[float("nan")]], "B": [[1]], "C": [[1]], "D": [[0]]},
+        "A[0][0] is not finite",
+    ),
+    (
+        {"type": "ss", "A": [[1]], "B": [[1]], "C": [[1]], "D": [[0]], "dt": -1},
+        "dt must be positive",
+    ),
+    (
+        {"type": "ss", "A": [[1]], "B": [[1]], "C": [[1]], "D": [[0]], "dt": 0},
+        "dt must be positive",
+    ),
     ({"type": "ss", "A": [[1]], "B": [[1]], "C": [[1, 2]], "D": [[0]]}, "C is 1x2, expected 1x1"),
     ({"type": "ss", "A": [[1]], "B": [[1, 2]], "C": [[1]], "D": [[0]]}, "B is 1x2, expected 1x1"),
-    ({"type": "ss", "A": [[1, 0], [0]], "B": [[1], [1]], "C": [[1, 1]], "D": [[0]]}, "A row 1 has 1"),
+    (
+        {"type": "ss", "A": [[1, 0], [0]], "B": [[1], [1]], "C": [[1, 1]], "D": [[0]]},
+        "A row 1 has 1",
+    ),
     ({"type": "ss", "A": [], "D": []}, "D is empty"),
     ({"type": "ss", "A": [], "D": [[]]}, "D is empty"),
     ({"type": "tf", "num": [1, 2, 3], "den": [1, 2]}, "improper transfer function"),
@@ -89,10 +107,15 @@ def test_bad_files(tmp_path: Path):
     scipy.io.savemat(tmp_path / "noD.mat", {"A": np.eye(1)})
     scipy.io.savemat(tmp_path / "ts.mat", {k: np.eye(1) for k in "ABCD"} | {"Ts": -1.0})
     (tmp_path / "junk.mat").write_bytes(b"not a mat file")
-    cases = {"nan.json": "non-finite number NaN", "broken.json": "invalid JSON at line 1",
-             "broken.yaml": "invalid YAML", "noD.mat": "variable D missing",
-             "ts.mat": "Ts: -1", "junk.mat": "cannot read MATLAB file",
-             "missing.json": "cannot read file"}
+    cases = {
+        "nan.json": "non-finite number NaN",
+        "broken.json": "invalid JSON at line 1",
+        "broken.yaml": "invalid YAML",
+        "noD.mat": "variable D missing",
+        "ts.mat": "Ts: -1",
+        "junk.mat": "cannot read MATLAB file",
+        "missing.json": "cannot read file",
+    }
     for name, message in cases.items():
         with pytest.raises(SchemaError, match=message):
             load_system(tmp_path / name)
@@ -107,8 +130,10 @@ def test_controller_sets(tmp_path: Path):
     bad = {
         "dup.json": ({"controllers": [{"id": "a", "system": SS}] * 2}, "duplicate controller id"),
         "mixed.json": ({"controllers": [SS, dict(SS, dt=0.1)]}, "mixed dt"),
-        "size.json": ({"controllers": [SS, dict(SS, D=[[0.5, 1.0]], B=[[1.0, 0.0], [0.0, 1.0]])]},
-                      "different sizes"),
+        "size.json": (
+            {"controllers": [SS, dict(SS, D=[[0.5, 1.0]], B=[[1.0, 0.0], [0.0, 1.0]])]},
+            "different sizes",
+        ),
         "empty.json": ({"controllers": []}, "controllers"),
         "badsys.json": ({"controllers": [dict(SS, dt=-2)]}, "dt must be positive"),
     }
@@ -120,8 +145,9 @@ def test_controller_sets(tmp_path: Path):
 
 def test_exported_json_schema_is_current_and_validates_examples():
     for name, doc in schemas().items():
-        assert (JSON_DIR / name).read_text() == render(doc), \
+        assert (JSON_DIR / name).read_text() == render(doc), (
             f"schemas/json/{name} is stale: run python -m ccert.schemas.export"
+        )
     lti = json.loads((JSON_DIR / "lti-system.v1.json").read_text())
     cs = json.loads((JSON_DIR / "controller-set.v1.json").read_text())
     camp = json.loads((JSON_DIR / "campaign.v1.json").read_text())
@@ -130,9 +156,17 @@ def test_exported_json_schema_is_current_and_validates_examples():
     priors = {"$defs": upload["$defs"], "$ref": "#/$defs/UploadPriors"}
     for f in EXAMPLES.glob("*.json"):
         data = json.loads(f.read_text())
-        schema = (design if data.get("format") == "excitation/1" else camp if "plant" in data
-                  else cs if "controllers" in data
-                  else priors if "noise_amplitude" in data or "noise_bound" in data else lti)
+        schema = (
+            design
+            if data.get("format") == "excitation/1"
+            else camp
+            if "plant" in data
+            else cs
+            if "controllers" in data
+            else priors
+            if "noise_amplitude" in data or "noise_bound" in data
+            else lti
+        )
         jsonschema.validate(data, schema)
     with pytest.raises(jsonschema.ValidationError):
         jsonschema.validate({"type": "tf", "num": [1], "den": [1], "oops": 1}, lti)

@@ -26,8 +26,14 @@ from ccert.workers.excitation import signals, standard_design
 def _meta_and_arrays() -> tuple[RecordMeta, np.ndarray, np.ndarray, np.ndarray]:
     d = standard_design(dt=0.5, n_inputs=2, n_period=64, periods=2, n_pre=8, max_bins=6)
     dm = design_to_model(d, plant_outputs=1)
-    meta = RecordMeta(dt=0.5, controller_id="c0", output_names=["y1"], input_names=["u1"],
-                      injected_names=["r1", "d1"], design=dm)
+    meta = RecordMeta(
+        dt=0.5,
+        controller_id="c0",
+        output_names=["y1"],
+        input_names=["u1"],
+        injected_names=["r1", "d1"],
+        design=dm,
+    )
     w = signals(d, include_pre=False)
     rng = np.random.default_rng(0)
     return meta, w, rng.standard_normal((2, 128, 1)), rng.standard_normal((2, 128, 1))
@@ -66,11 +72,23 @@ def test_validation_errors_are_one_line_and_name_the_field(tmp_path: Path) -> No
     with pytest.raises(SchemaError, match="experiments"):
         make_record(meta, w[:1], y[:1], u[:1])
     with pytest.raises(ValidationError, match="differs from the design"):
-        RecordMeta(dt=0.25, controller_id="c0", output_names=["y1"], input_names=["u1"],
-                   injected_names=["r1", "d1"], design=meta.design)
+        RecordMeta(
+            dt=0.25,
+            controller_id="c0",
+            output_names=["y1"],
+            input_names=["u1"],
+            injected_names=["r1", "d1"],
+            design=meta.design,
+        )
     with pytest.raises(ValidationError, match="injected_names"):
-        RecordMeta(dt=0.5, controller_id="c0", output_names=["y1"], input_names=["u1"],
-                   injected_names=["r1"], design=meta.design)
+        RecordMeta(
+            dt=0.5,
+            controller_id="c0",
+            output_names=["y1"],
+            input_names=["u1"],
+            injected_names=["r1"],
+            design=meta.design,
+        )
 
 
 def test_design_model_refuses_overlap_and_nyquist() -> None:

@@ -89,12 +89,12 @@ def migrated_url(backend: str, tmp: Path, pg: PgServer | None) -> str:
 
 
 @pytest.fixture(scope="module", params=["sqlite", "postgresql"])
-def live(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory
-         ) -> Iterator[Live]:
+def live(
+    request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory
+) -> Iterator[Live]:
     pg = request.getfixturevalue("pg_server") if request.param == "postgresql" else None
     url = migrated_url(request.param, tmp_path_factory.mktemp("api"), pg)
-    srv = start_server(Settings(database_url=url, admin_token=ADMIN,
-                                max_body_bytes=1024 * 1024))
+    srv = start_server(Settings(database_url=url, admin_token=ADMIN, max_body_bytes=1024 * 1024))
     assert srv.server.started, "server did not start"
     yield srv
     srv.stop()
@@ -115,9 +115,19 @@ def row_counts(db_url: str) -> dict[str, int]:
     engine = make_engine(db_url)
     try:
         with make_session_factory(engine)() as s:
-            return {m.__tablename__: int(s.scalar(select(func.count()).select_from(m)) or 0)
-                    for m in (Campaign, Controller, Job, TestRecord, TestBlob, Estimate,
-                              Decision, AuditLog)}
+            return {
+                m.__tablename__: int(s.scalar(select(func.count()).select_from(m)) or 0)
+                for m in (
+                    Campaign,
+                    Controller,
+                    Job,
+                    TestRecord,
+                    TestBlob,
+                    Estimate,
+                    Decision,
+                    AuditLog,
+                )
+            }
     finally:
         engine.dispose()
 
@@ -180,8 +190,14 @@ def finished(live: Live, tokens: dict[str, str]) -> dict[str, Any]:
         status = c.get(f"/campaigns/{cid}").json()
         decisions = c.get(f"/campaigns/{cid}/decisions").json()
         cert = c.get(f"/campaigns/{cid}/certificate")
-    return {"id": cid, "status": status, "decisions": decisions, "posted": posted,
-            "certificate": cert, "nexts": nxt}
+    return {
+        "id": cid,
+        "status": status,
+        "decisions": decisions,
+        "posted": posted,
+        "certificate": cert,
+        "nexts": nxt,
+    }
 
 
 @pytest.fixture(scope="module")
@@ -190,19 +206,25 @@ def offline() -> dict[str, Any]:
     return run_campaign(c, load_system(EXAMPLES / "park_siso_plant_true.json")).summary()
 
 
-def test_park_siso_through_the_api_matches_offline_run(finished: dict[str, Any],
-                                                       offline: dict[str, Any]) -> None:
+def test_park_siso_through_the_api_matches_offline_run(
+    finished: dict[str, Any], offline: dict[str, Any]
+) -> None:
     st, dec = finished["status"], finished["decisions"]
     assert st["status"] == "done" and finished["nexts"]["done"] is True
-    by = {s: sorted(d["controller"] for d in dec["controllers"] if d["outcome"] == s)
-          for s in ("certified", "rejected")}
+    by = {
+        s: sorted(d["controller"] for d in dec["controllers"] if d["outcome"] == s)
+        for s in ("certified", "rejected")
+    }
     assert by["certified"] == sorted(offline["certified"])
     assert by["rejected"] == sorted(offline["rejected"])
     assert [b["controller_id"] for b in finished["posted"]] == offline["tested"]
-    assert st["counts"] == {"controllers": 73, "tests": offline["tests"],
-                            "certified": len(offline["certified"]),
-                            "rejected": len(offline["rejected"]),
-                            "undecided": len(offline["undecided"])}
+    assert st["counts"] == {
+        "controllers": 73,
+        "tests": offline["tests"],
+        "certified": len(offline["certified"]),
+        "rejected": len(offline["rejected"]),
+        "undecided": len(offline["undecided"]),
+    }
     assert dec["counts"]["certified"] == len(offline["certified"]) > 0
     # every decision carries its evidence
     for d in dec["controllers"]:
@@ -220,8 +242,9 @@ def test_certificate_verifies(finished: dict[str, Any]) -> None:
     assert doc["summary"]["tests"] == len(finished["posted"])
 
 
-def test_reupload_is_idempotent(live: Live, tokens: dict[str, str],
-                                finished: dict[str, Any]) -> None:
+def test_reupload_is_idempotent(
+    live: Live, tokens: dict[str, str], finished: dict[str, Any]
+) -> None:
     before = row_counts(live.db_url)
     cid, body = finished["id"], finished["posted"][0]
     with live.client(tokens["team"]) as c:
@@ -230,24 +253,35 @@ def test_reupload_is_idempotent(live: Live, tokens: dict[str, str],
         assert r.json()["duplicate"] is True
         assert r.json()["test_id"] == f"T1:{body['controller_id']}"
         # same content with the keys in another order and an Idempotency-Key: still one
-        r2 = c.post(f"/campaigns/{cid}/tests", content=json.dumps(dict(reversed(body.items()))),
-                    headers={"Content-Type": "application/json", "Idempotency-Key": "k1"})
+        r2 = c.post(
+            f"/campaigns/{cid}/tests",
+            content=json.dumps(dict(reversed(body.items()))),
+            headers={"Content-Type": "application/json", "Idempotency-Key": "k1"},
+        )
         assert r2.status_code == 200 and r2.json()["test_record_id"] == r.json()["test_record_id"]
     after = row_counts(live.db_url)
     for t in ("test_records", "test_blobs", "estimates", "decisions"):
         assert after[t] == before[t], t
 
 
-def test_every_state_change_is_audited_with_its_actor(live: Live,
-                                                      finished: dict[str, Any]) -> None:
+def test_every_state_change_is_audited_with_its_actor(live: Live, finished: dict[str, Any]) -> None:
     engine = make_engine(live.db_url)
     with make_session_factory(engine)() as s:
         rows = s.execute(select(AuditLog.action, AuditLog.actor)).all()
     engine.dispose()
     actions = {a for a, _ in rows}
-    assert {"token.create", "campaign.create", "campaign.ready", "campaign.done",
-            "test_record.create", "estimate.create", "decision.create", "job.enqueue",
-            "job.claim", "job.complete"} <= actions
+    assert {
+        "token.create",
+        "campaign.create",
+        "campaign.ready",
+        "campaign.done",
+        "test_record.create",
+        "estimate.create",
+        "decision.create",
+        "job.enqueue",
+        "job.claim",
+        "job.complete",
+    } <= actions
     actors = {a: who for a, who in rows}
     assert actors["campaign.create"] == "team:test-team"
     assert actors["token.create"] in ("bootstrap", "admin:bootstrap")
@@ -278,29 +312,38 @@ def test_auth_missing_unknown_and_wrong_role(live: Live, tokens: dict[str, str])
 # --------------------------------------------------------------------------- bad input
 
 
-def test_bad_campaigns_are_refused_and_store_nothing(live: Live, tokens: dict[str, str]
-                                                     ) -> None:
+def test_bad_campaigns_are_refused_and_store_nothing(live: Live, tokens: dict[str, str]) -> None:
     before = row_counts(live.db_url)
     spec = park_spec()
     with live.client(tokens["team"]) as c:
         r = c.post("/campaigns", json={**spec, "alpha": 1.5})
-        assert r.status_code == 422 and r.json()["error"] == \
-            "campaign: alpha: alpha must be in [0, 1), got 1.5"
+        assert (
+            r.status_code == 422
+            and r.json()["error"] == "campaign: alpha: alpha must be in [0, 1), got 1.5"
+        )
         r = c.post("/campaigns", json={k: v for k, v in spec.items() if k != "plant"})
         assert r.status_code == 422 and "plant" in r.json()["error"]
-        bad = {**spec, "controllers": [*spec["controllers"][:2],
-                                       {"id": "x", "system": {"type": "tf", "num": [1],
-                                                              "den": [1, 0.5], "dt": None}}]}
+        bad = {
+            **spec,
+            "controllers": [
+                *spec["controllers"][:2],
+                {"id": "x", "system": {"type": "tf", "num": [1], "den": [1, 0.5], "dt": None}},
+            ],
+        }
         r = c.post("/campaigns", json=bad)
         assert r.status_code == 422 and "campaign" in r.json()["error"]
         raw = json.dumps(spec).replace('"alpha": 0.3', '"alpha": NaN')
         r = c.post("/campaigns", content=raw, headers={"Content-Type": "application/json"})
         assert r.status_code == 422 and "non-finite" in r.json()["error"]
-        r = c.post("/campaigns", content=b'{"plant": ', headers={
-            "Content-Type": "application/json"})
+        r = c.post(
+            "/campaigns", content=b'{"plant": ', headers={"Content-Type": "application/json"}
+        )
         assert r.status_code == 400 and r.json()["error"].startswith("malformed JSON")
-        r = c.post("/campaigns", content=b"[" + b"1," * 600_000 + b"1]",
-                   headers={"Content-Type": "application/json"})
+        r = c.post(
+            "/campaigns",
+            content=b"[" + b"1," * 600_000 + b"1]",
+            headers={"Content-Type": "application/json"},
+        )
         assert r.status_code == 413 and "limit" in r.json()["error"]
         r = c.post("/campaigns", json=[1, 2])
         assert r.status_code == 422
@@ -309,8 +352,9 @@ def test_bad_campaigns_are_refused_and_store_nothing(live: Live, tokens: dict[st
     assert row_counts(live.db_url) == before
 
 
-def test_bad_test_results_are_refused_and_store_nothing(live: Live, tokens: dict[str, str],
-                                                        finished: dict[str, Any]) -> None:
+def test_bad_test_results_are_refused_and_store_nothing(
+    live: Live, tokens: dict[str, str], finished: dict[str, Any]
+) -> None:
     cid, good = finished["id"], finished["posted"][0]
     before = row_counts(live.db_url)
     cases = [
@@ -325,8 +369,9 @@ def test_bad_test_results_are_refused_and_store_nothing(live: Live, tokens: dict
     with live.client(tokens["team"]) as c:
         for body, code, word in cases:
             raw = json.dumps(body)  # allows NaN, as a careless client would send it
-            r = c.post(f"/campaigns/{cid}/tests", content=raw,
-                       headers={"Content-Type": "application/json"})
+            r = c.post(
+                f"/campaigns/{cid}/tests", content=raw, headers={"Content-Type": "application/json"}
+            )
             assert r.status_code == code, (word, r.text)
             assert word in r.json()["error"], (word, r.json())
             assert "Traceback" not in r.text
@@ -341,9 +386,15 @@ def test_openapi_documents_the_endpoints(live: Live) -> None:
     with httpx.Client(base_url=live.base) as c:
         doc = c.get("/openapi.json").json()
     paths = doc["paths"]
-    for p in ("/campaigns", "/campaigns/{campaign_id}", "/campaigns/{campaign_id}/next",
-              "/campaigns/{campaign_id}/tests", "/campaigns/{campaign_id}/decisions",
-              "/campaigns/{campaign_id}/certificate", "/tokens"):
+    for p in (
+        "/campaigns",
+        "/campaigns/{campaign_id}",
+        "/campaigns/{campaign_id}/next",
+        "/campaigns/{campaign_id}/tests",
+        "/campaigns/{campaign_id}/decisions",
+        "/campaigns/{campaign_id}/certificate",
+        "/tokens",
+    ):
         assert API + p in paths
     post = paths[API + "/campaigns/{campaign_id}/tests"]["post"]
     assert {"400", "401", "403", "404", "413", "422"} <= set(post["responses"])
@@ -353,9 +404,9 @@ def test_openapi_documents_the_endpoints(live: Live) -> None:
 
 
 @pytest.mark.parametrize("backend", ["sqlite", "postgresql"])
-def test_unmigrated_database_refuses_to_start(backend: str, tmp_path: Path,
-                                              request: pytest.FixtureRequest,
-                                              caplog: pytest.LogCaptureFixture) -> None:
+def test_unmigrated_database_refuses_to_start(
+    backend: str, tmp_path: Path, request: pytest.FixtureRequest, caplog: pytest.LogCaptureFixture
+) -> None:
     if backend == "sqlite":
         url = f"sqlite:///{tmp_path / 'empty.db'}"
     else:
@@ -372,8 +423,9 @@ def test_unmigrated_database_refuses_to_start(backend: str, tmp_path: Path,
 
 
 @pytest.mark.parametrize("backend", ["sqlite", "postgresql"])
-def test_restart_mid_campaign_loses_nothing(backend: str, tmp_path: Path,
-                                            request: pytest.FixtureRequest) -> None:
+def test_restart_mid_campaign_loses_nothing(
+    backend: str, tmp_path: Path, request: pytest.FixtureRequest
+) -> None:
     """A coordinator that died holding the precompute lease: the restarted one revokes the
     stale lease, finishes the job once, and the campaign continues where it was."""
     from ccert.service.queue import JobQueue
@@ -409,8 +461,9 @@ def test_restart_mid_campaign_loses_nothing(backend: str, tmp_path: Path,
         srv.stop()
     with make_session_factory(engine)() as s:
         assert s.scalar(select(func.count()).select_from(Controller)) == 73
-        n_pre = s.scalar(select(func.count()).select_from(Job)
-                         .where(Job.kind == "campaign.precompute"))
+        n_pre = s.scalar(
+            select(func.count()).select_from(Job).where(Job.kind == "campaign.precompute")
+        )
         assert n_pre == 1
         assert s.scalar(select(func.count()).select_from(ModelMargin)) == 73
     engine.dispose()

@@ -64,29 +64,37 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Live, dic
 
 
 def operations(doc: dict[str, Any]) -> list[tuple[str, str, dict[str, Any]]]:
-    return [(method.upper(), path, op) for path, ops in doc["paths"].items()
-            for method, op in ops.items()]
+    return [
+        (method.upper(), path, op)
+        for path, ops in doc["paths"].items()
+        for method, op in ops.items()
+    ]
 
 
 def all_rows(url: str) -> dict[str, int]:
     engine = make_engine(url)
     try:
         with make_session_factory(engine)() as s:
-            return {t.name: int(s.scalar(select(func.count()).select_from(t)) or 0)
-                    for t in Base.metadata.sorted_tables}
+            return {
+                t.name: int(s.scalar(select(func.count()).select_from(t)) or 0)
+                for t in Base.metadata.sorted_tables
+            }
     finally:
         engine.dispose()
 
 
-def call(live: Live, method: str, path: str, op: dict[str, Any], cid: int,
-         token: str | None) -> httpx.Response:
+def call(
+    live: Live, method: str, path: str, op: dict[str, Any], cid: int, token: str | None
+) -> httpx.Response:
     url = re.sub(r"\{[^}]*\}", str(cid), path)
     headers = {} if token is None else {"Authorization": f"Bearer {token}"}
-    params = {p["name"]: "1" for p in op.get("parameters", [])
-              if p["in"] == "query" and p.get("required")}
+    params = {
+        p["name"]: "1" for p in op.get("parameters", []) if p["in"] == "query" and p.get("required")
+    }
     body = {} if "requestBody" in op else None
-    return httpx.request(method, live.base + url, headers=headers, params=params, json=body,
-                         timeout=60)
+    return httpx.request(
+        method, live.base + url, headers=headers, params=params, json=body, timeout=60
+    )
 
 
 def test_the_table_covers_every_route(server: tuple[Live, dict[str, str], int]) -> None:

@@ -93,30 +93,65 @@ def run_to_end(live: Live) -> dict[str, Any]:
             raise AssertionError("campaign not done")
         decisions = c.get(f"/campaigns/{cid}/decisions").json()
         status = c.get(f"/campaigns/{cid}").json()
-    return {"cid": cid, "tested": tested, "status": status,
-            "decisions": [(d["controller"], d["outcome"], d["tests"], d["inequality"])
-                          for d in decisions["controllers"]]}
+    return {
+        "cid": cid,
+        "tested": tested,
+        "status": status,
+        "decisions": [
+            (d["controller"], d["outcome"], d["tests"], d["inequality"])
+            for d in decisions["controllers"]
+        ],
+    }
 
 
 def stored(url: str, cid: int) -> dict[str, Any]:
     engine = make_engine(url)
     try:
         with make_session_factory(engine)() as s:
-            margins = [(m.controller_id, m.b, m.b_lower, m.stable, m.omega_peak, m.bound_kind)
-                       for m in s.scalars(select(ModelMargin).where(
-                           ModelMargin.campaign_id == cid).order_by(ModelMargin.controller_id))]
-            chunks = [ch.unpack() for ch in s.scalars(select(GapTableChunk).where(
-                GapTableChunk.campaign_id == cid).order_by(GapTableChunk.row_start))]
-            pre = s.scalars(select(Job).where(Job.campaign_id == cid,
-                                              Job.kind == KIND_PRECOMPUTE)).one()
-            audit = [(a.actor, a.action) for a in s.scalars(
-                select(AuditLog).where(AuditLog.entity == "job",
-                                       AuditLog.entity_id == str(pre.id)))]
-            ready = [a.actor for a in s.scalars(select(AuditLog).where(
-                AuditLog.action == "campaign.ready", AuditLog.entity_id == str(cid)))]
-            return {"margins": margins, "nugap": np.vstack([v for v, _ in chunks]),
-                    "exact": np.vstack([e for _, e in chunks]), "pre_owner": pre.lease_owner,
-                    "pre_result": pre.result, "pre_audit": audit, "ready_actors": ready}
+            margins = [
+                (m.controller_id, m.b, m.b_lower, m.stable, m.omega_peak, m.bound_kind)
+                for m in s.scalars(
+                    select(ModelMargin)
+                    .where(ModelMargin.campaign_id == cid)
+                    .order_by(ModelMargin.controller_id)
+                )
+            ]
+            chunks = [
+                ch.unpack()
+                for ch in s.scalars(
+                    select(GapTableChunk)
+                    .where(GapTableChunk.campaign_id == cid)
+                    .order_by(GapTableChunk.row_start)
+                )
+            ]
+            pre = s.scalars(
+                select(Job).where(Job.campaign_id == cid, Job.kind == KIND_PRECOMPUTE)
+            ).one()
+            audit = [
+                (a.actor, a.action)
+                for a in s.scalars(
+                    select(AuditLog).where(
+                        AuditLog.entity == "job", AuditLog.entity_id == str(pre.id)
+                    )
+                )
+            ]
+            ready = [
+                a.actor
+                for a in s.scalars(
+                    select(AuditLog).where(
+                        AuditLog.action == "campaign.ready", AuditLog.entity_id == str(cid)
+                    )
+                )
+            ]
+            return {
+                "margins": margins,
+                "nugap": np.vstack([v for v, _ in chunks]),
+                "exact": np.vstack([e for _, e in chunks]),
+                "pre_owner": pre.lease_owner,
+                "pre_result": pre.result,
+                "pre_audit": audit,
+                "ready_actors": ready,
+            }
     finally:
         engine.dispose()
 
@@ -133,11 +168,17 @@ def embedded_run(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
 
 
 def test_campaign_precomputed_by_zenoh_workers_equals_the_embedded_run(
-        tmp_path: Path, embedded_run: dict[str, Any]) -> None:
+    tmp_path: Path, embedded_run: dict[str, Any]
+) -> None:
     url = migrated_url("sqlite", tmp_path, None)
-    settings = Settings(database_url=url, admin_token=ADMIN,
-                        zenoh_listen=(f"tcp/127.0.0.1:{free_port()}",), workers=2,
-                        deployment="cw", worker_log_dir=tmp_path)
+    settings = Settings(
+        database_url=url,
+        admin_token=ADMIN,
+        zenoh_listen=(f"tcp/127.0.0.1:{free_port()}",),
+        workers=2,
+        deployment="cw",
+        worker_log_dir=tmp_path,
+    )
     srv = start_server(settings)
     assert srv.server.started, "server did not start"
     try:
@@ -182,15 +223,34 @@ def test_campaign_jobs_travel_on_the_wire() -> None:
     assert back.result == res
     n = len(res.b_model)
     assert n == 73 and res.band_edges[0] == 0.0 and len(res.points) == len(res.band_edges) - 1
-    a, b = (e.system.model_dump(mode="json") for e in load_campaign(
-        EXAMPLES / "park_siso_campaign.json").controller_set().controllers[:2])
-    gap = jobs.run_job(ExactGapJob(campaign_id=1, i=0, j=1, a=a, b=b,
-                                   W_i=res.W_i, W_o=res.W_o))
-    kb = jobs.run_job(KappaBandsJob(campaign_id=1, test_id="T1:x", i=0, j=1, a=a, b=b,
-                                    W_i=res.W_i, W_o=res.W_o, band_edges=res.band_edges))
+    a, b = (
+        e.system.model_dump(mode="json")
+        for e in load_campaign(EXAMPLES / "park_siso_campaign.json")
+        .controller_set()
+        .controllers[:2]
+    )
+    gap = jobs.run_job(ExactGapJob(campaign_id=1, i=0, j=1, a=a, b=b, W_i=res.W_i, W_o=res.W_o))
+    kb = jobs.run_job(
+        KappaBandsJob(
+            campaign_id=1,
+            test_id="T1:x",
+            i=0,
+            j=1,
+            a=a,
+            b=b,
+            W_i=res.W_i,
+            W_o=res.W_o,
+            band_edges=res.band_edges,
+        )
+    )
     for r in (gap, kb):
-        assert decode(encode(ResultSubmission(job_id=2, lease_token=1, worker_id="w",
-                                              result=r)), ResultSubmission).result == r
+        assert (
+            decode(
+                encode(ResultSubmission(job_id=2, lease_token=1, worker_id="w", result=r)),
+                ResultSubmission,
+            ).result
+            == r
+        )
     assert len(kb.kappa_bands) == len(res.band_edges) - 1  # type: ignore[union-attr]
 
 
@@ -201,12 +261,15 @@ def test_worker_numerics_match_the_offline_runner() -> None:
     ctrls = [e.system.to_state_space() for e in campaign.controller_set().controllers]
     omega = np.logspace(-3, 3, 200)
     for dt in (None, 0.1):
-        np.testing.assert_array_equal(jobs.band_partition(omega, 24, dt),
-                                      runner.band_partition(omega, 24, dt))
+        np.testing.assert_array_equal(
+            jobs.band_partition(omega, 24, dt), runner.band_partition(omega, 24, dt)
+        )
     edges = runner.band_partition(omega, 12, None)
     np.testing.assert_array_equal(jobs.band_points(edges), runner.band_points(edges))
-    np.testing.assert_array_equal(jobs.kappa_band_sups(ctrls[0], ctrls[5], edges),
-                                  runner.kappa_band_sups(ctrls[0], ctrls[5], edges))
+    np.testing.assert_array_equal(
+        jobs.kappa_band_sups(ctrls[0], ctrls[5], edges),
+        runner.kappa_band_sups(ctrls[0], ctrls[5], edges),
+    )
     a, b = jobs.resolve_scaling(campaign, P, ctrls), runner.resolve_scaling(campaign, P, ctrls)
     assert a[2] == b[2]
     for x, y in zip(a[:2], b[:2], strict=True):
@@ -214,9 +277,23 @@ def test_worker_numerics_match_the_offline_runner() -> None:
 
 
 def test_demo_with_two_workers_reports_their_jobs(tmp_path: Path) -> None:
-    p = subprocess.run([sys.executable, "-m", "ccert", "demo", "--json", "--workers", "2",
-                        "--out", str(tmp_path / "report")], capture_output=True, text=True,
-                       timeout=180, cwd=tmp_path)
+    p = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "ccert",
+            "demo",
+            "--json",
+            "--workers",
+            "2",
+            "--out",
+            str(tmp_path / "report"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=180,
+        cwd=tmp_path,
+    )
     assert p.returncode == 0, p.stderr
     s = json.loads(p.stdout)
     assert s["verified"] is True and s["offline_match"] is True and s["status"] == "done"

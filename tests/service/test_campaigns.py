@@ -27,8 +27,9 @@ def assert_sound(run, truth, campaign):
 
 @pytest.fixture(scope="module")
 def park_siso():
-    return load_campaign(EXAMPLES / "park_siso_campaign.json"), \
-        load_system(EXAMPLES / "park_siso_plant_true.json")
+    return load_campaign(EXAMPLES / "park_siso_campaign.json"), load_system(
+        EXAMPLES / "park_siso_plant_true.json"
+    )
 
 
 @pytest.fixture(scope="module")
@@ -48,10 +49,12 @@ def test_park_siso_sound_and_ccert_at_least_as_good(park_runs, park_siso, alpha)
     c, park = park_runs[(alpha, "park")]
     _, ccert = park_runs[(alpha, "ccert")]
     sp, sc = assert_sound(park, truth, c), assert_sound(ccert, truth, c)
-    print(f"\nPark SISO α={alpha}: park {sp['tests']} tests, {len(sp['certified'])} certified, "
-          f"{len(sp['rejected'])} rejected | ccert {sc['tests']} tests, "
-          f"{len(sc['certified'])} certified, {len(sc['rejected'])} rejected "
-          "(Park's thesis, his 74-point grid: α=0 31 tests/60 certified; α=0.3 7 tests/27)")
+    print(
+        f"\nPark SISO α={alpha}: park {sp['tests']} tests, {len(sp['certified'])} certified, "
+        f"{len(sp['rejected'])} rejected | ccert {sc['tests']} tests, "
+        f"{len(sc['certified'])} certified, {len(sc['rejected'])} rejected "
+        "(Park's thesis, his 74-point grid: α=0 31 tests/60 certified; α=0.3 7 tests/27)"
+    )
     assert sc["tests"] <= sp["tests"]
     assert len(sc["certified"]) >= len(sp["certified"])
     assert len(sc["certified"]) + len(sc["rejected"]) >= len(sp["certified"]) + len(sp["rejected"])

@@ -16,8 +16,7 @@ from tests.conftest import EXAMPLES
 
 @pytest.fixture(scope="module")
 def cert():
-    campaign = load_campaign(EXAMPLES / "park_siso_campaign.json").model_copy(
-        update={"alpha": 0.3})
+    campaign = load_campaign(EXAMPLES / "park_siso_campaign.json").model_copy(update={"alpha": 0.3})
     truth = load_system(EXAMPLES / "park_siso_plant_true.json")
     run = run_campaign(campaign, truth)
     doc = build_certificate(run, campaign, truth)
@@ -71,14 +70,27 @@ def test_any_altered_number_is_rejected(cert):
         assert not verify_certificate(doc).ok, path
 
 
-EVIDENCE = ["b_lower", "b_upper", "nugap_upper", "kappa_at_omega", "band_lower",
-            "point_upper", "certify_level", "reject_level", "alpha", "b_lower_implied"]
+EVIDENCE = [
+    "b_lower",
+    "b_upper",
+    "nugap_upper",
+    "kappa_at_omega",
+    "band_lower",
+    "point_upper",
+    "certify_level",
+    "reject_level",
+    "alpha",
+    "b_lower_implied",
+]
 
 
 def test_altered_evidence_fails_recomputation_even_if_resealed(cert):
     """Recomputation, not only the digest, catches altered evidence."""
-    paths = [p for p in _numeric_paths(cert)
-             if any(str(k) in EVIDENCE for k in p) or p[:1] == ("controllers",)]
+    paths = [
+        p
+        for p in _numeric_paths(cert)
+        if any(str(k) in EVIDENCE for k in p) or p[:1] == ("controllers",)
+    ]
     rng = random.Random(11)
     checked = 0
     for path in rng.sample(paths, min(60, len(paths))):
@@ -90,9 +102,10 @@ def test_altered_evidence_fails_recomputation_even_if_resealed(cert):
         # an altered controller coefficient only matters if a decision used it
         if path[0] == "controllers":
             cid = cert["controllers"][path[1]]["id"]
-            used = any(cid == d["controller"] or cid in json.dumps(d["evidence"])
-                       for d in cert["decisions"]) or any(
-                cid == t["controller"] for t in cert["tests"])
+            used = any(
+                cid == d["controller"] or cid in json.dumps(d["evidence"])
+                for d in cert["decisions"]
+            ) or any(cid == t["controller"] for t in cert["tests"])
             if not used:
                 continue
         assert not rep.ok, path
@@ -120,22 +133,44 @@ def test_cli_certify_and_verify(tmp_path):
     import sys
 
     out = tmp_path / "cert.json"
-    p = subprocess.run([sys.executable, "-m", "ccert", "certify",
-                        str(EXAMPLES / "park_siso_campaign.json"), "--simulate-truth",
-                        str(EXAMPLES / "park_siso_plant_true.json"), "--strategy", "park",
-                        "--certificate", str(out), "--json"], capture_output=True, text=True,
-                       timeout=300)
+    p = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "ccert",
+            "certify",
+            str(EXAMPLES / "park_siso_campaign.json"),
+            "--simulate-truth",
+            str(EXAMPLES / "park_siso_plant_true.json"),
+            "--strategy",
+            "park",
+            "--certificate",
+            str(out),
+            "--json",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert p.returncode == 0, p.stderr
     s = json.loads(p.stdout)
     assert set(s) >= {"tests", "tested", "certified", "rejected", "undecided", "alpha", "strategy"}
     assert s["strategy"] == "park" and s["tests"] == len(s["tested"])
     assert all("b_lower" in v and "status" in v for v in s["controllers"].values())
-    v = subprocess.run([sys.executable, "-m", "ccert", "verify", str(out), "--json"],
-                       capture_output=True, text=True, timeout=300)
+    v = subprocess.run(
+        [sys.executable, "-m", "ccert", "verify", str(out), "--json"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert v.returncode == 0 and json.loads(v.stdout)["verified"] is True
     doc = json.loads(out.read_text())
     doc["tests"][0]["b_lower"] *= 1.5
     out.write_text(json.dumps(doc))
-    v = subprocess.run([sys.executable, "-m", "ccert", "verify", str(out)],
-                       capture_output=True, text=True, timeout=300)
+    v = subprocess.run(
+        [sys.executable, "-m", "ccert", "verify", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert v.returncode != 0 and "REJECTED" in v.stdout

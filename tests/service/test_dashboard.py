@@ -50,8 +50,9 @@ def start_dashboard_server(settings: Settings, timeout: float = 30.0) -> Live:
 @pytest.fixture(scope="module")
 def live(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Live]:
     url = migrated_url("sqlite", tmp_path_factory.mktemp("dash"), None)
-    srv = start_dashboard_server(Settings(database_url=url, admin_token=ADMIN,
-                                          max_body_bytes=1024 * 1024))
+    srv = start_dashboard_server(
+        Settings(database_url=url, admin_token=ADMIN, max_body_bytes=1024 * 1024)
+    )
     assert srv.server.started, "server did not start"
     yield srv
     srv.stop()
@@ -117,10 +118,13 @@ class WebSocket:
         u = urlparse(url)
         self.sock = socket.create_connection((u.hostname, u.port), timeout=timeout)
         key = base64.b64encode(os.urandom(16)).decode()
-        self.sock.sendall((f"GET {u.path} HTTP/1.1\r\nHost: {u.hostname}:{u.port}\r\n"
-                           "Upgrade: websocket\r\nConnection: Upgrade\r\n"
-                           f"Sec-WebSocket-Key: {key}\r\nSec-WebSocket-Version: 13\r\n\r\n"
-                           ).encode())
+        self.sock.sendall(
+            (
+                f"GET {u.path} HTTP/1.1\r\nHost: {u.hostname}:{u.port}\r\n"
+                "Upgrade: websocket\r\nConnection: Upgrade\r\n"
+                f"Sec-WebSocket-Key: {key}\r\nSec-WebSocket-Version: 13\r\n\r\n"
+            ).encode()
+        )
         head = b""
         while b"\r\n\r\n" not in head:
             chunk = self.sock.recv(1)
@@ -180,12 +184,24 @@ class Browser:
 
     def __init__(self, profile: Path) -> None:
         self.proc = subprocess.Popen(
-            [CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu",
-             "--disable-background-networking", "--disable-component-update",
-             "--disable-sync", "--no-first-run", "--disable-dev-shm-usage",
-             f"--user-data-dir={profile}", "--remote-debugging-port=0",
-             "--window-size=1200,1800", "about:blank"],
-            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+            [
+                CHROMIUM,
+                "--headless",
+                "--no-sandbox",
+                "--disable-gpu",
+                "--disable-background-networking",
+                "--disable-component-update",
+                "--disable-sync",
+                "--no-first-run",
+                "--disable-dev-shm-usage",
+                f"--user-data-dir={profile}",
+                "--remote-debugging-port=0",
+                "--window-size=1200,1800",
+                "about:blank",
+            ],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
         port_file = profile / "DevToolsActivePort"
         deadline = time.monotonic() + 60
         while not (port_file.exists() and port_file.read_text().count("\n") >= 1):
@@ -194,15 +210,21 @@ class Browser:
                 raise RuntimeError("chromium did not open its DevTools port")
             time.sleep(0.05)
         port = int(port_file.read_text().split("\n")[0])
-        pages = [t for t in httpx.get(f"http://127.0.0.1:{port}/json/list").json()
-                 if t["type"] == "page"]
+        pages = [
+            t for t in httpx.get(f"http://127.0.0.1:{port}/json/list").json() if t["type"] == "page"
+        ]
         self.ws = WebSocket(pages[0]["webSocketDebuggerUrl"])
         self.seq = 0
         self.console: list[str] = []
         self.call("Runtime.enable")
         self.call("Page.enable")
-        self.call("Emulation.setDeviceMetricsOverride", width=1200, height=1800,
-                  deviceScaleFactor=1, mobile=False)
+        self.call(
+            "Emulation.setDeviceMetricsOverride",
+            width=1200,
+            height=1800,
+            deviceScaleFactor=1,
+            mobile=False,
+        )
 
     def call(self, method: str, **params: Any) -> dict[str, Any]:
         self.seq += 1
@@ -213,16 +235,18 @@ class Browser:
             if msg.get("method") == "Runtime.exceptionThrown":
                 self.console.append(json.dumps(msg["params"]["exceptionDetails"])[:500])
             if msg.get("method") == "Runtime.consoleAPICalled":
-                self.console.append(" ".join(str(a.get("value", a.get("description")))
-                                             for a in msg["params"]["args"]))
+                self.console.append(
+                    " ".join(
+                        str(a.get("value", a.get("description"))) for a in msg["params"]["args"]
+                    )
+                )
             if msg.get("id") == me:
                 if "error" in msg:
                     raise RuntimeError(f"{method}: {msg['error']}")
                 return msg["result"]  # type: ignore[no-any-return]
 
     def js(self, expr: str) -> Any:
-        r = self.call("Runtime.evaluate", expression=expr, returnByValue=True,
-                      awaitPromise=True)
+        r = self.call("Runtime.evaluate", expression=expr, returnByValue=True, awaitPromise=True)
         if "exceptionDetails" in r:
             raise RuntimeError(f"{expr}: {r['exceptionDetails']}")
         return r["result"].get("value")
@@ -255,8 +279,9 @@ class Browser:
 @pytest.fixture
 def browser(tmp_path: Path) -> Iterator[Browser]:
     if not (os.path.exists(CHROMIUM) or shutil.which(CHROMIUM)):
-        pytest.skip(f"no Chromium at {CHROMIUM} (Debian package 'chromium'); "
-                    "the browser test needs it")
+        pytest.skip(
+            f"no Chromium at {CHROMIUM} (Debian package 'chromium'); the browser test needs it"
+        )
     b = Browser(tmp_path / "chromium-profile")
     try:
         yield b
@@ -268,92 +293,142 @@ def q(sel: str) -> str:
     return json.dumps(sel)
 
 
-def test_dashboard_in_chromium(live: Live, team_token: str, campaign: dict[str, Any],
-                               browser: Browser, tmp_path: Path) -> None:
+def test_dashboard_in_chromium(
+    live: Live, team_token: str, campaign: dict[str, Any], browser: Browser, tmp_path: Path
+) -> None:
     cid, n = campaign["id"], len(campaign["controller_ids"])
     b = browser
     text: Callable[[str], str] = lambda sel: b.js(  # noqa: E731
-        f"(document.querySelector({q(sel)}) || {{}}).textContent || ''")
+        f"(document.querySelector({q(sel)}) || {{}}).textContent || ''"
+    )
     b.call("Page.navigate", url=live.base + "/")
-    b.wait("document.readyState === 'complete' && !document.getElementById('login').hidden",
-           "the token form")
+    b.wait(
+        "document.readyState === 'complete' && !document.getElementById('login').hidden",
+        "the token form",
+    )
     assert b.js("document.getElementById('app').hidden") is True
 
     # a wrong token is refused on the page
-    b.js("document.getElementById('token').value = 'wrong';"
-         "document.querySelector('#login-form button').click()")
-    b.wait("document.getElementById('login-error').textContent.includes('refused')",
-           "the refused-token message")
+    b.js(
+        "document.getElementById('token').value = 'wrong';"
+        "document.querySelector('#login-form button').click()"
+    )
+    b.wait(
+        "document.getElementById('login-error').textContent.includes('refused')",
+        "the refused-token message",
+    )
 
     # the right one: the campaign list renders
-    b.js(f"document.getElementById('token').value = {json.dumps(team_token)};"
-         "document.querySelector('#login-form button').click()")
+    b.js(
+        f"document.getElementById('token').value = {json.dumps(team_token)};"
+        "document.querySelector('#login-form button').click()"
+    )
     b.wait(f"document.querySelector('#campaigns tr[data-id=\"{cid}\"]')", "the campaign row")
     assert b.js(f"sessionStorage.getItem('ccert.token') === {json.dumps(team_token)}")
     assert campaign["name"] in text("#campaigns tbody")
 
     # open the campaign: status, counts, the map with every controller, the next test
     b.js(f"document.querySelector('#campaigns tr[data-id=\"{cid}\"]').click()")
-    b.wait("document.querySelector('#map-svg') && "
-           "document.querySelector('#next-controller')", "the map and the next test")
+    b.wait(
+        "document.querySelector('#map-svg') && document.querySelector('#next-controller')",
+        "the map and the next test",
+    )
     assert text("#c-status") == "ready"
     assert text("#count-controllers b") == str(n)
     assert b.js("document.querySelectorAll('#map-svg [data-controller]').length") == n
-    nxt = httpx.get(live.base + API + f"/campaigns/{cid}/next",
-                    headers={"Authorization": f"Bearer {team_token}"}).json()
+    nxt = httpx.get(
+        live.base + API + f"/campaigns/{cid}/next",
+        headers={"Authorization": f"Bearer {team_token}"},
+    ).json()
     assert text("#next-controller") == nxt["controller"]
     assert text("#next-reason") == nxt["reason"]
     assert b.js("!!document.querySelector('#map-next')")
     assert "precompute" in text("#jobs")
 
     # a refused upload shows the API's error message
-    bad = {"controller_id": nxt["controller"], "b_lower": 0.5, "b_upper": 0.1,
-           "kind": "deterministic", "stable": True}
-    b.js(f"document.getElementById('upload-body').value = {json.dumps(json.dumps(bad))};"
-         "document.getElementById('upload-submit').click()")
-    b.wait("document.getElementById('upload-status').textContent.includes('refused')",
-           "the refusal")
+    bad = {
+        "controller_id": nxt["controller"],
+        "b_lower": 0.5,
+        "b_upper": 0.1,
+        "kind": "deterministic",
+        "stable": True,
+    }
+    b.js(
+        f"document.getElementById('upload-body').value = {json.dumps(json.dumps(bad))};"
+        "document.getElementById('upload-submit').click()"
+    )
+    b.wait(
+        "document.getElementById('upload-status').textContent.includes('refused')", "the refusal"
+    )
     assert "422" in text("#upload-status") and "b_lower" in text("#upload-status")
 
     # an accepted upload (the form's template for the proposed test) is recorded
     b.js("document.getElementById('upload-template').click()")
-    assert json.loads(b.js("document.getElementById('upload-body').value"))[
-        "controller_id"] == nxt["controller"]
+    assert (
+        json.loads(b.js("document.getElementById('upload-body').value"))["controller_id"]
+        == nxt["controller"]
+    )
     b.js("document.getElementById('upload-submit').click()")
-    b.wait("document.getElementById('upload-status').textContent.startsWith('recorded')",
-           "the upload reply")
+    b.wait(
+        "document.getElementById('upload-status').textContent.startsWith('recorded')",
+        "the upload reply",
+    )
     assert f"T1:{nxt['controller']}" in text("#upload-status")
     assert json.loads(text("#upload-reply"))["test_id"] == f"T1:{nxt['controller']}"
     # the polling refresh shows the new test in the counts and on the map
     b.wait("document.querySelector('#count-tests b').textContent === '1'", "tests = 1")
-    b.wait(f"document.querySelector('#map-svg [data-controller={q(nxt['controller'])}]')"
-           ".classList.contains('tested')", "the tested marker")
+    b.wait(
+        f"document.querySelector('#map-svg [data-controller={q(nxt['controller'])}]')"
+        ".classList.contains('tested')",
+        "the tested marker",
+    )
     with live.client(team_token) as c:
         assert c.get(f"/campaigns/{cid}").json()["counts"]["tests"] == 1
-    b.wait("document.getElementById('refreshed').textContent.includes('polling')",
-           "the polling note")
+    b.wait(
+        "document.getElementById('refreshed').textContent.includes('polling')", "the polling note"
+    )
 
     # a tight high bound for the new proposal certifies it and its ν-gap neighbours
-    nxt2 = httpx.get(live.base + API + f"/campaigns/{cid}/next",
-                     headers={"Authorization": f"Bearer {team_token}"}).json()
-    good = {"controller_id": nxt2["controller"], "b_lower": 0.88, "b_upper": 0.89,
-            "kind": "deterministic", "stable": True}
-    b.js(f"document.getElementById('upload-body').value = {json.dumps(json.dumps(good))};"
-         "document.getElementById('upload-submit').click()")
-    b.wait("document.getElementById('upload-status').textContent.includes('T2:')",
-           "the second upload reply")
+    nxt2 = httpx.get(
+        live.base + API + f"/campaigns/{cid}/next",
+        headers={"Authorization": f"Bearer {team_token}"},
+    ).json()
+    good = {
+        "controller_id": nxt2["controller"],
+        "b_lower": 0.88,
+        "b_upper": 0.89,
+        "kind": "deterministic",
+        "stable": True,
+    }
+    b.js(
+        f"document.getElementById('upload-body').value = {json.dumps(json.dumps(good))};"
+        "document.getElementById('upload-submit').click()"
+    )
+    b.wait(
+        "document.getElementById('upload-status').textContent.includes('T2:')",
+        "the second upload reply",
+    )
     b.wait("document.querySelector('#count-tests b').textContent === '2'", "tests = 2")
     with live.client(team_token) as c:
         counts = c.get(f"/campaigns/{cid}").json()["counts"]
     assert counts["certified"] > 0, counts
-    b.wait(f"document.querySelector('#count-certified b').textContent === "
-           f"'{counts['certified']}'", "the certified count")
+    b.wait(
+        f"document.querySelector('#count-certified b').textContent === '{counts['certified']}'",
+        "the certified count",
+    )
     # T2's controller, and T1's (seen tested on the page, then certified by T2's ν-gap ball)
-    tc = b.js("Array.from(document.querySelectorAll('#map-svg .mk.tested-certified'))"
-              ".map((g) => g.dataset.controller).sort()")
+    tc = b.js(
+        "Array.from(document.querySelectorAll('#map-svg .mk.tested-certified'))"
+        ".map((g) => g.dataset.controller).sort()"
+    )
     assert tc == sorted({nxt["controller"], nxt2["controller"]}), tc
-    assert b.js("document.querySelectorAll('#map-svg .mk.tested-certified, "
-                "#map-svg .mk.certified').length") == counts["certified"]
+    assert (
+        b.js(
+            "document.querySelectorAll('#map-svg .mk.tested-certified, "
+            "#map-svg .mk.certified').length"
+        )
+        == counts["certified"]
+    )
 
     shot = tmp_path / "dashboard.png"
     b.screenshot(shot)

@@ -46,8 +46,9 @@ from ccert.service.db import (
 )
 from ccert.service.db.models import ApiToken
 
-PG_ADMIN_URL = os.environ.get("CCERT_TEST_DATABASE_URL",
-                              "postgresql+psycopg://postgres@127.0.0.1:5432/test")
+PG_ADMIN_URL = os.environ.get(
+    "CCERT_TEST_DATABASE_URL", "postgresql+psycopg://postgres@127.0.0.1:5432/test"
+)
 BACKENDS = ["sqlite", "postgresql"]
 
 
@@ -67,10 +68,15 @@ class PgServer:
 
     def _admin(self):  # type: ignore[no-untyped-def]
         u = self._url
-        return self._psycopg.connect(host=u.host or "127.0.0.1", port=u.port or 5432,
-                                     user=u.username or "postgres", password=u.password,
-                                     dbname=u.database or "postgres", autocommit=True,
-                                     connect_timeout=3)
+        return self._psycopg.connect(
+            host=u.host or "127.0.0.1",
+            port=u.port or 5432,
+            user=u.username or "postgres",
+            password=u.password,
+            dbname=u.database or "postgres",
+            autocommit=True,
+            connect_timeout=3,
+        )
 
     def create(self) -> str:
         name = f"{self._prefix}_{len(self._created)}"
@@ -148,9 +154,15 @@ def make_campaign(sf: Callable[[], Session], n_controllers: int = 2) -> tuple[in
         c = Campaign(name="park-siso", spec={"alpha": 0.1}, alpha=0.1, strategy="park")
         s.add(c)
         s.flush()
-        ctrls = [Controller(campaign_id=c.id, name=f"C{i}", index=i,
-                            system={"A": [[-1.0]], "B": [[1.0]], "C": [[1.0]], "D": [[0.0]]})
-                 for i in range(n_controllers)]
+        ctrls = [
+            Controller(
+                campaign_id=c.id,
+                name=f"C{i}",
+                index=i,
+                system={"A": [[-1.0]], "B": [[1.0]], "C": [[1.0]], "D": [[0.0]]},
+            )
+            for i in range(n_controllers)
+        ]
         s.add_all(ctrls)
         s.flush()
         return c.id, [k.id for k in ctrls]
@@ -243,8 +255,15 @@ def test_cli_db_check_and_upgrade(empty_url: str) -> None:
     assert out["at_head"] and out["_exit"] == 0
 
 
-@pytest.mark.parametrize("url", ["mysql://x@y/z", "not a url", "sqlite:////nonexistent/dir/x.db",
-                                 "postgresql+psycopg://postgres@127.0.0.1:1/nope"])
+@pytest.mark.parametrize(
+    "url",
+    [
+        "mysql://x@y/z",
+        "not a url",
+        "sqlite:////nonexistent/dir/x.db",
+        "postgresql+psycopg://postgres@127.0.0.1:1/nope",
+    ],
+)
 def test_cli_db_bad_url_is_a_one_line_schema_error(url: str) -> None:
     with pytest.raises(SchemaError) as ei:
         _run_cli("db", "check", "--url", url)
@@ -258,13 +277,20 @@ def test_test_records_are_stored_once_by_sha256(sessions: sessionmaker[Session])
     cid, (k0, _k1) = make_campaign(sessions)
     raw = os.urandom(4096)
     with sessions() as s, s.begin():
-        r1, new1 = store_test_record(s, campaign_id=cid, controller_id=k0, raw=raw,
-                                     meta={"samples": 2048}, idempotency_key="upload-1")
+        r1, new1 = store_test_record(
+            s,
+            campaign_id=cid,
+            controller_id=k0,
+            raw=raw,
+            meta={"samples": 2048},
+            idempotency_key="upload-1",
+        )
     with sessions() as s, s.begin():  # the same bytes uploaded again
         r2, new2 = store_test_record(s, campaign_id=cid, controller_id=k0, raw=raw)
     with sessions() as s, s.begin():  # the same idempotency key, even with other bytes
-        r3, new3 = store_test_record(s, campaign_id=cid, controller_id=k0, raw=b"other",
-                                     idempotency_key="upload-1")
+        r3, new3 = store_test_record(
+            s, campaign_id=cid, controller_id=k0, raw=b"other", idempotency_key="upload-1"
+        )
     assert new1 and not new2 and not new3 and r1.id == r2.id == r3.id
     cid2, (k2, _) = make_campaign(sessions)
     with sessions() as s, s.begin():  # another campaign: a new record, the same blob
@@ -275,21 +301,26 @@ def test_test_records_are_stored_once_by_sha256(sessions: sessionmaker[Session])
         assert s.scalar(select(func.count()).select_from(TestRecord)) == 2
         blob = s.get(TestBlob, hashlib.sha256(raw).hexdigest())
         assert blob is not None and blob.content == raw and blob.size == 4096
-        n_audit = s.scalar(select(func.count()).select_from(AuditLog)
-                           .where(AuditLog.action == "test_record.create"))
+        n_audit = s.scalar(
+            select(func.count())
+            .select_from(AuditLog)
+            .where(AuditLog.action == "test_record.create")
+        )
         assert n_audit == 2
 
 
 def test_gap_table_chunk_round_trips_values_and_exact_flags(
-        sessions: sessionmaker[Session]) -> None:
+    sessions: sessionmaker[Session],
+) -> None:
     cid, _ = make_campaign(sessions)
     rng = np.random.default_rng(0)
     vals = rng.random((37, 53))
     vals[3, 4] = np.nan
     exact = rng.random((37, 53)) < 0.1
     with sessions() as s, s.begin():
-        s.add(GapTableChunk.pack(campaign_id=cid, row_start=0, col_start=53, values=vals,
-                                 exact=exact))
+        s.add(
+            GapTableChunk.pack(campaign_id=cid, row_start=0, col_start=53, values=vals, exact=exact)
+        )
     with sessions() as s:
         ch = s.scalars(select(GapTableChunk)).one()
         v, e = ch.unpack()
@@ -298,8 +329,9 @@ def test_gap_table_chunk_round_trips_values_and_exact_flags(
     np.testing.assert_array_equal(e, exact)
     assert len(ch.exact_flags) == (37 * 53 + 7) // 8  # one bit per pair
     with pytest.raises(IntegrityError), sessions() as s, s.begin():  # one row per block
-        s.add(GapTableChunk.pack(campaign_id=cid, row_start=0, col_start=53, values=vals,
-                                 exact=exact))
+        s.add(
+            GapTableChunk.pack(campaign_id=cid, row_start=0, col_start=53, values=vals, exact=exact)
+        )
 
 
 def test_foreign_keys_are_enforced(sessions: sessionmaker[Session]) -> None:
@@ -320,4 +352,5 @@ def test_datetimes_are_aware_utc_and_json_round_trips(sessions: sessionmaker[Ses
         assert got.spec == spec
         tok = s.scalars(select(ApiToken)).one()
         assert tok.token_hash == hashlib.sha256(b"secret").hexdigest() and "secret" not in str(
-            tok.token_hash)
+            tok.token_hash
+        )

@@ -12,8 +12,15 @@ from ccert.service.engine import Facts, TestFact, plan
 def facts(gaps, b_model, tests, alpha=0.3, **kw):
     n = len(b_model)
     table = np.array(gaps, dtype=float) if gaps is not None else np.zeros((n, n))
-    return Facts([f"c{k}" for k in range(n)], np.array(b_model, dtype=float), table, tests,
-                 alpha, kw.pop("beta", alpha), **kw)
+    return Facts(
+        [f"c{k}" for k in range(n)],
+        np.array(b_model, dtype=float),
+        table,
+        tests,
+        alpha,
+        kw.pop("beta", alpha),
+        **kw,
+    )
 
 
 def radius(b, a):
@@ -62,8 +69,9 @@ def test_lower_bound_certifies_upper_bound_rejects():
     # rejection uses b⁺: b ∈ [0.1, 0.2] at β = 0.3, Park (2.14)
     t2 = TestFact("T1", 0, 0.1, 0.2, "deterministic", True)
     r = math.sin(math.asin(0.3) - math.asin(0.2))
-    pl2 = plan(facts([[0, r / 2], [r / 2, 0]], [0.5, 0.5], [t2],
-                     exact_gaps={(0, 1): (r / 2, True)}))
+    pl2 = plan(
+        facts([[0, r / 2], [r / 2, 0]], [0.5, 0.5], [t2], exact_gaps={(0, 1): (r / 2, True)})
+    )
     assert pl2.decisions[1].status == "rejected" and pl2.decisions[1].inequality == "Park (2.14)"
     assert pl2.decisions[0].status == "rejected"
 
@@ -79,8 +87,13 @@ def test_statistical_bounds_need_opt_in():
     t = TestFact("T1", 0, 0.6, 0.6, "statistical", True, confidence=0.95)
     f0 = facts([[0, 0.1], [0.1, 0]], [0.6, 0.6], [t], exact_gaps={(0, 1): (0.1, True)})
     assert not plan(f0).decisions
-    f1 = facts([[0, 0.1], [0.1, 0]], [0.6, 0.6], [t], exact_gaps={(0, 1): (0.1, True)},
-               allow_statistical=True)
+    f1 = facts(
+        [[0, 0.1], [0.1, 0]],
+        [0.6, 0.6],
+        [t],
+        exact_gaps={(0, 1): (0.1, True)},
+        allow_statistical=True,
+    )
     d = plan(f1).decisions
     assert d[1].status == "certified" and d[1].bound_kind == "statistical"
 
@@ -102,8 +115,11 @@ def test_pointwise_rejection_uses_a_single_frequency():
     ccert = plan(facts(g, [0.5, 0.5], [t], kappa_points=kp, exact_gaps={(0, 1): (0.6, True)}))
     assert ccert.decisions[1].status == "rejected"
     assert ccert.decisions[1].evidence["omega"] == 1.0
-    park = plan(facts(g, [0.5, 0.5], [t], kappa_points=kp, strategy="park",
-                      exact_gaps={(0, 1): (0.6, True)}))
+    park = plan(
+        facts(
+            g, [0.5, 0.5], [t], kappa_points=kp, strategy="park", exact_gaps={(0, 1): (0.6, True)}
+        )
+    )
     assert 1 not in park.decisions
 
 
@@ -111,8 +127,9 @@ def test_frequency_wise_certification_needs_band_facts_and_wnc():
     edges = np.array([0.0, 1.0, np.inf])
     pts = np.array([0.5, 2.0])
     # β = 0.9 at low frequency, 0.5 at high; κ small where β is small
-    t = TestFact("T1", 0, 0.5, 0.5, "exact", True, None, np.array([0.9, 0.5]), pts,
-                 np.array([0.95, 0.55]))
+    t = TestFact(
+        "T1", 0, 0.5, 0.5, "exact", True, None, np.array([0.9, 0.5]), pts, np.array([0.95, 0.55])
+    )
     kp = {"T1": np.array([[0, 0], [0.6, 0.05]])}
     g = [[0, 0.6], [0.6, 0]]  # sup-based fails: δν 0.6 > radius(0.5, 0.3)
     base = dict(band_edges=edges, kappa_points=kp, exact_gaps={(0, 1): (0.6, True)})
@@ -122,13 +139,17 @@ def test_frequency_wise_certification_needs_band_facts_and_wnc():
     ok = plan(facts(g, [0.5, 0.5], [t], kappa_bands=kb, **base))
     d = ok.decisions[1]
     assert d.status == "certified" and d.inequality.startswith("pointwise Vinnicombe: min_k")
-    implied = min(math.sin(math.asin(0.9) - math.asin(0.62)), math.sin(math.asin(0.5) - math.asin(0.06)))
+    implied = min(
+        math.sin(math.asin(0.9) - math.asin(0.62)), math.sin(math.asin(0.5) - math.asin(0.06))
+    )
     assert math.isclose(d.evidence["b_lower_implied"], implied)
     # the same facts with the WNC failing cannot certify
     nowpc = dict(base, exact_gaps={(0, 1): (1.0, False)})
     assert 1 not in plan(facts(g, [0.5, 0.5], [t], kappa_bands=kb, **nowpc)).decisions
     # park never uses band facts
-    assert 1 not in plan(facts(g, [0.5, 0.5], [t], kappa_bands=kb, strategy="park", **base)).decisions
+    assert (
+        1 not in plan(facts(g, [0.5, 0.5], [t], kappa_bands=kb, strategy="park", **base)).decisions
+    )
 
 
 def test_pointwise_rejection_never_from_an_unstable_tested_loop():

@@ -29,8 +29,9 @@ def f100():
     ctrls = [e.system.to_state_space() for e in campaign.controller_set().controllers]
     W_i, W_o, how = resolve_scaling(campaign, campaign.plant.to_state_space(), ctrls)
     assert W_i is not None and W_o is not None and how.startswith("diagonal")
-    fixed = campaign.model_copy(update={"scaling": DiagonalScaling(
-        W_i=np.diag(W_i).tolist(), W_o=np.diag(W_o).tolist())})
+    fixed = campaign.model_copy(
+        update={"scaling": DiagonalScaling(W_i=np.diag(W_i).tolist(), W_o=np.diag(W_o).tolist())}
+    )
     return fixed, truth
 
 
@@ -70,8 +71,10 @@ def test_alpha_002_multi_test_campaign(runs, f100):
     c, ccert = runs[(0.02, "ccert")]
     _, park = runs[(0.02, "park")]
     sc, sp = assert_sound(ccert, truth, c), assert_sound(park, truth, c)
-    print(f"\nF100 α = 0.02: park {sp['tests']} tests ({len(sp['certified'])} certified), "
-          f"ccert {sc['tests']} tests ({len(sc['certified'])} certified)")
+    print(
+        f"\nF100 α = 0.02: park {sp['tests']} tests ({len(sp['certified'])} certified), "
+        f"ccert {sc['tests']} tests ({len(sc['certified'])} certified)"
+    )
     assert sp["tests"] > 1 and sc["tests"] <= sp["tests"]
     assert len(sc["certified"]) >= len(sp["certified"])
 

@@ -51,8 +51,7 @@ API = "/api/v1"
 # --------------------------------------------------------------------------- hung worker
 
 
-def test_sigstopped_worker_loses_its_lease_and_its_late_result_is_refused(
-        tmp_path: Path) -> None:
+def test_sigstopped_worker_loses_its_lease_and_its_late_result_is_refused(tmp_path: Path) -> None:
     """A stopped process keeps its TCP link (and so its liveliness token, for the 10 s Zenoh
     link lease) but sends no heartbeats: its 2 s job lease runs out, another worker takes
     the job and completes it; after SIGCONT the stopped worker's result is refused."""
@@ -68,8 +67,11 @@ def test_sigstopped_worker_loses_its_lease_and_its_late_result_is_refused(
             time.sleep(0.5)
             jid = c.queue.enqueue("sleep", SleepJob(seconds=3.0).model_dump(mode="json"))
             wait_until(lambda: c.job(jid).lease_owner == "wa", 15, "wa holds the job")
-            wait_until(lambda: f"job {jid} (sleep) attempt 1: start" in c.worker_log("wa"), 5,
-                       "wa computing")
+            wait_until(
+                lambda: f"job {jid} (sleep) attempt 1: start" in c.worker_log("wa"),
+                5,
+                "wa computing",
+            )
             a.send_signal(signal.SIGSTOP)
         finally:
             b.send_signal(signal.SIGCONT)
@@ -89,24 +91,38 @@ def test_sigstopped_worker_loses_its_lease_and_its_late_result_is_refused(
         assert done.result == {"kind": "sleep", "seconds": 3.0}
 
         # the resumed worker's result (under token 1) is refused, and nothing more is stored
-        wait_until(lambda: f"job {jid}: result refused as stale" in c.worker_log("wa"), 15,
-                   "wa's late submission refused")
+        wait_until(
+            lambda: f"job {jid}: result refused as stale" in c.worker_log("wa"),
+            15,
+            "wa's late submission refused",
+        )
         after = c.job(jid)
         assert (after.status, after.completed_token, after.result, after.finished_at) == (
-            "done", 2, done.result, done.finished_at)
+            "done",
+            2,
+            done.result,
+            done.finished_at,
+        )
         assert c.completions(jid) == 1
         with c.sessions() as s:
-            actions = [(r.action, r.actor, (r.before or {}).get("lease_owner")) for r in
-                       s.scalars(select(AuditLog).where(AuditLog.entity == "job",
-                                                        AuditLog.entity_id == str(jid))
-                                 .order_by(AuditLog.id))]
+            actions = [
+                (r.action, r.actor, (r.before or {}).get("lease_owner"))
+                for r in s.scalars(
+                    select(AuditLog)
+                    .where(AuditLog.entity == "job", AuditLog.entity_id == str(jid))
+                    .order_by(AuditLog.id)
+                )
+            ]
         # the expired lease went back by the reaper or straight to wb's claim (a claim takes
         # an expired running job too); never by liveliness: wa's token stayed
         expired = [x for x in actions if x[0] == "job.lease_expired"]
         assert expired in ([], [("job.lease_expired", "coordinator", "wa")])
         assert [x for x in actions if x not in expired] == [
-            ("job.enqueue", "coordinator", None), ("job.claim", "wa", None),
-            ("job.claim", "wb", None if expired else "wa"), ("job.complete", "wb", "wb")]
+            ("job.enqueue", "coordinator", None),
+            ("job.claim", "wa", None),
+            ("job.claim", "wb", None if expired else "wa"),
+            ("job.complete", "wb", "wb"),
+        ]
         # and wa, resumed, is a worker like any other: it takes and completes a new job
         j2 = c.queue.enqueue("sleep", SleepJob(seconds=0.0).model_dump(mode="json"))
         wait_until(lambda: c.job(j2).status == "done", 15, "the next job done")
@@ -135,8 +151,13 @@ def test_a_job_longer_than_its_lease_is_kept_by_heartbeats(tmp_path: Path) -> No
         assert (job.attempts, job.fencing_token, job.completed_token) == (1, 1, 1)
         assert len(expiries) >= 5  # the lease really moved on, heartbeat after heartbeat
         with c.sessions() as s:
-            actions = list(s.scalars(select(AuditLog.action).where(
-                AuditLog.entity == "job", AuditLog.entity_id == str(jid))))
+            actions = list(
+                s.scalars(
+                    select(AuditLog.action).where(
+                        AuditLog.entity == "job", AuditLog.entity_id == str(jid)
+                    )
+                )
+            )
         assert actions == ["job.enqueue", "job.claim", "job.complete"]
     finally:
         c.close()
@@ -172,23 +193,36 @@ class Serve:
         return self.db_url or f"sqlite:///{(self.data / 'ccert.db').resolve()}"
 
     def start(self) -> None:
-        cmd = [sys.executable, "-m", "ccert", "serve", "--data-dir", str(self.data),
-               "--http-port", str(self.http), "--zenoh-port", str(self.zenoh),
-               "--workers", "2", "--deployment", self.deployment]
+        cmd = [
+            sys.executable,
+            "-m",
+            "ccert",
+            "serve",
+            "--data-dir",
+            str(self.data),
+            "--http-port",
+            str(self.http),
+            "--zenoh-port",
+            str(self.zenoh),
+            "--workers",
+            "2",
+            "--deployment",
+            self.deployment,
+        ]
         if self.db_url is not None:
             cmd += ["--database-url", self.db_url, "--upgrade"]
         env = {k: v for k, v in os.environ.items() if not k.startswith("CCERT_")}
         self.starts += 1
         self.err = self.tmp / f"serve{self.starts}.err"
         with open(self.err, "wb") as fh:
-            self.proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=fh, env=env,
-                                         cwd=self.tmp)
+            self.proc = subprocess.Popen(
+                cmd, stdout=subprocess.DEVNULL, stderr=fh, env=env, cwd=self.tmp
+            )
         deadline = time.monotonic() + 60
         while True:
             assert self.proc.poll() is None, self.err.read_text()
             try:
-                if httpx.get(f"http://127.0.0.1:{self.http}/healthz", timeout=1).status_code \
-                        == 200:
+                if httpx.get(f"http://127.0.0.1:{self.http}/healthz", timeout=1).status_code == 200:
                     break
             except httpx.HTTPError:
                 pass
@@ -207,18 +241,28 @@ class Serve:
                 rows = s.scalars(select(WorkerRow)).all()
         finally:
             engine.dispose()
-        return {w.id: int(w.info["pid"]) for w in rows if w.status == "alive" and w.info
-                and w.id.startswith("local-") and not _exited(int(w.info["pid"]))}
+        return {
+            w.id: int(w.info["pid"])
+            for w in rows
+            if w.status == "alive"
+            and w.info
+            and w.id.startswith("local-")
+            and not _exited(int(w.info["pid"]))
+        }
 
     def client(self) -> httpx.Client:
-        return httpx.Client(base_url=f"http://127.0.0.1:{self.http}{API}", timeout=120,
-                            headers={"Authorization": f"Bearer {self.token}"})
+        return httpx.Client(
+            base_url=f"http://127.0.0.1:{self.http}{API}",
+            timeout=120,
+            headers={"Authorization": f"Bearer {self.token}"},
+        )
 
     def kill(self) -> dict[str, int]:
         """SIGKILL the coordinator; returns the pids of the workers it leaves behind."""
         assert self.proc is not None
-        pids = wait_until(lambda: len(p := self.worker_pids()) == 2 and p, 60,
-                          "2 local workers registered")
+        pids = wait_until(
+            lambda: len(p := self.worker_pids()) == 2 and p, 60, "2 local workers registered"
+        )
         self.proc.send_signal(signal.SIGKILL)
         assert self.proc.wait(timeout=10) == -signal.SIGKILL
         return pids
@@ -253,8 +297,9 @@ class Lab:
         self.truth_doc = json.loads((EXAMPLES / "park_siso_plant_true.json").read_text())
         truth = load_system(EXAMPLES / "park_siso_plant_true.json")
         campaign = load_campaign(EXAMPLES / "park_siso_campaign.json")
-        self.ctrls = {e.id: e.system.to_state_space()
-                      for e in campaign.controller_set().controllers}
+        self.ctrls = {
+            e.id: e.system.to_state_space() for e in campaign.controller_set().controllers
+        }
         r = c.post("/campaigns", json=park_spec())
         assert r.status_code == 201, r.text
         self.cid = int(r.json()["id"])
@@ -271,8 +316,9 @@ class Lab:
         sc = st["scaling"]
         self.W_i = None if sc["W_i"] is None else np.diag(sc["W_i"])
         self.W_o = None if sc["W_o"] is None else np.diag(sc["W_o"])
-        self.lab = TruthLab(scale_plant(self.truth, self.W_i, self.W_o), edges_of(st),
-                            np.array(st["points"]))
+        self.lab = TruthLab(
+            scale_plant(self.truth, self.W_i, self.W_o), edges_of(st), np.array(st["points"])
+        )
         self.index = {name: k for k, name in enumerate(st["controller_ids"])}
 
     def step(self, c: httpx.Client) -> bool:
@@ -283,8 +329,9 @@ class Lab:
             return False
         name = nxt["controller"]
         test_id = f"T{len(self.posted) + 1}:{name}"
-        t = self.lab.run_test(test_id, scale_controller(self.ctrls[name], self.W_i, self.W_o),
-                              self.index[name])
+        t = self.lab.run_test(
+            test_id, scale_controller(self.ctrls[name], self.W_i, self.W_o), self.index[name]
+        )
         body = upload_body(t, self.lab.frf[test_id], {"truth": self.truth_doc})
         body["controller_id"] = name
         r = c.post(f"/campaigns/{self.cid}/tests", json=body)
@@ -295,8 +342,7 @@ class Lab:
 
 @pytest.fixture(scope="module")
 def offline() -> dict[str, Any]:
-    camp = load_campaign(EXAMPLES / "park_siso_campaign.json").model_copy(
-        update={"alpha": ALPHA})
+    camp = load_campaign(EXAMPLES / "park_siso_campaign.json").model_copy(update={"alpha": ALPHA})
     return run_campaign(camp, load_system(EXAMPLES / "park_siso_plant_true.json")).summary()
 
 
@@ -310,16 +356,24 @@ def _check_jobs_and_audit(url: str, cid: int) -> dict[str, Any]:
         with make_session_factory(engine)() as s:
             jobs = s.scalars(select(Job).where(Job.campaign_id == cid).order_by(Job.id)).all()
             trail: dict[str, list[AuditLog]] = {}
-            for a in s.scalars(select(AuditLog).where(AuditLog.entity == "job")
-                               .order_by(AuditLog.id)):
+            for a in s.scalars(
+                select(AuditLog).where(AuditLog.entity == "job").order_by(AuditLog.id)
+            ):
                 trail.setdefault(a.entity_id, []).append(a)
-            records = s.scalar(select(func.count()).select_from(TestRecord).where(
-                TestRecord.campaign_id == cid))
-            shas = s.scalar(select(func.count(func.distinct(TestRecord.sha256))).where(
-                TestRecord.campaign_id == cid))
+            records = s.scalar(
+                select(func.count()).select_from(TestRecord).where(TestRecord.campaign_id == cid)
+            )
+            shas = s.scalar(
+                select(func.count(func.distinct(TestRecord.sha256))).where(
+                    TestRecord.campaign_id == cid
+                )
+            )
             blobs = s.scalar(select(func.count()).select_from(TestBlob))
-            record_audits = s.scalar(select(func.count()).select_from(AuditLog).where(
-                AuditLog.action == "test_record.create"))
+            record_audits = s.scalar(
+                select(func.count())
+                .select_from(AuditLog)
+                .where(AuditLog.action == "test_record.create")
+            )
     finally:
         engine.dispose()
     assert jobs
@@ -327,32 +381,55 @@ def _check_jobs_and_audit(url: str, cid: int) -> dict[str, Any]:
         assert job.status in ("done", "failed"), (job.id, job.kind, job.status)
         rows = trail[str(job.id)]
         assert rows[0].action == "job.enqueue", [r.action for r in rows]
-        state: dict[str, Any] = {"status": "queued", "attempts": 0, "fencing_token": 0,
-                                 "lease_owner": None}
+        state: dict[str, Any] = {
+            "status": "queued",
+            "attempts": 0,
+            "fencing_token": 0,
+            "lease_owner": None,
+        }
         for r in rows[1:]:
-            assert r.action in ("job.claim", "job.complete", "job.fail", "job.release",
-                                "job.lease_expired", "job.lease_revoked"), r.action
+            assert r.action in (
+                "job.claim",
+                "job.complete",
+                "job.fail",
+                "job.release",
+                "job.lease_expired",
+                "job.lease_revoked",
+            ), r.action
             assert r.before is not None and r.after is not None
             assert {k: r.before[k] for k in keys} == state, (job.id, r.action, r.before)
             state = {k: r.after[k] for k in keys}
         assert state == {k: getattr(job, k) for k in keys}, job.id
         claims = sum(r.action == "job.claim" for r in rows)
         completes = sum(r.action == "job.complete" for r in rows)
-        assert claims == job.fencing_token == job.attempts + sum(
-            r.action == "job.release" for r in rows)
+        assert (
+            claims
+            == job.fencing_token
+            == job.attempts + sum(r.action == "job.release" for r in rows)
+        )
         if job.status == "done":
             assert completes == 1 and job.completed_token is not None
             assert job.completed_token == job.fencing_token
         else:
             assert completes == 0 and job.last_error, job.id
-    return {"jobs": jobs, "trail": trail, "records": records, "shas": shas,
-            "blobs": blobs, "record_audits": record_audits}
+    return {
+        "jobs": jobs,
+        "trail": trail,
+        "records": records,
+        "shas": shas,
+        "blobs": blobs,
+        "record_audits": record_audits,
+    }
 
 
 @pytest.mark.parametrize("backend", ["sqlite", "postgresql"])
 def test_coordinator_sigkilled_mid_campaign_restarts_and_finishes_exactly_once(
-        backend: str, tmp_path: Path, request: pytest.FixtureRequest, serves: list[Serve],
-        offline: dict[str, Any]) -> None:
+    backend: str,
+    tmp_path: Path,
+    request: pytest.FixtureRequest,
+    serves: list[Serve],
+    offline: dict[str, Any],
+) -> None:
     pg = request.getfixturevalue("pg_server") if backend == "postgresql" else None
     srv = Serve(tmp_path, None if pg is None else pg.create(), backend[:2])
     serves.append(srv)
@@ -385,8 +462,10 @@ def test_coordinator_sigkilled_mid_campaign_restarts_and_finishes_exactly_once(
         decisions = c.get(f"/campaigns/{lab.cid}/decisions").json()
         status = c.get(f"/campaigns/{lab.cid}").json()
     assert status["status"] == "done"
-    by = {o: sorted(d["controller"] for d in decisions["controllers"] if d["outcome"] == o)
-          for o in ("certified", "rejected")}
+    by = {
+        o: sorted(d["controller"] for d in decisions["controllers"] if d["outcome"] == o)
+        for o in ("certified", "rejected")
+    }
     assert by["certified"] == sorted(offline["certified"])
     assert by["rejected"] == sorted(offline["rejected"])
     assert [b["controller_id"] for b, _ in lab.posted] == offline["tested"]
@@ -396,8 +475,11 @@ def test_coordinator_sigkilled_mid_campaign_restarts_and_finishes_exactly_once(
         engine = make_engine(srv.url)
         try:
             with make_session_factory(engine)() as s:
-                return not s.scalar(select(func.count()).select_from(Job).where(
-                    Job.status.in_(("queued", "running"))))
+                return not s.scalar(
+                    select(func.count())
+                    .select_from(Job)
+                    .where(Job.status.in_(("queued", "running")))
+                )
         finally:
             engine.dispose()
 
@@ -412,24 +494,26 @@ def test_coordinator_sigkilled_mid_campaign_restarts_and_finishes_exactly_once(
     assert got["records"] == got["shas"] == got["record_audits"] == n  # each test once
     assert got["blobs"] == n
     pre = [j for j in got["jobs"] if j.kind == "campaign.precompute"]
-    assert len(pre) == 1 and pre[0].status == "done" and pre[0].lease_owner in (
-        "local-1", "local-2")
+    assert (
+        len(pre) == 1 and pre[0].status == "done" and pre[0].lease_owner in ("local-1", "local-2")
+    )
     engine = make_engine(srv.url)
     try:
         with make_session_factory(engine)() as s:
             workers = {w.id: w.status for w in s.scalars(select(WorkerRow))}
-            revokes = list(s.scalars(select(AuditLog.after).where(
-                AuditLog.action == "worker.revoke")))
+            revokes = list(
+                s.scalars(select(AuditLog.after).where(AuditLog.action == "worker.revoke"))
+            )
     finally:
         engine.dispose()
     # the clean stop withdrew the tokens: both revoked (and the restart revoked the dead ones)
     assert workers == {"local-1": "revoked", "local-2": "revoked"}
-    assert sum(a is not None and a.get("reason") == "coordinator restarted"
-               for a in revokes) == 2
+    assert sum(a is not None and a.get("reason") == "coordinator restarted" for a in revokes) == 2
 
 
 def test_coordinator_sigkilled_during_the_precompute_finishes_it_after_restart(
-        tmp_path: Path, serves: list[Serve]) -> None:
+    tmp_path: Path, serves: list[Serve]
+) -> None:
     srv = Serve(tmp_path, None, "pre")
     serves.append(srv)
     srv.start()
@@ -443,8 +527,11 @@ def test_coordinator_sigkilled_during_the_precompute_finishes_it_after_restart(
     try:
         with srv.client() as c:
             lab = Lab(c)
-        wait_until(lambda: (j := precompute()) is not None and j.status == "running", 30,
-                   "a worker computing the precompute")
+        wait_until(
+            lambda: (j := precompute()) is not None and j.status == "running",
+            30,
+            "a worker computing the precompute",
+        )
         orphans = srv.kill()
         held = precompute()
         assert held is not None and held.status == "running" and held.completed_token is None
@@ -459,12 +546,21 @@ def test_coordinator_sigkilled_during_the_precompute_finishes_it_after_restart(
         assert job is not None and job.status == "done"
         assert (job.attempts, job.fencing_token, job.completed_token) == (2, 2, 2)
         with sf() as s:
-            actions = [(a.action, a.actor) for a in s.scalars(
-                select(AuditLog).where(AuditLog.entity == "job",
-                                       AuditLog.entity_id == str(job.id))
-                .order_by(AuditLog.id))]
-        assert [a for a, _ in actions] == ["job.enqueue", "job.claim", "job.lease_revoked",
-                                           "job.claim", "job.complete"]
+            actions = [
+                (a.action, a.actor)
+                for a in s.scalars(
+                    select(AuditLog)
+                    .where(AuditLog.entity == "job", AuditLog.entity_id == str(job.id))
+                    .order_by(AuditLog.id)
+                )
+            ]
+        assert [a for a, _ in actions] == [
+            "job.enqueue",
+            "job.claim",
+            "job.lease_revoked",
+            "job.claim",
+            "job.complete",
+        ]
         assert actions[1][1] == held.lease_owner
         assert srv.stop() == 0
     finally:

@@ -10,16 +10,21 @@ from ccert.service.infinite import certify_infinite, plot_cover
 from ccert.workers.margin import b_margin
 from tests.conftest import example
 
-FAMILY = TFFamily(family="tf", num=["rho1", 0], den=[1, "rho2"], dt=1.0,
-                  grid={"rho1": [0.0], "rho2": [0.0]})
+FAMILY = TFFamily(
+    family="tf", num=["rho1", 0], den=[1, "rho2"], dt=1.0, grid={"rho1": [0.0], "rho2": [0.0]}
+)
 BOX = [(-0.5, 0.25), (-0.25, 0.5)]  # cells of 0.25 centred at Park's first two test points
 
 
 @pytest.fixture(scope="module")
 def results():
     Ph, P = example("park_siso_plant_model.json"), example("park_siso_plant_true.json")
-    return {s: certify_infinite(FAMILY, BOX, Ph, P, 0.3, cell=0.25, min_radius=0.03,
-                                strategy=s, max_tests=40) for s in ("park", "ccert")}, P
+    return {
+        s: certify_infinite(
+            FAMILY, BOX, Ph, P, 0.3, cell=0.25, min_radius=0.03, strategy=s, max_tests=40
+        )
+        for s in ("park", "ccert")
+    }, P
 
 
 def test_first_test_point_is_parks(results):
@@ -45,14 +50,17 @@ def test_cover_is_sound_and_drawn(results, tmp_path):
         plot_cover(r, str(out))
         assert out.stat().st_size > 10_000
     park, ccert = res["park"], res["ccert"]
-    print(f"\ninfinite set α=0.3: park {len(park.tests)} tests, ccert {len(ccert.tests)} tests; "
-          f"certified area {park.summary()['area']['certified']:.4f} / "
-          f"{ccert.summary()['area']['certified']:.4f}")
+    print(
+        f"\ninfinite set α=0.3: park {len(park.tests)} tests, ccert {len(ccert.tests)} tests; "
+        f"certified area {park.summary()['area']['certified']:.4f} / "
+        f"{ccert.summary()['area']['certified']:.4f}"
+    )
     assert len(ccert.tests) <= len(park.tests)
 
 
 def _sys(theta):
     from ccert.schemas.lti import TFSystem
 
-    return TFSystem(type="tf", num=[float(theta[0]), 0.0], den=[1.0, float(theta[1])],
-                    dt=1.0).to_state_space()
+    return TFSystem(
+        type="tf", num=[float(theta[0]), 0.0], den=[1.0, float(theta[1])], dt=1.0
+    ).to_state_space()

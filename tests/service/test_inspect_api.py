@@ -41,8 +41,9 @@ class World:
 
 
 @pytest.fixture(scope="module", params=["sqlite", "postgresql"])
-def world(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory
-          ) -> Iterator[World]:
+def world(
+    request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory
+) -> Iterator[World]:
     pg = request.getfixturevalue("pg_server") if request.param == "postgresql" else None
     url = migrated_url(request.param, tmp_path_factory.mktemp("inspect"), pg)
     live = start_server(Settings(database_url=url, admin_token=ADMIN, embedded=False))
@@ -89,8 +90,13 @@ def test_jobs_newest_first_with_counts(world: World) -> None:
     assert out.counts.model_dump() == {"queued": 1, "running": 1, "done": 1, "failed": 1}
     by = {j.id: j for j in out.jobs}
     held = by[world.job["held"]]
-    assert (held.kind, held.status, held.lease_owner, held.campaign_id, held.attempts) == \
-        ("campaign.precompute", "running", "lab-1", world.campaigns[0], 1)
+    assert (held.kind, held.status, held.lease_owner, held.campaign_id, held.attempts) == (
+        "campaign.precompute",
+        "running",
+        "lab-1",
+        world.campaigns[0],
+        1,
+    )
     assert isinstance(held.lease_expires_at, datetime) and held.finished_at is None
     bad = by[world.job["bad"]]
     assert bad.status == "failed" and bad.last_error == "ValueError: no such rig"
@@ -123,18 +129,25 @@ def test_jobs_filters(world: World) -> None:
 
 def test_bad_job_queries_are_refused_and_change_nothing(world: World) -> None:
     before = row_counts(world.live.db_url)
-    cases = [({"status": "lost"}, 422, "status"), ({"limit": 0}, 422, "limit"),
-             ({"limit": 1001}, 422, "limit"), ({"limit": "many"}, 422, "limit"),
-             ({"campaign": "x"}, 422, "campaign"), ({"campaign": 2**40}, 422, "campaign"),
-             ({"campaign": 999999}, 404, "campaign 999999 does not exist"),
-             # a misspelt filter must not silently list every job
-             ({"campain": 1}, 422, "unknown query parameter(s): 'campain'")]
+    cases = [
+        ({"status": "lost"}, 422, "status"),
+        ({"limit": 0}, 422, "limit"),
+        ({"limit": 1001}, 422, "limit"),
+        ({"limit": "many"}, 422, "limit"),
+        ({"campaign": "x"}, 422, "campaign"),
+        ({"campaign": 2**40}, 422, "campaign"),
+        ({"campaign": 999999}, 404, "campaign 999999 does not exist"),
+        # a misspelt filter must not silently list every job
+        ({"campain": 1}, 422, "unknown query parameter(s): 'campain'"),
+    ]
     for params, code, word in cases:
         r = get(world, "/jobs", **params)
         assert r.status_code == code, (params, r.text)
         assert word in r.json()["error"], (params, r.json())
-    for path, code in (("/campaigns/999999/controllers", 404),
-                       (f"/campaigns/{world.campaigns[0]}/controllers?status=maybe", 422)):
+    for path, code in (
+        ("/campaigns/999999/controllers", 404),
+        (f"/campaigns/{world.campaigns[0]}/controllers?status=maybe", 422),
+    ):
         r = get(world, path)
         assert r.status_code == code and "error" in r.json(), r.text[:300]
     assert row_counts(world.live.db_url) == before
@@ -200,10 +213,13 @@ def test_python_client_typed_and_any_role_reads(world: World) -> None:
 def test_openapi_documents_the_inspection_replies(world: World) -> None:
     with httpx.Client(base_url=world.live.base) as c:
         doc = c.get("/openapi.json").json()
-    for path, model in (("/jobs", "JobList"), ("/workers", "WorkerList"),
-                        ("/campaigns/{campaign_id}/controllers", "Decisions"),
-                        ("/campaigns/{campaign_id}", "CampaignStatus"),
-                        ("/campaigns/{campaign_id}/next", "NextTest")):
+    for path, model in (
+        ("/jobs", "JobList"),
+        ("/workers", "WorkerList"),
+        ("/campaigns/{campaign_id}/controllers", "Decisions"),
+        ("/campaigns/{campaign_id}", "CampaignStatus"),
+        ("/campaigns/{campaign_id}/next", "NextTest"),
+    ):
         ok = doc["paths"][API + path]["get"]["responses"]["200"]
         assert ok["content"]["application/json"]["schema"]["$ref"].endswith("/" + model)
     params = {p["name"] for p in doc["paths"][API + "/jobs"]["get"]["parameters"]}

@@ -84,8 +84,9 @@ ALL_FIELDS = ("nugap", "exact", "kappa_grid", "wnc", "wnc_source")
 def park_family(n: int, seed: int) -> list[tuple[float, float]]:
     """(ρ1, ρ2) of Park's SISO family C(z) = ρ1 z/(z + ρ2), dt = 1, ρ ~ U[−0.6, 0.6]: some
     loops with P̂ are unstable, so the WNC is settled both by Lemma 3.3.1 and by counting."""
-    return [(float(a), float(b))
-            for a, b in np.random.default_rng(seed).uniform(-0.6, 0.6, size=(n, 2))]
+    return [
+        (float(a), float(b)) for a, b in np.random.default_rng(seed).uniform(-0.6, 0.6, size=(n, 2))
+    ]
 
 
 def park_systems(n: int, seed: int) -> list[StateSpace]:
@@ -98,11 +99,17 @@ def park_systems(n: int, seed: int) -> list[StateSpace]:
 
 def siso_spec(n: int, seed: int) -> dict[str, Any]:
     plant = json.loads((EXAMPLES / "park_siso_plant_model.json").read_text())
-    ctrls = [{"id": f"rho{k}", "system": {"type": "tf", "num": [r1, 0.0], "den": [1.0, r2],
-                                         "dt": 1.0}}
-             for k, (r1, r2) in enumerate(park_family(n, seed))]
-    return {"name": f"park family n={n}", "plant": plant, "controllers": ctrls,
-            "alpha": 0.3, "strategy": "ccert"}
+    ctrls = [
+        {"id": f"rho{k}", "system": {"type": "tf", "num": [r1, 0.0], "den": [1.0, r2], "dt": 1.0}}
+        for k, (r1, r2) in enumerate(park_family(n, seed))
+    ]
+    return {
+        "name": f"park family n={n}",
+        "plant": plant,
+        "controllers": ctrls,
+        "alpha": 0.3,
+        "strategy": "ccert",
+    }
 
 
 _REFERENCE: dict[str, PrecomputeOutcome] = {}
@@ -112,8 +119,9 @@ def reference(stored_spec: dict[str, Any]) -> PrecomputeOutcome:
     """The one-shot precomputation (``gap_table`` over the whole set) of a stored spec."""
     key = json.dumps(stored_spec, sort_keys=True)
     if key not in _REFERENCE:
-        out = jobs.run_job(PrecomputeJob(campaign_id=0, spec=stored_spec, n_bands=24,
-                                         chunk_entries=2**26))
+        out = jobs.run_job(
+            PrecomputeJob(campaign_id=0, spec=stored_spec, n_bands=24, chunk_entries=2**26)
+        )
         assert isinstance(out, PrecomputeOutcome) and not out.chunked
         _REFERENCE[key] = out
     return _REFERENCE[key]
@@ -151,39 +159,70 @@ def stored(sf: sessionmaker[Session], cid: int) -> dict[str, Any]:
     with sf() as s:
         c = s.get(Campaign, cid)
         assert c is not None
-        n = int(s.scalar(select(func.count()).select_from(Controller)
-                         .where(Controller.campaign_id == cid)) or 0)
-        rows = s.scalars(select(GapTableChunk).where(GapTableChunk.campaign_id == cid)
-                         .order_by(GapTableChunk.row_start)).all()
+        n = int(
+            s.scalar(
+                select(func.count()).select_from(Controller).where(Controller.campaign_id == cid)
+            )
+            or 0
+        )
+        rows = s.scalars(
+            select(GapTableChunk)
+            .where(GapTableChunk.campaign_id == cid)
+            .order_by(GapTableChunk.row_start)
+        ).all()
         V = np.full((n, n), np.nan)
         E = np.zeros((n, n), dtype=bool)
         known = np.zeros((n, n), dtype=bool)
         for ch in rows:
             v, e = ch.unpack()
-            block = np.s_[ch.row_start:ch.row_stop, ch.col_start:ch.col_stop]
+            block = np.s_[ch.row_start : ch.row_stop, ch.col_start : ch.col_stop]
             assert not known[block].any(), "two chunks cover one entry"
             V[block], E[block], known[block] = v, e, True
         assert (known | known.T).all(), "the chunks do not cover the table"
         V = np.where(known, V, V.T)
         E = np.where(known, E, E.T)
-        ctrl = {x.id: x.index for x in s.scalars(select(Controller).where(
-            Controller.campaign_id == cid))}
-        margins = sorted((ctrl[m.controller_id], m.b, m.b_lower, m.stable, m.omega_peak,
-                          m.bound_kind) for m in s.scalars(select(ModelMargin).where(
-                              ModelMargin.campaign_id == cid)))
-        chunk_jobs = s.scalars(select(Job).where(Job.campaign_id == cid,
-                                                 Job.kind == KIND_GAP_CHUNK)
-                               .order_by(Job.id)).all()
-        return {"n": n, "spec": c.spec, "state": c.state, "nugap": V, "exact": E,
-                "chunks": [(ch.row_start, ch.row_stop, ch.col_start, ch.col_stop, ch.job_id)
-                           for ch in rows],
-                "margins": margins,
-                "chunk_jobs": [(j.id, j.dedup_key, j.status, j.lease_owner, j.priority,
-                                j.payload["row_start"], j.payload["row_stop"])
-                               for j in chunk_jobs],
-                "ready_audits": int(s.scalar(select(func.count()).select_from(AuditLog).where(
-                    AuditLog.action == "campaign.ready",
-                    AuditLog.entity_id == str(cid))) or 0)}
+        ctrl = {
+            x.id: x.index
+            for x in s.scalars(select(Controller).where(Controller.campaign_id == cid))
+        }
+        margins = sorted(
+            (ctrl[m.controller_id], m.b, m.b_lower, m.stable, m.omega_peak, m.bound_kind)
+            for m in s.scalars(select(ModelMargin).where(ModelMargin.campaign_id == cid))
+        )
+        chunk_jobs = s.scalars(
+            select(Job).where(Job.campaign_id == cid, Job.kind == KIND_GAP_CHUNK).order_by(Job.id)
+        ).all()
+        return {
+            "n": n,
+            "spec": c.spec,
+            "state": c.state,
+            "nugap": V,
+            "exact": E,
+            "chunks": [
+                (ch.row_start, ch.row_stop, ch.col_start, ch.col_stop, ch.job_id) for ch in rows
+            ],
+            "margins": margins,
+            "chunk_jobs": [
+                (
+                    j.id,
+                    j.dedup_key,
+                    j.status,
+                    j.lease_owner,
+                    j.priority,
+                    j.payload["row_start"],
+                    j.payload["row_stop"],
+                )
+                for j in chunk_jobs
+            ],
+            "ready_audits": int(
+                s.scalar(
+                    select(func.count())
+                    .select_from(AuditLog)
+                    .where(AuditLog.action == "campaign.ready", AuditLog.entity_id == str(cid))
+                )
+                or 0
+            ),
+        }
 
 
 def assert_equals_one_shot(got: dict[str, Any]) -> None:
@@ -192,8 +231,10 @@ def assert_equals_one_shot(got: dict[str, Any]) -> None:
     assert ref.b_model is not None and ref.margins is not None
     np.testing.assert_array_equal(got["nugap"], np.array(ref.nugap))  # bit for bit
     np.testing.assert_array_equal(got["exact"], np.array(ref.exact))
-    want = [(k, b, m.b_lower, m.stable, m.omega_peak, m.bound_kind)
-            for k, (b, m) in enumerate(zip(ref.b_model, ref.margins, strict=True))]
+    want = [
+        (k, b, m.b_lower, m.stable, m.omega_peak, m.bound_kind)
+        for k, (b, m) in enumerate(zip(ref.b_model, ref.margins, strict=True))
+    ]
     assert got["margins"] == want
 
 
@@ -213,8 +254,15 @@ def assert_one_chunk_per_block(got: dict[str, Any]) -> None:
 
 
 def test_chunk_layout_covers_the_upper_triangle() -> None:
-    for n, q, c, target in ((1, 2, 1, 10), (7, 2, 1, 1), (96, 2, 1, 400), (2000, 2, 1, 131_072),
-                            (81, 10, 5, 131_072), (200, 10, 5, 50_000), (45, 4, 2, 10)):
+    for n, q, c, target in (
+        (1, 2, 1, 10),
+        (7, 2, 1, 1),
+        (96, 2, 1, 400),
+        (2000, 2, 1, 131_072),
+        (81, 10, 5, 131_072),
+        (200, 10, 5, 50_000),
+        (45, 4, 2, 10),
+    ):
         chunks = gt.table_chunks(n, q, c, target)
         assert chunks[0][0] == 0 and chunks[-1][1] == n
         assert all(a[1] == b[0] and a[0] < a[1] for a, b in itertools.pairwise(chunks))
@@ -229,8 +277,9 @@ def test_chunk_layout_covers_the_upper_triangle() -> None:
     assert gt.margin_blocks(10, 4) == [(0, 4), (4, 8), (8, 10)]
 
 
-def _blocks_equal_table(ctrls: list[StateSpace], plant: StateSpace, target: int,
-                        n_omega: int, max_block_bytes: int) -> int:
+def _blocks_equal_table(
+    ctrls: list[StateSpace], plant: StateSpace, target: int, n_omega: int, max_block_bytes: int
+) -> int:
     t = gt.gap_table(ctrls, plant=plant, n_omega=n_omega, max_block_bytes=max_block_bytes)
     n = len(ctrls)
     q, c = ctrls[0].n_outputs + ctrls[0].n_inputs, ctrls[0].n_inputs
@@ -239,10 +288,14 @@ def _blocks_equal_table(ctrls: list[StateSpace], plant: StateSpace, target: int,
     got = {f: np.zeros_like(getattr(t, f)) for f in ALL_FIELDS}
     for r0, r1 in chunks:
         # the controllers r0 … n − 1 only, their data computed apart from the others'
-        part = gt.controller_data(ctrls[r0:], t.omega, plant=plant,
-                                  max_block_bytes=max_block_bytes) if r0 % 2 else data[r0:]
-        blk = gt.gap_block(part, t.omega, rows=r1 - r0, n=n, row_start=r0,
-                           max_block_bytes=max_block_bytes)
+        part = (
+            gt.controller_data(ctrls[r0:], t.omega, plant=plant, max_block_bytes=max_block_bytes)
+            if r0 % 2
+            else data[r0:]
+        )
+        blk = gt.gap_block(
+            part, t.omega, rows=r1 - r0, n=n, row_start=r0, max_block_bytes=max_block_bytes
+        )
         assert blk.shape == (r1 - r0, n - r0)
         for f in ALL_FIELDS:
             x = getattr(blk, f)
@@ -275,8 +328,9 @@ def test_gap_block_equals_gap_table_mimo_f100() -> None:
 
 
 @pytest.mark.parametrize("backend", ["sqlite", "postgresql"])
-def test_embedded_chunked_precompute_equals_one_shot(backend: str, tmp_path: Path,
-                                                     request: pytest.FixtureRequest) -> None:
+def test_embedded_chunked_precompute_equals_one_shot(
+    backend: str, tmp_path: Path, request: pytest.FixtureRequest
+) -> None:
     pg = request.getfixturevalue("pg_server") if backend == "postgresql" else None
     sf = session_factory(migrated_url(backend, tmp_path, pg))
     svc = CampaignService(sf, chunk_entries=400, margin_block=20)
@@ -320,8 +374,9 @@ def test_small_table_is_computed_by_the_precompute_job(tmp_path: Path) -> None:
     assert_equals_one_shot(got)
 
 
-def test_prepared_campaigns_are_a_bounded_cache(tmp_path: Path,
-                                                monkeypatch: pytest.MonkeyPatch) -> None:
+def test_prepared_campaigns_are_a_bounded_cache(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     """A long-running coordinator keeps at most PREPARED_CACHE campaigns' prepared data in
     memory (the soak benchmark saw it grow by megabytes per campaign); an evicted campaign
     is prepared again, equal, from the database."""
@@ -348,8 +403,9 @@ def test_prepared_campaigns_are_a_bounded_cache(tmp_path: Path,
 # --------------------------------------------------------------------------- fencing, failure
 
 
-def _prepared_service(tmp_path: Path, n: int, seed: int, **kw: Any
-                      ) -> tuple[CampaignService, sessionmaker[Session], int]:
+def _prepared_service(
+    tmp_path: Path, n: int, seed: int, **kw: Any
+) -> tuple[CampaignService, sessionmaker[Session], int]:
     """A service without the background thread whose campaign's precompute job has run (in
     this thread, through the embedded executor): its margin and chunk jobs are queued."""
     sf = session_factory(migrated_url("sqlite", tmp_path, None))
@@ -363,8 +419,14 @@ def _prepared_service(tmp_path: Path, n: int, seed: int, **kw: Any
 
 def _chunk_rows(sf: sessionmaker[Session], cid: int) -> int:
     with sf() as s:
-        return int(s.scalar(select(func.count()).select_from(GapTableChunk)
-                            .where(GapTableChunk.campaign_id == cid)) or 0)
+        return int(
+            s.scalar(
+                select(func.count())
+                .select_from(GapTableChunk)
+                .where(GapTableChunk.campaign_id == cid)
+            )
+            or 0
+        )
 
 
 def test_stale_and_duplicate_chunk_results_store_nothing(tmp_path: Path) -> None:
@@ -385,11 +447,15 @@ def test_stale_and_duplicate_chunk_results_store_nothing(tmp_path: Path) -> None
         return svc.store_worker_result(s, job, result)
 
     # a result for another block is refused, stores nothing, and leaves the lease alone
-    other = jobs.run_job(_payload.validate_python({
-        **first.payload, "kind": first.kind, "row_stop": first.payload["row_stop"] - 1}))
+    other = jobs.run_job(
+        _payload.validate_python(
+            {**first.payload, "kind": first.kind, "row_stop": first.payload["row_stop"] - 1}
+        )
+    )
     with pytest.raises(ResultKindError):
-        queue.complete(second.id, second.fencing_token,
-                       lambda s, job: svc.store_worker_result(s, job, other))
+        queue.complete(
+            second.id, second.fencing_token, lambda s, job: svc.store_worker_result(s, job, other)
+        )
     assert _chunk_rows(sf, cid) == 0
     queue.complete(second.id, second.fencing_token, writer)  # w2's result is stored
     assert _chunk_rows(sf, cid) == 1
@@ -411,9 +477,11 @@ def test_stale_and_duplicate_chunk_results_store_nothing(tmp_path: Path) -> None
 def test_a_chunk_that_fails_for_good_fails_its_campaign(tmp_path: Path) -> None:
     svc, sf, cid = _prepared_service(tmp_path, 40, 4, chunk_entries=200, margin_block=40)
     with sf.begin() as s:  # fault injection: one chunk job whose payload cannot be run
-        jid = s.scalars(select(Job.id).where(Job.campaign_id == cid,
-                                             Job.kind == KIND_GAP_CHUNK)
-                        .order_by(Job.id.desc())).first()
+        jid = s.scalars(
+            select(Job.id)
+            .where(Job.campaign_id == cid, Job.kind == KIND_GAP_CHUNK)
+            .order_by(Job.id.desc())
+        ).first()
         job = s.get(Job, jid)
         assert job is not None
         job.payload = {**job.payload, "omega": [0.0]}
@@ -434,15 +502,16 @@ def test_a_chunk_that_fails_for_good_fails_its_campaign(tmp_path: Path) -> None:
     with sf() as s:
         bad = s.get(Job, jid)
         assert bad is not None and bad.status == "failed" and bad.attempts == 3
-        audit = s.scalars(select(AuditLog).where(
-            AuditLog.action == "campaign.precompute_failed",
-            AuditLog.entity_id == str(cid))).all()
+        audit = s.scalars(
+            select(AuditLog).where(
+                AuditLog.action == "campaign.precompute_failed", AuditLog.entity_id == str(cid)
+            )
+        ).all()
     assert [a.after["job"] for a in audit if a.after] == [jid]
 
     # the workers' path: a margins job failing for good through the Dispatcher's queue
     (tmp_path / "b").mkdir()
-    svc2, _sf2, cid2 = _prepared_service(tmp_path / "b", 40, 5, chunk_entries=200,
-                                         margin_block=40)
+    svc2, _sf2, cid2 = _prepared_service(tmp_path / "b", 40, 5, chunk_entries=200, margin_block=40)
     queue = CampaignJobQueue(svc2, backoff_base=0.0)
     for _ in range(3):
         c = queue.claim("w", [KIND_MARGINS])
@@ -466,9 +535,15 @@ class Coordinator:
         self.svc = CampaignService(self.sf, background=False, **kw)
         self.endpoint = f"tcp/127.0.0.1:{free_port()}"
         self.keys = Keys("pc-test")
-        self.workers = LocalWorkers([self.endpoint], CampaignJobQueue(self.svc), self.keys,
-                                    n_workers=n_workers, store_result=self.svc.store_worker_result,
-                                    lease_seconds=30.0, log_dir=str(tmp))
+        self.workers = LocalWorkers(
+            [self.endpoint],
+            CampaignJobQueue(self.svc),
+            self.keys,
+            n_workers=n_workers,
+            store_result=self.svc.store_worker_result,
+            lease_seconds=30.0,
+            log_dir=str(tmp),
+        )
 
     def __enter__(self) -> Coordinator:
         self.workers.start()
@@ -510,8 +585,7 @@ def test_two_zenoh_workers_share_the_chunks(two_workers: Coordinator) -> None:
     try:
         acks = []
         for tok in (token, token - 1):
-            sub = ResultSubmission(job_id=jid, lease_token=tok, worker_id="tester",
-                                   result=result)
+            sub = ResultSubmission(job_id=jid, lease_token=tok, worker_id="tester", result=result)
             replies = list(session.get(co.keys.result, payload=encode(sub), timeout=10.0))
             assert replies and replies[0].ok is not None
             acks.append(decode(replies[0].ok.payload.to_bytes(), ResultAck))
@@ -528,9 +602,11 @@ def test_killed_worker_mid_chunk_leaves_one_chunk_per_block(tmp_path: Path) -> N
 
         def running_chunk() -> tuple[int, str] | None:
             with co.sf() as s:
-                row = s.execute(select(Job.id, Job.lease_owner).where(
-                    Job.campaign_id == cid, Job.kind == KIND_GAP_CHUNK,
-                    Job.status == "running")).first()
+                row = s.execute(
+                    select(Job.id, Job.lease_owner).where(
+                        Job.campaign_id == cid, Job.kind == KIND_GAP_CHUNK, Job.status == "running"
+                    )
+                ).first()
             return None if row is None else (int(row[0]), str(row[1]))
 
         # a worker's first chunk also computes the data of its column controllers: well
@@ -543,9 +619,14 @@ def test_killed_worker_mid_chunk_leaves_one_chunk_per_block(tmp_path: Path) -> N
         with co.sf() as s:
             job = s.get(Job, jid)
             assert job is not None
-            actions = [(a.actor, a.action) for a in s.scalars(select(AuditLog).where(
-                AuditLog.entity == "job", AuditLog.entity_id == str(jid))
-                .order_by(AuditLog.id))]
+            actions = [
+                (a.actor, a.action)
+                for a in s.scalars(
+                    select(AuditLog)
+                    .where(AuditLog.entity == "job", AuditLog.entity_id == str(jid))
+                    .order_by(AuditLog.id)
+                )
+            ]
     survivor = ({"local-1", "local-2"} - {victim}).pop()
     assert (victim, "job.claim") in actions and ("coordinator", "job.lease_revoked") in actions
     assert (victim, "job.complete") not in actions

@@ -75,9 +75,16 @@ def chunk_writer(campaign_id: int, row: int, value: float = 0.5):  # type: ignor
     """A result writer storing one gap-table chunk (unique per block and per job)."""
 
     def write(s: Session, job: Job) -> dict[str, float]:
-        s.add(GapTableChunk.pack(campaign_id=campaign_id, row_start=row, col_start=0,
-                                 values=np.array([[value]]), exact=np.array([[True]]),
-                                 job_id=job.id))
+        s.add(
+            GapTableChunk.pack(
+                campaign_id=campaign_id,
+                row_start=row,
+                col_start=0,
+                values=np.array([[value]]),
+                exact=np.array([[True]]),
+                job_id=job.id,
+            )
+        )
         return {"value": value}
 
     return write
@@ -100,13 +107,22 @@ def test_enqueue_claim_complete_happy_path(queue: JobQueue, sessions, campaign: 
     assert status(queue, jid) == "queued"
     job = queue.claim("w1", kinds=["gap_chunk"], lease_seconds=30)
     assert isinstance(job, ClaimedJob)
-    assert (job.id, job.kind, job.payload, job.fencing_token, job.attempt) == \
-        (jid, "gap_chunk", {"rows": [0, 1]}, 1, 1)
+    assert (job.id, job.kind, job.payload, job.fencing_token, job.attempt) == (
+        jid,
+        "gap_chunk",
+        {"rows": [0, 1]},
+        1,
+        1,
+    )
     assert queue.claim("w2") is None  # nothing else to claim
     queue.complete(jid, job.fencing_token, chunk_writer(campaign, 0))
     row = queue.get(jid)
-    assert (row.status, row.result, row.completed_token, row.lease_owner) == \
-        ("done", {"value": 0.5}, 1, "w1")
+    assert (row.status, row.result, row.completed_token, row.lease_owner) == (
+        "done",
+        {"value": 0.5},
+        1,
+        "w1",
+    )
     assert n_chunks(sessions) == 1
     with sessions() as s:
         assert s.scalars(select(GapTableChunk)).one().job_id == jid
@@ -141,7 +157,8 @@ def test_priorities_higher_first_then_fifo_and_kind_filter(queue: JobQueue) -> N
 
 
 def test_stale_token_after_lease_expiry_and_reclaim_is_refused(
-        queue: JobQueue, clock: FakeClock, sessions, campaign: int) -> None:  # type: ignore[no-untyped-def]
+    queue: JobQueue, clock: FakeClock, sessions, campaign: int
+) -> None:  # type: ignore[no-untyped-def]
     jid = queue.enqueue("gap_chunk", {})
     old = queue.claim("w1", lease_seconds=10)
     assert old is not None
@@ -170,7 +187,8 @@ def test_stale_token_after_lease_expiry_and_reclaim_is_refused(
 
 
 def test_expire_leases_returns_jobs_to_the_queue_and_fences_the_old_holder(
-        queue: JobQueue, clock: FakeClock, sessions, campaign: int) -> None:  # type: ignore[no-untyped-def]
+    queue: JobQueue, clock: FakeClock, sessions, campaign: int
+) -> None:  # type: ignore[no-untyped-def]
     a = queue.enqueue("gap_chunk", {}, max_attempts=3)
     b = queue.enqueue("gap_chunk", {}, max_attempts=1)
     ja, jb = queue.claim("w1", lease_seconds=10), queue.claim("w1", lease_seconds=10)
@@ -190,7 +208,8 @@ def test_expire_leases_returns_jobs_to_the_queue_and_fences_the_old_holder(
 
 
 def test_duplicate_completion_is_refused_and_stores_nothing_more(
-        queue: JobQueue, sessions, campaign: int) -> None:  # type: ignore[no-untyped-def]
+    queue: JobQueue, sessions, campaign: int
+) -> None:  # type: ignore[no-untyped-def]
     jid = queue.enqueue("gap_chunk", {})
     job = queue.claim("w1")
     assert job is not None
@@ -232,7 +251,8 @@ def test_release_returns_the_job_without_counting_the_attempt(queue: JobQueue) -
 
 
 def test_retries_with_exponential_backoff_then_failed_with_the_error(
-        queue: JobQueue, clock: FakeClock) -> None:
+    queue: JobQueue, clock: FakeClock
+) -> None:
     jid = queue.enqueue("scaling", {}, max_attempts=3)
     j = queue.claim("w1")
     assert j is not None
@@ -263,7 +283,8 @@ def test_retries_with_exponential_backoff_then_failed_with_the_error(
 
 
 def test_revoke_worker_requeues_its_leases_and_fences_it(
-        queue: JobQueue, sessions, campaign: int) -> None:  # type: ignore[no-untyped-def]
+    queue: JobQueue, sessions, campaign: int
+) -> None:  # type: ignore[no-untyped-def]
     with sessions() as s, s.begin():
         s.add(Worker(id="w1", host="lab-1"))
     a, b, c = (queue.enqueue("margin", {"i": i}) for i in range(3))
@@ -286,8 +307,9 @@ def test_revoke_worker_requeues_its_leases_and_fences_it(
 # --------------------------------------------------------------------------- audit
 
 
-def test_every_state_change_writes_an_audit_row(queue: JobQueue, clock: FakeClock,
-                                                 sessions, campaign: int) -> None:  # type: ignore[no-untyped-def]
+def test_every_state_change_writes_an_audit_row(
+    queue: JobQueue, clock: FakeClock, sessions, campaign: int
+) -> None:  # type: ignore[no-untyped-def]
     jid = queue.enqueue("estimate", {}, max_attempts=5, actor="team:alice")
     j = queue.claim("w1", lease_seconds=5)
     assert j is not None
@@ -309,12 +331,24 @@ def test_every_state_change_writes_an_audit_row(queue: JobQueue, clock: FakeCloc
         queue.complete(jid, j.fencing_token - 1)
     queue.complete(jid, j.fencing_token, chunk_writer(campaign, 0))
     with sessions() as s:
-        rows = s.scalars(select(AuditLog).where(AuditLog.entity == "job",
-                                                AuditLog.entity_id == str(jid))
-                         .order_by(AuditLog.id)).all()
+        rows = s.scalars(
+            select(AuditLog)
+            .where(AuditLog.entity == "job", AuditLog.entity_id == str(jid))
+            .order_by(AuditLog.id)
+        ).all()
     assert [r.action for r in rows] == [
-        "job.enqueue", "job.claim", "job.fail", "job.claim", "job.lease_expired", "job.claim",
-        "job.release", "job.claim", "job.lease_revoked", "job.claim", "job.complete"]
+        "job.enqueue",
+        "job.claim",
+        "job.fail",
+        "job.claim",
+        "job.lease_expired",
+        "job.claim",
+        "job.release",
+        "job.claim",
+        "job.lease_revoked",
+        "job.claim",
+        "job.complete",
+    ]
     assert rows[0].actor == "team:alice" and rows[1].actor == "w1"
     for prev, row in itertools.pairwise(rows):  # a consistent chain of states
         assert row.before == {k: prev.after[k] for k in row.before}  # type: ignore[index,union-attr]
@@ -325,8 +359,15 @@ def test_every_state_change_writes_an_audit_row(queue: JobQueue, clock: FakeCloc
 # --------------------------------------------------------------------------- concurrency
 
 
-def _drain(q: JobQueue, campaign: int, rows: dict[int, int], worker: str,
-           claims: list[tuple[int, int]], abandon_every: int, lease: float) -> None:
+def _drain(
+    q: JobQueue,
+    campaign: int,
+    rows: dict[int, int],
+    worker: str,
+    claims: list[tuple[int, int]],
+    abandon_every: int,
+    lease: float,
+) -> None:
     """Claim and complete until the queue is empty; abandon some claims (a dead worker),
     then submit those results late (they must be refused or be the only one)."""
     abandoned: list[ClaimedJob] = []
@@ -359,14 +400,18 @@ def _drain(q: JobQueue, campaign: int, rows: dict[int, int], worker: str,
 
 @pytest.mark.parametrize("abandon_every", [0, 5])
 def test_concurrent_claimers_effect_each_result_exactly_once(
-        sessions, campaign: int, abandon_every: int) -> None:  # type: ignore[no-untyped-def]
+    sessions, campaign: int, abandon_every: int
+) -> None:  # type: ignore[no-untyped-def]
     q = JobQueue(sessions)  # the real clock: leases really expire
     n_jobs = 40
     rows = {q.enqueue("gap_chunk", {"row": i}, priority=i % 3): i for i in range(n_jobs)}
     claims: list[list[tuple[int, int]]] = [[] for _ in range(4)]
-    threads = [threading.Thread(target=_drain, args=(q, campaign, rows, f"w{k}", claims[k],
-                                                     abandon_every, 0.3))
-               for k in range(4)]
+    threads = [
+        threading.Thread(
+            target=_drain, args=(q, campaign, rows, f"w{k}", claims[k], abandon_every, 0.3)
+        )
+        for k in range(4)
+    ]
     for t in threads:
         t.start()
     for t in threads:
@@ -417,16 +462,25 @@ engine.dispose()
 
 
 def test_claimers_in_separate_processes_never_share_a_job(
-        engine: Engine, sessions, campaign: int) -> None:  # type: ignore[no-untyped-def]
+    engine: Engine, sessions, campaign: int
+) -> None:  # type: ignore[no-untyped-def]
     q = JobQueue(sessions)
     n_jobs = 60
     ids = [q.enqueue("gap_chunk", {"row": i}) for i in range(n_jobs)]
     url = engine.url.render_as_string(hide_password=False)
     env = {**os.environ, "PYTHONPATH": str(REPO)}
-    procs = [subprocess.Popen([sys.executable, "-c", _WORKER_SCRIPT, url, f"p{k}",
-                               str(campaign)], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                              stderr=subprocess.PIPE, text=True, env=env, cwd=REPO)
-             for k in range(2)]
+    procs = [
+        subprocess.Popen(
+            [sys.executable, "-c", _WORKER_SCRIPT, url, f"p{k}", str(campaign)],
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            env=env,
+            cwd=REPO,
+        )
+        for k in range(2)
+    ]
     for p in procs:
         assert p.stdout is not None and p.stdout.readline().strip() == "ready"
     for p in procs:

@@ -50,8 +50,10 @@ def embedded_images(text: str) -> list[str]:
 
 
 def rows(text: str) -> dict[str, str]:
-    return {html.unescape(cid): st
-            for cid, st in re.findall(r"data-id='([^']*)' data-status='(\w+)'", text)}
+    return {
+        html.unescape(cid): st
+        for cid, st in re.findall(r"data-id='([^']*)' data-status='(\w+)'", text)
+    }
 
 
 def count(text: str, key: str) -> int:
@@ -74,8 +76,9 @@ def park_run(park: tuple[Campaign, Any]) -> CampaignRun:
 
 
 @pytest.fixture(scope="module")
-def park_report(park: tuple[Campaign, Any], park_run: CampaignRun,
-                tmp_path_factory: pytest.TempPathFactory) -> Path:
+def park_report(
+    park: tuple[Campaign, Any], park_run: CampaignRun, tmp_path_factory: pytest.TempPathFactory
+) -> Path:
     return write_report(park_run, park[0], tmp_path_factory.mktemp("park_report"))
 
 
@@ -101,8 +104,9 @@ def test_report_embeds_figures_and_writes_valid_pngs(park_report: Path):
     assert pdf_pages(pdf) == 1 + 4 + 1 + 3
 
 
-def test_report_tables_match_the_run(park_report: Path, park_run: CampaignRun,
-                                     park: tuple[Campaign, Any]):
+def test_report_tables_match_the_run(
+    park_report: Path, park_run: CampaignRun, park: tuple[Campaign, Any]
+):
     text = park_report.read_text(encoding="utf-8")
     s = park_run.summary()
     for cid in park_run.ids:
@@ -121,8 +125,9 @@ def test_report_tables_match_the_run(park_report: Path, park_run: CampaignRun,
     assert NO_MAP_TEXT not in text
 
 
-def test_map_categories_and_bounds_follow_the_decisions(park: tuple[Campaign, Any],
-                                                        park_run: CampaignRun):
+def test_map_categories_and_bounds_follow_the_decisions(
+    park: tuple[Campaign, Any], park_run: CampaignRun
+):
     data = from_run(park_run, park[0])
     cats = [r.map_category for r in data.controllers]
     s = park_run.summary()
@@ -134,8 +139,12 @@ def test_map_categories_and_bounds_follow_the_decisions(park: tuple[Campaign, An
         row = data.controllers[j]
         st = s["controllers"][cid]["status"]
         assert row.id == cid and row.status == st
-        expected = {("certified", True): "tested_certified", ("certified", False): "certified",
-                    ("rejected", True): "tested_rejected", ("rejected", False): "rejected"}
+        expected = {
+            ("certified", True): "tested_certified",
+            ("certified", False): "certified",
+            ("rejected", True): "tested_rejected",
+            ("rejected", False): "rejected",
+        }
         if st != "undecided":
             assert cats[j] == expected[(st, cid in tested)]
             d = park_run.final.decisions[j]
@@ -175,8 +184,9 @@ def test_decision_bounds_from_evidence():
     b = decision_bound("rejected", "exact", {"b_upper": 0.1, "nugap_upper": 0.05})
     assert b is not None and b.side == "upper"
     assert b.value == pytest.approx(np.sin(np.arcsin(0.1) + np.arcsin(0.05)))
-    b = decision_bound("rejected", "statistical", {"b_upper_at_omega": 0.2,
-                                                    "kappa_at_omega": 0.05, "b_upper": 0.9})
+    b = decision_bound(
+        "rejected", "statistical", {"b_upper_at_omega": 0.2, "kappa_at_omega": 0.05, "b_upper": 0.9}
+    )
     assert b is not None and b.value == pytest.approx(np.sin(np.arcsin(0.2) + np.arcsin(0.05)))
     assert decision_bound(None, None, None) is None
     assert decision_bound("certified", "exact", {}) is None
@@ -184,12 +194,23 @@ def test_decision_bounds_from_evidence():
 
 def test_estimate_curves_are_read_in_the_forms_an_estimate_stores():
     w = [0.1, 1.0, 2.0]
-    c, note = estimate_curve({"evidence": {"frequency_wise": {
-        "omega": w, "b_lower": [0.5, 0.25, 0.0], "b_upper": [0.8, 0.5, 0.4]}}}, "deterministic")
+    c, note = estimate_curve(
+        {
+            "evidence": {
+                "frequency_wise": {
+                    "omega": w,
+                    "b_lower": [0.5, 0.25, 0.0],
+                    "b_upper": [0.8, 0.5, 0.4],
+                }
+            }
+        },
+        "deterministic",
+    )
     assert note is None and c is not None and c.source == "detail.evidence.frequency_wise"
     assert c.sigma_upper == [2.0, 4.0, None] and c.sigma_lower == [1.25, 2.0, 2.5]
-    c, _ = estimate_curve({"omega": w, "sigma_hat": [1.0, 2.0, 3.0], "eps": [0.5, 0.5, 4.0]},
-                          "statistical")
+    c, _ = estimate_curve(
+        {"omega": w, "sigma_hat": [1.0, 2.0, 3.0], "eps": [0.5, 0.5, 4.0]}, "statistical"
+    )
     assert c is not None and c.sigma_upper == [1.5, 2.5, 7.0] and c.sigma_lower == [0.5, 1.5, 0.0]
     c, note = estimate_curve({"estimate": {"omega": w, "sigma_hat": [1.0]}}, "deterministic")
     assert c is None and note is not None and "sigma_hat" in note
@@ -197,9 +218,9 @@ def test_estimate_curves_are_read_in_the_forms_an_estimate_stores():
     assert estimate_curve(None, "exact") == (None, None)
 
 
-def test_large_tables_are_decimated_or_omitted_and_say_so(park: tuple[Campaign, Any],
-                                                          park_run: CampaignRun,
-                                                          tmp_path: Path):
+def test_large_tables_are_decimated_or_omitted_and_say_so(
+    park: tuple[Campaign, Any], park_run: CampaignRun, tmp_path: Path
+):
     small = from_run(park_run, park[0], max_gap=10)
     g = small.nugap
     assert g.decimated and not g.omitted and len(g.indices) == 10 and g.n == 73
@@ -219,15 +240,19 @@ def test_large_tables_are_decimated_or_omitted_and_say_so(park: tuple[Campaign, 
     assert pdf_pages(files.pdf) == files.pdf_pages == pdf_page_count(none)
 
 
-def test_parameters_from_ids_and_from_a_family(park: tuple[Campaign, Any],
-                                               park_run: CampaignRun):
+def test_parameters_from_ids_and_from_a_family(park: tuple[Campaign, Any], park_run: CampaignRun):
     got = controller_parameters(park[0], park_run.ids)
     assert got is not None
     names, theta = got
     assert names == ["rho1", "rho2"] and theta.shape == (len(park_run.ids), 2)
     assert tuple(theta[0]) == (-0.625, -0.5)
-    fam = TFFamily(family="tf", num=["rho1", 0], den=[1, "rho2"], dt=1.0,
-                   grid={"rho1": [0.1, 0.2], "rho2": [-0.5, 0.0, 0.5]})
+    fam = TFFamily(
+        family="tf",
+        num=["rho1", 0],
+        den=[1, "rho2"],
+        dt=1.0,
+        grid={"rho1": [0.1, 0.2], "rho2": [-0.5, 0.0, 0.5]},
+    )
     c = park[0].model_copy(update={"controllers": fam})
     ids = [e.id for e in c.controller_entries()]
     got = controller_parameters(c, ids)
@@ -235,25 +260,36 @@ def test_parameters_from_ids_and_from_a_family(park: tuple[Campaign, Any],
     assert controller_parameters(park[0], ["K0", "K1"]) is None
     assert controller_parameters(park[0], ["a=1,b=2", "a=1,c=2"]) is None
     one = TFFamily(family="tf", num=["k", 0], den=[1, -0.5], dt=1.0, grid={"k": [0.1, 0.2]})
-    assert controller_parameters(park[0].model_copy(update={"controllers": one}),
-                                 ["k=0.1", "k=0.2"]) is None
+    assert (
+        controller_parameters(park[0].model_copy(update={"controllers": one}), ["k=0.1", "k=0.2"])
+        is None
+    )
 
 
-def test_set_without_two_parameters_has_no_map_and_says_so(park: tuple[Campaign, Any],
-                                                           tmp_path: Path):
+def test_set_without_two_parameters_has_no_map_and_says_so(
+    park: tuple[Campaign, Any], tmp_path: Path
+):
     campaign, truth = park
     entries = campaign.controller_entries()[10:22]
-    c = campaign.model_copy(update={
-        "name": "renamed subset",
-        "controllers": [ControllerEntry(id=f"K{k}", system=e.system)
-                        for k, e in enumerate(entries)]})
+    c = campaign.model_copy(
+        update={
+            "name": "renamed subset",
+            "controllers": [
+                ControllerEntry(id=f"K{k}", system=e.system) for k, e in enumerate(entries)
+            ],
+        }
+    )
     run = run_campaign(c, truth)
     inf = InfiniteResult(
         names=["rho1", "rho2"],
-        cells=[Cell(np.array([-0.25, 0.0]), 0.25, "certified", 0),
-               Cell(np.array([0.25, 0.0]), 0.25, "excluded")],
+        cells=[
+            Cell(np.array([-0.25, 0.0]), 0.25, "certified", 0),
+            Cell(np.array([0.25, 0.0]), 0.25, "excluded"),
+        ],
         tests=[InfiniteTest(np.array([-0.25, 0.0]), 0.6, 0.4, 0.4, 1)],
-        alpha=0.3, box=[(-0.5, 0.5), (-0.25, 0.25)])
+        alpha=0.3,
+        box=[(-0.5, 0.5), (-0.25, 0.25)],
+    )
     path = write_report(run, c, tmp_path / "sub", infinite=inf)
     text = path.read_text(encoding="utf-8")
     assert NO_MAP_TEXT in text and "2-parameter structure" in text
@@ -269,9 +305,19 @@ def test_report_command(tmp_path: Path, capsys: pytest.CaptureFixture[str]):
 
     parser = argparse.ArgumentParser()
     cmd_report.register(parser.add_subparsers(dest="command"))
-    args = parser.parse_args(["report", str(EXAMPLES / "park_siso_campaign.json"),
-                              "--simulate-truth", str(EXAMPLES / "park_siso_plant_true.json"),
-                              "--out", str(tmp_path / "rep"), "--strategy", "park", "--json"])
+    args = parser.parse_args(
+        [
+            "report",
+            str(EXAMPLES / "park_siso_campaign.json"),
+            "--simulate-truth",
+            str(EXAMPLES / "park_siso_plant_true.json"),
+            "--out",
+            str(tmp_path / "rep"),
+            "--strategy",
+            "park",
+            "--json",
+        ]
+    )
     out = args.func(args)
     assert Path(out["report"]) == tmp_path / "rep" / "report.html"
     assert Path(out["report"]).is_file()
@@ -291,9 +337,17 @@ def test_report_command_kcell_campaign_draws_the_cover(tmp_path: Path):
 
     parser = argparse.ArgumentParser()
     cmd_report.register(parser.add_subparsers(dest="command"))
-    args = parser.parse_args(["report", str(EXAMPLES / "park_infinite.yaml"),
-                              "--simulate-truth", str(EXAMPLES / "park_infinite.truth.yaml"),
-                              "--out", str(tmp_path / "inf"), "--json"])
+    args = parser.parse_args(
+        [
+            "report",
+            str(EXAMPLES / "park_infinite.yaml"),
+            "--simulate-truth",
+            str(EXAMPLES / "park_infinite.truth.yaml"),
+            "--out",
+            str(tmp_path / "inf"),
+            "--json",
+        ]
+    )
     out = args.func(args)
     rep = tmp_path / "inf"
     assert {"map.png", "kcell_cover.png", "nugap.png"} <= {p.name for p in rep.glob("*.png")}
@@ -310,14 +364,23 @@ def test_report_command_bad_input_is_a_schema_error(tmp_path: Path):
 
     parser = argparse.ArgumentParser()
     cmd_report.register(parser.add_subparsers(dest="command"))
-    args = parser.parse_args(["report", str(EXAMPLES / "park_siso_campaign.json"),
-                              "--simulate-truth", str(EXAMPLES / "f100_plant.json"),
-                              "--out", str(tmp_path / "rep")])
+    args = parser.parse_args(
+        [
+            "report",
+            str(EXAMPLES / "park_siso_campaign.json"),
+            "--simulate-truth",
+            str(EXAMPLES / "f100_plant.json"),
+            "--out",
+            str(tmp_path / "rep"),
+        ]
+    )
     with pytest.raises(SchemaError):
         args.func(args)
-    for argv in (["report", "not-an-id", "--out", str(tmp_path / "r")],
-                 ["report", "0", "--out", str(tmp_path / "r")],
-                 ["report", "3", "--out", str(tmp_path / "r"), "--max-gap", "-1"]):
+    for argv in (
+        ["report", "not-an-id", "--out", str(tmp_path / "r")],
+        ["report", "0", "--out", str(tmp_path / "r")],
+        ["report", "3", "--out", str(tmp_path / "r"), "--max-gap", "-1"],
+    ):
         args = parser.parse_args(argv)
         with pytest.raises(SchemaError):
             args.func(args)

@@ -50,8 +50,7 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ThreadedServer]
 @pytest.fixture(scope="module")
 def tokens(server: ThreadedServer) -> dict[str, str]:
     out = {"admin": ADMIN}
-    with httpx.Client(base_url=server.url + API,
-                      headers={"Authorization": f"Bearer {ADMIN}"}) as c:
+    with httpx.Client(base_url=server.url + API, headers={"Authorization": f"Bearer {ADMIN}"}) as c:
         for role in ("team", "worker"):
             r = c.post("/tokens", json={"role": role, "label": f"report-{role}"})
             assert r.status_code == 201, r.text
@@ -75,16 +74,18 @@ def campaign(server: ThreadedServer, tokens: dict[str, str]) -> dict[str, Any]:
         sc = st["scaling"] or {"W_i": None, "W_o": None}
         W_i = None if sc["W_i"] is None else np.diag(sc["W_i"])
         W_o = None if sc["W_o"] is None else np.diag(sc["W_o"])
-        lab = TruthLab(scale_plant(truth, W_i, W_o),
-                       np.array([float(x) for x in st["band_edges"]]), np.array(st["points"]))
+        lab = TruthLab(
+            scale_plant(truth, W_i, W_o),
+            np.array([float(x) for x in st["band_edges"]]),
+            np.array(st["points"]),
+        )
         index = {name: k for k, name in enumerate(st["controller_ids"])}
         for k in range(1, 40):
             nxt = c.next(cid)
             if nxt["done"]:
                 break
             name = nxt["controller"]
-            t = lab.run_test(f"T{k}:{name}", scale_controller(ctrls[name], W_i, W_o),
-                             index[name])
+            t = lab.run_test(f"T{k}:{name}", scale_controller(ctrls[name], W_i, W_o), index[name])
             body = upload_body(t, lab.frf[t.test_id], {"truth": truth_doc})
             body["controller_id"] = name
             c.upload(cid, body)
@@ -151,16 +152,21 @@ def none_if_dash(x: str) -> str | None:
 # --------------------------------------------------------------------------- tests
 
 
-def test_report_data_is_the_stored_facts(server: ThreadedServer, tokens: dict[str, str],
-                                         campaign: dict[str, Any]) -> None:
+def test_report_data_is_the_stored_facts(
+    server: ThreadedServer, tokens: dict[str, str], campaign: dict[str, Any]
+) -> None:
     cid, dec = campaign["id"], campaign["decisions"]
     r = get(server, tokens["worker"], f"/campaigns/{cid}/report-data")  # any role may read
     assert r.status_code == 200, r.text
     data = ReportData.model_validate(r.json())
     assert data.format == "report-data/1" and data.source == "coordinator"
     assert data.campaign_id == cid and data.status == "done" and data.alpha == ALPHA
-    assert data.counts.model_dump() == {**dec["counts"], "controllers": 73,
-                                        "tests": len(campaign["tested"]), "model_unstable": 0}
+    assert data.counts.model_dump() == {
+        **dec["counts"],
+        "controllers": 73,
+        "tests": len(campaign["tested"]),
+        "model_unstable": 0,
+    }
     assert [t.controller for t in data.tests] == campaign["tested"]
     assert all(t.kind == "exact" for t in data.tests)
     for row, d in zip(data.controllers, dec["controllers"], strict=True):
@@ -190,8 +196,9 @@ def test_report_data_is_the_stored_facts(server: ThreadedServer, tokens: dict[st
     assert data.kcell is None
 
 
-def test_report_data_limits_and_errors(server: ThreadedServer, tokens: dict[str, str],
-                                       campaign: dict[str, Any]) -> None:
+def test_report_data_limits_and_errors(
+    server: ThreadedServer, tokens: dict[str, str], campaign: dict[str, Any]
+) -> None:
     cid = campaign["id"]
     r = get(server, tokens["team"], f"/campaigns/{cid}/report-data", max_gap=10)
     assert r.status_code == 200
@@ -205,17 +212,33 @@ def test_report_data_limits_and_errors(server: ThreadedServer, tokens: dict[str,
     assert r.status_code == 404 and "does not exist" in r.json()["error"]
     assert get(server, None, f"/campaigns/{cid}/report-data").status_code == 401
     with httpx.Client(base_url=server.url) as c:
-        assert f"{API}/campaigns/{{campaign_id}}/report-data" in c.get("/openapi.json").json()[
-            "paths"]
+        assert (
+            f"{API}/campaigns/{{campaign_id}}/report-data" in c.get("/openapi.json").json()["paths"]
+        )
 
 
-def test_ccert_report_from_the_coordinator(server: ThreadedServer, tokens: dict[str, str],
-                                           campaign: dict[str, Any], tmp_path: Path,
-                                           capsys: pytest.CaptureFixture[str]) -> None:
+def test_ccert_report_from_the_coordinator(
+    server: ThreadedServer,
+    tokens: dict[str, str],
+    campaign: dict[str, Any],
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
     cid, dec = campaign["id"], campaign["decisions"]
     out_dir = tmp_path / "rep"
-    code = ccert_main(["report", str(cid), "--out", str(out_dir), "--url", server.url,
-                       "--token", tokens["team"], "--json"])
+    code = ccert_main(
+        [
+            "report",
+            str(cid),
+            "--out",
+            str(out_dir),
+            "--url",
+            server.url,
+            "--token",
+            tokens["team"],
+            "--json",
+        ]
+    )
     cap = capsys.readouterr()
     assert code == 0, cap.err
     out = json.loads(cap.out)
@@ -235,16 +258,22 @@ def test_ccert_report_from_the_coordinator(server: ThreadedServer, tokens: dict[
     pdf = (out_dir / "report.pdf").read_bytes()
     assert pdf.startswith(b"%PDF-")
     pages = len(re.findall(rb"/Type\s*/Page[^s]", pdf))
-    data = ReportData.model_validate(get(server, tokens["team"],
-                                         f"/campaigns/{cid}/report-data").json())
+    data = ReportData.model_validate(
+        get(server, tokens["team"], f"/campaigns/{cid}/report-data").json()
+    )
     assert pages == out["pdf_pages"] == pdf_page_count(data) >= 1 + 4 + 1 + 3
     # the per-controller table is GET /decisions, row by row
     rows = table(text, "controller-table")
     assert len(rows) == len(dec["controllers"]) == 73
     tested = set(campaign["tested"])
-    category = {("certified", True): "tested_certified", ("certified", False): "certified",
-                ("rejected", True): "tested_rejected", ("rejected", False): "rejected",
-                (None, True): "tested_undecided", (None, False): "untested"}
+    category = {
+        ("certified", True): "tested_certified",
+        ("certified", False): "certified",
+        ("rejected", True): "tested_rejected",
+        ("rejected", False): "rejected",
+        (None, True): "tested_undecided",
+        (None, False): "untested",
+    }
     for (attrs, cells), d in zip(rows, dec["controllers"], strict=True):
         assert cells["c-id"] == d["controller"] == attrs["data-id"]
         assert cells["c-state"] == d["status"]
@@ -264,40 +293,69 @@ def test_ccert_report_from_the_coordinator(server: ThreadedServer, tokens: dict[
 
 
 def test_ccert_report_bad_campaign_id_is_a_one_line_error(
-        server: ThreadedServer, tokens: dict[str, str], tmp_path: Path,
-        capsys: pytest.CaptureFixture[str]) -> None:
+    server: ThreadedServer,
+    tokens: dict[str, str],
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
     for argv, code in (([str(999999)], 2), (["12x"], 2), (["0"], 2)):
-        got = ccert_main(["report", *argv, "--out", str(tmp_path / "r"), "--url", server.url,
-                          "--token", tokens["team"]])
+        got = ccert_main(
+            [
+                "report",
+                *argv,
+                "--out",
+                str(tmp_path / "r"),
+                "--url",
+                server.url,
+                "--token",
+                tokens["team"],
+            ]
+        )
         cap = capsys.readouterr()
         lines = cap.err.strip().splitlines()
         assert got == code, cap.err
         assert len(lines) == 1 and lines[0].startswith("ccert: error:"), cap.err
         assert cap.out == ""
     assert not (tmp_path / "r").exists()
-    got = ccert_main(["report", "1", "--out", str(tmp_path / "r"), "--url", server.url,
-                      "--token", "not-a-token"])
+    got = ccert_main(
+        ["report", "1", "--out", str(tmp_path / "r"), "--url", server.url, "--token", "not-a-token"]
+    )
     cap = capsys.readouterr()
     assert got == 2 and len(cap.err.strip().splitlines()) == 1 and "401" in cap.err
 
 
-def test_report_of_a_campaign_without_tests(server: ThreadedServer, tokens: dict[str, str],
-                                            tmp_path: Path,
-                                            capsys: pytest.CaptureFixture[str]) -> None:
+def test_report_of_a_campaign_without_tests(
+    server: ThreadedServer,
+    tokens: dict[str, str],
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
     """A ready campaign nobody has tested yet (12 of Park's controllers, renamed: no map)."""
     spec = json.loads((EXAMPLES / "park_siso_campaign.json").read_text())
-    spec["controllers"] = [{"id": f"K{k}", "system": e["system"]}
-                           for k, e in enumerate(spec["controllers"][10:22])]
+    spec["controllers"] = [
+        {"id": f"K{k}", "system": e["system"]} for k, e in enumerate(spec["controllers"][10:22])
+    ]
     spec["alpha"] = ALPHA
     with Client(server.url, tokens["team"]) as c:
         cid = c.create_campaign(spec)
         c.wait_ready(cid, timeout=60, poll=0.1)
         data = c.report_data(cid)
     assert data.status == "ready" and data.tests == [] and data.parameters is None
-    assert data.counts.undecided == 12 and all(r.map_category == "untested"
-                                               for r in data.controllers)
-    code = ccert_main(["report", str(cid), "--out", str(tmp_path / "r"), "--url", server.url,
-                       "--token", tokens["worker"]])
+    assert data.counts.undecided == 12 and all(
+        r.map_category == "untested" for r in data.controllers
+    )
+    code = ccert_main(
+        [
+            "report",
+            str(cid),
+            "--out",
+            str(tmp_path / "r"),
+            "--url",
+            server.url,
+            "--token",
+            tokens["worker"],
+        ]
+    )
     cap = capsys.readouterr()
     assert code == 0, cap.err
     text = (tmp_path / "r" / "report.html").read_text(encoding="utf-8")
@@ -306,8 +364,9 @@ def test_report_of_a_campaign_without_tests(server: ThreadedServer, tokens: dict
     assert len(table(text, "controller-table")) == 12
 
 
-def test_report_of_a_data_derived_test(server: ThreadedServer, tokens: dict[str, str],
-                                       tmp_path: Path) -> None:
+def test_report_of_a_data_derived_test(
+    server: ThreadedServer, tokens: dict[str, str], tmp_path: Path
+) -> None:
     """examples/park_siso_record.npz uploaded as a raw record: the coordinator's estimate
     (kind deterministic, no simulated truth) is drawn from what it stored."""
     from ccert.schemas.record_io import load_record
@@ -317,11 +376,16 @@ def test_report_of_a_data_derived_test(server: ThreadedServer, tokens: dict[str,
     spec["controllers"] = [e for e in spec["controllers"] if e["id"].startswith("rho=(-0.125")]
     spec["alpha"] = ALPHA
     rec = load_record(EXAMPLES / "park_siso_record.npz")
-    body = {"controller_id": rec.meta.controller_id,
-            "record": {"meta": json.loads(rec.meta.model_dump_json()),
-                       "injected": rec.injected.tolist(), "y": rec.y.tolist(),
-                       "u": rec.u.tolist()},
-            "priors": {"from_model_safety": 2.0, "u_bar": 0.0, "noise_amplitude": 0.005}}
+    body = {
+        "controller_id": rec.meta.controller_id,
+        "record": {
+            "meta": json.loads(rec.meta.model_dump_json()),
+            "injected": rec.injected.tolist(),
+            "y": rec.y.tolist(),
+            "u": rec.u.tolist(),
+        },
+        "priors": {"from_model_safety": 2.0, "u_bar": 0.0, "noise_amplitude": 0.005},
+    }
     with Client(server.url, tokens["team"]) as c:
         cid = c.create_campaign(spec)
         c.wait_ready(cid, timeout=60, poll=0.1)
@@ -333,8 +397,9 @@ def test_report_of_a_data_derived_test(server: ThreadedServer, tokens: dict[str,
     assert t.kind == "deterministic" and 0 <= t.b_lower <= t.b_upper <= 1
     assert t.sigma is not None and t.sigma.truth is None and t.sigma.truth_points is None
     if t.stable:
-        assert t.sigma.band_upper is not None and len(t.sigma.band_upper) == len(
-            data.band_edges) - 1
+        assert (
+            t.sigma.band_upper is not None and len(t.sigma.band_upper) == len(data.band_edges) - 1
+        )
     files = render_report(data, tmp_path / "r")
     assert (tmp_path / "r" / "sigma_1.png").is_file() and files.pdf.is_file()
     row = next(r for r in data.controllers if r.id == "rho=(-0.125,0.5)")

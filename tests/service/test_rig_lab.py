@@ -62,8 +62,9 @@ def _true_band_inf(Td: StateSpace, edges: FloatArray, dt: float) -> FloatArray:
     return np.array(out)
 
 
-def _check_fact(f, Td: StateSpace, edges: FloatArray, points: FloatArray, dt: float,
-                where: str) -> None:
+def _check_fact(
+    f, Td: StateSpace, edges: FloatArray, points: FloatArray, dt: float, where: str
+) -> None:
     """b_lower ≤ b ≤ b_upper, band_lower ≤ inf_band b(ω), point_upper ≥ b(points)."""
     stable = bool(np.max(np.abs(np.linalg.eigvals(Td.A))) < 1)
     if not stable:
@@ -80,10 +81,16 @@ def _check_fact(f, Td: StateSpace, edges: FloatArray, points: FloatArray, dt: fl
 
 
 def _fact_dict(f) -> dict:
-    return {"test_id": f.test_id, "b_lower": f.b_lower, "b_upper": f.b_upper,
-            "stable": f.stable, "kind": f.kind, "band_lower": [float(x) for x in f.band_lower],
-            "points": [float(x) for x in f.points],
-            "point_upper": [float(x) for x in f.point_upper]}
+    return {
+        "test_id": f.test_id,
+        "b_lower": f.b_lower,
+        "b_upper": f.b_upper,
+        "stable": f.stable,
+        "kind": f.kind,
+        "band_lower": [float(x) for x in f.band_lower],
+        "points": [float(x) for x in f.points],
+        "point_upper": [float(x) for x in f.point_upper],
+    }
 
 
 # --------------------------------------------------------------------------- geometry
@@ -98,8 +105,9 @@ def test_cone_sup_matches_dense_evaluation() -> None:
         phi = np.concatenate([th, -th, 2 * math.pi - th])
         for a, b in [(0.0, math.pi), (0.3, 0.9), (2.0, math.pi), (1.1, 1.1)]:
             grid = np.linspace(a, b, 100001)
-            g = np.min(np.tile(top, 3)[None, :] + lam * np.abs(grid[:, None] - phi[None, :]),
-                       axis=1)
+            g = np.min(
+                np.tile(top, 3)[None, :] + lam * np.abs(grid[:, None] - phi[None, :]), axis=1
+            )
             dense = float(np.max(g))
             exact = sup_upper_cones(th, top, lam, [(a, b)])
             assert exact >= dense - 1e-12
@@ -135,13 +143,18 @@ def test_soundness_against_exact_truth_siso_and_mimo() -> None:
         C = entries[j].system.to_state_space()
         if not b_margin(Ph, C).stable:
             continue
-        cfg = RigConfig(n_period=int(rng.choice([2048, 4096, 8192])),
-                        periods=int(rng.integers(1, 3)),
-                        n_pre=int(rng.choice([256, 1024, 4096])),
-                        max_bins=None if k % 3 else 300,
-                        initial=("rest", "consecutive", "random")[k % 3], u_bar=0.5,
-                        noise=float(rng.choice([0.0, 1e-4, 1e-3])),
-                        noise_color=float(rng.choice([0.0, 0.7])), seed=k, safety=3.0)
+        cfg = RigConfig(
+            n_period=int(rng.choice([2048, 4096, 8192])),
+            periods=int(rng.integers(1, 3)),
+            n_pre=int(rng.choice([256, 1024, 4096])),
+            max_bins=None if k % 3 else 300,
+            initial=("rest", "consecutive", "random")[k % 3],
+            u_bar=0.5,
+            noise=float(rng.choice([0.0, 1e-4, 1e-3])),
+            noise_color=float(rng.choice([0.0, 0.7])),
+            seed=k,
+            safety=3.0,
+        )
         lab = RigLab(P, edges, pts, cfg, model=Ph)
         Td = true_loop(P, C, 1.0)
         where = (entries[j].id, cfg)
@@ -175,12 +188,18 @@ def test_soundness_against_exact_truth_siso_and_mimo() -> None:
         Td = true_loop(Pm, C, dt)
         b_cont = b_margin(Pm, C).b
         for k in range(8):
-            cfg = RigConfig(n_period=int(rng.choice([2048, 4096])), periods=1 + k % 2,
-                            n_pre=1024, max_bins=None if k % 2 else 400,
-                            initial=("rest", "consecutive")[k % 2], dt=dt,
-                            amplitude=float(rng.choice([0.5, 1.0])),
-                            noise=float(rng.choice([0.0, 1e-4, 1e-3])), seed=100 + k,
-                            priors=explicit)
+            cfg = RigConfig(
+                n_period=int(rng.choice([2048, 4096])),
+                periods=1 + k % 2,
+                n_pre=1024,
+                max_bins=None if k % 2 else 400,
+                initial=("rest", "consecutive")[k % 2],
+                dt=dt,
+                amplitude=float(rng.choice([0.5, 1.0])),
+                noise=float(rng.choice([0.0, 1e-4, 1e-3])),
+                seed=100 + k,
+                priors=explicit,
+            )
             lab = RigLab(Pm, edges_c, pts_c, cfg)
             f = lab.run_test(f"M{name}{k}", C, 0)
             _check_fact(f, Td, edges_c, pts_c, dt, f"{name} {cfg}")
@@ -189,9 +208,11 @@ def test_soundness_against_exact_truth_siso_and_mimo() -> None:
             assert f.b_lower <= b_cont
             n_ok += 1
             ratios.append(f.b_lower / (1.0 / hinf_norm(Td).value))
-    print(f"\nRigLab soundness: {n_ok} tests sound, {n_violations} prior violations detected "
-          f"(raised), {n_unstable} unstable truth loops flagged from the record, "
-          f"median b_lower/b = {np.median(ratios):.3f}")
+    print(
+        f"\nRigLab soundness: {n_ok} tests sound, {n_violations} prior violations detected "
+        f"(raised), {n_unstable} unstable truth loops flagged from the record, "
+        f"median b_lower/b = {np.median(ratios):.3f}"
+    )
     assert n_ok + n_violations >= 40 and n_ok >= 36
 
 
@@ -201,28 +222,45 @@ def test_prior_violation_and_unstable_loop() -> None:
     Ph = camp.plant.to_state_space()
     edges = band_partition(np.logspace(-3, math.log10(math.pi), 200), 12, 1.0)
     pts = band_points(edges)
-    C = next(e.system.to_state_space() for e in camp.controller_set().controllers
-             if e.id == "rho=(0.875,-0.75)")
+    C = next(
+        e.system.to_state_space()
+        for e in camp.controller_set().controllers
+        if e.id == "rho=(0.875,-0.75)"
+    )
     # the model-derived envelope (safety 3) fails for this truth loop: detected
     with pytest.raises(PriorViolation, match="envelope"):
         RigLab(P, edges, pts, RigConfig(n_period=1024), model=Ph).run_test("V", C, 0)
-    lab = RigLab(P, edges, pts, RigConfig(n_period=1024, on_prior_violation="withdraw"),
-                 model=Ph)
+    lab = RigLab(P, edges, pts, RigConfig(n_period=1024, on_prior_violation="withdraw"), model=Ph)
     f = lab.run_test("V", C, 0)
     assert lab.violations and f.b_lower == 0 and f.b_upper == 1 and not f.stable
     # a loop unstable on the truth: the record shows growth, stable=False, b_lower = 0
-    Cu = StateSpace(np.array([[-0.2]]), np.array([[1.0]]), np.array([[-0.6]]),
-                    np.array([[3.0]]), 1.0)
+    Cu = StateSpace(
+        np.array([[-0.2]]), np.array([[1.0]]), np.array([[-0.6]]), np.array([[3.0]]), 1.0
+    )
     assert not b_margin(P, Cu).stable
-    f = RigLab(P, edges, pts, RigConfig(n_period=1024, priors=Priors(3.0, 0.95, 0, 1, None))
-               ).run_test("U", Cu, 0)
+    f = RigLab(
+        P, edges, pts, RigConfig(n_period=1024, priors=Priors(3.0, 0.95, 0, 1, None))
+    ).run_test("U", Cu, 0)
     assert not f.stable and f.b_lower == 0 and np.all(f.band_lower == 0)
     # gaussian noise: a stated V̄ far too small is caught on the realized noise
-    lab = RigLab(P, edges, pts, RigConfig(n_period=1024, noise=1e-2, noise_kind="gaussian",
-                                          noise_bound=1e-6, on_prior_violation="withdraw"),
-                 model=Ph)
-    C2 = next(e.system.to_state_space() for e in camp.controller_set().controllers
-              if e.id == "rho=(-0.125,0.5)")
+    lab = RigLab(
+        P,
+        edges,
+        pts,
+        RigConfig(
+            n_period=1024,
+            noise=1e-2,
+            noise_kind="gaussian",
+            noise_bound=1e-6,
+            on_prior_violation="withdraw",
+        ),
+        model=Ph,
+    )
+    C2 = next(
+        e.system.to_state_space()
+        for e in camp.controller_set().controllers
+        if e.id == "rho=(-0.125,0.5)"
+    )
     lab.run_test("G", C2, 0)
     assert "noise prior" in lab.violations[0]
 
@@ -233,8 +271,11 @@ def test_verify_reproduces_and_detects_alteration() -> None:
     Ph = camp.plant.to_state_space()
     edges = band_partition(np.logspace(-3, math.log10(math.pi), 200), 12, 1.0)
     pts = band_points(edges)
-    C = next(e.system.to_state_space() for e in camp.controller_set().controllers
-             if e.id == "rho=(-0.125,0.5)")
+    C = next(
+        e.system.to_state_space()
+        for e in camp.controller_set().controllers
+        if e.id == "rho=(-0.125,0.5)"
+    )
     lab = RigLab(P, edges, pts, RigConfig(n_period=2048, noise=1e-4, seed=5), model=Ph)
     lab.run_test("T1", C, 0)
     f = lab.run_test("T2", C, 0)  # second test: a different seed, same recipe route
@@ -251,8 +292,13 @@ def test_verify_reproduces_and_detects_alteration() -> None:
     msgs = verify_rig_test(stored, P, C, edges, pts, tampered)
     assert any("prior M" in m for m in msgs)
     # statistical V̄ from the data: labelled, with its confidence
-    lab = RigLab(P, edges, pts, RigConfig(n_period=1024, periods=4, noise=1e-3,
-                                          statistical=True, confidence=0.99), model=Ph)
+    lab = RigLab(
+        P,
+        edges,
+        pts,
+        RigConfig(n_period=1024, periods=4, noise=1e-3, statistical=True, confidence=0.99),
+        model=Ph,
+    )
     f = lab.run_test("S", C, 0)
     assert f.kind == "statistical" and f.confidence == 0.99
     assert lab.recipes["S"]["noise"]["bound"] is None
@@ -266,11 +312,11 @@ def test_run_campaign_with_rig_lab_park_siso_alpha_03() -> None:
     P = load_system(EX / "park_siso_plant_true.json")
     Ph = camp.plant.to_state_space()  # scaling "none": the scaled model is P̂
     labs: list[RigLab] = []
-    cfg = RigConfig(n_period=8192, noise=1e-4, seed=11, safety=3.0,
-                    on_prior_violation="withdraw")
+    cfg = RigConfig(n_period=8192, noise=1e-4, seed=11, safety=3.0, on_prior_violation="withdraw")
 
-    def factory(truth: StateSpace, edges: FloatArray, points: FloatArray,
-                model: StateSpace) -> RigLab:
+    def factory(
+        truth: StateSpace, edges: FloatArray, points: FloatArray, model: StateSpace
+    ) -> RigLab:
         assert np.array_equal(model.A, Ph.A)  # scaling "none": the scaled model is P̂
         labs.append(RigLab(truth, edges, points, cfg, model=model))
         return labs[-1]
@@ -288,9 +334,11 @@ def test_run_campaign_with_rig_lab_park_siso_alpha_03() -> None:
     for t in run.facts.tests:
         T = closed_loop(P, run.controllers[t.controller])
         assert T.dt == 1.0
-    print(f"\nRigLab campaign (alpha 0.3, noise 1e-4, N 8192): {s['tests']} tests, "
-          f"{len(s['certified'])} certified, {len(s['rejected'])} rejected, "
-          f"{len(s['undecided'])} undecided; prior violations: {labs[0].violations}")
+    print(
+        f"\nRigLab campaign (alpha 0.3, noise 1e-4, N 8192): {s['tests']} tests, "
+        f"{len(s['certified'])} certified, {len(s['rejected'])} rejected, "
+        f"{len(s['undecided'])} undecided; prior violations: {labs[0].violations}"
+    )
     assert s["tests"] >= 1 and len(s["certified"]) >= 10
     # the certificate re-simulates and re-estimates every rig test
     from ccert.service.certificate import build_certificate, digest, verify_certificate

@@ -51,8 +51,14 @@ def settled_counts(db_url: str, timeout: float = 120.0) -> dict[str, int]:
     deadline = time.monotonic() + timeout
     try:
         with make_session_factory(engine)() as s:
-            while s.scalar(select(func.count()).select_from(Job).where(
-                    Job.status.in_(("queued", "running")))) and time.monotonic() < deadline:
+            while (
+                s.scalar(
+                    select(func.count())
+                    .select_from(Job)
+                    .where(Job.status.in_(("queued", "running")))
+                )
+                and time.monotonic() < deadline
+            ):
                 time.sleep(0.05)
                 s.rollback()
     finally:
@@ -63,8 +69,7 @@ def settled_counts(db_url: str, timeout: float = 120.0) -> dict[str, int]:
 @pytest.fixture(scope="module")
 def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Live]:
     url = migrated_url("sqlite", tmp_path_factory.mktemp("schemathesis"), None)
-    srv = start_server(Settings(database_url=url, admin_token=ADMIN,
-                                max_body_bytes=256 * 1024))
+    srv = start_server(Settings(database_url=url, admin_token=ADMIN, max_body_bytes=256 * 1024))
     assert srv.server.started, "server did not start"
     # one real campaign, so that generated ids sometimes hit existing rows
     spec = json.loads((EXAMPLES / "park_siso_campaign.json").read_text())
@@ -85,15 +90,14 @@ schema = schemathesis.pytest.from_fixture("api_schema")
 
 
 @schema.parametrize()
-@settings(max_examples=N_EXAMPLES, deadline=None,
-          suppress_health_check=list(HealthCheck))
-def test_api_conforms_and_refusals_change_nothing(case: Any, server: Live,
-                                                  tmp_path: Path) -> None:
+@settings(max_examples=N_EXAMPLES, deadline=None, suppress_health_check=list(HealthCheck))
+def test_api_conforms_and_refusals_change_nothing(case: Any, server: Live, tmp_path: Path) -> None:
     before = settled_counts(server.db_url)
-    response = case.call_and_validate(base_url=server.base,
-                                      headers={"Authorization": f"Bearer {ADMIN}"},
-                                      excluded_checks=EXCLUDED)
+    response = case.call_and_validate(
+        base_url=server.base, headers={"Authorization": f"Bearer {ADMIN}"}, excluded_checks=EXCLUDED
+    )
     if 400 <= response.status_code < 500:
         assert row_counts(server.db_url) == before, (
             f"{case.method} {case.formatted_path} was refused with {response.status_code} "
-            f"but changed the database: {response.text[:300]}")
+            f"but changed the database: {response.text[:300]}"
+        )

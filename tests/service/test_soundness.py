@@ -37,10 +37,14 @@ def random_campaign(seed: int):
         return None
     ctrls = [C0] + [perturb(C0, rng, float(rng.uniform(0.01, 0.6))) for _ in range(9)]
     alpha = float(rng.choice([0.0, 0.05, 0.1, 0.2, 0.3]))
-    spec = {"plant": from_state_space(model).model_dump(),
-            "controllers": [{"id": f"k{k}", "system": from_state_space(c).model_dump()}
-                            for k, c in enumerate(ctrls)],
-            "alpha": alpha, "strategy": "ccert"}
+    spec = {
+        "plant": from_state_space(model).model_dump(),
+        "controllers": [
+            {"id": f"k{k}", "system": from_state_space(c).model_dump()} for k, c in enumerate(ctrls)
+        ],
+        "alpha": alpha,
+        "strategy": "ccert",
+    }
     if seed % 4 == 0:
         spec["delta_alpha"] = min(0.05, alpha)
     return Campaign.model_validate(spec), truth
@@ -78,10 +82,14 @@ def unstable_heavy_campaign(seed: int):
     else:
         return None
     ctrls = [C0] + [perturb(C0, rng, float(rng.uniform(0.3, 2.0))) for _ in range(11)]
-    spec = {"plant": from_state_space(model).model_dump(),
-            "controllers": [{"id": f"k{k}", "system": from_state_space(c).model_dump()}
-                            for k, c in enumerate(ctrls)],
-            "alpha": float(rng.choice([0.05, 0.15, 0.3])), "strategy": "ccert"}
+    spec = {
+        "plant": from_state_space(model).model_dump(),
+        "controllers": [
+            {"id": f"k{k}", "system": from_state_space(c).model_dump()} for k, c in enumerate(ctrls)
+        ],
+        "alpha": float(rng.choice([0.05, 0.15, 0.3])),
+        "strategy": "ccert",
+    }
     return Campaign.model_validate(spec), truth
 
 

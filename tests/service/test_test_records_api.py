@@ -56,10 +56,21 @@ from tests.service.test_api import (
 )
 from tests.service.test_zenoh_workers import free_port
 
-SUBSET = ["rho=(-0.125,0.5)", "rho=(0.125,0.5)", "rho=(0.125,0.25)", "rho=(0.375,0.5)",
-          "rho=(0.625,0.5)", "rho=(0.875,0.5)", "rho=(1.125,0.5)", "rho=(1.375,0.5)",
-          "rho=(0.875,-0.5)", "rho=(0.875,-0.25)", "rho=(0.625,-0.75)", "rho=(1.125,-0.25)",
-          "rho=(1.125,-0.5)"]
+SUBSET = [
+    "rho=(-0.125,0.5)",
+    "rho=(0.125,0.5)",
+    "rho=(0.125,0.25)",
+    "rho=(0.375,0.5)",
+    "rho=(0.625,0.5)",
+    "rho=(0.875,0.5)",
+    "rho=(1.125,0.5)",
+    "rho=(1.375,0.5)",
+    "rho=(0.875,-0.5)",
+    "rho=(0.875,-0.25)",
+    "rho=(0.625,-0.75)",
+    "rho=(1.125,-0.25)",
+    "rho=(1.125,-0.5)",
+]
 ALPHA = 0.2
 CFG = RigConfig(n_period=2048, noise=1e-4, seed=7, safety=3.0, on_prior_violation="withdraw")
 # what the rig's team states: the envelope from the model with safety 3, the amplitude of
@@ -71,8 +82,9 @@ LOCAL = {"local-1", "local-2"}
 def _true_margins() -> dict[str, float]:
     P = load_system(EXAMPLES / "park_siso_plant_true.json")
     camp = parse_campaign(small_spec(), "campaign")
-    return {e.id: b_margin(P, e.system.to_state_space()).b
-            for e in camp.controller_set().controllers}
+    return {
+        e.id: b_margin(P, e.system.to_state_space()).b for e in camp.controller_set().controllers
+    }
 
 
 def small_spec() -> dict[str, Any]:
@@ -96,14 +108,19 @@ def offline() -> dict[str, Any]:
         labs.append(RigLab(truth, edges, points, CFG, model=model))
         return labs[-1]
 
-    run = run_campaign(camp, load_system(EXAMPLES / "park_siso_plant_true.json"),
-                       lab_factory=factory)
+    run = run_campaign(
+        camp, load_system(EXAMPLES / "park_siso_plant_true.json"), lab_factory=factory
+    )
     assert labs[0].violations == []  # the records carry no prior the truth breaks
-    dec = {run.ids[j]: (d.status, list(d.tests), d.inequality)
-           for j, d in run.final.decisions.items()}
-    return {"run": run, "summary": run.summary(), "facts": {t.test_id: t for t in
-                                                           run.facts.tests},
-            "decisions": dec}
+    dec = {
+        run.ids[j]: (d.status, list(d.tests), d.inequality) for j, d in run.final.decisions.items()
+    }
+    return {
+        "run": run,
+        "summary": run.summary(),
+        "facts": {t.test_id: t for t in run.facts.tests},
+        "decisions": dec,
+    }
 
 
 class RigTeam:
@@ -116,8 +133,10 @@ class RigTeam:
         W_o = None if sc["W_o"] is None else np.diag(sc["W_o"])
         self.truth = scale_plant(load_system(EXAMPLES / "park_siso_plant_true.json"), W_i, W_o)
         self.model = scale_plant(camp.plant.to_state_space(), W_i, W_o)  # type: ignore[union-attr]
-        self.ctrls = {e.id: scale_controller(e.system.to_state_space(), W_i, W_o)
-                      for e in camp.controller_set().controllers}
+        self.ctrls = {
+            e.id: scale_controller(e.system.to_state_space(), W_i, W_o)
+            for e in camp.controller_set().controllers
+        }
         self.points = np.array(st["points"], dtype=float)
         self.count = 0
 
@@ -129,12 +148,18 @@ class RigTeam:
         assert recipe is not None, why
         design, out = simulate_recipe(recipe, self.truth, C)
         p = self.truth.n_outputs
-        meta = RecordMeta(dt=design.dt, controller_id=name, output_names=["y1"],
-                          input_names=["u1"], injected_names=list(design.channel_names),
-                          design=design_to_model(design, plant_outputs=p),
-                          notes=f"simulated rig, seed {seed}")
-        return make_upload(meta, out.injected, out.measured[:, :, :p], out.measured[:, :, p:],
-                           PRIORS)
+        meta = RecordMeta(
+            dt=design.dt,
+            controller_id=name,
+            output_names=["y1"],
+            input_names=["u1"],
+            injected_names=list(design.channel_names),
+            design=design_to_model(design, plant_outputs=p),
+            notes=f"simulated rig, seed {seed}",
+        )
+        return make_upload(
+            meta, out.injected, out.measured[:, :, :p], out.measured[:, :, p:], PRIORS
+        )
 
 
 def wait_test(c: httpx.Client, cid: int, tid: str, timeout: float = 60.0) -> dict[str, Any]:
@@ -165,12 +190,16 @@ def play(live: Live, before_first_upload: Any = None) -> dict[str, Any]:
             body = team.record(nxt["controller"])
             if k == 1 and before_first_upload is not None:
                 before_first_upload(live)
-            r = c.post(f"/campaigns/{cid}/tests", json=body,
-                       headers={"Idempotency-Key": f"rig-{k}"})
+            r = c.post(
+                f"/campaigns/{cid}/tests", json=body, headers={"Idempotency-Key": f"rig-{k}"}
+            )
             assert r.status_code == 202, r.text
             got = r.json()
-            assert got["status"] == "estimating" and got["test_id"] == \
-                f"T{k}:{nxt['controller']}" and len(got["sha256"]) == 64, got
+            assert (
+                got["status"] == "estimating"
+                and got["test_id"] == f"T{k}:{nxt['controller']}"
+                and len(got["sha256"]) == 64
+            ), got
             t = wait_test(c, cid, got["test_id"])
             assert t["status"] == "done", t
             uploads.append({"body": body, "reply": got, "test": t})
@@ -179,8 +208,15 @@ def play(live: Live, before_first_upload: Any = None) -> dict[str, Any]:
         tests = c.get(f"/campaigns/{cid}/tests").json()
         decisions = c.get(f"/campaigns/{cid}/decisions").json()
         status = c.get(f"/campaigns/{cid}").json()
-    return {"cid": cid, "uploads": uploads, "tests": tests, "decisions": decisions,
-            "status": status, "edges": edges_of(st), "points": st["points"]}
+    return {
+        "cid": cid,
+        "uploads": uploads,
+        "tests": tests,
+        "decisions": decisions,
+        "status": status,
+        "edges": edges_of(st),
+        "points": st["points"],
+    }
 
 
 def check_against_offline(got: dict[str, Any], offline: dict[str, Any]) -> None:
@@ -192,8 +228,9 @@ def check_against_offline(got: dict[str, Any], offline: dict[str, Any]) -> None:
         ref = offline["facts"][t["test_id"]]
         assert t["kind"] == ref.kind == "deterministic" and t["source"] == "record"
         assert t["stable"] == ref.stable
-        np.testing.assert_allclose([t["b_lower"], t["b_upper"]], [ref.b_lower, ref.b_upper],
-                                   rtol=0, atol=1e-12)
+        np.testing.assert_allclose(
+            [t["b_lower"], t["b_upper"]], [ref.b_lower, ref.b_upper], rtol=0, atol=1e-12
+        )
         np.testing.assert_allclose(t["band_lower"], ref.band_lower, rtol=0, atol=1e-12)
         np.testing.assert_allclose(t["point_upper"], ref.point_upper, rtol=0, atol=1e-12)
         assert t["points"] == [float(x) for x in ref.points]
@@ -204,25 +241,31 @@ def check_against_offline(got: dict[str, Any], offline: dict[str, Any]) -> None:
         # and sound against the exact truth (the discrete loop the rig simulated)
         b_true = TRUE_B[t["controller"]]
         assert t["b_lower"] <= b_true + 1e-9 <= t["b_upper"] + 2e-9, (t["test_id"], b_true)
-    dec = {d["controller"]: (d["outcome"], d["tests"], d["inequality"])
-           for d in got["decisions"]["controllers"] if d["outcome"] is not None}
+    dec = {
+        d["controller"]: (d["outcome"], d["tests"], d["inequality"])
+        for d in got["decisions"]["controllers"]
+        if d["outcome"] is not None
+    }
     assert dec == {k: tuple(v) for k, v in offline["decisions"].items()}
     assert sorted(c for c, v in dec.items() if v[0] == "certified") == sorted(s["certified"])
     assert sorted(c for c, v in dec.items() if v[0] == "rejected") == sorted(s["rejected"])
     assert s["certified"] and s["rejected"]  # the subset decides both ways
     listed = got["tests"]
     assert listed["counts"] == {"estimating": 0, "done": len(got["uploads"]), "failed": 0}
-    assert [x["test_id"] for x in listed["tests"]] == [u["test"]["test_id"]
-                                                      for u in got["uploads"]]
+    assert [x["test_id"] for x in listed["tests"]] == [u["test"]["test_id"] for u in got["uploads"]]
 
 
 def estimate_jobs(url: str, cid: int) -> list[Job]:
     engine = make_engine(url)
     try:
         with make_session_factory(engine)() as s:
-            rows = list(s.scalars(select(Job).where(Job.campaign_id == cid,
-                                                    Job.kind == "campaign.estimate")
-                                  .order_by(Job.id)))
+            rows = list(
+                s.scalars(
+                    select(Job)
+                    .where(Job.campaign_id == cid, Job.kind == "campaign.estimate")
+                    .order_by(Job.id)
+                )
+            )
             for j in rows:
                 s.expunge(j)
             return rows
@@ -236,8 +279,9 @@ def estimate_jobs(url: str, cid: int) -> list[Job]:
 @pytest.fixture(scope="module")
 def live(tmp_path_factory: pytest.TempPathFactory) -> Any:
     url = migrated_url("sqlite", tmp_path_factory.mktemp("records"), None)
-    srv = start_server(Settings(database_url=url, admin_token=ADMIN,
-                                max_body_bytes=4 * 1024 * 1024))
+    srv = start_server(
+        Settings(database_url=url, admin_token=ADMIN, max_body_bytes=4 * 1024 * 1024)
+    )
     assert srv.server.started, "server did not start"
     yield srv
     srv.stop()
@@ -249,12 +293,14 @@ def embedded(live: Live) -> dict[str, Any]:
 
 
 def test_uploaded_records_give_riglab_facts_and_offline_decisions(
-        embedded: dict[str, Any], offline: dict[str, Any], live: Live) -> None:
+    embedded: dict[str, Any], offline: dict[str, Any], live: Live
+) -> None:
     check_against_offline(embedded, offline)
     jobs = estimate_jobs(live.db_url, embedded["cid"])
     assert len(jobs) == len(embedded["uploads"])
-    assert all(j.status == "done" and j.priority == 30 and j.lease_owner == "embedded"
-               for j in jobs)
+    assert all(
+        j.status == "done" and j.priority == 30 and j.lease_owner == "embedded" for j in jobs
+    )
 
 
 def test_a_diverging_record_is_not_stable_and_matches_the_rig(live: Live) -> None:
@@ -268,9 +314,11 @@ def test_a_diverging_record_is_not_stable_and_matches_the_rig(live: Live) -> Non
         team = RigTeam(st)
         T = team.truth
         name, team.truth = next(
-            (n, G) for g in (-1.0, 2.0, -2.0, 4.0, -4.0, 8.0) for n in SUBSET
-            if b_margin(G := StateSpace(T.A, T.B, g * T.C, g * T.D, T.dt), team.ctrls[n]).b
-            == 0.0)
+            (n, G)
+            for g in (-1.0, 2.0, -2.0, 4.0, -4.0, 8.0)
+            for n in SUBSET
+            if b_margin(G := StateSpace(T.A, T.B, g * T.C, g * T.D, T.dt), team.ctrls[n]).b == 0.0
+        )
         team.count = 100  # a seed no campaign test used
         body = team.record(name)
         r = c.post(f"/campaigns/{cid}/tests", json=body)
@@ -285,13 +333,15 @@ def test_a_diverging_record_is_not_stable_and_matches_the_rig(live: Live) -> Non
     edges = edges_of(st)
     ref, _ = execute_recipe(recipe, team.truth, team.ctrls[name], edges, team.points)
     assert ref.stable is False
-    np.testing.assert_allclose([t["b_lower"], t["b_upper"]], [ref.b_lower, ref.b_upper],
-                               rtol=0, atol=1e-12)
+    np.testing.assert_allclose(
+        [t["b_lower"], t["b_upper"]], [ref.b_lower, ref.b_upper], rtol=0, atol=1e-12
+    )
     np.testing.assert_allclose(t["point_upper"], ref.point_upper, rtol=0, atol=1e-12)
 
 
-def test_estimate_job_is_a_pure_function_of_its_payload(embedded: dict[str, Any],
-                                                        live: Live) -> None:
+def test_estimate_job_is_a_pure_function_of_its_payload(
+    embedded: dict[str, Any], live: Live
+) -> None:
     """The stored job payload alone reproduces the stored fact (no coordinator needed)."""
     job = estimate_jobs(live.db_url, embedded["cid"])[0]
     out = run_estimate_job(EstimateJob.model_validate({**job.payload, "kind": job.kind}))
@@ -318,19 +368,21 @@ def test_reupload_returns_the_original(live: Live, embedded: dict[str, Any]) -> 
             x = np.frombuffer(base64.b64decode(a["data"]), dtype="<f8").reshape(a["shape"])
             return x.tolist()  # type: ignore[no-any-return]
 
-        body = {**first["body"], "record": {**rec, **{k: lists(rec[k])
-                                                      for k in ("injected", "y", "u")}}}
+        body = {
+            **first["body"],
+            "record": {**rec, **{k: lists(rec[k]) for k in ("injected", "y", "u")}},
+        }
         r = c.post(f"/campaigns/{cid}/tests", json=body)
         assert r.status_code == 200 and r.json()["test_id"] == first["reply"]["test_id"]
         # same Idempotency-Key, same record: the original again
-        r = c.post(f"/campaigns/{cid}/tests", json=first["body"],
-                   headers={"Idempotency-Key": "rig-1"})
+        r = c.post(
+            f"/campaigns/{cid}/tests", json=first["body"], headers={"Idempotency-Key": "rig-1"}
+        )
         assert r.status_code == 200 and r.json()["job_id"] == first["reply"]["job_id"]
     assert row_counts(live.db_url) == before
 
 
-def test_bad_records_are_refused_and_store_nothing(live: Live,
-                                                   embedded: dict[str, Any]) -> None:
+def test_bad_records_are_refused_and_store_nothing(live: Live, embedded: dict[str, Any]) -> None:
     cid = embedded["cid"]
     good = embedded["uploads"][0]["body"]
     rec = good["record"]
@@ -359,8 +411,11 @@ def test_bad_records_are_refused_and_store_nothing(live: Live,
         ({**good, "controller_id": "rho=(0.125,0.5)"}, 422, "controller_id"),
         (with_record(meta={**meta, "output_names": ["y1", "y2"]}), 422, "injected_names"),
         (with_record(y=huge), 422, f"at most {MAX_RECORD_VALUES}"),
-        (with_record(meta={**meta, "design": {**meta["design"], "n_period": 10**9}}), 422,
-         "meta.design"),
+        (
+            with_record(meta={**meta, "design": {**meta["design"], "n_period": 10**9}}),
+            422,
+            "meta.design",
+        ),
         (with_priors(noise_amplitude=None), 422, "priors.noise_bound"),
         (with_priors(u_bar=None), 422, "priors.u_bar"),
         (with_priors(from_model_safety=None), 422, "priors.M"),
@@ -373,15 +428,17 @@ def test_bad_records_are_refused_and_store_nothing(live: Live,
     before = row_counts(live.db_url)
     with live.client(ADMIN) as c:
         for body, code, word in cases:
-            r = c.post(f"/campaigns/{cid}/tests", content=json.dumps(body),
-                       headers={"Content-Type": "application/json"})
+            r = c.post(
+                f"/campaigns/{cid}/tests",
+                content=json.dumps(body),
+                headers={"Content-Type": "application/json"},
+            )
             assert r.status_code == code, (word, r.text[:300])
             msg = r.json()["error"]
             assert word in msg and "\n" not in msg, (word, msg)
         # an Idempotency-Key used for another record
         other = with_record(y={**rec["y"], "data": rec["u"]["data"]})
-        r = c.post(f"/campaigns/{cid}/tests", json=other,
-                   headers={"Idempotency-Key": "rig-1"})
+        r = c.post(f"/campaigns/{cid}/tests", json=other, headers={"Idempotency-Key": "rig-1"})
         assert r.status_code == 409 and "Idempotency-Key" in r.json()["error"], r.text
         # a body over the server's limit
         big = with_record(y=np.zeros((q, 4 * L, 100)).tolist())
@@ -394,15 +451,24 @@ def test_bad_records_are_refused_and_store_nothing(live: Live,
 
 
 def test_continuous_time_campaign_refuses_raw_records(live: Live) -> None:
-    spec = {"name": "Park MIMO (continuous)",
-            "plant": json.loads((EXAMPLES / "park_mimo_plant.json").read_text()),
-            "controllers": [{"id": n, "system": json.loads(
-                (EXAMPLES / f"park_mimo_{n}.json").read_text())} for n in ("C0", "C1")],
-            "alpha": 0.1}
+    spec = {
+        "name": "Park MIMO (continuous)",
+        "plant": json.loads((EXAMPLES / "park_mimo_plant.json").read_text()),
+        "controllers": [
+            {"id": n, "system": json.loads((EXAMPLES / f"park_mimo_{n}.json").read_text())}
+            for n in ("C0", "C1")
+        ],
+        "alpha": 0.1,
+    }
     d = standard_design(dt=0.1, n_inputs=4, n_period=64, n_pre=64)
-    meta = RecordMeta(dt=0.1, controller_id="C0", output_names=["y1", "y2"],
-                      input_names=["u1", "u2"], injected_names=list(d.channel_names),
-                      design=design_to_model(d))
+    meta = RecordMeta(
+        dt=0.1,
+        controller_id="C0",
+        output_names=["y1", "y2"],
+        input_names=["u1", "u2"],
+        injected_names=list(d.channel_names),
+        design=design_to_model(d),
+    )
     z = np.zeros((d.n_experiments, 64, 2))
     body = make_upload(meta, np.ones((d.n_experiments, 64, 4)), z, z, PRIORS)
     with live.client(ADMIN) as c:
@@ -421,8 +487,9 @@ def test_client_methods_and_certificate(live: Live, embedded: dict[str, Any]) ->
     first = embedded["uploads"][0]
     with Client(live.base, ADMIN) as cl:
         listed = cl.tests(cid)
-        assert [t["test_id"] for t in listed["tests"]] == \
-            [u["test"]["test_id"] for u in embedded["uploads"]]
+        assert [t["test_id"] for t in listed["tests"]] == [
+            u["test"]["test_id"] for u in embedded["uploads"]
+        ]
         t = cl.test(cid, first["test"]["test_id"])
         assert t["b_lower"] == first["test"]["b_lower"] and t["job"]["status"] == "done"
         again = cl.upload_record(cid, first["body"])
@@ -448,13 +515,13 @@ def test_client_methods_and_certificate(live: Live, embedded: dict[str, Any]) ->
     bad = json.loads(json.dumps(cert))
     flip = {"periodic": "lipschitz", "lipschitz": "periodic", "cap": "periodic"}
     bad["tests"][0]["derived_from"]["band_interpolation"] = [
-        flip[x] for x in src["band_interpolation"]]
+        flip[x] for x in src["band_interpolation"]
+    ]
     bad["digest"] = digest(bad)
     assert any("band_interpolation" in f for f in verify_certificate(bad).failures)
 
 
-def test_cli_upload_record_and_tests(live: Live, embedded: dict[str, Any],
-                                     tmp_path: Path) -> None:
+def test_cli_upload_record_and_tests(live: Live, embedded: dict[str, Any], tmp_path: Path) -> None:
     """``ccert campaign upload-record`` (an NPZ record, or arrays with --meta) and ``tests``."""
     import subprocess
     import sys
@@ -471,30 +538,63 @@ def test_cli_upload_record_and_tests(live: Live, embedded: dict[str, Any],
     conn = ["--url", live.base, "--token", ADMIN, "--json"]
 
     def ccert(*args: str) -> dict[str, Any]:
-        p = subprocess.run([sys.executable, "-m", "ccert", "campaign", *args, *conn],
-                           capture_output=True, text=True, timeout=120)
+        p = subprocess.run(
+            [sys.executable, "-m", "ccert", "campaign", *args, *conn],
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
         assert p.returncode == 0, p.stderr
         return json.loads(p.stdout)  # type: ignore[no-any-return]
 
-    out = ccert("upload-record", str(cid), str(tmp_path / "rec.npz"), "--priors",
-                str(tmp_path / "priors.json"), "--wait")
+    out = ccert(
+        "upload-record",
+        str(cid),
+        str(tmp_path / "rec.npz"),
+        "--priors",
+        str(tmp_path / "priors.json"),
+        "--wait",
+    )
     assert out["duplicate"] is True and out["test_id"] == first["reply"]["test_id"]
     assert out["test"]["status"] == "done"
-    out = ccert("upload-record", str(cid), str(tmp_path / "arrays.npz"), "--meta",
-                str(tmp_path / "meta.json"), "--priors", str(tmp_path / "priors.json"))
+    out = ccert(
+        "upload-record",
+        str(cid),
+        str(tmp_path / "arrays.npz"),
+        "--meta",
+        str(tmp_path / "meta.json"),
+        "--priors",
+        str(tmp_path / "priors.json"),
+    )
     assert out["job_id"] == first["reply"]["job_id"]
     one = ccert("tests", str(cid), first["reply"]["test_id"])
     assert one["b_lower"] == first["test"]["b_lower"]
-    (tmp_path / "bad.json").write_text(json.dumps({**PRIORS, "rho": 2.0, "M": 1.0,
-                                                   "from_model_safety": None}))
-    p = subprocess.run([sys.executable, "-m", "ccert", "campaign", "upload-record", str(cid),
-                        str(tmp_path / "rec.npz"), "--priors", str(tmp_path / "bad.json"),
-                        *conn], capture_output=True, text=True, timeout=120)
+    (tmp_path / "bad.json").write_text(
+        json.dumps({**PRIORS, "rho": 2.0, "M": 1.0, "from_model_safety": None})
+    )
+    p = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "ccert",
+            "campaign",
+            "upload-record",
+            str(cid),
+            str(tmp_path / "rec.npz"),
+            "--priors",
+            str(tmp_path / "bad.json"),
+            *conn,
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert p.returncode == 2 and "rho" in p.stderr and "Traceback" not in p.stderr
 
 
-def test_failed_estimate_is_shown_and_requeued_by_a_repeat(live: Live,
-                                                           embedded: dict[str, Any]) -> None:
+def test_failed_estimate_is_shown_and_requeued_by_a_repeat(
+    live: Live, embedded: dict[str, Any]
+) -> None:
     """A record whose estimate job fails for good (its worker died three times) shows the
     job's error; uploading the same record again queues the job again."""
     cid = embedded["cid"]
@@ -536,9 +636,14 @@ def test_records_estimated_by_zenoh_workers(tmp_path: Path, offline: dict[str, A
     """The same campaign with 2 real worker processes doing every estimate; the estimate
     job is claimed ahead of bulk jobs queued before it."""
     url = migrated_url("sqlite", tmp_path, None)
-    settings = Settings(database_url=url, admin_token=ADMIN,
-                        zenoh_listen=(f"tcp/127.0.0.1:{free_port()}",), workers=2,
-                        deployment="records", worker_log_dir=tmp_path)
+    settings = Settings(
+        database_url=url,
+        admin_token=ADMIN,
+        zenoh_listen=(f"tcp/127.0.0.1:{free_port()}",),
+        workers=2,
+        deployment="records",
+        worker_log_dir=tmp_path,
+    )
     srv = start_server(settings)
     assert srv.server.started, "server did not start"
     bulk: list[int] = []
@@ -566,8 +671,12 @@ def test_records_estimated_by_zenoh_workers(tmp_path: Path, offline: dict[str, A
     assert jobs and all(j.lease_owner in LOCAL and j.status == "done" for j in jobs)
     engine = make_engine(url)
     with make_session_factory(engine)() as s:
-        claims = [int(a.entity_id) for a in s.scalars(
-            select(AuditLog).where(AuditLog.action == "job.claim").order_by(AuditLog.id))]
+        claims = [
+            int(a.entity_id)
+            for a in s.scalars(
+                select(AuditLog).where(AuditLog.action == "job.claim").order_by(AuditLog.id)
+            )
+        ]
     engine.dispose()
     first_estimate = claims.index(jobs[0].id)
     # queued after them, claimed before the two bulk jobs still waiting (priority 30 > 20 > 0)
@@ -590,8 +699,9 @@ def test_next_recommends_a_test_length_from_the_campaign_priors(live: Live) -> N
         nxt = c.get(f"/campaigns/{cid}/next").json()
     td = nxt["test_design"]
     assert td["available"] is True and td["kind"] == "prediction" and td["reached"] is True
-    assert td["n_period"] >= 64 and td["samples"] == 2 * (td["n_pre"] + td["periods"] *
-                                                          td["n_period"])
+    assert td["n_period"] >= 64 and td["samples"] == 2 * (
+        td["n_pre"] + td["periods"] * td["n_period"]
+    )
     b_model = TRUE_B  # the proposal's b(P̂, C) is what the prediction is relative to
     assert 0 < td["predicted_b_lower"] <= 1 and nxt["controller"] in b_model
     assert "ccert excite --plan" in td["command"]
@@ -607,25 +717,44 @@ def test_uploads_that_cannot_do_their_job_say_so(live: Live) -> None:
         cid = c.post("/campaigns", json=small_spec()).json()["id"]
         st = wait_ready(c, cid, timeout=90)
         name = SUBSET[0]
-        r = c.post(f"/campaigns/{cid}/tests", json={
-            "controller_id": name, "b_lower": 0.5, "b_upper": 0.9, "kind": "exact",
-            "stable": True})
+        r = c.post(
+            f"/campaigns/{cid}/tests",
+            json={
+                "controller_id": name,
+                "b_lower": 0.5,
+                "b_upper": 0.9,
+                "kind": "exact",
+                "stable": True,
+            },
+        )
         assert r.status_code == 201, r.text
         assert any("no band facts" in w for w in r.json()["warnings"])
         team = RigTeam(st)
         short = dataclasses.replace(CFG, n_period=64, n_pre=0, noise=0.02)
-        recipe, _ = make_recipe(short, team.truth, team.ctrls[SUBSET[1]], team.points,
-                                team.model, 5)
+        recipe, _ = make_recipe(
+            short, team.truth, team.ctrls[SUBSET[1]], team.points, team.model, 5
+        )
         assert recipe is not None
         design, out = simulate_recipe(recipe, team.truth, team.ctrls[SUBSET[1]])
-        meta = RecordMeta(dt=design.dt, controller_id=SUBSET[1], output_names=["y1"],
-                          input_names=["u1"], injected_names=list(design.channel_names),
-                          design=design_to_model(design, plant_outputs=1))
-        body = make_upload(meta, out.injected, out.measured[:, :, :1], out.measured[:, :, 1:],
-                           {**PRIORS, "noise_amplitude": 0.02})
+        meta = RecordMeta(
+            dt=design.dt,
+            controller_id=SUBSET[1],
+            output_names=["y1"],
+            input_names=["u1"],
+            injected_names=list(design.channel_names),
+            design=design_to_model(design, plant_outputs=1),
+        )
+        body = make_upload(
+            meta,
+            out.injected,
+            out.measured[:, :, :1],
+            out.measured[:, :, 1:],
+            {**PRIORS, "noise_amplitude": 0.02},
+        )
         r = c.post(f"/campaigns/{cid}/tests", json=body)
         assert r.status_code == 202, r.text
         t = wait_test(c, cid, r.json()["test_id"])
     assert t["status"] == "done" and t["b_lower"] < ALPHA < TRUE_B[SUBSET[1]]
-    assert any("record too short to certify" in w and "ccert excite --plan" in w
-               for w in t["warnings"]), t["warnings"]
+    assert any(
+        "record too short to certify" in w and "ccert excite --plan" in w for w in t["warnings"]
+    ), t["warnings"]

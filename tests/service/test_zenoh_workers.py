@@ -90,8 +90,9 @@ class Coordinator:
         self.sessions = make_session_factory(self.engine)
         self.queue = JobQueue(self.sessions)
         self.session = zenoh.open(router_config([self.endpoint], scouting_delay_ms=0))
-        self.dispatcher = Dispatcher(self.session, self.queue, KEYS,
-                                     lease_seconds=lease_seconds, reap_interval=0.5).start()
+        self.dispatcher = Dispatcher(
+            self.session, self.queue, KEYS, lease_seconds=lease_seconds, reap_interval=0.5
+        ).start()
         self.procs: list[subprocess.Popen[bytes]] = []
         self.logs = tmp_path
 
@@ -99,9 +100,26 @@ class Coordinator:
         env = {**os.environ, "PYTHONUNBUFFERED": "1"}
         with open(self.logs / f"{wid}.log", "wb") as log:  # the child keeps its own fd
             p = subprocess.Popen(
-                [sys.executable, "-m", "ccert.workers.worker", "--connect", self.endpoint,
-                 "--deployment", DEPLOYMENT, "--worker-id", wid, "--idle-max", "0.05", "-v",
-                 *extra], stdout=log, stderr=subprocess.STDOUT, env=env, cwd=REPO)
+                [
+                    sys.executable,
+                    "-m",
+                    "ccert.workers.worker",
+                    "--connect",
+                    self.endpoint,
+                    "--deployment",
+                    DEPLOYMENT,
+                    "--worker-id",
+                    wid,
+                    "--idle-max",
+                    "0.05",
+                    "-v",
+                    *extra,
+                ],
+                stdout=log,
+                stderr=subprocess.STDOUT,
+                env=env,
+                cwd=REPO,
+            )
         self.procs.append(p)
         return p
 
@@ -109,16 +127,23 @@ class Coordinator:
         return (self.logs / f"{wid}.log").read_text(errors="replace")
 
     def wait_alive(self, *wids: str) -> None:
-        wait_until(lambda: set(wids) <= self.dispatcher.alive_workers(), 30,
-                   f"liveliness tokens of {wids}")
+        wait_until(
+            lambda: set(wids) <= self.dispatcher.alive_workers(), 30, f"liveliness tokens of {wids}"
+        )
 
     def job(self, jid: int) -> Job:
         return self.queue.get(jid)
 
     def completions(self, jid: int) -> int:
         with self.sessions() as s:
-            return int(s.scalar(select(func.count()).select_from(AuditLog).where(
-                AuditLog.action == "job.complete", AuditLog.entity_id == str(jid))) or 0)
+            return int(
+                s.scalar(
+                    select(func.count())
+                    .select_from(AuditLog)
+                    .where(AuditLog.action == "job.complete", AuditLog.entity_id == str(jid))
+                )
+                or 0
+            )
 
     def close(self) -> None:
         for p in self.procs:
@@ -146,8 +171,11 @@ class Client:
         self.session = zenoh.open(client_config([endpoint]))
 
     def raw(self, key: str, payload: bytes) -> bytes:
-        replies = list(self.session.get(key, payload=payload, timeout=5.0,
-                                        consolidation=zenoh.ConsolidationMode.NONE))
+        replies = list(
+            self.session.get(
+                key, payload=payload, timeout=5.0, consolidation=zenoh.ConsolidationMode.NONE
+            )
+        )
         assert len(replies) == 1, f"expected one reply, got {len(replies)}"
         assert replies[0].ok is not None, replies[0].err
         return replies[0].ok.payload.to_bytes()
@@ -172,8 +200,9 @@ def client(coord: Coordinator) -> Iterator[Client]:
 
 
 def _jobs() -> list[Any]:
-    P, C0, C1 = (example(n) for n in ("park_mimo_plant.json", "park_mimo_C0.json",
-                                      "park_mimo_C1.json"))
+    P, C0, C1 = (
+        example(n) for n in ("park_mimo_plant.json", "park_mimo_C0.json", "park_mimo_C1.json")
+    )
     Pf, Cf = example("f100_plant.json"), example("f100_controller_nominal.json")
     W0, W1 = example("wnc_fail_C0.json"), example("wnc_fail_C1.json")
     _, siso = load_controller_set(EXAMPLES / "park_siso_controllers.json")
@@ -185,8 +214,12 @@ def _jobs() -> list[Any]:
         NugapJob(systems=(sys_json(C0), sys_json(C1))),
         NugapJob(systems=(sys_json(W0), sys_json(W1))),
         GapChunkJob(controllers=[sys_json(c) for c in siso], pairs=[(0, 1), (2, 5), (3, 4)]),
-        GapChunkJob(controllers=[sys_json(c) for c in siso], pairs=[(0, 5), (1, 2)],
-                    method="grid", n_omega=64),
+        GapChunkJob(
+            controllers=[sys_json(c) for c in siso],
+            pairs=[(0, 5), (1, 2)],
+            method="grid",
+            n_omega=64,
+        ),
     ]
 
 
@@ -194,7 +227,8 @@ def _jobs() -> list[Any]:
 
 
 def test_two_worker_processes_complete_every_job_once_with_the_direct_results(
-        coord: Coordinator) -> None:
+    coord: Coordinator,
+) -> None:
     coord.spawn_worker("w1")
     coord.spawn_worker("w2")
     coord.wait_alive("w1", "w2")
@@ -221,7 +255,8 @@ def test_two_worker_processes_complete_every_job_once_with_the_direct_results(
 
 
 def test_sigkilled_worker_is_revoked_by_liveliness_and_another_completes_the_job(
-        coord: Coordinator) -> None:
+    coord: Coordinator,
+) -> None:
     a = coord.spawn_worker("wa")
     b = coord.spawn_worker("wb")  # up before the job (a spawn can outlast a 2 s job)
     coord.wait_alive("wa", "wb")
@@ -245,8 +280,11 @@ def test_sigkilled_worker_is_revoked_by_liveliness_and_another_completes_the_job
     assert job.result == {"kind": "sleep", "seconds": 2.0}
     assert coord.completions(jid) == 1
     with coord.sessions() as s:
-        revoked = s.scalars(select(AuditLog).where(AuditLog.action == "job.lease_revoked",
-                                                   AuditLog.entity_id == str(jid))).all()
+        revoked = s.scalars(
+            select(AuditLog).where(
+                AuditLog.action == "job.lease_revoked", AuditLog.entity_id == str(jid)
+            )
+        ).all()
     assert len(revoked) == 1 and revoked[0].before is not None
     assert revoked[0].before["lease_owner"] == "wa"
     assert "wa" not in coord.dispatcher.alive_workers()
@@ -282,15 +320,20 @@ def test_stale_and_duplicate_submissions_are_refused(coord: Coordinator, client:
     new = second.jobs[0].lease_token
     assert new > old
 
-    late = client.submit(ResultSubmission(job_id=jid, lease_token=old, worker_id="t1",
-                                          result=result))
+    late = client.submit(
+        ResultSubmission(job_id=jid, lease_token=old, worker_id="t1", result=result)
+    )
     assert late.status == "stale" and late.detail
     sub = ResultSubmission(job_id=jid, lease_token=new, worker_id="t2", result=result)
     assert client.submit(sub).status == "accepted"
     again = client.submit(sub)  # a retried submission (the ack was "lost")
     assert again.status == "duplicate"
-    assert client.submit(ResultSubmission(job_id=jid, lease_token=old, worker_id="t1",
-                                          result=result)).status == "stale"
+    assert (
+        client.submit(
+            ResultSubmission(job_id=jid, lease_token=old, worker_id="t1", result=result)
+        ).status
+        == "stale"
+    )
     assert coord.completions(jid) == 1
     assert coord.job(jid).result == result.model_dump(mode="json")
     assert client.claim("t2").status == "no-job"
@@ -298,22 +341,26 @@ def test_stale_and_duplicate_submissions_are_refused(coord: Coordinator, client:
 
 
 def test_a_wrong_result_kind_or_unknown_job_is_an_error_and_changes_nothing(
-        coord: Coordinator, client: Client) -> None:
+    coord: Coordinator, client: Client
+) -> None:
     jid = coord.queue.enqueue("sleep", SleepJob(seconds=0).model_dump(mode="json"))
     token = client.session.liveliness().declare_token(KEYS.worker("t1"))
     coord.wait_alive("t1")
     lease = client.claim("t1").jobs[0].lease_token
     wrong = run_job(NugapJob(systems=(sys_json(example("park_mimo_C0.json")),) * 2))
-    ack = client.submit(ResultSubmission(job_id=jid, lease_token=lease, worker_id="t1",
-                                         result=wrong))
+    ack = client.submit(
+        ResultSubmission(job_id=jid, lease_token=lease, worker_id="t1", result=wrong)
+    )
     assert ack.status == "error" and ack.error is not None and ack.error.code == "invalid"
     assert coord.job(jid).status == "running"
-    ack = client.submit(ResultSubmission(job_id=jid + 100, lease_token=1, worker_id="t1",
-                                         error="boom"))
+    ack = client.submit(
+        ResultSubmission(job_id=jid + 100, lease_token=1, worker_id="t1", error="boom")
+    )
     assert ack.status == "error" and ack.error is not None and ack.error.code == "not-found"
     # a reported failure is accepted and the job goes back to the queue (with backoff)
-    ack = client.submit(ResultSubmission(job_id=jid, lease_token=lease, worker_id="t1",
-                                         error="ValueError: boom"))
+    ack = client.submit(
+        ResultSubmission(job_id=jid, lease_token=lease, worker_id="t1", error="ValueError: boom")
+    )
     assert (ack.status, ack.job_status) == ("accepted", "queued")
     assert "boom" in (coord.job(jid).last_error or "")
     token.undeclare()
@@ -324,12 +371,21 @@ def test_a_wrong_result_kind_or_unknown_job_is_an_error_and_changes_nothing(
 
 @pytest.mark.parametrize("key", [KEYS.claim, KEYS.result])
 def test_bad_messages_get_an_error_reply_and_the_dispatcher_keeps_serving(
-        coord: Coordinator, client: Client, key: str) -> None:
+    coord: Coordinator, client: Client, key: str
+) -> None:
     reply_type = ClaimReply if key == KEYS.claim else ResultAck
     good: dict[str, Any] = (
-        {"protocol": PROTOCOL_VERSION, "type": "claim", "worker_id": "t1"} if key == KEYS.claim
-        else {"protocol": PROTOCOL_VERSION, "type": "result", "job_id": 1, "lease_token": 1,
-              "worker_id": "t1", "error": "x"})
+        {"protocol": PROTOCOL_VERSION, "type": "claim", "worker_id": "t1"}
+        if key == KEYS.claim
+        else {
+            "protocol": PROTOCOL_VERSION,
+            "type": "result",
+            "job_id": 1,
+            "lease_token": 1,
+            "worker_id": "t1",
+            "error": "x",
+        }
+    )
     cases: list[tuple[bytes, str]] = [
         (b"{not json", "malformed"),
         (b"", "malformed"),
@@ -350,13 +406,13 @@ def test_bad_messages_get_an_error_reply_and_the_dispatcher_keeps_serving(
     if key == KEYS.claim:
         assert client.claim("t1").error is not None  # unknown-worker, a proper reply
     else:
-        ack = client.submit(ResultSubmission(job_id=1, lease_token=1, worker_id="t1",
-                                             error="x"))
+        ack = client.submit(ResultSubmission(job_id=1, lease_token=1, worker_id="t1", error="x"))
         assert ack.error is not None and ack.error.code == "not-found"
 
 
 def test_worker_refused_for_a_protocol_mismatch_exits_with_a_clear_message(
-        capsys: pytest.CaptureFixture[str]) -> None:
+    capsys: pytest.CaptureFixture[str],
+) -> None:
     """The worker side of the handshake: a coordinator speaking another version."""
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
@@ -371,14 +427,23 @@ def test_worker_refused_for_a_protocol_mismatch_exits_with_a_clear_message(
             except zenoh.ZError:
                 return
             with q:
-                q.reply(KEYS.claim, json.dumps({"protocol": PROTOCOL_VERSION + 1,
-                                                "type": "claim_reply", "status": "no-job"}))
+                q.reply(
+                    KEYS.claim,
+                    json.dumps(
+                        {
+                            "protocol": PROTOCOL_VERSION + 1,
+                            "type": "claim_reply",
+                            "status": "no-job",
+                        }
+                    ),
+                )
 
     t = threading.Thread(target=serve, daemon=True)
     t.start()
     try:
-        rc = worker_main(["--connect", endpoint, "--deployment", DEPLOYMENT,
-                          "--worker-id", "old", "--once"])
+        rc = worker_main(
+            ["--connect", endpoint, "--deployment", DEPLOYMENT, "--worker-id", "old", "--once"]
+        )
     finally:
         fake.undeclare()
         t.join(5)
@@ -406,16 +471,19 @@ def test_worker_retries_the_same_submission_until_it_is_acknowledged() -> None:
                 assert q.payload is not None
                 seen.append(q.payload.to_bytes())
                 if len(seen) >= 3:  # the first two are dropped unanswered
-                    q.reply(KEYS.result, encode(ResultAck(job_id=7, status="accepted",
-                                                          job_status="done")))
+                    q.reply(
+                        KEYS.result,
+                        encode(ResultAck(job_id=7, status="accepted", job_status="done")),
+                    )
 
     t = threading.Thread(target=serve, daemon=True)
     t.start()
     session = zenoh.open(client_config([endpoint]))
     try:
         w = Worker(session, KEYS, "w1", query_timeout=1.0, idle_min=0.01, idle_max=0.05)
-        sub = ResultSubmission(job_id=7, lease_token=3, worker_id="w1",
-                               result=run_job(SleepJob(seconds=0)))
+        sub = ResultSubmission(
+            job_id=7, lease_token=3, worker_id="w1", result=run_job(SleepJob(seconds=0))
+        )
         ack = w.submit(sub)
     finally:
         session.close()
@@ -428,7 +496,10 @@ def test_worker_retries_the_same_submission_until_it_is_acknowledged() -> None:
 
 def test_keys_and_configs_are_explicit() -> None:
     assert (KEYS.claim, KEYS.result, KEYS.workers) == (
-        "ccert/test/claim", "ccert/test/result", "ccert/test/workers/*")
+        "ccert/test/claim",
+        "ccert/test/result",
+        "ccert/test/workers/*",
+    )
     assert KEYS.worker_id_of(KEYS.worker("w-1.a")) == "w-1.a"
     assert KEYS.worker_id_of("ccert/other/workers/w1") is None
     with pytest.raises(ValueError):
@@ -448,15 +519,19 @@ def test_keys_and_configs_are_explicit() -> None:
 # --------------------------------------------------------------------------- heartbeats
 
 
-def _beat(client: Client, wid: str, jid: int, token: int, action: str = "extend"
-          ) -> HeartbeatReply:
-    req = HeartbeatRequest(worker_id=wid, job_id=jid, lease_token=token,
-                           action="release" if action == "release" else "extend")
+def _beat(client: Client, wid: str, jid: int, token: int, action: str = "extend") -> HeartbeatReply:
+    req = HeartbeatRequest(
+        worker_id=wid,
+        job_id=jid,
+        lease_token=token,
+        action="release" if action == "release" else "extend",
+    )
     return decode(client.raw(KEYS.heartbeat, encode(req)), HeartbeatReply)
 
 
 def test_heartbeats_extend_a_fenced_lease_and_tell_a_stale_holder(
-        coord: Coordinator, client: Client) -> None:
+    coord: Coordinator, client: Client
+) -> None:
     jid = coord.queue.enqueue("sleep", SleepJob(seconds=0).model_dump(mode="json"))
     token = client.session.liveliness().declare_token(KEYS.worker("t1"))
     coord.wait_alive("t1")
@@ -480,8 +555,10 @@ def test_heartbeats_extend_a_fenced_lease_and_tell_a_stale_holder(
     missing = _beat(client, "t1", jid + 99, 1)
     assert missing.status == "error" and missing.error is not None
     assert missing.error.code == "not-found"
-    for bad, code in ((b"{", "malformed"),
-                      (json.dumps({"protocol": 1, "type": "heartbeat"}).encode(), "protocol")):
+    for bad, code in (
+        (b"{", "malformed"),
+        (json.dumps({"protocol": 1, "type": "heartbeat"}).encode(), "protocol"),
+    ):
         reply = decode(client.raw(KEYS.heartbeat, bad), HeartbeatReply)
         assert reply.status == "error" and reply.error is not None
         assert reply.error.code == code
@@ -489,7 +566,8 @@ def test_heartbeats_extend_a_fenced_lease_and_tell_a_stale_holder(
 
 
 def test_worker_registry_rows_follow_liveliness_and_claims(
-        coord: Coordinator, client: Client) -> None:
+    coord: Coordinator, client: Client
+) -> None:
     def row(wid: str) -> WorkerRow | None:
         with coord.sessions() as s:
             return s.get(WorkerRow, wid)
@@ -499,8 +577,9 @@ def test_worker_registry_rows_follow_liveliness_and_claims(
     w = wait_until(lambda: row("r1"), 10, "registered")
     assert w.status == "alive" and w.info is None
     info = WorkerInfo(host="lab-7", pid=4242, concurrency=3, version="x")
-    reply = decode(client.raw(KEYS.claim, encode(ClaimRequest(worker_id="r1", info=info))),
-                   ClaimReply)
+    reply = decode(
+        client.raw(KEYS.claim, encode(ClaimRequest(worker_id="r1", info=info))), ClaimReply
+    )
     assert reply.status == "no-job"
     w = row("r1")
     assert w is not None and (w.host, w.protocol_version) == ("lab-7", str(PROTOCOL_VERSION))
@@ -514,11 +593,20 @@ def test_worker_registry_rows_follow_liveliness_and_claims(
     assert coord.queue.mark_gone_workers(0) == ["r1"]
     assert row("r1").status == "gone"  # type: ignore[union-attr]
     with coord.sessions() as s:
-        trail = [(a.action, (a.after or {}).get("status")) for a in s.scalars(
-            select(AuditLog).where(AuditLog.entity == "worker", AuditLog.entity_id == "r1")
-            .order_by(AuditLog.id))]
-    assert trail == [("worker.register", "alive"), ("worker.revoke", "revoked"),
-                     ("worker.alive", "alive"), ("worker.gone", "gone")]
+        trail = [
+            (a.action, (a.after or {}).get("status"))
+            for a in s.scalars(
+                select(AuditLog)
+                .where(AuditLog.entity == "worker", AuditLog.entity_id == "r1")
+                .order_by(AuditLog.id)
+            )
+        ]
+    assert trail == [
+        ("worker.register", "alive"),
+        ("worker.revoke", "revoked"),
+        ("worker.alive", "alive"),
+        ("worker.gone", "gone"),
+    ]
     token.undeclare()
 
 
@@ -540,19 +628,41 @@ def _children(pid: int) -> list[int]:
 
 
 def test_ccert_worker_with_concurrency_runs_jobs_at_once_in_spawned_processes(
-        coord: Coordinator) -> None:
+    coord: Coordinator,
+) -> None:
     """``ccert worker --concurrency 2``: two claim loops under one id, the numerics in two
     spawned pool processes with one BLAS thread each; SIGTERM → exit 0, token gone."""
     env = {k: v for k, v in os.environ.items() if not k.endswith("_NUM_THREADS")}
     with open(coord.logs / "cc.log", "wb") as log:
-        p = subprocess.Popen([sys.executable, "-m", "ccert", "worker", "--connect",
-                              coord.endpoint, "--deployment", DEPLOYMENT, "--worker-id", "cc",
-                              "--concurrency", "2", "--idle-max", "0.05", "-v"],
-                             stdout=log, stderr=subprocess.STDOUT, env=env, cwd=REPO)
+        p = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "ccert",
+                "worker",
+                "--connect",
+                coord.endpoint,
+                "--deployment",
+                DEPLOYMENT,
+                "--worker-id",
+                "cc",
+                "--concurrency",
+                "2",
+                "--idle-max",
+                "0.05",
+                "-v",
+            ],
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            env=env,
+            cwd=REPO,
+        )
     coord.procs.append(p)
     coord.wait_alive("cc")
-    ids = [coord.queue.enqueue("sleep", SleepJob(seconds=2.0).model_dump(mode="json"))
-           for _ in range(2)]
+    ids = [
+        coord.queue.enqueue("sleep", SleepJob(seconds=2.0).model_dump(mode="json"))
+        for _ in range(2)
+    ]
     wait_until(lambda: all(coord.job(j).status == "running" for j in ids), 30, "both running")
     assert {coord.job(j).lease_owner for j in ids} == {"cc"}
     pool = wait_until(lambda: len(k := _children(p.pid)) >= 2 and k, 30, "pool processes")
@@ -571,27 +681,43 @@ def test_ccert_worker_with_concurrency_runs_jobs_at_once_in_spawned_processes(
     p.send_signal(signal.SIGTERM)
     assert p.wait(timeout=30) == 0
     wait_until(lambda: "cc" not in coord.dispatcher.alive_workers(), 10, "token gone")
-    wait_until(lambda: all(not Path(f"/proc/{k}").exists() or
-                           "Z" in Path(f"/proc/{k}/stat").read_text().rsplit(")", 1)[1][:3]
-                           for k in pool), 10, "pool processes gone")
+    wait_until(
+        lambda: all(
+            not Path(f"/proc/{k}").exists()
+            or "Z" in Path(f"/proc/{k}/stat").read_text().rsplit(")", 1)[1][:3]
+            for k in pool
+        ),
+        10,
+        "pool processes gone",
+    )
 
 
 def test_sigterm_releases_a_job_that_outlasts_the_grace(coord: Coordinator) -> None:
     p = coord.spawn_worker("g1", "--grace", "0.5")
     coord.wait_alive("g1")
     jid = coord.queue.enqueue("sleep", SleepJob(seconds=60).model_dump(mode="json"))
-    wait_until(lambda: f"job {jid} (sleep) attempt 1: start" in coord.worker_log("g1"), 15,
-               "g1 computing")
+    wait_until(
+        lambda: f"job {jid} (sleep) attempt 1: start" in coord.worker_log("g1"), 15, "g1 computing"
+    )
     p.send_signal(signal.SIGTERM)
     t = time.monotonic()
     assert p.wait(timeout=20) == 0
     assert time.monotonic() - t < 10  # not the 60 s of the job
     job = coord.job(jid)
     assert (job.status, job.attempts, job.lease_owner, job.completed_token) == (
-        "queued", 0, None, None)
+        "queued",
+        0,
+        None,
+        None,
+    )
     with coord.sessions() as s:
-        actions = list(s.scalars(select(AuditLog.action).where(
-            AuditLog.entity == "job", AuditLog.entity_id == str(jid)).order_by(AuditLog.id)))
+        actions = list(
+            s.scalars(
+                select(AuditLog.action)
+                .where(AuditLog.entity == "job", AuditLog.entity_id == str(jid))
+                .order_by(AuditLog.id)
+            )
+        )
     assert actions == ["job.enqueue", "job.claim", "job.release"]
     assert "not finished within the 0.5 s grace; release: released" in coord.worker_log("g1")
 
@@ -600,8 +726,9 @@ def test_sigterm_finishes_a_short_job_first(coord: Coordinator) -> None:
     p = coord.spawn_worker("g2")
     coord.wait_alive("g2")
     jid = coord.queue.enqueue("sleep", SleepJob(seconds=1.5).model_dump(mode="json"))
-    wait_until(lambda: f"job {jid} (sleep) attempt 1: start" in coord.worker_log("g2"), 15,
-               "g2 computing")
+    wait_until(
+        lambda: f"job {jid} (sleep) attempt 1: start" in coord.worker_log("g2"), 15, "g2 computing"
+    )
     p.send_signal(signal.SIGTERM)
     assert p.wait(timeout=20) == 0
     job = coord.job(jid)
@@ -611,12 +738,19 @@ def test_sigterm_finishes_a_short_job_first(coord: Coordinator) -> None:
 def test_a_worker_whose_parent_dies_exits(coord: Coordinator) -> None:
     """The local workers of a coordinator (``--parent-pid``) do not outlive it."""
     launcher = subprocess.Popen(
-        [sys.executable, "-c", "import os, subprocess, sys, time\n"
-         "p = subprocess.Popen([sys.executable, '-m', 'ccert.workers.worker', '--connect', "
-         f"{coord.endpoint!r}, '--deployment', {DEPLOYMENT!r}, '--worker-id', 'orphan', "
-         "'--parent-pid', str(os.getpid())])\n"
-         "print(p.pid, flush=True)\n"
-         "time.sleep(120)\n"], stdout=subprocess.PIPE, cwd=REPO)
+        [
+            sys.executable,
+            "-c",
+            "import os, subprocess, sys, time\n"
+            "p = subprocess.Popen([sys.executable, '-m', 'ccert.workers.worker', '--connect', "
+            f"{coord.endpoint!r}, '--deployment', {DEPLOYMENT!r}, '--worker-id', 'orphan', "
+            "'--parent-pid', str(os.getpid())])\n"
+            "print(p.pid, flush=True)\n"
+            "time.sleep(120)\n",
+        ],
+        stdout=subprocess.PIPE,
+        cwd=REPO,
+    )
     assert launcher.stdout is not None
     child = int(launcher.stdout.readline())
     try:
@@ -626,8 +760,14 @@ def test_a_worker_whose_parent_dies_exits(coord: Coordinator) -> None:
         launcher.kill()
         launcher.wait(timeout=10)
         # it notices, abandons the job (nobody to release it to) and exits; its token goes
-        wait_until(lambda: not Path(f"/proc/{child}").exists() or "Z" in Path(
-            f"/proc/{child}/stat").read_text().rsplit(")", 1)[1][:3], 10, "the orphan exits")
+        wait_until(
+            lambda: (
+                not Path(f"/proc/{child}").exists()
+                or "Z" in Path(f"/proc/{child}/stat").read_text().rsplit(")", 1)[1][:3]
+            ),
+            10,
+            "the orphan exits",
+        )
         wait_until(lambda: coord.job(jid).status == "queued", 10, "its lease revoked")
     finally:
         launcher.kill()
@@ -641,8 +781,10 @@ def test_worker_client_config_from_a_file(tmp_path: Path) -> None:
     """A client config file is the base; --connect overrides its endpoints and the retry
     settings fill what it leaves unset."""
     f = tmp_path / "w.json5"
-    f.write_text('{mode: "client", connect: {endpoints: ["tcp/10.0.0.1:7447"]},\n'
-                 ' scouting: {multicast: {enabled: false}}}')
+    f.write_text(
+        '{mode: "client", connect: {endpoints: ["tcp/10.0.0.1:7447"]},\n'
+        " scouting: {multicast: {enabled: false}}}"
+    )
     cfg = client_config([], config_file=f)
     assert json.loads(cfg.get_json("connect/endpoints")) == ["tcp/10.0.0.1:7447"]
     assert json.loads(cfg.get_json("connect/exit_on_failure")) is False

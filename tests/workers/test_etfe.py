@@ -46,8 +46,11 @@ def park_controller(r1: float, r2: float) -> StateSpace:
 
 def _so2(k: float, f_hz: float, z: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     w = 2 * np.pi * f_hz
-    return np.array([[0, 1], [-w * w, -2 * z * w]]), np.array([[0], [k * w * w]]), \
-        np.array([[1.0, 0]])
+    return (
+        np.array([[0, 1], [-w * w, -2 * z * w]]),
+        np.array([[0], [k * w * w]]),
+        np.array([[1.0, 0]]),
+    )
 
 
 def _mimo(el: list[list[tuple[np.ndarray, np.ndarray, np.ndarray]]]) -> StateSpace:
@@ -59,7 +62,7 @@ def _mimo(el: list[list[tuple[np.ndarray, np.ndarray, np.ndarray]]]) -> StateSpa
         for j in range(m):
             a, b, c = el[i][j]
             k = a.shape[0]
-            A[o:o + k, o:o + k], B[o:o + k, j:j + 1], C[i:i + 1, o:o + k] = a, b, c
+            A[o : o + k, o : o + k], B[o : o + k, j : j + 1], C[i : i + 1, o : o + k] = a, b, c
             o += k
     return ss(A, B, C, np.zeros((p, m)))
 
@@ -70,8 +73,12 @@ def regan_loop(zeta_scale: float = 1.0) -> tuple[StateSpace, StateSpace]:
     Regan's G_{2→1} (input 2 to output 1, k = 0.5, 5 Hz) is DESIGN §5's "G21".
     """
     zs = zeta_scale
-    G = _mimo([[_so2(1.0, 3, 0.2 * zs), _so2(0.5, 5, 0.3 * zs)],
-               [_so2(0.25, 4, 0.1 * zs), _so2(1.0, 6, 0.4 * zs)]])
+    G = _mimo(
+        [
+            [_so2(1.0, 3, 0.2 * zs), _so2(0.5, 5, 0.3 * zs)],
+            [_so2(0.25, 4, 0.1 * zs), _so2(1.0, 6, 0.4 * zs)],
+        ]
+    )
     tau = 0.053
 
     def fo(k: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -126,8 +133,14 @@ def test_deterministic_bound_formula_park_4_19_by_hand() -> None:
     a = d.amplitudes[0][0]
     U = a * math.sqrt(N) / 2
     smin = math.sqrt(2) * U
-    bias = math.sqrt(2) * (1.0 + 0.0) * M * rho ** (Nr + 1) * (1 - rho**N) / (
-        (1 - rho) ** 2 * math.sqrt(N))
+    bias = (
+        math.sqrt(2)
+        * (1.0 + 0.0)
+        * M
+        * rho ** (Nr + 1)
+        * (1 - rho**N)
+        / ((1 - rho) ** 2 * math.sqrt(N))
+    )
     expect = bias / smin + 0.3 / smin
     assert b.eps[0] == pytest.approx(expect, rel=1e-6)
     assert e.s_min_U[0] == pytest.approx(smin, rel=1e-9)
@@ -147,8 +160,10 @@ def _cases() -> list[tuple[str, StateSpace, StateSpace, StateSpace, float, float
     G, K = regan_loop()
     Gm, _ = regan_loop(zeta_scale=1.1)  # model with 10 % more damping
     out.append(("regan", G, K, true_loop(Gm, K, 0.02), 0.02, 2.5))
-    for wo, wi in [([0.05, 0.04, 0.03, 0.1, 0.1], [1, 1, 1, 1, 1]),
-                   ([0.02, 0.02, 0.02, 0.05, 0.05], [2, 1, 1, 0.5, 0.5])]:
+    for wo, wi in [
+        ([0.05, 0.04, 0.03, 0.1, 0.1], [1, 1, 1, 1, 1]),
+        ([0.02, 0.02, 0.02, 0.05, 0.05], [2, 1, 1, 0.5, 0.5]),
+    ]:
         Pf, Cf = f100_scaled(wo, wi)
         out.append((f"f100{wo[0]}", Pf, Cf, true_loop(Pf, Cf, 1.0), 1.0, 1.5))
     return out
@@ -174,17 +189,31 @@ def test_soundness_deterministic_bound_over_seeded_simulations() -> None:
             Nr = int(rng.choice([0, N // 16, N // 4, N // 2, N]))
             init = ["rest", "consecutive", "random"][k % 3]
             v = float(rng.choice([0.0, 1e-4, 1e-3, 1e-2]))
-            d = standard_design(dt=dt, n_inputs=nin, n_period=N, periods=K, n_pre=Nr,
-                                max_bins=int(rng.choice([N // 2 - 1, N // 8])))
+            d = standard_design(
+                dt=dt,
+                n_inputs=nin,
+                n_period=N,
+                periods=K,
+                n_pre=Nr,
+                max_bins=int(rng.choice([N // 2 - 1, N // 8])),
+            )
             u_bar = {"rest": 0.0, "consecutive": 1.0, "random": 0.7}[init]
-            out = simulate(P, C, d, rng=np.random.default_rng(int(rng.integers(1 << 30))),
-                           noise=v, noise_kind="uniform",
-                           noise_color=float(rng.choice([0.0, 0.8])),
-                           initial=init, u_bar=u_bar)
+            out = simulate(
+                P,
+                C,
+                d,
+                rng=np.random.default_rng(int(rng.integers(1 << 30))),
+                noise=v,
+                noise_kind="uniform",
+                noise_color=float(rng.choice([0.0, 0.8])),
+                initial=init,
+                u_bar=u_bar,
+            )
             V = noise_bound_from_amplitude(v, d.n_record, nin, d.n_experiments)
             pr = Priors(M=base.M, rho=base.rho, u_bar=u_bar, u_max=1.0, noise_bound=V)
-            est = estimate_margin(out.injected, out.measured, d, n_outputs=P.n_outputs,
-                                  priors=pr, kappa=False)
+            est = estimate_margin(
+                out.injected, out.measured, d, n_outputs=P.n_outputs, priors=pr, kappa=False
+            )
             b = est.bound
             assert b.kind == "deterministic"
             assert b.b_lower <= b_lo_true, (name, N, K, Nr, init, v, b.b_lower, b_lo_true)
@@ -227,16 +256,16 @@ def test_statistical_coverage_matches_level() -> None:
     b_cover = 0
     n_seeds = 60
     for seed in range(n_seeds):
-        d = standard_design(dt=1.0, n_inputs=2, n_period=256, periods=4, n_pre=256,
-                            max_bins=40)
+        d = standard_design(dt=1.0, n_inputs=2, n_period=256, periods=4, n_pre=256, max_bins=40)
         out = simulate(P, C, d, rng=np.random.default_rng(1000 + seed), noise=0.02)
         e = estimate(out.injected, out.measured, d)
         W = element_radii(period_scatter(e, pool_half=4), level)
         err = np.abs(e.T - freqresp(T, e.omega))
         hits += int(np.sum(err <= W))
         total += err.size
-        est = estimate_margin(out.injected, out.measured, d, n_outputs=1, priors=None,
-                              confidence=level, kappa=False)
+        est = estimate_margin(
+            out.injected, out.measured, d, n_outputs=1, priors=None, confidence=level, kappa=False
+        )
         assert est.bound.kind == "statistical" and est.bound.confidence == level
         # statistical bound without priors covers the excited bins' maximum only:
         # compare with the truth on those bins
@@ -244,8 +273,10 @@ def test_statistical_coverage_matches_level() -> None:
         b_cover += int(est.bound.b_lower <= 1 / smax <= est.bound.b_upper)
     cov = hits / total
     se = math.sqrt(level * (1 - level) / total)
-    print(f"element-wise coverage {cov:.4f} at level {level} (n = {total}, se {se:.4f}); "
-          f"b-interval coverage {b_cover}/{n_seeds}")
+    print(
+        f"element-wise coverage {cov:.4f} at level {level} (n = {total}, se {se:.4f}); "
+        f"b-interval coverage {b_cover}/{n_seeds}"
+    )
     # pooling and independence are approximations: allow 4 se plus 1 %
     assert abs(cov - level) < 4 * se + 0.01
     assert b_cover / n_seeds >= level - 3 * math.sqrt(level * (1 - level) / n_seeds)
@@ -258,8 +289,9 @@ def test_noise_bound_from_null_bins_is_labelled_statistical() -> None:
     out = simulate(P, C, d, rng=np.random.default_rng(5), noise=0.01)
     Tm = true_loop(load_system(EX / "park_siso_plant_model.json"), C, 1.0)
     pr = priors_from_model(Tm, safety=3.0, u_max=1.0, u_bar=0.0)
-    est = estimate_margin(out.injected, out.measured, d, n_outputs=1, priors=pr,
-                          confidence=0.99, kappa=False)
+    est = estimate_margin(
+        out.injected, out.measured, d, n_outputs=1, priors=pr, confidence=0.99, kappa=False
+    )
     assert est.bound.kind == "statistical"
     assert est.bound.confidence == 0.99
     assert est.bound.noise_source in ("period_null_bins", "null_bins")
@@ -321,8 +353,15 @@ def test_regan_kappa_estimate_within_uncertainty() -> None:
     G, K = regan_loop()
     dt = 0.005
     N = 4000  # 0.05 Hz bins, 3.45 Hz = bin 69
-    d = standard_design(dt=dt, n_inputs=4, n_period=N, periods=2, n_pre=N // 2,
-                        band=(2 * np.pi * 0.05, 2 * np.pi * 10), amplitude=0.5)
+    d = standard_design(
+        dt=dt,
+        n_inputs=4,
+        n_period=N,
+        periods=2,
+        n_pre=N // 2,
+        band=(2 * np.pi * 0.05, 2 * np.pi * 10),
+        amplitude=0.5,
+    )
     out = simulate(G, K, d, rng=np.random.default_rng(7), noise=1e-3, noise_kind="uniform")
     Tm = true_loop(*regan_loop(1.1), dt)
     T = true_loop(G, K, dt)
@@ -341,15 +380,17 @@ def test_regan_kappa_estimate_within_uncertainty() -> None:
     i = int(np.argmin(np.abs(e.omega - 2 * np.pi * 3.45)))
     k_true_d = kappa_ns(input_sensitivity(freqresp(T, e.omega), 2))
     assert np.all(k_lo <= k_true_d + 1e-12) and np.all(k_true_d <= k_hi + 1e-12)
-    k_model_c = kappa_ns(input_sensitivity(freqresp(closed_loop(G, K), e.omega[i:i + 1]), 2))[0]
+    k_model_c = kappa_ns(input_sensitivity(freqresp(closed_loop(G, K), e.omega[i : i + 1]), 2))[0]
     assert k_lo[i] <= k_model_c <= k_hi[i]
     assert abs(k_hat[i] - 0.369) < 0.01
     assert est.kappa is not None
     assert est.kappa.kappa_rs_u <= est.kappa.kappa_rs_s <= est.kappa.kappa_ns + 1e-12
-    print(f"κ_NS estimate at 3.45 Hz: {k_hat[i]:.4f} in [{k_lo[i]:.4f}, {k_hi[i]:.4f}], "
-          f"model {k_model_c:.4f}; min κ_NS {est.kappa.kappa_ns:.4f} at "
-          f"{est.kappa.omega_ns / 2 / np.pi:.3f} Hz, κ_RS_U {est.kappa.kappa_rs_u:.4f}, "
-          f"κ_RS_S {est.kappa.kappa_rs_s:.4f}")
+    print(
+        f"κ_NS estimate at 3.45 Hz: {k_hat[i]:.4f} in [{k_lo[i]:.4f}, {k_hi[i]:.4f}], "
+        f"model {k_model_c:.4f}; min κ_NS {est.kappa.kappa_ns:.4f} at "
+        f"{est.kappa.omega_ns / 2 / np.pi:.3f} Hz, κ_RS_U {est.kappa.kappa_rs_u:.4f}, "
+        f"κ_RS_S {est.kappa.kappa_rs_s:.4f}"
+    )
 
 
 # --------------------------------------------------------------------------- warnings
@@ -363,8 +404,7 @@ def test_saturation_produces_warnings() -> None:
     assert out.saturated_fraction > 0.05
     Tm = true_loop(load_system(EX / "park_siso_plant_model.json"), C, 1.0)
     pr = priors_from_model(Tm, safety=3.0, u_max=1.0, u_bar=0.0, noise_bound=1e-3)
-    est = estimate_margin(out.injected, out.measured, d, n_outputs=1, priors=pr,
-                          actuator_limit=0.5)
+    est = estimate_margin(out.injected, out.measured, d, n_outputs=1, priors=pr, actuator_limit=0.5)
     text = " ".join(est.warnings)
     assert "saturation" in text
     assert "nonlinearity" in text

@@ -49,7 +49,7 @@ def test_standard_signal_pre_experiment_is_periodic_park_4_10() -> None:
     s = signals(d)
     pre, rec = s[:, :40], s[:, 40:]
     # u(t) = u(t + N) for t ∈ [−N_r, −1]
-    np.testing.assert_allclose(pre, rec[:, 128 - 40:128], atol=1e-12)
+    np.testing.assert_allclose(pre, rec[:, 128 - 40 : 128], atol=1e-12)
     assert d.q_kind == "hadamard" and d.cond_Q == pytest.approx(1.0)
     assert np.max(np.abs(s)) <= 1.0 + 1e-12
     # energy only at excited bins
@@ -60,8 +60,14 @@ def test_standard_signal_pre_experiment_is_periodic_park_4_10() -> None:
 
 
 def test_zippered_sets_disjoint_with_null_bins_and_peak_factor() -> None:
-    d = zippered_design(dt=0.01, n_inputs=3, n_period=2000, periods=2,
-                        band=(2 * np.pi * 0.5, 2 * np.pi * 10), null_every=1)
+    d = zippered_design(
+        dt=0.01,
+        n_inputs=3,
+        n_period=2000,
+        periods=2,
+        band=(2 * np.pi * 0.5, 2 * np.pi * 10),
+        null_every=1,
+    )
     sets = [set(b) for b in d.bins]
     assert not (sets[0] & sets[1] or sets[1] & sets[2] or sets[0] & sets[2])
     assert d.null_bins and not (set(d.null_bins) & set().union(*sets))
@@ -88,12 +94,27 @@ def test_bad_designs_are_refused_with_a_reason() -> None:
     with pytest.raises(DesignError, match="Nyquist"):
         standard_design(dt=0.1, n_inputs=2, n_period=100, band=(0.0, 100.0))
     with pytest.raises(DesignError, match="disjoint"):
-        make_design(method="zippered", dt=1.0, n_period=64, periods=1, n_pre=0,
-                    bins=[[1, 2], [2, 3]], amplitude=[1.0, 1.0])
+        make_design(
+            method="zippered",
+            dt=1.0,
+            n_period=64,
+            periods=1,
+            n_pre=0,
+            bins=[[1, 2], [2, 3]],
+            amplitude=[1.0, 1.0],
+        )
     with pytest.raises(DesignError, match="Nyquist"):
-        make_design(method="standard", dt=1.0, n_period=64, periods=1, n_pre=0,
-                    bins=[[32]], amplitude=[1.0])
+        make_design(
+            method="standard", dt=1.0, n_period=64, periods=1, n_pre=0, bins=[[32]], amplitude=[1.0]
+        )
     with pytest.raises(DesignError, match="off the DFT grid"):
-        make_design(method="standard", dt=1.0, n_period=64, periods=1, n_pre=0,
-                    bins=[[2.5]], amplitude=[1.0])  # type: ignore[list-item]
+        make_design(
+            method="standard",
+            dt=1.0,
+            n_period=64,
+            periods=1,
+            n_pre=0,
+            bins=[[2.5]],
+            amplitude=[1.0],
+        )  # type: ignore[list-item]
     assert frequencies_to_bins([2 * np.pi * 3 / (100 * 0.1)], 100, 0.1) == [3]

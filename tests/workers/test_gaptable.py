@@ -93,9 +93,12 @@ def test_mimo_f100_corner_gaps_and_progress():
     ids, ctrls = load_controller_set(EXAMPLES / "f100_controllers.json")
     sub = [0, 8, 72, 80, 40]  # the four ±30 % corners, then the nominal
     calls = []
-    t = gap_table([ctrls[k] for k in sub], ids=[ids[k] for k in sub],
-                  plant=example("f100_plant.json"),
-                  progress=lambda d, n: calls.append((d, n)))
+    t = gap_table(
+        [ctrls[k] for k in sub],
+        ids=[ids[k] for k in sub],
+        plant=example("f100_plant.json"),
+        progress=lambda d, n: calls.append((d, n)),
+    )
     assert calls and calls[-1][0] == calls[-1][1]
     # DESIGN §5: unscaled gaps from the nominal to the ±30 % corners ≈ 0.026
     for k in range(4):

@@ -111,10 +111,14 @@ def test_lemma_matches_reference(which: str, request: Any) -> None:
     for i, j in pairs:
         k = kappa(ctrls[i], ctrls[j], t.omega)
         # a 1e-9 margin keeps the reference away from rounding ties
-        sure = stable[i] and stable[j] and (bool(np.all(k < bf[i] - 1e-9))
-                                            or bool(np.all(k < bf[j] - 1e-9)))
-        never = not (stable[i] and stable[j]) or (bool(np.any(k >= bf[i] + 1e-9))
-                                                   and bool(np.any(k >= bf[j] + 1e-9)))
+        sure = (
+            stable[i]
+            and stable[j]
+            and (bool(np.all(k < bf[i] - 1e-9)) or bool(np.all(k < bf[j] - 1e-9)))
+        )
+        never = not (stable[i] and stable[j]) or (
+            bool(np.any(k >= bf[i] + 1e-9)) and bool(np.any(k >= bf[j] + 1e-9))
+        )
         by_lemma = t.wnc_source[i, j] == WNC_SRC_LEMMA
         if sure and which == "siso_set":
             assert by_lemma, (i, j)  # SISO κ is exact at every ω, so nothing is lost
@@ -128,8 +132,13 @@ def test_lemma_matches_reference(which: str, request: Any) -> None:
 def test_progress_is_monotone_and_completes(siso_set: Any, mimo_set: Any) -> None:
     for ctrls, plant, t in (siso_set, mimo_set):
         calls: list[tuple[int, int]] = []
-        gap_table(ctrls, plant=plant, omega=t.omega, max_block_bytes=20_000,
-                  progress=lambda d, n, out=calls: out.append((d, n)))
+        gap_table(
+            ctrls,
+            plant=plant,
+            omega=t.omega,
+            max_block_bytes=20_000,
+            progress=lambda d, n, out=calls: out.append((d, n)),
+        )
         done = [d for d, _ in calls]
         assert calls and done == sorted(done)
         assert calls[-1][0] == calls[-1][1] == t.omega.size + 1

@@ -17,8 +17,12 @@ def dense_sup(G, hi):
 def test_ab13dd_tight_tolerance_failure_is_caught():
     # A Ψ system from two PI controllers: AB13DD(tol=1e-10) returns σ̄(D) = 0.0905
     # while the true peak is 0.0934 near ω = 1.2; the verification must catch it.
-    G = ss([[-0.70710678, 0.0], [0.02361336, -0.51214752]], [[0.70710678], [0.61657104]],
-           [[-0.73072015, 0.51214752]], [[0.09053575]])
+    G = ss(
+        [[-0.70710678, 0.0], [0.02361336, -0.51214752]],
+        [[0.70710678], [0.61657104]],
+        [[-0.73072015, 0.51214752]],
+        [[0.09053575]],
+    )
     h = hinf_norm(G)
     truth = dense_sup(G, 1e4)
     assert h.value == pytest.approx(truth, rel=1e-6)
@@ -61,19 +65,21 @@ def test_unstable_system_refused():
 def test_lightly_damped_mode():
     # ζ = 1e-3 resonance: the peak is very narrow; a grid easily misses it
     wn, z = 10.0, 1e-3
-    G = ss([[0.0, 1.0], [-wn**2, -2 * z * wn]], [[0.0], [wn**2]], [[1.0, 0.0]], [[0.0]])
+    G = ss([[0.0, 1.0], [-(wn**2), -2 * z * wn]], [[0.0], [wn**2]], [[1.0, 0.0]], [[0.0]])
     h = hinf_norm(G)
     expected = 1 / (2 * z * np.sqrt(1 - z**2))  # exact resonant peak of a 2nd-order system
     assert h.value == pytest.approx(expected, rel=1e-8) and h.certified
     assert sigma_max(G, np.logspace(-1, 2, 300)).max() < h.value  # a coarse grid is below
 
 
-@pytest.mark.parametrize("lo,hi", [(0.0, 5.0), (5.0, 9.9), (9.0, 11.0), (11.0, np.inf), (20.0, 30.0)])
+@pytest.mark.parametrize(
+    "lo,hi", [(0.0, 5.0), (5.0, 9.9), (9.0, 11.0), (11.0, np.inf), (20.0, 30.0)]
+)
 def test_band_sup_bounds_dense_grid_tightly(lo, hi):
     from ccert.workers.hinf import band_sup
 
     wn, z = 10.0, 1e-2
-    G = ss([[0.0, 1.0], [-wn**2, -2 * z * wn]], [[0.0], [wn**2]], [[1.0, 0.0]], [[0.0]])
+    G = ss([[0.0, 1.0], [-(wn**2), -2 * z * wn]], [[0.0], [wn**2]], [[1.0, 0.0]], [[0.0]])
     w = np.linspace(lo, min(hi, 1e4), 200_001)
     dense = sigma_max(G, w).max()
     ub = band_sup(G, lo, hi)

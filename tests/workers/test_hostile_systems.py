@@ -36,10 +36,10 @@ def dense_b_upper(P: StateSpace, C: StateSpace) -> float:
 
 
 @settings(max_examples=25, deadline=None)
-@given(seed=st.integers(0, 2**32 - 1), log_cond=st.floats(2.0, 9.0),
-       discrete=st.booleans())
-def test_badly_scaled_realizations_never_certify_more(seed: int, log_cond: float,
-                                                     discrete: bool) -> None:
+@given(seed=st.integers(0, 2**32 - 1), log_cond=st.floats(2.0, 9.0), discrete=st.booleans())
+def test_badly_scaled_realizations_never_certify_more(
+    seed: int, log_cond: float, discrete: bool
+) -> None:
     rng = np.random.default_rng(seed)
     dt = 0.1 if discrete else None
     P = random_system(rng, 3, 1, 1, dt, unstable=False)
@@ -72,8 +72,7 @@ def test_closed_loop_pole_on_the_boundary_is_flagged_unstable(dt: float | None) 
         P = ss([[0.0, 1.0], [-1.0, 0.0]], [[0.0], [1.0]], [[1.0, 0.0]], [[0.0]])
     else:  # x⁺ = x + u with C = 0: the open-loop pole at z = 1 stays
         P = ss([[1.0]], [[1.0]], [[1.0]], [[0.0]], dt)
-    C = ss(np.zeros((0, 0)), np.zeros((0, 1)), np.zeros((1, 0)), [[0.5 if dt is None else 0.0]],
-           dt)
+    C = ss(np.zeros((0, 0)), np.zeros((0, 1)), np.zeros((1, 0)), [[0.5 if dt is None else 0.0]], dt)
     r = b_margin(P, C)
     assert not r.stable and r.b == 0.0 and r.b_lower == 0.0
     assert r.stability.ambiguous, "a pole on the boundary must be flagged, not just 'unstable'"
@@ -92,8 +91,10 @@ def test_extreme_magnitudes_give_a_result_or_a_clear_error(scale: float) -> None
     C = ss(np.zeros((0, 0)), np.zeros((0, 1)), np.zeros((1, 0)), [[0.5]])
     well = ss([[-1.0]], [[1.0]], [[1.0]], [[0.0]])
     ref_b, ref_gap = b_margin(well, C).b, nugap(well, ss([[-2.0]], [[1.0]], [[1.0]], [[0.0]]))
-    for compute in (lambda: b_margin(P, C),
-                    lambda: nugap(P, ss([[-2.0]], [[1.0]], [[1.0]], [[0.0]]))):
+    for compute in (
+        lambda: b_margin(P, C),
+        lambda: nugap(P, ss([[-2.0]], [[1.0]], [[1.0]], [[0.0]])),
+    ):
         try:
             r = compute()
         except NumericalError as exc:  # a clear error: one line, says what failed
@@ -110,8 +111,13 @@ def test_huge_orders_are_refused_with_a_clear_message() -> None:
     from ccert.schemas.lti import MAX_STATES
 
     n = MAX_STATES + 1
-    doc = {"type": "ss", "A": np.diag(-np.arange(1.0, n + 1)).tolist(),
-           "B": np.ones((n, 1)).tolist(), "C": np.ones((1, n)).tolist(), "D": [[0.0]]}
+    doc = {
+        "type": "ss",
+        "A": np.diag(-np.arange(1.0, n + 1)).tolist(),
+        "B": np.ones((n, 1)).tolist(),
+        "C": np.ones((1, n)).tolist(),
+        "D": [[0.0]],
+    }
     with pytest.raises(SchemaError, match=f"A has {n} states; at most {MAX_STATES}") as e:
         parse_system(doc, "big")
     assert "\n" not in str(e.value)

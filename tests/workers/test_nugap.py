@@ -27,8 +27,9 @@ def chordal(a, b):
 
 def test_park_siso_plant_gap():
     # Park §2.6.1: δν(P, P̂) = 0.1917
-    r = nugap(example("park_siso_plant_true.json"), example("park_siso_plant_model.json"),
-              role="plant")
+    r = nugap(
+        example("park_siso_plant_true.json"), example("park_siso_plant_model.json"), role="plant"
+    )
     assert r.wnc.holds
     assert r.nugap == pytest.approx(0.1917, abs=5e-5)
 
@@ -92,8 +93,9 @@ def test_normalized_coprime_factors(dt):
     rng = np.random.default_rng(3)
     A = rng.standard_normal((4, 4))
     A = A if dt is None else A / (np.max(np.abs(np.linalg.eigvals(A))) * 0.9) * 1.2
-    G = ss(A, rng.standard_normal((4, 2)), rng.standard_normal((3, 4)),
-           rng.standard_normal((3, 2)), dt)
+    G = ss(
+        A, rng.standard_normal((4, 2)), rng.standard_normal((3, 4)), rng.standard_normal((3, 2)), dt
+    )
     w = np.array([0.0, 0.3, 1.0, 5.0, 30.0]) if dt is None else np.array([0.0, 1.0, 10.0, 31.4])
     Gam = right_graph_symbol(G)
     assert _hermitian_error(Gam, w) < 1e-10  # inner: Γ*Γ = I on the boundary

@@ -33,8 +33,9 @@ from ccert.workers.rig import simulate, true_loop
 from tests.workers.test_properties import random_system
 
 
-def random_loop(rng: np.random.Generator, p: int, m: int, rho_max: float = 0.98
-                ) -> tuple[StateSpace, StateSpace, StateSpace, float]:
+def random_loop(
+    rng: np.random.Generator, p: int, m: int, rho_max: float = 0.98
+) -> tuple[StateSpace, StateSpace, StateSpace, float]:
     """A discrete (P, C) whose closed loop T is stable with spectral radius in (0.2, rho_max)."""
     for _ in range(5000):
         P = random_system(rng, int(rng.integers(1, 5)), p, m, 1.0, False)
@@ -79,8 +80,9 @@ def test_aliasing_term_bounds_the_interpolation_of_exact_bins(seed: int) -> None
     assert np.max(err) > 1e-7  # N is short: the interpolation error is real, not rounding
 
 
-def _perturbed_bins(rng: np.random.Generator, T: StateSpace, N: int, level: float
-                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _perturbed_bins(
+    rng: np.random.Generator, T: StateSpace, N: int, level: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Measured bins 1 … N/2 − 1 of T with random errors of known σ̄ ≤ radius."""
     bins = np.arange(1, N // 2)
     G = freqresp(T, 2 * np.pi * bins / N)
@@ -126,8 +128,7 @@ def test_envelope_bounds_a_64x_finer_direct_evaluation(seed: int) -> None:
     N = 128
     level = [1e-9, 1e-4, 1e-2, 3e-1][seed % 4]
     bins, Gm, radius = _perturbed_bins(rng, T, N, level)
-    env = periodic_envelope(fill_bins(bins, Gm, radius, n_period=N, M=M, rho=rho), M=M,
-                            rho=rho)
+    env = periodic_envelope(fill_bins(bins, Gm, radius, n_period=N, M=M, rho=rho), M=M, rho=rho)
     fine = np.linspace(0, np.pi, env.n_cells * 64 + 1)
     s_true = sigma_max(T, fine)
     cell = np.minimum((fine / env.step).astype(int), env.n_cells - 1)
@@ -154,8 +155,7 @@ def test_amplitude_prior_removes_the_lebesgue_factor_and_stays_sound() -> None:
     e = estimate(out.injected, out.measured, d)
     V = noise_bound_from_amplitude(v, d.n_record, 4, d.n_experiments)
     plain = deterministic_bound(e, Priors(M, rho, 0.0, 1.0, V), q_sigma_max(d))
-    amp = deterministic_bound(e, Priors(M, rho, 0.0, 1.0, V, noise_amplitude=v),
-                              q_sigma_max(d))
+    amp = deterministic_bound(e, Priors(M, rho, 0.0, 1.0, V, noise_amplitude=v), q_sigma_max(d))
     assert plain.periodic is not None and amp.periodic is not None
     s_true = float(np.max(sigma_max(T, np.linspace(0, np.pi, 20001))))
     for b in (plain, amp):
@@ -183,10 +183,25 @@ def _rig_run(rng: np.random.Generator, k: int) -> tuple[float, dict[str, float],
     init = ["rest", "consecutive", "random"][k % 3]
     u_bar = {"rest": 0.0, "consecutive": 1.0, "random": 0.6}[init]
     nin = 2 * n_ch
-    d = standard_design(dt=1.0, n_inputs=nin, n_period=N, periods=K, n_pre=Nr,
-                        max_bins=None if k % 4 else int(rng.integers(N // 8, N // 2)))
-    out = simulate(P, C, d, rng=rng, noise=v, noise_kind="uniform", noise_color=color,
-                   initial=init, u_bar=u_bar)
+    d = standard_design(
+        dt=1.0,
+        n_inputs=nin,
+        n_period=N,
+        periods=K,
+        n_pre=Nr,
+        max_bins=None if k % 4 else int(rng.integers(N // 8, N // 2)),
+    )
+    out = simulate(
+        P,
+        C,
+        d,
+        rng=rng,
+        noise=v,
+        noise_kind="uniform",
+        noise_color=color,
+        initial=init,
+        u_bar=u_bar,
+    )
     V = noise_bound_from_amplitude(v, d.n_record, nin, d.n_experiments)
     pr = Priors(M, rho, u_bar, 1.0, V, noise_amplitude=v if k % 2 else None)
     b = deterministic_bound(estimate(out.injected, out.measured, d), pr, q_sigma_max(d))
@@ -202,11 +217,11 @@ def _soundness(n_runs: int, seed: int) -> None:
         for name in ("hinf_upper_lipschitz", "hinf_upper_periodic"):
             if math.isfinite(det[name]):
                 assert det[name] >= norm_true * (1 - 1e-9), (k, name, det[name], norm_true)
-        assert b_lower <= b_true * (1 + 1e-9) <= det["b_upper"] * (1 + 2e-9), (k, b_lower,
-                                                                               b_true)
+        assert b_lower <= b_true * (1 + 1e-9) <= det["b_upper"] * (1 + 2e-9), (k, b_lower, b_true)
         n_periodic_better += det["hinf_upper_periodic"] < det["hinf_upper_lipschitz"]
-    print(f"{n_runs} rig runs sound for both bounds; the periodic one tighter in "
-          f"{n_periodic_better}")
+    print(
+        f"{n_runs} rig runs sound for both bounds; the periodic one tighter in {n_periodic_better}"
+    )
     assert n_periodic_better > n_runs // 4
 
 

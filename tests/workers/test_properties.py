@@ -19,8 +19,9 @@ SETTINGS = settings()  # profile from tests/conftest.py (HYPOTHESIS_PROFILE)
 TOL = 1e-7
 
 
-def random_system(rng: np.random.Generator, n: int, p: int, m: int, dt: float | None,
-                  unstable: bool) -> StateSpace:
+def random_system(
+    rng: np.random.Generator, n: int, p: int, m: int, dt: float | None, unstable: bool
+) -> StateSpace:
     """Random (A, B, C, D) with a controlled spectrum: stable or with RHP/outside poles."""
     re = -rng.uniform(0.2, 3.0, n)
     if unstable and n:
@@ -33,8 +34,13 @@ def random_system(rng: np.random.Generator, n: int, p: int, m: int, dt: float | 
         ev = np.exp(ev * dt)  # map to the disc: same stability
     V = rng.standard_normal((n, n))
     A = np.real(_real_matrix_with_eigs(ev, V)) if n else np.zeros((0, 0))
-    return ss(A, rng.standard_normal((n, m)), rng.standard_normal((p, n)),
-              0.5 * rng.standard_normal((p, m)), dt)
+    return ss(
+        A,
+        rng.standard_normal((n, m)),
+        rng.standard_normal((p, n)),
+        0.5 * rng.standard_normal((p, m)),
+        dt,
+    )
 
 
 def _real_matrix_with_eigs(ev: np.ndarray, V: np.ndarray) -> np.ndarray:
@@ -44,7 +50,7 @@ def _real_matrix_with_eigs(ev: np.ndarray, V: np.ndarray) -> np.ndarray:
     while k < n:
         if abs(ev[k].imag) > 0 and k + 1 < n:
             a, b = ev[k].real, ev[k].imag
-            blocks[k:k + 2, k:k + 2] = [[a, b], [-b, a]]
+            blocks[k : k + 2, k : k + 2] = [[a, b], [-b, a]]
             k += 2
         else:
             blocks[k, k] = ev[k].real
@@ -53,20 +59,25 @@ def _real_matrix_with_eigs(ev: np.ndarray, V: np.ndarray) -> np.ndarray:
 
 
 def perturb(G: StateSpace, rng: np.random.Generator, eps: float) -> StateSpace:
-    return StateSpace(G.A + eps * rng.standard_normal(G.A.shape),
-                      G.B + eps * rng.standard_normal(G.B.shape),
-                      G.C + eps * rng.standard_normal(G.C.shape),
-                      G.D + eps * rng.standard_normal(G.D.shape), G.dt)
+    return StateSpace(
+        G.A + eps * rng.standard_normal(G.A.shape),
+        G.B + eps * rng.standard_normal(G.B.shape),
+        G.C + eps * rng.standard_normal(G.C.shape),
+        G.D + eps * rng.standard_normal(G.D.shape),
+        G.dt,
+    )
 
 
-systems = st.fixed_dictionaries({
-    "seed": st.integers(0, 2**32 - 1),
-    "n": st.integers(0, 3),
-    "p": st.integers(1, 2),
-    "m": st.integers(1, 2),
-    "dt": st.sampled_from([None, 0.1, 1.0]),
-    "unstable": st.booleans(),
-})
+systems = st.fixed_dictionaries(
+    {
+        "seed": st.integers(0, 2**32 - 1),
+        "n": st.integers(0, 3),
+        "p": st.integers(1, 2),
+        "m": st.integers(1, 2),
+        "dt": st.sampled_from([None, 0.1, 1.0]),
+        "unstable": st.booleans(),
+    }
+)
 
 
 @SETTINGS
@@ -79,8 +90,7 @@ def test_nugap_metric_properties(cfg, eps):
     d01, d10 = nugap(G0, G1), nugap(G1, G0)
     assert 0.0 <= d01.nugap <= 1.0
     assert abs(d01.nugap - d10.nugap) <= TOL  # symmetry
-    assert d01.wnc.status == d10.wnc.status or "indeterminate" in (d01.wnc.status,
-                                                                    d10.wnc.status)
+    assert d01.wnc.status == d10.wnc.status or "indeterminate" in (d01.wnc.status, d10.wnc.status)
     assert nugap(G0, G0).nugap <= 1e-6  # zero on the diagonal
     d12, d02 = nugap(G1, G2).nugap, nugap(G0, G2).nugap
     assert d02 <= d01.nugap + d12 + TOL  # triangle inequality
@@ -92,8 +102,7 @@ def test_nugap_metric_properties(cfg, eps):
 def test_margin_range_and_stability(cfg):
     rng = np.random.default_rng(cfg["seed"])
     P = random_system(rng, cfg["n"], cfg["p"], cfg["m"], cfg["dt"], cfg["unstable"])
-    C = random_system(rng, rng.integers(0, 3), cfg["m"], cfg["p"], cfg["dt"],
-                      rng.random() < 0.3)
+    C = random_system(rng, rng.integers(0, 3), cfg["m"], cfg["p"], cfg["dt"], rng.random() < 0.3)
     r = b_margin(P, C)
     assert 0.0 <= r.b <= 1.0 and r.b_lower <= r.b
     ev = np.linalg.eigvals(closed_loop(P, C).A) if P.n_states + C.n_states else np.array([])

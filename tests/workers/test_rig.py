@@ -47,8 +47,9 @@ def test_noise_kinds_and_bounds() -> None:
     P = load_system(EX / "park_siso_plant_true.json")
     C = ss([[-0.2]], [[1.0]], [[-0.04]], [[0.2]], 1.0)
     d = standard_design(dt=1.0, n_inputs=2, n_period=256, periods=2, n_pre=0, max_bins=10)
-    a = simulate(P, C, d, rng=np.random.default_rng(1), noise=0.1, noise_kind="uniform",
-                 noise_color=0.9)
+    a = simulate(
+        P, C, d, rng=np.random.default_rng(1), noise=0.1, noise_kind="uniform", noise_color=0.9
+    )
     assert np.max(np.abs(a.noise)) <= 0.1
     b = simulate(P, C, d, rng=np.random.default_rng(1), noise=0.1)
     assert np.std(b.noise) == pytest.approx(0.1, rel=0.05)

@@ -27,8 +27,11 @@ TOL = 0.002  # issue 3: Table 3.1 within ±0.002
 
 @pytest.fixture(scope="module")
 def park() -> tuple:
-    return (load_system(EX / "park_mimo_plant.json"), load_system(EX / "park_mimo_C0.json"),
-            load_system(EX / "park_mimo_C1.json"))
+    return (
+        load_system(EX / "park_mimo_plant.json"),
+        load_system(EX / "park_mimo_C0.json"),
+        load_system(EX / "park_mimo_C1.json"),
+    )
 
 
 @pytest.fixture(scope="module")
@@ -67,7 +70,8 @@ def test_table31_parks_printed_scalings(park: tuple) -> None:
     P, C0, C1 = park
     assert S.scaled_b_point(P, C0, W0, W_i=PARK_WI, W_o=PARK_WO) == pytest.approx(0.9964, abs=TOL)
     assert S.scaled_kappa_point(C0, C1, W0, W_i=PARK_WI, W_o=PARK_WO) == pytest.approx(
-        0.9921, abs=TOL)
+        0.9921, abs=TOL
+    )
 
 
 @pytest.mark.parametrize("form", ["3.3", "3.5"])
@@ -247,8 +251,9 @@ def test_unstable_loop_is_an_error(park: tuple) -> None:
         S.b_scaling_diagonal(P, C)
 
 
-def test_solver_failure_never_gives_a_wrong_bound(park: tuple,
-                                                  monkeypatch: pytest.MonkeyPatch) -> None:
+def test_solver_failure_never_gives_a_wrong_bound(
+    park: tuple, monkeypatch: pytest.MonkeyPatch
+) -> None:
     P, C0, _ = park
 
     def broken(self: S.BScalingSDP, gamma: float) -> tuple[str, None, None]:
@@ -279,7 +284,8 @@ def test_scaling_modes_record_what_was_used(park: tuple) -> None:
     assert d.record["mode"] == "diagonal" and d.record["solver"] == "CLARABEL"
     assert d.W_i is not None and d.W_o is not None
     assert b_margin(P, C0, W_i=np.real(d.W_i), W_o=np.real(d.W_o)).b == pytest.approx(
-        d.record["b_exact"], rel=1e-12)
+        d.record["b_exact"], rel=1e-12
+    )
     f = S.scaling_for_mode(P, C0, "frequency", omega=np.array([0.1, 1.0]))
     assert f.W_i is not None and f.W_i.shape == (2, 2, 2)
     assert f.record["b_pointwise"][0] >= 0.9964

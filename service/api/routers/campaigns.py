@@ -23,43 +23,60 @@ from .errors import AUTH, responses
 router = APIRouter(tags=["campaigns"])
 
 
-CAMPAIGN_BODY = Body(description="a campaign/1 spec (schemas/json/campaign.v1.json): plant, "
-                     "controllers, alpha, strategy, …",
-                     examples=[{"plant": {"type": "tf", "num": [1], "den": [1, 1]},
-                                "controllers": [{"id": "c0", "system": {
-                                    "type": "tf", "num": [0.5], "den": [1]}}],
-                                "alpha": 0.3}])
+CAMPAIGN_BODY = Body(
+    description="a campaign/1 spec (schemas/json/campaign.v1.json): plant, "
+    "controllers, alpha, strategy, …",
+    examples=[
+        {
+            "plant": {"type": "tf", "num": [1], "den": [1, 1]},
+            "controllers": [{"id": "c0", "system": {"type": "tf", "num": [0.5], "den": [1]}}],
+            "alpha": 0.3,
+        }
+    ],
+)
 
 
-@router.post("/campaigns", status_code=201, response_model=CampaignCreated,
-             responses=responses(400, *AUTH, 413, 422),
-             summary="create a campaign; its precomputation starts at once")
-def create_campaign(spec: Annotated[dict[str, Any], CAMPAIGN_BODY], who: Team,
-                    service: Service) -> CampaignCreated:
+@router.post(
+    "/campaigns",
+    status_code=201,
+    response_model=CampaignCreated,
+    responses=responses(400, *AUTH, 413, 422),
+    summary="create a campaign; its precomputation starts at once",
+)
+def create_campaign(
+    spec: Annotated[dict[str, Any], CAMPAIGN_BODY], who: Team, service: Service
+) -> CampaignCreated:
     return CampaignCreated(**service.create_campaign(spec, who.actor))
 
 
-@router.get("/campaigns", response_model=list[CampaignSummary], responses=responses(*AUTH),
-            summary="list campaigns")
-def list_campaigns(_who: AnyRole,
-                   service: Service) -> list[dict[str, Any]]:
+@router.get(
+    "/campaigns",
+    response_model=list[CampaignSummary],
+    responses=responses(*AUTH),
+    summary="list campaigns",
+)
+def list_campaigns(_who: AnyRole, service: Service) -> list[dict[str, Any]]:
     return service.list_campaigns()
 
 
-@router.get("/campaigns/{campaign_id}", response_model=CampaignStatus,
-            responses=responses(*AUTH, 404),
-            summary="status (precomputing | ready | done | failed), counts, band edges and "
-            "probe points for building test results")
-def get_campaign(campaign_id: CampaignId, _who: AnyRole,
-                 service: Service) -> dict[str, Any]:
+@router.get(
+    "/campaigns/{campaign_id}",
+    response_model=CampaignStatus,
+    responses=responses(*AUTH, 404),
+    summary="status (precomputing | ready | done | failed), counts, band edges and "
+    "probe points for building test results",
+)
+def get_campaign(campaign_id: CampaignId, _who: AnyRole, service: Service) -> dict[str, Any]:
     return service.status(campaign_id)
 
 
-@router.get("/campaigns/{campaign_id}/next", response_model=NextTest,
-            responses=responses(*AUTH, 404, 409, 503),
-            summary="the proposed next test (engine.plan over the stored facts)")
-def next_test(campaign_id: CampaignId, who: AnyRole,
-              service: Service) -> NextTest:
+@router.get(
+    "/campaigns/{campaign_id}/next",
+    response_model=NextTest,
+    responses=responses(*AUTH, 404, 409, 503),
+    summary="the proposed next test (engine.plan over the stored facts)",
+)
+def next_test(campaign_id: CampaignId, who: AnyRole, service: Service) -> NextTest:
     return NextTest(**service.next_test(campaign_id, who.actor))
 
 
@@ -83,63 +100,91 @@ def _inline(model: type[BaseModel]) -> dict[str, Any]:
     return out
 
 
-TESTS_BODY = {"requestBody": {"required": True, "content": {"application/json": {"schema": {
-    "oneOf": [_inline(TestResultIn), _inline(TestUpload)]}}}}}
+TESTS_BODY = {
+    "requestBody": {
+        "required": True,
+        "content": {
+            "application/json": {"schema": {"oneOf": [_inline(TestResultIn), _inline(TestUpload)]}}
+        },
+    }
+}
 
 
-@router.post("/campaigns/{campaign_id}/tests", status_code=201,
-             responses={200: {"description": "the same result or record was uploaded before; "
-                              "the original is returned"},
-                        201: {"description": "bounds recorded (precomputed-bounds body)"},
-                        202: {"description": "raw record stored; its campaign.estimate job "
-                              "is queued: {test_id, job_id, status: estimating, sha256}"},
-                        **responses(400, *AUTH, 404, 409, 413, 422, 503)},
-             openapi_extra=TESTS_BODY,
-             summary="record a test: precomputed bounds (TestResultIn, 201) or a raw test "
-             "record with its priors (test-upload/1, 202 with the estimate job); idempotent "
-             "on the content and on Idempotency-Key")
-def record_test(campaign_id: CampaignId, body: Annotated[dict[str, Any], Body()],
-                response: Response, who: Team, service: Service,
-                idempotency_key: Annotated[str | None, Header(max_length=200)] = None
-                ) -> dict[str, Any]:
+@router.post(
+    "/campaigns/{campaign_id}/tests",
+    status_code=201,
+    responses={
+        200: {
+            "description": "the same result or record was uploaded before; the original is returned"
+        },
+        201: {"description": "bounds recorded (precomputed-bounds body)"},
+        202: {
+            "description": "raw record stored; its campaign.estimate job "
+            "is queued: {test_id, job_id, status: estimating, sha256}"
+        },
+        **responses(400, *AUTH, 404, 409, 413, 422, 503),
+    },
+    openapi_extra=TESTS_BODY,
+    summary="record a test: precomputed bounds (TestResultIn, 201) or a raw test "
+    "record with its priors (test-upload/1, 202 with the estimate job); idempotent "
+    "on the content and on Idempotency-Key",
+)
+def record_test(
+    campaign_id: CampaignId,
+    body: Annotated[dict[str, Any], Body()],
+    response: Response,
+    who: Team,
+    service: Service,
+    idempotency_key: Annotated[str | None, Header(max_length=200)] = None,
+) -> dict[str, Any]:
     if is_record_upload(body):
         out, new = service.upload_record(campaign_id, body, who.actor, idempotency_key)
         response.status_code = 202 if new else 200
         return out
-    out, new = service.record_test(campaign_id, body, who.actor,
-                                   idempotency_key)
+    out, new = service.record_test(campaign_id, body, who.actor, idempotency_key)
     if not new:
         response.status_code = 200
     return out
 
 
-@router.get("/campaigns/{campaign_id}/tests", responses=responses(*AUTH, 404),
-            summary="the campaign's tests: controller, sha256, status (estimating | done | "
-            "failed), bounds and their kind when done")
+@router.get(
+    "/campaigns/{campaign_id}/tests",
+    responses=responses(*AUTH, 404),
+    summary="the campaign's tests: controller, sha256, status (estimating | done | "
+    "failed), bounds and their kind when done",
+)
 def list_tests(campaign_id: CampaignId, _who: AnyRole, service: Service) -> dict[str, Any]:
     return service.tests(campaign_id)
 
 
-@router.get("/campaigns/{campaign_id}/tests/{test_id:path}", responses=responses(*AUTH, 404),
-            summary="one test (by test id, e.g. T3:C7, or test record id): its estimate, "
-            "bounds and kind, warnings, and the estimate job's status and error")
-def get_test(campaign_id: CampaignId, test_id: str, _who: AnyRole,
-             service: Service) -> dict[str, Any]:
+@router.get(
+    "/campaigns/{campaign_id}/tests/{test_id:path}",
+    responses=responses(*AUTH, 404),
+    summary="one test (by test id, e.g. T3:C7, or test record id): its estimate, "
+    "bounds and kind, warnings, and the estimate job's status and error",
+)
+def get_test(
+    campaign_id: CampaignId, test_id: str, _who: AnyRole, service: Service
+) -> dict[str, Any]:
     return service.test(campaign_id, test_id)
 
 
-@router.get("/campaigns/{campaign_id}/decisions", response_model=Decisions,
-            responses=responses(*AUTH, 404),
-            summary="status and evidence per controller")
-def decisions(campaign_id: CampaignId, _who: AnyRole,
-              service: Service) -> dict[str, Any]:
+@router.get(
+    "/campaigns/{campaign_id}/decisions",
+    response_model=Decisions,
+    responses=responses(*AUTH, 404),
+    summary="status and evidence per controller",
+)
+def decisions(campaign_id: CampaignId, _who: AnyRole, service: Service) -> dict[str, Any]:
     return service.decisions(campaign_id)
 
 
-@router.get("/campaigns/{campaign_id}/certificate", responses=responses(*AUTH, 404, 409, 503),
-            summary="the certificate (ccert verify recomputes it); needs every test to be "
-            "an uploaded raw record (verify re-runs its estimate) or of kind exact with "
-            "evidence.truth")
-def certificate(campaign_id: CampaignId, who: AnyRole,
-                service: Service) -> dict[str, Any]:
+@router.get(
+    "/campaigns/{campaign_id}/certificate",
+    responses=responses(*AUTH, 404, 409, 503),
+    summary="the certificate (ccert verify recomputes it); needs every test to be "
+    "an uploaded raw record (verify re-runs its estimate) or of kind exact with "
+    "evidence.truth",
+)
+def certificate(campaign_id: CampaignId, who: AnyRole, service: Service) -> dict[str, Any]:
     return service.certificate(campaign_id, who.actor)

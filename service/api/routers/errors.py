@@ -13,10 +13,16 @@ class ErrorOut(BaseModel):
 
 
 def responses(*codes: int) -> dict[int | str, dict[str, Any]]:
-    what = {400: "malformed JSON", 401: "missing or unknown token", 403: "wrong role",
-            404: "unknown campaign", 409: "conflicting state", 413: "body too large",
-            422: "invalid content (the message names the field)",
-            503: "a computation failed"}
+    what = {
+        400: "malformed JSON",
+        401: "missing or unknown token",
+        403: "wrong role",
+        404: "unknown campaign",
+        409: "conflicting state",
+        413: "body too large",
+        422: "invalid content (the message names the field)",
+        503: "a computation failed",
+    }
     return {c: {"model": ErrorOut, "description": what[c]} for c in codes}
 
 

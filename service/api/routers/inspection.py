@@ -16,32 +16,54 @@ from .errors import AUTH, responses
 router = APIRouter()
 
 
-@router.get("/jobs", response_model=JobList, tags=["jobs"],
-            responses=responses(*AUTH, 404, 422),
-            summary="jobs, newest first, with counts by status (any role)")
-def jobs(_who: AnyRole, service: Service,
-         campaign: Annotated[int | None, Query(ge=1, le=MAX_ID,
-                                               description="only this campaign's jobs")] = None,
-         status: Annotated[JobStatus | None, Query()] = None,
-         kind: Annotated[str | None, Query(max_length=64,
-                                           description="e.g. campaign.precompute")] = None,
-         limit: Annotated[int, Query(ge=1, le=inspect.MAX_JOB_LIMIT)] = inspect.DEFAULT_JOB_LIMIT,
-         ) -> JobList:
-    return inspect.list_jobs(service.session_factory, campaign_id=campaign, status=status,
-                             kind=kind, limit=limit)
+@router.get(
+    "/jobs",
+    response_model=JobList,
+    tags=["jobs"],
+    responses=responses(*AUTH, 404, 422),
+    summary="jobs, newest first, with counts by status (any role)",
+)
+def jobs(
+    _who: AnyRole,
+    service: Service,
+    campaign: Annotated[
+        int | None, Query(ge=1, le=MAX_ID, description="only this campaign's jobs")
+    ] = None,
+    status: Annotated[JobStatus | None, Query()] = None,
+    kind: Annotated[
+        str | None, Query(max_length=64, description="e.g. campaign.precompute")
+    ] = None,
+    limit: Annotated[int, Query(ge=1, le=inspect.MAX_JOB_LIMIT)] = inspect.DEFAULT_JOB_LIMIT,
+) -> JobList:
+    return inspect.list_jobs(
+        service.session_factory, campaign_id=campaign, status=status, kind=kind, limit=limit
+    )
 
 
-@router.get("/workers", response_model=WorkerList, tags=["jobs"], responses=responses(*AUTH),
-            summary="registered workers and other lease owners, with their jobs (any role)")
+@router.get(
+    "/workers",
+    response_model=WorkerList,
+    tags=["jobs"],
+    responses=responses(*AUTH),
+    summary="registered workers and other lease owners, with their jobs (any role)",
+)
 def workers(_who: AnyRole, service: Service) -> WorkerList:
     return inspect.list_workers(service.session_factory)
 
 
-@router.get("/campaigns/{campaign_id}/controllers", response_model=Decisions,
-            tags=["campaigns"], responses=responses(*AUTH, 404, 422),
-            summary="status and evidence per controller, optionally of one outcome")
-def controllers(campaign_id: CampaignId, _who: AnyRole, service: Service,
-                status: Annotated[Outcome | None, Query(
-                    description="certified | rejected | undecided (no decision yet)")] = None,
-                ) -> Decisions:
+@router.get(
+    "/campaigns/{campaign_id}/controllers",
+    response_model=Decisions,
+    tags=["campaigns"],
+    responses=responses(*AUTH, 404, 422),
+    summary="status and evidence per controller, optionally of one outcome",
+)
+def controllers(
+    campaign_id: CampaignId,
+    _who: AnyRole,
+    service: Service,
+    status: Annotated[
+        Outcome | None, Query(description="certified | rejected | undecided (no decision yet)")
+    ] = None,
+) -> Decisions:
     return inspect.controllers(service, campaign_id, status)

@@ -19,15 +19,26 @@ router = APIRouter(tags=["reports"])
 ReportCampaignId = Annotated[int, Path(ge=1, le=2**31 - 1, description="a campaign id")]
 
 
-@router.get("/campaigns/{campaign_id}/report-data", response_model=ReportData,
-            responses=responses(*AUTH, 404, 409, 422),
-            summary="the data of the campaign report (report-data/1): decisions with their "
-            "b bounds and kinds, tests, ν-gap table, model margins, bands, σ̄ curves")
+@router.get(
+    "/campaigns/{campaign_id}/report-data",
+    response_model=ReportData,
+    responses=responses(*AUTH, 404, 409, 422),
+    summary="the data of the campaign report (report-data/1): decisions with their "
+    "b bounds and kinds, tests, ν-gap table, model margins, bands, σ̄ curves",
+)
 def report_data(
-        campaign_id: ReportCampaignId, _who: AnyRole, service: Service,
-        max_gap: Annotated[int, Query(
-            ge=0, le=MAX_CONTROLLERS,
+    campaign_id: ReportCampaignId,
+    _who: AnyRole,
+    service: Service,
+    max_gap: Annotated[
+        int,
+        Query(
+            ge=0,
+            le=MAX_CONTROLLERS,
             description="at most this many rows/columns of the ν-gap table (evenly spaced, "
-            "flagged decimated); 0 omits the table")] = DEFAULT_MAX_GAP) -> ReportData:
+            "flagged decimated); 0 omits the table",
+        ),
+    ] = DEFAULT_MAX_GAP,
+) -> ReportData:
     # a plain def: FastAPI runs it in its thread pool (σ̄ evaluations, table read)
     return from_service(service, campaign_id, max_gap=max_gap)

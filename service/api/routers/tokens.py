@@ -22,8 +22,12 @@ class TokenIn(BaseModel):
     label: str | None = Field(default=None, max_length=200)
 
 
-@router.post("/tokens", status_code=201, response_model=TokenCreated,
-             responses=responses(400, *AUTH, 413, 422), summary="create an API token (admin)")
-def create_token(body: TokenIn, who: Admin,
-                 service: Service) -> TokenCreated:
+@router.post(
+    "/tokens",
+    status_code=201,
+    response_model=TokenCreated,
+    responses=responses(400, *AUTH, 413, 422),
+    summary="create an API token (admin)",
+)
+def create_token(body: TokenIn, who: Admin, service: Service) -> TokenCreated:
     return TokenCreated(**service.create_token(body.role, body.label, who.actor))
