@@ -20,8 +20,8 @@ from pathlib import Path
 import numpy as np
 
 from ccert.schemas.campaign import DiagonalScaling
-from ccert.schemas.io import load_campaign, load_system
-from ccert.service.runner import resolve_scaling, run_campaign
+from ccert.schemas.documents import load_campaign, load_system
+from ccert.service.offline import resolve_scaling, run_campaign
 
 EX = Path(__file__).resolve().parents[1] / "examples"
 

@@ -47,7 +47,7 @@ import numpy as np
 import scipy
 from scipy.signal import tf2ss
 
-from ccert.schemas.io import load_controller_set, load_system
+from ccert.schemas.documents import load_controller_set, load_system
 from ccert.workers import gaptable as gt
 from ccert.workers.coprime import right_graph_symbol
 from ccert.workers.lti import StateSpace, ss

@@ -481,8 +481,8 @@ class ApiLab:
     ``finished`` fixture of tests/service/test_api.py and tests/fault/lab.py do."""
 
     def __init__(self, http: Any, cid: int) -> None:
-        from ccert.schemas.io import load_campaign, load_system
-        from ccert.service.runner import TruthLab
+        from ccert.schemas.documents import load_campaign, load_system
+        from ccert.service.offline import TruthLab
         from ccert.workers.margin import scale_plant
 
         self.http, self.cid = http, cid
@@ -660,7 +660,7 @@ def wait_campaign(svc: Any, cid: int, timeout: float) -> dict[str, Any]:
 
 
 def one_shot(spec: dict[str, Any]) -> tuple[float, Any]:
-    from ccert.schemas.io import parse_campaign
+    from ccert.schemas.documents import parse_campaign
     from ccert.schemas.messages import PrecomputeJob
     from ccert.workers.jobs import run_job
 

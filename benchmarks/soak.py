@@ -319,8 +319,8 @@ _OFFLINE: dict[float, dict[str, Any]] = {}
 def offline(alpha: float) -> dict[str, Any]:
     """The offline ``run_campaign`` of the same campaign (cached per α)."""
     if alpha not in _OFFLINE:
-        from ccert.schemas.io import load_campaign, load_system
-        from ccert.service.runner import run_campaign
+        from ccert.schemas.documents import load_campaign, load_system
+        from ccert.service.offline import run_campaign
 
         c = load_campaign(EXAMPLES / "park_siso_campaign.json").model_copy(update={"alpha": alpha})
         _OFFLINE[alpha] = run_campaign(

@@ -18,7 +18,7 @@ from collections.abc import Callable, Sequence
 from typing import Any
 
 from ccert.client import ClientError
-from ccert.schemas.io import SchemaError, load_controller_set, load_system
+from ccert.schemas.documents import SchemaError, load_controller_set, load_system
 from ccert.workers.hinf import NumericalError
 from ccert.workers.lti import IncompatibleSystemsError
 

@@ -18,7 +18,7 @@ from typing import TYPE_CHECKING, Any, TypeVar
 from pydantic import BaseModel, ValidationError
 
 from ccert.schemas.api import CampaignCreated, Decisions, JobList, WorkerList
-from ccert.schemas.io import format_validation_error
+from ccert.schemas.documents import format_validation_error
 
 if TYPE_CHECKING:
     import httpx
@@ -190,7 +190,7 @@ class Client:
         self, campaign_id: int, upload: dict[str, Any], idempotency_key: str | None = None
     ) -> dict[str, Any]:
         """Upload a raw test record with its priors (a ``test-upload/1`` body, e.g. from
-        :func:`ccert.schemas.test_upload.make_upload`).  The coordinator stores it and queues
+        :func:`ccert.schemas.record_upload.make_upload`).  The coordinator stores it and queues
         its estimate: ``{test_id, job_id, status: "estimating", sha256, duplicate}`` (a repeat
         returns the original test and job); follow it with :meth:`test` / :meth:`wait_test`."""
         if "record" not in upload:

@@ -30,7 +30,7 @@ import os
 from pathlib import Path
 from typing import Any
 
-from ccert.schemas.io import SchemaError
+from ccert.schemas.documents import SchemaError
 
 OUTCOMES = ("certified", "rejected", "undecided")
 JOB_STATUSES = ("queued", "running", "done", "failed")
@@ -232,7 +232,7 @@ def _client(args: argparse.Namespace) -> Any:
 
 
 def _document(path: str, what: str) -> dict[str, Any]:
-    from ccert.schemas.io import read_document
+    from ccert.schemas.documents import read_document
 
     data = read_document(path)
     if not isinstance(data, dict):
@@ -253,7 +253,7 @@ def _document(path: str, what: str) -> dict[str, Any]:
 
 
 def cmd_create(args: argparse.Namespace) -> dict[str, Any]:
-    from ccert.schemas.io import parse_campaign
+    from ccert.schemas.documents import parse_campaign
 
     data = _document(args.file, "a campaign")
     parse_campaign(data, args.file)  # refuse a bad file here, naming it, before any call
@@ -296,10 +296,10 @@ def _record_upload(args: argparse.Namespace) -> dict[str, Any]:
     import numpy as np
     from pydantic import ValidationError
 
-    from ccert.schemas.io import format_validation_error
+    from ccert.schemas.documents import format_validation_error
     from ccert.schemas.record_io import load_record, make_record
-    from ccert.schemas.test_record import RecordMeta
-    from ccert.schemas.test_upload import UploadPriors, make_upload
+    from ccert.schemas.record_meta import RecordMeta
+    from ccert.schemas.record_upload import UploadPriors, make_upload
 
     try:
         priors = UploadPriors.model_validate(_document(args.priors, "priors"))

@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from ccert.schemas.io import SchemaError, load_campaign, load_system
+from ccert.schemas.documents import SchemaError, load_campaign, load_system
 
 
 def register(sub: Any) -> None:
@@ -48,7 +48,7 @@ def register(sub: Any) -> None:
 
 def cmd_certify(args: argparse.Namespace) -> dict[str, Any]:
     from ccert.service.certificate import build_certificate
-    from ccert.service.runner import CampaignError, run_campaign
+    from ccert.service.offline import CampaignError, run_campaign
 
     campaign = load_campaign(args.campaign)
     truth = load_system(args.simulate_truth)

@@ -6,7 +6,7 @@ import argparse
 import os
 from typing import Any
 
-from ccert.schemas.io import SchemaError
+from ccert.schemas.documents import SchemaError
 
 
 def register(sub: Any) -> None:

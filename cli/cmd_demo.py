@@ -40,7 +40,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from ccert.schemas.io import SchemaError, load_system, parse_campaign, read_document
+from ccert.schemas.documents import SchemaError, load_system, parse_campaign, read_document
 
 DEFAULT_ALPHA = 0.3
 DEFAULT_CAMPAIGN = "park_siso_campaign.json"
@@ -295,7 +295,7 @@ def _lab_loop(
     import numpy as np
 
     from ccert.client import upload_body
-    from ccert.service.runner import TruthLab
+    from ccert.service.offline import TruthLab
     from ccert.workers.margin import scale_controller, scale_plant
 
     ctrls = {e.id: e.system.to_state_space() for e in campaign.controller_set().controllers}
@@ -462,7 +462,7 @@ def _offline_match(
 ) -> bool:
     """Do the API's decisions and tests equal an offline ``run_campaign`` of the same inputs?
     (A cross-check of the service; the report does not use the offline run.)"""
-    from ccert.service.runner import CampaignError, run_campaign
+    from ccert.service.offline import CampaignError, run_campaign
 
     try:
         off = run_campaign(campaign, truth, n_bands=n_bands).summary()

@@ -14,7 +14,7 @@ import json
 from pathlib import Path
 from typing import Any
 
-from ccert.schemas.io import SchemaError, load_campaign, load_system
+from ccert.schemas.documents import SchemaError, load_campaign, load_system
 
 
 def register(sub: Any) -> None:

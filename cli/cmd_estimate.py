@@ -13,7 +13,7 @@ import math
 from pathlib import Path
 from typing import Any
 
-from ccert.schemas.io import SchemaError, load_system, read_document
+from ccert.schemas.documents import SchemaError, load_system, read_document
 
 
 def register(sub: Any) -> None:
@@ -270,7 +270,7 @@ def cmd_simulate(args: argparse.Namespace) -> dict[str, Any]:
     import numpy as np
 
     from ccert.schemas.record_io import load_design, make_record, save_record
-    from ccert.schemas.test_record import RecordMeta
+    from ccert.schemas.record_meta import RecordMeta
     from ccert.workers.rig import simulate
 
     P = load_system(args.plant)
@@ -332,7 +332,7 @@ def _load_priors(path: str, design: Any, n_channels: int) -> Any:
     (neither: V̄ estimated from the data, a statistical bound)."""
     from pydantic import ValidationError
 
-    from ccert.schemas.test_upload import UploadPriors
+    from ccert.schemas.record_upload import UploadPriors
     from ccert.workers.error_bounds import Priors, noise_bound_from_amplitude
 
     raw = read_document(path)

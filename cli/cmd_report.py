@@ -18,7 +18,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from ccert.schemas.io import SchemaError, load_system, parse_campaign, read_document
+from ccert.schemas.documents import SchemaError, load_system, parse_campaign, read_document
 
 
 def register(sub: Any) -> None:
@@ -122,8 +122,8 @@ def cmd_report(args: argparse.Namespace) -> dict[str, Any]:
 
 def _offline(args: argparse.Namespace) -> dict[str, Any]:
     from ccert.schemas.kcell import is_kcell_document, parse_kcell_campaign
+    from ccert.service.offline import CampaignError, run_campaign
     from ccert.service.report_data import from_run
-    from ccert.service.runner import CampaignError, run_campaign
 
     doc = read_document(args.campaign)
     kc = parse_kcell_campaign(doc, args.campaign) if is_kcell_document(doc) else None

@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from ccert.schemas.io import SchemaError, load_system
+from ccert.schemas.documents import SchemaError, load_system
 
 MODES = ("diagonal", "frequency", "simultaneous")
 

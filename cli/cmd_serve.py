@@ -41,7 +41,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from ccert.schemas.io import SchemaError
+from ccert.schemas.documents import SchemaError
 
 DEFAULT_ZENOH_PORT = 7447
 DEFAULT_LOCAL_WORKERS = 2

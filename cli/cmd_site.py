@@ -37,7 +37,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from ccert.schemas.io import SchemaError
+from ccert.schemas.documents import SchemaError
 
 SITE_SETTINGS = "ccert.json"
 ROUTER_FILE = "router.json5"

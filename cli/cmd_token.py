@@ -15,7 +15,7 @@ import getpass
 from pathlib import Path
 from typing import Any
 
-from ccert.schemas.io import SchemaError
+from ccert.schemas.documents import SchemaError
 
 ROLES = ("team", "worker", "admin")  # ccert.service.campaigns.ROLES
 MAX_LABEL = 200

@@ -24,7 +24,7 @@ import os
 import sys
 from typing import Any
 
-from ccert.schemas.io import SchemaError
+from ccert.schemas.documents import SchemaError
 
 
 def register(sub: Any) -> None:

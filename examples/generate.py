@@ -96,7 +96,7 @@ def park_siso_controller(rho1: float, rho2: float) -> dict[str, object]:
 
 def park_siso_grid(out: Path = HERE) -> list[dict[str, object]]:
     """Grid points of Park (2.17) that stabilize P̂ (checked with ccert's exact margin)."""
-    from ccert.schemas.io import load_system, parse_system
+    from ccert.schemas.documents import load_system, parse_system
     from ccert.workers.margin import b_margin
 
     model = load_system(out / "park_siso_plant_model.json")
@@ -298,7 +298,7 @@ def f100_yaml(model: dict[str, Any], scaling: tuple[list[float], list[float]] | 
     model (as f100_campaign.json asks), computed once here and stored, as a site would;
     this saves the coordinator's precompute about 30 s.
     """
-    from ccert.schemas.io import parse_campaign
+    from ccert.schemas.documents import parse_campaign
     from ccert.workers.jobs import resolve_scaling
 
     family = {
@@ -459,7 +459,7 @@ def regan_controller(k: dict[tuple[int, int], float], name: str) -> dict[str, An
 
 
 def regan_2x2() -> None:
-    from ccert.schemas.io import parse_system
+    from ccert.schemas.documents import parse_system
     from ccert.workers.lti import freqresp
 
     truth = {**regan_plant(), "name": "Regan 2022 Table 2.2 plant G(s)"}

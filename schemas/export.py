@@ -25,8 +25,8 @@ from .messages import (
     ResultAck,
     ResultSubmission,
 )
-from .test_record import RecordMeta
-from .test_upload import TestUpload
+from .record_meta import RecordMeta
+from .record_upload import TestUpload
 
 JSON_DIR = Path(__file__).resolve().parent / "json"
 

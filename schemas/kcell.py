@@ -78,7 +78,7 @@ def is_kcell_document(data: Any) -> bool:
 
 def parse_kcell_campaign(data: Any, source: str = "") -> KCellCampaign:
     """Validate a kcell-campaign/1 document; one-line SchemaError on bad input."""
-    from .io import SchemaError, format_validation_error
+    from .documents import SchemaError, format_validation_error
 
     if not isinstance(data, dict):
         raise SchemaError(

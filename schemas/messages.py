@@ -41,9 +41,9 @@ import numpy as np
 from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from .io import format_validation_error
+from .documents import format_validation_error
 from .lti import System
-from .test_upload import EstimatePriors, RecordDoc
+from .record_upload import EstimatePriors, RecordDoc
 
 PROTOCOL_VERSION = 2
 
@@ -261,7 +261,7 @@ class EstimateJob(_Model):
     """A raw test record's fact (Park Thm 4.3.1 with the campaign's band and probe facts),
     :func:`ccert.workers.record_estimate.run_estimate_job`.
 
-    ``record`` is the canonical record (:mod:`ccert.schemas.test_upload`, sha256 ``sha256``);
+    ``record`` is the canonical record (:mod:`ccert.schemas.record_upload`, sha256 ``sha256``);
     ``controller`` (and ``model``, the campaign's P̂, when the envelope is derived from the
     model loop) are unscaled as stored: the worker applies W_i, W_o."""
 

@@ -15,9 +15,9 @@ from pathlib import Path
 import numpy as np
 from pydantic import ValidationError
 
+from .documents import SchemaError, format_validation_error, read_document
 from .excitation_design import ExcitationDesignModel
-from .io import SchemaError, format_validation_error, read_document
-from .test_record import FloatArray, RecordError, RecordMeta, validate_arrays
+from .record_meta import FloatArray, RecordError, RecordMeta, validate_arrays
 
 
 @dataclass(frozen=True)

@@ -57,10 +57,15 @@ from sqlalchemy import Engine, event, func, select
 from sqlalchemy.orm import Session, defer, sessionmaker
 
 from ccert.schemas.campaign import Campaign as CampaignSpec
-from ccert.schemas.io import SchemaError, format_validation_error, parse_campaign, parse_system
+from ccert.schemas.documents import (
+    SchemaError,
+    format_validation_error,
+    parse_campaign,
+    parse_system,
+)
 from ccert.schemas.lti import SSSystem, TFSystem
 from ccert.schemas.messages import CampaignJob, EstimateJob, JobResult
-from ccert.schemas.test_upload import TestUpload
+from ccert.schemas.record_upload import TestUpload
 from ccert.workers.lti import FloatArray, StateSpace, common_dt
 
 from .db.models import (
@@ -576,7 +581,7 @@ class Loaded:
     truths: dict[str, Any]
 
     def facts(self) -> Facts:
-        from .runner import _predict
+        from .offline import _predict
 
         p = self.prepared
         predicted = _predict(p.controllers, p.points, self.frf, p.b_model) if self.frf else None
@@ -1783,8 +1788,8 @@ class CampaignService:
         original test and job (and queues that job again if it failed for good); the same
         record (or key) with anything else is a conflict.
         """
-        from ccert.schemas.test_record import RecordError
-        from ccert.schemas.test_upload import (
+        from ccert.schemas.record_meta import RecordError
+        from ccert.schemas.record_upload import (
             PriorsError,
             canonical_record,
             decode_record,
@@ -2247,7 +2252,7 @@ class CampaignService:
         ``ccert verify`` re-runs the estimate).  Precomputed data-derived bounds have no
         verifiable derivation and are refused (409)."""
         from .certificate import build_certificate, record_derivation
-        from .runner import CampaignRun
+        from .offline import CampaignRun
 
         loaded, pl = self._plan(campaign_id, actor)
         if not loaded.tests:

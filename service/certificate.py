@@ -20,13 +20,13 @@ from typing import Any
 import numpy as np
 
 from ccert.schemas.campaign import Campaign
-from ccert.schemas.io import parse_system
+from ccert.schemas.documents import parse_system
 from ccert.schemas.lti import SSSystem, TFSystem, from_state_space
 from ccert.workers.lti import StateSpace
 from ccert.workers.margin import scale_controller, scale_plant
 from ccert.workers.nugap import kappa, nugap
 
-from .runner import CampaignRun, TruthLab, band_points, kappa_band_sups
+from .offline import CampaignRun, TruthLab, band_points, kappa_band_sups
 
 FORMAT = "ccert-certificate/1"
 # stored vs recomputed numbers must agree this closely (relative, plus absolute)

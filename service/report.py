@@ -42,7 +42,7 @@ if TYPE_CHECKING:
     from matplotlib.figure import Figure
 
     from .infinite import InfiniteResult
-    from .runner import CampaignRun
+    from .offline import CampaignRun
 
 # Map categories: (key, label, marker, filled).  Park Fig. 2.6: □ untested, ○ certified,
 # ● tested & certified, ▲ tested & rejected; ccert adds the rest.

@@ -51,7 +51,7 @@ from .engine import TestFact
 if TYPE_CHECKING:
     from .campaigns import CampaignService
     from .infinite import InfiniteResult
-    from .runner import CampaignRun
+    from .offline import CampaignRun
 
 N_OMEGA = 300  # frequency grid of the σ̄ curves
 DEFAULT_MAX_GAP = 400  # the route's default size limit of the ν-gap table
@@ -525,7 +525,7 @@ def from_service(
     Raises the service's NotFound (unknown id) or Conflict (still precomputing, failed)."""
     from sqlalchemy import select
 
-    from ccert.schemas.io import parse_system
+    from ccert.schemas.documents import parse_system
     from ccert.workers.margin import scale_plant
 
     from .db.models import Estimate, GapTableChunk, ModelMargin, PlantModel

@@ -42,7 +42,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from ccert.schemas.io import parse_system
+from ccert.schemas.documents import parse_system
 from ccert.schemas.lti import from_state_space
 from ccert.workers.error_bounds import (
     MarginBound,

@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 from hypothesis import HealthCheck, settings
 
-from ccert.schemas.io import load_system
+from ccert.schemas.documents import load_system
 from ccert.workers.lti import StateSpace
 
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples"

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import yaml
 
-from ccert.schemas.io import (
+from ccert.schemas.documents import (
     load_campaign,
     load_controller_set,
     load_system,
@@ -80,7 +80,7 @@ def test_every_example_parses(path: Path):
     elif kind == "design":
         load_design(path)
     elif kind == "priors":
-        from ccert.schemas.test_upload import UploadPriors
+        from ccert.schemas.record_upload import UploadPriors
 
         UploadPriors.model_validate(read_document(path))
     else:

@@ -25,7 +25,7 @@ from typing import Any, Literal
 import numpy as np
 
 from ccert.schemas.campaign import Campaign
-from ccert.schemas.io import parse_campaign, parse_system
+from ccert.schemas.documents import parse_campaign, parse_system
 from ccert.schemas.lti import SSSystem, TFSystem
 from ccert.schemas.messages import (
     BandEdge,
@@ -153,7 +153,7 @@ def _gap_chunk(job: GapChunkJob) -> GapChunkOutcome:
 # --------------------------------------------------------------------------- campaign jobs
 #
 # band_partition, band_points, kappa_band_sups and resolve_scaling are the same numerics as
-# ccert.service.runner's (the offline run_campaign); tests/service/test_campaign_workers.py
+# ccert.service.offline's (the offline run_campaign); tests/service/test_campaign_workers.py
 # checks that both give the same numbers.
 
 

@@ -53,9 +53,9 @@ from typing import Literal
 
 import numpy as np
 
-from ccert.schemas.io import parse_system
+from ccert.schemas.documents import parse_system
 from ccert.schemas.messages import EstimateJob, EstimateOutcome
-from ccert.schemas.test_upload import decode_record
+from ccert.schemas.record_upload import decode_record
 
 from .error_bounds import MarginBound, Priors, priors_from_model
 from .etfe import ComplexArray, EstimationError, FloatArray
@@ -500,7 +500,7 @@ def verify_record_fact(
     """
     import hashlib
 
-    from ccert.schemas.test_upload import record_bytes
+    from ccert.schemas.record_upload import record_bytes
 
     tid = str(stored.get("test_id", job.test_id))
     msgs: list[str] = []

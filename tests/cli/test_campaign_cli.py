@@ -30,11 +30,11 @@ from sqlalchemy import select
 
 from ccert import cmd_token
 from ccert.client import Client, upload_body
-from ccert.schemas.io import load_campaign, load_system
+from ccert.schemas.documents import load_campaign, load_system
 from ccert.service.campaigns import ROLES
 from ccert.service.db import ApiToken, AuditLog, hash_token, make_engine, make_session_factory
 from ccert.service.db.session import current_revision
-from ccert.service.runner import TruthLab
+from ccert.service.offline import TruthLab
 from ccert.service.settings import Settings
 from ccert.workers.margin import scale_controller, scale_plant
 from tests.conftest import EXAMPLES

@@ -8,7 +8,7 @@ import sys
 
 import pytest
 
-from ccert.schemas.io import load_system
+from ccert.schemas.documents import load_system
 from ccert.workers.margin import b_margin
 from tests.conftest import EXAMPLES
 
@@ -41,7 +41,7 @@ def test_certify_with_rig_lab_is_sound_and_verifiable(tmp_path):
     assert p.stderr == ""  # no warnings leak to the user
     s = json.loads(p.stdout)
     truth = load_system(EXAMPLES / "park_siso_plant_true.json")
-    from ccert.schemas.io import load_controller_set
+    from ccert.schemas.documents import load_controller_set
 
     ids, ctrls = load_controller_set(EXAMPLES / "park_siso_controllers.json")
     for cid in s["certified"]:

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from ccert.schemas.io import load_campaign, load_system
+from ccert.schemas.documents import load_campaign, load_system
 from ccert.workers.margin import b_margin
 from tests.conftest import EXAMPLES
 

@@ -14,7 +14,7 @@ import pytest
 
 from ccert import cli as cli_main
 from ccert import cmd_scale
-from ccert.schemas.io import SchemaError
+from ccert.schemas.documents import SchemaError
 
 EX = Path(__file__).resolve().parents[2] / "examples"
 PLANT, C0, C1 = (

@@ -12,8 +12,8 @@ from pathlib import Path
 
 import pytest
 
-from ccert.schemas.io import load_campaign, load_system
-from ccert.service.runner import run_campaign
+from ccert.schemas.documents import load_campaign, load_system
+from ccert.service.offline import run_campaign
 from tests.conftest import EXAMPLES
 
 ALPHA = 0.3

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ccert.schemas.io import load_campaign, load_system
+from ccert.schemas.documents import load_campaign, load_system
 from ccert.workers.margin import b_margin
 from ccert.workers.rig import zoh
 from tests.cli.test_estimate_cli import EX, run

@@ -19,7 +19,7 @@ import pytest
 
 from ccert.cli import build_parser
 from ccert.cmd_serve import resolve_settings
-from ccert.schemas.io import SchemaError
+from ccert.schemas.documents import SchemaError
 from ccert.service.db import make_engine
 from ccert.service.db.session import current_revision, head_revision
 from ccert.service.settings import Settings

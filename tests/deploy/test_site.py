@@ -37,7 +37,7 @@ from sqlalchemy import select
 from ccert.cli import build_parser, main
 from ccert.cmd_serve import resolve_settings
 from ccert.cmd_worker import worker_argv
-from ccert.schemas.io import SchemaError
+from ccert.schemas.documents import SchemaError
 from ccert.schemas.messages import SleepJob
 from ccert.service.db import make_engine, make_session_factory
 from ccert.service.db.models import Job

@@ -12,8 +12,8 @@ import httpx
 import numpy as np
 
 from ccert.client import upload_body
-from ccert.schemas.io import load_campaign, load_system
-from ccert.service.runner import TruthLab
+from ccert.schemas.documents import load_campaign, load_system
+from ccert.service.offline import TruthLab
 from ccert.workers.margin import scale_controller, scale_plant
 from tests.conftest import EXAMPLES
 

@@ -10,8 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ccert.schemas.io import SchemaError, parse_campaign
-from ccert.service.runner import CampaignError, run_campaign
+from ccert.schemas.documents import SchemaError, parse_campaign
+from ccert.service.offline import CampaignError, run_campaign
 from ccert.workers.lti import ss
 from tests.conftest import EXAMPLES
 
@@ -192,7 +192,7 @@ def test_non_stabilizing_controllers_are_flagged_not_dropped():
             ],
         )
     )
-    from ccert.schemas.io import load_system
+    from ccert.schemas.documents import load_system
 
     run = run_campaign(c, load_system(EXAMPLES / "park_siso_plant_true.json"))
     s = run.summary()

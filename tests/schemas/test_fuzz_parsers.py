@@ -18,10 +18,15 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from pydantic import ValidationError
 
+from ccert.schemas.documents import (
+    SchemaError,
+    format_validation_error,
+    parse_campaign,
+    parse_system,
+)
 from ccert.schemas.excitation_design import design_to_model
-from ccert.schemas.io import SchemaError, format_validation_error, parse_campaign, parse_system
 from ccert.schemas.record_io import make_record
-from ccert.schemas.test_record import RecordMeta
+from ccert.schemas.record_meta import RecordMeta
 from ccert.service.campaigns import BadInput, parse_test_result
 from ccert.workers.excitation import signals, standard_design
 from ccert.workers.lti import StateSpace

@@ -11,8 +11,8 @@ import pytest
 import scipy.io
 import yaml
 
+from ccert.schemas.documents import SchemaError, load_controller_set, load_system, parse_system
 from ccert.schemas.export import JSON_DIR, render, schemas
-from ccert.schemas.io import SchemaError, load_controller_set, load_system, parse_system
 from ccert.schemas.lti import from_state_space
 from ccert.workers.lti import freqresp
 from tests.conftest import EXAMPLES

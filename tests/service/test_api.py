@@ -24,7 +24,7 @@ import uvicorn
 from sqlalchemy import func, select
 
 from ccert.client import upload_body
-from ccert.schemas.io import load_campaign, load_system
+from ccert.schemas.documents import load_campaign, load_system
 from ccert.service.api import create_app
 from ccert.service.api.server import ThreadedServer
 from ccert.service.certificate import verify_certificate
@@ -42,7 +42,7 @@ from ccert.service.db import (
     make_session_factory,
     upgrade,
 )
-from ccert.service.runner import TruthLab, run_campaign
+from ccert.service.offline import TruthLab, run_campaign
 from ccert.service.settings import Settings
 from ccert.workers.margin import scale_controller, scale_plant
 from tests.conftest import EXAMPLES

@@ -20,7 +20,7 @@ import pytest
 from sqlalchemy import select
 
 from ccert.client import upload_body
-from ccert.schemas.io import load_campaign, load_system
+from ccert.schemas.documents import load_campaign, load_system
 from ccert.schemas.messages import (
     ExactGapJob,
     KappaBandsJob,
@@ -30,7 +30,7 @@ from ccert.schemas.messages import (
     decode,
     encode,
 )
-from ccert.service import runner
+from ccert.service import offline
 from ccert.service.campaigns import KIND_PRECOMPUTE
 from ccert.service.db import (
     AuditLog,
@@ -40,7 +40,7 @@ from ccert.service.db import (
     make_engine,
     make_session_factory,
 )
-from ccert.service.runner import TruthLab
+from ccert.service.offline import TruthLab
 from ccert.service.settings import Settings
 from ccert.workers import jobs
 from ccert.workers.margin import scale_controller, scale_plant
@@ -262,15 +262,15 @@ def test_worker_numerics_match_the_offline_runner() -> None:
     omega = np.logspace(-3, 3, 200)
     for dt in (None, 0.1):
         np.testing.assert_array_equal(
-            jobs.band_partition(omega, 24, dt), runner.band_partition(omega, 24, dt)
+            jobs.band_partition(omega, 24, dt), offline.band_partition(omega, 24, dt)
         )
-    edges = runner.band_partition(omega, 12, None)
-    np.testing.assert_array_equal(jobs.band_points(edges), runner.band_points(edges))
+    edges = offline.band_partition(omega, 12, None)
+    np.testing.assert_array_equal(jobs.band_points(edges), offline.band_points(edges))
     np.testing.assert_array_equal(
         jobs.kappa_band_sups(ctrls[0], ctrls[5], edges),
-        runner.kappa_band_sups(ctrls[0], ctrls[5], edges),
+        offline.kappa_band_sups(ctrls[0], ctrls[5], edges),
     )
-    a, b = jobs.resolve_scaling(campaign, P, ctrls), runner.resolve_scaling(campaign, P, ctrls)
+    a, b = jobs.resolve_scaling(campaign, P, ctrls), offline.resolve_scaling(campaign, P, ctrls)
     assert a[2] == b[2]
     for x, y in zip(a[:2], b[:2], strict=True):
         assert (x is None and y is None) or np.array_equal(x, y)

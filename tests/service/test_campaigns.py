@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from ccert.schemas.io import load_campaign, load_system
-from ccert.service.runner import run_campaign
+from ccert.schemas.documents import load_campaign, load_system
+from ccert.service.offline import run_campaign
 from ccert.workers.margin import b_margin, scale_plant
 from tests.conftest import EXAMPLES
 

@@ -8,9 +8,9 @@ import random
 
 import pytest
 
-from ccert.schemas.io import load_campaign, load_system
+from ccert.schemas.documents import load_campaign, load_system
 from ccert.service.certificate import build_certificate, digest, verify_certificate
-from ccert.service.runner import run_campaign
+from ccert.service.offline import run_campaign
 from tests.conftest import EXAMPLES
 
 

@@ -24,7 +24,7 @@ from sqlalchemy.engine import make_url
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
-from ccert.schemas.io import SchemaError
+from ccert.schemas.documents import SchemaError
 from ccert.service.db import (
     AuditLog,
     Base,

@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 
 from ccert.schemas.campaign import DiagonalScaling
-from ccert.schemas.io import load_campaign, load_system
-from ccert.service.runner import resolve_scaling, run_campaign
+from ccert.schemas.documents import load_campaign, load_system
+from ccert.service.offline import resolve_scaling, run_campaign
 from ccert.workers.margin import b_margin, scale_plant
 from tests.conftest import EXAMPLES
 from tests.service.test_campaigns import assert_sound

@@ -26,7 +26,7 @@ import pytest
 from sqlalchemy import func, select
 
 from ccert.client import upload_body
-from ccert.schemas.io import load_campaign, load_system
+from ccert.schemas.documents import load_campaign, load_system
 from ccert.schemas.messages import SleepJob
 from ccert.service.db import (
     AuditLog,
@@ -37,7 +37,7 @@ from ccert.service.db import (
     make_session_factory,
 )
 from ccert.service.db.models import Worker as WorkerRow
-from ccert.service.runner import TruthLab, run_campaign
+from ccert.service.offline import TruthLab, run_campaign
 from ccert.workers.margin import scale_controller, scale_plant
 from tests.conftest import EXAMPLES
 from tests.service.test_api import ALPHA, edges_of, park_spec

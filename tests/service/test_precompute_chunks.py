@@ -32,7 +32,7 @@ from pydantic import TypeAdapter
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session, sessionmaker
 
-from ccert.schemas.io import load_controller_set
+from ccert.schemas.documents import load_controller_set
 from ccert.schemas.messages import (
     JobPayload,
     Keys,

@@ -15,8 +15,9 @@ import pytest
 
 from ccert.schemas.campaign import Campaign, TFFamily
 from ccert.schemas.controllers import ControllerEntry
-from ccert.schemas.io import load_campaign, load_system
+from ccert.schemas.documents import load_campaign, load_system
 from ccert.service.infinite import Cell, InfiniteResult, InfiniteTest
+from ccert.service.offline import CampaignRun, run_campaign
 from ccert.service.report import (
     NO_MAP_TEXT,
     controller_parameters,
@@ -25,7 +26,6 @@ from ccert.service.report import (
     write_report,
 )
 from ccert.service.report_data import decision_bound, estimate_curve, from_run
-from ccert.service.runner import CampaignRun, run_campaign
 from tests.conftest import EXAMPLES
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
@@ -360,7 +360,7 @@ def test_report_command_kcell_campaign_draws_the_cover(tmp_path: Path):
 
 def test_report_command_bad_input_is_a_schema_error(tmp_path: Path):
     from ccert import cmd_report
-    from ccert.schemas.io import SchemaError
+    from ccert.schemas.documents import SchemaError
 
     parser = argparse.ArgumentParser()
     cmd_report.register(parser.add_subparsers(dest="command"))

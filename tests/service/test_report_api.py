@@ -18,13 +18,13 @@ import pytest
 
 from ccert.cli import main as ccert_main
 from ccert.client import Client, upload_body
-from ccert.schemas.io import load_campaign, load_system
+from ccert.schemas.documents import load_campaign, load_system
 from ccert.schemas.report import ReportData
 from ccert.service.api import create_app
 from ccert.service.api.server import ThreadedServer
 from ccert.service.db import make_engine, upgrade
+from ccert.service.offline import TruthLab
 from ccert.service.report import pdf_page_count
-from ccert.service.runner import TruthLab
 from ccert.service.settings import Settings
 from ccert.workers.margin import scale_controller, scale_plant
 from tests.conftest import EXAMPLES

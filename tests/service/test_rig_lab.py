@@ -21,7 +21,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ccert.schemas.io import load_campaign, load_system
+from ccert.schemas.documents import load_campaign, load_system
+from ccert.service.offline import band_partition, band_points, run_campaign
 from ccert.service.rig_lab import (
     PriorViolation,
     RigConfig,
@@ -30,7 +31,6 @@ from ccert.service.rig_lab import (
     sup_upper_cones,
     verify_rig_test,
 )
-from ccert.service.runner import band_partition, band_points, run_campaign
 from ccert.workers.error_bounds import Priors, envelope_holds, priors_from_model
 from ccert.workers.hinf import band_sup, hinf_norm, sigma_max
 from ccert.workers.lti import FloatArray, StateSpace

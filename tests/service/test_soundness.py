@@ -13,7 +13,7 @@ import pytest
 
 from ccert.schemas.campaign import Campaign
 from ccert.schemas.lti import from_state_space
-from ccert.service.runner import run_campaign
+from ccert.service.offline import run_campaign
 from ccert.workers.margin import b_margin
 from tests.service.test_campaigns import assert_sound
 from tests.workers.test_properties import perturb, random_system

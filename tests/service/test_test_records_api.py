@@ -23,13 +23,14 @@ import pytest
 from sqlalchemy import select
 
 from ccert.client import Client
+from ccert.schemas.documents import load_system, parse_campaign
 from ccert.schemas.excitation_design import design_to_model
-from ccert.schemas.io import load_system, parse_campaign
 from ccert.schemas.messages import EstimateJob
-from ccert.schemas.test_record import RecordMeta
-from ccert.schemas.test_upload import MAX_RECORD_VALUES, make_upload
+from ccert.schemas.record_meta import RecordMeta
+from ccert.schemas.record_upload import MAX_RECORD_VALUES, make_upload
 from ccert.service.certificate import digest, verify_certificate
 from ccert.service.db import AuditLog, Job, make_engine, make_session_factory
+from ccert.service.offline import run_campaign
 from ccert.service.queue import JobQueue
 from ccert.service.rig_lab import (
     RigConfig,
@@ -38,7 +39,6 @@ from ccert.service.rig_lab import (
     make_recipe,
     simulate_recipe,
 )
-from ccert.service.runner import run_campaign
 from ccert.service.settings import Settings
 from ccert.workers.excitation import standard_design
 from ccert.workers.lti import StateSpace
@@ -527,7 +527,7 @@ def test_cli_upload_record_and_tests(live: Live, embedded: dict[str, Any], tmp_p
     import sys
 
     from ccert.schemas.record_io import save_record
-    from ccert.schemas.test_upload import RecordDoc, decode_record
+    from ccert.schemas.record_upload import RecordDoc, decode_record
 
     cid, first = embedded["cid"], embedded["uploads"][0]
     rec = decode_record(RecordDoc.model_validate(first["body"]["record"]))

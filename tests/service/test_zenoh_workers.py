@@ -24,7 +24,7 @@ import pytest
 import zenoh
 from sqlalchemy import func, select
 
-from ccert.schemas.io import load_controller_set
+from ccert.schemas.documents import load_controller_set
 from ccert.schemas.lti import from_state_space
 from ccert.schemas.messages import (
     PROTOCOL_VERSION,

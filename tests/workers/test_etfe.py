@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ccert.schemas.io import load_system
+from ccert.schemas.documents import load_system
 from ccert.workers.closed_loop_margins import input_sensitivity, kappa_ns
 from ccert.workers.error_bounds import (
     Priors,

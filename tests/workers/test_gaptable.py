@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import scipy.signal as sig
 
-from ccert.schemas.io import load_controller_set
+from ccert.schemas.documents import load_controller_set
 from ccert.workers.gaptable import WNC_SRC_COUNTED, WNC_SRC_LEMMA, gap_table
 from ccert.workers.lti import ss
 from ccert.workers.margin import b_margin

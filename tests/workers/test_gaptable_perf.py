@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import scipy.signal as sig
 
-from ccert.schemas.io import load_controller_set
+from ccert.schemas.documents import load_controller_set
 from ccert.workers import gaptable as gt
 from ccert.workers.coprime import right_graph_symbol
 from ccert.workers.gaptable import WNC_SRC_COUNTED, WNC_SRC_LEMMA, GapTable, gap_table

@@ -107,7 +107,7 @@ def test_extreme_magnitudes_give_a_result_or_a_clear_error(scale: float) -> None
 
 
 def test_huge_orders_are_refused_with_a_clear_message() -> None:
-    from ccert.schemas.io import SchemaError, parse_system
+    from ccert.schemas.documents import SchemaError, parse_system
     from ccert.schemas.lti import MAX_STATES
 
     n = MAX_STATES + 1

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from ccert.schemas.io import parse_system
+from ccert.schemas.documents import parse_system
 from ccert.workers.kcell import park_siso_radius
 from ccert.workers.margin import b_margin
 from ccert.workers.nugap import nugap

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ccert.schemas.io import load_system
+from ccert.schemas.documents import load_system
 from ccert.workers.etfe import estimate
 from ccert.workers.excitation import standard_design
 from ccert.workers.lti import freqresp, ss

@@ -13,7 +13,7 @@ import cvxpy as cp
 import numpy as np
 import pytest
 
-from ccert.schemas.io import load_system
+from ccert.schemas.documents import load_system
 from ccert.workers import scaling as S
 from ccert.workers import scaling_simultaneous as SS
 from ccert.workers.lti import static_gain

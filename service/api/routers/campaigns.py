@@ -14,7 +14,7 @@ from ccert.schemas.api import (
     Decisions,
     NextTest,
 )
-from ccert.schemas.test_upload import TestUpload
+from ccert.schemas.record_upload import TestUpload
 from ccert.service.campaigns import TestResultIn, is_record_upload
 
 from ..deps import AnyRole, CampaignId, Service, Team

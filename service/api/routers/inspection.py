@@ -1,5 +1,5 @@
 """Read-only inspection endpoints (any role): the job queue, the workers, and status and
-evidence per controller.  Thin: the work is in :mod:`ccert.service.inspect`."""
+evidence per controller.  Thin: the work is in :mod:`ccert.service.inspection`."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ from typing import Annotated
 from fastapi import APIRouter, Query
 
 from ccert.schemas.api import Decisions, JobList, JobStatus, Outcome, WorkerList
-from ccert.service import inspect
+from ccert.service import inspection
 
 from ..deps import MAX_ID, AnyRole, CampaignId, Service
 from .errors import AUTH, responses
@@ -33,9 +33,9 @@ def jobs(
     kind: Annotated[
         str | None, Query(max_length=64, description="e.g. campaign.precompute")
     ] = None,
-    limit: Annotated[int, Query(ge=1, le=inspect.MAX_JOB_LIMIT)] = inspect.DEFAULT_JOB_LIMIT,
+    limit: Annotated[int, Query(ge=1, le=inspection.MAX_JOB_LIMIT)] = inspection.DEFAULT_JOB_LIMIT,
 ) -> JobList:
-    return inspect.list_jobs(
+    return inspection.list_jobs(
         service.session_factory, campaign_id=campaign, status=status, kind=kind, limit=limit
     )
 
@@ -48,7 +48,7 @@ def jobs(
     summary="registered workers and other lease owners, with their jobs (any role)",
 )
 def workers(_who: AnyRole, service: Service) -> WorkerList:
-    return inspect.list_workers(service.session_factory)
+    return inspection.list_workers(service.session_factory)
 
 
 @router.get(
@@ -66,4 +66,4 @@ def controllers(
         Outcome | None, Query(description="certified | rejected | undecided (no decision yet)")
     ] = None,
 ) -> Decisions:
-    return inspect.controllers(service, campaign_id, status)
+    return inspection.controllers(service, campaign_id, status)

@@ -50,7 +50,7 @@ from ccert.workers.error_bounds import noise_bound_from_amplitude
 
 from .campaign import Priors as CampaignPriors
 from .record_io import TestRecord
-from .test_record import FloatArray, RecordError, RecordMeta, validate_arrays
+from .record_meta import FloatArray, RecordError, RecordMeta, validate_arrays
 
 FORMAT: Literal["test-upload/1"] = "test-upload/1"
 ARRAY_ENCODING = "f8le-base64"

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 from pydantic import ValidationError
 
+from ccert.schemas.documents import SchemaError
 from ccert.schemas.excitation_design import ExcitationDesignModel, design_to_model
-from ccert.schemas.io import SchemaError
 from ccert.schemas.record_io import (
     load_design,
     load_record,
@@ -19,7 +19,7 @@ from ccert.schemas.record_io import (
     save_record,
     save_record_csv,
 )
-from ccert.schemas.test_record import RecordMeta
+from ccert.schemas.record_meta import RecordMeta
 from ccert.workers.excitation import signals, standard_design
 
 
