@@ -28,7 +28,7 @@ from ccert.workers.etfe import estimate
 from ccert.workers.excitation import standard_design
 from ccert.workers.lti import StateSpace, ss
 from ccert.workers.margin import b_margin
-from ccert.workers.margin_estimate import q_sigma_max
+from ccert.workers.margin_from_data import q_sigma_max
 from ccert.workers.rig import simulate, true_loop
 
 

@@ -16,7 +16,7 @@ from ccert.workers.error_bounds import Priors, noise_bound_from_amplitude
 from ccert.workers.etfe import estimate, naive_etfe
 from ccert.workers.excitation import standard_design
 from ccert.workers.lti import ss
-from ccert.workers.margin_estimate import estimate_margin
+from ccert.workers.margin_from_data import estimate_margin
 from ccert.workers.rig import simulate
 
 

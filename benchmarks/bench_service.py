@@ -8,7 +8,7 @@ same run:
 
 1. **Job round trip over Zenoh**: small jobs (the ``sleep`` kind with 0 s) served by the real
    Dispatcher (in-process router, SQLite queue) to 1 and 2 real worker processes
-   (``python -m ccert.workers.worker``).  Round trip = from the coordinator's claim of the
+   (``python -m ccert.workers.runtime.worker``).  Round trip = from the coordinator's claim of the
    row to the acceptance of its result (claim reply → worker → result query → fenced
    completion), p50 / p99 over all jobs.  Baselines: the same claim + complete on the same
    database without Zenoh (the queue's own cost), and a bare Zenoh get → reply on the same
@@ -256,7 +256,7 @@ def inprocess_small_jobs(tmp: Path, n: int) -> JobStats:
     from ccert.service.db import make_engine, make_session_factory
     from ccert.service.queue import JobQueue
     from ccert.service.zenoh_transport import default_store_result
-    from ccert.workers.jobs import run_job
+    from ccert.workers.runtime.jobs import run_job
 
     tmp.mkdir(parents=True, exist_ok=True)
     engine = make_engine(migrated_sqlite(tmp / "ccert.db"))
@@ -291,7 +291,7 @@ def zenoh_floor(n: int) -> tuple[float, float]:
     import zenoh
 
     from ccert.service.zenoh_transport import router_config
-    from ccert.workers.worker import client_config
+    from ccert.workers.runtime.worker import client_config
 
     ep = f"tcp/127.0.0.1:{free_port()}"
     router = zenoh.open(router_config([ep], scouting_delay_ms=0))
@@ -662,7 +662,7 @@ def wait_campaign(svc: Any, cid: int, timeout: float) -> dict[str, Any]:
 def one_shot(spec: dict[str, Any]) -> tuple[float, Any]:
     from ccert.schemas.documents import parse_campaign
     from ccert.schemas.messages import PrecomputeJob
-    from ccert.workers.jobs import run_job
+    from ccert.workers.runtime.jobs import run_job
 
     stored = parse_campaign(spec, "campaign").model_dump(mode="json")
     t = time.perf_counter()
@@ -673,7 +673,7 @@ def one_shot(spec: dict[str, Any]) -> tuple[float, Any]:
 def embedded_chunked(tmp: Path, spec: dict[str, Any], **kw: Any) -> tuple[float, dict[str, Any]]:
     from ccert.service.campaigns import CampaignService
     from ccert.service.db import make_engine, make_session_factory
-    from ccert.workers.jobs import CONTROLLER_CACHE
+    from ccert.workers.runtime.jobs import CONTROLLER_CACHE
 
     tmp.mkdir(parents=True, exist_ok=True)
     engine = make_engine(migrated_sqlite(tmp / "ccert.db"))

@@ -6,7 +6,7 @@ Run:  python benchmarks/soak.py [--minutes 10] [--workers 3] [--kill-every 60]
 
 Real components only, on loopback: ``python -m ccert serve`` in its own process (uvicorn, the
 in-process Zenoh router on a free port, the Dispatcher, SQLite under a temp directory,
-``--workers 0``) and ``--workers`` ``python -m ccert.workers.worker`` processes.  For
+``--workers 0``) and ``--workers`` ``python -m ccert.workers.runtime.worker`` processes.  For
 ``--minutes`` minutes:
 
 - **campaigns**: Park's SISO campaign (73 controllers), α alternating 0.3 / 0.35, created
@@ -181,7 +181,7 @@ class Workers:
             [
                 sys.executable,
                 "-m",
-                "ccert.workers.worker",
+                "ccert.workers.runtime.worker",
                 "--connect",
                 self.endpoint,
                 "--deployment",

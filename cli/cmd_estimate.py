@@ -383,7 +383,7 @@ def cmd_estimate(args: argparse.Namespace) -> dict[str, Any]:
     from ccert.schemas.record_io import load_record
     from ccert.workers.error_bounds import noise_bound_from_amplitude, priors_from_model
     from ccert.workers.etfe import EstimationError
-    from ccert.workers.margin_estimate import estimate_margin
+    from ccert.workers.margin_from_data import estimate_margin
     from ccert.workers.rig import true_loop
 
     rec = load_record(args.record)

@@ -1,4 +1,6 @@
-"""``ccert worker``: a Zenoh worker on this machine (wraps ``python -m ccert.workers.worker``).
+"""``ccert worker``: a Zenoh worker on this machine.
+
+Wraps ``python -m ccert.workers.runtime.worker``:
 
     ccert worker --site DIR [--concurrency N] [--worker-id ID] ...
     ccert worker --connect tcp/HOST:7447 [--concurrency N] [--deployment D] [--worker-id ID]
@@ -86,7 +88,7 @@ def register(sub: Any) -> None:
 
 
 def worker_argv(args: argparse.Namespace) -> list[str]:
-    """The ``python -m ccert.workers.worker`` arguments for ``args``."""
+    """The ``python -m ccert.workers.runtime.worker`` arguments for ``args``."""
     if getattr(args, "site", None) is not None:
         _use_site(args)
     if not args.connect and not args.config:
@@ -152,9 +154,9 @@ def _use_site(args: argparse.Namespace) -> None:
 
 
 def cmd_worker(args: argparse.Namespace) -> dict[str, Any]:
-    from ccert.workers.worker import worker_env
+    from ccert.workers.runtime.worker import worker_env
 
-    argv = [sys.executable, "-m", "ccert.workers.worker", *worker_argv(args)]
+    argv = [sys.executable, "-m", "ccert.workers.runtime.worker", *worker_argv(args)]
     sys.stdout.flush()
     sys.stderr.flush()
     # exec, not a child process: one pid, and the signals reach the worker itself

@@ -299,7 +299,7 @@ def f100_yaml(model: dict[str, Any], scaling: tuple[list[float], list[float]] | 
     this saves the coordinator's precompute about 30 s.
     """
     from ccert.schemas.documents import parse_campaign
-    from ccert.workers.jobs import resolve_scaling
+    from ccert.workers.runtime.jobs import resolve_scaling
 
     family = {
         "family": "pi",

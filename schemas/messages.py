@@ -1,7 +1,7 @@
 """Wire messages between the coordinator and workers over Zenoh (issue 6, DESIGN §4).
 
 One definition, used by the coordinator's dispatcher (``ccert.service.zenoh_transport``) and
-the worker process (``ccert.workers.worker``).  Every message is a JSON object carrying
+the worker process (``ccert.workers.runtime.worker``).  Every message is a JSON object carrying
 ``"protocol": PROTOCOL_VERSION``; :func:`decode` checks that field *before* the shape, so a
 worker or coordinator of another version gets a clear "protocol" error rather than a
 confusing validation error.
@@ -259,7 +259,7 @@ class KappaBandsJob(_Model):
 
 class EstimateJob(_Model):
     """A raw test record's fact (Park Thm 4.3.1 with the campaign's band and probe facts),
-    :func:`ccert.workers.record_estimate.run_estimate_job`.
+    :func:`ccert.workers.runtime.estimate_job.run_estimate_job`.
 
     ``record`` is the canonical record (:mod:`ccert.schemas.record_upload`, sha256 ``sha256``);
     ``controller`` (and ``model``, the campaign's P̂, when the envelope is derived from the

@@ -14,13 +14,13 @@ stored fact:
 - test results (``test_records`` content-addressed by sha256, with an ``estimates`` row):
   precomputed bounds are stored at once; a raw record (``test-upload/1``) is stored with a
   ``campaign.estimate`` job (priority 30) whose result, Park's deterministic bound and the
-  band / point facts of ``ccert.workers.record_estimate``, becomes the ``estimates`` row in
+  band / point facts of ``ccert.workers.record_facts``, becomes the ``estimates`` row in
   the transaction that completes the job;
 - decisions with their evidence (``decisions``), a cache of ``engine.plan`` over the above.
 
 **The compute seam.**  All numerics the engine asks for are durable job rows with
 self-contained payloads (systems, scaling, band edges; their wire form is
-:mod:`ccert.schemas.messages`), executed by :func:`ccert.workers.jobs.run_campaign_job`, a
+:mod:`ccert.schemas.messages`), executed by :func:`ccert.workers.runtime.jobs.run_campaign_job`, a
 pure function.  In embedded mode (:class:`EmbeddedExecutor`) the coordinator claims and
 completes those rows itself through :class:`~ccert.service.queue.JobQueue` (a background
 thread for the precomputation; the request thread for the exact facts a plan needs).  Zenoh
@@ -294,16 +294,14 @@ def _floats(xs: Sequence[float | str]) -> FloatArray:
     return np.array([float(x) for x in xs], dtype=float)
 
 
-def _diag(d: Sequence[float] | None) -> FloatArray | None:
-    return None if d is None else np.diag(np.asarray(d, dtype=float))
-
-
 def _scaled_controller(
     system: dict[str, Any], W_i: list[float] | None, W_o: list[float] | None
 ) -> StateSpace:
-    from ccert.workers.margin import scale_controller
+    from ccert.workers.margin import diag_scaling, scale_controller
 
-    return scale_controller(parse_system(system, "controller"), _diag(W_i), _diag(W_o))
+    return scale_controller(
+        parse_system(system, "controller"), diag_scaling(W_i), diag_scaling(W_o)
+    )
 
 
 def _jsonable(x: Any) -> Any:
@@ -330,9 +328,10 @@ _campaign_job: TypeAdapter[CampaignJob] = TypeAdapter(CampaignJob)
 
 
 def run_job(kind: str, payload: dict[str, Any]) -> dict[str, Any]:
-    """The numerics of one campaign job (:func:`ccert.workers.jobs.run_campaign_job`, which the
-    Zenoh workers run too), as the JSON form of its wire result."""
-    from ccert.workers.jobs import run_campaign_job
+    """The numerics of one campaign job, as the JSON form of its wire result.
+
+    :func:`ccert.workers.runtime.jobs.run_campaign_job`, which the Zenoh workers run too."""
+    from ccert.workers.runtime.jobs import run_campaign_job
 
     if kind not in KINDS:
         raise ValueError(f"unknown job kind {kind!r}")
@@ -1797,7 +1796,7 @@ class CampaignService:
             resolve_priors,
         )
         from ccert.workers.nugap import graph_basis, kappa_from_bases
-        from ccert.workers.record_estimate import recorded_amplitude
+        from ccert.workers.record_facts import recorded_amplitude
 
         body = parse_test_upload(data)
         p = self._prepare(campaign_id)
@@ -2059,7 +2058,7 @@ class CampaignService:
             "ρ̃^{N_r+1}); between the bins the tighter of Park's Lipschitz "
             "cones (4.20) / Cor. 4.2.1 / Thm 4.3.1 and the periodic "
             "interpolation bound (docs/estimation.md), per band; "
-            "ccert.workers.record_estimate",
+            "ccert.workers.record_facts",
             "interpolation": out.interpolation,
             "band_interpolation": out.band_interpolation,
             "priors": payload["priors"],
@@ -2251,6 +2250,8 @@ class CampaignService:
         uploaded raw record (its canonical record and priors go into the certificate, and
         ``ccert verify`` re-runs the estimate).  Precomputed data-derived bounds have no
         verifiable derivation and are refused (409)."""
+        from ccert.workers.margin import diag_scaling
+
         from .certificate import build_certificate, record_derivation
         from .offline import CampaignRun
 
@@ -2279,8 +2280,8 @@ class CampaignService:
             facts=loaded.facts(),
             final=pl,
             tested=[p.ids[t.controller] for t in loaded.tests],
-            W_i=_diag(p.W_i),
-            W_o=_diag(p.W_o),
+            W_i=diag_scaling(p.W_i),
+            W_o=diag_scaling(p.W_o),
             log=[],
             alpha=p.spec.alpha,
             lab=None,

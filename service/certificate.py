@@ -153,7 +153,7 @@ def _verify_record_test(
     t: dict[str, Any], src: dict[str, Any], doc: dict[str, Any], rep: VerifyReport
 ) -> None:
     from ccert.schemas.messages import EstimateJob
-    from ccert.workers.record_estimate import verify_record_fact
+    from ccert.workers.runtime.estimate_job import verify_record_fact
 
     ctrl = next((c for c in doc["controllers"] if c["id"] == t["controller"]), None)
     if ctrl is None:

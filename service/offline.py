@@ -18,13 +18,13 @@ from typing import Any, Protocol
 import numpy as np
 
 from ccert.schemas.campaign import Campaign
+from ccert.workers.bands import band_partition, band_points, kappa_band_sups
 from ccert.workers.gaptable import GapTable, gap_table
 from ccert.workers.hinf import band_sup, sigma_max
-from ccert.workers.jobs import band_partition, band_points, kappa_band_sups
-from ccert.workers.jobs import resolve_scaling as _resolve_scaling
 from ccert.workers.lti import FloatArray, StateSpace, common_dt, freqresp
 from ccert.workers.margin import b_margin, closed_loop, scale_controller, scale_plant
 from ccert.workers.nugap import graph_basis, kappa_from_bases, nugap
+from ccert.workers.runtime.jobs import resolve_scaling as _resolve_scaling
 
 from .engine import Facts, Plan, TestFact, plan
 
@@ -153,7 +153,7 @@ class CampaignRun:
 def resolve_scaling(
     campaign: Campaign, plant: StateSpace, controllers: list[StateSpace]
 ) -> tuple[FloatArray | None, FloatArray | None, str]:
-    """The constant scaling (W_i, W_o) the campaign asks for (see workers.jobs)."""
+    """The constant scaling (W_i, W_o) the campaign asks for; bad requests are CampaignError."""
     try:
         return _resolve_scaling(campaign, plant, controllers)
     except ValueError as exc:

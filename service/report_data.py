@@ -20,7 +20,7 @@ stored evidence (e.g. Park (2.16): sin(arcsin b⁻ − arcsin δν⁺)), with th
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
@@ -509,10 +509,6 @@ def assemble(inp: Inputs, *, max_gap: int | None = None, n_omega: int = N_OMEGA)
 # --------------------------------------------------------------------------- sources
 
 
-def _diag(d: Sequence[float] | None) -> FloatArray | None:
-    return None if d is None else np.diag(np.asarray(d, dtype=float))
-
-
 def from_service(
     service: CampaignService,
     campaign_id: int,
@@ -526,7 +522,7 @@ def from_service(
     from sqlalchemy import select
 
     from ccert.schemas.documents import parse_system
-    from ccert.workers.margin import scale_plant
+    from ccert.workers.margin import diag_scaling, scale_plant
 
     from .db.models import Estimate, GapTableChunk, ModelMargin, PlantModel
     from .engine import plan
@@ -567,7 +563,7 @@ def from_service(
             d = dict(est.detail or {})
             if "test_id" in d:
                 details[str(d["test_id"])] = d
-    W_i, W_o = _diag(p.W_i), _diag(p.W_o)
+    W_i, W_o = diag_scaling(p.W_i), diag_scaling(p.W_o)
     plant = scale_plant(parse_system(plant_doc, "plant model"), W_i, W_o)
     truths: dict[str, StateSpace | None] = {}
     notes: list[str] = []

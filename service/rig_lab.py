@@ -7,7 +7,7 @@ bound (Park Thm 4.3.1 with the tighter between-bin bound), and turn the bound
 into a ``TestFact``.
 
 What each number of the fact is, and why it holds whenever the priors hold, is in
-:mod:`ccert.workers.record_estimate` (the same numbers a ``campaign.estimate`` job computes
+:mod:`ccert.workers.record_facts` (the same numbers a ``campaign.estimate`` job computes
 from an uploaded record): b bounds (Park Thm 4.3.1), band-wise lower bounds from the tighter
 of Park's Lipschitz cones and the periodic-interpolation envelope, pointwise upper bounds,
 and ``stable`` (a growth warning ⇒ not stable; data cannot prove stability).  The design
@@ -30,8 +30,8 @@ Every test is reproducible from ``lab.recipes[test_id]`` (JSON); see
 :func:`verify_rig_test`.
 
 The numerics after the simulation (and the geometry above) live in
-:mod:`ccert.workers.record_estimate`: the ``campaign.estimate`` job runs the same
-:func:`~ccert.workers.record_estimate.estimate_record` on a record a test team uploads.
+:mod:`ccert.workers.record_facts`: the ``campaign.estimate`` job runs the same
+:func:`~ccert.workers.record_facts.estimate_record` on a record a test team uploads.
 """
 
 from __future__ import annotations
@@ -53,7 +53,7 @@ from ccert.workers.error_bounds import (
 )
 from ccert.workers.excitation import DesignError, ExcitationDesign, standard_design
 from ccert.workers.lti import FloatArray, StateSpace
-from ccert.workers.record_estimate import (  # noqa: F401  (re-exported: the lab's geometry)
+from ccert.workers.record_facts import (  # noqa: F401  (re-exported: the lab's geometry)
     CONE_RTOL,
     THETA_ATOL,
     TWO_PI,
@@ -194,7 +194,7 @@ def trivial_fact(
 
 
 def to_fact(n: FactNumbers, test_id: str, index: int) -> TestFact:
-    """The engine's fact of a record's numbers (:mod:`ccert.workers.record_estimate`)."""
+    """The engine's fact of a record's numbers (:mod:`ccert.workers.record_facts`)."""
     return TestFact(
         test_id,
         index,
@@ -499,7 +499,7 @@ def execute_recipe(
 ) -> tuple[TestFact, dict[str, Any]]:
     """Simulate, estimate and bound one test exactly as the recipe says.
 
-    After the simulation this is :func:`ccert.workers.record_estimate.estimate_record`, the
+    After the simulation this is :func:`ccert.workers.record_facts.estimate_record`, the
     same function a ``campaign.estimate`` job runs on an uploaded record; the lab adds the
     check of the priors against the truth it knows.
     """
@@ -597,7 +597,7 @@ def fact_from_bound(
     kind: Literal["deterministic", "statistical"] = "deterministic",
 ) -> TestFact:
     """The TestFact of a bound: b bounds, band-wise lower and pointwise upper bounds
-    (:func:`ccert.workers.record_estimate.numbers_from_bound`)."""
+    (:func:`ccert.workers.record_facts.numbers_from_bound`)."""
     return to_fact(numbers_from_bound(b, pr, growth, band_edges, points, kind), test_id, index)
 
 

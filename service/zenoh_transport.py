@@ -66,7 +66,7 @@ from ccert.service.queue import (
     JobNotFoundError,
     StaleLeaseError,
 )
-from ccert.workers.worker import client_config, worker_env
+from ccert.workers.runtime.worker import client_config, worker_env
 
 __all__ = [
     "Dispatcher",
@@ -522,7 +522,7 @@ class Dispatcher:
 
 class LocalWorkers:
     """The coordinator's Zenoh session + :class:`Dispatcher`, and ``n_workers`` local worker
-    processes (``python -m ccert.workers.worker``: fresh interpreters started by subprocess,
+    processes (``python -m ccert.workers.runtime.worker``: fresh interpreters started by subprocess,
     never a fork of this process) connected to it.
 
     The session is an in-process router on ``listen`` or, with ``connect``, a client of an
@@ -617,7 +617,7 @@ class LocalWorkers:
         cmd = [
             sys.executable,
             "-m",
-            "ccert.workers.worker",
+            "ccert.workers.runtime.worker",
             "--connect",
             self._connect_endpoint(),
             "--deployment",

@@ -12,6 +12,7 @@ b(W_o P W_i, W_i⁻¹ C W_o⁻¹); the scaled loop is stable iff the unscaled is
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -20,6 +21,20 @@ from .hinf import HinfNorm, Stability, hinf_norm, sigma_max, stability
 from .lti import FloatArray, IncompatibleSystemsError, StateSpace, common_dt, scale
 
 WELLPOSED_RTOL = 1e-12
+
+
+def diag_scaling(entries: Sequence[float] | None) -> FloatArray | None:
+    """The constant diagonal scaling W = diag(entries) of Park (1.2), or None (no scaling).
+
+    Jobs and stored campaigns carry W_i, W_o as their diagonals; this is the one place that
+    turns them back into matrices (:func:`scaling_entries` is the inverse).
+    """
+    return None if entries is None else np.diag(np.asarray(entries, dtype=float))
+
+
+def scaling_entries(W: FloatArray | None) -> list[float] | None:
+    """The diagonal of a constant scaling W as plain floats (None stays None)."""
+    return None if W is None else [float(x) for x in np.diag(W)]
 
 
 def scale_plant(P: StateSpace, W_i: FloatArray | None, W_o: FloatArray | None) -> StateSpace:

@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import time
 import warnings
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -1096,3 +1097,30 @@ def scaling_for_mode(
             },
         )
     raise ValueError(f"unknown scaling mode {mode!r}")
+
+
+def constant_scaling(
+    spec: Literal["none", "diagonal"] | tuple[Sequence[float], Sequence[float]],
+    plant: StateSpace,
+    controllers: list[StateSpace],
+) -> tuple[FloatArray | None, FloatArray | None, str]:
+    """The constant scaling (W_i, W_o) of a controller set, and how it was chosen.
+
+    ``spec``: "none"; "diagonal", one diagonal scaling for the whole set (Park §2.6.2),
+    optimized for the controller with the largest unscaled model margin; or the given
+    diagonals (W_i entries, W_o entries).
+    """
+    s = spec
+    if s == "none":
+        return None, None, "none"
+    if s == "diagonal":
+        margins = [b_margin(plant, c).b for c in controllers]
+        ref = int(np.argmax(margins))
+        if margins[ref] <= 0:
+            raise ValueError("scaling 'diagonal': no controller stabilizes the model")
+        r = b_scaling_diagonal(plant, controllers[ref])
+        return r.W_i, r.W_o, f"diagonal (optimized for controller {ref}, b = {r.b:.4g})"
+    W_i, W_o = np.diag(np.asarray(s[0], dtype=float)), np.diag(np.asarray(s[1], dtype=float))
+    if W_i.shape[0] != plant.n_inputs or W_o.shape[0] != plant.n_outputs:
+        raise ValueError(f"scaling: W_i needs {plant.n_inputs} and W_o {plant.n_outputs} entries")
+    return W_i, W_o, "diagonal (given)"

@@ -4,7 +4,7 @@
   loopback, the in-process Zenoh router on ``tcp/10.231.0.1:7447``, ``--workers 0``), on a
   database the test process reads too (an SQLite file or a PostgreSQL unix socket: the
   filesystem is shared between namespaces, the network is not).
-- :meth:`Cluster.worker`: ``python -m ccert.workers.worker --connect tcp/10.231.0.1:7447``
+- :meth:`Cluster.worker`: ``python -m ccert.workers.runtime.worker --connect tcp/10.231.0.1:7447``
   in a worker namespace.
 - :class:`PgCluster`: a private PostgreSQL 15 cluster (initdb in a temp dir, its own port and
   unix-socket directory, trust auth, no TCP), which the tests may stop and start; the
@@ -363,7 +363,7 @@ class Cluster:
         argv = [
             sys.executable,
             "-m",
-            "ccert.workers.worker",
+            "ccert.workers.runtime.worker",
             "--connect",
             f"tcp/{COORD_IP}:{ZENOH_PORT}",
             "--deployment",

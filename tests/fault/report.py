@@ -52,7 +52,7 @@ def render(doc: dict[str, Any]) -> str:
         "Fault-injection results of `tests/fault/` (issue 8): the coordinator and every "
         "worker on their own *host* — a Linux network namespace joined by veth pairs on a "
         "bridge — with real components only: `ccert serve` (in-process Zenoh router, "
-        "Dispatcher, durable JobQueue) in one namespace, `python -m ccert.workers.worker` "
+        "Dispatcher, durable JobQueue) in one namespace, `python -m ccert.workers.runtime.worker` "
         "processes in the others, explicit Zenoh endpoints with multicast scouting off, "
         "SQLite or a private PostgreSQL 15 cluster.  Every scenario ends with the same "
         "integrity check (`tests/fault/integrity.py`): every job done with exactly one "

@@ -23,7 +23,7 @@ from sqlalchemy import func, select
 from ccert.schemas.lti import from_state_space
 from ccert.schemas.messages import MarginJob, SleepJob
 from ccert.service.db import AuditLog
-from ccert.workers.jobs import run_job
+from ccert.workers.runtime.jobs import run_job
 from tests.conftest import example
 
 from .cluster import Cluster, wait_until

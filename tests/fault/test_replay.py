@@ -35,7 +35,7 @@ from ccert.schemas.messages import (
     decode,
     encode,
 )
-from ccert.workers.jobs import run_job
+from ccert.workers.runtime.jobs import run_job
 from tests.conftest import example
 
 from .cluster import Cluster, Db, ZClient, wait_until

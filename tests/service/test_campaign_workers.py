@@ -1,7 +1,7 @@
 """Campaign jobs on real Zenoh workers (``Settings.zenoh_listen`` / ``ccert demo --workers``).
 
 A real uvicorn server whose lifespan runs an in-process Zenoh router + Dispatcher and two
-real worker processes (``python -m ccert.workers.worker``, started by subprocess), on a
+real worker processes (``python -m ccert.workers.runtime.worker``, started by subprocess), on a
 migrated SQLite file.  Park's SISO campaign is created and run to the end through the HTTP
 API; the workers do the precomputation (the job rows and the audit log name them), and every
 stored number and decision equals the embedded run's.
@@ -30,7 +30,6 @@ from ccert.schemas.messages import (
     decode,
     encode,
 )
-from ccert.service import offline
 from ccert.service.campaigns import KIND_PRECOMPUTE
 from ccert.service.db import (
     AuditLog,
@@ -42,8 +41,8 @@ from ccert.service.db import (
 )
 from ccert.service.offline import TruthLab
 from ccert.service.settings import Settings
-from ccert.workers import jobs
 from ccert.workers.margin import scale_controller, scale_plant
+from ccert.workers.runtime import jobs
 from tests.conftest import EXAMPLES
 from tests.service.test_api import (
     ADMIN,
@@ -252,28 +251,6 @@ def test_campaign_jobs_travel_on_the_wire() -> None:
             == r
         )
     assert len(kb.kappa_bands) == len(res.band_edges) - 1  # type: ignore[union-attr]
-
-
-def test_worker_numerics_match_the_offline_runner() -> None:
-    """workers.jobs keeps copies of runner's band / κ / scaling helpers: the same numbers."""
-    campaign = load_campaign(EXAMPLES / "park_siso_campaign.json")
-    P = campaign.plant.to_state_space()  # type: ignore[union-attr]
-    ctrls = [e.system.to_state_space() for e in campaign.controller_set().controllers]
-    omega = np.logspace(-3, 3, 200)
-    for dt in (None, 0.1):
-        np.testing.assert_array_equal(
-            jobs.band_partition(omega, 24, dt), offline.band_partition(omega, 24, dt)
-        )
-    edges = offline.band_partition(omega, 12, None)
-    np.testing.assert_array_equal(jobs.band_points(edges), offline.band_points(edges))
-    np.testing.assert_array_equal(
-        jobs.kappa_band_sups(ctrls[0], ctrls[5], edges),
-        offline.kappa_band_sups(ctrls[0], ctrls[5], edges),
-    )
-    a, b = jobs.resolve_scaling(campaign, P, ctrls), offline.resolve_scaling(campaign, P, ctrls)
-    assert a[2] == b[2]
-    for x, y in zip(a[:2], b[:2], strict=True):
-        assert (x is None and y is None) or np.array_equal(x, y)
 
 
 def test_demo_with_two_workers_reports_their_jobs(tmp_path: Path) -> None:

@@ -1,7 +1,7 @@
 """Fault tests (issue 6 "Must show"): a hung worker, a long job under heartbeats, and a
 coordinator SIGKILLed mid-campaign and mid-precompute, then restarted on the same database.
 
-Everything is real: worker processes (``python -m ccert.workers.worker``), Zenoh routers on
+Everything is real: worker processes (``python -m ccert.workers.runtime.worker``), Zenoh routers on
 loopback with explicit free ports, the durable queue on SQLite and PostgreSQL, and for the
 coordinator faults ``python -m ccert serve`` itself as a subprocess (its own in-process router
 and 2 local workers), driven over HTTP only; the database is read afterwards to check that

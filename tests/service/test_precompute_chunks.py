@@ -67,8 +67,8 @@ from ccert.service.db import (
 from ccert.service.queue import DuplicateCompletionError, StaleLeaseError
 from ccert.service.zenoh_transport import LocalWorkers, ResultKindError, client_config
 from ccert.workers import gaptable as gt
-from ccert.workers import jobs
 from ccert.workers.lti import StateSpace, ss
+from ccert.workers.runtime import jobs
 from tests.conftest import EXAMPLES, example
 from tests.service.test_api import migrated_url
 from tests.service.test_db import pg_server  # noqa: F401  (fixture)

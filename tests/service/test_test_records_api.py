@@ -43,7 +43,7 @@ from ccert.service.settings import Settings
 from ccert.workers.excitation import standard_design
 from ccert.workers.lti import StateSpace
 from ccert.workers.margin import b_margin, scale_controller, scale_plant
-from ccert.workers.record_estimate import run_estimate_job
+from ccert.workers.runtime.estimate_job import run_estimate_job
 from tests.conftest import EXAMPLES
 from tests.service.test_api import (
     ADMIN,

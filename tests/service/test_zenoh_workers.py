@@ -2,7 +2,7 @@
 
 Real Zenoh sessions on loopback with explicit endpoints (a free port per test, multicast
 off), a real in-process router running the Dispatcher, the real durable JobQueue on a
-migrated SQLite file, and real worker processes (``python -m ccert.workers.worker``, started
+migrated SQLite file, and real worker processes (``python -m ccert.workers.runtime.worker``, started
 with subprocess: a fresh interpreter, never a fork of this one).  Readiness is polled.
 """
 
@@ -47,9 +47,9 @@ from ccert.service.db import AuditLog, Job, make_engine, make_session_factory, u
 from ccert.service.db.models import Worker as WorkerRow
 from ccert.service.queue import JobQueue
 from ccert.service.zenoh_transport import Dispatcher, client_config, router_config
-from ccert.workers.jobs import run_job
-from ccert.workers.worker import Worker
-from ccert.workers.worker import main as worker_main
+from ccert.workers.runtime.jobs import run_job
+from ccert.workers.runtime.worker import Worker
+from ccert.workers.runtime.worker import main as worker_main
 from tests.conftest import EXAMPLES, example
 
 REPO = Path(__file__).resolve().parents[2]
@@ -103,7 +103,7 @@ class Coordinator:
                 [
                     sys.executable,
                     "-m",
-                    "ccert.workers.worker",
+                    "ccert.workers.runtime.worker",
                     "--connect",
                     self.endpoint,
                     "--deployment",
@@ -742,7 +742,7 @@ def test_a_worker_whose_parent_dies_exits(coord: Coordinator) -> None:
             sys.executable,
             "-c",
             "import os, subprocess, sys, time\n"
-            "p = subprocess.Popen([sys.executable, '-m', 'ccert.workers.worker', '--connect', "
+            "p = subprocess.Popen([sys.executable, '-m', 'ccert.workers.runtime.worker', '--connect', "
             f"{coord.endpoint!r}, '--deployment', {DEPLOYMENT!r}, '--worker-id', 'orphan', "
             "'--parent-pid', str(os.getpid())])\n"
             "print(p.pid, flush=True)\n"

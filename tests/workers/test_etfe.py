@@ -16,7 +16,6 @@ import numpy as np
 import pytest
 
 from ccert.schemas.documents import load_system
-from ccert.workers.closed_loop_margins import input_sensitivity, kappa_ns
 from ccert.workers.error_bounds import (
     Priors,
     element_radii,
@@ -28,9 +27,10 @@ from ccert.workers.error_bounds import (
 from ccert.workers.etfe import estimate, naive_etfe
 from ccert.workers.excitation import standard_design
 from ccert.workers.hinf import hinf_norm
+from ccert.workers.kappa_margins import input_sensitivity, kappa_ns
 from ccert.workers.lti import StateSpace, freqresp, ss
 from ccert.workers.margin import closed_loop, scale_controller, scale_plant
-from ccert.workers.margin_estimate import estimate_margin, q_sigma_max
+from ccert.workers.margin_from_data import estimate_margin, q_sigma_max
 from ccert.workers.rig import simulate, true_loop
 
 EX = Path(__file__).resolve().parents[2] / "examples"

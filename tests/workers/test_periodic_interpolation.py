@@ -23,7 +23,7 @@ from ccert.workers.excitation import standard_design
 from ccert.workers.hinf import freqresp
 from ccert.workers.lti import StateSpace
 from ccert.workers.margin import b_margin
-from ccert.workers.margin_estimate import q_sigma_max
+from ccert.workers.margin_from_data import q_sigma_max
 from ccert.workers.periodic_interpolation import (
     FILL_NAMES,
     fill_bins,

@@ -1,6 +1,6 @@
 """The worker process: pull jobs over Zenoh, compute, return results (issue 6, DESIGN §4).
 
-    python -m ccert.workers.worker --connect tcp/127.0.0.1:7447 [--deployment NAME] \\
+    python -m ccert.workers.runtime.worker --connect tcp/127.0.0.1:7447 [--deployment NAME] \\
         [--worker-id ID] [--concurrency N] [--config worker.json5] [--kinds margin,nugap]
 
 (``ccert worker`` wraps this.)  A Zenoh *client* with explicit endpoints (multicast scouting

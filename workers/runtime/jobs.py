@@ -1,6 +1,6 @@
 """Run one job payload with the pure numerics: :func:`run_job` (no I/O, no Zenoh).
 
-The worker process (:mod:`ccert.workers.worker`) calls it between claiming a job and
+The worker process (:mod:`ccert.workers.runtime.worker`) calls it between claiming a job and
 submitting the result; tests call it to get the expected results directly.
 
 The coordinator's campaign jobs (``campaign.precompute``, ``campaign.exact_gap``,
@@ -14,7 +14,6 @@ exactly its part of what the one-shot ``gap_table`` gives.
 from __future__ import annotations
 
 import hashlib
-import itertools
 import json
 import math
 import threading
@@ -57,8 +56,8 @@ from ccert.schemas.messages import (
     WncOutcome,
 )
 
-from .coprime import left_graph_symbol, right_graph_symbol
-from .gaptable import (
+from ..bands import band_partition, band_points, kappa_band_sups
+from ..gaptable import (
     DEFAULT_CHUNK_ENTRIES,
     DEFAULT_N_OMEGA,
     MARGIN_JOB_CONTROLLERS,
@@ -72,16 +71,19 @@ from .gaptable import (
     margin_blocks,
     table_chunks,
 )
-from .hinf import band_sup
-from .lti import FloatArray, StateSpace, common_dt, default_grid, series
-from .margin import MarginResult, b_margin, scale_controller, scale_plant
-from .nugap import WNC_FAILS, WNC_HOLDS, NugapResult, nugap
+from ..lti import FloatArray, StateSpace, common_dt, default_grid
+from ..margin import (
+    MarginResult,
+    b_margin,
+    diag_scaling,
+    scale_controller,
+    scale_plant,
+    scaling_entries,
+)
+from ..nugap import WNC_FAILS, WNC_HOLDS, NugapResult, nugap
+from ..scaling import constant_scaling
 
 _WNC_NAMES: dict[int, Literal["holds", "fails"]] = {WNC_HOLDS: "holds", WNC_FAILS: "fails"}
-
-
-def _diag(d: list[float] | None) -> FloatArray | None:
-    return None if d is None else np.diag(np.asarray(d, dtype=float))
 
 
 def _nugap_outcome(r: NugapResult) -> NugapOutcome:
@@ -106,8 +108,8 @@ def _margin(job: MarginJob) -> MarginOutcome:
     r = b_margin(
         job.plant.to_state_space(),
         job.controller.to_state_space(),
-        W_i=_diag(job.W_i),
-        W_o=_diag(job.W_o),
+        W_i=diag_scaling(job.W_i),
+        W_o=diag_scaling(job.W_o),
     )
     return MarginOutcome(
         b=r.b, b_lower=r.b_lower, stable=r.stable, omega_peak=r.omega_peak, bound_kind=r.bound_kind
@@ -116,12 +118,14 @@ def _margin(job: MarginJob) -> MarginOutcome:
 
 def _nugap(job: NugapJob) -> NugapOutcome:
     g0, g1 = (s.to_state_space() for s in job.systems)
-    return _nugap_outcome(nugap(g0, g1, W_i=_diag(job.W_i), W_o=_diag(job.W_o), role=job.role))
+    return _nugap_outcome(
+        nugap(g0, g1, W_i=diag_scaling(job.W_i), W_o=diag_scaling(job.W_o), role=job.role)
+    )
 
 
 def _gap_chunk(job: GapChunkJob) -> GapChunkOutcome:
     ctrls = [c.to_state_space() for c in job.controllers]
-    W_i, W_o = _diag(job.W_i), _diag(job.W_o)
+    W_i, W_o = diag_scaling(job.W_i), diag_scaling(job.W_o)
     entries: list[GapEntry] = []
     if job.method == "exact":
         for i, j in job.pairs:
@@ -151,77 +155,25 @@ def _gap_chunk(job: GapChunkJob) -> GapChunkOutcome:
 
 
 # --------------------------------------------------------------------------- campaign jobs
-#
-# band_partition, band_points, kappa_band_sups and resolve_scaling are the same numerics as
-# ccert.service.offline's (the offline run_campaign); tests/service/test_campaign_workers.py
-# checks that both give the same numbers.
-
-
-def band_partition(omega: FloatArray, n_bands: int, dt: float | None) -> FloatArray:
-    """Band edges [0, ω₁, …, ω_B−1, ∞ (or π/dt)], log-spaced over the table grid."""
-    pos = omega[omega > 0]
-    lo, hi = float(pos.min()), float(pos.max())
-    if dt is not None:
-        hi = min(hi, np.pi / dt)
-    inner = np.logspace(np.log10(lo), np.log10(hi), n_bands - 1)
-    last = np.pi / dt if dt is not None else np.inf
-    edges = np.concatenate([[0.0], inner[:-1] if dt is not None else inner, [last]])
-    return np.asarray(np.unique(edges), dtype=float)
-
-
-def band_points(edges: FloatArray) -> FloatArray:
-    """One probe frequency inside each band (geometric midpoint; ends handled)."""
-    pts = []
-    for lo, hi in itertools.pairwise(edges):
-        if lo == 0.0:
-            pts.append(hi / 10)
-        elif np.isinf(hi):
-            pts.append(lo * 10)
-        else:
-            pts.append(float(np.sqrt(lo * hi)))
-    return np.asarray(pts, dtype=float)
-
-
-def kappa_band_sups(Ci: StateSpace, Cj: StateSpace, edges: FloatArray) -> FloatArray:
-    """Certified upper bounds of sup κ(C_i, C_j)(ω) over each band, κ = σ̄(Γ̃_j Γ_i)."""
-    Psi = series(left_graph_symbol(Cj), right_graph_symbol(Ci))
-    return np.array([min(1.0, band_sup(Psi, lo, hi)) for lo, hi in itertools.pairwise(edges)])
 
 
 def resolve_scaling(
     campaign: Campaign, plant: StateSpace, controllers: list[StateSpace]
 ) -> tuple[FloatArray | None, FloatArray | None, str]:
-    """The constant scaling (W_i, W_o) the campaign asks for."""
+    """The constant scaling (W_i, W_o) the campaign asks for (:func:`constant_scaling`)."""
     s = campaign.scaling
-    if s == "none":
-        return None, None, "none"
-    if s == "diagonal":
-        from .scaling import b_scaling_diagonal
-
-        # one constant diagonal scaling for the whole set (Park §2.6.2), optimized for the
-        # controller with the largest unscaled model margin
-        margins = [b_margin(plant, c).b for c in controllers]
-        ref = int(np.argmax(margins))
-        if margins[ref] <= 0:
-            raise ValueError("scaling 'diagonal': no controller stabilizes the model")
-        r = b_scaling_diagonal(plant, controllers[ref])
-        return r.W_i, r.W_o, f"diagonal (optimized for controller {ref}, b = {r.b:.4g})"
-    W_i, W_o = np.diag(s.W_i), np.diag(s.W_o)
-    if W_i.shape[0] != plant.n_inputs or W_o.shape[0] != plant.n_outputs:
-        raise ValueError(f"scaling: W_i needs {plant.n_inputs} and W_o {plant.n_outputs} entries")
-    return W_i, W_o, "diagonal (given)"
+    spec = s if isinstance(s, str) else (s.W_i, s.W_o)
+    return constant_scaling(spec, plant, controllers)
 
 
 def _edge(x: float) -> BandEdge:
     return "inf" if math.isinf(x) else float(x)
 
 
-def _undiag(W: FloatArray | None) -> list[float] | None:
-    return None if W is None else [float(x) for x in np.diag(W)]
-
-
 def _scaled(system: dict[str, Any], W_i: list[float] | None, W_o: list[float] | None) -> StateSpace:
-    return scale_controller(parse_system(system, "controller"), _diag(W_i), _diag(W_o))
+    return scale_controller(
+        parse_system(system, "controller"), diag_scaling(W_i), diag_scaling(W_o)
+    )
 
 
 def _margin_entry(m: MarginResult) -> ModelMarginEntry:
@@ -262,8 +214,8 @@ def _precompute(job: PrecomputeJob) -> PrecomputeOutcome:
         return PrecomputeOutcome(
             band_edges=[_edge(float(x)) for x in edges],
             points=[float(x) for x in band_points(edges)],
-            W_i=_undiag(W_i),
-            W_o=_undiag(W_o),
+            W_i=scaling_entries(W_i),
+            W_o=scaling_entries(W_o),
             scaling=how,
             n_omega=int(om.size),
             n_controllers=n,
@@ -281,8 +233,8 @@ def _precompute(job: PrecomputeJob) -> PrecomputeOutcome:
         margins=[_margin_entry(m) for m in table.margins],
         band_edges=[_edge(float(x)) for x in edges],
         points=[float(x) for x in band_points(edges)],
-        W_i=_undiag(W_i),
-        W_o=_undiag(W_o),
+        W_i=scaling_entries(W_i),
+        W_o=scaling_entries(W_o),
         scaling=how,
         n_omega=int(table.omega.size),
     )
@@ -291,7 +243,7 @@ def _precompute(job: PrecomputeJob) -> PrecomputeOutcome:
 def _margins(job: MarginsJob) -> MarginsOutcome:
     """b(P̂, C_k) exactly as the whole-table precomputation gets them (scaled plant and
     controllers, ``b_margin``)."""
-    Ps = scale_plant(parse_system(job.plant, "plant"), _diag(job.W_i), _diag(job.W_o))
+    Ps = scale_plant(parse_system(job.plant, "plant"), diag_scaling(job.W_i), diag_scaling(job.W_o))
     res = [b_margin(Ps, _scaled(doc, job.W_i, job.W_o)) for doc in job.controllers]
     return MarginsOutcome(
         start=job.start, b=[float(r.b) for r in res], margins=[_margin_entry(r) for r in res]
@@ -360,7 +312,7 @@ def _table_chunk(job: TableChunkJob) -> TableChunkOutcome:
     """Rows [row_start, row_stop) × columns [row_start, n) of the table ``gap_table(Cs,
     plant=Ps)`` of the campaign's scaled controllers and plant (``gaptable.gap_block``)."""
     P_hat = parse_system(job.plant, "plant")
-    Ps = scale_plant(P_hat, _diag(job.W_i), _diag(job.W_o))
+    Ps = scale_plant(P_hat, diag_scaling(job.W_i), diag_scaling(job.W_o))
     om = np.array(job.omega, dtype=float)
     context = _digest([job.plant, job.W_i, job.W_o], om.tobytes())
     keys = [(context, _digest(doc)) for doc in job.controllers]
@@ -410,7 +362,7 @@ def run_campaign_job(payload: CampaignJob) -> CampaignOutcome:
     if isinstance(payload, TableChunkJob):
         return _table_chunk(payload)
     if isinstance(payload, EstimateJob):
-        from .record_estimate import run_estimate_job
+        from .estimate_job import run_estimate_job
 
         return run_estimate_job(payload)
     raise TypeError(f"unknown campaign job payload {type(payload).__name__}")

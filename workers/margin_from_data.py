@@ -15,7 +15,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .closed_loop_margins import KappaResult, input_sensitivity, kappa_summary
 from .error_bounds import (
     MarginBound,
     Priors,
@@ -28,6 +27,7 @@ from .error_bounds import (
 )
 from .etfe import EstimationError, Etfe, FloatArray, estimate
 from .excitation import ExcitationDesign
+from .kappa_margins import KappaResult, input_sensitivity, kappa_summary
 
 GROWTH_RATIO = 2.0
 LEAKAGE_RTOL = 1e-6

@@ -1,0 +1,48 @@
+"""Frequency bands of a campaign and κ bounds over them (Park §2.6.3, frequency-wise inference).
+
+The engine's frequency-wise inference works band by band: the table grid's positive range
+is cut into log-spaced bands, each has one probe point, and κ(C_i, C_j)(ω) = σ̄(Γ̃_j Γ_i)
+(Park (2.12)) is bounded above over each band by a certified band supremum.  The offline
+loop (:mod:`ccert.service.offline`) and the campaign jobs use these same functions.
+"""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+
+from .coprime import left_graph_symbol, right_graph_symbol
+from .hinf import band_sup
+from .lti import FloatArray, StateSpace, series
+
+
+def band_partition(omega: FloatArray, n_bands: int, dt: float | None) -> FloatArray:
+    """Band edges [0, ω₁, …, ω_B−1, ∞ (or π/dt)], log-spaced over the table grid."""
+    pos = omega[omega > 0]
+    lo, hi = float(pos.min()), float(pos.max())
+    if dt is not None:
+        hi = min(hi, np.pi / dt)
+    inner = np.logspace(np.log10(lo), np.log10(hi), n_bands - 1)
+    last = np.pi / dt if dt is not None else np.inf
+    edges = np.concatenate([[0.0], inner[:-1] if dt is not None else inner, [last]])
+    return np.asarray(np.unique(edges), dtype=float)
+
+
+def band_points(edges: FloatArray) -> FloatArray:
+    """One probe frequency inside each band (geometric midpoint; ends handled)."""
+    pts = []
+    for lo, hi in itertools.pairwise(edges):
+        if lo == 0.0:
+            pts.append(hi / 10)
+        elif np.isinf(hi):
+            pts.append(lo * 10)
+        else:
+            pts.append(float(np.sqrt(lo * hi)))
+    return np.asarray(pts, dtype=float)
+
+
+def kappa_band_sups(Ci: StateSpace, Cj: StateSpace, edges: FloatArray) -> FloatArray:
+    """Certified upper bounds of sup κ(C_i, C_j)(ω) over each band, κ = σ̄(Γ̃_j Γ_i)."""
+    Psi = series(left_graph_symbol(Cj), right_graph_symbol(Ci))
+    return np.array([min(1.0, band_sup(Psi, lo, hi)) for lo, hi in itertools.pairwise(edges)])
