@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 from pathlib import Path
 from typing import Any
@@ -232,20 +231,14 @@ def _client(args: argparse.Namespace) -> Any:
 
 
 def _document(path: str, what: str) -> dict[str, Any]:
-    from ccert.schemas.documents import read_document
+    from ccert.schemas.documents import find_nonfinite, read_document
 
     data = read_document(path)
     if not isinstance(data, dict):
         raise SchemaError(f"{path}: {what} must be a JSON object")
-    stack: list[tuple[Any, str]] = [(data, "")]
-    while stack:  # YAML may hold .nan / .inf, which JSON (and the API) cannot carry
-        x, where = stack.pop()
-        if isinstance(x, float) and not math.isfinite(x):
-            raise SchemaError(f"{path}: {where.lstrip('.')}: non-finite number {x} is not allowed")
-        if isinstance(x, dict):
-            stack.extend((v, f"{where}.{k}") for k, v in x.items())
-        elif isinstance(x, list):
-            stack.extend((v, f"{where}[{k}]") for k, v in enumerate(x))
+    found = find_nonfinite(data)  # YAML may hold .nan / .inf, which the API cannot carry
+    if found is not None:
+        raise SchemaError(f"{path}: {found[0]}: non-finite number {found[1]} is not allowed")
     return data
 
 

@@ -175,7 +175,9 @@ def cmd_excite(args: argparse.Namespace) -> dict[str, Any]:
     model = design_to_model(d, plant_outputs=p)
     save_design(model, args.out)
     if args.timeseries:
-        save_design_timeseries(model, args.timeseries)
+        from ccert.workers.excitation import signals
+
+        save_design_timeseries(model, signals(d, include_pre=True), args.timeseries)
     out = design_summary(model)
     out["out"] = str(args.out)
     if plan_out is not None:

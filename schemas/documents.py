@@ -66,8 +66,35 @@ def _is_union_tag(x: object) -> bool:
     return isinstance(x, str) and (x in _MODEL_NAMES or "[" in x)
 
 
-def _reject_nonfinite(token: str) -> float:
+def reject_json_constant(token: str) -> float:
+    """``json.loads(..., parse_constant=...)``: refuse NaN, Infinity and -Infinity.
+
+    Python's json accepts them; JSON (and every ccert format) does not."""
     raise SchemaError(f"non-finite number {token} is not allowed")
+
+
+def _key_path(path: str, key: object) -> str:
+    k = str(key)
+    plain = k and all(ch.isalnum() or ch in "_-" for ch in k)
+    return f"{path}.{k}" if plain else f"{path}[{k!r}]"
+
+
+def find_nonfinite(data: Any) -> tuple[str, float] | None:
+    """The first NaN or ±inf in decoded JSON/YAML data: (path such as ``a.b[2]``, value).
+
+    YAML's ``.nan``/``.inf`` and json's NaN constants decode to floats that no ccert format
+    may carry; the path names where the user wrote one (odd keys are quoted).
+    """
+    stack: list[tuple[Any, str]] = [(data, "")]
+    while stack:
+        x, path = stack.pop()
+        if isinstance(x, float) and not math.isfinite(x):
+            return path.lstrip(".") or "value", x
+        if isinstance(x, dict):
+            stack.extend((v, _key_path(path, k)) for k, v in x.items())
+        elif isinstance(x, list):
+            stack.extend((v, f"{path}[{k}]") for k, v in enumerate(x))
+    return None
 
 
 def read_document(path: str | Path) -> Any:
@@ -79,7 +106,7 @@ def read_document(path: str | Path) -> Any:
         raise SchemaError(f"{p}: cannot read file: {exc.strerror}") from None
     if p.suffix.lower() == ".json":
         try:
-            return json.loads(text, parse_constant=_reject_nonfinite)
+            return json.loads(text, parse_constant=reject_json_constant)
         except SchemaError as exc:
             raise SchemaError(f"{p}: {exc}") from None
         except json.JSONDecodeError as exc:

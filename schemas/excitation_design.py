@@ -13,7 +13,7 @@ from typing import Any, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from ccert.workers.excitation import DesignError, ExcitationDesign, make_design
+from ccert.workers.excitation import DesignError, ExcitationDesign, design_from_spec
 
 
 class ChannelSpec(BaseModel):
@@ -70,43 +70,20 @@ class ExcitationDesignModel(BaseModel):
         return self
 
     def to_design(self) -> ExcitationDesign:
-        d = make_design(
+        """The numerics' design, validated (:func:`ccert.workers.excitation.design_from_spec`)."""
+        return design_from_spec(
             method=self.method,
             dt=self.dt,
             n_period=self.n_period,
             periods=self.periods,
             n_pre=self.n_pre,
-            bins=[c.bins for c in self.channels],
-            amplitude=[max(c.amplitudes) if c.amplitudes else 1.0 for c in self.channels],
-            null_bins=self.null_bins,
             channel_names=tuple(c.name for c in self.channels),
+            bins=[c.bins for c in self.channels],
+            amplitudes=[c.amplitudes for c in self.channels],
             phases=[c.phases for c in self.channels],
-        )
-        Q = np.asarray(self.Q, dtype=float)
-        s = np.linalg.svd(Q, compute_uv=False)
-        if self.method == "zippered":
-            # one experiment, every channel on its own bins: Q is the n×1 column of ones
-            # (Regan §2.1), the channels are told apart by their bins, not by Q
-            if Q.shape[1] != 1 or not np.all(Q == 1.0):
-                raise DesignError(
-                    "a zippered design has one experiment: Q must be a column of ones"
-                )
-        elif s[-1] <= 1e-12 * s[0] or Q.shape[1] < Q.shape[0]:
-            raise DesignError("Q is singular or has fewer experiments than inputs")
-        return ExcitationDesign(
-            method=self.method,
-            dt=self.dt,
-            n_period=self.n_period,
-            periods=self.periods,
-            n_pre=self.n_pre,
-            channel_names=d.channel_names,
-            bins=d.bins,
-            amplitudes=tuple(tuple(c.amplitudes) for c in self.channels),
-            phases=tuple(tuple(c.phases) for c in self.channels),
-            Q=Q,
+            Q=np.asarray(self.Q, dtype=float),
             q_kind=self.q_kind,
-            cond_Q=float(s[0] / s[-1]),
-            null_bins=tuple(self.null_bins),
+            null_bins=self.null_bins,
             peak_factor=tuple(self.peak_factor),
             u_max=tuple(self.u_max),
         )

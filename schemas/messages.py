@@ -41,7 +41,7 @@ import numpy as np
 from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from .documents import format_validation_error
+from .documents import format_validation_error, reject_json_constant
 from .lti import System
 from .record_upload import EstimatePriors, RecordDoc
 
@@ -756,17 +756,13 @@ def encode(msg: _Message) -> bytes:
     return msg.model_dump_json().encode()
 
 
-def _reject_constant(token: str) -> Any:
-    raise ValueError(f"non-finite number {token} is not allowed")
-
-
 def decode(data: bytes | None, cls: type[M]) -> M:
     """Parse ``data`` as a ``cls`` message; raises :class:`MessageError`."""
     what = cls.__name__
     if not data:
         raise MessageError("malformed", f"{what}: empty message")
     try:
-        obj = json.loads(data, parse_constant=_reject_constant)
+        obj = json.loads(data, parse_constant=reject_json_constant)
     except (ValueError, UnicodeDecodeError) as exc:
         raise MessageError("malformed", f"{what}: not valid JSON ({exc})") from None
     if not isinstance(obj, dict):

@@ -171,13 +171,12 @@ def load_design(path: str | Path) -> ExcitationDesignModel:
         raise SchemaError(format_validation_error(err, str(p))) from None
 
 
-def save_design_timeseries(m: ExcitationDesignModel, path: str | Path) -> None:
-    """The design's injected time series (with the pre-experiment), NPZ or CSV."""
-    from ccert.workers.excitation import signals
-
-    d = m.to_design()
-    s = signals(d, include_pre=True)
-    t = np.arange(-d.n_pre, d.n_record) * d.dt
+def save_design_timeseries(m: ExcitationDesignModel, s: FloatArray, path: str | Path) -> None:
+    """The design's injected time series ``s`` (experiments, N_r + K·N samples, channels:
+    ``ccert.workers.excitation.signals(design, include_pre=True)``), NPZ or CSV."""
+    t = np.arange(-m.n_pre, m.n_period * m.periods) * m.dt
+    if s.shape[:2] != (len(m.Q[0]), t.size):
+        raise ValueError(f"signals: shape {s.shape} does not match the design's {t.size} samples")
     p = Path(path)
     names = [c.name for c in m.channels]
     if p.suffix.lower() == ".csv":
@@ -198,7 +197,7 @@ def save_design_timeseries(m: ExcitationDesignModel, path: str | Path) -> None:
                     time=t,
                     signals=s,
                     channel_names=np.array(names),
-                    dt=np.array(d.dt),
+                    dt=np.array(m.dt),
                     design=np.array(json.dumps(m.model_dump())),
                 )
 

@@ -59,6 +59,7 @@ from sqlalchemy.orm import Session, defer, sessionmaker
 from ccert.schemas.campaign import Campaign as CampaignSpec
 from ccert.schemas.documents import (
     SchemaError,
+    find_nonfinite,
     format_validation_error,
     parse_campaign,
     parse_system,
@@ -240,17 +241,9 @@ class TestResultIn(BaseModel):
 
 def reject_nonfinite(data: Any, where: str) -> None:
     """Refuse NaN and ±inf anywhere in decoded JSON (Python's json accepts them)."""
-    stack: list[tuple[Any, str]] = [(data, "")]
-    while stack:
-        x, path = stack.pop()
-        if isinstance(x, float) and not math.isfinite(x):
-            raise BadInput(
-                f"{where}: {path.lstrip('.') or 'value'}: non-finite number {x} is not allowed"
-            )
-        if isinstance(x, dict):
-            stack.extend((v, f"{path}.{k}") for k, v in x.items())
-        elif isinstance(x, list):
-            stack.extend((v, f"{path}[{k}]") for k, v in enumerate(x))
+    found = find_nonfinite(data)
+    if found is not None:
+        raise BadInput(f"{where}: {found[0]}: non-finite number {found[1]} is not allowed")
 
 
 def parse_test_result(data: Any) -> TestResultIn:
@@ -1788,15 +1781,11 @@ class CampaignService:
         record (or key) with anything else is a conflict.
         """
         from ccert.schemas.record_meta import RecordError
-        from ccert.schemas.record_upload import (
-            PriorsError,
-            canonical_record,
-            decode_record,
-            record_bytes,
-            resolve_priors,
-        )
+        from ccert.schemas.record_upload import canonical_record, decode_record, record_bytes
         from ccert.workers.nugap import graph_basis, kappa_from_bases
         from ccert.workers.record_facts import recorded_amplitude
+
+        from .record_priors import PriorsError, resolve_priors
 
         body = parse_test_upload(data)
         p = self._prepare(campaign_id)

@@ -562,3 +562,65 @@ def frequencies_to_bins(
             )
         out.append(round(x))
     return out
+
+
+def design_from_spec(
+    *,
+    method: str,
+    dt: float,
+    n_period: int,
+    periods: int,
+    n_pre: int,
+    channel_names: tuple[str, ...],
+    bins: list[list[int]],
+    amplitudes: list[list[float]],
+    phases: list[list[float]],
+    Q: FloatArray,
+    q_kind: str,
+    null_bins: list[int],
+    peak_factor: tuple[float, ...],
+    u_max: tuple[float, ...],
+) -> ExcitationDesign:
+    """A stored design exactly as written (the ``excitation/1`` fields), validated.
+
+    The bins, phases and null bins pass :func:`make_design`'s checks; Q must be
+    non-singular with at least as many experiments as inputs (standard, Park §4.2), or the
+    n×1 column of ones of a zippered design (one experiment, every channel on its own bins,
+    Regan §2.1).  Raises :class:`DesignError`.
+    """
+    d = make_design(
+        method=method,
+        dt=dt,
+        n_period=n_period,
+        periods=periods,
+        n_pre=n_pre,
+        bins=bins,
+        amplitude=[max(a) if a else 1.0 for a in amplitudes],
+        null_bins=null_bins,
+        channel_names=channel_names,
+        phases=phases,
+    )
+    Q = np.asarray(Q, dtype=float)
+    s = np.linalg.svd(Q, compute_uv=False)
+    if method == "zippered":
+        if Q.shape[1] != 1 or not np.all(Q == 1.0):
+            raise DesignError("a zippered design has one experiment: Q must be a column of ones")
+    elif s[-1] <= 1e-12 * s[0] or Q.shape[1] < Q.shape[0]:
+        raise DesignError("Q is singular or has fewer experiments than inputs")
+    return ExcitationDesign(
+        method=method,
+        dt=dt,
+        n_period=n_period,
+        periods=periods,
+        n_pre=n_pre,
+        channel_names=d.channel_names,
+        bins=d.bins,
+        amplitudes=tuple(tuple(a) for a in amplitudes),
+        phases=tuple(tuple(ph) for ph in phases),
+        Q=Q,
+        q_kind=q_kind,
+        cond_Q=float(s[0] / s[-1]),
+        null_bins=tuple(null_bins),
+        peak_factor=peak_factor,
+        u_max=u_max,
+    )
