@@ -143,7 +143,7 @@ def park_grid_spec(n: int) -> dict[str, Any]:
 
 
 def timed_queue_class() -> type:
-    from ccert.service.campaigns import CampaignJobQueue
+    from ccert.service.executor import CampaignJobQueue
 
     class TimedQueue(CampaignJobQueue):
         """The Dispatcher's queue, recording when each job was claimed and completed."""

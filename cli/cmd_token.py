@@ -15,10 +15,8 @@ import getpass
 from pathlib import Path
 from typing import Any
 
+from ccert.schemas.api import MAX_LABEL, ROLES
 from ccert.schemas.documents import SchemaError
-
-ROLES = ("team", "worker", "admin")  # ccert.service.campaigns.ROLES
-MAX_LABEL = 200
 
 
 def register(sub: Any) -> None:
@@ -67,31 +65,6 @@ def database_url(args: argparse.Namespace) -> str:
         raise SchemaError(f"settings: {exc}") from None
 
 
-def _store(engine: Any, role: str, label: str | None, actor: str) -> dict[str, Any]:
-    """What ``CampaignService.create_token`` does, through the model helpers: importing the
-    service would load the numerics, seconds of start-up for one row."""
-    import secrets
-
-    from ccert.service.db.models import ApiToken, audit, hash_token
-    from ccert.service.db.session import begin_immediate, make_session_factory
-
-    token = secrets.token_urlsafe(32)
-    with make_session_factory(engine)() as s, s.begin():
-        begin_immediate(s)
-        row = ApiToken(token_hash=hash_token(token), role=role, label=label)
-        s.add(row)
-        s.flush()
-        audit(
-            s,
-            actor=actor,
-            action="token.create",
-            entity="api_token",
-            entity_id=row.id,
-            after={"role": role, "label": label},
-        )
-        return {"id": row.id, "role": role, "label": label, "token": token}
-
-
 def cmd_create(args: argparse.Namespace) -> dict[str, Any]:
     from sqlalchemy.exc import SQLAlchemyError
 
@@ -121,7 +94,10 @@ def cmd_create(args: argparse.Namespace) -> dict[str, Any]:
             )
         try:
             ensure_migrated(engine)
-            return _store(engine, args.role, args.label, _actor())
+            from ccert.service.db.session import make_session_factory
+            from ccert.service.tokens import create_token
+
+            return dict(create_token(make_session_factory(engine), args.role, args.label, _actor()))
         except DatabaseError as exc:
             raise SchemaError(str(exc)) from None
         except SQLAlchemyError as exc:

@@ -188,6 +188,27 @@ class WorkerList(_Reply):
 # --------------------------------------------------------------------------- tokens
 
 
+Role = Literal["team", "worker", "admin"]
+ROLES: tuple[Role, ...] = ("team", "worker", "admin")
+MAX_LABEL = 200  # longest token label
+
+
+class TokenCreate(BaseModel):
+    """``POST /tokens``: a new API token for ``role``."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    role: Role
+    label: str | None = Field(default=None, max_length=MAX_LABEL)
+
+
+class ErrorBody(BaseModel):
+    """Every error response: ``{"error": "<one line>"}`` (``detail``: validation errors)."""
+
+    error: str
+    detail: list[Any] | None = None
+
+
 class TokenCreated(_Reply):
     id: int
     role: str

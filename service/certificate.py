@@ -26,6 +26,7 @@ from ccert.workers.lti import StateSpace
 from ccert.workers.margin import scale_controller, scale_plant
 from ccert.workers.nugap import kappa, nugap
 
+from .encoding import enc, jsonable
 from .offline import CampaignRun, TruthLab, band_points, kappa_band_sups
 
 FORMAT = "ccert-certificate/1"
@@ -41,10 +42,6 @@ def _versions() -> dict[str, str]:
         except metadata.PackageNotFoundError:
             out[pkg] = "unknown"
     return out
-
-
-def _enc(x: float) -> float | str:
-    return x if math.isfinite(x) else ("inf" if x > 0 else "-inf")
 
 
 def _dec(x: float | str) -> float:
@@ -100,7 +97,7 @@ def build_certificate(
                 "tests": list(d.tests),
                 "inequality": d.inequality,
                 "bound": d.bound_kind,
-                "evidence": _jsonable(d.evidence),
+                "evidence": jsonable(d.evidence),
             }
         )
         for tid in d.tests:
@@ -124,7 +121,7 @@ def build_certificate(
         "controllers": [
             {"id": e.id, "system": e.system.model_dump(mode="json")} for e in cs.controllers
         ],
-        "band_edges": [_enc(float(x)) for x in run.facts.band_edges],
+        "band_edges": [enc(float(x)) for x in run.facts.band_edges],
         "tests": tests,
         "decisions": decisions,
         "summary": {k: v for k, v in run.summary().items() if k != "controllers"},
@@ -196,18 +193,6 @@ def _derivation(run: CampaignRun, test_id: str, truth: StateSpace | None) -> dic
             "prior_violation": None if violation is None else str(violation),
         }
     return {"type": "simulated_truth", "truth": truth_doc}
-
-
-def _jsonable(x: Any) -> Any:
-    if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, list | tuple):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, np.generic):
-        return x.item()
-    if isinstance(x, float) and not math.isfinite(x):
-        return _enc(x)
-    return x
 
 
 @dataclass

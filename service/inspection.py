@@ -25,8 +25,9 @@ from ccert.schemas.api import (
     WorkerList,
 )
 
-from .campaigns import BadInput, CampaignService, NotFound
+from .campaigns import CampaignService
 from .db.models import Campaign, Job, Worker
+from .errors import BadInput, NotFound
 
 DEFAULT_JOB_LIMIT = 100
 MAX_JOB_LIMIT = 1000

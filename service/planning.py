@@ -15,7 +15,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 if TYPE_CHECKING:
-    from .campaigns import Prepared
+    from .campaigns.prepared import Prepared
 
 
 def proposal_design(p: Prepared, index: int) -> dict[str, Any]:

@@ -27,7 +27,6 @@ dispatcher; :meth:`heartbeat` extends a lease under its fencing token.
 from __future__ import annotations
 
 import threading
-import weakref
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager, nullcontext
 from dataclasses import dataclass
@@ -39,7 +38,7 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
 from ccert.service.db.models import Job, Worker, audit
-from ccert.service.db.session import begin_immediate
+from ccert.service.db.session import begin_immediate, writer_lock
 
 Clock = Callable[[], datetime]
 ResultWriter = Callable[[Session, Job], "dict[str, Any] | None"]
@@ -90,18 +89,6 @@ def _state(job: Job) -> dict[str, Any]:
     }
 
 
-_sqlite_locks: weakref.WeakKeyDictionary[Engine, threading.Lock] = weakref.WeakKeyDictionary()
-_sqlite_locks_guard = threading.Lock()
-
-
-def _writer_lock(engine: Engine) -> threading.Lock:
-    with _sqlite_locks_guard:
-        lock = _sqlite_locks.get(engine)
-        if lock is None:
-            lock = _sqlite_locks[engine] = threading.Lock()
-        return lock
-
-
 class JobQueue:
     """The queue over a session factory.
 
@@ -125,7 +112,7 @@ class JobQueue:
         if not isinstance(engine, Engine):
             raise TypeError("session_factory must be bound to an Engine")
         self._sqlite = engine.dialect.name == "sqlite"
-        self._lock: threading.Lock | None = _writer_lock(engine) if self._sqlite else None
+        self._lock: threading.Lock | None = writer_lock(engine) if self._sqlite else None
 
     # ------------------------------------------------------------------ plumbing
 

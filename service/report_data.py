@@ -45,7 +45,7 @@ from ccert.schemas.report import (
 )
 from ccert.workers.lti import FloatArray, StateSpace
 
-from .campaigns import _jsonable
+from .encoding import jsonable
 from .engine import TestFact
 
 if TYPE_CHECKING:
@@ -443,7 +443,7 @@ def assemble(inp: Inputs, *, max_gap: int | None = None, n_omega: int = N_OMEGA)
                 model_stable=bool(inp.model_stable[j]),
                 map_category=map_category(outcome, j in tested, float(inp.b_model[j])),
                 reason=None if outcome is not None else inp.reasons.get(j),
-                evidence=None if r.get("evidence") is None else _jsonable(r["evidence"]),
+                evidence=None if r.get("evidence") is None else jsonable(r["evidence"]),
             )
         )
     w = sigma_grid(inp.band_edges, inp.points, n_omega)
@@ -524,12 +524,13 @@ def from_service(
     from ccert.schemas.documents import parse_system
     from ccert.workers.margin import diag_scaling, scale_plant
 
+    from .campaigns import precompute
     from .db.models import Estimate, GapTableChunk, ModelMargin, PlantModel
     from .engine import plan
 
     st = service.status(campaign_id)  # NotFound first
     for _attempt in range(3):
-        loaded = service._load(campaign_id)  # Conflict while precomputing / failed
+        loaded = precompute.load(service, campaign_id)  # Conflict while precomputing / failed
         dec = service.decisions(campaign_id)
         known = {t.test_id for t in loaded.tests}
         cited = {tid for d in dec["controllers"] for tid in (d["tests"] or [])}
@@ -658,7 +659,7 @@ def from_run(
             "tests": list(d.tests),
             "inequality": d.inequality,
             "bound": d.bound_kind,
-            **_jsonable(d.evidence),
+            **jsonable(d.evidence),
         }
         rows.append(
             {

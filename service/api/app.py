@@ -22,13 +22,14 @@ from sqlalchemy.exc import OperationalError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.routing import Match
 
-from ccert.service.campaigns import CampaignService, ServiceError
+from ccert.service.campaigns import CampaignService
 from ccert.service.db.session import (
     DatabaseError,
     ensure_migrated,
     make_engine,
     make_session_factory,
 )
+from ccert.service.errors import BadInput, ComputeFailed, Conflict, NotFound, ServiceError
 from ccert.service.queue import JobQueue
 from ccert.service.settings import Settings
 
@@ -92,6 +93,15 @@ class BodyLimit:
         await self.app(scope, counted, send)
 
 
+# the service's refusals as HTTP statuses (the service layer knows nothing of HTTP)
+_HTTP_STATUS: dict[type[ServiceError], int] = {
+    BadInput: 422,
+    NotFound: 404,
+    Conflict: 409,
+    ComputeFailed: 503,
+}
+
+
 def _one_line(errors: list[dict[str, Any]]) -> str:
     first = errors[0]
     loc = ".".join(str(x) for x in first.get("loc", ()) if x != "body")
@@ -103,7 +113,7 @@ def _start_workers(settings: Settings, service: CampaignService) -> Any:
     """The in-process Zenoh router + Dispatcher and the local worker processes (spawned
     before the session is opened; no fork of this process)."""
     from ccert.schemas.messages import Keys
-    from ccert.service.campaigns import CampaignJobQueue
+    from ccert.service.executor import CampaignJobQueue
     from ccert.service.zenoh_transport import LocalWorkers
 
     def path(p: Any) -> str | None:
@@ -195,7 +205,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     @app.exception_handler(ServiceError)
     async def _service_error(_r: Request, exc: ServiceError) -> JSONResponse:
-        return JSONResponse(status_code=exc.status, content={"error": exc.message})
+        return JSONResponse(
+            status_code=_HTTP_STATUS.get(type(exc), 400), content={"error": exc.message}
+        )
 
     @app.exception_handler(RequestValidationError)
     async def _validation(_r: Request, exc: RequestValidationError) -> JSONResponse:

@@ -7,6 +7,10 @@ so that writers can ``BEGIN IMMEDIATE`` (:func:`begin_immediate`).
 
 from __future__ import annotations
 
+import threading
+import weakref
+from collections.abc import Iterator
+from contextlib import contextmanager, nullcontext
 from pathlib import Path
 from typing import Any
 
@@ -99,6 +103,31 @@ def begin_immediate(session: Session) -> None:
     bind = session.get_bind()
     if bind.dialect.name == "sqlite":
         session.connection(execution_options={_BEGIN_OPTION: "IMMEDIATE"})
+
+
+_sqlite_locks: weakref.WeakKeyDictionary[Engine, threading.Lock] = weakref.WeakKeyDictionary()
+_sqlite_locks_guard = threading.Lock()
+
+
+def writer_lock(engine: Engine) -> threading.Lock:
+    """The in-process lock every SQLite writer of ``engine`` takes (one writer at a time;
+    SQLite's own lock would make the others fail with "database is locked")."""
+    with _sqlite_locks_guard:
+        lock = _sqlite_locks.get(engine)
+        if lock is None:
+            lock = _sqlite_locks[engine] = threading.Lock()
+        return lock
+
+
+@contextmanager
+def write_transaction(sf: sessionmaker[Session]) -> Iterator[Session]:
+    """One write transaction (serialized in-process and BEGIN IMMEDIATE on SQLite)."""
+    engine = sf.kw["bind"]
+    assert isinstance(engine, Engine)
+    lock = writer_lock(engine) if is_sqlite(engine) else None
+    with lock or nullcontext(), sf() as s, s.begin():
+        begin_immediate(s)
+        yield s
 
 
 # --------------------------------------------------------------------------- Alembic

@@ -30,8 +30,8 @@ from sqlalchemy import select
 
 from ccert import cmd_token
 from ccert.client import Client, upload_body
+from ccert.schemas.api import ROLES
 from ccert.schemas.documents import load_campaign, load_system
-from ccert.service.campaigns import ROLES
 from ccert.service.db import ApiToken, AuditLog, hash_token, make_engine, make_session_factory
 from ccert.service.db.session import current_revision
 from ccert.service.offline import TruthLab

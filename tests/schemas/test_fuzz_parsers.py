@@ -27,7 +27,8 @@ from ccert.schemas.documents import (
 from ccert.schemas.excitation_design import design_to_model
 from ccert.schemas.record_io import make_record
 from ccert.schemas.record_meta import RecordMeta
-from ccert.service.campaigns import BadInput, parse_test_result
+from ccert.service.campaigns.inputs import parse_test_result
+from ccert.service.errors import BadInput
 from ccert.workers.excitation import signals, standard_design
 from ccert.workers.lti import StateSpace
 from tests.conftest import EXAMPLES

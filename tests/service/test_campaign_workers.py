@@ -30,7 +30,6 @@ from ccert.schemas.messages import (
     decode,
     encode,
 )
-from ccert.service.campaigns import KIND_PRECOMPUTE
 from ccert.service.db import (
     AuditLog,
     GapTableChunk,
@@ -39,6 +38,7 @@ from ccert.service.db import (
     make_engine,
     make_session_factory,
 )
+from ccert.service.job_kinds import KIND_PRECOMPUTE
 from ccert.service.offline import TruthLab
 from ccert.service.settings import Settings
 from ccert.workers.margin import scale_controller, scale_plant

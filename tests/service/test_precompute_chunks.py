@@ -44,16 +44,7 @@ from ccert.schemas.messages import (
     decode,
     encode,
 )
-from ccert.service.campaigns import (
-    KIND_GAP_CHUNK,
-    KIND_MARGINS,
-    KIND_PRECOMPUTE,
-    KINDS,
-    CampaignJobQueue,
-    CampaignService,
-    Conflict,
-    EmbeddedExecutor,
-)
+from ccert.service.campaigns import CampaignService
 from ccert.service.db import (
     AuditLog,
     Campaign,
@@ -64,6 +55,9 @@ from ccert.service.db import (
     make_engine,
     make_session_factory,
 )
+from ccert.service.errors import Conflict
+from ccert.service.executor import CampaignJobQueue, EmbeddedExecutor
+from ccert.service.job_kinds import KIND_GAP_CHUNK, KIND_MARGINS, KIND_PRECOMPUTE, KINDS
 from ccert.service.queue import DuplicateCompletionError, StaleLeaseError
 from ccert.service.zenoh_transport import LocalWorkers, ResultKindError, client_config
 from ccert.workers import gaptable as gt
@@ -380,7 +374,7 @@ def test_prepared_campaigns_are_a_bounded_cache(
     """A long-running coordinator keeps at most PREPARED_CACHE campaigns' prepared data in
     memory (the soak benchmark saw it grow by megabytes per campaign); an evicted campaign
     is prepared again, equal, from the database."""
-    import ccert.service.campaigns as svc_mod
+    import ccert.service.campaigns.precompute as svc_mod
 
     monkeypatch.setattr(svc_mod, "PREPARED_CACHE", 2)
     sf = session_factory(migrated_url("sqlite", tmp_path, None))

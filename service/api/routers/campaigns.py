@@ -14,8 +14,9 @@ from ccert.schemas.api import (
     Decisions,
     NextTest,
 )
+from ccert.schemas.bounds_upload import TestResultIn
 from ccert.schemas.record_upload import TestUpload
-from ccert.service.campaigns import TestResultIn, is_record_upload
+from ccert.service.campaigns.inputs import is_record_upload
 
 from ..deps import AnyRole, CampaignId, Service, Team
 from .errors import AUTH, responses

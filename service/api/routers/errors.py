@@ -4,12 +4,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from pydantic import BaseModel
-
-
-class ErrorOut(BaseModel):
-    error: str
-    detail: list[Any] | None = None
+from ccert.schemas.api import ErrorBody
 
 
 def responses(*codes: int) -> dict[int | str, dict[str, Any]]:
@@ -23,7 +18,7 @@ def responses(*codes: int) -> dict[int | str, dict[str, Any]]:
         422: "invalid content (the message names the field)",
         503: "a computation failed",
     }
-    return {c: {"model": ErrorOut, "description": what[c]} for c in codes}
+    return {c: {"model": ErrorBody, "description": what[c]} for c in codes}
 
 
 AUTH = (401, 403)

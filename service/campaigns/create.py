@@ -1,0 +1,270 @@
+"""Campaigns in: validate and store a spec, queue its precomputation; list and status.
+
+Part of :class:`~ccert.service.campaigns.service.CampaignService` (its methods delegate here).
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any
+
+from sqlalchemy import func, select
+from sqlalchemy.orm import Session, defer
+
+from ccert.schemas.campaign import Campaign as CampaignSpec
+from ccert.schemas.documents import (
+    SchemaError,
+    parse_campaign,
+)
+from ccert.schemas.lti import SSSystem, TFSystem
+from ccert.workers.lti import common_dt
+
+from ..db.models import (
+    Campaign,
+    Controller,
+    Decision,
+    Estimate,
+    Job,
+    PlantModel,
+    audit,
+)
+from ..db.session import write_transaction
+from ..errors import BadInput, NotFound
+from ..job_kinds import (
+    KIND_PRECOMPUTE,
+)
+from . import precompute
+from .inputs import (
+    MAX_CONTROLLERS,
+    MAX_NAME,
+    reject_nonfinite,
+)
+
+if TYPE_CHECKING:
+    from .service import CampaignService
+
+
+def create_campaign(svc: CampaignService, data: Any, actor: str) -> dict[str, Any]:
+    """Validate a campaign spec, store it and queue its precomputation (one transaction)."""
+    reject_nonfinite(data, "campaign")
+    try:
+        spec = parse_campaign(data, "campaign")
+    except SchemaError as exc:
+        raise BadInput(str(exc)) from None
+    plant = spec.plant
+    assert isinstance(plant, SSSystem | TFSystem)
+    entries = spec.controller_entries()
+    if len(entries) > MAX_CONTROLLERS:
+        raise BadInput(
+            f"campaign: controllers: {len(entries)} controllers, at most {MAX_CONTROLLERS} allowed"
+        )
+    name = spec.name or "campaign"
+    if len(name) > MAX_NAME:
+        raise BadInput(f"campaign: name: longer than {MAX_NAME} characters")
+    long = next((e.id for e in entries if len(e.id) > MAX_NAME), None)
+    if long is not None:
+        raise BadInput(
+            f"campaign: controllers: id {long[:40]!r}… is longer than {MAX_NAME} characters"
+        )
+    P_hat = plant.to_state_space()
+    ctrls = [e.system.to_state_space() for e in entries]
+    try:
+        common_dt(P_hat, *ctrls)
+    except ValueError as exc:
+        raise BadInput(f"campaign: {exc}") from None
+    p, m = P_hat.n_outputs, P_hat.n_inputs
+    if (ctrls[0].n_outputs, ctrls[0].n_inputs) != (m, p):
+        raise BadInput(
+            f"campaign: controllers are {ctrls[0].n_outputs}x"
+            f"{ctrls[0].n_inputs}, the {p}x{m} plant needs {m}x{p}"
+        )
+    stored_spec = spec.model_dump(mode="json")
+    with write_transaction(svc._sf) as s:
+        c = Campaign(
+            name=name,
+            state="precomputing",
+            alpha=spec.alpha,
+            strategy=spec.strategy,
+            spec=stored_spec,
+        )
+        s.add(c)
+        s.flush()
+        s.add(PlantModel(campaign_id=c.id, name="model", system=plant.model_dump(mode="json")))
+        s.add_all(
+            [
+                Controller(
+                    campaign_id=c.id,
+                    name=e.id,
+                    index=k,
+                    system=e.system.model_dump(mode="json"),
+                )
+                for k, e in enumerate(entries)
+            ]
+        )
+        layout = {
+            k: v
+            for k, v in (
+                ("chunk_entries", svc.chunk_entries),
+                ("margin_block", svc.margin_block),
+            )
+            if v is not None
+        }
+        job = Job(
+            kind=KIND_PRECOMPUTE,
+            status="queued",
+            priority=10,
+            payload={
+                "campaign_id": c.id,
+                "spec": stored_spec,
+                "n_bands": svc.n_bands,
+                **layout,
+            },
+            dedup_key=f"campaign:{c.id}:precompute",
+            campaign_id=c.id,
+            max_attempts=2,
+        )
+        s.add(job)
+        s.flush()
+        audit(
+            s,
+            actor=actor,
+            action="campaign.create",
+            entity="campaign",
+            entity_id=c.id,
+            after={
+                "name": name,
+                "controllers": len(entries),
+                "alpha": spec.alpha,
+                "strategy": spec.strategy,
+                "state": "precomputing",
+            },
+        )
+        audit(
+            s,
+            actor=actor,
+            action="job.enqueue",
+            entity="job",
+            entity_id=job.id,
+            after={"kind": job.kind, "status": "queued", "priority": job.priority},
+        )
+        cid = c.id
+    svc.executor.notify()
+    return {"id": cid, "status": "precomputing", "name": name, "controllers": len(entries)}
+
+
+def list_campaigns(svc: CampaignService) -> list[dict[str, Any]]:
+    with svc._sf() as s:
+        rows = s.scalars(select(Campaign).order_by(Campaign.id)).all()
+        return [
+            {
+                "id": c.id,
+                "name": c.name,
+                "status": c.state,
+                "alpha": c.alpha,
+                "strategy": c.strategy,
+            }
+            for c in rows
+        ]
+
+
+def get_campaign(svc: CampaignService, s: Session, campaign_id: int) -> Campaign:
+    c = s.get(Campaign, campaign_id)
+    if c is None:
+        raise NotFound(f"campaign {campaign_id} does not exist")
+    return c
+
+
+def status(svc: CampaignService, campaign_id: int) -> dict[str, Any]:
+    svc.replanner.settle(campaign_id)  # include the decisions of committed estimates
+    with svc._sf() as s:
+        # the spec (all controller systems) is loaded only the first time: its levels are
+        # cached, the spec never changes
+        c = s.get(Campaign, campaign_id, options=[defer(Campaign.spec)])
+        if c is None:
+            raise NotFound(f"campaign {campaign_id} does not exist")
+        n = (
+            s.scalar(
+                select(func.count()).select_from(Controller).where(Controller.campaign_id == c.id)
+            )
+            or 0
+        )
+        dec = dict(
+            s.execute(
+                select(Decision.outcome, func.count())
+                .where(Decision.campaign_id == c.id)
+                .group_by(Decision.outcome)
+            ).all()
+        )
+        tests = (
+            s.scalar(select(func.count()).select_from(Estimate).where(Estimate.campaign_id == c.id))
+            or 0
+        )
+        jobs = dict(
+            s.execute(
+                select(Job.status, func.count()).where(Job.campaign_id == c.id).group_by(Job.status)
+            ).all()
+        )
+        pre = s.scalars(
+            select(Job)
+            .where(Job.campaign_id == c.id, Job.kind == KIND_PRECOMPUTE)
+            .options(defer(Job.payload))
+        ).first()  # the payload is the spec
+        progress = precompute.precompute_progress(s, c) if pre is not None else {}
+        ids = list(
+            s.scalars(
+                select(Controller.name)
+                .where(Controller.campaign_id == c.id)
+                .order_by(Controller.index)
+            )
+        )
+        completed_by: dict[str, dict[str, int]] = {}
+        for owner, kind, cnt in s.execute(
+            select(Job.lease_owner, Job.kind, func.count())
+            .where(Job.campaign_id == c.id, Job.status == "done")
+            .group_by(Job.lease_owner, Job.kind)
+        ).all():
+            completed_by.setdefault(str(owner), {})[str(kind)] = int(cnt)
+        certified, rejected = int(dec.get("certified", 0)), int(dec.get("rejected", 0))
+        out: dict[str, Any] = {
+            "id": c.id,
+            "name": c.name,
+            "status": c.state,
+            "alpha": c.alpha,
+            "strategy": c.strategy,
+            "certify_level": None,
+            "reject_level": None,
+            "counts": {
+                "controllers": int(n),
+                "tests": int(tests),
+                "certified": certified,
+                "rejected": rejected,
+                "undecided": int(n) - certified - rejected,
+            },
+            "jobs": {str(k): int(v) for k, v in jobs.items()},
+            "completed_by": completed_by,
+            "precompute": None
+            if pre is None
+            else {
+                "status": pre.status,
+                "attempts": pre.attempts,
+                "error": pre.last_error,
+                **progress,
+            },
+            "controller_ids": ids,
+            "band_edges": None,
+            "points": None,
+            "scaling": None,
+        }
+        levels = svc._levels.get(c.id)
+        if levels is None:
+            spec = CampaignSpec.model_validate(c.spec)
+            levels = svc._levels[c.id] = (spec.certify_level, spec.reject_level)
+        out["certify_level"], out["reject_level"] = levels
+        if pre is not None and pre.status == "done" and pre.result is not None:
+            out["band_edges"] = pre.result["band_edges"]
+            out["points"] = pre.result["points"]
+            out["scaling"] = {
+                "W_i": pre.result["W_i"],
+                "W_o": pre.result["W_o"],
+                "how": pre.result["scaling"],
+            }
+        return out

@@ -1,0 +1,123 @@
+"""A ready campaign's facts as the engine reads them: the prepared (immutable) part, loaded
+once and kept in a bounded cache, and the loaded part that grows with tests and jobs."""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+from typing import Any, cast
+
+import numpy as np
+
+from ccert.schemas.campaign import Campaign as CampaignSpec
+from ccert.schemas.documents import parse_system
+from ccert.workers.lti import FloatArray, StateSpace
+
+from ..db.models import GapTableChunk, Job
+from ..engine import Facts, TestFact
+from ..errors import ComputeFailed
+from ..job_kinds import KIND_GAP_CHUNK, KIND_MARGINS
+
+
+def floats(xs: Sequence[float | str]) -> FloatArray:
+    return np.array([float(x) for x in xs], dtype=float)
+
+
+def scaled_controller(
+    system: dict[str, Any], W_i: list[float] | None, W_o: list[float] | None
+) -> StateSpace:
+    from ccert.workers.margin import diag_scaling, scale_controller
+
+    return scale_controller(
+        parse_system(system, "controller"), diag_scaling(W_i), diag_scaling(W_o)
+    )
+
+
+def failure(job: Job) -> str:
+    """A failed precompute-stage job's error, naming the part for margins and chunks."""
+    err = job.last_error or "unknown error"
+    p = job.payload or {}
+    if job.kind == KIND_GAP_CHUNK:
+        return f"gap-table chunk rows [{p.get('row_start')}, {p.get('row_stop')}): {err}"
+    if job.kind == KIND_MARGINS:
+        k0 = int(p.get("start", 0))
+        return f"model margins of controllers [{k0}, {k0 + len(p.get('controllers', []))}): {err}"
+    return err
+
+
+def assemble_table(n: int, chunks: Iterable[GapTableChunk]) -> FloatArray:
+    """The full n×n ν-gap table from its stored chunks: each block where it was computed,
+    the rest of the symmetric table from the transpose (a chunked table stores row blocks of
+    its upper triangle).  Raises if an entry is missing."""
+    table = np.full((n, n), np.nan)
+    for ch in chunks:
+        v, _e = ch.unpack()
+        table[ch.row_start : ch.row_stop, ch.col_start : ch.col_stop] = v
+    missing = np.isnan(table)
+    if missing.any():
+        table[missing] = table.T[missing]
+        if np.isnan(table).any():
+            raise ComputeFailed(f"the gap table has {int(np.isnan(table).sum())} missing entries")
+    return table
+
+
+@dataclass
+class Prepared:
+    """A ready campaign's immutable facts, loaded once (spec, systems, margins, table)."""
+
+    campaign_id: int
+    spec: CampaignSpec
+    ids: list[str]
+    systems: list[dict[str, Any]]  # unscaled controller systems (wire form)
+    controllers: list[StateSpace]  # scaled
+    db_ids: list[int]
+    W_i: list[float] | None
+    W_o: list[float] | None
+    b_model: FloatArray
+    nugap: FloatArray
+    band_edges: FloatArray
+    points: FloatArray
+    _bases: Any = None
+
+    @property
+    def index(self) -> dict[str, int]:
+        return {c: k for k, c in enumerate(self.ids)}
+
+    def bases(self) -> list[Any]:
+        from ccert.workers.nugap import graph_basis
+
+        if self._bases is None:
+            self._bases = [graph_basis(c, self.points) for c in self.controllers]
+        return cast(list[Any], self._bases)
+
+
+@dataclass
+class Loaded:
+    prepared: Prepared
+    tests: list[TestFact]
+    exact_gaps: dict[tuple[int, int], tuple[float, bool]]
+    kappa_bands: dict[tuple[str, int], FloatArray]
+    kappa_points: dict[str, FloatArray]
+    frf: dict[str, np.ndarray]
+    truths: dict[str, Any]
+
+    def facts(self) -> Facts:
+        from ..offline import _predict
+
+        p = self.prepared
+        predicted = _predict(p.controllers, p.points, self.frf, p.b_model) if self.frf else None
+        return Facts(
+            p.ids,
+            p.b_model,
+            p.nugap,
+            self.tests,
+            p.spec.certify_level,
+            p.spec.reject_level,
+            p.spec.strategy,
+            p.spec.allow_statistical,
+            self.exact_gaps,
+            p.band_edges,
+            self.kappa_bands,
+            self.kappa_points,
+            predicted,
+        )

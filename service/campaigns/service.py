@@ -1,0 +1,161 @@
+"""The coordinator's service layer: campaigns, precomputation, tests, decisions, certificates.
+
+The HTTP routers only translate HTTP to these calls; :class:`CampaignService` holds the
+state a running coordinator keeps (session factory, executor, caches, locks) and delegates
+each call to the module of its concept:
+
+- :mod:`.create`: a campaign spec in, its precomputation queued; list and status;
+- :mod:`.precompute`: the precomputation's job results stored (model margins, the gap table
+  chunk by chunk; ready in the transaction that stores the last part), and a ready
+  campaign's prepared facts (:mod:`.prepared`);
+- :mod:`.records`: test results in (precomputed bounds at once; a raw record with a
+  ``campaign.estimate`` job whose result becomes the ``estimates`` row), and read back;
+- :mod:`.decisions`: ``engine.plan`` over the stored facts, the exact facts it asks for as
+  jobs, the next test, persisted decisions and the certificate.
+
+Every number the engine uses is a stored fact: the spec, plant model and controllers; the
+model margins b(P̂, C) and the gap table; exact ν-gaps δν⁺ with their WNC outcome and
+band-wise κ⁺ (results of ``campaign.exact_gap`` / ``campaign.kappa_bands`` jobs); test
+results; decisions with their evidence, a cache of ``engine.plan`` over the above.
+
+**The compute seam.**  All numerics the engine asks for are durable job rows with
+self-contained payloads (:mod:`ccert.schemas.messages`), executed by
+:func:`ccert.service.executor.compute_job`.  In embedded mode
+(:class:`~ccert.service.executor.EmbeddedExecutor`) the coordinator claims and completes
+those rows itself (a background thread for the precomputation; the request thread for the
+exact facts a plan needs).  Zenoh workers claim the same kinds through the Dispatcher; their
+results go through :meth:`CampaignService.store_worker_result`, which commits them with the
+same writer as the embedded executor, in the transaction that completes the job under its
+fencing token.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections import OrderedDict
+from typing import Any
+
+from sqlalchemy.orm import Session, sessionmaker
+
+from ccert.schemas.messages import JobResult
+
+from .. import tokens
+from ..db.models import Job
+from ..executor import EmbeddedExecutor, Executor
+from ..replanner import Replanner
+from . import create, decisions, precompute, records
+from .prepared import Prepared
+
+
+class CampaignService:
+    def __init__(
+        self,
+        session_factory: sessionmaker[Session],
+        *,
+        n_bands: int = 24,
+        executor: Executor | None = None,
+        background: bool = True,
+        chunk_entries: int | None = None,
+        margin_block: int | None = None,
+    ) -> None:
+        """``background=False``: no embedded precompute thread (Zenoh workers run those
+        jobs); exact gaps / κ bands a request needs are still computed in the request
+        thread unless a worker claimed them first.
+
+        ``chunk_entries``: target (SISO-equivalent) entries per gap-table chunk job, and
+        ``margin_block``: controllers per model-margin job (None: the workers' defaults,
+        ``ccert.workers.gaptable.DEFAULT_CHUNK_ENTRIES`` / ``MARGIN_JOB_CONTROLLERS``).  A
+        table of one chunk is computed by the precompute job itself."""
+        self._sf = session_factory
+        self.session_factory = session_factory
+        self.n_bands = n_bands
+        self.chunk_entries = chunk_entries
+        self.margin_block = margin_block
+        self.executor: Executor = executor or EmbeddedExecutor(
+            session_factory,
+            lambda s, job, result: precompute.store_result(self, s, job, result),
+            background=background,
+        )
+        # ready campaigns' prepared data (immutable once ready), least recently used last out:
+        # unbounded, a long-running coordinator grew by megabytes per campaign
+        self._prepared: OrderedDict[int, Prepared] = OrderedDict()
+        self._prepared_guard = threading.Lock()
+        self._levels: dict[int, tuple[float, float]] = {}  # certify/reject levels by campaign
+        self._locks: dict[int, threading.Lock] = {}
+        self._locks_guard = threading.Lock()
+        # the recommended test length of a proposal (campaign, controller) → test_design
+        self._designs: dict[tuple[int, int], dict[str, Any]] = {}
+        # decisions of an uploaded record's estimate are stored when its job commits
+        self.replanner = Replanner(lambda cid: decisions.plan_campaign(self, cid, "coordinator"))
+
+    def _lock(self, campaign_id: int) -> threading.Lock:
+        with self._locks_guard:
+            return self._locks.setdefault(campaign_id, threading.Lock())
+
+    # ------------------------------------------------------------------ tokens
+
+    def create_token(self, role: str, label: str | None, actor: str) -> dict[str, Any]:
+        """A new API token (:func:`ccert.service.tokens.create_token`)."""
+        return dict(tokens.create_token(self._sf, role, label, actor))
+
+    def ensure_token(self, token: str, role: str, label: str, actor: str = "bootstrap") -> None:
+        """Store ``token`` with ``role`` unless it is already known (start-up bootstrap)."""
+        tokens.ensure_token(self._sf, token, role, label, actor)
+
+    # ------------------------------------------------------------------ delegated
+
+    def create_campaign(self, data: Any, actor: str) -> dict[str, Any]:
+        """Validate a campaign spec, store it and queue its precomputation (one transaction)."""
+        return create.create_campaign(self, data, actor)
+
+    def list_campaigns(self) -> list[dict[str, Any]]:
+        return create.list_campaigns(self)
+
+    def status(self, campaign_id: int) -> dict[str, Any]:
+        return create.status(self, campaign_id)
+
+    def store_worker_result(self, s: Session, job: Job, result: JobResult) -> dict[str, Any] | None:
+        """The Dispatcher's result writer: campaign kinds go through the embedded executor's
+        writer, in the transaction ``queue.complete`` opened after checking the fencing
+        token; the protocol's other kinds keep the default."""
+        return precompute.store_worker_result(self, s, job, result)
+
+    def mark_failed_precomputes(self, actor: str = "coordinator") -> list[int]:
+        """Campaigns still precomputing one of whose precompute, margin or table-chunk jobs
+        failed for good → ``failed`` with that job's error."""
+        return precompute.mark_failed_precomputes(self, actor)
+
+    def _prepare(self, campaign_id: int) -> Prepared:
+        return precompute.prepare(self, campaign_id)
+
+    def next_test(self, campaign_id: int, actor: str) -> dict[str, Any]:
+        return decisions.next_test(self, campaign_id, actor)
+
+    def record_test(
+        self, campaign_id: int, data: Any, actor: str, idempotency_key: str | None = None
+    ) -> tuple[dict[str, Any], bool]:
+        """Store a test result (idempotent on its content and on ``idempotency_key``), then
+        re-plan.  Returns the response and whether the result is new."""
+        return records.record_test(self, campaign_id, data, actor, idempotency_key)
+
+    def upload_record(
+        self, campaign_id: int, data: Any, actor: str, idempotency_key: str | None = None
+    ) -> tuple[dict[str, Any], bool]:
+        """Store a raw test record (``test-upload/1``) and queue its ``campaign.estimate``
+        job; returns the response and whether the record is new."""
+        return records.upload_record(self, campaign_id, data, actor, idempotency_key)
+
+    def tests(self, campaign_id: int) -> dict[str, Any]:
+        """The campaign's tests: uploaded results and records, their status and bounds."""
+        return records.list_tests(self, campaign_id)
+
+    def test(self, campaign_id: int, test_id: str) -> dict[str, Any]:
+        """One test: its estimate and bounds, warnings, and the estimate job."""
+        return records.get_test(self, campaign_id, test_id)
+
+    def decisions(self, campaign_id: int) -> dict[str, Any]:
+        return decisions.decisions(self, campaign_id)
+
+    def certificate(self, campaign_id: int, actor: str) -> dict[str, Any]:
+        """The certificate of the stored facts (``service.certificate`` format)."""
+        return decisions.certificate(self, campaign_id, actor)
