@@ -27,12 +27,15 @@ import argparse
 import json
 import os
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from ccert.schemas.documents import SchemaError
 
 OUTCOMES = ("certified", "rejected", "undecided")
 JOB_STATUSES = ("queued", "running", "done", "failed")
+
+if TYPE_CHECKING:
+    from ccert.client import Client
 
 
 def register(sub: Any) -> None:
@@ -57,7 +60,7 @@ def register(sub: Any) -> None:
     cs = c.add_subparsers(dest="campaign_command", required=True, metavar="COMMAND")
 
     def cmd(name: str, help_: str, func: Any, human: Any) -> argparse.ArgumentParser:
-        p = cs.add_parser(name, help=help_, parents=[conn])
+        p: argparse.ArgumentParser = cs.add_parser(name, help=help_, parents=[conn])
         p.set_defaults(func=func, human=human)
         return p
 
@@ -223,7 +226,7 @@ def connection(args: argparse.Namespace) -> tuple[str, str]:
     return url, token
 
 
-def _client(args: argparse.Namespace) -> Any:
+def _client(args: argparse.Namespace) -> Client:
     from ccert.client import Client
 
     url, token = connection(args)
@@ -461,7 +464,7 @@ def print_upload(out: dict[str, Any]) -> None:
 
 def _bounds(t: dict[str, Any]) -> str:
     if t.get("b_lower") is None:
-        return t["status"]
+        return str(t["status"])
     return f"b ∈ [{t['b_lower']:.4g}, {t['b_upper']:.4g}] ({t.get('kind')})"
 
 

@@ -192,8 +192,7 @@ def plan(f: Facts) -> Plan:
         else:
             radius = float(np.sin(max(_asin(a_r) - _asin(t.b_upper), 0.0)))
             cand = np.flatnonzero(f.gap_table[i] <= radius)
-        for j in cand:
-            j = int(j)
+        for j in map(int, cand):
             if j == i or j in decisions:
                 continue
             ex = f.exact_gaps.get(_key(i, j))
@@ -262,8 +261,7 @@ def _pointwise_rejections(
         kp = f.kappa_points[t.test_id]  # (n, K)
         lhs = _asin(t.point_upper)[None, :] + _asin(kp)
         ok = lhs <= _asin(a_r) - SAFETY
-        for j in np.flatnonzero(ok.any(axis=1)):
-            j = int(j)
+        for j in map(int, np.flatnonzero(ok.any(axis=1))):
             if j in decisions:
                 continue
             k = int(np.argmax(ok[j]))

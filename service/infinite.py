@@ -96,7 +96,8 @@ class FamilyCoefficients:
         if len(fam.num) > L:
             raise ValueError("improper family")
         # descending powers of z, aligned: index i is the coefficient of z^{-i}
-        self.num = [0.0] * (L - len(fam.num)) + list(fam.num)
+        pad: list[float | str] = [0.0] * (L - len(fam.num))
+        self.num = pad + list(fam.num)
         self.den = list(fam.den)
 
     def _eval(self, coeffs: list[float | str], theta: FloatArray) -> FloatArray:
@@ -281,7 +282,13 @@ def plot_cover(res: InfiniteResult, path: str) -> None:
                 linewidth=0.8,
             )
         )
-        ax.annotate(str(k + 1), t.theta, textcoords="offset points", xytext=(3, 3), fontsize=7)
+        ax.annotate(
+            str(k + 1),
+            (float(t.theta[0]), float(t.theta[1])),
+            textcoords="offset points",
+            xytext=(3, 3),
+            fontsize=7,
+        )
     (x0, x1), (y0, y1) = res.box
     ax.set_xlim(x0, x1)
     ax.set_ylim(y0, y1)

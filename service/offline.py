@@ -26,7 +26,7 @@ from ccert.workers.margin import b_margin, closed_loop, scale_controller, scale_
 from ccert.workers.nugap import graph_basis, kappa_from_bases, nugap
 from ccert.workers.runtime.jobs import resolve_scaling as _resolve_scaling
 
-from .engine import Facts, Plan, TestFact, plan
+from .engine import Facts, Plan, Strategy, TestFact, plan
 
 __all__ = [
     "CampaignError",
@@ -164,7 +164,7 @@ def run_campaign(
     campaign: Campaign,
     truth: StateSpace,
     *,
-    strategy: str | None = None,
+    strategy: Strategy | None = None,
     lab_factory: Callable[[StateSpace, FloatArray, FloatArray, StateSpace], Lab] | None = None,
     n_bands: int = 24,
     max_tests: int | None = None,
@@ -223,7 +223,7 @@ def run_campaign(
             strat,
             campaign.allow_statistical,
             exact_gaps,
-            edges,  # type: ignore[arg-type]
+            edges,
             kappa_bands,
             kappa_points,
             predicted,

@@ -1,7 +1,9 @@
-"""Static checks as tests: ruff on the tree, mypy --strict on workers/ and schemas/.
+"""Static checks as tests: ruff lint and ``ruff format --check`` on the tree, and strict mypy
+on every package (the CLI root ``ccert``, workers, schemas, service and the migrations).
 
-mypy cannot follow setuptools' package-dir mapping of an editable install,
-so the test lays out ccert/{workers,schemas} as symlinks into the repo.
+mypy cannot follow setuptools' package-dir mapping of an editable install, so the test lays
+out ``ccert/`` with symlinks into the repository: the CLI modules at its top, the folders as
+its sub-packages.
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
+PACKAGES = {"workers": "workers", "schemas": "schemas", "service": "service"}
 
 
 def _tool(name: str) -> list[str]:
@@ -26,34 +29,34 @@ def _tool(name: str) -> list[str]:
     return [found]
 
 
-def test_ruff_clean():
-    p = subprocess.run(
-        [*_tool("ruff"), "check", "--no-cache", str(ROOT)], capture_output=True, text=True, cwd=ROOT
-    )
+def _run(*args: str, cwd: Path = ROOT, env: dict[str, str] | None = None) -> None:
+    p = subprocess.run(list(args), capture_output=True, text=True, cwd=cwd, env=env)
     assert p.returncode == 0, p.stdout + p.stderr
 
 
-def test_mypy_strict_on_workers_and_schemas(tmp_path: Path):
+def test_ruff_clean() -> None:
+    _run(*_tool("ruff"), "check", "--no-cache", str(ROOT))
+
+
+def test_ruff_format_clean() -> None:
+    _run(*_tool("ruff"), "format", "--check", "--no-cache", str(ROOT))
+
+
+def test_mypy_strict_on_every_package(tmp_path: Path) -> None:
     pkg = tmp_path / "ccert"
     pkg.mkdir()
-    shutil.copy(ROOT / "cli" / "__init__.py", pkg / "__init__.py")
-    for sub in ("workers", "schemas"):
-        (pkg / sub).symlink_to(ROOT / sub, target_is_directory=True)
-    p = subprocess.run(
-        [
-            *_tool("mypy"),
-            "--config-file",
-            str(ROOT / "pyproject.toml"),
-            "--cache-dir",
-            str(tmp_path / ".mypy_cache"),
-            "-p",
-            "ccert.workers",
-            "-p",
-            "ccert.schemas",
-        ],
-        capture_output=True,
-        text=True,
+    for f in (ROOT / "cli").glob("*.py"):
+        (pkg / f.name).symlink_to(f)
+    for name, folder in {**PACKAGES, "migrations": "migrations"}.items():
+        (pkg / name).symlink_to(ROOT / folder, target_is_directory=True)
+    _run(
+        *_tool("mypy"),
+        "--config-file",
+        str(ROOT / "pyproject.toml"),
+        "--cache-dir",
+        str(tmp_path / ".mypy_cache"),
+        "-p",
+        "ccert",
         cwd=tmp_path,
         env={"MYPYPATH": str(tmp_path), "PATH": "/usr/bin:/bin"},
     )
-    assert p.returncode == 0, p.stdout + p.stderr
