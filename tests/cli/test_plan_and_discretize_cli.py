@@ -7,6 +7,7 @@ import json
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from ccert.schemas.documents import load_campaign, load_system
 from ccert.workers.margin import b_margin
@@ -249,6 +250,23 @@ def test_estimate_priors_file_is_the_upload_schema(tmp_path: Path) -> None:
             _refused("estimate", rec, "--priors", str(tmp_path / name), says=says)
 
 
+def _assert_same_document(got: object, want: object, where: str = "") -> None:
+    """Equal JSON documents, floats to 1e-12 relative (structure, strings, ints exactly)."""
+    if isinstance(want, dict):
+        assert isinstance(got, dict) and got.keys() == want.keys(), where
+        for k in want:
+            _assert_same_document(got[k], want[k], f"{where}.{k}")
+    elif isinstance(want, list):
+        assert isinstance(got, list) and len(got) == len(want), where
+        for k, (g, w) in enumerate(zip(got, want, strict=True)):
+            _assert_same_document(g, w, f"{where}[{k}]")
+    elif isinstance(want, float) and not isinstance(want, bool):
+        assert isinstance(got, int | float), where
+        assert got == pytest.approx(want, rel=1e-12, abs=1e-15), where
+    else:
+        assert got == want, where
+
+
 def test_discretize_campaign_and_truth(tmp_path: Path) -> None:
     out = _ok(
         "discretize", str(EX / "regan_2x2.yaml"), "--dt", "0.01", "-o", str(tmp_path / "c.json")
@@ -271,9 +289,11 @@ def test_discretize_campaign_and_truth(tmp_path: Path) -> None:
         str(tmp_path / "t.json"),
     )
     assert load_system(tmp_path / "t.json").dt == 0.01
-    # the committed sampled example is exactly this
-    assert json.loads((tmp_path / "c.json").read_text()) == json.loads(
-        (EX / "regan_2x2_sampled.json").read_text()
+    # the committed sampled example is this, to rounding (the matrix exponential's last bits
+    # depend on the BLAS build and its threads)
+    _assert_same_document(
+        json.loads((tmp_path / "c.json").read_text()),
+        json.loads((EX / "regan_2x2_sampled.json").read_text()),
     )
     _refused(
         "discretize",
