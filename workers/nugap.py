@@ -22,7 +22,7 @@ computed in the native time base.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import NDArray
@@ -121,33 +121,42 @@ def wnc_batch(
     B1: FloatArray,
     C1: FloatArray,
     D1: FloatArray,
+    Q: ComplexArray | None = None,
 ) -> tuple[NDArray[np.int8], NDArray[np.int64], FloatArray]:
     """The WNC for a batch of pairs of continuous-time graph symbols.
 
     Arrays carry a leading batch axis; all pairs in a batch share orders.
     Returns (status, rhp_zero_count, σ_min(D_Θ)) with status WNC_HOLDS,
-    WNC_FAILS or WNC_INDETERMINATE.  Θ = Γ1~ Γ0 with Γ1~ = (−A1ᵀ, −C1ᵀ, B1ᵀ, D1ᵀ).
+    WNC_FAILS or WNC_INDETERMINATE (rhp_zero_count −1: fails at ω = ∞).
+    Θ = Γ1~ Q Γ0 with Γ1~ = (−A1ᵀ, −C1ᵀ, B1ᵀ, D1ᵀ), and Q = I or a constant Hermitian
+    positive definite weight (the scaled WNC of ``scaling.scaled_wnc``, in complex
+    arithmetic).  A D_Θ that is singular relative to its largest singular value fails at
+    ω = ∞.
     """
     nb, k0, k1 = A0.shape[0], A0.shape[1], A1.shape[1]
-    Dth = _T(D1) @ D0
+    # Θ = Γ1~ (Q Γ0), Q Γ0 = (A0, B0, Q C0, Q D0): complex for a complex weight
+    QC0: NDArray[Any] = C0 if Q is None else Q @ C0
+    QD0: NDArray[Any] = D0 if Q is None else Q @ D0
+    Dth = _T(D1) @ QD0
     sv = np.linalg.svd(Dth, compute_uv=False)
     smin = np.asarray(sv[:, -1], dtype=np.float64)
     status = np.full(nb, WNC_HOLDS, dtype=np.int8)
     rhp = np.zeros(nb, dtype=np.int64)
     at_inf = smin <= WNC_DINF_RTOL * np.maximum(1.0, sv[:, 0])
     status[at_inf] = WNC_FAILS
+    rhp[at_inf] = -1
     ok = ~at_inf
     if k0 + k1 == 0 or not np.any(ok):
         return status, rhp, smin
-    A0, B0, C0, D0 = A0[ok], B0[ok], C0[ok], D0[ok]
+    A0, B0, QC0, QD0 = A0[ok], B0[ok], QC0[ok], QD0[ok]
     A1, B1, C1, D1 = A1[ok], B1[ok], C1[ok], D1[ok]
     nok = A0.shape[0]
-    Ath = np.zeros((nok, k0 + k1, k0 + k1))
+    Ath = np.zeros((nok, k0 + k1, k0 + k1), dtype=np.result_type(QC0, A0))
     Ath[:, :k0, :k0] = A0
-    Ath[:, k0:, :k0] = -_T(C1) @ C0
+    Ath[:, k0:, :k0] = -_T(C1) @ QC0
     Ath[:, k0:, k0:] = -_T(A1)
-    Bth = np.concatenate([B0, -_T(C1) @ D0], axis=1)
-    Cth = np.concatenate([_T(D1) @ C0, _T(B1)], axis=2)
+    Bth = np.concatenate([B0, -_T(C1) @ QD0], axis=1)
+    Cth = np.concatenate([_T(D1) @ QC0, _T(B1)], axis=2)
     Az = Ath - Bth @ np.linalg.solve(Dth[ok], Cth)
     z = np.linalg.eigvals(Az)
     scale = np.linalg.norm(Ath, axis=(1, 2))[:, None] + 1.0
@@ -167,8 +176,10 @@ def as_continuous_symbol(Gamma: StateSpace) -> StateSpace:
     return Gamma if Gamma.dt is None else bilinear_to_continuous(Gamma)
 
 
-def wnc_from_symbols(Gamma0: StateSpace, Gamma1: StateSpace) -> WncResult:
-    """The WNC for two normalized right graph symbols (any time base)."""
+def wnc_from_symbols(
+    Gamma0: StateSpace, Gamma1: StateSpace, Q: ComplexArray | None = None
+) -> WncResult:
+    """The WNC for two right graph symbols (any time base), Θ = Γ1~ Q Γ0 (:func:`wnc_batch`)."""
     S0, S1 = as_continuous_symbol(Gamma0), as_continuous_symbol(Gamma1)
     st, rhp_a, smin_a = wnc_batch(
         S0.A[None],
@@ -179,6 +190,7 @@ def wnc_from_symbols(Gamma0: StateSpace, Gamma1: StateSpace) -> WncResult:
         S1.B[None],
         S1.C[None],
         S1.D[None],
+        None if Q is None else Q[None],
     )
     status, rhp, smin = int(st[0]), int(rhp_a[0]), float(smin_a[0])
     required = S1.n_states
@@ -193,7 +205,7 @@ def wnc_from_symbols(Gamma0: StateSpace, Gamma1: StateSpace) -> WncResult:
             smin,
             "a zero of det(I + G1* G0) lies within the boundary band",
         )
-    if smin <= WNC_DINF_RTOL:
+    if rhp < 0:
         return WncResult("fails", -1, required, 0, smin, "det(I + G1* G0) vanishes at ω = ∞")
     return WncResult(
         "fails",

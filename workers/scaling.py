@@ -48,7 +48,11 @@ from .coprime import right_graph_symbol
 from .hinf import NumericalError, stability
 from .lti import ComplexArray, FloatArray, StateSpace, default_grid, freqresp
 from .margin import b_margin, closed_loop, scale_controller, scale_plant
-from .nugap import WNC_BAND, WNC_DINF_RTOL, WncResult, as_continuous_symbol, kappa_from_bases
+from .nugap import (
+    WncResult,
+    kappa_from_bases,
+    wnc_from_symbols,
+)
 
 # cvxpy's re-exported names are not visible to mypy; use it untyped.
 cp: Any = _cvxpy
@@ -234,52 +238,15 @@ def scaled_wnc(
     coprime factors diag(W_i⁻¹, W_o)Γ_k, so the WNC is that of
     Θ = Γ1~ Q Γ0 with Q = diag(Y_i, X_o), Y_i = (W_iW_i*)⁻¹, X_o = W_o*W_o
     (normalization multiplies det Θ by units, which do not wind).  It is
-    decided by counting zeros of det Θ exactly as ``nugap.wnc`` does, in
-    complex arithmetic.  Q = I reproduces the unscaled WNC.
+    decided by counting zeros of det Θ with ``nugap.wnc``'s own zero count
+    (:func:`~ccert.workers.nugap.wnc_from_symbols` with the weight Q).  Q = I reproduces
+    the unscaled WNC.
     """
     m, p = C0.n_outputs, C0.n_inputs
     Wi, Wo = _as_c(W_i, m), _as_c(W_o, p)
     Wi_inv = np.linalg.inv(Wi)
     Q = _blockdiag(Wi_inv.conj().T @ Wi_inv, Wo.conj().T @ Wo)
-    S0 = as_continuous_symbol(right_graph_symbol(C0))
-    S1 = as_continuous_symbol(right_graph_symbol(C1))
-    k0, k1 = S0.n_states, S1.n_states
-    D = S1.D.T @ Q @ S0.D
-    sv = np.linalg.svd(D, compute_uv=False)
-    smin = float(sv[-1])
-    if smin <= WNC_DINF_RTOL * max(1.0, float(sv[0])):
-        return WncResult("fails", -1, k1, 0, smin, "det(I + G1* G0) vanishes at ω = ∞")
-    if k0 + k1 == 0:
-        return WncResult("holds", 0, 0, 0, smin, "winding number 0")
-    A = np.zeros((k0 + k1, k0 + k1), dtype=complex)
-    A[:k0, :k0] = S0.A
-    A[k0:, :k0] = -S1.C.T @ Q @ S0.C
-    A[k0:, k0:] = -S1.A.T
-    B = np.vstack([S0.B.astype(complex), -S1.C.T @ Q @ S0.D])
-    Cm = np.hstack([S1.D.T @ Q @ S0.C, S1.B.T.astype(complex)])
-    z = np.linalg.eigvals(A - B @ np.linalg.solve(D, Cm))
-    band = WNC_BAND * (np.abs(z) + np.linalg.norm(A) + 1.0)
-    n_boundary = int(np.sum(np.abs(z.real) <= band))
-    n_rhp = int(np.sum(z.real > band))
-    if n_boundary:
-        return WncResult(
-            "indeterminate",
-            n_rhp,
-            k1,
-            n_boundary,
-            smin,
-            "a zero of det(I + G1* G0) lies within the boundary band",
-        )
-    if n_rhp == k1:
-        return WncResult("holds", n_rhp, k1, 0, smin, "winding number 0")
-    return WncResult(
-        "fails",
-        n_rhp,
-        k1,
-        0,
-        smin,
-        f"winding number {n_rhp - k1} ≠ 0 ({n_rhp} RHP zeros against {k1} anti-stable poles)",
-    )
+    return wnc_from_symbols(right_graph_symbol(C0), right_graph_symbol(C1), Q)
 
 
 # ---------------------------------------------------------------------------
