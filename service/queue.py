@@ -89,6 +89,28 @@ def _state(job: Job) -> dict[str, Any]:
     }
 
 
+def add_queued_job(
+    s: Session, job: Job, actor: str, audit_extra: dict[str, Any] | None = None
+) -> int:
+    """Insert ``job`` as queued in the caller's transaction and audit it ("job.enqueue").
+
+    For writers that enqueue as part of a larger transaction (a campaign's creation, its
+    precomputation's parts, the facts a plan asks for, a record's estimate); the job's
+    id is returned (flushed)."""
+    job.status = QUEUED
+    s.add(job)
+    s.flush()
+    audit(
+        s,
+        actor=actor,
+        action="job.enqueue",
+        entity="job",
+        entity_id=job.id,
+        after={"kind": job.kind, "status": QUEUED, "priority": job.priority, **(audit_extra or {})},
+    )
+    return job.id
+
+
 class JobQueue:
     """The queue over a session factory.
 

@@ -32,6 +32,7 @@ from ..errors import BadInput, NotFound
 from ..job_kinds import (
     KIND_PRECOMPUTE,
 )
+from ..queue import add_queued_job
 from . import precompute
 from .inputs import (
     MAX_CONTROLLERS,
@@ -122,8 +123,6 @@ def create_campaign(svc: CampaignService, data: Any, actor: str) -> dict[str, An
             campaign_id=c.id,
             max_attempts=2,
         )
-        s.add(job)
-        s.flush()
         audit(
             s,
             actor=actor,
@@ -138,14 +137,7 @@ def create_campaign(svc: CampaignService, data: Any, actor: str) -> dict[str, An
                 "state": "precomputing",
             },
         )
-        audit(
-            s,
-            actor=actor,
-            action="job.enqueue",
-            entity="job",
-            entity_id=job.id,
-            after={"kind": job.kind, "status": "queued", "priority": job.priority},
-        )
+        add_queued_job(s, job, actor)
         cid = c.id
     svc.executor.notify()
     return {"id": cid, "status": "precomputing", "name": name, "controllers": len(entries)}

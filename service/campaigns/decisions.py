@@ -34,6 +34,7 @@ from ..job_kinds import (
     KIND_KAPPA_BANDS,
 )
 from ..planning import proposal_design
+from ..queue import add_queued_job
 from . import create, precompute, records
 from .prepared import (
     Loaded,
@@ -88,19 +89,8 @@ def enqueue(svc: CampaignService, jobs: list[Job], actor: str) -> list[int]:
                     raise ComputeFailed(f"computation {job.dedup_key} failed: {found.last_error}")
                 ids.append(found.id)
                 continue
-            job.status, job.campaign_id = "queued", job.payload["campaign_id"]
-            job.max_attempts = 3
-            s.add(job)
-            s.flush()
-            audit(
-                s,
-                actor=actor,
-                action="job.enqueue",
-                entity="job",
-                entity_id=job.id,
-                after={"kind": job.kind, "status": "queued", "priority": job.priority},
-            )
-            ids.append(job.id)
+            job.campaign_id, job.max_attempts = job.payload["campaign_id"], 3
+            ids.append(add_queued_job(s, job, actor))
     return ids
 
 

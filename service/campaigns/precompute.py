@@ -42,7 +42,7 @@ from ..job_kinds import (
     PRECOMPUTE_KINDS,
     PRIORITY_BULK,
 )
-from ..queue import ClaimedJob, QueueError
+from ..queue import ClaimedJob, QueueError, add_queued_job
 from . import create, records
 from .prepared import (
     Loaded,
@@ -252,22 +252,8 @@ def enqueue_parts(
     for job in jobs:
         if job.dedup_key in have:
             continue
-        job.status, job.priority, job.campaign_id, job.max_attempts = (
-            "queued",
-            PRIORITY_BULK,
-            c.id,
-            3,
-        )
-        s.add(job)
-        s.flush()
-        audit(
-            s,
-            actor=actor,
-            action="job.enqueue",
-            entity="job",
-            entity_id=job.id,
-            after={"kind": job.kind, "status": "queued", "priority": job.priority},
-        )
+        job.priority, job.campaign_id, job.max_attempts = PRIORITY_BULK, c.id, 3
+        add_queued_job(s, job, actor)
     svc.executor.notify()
     return {
         **{k: result[k] for k in ("band_edges", "points", "W_i", "W_o", "scaling", "n_omega")},

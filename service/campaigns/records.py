@@ -40,7 +40,7 @@ from ..job_kinds import (
     KIND_ESTIMATE,
     PRIORITY_ESTIMATE,
 )
-from ..queue import QueueError
+from ..queue import QueueError, add_queued_job
 from . import create, decisions, precompute
 from .inputs import (
     parse_test_result,
@@ -49,6 +49,19 @@ from .inputs import (
 
 if TYPE_CHECKING:
     from .service import CampaignService
+
+
+def _next_test_id(s: Session, campaign_id: int, controller_id: str) -> str:
+    """``T<k>:<controller>``: k counts the campaign's stored tests (in the writer's lock)."""
+    k = (
+        s.scalar(
+            select(func.count())
+            .select_from(TestRecord)
+            .where(TestRecord.campaign_id == campaign_id)
+        )
+        or 0
+    ) + 1
+    return f"T{k}:{controller_id}"
 
 
 def record_test(
@@ -101,15 +114,7 @@ def record_test(
     with svc._lock(campaign_id):
         with write_transaction(svc._sf) as s:
             c = create.get_campaign(svc, s, campaign_id)
-            k = (
-                s.scalar(
-                    select(func.count())
-                    .select_from(TestRecord)
-                    .where(TestRecord.campaign_id == c.id)
-                )
-                or 0
-            ) + 1
-            test_id = f"T{k}:{body.controller_id}"
+            test_id = _next_test_id(s, c.id, body.controller_id)
             rec, new = store_test_record(
                 s,
                 campaign_id=c.id,
@@ -273,15 +278,7 @@ def upload_record(
     with svc._lock(campaign_id):
         with write_transaction(svc._sf) as s:
             c = create.get_campaign(svc, s, campaign_id)
-            k = (
-                s.scalar(
-                    select(func.count())
-                    .select_from(TestRecord)
-                    .where(TestRecord.campaign_id == c.id)
-                )
-                or 0
-            ) + 1
-            test_id = f"T{k}:{name}"
+            test_id = _next_test_id(s, c.id, name)
             row, new = store_test_record(
                 s,
                 campaign_id=c.id,
@@ -344,23 +341,8 @@ def upload_record(
                     max_attempts=3,
                     dedup_key=f"campaign:{c.id}:estimate:{row.sha256}",
                 )
-                s.add(job)
-                s.flush()
-                row.meta = {**(row.meta or {}), "job_id": job.id}
-                audit(
-                    s,
-                    actor=actor,
-                    action="job.enqueue",
-                    entity="job",
-                    entity_id=job.id,
-                    after={
-                        "kind": job.kind,
-                        "status": "queued",
-                        "priority": job.priority,
-                        "test_id": test_id,
-                    },
-                )
-                job_id = job.id
+                job_id = add_queued_job(s, job, actor, {"test_id": test_id})
+                row.meta = {**(row.meta or {}), "job_id": job_id}
             out = {
                 "test_id": test_id,
                 "test_record_id": row.id,
