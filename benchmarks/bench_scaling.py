@@ -19,7 +19,8 @@ from pathlib import Path
 import numpy as np
 
 from ccert.schemas.documents import load_system
-from ccert.workers.scaling import b_scaling_diagonal, b_scaling_freq, b_scaling_freq_grid
+from ccert.workers.constant_scaling import b_scaling_diagonal
+from ccert.workers.scaling import b_scaling_freq, b_scaling_freq_grid
 from ccert.workers.scaling_simultaneous import (
     simultaneous_scaling_local,
     simultaneous_scaling_park,

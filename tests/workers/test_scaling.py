@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from ccert.schemas.documents import load_system
+from ccert.workers import constant_scaling as CS
 from ccert.workers import scaling as S
 from ccert.workers import scaling_simultaneous as SS
 from ccert.workers.lti import static_gain
@@ -190,9 +191,9 @@ def test_simultaneous_needs_finite_controller_response(f100: tuple) -> None:
 
 def test_kyp_and_grid_diagonal_agree(park: tuple) -> None:
     P, C0, _ = park
-    g = S.b_scaling_diagonal(P, C0)
-    k = S.b_scaling_kyp(P, C0, structure="diagonal")
-    full = S.b_scaling_kyp(P, C0, structure="full")
+    g = CS.b_scaling_diagonal(P, C0)
+    k = CS.b_scaling_kyp(P, C0, structure="diagonal")
+    full = CS.b_scaling_kyp(P, C0, structure="full")
     for r in (g, k, full):
         assert r.consistent and claim_holds(r)
         assert r.b == pytest.approx(b_margin(P, C0, W_i=r.W_i, W_o=r.W_o).b, rel=1e-12)
@@ -224,7 +225,7 @@ def test_f100_constant_diagonal_exact(f100: tuple) -> None:
     unscaled 0.001415 and the frequency-wise limit ≈ 0.042.
     """
     P, C = f100
-    r = S.b_scaling_diagonal(P, C)
+    r = CS.b_scaling_diagonal(P, C)
     assert r.method == "grid" and r.solver == "CLARABEL" and r.consistent
     assert np.allclose(r.W_i, np.diag(np.diag(r.W_i))) and np.all(np.diag(r.W_i) > 0)
     assert np.allclose(r.W_o, np.diag(np.diag(r.W_o))) and np.all(np.diag(r.W_o) > 0)
@@ -248,7 +249,7 @@ def test_unstable_loop_is_an_error(park: tuple) -> None:
     with pytest.raises(S.ScalingError, match="not internally stable"):
         S.b_scaling_freq(P, C, W0)
     with pytest.raises(S.ScalingError, match="not internally stable"):
-        S.b_scaling_diagonal(P, C)
+        CS.b_scaling_diagonal(P, C)
 
 
 def test_solver_failure_never_gives_a_wrong_bound(
@@ -278,15 +279,15 @@ def test_non_pd_matrix_is_rejected() -> None:
 
 def test_scaling_modes_record_what_was_used(park: tuple) -> None:
     P, C0, _ = park
-    none = S.scaling_for_mode(P, C0, "none")
+    none = CS.scaling_for_mode(P, C0, "none")
     assert none.W_i is None and none.record["mode"] == "none"
-    d = S.scaling_for_mode(P, C0, "diagonal")
+    d = CS.scaling_for_mode(P, C0, "diagonal")
     assert d.record["mode"] == "diagonal" and d.record["solver"] == "CLARABEL"
     assert d.W_i is not None and d.W_o is not None
     assert b_margin(P, C0, W_i=np.real(d.W_i), W_o=np.real(d.W_o)).b == pytest.approx(
         d.record["b_exact"], rel=1e-12
     )
-    f = S.scaling_for_mode(P, C0, "frequency", omega=np.array([0.1, 1.0]))
+    f = CS.scaling_for_mode(P, C0, "frequency", omega=np.array([0.1, 1.0]))
     assert f.W_i is not None and f.W_i.shape == (2, 2, 2)
     assert f.record["b_pointwise"][0] >= 0.9964
 
@@ -294,8 +295,8 @@ def test_scaling_modes_record_what_was_used(park: tuple) -> None:
 def test_f100_kyp_full_refines_diagonal(f100: tuple) -> None:
     """KYP (3.7) with full real blocks, started from the diagonal scaling: exact, not worse."""
     P, C = f100
-    d = S.b_scaling_diagonal(P, C)
-    r = S.b_scaling_kyp(P, C, structure="full", W_i0=d.W_i, W_o0=d.W_o)
+    d = CS.b_scaling_diagonal(P, C)
+    r = CS.b_scaling_kyp(P, C, structure="full", W_i0=d.W_i, W_o0=d.W_o)
     assert r.method == "kyp" and r.consistent and claim_holds(r)
     assert r.b == pytest.approx(b_margin(P, C, W_i=r.W_i, W_o=r.W_o).b, rel=1e-12)
     assert r.b >= d.b * (1 - 1e-9)

@@ -57,6 +57,7 @@ from ccert.schemas.messages import (
 )
 
 from ..bands import band_partition, band_points, kappa_band_sups
+from ..constant_scaling import constant_scaling
 from ..gaptable import (
     DEFAULT_CHUNK_ENTRIES,
     DEFAULT_N_OMEGA,
@@ -81,7 +82,6 @@ from ..margin import (
     scaling_entries,
 )
 from ..nugap import WNC_FAILS, WNC_HOLDS, NugapResult, nugap
-from ..scaling import constant_scaling
 
 _WNC_NAMES: dict[int, Literal["holds", "fails"]] = {WNC_HOLDS: "holds", WNC_FAILS: "fails"}
 
