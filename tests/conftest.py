@@ -1,9 +1,13 @@
-"""Shared fixtures: Park's example systems, loaded from examples/."""
+"""Shared fixtures: Park's example systems, loaded from examples/; the test PostgreSQL
+server; Park's SISO campaign at α = 0.3 run once offline (the reference of the API, CLI,
+demo, report, certificate and fault tests); one ``ccert demo`` run."""
 
 from __future__ import annotations
 
 import os
+from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
 from hypothesis import HealthCheck, settings
@@ -12,6 +16,7 @@ from ccert.schemas.documents import load_system
 from ccert.workers.lti import StateSpace
 
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
+PARK_ALPHA = 0.3
 
 
 def example(name: str) -> StateSpace:
@@ -21,6 +26,67 @@ def example(name: str) -> StateSpace:
 @pytest.fixture(scope="session")
 def examples_dir() -> Path:
     return EXAMPLES
+
+
+@pytest.fixture(scope="session")
+def pg_server() -> Iterator[Any]:
+    """Throw-away databases on the PostgreSQL server of CCERT_TEST_DATABASE_URL (default:
+    trust auth on 127.0.0.1:5432); all dropped at the end of the session.  The PostgreSQL
+    variants are skipped only if the server is unreachable."""
+    from tests.helpers import PG_ADMIN_URL, PgServer
+
+    try:
+        server = PgServer(PG_ADMIN_URL)
+        server._admin().close()
+    except Exception as exc:
+        pytest.skip(f"PostgreSQL not reachable at {PG_ADMIN_URL}: {exc}")
+    yield server
+    server.drop_all()
+
+
+@pytest.fixture(scope="session")
+def park_campaign() -> tuple[Any, StateSpace]:
+    """Park's SISO campaign at α = 0.3 (strategy ccert, the file's) and its true plant."""
+    from ccert.schemas.documents import load_campaign
+
+    c = load_campaign(EXAMPLES / "park_siso_campaign.json")
+    assert c.strategy == "ccert"
+    return c.model_copy(update={"alpha": PARK_ALPHA}), example("park_siso_plant_true.json")
+
+
+@pytest.fixture(scope="session")
+def park_run(park_campaign: tuple[Any, StateSpace]) -> Any:
+    """``run_campaign`` of Park's SISO campaign at α = 0.3 with the simulated truth, once
+    per session (read-only: nothing may change it)."""
+    from ccert.service.offline import run_campaign
+
+    campaign, truth = park_campaign
+    return run_campaign(campaign, truth)
+
+
+@pytest.fixture(scope="session")
+def park_offline(park_run: Any) -> dict[str, Any]:
+    """The summary of ``park_run``: what every run of Park's campaign must reproduce."""
+    return park_run.summary()  # type: ignore[no-any-return]
+
+
+@pytest.fixture(scope="session")
+def demo_run(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
+    """``ccert demo --json --out report`` with its defaults (Park's SISO campaign, 2 local
+    Zenoh workers), run once as a subprocess from a clean temporary directory ``cwd``;
+    checked by tests/cli/test_demo.py and tests/service/test_campaign_workers.py."""
+    import subprocess
+    import sys
+
+    cwd = tmp_path_factory.mktemp("demo")
+    proc = subprocess.run(
+        [sys.executable, "-m", "ccert", "demo", "--json", "--out", str(cwd / "report")],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=cwd,
+    )
+    return {"proc": proc, "cwd": cwd, "out": cwd / "report"}
 
 
 # HYPOTHESIS_PROFILE=thorough runs many more examples (not in the default suite).

@@ -17,7 +17,7 @@ import sys
 from pathlib import Path
 
 from tests.conftest import EXAMPLES
-from tests.service.test_zenoh_workers import free_port, wait_until
+from tests.helpers import free_port, wait_until
 
 ROOT = EXAMPLES.parent
 

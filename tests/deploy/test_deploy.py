@@ -39,7 +39,7 @@ from ccert.service.db.models import Worker as WorkerRow
 from ccert.service.queue import JobQueue
 from ccert.service.zenoh_transport import Dispatcher, coordinator_config
 from ccert.workers.runtime.worker import Worker, client_config
-from tests.service.test_zenoh_workers import free_port, wait_until
+from tests.helpers import free_port, wait_until
 
 REPO = Path(__file__).resolve().parents[2]
 DEPLOY = REPO / "deploy"

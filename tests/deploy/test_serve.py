@@ -23,7 +23,7 @@ from ccert.schemas.documents import SchemaError
 from ccert.service.db import make_engine
 from ccert.service.db.session import current_revision, head_revision
 from ccert.service.settings import Settings
-from tests.service.test_zenoh_workers import free_port, wait_until
+from tests.helpers import free_port, wait_until
 
 REPO = Path(__file__).resolve().parents[2]
 

@@ -43,7 +43,7 @@ from ccert.service.db import make_engine, make_session_factory
 from ccert.service.db.models import Job
 from ccert.service.db.models import Worker as WorkerRow
 from ccert.service.queue import JobQueue
-from tests.service.test_zenoh_workers import free_port, wait_until
+from tests.helpers import free_port, wait_until
 
 REPO = Path(__file__).resolve().parents[2]
 SHIPPED_ROUTER = REPO / "deploy" / "zenoh" / "router-site.json5"

@@ -10,82 +10,37 @@ from __future__ import annotations
 
 import json
 import logging
-import threading
-import time
 from collections.abc import Iterator
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import httpx
-import numpy as np
 import pytest
-import uvicorn
 from sqlalchemy import func, select
 
-from ccert.client import upload_body
-from ccert.schemas.documents import load_campaign, load_system
-from ccert.service.api import create_app
-from ccert.service.api.server import ThreadedServer
 from ccert.service.certificate import verify_certificate
 from ccert.service.db import (
     AuditLog,
-    Campaign,
     Controller,
-    Decision,
-    Estimate,
     Job,
     ModelMargin,
-    TestBlob,
-    TestRecord,
     make_engine,
     make_session_factory,
-    upgrade,
 )
-from ccert.service.offline import TruthLab, run_campaign
 from ccert.service.settings import Settings
-from ccert.workers.margin import scale_controller, scale_plant
-from tests.conftest import EXAMPLES
-from tests.service.test_db import PgServer, pg_server  # noqa: F401  (fixture)
-
-ADMIN = "admin-secret-token"
-ALPHA = 0.3
-API = "/api/v1"
-
+from tests.helpers import (
+    ADMIN,
+    API,
+    Live,
+    migrated_url,
+    park_spec,
+    play_park,
+    row_counts,
+    start_server,
+    wait_ready,
+)
 
 # --------------------------------------------------------------------------- server
-
-
-@dataclass
-class Live:
-    base: str
-    db_url: str
-    server: uvicorn.Server
-    thread: threading.Thread
-    app: Any
-
-    def client(self, token: str | None) -> httpx.Client:
-        headers = {} if token is None else {"Authorization": f"Bearer {token}"}
-        return httpx.Client(base_url=self.base + API, headers=headers, timeout=60.0)
-
-    def stop(self) -> None:
-        self.server.should_exit = True
-        self.thread.join(timeout=30)
-
-
-def start_server(settings: Settings, timeout: float = 30.0) -> Live:
-    app = create_app(settings)
-    srv = ThreadedServer(app)
-    srv.start(timeout)
-    return Live(srv.url, settings.url, srv.server, srv.thread, app)
-
-
-def migrated_url(backend: str, tmp: Path, pg: PgServer | None) -> str:
-    url = f"sqlite:///{tmp / 'ccert.db'}" if backend == "sqlite" else pg.create()  # type: ignore[union-attr]
-    engine = make_engine(url)
-    upgrade(engine)
-    engine.dispose()
-    return url
 
 
 @pytest.fixture(scope="module", params=["sqlite", "postgresql"])
@@ -111,104 +66,22 @@ def tokens(live: Live) -> dict[str, str]:
     return out
 
 
-def row_counts(db_url: str) -> dict[str, int]:
-    engine = make_engine(db_url)
-    try:
-        with make_session_factory(engine)() as s:
-            return {
-                m.__tablename__: int(s.scalar(select(func.count()).select_from(m)) or 0)
-                for m in (
-                    Campaign,
-                    Controller,
-                    Job,
-                    TestRecord,
-                    TestBlob,
-                    Estimate,
-                    Decision,
-                    AuditLog,
-                )
-            }
-    finally:
-        engine.dispose()
-
-
-def park_spec() -> dict[str, Any]:
-    spec = json.loads((EXAMPLES / "park_siso_campaign.json").read_text())
-    spec["alpha"] = ALPHA
-    return spec
-
-
-def wait_ready(c: httpx.Client, cid: int, timeout: float = 60.0) -> dict[str, Any]:
-    deadline = time.monotonic() + timeout
-    while True:
-        st = c.get(f"/campaigns/{cid}").json()
-        if st["status"] != "precomputing" or time.monotonic() > deadline:
-            return st  # type: ignore[no-any-return]
-        time.sleep(0.1)
-
-
-def edges_of(st: dict[str, Any]) -> np.ndarray:
-    return np.array([float(x) for x in st["band_edges"]])
-
-
 # --------------------------------------------------------------------------- the slice
 
 
 @pytest.fixture(scope="module")
 def finished(live: Live, tokens: dict[str, str]) -> dict[str, Any]:
     """Park's SISO campaign run to the end through the API (create → next → test → post)."""
-    truth_doc = json.loads((EXAMPLES / "park_siso_plant_true.json").read_text())
-    truth = load_system(EXAMPLES / "park_siso_plant_true.json")
-    campaign = load_campaign(EXAMPLES / "park_siso_campaign.json")
-    ctrls = {e.id: e.system.to_state_space() for e in campaign.controller_set().controllers}
-    posted: list[dict[str, Any]] = []
     with live.client(tokens["team"]) as c:
-        r = c.post("/campaigns", json=park_spec())
-        assert r.status_code == 201, r.text
-        cid = r.json()["id"]
-        assert r.json()["status"] == "precomputing"
-        st = wait_ready(c, cid)
-        assert st["status"] == "ready", st
-        scaling = st["scaling"]
-        W_i = None if scaling["W_i"] is None else np.diag(scaling["W_i"])
-        W_o = None if scaling["W_o"] is None else np.diag(scaling["W_o"])
-        lab = TruthLab(scale_plant(truth, W_i, W_o), edges_of(st), np.array(st["points"]))
-        index = {cid_: k for k, cid_ in enumerate(st["controller_ids"])}
-        for k in range(1, 40):
-            nxt = c.get(f"/campaigns/{cid}/next").json()
-            if nxt["done"]:
-                break
-            name = nxt["controller"]
-            test_id = f"T{k}:{name}"
-            t = lab.run_test(test_id, scale_controller(ctrls[name], W_i, W_o), index[name])
-            body = upload_body(t, lab.frf[test_id], {"truth": truth_doc})
-            body["controller_id"] = name
-            r = c.post(f"/campaigns/{cid}/tests", json=body)
-            assert r.status_code == 201, r.text
-            assert r.json()["test_id"] == test_id and not r.json()["duplicate"]
-            posted.append(body)
-        status = c.get(f"/campaigns/{cid}").json()
-        decisions = c.get(f"/campaigns/{cid}/decisions").json()
-        cert = c.get(f"/campaigns/{cid}/certificate")
-    return {
-        "id": cid,
-        "status": status,
-        "decisions": decisions,
-        "posted": posted,
-        "certificate": cert,
-        "nexts": nxt,
-    }
-
-
-@pytest.fixture(scope="module")
-def offline() -> dict[str, Any]:
-    c = load_campaign(EXAMPLES / "park_siso_campaign.json").model_copy(update={"alpha": ALPHA})
-    return run_campaign(c, load_system(EXAMPLES / "park_siso_plant_true.json")).summary()
+        out = play_park(c)
+        out["certificate"] = c.get(f"/campaigns/{out['id']}/certificate")
+    return out
 
 
 def test_park_siso_through_the_api_matches_offline_run(
-    finished: dict[str, Any], offline: dict[str, Any]
+    finished: dict[str, Any], park_offline: dict[str, Any]
 ) -> None:
+    offline = park_offline
     st, dec = finished["status"], finished["decisions"]
     assert st["status"] == "done" and finished["nexts"]["done"] is True
     by = {

@@ -21,7 +21,7 @@ from sqlalchemy import func, select
 
 from ccert.service.db import Base, make_engine, make_session_factory
 from ccert.service.settings import Settings
-from tests.service.test_api import ADMIN, Live, migrated_url, park_spec, start_server
+from tests.helpers import ADMIN, Live, migrated_url, park_spec, start_server
 
 READ = frozenset({"team", "worker", "admin"})
 TEAM = frozenset({"team", "admin"})

@@ -30,7 +30,7 @@ from ccert.service.api import create_app
 from ccert.service.api.dashboard import mount_dashboard
 from ccert.service.api.server import ThreadedServer
 from ccert.service.settings import Settings
-from tests.service.test_api import ADMIN, API, Live, migrated_url, park_spec, wait_ready
+from tests.helpers import ADMIN, API, Live, migrated_url, park_spec, wait_ready
 
 CHROMIUM = os.environ.get("CCERT_CHROMIUM", "/usr/bin/chromium")
 

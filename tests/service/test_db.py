@@ -11,16 +11,14 @@ from __future__ import annotations
 import argparse
 import hashlib
 import os
-import uuid
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from datetime import UTC, datetime, timedelta
 
 import numpy as np
 import pytest
 from alembic.autogenerate import compare_metadata
 from alembic.runtime.migration import MigrationContext
-from sqlalchemy import Engine, func, inspect, select, text
-from sqlalchemy.engine import make_url
+from sqlalchemy import func, inspect, select, text
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
@@ -45,81 +43,10 @@ from ccert.service.db import (
     upgrade,
 )
 from ccert.service.db.models import ApiToken
-
-PG_ADMIN_URL = os.environ.get(
-    "CCERT_TEST_DATABASE_URL", "postgresql+psycopg://postgres@127.0.0.1:5432/test"
-)
-BACKENDS = ["sqlite", "postgresql"]
-
+from tests.helpers import PgServer
 
 # --------------------------------------------------------------------------- fixtures
-
-
-class PgServer:
-    """Creates throw-away databases on the test server; drops them all at the end."""
-
-    def __init__(self, admin_url: str) -> None:
-        import psycopg
-
-        self._url = make_url(admin_url).set(drivername="postgresql+psycopg")
-        self._psycopg = psycopg
-        self._created: list[str] = []
-        self._prefix = f"ccert_test_{uuid.uuid4().hex[:10]}"
-
-    def _admin(self):  # type: ignore[no-untyped-def]
-        u = self._url
-        return self._psycopg.connect(
-            host=u.host or "127.0.0.1",
-            port=u.port or 5432,
-            user=u.username or "postgres",
-            password=u.password,
-            dbname=u.database or "postgres",
-            autocommit=True,
-            connect_timeout=3,
-        )
-
-    def create(self) -> str:
-        name = f"{self._prefix}_{len(self._created)}"
-        with self._admin() as conn:
-            conn.execute(f'CREATE DATABASE "{name}"')
-        self._created.append(name)
-        return self._url.set(database=name).render_as_string(hide_password=False)
-
-    def drop_all(self) -> None:
-        with self._admin() as conn:
-            for name in self._created:
-                conn.execute(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
-
-
-@pytest.fixture(scope="session")
-def pg_server() -> Iterator[PgServer]:
-    try:
-        server = PgServer(PG_ADMIN_URL)
-        server._admin().close()
-    except Exception as exc:
-        pytest.skip(f"PostgreSQL not reachable at {PG_ADMIN_URL}: {exc}")
-    yield server
-    server.drop_all()
-
-
-@pytest.fixture(scope="session")
-def pg_migrated_url(pg_server: PgServer) -> str:
-    url = pg_server.create()
-    engine = make_engine(url)
-    upgrade(engine)
-    engine.dispose()
-    return url
-
-
-def _truncate_all(engine: Engine) -> None:
-    names = ", ".join(f'"{t.name}"' for t in Base.metadata.sorted_tables)
-    with engine.begin() as conn:
-        conn.execute(text(f"TRUNCATE {names} RESTART IDENTITY CASCADE"))
-
-
-@pytest.fixture(params=BACKENDS)
-def backend(request: pytest.FixtureRequest) -> str:
-    return str(request.param)
+# pg_server: tests/conftest.py; backend, engine, sessions, pg_migrated_url: tests/service/conftest.py
 
 
 @pytest.fixture
@@ -129,24 +56,6 @@ def empty_url(backend: str, request: pytest.FixtureRequest, tmp_path) -> str:  #
         return f"sqlite:///{tmp_path / 'empty.db'}"
     server: PgServer = request.getfixturevalue("pg_server")
     return server.create()
-
-
-@pytest.fixture
-def engine(backend: str, request: pytest.FixtureRequest, tmp_path) -> Iterator[Engine]:  # type: ignore[no-untyped-def]
-    """A migrated, empty database (SQLite: a new file; PostgreSQL: truncated)."""
-    if backend == "sqlite":
-        eng = make_engine(f"sqlite:///{tmp_path / 'ccert.db'}")
-        upgrade(eng)
-    else:
-        eng = make_engine(request.getfixturevalue("pg_migrated_url"))
-        _truncate_all(eng)
-    yield eng
-    eng.dispose()
-
-
-@pytest.fixture
-def sessions(engine: Engine) -> sessionmaker[Session]:
-    return make_session_factory(engine)
 
 
 def make_campaign(sf: Callable[[], Session], n_controllers: int = 2) -> tuple[int, list[int]]:

@@ -21,7 +21,7 @@ from ccert.schemas.api import Decisions, JobList, WorkerList
 from ccert.service.db import Worker, make_engine, make_session_factory, utcnow
 from ccert.service.queue import JobQueue
 from ccert.service.settings import Settings
-from tests.service.test_api import (
+from tests.helpers import (
     ADMIN,
     API,
     Live,
@@ -30,7 +30,6 @@ from tests.service.test_api import (
     row_counts,
     start_server,
 )
-from tests.service.test_db import PgServer, pg_server  # noqa: F401  (fixture)
 
 
 @dataclass

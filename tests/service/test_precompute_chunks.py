@@ -64,9 +64,7 @@ from ccert.workers import gaptable as gt
 from ccert.workers.lti import StateSpace, ss
 from ccert.workers.runtime import jobs
 from tests.conftest import EXAMPLES, example
-from tests.service.test_api import migrated_url
-from tests.service.test_db import pg_server  # noqa: F401  (fixture)
-from tests.service.test_zenoh_workers import free_port
+from tests.helpers import free_port, migrated_url
 
 _payload: TypeAdapter[Any] = TypeAdapter(JobPayload)
 ALL_FIELDS = ("nugap", "exact", "kappa_grid", "wnc", "wnc_source")

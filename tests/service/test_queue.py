@@ -1,6 +1,6 @@
 """The durable job queue, on a temporary SQLite file and on a real PostgreSQL.
 
-Fixtures (the backends, fresh databases) come from test_db.py.
+Fixtures (the backends, fresh databases) come from tests/service/conftest.py.
 """
 
 from __future__ import annotations
@@ -29,15 +29,9 @@ from ccert.service.queue import (
     JobQueue,
     StaleLeaseError,
 )
-from tests.service import test_db as _db
 from tests.service.test_db import make_campaign
 
-# the backends and fresh databases (pytest fixtures) of test_db.py
-backend = _db.backend
-pg_server = _db.pg_server
-pg_migrated_url = _db.pg_migrated_url
-engine = _db.engine
-sessions = _db.sessions
+# the backends and fresh databases (fixtures backend, engine, sessions): tests/service/conftest.py
 
 REPO = Path(__file__).resolve().parents[2]
 

@@ -45,16 +45,16 @@ from ccert.workers.lti import StateSpace
 from ccert.workers.margin import b_margin, scale_controller, scale_plant
 from ccert.workers.runtime.estimate_job import run_estimate_job
 from tests.conftest import EXAMPLES
-from tests.service.test_api import (
+from tests.helpers import (
     ADMIN,
     Live,
     edges_of,
+    free_port,
     migrated_url,
     row_counts,
     start_server,
     wait_ready,
 )
-from tests.service.test_zenoh_workers import free_port
 
 SUBSET = [
     "rho=(-0.125,0.5)",

@@ -11,18 +11,17 @@ from __future__ import annotations
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import pytest
 import zenoh
-from sqlalchemy import func, select
+from sqlalchemy import select
 
 from ccert.schemas.documents import load_controller_set
 from ccert.schemas.lti import from_state_space
@@ -43,116 +42,25 @@ from ccert.schemas.messages import (
     decode,
     encode,
 )
-from ccert.service.db import AuditLog, Job, make_engine, make_session_factory, upgrade
+from ccert.service.db import AuditLog
 from ccert.service.db.models import Worker as WorkerRow
-from ccert.service.queue import JobQueue
-from ccert.service.zenoh_transport import Dispatcher, client_config, router_config
+from ccert.service.zenoh_transport import client_config, router_config
 from ccert.workers.runtime.jobs import run_job
 from ccert.workers.runtime.worker import Worker
 from ccert.workers.runtime.worker import main as worker_main
 from tests.conftest import EXAMPLES, example
-
-REPO = Path(__file__).resolve().parents[2]
-DEPLOYMENT = "test"
-KEYS = Keys(DEPLOYMENT)
-
-
-# --------------------------------------------------------------------------- helpers
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def wait_until(pred: Callable[[], Any], timeout: float = 15.0, what: str = "condition") -> Any:
-    deadline = time.monotonic() + timeout
-    while True:
-        value = pred()
-        if value:
-            return value
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out after {timeout} s waiting for {what}")
-        time.sleep(0.01)
+from tests.helpers import (
+    DEPLOYMENT,
+    KEYS,
+    REPO,
+    free_port,
+    wait_until,
+)
+from tests.helpers import ZenohCoordinator as Coordinator
 
 
 def sys_json(G: Any) -> dict[str, Any]:
     return from_state_space(G).model_dump(mode="json")
-
-
-class Coordinator:
-    def __init__(self, tmp_path: Path, lease_seconds: float) -> None:
-        self.port = free_port()
-        self.endpoint = f"tcp/127.0.0.1:{self.port}"
-        self.engine = make_engine(f"sqlite:///{tmp_path / 'ccert.db'}")
-        upgrade(self.engine)
-        self.sessions = make_session_factory(self.engine)
-        self.queue = JobQueue(self.sessions)
-        self.session = zenoh.open(router_config([self.endpoint], scouting_delay_ms=0))
-        self.dispatcher = Dispatcher(
-            self.session, self.queue, KEYS, lease_seconds=lease_seconds, reap_interval=0.5
-        ).start()
-        self.procs: list[subprocess.Popen[bytes]] = []
-        self.logs = tmp_path
-
-    def spawn_worker(self, wid: str, *extra: str) -> subprocess.Popen[bytes]:
-        env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-        with open(self.logs / f"{wid}.log", "wb") as log:  # the child keeps its own fd
-            p = subprocess.Popen(
-                [
-                    sys.executable,
-                    "-m",
-                    "ccert.workers.runtime.worker",
-                    "--connect",
-                    self.endpoint,
-                    "--deployment",
-                    DEPLOYMENT,
-                    "--worker-id",
-                    wid,
-                    "--idle-max",
-                    "0.05",
-                    "-v",
-                    *extra,
-                ],
-                stdout=log,
-                stderr=subprocess.STDOUT,
-                env=env,
-                cwd=REPO,
-            )
-        self.procs.append(p)
-        return p
-
-    def worker_log(self, wid: str) -> str:
-        return (self.logs / f"{wid}.log").read_text(errors="replace")
-
-    def wait_alive(self, *wids: str) -> None:
-        wait_until(
-            lambda: set(wids) <= self.dispatcher.alive_workers(), 30, f"liveliness tokens of {wids}"
-        )
-
-    def job(self, jid: int) -> Job:
-        return self.queue.get(jid)
-
-    def completions(self, jid: int) -> int:
-        with self.sessions() as s:
-            return int(
-                s.scalar(
-                    select(func.count())
-                    .select_from(AuditLog)
-                    .where(AuditLog.action == "job.complete", AuditLog.entity_id == str(jid))
-                )
-                or 0
-            )
-
-    def close(self) -> None:
-        for p in self.procs:
-            if p.poll() is None:
-                p.kill()
-            p.wait(timeout=10)
-        self.dispatcher.stop()
-        self.session.close()
-        self.engine.dispose()
 
 
 @pytest.fixture
@@ -563,6 +471,38 @@ def test_heartbeats_extend_a_fenced_lease_and_tell_a_stale_holder(
         assert reply.status == "error" and reply.error is not None
         assert reply.error.code == code
     token.undeclare()
+
+
+def test_a_job_longer_than_its_lease_is_kept_by_heartbeats(tmp_path: Path) -> None:
+    """A 5 s job under a 1.5 s lease: the heartbeats (every 0.5 s) keep it with its worker,
+    although a second, idle worker would take any expired lease at once."""
+    c = Coordinator(tmp_path, lease_seconds=1.5)
+    try:
+        c.spawn_worker("w1")
+        c.spawn_worker("w2")
+        c.wait_alive("w1", "w2")
+        jid = c.queue.enqueue("sleep", SleepJob(seconds=5.0).model_dump(mode="json"))
+        wait_until(lambda: c.job(jid).status == "running", 15, "claimed")
+        owner = c.job(jid).lease_owner
+        expiries = set()
+        while c.job(jid).status == "running":
+            expiries.add(c.job(jid).lease_expires_at)
+            time.sleep(0.2)
+        job = c.job(jid)
+        assert job.status == "done" and job.lease_owner == owner
+        assert (job.attempts, job.fencing_token, job.completed_token) == (1, 1, 1)
+        assert len(expiries) >= 5  # the lease really moved on, heartbeat after heartbeat
+        with c.sessions() as s:
+            actions = list(
+                s.scalars(
+                    select(AuditLog.action).where(
+                        AuditLog.entity == "job", AuditLog.entity_id == str(jid)
+                    )
+                )
+            )
+        assert actions == ["job.enqueue", "job.claim", "job.complete"]
+    finally:
+        c.close()
 
 
 def test_worker_registry_rows_follow_liveliness_and_claims(
