@@ -414,7 +414,7 @@ def _sigma_curves(inp: Inputs, t: TestFact, w: FloatArray) -> SigmaCurves:
 
 
 def assemble(inp: Inputs, *, max_gap: int | None = None, n_omega: int = N_OMEGA) -> ReportData:
-    from .report import controller_parameters
+    from .report_figures import controller_parameters
 
     spec = inp.spec
     n = len(inp.ids)

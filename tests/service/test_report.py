@@ -15,17 +15,11 @@ import pytest
 
 from ccert.schemas.campaign import Campaign, TFFamily
 from ccert.schemas.controllers import ControllerEntry
-from ccert.schemas.documents import load_campaign, load_system
 from ccert.service.infinite import Cell, InfiniteResult, InfiniteTest
 from ccert.service.offline import CampaignRun, run_campaign
-from ccert.service.report import (
-    NO_MAP_TEXT,
-    controller_parameters,
-    pdf_page_count,
-    render_report,
-    write_report,
-)
+from ccert.service.report import NO_MAP_TEXT, pdf_page_count, render_report, write_report
 from ccert.service.report_data import decision_bound, estimate_curve, from_run
+from ccert.service.report_figures import controller_parameters
 from tests.conftest import EXAMPLES
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
@@ -63,16 +57,10 @@ def count(text: str, key: str) -> int:
 
 
 @pytest.fixture(scope="module")
-def park() -> tuple[Campaign, Any]:
-    campaign = load_campaign(EXAMPLES / "park_siso_campaign.json")
-    truth = load_system(EXAMPLES / "park_siso_plant_true.json")
-    return campaign.model_copy(update={"alpha": 0.3}), truth
-
-
-@pytest.fixture(scope="module")
-def park_run(park: tuple[Campaign, Any]) -> CampaignRun:
-    campaign, truth = park
-    return run_campaign(campaign, truth)
+def park(park_campaign: tuple[Campaign, Any]) -> tuple[Campaign, Any]:
+    """Park's SISO campaign at α = 0.3 and its truth; ``park_run`` is the session's run of
+    it (tests/conftest.py)."""
+    return park_campaign
 
 
 @pytest.fixture(scope="module")
