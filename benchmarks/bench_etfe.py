@@ -2,7 +2,7 @@
 
 Prints the time of ``estimate_margin`` (ETFE by FFT + deterministic bound +
 statistical bound + κ) against a naive per-bin DFT loop of Park (4.18) in the
-same run.  Target (issue 4): under 1 s per full estimate.  No assertions.
+same run.  Target (docs/estimation.md): under 1 s per full estimate.  No assertions.
 Run: python benchmarks/bench_etfe.py
 """
 

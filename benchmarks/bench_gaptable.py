@@ -1,4 +1,4 @@
-"""Speed of the batched ν-gap table against the exact per-pair routine (issue 2, "Speed").
+"""Speed of the batched ν-gap table against the exact per-pair routine (docs/design.md §2.3).
 
 Run:  python benchmarks/bench_gaptable.py [--quick] [--full] [--seed N]
 

@@ -1,4 +1,4 @@
-"""Speed of the scaling LMIs (issue 3, Park ch.3).  Prints timings; no assertions.
+"""Speed of the scaling LMIs (Park ch.3, docs/scaling.md).  Prints timings; no assertions.
 
 1. one frequency-wise scaling solve (Park (3.3), full Hermitian blocks) on §3.5;
 2. the constant diagonal scaling of the F100 design (grid + exact check);

@@ -1,4 +1,6 @@
-"""Speed of the coordinator service: job transport, HTTP API, distributed precompute (issue 6).
+"""Speed of the coordinator service: job transport, HTTP API, distributed precompute.
+
+(docs/design.md §4.)
 
 Run:  python benchmarks/bench_service.py [--quick] [--jobs N] [--api-seconds S]
                                          [--api-clients C] [--controllers N]

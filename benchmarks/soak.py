@@ -1,4 +1,4 @@
-"""Soak of the coordinator service (issue 8 item 4): continuous activity, a worker SIGKILLed
+"""Soak of the coordinator service (docs/reliability.md): continuous activity, a worker SIGKILLed
 periodically, memory sampled, and a zero-loss check at the end.
 
 Run:  python benchmarks/soak.py [--minutes 10] [--workers 3] [--kill-every 60]

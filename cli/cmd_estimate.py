@@ -1,4 +1,4 @@
-"""``ccert excite``, ``ccert simulate`` and ``ccert estimate`` (issue 4).
+"""``ccert excite``, ``ccert simulate`` and ``ccert estimate`` (docs/estimation.md).
 
 * excite: an excitation design for measuring T(P, C) (Park's standard signal or
   Regan's zippered multisine), written as JSON (optionally also the time series).

@@ -1,4 +1,4 @@
-"""``ccert scale``: scaled margins and ν-gaps (Park ch.3, issue 3).
+"""``ccert scale``: scaled margins and ν-gaps (Park ch.3, docs/scaling.md).
 
     ccert scale --plant P.json --controller C.json [--pair C1.json]
                 [--omega W] [--mode diagonal|frequency|simultaneous] [--json]

@@ -1,1 +1,1 @@
-"""Versioned wire and file formats: the one definition of each (DESIGN §4)."""
+"""Versioned wire and file formats: the one definition of each (docs/design.md §4)."""

@@ -1,4 +1,4 @@
-"""Versioned LTI system format (``lti/1``), DESIGN §1.
+"""Versioned LTI system format (``lti/1``), docs/design.md §1.
 
 JSON (YAML accepted) of one of two forms::
 

@@ -1,4 +1,4 @@
-"""Wire messages between the coordinator and workers over Zenoh (issue 6, DESIGN §4).
+"""Wire messages between the coordinator and workers over Zenoh (docs/design.md §4).
 
 One definition, used by the coordinator's dispatcher (``ccert.service.zenoh_transport``) and
 the worker process (``ccert.workers.runtime.worker``).  Every message is a JSON object carrying

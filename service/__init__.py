@@ -1,1 +1,1 @@
-"""Coordinator service (HTTP API, database, job queue, scheduler); see issue 6."""
+"""Coordinator service (HTTP API, database, job queue, scheduler); docs/design.md §4."""

@@ -7,7 +7,7 @@ results with bounds of a stated kind, and per-test frequency-wise facts.
 computations that could prove more (``need_exact_gaps``, ``need_kappa_bands``),
 and a ranked proposal for the next test.  Nothing here does I/O or
 numerics beyond comparisons: every number a decision rests on is a stored
-fact, so every step is reproducible from them (DESIGN §3).
+fact, so every step is reproducible from them (docs/design.md §3).
 
 Inequalities used (levels a_c = certify level, a_r = reject level):
 

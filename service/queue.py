@@ -1,4 +1,4 @@
-"""Durable job queue in the database (issue 6; ZENOH-QUEUE.md "The queue pattern").
+"""Durable job queue in the database (docs/zenoh-queue.md, "The queue pattern").
 
 A job row carries status (queued | running | done | failed), attempts, max_attempts, the
 lease (owner, expiry) and a fencing token that is incremented on every claim.  Delivery is

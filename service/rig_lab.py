@@ -1,7 +1,7 @@
 """A lab that runs each test on the simulated rig and bounds b(P, C) from the record.
 
 ``RigLab`` implements the runner's ``Lab`` protocol with the estimation stack
-of issue 4: design Park's standard test signal for the loop, simulate it on
+of docs/estimation.md: design Park's standard test signal for the loop, simulate it on
 the (scaled) truth with measurement noise, form the ETFE and the deterministic
 bound (Park Thm 4.3.1 with the tighter between-bin bound), and turn the bound
 into a ``TestFact``.

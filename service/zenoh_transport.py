@@ -1,6 +1,6 @@
 """Zenoh transport of the coordinator: config builders and the job :class:`Dispatcher`.
 
-Facts this relies on (../shared/design/ZENOH-QUEUE.md, measured on eclipse-zenoh 1.10.2):
+Facts this relies on (docs/zenoh-queue.md, measured on eclipse-zenoh 1.10.2):
 config values are JSON5 text; multicast scouting is off and endpoints are explicit; no
 Zenoh calls or blocking work run in Zenoh callbacks — every entity is declared with a
 ``FifoChannel`` that one of our own threads drains; replies go on concrete keys; sessions are

@@ -368,7 +368,7 @@ def scaling_for_mode(
 
     The record states what was used (mode, solver, claimed and verified b,
     the kind of the bound), to be stored with every margin and gap computed
-    under it (DESIGN §1).
+    under it (docs/design.md §1).
     """
     if mode == "none":
         return ScalingChoice("none", None, None, None, {"mode": "none", "W_i": None, "W_o": None})

@@ -1,4 +1,4 @@
-"""Normalized coprime factorizations (graph symbols), DESIGN §2.2.1.
+"""Normalized coprime factorizations (graph symbols), docs/design.md §2.2.1.
 
 For G = (A, B, C, D) the normalized right graph symbol is the stable inner
 system Γ = [N; M] with G = N M⁻¹ and Γ~Γ = I.  With R = I + DᵀD:

@@ -24,7 +24,7 @@ adjacent)
 
 With every bin of a K·N record excited the sup reduces to Park's
 max_k [σ̄(T̂_k) + ΔT_k] with interpolation term Λπ/N.  All of this assumes
-the tested loop is stable (ρ̃ < 1): data cannot prove that (DESIGN §2.5).
+the tested loop is stable (ρ̃ < 1): data cannot prove that (docs/design.md §2.5).
 
 Statistical bound.  From the scatter of the per-period estimates (Steinert
 §3.5, Pintelon–Schoukens), pooled over neighbouring bins: element radii

@@ -1,4 +1,4 @@
-"""Excitation design for closed-loop tests of T(P, C) (DESIGN §2.5).
+"""Excitation design for closed-loop tests of T(P, C) (docs/design.md §2.5).
 
 Two designs, both periodic with every excited frequency on a DFT bin of one
 period of N samples:
@@ -9,10 +9,10 @@ period of N samples:
   [q_1 … q_q] is a true Hadamard matrix where one of that order is known
   (Sylvester, Paley I/II and their Kronecker products), else a scaled
   orthogonal (Hartley) matrix.  Park's 6×6 "Hadamard" matrix of §4.5 is not
-  one (DESIGN §0); any well-conditioned Q works, and cond(Q) is reported.
+  one (docs/design.md §0); any well-conditioned Q works, and cond(Q) is reported.
 * Regan's single-experiment *zippered* multisine (Regan §2.1): disjoint
   interleaved bin sets per input, null bins between them, Schroeder phases
-  (Regan (2.4) with p_l, not p_l², DESIGN §0), optionally a low-peak-factor
+  (Regan (2.4) with p_l, not p_l², docs/design.md §0), optionally a low-peak-factor
   phase optimizer (iterative clipping), peak factor reported.
 
 Channel j of experiment i is ``Q[j, i] · s_j(t)`` with
@@ -239,7 +239,9 @@ def signals(design: ExcitationDesign, *, include_pre: bool = True) -> FloatArray
 
 
 def schroeder_phases(n: int) -> FloatArray:
-    """Schroeder phases φ_l = −π l (l − 1)/n, l = 1 … n (Regan (2.4) with p_l, DESIGN §0)."""
+    """Schroeder phases φ_l = −π l (l − 1)/n, l = 1 … n.
+
+    Regan (2.4) with p_l (docs/design.md §0)."""
     k = np.arange(1, n + 1, dtype=float)
     return np.asarray(-np.pi * k * (k - 1) / n, dtype=float)
 

@@ -1,4 +1,4 @@
-"""ν-gap tables for whole controller sets, DESIGN §2.3 (Park §2.5.1 precomputation).
+"""ν-gap tables for whole controller sets, docs/design.md §2.3 (Park §2.5.1 precomputation).
 
 The table engine never loops over pairs in Python:
 

@@ -1,9 +1,9 @@
 """Regan's closed-loop MIMO stability margins with uncertainty (Regan §4.2–4.4).
 
-In the T(P, C) convention of DESIGN §1 the block of T from d (injected at the
+In the T(P, C) convention of docs/design.md §1 the block of T from d (injected at the
 plant input) to the total plant input u is the input sensitivity
-S_i = (I + C P)⁻¹.  Regan's T̄_i = −Θ(u_ex → u_ctrl) (sign restored, DESIGN
-§0) and S̄_i = I − T̄_i give the same matrix.
+S_i = (I + C P)⁻¹.  Regan's T̄_i = −Θ(u_ex → u_ctrl) (sign restored,
+docs/design.md §0) and S̄_i = I − T̄_i give the same matrix.
 
 * κ_NS(ω) = σ_min(I + L̄) = 1/σ̄(S̄)            Regan (4.4)–(4.5)
 * κ_RS_U(ω) = 1/(σ̄(S̄) + C·σ̄(W_S))            Regan (4.9), C = number of channels

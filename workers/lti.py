@@ -1,7 +1,7 @@
 """State-space systems and the elementary operations on them.
 
 A system is a real quadruple (A, B, C, D) with a time base ``dt``: ``None``
-for continuous time, a positive sample time for discrete time (DESIGN §1).
+for continuous time, a positive sample time for discrete time (docs/design.md §1).
 Transfer functions are an input format only (see ``ccert.schemas``).
 
 Everything here is a pure function on small immutable objects.
@@ -154,7 +154,7 @@ def default_grid(systems: list[StateSpace], n_points: int = 400) -> FloatArray:
 
     Spans two decades beyond the slowest and fastest natural frequencies
     (ω = 0 included).  In discrete time it ends at the Nyquist frequency.
-    The grid only guides; nothing computed on it certifies (DESIGN §2.3).
+    The grid only guides; nothing computed on it certifies (docs/design.md §2.3).
     """
     dt = common_dt(*systems)
     mags: list[float] = []

@@ -1,6 +1,6 @@
 """The generalized stability margin b(P, C), Park (2.4)–(2.5).
 
-Negative feedback, u = −C y (DESIGN §1):
+Negative feedback, u = −C y (docs/design.md §1):
 
     T(P, C) = [P; I] (I + C P)⁻¹ [C, I],                      Park (2.4)
     b(P, C) = 1 / ‖T(P, C)‖∞ if (P, C) is internally stable, else 0.   (2.5)

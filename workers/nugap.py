@@ -1,4 +1,4 @@
-"""Vinnicombe's ν-gap δν(G0, G1), Park Def. 2.2.1–2.2.3, DESIGN §2.2.
+"""Vinnicombe's ν-gap δν(G0, G1), Park Def. 2.2.1–2.2.3, docs/design.md §2.2.
 
 With normalized right graph symbols Γ0, Γ1 and the left symbol Γ̃1:
 

@@ -30,7 +30,7 @@ for the tested discrete loop; u_max, ū; V̄ ≥ σ̄(𝕍^l)):
   σ̄(P̂(θ)) − L(θ) − 2M̃ρ̃ᴺ/(1 − ρ̃) evaluated exactly at the point (the larger of the two),
   and σ̄(T) ≥ 1 always, so b(θ) ≤ 1/max(1, ·).  If that leaves nothing, the value is the
   trivial 1.0.
-* ``stable``: data cannot prove stability (DESIGN §2.5).  Convention: a growth warning ⇒
+* ``stable``: data cannot prove stability (docs/design.md §2.5).  Convention: a growth warning ⇒
   ``stable=False``, b_lower = 0, band_lower = 0; b_upper and point_upper stay (valid when
   the loop is stable, trivially so when it is not, b = 0).
 

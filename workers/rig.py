@@ -1,6 +1,6 @@
-"""A simulated closed-loop test rig (issue 4 §4).
+"""A simulated closed-loop test rig (docs/estimation.md).
 
-Given a truth plant P and a controller C (u = −C y + d, DESIGN §1) and an
+Given a truth plant P and a controller C (u = −C y + d, docs/design.md §1) and an
 excitation design, it runs every experiment of the design and returns what
 a lab would record: the injected signals w = [r; d], the measured plant
 outputs y and plant inputs u (z = [y; u], the signals T(P, C) maps to).
@@ -210,7 +210,7 @@ def _simulate_saturated(
             y = xp @ Pd.C.T
             e = r - y
             uc = xc @ Cd.C.T + e @ Cd.D.T
-            u_lin = uc + d  # u = C(r − y) + d, DESIGN §1
+            u_lin = uc + d  # u = C(r − y) + d, docs/design.md §1
             u = np.clip(u_lin, -limit, limit)
             if k == 0:
                 z[:, t, :p] = y

@@ -1,4 +1,4 @@
-"""Input/output scaling of the margin b(P̂, C), Park ch.3 (DESIGN §2.4).
+"""Input/output scaling of the margin b(P̂, C), Park ch.3 (docs/design.md §2.4).
 
 Scaled loop, Park (3.1): the plant is W_o P̂ W_i, the controller
 W_i⁻¹ C W_o⁻¹, and pointwise

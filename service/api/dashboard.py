@@ -1,4 +1,4 @@
-"""``mount_dashboard(app)``: the static web dashboard at ``/`` (issue 7 item 3).
+"""``mount_dashboard(app)``: the static web dashboard at ``/`` (docs/design.md §4).
 
 One static page (``dashboard/index.html`` + ``dashboard.js`` + ``dashboard.css``), no build
 step and nothing fetched from elsewhere.  The files themselves need no token: the page asks

@@ -1,4 +1,4 @@
-"""SQLAlchemy 2 typed ORM for the coordinator (issue 6, DESIGN.md §4).
+"""SQLAlchemy 2 typed ORM for the coordinator (docs/design.md §4).
 
 The schema changes only through Alembic migrations (migrations/); a test checks that the
 models and the head revision do not drift apart.

@@ -1,4 +1,4 @@
-"""The worker process: pull jobs over Zenoh, compute, return results (issue 6, DESIGN §4).
+"""The worker process: pull jobs over Zenoh, compute, return results (docs/design.md §4).
 
     python -m ccert.workers.runtime.worker --connect tcp/127.0.0.1:7447 [--deployment NAME] \\
         [--worker-id ID] [--concurrency N] [--config worker.json5] [--kinds margin,nugap]
