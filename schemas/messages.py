@@ -25,6 +25,10 @@ than the lease, so it is refused by the version check).
 
 Systems travel in the ``lti/1`` format (:mod:`ccert.schemas.lti`); scalings W_i, W_o as
 positive diagonals.  Numbers must be finite (NaN/Infinity are refused on both sides).
+
+One concept, one module (about 830 lines): the coordinator ↔ worker protocol.  Every
+message and job payload of one protocol version is defined here, so that a version change
+is one reviewable file.
 """
 
 from __future__ import annotations

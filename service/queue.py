@@ -22,6 +22,9 @@ one machine the two agree.
 Workers: :meth:`JobQueue.register_worker` / :meth:`touch_worker` keep the ``workers`` table
 (status alive | revoked | gone, host, protocol version, info, last_seen_at) for the
 dispatcher; :meth:`heartbeat` extends a lease under its fencing token.
+
+One concept, one module (about 610 lines): the durable job queue and its worker registry,
+which share the lease transactions.
 """
 
 from __future__ import annotations

@@ -15,6 +15,9 @@ Numbers that are not stored facts but evaluations of stored systems — σ̄(T(P
 model on a frequency grid, σ̄(T(P, C)) of a simulated truth (``evidence.truth``) — are
 labelled as such.  The b bound of a decision is the value its own inequality gives from its
 stored evidence (e.g. Park (2.16): sin(arcsin b⁻ − arcsin δν⁺)), with the decision's kind.
+
+One concept, one module (about 720 lines): the report document, from either source, built
+by one assembler so both reports cannot drift.
 """
 
 from __future__ import annotations

@@ -32,6 +32,9 @@ Every test is reproducible from ``lab.recipes[test_id]`` (JSON); see
 The numerics after the simulation (and the geometry above) live in
 :mod:`ccert.workers.record_facts`: the ``campaign.estimate`` job runs the same
 :func:`~ccert.workers.record_facts.estimate_record` on a record a test team uploads.
+
+One concept, one module (about 690 lines): the simulated rig lab: the test design, the
+simulation and the record's fact for one tested loop.
 """
 
 from __future__ import annotations

@@ -23,6 +23,9 @@ registers the worker alive, a claim refreshes ``last_seen_at`` and its host / pi
 concurrency (at most every ``touch_interval`` seconds per worker), a heartbeat refreshes
 ``last_seen_at`` in the lease transaction, a vanished token marks it ``revoked``, and the
 reaper marks ``gone`` the rows still alive that nobody heard from for ``gone_after`` seconds.
+
+One concept, one module (about 680 lines): the coordinator's side of the Zenoh
+protocol (config, the queryables and the dispatcher's job lifecycle).
 """
 
 from __future__ import annotations

@@ -30,6 +30,9 @@ coordinator left to release them to.
 
 Exit codes: 0 stopped, 2 refused by the coordinator (protocol version mismatch), 1 other
 fatal error.
+
+One concept, one module (about 780 lines): the worker process, from its command line to
+its claim loops, compute pools, heartbeats and signal handling, which share one lifecycle.
 """
 
 from __future__ import annotations
