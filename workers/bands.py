@@ -18,7 +18,24 @@ from .lti import FloatArray, StateSpace, series
 
 
 def band_partition(omega: FloatArray, n_bands: int, dt: float | None) -> FloatArray:
-    """Band edges [0, ω₁, …, ω_B−1, ∞ (or π/dt)], log-spaced over the table grid."""
+    """Band edges [0, ω₁, …, ω_B−1, ∞ (or π/dt)], log-spaced over the table grid.
+
+    Parameters
+    ----------
+    omega : FloatArray
+        (F,) float, the table grid ω in rad/s; only its positive points set the range.
+    n_bands : int
+        B, the number of bands asked for.
+    dt : float or None
+        Sample time of the campaign's systems, ``None`` for continuous time; in discrete time
+        the last edge is the Nyquist frequency π/dt.
+
+    Returns
+    -------
+    FloatArray
+        The increasing band edges (duplicates removed), from 0 to ∞ (continuous) or π/dt
+        (discrete).
+    """
     pos = omega[omega > 0]
     lo, hi = float(pos.min()), float(pos.max())
     if dt is not None:
@@ -30,7 +47,20 @@ def band_partition(omega: FloatArray, n_bands: int, dt: float | None) -> FloatAr
 
 
 def band_points(edges: FloatArray) -> FloatArray:
-    """One probe frequency inside each band (geometric midpoint; ends handled)."""
+    """One probe frequency inside each band (geometric midpoint; ends handled).
+
+    The first band [0, ω₁] is probed at ω₁/10, an unbounded last band [ω, ∞] at 10 ω.
+
+    Parameters
+    ----------
+    edges : FloatArray
+        (B+1,) float, increasing band edges as returned by :func:`band_partition`.
+
+    Returns
+    -------
+    FloatArray
+        (B,) float, one frequency in rad/s strictly inside each band.
+    """
     pts = []
     for lo, hi in itertools.pairwise(edges):
         if lo == 0.0:
@@ -43,6 +73,26 @@ def band_points(edges: FloatArray) -> FloatArray:
 
 
 def kappa_band_sups(Ci: StateSpace, Cj: StateSpace, edges: FloatArray) -> FloatArray:
-    """Certified upper bounds of sup κ(C_i, C_j)(ω) over each band, κ = σ̄(Γ̃_j Γ_i)."""
+    """Certified upper bounds of sup κ(C_i, C_j)(ω) over each band, κ = σ̄(Γ̃_j Γ_i).
+
+    Each bound is the certified band supremum of Γ̃_j Γ_i (Park (2.12)), capped at 1 (κ ≤ 1).
+
+    Parameters
+    ----------
+    Ci, Cj : StateSpace
+        The controllers C_i and C_j, on one time base.
+    edges : FloatArray
+        (B+1,) float, increasing band edges in rad/s as returned by :func:`band_partition`.
+
+    Returns
+    -------
+    FloatArray
+        (B,) float, an upper bound of sup κ(C_i, C_j)(ω) over each band, in [0, 1].
+
+    Raises
+    ------
+    NumericalError
+        If a graph symbol of C_i or C_j cannot be computed.
+    """
     Psi = series(left_graph_symbol(Cj), right_graph_symbol(Ci))
     return np.array([min(1.0, band_sup(Psi, lo, hi)) for lo, hi in itertools.pairwise(edges)])

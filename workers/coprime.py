@@ -61,7 +61,28 @@ def _minimal(G: StateSpace) -> StateSpace:
 
 
 def right_graph_symbol(G: StateSpace) -> StateSpace:
-    """Γ = [N; M]: stable, inner, (p+m)×m, with G = N M⁻¹."""
+    """Γ = [N; M]: stable, inner, (p+m)×m, with G = N M⁻¹.
+
+    The normalized right coprime factorization of G from the Riccati equations of the module
+    docstring; a realization with hidden boundary modes is reduced to a minimal one first.
+
+    Parameters
+    ----------
+    G : StateSpace
+        The system G = (A, B, C, D) with p outputs and m inputs, continuous or discrete.
+
+    Returns
+    -------
+    StateSpace
+        Γ = [N; M], with p + m outputs (N above M) and m inputs, on G's time base.
+
+    Raises
+    ------
+    NumericalError
+        If G has modes on the stability boundary that are uncontrollable or unobservable
+        (no normalized coprime factorization), or if the Riccati solution does not give a
+        stable A + BF.
+    """
     p, m = G.n_outputs, G.n_inputs
     if G.n_states == 0:
         R = np.eye(m) + G.D.T @ G.D
@@ -90,7 +111,25 @@ def right_graph_symbol(G: StateSpace) -> StateSpace:
 
 
 def left_graph_symbol(G: StateSpace) -> StateSpace:
-    """Γ̃ = [−M̃, Ñ]: stable, co-inner, p×(p+m), with Γ̃ Γ = 0 for G's right symbol."""
+    """Γ̃ = [−M̃, Ñ]: stable, co-inner, p×(p+m), with Γ̃ Γ = 0 for G's right symbol.
+
+    Obtained from the right graph symbol of Gᵀ.
+
+    Parameters
+    ----------
+    G : StateSpace
+        The system G with p outputs and m inputs, continuous or discrete.
+
+    Returns
+    -------
+    StateSpace
+        Γ̃ = [−M̃, Ñ], with p outputs and p + m inputs (−M̃ on the first p), on G's time base.
+
+    Raises
+    ------
+    NumericalError
+        As :func:`right_graph_symbol`, for Gᵀ.
+    """
     m = G.n_inputs
     Gd = right_graph_symbol(transpose(G))  # [N_d; M_d], rows: m then p
     Gt = transpose(Gd)  # columns: Ñ (m) then M̃ (p)
@@ -106,6 +145,16 @@ def bilinear_to_continuous(G: StateSpace) -> StateSpace:
     always holds for them.  Values on the boundary are preserved
     (G_c(jν) = G(e^{jθ}) with ν = tan(θ/2)), hence H∞ norms and winding
     numbers are too.
+
+    Parameters
+    ----------
+    G : StateSpace
+        A discrete-time system G(z) (its ``dt`` is not used) with no eigenvalue of A at −1.
+
+    Returns
+    -------
+    StateSpace
+        The continuous-time system G_c(s) (``dt`` is ``None``), with G's state dimension.
     """
     n = G.n_states
     if n == 0:

@@ -64,7 +64,28 @@ class StateSpace:
 def ss(
     A: object, B: object, C: object, D: object, dt: float | None = None, name: str | None = None
 ) -> StateSpace:
-    """Build a StateSpace from array-likes, inferring empty shapes for static gains."""
+    """Build a StateSpace from array-likes, inferring empty shapes for static gains.
+
+    Parameters
+    ----------
+    A, B, C, D : object
+        Array-likes of the quadruple (A, B, C, D); D fixes p and m (a scalar is 1×1), A may
+        be empty for a static gain, and B, C are reshaped to (n, m) and (p, n).
+    dt : float or None, optional
+        Sample time, ``None`` (the default) for continuous time.
+    name : str or None, optional
+        A label carried along with the system.
+
+    Returns
+    -------
+    StateSpace
+        The system x' = A x + B u, y = C x + D u.
+
+    Raises
+    ------
+    ValueError
+        If the shapes are inconsistent or ``dt`` is not positive.
+    """
     D_ = np.atleast_2d(np.asarray(D, dtype=float))
     p, m = D_.shape
     A_ = np.asarray(A, dtype=float)
@@ -76,13 +97,42 @@ def ss(
 
 
 def static_gain(K: object, dt: float | None = None) -> StateSpace:
-    """A memoryless system y = K u."""
+    """A memoryless system y = K u.
+
+    Parameters
+    ----------
+    K : object
+        Array-like (p, m) gain (a scalar is 1×1).
+    dt : float or None, optional
+        Sample time, ``None`` (the default) for continuous time.
+
+    Returns
+    -------
+    StateSpace
+        The system (A, B, C, D) = ([], [], [], K) with no states.
+    """
     K_ = np.atleast_2d(np.asarray(K, dtype=float))
     return ss(np.zeros((0, 0)), np.zeros((0, K_.shape[1])), np.zeros((K_.shape[0], 0)), K_, dt)
 
 
 def common_dt(*systems: StateSpace) -> float | None:
-    """The shared time base of ``systems``; mixing time bases is an error."""
+    """The shared time base of ``systems``; mixing time bases is an error.
+
+    Parameters
+    ----------
+    *systems : StateSpace
+        The systems of one computation.
+
+    Returns
+    -------
+    float or None
+        Their common sample time, ``None`` for continuous time (also when no system is given).
+
+    Raises
+    ------
+    IncompatibleSystemsError
+        If the systems do not all have the same time base.
+    """
     dts = {s.dt for s in systems}
     if len(dts) > 1:
         shown = ", ".join(
@@ -94,12 +144,41 @@ def common_dt(*systems: StateSpace) -> float | None:
 
 
 def transpose(G: StateSpace) -> StateSpace:
-    """Gᵀ(s) = Bᵀ(sI − Aᵀ)⁻¹Cᵀ + Dᵀ."""
+    """Gᵀ(s) = Bᵀ(sI − Aᵀ)⁻¹Cᵀ + Dᵀ.
+
+    Parameters
+    ----------
+    G : StateSpace
+        The system G = (A, B, C, D), p×m.
+
+    Returns
+    -------
+    StateSpace
+        Gᵀ = (Aᵀ, Cᵀ, Bᵀ, Dᵀ), m×p, on G's time base.
+    """
     return StateSpace(G.A.T.copy(), G.C.T.copy(), G.B.T.copy(), G.D.T.copy(), G.dt)
 
 
 def series(G2: StateSpace, G1: StateSpace) -> StateSpace:
-    """The product G2·G1 (G1 acts first)."""
+    """The product G2·G1 (G1 acts first).
+
+    Parameters
+    ----------
+    G2 : StateSpace
+        The system that acts second (its inputs are G1's outputs).
+    G1 : StateSpace
+        The system that acts first.
+
+    Returns
+    -------
+    StateSpace
+        G2·G1, with G1's inputs and G2's outputs; its state is [x₁; x₂].
+
+    Raises
+    ------
+    IncompatibleSystemsError
+        If the time bases differ or G2's inputs do not match G1's outputs.
+    """
     dt = common_dt(G1, G2)
     if G2.n_inputs != G1.n_outputs:
         raise IncompatibleSystemsError(
@@ -114,7 +193,22 @@ def series(G2: StateSpace, G1: StateSpace) -> StateSpace:
 
 
 def scale(G: StateSpace, W_left: FloatArray | None, W_right: FloatArray | None) -> StateSpace:
-    """W_left · G · W_right for constant real matrices (None means identity)."""
+    """W_left · G · W_right for constant real matrices (None means identity).
+
+    Parameters
+    ----------
+    G : StateSpace
+        The system G, p×m.
+    W_left : FloatArray or None
+        Constant real matrix with p columns applied at the output, or ``None``.
+    W_right : FloatArray or None
+        Constant real matrix with m rows applied at the input, or ``None``.
+
+    Returns
+    -------
+    StateSpace
+        W_left · G · W_right, with G's A, time base and name.
+    """
     B, C, D = G.B, G.C, G.D
     if W_left is not None:
         C, D = W_left @ C, W_left @ D
@@ -124,7 +218,20 @@ def scale(G: StateSpace, W_left: FloatArray | None, W_right: FloatArray | None) 
 
 
 def boundary_points(omega: FloatArray, dt: float | None) -> ComplexArray:
-    """s = jω (continuous) or z = e^{jωdt} (discrete) for each ω in rad/s."""
+    """s = jω (continuous) or z = e^{jωdt} (discrete) for each ω in rad/s.
+
+    Parameters
+    ----------
+    omega : FloatArray
+        (F,) float, frequencies ω in rad/s.
+    dt : float or None
+        Sample time, ``None`` for continuous time.
+
+    Returns
+    -------
+    ComplexArray
+        (F,) complex, the points jω or e^{jωdt} on the stability boundary.
+    """
     w = np.asarray(omega, dtype=float)
     if dt is None:
         return 1j * w
@@ -136,6 +243,23 @@ def freqresp(G: StateSpace, omega: FloatArray) -> ComplexArray:
 
     Uses a Hessenberg-free batched solve; fine for the small orders of
     controllers and plants.  Raises if ω hits a pole.
+
+    Parameters
+    ----------
+    G : StateSpace
+        The system G, p×m, continuous or discrete.
+    omega : FloatArray
+        (F,) float, frequencies ω in rad/s.
+
+    Returns
+    -------
+    ComplexArray
+        (F, p, m) complex, G(jω) or G(e^{jωdt}) at each ω.
+
+    Raises
+    ------
+    numpy.linalg.LinAlgError
+        If a point of ω is a pole of G (sI − A singular).
     """
     pts = boundary_points(omega, G.dt)
     p, m = G.D.shape
@@ -155,6 +279,24 @@ def default_grid(systems: list[StateSpace], n_points: int = 400) -> FloatArray:
     Spans two decades beyond the slowest and fastest natural frequencies
     (ω = 0 included).  In discrete time it ends at the Nyquist frequency.
     The grid only guides; nothing computed on it certifies (docs/design.md §2.3).
+
+    Parameters
+    ----------
+    systems : list of StateSpace
+        The systems whose natural frequencies (|eigenvalues| of A, mapped by log(z)/dt in
+        discrete time) set the range; all on one time base.
+    n_points : int, optional
+        Number of grid points including ω = 0 (default 400).
+
+    Returns
+    -------
+    FloatArray
+        (n_points,) float, ω in rad/s, increasing from 0.
+
+    Raises
+    ------
+    IncompatibleSystemsError
+        If the systems do not share one time base.
     """
     dt = common_dt(*systems)
     mags: list[float] = []
