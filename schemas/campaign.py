@@ -166,7 +166,7 @@ class DiagonalScaling(BaseModel):
         return v
 
 
-class Priors(BaseModel):
+class CampaignPriors(BaseModel):
     """Park's priors for the deterministic ETFE bound: M̃, ρ̃, ū, u_max, V̄ or v (the same
     fields as an upload's priors, which override these)."""
 
@@ -185,7 +185,7 @@ class Priors(BaseModel):
     )
 
     @model_validator(mode="after")
-    def _one_noise(self) -> Priors:
+    def _one_noise(self) -> CampaignPriors:
         if self.noise_bound is not None and self.noise_amplitude is not None:
             raise ValueError("give either noise_bound or noise_amplitude, not both")
         return self
@@ -217,7 +217,7 @@ class Campaign(BaseModel):
     strategy: Literal["park", "ccert"] = "ccert"
     scaling: Literal["none", "diagonal"] | DiagonalScaling = "none"
     allow_statistical: bool = False
-    priors: Priors | None = None
+    priors: CampaignPriors | None = None
     sampled: SampledFrom | None = None
 
     @field_validator("alpha")

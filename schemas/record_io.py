@@ -21,7 +21,7 @@ from .record_meta import FloatArray, RecordError, RecordMeta, validate_arrays
 
 
 @dataclass(frozen=True)
-class TestRecord:
+class ValidatedRecord:
     """A validated record: metadata and arrays (experiments, samples, channels)."""
 
     meta: RecordMeta
@@ -29,20 +29,22 @@ class TestRecord:
     y: FloatArray
     u: FloatArray
 
-    __test__ = False  # not a pytest class
-
     @property
     def measured(self) -> FloatArray:
         """z = [y; u]."""
         return np.asarray(np.concatenate([self.y, self.u], axis=2), dtype=float)
 
 
-def make_record(meta: RecordMeta, injected: FloatArray, y: FloatArray, u: FloatArray) -> TestRecord:
+def make_record(
+    meta: RecordMeta, injected: FloatArray, y: FloatArray, u: FloatArray
+) -> ValidatedRecord:
     try:
         validate_arrays(meta, injected, y, u)
     except RecordError as exc:
         raise SchemaError(str(exc)) from None
-    return TestRecord(meta, np.asarray(injected, float), np.asarray(y, float), np.asarray(u, float))
+    return ValidatedRecord(
+        meta, np.asarray(injected, float), np.asarray(y, float), np.asarray(u, float)
+    )
 
 
 def _atomic_write(path: Path, write: object) -> None:
@@ -58,7 +60,7 @@ def _atomic_write(path: Path, write: object) -> None:
         raise
 
 
-def save_record(rec: TestRecord, path: str | Path) -> None:
+def save_record(rec: ValidatedRecord, path: str | Path) -> None:
     """NPZ with arrays injected, y, u, time and the JSON metadata in ``meta``."""
     L = rec.injected.shape[1]
     t = np.arange(L) * rec.meta.dt
@@ -77,7 +79,7 @@ def save_record(rec: TestRecord, path: str | Path) -> None:
     _atomic_write(Path(path), w)
 
 
-def load_record(path: str | Path) -> TestRecord:
+def load_record(path: str | Path) -> ValidatedRecord:
     p = Path(path)
     try:
         with np.load(p, allow_pickle=False) as z:
@@ -99,10 +101,10 @@ def load_record(path: str | Path) -> TestRecord:
         validate_arrays(meta, arrs["injected"], arrs["y"], arrs["u"], time)
     except RecordError as exc:
         raise SchemaError(f"{p}: {exc}") from None
-    return TestRecord(meta, arrs["injected"], arrs["y"], arrs["u"])
+    return ValidatedRecord(meta, arrs["injected"], arrs["y"], arrs["u"])
 
 
-def save_record_csv(rec: TestRecord, path: str | Path) -> None:
+def save_record_csv(rec: ValidatedRecord, path: str | Path) -> None:
     """CSV: columns experiment, time, injected…, y…, u…; metadata in ``<path>.json``."""
     p = Path(path)
     q, L, _ = rec.injected.shape
@@ -129,7 +131,7 @@ def save_record_csv(rec: TestRecord, path: str | Path) -> None:
     )
 
 
-def load_record_csv(path: str | Path) -> TestRecord:
+def load_record_csv(path: str | Path) -> ValidatedRecord:
     p = Path(path)
     raw = read_document(p.with_suffix(p.suffix + ".json"))
     try:
@@ -155,7 +157,7 @@ def load_record_csv(path: str | Path) -> TestRecord:
         validate_arrays(meta, w, y, u, arr[0, :, 1])
     except RecordError as exc:
         raise SchemaError(f"{p}: {exc}") from None
-    return TestRecord(meta, w, y, u)
+    return ValidatedRecord(meta, w, y, u)
 
 
 def save_design(m: ExcitationDesignModel, path: str | Path) -> None:

@@ -46,7 +46,7 @@ from typing import Annotated, Any, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from .record_io import TestRecord
+from .record_io import ValidatedRecord
 from .record_meta import FloatArray, RecordError, RecordMeta, validate_arrays
 
 FORMAT: Literal["test-upload/1"] = "test-upload/1"
@@ -227,7 +227,7 @@ def _decode(name: str, a: ArrayIn) -> FloatArray:
     return arr
 
 
-def decode_record(doc: RecordDoc) -> TestRecord:
+def decode_record(doc: RecordDoc) -> ValidatedRecord:
     """The validated record of a wire record; :class:`RecordError` names the field."""
     total = sum(_size(a) for a in (doc.injected, doc.y, doc.u))
     if total > MAX_RECORD_VALUES:
@@ -240,10 +240,10 @@ def decode_record(doc: RecordDoc) -> TestRecord:
         validate_arrays(doc.meta, arrs["injected"], arrs["y"], arrs["u"])
     except RecordError as exc:
         raise RecordError(f"record.{exc}") from None
-    return TestRecord(doc.meta, arrs["injected"], arrs["y"], arrs["u"])
+    return ValidatedRecord(doc.meta, arrs["injected"], arrs["y"], arrs["u"])
 
 
-def canonical_record(rec: TestRecord) -> RecordDoc:
+def canonical_record(rec: ValidatedRecord) -> RecordDoc:
     """The stored form: every array base64-encoded."""
     return RecordDoc(
         meta=rec.meta,

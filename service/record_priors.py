@@ -10,8 +10,8 @@ from __future__ import annotations
 
 from typing import Literal
 
-from ccert.schemas.campaign import Priors as CampaignPriors
-from ccert.schemas.record_io import TestRecord
+from ccert.schemas.campaign import CampaignPriors
+from ccert.schemas.record_io import ValidatedRecord
 from ccert.schemas.record_upload import EstimatePriors, UploadPriors
 from ccert.workers.error_bounds import noise_bound_from_amplitude
 
@@ -21,7 +21,7 @@ class PriorsError(ValueError):
 
 
 def resolve_priors(
-    upload: UploadPriors, campaign: CampaignPriors | None, rec: TestRecord
+    upload: UploadPriors, campaign: CampaignPriors | None, rec: ValidatedRecord
 ) -> EstimatePriors:
     """The upload's priors, completed from the campaign's; :class:`PriorsError` if one is
     still missing (module docstring)."""
