@@ -60,3 +60,15 @@ def test_mypy_strict_on_every_package(tmp_path: Path) -> None:
         cwd=tmp_path,
         env={"MYPYPATH": str(tmp_path), "PATH": "/usr/bin:/bin"},
     )
+
+
+def test_pre_commit_runs_the_pinned_ruff() -> None:
+    import re
+
+    config = (ROOT / ".pre-commit-config.yaml").read_text()
+    pinned = re.search(r'"ruff==([0-9.]+)"', (ROOT / "pyproject.toml").read_text())
+    rev = re.search(r"ruff-pre-commit\s*\n\s*rev:\s*v([0-9.]+)", config)
+    assert pinned is not None and rev is not None
+    assert rev.group(1) == pinned.group(1), "pre-commit's ruff differs from pyproject's pin"
+    for hook in ("ruff-check", "ruff-format", "tests/test_quality.py", "tests/test_imports.py"):
+        assert hook in config
