@@ -57,6 +57,19 @@ def stability(A: FloatArray, dt: float | None) -> Stability:
     or slow (small ‖A‖) systems.  A is balanced first (exact diagonal similarity by
     powers of 2, LAPACK gebal): the eigenvalues are unchanged and their error is of order
     eps·‖balanced A‖, which for a badly scaled realization is far smaller than eps·‖A‖.
+
+    Parameters
+    ----------
+    A : FloatArray
+        (n, n) float, the state matrix of x' = A x (or x[k+1] = A x[k]); n may be 0.
+    dt : float or None
+        Sample time, ``None`` for continuous time (boundary Re λ = 0; else |λ| = 1).
+
+    Returns
+    -------
+    Stability
+        The verdict, the abscissa (max Re λ or max |λ|), the tolerance used and whether the
+        abscissa is within it of the boundary (``ambiguous``).
     """
     n = A.shape[0]
     discrete = dt is not None
@@ -75,7 +88,21 @@ def stability(A: FloatArray, dt: float | None) -> Stability:
 
 
 def sigma_max(G: StateSpace, omega: FloatArray) -> FloatArray:
-    """σ̄(G) at each frequency (rad/s); inf where ω hits a pole."""
+    """σ̄(G) at each frequency (rad/s); inf where ω hits a pole.
+
+    Parameters
+    ----------
+    G : StateSpace
+        The system G, continuous or discrete.
+    omega : FloatArray
+        (F,) float, frequencies ω in rad/s.
+
+    Returns
+    -------
+    FloatArray
+        (F,) float, the largest singular value σ̄(G(jω)) (or σ̄(G(e^{jωdt}))) at each ω,
+        ``inf`` at a pole on the boundary.
+    """
     try:
         H = freqresp(G, omega)
         return np.asarray(np.linalg.norm(H, ord=2, axis=(1, 2)), dtype=float)
@@ -124,6 +151,26 @@ def hinf_norm(G: StateSpace, *, verify: bool = True) -> HinfNorm:
     checks fail for every tolerance, NumericalError is raised rather than a
     number returned; if only the upper-bound certificate fails, the result
     says so (``certified=False``, ``upper=inf``).
+
+    Parameters
+    ----------
+    G : StateSpace
+        A stable system G, continuous or discrete.
+    verify : bool, optional
+        Run the checks (default ``True``); with ``False`` the AB13DD value is returned as is,
+        with ``upper`` = γ·(1 + 2·tol) and ``certified=False``.
+
+    Returns
+    -------
+    HinfNorm
+        ‖G‖∞ ≈ ``value``, the peak frequency ``omega_peak`` (rad/s; ``None`` for ω = ∞) and
+        the upper bound ``upper``, certified when ``certified`` is true.
+
+    Raises
+    ------
+    NumericalError
+        If G is not stable, or if no AB13DD tolerance gives a value that passes the
+        lower-bound checks.
     """
     st = stability(G.A, G.dt)
     if not st.stable:
@@ -291,6 +338,31 @@ def band_sup(
     the band edges is below it.  Discrete systems are mapped by the
     bilinear transform (ν = tan(ω·dt/2)).  Raises NumericalError if it does
     not converge; never returns a value below a computed σ̄ in the band.
+
+    Parameters
+    ----------
+    G : StateSpace
+        A stable system G, continuous or discrete.
+    lo, hi : float
+        The band [lo, hi] in rad/s, lo ≤ hi; ``hi`` may be ``inf`` (in discrete time it is
+        capped at the Nyquist frequency π/dt).
+    rtol : float, optional
+        Relative slack of the certified level γ·(1 + rtol) above the largest σ̄ found
+        (default 1e-6).
+    max_iter : int, optional
+        Maximum number of level raises (default 60).
+
+    Returns
+    -------
+    float
+        An upper bound of sup σ̄(G) over the band.
+
+    Raises
+    ------
+    NumericalError
+        If G is not stable or the iteration does not converge within ``max_iter`` steps.
+    ValueError
+        If the band is empty (lo > hi).
     """
     from .coprime import bilinear_to_continuous
 

@@ -34,7 +34,20 @@ from .lti import FloatArray, StateSpace, series
 
 
 def fir(c: FloatArray, dt: float) -> StateSpace:
-    """Σ c_k z^{-k} as a state-space system (shift register)."""
+    """Σ c_k z^{-k} as a state-space system (shift register).
+
+    Parameters
+    ----------
+    c : FloatArray
+        (L,) float, the coefficients c_0, …, c_{L−1} in powers of z⁻¹.
+    dt : float
+        Sample time.
+
+    Returns
+    -------
+    StateSpace
+        The SISO FIR system, L − 1 states (the delayed inputs), D = c_0.
+    """
     c = np.atleast_1d(np.asarray(c, dtype=float))
     n = c.size - 1
     if n == 0:
@@ -46,7 +59,19 @@ def fir(c: FloatArray, dt: float) -> StateSpace:
 
 
 def hstack(systems: list[StateSpace]) -> StateSpace:
-    """[G₁, G₂, …]: separate inputs, outputs summed (block-diagonal states)."""
+    """[G₁, G₂, …]: separate inputs, outputs summed (block-diagonal states).
+
+    Parameters
+    ----------
+    systems : list of StateSpace
+        G₁, G₂, …, with the same number of outputs and time base (not checked; the first
+        system's are used).
+
+    Returns
+    -------
+    StateSpace
+        The row system [G₁, G₂, …], whose inputs are the inputs of G₁, G₂, … in turn.
+    """
     dt = systems[0].dt
     n = sum(s.n_states for s in systems)
     p = systems[0].n_outputs
@@ -67,7 +92,23 @@ def hstack(systems: list[StateSpace]) -> StateSpace:
 
 
 def inverse(G: StateSpace) -> StateSpace:
-    """G⁻¹ for a square system with invertible D."""
+    """G⁻¹ for a square system with invertible D.
+
+    Parameters
+    ----------
+    G : StateSpace
+        A square system G = (A, B, C, D) with D invertible.
+
+    Returns
+    -------
+    StateSpace
+        G⁻¹ = (A − B D⁻¹ C, B D⁻¹, −D⁻¹C, D⁻¹), on G's time base.
+
+    Raises
+    ------
+    numpy.linalg.LinAlgError
+        If D is singular.
+    """
     Di = np.asarray(np.linalg.inv(G.D), dtype=np.float64)
     return StateSpace(G.A - G.B @ Di @ G.C, G.B @ Di, -Di @ G.C, Di, G.dt)
 
@@ -103,6 +144,32 @@ def certification_radius(
     ``dnum[k]``, ``dden[k]``: ∂n/∂θ_k, ∂d/∂θ_k (rows, same convention).
     ``b`` is the margin the radius rests on: b(P, C(θ₀)) from a test to
     certify, b(P̂, C(θ₀)) to plan.  Returns radius 0 when b ≤ α.
+
+    Parameters
+    ----------
+    plant : StateSpace
+        The plant model P̂, discrete-time SISO.
+    num0, den0 : FloatArray
+        Coefficients of n(θ₀) and d(θ₀) in powers of z⁻¹.
+    dnum, dden : FloatArray
+        (K, L) float, row k holds ∂n/∂θ_k and ∂d/∂θ_k in powers of z⁻¹.
+    b : float
+        The margin the radius rests on: b(P, C(θ₀)) or b(P̂, C(θ₀)).
+    alpha : float
+        α, the margin to be guaranteed inside the cell.
+
+    Returns
+    -------
+    CellRadius
+        The radius of Park (2.28) in the Euclidean norm of Δθ, with γ and the two certified
+        norms ‖U₀⁻²S_C‖∞ and ‖U₀⁻¹r⁻¹S_P‖∞; radius 0 when b ≤ α or when a norm could not be
+        certified.
+
+    Raises
+    ------
+    ValueError
+        If the plant is not discrete-time SISO (Park Thm 2.7.1), or if (P̂, C(θ₀)) is not
+        stable (U₀ is not a unit).
     """
     if plant.dt is None or plant.n_inputs != 1 or plant.n_outputs != 1:
         raise ValueError("Park Thm 2.7.1 is for discrete-time SISO plants")
@@ -137,7 +204,29 @@ def certification_radius(
 def park_siso_radius(
     plant: StateSpace, rho1: float, rho2: float, b: float, alpha: float
 ) -> CellRadius:
-    """Park (2.17) C(z) = ρ₁z/(z + ρ₂) = ρ₁/(1 + ρ₂z⁻¹), θ = (ρ₁, ρ₂)."""
+    """Park (2.17) C(z) = ρ₁z/(z + ρ₂) = ρ₁/(1 + ρ₂z⁻¹), θ = (ρ₁, ρ₂).
+
+    Parameters
+    ----------
+    plant : StateSpace
+        The plant model P̂, discrete-time SISO.
+    rho1, rho2 : float
+        θ₀ = (ρ₁, ρ₂), the centre of the cell.
+    b : float
+        The margin the radius rests on: b(P, C(θ₀)) or b(P̂, C(θ₀)).
+    alpha : float
+        α, the margin to be guaranteed inside the cell.
+
+    Returns
+    -------
+    CellRadius
+        The radius of Park (2.28) around θ₀ (see :func:`certification_radius`).
+
+    Raises
+    ------
+    ValueError
+        As :func:`certification_radius`.
+    """
     return certification_radius(
         plant,
         np.array([rho1]),

@@ -28,22 +28,78 @@ def diag_scaling(entries: Sequence[float] | None) -> FloatArray | None:
 
     Jobs and stored campaigns carry W_i, W_o as their diagonals; this is the one place that
     turns them back into matrices (:func:`scaling_entries` is the inverse).
+
+    Parameters
+    ----------
+    entries : sequence of float or None
+        The diagonal of W, or ``None``.
+
+    Returns
+    -------
+    FloatArray or None
+        (k, k) float, W = diag(entries), or ``None`` when ``entries`` is ``None``.
     """
     return None if entries is None else np.diag(np.asarray(entries, dtype=float))
 
 
 def scaling_entries(W: FloatArray | None) -> list[float] | None:
-    """The diagonal of a constant scaling W as plain floats (None stays None)."""
+    """The diagonal of a constant scaling W as plain floats (None stays None).
+
+    Parameters
+    ----------
+    W : FloatArray or None
+        (k, k) float, a diagonal scaling W, or ``None``.
+
+    Returns
+    -------
+    list of float or None
+        The k diagonal entries of W, or ``None``.
+    """
     return None if W is None else [float(x) for x in np.diag(W)]
 
 
 def scale_plant(P: StateSpace, W_i: FloatArray | None, W_o: FloatArray | None) -> StateSpace:
-    """W_o P W_i (Park (3.1))."""
+    """W_o P W_i (Park (3.1)).
+
+    Parameters
+    ----------
+    P : StateSpace
+        The plant P, p×m.
+    W_i : FloatArray or None
+        (m, m) float, the input scaling W_i, or ``None`` (identity).
+    W_o : FloatArray or None
+        (p, p) float, the output scaling W_o, or ``None`` (identity).
+
+    Returns
+    -------
+    StateSpace
+        The scaled plant W_o P W_i.
+    """
     return scale(P, W_o, W_i)
 
 
 def scale_controller(C: StateSpace, W_i: FloatArray | None, W_o: FloatArray | None) -> StateSpace:
-    """W_i⁻¹ C W_o⁻¹ (Park (3.1))."""
+    """W_i⁻¹ C W_o⁻¹ (Park (3.1)).
+
+    Parameters
+    ----------
+    C : StateSpace
+        The controller C, m×p.
+    W_i : FloatArray or None
+        (m, m) float, the plant's input scaling W_i, or ``None`` (identity).
+    W_o : FloatArray or None
+        (p, p) float, the plant's output scaling W_o, or ``None`` (identity).
+
+    Returns
+    -------
+    StateSpace
+        The scaled controller W_i⁻¹ C W_o⁻¹.
+
+    Raises
+    ------
+    numpy.linalg.LinAlgError
+        If W_i or W_o is singular.
+    """
     left = None if W_i is None else np.asarray(np.linalg.inv(W_i), dtype=np.float64)
     right = None if W_o is None else np.asarray(np.linalg.inv(W_o), dtype=np.float64)
     return scale(C, left, right)
@@ -54,6 +110,24 @@ def closed_loop(P: StateSpace, C: StateSpace) -> StateSpace:
 
     Finite even when C has integrators or P has boundary poles, because it
     never forms P(s) or C(s) separately.
+
+    Parameters
+    ----------
+    P : StateSpace
+        The plant P, p×m.
+    C : StateSpace
+        The controller C, m×p, on P's time base (negative feedback, u = −C y).
+
+    Returns
+    -------
+    StateSpace
+        T(P, C) from [r; d] (p + m inputs) to [y; u] (p + m outputs).
+
+    Raises
+    ------
+    IncompatibleSystemsError
+        If the time bases or dimensions do not match, or the loop is not well posed
+        (I + D_C D_P singular).
     """
     dt = common_dt(P, C)
     p, m = P.n_outputs, P.n_inputs
@@ -110,7 +184,32 @@ def b_margin(
     W_i: FloatArray | None = None,
     W_o: FloatArray | None = None,
 ) -> MarginResult:
-    """b(W_o P W_i, W_i⁻¹ C W_o⁻¹), exactly, Park (2.5)."""
+    """b(W_o P W_i, W_i⁻¹ C W_o⁻¹), exactly, Park (2.5).
+
+    Parameters
+    ----------
+    P : StateSpace
+        The plant P, p×m.
+    C : StateSpace
+        The controller C, m×p, on P's time base.
+    W_i : FloatArray or None, optional
+        (m, m) float, the input scaling W_i (default ``None``, identity).
+    W_o : FloatArray or None, optional
+        (p, p) float, the output scaling W_o (default ``None``, identity).
+
+    Returns
+    -------
+    MarginResult
+        b, its guaranteed lower bound ``b_lower``, the stability verdict, the peak frequency
+        and the H∞ norm it came from; b = b_lower = 0 for an unstable loop.
+
+    Raises
+    ------
+    IncompatibleSystemsError
+        As :func:`closed_loop`.
+    NumericalError
+        If the H∞ norm of T could not be verified.
+    """
     T = closed_loop(scale_plant(P, W_i, W_o), scale_controller(C, W_i, W_o))
     st = stability(T.A, T.dt)
     if not st.stable:
@@ -133,6 +232,29 @@ def b_margin_freq(
     """Pointwise b(P, C)(ω) = 1/σ̄(T(P, C)(jω)), from the closed-loop response.
 
     At a closed-loop pole on the boundary the value is 0.
+
+    Parameters
+    ----------
+    P : StateSpace
+        The plant P, p×m.
+    C : StateSpace
+        The controller C, m×p, on P's time base.
+    omega : FloatArray
+        (F,) float, frequencies ω in rad/s.
+    W_i : FloatArray or None, optional
+        (m, m) float, the input scaling W_i (default ``None``, identity).
+    W_o : FloatArray or None, optional
+        (p, p) float, the output scaling W_o (default ``None``, identity).
+
+    Returns
+    -------
+    FloatArray
+        (F,) float, b(W_o P W_i, W_i⁻¹ C W_o⁻¹)(ω), capped at 1.
+
+    Raises
+    ------
+    IncompatibleSystemsError
+        As :func:`closed_loop`.
     """
     T = closed_loop(scale_plant(P, W_i, W_o), scale_controller(C, W_i, W_o))
     smax = sigma_max(T, np.asarray(omega, dtype=float))
