@@ -67,7 +67,27 @@ class Etfe:
 
 
 def period_dfts(x: FloatArray, n_period: int, periods: int) -> ComplexArray:
-    """Per-period DFTs with 1/√N: shape (n_exp, K, N//2 + 1, channels)."""
+    """Per-period DFTs with 1/√N: shape (n_exp, K, N//2 + 1, channels).
+
+    Parameters
+    ----------
+    x : FloatArray
+        (n_exp, K·N, channels) float, a record of K periods of N samples.
+    n_period : int
+        N, the period length in samples.
+    periods : int
+        K, the number of periods.
+
+    Returns
+    -------
+    ComplexArray
+        (n_exp, K, N//2 + 1, channels) complex, the DFT of each period (Park (4.3)).
+
+    Raises
+    ------
+    EstimationError
+        If the record length is not K·N.
+    """
     n_exp, L, ch = x.shape
     if L != n_period * periods:
         raise EstimationError(
@@ -79,7 +99,30 @@ def period_dfts(x: FloatArray, n_period: int, periods: int) -> ComplexArray:
 
 
 def estimate(injected: FloatArray, measured: FloatArray, design: ExcitationDesign) -> Etfe:
-    """MIMO ETFE at the design's excited bins, averaged over periods (Park (4.18))."""
+    """MIMO ETFE at the design's excited bins, averaged over periods (Park (4.18)).
+
+    Parameters
+    ----------
+    injected : FloatArray
+        (n_experiments, K·N, n_in) float, the injected signals w = [r; d].
+    measured : FloatArray
+        (n_experiments, K·N, n_out) float, the measured signals z = [y; u].
+    design : ExcitationDesign
+        The design the record was taken with (standard or zippered).
+
+    Returns
+    -------
+    Etfe
+        T̂ at the excited bins (n_bins, n_out, n_in), with σ_min and σ̄ of the input DFT and
+        the per-period estimates.
+
+    Raises
+    ------
+    EstimationError
+        If the shapes do not match the design, the input DFT matrix 𝕌 is singular at an
+        excited bin (standard), an excited bin carries no input energy (zippered), or the
+        design method is unknown.
+    """
     w = np.asarray(injected, dtype=float)
     z = np.asarray(measured, dtype=float)
     if w.ndim != 3 or z.ndim != 3 or w.shape[:2] != z.shape[:2]:
@@ -162,6 +205,20 @@ def naive_etfe(
     """Reference: Park (4.18) with one explicit DFT sum per bin (standard design only).
 
     Slow on purpose (the benchmark's baseline); same result as :func:`estimate`.
+
+    Parameters
+    ----------
+    injected : FloatArray
+        (n_experiments, K·N, n_in) float, the injected signals w = [r; d].
+    measured : FloatArray
+        (n_experiments, K·N, n_out) float, the measured signals z = [y; u].
+    design : ExcitationDesign
+        A standard design.
+
+    Returns
+    -------
+    ComplexArray
+        (n_bins, n_out, n_in) complex, T̂ at the design's excited bins.
     """
     w = np.asarray(injected, dtype=float)
     z = np.asarray(measured, dtype=float)
@@ -182,6 +239,16 @@ def sigma_max_bins(T: ComplexArray | FloatArray) -> FloatArray:
     The largest eigenvalue of TᴴT is perturbed by at most a few ulps of ‖T‖² (Weyl), so
     √λ_max has a relative error of a few ulps: well inside the bounds' rounding allowance.
     It is about 1.5× faster than a batched SVD for the small matrices here.
+
+    Parameters
+    ----------
+    T : ComplexArray or FloatArray
+        (n, a, b), a stack of matrices (a non-finite matrix falls back to the SVD).
+
+    Returns
+    -------
+    FloatArray
+        (n,) float, σ̄ of each matrix.
     """
     T = np.asarray(T, dtype=np.complex128)
     if T.shape[0] == 0:

@@ -100,7 +100,18 @@ def _scaled(
 
 
 def conj_system(G: StateSpace) -> StateSpace:
-    """G~(s) = G(−s)ᵀ = (−Aᵀ, −Cᵀ, Bᵀ, Dᵀ) for continuous time."""
+    """G~(s) = G(−s)ᵀ = (−Aᵀ, −Cᵀ, Bᵀ, Dᵀ) for continuous time.
+
+    Parameters
+    ----------
+    G : StateSpace
+        A continuous-time system G = (A, B, C, D), p×m.
+
+    Returns
+    -------
+    StateSpace
+        The para-Hermitian conjugate G~, m×p, continuous time.
+    """
     return StateSpace(-G.A.T, -G.C.T, G.B.T.copy(), G.D.T.copy(), None)
 
 
@@ -132,6 +143,27 @@ def wnc_batch(
     positive definite weight (the scaled WNC of ``scaling.scaled_wnc``, in complex
     arithmetic).  A D_Θ that is singular relative to its largest singular value fails at
     ω = ∞.
+
+    Parameters
+    ----------
+    A0, B0, C0, D0 : FloatArray
+        (nb, k0, k0), (nb, k0, m), (nb, q, k0), (nb, q, m) float: the continuous-time right
+        graph symbols Γ0 of the batch, q = p + m.
+    A1, B1, C1, D1 : FloatArray
+        (nb, k1, k1), (nb, k1, m), (nb, q, k1), (nb, q, m) float: the symbols Γ1.
+    Q : ComplexArray or None, optional
+        (nb, q, q) complex, the Hermitian positive definite weight of each pair, or ``None``
+        (the default) for Q = I.
+
+    Returns
+    -------
+    status : NDArray[np.int8]
+        (nb,), WNC_HOLDS (1), WNC_FAILS (0) or WNC_INDETERMINATE (−1) for each pair.
+    rhp_zero_count : NDArray[np.int64]
+        (nb,), the number of zeros of det Θ in the open right half-plane, −1 when D_Θ is
+        singular (fails at ω = ∞).
+    sigma_min : FloatArray
+        (nb,) float, σ_min(D_Θ).
     """
     nb, k0, k1 = A0.shape[0], A0.shape[1], A1.shape[1]
     # Θ = Γ1~ (Q Γ0), Q Γ0 = (A0, B0, Q C0, Q D0): complex for a complex weight
@@ -172,14 +204,41 @@ def wnc_batch(
 
 
 def as_continuous_symbol(Gamma: StateSpace) -> StateSpace:
-    """The symbol itself, or its bilinear image for discrete time."""
+    """The symbol itself, or its bilinear image for discrete time.
+
+    Parameters
+    ----------
+    Gamma : StateSpace
+        A graph symbol Γ (stable), continuous or discrete.
+
+    Returns
+    -------
+    StateSpace
+        Γ in continuous time, or Γ((1 + s)/(1 − s)) for a discrete Γ
+        (:func:`~ccert.workers.coprime.bilinear_to_continuous`).
+    """
     return Gamma if Gamma.dt is None else bilinear_to_continuous(Gamma)
 
 
 def wnc_from_symbols(
     Gamma0: StateSpace, Gamma1: StateSpace, Q: ComplexArray | None = None
 ) -> WncResult:
-    """The WNC for two right graph symbols (any time base), Θ = Γ1~ Q Γ0 (:func:`wnc_batch`)."""
+    """The WNC for two right graph symbols (any time base), Θ = Γ1~ Q Γ0 (:func:`wnc_batch`).
+
+    Parameters
+    ----------
+    Gamma0, Gamma1 : StateSpace
+        The normalized right graph symbols Γ0 and Γ1, on one time base.
+    Q : ComplexArray or None, optional
+        (q, q) complex, a constant Hermitian positive definite weight, or ``None`` (the
+        default) for Q = I.
+
+    Returns
+    -------
+    WncResult
+        "holds", "fails" or "indeterminate", with the RHP zero count, the required count
+        order(Γ1), σ_min(D_Θ) and the reason.
+    """
     S0, S1 = as_continuous_symbol(Gamma0), as_continuous_symbol(Gamma1)
     st, rhp_a, smin_a = wnc_batch(
         S0.A[None],
@@ -226,7 +285,32 @@ def wnc(
     W_o: FloatArray | None = None,
     role: Role = "controller",
 ) -> WncResult:
-    """Park Def. 2.2.1 for (scaled) G0, G1."""
+    """Park Def. 2.2.1 for (scaled) G0, G1.
+
+    Parameters
+    ----------
+    G0, G1 : StateSpace
+        Two systems of equal size on one time base.
+    W_i : FloatArray or None, optional
+        The input scaling W_i of the plant (default ``None``, identity).
+    W_o : FloatArray or None, optional
+        The output scaling W_o of the plant (default ``None``, identity).
+    role : {"controller", "plant"}, optional
+        How the scalings apply: W_i⁻¹ G W_o⁻¹ for controllers (the default), W_o G W_i for
+        plants (Park (3.1)).
+
+    Returns
+    -------
+    WncResult
+        The winding-number condition for the scaled G0, G1.
+
+    Raises
+    ------
+    IncompatibleSystemsError
+        If the sizes or time bases differ.
+    NumericalError
+        If a graph symbol cannot be computed.
+    """
     _check_pair(G0, G1)
     return wnc_from_symbols(
         right_graph_symbol(_scaled(G0, W_i, W_o, role)),
@@ -246,6 +330,29 @@ def nugap(
 
     With scalings, controllers are compared as W_i⁻¹ C W_o⁻¹ (role
     "controller") and plants as W_o P W_i (role "plant"), Park (3.1).
+
+    Parameters
+    ----------
+    G0, G1 : StateSpace
+        Two systems of equal size on one time base.
+    W_i : FloatArray or None, optional
+        The input scaling W_i of the plant (default ``None``, identity).
+    W_o : FloatArray or None, optional
+        The output scaling W_o of the plant (default ``None``, identity).
+    role : {"controller", "plant"}, optional
+        Whether G0, G1 are controllers (the default) or plants.
+
+    Returns
+    -------
+    NugapResult
+        δν, a guaranteed upper bound of it, the WNC outcome, sup_ω κ and where κ peaks.
+
+    Raises
+    ------
+    IncompatibleSystemsError
+        If the sizes or time bases differ.
+    NumericalError
+        If a graph symbol cannot be computed or the H∞ norm of Γ̃1 Γ0 cannot be verified.
     """
     _check_pair(G0, G1)
     S0 = _scaled(G0, W_i, W_o, role)
@@ -268,6 +375,23 @@ def graph_basis(G: StateSpace, omega: FloatArray) -> ComplexArray:
 
     Γ(jω) of the normalized symbol already has orthonormal columns; a QR
     step removes rounding so that κ stays accurate near 0.
+
+    Parameters
+    ----------
+    G : StateSpace
+        The system G, p×m, continuous or discrete.
+    omega : FloatArray
+        (F,) float, frequencies ω in rad/s.
+
+    Returns
+    -------
+    ComplexArray
+        (F, p+m, m) complex, orthonormal columns spanning the graph of G(jω) at each ω.
+
+    Raises
+    ------
+    NumericalError
+        If G has no normalized coprime factorization.
     """
     Q = freqresp(right_graph_symbol(G), omega)
     Qr, _ = np.linalg.qr(Q)
@@ -279,6 +403,16 @@ def kappa_from_bases(Q0: ComplexArray, Q1: ComplexArray) -> FloatArray:
 
     Computed from the projection residual, not as sqrt(1 − σ_min²), so
     small distances keep their relative accuracy.
+
+    Parameters
+    ----------
+    Q0, Q1 : ComplexArray
+        (F, p+m, m) complex, orthonormal graph bases (:func:`graph_basis`) of G0 and G1.
+
+    Returns
+    -------
+    FloatArray
+        (F,) float, κ(G0, G1)(ω) at each frequency, capped at 1.
     """
     R = Q0 - Q1 @ (np.conj(np.swapaxes(Q1, -1, -2)) @ Q0)
     return np.asarray(np.minimum(1.0, np.linalg.norm(R, ord=2, axis=(-2, -1))), dtype=float)
@@ -293,7 +427,33 @@ def kappa(
     W_o: FloatArray | None = None,
     role: Role = "controller",
 ) -> FloatArray:
-    """Pointwise chordal distance κ(G0, G1)(ω), Park (2.2) at each ω."""
+    """Pointwise chordal distance κ(G0, G1)(ω), Park (2.2) at each ω.
+
+    Parameters
+    ----------
+    G0, G1 : StateSpace
+        Two systems of equal size on one time base.
+    omega : FloatArray
+        (F,) float, frequencies ω in rad/s.
+    W_i : FloatArray or None, optional
+        The input scaling W_i of the plant (default ``None``, identity).
+    W_o : FloatArray or None, optional
+        The output scaling W_o of the plant (default ``None``, identity).
+    role : {"controller", "plant"}, optional
+        Whether G0, G1 are controllers (the default) or plants.
+
+    Returns
+    -------
+    FloatArray
+        (F,) float, κ(G0, G1)(ω) of the scaled systems, in [0, 1].
+
+    Raises
+    ------
+    IncompatibleSystemsError
+        If the sizes or time bases differ.
+    NumericalError
+        If a graph symbol cannot be computed.
+    """
     _check_pair(G0, G1)
     om = np.asarray(omega, dtype=float)
     return kappa_from_bases(
