@@ -83,7 +83,36 @@ def predict(
     amplitude: float,
     _bins: tuple[float, float, float] | None = None,
 ) -> DesignPrediction:
-    """The predicted b⁻ of one standard design (module docstring)."""
+    """The predicted b⁻ of one standard design (module docstring).
+
+    Parameters
+    ----------
+    pr : PlanPriors
+        The priors M̃, ρ̃, ū, the noise amplitude v and the number of channels.
+    b_model : float
+        b̂ = b(P̂, C), the margin the model predicts, in (0, 1].
+    n_period : int
+        N, the period in samples.
+    n_pre : int
+        N_r, the pre-experiment in samples.
+    periods : int
+        K, the number of recorded periods.
+    amplitude : float
+        a, the per-channel amplitude of the multisine (also taken as u_max).
+    _bins : tuple of float or None, optional
+        Internal: precomputed (min_l |U_l|, σ̄(Q), σ_min(Q)) for this N and amplitude.
+
+    Returns
+    -------
+    DesignPrediction
+        The predicted error terms ε_tr and ε_v, the total error in ‖T‖∞, which between-bin
+        bound is predicted, b⁻ and b⁻/b̂.
+
+    Raises
+    ------
+    ValueError
+        If M̃ ≤ 0, ρ̃ is not in (0, 1), or b̂ is not in (0, 1].
+    """
     if not 0 < pr.rho < 1 or pr.M <= 0:
         raise ValueError("priors: need M̃ > 0 and 0 < ρ̃ < 1")
     if not 0 < b_model <= 1:
@@ -148,6 +177,34 @@ def plan_test(
     Target: ``b⁻ ≥ target_ratio·b̂`` or, with ``alpha``, "certifies at α whenever the true
     b ≥ α + margin" (the predicted b⁻ for b = α + margin is at least α).  Without a design
     that reaches it, ``best`` is the one with the largest predicted ratio.
+
+    Parameters
+    ----------
+    pr : PlanPriors
+        The priors M̃, ρ̃, ū, the noise amplitude v and the number of channels.
+    b_model : float
+        b̂ = b(P̂, C), the margin the model predicts, in (0, 1].
+    amplitude : float, optional
+        The per-channel multisine amplitude (default 1).
+    target_ratio : float or None, optional
+        The target b⁻/b̂ in (0, 1) (default 0.95); not used when ``alpha`` is given.
+    alpha : float or None, optional
+        α in [0, 1): plan to certify at α instead (default ``None``).
+    margin : float, optional
+        The true b ≥ α + margin at which certification at α is planned (default 0.02).
+    max_period : int, optional
+        The largest period N tried; N runs over powers of two from 64 (default 16384).
+
+    Returns
+    -------
+    Plan
+        The target, whether it is reached, the best design and up to ten ranked candidates.
+
+    Raises
+    ------
+    ValueError
+        If ``alpha``, ``margin`` or ``target_ratio`` is out of range, or the priors are not
+        valid (:func:`predict`).
     """
     if alpha is not None:
         if not 0 <= alpha < 1 or not 0 < alpha + margin <= 1:

@@ -48,12 +48,37 @@ class MarginEstimate:
 
 
 def q_sigma_max(design: ExcitationDesign) -> float:
-    """σ̄(Q) (√n for the zippered column of ones)."""
+    """σ̄(Q) (√n for the zippered column of ones).
+
+    Parameters
+    ----------
+    design : ExcitationDesign
+        The design whose experiment matrix Q (n_inputs × n_experiments) is used.
+
+    Returns
+    -------
+    float
+        The largest singular value of Q.
+    """
     return float(np.linalg.svd(design.Q, compute_uv=False)[0])
 
 
 def check_growth(measured: FloatArray, periods: int) -> float:
-    """RMS of the last period (or quarter) over the first: ≫ 1 suggests instability."""
+    """RMS of the last period (or quarter) over the first: ≫ 1 suggests instability.
+
+    Parameters
+    ----------
+    measured : FloatArray
+        (n_experiments, K·N, channels) float, the measured signals z.
+    periods : int
+        K; with fewer than 2 periods the record is cut in quarters instead.
+
+    Returns
+    -------
+    float
+        The ratio of the RMS of the last segment to the first (``inf`` for a diverging
+        record, 1 for an all-zero one).
+    """
     z = np.asarray(measured, dtype=float)
     L = z.shape[1]
     seg = L // periods if periods >= 2 else max(L // 4, 1)
@@ -116,6 +141,40 @@ def estimate_margin(
     ``priors.noise_bound=None``: V̄ estimated from non-excited bins at
     ``confidence``; the bound is then labelled statistical.  ``periodic=False``: Park's
     between-bin bound alone (for comparisons).
+
+    Parameters
+    ----------
+    injected : FloatArray
+        (n_experiments, K·N, p + m) float, the injected signals w = [r; d].
+    measured : FloatArray
+        (n_experiments, K·N, p + m) float, the measured signals z = [y; u].
+    design : ExcitationDesign
+        The design the record was taken with.
+    n_outputs : int
+        p, the number of plant outputs (z = [y (p); u (m)]).
+    priors : Priors or None
+        The priors (M̃, ρ̃, ū, u_max, noise bound), or ``None``.
+    confidence : float, optional
+        Confidence level of the statistical bounds (default 0.95).
+    actuator_limit : float or None, optional
+        The actuator limit, to warn about samples of u at it (default ``None``).
+    kappa : bool, optional
+        Also compute Regan's κ margins of the input sensitivity (default ``True``).
+    periodic : bool, optional
+        Use the periodic between-bin bound as well as Park's (default ``True``).
+
+    Returns
+    -------
+    MarginEstimate
+        The primary bound, the secondary statistical bound, the ETFE, the priors, the κ
+        margins, the warnings and the growth ratio.
+
+    Raises
+    ------
+    EstimationError
+        If the record has non-finite samples, the recorded amplitude exceeds the prior u_max,
+        there are neither priors nor two periods, or the ETFE fails
+        (:func:`~ccert.workers.etfe.estimate`).
     """
     warnings: list[str] = []
     w = np.asarray(injected, dtype=float)

@@ -29,7 +29,25 @@ from .margin import closed_loop
 
 
 def zoh(G: StateSpace, dt: float) -> StateSpace:
-    """Exact zero-order-hold discretization of a continuous system (matrix exponential)."""
+    """Exact zero-order-hold discretization of a continuous system (matrix exponential).
+
+    Parameters
+    ----------
+    G : StateSpace
+        A continuous-time system G = (A, B, C, D).
+    dt : float
+        The sample time.
+
+    Returns
+    -------
+    StateSpace
+        (e^{A dt}, ∫₀^dt e^{Aτ} dτ B, C, D) with sample time ``dt``.
+
+    Raises
+    ------
+    ValueError
+        If G is already discrete.
+    """
     if G.dt is not None:
         raise ValueError("zoh: system is already discrete")
     n, m = G.n_states, G.n_inputs
@@ -47,6 +65,28 @@ def true_loop(P: StateSpace, C: StateSpace, dt: float | None = None) -> StateSpa
 
     Discrete P, C: their closed loop (dt must match).  Continuous: the ZOH
     discretization of the continuous closed loop at ``dt``.
+
+    Parameters
+    ----------
+    P : StateSpace
+        The truth plant P, p×m.
+    C : StateSpace
+        The controller C, m×p, on P's time base.
+    dt : float or None, optional
+        The design's sample time; needed for a continuous loop, checked against a discrete
+        one (default ``None``).
+
+    Returns
+    -------
+    StateSpace
+        The discrete T(P, C) from w = [r; d] to z = [y; u].
+
+    Raises
+    ------
+    ValueError
+        If the loop is continuous and ``dt`` is missing, or discrete with another sample time.
+    IncompatibleSystemsError
+        As :func:`~ccert.workers.margin.closed_loop`.
     """
     T = closed_loop(P, C)
     if T.dt is None:
@@ -136,6 +176,45 @@ def simulate(
     input diag(s̃(τ))·Q with |s̃_j| ≤ u_bar, the form Park's ū assumes).
     ``noise``: level per measured channel (std or bound, see ``noise_kind``).
     ``saturation``: symmetric limit on the plant input u (then nonlinear).
+
+    Parameters
+    ----------
+    P : StateSpace
+        The truth plant P, p×m.
+    C : StateSpace
+        The controller C, m×p, on P's time base.
+    design : ExcitationDesign
+        The excitation, with p + m input channels.
+    rng : numpy.random.Generator
+        The only source of randomness (noise and the "random" initial state).
+    noise : float or list of float, optional
+        Noise level, one for all or one per measured channel (default 0, no noise).
+    noise_kind : str, optional
+        "gaussian" (``noise`` is the std, the default) or "uniform" (``noise`` bounds |v|).
+    noise_color : float, optional
+        AR(1) coefficient c in (−1, 1) of the noise (default 0, white).
+    initial : str, optional
+        "rest" (the default), "consecutive" or "random", as above.
+    u_bar : float, optional
+        ū, the bound of the random pre-history input (default 0).
+    n_history : int, optional
+        Length of the random pre-history in samples (default 200).
+    saturation : float or None, optional
+        Symmetric limit on u, or ``None`` (the default, linear loop).
+    substeps : int, optional
+        Internal steps per sample for a continuous saturated loop (default 8).
+
+    Returns
+    -------
+    RigOutput
+        The injected w and measured z (with noise), each (n_experiments, K·N, p + m), the
+        noise added, and the fraction of saturated samples.
+
+    Raises
+    ------
+    ValueError
+        If the design does not have p + m channels, ``initial`` or the noise kind or color
+        is not valid, or a saturated loop has a plant that is not strictly proper.
     """
     p, m = P.n_outputs, P.n_inputs
     if design.n_inputs != p + m:
