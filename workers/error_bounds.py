@@ -122,6 +122,21 @@ def envelope_M(T: StateSpace, rho: float, max_steps: int = 200000) -> float:
     H(0) = D, H(n) = C Aⁿ⁻¹ B.  Terms are evaluated until a Lyapunov tail
     bound ‖C‖‖B‖ c r^{n−1}/ρⁿ (r between the spectral radius and ρ) is below
     the running maximum.
+
+    Parameters
+    ----------
+    T : StateSpace
+        A discrete-time system T = (A, B, C, D) (its ``dt`` is not used).
+    rho : float
+        The decay rate ρ of the envelope.
+    max_steps : int, optional
+        The largest n evaluated before giving up (default 200000).
+
+    Returns
+    -------
+    float
+        The least M, or ``inf`` when the spectral radius of A is ≥ ρ or the tail bound does
+        not fall below the maximum within ``max_steps`` terms.
     """
     A, B, C, D = T.A, T.B, T.C, T.D
     n = A.shape[0]
@@ -155,7 +170,20 @@ def envelope_M(T: StateSpace, rho: float, max_steps: int = 200000) -> float:
 
 
 def envelope_holds(T: StateSpace, M: float, rho: float) -> bool:
-    """True iff σ̄(H(n)) ≤ M ρⁿ for every n (checked rigorously)."""
+    """True iff σ̄(H(n)) ≤ M ρⁿ for every n (checked rigorously).
+
+    Parameters
+    ----------
+    T : StateSpace
+        A discrete-time system T.
+    M, rho : float
+        The envelope M ρⁿ to check.
+
+    Returns
+    -------
+    bool
+        Whether the impulse response of T lies within the envelope (:func:`envelope_M`).
+    """
     return envelope_M(T, rho) <= M
 
 
@@ -176,6 +204,33 @@ def priors_from_model(
     hold for the truth only if it is within that margin of the model: the
     certificate records S and the model's spectral radius.  ū defaults to u_max
     (consecutive experiments, Park §4.5.3).
+
+    Parameters
+    ----------
+    T_model : StateSpace
+        The discrete model loop T(P̂, C) (ZOH at the sample time for a continuous loop).
+    safety : float
+        The safety factor S ≥ 1.
+    u_max : float
+        u_max, the per-channel amplitude bound in the record.
+    u_bar : float or None, optional
+        ū, the amplitude bound before the pre-experiment (default ``None``: u_max).
+    noise_bound : float or None, optional
+        V̄, or ``None`` (the default) to estimate it from the data.
+    n_candidates : int, optional
+        Number of candidate ρ on (ρ_model, 1) searched for ρ₀ (default 24).
+    noise_amplitude : float or None, optional
+        The amplitude prior v of the noise, if V̄ came from it (default ``None``).
+
+    Returns
+    -------
+    Priors
+        M̃, ρ̃, ū, u_max, V̄, with source "model", S and the model's spectral radius.
+
+    Raises
+    ------
+    ValueError
+        If T_model is continuous or not stable, S < 1, or no envelope is found.
     """
     if T_model.dt is None:
         raise ValueError("priors_from_model needs the discrete loop (ZOH at the sample time)")
@@ -214,7 +269,24 @@ def priors_from_model(
 
 
 def noise_bound_from_amplitude(v_max: float, n_record: int, n_out: int, n_exp: int) -> float:
-    """Deterministic V̄ for noise with |v_i(t)| ≤ v_max: σ̄(𝕍) ≤ ‖𝕍‖_F ≤ √(p·q)·√N·v_max."""
+    """Deterministic V̄ for noise with |v_i(t)| ≤ v_max: σ̄(𝕍) ≤ ‖𝕍‖_F ≤ √(p·q)·√N·v_max.
+
+    Parameters
+    ----------
+    v_max : float
+        The amplitude bound v_max of the noise on every measured channel.
+    n_record : int
+        N, the length of the record whose DFT (1/√N) forms 𝕍.
+    n_out : int
+        p, the number of measured channels.
+    n_exp : int
+        q, the number of experiments.
+
+    Returns
+    -------
+    float
+        V̄ = √(p·q)·√N·v_max.
+    """
     return float(v_max * math.sqrt(n_out * n_exp) * math.sqrt(n_record))
 
 
@@ -258,7 +330,22 @@ class MarginBound:
         return "periodic" if per < park else "lipschitz"
 
     def sigma_upper_at(self, omega: FloatArray, lipschitz: float, cap: float) -> FloatArray:
-        """Upper bound on σ̄(T(e^{jω dt})) at any ω (Park (4.20) cones, capped)."""
+        """Upper bound on σ̄(T(e^{jω dt})) at any ω (Park (4.20) cones, capped).
+
+        Parameters
+        ----------
+        omega : FloatArray
+            (F,) float, frequencies ω in rad/s.
+        lipschitz : float
+            Λ, the Lipschitz constant of σ̄(T) in θ = ω·dt.
+        cap : float
+            An upper bound of ‖T‖∞ (e.g. M̃/(1 − ρ̃)).
+
+        Returns
+        -------
+        FloatArray
+            (F,) float, min(cap, min_k σ̄(T̂_k) + ε_k + Λ|θ − θ_k|) at each ω.
+        """
         dt = self.details.get("dt", 1.0)
         th = np.abs(np.asarray(omega, dtype=float)) * dt
         thk = self.omega * dt
@@ -321,7 +408,33 @@ def _zippered_assemble(e: Etfe, eps_col: FloatArray, lam: float) -> tuple[Comple
 def full_matrices(
     e: Etfe, eps_col: FloatArray | None = None, lam: float = 0.0
 ) -> tuple[ComplexArray, FloatArray]:
-    """T̂ as full matrices at each excited bin and the error radius (0 if not given)."""
+    """T̂ as full matrices at each excited bin and the error radius (0 if not given).
+
+    A zippered record's columns are taken from the nearest bin l_j that measured them; the
+    error at θ_k is then sqrt(Σ_j (ε_j + Λ|θ_k − θ_{l_j}|)²) (columns are Λ-Lipschitz too).
+
+    Parameters
+    ----------
+    e : Etfe
+        The estimate.
+    eps_col : FloatArray or None, optional
+        (n_bins,) float, the error radius at each bin (of the column a zippered bin
+        measures), or ``None`` (the default) for 0.
+    lam : float, optional
+        Λ, the Lipschitz constant in θ (default 0).
+
+    Returns
+    -------
+    T : ComplexArray
+        (n_bins, n_out, n_in) complex, T̂ at each excited bin.
+    eps : FloatArray
+        (n_bins,) float, a bound on σ̄(T − T̂) at each bin.
+
+    Raises
+    ------
+    ValueError
+        If a column of a zippered record was never excited.
+    """
     if eps_col is None:
         eps_col = np.zeros(e.bins.size)
     if e.method == "zippered":
@@ -342,6 +455,22 @@ def periodic_bound(
     diverged record) leave Park's bound alone.  A zippered record sees each column at
     different bins, so its missing columns would have to be filled by Park's Lipschitz
     step, which gains nothing: it keeps Park's bound alone as well.
+
+    Parameters
+    ----------
+    e : Etfe
+        The estimate.
+    eps : FloatArray
+        (n_bins,) float, the guaranteed σ̄ error at each excited bin.
+    priors : Priors
+        M̃, ρ̃ and, if given, the noise amplitude prior.
+    noise_eps : FloatArray or None, optional
+        (n_bins,) float, the noise part of ``eps`` (default ``None``).
+
+    Returns
+    -------
+    PeriodicEnvelope or None
+        The envelope, or ``None`` for a zippered or diverged record.
     """
     if e.method != "standard" or not (np.all(np.isfinite(e.T)) and np.all(np.isfinite(eps))):
         return None
@@ -401,6 +530,35 @@ def deterministic_bound(
     ``noise_bound`` overrides ``priors.noise_bound`` (e.g. estimated from the data,
     in which case pass kind="statistical" and its confidence).  ``periodic=False``: Park's
     Lipschitz cones alone (benchmarks compare the two).
+
+    Parameters
+    ----------
+    e : Etfe
+        The estimate.
+    priors : Priors
+        M̃, ρ̃, ū, u_max and V̄.
+    q_sigma_max : float
+        σ̄(Q) of the design.
+    noise_bound : float or None, optional
+        V̄ to use instead of ``priors.noise_bound`` (default ``None``).
+    noise_source : str, optional
+        Where V̄ came from, recorded in the result (default "prior").
+    kind : str, optional
+        "deterministic" (the default) or "statistical".
+    confidence : float or None, optional
+        The confidence of a data-estimated V̄ (default ``None``).
+    periodic : bool, optional
+        Also use the periodic interpolation (default ``True``).
+
+    Returns
+    -------
+    MarginBound
+        b_lower, b_upper, the nominal b, the per-bin σ̄(T̂_k), ε_k and bounds on b(ω_k).
+
+    Raises
+    ------
+    ValueError
+        If there is no noise bound (neither given nor in the priors).
     """
     V = priors.noise_bound if noise_bound is None else noise_bound
     if V is None:
@@ -478,7 +636,26 @@ class ScatterStats:
 
 
 def period_scatter(e: Etfe, pool_half: int = 4) -> ScatterStats:
-    """Sample variance of the per-period ETFEs (Steinert (2.104)), pooled over ±pool_half bins."""
+    """Sample variance of the per-period ETFEs (Steinert (2.104)), pooled over ±pool_half bins.
+
+    Parameters
+    ----------
+    e : Etfe
+        The estimate, with K ≥ 2 periods.
+    pool_half : int, optional
+        Half-width of the pooling window in bins (default 4).
+
+    Returns
+    -------
+    ScatterStats
+        The (n_bins, n_out, n_in) variance of the K-period mean and its real degrees of
+        freedom 2(K − 1)·(bins pooled).
+
+    Raises
+    ------
+    ValueError
+        If the record has fewer than 2 periods.
+    """
     K = e.periods
     if K < 2:
         raise ValueError("period scatter needs at least 2 periods")
@@ -494,6 +671,18 @@ def element_radii(stats: ScatterStats, confidence: float) -> FloatArray:
 
     For circular complex Gaussian errors, |ē|²/ŝ² ~ F(2, ν) (ν = dof), so
     W = sqrt(F_c(2, ν) · ŝ²) with ŝ² the estimated variance of the mean.
+
+    Parameters
+    ----------
+    stats : ScatterStats
+        The pooled variances and their degrees of freedom (:func:`period_scatter`).
+    confidence : float
+        c, the confidence level.
+
+    Returns
+    -------
+    FloatArray
+        (n_bins, n_out, n_in) float, W_ij at each bin.
     """
     f = float(st.f.ppf(confidence, 2, stats.dof))
     return np.asarray(np.sqrt(f * stats.var_mean), dtype=float)
@@ -516,6 +705,31 @@ def statistical_bound(
     term is added (deterministic part) and the between-bin bounds (Park's Λ cones and,
     with ``periodic``, the periodic interpolation) are used for b_lower; without priors
     b_lower only covers the excited bins' maximum.
+
+    Parameters
+    ----------
+    e : Etfe
+        The estimate, with K ≥ 2 periods.
+    confidence : float
+        The confidence level, in (0, 1).
+    priors : Priors or None, optional
+        M̃, ρ̃, ū, u_max for the transient term and the between-bin bounds (default ``None``).
+    q_sigma_max : float, optional
+        σ̄(Q) of the design (default 1).
+    pool_half : int, optional
+        Half-width of the pooling window in bins (default 4).
+    periodic : bool, optional
+        With priors, also use the periodic interpolation (default ``True``).
+
+    Returns
+    -------
+    MarginBound
+        The bounds, of kind "statistical".
+
+    Raises
+    ------
+    ValueError
+        If ``confidence`` is not in (0, 1) or the record has fewer than 2 periods.
     """
     if not 0 < confidence < 1:
         raise ValueError("confidence must be in (0, 1)")
@@ -587,6 +801,31 @@ def noise_bound_from_data(
     channel the mean |Z|² over those bins estimates E|V|²; σ̄(𝕍) ≤ ‖𝕍‖_F and
     ‖𝕍‖_F² ≤ σ²_max χ²_{2·p·q}/2 with Bonferroni over the excited bins and an
     upper confidence limit on σ²_max.  Transient energy only inflates it.
+
+    Parameters
+    ----------
+    measured : FloatArray
+        (q, K·N, p) float, the measured signals z of the q experiments.
+    e : Etfe
+        The estimate from the same record (its excited bins and K).
+    null_bins : tuple of int
+        The design's null bins (of one period).
+    confidence : float
+        The confidence level, in (0, 1).
+    n_exp : int
+        q, the number of experiments.
+
+    Returns
+    -------
+    V : float
+        V̄.
+    source : str
+        "null_bins" when the design has null bins, else "period_null_bins".
+
+    Raises
+    ------
+    ValueError
+        If the record has no noise-only bins (one period and no null bins).
     """
     z = np.asarray(measured, dtype=float)
     _, L, nout = z.shape
