@@ -13,24 +13,15 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from ccert.schemas.api import MAX_LABEL, ROLES
 
-from .db.models import ApiToken, audit, hash_token
+from .db.models import ApiToken, add_audited, hash_token
 from .db.session import write_transaction
 from .errors import BadInput
 
 
 def _add(s: Session, token: str, role: str, label: str | None, actor: str) -> int:
     row = ApiToken(token_hash=hash_token(token), role=role, label=label)
-    s.add(row)
-    s.flush()
-    audit(
-        s,
-        actor=actor,
-        action="token.create",
-        entity="api_token",
-        entity_id=row.id,
-        after={"role": role, "label": label},
-    )
-    return row.id
+    after = {"role": role, "label": label}
+    return add_audited(s, row, actor=actor, action="token.create", entity="api_token", after=after)
 
 
 def create_token(

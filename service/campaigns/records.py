@@ -30,6 +30,7 @@ from ..db.models import (
     Estimate,
     Job,
     TestRecord,
+    add_audited,
     audit,
     store_test_record,
 )
@@ -147,14 +148,12 @@ def record_test(
                         "evidence": body.evidence,
                     },
                 )
-                s.add(est)
-                s.flush()
-                audit(
+                add_audited(
                     s,
+                    est,
                     actor=actor,
                     action="estimate.create",
                     entity="estimate",
-                    entity_id=est.id,
                     after={
                         "test_id": test_id,
                         "b_lower": body.b_lower,
@@ -497,14 +496,12 @@ def commit_estimate(
             "evidence": evidence,
         },
     )
-    s.add(est)
-    s.flush()
-    audit(
+    add_audited(
         s,
+        est,
         actor=actor,
         action="estimate.create",
         entity="estimate",
-        entity_id=est.id,
         after={
             "test_id": tid,
             "b_lower": out.b_lower,

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import hashlib
 from datetime import UTC, datetime
-from typing import Any, ClassVar
+from typing import Any, ClassVar, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
@@ -393,6 +393,23 @@ def audit(
     )
     session.add(row)
     return row
+
+
+class _HasId(Protocol):
+    @property
+    def id(self) -> int: ...
+
+
+def add_audited(
+    session: Session, row: _HasId, *, actor: str, action: str, entity: str, after: dict[str, Any]
+) -> int:
+    """Insert ``row`` (flushed, so it has its id) and audit its creation, in the caller's
+    transaction; returns the id."""
+    session.add(row)
+    session.flush()
+    row_id = int(row.id)
+    audit(session, actor=actor, action=action, entity=entity, entity_id=row_id, after=after)
+    return row_id
 
 
 def store_test_record(
