@@ -91,6 +91,16 @@ def hadamard(n: int) -> NDArray[np.int64] | None:
 
     Constructions: Sylvester (2^k), Paley I (p + 1, p ≡ 3 mod 4 prime), Paley II
     (2(p + 1), p ≡ 1 mod 4 prime) and Kronecker products of these.
+
+    Parameters
+    ----------
+    n : int
+        The order.
+
+    Returns
+    -------
+    NDArray[np.int64] or None
+        (n, n) int, H with HᵀH = nI, or ``None``.
     """
     if n == 1:
         return np.ones((1, 1), dtype=np.int64)
@@ -130,6 +140,22 @@ def experiment_matrix(n: int) -> QMatrix:
     The Hartley matrix cas(2πjk/n) = cos + sin is orthogonal up to scale
     (HᵀH = nI), so cond(Q) = 1; it is scaled to max |Q_ij| = 1 so that no
     channel exceeds the signal amplitude.
+
+    Parameters
+    ----------
+    n : int
+        The number of inputs (and experiments), n ≥ 1.
+
+    Returns
+    -------
+    QMatrix
+        The (n, n) float Q, its kind ("hadamard" or "orthogonal"), cond(Q), σ̄(Q) and
+        σ_min(Q).
+
+    Raises
+    ------
+    DesignError
+        If n < 1.
     """
     if n < 1:
         raise DesignError(f"number of inputs must be at least 1, got {n}")
@@ -189,18 +215,54 @@ class ExcitationDesign:
         return self.n_period * self.periods
 
     def excited_bins(self) -> tuple[int, ...]:
-        """All bins (of one period) excited on some channel, ascending."""
+        """All bins (of one period) excited on some channel, ascending.
+
+        Returns
+        -------
+        tuple of int
+            The excited bin indices l.
+        """
         return tuple(sorted({b for bs in self.bins for b in bs}))
 
     def omega(self, bins: object) -> FloatArray:
-        """Bin indices of one period to rad/s: ω = 2π l / (N dt)."""
+        """Bin indices of one period to rad/s: ω = 2π l / (N dt).
+
+        Parameters
+        ----------
+        bins : object
+            Array-like of bin indices l (any shape).
+
+        Returns
+        -------
+        FloatArray
+            ω in rad/s, the shape of ``bins``.
+        """
         return np.asarray(bins, dtype=float) * 2 * np.pi / (self.n_period * self.dt)
 
 
 def multisine(
     bins: IntArray, amps: FloatArray, phases: FloatArray, n_period: int, t: IntArray
 ) -> FloatArray:
-    """Σ_k a_k cos(2π l_k t / N + φ_k) at integer times t (any sign)."""
+    """Σ_k a_k cos(2π l_k t / N + φ_k) at integer times t (any sign).
+
+    Parameters
+    ----------
+    bins : IntArray
+        (n,) int, the bins l_k, with 0 < l_k < N/2.
+    amps : FloatArray
+        (n,) float, the amplitudes a_k.
+    phases : FloatArray
+        (n,) float, the phases φ_k in rad.
+    n_period : int
+        N, the period in samples.
+    t : IntArray
+        (T,) int, the sample times (the signal is N-periodic).
+
+    Returns
+    -------
+    FloatArray
+        (T,) float, the multisine at t.
+    """
     if len(bins) == 0:
         return np.zeros(len(t))
     X = np.zeros(n_period // 2 + 1, dtype=np.complex128)
@@ -218,7 +280,22 @@ def multisine(
 
 
 def channel_signal(design: ExcitationDesign, j: int, t: IntArray) -> FloatArray:
-    """s_j(t), the base multisine of channel j."""
+    """s_j(t), the base multisine of channel j.
+
+    Parameters
+    ----------
+    design : ExcitationDesign
+        The design.
+    j : int
+        The channel index (from 0).
+    t : IntArray
+        (T,) int, the sample times.
+
+    Returns
+    -------
+    FloatArray
+        (T,) float, s_j(t) (before the factor Q[j, i] of experiment i).
+    """
     return multisine(
         np.asarray(design.bins[j], dtype=np.int64),
         np.asarray(design.amplitudes[j], dtype=float),
@@ -233,6 +310,19 @@ def signals(design: ExcitationDesign, *, include_pre: bool = True) -> FloatArray
 
     Because every s_j has period N, u(t) = u(t + N) on [−N_r, −1] holds by
     construction (Park (4.10)).
+
+    Parameters
+    ----------
+    design : ExcitationDesign
+        The design.
+    include_pre : bool, optional
+        Start at t = −N_r (the default) or at t = 0.
+
+    Returns
+    -------
+    FloatArray
+        (n_experiments, N_r + K·N, n_inputs) float, or (n_experiments, K·N, n_inputs)
+        without the pre-experiment: Q[j, i]·s_j(t) for experiment i, channel j.
     """
     start = -design.n_pre if include_pre else 0
     t = np.arange(start, design.n_record, dtype=np.int64)
@@ -244,13 +334,35 @@ def signals(design: ExcitationDesign, *, include_pre: bool = True) -> FloatArray
 def schroeder_phases(n: int) -> FloatArray:
     """Schroeder phases φ_l = −π l (l − 1)/n, l = 1 … n.
 
-    Regan (2.4) with p_l (docs/design.md §0)."""
+    Regan (2.4) with p_l (docs/design.md §0).
+
+    Parameters
+    ----------
+    n : int
+        The number of excited bins.
+
+    Returns
+    -------
+    FloatArray
+        (n,) float, φ_1, …, φ_n in rad.
+    """
     k = np.arange(1, n + 1, dtype=float)
     return np.asarray(-np.pi * k * (k - 1) / n, dtype=float)
 
 
 def peak_factor(x: FloatArray) -> float:
-    """Crest factor max|x| / rms(x) (√2 for a single sine)."""
+    """Crest factor max|x| / rms(x) (√2 for a single sine).
+
+    Parameters
+    ----------
+    x : FloatArray
+        A signal.
+
+    Returns
+    -------
+    float
+        max|x| / rms(x), ``inf`` for a zero signal.
+    """
     rms = float(np.sqrt(np.mean(np.asarray(x, dtype=float) ** 2)))
     return float(np.max(np.abs(x)) / rms) if rms > 0 else float("inf")
 
@@ -263,6 +375,25 @@ def optimize_phases(
     Clip the time signal at a fraction of its peak, keep the phases of its DFT at
     the excited bins, restore the amplitudes; keep the best iterate.  Only the
     phases change, so the amplitude spectrum (and the design's SNR) is the same.
+
+    Parameters
+    ----------
+    bins : IntArray
+        (n,) int, the excited bins l_k.
+    amps : FloatArray
+        (n,) float, the amplitudes a_k.
+    phases : FloatArray
+        (n,) float, the starting phases (e.g. :func:`schroeder_phases`).
+    n_period : int
+        N, the period in samples.
+    iterations : int, optional
+        Number of clipping steps (default 200).
+
+    Returns
+    -------
+    FloatArray
+        (n,) float, the phases with the lowest peak factor found (the starting ones if none
+        is lower).
     """
     t = np.arange(n_period, dtype=np.int64)
     best = np.asarray(phases, dtype=float).copy()
@@ -368,6 +499,43 @@ def standard_design(
     (or the given ``bins``); channel j of experiment i is Q[j, i]·a_j·u(t) with
     max|u| = 1, so |injected_j| ≤ a_j (the amplitude).  Park's u^max for the
     scalar signal is 1 in units of a_j.
+
+    Parameters
+    ----------
+    dt : float
+        The sample time.
+    n_inputs : int
+        The number of input channels (p + m for T(P, C)).
+    n_period : int
+        N, the period in samples (≥ 4).
+    periods : int, optional
+        K, the number of recorded periods (default 1).
+    n_pre : int, optional
+        N_r, the pre-experiment in samples (default 0).
+    amplitude : float or list of float, optional
+        a_j, one for all channels or one per channel (default 1).
+    band : tuple of float or None, optional
+        (low, high) in rad/s, the excited band (default ``None``: every bin from 1 to below
+        Nyquist).
+    max_bins : int or None, optional
+        Thin the band's bins to at most this many (default ``None``).
+    bins : list of int or None, optional
+        Explicit bins instead of a band (default ``None``).
+    channel_names : tuple of str or None, optional
+        Names of the channels (default w1, w2, …).
+    optimize : bool, optional
+        Lower the peak factor with :func:`optimize_phases` (default ``False``).
+
+    Returns
+    -------
+    ExcitationDesign
+        The standard design, Q from :func:`experiment_matrix`.
+
+    Raises
+    ------
+    DesignError
+        If a parameter is out of range, the band is invalid or holds no bin, or a bin is
+        off the grid, at or above Nyquist, or listed twice.
     """
     amp = _check_common(dt, n_period, periods, n_pre, n_inputs, amplitude)
     if bins is None:
@@ -432,6 +600,40 @@ def zippered_design(
     Regan §2.2) to measure the noise.  Schroeder phases per channel,
     optionally improved by :func:`optimize_phases`; each channel is scaled so
     max|s_j| equals its amplitude and the peak factor is reported.
+
+    Parameters
+    ----------
+    dt : float
+        The sample time.
+    n_inputs : int
+        The number of input channels.
+    n_period : int
+        N, the period in samples (≥ 4).
+    periods : int, optional
+        K, the number of recorded periods (default 2).
+    n_pre : int, optional
+        N_r, the pre-experiment in samples (default 0).
+    amplitude : float or list of float, optional
+        The peak amplitude, one for all channels or one per channel (default 1).
+    band : tuple of float or None, optional
+        (low, high) in rad/s (default ``None``: every bin from 1 to below Nyquist).
+    null_every : int, optional
+        Rounds between null bins, 0 for none (default 1).
+    optimize : bool, optional
+        Lower the peak factor with :func:`optimize_phases` (default ``True``).
+    channel_names : tuple of str or None, optional
+        Names of the channels (default w1, w2, …).
+
+    Returns
+    -------
+    ExcitationDesign
+        The zippered design (one experiment, Q a column of ones).
+
+    Raises
+    ------
+    DesignError
+        If a parameter is out of range, the band is invalid or too narrow, or a channel
+        gets no bin.
     """
     amp = _check_common(dt, n_period, periods, n_pre, n_inputs, amplitude)
     if null_every < 0:
@@ -482,6 +684,44 @@ def make_design(
 
     ``method="standard"``: all channels must share the same bins (Park);
     ``"zippered"``: bin sets must be disjoint between channels and from the null bins.
+
+    Parameters
+    ----------
+    method : str
+        "standard" or "zippered".
+    dt : float
+        The sample time.
+    n_period : int
+        N, the period in samples (≥ 4).
+    periods : int
+        K, the number of recorded periods.
+    n_pre : int
+        N_r, the pre-experiment in samples.
+    bins : list of list of int
+        The excited bins of each channel.
+    amplitude : list of float
+        The peak amplitude max|s_j| of each channel.
+    null_bins : list of int or None, optional
+        Bins left empty on every channel (zippered only; default ``None``).
+    optimize : bool, optional
+        Lower the peak factor with :func:`optimize_phases` (default ``False``); not used when
+        ``phases`` is given.
+    channel_names : tuple of str or None, optional
+        Names of the channels (default w1, w2, …).
+    phases : list of list of float or None, optional
+        Explicit phases per channel, one per bin (default ``None``: Schroeder phases).
+
+    Returns
+    -------
+    ExcitationDesign
+        The design.
+
+    Raises
+    ------
+    DesignError
+        If a parameter is out of range, a bin is off the grid, at or above Nyquist or
+        repeated, a channel has no bin, the bins break the method's rule, the method is
+        unknown, or the phases do not match the bins.
     """
     n = len(bins)
     amp = _check_common(dt, n_period, periods, n_pre, n, amplitude)
@@ -551,7 +791,29 @@ def make_design(
 def frequencies_to_bins(
     freqs_rad_s: list[float], n_period: int, dt: float, rtol: float = 1e-9
 ) -> list[int]:
-    """Map frequencies (rad/s) to bins of the period; refuse off-bin or above-Nyquist ones."""
+    """Map frequencies (rad/s) to bins of the period; refuse off-bin or above-Nyquist ones.
+
+    Parameters
+    ----------
+    freqs_rad_s : list of float
+        Frequencies ω in rad/s.
+    n_period : int
+        N, the period in samples.
+    dt : float
+        The sample time.
+    rtol : float, optional
+        Relative tolerance for being on a bin (default 1e-9).
+
+    Returns
+    -------
+    list of int
+        The bins l = ω N dt / (2π).
+
+    Raises
+    ------
+    DesignError
+        If a frequency is at or above the Nyquist frequency π/dt or off the DFT grid.
+    """
     w_bin = 2 * np.pi / (n_period * dt)
     out = []
     for w in freqs_rad_s:
@@ -592,6 +854,48 @@ def design_from_spec(
     non-singular with at least as many experiments as inputs (standard, Park §4.2), or the
     n×1 column of ones of a zippered design (one experiment, every channel on its own bins,
     Regan §2.1).  Raises :class:`DesignError`.
+
+    Parameters
+    ----------
+    method : str
+        "standard" or "zippered".
+    dt : float
+        The sample time.
+    n_period : int
+        N, the period in samples.
+    periods : int
+        K, the number of recorded periods.
+    n_pre : int
+        N_r, the pre-experiment in samples.
+    channel_names : tuple of str
+        Names of the channels.
+    bins : list of list of int
+        The excited bins of each channel.
+    amplitudes : list of list of float
+        The amplitude of each bin of each channel.
+    phases : list of list of float
+        The phase of each bin of each channel.
+    Q : FloatArray
+        (n_inputs, n_experiments) float, the experiment matrix.
+    q_kind : str
+        The kind of Q, as stored.
+    null_bins : list of int
+        The null bins.
+    peak_factor : tuple of float
+        The peak factor of each channel, as stored.
+    u_max : tuple of float
+        The amplitude bound of each channel, as stored.
+
+    Returns
+    -------
+    ExcitationDesign
+        The design with the stored amplitudes, phases and Q.
+
+    Raises
+    ------
+    DesignError
+        If the bins or phases fail :func:`make_design`'s checks or Q is not valid for the
+        method.
     """
     d = make_design(
         method=method,
