@@ -132,7 +132,26 @@ class GapTable:
         return len(self.controllers)
 
     def exact_gap(self, i: int, j: int) -> NugapResult:
-        """Exact δν(C_i, C_j) in state space; the entry becomes exact (upper bound)."""
+        """Exact δν(C_i, C_j) in state space; the entry becomes exact (upper bound).
+
+        The result is cached; the table entry (both halves) is set to its certified upper bound
+        (0 on the diagonal), flagged exact, and its WNC marked as counted.
+
+        Parameters
+        ----------
+        i, j : int
+            Indices of the two controllers in the table.
+
+        Returns
+        -------
+        NugapResult
+            δν(C_i, C_j) of the scaled controllers (:func:`~ccert.workers.nugap.nugap`).
+
+        Raises
+        ------
+        NumericalError
+            If a graph symbol or the H∞ norm cannot be computed.
+        """
         key = (min(i, j), max(i, j))
         if key in self.exact_results:
             return self.exact_results[key]
@@ -296,6 +315,20 @@ def kernel_rows(n: int, q: int, c: int, max_block_bytes: int = DEFAULT_MAX_BLOCK
 
     ``gap_table`` runs its kernel on row blocks of this size; a chunk of the table
     (``gap_block``) uses the same size so that its blocks are the same computations.
+
+    Parameters
+    ----------
+    n : int
+        The number of controllers in the whole table.
+    q, c : int
+        The graph bases are q×c (q = p + m, c = the controllers' inputs).
+    max_block_bytes : int, optional
+        Bound on the working memory of one block (default 256 MiB).
+
+    Returns
+    -------
+    int
+        The number of rows per block, at least 1.
     """
     if c == 1 and q == 2:
         return _block_rows(n, SISO_BYTES_PER_ENTRY, max_block_bytes, SISO_BLOCK_ROWS)
@@ -514,6 +547,46 @@ def gap_table(
     ``max_block_bytes`` bounds the working memory of each block of the
     computation (bases, κ kernel, WNC batches) beyond the n×n result arrays
     and O(n·F) per-controller data; it changes no result.
+
+    Parameters
+    ----------
+    controllers : sequence of StateSpace
+        The n controllers C_i, of one size and time base.
+    ids : sequence of str or None, optional
+        Their names (default "0", "1", …).
+    plant : StateSpace or None, optional
+        The plant model P̂ (default ``None``: no margins, no Lemma 3.3.1 shortcut).
+    W_i : FloatArray or None, optional
+        The input scaling W_i (default ``None``, identity).
+    W_o : FloatArray or None, optional
+        The output scaling W_o (default ``None``, identity).
+    omega : FloatArray or None, optional
+        (F,) float, the grid ω in rad/s (default ``None``: ``default_grid`` of the scaled
+        controllers and the plant with ``n_omega`` points).
+    n_omega : int, optional
+        The size of the default grid (default 256).
+    wnc_chunk : int, optional
+        Pairs per WNC batch, at most (default 50000).
+    progress : callable or None, optional
+        ``progress(done, total)``, called as the work completes (default ``None``).
+    max_block_bytes : int, optional
+        Bound on the working memory of one block (default 256 MiB).
+
+    Returns
+    -------
+    GapTable
+        The n×n δν values (exact or grid lower bounds, flagged), the grid κ maxima, the WNC
+        outcomes and their sources, and b(P̂, C_i) with the margin results when a plant was
+        given.
+
+    Raises
+    ------
+    ValueError
+        If there is no controller or ``max_block_bytes`` is not positive.
+    IncompatibleSystemsError
+        If the controllers and the plant do not share one time base.
+    NumericalError
+        If a graph symbol or a margin cannot be computed.
     """
     ctrls = list(controllers)
     n = len(ctrls)
@@ -627,6 +700,32 @@ def controller_data(
     The same functions on the same inputs as ``gap_table`` (stability as in ``b_margin``,
     b(P̂, C)(ω) as in its Lemma pass, bases as its kernel streams them), so the values are
     identical for any subset of a set.
+
+    Parameters
+    ----------
+    controllers : sequence of StateSpace
+        The controllers C_i, of one size and time base.
+    omega : FloatArray
+        (F,) float, the table's grid ω in rad/s.
+    plant : StateSpace or None, optional
+        The plant model P̂ (default ``None``).
+    W_i : FloatArray or None, optional
+        The input scaling W_i (default ``None``, identity).
+    W_o : FloatArray or None, optional
+        The output scaling W_o (default ``None``, identity).
+    max_block_bytes : int, optional
+        Bound on the working memory of one block of bases (default 256 MiB).
+
+    Returns
+    -------
+    list of ControllerData
+        One per controller: its graph symbol and continuous-time form, the (F, q, c) basis
+        and (F, q, q − c) complement, and, with a plant, stability and b(P̂, C)(ω).
+
+    Raises
+    ------
+    NumericalError
+        If a graph symbol cannot be computed.
     """
     scaled = [scale_controller(c, W_i, W_o) for c in controllers]
     symbols = [right_graph_symbol(c) for c in scaled]
@@ -683,13 +782,42 @@ def gap_block(
     wnc_chunk: int = DEFAULT_WNC_CHUNK,
     max_block_bytes: int = DEFAULT_MAX_BLOCK_BYTES,
 ) -> GapBlock:
-    """One chunk of an n-controller table: rows [row_start, row_start + rows) against the
+    """One chunk of an n-controller table, from the controllers' ``controller_data``.
+
+    One chunk of an n-controller table: rows [row_start, row_start + rows) against the
     columns [row_start, n), from ``controller_data`` of controllers row_start … n − 1.
 
     Equal, value for value and flag for flag, to that block of ``gap_table`` over the whole
     set with the same grid, plant and scaling (the kernels run the same row blocks,
     ``kernel_rows(n, …)``; a MIMO chunk must start on a multiple of it, see
     ``table_chunks``).
+
+    Parameters
+    ----------
+    data : sequence of ControllerData
+        ``controller_data`` of controllers row_start … n − 1 (n − row_start of them).
+    omega : FloatArray
+        (F,) float, the table's grid ω in rad/s.
+    rows : int
+        The number of rows of the chunk, 1 ≤ rows ≤ n − row_start.
+    n : int
+        The number of controllers in the whole table.
+    row_start : int, optional
+        The first row of the chunk (default 0).
+    wnc_chunk : int, optional
+        Pairs per WNC batch, at most (default 50000).
+    max_block_bytes : int, optional
+        Bound on the working memory of one block (default 256 MiB).
+
+    Returns
+    -------
+    GapBlock
+        The (rows, n − row_start) block of δν values, flags, κ maxima and WNC outcomes.
+
+    Raises
+    ------
+    ValueError
+        If ``data`` does not hold n − row_start controllers or ``rows`` is out of range.
     """
     m = len(data)
     if m != n - row_start:
@@ -748,9 +876,21 @@ def gap_block(
 
 
 def entry_weight(q: int, c: int) -> int:
-    """Work per table entry relative to a SISO entry (the κ GEMM's flops per pair and
-    frequency, 8·q·r·c + 4·r·c, against ~50 for the SISO closed form with its masks;
-    measured ≈ 40 for F100's 10×5 bases)."""
+    """Work per table entry relative to a SISO entry.
+
+    The κ GEMM's flops per pair and frequency, 8·q·r·c + 4·r·c, against ~50 for the SISO
+    closed form with its masks; measured ≈ 40 for F100's 10×5 bases.
+
+    Parameters
+    ----------
+    q, c : int
+        The graph bases are q×c; r = q − c.
+
+    Returns
+    -------
+    int
+        The weight, 1 for SISO (q = 2, c = 1) and at least 1 otherwise.
+    """
     if c == 1 and q == 2:
         return 1
     r = q - c
@@ -764,12 +904,34 @@ def table_chunks(
     target_entries: int = DEFAULT_CHUNK_ENTRIES,
     max_block_bytes: int = DEFAULT_MAX_BLOCK_BYTES,
 ) -> list[tuple[int, int]]:
-    """Row ranges [r0, r1) covering an n-controller table's upper triangle, each with at
-    most about ``target_entries`` SISO-equivalent entries (``entry_weight``) and at least
-    one row block.
+    """Row ranges [r0, r1) covering an n-controller table's upper triangle.
+
+    Each has at most about ``target_entries`` SISO-equivalent entries (``entry_weight``) and
+    at least one row block.
 
     SISO chunks start anywhere (the closed-form kernel is elementwise); MIMO chunks start on
     multiples of ``kernel_rows`` so that their GEMM blocks are those of ``gap_table``.
+
+    Parameters
+    ----------
+    n : int
+        The number of controllers, n ≥ 1.
+    q, c : int
+        The graph bases are q×c.
+    target_entries : int, optional
+        SISO-equivalent entries per chunk, about (default 131072).
+    max_block_bytes : int, optional
+        Bound on the working memory of one block (default 256 MiB).
+
+    Returns
+    -------
+    list of tuple of int
+        Consecutive (r0, r1) from 0 to n.
+
+    Raises
+    ------
+    ValueError
+        If n < 1.
     """
     if n < 1:
         raise ValueError("table_chunks needs n ≥ 1")
@@ -791,7 +953,20 @@ def table_chunks(
 
 
 def margin_blocks(n: int, per_job: int = MARGIN_JOB_CONTROLLERS) -> list[tuple[int, int]]:
-    """Controller ranges [k0, k1) of at most ``per_job`` controllers covering 0 … n − 1."""
+    """Controller ranges [k0, k1) of at most ``per_job`` controllers covering 0 … n − 1.
+
+    Parameters
+    ----------
+    n : int
+        The number of controllers.
+    per_job : int, optional
+        Controllers per range, at most (default 256).
+
+    Returns
+    -------
+    list of tuple of int
+        Consecutive (k0, k1) from 0 to n (empty for n = 0).
+    """
     step = max(1, per_job)
     return [(k, min(n, k + step)) for k in range(0, n, step)]
 
