@@ -148,7 +148,21 @@ class PeriodicEnvelope:
         )
 
     def sup_cells(self, lo: int, hi: int) -> float:
-        """≥ sup of σ̄(T) over cells lo … hi − 1."""
+        """≥ sup of σ̄(T) over cells lo … hi − 1.
+
+        The exact σ̄(P̂) is computed (and cached) only at the grid points of cells that could
+        still hold the maximum.
+
+        Parameters
+        ----------
+        lo, hi : int
+            The cell range [lo, hi), clipped to the cells of the grid.
+
+        Returns
+        -------
+        float
+            An upper bound of sup σ̄(T(e^{jθ})) over the cells, ``-inf`` for an empty range.
+        """
         lo, hi = max(lo, 0), min(hi, self.n_cells)
         if hi <= lo:
             return -math.inf
@@ -171,7 +185,18 @@ class PeriodicEnvelope:
         return self.sup_cells(0, self.n_cells)
 
     def sup_over(self, intervals: list[tuple[float, float]]) -> float:
-        """≥ sup of σ̄(T(e^{jθ})) over the union of θ-intervals in [0, π]."""
+        """≥ sup of σ̄(T(e^{jθ})) over the union of θ-intervals in [0, π].
+
+        Parameters
+        ----------
+        intervals : list of tuple of float
+            The intervals (a, b) of θ = ω·dt in rad/sample, within [0, π].
+
+        Returns
+        -------
+        float
+            An upper bound of σ̄(T) over the cells that cover the intervals, ``-inf`` for none.
+        """
         h = self.step
         best = -math.inf
         for a, b in intervals:
@@ -181,7 +206,14 @@ class PeriodicEnvelope:
         return best
 
     def max_lower(self) -> float:
-        """≤ ‖T‖∞: the largest lower bound at the grid points where σ̄(P̂) is known exactly."""
+        """≤ ‖T‖∞: the largest lower bound at the grid points where σ̄(P̂) is known exactly.
+
+        Returns
+        -------
+        float
+            max over those points of σ̄(P̂) − L − alias − rounding slack, L the smaller Lebesgue
+            bound of the two cells at the point.
+        """
         self.sup_cells(0, self.n_cells)  # makes the peak region exact
         L = np.minimum(
             np.concatenate([[math.inf], self.lebesgue]), np.concatenate([self.lebesgue, [math.inf]])
@@ -190,7 +222,18 @@ class PeriodicEnvelope:
         return float(np.nanmax(low))
 
     def lower_at(self, theta: float) -> float:
-        """≤ σ̄(T(e^{jθ})) at one point, by exact evaluation of P̂ and L there."""
+        """≤ σ̄(T(e^{jθ})) at one point, by exact evaluation of P̂ and L there.
+
+        Parameters
+        ----------
+        theta : float
+            θ = ω·dt in rad/sample.
+
+        Returns
+        -------
+        float
+            σ̄(P̂(θ)) − L(θ) − alias − rounding slack.
+        """
         N = self.n_period
         e = np.exp(-1j * theta * np.arange(N))
         P = (self.h_tilde @ e).reshape(self.shape)
@@ -249,6 +292,34 @@ def fill_bins(
     noise.  ``noise_uniform`` (an amplitude prior, step 2b): for any weights g_l,
     σ̄(Σ_l (noise error)_l g_l) ≤ noise_uniform·‖g‖₂ — used for the interpolation and for the
     tail estimate of missing bins.
+
+    Parameters
+    ----------
+    bins : IntArray
+        (n_bins,) int, the measured bins l, ascending, in 1 … N/2.
+    T_hat : ComplexArray
+        (n_bins, p, m) complex, the estimate T̂ at each measured bin.
+    eps : FloatArray
+        (n_bins,) float, the guaranteed σ̄ error of each T̂ (Park (4.19)).
+    n_period : int
+        N, the period in samples.
+    M, rho : float
+        The priors M̃, ρ̃ of σ̄(H(n)) ≤ M̃ρ̃ⁿ.
+    noise_eps : FloatArray or None, optional
+        (n_bins,) float, the noise part of ``eps`` (default ``None``).
+    noise_uniform : float, optional
+        The amplitude-prior bound above (default ``inf``: no amplitude prior).
+
+    Returns
+    -------
+    FilledBins
+        (N, p, m) conjugate-symmetric bin values with (N,) guaranteed radii and how each bin
+        was filled.
+
+    Raises
+    ------
+    ValueError
+        If there is no measured bin or a bin lies outside 1 … N/2.
     """
     N = int(n_period)
     b = np.asarray(bins, dtype=np.int64)
@@ -372,6 +443,26 @@ def periodic_envelope(
     noise_uniform everywhere (step 2b).
 
     Raises ValueError when the bins are too large for the arithmetic (a diverged record).
+
+    Parameters
+    ----------
+    filled : FilledBins
+        The bins on the whole circle with their radii (:func:`fill_bins`).
+    M, rho : float
+        The priors M̃, ρ̃ of σ̄(H(n)) ≤ M̃ρ̃ⁿ.
+    oversample : int, optional
+        R, grid points per bin spacing, R ≥ 2 (default 4); the grid spacing is
+        h = 2π/(N·R).
+
+    Returns
+    -------
+    PeriodicEnvelope
+        The N·R/2 cells on [0, π] with their Lebesgue, curvature and aliasing terms.
+
+    Raises
+    ------
+    ValueError
+        If ``oversample`` < 2, or the bin values or radii are non-finite or too large.
     """
     if oversample < 2:
         raise ValueError("oversample must be at least 2")
