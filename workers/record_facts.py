@@ -72,7 +72,24 @@ Status = Literal["ok", "estimation_failed", "withdrawn", "saturated", "leakage",
 
 
 def fold_interval(ta: float, tb: float) -> list[tuple[float, float]]:
-    """The θ-intervals in [0, π] that [ta, tb] (θ ≥ 0, tb may be inf) covers modulo 2π and ±."""
+    """The θ-intervals in [0, π] that [ta, tb] (θ ≥ 0, tb may be inf) covers modulo 2π and ±.
+
+    Parameters
+    ----------
+    ta, tb : float
+        The interval [ta, tb] of θ = ω·dt in rad/sample, 0 ≤ ta ≤ tb (tb may be ``inf``).
+
+    Returns
+    -------
+    list of tuple of float
+        Up to four intervals (a, b) within [0, π] whose union is the folded [ta, tb]; the
+        whole [0, π] when tb − ta ≥ 2π or tb is infinite.
+
+    Raises
+    ------
+    ValueError
+        If tb < ta.
+    """
     if tb < ta:
         raise ValueError(f"empty interval [{ta}, {tb}]")
     if not math.isfinite(tb) or tb - ta >= TWO_PI:
@@ -93,7 +110,18 @@ def fold_interval(ta: float, tb: float) -> list[tuple[float, float]]:
 
 
 def fold_point(theta: float) -> float:
-    """θ folded into [0, π] (σ̄(T(e^{jθ})) is even and 2π-periodic)."""
+    """θ folded into [0, π] (σ̄(T(e^{jθ})) is even and 2π-periodic).
+
+    Parameters
+    ----------
+    theta : float
+        θ in rad/sample.
+
+    Returns
+    -------
+    float
+        The point of [0, π] with the same σ̄(T(e^{jθ})).
+    """
     t = math.fmod(abs(theta), TWO_PI)
     return TWO_PI - t if t > math.pi else t
 
@@ -114,6 +142,24 @@ def sup_upper_cones(
     lines and those right of it falling lines, so g = min(Λθ + A, −Λθ + B)
     with A, B prefix/suffix minima; its max on a sub-interval is at the
     clipped crossing (B − A)/(2Λ).  Exact up to rounding.
+
+    Parameters
+    ----------
+    theta : FloatArray
+        (n_bins,) float, the bin centres θ_l in rad/sample; φ_l ranges over θ_l, −θ_l and
+        2π − θ_l.
+    top : FloatArray
+        (n_bins,) float, σ̂_l + ε_l at each bin.
+    lam : float
+        Λ, the Lipschitz constant in θ.
+    intervals : list of tuple of float
+        The θ-intervals, within [0, π] (:func:`fold_interval`).
+
+    Returns
+    -------
+    float
+        The sup of g over the union of the intervals (``inf`` when there is no bin or no
+        interval meets a segment).
     """
     phi, v = _mirrored(np.asarray(theta, dtype=float), np.asarray(top, dtype=float))
     n = phi.size
@@ -144,7 +190,24 @@ def sup_upper_cones(
 
 
 def lower_cone_at(theta: FloatArray, low: FloatArray, lam: float, point: float) -> float:
-    """max_l (low_l − Λ|θ − φ_l|) at one folded point, centres mirrored (σ̄ from below)."""
+    """max_l (low_l − Λ|θ − φ_l|) at one folded point, centres mirrored (σ̄ from below).
+
+    Parameters
+    ----------
+    theta : FloatArray
+        (n_bins,) float, the bin centres θ_l in rad/sample.
+    low : FloatArray
+        (n_bins,) float, σ̂_l − ε_l at each bin.
+    lam : float
+        Λ, the Lipschitz constant in θ.
+    point : float
+        The point θ, folded into [0, π] (:func:`fold_point`).
+
+    Returns
+    -------
+    float
+        A lower bound of σ̄(T(e^{jθ})) at the point.
+    """
     phi, v = _mirrored(np.asarray(theta, dtype=float), np.asarray(low, dtype=float))
     return float(np.max(v - lam * np.abs(point - phi)))
 
@@ -175,7 +238,25 @@ def trivial_numbers(
     kind: Kind = "deterministic",
     confidence: float | None = None,
 ) -> FactNumbers:
-    """Bounds that hold whatever the truth: b ∈ [0, 1], not known stable."""
+    """Bounds that hold whatever the truth: b ∈ [0, 1], not known stable.
+
+    Parameters
+    ----------
+    band_edges : FloatArray
+        (B+1,) float, the campaign's band edges in rad/s.
+    points : FloatArray
+        (P,) float, the probe points in rad/s.
+    kind : {"deterministic", "statistical"}, optional
+        The label of the fact (default "deterministic").
+    confidence : float or None, optional
+        Its confidence, for a statistical fact (default ``None``).
+
+    Returns
+    -------
+    FactNumbers
+        b_lower = 0, b_upper = 1, band_lower = 0 on the B bands, point_upper = 1 at the
+        points, ``stable=False``.
+    """
     return FactNumbers(
         0.0,
         1.0,
@@ -201,6 +282,28 @@ def numbers_from_bound(
     Each band takes the tighter of Park's Lipschitz cones and the periodic-interpolation
     envelope (:mod:`ccert.workers.periodic_interpolation`, standard designs), and records
     which; each point takes the larger of the two lower bounds on σ̄(T).
+
+    Parameters
+    ----------
+    b : MarginBound
+        The estimate's bound (``details["dt"]`` gives the sample time).
+    pr : Priors
+        The priors M̃, ρ̃ the bound rests on (Λ and the cap M̃/(1 − ρ̃)).
+    growth : bool
+        Whether the record showed output growth (then ``stable=False``, b_lower = 0 and
+        band_lower = 0).
+    band_edges : FloatArray
+        (B+1,) float, the campaign's band edges in rad/s.
+    points : FloatArray
+        (P,) float, the probe points in rad/s.
+    kind : {"deterministic", "statistical"}, optional
+        The label of the fact (default "deterministic").
+
+    Returns
+    -------
+    FactNumbers
+        b_lower, b_upper, the (B,) band lower bounds with their interpolation methods and
+        the (P,) point upper bounds.
     """
     dt = float(b.details["dt"])
     lam = pr.lipschitz
@@ -249,7 +352,26 @@ def numbers_from_bound(
 def plant_frf(
     T: ComplexArray, omega: FloatArray, dt: float, points: FloatArray, p: int
 ) -> ComplexArray | None:
-    """P̃ = T₁₂ T₂₂⁻¹ (T₁₂ = P S_i, T₂₂ = S_i) at the bin nearest each probe point; ranking only."""
+    """P̃ = T₁₂ T₂₂⁻¹ (T₁₂ = P S_i, T₂₂ = S_i) at the bin nearest each probe point; ranking only.
+
+    Parameters
+    ----------
+    T : ComplexArray
+        (n_bins, p+m, p+m) complex, T̂ at the excited bins.
+    omega : FloatArray
+        (n_bins,) float, the bin frequencies in rad/s.
+    dt : float
+        The sample time.
+    points : FloatArray
+        (P,) float, the probe points in rad/s.
+    p : int
+        The number of plant outputs.
+
+    Returns
+    -------
+    ComplexArray or None
+        (P, p, m) complex, P̃ at each point, or ``None`` if a T₂₂ is singular.
+    """
     th = np.asarray(omega, dtype=float) * dt
     out = []
     for w in points:
@@ -263,8 +385,22 @@ def plant_frf(
 
 
 def recorded_amplitude(injected: FloatArray, design: ExcitationDesign) -> float:
-    """max_j,t |s_j(t)| of the record, injected_e,j(t) = Q[j, e]·s_j(t) (Park Thm 4.2.2);
-    the deterministic bound needs u_max at least this (``estimate_margin`` refuses less)."""
+    """max_j,t |s_j(t)| of the record, injected_e,j(t) = Q[j, e]·s_j(t) (Park Thm 4.2.2).
+
+    The deterministic bound needs u_max at least this (``estimate_margin`` refuses less).
+
+    Parameters
+    ----------
+    injected : FloatArray
+        (n_experiments, K·N, n_inputs) float, the injected signals.
+    design : ExcitationDesign
+        The design (its Q).
+
+    Returns
+    -------
+    float
+        The largest per-channel amplitude |s_j(t)| in the record.
+    """
     w = np.asarray(injected, dtype=float)
     return float(np.max(np.abs(w) / np.maximum(np.abs(design.Q.T[:, None, :]), 1e-300)))
 
@@ -307,6 +443,36 @@ def estimate_record(
 
     ``statistical``: label the fact "statistical" at ``confidence`` (V̄ estimated from the
     data: ``priors.noise_bound`` is None).
+
+    Parameters
+    ----------
+    injected : FloatArray
+        (n_experiments, K·N, p + m) float, the injected signals w = [r; d].
+    measured : FloatArray
+        (n_experiments, K·N, p + m) float, the measured signals z = [y; u].
+    design : ExcitationDesign
+        The design the record was taken with.
+    n_outputs : int
+        p, the number of plant outputs.
+    priors : Priors
+        M̃, ρ̃, ū, u_max and V̄ (or ``noise_bound=None`` for a statistical fact).
+    band_edges : FloatArray
+        (B+1,) float, the campaign's band edges in rad/s.
+    points : FloatArray
+        (P,) float, the probe points in rad/s.
+    statistical : bool, optional
+        Label the fact "statistical" (default ``False``).
+    confidence : float, optional
+        The confidence level of statistical parts (default 0.95).
+    actuator_limit : float or None, optional
+        The actuator limit, to detect saturation (default ``None``).
+
+    Returns
+    -------
+    RecordEstimate
+        The fact numbers (trivial unless ``status`` is "ok"), the status and reason, the
+        estimate's warnings, the growth flag and ratio, the plant FRF at the points and the
+        estimate itself.
     """
     kind: Kind = "statistical" if statistical else "deterministic"
     conf = confidence if statistical else None
