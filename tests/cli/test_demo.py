@@ -1,6 +1,6 @@
 """``ccert demo`` end to end: a real server, the simulated lab loop through the HTTP API, the
 report (drawn from the API's report-data) and the certificate check, in a subprocess from a
-clean temporary directory."""
+clean temporary directory (the session's ``demo_run``, tests/conftest.py)."""
 
 from __future__ import annotations
 
@@ -12,8 +12,6 @@ from pathlib import Path
 
 import pytest
 
-from ccert.schemas.documents import load_campaign, load_system
-from ccert.service.offline import run_campaign
 from tests.conftest import EXAMPLES
 
 ALPHA = 0.3
@@ -29,18 +27,10 @@ def demo(*args: str, cwd: Path) -> subprocess.CompletedProcess[str]:
     )
 
 
-@pytest.fixture(scope="module")
-def offline() -> dict:
-    c = load_campaign(EXAMPLES / "park_siso_campaign.json").model_copy(update={"alpha": ALPHA})
-    assert c.strategy == "ccert"
-    return run_campaign(
-        c, load_system(EXAMPLES / "park_siso_plant_true.json"), strategy="ccert"
-    ).summary()
-
-
-def test_demo_runs_end_to_end_and_matches_the_offline_run(tmp_path, offline):
-    out = tmp_path / "report"
-    p = demo("--json", "--out", str(out), cwd=tmp_path)
+def test_demo_runs_end_to_end_and_matches_the_offline_run(demo_run, park_offline):
+    """The session's ``demo_run`` (tests/conftest.py): ``ccert demo --json --out report``."""
+    offline = park_offline
+    tmp_path, out, p = demo_run["cwd"], demo_run["out"], demo_run["proc"]
     assert p.returncode == 0, p.stderr
     s = json.loads(p.stdout)
     for key, kind in (
@@ -84,28 +74,45 @@ def test_demo_runs_end_to_end_and_matches_the_offline_run(tmp_path, offline):
     assert "url" not in s and "token" not in s
 
 
-def test_demo_bad_campaign_path_is_a_one_line_error(tmp_path):
-    p = demo(
+# The refusals happen before any server starts: checked through ``ccert.cli.main`` in this
+# process (the console script's code) instead of paying a subprocess start-up each.
+
+
+def cli_demo(capsys, *args):
+    from ccert.cli import main
+
+    capsys.readouterr()
+    try:
+        code = main(["demo", *args])
+    except SystemExit as exc:  # argparse
+        code = int(exc.code or 0)
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def test_demo_bad_campaign_path_is_a_one_line_error(tmp_path, capsys):
+    code, out, err = cli_demo(
+        capsys,
         "--campaign",
         str(tmp_path / "missing.json"),
         "--truth",
         str(EXAMPLES / "park_siso_plant_true.json"),
         "--out",
         str(tmp_path / "r"),
-        cwd=tmp_path,
     )
-    assert p.returncode == 2, p.stderr
-    assert p.stdout == ""
-    lines = p.stderr.strip().splitlines()
+    assert code == 2, err
+    assert out == ""
+    lines = err.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("ccert: error:")
     assert "missing.json" in lines[0]
     assert not (tmp_path / "r").exists()
 
 
-def test_demo_campaign_without_truth_is_refused(tmp_path):
-    p = demo("--campaign", str(EXAMPLES / "park_siso_campaign.json"), cwd=tmp_path)
-    assert p.returncode == 2
-    assert "--truth" in p.stderr and len(p.stderr.strip().splitlines()) == 1
+def test_demo_campaign_without_truth_is_refused(tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    code, _out, err = cli_demo(capsys, "--campaign", str(EXAMPLES / "park_siso_campaign.json"))
+    assert code == 2
+    assert "--truth" in err and len(err.strip().splitlines()) == 1
 
 
 @pytest.mark.slow

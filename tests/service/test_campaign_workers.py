@@ -10,8 +10,6 @@ stored number and decision equals the embedded run's.
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 from typing import Any
 
@@ -19,8 +17,7 @@ import numpy as np
 import pytest
 from sqlalchemy import select
 
-from ccert.client import upload_body
-from ccert.schemas.documents import load_campaign, load_system
+from ccert.schemas.documents import load_campaign
 from ccert.schemas.messages import (
     ExactGapJob,
     KappaBandsJob,
@@ -39,68 +36,39 @@ from ccert.service.db import (
     make_session_factory,
 )
 from ccert.service.job_kinds import KIND_PRECOMPUTE
-from ccert.service.offline import TruthLab
 from ccert.service.settings import Settings
-from ccert.workers.margin import scale_controller, scale_plant
 from ccert.workers.runtime import jobs
 from tests.conftest import EXAMPLES
-from tests.service.test_api import (
+from tests.helpers import (
     ADMIN,
     Live,
-    edges_of,
+    free_port,
     migrated_url,
     park_spec,
+    play_park,
     start_server,
-    wait_ready,
 )
-from tests.service.test_zenoh_workers import free_port
 
 LOCAL = {"local-1", "local-2"}
 
 
-def run_to_end(live: Live) -> dict[str, Any]:
-    """Create Park's campaign, wait for the precomputation, play the lab to the end."""
-    truth_doc = json.loads((EXAMPLES / "park_siso_plant_true.json").read_text())
-    truth = load_system(EXAMPLES / "park_siso_plant_true.json")
-    campaign = load_campaign(EXAMPLES / "park_siso_campaign.json")
-    ctrls = {e.id: e.system.to_state_space() for e in campaign.controller_set().controllers}
-    tested: list[str] = []
-    with live.client(ADMIN) as c:
-        r = c.post("/campaigns", json=park_spec())
-        assert r.status_code == 201, r.text
-        cid = r.json()["id"]
-        st = wait_ready(c, cid, timeout=90)
-        assert st["status"] == "ready", st
-        sc = st["scaling"]
-        W_i = None if sc["W_i"] is None else np.diag(sc["W_i"])
-        W_o = None if sc["W_o"] is None else np.diag(sc["W_o"])
-        lab = TruthLab(scale_plant(truth, W_i, W_o), edges_of(st), np.array(st["points"]))
-        index = {name: k for k, name in enumerate(st["controller_ids"])}
-        for k in range(1, 40):
-            nxt = c.get(f"/campaigns/{cid}/next").json()
-            if nxt["done"]:
-                break
-            name = nxt["controller"]
-            test_id = f"T{k}:{name}"
-            t = lab.run_test(test_id, scale_controller(ctrls[name], W_i, W_o), index[name])
-            body = upload_body(t, lab.frf[test_id], {"truth": truth_doc})
-            body["controller_id"] = name
-            r = c.post(f"/campaigns/{cid}/tests", json=body)
-            assert r.status_code == 201, r.text
-            tested.append(name)
-        else:
-            raise AssertionError("campaign not done")
-        decisions = c.get(f"/campaigns/{cid}/decisions").json()
-        status = c.get(f"/campaigns/{cid}").json()
+def summary(finished: dict[str, Any]) -> dict[str, Any]:
+    """What two runs of Park's campaign are compared on (``play_park``'s result)."""
     return {
-        "cid": cid,
-        "tested": tested,
-        "status": status,
+        "cid": finished["id"],
+        "tested": finished["tested"],
+        "status": finished["status"],
         "decisions": [
             (d["controller"], d["outcome"], d["tests"], d["inequality"])
-            for d in decisions["controllers"]
+            for d in finished["decisions"]["controllers"]
         ],
     }
+
+
+def run_to_end(live: Live) -> dict[str, Any]:
+    """Create Park's campaign, wait for the precomputation, play the lab to the end."""
+    with live.client(ADMIN) as c:
+        return summary(play_park(c))
 
 
 def stored(url: str, cid: int) -> dict[str, Any]:
@@ -156,14 +124,12 @@ def stored(url: str, cid: int) -> dict[str, Any]:
 
 
 @pytest.fixture(scope="module")
-def embedded_run(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
-    url = migrated_url("sqlite", tmp_path_factory.mktemp("embedded"), None)
-    srv = start_server(Settings(database_url=url, admin_token=ADMIN))
-    try:
-        out = run_to_end(srv)
-    finally:
-        srv.stop()
-    return {**out, "stored": stored(url, out["cid"])}
+def embedded_run(park_served: tuple[Live, dict[str, str], dict[str, Any]]) -> dict[str, Any]:
+    """The embedded run: the session's ``park_served`` (its first campaign, on a fresh
+    SQLite file, as the workers' run below)."""
+    live, _tokens, finished = park_served
+    out = summary(finished)
+    return {**out, "stored": stored(live.db_url, out["cid"])}
 
 
 def test_campaign_precomputed_by_zenoh_workers_equals_the_embedded_run(
@@ -253,24 +219,14 @@ def test_campaign_jobs_travel_on_the_wire() -> None:
     assert len(kb.kappa_bands) == len(res.band_edges) - 1  # type: ignore[union-attr]
 
 
-def test_demo_with_two_workers_reports_their_jobs(tmp_path: Path) -> None:
-    p = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "ccert",
-            "demo",
-            "--json",
-            "--workers",
-            "2",
-            "--out",
-            str(tmp_path / "report"),
-        ],
-        capture_output=True,
-        text=True,
-        timeout=180,
-        cwd=tmp_path,
-    )
+def test_demo_with_two_workers_reports_their_jobs(demo_run: dict[str, Any]) -> None:
+    """``ccert demo --workers 2``: its default, so the run is the session's ``demo_run``
+    (tests/conftest.py; tests/cli/test_demo.py checks the rest of it)."""
+    from ccert.cli import build_parser
+
+    assert build_parser().parse_args(["demo"]).workers == 2
+    assert build_parser().parse_args(["demo", "--workers", "2"]).workers == 2
+    p = demo_run["proc"]
     assert p.returncode == 0, p.stderr
     s = json.loads(p.stdout)
     assert s["verified"] is True and s["offline_match"] is True and s["status"] == "done"
@@ -280,4 +236,4 @@ def test_demo_with_two_workers_reports_their_jobs(tmp_path: Path) -> None:
     pre = {w: by.get(w, {}).get(KIND_PRECOMPUTE, 0) for w in LOCAL}
     assert sum(pre.values()) == 1 and max(pre.values()) > 0
     assert KIND_PRECOMPUTE not in by.get("embedded", {})
-    assert [x.name for x in tmp_path.iterdir()] == ["report"]
+    assert [x.name for x in demo_run["cwd"].iterdir()] == ["report"]

@@ -33,12 +33,16 @@ def park_siso():
 
 
 @pytest.fixture(scope="module")
-def park_runs(park_siso):
+def park_runs(park_siso, park_campaign, park_run):
     campaign, truth = park_siso
     out = {}
     for alpha in (0.0, 0.3):
         c = campaign.model_copy(update={"alpha": alpha})
         for strategy in ("park", "ccert"):
+            if (alpha, strategy) == (0.3, "ccert"):  # the session's run (tests/conftest.py)
+                assert c == park_campaign[0]
+                out[(alpha, strategy)] = (c, park_run)
+                continue
             out[(alpha, strategy)] = (c, run_campaign(c, truth, strategy=strategy))
     return out
 

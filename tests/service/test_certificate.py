@@ -8,19 +8,25 @@ import random
 
 import pytest
 
-from ccert.schemas.documents import load_campaign, load_system
 from ccert.service.certificate import build_certificate, digest, verify_certificate
-from ccert.service.offline import run_campaign
 from tests.conftest import EXAMPLES
 
 
 @pytest.fixture(scope="module")
-def cert():
-    campaign = load_campaign(EXAMPLES / "park_siso_campaign.json").model_copy(update={"alpha": 0.3})
-    truth = load_system(EXAMPLES / "park_siso_plant_true.json")
-    run = run_campaign(campaign, truth)
-    doc = build_certificate(run, campaign, truth)
+def cert(park_run, park_campaign):
+    """The certificate of Park's SISO campaign at α = 0.3 (the session's offline run)."""
+    campaign, truth = park_campaign
+    doc = build_certificate(park_run, campaign, truth)
     return json.loads(json.dumps(doc))  # exactly what a file holds
+
+
+# Each altered certificate costs a full verification (every test re-run): the default suite
+# checks the first part of each seeded sample, the slow suite the rest of it.
+SPLIT = [pytest.param("first", id="first"), pytest.param("rest", id="rest", marks=pytest.mark.slow)]
+
+
+def part(sample, which, n_first):
+    return sample[:n_first] if which == "first" else sample[n_first:]
 
 
 def test_certificate_verifies(cert):
@@ -61,10 +67,11 @@ def _alter(v):
     return v * 1.01 + 1e-3 if isinstance(v, float) else v + 1
 
 
-def test_any_altered_number_is_rejected(cert):
+@pytest.mark.parametrize("which", SPLIT)
+def test_any_altered_number_is_rejected(cert, which):
     paths = list(_numeric_paths(cert))
     rng = random.Random(7)
-    for path in rng.sample(paths, 40):
+    for path in part(rng.sample(paths, 40), which, 10):
         doc = copy.deepcopy(cert)
         _set(doc, path, _alter(_get(doc, path)))
         assert not verify_certificate(doc).ok, path
@@ -84,8 +91,10 @@ EVIDENCE = [
 ]
 
 
-def test_altered_evidence_fails_recomputation_even_if_resealed(cert):
-    """Recomputation, not only the digest, catches altered evidence."""
+@pytest.mark.parametrize("which", SPLIT)
+def test_altered_evidence_fails_recomputation_even_if_resealed(cert, which):
+    """Recomputation, not only the digest, catches altered evidence (the seeded sample of
+    60: at least 20 alterations checked, 5 of them among the first 12)."""
     paths = [
         p
         for p in _numeric_paths(cert)
@@ -93,12 +102,7 @@ def test_altered_evidence_fails_recomputation_even_if_resealed(cert):
     ]
     rng = random.Random(11)
     checked = 0
-    for path in rng.sample(paths, min(60, len(paths))):
-        doc = copy.deepcopy(cert)
-        old = _get(doc, path)
-        _set(doc, path, _alter(old))
-        doc["digest"] = digest(doc)
-        rep = verify_certificate(doc)
+    for path in part(rng.sample(paths, min(60, len(paths))), which, 12):
         # an altered controller coefficient only matters if a decision used it
         if path[0] == "controllers":
             cid = cert["controllers"][path[1]]["id"]
@@ -108,9 +112,13 @@ def test_altered_evidence_fails_recomputation_even_if_resealed(cert):
             ) or any(cid == t["controller"] for t in cert["tests"])
             if not used:
                 continue
-        assert not rep.ok, path
+        doc = copy.deepcopy(cert)
+        old = _get(doc, path)
+        _set(doc, path, _alter(old))
+        doc["digest"] = digest(doc)
+        assert not verify_certificate(doc).ok, path
         checked += 1
-    assert checked >= 20
+    assert checked >= (5 if which == "first" else 15)
 
 
 def test_altered_status_or_inequality_is_rejected(cert):

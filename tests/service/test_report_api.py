@@ -1,13 +1,13 @@
 """Reports from the coordinator's stored facts: ``GET /campaigns/{id}/report-data`` and
 ``ccert report ID``, against a real uvicorn server (SQLite, embedded executor) after Park's
-SISO campaign was run to the end through the HTTP API."""
+SISO campaign was run to the end through the HTTP API (the session's ``park_served``,
+shared with test_campaign_workers.py; the campaigns made here are this module's own)."""
 
 from __future__ import annotations
 
 import base64
 import json
 import re
-from collections.abc import Iterator
 from html.parser import HTMLParser
 from pathlib import Path
 from typing import Any
@@ -17,88 +17,44 @@ import numpy as np
 import pytest
 
 from ccert.cli import main as ccert_main
-from ccert.client import Client, upload_body
-from ccert.schemas.documents import load_campaign, load_system
+from ccert.client import Client
 from ccert.schemas.report import ReportData
-from ccert.service.api import create_app
-from ccert.service.api.server import ThreadedServer
-from ccert.service.db import make_engine, upgrade
-from ccert.service.offline import TruthLab
 from ccert.service.report import pdf_page_count
-from ccert.service.settings import Settings
-from ccert.workers.margin import scale_controller, scale_plant
 from tests.conftest import EXAMPLES
+from tests.helpers import Live
 
-ADMIN = "report-admin-token"
 ALPHA = 0.3
 API = "/api/v1"
 PNG = b"\x89PNG\r\n\x1a\n"
 
 
 @pytest.fixture(scope="module")
-def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ThreadedServer]:
-    url = f"sqlite:///{tmp_path_factory.mktemp('report_api') / 'ccert.db'}"
-    engine = make_engine(url)
-    upgrade(engine)
-    engine.dispose()
-    srv = ThreadedServer(create_app(Settings(database_url=url, admin_token=ADMIN)))
-    assert srv.start(), "server did not start"
-    yield srv
-    srv.stop()
+def server(park_served: tuple[Live, dict[str, str], dict[str, Any]]) -> Live:
+    """The session's embedded coordinator (tests/service/conftest.py), Park's campaign run."""
+    return park_served[0]
 
 
 @pytest.fixture(scope="module")
-def tokens(server: ThreadedServer) -> dict[str, str]:
-    out = {"admin": ADMIN}
-    with httpx.Client(base_url=server.url + API, headers={"Authorization": f"Bearer {ADMIN}"}) as c:
-        for role in ("team", "worker"):
-            r = c.post("/tokens", json={"role": role, "label": f"report-{role}"})
-            assert r.status_code == 201, r.text
-            out[role] = r.json()["token"]
-    return out
+def tokens(park_served: tuple[Live, dict[str, str], dict[str, Any]]) -> dict[str, str]:
+    return park_served[1]
 
 
 @pytest.fixture(scope="module")
-def campaign(server: ThreadedServer, tokens: dict[str, str]) -> dict[str, Any]:
+def campaign(park_served: tuple[Live, dict[str, str], dict[str, Any]]) -> dict[str, Any]:
     """Park's SISO campaign at α = 0.3, run to the end by a simulated lab over HTTP."""
-    spec = json.loads((EXAMPLES / "park_siso_campaign.json").read_text())
-    spec["alpha"] = ALPHA
-    truth_doc = json.loads((EXAMPLES / "park_siso_plant_true.json").read_text())
-    truth = load_system(EXAMPLES / "park_siso_plant_true.json")
-    c_spec = load_campaign(EXAMPLES / "park_siso_campaign.json")
-    ctrls = {e.id: e.system.to_state_space() for e in c_spec.controller_set().controllers}
-    tested: list[str] = []
-    with Client(server.url, tokens["team"]) as c:
-        cid = c.create_campaign(spec)
-        st = c.wait_ready(cid, timeout=120, poll=0.1)
-        sc = st["scaling"] or {"W_i": None, "W_o": None}
-        W_i = None if sc["W_i"] is None else np.diag(sc["W_i"])
-        W_o = None if sc["W_o"] is None else np.diag(sc["W_o"])
-        lab = TruthLab(
-            scale_plant(truth, W_i, W_o),
-            np.array([float(x) for x in st["band_edges"]]),
-            np.array(st["points"]),
-        )
-        index = {name: k for k, name in enumerate(st["controller_ids"])}
-        for k in range(1, 40):
-            nxt = c.next(cid)
-            if nxt["done"]:
-                break
-            name = nxt["controller"]
-            t = lab.run_test(f"T{k}:{name}", scale_controller(ctrls[name], W_i, W_o), index[name])
-            body = upload_body(t, lab.frf[t.test_id], {"truth": truth_doc})
-            body["controller_id"] = name
-            c.upload(cid, body)
-            tested.append(name)
-        decisions = c.decisions(cid)
-        status = c.status(cid)
-    assert status["status"] == "done"
-    return {"id": cid, "decisions": decisions, "status": status, "tested": tested}
+    f = park_served[2]
+    assert f["status"]["status"] == "done"
+    return {
+        "id": f["id"],
+        "decisions": f["decisions"],
+        "status": f["status"],
+        "tested": f["tested"],
+    }
 
 
-def get(server: ThreadedServer, token: str | None, path: str, **params: Any) -> httpx.Response:
+def get(server: Live, token: str | None, path: str, **params: Any) -> httpx.Response:
     headers = {} if token is None else {"Authorization": f"Bearer {token}"}
-    with httpx.Client(base_url=server.url + API, headers=headers, timeout=120) as c:
+    with httpx.Client(base_url=server.base + API, headers=headers, timeout=120) as c:
         return c.get(path, params=params)
 
 
@@ -153,7 +109,7 @@ def none_if_dash(x: str) -> str | None:
 
 
 def test_report_data_is_the_stored_facts(
-    server: ThreadedServer, tokens: dict[str, str], campaign: dict[str, Any]
+    server: Live, tokens: dict[str, str], campaign: dict[str, Any]
 ) -> None:
     cid, dec = campaign["id"], campaign["decisions"]
     r = get(server, tokens["worker"], f"/campaigns/{cid}/report-data")  # any role may read
@@ -197,7 +153,7 @@ def test_report_data_is_the_stored_facts(
 
 
 def test_report_data_limits_and_errors(
-    server: ThreadedServer, tokens: dict[str, str], campaign: dict[str, Any]
+    server: Live, tokens: dict[str, str], campaign: dict[str, Any]
 ) -> None:
     cid = campaign["id"]
     r = get(server, tokens["team"], f"/campaigns/{cid}/report-data", max_gap=10)
@@ -211,14 +167,14 @@ def test_report_data_limits_and_errors(
     r = get(server, tokens["team"], "/campaigns/999999/report-data")
     assert r.status_code == 404 and "does not exist" in r.json()["error"]
     assert get(server, None, f"/campaigns/{cid}/report-data").status_code == 401
-    with httpx.Client(base_url=server.url) as c:
+    with httpx.Client(base_url=server.base) as c:
         assert (
             f"{API}/campaigns/{{campaign_id}}/report-data" in c.get("/openapi.json").json()["paths"]
         )
 
 
 def test_ccert_report_from_the_coordinator(
-    server: ThreadedServer,
+    server: Live,
     tokens: dict[str, str],
     campaign: dict[str, Any],
     tmp_path: Path,
@@ -233,9 +189,8 @@ def test_ccert_report_from_the_coordinator(
             "--out",
             str(out_dir),
             "--url",
-            server.url,
-            "--token",
-            tokens["team"],
+            server.base,
+            f"--token={tokens['team']}",  # a token may start with "-"
             "--json",
         ]
     )
@@ -293,7 +248,7 @@ def test_ccert_report_from_the_coordinator(
 
 
 def test_ccert_report_bad_campaign_id_is_a_one_line_error(
-    server: ThreadedServer,
+    server: Live,
     tokens: dict[str, str],
     tmp_path: Path,
     capsys: pytest.CaptureFixture[str],
@@ -306,9 +261,8 @@ def test_ccert_report_bad_campaign_id_is_a_one_line_error(
                 "--out",
                 str(tmp_path / "r"),
                 "--url",
-                server.url,
-                "--token",
-                tokens["team"],
+                server.base,
+                f"--token={tokens['team']}",  # a token may start with "-"
             ]
         )
         cap = capsys.readouterr()
@@ -318,14 +272,23 @@ def test_ccert_report_bad_campaign_id_is_a_one_line_error(
         assert cap.out == ""
     assert not (tmp_path / "r").exists()
     got = ccert_main(
-        ["report", "1", "--out", str(tmp_path / "r"), "--url", server.url, "--token", "not-a-token"]
+        [
+            "report",
+            "1",
+            "--out",
+            str(tmp_path / "r"),
+            "--url",
+            server.base,
+            "--token",
+            "not-a-token",
+        ]
     )
     cap = capsys.readouterr()
     assert got == 2 and len(cap.err.strip().splitlines()) == 1 and "401" in cap.err
 
 
 def test_report_of_a_campaign_without_tests(
-    server: ThreadedServer,
+    server: Live,
     tokens: dict[str, str],
     tmp_path: Path,
     capsys: pytest.CaptureFixture[str],
@@ -336,7 +299,7 @@ def test_report_of_a_campaign_without_tests(
         {"id": f"K{k}", "system": e["system"]} for k, e in enumerate(spec["controllers"][10:22])
     ]
     spec["alpha"] = ALPHA
-    with Client(server.url, tokens["team"]) as c:
+    with Client(server.base, tokens["team"]) as c:
         cid = c.create_campaign(spec)
         c.wait_ready(cid, timeout=60, poll=0.1)
         data = c.report_data(cid)
@@ -351,9 +314,8 @@ def test_report_of_a_campaign_without_tests(
             "--out",
             str(tmp_path / "r"),
             "--url",
-            server.url,
-            "--token",
-            tokens["worker"],
+            server.base,
+            f"--token={tokens['worker']}",  # a token may start with "-"
         ]
     )
     cap = capsys.readouterr()
@@ -365,7 +327,7 @@ def test_report_of_a_campaign_without_tests(
 
 
 def test_report_of_a_data_derived_test(
-    server: ThreadedServer, tokens: dict[str, str], tmp_path: Path
+    server: Live, tokens: dict[str, str], tmp_path: Path
 ) -> None:
     """examples/park_siso_record.npz uploaded as a raw record: the coordinator's estimate
     (kind deterministic, no simulated truth) is drawn from what it stored."""
@@ -386,7 +348,7 @@ def test_report_of_a_data_derived_test(
         },
         "priors": {"from_model_safety": 2.0, "u_bar": 0.0, "noise_amplitude": 0.005},
     }
-    with Client(server.url, tokens["team"]) as c:
+    with Client(server.base, tokens["team"]) as c:
         cid = c.create_campaign(spec)
         c.wait_ready(cid, timeout=60, poll=0.1)
         c.upload(cid, body)
