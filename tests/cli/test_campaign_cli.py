@@ -5,8 +5,10 @@ a real ``python -m ccert serve`` with two Zenoh worker processes, on SQLite and 
 PostgreSQL: the token comes from ``ccert token create`` on the same database, the lab is
 simulated here (``TruthLab``) and every test result travels as a file through ``ccert
 campaign upload``; the decisions must equal the offline ``run_campaign``'s and ``ccert
-verify`` must accept the downloaded certificate.  The error paths run against an
-in-process server: one line on stderr, the documented exit code, nothing stored.
+verify`` must accept the downloaded certificate.  Each command runs once as a subprocess;
+the loop's repeated ``next`` / ``upload`` after the first test run through ``ccert.cli.main``
+in this process.  The error paths run against an in-process server: one line on stderr,
+the documented exit code, nothing stored.
 """
 
 from __future__ import annotations
@@ -22,33 +24,27 @@ from pathlib import Path
 from typing import Any
 
 import httpx
-import numpy as np
 import pytest
 import yaml
 from sqlalchemy import inspect as sa_inspect
 from sqlalchemy import select
 
 from ccert import cmd_token
-from ccert.client import Client, upload_body
+from ccert.client import Client
 from ccert.schemas.api import ROLES
-from ccert.schemas.documents import load_campaign, load_system
 from ccert.service.db import ApiToken, AuditLog, hash_token, make_engine, make_session_factory
 from ccert.service.db.session import current_revision
-from ccert.service.offline import TruthLab
 from ccert.service.settings import Settings
-from ccert.workers.margin import scale_controller, scale_plant
-from tests.conftest import EXAMPLES
-from tests.service.test_api import (
+from tests.helpers import (
     ADMIN,
     Live,
+    ParkLab,
+    free_port,
     migrated_url,
-    offline,  # noqa: F401  (fixture)
     park_spec,
     row_counts,
     start_server,
 )
-from tests.service.test_db import PgServer, pg_server  # noqa: F401  (fixture)
-from tests.service.test_zenoh_workers import free_port
 
 LOCAL = {"local-1", "local-2"}
 
@@ -150,26 +146,23 @@ class Served:
                 self.proc.wait(timeout=10)
 
 
-def lab_for(st: dict[str, Any]) -> tuple[TruthLab, Any, Any, dict[str, int]]:
-    truth = load_system(EXAMPLES / "park_siso_plant_true.json")
-    sc = st["scaling"]
-    W_i = None if sc["W_i"] is None else np.diag(sc["W_i"])
-    W_o = None if sc["W_o"] is None else np.diag(sc["W_o"])
-    edges = np.array([float(x) for x in st["band_edges"]])
-    lab = TruthLab(scale_plant(truth, W_i, W_o), edges, np.array(st["points"]))
-    return lab, W_i, W_o, {name: k for k, name in enumerate(st["controller_ids"])}
-
-
 @pytest.mark.parametrize("backend", ["sqlite", "postgresql"])
 def test_park_siso_campaign_through_the_cli_only(
-    backend: str, tmp_path: Path, request: pytest.FixtureRequest
+    backend: str,
+    tmp_path: Path,
+    request: pytest.FixtureRequest,
+    park_offline: dict[str, Any],
+    cli: Cli,
 ) -> None:
+    """Every command through the console script (``python -m ccert``, a subprocess) once;
+    the second and later tests' ``next`` and ``upload`` through ``ccert.cli.main`` in this
+    process (the same code, the same environment), not paying a start-up per command."""
     if backend == "sqlite":
         url = f"sqlite:///{tmp_path / 'coordinator.db'}"
     else:
         url = request.getfixturevalue("pg_server").create()
     env = clean_env(tmp_path)
-    ref: dict[str, Any] = request.getfixturevalue("offline")  # run_campaign's summary
+    ref = park_offline  # run_campaign's summary
     served = Served(url, tmp_path, backend)
     try:
         served.wait_up()
@@ -178,6 +171,7 @@ def test_park_siso_campaign_through_the_cli_only(
         ).stdout.strip()
         (tmp_path / "client.json").write_text(json.dumps({"url": served.base, "token": token}))
         env["CCERT_CONFIG"] = str(tmp_path / "client.json")
+        cli.env.setenv("CCERT_CONFIG", env["CCERT_CONFIG"])
         (tmp_path / "campaign.yaml").write_text(yaml.safe_dump(park_spec()))
         created = as_json(
             ccert(env, "campaign", "create", str(tmp_path / "campaign.yaml"), "--json")
@@ -186,28 +180,25 @@ def test_park_siso_campaign_through_the_cli_only(
         assert created["controllers"] == 73 and created["status"] == "precomputing"
         st = as_json(ccert(env, "campaign", "wait", str(cid), "--timeout", "120", "--json"))
         assert st["status"] == "ready", st
-        lab, W_i, W_o, index = lab_for(st)
-        truth_doc = json.loads((EXAMPLES / "park_siso_plant_true.json").read_text())
-        ctrls = {
-            e.id: e.system.to_state_space()
-            for e in load_campaign(EXAMPLES / "park_siso_campaign.json")
-            .controller_set()
-            .controllers
-        }
+        lab = ParkLab()
+        lab.ready(st)
         result = tmp_path / "result.json"
         tested: list[str] = []
+
+        def run(k: int, *args: str) -> str:
+            if k == 1:
+                return ccert(env, *args).stdout
+            return cli.run(*args)[0]
+
         for k in range(1, 40):
-            nxt = as_json(ccert(env, "campaign", "next", str(cid), "--json"))
+            nxt = json.loads(run(k, "campaign", "next", str(cid), "--json"))
             if nxt["done"]:
                 break
             name = nxt["controller"]
-            t = lab.run_test(f"T{k}:{name}", scale_controller(ctrls[name], W_i, W_o), index[name])
-            body = upload_body(t, lab.frf[f"T{k}:{name}"], {"truth": truth_doc})
-            body["controller_id"] = name
-            result.write_text(json.dumps(body))
-            up = ccert(
-                env, "campaign", "upload", str(cid), str(result), "--idempotency-key", f"cli-{k}"
-            ).stdout
+            result.write_text(json.dumps(lab.body(k, name)))
+            up = run(
+                k, "campaign", "upload", str(cid), str(result), "--idempotency-key", f"cli-{k}"
+            )
             assert up.startswith(f"recorded T{k}:{name} "), up
             tested.append(name)
         else:
