@@ -84,7 +84,18 @@ class ScalingError(NumericalError):
 
 
 def hermitian_part(X: ComplexArray) -> ComplexArray:
-    """(X + X*)/2."""
+    """(X + X*)/2.
+
+    Parameters
+    ----------
+    X : ComplexArray
+        A square matrix.
+
+    Returns
+    -------
+    ComplexArray
+        Its Hermitian part, the same shape.
+    """
     return np.asarray(0.5 * (X + X.conj().T), dtype=complex)
 
 
@@ -92,6 +103,25 @@ def hermitian_power(X: ComplexArray, power: float, *, what: str = "matrix") -> C
     """X^power for Hermitian positive definite X (eigen-decomposition).
 
     Raises ScalingError if X is not positive definite.
+
+    Parameters
+    ----------
+    X : ComplexArray
+        (k, k), Hermitian positive definite (only its Hermitian part is used).
+    power : float
+        The exponent, e.g. 1/2 or −1/2.
+    what : str, optional
+        The name of X in the error message (default "matrix").
+
+    Returns
+    -------
+    ComplexArray
+        (k, k) complex, the Hermitian positive definite X^power.
+
+    Raises
+    ------
+    ScalingError
+        If X is not positive definite (or has non-finite eigenvalues).
     """
     w, V = np.linalg.eigh(hermitian_part(np.asarray(X, dtype=complex)))
     if not (w[0] > 0 and np.all(np.isfinite(w))):
@@ -108,17 +138,77 @@ def _blockdiag(A: ComplexArray, B: ComplexArray) -> ComplexArray:
 
 
 def weights_from_x_o_y_i(X_o: ComplexArray, Y_i: ComplexArray) -> tuple[ComplexArray, ComplexArray]:
-    """(W_i, W_o) = (Y_i^{-1/2}, X_o^{1/2}): X_o = W_o*W_o, Y_i = (W_iW_i*)⁻¹, Park Thm 3.2.1."""
+    """(W_i, W_o) = (Y_i^{-1/2}, X_o^{1/2}): X_o = W_o*W_o, Y_i = (W_iW_i*)⁻¹, Park Thm 3.2.1.
+
+    Parameters
+    ----------
+    X_o : ComplexArray
+        (p, p) Hermitian positive definite, X_o.
+    Y_i : ComplexArray
+        (m, m) Hermitian positive definite, Y_i.
+
+    Returns
+    -------
+    W_i : ComplexArray
+        (m, m) complex, Y_i^{-1/2}.
+    W_o : ComplexArray
+        (p, p) complex, X_o^{1/2}.
+
+    Raises
+    ------
+    ScalingError
+        If X_o or Y_i is not positive definite.
+    """
     return (hermitian_power(Y_i, -0.5, what="Y_i"), hermitian_power(X_o, 0.5, what="X_o"))
 
 
 def weights_from_x(X_i: ComplexArray, X_o: ComplexArray) -> tuple[ComplexArray, ComplexArray]:
-    """(W_i, W_o) = (X_i^{1/2}, X_o^{1/2}): X_i = W_iW_i*, X_o = W_o*W_o (X branch)."""
+    """(W_i, W_o) = (X_i^{1/2}, X_o^{1/2}): X_i = W_iW_i*, X_o = W_o*W_o (X branch).
+
+    Parameters
+    ----------
+    X_i : ComplexArray
+        (m, m) Hermitian positive definite, X_i.
+    X_o : ComplexArray
+        (p, p) Hermitian positive definite, X_o.
+
+    Returns
+    -------
+    W_i : ComplexArray
+        (m, m) complex, X_i^{1/2}.
+    W_o : ComplexArray
+        (p, p) complex, X_o^{1/2}.
+
+    Raises
+    ------
+    ScalingError
+        If X_i or X_o is not positive definite.
+    """
     return (hermitian_power(X_i, 0.5, what="X_i"), hermitian_power(X_o, 0.5, what="X_o"))
 
 
 def weights_from_y(Y_i: ComplexArray, Y_o: ComplexArray) -> tuple[ComplexArray, ComplexArray]:
-    """(W_i, W_o) = (Y_i^{-1/2}, Y_o^{-1/2}) (Y branch of Park Thm 3.4.1)."""
+    """(W_i, W_o) = (Y_i^{-1/2}, Y_o^{-1/2}) (Y branch of Park Thm 3.4.1).
+
+    Parameters
+    ----------
+    Y_i : ComplexArray
+        (m, m) Hermitian positive definite, Y_i.
+    Y_o : ComplexArray
+        (p, p) Hermitian positive definite, Y_o.
+
+    Returns
+    -------
+    W_i : ComplexArray
+        (m, m) complex, Y_i^{-1/2}.
+    W_o : ComplexArray
+        (p, p) complex, Y_o^{-1/2}.
+
+    Raises
+    ------
+    ScalingError
+        If Y_i or Y_o is not positive definite.
+    """
     return (hermitian_power(Y_i, -0.5, what="Y_i"), hermitian_power(Y_o, -0.5, what="Y_o"))
 
 
@@ -138,6 +228,28 @@ def closed_loop_response(P: StateSpace, C: StateSpace, omega: FloatArray) -> Com
     Raises ScalingError if the loop is not internally stable (then b = 0
     under every scaling, and no scaling problem is meaningful) or if T is
     ill-conditioned.
+
+    Parameters
+    ----------
+    P : StateSpace
+        The plant P̂, p×m.
+    C : StateSpace
+        The controller C, m×p, on P's time base.
+    omega : FloatArray
+        (F,) float, frequencies ω in rad/s (a scalar is taken as one frequency).
+
+    Returns
+    -------
+    ComplexArray
+        (F, p+m, p+m) complex, T(P, C) at each ω.
+
+    Raises
+    ------
+    ScalingError
+        If the loop is not internally stable, ω hits a closed-loop pole, or T is
+        ill-conditioned (|T| above 1e10 or non-finite).
+    IncompatibleSystemsError
+        As :func:`~ccert.workers.margin.closed_loop`.
     """
     Tss = closed_loop(P, C)
     st = stability(Tss.A, Tss.dt)
@@ -157,7 +269,27 @@ def closed_loop_response(P: StateSpace, C: StateSpace, omega: FloatArray) -> Com
 
 
 def scale_response(T: ComplexArray, W_i: ComplexArray, W_o: ComplexArray) -> ComplexArray:
-    """D T D⁻¹ with D = diag(W_o, W_i⁻¹): the scaled loop at ω, Park (3.1)."""
+    """D T D⁻¹ with D = diag(W_o, W_i⁻¹): the scaled loop at ω, Park (3.1).
+
+    Parameters
+    ----------
+    T : ComplexArray
+        (..., p+m, p+m) complex, T(P̂, C) at one or more frequencies.
+    W_i : ComplexArray
+        (m, m), the input scaling W_i (invertible).
+    W_o : ComplexArray
+        (p, p), the output scaling W_o (invertible).
+
+    Returns
+    -------
+    ComplexArray
+        T(W_o P̂ W_i, W_i⁻¹ C W_o⁻¹), the shape of T.
+
+    Raises
+    ------
+    numpy.linalg.LinAlgError
+        If W_i or W_o is singular.
+    """
     p = W_o.shape[0]
     Wi_inv = np.linalg.inv(W_i)
     S = np.asarray(T, dtype=complex).copy()
@@ -171,7 +303,29 @@ def scale_response(T: ComplexArray, W_i: ComplexArray, W_o: ComplexArray) -> Com
 def scaled_b_from_response(
     T: ComplexArray, W_i: ComplexArray | None, W_o: ComplexArray | None, p: int
 ) -> float:
-    """b(W_o P̂ W_i, W_i⁻¹ C W_o⁻¹)(ω) = 1/σ̄(D T D⁻¹) for one response matrix T."""
+    """b(W_o P̂ W_i, W_i⁻¹ C W_o⁻¹)(ω) = 1/σ̄(D T D⁻¹) for one response matrix T.
+
+    Parameters
+    ----------
+    T : ComplexArray
+        (p+m, p+m) complex, T(P̂, C) at ω.
+    W_i : ComplexArray or None
+        (m, m), the input scaling W_i, or ``None`` (identity).
+    W_o : ComplexArray or None
+        (p, p), the output scaling W_o, or ``None`` (identity).
+    p : int
+        The number of plant outputs.
+
+    Returns
+    -------
+    float
+        The scaled pointwise margin, capped at 1.
+
+    Raises
+    ------
+    numpy.linalg.LinAlgError
+        If W_i or W_o is singular.
+    """
     m = T.shape[-1] - p
     S = scale_response(T, _as_c(W_i, m), _as_c(W_o, p))
     smax = float(np.linalg.norm(S, 2))
@@ -186,7 +340,31 @@ def scaled_b_point(
     W_i: ComplexArray | None = None,
     W_o: ComplexArray | None = None,
 ) -> float:
-    """Pointwise scaled margin at ω by direct evaluation (complex W allowed)."""
+    """Pointwise scaled margin at ω by direct evaluation (complex W allowed).
+
+    Parameters
+    ----------
+    P : StateSpace
+        The plant P̂, p×m.
+    C : StateSpace
+        The controller C, m×p.
+    omega : float
+        ω in rad/s.
+    W_i : ComplexArray or None, optional
+        (m, m), the input scaling W_i (default ``None``, identity).
+    W_o : ComplexArray or None, optional
+        (p, p), the output scaling W_o (default ``None``, identity).
+
+    Returns
+    -------
+    float
+        b(W_o P̂ W_i, W_i⁻¹ C W_o⁻¹)(ω).
+
+    Raises
+    ------
+    ScalingError
+        As :func:`closed_loop_response`.
+    """
     T = closed_loop_response(P, C, np.array([omega]))[0]
     return scaled_b_from_response(T, W_i, W_o, P.n_outputs)
 
@@ -199,6 +377,28 @@ def scaled_graph_basis(
     G maps p (plant outputs) to m (plant inputs); its normalized symbol
     [N; M] is mapped to [W_i⁻¹N; W_oM], a right coprime factorization of the
     scaled controller, and re-orthonormalized.
+
+    Parameters
+    ----------
+    G : StateSpace
+        The controller, m×p.
+    omega : FloatArray
+        (F,) float, frequencies ω in rad/s.
+    W_i : ComplexArray or None
+        (m, m), the input scaling W_i, or ``None`` (identity).
+    W_o : ComplexArray or None
+        (p, p), the output scaling W_o, or ``None`` (identity).
+
+    Returns
+    -------
+    ComplexArray
+        (F, m+p, p) complex, orthonormal columns spanning the graph of the scaled
+        controller at each ω.
+
+    Raises
+    ------
+    NumericalError
+        If G has no normalized coprime factorization.
     """
     m, p = G.n_outputs, G.n_inputs
     Gam = freqresp(right_graph_symbol(G), np.atleast_1d(np.asarray(omega, dtype=float)))
@@ -215,7 +415,29 @@ def scaled_kappa_point(
     W_i: ComplexArray | None = None,
     W_o: ComplexArray | None = None,
 ) -> float:
-    """κ(W_i⁻¹C0W_o⁻¹, W_i⁻¹C1W_o⁻¹)(ω), Park (3.14) at one ω, by direct evaluation."""
+    """κ(W_i⁻¹C0W_o⁻¹, W_i⁻¹C1W_o⁻¹)(ω), Park (3.14) at one ω, by direct evaluation.
+
+    Parameters
+    ----------
+    C0, C1 : StateSpace
+        Two controllers, m×p, on one time base.
+    omega : float
+        ω in rad/s.
+    W_i : ComplexArray or None, optional
+        (m, m), the input scaling W_i (default ``None``, identity).
+    W_o : ComplexArray or None, optional
+        (p, p), the output scaling W_o (default ``None``, identity).
+
+    Returns
+    -------
+    float
+        The chordal distance of the scaled controllers at ω, in [0, 1].
+
+    Raises
+    ------
+    NumericalError
+        If a graph symbol cannot be computed.
+    """
     w = np.array([float(omega)])
     return float(
         kappa_from_bases(scaled_graph_basis(C0, w, W_i, W_o), scaled_graph_basis(C1, w, W_i, W_o))[
@@ -240,6 +462,27 @@ def scaled_wnc(
     decided by counting zeros of det Θ with ``nugap.wnc``'s own zero count
     (:func:`~ccert.workers.nugap.wnc_from_symbols` with the weight Q).  Q = I reproduces
     the unscaled WNC.
+
+    Parameters
+    ----------
+    C0, C1 : StateSpace
+        Two controllers, m×p, on one time base.
+    W_i : ComplexArray or None, optional
+        (m, m), the input scaling W_i (default ``None``, identity).
+    W_o : ComplexArray or None, optional
+        (p, p), the output scaling W_o (default ``None``, identity).
+
+    Returns
+    -------
+    WncResult
+        The winding-number condition of the scaled pair.
+
+    Raises
+    ------
+    NumericalError
+        If a graph symbol cannot be computed.
+    numpy.linalg.LinAlgError
+        If W_i is singular.
     """
     m, p = C0.n_outputs, C0.n_inputs
     Wi, Wo = _as_c(W_i, m), _as_c(W_o, p)
@@ -325,6 +568,13 @@ class BScalingSDP:
         self.last_failed = 0
 
     def M_value(self) -> ComplexArray | None:
+        """The solver's current M = diag(X_o, Y_i) (or diag(d)), if it has one.
+
+        Returns
+        -------
+        ComplexArray or None
+            (p+m, p+m) complex, M from the last solve, or ``None`` before a successful one.
+        """
         if self.structure == "diagonal":
             if self.d.value is None:
                 return None
@@ -336,7 +586,22 @@ class BScalingSDP:
         )
 
     def solve(self, gamma: float) -> tuple[str, float | None, ComplexArray | None]:
-        """(status, t, M) at γ; status is the solver's, or 'solver_error: ...'."""
+        """(status, t, M) at γ; status is the solver's, or 'solver_error: ...'.
+
+        Parameters
+        ----------
+        gamma : float
+            The level γ of (3.3).
+
+        Returns
+        -------
+        status : str
+            The solver's status, or "solver_error: ..." when it raised.
+        t : float or None
+            The optimal t (t > 0: strictly feasible at γ).
+        M : ComplexArray or None
+            (p+m, p+m) complex, the optimal M.
+        """
         self.g2.value = gamma * gamma
         self.last_failed = 0
         try:
@@ -356,7 +621,19 @@ class BScalingSDP:
         return status, (None if tv is None else float(tv)), self.M_value()
 
     def accept(self, gamma: float) -> tuple[float, ComplexArray] | None:
-        """Solve at γ; (verified γ, M) if t > 0 and direct evaluation confirms σ̄ ≤ γ."""
+        """Solve at γ; (verified γ, M) if t > 0 and direct evaluation confirms σ̄ ≤ γ.
+
+        Parameters
+        ----------
+        gamma : float
+            The level γ of (3.3).
+
+        Returns
+        -------
+        tuple of (float, ComplexArray) or None
+            The directly evaluated γ (:func:`gamma_of_M`) and M, or ``None`` if the step is
+            rejected.
+        """
         status, t, M = self.solve(gamma)
         if status not in ("optimal", "optimal_inaccurate") or t is None or t <= 0 or M is None:
             return None
@@ -368,7 +645,25 @@ class BScalingSDP:
 
 
 def gamma_of_M(Ts: ComplexArray, M: ComplexArray) -> float:
-    """max_k σ̄(M^{1/2} T_k M^{-1/2}): the exact scaled σ̄ at the given responses."""
+    """max_k σ̄(M^{1/2} T_k M^{-1/2}): the exact scaled σ̄ at the given responses.
+
+    Parameters
+    ----------
+    Ts : ComplexArray
+        (K, p+m, p+m) complex (or one matrix), the responses T_k.
+    M : ComplexArray
+        (p+m, p+m), Hermitian positive definite M = diag(X_o, Y_i).
+
+    Returns
+    -------
+    float
+        The largest scaled σ̄ over the responses.
+
+    Raises
+    ------
+    ScalingError
+        If M is not positive definite.
+    """
     H = hermitian_power(M, 0.5, what="diag(X_o, Y_i)")
     Hi = hermitian_power(M, -0.5, what="diag(X_o, Y_i)")
     S = H[None] @ np.asarray(Ts, dtype=complex).reshape(-1, *M.shape) @ Hi[None]
@@ -439,6 +734,21 @@ def osborne_balance(Ts: ComplexArray, *, iters: int = 30, max_cond: float = 1e8)
     Osborne's iteration (minimizes the Frobenius norm of D T D⁻¹ over
     diagonal D); used only as a starting point: every bound is from the SDP
     and direct evaluation.  Returns d with D = diag(d).
+
+    Parameters
+    ----------
+    Ts : ComplexArray
+        (K, n, n) complex (or one matrix), the responses T_k.
+    iters : int, optional
+        Number of sweeps (default 30).
+    max_cond : float, optional
+        Bound on max d / min d squared: d is clipped to [max_cond^{−1/2}, max_cond^{1/2}]
+        after normalizing its geometric mean to 1 (default 1e8).
+
+    Returns
+    -------
+    FloatArray
+        (n,) float, the positive diagonal d.
     """
     A = np.sum(np.abs(np.asarray(Ts).reshape(-1, *np.asarray(Ts).shape[-2:])) ** 2, axis=0)
     n = A.shape[0]
@@ -474,6 +784,38 @@ def solve_gevp(
     nearby previous optimum: the bracket starts around it and is widened to
     the full one if the optimum lies below it.
     Returns (M, result) with M the total scaling of the original ``Ts``.
+
+    Parameters
+    ----------
+    Ts : ComplexArray
+        (K, p+m, p+m) complex, the responses T_k, constrained together (one M for all).
+    p : int
+        The size of the first diagonal block of M (the plant outputs).
+    structure : {"full", "diagonal"}
+        Hermitian blocks diag(X_o, Y_i) or a positive diagonal M.
+    solver : str
+        The cvxpy solver name (e.g. "CLARABEL").
+    rtol : float, optional
+        Relative bisection tolerance on γ (default 1e-9).
+    hint : float or None, optional
+        A nearby previous optimum γ (default ``None``).
+    max_rounds : int, optional
+        Maximum number of re-centring rounds (default 6).
+    balance : bool, optional
+        Osborne-balance the responses first (default ``True``).
+
+    Returns
+    -------
+    M : ComplexArray
+        (p+m, p+m) complex, the block-diagonal Hermitian total scaling of ``Ts``.
+    result : _Gevp
+        The claimed and directly evaluated γ, the bisection's lower end, iterations, status
+        and solve time.
+
+    Raises
+    ------
+    ScalingError
+        If an optimal M is not positive definite.
     """
     Ts = np.asarray(Ts, dtype=complex)
     n = Ts.shape[-1]
@@ -582,6 +924,36 @@ def b_scaling_at_response(
 
     (3.5) is (3.3) applied to T*: its variable is diag(Y_o, X_i) and
     W_o = Y_o^{-1/2}, W_i = X_i^{1/2}.
+
+    Parameters
+    ----------
+    T : ComplexArray
+        (p+m, p+m) complex, T(P̂, C) at ω.
+    p : int
+        The number of plant outputs.
+    form : {"3.3", "3.5"}, optional
+        Which of Park (3.3) and (3.5) to solve (default "3.3").
+    structure : {"full", "diagonal"}, optional
+        Hermitian positive definite or positive diagonal W_i, W_o (default "full").
+    solver : str, optional
+        The cvxpy solver name (default "CLARABEL").
+    omega : float or None, optional
+        ω in rad/s, recorded in the result (default ``None``).
+    hint : float or None, optional
+        A nearby previous optimum γ, as a warm start (default ``None``).
+
+    Returns
+    -------
+    BScalingResult
+        W_i, W_o (normalized to σ_min(W_o) = 1), the claimed bound γ₁⁻¹, the verified b,
+        the unscaled b and whether they agree.
+
+    Raises
+    ------
+    ScalingError
+        If T is not finite or an optimal M is not positive definite.
+    ValueError
+        If ``form`` is unknown.
     """
     T = np.asarray(T, dtype=complex)
     if not np.all(np.isfinite(T)):
@@ -641,6 +1013,31 @@ def b_scaling_freq(
     W_i, W_o are Hermitian positive definite (``structure="full"``) or positive
     diagonal; the returned b is 1/σ̄(T(W_oP̂W_i, W_i⁻¹CW_o⁻¹)(jω)) evaluated
     directly, and is a lower bound ≥ the claimed γ₁⁻¹ (up to VERIFY_RTOL).
+
+    Parameters
+    ----------
+    P : StateSpace
+        The plant P̂, p×m.
+    C : StateSpace
+        The controller C, m×p.
+    omega : float
+        ω in rad/s.
+    form : {"3.3", "3.5"}, optional
+        Which of Park (3.3) and (3.5) to solve (default "3.3").
+    structure : {"full", "diagonal"}, optional
+        Hermitian positive definite or positive diagonal W_i, W_o (default "full").
+    solver : str, optional
+        The cvxpy solver name (default "CLARABEL").
+
+    Returns
+    -------
+    BScalingResult
+        The scaling at ω and its verified margin.
+
+    Raises
+    ------
+    ScalingError
+        As :func:`closed_loop_response` and :func:`b_scaling_at_response`.
     """
     T = closed_loop_response(P, C, np.array([float(omega)]))[0]
     return b_scaling_at_response(
@@ -664,6 +1061,31 @@ def b_scaling_freq_grid(
     optimum lies below it.  ``min(r.b for r in result)`` over the grid is, for diagonal
     structure, an upper limit (up to grid resolution) on the margin any
     constant diagonal scaling can reach.
+
+    Parameters
+    ----------
+    P : StateSpace
+        The plant P̂, p×m.
+    C : StateSpace
+        The controller C, m×p.
+    omega : FloatArray
+        (F,) float, the grid ω in rad/s.
+    structure : {"full", "diagonal"}, optional
+        Hermitian positive definite or positive diagonal W_i, W_o (default "diagonal").
+    solver : str, optional
+        The cvxpy solver name (default "CLARABEL").
+    warm : bool, optional
+        Warm-start each frequency from the previous one (default ``True``).
+
+    Returns
+    -------
+    list of BScalingResult
+        One per ω, in grid order.
+
+    Raises
+    ------
+    ScalingError
+        As :func:`closed_loop_response` and :func:`b_scaling_at_response`.
     """
     om = np.asarray(omega, dtype=float)
     Ts = closed_loop_response(P, C, om)
