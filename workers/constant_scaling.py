@@ -93,6 +93,38 @@ def b_scaling_diagonal(
     state space after every solve.  Rounds continue until the exact margin
     confirms the grid claim to ``rtol`` (cutting planes).  The reported b is
     always the exact state-space value; a remaining gap is flagged.
+
+    Parameters
+    ----------
+    P : StateSpace
+        The plant P̂, p×m.
+    C : StateSpace
+        The controller C, m×p, with (P̂, C) internally stable.
+    omega : FloatArray or None, optional
+        (F,) float, the dense grid ω in rad/s (default ``None``: ``default_grid`` of P̂ and
+        C with ``n_grid`` points).
+    n_grid : int, optional
+        The size of the default grid (default 400).
+    n_active : int, optional
+        Local maxima of the scaled σ̄ added to the active set per round (default 12).
+    solver : str, optional
+        The cvxpy solver name (default "CLARABEL").
+    max_rounds : int, optional
+        Maximum number of cutting-plane rounds (default 12).
+    rtol : float, optional
+        Relative tolerance for the exact margin to confirm the grid claim (default 1e-6).
+
+    Returns
+    -------
+    ConstantScalingResult
+        Diagonal W_i (m, m) and W_o (p, p), the grid claim, the exact scaled b and its
+        guaranteed lower bound, the unscaled b, and whether the claim was confirmed.
+
+    Raises
+    ------
+    ScalingError
+        If (P̂, C) is not internally stable, the scaled loop is reported unstable, or a
+        pointwise problem fails.
     """
     t0 = time.perf_counter()
     p, m = P.n_outputs, P.n_inputs
@@ -198,6 +230,34 @@ def b_scaling_kyp(
     ``W_i0, W_o0``: an initial constant scaling (e.g. the diagonal one) the
     KYP problem refines; it improves the conditioning for badly scaled
     units.  The realization is balanced first.  Continuous time only.
+
+    Parameters
+    ----------
+    P : StateSpace
+        The plant P̂, p×m, continuous time.
+    C : StateSpace
+        The controller C, m×p, with (P̂, C) internally stable.
+    structure : {"full", "diagonal"}, optional
+        Real symmetric blocks diag(X_o, Y_i) or a positive diagonal M (default "full").
+    solver : str, optional
+        The cvxpy solver name (default "CLARABEL").
+    rtol : float, optional
+        Relative bisection tolerance on γ (default 1e-7).
+    W_i0 : FloatArray or None, optional
+        (m, m) float, the initial input scaling (default ``None``, identity).
+    W_o0 : FloatArray or None, optional
+        (p, p) float, the initial output scaling (default ``None``, identity).
+
+    Returns
+    -------
+    ConstantScalingResult
+        Real W_i, W_o, the KYP claim, the exact scaled b and its guaranteed lower bound, the
+        unscaled b, and whether the claim was confirmed.
+
+    Raises
+    ------
+    ScalingError
+        If P̂ is discrete-time or (P̂, C) is not internally stable.
     """
     import scipy.linalg as sla
 
@@ -369,6 +429,34 @@ def scaling_for_mode(
     The record states what was used (mode, solver, claimed and verified b,
     the kind of the bound), to be stored with every margin and gap computed
     under it (docs/design.md §1).
+
+    Parameters
+    ----------
+    P : StateSpace
+        The plant P̂, p×m.
+    C : StateSpace
+        The controller C, m×p.
+    mode : {"none", "diagonal", "frequency"}
+        No scaling, a constant diagonal scaling (:func:`b_scaling_diagonal`), or Hermitian
+        scalings per frequency (:func:`~ccert.workers.scaling.b_scaling_freq_grid`).
+    omega : FloatArray or None, optional
+        (F,) float, the grid ω in rad/s; required for "frequency", the dense grid for
+        "diagonal" (default ``None``).
+    solver : str, optional
+        The cvxpy solver name (default "CLARABEL").
+
+    Returns
+    -------
+    ScalingChoice
+        W_i, W_o (None, (m, m) and (p, p) float, or (F, m, m) and (F, p, p) complex), the
+        grid for "frequency", and the record.
+
+    Raises
+    ------
+    ValueError
+        If the mode is unknown, or "frequency" has no grid.
+    ScalingError
+        If the scaling problem cannot be solved (e.g. (P̂, C) not internally stable).
     """
     if mode == "none":
         return ScalingChoice("none", None, None, None, {"mode": "none", "W_i": None, "W_o": None})
@@ -428,6 +516,32 @@ def constant_scaling(
     ``spec``: "none"; "diagonal", one diagonal scaling for the whole set (Park §2.6.2),
     optimized for the controller with the largest unscaled model margin; or the given
     diagonals (W_i entries, W_o entries).
+
+    Parameters
+    ----------
+    spec : {"none", "diagonal"} or tuple of two sequences of float
+        How to choose the scaling, as above.
+    plant : StateSpace
+        The plant model P̂, p×m.
+    controllers : list of StateSpace
+        The controller set, each m×p.
+
+    Returns
+    -------
+    W_i : FloatArray or None
+        (m, m) float diagonal, or ``None`` for "none".
+    W_o : FloatArray or None
+        (p, p) float diagonal, or ``None`` for "none".
+    how : str
+        A description of the choice.
+
+    Raises
+    ------
+    ValueError
+        If no controller stabilizes the model ("diagonal") or the given diagonals do not
+        match the plant's size.
+    ScalingError
+        If the diagonal scaling problem fails.
     """
     s = spec
     if s == "none":
