@@ -64,7 +64,20 @@ cp: Any = _cvxpy
 
 
 def implied_margin(b: float, kappa: float) -> float:
-    """sin(arcsin b − arcsin κ) if b > κ, else 0: the bound on b(P̂, C_j) (Park (2.16), (3.20))."""
+    """sin(arcsin b − arcsin κ) if b > κ, else 0: the bound on b(P̂, C_j) (Park (2.16), (3.20)).
+
+    Parameters
+    ----------
+    b : float
+        b(P̂, C_i) (or its pointwise value at ω); values above 1 are taken as 1.
+    kappa : float
+        κ(C_i, C_j) (or δν), clipped to [0, 1].
+
+    Returns
+    -------
+    float
+        The implied lower bound on b(P̂, C_j), in [0, 1].
+    """
     if not b > kappa:
         return 0.0
     return math.sin(math.asin(min(1.0, b)) - math.asin(min(1.0, max(0.0, kappa))))
@@ -143,7 +156,27 @@ def _point(P: StateSpace, C_i: StateSpace, C_j: StateSpace, omega: float) -> _Po
 
 
 def omega_phi(pt: _Point, X_o: ComplexArray, Y_i: ComplexArray) -> float:
-    """Ω_φ = min{γ1 : φ(Y_i, X_o, γ1) ⪰ 0} = σ̄(M^{1/2}TM^{-1/2}), M = diag(X_o, Y_i)."""
+    """Ω_φ = min{γ1 : φ(Y_i, X_o, γ1) ⪰ 0} = σ̄(M^{1/2}TM^{-1/2}), M = diag(X_o, Y_i).
+
+    Parameters
+    ----------
+    pt : _Point
+        The responses at ω_n (T(P̂, C_i), C_i, C_j and their graph responses).
+    X_o : ComplexArray
+        (p, p) Hermitian positive definite, X_o.
+    Y_i : ComplexArray
+        (m, m) Hermitian positive definite, Y_i.
+
+    Returns
+    -------
+    float
+        Ω_φ.
+
+    Raises
+    ------
+    ScalingError
+        If diag(X_o, Y_i) is not positive definite.
+    """
     M = np.zeros((pt.p + pt.m,) * 2, dtype=complex)
     M[: pt.p, : pt.p] = X_o
     M[pt.p :, pt.p :] = Y_i
@@ -156,6 +189,25 @@ def omega_psi(
     """Ω_ψ = min{γ2 : ψ ⪰ 0} = σ̄(A^{-1/2} ΔC B^{-1/2}), Park (3.15)–(3.16).
 
     A = X_i + C_jY_oC_j*, B = X_o + C_i*Y_iC_i, ΔC = C_j − C_i.
+
+    Parameters
+    ----------
+    pt : _Point
+        The responses at ω_n (T(P̂, C_i), C_i, C_j and their graph responses).
+    X_i, Y_i : ComplexArray
+        (m, m) Hermitian positive definite, X_i and Y_i.
+    X_o, Y_o : ComplexArray
+        (p, p) Hermitian positive definite, X_o and Y_o.
+
+    Returns
+    -------
+    float
+        Ω_ψ.
+
+    Raises
+    ------
+    ScalingError
+        If A or B is not positive definite.
     """
     A = X_i + pt.Cj @ Y_o @ pt.Cj.conj().T
     B = X_o + pt.Ci.conj().T @ Y_i @ pt.Ci
@@ -290,6 +342,46 @@ def simultaneous_scaling_park(
     bound sin(arcsin b − arcsin κ) seen, and ``branch`` says which.  When an
     analytic-centre solve fails numerically, α, β and γ are relaxed slightly
     and the step retried (at most ``max_retries`` times; not in the thesis).
+
+    Parameters
+    ----------
+    P : StateSpace
+        The plant P̂, p×m.
+    C_i, C_j : StateSpace
+        The two controllers, m×p, with (P̂, C_i) internally stable.
+    omega : float
+        ω_n in rad/s (not a pole of C_i or C_j).
+    theta_lambda : float, optional
+        θ_λ, the update weight of α and β (default 0.3).
+    theta_gamma : float, optional
+        θ_γ, the update weight of γ1 and γ2 (default 0.7).
+    alpha0, beta0 : float, optional
+        The initial α and β (default 1.5).
+    gamma1_0 : float or None, optional
+        The initial γ1 (default ``None``: √2/b).
+    gamma2_0 : float or None, optional
+        The initial γ2 (default ``None``: √10·κ).
+    eps : float, optional
+        ε of the stopping test of Step 5 (default 1e-4).
+    max_iter : int, optional
+        Maximum number of iterations (default 60).
+    max_retries : int, optional
+        Maximum number of relaxed retries after a failed solve (default 5).
+    solver : str, optional
+        The cvxpy solver name (default "CLARABEL").
+
+    Returns
+    -------
+    SimultaneousResult
+        W_i, W_o of the best valid branch, the claims 1/γ1 and γ2, the directly evaluated
+        b(P̂, C_i)(ω) and κ(C_i, C_j)(ω), the implied bound, the unscaled values, the scaled
+        WNC and the iteration history.
+
+    Raises
+    ------
+    ScalingError
+        If the loop or the controllers' responses are not usable at ω, or no branch
+        satisfies Step 4 (both bounds and the scaled WNC).
     """
     t0 = time.perf_counter()
     pt = _point(P, C_i, C_j, omega)
@@ -422,6 +514,31 @@ def simultaneous_scaling_local(
     evaluated pointwise b(P̂, C_i)(ω) and κ(C_i, C_j)(ω), from the identity
     and from each given start (e.g. Park's result).  The result is the best
     point whose scaled WNC holds; its values are evaluations, not claims.
+
+    Parameters
+    ----------
+    P : StateSpace
+        The plant P̂, p×m.
+    C_i, C_j : StateSpace
+        The two controllers, m×p, with (P̂, C_i) internally stable.
+    omega : float
+        ω in rad/s (not a pole of C_i or C_j).
+    starts : list of tuple of ComplexArray or None, optional
+        Further starting scalings (W_i, W_o), (m, m) and (p, p) (default ``None``).
+    max_iter : int, optional
+        Maximum Nelder–Mead iterations per run (default 4000).
+
+    Returns
+    -------
+    SimultaneousResult
+        W_i, W_o (normalized to σ_min(W_o) = 1), the evaluated b(P̂, C_i)(ω) and
+        κ(C_i, C_j)(ω), the implied bound, the unscaled values and the scaled WNC (flagged
+        when it does not hold).
+
+    Raises
+    ------
+    ScalingError
+        If the loop or the controllers' responses are not usable at ω.
     """
     t0 = time.perf_counter()
     pt = _point(P, C_i, C_j, omega)
@@ -512,6 +629,31 @@ def simultaneous_scaling(
     "best" runs Park's algorithm, then the local method started from Park's
     scaling, and returns whichever usable result certifies the larger
     implied bound on b(P̂, C_j)(ω).
+
+    Parameters
+    ----------
+    P : StateSpace
+        The plant P̂, p×m.
+    C_i, C_j : StateSpace
+        The two controllers, m×p, with (P̂, C_i) internally stable.
+    omega : float
+        ω in rad/s.
+    method : str, optional
+        "park-xy", "local" or "best" (the default).
+    solver : str, optional
+        The cvxpy solver name for Park's algorithm (default "CLARABEL").
+
+    Returns
+    -------
+    SimultaneousResult
+        The chosen scaling and its directly evaluated bounds.
+
+    Raises
+    ------
+    ValueError
+        If the method is unknown.
+    ScalingError
+        If the chosen method fails, or ("best") neither result is usable.
     """
     if method == "park-xy":
         return simultaneous_scaling_park(P, C_i, C_j, omega, solver=solver)
