@@ -49,7 +49,7 @@ def render(doc: dict[str, Any]) -> str:
     lines = [
         "# Reliability",
         "",
-        "Fault-injection results of `tests/fault/` (issue 8): the coordinator and every "
+        "Fault-injection results of `tests/fault/`: the coordinator and every "
         "worker on their own *host* — a Linux network namespace joined by veth pairs on a "
         "bridge — with real components only: `ccert serve` (in-process Zenoh router, "
         "Dispatcher, durable JobQueue) in one namespace, `python -m ccert.workers.runtime.worker` "

@@ -119,16 +119,17 @@ def test_postgres_restart_mid_campaign_the_coordinator_reconnects(
     assert out["tested"] == reference["tested"]
     assert out["decisions"] == reference["decisions"]
     assert out["counts"] == reference["counts"]
-    dropped = sum(cluster.worker_log(w).count("storing the result failed") for w in ("p1", "p2"))
+    # the coordinator's "internal" error ack, logged by the worker that then sends again
+    resent = sum(cluster.worker_log(w).count("storing the result failed") for w in ("p1", "p2"))
     assert srv.stop() == 0
     reliability.record(
         scenario="PostgreSQL restart mid-campaign",
         fault=f"private PostgreSQL stopped (-m fast) for {t_up - t_fault:.1f} s mid-campaign "
         f"with {len(sleeps)} 1 s jobs in progress; an upload during the outage",
         outcome=f"upload refused with {refused.status_code} during the outage, accepted on "
-        f"retry; coordinator reconnected (pool_pre_ping); {dropped} result(s) "
-        f"submitted during the outage got an error ack and were recomputed after "
-        f"lease expiry (see known issues); campaign finished with the reference decisions; "
+        f"retry; coordinator reconnected (pool_pre_ping); {resent} submission(s) during "
+        f"the outage got an 'internal' error ack and were sent again by their worker (the "
+        f"result kept, nothing recomputed); campaign finished with the reference decisions; "
         f"{got.summary()}",
         data_loss="none",
         recovery_s=t_serving - t_fault,
