@@ -23,10 +23,9 @@ class PlantFRF(BaseModel):
     im: list[list[list[float]]]
 
 
-class TestResultIn(BaseModel):
+class BoundsUpload(BaseModel):
     """The outcome of one closed-loop test of a controller (the bounds of kind ``kind``)."""
 
-    __test__ = False
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     controller_id: str = Field(
@@ -64,7 +63,7 @@ class TestResultIn(BaseModel):
         return v
 
     @model_validator(mode="after")
-    def _consistent(self) -> TestResultIn:
+    def _consistent(self) -> BoundsUpload:
         if self.b_lower > self.b_upper:
             raise ValueError(f"b_lower {self.b_lower} exceeds b_upper {self.b_upper}")
         if (self.points is None) != (self.point_upper is None):

@@ -26,7 +26,7 @@ from .messages import (
     ResultSubmission,
 )
 from .record_meta import RecordMeta
-from .record_upload import TestUpload
+from .record_upload import RecordUpload
 
 JSON_DIR = Path(__file__).resolve().parent / "json"
 
@@ -60,7 +60,7 @@ def schemas() -> dict[str, dict[str, Any]]:
         ("heartbeat-request", HeartbeatRequest),
         ("heartbeat-reply", HeartbeatReply),
         ("test-record-meta", RecordMeta),
-        ("test-upload", TestUpload),
+        ("test-upload", RecordUpload),
         ("excitation-design", ExcitationDesignModel),
     ):
         doc = model.model_json_schema()

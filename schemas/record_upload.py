@@ -131,10 +131,9 @@ class UploadPriors(BaseModel):
         return self
 
 
-class TestUpload(BaseModel):
+class RecordUpload(BaseModel):
     """``POST /campaigns/{id}/tests`` with a raw record (module docstring)."""
 
-    __test__ = False  # not a pytest class
     model_config = ConfigDict(extra="forbid", frozen=True)
 
     format: Literal["test-upload/1"] = FORMAT
@@ -145,7 +144,7 @@ class TestUpload(BaseModel):
     priors: UploadPriors = Field(default_factory=UploadPriors)
 
     @model_validator(mode="after")
-    def _controller(self) -> TestUpload:
+    def _controller(self) -> RecordUpload:
         if self.controller_id is not None and self.controller_id != self.record.meta.controller_id:
             raise ValueError(
                 f"controller_id {self.controller_id!r} differs from "

@@ -175,8 +175,6 @@ class KCellCell(_Model):
 
 
 class KCellTest(_Model):
-    __test__ = False
-
     theta: list[float]
     b_lower: float
     radius: float

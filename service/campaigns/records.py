@@ -16,7 +16,7 @@ from pydantic import (
 from sqlalchemy import event, func, select
 from sqlalchemy.orm import Session
 
-from ccert.schemas.bounds_upload import TestResultIn
+from ccert.schemas.bounds_upload import BoundsUpload
 from ccert.schemas.campaign import Campaign as CampaignSpec
 from ccert.schemas.documents import (
     SchemaError,
@@ -76,7 +76,7 @@ def record_test(
     re-plan.  Returns the response and whether the result is new."""
     from ccert.workers.nugap import graph_basis, kappa_from_bases
 
-    body = data if isinstance(data, TestResultIn) else parse_test_result(data)
+    body = data if isinstance(data, BoundsUpload) else parse_test_result(data)
     p = precompute.prepare(svc, campaign_id)
     idx = p.index.get(body.controller_id)
     if idx is None:

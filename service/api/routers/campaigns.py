@@ -14,8 +14,8 @@ from ccert.schemas.api import (
     Decisions,
     NextTest,
 )
-from ccert.schemas.bounds_upload import TestResultIn
-from ccert.schemas.record_upload import TestUpload
+from ccert.schemas.bounds_upload import BoundsUpload
+from ccert.schemas.record_upload import RecordUpload
 from ccert.service.campaigns.inputs import is_record_upload
 
 from ..deps import AnyRole, CampaignId, Service, Team
@@ -105,7 +105,9 @@ TESTS_BODY = {
     "requestBody": {
         "required": True,
         "content": {
-            "application/json": {"schema": {"oneOf": [_inline(TestResultIn), _inline(TestUpload)]}}
+            "application/json": {
+                "schema": {"oneOf": [_inline(BoundsUpload), _inline(RecordUpload)]}
+            }
         },
     }
 }
@@ -126,7 +128,7 @@ TESTS_BODY = {
         **responses(400, *AUTH, 404, 409, 413, 422, 503),
     },
     openapi_extra=TESTS_BODY,
-    summary="record a test: precomputed bounds (TestResultIn, 201) or a raw test "
+    summary="record a test: precomputed bounds (BoundsUpload, 201) or a raw test "
     "record with its priors (test-upload/1, 202 with the estimate job); idempotent "
     "on the content and on Idempotency-Key",
 )
