@@ -50,7 +50,8 @@ def register(sub: Any) -> None:
 def handler(args: argparse.Namespace) -> dict[str, Any]:
     from ccert.workers.constant_scaling import b_scaling_diagonal
     from ccert.workers.nugap import nugap
-    from ccert.workers.scaling import b_scaling_freq, scaled_kappa_point, scaled_wnc
+    from ccert.workers.scaled_loop import scaled_kappa_point, scaled_wnc
+    from ccert.workers.scaling import b_scaling_freq
     from ccert.workers.scaling_simultaneous import simultaneous_scaling
 
     mode = args.mode or ("frequency" if args.omega is not None else "diagonal")

@@ -21,15 +21,17 @@ import numpy as np
 from .hinf import NumericalError
 from .lti import ComplexArray, FloatArray, StateSpace, default_grid
 from .margin import b_margin, closed_loop, scale_controller, scale_plant
+from .scaled_loop import (
+    ScalingError,
+    closed_loop_response,
+    hermitian_power,
+)
 from .scaling import (
     DEFAULT_SOLVER,
     VERIFY_RTOL,
     Mode,
-    ScalingError,
     Structure,
     b_scaling_freq_grid,
-    closed_loop_response,
-    hermitian_power,
     solve_gevp,
 )
 

@@ -31,8 +31,8 @@ Statistical bound.  From the scatter of the per-period estimates (Steinert
 W_ij at confidence c (F distribution, Regan's element-wise W), and a matrix
 radius from a χ² bound with Bonferroni over bins.  Labelled "statistical".
 
-One concept, one module (about 620 lines): Park's deterministic bound and its statistical
-companion over one ETFE.
+One concept, one module (about 860 lines with its numpydoc): Park's deterministic bound and
+its statistical companion over one ETFE.
 """
 
 from __future__ import annotations

@@ -21,8 +21,8 @@ s_j are the same signal; for the zippered design Q is a column of ones.
 
 Pure functions; invalid designs raise :class:`DesignError` with a reason.
 
-One concept, one module (about 630 lines): excitation design, its validation and the
-signals it generates.
+One concept, one module (about 940 lines with its numpydoc): excitation design, its
+validation and the signals it generates.
 """
 
 from __future__ import annotations

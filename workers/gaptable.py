@@ -29,9 +29,10 @@ Chunks: ``gap_block`` computes rows [r0, r1) of the table against its columns
 (``table_chunks`` lays them out; the coordinator's ``campaign.gap_chunk`` jobs) is the
 one ``gap_table`` gives, value for value and flag for flag.
 
-One concept, one module (about 870 lines): the table kernel's per-controller data, its
-frequency blocks, its chunk layout and its WNC pass must stay value-for-value identical
-between ``gap_table`` and the chunk jobs, so they are kept together.
+One concept, one module (about 1050 lines with its numpydoc): the table kernel's
+per-controller data, its frequency blocks, its chunk layout and its WNC pass must stay
+value-for-value identical between ``gap_table`` and the chunk jobs, so they are kept
+together.
 """
 
 from __future__ import annotations

@@ -140,7 +140,7 @@ def wnc_batch(
     Returns (status, rhp_zero_count, σ_min(D_Θ)) with status WNC_HOLDS,
     WNC_FAILS or WNC_INDETERMINATE (rhp_zero_count −1: fails at ω = ∞).
     Θ = Γ1~ Q Γ0 with Γ1~ = (−A1ᵀ, −C1ᵀ, B1ᵀ, D1ᵀ), and Q = I or a constant Hermitian
-    positive definite weight (the scaled WNC of ``scaling.scaled_wnc``, in complex
+    positive definite weight (the scaled WNC of ``scaled_loop.scaled_wnc``, in complex
     arithmetic).  A D_Θ that is singular relative to its largest singular value fails at
     ω = ∞.
 

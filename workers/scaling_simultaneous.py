@@ -19,7 +19,7 @@ supply the scaling.
 ``simultaneous_scaling_local`` is a local method that maximizes the
 certified quantity arcsin b − arcsin κ directly over Hermitian W (started
 from Park's result among others).  Both report only directly evaluated
-values; the scaled WNC (Step 4) is checked with ``scaling.scaled_wnc``.
+values; the scaled WNC (Step 4) is checked with ``scaled_loop.scaled_wnc``.
 
 Notes on the thesis text: the definition of the analytic centre before the
 algorithm writes X_o^{1/2}Y_oX_o^{1/2} in the X-step, which is not linear in
@@ -27,6 +27,9 @@ the variable X_o; Step 3's Y_o^{1/2}X_oY_o^{1/2} (⇔ Y_o⁻¹ ≺ X_o ≺ βY_o
 used.  Step 5's tests γ_{k+1} − γ_k < ε are read as |γ_{k+1} − γ_k| < ε.
 §3.5 states the unscaled implied bound as 0.0088 in the text and 0.0105 in
 Table 3.1; sin(arcsin 0.5495 − arcsin 0.5407) = 0.0106.
+
+One concept, one module (about 680 lines with its numpydoc): Park's simultaneous
+scaling of a controller pair (§3.3), its alternation and its verification.
 """
 
 from __future__ import annotations
@@ -44,12 +47,9 @@ import scipy.optimize as sopt
 from .coprime import right_graph_symbol
 from .lti import ComplexArray, FloatArray, StateSpace, freqresp
 from .nugap import WncResult, kappa_from_bases
-from .scaling import (
-    DEFAULT_SOLVER,
-    VERIFY_RTOL,
+from .scaled_loop import (
     ScalingError,
     closed_loop_response,
-    gamma_of_M,
     hermitian_part,
     hermitian_power,
     scaled_b_from_response,
@@ -57,6 +57,11 @@ from .scaling import (
     scaled_wnc,
     weights_from_x,
     weights_from_y,
+)
+from .scaling import (
+    DEFAULT_SOLVER,
+    VERIFY_RTOL,
+    gamma_of_M,
 )
 
 # cvxpy's re-exported names are not visible to mypy; use it untyped.

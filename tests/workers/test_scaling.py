@@ -15,6 +15,7 @@ import pytest
 
 from ccert.schemas.documents import load_system
 from ccert.workers import constant_scaling as CS
+from ccert.workers import scaled_loop as SL
 from ccert.workers import scaling as S
 from ccert.workers import scaling_simultaneous as SS
 from ccert.workers.lti import static_gain
@@ -62,15 +63,15 @@ def _rel(a: float, b: float) -> float:
 
 def test_table31_unscaled(park: tuple) -> None:
     P, C0, C1 = park
-    assert S.scaled_b_point(P, C0, W0) == pytest.approx(0.5495, abs=TOL)
-    assert S.scaled_kappa_point(C0, C1, W0) == pytest.approx(0.5407, abs=TOL)
+    assert SL.scaled_b_point(P, C0, W0) == pytest.approx(0.5495, abs=TOL)
+    assert SL.scaled_kappa_point(C0, C1, W0) == pytest.approx(0.5407, abs=TOL)
 
 
 def test_table31_parks_printed_scalings(park: tuple) -> None:
     """Park's printed W_o, W_i give b = 0.9964 and δν = 0.9921 (Table 3.1, row 2)."""
     P, C0, C1 = park
-    assert S.scaled_b_point(P, C0, W0, W_i=PARK_WI, W_o=PARK_WO) == pytest.approx(0.9964, abs=TOL)
-    assert S.scaled_kappa_point(C0, C1, W0, W_i=PARK_WI, W_o=PARK_WO) == pytest.approx(
+    assert SL.scaled_b_point(P, C0, W0, W_i=PARK_WI, W_o=PARK_WO) == pytest.approx(0.9964, abs=TOL)
+    assert SL.scaled_kappa_point(C0, C1, W0, W_i=PARK_WI, W_o=PARK_WO) == pytest.approx(
         0.9921, abs=TOL
     )
 
@@ -88,10 +89,10 @@ def test_b_only_scaling_table31(park: tuple, form: str) -> None:
     # independent re-evaluation with the returned (Hermitian PD) W
     assert np.allclose(r.W_i, r.W_i.conj().T) and np.linalg.eigvalsh(r.W_i)[0] > 0
     assert np.allclose(r.W_o, r.W_o.conj().T) and np.linalg.eigvalsh(r.W_o)[0] > 0
-    assert S.scaled_b_point(P, C0, W0, W_i=r.W_i, W_o=r.W_o) == pytest.approx(r.b, rel=1e-12)
+    assert SL.scaled_b_point(P, C0, W0, W_i=r.W_i, W_o=r.W_o) == pytest.approx(r.b, rel=1e-12)
     # ... and these same scalings ruin the ν-gap (Park §3.5.1: 0.9921, "about 0.99");
     # the b-optimal scalings are not unique, so κ varies a little between optima
-    k = S.scaled_kappa_point(C0, C1, W0, W_i=r.W_i, W_o=r.W_o)
+    k = SL.scaled_kappa_point(C0, C1, W0, W_i=r.W_i, W_o=r.W_o)
     assert k == pytest.approx(0.99, abs=0.01)
     assert SS.implied_margin(r.b, k) < 0.05  # nothing gained (Table 3.1: 0.0409)
 
@@ -107,7 +108,7 @@ def test_frequency_wise_diagonal_is_weaker_and_consistent(park: tuple) -> None:
 
 def test_clarabel_receives_a_real_sdp(park: tuple) -> None:
     P, C0, _ = park
-    T = S.closed_loop_response(P, C0, np.array([W0]))
+    T = SL.closed_loop_response(P, C0, np.array([W0]))
     sdp = S.BScalingSDP(T, 2)
     data = sdp.problem.get_problem_data(cp.CLARABEL)[0]
     assert data["A"].dtype == np.float64 and data["c"].dtype == np.float64
@@ -118,8 +119,8 @@ def test_scaled_response_matches_park_31(park: tuple) -> None:
     P, C0, _ = park
     Wi, Wo = np.diag([0.3, 2.0]), np.array([[1.5, 0.2], [0.2, 0.7]])
     om = np.array([0.01, 0.1, 1.0, 10.0])
-    T = S.closed_loop_response(P, C0, om)
-    ours = [S.scaled_b_from_response(Tk, Wi.astype(complex), Wo.astype(complex), 2) for Tk in T]
+    T = SL.closed_loop_response(P, C0, om)
+    ours = [SL.scaled_b_from_response(Tk, Wi.astype(complex), Wo.astype(complex), 2) for Tk in T]
     assert np.allclose(ours, b_margin_freq(P, C0, om, W_i=Wi, W_o=Wo), rtol=1e-12)
 
 
@@ -130,8 +131,8 @@ def test_lmi_matrices_match_direct_evaluation(park: tuple) -> None:
     Xi = PARK_WI @ PARK_WI.conj().T
     Xo = PARK_WO.conj().T @ PARK_WO
     Yi, Yo = np.linalg.inv(Xi), np.linalg.inv(Xo)
-    b = S.scaled_b_point(P, C0, W0, W_i=PARK_WI, W_o=PARK_WO)
-    k = S.scaled_kappa_point(C0, C1, W0, W_i=PARK_WI, W_o=PARK_WO)
+    b = SL.scaled_b_point(P, C0, W0, W_i=PARK_WI, W_o=PARK_WO)
+    k = SL.scaled_kappa_point(C0, C1, W0, W_i=PARK_WI, W_o=PARK_WO)
     assert SS.omega_phi(pt, Xo, Yi) == pytest.approx(1.0 / b, rel=1e-9)
     assert SS.omega_psi(pt, Xi, Yi, Xo, Yo) == pytest.approx(k, rel=1e-9)
 
@@ -141,13 +142,13 @@ def test_lmi_matrices_match_direct_evaluation(park: tuple) -> None:
 
 def test_scaled_wnc_agrees_with_state_space_wnc(park: tuple) -> None:
     _, C0, C1 = park
-    assert S.scaled_wnc(C0, C1).status == wnc(C0, C1).status == "holds"
+    assert SL.scaled_wnc(C0, C1).status == wnc(C0, C1).status == "holds"
     Wi, Wo = np.diag([0.2, 3.0]), np.diag([5.0, 0.1])
-    assert S.scaled_wnc(C0, C1, W_i=Wi, W_o=Wo).status == wnc(C0, C1, W_i=Wi, W_o=Wo).status
+    assert SL.scaled_wnc(C0, C1, W_i=Wi, W_o=Wo).status == wnc(C0, C1, W_i=Wi, W_o=Wo).status
     F0, F1 = load_system(EX / "wnc_fail_C0.json"), load_system(EX / "wnc_fail_C1.json")
-    assert S.scaled_wnc(F0, F1).status == wnc(F0, F1).status == "fails"
+    assert SL.scaled_wnc(F0, F1).status == wnc(F0, F1).status == "fails"
     # complex scalings: Park's printed ones keep the WNC for this pair
-    assert S.scaled_wnc(C0, C1, W_i=PARK_WI, W_o=PARK_WO).holds
+    assert SL.scaled_wnc(C0, C1, W_i=PARK_WI, W_o=PARK_WO).holds
 
 
 # --------------------------------------------------------------------------- simultaneous
@@ -160,8 +161,8 @@ def test_simultaneous_local_beats_park_table31(park: tuple) -> None:
     assert r.implied_b_unscaled == pytest.approx(0.0105, abs=TOL)
     # Table 3.1: simultaneous scaling certifies b(P̂,C1) > 0.2188; "or better"
     assert r.implied_b > 0.2188
-    b = S.scaled_b_point(P, C0, W0, W_i=r.W_i, W_o=r.W_o)
-    k = S.scaled_kappa_point(C0, C1, W0, W_i=r.W_i, W_o=r.W_o)
+    b = SL.scaled_b_point(P, C0, W0, W_i=r.W_i, W_o=r.W_o)
+    k = SL.scaled_kappa_point(C0, C1, W0, W_i=r.W_i, W_o=r.W_o)
     assert b == pytest.approx(r.b, rel=1e-9) and k == pytest.approx(r.nugap, rel=1e-9)
     assert math.sin(math.asin(b) - math.asin(k)) == pytest.approx(r.implied_b, rel=1e-9)
 
@@ -173,8 +174,8 @@ def test_simultaneous_park_algorithm(park: tuple) -> None:
     assert r.method == "park-xy" and r.branch in ("X", "Y")
     assert r.wnc.holds and r.consistent
     # Thm 3.4.1: b > 1/γ1 and κ < γ2, confirmed by direct evaluation
-    assert S.scaled_b_point(P, C0, W0, W_i=r.W_i, W_o=r.W_o) >= r.b_claimed * (1 - 1e-6)
-    assert S.scaled_kappa_point(C0, C1, W0, W_i=r.W_i, W_o=r.W_o) <= r.nugap_claimed * (1 + 1e-6)
+    assert SL.scaled_b_point(P, C0, W0, W_i=r.W_i, W_o=r.W_o) >= r.b_claimed * (1 - 1e-6)
+    assert SL.scaled_kappa_point(C0, C1, W0, W_i=r.W_i, W_o=r.W_o) <= r.nugap_claimed * (1 + 1e-6)
     assert r.implied_b > 0.0105 and r.b > r.nugap
     best = SS.simultaneous_scaling(P, C0, C1, W0, method="best")
     assert best.implied_b > 0.2188 and best.usable
@@ -182,7 +183,7 @@ def test_simultaneous_park_algorithm(park: tuple) -> None:
 
 def test_simultaneous_needs_finite_controller_response(f100: tuple) -> None:
     P, C = f100
-    with pytest.raises(S.ScalingError, match="pole"):
+    with pytest.raises(SL.ScalingError, match="pole"):
         SS.simultaneous_scaling_park(P, C, C, 0.0)  # PI controller: integrator at ω = 0
 
 
@@ -246,9 +247,9 @@ def test_unstable_loop_is_an_error(park: tuple) -> None:
     P, _, _ = park
     C = static_gain(-10.0 * np.eye(2))  # positive feedback with a large gain
     assert not b_margin(P, C).stable
-    with pytest.raises(S.ScalingError, match="not internally stable"):
+    with pytest.raises(SL.ScalingError, match="not internally stable"):
         S.b_scaling_freq(P, C, W0)
-    with pytest.raises(S.ScalingError, match="not internally stable"):
+    with pytest.raises(SL.ScalingError, match="not internally stable"):
         CS.b_scaling_diagonal(P, C)
 
 
@@ -265,13 +266,13 @@ def test_solver_failure_never_gives_a_wrong_bound(
     r = S.b_scaling_freq(P, C0, W0)
     assert "no SDP step succeeded" in r.status
     # only the verified starting point (a diagonal balancing) is reported
-    assert r.b == pytest.approx(S.scaled_b_point(P, C0, W0, W_i=r.W_i, W_o=r.W_o), rel=1e-12)
+    assert r.b == pytest.approx(SL.scaled_b_point(P, C0, W0, W_i=r.W_i, W_o=r.W_o), rel=1e-12)
     assert r.b <= 0.9964 and r.b >= 0.5495 - TOL
 
 
 def test_non_pd_matrix_is_rejected() -> None:
-    with pytest.raises(S.ScalingError, match="positive definite"):
-        S.hermitian_power(np.diag([1.0, -1e-3]).astype(complex), 0.5)
+    with pytest.raises(SL.ScalingError, match="positive definite"):
+        SL.hermitian_power(np.diag([1.0, -1e-3]).astype(complex), 0.5)
 
 
 # --------------------------------------------------------------------------- modes
