@@ -18,7 +18,11 @@ from .lti import FloatArray, StateSpace, series
 
 
 def band_partition(omega: FloatArray, n_bands: int, dt: float | None) -> FloatArray:
-    """Band edges [0, ω₁, …, ω_B−1, ∞ (or π/dt)], log-spaced over the table grid.
+    """Band edges [0, ω₁, …, ω_B−1, ∞], log-spaced over the table grid (continuous time).
+
+    In discrete time the inner edges stop below min(ω_max, π/dt) and the last edge is π/dt:
+    [0, ω₁, …, ω_B−2, π/dt], one band fewer than asked for (stored campaigns depend on this
+    layout, so it is kept and stated here).
 
     Parameters
     ----------

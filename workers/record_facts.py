@@ -5,9 +5,9 @@ the simulated rig (:class:`ccert.service.rig_lab.RigLab`) or is uploaded by a te
 (``POST /campaigns/{id}/tests`` with a raw record): the MIMO ETFE (Park (4.18)), Park's
 deterministic bound (Park (4.19), Cor. 4.2.1, Thm 4.3.1, in
 :func:`ccert.workers.margin_from_data.estimate_margin`), and the frequency-wise numbers the
-engine uses.  :func:`run_estimate_job` is the job: a pure function of its self-contained
-payload (record, priors, the campaign's scaling, band edges, probe points); the coordinator
-is not needed to compute it.
+engine uses.  The job (:func:`ccert.workers.runtime.estimate_job.run_estimate_job`) is a
+pure function of its self-contained payload (record, priors, the campaign's scaling, band
+edges, probe points); the coordinator is not needed to compute it.
 
 What each number is, and why it holds whenever the priors hold (M̃, ρ̃: σ̄(H(n)) ≤ M̃ρ̃ⁿ
 for the tested discrete loop; u_max, ū; V̄ ≥ σ̄(𝕍^l)):

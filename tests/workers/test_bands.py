@@ -40,3 +40,10 @@ def test_band_kappa_bounds_dominate_a_dense_grid() -> None:
         w = np.logspace(np.log10(max(lo, 1e-4)), np.log10(min(hi, 1e4)), 400)
         k = kappa_from_bases(graph_basis(Ci, w), graph_basis(Cj, w))
         assert float(k.max()) <= sup + 1e-9
+
+
+def test_band_counts_continuous_and_discrete() -> None:
+    # continuous time: the B bands asked for; discrete time: one fewer, ending at π/dt
+    omega = np.logspace(-3, 3, 200)
+    assert len(band_partition(omega, 24, None)) - 1 == 24
+    assert len(band_partition(omega, 24, 0.1)) - 1 == 23
