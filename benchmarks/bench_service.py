@@ -652,7 +652,7 @@ def wait_campaign(svc: Any, cid: int, timeout: float) -> dict[str, Any]:
         with svc.session_factory() as s:
             state = s.scalar(select(Campaign.state).where(Campaign.id == cid))
         if state != "precomputing":
-            st: dict[str, Any] = svc.status(cid)
+            st: dict[str, Any] = svc.status(cid).model_dump(mode="json")
             if st["status"] != "ready":
                 raise RuntimeError(f"campaign {cid}: {st['status']}: {st['precompute']}")
             return st
@@ -684,7 +684,7 @@ def embedded_chunked(tmp: Path, spec: dict[str, Any], **kw: Any) -> tuple[float,
     svc.executor.start()
     try:
         t = time.perf_counter()
-        cid = svc.create_campaign(spec, "bench")["id"]
+        cid = svc.create_campaign(spec, "bench").id
         st = wait_campaign(svc, cid, 3600)
         return time.perf_counter() - t, st
     finally:
@@ -713,7 +713,7 @@ def workers_precompute(
     cpu0 = [process_cpu(p.pid) for p in co.workers.procs]
     own0 = own_cpu()
     t = time.perf_counter()
-    cid = co.service.create_campaign(spec, "bench")["id"]
+    cid = co.service.create_campaign(spec, "bench").id
     st = wait_campaign(co.service, cid, 3600)
     wall = time.perf_counter() - t
     cpu = [process_cpu(p.pid) - c for p, c in zip(co.workers.procs, cpu0, strict=True)]

@@ -183,7 +183,6 @@ def _free_port() -> int:
 
 def _prepare_db(data_dir: Path, workers: int = 0) -> tuple[Any, str]:
     """Settings for SQLite under data_dir, migrations applied, and a new team token."""
-    from ccert.service.campaigns import CampaignService
     from ccert.service.db.session import (
         ensure_migrated,
         make_engine,
@@ -191,6 +190,7 @@ def _prepare_db(data_dir: Path, workers: int = 0) -> tuple[Any, str]:
         upgrade,
     )
     from ccert.service.settings import Settings
+    from ccert.service.tokens import create_token
 
     if workers:
         import os
@@ -209,9 +209,9 @@ def _prepare_db(data_dir: Path, workers: int = 0) -> tuple[Any, str]:
     try:
         upgrade(engine)
         ensure_migrated(engine)
-        token = CampaignService(make_session_factory(engine)).create_token(
-            "team", "ccert demo", "cli:demo"
-        )["token"]
+        token = create_token(make_session_factory(engine), "team", "ccert demo", "cli:demo")[
+            "token"
+        ]
     finally:
         engine.dispose()
     return settings, str(token)

@@ -327,7 +327,6 @@ def _replace(settings: Any, **changes: Any) -> Any:
 def _prepare_database(settings: Any, upgrade_explicit: bool) -> str:
     """Migrate (the embedded SQLite default always, an explicit database on --upgrade),
     refuse a database not at the head, and create a team token."""
-    from ccert.service.campaigns import CampaignService
     from ccert.service.db.session import (
         DatabaseError,
         ensure_migrated,
@@ -335,6 +334,7 @@ def _prepare_database(settings: Any, upgrade_explicit: bool) -> str:
         make_session_factory,
         upgrade,
     )
+    from ccert.service.tokens import create_token
 
     engine = None
     try:
@@ -346,9 +346,7 @@ def _prepare_database(settings: Any, upgrade_explicit: bool) -> str:
         except DatabaseError as exc:
             raise SchemaError(f"{exc} (or start with --upgrade)") from None
         return str(
-            CampaignService(make_session_factory(engine)).create_token(
-                "team", "ccert serve", "cli:serve"
-            )["token"]
+            create_token(make_session_factory(engine), "team", "ccert serve", "cli:serve")["token"]
         )
     except DatabaseError as exc:
         raise SchemaError(str(exc)) from None

@@ -148,7 +148,7 @@ def controllers(service: CampaignService, campaign_id: int, status: str | None =
     those whose outcome is ``status`` (``undecided``: no decision yet)."""
     if status is not None and status not in OUTCOMES:
         raise BadInput(f"status: must be one of {', '.join(OUTCOMES)}, got {status!r}")
-    out = Decisions.model_validate(service.decisions(campaign_id))
+    out = service.decisions(campaign_id)
     if status is not None:
         out.controllers = [c for c in out.controllers if (c.outcome or "undecided") == status]
     return out

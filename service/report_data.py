@@ -531,10 +531,10 @@ def from_service(
     from .db.models import Estimate, GapTableChunk, ModelMargin, PlantModel
     from .engine import plan
 
-    st = service.status(campaign_id)  # NotFound first
+    st = service.status(campaign_id).model_dump(mode="json")  # NotFound first
     for _attempt in range(3):
         loaded = precompute.load(service, campaign_id)  # Conflict while precomputing / failed
-        dec = service.decisions(campaign_id)
+        dec = service.decisions(campaign_id).model_dump(mode="json")
         known = {t.test_id for t in loaded.tests}
         cited = {tid for d in dec["controllers"] for tid in (d["tests"] or [])}
         if cited <= known:  # no test recorded between the two reads

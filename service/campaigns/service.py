@@ -37,6 +37,14 @@ from typing import Any
 
 from sqlalchemy.orm import Session, sessionmaker
 
+from ccert.schemas.api import (
+    CampaignCreated,
+    CampaignStatus,
+    CampaignSummary,
+    Decisions,
+    NextTest,
+    TokenCreated,
+)
 from ccert.schemas.messages import JobResult
 
 from .. import tokens
@@ -94,9 +102,9 @@ class CampaignService:
 
     # ------------------------------------------------------------------ tokens
 
-    def create_token(self, role: str, label: str | None, actor: str) -> dict[str, Any]:
+    def create_token(self, role: str, label: str | None, actor: str) -> TokenCreated:
         """A new API token (:func:`ccert.service.tokens.create_token`)."""
-        return dict(tokens.create_token(self._sf, role, label, actor))
+        return TokenCreated.model_validate(tokens.create_token(self._sf, role, label, actor))
 
     def ensure_token(self, token: str, role: str, label: str, actor: str = "bootstrap") -> None:
         """Store ``token`` with ``role`` unless it is already known (start-up bootstrap)."""
@@ -104,15 +112,17 @@ class CampaignService:
 
     # ------------------------------------------------------------------ delegated
 
-    def create_campaign(self, data: Any, actor: str) -> dict[str, Any]:
+    def create_campaign(self, data: Any, actor: str) -> CampaignCreated:
         """Validate a campaign spec, store it and queue its precomputation (one transaction)."""
-        return create.create_campaign(self, data, actor)
+        return CampaignCreated.model_validate(create.create_campaign(self, data, actor))
 
-    def list_campaigns(self) -> list[dict[str, Any]]:
-        return create.list_campaigns(self)
+    def list_campaigns(self) -> list[CampaignSummary]:
+        """Every campaign, oldest first."""
+        return [CampaignSummary.model_validate(c) for c in create.list_campaigns(self)]
 
-    def status(self, campaign_id: int) -> dict[str, Any]:
-        return create.status(self, campaign_id)
+    def status(self, campaign_id: int) -> CampaignStatus:
+        """State, counts, and what a lab needs to build test results (``GET /campaigns/{id}``)."""
+        return CampaignStatus.model_validate(create.status(self, campaign_id))
 
     def store_worker_result(self, s: Session, job: Job, result: JobResult) -> dict[str, Any] | None:
         """The Dispatcher's result writer: campaign kinds go through the embedded executor's
@@ -128,8 +138,9 @@ class CampaignService:
     def _prepare(self, campaign_id: int) -> Prepared:
         return precompute.prepare(self, campaign_id)
 
-    def next_test(self, campaign_id: int, actor: str) -> dict[str, Any]:
-        return decisions.next_test(self, campaign_id, actor)
+    def next_test(self, campaign_id: int, actor: str) -> NextTest:
+        """The proposed test, or done (``GET /campaigns/{id}/next``)."""
+        return NextTest.model_validate(decisions.next_test(self, campaign_id, actor))
 
     def record_test(
         self, campaign_id: int, data: Any, actor: str, idempotency_key: str | None = None
@@ -153,8 +164,9 @@ class CampaignService:
         """One test: its estimate and bounds, warnings, and the estimate job."""
         return records.get_test(self, campaign_id, test_id)
 
-    def decisions(self, campaign_id: int) -> dict[str, Any]:
-        return decisions.decisions(self, campaign_id)
+    def decisions(self, campaign_id: int) -> Decisions:
+        """Status and evidence per controller (``GET /campaigns/{id}/decisions``)."""
+        return Decisions.model_validate(decisions.decisions(self, campaign_id))
 
     def certificate(self, campaign_id: int, actor: str) -> dict[str, Any]:
         """The certificate of the stored facts (``service.certificate`` format)."""

@@ -141,7 +141,7 @@ def wait_ready(svc: CampaignService, cid: int, timeout: float = 120.0) -> dict[s
         return None if got == "precomputing" else got
 
     wait_for(state, timeout, f"campaign {cid} to leave precomputing")
-    st = svc.status(cid)
+    st = svc.status(cid).model_dump(mode="json")
     assert st["status"] == "ready", st
     return st
 
@@ -328,7 +328,7 @@ def test_embedded_chunked_precompute_equals_one_shot(
     svc = CampaignService(sf, chunk_entries=400, margin_block=20)
     svc.executor.start()
     try:
-        cid = svc.create_campaign(siso_spec(96, 7), "admin")["id"]
+        cid = svc.create_campaign(siso_spec(96, 7), "admin").id
         st = wait_ready(svc, cid)
         nxt = svc.next_test(cid, "admin")
     finally:
@@ -344,7 +344,7 @@ def test_embedded_chunked_precompute_equals_one_shot(
     assert pre["jobs_failed"] == 0 and pre["chunks_stored"] == pre["chunks_total"] > 1
     assert st["band_edges"] and st["points"] and st["scaling"]["how"] == "none"
     # the campaign is usable: the planner proposes a test from the assembled table
-    assert nxt["done"] is False and nxt["controller"] in st["controller_ids"]
+    assert nxt.done is False and nxt.controller in st["controller_ids"]
     np.testing.assert_array_equal(svc._prepare(cid).nugap, got["nugap"])
 
 
@@ -354,7 +354,7 @@ def test_small_table_is_computed_by_the_precompute_job(tmp_path: Path) -> None:
     svc = CampaignService(sf)
     svc.executor.start()
     try:
-        cid = svc.create_campaign(siso_spec(40, 1), "admin")["id"]
+        cid = svc.create_campaign(siso_spec(40, 1), "admin").id
         st = wait_ready(svc, cid)
     finally:
         svc.executor.stop()
@@ -379,7 +379,7 @@ def test_prepared_campaigns_are_a_bounded_cache(
     svc = CampaignService(sf)
     svc.executor.start()
     try:
-        cids = [svc.create_campaign(siso_spec(12, k), "admin")["id"] for k in range(3)]
+        cids = [svc.create_campaign(siso_spec(12, k), "admin").id for k in range(3)]
         for cid in cids:
             wait_ready(svc, cid)
         first = [svc._prepare(cid).nugap.copy() for cid in cids]
@@ -387,7 +387,7 @@ def test_prepared_campaigns_are_a_bounded_cache(
         again = svc._prepare(cids[0])  # evicted: rebuilt from the stored table
         assert list(svc._prepared) == [cids[2], cids[0]]
         np.testing.assert_array_equal(again.nugap, first[0])
-        assert svc.next_test(cids[1], "admin")["controller"] is not None
+        assert svc.next_test(cids[1], "admin").controller is not None
     finally:
         svc.executor.stop()
 
@@ -402,7 +402,7 @@ def _prepared_service(
     this thread, through the embedded executor): its margin and chunk jobs are queued."""
     sf = session_factory(migrated_url("sqlite", tmp_path, None))
     svc = CampaignService(sf, background=False, **kw)
-    cid = svc.create_campaign(siso_spec(n, seed), "admin")["id"]
+    cid = svc.create_campaign(siso_spec(n, seed), "admin").id
     ex = svc.executor
     assert isinstance(ex, EmbeddedExecutor)
     assert ex.run_one([KIND_PRECOMPUTE])
@@ -463,7 +463,7 @@ def test_stale_and_duplicate_chunk_results_store_nothing(tmp_path: Path) -> None
     rv, re_ = result.arrays()
     np.testing.assert_array_equal(v, rv)
     np.testing.assert_array_equal(e, re_)
-    assert svc.status(cid)["status"] == "precomputing"
+    assert svc.status(cid).status == "precomputing"
 
 
 def test_a_chunk_that_fails_for_good_fails_its_campaign(tmp_path: Path) -> None:
@@ -482,10 +482,10 @@ def test_a_chunk_that_fails_for_good_fails_its_campaign(tmp_path: Path) -> None:
 
     def failed() -> bool:
         ex.run_one(KINDS)
-        return svc.status(cid)["status"] == "failed"
+        return svc.status(cid).status == "failed"
 
     wait_for(failed, 60, "the campaign to fail")
-    st = svc.status(cid)
+    st = svc.status(cid).model_dump(mode="json")
     pre = st["precompute"]
     assert pre["jobs_failed"] == 1 and "gap-table chunk rows" in pre["error"]
     assert "ValidationError" in pre["error"]  # as the executor recorded the job's error
@@ -509,7 +509,7 @@ def test_a_chunk_that_fails_for_good_fails_its_campaign(tmp_path: Path) -> None:
         c = queue.claim("w", [KIND_MARGINS])
         assert c is not None
         queue.fail(c.id, c.fencing_token, "w: LinAlgError: singular")
-    st2 = svc2.status(cid2)
+    st2 = svc2.status(cid2).model_dump(mode="json")
     assert st2["status"] == "failed"
     assert st2["precompute"]["error"].startswith("model margins of controllers [0, 40): ")
 
@@ -554,7 +554,7 @@ def two_workers(tmp_path: Path) -> Iterator[Coordinator]:
 
 def test_two_zenoh_workers_share_the_chunks(two_workers: Coordinator) -> None:
     co = two_workers
-    cid = co.svc.create_campaign(siso_spec(110, 8), "admin")["id"]
+    cid = co.svc.create_campaign(siso_spec(110, 8), "admin").id
     st = wait_ready(co.svc, cid)
     got = stored(co.sf, cid)
     assert_equals_one_shot(got)
@@ -590,7 +590,7 @@ def test_two_zenoh_workers_share_the_chunks(two_workers: Coordinator) -> None:
 def test_killed_worker_mid_chunk_leaves_one_chunk_per_block(tmp_path: Path) -> None:
     with Coordinator(tmp_path, 2, chunk_entries=1500, margin_block=60) as co:
         procs = dict(zip(co.workers.worker_ids, co.workers.procs, strict=True))
-        cid = co.svc.create_campaign(siso_spec(120, 9), "admin")["id"]
+        cid = co.svc.create_campaign(siso_spec(120, 9), "admin").id
 
         def running_chunk() -> tuple[int, str] | None:
             with co.sf() as s:

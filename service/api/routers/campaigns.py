@@ -47,7 +47,7 @@ CAMPAIGN_BODY = Body(
 def create_campaign(
     spec: Annotated[dict[str, Any], CAMPAIGN_BODY], who: Team, service: Service
 ) -> CampaignCreated:
-    return CampaignCreated(**service.create_campaign(spec, who.actor))
+    return service.create_campaign(spec, who.actor)
 
 
 @router.get(
@@ -56,7 +56,7 @@ def create_campaign(
     responses=responses(*AUTH),
     summary="list campaigns",
 )
-def list_campaigns(_who: AnyRole, service: Service) -> list[dict[str, Any]]:
+def list_campaigns(_who: AnyRole, service: Service) -> list[CampaignSummary]:
     return service.list_campaigns()
 
 
@@ -67,7 +67,7 @@ def list_campaigns(_who: AnyRole, service: Service) -> list[dict[str, Any]]:
     summary="status (precomputing | ready | done | failed), counts, band edges and "
     "probe points for building test results",
 )
-def get_campaign(campaign_id: CampaignId, _who: AnyRole, service: Service) -> dict[str, Any]:
+def get_campaign(campaign_id: CampaignId, _who: AnyRole, service: Service) -> CampaignStatus:
     return service.status(campaign_id)
 
 
@@ -78,7 +78,7 @@ def get_campaign(campaign_id: CampaignId, _who: AnyRole, service: Service) -> di
     summary="the proposed next test (engine.plan over the stored facts)",
 )
 def next_test(campaign_id: CampaignId, who: AnyRole, service: Service) -> NextTest:
-    return NextTest(**service.next_test(campaign_id, who.actor))
+    return service.next_test(campaign_id, who.actor)
 
 
 def _inline(model: type[BaseModel]) -> dict[str, Any]:
@@ -178,7 +178,7 @@ def get_test(
     responses=responses(*AUTH, 404),
     summary="status and evidence per controller",
 )
-def decisions(campaign_id: CampaignId, _who: AnyRole, service: Service) -> dict[str, Any]:
+def decisions(campaign_id: CampaignId, _who: AnyRole, service: Service) -> Decisions:
     return service.decisions(campaign_id)
 
 

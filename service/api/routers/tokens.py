@@ -20,4 +20,4 @@ router = APIRouter(tags=["tokens"])
     summary="create an API token (admin)",
 )
 def create_token(body: TokenCreate, who: Admin, service: Service) -> TokenCreated:
-    return TokenCreated(**service.create_token(body.role, body.label, who.actor))
+    return service.create_token(body.role, body.label, who.actor)
