@@ -49,6 +49,18 @@ def _dec(x: float | str) -> float:
 
 
 def digest(doc: dict[str, Any]) -> str:
+    """The sha256 of a certificate's canonical JSON without its ``digest`` field.
+
+    Parameters
+    ----------
+    doc : dict
+        The certificate document.
+
+    Returns
+    -------
+    str
+        Hex digest (unkeyed: it detects changes, it does not authenticate).
+    """
     body = {k: v for k, v in doc.items() if k != "digest"}
     return hashlib.sha256(json.dumps(body, sort_keys=True, ensure_ascii=False).encode()).hexdigest()
 
@@ -61,9 +73,24 @@ def build_certificate(
 ) -> dict[str, Any]:
     """The certificate of a finished run (tests from the simulated truth).
 
-    ``derivations``: what a test's bounds were derived from when it is not the simulated
-    truth (e.g. ``{"type": "test_record", ...}``: the record and its priors, see
-    :func:`record_derivation`); ``truth`` may then be None."""
+    Parameters
+    ----------
+    run : CampaignRun
+        The finished run (facts, final plan, tests).
+    campaign : Campaign
+        Its spec (stored in the certificate so that it can be re-run).
+    truth : StateSpace or None
+        The simulated truth of exact tests; None when every test has a derivation.
+    derivations : dict, optional
+        test id → what its bounds were derived from when it is not the simulated truth
+        (e.g. ``{"type": "test_record", ...}``: the record and its priors, see
+        :func:`record_derivation`).
+
+    Returns
+    -------
+    dict
+        The certificate document (strict JSON), with its ``digest``.
+    """
     cs = campaign.controller_set()
     by_test = {t.test_id: t for t in run.facts.tests}
     assert run.facts.band_edges is not None
@@ -217,7 +244,19 @@ class VerifyReport:
 
 
 def verify_certificate(doc: dict[str, Any]) -> VerifyReport:
-    """Recompute every number and inequality in a certificate."""
+    """Recompute every number and inequality in a certificate.
+
+    Parameters
+    ----------
+    doc : dict
+        The certificate document as read from its file.
+
+    Returns
+    -------
+    VerifyReport
+        ``ok``, how many numbers were checked, and each failure in one line.  A malformed
+        document is a failure, not an exception.
+    """
     rep = VerifyReport()
     try:
         _verify(doc, rep)

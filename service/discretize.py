@@ -27,13 +27,43 @@ from ccert.workers.rig import zoh
 
 
 def check_sample_time(dt: float) -> float:
+    """A positive, finite sample time, or ValueError naming ``--dt``.
+
+    Parameters
+    ----------
+    dt : float
+        The sample time in seconds.
+
+    Returns
+    -------
+    float
+        ``dt`` as a float.
+    """
     if not (isinstance(dt, int | float) and math.isfinite(dt) and dt > 0):
         raise ValueError(f"--dt must be a positive sample time in seconds, got {dt!r}")
     return float(dt)
 
 
 def discretize_system(G: StateSpace, dt: float) -> StateSpace:
-    """ZOH of a continuous system at dt; a discrete one must already have that dt."""
+    """ZOH of a continuous system at dt; a discrete one must already have that dt.
+
+    Parameters
+    ----------
+    G : StateSpace
+        The system.
+    dt : float
+        The sample time in seconds.
+
+    Returns
+    -------
+    StateSpace
+        The zero-order-hold discretization (or ``G`` itself if already at ``dt``).
+
+    Raises
+    ------
+    ValueError
+        A bad ``dt``, or ``G`` discrete with another sample time.
+    """
     dt = check_sample_time(dt)
     if G.dt is not None:
         if abs(G.dt - dt) > 1e-12 * dt:
@@ -43,7 +73,25 @@ def discretize_system(G: StateSpace, dt: float) -> StateSpace:
 
 
 def discretize_campaign(campaign: Campaign, dt: float) -> Campaign:
-    """The campaign with P̂ and every controller discretized by ZOH at dt (module docstring)."""
+    """The campaign with P̂ and every controller discretized by ZOH at dt (module docstring).
+
+    Parameters
+    ----------
+    campaign : Campaign
+        A continuous-time campaign.
+    dt : float
+        The test's sample time in seconds.
+
+    Returns
+    -------
+    Campaign
+        The sampled campaign (its ``sampled`` field records the source and dt).
+
+    Raises
+    ------
+    ValueError
+        A bad ``dt`` or an already discrete campaign.
+    """
     dt = check_sample_time(dt)
     plant = campaign.plant.to_state_space()
     if plant.dt is not None:

@@ -144,7 +144,23 @@ def _weakest(kinds: Sequence[BoundKind]) -> BoundKind:
 
 
 def plan(f: Facts) -> Plan:
-    """Decisions, missing exact facts, and the ranked next tests, from the facts alone."""
+    """Decisions, missing exact facts, and the ranked next tests, from the facts alone.
+
+    A pure function of stored facts: certification by Park (2.16) (and its frequency-wise
+    and exact-gap forms), rejection by (2.14), then the proposals ranked by how many
+    undecided controllers each could settle (docs/certification.md).
+
+    Parameters
+    ----------
+    f : Facts
+        Controller ids, model margins, the gap table, the tests and the exact facts known.
+
+    Returns
+    -------
+    Plan
+        The decisions with their evidence, the exact gaps and band κ bounds still needed,
+        the ranked proposals and why each undecided controller is undecided.
+    """
     n = len(f.ids)
     a_c, a_r = f.certify_level, f.reject_level
     tests = [t for t in f.tests if f.allow_statistical or t.kind != "statistical"]

@@ -140,6 +140,37 @@ def certify_infinite(
     Cells whose radius (half-diagonal) falls below ``min_radius`` are excluded
     (Park: "cells with radius < 0.03 are excluded").  Tests are simulated
     exactly on ``truth`` (b(P, C) and its certified lower bound).
+
+    Parameters
+    ----------
+    fam : TFFamily
+        The discrete-time transfer-function family C(θ).
+    box : list of (float, float)
+        The parameter box, one range per parameter.
+    plant : StateSpace
+        The model P̂.
+    truth : StateSpace
+        The plant the simulated tests use.
+    alpha : float
+        The required margin α.
+    cell : float
+        Side of the initial cells.
+    min_radius : float
+        Cells smaller than this are excluded.
+    max_tests : int
+        At most this many tests.
+    strategy : str
+        "park" (Park's order of tests).
+
+    Returns
+    -------
+    InfiniteResult
+        The cells with their status, the tests, α and the box.
+
+    Raises
+    ------
+    ValueError
+        A box that does not match the family's parameters, or a continuous-time family.
     """
     coeffs = FamilyCoefficients(fam)
     k = len(coeffs.names)

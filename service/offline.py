@@ -153,7 +153,29 @@ class CampaignRun:
 def resolve_scaling(
     campaign: Campaign, plant: StateSpace, controllers: list[StateSpace]
 ) -> tuple[FloatArray | None, FloatArray | None, str]:
-    """The constant scaling (W_i, W_o) the campaign asks for; bad requests are CampaignError."""
+    """The constant scaling (W_i, W_o) the campaign asks for.
+
+    Parameters
+    ----------
+    campaign : Campaign
+        Its ``scaling``: "none", "diagonal" (optimized once for the set) or given diagonals.
+    plant : StateSpace
+        The model P̂.
+    controllers : list of StateSpace
+        The unscaled controllers.
+
+    Returns
+    -------
+    W_i, W_o : FloatArray or None
+        The scalings (None: none).
+    how : str
+        How they were chosen, for the report.
+
+    Raises
+    ------
+    CampaignError
+        The request cannot be met (no controller stabilizes P̂, wrong sizes).
+    """
     try:
         return _resolve_scaling(campaign, plant, controllers)
     except ValueError as exc:
@@ -170,7 +192,40 @@ def run_campaign(
     max_tests: int | None = None,
     progress: Callable[[str], None] | None = None,
 ) -> CampaignRun:
-    """Run the certification loop to the end with a simulated lab."""
+    """Run the certification loop to the end with a simulated lab.
+
+    Prepares the facts (scaling, model margins b(P̂, C), the ν-gap table), then alternates
+    ``engine.plan`` with the exact gaps and band κ bounds it asks for and with the tests
+    it proposes, run by the lab, until the plan is done (or ``max_tests``).
+
+    Parameters
+    ----------
+    campaign : Campaign
+        The campaign spec (plant model P̂, controllers, α, strategy, scaling).
+    truth : StateSpace
+        The plant the simulated lab tests against, on P̂'s time base.
+    strategy : {"park", "ccert"}, optional
+        Overrides the campaign's strategy.
+    lab_factory : callable, optional
+        ``(truth, band_edges, points, P̂) -> Lab``; default :class:`TruthLab` (exact tests).
+    n_bands : int
+        Bands of the frequency-wise inference.
+    max_tests : int, optional
+        Stop after this many tests.
+    progress : callable, optional
+        Called with one line per phase.
+
+    Returns
+    -------
+    CampaignRun
+        The facts, the final plan, the tests in order and the log.
+
+    Raises
+    ------
+    CampaignError
+        Systems on different time bases, a scaling that cannot be resolved, or a set that
+        cannot be prepared.
+    """
     from ccert.schemas.lti import SSSystem, TFSystem
 
     plant_spec = campaign.plant

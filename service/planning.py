@@ -12,16 +12,32 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING, Any
 
-import numpy as np
-
 if TYPE_CHECKING:
     from .campaigns.prepared import Prepared
 
 
 def proposal_design(p: Prepared, index: int) -> dict[str, Any]:
+    """The recommended test length for proposing controller ``index`` (``GET /next``).
+
+    The experiment planner's prediction of the deterministic b⁻ from the campaign's priors
+    (``ccert excite --plan``), or why there is none.
+
+    Parameters
+    ----------
+    p : Prepared
+        The ready campaign's prepared facts.
+    index : int
+        The proposed controller's index.
+
+    Returns
+    -------
+    dict
+        ``{"available": True, ...the planned design...}`` or ``{"available": False,
+        "reason": ...}``.
+    """
     from ccert.workers.error_bounds import priors_from_model
     from ccert.workers.experiment_planner import PlanPriors, plan_test
-    from ccert.workers.margin import scale_plant
+    from ccert.workers.margin import diag_scaling, scale_plant
     from ccert.workers.rig import true_loop
 
     spec = p.spec
@@ -44,8 +60,7 @@ def proposal_design(p: Prepared, index: int) -> dict[str, Any]:
             "rho, or from_model_safety) and noise_amplitude to get a recommended test "
             "length (ccert excite --plan)",
         }
-    W_i = None if p.W_i is None else np.diag(p.W_i)
-    W_o = None if p.W_o is None else np.diag(p.W_o)
+    W_i, W_o = diag_scaling(p.W_i), diag_scaling(p.W_o)
     b = float(p.b_model[index])
     if b <= 0:
         return {"available": False, "reason": "the model loop is unstable"}
