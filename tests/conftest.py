@@ -5,15 +5,24 @@ demo, report, certificate and fault tests); one ``ccert demo`` run."""
 from __future__ import annotations
 
 import os
-from collections.abc import Iterator
-from pathlib import Path
-from typing import Any
 
-import pytest
-from hypothesis import HealthCheck, settings
+# One BLAS thread in this process and in every process a test starts (servers, workers, CLI
+# commands), as the workers run (workers/runtime/worker.py) and as tests/fault/cluster.py
+# starts its processes: the problems are small, and on a shared 2-core machine a second BLAS
+# thread costs about a third more CPU for no speed.  Set before numpy is first imported;
+# an explicit setting in the environment is kept.
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
 
-from ccert.schemas.documents import load_system
-from ccert.workers.lti import StateSpace
+from collections.abc import Iterator  # noqa: E402
+from pathlib import Path  # noqa: E402
+from typing import Any  # noqa: E402
+
+import pytest  # noqa: E402
+from hypothesis import HealthCheck, settings  # noqa: E402
+
+from ccert.schemas.documents import load_system  # noqa: E402
+from ccert.workers.lti import StateSpace  # noqa: E402
 
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
 PARK_ALPHA = 0.3
