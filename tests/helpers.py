@@ -22,7 +22,8 @@ import sys
 import threading
 import time
 import uuid
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -179,6 +180,31 @@ def row_counts(db_url: str) -> dict[str, int]:
         engine.dispose()
 
 
+def settled_counts(engine: Any, timeout: float = 120.0) -> dict[str, int]:
+    """``counts_of`` once no job is queued or running (a campaign created earlier may still
+    be precomputed in the background: its rows are not the effect of what follows)."""
+    deadline = time.monotonic() + timeout
+    with make_session_factory(engine)() as s:
+        while (
+            s.scalar(
+                select(func.count()).select_from(Job).where(Job.status.in_(("queued", "running")))
+            )
+            and time.monotonic() < deadline
+        ):
+            time.sleep(0.05)
+            s.rollback()
+    return counts_of(engine)
+
+
+def idle_row_counts(db_url: str) -> dict[str, int]:
+    """``row_counts`` once no job is queued or running (``settled_counts``)."""
+    engine = make_engine(db_url)
+    try:
+        return settled_counts(engine)
+    finally:
+        engine.dispose()
+
+
 def counts_of(engine: Any) -> dict[str, int]:
     """Rows of the tables a request could write (``row_counts`` on an open engine)."""
     with make_session_factory(engine)() as s:
@@ -287,6 +313,30 @@ def play_park(c: httpx.Client, timeout: float = 90.0) -> dict[str, Any]:
         "status": c.get(f"/campaigns/{cid}").json(),
         "decisions": c.get(f"/campaigns/{cid}/decisions").json(),
     }
+
+
+MAX_BODY = 1024 * 1024  # the request limit of the servers that play Park's campaign
+
+
+@contextmanager
+def served_park(url: str) -> Iterator[tuple[Live, dict[str, str], dict[str, Any]]]:
+    """An embedded coordinator on the migrated database ``url`` (a 1 MiB request limit),
+    a team and a worker token (labels ``test-team``, ``test-worker``) and Park's campaign
+    played to the end by the team token: ``(live, tokens, finished)``; stopped on exit."""
+    live = start_server(Settings(database_url=url, admin_token=ADMIN, max_body_bytes=MAX_BODY))
+    assert live.server.started, "server did not start"
+    try:
+        tokens = {"admin": ADMIN}
+        with live.client(ADMIN) as c:
+            for role in ("team", "worker"):
+                r = c.post("/tokens", json={"role": role, "label": f"test-{role}"})
+                assert r.status_code == 201, r.text
+                tokens[role] = r.json()["token"]
+        with live.client(tokens["team"]) as c:
+            finished = play_park(c)
+        yield live, tokens, finished
+    finally:
+        live.stop()
 
 
 # --------------------------------------------------------------------------- Zenoh

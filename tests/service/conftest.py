@@ -13,8 +13,7 @@ from sqlalchemy import Engine, text
 from sqlalchemy.orm import Session, sessionmaker
 
 from ccert.service.db import Base, make_engine, make_session_factory, upgrade
-from ccert.service.settings import Settings
-from tests.helpers import ADMIN, Live, PgServer, migrated_url, play_park, start_server
+from tests.helpers import Live, PgServer, migrated_url, served_park
 
 BACKENDS = ["sqlite", "postgresql"]
 
@@ -66,22 +65,12 @@ def park_served(
 ) -> Iterator[tuple[Live, dict[str, str], dict[str, Any]]]:
     """An embedded coordinator (uvicorn in a thread, a migrated SQLite file) whose first
     campaign is Park's SISO campaign at α = 0.3, run to the end through the HTTP API with a
-    team token: ``(live, tokens, finished)``, once per session.  For the modules that read
-    what the run stored (the report API; the Zenoh workers' run compared with it).  Tests
-    may add campaigns of their own to this server; none may change this one."""
+    team token: ``(live, tokens, finished)`` (``tests.helpers.served_park``), once per
+    session.  For the modules that check or read what the run stored: the API slice on
+    SQLite (test_api.py), the report API, the Zenoh workers' run compared with it.  Tests
+    may add campaigns of their own to this server; none may change this one, and a test
+    that compares row counts waits for the queue to be idle first."""
     url = migrated_url("sqlite", tmp_path_factory.mktemp("park_served"), None)
-    live = start_server(Settings(database_url=url, admin_token=ADMIN))
-    assert live.server.started, "server did not start"
-    try:
-        tokens = {"admin": ADMIN}
-        with live.client(ADMIN) as c:
-            for role in ("team", "worker"):
-                r = c.post("/tokens", json={"role": role, "label": f"park-{role}"})
-                assert r.status_code == 201, r.text
-                tokens[role] = r.json()["token"]
-        with live.client(tokens["team"]) as c:
-            finished = play_park(c)
+    with served_park(url) as (live, tokens, finished):
         assert finished["id"] == 1 and finished["status"]["status"] == "done"
         yield live, tokens, finished
-    finally:
-        live.stop()

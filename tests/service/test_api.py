@@ -32,10 +32,11 @@ from tests.helpers import (
     ADMIN,
     API,
     Live,
+    idle_row_counts,
     migrated_url,
     park_spec,
-    play_park,
     row_counts,
+    served_park,
     start_server,
     wait_ready,
 )
@@ -44,38 +45,44 @@ from tests.helpers import (
 
 
 @pytest.fixture(scope="module", params=["sqlite", "postgresql"])
-def live(
+def served(
     request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory
-) -> Iterator[Live]:
-    pg = request.getfixturevalue("pg_server") if request.param == "postgresql" else None
-    url = migrated_url(request.param, tmp_path_factory.mktemp("api"), pg)
-    srv = start_server(Settings(database_url=url, admin_token=ADMIN, max_body_bytes=1024 * 1024))
-    assert srv.server.started, "server did not start"
-    yield srv
-    srv.stop()
+) -> Iterator[tuple[Live, dict[str, str], dict[str, Any]]]:
+    """The server, its team and worker tokens and Park's SISO campaign run to the end through
+    the API (create → next → test → post): on SQLite the session's ``park_served``
+    (tests/service/conftest.py, the same set-up, shared with the modules that only read
+    it), on PostgreSQL this module's own (``tests.helpers.served_park`` both)."""
+    if request.param == "sqlite":
+        yield request.getfixturevalue("park_served")
+        return
+    url = migrated_url(
+        "postgresql", tmp_path_factory.mktemp("api"), request.getfixturevalue("pg_server")
+    )
+    with served_park(url) as got:
+        yield got
 
 
 @pytest.fixture(scope="module")
-def tokens(live: Live) -> dict[str, str]:
-    out = {"admin": ADMIN}
-    with live.client(ADMIN) as c:
-        for role in ("team", "worker"):
-            r = c.post("/tokens", json={"role": role, "label": f"test-{role}"})
-            assert r.status_code == 201, r.text
-            out[role] = r.json()["token"]
-    return out
+def live(served: tuple[Live, dict[str, str], dict[str, Any]]) -> Live:
+    return served[0]
+
+
+@pytest.fixture(scope="module")
+def tokens(served: tuple[Live, dict[str, str], dict[str, Any]]) -> dict[str, str]:
+    return served[1]
 
 
 # --------------------------------------------------------------------------- the slice
 
 
 @pytest.fixture(scope="module")
-def finished(live: Live, tokens: dict[str, str]) -> dict[str, Any]:
-    """Park's SISO campaign run to the end through the API (create → next → test → post)."""
+def finished(
+    served: tuple[Live, dict[str, str], dict[str, Any]], tokens: dict[str, str]
+) -> dict[str, Any]:
+    """Park's campaign as it ended, and its certificate."""
+    live, _tokens, out = served
     with live.client(tokens["team"]) as c:
-        out = play_park(c)
-        out["certificate"] = c.get(f"/campaigns/{out['id']}/certificate")
-    return out
+        return {**out, "certificate": c.get(f"/campaigns/{out['id']}/certificate")}
 
 
 def test_park_siso_through_the_api_matches_offline_run(
@@ -118,7 +125,7 @@ def test_certificate_verifies(finished: dict[str, Any]) -> None:
 def test_reupload_is_idempotent(
     live: Live, tokens: dict[str, str], finished: dict[str, Any]
 ) -> None:
-    before = row_counts(live.db_url)
+    before = idle_row_counts(live.db_url)
     cid, body = finished["id"], finished["posted"][0]
     with live.client(tokens["team"]) as c:
         r = c.post(f"/campaigns/{cid}/tests", json=body)
@@ -186,7 +193,7 @@ def test_auth_missing_unknown_and_wrong_role(live: Live, tokens: dict[str, str])
 
 
 def test_bad_campaigns_are_refused_and_store_nothing(live: Live, tokens: dict[str, str]) -> None:
-    before = row_counts(live.db_url)
+    before = idle_row_counts(live.db_url)
     spec = park_spec()
     with live.client(tokens["team"]) as c:
         r = c.post("/campaigns", json={**spec, "alpha": 1.5})
@@ -229,7 +236,7 @@ def test_bad_test_results_are_refused_and_store_nothing(
     live: Live, tokens: dict[str, str], finished: dict[str, Any]
 ) -> None:
     cid, good = finished["id"], finished["posted"][0]
-    before = row_counts(live.db_url)
+    before = idle_row_counts(live.db_url)
     cases = [
         ({**good, "controller_id": "nope"}, 422, "controller_id"),
         ({**good, "b_lower": 0.9, "b_upper": 0.1}, 422, "exceeds b_upper"),

@@ -14,26 +14,18 @@ from __future__ import annotations
 
 import json
 import os
-import time
 from collections.abc import Iterator
-from pathlib import Path
 from typing import Any
 
 import pytest
 import schemathesis
 from hypothesis import HealthCheck, settings
-from sqlalchemy import func, select
+from sqlalchemy import Engine
 
-from ccert.service.db import Job, make_engine, make_session_factory
+from ccert.service.db import make_engine
 from ccert.service.settings import Settings
 from tests.conftest import EXAMPLES
-from tests.service.test_api import (
-    Live,
-    migrated_url,
-    row_counts,
-    start_server,
-    wait_ready,
-)
+from tests.helpers import Live, counts_of, migrated_url, settled_counts, start_server, wait_ready
 
 ADMIN = "schemathesis-admin-token"
 # A campaign or test result can satisfy its JSON Schema and still be refused (422): system
@@ -41,29 +33,6 @@ ADMIN = "schemathesis-admin-token"
 # cannot say so.  Every other check stays on, invalid data must still be refused.
 EXCLUDED = [schemathesis.checks.positive_data_acceptance]
 N_EXAMPLES = int(os.environ.get("CCERT_SCHEMATHESIS_EXAMPLES", "25"))
-
-
-def settled_counts(db_url: str, timeout: float = 120.0) -> dict[str, int]:
-    """Row counts once no job is queued or running: a campaign that an earlier generated
-    request created validly is precomputed in the background, and its job rows and audit
-    entries must not be mistaken for the effect of the request under test."""
-    engine = make_engine(db_url)
-    deadline = time.monotonic() + timeout
-    try:
-        with make_session_factory(engine)() as s:
-            while (
-                s.scalar(
-                    select(func.count())
-                    .select_from(Job)
-                    .where(Job.status.in_(("queued", "running")))
-                )
-                and time.monotonic() < deadline
-            ):
-                time.sleep(0.05)
-                s.rollback()
-    finally:
-        engine.dispose()
-    return row_counts(db_url)
 
 
 @pytest.fixture(scope="module")
@@ -82,6 +51,14 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Live]:
 
 
 @pytest.fixture(scope="module")
+def counter(server: Live) -> Iterator[Engine]:
+    """One engine on the server's database for the counts of every case (not one each)."""
+    engine = make_engine(server.db_url)
+    yield engine
+    engine.dispose()
+
+
+@pytest.fixture(scope="module")
 def api_schema(server: Live) -> Any:
     return schemathesis.openapi.from_url(f"{server.base}/openapi.json")
 
@@ -91,13 +68,13 @@ schema = schemathesis.pytest.from_fixture("api_schema")
 
 @schema.parametrize()
 @settings(max_examples=N_EXAMPLES, deadline=None, suppress_health_check=list(HealthCheck))
-def test_api_conforms_and_refusals_change_nothing(case: Any, server: Live, tmp_path: Path) -> None:
-    before = settled_counts(server.db_url)
+def test_api_conforms_and_refusals_change_nothing(case: Any, server: Live, counter: Engine) -> None:
+    before = settled_counts(counter)
     response = case.call_and_validate(
         base_url=server.base, headers={"Authorization": f"Bearer {ADMIN}"}, excluded_checks=EXCLUDED
     )
     if 400 <= response.status_code < 500:
-        assert row_counts(server.db_url) == before, (
+        assert counts_of(counter) == before, (
             f"{case.method} {case.formatted_path} was refused with {response.status_code} "
             f"but changed the database: {response.text[:300]}"
         )
