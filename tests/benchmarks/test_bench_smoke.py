@@ -50,9 +50,10 @@ SERVICE_SUMMARY_PREFIXES = ("SUMMARY jobs:", "SUMMARY api:", "SUMMARY precompute
 
 def test_bench_service_quick_runs() -> None:
     """bench_service.py --quick: real workers, a real API server and a chunked precompute
-    run end to end and print their tables (the times themselves are not checked)."""
+    run end to end and print their tables (the times themselves are not checked).  The API
+    ladder and the 4-worker setup are the slow test's below (``--skip precompute,api``)."""
     proc = subprocess.run(
-        [sys.executable, str(BENCH_SERVICE), "--quick"],
+        [sys.executable, str(BENCH_SERVICE), "--quick", "--skip", "ladder", "--workers", "1,2"],
         capture_output=True,
         text=True,
         timeout=600,

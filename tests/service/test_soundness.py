@@ -50,7 +50,10 @@ def random_campaign(seed: int):
     return Campaign.model_validate(spec), truth
 
 
-@pytest.mark.parametrize("block", range(6))
+# 6 blocks of 9 campaigns: the default suite runs the first two, the slow suite the others
+@pytest.mark.parametrize(
+    "block", [0, 1, *(pytest.param(b, marks=pytest.mark.slow) for b in range(2, 6))]
+)
 def test_random_campaigns_are_sound(block):
     ran = 0
     for seed in range(block * 100, block * 100 + 60):
