@@ -16,6 +16,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import httpx
+
 from tests.conftest import EXAMPLES
 from tests.helpers import free_port, wait_until
 
@@ -62,6 +64,18 @@ def test_the_readme_tour_runs_as_written(tmp_path: Path) -> None:
         )
         assert serve.poll() is None, err.read_text()
         env["CCERT_CONFIG"] = cmds[1].split("=", 1)[1].split()[0]
+        # the client config is written before the HTTP server listens: the user types the
+        # next command once it answers (under load the first one was refused)
+        url = json.loads((tmp_path / env["CCERT_CONFIG"]).read_text())["url"]
+
+        def answers() -> bool:
+            assert serve.poll() is None, err.read_text()
+            try:
+                return httpx.get(url + "/healthz", timeout=2).status_code == 200
+            except httpx.HTTPError:
+                return False
+
+        wait_until(answers, 60, "serve answering on HTTP")
         outputs: dict[str, str] = {}
         for line in cmds[2:]:
             for cmd in line.split("&&"):
