@@ -146,7 +146,9 @@ class Served:
                 self.proc.wait(timeout=10)
 
 
-@pytest.mark.parametrize("backend", ["sqlite", "postgresql"])
+# on PostgreSQL in the slow suite: the default one has the same run on SQLite, and the API
+# slice on PostgreSQL (tests/service/test_api.py)
+@pytest.mark.parametrize("backend", ["sqlite", pytest.param("postgresql", marks=pytest.mark.slow)])
 def test_park_siso_campaign_through_the_cli_only(
     backend: str,
     tmp_path: Path,
