@@ -5,6 +5,8 @@ These pass once cli/cmd_estimate.py is listed in cli.cli._COMMAND_MODULES.
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
 import os
 import subprocess
@@ -22,6 +24,21 @@ def run(*args: str) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
         [sys.executable, *_ENTRY, *args], capture_output=True, text=True, timeout=300
     )
+
+
+def run_here(*args: str) -> subprocess.CompletedProcess[str]:
+    """``ccert ARGS`` through ``ccert.cli.main`` in this process (the console script's code),
+    for the refusals, where only the exit code and the message matter: a subprocess each
+    would cost its start-up."""
+    from ccert.cli import main
+
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        try:
+            code = main(list(args))
+        except SystemExit as exc:  # argparse
+            code = int(exc.code or 0)
+    return subprocess.CompletedProcess(["ccert", *args], code, out.getvalue(), err.getvalue())
 
 
 @pytest.fixture()
@@ -114,7 +131,7 @@ def test_excite_simulate_estimate_roundtrip(tmp_path: Path, controller: Path) ->
 
 def test_bad_inputs_are_one_line_errors(tmp_path: Path, controller: Path) -> None:
     plant = EX / "park_siso_plant_true.json"
-    r = run(
+    r = run_here(
         "excite",
         "--plant",
         str(plant),
@@ -126,7 +143,7 @@ def test_bad_inputs_are_one_line_errors(tmp_path: Path, controller: Path) -> Non
         str(tmp_path / "d.json"),
     )
     assert r.returncode == 2 and r.stderr.count("\n") == 1 and "refused" in r.stderr
-    r = run(
+    r = run_here(
         "excite",
         "--plant",
         str(EX / "park_mimo_plant.json"),
@@ -138,5 +155,5 @@ def test_bad_inputs_are_one_line_errors(tmp_path: Path, controller: Path) -> Non
     assert r.returncode == 2 and "--dt" in r.stderr
     (tmp_path / "p.json").write_text(json.dumps({"M": 1, "rho": 2, "u_bar": 0, "u_max": 1}))
     (tmp_path / "r.npz").write_bytes(b"not a record")
-    r = run("estimate", str(tmp_path / "r.npz"), "--priors", str(tmp_path / "p.json"))
+    r = run_here("estimate", str(tmp_path / "r.npz"), "--priors", str(tmp_path / "p.json"))
     assert r.returncode == 2 and r.stderr.count("\n") == 1

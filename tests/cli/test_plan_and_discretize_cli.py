@@ -12,7 +12,7 @@ import pytest
 from ccert.schemas.documents import load_campaign, load_system
 from ccert.workers.margin import b_margin
 from ccert.workers.rig import zoh
-from tests.cli.test_estimate_cli import EX, run
+from tests.cli.test_estimate_cli import EX, run, run_here
 
 MODEL = EX / "park_siso_plant_model.json"
 TRUTH = EX / "park_siso_plant_true.json"
@@ -26,7 +26,7 @@ def _ok(*args: str) -> dict[str, object]:
 
 
 def _refused(*args: str, says: str) -> None:
-    r = run(*args)
+    r = run_here(*args)
     assert r.returncode == 2, (r.stdout, r.stderr)
     assert says in r.stderr and "Traceback" not in r.stderr, r.stderr
 
