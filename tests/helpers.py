@@ -14,6 +14,8 @@
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
 import os
 import socket
@@ -92,6 +94,21 @@ def exited(pid: int) -> bool:
             return fh.read().rsplit(")", 1)[1].split()[0] in ("Z", "X")
     except FileNotFoundError:
         return True
+
+
+def ccert_here(*args: str) -> subprocess.CompletedProcess[str]:
+    """``ccert ARGS`` through ``ccert.cli.main`` in this process (the console script's code),
+    as a CompletedProcess: for refusals, where only the exit code and the message matter
+    and a subprocess each would cost its start-up."""
+    from ccert.cli import main
+
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        try:
+            code = main(list(args))
+        except SystemExit as exc:  # argparse
+            code = int(exc.code or 0)
+    return subprocess.CompletedProcess(["ccert", *args], code, out.getvalue(), err.getvalue())
 
 
 # --------------------------------------------------------------------------- PostgreSQL

@@ -1,4 +1,5 @@
-"""The ccert command line, run as a real subprocess."""
+"""The ccert command line, run as a real subprocess (the refusals of bad systems through
+``ccert.cli.main`` in this process: only their exit code and message matter)."""
 
 from __future__ import annotations
 
@@ -10,6 +11,7 @@ from pathlib import Path
 import pytest
 
 from tests.conftest import EXAMPLES
+from tests.helpers import ccert_here
 
 
 def run(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess[str]:
@@ -111,7 +113,7 @@ def test_bad_input_gives_one_line_error_and_exit_2(tmp_path: Path, name: str):
         ["margin", "--plant", bad, "--controller", ex("park_mimo_C0.json")],
         ["nugap", bad, ex("park_mimo_C0.json"), "--json"],
     ):
-        p = run(*args)
+        p = ccert_here(*args)
         assert p.returncode == 2, (args, p.stdout, p.stderr)
         assert "Traceback" not in p.stderr and p.stdout == ""
         lines = p.stderr.strip().splitlines()
@@ -119,7 +121,7 @@ def test_bad_input_gives_one_line_error_and_exit_2(tmp_path: Path, name: str):
 
 
 def test_mixed_dt_and_size_mismatch_are_input_errors():
-    p = run(
+    p = ccert_here(
         "margin",
         "--plant",
         ex("park_siso_plant_model.json"),
@@ -127,9 +129,11 @@ def test_mixed_dt_and_size_mismatch_are_input_errors():
         ex("park_mimo_C0.json"),
     )
     assert p.returncode == 2 and "mixed time bases" in p.stderr and "Traceback" not in p.stderr
-    p = run("margin", "--plant", ex("f100_plant.json"), "--controller", ex("park_mimo_C0.json"))
+    p = ccert_here(
+        "margin", "--plant", ex("f100_plant.json"), "--controller", ex("park_mimo_C0.json")
+    )
     assert p.returncode == 2 and "controller is 2x2" in p.stderr
-    p = run("nugap", ex("f100_plant.json"), ex("park_mimo_C0.json"))
+    p = ccert_here("nugap", ex("f100_plant.json"), ex("park_mimo_C0.json"))
     assert p.returncode == 2 and "equal size" in p.stderr
 
 

@@ -5,8 +5,6 @@ These pass once cli/cmd_estimate.py is listed in cli.cli._COMMAND_MODULES.
 
 from __future__ import annotations
 
-import contextlib
-import io
 import json
 import os
 import subprocess
@@ -15,6 +13,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
+from tests.helpers import ccert_here
 
 EX = Path(__file__).resolve().parents[2] / "examples"
 _ENTRY = os.environ.get("CCERT_CLI_ENTRY", "-m ccert").split()
@@ -26,19 +26,7 @@ def run(*args: str) -> subprocess.CompletedProcess[str]:
     )
 
 
-def run_here(*args: str) -> subprocess.CompletedProcess[str]:
-    """``ccert ARGS`` through ``ccert.cli.main`` in this process (the console script's code),
-    for the refusals, where only the exit code and the message matter: a subprocess each
-    would cost its start-up."""
-    from ccert.cli import main
-
-    out, err = io.StringIO(), io.StringIO()
-    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-        try:
-            code = main(list(args))
-        except SystemExit as exc:  # argparse
-            code = int(exc.code or 0)
-    return subprocess.CompletedProcess(["ccert", *args], code, out.getvalue(), err.getvalue())
+run_here = ccert_here  # the refusals, in this process (tests/helpers.py)
 
 
 @pytest.fixture()

@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -14,6 +12,7 @@ from ccert.schemas.documents import SchemaError, parse_campaign
 from ccert.service.offline import CampaignError, run_campaign
 from ccert.workers.lti import ss
 from tests.conftest import EXAMPLES
+from tests.helpers import ccert_here
 
 PLANT = json.loads((EXAMPLES / "park_siso_plant_model.json").read_text())
 
@@ -202,37 +201,13 @@ def test_non_stabilizing_controllers_are_flagged_not_dropped():
 
 
 def test_cli_certify_bad_input(tmp_path: Path):
+    """Refusals of ``ccert certify``, through ``ccert.cli.main`` in this process."""
     f = tmp_path / "c.json"
     f.write_text(json.dumps(dict(MINIMAL, alpha=2)))
-    p = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "ccert",
-            "certify",
-            str(f),
-            "--simulate-truth",
-            str(EXAMPLES / "park_siso_plant_true.json"),
-        ],
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
+    truth = str(EXAMPLES / "park_siso_plant_true.json")
+    p = ccert_here("certify", str(f), "--simulate-truth", truth)
     assert p.returncode == 2 and "alpha must be in [0, 1)" in p.stderr
     assert "Traceback" not in p.stderr and len(p.stderr.strip().splitlines()) == 1
     f.write_text(json.dumps(MINIMAL))
-    p = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "ccert",
-            "certify",
-            str(f),
-            "--simulate-truth",
-            str(EXAMPLES / "park_mimo_plant.json"),
-        ],
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
+    p = ccert_here("certify", str(f), "--simulate-truth", str(EXAMPLES / "park_mimo_plant.json"))
     assert p.returncode == 2 and "Traceback" not in p.stderr
