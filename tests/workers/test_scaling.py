@@ -41,6 +41,11 @@ def f100() -> tuple:
     return load_system(EX / "f100_plant.json"), load_system(EX / "f100_controller_nominal.json")
 
 
+# The F100 (5x5) scaling solves take about ten seconds each: slow suite.  The same
+# properties on Park's 2x2 example (frequency-wise diagonal vs full, grid vs KYP diagonal vs
+# KYP full, exact re-evaluation) are checked in the default suite by this module.
+F100_SLOW = pytest.mark.slow
+
 # Park §3.5.1, the printed b-only scalings
 PARK_WO = np.array([[1.3519, 1.0086 - 0.0016j], [1.0086 + 0.0016j, 1.3073]])
 PARK_WI = np.array([[0.2088, 0.0700 - 0.0025j], [0.0700 + 0.0025j, 0.3388]])
@@ -207,6 +212,7 @@ def test_f100_unscaled(f100: tuple) -> None:
     assert b_margin(P, C).b == pytest.approx(0.0014, abs=0.0001)
 
 
+@F100_SLOW
 def test_f100_frequency_wise_diagonal_limit(f100: tuple) -> None:
     """inf_ω of the best frequency-wise diagonal b(ω) ≈ 0.042 (issue 3, DESIGN §5)."""
     P, C = f100
@@ -218,6 +224,7 @@ def test_f100_frequency_wise_diagonal_limit(f100: tuple) -> None:
     assert limit < 0.2  # so no diagonal scaling can certify at α = 0.2
 
 
+@F100_SLOW
 def test_f100_constant_diagonal_exact(f100: tuple) -> None:
     """Constant diagonal scaling, checked exactly in state space.
 
@@ -293,6 +300,7 @@ def test_scaling_modes_record_what_was_used(park: tuple) -> None:
     assert f.record["b_pointwise"][0] >= 0.9964
 
 
+@F100_SLOW
 def test_f100_kyp_full_refines_diagonal(f100: tuple) -> None:
     """KYP (3.7) with full real blocks, started from the diagonal scaling: exact, not worse."""
     P, C = f100
