@@ -1,8 +1,9 @@
 """Kill and stop faults on loopback (issue 6 "Must show"), without network namespaces: a
-SIGSTOPped (hung) worker, and a coordinator SIGKILLed mid-campaign and mid-precompute, then
-restarted on the same database.  (Moved here from tests/service/test_faults.py: the default
-suite runs no SIGKILL scenario; a job outliving its lease under heartbeats stayed there, in
-tests/service/test_zenoh_workers.py.)
+worker SIGKILLed while it holds a job or computes a gap-table chunk, a SIGSTOPped (hung)
+worker, and a coordinator SIGKILLed mid-campaign and mid-precompute, then restarted on the
+same database.  (Moved here from tests/service/test_faults.py, test_zenoh_workers.py and
+test_precompute_chunks.py: the default suite runs no SIGKILL scenario; a job outliving its
+lease under heartbeats stays in tests/service/test_zenoh_workers.py.)
 
 Everything is real: worker processes (``python -m ccert.workers.runtime.worker``), Zenoh
 routers on loopback with explicit free ports, the durable queue on SQLite and PostgreSQL, and
@@ -40,9 +41,109 @@ from ccert.service.db import (
     make_session_factory,
 )
 from ccert.service.db.models import Worker as WorkerRow
+from ccert.service.job_kinds import KIND_GAP_CHUNK
 from tests.helpers import API, ParkLab, ZenohCoordinator, exited, free_port, park_spec, wait_until
+from tests.service.test_precompute_chunks import Coordinator as ChunkCoordinator
+from tests.service.test_precompute_chunks import (
+    assert_equals_one_shot,
+    assert_one_chunk_per_block,
+    siso_spec,
+    stored,
+    wait_for,
+    wait_ready,
+)
 
 pytestmark = pytest.mark.slow
+
+
+# --------------------------------------------------------------------------- killed workers
+
+
+@pytest.fixture
+def coord(tmp_path: Path) -> Iterator[ZenohCoordinator]:
+    c = ZenohCoordinator(tmp_path, lease_seconds=60.0)
+    try:
+        yield c
+    finally:
+        c.close()
+
+
+def test_sigkilled_worker_is_revoked_by_liveliness_and_another_completes_the_job(
+    coord: ZenohCoordinator,
+) -> None:
+    """(From tests/service/test_zenoh_workers.py.)"""
+    a = coord.spawn_worker("wa")
+    b = coord.spawn_worker("wb")  # up before the job (a spawn can outlast a 2 s job)
+    coord.wait_alive("wa", "wb")
+    b.send_signal(signal.SIGSTOP)  # so that wa takes the job
+    try:
+        time.sleep(0.5)  # a claim wb sent just before it stopped is answered (no-job) by now
+        jid = coord.queue.enqueue("sleep", SleepJob(seconds=2.0).model_dump(mode="json"))
+        wait_until(lambda: coord.job(jid).lease_owner == "wa", 15, "wa holds the job")
+    finally:
+        b.send_signal(signal.SIGCONT)
+
+    a.send_signal(signal.SIGKILL)
+    killed = time.monotonic()
+    wait_until(lambda: coord.job(jid).lease_owner == "wb", 10, "wb re-claims the job")
+    # the lease is 60 s: only the liveliness DELETE can explain so fast a re-claim
+    assert time.monotonic() - killed < 5.0
+    assert a.wait(timeout=5) == -signal.SIGKILL
+    wait_until(lambda: coord.job(jid).status == "done", 15, "job done")
+    job = coord.job(jid)
+    assert (job.attempts, job.fencing_token, job.completed_token) == (2, 2, 2)
+    assert job.result == {"kind": "sleep", "seconds": 2.0}
+    assert coord.completions(jid) == 1
+    with coord.sessions() as s:
+        revoked = s.scalars(
+            select(AuditLog).where(
+                AuditLog.action == "job.lease_revoked", AuditLog.entity_id == str(jid)
+            )
+        ).all()
+    assert len(revoked) == 1 and revoked[0].before is not None
+    assert revoked[0].before["lease_owner"] == "wa"
+    assert "wa" not in coord.dispatcher.alive_workers()
+
+
+def test_killed_worker_mid_chunk_leaves_one_chunk_per_block(tmp_path: Path) -> None:
+    """(From tests/service/test_precompute_chunks.py.)"""
+    with ChunkCoordinator(tmp_path, 2, chunk_entries=1500, margin_block=60) as co:
+        procs = dict(zip(co.workers.worker_ids, co.workers.procs, strict=True))
+        cid = co.svc.create_campaign(siso_spec(120, 9), "admin").id
+
+        def running_chunk() -> tuple[int, str] | None:
+            with co.sf() as s:
+                row = s.execute(
+                    select(Job.id, Job.lease_owner).where(
+                        Job.campaign_id == cid, Job.kind == KIND_GAP_CHUNK, Job.status == "running"
+                    )
+                ).first()
+            return None if row is None else (int(row[0]), str(row[1]))
+
+        # a worker's first chunk also computes the data of its column controllers: well
+        # over a second here, so the kill lands while it computes
+        jid, victim = wait_for(running_chunk, 60, "a running chunk job")
+        procs[victim].send_signal(signal.SIGKILL)
+        procs[victim].wait(10)
+        wait_ready(co.svc, cid)
+        got = stored(co.sf, cid)
+        with co.sf() as s:
+            job = s.get(Job, jid)
+            assert job is not None
+            actions = [
+                (a.actor, a.action)
+                for a in s.scalars(
+                    select(AuditLog)
+                    .where(AuditLog.entity == "job", AuditLog.entity_id == str(jid))
+                    .order_by(AuditLog.id)
+                )
+            ]
+    survivor = ({"local-1", "local-2"} - {victim}).pop()
+    assert (victim, "job.claim") in actions and ("coordinator", "job.lease_revoked") in actions
+    assert (victim, "job.complete") not in actions
+    assert job.status == "done" and job.lease_owner == survivor and job.attempts == 2
+    assert_equals_one_shot(got)
+    assert_one_chunk_per_block(got)
 
 
 # --------------------------------------------------------------------------- hung worker

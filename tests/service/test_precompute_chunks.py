@@ -9,7 +9,8 @@ exact flags:
 - the embedded executor on SQLite and PostgreSQL;
 - two real Zenoh worker processes on loopback (the chunks are spread over both, a duplicate
   or stale submission is refused and stores nothing);
-- a worker SIGKILLed in the middle of a chunk (one stored chunk per block at the end);
+- a worker SIGKILLed in the middle of a chunk (one stored chunk per block at the end; in
+  tests/fault/test_loopback_kills.py, slow);
 - fencing at the queue (an expired lease's late result stores nothing) and a chunk that
   fails for good failing its campaign.
 """
@@ -18,7 +19,6 @@ from __future__ import annotations
 
 import itertools
 import json
-import signal
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -587,41 +587,4 @@ def test_two_zenoh_workers_share_the_chunks(two_workers: Coordinator) -> None:
     assert stored(co.sf, cid)["chunks"] == got["chunks"]
 
 
-def test_killed_worker_mid_chunk_leaves_one_chunk_per_block(tmp_path: Path) -> None:
-    with Coordinator(tmp_path, 2, chunk_entries=1500, margin_block=60) as co:
-        procs = dict(zip(co.workers.worker_ids, co.workers.procs, strict=True))
-        cid = co.svc.create_campaign(siso_spec(120, 9), "admin").id
-
-        def running_chunk() -> tuple[int, str] | None:
-            with co.sf() as s:
-                row = s.execute(
-                    select(Job.id, Job.lease_owner).where(
-                        Job.campaign_id == cid, Job.kind == KIND_GAP_CHUNK, Job.status == "running"
-                    )
-                ).first()
-            return None if row is None else (int(row[0]), str(row[1]))
-
-        # a worker's first chunk also computes the data of its column controllers: well
-        # over a second here, so the kill lands while it computes
-        jid, victim = wait_for(running_chunk, 60, "a running chunk job")
-        procs[victim].send_signal(signal.SIGKILL)
-        procs[victim].wait(10)
-        wait_ready(co.svc, cid)
-        got = stored(co.sf, cid)
-        with co.sf() as s:
-            job = s.get(Job, jid)
-            assert job is not None
-            actions = [
-                (a.actor, a.action)
-                for a in s.scalars(
-                    select(AuditLog)
-                    .where(AuditLog.entity == "job", AuditLog.entity_id == str(jid))
-                    .order_by(AuditLog.id)
-                )
-            ]
-    survivor = ({"local-1", "local-2"} - {victim}).pop()
-    assert (victim, "job.claim") in actions and ("coordinator", "job.lease_revoked") in actions
-    assert (victim, "job.complete") not in actions
-    assert job.status == "done" and job.lease_owner == survivor and job.attempts == 2
-    assert_equals_one_shot(got)
-    assert_one_chunk_per_block(got)
+# A worker SIGKILLed in the middle of a chunk: tests/fault/test_loopback_kills.py (slow).

@@ -160,42 +160,8 @@ def test_two_worker_processes_complete_every_job_once_with_the_direct_results(
 
 
 # --------------------------------------------------------------------------- (b)
-
-
-def test_sigkilled_worker_is_revoked_by_liveliness_and_another_completes_the_job(
-    coord: Coordinator,
-) -> None:
-    a = coord.spawn_worker("wa")
-    b = coord.spawn_worker("wb")  # up before the job (a spawn can outlast a 2 s job)
-    coord.wait_alive("wa", "wb")
-    b.send_signal(signal.SIGSTOP)  # so that wa takes the job
-    try:
-        time.sleep(0.5)  # a claim wb sent just before it stopped is answered (no-job) by now
-        jid = coord.queue.enqueue("sleep", SleepJob(seconds=2.0).model_dump(mode="json"))
-        wait_until(lambda: coord.job(jid).lease_owner == "wa", 15, "wa holds the job")
-    finally:
-        b.send_signal(signal.SIGCONT)
-
-    a.send_signal(signal.SIGKILL)
-    killed = time.monotonic()
-    wait_until(lambda: coord.job(jid).lease_owner == "wb", 10, "wb re-claims the job")
-    # the lease is 60 s: only the liveliness DELETE can explain so fast a re-claim
-    assert time.monotonic() - killed < 5.0
-    assert a.wait(timeout=5) == -signal.SIGKILL
-    wait_until(lambda: coord.job(jid).status == "done", 15, "job done")
-    job = coord.job(jid)
-    assert (job.attempts, job.fencing_token, job.completed_token) == (2, 2, 2)
-    assert job.result == {"kind": "sleep", "seconds": 2.0}
-    assert coord.completions(jid) == 1
-    with coord.sessions() as s:
-        revoked = s.scalars(
-            select(AuditLog).where(
-                AuditLog.action == "job.lease_revoked", AuditLog.entity_id == str(jid)
-            )
-        ).all()
-    assert len(revoked) == 1 and revoked[0].before is not None
-    assert revoked[0].before["lease_owner"] == "wa"
-    assert "wa" not in coord.dispatcher.alive_workers()
+# A SIGKILLed worker revoked by its liveliness token: tests/fault/test_loopback_kills.py
+# (slow); the revocation when a token goes is checked in (c) below.
 
 
 # --------------------------------------------------------------------------- (c)
