@@ -5,9 +5,9 @@ a real ``python -m ccert serve`` with two Zenoh worker processes, on SQLite and 
 PostgreSQL: the token comes from ``ccert token create`` on the same database, the lab is
 simulated here (``TruthLab``) and every test result travels as a file through ``ccert
 campaign upload``; the decisions must equal the offline ``run_campaign``'s and ``ccert
-verify`` must accept the downloaded certificate.  Each command runs once as a subprocess;
-the loop's repeated ``next`` / ``upload`` after the first test run through ``ccert.cli.main``
-in this process.  The error paths run against an in-process server: one line on stderr,
+verify`` must accept the downloaded certificate.  The token, the campaign's creation, the
+first test and the verification run as subprocesses, the other commands through
+``ccert.cli.main`` in this process.  The error paths run against an in-process server: one line on stderr,
 the documented exit code, nothing stored.
 """
 
@@ -156,9 +156,10 @@ def test_park_siso_campaign_through_the_cli_only(
     park_offline: dict[str, Any],
     cli: Cli,
 ) -> None:
-    """Every command through the console script (``python -m ccert``, a subprocess) once;
-    the second and later tests' ``next`` and ``upload`` through ``ccert.cli.main`` in this
-    process (the same code, the same environment), not paying a start-up per command."""
+    """The console script (``python -m ccert``, a subprocess) for ``token create``,
+    ``campaign create``, the first test's ``next`` and ``upload`` and the final ``verify``;
+    every other command through ``ccert.cli.main`` in this process (the same code and
+    environment), not paying a start-up per command."""
     if backend == "sqlite":
         url = f"sqlite:///{tmp_path / 'coordinator.db'}"
     else:
@@ -174,13 +175,17 @@ def test_park_siso_campaign_through_the_cli_only(
         (tmp_path / "client.json").write_text(json.dumps({"url": served.base, "token": token}))
         env["CCERT_CONFIG"] = str(tmp_path / "client.json")
         cli.env.setenv("CCERT_CONFIG", env["CCERT_CONFIG"])
+
+        def here(*args: str) -> str:
+            return cli.run(*args)[0]
+
         (tmp_path / "campaign.yaml").write_text(yaml.safe_dump(park_spec()))
         created = as_json(
             ccert(env, "campaign", "create", str(tmp_path / "campaign.yaml"), "--json")
         )
         cid = created["id"]
         assert created["controllers"] == 73 and created["status"] == "precomputing"
-        st = as_json(ccert(env, "campaign", "wait", str(cid), "--timeout", "120", "--json"))
+        st = json.loads(here("campaign", "wait", str(cid), "--timeout", "120", "--json"))
         assert st["status"] == "ready", st
         lab = ParkLab()
         lab.ready(st)
@@ -188,9 +193,7 @@ def test_park_siso_campaign_through_the_cli_only(
         tested: list[str] = []
 
         def run(k: int, *args: str) -> str:
-            if k == 1:
-                return ccert(env, *args).stdout
-            return cli.run(*args)[0]
+            return ccert(env, *args).stdout if k == 1 else here(*args)
 
         for k in range(1, 40):
             nxt = json.loads(run(k, "campaign", "next", str(cid), "--json"))
@@ -206,20 +209,19 @@ def test_park_siso_campaign_through_the_cli_only(
         else:
             pytest.fail("campaign not done after 39 tests")
         # the last upload again, same key: recorded once
-        again = ccert(
-            env,
+        again = here(
             "campaign",
             "upload",
             str(cid),
             str(result),
             "--idempotency-key",
             f"cli-{len(tested)}",
-        ).stdout
+        )
         assert again.startswith(f"already recorded as T{len(tested)}:{tested[-1]} "), again
         assert tested == ref["tested"]
-        st = as_json(ccert(env, "campaign", "status", str(cid), "--json"))
+        st = json.loads(here("campaign", "status", str(cid), "--json"))
         assert st["status"] == "done" and st["counts"]["tests"] == len(tested)
-        dec = as_json(ccert(env, "campaign", "controllers", str(cid), "--json"))
+        dec = json.loads(here("campaign", "controllers", str(cid), "--json"))
         by = {
             s: sorted(c["controller"] for c in dec["controllers"] if c["outcome"] == s)
             for s in ("certified", "rejected")
@@ -230,17 +232,15 @@ def test_park_siso_campaign_through_the_cli_only(
             only = c.controllers(cid, "rejected")
         assert sorted(x.controller for x in only.controllers) == by["rejected"]
         # the precomputation ran on a Zenoh worker, as the job list and worker list say
-        jobs = as_json(
-            ccert(env, "campaign", "jobs", str(cid), "--kind", "campaign.precompute", "--json")
+        jobs = json.loads(
+            here("campaign", "jobs", str(cid), "--kind", "campaign.precompute", "--json")
         )
         (pre,) = jobs["jobs"]
         assert pre["status"] == "done" and pre["lease_owner"] in LOCAL
-        workers = {
-            w["id"]: w for w in as_json(ccert(env, "campaign", "workers", "--json"))["workers"]
-        }
+        workers = {w["id"]: w for w in json.loads(here("campaign", "workers", "--json"))["workers"]}
         assert workers[pre["lease_owner"]]["jobs_done"] >= 1
         cert = tmp_path / "cert.json"
-        out = ccert(env, "campaign", "certificate", str(cid), "--out", str(cert)).stdout
+        out = here("campaign", "certificate", str(cid), "--out", str(cert))
         assert out.startswith(f"certificate of campaign {cid} written to "), out
         v = ccert(env, "verify", str(cert))
         assert v.stdout.startswith("certificate verified"), v.stdout
