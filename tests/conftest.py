@@ -79,23 +79,116 @@ def park_offline(park_run: Any) -> dict[str, Any]:
     return park_run.summary()  # type: ignore[no-any-return]
 
 
-@pytest.fixture(scope="session")
-def demo_run(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
-    """``ccert demo --json --out report`` with its defaults (Park's SISO campaign, 2 local
-    Zenoh workers), run once as a subprocess from a clean temporary directory ``cwd``;
-    checked by tests/cli/test_demo.py and tests/service/test_campaign_workers.py."""
-    import subprocess
-    import sys
+# --------------------------------------------------------------------------- background runs
+# A few default-suite tests only run one long command and check what it printed: ``ccert
+# demo`` and the benchmarks' --quick smoke runs.  When such tests are collected (marker
+# ``background(NAME)``), their commands start at once, one after another, in a background
+# thread, and the tests move to the end of the run: on the 2-core machine the commands use
+# the second core while the other tests run (the suite alone keeps about one busy).  Each
+# test still checks its own command's exit code and output, as it did running it itself.
 
-    cwd = tmp_path_factory.mktemp("demo")
-    proc = subprocess.run(
-        [sys.executable, "-m", "ccert", "demo", "--json", "--out", str(cwd / "report")],
-        capture_output=True,
-        text=True,
-        timeout=300,
-        cwd=cwd,
+BENCH = EXAMPLES.parent / "benchmarks"
+
+
+def _commands(name: str, tmp: Path) -> Any:
+    """The command of ``background(name)``; ``tmp``: the session's directory for them."""
+    import sys
+    import tempfile
+
+    from tests.helpers import Command
+
+    if name == "demo":  # from a clean temporary directory (nothing else may be written)
+        cwd = Path(tempfile.mkdtemp(prefix="demo-", dir=tmp))
+        return Command(
+            [sys.executable, "-m", "ccert", "demo", "--json", "--out", str(cwd / "report")],
+            cwd,
+            300,
+        )
+    bench = {
+        "bench_gaptable": (["bench_gaptable.py", "--quick"], 120),
+        # the API ladder and the 4-worker setup: the slow test_bench_service_ladder_...
+        "bench_service": (
+            ["bench_service.py", "--quick", "--skip", "ladder", "--workers", "1,2"],
+            600,
+        ),
+        "bench_bounds": (["bench_bounds.py", "--quick"], 300),
+    }
+    (script, *args), timeout = bench[name]
+    return Command([sys.executable, str(BENCH / script), *args], EXAMPLES.parent, timeout)
+
+
+_BACKGROUND = pytest.StashKey[Any]()
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    config.addinivalue_line(
+        "markers",
+        "background(name): checks the output of a command started in the background at "
+        "collection (tests/conftest.py); such tests run last",
     )
-    return {"proc": proc, "cwd": cwd, "out": cwd / "report"}
+
+
+@pytest.hookimpl(trylast=True)  # after -m / -k deselection: only what will run
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    later = [i for i in items if i.get_closest_marker("background") is not None]
+    if not later:
+        return
+    items[:] = [i for i in items if i not in later] + later
+    if config.option.collectonly:
+        return
+
+    runs = _runs(config)
+    for item in later:
+        name = item.get_closest_marker("background").args[0]  # type: ignore[union-attr]
+        if not runs.submitted(name):
+            runs.submit(name, _commands(name, runs.tmp))
+
+
+def _runs(config: pytest.Config) -> Any:
+    import tempfile
+
+    from tests.helpers import BackgroundRuns
+
+    if _BACKGROUND not in config.stash:
+        runs = BackgroundRuns()
+        runs.tmp = Path(tempfile.mkdtemp(prefix="ccert-background-"))
+        config.stash[_BACKGROUND] = runs
+    return config.stash[_BACKGROUND]
+
+
+def pytest_unconfigure(config: pytest.Config) -> None:
+    import shutil
+
+    runs = config.stash.get(_BACKGROUND, None)
+    if runs is not None:
+        runs.close()
+        shutil.rmtree(runs.tmp, ignore_errors=True)
+
+
+@pytest.fixture(scope="session")
+def background(request: pytest.FixtureRequest) -> Any:
+    """The session's background runs: ``need(name)`` → the command's CompletedProcess
+    (started now if collection did not start it)."""
+    runs = _runs(request.config)
+
+    class Need:
+        def need(self, name: str) -> Any:
+            if not runs.submitted(name):
+                runs.submit(name, _commands(name, runs.tmp))
+            return runs.result(name)
+
+    return Need()
+
+
+@pytest.fixture(scope="session")
+def demo_run(background: Any) -> dict[str, Any]:
+    """``ccert demo --json --out report`` with its defaults (Park's SISO campaign, 2 local
+    Zenoh workers), run once as a subprocess from a clean temporary directory ``cwd``
+    (in the background: marker ``background("demo")``); checked by tests/cli/test_demo.py
+    and tests/service/test_campaign_workers.py."""
+    proc = background.need("demo")
+    out = Path(proc.args[proc.args.index("--out") + 1])
+    return {"proc": proc, "cwd": out.parent, "out": out}
 
 
 # HYPOTHESIS_PROFILE=thorough runs many more examples (not in the default suite).

@@ -438,3 +438,89 @@ class ZenohCoordinator:
         self.dispatcher.stop()
         self.session.close()
         self.engine.dispose()
+
+
+# --------------------------------------------------------------------------- background runs
+
+
+@dataclass
+class Command:
+    """One subprocess: its argv, working directory and time limit."""
+
+    argv: list[str]
+    cwd: Path
+    timeout: float
+
+
+class BackgroundRuns:
+    """Commands run one after another by a background thread, each a real subprocess with
+    its output captured; ``result(name)`` waits for a command's CompletedProcess (and
+    re-raises its TimeoutExpired).  ``close`` kills what is still running."""
+
+    def __init__(self) -> None:
+        self.tmp: Path | None = None  # a directory the commands may use (the caller's)
+        self._todo: list[tuple[str, Command]] = []
+        self._done: dict[str, subprocess.CompletedProcess[str] | BaseException] = {}
+        self._cond = threading.Condition()
+        self._proc: subprocess.Popen[str] | None = None
+        self._closed = False
+        self._thread = threading.Thread(target=self._loop, name="ccert-background", daemon=True)
+        self._thread.start()
+
+    def submit(self, name: str, cmd: Command) -> None:
+        with self._cond:
+            self._todo.append((name, cmd))
+            self._cond.notify_all()
+
+    def submitted(self, name: str) -> bool:
+        with self._cond:
+            return name in self._done or any(n == name for n, _ in self._todo)
+
+    def result(self, name: str) -> subprocess.CompletedProcess[str]:
+        with self._cond:
+            while name not in self._done:
+                self._cond.wait()
+            got = self._done[name]
+        if isinstance(got, BaseException):
+            raise got
+        return got
+
+    def _loop(self) -> None:
+        while True:
+            with self._cond:
+                while not self._todo and not self._closed:
+                    self._cond.wait()
+                if self._closed:
+                    return
+                name, cmd = self._todo[0]
+                self._proc = subprocess.Popen(
+                    cmd.argv,
+                    cwd=cmd.cwd,
+                    stdout=subprocess.PIPE,
+                    stderr=subprocess.PIPE,
+                    text=True,
+                )
+                proc = self._proc
+            got: subprocess.CompletedProcess[str] | BaseException
+            try:
+                out, err = proc.communicate(timeout=cmd.timeout)
+                got = subprocess.CompletedProcess(cmd.argv, proc.returncode, out, err)
+            except subprocess.TimeoutExpired as exc:
+                proc.kill()
+                proc.communicate()
+                got = exc
+            with self._cond:
+                self._todo.pop(0)
+                self._done[name] = got
+                self._proc = None
+                self._cond.notify_all()
+
+    def close(self) -> None:
+        with self._cond:
+            self._closed = True
+            if self._proc is not None and self._proc.poll() is None:
+                self._proc.kill()
+            for name, _cmd in self._todo:
+                self._done.setdefault(name, RuntimeError(f"{name}: not run (session ended)"))
+            self._cond.notify_all()
+        self._thread.join(timeout=30)

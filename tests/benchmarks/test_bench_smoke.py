@@ -1,6 +1,8 @@
 """Smoke test of benchmarks/bench_gaptable.py --quick: it runs and prints its summary.
 
-Speed is never asserted here (timings belong to the benchmark's printed ratios).
+Speed is never asserted here (timings belong to the benchmark's printed ratios).  The
+default suite's three runs start in the background at collection (marker ``background``,
+tests/conftest.py: the commands are there) and are checked at the end of the run.
 """
 
 from __future__ import annotations
@@ -8,6 +10,7 @@ from __future__ import annotations
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -24,14 +27,9 @@ SUMMARY_PREFIXES = (
 )
 
 
-def test_bench_gaptable_quick_runs() -> None:
-    proc = subprocess.run(
-        [sys.executable, str(BENCH), "--quick"],
-        capture_output=True,
-        text=True,
-        timeout=120,
-        cwd=BENCH.parents[1],
-    )
+@pytest.mark.background("bench_gaptable")  # ``python benchmarks/bench_gaptable.py --quick``
+def test_bench_gaptable_quick_runs(background: Any) -> None:
+    proc = background.need("bench_gaptable")
     assert proc.returncode == 0, proc.stderr[-2000:]
     lines = proc.stdout.splitlines()
     for prefix in SUMMARY_PREFIXES:
@@ -48,17 +46,12 @@ SERVICE_TABLES = (
 SERVICE_SUMMARY_PREFIXES = ("SUMMARY jobs:", "SUMMARY api:", "SUMMARY precompute:")
 
 
-def test_bench_service_quick_runs() -> None:
+@pytest.mark.background("bench_service")  # bench_service.py --quick --skip ladder --workers 1,2
+def test_bench_service_quick_runs(background: Any) -> None:
     """bench_service.py --quick: real workers, a real API server and a chunked precompute
     run end to end and print their tables (the times themselves are not checked).  The API
     ladder and the 4-worker setup are the slow test's below (``--skip precompute,api``)."""
-    proc = subprocess.run(
-        [sys.executable, str(BENCH_SERVICE), "--quick", "--skip", "ladder", "--workers", "1,2"],
-        capture_output=True,
-        text=True,
-        timeout=600,
-        cwd=BENCH.parents[1],
-    )
+    proc = background.need("bench_service")
     assert proc.returncode == 0, proc.stderr[-3000:]
     out = proc.stdout
     for head in SERVICE_TABLES:
@@ -126,15 +119,9 @@ def test_soak_short_run_passes_its_integrity_check() -> None:
     assert "| unexpected worker exits | none |" in out, out
 
 
-def test_bench_bounds_quick_prints_both_columns() -> None:
-    bench = BENCH.parent / "bench_bounds.py"
-    proc = subprocess.run(
-        [sys.executable, str(bench), "--quick"],
-        capture_output=True,
-        text=True,
-        timeout=300,
-        cwd=BENCH.parents[1],
-    )
+@pytest.mark.background("bench_bounds")  # ``python benchmarks/bench_bounds.py --quick``
+def test_bench_bounds_quick_prints_both_columns(background: Any) -> None:
+    proc = background.need("bench_bounds")
     assert proc.returncode == 0, proc.stderr[-2000:]
     summary = [ln for ln in proc.stdout.splitlines() if ln.startswith("SUMMARY noise ")]
     assert len(summary) == 2 and all("(Park)" in ln and "periodic" in ln for ln in summary)

@@ -27,6 +27,7 @@ def demo(*args: str, cwd: Path) -> subprocess.CompletedProcess[str]:
     )
 
 
+@pytest.mark.background("demo")
 def test_demo_runs_end_to_end_and_matches_the_offline_run(demo_run, park_offline):
     """The session's ``demo_run`` (tests/conftest.py): ``ccert demo --json --out report``."""
     offline = park_offline

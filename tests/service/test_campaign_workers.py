@@ -219,6 +219,7 @@ def test_campaign_jobs_travel_on_the_wire() -> None:
     assert len(kb.kappa_bands) == len(res.band_edges) - 1  # type: ignore[union-attr]
 
 
+@pytest.mark.background("demo")
 def test_demo_with_two_workers_reports_their_jobs(demo_run: dict[str, Any]) -> None:
     """``ccert demo --workers 2``: its default, so the run is the session's ``demo_run``
     (tests/conftest.py; tests/cli/test_demo.py checks the rest of it)."""
