@@ -229,7 +229,10 @@ class Site:
         self.engine.dispose()
 
 
-@pytest.fixture(params=["in-process", "external"])
+# "in-process": the coordinator is the site router (ccert serve --zenoh-config); "external":
+# a client of it with the coordinator credentials (coordinator.json5, as with a standalone
+# zenohd): the same checks, in the slow suite
+@pytest.fixture(params=["in-process", pytest.param("external", marks=pytest.mark.slow)])
 def site(request: pytest.FixtureRequest, tmp_path: Path, tls: Tls) -> Iterator[Site]:
     s = Site(tmp_path, tls, request.param)
     try:
