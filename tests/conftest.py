@@ -81,7 +81,7 @@ def park_offline(park_run: Any) -> dict[str, Any]:
 
 # --------------------------------------------------------------------------- background runs
 # A few default-suite tests only run one long command and check what it printed: ``ccert
-# demo`` and the benchmarks' --quick smoke runs.  When such tests are collected (marker
+# demo``, ``ccert certify`` of Park's file and the benchmarks' --quick smoke runs.  When such tests are collected (marker
 # ``background(NAME)``), their commands start at once, one after another, in a background
 # thread, and the tests move to the end of the run: on the 2-core machine the commands use
 # the second core while the other tests run (the suite alone keeps about one busy).  Each
@@ -101,6 +101,26 @@ def _commands(name: str, tmp: Path) -> Any:
         cwd = Path(tempfile.mkdtemp(prefix="demo-", dir=tmp))
         return Command(
             [sys.executable, "-m", "ccert", "demo", "--json", "--out", str(cwd / "report")],
+            cwd,
+            300,
+        )
+    if name == "certify_park":  # test_certificate.py: Park's file (α = 0), strategy park
+        cwd = Path(tempfile.mkdtemp(prefix="certify-", dir=tmp))
+        return Command(
+            [
+                sys.executable,
+                "-m",
+                "ccert",
+                "certify",
+                str(EXAMPLES / "park_siso_campaign.json"),
+                "--simulate-truth",
+                str(EXAMPLES / "park_siso_plant_true.json"),
+                "--strategy",
+                "park",
+                "--certificate",
+                str(cwd / "cert.json"),
+                "--json",
+            ],
             cwd,
             300,
         )

@@ -5,11 +5,11 @@ from __future__ import annotations
 import copy
 import json
 import random
+from pathlib import Path
 
 import pytest
 
 from ccert.service.certificate import build_certificate, digest, verify_certificate
-from tests.conftest import EXAMPLES
 
 
 @pytest.fixture(scope="module")
@@ -136,31 +136,16 @@ def test_altered_status_or_inequality_is_rejected(cert):
     assert not verify_certificate(doc).ok
 
 
-def test_cli_certify_and_verify(tmp_path):
+@pytest.mark.background("certify_park")  # ccert certify ... --certificate cert.json --json
+def test_cli_certify_and_verify(tmp_path, background):
+    import shutil
     import subprocess
     import sys
 
-    out = tmp_path / "cert.json"
-    p = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "ccert",
-            "certify",
-            str(EXAMPLES / "park_siso_campaign.json"),
-            "--simulate-truth",
-            str(EXAMPLES / "park_siso_plant_true.json"),
-            "--strategy",
-            "park",
-            "--certificate",
-            str(out),
-            "--json",
-        ],
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
+    p = background.need("certify_park")
     assert p.returncode == 0, p.stderr
+    out = tmp_path / "cert.json"
+    shutil.copy(Path(p.args[p.args.index("--certificate") + 1]), out)
     s = json.loads(p.stdout)
     assert set(s) >= {"tests", "tested", "certified", "rejected", "undecided", "alpha", "strategy"}
     assert s["strategy"] == "park" and s["tests"] == len(s["tested"])
