@@ -140,16 +140,98 @@ def _commands(name: str, tmp: Path) -> Any:
 _BACKGROUND = pytest.StashKey[Any]()
 
 
+# Whole modules that mostly start processes and wait for them (``ccert serve`` / ``worker`` /
+# CLI commands: tests/deploy, the CLI's subprocess tests, the README tour) carry the marker
+# ``in_child``: when the run also has other tests, they run in one child pytest started in
+# the background at collection (first in the queue), and each of them is reported here, at
+# the end of the run, with the child's outcome (its failure text, its skip reason).
+# CCERT_TESTS_INLINE=1 runs everything in this process.
+CHILD_REPORT = "CCERT_TESTS_CHILD_REPORT"  # set in the child: where its reports go (JSON lines)
+
+
 def pytest_configure(config: pytest.Config) -> None:
     config.addinivalue_line(
         "markers",
         "background(name): checks the output of a command started in the background at "
         "collection (tests/conftest.py); such tests run last",
     )
+    config.addinivalue_line(
+        "markers",
+        "in_child: run in a child pytest started in the background at collection when the "
+        "run has other tests too (tests/conftest.py); reported at the end",
+    )
+
+
+def pytest_runtest_logreport(report: pytest.TestReport) -> None:
+    path = os.environ.get(CHILD_REPORT)
+    if path is None:
+        return
+    import json
+
+    longrepr = report.longrepr
+    if report.skipped and isinstance(longrepr, tuple):
+        text = str(longrepr[2])  # (path, line, reason)
+    else:
+        text = "" if longrepr is None else str(longrepr)
+    line = {"nodeid": report.nodeid, "when": report.when, "outcome": report.outcome}
+    line |= {"text": text, "duration": report.duration}
+    with open(path, "a", encoding="utf-8") as fh:
+        fh.write(json.dumps(line) + "\n")
+
+
+class ChildOutcome(pytest.Item):
+    """Stands for a test that ran in the child pytest: passes, fails or skips as it did."""
+
+    def runtest(self) -> None:
+        import json
+
+        runs = _runs(self.config)
+        proc = runs.result("child pytest")
+        report = runs.tmp / "child-report.jsonl"
+        lines = report.read_text(encoding="utf-8").splitlines() if report.exists() else []
+        got = [r for r in map(json.loads, lines) if r["nodeid"] == self.nodeid]
+        if not got:
+            tail = (proc.stdout[-3000:] + proc.stderr[-3000:]).strip()
+            pytest.fail(f"not run by the child pytest (exit {proc.returncode}):\n{tail}", False)
+        for r in got:
+            if r["outcome"] == "failed":
+                pytest.fail(f"in the child pytest, {r['when']} failed:\n{r['text']}", False)
+        for r in got:
+            if r["outcome"] == "skipped":
+                pytest.skip(f"in the child pytest: {r['text']}")
+        self.user_properties.append(("child_seconds", sum(r["duration"] for r in got)))
+
+    def reportinfo(self) -> tuple[Any, int | None, str]:
+        return self.path, None, f"{self.nodeid} (ran in the child pytest)"
+
+
+def _delegate(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """The ``in_child`` items to one child pytest (first in the background queue)."""
+    import sys
+
+    from tests.helpers import Command
+
+    if os.environ.get(CHILD_REPORT) or os.environ.get("CCERT_TESTS_INLINE"):
+        return
+    child = [i for i in items if i.get_closest_marker("in_child") is not None]
+    if not child or len(child) == len(items):  # nothing to overlap with
+        return
+    proxies = [ChildOutcome.from_parent(i.parent, name=i.name) for i in child]
+    items[:] = [i for i in items if i not in child] + proxies
+    if config.option.collectonly:
+        return
+    runs = _runs(config)
+    report = runs.tmp / "child-report.jsonl"
+    argv = [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-o", "addopts="]
+    argv += ["--import-mode=importlib", "--strict-markers", "-ra", *(i.nodeid for i in child)]
+    runs.submit(
+        "child pytest", Command(argv, EXAMPLES.parent, 3600, {CHILD_REPORT: str(report)}), True
+    )
 
 
 @pytest.hookimpl(trylast=True)  # after -m / -k deselection: only what will run
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    _delegate(config, items)
     later = [i for i in items if i.get_closest_marker("background") is not None]
     if not later:
         return

@@ -445,11 +445,12 @@ class ZenohCoordinator:
 
 @dataclass
 class Command:
-    """One subprocess: its argv, working directory and time limit."""
+    """One subprocess: its argv, working directory, time limit and extra environment."""
 
     argv: list[str]
     cwd: Path
     timeout: float
+    env: dict[str, str] | None = None
 
 
 class BackgroundRuns:
@@ -467,9 +468,13 @@ class BackgroundRuns:
         self._thread = threading.Thread(target=self._loop, name="ccert-background", daemon=True)
         self._thread.start()
 
-    def submit(self, name: str, cmd: Command) -> None:
+    def submit(self, name: str, cmd: Command, first: bool = False) -> None:
+        """Queue ``cmd`` (``first``: before everything not yet started)."""
         with self._cond:
-            self._todo.append((name, cmd))
+            if first and self._todo:
+                self._todo.insert(1 if self._proc is not None else 0, (name, cmd))
+            else:
+                self._todo.append((name, cmd))
             self._cond.notify_all()
 
     def submitted(self, name: str) -> bool:
@@ -496,6 +501,7 @@ class BackgroundRuns:
                 self._proc = subprocess.Popen(
                     cmd.argv,
                     cwd=cmd.cwd,
+                    env=None if cmd.env is None else {**os.environ, **cmd.env},
                     stdout=subprocess.PIPE,
                     stderr=subprocess.PIPE,
                     text=True,

@@ -13,6 +13,9 @@ import pytest
 from tests.conftest import EXAMPLES
 from tests.helpers import ccert_here
 
+# mostly processes started and waited for: in the child pytest of a full run (tests/conftest.py)
+pytestmark = pytest.mark.in_child
+
 
 def run(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess[str]:
     return subprocess.run(

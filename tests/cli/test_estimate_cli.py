@@ -16,6 +16,9 @@ import pytest
 
 from tests.helpers import ccert_here
 
+# mostly processes started and waited for: in the child pytest of a full run (tests/conftest.py)
+pytestmark = pytest.mark.in_child
+
 EX = Path(__file__).resolve().parents[2] / "examples"
 _ENTRY = os.environ.get("CCERT_CLI_ENTRY", "-m ccert").split()
 

@@ -14,6 +14,9 @@ from ccert.workers.margin import b_margin
 from ccert.workers.rig import zoh
 from tests.cli.test_estimate_cli import EX, run, run_here
 
+# mostly processes started and waited for: in the child pytest of a full run (tests/conftest.py)
+pytestmark = pytest.mark.in_child
+
 MODEL = EX / "park_siso_plant_model.json"
 TRUTH = EX / "park_siso_plant_true.json"
 CTRL = EX / "park_siso_record_controller.json"

@@ -17,9 +17,13 @@ import sys
 from pathlib import Path
 
 import httpx
+import pytest
 
 from tests.conftest import EXAMPLES
 from tests.helpers import free_port, wait_until
+
+# mostly processes started and waited for: in the child pytest of a full run (tests/conftest.py)
+pytestmark = pytest.mark.in_child
 
 ROOT = EXAMPLES.parent
 

@@ -41,6 +41,9 @@ from ccert.service.zenoh_transport import Dispatcher, coordinator_config
 from ccert.workers.runtime.worker import Worker, client_config
 from tests.helpers import free_port, wait_until
 
+# mostly processes started and waited for: in the child pytest of a full run (tests/conftest.py)
+pytestmark = pytest.mark.in_child
+
 REPO = Path(__file__).resolve().parents[2]
 DEPLOY = REPO / "deploy"
 ZENOH = DEPLOY / "zenoh"

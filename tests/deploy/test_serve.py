@@ -25,6 +25,9 @@ from ccert.service.db.session import current_revision, head_revision
 from ccert.service.settings import Settings
 from tests.helpers import free_port, wait_until
 
+# mostly processes started and waited for: in the child pytest of a full run (tests/conftest.py)
+pytestmark = pytest.mark.in_child
+
 REPO = Path(__file__).resolve().parents[2]
 
 

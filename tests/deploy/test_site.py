@@ -48,7 +48,11 @@ from tests.helpers import free_port, wait_until
 REPO = Path(__file__).resolve().parents[2]
 SHIPPED_ROUTER = REPO / "deploy" / "zenoh" / "router-site.json5"
 
-pytestmark = pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl is not installed")
+pytestmark = [
+    pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl is not installed"),
+    # mostly processes started and waited for: in the child pytest of a full run (conftest.py)
+    pytest.mark.in_child,
+]
 
 
 def _env() -> dict[str, str]:
