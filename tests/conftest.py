@@ -223,10 +223,32 @@ def _delegate(config: pytest.Config, items: list[pytest.Item]) -> None:
     runs = _runs(config)
     report = runs.tmp / "child-report.jsonl"
     argv = [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-o", "addopts="]
-    argv += ["--import-mode=importlib", "--strict-markers", "-ra", *(i.nodeid for i in child)]
+    argv += ["--import-mode=importlib", "--strict-markers", "-ra"]
+    if config.option.durations is not None:  # its slowest tests, in this run's summary
+        argv.append(f"--durations={config.option.durations}")
+    argv += [i.nodeid for i in child]
     runs.submit(
         "child pytest", Command(argv, EXAMPLES.parent, 3600, {CHILD_REPORT: str(report)}), True
     )
+
+
+def pytest_terminal_summary(terminalreporter: Any) -> None:
+    """The child pytest's own summary (and slowest tests, with --durations) in this one."""
+    runs = terminalreporter.config.stash.get(_BACKGROUND, None)
+    if runs is None or not runs.submitted("child pytest"):
+        return
+    try:
+        proc = runs.result("child pytest")
+    except BaseException as exc:  # its timeout: the proxies have failed with it
+        terminalreporter.write_line(f"child pytest: {exc!r}")
+        return
+    text = proc.stdout
+    start = text.find("slowest")
+    start = text.rfind("\n", 0, start) + 1 if start >= 0 else len(text)
+    summary = text.strip().splitlines()[-1:] if text.strip() else []
+    terminalreporter.section("the child pytest (modules marked in_child)")
+    for line in text[start:].strip().splitlines() if start < len(text) else summary:
+        terminalreporter.write_line(line)
 
 
 @pytest.hookimpl(trylast=True)  # after -m / -k deselection: only what will run
