@@ -46,6 +46,8 @@ from numpy.typing import NDArray
 
 from ccert.schemas.bound_kind import BoundKind, weakest
 
+from .gap_matrix import GapMatrix, as_gap_matrix
+
 FloatArray = NDArray[np.float64]
 Strategy = Literal["park", "ccert"]
 
@@ -83,7 +85,9 @@ class Facts:
 
     ids: Sequence[str]
     b_model: FloatArray  # b(P̂, C_i), exact (0 where the model loop is unstable)
-    gap_table: FloatArray  # δν entries: grid lower bounds unless exact
+    # δν entries: grid lower bounds unless exact (an array, or a compact GapMatrix whose
+    # entries are lower bounds of those)
+    gap_table: FloatArray | GapMatrix
     tests: Sequence[TestFact]
     certify_level: float
     reject_level: float
@@ -162,6 +166,7 @@ def plan(f: Facts) -> Plan:
     """
     n = len(f.ids)
     a_c, a_r = f.certify_level, f.reject_level
+    gaps = as_gap_matrix(f.gap_table)
     tests = [
         t
         for t in f.tests
@@ -208,10 +213,10 @@ def plan(f: Facts) -> Plan:
             continue
         if certify:
             radius = float(np.sin(_asin(t.b_lower) - _asin(a_c)))
-            cand = np.flatnonzero(f.gap_table[i] < radius)
+            cand = np.flatnonzero(gaps.row(i) < radius)
         else:
             radius = float(np.sin(max(_asin(a_r) - _asin(t.b_upper), 0.0)))
-            cand = np.flatnonzero(f.gap_table[i] <= radius)
+            cand = np.flatnonzero(gaps.row(i) <= radius)
         for j in map(int, cand):
             if j == i or j in decisions:
                 continue
@@ -259,8 +264,8 @@ def plan(f: Facts) -> Plan:
         _pointwise_rejections(f, tests, decisions)
         _frequency_wise_certifications(f, tests, decisions, need_exact, need_bands)
 
-    proposals = _rank(f, tests, decisions) if not need_exact and not need_bands else []
-    undecided = {j: _why_undecided(f, tests, j) for j in range(n) if j not in decisions}
+    proposals = _rank(f, gaps, tests, decisions) if not need_exact and not need_bands else []
+    undecided = {j: _why_undecided(f, gaps, tests, j) for j in range(n) if j not in decisions}
     return Plan(decisions, sorted(need_exact), sorted(need_bands), proposals, undecided)
 
 
@@ -389,7 +394,9 @@ def _certify_pointwise(f: Facts, hopeful: Sequence[TestFact], j: int) -> Decisio
     )
 
 
-def _rank(f: Facts, tests: Sequence[TestFact], decisions: Mapping[int, Decision]) -> list[Proposal]:
+def _rank(
+    f: Facts, gaps: GapMatrix, tests: Sequence[TestFact], decisions: Mapping[int, Decision]
+) -> list[Proposal]:
     """Park Step 1 (strategy park) or its data-informed version (ccert).
 
     Both consider the same candidates: undecided, untested controllers with
@@ -412,18 +419,17 @@ def _rank(f: Facts, tests: Sequence[TestFact], decisions: Mapping[int, Decision]
         return []
     idx = np.array(cand)
     p = pred[idx]
-    certify_r = np.sin(np.maximum(_asin(p) - _asin(a_c), 0.0))
-    within = (f.gap_table[idx] < certify_r[:, None]) & undecided[None, :]
+    radius = np.sin(np.maximum(_asin(p) - _asin(a_c), 0.0))  # certify, strict
+    inclusive = np.zeros(idx.size, dtype=bool)
     if f.strategy == "ccert":
-        fails = p <= a_c
+        fails = p <= a_c  # scored by what its test would reject, inclusive
         reject_r = np.sin(np.maximum(_asin(a_r) - _asin(np.minimum(p, a_r)), 0.0))
-        within_rej = (f.gap_table[idx] <= reject_r[:, None]) & undecided[None, :]
-        within = np.where(fails[:, None], within_rej, within)
-    score = within.sum(axis=1)
+        radius = np.where(fails, reject_r, radius)
+        inclusive = fails
+    score, cover = gaps.count_within(idx, radius, inclusive, undecided)
     if f.strategy == "park" or informed:
         order = np.lexsort((-p, -score))  # most first, ties: larger b
     else:
-        cover = np.where(within, f.gap_table[idx], 0.0).max(axis=1)
         order = np.lexsort((-p, cover, -score))
     label = "predicted b(P,C)" if informed else "b(P̂,C)"
     out = []
@@ -441,7 +447,7 @@ def _rank(f: Facts, tests: Sequence[TestFact], decisions: Mapping[int, Decision]
     return out
 
 
-def _why_undecided(f: Facts, tests: Sequence[TestFact], j: int) -> str:
+def _why_undecided(f: Facts, gaps: GapMatrix, tests: Sequence[TestFact], j: int) -> str:
     a_c = f.certify_level
     own = [t for t in tests if t.controller == j]
     if own:
@@ -459,9 +465,8 @@ def _why_undecided(f: Facts, tests: Sequence[TestFact], j: int) -> str:
     for t in tests:
         if t.stable and t.b_lower > a_c:
             need = float(np.sin(_asin(t.b_lower) - _asin(a_c)))
-            gap = f.exact_gaps.get(
-                _key(t.controller, j), (float(f.gap_table[t.controller, j]), True)
-            )[0]
+            ex = f.exact_gaps.get(_key(t.controller, j))
+            gap = gaps.value(t.controller, j) if ex is None else ex[0]
             if best is None or gap - need < best[0]:
                 best = (gap - need, t, gap, need)
     if best is None:

@@ -27,6 +27,7 @@ from ccert.workers.nugap import graph_basis, kappa_from_bases, nugap
 from ccert.workers.runtime.jobs import resolve_scaling as _resolve_scaling
 
 from .engine import Facts, Plan, Strategy, TestFact, plan
+from .gap_matrix import QuantizedGaps
 
 __all__ = [
     "CampaignError",
@@ -191,6 +192,7 @@ def run_campaign(
     n_bands: int = 24,
     max_tests: int | None = None,
     progress: Callable[[str], None] | None = None,
+    compact_table: bool = False,
 ) -> CampaignRun:
     """Run the certification loop to the end with a simulated lab.
 
@@ -214,6 +216,9 @@ def run_campaign(
         Stop after this many tests.
     progress : callable, optional
         Called with one line per phase.
+    compact_table : bool, optional
+        Plan over the table's 16-bit lower bounds (``QuantizedGaps``, as the coordinator
+        holds it) instead of the float64 table.
 
     Returns
     -------
@@ -257,6 +262,7 @@ def run_campaign(
     lab: Lab = (lab_factory or (lambda tr, e, p_, _m: TruthLab(tr, e, p_)))(Ts, edges, points, Ps)
     bases_pts = [graph_basis(c, points) for c in Cs]
     strat = strategy or campaign.strategy
+    planned_table = QuantizedGaps.from_dense(table.nugap) if compact_table else table.nugap
 
     exact_gaps: dict[tuple[int, int], tuple[float, bool]] = {}
     kappa_bands: dict[tuple[str, int], FloatArray] = {}
@@ -271,7 +277,7 @@ def run_campaign(
         return Facts(
             ids,
             table.b_model if table.b_model is not None else np.zeros(len(ids)),
-            table.nugap,
+            planned_table,
             tests,
             campaign.certify_level,
             campaign.reject_level,

@@ -569,14 +569,18 @@ def from_service(
         plant_doc = dict(pm.system)
         # the exact flags of the stored chunks; where a chunked table stores only its upper
         # triangle, the rest is the transpose (the values: the table the engine uses)
+        # (the values: as stored, not the engine's 16-bit lower bounds of them)
         n = len(p.ids)
+        values = np.full((n, n), np.nan)
         exact = np.zeros((n, n), dtype=bool)
         covered = np.zeros((n, n), dtype=bool)
         for ch in s.scalars(select(GapTableChunk).where(GapTableChunk.campaign_id == campaign_id)):
-            _v, e = ch.unpack()
+            v, e = ch.unpack()
+            values[ch.row_start : ch.row_stop, ch.col_start : ch.col_stop] = v
             exact[ch.row_start : ch.row_stop, ch.col_start : ch.col_stop] = e
             covered[ch.row_start : ch.row_stop, ch.col_start : ch.col_stop] = True
         exact[~covered] = exact.T[~covered]
+        values[~covered] = values.T[~covered]
         details: dict[str, dict[str, Any]] = {}
         for est in s.scalars(
             select(Estimate).where(Estimate.campaign_id == campaign_id).order_by(Estimate.id)
@@ -637,7 +641,7 @@ def from_service(
         details=details,
         plant=plant,
         controllers=list(p.controllers),
-        nugap=np.asarray(p.nugap, dtype=float),
+        nugap=values,
         exact=exact,
         exact_gaps=loaded.exact_gaps,
         band_edges=p.band_edges,

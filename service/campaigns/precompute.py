@@ -48,7 +48,7 @@ from . import create, kcell, records
 from .prepared import (
     Loaded,
     Prepared,
-    assemble_table,
+    compact_table,
     failure,
     floats,
     scaled_controller,
@@ -537,9 +537,12 @@ def prepare(svc: CampaignService, campaign_id: int) -> Prepared:
             for m in s.scalars(select(ModelMargin).where(ModelMargin.campaign_id == c.id))
         }
         n = len(ctrl)
-        table = assemble_table(
-            n, s.scalars(select(GapTableChunk).where(GapTableChunk.campaign_id == c.id))
+        chunks = s.scalars(
+            select(GapTableChunk)
+            .where(GapTableChunk.campaign_id == c.id)
+            .execution_options(yield_per=1)  # one chunk's bytes in memory at a time
         )
+        table = compact_table(n, chunks)
     W_i, W_o = res.get("W_i"), res.get("W_o")
     systems = [x.system for x in ctrl]
     prepared = Prepared(

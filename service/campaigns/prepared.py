@@ -16,6 +16,7 @@ from ccert.workers.lti import FloatArray, StateSpace
 from ..db.models import GapTableChunk, Job
 from ..engine import Facts, TestFact
 from ..errors import ComputeFailed
+from ..gap_matrix import QuantizedGaps
 from ..job_kinds import KIND_GAP_CHUNK, KIND_MARGINS
 
 
@@ -45,19 +46,17 @@ def failure(job: Job) -> str:
     return err
 
 
-def assemble_table(n: int, chunks: Iterable[GapTableChunk]) -> FloatArray:
-    """The full n×n ν-gap table from its stored chunks: each block where it was computed,
-    the rest of the symmetric table from the transpose (a chunked table stores row blocks of
-    its upper triangle).  Raises if an entry is missing."""
-    table = np.full((n, n), np.nan)
+def compact_table(n: int, chunks: Iterable[GapTableChunk]) -> QuantizedGaps:
+    """The engine's table from its stored chunks: 16-bit lower bounds (``QuantizedGaps``,
+    2n² bytes), filled chunk by chunk so that no float64 n×n copy exists.  Raises if an
+    entry is missing."""
+    table = QuantizedGaps(n)
     for ch in chunks:
         v, _e = ch.unpack()
-        table[ch.row_start : ch.row_stop, ch.col_start : ch.col_stop] = v
-    missing = np.isnan(table)
-    if missing.any():
-        table[missing] = table.T[missing]
-        if np.isnan(table).any():
-            raise ComputeFailed(f"the gap table has {int(np.isnan(table).sum())} missing entries")
+        table.put_block(ch.row_start, ch.col_start, v)
+    missing = table.missing()
+    if missing:
+        raise ComputeFailed(f"the gap table has {missing} missing entries")
     return table
 
 
@@ -74,7 +73,7 @@ class Prepared:
     W_i: list[float] | None
     W_o: list[float] | None
     b_model: FloatArray
-    nugap: FloatArray
+    nugap: QuantizedGaps  # lower bounds of the stored table (the engine screens and ranks)
     band_edges: FloatArray
     points: FloatArray
     _bases: Any = None
@@ -87,7 +86,7 @@ class Prepared:
         """Its memory, roughly: the arrays (the n×n table dominates a large campaign), the
         graph bases once computed, the scaled systems, and a per-controller allowance for
         the wire-form systems and ids."""
-        arrays = [self.b_model, self.nugap, self.band_edges, self.points]
+        arrays: list[Any] = [self.b_model, self.nugap.codes, self.band_edges, self.points]
         if self._bases is not None:
             arrays.extend(self._bases)
         for G in self.controllers:

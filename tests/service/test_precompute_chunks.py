@@ -57,6 +57,7 @@ from ccert.service.db import (
 )
 from ccert.service.errors import Conflict
 from ccert.service.executor import CampaignJobQueue, EmbeddedExecutor
+from ccert.service.gap_matrix import QuantizedGaps
 from ccert.service.job_kinds import KIND_GAP_CHUNK, KIND_MARGINS, KIND_PRECOMPUTE, KINDS
 from ccert.service.queue import DuplicateCompletionError, StaleLeaseError
 from ccert.service.tokens import create_token
@@ -346,7 +347,10 @@ def test_embedded_chunked_precompute_equals_one_shot(
     assert st["band_edges"] and st["points"] and st["scaling"]["how"] == "none"
     # the campaign is usable: the planner proposes a test from the assembled table
     assert nxt.done is False and nxt.controller in st["controller_ids"]
-    np.testing.assert_array_equal(svc._prepare(cid).nugap, got["nugap"])
+    # the engine's table: the stored values' 16-bit lower bounds, every entry filled
+    compact = svc._prepare(cid).nugap
+    np.testing.assert_array_equal(compact.codes, QuantizedGaps.from_dense(got["nugap"]).codes)
+    assert compact.missing() == 0
 
 
 def test_small_table_is_computed_by_the_precompute_job(tmp_path: Path) -> None:
@@ -384,14 +388,14 @@ def test_prepared_campaigns_are_a_bounded_cache(
         for cid in cids:
             wait_ready(svc, cid)
         size = svc._prepare(cids[0]).nbytes()
-        assert size >= 12 * 12 * 8  # at least the table
+        assert size >= 12 * 12 * 2  # at least the table
         monkeypatch.setattr(svc_mod, "PREPARED_CACHE_BYTES", int(2.5 * size))  # room for 2
         svc._prepared.clear()
-        first = [svc._prepare(cid).nugap.copy() for cid in cids]
+        first = [svc._prepare(cid).nugap.codes.copy() for cid in cids]
         assert list(svc._prepared) == cids[1:]  # the least recently used went first
         again = svc._prepare(cids[0])  # evicted: rebuilt from the stored table
         assert list(svc._prepared) == [cids[2], cids[0]]
-        np.testing.assert_array_equal(again.nugap, first[0])
+        np.testing.assert_array_equal(again.nugap.codes, first[0])
         assert svc.next_test(cids[1], "admin").controller is not None
         monkeypatch.setattr(svc_mod, "PREPARED_CACHE_BYTES", size // 2)  # smaller than one
         assert svc.next_test(cids[2], "admin").controller is not None

@@ -1,0 +1,125 @@
+"""The compact gap table: 16-bit lower bounds that lose no screened pair and no decision."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from ccert.schemas.documents import load_campaign, load_system
+from ccert.service.gap_matrix import DenseGaps, Q, QuantizedGaps, as_gap_matrix
+from ccert.service.offline import run_campaign
+
+EX = Path(__file__).resolve().parents[2] / "examples"
+
+unit = st.floats(0.0, 1.0, allow_nan=False)
+
+
+def symmetric(n: int, seed: int) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    a = rng.uniform(0.0, 1.0, (n, n))
+    t = np.triu(a, 1)
+    return t + t.T
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.lists(unit, min_size=1, max_size=64))
+def test_codes_and_their_values_are_lower_bounds(vs: list[float]) -> None:
+    v = np.array(vs)
+    q = QuantizedGaps.quantize(v)
+    assert np.all(q.astype(float) <= v * Q)  # q ≤ vQ exactly (both sides are exact here)
+    back = QuantizedGaps(1).dequantize(q)
+    assert np.all(back <= v)
+    assert np.all(v - back < 2.0 / Q)
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(unit, min_size=4, max_size=4), unit, st.booleans())
+def test_a_screen_passes_every_pair_the_float64_table_passes(
+    vs: list[float], r: float, inclusive: bool
+) -> None:
+    t = np.zeros((5, 5))
+    t[0, 1:] = t[1:, 0] = vs
+    dense, comp = DenseGaps(t), QuantizedGaps.from_dense(t)
+    rows, radius = np.array([0]), np.array([r])
+    incl, mask = np.array([inclusive]), np.ones(5, dtype=bool)
+    sd, _ = dense.count_within(rows, radius, incl, mask)
+    sq, _ = comp.count_within(rows, radius, incl, mask)
+    passed = (t[0] <= r) if inclusive else (t[0] < r)
+    assert sd[0] == np.count_nonzero(passed)
+    assert sq[0] >= sd[0]  # a superset ...
+    near = np.count_nonzero(np.abs(t[0] - r) < 2.0 / Q)
+    assert sq[0] <= sd[0] + near  # ... larger only by entries within the rounding of r
+    assert np.all(comp.row(0)[passed] <= r)  # the row screen of the engine, too
+
+
+def test_counts_and_cover_follow_the_dense_table_on_a_random_table() -> None:
+    t = symmetric(700, 1)  # more rows than one block
+    dense, comp = DenseGaps(t), QuantizedGaps.from_dense(t)
+    rng = np.random.default_rng(2)
+    rows = rng.permutation(700)[:600]
+    radius = rng.uniform(0.0, 1.0, rows.size)
+    incl = rng.uniform(size=rows.size) < 0.5
+    mask = rng.uniform(size=700) < 0.7
+    sd, cd = dense.count_within(rows, radius, incl, mask)
+    sq, cq = comp.count_within(rows, radius, incl, mask)
+    close = np.count_nonzero((np.abs(t[rows] - radius[:, None]) < 2.0 / Q) & mask, axis=1)
+    assert np.all(sq >= sd) and np.all(sq <= sd + close)
+    assert np.array_equal(sd[close == 0], sq[close == 0]) and (close == 0).mean() > 0.9
+    same = sd == sq
+    assert np.all(cq[same] <= cd[same]) and np.all(cd[same] - cq[same] < 2.0 / Q)
+
+
+def test_blocks_and_their_mirrors_fill_the_table_and_gaps_are_refused() -> None:
+    t = symmetric(9, 3)
+    comp = QuantizedGaps(9)
+    assert comp.missing() == 72
+    comp.put_block(0, 0, t[0:4, 0:])  # row blocks of the upper triangle, as stored
+    assert comp.missing() == 72 - (4 * 9 - 4) - (4 * 5)
+    comp.put_block(4, 4, t[4:9, 4:])
+    assert comp.missing() == 0
+    assert np.array_equal(comp.codes, QuantizedGaps.from_dense(t).codes)
+    assert np.array_equal(comp.codes, comp.codes.T)
+    bad = t[0:2].copy()
+    bad[1, 3] = np.nan
+    with pytest.raises(ValueError, match="missing"):
+        comp.put_block(0, 0, bad)
+
+
+def test_an_array_is_planned_as_the_dense_table() -> None:
+    t = symmetric(4, 4)
+    m = as_gap_matrix(t)
+    assert isinstance(m, DenseGaps) and m.value(1, 2) == t[1, 2]
+    comp = QuantizedGaps.from_dense(t)
+    assert as_gap_matrix(comp) is comp
+    assert comp.nbytes == 4 * 4 * 2
+
+
+slow = pytest.mark.slow
+CAMPAIGNS = [
+    ("park_siso_campaign.json", "park_siso_plant_true.json", 0.3, "park"),
+    pytest.param("park_siso_campaign.json", "park_siso_plant_true.json", 0.3, "ccert", marks=slow),
+    pytest.param("park_siso_campaign.json", "park_siso_plant_true.json", 0.0, "ccert", marks=slow),
+    pytest.param("regan_2x2.yaml", "regan_2x2.truth.yaml", None, "ccert", marks=slow),
+    pytest.param("f100_campaign.json", "f100_plant.json", 0.02, "ccert", marks=slow),
+]
+
+
+@pytest.mark.parametrize(("campaign", "truth", "alpha", "strategy"), CAMPAIGNS)
+def test_the_compact_table_loses_no_decision_on_the_bundled_campaigns(
+    campaign: str, truth: str, alpha: float | None, strategy: str
+) -> None:
+    c = load_campaign(EX / campaign)
+    if alpha is not None:
+        c = c.model_copy(update={"alpha": alpha})
+    P = load_system(EX / truth)
+    dense = run_campaign(c, P, strategy=strategy)  # type: ignore[arg-type]
+    comp = run_campaign(c, P, strategy=strategy, compact_table=True)  # type: ignore[arg-type]
+    assert comp.tested == dense.tested
+    assert {j: d.status for j, d in comp.final.decisions.items()} == {
+        j: d.status for j, d in dense.final.decisions.items()
+    }
+    assert dense.final.decisions  # the campaign decides something
