@@ -729,7 +729,19 @@ def workers_precompute(
     st = wait_campaign(co.service, cid, 3600)
     wall = time.perf_counter() - t
     cpu = [process_cpu(p.pid) - c for p, c in zip(co.workers.procs, cpu0, strict=True)]
-    return wall, st, co.service._prepare(cid).nugap, cpu, own_cpu() - own0
+    return wall, st, stored(co.service, cid, len(spec["controllers"])), cpu, own_cpu() - own0
+
+
+def stored(service: Any, cid: int, n: int) -> Any:
+    """The campaign's gap table as stored (float64; the engine holds 16-bit lower bounds)."""
+    from sqlalchemy import select
+
+    from ccert.service.campaigns.prepared import stored_table
+    from ccert.service.db import GapTableChunk
+
+    with service.session_factory() as s:
+        chunks = s.scalars(select(GapTableChunk).where(GapTableChunk.campaign_id == cid))
+        return stored_table(n, chunks)
 
 
 def by_worker(st: dict[str, Any]) -> str:

@@ -545,6 +545,7 @@ def from_service(
     from ccert.workers.margin import diag_scaling, scale_plant
 
     from .campaigns import precompute
+    from .campaigns.prepared import stored_table
     from .db.models import Estimate, GapTableChunk, ModelMargin, PlantModel
     from .engine import plan
 
@@ -569,18 +570,18 @@ def from_service(
         plant_doc = dict(pm.system)
         # the exact flags of the stored chunks; where a chunked table stores only its upper
         # triangle, the rest is the transpose (the values: the table the engine uses)
-        # (the values: as stored, not the engine's 16-bit lower bounds of them)
         n = len(p.ids)
-        values = np.full((n, n), np.nan)
         exact = np.zeros((n, n), dtype=bool)
         covered = np.zeros((n, n), dtype=bool)
-        for ch in s.scalars(select(GapTableChunk).where(GapTableChunk.campaign_id == campaign_id)):
-            v, e = ch.unpack()
-            values[ch.row_start : ch.row_stop, ch.col_start : ch.col_stop] = v
+        chunks = list(
+            s.scalars(select(GapTableChunk).where(GapTableChunk.campaign_id == campaign_id))
+        )
+        for ch in chunks:
+            _v, e = ch.unpack()
             exact[ch.row_start : ch.row_stop, ch.col_start : ch.col_stop] = e
             covered[ch.row_start : ch.row_stop, ch.col_start : ch.col_stop] = True
         exact[~covered] = exact.T[~covered]
-        values[~covered] = values.T[~covered]
+        values = stored_table(n, chunks)  # as stored, not the engine's 16-bit lower bounds
         details: dict[str, dict[str, Any]] = {}
         for est in s.scalars(
             select(Estimate).where(Estimate.campaign_id == campaign_id).order_by(Estimate.id)

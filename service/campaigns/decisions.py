@@ -123,10 +123,14 @@ def persist(svc: CampaignService, loaded: Loaded, pl: Plan, actor: str) -> None:
         have = set(
             s.scalars(select(Decision.controller_id).where(Decision.campaign_id == p.campaign_id))
         )
-        ctrl = {
-            x.id: x
-            for x in s.scalars(select(Controller).where(Controller.campaign_id == p.campaign_id))
-        }
+        # only the rows whose status may change (not the whole set: a plan of a
+        # 20,000-controller campaign would load 20,000 ORM rows per GET /next)
+        new = {p.db_ids[j] for j in pl.decisions if p.db_ids[j] not in have}
+        touched = new | {p.db_ids[j] for j in tested}
+        rows = select(Controller).where(Controller.campaign_id == p.campaign_id)
+        if len(touched) <= 2000:  # beyond, one scan beats a huge IN list
+            rows = rows.where(Controller.id.in_(touched))
+        ctrl = {x.id: x for x in s.scalars(rows)} if touched else {}
         for j, d in sorted(pl.decisions.items()):
             db_id = p.db_ids[j]
             if db_id in have:

@@ -10,7 +10,7 @@ import math
 from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
-from sqlalchemy import func, select
+from sqlalchemy import event, func, select
 from sqlalchemy.orm import Session
 
 from ccert.schemas.campaign import Campaign as CampaignSpec
@@ -185,6 +185,7 @@ def commit_result(
                 exact=exact[r0 : r0 + rows],
             )
         )
+    warm_after_commit(svc, s, cid)
     audit(
         s,
         actor=actor,
@@ -372,11 +373,16 @@ def commit_part(
             "counted_pairs": co.counted_pairs,
         }
     s.flush()
-    ready_if_complete(s, c, actor)
+    ready_if_complete(svc, s, c, actor)
     return summary
 
 
-def ready_if_complete(s: Session, c: Campaign, actor: str) -> None:
+def warm_after_commit(svc: CampaignService, s: Session, campaign_id: int) -> None:
+    """Warm the prepared cache once the transaction that makes the campaign ready commits."""
+    event.listen(s, "after_commit", lambda _s: svc.warm(campaign_id), once=True)
+
+
+def ready_if_complete(svc: CampaignService, s: Session, c: Campaign, actor: str) -> None:
     """``ready`` once every chunk job's chunk and every controller's margin is stored."""
     if c.state != "precomputing":
         return
@@ -397,6 +403,7 @@ def ready_if_complete(s: Session, c: Campaign, actor: str) -> None:
         select(func.count()).select_from(ModelMargin).where(ModelMargin.campaign_id == c.id)
     )
     if chunk_jobs and chunks == chunk_jobs and margins == n:
+        warm_after_commit(svc, s, c.id)
         audit(
             s,
             actor=actor,
@@ -491,12 +498,26 @@ def mark_failed_precomputes(svc: CampaignService, actor: str = "coordinator") ->
     return out
 
 
-def prepare(svc: CampaignService, campaign_id: int) -> Prepared:
+def _cached(svc: CampaignService, campaign_id: int) -> Prepared | None:
     with svc._prepared_guard:
         got = svc._prepared.get(campaign_id)
         if got is not None:
             svc._prepared.move_to_end(campaign_id)
-            return got
+        return got
+
+
+def prepare(svc: CampaignService, campaign_id: int) -> Prepared:
+    got = _cached(svc, campaign_id)
+    if got is not None:
+        return got
+    # one load per campaign at a time: a second request waits for the first one's table
+    # rather than reading (and holding) another copy of it
+    with svc._load_lock(campaign_id):
+        got = _cached(svc, campaign_id)
+        return got if got is not None else _load_prepared(svc, campaign_id)
+
+
+def _load_prepared(svc: CampaignService, campaign_id: int) -> Prepared:
     with svc._sf() as s:
         c = create.get_campaign(svc, s, campaign_id)
         if kcell.is_kcell_spec(c.spec):

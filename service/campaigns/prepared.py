@@ -46,6 +46,23 @@ def failure(job: Job) -> str:
     return err
 
 
+def stored_table(n: int, chunks: Iterable[GapTableChunk]) -> FloatArray:
+    """The full n×n ν-gap table as stored (float64, 8n² bytes: reports, benchmarks): each
+    chunk's block where it was computed, the rest of the symmetric table from the transpose
+    (a chunked table stores row blocks of its upper triangle).  Raises if an entry is
+    missing."""
+    table = np.full((n, n), np.nan)
+    for ch in chunks:
+        v, _e = ch.unpack()
+        table[ch.row_start : ch.row_stop, ch.col_start : ch.col_stop] = v
+    missing = np.isnan(table)
+    if missing.any():
+        table[missing] = table.T[missing]
+        if np.isnan(table).any():
+            raise ComputeFailed(f"the gap table has {int(np.isnan(table).sum())} missing entries")
+    return table
+
+
 def compact_table(n: int, chunks: Iterable[GapTableChunk]) -> QuantizedGaps:
     """The engine's table from its stored chunks: 16-bit lower bounds (``QuantizedGaps``,
     2n² bytes), filled chunk by chunk so that no float64 n×n copy exists.  Raises if an

@@ -33,6 +33,7 @@ fencing token.
 
 from __future__ import annotations
 
+import logging
 import threading
 import time
 from collections import OrderedDict
@@ -61,6 +62,8 @@ from ..replanner import Replanner
 from . import create, decisions, kcell, precompute, records
 from .prepared import Prepared
 
+log = logging.getLogger("ccert.campaigns")
+
 STATUS_TTL = 1.0  # seconds a cached campaign status is served at most
 STATUS_CACHE = 256  # campaigns whose status is cached
 
@@ -73,6 +76,7 @@ class CampaignService:
         n_bands: int = 24,
         executor: Executor | None = None,
         background: bool = True,
+        warm_ready: bool = True,
         chunk_entries: int | None = None,
         margin_block: int | None = None,
         signing_key: Path | None = None,
@@ -87,8 +91,13 @@ class CampaignService:
         table of one chunk is computed by the precompute job itself.
 
         ``signing_key``: the Ed25519 key file that signs certificates (made on first use,
-        mode 0600); None: certificates are unsigned."""
+        mode 0600); None: certificates are unsigned.
+
+        ``warm_ready``: load a campaign into the prepared cache in a background thread as
+        soon as its precomputation commits, so that its first ``GET /next`` does not wait
+        for its table to be read."""
         self.signing_key = signing_key
+        self.warm_ready = warm_ready
         self._sf = session_factory
         self.session_factory = session_factory
         self.n_bands = n_bands
@@ -103,6 +112,7 @@ class CampaignService:
         # unbounded, a long-running coordinator grew by megabytes per campaign
         self._prepared: OrderedDict[int, Prepared] = OrderedDict()
         self._prepared_guard = threading.Lock()
+        self._loading: dict[int, threading.Lock] = {}  # one load of a campaign at a time
         # campaign statuses by id: (audit version, monotonic time, status), newest last
         self._status: OrderedDict[int, tuple[int, float, CampaignStatus]] = OrderedDict()
         self._status_guard = threading.Lock()
@@ -234,6 +244,27 @@ class CampaignService:
 
     def _prepare(self, campaign_id: int) -> Prepared:
         return precompute.prepare(self, campaign_id)
+
+    def _load_lock(self, campaign_id: int) -> threading.Lock:
+        with self._locks_guard:
+            return self._loading.setdefault(campaign_id, threading.Lock())
+
+    def warm(self, campaign_id: int) -> threading.Thread | None:
+        """Load a campaign that just turned ready into the prepared cache, in the
+        background (after the transaction that made it ready committed); None when
+        ``warm_ready`` is off."""
+        if not self.warm_ready:
+            return None
+
+        def run() -> None:
+            try:
+                self._prepare(campaign_id)
+            except Exception:  # the next request loads it and reports the error
+                log.exception("warming campaign %d failed", campaign_id)
+
+        t = threading.Thread(target=run, name=f"ccert-warm-{campaign_id}", daemon=True)
+        t.start()
+        return t
 
     def next_test(self, campaign_id: int, actor: str) -> NextTest:
         """The proposed test, or done (``GET /campaigns/{id}/next``)."""

@@ -125,3 +125,15 @@ def test_bench_bounds_quick_prints_both_columns(background: Any) -> None:
     assert proc.returncode == 0, proc.stderr[-2000:]
     summary = [ln for ln in proc.stdout.splitlines() if ln.startswith("SUMMARY noise ")]
     assert len(summary) == 2 and all("(Park)" in ln and "periodic" in ln for ln in summary)
+
+
+@pytest.mark.slow  # a real ccert serve with 2 workers on PostgreSQL
+def test_bench_large_campaign_quick_runs() -> None:
+    """bench_large_campaign.py --quick: a 600-controller campaign through ccert serve."""
+    bench = BENCH.parent / "bench_large_campaign.py"
+    p = subprocess.run(
+        [sys.executable, str(bench), "--quick"], capture_output=True, text=True, timeout=600
+    )
+    assert p.returncode == 0, p.stdout[-3000:] + p.stderr[-3000:]
+    line = next(ln for ln in p.stdout.splitlines() if ln.startswith("SUMMARY large: n=600 "))
+    assert "peak RSS" in line and "proposal: rho=" in p.stdout

@@ -381,7 +381,7 @@ def test_prepared_campaigns_are_a_bounded_cache(
     import ccert.service.campaigns.precompute as svc_mod
 
     sf = session_factory(migrated_url("sqlite", tmp_path, None))
-    svc = CampaignService(sf)
+    svc = CampaignService(sf, warm_ready=False)  # the cache's order is this test's alone
     svc.executor.start()
     try:
         cids = [svc.create_campaign(siso_spec(12, k), "admin").id for k in range(3)]
@@ -610,3 +610,35 @@ def test_two_zenoh_workers_share_the_chunks(two_workers: Coordinator) -> None:
 
 
 # A worker SIGKILLed in the middle of a chunk: tests/fault/test_loopback_kills.py (slow).
+
+
+@pytest.mark.parametrize("chunked", [False, True])
+def test_a_campaign_is_loaded_into_the_cache_when_it_turns_ready(
+    tmp_path: Path, chunked: bool
+) -> None:
+    """The commit that makes a campaign ready starts loading it (one table, one chunked),
+    so its first GET /next does not read the table; a second load waits for the first."""
+    sf = session_factory(migrated_url("sqlite", tmp_path, None))
+    svc = CampaignService(sf, chunk_entries=400 if chunked else None, margin_block=20)
+    svc.executor.start()
+    try:
+        cid = svc.create_campaign(siso_spec(40, 2), "admin").id
+        wait_ready(svc, cid)
+        deadline = time.monotonic() + 30
+        while cid not in svc._prepared and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert cid in svc._prepared
+        first = svc._prepared[cid]
+        assert svc._prepare(cid) is first  # served from the cache, not loaded again
+    finally:
+        svc.executor.stop()
+    with sf() as s:
+        n_chunks = len(
+            s.scalars(select(GapTableChunk.id).where(GapTableChunk.campaign_id == cid)).all()
+        )
+        n_jobs = len(
+            s.scalars(
+                select(Job.id).where(Job.campaign_id == cid, Job.kind == KIND_GAP_CHUNK)
+            ).all()
+        )
+    assert (n_jobs > 0) == chunked and n_chunks >= 1
