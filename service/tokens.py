@@ -226,6 +226,7 @@ class Identity:
     role: str
     label: str | None
     project_id: int | None
+    expires_at: datetime | None = None  # a cached identity is valid until then at most
 
 
 def authenticate(sf: sessionmaker[Session], token: str) -> Identity:
@@ -247,4 +248,4 @@ def authenticate(sf: sessionmaker[Session], token: str) -> Identity:
             raise Unauthenticated("token expired; ask an admin for a new one")
         if row.role == "team" and row.project_id is None:
             raise Unauthenticated("team token without a project; ask an admin for a new one")
-        return Identity(row.id, row.role, row.label, row.project_id)
+        return Identity(row.id, row.role, row.label, row.project_id, row.expires_at)

@@ -22,7 +22,6 @@ from ccert.workers.lti import common_dt
 from .. import projects
 from ..db.models import (
     DEFAULT_PROJECT_NAME,
-    AuditLog,
     Campaign,
     Controller,
     Decision,
@@ -222,14 +221,10 @@ def list_campaigns(svc: CampaignService, project_id: int | None = None) -> list[
         ]
 
 
-def check_project(svc: CampaignService, campaign_id: int, project_id: int | None) -> None:
-    """:class:`NotFound` unless campaign ``campaign_id`` belongs to project ``project_id``;
-    the message is that of a campaign that does not exist, so another project's campaign
-    ids are not revealed."""
+def campaign_project(svc: CampaignService, campaign_id: int) -> int | None:
+    """The id of the project that owns campaign ``campaign_id`` (None: no such campaign)."""
     with svc._sf() as s:
-        owner = s.scalar(select(Campaign.project_id).where(Campaign.id == campaign_id))
-    if owner is None or project_id is None or owner != project_id:
-        raise NotFound(f"campaign {campaign_id} does not exist")
+        return s.scalar(select(Campaign.project_id).where(Campaign.id == campaign_id))
 
 
 def get_campaign(svc: CampaignService, s: Session, campaign_id: int) -> Campaign:
@@ -237,14 +232,6 @@ def get_campaign(svc: CampaignService, s: Session, campaign_id: int) -> Campaign
     if c is None:
         raise NotFound(f"campaign {campaign_id} does not exist")
     return c
-
-
-def status_version(svc: CampaignService) -> int:
-    """The id of the newest audit row: every state change a status shows (jobs, tests,
-    estimates, decisions, the campaign's state) writes one in its own transaction, so an
-    unchanged id means an unchanged status (one indexed query)."""
-    with svc._sf() as s:
-        return int(s.scalar(select(func.max(AuditLog.id))) or 0)
 
 
 def status(svc: CampaignService, campaign_id: int) -> dict[str, Any]:

@@ -37,10 +37,11 @@ import logging
 import threading
 import time
 from collections import OrderedDict
-from datetime import datetime
+from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
+from sqlalchemy import event
 from sqlalchemy.orm import Session, sessionmaker
 
 from ccert.schemas.api import (
@@ -57,6 +58,7 @@ from ccert.schemas.messages import JobResult
 
 from .. import projects, tokens
 from ..db.models import Job
+from ..errors import NotFound
 from ..executor import EmbeddedExecutor, Executor
 from ..replanner import Replanner
 from . import create, decisions, kcell, precompute, records
@@ -66,6 +68,27 @@ log = logging.getLogger("ccert.campaigns")
 
 STATUS_TTL = 1.0  # seconds a cached campaign status is served at most
 STATUS_CACHE = 256  # campaigns whose status is cached
+# seconds a valid token's identity is served from memory: a token revoked through this
+# coordinator is dropped at once, one revoked in the database by another process at most
+# this late; unknown, revoked and expired tokens are never cached
+TOKEN_TTL = 2.0
+TOKEN_CACHE = 1024
+
+
+class _Commits:
+    """Committed ORM transactions of this process, counted after each commit (any session,
+    any session factory): a status cached at one count is stale at the next."""
+
+    count = 0
+    guard = threading.Lock()
+
+    @classmethod
+    def bump(cls, _session: Session) -> None:
+        with cls.guard:
+            cls.count += 1
+
+
+event.listen(Session, "after_commit", _Commits.bump)
 
 
 class CampaignService:
@@ -113,9 +136,12 @@ class CampaignService:
         self._prepared: OrderedDict[int, Prepared] = OrderedDict()
         self._prepared_guard = threading.Lock()
         self._loading: dict[int, threading.Lock] = {}  # one load of a campaign at a time
-        # campaign statuses by id: (audit version, monotonic time, status), newest last
-        self._status: OrderedDict[int, tuple[int, float, CampaignStatus]] = OrderedDict()
+        # campaign statuses by id: (commit count, monotonic time, status, JSON), newest last
+        self._status: OrderedDict[int, tuple[int, float, CampaignStatus, bytes]] = OrderedDict()
         self._status_guard = threading.Lock()
+        # valid tokens by hash: (monotonic time, identity); campaigns' owning projects
+        self._tokens: OrderedDict[str, tuple[float, tokens.Identity]] = OrderedDict()
+        self._owners: dict[int, int | None] = {}
         # certify/reject levels, accept_asserted_bounds and "is a k-cell campaign" by campaign
         self._levels: dict[int, tuple[float, float, bool, bool]] = {}
         self._locks: dict[int, threading.Lock] = {}
@@ -165,11 +191,28 @@ class CampaignService:
     def revoke_token(self, token_id: int, actor: str, caller: int) -> TokenInfo:
         """Revoke a token (idempotent; :func:`ccert.service.tokens.revoke_token`)."""
         row, _changed = tokens.revoke_token(self._sf, token_id, actor, caller=caller)
+        with self._status_guard:
+            self._tokens.clear()
         return TokenInfo.model_validate(row)
 
     def authenticate(self, token: str) -> tokens.Identity:
-        """The identity of a bearer token, or :class:`~ccert.service.errors.Unauthenticated`."""
-        return tokens.authenticate(self._sf, token)
+        """The identity of a bearer token, or :class:`~ccert.service.errors.Unauthenticated`
+        (a valid one from memory for up to ``TOKEN_TTL`` seconds, never past its expiry)."""
+        key = tokens.hash_token(token)
+        now = time.monotonic()
+        with self._status_guard:
+            hit = self._tokens.get(key)
+        if hit is not None and now - hit[0] < TOKEN_TTL:
+            exp = hit[1].expires_at
+            if exp is None or exp > datetime.now(UTC):
+                return hit[1]
+        who = tokens.authenticate(self._sf, token)
+        with self._status_guard:
+            self._tokens[key] = (now, who)
+            self._tokens.move_to_end(key)
+            while len(self._tokens) > TOKEN_CACHE:
+                self._tokens.popitem(last=False)
+        return who
 
     # ------------------------------------------------------------------ projects
 
@@ -182,8 +225,15 @@ class CampaignService:
 
     def check_campaign_project(self, campaign_id: int, project_id: int | None) -> None:
         """:class:`~ccert.service.errors.NotFound` unless campaign ``campaign_id`` exists
-        and belongs to project ``project_id`` (the same message as for no campaign)."""
-        create.check_project(self, campaign_id, project_id)
+        and belongs to project ``project_id`` (the same message as for no campaign).  A
+        campaign's project never changes, so it is looked up once."""
+        owner = self._owners.get(campaign_id)
+        if owner is None:
+            owner = create.campaign_project(self, campaign_id)
+            if owner is not None:
+                self._owners[campaign_id] = owner
+        if owner is None or project_id is None or owner != project_id:
+            raise NotFound(f"campaign {campaign_id} does not exist")
 
     # ------------------------------------------------------------------ delegated
 
@@ -211,25 +261,33 @@ class CampaignService:
     def status(self, campaign_id: int) -> CampaignStatus:
         """State, counts, and what a lab needs to build test results (``GET /campaigns/{id}``).
 
-        Served from a cache while nothing changed: the status is rebuilt when the newest
-        audit row is another (every change it shows writes one) or after ``STATUS_TTL``
-        seconds (a bound on the lag behind a concurrent transaction that commits a smaller
-        audit id after a larger one, possible on PostgreSQL)."""
+        Served from a cache while nothing changed, with no SQL: the status is rebuilt after
+        any transaction of this process commits (every change a status shows is written by
+        the coordinator) or after ``STATUS_TTL`` seconds (a bound on the lag behind writes
+        by other processes)."""
+        return self._cached_status(campaign_id)[0]
+
+    def status_json(self, campaign_id: int) -> bytes:
+        """:meth:`status` as JSON, serialized once per cached status."""
+        return self._cached_status(campaign_id)[1]
+
+    def _cached_status(self, campaign_id: int) -> tuple[CampaignStatus, bytes]:
         self.replanner.settle(campaign_id)  # include the decisions of committed estimates
-        version = create.status_version(self)  # read before the status it will key
         now = time.monotonic()
+        version = _Commits.count  # read before the status it will key
         with self._status_guard:
             hit = self._status.get(campaign_id)
             if hit is not None and hit[0] == version and now - hit[1] < STATUS_TTL:
                 self._status.move_to_end(campaign_id)
-                return hit[2]
+                return hit[2], hit[3]
         st = CampaignStatus.model_validate(create.status(self, campaign_id))
+        body = st.model_dump_json().encode()
         with self._status_guard:
-            self._status[campaign_id] = (version, now, st)
+            self._status[campaign_id] = (version, now, st, body)
             self._status.move_to_end(campaign_id)
             while len(self._status) > STATUS_CACHE:
                 self._status.popitem(last=False)
-        return st
+        return st, body
 
     def store_worker_result(self, s: Session, job: Job, result: JobResult) -> dict[str, Any] | None:
         """The Dispatcher's result writer: campaign kinds go through the embedded executor's

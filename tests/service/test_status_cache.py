@@ -1,9 +1,12 @@
-"""GET /campaigns/{id}'s status from a cache (service/campaigns/service.py): while nothing
-changed, a status costs one SQL query (the newest audit id); any audited change, or the
-time-to-live, rebuilds it."""
+"""GET /campaigns/{id}'s status and the bearer tokens from caches (service/campaigns/
+service.py): while nothing changed, a status costs no SQL query; any committed change in
+this process, or the time-to-live, rebuilds it.  A valid token is looked up once per
+TOKEN_TTL; a revoke through the coordinator, and the token's expiry, take effect at once."""
 
 from __future__ import annotations
 
+import time
+from datetime import timedelta
 from pathlib import Path
 from typing import Any
 
@@ -11,8 +14,11 @@ import pytest
 from sqlalchemy import event
 
 import ccert.service.campaigns.service as service_mod
+from ccert.service import tokens
 from ccert.service.campaigns.service import CampaignService
+from ccert.service.db.models import utcnow
 from ccert.service.db.session import make_engine, make_session_factory
+from ccert.service.errors import Unauthenticated
 from ccert.service.queue import JobQueue
 from tests.helpers import migrated_url
 from tests.service.test_precompute_chunks import siso_spec, wait_ready
@@ -34,7 +40,7 @@ class Queries:
         return self.n - before, out
 
 
-def test_an_unchanged_status_costs_one_query_and_any_change_rebuilds_it(
+def test_an_unchanged_status_costs_no_query_and_any_change_rebuilds_it(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     engine = make_engine(migrated_url("sqlite", tmp_path, None))
@@ -47,10 +53,11 @@ def test_an_unchanged_status_costs_one_query_and_any_change_rebuilds_it(
         svc._status.clear()
         n_first, first = q.during(lambda: svc.status(cid))
         n_again, again = q.during(lambda: svc.status(cid))
-        # cached: the audit id only (and SQLite's transaction statement)
-        assert n_again <= 2 < n_first, (n_first, n_again)
+        assert n_again == 0 < n_first, (n_first, n_again)
         assert again is first
-        # an audited change (a job queued for the campaign): the next status shows it
+        assert svc.status_json(cid) == first.model_dump_json().encode()
+        # a change committed by another session factory of this process (a job queued for
+        # the campaign): the next status shows it
         JobQueue(make_session_factory(engine)).enqueue("sleep", {"seconds": 0}, campaign_id=cid)
         n_changed, changed = q.during(lambda: svc.status(cid))
         assert n_changed > n_again and changed.jobs.get("queued") == 1, changed.jobs
@@ -62,4 +69,44 @@ def test_an_unchanged_status_costs_one_query_and_any_change_rebuilds_it(
         assert n_expired == n_changed
     finally:
         svc.executor.stop()
+        engine.dispose()
+
+
+def test_tokens_are_looked_up_once_per_ttl_and_revoked_or_expired_at_once(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    engine = make_engine(migrated_url("sqlite", tmp_path, None))
+    sf = make_session_factory(engine)
+    svc = CampaignService(sf, background=False)
+    try:
+        made = svc.create_token("team", "lab", "admin")
+        q = Queries(engine)
+        n_first, who = q.during(lambda: svc.authenticate(made.token))
+        n_again, again = q.during(lambda: svc.authenticate(made.token))
+        assert n_first > 0 and n_again == 0 and again == who
+        # revoked through the coordinator: refused at the next request
+        svc.revoke_token(made.id, "admin", caller=0)
+        with pytest.raises(Unauthenticated, match="revoked"):
+            svc.authenticate(made.token)
+        # revoked in the database by another process: refused once the TTL has passed
+        other = svc.create_token("team", "rig", "admin")
+        svc.authenticate(other.token)
+        tokens.revoke_token(sf, other.id, "cli")  # not through this service
+        assert svc.authenticate(other.token).token_id == other.id  # within the TTL
+        monkeypatch.setattr(service_mod, "TOKEN_TTL", 0.0)
+        with pytest.raises(Unauthenticated, match="revoked"):
+            svc.authenticate(other.token)
+        monkeypatch.setattr(service_mod, "TOKEN_TTL", 3600.0)
+        # a cached identity never outlives its token's expiry
+        short = svc.create_token(
+            "team", "short", "admin", expires_at=utcnow() + timedelta(seconds=1)
+        )
+        svc.authenticate(short.token)
+        time.sleep(1.1)
+        with pytest.raises(Unauthenticated, match="expired"):
+            svc.authenticate(short.token)
+        # unknown tokens are never cached (a token created later works at once)
+        with pytest.raises(Unauthenticated, match="unknown"):
+            svc.authenticate("no-such-token")
+    finally:
         engine.dispose()

@@ -75,8 +75,9 @@ def list_campaigns(who: Team, service: Service) -> list[CampaignSummary]:
     summary="status (precomputing | ready | done | failed), counts, band edges and "
     "probe points for building test results",
 )
-def get_campaign(campaign_id: CampaignId, _who: Team, service: Service) -> CampaignStatus:
-    return service.status(campaign_id)
+def get_campaign(campaign_id: CampaignId, _who: Team, service: Service) -> Response:
+    # the cached status's JSON as is (a CampaignStatus, serialized once per change)
+    return Response(service.status_json(campaign_id), media_type="application/json")
 
 
 @router.get(
