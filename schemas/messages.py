@@ -215,23 +215,41 @@ class MarginsJob(_Model):
 
 
 class TableChunkJob(_Model):
-    """Rows [row_start, row_stop) of a campaign's n×n ν-gap table against its columns
-    [row_start, n), exactly as the whole-table engine gives them.
+    """A block of a campaign's n×n ν-gap table, as the whole-table engine gives it: rows
+    [row_start, row_stop) against columns [col_start, col_stop).
 
-    Self-contained: ``controllers`` are the unscaled systems of controllers row_start … n − 1
-    (the rows and the columns), ``plant`` the model P̂ (for the Park Lemma 3.3.1 pruning of
-    the WNC), W_i / W_o the scaling and ``omega`` the table's grid (rad/s)."""
+    Three shapes: a strip of rows against every later column (col_start = row_start,
+    col_stop = n, the default), a diagonal tile (col_start = row_start, col_stop =
+    row_stop), or an off-diagonal tile (col_start ≥ row_stop).  Self-contained:
+    ``controllers`` are the unscaled systems of the rows' and the columns' controllers, in
+    index order and each once (a strip: row_start … n − 1; a diagonal tile: its rows; an
+    off-diagonal tile: its rows, then its columns), ``plant`` the model P̂ (for the Park
+    Lemma 3.3.1 pruning of the WNC), W_i / W_o the scaling and ``omega`` the table's grid
+    (rad/s)."""
 
     kind: Literal["campaign.gap_chunk"] = "campaign.gap_chunk"
     campaign_id: int
     row_start: int = Field(ge=0)
     row_stop: int = Field(ge=1)
+    col_start: int | None = Field(default=None, ge=0, description="default: row_start")
+    col_stop: int | None = Field(default=None, ge=1, description="default: n")
     n: int = Field(ge=1)
     plant: SystemDoc
     controllers: list[SystemDoc] = Field(min_length=1)
     W_i: Diagonal | None = None
     W_o: Diagonal | None = None
     omega: list[Annotated[float, Field(ge=0, allow_inf_nan=False)]] = Field(min_length=2)
+
+    @property
+    def columns(self) -> tuple[int, int]:
+        """[col_start, col_stop) with the defaults filled in."""
+        c0 = self.row_start if self.col_start is None else self.col_start
+        return c0, self.n if self.col_stop is None else self.col_stop
+
+    @property
+    def diagonal(self) -> bool:
+        """The rows are the first controllers of the columns (a strip or a diagonal tile)."""
+        return self.columns[0] == self.row_start
 
     @model_validator(mode="after")
     def _ranges(self) -> TableChunkJob:
@@ -240,10 +258,26 @@ class TableChunkJob(_Model):
                 f"rows [{self.row_start}, {self.row_stop}) are not a non-empty "
                 f"range of the {self.n} rows"
             )
-        if len(self.controllers) != self.n - self.row_start:
+        c0, c1 = self.columns
+        if not c0 < c1 <= self.n:
+            raise ValueError(f"columns [{c0}, {c1}) are not a non-empty range of {self.n}")
+        if self.diagonal:
+            if c1 < self.row_stop:
+                raise ValueError(
+                    f"columns [{c0}, {c1}) end before the rows [{self.row_start}, {self.row_stop})"
+                )
+            need = c1 - c0
+        elif c0 < self.row_stop:
             raise ValueError(
-                f"{len(self.controllers)} controllers, the columns "
-                f"[{self.row_start}, {self.n}) need {self.n - self.row_start}"
+                f"columns [{c0}, {c1}) overlap the rows [{self.row_start}, {self.row_stop}) "
+                "without starting with them"
+            )
+        else:
+            need = (self.row_stop - self.row_start) + (c1 - c0)
+        if len(self.controllers) != need:
+            raise ValueError(
+                f"{len(self.controllers)} controllers, rows [{self.row_start}, "
+                f"{self.row_stop}) × columns [{c0}, {c1}) need {need}"
             )
         return self
 
@@ -412,7 +446,8 @@ class PrecomputeOutcome(_Model):
     """Everything the coordinator stores for a campaign (in controller order).
 
     A table of one chunk comes whole: ``nugap``, ``exact``, ``b_model``, ``margins``.  A
-    larger one comes as a layout: ``chunks`` (row ranges of ``campaign.gap_chunk`` jobs),
+    larger one comes as a layout: ``chunks`` (the block edges of the table: one
+    ``campaign.gap_chunk`` job per square tile, blocks k ≤ l),
     ``margin_blocks`` (controller ranges of ``campaign.margins`` jobs) and the grid
     ``omega`` the chunks use; the table fields are then null."""
 

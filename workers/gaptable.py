@@ -37,6 +37,7 @@ together.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -667,6 +668,10 @@ def gap_table(
 # Target entries per chunk: about 1 s of SISO work (~5–10 µs per entry with the Lemma masks
 # and WNC counting on 2 cores) and an 8 B value per entry, so a result stays about 1 MiB.
 DEFAULT_CHUNK_ENTRIES = 131_072
+# Target SISO-equivalent entries per square tile of a table computed by workers: a SISO
+# tile of 1024 × 1024 pairs is about 2 s of work, against about 3 s for the per-controller
+# data of its 2048 controllers when a worker computes them first (after that, from its cache).
+DEFAULT_TILE_ENTRIES = 1_048_576
 # Controllers per model-margin job (exact b(P̂, C): ~2–4 ms per SISO controller).
 MARGIN_JOB_CONTROLLERS = 256
 
@@ -885,6 +890,155 @@ def gap_block(
     exact = (wnc == WNC_FAILS) & (src == WNC_SRC_COUNTED)
     np.fill_diagonal(exact, True)
     return GapBlock(row_start, values, exact, kmax, wnc, src)
+
+
+def gap_tile(
+    rows: Sequence[ControllerData],
+    cols: Sequence[ControllerData],
+    omega: FloatArray,
+    *,
+    row_start: int = 0,
+    wnc_chunk: int = DEFAULT_WNC_CHUNK,
+    max_block_bytes: int = DEFAULT_MAX_BLOCK_BYTES,
+) -> GapBlock:
+    """An off-diagonal tile of a table: every pair (row i, column j) of two disjoint sets.
+
+    The same per-entry operations as ``gap_table`` (κ-sup over the grid, Park Lemma
+    3.3.1 where it applies, else the WNC counted), on a rectangle instead of an upper
+    triangle: the SISO closed form is elementwise, so its values and flags are those of
+    ``gap_table`` bit for bit; a MIMO tile runs its GEMMs on other block shapes, so its
+    values may differ from ``gap_table``'s in the last bits.  A worker computing square
+    tiles needs the data of 2·side controllers per tile, not of a whole column range.
+
+    Parameters
+    ----------
+    rows, cols : sequence of ControllerData
+        ``controller_data`` of the tile's row and column controllers (no controller in
+        both), on one grid with one plant (or none).
+    omega : FloatArray
+        (F,) float, the table's grid ω in rad/s.
+    row_start : int, optional
+        The tile's first row in the table (recorded in the result; default 0).
+    wnc_chunk : int, optional
+        Pairs per WNC batch, at most (default 50000).
+    max_block_bytes : int, optional
+        Bound on the working memory of one block (default 256 MiB).
+
+    Returns
+    -------
+    GapBlock
+        The (len(rows), len(cols)) δν values, flags, κ maxima and WNC outcomes.
+
+    Raises
+    ------
+    ValueError
+        If either set is empty or the bases differ in shape.
+    """
+    R, C = len(rows), len(cols)
+    if R == 0 or C == 0:
+        raise ValueError("gap_tile needs at least one row and one column controller")
+    om = np.asarray(omega, dtype=float)
+    both = [*rows, *cols]
+    q, c = both[0].symbol.D.shape
+    if any(d.Q.shape != both[0].Q.shape for d in both):
+        raise ValueError("gap_tile: the controllers' bases differ in shape")
+    with_plant = all(d.b_freq is not None and d.stable is not None for d in both)
+    kup = np.zeros((R, C))
+    Li = Lj = None
+    if with_plant:
+        bT = np.stack([np.asarray(d.b_freq) for d in both], axis=1)  # (F, R + C)
+        Li, Lj = np.ones((R, C), dtype=bool), np.ones((R, C), dtype=bool)
+    if c == 1 and q == 2:
+        a = np.stack([d.Q[:, 0, 0] for d in both], axis=1)  # (F, R + C)
+        b = np.stack([d.Q[:, 1, 0] for d in both], axis=1)
+        step = _block_rows(C, SISO_BYTES_PER_ENTRY, max_block_bytes, SISO_BLOCK_ROWS)
+        for i0 in range(0, R, step):
+            i1 = min(R, i0 + step)
+            km = kup[i0:i1]
+            for f in range(om.size):
+                af, bf = a[f], b[f]
+                # |a_i b_j − b_i a_j|, the operations of _siso_sup
+                det = np.multiply(af[i0:i1, None], bf[None, R:])
+                det -= np.multiply(bf[i0:i1, None], af[None, R:])
+                kf = np.abs(det)
+                np.maximum(km, kf, out=km)
+                if Li is not None and Lj is not None:
+                    Li[i0:i1] &= kf < bT[f, i0:i1, None]
+                    Lj[i0:i1] &= kf < bT[f, None, R:]
+    else:
+        step = kernel_rows(C, q, c, max_block_bytes)
+        for f0 in range(0, om.size, BASIS_BLOCK_FREQS):
+            f1 = min(om.size, f0 + BASIS_BLOCK_FREQS)
+            Qb = np.stack([d.Q[f0:f1] for d in both])
+            Qcb = np.stack([d.Qc[f0:f1] for d in both])
+            for f in range(f0, f1):
+                Qf, Qcf = Qb[:, f - f0], Qcb[:, f - f0]
+                adjoints = _stacked_adjoints(Qcf)
+                for i0 in range(0, R, step):
+                    i1 = min(R, i0 + step)
+                    km = kup[i0:i1]
+                    kf = _mimo_kappa(Qf, Qcf, slice(i0, i1), slice(R, R + C), km, adjoints)
+                    np.maximum(km, kf, out=km)
+                    if Li is not None and Lj is not None:
+                        Li[i0:i1] &= kf < bT[f, i0:i1, None]
+                        Lj[i0:i1] &= kf < bT[f, None, R:]
+    np.minimum(kup, 1.0, out=kup)
+    # WNC over the combined set: (R, R + C) arrays, the tile is their right part
+    wnc = np.full((R, R + C), WNC_INDETERMINATE, dtype=np.int8)
+    src = np.zeros((R, R + C), dtype=np.int8)
+    todo = np.ones((R, C), dtype=bool)
+    if Li is not None and Lj is not None:
+        st = np.array([bool(d.stable) for d in both], dtype=bool)
+        by_lemma = (Li | Lj) & st[:R, None] & st[None, R:]
+        wnc[:, R:][by_lemma] = WNC_HOLDS
+        src[:, R:][by_lemma] = WNC_SRC_LEMMA
+        todo &= ~by_lemma
+    order, pos, stacks = _stack_by_order([d.continuous for d in both])
+    I, J = np.nonzero(todo)
+    _count_wnc(order, pos, stacks, I, J + R, wnc, src, wnc_chunk, max_block_bytes)
+    wnc_t, src_t = wnc[:, R:].copy(), src[:, R:].copy()
+    values = kup.copy()
+    values[wnc_t != WNC_HOLDS] = 1.0
+    exact = (wnc_t == WNC_FAILS) & (src_t == WNC_SRC_COUNTED)
+    return GapBlock(row_start, values, exact, kup, wnc_t, src_t)
+
+
+def tile_edges(
+    n: int, q: int, c: int, target_entries: int = DEFAULT_TILE_ENTRIES, min_blocks: int = 4
+) -> list[tuple[int, int]]:
+    """Equal blocks [e_k, e_k+1) of 0 … n − 1 whose square tiles (k ≤ l) cover a table.
+
+    The side is about √(target_entries / entry_weight(q, c)) controllers (a tile of about
+    ``target_entries`` SISO-equivalent entries), at most ⌈n / min_blocks⌉ so that a small
+    table still has several tiles to spread over workers.  A tile job needs the data of
+    2·side controllers; a strip of rows against all later columns needed up to n.
+
+    Parameters
+    ----------
+    n : int
+        The number of controllers, n ≥ 1.
+    q, c : int
+        The graph bases are q×c.
+    target_entries : int, optional
+        SISO-equivalent entries per tile, about (default 1,048,576).
+    min_blocks : int, optional
+        Blocks at least, where n allows (default 4).
+
+    Returns
+    -------
+    list of tuple of int
+        Consecutive (e_k, e_k+1) from 0 to n.
+
+    Raises
+    ------
+    ValueError
+        If n < 1.
+    """
+    if n < 1:
+        raise ValueError("tile_edges needs n ≥ 1")
+    side = max(1, math.isqrt(max(1, target_entries // entry_weight(q, c))))
+    side = max(1, min(side, -(-n // max(1, min_blocks))))
+    return [(k, min(n, k + side)) for k in range(0, n, side)]
 
 
 def entry_weight(q: int, c: int) -> int:

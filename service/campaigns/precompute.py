@@ -7,6 +7,7 @@ Part of :class:`~ccert.service.campaigns.service.CampaignService` (its methods d
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable, Sequence
 from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
@@ -199,6 +200,14 @@ def commit_result(
     return {k: result[k] for k in ("band_edges", "points", "W_i", "W_o", "scaling", "n_omega")}
 
 
+def tiles(edges: Iterable[Sequence[int]]) -> list[tuple[int, int, int, int]]:
+    """The square tiles (r0, r1, c0, c1) of a table with block edges ``edges``: every
+    block pair k ≤ l, by rows then columns (a worker running them in order keeps reusing
+    its row block's controller data)."""
+    e = [(int(a), int(b)) for a, b in edges]
+    return [(r0, r1, c0, c1) for k, (r0, r1) in enumerate(e) for c0, c1 in e[k:]]
+
+
 def enqueue_parts(
     svc: CampaignService,
     s: Session,
@@ -241,7 +250,9 @@ def enqueue_parts(
                 dedup_key=f"campaign:{c.id}:margins:{k0}",
             )
         )
-    for r0, r1 in result["chunks"]:
+    for r0, r1, c0, c1 in tiles(result["chunks"]):
+        # a tile job carries its own controllers only: 2·side systems, not n − r0
+        cols = systems[c0:c1] if c0 != r0 else []
         jobs.append(
             Job(
                 kind=KIND_GAP_CHUNK,
@@ -249,11 +260,13 @@ def enqueue_parts(
                     **common,
                     "row_start": r0,
                     "row_stop": r1,
+                    "col_start": c0,
+                    "col_stop": c1,
                     "n": n,
-                    "controllers": systems[r0:],
+                    "controllers": systems[r0:r1] + cols,
                     "omega": result["omega"],
                 },
-                dedup_key=f"campaign:{c.id}:chunk:{r0}:{r0}",
+                dedup_key=f"campaign:{c.id}:chunk:{r0}:{c0}",
             )
         )
     for job in jobs:
@@ -337,9 +350,10 @@ def commit_part(
     else:
         co = TableChunkOutcome.model_validate(result)
         r0, r1, n = int(payload["row_start"]), int(payload["row_stop"]), int(payload["n"])
-        if (co.row_start, co.row_stop, co.col_start, co.col_stop) != (r0, r1, r0, n):
+        c0, c1 = int(payload.get("col_start", r0)), int(payload.get("col_stop", n))
+        if (co.row_start, co.row_stop, co.col_start, co.col_stop) != (r0, r1, c0, c1):
             raise ResultKindError(
-                f"job {job_id} computes rows [{r0}, {r1}) × columns [{r0}, {n}), the "
+                f"job {job_id} computes rows [{r0}, {r1}) × columns [{c0}, {c1}), the "
                 f"result has [{co.row_start}, {co.row_stop}) × [{co.col_start}, "
                 f"{co.col_stop})"
             )
@@ -347,7 +361,7 @@ def commit_part(
             select(GapTableChunk.id).where(
                 GapTableChunk.campaign_id == cid,
                 GapTableChunk.row_start == r0,
-                GapTableChunk.col_start == r0,
+                GapTableChunk.col_start == c0,
             )
         ).first()
         if found is None:
@@ -356,8 +370,8 @@ def commit_part(
                     campaign_id=cid,
                     row_start=r0,
                     row_stop=r1,
-                    col_start=r0,
-                    col_stop=n,
+                    col_start=c0,
+                    col_stop=c1,
                     encoding=GapTableChunk.ENCODING,
                     values=co.value_bytes(),
                     exact_flags=co.exact_bytes(),
@@ -367,8 +381,8 @@ def commit_part(
         summary = {
             "row_start": r0,
             "row_stop": r1,
-            "col_start": r0,
-            "col_stop": n,
+            "col_start": c0,
+            "col_stop": c1,
             "lemma_pairs": co.lemma_pairs,
             "counted_pairs": co.counted_pairs,
         }

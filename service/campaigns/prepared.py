@@ -39,7 +39,9 @@ def failure(job: Job) -> str:
     err = job.last_error or "unknown error"
     p = job.payload or {}
     if job.kind == KIND_GAP_CHUNK:
-        return f"gap-table chunk rows [{p.get('row_start')}, {p.get('row_stop')}): {err}"
+        r0, r1 = p.get("row_start"), p.get("row_stop")
+        c0, c1 = p.get("col_start", r0), p.get("col_stop", p.get("n"))
+        return f"gap-table chunk rows [{r0}, {r1}) × columns [{c0}, {c1}): {err}"
     if job.kind == KIND_MARGINS:
         k0 = int(p.get("start", 0))
         return f"model margins of controllers [{k0}, {k0 + len(p.get('controllers', []))}): {err}"

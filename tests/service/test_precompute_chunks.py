@@ -205,6 +205,9 @@ def stored(sf: sessionmaker[Session], cid: int) -> dict[str, Any]:
                     j.priority,
                     j.payload["row_start"],
                     j.payload["row_stop"],
+                    j.payload.get("col_start", j.payload["row_start"]),
+                    j.payload.get("col_stop", n),
+                    len(j.payload["controllers"]),
                 )
                 for j in chunk_jobs
             ],
@@ -236,11 +239,18 @@ def assert_one_chunk_per_block(got: dict[str, Any]) -> None:
     cid_jobs = {j[0]: j for j in got["chunk_jobs"]}
     assert len(got["chunk_jobs"]) > 1
     assert len(got["chunks"]) == len(cid_jobs)
+    edges = sorted({(r0, r1) for r0, r1, _c0, _c1, _j in got["chunks"]})
+    assert edges[0][0] == 0 and edges[-1][1] == got["n"]
+    assert all(a[1] == b[0] for a, b in itertools.pairwise(edges))
     for r0, r1, c0, c1, job_id in got["chunks"]:
-        _jid, key, status, _owner, priority, jr0, jr1 = cid_jobs[job_id]
-        assert (r0, r1, c0, c1) == (jr0, jr1, jr0, got["n"])
+        _jid, key, status, _owner, priority, jr0, jr1, jc0, jc1, n_ctrl = cid_jobs[job_id]
+        assert (r0, r1, c0, c1) == (jr0, jr1, jc0, jc1)
+        assert (c0, c1) in edges and c0 >= r0  # a square tile of the layout, k ≤ l
+        # a tile's job carries its own controllers only (a strip carried n − r0)
+        assert n_ctrl == (r1 - r0) + (0 if c0 == r0 else c1 - c0)
         assert status == "done" and priority == 0
-        assert key.endswith(f":chunk:{r0}:{r0}")
+        assert key.endswith(f":chunk:{r0}:{c0}")
+    assert len(got["chunks"]) == len(edges) * (len(edges) + 1) // 2
     assert got["ready_audits"] == 1 and got["state"] == "ready"
 
 

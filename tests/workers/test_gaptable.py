@@ -9,7 +9,15 @@ import pytest
 import scipy.signal as sig
 
 from ccert.schemas.documents import load_controller_set
-from ccert.workers.gaptable import WNC_SRC_COUNTED, WNC_SRC_LEMMA, gap_table
+from ccert.workers.gaptable import (
+    WNC_SRC_COUNTED,
+    WNC_SRC_LEMMA,
+    controller_data,
+    gap_block,
+    gap_table,
+    gap_tile,
+    tile_edges,
+)
 from ccert.workers.lti import ss
 from ccert.workers.margin import b_margin
 from ccert.workers.nugap import nugap
@@ -126,3 +134,64 @@ def test_discrete_set_with_unit_circle_poles():
         r = nugap(ctrls[i], ctrls[j])
         assert t.nugap[i, j] <= r.nugap_upper + 1e-12
         assert (t.wnc[i, j] == 1) == r.wnc.holds
+
+
+def _tiled(ctrls, plant, edges, omega):
+    """The table assembled from square tiles (gap_block on the diagonal, gap_tile off it)."""
+    data = controller_data(ctrls, omega, plant=plant)
+    n = len(ctrls)
+    V, E = np.full((n, n), np.nan), np.zeros((n, n), dtype=bool)
+    W, S = np.zeros((n, n), dtype=np.int8), np.zeros((n, n), dtype=np.int8)
+    for k, (r0, r1) in enumerate(edges):
+        for c0, c1 in edges[k:]:
+            if c0 == r0:
+                b = gap_block(data[r0:r1], omega, rows=r1 - r0, n=r1, row_start=r0)
+            else:
+                b = gap_tile(data[r0:r1], data[c0:c1], omega, row_start=r0)
+                assert b.shape == (r1 - r0, c1 - c0) and b.row_start == r0
+            for X, x in ((V, b.nugap), (E, b.exact), (W, b.wnc), (S, b.wnc_source)):
+                X[r0:r1, c0:c1] = x
+                X[c0:c1, r0:r1] = x.T
+    return V, E, W, S
+
+
+def test_square_tiles_give_the_table_siso_bit_for_bit(park_siso):
+    _ids, ctrls, plant, _t = park_siso
+    t = gap_table(ctrls, plant=plant)  # the fixture's table is made exact in places by others
+    edges = tile_edges(len(ctrls), 2, 1, target_entries=200)
+    assert len(edges) >= 4 and edges[0][0] == 0 and edges[-1][1] == len(ctrls)
+    V, E, W, S = _tiled(ctrls, plant, edges, t.omega)
+    np.testing.assert_array_equal(V, t.nugap)
+    np.testing.assert_array_equal(E, t.exact)
+    np.testing.assert_array_equal(W, t.wnc)
+    np.testing.assert_array_equal(S, t.wnc_source)
+    assert (S == WNC_SRC_LEMMA).any() and (S == WNC_SRC_COUNTED).any()  # both paths ran
+
+
+def test_square_tiles_give_the_mimo_table_to_rounding():
+    _ids, ctrls = load_controller_set(EXAMPLES / "f100_controllers.json")
+    plant = example("f100_plant.json")
+    sub = ctrls[::3]  # 27 of the 81, every corner region
+    t = gap_table(sub, plant=plant)
+    edges = tile_edges(len(sub), 10, 5, target_entries=42 * 40)
+    assert len(edges) >= 4
+    V, E, W, _S = _tiled(sub, plant, edges, t.omega)
+    # other GEMM block shapes: the same values to rounding, the same flags and WNC outcomes
+    np.testing.assert_allclose(V, t.nugap, rtol=1e-12, atol=1e-14)
+    np.testing.assert_array_equal(E, t.exact)
+    np.testing.assert_array_equal(W, t.wnc)
+
+
+def test_tile_edges_are_equal_blocks_and_refuse_an_empty_table():
+    assert tile_edges(10, 2, 1, target_entries=16) == [(0, 3), (3, 6), (6, 9), (9, 10)]
+    # a large table: side √target, so a tile needs 2·1024 controllers, not n
+    e = tile_edges(20_000, 2, 1)
+    assert e[0] == (0, 1024) and e[-1][1] == 20_000
+    assert all(b - a == 1024 for a, b in e[:-1])
+    # a small one still has min_blocks blocks for the workers
+    assert len(tile_edges(100, 2, 1)) == 4
+    assert tile_edges(1, 2, 1) == [(0, 1)]
+    with pytest.raises(ValueError, match="n ≥ 1"):
+        tile_edges(0, 2, 1)
+    with pytest.raises(ValueError, match="at least one"):
+        gap_tile([], [], np.array([0.1, 1.0]))

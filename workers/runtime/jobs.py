@@ -65,6 +65,7 @@ from ..constant_scaling import constant_scaling
 from ..gaptable import (
     DEFAULT_CHUNK_ENTRIES,
     DEFAULT_N_OMEGA,
+    DEFAULT_TILE_ENTRIES,
     MARGIN_JOB_CONTROLLERS,
     WNC_SRC_COUNTED,
     WNC_SRC_LEMMA,
@@ -73,8 +74,9 @@ from ..gaptable import (
     entry_weight,
     gap_block,
     gap_table,
+    gap_tile,
     margin_blocks,
-    table_chunks,
+    tile_edges,
 )
 from ..lti import FloatArray, StateSpace, common_dt, default_grid
 from ..margin import (
@@ -207,8 +209,10 @@ def _precompute(job: PrecomputeJob) -> PrecomputeOutcome:
     Cs = [scale_controller(c, W_i, W_o) for c in ctrls]
     n, c_in = len(Cs), Cs[0].n_inputs
     q = Cs[0].n_outputs + c_in  # the controllers' graph bases are q × c_in
-    chunks = table_chunks(n, q, c_in, job.chunk_entries or DEFAULT_CHUNK_ENTRIES)
-    if len(chunks) > 1:
+    # a table larger than one chunk is laid out in square tiles, one job each
+    entries = n * (n + 1) // 2 * entry_weight(q, c_in)
+    if entries > (job.chunk_entries or DEFAULT_CHUNK_ENTRIES):
+        chunks = tile_edges(n, q, c_in, job.chunk_entries or DEFAULT_TILE_ENTRIES)
         common_dt(*Cs, Ps)
         om = default_grid([*Cs, Ps], DEFAULT_N_OMEGA)  # the grid gap_table(Cs, plant=Ps) uses
         edges = band_partition(om, job.n_bands, P_hat.dt)
@@ -303,7 +307,7 @@ class _DataCache:
 
 
 # per process: about 18 KiB per SISO controller on a 256-point grid, 410 KiB for F100
-CONTROLLER_CACHE = _DataCache(256 * 2**20)
+CONTROLLER_CACHE = _DataCache(1024 * 2**20)
 
 
 def _digest(obj: Any, extra: bytes = b"") -> str:
@@ -313,8 +317,9 @@ def _digest(obj: Any, extra: bytes = b"") -> str:
 
 
 def _table_chunk(job: TableChunkJob) -> TableChunkOutcome:
-    """Rows [row_start, row_stop) × columns [row_start, n) of the table ``gap_table(Cs,
-    plant=Ps)`` of the campaign's scaled controllers and plant (``gaptable.gap_block``)."""
+    """Rows [row_start, row_stop) × columns [col_start, col_stop) of the table
+    ``gap_table(Cs, plant=Ps)`` of the campaign's scaled controllers and plant
+    (``gaptable.gap_block`` for a strip or a diagonal tile, ``gap_tile`` off the diagonal)."""
     P_hat = parse_system(job.plant, "plant")
     Ps = scale_plant(P_hat, diag_scaling(job.W_i), diag_scaling(job.W_o))
     om = np.array(job.omega, dtype=float)
@@ -330,11 +335,16 @@ def _table_chunk(job: TableChunkJob) -> TableChunkOutcome:
             CONTROLLER_CACHE.put(keys[k], d)
     full = [d for d in data if d is not None]
     h = job.row_stop - job.row_start
-    blk = gap_block(full, om, rows=h, n=job.n, row_start=job.row_start)
-    upper = np.arange(blk.shape[1])[None, :] > np.arange(h)[:, None]
+    c0, c1 = job.columns
+    if job.diagonal:  # a strip, or a diagonal tile: the strip of a table of c1 controllers
+        blk = gap_block(full, om, rows=h, n=c1, row_start=job.row_start)
+        upper = np.arange(blk.shape[1])[None, :] > np.arange(h)[:, None]
+    else:
+        blk = gap_tile(full[:h], full[h:], om, row_start=job.row_start)
+        upper = np.ones(blk.shape, dtype=bool)
     return TableChunkOutcome.pack(
         row_start=job.row_start,
-        col_start=job.row_start,
+        col_start=c0,
         values=blk.nugap,
         exact=blk.exact,
         lemma_pairs=int(np.count_nonzero(upper & (blk.wnc_source == WNC_SRC_LEMMA))),
