@@ -669,9 +669,10 @@ def gap_table(
 # and WNC counting on 2 cores) and an 8 B value per entry, so a result stays about 1 MiB.
 DEFAULT_CHUNK_ENTRIES = 131_072
 # Target SISO-equivalent entries per square tile of a table computed by workers: a SISO
-# tile of 1024 × 1024 pairs is about 2 s of work, against about 3 s for the per-controller
-# data of its 2048 controllers when a worker computes them first (after that, from its cache).
-DEFAULT_TILE_ENTRIES = 1_048_576
+# tile of 2048 × 2048 pairs is about 9 s of work (2 µs a pair), against about 6 s for the
+# per-controller data of its 4096 controllers when a worker computes them first (then from
+# its cache); an F100-style 5×5 tile is 309 × 309 pairs, about 12 s against 4 s of data.
+DEFAULT_TILE_ENTRIES = 4_194_304
 # Controllers per model-margin job (exact b(P̂, C): ~2–4 ms per SISO controller).
 MARGIN_JOB_CONTROLLERS = 256
 
@@ -1020,7 +1021,7 @@ def tile_edges(
     q, c : int
         The graph bases are q×c.
     target_entries : int, optional
-        SISO-equivalent entries per tile, about (default 1,048,576).
+        SISO-equivalent entries per tile, about (default 4,194,304).
     min_blocks : int, optional
         Blocks at least, where n allows (default 4).
 

@@ -57,7 +57,7 @@ from ccert.schemas.api import (
 from ccert.schemas.messages import JobResult
 
 from .. import projects, tokens
-from ..db.models import Job
+from ..db.models import Job, hash_token
 from ..errors import NotFound
 from ..executor import EmbeddedExecutor, Executor
 from ..replanner import Replanner
@@ -77,7 +77,8 @@ TOKEN_CACHE = 1024
 
 class _Commits:
     """Committed ORM transactions of this process, counted after each commit (any session,
-    any session factory): a status cached at one count is stale at the next."""
+    any session factory): a status cached at one count is stale at the next.  The queue's
+    polls commit too, a few times a second, so a busy status is rebuilt that often."""
 
     count = 0
     guard = threading.Lock()
@@ -198,7 +199,7 @@ class CampaignService:
     def authenticate(self, token: str) -> tokens.Identity:
         """The identity of a bearer token, or :class:`~ccert.service.errors.Unauthenticated`
         (a valid one from memory for up to ``TOKEN_TTL`` seconds, never past its expiry)."""
-        key = tokens.hash_token(token)
+        key = hash_token(token)
         now = time.monotonic()
         with self._status_guard:
             hit = self._tokens.get(key)

@@ -20,6 +20,7 @@ is covered or fails the test.
 from __future__ import annotations
 
 import re
+import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -35,6 +36,7 @@ from sqlalchemy.orm import Session
 from ccert.client import ApiError, Client
 from ccert.schemas.api import ProjectInfo, TokenCreated, TokenInfo
 from ccert.service import tokens
+from ccert.service.campaigns.service import TOKEN_TTL
 from ccert.service.db import AuditLog, Base, Campaign, make_engine, make_session_factory
 from ccert.service.db.models import ApiToken, utcnow
 from ccert.service.errors import Unauthenticated
@@ -439,8 +441,11 @@ def test_expired_token_gets_401_and_an_unexpired_one_works(world: World) -> None
         )
     engine.dispose()
     for tok, path in ((by_duration, f"/campaigns/{world.cid}"), (by_time, "/workers")):
+        # changed in the database, not through the coordinator: refused within TOKEN_TTL
+        deadline = time.monotonic() + TOKEN_TTL + 2.0
         with live.client(tok["token"]) as c:
-            r = c.get(path)
+            while (r := c.get(path)).status_code == 200 and time.monotonic() < deadline:
+                time.sleep(0.1)
         assert r.status_code == 401 and r.headers["www-authenticate"] == "Bearer"
         assert r.json()["error"] == "token expired; ask an admin for a new one"
         assert _token_row(live, tok["id"])["state"] == "expired"

@@ -49,6 +49,9 @@ def test_an_unchanged_status_costs_no_query_and_any_change_rebuilds_it(
     try:
         cid = svc.create_campaign(siso_spec(12, 1), "admin").id
         wait_ready(svc, cid)
+        # the idle executor's polls commit too (each one invalidates the cache, and a
+        # rebuild is one status's queries); this test wants nothing else to commit
+        svc.executor.stop()
         q = Queries(engine)
         svc._status.clear()
         n_first, first = q.during(lambda: svc.status(cid))

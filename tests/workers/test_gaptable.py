@@ -184,10 +184,11 @@ def test_square_tiles_give_the_mimo_table_to_rounding():
 
 def test_tile_edges_are_equal_blocks_and_refuse_an_empty_table():
     assert tile_edges(10, 2, 1, target_entries=16) == [(0, 3), (3, 6), (6, 9), (9, 10)]
-    # a large table: side √target, so a tile needs 2·1024 controllers, not n
+    # a large table: side √target, so a tile needs 2·2048 controllers, not n
     e = tile_edges(20_000, 2, 1)
-    assert e[0] == (0, 1024) and e[-1][1] == 20_000
-    assert all(b - a == 1024 for a, b in e[:-1])
+    assert e[0] == (0, 2048) and e[-1][1] == 20_000
+    assert all(b - a == 2048 for a, b in e[:-1])
+    assert tile_edges(20_000, 10, 5)[0] == (0, 316)  # F100-style: weight 42
     # a small one still has min_blocks blocks for the workers
     assert len(tile_edges(100, 2, 1)) == 4
     assert tile_edges(1, 2, 1) == [(0, 1)]
