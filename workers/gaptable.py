@@ -524,19 +524,47 @@ def _mirror_upper(X: NDArray[Any], max_block_bytes: int = DEFAULT_MAX_BLOCK_BYTE
 
 
 def _b_freq(
-    Ps: StateSpace, scaled: Sequence[StateSpace], omega: FloatArray, stable: NDArray[np.bool_]
+    Ps: StateSpace,
+    scaled: Sequence[StateSpace],
+    omega: FloatArray,
+    stable: NDArray[np.bool_],
+    bases: ComplexArray | None = None,
 ) -> FloatArray:
     """b(P̂, C_i)(ω) for all controllers, (n, F); −inf where (P̂, C_i) is unstable.
 
     An unstable loop never satisfies Lemma 3.3.1, so its row is −inf, which
-    no κ is below, and its response is not computed.  (Batching the stable
-    loops by state order, as ``_complete_bases`` does, was measured no
-    faster: the cost is the per-matrix solves and SVDs either way.)
+    no κ is below, and its response is not computed.  MIMO: ``b_margin_freq`` per loop
+    (batching the loops by state order, as ``_complete_bases`` does, was measured no
+    faster: the cost is the per-matrix solves and SVDs either way).  SISO: from the
+    normalized graph bases, ``_b_freq_siso`` (``bases``: the controllers' (n, F, 2, 1)
+    bases when they are computed already).
     """
+    if Ps.n_inputs == 1 and Ps.n_outputs == 1:
+        if bases is None:
+            bases, _ = _graph_bases([right_graph_symbol(c) for c in scaled], omega)
+        return _b_freq_siso(Ps, bases, omega, stable)
     out = np.full((len(scaled), omega.size), -np.inf)
     for k in np.flatnonzero(stable):
         out[k] = b_margin_freq(Ps, scaled[int(k)], omega)
     return out
+
+
+def _b_freq_siso(
+    Ps: StateSpace, bases: ComplexArray, omega: FloatArray, stable: NDArray[np.bool_]
+) -> FloatArray:
+    """SISO b(P̂, C_i)(ω) from normalized graph bases, all controllers at once.
+
+    With P̂ = n_P/d_P and C_i = N_i/M_i, |n_P|² + |d_P|² = |N_i|² + |M_i|² = 1 at each ω,
+    1/σ̄(T(P̂, C_i)) = |1 + P̂C_i| / (√(1 + |P̂|²) √(1 + |C_i|²)) = |d_P M_i + n_P N_i|
+    (T is rank one, Park (2.4)), phase-free and finite at poles of P̂ or C_i on the
+    boundary.  Equal to ``b_margin_freq`` to rounding (tests/workers/test_gaptable.py).
+    """
+    Qp, _ = _graph_bases([right_graph_symbol(Ps)], omega)  # (1, F, 2, 1): [n_P; d_P]
+    nP, dP = Qp[0, :, 0, 0], Qp[0, :, 1, 0]
+    N, M = bases[:, :, 0, 0], bases[:, :, 1, 0]
+    out = np.minimum(np.abs(dP[None, :] * M + nP[None, :] * N), 1.0)
+    out[~np.asarray(stable, dtype=bool)] = -np.inf
+    return np.asarray(out, dtype=float)
 
 
 def gap_table(
@@ -757,7 +785,7 @@ def controller_data(
         st = np.array(
             [stability(T.A, T.dt).stable for T in (closed_loop(Ps, c) for c in scaled)], dtype=bool
         )
-        bf = _b_freq(Ps, scaled, om, st)
+        bf = _b_freq(Ps, scaled, om, st, Q)
         stable = [bool(x) for x in st]
     return [
         ControllerData(

@@ -12,14 +12,15 @@ from ccert.schemas.documents import load_controller_set
 from ccert.workers.gaptable import (
     WNC_SRC_COUNTED,
     WNC_SRC_LEMMA,
+    _b_freq,
     controller_data,
     gap_block,
     gap_table,
     gap_tile,
     tile_edges,
 )
-from ccert.workers.lti import ss
-from ccert.workers.margin import b_margin
+from ccert.workers.lti import default_grid, ss
+from ccert.workers.margin import b_margin, b_margin_freq
 from ccert.workers.nugap import nugap
 from tests.conftest import EXAMPLES, example
 
@@ -196,3 +197,31 @@ def test_tile_edges_are_equal_blocks_and_refuse_an_empty_table():
         tile_edges(0, 2, 1)
     with pytest.raises(ValueError, match="at least one"):
         gap_tile([], [], np.array([0.1, 1.0]))
+
+
+@pytest.mark.parametrize(
+    "case", ["park, discrete", "continuous, PI controllers", "plant integrator", "dt = 0.1"]
+)
+def test_siso_pointwise_margin_from_graph_bases_equals_the_closed_loop_response(case, park_siso):
+    """b(P̂, C)(ω) = |d_P M + n_P N| (the Lemma 3.3.1 data of the SISO table) against
+    1/σ̄(T(P̂, C)(jω)) of the closed loop, ``b_margin_freq``."""
+    if case == "park, discrete":
+        _ids, ctrls, plant, _t = park_siso
+    elif case == "continuous, PI controllers":
+        plant = tf([1.0], [1.0, 2.0, 1.0])
+        ctrls = [tf([kp, ki], [1.0, 0.0]) for kp in (0.5, 1.0, 3.0) for ki in (0.1, 1.0)]
+    elif case == "plant integrator":
+        plant = tf([1.0], [1.0, 0.0])
+        ctrls = [tf([k], [1.0]) for k in (0.2, 1.0, 5.0)] + [tf([1.0, 1.0], [1.0, 3.0])]
+    else:
+        plant = tf([0.1], [1.0, -0.9], dt=0.1)
+        ctrls = [tf([k, 0.0], [1.0, -0.5], dt=0.1) for k in (0.5, 2.0, 8.0)]
+    omega = default_grid([*ctrls, plant], 256)
+    stable = np.array([b_margin(plant, c).stable for c in ctrls])
+    got = _b_freq(plant, ctrls, omega, stable)
+    for k, c in enumerate(ctrls):
+        if stable[k]:
+            np.testing.assert_allclose(got[k], b_margin_freq(plant, c, omega), atol=1e-12)
+        else:
+            assert np.all(got[k] == -np.inf)
+    assert stable.any()
