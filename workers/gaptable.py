@@ -7,7 +7,10 @@ The table engine never loops over pairs in Python:
    frequencies at a time;
 2. κ_ij(ω) = σ̄(Q̃_jᴴ Q_i) for a block of rows of the upper triangle at a
    frequency comes from one matrix product (a closed form for SISO, with
-   the loop over ω inside each row block), with a running max over ω;
+   the loop over ω inside each row block), with a running max over ω; for
+   MIMO bases with min(r, c) ≥ 2, ``kappa_gram`` bounds every pair by one
+   real GEMM of projector vectors and forms σ̄ only where the bound could
+   matter (the same max; ``kernel="dense"`` keeps the reference kernel);
 3. the WNC is settled by Park Lemma 3.3.1 on the grid where a plant model
    is given (both loops stable and κ_ij(ω) < b(P̂,C_i)(ω) at every grid
    point), and by batched zero counting (``nugap.wnc_batch``) for the rest.
@@ -38,7 +41,7 @@ together.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Iterable, Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -47,6 +50,7 @@ from numpy.typing import NDArray
 
 from .coprime import right_graph_symbol
 from .hinf import stability
+from .kappa_gram import BasesBlocks, gram_applies, kappa_sup_gram
 from .lti import (
     ComplexArray,
     FloatArray,
@@ -74,8 +78,6 @@ from .nugap import (
 )
 
 ProgressFn = Callable[[int, int], None]
-# (f0, f1, Q, Q̃) for consecutive frequency blocks, as ``_bases_blocks`` yields them
-BasesBlocks = Iterable[tuple[int, int, "ComplexArray", "ComplexArray"]]
 
 # WNC provenance codes in GapTable.wnc_source
 WNC_SRC_NONE, WNC_SRC_COUNTED, WNC_SRC_LEMMA = 0, 1, 2
@@ -424,7 +426,7 @@ def _mimo_sup(
     rows: int | None = None,
     bases: BasesBlocks | None = None,
 ) -> None:
-    """MIMO κ-sup (and Lemma 3.3.1 masks) over the upper triangle.
+    """MIMO κ-sup (and Lemma 3.3.1 masks) over the upper triangle, the dense kernel.
 
     Frequencies in natural order, bases computed per frequency block, pairs
     in row blocks of the upper triangle so that the GEMM block and its
@@ -476,7 +478,8 @@ def _kappa_sup(
     tick: Callable[[int, int], None] | None = None,
     row_stop: int | None = None,
     rows: int | None = None,
-    bases: BasesBlocks | None = None,
+    bases: Callable[[], BasesBlocks] | None = None,
+    kernel: str = "auto",
 ) -> tuple[FloatArray, NDArray[np.bool_] | None]:
     """Grid max of κ_ij over ω for all pairs, and the Park Lemma 3.3.1 mask.
 
@@ -486,27 +489,52 @@ def _kappa_sup(
     ``tick(done, total)`` reports progress.
 
     ``row_stop``: only rows i < row_stop, (row_stop, n) arrays whose left square
-    is mirrored; ``rows``, ``bases``: see ``_mimo_sup``.
+    is mirrored; ``rows``: see ``_mimo_sup``; ``bases``: returns a fresh iterator of
+    the (f0, f1, Q, Q̃) frequency blocks when they are computed already (default
+    ``_bases_blocks``).  ``kernel``: "auto" (the Gram kernel of ``kappa_gram`` for
+    MIMO bases with min(r, c) ≥ 2) or "dense" (``_mimo_sup``, the reference).
     """
     n = len(symbols)
     q, c = symbols[0].D.shape
     stop = n if row_stop is None else row_stop
     step: Callable[[int, int], None] = tick if tick is not None else (lambda d, t: None)
-    blocks = bases if bases is not None else _bases_blocks(symbols, omega, max_block_bytes)
+    if kernel not in ("auto", "dense"):
+        raise ValueError(f"kernel must be 'auto' or 'dense', got {kernel!r}")
+
+    def blocks() -> BasesBlocks:
+        return bases() if bases is not None else _bases_blocks(symbols, omega, max_block_bytes)
+
+    kup = np.zeros((stop, n))
+    lemma = np.zeros((stop, n), dtype=bool) if b_freq is not None else None
     if c == 1 and q == 2:
         a = np.empty((omega.size, n), dtype=complex)
         b = np.empty((omega.size, n), dtype=complex)
-        for f0, f1, Qb, _ in blocks:
+        for f0, f1, Qb, _ in blocks():
             a[f0:f1] = Qb[:, :, 0, 0].T
             b[f0:f1] = Qb[:, :, 1, 0].T
         bT = None if b_freq is None else np.ascontiguousarray(b_freq.T)
-        kup = np.zeros((stop, n))
-        lemma = np.zeros((stop, n), dtype=bool) if b_freq is not None else None
         _siso_sup(a, b, bT, kup, lemma, max_block_bytes, step, stop, rows)
+    elif kernel == "auto" and gram_applies(q, c):
+        Li = Lj = None
+        if lemma is not None:
+            Li = np.triu(np.ones((stop, n), dtype=bool), 1)  # candidates: the pairs i < j
+            Lj = Li.copy()
+        alive = kappa_sup_gram(
+            blocks,
+            omega.size,
+            row_stop=stop,
+            triangle=True,
+            b_freq_T=None if b_freq is None else np.ascontiguousarray(b_freq.T),
+            kup=kup,
+            Li=Li,
+            Lj=Lj,
+            max_block_bytes=max_block_bytes,
+            tick=step,
+        )
+        if lemma is not None and alive and Li is not None and Lj is not None:
+            np.logical_or(Li, Lj, out=lemma)
     else:
-        kup = np.zeros((stop, n))
-        lemma = np.zeros((stop, n), dtype=bool) if b_freq is not None else None
-        _mimo_sup(symbols, omega, b_freq, kup, lemma, max_block_bytes, step, stop, rows, blocks)
+        _mimo_sup(symbols, omega, b_freq, kup, lemma, max_block_bytes, step, stop, rows, blocks())
     _mirror_upper(kup if stop == n else kup[:, :stop], max_block_bytes)
     np.minimum(kup, 1.0, out=kup)
     np.fill_diagonal(kup, 0.0)
@@ -579,6 +607,7 @@ def gap_table(
     wnc_chunk: int = DEFAULT_WNC_CHUNK,
     progress: ProgressFn | None = None,
     max_block_bytes: int = DEFAULT_MAX_BLOCK_BYTES,
+    kernel: str = "auto",
 ) -> GapTable:
     """The ν-gap table of a controller set (and b(P̂, C_i) if ``plant`` is given).
 
@@ -612,6 +641,10 @@ def gap_table(
         ``progress(done, total)``, called as the work completes (default ``None``).
     max_block_bytes : int, optional
         Bound on the working memory of one block (default 256 MiB).
+    kernel : str, optional
+        The MIMO κ kernel: "auto" (default; the Gram kernel of ``kappa_gram`` where
+        min(r, c) ≥ 2) or "dense" (every Q̃_jᴴ Q_i formed, the reference for tests and
+        benchmarks).  Both give the same values to rounding.
 
     Returns
     -------
@@ -623,7 +656,8 @@ def gap_table(
     Raises
     ------
     ValueError
-        If there is no controller or ``max_block_bytes`` is not positive.
+        If there is no controller, ``max_block_bytes`` is not positive or ``kernel`` is
+        unknown.
     IncompatibleSystemsError
         If the controllers and the plant do not share one time base.
     NumericalError
@@ -635,6 +669,8 @@ def gap_table(
         raise ValueError("gap_table needs at least one controller")
     if max_block_bytes < 1:
         raise ValueError("max_block_bytes must be positive")
+    if kernel not in ("auto", "dense"):
+        raise ValueError(f"kernel must be 'auto' or 'dense', got {kernel!r}")
     names = list(ids) if ids is not None else [str(k) for k in range(n)]
     common_dt(*ctrls, *([plant] if plant is not None else []))
     scaled = [scale_controller(c, W_i, W_o) for c in ctrls]
@@ -662,7 +698,9 @@ def gap_table(
         if progress is not None:
             progress(min(om.size, (done * om.size) // max(of, 1)), total)
 
-    kmax, lemma = _kappa_sup(symbols, om, b_freq, max_block_bytes=max_block_bytes, tick=tick)
+    kmax, lemma = _kappa_sup(
+        symbols, om, b_freq, max_block_bytes=max_block_bytes, tick=tick, kernel=kernel
+    )
 
     wnc = np.full((n, n), WNC_INDETERMINATE, dtype=np.int8)
     src = np.zeros((n, n), dtype=np.int8)
@@ -894,7 +932,7 @@ def gap_block(
         max_block_bytes=max_block_bytes,
         row_stop=rows,
         rows=kernel_rows(n, q, c, max_block_bytes),
-        bases=bases(),
+        bases=bases,
     )
     wnc = np.full((rows, m), WNC_INDETERMINATE, dtype=np.int8)
     src = np.zeros((rows, m), dtype=np.int8)
@@ -974,6 +1012,7 @@ def gap_tile(
     with_plant = all(d.b_freq is not None and d.stable is not None for d in both)
     kup = np.zeros((R, C))
     Li = Lj = None
+    bT: FloatArray | None = None
     if with_plant:
         bT = np.stack([np.asarray(d.b_freq) for d in both], axis=1)  # (F, R + C)
         Li, Lj = np.ones((R, C), dtype=bool), np.ones((R, C), dtype=bool)
@@ -991,9 +1030,34 @@ def gap_tile(
                 det -= np.multiply(bf[i0:i1, None], af[None, R:])
                 kf = np.abs(det)
                 np.maximum(km, kf, out=km)
-                if Li is not None and Lj is not None:
+                if Li is not None and Lj is not None and bT is not None:
                     Li[i0:i1] &= kf < bT[f, i0:i1, None]
                     Lj[i0:i1] &= kf < bT[f, None, R:]
+    elif gram_applies(q, c):
+
+        def blocks() -> BasesBlocks:
+            for f0 in range(0, om.size, BASIS_BLOCK_FREQS):
+                f1 = min(om.size, f0 + BASIS_BLOCK_FREQS)
+                yield (
+                    f0,
+                    f1,
+                    np.stack([d.Q[f0:f1] for d in both]),
+                    np.stack([d.Qc[f0:f1] for d in both]),
+                )
+
+        alive = kappa_sup_gram(
+            blocks,
+            om.size,
+            row_stop=R,
+            triangle=False,
+            b_freq_T=bT,
+            kup=kup,
+            Li=Li,
+            Lj=Lj,
+            max_block_bytes=max_block_bytes,
+        )
+        if not alive and Li is not None and Lj is not None:
+            Li[...] = Lj[...] = False
     else:
         step = kernel_rows(C, q, c, max_block_bytes)
         for f0 in range(0, om.size, BASIS_BLOCK_FREQS):
@@ -1008,7 +1072,7 @@ def gap_tile(
                     km = kup[i0:i1]
                     kf = _mimo_kappa(Qf, Qcf, slice(i0, i1), slice(R, R + C), km, adjoints)
                     np.maximum(km, kf, out=km)
-                    if Li is not None and Lj is not None:
+                    if Li is not None and Lj is not None and bT is not None:
                         Li[i0:i1] &= kf < bT[f, i0:i1, None]
                         Lj[i0:i1] &= kf < bT[f, None, R:]
     np.minimum(kup, 1.0, out=kup)
