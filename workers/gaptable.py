@@ -62,7 +62,6 @@ from .lti import (
 from .margin import (
     MarginResult,
     b_margin,
-    b_margin_freq,
     closed_loop,
     scale_controller,
     scale_plant,
@@ -99,6 +98,8 @@ MIMO_BLOCK_ROWS = 32
 WNC_BYTES_PER_PAIR_SCALE = 64
 # Frequencies per block of graph bases (at most): larger blocks only cost memory.
 BASIS_BLOCK_FREQS = 32
+# Controllers per block of graph bases when b(P̂, C)(ω) is computed without them.
+B_FREQ_BLOCK = 256
 # How often (in frequencies) a kernel checks whether any Lemma 3.3.1 candidate is left.
 LEMMA_CHECK_EVERY = 16
 
@@ -556,24 +557,48 @@ def _b_freq(
     scaled: Sequence[StateSpace],
     omega: FloatArray,
     stable: NDArray[np.bool_],
-    bases: ComplexArray | None = None,
+    bases: tuple[ComplexArray, ComplexArray] | None = None,
 ) -> FloatArray:
     """b(P̂, C_i)(ω) for all controllers, (n, F); −inf where (P̂, C_i) is unstable.
 
     An unstable loop never satisfies Lemma 3.3.1, so its row is −inf, which
-    no κ is below, and its response is not computed.  MIMO: ``b_margin_freq`` per loop
-    (batching the loops by state order, as ``_complete_bases`` does, was measured no
-    faster: the cost is the per-matrix solves and SVDs either way).  SISO: from the
-    normalized graph bases, ``_b_freq_siso`` (``bases``: the controllers' (n, F, 2, 1)
-    bases when they are computed already).
+    no κ is below.  From the normalized graph bases (``bases``: the controllers'
+    (Q, Q̃) on the grid when they are computed already): ``_b_freq_siso``, and
+    ``_b_freq_mimo`` (was ``b_margin_freq`` per loop, a closed-loop response and an SVD
+    per frequency, about 6 ms per 5×5 controller on 256 points).
     """
+    if bases is None:
+        # by blocks of controllers, so that no whole-set bases are held (gap_table streams them)
+        out = np.empty((len(scaled), omega.size))
+        for k0 in range(0, len(scaled), B_FREQ_BLOCK):
+            k1 = min(len(scaled), k0 + B_FREQ_BLOCK)
+            part = _graph_bases([right_graph_symbol(c) for c in scaled[k0:k1]], omega)
+            out[k0:k1] = _b_freq(Ps, scaled[k0:k1], omega, stable[k0:k1], part)
+        return out
     if Ps.n_inputs == 1 and Ps.n_outputs == 1:
-        if bases is None:
-            bases, _ = _graph_bases([right_graph_symbol(c) for c in scaled], omega)
-        return _b_freq_siso(Ps, bases, omega, stable)
-    out = np.full((len(scaled), omega.size), -np.inf)
+        return _b_freq_siso(Ps, bases[0], omega, stable)
+    return _b_freq_mimo(Ps, bases[1], omega, stable)
+
+
+def _b_freq_mimo(
+    Ps: StateSpace, complements: ComplexArray, omega: FloatArray, stable: NDArray[np.bool_]
+) -> FloatArray:
+    """MIMO b(P̂, C_i)(ω) from normalized graph bases, all controllers at once.
+
+    P̂ = N_P D_P⁻¹ with graph basis Q_P spanning [N_P; D_P] (y above u); C_i's symbol
+    [N_i; M_i] has u above y, and its complement Q̃_i spans the kernel of its normalized
+    left factorization [M̃_i, −Ñ_i] up to a unitary factor.  For u = −C y,
+    1/σ̄(T(P̂, C_i)) = σ_min(M̃_i D_P + Ñ_i N_P) (Park (2.4), normalized factors), that is
+    σ_min(Q̃_iᴴ J Q_P) with J [y; u] = [u; −y].  Equal to ``b_margin_freq`` to rounding
+    (tests/workers/test_gaptable.py).
+    """
+    p = Ps.n_outputs
+    Qp, _ = _graph_bases([right_graph_symbol(Ps)], omega)  # (1, F, p + m, m)
+    JQp = np.concatenate([Qp[0, :, p:, :], -Qp[0, :, :p, :]], axis=1)  # (F, m + p, m)
+    out = np.full((complements.shape[0], omega.size), -np.inf)
     for k in np.flatnonzero(stable):
-        out[k] = b_margin_freq(Ps, scaled[int(k)], omega)
+        X = np.conj(np.swapaxes(complements[int(k)], -1, -2)) @ JQp  # (F, m, m)
+        out[k] = np.minimum(np.linalg.svd(X, compute_uv=False)[:, -1], 1.0)
     return out
 
 
@@ -823,7 +848,7 @@ def controller_data(
         st = np.array(
             [stability(T.A, T.dt).stable for T in (closed_loop(Ps, c) for c in scaled)], dtype=bool
         )
-        bf = _b_freq(Ps, scaled, om, st, Q)
+        bf = _b_freq(Ps, scaled, om, st, (Q, Qc))
         stable = [bool(x) for x in st]
     return [
         ControllerData(

@@ -20,7 +20,7 @@ from ccert.workers.gaptable import (
     tile_edges,
 )
 from ccert.workers.lti import default_grid, ss
-from ccert.workers.margin import b_margin, b_margin_freq
+from ccert.workers.margin import b_margin, b_margin_freq, scale_controller, scale_plant
 from ccert.workers.nugap import nugap
 from tests.conftest import EXAMPLES, example
 
@@ -225,3 +225,42 @@ def test_siso_pointwise_margin_from_graph_bases_equals_the_closed_loop_response(
         else:
             assert np.all(got[k] == -np.inf)
     assert stable.any()
+
+
+@pytest.mark.parametrize("case", ["f100 5×5", "regan 2×2", "park 2×2 scaled", "2×3 unstable"])
+def test_mimo_pointwise_margin_from_graph_bases_equals_the_closed_loop_response(case):
+    """b(P̂, C)(ω) = σ_min(Q̃_Cᴴ J Q_P) (the Lemma 3.3.1 data of the MIMO table) against
+    1/σ̄(T(P̂, C)(jω)) of the closed loop, ``b_margin_freq``."""
+    W_i = W_o = None
+    if case == "f100 5×5":
+        _ids, ctrls = load_controller_set(EXAMPLES / "f100_controllers.json")
+        ctrls, plant = ctrls[::20], example("f100_plant.json")
+    elif case == "regan 2×2":
+        _ids, ctrls = load_controller_set(EXAMPLES / "regan_2x2_controllers.yaml")
+        ctrls, plant = ctrls[::6], example("regan_2x2_model.yaml")
+    elif case == "park 2×2 scaled":
+        ctrls = [example("park_mimo_C0.json"), example("park_mimo_C1.json")]
+        plant = example("park_mimo_plant.json")
+        W_i, W_o = np.diag([0.5, 2.0]), np.diag([3.0, 0.7])
+    else:  # a 2-output, 3-input plant; one controller destabilizes it
+        plant = ss(
+            [[-1.0, 0.2], [0.0, -2.0]],
+            [[1.0, 0.0, 0.5], [0.0, 1.0, 0.2]],
+            np.eye(2),
+            np.zeros((2, 3)),
+        )
+        ctrls = [
+            ss([[-3.0]], [[1.0, 0.5]], [[1.0], [0.2], [0.1]], k * np.ones((3, 2)))
+            for k in (0.1, -4.0)
+        ]
+    omega = default_grid([*ctrls, plant], 256)
+    Ps = scale_plant(plant, W_i, W_o)
+    scaled = [scale_controller(c, W_i, W_o) for c in ctrls]
+    stable = np.array([b_margin(plant, c, W_i=W_i, W_o=W_o).stable for c in ctrls])
+    got = _b_freq(Ps, scaled, omega, stable)
+    for k, c in enumerate(scaled):
+        if stable[k]:
+            np.testing.assert_allclose(got[k], b_margin_freq(Ps, c, omega), atol=1e-12)
+        else:
+            assert np.all(got[k] == -np.inf)
+    assert stable.any() and (case != "2×3 unstable" or not stable.all())
