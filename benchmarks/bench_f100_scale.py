@@ -1,22 +1,24 @@
 """F100-style 5×5 ν-gap tables at scale (issue: 6,196 controllers in minutes).
 
 Run:  python benchmarks/bench_f100_scale.py [--sizes 81,324,1296] [--full] [--quick]
-      [--processes 2]
+      [--processes 2] [--dense-up-to 1296]
 
 The family is Park §2.6.2's (examples/generate.py ``f100_family``): the F100 PI controller
 with K_P(1,1) and K_I(2,2) at ±30 % on an s×s grid (n = s²; ``--full`` adds n = 6,196, the
 first 6,196 of a 79×79 grid), with the F100 plant model.  For each n, in this one process
 and run, with one BLAS thread:
 
-* ``gap_table`` (one process) and its parts: the κ-sup kernel, the WNC pass, the
-  per-controller data;
-* the machine's limit for the κ kernel: its GEMM flops (``bench_gaptable.mimo_flops`` per
-  pair and frequency, n(n+1)/2 pairs) at this machine's complex-GEMM rate measured here,
-  and the ratio of the table's time to it;
-* the same table from ``--processes`` worker processes over ``table_chunks`` (a chunk
-  needs the per-controller data of its columns; each process keeps it within the workers'
-  cache budget, as the coordinator's chunk jobs do), its speed-up against the one-process
-  table, and whether it equals it value for value and flag for flag.
+* ``gap_table`` (one process, the Gram κ kernel of workers/kappa_gram.py);
+* the machine's limit for the dense κ kernel: its GEMM flops (``bench_gaptable.mimo_flops``
+  per pair and frequency, n(n+1)/2 pairs) at this machine's complex-GEMM rate measured
+  here, and the ratio of the table's time to it (below 1: the Gram kernel does fewer flops
+  than the dense kernel's GEMM alone);
+* up to ``--dense-up-to``, the same table with ``kernel="dense"`` (the slow path) and the
+  largest difference of values, with whether the exact flags and WNC outcomes are equal;
+* the same table from ``--processes`` worker processes over square tiles (``tile_edges``,
+  row-major as the coordinator enqueues them; each process keeps the per-controller data
+  of earlier tiles within the workers' 1 GiB cache budget), its speed-up against the
+  one-process table, and whether it equals it value for value and flag for flag.
 
 Nothing is asserted: it prints what it measured (speed is for benchmarks, not tests).
 """
@@ -57,48 +59,61 @@ def family(n: int) -> list[StateSpace]:
 
 
 # per worker process, as the workers' CONTROLLER_CACHE (workers/runtime/jobs.py): the
-# per-controller data of earlier chunks, least recently used out beyond the same budget
+# per-controller data of earlier tiles, least recently used out beyond the same budget
 _CACHE: OrderedDict[int, gt.ControllerData] = OrderedDict()
-_CACHE_BYTES = 256 * 2**20
+_CACHE_BYTES = 1024 * 2**20
+_SET: dict[str, Any] = {}
 
 
-def _chunk(args: tuple[list[StateSpace], StateSpace, Any, int, int, int]) -> gt.GapBlock:
-    ctrls, plant, omega, r0, r1, n = args
-    missing = [k for k in range(r0, n) if k not in _CACHE]
+def _init(ctrls: list[StateSpace], plant: StateSpace, omega: Any) -> None:
+    _SET.update(ctrls=ctrls, plant=plant, omega=omega)
+
+
+def _data(ks: range) -> list[gt.ControllerData]:
+    missing = [k for k in ks if k not in _CACHE]
     if missing:
-        new = gt.controller_data([ctrls[k] for k in missing], omega, plant=plant)
+        new = gt.controller_data(
+            [_SET["ctrls"][k] for k in missing], _SET["omega"], plant=_SET["plant"]
+        )
         for k, d in zip(missing, new, strict=True):
             _CACHE[k] = d
-    data = [_CACHE[k] for k in range(r0, n)]
-    for k in range(r0, n):
+    for k in ks:
         _CACHE.move_to_end(k)
     while sum(d.nbytes for d in _CACHE.values()) > _CACHE_BYTES:
         _CACHE.popitem(last=False)
-    return gt.gap_block(data, omega, rows=r1 - r0, n=n, row_start=r0)
+    return [_CACHE[k] for k in ks]
 
 
-def chunked(
+def _tile(rc: tuple[int, int, int, int]) -> gt.GapBlock:
+    """One square tile, as the workers' ``campaign.gap_chunk`` job computes it."""
+    r0, r1, c0, c1 = rc
+    rows = _data(range(r0, r1))
+    if c0 == r0:
+        return gt.gap_block(rows, _SET["omega"], rows=r1 - r0, n=r1, row_start=r0)
+    return gt.gap_tile(rows, _data(range(c0, c1)), _SET["omega"], row_start=r0)
+
+
+def tiled(
     ctrls: list[StateSpace], plant: StateSpace, omega: Any, processes: int
-) -> tuple[np.ndarray[Any, Any], np.ndarray[Any, Any]]:
+) -> tuple[np.ndarray[Any, Any], np.ndarray[Any, Any], int]:
+    """The table from square tiles (``tile_edges``) on ``processes`` worker processes."""
     n = len(ctrls)
     q, c = ctrls[0].n_inputs + ctrls[0].n_outputs, ctrls[0].n_inputs
-    chunks = gt.table_chunks(n, q, c)
+    edges = gt.tile_edges(n, q, c)
+    # row-major, as the coordinator enqueues them (service/precompute.py ``tiles``)
+    jobs = [(r0, r1, c0, c1) for k, (r0, r1) in enumerate(edges) for c0, c1 in edges[k:]]
     values = np.full((n, n), np.nan)
     exact = np.zeros((n, n), dtype=bool)
     ctx = multiprocessing.get_context("spawn")
-    with ProcessPoolExecutor(max_workers=processes, mp_context=ctx) as pool:
-        # the largest chunks first, so that the last ones to finish are short
-        order = sorted(chunks, key=lambda rc: -(rc[1] - rc[0]) * (n - rc[0]))
-        jobs = [(ctrls, plant, omega, r0, r1, n) for r0, r1 in order]
-        for (r0, r1), blk in zip(order, pool.map(_chunk, jobs), strict=True):
-            values[r0:r1, r0:] = blk.nugap[:, : n - r0]
-            exact[r0:r1, r0:] = blk.exact[:, : n - r0]
-    iu = np.triu_indices(n, 1)
-    values.T[iu] = values[iu]
-    exact.T[iu] = exact[iu]
-    np.fill_diagonal(values, 0.0)
-    np.fill_diagonal(exact, True)
-    return values, exact
+    with ProcessPoolExecutor(
+        max_workers=processes, mp_context=ctx, initializer=_init, initargs=(ctrls, plant, omega)
+    ) as pool:
+        for (r0, r1, c0, c1), blk in zip(jobs, pool.map(_tile, jobs), strict=True):
+            values[r0:r1, c0:c1] = blk.nugap
+            values[c0:c1, r0:r1] = blk.nugap.T
+            exact[r0:r1, c0:c1] = blk.exact
+            exact[c0:c1, r0:r1] = blk.exact.T
+    return values, exact, len(jobs)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -107,17 +122,20 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--full", action="store_true", help="also n = 6196")
     ap.add_argument("--quick", action="store_true", help="only n = 81")
     ap.add_argument("--processes", type=int, default=2)
+    ap.add_argument(
+        "--dense-up-to", type=int, default=1296, help="also the dense kernel up to this n"
+    )
     args = ap.parse_args(argv)
     sizes = [int(x) for x in args.sizes.split(",")] + ([6196] if args.full else [])
     if args.quick:
         sizes = [81]
     plant = load_system(ROOT / "examples" / "f100_plant.json")
     rate = measure_zgemm(512)
-    print(f"complex GEMM, one thread: {rate:.1f} GFLOP/s (512×512, best of 3)")
+    print(f"load average {os.getloadavg()[0]:.2f}; complex GEMM, one thread: {rate:.1f} GFLOP/s")
     q, r, c = 10, 5, 5
     print(
-        f"{'n':>6} {'table s':>9} {'κ-limit s':>10} {'ratio':>6} "
-        f"{f'{args.processes} procs s':>11} {'speed-up':>8}  equal"
+        f"{'n':>6} {'table s':>9} {'κ-limit s':>10} {'ratio':>6} {'dense s':>8} {'Δ dense':>8} "
+        f"{f'{args.processes} procs s':>11} {'tiles':>5} {'speed-up':>8}  equal"
     )
     for n in sizes:
         ctrls = family(n)
@@ -125,19 +143,32 @@ def main(argv: list[str] | None = None) -> int:
         T = gt.gap_table(ctrls, plant=plant)
         t1 = time.perf_counter() - t0
         limit = (n * (n + 1) // 2) * T.omega.size * mimo_flops(q, r, c) / (rate * 1e9)
+        dense, delta = "-", "-"
+        if n <= args.dense_up_to:
+            t0 = time.perf_counter()
+            D = gt.gap_table(ctrls, plant=plant, kernel="dense")
+            dense = f"{time.perf_counter() - t0:.2f}"
+            same_flags = np.array_equal(D.exact, T.exact) and np.array_equal(D.wnc, T.wnc)
+            delta = f"{np.max(np.abs(D.nugap - T.nugap)):.0e}" + ("" if same_flags else " FLAGS")
         t0 = time.perf_counter()
-        values, exact = chunked(ctrls, plant, T.omega, args.processes)
+        values, exact, ntiles = tiled(ctrls, plant, T.omega, args.processes)
         tp = time.perf_counter() - t0
         same = bool(np.array_equal(values, T.nugap) and np.array_equal(exact, T.exact))
         print(
-            f"{n:>6} {t1:>9.2f} {limit:>10.2f} {t1 / limit:>6.1f} {tp:>11.2f} "
-            f"{t1 / tp:>8.2f}  {'yes' if same else 'NO'}",
+            f"{n:>6} {t1:>9.2f} {limit:>10.2f} {t1 / limit:>6.2f} {dense:>8} {delta:>8} "
+            f"{tp:>11.2f} {ntiles:>5} {t1 / tp:>8.2f}  {'yes' if same else 'NO'}",
+            flush=True,
+        )
+        print(
+            f"SUMMARY f100 n={n}: table {t1:.1f} s, {args.processes} processes {tp:.1f} s, "
+            f"{t1 / limit:.2f}x the dense kappa GEMM limit",
             flush=True,
         )
     print(
-        "ratio: the one-process table's time over the κ kernel's GEMM flops at the measured "
-        "rate (the WNC pass, the exact σ̄ of unskipped pairs and the per-controller data "
-        "come on top of that limit)"
+        "ratio: the one-process table's time (Gram κ kernel, WNC pass, per-controller data) "
+        "over the dense κ kernel's GEMM flops at the measured rate; dense: the same table "
+        "with kernel='dense', Δ its largest difference (FLAGS: exact flags or WNC differ); "
+        "equal: the tiled table equals the one-process table value for value"
     )
     return 0
 

@@ -137,3 +137,27 @@ def test_bench_large_campaign_quick_runs() -> None:
     assert p.returncode == 0, p.stdout[-3000:] + p.stderr[-3000:]
     line = next(ln for ln in p.stdout.splitlines() if ln.startswith("SUMMARY large: n=600 "))
     assert "peak RSS" in line and "proposal: rho=" in p.stdout
+
+
+@pytest.mark.slow  # two spawned worker processes
+def test_bench_f100_scale_quick_compares_the_kernels_and_the_tiles() -> None:
+    """bench_f100_scale.py --quick: n = 81, the Gram kernel against the dense one, tiles."""
+    bench = BENCH.parent / "bench_f100_scale.py"
+    p = subprocess.run(
+        [sys.executable, str(bench), "--quick"], capture_output=True, text=True, timeout=600
+    )
+    assert p.returncode == 0, p.stdout[-3000:] + p.stderr[-3000:]
+    row = next(ln.split() for ln in p.stdout.splitlines() if ln.strip().startswith("81 "))
+    assert row[-1] == "yes" and "FLAGS" not in row, row  # tiles equal; the flags agree
+    assert float(row[5]) < 1e-12, row  # the Gram and dense kernels' largest difference
+    assert any(ln.startswith("SUMMARY f100 n=81:") for ln in p.stdout.splitlines())
+
+
+@pytest.mark.slow  # a uvicorn server and load processes
+def test_bench_api_status_quick_prints_its_summary() -> None:
+    bench = BENCH.parent / "bench_api_status.py"
+    p = subprocess.run(
+        [sys.executable, str(bench), "--quick"], capture_output=True, text=True, timeout=600
+    )
+    assert p.returncode == 0, p.stdout[-3000:] + p.stderr[-3000:]
+    assert any(ln.startswith("SUMMARY api status:") for ln in p.stdout.splitlines()), p.stdout
