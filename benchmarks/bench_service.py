@@ -141,6 +141,22 @@ def park_grid_spec(n: int) -> dict[str, Any]:
     }
 
 
+def f100_grid_spec(n: int) -> dict[str, Any]:
+    """n F100-style 5×5 PI controllers (Park §2.6.2's family on an s×s grid, the first n)."""
+    sys.path.insert(0, str(EXAMPLES))
+    from generate import f100_family  # type: ignore[import-not-found]
+
+    side = int(np.ceil(np.sqrt(n)))
+    plant = json.loads((EXAMPLES / "f100_plant.json").read_text())
+    return {
+        "name": f"bench: {n} F100-style 5x5 controllers",
+        "plant": plant,
+        "controllers": f100_family(points=side)[:n],
+        "alpha": 0.001,  # the unscaled F100 margins are about 0.0014
+        "strategy": "ccert",
+    }
+
+
 # --------------------------------------------------------------------------- coordinator
 
 
@@ -772,6 +788,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         help="controllers of the precompute campaign (2000)",
     )
     ap.add_argument(
+        "--family",
+        choices=("park", "f100"),
+        default="park",
+        help="the precompute campaign: Park's SISO grid (default) or F100-style 5×5 PI",
+    )
+    ap.add_argument(
         "--chunk-entries",
         type=int,
         default=None,
@@ -841,7 +863,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     }
     with tempfile.TemporaryDirectory(prefix="ccert-bench-") as tmpdir:
         tmp = Path(tmpdir)
-        spec = park_grid_spec(n_ctrl)
+        spec = park_grid_spec(n_ctrl) if args.family == "park" else f100_grid_spec(n_ctrl)
         results: dict[int, dict[str, Any]] = {}
         medium: dict[int, JobStats] = {}
         for w in worker_counts:
@@ -1086,11 +1108,13 @@ def main(argv: Sequence[str] | None = None) -> int:
                         by_worker(st),
                     ]
                 )
-            chunks = gt.table_chunks(n, 2, 1, chunk_entries or gt.DEFAULT_CHUNK_ENTRIES)
+            q, c = (2, 1) if args.family == "park" else (10, 5)
+            edges = gt.tile_edges(n, q, c, chunk_entries or gt.DEFAULT_TILE_ENTRIES)
+            kind = "SISO" if args.family == "park" else "F100-style 5×5"
             table(
-                f"precompute of a {n}-controller SISO campaign (create → ready); "
-                f"{len(chunks)} chunks of ≤ {chunk_entries or gt.DEFAULT_CHUNK_ENTRIES} "
-                "entries",
+                f"precompute of a {n}-controller {kind} campaign (create → ready); "
+                f"{len(edges) * (len(edges) + 1) // 2} square tiles of side ≤ "
+                f"{edges[0][1] - edges[0][0]}",
                 [
                     "setup",
                     "wall s",
