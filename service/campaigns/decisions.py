@@ -10,7 +10,7 @@ import json
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Any, cast
 
-from sqlalchemy import select
+from sqlalchemy import event, select
 
 from ccert.schemas.bound_kind import kind_label
 from ccert.schemas.documents import (
@@ -176,6 +176,12 @@ def persist(svc: CampaignService, loaded: Loaded, pl: Plan, actor: str) -> None:
                 after={"state": state},
             )
             c.state = state
+            if state == "done":
+                # its prepared data (tables, bases) is not needed any more: free it once
+                # this commits, so that a long-running coordinator does not keep every
+                # finished campaign until the byte budget evicts it
+                cid = c.id
+                event.listen(s, "after_commit", lambda _s: svc.forget(cid), once=True)
 
 
 def next_out(svc: CampaignService, loaded: Loaded, pl: Plan) -> dict[str, Any]:

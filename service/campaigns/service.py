@@ -325,6 +325,14 @@ class CampaignService:
         t.start()
         return t
 
+    def forget(self, campaign_id: int) -> None:
+        """Drop a campaign's prepared data and proposal designs from the caches (it is
+        done: nothing more is planned for it; a later request loads it again)."""
+        with self._prepared_guard:
+            self._prepared.pop(campaign_id, None)
+        for key in [k for k in list(self._designs) if k[0] == campaign_id]:
+            self._designs.pop(key, None)
+
     def next_test(self, campaign_id: int, actor: str) -> NextTest:
         """The proposed test, or done (``GET /campaigns/{id}/next``)."""
         return NextTest.model_validate(decisions.next_test(self, campaign_id, actor))

@@ -652,3 +652,28 @@ def test_a_campaign_is_loaded_into_the_cache_when_it_turns_ready(
             ).all()
         )
     assert (n_jobs > 0) == chunked and n_chunks >= 1
+
+
+def test_a_done_campaign_leaves_the_prepared_cache(tmp_path: Path) -> None:
+    """Once a campaign is done its prepared data (table, bases) is freed at the commit,
+    so a long-running coordinator does not hold every finished campaign; asking again
+    loads it again and gives the same answer."""
+    sf = session_factory(migrated_url("sqlite", tmp_path, None))
+    svc = CampaignService(sf, warm_ready=False)
+    svc.executor.start()
+    try:
+        spec = {**siso_spec(12, 3), "alpha": 0.99}  # no b(P̂, C) reaches it: done at once
+        cid = svc.create_campaign(spec, "admin").id
+        other = svc.create_campaign(siso_spec(12, 4), "admin").id
+        wait_ready(svc, cid)
+        wait_ready(svc, other)
+        assert not svc.next_test(other, "admin").done
+        assert other in svc._prepared
+        first = svc.next_test(cid, "admin")
+        assert first.done
+        assert cid not in svc._prepared and other in svc._prepared
+        assert svc.next_test(cid, "admin") == first  # loaded again, the same answer
+        with sf() as s:
+            assert s.get(Campaign, cid).state == "done"  # type: ignore[union-attr]
+    finally:
+        svc.executor.stop()
