@@ -121,7 +121,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--sizes", default="81,324,1296", help="comma-separated n")
     ap.add_argument("--full", action="store_true", help="also n = 6196")
     ap.add_argument("--quick", action="store_true", help="only n = 81")
-    ap.add_argument("--processes", type=int, default=2)
+    ap.add_argument(
+        "--processes", type=int, default=2, help="worker processes of the tiled run (0: none)"
+    )
     ap.add_argument(
         "--dense-up-to", type=int, default=1296, help="also the dense kernel up to this n"
     )
@@ -150,13 +152,16 @@ def main(argv: list[str] | None = None) -> int:
             dense = f"{time.perf_counter() - t0:.2f}"
             same_flags = np.array_equal(D.exact, T.exact) and np.array_equal(D.wnc, T.wnc)
             delta = f"{np.max(np.abs(D.nugap - T.nugap)):.0e}" + ("" if same_flags else " FLAGS")
-        t0 = time.perf_counter()
-        values, exact, ntiles = tiled(ctrls, plant, T.omega, args.processes)
-        tp = time.perf_counter() - t0
-        same = bool(np.array_equal(values, T.nugap) and np.array_equal(exact, T.exact))
+        tp, ntiles, same = float("nan"), 0, None
+        if args.processes > 0:
+            t0 = time.perf_counter()
+            values, exact, ntiles = tiled(ctrls, plant, T.omega, args.processes)
+            tp = time.perf_counter() - t0
+            same = bool(np.array_equal(values, T.nugap) and np.array_equal(exact, T.exact))
+        equal = "-" if same is None else ("yes" if same else "NO")
         print(
             f"{n:>6} {t1:>9.2f} {limit:>10.2f} {t1 / limit:>6.2f} {dense:>8} {delta:>8} "
-            f"{tp:>11.2f} {ntiles:>5} {t1 / tp:>8.2f}  {'yes' if same else 'NO'}",
+            f"{tp:>11.2f} {ntiles:>5} {t1 / tp:>8.2f}  {equal}",
             flush=True,
         )
         print(

@@ -79,7 +79,12 @@ from .nugap import (
 ProgressFn = Callable[[int, int], None]
 
 # WNC provenance codes in GapTable.wnc_source
-WNC_SRC_NONE, WNC_SRC_COUNTED, WNC_SRC_LEMMA = 0, 1, 2
+WNC_SRC_NONE, WNC_SRC_COUNTED, WNC_SRC_LEMMA, WNC_SRC_TRIANGLE = 0, 1, 2, 3
+# A MIMO table of at least this many controllers settles the WNC through a pivot
+# (``pivot_uppers``) before counting: n exact gaps instead of up to n²/2 zero counts.
+TRIANGLE_MIN_CONTROLLERS = 64
+# Margin below 1 for the triangle rule's sum of two certified upper bounds.
+TRIANGLE_MARGIN = 1e-9
 
 # Default bound on the working memory of one block of the table computation.
 DEFAULT_MAX_BLOCK_BYTES = 256 * 2**20
@@ -114,7 +119,8 @@ class GapTable:
     exact[i, j]   entry is an exact δν (up to the H∞ tolerance, upper bound used).
     kappa_grid    max over the grid of κ_ij(ω) (always a lower bound on sup κ).
     wnc[i, j]     1 holds, 0 fails, -1 indeterminate.
-    wnc_source    0 none, 1 counted in state space, 2 Park Lemma 3.3.1 on the grid.
+    wnc_source    0 none, 1 counted in state space, 2 Park Lemma 3.3.1 on the grid,
+                  3 the triangle inequality through a pivot (``pivot_uppers``).
     b_model       exact b(P̂, C_i) when a plant was given, else None.
     """
 
@@ -731,7 +737,10 @@ def gap_table(
     src = np.zeros((n, n), dtype=np.int8)
     np.fill_diagonal(wnc, WNC_HOLDS)
     np.fill_diagonal(src, WNC_SRC_COUNTED)
-    _settle_wnc(symbols, lemma, stable, wnc, src, wnc_chunk, max_block_bytes)
+    uppers = None
+    if n >= TRIANGLE_MIN_CONTROLLERS and symbols[0].D.shape != (2, 1):  # MIMO: counts cost
+        uppers = pivot_uppers(ctrls, int(np.argmin(kmax.max(axis=1))), W_i=W_i, W_o=W_o)
+    _settle_wnc(symbols, lemma, stable, wnc, src, wnc_chunk, max_block_bytes, uppers=uppers)
     # only the upper triangle was filled; mirror it
     _mirror_upper(wnc, max_block_bytes)
     _mirror_upper(src, max_block_bytes)
@@ -1255,6 +1264,51 @@ def margin_blocks(n: int, per_job: int = MARGIN_JOB_CONTROLLERS) -> list[tuple[i
     return [(k, min(n, k + step)) for k in range(0, n, step)]
 
 
+def pivot_uppers(
+    controllers: Sequence[StateSpace],
+    pivot: int,
+    *,
+    W_i: FloatArray | None = None,
+    W_o: FloatArray | None = None,
+) -> FloatArray:
+    """Certified upper bounds δν⁺(C_pivot, C_i) for every controller, for the WNC's
+    triangle rule (``_settle_wnc``).
+
+    n − 1 exact gaps (:func:`~ccert.workers.nugap.nugap`, about 5 ms each for 5×5
+    controllers) instead of zero counts for up to n²/2 pairs.  Where the WNC of (pivot, i)
+    fails or is indeterminate the bound is +inf (the rule then never applies to i).
+
+    Parameters
+    ----------
+    controllers : sequence of StateSpace
+        The controllers C_i (unscaled).
+    pivot : int
+        The index of the pivot controller C_k.
+    W_i : FloatArray or None, optional
+        The input scaling W_i (default ``None``, identity).
+    W_o : FloatArray or None, optional
+        The output scaling W_o (default ``None``, identity).
+
+    Returns
+    -------
+    FloatArray
+        (n,) float: δν⁺(C_k, C_i), 0 at the pivot, +inf where the WNC does not hold.
+
+    Raises
+    ------
+    NumericalError
+        If a graph symbol or an H∞ norm cannot be computed.
+    """
+    out = np.full(len(controllers), np.inf)
+    out[pivot] = 0.0
+    for i, c in enumerate(controllers):
+        if i != pivot:
+            r = nugap(controllers[pivot], c, W_i=W_i, W_o=W_o)
+            if r.wnc.holds:
+                out[i] = r.nugap_upper
+    return out
+
+
 def _settle_wnc(
     symbols: Sequence[StateSpace],
     lemma: NDArray[np.bool_] | None,
@@ -1265,14 +1319,19 @@ def _settle_wnc(
     max_block_bytes: int = DEFAULT_MAX_BLOCK_BYTES,
     row_stop: int | None = None,
     continuous: Sequence[StateSpace] | None = None,
+    uppers: FloatArray | None = None,
 ) -> None:
-    """The WNC for every pair i < j: Park Lemma 3.3.1 where it applies, else counted.
+    """The WNC for every pair i < j: Park Lemma 3.3.1 where it applies, else the triangle
+    inequality through a pivot where ``uppers`` is given and settles it, else counted.
 
     Lemma 3.3.1: (P̂,C_i) stable, κ_ij(ω) < b(P̂,C_i)(ω) ∀ω, (P̂,C_j) stable ⇒ WNC
-    (``lemma`` holds the κ < b part, either way round).  Pairs go row block by
-    row block, about ``chunk`` pairs at a time, so no O(n²) index arrays exist.
-    ``row_stop``: only the rows i < row_stop ((row_stop, n) arrays); ``continuous``:
-    the symbols' ``as_continuous_symbol`` forms when they are known already.
+    (``lemma`` holds the κ < b part, either way round).  Triangle: ``uppers`` (n,) are
+    certified upper bounds δν⁺(C_k, C_i) to one pivot k (``pivot_uppers``); where
+    δν⁺(C_k, C_i) + δν⁺(C_k, C_j) < 1, the WNC of (i, j) holds, since a failed WNC would
+    make δν(C_i, C_j) = 1 and break the triangle inequality of the metric δν.
+    Pairs go row block by row block, about ``chunk`` pairs at a time, so no O(n²) index
+    arrays exist.  ``row_stop``: only the rows i < row_stop ((row_stop, n) arrays);
+    ``continuous``: the symbols' ``as_continuous_symbol`` forms when they are known already.
     """
     n = len(symbols)
     if n < 2:
@@ -1290,6 +1349,11 @@ def _settle_wnc(
             wnc[i0:i1][by_lemma] = WNC_HOLDS
             src[i0:i1][by_lemma] = WNC_SRC_LEMMA
             upper &= ~by_lemma
+        if uppers is not None:
+            by_triangle = upper & (uppers[i0:i1, None] + uppers[None, :] < 1.0 - TRIANGLE_MARGIN)
+            wnc[i0:i1][by_triangle] = WNC_HOLDS
+            src[i0:i1][by_triangle] = WNC_SRC_TRIANGLE
+            upper &= ~by_triangle
         I, J = np.nonzero(upper)
         _count_wnc(order, pos, stacks, I + i0, J, wnc, src, chunk, max_block_bytes)
 

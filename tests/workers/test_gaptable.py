@@ -9,17 +9,22 @@ import pytest
 import scipy.signal as sig
 
 from ccert.schemas.documents import load_controller_set
+from ccert.workers import gaptable
 from ccert.workers.gaptable import (
+    WNC_FAILS,
+    WNC_HOLDS,
     WNC_SRC_COUNTED,
     WNC_SRC_LEMMA,
+    WNC_SRC_TRIANGLE,
     _b_freq,
     controller_data,
     gap_block,
     gap_table,
     gap_tile,
+    pivot_uppers,
     tile_edges,
 )
-from ccert.workers.lti import default_grid, ss
+from ccert.workers.lti import StateSpace, default_grid, ss
 from ccert.workers.margin import b_margin, b_margin_freq, scale_controller, scale_plant
 from ccert.workers.nugap import nugap
 from tests.conftest import EXAMPLES, example
@@ -264,3 +269,30 @@ def test_mimo_pointwise_margin_from_graph_bases_equals_the_closed_loop_response(
         else:
             assert np.all(got[k] == -np.inf)
     assert stable.any() and (case != "2×3 unstable" or not stable.all())
+
+
+def test_the_triangle_rule_settles_only_pairs_whose_counted_wnc_holds(monkeypatch):
+    """δν is a metric: δν⁺(C_k, C_i) + δν⁺(C_k, C_j) < 1 through a pivot k proves the WNC of
+    (i, j) (a failed one would make δν(C_i, C_j) = 1).  With sign-flipped controllers in
+    the set, whose WNC with the others fails, the table equals the counted one everywhere."""
+    _ids, ctrls = load_controller_set(EXAMPLES / "f100_controllers.json")
+    plant = example("f100_plant.json")
+    flipped = [StateSpace(c.A, c.B, -c.C, -c.D, c.dt) for c in ctrls[:3]]
+    mixed = ctrls[::2] + flipped
+    monkeypatch.setattr(gaptable, "TRIANGLE_MIN_CONTROLLERS", 2)
+    t = gap_table(mixed, plant=plant)
+    monkeypatch.setattr(gaptable, "TRIANGLE_MIN_CONTROLLERS", 10**9)
+    counted = gap_table(mixed, plant=plant)
+    by_triangle = t.wnc_source == WNC_SRC_TRIANGLE
+    assert by_triangle.sum() > len(mixed) ** 2 // 2  # most pairs
+    assert np.all(counted.wnc[by_triangle] == WNC_HOLDS)
+    assert (counted.wnc == WNC_FAILS).any() and not (counted.wnc_source == WNC_SRC_TRIANGLE).any()
+    np.testing.assert_array_equal(t.wnc, counted.wnc)  # the failures are still counted
+    np.testing.assert_array_equal(t.nugap, counted.nugap)
+    np.testing.assert_array_equal(t.exact, counted.exact)
+    # the pivot's bounds are certified: each is ≥ the grid value of its row
+    k = int(np.argmin(t.kappa_grid.max(axis=1)))
+    uppers = pivot_uppers(mixed, k)
+    finite = np.isfinite(uppers)
+    assert np.all(uppers[finite] >= t.kappa_grid[k, finite] - 1e-12)
+    assert not finite[-3:].all()  # a flipped controller's WNC with the pivot fails

@@ -7,7 +7,6 @@ import pytest
 
 from ccert.schemas.documents import load_controller_set
 from ccert.workers.gaptable import (
-    WNC_SRC_COUNTED,
     WNC_SRC_LEMMA,
     controller_data,
     gap_block,
@@ -82,7 +81,7 @@ def test_f100_table_equals_the_dense_kernel():
     auto = gap_table(ctrls, plant=plant)
     dense = gap_table(ctrls, plant=plant, kernel="dense")
     _compare(auto, dense)
-    assert (auto.wnc_source == WNC_SRC_COUNTED).sum() > len(ctrls)  # not all by the Lemma
+    np.testing.assert_array_equal(auto.wnc_source, dense.wnc_source)  # same provenance here
 
 
 def test_regan_2x2_table_with_lemma_pairs_equals_the_dense_kernel():
