@@ -84,13 +84,14 @@ def _data(ks: range) -> list[gt.ControllerData]:
     return [_CACHE[k] for k in ks]
 
 
-def _tile(rc: tuple[int, int, int, int]) -> gt.GapBlock:
+def _tile(job: tuple[int, int, int, int, Any]) -> gt.GapBlock:
     """One square tile, as the workers' ``campaign.gap_chunk`` job computes it."""
-    r0, r1, c0, c1 = rc
+    r0, r1, c0, c1, uppers = job
     rows = _data(range(r0, r1))
+    om = _SET["omega"]
     if c0 == r0:
-        return gt.gap_block(rows, _SET["omega"], rows=r1 - r0, n=r1, row_start=r0)
-    return gt.gap_tile(rows, _data(range(c0, c1)), _SET["omega"], row_start=r0)
+        return gt.gap_block(rows, om, rows=r1 - r0, n=r1, row_start=r0, uppers=uppers)
+    return gt.gap_tile(rows, _data(range(c0, c1)), om, row_start=r0, uppers=uppers)
 
 
 def tiled(
@@ -100,15 +101,27 @@ def tiled(
     n = len(ctrls)
     q, c = ctrls[0].n_inputs + ctrls[0].n_outputs, ctrls[0].n_inputs
     edges = gt.tile_edges(n, q, c)
-    # row-major, as the coordinator enqueues them (service/precompute.py ``tiles``)
-    jobs = [(r0, r1, c0, c1) for k, (r0, r1) in enumerate(edges) for c0, c1 in edges[k:]]
+    # the precompute job's pivot bounds (workers/runtime/jobs.py ``_precompute``), then the
+    # tiles row-major, as the coordinator enqueues them (service/campaigns/precompute.py)
+    u = gt.pivot_uppers(ctrls, gt.triangle_pivot(n)) if gt.triangle_applies(n, q, c) else None
+
+    def part(r0: int, r1: int, c0: int, c1: int) -> Any:
+        if u is None:
+            return None
+        return u[r0:r1] if c0 == r0 else np.r_[u[r0:r1], u[c0:c1]]
+
+    jobs = [
+        (r0, r1, c0, c1, part(r0, r1, c0, c1))
+        for k, (r0, r1) in enumerate(edges)
+        for c0, c1 in edges[k:]
+    ]
     values = np.full((n, n), np.nan)
     exact = np.zeros((n, n), dtype=bool)
     ctx = multiprocessing.get_context("spawn")
     with ProcessPoolExecutor(
         max_workers=processes, mp_context=ctx, initializer=_init, initargs=(ctrls, plant, omega)
     ) as pool:
-        for (r0, r1, c0, c1), blk in zip(jobs, pool.map(_tile, jobs), strict=True):
+        for (r0, r1, c0, c1, _u), blk in zip(jobs, pool.map(_tile, jobs), strict=True):
             values[r0:r1, c0:c1] = blk.nugap
             values[c0:c1, r0:r1] = blk.nugap.T
             exact[r0:r1, c0:c1] = blk.exact

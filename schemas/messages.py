@@ -63,6 +63,8 @@ _CHUNK_RE = re.compile(rf"^{_CHUNK}$")
 
 WorkerId = Annotated[str, Field(pattern=rf"^{_CHUNK}$")]
 FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
+# δν⁺(C_pivot, C_i) of the WNC's triangle rule (workers/gaptable.py ``pivot_uppers``); 1: none
+PivotUpper = Annotated[float, Field(ge=0, le=1, allow_inf_nan=False)]
 Diagonal = Annotated[list[Annotated[float, Field(gt=0, allow_inf_nan=False)]], Field(min_length=1)]
 
 JobKind = Literal[
@@ -225,7 +227,9 @@ class TableChunkJob(_Model):
     index order and each once (a strip: row_start … n − 1; a diagonal tile: its rows; an
     off-diagonal tile: its rows, then its columns), ``plant`` the model P̂ (for the Park
     Lemma 3.3.1 pruning of the WNC), W_i / W_o the scaling and ``omega`` the table's grid
-    (rad/s)."""
+    (rad/s).  ``uppers``: the precompute's ``pivot_uppers`` for ``controllers`` (same
+    order), with which the WNC of a MIMO table is settled through its pivot before
+    counting (``gaptable._settle_wnc``)."""
 
     kind: Literal["campaign.gap_chunk"] = "campaign.gap_chunk"
     campaign_id: int
@@ -239,6 +243,7 @@ class TableChunkJob(_Model):
     W_i: Diagonal | None = None
     W_o: Diagonal | None = None
     omega: list[Annotated[float, Field(ge=0, allow_inf_nan=False)]] = Field(min_length=2)
+    uppers: list[PivotUpper] | None = None
 
     @property
     def columns(self) -> tuple[int, int]:
@@ -279,6 +284,8 @@ class TableChunkJob(_Model):
                 f"{len(self.controllers)} controllers, rows [{self.row_start}, "
                 f"{self.row_stop}) × columns [{c0}, {c1}) need {need}"
             )
+        if self.uppers is not None and len(self.uppers) != need:
+            raise ValueError(f"{len(self.uppers)} pivot bounds for {need} controllers")
         return self
 
 
@@ -466,6 +473,11 @@ class PrecomputeOutcome(_Model):
     chunks: Ranges | None = None
     margin_blocks: Ranges | None = None
     omega: list[FiniteFloat] | None = None
+    pivot_uppers: list[PivotUpper] | None = Field(
+        default=None,
+        description="a chunked MIMO table: δν⁺(C_pivot, C_i) for every controller, "
+        "for the tiles' WNC triangle rule",
+    )
 
     @property
     def chunked(self) -> bool:
@@ -476,6 +488,8 @@ class PrecomputeOutcome(_Model):
         table = (self.nugap, self.exact, self.b_model, self.margins)
         layout = (self.chunks, self.margin_blocks, self.omega, self.n_controllers)
         if all(x is None for x in layout):
+            if self.pivot_uppers is not None:
+                raise ValueError("pivot_uppers belong to a chunk layout")
             if (
                 self.nugap is None
                 or self.exact is None
@@ -506,6 +520,11 @@ class PrecomputeOutcome(_Model):
         _covers(self.margin_blocks, self.n_controllers, "margin_blocks")
         if len(self.omega) != self.n_omega:
             raise ValueError(f"omega has {len(self.omega)} points, n_omega is {self.n_omega}")
+        if self.pivot_uppers is not None and len(self.pivot_uppers) != self.n_controllers:
+            raise ValueError(
+                f"pivot_uppers has {len(self.pivot_uppers)} entries for "
+                f"{self.n_controllers} controllers"
+            )
         return self
 
 

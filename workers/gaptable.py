@@ -738,8 +738,8 @@ def gap_table(
     np.fill_diagonal(wnc, WNC_HOLDS)
     np.fill_diagonal(src, WNC_SRC_COUNTED)
     uppers = None
-    if n >= TRIANGLE_MIN_CONTROLLERS and symbols[0].D.shape != (2, 1):  # MIMO: counts cost
-        uppers = pivot_uppers(ctrls, int(np.argmin(kmax.max(axis=1))), W_i=W_i, W_o=W_o)
+    if triangle_applies(n, *symbols[0].D.shape):
+        uppers = pivot_uppers(ctrls, triangle_pivot(n), W_i=W_i, W_o=W_o)
     _settle_wnc(symbols, lemma, stable, wnc, src, wnc_chunk, max_block_bytes, uppers=uppers)
     # only the upper triangle was filled; mirror it
     _mirror_upper(wnc, max_block_bytes)
@@ -771,7 +771,8 @@ DEFAULT_CHUNK_ENTRIES = 131_072
 # Target SISO-equivalent entries per square tile of a table computed by workers: a SISO
 # tile of 2048 × 2048 pairs is about 9 s of work (2 µs a pair), against about 6 s for the
 # per-controller data of its 4096 controllers when a worker computes them first (then from
-# its cache); an F100-style 5×5 tile is 309 × 309 pairs, about 12 s against 4 s of data.
+# its cache); an F100-style 5×5 tile is 647 × 647 pairs, about 8 s against 3 s for one
+# block's data (the row block stays in the worker's cache along a row of tiles).
 DEFAULT_TILE_ENTRIES = 4_194_304
 # Controllers per model-margin job (exact b(P̂, C): ~2–4 ms per SISO controller).
 MARGIN_JOB_CONTROLLERS = 256
@@ -899,6 +900,7 @@ def gap_block(
     row_start: int = 0,
     wnc_chunk: int = DEFAULT_WNC_CHUNK,
     max_block_bytes: int = DEFAULT_MAX_BLOCK_BYTES,
+    uppers: FloatArray | None = None,
 ) -> GapBlock:
     """One chunk of an n-controller table, from the controllers' ``controller_data``.
 
@@ -926,6 +928,9 @@ def gap_block(
         Pairs per WNC batch, at most (default 50000).
     max_block_bytes : int, optional
         Bound on the working memory of one block (default 256 MiB).
+    uppers : FloatArray or None, optional
+        (n − row_start,) float, ``pivot_uppers`` of the table for these controllers (default
+        ``None``: the WNC is not settled through a pivot).
 
     Returns
     -------
@@ -935,13 +940,16 @@ def gap_block(
     Raises
     ------
     ValueError
-        If ``data`` does not hold n − row_start controllers or ``rows`` is out of range.
+        If ``data`` does not hold n − row_start controllers, ``rows`` is out of range or
+        ``uppers`` has another length.
     """
     m = len(data)
     if m != n - row_start:
         raise ValueError(f"gap_block: {m} controllers for the columns [{row_start}, {n})")
     if not 0 < rows <= m:
         raise ValueError(f"gap_block: rows must be in 1..{m}, got {rows}")
+    if uppers is not None and len(uppers) != m:
+        raise ValueError(f"gap_block: {len(uppers)} pivot bounds for {m} controllers")
     om = np.asarray(omega, dtype=float)
     symbols = [d.symbol for d in data]
     q, c = symbols[0].D.shape
@@ -982,6 +990,7 @@ def gap_block(
         max_block_bytes,
         row_stop=rows,
         continuous=[d.continuous for d in data],
+        uppers=None if uppers is None else np.asarray(uppers, dtype=float),
     )
     _mirror_upper(wnc[:, :rows], max_block_bytes)
     _mirror_upper(src[:, :rows], max_block_bytes)
@@ -1001,6 +1010,7 @@ def gap_tile(
     row_start: int = 0,
     wnc_chunk: int = DEFAULT_WNC_CHUNK,
     max_block_bytes: int = DEFAULT_MAX_BLOCK_BYTES,
+    uppers: FloatArray | None = None,
 ) -> GapBlock:
     """An off-diagonal tile of a table: every pair (row i, column j) of two disjoint sets.
 
@@ -1024,6 +1034,9 @@ def gap_tile(
         Pairs per WNC batch, at most (default 50000).
     max_block_bytes : int, optional
         Bound on the working memory of one block (default 256 MiB).
+    uppers : FloatArray or None, optional
+        (len(rows) + len(cols),) float, ``pivot_uppers`` of the table for the rows, then the
+        columns (default ``None``: the WNC is not settled through a pivot).
 
     Returns
     -------
@@ -1033,11 +1046,13 @@ def gap_tile(
     Raises
     ------
     ValueError
-        If either set is empty or the bases differ in shape.
+        If either set is empty, the bases differ in shape or ``uppers`` has another length.
     """
     R, C = len(rows), len(cols)
     if R == 0 or C == 0:
         raise ValueError("gap_tile needs at least one row and one column controller")
+    if uppers is not None and len(uppers) != R + C:
+        raise ValueError(f"gap_tile: {len(uppers)} pivot bounds for {R + C} controllers")
     om = np.asarray(omega, dtype=float)
     both = [*rows, *cols]
     q, c = both[0].symbol.D.shape
@@ -1120,6 +1135,12 @@ def gap_tile(
         wnc[:, R:][by_lemma] = WNC_HOLDS
         src[:, R:][by_lemma] = WNC_SRC_LEMMA
         todo &= ~by_lemma
+    if uppers is not None:
+        u = np.asarray(uppers, dtype=float)
+        by_triangle = todo & (u[:R, None] + u[None, R:] < 1.0 - TRIANGLE_MARGIN)
+        wnc[:, R:][by_triangle] = WNC_HOLDS
+        src[:, R:][by_triangle] = WNC_SRC_TRIANGLE
+        todo &= ~by_triangle
     order, pos, stacks = _stack_by_order([d.continuous for d in both])
     I, J = np.nonzero(todo)
     _count_wnc(order, pos, stacks, I, J + R, wnc, src, wnc_chunk, max_block_bytes)
@@ -1171,8 +1192,10 @@ def tile_edges(
 def entry_weight(q: int, c: int) -> int:
     """Work per table entry relative to a SISO entry.
 
-    The κ GEMM's flops per pair and frequency, 8·q·r·c + 4·r·c, against ~50 for the SISO
-    closed form with its masks; measured ≈ 40 for F100's 10×5 bases.
+    The Gram kernel (min(r, c) ≥ 2): about q²/10, measured ≈ 10 for F100's 10×5 bases
+    (≈ 20 µs a pair with the WNC settled through the pivot, against ≈ 2 µs for SISO).
+    The dense kernel: its GEMM's flops per pair and frequency, 8·q·r·c + 4·r·c, against
+    ~50 for the SISO closed form with its masks.
 
     Parameters
     ----------
@@ -1186,6 +1209,8 @@ def entry_weight(q: int, c: int) -> int:
     """
     if c == 1 and q == 2:
         return 1
+    if gram_applies(q, c):
+        return max(1, round(q * q / 10))
     r = q - c
     return max(1, (8 * q * r * c + 4 * r * c) // 50)
 
@@ -1264,6 +1289,47 @@ def margin_blocks(n: int, per_job: int = MARGIN_JOB_CONTROLLERS) -> list[tuple[i
     return [(k, min(n, k + step)) for k in range(0, n, step)]
 
 
+def triangle_applies(n: int, q: int, c: int) -> bool:
+    """Whether a table of n controllers with q×c graph bases settles the WNC through a pivot.
+
+    MIMO only (a SISO zero count is a closed-form 2×2 eigenvalue problem, cheaper than an
+    exact gap), and n ≥ TRIANGLE_MIN_CONTROLLERS.
+
+    Parameters
+    ----------
+    n : int
+        The number of controllers in the table.
+    q, c : int
+        The graph bases are q×c.
+
+    Returns
+    -------
+    bool
+        True where ``pivot_uppers`` should be computed.
+    """
+    return n >= TRIANGLE_MIN_CONTROLLERS and (q, c) != (2, 1)
+
+
+def triangle_pivot(n: int) -> int:
+    """The pivot of the WNC's triangle rule: the middle controller of the set.
+
+    Any pivot is sound; a central one settles the most pairs, and a family listed on a
+    grid has its middle entry near its center.  ``gap_table`` and the coordinator's
+    precompute job choose it alike, so tiles and the whole table agree flag for flag.
+
+    Parameters
+    ----------
+    n : int
+        The number of controllers, n ≥ 1.
+
+    Returns
+    -------
+    int
+        n // 2.
+    """
+    return n // 2
+
+
 def pivot_uppers(
     controllers: Sequence[StateSpace],
     pivot: int,
@@ -1276,7 +1342,8 @@ def pivot_uppers(
 
     n − 1 exact gaps (:func:`~ccert.workers.nugap.nugap`, about 5 ms each for 5×5
     controllers) instead of zero counts for up to n²/2 pairs.  Where the WNC of (pivot, i)
-    fails or is indeterminate the bound is +inf (the rule then never applies to i).
+    fails or is indeterminate the bound is 1, the largest δν (the rule then never applies
+    to i).
 
     Parameters
     ----------
@@ -1292,20 +1359,20 @@ def pivot_uppers(
     Returns
     -------
     FloatArray
-        (n,) float: δν⁺(C_k, C_i), 0 at the pivot, +inf where the WNC does not hold.
+        (n,) float in [0, 1]: δν⁺(C_k, C_i), 0 at the pivot, 1 where the WNC does not hold.
 
     Raises
     ------
     NumericalError
         If a graph symbol or an H∞ norm cannot be computed.
     """
-    out = np.full(len(controllers), np.inf)
+    out = np.ones(len(controllers))
     out[pivot] = 0.0
     for i, c in enumerate(controllers):
         if i != pivot:
             r = nugap(controllers[pivot], c, W_i=W_i, W_o=W_o)
             if r.wnc.holds:
-                out[i] = r.nugap_upper
+                out[i] = min(1.0, r.nugap_upper)
     return out
 
 

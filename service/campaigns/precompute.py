@@ -250,22 +250,26 @@ def enqueue_parts(
                 dedup_key=f"campaign:{c.id}:margins:{k0}",
             )
         )
+    uppers = result.get("pivot_uppers")
     for r0, r1, c0, c1 in tiles(result["chunks"]):
         # a tile job carries its own controllers only: 2·side systems, not n − r0
-        cols = systems[c0:c1] if c0 != r0 else []
+        cols = (c0, c1) if c0 != r0 else (0, 0)
+        payload: dict[str, Any] = {
+            **common,
+            "row_start": r0,
+            "row_stop": r1,
+            "col_start": c0,
+            "col_stop": c1,
+            "n": n,
+            "controllers": systems[r0:r1] + systems[cols[0] : cols[1]],
+            "omega": result["omega"],
+        }
+        if uppers is not None:  # the tiles' WNC triangle rule through the table's pivot
+            payload["uppers"] = uppers[r0:r1] + uppers[cols[0] : cols[1]]
         jobs.append(
             Job(
                 kind=KIND_GAP_CHUNK,
-                payload={
-                    **common,
-                    "row_start": r0,
-                    "row_stop": r1,
-                    "col_start": c0,
-                    "col_stop": c1,
-                    "n": n,
-                    "controllers": systems[r0:r1] + cols,
-                    "omega": result["omega"],
-                },
+                payload=payload,
                 dedup_key=f"campaign:{c.id}:chunk:{r0}:{c0}",
             )
         )
@@ -277,7 +281,11 @@ def enqueue_parts(
     svc.executor.notify()
     return {
         **{k: result[k] for k in ("band_edges", "points", "W_i", "W_o", "scaling", "n_omega")},
-        "layout": {"chunks": result["chunks"], "margin_blocks": result["margin_blocks"]},
+        "layout": {
+            "chunks": result["chunks"],
+            "margin_blocks": result["margin_blocks"],
+            "pivot_uppers": uppers,
+        },
     }
 
 

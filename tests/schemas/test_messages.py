@@ -8,7 +8,7 @@ from typing import Any
 import pytest
 from pydantic import ValidationError
 
-from ccert.schemas.messages import TableChunkJob
+from ccert.schemas.messages import PrecomputeOutcome, TableChunkJob
 
 SYS = {"type": "tf", "num": [1.0, 0.0], "den": [1.0, 0.5], "dt": 1.0}
 
@@ -24,6 +24,9 @@ def job(n_ctrl: int, **kw: Any) -> TableChunkJob:
             **kw,
         }
     )
+
+
+OFF = {"row_start": 2, "row_stop": 4, "col_start": 7, "col_stop": 10}
 
 
 def test_a_strip_a_diagonal_and_an_off_diagonal_tile() -> None:
@@ -45,13 +48,36 @@ def test_a_strip_a_diagonal_and_an_off_diagonal_tile() -> None:
         (1, {"row_start": 2, "row_stop": 4, "col_start": 2, "col_stop": 3}, "end before"),
         (1, {"row_start": 2, "row_stop": 4, "col_start": 9, "col_stop": 9}, "non-empty"),
         (1, {"row_start": 2, "row_stop": 4, "col_start": 9, "col_stop": 11}, "non-empty"),
+        (5, {**OFF, "uppers": [0.1] * 5}, None),  # pivot bounds, one per controller
+        (5, {**OFF, "uppers": [0.1] * 4}, "4 pivot bounds for 5"),
+        (5, {**OFF, "uppers": [0.1, 0.2, 1.5, 0.0, 0.3]}, "less than or equal to 1"),
+        (5, {**OFF, "uppers": [0.1, 0.2, -0.1, 0.0, 0.3]}, "greater than or equal to 0"),
     ],
 )
 def test_a_tile_with_the_wrong_controllers_or_columns_is_refused(
-    n_ctrl: int, kw: dict[str, int], match: str | None
+    n_ctrl: int, kw: dict[str, Any], match: str | None
 ) -> None:
     if match is None:
         job(n_ctrl, **kw)
         return
     with pytest.raises(ValidationError, match=match):
         job(n_ctrl, **kw)
+
+
+def test_pivot_bounds_belong_to_a_chunk_layout_of_as_many_controllers() -> None:
+    layout = {
+        "band_edges": [0.0, "inf"],
+        "points": [0.5],
+        "W_i": None,
+        "W_o": None,
+        "scaling": "none",
+        "n_omega": 2,
+        "n_controllers": 3,
+        "chunks": [(0, 3)],
+        "margin_blocks": [(0, 3)],
+        "omega": [0.0, 1.0],
+    }
+    ok = PrecomputeOutcome.model_validate({**layout, "pivot_uppers": [0.1, 0.0, 1.0]})
+    assert ok.pivot_uppers == [0.1, 0.0, 1.0]
+    with pytest.raises(ValidationError, match="2 entries for 3 controllers"):
+        PrecomputeOutcome.model_validate({**layout, "pivot_uppers": [0.1, 0.0]})

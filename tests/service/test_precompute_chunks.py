@@ -325,7 +325,7 @@ def test_gap_block_equals_gap_table_mimo_f100() -> None:
     # a memory bound of 4-row kernel blocks: MIMO chunks start on multiples of 4
     mbb = 4 * 2464 * len(ctrls)
     assert gt.kernel_rows(len(ctrls), 10, 5, mbb) == 4
-    assert _blocks_equal_table(ctrls, plant, 2000, 64, mbb) >= 3
+    assert _blocks_equal_table(ctrls, plant, 500, 64, mbb) >= 3
 
 
 # --------------------------------------------------------------------------- embedded
@@ -361,6 +361,37 @@ def test_embedded_chunked_precompute_equals_one_shot(
     compact = svc._prepare(cid).nugap
     np.testing.assert_array_equal(compact.codes, QuantizedGaps.from_dense(got["nugap"]).codes)
     assert compact.missing() == 0
+
+
+def test_a_chunked_mimo_campaign_settles_the_wnc_through_the_pivot(tmp_path: Path) -> None:
+    """Park's 81 F100 controllers in tiles: the precompute job sends δν⁺ to the middle
+    controller (``pivot_uppers``), each tile job carries its controllers' bounds, and the
+    assembled table equals the one-shot ``gap_table`` (which settles the WNC the same way)
+    value for value and flag for flag."""
+    spec = json.loads((EXAMPLES / "f100_campaign.json").read_text())
+    spec.pop("scaling", None)
+    sf = session_factory(migrated_url("sqlite", tmp_path, None))
+    svc = CampaignService(sf, chunk_entries=40 * 10 * 40, margin_block=40)
+    svc.executor.start()
+    try:
+        cid = svc.create_campaign(spec, "admin").id
+        wait_ready(svc, cid, timeout=300)
+    finally:
+        svc.executor.stop()
+    got = stored(sf, cid)
+    assert_equals_one_shot(got)
+    assert_one_chunk_per_block(got)
+    with sf() as s:
+        pre = s.scalars(select(Job).where(Job.campaign_id == cid, Job.kind == KIND_PRECOMPUTE))
+        uppers = pre.one().result["layout"]["pivot_uppers"]
+        tiles = s.scalars(select(Job).where(Job.campaign_id == cid, Job.kind == KIND_GAP_CHUNK))
+        payloads = [t.payload for t in tiles]
+    assert len(uppers) == got["n"] and uppers[got["n"] // 2] == 0.0
+    assert max(uppers) < 0.5  # the F100 family is close: every pair goes by the triangle
+    for p in payloads:
+        r0, r1, c0, c1 = p["row_start"], p["row_stop"], p["col_start"], p["col_stop"]
+        cols = uppers[c0:c1] if c0 != r0 else []
+        assert p["uppers"] == uppers[r0:r1] + cols
 
 
 def test_small_table_is_computed_by_the_precompute_job(tmp_path: Path) -> None:

@@ -194,7 +194,7 @@ def test_tile_edges_are_equal_blocks_and_refuse_an_empty_table():
     e = tile_edges(20_000, 2, 1)
     assert e[0] == (0, 2048) and e[-1][1] == 20_000
     assert all(b - a == 2048 for a, b in e[:-1])
-    assert tile_edges(20_000, 10, 5)[0] == (0, 316)  # F100-style: weight 42
+    assert tile_edges(20_000, 10, 5)[0] == (0, 647)  # F100-style: weight 10
     # a small one still has min_blocks blocks for the workers
     assert len(tile_edges(100, 2, 1)) == 4
     assert tile_edges(1, 2, 1) == [(0, 1)]
@@ -291,8 +291,36 @@ def test_the_triangle_rule_settles_only_pairs_whose_counted_wnc_holds(monkeypatc
     np.testing.assert_array_equal(t.nugap, counted.nugap)
     np.testing.assert_array_equal(t.exact, counted.exact)
     # the pivot's bounds are certified: each is ≥ the grid value of its row
-    k = int(np.argmin(t.kappa_grid.max(axis=1)))
+    k = gaptable.triangle_pivot(len(mixed))
     uppers = pivot_uppers(mixed, k)
-    finite = np.isfinite(uppers)
-    assert np.all(uppers[finite] >= t.kappa_grid[k, finite] - 1e-12)
-    assert not finite[-3:].all()  # a flipped controller's WNC with the pivot fails
+    assert uppers[k] == 0.0 and np.all(uppers >= t.kappa_grid[k] - 1e-12)
+    assert np.all(uppers[-3:] == 1.0)  # the flipped controllers' WNC with the pivot fails
+
+
+def test_tiles_with_the_pivot_bounds_give_the_triangle_table(monkeypatch):
+    """The tiles' WNC triangle rule (``uppers`` of their controllers) settles the pairs
+    ``gap_table`` settles through the same pivot: the same table, flag for flag."""
+    _ids, ctrls = load_controller_set(EXAMPLES / "f100_controllers.json")
+    plant = example("f100_plant.json")
+    sub = ctrls[::3]
+    monkeypatch.setattr(gaptable, "TRIANGLE_MIN_CONTROLLERS", 2)
+    t = gap_table(sub, plant=plant)
+    assert (t.wnc_source == WNC_SRC_TRIANGLE).any()
+    u = pivot_uppers(sub, gaptable.triangle_pivot(len(sub)))
+    data = controller_data(sub, t.omega, plant=plant)
+    edges = tile_edges(len(sub), 10, 5, target_entries=42 * 40)
+    for k, (r0, r1) in enumerate(edges):
+        for c0, c1 in edges[k:]:
+            if c0 == r0:
+                b = gap_block(
+                    data[r0:], t.omega, rows=r1 - r0, n=len(sub), row_start=r0, uppers=u[r0:]
+                )
+                block = np.s_[r0:r1, r0:]
+            else:
+                b = gap_tile(data[r0:r1], data[c0:c1], t.omega, uppers=np.r_[u[r0:r1], u[c0:c1]])
+                block = np.s_[r0:r1, c0:c1]
+            np.testing.assert_array_equal(b.wnc_source, t.wnc_source[block])
+            np.testing.assert_array_equal(b.wnc, t.wnc[block])
+            np.testing.assert_allclose(b.nugap, t.nugap[block], rtol=1e-12, atol=1e-14)
+    with pytest.raises(ValueError, match="pivot bounds"):
+        gap_tile(data[:2], data[2:4], t.omega, uppers=u[:3])

@@ -76,7 +76,10 @@ from ..gaptable import (
     gap_table,
     gap_tile,
     margin_blocks,
+    pivot_uppers,
     tile_edges,
+    triangle_applies,
+    triangle_pivot,
 )
 from ..lti import FloatArray, StateSpace, common_dt, default_grid
 from ..margin import (
@@ -219,6 +222,8 @@ def _precompute(job: PrecomputeJob) -> PrecomputeOutcome:
         per_job = job.margin_block or (
             MARGIN_JOB_CONTROLLERS if entry_weight(q, c_in) == 1 else MARGIN_JOB_CONTROLLERS // 4
         )
+        # the tiles settle the WNC of a MIMO table through one pivot, as gap_table does
+        uppers = pivot_uppers(Cs, triangle_pivot(n)) if triangle_applies(n, q, c_in) else None
         return PrecomputeOutcome(
             band_edges=[_edge(float(x)) for x in edges],
             points=[float(x) for x in band_points(edges)],
@@ -230,6 +235,7 @@ def _precompute(job: PrecomputeJob) -> PrecomputeOutcome:
             chunks=chunks,
             margin_blocks=margin_blocks(n, per_job),
             omega=[float(x) for x in om],
+            pivot_uppers=None if uppers is None else [float(x) for x in uppers],
         )
     table = gap_table(Cs, ids=ids, plant=Ps)
     assert table.b_model is not None and table.margins is not None
@@ -336,11 +342,12 @@ def _table_chunk(job: TableChunkJob) -> TableChunkOutcome:
     full = [d for d in data if d is not None]
     h = job.row_stop - job.row_start
     c0, c1 = job.columns
+    uppers = None if job.uppers is None else np.array(job.uppers, dtype=float)
     if job.diagonal:  # a strip, or a diagonal tile: the strip of a table of c1 controllers
-        blk = gap_block(full, om, rows=h, n=c1, row_start=job.row_start)
+        blk = gap_block(full, om, rows=h, n=c1, row_start=job.row_start, uppers=uppers)
         upper = np.arange(blk.shape[1])[None, :] > np.arange(h)[:, None]
     else:
-        blk = gap_tile(full[:h], full[h:], om, row_start=job.row_start)
+        blk = gap_tile(full[:h], full[h:], om, row_start=job.row_start, uppers=uppers)
         upper = np.ones(blk.shape, dtype=bool)
     return TableChunkOutcome.pack(
         row_start=job.row_start,
