@@ -42,7 +42,7 @@ from pathlib import Path
 from typing import Any
 
 from sqlalchemy import event
-from sqlalchemy.orm import Session, sessionmaker
+from sqlalchemy.orm import ORMExecuteState, Session, sessionmaker
 
 from ccert.schemas.api import (
     CampaignCreated,
@@ -76,20 +76,35 @@ TOKEN_CACHE = 1024
 
 
 class _Commits:
-    """Committed ORM transactions of this process, counted after each commit (any session,
-    any session factory): a status cached at one count is stale at the next.  The queue's
-    polls commit too, a few times a second, so a busy status is rebuilt that often."""
+    """Committed ORM transactions *that wrote* in this process (any session, any session
+    factory): a status cached at one count is stale at the next.  A session wrote if it
+    flushed changes or ran an ORM INSERT/UPDATE/DELETE; the queue's idle polls (a SELECT …
+    FOR UPDATE that finds nothing) commit without writing and leave the count, so they no
+    longer rebuild every cached status a few times a second."""
 
     count = 0
     guard = threading.Lock()
+    KEY = "ccert_wrote"
 
     @classmethod
-    def bump(cls, _session: Session) -> None:
-        with cls.guard:
-            cls.count += 1
+    def wrote(cls, session: Session, *_: Any) -> None:
+        session.info[cls.KEY] = True
+
+    @classmethod
+    def dml(cls, state: ORMExecuteState) -> None:
+        if state.is_insert or state.is_update or state.is_delete:
+            state.session.info[cls.KEY] = True
+
+    @classmethod
+    def bump(cls, session: Session) -> None:
+        if session.info.pop(cls.KEY, False):
+            with cls.guard:
+                cls.count += 1
 
 
-event.listen(Session, "after_commit", _Commits.bump)
+event.listen(Session, "after_flush", _Commits.wrote)
+event.listen(Session, "do_orm_execute", _Commits.dml)
+event.listen(Session, "after_commit", _Commits.bump)  # a rolled-back write: one extra bump
 
 
 class CampaignService:

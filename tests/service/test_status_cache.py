@@ -49,8 +49,11 @@ def test_an_unchanged_status_costs_no_query_and_any_change_rebuilds_it(
     try:
         cid = svc.create_campaign(siso_spec(12, 1), "admin").id
         wait_ready(svc, cid)
-        # the idle executor's polls commit too (each one invalidates the cache, and a
-        # rebuild is one status's queries); this test wants nothing else to commit
+        # an idle poll of the queue commits without writing: the cache stays valid
+        count = service_mod._Commits.count
+        assert JobQueue(make_session_factory(engine)).claim("poller", ["sleep"]) is None
+        assert service_mod._Commits.count == count
+        # this test counts queries: nothing else may run
         svc.executor.stop()
         q = Queries(engine)
         svc._status.clear()
