@@ -873,6 +873,18 @@ def controller_data(
     ]
 
 
+def _stacked_bases(data: Sequence[ControllerData], n_freq: int) -> BasesBlocks:
+    """(f0, f1, Q, Q̃) frequency blocks of the controllers' stored bases, stacked."""
+    for f0 in range(0, n_freq, BASIS_BLOCK_FREQS):
+        f1 = min(n_freq, f0 + BASIS_BLOCK_FREQS)
+        yield (
+            f0,
+            f1,
+            np.stack([d.Q[f0:f1] for d in data]),
+            np.stack([d.Qc[f0:f1] for d in data]),
+        )
+
+
 @dataclass
 class GapBlock:
     """Rows [row_start, row_start + h) of a gap table against its columns
@@ -957,16 +969,6 @@ def gap_block(
     b_freq = np.stack([np.asarray(d.b_freq) for d in data]) if with_plant else None
     stable = np.array([bool(d.stable) for d in data], dtype=bool) if with_plant else None
 
-    def bases() -> Iterator[tuple[int, int, ComplexArray, ComplexArray]]:
-        for f0 in range(0, om.size, BASIS_BLOCK_FREQS):
-            f1 = min(om.size, f0 + BASIS_BLOCK_FREQS)
-            yield (
-                f0,
-                f1,
-                np.stack([d.Q[f0:f1] for d in data]),
-                np.stack([d.Qc[f0:f1] for d in data]),
-            )
-
     kmax, lemma = _kappa_sup(
         symbols,
         om,
@@ -974,7 +976,7 @@ def gap_block(
         max_block_bytes=max_block_bytes,
         row_stop=rows,
         rows=kernel_rows(n, q, c, max_block_bytes),
-        bases=bases,
+        bases=lambda: _stacked_bases(data, om.size),
     )
     wnc = np.full((rows, m), WNC_INDETERMINATE, dtype=np.int8)
     src = np.zeros((rows, m), dtype=np.int8)
@@ -1083,19 +1085,8 @@ def gap_tile(
                     Li[i0:i1] &= kf < bT[f, i0:i1, None]
                     Lj[i0:i1] &= kf < bT[f, None, R:]
     elif gram_applies(q, c):
-
-        def blocks() -> BasesBlocks:
-            for f0 in range(0, om.size, BASIS_BLOCK_FREQS):
-                f1 = min(om.size, f0 + BASIS_BLOCK_FREQS)
-                yield (
-                    f0,
-                    f1,
-                    np.stack([d.Q[f0:f1] for d in both]),
-                    np.stack([d.Qc[f0:f1] for d in both]),
-                )
-
         alive = kappa_sup_gram(
-            blocks,
+            lambda: _stacked_bases(both, om.size),
             om.size,
             row_stop=R,
             triangle=False,
