@@ -452,7 +452,9 @@ def _serve(args: argparse.Namespace, pending: list[int], holder: dict[str, Any])
     import uvicorn
 
     from ccert.service.api import create_app
+    from ccert.service.memory import limit_arenas
 
+    limit_arenas()  # before the server's and Zenoh's threads exist (service/memory.py)
     settings = resolve_settings(args)
     notes = check_site(settings) if getattr(args, "site", None) is not None else None
     exposed = check_exposure(settings, bool(getattr(args, "insecure", False)))

@@ -72,6 +72,7 @@ from ccert.schemas.messages import (
     encode,
 )
 from ccert.service.db.models import Job
+from ccert.service.memory import LARGE_RESULT_BYTES, release_free_heap
 from ccert.service.queue import (
     ClaimedJob,
     DuplicateCompletionError,
@@ -532,8 +533,13 @@ class Dispatcher:
 
     def _on_result(self, query: zenoh.Query) -> None:
         with query:
-            ack = self._result(query.payload.to_bytes() if query.payload is not None else None)
+            data = query.payload.to_bytes() if query.payload is not None else None
+            size = len(data) if data is not None else 0
+            ack = self._result(data)
+            del data
             query.reply(self.keys.result, encode(ack))
+        if size >= LARGE_RESULT_BYTES:  # a tile's tens of MB, freed: give them back
+            release_free_heap()
 
     def _result(self, data: bytes | None) -> ResultAck:
         try:
