@@ -43,6 +43,7 @@ import numpy as np
 
 from ccert.schemas.documents import load_system, parse_system
 from ccert.workers import gaptable as gt
+from ccert.workers import table_wnc as tw
 from ccert.workers.lti import StateSpace
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -103,7 +104,7 @@ def tiled(
     edges = gt.tile_edges(n, q, c)
     # the precompute job's pivot bounds (workers/runtime/jobs.py ``_precompute``), then the
     # tiles row-major, as the coordinator enqueues them (service/campaigns/precompute.py)
-    u = gt.pivot_uppers(ctrls, gt.triangle_pivot(n)) if gt.triangle_applies(n, q, c) else None
+    u = tw.pivot_uppers(ctrls, tw.triangle_pivot(n)) if tw.triangle_applies(n, q, c) else None
 
     def part(r0: int, r1: int, c0: int, c1: int) -> Any:
         if u is None:

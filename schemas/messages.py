@@ -229,7 +229,7 @@ class TableChunkJob(_Model):
     Lemma 3.3.1 pruning of the WNC), W_i / W_o the scaling and ``omega`` the table's grid
     (rad/s).  ``uppers``: the precompute's ``pivot_uppers`` for ``controllers`` (same
     order), with which the WNC of a MIMO table is settled through its pivot before
-    counting (``gaptable._settle_wnc``)."""
+    counting (``workers.table_wnc.settle_wnc``)."""
 
     kind: Literal["campaign.gap_chunk"] = "campaign.gap_chunk"
     campaign_id: int

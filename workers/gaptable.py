@@ -11,9 +11,10 @@ The table engine never loops over pairs in Python:
    MIMO bases with min(r, c) ≥ 2, ``kappa_gram`` bounds every pair by one
    real GEMM of projector vectors and forms σ̄ only where the bound could
    matter (the same max; ``kernel="dense"`` keeps the reference kernel);
-3. the WNC is settled by Park Lemma 3.3.1 on the grid where a plant model
-   is given (both loops stable and κ_ij(ω) < b(P̂,C_i)(ω) at every grid
-   point), and by batched zero counting (``nugap.wnc_batch``) for the rest.
+3. the WNC is settled (``table_wnc``) by Park Lemma 3.3.1 on the grid where a
+   plant model is given (both loops stable and κ_ij(ω) < b(P̂,C_i)(ω) at every
+   grid point), through one pivot by the triangle inequality for large MIMO
+   sets, and by batched zero counting (``nugap.wnc_batch``) for the rest.
 
 A grid maximum is only a LOWER bound on δν.  Entries are flagged: ``exact``
 is True only where the value is an exact δν (or 1 from a counted WNC
@@ -32,10 +33,11 @@ Chunks: ``gap_block`` computes rows [r0, r1) of the table against its columns
 (``table_chunks`` lays them out; the coordinator's ``campaign.gap_chunk`` jobs) is the
 one ``gap_table`` gives, value for value and flag for flag.
 
-One concept, one module (about 1050 lines with its numpydoc): the table kernel's
-per-controller data, its frequency blocks, its chunk layout and its WNC pass must stay
+One concept, one module (about 1250 lines with its numpydoc): the table kernel's
+per-controller data, its frequency blocks and its chunk and tile layout must stay
 value-for-value identical between ``gap_table`` and the chunk jobs, so they are kept
-together.
+together; the MIMO Gram kernel (``kappa_gram``) and the WNC pass (``table_wnc``) have
+their own modules.
 """
 
 from __future__ import annotations
@@ -73,18 +75,21 @@ from .nugap import (
     NugapResult,
     as_continuous_symbol,
     nugap,
-    wnc_batch,
+)
+from .table_wnc import (
+    WNC_SRC_COUNTED,
+    WNC_SRC_LEMMA,
+    WNC_SRC_TRIANGLE,
+    count_wnc,
+    pivot_uppers,
+    settle_wnc,
+    stack_by_order,
+    triangle_applies,
+    triangle_mask,
+    triangle_pivot,
 )
 
 ProgressFn = Callable[[int, int], None]
-
-# WNC provenance codes in GapTable.wnc_source
-WNC_SRC_NONE, WNC_SRC_COUNTED, WNC_SRC_LEMMA, WNC_SRC_TRIANGLE = 0, 1, 2, 3
-# A MIMO table of at least this many controllers settles the WNC through a pivot
-# (``pivot_uppers``) before counting: n exact gaps instead of up to n²/2 zero counts.
-TRIANGLE_MIN_CONTROLLERS = 64
-# Margin below 1 for the triangle rule's sum of two certified upper bounds.
-TRIANGLE_MARGIN = 1e-9
 
 # Default bound on the working memory of one block of the table computation.
 DEFAULT_MAX_BLOCK_BYTES = 256 * 2**20
@@ -98,9 +103,6 @@ SISO_BYTES_PER_ENTRY = 2 * 16 + 2 * 8 + 3
 # MIMO kernel: rows per block (at most).  Blocks of the upper triangle halve the
 # GEMM work; about 32 rows measured fastest for the F100 set (81 controllers).
 MIMO_BLOCK_ROWS = 32
-# Working bytes per pair of a WNC batch, in units of (k0 + k1 + m)² (measured about
-# 25 for the F100 symbols; 64 leaves room).
-WNC_BYTES_PER_PAIR_SCALE = 64
 # Frequencies per block of graph bases (at most): larger blocks only cost memory.
 BASIS_BLOCK_FREQS = 32
 # Controllers per block of graph bases when b(P̂, C)(ω) is computed without them.
@@ -182,20 +184,6 @@ class GapTable:
         return r
 
 
-def _stack_by_order(
-    symbols: Sequence[StateSpace],
-) -> tuple[NDArray[np.intp], NDArray[np.intp], dict[int, list[FloatArray]]]:
-    """Group symbols by state order: (order, position in group, {order: [A, B, C, D] stacks})."""
-    order = np.array([g.n_states for g in symbols], dtype=np.intp)
-    pos = np.zeros(len(symbols), dtype=np.intp)
-    stacks: dict[int, list[FloatArray]] = {}
-    for k in np.unique(order):
-        members = np.flatnonzero(order == k)
-        pos[members] = np.arange(members.size)
-        stacks[int(k)] = [np.stack([getattr(symbols[int(i)], a) for i in members]) for a in "ABCD"]
-    return order, pos, stacks
-
-
 def _complete_bases(
     order: NDArray[np.intp], stacks: dict[int, list[FloatArray]], pts: ComplexArray, q: int, c: int
 ) -> ComplexArray:
@@ -231,7 +219,7 @@ def _bases_blocks(
     n = len(symbols)
     q, c = symbols[0].D.shape
     pts = boundary_points(omega, symbols[0].dt)
-    order, _, stacks = _stack_by_order(symbols)
+    order, _, stacks = stack_by_order(symbols)
     k = int(order.max()) if n else 0
     per_freq = 16 * n * (3 * q * q + 2 * q * c + k * k + 2 * k * c + 8)
     fb = max(1, min(omega.size, BASIS_BLOCK_FREQS, max_block_bytes // max(per_freq, 1)))
@@ -740,7 +728,7 @@ def gap_table(
     uppers = None
     if triangle_applies(n, *symbols[0].D.shape):
         uppers = pivot_uppers(ctrls, triangle_pivot(n), W_i=W_i, W_o=W_o)
-    _settle_wnc(symbols, lemma, stable, wnc, src, wnc_chunk, max_block_bytes, uppers=uppers)
+    settle_wnc(symbols, lemma, stable, wnc, src, wnc_chunk, max_block_bytes, uppers=uppers)
     # only the upper triangle was filled; mirror it
     _mirror_upper(wnc, max_block_bytes)
     _mirror_upper(src, max_block_bytes)
@@ -982,7 +970,7 @@ def gap_block(
     src = np.zeros((rows, m), dtype=np.int8)
     np.fill_diagonal(wnc, WNC_HOLDS)
     np.fill_diagonal(src, WNC_SRC_COUNTED)
-    _settle_wnc(
+    settle_wnc(
         symbols,
         lemma,
         stable,
@@ -1128,13 +1116,13 @@ def gap_tile(
         todo &= ~by_lemma
     if uppers is not None:
         u = np.asarray(uppers, dtype=float)
-        by_triangle = todo & (u[:R, None] + u[None, R:] < 1.0 - TRIANGLE_MARGIN)
+        by_triangle = todo & triangle_mask(u[:R], u[R:])
         wnc[:, R:][by_triangle] = WNC_HOLDS
         src[:, R:][by_triangle] = WNC_SRC_TRIANGLE
         todo &= ~by_triangle
-    order, pos, stacks = _stack_by_order([d.continuous for d in both])
+    order, pos, stacks = stack_by_order([d.continuous for d in both])
     I, J = np.nonzero(todo)
-    _count_wnc(order, pos, stacks, I, J + R, wnc, src, wnc_chunk, max_block_bytes)
+    count_wnc(order, pos, stacks, I, J + R, wnc, src, wnc_chunk, max_block_bytes)
     wnc_t, src_t = wnc[:, R:].copy(), src[:, R:].copy()
     values = kup.copy()
     values[wnc_t != WNC_HOLDS] = 1.0
@@ -1278,177 +1266,3 @@ def margin_blocks(n: int, per_job: int = MARGIN_JOB_CONTROLLERS) -> list[tuple[i
     """
     step = max(1, per_job)
     return [(k, min(n, k + step)) for k in range(0, n, step)]
-
-
-def triangle_applies(n: int, q: int, c: int) -> bool:
-    """Whether a table of n controllers with q×c graph bases settles the WNC through a pivot.
-
-    MIMO only (a SISO zero count is a closed-form 2×2 eigenvalue problem, cheaper than an
-    exact gap), and n ≥ TRIANGLE_MIN_CONTROLLERS.
-
-    Parameters
-    ----------
-    n : int
-        The number of controllers in the table.
-    q, c : int
-        The graph bases are q×c.
-
-    Returns
-    -------
-    bool
-        True where ``pivot_uppers`` should be computed.
-    """
-    return n >= TRIANGLE_MIN_CONTROLLERS and (q, c) != (2, 1)
-
-
-def triangle_pivot(n: int) -> int:
-    """The pivot of the WNC's triangle rule: the middle controller of the set.
-
-    Any pivot is sound; a central one settles the most pairs, and a family listed on a
-    grid has its middle entry near its center.  ``gap_table`` and the coordinator's
-    precompute job choose it alike, so tiles and the whole table agree flag for flag.
-
-    Parameters
-    ----------
-    n : int
-        The number of controllers, n ≥ 1.
-
-    Returns
-    -------
-    int
-        n // 2.
-    """
-    return n // 2
-
-
-def pivot_uppers(
-    controllers: Sequence[StateSpace],
-    pivot: int,
-    *,
-    W_i: FloatArray | None = None,
-    W_o: FloatArray | None = None,
-) -> FloatArray:
-    """Certified upper bounds δν⁺(C_pivot, C_i) for every controller, for the WNC's
-    triangle rule (``_settle_wnc``).
-
-    n − 1 exact gaps (:func:`~ccert.workers.nugap.nugap`, about 5 ms each for 5×5
-    controllers) instead of zero counts for up to n²/2 pairs.  Where the WNC of (pivot, i)
-    fails or is indeterminate the bound is 1, the largest δν (the rule then never applies
-    to i).
-
-    Parameters
-    ----------
-    controllers : sequence of StateSpace
-        The controllers C_i (unscaled).
-    pivot : int
-        The index of the pivot controller C_k.
-    W_i : FloatArray or None, optional
-        The input scaling W_i (default ``None``, identity).
-    W_o : FloatArray or None, optional
-        The output scaling W_o (default ``None``, identity).
-
-    Returns
-    -------
-    FloatArray
-        (n,) float in [0, 1]: δν⁺(C_k, C_i), 0 at the pivot, 1 where the WNC does not hold.
-
-    Raises
-    ------
-    NumericalError
-        If a graph symbol or an H∞ norm cannot be computed.
-    """
-    out = np.ones(len(controllers))
-    out[pivot] = 0.0
-    for i, c in enumerate(controllers):
-        if i != pivot:
-            r = nugap(controllers[pivot], c, W_i=W_i, W_o=W_o)
-            if r.wnc.holds:
-                out[i] = min(1.0, r.nugap_upper)
-    return out
-
-
-def _settle_wnc(
-    symbols: Sequence[StateSpace],
-    lemma: NDArray[np.bool_] | None,
-    stable: NDArray[np.bool_] | None,
-    wnc: NDArray[np.int8],
-    src: NDArray[np.int8],
-    chunk: int,
-    max_block_bytes: int = DEFAULT_MAX_BLOCK_BYTES,
-    row_stop: int | None = None,
-    continuous: Sequence[StateSpace] | None = None,
-    uppers: FloatArray | None = None,
-) -> None:
-    """The WNC for every pair i < j: Park Lemma 3.3.1 where it applies, else the triangle
-    inequality through a pivot where ``uppers`` is given and settles it, else counted.
-
-    Lemma 3.3.1: (P̂,C_i) stable, κ_ij(ω) < b(P̂,C_i)(ω) ∀ω, (P̂,C_j) stable ⇒ WNC
-    (``lemma`` holds the κ < b part, either way round).  Triangle: ``uppers`` (n,) are
-    certified upper bounds δν⁺(C_k, C_i) to one pivot k (``pivot_uppers``); where
-    δν⁺(C_k, C_i) + δν⁺(C_k, C_j) < 1, the WNC of (i, j) holds, since a failed WNC would
-    make δν(C_i, C_j) = 1 and break the triangle inequality of the metric δν.
-    Pairs go row block by row block, about ``chunk`` pairs at a time, so no O(n²) index
-    arrays exist.  ``row_stop``: only the rows i < row_stop ((row_stop, n) arrays);
-    ``continuous``: the symbols' ``as_continuous_symbol`` forms when they are known already.
-    """
-    n = len(symbols)
-    if n < 2:
-        return
-    cont = continuous if continuous is not None else [as_continuous_symbol(g) for g in symbols]
-    order, pos, stacks = _stack_by_order(cont)
-    rows = max(1, min(n, chunk // n))
-    cols = np.arange(n)
-    last = n - 1 if row_stop is None else min(row_stop, n - 1)
-    for i0 in range(0, last, rows):
-        i1 = min(last, i0 + rows)
-        upper = cols[None, :] > np.arange(i0, i1)[:, None]
-        if lemma is not None and stable is not None:
-            by_lemma = upper & lemma[i0:i1] & stable[i0:i1, None] & stable[None, :]
-            wnc[i0:i1][by_lemma] = WNC_HOLDS
-            src[i0:i1][by_lemma] = WNC_SRC_LEMMA
-            upper &= ~by_lemma
-        if uppers is not None:
-            by_triangle = upper & (uppers[i0:i1, None] + uppers[None, :] < 1.0 - TRIANGLE_MARGIN)
-            wnc[i0:i1][by_triangle] = WNC_HOLDS
-            src[i0:i1][by_triangle] = WNC_SRC_TRIANGLE
-            upper &= ~by_triangle
-        I, J = np.nonzero(upper)
-        _count_wnc(order, pos, stacks, I + i0, J, wnc, src, chunk, max_block_bytes)
-
-
-def _count_wnc(
-    order: NDArray[np.intp],
-    pos: NDArray[np.intp],
-    stacks: dict[int, list[FloatArray]],
-    I: NDArray[np.intp],
-    J: NDArray[np.intp],
-    wnc: NDArray[np.int8],
-    src: NDArray[np.int8],
-    chunk: int,
-    max_block_bytes: int = DEFAULT_MAX_BLOCK_BYTES,
-) -> None:
-    """Explicit WNC by zero counting for pairs (I, J), batched by symbol orders.
-
-    (order, pos, stacks) are ``_stack_by_order`` of the continuous-time symbols.
-    A batch holds at most ``chunk`` pairs, fewer if its working set (about
-    WNC_BYTES_PER_PAIR_SCALE·(k0 + k1 + m)² bytes per pair) would exceed
-    ``max_block_bytes``.
-    """
-    if I.size == 0:
-        return
-    for k0 in np.unique(order[I]):
-        for k1 in np.unique(order[J]):
-            sel = (order[I] == k0) & (order[J] == k1)
-            if not np.any(sel):
-                continue
-            Ig, Jg = I[sel], J[sel]
-            m = stacks[int(k0)][3].shape[2]
-            per_pair = WNC_BYTES_PER_PAIR_SCALE * (int(k0) + int(k1) + m) ** 2
-            step = max(1, min(chunk, max_block_bytes // per_pair))
-            for s in range(0, Ig.size, step):
-                Ic, Jc = Ig[s : s + step], Jg[s : s + step]
-                st, _, _ = wnc_batch(
-                    *(X[pos[Ic]] for X in stacks[int(k0)]), *(X[pos[Jc]] for X in stacks[int(k1)])
-                )
-                wnc[Ic, Jc] = st
-                src[Ic, Jc] = WNC_SRC_COUNTED

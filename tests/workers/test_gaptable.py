@@ -9,7 +9,7 @@ import pytest
 import scipy.signal as sig
 
 from ccert.schemas.documents import load_controller_set
-from ccert.workers import gaptable
+from ccert.workers import table_wnc
 from ccert.workers.gaptable import (
     WNC_FAILS,
     WNC_HOLDS,
@@ -279,9 +279,9 @@ def test_the_triangle_rule_settles_only_pairs_whose_counted_wnc_holds(monkeypatc
     plant = example("f100_plant.json")
     flipped = [StateSpace(c.A, c.B, -c.C, -c.D, c.dt) for c in ctrls[:3]]
     mixed = ctrls[::2] + flipped
-    monkeypatch.setattr(gaptable, "TRIANGLE_MIN_CONTROLLERS", 2)
+    monkeypatch.setattr(table_wnc, "TRIANGLE_MIN_CONTROLLERS", 2)
     t = gap_table(mixed, plant=plant)
-    monkeypatch.setattr(gaptable, "TRIANGLE_MIN_CONTROLLERS", 10**9)
+    monkeypatch.setattr(table_wnc, "TRIANGLE_MIN_CONTROLLERS", 10**9)
     counted = gap_table(mixed, plant=plant)
     by_triangle = t.wnc_source == WNC_SRC_TRIANGLE
     assert by_triangle.sum() > len(mixed) ** 2 // 2  # most pairs
@@ -291,7 +291,7 @@ def test_the_triangle_rule_settles_only_pairs_whose_counted_wnc_holds(monkeypatc
     np.testing.assert_array_equal(t.nugap, counted.nugap)
     np.testing.assert_array_equal(t.exact, counted.exact)
     # the pivot's bounds are certified: each is ≥ the grid value of its row
-    k = gaptable.triangle_pivot(len(mixed))
+    k = table_wnc.triangle_pivot(len(mixed))
     uppers = pivot_uppers(mixed, k)
     assert uppers[k] == 0.0 and np.all(uppers >= t.kappa_grid[k] - 1e-12)
     assert np.all(uppers[-3:] == 1.0)  # the flipped controllers' WNC with the pivot fails
@@ -303,10 +303,10 @@ def test_tiles_with_the_pivot_bounds_give_the_triangle_table(monkeypatch):
     _ids, ctrls = load_controller_set(EXAMPLES / "f100_controllers.json")
     plant = example("f100_plant.json")
     sub = ctrls[::3]
-    monkeypatch.setattr(gaptable, "TRIANGLE_MIN_CONTROLLERS", 2)
+    monkeypatch.setattr(table_wnc, "TRIANGLE_MIN_CONTROLLERS", 2)
     t = gap_table(sub, plant=plant)
     assert (t.wnc_source == WNC_SRC_TRIANGLE).any()
-    u = pivot_uppers(sub, gaptable.triangle_pivot(len(sub)))
+    u = pivot_uppers(sub, table_wnc.triangle_pivot(len(sub)))
     data = controller_data(sub, t.omega, plant=plant)
     edges = tile_edges(len(sub), 10, 5, target_entries=42 * 40)
     for k, (r0, r1) in enumerate(edges):

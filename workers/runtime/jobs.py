@@ -67,8 +67,6 @@ from ..gaptable import (
     DEFAULT_N_OMEGA,
     DEFAULT_TILE_ENTRIES,
     MARGIN_JOB_CONTROLLERS,
-    WNC_SRC_COUNTED,
-    WNC_SRC_LEMMA,
     ControllerData,
     controller_data,
     entry_weight,
@@ -76,10 +74,7 @@ from ..gaptable import (
     gap_table,
     gap_tile,
     margin_blocks,
-    pivot_uppers,
     tile_edges,
-    triangle_applies,
-    triangle_pivot,
 )
 from ..lti import FloatArray, StateSpace, common_dt, default_grid
 from ..margin import (
@@ -91,6 +86,13 @@ from ..margin import (
     scaling_entries,
 )
 from ..nugap import WNC_FAILS, WNC_HOLDS, NugapResult, nugap
+from ..table_wnc import (
+    WNC_SRC_COUNTED,
+    WNC_SRC_LEMMA,
+    pivot_uppers,
+    triangle_applies,
+    triangle_pivot,
+)
 
 _WNC_NAMES: dict[int, Literal["holds", "fails"]] = {WNC_HOLDS: "holds", WNC_FAILS: "fails"}
 
