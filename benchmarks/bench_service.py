@@ -1065,6 +1065,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                 )
 
         if "precompute" not in skip:
+            from ccert.service.db.models import floor_float32
+
             c0 = own_cpu()
             t_one, ref = one_shot(spec)
             cpu_one = own_cpu() - c0
@@ -1096,7 +1098,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             same = True
             for w in (1, 2):
                 wall, st, nug, wcpu, ccpu = results[w]["pre"]
-                same = same and bool(np.array_equal(nug, np.array(ref.nugap)))
+                # the stored table: the computed one rounded down to float32
+                same = same and bool(np.array_equal(nug, floor_float32(np.array(ref.nugap))))
                 rows.append(
                     [
                         f"chunked, {w} Zenoh worker{'s' if w > 1 else ''}",

@@ -551,8 +551,8 @@ class TableChunkOutcome(_Model):
 
     ``values``: base64 of the float64 little-endian row-major values (each in [0, 1]);
     ``exact``: base64 of one bit per entry (numpy ``packbits``, big bit order), set where the
-    value is an exact δν (usable as an upper bound) rather than a grid lower bound.  This is
-    ``GapTableChunk``'s stored encoding, so the bytes are stored as they arrive.
+    value is an exact δν (usable as an upper bound) rather than a grid lower bound.  The
+    coordinator stores the values rounded down to float32 (``GapTableChunk``).
     ``lemma_pairs`` / ``counted_pairs``: how the WNC was settled for the chunk's pairs."""
 
     kind: Literal["campaign.gap_chunk"] = "campaign.gap_chunk"

@@ -373,18 +373,23 @@ def commit_part(
             )
         ).first()
         if found is None:
+            values, exact = co.arrays()
             s.add(
-                GapTableChunk(
+                GapTableChunk.pack(
                     campaign_id=cid,
                     row_start=r0,
-                    row_stop=r1,
                     col_start=c0,
-                    col_stop=c1,
-                    encoding=GapTableChunk.ENCODING,
-                    values=co.value_bytes(),
-                    exact_flags=co.exact_bytes(),
+                    values=values,
+                    exact=exact,
                     job_id=job_id,
                 )
+            )
+            # into the engine's table once stored (before the ready hook, registered below)
+            event.listen(
+                s,
+                "after_commit",
+                lambda _s: svc._assemblies.put(cid, n, r0, c0, values),
+                once=True,
             )
         summary = {
             "row_start": r0,
@@ -517,6 +522,8 @@ def mark_failed_precomputes(svc: CampaignService, actor: str = "coordinator") ->
             )
             c.state = "failed"
             out.append(c.id)
+    for cid in out:  # committed: its partial table is no longer needed
+        svc._assemblies.drop(cid)
     return out
 
 
@@ -580,12 +587,16 @@ def _load_prepared(svc: CampaignService, campaign_id: int) -> Prepared:
             for m in s.scalars(select(ModelMargin).where(ModelMargin.campaign_id == c.id))
         }
         n = len(ctrl)
-        chunks = s.scalars(
-            select(GapTableChunk)
-            .where(GapTableChunk.campaign_id == c.id)
-            .execution_options(yield_per=1)  # one chunk's bytes in memory at a time
-        )
-        table = compact_table(n, chunks)
+        assembled = svc._assemblies.take(c.id, n)  # filled as the tiles committed
+        if assembled is not None:
+            table = assembled
+        else:
+            chunks = s.scalars(
+                select(GapTableChunk)
+                .where(GapTableChunk.campaign_id == c.id)
+                .execution_options(yield_per=1)  # one chunk's bytes in memory at a time
+            )
+            table = compact_table(n, chunks)
     W_i, W_o = res.get("W_i"), res.get("W_o")
     systems = [x.system for x in ctrl]
     prepared = Prepared(

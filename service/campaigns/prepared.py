@@ -3,6 +3,7 @@ once and kept in a bounded cache, and the loaded part that grows with tests and 
 
 from __future__ import annotations
 
+import threading
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from typing import Any, cast
@@ -13,7 +14,7 @@ from ccert.schemas.campaign import Campaign as CampaignSpec
 from ccert.schemas.documents import parse_system
 from ccert.workers.lti import FloatArray, StateSpace
 
-from ..db.models import GapTableChunk, Job
+from ..db.models import GapTableChunk, Job, floor_float32
 from ..engine import Facts, TestFact
 from ..errors import ComputeFailed
 from ..gap_matrix import QuantizedGaps
@@ -71,12 +72,88 @@ def compact_table(n: int, chunks: Iterable[GapTableChunk]) -> QuantizedGaps:
     entry is missing."""
     table = QuantizedGaps(n)
     for ch in chunks:
-        v, _e = ch.unpack()
+        v, _e = ch.unpack()  # float32 rounded down as stored (float64 in older rows)
         table.put_block(ch.row_start, ch.col_start, v)
     missing = table.missing()
     if missing:
         raise ComputeFailed(f"the gap table has {missing} missing entries")
     return table
+
+
+class TableAssemblies:
+    """The engine tables of precomputing campaigns, filled tile by tile as their results
+    commit, so that a campaign turning ready needs no read of its stored table (at 20,000
+    controllers that read is 800 MB from the database, about half a minute).
+
+    Each entry is the 16-bit table that :func:`compact_table` would load from the stored
+    chunks, code for code: the blocks are rounded down to float32 first, as stored.  It is
+    a cache: a campaign not assembled here (a coordinator restart mid-precompute, another
+    process, the byte budget) is loaded from the database as before.  Thread-safe: results
+    commit on the transport's threads.
+    """
+
+    def __init__(self, budget_bytes: int) -> None:
+        self.budget_bytes = budget_bytes
+        self._tables: dict[int, QuantizedGaps] = {}
+        self._refused: set[int] = set()
+        self._guard = threading.Lock()
+        self.hits = 0  # tables handed out complete (the rest were loaded from the database)
+
+    def put(
+        self, campaign_id: int, n: int, row_start: int, col_start: int, values: FloatArray
+    ) -> None:
+        """Add one committed tile of campaign ``campaign_id`` (n controllers); a campaign
+        whose table would exceed the budget is not assembled (it loads from the database).
+
+        Parameters
+        ----------
+        campaign_id, n : int
+            The campaign and its number of controllers (the table is n×n).
+        row_start, col_start : int
+            Where the tile lies; its mirror is filled too.
+        values : ndarray
+            The tile's computed values (float64, as the worker sent them).
+        """
+        with self._guard:
+            table = self._tables.get(campaign_id)
+            if table is None:
+                if campaign_id in self._refused:
+                    return
+                used = sum(t.nbytes for t in self._tables.values())
+                if used + 2 * n * n > self.budget_bytes:
+                    self._refused.add(campaign_id)
+                    return
+                table = self._tables[campaign_id] = QuantizedGaps(n)
+            if table.n != n:
+                self._tables.pop(campaign_id)
+                self._refused.add(campaign_id)
+                return
+        # disjoint tiles of one table: written outside the guard (numpy releases no
+        # element twice; a tile delivered twice writes the same codes)
+        table.put_block(row_start, col_start, floor_float32(values).astype(np.float64))
+
+    def take(self, campaign_id: int, n: int) -> QuantizedGaps | None:
+        """The assembled table of a campaign, removed from here, if it is complete (an
+        incomplete one, e.g. a tile whose commit hook still runs, is loaded from the
+        database instead).  Later tiles of the campaign are ignored until :meth:`drop`."""
+        with self._guard:
+            table = self._tables.pop(campaign_id, None)
+            self._refused.add(campaign_id)
+        if table is None or table.n != n or table.missing():
+            return None
+        with self._guard:
+            self.hits += 1
+        return table
+
+    def drop(self, campaign_id: int) -> None:
+        with self._guard:
+            self._tables.pop(campaign_id, None)
+            self._refused.discard(campaign_id)
+
+    @property
+    def nbytes(self) -> int:
+        with self._guard:
+            return sum(t.nbytes for t in self._tables.values())
 
 
 @dataclass

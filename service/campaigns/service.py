@@ -62,7 +62,7 @@ from ..errors import NotFound
 from ..executor import EmbeddedExecutor, Executor
 from ..replanner import Replanner
 from . import create, decisions, kcell, precompute, records
-from .prepared import Prepared
+from .prepared import Prepared, TableAssemblies
 
 log = logging.getLogger("ccert.campaigns")
 
@@ -152,6 +152,8 @@ class CampaignService:
         self._prepared: OrderedDict[int, Prepared] = OrderedDict()
         self._prepared_guard = threading.Lock()
         self._loading: dict[int, threading.Lock] = {}  # one load of a campaign at a time
+        # precomputing campaigns' engine tables, filled as their tiles commit
+        self._assemblies = TableAssemblies(precompute.PREPARED_CACHE_BYTES)
         # campaign statuses by id: (commit count, monotonic time, status, JSON), newest last
         self._status: OrderedDict[int, tuple[int, float, CampaignStatus, bytes]] = OrderedDict()
         self._status_guard = threading.Lock()
@@ -345,6 +347,7 @@ class CampaignService:
         done: nothing more is planned for it; a later request loads it again)."""
         with self._prepared_guard:
             self._prepared.pop(campaign_id, None)
+        self._assemblies.drop(campaign_id)
         for key in [k for k in list(self._designs) if k[0] == campaign_id]:
             self._designs.pop(key, None)
 

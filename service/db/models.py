@@ -183,9 +183,18 @@ class GapTableChunk(Base):
     """One rectangular block [row_start,row_stop) × [col_start,col_stop) of a campaign's
     pairwise gap table, indexed by ``Controller.index``.
 
-    ``values``: float64 little-endian, row-major.  ``exact_flags``: one bit per entry
-    (numpy ``packbits``, big bit order), set where the value is an exact/upper-bound δν
-    rather than a grid lower bound.  NaN marks an entry not computed.
+    ``values``, by ``encoding``:
+
+    * ``f4le-floor+bits`` (written since Dec 2026): float32 little-endian, row-major, each
+      the largest float32 ≤ the computed float64 value, so a stored entry is still a lower
+      bound of the grid value (relative rounding < 2⁻²³; the engine reads 16-bit codes of
+      them anyway, service/gap_matrix.py).  Half the bytes of float64: a 20,000-controller
+      table's upper triangle is 800 MB, not 1.6 GB.
+    * ``f8le-rowmajor+bits`` (older rows, still read): float64 little-endian, row-major.
+
+    ``exact_flags``: one bit per entry (numpy ``packbits``, big bit order), set where the
+    computed value was an exact δν rather than a grid lower bound (stored rounded down as
+    above: an upper bound from it is value·(1 + 2⁻²³)).  NaN marks an entry not computed.
     """
 
     __tablename__ = "gap_table_chunks"
@@ -195,7 +204,12 @@ class GapTableChunk(Base):
         ),
     )
 
-    ENCODING = "f8le-rowmajor+bits"
+    ENCODING = "f4le-floor+bits"
+    #: encoding → little-endian dtype of the values
+    VALUE_DTYPES: ClassVar[dict[str, str]] = {
+        "f4le-floor+bits": "<f4",
+        "f8le-rowmajor+bits": "<f8",
+    }
 
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
     campaign_id: Mapped[int] = _fk("campaigns.id")
@@ -224,7 +238,7 @@ class GapTableChunk(Base):
         scaling_key: str = "unscaled",
         job_id: int | None = None,
     ) -> GapTableChunk:
-        v = np.asarray(values, dtype="<f8")
+        v = np.asarray(values, dtype=float)
         e = np.asarray(exact, dtype=bool)
         if v.ndim != 2 or v.shape != e.shape:
             raise ValueError("values and exact must be 2-D arrays of the same shape")
@@ -236,19 +250,32 @@ class GapTableChunk(Base):
             col_start=col_start,
             col_stop=col_start + v.shape[1],
             encoding=cls.ENCODING,
-            values=v.tobytes(order="C"),
+            values=floor_float32(v).astype("<f4").tobytes(order="C"),
             exact_flags=np.packbits(e.ravel()).tobytes(),
             job_id=job_id,
         )
 
     def unpack(self) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
-        if self.encoding != self.ENCODING:
+        """(values, exact) as float64 and bool (rows, cols) arrays, whatever the encoding."""
+        dtype = self.VALUE_DTYPES.get(self.encoding)
+        if dtype is None:
             raise ValueError(f"unknown gap chunk encoding {self.encoding!r}")
         shape = (self.row_stop - self.row_start, self.col_stop - self.col_start)
-        v = np.frombuffer(self.values, dtype="<f8").reshape(shape).astype(np.float64)
+        v = np.frombuffer(self.values, dtype=dtype).reshape(shape).astype(np.float64)
         n = shape[0] * shape[1]
         e = np.unpackbits(np.frombuffer(self.exact_flags, dtype=np.uint8), count=n)
         return v, e.astype(bool).reshape(shape)
+
+
+def floor_float32(values: NDArray[np.float64]) -> NDArray[np.float32]:
+    """The largest float32 ≤ each value (a stored gap must stay a lower bound of the
+    computed one; numpy's cast rounds to nearest, so the entries it rounded up step down
+    one float32 ulp)."""
+    v = np.asarray(values, dtype=np.float64)
+    f = v.astype(np.float32)
+    up = f.astype(np.float64) > v
+    f[up] = np.nextafter(f[up], np.float32(-np.inf))
+    return f
 
 
 # --------------------------------------------------------------------------- test data

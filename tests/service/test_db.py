@@ -18,6 +18,8 @@ import numpy as np
 import pytest
 from alembic.autogenerate import compare_metadata
 from alembic.runtime.migration import MigrationContext
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from sqlalchemy import func, inspect, select, text
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
@@ -42,7 +44,7 @@ from ccert.service.db import (
     store_test_record,
     upgrade,
 )
-from ccert.service.db.models import ApiToken
+from ccert.service.db.models import ApiToken, floor_float32
 from tests.helpers import PgServer
 
 # --------------------------------------------------------------------------- fixtures
@@ -234,13 +236,56 @@ def test_gap_table_chunk_round_trips_values_and_exact_flags(
         ch = s.scalars(select(GapTableChunk)).one()
         v, e = ch.unpack()
     assert (ch.row_stop, ch.col_stop) == (37, 106)
-    np.testing.assert_array_equal(v, vals)
+    assert ch.encoding == "f4le-floor+bits" and len(ch.values) == 4 * 37 * 53
+    # float32, rounded down: still lower bounds, within one float32 ulp
+    ok = ~np.isnan(vals)
+    assert np.isnan(v[3, 4]) and np.array_equal(np.isnan(v), ~ok)
+    assert np.all(v[ok] <= vals[ok])
+    assert np.all(vals[ok] - v[ok] <= vals[ok] * 2.0**-23)
+    assert np.array_equal(v, v.astype(np.float32).astype(float), equal_nan=True)
     np.testing.assert_array_equal(e, exact)
     assert len(ch.exact_flags) == (37 * 53 + 7) // 8  # one bit per pair
     with pytest.raises(IntegrityError), sessions() as s, s.begin():  # one row per block
         s.add(
             GapTableChunk.pack(campaign_id=cid, row_start=0, col_start=53, values=vals, exact=exact)
         )
+
+
+def test_gap_table_chunks_in_the_older_float64_encoding_still_read(
+    sessions: sessionmaker[Session],
+) -> None:
+    cid, _ = make_campaign(sessions)
+    vals = np.random.default_rng(1).random((4, 6))
+    exact = np.eye(4, 6, dtype=bool)
+    with sessions() as s, s.begin():
+        s.add(
+            GapTableChunk(
+                campaign_id=cid,
+                row_start=2,
+                row_stop=6,
+                col_start=0,
+                col_stop=6,
+                encoding="f8le-rowmajor+bits",
+                values=vals.astype("<f8").tobytes(),
+                exact_flags=np.packbits(exact.ravel()).tobytes(),
+            )
+        )
+    with sessions() as s:
+        v, e = s.scalars(select(GapTableChunk)).one().unpack()
+    np.testing.assert_array_equal(v, vals)  # bit for bit
+    np.testing.assert_array_equal(e, exact)
+    with sessions() as s, s.begin():
+        s.scalars(select(GapTableChunk)).one().encoding = "f2le"
+    with sessions() as s, pytest.raises(ValueError, match="unknown gap chunk encoding 'f2le'"):
+        s.scalars(select(GapTableChunk)).one().unpack()
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.floats(min_value=0.0, max_value=1.0, allow_subnormal=True))
+def test_floor_float32_is_the_largest_float32_not_above(x: float) -> None:
+    f = floor_float32(np.array([x]))[0]
+    assert f.dtype == np.float32 and float(f) <= x
+    assert float(np.nextafter(f, np.float32(np.inf))) > x  # the next float32 is above
 
 
 def test_foreign_keys_are_enforced(sessions: sessionmaker[Session]) -> None:

@@ -123,3 +123,46 @@ def test_the_compact_table_loses_no_decision_on_the_bundled_campaigns(
         j: d.status for j, d in dense.final.decisions.items()
     }
     assert dense.final.decisions  # the campaign decides something
+
+
+def test_a_table_assembled_tile_by_tile_equals_the_one_loaded_from_the_stored_chunks() -> None:
+    from ccert.service.campaigns.prepared import TableAssemblies, compact_table
+    from ccert.service.db.models import GapTableChunk
+
+    n, edges = 23, [(0, 8), (8, 16), (16, 23)]
+    t = symmetric(n, 5)
+    tiles = [(r, c) for k, r in enumerate(edges) for c in edges[k:]]
+    chunks = [
+        GapTableChunk.pack(
+            campaign_id=1,
+            row_start=r0,
+            col_start=c0,
+            values=t[r0:r1, c0:c1],
+            exact=np.zeros((r1 - r0, c1 - c0), dtype=bool),
+        )
+        for (r0, r1), (c0, c1) in tiles
+    ]
+    loaded = compact_table(n, chunks)
+    asm = TableAssemblies(budget_bytes=2 * n * n)
+    for (r0, r1), (c0, c1) in reversed(tiles):  # in any order
+        asm.put(7, n, r0, c0, t[r0:r1, c0:c1])
+    assert asm.nbytes == 2 * n * n
+    got = asm.take(7, n)
+    assert got is not None and asm.hits == 1 and asm.nbytes == 0
+    np.testing.assert_array_equal(got.codes, loaded.codes)  # code for code
+    asm.put(7, n, 0, 0, t[:8, :8])  # a late tile after the take is ignored
+    assert asm.nbytes == 0 and asm.take(7, n) is None
+
+
+def test_an_incomplete_or_over_budget_assembly_is_not_used() -> None:
+    from ccert.service.campaigns.prepared import TableAssemblies
+
+    t = symmetric(10, 6)
+    asm = TableAssemblies(budget_bytes=2 * 10 * 10)
+    asm.put(1, 10, 0, 0, t[:5, :5])
+    assert asm.take(1, 10) is None  # missing entries: loaded from the database instead
+    asm.put(2, 10, 0, 0, t)
+    asm.put(3, 10, 0, 0, t)  # a second table would exceed the budget
+    assert asm.nbytes == 200 and asm.take(3, 10) is None
+    got = asm.take(2, 10)
+    assert got is not None and got.missing() == 0 and asm.hits == 1

@@ -55,6 +55,7 @@ from ccert.service.db import (
     make_engine,
     make_session_factory,
 )
+from ccert.service.db.models import floor_float32
 from ccert.service.errors import Conflict
 from ccert.service.executor import CampaignJobQueue, EmbeddedExecutor
 from ccert.service.gap_matrix import QuantizedGaps
@@ -226,7 +227,8 @@ def assert_equals_one_shot(got: dict[str, Any]) -> None:
     ref = reference(got["spec"])
     assert ref.nugap is not None and ref.exact is not None
     assert ref.b_model is not None and ref.margins is not None
-    np.testing.assert_array_equal(got["nugap"], np.array(ref.nugap))  # bit for bit
+    # bit for bit, after the storage's rounding down to float32 (GapTableChunk)
+    np.testing.assert_array_equal(got["nugap"], floor_float32(np.array(ref.nugap)))
     np.testing.assert_array_equal(got["exact"], np.array(ref.exact))
     want = [
         (k, b, m.b_lower, m.stable, m.omega_peak, m.bound_kind)
@@ -361,6 +363,11 @@ def test_embedded_chunked_precompute_equals_one_shot(
     compact = svc._prepare(cid).nugap
     np.testing.assert_array_equal(compact.codes, QuantizedGaps.from_dense(got["nugap"]).codes)
     assert compact.missing() == 0
+    # it was assembled as the tiles committed, not read back; a restarted coordinator reads
+    # the stored chunks and gets the same codes
+    assert svc._assemblies.hits == 1 and svc._assemblies.nbytes == 0
+    again = CampaignService(sf)._prepare(cid).nugap
+    np.testing.assert_array_equal(again.codes, compact.codes)
 
 
 def test_a_chunked_mimo_campaign_settles_the_wnc_through_the_pivot(tmp_path: Path) -> None:
@@ -514,7 +521,7 @@ def test_stale_and_duplicate_chunk_results_store_nothing(tmp_path: Path) -> None
         assert ch.job_id == second.id
         v, e = ch.unpack()
     rv, re_ = result.arrays()
-    np.testing.assert_array_equal(v, rv)
+    np.testing.assert_array_equal(v, floor_float32(rv))  # stored rounded down
     np.testing.assert_array_equal(e, re_)
     assert svc.status(cid).status == "precomputing"
 
