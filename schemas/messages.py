@@ -950,6 +950,11 @@ class Keys:
         return f"{self.prefix}/heartbeat"
 
     @property
+    def lab(self) -> str:
+        """Live tests streamed by labs (ccert.schemas.lab_stream)."""
+        return f"{self.prefix}/lab"
+
+    @property
     def workers(self) -> str:
         """The liveliness pattern matching every worker's token."""
         return f"{self.prefix}/workers/*"

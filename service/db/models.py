@@ -312,6 +312,56 @@ class TestRecord(Base):
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
 
 
+class LabStream(Base):
+    """A live test a lab streams (``ccert lab run``, ccert.schemas.lab_stream): what it
+    will become (``request``: the record's metadata, the priors, the margin floor), how far
+    it got, and the stop rule the coordinator sent back with its reason."""
+
+    __tablename__ = "lab_streams"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    stream_id: Mapped[str] = mapped_column(String(128), unique=True)
+    campaign_id: Mapped[int] = _fk("campaigns.id")
+    controller_id: Mapped[int] = _fk("controllers.id")
+    actor: Mapped[str] = mapped_column(String(200))
+    request: Mapped[dict[str, Any]] = mapped_column(JSONType)
+    state: Mapped[str] = mapped_column(String(16), default="open")  # open | finished
+    next_seq: Mapped[int] = mapped_column(Integer, default=0)
+    samples: Mapped[int] = mapped_column(Integer, default=0)
+    stop_rule: Mapped[str | None] = mapped_column(String(16))  # decided | unsafe | useless
+    stop_reason: Mapped[str | None] = mapped_column(Text)
+    stop_samples: Mapped[int | None] = mapped_column(Integer)
+    test_record_id: Mapped[int | None] = mapped_column(
+        ForeignKey("test_records.id", ondelete="SET NULL")
+    )
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+    updated_at: Mapped[datetime] = mapped_column(default=utcnow)
+
+
+class LabStreamBatch(Base):
+    """Batch ``seq`` of a live test: ``samples`` rows of [w, y, u] as float64 LE, row-major
+    (stored once: the unique key makes a resent batch a no-op)."""
+
+    __tablename__ = "lab_stream_batches"
+    __table_args__ = (UniqueConstraint("stream_pk", "seq", name="uq_lab_stream_batches_seq"),)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    stream_pk: Mapped[int] = _fk("lab_streams.id")
+    seq: Mapped[int] = mapped_column(Integer)
+    start: Mapped[int] = mapped_column(Integer)
+    samples: Mapped[int] = mapped_column(Integer)
+    channels: Mapped[int] = mapped_column(Integer)
+    data: Mapped[bytes] = mapped_column(LargeBinary)
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+
+    def array(self) -> NDArray[np.float64]:
+        return (
+            np.frombuffer(self.data, dtype="<f8")
+            .reshape(self.samples, self.channels)
+            .astype(np.float64)
+        )
+
+
 class Estimate(Base):
     """Bounds on the true b(P, C) from one test record."""
 
