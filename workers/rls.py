@@ -139,11 +139,77 @@ class RecursiveLS:
         self.gamma = 0.5 * (g + g.T)
 
     def update_many(self, X: FloatArray, z: FloatArray) -> None:
-        """Add samples in order: rows of ``X`` (n, p) with measurements ``z`` (n,) or
-        (n, channels)."""
+        """Add samples in order, one :meth:`update` each: rows of ``X`` (n, p) with
+        measurements ``z`` (n,) or (n, channels)."""
         Z = np.asarray(z, dtype=float).reshape(len(X), self.channels)
         for xk, zk in zip(np.asarray(X, dtype=float), Z, strict=True):
             self.update(xk, zk)
+
+    def update_block(self, X: FloatArray, z: FloatArray) -> None:
+        """Add a block of samples in order, with the same result as :meth:`update_many`
+        to rounding, in matrix products instead of one rank-one step per sample.
+
+        The lagged sums (9), (11)–(13) of the block's pairs (t_j, t_{j+i}), i = 0 … s, are
+        one product per lag over the block preceded by the last s samples (zeros before
+        the first sample add nothing).  The estimate is the block form of (5)–(7):
+        with S = I + X Γ Xᵀ, θ ← θ + (Zᵀ − θ Xᵀ) S⁻¹ X Γ and Γ ← Γ − (X Γ)ᵀ S⁻¹ X Γ
+        (Woodbury: Γ⁻¹ grows by XᵀX, exactly what the per-sample steps add).  Before the
+        start, the block's XᵀX and ZᵀX are accumulated and the start is tried once at its
+        end (so it may come a few samples later than per sample; the estimate is the
+        least-squares one either way).
+
+        Parameters
+        ----------
+        X : FloatArray
+            (n, p) regressors, in time order.
+        z : FloatArray
+            (n,) or (n, channels) measurements.
+        """
+        X = np.asarray(X, dtype=float)
+        n = X.shape[0] if X.ndim == 2 else -1
+        if X.ndim != 2 or X.shape[1] != self.p or np.asarray(z).size != n * self.channels:
+            raise ValueError(
+                f"need X of shape (n, {self.p}) and n × {self.channels} measurements, got "
+                f"{X.shape} and {np.shape(z)}"
+            )
+        if n == 0:
+            return
+        Z = np.asarray(z, dtype=float).reshape(n, self.channels)
+        s = self.s
+        # [the last s samples, oldest first; the block]: row s + b is the block's sample b
+        Ex = np.concatenate([self._px[::-1], X])
+        Ez = np.concatenate([self._pz[::-1], Z])
+        xx = X.T @ X
+        self.lam[0] += xx
+        self.c[0] += xx
+        self.a[0] += np.sum(Z * Z, axis=0)
+        self.b[0] += 2.0 * Z.T @ X
+        for i in range(1, s + 1):
+            Xo, Zo = Ex[s - i : s - i + n], Ez[s - i : s - i + n]  # each sample's i-th older
+            cross = Xo.T @ X  # Σ x_j x_{j+i}ᵀ, j the older sample
+            self.lam[i] += cross + cross.T
+            self.c[i] += cross
+            self.a[i] += np.sum(Zo * Z, axis=0)
+            self.b[i] += Zo.T @ X + Z.T @ Xo
+        if s:
+            self._px = Ex[-s:][::-1].copy()
+            self._pz = Ez[-s:][::-1].copy()
+            self._m = min(self._m + n, s)
+        self.n += n
+        if self.gamma is None or self.theta is None:
+            self._xx += xx
+            self._zx += Z.T @ X
+            if self.n >= self.p and np.linalg.cond(self._xx) < MAX_START_CONDITION:
+                inv = np.asarray(np.linalg.inv(self._xx), dtype=float)
+                self.gamma = 0.5 * (inv + inv.T)
+                self.theta = self._zx @ self.gamma
+            return
+        XG = X @ self.gamma  # (n, p)
+        S = np.eye(n) + XG @ X.T
+        K = np.linalg.solve(S, XG)  # S⁻¹ X Γ
+        self.theta = self.theta + (Z.T - self.theta @ X.T) @ K
+        g = self.gamma - XG.T @ K
+        self.gamma = 0.5 * (g + g.T)
 
     def autocorrelation(self, channel: int = 0) -> FloatArray:
         """R̂_n(iΔ), i = 0 … s, of ``channel``'s residuals, eq. (10) (1/n normalization, as

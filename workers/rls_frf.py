@@ -164,6 +164,16 @@ class RecursiveFRF:
         self.fit.update(x, np.asarray(samples, dtype=float))
         self.k += 1
 
+    def update_block(self, samples: FloatArray) -> None:
+        """Add the next samples (n, channels), as n :meth:`update` calls to rounding
+        (:meth:`RecursiveLS.update_block`)."""
+        Z = np.asarray(samples, dtype=float)
+        if Z.ndim != 2 or Z.shape[1] != self.channels:
+            raise ValueError(f"expected (n, {self.channels}) channel samples, got {Z.shape}")
+        X = sine_regressors(self.omega, np.arange(self.k, self.k + Z.shape[0], dtype=float))
+        self.fit.update_block(X, Z)
+        self.k += Z.shape[0]
+
     @property
     def started(self) -> bool:
         return self.fit.started

@@ -4,6 +4,8 @@ at the stated rate with colored noise (their Example 2)."""
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import pytest
 
@@ -59,6 +61,29 @@ def test_the_recursion_equals_batch_least_squares(s: int) -> None:
                 got.covariance, ref.covariance, rtol=10 * rtol, atol=1e-9 * scale / (k + 1)
             )
     assert rls.started
+
+
+@pytest.mark.parametrize("s", [0, 3, 6])
+def test_block_updates_equal_the_per_sample_recursion_and_batch_least_squares(s: int) -> None:
+    """Blocks of uneven sizes (1 sample, shorter and longer than s, the start inside a
+    block) give the per-sample recursion's estimate, covariance and autocorrelation."""
+    rng = np.random.default_rng(11 + s)
+    X, z, _ = example2(rng, 300)
+    Z = np.stack([z, 0.5 * z + rng.standard_normal(300)], axis=1)  # two channels
+    one, block = RecursiveLS(4, s, channels=2), RecursiveLS(4, s, channels=2)
+    one.update_many(X, Z)
+    edges = [0, 1, 3, 10, 11, 50, 97, 160, 161, 300]
+    for a, b in itertools.pairwise(edges):
+        block.update_block(X[a:b], Z[a:b])
+    assert block.n == one.n == 300 and block.started
+    for ch in (0, 1):
+        got, ref, lsq = block.estimate(ch), one.estimate(ch), batch_ls(X, Z[:, ch], s)
+        for want in (ref, lsq):
+            np.testing.assert_allclose(got.theta, want.theta, rtol=1e-9, atol=1e-12)
+            np.testing.assert_allclose(got.autocorrelation, want.autocorrelation, rtol=1e-8)
+            np.testing.assert_allclose(got.covariance, want.covariance, rtol=1e-7, atol=1e-15)
+    with pytest.raises(ValueError, match="need X of shape"):
+        block.update_block(X[:3, :2], Z[:3])
 
 
 def test_it_starts_once_the_regressors_are_separable() -> None:

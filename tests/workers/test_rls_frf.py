@@ -41,6 +41,23 @@ def test_noise_free_sines_give_the_response_exactly_before_a_period() -> None:
     assert np.all(est.magnitude_sigma < 1e-6)  # no noise: no spread
 
 
+def test_blocks_of_samples_give_the_per_sample_estimate() -> None:
+    rng = np.random.default_rng(3)
+    y = outputs(230, np.stack([ma3_noise(rng, 230), ma3_noise(rng, 230)], axis=1) * 0.05)
+    one, block = RecursiveFRF(OMEGA, INPUT, 2, s=3), RecursiveFRF(OMEGA, INPUT, 2, s=3)
+    for row in y:
+        one.update(row)
+    for a in range(0, 230, 23):
+        block.update_block(y[a : a + 23])
+    a, b = one.estimate(), block.estimate()
+    assert block.k == one.k == 230
+    np.testing.assert_allclose(b.response, a.response, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(b.magnitude_sigma, a.magnitude_sigma, rtol=1e-7)
+    np.testing.assert_allclose(b.phase_sigma, a.phase_sigma, rtol=1e-7)
+    with pytest.raises(ValueError, match="channel samples"):
+        block.update_block(y[:3, :1])
+
+
 def test_the_regressors_are_the_phasor_model() -> None:
     k = np.arange(10)
     X = sine_regressors(OMEGA, k)
