@@ -35,6 +35,7 @@ def _command_modules() -> list[Any]:
         cmd_demo,
         cmd_discretize,
         cmd_estimate,
+        cmd_lab,
         cmd_project,
         cmd_report,
         cmd_scale,
@@ -59,6 +60,7 @@ def _command_modules() -> list[Any]:
         cmd_worker,
         cmd_site,
         cmd_discretize,
+        cmd_lab,
     ]
 
 

@@ -11,8 +11,9 @@ of :mod:`ccert.schemas.api`.  httpx is imported on first use, so importing this 
 
 from __future__ import annotations
 
+import json
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from typing import TYPE_CHECKING, Any, TypeVar
 
 from pydantic import BaseModel, ValidationError
@@ -42,6 +43,7 @@ from .client_errors import WaitTimeout as WaitTimeout
 if TYPE_CHECKING:
     import httpx
 
+    from ccert.schemas.lab_stream import LiveView
     from ccert.schemas.report import ReportData
 
 M = TypeVar("M", bound=BaseModel)
@@ -168,6 +170,54 @@ class Client:
 
     def next(self, campaign_id: int) -> dict[str, Any]:
         return dict(self._call("GET", f"/campaigns/{campaign_id}/next"))
+
+    def live(self, campaign_id: int) -> LiveView:
+        """The campaign's live tests now (``GET /campaigns/{id}/live``)."""
+        from ccert.schemas.lab_stream import LiveView
+
+        return self._typed(LiveView, f"/campaigns/{campaign_id}/live")
+
+    def live_events(self, campaign_id: int, timeout: float | None = None) -> Iterator[LiveView]:
+        """The live view at once and after every change (Server-Sent Events), until the
+        connection closes or ``timeout`` seconds pass.  The server sends a keep-alive
+        comment every 15 s, so a silence of 30 s means it is gone."""
+        import httpx
+
+        from ccert.schemas.lab_stream import LiveView
+
+        path = f"/campaigns/{campaign_id}/live"
+        deadline = None if timeout is None else time.monotonic() + timeout
+        read = 30.0 if timeout is None else min(30.0, timeout)
+        try:
+            with self._http.stream(
+                "GET",
+                path,
+                headers={"Accept": "text/event-stream"},
+                timeout=httpx.Timeout(self._http.timeout.connect, read=read),
+            ) as r:
+                if r.status_code >= 400:
+                    r.read()
+                    try:
+                        msg = str(r.json().get("error", r.text))
+                    except ValueError:
+                        msg = r.text
+                    raise ApiError(r.status_code, _first_line(msg) or r.reason_phrase)
+                data: list[str] = []
+                for line in r.iter_lines():
+                    if line.startswith("data:"):
+                        data.append(line[5:].strip())
+                    elif not line and data:
+                        yield self._model(LiveView, json.loads("".join(data)), f"GET {path}")
+                        data = []
+                    if deadline is not None and time.monotonic() > deadline:
+                        return
+        except httpx.ReadTimeout:
+            if deadline is not None and time.monotonic() >= deadline - 0.5:
+                return
+            raise Unreachable(f"GET {self.base_url}{path}: the event stream went silent") from None
+        except httpx.TransportError as exc:
+            why = _first_line(str(exc)) or type(exc).__name__
+            raise Unreachable(f"cannot reach the coordinator at {self.base_url}: {why}") from None
 
     def upload(
         self, campaign_id: int, result: dict[str, Any], idempotency_key: str | None = None

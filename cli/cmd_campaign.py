@@ -7,6 +7,8 @@
     ccert campaign status ID
     ccert campaign wait ID [--until ready|done] [--timeout S]
     ccert campaign next ID                the proposed next test
+    ccert campaign watch ID [--stream S] [--once] [--until-finished] [--timeout S]
+                                          the live tests labs stream (ccert lab run)
     ccert campaign upload ID RESULT.json [--idempotency-key K]
     ccert campaign upload-record ID RECORD.npz --priors PRIORS.json [--meta META.json] [--wait]
     ccert campaign tests ID [TEST_ID]     uploaded tests, their estimates and jobs
@@ -28,6 +30,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -112,6 +115,25 @@ def register(sub: Any) -> None:
     )
     p = cmd("next", "the proposed next test", cmd_next, print_next)
     p.add_argument("id", type=int)
+    p = cmd(
+        "watch",
+        "follow the campaign's live tests (streamed by ccert lab run) as they run",
+        cmd_watch,
+        print_watch,
+    )
+    p.add_argument("id", type=int)
+    p.add_argument("--once", action="store_true", help="print the view now and exit")
+    p.add_argument(
+        "--stream", action="append", metavar="STREAM_ID", help="only these streams (repeatable)"
+    )
+    p.add_argument(
+        "--until-finished",
+        action="store_true",
+        help="exit once every stream is finished (and there is at least one)",
+    )
+    p.add_argument(
+        "--timeout", type=float, default=None, metavar="S", help="exit after S seconds (exit 6)"
+    )
     p = cmd("upload", "upload a test result file (JSON or YAML)", cmd_upload, print_upload)
     p.add_argument("id", type=int)
     p.add_argument(
@@ -338,6 +360,58 @@ def cmd_wait(args: argparse.Namespace) -> dict[str, Any]:
 def cmd_next(args: argparse.Namespace) -> dict[str, Any]:
     with _client(args) as c:
         return c.next(args.id)
+
+
+def cmd_watch(args: argparse.Namespace) -> dict[str, Any]:
+    """Print a line per stream at every change (not with --json); return the last view."""
+    from ccert.client import WaitTimeout
+    from ccert.live_view import stream_lines
+    from ccert.schemas.lab_stream import LiveView
+
+    if args.timeout is not None and not (math.isfinite(args.timeout) and args.timeout > 0):
+        raise SchemaError("--timeout: must be a positive number of seconds")
+    with _client(args) as c:
+        wanted = set(args.stream or ())
+
+        def only(view: LiveView) -> LiveView:
+            if not wanted:
+                return view
+            keep = [x for x in view.streams if x.stream_id in wanted]
+            return view.model_copy(update={"streams": keep})
+
+        if args.once:
+            view = only(c.live(args.id))
+            return {"once": True, "events": 1, "view": view.model_dump(mode="json")}
+        events, last, done = 0, None, False
+        for full in c.live_events(args.id, timeout=args.timeout):
+            view = only(full)
+            events, last = events + 1, view
+            if not args.json:
+                for line in stream_lines(view):
+                    print(line, flush=True)
+            done = bool(view.streams) and all(x.state == "finished" for x in view.streams)
+            if args.until_finished and done:
+                break
+        if args.until_finished and not done:
+            raise WaitTimeout(
+                f"campaign {args.id}: live tests still running after {args.timeout:g} s"
+                if args.timeout is not None
+                else f"campaign {args.id}: the event stream ended before the tests finished"
+            )
+        return {
+            "once": False,
+            "events": events,
+            "view": None if last is None else last.model_dump(mode="json"),
+        }
+
+
+def print_watch(out: dict[str, Any]) -> None:
+    from ccert.live_view import stream_lines
+    from ccert.schemas.lab_stream import LiveView
+
+    if out["once"] and out["view"] is not None:  # (streamed lines were printed as they came)
+        for line in stream_lines(LiveView.model_validate(out["view"])):
+            print(line)
 
 
 def cmd_upload(args: argparse.Namespace) -> dict[str, Any]:

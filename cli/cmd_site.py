@@ -49,6 +49,7 @@ from ccert.service.zenoh_access import (
 SITE_SETTINGS = "ccert.json"
 ROUTER_FILE = "router.json5"
 WORKER_FILE = "worker.json5"
+LAB_FILE = "lab.json5"
 USERS_FILE = "zenoh-users.txt"
 DEFAULT_PORT = 7447
 
@@ -248,6 +249,20 @@ def _init(site: Path, args: argparse.Namespace, hosts: list[str]) -> dict[str, A
             usage=f"--site {site} --worker-id ID --token-file F   (or --config {worker})",
             origin="written by `ccert site init`; on another machine copy ccert.json, "
             "worker.json5" + (" and tls/ca.pem" if tls else ""),
+        ),
+    )
+    lab = site / LAB_FILE
+    write_secret(
+        lab,
+        worker_config_text(
+            deployment=dep,
+            connect=[endpoint(proto, hosts[0], args.port)],
+            password=passwords["lab"],
+            ca=tls_dir / "ca.pem" if tls else None,
+            usage=f"--config {lab} --deployment {dep} --token-file F …",
+            origin="written by `ccert site init`; on the lab's machine copy lab.json5"
+            + (" and tls/ca.pem" if tls else ""),
+            user="lab",
         ),
     )
     settings: dict[str, Any] = {

@@ -17,6 +17,7 @@ from .campaign import Campaign
 from .certificate import Certificate
 from .controllers import ControllerSet
 from .excitation_design import ExcitationDesignModel
+from .lab_stream import LabBatch, LabFinish, LabOpen, LabReply, LiveView
 from .lti import System
 from .messages import (
     ClaimReply,
@@ -63,6 +64,11 @@ def schemas() -> dict[str, dict[str, Any]]:
         ("test-record-meta", RecordMeta),
         ("test-upload", RecordUpload),
         ("excitation-design", ExcitationDesignModel),
+        ("lab-open", LabOpen),
+        ("lab-batch", LabBatch),
+        ("lab-finish", LabFinish),
+        ("lab-reply", LabReply),
+        ("live-view", LiveView),
     ):
         doc = model.model_json_schema()
         doc["$schema"] = "https://json-schema.org/draft/2020-12/schema"

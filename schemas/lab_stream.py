@@ -44,7 +44,7 @@ from numpy.typing import NDArray
 from pydantic import Field, model_validator
 
 from .documents import reject_json_constant
-from .messages import ErrorInfo, MessageError, _Message, _Model, decode
+from .messages import Credential, ErrorInfo, MessageError, _Message, _Model, decode
 from .record_meta import RecordMeta
 from .record_upload import UploadPriors
 
@@ -59,7 +59,7 @@ class LabOpen(_Message):
     """Open stream ``stream_id`` for a test of ``meta.controller_id`` in a campaign."""
 
     kind: Literal["lab.open"] = "lab.open"
-    credential: str = Field(min_length=1, repr=False)
+    credential: Credential
     campaign_id: int = Field(ge=1)
     stream_id: StreamId
     meta: RecordMeta
@@ -77,7 +77,7 @@ class LabBatch(_Message):
     """Batch ``seq`` of a stream: ``samples`` consecutive samples of w, y and u."""
 
     kind: Literal["lab.batch"] = "lab.batch"
-    credential: str = Field(min_length=1, repr=False)
+    credential: Credential
     stream_id: StreamId
     seq: int = Field(ge=0)
     start: int = Field(ge=0, description="the index of the batch's first sample in the test")
@@ -129,7 +129,7 @@ class LabFinish(_Message):
     """End stream ``stream_id`` after ``batches`` batches: the record is made and stored."""
 
     kind: Literal["lab.finish"] = "lab.finish"
-    credential: str = Field(min_length=1, repr=False)
+    credential: Credential
     stream_id: StreamId
     batches: int = Field(ge=0, description="how many batches the lab sent (a check)")
 
@@ -197,3 +197,43 @@ def decode_lab_request(data: bytes | None) -> LabOpen | LabBatch | LabFinish:
             "invalid", f"lab request: kind must be one of {sorted(_REQUESTS)}, got {kind!r}"
         )
     return decode(data, cls or LabOpen)
+
+
+# --------------------------------------------------------------------------- the live view
+
+
+class LiveFrequencyPoint(_Model):
+    """The statistical estimate at one excited bin: ‖T̂(ω) e_j‖ of the column the bin's
+    channel excites (a lower estimate of σ̄(T̂(ω))) and its 1σ."""
+
+    omega: float = Field(description="rad/s")
+    gain: float
+    sigma: float
+
+
+class LiveStreamView(_Model):
+    """One stream as the dashboard and ``ccert campaign watch`` show it."""
+
+    stream_id: str
+    controller: str
+    state: Literal["open", "finished"]
+    samples: int = Field(description="samples received and stored")
+    planned: int = Field(description="samples the design records")
+    periods: int
+    n_period: int
+    bounds: list[LiveBound] = Field(description="the deterministic bound at every period")
+    stop: StopState | None
+    rule: StopRule = Field(description="the stop rule's state now")
+    frequency: list[LiveFrequencyPoint] = Field(
+        default_factory=list, description="the latest statistical estimate (statistical)"
+    )
+    test_id: str | None = None
+
+
+class LiveView(_Model):
+    """``GET /campaigns/{id}/live`` (Server-Sent Events ``live``: one per change)."""
+
+    campaign_id: int
+    alpha: float = Field(description="the campaign's certification level")
+    version: int = Field(description="increases with every change of a stream")
+    streams: list[LiveStreamView]

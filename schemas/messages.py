@@ -109,7 +109,14 @@ BandEdge = Literal["inf"] | Annotated[float, Field(ge=0, allow_inf_nan=False)]
 SystemDoc = dict[str, Any]
 
 ErrorCode = Literal[
-    "malformed", "protocol", "invalid", "unknown-worker", "not-found", "internal", "unauthorized"
+    "malformed",
+    "protocol",
+    "invalid",
+    "unknown-worker",
+    "not-found",
+    "internal",
+    "unauthorized",
+    "conflict",
 ]
 
 # a worker's API token (secrets.token_urlsafe(32) is 43 characters)

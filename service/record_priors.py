@@ -11,7 +11,7 @@ from __future__ import annotations
 from typing import Literal
 
 from ccert.schemas.campaign import CampaignPriors
-from ccert.schemas.record_io import ValidatedRecord
+from ccert.schemas.record_meta import RecordMeta
 from ccert.schemas.record_upload import EstimatePriors, UploadPriors
 from ccert.workers.error_bounds import noise_bound_from_amplitude
 
@@ -21,7 +21,7 @@ class PriorsError(ValueError):
 
 
 def resolve_priors(
-    upload: UploadPriors, campaign: CampaignPriors | None, rec: ValidatedRecord
+    upload: UploadPriors, campaign: CampaignPriors | None, meta: RecordMeta
 ) -> EstimatePriors:
     """The upload's priors, completed from the campaign's; :class:`PriorsError` if one is
     still missing (module docstring)."""
@@ -59,8 +59,8 @@ def resolve_priors(
     elif c.u_max is not None:
         u_max, src["u_max"] = c.u_max, "campaign"
     else:
-        u_max, src["u_max"] = max(rec.meta.design.u_max), "design"
-    d = rec.meta.design
+        u_max, src["u_max"] = max(meta.design.u_max), "design"
+    d = meta.design
     amp: float | None = None
     V: float
     if upload.noise_bound is not None:
@@ -68,7 +68,7 @@ def resolve_priors(
     elif upload.noise_amplitude is not None or c.noise_amplitude is not None:
         amp = upload.noise_amplitude if upload.noise_amplitude is not None else c.noise_amplitude
         assert amp is not None
-        channels = len(rec.meta.output_names) + len(rec.meta.input_names)
+        channels = len(meta.output_names) + len(meta.input_names)
         V = noise_bound_from_amplitude(amp, d.n_period * d.periods, channels, len(d.Q[0]))
         src["noise_bound"] = (
             "upload noise_amplitude"

@@ -41,7 +41,7 @@ __all__ = [
     "write_secret",
 ]
 
-USERS = ("coordinator", "worker")
+USERS = ("coordinator", "worker", "lab")
 
 _ROUTER_TEMPLATE = """\
 // The Zenoh router of deployment {deployment!r} ({origin}; the same access-control list
@@ -61,7 +61,8 @@ _ROUTER_TEMPLATE = """\
   }},
   // Everything not allowed below is denied.  A `worker` may only query the claim, result
   // and heartbeat keys of its deployment (and receive the replies) and declare its
-  // liveliness token; the `coordinator` user may do everything under the deployment.
+  // liveliness token; a `lab` may only query the live-test key (ccert lab run); the
+  // `coordinator` user may do everything under the deployment.
   access_control: {{
     enabled: true,
     default_permission: "deny",
@@ -88,6 +89,20 @@ _ROUTER_TEMPLATE = """\
         key_exprs: ["ccert/{deployment}/workers/*"],
       }},
       {{
+        id: "lab-queries",
+        permission: "allow",
+        flows: ["ingress"],
+        messages: ["query"],
+        key_exprs: {lab_keys},
+      }},
+      {{
+        id: "lab-replies",
+        permission: "allow",
+        flows: ["egress"],
+        messages: ["reply"],
+        key_exprs: {lab_keys},
+      }},
+      {{
         id: "coordinator-all",
         permission: "allow",
         flows: ["ingress", "egress"],
@@ -100,11 +115,13 @@ _ROUTER_TEMPLATE = """\
     subjects: [
       {{ id: "workers", usernames: ["worker"] }},
       {{ id: "coordinators", usernames: ["coordinator"] }},
+      {{ id: "labs", usernames: ["lab"] }},
     ],
     policies: [
       {{ rules: ["worker-queries", "worker-replies", "worker-liveliness"],
         subjects: ["workers"] }},
       {{ rules: ["coordinator-all"], subjects: ["coordinators"] }},
+      {{ rules: ["lab-queries", "lab-replies"], subjects: ["labs"] }},
     ],
   }},
 }}
@@ -120,11 +137,10 @@ _ROUTER_TLS = """\
     }},
 """
 
-_WORKER_TEMPLATE = """\
-// A worker of deployment {deployment!r} ({origin}):
-//     ccert worker {usage}
-// It holds the `worker` password: keep it mode 0600.  Each worker also needs its own API
-// token (ccert token create --role worker --label ID; --token-file or $CCERT_WORKER_TOKEN).
+_CLIENT_TEMPLATE = """\
+// A {user} of deployment {deployment!r} ({origin}):
+//     {usage}
+// It holds the `{user}` password: keep it mode 0600.  {token_note}
 {{
   mode: "client",
   connect: {{
@@ -139,7 +155,7 @@ _WORKER_TEMPLATE = """\
 {tls}      // how soon the router drops the liveliness token of a hung (stopped) worker (ms)
       tx: {{ lease: 10000 }},
     }},
-    auth: {{ usrpwd: {{ user: "worker", password: {password} }} }},
+    auth: {{ usrpwd: {{ user: {user_json}, password: {password} }} }},
   }},
 }}
 """
@@ -185,8 +201,17 @@ def router_config_text(
         listen=j(list(listen)),
         users=j(str(users_file)),
         worker_keys=j([f"ccert/{deployment}/{k}" for k in ("claim", "result", "heartbeat")]),
+        lab_keys=j([f"ccert/{deployment}/lab"]),
         tls=tls,
     )
+
+
+_TOKEN_NOTES = {
+    "worker": "Each worker also needs its own API\n// token (ccert token create --role worker "
+    "--label ID; --token-file or $CCERT_WORKER_TOKEN).",
+    "lab": "Each lab also needs its own API token\n// (a team token of its project: ccert "
+    "token create --role team --project P --label LAB).",
+}
 
 
 def worker_config_text(
@@ -197,14 +222,21 @@ def worker_config_text(
     ca: str | os.PathLike[str] | None = None,
     usage: str = "--config THIS-FILE",
     origin: str = "written by ccert",
+    user: str = "worker",
 ) -> str:
-    """A worker's JSON5 client config with the ``worker`` credential (and the CA)."""
+    """A worker's (or, with ``user="lab"``, a lab's) JSON5 client config with that Zenoh
+    credential (and the CA); ``usage`` is the command line that uses it, after the
+    command name."""
     j = json.dumps
     tls = f"      tls: {{ root_ca_certificate: {j(str(ca))} }},\n" if ca is not None else ""
-    return _WORKER_TEMPLATE.format(
+    command = "ccert worker" if user == "worker" else "ccert lab run"
+    return _CLIENT_TEMPLATE.format(
+        user=user,
+        user_json=j(user),
+        token_note=_TOKEN_NOTES[user],
         deployment=deployment,
         origin=origin,
-        usage=usage,
+        usage=f"{command} {usage}",
         connect=j(list(connect)),
         tls=tls,
         password=j(password),
@@ -290,6 +322,7 @@ class LocalCredentials:
     users_file: Path
     router_file: Path
     worker_file: Path
+    lab_file: Path
 
 
 def ensure_local_credentials(
@@ -305,7 +338,9 @@ def ensure_local_credentials(
     except (OSError, ValueError):
         users = {}
     if any(u not in users for u in USERS):
-        users = {u: secrets.token_urlsafe(24) for u in USERS}
+        # only the missing users get a password (a file from before the `lab` user keeps
+        # the others, so remote workers' configs stay valid)
+        users = {u: users.get(u) or secrets.token_urlsafe(24) for u in USERS}
         write_secret(users_file, "".join(f"{u}:{p}\n" for u, p in users.items()))
     else:
         os.chmod(users_file, 0o600)
@@ -330,4 +365,16 @@ def ensure_local_credentials(
             origin="the embedded router of ccert serve",
         ),
     )
-    return LocalCredentials(users_file, router, worker)
+    lab = directory / "lab.json5"
+    write_secret(
+        lab,
+        worker_config_text(
+            deployment=deployment,
+            connect=[loopback_of(listen[0])],
+            password=users["lab"],
+            usage=f"--config {lab} --deployment {deployment} --token-file F …",
+            origin="the embedded router of ccert serve",
+            user="lab",
+        ),
+    )
+    return LocalCredentials(users_file, router, worker, lab)

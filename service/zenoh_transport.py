@@ -684,6 +684,7 @@ class LocalWorkers:
         worker_config: str | None = None,
         reap_interval: float = 5.0,
         credentials_dir: str | None = None,
+        endpoints: Sequence[Callable[[zenoh.Session], Any]] = (),
     ) -> None:
         if not listen and not connect:
             raise ValueError(
@@ -710,6 +711,10 @@ class LocalWorkers:
         self.procs: list[subprocess.Popen[bytes]] = []
         self.session: zenoh.Session | None = None
         self.dispatcher: Dispatcher | None = None
+        # more queryables on the same session (e.g. the labs' LabEndpoint): each factory
+        # returns a started object with stop(), stopped before the dispatcher
+        self.endpoint_factories = list(endpoints)
+        self.endpoints: list[Any] = []
 
     def _connect_endpoint(self) -> str:
         if not self.listen:
@@ -748,6 +753,8 @@ class LocalWorkers:
                 reap_interval=self.reap_interval,
                 auth=self.auth,
             ).start()
+            for make in self.endpoint_factories:
+                self.endpoints.append(make(self.session))
         except BaseException:
             self.stop()
             raise
@@ -814,6 +821,9 @@ class LocalWorkers:
                 p.kill()
                 p.wait(timeout=10)
         self.procs = []
+        for ep in self.endpoints:
+            ep.stop()
+        self.endpoints = []
         if self.dispatcher is not None:
             self.dispatcher.stop()
             self.dispatcher = None

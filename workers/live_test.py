@@ -28,7 +28,7 @@ from typing import Literal
 
 import numpy as np
 
-from .error_bounds import Priors
+from .error_bounds import Priors, noise_bound_from_amplitude
 from .etfe import EstimationError
 from .excitation import ExcitationDesign
 from .lti import FloatArray
@@ -130,8 +130,7 @@ class LiveTest:
                 f"the design records {self.design.n_record} samples; {self._n + w.shape[0]} given"
             )
         done_before = self._n // self.design.n_period
-        for row in z:
-            self._frf.update(row)
+        self._frf.update_block(z)  # Holzel–Morelli's recursion, a block at a time
         self._w.append(w)
         self._z.append(z)
         self._n += w.shape[0]
@@ -152,12 +151,24 @@ class LiveTest:
                 z,
                 dataclasses.replace(self.design, periods=k),
                 n_outputs=self.n_outputs,
-                priors=self.priors,
+                priors=self.priors_for(k),
                 kappa=False,
             )
         except EstimationError as exc:
             return PeriodBound(k, None, str(exc), growth)
         return PeriodBound(k, est, None, growth)
+
+    def priors_for(self, periods: int) -> Priors | None:
+        """The priors of the bound on the first ``periods`` periods: with an amplitude prior
+        |v(t)| ≤ v, V̄ = √(p·q)·√(kN)·v of that record length (the same V̄ the record cut
+        there gets when it is uploaded), else as given."""
+        pr = self.priors
+        if pr is None or pr.noise_amplitude is None:
+            return pr
+        V = noise_bound_from_amplitude(
+            pr.noise_amplitude, periods * self.design.n_period, self.design.n_inputs, 1
+        )
+        return dataclasses.replace(pr, noise_bound=V)
 
     def status(self) -> LiveStatus:
         """The state after the samples so far."""

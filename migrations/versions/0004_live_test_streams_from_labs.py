@@ -1,7 +1,8 @@
 """live test streams from labs
 
 ``lab_streams``: one row per live test a lab streams (ccert.schemas.lab_stream), with the stop
-rule and its reason; ``lab_stream_batches``: its sample batches, stored once by (stream, seq).
+rule and its reason and the deterministic bound at every completed period;
+``lab_stream_batches``: its sample batches, stored once by (stream, seq).
 
 Revision ID: 0004
 Revises: 0003
@@ -41,6 +42,11 @@ def upgrade() -> None:
         sa.Column("stop_rule", sa.String(length=16), nullable=True),
         sa.Column("stop_reason", sa.Text(), nullable=True),
         sa.Column("stop_samples", sa.Integer(), nullable=True),
+        sa.Column(
+            "bounds",
+            sa.JSON().with_variant(postgresql.JSONB(astext_type=sa.Text()), "postgresql"),
+            nullable=False,
+        ),
         sa.Column("test_record_id", sa.Integer(), nullable=True),
         sa.Column("created_at", sa.DateTime(timezone=True), nullable=False),
         sa.Column("updated_at", sa.DateTime(timezone=True), nullable=False),

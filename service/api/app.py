@@ -41,7 +41,7 @@ from ccert.service.queue import JobQueue
 from ccert.service.settings import Settings
 
 from .deps import no_unknown_query
-from .routers import campaigns, health, inspection, reports, tokens
+from .routers import campaigns, health, inspection, live, reports, tokens
 
 log = logging.getLogger("ccert.api")
 
@@ -166,6 +166,7 @@ def _start_workers(settings: Settings, service: CampaignService) -> Any:
     before the session is opened; no fork of this process)."""
     from ccert.schemas.messages import Keys
     from ccert.service.executor import CampaignJobQueue
+    from ccert.service.lab_transport import LabEndpoint
     from ccert.service.zenoh_transport import LocalWorkers
 
     def path(p: Any) -> str | None:
@@ -183,6 +184,12 @@ def _start_workers(settings: Settings, service: CampaignService) -> Any:
         zenoh_config=path(settings.zenoh_config),
         worker_config=path(settings.worker_zenoh_config),
         reap_interval=min(5.0, settings.worker_lease_seconds / 3),
+        # live tests streamed by labs (ccert lab run) on the same session
+        endpoints=[
+            lambda session: LabEndpoint(
+                session, Keys(settings.deployment), service, service.live
+            ).start()
+        ],
     )
     for wid in workers.worker_ids:  # leases held by this coordinator's previous workers
         JobQueue(service.session_factory).revoke_worker(wid, "coordinator restarted")
@@ -325,6 +332,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(tokens.router, prefix="/api/v1", dependencies=strict_query)
     app.include_router(inspection.router, prefix="/api/v1", dependencies=strict_query)
     app.include_router(reports.router, prefix="/api/v1", dependencies=strict_query)
+    app.include_router(live.router, prefix="/api/v1", dependencies=strict_query)
     app.add_middleware(BodyLimit, limit=settings.max_body_bytes)
     from .dashboard import mount_dashboard
 

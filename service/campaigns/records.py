@@ -289,7 +289,7 @@ def upload_record(
                 f"campaign's plant has {want}"
             )
     try:
-        priors = resolve_priors(body.priors, p.spec.priors, rec)
+        priors = resolve_priors(body.priors, p.spec.priors, rec.meta)
     except PriorsError as exc:
         raise BadInput(f"test record: {exc}") from None
     amp = recorded_amplitude(rec.injected, meta.design.to_design())

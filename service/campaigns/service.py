@@ -62,6 +62,7 @@ from ..errors import NotFound
 from ..executor import EmbeddedExecutor, Executor
 from ..replanner import Replanner
 from . import create, decisions, kcell, precompute, records
+from .live import LiveStreams
 from .prepared import Prepared, TableAssemblies
 
 log = logging.getLogger("ccert.campaigns")
@@ -166,6 +167,8 @@ class CampaignService:
         self._locks_guard = threading.Lock()
         # the recommended test length of a proposal (campaign, controller) → test_design
         self._designs: dict[tuple[int, int], dict[str, Any]] = {}
+        # live tests streamed by labs (ccert.schemas.lab_stream)
+        self.live = LiveStreams(self)
         # decisions of an uploaded record's estimate are stored when its job commits
         self.replanner = Replanner(lambda cid: decisions.plan_campaign(self, cid, "coordinator"))
 

@@ -55,7 +55,7 @@ PASSWORDS = {"worker": "w-secret-1", "coordinator": "c-secret-2"}
 
 
 @pytest.mark.parametrize(
-    "name", ["router.json5", "router-site.json5", "worker.json5", "coordinator.json5"]
+    "name", ["router.json5", "router-site.json5", "worker.json5", "coordinator.json5", "lab.json5"]
 )
 def test_every_shipped_zenoh_config_loads_with_explicit_endpoints(name: str) -> None:
     cfg = zenoh.Config.from_file(str(ZENOH / name))
@@ -85,7 +85,7 @@ def test_every_shipped_zenoh_config_loads_with_explicit_endpoints(name: str) -> 
         made = zenoh.Config.from_json5(ours)
         for key in ("listen", "scouting", "transport", "access_control"):
             assert json.loads(made.get_json(key)) == get(key), key
-    if name in ("worker.json5", "coordinator.json5"):
+    if name in ("worker.json5", "coordinator.json5", "lab.json5"):
         assert get("transport/auth/usrpwd/user") == name.split(".")[0]
         assert get("connect/exit_on_failure") is False  # waits for a restarting router
 

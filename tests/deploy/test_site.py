@@ -99,6 +99,7 @@ def test_site_init_writes_the_shipped_router_config_and_private_credentials(tmp_
     for name, mode in (
         ("zenoh-users.txt", 0o600),
         ("worker.json5", 0o600),
+        ("lab.json5", 0o600),
         ("ccert.json", 0o600),
         ("tls/ca.key", 0o600),
         ("tls/router.key", 0o600),
@@ -107,8 +108,8 @@ def test_site_init_writes_the_shipped_router_config_and_private_credentials(tmp_
     ):
         assert stat.S_IMODE((site / name).stat().st_mode) == mode, name
     users = _users(site)
-    assert sorted(users) == ["coordinator", "worker"]
-    assert users["coordinator"] != users["worker"] and min(map(len, users.values())) >= 32
+    assert sorted(users) == ["coordinator", "lab", "worker"]
+    assert len(set(users.values())) == 3 and min(map(len, users.values())) >= 32
     ours = zenoh.Config.from_file(str(site / "router.json5"))
     shipped = zenoh.Config.from_file(str(SHIPPED_ROUTER))
     assert _json(ours, "access_control") == _json(shipped, "access_control")
@@ -121,6 +122,11 @@ def test_site_init_writes_the_shipped_router_config_and_private_credentials(tmp_
         _json(worker, "transport/auth/usrpwd/password"),
     ) == ("worker", users["worker"])
     assert _json(worker, "connect/endpoints") == ["tls/localhost:7999"]
+    lab = zenoh.Config.from_file(str(site / "lab.json5"))
+    assert (
+        _json(lab, "transport/auth/usrpwd/user"),
+        _json(lab, "transport/auth/usrpwd/password"),
+    ) == ("lab", users["lab"])
     settings = json.loads((site / "ccert.json").read_text())
     assert settings["deployment"] == "site" and settings["workers"] == 0
     # a site is made once

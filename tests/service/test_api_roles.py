@@ -63,6 +63,7 @@ ROLES_OF: dict[tuple[str, str], frozenset[str] | None] = {
     ("GET", "/api/v1/campaigns/{campaign_id}/cells"): TEAM,
     ("GET", "/api/v1/campaigns/{campaign_id}/certificate"): TEAM,
     ("GET", "/api/v1/campaigns/{campaign_id}/report-data"): TEAM,
+    ("GET", "/api/v1/campaigns/{campaign_id}/live"): TEAM,
     ("POST", "/api/v1/tokens"): ADMIN_ONLY,
     ("GET", "/api/v1/tokens"): ADMIN_ONLY,
     ("POST", "/api/v1/tokens/{token_id}/revoke"): ADMIN_ONLY,

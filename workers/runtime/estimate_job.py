@@ -14,8 +14,8 @@ import math
 import numpy as np
 
 from ccert.schemas.documents import parse_system
-from ccert.schemas.messages import EstimateJob, EstimateOutcome
-from ccert.schemas.record_upload import decode_record, record_bytes
+from ccert.schemas.messages import EstimateJob, EstimateOutcome, SystemDoc
+from ccert.schemas.record_upload import EstimatePriors, decode_record, record_bytes
 
 from ..error_bounds import Priors, priors_from_model
 from ..etfe import ComplexArray
@@ -28,7 +28,36 @@ from ..rig import true_loop
 def job_priors(job: EstimateJob) -> tuple[Priors | None, str | None]:
     """The priors of an estimate job (derived from the scaled model loop when asked), or
     (None, why not)."""
-    pr = job.priors
+    return loop_priors(job.priors, job.model, job.controller, job.W_i, job.W_o, job.dt)
+
+
+def loop_priors(
+    pr: EstimatePriors,
+    model: SystemDoc | None,
+    controller: SystemDoc,
+    W_i: list[float] | None,
+    W_o: list[float] | None,
+    dt: float,
+) -> tuple[Priors | None, str | None]:
+    """The deterministic bound's priors for one tested loop: explicit M̃, ρ̃, or derived
+    from the scaled model loop T(P̂, C) with the safety factor; or (None, why not).
+
+    Parameters
+    ----------
+    pr : EstimatePriors
+        The resolved priors (ccert.service.record_priors.resolve_priors).
+    model, controller : SystemDoc
+        The campaign's P̂ (needed for an envelope from the model) and the tested C, unscaled.
+    W_i, W_o : list of float or None
+        The campaign's diagonal scalings.
+    dt : float
+        The sample time.
+
+    Returns
+    -------
+    tuple
+        (Priors, None), or (None, the reason there are none).
+    """
     if pr.envelope == "explicit":
         assert pr.M is not None and pr.rho is not None
         return Priors(
@@ -40,14 +69,14 @@ def job_priors(job: EstimateJob) -> tuple[Priors | None, str | None]:
             source="request",
             noise_amplitude=pr.noise_amplitude,
         ), None
-    if job.model is None or pr.safety is None:
+    if model is None or pr.safety is None:
         return None, "priors from the model: the job carries no model or safety factor"
-    W_i, W_o = diag_scaling(job.W_i), diag_scaling(job.W_o)
-    model = scale_plant(parse_system(job.model, "model"), W_i, W_o)
-    ctrl = scale_controller(parse_system(job.controller, "controller"), W_i, W_o)
+    Wi, Wo = diag_scaling(W_i), diag_scaling(W_o)
+    P = scale_plant(parse_system(model, "model"), Wi, Wo)
+    ctrl = scale_controller(parse_system(controller, "controller"), Wi, Wo)
     try:
         return priors_from_model(
-            true_loop(model, ctrl, job.dt),
+            true_loop(P, ctrl, dt),
             safety=pr.safety,
             u_max=pr.u_max,
             u_bar=pr.u_bar,

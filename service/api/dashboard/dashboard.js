@@ -11,7 +11,7 @@
   const $ = (id) => document.getElementById(id);
 
   const state = { selected: null, next: null, status: null, timer: null, busy: false,
-    jobsTimer: null, jobsBusy: false };
+    jobsTimer: null, jobsBusy: false, live: null };
 
   // ------------------------------------------------------------------ helpers
   function el(tag, attrs, ...children) {
@@ -151,6 +151,106 @@
     $("upload-status").textContent = "";
     refresh();
     refreshJobs();
+    startLive(id);
+  }
+
+  // ------------------------------------------------------------------ live tests (SSE)
+  // GET /campaigns/{id}/live as Server-Sent Events, read with fetch (EventSource cannot
+  // send the Authorization header); one "live" event per change of a stream.
+  async function startLive(id) {
+    if (state.live) state.live.abort();
+    const ctl = new AbortController();
+    state.live = ctl;
+    $("live-error").textContent = "";
+    try {
+      const r = await fetch(API + "/campaigns/" + id + "/live", { signal: ctl.signal,
+        headers: { Authorization: "Bearer " + token(), Accept: "text/event-stream" } });
+      if (!r.ok) {
+        const text = await r.text();
+        let msg = text;
+        try { msg = JSON.parse(text).error || text; } catch (e) { /* not JSON */ }
+        $("live-error").textContent = "live view: " + r.status + ": " + msg;
+        return;
+      }
+      const reader = r.body.getReader();
+      const dec = new TextDecoder();
+      let buf = "";
+      for (;;) {
+        const { value, done } = await reader.read();
+        if (done) break;
+        buf += dec.decode(value, { stream: true });
+        let k;
+        while ((k = buf.indexOf("\n\n")) >= 0) {
+          const chunk = buf.slice(0, k);
+          buf = buf.slice(k + 2);
+          const data = chunk.split("\n").filter((l) => l.startsWith("data:"))
+            .map((l) => l.slice(5).trim()).join("");
+          if (data && state.selected === id) renderLive(JSON.parse(data));
+        }
+      }
+    } catch (e) {
+      if (e.name !== "AbortError") $("live-error").textContent = "live view: " + e.message;
+    }
+  }
+
+  function lineChart(points, opts) {
+    // points: [{x, y, lo, hi}], drawn as a line with a band; opts: {W, H, level, xlabel, ylabel}
+    const W = opts.W || 360, H = opts.H || 180, L = 44, R = 10, T = 10, B = 30;
+    const pw = W - L - R, ph = H - T - B;
+    const xs = points.map((p) => p.x);
+    let x0 = Math.min(...xs), x1 = Math.max(...xs);
+    if (!(x1 > x0)) { x0 -= 1; x1 += 1; }
+    const ys = points.flatMap((p) => [p.lo, p.hi, p.y]).filter((v) => isFinite(v));
+    if (opts.level !== undefined) ys.push(opts.level);
+    let y0 = Math.min(0, ...ys), y1 = Math.max(...ys, 1e-9);
+    const X = (x) => L + (x - x0) / (x1 - x0) * pw;
+    const Y = (y) => T + ph - (Math.min(Math.max(y, y0), y1) - y0) / (y1 - y0) * ph;
+    const s = svg("svg", { viewBox: `0 0 ${W} ${H}`, class: "live-chart", role: "img",
+      "aria-label": opts.label });
+    s.appendChild(svg("rect", { x: L, y: T, width: pw, height: ph, fill: "#fbfcfe", stroke: "#c5ccd8" }));
+    for (const t of [y0, (y0 + y1) / 2, y1]) {
+      s.appendChild(svg("text", { x: L - 4, y: Y(t) + 3, "text-anchor": "end", "font-size": 9, fill: "#667085" }, +t.toPrecision(3)));
+    }
+    for (const t of [x0, (x0 + x1) / 2, x1]) {
+      s.appendChild(svg("text", { x: X(t), y: T + ph + 12, "text-anchor": "middle", "font-size": 9, fill: "#667085" }, +t.toPrecision(3)));
+    }
+    s.appendChild(svg("text", { x: L + pw / 2, y: H - 4, "text-anchor": "middle", "font-size": 10 }, opts.xlabel));
+    if (points.length) {
+      const band = points.map((p) => `${X(p.x)},${Y(p.hi)}`).concat(
+        points.slice().reverse().map((p) => `${X(p.x)},${Y(p.lo)}`));
+      s.appendChild(svg("polygon", { points: band.join(" "), fill: "#2456c733", stroke: "none", class: "band" }));
+      s.appendChild(svg("polyline", { points: points.map((p) => `${X(p.x)},${Y(p.y)}`).join(" "),
+        fill: "none", stroke: "#2456c7", "stroke-width": 1.5, class: "line" }));
+    }
+    if (opts.level !== undefined) {
+      s.appendChild(svg("line", { x1: L, x2: L + pw, y1: Y(opts.level), y2: Y(opts.level),
+        stroke: "#c0392b", "stroke-dasharray": "4 3", class: "level" }));
+      s.appendChild(svg("text", { x: L + pw - 2, y: Y(opts.level) - 3, "text-anchor": "end", "font-size": 9, fill: "#c0392b" }, opts.levelLabel));
+    }
+    return s;
+  }
+
+  function renderLive(view) {
+    const box = clear($("live-streams"));
+    $("live-empty").hidden = view.streams.length > 0;
+    for (const st of view.streams) {
+      const rule = st.stop ? st.stop.rule : st.rule;
+      const head = el("p", {},
+        el("b", {}, st.controller), " — stream ", el("code", {}, st.stream_id), ": ",
+        el("span", { class: "live-samples" }, st.samples + " / " + st.planned), " samples received (",
+        st.periods + " periods), ",
+        el("span", { class: "badge live-rule rule-" + rule }, rule),
+        st.state === "finished" ? el("span", { class: "muted" },
+          st.test_id ? " finished: test " + st.test_id : " finished, no record") : null);
+      const why = st.stop ? el("p", { class: "live-reason" }, st.stop.reason) : null;
+      const bounds = lineChart(st.bounds.map((b) => ({ x: b.periods, y: b.b_lower, lo: b.b_lower, hi: b.b_upper })),
+        { label: "b⁻ and b⁺ by period", xlabel: "periods (deterministic b⁻ … b⁺)", level: view.alpha, levelLabel: "α" });
+      const freq = lineChart(st.frequency.map((f) => ({ x: f.omega, y: f.gain, lo: Math.max(0, f.gain - 2 * f.sigma), hi: f.gain + 2 * f.sigma })),
+        { label: "‖T̂ e‖ over frequency", xlabel: "ω rad/s (‖T̂e‖ ± 2σ, statistical)" });
+      box.appendChild(el("div", { class: "live-stream", "data-stream": st.stream_id,
+        "data-samples": String(st.samples), "data-rule": rule, "data-state": st.state },
+        head, why, el("div", { class: "live-charts" }, bounds, freq)));
+    }
   }
 
   async function refreshDetail(id) {

@@ -1,0 +1,58 @@
+"""``GET /campaigns/{id}/live``: the campaign's live tests (docs/live-tests.md), as one JSON
+snapshot or, with ``Accept: text/event-stream``, as Server-Sent Events: an ``live`` event with
+the whole view at once and after every change of a stream (a batch stored, a stop, a
+finish), and a comment every 15 s so that proxies keep the connection."""
+
+from __future__ import annotations
+
+from collections.abc import AsyncIterator
+
+from fastapi import APIRouter, Request, Response
+from fastapi.responses import StreamingResponse
+from starlette.concurrency import run_in_threadpool
+
+from ccert.schemas.lab_stream import LiveView
+
+from ..deps import CampaignId, Service, Team
+from .errors import AUTH, responses
+
+router = APIRouter(tags=["live tests"])
+
+KEEPALIVE_SECONDS = 15.0
+
+
+@router.get(
+    "/campaigns/{campaign_id}/live",
+    response_model=LiveView,
+    responses=responses(*AUTH, 404, 409),
+    summary="the campaign's live tests (streamed by labs with ccert lab run): samples, the "
+    "bound at every period, the stop rule; Server-Sent Events with Accept: text/event-stream",
+)
+async def get_live(
+    campaign_id: CampaignId, _who: Team, service: Service, request: Request
+) -> Response:
+    first = await run_in_threadpool(service.live.view, campaign_id)  # 404 / 409 now
+    if "text/event-stream" not in request.headers.get("accept", ""):
+        return Response(first.model_dump_json(), media_type="application/json")
+
+    async def events() -> AsyncIterator[str]:
+        view = first
+        while True:
+            yield f"event: live\nid: {view.version}\ndata: {view.model_dump_json()}\n\n"
+            seen = view.version
+            while True:
+                if await request.is_disconnected():
+                    return
+                now = await run_in_threadpool(
+                    service.live.wait, campaign_id, seen, KEEPALIVE_SECONDS
+                )
+                if now > seen:
+                    break
+                yield ": keep-alive\n\n"
+            view = await run_in_threadpool(service.live.view, campaign_id)
+
+    return StreamingResponse(
+        events(),
+        media_type="text/event-stream",
+        headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"},
+    )

@@ -1,0 +1,617 @@
+"""Live tests streamed by labs (ccert.schemas.lab_stream): the coordinator's side.
+
+A stream is stored as it arrives (``lab_streams``, ``lab_stream_batches``): batch ``seq`` is
+stored exactly once, in order, so a lab that resends from the last acknowledged batch after a
+dropped link loses and duplicates nothing, and a coordinator restarted mid-stream rebuilds
+the running estimate from the stored batches.
+
+While it runs, the test is estimated by :class:`~ccert.workers.live_test.LiveTest`
+(Holzel–Morelli recursive least squares per sample; Park Thm 4.3.1's deterministic bound at
+every completed period) and each reply carries the stop rule:
+
+* **unsafe**: output growth, or the live margin under the stream's ``margin_floor``
+  (:func:`~ccert.workers.live_test.stop_rule`);
+* **decided**: at a completed period with the deterministic bound b⁻ ≤ b ≤ b⁺, more data
+  cannot change what the scheduler decides from this test.  A longer record's bounds stay
+  within [b⁻', b⁺'] with b⁻' ≤ b ≤ b⁺, so the engine is planned three times with this test's
+  fact: as measured [b⁻, b⁺], at its best for certification [b⁺, b⁺] and at its best for
+  rejection [b⁻, b⁻].  When the three give the same decisions and the same exact-fact needs,
+  the test stops.  (The what-if facts are scalar: the record's band-wise facts, computed by
+  the estimate job, can settle more than they; they never settle less than what is stored.)
+
+The first stop is stored with its reason and sample count (audited ``lab_stream.stop``); a
+lab that keeps sending is still acknowledged.  :meth:`LiveStreams.finish` cuts the stored
+samples to whole periods (at the stop, if any) and uploads them as an ordinary record
+(``test-upload/1`` through :func:`~ccert.service.campaigns.records.upload_record`, with the
+idempotency key ``lab-stream:<stream_id>``): the same sha256 storage, estimate job and
+certificate path as ``POST /campaigns/{id}/tests``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import threading
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+from sqlalchemy import select
+
+from ccert.schemas.lab_stream import (
+    LabBatch,
+    LabFinish,
+    LabOpen,
+    LabReply,
+    LabTest,
+    LiveBound,
+    LiveFrequencyPoint,
+    LiveStreamView,
+    LiveView,
+    StopState,
+)
+from ccert.schemas.record_meta import RecordMeta
+from ccert.schemas.record_upload import make_upload
+
+from .. import engine
+from ..db.models import LabStream, LabStreamBatch, PlantModel, TestRecord, audit, utcnow
+from ..db.session import write_transaction
+from ..errors import BadInput, Conflict, NotFound
+from ..tokens import Identity
+from . import precompute, records
+
+if TYPE_CHECKING:
+    from ccert.workers.live_test import LiveTest
+
+    from .service import CampaignService
+
+__all__ = ["LiveStreams"]
+
+
+@dataclass
+class _Running:
+    """A stream's estimator, fed with the stored samples in order."""
+
+    test: LiveTest
+    index: int  # the tested controller's index in the campaign
+    floor: float | None
+    fed: int = 0
+    periods_planned: int = 0  # the last completed period the what-if plans looked at
+    decided: StopState | None = None
+
+
+def longer_record_changes_nothing(
+    facts: engine.Facts, index: int, b_lower: float, b_upper: float
+) -> int | None:
+    """Whether a longer test of controller ``index``, now bounded by b⁻ ≤ b ≤ b⁺, could
+    change what the engine decides: None if it could, else how many controllers are
+    decided with the test as it is.
+
+    A longer record's valid bounds satisfy b⁻' ≤ b ≤ b⁺ and b⁺' ≥ b ≥ b⁻, so no fact it
+    gives certifies more than [b⁺, b⁺] nor rejects more than [b⁻, b⁻]; when the plans with
+    [b⁻, b⁺], [b⁺, b⁺] and [b⁻, b⁻] have the same decisions and the same exact-fact needs,
+    more data changes nothing (a pure function of the facts, like ``engine.plan``).
+
+    Parameters
+    ----------
+    facts : Facts
+        The campaign's stored facts (without the running test).
+    index : int
+        The tested controller.
+    b_lower, b_upper : float
+        The running test's deterministic bound.
+
+    Returns
+    -------
+    int or None
+        The number of controllers decided with the test, or None (keep testing).
+    """
+
+    def outcome(lo: float, hi: float) -> tuple[Any, ...]:
+        fact = engine.TestFact("live", index, lo, hi, "deterministic", True)
+        pl = engine.plan(dataclasses.replace(facts, tests=[*facts.tests, fact]))
+        return (
+            {j: d.status for j, d in pl.decisions.items()},
+            set(pl.need_exact_gaps),
+            set(pl.need_kappa_bands),
+        )
+
+    now = outcome(b_lower, b_upper)
+    if now != outcome(b_upper, b_upper) or now != outcome(b_lower, b_lower):
+        return None
+    return len(now[0])
+
+
+class LiveStreams:
+    """The live streams of a coordinator (module docstring).  Thread-safe: one stream's
+    requests are handled one at a time."""
+
+    def __init__(self, svc: CampaignService) -> None:
+        self.svc = svc
+        self._running: dict[int, _Running] = {}
+        self._locks: dict[str, threading.Lock] = {}
+        self._guard = threading.Lock()
+        # the live view: a version per campaign, bumped at every change of one of its
+        # streams; watchers wait on the condition
+        self._changed = threading.Condition()
+        self._versions: dict[int, int] = {}
+
+    def _lock(self, stream_id: str) -> threading.Lock:
+        with self._guard:
+            return self._locks.setdefault(stream_id, threading.Lock())
+
+    # ------------------------------------------------------------------ requests
+
+    def handle(self, req: LabOpen | LabBatch | LabFinish, who: Identity) -> LabReply:
+        """Answer one lab request of identity ``who`` (raises the service's errors)."""
+        if who.role not in ("admin", "team"):
+            raise BadInput(f"a {who.role} token cannot stream tests: use the lab's team token")
+        actor = f"lab:{who.label or who.token_id}"
+        with self._lock(req.stream_id):
+            if isinstance(req, LabOpen):
+                reply = self.open(req, who, actor)
+            elif isinstance(req, LabBatch):
+                reply = self.batch(req, who, actor)
+            else:
+                reply = self.finish(req, who, actor)
+        with self.svc._sf() as s:
+            cid = s.scalar(
+                select(LabStream.campaign_id).where(LabStream.stream_id == req.stream_id)
+            )
+        if cid is not None:
+            self._bump(int(cid))
+        return reply
+
+    # ------------------------------------------------------------------ the live view
+
+    def _bump(self, campaign_id: int) -> None:
+        with self._changed:
+            self._versions[campaign_id] = self._versions.get(campaign_id, 0) + 1
+            self._changed.notify_all()
+
+    def version(self, campaign_id: int) -> int:
+        with self._changed:
+            return self._versions.get(campaign_id, 0)
+
+    def wait(self, campaign_id: int, seen: int, timeout: float) -> int:
+        """The campaign's view version once it is past ``seen`` (or after ``timeout`` s)."""
+        with self._changed:
+            self._changed.wait_for(lambda: self._versions.get(campaign_id, 0) > seen, timeout)
+            return self._versions.get(campaign_id, 0)
+
+    def view(self, campaign_id: int) -> LiveView:
+        """The campaign's streams now (``GET /campaigns/{id}/live``)."""
+        version = self.version(campaign_id)
+        p = precompute.prepare(self.svc, campaign_id)
+        names = dict(zip(p.db_ids, p.ids, strict=True))
+        with self.svc._sf() as s:
+            rows = list(
+                s.scalars(
+                    select(LabStream)
+                    .where(LabStream.campaign_id == campaign_id)
+                    .order_by(LabStream.id)
+                )
+            )
+            records = {
+                r.id: str((r.meta or {}).get("test_id"))
+                for r in s.scalars(
+                    select(TestRecord).where(
+                        TestRecord.id.in_([x.test_record_id for x in rows if x.test_record_id])
+                    )
+                )
+            }
+            s.expunge_all()
+        return LiveView(
+            campaign_id=campaign_id,
+            alpha=float(p.spec.alpha),
+            version=version,
+            streams=[
+                self._stream_view(row, names, records.get(row.test_record_id or -1)) for row in rows
+            ],
+        )
+
+    def _stream_view(
+        self, row: LabStream, names: dict[int, str], test_id: str | None
+    ) -> LiveStreamView:
+        design = row.request["meta"]["design"]
+        N = int(design["n_period"])
+        dt = float(design["dt"])
+        run = self._running.get(row.id)
+        bounds = [LiveBound.model_validate(b) for b in row.bounds]
+        freq: list[LiveFrequencyPoint] = []
+        rule: Any = row.stop_rule or "continue"
+        if run is not None:
+            stat = run.test.status().statistical
+            if stat is not None:
+                r = np.abs(stat.response)  # (channels, bins)
+                gain = np.sqrt(np.sum(r**2, axis=0))
+                sig = np.sqrt(np.sum((r * stat.magnitude_sigma) ** 2, axis=0)) / np.maximum(
+                    gain, 1e-300
+                )
+                omega = 2 * np.pi * run.test.bins / (N * dt)
+                freq = [
+                    LiveFrequencyPoint(omega=float(w), gain=float(g), sigma=float(x))
+                    for w, g, x in zip(omega, gain, sig, strict=True)
+                    if np.isfinite(g) and np.isfinite(x)
+                ]
+        stop = None
+        if row.stop_rule is not None:
+            stop = StopState(
+                rule=row.stop_rule,
+                reason=row.stop_reason or "",
+                samples=int(row.stop_samples or 0),
+            )
+        return LiveStreamView(
+            stream_id=row.stream_id,
+            controller=names.get(row.controller_id, str(row.controller_id)),
+            state="finished" if row.state == "finished" else "open",
+            samples=row.samples,
+            planned=N * int(design["periods"]),
+            periods=row.samples // N,
+            n_period=N,
+            bounds=bounds,
+            stop=stop,
+            rule=rule,
+            frequency=freq,
+            test_id=test_id,
+        )
+
+    def open(self, req: LabOpen, who: Identity, actor: str) -> LabReply:
+        """Open stream ``req.stream_id``, or re-open it (resume) with the same content."""
+        cid = req.campaign_id
+        self._check_project(cid, who)
+        p = precompute.prepare(self.svc, cid)  # NotFound, Conflict while precomputing
+        name = req.meta.controller_id
+        idx = p.index.get(name)
+        if idx is None:
+            raise BadInput(f"lab stream: controller {name!r} is not in campaign {cid}")
+        dt = p.spec.plant.dt
+        if dt is None or abs(req.meta.dt - dt) > 1e-12 * dt:
+            raise BadInput(
+                f"lab stream: campaign {cid} is "
+                + ("continuous-time" if dt is None else f"sampled at {dt:g} s")
+                + f"; the record's dt is {req.meta.dt:g} s (a record bounds the sampled loop)"
+            )
+        ny, nu = p.controllers[0].n_inputs, p.controllers[0].n_outputs
+        if (len(req.meta.output_names), len(req.meta.input_names)) != (ny, nu):
+            raise BadInput(
+                f"lab stream: the record has {len(req.meta.output_names)} outputs and "
+                f"{len(req.meta.input_names)} inputs, the campaign's plant {ny} and {nu}"
+            )
+        self._estimator(req, p, idx)  # refuses a design that cannot be estimated live
+        doc = {
+            "meta": req.meta.model_dump(mode="json"),
+            "priors": req.priors.model_dump(mode="json", exclude_none=True),
+            "margin_floor": req.margin_floor,
+        }
+        with write_transaction(self.svc._sf) as s:
+            row = s.scalars(select(LabStream).where(LabStream.stream_id == req.stream_id)).first()
+            if row is not None:
+                if row.campaign_id != cid or row.request != doc:
+                    raise Conflict(
+                        f"lab stream {req.stream_id!r} was opened with other content: choose "
+                        "a new stream id for a new test"
+                    )
+            else:
+                row = LabStream(
+                    stream_id=req.stream_id,
+                    campaign_id=cid,
+                    controller_id=p.db_ids[idx],
+                    actor=actor,
+                    request=doc,
+                )
+                s.add(row)
+                s.flush()
+                audit(
+                    s,
+                    actor=actor,
+                    action="lab_stream.open",
+                    entity="lab_stream",
+                    entity_id=row.id,
+                    after={"stream_id": req.stream_id, "campaign": cid, "controller": name},
+                )
+            return self._reply(row)
+
+    def batch(self, req: LabBatch, who: Identity, actor: str) -> LabReply:
+        """Store batch ``seq`` if it is the next one; answer with the stop rule."""
+        with write_transaction(self.svc._sf) as s:
+            row = self._row(s, req.stream_id, who)
+            meta = RecordMeta.model_validate(row.request["meta"])
+            if req.seq == row.next_seq and row.state == "open":
+                channels = 2 * len(meta.design.channels)
+                n_record = meta.design.n_period * meta.design.periods
+                if req.channels != channels:
+                    raise BadInput(
+                        f"lab stream {req.stream_id!r}: a batch has {channels} channels "
+                        f"(injected, y, u), this one {req.channels}"
+                    )
+                if req.start != row.samples:
+                    raise Conflict(
+                        f"lab stream {req.stream_id!r}: batch {req.seq} starts at sample "
+                        f"{req.start}, the stream has {row.samples}"
+                    )
+                if row.samples + req.samples > n_record:
+                    raise BadInput(
+                        f"lab stream {req.stream_id!r}: the design records {n_record} "
+                        f"samples; batch {req.seq} would make {row.samples + req.samples}"
+                    )
+                s.add(
+                    LabStreamBatch(
+                        stream_pk=row.id,
+                        seq=req.seq,
+                        start=req.start,
+                        samples=req.samples,
+                        channels=req.channels,
+                        data=np.ascontiguousarray(req.array(), dtype="<f8").tobytes(),
+                    )
+                )
+                row.next_seq += 1
+                row.samples += req.samples
+                row.updated_at = utcnow()
+            # an earlier seq is a duplicate, a later one is answered with next_seq: either
+            # way nothing is stored and the reply says where the stream is
+        return self._advance(req.stream_id, who, actor)
+
+    def finish(self, req: LabFinish, who: Identity, actor: str) -> LabReply:
+        """Make the stored samples (whole periods, cut at the stop) an ordinary record."""
+        with self.svc._sf() as s:
+            row = self._row(s, req.stream_id, who)
+            if row.state == "finished":  # a finish sent again (its reply was lost)
+                if self._cut(row) == 0:
+                    return self._reply(row)  # it ended without a whole period: no record
+                rec = s.get(TestRecord, row.test_record_id) if row.test_record_id else None
+                if rec is None:
+                    raise NotFound(f"lab stream {req.stream_id!r}: its record was deleted")
+                return self._reply(row).model_copy(
+                    update={
+                        "test": LabTest(
+                            test_id=str((rec.meta or {}).get("test_id")),
+                            sha256=rec.sha256,
+                            samples=self._cut(row),
+                            duplicate=True,
+                        )
+                    }
+                )
+            if req.batches != row.next_seq:
+                raise Conflict(
+                    f"lab stream {req.stream_id!r}: {req.batches} batches sent, "
+                    f"{row.next_seq} stored: resend from batch {row.next_seq}"
+                )
+            cid, stream_pk = row.campaign_id, row.id
+            doc = dict(row.request)
+            cut = self._cut(row)
+            data = self._samples(s, row.id)
+        meta = RecordMeta.model_validate(doc["meta"])
+        N = meta.design.n_period
+        k = cut // N
+        if k < 1:  # stopped (or ended) before one whole period: nothing to record
+            with write_transaction(self.svc._sf) as s:
+                row2 = s.get(LabStream, stream_pk)
+                assert row2 is not None
+                row2.state, row2.updated_at = "finished", utcnow()
+                audit(
+                    s,
+                    actor=actor,
+                    action="lab_stream.finish",
+                    entity="lab_stream",
+                    entity_id=stream_pk,
+                    after={"test_id": None, "samples": 0, "why": "no whole period"},
+                )
+                reply = self._reply(row2)
+            with self._guard:
+                self._running.pop(stream_pk, None)
+            return reply
+        short = meta.model_copy(update={"design": meta.design.model_copy(update={"periods": k})})
+        ch = len(meta.design.channels)
+        p = len(meta.output_names)
+        x = data[: k * N]
+        body = make_upload(
+            RecordMeta.model_validate(short.model_dump()),
+            x[None, :, :ch],
+            x[None, :, ch : ch + p],
+            x[None, :, ch + p :],
+            doc["priors"],
+        )
+        out, new = records.upload_record(
+            self.svc, cid, body, actor, idempotency_key=f"lab-stream:{req.stream_id}"
+        )
+        with write_transaction(self.svc._sf) as s:
+            row2 = s.get(LabStream, stream_pk)
+            assert row2 is not None
+            row2.state = "finished"
+            row2.test_record_id = out.get("test_record_id")
+            row2.updated_at = utcnow()
+            audit(
+                s,
+                actor=actor,
+                action="lab_stream.finish",
+                entity="lab_stream",
+                entity_id=stream_pk,
+                after={"test_id": out["test_id"], "sha256": out["sha256"], "samples": k * N},
+            )
+            reply = self._reply(row2)
+        with self._guard:
+            self._running.pop(stream_pk, None)
+        return reply.model_copy(
+            update={
+                "test": LabTest(
+                    test_id=out["test_id"], sha256=out["sha256"], samples=k * N, duplicate=not new
+                )
+            }
+        )
+
+    # ------------------------------------------------------------------ estimation
+
+    def _advance(self, stream_id: str, who: Identity, actor: str) -> LabReply:
+        """Feed the stored samples not yet estimated, decide the stop rule, store a stop."""
+        from ccert.workers.live_test import stop_rule
+
+        with self.svc._sf() as s:
+            row = self._row(s, stream_id, who)
+            stream_pk, fed_to = row.id, row.samples
+            run = self._running.get(stream_pk)
+            if run is None:
+                req = LabOpen.model_validate(
+                    {
+                        "credential": "-",
+                        "campaign_id": row.campaign_id,
+                        "stream_id": row.stream_id,
+                        **{k: v for k, v in row.request.items() if v is not None},
+                    }
+                )
+                p = precompute.prepare(self.svc, row.campaign_id)
+                idx = p.index[req.meta.controller_id]
+                run = _Running(self._estimator(req, p, idx), idx, req.margin_floor)
+                self._running[stream_pk] = run
+            if run.fed < fed_to:
+                data = self._samples(s, stream_pk, from_sample=run.fed)
+                ch = run.test.design.n_inputs
+                run.test.add(data[:, :ch], data[:, ch:])
+                run.fed += data.shape[0]
+            cid, already = row.campaign_id, row.stop_rule is not None
+        status = run.test.status()
+        stop = None
+        rule = stop_rule(run.test, status, margin_floor=run.floor)
+        new_period = status.bound is not None and status.bound.periods > run.periods_planned
+        if rule.stop:
+            stop = StopState(rule=rule.rule, reason=rule.reason, samples=status.samples)
+        elif new_period:
+            assert status.bound is not None
+            run.decided = self._decided(cid, run, status.bound)
+        if status.bound is not None:
+            run.periods_planned = max(run.periods_planned, status.bound.periods)
+        if stop is None:
+            stop = run.decided
+        if (stop is not None and not already) or new_period:
+            with write_transaction(self.svc._sf) as s:
+                row = self._row(s, stream_id, who)
+                row.bounds = [b.model_dump() for b in self._bounds(run)]
+                if stop is not None and row.stop_rule is None:
+                    row.stop_rule, row.stop_reason = stop.rule, stop.reason
+                    row.stop_samples = stop.samples
+                    audit(
+                        s,
+                        actor="coordinator",
+                        action="lab_stream.stop",
+                        entity="lab_stream",
+                        entity_id=row.id,
+                        after={"rule": stop.rule, "reason": stop.reason, "samples": stop.samples},
+                    )
+        with self.svc._sf() as s:
+            return self._reply(self._row(s, stream_id, who))
+
+    @staticmethod
+    def _bounds(run: _Running) -> list[LiveBound]:
+        """The deterministic bound of every completed period so far."""
+        out = []
+        for b in run.test.bounds:
+            if b.estimate is not None:
+                e = b.estimate.bound
+                out.append(
+                    LiveBound(periods=b.periods, b_lower=e.b_lower, b_upper=e.b_upper, kind=e.kind)
+                )
+        return out
+
+    def _decided(self, campaign_id: int, run: _Running, bound: Any) -> StopState | None:
+        """``decided`` when a longer record cannot change the plan (module docstring)."""
+        est = bound.estimate
+        if est is None or est.bound.kind != "deterministic":
+            return None
+        lo, hi = float(est.bound.b_lower), float(est.bound.b_upper)
+        facts = precompute.load(self.svc, campaign_id).facts()
+        settled = longer_record_changes_nothing(facts, run.index, lo, hi)
+        if settled is None:
+            return None
+        return StopState(
+            rule="decided",
+            reason=f"after {bound.periods} periods b⁻ = {lo:.4g}, b⁺ = {hi:.4g}: a longer "
+            f"record cannot change the campaign's decisions ({settled} decided with it)",
+            samples=bound.periods * run.test.design.n_period,
+        )
+
+    def _estimator(self, req: LabOpen, p: Any, idx: int) -> LiveTest:
+        """The live estimator of the stream's design with the upload's resolved priors."""
+        from ccert.workers.live_test import LiveTest
+        from ccert.workers.runtime.estimate_job import loop_priors
+
+        from ..record_priors import PriorsError, resolve_priors
+
+        try:
+            pr = resolve_priors(req.priors, p.spec.priors, req.meta)
+        except PriorsError as exc:
+            raise BadInput(f"lab stream: {exc}") from None
+        with self.svc._sf() as s:
+            model = s.scalars(
+                select(PlantModel.system).where(PlantModel.campaign_id == req.campaign_id)
+            ).one()
+        priors, why = loop_priors(pr, model, p.systems[idx], p.W_i, p.W_o, float(req.meta.dt))
+        if priors is None:
+            raise BadInput(f"lab stream: {why}")
+        try:
+            return LiveTest(
+                req.meta.design.to_design(), n_outputs=len(req.meta.output_names), priors=priors
+            )
+        except ValueError as exc:
+            raise BadInput(f"lab stream: {exc}") from None
+
+    # ------------------------------------------------------------------ storage
+
+    def _check_project(self, campaign_id: int, who: Identity) -> None:
+        if who.role != "admin":
+            self.svc.check_campaign_project(campaign_id, who.project_id)
+
+    def _row(self, s: Any, stream_id: str, who: Identity) -> LabStream:
+        row: LabStream | None = s.scalars(
+            select(LabStream).where(LabStream.stream_id == stream_id)
+        ).first()
+        if row is None:
+            raise NotFound(f"no lab stream {stream_id!r}: open it first (lab.open)")
+        try:
+            self._check_project(row.campaign_id, who)
+        except NotFound:
+            raise NotFound(f"no lab stream {stream_id!r}: open it first (lab.open)") from None
+        return row
+
+    @staticmethod
+    def _samples(s: Any, stream_pk: int, from_sample: int = 0) -> Any:
+        """The stored samples (rows [w, y, u]) from ``from_sample`` on, in order."""
+        batches = list(
+            s.scalars(
+                select(LabStreamBatch)
+                .where(
+                    LabStreamBatch.stream_pk == stream_pk,
+                    LabStreamBatch.start + LabStreamBatch.samples > from_sample,
+                )
+                .order_by(LabStreamBatch.seq)
+            )
+        )
+        if not batches:
+            return np.zeros((0, 0))
+        return np.concatenate([b.array() for b in batches])[from_sample - batches[0].start :]
+
+    @staticmethod
+    def _cut(row: LabStream) -> int:
+        """The samples the record keeps: whole periods, up to the stop if there was one."""
+        N = int(row.request["meta"]["design"]["n_period"])
+        last = row.samples if row.stop_samples is None else min(row.stop_samples, row.samples)
+        return (last // N) * N
+
+    @staticmethod
+    def _reply(row: LabStream) -> LabReply:
+        periods = row.samples // max(1, int(row.request["meta"]["design"]["n_period"]))
+        bound = LiveBound.model_validate(row.bounds[-1]) if row.bounds else None
+        stop = None
+        if row.stop_rule is not None:
+            stop = StopState(
+                rule=row.stop_rule,
+                reason=row.stop_reason or "",
+                samples=int(row.stop_samples or 0),
+            )
+        return LabReply(
+            status="finished" if row.state == "finished" else "ok",
+            stream_id=row.stream_id,
+            next_seq=row.next_seq,
+            samples=row.samples,
+            periods=periods,
+            bound=bound,
+            stop=stop,
+        )

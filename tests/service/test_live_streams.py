@@ -1,0 +1,624 @@
+"""Live tests streamed from a lab (``ccert lab run``) to ``ccert serve`` over Zenoh.
+
+Real components: ``python -m ccert serve`` in its own process (SQLite, the embedded router
+with its credentials and access-control list, one worker process), ``ccert lab run``
+processes with the ``lab`` Zenoh credential and a team token, and the simulated rig.
+
+What must hold: the stream becomes the record of exactly the simulated samples (the sha256
+of the same record uploaded by hand); a lab that leaves mid-stream and a coordinator
+restarted mid-stream lose and duplicate no sample; an unstable loop is stopped by the growth
+rule within two periods, and the stop is stored with its reason; bad requests are refused
+with a reason and store nothing.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import httpx
+import numpy as np
+import pytest
+import zenoh
+from sqlalchemy import func, select
+
+from ccert.schemas.documents import load_system, parse_campaign
+from ccert.schemas.excitation_design import design_to_model
+from ccert.schemas.lab_stream import LabBatch, LabFinish, LabOpen
+from ccert.schemas.lti import from_state_space
+from ccert.schemas.messages import Keys
+from ccert.schemas.record_io import make_record, save_design
+from ccert.schemas.record_meta import RecordMeta
+from ccert.schemas.record_upload import canonical_record, record_bytes
+from ccert.service.campaigns.live import longer_record_changes_nothing
+from ccert.service.db import AuditLog, LabStream, LabStreamBatch, make_engine, make_session_factory
+from ccert.service.engine import Facts, TestFact
+from ccert.service.projects import create_project
+from ccert.service.tokens import create_token
+from ccert.workers.excitation import standard_design, zippered_design
+from ccert.workers.lti import StateSpace
+from ccert.workers.rig import simulate
+from tests.helpers import free_port, wait_until
+
+REPO = Path(__file__).resolve().parents[2]
+EX = REPO / "examples"
+API = "/api/v1"
+DEPLOYMENT = "live"
+SUBSET = ["rho=(-0.125,0.5)", "rho=(0.125,0.5)", "rho=(0.125,0.25)", "rho=(-0.125,0.25)"]
+TESTED = "rho=(-0.125,0.5)"
+N, K, BATCH = 128, 6, 32
+PRIORS = {"from_model_safety": 3.0, "u_bar": 0.0, "noise_amplitude": 1e-4}
+NOISE, SEED = 1e-4, 5
+
+
+def child_env() -> dict[str, str]:
+    return {**os.environ, "PYTHONUNBUFFERED": "1", "OPENBLAS_NUM_THREADS": "1"}
+
+
+class Served:
+    """``ccert serve`` in its own process, restartable on the same data directory and ports."""
+
+    def __init__(self, root: Path) -> None:
+        self.root = root
+        self.data = root / "data"
+        self.http_port, self.zenoh_port = free_port(), free_port()
+        self.url = f"http://127.0.0.1:{self.http_port}"
+        self.proc: subprocess.Popen[bytes] | None = None
+        self.starts = 0
+
+    def start(self) -> None:
+        self.starts += 1
+        log = open(self.root / f"serve-{self.starts}.log", "wb")
+        self.proc = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "ccert",
+                "serve",
+                "--data-dir",
+                str(self.data),
+                "--host",
+                "127.0.0.1",
+                "--http-port",
+                str(self.http_port),
+                "--zenoh-port",
+                str(self.zenoh_port),
+                "--workers",
+                "1",
+                "--deployment",
+                DEPLOYMENT,
+            ],
+            stdin=subprocess.DEVNULL,
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            env=child_env(),
+            cwd=self.root,
+        )
+        log.close()
+
+        def healthy() -> bool:
+            assert self.proc is not None and self.proc.poll() is None, self.log()
+            try:
+                return httpx.get(f"{self.url}/healthz", timeout=2).status_code == 200
+            except httpx.HTTPError:
+                return False
+
+        wait_until(healthy, 60, "ccert serve")
+
+    def kill(self) -> None:
+        assert self.proc is not None
+        self.proc.send_signal(signal.SIGKILL)
+        self.proc.wait(timeout=30)
+
+    def stop(self) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(timeout=60)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(timeout=10)
+
+    def log(self) -> str:
+        return "\n".join(
+            p.read_text(errors="replace")[-3000:] for p in sorted(self.root.glob("serve-*.log"))
+        )
+
+    @property
+    def token(self) -> str:
+        return str(json.loads((self.data / "client.json").read_text())["token"])
+
+    def client(self) -> httpx.Client:
+        return httpx.Client(
+            base_url=self.url + API,
+            headers={"Authorization": f"Bearer {self.token}"},
+            timeout=60,
+        )
+
+    def sessions(self) -> Any:
+        return make_session_factory(make_engine(f"sqlite:///{self.data / 'ccert.db'}"))
+
+
+def spec(**over: Any) -> dict[str, Any]:
+    d = json.loads((EX / "park_siso_campaign.json").read_text())
+    d["controllers"] = [c for c in d["controllers"] if c["id"] in SUBSET]
+    d["alpha"] = 0.2
+    d["name"] = "Park SISO subset (live tests)"
+    return {**d, **over}
+
+
+def controller(name: str) -> StateSpace:
+    camp = parse_campaign(spec(), "campaign")
+    return next(
+        e.system.to_state_space() for e in camp.controller_set().controllers if e.id == name
+    )
+
+
+@pytest.fixture(scope="module")
+def served(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
+    root = tmp_path_factory.mktemp("live")
+    srv = Served(root)
+    try:
+        srv.start()
+        with srv.client() as c:
+            r = c.post("/campaigns", json=spec())
+            assert r.status_code == 201, r.text
+            cid = r.json()["id"]
+
+            def ready() -> bool:
+                return bool(c.get(f"/campaigns/{cid}").json()["status"] == "ready")
+
+            wait_until(ready, 120, "the campaign's precompute")
+        design = zippered_design(dt=1.0, n_inputs=2, n_period=N, periods=K, n_pre=N // 2)
+        save_design(design_to_model(design, plant_outputs=1), root / "design.json")
+        (root / "C.json").write_text(
+            json.dumps(from_state_space(controller(TESTED)).model_dump(mode="json"))
+        )
+        (root / "priors.json").write_text(json.dumps(PRIORS))
+        (root / "token.txt").write_text(srv.token)
+        T = load_system(EX / "park_siso_plant_true.json")
+        flipped = StateSpace(T.A, T.B, -25.0 * T.C, -25.0 * T.D, T.dt)  # the loop diverges
+        (root / "unstable.json").write_text(
+            json.dumps(from_state_space(flipped).model_dump(mode="json"))
+        )
+        yield {"srv": srv, "cid": cid, "root": root, "design": design}
+    finally:
+        srv.stop()
+
+
+def lab_run(ctx: dict[str, Any], *extra: str, plant: str | None = None, **kw: Any) -> Any:
+    root: Path = ctx["root"]
+    srv: Served = ctx["srv"]
+    argv = [
+        sys.executable,
+        "-m",
+        "ccert",
+        "lab",
+        "run",
+        str(ctx["cid"]),
+        "--controller",
+        TESTED,
+        "--design",
+        str(root / "design.json"),
+        "--simulate-plant",
+        plant or str(EX / "park_siso_plant_true.json"),
+        "--controller-system",
+        str(root / "C.json"),
+        "--priors",
+        str(root / "priors.json"),
+        "--config",
+        str(srv.data / "zenoh" / "lab.json5"),
+        "--deployment",
+        DEPLOYMENT,
+        "--token-file",
+        str(root / "token.txt"),
+        "--noise",
+        str(NOISE),
+        "--seed",
+        str(SEED),
+        "--batch",
+        str(BATCH),
+        "--speed",
+        "1000",
+        "--json",
+        *extra,
+    ]
+    if kw.get("background"):
+        return subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=root)
+    p = subprocess.run(argv, capture_output=True, text=True, cwd=root, timeout=300)
+    return p
+
+
+def expected_record(design: Any, periods: int, plant: Path = EX / "park_siso_plant_true.json"):  # type: ignore[no-untyped-def]
+    """The record of the lab's simulation cut to ``periods``: (body arrays, sha256)."""
+    P = load_system(plant)
+    out = simulate(
+        P,
+        controller(TESTED),
+        design,
+        rng=np.random.default_rng(SEED),
+        noise=NOISE,
+        noise_kind="uniform",
+        u_bar=max(design.u_max),
+    )
+    cut = dataclasses.replace(design, periods=periods)
+    meta = RecordMeta(
+        dt=1.0,
+        controller_id=TESTED,
+        output_names=["y1"],
+        input_names=["u1"],
+        injected_names=list(design.channel_names),
+        design=design_to_model(cut, plant_outputs=1),
+        notes=f"live test on the simulated rig: noise uniform {NOISE:g}, seed {SEED}",
+    )
+    L = periods * design.n_period
+    rec = make_record(meta, out.injected[:, :L], out.measured[:, :L, :1], out.measured[:, :L, 1:])
+    return rec, hashlib.sha256(record_bytes(canonical_record(rec))).hexdigest()
+
+
+def wait_test(ctx: dict[str, Any], test_id: str) -> dict[str, Any]:
+    """The test once its estimate job is done."""
+    with ctx["srv"].client() as c:
+
+        def got() -> dict[str, Any] | None:
+            t = c.get(f"/campaigns/{ctx['cid']}/tests/{test_id}").json()
+            return t if t["status"] != "estimating" else None
+
+        return wait_until(got, 60, f"the estimate of {test_id}")  # type: ignore[no-any-return]
+
+
+def stream_rows(ctx: dict[str, Any], stream_id: str) -> tuple[LabStream, list[LabStreamBatch]]:
+    with ctx["srv"].sessions()() as s:
+        row = s.scalars(select(LabStream).where(LabStream.stream_id == stream_id)).one()
+        batches = list(
+            s.scalars(
+                select(LabStreamBatch)
+                .where(LabStreamBatch.stream_pk == row.id)
+                .order_by(LabStreamBatch.seq)
+            )
+        )
+        s.expunge_all()
+    return row, batches
+
+
+def stored_batches(ctx: dict[str, Any], stream_id: str) -> int:
+    """How many batches of the stream are stored (-1: not opened yet)."""
+    with ctx["srv"].sessions()() as s:
+        n = s.scalar(select(LabStream.next_seq).where(LabStream.stream_id == stream_id))
+    return -1 if n is None else int(n)
+
+
+def test_a_streamed_test_is_the_record_of_its_samples(served: dict[str, Any]) -> None:
+    p = lab_run(served, "--stream-id", "clean-1")
+    assert p.returncode == 0, p.stderr
+    out = json.loads(p.stdout)
+    assert out["stop"] is None and out["stored_samples"] == N * K == out["planned_samples"]
+    assert out["batches_sent"] == N * K // BATCH and out["resent"] == 0
+    rec, sha = expected_record(served["design"], K)
+    assert out["test"]["sha256"] == sha and out["test"]["samples"] == N * K
+    row, batches = stream_rows(served, "clean-1")
+    assert row.state == "finished" and row.test_record_id is not None
+    assert [b.seq for b in batches] == list(range(N * K // BATCH))
+    stored = np.concatenate([b.array() for b in batches])
+    np.testing.assert_array_equal(stored[:, :2], rec.injected[0])  # bit for bit
+    np.testing.assert_array_equal(stored[:, 2:], rec.measured[0])
+    # the same record uploaded by hand is the same test (content-addressed)
+    from ccert.schemas.record_upload import make_upload
+
+    body = make_upload(rec.meta, rec.injected, rec.y, rec.u, PRIORS)
+    with served["srv"].client() as c:
+        r = c.post(f"/campaigns/{served['cid']}/tests", json=body)
+        assert r.status_code == 200 and r.json()["duplicate"] is True, r.text
+        assert r.json()["test_id"] == out["test"]["test_id"]
+    t = wait_test(served, out["test"]["test_id"])
+    assert t["status"] == "done", t
+    # the live bound of the last period is the estimate job's bound of the record
+    assert out["bound"]["periods"] == K and out["bound"]["kind"] == "deterministic"
+    assert out["bound"]["b_lower"] == pytest.approx(t["b_lower"], rel=1e-9)
+    # finishing again is answered with the same test (a lost reply is safe to resend)
+    again = lab_run(served, "--stream-id", "clean-1")
+    assert again.returncode == 0, again.stderr
+    assert json.loads(again.stdout)["test"]["sha256"] == sha
+
+
+def test_a_lab_that_leaves_mid_stream_resumes_without_loss_or_duplicate(
+    served: dict[str, Any],
+) -> None:
+    first = lab_run(served, "--stream-id", "drop-1", "--leave-after", "7")
+    assert first.returncode == 0, first.stderr
+    out = json.loads(first.stdout)
+    assert out["left_open"] and out["test"] is None and out["stored_samples"] == 7 * BATCH
+    # the lab process is killed mid-stream too (no clean exit at all)
+    p = lab_run(served, "--stream-id", "drop-1", "--speed", "20", background=True)
+
+    wait_until(lambda: stored_batches(served, "drop-1") >= 10, 60, "more batches")
+    p.send_signal(signal.SIGKILL)
+    p.wait(timeout=30)
+    row, _ = stream_rows(served, "drop-1")
+    assert row.state == "open"
+    last = lab_run(served, "--stream-id", "drop-1")
+    assert last.returncode == 0, last.stderr
+    out = json.loads(last.stdout)
+    _, sha = expected_record(served["design"], K)
+    assert out["test"]["sha256"] == sha  # the fault-free run's record
+    assert out["test"]["duplicate"] is True  # the same samples as test clean-1
+    row, batches = stream_rows(served, "drop-1")
+    assert [b.seq for b in batches] == list(range(N * K // BATCH)) and row.samples == N * K
+
+
+def test_an_unstable_loop_is_stopped_by_the_growth_rule_within_two_periods(
+    served: dict[str, Any],
+) -> None:
+    p = lab_run(served, "--stream-id", "unstable-1", plant=str(served["root"] / "unstable.json"))
+    assert p.returncode == 0, p.stderr
+    out = json.loads(p.stdout)
+    assert out["stop"]["rule"] == "unsafe" and "growth" in out["stop"]["reason"]
+    assert out["stop"]["samples"] <= 2 * N
+    assert out["stored_samples"] <= 2 * N + BATCH  # the lab stopped sending
+    row, _ = stream_rows(served, "unstable-1")
+    assert row.stop_rule == "unsafe" and row.stop_reason and row.stop_samples <= 2 * N
+    with served["srv"].sessions()() as s:
+        n = s.scalar(
+            select(func.count())
+            .select_from(AuditLog)
+            .where(AuditLog.action == "lab_stream.stop", AuditLog.entity_id == str(row.id))
+        )
+    assert n == 1
+    assert out["test"] is None and row.state == "finished"  # stopped within a period
+    again = lab_run(
+        served, "--stream-id", "unstable-1", plant=str(served["root"] / "unstable.json")
+    )
+    assert again.returncode == 0 and json.loads(again.stdout)["stop"]["rule"] == "unsafe"
+
+
+def request(ctx: dict[str, Any], msg: Any) -> Any:
+    from ccert.lab_client import LabError, LabStreamer
+    from ccert.workers.runtime.worker import client_config
+
+    srv: Served = ctx["srv"]
+    cfg = client_config(
+        [f"tcp/127.0.0.1:{srv.zenoh_port}"], config_file=srv.data / "zenoh" / "lab.json5"
+    )
+    with zenoh.open(cfg) as session:
+        st = LabStreamer(session, Keys(DEPLOYMENT), msg.credential, timeout=10, retry_for=5)
+        try:
+            return st.request(msg)
+        except LabError as exc:
+            return str(exc)
+
+
+def opening(ctx: dict[str, Any], credential: str, stream_id: str, **over: Any) -> LabOpen:
+    d = over.pop("design", ctx["design"])
+    meta = RecordMeta(
+        dt=1.0,
+        controller_id=over.pop("controller", TESTED),
+        output_names=["y1"],
+        input_names=["u1"],
+        injected_names=list(d.channel_names),
+        design=design_to_model(d, plant_outputs=1),
+    )
+    return LabOpen(
+        credential=credential,
+        campaign_id=over.pop("campaign_id", ctx["cid"]),
+        stream_id=stream_id,
+        meta=meta,
+        priors=PRIORS,  # type: ignore[arg-type]
+    )
+
+
+def test_bad_lab_requests_are_refused_and_store_nothing(served: dict[str, Any]) -> None:
+    srv: Served = served["srv"]
+    sf = srv.sessions()
+    team = srv.token
+    worker = create_token(sf, "worker", "w-live", "test")["token"]
+    create_project(sf, "other-lab", "test")
+    other = create_token(sf, "team", "lab-2", "test", project="other-lab")["token"]
+
+    def counts() -> tuple[int, int]:
+        with sf() as s:
+            return (
+                int(s.scalar(select(func.count()).select_from(LabStream)) or 0),
+                int(s.scalar(select(func.count()).select_from(LabStreamBatch)) or 0),
+            )
+
+    before = counts()
+    assert "unauthorized" in request(served, opening(served, "not-a-token", "bad-1"))
+    assert "cannot stream" in request(served, opening(served, worker, "bad-1"))
+    # another project's lab does not see this campaign
+    assert "not-found" in request(served, opening(served, other, "bad-1"))
+    assert "not in campaign" in request(served, opening(served, team, "bad-1", controller="C9"))
+    two = standard_design(dt=1.0, n_inputs=2, n_period=N, periods=K, n_pre=N // 2)
+    assert "zippered" in request(served, opening(served, team, "bad-1", design=two))
+    assert "no lab stream" in request(
+        served, LabFinish(credential=team, stream_id="never-opened", batches=0)
+    )
+    assert counts() == before
+    # an open stream: a wrong channel count and a finish that does not match are refused,
+    # a batch ahead of the stream is answered with where it is, nothing stored
+    r = request(served, opening(served, team, "bad-2"))
+    assert r.status == "ok" and r.next_seq == 0
+    wrong = LabBatch.pack(
+        credential=team, stream_id="bad-2", seq=0, start=0, data=np.zeros((BATCH, 3))
+    )
+    assert "4 channels" in request(served, wrong)
+    ahead = LabBatch.pack(
+        credential=team, stream_id="bad-2", seq=5, start=5 * BATCH, data=np.zeros((BATCH, 4))
+    )
+    assert request(served, ahead).next_seq == 0
+    assert "resend from batch 0" in request(
+        served, LabFinish(credential=team, stream_id="bad-2", batches=3)
+    )
+    longer = dataclasses.replace(served["design"], periods=K + 1)
+    assert "other content" in request(served, opening(served, team, "bad-2", design=longer))
+    # another project's lab cannot see the stream either
+    assert "no lab stream" in request(
+        served, LabFinish(credential=other, stream_id="bad-2", batches=0)
+    )
+    assert counts() == (before[0] + 1, before[1])
+
+
+def test_the_lab_credential_reaches_only_the_lab_key(served: dict[str, Any]) -> None:
+    """The ``lab`` Zenoh user may query ``…/lab`` and nothing else: a claim (which would
+    hand out job payloads) or a heartbeat gets no reply; the lab key answers."""
+    from ccert.schemas.messages import ClaimRequest, encode
+    from ccert.workers.runtime.worker import client_config
+
+    srv: Served = served["srv"]
+    cfg = client_config(
+        [f"tcp/127.0.0.1:{srv.zenoh_port}"], config_file=srv.data / "zenoh" / "lab.json5"
+    )
+    keys = Keys(DEPLOYMENT)
+    claim = encode(ClaimRequest(worker_id="lab-x", credential=srv.token, capacity=1))
+    with zenoh.open(cfg) as session:
+        for key in (keys.claim, keys.heartbeat, keys.result):
+            assert list(session.get(key, payload=claim, timeout=2.0)) == []
+        got = list(session.get(keys.lab, payload=b"{}", timeout=5.0))
+    assert len(got) == 1 and got[0].ok is not None
+    assert b'"status":"error"' in got[0].ok.payload.to_bytes()
+
+
+def test_a_longer_record_changes_nothing_only_when_every_what_if_plan_agrees() -> None:
+    """Park (2.16) / (2.14) through the engine: c1 at exact δν = 0.2 from the tested c0."""
+
+    def facts(*tests: TestFact) -> Facts:
+        return Facts(
+            ["c0", "c1"],
+            np.array([0.7, 0.7]),
+            np.array([[0.0, 0.2], [0.2, 0.0]]),
+            list(tests),
+            0.3,
+            0.3,
+            exact_gaps={(0, 1): (0.2, True)},
+        )
+
+    # b⁻ = 0.45 certifies c0 but not c1; b⁺ = 0.6 could certify c1 too: keep testing
+    assert longer_record_changes_nothing(facts(), 0, 0.45, 0.6) is None
+    # b⁻ = 0.55 certifies both: nothing more to gain
+    assert longer_record_changes_nothing(facts(), 0, 0.55, 0.6) == 2
+    # b⁺ = 0.2 rejects c0; b⁻ = 0.1 could reject c1 too (sin(asin 0.1 + asin 0.2) < 0.3)
+    assert longer_record_changes_nothing(facts(), 0, 0.1, 0.2) is None
+    assert longer_record_changes_nothing(facts(), 0, 0.05, 0.08) == 2
+    # c1 already certified by its own test: once c0 is certified, its bound cannot add more
+    own = TestFact("T1", 1, 0.35, 0.4, "deterministic", True)
+    assert longer_record_changes_nothing(facts(own), 0, 0.31, 0.6) == 2
+    assert longer_record_changes_nothing(facts(own), 0, 0.29, 0.6) is None
+
+
+@pytest.mark.slow
+def test_a_coordinator_restarted_mid_stream_loses_and_duplicates_nothing(
+    served: dict[str, Any],
+) -> None:
+    """SIGKILL of ``ccert serve`` (its router with it) while a lab streams at 20× real time;
+    the lab resends until the restarted coordinator answers, and the stored record is the
+    fault-free run's, sample for sample."""
+    srv: Served = served["srv"]
+    p = lab_run(served, "--stream-id", "restart-1", "--speed", "20", background=True)
+    wait_until(lambda: stored_batches(served, "restart-1") >= 6, 60, "six batches")
+    srv.kill()
+    time.sleep(2.0)  # the lab's requests go unanswered meanwhile
+    srv.start()
+    stdout, stderr = p.communicate(timeout=300)
+    assert p.returncode == 0, stderr
+    out = json.loads(stdout)
+    assert out["resent"] > 0  # it did notice the outage
+    _, sha = expected_record(served["design"], K)
+    assert out["test"]["sha256"] == sha
+    row, batches = stream_rows(served, "restart-1")
+    assert [b.seq for b in batches] == list(range(N * K // BATCH))
+    assert row.samples == N * K and row.state == "finished"
+
+
+def test_the_live_view_follows_a_stream_in_the_terminal_and_in_chromium(
+    served: dict[str, Any], tmp_path: Path
+) -> None:
+    """``ccert campaign watch`` and the dashboard (headless Chromium) both follow a stream
+    as it runs, from the Server-Sent Events of ``GET /campaigns/{id}/live``."""
+    from tests.service.test_dashboard import CHROMIUM, Browser
+
+    srv: Served = served["srv"]
+    cid = served["cid"]
+    env = {**child_env(), "CCERT_CONFIG": str(srv.data / "client.json")}
+    watch = subprocess.Popen(
+        [
+            *(sys.executable, "-m", "ccert", "campaign", "watch", str(cid)),
+            *("--stream", "watch-1", "--until-finished", "--timeout", "120"),
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=env,
+        cwd=served["root"],
+    )
+    have_browser = os.path.exists(CHROMIUM) or shutil.which(CHROMIUM) is not None
+    b = Browser(tmp_path / "chromium-profile") if have_browser else None
+    try:
+        if b is not None:
+            b.call("Page.navigate", url=srv.url + "/")
+            b.wait("document.readyState === 'complete'", "the page")
+            b.js(
+                f"document.getElementById('token').value = {json.dumps(srv.token)};"
+                "document.querySelector('#login-form button').click()"
+            )
+            b.wait(f"document.querySelector('#campaigns tr[data-id=\"{cid}\"]')", "the row")
+            b.js(f"document.querySelector('#campaigns tr[data-id=\"{cid}\"]').click()")
+            b.wait("document.querySelector('#live-streams .live-stream')", "the live card")
+        lab = lab_run(served, "--stream-id", "watch-1", "--speed", "100", background=True)
+        seen: set[int] = set()
+        if b is not None:
+            sel = json.dumps('.live-stream[data-stream="watch-1"]')
+
+            def finished() -> bool:
+                got = b.js(
+                    f"(() => {{ const e = document.querySelector({sel}); return e ? "
+                    "[+e.dataset.samples, e.dataset.state] : null; })()"
+                )
+                if got:
+                    seen.add(int(got[0]))
+                return bool(got and got[1] == "finished")
+
+            wait_until(finished, 120, "the finished stream on the page")
+        stdout, stderr = lab.communicate(timeout=120)
+        assert lab.returncode == 0, stderr
+        out = json.loads(stdout)
+        if b is not None:
+            # it followed the stream while it ran, not only at its end
+            assert any(0 < x < N * K for x in seen), seen
+            assert max(seen) == N * K
+            card = f"document.querySelector({sel})"
+            assert b.js(f"{card}.dataset.rule") == "continue"
+            assert out["test"]["test_id"] in b.js(f"{card}.textContent")
+            # b⁻ … b⁺ at each of the K periods, with the α line; ‖T̂e‖ over the bins
+            assert b.js(f"{card}.querySelectorAll('.live-chart').length") == 2
+            assert b.js(f"{card}.querySelector('.live-chart .level') !== null")
+            pts = b.js(f"{card}.querySelector('.live-chart .line').getAttribute('points')")
+            assert len(pts.split()) == K
+            b.screenshot(tmp_path / "live.png")
+            assert (tmp_path / "live.png").stat().st_size > 1000
+        w_out, w_err = watch.communicate(timeout=120)
+        assert watch.returncode == 0, w_err
+        lines = [x for x in w_out.splitlines() if "watch-1" in x]
+        assert len(lines) >= 3  # at the start, while it ran, at the end
+        assert "finished, test " + out["test"]["test_id"] in lines[-1]
+        assert f"{N * K}/{N * K} samples" in lines[-1] and "b ∈ [" in lines[-1]
+    finally:
+        if watch.poll() is None:
+            watch.kill()
+        if b is not None:
+            b.close()
+    # without Accept: text/event-stream, one JSON snapshot
+    with srv.client() as c:
+        view = c.get(f"/campaigns/{cid}/live").json()
+        assert c.get("/campaigns/999999/live").status_code == 404
+    one = next(s for s in view["streams"] if s["stream_id"] == "watch-1")
+    assert one["state"] == "finished" and one["samples"] == N * K and len(one["bounds"]) == K
+    assert view["alpha"] == 0.2 and one["test_id"] == out["test"]["test_id"]
