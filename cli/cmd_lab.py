@@ -171,7 +171,10 @@ def cmd_lab_run(args: argparse.Namespace) -> dict[str, Any]:
         noise_kind=args.noise_kind,
         u_bar=max(d.u_max),
     )
-    rows = np.concatenate([rig.injected[0], rig.measured[0]], axis=1)  # [w, y, u]
+    # rows [w, y, u], the experiments one after the other (each K·N samples)
+    rows = np.concatenate(
+        [np.concatenate([rig.injected[e], rig.measured[e]], axis=1) for e in range(d.n_experiments)]
+    )
     try:
         cfg = client_config(args.connect or [], config_file=args.config)
         session = zenoh.open(cfg)

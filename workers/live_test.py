@@ -15,8 +15,10 @@ measured z, in time order, without the pre-roll) as they arrive:
 or a margin certainly or very probably under a floor), ``decided`` (the deterministic bound
 already settles what the test was run to settle), or ``continue``.
 
-Only single-experiment designs whose bins are each injected on one channel (a zippered
-design, or one injected channel) are live-estimable: a column of T̂ per bin.
+Single-experiment designs whose bins are each injected on one channel (a zippered design,
+or one injected channel) get the statistical estimate, a column of T̂ per bin, and a bound
+at every period.  Multi-experiment designs (Park's standard design) are streamed one
+experiment after the other; their bound comes at every period of the last experiment.
 """
 
 from __future__ import annotations
@@ -60,12 +62,19 @@ class LiveStatus:
 
 
 class LiveTest:
-    """A running single-experiment test (module docstring).
+    """A running test (module docstring).
+
+    Single-experiment designs whose bins are each injected on one channel (zippered) get
+    the recursive statistical estimate and a bound at every period.  Designs of E > 1
+    experiments (Park's standard design: Q mixes the channels) are streamed experiment
+    after experiment, K·N samples each; their bound needs every experiment, so it comes
+    at each completed period k of the last one, on the first k periods of all of them
+    (a record cut at k periods), and they have no statistical estimate.
 
     Parameters
     ----------
     design : ExcitationDesign
-        The test's design (one experiment; each bin injected on one channel).
+        The test's design.
     n_outputs : int
         p, the plant outputs (z = [y (p); u (m)]).
     priors : Priors or None
@@ -82,34 +91,36 @@ class LiveTest:
         priors: Priors | None,
         lags: int = DEFAULT_LAGS,
     ) -> None:
-        if design.n_experiments != 1:
-            raise ValueError(
-                f"live tests run one experiment; this design has {design.n_experiments} "
-                "(use a zippered design)"
-            )
-        bins = design.excited_bins()
-        channel = []
-        phasor = []
-        for b in bins:
-            on = [j for j in range(design.n_inputs) if b in design.bins[j] and design.Q[j, 0] != 0]
-            if len(on) != 1:
-                raise ValueError(
-                    f"bin {b} is injected on {len(on)} channels: a live estimate needs one "
-                    "injecting channel per bin (a zippered design)"
-                )
-            j = on[0]
-            k = design.bins[j].index(b)
-            phasor.append(
-                design.Q[j, 0] * design.amplitudes[j][k] * np.exp(1j * design.phases[j][k])
-            )
-            channel.append(j)
         self.design, self.n_outputs, self.priors = design, n_outputs, priors
-        self.bins = np.array(bins)
-        self.channel = np.array(channel)  # the column of T each bin excites
-        omega = 2 * np.pi * self.bins / design.n_period  # rad per sample
-        self._frf = RecursiveFRF(omega.tolist(), phasor, channels=design.n_inputs, s=lags)
-        self._w: list[FloatArray] = []
-        self._z: list[FloatArray] = []
+        E = design.n_experiments
+        self.bins = np.array(design.excited_bins())
+        self._frf: RecursiveFRF | None = None
+        self.channel: np.ndarray | None = None
+        if E == 1:
+            channel = []
+            phasor = []
+            for b in self.bins:
+                on = [
+                    j for j in range(design.n_inputs) if b in design.bins[j] and design.Q[j, 0] != 0
+                ]
+                if len(on) != 1:
+                    raise ValueError(
+                        f"bin {b} is injected on {len(on)} channels: a live estimate of one "
+                        "experiment needs one injecting channel per bin (a zippered design)"
+                    )
+                j = on[0]
+                k = design.bins[j].index(b)
+                phasor.append(
+                    design.Q[j, 0] * design.amplitudes[j][k] * np.exp(1j * design.phases[j][k])
+                )
+                channel.append(j)
+            self.channel = np.array(channel)  # the column of T each bin excites
+            omega = 2 * np.pi * self.bins / design.n_period  # rad per sample
+            self._frf = RecursiveFRF(omega.tolist(), phasor, channels=design.n_inputs, s=lags)
+        elif np.linalg.matrix_rank(np.asarray(design.Q, dtype=float)) < design.n_inputs:
+            raise ValueError("the design's Q is singular: its experiments do not separate T")
+        self._w: list[list[FloatArray]] = [[] for _ in range(E)]  # by experiment
+        self._z: list[list[FloatArray]] = [[] for _ in range(E)]
         self._n = 0
         self.bounds: list[PeriodBound] = []
 
@@ -117,33 +128,52 @@ class LiveTest:
     def samples(self) -> int:
         return self._n
 
+    @property
+    def n_total(self) -> int:
+        """The samples of the whole test: E experiments of K·N."""
+        return self.design.n_experiments * self.design.n_record
+
+    def _done(self, n: int) -> int:
+        """Completed periods of the last experiment after n samples (what a bound uses)."""
+        first = (self.design.n_experiments - 1) * self.design.n_record
+        return max(0, n - first) // self.design.n_period
+
     def add(self, injected: FloatArray, measured: FloatArray) -> list[PeriodBound]:
-        """Add the next samples (n, channels) of w and z; returns the bounds of the periods
-        this block completed (none beyond the design's K periods are counted)."""
+        """Add the next samples (n, channels) of w and z (experiments one after the other);
+        returns the bounds of the periods this block completed."""
         w = np.asarray(injected, dtype=float)
         z = np.asarray(measured, dtype=float)
         ch = self.design.n_inputs
         if w.ndim != 2 or w.shape != z.shape or w.shape[1] != ch:
             raise ValueError(f"need injected and measured blocks of shape (n, {ch})")
-        if self._n + w.shape[0] > self.design.n_record:
+        if self._n + w.shape[0] > self.n_total:
             raise ValueError(
-                f"the design records {self.design.n_record} samples; {self._n + w.shape[0]} given"
+                f"the design records {self.n_total} samples; {self._n + w.shape[0]} given"
             )
-        done_before = self._n // self.design.n_period
-        self._frf.update_block(z)  # Holzel–Morelli's recursion, a block at a time
-        self._w.append(w)
-        self._z.append(z)
+        done_before = self._done(self._n)
+        if self._frf is not None:
+            self._frf.update_block(z)  # Holzel–Morelli's recursion, a block at a time
+        L, a = self.design.n_record, 0
+        while a < w.shape[0]:  # split at the experiments' ends
+            e = (self._n + a) // L
+            b = min(w.shape[0], a + L - (self._n + a) % L)
+            self._w[e].append(w[a:b])
+            self._z[e].append(z[a:b])
+            a = b
         self._n += w.shape[0]
-        new = []
-        for k in range(done_before + 1, self._n // self.design.n_period + 1):
-            new.append(self._period_bound(k))
+        new = [self._period_bound(k) for k in range(done_before + 1, self._done(self._n) + 1)]
         self.bounds.extend(new)
         return new
 
+    def record(self, periods: int) -> tuple[FloatArray, FloatArray]:
+        """(injected, measured) of the record cut at ``periods``: (E, periods·N, channels)."""
+        n = periods * self.design.n_period
+        w = np.stack([np.concatenate(x)[:n] for x in self._w])
+        z = np.stack([np.concatenate(x)[:n] for x in self._z])
+        return w, z
+
     def _period_bound(self, k: int) -> PeriodBound:
-        N = self.design.n_period
-        w = np.concatenate(self._w)[None, : k * N]
-        z = np.concatenate(self._z)[None, : k * N]
+        w, z = self.record(k)
         growth = check_growth(z, k)
         try:
             est = estimate_margin(
@@ -166,17 +196,26 @@ class LiveTest:
         if pr is None or pr.noise_amplitude is None:
             return pr
         V = noise_bound_from_amplitude(
-            pr.noise_amplitude, periods * self.design.n_period, self.design.n_inputs, 1
+            pr.noise_amplitude,
+            periods * self.design.n_period,
+            self.design.n_inputs,
+            self.design.n_experiments,
         )
         return dataclasses.replace(pr, noise_bound=V)
 
     def status(self) -> LiveStatus:
         """The state after the samples so far."""
-        stat = self._frf.estimate() if self._frf.started else None
+        frf = self._frf
+        stat = frf.estimate() if frf is not None and frf.started else None
         growth = 1.0
-        if self._n >= 4:
-            z = np.concatenate(self._z)[None]
-            growth = check_growth(z, self._n // self.design.n_period)
+        L = self.design.n_record
+        e = min(self._n // L, self.design.n_experiments - 1)  # the running experiment
+        in_exp = self._n - e * L
+        if in_exp < 4 and e > 0:  # just started: the previous one, whole
+            e, in_exp = e - 1, L
+        if in_exp >= 4:
+            z = np.concatenate(self._z[e])[None, :in_exp]
+            growth = check_growth(z, in_exp // self.design.n_period)
         return LiveStatus(
             samples=self._n,
             periods=self._n // self.design.n_period,

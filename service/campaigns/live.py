@@ -15,8 +15,9 @@ every completed period) and each reply carries the stop rule:
   cannot change what the scheduler decides from this test.  A longer record's bounds stay
   within [b⁻', b⁺'] with b⁻' ≤ b ≤ b⁺, so the engine is planned three times with this test's
   fact: as measured [b⁻, b⁺], at its best for certification [b⁺, b⁺] and at its best for
-  rejection [b⁻, b⁻].  When the three give the same decisions and the same exact-fact needs,
-  the test stops.  (The what-if facts are scalar: the record's band-wise facts, computed by
+  rejection [b⁻, b⁻].  The exact gaps δν⁺ the three plans ask for are computed on the spot
+  (as the jobs would); when no fact is missing and the three give the same decisions, the
+  test stops.  (The what-if facts are scalar: the record's band-wise facts, computed by
   the estimate job, can settle more than they; they never settle less than what is stored.)
 
 The first stop is stored with its reason and sample count (audited ``lab_stream.stop``); a
@@ -31,6 +32,7 @@ from __future__ import annotations
 
 import dataclasses
 import threading
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
@@ -80,7 +82,11 @@ class _Running:
 
 
 def longer_record_changes_nothing(
-    facts: engine.Facts, index: int, b_lower: float, b_upper: float
+    facts: engine.Facts,
+    index: int,
+    b_lower: float,
+    b_upper: float,
+    exact_gap: Callable[[int, int], tuple[float, bool]] | None = None,
 ) -> int | None:
     """Whether a longer test of controller ``index``, now bounded by b⁻ ≤ b ≤ b⁺, could
     change what the engine decides: None if it could, else how many controllers are
@@ -88,8 +94,9 @@ def longer_record_changes_nothing(
 
     A longer record's valid bounds satisfy b⁻' ≤ b ≤ b⁺ and b⁺' ≥ b ≥ b⁻, so no fact it
     gives certifies more than [b⁺, b⁺] nor rejects more than [b⁻, b⁻]; when the plans with
-    [b⁻, b⁺], [b⁺, b⁺] and [b⁻, b⁻] have the same decisions and the same exact-fact needs,
-    more data changes nothing (a pure function of the facts, like ``engine.plan``).
+    [b⁻, b⁺], [b⁺, b⁺] and [b⁻, b⁻] need no fact that is still missing and have the same
+    decisions, more data changes nothing (a pure function of the facts, like
+    ``engine.plan``).
 
     Parameters
     ----------
@@ -99,6 +106,10 @@ def longer_record_changes_nothing(
         The tested controller.
     b_lower, b_upper : float
         The running test's deterministic bound.
+    exact_gap : callable or None
+        (i, j) → (δν⁺, WNC holds), the exact gap the engine would ask a job for: the pairs
+        the what-if plans need are filled in with it (the same numbers the jobs compute
+        once the record is stored), so that a need does not by itself mean "keep testing".
 
     Returns
     -------
@@ -115,10 +126,26 @@ def longer_record_changes_nothing(
             set(pl.need_kappa_bands),
         )
 
-    now = outcome(b_lower, b_upper)
-    if now != outcome(b_upper, b_upper) or now != outcome(b_lower, b_lower):
+    cases = ((b_lower, b_upper), (b_upper, b_upper), (b_lower, b_lower))
+    plans = [outcome(lo, hi) for lo, hi in cases]
+    for _ in range(3):  # a filled gap can make the engine ask for the next one
+        need = set().union(*(pl[1] for pl in plans)) - set(facts.exact_gaps)
+        if exact_gap is None or not need:
+            break
+        facts = dataclasses.replace(
+            facts, exact_gaps={**facts.exact_gaps, **{ij: exact_gap(*ij) for ij in sorted(need)}}
+        )
+        plans = [outcome(lo, hi) for lo, hi in cases]
+    if any(pl[1] or pl[2] for pl in plans):
+        return None  # a fact still missing could decide differently in one of them
+    if plans[0] != plans[1] or plans[0] != plans[2]:
         return None
-    return len(now[0])
+    return len(plans[0][0])
+
+
+def _geometry(design: dict[str, Any]) -> tuple[int, int, int]:
+    """(N, K, E) of a design document: period, periods, experiments (the columns of Q)."""
+    return int(design["n_period"]), int(design["periods"]), len(design["Q"][0])
 
 
 class LiveStreams:
@@ -213,7 +240,7 @@ class LiveStreams:
         self, row: LabStream, names: dict[int, str], test_id: str | None
     ) -> LiveStreamView:
         design = row.request["meta"]["design"]
-        N = int(design["n_period"])
+        N, K, E = _geometry(design)
         dt = float(design["dt"])
         run = self._running.get(row.id)
         bounds = [LiveBound.model_validate(b) for b in row.bounds]
@@ -245,7 +272,7 @@ class LiveStreams:
             controller=names.get(row.controller_id, str(row.controller_id)),
             state="finished" if row.state == "finished" else "open",
             samples=row.samples,
-            planned=N * int(design["periods"]),
+            planned=E * K * N,
             periods=row.samples // N,
             n_period=N,
             bounds=bounds,
@@ -318,7 +345,8 @@ class LiveStreams:
             meta = RecordMeta.model_validate(row.request["meta"])
             if req.seq == row.next_seq and row.state == "open":
                 channels = 2 * len(meta.design.channels)
-                n_record = meta.design.n_period * meta.design.periods
+                N, K, E = _geometry(row.request["meta"]["design"])
+                n_record = E * K * N
                 if req.channels != channels:
                     raise BadInput(
                         f"lab stream {req.stream_id!r}: a batch has {channels} channels "
@@ -356,7 +384,9 @@ class LiveStreams:
         with self.svc._sf() as s:
             row = self._row(s, req.stream_id, who)
             if row.state == "finished":  # a finish sent again (its reply was lost)
-                if self._cut(row) == 0:
+                N, _K, E = _geometry(row.request["meta"]["design"])
+                k = self._cut(row)
+                if k == 0:
                     return self._reply(row)  # it ended without a whole period: no record
                 rec = s.get(TestRecord, row.test_record_id) if row.test_record_id else None
                 if rec is None:
@@ -366,7 +396,7 @@ class LiveStreams:
                         "test": LabTest(
                             test_id=str((rec.meta or {}).get("test_id")),
                             sha256=rec.sha256,
-                            samples=self._cut(row),
+                            samples=k * N * E,
                             duplicate=True,
                         )
                     }
@@ -381,8 +411,8 @@ class LiveStreams:
             cut = self._cut(row)
             data = self._samples(s, row.id)
         meta = RecordMeta.model_validate(doc["meta"])
-        N = meta.design.n_period
-        k = cut // N
+        N, K, E = _geometry(doc["meta"]["design"])
+        k = cut
         if k < 1:  # stopped (or ended) before one whole period: nothing to record
             with write_transaction(self.svc._sf) as s:
                 row2 = s.get(LabStream, stream_pk)
@@ -403,12 +433,13 @@ class LiveStreams:
         short = meta.model_copy(update={"design": meta.design.model_copy(update={"periods": k})})
         ch = len(meta.design.channels)
         p = len(meta.output_names)
-        x = data[: k * N]
+        # experiment e is rows [e·K·N, (e+1)·K·N) of the stream; the record keeps k periods
+        x = np.stack([data[e * K * N : e * K * N + k * N] for e in range(E)])
         body = make_upload(
             RecordMeta.model_validate(short.model_dump()),
-            x[None, :, :ch],
-            x[None, :, ch : ch + p],
-            x[None, :, ch + p :],
+            x[:, :, :ch],
+            x[:, :, ch : ch + p],
+            x[:, :, ch + p :],
             doc["priors"],
         )
         out, new = records.upload_record(
@@ -426,7 +457,7 @@ class LiveStreams:
                 action="lab_stream.finish",
                 entity="lab_stream",
                 entity_id=stream_pk,
-                after={"test_id": out["test_id"], "sha256": out["sha256"], "samples": k * N},
+                after={"test_id": out["test_id"], "sha256": out["sha256"], "samples": E * k * N},
             )
             reply = self._reply(row2)
         with self._guard:
@@ -434,7 +465,10 @@ class LiveStreams:
         return reply.model_copy(
             update={
                 "test": LabTest(
-                    test_id=out["test_id"], sha256=out["sha256"], samples=k * N, duplicate=not new
+                    test_id=out["test_id"],
+                    sha256=out["sha256"],
+                    samples=E * k * N,
+                    duplicate=not new,
                 )
             }
         )
@@ -517,15 +551,25 @@ class LiveStreams:
         if est is None or est.bound.kind != "deterministic":
             return None
         lo, hi = float(est.bound.b_lower), float(est.bound.b_upper)
-        facts = precompute.load(self.svc, campaign_id).facts()
-        settled = longer_record_changes_nothing(facts, run.index, lo, hi)
+        loaded = precompute.load(self.svc, campaign_id)
+        ctrls = loaded.prepared.controllers  # scaled, as the exact-gap jobs scale them
+
+        def exact_gap(i: int, j: int) -> tuple[float, bool]:
+            from ccert.workers.nugap import nugap
+
+            r = nugap(ctrls[i], ctrls[j])
+            return float(r.nugap_upper), bool(r.wnc.holds)
+
+        settled = longer_record_changes_nothing(loaded.facts(), run.index, lo, hi, exact_gap)
         if settled is None:
             return None
         return StopState(
             rule="decided",
             reason=f"after {bound.periods} periods b⁻ = {lo:.4g}, b⁺ = {hi:.4g}: a longer "
             f"record cannot change the campaign's decisions ({settled} decided with it)",
-            samples=bound.periods * run.test.design.n_period,
+            samples=run.test.n_total
+            - run.test.design.n_record  # earlier experiments
+            + bound.periods * run.test.design.n_period,
         )
 
     def _estimator(self, req: LabOpen, p: Any, idx: int) -> LiveTest:
@@ -590,10 +634,11 @@ class LiveStreams:
 
     @staticmethod
     def _cut(row: LabStream) -> int:
-        """The samples the record keeps: whole periods, up to the stop if there was one."""
-        N = int(row.request["meta"]["design"]["n_period"])
+        """k, the periods per experiment the record keeps: the whole periods of the last
+        experiment stored, up to the stop if there was one (0: no record)."""
+        N, K, E = _geometry(row.request["meta"]["design"])
         last = row.samples if row.stop_samples is None else min(row.stop_samples, row.samples)
-        return (last // N) * N
+        return min(K, max(0, last - (E - 1) * K * N) // N)
 
     @staticmethod
     def _reply(row: LabStream) -> LabReply:

@@ -181,6 +181,8 @@ def served(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]
             wait_until(ready, 120, "the campaign's precompute")
         design = zippered_design(dt=1.0, n_inputs=2, n_period=N, periods=K, n_pre=N // 2)
         save_design(design_to_model(design, plant_outputs=1), root / "design.json")
+        standard = standard_design(dt=1.0, n_inputs=2, n_period=N, periods=4, n_pre=N)
+        save_design(design_to_model(standard, plant_outputs=1), root / "standard.json")
         (root / "C.json").write_text(
             json.dumps(from_state_space(controller(TESTED)).model_dump(mode="json"))
         )
@@ -191,12 +193,18 @@ def served(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]
         (root / "unstable.json").write_text(
             json.dumps(from_state_space(flipped).model_dump(mode="json"))
         )
-        yield {"srv": srv, "cid": cid, "root": root, "design": design}
+        yield {"srv": srv, "cid": cid, "root": root, "design": design, "standard": standard}
     finally:
         srv.stop()
 
 
-def lab_run(ctx: dict[str, Any], *extra: str, plant: str | None = None, **kw: Any) -> Any:
+def lab_run(
+    ctx: dict[str, Any],
+    *extra: str,
+    plant: str | None = None,
+    design: str = "design.json",
+    **kw: Any,
+) -> Any:
     root: Path = ctx["root"]
     srv: Served = ctx["srv"]
     argv = [
@@ -209,7 +217,7 @@ def lab_run(ctx: dict[str, Any], *extra: str, plant: str | None = None, **kw: An
         "--controller",
         TESTED,
         "--design",
-        str(root / "design.json"),
+        str(root / design),
         "--simulate-plant",
         plant or str(EX / "park_siso_plant_true.json"),
         "--controller-system",
@@ -261,7 +269,7 @@ def expected_record(design: Any, periods: int, plant: Path = EX / "park_siso_pla
         design=design_to_model(cut, plant_outputs=1),
         notes=f"live test on the simulated rig: noise uniform {NOISE:g}, seed {SEED}",
     )
-    L = periods * design.n_period
+    L = periods * design.n_period  # per experiment
     rec = make_record(meta, out.injected[:, :L], out.measured[:, :L, :1], out.measured[:, :L, 1:])
     return rec, hashlib.sha256(record_bytes(canonical_record(rec))).hexdigest()
 
@@ -329,6 +337,31 @@ def test_a_streamed_test_is_the_record_of_its_samples(served: dict[str, Any]) ->
     again = lab_run(served, "--stream-id", "clean-1")
     assert again.returncode == 0, again.stderr
     assert json.loads(again.stdout)["test"]["sha256"] == sha
+
+
+def test_a_standard_design_is_streamed_experiment_after_experiment(
+    served: dict[str, Any],
+) -> None:
+    """Park's two-experiment design: the record of both experiments, and the live bound at
+    the last period equals the estimate job's (a much tighter bound than the zippered one)."""
+    d = served["standard"]
+    p = lab_run(served, "--stream-id", "standard-1", design="standard.json")
+    assert p.returncode == 0, p.stderr
+    out = json.loads(p.stdout)
+    assert out["stored_samples"] == out["planned_samples"] == 2 * d.n_record
+    rec, sha = expected_record(d, d.periods)
+    assert rec.injected.shape == (2, d.n_record, 2)
+    assert out["test"]["sha256"] == sha and out["test"]["samples"] == 2 * d.n_record
+    t = wait_test(served, out["test"]["test_id"])
+    assert t["status"] == "done", t
+    assert out["bound"]["periods"] == d.periods
+    assert out["bound"]["b_lower"] == pytest.approx(t["b_lower"], rel=1e-9)
+    zippered = wait_test(
+        served, json.loads(lab_run(served, "--stream-id", "clean-1").stdout)["test"]["test_id"]
+    )
+    assert t["b_lower"] > 5 * zippered["b_lower"]
+    row, _ = stream_rows(served, "standard-1")
+    assert len(row.bounds) == d.periods and row.samples == 2 * d.n_record
 
 
 def test_a_lab_that_leaves_mid_stream_resumes_without_loss_or_duplicate(
@@ -400,7 +433,7 @@ def request(ctx: dict[str, Any], msg: Any) -> Any:
 def opening(ctx: dict[str, Any], credential: str, stream_id: str, **over: Any) -> LabOpen:
     d = over.pop("design", ctx["design"])
     meta = RecordMeta(
-        dt=1.0,
+        dt=d.dt,
         controller_id=over.pop("controller", TESTED),
         output_names=["y1"],
         input_names=["u1"],
@@ -437,8 +470,8 @@ def test_bad_lab_requests_are_refused_and_store_nothing(served: dict[str, Any]) 
     # another project's lab does not see this campaign
     assert "not-found" in request(served, opening(served, other, "bad-1"))
     assert "not in campaign" in request(served, opening(served, team, "bad-1", controller="C9"))
-    two = standard_design(dt=1.0, n_inputs=2, n_period=N, periods=K, n_pre=N // 2)
-    assert "zippered" in request(served, opening(served, team, "bad-1", design=two))
+    slow = zippered_design(dt=2.0, n_inputs=2, n_period=N, periods=K, n_pre=N // 2)
+    assert "sampled at 1 s" in request(served, opening(served, team, "bad-1", design=slow))
     assert "no lab stream" in request(
         served, LabFinish(credential=team, stream_id="never-opened", batches=0)
     )
@@ -512,6 +545,18 @@ def test_a_longer_record_changes_nothing_only_when_every_what_if_plan_agrees() -
     own = TestFact("T1", 1, 0.35, 0.4, "deterministic", True)
     assert longer_record_changes_nothing(facts(own), 0, 0.31, 0.6) == 2
     assert longer_record_changes_nothing(facts(own), 0, 0.29, 0.6) is None
+    # without the exact gap stored, a plan needs it: then it is computed on the spot
+    bare = dataclasses.replace(facts(), exact_gaps={})
+    assert longer_record_changes_nothing(bare, 0, 0.55, 0.6) is None  # a need, no gaps
+    asked: list[tuple[int, int]] = []
+
+    def gap(i: int, j: int) -> tuple[float, bool]:
+        asked.append((i, j))
+        return 0.2, True
+
+    assert longer_record_changes_nothing(bare, 0, 0.55, 0.6, gap) == 2
+    assert longer_record_changes_nothing(bare, 0, 0.45, 0.6, gap) is None
+    assert set(asked) == {(0, 1)}
 
 
 @pytest.mark.slow
@@ -622,3 +667,64 @@ def test_the_live_view_follows_a_stream_in_the_terminal_and_in_chromium(
     one = next(s for s in view["streams"] if s["stream_id"] == "watch-1")
     assert one["state"] == "finished" and one["samples"] == N * K and len(one["bounds"]) == K
     assert view["alpha"] == 0.2 and one["test_id"] == out["test"]["test_id"]
+
+
+def test_a_decided_stop_saves_test_time_and_gives_the_full_record_s_decisions(
+    served: dict[str, Any],
+) -> None:
+    """At α = 0.05 the first period of the second experiment already certifies the tested
+    controller and its neighbours, whatever a longer record would show: the coordinator
+    says ``decided`` and the lab stops.  The decisions equal those of another campaign of
+    the same spec given the whole planned record, with less test time.  (With
+    rho=(0.125,0.5) in the set, at δν = 0.47 from the tested one, it would not stop: the
+    bound's b⁺ = 0.93 could still certify it, and only a longer record can tell.)"""
+    srv: Served = served["srv"]
+    d = served["standard"]
+    pair = spec(alpha=0.05)
+    keep = {TESTED, "rho=(-0.125,0.25)"}  # δν = 0.08 apart
+    pair["controllers"] = [c for c in pair["controllers"] if c["id"] in keep]
+    with srv.client() as c:
+        ids = []
+        for _ in range(2):
+            r = c.post("/campaigns", json=pair)
+            assert r.status_code == 201, r.text
+            ids.append(r.json()["id"])
+        for cid in ids:
+            wait_until(
+                lambda cid=cid: c.get(f"/campaigns/{cid}").json()["status"] == "ready",
+                120,
+                "ready",
+            )
+    live_cid, batch_cid = ids
+    p = lab_run({**served, "cid": live_cid}, "--stream-id", "decided-1", design="standard.json")
+    assert p.returncode == 0, p.stderr
+    out = json.loads(p.stdout)
+    assert out["stop"]["rule"] == "decided", out
+    planned = out["planned_samples"]
+    assert out["stop"]["samples"] < planned
+    assert out["stored_samples"] <= 0.7 * planned  # ≥ 30 % less test time
+    k = out["test"]["samples"] // (2 * N)
+    assert k == 1  # the first period of the second experiment settles both
+    row, _ = stream_rows(served, "decided-1")
+    assert row.stop_rule == "decided" and "cannot change" in (row.stop_reason or "")
+    # the batch flow: the same spec, the whole planned record uploaded by hand
+    rec, _ = expected_record(d, d.periods)
+    from ccert.schemas.record_upload import make_upload
+
+    with srv.client() as c:
+        r = c.post(
+            f"/campaigns/{batch_cid}/tests",
+            json=make_upload(rec.meta, rec.injected, rec.y, rec.u, PRIORS),
+        )
+        assert r.status_code == 202, r.text
+
+        def settled(cid: int) -> dict[str, Any] | None:
+            """The outcomes once every controller is decided (here each is certifiable)."""
+            dec = c.get(f"/campaigns/{cid}/decisions").json()
+            got = {d["controller"]: d["outcome"] for d in dec["controllers"]}
+            return None if None in got.values() else got
+
+        live_dec = wait_until(lambda: settled(live_cid), 120, "the live campaign's decisions")
+        batch_dec = wait_until(lambda: settled(batch_cid), 120, "the batch campaign's decisions")
+    assert live_dec == batch_dec
+    assert list(live_dec.values()) == ["certified", "certified"]  # sound: both b ≫ 0.05

@@ -4,6 +4,7 @@ deterministic bound that reaches the target stops it as decided."""
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -114,10 +115,49 @@ def test_a_bound_that_reaches_the_target_stops_the_test_as_decided() -> None:
     assert not stop_rule(live, live.status(), margin_floor=0.5 * b_true).stop
 
 
+def test_a_standard_design_streamed_experiment_after_experiment_gives_the_batch_bounds() -> None:
+    """Park's standard design (two experiments, Q Hadamard): the samples of experiment 1,
+    then of experiment 2, in blocks that straddle the boundary; a bound at every completed
+    period of the second, equal to the batch path's on the record cut there."""
+    C = park_controller(0.2, 0.2)
+    d = standard_design(dt=1.0, n_inputs=2, n_period=128, periods=4, n_pre=128)
+    assert d.n_experiments == 2
+    rec = simulate(P, C, d, rng=np.random.default_rng(2), noise=1e-4, noise_kind="uniform")
+    pr = priors_from_model(
+        true_loop(P, C, 1.0),
+        safety=3.0,
+        u_max=1.0,
+        u_bar=0.0,
+        noise_bound=None,
+        noise_amplitude=1e-4,
+    )
+    live = LiveTest(d, n_outputs=1, priors=pr)
+    w = rec.injected.reshape(-1, 2)  # experiment 1, then experiment 2
+    z = rec.measured.reshape(-1, 2)
+    got = feed(live, w[: d.n_record + 50], z[: d.n_record + 50], 37)
+    assert got == [] and live.status().bound is None  # nothing before experiment 2 ends a period
+    got += feed(live, w[d.n_record + 50 :], z[d.n_record + 50 :], 37)
+    assert [b.periods for b in got] == [1, 2, 3, 4] and live.samples == 2 * d.n_record
+    for b in got:
+        k = b.periods
+        cut = (rec.injected[:, : k * 128], rec.measured[:, : k * 128])
+        ref = estimate_margin(
+            *cut, replace(d, periods=k), n_outputs=1, priors=live.priors_for(k), kappa=False
+        )
+        assert b.estimate is not None and b.estimate.bound.kind == "deterministic"
+        assert b.estimate.bound.b_lower == ref.bound.b_lower
+        assert b.estimate.bound.b_upper == ref.bound.b_upper
+        np.testing.assert_array_equal(live.record(k)[0], cut[0])
+    b_true = b_margin(P, C).b
+    assert 0 < got[-1].estimate.bound.b_lower <= b_true <= got[-1].estimate.bound.b_upper  # type: ignore[union-attr]
+    assert live.status().statistical is None  # no recursive estimate across experiments
+    assert not stop_rule(live, live.status()).stop
+
+
 def test_designs_that_cannot_be_estimated_live_are_refused() -> None:
     two = standard_design(dt=1.0, n_inputs=2, n_period=64, periods=2, n_pre=64, max_bins=10)
-    with pytest.raises(ValueError, match="one experiment"):
-        LiveTest(two, n_outputs=1, priors=None)
+    with pytest.raises(ValueError, match="singular"):
+        LiveTest(replace(two, Q=np.ones((2, 2))), n_outputs=1, priors=None)
     d = design(2)
     live = LiveTest(d, n_outputs=1, priors=None)
     with pytest.raises(ValueError, match="shape"):
