@@ -21,6 +21,7 @@ from sqlalchemy import Engine, func, select
 from sqlalchemy.orm import Session, sessionmaker
 
 from ccert.service.db import AuditLog, GapTableChunk, Job, Worker
+from ccert.service.db.models import floor_float32
 from ccert.service.queue import (
     ClaimedJob,
     DedupConflictError,
@@ -175,7 +176,7 @@ def test_stale_token_after_lease_expiry_and_reclaim_is_refused(
         queue.complete(jid, old.fencing_token, chunk_writer(campaign, 0, value=0.1))
     with sessions() as s:
         v, _ = s.scalars(select(GapTableChunk)).one().unpack()
-    assert v[0, 0] == 0.2
+    assert v[0, 0] == floor_float32(np.array([0.2]))[0]  # the new result, stored as float32
     row = queue.get(jid)
     # the expired lease was lost, not an attempt of the job's own
     assert (row.status, row.attempts, row.lease_losses, row.lease_owner) == ("done", 1, 1, "w2")
