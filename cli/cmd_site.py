@@ -238,33 +238,34 @@ def _init(site: Path, args: argparse.Namespace, hosts: list[str]) -> dict[str, A
         )
     )
     os.chmod(router, 0o644)
-    worker = site / WORKER_FILE
-    write_secret(
-        worker,
-        worker_config_text(
-            deployment=dep,
-            connect=[endpoint(proto, hosts[0], args.port)],
-            password=passwords["worker"],
-            ca=tls_dir / "ca.pem" if tls else None,
-            usage=f"--site {site} --worker-id ID --token-file F   (or --config {worker})",
-            origin="written by `ccert site init`; on another machine copy ccert.json, "
-            "worker.json5" + (" and tls/ca.pem" if tls else ""),
+    worker, lab = site / WORKER_FILE, site / LAB_FILE
+    ca_note = " and tls/ca.pem" if tls else ""
+    for user, path, usage, origin in (
+        (
+            "worker",
+            worker,
+            f"--site {site} --worker-id ID --token-file F   (or --config {worker})",
+            f"on another machine copy ccert.json, worker.json5{ca_note}",
         ),
-    )
-    lab = site / LAB_FILE
-    write_secret(
-        lab,
-        worker_config_text(
-            deployment=dep,
-            connect=[endpoint(proto, hosts[0], args.port)],
-            password=passwords["lab"],
-            ca=tls_dir / "ca.pem" if tls else None,
-            usage=f"--config {lab} --deployment {dep} --token-file F …",
-            origin="written by `ccert site init`; on the lab's machine copy lab.json5"
-            + (" and tls/ca.pem" if tls else ""),
-            user="lab",
+        (
+            "lab",
+            lab,
+            f"--config {lab} --deployment {dep} --token-file F …",
+            f"on the lab's machine copy lab.json5{ca_note}",
         ),
-    )
+    ):
+        write_secret(
+            path,
+            worker_config_text(
+                deployment=dep,
+                connect=[endpoint(proto, hosts[0], args.port)],
+                password=passwords[user],
+                ca=tls_dir / "ca.pem" if tls else None,
+                usage=usage,
+                origin=f"written by `ccert site init`; {origin}",
+                user=user,
+            ),
+        )
     settings: dict[str, Any] = {
         "deployment": dep,
         "zenoh_config": str(router),

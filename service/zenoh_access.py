@@ -354,27 +354,24 @@ def ensure_local_credentials(
             origin="the embedded router of ccert serve",
         ),
     )
-    worker = directory / "worker.json5"
-    write_secret(
-        worker,
-        worker_config_text(
-            deployment=deployment,
-            connect=[loopback_of(listen[0])],
-            password=users["worker"],
-            usage=f"--config {worker} --deployment {deployment} --worker-id ID --token-file F",
-            origin="the embedded router of ccert serve",
+    worker, lab = directory / "worker.json5", directory / "lab.json5"
+    for user, path, usage in (
+        (
+            "worker",
+            worker,
+            f"--config {worker} --deployment {deployment} --worker-id ID --token-file F",
         ),
-    )
-    lab = directory / "lab.json5"
-    write_secret(
-        lab,
-        worker_config_text(
-            deployment=deployment,
-            connect=[loopback_of(listen[0])],
-            password=users["lab"],
-            usage=f"--config {lab} --deployment {deployment} --token-file F …",
-            origin="the embedded router of ccert serve",
-            user="lab",
-        ),
-    )
+        ("lab", lab, f"--config {lab} --deployment {deployment} --token-file F …"),
+    ):
+        write_secret(
+            path,
+            worker_config_text(
+                deployment=deployment,
+                connect=[loopback_of(listen[0])],
+                password=users[user],
+                usage=usage,
+                origin="the embedded router of ccert serve",
+                user=user,
+            ),
+        )
     return LocalCredentials(users_file, router, worker, lab)

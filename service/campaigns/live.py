@@ -143,6 +143,15 @@ def longer_record_changes_nothing(
     return len(plans[0][0])
 
 
+def _stored_stop(row: LabStream) -> StopState | None:
+    """The stop rule stored with a stream, if it was stopped."""
+    if row.stop_rule is None:
+        return None
+    return StopState(
+        rule=row.stop_rule, reason=row.stop_reason or "", samples=int(row.stop_samples or 0)
+    )
+
+
 def _geometry(design: dict[str, Any]) -> tuple[int, int, int]:
     """(N, K, E) of a design document: period, periods, experiments (the columns of Q)."""
     return int(design["n_period"]), int(design["periods"]), len(design["Q"][0])
@@ -260,13 +269,7 @@ class LiveStreams:
                     for w, g, x in zip(omega, gain, sig, strict=True)
                     if np.isfinite(g) and np.isfinite(x)
                 ]
-        stop = None
-        if row.stop_rule is not None:
-            stop = StopState(
-                rule=row.stop_rule,
-                reason=row.stop_reason or "",
-                samples=int(row.stop_samples or 0),
-            )
+        stop = _stored_stop(row)
         return LiveStreamView(
             stream_id=row.stream_id,
             controller=names.get(row.controller_id, str(row.controller_id)),
@@ -644,13 +647,7 @@ class LiveStreams:
     def _reply(row: LabStream) -> LabReply:
         periods = row.samples // max(1, int(row.request["meta"]["design"]["n_period"]))
         bound = LiveBound.model_validate(row.bounds[-1]) if row.bounds else None
-        stop = None
-        if row.stop_rule is not None:
-            stop = StopState(
-                rule=row.stop_rule,
-                reason=row.stop_reason or "",
-                samples=int(row.stop_samples or 0),
-            )
+        stop = _stored_stop(row)
         return LabReply(
             status="finished" if row.state == "finished" else "ok",
             stream_id=row.stream_id,
