@@ -364,6 +364,7 @@ def test_a_standard_design_is_streamed_experiment_after_experiment(
     assert len(row.bounds) == d.periods and row.samples == 2 * d.n_record
 
 
+@pytest.mark.slow
 def test_a_lab_that_leaves_mid_stream_resumes_without_loss_or_duplicate(
     served: dict[str, Any],
 ) -> None:
@@ -583,6 +584,7 @@ def test_a_coordinator_restarted_mid_stream_loses_and_duplicates_nothing(
     assert row.samples == N * K and row.state == "finished"
 
 
+@pytest.mark.slow
 def test_the_live_view_follows_a_stream_in_the_terminal_and_in_chromium(
     served: dict[str, Any], tmp_path: Path
 ) -> None:
