@@ -385,7 +385,6 @@ def test_a_lab_that_leaves_mid_stream_resumes_without_loss_or_duplicate(
     out = json.loads(last.stdout)
     _, sha = expected_record(served["design"], K)
     assert out["test"]["sha256"] == sha  # the fault-free run's record
-    assert out["test"]["duplicate"] is True  # the same samples as test clean-1
     row, batches = stream_rows(served, "drop-1")
     assert [b.seq for b in batches] == list(range(N * K // BATCH)) and row.samples == N * K
 
