@@ -32,7 +32,7 @@ import uuid
 from pathlib import Path
 from typing import Any
 
-from ccert.schemas.documents import SchemaError, load_system
+from ccert.schemas.documents import SchemaError, format_validation_error, load_system
 
 TOKEN_ENV = "CCERT_LAB_TOKEN"
 
@@ -101,6 +101,7 @@ def _token(token_file: str | None) -> str:
 def cmd_lab_run(args: argparse.Namespace) -> dict[str, Any]:
     import numpy as np
     import zenoh
+    from pydantic import ValidationError
 
     from ccert.lab_client import LabError, LabStreamer
     from ccert.schemas.lab_stream import LabOpen
@@ -115,6 +116,14 @@ def cmd_lab_run(args: argparse.Namespace) -> dict[str, Any]:
         raise SchemaError("--speed: must be a positive number")
     if not (math.isfinite(args.noise) and args.noise >= 0):
         raise SchemaError("--noise: must be a non-negative number")
+    for name, value, low in (
+        ("--timeout", args.timeout, 0.0),
+        ("--retry-for", args.retry_for, -1e-300),
+    ):
+        if not (math.isfinite(value) and value > low):
+            raise SchemaError(f"{name}: must be a positive number of seconds")
+    if args.leave_after is not None and args.leave_after < 0:
+        raise SchemaError("--leave-after: a number of batches, 0 or more")
     if args.config is None and not args.connect:
         raise SchemaError("give --config lab.json5 (the lab credential) or --connect ENDPOINT")
     credential = _token(args.token_file)
@@ -160,6 +169,8 @@ def cmd_lab_run(args: argparse.Namespace) -> dict[str, Any]:
             priors=up,
             margin_floor=args.margin_floor,
         )
+    except ValidationError as exc:
+        raise SchemaError(format_validation_error(exc, "lab run")) from None
     except ValueError as exc:
         raise SchemaError(f"lab run: {exc}") from None
     rig = simulate(

@@ -729,3 +729,67 @@ def test_a_decided_stop_saves_test_time_and_gives_the_full_record_s_decisions(
         batch_dec = wait_until(lambda: settled(batch_cid), 120, "the batch campaign's decisions")
     assert live_dec == batch_dec
     assert list(live_dec.values()) == ["certified", "certified"]  # sound: both b ≫ 0.05
+
+
+def test_a_margin_floor_above_the_loop_s_margin_stops_the_test_as_unsafe(
+    served: dict[str, Any],
+) -> None:
+    """--margin-floor 0.95 (and --connect, --noise-kind gaussian): the first bound of the
+    standard design has b⁺ ≈ 0.93 < 0.95, so the coordinator stops the test as unsafe."""
+    srv: Served = served["srv"]
+    p = lab_run(
+        served,
+        "--stream-id",
+        "floor-1",
+        "--margin-floor",
+        "0.95",
+        "--noise-kind",
+        "gaussian",
+        "--connect",
+        f"tcp/127.0.0.1:{srv.zenoh_port}",
+        design="standard.json",
+    )
+    assert p.returncode == 0, p.stderr
+    out = json.loads(p.stdout)
+    assert out["stop"]["rule"] == "unsafe" and "floor 0.95" in out["stop"]["reason"]
+    assert out["stored_samples"] < out["planned_samples"]
+    row, _ = stream_rows(served, "floor-1")
+    assert row.stop_rule == "unsafe" and row.request["margin_floor"] == 0.95
+
+
+BAD_LAB_RUN = [
+    (["--speed", "0"], "--speed: must be a positive number"),
+    (["--noise", "-1"], "--noise: must be a non-negative number"),
+    (["--batch", "0"], "--batch: at least 1 sample"),
+    (["--timeout", "nan"], "--timeout: must be a positive number"),
+    (["--retry-for", "-1"], "--retry-for: must be a positive number"),
+    (["--leave-after", "-2"], "--leave-after: a number of batches"),
+    (["--margin-floor", "1.5"], "margin_floor: Input should be less than 1"),
+    (["--token-file", "/nonexistent/token"], "--token-file /nonexistent/token"),
+    (["--design", "/nonexistent/d.json"], "/nonexistent/d.json"),
+    (["--priors", "/nonexistent/p.json"], "--priors /nonexistent/p.json"),
+    (["--simulate-plant", str(EX / "park_mimo_plant.json")], "channels"),
+]
+
+
+def test_bad_lab_run_arguments_are_one_line_errors(tmp_path: Path) -> None:
+    """Each is refused before any connection (exit 2, one line, no traceback)."""
+    from tests.helpers import ccert_here
+
+    design = zippered_design(dt=1.0, n_inputs=2, n_period=N, periods=K, n_pre=N // 2)
+    save_design(design_to_model(design, plant_outputs=1), tmp_path / "design.json")
+    (tmp_path / "token").write_text("t0ken\n")
+    base = [
+        *("lab", "run", "1", "--controller", TESTED),
+        *("--design", str(tmp_path / "design.json")),
+        *("--simulate-plant", str(EX / "park_siso_plant_true.json")),
+        *("--controller-system", str(EX / "park_siso_record_controller.json")),
+        *("--connect", "tcp/127.0.0.1:1", "--token-file", str(tmp_path / "token")),
+    ]
+    for extra, message in BAD_LAB_RUN:
+        p = ccert_here(*base, *extra)
+        assert p.returncode == 2, (extra, p.stdout, p.stderr)
+        assert message in p.stderr and "Traceback" not in p.stderr, (extra, p.stderr)
+        assert len(p.stderr.strip().splitlines()) == 1, p.stderr
+    p = ccert_here(*base[:-4], "--token-file", str(tmp_path / "token"))  # no router given
+    assert p.returncode == 2 and "--config lab.json5" in p.stderr
