@@ -270,20 +270,28 @@ def print_excite(out: dict[str, Any]) -> None:
     print(f"written to {out['out']}")
 
 
+def load_rig(plant: str, controller: str, design: str) -> tuple[Any, Any, Any]:
+    """The simulated rig's truth P, controller C and design (``ccert simulate``,
+    ``ccert lab run``); SchemaError if the design's channels are not T(P, C)'s p + m."""
+    from ccert.schemas.record_io import load_design
+
+    P, C, dm = load_system(plant), load_system(controller), load_design(design)
+    n, want = len(dm.channels), P.n_outputs + P.n_inputs
+    if n != want:
+        raise SchemaError(f"{design}: design has {n} channels, T(P,C) needs {want}")
+    return P, C, dm
+
+
 def cmd_simulate(args: argparse.Namespace) -> dict[str, Any]:
     import numpy as np
 
-    from ccert.schemas.record_io import load_design, make_record, save_record
+    from ccert.schemas.record_io import make_record, save_record
     from ccert.schemas.record_meta import RecordMeta
     from ccert.workers.rig import simulate
 
-    P = load_system(args.plant)
-    C = load_system(args.controller)
-    dm = load_design(args.design)
+    P, C, dm = load_rig(args.plant, args.controller, args.design)
     d = dm.to_design()
     p, m = P.n_outputs, P.n_inputs
-    if d.n_inputs != p + m:
-        raise SchemaError(f"{args.design}: design has {d.n_inputs} channels, T(P,C) needs {p + m}")
     if P.dt is not None and abs(P.dt - d.dt) > 1e-12 * d.dt:
         raise SchemaError(f"design dt {d.dt:g} differs from the plant's {P.dt:g}")
     if not (math.isfinite(args.noise) and args.noise >= 0):

@@ -32,7 +32,7 @@ import uuid
 from pathlib import Path
 from typing import Any
 
-from ccert.schemas.documents import SchemaError, format_validation_error, load_system
+from ccert.schemas.documents import SchemaError, format_validation_error
 
 TOKEN_ENV = "CCERT_LAB_TOKEN"
 
@@ -103,10 +103,10 @@ def cmd_lab_run(args: argparse.Namespace) -> dict[str, Any]:
     import zenoh
     from pydantic import ValidationError
 
+    from ccert.cmd_estimate import load_rig
     from ccert.lab_client import LabError, LabStreamer
     from ccert.schemas.lab_stream import LabOpen
     from ccert.schemas.messages import Keys
-    from ccert.schemas.record_io import load_design
     from ccert.schemas.record_meta import RecordMeta
     from ccert.schemas.record_upload import UploadPriors
     from ccert.workers.rig import simulate
@@ -127,13 +127,9 @@ def cmd_lab_run(args: argparse.Namespace) -> dict[str, Any]:
     if args.config is None and not args.connect:
         raise SchemaError("give --config lab.json5 (the lab credential) or --connect ENDPOINT")
     credential = _token(args.token_file)
-    P = load_system(args.simulate_plant)
-    C = load_system(args.controller_system)
-    dm = load_design(args.design)
+    P, C, dm = load_rig(args.simulate_plant, args.controller_system, args.design)
     d = dm.to_design()
     p, m = P.n_outputs, P.n_inputs
-    if d.n_inputs != p + m:
-        raise SchemaError(f"{args.design}: {d.n_inputs} channels, T(P,C) needs {p + m}")
     if P.dt is None or abs(P.dt - d.dt) > 1e-12 * d.dt:
         raise SchemaError(
             f"{args.simulate_plant}: a live test runs on a sampled plant with the design's "
