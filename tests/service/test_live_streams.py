@@ -793,3 +793,23 @@ def test_bad_lab_run_arguments_are_one_line_errors(tmp_path: Path) -> None:
         assert len(p.stderr.strip().splitlines()) == 1, p.stderr
     p = ccert_here(*base[:-4], "--token-file", str(tmp_path / "token"))  # no router given
     assert p.returncode == 2 and "--config lab.json5" in p.stderr
+
+
+def test_campaign_watch_once_prints_the_view_now(
+    served: dict[str, Any], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from tests.helpers import ccert_here
+
+    srv: Served = served["srv"]
+    monkeypatch.setenv("CCERT_CONFIG", str(srv.data / "client.json"))
+    cid = str(served["cid"])
+    p = ccert_here("campaign", "watch", cid, "--once", "--json")
+    assert p.returncode == 0, p.stderr
+    out = json.loads(p.stdout)
+    assert out["once"] is True and out["view"]["campaign_id"] == served["cid"]
+    human = ccert_here("campaign", "watch", cid, "--once", "--stream", "no-such-stream")
+    assert human.returncode == 0 and "no live tests yet" in human.stdout
+    bad = ccert_here("campaign", "watch", cid, "--timeout", "-1")
+    assert bad.returncode == 2 and "--timeout" in bad.stderr
+    missing = ccert_here("campaign", "watch", "999999", "--once")
+    assert missing.returncode == 2 and "404" in missing.stderr
