@@ -307,6 +307,15 @@ class Campaign(BaseModel):
     )
     priors: CampaignPriors | None = None
     sampled: SampledFrom | None = None
+    margin_floor: float | None = Field(
+        default=None,
+        gt=0,
+        lt=1,
+        allow_inf_nan=False,
+        description="live tests (ccert lab run) stop as unsafe when the live margin of the "
+        "tested loop is under this: a deterministic b⁺, or the statistical estimate; a lab's "
+        "own --margin-floor applies too, the stricter of the two wins",
+    )
 
     @field_validator("alpha")
     @classmethod

@@ -13,7 +13,9 @@ measured z, in time order, without the pre-roll) as they arrive:
 
 :func:`stop_rule` turns that state into a decision for the lab: ``unsafe`` (output growth,
 or a margin certainly or very probably under a floor), ``decided`` (the deterministic bound
-already settles what the test was run to settle), or ``continue``.
+already settles what the test was run to settle), or ``continue``.  :func:`useless_rule`
+says when the planned length cannot reach a bound that settles anything
+(:func:`predict_full_length`), and what test would.
 
 Single-experiment designs whose bins are each injected on one channel (a zippered design,
 or one injected channel) get the statistical estimate, a column of T̂ per bin, and a bound
@@ -26,15 +28,21 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 
-from .error_bounds import Priors, noise_bound_from_amplitude
+from .error_bounds import Priors, deterministic_bound, noise_bound_from_amplitude
 from .etfe import EstimationError
 from .excitation import ExcitationDesign
 from .lti import FloatArray
-from .margin_from_data import GROWTH_RATIO, MarginEstimate, check_growth, estimate_margin
+from .margin_from_data import (
+    GROWTH_RATIO,
+    MarginEstimate,
+    check_growth,
+    estimate_margin,
+    q_sigma_max,
+)
 from .rls_frf import FrequencyResponseEstimate, RecursiveFRF
 
 DEFAULT_LAGS = 10  # Holzel–Morelli's s in their flight-test example
@@ -234,7 +242,7 @@ class LiveTest:
         return math.inf if peak == 0 else 1.0 / peak
 
 
-StopKind = Literal["continue", "decided", "unsafe"]
+StopKind = Literal["continue", "decided", "unsafe", "useless"]
 
 
 @dataclass(frozen=True)
@@ -317,3 +325,159 @@ def stop_rule(
                 f"after {k} periods the deterministic b⁺ = {det.b_upper:.4g} ≤ {reject_at:g}",
             )
     return StopDecision(False, "continue", "not settled yet")
+
+
+@dataclass(frozen=True)
+class LengthPrediction:
+    """The deterministic bound predicted for the whole planned record (a prediction).
+
+    The bound of Park Thm 4.3.1 (with the periodic interpolation) is recomputed, by the same
+    :func:`~ccert.workers.error_bounds.deterministic_bound`, for the estimate T̂ measured now
+    with the error terms of a K-period record: σ_min(𝕌^l) grows like √(K/k) (K copies of one
+    period, 1/√(KN) DFT), the transient term of Park (4.19) is that of K·N samples, and V̄ is
+    the one the K-period record gets (:meth:`LiveTest.priors_for`: from an amplitude prior it
+    grows like √(KN), so its term stays; a V̄ given as a number stays, so its term falls).
+    What is assumed is that T̂ stays where it is: this predicts, it bounds nothing.
+    """
+
+    periods: int  # K, the planned periods
+    b_lower: float
+    b_upper: float
+    sigma_peak: float  # max_l σ̄(T̂(ω_l)) now
+
+
+def _bound_at_length(test: LiveTest, est: MarginEstimate, k: int, noise_scale: float) -> Any:
+    """The deterministic bound of the current estimate with a K-period record's error terms
+    and the noise prior scaled by ``noise_scale`` (``LengthPrediction``)."""
+    K = test.design.periods
+    e = est.etfe
+    grow = math.sqrt(K / k)
+    eK = dataclasses.replace(
+        e,
+        s_min_U=e.s_min_U * grow,
+        s_max_U=e.s_max_U * grow,
+        periods=K,
+        n_record=e.n_record // k * K,
+    )
+    pr = test.priors_for(K)
+    assert pr is not None and pr.noise_bound is not None
+    pr = dataclasses.replace(
+        pr,
+        noise_bound=pr.noise_bound * noise_scale,
+        noise_amplitude=None if pr.noise_amplitude is None else pr.noise_amplitude * noise_scale,
+    )
+    return deterministic_bound(eK, pr, q_sigma_max(test.design))
+
+
+def predict_full_length(test: LiveTest, bound: PeriodBound) -> LengthPrediction | None:
+    """The bound a record of the design's planned length is predicted to give (class
+    :class:`LengthPrediction`), from the deterministic bound at ``bound.periods``.
+
+    Parameters
+    ----------
+    test : LiveTest
+        The running test (its design gives K).
+    bound : PeriodBound
+        A completed period's bound.
+
+    Returns
+    -------
+    LengthPrediction or None
+        None when there is nothing to predict from: no estimate, or a bound that is not
+        deterministic from the priors (a noise bound estimated from the data).
+    """
+    est = bound.estimate
+    if est is None or est.bound.kind != "deterministic" or est.bound.noise_source != "prior":
+        return None
+    pr = test.priors_for(test.design.periods)
+    if pr is None or pr.noise_bound is None:
+        return None
+    mb = _bound_at_length(test, est, bound.periods, 1.0)
+    return LengthPrediction(
+        periods=test.design.periods,
+        b_lower=float(mb.b_lower),
+        b_upper=float(mb.b_upper),
+        sigma_peak=float(np.max(est.bound.sigma_hat)),
+    )
+
+
+def useless_rule(
+    test: LiveTest,
+    bound: PeriodBound,
+    *,
+    certify_level: float,
+    reject_level: float,
+) -> StopDecision | None:
+    """``useless`` when the whole planned record is predicted to settle nothing.
+
+    A test of C_i certifies a controller only with b⁻(P, C_i) > a_c (Park (2.16): the lower
+    bound inferred for C_j is at most C_i's, frequency-wise too) and rejects one only with
+    b⁺(P, C_i) < a_r (Park (2.14)).  When the prediction for the planned K periods
+    (:func:`predict_full_length`) has b⁻ ≤ a_c and b⁺ ≥ a_r, the rest of the test is
+    useless.  The reason says what test would certify: the largest noise amplitude (or V̄)
+    at which a record of this design is predicted to, or that none is (the estimate σ̄(T̂)
+    is over 1/a_c, or the transient and interpolation terms alone are too large).
+
+    Parameters
+    ----------
+    test : LiveTest
+        The running test.
+    bound : PeriodBound
+        The latest completed period's bound.
+    certify_level, reject_level : float
+        The campaign's a_c and a_r.
+
+    Returns
+    -------
+    StopDecision or None
+        ``useless`` with the reason and what test would do, or None (the test may settle
+        something).
+    """
+    if bound.periods >= test.design.periods:
+        return None  # the test is over anyway
+    pred = predict_full_length(test, bound)
+    if pred is None or pred.b_lower > certify_level or pred.b_upper < reject_level:
+        return None
+    assert bound.estimate is not None
+    K = pred.periods
+    head = (
+        f"after {bound.periods} of {K} periods the whole record is predicted to give "
+        f"b⁻ = {pred.b_lower:.4g} (≤ a_c = {certify_level:g}) and b⁺ = {pred.b_upper:.4g} "
+        f"(≥ a_r = {reject_level:g}): it cannot certify or reject anything"
+    )
+    if certify_level <= 0 or pred.sigma_peak >= 1.0 / certify_level:
+        return StopDecision(
+            True,
+            "useless",
+            head + f"; the estimate itself, max σ̄(T̂) = {pred.sigma_peak:.4g}, is at or over "
+            f"1/a_c: no test of this loop is predicted to certify it",
+        )
+
+    def certifies(scale: float) -> bool:
+        assert bound.estimate is not None
+        return bool(
+            _bound_at_length(test, bound.estimate, bound.periods, scale).b_lower > certify_level
+        )
+
+    if not certifies(0.0):
+        return StopDecision(
+            True,
+            "useless",
+            head + "; even without noise the transient and interpolation terms keep b⁻ under "
+            "a_c: a longer pre-experiment or period would",
+        )
+    lo, hi = 0.0, 1.0  # certifies(lo), not certifies(hi)
+    for _ in range(30):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if certifies(mid) else (lo, mid)
+    pr = test.priors
+    assert pr is not None
+    if pr.noise_amplitude is not None:
+        what = (
+            f"a noise amplitude under {lo * pr.noise_amplitude:.3g} (now "
+            f"{pr.noise_amplitude:.3g}), or an excitation {1 / max(lo, 1e-300):.3g}× larger, "
+            "would"
+        )
+    else:
+        what = f"a noise bound V̄ {1 / max(lo, 1e-300):.3g}× smaller would"
+    return StopDecision(True, "useless", head + f"; with this design {what}")

@@ -9,8 +9,13 @@ While it runs, the test is estimated by :class:`~ccert.workers.live_test.LiveTes
 (Holzel–Morelli recursive least squares per sample; Park Thm 4.3.1's deterministic bound at
 every completed period) and each reply carries the stop rule:
 
-* **unsafe**: output growth, or the live margin under the stream's ``margin_floor``
+* **unsafe**: output growth, or the live margin under the margin floor (the stricter of the
+  stream's ``margin_floor`` and the campaign's)
   (:func:`~ccert.workers.live_test.stop_rule`);
+* **useless**: at a completed period, the deterministic bound of the whole planned record,
+  predicted from the estimate so far (:func:`~ccert.workers.live_test.useless_rule`), can
+  neither certify (b⁻ ≤ a_c) nor reject (b⁺ ≥ a_r) anything; the reason says what test
+  would;
 * **decided**: at a completed period with the deterministic bound b⁻ ≤ b ≤ b⁺, more data
   cannot change what the scheduler decides from this test.  A longer record's bounds stay
   within [b⁻', b⁺'] with b⁻' ≤ b ≤ b⁺, so the engine is planned three times with this test's
@@ -75,10 +80,12 @@ class _Running:
 
     test: LiveTest
     index: int  # the tested controller's index in the campaign
-    floor: float | None
+    floor: float | None  # the stricter of the lab's and the campaign's margin floor
+    certify_level: float  # the campaign's a_c and a_r (the useless rule)
+    reject_level: float
     fed: int = 0
-    periods_planned: int = 0  # the last completed period the what-if plans looked at
-    decided: StopState | None = None
+    periods_planned: int = 0  # the last completed period the stop rules looked at
+    planned_stop: StopState | None = None  # decided or useless at that period
 
 
 def longer_record_changes_nothing(
@@ -150,6 +157,12 @@ def _stored_stop(row: LabStream) -> StopState | None:
     return StopState(
         rule=row.stop_rule, reason=row.stop_reason or "", samples=int(row.stop_samples or 0)
     )
+
+
+def _period_end(test: LiveTest, periods: int) -> int:
+    """The stream's samples at the end of period ``periods`` of the last experiment."""
+    d = test.design
+    return (d.n_experiments - 1) * d.n_record + periods * d.n_period
 
 
 def _geometry(design: dict[str, Any]) -> tuple[int, int, int]:
@@ -497,7 +510,14 @@ class LiveStreams:
                 )
                 p = precompute.prepare(self.svc, row.campaign_id)
                 idx = p.index[req.meta.controller_id]
-                run = _Running(self._estimator(req, p, idx), idx, req.margin_floor)
+                floors = [f for f in (req.margin_floor, p.spec.margin_floor) if f is not None]
+                run = _Running(
+                    self._estimator(req, p, idx),
+                    idx,
+                    max(floors) if floors else None,
+                    float(p.spec.certify_level),
+                    float(p.spec.reject_level),
+                )
                 self._running[stream_pk] = run
             if run.fed < fed_to:
                 data = self._samples(s, stream_pk, from_sample=run.fed)
@@ -513,11 +533,13 @@ class LiveStreams:
             stop = StopState(rule=rule.rule, reason=rule.reason, samples=status.samples)
         elif new_period:
             assert status.bound is not None
-            run.decided = self._decided(cid, run, status.bound)
+            run.planned_stop = self._decided(cid, run, status.bound) or self._useless(
+                run, status.bound
+            )
         if status.bound is not None:
             run.periods_planned = max(run.periods_planned, status.bound.periods)
         if stop is None:
-            stop = run.decided
+            stop = run.planned_stop
         if (stop is not None and not already) or new_period:
             with write_transaction(self.svc._sf) as s:
                 row = self._row(s, stream_id, who)
@@ -570,9 +592,22 @@ class LiveStreams:
             rule="decided",
             reason=f"after {bound.periods} periods b⁻ = {lo:.4g}, b⁺ = {hi:.4g}: a longer "
             f"record cannot change the campaign's decisions ({settled} decided with it)",
-            samples=run.test.n_total
-            - run.test.design.n_record  # earlier experiments
-            + bound.periods * run.test.design.n_period,
+            samples=_period_end(run.test, bound.periods),
+        )
+
+    @staticmethod
+    def _useless(run: _Running, bound: Any) -> StopState | None:
+        """``useless`` when the planned length is predicted to settle nothing
+        (:func:`~ccert.workers.live_test.useless_rule`)."""
+        from ccert.workers.live_test import useless_rule
+
+        rule = useless_rule(
+            run.test, bound, certify_level=run.certify_level, reject_level=run.reject_level
+        )
+        if rule is None:
+            return None
+        return StopState(
+            rule="useless", reason=rule.reason, samples=_period_end(run.test, bound.periods)
         )
 
     def _estimator(self, req: LabOpen, p: Any, idx: int) -> LiveTest:

@@ -757,6 +757,69 @@ def test_a_margin_floor_above_the_loop_s_margin_stops_the_test_as_unsafe(
     assert row.stop_rule == "unsafe" and row.request["margin_floor"] == 0.95
 
 
+def test_a_test_too_noisy_to_settle_anything_is_stopped_as_useless(
+    served: dict[str, Any],
+) -> None:
+    """|v| ≤ 0.06 on the standard design: after the first period of the second experiment
+    the whole record is predicted to give b⁻ < a_c = 0.2 and b⁺ = 1, so the coordinator
+    stops the test as useless and says what noise would certify; the stop is stored, and
+    the record cut there is estimated like any other (its bound certifies nothing)."""
+    root: Path = served["root"]
+    (root / "noisy-priors.json").write_text(json.dumps({**PRIORS, "noise_amplitude": 0.06}))
+    p = lab_run(
+        served,
+        "--stream-id",
+        "useless-1",
+        "--noise",
+        "0.06",
+        "--priors",
+        str(root / "noisy-priors.json"),
+        design="standard.json",
+    )
+    assert p.returncode == 0, p.stderr
+    out = json.loads(p.stdout)
+    assert out["stop"]["rule"] == "useless", out
+    assert (
+        "a noise amplitude under" in out["stop"]["reason"] and "(now 0.06)" in out["stop"]["reason"]
+    )
+    d = served["standard"]
+    assert out["stop"]["samples"] == d.n_record + d.n_period  # experiment 1, then one period
+    assert out["stored_samples"] < out["planned_samples"]
+    row, _ = stream_rows(served, "useless-1")
+    assert row.stop_rule == "useless" and row.stop_samples == out["stop"]["samples"]
+    with served["srv"].sessions()() as s:
+        audited = s.scalars(
+            select(AuditLog).where(
+                AuditLog.action == "lab_stream.stop", AuditLog.entity_id == row.id
+            )
+        ).one()
+        assert audited.after["rule"] == "useless"
+    t = wait_test(served, out["test"]["test_id"])
+    assert t["status"] == "done" and t["b_lower"] < 0.2 and t["b_upper"] >= 0.2, t
+
+
+def test_a_campaign_s_margin_floor_stops_live_tests_as_unsafe(served: dict[str, Any]) -> None:
+    """margin_floor in the campaign (no --margin-floor from the lab): the first bound of the
+    standard design has b⁺ ≈ 0.93 < 0.95, so the test stops as unsafe.  A floor out of
+    (0, 1) is refused at POST with the field named, and nothing is created."""
+    srv: Served = served["srv"]
+    with srv.client() as c:
+        before = len(c.get("/campaigns").json())
+        bad = c.post("/campaigns", json=spec(margin_floor=1.5))
+        assert bad.status_code == 422 and "margin_floor" in bad.text, bad.text
+        assert len(c.get("/campaigns").json()) == before
+        r = c.post("/campaigns", json=spec(margin_floor=0.95))
+        assert r.status_code == 201, r.text
+        cid = r.json()["id"]
+        wait_until(lambda: c.get(f"/campaigns/{cid}").json()["status"] == "ready", 120, "ready")
+    p = lab_run({**served, "cid": cid}, "--stream-id", "campaign-floor-1", design="standard.json")
+    assert p.returncode == 0, p.stderr
+    out = json.loads(p.stdout)
+    assert out["stop"]["rule"] == "unsafe" and "floor 0.95" in out["stop"]["reason"], out
+    row, _ = stream_rows(served, "campaign-floor-1")
+    assert row.stop_rule == "unsafe" and row.request["margin_floor"] is None
+
+
 BAD_LAB_RUN = [
     (["--speed", "0"], "--speed: must be a positive number"),
     (["--noise", "-1"], "--noise: must be a non-negative number"),

@@ -4,6 +4,7 @@ deterministic bound that reaches the target stops it as decided."""
 
 from __future__ import annotations
 
+import re
 from dataclasses import replace
 from pathlib import Path
 
@@ -13,7 +14,7 @@ import pytest
 from ccert.schemas.documents import load_system
 from ccert.workers.error_bounds import priors_from_model
 from ccert.workers.excitation import standard_design, zippered_design
-from ccert.workers.live_test import LiveTest, stop_rule
+from ccert.workers.live_test import LiveTest, predict_full_length, stop_rule, useless_rule
 from ccert.workers.lti import ss
 from ccert.workers.margin import b_margin
 from ccert.workers.margin_from_data import estimate_margin
@@ -164,3 +165,81 @@ def test_designs_that_cannot_be_estimated_live_are_refused() -> None:
         live.add(np.zeros((4, 3)), np.zeros((4, 3)))
     with pytest.raises(ValueError, match="records 256 samples"):
         live.add(np.zeros((300, 2)), np.zeros((300, 2)))
+
+
+PHAT = load_system(EX / "park_siso_plant_model.json")
+PARK_C = ss([[-0.5]], [[1.0]], [[0.125 * 0.5]], [[-0.125]], 1.0)  # rho=(-0.125,0.5)
+
+
+def standard_run(noise: float, *, seed: int = 3, priors_loop=None):  # type: ignore[no-untyped-def]
+    """Park's standard design (N = 128, K = 4) on the rig with |v| ≤ noise, priors from the
+    model loop (or ``priors_loop``), fed period by period; the live test and its bounds."""
+    d = standard_design(dt=1.0, n_inputs=2, n_period=128, periods=4, n_pre=128)
+    rec = simulate(P, PARK_C, d, rng=np.random.default_rng(seed), noise=noise, noise_kind="uniform")
+    loop = priors_loop if priors_loop is not None else true_loop(PHAT, PARK_C, 1.0)
+    pr = priors_from_model(
+        loop, safety=3.0, u_max=1.0, u_bar=0.0, noise_bound=None, noise_amplitude=noise
+    )
+    live = LiveTest(d, n_outputs=1, priors=pr)
+    bounds = feed(live, rec.injected.reshape(-1, 2), rec.measured.reshape(-1, 2), 128)
+    assert [b.periods for b in bounds] == [1, 2, 3, 4]
+    return live, bounds
+
+
+@pytest.mark.parametrize("noise", [1e-4, 1e-2, 3e-2])
+def test_the_full_length_prediction_from_one_period_is_close_to_the_full_record_s_bound(
+    noise: float,
+) -> None:
+    """The bound predicted for K = 4 periods after the first one (the estimate so far with a
+    4-period record's error terms) is the 4-period record's bound to a few per cent, at
+    three noise levels; from the last period it is that period's bound exactly."""
+    live, bounds = standard_run(noise)
+    full = bounds[-1].estimate
+    assert full is not None
+    pred = predict_full_length(live, bounds[0])
+    assert pred is not None and pred.periods == 4
+    assert pred.b_lower == pytest.approx(full.bound.b_lower, rel=0.05)
+    assert pred.b_upper == pytest.approx(full.bound.b_upper, rel=0.05)
+    assert pred.b_lower < full.bound.b_lower + 0.02  # not wildly optimistic either
+    last = predict_full_length(live, bounds[-1])
+    assert last is not None
+    assert last.b_lower == pytest.approx(full.bound.b_lower, rel=1e-12)
+    assert last.b_upper == pytest.approx(full.bound.b_upper, rel=1e-12)
+    assert predict_full_length(live, replace(bounds[0], estimate=None)) is None
+
+
+def test_a_noise_limited_test_is_stopped_as_useless_and_told_what_noise_would_certify() -> None:
+    """|v| ≤ 0.03: after one period the 4-period record is predicted to stay under
+    a_c = 0.3 (and b⁺ = 1 rejects nothing), so the rule says useless and names the noise
+    amplitude that would certify.  The full record indeed gives b⁻ ≤ a_c; a rerun at 0.9×
+    the advised amplitude certifies; at |v| ≤ 0.01 the rule never says useless."""
+    live, bounds = standard_run(3e-2)
+    rule = useless_rule(live, bounds[0], certify_level=0.3, reject_level=0.3)
+    assert rule is not None and rule.stop and rule.rule == "useless"
+    full = bounds[-1].estimate
+    assert full is not None and full.bound.b_lower <= 0.3 and full.bound.b_upper >= 0.3
+    m = re.search(r"a noise amplitude under ([0-9.e-]+) \(now 0\.03\)", rule.reason)
+    assert m is not None, rule.reason
+    advised = float(m.group(1))
+    assert 0.01 < advised < 0.03
+    _, quieter = standard_run(0.9 * advised)
+    assert quieter[-1].estimate is not None and quieter[-1].estimate.bound.b_lower > 0.3
+    assert useless_rule(live, bounds[-1], certify_level=0.3, reject_level=0.3) is None  # over
+    ok, ok_bounds = standard_run(1e-2)
+    assert all(useless_rule(ok, b, certify_level=0.3, reject_level=0.3) is None for b in ok_bounds)
+
+
+def test_useless_says_when_no_noise_level_would_certify() -> None:
+    """Priors from the slower true loop (ρ̃ ≈ 0.975): the transient and interpolation terms
+    alone keep b⁻ ≈ 0.01, so no quieter rig helps; and a level over the estimate's own
+    margin (a_c = 0.9 > b ≈ 0.84) cannot be reached by any test of this loop."""
+    live, bounds = standard_run(1e-4, priors_loop=true_loop(P, PARK_C, 1.0))
+    rule = useless_rule(live, bounds[0], certify_level=0.3, reject_level=0.3)
+    assert rule is not None and "even without noise" in rule.reason
+    assert bounds[-1].estimate is not None and bounds[-1].estimate.bound.b_lower <= 0.3
+    good, good_bounds = standard_run(1e-4)
+    over = useless_rule(good, good_bounds[0], certify_level=0.9, reject_level=0.5)
+    assert over is not None and "no test of this loop" in over.reason
+    # with a_r = 0.9 the same test may reject (predicted b⁺ ≈ 0.87 < 0.9): not useless
+    assert useless_rule(good, good_bounds[0], certify_level=0.9, reject_level=0.9) is None
+    assert b_margin(P, PARK_C).b < 0.9
