@@ -3,15 +3,18 @@
     ccert lab run CAMPAIGN_ID --controller NAME --design DESIGN.json
                   --simulate-plant P.json --controller-system C.json [--speed X]
                   --config lab.json5 [--connect EP] [--deployment D] [--token-file F]
-                  [--priors PRIORS.json] [--margin-floor B] [--batch N] [--stream-id ID]
+                  [--priors PRIORS.json] [--margin-floor B] [--until-end] [--batch N]
+                  [--stream-id ID]
                   [--noise V] [--noise-kind gaussian|uniform] [--seed S]
 
 The test runs on the simulated rig (``--simulate-plant``: the truth P; ``--controller-system``:
 the controller on the rig, in the campaign's coordinates) at ``--speed`` × real time, and its
 recorded samples go to the coordinator in numbered batches over Zenoh
 (ccert.schemas.lab_stream).  Each reply carries the coordinator's stop rule: the test stops
-when it says ``decided`` (more data cannot change the campaign's decisions) or ``unsafe``
-(output growth, or the live margin under ``--margin-floor``).  At the end the stream becomes an
+when it says ``decided`` (more data cannot change the campaign's decisions), ``useless`` (the
+planned length is predicted to settle nothing; the reason says what test would) or
+``unsafe`` (output growth, or the live margin under the margin floor).  ``--until-end``
+records the whole design anyway, except after an ``unsafe`` stop.  At the end the stream becomes an
 ordinary test record (the same sha256 storage and estimate job as ``ccert campaign
 upload-record``).
 
@@ -60,6 +63,11 @@ def register(sub: Any) -> None:
     r.add_argument("--batch", type=int, default=None, help="samples per batch (default N/4)")
     r.add_argument("--priors", metavar="PRIORS.json", help="the upload's priors (UploadPriors)")
     r.add_argument("--margin-floor", type=float, default=None, help="stop (unsafe) under this")
+    r.add_argument(
+        "--until-end",
+        action="store_true",
+        help="record the whole design even after a decided or useless stop (unsafe stops)",
+    )
     r.add_argument("--stream-id", default=None, help="resume this stream (default: a new one)")
     r.add_argument("--noise", type=float, default=0.0, help="rig noise level")
     r.add_argument("--noise-kind", choices=["gaussian", "uniform"], default="uniform")
@@ -201,6 +209,7 @@ def cmd_lab_run(args: argparse.Namespace) -> dict[str, Any]:
             batch=batch,
             seconds_per_sample=d.dt / args.speed,
             stop_after_batches=args.leave_after,
+            until_end=args.until_end,
         )
     except LabError as exc:
         raise SchemaError(f"lab run: {exc}") from None

@@ -123,18 +123,25 @@ class LabStreamer:
         seconds_per_sample: float,
         on_reply: Callable[[LabReply], None] | None = None,
         stop_after_batches: int | None = None,
+        until_end: bool = False,
     ) -> StreamOutcome:
         """Open (or resume) the stream and send ``samples`` (rows [w, y, u]) in batches of
         ``batch``, paced at ``seconds_per_sample`` (the rig's dt / speed), until the data end
         or the coordinator says stop; then finish it.  ``stop_after_batches``: leave the
-        stream open after that many batches (the lab's link or process is gone)."""
+        stream open after that many batches (the lab's link or process is gone).
+        ``until_end``: go on after a ``decided`` or ``useless`` stop (an ``unsafe`` one
+        always stops the test)."""
         out = StreamOutcome(opening.stream_id)
         r = self.request(opening)
         out.replies.append(r)
         seq = r.next_seq
         t0, first = time.monotonic(), seq * batch
         n = samples.shape[0]
-        while r.status == "ok" and r.stop is None and seq * batch < n:
+
+        def go_on(r: LabReply) -> bool:
+            return r.stop is None or (until_end and r.stop.rule != "unsafe")
+
+        while r.status == "ok" and go_on(r) and seq * batch < n:
             if stop_after_batches is not None and out.sent_batches >= stop_after_batches:
                 out.samples, out.resent = r.samples, self.resent
                 return out

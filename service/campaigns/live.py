@@ -27,7 +27,7 @@ every completed period) and each reply carries the stop rule:
 
 The first stop is stored with its reason and sample count (audited ``lab_stream.stop``); a
 lab that keeps sending is still acknowledged.  :meth:`LiveStreams.finish` cuts the stored
-samples to whole periods (at the stop, if any) and uploads them as an ordinary record
+samples to whole periods (at an unsafe stop, if any) and uploads them as an ordinary record
 (``test-upload/1`` through :func:`~ccert.service.campaigns.records.upload_record`, with the
 idempotency key ``lab-stream:<stream_id>``): the same sha256 storage, estimate job and
 certificate path as ``POST /campaigns/{id}/tests``.
@@ -673,9 +673,11 @@ class LiveStreams:
     @staticmethod
     def _cut(row: LabStream) -> int:
         """k, the periods per experiment the record keeps: the whole periods of the last
-        experiment stored, up to the stop if there was one (0: no record)."""
+        experiment stored, up to an unsafe stop if there was one (0: no record).  Samples a
+        lab recorded after a decided or useless stop (``--until-end``) are kept."""
         N, K, E = _geometry(row.request["meta"]["design"])
-        last = row.samples if row.stop_samples is None else min(row.stop_samples, row.samples)
+        cut_at = row.stop_samples if row.stop_rule == "unsafe" else None
+        last = row.samples if cut_at is None else min(cut_at, row.samples)
         return min(K, max(0, last - (E - 1) * K * N) // N)
 
     @staticmethod

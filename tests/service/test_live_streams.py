@@ -26,7 +26,6 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-import httpx
 import numpy as np
 import pytest
 import zenoh
@@ -41,14 +40,15 @@ from ccert.schemas.record_io import make_record, save_design
 from ccert.schemas.record_meta import RecordMeta
 from ccert.schemas.record_upload import canonical_record, record_bytes
 from ccert.service.campaigns.live import longer_record_changes_nothing
-from ccert.service.db import AuditLog, LabStream, LabStreamBatch, make_engine, make_session_factory
+from ccert.service.db import AuditLog, LabStream, LabStreamBatch
 from ccert.service.engine import Facts, TestFact
 from ccert.service.projects import create_project
 from ccert.service.tokens import create_token
 from ccert.workers.excitation import standard_design, zippered_design
 from ccert.workers.lti import StateSpace
 from ccert.workers.rig import simulate
-from tests.helpers import free_port, wait_until
+from tests.helpers import wait_until
+from tests.live_flow import Served, child_env
 
 REPO = Path(__file__).resolve().parents[2]
 EX = REPO / "examples"
@@ -59,94 +59,6 @@ TESTED = "rho=(-0.125,0.5)"
 N, K, BATCH = 128, 6, 32
 PRIORS = {"from_model_safety": 3.0, "u_bar": 0.0, "noise_amplitude": 1e-4}
 NOISE, SEED = 1e-4, 5
-
-
-def child_env() -> dict[str, str]:
-    return {**os.environ, "PYTHONUNBUFFERED": "1", "OPENBLAS_NUM_THREADS": "1"}
-
-
-class Served:
-    """``ccert serve`` in its own process, restartable on the same data directory and ports."""
-
-    def __init__(self, root: Path) -> None:
-        self.root = root
-        self.data = root / "data"
-        self.http_port, self.zenoh_port = free_port(), free_port()
-        self.url = f"http://127.0.0.1:{self.http_port}"
-        self.proc: subprocess.Popen[bytes] | None = None
-        self.starts = 0
-
-    def start(self) -> None:
-        self.starts += 1
-        log = open(self.root / f"serve-{self.starts}.log", "wb")
-        self.proc = subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "ccert",
-                "serve",
-                "--data-dir",
-                str(self.data),
-                "--host",
-                "127.0.0.1",
-                "--http-port",
-                str(self.http_port),
-                "--zenoh-port",
-                str(self.zenoh_port),
-                "--workers",
-                "1",
-                "--deployment",
-                DEPLOYMENT,
-            ],
-            stdin=subprocess.DEVNULL,
-            stdout=log,
-            stderr=subprocess.STDOUT,
-            env=child_env(),
-            cwd=self.root,
-        )
-        log.close()
-
-        def healthy() -> bool:
-            assert self.proc is not None and self.proc.poll() is None, self.log()
-            try:
-                return httpx.get(f"{self.url}/healthz", timeout=2).status_code == 200
-            except httpx.HTTPError:
-                return False
-
-        wait_until(healthy, 60, "ccert serve")
-
-    def kill(self) -> None:
-        assert self.proc is not None
-        self.proc.send_signal(signal.SIGKILL)
-        self.proc.wait(timeout=30)
-
-    def stop(self) -> None:
-        if self.proc is not None and self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(timeout=60)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(timeout=10)
-
-    def log(self) -> str:
-        return "\n".join(
-            p.read_text(errors="replace")[-3000:] for p in sorted(self.root.glob("serve-*.log"))
-        )
-
-    @property
-    def token(self) -> str:
-        return str(json.loads((self.data / "client.json").read_text())["token"])
-
-    def client(self) -> httpx.Client:
-        return httpx.Client(
-            base_url=self.url + API,
-            headers={"Authorization": f"Bearer {self.token}"},
-            timeout=60,
-        )
-
-    def sessions(self) -> Any:
-        return make_session_factory(make_engine(f"sqlite:///{self.data / 'ccert.db'}"))
 
 
 def spec(**over: Any) -> dict[str, Any]:
@@ -241,6 +153,10 @@ def lab_run(
         "--json",
         *extra,
     ]
+    if not kw.get("stops"):
+        # the zippered design's weak bound is stopped as useless at once (tested below):
+        # tests of the transport record the whole design
+        argv.append("--until-end")
     if kw.get("background"):
         return subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=root)
     p = subprocess.run(argv, capture_output=True, text=True, cwd=root, timeout=300)
@@ -310,7 +226,9 @@ def test_a_streamed_test_is_the_record_of_its_samples(served: dict[str, Any]) ->
     p = lab_run(served, "--stream-id", "clean-1")
     assert p.returncode == 0, p.stderr
     out = json.loads(p.stdout)
-    assert out["stop"] is None and out["stored_samples"] == N * K == out["planned_samples"]
+    # the zippered bound (b⁻ ≈ 0.02 < α) is useless at once; --until-end records it all
+    assert out["stop"]["rule"] == "useless" and out["stop"]["samples"] == N
+    assert out["stored_samples"] == N * K == out["planned_samples"]
     assert out["batches_sent"] == N * K // BATCH and out["resent"] == 0
     rec, sha = expected_record(served["design"], K)
     assert out["test"]["sha256"] == sha and out["test"]["samples"] == N * K
@@ -697,7 +615,9 @@ def test_a_decided_stop_saves_test_time_and_gives_the_full_record_s_decisions(
                 "ready",
             )
     live_cid, batch_cid = ids
-    p = lab_run({**served, "cid": live_cid}, "--stream-id", "decided-1", design="standard.json")
+    p = lab_run(
+        {**served, "cid": live_cid}, "--stream-id", "decided-1", design="standard.json", stops=True
+    )
     assert p.returncode == 0, p.stderr
     out = json.loads(p.stdout)
     assert out["stop"]["rule"] == "decided", out
@@ -748,6 +668,7 @@ def test_a_margin_floor_above_the_loop_s_margin_stops_the_test_as_unsafe(
         "--connect",
         f"tcp/127.0.0.1:{srv.zenoh_port}",
         design="standard.json",
+        stops=True,
     )
     assert p.returncode == 0, p.stderr
     out = json.loads(p.stdout)
@@ -775,6 +696,7 @@ def test_a_test_too_noisy_to_settle_anything_is_stopped_as_useless(
         "--priors",
         str(root / "noisy-priors.json"),
         design="standard.json",
+        stops=True,
     )
     assert p.returncode == 0, p.stderr
     out = json.loads(p.stdout)
@@ -812,7 +734,13 @@ def test_a_campaign_s_margin_floor_stops_live_tests_as_unsafe(served: dict[str, 
         assert r.status_code == 201, r.text
         cid = r.json()["id"]
         wait_until(lambda: c.get(f"/campaigns/{cid}").json()["status"] == "ready", 120, "ready")
-    p = lab_run({**served, "cid": cid}, "--stream-id", "campaign-floor-1", design="standard.json")
+    p = lab_run(
+        {**served, "cid": cid},
+        "--stream-id",
+        "campaign-floor-1",
+        design="standard.json",
+        stops=True,
+    )
     assert p.returncode == 0, p.stderr
     out = json.loads(p.stdout)
     assert out["stop"]["rule"] == "unsafe" and "floor 0.95" in out["stop"]["reason"], out
