@@ -230,7 +230,7 @@ def run_flow(
                 )
             else:
                 test = _batch_test(c, cid, name, ctrls[name], P, design, priors, noise, seed + k)
-            assert test.test_id is not None, f"test {k} of {name}: no record"
+            assert test.test_id is not None, f"test {k} of {name}: no record ({test.stop})"
             est = _estimated(c, cid, test.test_id)
             test.b_lower, test.b_upper = est.get("b_lower"), est.get("b_upper")
             out.tests.append(test)

@@ -9,7 +9,7 @@ measured z, in time order, without the pre-roll) as they arrive:
   T̂(P, C)(ω_l) column the bin's injecting channel excites, with statistical 1σ;
 * every completed period k recomputes the batch path's bound on the first k periods
   (:func:`~ccert.workers.margin_from_data.estimate_margin`, Park Thm 4.3.1 with the periodic
-  interpolation), and the output-growth ratio of the record so far.
+  interpolation); the output growth is watched phase-aligned (:func:`periodic_growth`).
 
 :func:`stop_rule` turns that state into a decision for the lab: ``unsafe`` (output growth,
 or a margin certainly or very probably under a floor), ``decided`` (the deterministic bound
@@ -66,7 +66,8 @@ class LiveStatus:
     periods: int
     statistical: FrequencyResponseEstimate | None  # None until the sines are separable
     bound: PeriodBound | None  # the latest completed period's
-    growth_ratio: float  # of the record so far (1 before a quarter period)
+    growth_ratio: float  # phase-aligned (periodic_growth; 1 before N + N/8 samples)
+    early_growth: float = 1.0  # within the first period: latest N/8 over the first N/8
 
 
 class LiveTest:
@@ -215,21 +216,23 @@ class LiveTest:
         """The state after the samples so far."""
         frf = self._frf
         stat = frf.estimate() if frf is not None and frf.started else None
-        growth = 1.0
         L = self.design.n_record
         e = min(self._n // L, self.design.n_experiments - 1)  # the running experiment
         in_exp = self._n - e * L
-        if in_exp < 4 and e > 0:  # just started: the previous one, whole
+        if in_exp < self.design.n_period and e > 0:  # just started: the previous one, whole
             e, in_exp = e - 1, L
+        growth = early = 1.0
         if in_exp >= 4:
-            z = np.concatenate(self._z[e])[None, :in_exp]
-            growth = check_growth(z, in_exp // self.design.n_period)
+            z = np.concatenate(self._z[e])[:in_exp]
+            growth = periodic_growth(z, self.design.n_period)
+            early = first_period_growth(z, self.design.n_period)
         return LiveStatus(
             samples=self._n,
             periods=self._n // self.design.n_period,
             statistical=stat,
             bound=self.bounds[-1] if self.bounds else None,
             growth_ratio=growth,
+            early_growth=early,
         )
 
     def margin_upper_estimate(self, status: LiveStatus) -> float | None:
@@ -240,6 +243,83 @@ class LiveTest:
         col = np.sqrt(np.sum(np.abs(status.statistical.response) ** 2, axis=0))  # per bin
         peak = float(np.max(col))
         return math.inf if peak == 0 else 1.0 / peak
+
+
+# Within the first period of an experiment there is no earlier period to compare with: the
+# RMS of the latest N/8 samples over the first N/8 stops the test only past this.  Over
+# Park's stable loops (standard design, N = 128 … 1024) a multisine's own envelope gives up
+# to 6.7×; a diverging loop passes 25× within a fraction of a period.
+EARLY_GROWTH_RATIO = 25.0
+
+
+def first_period_growth(measured: FloatArray, n_period: int) -> float:
+    """The RMS of the latest N/8 samples over that of the first N/8, while the first period
+    of an experiment runs (1 once it is complete: :func:`periodic_growth` takes over).
+
+    Parameters
+    ----------
+    measured : FloatArray
+        (n, channels) float, the measured z of the experiment so far.
+    n_period : int
+        N.
+
+    Returns
+    -------
+    float
+        The ratio (``inf`` for a diverging record; 1 before 2·N/8 samples or after N).
+    """
+    z = np.asarray(measured, dtype=float)
+    N = int(n_period)
+    seg = max(4, N // 8)
+    n = z.shape[0]
+    if n < 2 * seg or n > N:
+        return 1.0
+    return _rms_ratio(z[n - seg : n], z[:seg])
+
+
+def _rms_ratio(cur: FloatArray, ref: FloatArray) -> float:
+    with np.errstate(over="ignore", invalid="ignore"):  # a diverging record is the point
+        first = float(np.sqrt(np.mean(ref**2)))
+        last = float(np.sqrt(np.mean(cur**2)))
+    if not math.isfinite(last):
+        return math.inf
+    return last / first if first > 0 else (math.inf if last > 0 else 1.0)
+
+
+def periodic_growth(measured: FloatArray, n_period: int) -> float:
+    """Output growth of a running experiment, phase-aligned: the RMS of the latest samples
+    over the RMS of the same phase of the first period.
+
+    In periodic steady state every period repeats, so the ratio is 1 up to noise and the
+    decaying transient; a diverging loop makes it grow without bound.  Comparing a part of
+    a period with the same part of the first one (rather than quarters of the record, as the
+    batch path's :func:`~ccert.workers.margin_from_data.check_growth` does on whole records)
+    is what keeps a multisine's uneven envelope from looking like growth.
+
+    Parameters
+    ----------
+    measured : FloatArray
+        (n, channels) float, the measured z of the experiment so far, n > N.
+    n_period : int
+        N.
+
+    Returns
+    -------
+    float
+        The ratio (``inf`` for a diverging record, 1 with fewer than N + N/8 samples or an
+        all-zero first period).
+    """
+    z = np.asarray(measured, dtype=float)
+    N = int(n_period)
+    n = z.shape[0]
+    k, r = divmod(n, N)
+    if n < N + max(4, N // 8):
+        return 1.0
+    if r >= max(4, N // 8):
+        cur, ref = z[k * N : n], z[:r]  # the running period against the first's same part
+    else:
+        cur, ref = z[(k - 1) * N : k * N], z[:N]  # the last whole period against the first
+    return _rms_ratio(cur, ref)
 
 
 StopKind = Literal["continue", "decided", "unsafe", "useless"]
@@ -290,8 +370,15 @@ def stop_rule(
         return StopDecision(
             True,
             "unsafe",
-            f"output growth: the RMS of the latest segment is {status.growth_ratio:.3g}× the "
-            "first (the loop may be unstable)",
+            f"output growth: the RMS of the latest samples is {status.growth_ratio:.3g}× that "
+            "of the same part of the first period (the loop may be unstable)",
+        )
+    if status.early_growth > EARLY_GROWTH_RATIO:
+        return StopDecision(
+            True,
+            "unsafe",
+            f"output growth within the first period: the RMS of the latest N/8 samples is "
+            f"{status.early_growth:.3g}× the first N/8's (the loop may be unstable)",
         )
     bound = status.bound.estimate if status.bound is not None else None
     det = bound.bound if bound is not None and bound.bound.kind == "deterministic" else None

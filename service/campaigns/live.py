@@ -494,6 +494,7 @@ class LiveStreams:
     def _advance(self, stream_id: str, who: Identity, actor: str) -> LabReply:
         """Feed the stored samples not yet estimated, decide the stop rule, store a stop."""
         from ccert.workers.live_test import stop_rule
+        from ccert.workers.margin_from_data import GROWTH_RATIO
 
         with self.svc._sf() as s:
             row = self._row(s, stream_id, who)
@@ -524,7 +525,7 @@ class LiveStreams:
                 ch = run.test.design.n_inputs
                 run.test.add(data[:, :ch], data[:, ch:])
                 run.fed += data.shape[0]
-            cid, already = row.campaign_id, row.stop_rule is not None
+            cid, stored_rule = row.campaign_id, row.stop_rule
         status = run.test.status()
         stop = None
         rule = stop_rule(run.test, status, margin_floor=run.floor)
@@ -533,18 +534,25 @@ class LiveStreams:
             stop = StopState(rule=rule.rule, reason=rule.reason, samples=status.samples)
         elif new_period:
             assert status.bound is not None
-            run.planned_stop = self._decided(cid, run, status.bound) or self._useless(
-                run, status.bound
-            )
+            run.planned_stop = None
+            if status.bound.growth_ratio <= GROWTH_RATIO:
+                # a record cut here that the estimate job flags for growth would be a
+                # "not stable" fact, not the one the what-if plans assume: no planned stop
+                run.planned_stop = self._decided(cid, run, status.bound) or self._useless(
+                    run, status.bound
+                )
         if status.bound is not None:
             run.periods_planned = max(run.periods_planned, status.bound.periods)
         if stop is None:
             stop = run.planned_stop
-        if (stop is not None and not already) or new_period:
+        supersedes = stop is not None and (
+            stored_rule is None or (stop.rule == "unsafe" and stored_rule != "unsafe")
+        )  # an unsafe stop after a decided one (--until-end) is stored: it cuts the record
+        if supersedes or new_period:
             with write_transaction(self.svc._sf) as s:
                 row = self._row(s, stream_id, who)
                 row.bounds = [b.model_dump() for b in self._bounds(run)]
-                if stop is not None and row.stop_rule is None:
+                if supersedes and stop is not None:
                     row.stop_rule, row.stop_reason = stop.rule, stop.reason
                     row.stop_samples = stop.samples
                     audit(

@@ -325,7 +325,11 @@ def test_an_unstable_loop_is_stopped_by_the_growth_rule_within_two_periods(
             .where(AuditLog.action == "lab_stream.stop", AuditLog.entity_id == str(row.id))
         )
     assert n == 1
-    assert out["test"] is None and row.state == "finished"  # stopped within a period
+    assert row.state == "finished"
+    if out["test"] is not None:  # stopped in the second period: the first is the record
+        assert out["test"]["samples"] == N
+        t = wait_test(served, out["test"]["test_id"])
+        assert t["status"] == "done" and t["stable"] is False and t["b_lower"] == 0, t
     again = lab_run(
         served, "--stream-id", "unstable-1", plant=str(served["root"] / "unstable.json")
     )

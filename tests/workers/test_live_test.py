@@ -243,3 +243,37 @@ def test_useless_says_when_no_noise_level_would_certify() -> None:
     # with a_r = 0.9 the same test may reject (predicted b⁺ ≈ 0.87 < 0.9): not useless
     assert useless_rule(good, good_bounds[0], certify_level=0.9, reject_level=0.9) is None
     assert b_margin(P, PARK_C).b < 0.9
+
+
+def test_a_stable_loop_s_multisine_envelope_never_looks_like_growth() -> None:
+    """Every stable loop of Park's set on the standard design (N = 256, two periods): the
+    phase-aligned ratio stays under the growth limit and the first-period ratio under its
+    own, at every sample count a lab could stop at (quarters of a part period reach 2.4×
+    here, which is why the live rule is phase-aligned)."""
+    import json
+    import warnings
+
+    from ccert.schemas.documents import parse_campaign
+    from ccert.workers.live_test import (
+        EARLY_GROWTH_RATIO,
+        first_period_growth,
+        periodic_growth,
+    )
+    from ccert.workers.margin_from_data import GROWTH_RATIO
+
+    camp = parse_campaign(json.loads((EX / "park_siso_campaign.json").read_text()), "c")
+    d = standard_design(dt=1.0, n_inputs=2, n_period=256, periods=2, n_pre=256)
+    worst_periodic = worst_early = 0.0
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # pole-zero cancellations of the static gains
+        loops = [e.system.to_state_space() for e in camp.controller_set().controllers]
+    stable = [C for C in loops if b_margin(P, C).stable]
+    assert len(stable) > 40
+    for C in stable:
+        rec = simulate(P, C, d, rng=np.random.default_rng(1), noise=1e-4, noise_kind="uniform")
+        for z in rec.measured:
+            for n in range(8, z.shape[0] + 1, 8):
+                worst_periodic = max(worst_periodic, periodic_growth(z[:n], 256))
+                worst_early = max(worst_early, first_period_growth(z[:n], 256))
+    assert worst_periodic < GROWTH_RATIO and worst_early < EARLY_GROWTH_RATIO
+    assert worst_early > 1.5  # the envelope is uneven: a quarter-based rule would misfire
