@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import dataclasses
 import threading
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
@@ -71,7 +72,11 @@ if TYPE_CHECKING:
 
     from .service import CampaignService
 
-__all__ = ["LiveStreams"]
+__all__ = ["IDLE_SECONDS", "LiveStreams"]
+
+# An open stream's estimator (all its samples) is dropped from memory after this long
+# without a request; its next batch rebuilds it from the stored batches, as after a restart.
+IDLE_SECONDS = 900.0
 
 
 @dataclass
@@ -84,6 +89,7 @@ class _Running:
     certify_level: float  # the campaign's a_c and a_r (the useless rule)
     reject_level: float
     fed: int = 0
+    used: float = 0.0  # time.monotonic() of the last request (idle ones are dropped)
     periods_planned: int = 0  # the last completed period the stop rules looked at
     planned_stop: StopState | None = None  # decided or useless at that period
 
@@ -174,8 +180,9 @@ class LiveStreams:
     """The live streams of a coordinator (module docstring).  Thread-safe: one stream's
     requests are handled one at a time."""
 
-    def __init__(self, svc: CampaignService) -> None:
+    def __init__(self, svc: CampaignService, idle_seconds: float = IDLE_SECONDS) -> None:
         self.svc = svc
+        self.idle_seconds = idle_seconds
         self._running: dict[int, _Running] = {}
         self._locks: dict[str, threading.Lock] = {}
         self._guard = threading.Lock()
@@ -208,7 +215,17 @@ class LiveStreams:
             )
         if cid is not None:
             self._bump(int(cid))
+        self.drop_idle(time.monotonic())
         return reply
+
+    def drop_idle(self, now: float) -> list[int]:
+        """Drop the estimators of streams idle for more than ``idle_seconds`` (a lab that
+        left without finishing); returns their stream keys."""
+        with self._guard:
+            idle = [k for k, r in self._running.items() if now - r.used > self.idle_seconds]
+            for k in idle:
+                del self._running[k]
+        return idle
 
     # ------------------------------------------------------------------ the live view
 
@@ -519,7 +536,9 @@ class LiveStreams:
                     float(p.spec.certify_level),
                     float(p.spec.reject_level),
                 )
-                self._running[stream_pk] = run
+                with self._guard:
+                    self._running[stream_pk] = run
+            run.used = time.monotonic()
             if run.fed < fed_to:
                 data = self._samples(s, stream_pk, from_sample=run.fed)
                 ch = run.test.design.n_inputs

@@ -808,3 +808,20 @@ def test_campaign_watch_once_prints_the_view_now(
     assert bad.returncode == 2 and "--timeout" in bad.stderr
     missing = ccert_here("campaign", "watch", "999999", "--once")
     assert missing.returncode == 2 and "404" in missing.stderr
+
+
+def test_an_abandoned_stream_s_estimator_is_dropped_from_memory() -> None:
+    """A lab that leaves without finishing: its estimator (all its samples) is dropped after
+    ``idle_seconds`` without a request, a stream in use is kept; the next batch of a dropped
+    stream rebuilds it from the stored batches (the restart path,
+    test_a_coordinator_restarted_mid_stream_loses_and_duplicates_nothing)."""
+    from ccert.service.campaigns.live import IDLE_SECONDS, LiveStreams, _Running
+
+    streams = LiveStreams(None, idle_seconds=60.0)  # type: ignore[arg-type]
+    assert LiveStreams(None).idle_seconds == IDLE_SECONDS >= 60  # type: ignore[arg-type]
+    left = _Running(None, 0, None, 0.2, 0.2, used=1000.0)  # type: ignore[arg-type]
+    busy = _Running(None, 1, None, 0.2, 0.2, used=1050.0)  # type: ignore[arg-type]
+    streams._running.update({1: left, 2: busy})
+    assert streams.drop_idle(1059.0) == [] and set(streams._running) == {1, 2}
+    assert streams.drop_idle(1061.0) == [1] and set(streams._running) == {2}
+    assert streams.drop_idle(2000.0) == [2] and streams._running == {}
