@@ -3,6 +3,7 @@ periodically, memory sampled, and a zero-loss check at the end.
 
 Run:  python benchmarks/soak.py [--minutes 10] [--workers 3] [--kill-every 60]
                                 [--job-rate 5] [--sample-every 10] [--keep DIR]
+                                [--serve-prefix "python -m memray run --native -o F"]
 
 Real components only, on loopback: ``python -m ccert serve`` in its own process (uvicorn, the
 in-process Zenoh router on a free port, the Dispatcher, SQLite under a temp directory,
@@ -17,7 +18,8 @@ in-process Zenoh router on a free port, the Dispatcher, SQLite under a temp dire
   ``--job-rate`` per second;
 - **kills**: the last worker slot is SIGKILLed every ``--kill-every`` seconds and restarted
   under a new worker id (the other slots are never killed, so their memory is comparable);
-- **memory**: the RSS of the coordinator and of every worker every ``--sample-every`` s.
+- **memory**: the RSS of the coordinator (and its anonymous and file-backed parts) and of
+  every worker every ``--sample-every`` s.
 
 Then the load stops, the last campaign is finished, the queue drains, and the same integrity
 check as the fault scenarios runs (tests/fault/integrity.py: every job done exactly once with
@@ -37,6 +39,7 @@ import argparse
 import json
 import os
 import random
+import shlex
 import signal
 import subprocess
 import sys
@@ -69,11 +72,13 @@ DEPLOYMENT = "soak"
 ALPHAS = (0.3, 0.35)
 
 
-def rss_mb(pid: int) -> float:
-    """Resident set size of ``pid`` in MB (Linux /proc; NaN if gone)."""
+def rss_mb(pid: int, field: str = "VmRSS") -> float:
+    """Resident set size of ``pid`` in MB (Linux /proc; NaN if gone); ``field`` RssAnon
+    (heap and other private memory) or RssFile (mapped files: libraries, SQLite's WAL and
+    shared-memory index) splits it."""
     try:
         for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-            if line.startswith("VmRSS:"):
+            if line.startswith(f"{field}:"):
                 return int(line.split()[1]) / 1024
     except (OSError, ValueError):
         pass
@@ -86,7 +91,7 @@ def rss_mb(pid: int) -> float:
 class Coordinator:
     """``python -m ccert serve --workers 0`` on loopback, on the given database."""
 
-    def __init__(self, tmp: Path, db_url: str, lease: float) -> None:
+    def __init__(self, tmp: Path, db_url: str, lease: float, prefix: list[str]) -> None:
         self.tmp = tmp
         self.data = tmp / "serve-data"
         self.http_port = free_port()
@@ -94,7 +99,7 @@ class Coordinator:
         self.log_path = tmp / "serve.log"
         self.log = open(self.log_path, "wb")  # closed in stop()
         argv = [
-            sys.executable,
+            *(prefix or [sys.executable]),
             "-m",
             "ccert",
             "serve",
@@ -442,6 +447,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--keep", type=Path, default=None, help="keep the database and logs in this directory"
     )
+    ap.add_argument(
+        "--serve-prefix",
+        default="",
+        metavar="CMD",
+        help="run the coordinator as CMD -m ccert serve …, e.g. a profiler: "
+        '"python -m memray run --native --aggregate -o serve.bin" (default: this python)',
+    )
     args = ap.parse_args(argv)
     duration = 60.0 * args.minutes
     kill_every = args.kill_every or min(60.0, max(5.0, duration / 3))
@@ -474,7 +486,7 @@ def main(argv: list[str] | None = None) -> int:
     engine = make_engine(db_url)
     sf = make_session_factory(engine)
     queue = JobQueue(sf)
-    coord = Coordinator(tmp, db_url, args.lease)
+    coord = Coordinator(tmp, db_url, args.lease, shlex.split(args.serve_prefix))
     workers = Workers(tmp, f"tcp/127.0.0.1:{coord.zenoh_port}", args.workers, coord, db_url)
     rng = random.Random(args.seed)
     stop_load = threading.Event()
@@ -533,6 +545,8 @@ def main(argv: list[str] | None = None) -> int:
         def sampler() -> None:
             t = time.monotonic() - t_start
             mem.setdefault("coordinator", []).append((t, rss_mb(coord.proc.pid)))
+            for part in ("RssAnon", "RssFile"):
+                mem.setdefault(f"coordinator {part}", []).append((t, rss_mb(coord.proc.pid, part)))
             for s in workers.slots:
                 if s.proc is not None:
                     key = f"worker {s.k}" + (" (killed slot)" if s is workers.slots[-1] else "")

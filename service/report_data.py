@@ -23,7 +23,7 @@ by one assembler so both reports cannot drift.
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
@@ -336,8 +336,7 @@ class Inputs:
     details: dict[str, dict[str, Any]]  # test id → the stored estimate detail
     plant: StateSpace  # scaled model
     controllers: list[StateSpace]  # scaled
-    nugap: FloatArray
-    exact: np.ndarray
+    gaps: GapSource
     exact_gaps: Mapping[tuple[int, int], tuple[float, bool]]
     band_edges: FloatArray
     points: FloatArray
@@ -348,10 +347,29 @@ class Inputs:
     strategy: str | None = None  # the strategy run, when it overrides the spec's
 
 
+@dataclass(frozen=True)
+class GapSource:
+    """The ν-gap table a report draws from: its size, how many off-diagonal entries are
+    exact, and any sub-table (values, exact flags) by index, so that a stored table is never
+    copied whole (:func:`dense_gaps` for a table in memory)."""
+
+    n: int
+    n_exact_offdiag: int
+    block: Callable[[Any], tuple[FloatArray, Any]]
+
+
+def dense_gaps(nugap: FloatArray, exact: Any) -> GapSource:
+    """A :class:`GapSource` over an n×n table in memory (offline runs)."""
+    v = np.asarray(nugap, dtype=float)
+    e = np.asarray(exact, dtype=bool)
+    n = v.shape[0]
+    off = int(np.count_nonzero(e & ~np.eye(n, dtype=bool))) if n else 0
+    return GapSource(n, off, lambda idx: (v[np.ix_(idx, idx)], e[np.ix_(idx, idx)]))
+
+
 def _gap_table(inp: Inputs, max_gap: int | None) -> GapTable:
     n = len(inp.ids)
-    exact = np.asarray(inp.exact, dtype=bool)
-    off = int(np.count_nonzero(exact & ~np.eye(n, dtype=bool))) if n else 0
+    off = inp.gaps.n_exact_offdiag
     camp = [
         ExactGap(i=int(i), j=int(j), nugap_upper=float(g), wnc=bool(w))
         for (i, j), (g, w) in sorted(inp.exact_gaps.items())
@@ -374,7 +392,7 @@ def _gap_table(inp: Inputs, max_gap: int | None) -> GapTable:
     else:
         idx = np.arange(n)
         decimated = False
-    sub = np.asarray(inp.nugap, dtype=float)[np.ix_(idx, idx)]
+    sub, sub_exact = inp.gaps.block(idx)
     if not np.all(np.isfinite(sub)):
         raise ValueError(
             f"the stored ν-gap table has {int(np.sum(~np.isfinite(sub)))} missing entries"
@@ -386,7 +404,7 @@ def _gap_table(inp: Inputs, max_gap: int | None) -> GapTable:
         max_gap=max_gap,
         indices=[int(i) for i in idx],
         values=[[float(x) for x in row] for row in sub],
-        exact=[[bool(x) for x in row] for row in exact[np.ix_(idx, idx)]],
+        exact=[[bool(x) for x in row] for row in sub_exact],
         n_exact_offdiag=off,
         campaign_exact=camp,
     )
@@ -545,7 +563,7 @@ def from_service(
     from ccert.workers.margin import diag_scaling, scale_plant
 
     from .campaigns import precompute
-    from .campaigns.prepared import stored_table
+    from .campaigns.prepared import exact_offdiagonal, stored_block
     from .db.models import Estimate, GapTableChunk, ModelMargin, PlantModel
     from .engine import plan
 
@@ -568,20 +586,13 @@ def from_service(
         }
         pm = s.scalars(select(PlantModel).where(PlantModel.campaign_id == campaign_id)).one()
         plant_doc = dict(pm.system)
-        # the exact flags of the stored chunks; where a chunked table stores only its upper
-        # triangle, the rest is the transpose (the values: the table the engine uses)
+        # the values and exact flags as stored (not the engine's 16-bit lower bounds), read
+        # chunk by chunk for the report's (decimated) sub-table: no n×n copy
         n = len(p.ids)
-        exact = np.zeros((n, n), dtype=bool)
-        covered = np.zeros((n, n), dtype=bool)
         chunks = list(
             s.scalars(select(GapTableChunk).where(GapTableChunk.campaign_id == campaign_id))
         )
-        for ch in chunks:
-            _v, e = ch.unpack()
-            exact[ch.row_start : ch.row_stop, ch.col_start : ch.col_stop] = e
-            covered[ch.row_start : ch.row_stop, ch.col_start : ch.col_stop] = True
-        exact[~covered] = exact.T[~covered]
-        values = stored_table(n, chunks)  # as stored, not the engine's 16-bit lower bounds
+        gaps = GapSource(n, exact_offdiagonal(chunks), lambda idx: stored_block(n, chunks, idx))
         details: dict[str, dict[str, Any]] = {}
         for est in s.scalars(
             select(Estimate).where(Estimate.campaign_id == campaign_id).order_by(Estimate.id)
@@ -642,8 +653,7 @@ def from_service(
         details=details,
         plant=plant,
         controllers=list(p.controllers),
-        nugap=values,
-        exact=exact,
+        gaps=gaps,
         exact_gaps=loaded.exact_gaps,
         band_edges=p.band_edges,
         points=p.points,
@@ -730,8 +740,7 @@ def from_run(
         details={},
         plant=run.plant,
         controllers=list(run.controllers),
-        nugap=np.asarray(run.table.nugap, dtype=float),
-        exact=np.asarray(run.table.exact, dtype=bool),
+        gaps=dense_gaps(run.table.nugap, run.table.exact),
         exact_gaps=run.facts.exact_gaps,
         band_edges=np.asarray(edges, dtype=float),
         points=np.asarray(points, dtype=float),

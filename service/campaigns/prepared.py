@@ -9,6 +9,7 @@ from dataclasses import dataclass
 from typing import Any, cast
 
 import numpy as np
+from numpy.typing import NDArray
 
 from ccert.schemas.campaign import Campaign as CampaignSpec
 from ccert.schemas.documents import parse_system
@@ -64,6 +65,63 @@ def stored_table(n: int, chunks: Iterable[GapTableChunk]) -> FloatArray:
         if np.isnan(table).any():
             raise ComputeFailed(f"the gap table has {int(np.isnan(table).sum())} missing entries")
     return table
+
+
+IntArray = NDArray[np.int64]
+BoolArray = NDArray[np.bool_]
+
+
+def stored_block(
+    n: int, chunks: Iterable[GapTableChunk], idx: IntArray
+) -> tuple[FloatArray, BoolArray]:
+    """The stored ν-gap values and exact flags of the sub-table ``idx`` × ``idx`` (as
+    :func:`stored_table` has them, entries a chunked table does not store taken from the
+    transpose), without an n×n copy: a report of a large campaign shows a decimated table.
+    Raises if an entry is missing."""
+    idx = np.asarray(idx, dtype=np.int64)
+    m = idx.size
+    pos = np.full(n, -1, dtype=np.int64)
+    pos[idx] = np.arange(m)
+    values = np.full((m, m), np.nan)
+    exact = np.zeros((m, m), dtype=bool)
+    for ch in chunks:
+        rows = idx[(idx >= ch.row_start) & (idx < ch.row_stop)]
+        cols = idx[(idx >= ch.col_start) & (idx < ch.col_stop)]
+        if rows.size == 0 or cols.size == 0:
+            continue
+        v, e = ch.unpack()
+        at = np.ix_(pos[rows], pos[cols])
+        here = np.ix_(rows - ch.row_start, cols - ch.col_start)
+        values[at] = v[here]
+        exact[at] = e[here]
+    missing = np.isnan(values)
+    if missing.any():
+        values[missing] = values.T[missing]
+        exact[missing] = exact.T[missing]
+        if np.isnan(values).any():
+            raise ComputeFailed(f"the gap table has {int(np.isnan(values).sum())} missing entries")
+    return values, exact
+
+
+def exact_offdiagonal(chunks: Iterable[GapTableChunk]) -> int:
+    """How many off-diagonal entries of the full symmetric table are exact (each stored
+    entry counts once, and once more where its transpose is not stored), chunk by chunk.
+    The chunks do not overlap (each entry is stored once)."""
+    chunks = list(chunks)
+    rects = [(c.row_start, c.row_stop, c.col_start, c.col_stop) for c in chunks]
+    total = 0
+    for ch, (r0, r1, c0, c1) in zip(chunks, rects, strict=True):
+        _v, e = ch.unpack()
+        e = np.array(e, dtype=bool)
+        i = np.arange(r0, r1)[:, None]
+        j = np.arange(c0, c1)[None, :]
+        e &= i != j
+        total += 2 * int(np.count_nonzero(e))
+        for s0, s1, t0, t1 in rects:  # entries whose transpose another chunk stores
+            a0, a1, b0, b1 = max(r0, t0), min(r1, t1), max(c0, s0), min(c1, s1)
+            if a0 < a1 and b0 < b1:
+                total -= int(np.count_nonzero(e[a0 - r0 : a1 - r0, b0 - c0 : b1 - c0]))
+    return total
 
 
 def compact_table(n: int, chunks: Iterable[GapTableChunk]) -> QuantizedGaps:

@@ -166,3 +166,51 @@ def test_an_incomplete_or_over_budget_assembly_is_not_used() -> None:
     assert asm.nbytes == 200 and asm.take(3, 10) is None
     got = asm.take(2, 10)
     assert got is not None and got.missing() == 0 and asm.hits == 1
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(min_value=1, max_value=23), st.integers(min_value=1, max_value=7), st.data())
+def test_a_report_s_sub_table_read_from_chunks_is_the_stored_table_s(
+    n: int, tile: int, data: st.DataObject
+) -> None:
+    """stored_block (a report's decimated sub-table, read chunk by chunk) equals the same
+    entries of the whole stored table with its transposes filled in, and exact_offdiagonal
+    counts the exact off-diagonal entries of that whole table: chunks are the upper
+    triangle's tiles, diagonal tiles whole (as a tiled precompute stores them)."""
+    from ccert.service.campaigns.prepared import exact_offdiagonal, stored_block, stored_table
+    from ccert.service.db import GapTableChunk
+
+    rng = np.random.default_rng(n * 31 + tile)
+    full = rng.random((n, n))
+    full = (full + full.T) / 2
+    flags = rng.random((n, n)) < 0.5
+    flags = flags | flags.T
+    chunks = []
+    for r in range(0, n, tile):
+        for c in range(r, n, tile):
+            rs, cs = slice(r, min(n, r + tile)), slice(c, min(n, c + tile))
+            chunks.append(
+                GapTableChunk.pack(
+                    campaign_id=1,
+                    row_start=r,
+                    col_start=c,
+                    values=full[rs, cs],
+                    exact=flags[rs, cs],
+                )
+            )
+    table = stored_table(n, chunks)
+    # the reference: every stored flag, the rest from the transpose
+    exact = np.zeros((n, n), dtype=bool)
+    covered = np.zeros((n, n), dtype=bool)
+    for ch in chunks:
+        _v, e = ch.unpack()
+        exact[ch.row_start : ch.row_stop, ch.col_start : ch.col_stop] = e
+        covered[ch.row_start : ch.row_stop, ch.col_start : ch.col_stop] = True
+    exact[~covered] = exact.T[~covered]
+    assert exact_offdiagonal(chunks) == int(np.count_nonzero(exact & ~np.eye(n, dtype=bool)))
+    idx = np.array(
+        sorted(data.draw(st.sets(st.integers(0, n - 1), min_size=1, max_size=n))), dtype=np.int64
+    )
+    v, e = stored_block(n, chunks, idx)
+    np.testing.assert_array_equal(v, table[np.ix_(idx, idx)])
+    np.testing.assert_array_equal(e, exact[np.ix_(idx, idx)])
