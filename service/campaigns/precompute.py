@@ -63,6 +63,11 @@ if TYPE_CHECKING:
 # used out, within a byte budget (a 20,000-controller table alone is 3.2 GB of float64); the
 # campaign being prepared always stays, whatever its size
 PREPARED_CACHE_BYTES = 1 << 30
+# Done campaigns are dropped from the cache when they finish (CampaignService.forget); one
+# loaded again later (a report, a duplicate upload, GET /next) is kept among the few most
+# recent only, or a long-running coordinator keeps every finished campaign it was asked
+# about until the byte budget is full (the soak's +2.8 MB per campaign).
+MAX_FINISHED_PREPARED = 4
 
 
 def store_result(
@@ -575,6 +580,7 @@ def _load_prepared(svc: CampaignService, campaign_id: int) -> Prepared:
                 f"{failure(bad) if bad else 'unknown error'}"
             )
         spec = CampaignSpec.model_validate(c.spec)
+        done = c.state == "done"
         ctrl = s.scalars(
             select(Controller).where(Controller.campaign_id == c.id).order_by(Controller.index)
         ).all()
@@ -612,9 +618,13 @@ def _load_prepared(svc: CampaignService, campaign_id: int) -> Prepared:
         nugap=table,
         band_edges=floats(res["band_edges"]),
         points=floats(res["points"]),
+        finished=done,
     )
     with svc._prepared_guard:
         svc._prepared[campaign_id] = prepared
+        finished = [cid for cid, p in svc._prepared.items() if p.finished]  # oldest first
+        for cid in finished[: max(0, len(finished) - MAX_FINISHED_PREPARED)]:
+            del svc._prepared[cid]
         sizes = {cid: p.nbytes() for cid, p in svc._prepared.items()}
         total = sum(sizes.values())
         while total > PREPARED_CACHE_BYTES and len(svc._prepared) > 1:

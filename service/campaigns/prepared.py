@@ -230,6 +230,7 @@ class Prepared:
     nugap: QuantizedGaps  # lower bounds of the stored table (the engine screens and ranks)
     band_edges: FloatArray
     points: FloatArray
+    finished: bool = False  # loaded after the campaign was done (a report, a late request)
     _bases: Any = None
 
     @property

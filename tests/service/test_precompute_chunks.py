@@ -452,6 +452,37 @@ def test_prepared_campaigns_are_a_bounded_cache(
         svc.executor.stop()
 
 
+def test_finished_campaigns_loaded_again_are_kept_few(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A done campaign is dropped from the cache when it finishes; one read again later (a
+    report, a duplicate upload) stays only among the MAX_FINISHED_PREPARED most recent, so
+    a long-running coordinator does not keep every finished campaign up to the byte budget
+    (the soak's steady growth).  Ready campaigns are not affected."""
+    import ccert.service.campaigns.precompute as svc_mod
+    from ccert.service.db import Campaign
+
+    sf = session_factory(migrated_url("sqlite", tmp_path, None))
+    svc = CampaignService(sf, warm_ready=False)
+    svc.executor.start()
+    try:
+        cids = [svc.create_campaign(siso_spec(12, k), "admin").id for k in range(4)]
+        for cid in cids:
+            wait_ready(svc, cid)
+        with sf() as s, s.begin():  # three of them finished (the state a last plan stores)
+            for cid in cids[:3]:
+                s.get(Campaign, cid).state = "done"  # type: ignore[union-attr]
+        monkeypatch.setattr(svc_mod, "MAX_FINISHED_PREPARED", 2)
+        svc._prepared.clear()
+        assert svc._prepare(cids[3]).finished is False
+        for cid in cids[:3]:
+            assert svc._prepare(cid).finished is True
+        assert list(svc._prepared) == [cids[3], cids[1], cids[2]]  # the oldest done went
+        assert svc.decisions(cids[0]).controllers  # still served, loaded again
+    finally:
+        svc.executor.stop()
+
+
 # --------------------------------------------------------------------------- fencing, failure
 
 
