@@ -170,12 +170,23 @@ class QuantizedGaps:
         thr = np.where(inclusive, np.floor(rq) + 1, np.ceil(rq)).clip(0, Q + 1).astype(np.uint16)
         score = np.zeros(rows.size, dtype=np.intp)
         cover = np.zeros(rows.size)
+        mask = np.asarray(mask, dtype=bool)
+        # the columns that count: all of them (no mask pass), or, once few controllers are
+        # undecided, only theirs (gathered: fewer comparisons than masking every entry)
+        every = bool(mask.all())
+        cols = np.flatnonzero(mask) if not every and mask.sum() * 4 < mask.size else None
         for a in range(0, rows.size, ROW_BLOCK):
             sl = slice(a, a + ROW_BLOCK)
             block = self.codes[rows[sl]]
-            w = (block < thr[sl, None]) & mask[None, :]
-            score[sl] = np.count_nonzero(w, axis=1)
-            top = np.where(w, block, 0).max(axis=1, initial=0)
+            if cols is not None:
+                block = block[:, cols]
+            w = block < thr[sl, None]
+            if not every and cols is None:
+                w &= mask[None, :]
+            # sum and product-max: one fast pass each (count_nonzero(axis) and np.where
+            # are several times slower on 20,000-wide rows, measured)
+            score[sl] = w.sum(axis=1)
+            top = (block * w).max(axis=1, initial=0)
             cover[sl] = self.dequantize(top.astype(np.uint16))
         return score, cover
 

@@ -56,19 +56,21 @@ def test_a_screen_passes_every_pair_the_float64_table_passes(
     assert np.all(comp.row(0)[passed] <= r)  # the row screen of the engine, too
 
 
-def test_counts_and_cover_follow_the_dense_table_on_a_random_table() -> None:
+@pytest.mark.parametrize("undecided", [1.0, 0.7, 0.1])  # all, masked, gathered columns
+def test_counts_and_cover_follow_the_dense_table_on_a_random_table(undecided: float) -> None:
     t = symmetric(700, 1)  # more rows than one block
     dense, comp = DenseGaps(t), QuantizedGaps.from_dense(t)
     rng = np.random.default_rng(2)
     rows = rng.permutation(700)[:600]
     radius = rng.uniform(0.0, 1.0, rows.size)
     incl = rng.uniform(size=rows.size) < 0.5
-    mask = rng.uniform(size=700) < 0.7
+    mask = rng.uniform(size=700) < undecided
     sd, cd = dense.count_within(rows, radius, incl, mask)
     sq, cq = comp.count_within(rows, radius, incl, mask)
     close = np.count_nonzero((np.abs(t[rows] - radius[:, None]) < 2.0 / Q) & mask, axis=1)
     assert np.all(sq >= sd) and np.all(sq <= sd + close)
     assert np.array_equal(sd[close == 0], sq[close == 0]) and (close == 0).mean() > 0.9
+    assert sd.max() > 0
     same = sd == sq
     assert np.all(cq[same] <= cd[same]) and np.all(cd[same] - cq[same] < 2.0 / Q)
 
