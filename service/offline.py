@@ -11,7 +11,7 @@ by computation of (2.5)"); its bounds are labelled kind "exact".
 from __future__ import annotations
 
 import itertools
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
@@ -328,7 +328,7 @@ def run_campaign(
 
 
 def _predict(
-    Cs: list[StateSpace], points: FloatArray, frf: dict[str, np.ndarray], b_model: FloatArray
+    Cs: Sequence[StateSpace], points: FloatArray, frf: dict[str, np.ndarray], b_model: FloatArray
 ) -> FloatArray | None:
     """Data-informed b(P, C_j): min over the probe points of 1/σ̄(T(P̃, C_j)); ranking only."""
     if not frf:

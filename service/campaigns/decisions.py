@@ -287,7 +287,7 @@ def certificate(svc: CampaignService, campaign_id: int, actor: str) -> dict[str,
     p = loaded.prepared
     run = CampaignRun(
         ids=p.ids,
-        controllers=p.controllers,
+        controllers=list(p.controllers),
         plant=cast(Any, None),
         table=cast(Any, None),
         facts=loaded.facts(),

@@ -49,10 +49,10 @@ from . import create, kcell, records
 from .prepared import (
     Loaded,
     Prepared,
+    ScaledControllers,
     compact_table,
     failure,
     floats,
-    scaled_controller,
 )
 
 if TYPE_CHECKING:
@@ -581,16 +581,23 @@ def _load_prepared(svc: CampaignService, campaign_id: int) -> Prepared:
             )
         spec = CampaignSpec.model_validate(c.spec)
         done = c.state == "done"
-        ctrl = s.scalars(
-            select(Controller).where(Controller.campaign_id == c.id).order_by(Controller.index)
+        # plain rows, not ORM objects (20,000 of them for a large campaign)
+        ctrl = s.execute(
+            select(Controller.id, Controller.name, Controller.system)
+            .where(Controller.campaign_id == c.id)
+            .order_by(Controller.index)
         ).all()
         pre = s.scalars(
             select(Job).where(Job.campaign_id == c.id, Job.kind == KIND_PRECOMPUTE)
         ).one()
         res = pre.result or {}
         margins = {
-            m.controller_id: m.b
-            for m in s.scalars(select(ModelMargin).where(ModelMargin.campaign_id == c.id))
+            int(cid): b
+            for cid, b in s.execute(
+                select(ModelMargin.controller_id, ModelMargin.b).where(
+                    ModelMargin.campaign_id == c.id
+                )
+            )
         }
         n = len(ctrl)
         assembled = svc._assemblies.take(c.id, n)  # filled as the tiles committed
@@ -610,7 +617,7 @@ def _load_prepared(svc: CampaignService, campaign_id: int) -> Prepared:
         spec=spec,
         ids=[x.name for x in ctrl],
         systems=systems,
-        controllers=[scaled_controller(sy, W_i, W_o) for sy in systems],
+        controllers=ScaledControllers(systems, W_i, W_o),
         db_ids=[x.id for x in ctrl],
         W_i=W_i,
         W_o=W_o,

@@ -6,7 +6,7 @@ from __future__ import annotations
 import threading
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
-from typing import Any, cast
+from typing import Any, cast, overload
 
 import numpy as np
 from numpy.typing import NDArray
@@ -34,6 +34,38 @@ def scaled_controller(
     return scale_controller(
         parse_system(system, "controller"), diag_scaling(W_i), diag_scaling(W_o)
     )
+
+
+class ScaledControllers(Sequence[StateSpace]):
+    """The campaign's scaled controllers, realized on first use, one by one: planning
+    (``GET /next``) needs none of them, a test or a live stream one, the graph bases all.
+    Realizing all 20,000 of a large campaign (parse, tf→ss, scale) takes seconds that the
+    first request after a load would otherwise wait for."""
+
+    def __init__(
+        self, systems: Sequence[dict[str, Any]], W_i: list[float] | None, W_o: list[float] | None
+    ) -> None:
+        self._systems, self._W_i, self._W_o = systems, W_i, W_o
+        self._done: list[StateSpace | None] = [None] * len(systems)
+
+    def __len__(self) -> int:
+        return len(self._systems)
+
+    @overload
+    def __getitem__(self, k: int) -> StateSpace: ...
+    @overload
+    def __getitem__(self, k: slice) -> list[StateSpace]: ...
+    def __getitem__(self, k: int | slice) -> StateSpace | list[StateSpace]:
+        if isinstance(k, slice):
+            return [self[i] for i in range(*k.indices(len(self)))]
+        got = self._done[k]
+        if got is None:  # two threads may realize the same one: the same pure result
+            got = self._done[k] = scaled_controller(self._systems[k], self._W_i, self._W_o)
+        return got
+
+    def realized(self) -> list[StateSpace]:
+        """The ones realized so far (their memory)."""
+        return [c for c in self._done if c is not None]
 
 
 def failure(job: Job) -> str:
@@ -222,7 +254,7 @@ class Prepared:
     spec: CampaignSpec
     ids: list[str]
     systems: list[dict[str, Any]]  # unscaled controller systems (wire form)
-    controllers: list[StateSpace]  # scaled
+    controllers: Sequence[StateSpace]  # scaled (ScaledControllers: realized on first use)
     db_ids: list[int]
     W_i: list[float] | None
     W_o: list[float] | None
@@ -244,7 +276,12 @@ class Prepared:
         arrays: list[Any] = [self.b_model, self.nugap.codes, self.band_edges, self.points]
         if self._bases is not None:
             arrays.extend(self._bases)
-        for G in self.controllers:
+        realized = (
+            self.controllers.realized()
+            if isinstance(self.controllers, ScaledControllers)
+            else self.controllers
+        )
+        for G in realized:
             arrays.extend((G.A, G.B, G.C, G.D))
         return sum(int(a.nbytes) for a in arrays) + 2048 * len(self.ids)
 
