@@ -62,13 +62,26 @@ def _check_finite_matrix(value: Any, field: str) -> Matrix:
             )
         if width is not None and len(row) != width:
             raise ValueError(f"{field} row {i} has {len(row)} entries, row 0 has {width}")
-        out: list[float] = []
-        for j, x in enumerate(row):
-            out.append(_finite_number(x, f"{field}[{i}][{j}]"))
+        out = _finite_numbers(row) or [
+            _finite_number(x, f"{field}[{i}][{j}]") for j, x in enumerate(row)
+        ]
         if width is None:
             width = len(out)
         rows.append(out)
     return rows
+
+
+def _finite_numbers(v: list[Any]) -> list[float] | None:
+    """Fast path: the list as floats when every entry is a finite int or float (not a
+    bool), else None (then each entry is checked with its location for the message).
+    Formatting a location string per number cost a large campaign's POST about a second."""
+    if not all(type(x) is float or type(x) is int for x in v):
+        return None
+    try:
+        out = [float(x) for x in v]
+    except OverflowError:
+        return None
+    return out if all(math.isfinite(x) for x in out) else None
 
 
 def _finite_number(x: Any, where: str) -> float:
@@ -192,6 +205,9 @@ def _coefficient_list(v: Any, where: str) -> list[float]:
             f"{where} has {len(v)} coefficients; at most {MAX_STATES + 1} "
             f"(degree {MAX_STATES}) are supported"
         )
+    fast = _finite_numbers(v)
+    if fast is not None:
+        return fast
     return [_finite_number(x, f"{where}[{i}]") for i, x in enumerate(v)]
 
 

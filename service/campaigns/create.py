@@ -7,7 +7,7 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING, Any
 
-from sqlalchemy import func, select
+from sqlalchemy import func, insert, select
 from sqlalchemy.orm import Session, defer
 
 from ccert.schemas.campaign import Campaign as CampaignSpec
@@ -108,16 +108,19 @@ def create_campaign(
         c, project = add_campaign_row(
             s, project_id=project_id, project=project, name=name, spec=spec, stored=stored_spec
         )
-        s.add_all(
+        # one executemany INSERT, not 20,000 ORM objects through the unit of work (3 s of a
+        # large campaign's POST); the rows are read back as needed
+        s.execute(
+            insert(Controller),
             [
-                Controller(
-                    campaign_id=c.id,
-                    name=e.id,
-                    index=k,
-                    system=e.system.model_dump(mode="json"),
-                )
+                {
+                    "campaign_id": c.id,
+                    "name": e.id,
+                    "index": k,
+                    "system": e.system.model_dump(mode="json"),
+                }
                 for k, e in enumerate(entries)
-            ]
+            ],
         )
         layout = {
             k: v
