@@ -10,6 +10,7 @@ No traceback reaches the user (set CCERT_DEBUG=1 to see one).
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
 import os
 import sys
@@ -73,10 +74,42 @@ def _print_human(args: argparse.Namespace, out: dict[str, Any]) -> None:
     human(out)
 
 
-def build_parser() -> argparse.ArgumentParser:
+# The module of every subcommand: ``ccert gaps …`` imports only cmd_analysis (about 0.15 s
+# of start-up less than registering every module); help and unknown commands import all.
+# tests/cli/test_cli.py checks this table against the modules' own registrations.
+COMMAND_MODULES = {
+    "margin": "cmd_analysis",
+    "nugap": "cmd_analysis",
+    "gaps": "cmd_analysis",
+    "certify": "cmd_certify",
+    "verify": "cmd_certify",
+    "excite": "cmd_estimate",
+    "simulate": "cmd_estimate",
+    "estimate": "cmd_estimate",
+    "scale": "cmd_scale",
+    "report": "cmd_report",
+    "db": "cmd_db",
+    "serve": "cmd_serve",
+    "demo": "cmd_demo",
+    "campaign": "cmd_campaign",
+    "token": "cmd_token",
+    "project": "cmd_project",
+    "worker": "cmd_worker",
+    "site": "cmd_site",
+    "discretize": "cmd_discretize",
+    "lab": "cmd_lab",
+}
+
+
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The parser of every subcommand, or of ``command``'s module alone when it is known."""
     ap = argparse.ArgumentParser(prog="ccert", description="controller certification tools")
     sub = ap.add_subparsers(dest="command", required=True)
-    for module in _command_modules():
+    if command in COMMAND_MODULES:
+        modules = [importlib.import_module(f"ccert.{COMMAND_MODULES[command]}")]
+    else:
+        modules = _command_modules()
+    for module in modules:
         module.register(sub)
     return ap
 
@@ -102,8 +135,9 @@ def _note_cancellations(caught: list[warnings.WarningMessage]) -> None:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    ap = build_parser()
-    args = ap.parse_args(argv)
+    words = list(sys.argv[1:] if argv is None else argv)
+    ap = build_parser(words[0] if words else None)
+    args = ap.parse_args(words)
     func: Callable[[argparse.Namespace], dict[str, Any]] = args.func
     try:
         with warnings.catch_warnings(record=True) as caught:

@@ -293,10 +293,13 @@ def cmd_gaps(args: argparse.Namespace) -> dict[str, Any]:
     mode = "none" if args.json and args.progress == "auto" else args.progress
     with progress(mode, "gap table") as report:
         t = gap_table(ctrls, ids=ids, plant=plant, progress=report)
+    # lists for --json only: the human summary reads the arrays (a million-entry table's
+    # tolist() and Python loops over it were a fifth of `ccert gaps` on 1,000 controllers)
+    as_lists = bool(args.json)
     out: dict[str, Any] = {
         "ids": t.ids,
-        "nugap": t.nugap.tolist(),
-        "exact": t.exact.tolist(),
+        "nugap": t.nugap.tolist() if as_lists else t.nugap,
+        "exact": t.exact.tolist() if as_lists else t.exact,
         "b_model": None if t.b_model is None else t.b_model.tolist(),
         "n_omega": int(t.omega.size),
     }
@@ -328,18 +331,18 @@ def _write_table(path: Path, t: Any) -> None:
 def print_gaps(out: dict[str, Any]) -> None:
     ids = out["ids"]
     n = len(ids)
-    n_exact = sum(bool(x) for row in out["exact"] for x in row) - n
+    nugap = np.asarray(out["nugap"], dtype=float)
+    n_exact = int(np.count_nonzero(np.asarray(out["exact"], dtype=bool))) - n
     print(
         f"{n} controllers, {n * (n - 1) // 2} pairs on {out['n_omega']} frequencies; "
         f"{n_exact // 2} pairs exact, the rest grid lower bounds"
     )
     if n <= MAX_PRINTED:
         print("      " + " ".join(f"{i[:7]:>7}" for i in ids))
-        for i, row in zip(ids, out["nugap"], strict=True):
+        for i, row in zip(ids, nugap, strict=True):
             print(f"{i[:6]:>6}" + " ".join(f"{x:7.4f}" for x in row))
     else:
-        upper = [out["nugap"][i][j] for i in range(n) for j in range(i + 1, n)]
-        print(f"δν over the pairs: {summary(upper)}")
+        print(f"δν over the pairs: {summary(nugap[np.triu_indices(n, 1)])}")
     if out["b_model"] is not None:
         if n <= MAX_PRINTED:
             print(

@@ -151,3 +151,21 @@ def test_missing_file_and_bad_set(tmp_path: Path):
     p = run("gaps", bad, "--json")
     assert p.returncode == 2 and "controllers.0.system" in p.stderr
     assert len(p.stderr.strip().splitlines()) == 1
+
+
+def test_the_command_table_names_every_subcommand_s_module() -> None:
+    """``ccert X`` imports only X's module (cli.COMMAND_MODULES): the table must list every
+    subcommand the modules register, with the module that registers it."""
+    import argparse
+
+    from ccert.cli import COMMAND_MODULES, _command_modules, build_parser
+
+    registered = {}
+    for module in _command_modules():
+        sub = argparse.ArgumentParser().add_subparsers()
+        module.register(sub)
+        registered.update(dict.fromkeys(sub.choices, module.__name__.rsplit(".", 1)[-1]))
+    assert registered == COMMAND_MODULES
+    alone = build_parser("gaps").parse_args(["gaps", "set.json", "--json"])
+    full = build_parser().parse_args(["gaps", "set.json", "--json"])
+    assert vars(alone) == vars(full)
