@@ -48,6 +48,13 @@ class Replanner:
             self._pending.add(campaign_id)
             self._cv.notify_all()
 
+    def settled(self, campaign_id: int) -> bool:
+        """Whether ``campaign_id`` has no re-plan pending or running now (never waits)."""
+        with self._cv:
+            return self._thread is None or (
+                campaign_id not in self._pending and self._busy != campaign_id
+            )
+
     def settle(self, campaign_id: int, timeout: float = 60.0) -> bool:
         """Wait until ``campaign_id`` has no re-plan pending or running (readers call this,
         so what they read includes the decisions of every committed estimate); False on

@@ -14,11 +14,12 @@ app's route table.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Awaitable, Callable
 from dataclasses import dataclass
 from typing import Annotated
 
 from fastapi import Depends, HTTPException, Path, Request
+from fastapi.concurrency import run_in_threadpool
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from pydantic import Field, TypeAdapter, ValidationError
 
@@ -51,24 +52,34 @@ def get_service(request: Request) -> CampaignService:
     return request.app.state.service  # type: ignore[no-any-return]
 
 
+async def service_dependency(request: Request) -> CampaignService:
+    # async: FastAPI runs a sync dependency in a worker thread, a hop per request
+    return get_service(request)
+
+
 def _unauthorized(msg: str) -> HTTPException:
     return HTTPException(status_code=401, detail=msg, headers={"WWW-Authenticate": "Bearer"})
 
 
-def require(*roles: str) -> Callable[..., Principal]:
+def require(*roles: str) -> Callable[..., Awaitable[Principal]]:
     """A dependency admitting tokens with one of ``roles`` (and ``admin``)."""
     allowed = set(roles) | {"admin"}
 
-    def dep(
+    async def dep(
         request: Request, cred: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer)]
     ) -> Principal:
+        # async, with the database only off the event loop: a token and a campaign owner
+        # known in memory are checked here, without the worker-thread hop a sync dependency
+        # costs every request; a miss is looked up in the threadpool
         if cred is None or cred.scheme.lower() != "bearer" or not cred.credentials:
             raise _unauthorized("missing bearer token: send 'Authorization: Bearer <token>'")
         service = get_service(request)
-        try:
-            who = service.authenticate(cred.credentials)
-        except Unauthenticated as exc:
-            raise _unauthorized(exc.message) from None
+        who = service.cached_identity(cred.credentials)
+        if who is None:
+            try:
+                who = await run_in_threadpool(service.authenticate, cred.credentials)
+            except Unauthenticated as exc:
+                raise _unauthorized(exc.message) from None
         if who.role not in allowed:
             raise HTTPException(
                 status_code=403,
@@ -80,8 +91,13 @@ def require(*roles: str) -> Callable[..., Principal]:
         principal = Principal(who.token_id, who.role, who.label, who.project_id)
         if principal.role != "admin":  # deny by default: only admin crosses projects
             cid = _path_campaign_id(request)
-            if cid is not None:
-                service.check_campaign_project(cid, principal.project_id)  # NotFound: 404
+            if cid is not None:  # NotFound: 404
+                if service.owner_known(cid):
+                    service.check_campaign_project(cid, principal.project_id)
+                else:
+                    await run_in_threadpool(
+                        service.check_campaign_project, cid, principal.project_id
+                    )
         return principal
 
     return dep
@@ -111,7 +127,7 @@ admin = require("admin")
 AnyRole = Annotated[Principal, Depends(any_role)]
 Team = Annotated[Principal, Depends(team)]
 Admin = Annotated[Principal, Depends(admin)]
-Service = Annotated[CampaignService, Depends(get_service)]
+Service = Annotated[CampaignService, Depends(service_dependency)]
 
 CampaignId = Annotated[int, Path(ge=1, le=MAX_ID, description="a campaign id")]
 

@@ -216,17 +216,27 @@ class CampaignService:
             self._tokens.clear()
         return TokenInfo.model_validate(row)
 
-    def authenticate(self, token: str) -> tokens.Identity:
-        """The identity of a bearer token, or :class:`~ccert.service.errors.Unauthenticated`
-        (a valid one from memory for up to ``TOKEN_TTL`` seconds, never past its expiry)."""
+    def cached_identity(self, token: str) -> tokens.Identity | None:
+        """The identity of a bearer token from memory (valid for up to ``TOKEN_TTL``
+        seconds, never past its expiry), or None: then :meth:`authenticate` asks the
+        database.  Never blocks (the API's event loop calls it)."""
         key = hash_token(token)
-        now = time.monotonic()
         with self._status_guard:
             hit = self._tokens.get(key)
-        if hit is not None and now - hit[0] < TOKEN_TTL:
+        if hit is not None and time.monotonic() - hit[0] < TOKEN_TTL:
             exp = hit[1].expires_at
             if exp is None or exp > datetime.now(UTC):
                 return hit[1]
+        return None
+
+    def authenticate(self, token: str) -> tokens.Identity:
+        """The identity of a bearer token, or :class:`~ccert.service.errors.Unauthenticated`
+        (a valid one from memory for up to ``TOKEN_TTL`` seconds, never past its expiry)."""
+        hit = self.cached_identity(token)
+        if hit is not None:
+            return hit
+        key = hash_token(token)
+        now = time.monotonic()
         who = tokens.authenticate(self._sf, token)
         with self._status_guard:
             self._tokens[key] = (now, who)
@@ -243,6 +253,11 @@ class CampaignService:
 
     def list_projects(self) -> list[ProjectInfo]:
         return [ProjectInfo.model_validate(p) for p in projects.list_projects(self._sf)]
+
+    def owner_known(self, campaign_id: int) -> bool:
+        """Whether the campaign's project is in memory (then
+        :meth:`check_campaign_project` does not touch the database)."""
+        return campaign_id in self._owners
 
     def check_campaign_project(self, campaign_id: int, project_id: int | None) -> None:
         """:class:`~ccert.service.errors.NotFound` unless campaign ``campaign_id`` exists
@@ -291,6 +306,20 @@ class CampaignService:
     def status_json(self, campaign_id: int) -> bytes:
         """:meth:`status` as JSON, serialized once per cached status."""
         return self._cached_status(campaign_id)[1]
+
+    def cached_status_json(self, campaign_id: int) -> bytes | None:
+        """The cached status's JSON if it is current and no re-plan of the campaign is
+        pending, else None (then :meth:`status_json`).  Never blocks: the API's event loop
+        serves a hit without a thread hop."""
+        if not self.replanner.settled(campaign_id):
+            return None
+        version = _Commits.count
+        with self._status_guard:
+            hit = self._status.get(campaign_id)
+            if hit is not None and hit[0] == version and time.monotonic() - hit[1] < STATUS_TTL:
+                self._status.move_to_end(campaign_id)
+                return hit[3]
+        return None
 
     def _cached_status(self, campaign_id: int) -> tuple[CampaignStatus, bytes]:
         self.replanner.settle(campaign_id)  # include the decisions of committed estimates

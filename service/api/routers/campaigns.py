@@ -5,6 +5,7 @@ from __future__ import annotations
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Body, Header, Query, Response
+from fastapi.concurrency import run_in_threadpool
 from pydantic import BaseModel
 
 from ccert.schemas.api import (
@@ -75,9 +76,13 @@ def list_campaigns(who: Team, service: Service) -> list[CampaignSummary]:
     summary="status (precomputing | ready | done | failed), counts, band edges and "
     "probe points for building test results",
 )
-def get_campaign(campaign_id: CampaignId, _who: Team, service: Service) -> Response:
-    # the cached status's JSON as is (a CampaignStatus, serialized once per change)
-    return Response(service.status_json(campaign_id), media_type="application/json")
+async def get_campaign(campaign_id: CampaignId, _who: Team, service: Service) -> Response:
+    # the cached status's JSON as is (a CampaignStatus, serialized once per change), on the
+    # event loop when current; building it reads the database, in the threadpool
+    body = service.cached_status_json(campaign_id)
+    if body is None:
+        body = await run_in_threadpool(service.status_json, campaign_id)
+    return Response(body, media_type="application/json")
 
 
 @router.get(
