@@ -306,8 +306,8 @@ def periodic_growth(measured: FloatArray, n_period: int) -> float:
     Returns
     -------
     float
-        The ratio (``inf`` for a diverging record, 1 with fewer than N + N/8 samples or an
-        all-zero first period).
+        The ratio (``inf`` for a diverging record, or output after an all-zero first
+        period; 1 with fewer than N + N/8 samples).
     """
     z = np.asarray(measured, dtype=float)
     N = int(n_period)
