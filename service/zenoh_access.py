@@ -54,6 +54,8 @@ _ROUTER_TEMPLATE = """\
     gossip: {{ enabled: false }},
   }},
   transport: {{
+    // no shared-memory transport: a killed local client's SHM pool (16 MB) stays mapped here
+    shared_memory: {{ enabled: false }},
 {tls}    auth: {{
       // one `user:password` per line; a client without a listed pair cannot open a session
       usrpwd: {{ dictionary_file: {users} }},
@@ -151,6 +153,8 @@ _CLIENT_TEMPLATE = """\
   }},
   scouting: {{ multicast: {{ enabled: false }} }},
   transport: {{
+    // no shared-memory transport (docs/zenoh-queue.md): pools of killed peers stay mapped
+    shared_memory: {{ enabled: false }},
     link: {{
 {tls}      // how soon the router drops the liveliness token of a hung (stopped) worker (ms)
       tx: {{ lease: 10000 }},

@@ -127,7 +127,7 @@ def router_config(
         cfg.insert_json5("connect/endpoints", json.dumps(list(connect)))
     if scouting_delay_ms is not None:
         cfg.insert_json5("scouting/delay", str(int(scouting_delay_ms)))
-    return cfg
+    return without_shared_memory(cfg)
 
 
 def coordinator_config(
@@ -153,6 +153,16 @@ def coordinator_config(
         cfg.insert_json5("connect/endpoints", json.dumps(list(connect)))
     if json.loads(cfg.get_json("scouting/multicast/enabled")) is None:
         cfg.insert_json5("scouting/multicast/enabled", "false")  # containers, CI
+    return without_shared_memory(cfg)
+
+
+def without_shared_memory(cfg: zenoh.Config) -> zenoh.Config:
+    """``cfg`` with Zenoh's shared-memory transport off (it is on by default in 1.x, with a
+    16 MB pool per local peer for messages over 3 KB).  The coordinator maps the pool of
+    every local peer it talks to and keeps the pool of one that was killed: a one-hour soak
+    with a worker SIGKILLed every minute grew the coordinator by 1 GB of /dev/shm mappings.
+    ccert's messages are sent once each, so copying them costs little."""
+    cfg.insert_json5("transport/shared_memory/enabled", "false")
     return cfg
 
 

@@ -64,6 +64,7 @@ def test_every_shipped_zenoh_config_loads_with_explicit_endpoints(name: str) -> 
         return json.loads(cfg.get_json(key))
 
     assert get("scouting/multicast/enabled") is False
+    assert get("transport/shared_memory/enabled") is False  # see the test below
     mode = get("mode")
     endpoints = get("listen/endpoints" if mode == "router" else "connect/endpoints")
     assert endpoints and all("/" in e and ":" in e for e in endpoints), endpoints
@@ -88,6 +89,53 @@ def test_every_shipped_zenoh_config_loads_with_explicit_endpoints(name: str) -> 
     if name in ("worker.json5", "coordinator.json5", "lab.json5"):
         assert get("transport/auth/usrpwd/user") == name.split(".")[0]
         assert get("connect/exit_on_failure") is False  # waits for a restarting router
+
+
+def test_no_shared_memory_mapping_reaches_the_coordinator(tmp_path: Path) -> None:
+    """Zenoh 1.x sends local messages over 3 KB through a 16 MB shared-memory pool per peer,
+    and the receiver keeps the pool of a peer that was killed mapped: a one-hour soak with a
+    worker SIGKILLed every minute grew the coordinator by 1 GB of /dev/shm mappings.  Every
+    config ccert builds turns it off (the shipped files: the test above): a 200 kB reply
+    from the coordinator's router session to a worker's client session and a 200 kB query
+    payload back leave no /dev/shm mapping in this process (with Zenoh's default config the
+    same exchange maps eight)."""
+    from ccert.service.zenoh_access import ensure_local_credentials
+    from ccert.service.zenoh_transport import coordinator_config, router_config
+    from ccert.workers.runtime.worker import client_config
+
+    port = free_port()
+    listen = [f"tcp/127.0.0.1:{port}"]
+    made = ensure_local_credentials(tmp_path, "shm", listen)
+    for cfg in (
+        router_config(listen, deployment="shm", users_file=made.users_file),
+        coordinator_config(listen=listen, config_file=made.router_file),
+        client_config(listen, config_file=made.worker_file),
+        client_config(listen, config_file=made.lab_file),
+        client_config(listen),
+    ):
+        assert json.loads(cfg.get_json("transport/shared_memory/enabled")) is False
+    router = zenoh.open(coordinator_config(listen=listen, config_file=made.router_file))
+    got: list[int] = []
+    queryable = router.declare_queryable(
+        "ccert/shm/claim",
+        lambda q: (got.append(len(q.payload.to_bytes()) if q.payload else 0),
+                   q.reply("ccert/shm/claim", b"z" * 200_000), q.drop()),
+    )  # fmt: skip
+    worker = zenoh.open(client_config(listen, config_file=made.worker_file))
+    try:
+        replies = [
+            len(r.ok.payload.to_bytes())
+            for r in worker.get("ccert/shm/claim", payload=b"y" * 200_000, timeout=10)
+            if r.ok is not None
+        ]
+        assert replies == [200_000] and got == [200_000]
+        mapped = [line for line in Path("/proc/self/maps").read_text().splitlines()
+                  if "/dev/shm/" in line]  # fmt: skip
+        assert mapped == []
+    finally:
+        queryable.undeclare()
+        worker.close()  # type: ignore[no-untyped-call]
+        router.close()  # type: ignore[no-untyped-call]
 
 
 def test_the_shipped_json5_text_also_loads_through_insert_json5() -> None:

@@ -175,6 +175,9 @@ def client_config(
             cfg.insert_json5(key, value)
     if lease_ms is not None:
         cfg.insert_json5("transport/link/tx/lease", str(int(lease_ms)))
+    # no shared-memory transport: the coordinator would keep the pool of a killed worker
+    # mapped (ccert.service.zenoh_transport.without_shared_memory)
+    cfg.insert_json5("transport/shared_memory/enabled", "false")
     return cfg
 
 
