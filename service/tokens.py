@@ -124,7 +124,7 @@ def create_token(
         raise BadInput(f"project: only team tokens belong to a project; {role} tokens have none")
     until = expiry(expires_at, expires_in)
     name = (project if project is not None else DEFAULT_PROJECT_NAME) if role == "team" else None
-    token = secrets.token_urlsafe(32)
+    token = new_token()
     with write_transaction(sf) as s:
         pid = None if name is None else projects.project_id(s, name)
         tid = _add(s, token, role, label, actor, pid, until, name)
@@ -136,6 +136,15 @@ def create_token(
         "expires_at": until,
         "token": token,
     }
+
+
+def new_token() -> str:
+    """A random API token of 32 bytes (43 URL-safe characters) that never begins with ``-``:
+    ``ccert … --token -x…`` would be read by argparse as an option, not a value."""
+    while True:
+        token = secrets.token_urlsafe(32)
+        if not token.startswith("-"):
+            return token
 
 
 def ensure_token(

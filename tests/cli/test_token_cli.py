@@ -197,3 +197,15 @@ def test_a_missing_database_is_refused(tmp_path: Path) -> None:
         msg = refused(*args, "--data-dir", str(tmp_path))
         assert "no database at" in msg and "ccert db upgrade" in msg
     assert list(tmp_path.iterdir()) == []
+
+
+def test_a_new_token_never_begins_with_a_dash(monkeypatch: pytest.MonkeyPatch) -> None:
+    """``--token -x…`` is an option to argparse: a token beginning with ``-`` failed
+    ``ccert campaign controllers`` in CI (1 draw in 64), so such draws are drawn again."""
+    draws = iter(["-first", "-second", "third"])
+    monkeypatch.setattr(tokens.secrets, "token_urlsafe", lambda n: next(draws))
+    assert tokens.new_token() == "third"
+    monkeypatch.undo()
+    fresh = [tokens.new_token() for _ in range(2000)]
+    assert not any(t.startswith("-") for t in fresh)
+    assert {len(t) for t in fresh} == {43}
