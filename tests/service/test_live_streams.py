@@ -506,11 +506,6 @@ def test_a_coordinator_restarted_mid_stream_loses_and_duplicates_nothing(
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(
-    reason="regressed on 24 Dec 2026 (bisected to the useless-rule commit dc806a0): the "
-    "dashboard's live card no longer appears in time; under investigation (closing note)",
-    strict=False,
-)
 def test_the_live_view_follows_a_stream_in_the_terminal_and_in_chromium(
     served: dict[str, Any], tmp_path: Path
 ) -> None:
@@ -544,19 +539,27 @@ def test_the_live_view_follows_a_stream_in_the_terminal_and_in_chromium(
             )
             b.wait(f"document.querySelector('#campaigns tr[data-id=\"{cid}\"]')", "the row")
             b.js(f"document.querySelector('#campaigns tr[data-id=\"{cid}\"]').click()")
-            b.wait("document.querySelector('#live-streams .live-stream')", "the live card")
+            # the first view of the Server-Sent Events is on the page (no stream may exist yet)
+            b.wait("document.getElementById('live-streams').dataset.views", "the live view")
         lab = lab_run(served, "--stream-id", "watch-1", "--speed", "100", background=True)
         seen: set[int] = set()
         if b is not None:
             sel = json.dumps('.live-stream[data-stream="watch-1"]')
 
+            bins_while_open: list[int] = []
+
             def finished() -> bool:
                 got = b.js(
-                    f"(() => {{ const e = document.querySelector({sel}); return e ? "
-                    "[+e.dataset.samples, e.dataset.state] : null; })()"
+                    f"(() => {{ const e = document.querySelector({sel}); if (!e) return null; "
+                    "const f = e.querySelectorAll('.live-chart')[1]; "
+                    "const l = f ? f.querySelector('.line') : null; "
+                    "return [+e.dataset.samples, e.dataset.state, "
+                    "l ? l.getAttribute('points').split(' ').length : 0]; })()"
                 )
                 if got:
                     seen.add(int(got[0]))
+                    if got[1] == "open":
+                        bins_while_open.append(int(got[2]))
                 return bool(got and got[1] == "finished")
 
             wait_until(finished, 120, "the finished stream on the page")
@@ -568,13 +571,23 @@ def test_the_live_view_follows_a_stream_in_the_terminal_and_in_chromium(
             assert any(0 < x < N * K for x in seen), seen
             assert max(seen) == N * K
             card = f"document.querySelector({sel})"
-            assert b.js(f"{card}.dataset.rule") == "continue"
-            assert out["test"]["test_id"] in b.js(f"{card}.textContent")
-            # b⁻ … b⁺ at each of the K periods, with the α line; ‖T̂e‖ over the bins
-            assert b.js(f"{card}.querySelectorAll('.live-chart').length") == 2
+            # this zippered design fills its other-channel bins by Park's Lipschitz step:
+            # b⁻ ≈ 0.02 < α, so after one period the stop rule says `useless` (the lab goes
+            # on: --until-end), and the card shows the rule and why
+            assert out["stop"]["rule"] == "useless", out["stop"]
+            text = b.js(f"{card}.textContent")
+            assert b.js(f"{card}.dataset.rule") == "useless"
+            assert out["stop"]["reason"] in text and out["test"]["test_id"] in text
+            # b⁻ … b⁺ at each of the K periods, with the α line; while the stream ran,
+            # ‖T̂e‖ ± 2σ over the design's bins (the recursive estimate of a finished stream
+            # is gone: the card says so)
             assert b.js(f"{card}.querySelector('.live-chart .level') !== null")
             pts = b.js(f"{card}.querySelector('.live-chart .line').getAttribute('points')")
             assert len(pts.split()) == K
+            n_bins = len(served["design"].excited_bins())
+            assert n_bins in bins_while_open, bins_while_open
+            assert b.js(f"{card}.querySelectorAll('.live-chart').length") == 1
+            assert "the stream is finished" in text
             b.screenshot(tmp_path / "live.png")
             assert (tmp_path / "live.png").stat().st_size > 1000
         w_out, w_err = watch.communicate(timeout=120)
@@ -583,6 +596,7 @@ def test_the_live_view_follows_a_stream_in_the_terminal_and_in_chromium(
         assert len(lines) >= 3  # at the start, while it ran, at the end
         assert "finished, test " + out["test"]["test_id"] in lines[-1]
         assert f"{N * K}/{N * K} samples" in lines[-1] and "b ∈ [" in lines[-1]
+        assert "; useless: after 1 of 6 periods" in lines[-1]
     finally:
         if watch.poll() is None:
             watch.kill()

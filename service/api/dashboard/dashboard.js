@@ -232,6 +232,7 @@
 
   function renderLive(view) {
     const box = clear($("live-streams"));
+    box.dataset.views = String(Number(box.dataset.views || 0) + 1);  // views shown so far
     $("live-empty").hidden = view.streams.length > 0;
     for (const st of view.streams) {
       const rule = st.stop ? st.stop.rule : st.rule;
@@ -245,8 +246,14 @@
       const why = st.stop ? el("p", { class: "live-reason" }, st.stop.reason) : null;
       const bounds = lineChart(st.bounds.map((b) => ({ x: b.periods, y: b.b_lower, lo: b.b_lower, hi: b.b_upper })),
         { label: "b⁻ and b⁺ by period", xlabel: "periods (deterministic b⁻ … b⁺)", level: view.alpha, levelLabel: "α" });
-      const freq = lineChart(st.frequency.map((f) => ({ x: f.omega, y: f.gain, lo: Math.max(0, f.gain - 2 * f.sigma), hi: f.gain + 2 * f.sigma })),
-        { label: "‖T̂ e‖ over frequency", xlabel: "ω rad/s (‖T̂e‖ ± 2σ, statistical)" });
+      // the running estimate lives only while the stream is open; a finished stream's
+      // estimate is its test record's (ccert report / the test's page)
+      const freq = st.frequency.length
+        ? lineChart(st.frequency.map((f) => ({ x: f.omega, y: f.gain, lo: Math.max(0, f.gain - 2 * f.sigma), hi: f.gain + 2 * f.sigma })),
+          { label: "‖T̂ e‖ over frequency", xlabel: "ω rad/s (‖T̂e‖ ± 2σ, statistical)" })
+        : el("p", { class: "muted live-no-estimate" }, st.state === "finished"
+          ? "‖T̂e‖: the stream is finished; its estimate is the stored test's"
+          : "‖T̂e‖: no running estimate (recursive estimates need a one-experiment, zippered design; the bounds above are the periods')");
       box.appendChild(el("div", { class: "live-stream", "data-stream": st.stream_id,
         "data-samples": String(st.samples), "data-rule": rule, "data-state": st.state },
         head, why, el("div", { class: "live-charts" }, bounds, freq)));
