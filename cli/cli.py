@@ -10,8 +10,8 @@ No traceback reaches the user (set CCERT_DEBUG=1 to see one).
 from __future__ import annotations
 
 import argparse
+import gc
 import importlib
-import json
 import os
 import sys
 import warnings
@@ -139,6 +139,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap = build_parser(words[0] if words else None)
     args = ap.parse_args(words)
     func: Callable[[argparse.Namespace], dict[str, Any]] = args.func
+    # what the imports made lives as long as the process: out of the collector's sight, the
+    # collections a command's own objects trigger stop re-scanning it (``ccert gaps`` on
+    # 1,000 controllers: about 0.2 s of 2.5 s)
+    gc.freeze()
     try:
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("default")
@@ -164,9 +168,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         if raw is not None and not args.json:
             sys.stdout.write(raw)
         elif args.json:
-            # dumps, not dump: json.dump streams through the pure-Python encoder, about 8×
-            # slower on a large table (1,000 controllers: 27 MB in 4.2 s against 0.5 s)
-            sys.stdout.write(json.dumps(out, allow_nan=False) + "\n")
+            from ccert.tables import json_text
+
+            sys.stdout.write(json_text(out) + "\n")
         else:
             _print_human(args, out)
         sys.stdout.flush()

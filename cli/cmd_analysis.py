@@ -293,14 +293,13 @@ def cmd_gaps(args: argparse.Namespace) -> dict[str, Any]:
     mode = "none" if args.json and args.progress == "auto" else args.progress
     with progress(mode, "gap table") as report:
         t = gap_table(ctrls, ids=ids, plant=plant, progress=report)
-    # lists for --json only: the human summary reads the arrays (a million-entry table's
-    # tolist() and Python loops over it were a fifth of `ccert gaps` on 1,000 controllers)
-    as_lists = bool(args.json)
+    # arrays, not lists: the human summary reads them, and --json writes them with orjson (a
+    # million-entry table's tolist() was a fifth of `ccert gaps` on 1,000 controllers)
     out: dict[str, Any] = {
         "ids": t.ids,
-        "nugap": t.nugap.tolist() if as_lists else t.nugap,
-        "exact": t.exact.tolist() if as_lists else t.exact,
-        "b_model": None if t.b_model is None else t.b_model.tolist(),
+        "nugap": t.nugap,
+        "exact": t.exact,
+        "b_model": t.b_model,
         "n_omega": int(t.omega.size),
     }
     if args.out:

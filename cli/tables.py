@@ -5,12 +5,14 @@ from __future__ import annotations
 
 import csv
 import io
+import math
 import sys
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+import orjson
 
 # the most values a plain-text output prints before it summarizes
 MAX_PRINTED = 12
@@ -62,3 +64,29 @@ def summary(values: Sequence[float] | np.ndarray, fmt: str = "{:.4f}") -> str:
         f"{a.size} values: min {fmt.format(np.min(a))}, median {fmt.format(np.median(a))}, "
         f"max {fmt.format(np.max(a))}"
     )
+
+
+def json_text(out: Any) -> str:
+    """``out`` as one line of JSON, numpy arrays included, NaN and ±inf refused (ValueError,
+    as ``json.dumps(allow_nan=False)``: orjson would write them as null).
+
+    orjson writes a 1,000-controller table (1,000,000 floats, 27 MB) about 10× faster than
+    ``json.dumps`` of its ``tolist()``, and reads the arrays without the lists."""
+    _check_finite(out)
+    data = orjson.dumps(out, option=orjson.OPT_SERIALIZE_NUMPY | orjson.OPT_NON_STR_KEYS)
+    return data.decode()
+
+
+def _check_finite(x: Any) -> None:
+    if isinstance(x, float):
+        if not math.isfinite(x):
+            raise ValueError(f"out of range float value in JSON output: {x!r}")
+    elif isinstance(x, dict):
+        for v in x.values():
+            _check_finite(v)
+    elif isinstance(x, list | tuple):
+        for v in x:
+            _check_finite(v)
+    elif isinstance(x, np.ndarray | np.floating) and np.issubdtype(x.dtype, np.inexact):
+        if not np.isfinite(x).all():
+            raise ValueError("out of range float value in JSON output (an array)")

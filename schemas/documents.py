@@ -9,16 +9,17 @@ from __future__ import annotations
 import json
 import math
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import TYPE_CHECKING, Any, TypeVar
 
-import yaml
 from pydantic import BaseModel, TypeAdapter, ValidationError
 
 from ccert.workers.lti import StateSpace
 
-from .campaign import Campaign
 from .controllers import ControllerSet
 from .lti import SSSystem, System, TFSystem, ZPKSystem
+
+if TYPE_CHECKING:
+    from .campaign import Campaign
 
 
 class SchemaError(ValueError):
@@ -174,6 +175,8 @@ def read_document(path: str | Path) -> Any:
             raise SchemaError(f"{p}: {exc}") from None
         except json.JSONDecodeError as exc:
             raise SchemaError(f"{p}: invalid JSON at line {exc.lineno}: {exc.msg}") from None
+    import yaml  # on first use: `ccert gaps set.json` starts faster without it
+
     try:
         return yaml.safe_load(text)
     except yaml.YAMLError as exc:
@@ -308,6 +311,8 @@ def load_campaign(path: str | Path) -> Campaign:
 
 
 def parse_campaign(data: Any, source: str = "") -> Campaign:
+    from .campaign import Campaign  # on first use (start-up of the commands without one)
+
     if not isinstance(data, dict):
         raise SchemaError(f"{source + ': ' if source else ''}a campaign must be a JSON object")
     try:

@@ -133,6 +133,13 @@ def test_gaps_tables_to_npz_and_csv_with_ids(tmp_path: Path) -> None:
     rows = list(csv.reader(table.open()))
     assert rows[0][0] == "id" and rows[0][1:] == list(d["ids"]) and rows[1][0] == rows[0][1]
     assert np.allclose(np.array([r[1:] for r in rows[1:]], float), d["nugap"])
+    # --json (orjson from the arrays) reads back to the .npz table, bit for bit
+    j = ccert_here("gaps", ctrls, "--plant", PLANT, "--json")
+    assert j.returncode == 0, j.stderr
+    out = json.loads(j.stdout)
+    assert np.array_equal(np.array(out["nugap"]), d["nugap"])
+    assert np.array_equal(np.array(out["exact"]), d["exact"])
+    assert np.array_equal(np.array(out["b_model"]), d["b_model"]) and out["ids"] == list(d["ids"])
 
 
 @pytest.mark.parametrize(
