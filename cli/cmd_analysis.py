@@ -319,7 +319,8 @@ def _write_table(path: Path, t: Any) -> None:
             }
             if t.b_model is not None:
                 arrays["b_model"] = t.b_model
-            np.savez_compressed(path, **arrays)
+            # uncompressed: float64 gaps barely compress, and it cost 0.3 s on a 1,000² table
+            np.savez(path, **arrays)
         else:
             rows = ([cid, *row] for cid, row in zip(t.ids, t.nugap.tolist(), strict=True))
             path.write_text(csv_text(["id", *t.ids], rows))

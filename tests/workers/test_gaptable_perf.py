@@ -88,7 +88,8 @@ def test_small_blocks_give_the_same_table(which: str, request: Any) -> None:
 
 
 def test_siso_kernel_matches_whole_set_loop(siso_set: Any) -> None:
-    """The row-blocked SISO kernel equals the per-frequency whole-set closed form, bit for bit."""
+    """The row-blocked SISO kernel (the ratio form |a_i||a_j||g_j − g_i|) equals the
+    per-frequency whole-set closed form |a_i b_j − b_i a_j| to a few ε, every pair."""
     ctrls, _, t = siso_set
     symbols = [right_graph_symbol(c) for c in ctrls]
     Q, Qc = gt._graph_bases(symbols, t.omega)
@@ -97,7 +98,9 @@ def test_siso_kernel_matches_whole_set_loop(siso_set: Any) -> None:
         np.maximum(ref, gt._kappa_block(Q[:, f], Qc[:, f]), out=ref)
     iu = np.triu_indices(len(ctrls), 1)
     got, _ = gt._kappa_sup(symbols, t.omega, max_block_bytes=5_000)
-    np.testing.assert_array_equal(np.minimum(ref, 1.0)[iu], got[iu])
+    np.testing.assert_allclose(
+        got[iu], np.minimum(ref, 1.0)[iu], rtol=0, atol=8 * np.finfo(float).eps
+    )
 
 
 @pytest.mark.parametrize("which", ["siso_set", "mimo_set"])
