@@ -17,7 +17,6 @@ on it (integrators), which is why all pointwise quantities use them.
 from __future__ import annotations
 
 import numpy as np
-import scipy.linalg as sla
 
 from .hinf import NumericalError, stability
 from .lti import FloatArray, StateSpace, transpose
@@ -55,6 +54,8 @@ def _are(
                 return np.asarray(0.5 * (X + X.T), dtype=float)
         except (SlycotError, ValueError, ArithmeticError):
             pass
+    import scipy.linalg as sla  # only here: `ccert gaps` on first-order sets never needs it
+
     solve = sla.solve_discrete_are if discrete else sla.solve_continuous_are
     return np.asarray(solve(A, B, Q, R, s=S), dtype=float)
 

@@ -13,7 +13,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.linalg
 import slycot
 
 from .lti import FloatArray, StateSpace, default_grid, freqresp
@@ -75,8 +74,15 @@ def stability(A: FloatArray, dt: float | None) -> Stability:
     discrete = dt is not None
     if n == 0:
         return Stability(True, 0.0 if discrete else -np.inf, 0.0, discrete)
-    Ab, _ = scipy.linalg.matrix_balance(A, permute=False)
-    ev = np.linalg.eigvals(Ab)
+    if n == 1:
+        # balanced already, its eigenvalue its entry (a first-order controller set of 1,000
+        # skips 1,000 LAPACK calls and the scipy import of `ccert gaps`)
+        Ab, ev = A, A[0]
+    else:
+        import scipy.linalg
+
+        Ab, _ = scipy.linalg.matrix_balance(A, permute=False)
+        ev = np.linalg.eigvals(Ab)
     normA = float(np.linalg.norm(Ab, 1))
     if discrete:
         tol = STABILITY_RTOL * max(1.0, normA)
