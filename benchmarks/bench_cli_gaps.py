@@ -68,10 +68,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--quick", action="store_true", help="n = 200, one repetition")
     args = ap.parse_args(argv)
     n = 200 if args.quick else args.n
-    repeat = 1 if args.quick else 3
+    repeat = 1 if args.quick else 5
     ctrls = park_family(n, np.random.default_rng(0))
-    t_table = best(lambda: gap_table(ctrls), repeat)
-    t_grid = best(lambda: chordal_grid(ctrls), repeat)
     env = {**os.environ, "OPENBLAS_NUM_THREADS": "1"}
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "set.json"
@@ -87,25 +85,39 @@ def main(argv: list[str] | None = None) -> int:
             "--out table.npz": ["--out", str(Path(tmp) / "table.npz")],
             "--json": ["--json"],
         }
-        print(f"n = {n} SISO controllers (Park's family), one BLAS thread")
-        print(f"  in-process gap_table:              {t_table:7.2f} s")
-        print(
-            f"  plain numpy chordal grid, 400 ω:   {t_grid:7.2f} s   table / grid = "
-            f"{t_table / t_grid:.2f} (target ≤ 0.5)"
-        )
-        for name, extra in runs.items():
-            cmd = [sys.executable, "-m", "ccert", "gaps", str(path), "--progress", "none", *extra]
 
-            def run(cmd: list[str] = cmd) -> None:
-                subprocess.run(
-                    cmd, env=env, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
-                )
-
-            t = best(run, repeat)
-            print(
-                f"  ccert gaps, {name + ':':<22} {t:7.2f} s   / table = {t / t_table:.2f} "
-                "(target ≤ 1.5)"
+        def cli(extra: list[str]) -> None:
+            cmd = [sys.executable, "-m", "ccert", "gaps", str(path), "--progress", "none"]
+            subprocess.run(
+                [*cmd, *extra],
+                env=env,
+                check=True,
+                stdout=subprocess.DEVNULL,
+                stderr=subprocess.DEVNULL,
             )
+
+        # interleaved rounds, the best of each: this shared machine's speed drifts by ±20 %
+        # over seconds, and a drift between two separate series would show as a ratio
+        work: dict[str, Any] = {
+            "table": lambda: gap_table(ctrls),
+            "grid": lambda: chordal_grid(ctrls),
+            **{name: (lambda extra=extra: cli(extra)) for name, extra in runs.items()},
+        }
+        t = dict.fromkeys(work, np.inf)
+        for _ in range(repeat):
+            for name, fn in work.items():
+                t[name] = min(t[name], best(fn, 1))
+    print(f"n = {n} SISO controllers (Park's family), one BLAS thread, best of {repeat} rounds")
+    print(f"  in-process gap_table:              {t['table']:7.2f} s")
+    print(
+        f"  plain numpy chordal grid, 400 ω:   {t['grid']:7.2f} s   table / grid = "
+        f"{t['table'] / t['grid']:.2f} (target ≤ 0.5)"
+    )
+    for name in runs:
+        print(
+            f"  ccert gaps, {name + ':':<22} {t[name]:7.2f} s   / table = "
+            f"{t[name] / t['table']:.2f} (target ≤ 1.5)"
+        )
     return 0
 
 
