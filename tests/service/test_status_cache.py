@@ -116,3 +116,114 @@ def test_tokens_are_looked_up_once_per_ttl_and_revoked_or_expired_at_once(
             svc.authenticate("no-such-token")
     finally:
         engine.dispose()
+
+
+def test_an_expired_status_is_rebuilt_once_while_the_others_are_served_it(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """No stampede: when the status's TTL runs out, the event loop's first caller is sent
+    to rebuild it and every caller meanwhile gets the expired one (32 clients ran 32
+    rebuilds a second before: 650 req/s, p99 565 ms).  A newer commit is never served
+    stale; threads that miss together run one rebuild; a rebuild that fails (an unknown
+    campaign) releases its claim and keeps no lock."""
+    import threading
+
+    engine = make_engine(migrated_url("sqlite", tmp_path, None))
+    svc = CampaignService(make_session_factory(engine))
+    svc.executor.start()
+    try:
+        cid = svc.create_campaign(siso_spec(12, 1), "admin").id
+        wait_ready(svc, cid)
+        svc.executor.stop()
+        body = svc.status_json(cid)
+        assert svc.cached_status_json(cid) == body  # fresh
+        monkeypatch.setattr(service_mod, "STATUS_TTL", 0.0)
+        assert svc.cached_status_json(cid) is None  # expired: this caller rebuilds
+        assert svc.cached_status_json(cid) == body  # the others: the expired one
+        assert svc.cached_status_json(cid) == body
+        q = Queries(engine)
+        n, rebuilt = q.during(lambda: svc.status_json(cid))  # the rebuild lands
+        assert n > 0 and rebuilt == body
+        assert svc.cached_status_json(cid) is None  # expired again: the next one rebuilds
+        monkeypatch.setattr(service_mod, "REFRESH_GRACE", 0.0)  # a rebuilder gone away
+        assert svc.cached_status_json(cid) is None
+        monkeypatch.setattr(service_mod, "REFRESH_GRACE", 5.0)
+        svc.status_json(cid)
+        # a commit of this process: never served from the cache, whoever rebuilds
+        assert svc.cached_status_json(cid) is None
+        JobQueue(make_session_factory(engine)).enqueue("sleep", {"seconds": 0}, campaign_id=cid)
+        assert svc.cached_status_json(cid) is None
+        assert svc.cached_status_json(cid) is None
+        # eight threads missing at once: one rebuild (the others wait for it, then hit)
+        monkeypatch.setattr(service_mod, "STATUS_TTL", 3600.0)
+        builds: list[int] = []
+        real = service_mod.create.status
+        start = threading.Barrier(8)
+
+        def counted(service: Any, campaign_id: int) -> Any:
+            builds.append(campaign_id)
+            time.sleep(0.2)
+            return real(service, campaign_id)
+
+        monkeypatch.setattr(service_mod.create, "status", counted)
+
+        def miss() -> None:
+            start.wait()
+            svc.status_json(cid)
+
+        threads = [threading.Thread(target=miss) for _ in range(8)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        assert builds == [cid]
+        # a failed rebuild: not found, claim released, no lock kept for the id
+        with pytest.raises(service_mod.NotFound):
+            svc.status_json(999_999)
+        assert 999_999 not in svc._status_locks and cid in svc._status_locks
+        assert svc._status_rebuilds.claim(999_999, time.monotonic())
+    finally:
+        svc.executor.stop()
+        engine.dispose()
+
+
+def test_an_expired_token_is_looked_up_once_while_the_others_are_served_it(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The bearer-token cache the same way: the event loop's first caller after the TTL
+    looks the token up (in the threadpool), the others keep the cached identity until it
+    lands; a token past its expiry is never served, stale or not."""
+    engine = make_engine(migrated_url("sqlite", tmp_path, None))
+    sf = make_session_factory(engine)
+    svc = CampaignService(sf, background=False)
+    try:
+        made = svc.create_token("team", "lab", "admin")
+        who = svc.authenticate(made.token)
+        assert svc.cached_identity(made.token) == who
+        monkeypatch.setattr(service_mod, "TOKEN_TTL", 0.0)
+        assert svc.cached_identity(made.token) is None  # this caller looks it up
+        assert svc.cached_identity(made.token) == who  # the others meanwhile
+        q = Queries(engine)
+        n, again = q.during(lambda: svc.authenticate(made.token))  # the lookup itself
+        assert n > 0 and again == who
+        assert svc.cached_identity(made.token) is None  # claim released: this one looks
+        # revoked by another process meanwhile: the lookup refuses it, and the cached
+        # identity is gone for everyone (else the callers meanwhile would get it forever)
+        tokens.revoke_token(sf, made.id, "cli")
+        assert svc.cached_identity(made.token) == who  # another caller, during the lookup
+        with pytest.raises(Unauthenticated, match="revoked"):
+            svc.authenticate(made.token)
+        assert svc.cached_identity(made.token) is None
+        assert svc.cached_identity(made.token) is None
+        # past its expiry: not even served stale
+        short = svc.create_token(
+            "team", "short", "admin", expires_at=utcnow() + timedelta(seconds=1)
+        )
+        monkeypatch.setattr(service_mod, "TOKEN_TTL", 3600.0)
+        svc.authenticate(short.token)
+        monkeypatch.setattr(service_mod, "TOKEN_TTL", 0.0)
+        assert svc.cached_identity(short.token) is None
+        time.sleep(1.1)
+        assert svc.cached_identity(short.token) is None
+    finally:
+        engine.dispose()
