@@ -9,6 +9,7 @@ in-process executor of campaign jobs.  Errors are JSON ``{"error": "<one line>"}
 
 from __future__ import annotations
 
+import gc
 import logging
 from collections.abc import AsyncIterator, Awaitable, Callable, MutableMapping
 from contextlib import asynccontextmanager
@@ -239,6 +240,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                 JobQueue(sf).revoke_worker("embedded", "coordinator restarted")
                 service.executor.start()
             service.replanner.start()
+            # what start-up made (modules, the app, its routes) lives as long as the process:
+            # out of the collector's generations, so collections during requests stop
+            # re-scanning it (the tail of GET latencies under load)
+            gc.freeze()
             try:
                 if settings.zenoh:
                     try:

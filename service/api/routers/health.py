@@ -10,5 +10,5 @@ router = APIRouter(tags=["health"])
 
 
 @router.get("/healthz", summary="liveness (no token needed)")
-def healthz() -> dict[str, Any]:
-    return {"ok": True}
+async def healthz() -> dict[str, Any]:
+    return {"ok": True}  # async: nothing here blocks, and no threadpool hop per probe
