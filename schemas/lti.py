@@ -22,7 +22,14 @@ import reprlib
 from typing import Annotated, Any, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationInfo,
+    field_validator,
+    model_validator,
+)
 
 from ccert.workers.lti import StateSpace
 
@@ -240,6 +247,16 @@ def _matrix_of(v: Any, shape: tuple[int, int]) -> list[list[Any]]:
     return [[v] * shape[1] for _ in range(shape[0])]
 
 
+# the validation context of a document read back from the database: it passed every check
+# when it was stored, so the costly transfer-matrix check (a normalization of every entry:
+# half the time of loading a 20,000-controller campaign's spec) is not run again
+STORED = {"stored": True}
+
+
+def _stored(info: ValidationInfo) -> bool:
+    return bool(info.context and info.context.get("stored"))
+
+
 def _check_transfer_matrix(
     num: list[list[list[float]]], den: list[list[list[float]]], what: str
 ) -> None:
@@ -281,11 +298,12 @@ class TFSystem(_SystemBase):
         return _nested(v, info.field_name, _coefficient_list)
 
     @model_validator(mode="after")
-    def _proper(self) -> TFSystem:
+    def _proper(self, info: ValidationInfo) -> TFSystem:
         if _is_matrix(self.den) and not _is_matrix(self.num):
             raise ValueError("den is a matrix but num is one list: give num as a p×m matrix")
-        num, den = self.entries()
-        _check_transfer_matrix(num, den, "tf")
+        if not _stored(info):
+            num, den = self.entries()
+            _check_transfer_matrix(num, den, "tf")
         return self
 
     @property
@@ -357,7 +375,7 @@ class ZPKSystem(_SystemBase):
         return _finite_number(v, "k")
 
     @model_validator(mode="after")
-    def _consistent(self) -> ZPKSystem:
+    def _consistent(self, info: ValidationInfo) -> ZPKSystem:
         mimo = [_is_root_matrix(self.z), _is_root_matrix(self.p), isinstance(self.k, list)]
         if any(mimo) and not all(mimo):
             raise ValueError("z, p and k must all be SISO (lists and a number) or all p×m")
@@ -367,8 +385,9 @@ class ZPKSystem(_SystemBase):
                 raise ValueError(
                     "z, p and k must have one shape: " + ", ".join(f"{a}x{b}" for a, b in shapes)
                 )
-        num, den = self.entries()
-        _check_transfer_matrix(num, den, "zpk")
+        if not _stored(info):
+            num, den = self.entries()
+            _check_transfer_matrix(num, den, "zpk")
         return self
 
     @property

@@ -394,10 +394,16 @@ def _certify_pointwise(f: Facts, hopeful: Sequence[TestFact], j: int) -> Decisio
     )
 
 
+# proposals a plan lists, best first (GET /next shows 10; a 20,000-controller campaign's
+# every candidate took 0.5 s of Python per plan)
+MAX_PROPOSALS = 100
+
+
 def _rank(
     f: Facts, gaps: GapMatrix, tests: Sequence[TestFact], decisions: Mapping[int, Decision]
 ) -> list[Proposal]:
-    """Park Step 1 (strategy park) or its data-informed version (ccert).
+    """Park Step 1 (strategy park) or its data-informed version (ccert): the best
+    ``MAX_PROPOSALS`` candidates, best first.
 
     Both consider the same candidates: undecided, untested controllers with
     b(P̂,C) > α (Park's loop condition).  Park counts the undecided C_j
@@ -410,14 +416,15 @@ def _rank(
     """
     n = len(f.ids)
     a_c, a_r = f.certify_level, f.reject_level
-    tested = {t.controller for t in tests}
-    undecided = np.array([j not in decisions for j in range(n)])
+    undecided = np.ones(n, dtype=bool)
+    undecided[list(decisions)] = False
     informed = f.strategy == "ccert" and f.predicted is not None
     pred = f.predicted if (informed and f.predicted is not None) else f.b_model
-    cand = [i for i in range(n) if undecided[i] and i not in tested and f.b_model[i] > a_c]
-    if not cand:
+    candidate = undecided & (np.asarray(f.b_model) > a_c)
+    candidate[[t.controller for t in tests]] = False  # tested
+    idx = np.flatnonzero(candidate)
+    if not idx.size:
         return []
-    idx = np.array(cand)
     p = pred[idx]
     radius = np.sin(np.maximum(_asin(p) - _asin(a_c), 0.0))  # certify, strict
     inclusive = np.zeros(idx.size, dtype=bool)
@@ -433,7 +440,7 @@ def _rank(
         order = np.lexsort((-p, cover, -score))
     label = "predicted b(P,C)" if informed else "b(P̂,C)"
     out = []
-    for k in order:
+    for k in order[:MAX_PROPOSALS]:
         verb = "reject" if f.strategy == "ccert" and p[k] <= a_c else "certify"
         out.append(
             Proposal(

@@ -231,7 +231,9 @@ def campaign_project(svc: CampaignService, campaign_id: int) -> int | None:
 
 
 def get_campaign(svc: CampaignService, s: Session, campaign_id: int) -> Campaign:
-    c = s.get(Campaign, campaign_id)
+    """The campaign row; its spec (every controller system: 2.8 MB of JSON for 20,000
+    controllers, 0.7 s to parse) is loaded only if read (each GET /next writes the state)."""
+    c = s.get(Campaign, campaign_id, options=[defer(Campaign.spec)])
     if c is None:
         raise NotFound(f"campaign {campaign_id} does not exist")
     return c

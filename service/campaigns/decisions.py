@@ -220,10 +220,10 @@ def next_test(svc: CampaignService, campaign_id: int, actor: str) -> dict[str, A
 
 def decisions(svc: CampaignService, campaign_id: int) -> dict[str, Any]:
     svc.replanner.settle(campaign_id)  # include the decisions of committed estimates
+    if kcell.is_kcell_campaign(svc, campaign_id):  # a query, not the spec
+        raise kcell.not_finite(campaign_id)
     with svc._sf() as s:
         c = create.get_campaign(svc, s, campaign_id)
-        if kcell.is_kcell_spec(c.spec):
-            raise kcell.not_finite(campaign_id)
         rows = s.execute(
             select(Controller.name, Controller.status, Decision.outcome, Decision.evidence)
             .join(Decision, Decision.controller_id == Controller.id, isouter=True)

@@ -15,6 +15,7 @@ from sqlalchemy import event, func, select
 from sqlalchemy.orm import Session
 
 from ccert.schemas.campaign import Campaign as CampaignSpec
+from ccert.schemas.lti import STORED
 from ccert.schemas.messages import JobResult
 from ccert.workers.lti import FloatArray
 
@@ -579,7 +580,7 @@ def _load_prepared(svc: CampaignService, campaign_id: int) -> Prepared:
                 f"campaign {campaign_id}: precomputation failed: "
                 f"{failure(bad) if bad else 'unknown error'}"
             )
-        spec = CampaignSpec.model_validate(c.spec)
+        spec = CampaignSpec.model_validate(c.spec, context=STORED)  # checked when stored
         done = c.state == "done"
         # plain rows, not ORM objects (20,000 of them for a large campaign)
         ctrl = s.execute(

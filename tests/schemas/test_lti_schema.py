@@ -170,3 +170,32 @@ def test_exported_json_schema_is_current_and_validates_examples():
         jsonschema.validate(data, schema)
     with pytest.raises(jsonschema.ValidationError):
         jsonschema.validate({"type": "tf", "num": [1], "den": [1], "oops": 1}, lti)
+
+
+def test_a_stored_document_skips_only_the_transfer_matrix_check() -> None:
+    """``context=STORED`` (a spec read back from the database, checked when it was stored)
+    skips the per-entry normalization of tf and zpk systems, and nothing else: values
+    are still finite numbers of the right shapes, and the result equals a full check's."""
+    from pydantic import TypeAdapter, ValidationError
+
+    from ccert.schemas.lti import STORED, System
+
+    adapter: TypeAdapter[object] = TypeAdapter(System)
+    improper = {"type": "tf", "num": [1, 2, 3], "den": [1, 2]}
+    with pytest.raises(ValidationError, match="improper"):
+        adapter.validate_python(improper)
+    assert adapter.validate_python(improper, context=STORED) is not None  # not re-checked
+    zpk = {"type": "zpk", "z": [-1.0, -2.0], "p": [-3.0], "k": 1.0}
+    with pytest.raises(ValidationError, match="improper"):
+        adapter.validate_python(zpk)
+    adapter.validate_python(zpk, context=STORED)
+    # the cheap checks still run
+    for bad in (
+        {"type": "tf", "num": [1, "x"], "den": [1, 2]},
+        {"type": "ss", "A": [[1, 2]], "B": [[1]], "C": [[1]], "D": [[0]]},
+        {"type": "zpk", "z": [], "p": [-1.0], "k": [[1.0], [2.0]]},
+    ):
+        with pytest.raises(ValidationError):
+            adapter.validate_python(bad, context=STORED)
+    good = {"type": "tf", "num": [0.0, 1.0, 2.0], "den": [1.0, 0.5]}
+    assert adapter.validate_python(good, context=STORED) == adapter.validate_python(good)

@@ -161,3 +161,27 @@ def test_pointwise_rejection_never_from_an_unstable_tested_loop():
     g = [[0, 0.6], [0.6, 0]]
     pl = plan(facts(g, [0.5, 0.5], [t], kappa_points=kp, exact_gaps={(0, 1): (0.6, True)}))
     assert 1 not in pl.decisions
+
+
+def test_a_plan_lists_the_best_max_proposals_candidates_best_first():
+    """Park Step 1 over 300 candidates: the plan keeps the best MAX_PROPOSALS, in the
+    order of the whole ranking (score, then the larger b(P̂,C)); tested, decided and
+    b(P̂,C) ≤ α controllers are never among them."""
+    from ccert.service.engine import MAX_PROPOSALS
+
+    n = 300
+    rng = np.random.default_rng(1)
+    x = rng.uniform(0, 1, n)
+    g = np.abs(x[:, None] - x[None, :])  # δν on a line: central ones count the most
+    b = rng.uniform(0.35, 0.9, n)
+    b[:5] = 0.2  # never proposed
+    tested = TestFact("T1", 7, 0.2, 0.95, "exact", True)  # straddles α: decides nothing
+    pl = plan(facts(g, b, [tested], strategy="park"))
+    assert len(pl.proposals) == MAX_PROPOSALS < n
+    # the whole ranking, recomputed here: Park (2.15) counts over the undecided
+    r = np.sin(np.maximum(np.arcsin(b) - np.arcsin(0.3), 0.0))
+    count = (g < r[:, None]).sum(axis=1)
+    cand = [i for i in range(n) if b[i] > 0.3 and i != 7]
+    best = sorted(cand, key=lambda i: (-count[i], -b[i]))[:MAX_PROPOSALS]
+    assert [p.controller for p in pl.proposals] == best
+    assert [p.score for p in pl.proposals] == [int(count[i]) for i in best]
