@@ -16,7 +16,7 @@ from ccert.schemas.documents import (
     parse_campaign,
 )
 from ccert.schemas.kcell import is_kcell_document
-from ccert.schemas.lti import SSSystem, TFSystem, ZPKSystem
+from ccert.schemas.lti import STORED, SSSystem, TFSystem, ZPKSystem
 from ccert.workers.lti import common_dt
 
 from .. import projects
@@ -239,6 +239,24 @@ def get_campaign(svc: CampaignService, s: Session, campaign_id: int) -> Campaign
     return c
 
 
+def campaign_levels(svc: CampaignService, c: Campaign) -> tuple[float, float, bool, bool]:
+    """(certify level, reject level, accept_asserted_bounds, is a k-cell campaign) of a
+    campaign row, from memory after the first time (the spec never changes; validating a
+    20,000-controller one takes a second)."""
+    levels = svc._levels.get(c.id)
+    if levels is None:
+        doc = c.spec
+        is_kcell = is_kcell_document(doc)
+        spec = CampaignSpec.model_validate(doc["campaign"] if is_kcell else doc, context=STORED)
+        levels = svc._levels[c.id] = (
+            spec.certify_level,
+            spec.reject_level,
+            spec.accept_asserted_bounds,
+            is_kcell,
+        )
+    return levels
+
+
 def status(svc: CampaignService, campaign_id: int) -> dict[str, Any]:
     svc.replanner.settle(campaign_id)  # include the decisions of committed estimates
     with svc._sf() as s:
@@ -321,17 +339,7 @@ def status(svc: CampaignService, campaign_id: int) -> dict[str, Any]:
             "points": None,
             "scaling": None,
         }
-        levels = svc._levels.get(c.id)
-        if levels is None:
-            doc = c.spec
-            is_kcell = is_kcell_document(doc)
-            spec = CampaignSpec.model_validate(doc["campaign"] if is_kcell else doc)
-            levels = svc._levels[c.id] = (
-                spec.certify_level,
-                spec.reject_level,
-                spec.accept_asserted_bounds,
-                is_kcell,
-            )
+        levels = campaign_levels(svc, c)
         out["certify_level"], out["reject_level"], out["accept_asserted_bounds"] = levels[:3]
         if levels[3]:  # a k-cell campaign: its one job is its precomputation and run
             from .kcell import status_of

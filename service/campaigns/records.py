@@ -18,7 +18,6 @@ from sqlalchemy.orm import Session
 
 from ccert.schemas.bound_kind import kind_label
 from ccert.schemas.bounds_upload import BoundsUpload
-from ccert.schemas.campaign import Campaign as CampaignSpec
 from ccert.schemas.documents import (
     SchemaError,
     format_validation_error,
@@ -473,7 +472,7 @@ def commit_estimate(
         )
     meta = row.meta or {}
     warnings = list(out.warnings)
-    level = float(CampaignSpec.model_validate(create.get_campaign(svc, s, cid).spec).certify_level)
+    level = float(create.campaign_levels(svc, create.get_campaign(svc, s, cid))[0])
     if out.status == "ok" and out.stable and out.b_lower < level <= (out.b_nominal or 0.0):
         warnings.append(
             f"record too short to certify at the campaign's level {level:g}: b⁻ = "
