@@ -40,15 +40,22 @@ class Queries:
         return self.n - before, out
 
 
-def test_an_unchanged_status_costs_no_query_and_any_change_rebuilds_it(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
-) -> None:
+def ready_campaign(tmp_path: Path) -> tuple[Any, CampaignService, int]:
+    """A migrated SQLite database, a service with its executor running, a ready campaign
+    of 12 controllers.  The caller stops the executor and disposes of the engine."""
     engine = make_engine(migrated_url("sqlite", tmp_path, None))
     svc = CampaignService(make_session_factory(engine))
     svc.executor.start()
+    cid = svc.create_campaign(siso_spec(12, 1), "admin").id
+    wait_ready(svc, cid)
+    return engine, svc, cid
+
+
+def test_an_unchanged_status_costs_no_query_and_any_change_rebuilds_it(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    engine, svc, cid = ready_campaign(tmp_path)
     try:
-        cid = svc.create_campaign(siso_spec(12, 1), "admin").id
-        wait_ready(svc, cid)
         # an idle poll of the queue commits without writing: the cache stays valid
         count = service_mod._Commits.count
         assert JobQueue(make_session_factory(engine)).claim("poller", ["sleep"]) is None
@@ -128,12 +135,8 @@ def test_an_expired_status_is_rebuilt_once_while_the_others_are_served_it(
     campaign) releases its claim and keeps no lock."""
     import threading
 
-    engine = make_engine(migrated_url("sqlite", tmp_path, None))
-    svc = CampaignService(make_session_factory(engine))
-    svc.executor.start()
+    engine, svc, cid = ready_campaign(tmp_path)
     try:
-        cid = svc.create_campaign(siso_spec(12, 1), "admin").id
-        wait_ready(svc, cid)
         svc.executor.stop()
         body = svc.status_json(cid)
         assert svc.cached_status_json(cid) == body  # fresh
