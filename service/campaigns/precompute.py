@@ -11,7 +11,8 @@ from collections.abc import Iterable, Sequence
 from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
-from sqlalchemy import event, func, select
+from sqlalchemy import Text, event, func, select
+from sqlalchemy import cast as sql_cast
 from sqlalchemy.orm import Session
 
 from ccert.schemas.campaign import Campaign as CampaignSpec
@@ -51,6 +52,7 @@ from .prepared import (
     Loaded,
     Prepared,
     ScaledControllers,
+    WireSystems,
     compact_table,
     failure,
     floats,
@@ -582,9 +584,10 @@ def _load_prepared(svc: CampaignService, campaign_id: int) -> Prepared:
             )
         spec = CampaignSpec.model_validate(c.spec, context=STORED)  # checked when stored
         done = c.state == "done"
-        # plain rows, not ORM objects (20,000 of them for a large campaign)
+        # plain rows, not ORM objects (20,000 of them for a large campaign), the systems as
+        # their JSON text (parsed when used: WireSystems)
         ctrl = s.execute(
-            select(Controller.id, Controller.name, Controller.system)
+            select(Controller.id, Controller.name, sql_cast(Controller.system, Text).label("text"))
             .where(Controller.campaign_id == c.id)
             .order_by(Controller.index)
         ).all()
@@ -612,7 +615,7 @@ def _load_prepared(svc: CampaignService, campaign_id: int) -> Prepared:
             )
             table = compact_table(n, chunks)
     W_i, W_o = res.get("W_i"), res.get("W_o")
-    systems = [x.system for x in ctrl]
+    systems = WireSystems([x.text for x in ctrl])
     prepared = Prepared(
         campaign_id=campaign_id,
         spec=spec,

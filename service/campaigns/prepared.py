@@ -3,6 +3,7 @@ once and kept in a bounded cache, and the loaded part that grows with tests and 
 
 from __future__ import annotations
 
+import json
 import threading
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
@@ -34,6 +35,32 @@ def scaled_controller(
     return scale_controller(
         parse_system(system, "controller"), diag_scaling(W_i), diag_scaling(W_o)
     )
+
+
+class WireSystems(Sequence[dict[str, Any]]):
+    """The controllers' stored systems (wire form), parsed from their JSON text on first
+    use, one by one: a plan needs none of them, a test or an exact gap two, the graph bases
+    all.  Parsing all 20,000 of a large campaign took a second that the first GET /next
+    after a load waited for."""
+
+    def __init__(self, texts: Sequence[str]) -> None:
+        self._texts = list(texts)
+        self._parsed: list[dict[str, Any] | None] = [None] * len(self._texts)
+
+    def __len__(self) -> int:
+        return len(self._texts)
+
+    @overload
+    def __getitem__(self, k: int) -> dict[str, Any]: ...
+    @overload
+    def __getitem__(self, k: slice) -> list[dict[str, Any]]: ...
+    def __getitem__(self, k: int | slice) -> dict[str, Any] | list[dict[str, Any]]:
+        if isinstance(k, slice):
+            return [self[i] for i in range(*k.indices(len(self)))]
+        got = self._parsed[k]
+        if got is None:  # two threads may parse the same one: equal results
+            got = self._parsed[k] = json.loads(self._texts[k])
+        return got
 
 
 class ScaledControllers(Sequence[StateSpace]):
@@ -253,7 +280,7 @@ class Prepared:
     campaign_id: int
     spec: CampaignSpec
     ids: list[str]
-    systems: list[dict[str, Any]]  # unscaled controller systems (wire form)
+    systems: Sequence[dict[str, Any]]  # unscaled controller systems (wire form)
     controllers: Sequence[StateSpace]  # scaled (ScaledControllers: realized on first use)
     db_ids: list[int]
     W_i: list[float] | None
