@@ -129,11 +129,15 @@ class QuantizedGaps:
 
     def put_block(self, row_start: int, col_start: int, values: FloatArray) -> None:
         """Store the block at (row_start, col_start) and its mirror (a stored table holds
-        row blocks of its upper triangle)."""
-        q = self.quantize(values)
-        r1, c1 = row_start + q.shape[0], col_start + q.shape[1]
-        self.codes[row_start:r1, col_start:c1] = q
-        self.codes[col_start:c1, row_start:r1] = q.T
+        row blocks of its upper triangle), ``ROW_BLOCK`` rows at a time: the quantization's
+        float64 temporaries of a 2,048² tile were ~100 MB of a coordinator's peak."""
+        c1 = col_start + values.shape[1]
+        for a in range(0, values.shape[0], ROW_BLOCK):
+            q = self.quantize(values[a : a + ROW_BLOCK])
+            r0 = row_start + a
+            r1 = r0 + q.shape[0]
+            self.codes[r0:r1, col_start:c1] = q
+            self.codes[col_start:c1, r0:r1] = q.T
 
     def missing(self) -> int:
         """How many entries are not filled yet (counted by row blocks, no n² temporary)."""

@@ -19,7 +19,7 @@ from ccert.workers.lti import FloatArray, StateSpace
 from ..db.models import GapTableChunk, Job, floor_float32
 from ..engine import Facts, TestFact
 from ..errors import ComputeFailed
-from ..gap_matrix import QuantizedGaps
+from ..gap_matrix import ROW_BLOCK, QuantizedGaps
 from ..job_kinds import KIND_GAP_CHUNK, KIND_MARGINS
 
 
@@ -246,8 +246,11 @@ class TableAssemblies:
                 self._refused.add(campaign_id)
                 return
         # disjoint tiles of one table: written outside the guard (numpy releases no
-        # element twice; a tile delivered twice writes the same codes)
-        table.put_block(row_start, col_start, floor_float32(values).astype(np.float64))
+        # element twice; a tile delivered twice writes the same codes); rounded to the
+        # stored float32 row block by row block (no tile-sized temporaries)
+        for a in range(0, values.shape[0], ROW_BLOCK):
+            rows = floor_float32(values[a : a + ROW_BLOCK]).astype(np.float64)
+            table.put_block(row_start + a, col_start, rows)
 
     def take(self, campaign_id: int, n: int) -> QuantizedGaps | None:
         """The assembled table of a campaign, removed from here, if it is complete (an

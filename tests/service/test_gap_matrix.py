@@ -216,3 +216,27 @@ def test_a_report_s_sub_table_read_from_chunks_is_the_stored_table_s(
     v, e = stored_block(n, chunks, idx)
     np.testing.assert_array_equal(v, table[np.ix_(idx, idx)])
     np.testing.assert_array_equal(e, exact[np.ix_(idx, idx)])
+
+
+def test_tiles_taller_than_a_row_block_are_stored_row_block_by_row_block() -> None:
+    """A tile of more than ``ROW_BLOCK`` rows (a worker's 2,048² tile) is quantized in row
+    blocks: the same codes as the whole table's, mirror included, assembled or put."""
+    from ccert.service.campaigns.prepared import TableAssemblies
+    from ccert.service.db.models import floor_float32
+    from ccert.service.gap_matrix import ROW_BLOCK
+
+    n = 2 * ROW_BLOCK + 90
+    edges = [(0, ROW_BLOCK + 45), (ROW_BLOCK + 45, n)]
+    t = symmetric(n, 11)
+    tiles = [(r, c) for k, r in enumerate(edges) for c in edges[k:]]
+    comp = QuantizedGaps(n)
+    asm = TableAssemblies(budget_bytes=2 * n * n)
+    for (r0, r1), (c0, c1) in tiles:
+        comp.put_block(r0, c0, t[r0:r1, c0:c1])
+        asm.put(3, n, r0, c0, t[r0:r1, c0:c1])
+    assert comp.missing() == 0
+    np.testing.assert_array_equal(comp.codes, QuantizedGaps.from_dense(t).codes)
+    got = asm.take(3, n)
+    assert got is not None
+    stored = floor_float32(t).astype(np.float64)  # what the database keeps
+    np.testing.assert_array_equal(got.codes, QuantizedGaps.from_dense(stored).codes)
