@@ -53,6 +53,7 @@ from numpy.typing import NDArray
 from .coprime import right_graph_symbol
 from .hinf import stability
 from .kappa_gram import BasesBlocks, gram_applies, kappa_sup_gram
+from .kappa_siso import SisoRatios
 from .lti import (
     ComplexArray,
     FloatArray,
@@ -365,7 +366,7 @@ def _siso_sup(
     [∀ω κ_ij < b_i(ω)] or [∀ω κ_ij < b_j(ω)], with bT (F, n) = b(P̂, C_i)(ω).
 
     κ_ij = |a_i b_j − b_i a_j| (the sine of the angle between the graphs' lines) is
-    evaluated by ``_SisoRatios.kappa``.
+    evaluated by ``SisoRatios.kappa``.
 
     ``row_stop``: only the rows i < row_stop (kup, lemma are then (row_stop, n));
     ``rows``: the row-block size (default: ``kernel_rows`` of n).
@@ -374,7 +375,7 @@ def _siso_sup(
     stop = n if row_stop is None else row_stop
     if rows is None:
         rows = kernel_rows(n, 2, 1, max_block_bytes)
-    ratios = _SisoRatios.of(a, b)
+    ratios = SisoRatios.of(a, b)
     for i0 in range(0, stop, rows):
         i1 = min(stop, i0 + rows)
         h, m = i1 - i0, n - i0
@@ -405,50 +406,6 @@ def _siso_sup(
         if lemma is not None:
             lemma[i0:i1, i0:] = (Li | Lj) if alive else False
         tick(i1 * n - (i1 * (i1 - 1)) // 2, n * (n + 1) // 2)  # pairs done, upper triangle
-
-
-# the largest |g| = |b/a| the ratio form of the SISO kernel takes: far from overflow in
-# the difference g_j − g_i and in |a|·|g|
-MAX_RATIO = 1e150
-
-
-@dataclass(frozen=True)
-class _SisoRatios:
-    """g = b/a and w = |a| of (F, n) SISO bases, and where that form holds (|b| ≤ MAX_RATIO·|a|)."""
-
-    a: ComplexArray
-    b: ComplexArray
-    g: ComplexArray
-    w: FloatArray
-    ok: NDArray[np.bool_]
-    all_ok: NDArray[np.bool_]  # (F,): at every controller
-
-    @classmethod
-    def of(cls, a: ComplexArray, b: ComplexArray) -> _SisoRatios:
-        w = np.abs(a)
-        ok = np.abs(b) <= MAX_RATIO * w
-        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-            g = np.where(ok, b / np.where(ok, a, 1.0), 0.0)
-        return cls(a, b, g, w, ok, np.all(ok, axis=1))
-
-    def kappa(self, f: int, ri: slice, cj: slice, det: ComplexArray, kf: FloatArray) -> None:
-        """κ_ij = |a_i b_j − b_i a_j| at frequency f for rows ``ri`` × columns ``cj`` into
-        ``kf`` (``det``: complex scratch of its shape), as |a_i|·|a_j|·|g_j − g_i|: one
-        complex difference per pair instead of two products (about 40 % less time), with
-        an absolute rounding error ≲ 6ε as theirs (|a|² + |b|² = 1).  A pair with an a
-        too small for the ratio takes the two products; each entry's operations depend
-        on its pair only, so a tile's values are the table's bit for bit."""
-        g, w = self.g[f], self.w[f]
-        np.subtract(g[None, cj], g[ri, None], out=det)
-        np.abs(det, out=kf)
-        np.multiply(kf, w[ri, None], out=kf)
-        np.multiply(kf, w[None, cj], out=kf)
-        if not self.all_ok[f]:
-            I, J = np.nonzero(~(self.ok[f, ri, None] & self.ok[f, None, cj]))
-            if I.size:
-                a, b = self.a[f, ri], self.b[f, ri]
-                ac, bc = self.a[f, cj], self.b[f, cj]
-                kf[I, J] = np.abs(a[I] * bc[J] - b[I] * ac[J])
 
 
 def _mimo_sup(
@@ -1100,7 +1057,7 @@ def gap_tile(
     if c == 1 and q == 2:
         a = np.stack([d.Q[:, 0, 0] for d in both], axis=1)  # (F, R + C)
         b = np.stack([d.Q[:, 1, 0] for d in both], axis=1)
-        ratios = _SisoRatios.of(a, b)
+        ratios = SisoRatios.of(a, b)
         step = _block_rows(C, SISO_BYTES_PER_ENTRY, max_block_bytes, SISO_BLOCK_ROWS)
         for i0 in range(0, R, step):
             i1 = min(R, i0 + step)
