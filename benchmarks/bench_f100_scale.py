@@ -64,6 +64,8 @@ def family(n: int) -> list[StateSpace]:
 _CACHE: OrderedDict[int, gt.ControllerData] = OrderedDict()
 _CACHE_BYTES = 1024 * 2**20
 _SET: dict[str, Any] = {}
+# controllers per margin job of a MIMO campaign (workers/runtime/jobs.py ``_precompute``)
+MARGIN_BLOCK = gt.MARGIN_JOB_CONTROLLERS // 4
 
 
 def _init(ctrls: list[StateSpace], plant: StateSpace, omega: Any) -> None:
@@ -85,6 +87,14 @@ def _data(ks: range) -> list[gt.ControllerData]:
     return [_CACHE[k] for k in ks]
 
 
+def _pivot_bounds(block: tuple[int, int, int]) -> Any:
+    """One margin job's part of the pivot bounds (workers/runtime/jobs.py ``_margins``)."""
+    k0, k1, pivot = block
+    ctrls = _SET["ctrls"]
+    at = pivot - k0 if k0 <= pivot < k1 else None
+    return tw.pivot_bounds(ctrls[pivot], ctrls[k0:k1], at_pivot=at)
+
+
 def _tile(job: tuple[int, int, int, int, Any]) -> gt.GapBlock:
     """One square tile, as the workers' ``campaign.gap_chunk`` job computes it."""
     r0, r1, c0, c1, uppers = job
@@ -102,26 +112,31 @@ def tiled(
     n = len(ctrls)
     q, c = ctrls[0].n_inputs + ctrls[0].n_outputs, ctrls[0].n_inputs
     edges = gt.tile_edges(n, q, c)
-    # the precompute job's pivot bounds (workers/runtime/jobs.py ``_precompute``), then the
-    # tiles row-major, as the coordinator enqueues them (service/campaigns/precompute.py)
-    u = tw.pivot_uppers(ctrls, tw.triangle_pivot(n)) if tw.triangle_applies(n, q, c) else None
-
-    def part(r0: int, r1: int, c0: int, c1: int) -> Any:
-        if u is None:
-            return None
-        return u[r0:r1] if c0 == r0 else np.r_[u[r0:r1], u[c0:c1]]
-
-    jobs = [
-        (r0, r1, c0, c1, part(r0, r1, c0, c1))
-        for k, (r0, r1) in enumerate(edges)
-        for c0, c1 in edges[k:]
-    ]
     values = np.full((n, n), np.nan)
     exact = np.zeros((n, n), dtype=bool)
     ctx = multiprocessing.get_context("spawn")
     with ProcessPoolExecutor(
         max_workers=processes, mp_context=ctx, initializer=_init, initargs=(ctrls, plant, omega)
     ) as pool:
+        # the pivot bounds in the margin jobs' blocks (workers/runtime/jobs.py ``_margins``),
+        # then the tiles row-major, as the coordinator enqueues them once those are stored
+        # (service/campaigns/precompute.py)
+        u = None
+        if tw.triangle_applies(n, q, c):
+            pivot = tw.triangle_pivot(n)
+            blocks = [(k0, k1, pivot) for k0, k1 in gt.margin_blocks(n, MARGIN_BLOCK)]
+            u = np.concatenate(list(pool.map(_pivot_bounds, blocks)))
+
+        def part(r0: int, r1: int, c0: int, c1: int) -> Any:
+            if u is None:
+                return None
+            return u[r0:r1] if c0 == r0 else np.r_[u[r0:r1], u[c0:c1]]
+
+        jobs = [
+            (r0, r1, c0, c1, part(r0, r1, c0, c1))
+            for k, (r0, r1) in enumerate(edges)
+            for c0, c1 in edges[k:]
+        ]
         for (r0, r1, c0, c1, _u), blk in zip(jobs, pool.map(_tile, jobs), strict=True):
             values[r0:r1, c0:c1] = blk.nugap
             values[c0:c1, r0:r1] = blk.nugap.T

@@ -221,6 +221,26 @@ class MarginsJob(_Model):
     controllers: list[SystemDoc] = Field(min_length=1)
     W_i: Diagonal | None = None
     W_o: Diagonal | None = None
+    pivot: SystemDoc | None = Field(
+        default=None,
+        description="the table's pivot controller (unscaled): the result then has "
+        "δν⁺(C_pivot, C_k) for these controllers (``workers.table_wnc.pivot_bounds``)",
+    )
+    pivot_index: int | None = Field(default=None, ge=0, description="the pivot's index")
+
+    @model_validator(mode="after")
+    def _pivot(self) -> MarginsJob:
+        if (self.pivot is None) != (self.pivot_index is None):
+            raise ValueError("pivot and pivot_index come together")
+        return self
+
+    @property
+    def at_pivot(self) -> int | None:
+        """The pivot's position among ``controllers``, if it is one of them."""
+        if self.pivot_index is None:
+            return None
+        k = self.pivot_index - self.start
+        return k if 0 <= k < len(self.controllers) else None
 
 
 class TableChunkJob(_Model):
@@ -483,7 +503,14 @@ class PrecomputeOutcome(_Model):
     pivot_uppers: list[PivotUpper] | None = Field(
         default=None,
         description="a chunked MIMO table: δν⁺(C_pivot, C_i) for every controller, "
-        "for the tiles' WNC triangle rule",
+        "for the tiles' WNC triangle rule (protocol 3 workers; see ``pivot``)",
+    )
+    pivot: int | None = Field(
+        default=None,
+        ge=0,
+        description="a chunked MIMO table: the index of the pivot controller; the margin "
+        "jobs compute δν⁺(C_pivot, C_i) for their controllers, and the tile jobs are "
+        "enqueued with them once every margin job is stored",
     )
 
     @property
@@ -495,8 +522,8 @@ class PrecomputeOutcome(_Model):
         table = (self.nugap, self.exact, self.b_model, self.margins)
         layout = (self.chunks, self.margin_blocks, self.omega, self.n_controllers)
         if all(x is None for x in layout):
-            if self.pivot_uppers is not None:
-                raise ValueError("pivot_uppers belong to a chunk layout")
+            if self.pivot_uppers is not None or self.pivot is not None:
+                raise ValueError("pivot_uppers and pivot belong to a chunk layout")
             if (
                 self.nugap is None
                 or self.exact is None
@@ -532,6 +559,13 @@ class PrecomputeOutcome(_Model):
                 f"pivot_uppers has {len(self.pivot_uppers)} entries for "
                 f"{self.n_controllers} controllers"
             )
+        if self.pivot is not None:
+            if self.pivot_uppers is not None:
+                raise ValueError("a layout has the pivot's bounds or the pivot, not both")
+            if self.pivot >= self.n_controllers:
+                raise ValueError(
+                    f"pivot {self.pivot} is not one of the {self.n_controllers} controllers"
+                )
         return self
 
 
@@ -542,11 +576,16 @@ class MarginsOutcome(_Model):
     start: int = Field(ge=0)
     b: list[Annotated[float, Field(ge=0, le=1, allow_inf_nan=False)]] = Field(min_length=1)
     margins: list[ModelMarginEntry]
+    pivot_uppers: list[PivotUpper] | None = Field(
+        default=None, description="δν⁺(C_pivot, C_k) for the job's controllers, if asked"
+    )
 
     @model_validator(mode="after")
     def _lengths(self) -> MarginsOutcome:
         if len(self.margins) != len(self.b):
             raise ValueError(f"{len(self.b)} margins b, {len(self.margins)} margin entries")
+        if self.pivot_uppers is not None and len(self.pivot_uppers) != len(self.b):
+            raise ValueError(f"{len(self.b)} margins b, {len(self.pivot_uppers)} pivot bounds")
         return self
 
 

@@ -135,7 +135,7 @@ def pivot_uppers(
     n − 1 exact gaps (:func:`~ccert.workers.nugap.nugap`, about 5 ms each for 5×5
     controllers) instead of zero counts for up to n²/2 pairs.  Where the WNC of (pivot, i)
     fails or is indeterminate the bound is 1, the largest δν (the rule then never applies
-    to i).
+    to i).  ``pivot_bounds`` gives the same bounds for any part of the set.
 
     Parameters
     ----------
@@ -158,13 +158,56 @@ def pivot_uppers(
     NumericalError
         If a graph symbol or an H∞ norm cannot be computed.
     """
+    return pivot_bounds(controllers[pivot], controllers, at_pivot=pivot, W_i=W_i, W_o=W_o)
+
+
+def pivot_bounds(
+    pivot: StateSpace,
+    controllers: Sequence[StateSpace],
+    *,
+    at_pivot: int | None = None,
+    W_i: FloatArray | None = None,
+    W_o: FloatArray | None = None,
+) -> FloatArray:
+    """``pivot_uppers`` of some of a set's controllers: δν⁺(C_k, C_i) to the pivot C_k.
+
+    The bounds of a set's controllers do not depend on one another, so a set's bounds can
+    be computed in parts (the coordinator's ``campaign.margins`` jobs each take one part)
+    and equal ``pivot_uppers`` of the whole set entry for entry.
+
+    Parameters
+    ----------
+    pivot : StateSpace
+        The pivot controller C_k (unscaled).
+    controllers : sequence of StateSpace
+        The controllers C_i (unscaled).
+    at_pivot : int or None, optional
+        The position of C_k itself in ``controllers`` (its bound is 0), if it is there
+        (default ``None``).
+    W_i : FloatArray or None, optional
+        The input scaling W_i (default ``None``, identity).
+    W_o : FloatArray or None, optional
+        The output scaling W_o (default ``None``, identity).
+
+    Returns
+    -------
+    FloatArray
+        (len(controllers),) float in [0, 1]: δν⁺(C_k, C_i), 0 at ``at_pivot``, 1 where the
+        WNC of (C_k, C_i) does not hold.
+
+    Raises
+    ------
+    NumericalError
+        If a graph symbol or an H∞ norm cannot be computed.
+    """
     out = np.ones(len(controllers))
-    out[pivot] = 0.0
     for i, c in enumerate(controllers):
-        if i != pivot:
-            r = nugap(controllers[pivot], c, W_i=W_i, W_o=W_o)
-            if r.wnc.holds:
-                out[i] = min(1.0, r.nugap_upper)
+        if i == at_pivot:
+            out[i] = 0.0
+            continue
+        r = nugap(pivot, c, W_i=W_i, W_o=W_o)
+        if r.wnc.holds:
+            out[i] = min(1.0, r.nugap_upper)
     return out
 
 

@@ -13,7 +13,7 @@ from typing import TYPE_CHECKING, Any, cast
 import numpy as np
 from sqlalchemy import Text, event, func, select
 from sqlalchemy import cast as sql_cast
-from sqlalchemy.orm import Session
+from sqlalchemy.orm import Session, defer
 
 from ccert.schemas.campaign import Campaign as CampaignSpec
 from ccert.schemas.lti import STORED
@@ -152,7 +152,7 @@ def commit_result(
     if kind != KIND_PRECOMPUTE:
         return result
     assert cid is not None
-    c = s.get(Campaign, cid)
+    c = s.get(Campaign, cid, options=[defer(Campaign.spec)])
     if c is None:
         raise QueueError(f"campaign {cid} vanished")
     ctrl_ids = list(
@@ -228,7 +228,11 @@ def enqueue_parts(
     """A chunked precompute result: enqueue its ``campaign.margins`` and
     ``campaign.gap_chunk`` jobs (svc-contained payloads, dedup keys
     ``campaign:<id>:margins:<k0>`` / ``campaign:<id>:chunk:<r0>:<c0>``) in the transaction
-    that completes the precompute job."""
+    that completes the precompute job.
+
+    With a ``pivot`` (a MIMO table's WNC triangle rule), the margin jobs also compute the
+    pivot's bounds and the tiles wait for them: the transaction that stores the last margin
+    job enqueues the tiles (``enqueue_tiles``)."""
     from ..zenoh_transport import ResultKindError
 
     if result.get("n_controllers") != n:
@@ -236,30 +240,77 @@ def enqueue_parts(
             f"campaign {c.id} has {n} controllers, the precompute "
             f"result lays out {result.get('n_controllers')}"
         )
-    systems = [
-        x.system
-        for x in s.scalars(
-            select(Controller).where(Controller.campaign_id == c.id).order_by(Controller.index)
+    systems = _systems(s, c.id)
+    common = _common(c.id, pm, result["W_i"], result["W_o"])
+    pivot = result.get("pivot")
+    with_pivot = {} if pivot is None else {"pivot": systems[pivot], "pivot_index": pivot}
+    jobs = [
+        Job(
+            kind=KIND_MARGINS,
+            payload={**common, **with_pivot, "start": k0, "controllers": systems[k0:k1]},
+            dedup_key=f"campaign:{c.id}:margins:{k0}",
         )
+        for k0, k1 in result["margin_blocks"]
     ]
-    common = {
-        "campaign_id": c.id,
-        "plant": pm.system,
-        "W_i": result["W_i"],
-        "W_o": result["W_o"],
+    layout = {
+        "chunks": result["chunks"],
+        "margin_blocks": result["margin_blocks"],
+        "pivot_uppers": result.get("pivot_uppers"),
+        "pivot": pivot,
+        "omega": result["omega"],
     }
-    have = set(s.scalars(select(Job.dedup_key).where(Job.campaign_id == c.id)))
-    jobs: list[Job] = []
-    for k0, k1 in result["margin_blocks"]:
-        jobs.append(
-            Job(
-                kind=KIND_MARGINS,
-                payload={**common, "start": k0, "controllers": systems[k0:k1]},
-                dedup_key=f"campaign:{c.id}:margins:{k0}",
-            )
+    if pivot is None:
+        jobs += _tile_jobs(c.id, n, systems, common, layout, result.get("pivot_uppers"))
+    _add_parts(svc, s, c.id, jobs, actor)
+    return {
+        **{k: result[k] for k in ("band_edges", "points", "W_i", "W_o", "scaling", "n_omega")},
+        "layout": layout,
+    }
+
+
+def enqueue_tiles(
+    svc: CampaignService, s: Session, c: Campaign, uppers: list[float], actor: str
+) -> None:
+    """The tile jobs of a layout whose pivot bounds came from its margin jobs, once the
+    last of those is stored (in its transaction, under the campaign's row lock)."""
+    done = s.scalars(
+        select(Job.result)
+        .where(Job.campaign_id == c.id, Job.kind == KIND_PRECOMPUTE, Job.status == "done")
+        .order_by(Job.id.desc())
+    ).first()
+    pm = s.scalars(select(PlantModel).where(PlantModel.campaign_id == c.id)).one()
+    if done is None or pm.scaling is None:
+        raise QueueError(f"campaign {c.id}: margins stored before its precompute's layout")
+    layout = done["layout"]
+    systems = _systems(s, c.id)
+    common = _common(c.id, pm, pm.scaling["W_i"], pm.scaling["W_o"])
+    _add_parts(svc, s, c.id, _tile_jobs(c.id, len(systems), systems, common, layout, uppers), actor)
+
+
+def _systems(s: Session, cid: int) -> list[dict[str, Any]]:
+    return list(
+        s.scalars(
+            select(Controller.system)
+            .where(Controller.campaign_id == cid)
+            .order_by(Controller.index)
         )
-    uppers = result.get("pivot_uppers")
-    for r0, r1, c0, c1 in tiles(result["chunks"]):
+    )
+
+
+def _common(cid: int, pm: PlantModel, W_i: Any, W_o: Any) -> dict[str, Any]:
+    return {"campaign_id": cid, "plant": pm.system, "W_i": W_i, "W_o": W_o}
+
+
+def _tile_jobs(
+    cid: int,
+    n: int,
+    systems: list[dict[str, Any]],
+    common: dict[str, Any],
+    layout: dict[str, Any],
+    uppers: list[float] | None,
+) -> list[Job]:
+    jobs = []
+    for r0, r1, c0, c1 in tiles(layout["chunks"]):
         # a tile job carries its own controllers only: 2·side systems, not n − r0
         cols = (c0, c1) if c0 != r0 else (0, 0)
         payload: dict[str, Any] = {
@@ -270,31 +321,24 @@ def enqueue_parts(
             "col_stop": c1,
             "n": n,
             "controllers": systems[r0:r1] + systems[cols[0] : cols[1]],
-            "omega": result["omega"],
+            "omega": layout["omega"],
         }
         if uppers is not None:  # the tiles' WNC triangle rule through the table's pivot
             payload["uppers"] = uppers[r0:r1] + uppers[cols[0] : cols[1]]
         jobs.append(
-            Job(
-                kind=KIND_GAP_CHUNK,
-                payload=payload,
-                dedup_key=f"campaign:{c.id}:chunk:{r0}:{c0}",
-            )
+            Job(kind=KIND_GAP_CHUNK, payload=payload, dedup_key=f"campaign:{cid}:chunk:{r0}:{c0}")
         )
+    return jobs
+
+
+def _add_parts(svc: CampaignService, s: Session, cid: int, jobs: list[Job], actor: str) -> None:
+    have = set(s.scalars(select(Job.dedup_key).where(Job.campaign_id == cid)))
     for job in jobs:
         if job.dedup_key in have:
             continue
-        job.priority, job.campaign_id, job.max_attempts = PRIORITY_BULK, c.id, 3
+        job.priority, job.campaign_id, job.max_attempts = PRIORITY_BULK, cid, 3
         add_queued_job(s, job, actor)
     svc.executor.notify()
-    return {
-        **{k: result[k] for k in ("band_edges", "points", "W_i", "W_o", "scaling", "n_omega")},
-        "layout": {
-            "chunks": result["chunks"],
-            "margin_blocks": result["margin_blocks"],
-            "pivot_uppers": uppers,
-        },
-    }
 
 
 def commit_part(
@@ -315,7 +359,11 @@ def commit_part(
 
     # serializes the parts of one campaign (PostgreSQL; SQLite has one writer), so that
     # exactly one transaction sees the last part stored
-    c = s.scalars(select(Campaign).where(Campaign.id == cid).with_for_update()).first()
+    # without the spec: parsing every controller system per stored part was most of the
+    # coordinator's CPU in a 2,000-controller F100 precompute
+    c = s.scalars(
+        select(Campaign).options(defer(Campaign.spec)).where(Campaign.id == cid).with_for_update()
+    ).first()
     if c is None:
         raise QueueError(f"campaign {cid} vanished")
     if kind == KIND_MARGINS:
@@ -363,6 +411,12 @@ def commit_part(
                 )
             )
         summary: dict[str, Any] = {"start": k0, "stop": k0 + count}
+        if "pivot" in payload:
+            if mo.pivot_uppers is None:
+                raise ResultKindError(
+                    f"job {job_id} was sent the table's pivot, the result has no pivot bounds"
+                )
+            summary["pivot_uppers"] = mo.pivot_uppers
     else:
         co = TableChunkOutcome.model_validate(result)
         r0, r1, n = int(payload["row_start"]), int(payload["row_stop"]), int(payload["n"])
@@ -408,8 +462,39 @@ def commit_part(
             "counted_pairs": co.counted_pairs,
         }
     s.flush()
+    if "pivot_uppers" in summary:
+        tiles_after_margins(svc, s, c, job_id, summary, actor)
     ready_if_complete(svc, s, c, actor)
     return summary
+
+
+def tiles_after_margins(
+    svc: CampaignService,
+    s: Session,
+    c: Campaign,
+    job_id: int,
+    summary: dict[str, Any],
+    actor: str,
+) -> None:
+    """Once every margin job of a pivot layout is stored (this one, job ``job_id`` with
+    ``summary``, being stored now), enqueue the tiles with the pivot bounds they gathered."""
+    parts = {job_id: summary}
+    for jid, res in s.execute(
+        select(Job.id, Job.result).where(
+            Job.campaign_id == c.id, Job.kind == KIND_MARGINS, Job.status == "done"
+        )
+    ):
+        parts.setdefault(jid, res)
+    n = int(
+        s.scalar(select(func.count()).select_from(Controller).where(Controller.campaign_id == c.id))
+        or 0
+    )
+    if sum(p["stop"] - p["start"] for p in parts.values()) < n:
+        return  # margin jobs still to come
+    uppers = [1.0] * n
+    for p in parts.values():
+        uppers[p["start"] : p["stop"]] = p["pivot_uppers"]
+    enqueue_tiles(svc, s, c, uppers, actor)
 
 
 def warm_after_commit(svc: CampaignService, s: Session, campaign_id: int) -> None:

@@ -32,10 +32,11 @@ from pydantic import TypeAdapter
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session, sessionmaker
 
-from ccert.schemas.documents import load_controller_set
+from ccert.schemas.documents import load_controller_set, parse_system
 from ccert.schemas.messages import (
     JobPayload,
     Keys,
+    MarginsOutcome,
     PrecomputeJob,
     PrecomputeOutcome,
     ResultAck,
@@ -52,6 +53,7 @@ from ccert.service.db import (
     GapTableChunk,
     Job,
     ModelMargin,
+    PlantModel,
     make_engine,
     make_session_factory,
 )
@@ -64,7 +66,9 @@ from ccert.service.queue import DuplicateCompletionError, StaleLeaseError
 from ccert.service.tokens import create_token
 from ccert.service.zenoh_transport import LocalWorkers, ResultKindError, client_config
 from ccert.workers import gaptable as gt
+from ccert.workers import table_wnc
 from ccert.workers.lti import StateSpace, ss
+from ccert.workers.margin import diag_scaling, scale_controller
 from ccert.workers.runtime import jobs
 from tests.conftest import EXAMPLES, example
 from tests.helpers import free_port, migrated_url
@@ -371,10 +375,11 @@ def test_embedded_chunked_precompute_equals_one_shot(
 
 
 def test_a_chunked_mimo_campaign_settles_the_wnc_through_the_pivot(tmp_path: Path) -> None:
-    """Park's 81 F100 controllers in tiles: the precompute job sends δν⁺ to the middle
-    controller (``pivot_uppers``), each tile job carries its controllers' bounds, and the
-    assembled table equals the one-shot ``gap_table`` (which settles the WNC the same way)
-    value for value and flag for flag."""
+    """Park's 81 F100 controllers in tiles: the precompute job names the middle controller
+    as the pivot, the margin jobs compute δν⁺ to it for their controllers (in parallel),
+    the tiles are enqueued once the last margin job is stored, each carrying its
+    controllers' bounds, and the assembled table equals the one-shot ``gap_table`` (which
+    settles the WNC the same way) value for value and flag for flag."""
     spec = json.loads((EXAMPLES / "f100_campaign.json").read_text())
     spec.pop("scaling", None)
     sf = session_factory(migrated_url("sqlite", tmp_path, None))
@@ -388,14 +393,38 @@ def test_a_chunked_mimo_campaign_settles_the_wnc_through_the_pivot(tmp_path: Pat
     got = stored(sf, cid)
     assert_equals_one_shot(got)
     assert_one_chunk_per_block(got)
+    n = got["n"]
     with sf() as s:
         pre = s.scalars(select(Job).where(Job.campaign_id == cid, Job.kind == KIND_PRECOMPUTE))
-        uppers = pre.one().result["layout"]["pivot_uppers"]
-        tiles = s.scalars(select(Job).where(Job.campaign_id == cid, Job.kind == KIND_GAP_CHUNK))
-        payloads = [t.payload for t in tiles]
-    assert len(uppers) == got["n"] and uppers[got["n"] // 2] == 0.0
+        layout = pre.one().result["layout"]
+        margin_jobs = s.scalars(
+            select(Job).where(Job.campaign_id == cid, Job.kind == KIND_MARGINS).order_by(Job.id)
+        ).all()
+        margins = [(j.id, j.finished_at, j.payload, j.result) for j in margin_jobs]
+        tile_jobs = s.scalars(select(Job).where(Job.campaign_id == cid, Job.kind == KIND_GAP_CHUNK))
+        tiles = [(j.id, j.created_at, j.payload) for j in tile_jobs]
+        pm = s.scalars(select(PlantModel).where(PlantModel.campaign_id == cid)).one()
+        scaling = pm.scaling
+    assert layout["pivot"] == n // 2 and layout["pivot_uppers"] is None
+    assert len(margins) > 1 and all(p["pivot_index"] == n // 2 for _i, _t, p, _r in margins)
+    uppers = [x for _i, _t, _p, r in margins for x in r["pivot_uppers"]]
+    # the margin jobs' bounds are the whole set's pivot_uppers, computed here directly
+    scaled = [
+        scale_controller(
+            parse_system(c, "c"), diag_scaling(scaling["W_i"]), diag_scaling(scaling["W_o"])
+        )
+        for _i, _f, p, _r in margins
+        for c in p["controllers"]
+    ]
+    want = table_wnc.pivot_uppers(scaled, n // 2)
+    np.testing.assert_array_equal(uppers, want)
+    assert uppers[n // 2] == 0.0
     assert max(uppers) < 0.5  # the F100 family is close: every pair goes by the triangle
-    for p in payloads:
+    # the tiles came after the margin jobs: enqueued by the last one's transaction
+    assert min(i for i, _c, _p in tiles) > max(i for i, _f, _p, _r in margins)
+    finished = sorted(f for _i, f, _p, _r in margins)
+    assert min(c for _i, c, _p in tiles) >= finished[-2]
+    for _i, _c, p in tiles:
         r0, r1, c0, c1 = p["row_start"], p["row_stop"], p["col_start"], p["col_stop"]
         cols = uppers[c0:c1] if c0 != r0 else []
         assert p["uppers"] == uppers[r0:r1] + cols
@@ -555,6 +584,51 @@ def test_stale_and_duplicate_chunk_results_store_nothing(tmp_path: Path) -> None
     np.testing.assert_array_equal(v, floor_float32(rv))  # stored rounded down
     np.testing.assert_array_equal(e, re_)
     assert svc.status(cid).status == "precomputing"
+
+
+def test_a_margins_result_without_the_asked_pivot_bounds_is_refused(tmp_path: Path) -> None:
+    """The tiles of a pivot layout wait for the margin jobs' bounds: a margins result that
+    leaves them out (a worker that does not know the field) stores nothing, and no tile
+    job is enqueued before every margin job is stored."""
+    spec = json.loads((EXAMPLES / "f100_campaign.json").read_text())
+    spec.pop("scaling", None)
+    sf = session_factory(migrated_url("sqlite", tmp_path, None))
+    svc = CampaignService(sf, background=False, chunk_entries=40 * 10 * 40, margin_block=40)
+    cid = svc.create_campaign(spec, "admin").id
+    ex = svc.executor
+    assert isinstance(ex, EmbeddedExecutor) and ex.run_one([KIND_PRECOMPUTE])
+    queue = CampaignJobQueue(svc, backoff_base=0.0)
+    claimed = queue.claim("w1", [KIND_MARGINS], lease_seconds=60)
+    assert claimed is not None and "pivot" in claimed.payload
+    result = jobs.run_job(_payload.validate_python({**claimed.payload, "kind": claimed.kind}))
+    assert isinstance(result, MarginsOutcome) and result.pivot_uppers is not None
+    bare = result.model_copy(update={"pivot_uppers": None})
+    with pytest.raises(ResultKindError, match="no pivot bounds"):
+        queue.complete(
+            claimed.id, claimed.fencing_token, lambda s, job: svc.store_worker_result(s, job, bare)
+        )
+
+    def counts() -> tuple[int, int]:
+        with sf() as s:
+            margins = s.scalar(
+                select(func.count()).select_from(ModelMargin).where(ModelMargin.campaign_id == cid)
+            )
+            tiles = s.scalar(
+                select(func.count())
+                .select_from(Job)
+                .where(Job.campaign_id == cid, Job.kind == KIND_GAP_CHUNK)
+            )
+            return int(margins or 0), int(tiles or 0)
+
+    assert counts() == (0, 0)
+    queue.complete(
+        claimed.id, claimed.fencing_token, lambda s, job: svc.store_worker_result(s, job, result)
+    )
+    assert counts() == (40, 0)  # one of the margin jobs stored: the tiles still wait
+    while ex.run_one([KIND_MARGINS]):
+        pass
+    n_margins, n_tiles = counts()
+    assert n_margins == 81 and n_tiles > 1
 
 
 def test_a_chunk_that_fails_for_good_fails_its_campaign(tmp_path: Path) -> None:

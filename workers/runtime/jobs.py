@@ -89,7 +89,7 @@ from ..nugap import WNC_FAILS, WNC_HOLDS, NugapResult, nugap
 from ..table_wnc import (
     WNC_SRC_COUNTED,
     WNC_SRC_LEMMA,
-    pivot_uppers,
+    pivot_bounds,
     triangle_applies,
     triangle_pivot,
 )
@@ -224,8 +224,10 @@ def _precompute(job: PrecomputeJob) -> PrecomputeOutcome:
         per_job = job.margin_block or (
             MARGIN_JOB_CONTROLLERS if entry_weight(q, c_in) == 1 else MARGIN_JOB_CONTROLLERS // 4
         )
-        # the tiles settle the WNC of a MIMO table through one pivot, as gap_table does
-        uppers = pivot_uppers(Cs, triangle_pivot(n)) if triangle_applies(n, q, c_in) else None
+        # the tiles settle the WNC of a MIMO table through one pivot, as gap_table does; the
+        # margin jobs compute the pivot's bounds in parallel (n exact gaps: serial here,
+        # they were a fifth of a 2,000-controller F100 precompute's work)
+        pivot = triangle_pivot(n) if triangle_applies(n, q, c_in) else None
         return PrecomputeOutcome(
             band_edges=[_edge(float(x)) for x in edges],
             points=[float(x) for x in band_points(edges)],
@@ -237,7 +239,7 @@ def _precompute(job: PrecomputeJob) -> PrecomputeOutcome:
             chunks=chunks,
             margin_blocks=margin_blocks(n, per_job),
             omega=[float(x) for x in om],
-            pivot_uppers=None if uppers is None else [float(x) for x in uppers],
+            pivot=pivot,
         )
     table = gap_table(Cs, ids=ids, plant=Ps)
     assert table.b_model is not None and table.margins is not None
@@ -258,11 +260,20 @@ def _precompute(job: PrecomputeJob) -> PrecomputeOutcome:
 
 def _margins(job: MarginsJob) -> MarginsOutcome:
     """b(P̂, C_k) exactly as the whole-table precomputation gets them (scaled plant and
-    controllers, ``b_margin``)."""
+    controllers, ``b_margin``); with a pivot, also the controllers' part of the table's
+    ``pivot_uppers`` (``pivot_bounds`` of the scaled systems, as ``_precompute`` would)."""
     Ps = scale_plant(parse_system(job.plant, "plant"), diag_scaling(job.W_i), diag_scaling(job.W_o))
-    res = [b_margin(Ps, _scaled(doc, job.W_i, job.W_o)) for doc in job.controllers]
+    Cs = [_scaled(doc, job.W_i, job.W_o) for doc in job.controllers]
+    res = [b_margin(Ps, c) for c in Cs]
+    uppers = None
+    if job.pivot is not None:
+        pivot = _scaled(job.pivot, job.W_i, job.W_o)
+        uppers = [float(x) for x in pivot_bounds(pivot, Cs, at_pivot=job.at_pivot)]
     return MarginsOutcome(
-        start=job.start, b=[float(r.b) for r in res], margins=[_margin_entry(r) for r in res]
+        start=job.start,
+        b=[float(r.b) for r in res],
+        margins=[_margin_entry(r) for r in res],
+        pivot_uppers=uppers,
     )
 
 
