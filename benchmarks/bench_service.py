@@ -670,7 +670,9 @@ def ladder_table(name: str, rungs: Sequence[Rung], seconds: float) -> int:
 
 
 def wait_campaign(svc: Any, cid: int, timeout: float) -> dict[str, Any]:
-    """Poll the campaign's state (one cheap query every 50 ms), then return its status."""
+    """Poll the campaign's state (one cheap query every 0.2 s: this process is the
+    coordinator, and a faster poll takes CPU from the workers it measures), then return
+    its status."""
     from sqlalchemy import select
 
     from ccert.service.db import Campaign
@@ -686,7 +688,7 @@ def wait_campaign(svc: Any, cid: int, timeout: float) -> dict[str, Any]:
             return st
         if time.monotonic() > deadline:
             raise RuntimeError(f"campaign {cid} still precomputing after {timeout:.0f} s")
-        time.sleep(0.05)
+        time.sleep(0.2)
 
 
 def one_shot(spec: dict[str, Any]) -> tuple[float, Any]:
