@@ -738,8 +738,9 @@ def own_cpu() -> float:
 
 def workers_precompute(
     co: Coordinator, spec: dict[str, Any]
-) -> tuple[float, dict[str, Any], Any, list[float], float]:
-    """(wall s, status, assembled table, CPU s of each worker, CPU s of this process)."""
+) -> tuple[float, dict[str, Any], Any, list[float], float, dict[str, float]]:
+    """(wall s, status, assembled table, CPU s of each worker, CPU s of this process,
+    phases: ``job_phases``)."""
     cpu0 = [process_cpu(p.pid) for p in co.workers.procs]
     own0 = own_cpu()
     t = time.perf_counter()
@@ -747,7 +748,40 @@ def workers_precompute(
     st = wait_campaign(co.service, cid, 3600)
     wall = time.perf_counter() - t
     cpu = [process_cpu(p.pid) - c for p, c in zip(co.workers.procs, cpu0, strict=True)]
-    return wall, st, stored(co.service, cid, len(spec["controllers"])), cpu, own_cpu() - own0
+    own = own_cpu() - own0
+    return (
+        wall,
+        st,
+        stored(co.service, cid, len(spec["controllers"])),
+        cpu,
+        own,
+        job_phases(co, cid, t),
+    )
+
+
+def job_phases(co: Coordinator, cid: int, t0: float) -> dict[str, float]:
+    """When each kind of the campaign's jobs ran, from the queue's claim and completion
+    times (s after the POST): the precompute job's end, the margin jobs' first claim and
+    last completion, the tiles' likewise, and each worker's busy time on tiles."""
+    from sqlalchemy import select
+
+    from ccert.service.db import Job
+
+    q = co.queue
+    with co.service.session_factory() as s:
+        rows = s.execute(
+            select(Job.id, Job.kind, Job.lease_owner).where(Job.campaign_id == cid)
+        ).all()
+    out: dict[str, float] = {}
+    for kind in ("precompute", "margins", "gap_chunk"):
+        ids = [i for i, k, _w in rows if k == f"campaign.{kind}" and i in q.completed]
+        if ids:
+            out[f"{kind} from"] = min(q.claimed[i] for i in ids) - t0
+            out[f"{kind} to"] = max(q.completed[i] for i in ids) - t0
+    for w in sorted({w for _i, _k, w in rows if w}):
+        ids = [i for i, k, o in rows if o == w and k == "campaign.gap_chunk" and i in q.completed]
+        out[f"tiles busy {w}"] = sum(q.completed[i] - q.claimed[i] for i in ids)
+    return out
 
 
 def stored(service: Any, cid: int, n: int) -> Any:
@@ -820,7 +854,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         "precompute parts use 1 and 2)",
     )
     ap.add_argument(
-        "--skip", default="", help="comma-separated parts to skip: jobs, api, ladder, precompute"
+        "--skip",
+        default="",
+        help="comma-separated parts to skip: jobs, api, ladder, precompute, baselines (the "
+        "precompute's one-shot and embedded runs; the 2-worker table is then compared with "
+        "the 1-worker one)",
     )
     ap.add_argument(
         "--json-out",
@@ -1069,39 +1107,47 @@ def main(argv: Sequence[str] | None = None) -> int:
         if "precompute" not in skip:
             from ccert.service.db.models import floor_float32
 
-            c0 = own_cpu()
-            t_one, ref = one_shot(spec)
-            cpu_one = own_cpu() - c0
-            c0 = own_cpu()
-            t_emb, st_emb = embedded_chunked(tmp / "embedded", spec, chunk_entries=chunk_entries)
-            cpu_emb = own_cpu() - c0
-            pre = st_emb["precompute"]
             n = len(spec["controllers"])
-            rows = [
-                [
-                    "one-shot gap_table precompute in this process (baseline)",
-                    f"{t_one:.2f}",
-                    "1.00×",
-                    "",
-                    f"{cpu_one:.1f}",
-                    "",
-                    "1 job",
-                ],
-                [
-                    "chunked, embedded executor (this process, 1 thread)",
-                    f"{t_emb:.2f}",
-                    ratio(t_emb, t_one),
-                    "",
-                    f"{cpu_emb:.1f}",
-                    "",
-                    f"{pre['jobs_total']} jobs ({pre['chunks_total']} chunks)",
-                ],
-            ]
+            rows = []
+            if "baselines" in skip:  # the 1-worker table is the reference
+                t_one = float("nan")
+                reference = results[1]["pre"][2]
+            else:
+                c0 = own_cpu()
+                t_one, ref = one_shot(spec)
+                cpu_one = own_cpu() - c0
+                c0 = own_cpu()
+                t_emb, st_emb = embedded_chunked(
+                    tmp / "embedded", spec, chunk_entries=chunk_entries
+                )
+                cpu_emb = own_cpu() - c0
+                pre = st_emb["precompute"]
+                # the stored table: the computed one rounded down to float32
+                reference = floor_float32(np.array(ref.nugap))
+                rows = [
+                    [
+                        "one-shot gap_table precompute in this process (baseline)",
+                        f"{t_one:.2f}",
+                        "1.00×",
+                        "",
+                        f"{cpu_one:.1f}",
+                        "",
+                        "1 job",
+                    ],
+                    [
+                        "chunked, embedded executor (this process, 1 thread)",
+                        f"{t_emb:.2f}",
+                        ratio(t_emb, t_one),
+                        "",
+                        f"{cpu_emb:.1f}",
+                        "",
+                        f"{pre['jobs_total']} jobs ({pre['chunks_total']} chunks)",
+                    ],
+                ]
             same = True
             for w in (1, 2):
-                wall, st, nug, wcpu, ccpu = results[w]["pre"]
-                # the stored table: the computed one rounded down to float32
-                same = same and bool(np.array_equal(nug, floor_float32(np.array(ref.nugap))))
+                wall, st, nug, wcpu, ccpu, _ph = results[w]["pre"]
+                same = same and bool(np.array_equal(nug, reference))
                 rows.append(
                     [
                         f"chunked, {w} Zenoh worker{'s' if w > 1 else ''}",
@@ -1131,15 +1177,43 @@ def main(argv: Sequence[str] | None = None) -> int:
                 ],
                 rows,
             )
-            print(f"\nworker tables equal to the one-shot table bit for bit: {same}")
+            ph_rows = []
+            for w in (1, 2):
+                ph = results[w]["pre"][5]
+                ph_rows.append(
+                    [
+                        str(w),
+                        f"{ph.get('precompute to', float('nan')):.1f}",
+                        f"{ph.get('margins from', float('nan')):.1f} → "
+                        f"{ph.get('margins to', float('nan')):.1f}",
+                        f"{ph.get('gap_chunk from', float('nan')):.1f} → "
+                        f"{ph.get('gap_chunk to', float('nan')):.1f}",
+                        ", ".join(
+                            f"{k.removeprefix('tiles busy ')} {v:.1f}"
+                            for k, v in ph.items()
+                            if k.startswith("tiles busy")
+                        ),
+                    ]
+                )
+            table(
+                "phases (s after the POST): the precompute job (layout), the margin jobs "
+                "(model margins and the pivot's bounds), the tiles (enqueued by the last "
+                "margin job)",
+                ["workers", "precompute job ends", "margin jobs", "tiles", "tile busy s"],
+                ph_rows,
+            )
+            what = "the 1-worker table" if "baselines" in skip else "the one-shot table"
+            print(f"\nworker tables equal to {what} bit for bit: {same}")
             print(
                 "(compute CPU: this process for the first two rows, each worker process for "
                 "the others; wall ≫ CPU means the process waited for a core)"
             )
             w1, w2 = results[1]["pre"][0], results[2]["pre"][0]
             summary.append(
-                f"SUMMARY precompute: n={n} one-shot {t_one:.2f} s, embedded "
-                f"chunked {t_emb:.2f} s, 1 worker {w1:.2f} s, 2 workers {w2:.2f} s, "
+                f"SUMMARY precompute: n={n} "
+                + ("" if "baselines" in skip else f"one-shot {t_one:.2f} s, embedded ")
+                + ("" if "baselines" in skip else f"chunked {t_emb:.2f} s, ")
+                + f"1 worker {w1:.2f} s, 2 workers {w2:.2f} s, "
                 f"speedup {w1 / w2:.2f}x, equal={same}"
             )
     print("\nphases: " + ", ".join(f"{k} {v:.1f} s" for k, v in phases))
