@@ -375,6 +375,10 @@ def commit_part(
                 f"{k0}…{k0 + count - 1}, the result has {len(mo.b)} "
                 f"from {mo.start}"
             )
+        if "pivot" in payload and mo.pivot_uppers is None:
+            raise ResultKindError(
+                f"job {job_id} was sent the table's pivot, the result has no pivot bounds"
+            )
         pm = s.scalars(select(PlantModel).where(PlantModel.campaign_id == cid)).one()
         ctrl_ids = list(
             s.scalars(
@@ -412,10 +416,6 @@ def commit_part(
             )
         summary: dict[str, Any] = {"start": k0, "stop": k0 + count}
         if "pivot" in payload:
-            if mo.pivot_uppers is None:
-                raise ResultKindError(
-                    f"job {job_id} was sent the table's pivot, the result has no pivot bounds"
-                )
             summary["pivot_uppers"] = mo.pivot_uppers
     else:
         co = TableChunkOutcome.model_validate(result)
@@ -561,6 +561,16 @@ def precompute_progress(s: Session, c: Campaign) -> dict[str, Any]:
         )
         or 0
     )
+    if chunks == 0 and c.state == "precomputing":
+        # a pivot layout's tiles are enqueued after its margin jobs: count them already
+        done = s.scalars(
+            select(Job.result).where(
+                Job.campaign_id == c.id, Job.kind == KIND_PRECOMPUTE, Job.status == "done"
+            )
+        ).first()
+        layout = (done or {}).get("layout")
+        if layout is not None:
+            chunks = len(tiles(layout["chunks"]))
     out: dict[str, Any] = {
         "jobs_total": int(sum(by.values())),
         "jobs_done": int(by.get("done", 0)),

@@ -589,7 +589,7 @@ def test_stale_and_duplicate_chunk_results_store_nothing(tmp_path: Path) -> None
 def test_a_margins_result_without_the_asked_pivot_bounds_is_refused(tmp_path: Path) -> None:
     """The tiles of a pivot layout wait for the margin jobs' bounds: a margins result that
     leaves them out (a worker that does not know the field) stores nothing, and no tile
-    job is enqueued before every margin job is stored."""
+    job is enqueued before every margin job is stored (the status counts them already)."""
     spec = json.loads((EXAMPLES / "f100_campaign.json").read_text())
     spec.pop("scaling", None)
     sf = session_factory(migrated_url("sqlite", tmp_path, None))
@@ -621,6 +621,9 @@ def test_a_margins_result_without_the_asked_pivot_bounds_is_refused(tmp_path: Pa
             return int(margins or 0), int(tiles or 0)
 
     assert counts() == (0, 0)
+    # the status counts the tiles still to be enqueued
+    pre = svc.status(cid).model_dump(mode="json")["precompute"]
+    assert pre["chunks_total"] > 1 and pre["chunks_stored"] == 0
     queue.complete(
         claimed.id, claimed.fencing_token, lambda s, job: svc.store_worker_result(s, job, result)
     )
@@ -628,7 +631,7 @@ def test_a_margins_result_without_the_asked_pivot_bounds_is_refused(tmp_path: Pa
     while ex.run_one([KIND_MARGINS]):
         pass
     n_margins, n_tiles = counts()
-    assert n_margins == 81 and n_tiles > 1
+    assert n_margins == 81 and n_tiles == pre["chunks_total"]
 
 
 def test_a_chunk_that_fails_for_good_fails_its_campaign(tmp_path: Path) -> None:
@@ -760,6 +763,29 @@ def test_two_zenoh_workers_share_the_chunks(two_workers: Coordinator) -> None:
     assert [a.status for a in acks] == ["error", "stale"]
     assert acks[0].error is not None and acks[0].error.code == "unauthorized"
     assert stored(co.sf, cid)["chunks"] == got["chunks"]
+
+
+@pytest.mark.slow
+def test_two_zenoh_workers_compute_a_mimo_table_through_the_pivot(tmp_path: Path) -> None:
+    """The pivot path over the wire: Park's 81 F100 controllers on two worker processes.
+    Both compute margin jobs with the pivot's bounds, the last stored enqueues the tiles,
+    both compute tiles, and the table equals the one-shot ``gap_table`` flag for flag."""
+    spec = json.loads((EXAMPLES / "f100_campaign.json").read_text())
+    spec.pop("scaling", None)
+    with Coordinator(tmp_path, 2, chunk_entries=40 * 10 * 40, margin_block=10) as co:
+        cid = co.svc.create_campaign(spec, "admin").id
+        wait_ready(co.svc, cid, timeout=300)
+        got = stored(co.sf, cid)
+        with co.sf() as s:
+            margin_jobs = s.scalars(
+                select(Job).where(Job.campaign_id == cid, Job.kind == KIND_MARGINS)
+            ).all()
+            margins = [(j.lease_owner, j.result) for j in margin_jobs]
+    assert_equals_one_shot(got)
+    assert_one_chunk_per_block(got)
+    assert {w for w, _r in margins} == {"local-1", "local-2"}
+    assert all(len(r["pivot_uppers"]) == r["stop"] - r["start"] for _w, r in margins)
+    assert {j[3] for j in got["chunk_jobs"]} == {"local-1", "local-2"}
 
 
 # A worker SIGKILLed in the middle of a chunk: tests/fault/test_loopback_kills.py (slow).
