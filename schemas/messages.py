@@ -55,7 +55,8 @@ from .documents import format_validation_error, reject_json_constant
 from .lti import System
 from .record_upload import EstimatePriors, RecordDoc
 
-PROTOCOL_VERSION = 3
+# 4: a MIMO layout names its pivot and the margin jobs return its bounds (25 Dec 2026)
+PROTOCOL_VERSION = 4
 
 # one key-expression chunk: no '/', no wildcards or '$' / '?' / '#'
 _CHUNK = r"[A-Za-z0-9][A-Za-z0-9_.\-]{0,127}"
@@ -503,7 +504,7 @@ class PrecomputeOutcome(_Model):
     pivot_uppers: list[PivotUpper] | None = Field(
         default=None,
         description="a chunked MIMO table: δν⁺(C_pivot, C_i) for every controller, "
-        "for the tiles' WNC triangle rule (protocol 3 workers; see ``pivot``)",
+        "for the tiles' WNC triangle rule (as protocol 3 sent it; now ``pivot``)",
     )
     pivot: int | None = Field(
         default=None,
