@@ -571,7 +571,9 @@ def deterministic_bound(
     eps = eps + ROUNDING_RTOL * (s + 1.0)
     top = s + eps
     cap = priors.hinf_cap
-    noise_eps = V / e.s_min_U if e.method == "standard" else None
+    # the uniform noise term of the periodic interpolation rests on 𝕌's design structure,
+    # which T̂ = X̂·[C, I] does not have: its noise part is left to the bins' Lebesgue sum
+    noise_eps = V / e.s_min_U if e.method == "standard" and not e.through_controller else None
     env = (
         periodic_bound(e, eps, priors, noise_eps=noise_eps if noise_bound is None else None)
         if periodic
@@ -606,6 +608,7 @@ def deterministic_bound(
             "hinf_cap": cap,
             "hinf_upper": upper_norm,
             "noise_bound": float(V),
+            "transient_bound": float(beta),  # β of Park (4.19), before division
             **norms,
         },
         periodic=env,

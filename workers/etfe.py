@@ -11,6 +11,9 @@ t = 0 after a pre-experiment of N_r samples.
   ETFE of the whole K·N record, so Park's bound with N → K·N applies.
 * Zippered design (Regan §2.1): one experiment; at a bin of channel j only
   column j of T is seen: T̂[:, j] = Z / W_j.
+* Through the known controller (:func:`estimate_through_controller`): T = X·[C, I] with
+  X = T·[0; I] (Park (2.4)), and every experiment measures X at v = C·r + d, so any m
+  experiments (m plant inputs) whose 𝕍 = C·𝕌_r + 𝕌_d is invertible give T̂ = 𝕐𝕍⁻¹·[C, I].
 
 DFTs use Park's normalization 1/√N (Park (4.3)).
 """
@@ -43,6 +46,9 @@ class Etfe:
     ``s_min_U``: σ_min(𝕌^l) of the K·N-record DFT (standard), or |W_j^l|
     (zippered) — the divisor in Park (4.19).
     ``T_periods``: per-period estimates (K, n_bins, n_out, n_in), for scatter.
+    ``through_controller``: T̂ = X̂·[C, I] (:func:`estimate_through_controller`); its
+    ``s_min_U`` is then σ_min(𝕍)/σ̄([C, I]), the divisor of the same error bound, and
+    ``controller_residual`` is σ̄(𝕌_u − C(𝕌_r − 𝕐_y) − 𝕌_d) at each bin (K·N-record DFT).
     """
 
     method: str
@@ -59,6 +65,9 @@ class Etfe:
     dt: float
     n_record: int
     n_experiments: int = 1
+    through_controller: bool = False
+    controller_residual: FloatArray | None = None
+    controller_gain: FloatArray | None = None  # σ̄([C, I]) at each bin
 
     @property
     def theta(self) -> FloatArray:
@@ -196,6 +205,110 @@ def estimate(injected: FloatArray, measured: FloatArray, design: ExcitationDesig
         design.dt,
         N * K,
         design.n_experiments,
+    )
+
+
+def estimate_through_controller(
+    injected: FloatArray,
+    measured: FloatArray,
+    design: ExcitationDesign,
+    controller_bins: ComplexArray,
+) -> Etfe:
+    """T̂ = X̂·[C, I] at a standard design's bins from m or more of its experiments.
+
+    With u = C(r − y) + d (docs/design.md §1), [y; u] = X·(C·r + d) for X = [P; I](I + CP)⁻¹
+    = T·[0; I], so T = X·[C, I] (Park (2.4)).  At bin l the experiments' input DFTs give
+    𝕍 = C(e^{jθ_l})·𝕌_r + 𝕌_d (m × q) and 𝕐 = X·𝕍 + 𝔼, 𝔼 the noise and transient DFTs of
+    Park (4.19); with 𝕍 of full row rank, X̂ = 𝕐𝕍⁺ and
+
+        T̂ − T = 𝔼·𝕍⁺·[C, I],   σ̄(T̂ − T) ≤ σ̄(𝔼)·σ̄([C, I]) / σ_min(𝕍),
+
+    so Park's bound holds with σ_min(𝕌) replaced by σ_min(𝕍)/σ̄([C, I]) (``s_min_U``).
+    It needs only m experiments of the p + m a standard design runs, and holds only if the
+    rig ran exactly this C: ``controller_residual`` (what u − C(r − y) − d leaves at the
+    bins, noise and transient only when it did) lets the caller check that.
+
+    Parameters
+    ----------
+    injected : FloatArray
+        (q, K·N, p + m) float, the injected signals w = [r; d] of q ≥ m experiments.
+    measured : FloatArray
+        (q, K·N, p + m) float, the measured signals z = [y; u].
+    design : ExcitationDesign
+        The standard design the record was taken with (its Q has the q recorded columns).
+    controller_bins : ComplexArray
+        (n_bins, m, p) complex, C(e^{jθ_l}) at the design's bins (``design.bins[0]``) on
+        the record's sample time.
+
+    Returns
+    -------
+    Etfe
+        T̂ at the bins with ``through_controller`` set, the divisor σ_min(𝕍)/σ̄([C, I])
+        (of the K·N-record DFT) and the controller residual.
+
+    Raises
+    ------
+    EstimationError
+        If the design is not a standard one, the shapes do not match, or 𝕍 is singular at
+        an excited bin (fewer than m experiments, or C cancels the injection there).
+    """
+    w = np.asarray(injected, dtype=float)
+    z = np.asarray(measured, dtype=float)
+    if design.method != "standard":
+        raise EstimationError("an estimate through the controller needs a standard design")
+    if w.ndim != 3 or w.shape != z.shape or w.shape[2] != design.n_inputs:
+        raise EstimationError(
+            f"injected {w.shape} and measured {z.shape} must be (experiments, samples, "
+            f"{design.n_inputs})"
+        )
+    if w.shape[0] != design.n_experiments:
+        raise EstimationError(f"{w.shape[0]} experiments, design has {design.n_experiments}")
+    bins = np.asarray(design.bins[0], dtype=np.int64)
+    Cb = np.asarray(controller_bins, dtype=np.complex128)
+    nb, n_in = bins.size, design.n_inputs
+    if Cb.ndim != 3 or Cb.shape[0] != nb or Cb.shape[1] + Cb.shape[2] != n_in:
+        raise EstimationError(
+            f"controller response {Cb.shape} must be (bins, m, p) = ({nb}, m, p), p + m = {n_in}"
+        )
+    m, p = Cb.shape[1], Cb.shape[2]
+    N, K = design.n_period, design.periods
+    Wb = period_dfts(w, N, K)[:, :, bins, :]  # (q, K, nb, p + m)
+    Zb = period_dfts(z, N, K)[:, :, bins, :]
+    Um = np.transpose(Wb.mean(axis=1), (1, 2, 0))  # (nb, p + m, q)
+    Zm = np.transpose(Zb.mean(axis=1), (1, 2, 0))
+    Vm = Cb @ Um[:, :p, :] + Um[:, p:, :]  # (nb, m, q)
+    s = np.linalg.svd(Vm, compute_uv=False)
+    if Vm.shape[2] < m or np.any(s[:, -1] <= 1e-12 * s[:, 0]):
+        raise EstimationError(
+            f"𝕍 = C·𝕌_r + 𝕌_d is singular at an excited bin: {Vm.shape[2]} experiments "
+            f"cannot separate the {m} plant inputs there"
+        )
+    Vpinv = np.linalg.inv(Vm) if Vm.shape[1] == Vm.shape[2] else np.linalg.pinv(Vm)
+    G = np.concatenate([Cb, np.broadcast_to(np.eye(m), (nb, m, m))], axis=2)  # [C, I]
+    Y_per = np.transpose(Zb, (1, 2, 3, 0))  # (K, nb, p + m, q)
+    T_per = (Y_per @ Vpinv[None]) @ G[None]
+    T = T_per.mean(axis=0)
+    g = sigma_max_bins(G)
+    # the K·N-record DFT is √K × the period average (Park (4.15) with N → K·N)
+    resid = Zm[:, p:, :] - Cb @ (Um[:, :p, :] - Zm[:, :p, :]) - Um[:, p:, :]
+    return Etfe(
+        "standard",
+        bins,
+        design.omega(bins),
+        np.asarray(T, dtype=np.complex128),
+        np.asarray(s[:, -1] * np.sqrt(K) / g, dtype=float),
+        np.asarray(s[:, 0] * np.sqrt(K), dtype=float),
+        None,
+        np.asarray(T_per, dtype=np.complex128),
+        N,
+        K,
+        design.n_pre,
+        design.dt,
+        N * K,
+        design.n_experiments,
+        through_controller=True,
+        controller_residual=np.asarray(sigma_max_bins(resid) * np.sqrt(K), dtype=float),
+        controller_gain=np.asarray(g, dtype=float),
     )
 
 

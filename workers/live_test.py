@@ -20,7 +20,9 @@ says when the planned length cannot reach a bound that settles anything
 Single-experiment designs whose bins are each injected on one channel (a zippered design,
 or one injected channel) get the statistical estimate, a column of T̂ per bin, and a bound
 at every period.  Multi-experiment designs (Park's standard design) are streamed one
-experiment after the other; their bound comes at every period of the last experiment.
+experiment after the other; their bound comes at every period of the last experiment, or,
+estimated through the known controller (T = X·[C, I], Park (2.4)), at every period from
+experiment m on (m plant inputs): a record of the first e ≥ m experiments cut at k periods.
 """
 
 from __future__ import annotations
@@ -33,7 +35,7 @@ from typing import Any, Literal
 import numpy as np
 
 from .error_bounds import Priors, deterministic_bound, noise_bound_from_amplitude
-from .etfe import EstimationError
+from .etfe import ComplexArray, EstimationError
 from .excitation import ExcitationDesign
 from .lti import FloatArray
 from .margin_from_data import (
@@ -50,12 +52,78 @@ DEFAULT_LAGS = 10  # Holzel–Morelli's s in their flight-test example
 
 @dataclass(frozen=True)
 class PeriodBound:
-    """The batch bound on the first ``periods`` periods, or why there is none."""
+    """The batch bound on the record of the first ``experiments`` experiments cut at
+    ``periods`` periods (``end``: the stream's samples at that point), or why there is none."""
 
     periods: int
     estimate: MarginEstimate | None
     error: str | None
     growth_ratio: float
+    experiments: int = 1
+    end: int = 0
+
+    def where(self) -> str:
+        """ "k periods", or "k periods of e experiments" when it is not every experiment."""
+        return f"{self.periods} periods" + (
+            f" of {self.experiments} experiments" if self.through() else ""
+        )
+
+    def through(self) -> bool:
+        """Whether the bound was estimated through the controller."""
+        return self.estimate is not None and self.estimate.etfe.through_controller
+
+
+def record_cut(design: ExcitationDesign, needed: int, samples: int) -> tuple[int, int]:
+    """(experiments e, periods k) of the record a stream of ``samples`` samples keeps.
+
+    Experiments are streamed one after the other, K·N samples each.  The record is the
+    first e experiments cut at k whole periods, for the latest such cut with e ≥ ``needed``
+    (every experiment, or m when estimated through the controller): the running
+    experiment's whole periods, else the previous experiments whole; (0, 0) if there is
+    none yet.
+
+    Parameters
+    ----------
+    design : ExcitationDesign
+        The streamed design (E experiments of K periods of N samples).
+    needed : int
+        The experiments a record needs, 1 ≤ needed ≤ E.
+    samples : int
+        The stream's samples so far (or at the cut).
+
+    Returns
+    -------
+    tuple of int
+        (e, k), or (0, 0).
+    """
+    N, K, E = design.n_period, design.periods, design.n_experiments
+    whole = samples // (K * N)
+    if whole >= E:
+        return E, K
+    k = (samples - whole * K * N) // N
+    if k >= 1 and whole + 1 >= needed:
+        return whole + 1, k
+    if whole >= needed:
+        return whole, K
+    return 0, 0
+
+
+def cut_end(design: ExcitationDesign, experiments: int, periods: int) -> int:
+    """The stream's samples at the end of period ``periods`` of experiment ``experiments``.
+
+    Parameters
+    ----------
+    design : ExcitationDesign
+        The streamed design (experiments of K·N samples, one after the other).
+    experiments, periods : int
+        The cut (e, k), experiments counted from 1.
+
+    Returns
+    -------
+    int
+        (e − 1)·K·N + k·N.
+    """
+    return (experiments - 1) * design.n_record + periods * design.n_period
 
 
 @dataclass(frozen=True)
@@ -90,6 +158,11 @@ class LiveTest:
         The priors of the deterministic bound (None: statistical only, from 2 periods).
     lags : int
         Noise autocorrelation lags of the recursive covariance (Holzel–Morelli's s).
+    controller_bins : ComplexArray or None
+        (n_bins, m, p) complex, the tested C(e^{jθ_l}) at a standard design's bins: records
+        of the first e ≥ m experiments are estimated through it
+        (:func:`~ccert.workers.etfe.estimate_through_controller`), so bounds come from
+        experiment m on.  None: every experiment is needed.
     """
 
     def __init__(
@@ -99,9 +172,17 @@ class LiveTest:
         n_outputs: int,
         priors: Priors | None,
         lags: int = DEFAULT_LAGS,
+        controller_bins: ComplexArray | None = None,
     ) -> None:
         self.design, self.n_outputs, self.priors = design, n_outputs, priors
+        self.controller_bins = controller_bins
         E = design.n_experiments
+        self.needed = E
+        if controller_bins is not None and E > 1:
+            self.needed = min(E, design.n_inputs - n_outputs)
+            _check_first_experiments(design, controller_bins, n_outputs, self.needed)
+        K = design.periods
+        self.cuts = [(e, k) for e in range(self.needed, E + 1) for k in range(1, K + 1)]
         self.bins = np.array(design.excited_bins())
         self._frf: RecursiveFRF | None = None
         self.channel: np.ndarray | None = None
@@ -143,9 +224,8 @@ class LiveTest:
         return self.design.n_experiments * self.design.n_record
 
     def _done(self, n: int) -> int:
-        """Completed periods of the last experiment after n samples (what a bound uses)."""
-        first = (self.design.n_experiments - 1) * self.design.n_record
-        return max(0, n - first) // self.design.n_period
+        """The cuts (record_cut) completed after n samples: what the bounds use."""
+        return sum(cut_end(self.design, e, k) <= n for e, k in self.cuts)
 
     def add(self, injected: FloatArray, measured: FloatArray) -> list[PeriodBound]:
         """Add the next samples (n, channels) of w and z (experiments one after the other);
@@ -170,37 +250,47 @@ class LiveTest:
             self._z[e].append(z[a:b])
             a = b
         self._n += w.shape[0]
-        new = [self._period_bound(k) for k in range(done_before + 1, self._done(self._n) + 1)]
+        new = [self._period_bound(*cut) for cut in self.cuts[done_before : self._done(self._n)]]
         self.bounds.extend(new)
         return new
 
-    def record(self, periods: int) -> tuple[FloatArray, FloatArray]:
-        """(injected, measured) of the record cut at ``periods``: (E, periods·N, channels)."""
+    def record(self, periods: int, experiments: int | None = None) -> tuple[FloatArray, FloatArray]:
+        """(injected, measured) of the record of the first ``experiments`` (default all)
+        experiments cut at ``periods``: (e, periods·N, channels)."""
         n = periods * self.design.n_period
-        w = np.stack([np.concatenate(x)[:n] for x in self._w])
-        z = np.stack([np.concatenate(x)[:n] for x in self._z])
+        e = self.design.n_experiments if experiments is None else experiments
+        w = np.stack([np.concatenate(x)[:n] for x in self._w[:e]])
+        z = np.stack([np.concatenate(x)[:n] for x in self._z[:e]])
         return w, z
 
-    def _period_bound(self, k: int) -> PeriodBound:
-        w, z = self.record(k)
+    def cut_design(self, experiments: int, periods: int) -> ExcitationDesign:
+        """The design of the record cut at (experiments, periods): Q's first columns."""
+        d = self.design
+        return dataclasses.replace(d, periods=periods, Q=d.Q[:, :experiments])
+
+    def _period_bound(self, e: int, k: int) -> PeriodBound:
+        w, z = self.record(k, e)
         growth = check_growth(z, k)
+        end = cut_end(self.design, e, k)
         try:
             est = estimate_margin(
                 w,
                 z,
-                dataclasses.replace(self.design, periods=k),
+                self.cut_design(e, k),
                 n_outputs=self.n_outputs,
-                priors=self.priors_for(k),
+                priors=self.priors_for(k, e),
                 kappa=False,
+                controller_bins=self.controller_bins,
             )
         except EstimationError as exc:
-            return PeriodBound(k, None, str(exc), growth)
-        return PeriodBound(k, est, None, growth)
+            return PeriodBound(k, None, str(exc), growth, e, end)
+        return PeriodBound(k, est, None, growth, e, end)
 
-    def priors_for(self, periods: int) -> Priors | None:
-        """The priors of the bound on the first ``periods`` periods: with an amplitude prior
-        |v(t)| ≤ v, V̄ = √(p·q)·√(kN)·v of that record length (the same V̄ the record cut
-        there gets when it is uploaded), else as given."""
+    def priors_for(self, periods: int, experiments: int | None = None) -> Priors | None:
+        """The priors of the bound on the first ``periods`` periods (of the first
+        ``experiments``, default all): with an amplitude prior |v(t)| ≤ v,
+        V̄ = √(p·q)·√(kN)·v of that record (the same V̄ the record cut there gets when it
+        is uploaded), else as given."""
         pr = self.priors
         if pr is None or pr.noise_amplitude is None:
             return pr
@@ -208,7 +298,7 @@ class LiveTest:
             pr.noise_amplitude,
             periods * self.design.n_period,
             self.design.n_inputs,
-            self.design.n_experiments,
+            self.design.n_experiments if experiments is None else experiments,
         )
         return dataclasses.replace(pr, noise_bound=V)
 
@@ -243,6 +333,30 @@ class LiveTest:
         col = np.sqrt(np.sum(np.abs(status.statistical.response) ** 2, axis=0))  # per bin
         peak = float(np.max(col))
         return math.inf if peak == 0 else 1.0 / peak
+
+
+def _check_first_experiments(
+    design: ExcitationDesign, controller_bins: ComplexArray, n_outputs: int, m: int
+) -> None:
+    """Raise ValueError unless the design's first m experiments separate X at every bin:
+    𝕍 = C·𝕌_r + 𝕌_d of the designed phasors, invertible (estimate_through_controller)."""
+    if design.method != "standard":
+        raise ValueError("an estimate through the controller needs a standard design")
+    bins = list(design.bins[0])
+    Cb = np.asarray(controller_bins, dtype=np.complex128)
+    if Cb.shape != (len(bins), m, n_outputs):
+        raise ValueError(
+            f"controller response {Cb.shape}: need (bins, m, p) = ({len(bins)}, {m}, {n_outputs})"
+        )
+    amp = np.asarray(design.amplitudes, dtype=float)  # (p + m, bins)
+    ph = (amp * np.exp(1j * np.asarray(design.phases, dtype=float))).T  # (bins, p + m)
+    U = ph[:, :, None] * design.Q[None, :, :m]
+    s = np.linalg.svd(Cb @ U[:, :n_outputs] + U[:, n_outputs:], compute_uv=False)
+    if np.any(s[:, -1] <= 1e-9 * s[:, 0]):
+        raise ValueError(
+            f"the design's first {m} experiments do not separate the plant inputs at every "
+            "bin through this controller (𝕍 = C·𝕌_r + 𝕌_d is singular)"
+        )
 
 
 # Within the first period of an experiment there is no earlier period to compare with: the
@@ -398,18 +512,18 @@ def stop_rule(
                 f"{margin_floor:g}",
             )
     if det is not None and status.bound is not None:
-        k = status.bound.periods
+        k = status.bound.where()
         if certify_at is not None and det.b_lower >= certify_at:
             return StopDecision(
                 True,
                 "decided",
-                f"after {k} periods the deterministic b⁻ = {det.b_lower:.4g} ≥ {certify_at:g}",
+                f"after {k} the deterministic b⁻ = {det.b_lower:.4g} ≥ {certify_at:g}",
             )
         if reject_at is not None and det.b_upper <= reject_at:
             return StopDecision(
                 True,
                 "decided",
-                f"after {k} periods the deterministic b⁺ = {det.b_upper:.4g} ≤ {reject_at:g}",
+                f"after {k} the deterministic b⁺ = {det.b_upper:.4g} ≤ {reject_at:g}",
             )
     return StopDecision(False, "continue", "not settled yet")
 
@@ -522,6 +636,8 @@ def useless_rule(
     """
     if bound.periods >= test.design.periods:
         return None  # the test is over anyway
+    if bound.experiments < test.design.n_experiments:
+        return None  # an estimate through the controller: not predicted (docs/live-tests.md)
     pred = predict_full_length(test, bound)
     if pred is None or pred.b_lower > certify_level or pred.b_upper < reject_level:
         return None

@@ -25,7 +25,14 @@ from .error_bounds import (
     period_scatter,
     statistical_bound,
 )
-from .etfe import EstimationError, Etfe, FloatArray, estimate
+from .etfe import (
+    ComplexArray,
+    EstimationError,
+    Etfe,
+    FloatArray,
+    estimate,
+    estimate_through_controller,
+)
 from .excitation import ExcitationDesign
 from .kappa_margins import KappaResult, input_sensitivity, kappa_summary
 
@@ -134,6 +141,7 @@ def estimate_margin(
     actuator_limit: float | None = None,
     kappa: bool = True,
     periodic: bool = True,
+    controller_bins: ComplexArray | None = None,
 ) -> MarginEstimate:
     """ETFE (Park (4.18)), bound (Park Thm 4.3.1 or statistical), κ margins, warnings.
 
@@ -162,6 +170,15 @@ def estimate_margin(
         Also compute Regan's κ margins of the input sensitivity (default ``True``).
     periodic : bool, optional
         Use the periodic between-bin bound as well as Park's (default ``True``).
+    controller_bins : ComplexArray or None, optional
+        (n_bins, m, p) complex, the tested controller's C(e^{jθ_l}) at the design's bins:
+        the rig ran exactly this C, and a record of fewer experiments than inputs is
+        estimated through it as T̂ = X̂·[C, I]
+        (:func:`~ccert.workers.etfe.estimate_through_controller`; m experiments of a
+        standard design suffice).  The record must then show it: u − C(r − y) − d must be
+        within the noise and transient terms (:func:`controller_residual_ratio`).  A record
+        whose experiments separate T does not use it (Park (4.18) alone, the tighter of the
+        two).  Default ``None``: the design's own experiments separate T (Park (4.18)).
 
     Returns
     -------
@@ -173,8 +190,9 @@ def estimate_margin(
     ------
     EstimationError
         If the record has non-finite samples, the recorded amplitude exceeds the prior u_max,
-        there are neither priors nor two periods, or the ETFE fails
-        (:func:`~ccert.workers.etfe.estimate`).
+        there are neither priors nor two periods, the ETFE fails
+        (:func:`~ccert.workers.etfe.estimate`), or the record contradicts the controller it
+        is estimated through.
     """
     warnings: list[str] = []
     w = np.asarray(injected, dtype=float)
@@ -207,7 +225,10 @@ def estimate_margin(
                 f"saturation: the plant input is at its limit ±{actuator_limit:g} in "
                 f"{100 * frac:.3g}% of the samples; the loop was not linear"
             )
-    e = estimate(w, z, design)
+    if controller_bins is None or design.n_experiments >= design.n_inputs:
+        e = estimate(w, z, design)  # the experiments separate T: C is not needed
+    else:
+        e = estimate_through_controller(w, z, design, controller_bins)
     qs = q_sigma_max(design)
     if priors is not None:
         amp = float(np.max(np.abs(w) / np.maximum(np.abs(design.Q.T[:, None, :]), 1e-300)))
@@ -238,6 +259,16 @@ def estimate_margin(
                 confidence=confidence,
                 periodic=periodic,
             )
+        if e.through_controller:
+            d = bound.details
+            ratio = controller_residual_ratio(e, d["noise_bound"] + d["transient_bound"])
+            if ratio > 1.0:
+                raise EstimationError(
+                    f"the record contradicts its controller: u − C(r − y) − d at the excited "
+                    f"bins is {ratio:.3g}× what noise and transient allow; the rig did not run "
+                    "the campaign's C (or the priors' noise bound is too small), so T cannot "
+                    "be estimated through C"
+                )
         if bound.interpolation_vacuous:
             warnings.append(
                 "the guaranteed lower bound is limited by the impulse-response "
@@ -273,6 +304,38 @@ def estimate_margin(
     if kappa:
         kap = _kappa(e, n_outputs, bound, confidence)
     return MarginEstimate(bound, stat, e, priors, kap, tuple(warnings), growth)
+
+
+# The residual's allowance beyond noise and transient, relative to σ̄(𝕌): the drift of the
+# controller's own state over the record (zero in periodic steady state) and rounding.
+CONTROLLER_RESIDUAL_RTOL = 1e-6
+
+
+def controller_residual_ratio(e: Etfe, error_bound: float) -> float:
+    """How far a record is from u = C(r − y) + d: max over the bins of σ̄(residual) over
+    what noise and transient allow.
+
+    With the rig running C, the DFT residual 𝕌_u − C(𝕌_r − 𝕐_y) − 𝕌_d is [C, I] times the
+    measurement noise, plus the controller state's drift over the record (0 in periodic
+    steady state), so σ̄ ≤ σ̄([C, I])·(V̄ + β) + CONTROLLER_RESIDUAL_RTOL·σ̄(𝕌).  A ratio
+    over 1 means the rig's controller is not C (a check, not a proof: a controller that
+    differs from C by less than the noise passes).
+
+    Parameters
+    ----------
+    e : Etfe
+        An estimate through the controller (``e.through_controller``).
+    error_bound : float
+        V̄ + β, the bound on σ̄(𝔼) of Park (4.19).
+
+    Returns
+    -------
+    float
+        The largest ratio over the bins (≤ 1: consistent with C).
+    """
+    assert e.controller_residual is not None and e.controller_gain is not None
+    allow = e.controller_gain * error_bound + CONTROLLER_RESIDUAL_RTOL * e.s_max_U
+    return float(np.max(e.controller_residual / np.maximum(allow, 1e-300)))
 
 
 def _withdraw(b: MarginBound) -> MarginBound:

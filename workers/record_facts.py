@@ -438,6 +438,7 @@ def estimate_record(
     statistical: bool = False,
     confidence: float = 0.95,
     actuator_limit: float | None = None,
+    controller_bins: ComplexArray | None = None,
 ) -> RecordEstimate:
     """ETFE, Park's bound and the fact numbers of one record (module docstring).
 
@@ -466,6 +467,10 @@ def estimate_record(
         The confidence level of statistical parts (default 0.95).
     actuator_limit : float or None, optional
         The actuator limit, to detect saturation (default ``None``).
+    controller_bins : ComplexArray or None, optional
+        (n_bins, m, p) complex, the tested C(e^{jθ_l}) at the design's bins, for a record of
+        fewer experiments than inputs estimated through the controller (default ``None``;
+        :func:`~ccert.workers.margin_from_data.estimate_margin`).
 
     Returns
     -------
@@ -487,6 +492,7 @@ def estimate_record(
             confidence=confidence,
             actuator_limit=actuator_limit,
             kappa=False,
+            controller_bins=controller_bins,
         )
     except EstimationError as exc:
         return RecordEstimate(trivial, "estimation_failed", str(exc), (), False, None, None, None)

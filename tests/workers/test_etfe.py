@@ -9,6 +9,7 @@ test-setup error, not a pass.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from pathlib import Path
 
@@ -24,14 +25,18 @@ from ccert.workers.error_bounds import (
     period_scatter,
     priors_from_model,
 )
-from ccert.workers.etfe import estimate, naive_etfe
-from ccert.workers.excitation import standard_design
+from ccert.workers.etfe import EstimationError, estimate, estimate_through_controller, naive_etfe
+from ccert.workers.excitation import ExcitationDesign, standard_design
 from ccert.workers.hinf import hinf_norm
 from ccert.workers.kappa_margins import input_sensitivity, kappa_ns
 from ccert.workers.lti import StateSpace, freqresp, ss
 from ccert.workers.margin import closed_loop, scale_controller, scale_plant
-from ccert.workers.margin_from_data import estimate_margin, q_sigma_max
-from ccert.workers.rig import simulate, true_loop
+from ccert.workers.margin_from_data import (
+    controller_residual_ratio,
+    estimate_margin,
+    q_sigma_max,
+)
+from ccert.workers.rig import RigOutput, simulate, true_loop, zoh
 
 EX = Path(__file__).resolve().parents[2] / "examples"
 
@@ -456,3 +461,149 @@ def test_u_max_prior_below_data_is_refused() -> None:
     pr = Priors(M=3.0, rho=0.95, u_bar=0.0, u_max=1.0, noise_bound=0.0)
     with pytest.raises(EstimationError, match="u_max"):
         estimate_margin(out.injected, out.measured, d, n_outputs=1, priors=pr)
+
+
+# --------------------------------------------------------------------------- through the controller
+
+
+def _discrete_cases() -> list[tuple[str, StateSpace, StateSpace, StateSpace, float, float]]:
+    """The soundness cases as discrete loops (ZOH of P and C): T = X·[C, I] holds exactly
+    for the loop the rig runs only when C acts on the sampled y."""
+    out = []
+    for name, P, C, _Tm, dt, S in _cases():
+        Pd = P if P.dt is not None else zoh(P, dt)
+        Cd = C if C.dt is not None else zoh(C, dt)
+        Pm = load_system(EX / "park_siso_plant_model.json") if name.startswith("park") else None
+        if name == "regan":
+            Pm = regan_loop(zeta_scale=1.1)[0]
+        Pmd = Pd if Pm is None else (Pm if Pm.dt is not None else zoh(Pm, dt))
+        out.append((name, Pd, Cd, true_loop(Pmd, Cd, dt), dt, S))
+    return out
+
+
+def _through(
+    P: StateSpace, C: StateSpace, d: ExcitationDesign, q: int, out: RigOutput
+) -> tuple[np.ndarray, np.ndarray, ExcitationDesign, np.ndarray]:
+    """The record of the first q experiments and C at the design's bins."""
+    dq = dataclasses.replace(d, Q=d.Q[:, :q])
+    Cb = freqresp(C, d.omega(np.asarray(d.bins[0])))
+    return out.injected[:q], out.measured[:q], dq, Cb
+
+
+def test_through_controller_equals_truth_noise_free_from_m_experiments() -> None:
+    """T̂ = 𝕐𝕍⁻¹·[C, I] from the first m experiments of the standard design equals the
+    true T at the bins, and the full design's Park (4.18) estimate, to rounding."""
+    for name, P, C, _Tm, dt, _S in _discrete_cases()[4:7]:  # regan (2×2), f100 (5×5)
+        m = P.n_inputs
+        # a long pre-experiment: the transients (which both estimates share) have decayed
+        d = standard_design(dt=dt, n_inputs=P.n_outputs + m, n_period=256, periods=1, n_pre=2048)
+        out = simulate(P, C, d, rng=np.random.default_rng(0))
+        Ttrue = freqresp(true_loop(P, C, dt), d.omega(np.asarray(d.bins[0])))
+        full = estimate(out.injected, out.measured, d)
+        for q in range(m, d.n_experiments):
+            e = estimate_through_controller(*_through(P, C, d, q, out))
+            assert e.through_controller and e.n_experiments == q
+            scale = np.max(np.abs(Ttrue))
+            assert np.max(np.abs(e.T - Ttrue)) < 1e-8 * scale, (name, q)
+            assert np.max(np.abs(e.T - full.T)) < 1e-8 * scale, (name, q)
+            # the residual u − C(r − y) − d is transient drift only: far under the signal
+            assert np.max(e.controller_residual) < 1e-6 * np.min(e.s_max_U), (name, q)
+
+
+def test_through_controller_needs_m_experiments_and_a_standard_design() -> None:
+    _name, P, C, _Tm, dt, _S = _discrete_cases()[4]
+    d = standard_design(dt=dt, n_inputs=4, n_period=128, periods=1, n_pre=128)
+    out = simulate(P, C, d, rng=np.random.default_rng(0))
+    with pytest.raises(EstimationError, match="singular"):
+        estimate_through_controller(*_through(P, C, d, 1, out))
+    w, z, d2, Cb = _through(P, C, d, 2, out)
+    with pytest.raises(EstimationError, match=r"\(bins, m, p\)"):
+        estimate_through_controller(w, z, d2, Cb[:, :, :1])
+    with pytest.raises(EstimationError, match="standard design"):
+        estimate_through_controller(w, z, dataclasses.replace(d2, method="zippered"), Cb)
+
+
+def test_a_record_of_another_controller_is_refused() -> None:
+    """The rig ran C_rig ≠ C: u − C(r − y) − d is signal, not noise, and the estimate
+    through C is refused (its bound would be of neither loop)."""
+    _name, P, C, Tm, dt, S = _discrete_cases()[4]
+    C_rig = dataclasses.replace(C, D=C.D * 1.05, C=C.C * 1.05)
+    d = standard_design(dt=dt, n_inputs=4, n_period=256, periods=2, n_pre=2048)
+    base = priors_from_model(Tm, safety=S, u_max=1.0)
+    for ctrl, ok in ((C, True), (C_rig, False)):
+        out = simulate(P, ctrl, d, rng=np.random.default_rng(3), noise=1e-4, noise_kind="uniform")
+        w, z, d2, Cb = _through(P, C, d, 2, out)
+        V = noise_bound_from_amplitude(1e-4, d.n_record, 4, 2)
+        pr = Priors(M=base.M, rho=base.rho, u_bar=0.0, u_max=1.0, noise_bound=V)
+        if ok:
+            est = estimate_margin(w, z, d2, n_outputs=2, priors=pr, controller_bins=Cb)
+            assert est.etfe.through_controller
+            assert controller_residual_ratio(est.etfe, V) < 0.1
+        else:
+            with pytest.raises(EstimationError, match="contradicts its controller"):
+                estimate_margin(w, z, d2, n_outputs=2, priors=pr, controller_bins=Cb)
+
+
+def _through_soundness(n_per: int, seed: int) -> tuple[int, int]:
+    """Seeded records of the first q ≥ m experiments: b⁻ ≤ b(P, C) ≤ b⁺ and bin-wise, every
+    time; returns (runs, informative runs)."""
+    rng = np.random.default_rng(seed)
+    n_runs = n_informative = 0
+    for name, P, C, Tmodel, dt, S in _discrete_cases():
+        Ttrue = true_loop(P, C, dt)
+        b_lo_true, b_hi_true = exact_b(Ttrue)
+        nin, m = Ttrue.n_inputs, P.n_inputs
+        base = priors_from_model(Tmodel, safety=S, u_max=1.0)
+        assert envelope_holds(Ttrue, base.M, base.rho), f"{name}: envelope prior violated"
+        for k in range(n_per):
+            N = int(rng.choice([256, 512])) if nin > 4 else int(rng.choice([512, 1024]))
+            K = int(rng.integers(1, 3))
+            Nr = int(rng.choice([0, N // 4, N]))
+            init = ["rest", "consecutive", "random"][k % 3]
+            v = float(rng.choice([0.0, 1e-4, 1e-3, 1e-2]))
+            d = standard_design(dt=dt, n_inputs=nin, n_period=N, periods=K, n_pre=Nr)
+            u_bar = {"rest": 0.0, "consecutive": 1.0, "random": 0.7}[init]
+            out = simulate(
+                P,
+                C,
+                d,
+                rng=np.random.default_rng(int(rng.integers(1 << 30))),
+                noise=v,
+                noise_kind="uniform",
+                noise_color=float(rng.choice([0.0, 0.8])),
+                initial=init,
+                u_bar=u_bar,
+            )
+            q = int(rng.integers(m, nin))  # fewer experiments than inputs
+            w, z, dq, Cb = _through(P, C, d, q, out)
+            V = noise_bound_from_amplitude(v, d.n_record, nin, q)
+            pr = Priors(M=base.M, rho=base.rho, u_bar=u_bar, u_max=1.0, noise_bound=V)
+            est = estimate_margin(
+                w, z, dq, n_outputs=P.n_outputs, priors=pr, kappa=False, controller_bins=Cb
+            )
+            b = est.bound
+            assert est.etfe.through_controller and b.kind == "deterministic"
+            assert b.b_lower <= b_lo_true, (name, N, K, Nr, init, v, q, b.b_lower, b_lo_true)
+            assert b.b_upper >= b_hi_true, (name, N, K, Nr, init, v, q, b.b_upper, b_hi_true)
+            bw = 1.0 / np.linalg.svd(freqresp(Ttrue, b.omega), compute_uv=False)[:, 0]
+            assert np.all(b.b_lower_bins <= np.minimum(bw, 1.0) * (1 + 1e-9))
+            assert np.all(b.b_upper_bins >= np.minimum(bw, 1.0) * (1 - 1e-9))
+            n_runs += 1
+            n_informative += b.b_lower > 0.2 * b_lo_true
+    return n_runs, n_informative
+
+
+def test_through_controller_bound_is_sound_on_seeded_records() -> None:
+    runs, informative = _through_soundness(2, 7)
+    assert runs == 2 * len(_discrete_cases())
+    assert informative >= 3
+
+
+@pytest.mark.slow  # long: the slow suite
+def test_through_controller_bound_is_sound_over_200_seeded_records() -> None:
+    """≥ 200 seeded records of m ≤ q < p + m experiments, noise, colour, transients: the
+    bound through the controller holds every time (as the standard design's does)."""
+    runs, informative = _through_soundness(30, 20261225)
+    print(f"through the controller: {runs} runs, 0 violations, {informative} informative")
+    assert runs >= 200
+    assert informative >= 30

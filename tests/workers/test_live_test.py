@@ -14,8 +14,15 @@ import pytest
 from ccert.schemas.documents import load_system
 from ccert.workers.error_bounds import priors_from_model
 from ccert.workers.excitation import standard_design, zippered_design
-from ccert.workers.live_test import LiveTest, predict_full_length, stop_rule, useless_rule
-from ccert.workers.lti import ss
+from ccert.workers.live_test import (
+    LiveTest,
+    cut_end,
+    predict_full_length,
+    record_cut,
+    stop_rule,
+    useless_rule,
+)
+from ccert.workers.lti import freqresp, ss
 from ccert.workers.margin import b_margin
 from ccert.workers.margin_from_data import estimate_margin
 from ccert.workers.rig import simulate, true_loop
@@ -277,3 +284,69 @@ def test_a_stable_loop_s_multisine_envelope_never_looks_like_growth() -> None:
                 worst_early = max(worst_early, first_period_growth(z[:n], 256))
     assert worst_periodic < GROWTH_RATIO and worst_early < EARLY_GROWTH_RATIO
     assert worst_early > 1.5  # the envelope is uneven: a quarter-based rule would misfire
+
+
+def test_record_cut_keeps_the_latest_whole_periods_of_enough_experiments() -> None:
+    d = standard_design(dt=1.0, n_inputs=4, n_period=8, periods=3, n_pre=8)  # E = 4, K·N = 24
+    # every experiment needed (Park (4.18)): periods of the last experiment only
+    assert record_cut(d, 4, 0) == (0, 0)
+    assert record_cut(d, 4, 3 * 24 + 7) == (0, 0)
+    assert record_cut(d, 4, 3 * 24 + 8) == (4, 1)
+    assert record_cut(d, 4, 4 * 24) == (4, 3)
+    assert record_cut(d, 4, 10**6) == (4, 3)
+    # through the controller, m = 2: from experiment 2's first period on
+    assert record_cut(d, 2, 24 + 7) == (0, 0)
+    assert record_cut(d, 2, 24 + 8) == (2, 1)
+    assert record_cut(d, 2, 2 * 24 + 5) == (2, 3)  # experiment 3 has no whole period yet
+    assert record_cut(d, 2, 2 * 24 + 17) == (3, 2)
+    for e, k in ((2, 1), (3, 2), (4, 3)):
+        assert record_cut(d, 2, cut_end(d, e, k)) == (e, k)
+
+
+def test_through_the_controller_bounds_come_from_experiment_m_on() -> None:
+    """Park's SISO loop (m = 1 of p + m = 2 inputs): estimated through C, the first period of
+    experiment 1 already bounds b(P, C) about as well as the whole record; every cut's
+    bound equals the batch path's on the record of the first e experiments cut at k
+    periods, and holds."""
+    C = park_controller(0.2, 0.2)
+    d = standard_design(dt=1.0, n_inputs=2, n_period=128, periods=4, n_pre=512)
+    rec = simulate(P, C, d, rng=np.random.default_rng(2), noise=1e-4, noise_kind="uniform")
+    pr = priors_from_model(
+        true_loop(P, C, 1.0), safety=3.0, u_max=1.0, u_bar=0.0, noise_amplitude=1e-4
+    )
+    Cb = freqresp(C, d.omega(np.asarray(d.bins[0])))
+    live = LiveTest(d, n_outputs=1, priors=pr, controller_bins=Cb)
+    assert live.needed == 1
+    got = feed(live, rec.injected.reshape(-1, 2), rec.measured.reshape(-1, 2), 37)
+    assert [(b.experiments, b.periods) for b in got] == [
+        (e, k) for e in (1, 2) for k in (1, 2, 3, 4)
+    ]
+    b_true = b_margin(P, C).b
+    for b in got:
+        e, k = b.experiments, b.periods
+        assert b.end == cut_end(d, e, k)
+        ref = estimate_margin(
+            rec.injected[:e, : k * 128],
+            rec.measured[:e, : k * 128],
+            live.cut_design(e, k),
+            n_outputs=1,
+            priors=live.priors_for(k, e),
+            kappa=False,
+            controller_bins=Cb,
+        )
+        assert b.estimate is not None and b.estimate.etfe.through_controller == (e == 1)
+        assert b.estimate.bound.b_lower == ref.bound.b_lower
+        assert b.estimate.bound.b_lower <= b_true <= b.estimate.bound.b_upper
+    first, whole = (b.estimate.bound.b_lower for b in (got[0], got[-1]) if b.estimate)
+    assert first >= 0.99 * whole  # 1 of 8 periods (here the interpolation term dominates)
+    assert "of 1 experiments" in got[0].where() and got[-1].where() == "4 periods"
+
+
+def test_a_controller_whose_first_experiments_cannot_separate_the_inputs_is_refused() -> None:
+    d = standard_design(dt=1.0, n_inputs=2, n_period=128, periods=1, n_pre=128)
+    nb = len(d.bins[0])
+    with pytest.raises(ValueError, match=r"\(bins, m, p\)"):
+        LiveTest(d, n_outputs=1, priors=None, controller_bins=np.zeros((nb, 2, 1)))
+    # Q's first column is [1, 1]: C = −1 cancels the injection, v = C·r + d = 0
+    with pytest.raises(ValueError, match="do not separate"):
+        LiveTest(d, n_outputs=1, priors=None, controller_bins=-np.ones((nb, 1, 1)))
