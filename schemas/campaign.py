@@ -317,6 +317,16 @@ class Campaign(BaseModel):
         "own --margin-floor applies too, the stricter of the two wins",
     )
 
+    estimate_through_controller: bool = Field(
+        default=False,
+        description="the rig runs each tested controller exactly as given (its discrete "
+        "realization on the record's sample time): a record of fewer experiments than inputs "
+        "is estimated as T̂ = X̂·[C, I] (Park (2.4)), so m of a standard design's p + m "
+        "experiments bound b(P, C) and a live test can stop from experiment m on; every "
+        "such record must show u − C(r − y) − d within its noise bound, or it is refused "
+        "(docs/estimation.md); needs a discrete-time campaign",
+    )
+
     @field_validator("alpha")
     @classmethod
     def _alpha(cls, v: float) -> float:
@@ -350,6 +360,12 @@ class Campaign(BaseModel):
             raise ValueError("alpha - delta_alpha must be ≥ 0")
         if self.delta_alpha is not None and self.alpha + self.delta_alpha >= 1:
             raise ValueError("alpha + delta_alpha must be < 1")
+        if self.estimate_through_controller and self.plant.dt is None:
+            raise ValueError(
+                "estimate_through_controller: the plant is continuous-time; T = X·[C, I] holds "
+                "for the sampled loop only when C is the discrete controller the rig runs "
+                "(discretize the campaign: ccert discretize)"
+            )
         return self
 
     @property

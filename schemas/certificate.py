@@ -69,6 +69,8 @@ class TestRecord(_Strict):
     priors: dict[str, Any]
     dt: float
     assumes: str
+    # estimated through the tested controller (a partial record, T = X·[C, I], Park (2.4))
+    through_controller: bool = False
     # what the estimate resolved: checked against the re-run (priors_used, band_interpolation)
     priors_used: dict[str, Any] | None = None
     interpolation: str | None = None

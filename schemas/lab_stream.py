@@ -138,9 +138,11 @@ LabRequest = Annotated[LabOpen | LabBatch | LabFinish, Field(discriminator="kind
 
 
 class LiveBound(_Model):
-    """The deterministic bound on the first ``periods`` periods (Park Thm 4.3.1)."""
+    """The deterministic bound on the first ``periods`` periods (Park Thm 4.3.1) of the
+    first ``experiments`` experiments (every one, unless estimated through the controller)."""
 
     periods: int
+    experiments: int | None = None
     b_lower: float
     b_upper: float
     kind: str

@@ -56,7 +56,8 @@ from .lti import System
 from .record_upload import EstimatePriors, RecordDoc
 
 # 4: a MIMO layout names its pivot and the margin jobs return its bounds (25 Dec 2026)
-PROTOCOL_VERSION = 4
+# 5: estimate jobs may estimate through the controller (through_controller, 25 Dec 2026)
+PROTOCOL_VERSION = 5
 
 # one key-expression chunk: no '/', no wildcards or '$' / '?' / '#'
 _CHUNK = r"[A-Za-z0-9][A-Za-z0-9_.\-]{0,127}"
@@ -367,6 +368,9 @@ class EstimateJob(_Model):
     band_edges: list[BandEdge] = Field(min_length=2)
     points: list[Annotated[float, Field(ge=0, allow_inf_nan=False)]]
     dt: float = Field(gt=0, allow_inf_nan=False)
+    # the campaign's estimate_through_controller: a record of fewer experiments than inputs
+    # is estimated through ``controller`` (T = X·[C, I], Park (2.4))
+    through_controller: bool = False
 
 
 class KCellJob(_Model):

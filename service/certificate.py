@@ -206,7 +206,7 @@ def record_derivation(job_payload: dict[str, Any], record: dict[str, Any]) -> di
     (sha256), the resolved priors and the sample time; ``verify`` re-runs the estimate job
     with the certificate's controllers, scaling, plant model and band edges.  The priors
     are the bound's assumptions: data cannot prove them (Park Thm 4.2.2)."""
-    return {
+    out = {
         "type": "test_record",
         "sha256": job_payload["sha256"],
         "record": record,
@@ -215,6 +215,10 @@ def record_derivation(job_payload: dict[str, Any], record: dict[str, Any]) -> di
         "assumes": "the priors hold for the tested (sampled) loop: σ̄(H(n)) ≤ M̃ρ̃ⁿ, "
         "|s(t)| ≤ u_max (ū before the pre-experiment), σ̄(𝕍) ≤ V̄",
     }
+    if job_payload.get("through_controller"):
+        out["through_controller"] = True
+        out["assumes"] += "; the rig ran exactly the tested controller (T = X·[C, I])"
+    return out
 
 
 def _verify_record_test(
@@ -242,6 +246,7 @@ def _verify_record_test(
                 "band_edges": doc["band_edges"],
                 "points": t["points"],
                 "dt": src["dt"],
+                "through_controller": bool(src.get("through_controller", False)),
             }
         )
     except ValidationError as err:

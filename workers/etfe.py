@@ -152,6 +152,12 @@ def estimate(injected: FloatArray, measured: FloatArray, design: ExcitationDesig
         Zb = Zf[:, :, bins, :]
         Um = np.transpose(Wb.mean(axis=1), (1, 2, 0))  # (nb, nin, e)
         Ym_per = np.transpose(Zb, (1, 2, 3, 0))  # (K, nb, nout, e)
+        if Um.shape[2] < Um.shape[1]:
+            raise EstimationError(
+                f"{Um.shape[2]} experiments for {Um.shape[1]} injected channels: the input "
+                "DFT matrix 𝕌 is not invertible (a partial record is estimated only through "
+                "the controller, estimate_through_controller)"
+            )
         s = np.linalg.svd(Um, compute_uv=False)
         if np.any(s[:, -1] <= 1e-12 * s[:, 0]):
             raise EstimationError("the input DFT matrix 𝕌 is singular at an excited bin")

@@ -914,8 +914,10 @@ def design_from_spec(
     if method == "zippered":
         if Q.shape[1] != 1 or not np.all(Q == 1.0):
             raise DesignError("a zippered design has one experiment: Q must be a column of ones")
-    elif s[-1] <= 1e-12 * s[0] or Q.shape[1] < Q.shape[0]:
-        raise DesignError("Q is singular or has fewer experiments than inputs")
+    elif s[-1] <= 1e-12 * s[0]:
+        # fewer experiments than inputs is a partial design: a record of the first m
+        # experiments, which only an estimate through the controller can use
+        raise DesignError("Q is singular: its experiments are not independent")
     return ExcitationDesign(
         method=method,
         dt=dt,

@@ -108,6 +108,30 @@ def record_cut(design: ExcitationDesign, needed: int, samples: int) -> tuple[int
     return 0, 0
 
 
+def experiments_needed(design: ExcitationDesign, n_outputs: int, through_controller: bool) -> int:
+    """The experiments a record of the design needs: all E, or m (the plant inputs) of a
+    standard design when it is estimated through the controller (T = X·[C, I]).
+
+    Parameters
+    ----------
+    design : ExcitationDesign
+        The streamed design.
+    n_outputs : int
+        p, the plant outputs (the design injects p + m channels).
+    through_controller : bool
+        Whether records are estimated through the known controller.
+
+    Returns
+    -------
+    int
+        min(E, m) through the controller on a standard design of E > 1 experiments, else E.
+    """
+    E = design.n_experiments
+    if not through_controller or E == 1 or design.method != "standard":
+        return E
+    return min(E, design.n_inputs - n_outputs)
+
+
 def cut_end(design: ExcitationDesign, experiments: int, periods: int) -> int:
     """The stream's samples at the end of period ``periods`` of experiment ``experiments``.
 
@@ -177,9 +201,9 @@ class LiveTest:
         self.design, self.n_outputs, self.priors = design, n_outputs, priors
         self.controller_bins = controller_bins
         E = design.n_experiments
-        self.needed = E
-        if controller_bins is not None and E > 1:
-            self.needed = min(E, design.n_inputs - n_outputs)
+        self.needed = experiments_needed(design, n_outputs, controller_bins is not None)
+        if self.needed < E:
+            assert controller_bins is not None
             _check_first_experiments(design, controller_bins, n_outputs, self.needed)
         K = design.periods
         self.cuts = [(e, k) for e in range(self.needed, E + 1) for k in range(1, K + 1)]

@@ -90,7 +90,7 @@ class _Running:
     reject_level: float
     fed: int = 0
     used: float = 0.0  # time.monotonic() of the last request (idle ones are dropped)
-    periods_planned: int = 0  # the last completed period the stop rules looked at
+    planned_end: int = 0  # the stream sample of the last cut the stop rules looked at
     planned_stop: StopState | None = None  # decided or useless at that period
 
 
@@ -163,12 +163,6 @@ def _stored_stop(row: LabStream) -> StopState | None:
     return StopState(
         rule=row.stop_rule, reason=row.stop_reason or "", samples=int(row.stop_samples or 0)
     )
-
-
-def _period_end(test: LiveTest, periods: int) -> int:
-    """The stream's samples at the end of period ``periods`` of the last experiment."""
-    d = test.design
-    return (d.n_experiments - 1) * d.n_record + periods * d.n_period
 
 
 def _geometry(design: dict[str, Any]) -> tuple[int, int, int]:
@@ -417,8 +411,8 @@ class LiveStreams:
         with self.svc._sf() as s:
             row = self._row(s, req.stream_id, who)
             if row.state == "finished":  # a finish sent again (its reply was lost)
-                N, _K, E = _geometry(row.request["meta"]["design"])
-                k = self._cut(row)
+                N, _K, _E = _geometry(row.request["meta"]["design"])
+                e, k = self._cut(row)
                 if k == 0:
                     return self._reply(row)  # it ended without a whole period: no record
                 rec = s.get(TestRecord, row.test_record_id) if row.test_record_id else None
@@ -429,7 +423,7 @@ class LiveStreams:
                         "test": LabTest(
                             test_id=str((rec.meta or {}).get("test_id")),
                             sha256=rec.sha256,
-                            samples=k * N * E,
+                            samples=k * N * e,
                             duplicate=True,
                         )
                     }
@@ -444,8 +438,8 @@ class LiveStreams:
             cut = self._cut(row)
             data = self._samples(s, row.id)
         meta = RecordMeta.model_validate(doc["meta"])
-        N, K, E = _geometry(doc["meta"]["design"])
-        k = cut
+        N, K, _E = _geometry(doc["meta"]["design"])
+        e, k = cut
         if k < 1:  # stopped (or ended) before one whole period: nothing to record
             with write_transaction(self.svc._sf) as s:
                 row2 = s.get(LabStream, stream_pk)
@@ -463,11 +457,15 @@ class LiveStreams:
             with self._guard:
                 self._running.pop(stream_pk, None)
             return reply
-        short = meta.model_copy(update={"design": meta.design.model_copy(update={"periods": k})})
+        Q = [row_q[:e] for row_q in meta.design.Q]  # the first e experiments' columns
+        short = meta.model_copy(
+            update={"design": meta.design.model_copy(update={"periods": k, "Q": Q})}
+        )
         ch = len(meta.design.channels)
         p = len(meta.output_names)
-        # experiment e is rows [e·K·N, (e+1)·K·N) of the stream; the record keeps k periods
-        x = np.stack([data[e * K * N : e * K * N + k * N] for e in range(E)])
+        # experiment i is rows [i·K·N, (i+1)·K·N) of the stream; the record keeps k periods
+        # of the first e
+        x = np.stack([data[i * K * N : i * K * N + k * N] for i in range(e)])
         body = make_upload(
             RecordMeta.model_validate(short.model_dump()),
             x[:, :, :ch],
@@ -490,7 +488,7 @@ class LiveStreams:
                 action="lab_stream.finish",
                 entity="lab_stream",
                 entity_id=stream_pk,
-                after={"test_id": out["test_id"], "sha256": out["sha256"], "samples": E * k * N},
+                after={"test_id": out["test_id"], "sha256": out["sha256"], "samples": e * k * N},
             )
             reply = self._reply(row2)
         with self._guard:
@@ -500,7 +498,7 @@ class LiveStreams:
                 "test": LabTest(
                     test_id=out["test_id"],
                     sha256=out["sha256"],
-                    samples=E * k * N,
+                    samples=e * k * N,
                     duplicate=not new,
                 )
             }
@@ -548,7 +546,7 @@ class LiveStreams:
         status = run.test.status()
         stop = None
         rule = stop_rule(run.test, status, margin_floor=run.floor)
-        new_period = status.bound is not None and status.bound.periods > run.periods_planned
+        new_period = status.bound is not None and status.bound.end > run.planned_end
         if rule.stop:
             stop = StopState(rule=rule.rule, reason=rule.reason, samples=status.samples)
         elif new_period:
@@ -561,7 +559,7 @@ class LiveStreams:
                     run, status.bound
                 )
         if status.bound is not None:
-            run.periods_planned = max(run.periods_planned, status.bound.periods)
+            run.planned_end = max(run.planned_end, status.bound.end)
         if stop is None:
             stop = run.planned_stop
         supersedes = stop is not None and (
@@ -593,7 +591,13 @@ class LiveStreams:
             if b.estimate is not None:
                 e = b.estimate.bound
                 out.append(
-                    LiveBound(periods=b.periods, b_lower=e.b_lower, b_upper=e.b_upper, kind=e.kind)
+                    LiveBound(
+                        periods=b.periods,
+                        experiments=b.experiments,
+                        b_lower=e.b_lower,
+                        b_upper=e.b_upper,
+                        kind=e.kind,
+                    )
                 )
         return out
 
@@ -617,9 +621,9 @@ class LiveStreams:
             return None
         return StopState(
             rule="decided",
-            reason=f"after {bound.periods} periods b⁻ = {lo:.4g}, b⁺ = {hi:.4g}: a longer "
+            reason=f"after {bound.where()} b⁻ = {lo:.4g}, b⁺ = {hi:.4g}: a longer "
             f"record cannot change the campaign's decisions ({settled} decided with it)",
-            samples=_period_end(run.test, bound.periods),
+            samples=bound.end,
         )
 
     @staticmethod
@@ -633,14 +637,12 @@ class LiveStreams:
         )
         if rule is None:
             return None
-        return StopState(
-            rule="useless", reason=rule.reason, samples=_period_end(run.test, bound.periods)
-        )
+        return StopState(rule="useless", reason=rule.reason, samples=bound.end)
 
     def _estimator(self, req: LabOpen, p: Any, idx: int) -> LiveTest:
         """The live estimator of the stream's design with the upload's resolved priors."""
         from ccert.workers.live_test import LiveTest
-        from ccert.workers.runtime.estimate_job import loop_priors
+        from ccert.workers.runtime.estimate_job import controller_at_bins, loop_priors
 
         from ..record_priors import PriorsError, resolve_priors
 
@@ -655,9 +657,16 @@ class LiveStreams:
         priors, why = loop_priors(pr, model, p.systems[idx], p.W_i, p.W_o, float(req.meta.dt))
         if priors is None:
             raise BadInput(f"lab stream: {why}")
+        design = req.meta.design.to_design()
         try:
+            through = None
+            if p.spec.estimate_through_controller:
+                through = controller_at_bins(p.systems[idx], design)
             return LiveTest(
-                req.meta.design.to_design(), n_outputs=len(req.meta.output_names), priors=priors
+                design,
+                n_outputs=len(req.meta.output_names),
+                priors=priors,
+                controller_bins=through,
             )
         except ValueError as exc:
             raise BadInput(f"lab stream: {exc}") from None
@@ -697,15 +706,21 @@ class LiveStreams:
             return np.zeros((0, 0))
         return np.concatenate([b.array() for b in batches])[from_sample - batches[0].start :]
 
-    @staticmethod
-    def _cut(row: LabStream) -> int:
-        """k, the periods per experiment the record keeps: the whole periods of the last
-        experiment stored, up to an unsafe stop if there was one (0: no record).  Samples a
-        lab recorded after a decided or useless stop (``--until-end``) are kept."""
-        N, K, E = _geometry(row.request["meta"]["design"])
+    def _cut(self, row: LabStream) -> tuple[int, int]:
+        """(e, k): the record keeps k periods of the first e experiments, the latest whole
+        periods stored (:func:`~ccert.workers.live_test.record_cut`; e = every experiment,
+        or from m on through the controller), up to an unsafe stop if there was one ((0, 0):
+        no record).  Samples a lab recorded after a decided or useless stop
+        (``--until-end``) are kept."""
+        from ccert.workers.live_test import experiments_needed, record_cut
+
+        meta = RecordMeta.model_validate(row.request["meta"])
+        design = meta.design.to_design()
+        through = precompute.prepare(self.svc, row.campaign_id).spec.estimate_through_controller
+        needed = experiments_needed(design, len(meta.output_names), through)
         cut_at = row.stop_samples if row.stop_rule == "unsafe" else None
         last = row.samples if cut_at is None else min(cut_at, row.samples)
-        return min(K, max(0, last - (E - 1) * K * N) // N)
+        return record_cut(design, needed, last)
 
     @staticmethod
     def _reply(row: LabStream) -> LabReply:

@@ -224,6 +224,27 @@ def record_test(
     return out, new
 
 
+def _check_experiments(design: Any, n_plant_inputs: int, through_controller: bool) -> None:
+    """Refuse a standard-design record whose experiments cannot determine T(P, C): fewer
+    than p + m need the campaign's estimate_through_controller, and then at least m (a
+    zippered design's one experiment sees a column of T per bin: Regan §2.1)."""
+    q, n = design.n_experiments, design.n_inputs
+    if q >= n or design.method != "standard":
+        return
+    if not through_controller:
+        raise BadInput(
+            f"test record: record.meta.design: {q} experiments for {n} injected channels do "
+            f"not determine T(P, C) (Park (4.18) needs {n}); record every experiment of the "
+            "design, or create the campaign with estimate_through_controller (the rig runs "
+            "C exactly; then m experiments suffice)"
+        )
+    if q < n_plant_inputs:
+        raise BadInput(
+            f"test record: record.meta.design: {q} experiments; an estimate through the "
+            f"controller needs {n_plant_inputs} (one per plant input)"
+        )
+
+
 def upload_record(
     svc: CampaignService,
     campaign_id: int,
@@ -287,6 +308,7 @@ def upload_record(
                 f"test record: record.meta.{field_name}: {got} channels, the "
                 f"campaign's plant has {want}"
             )
+    _check_experiments(rec.meta.design.to_design(), nu, p.spec.estimate_through_controller)
     try:
         priors = resolve_priors(body.priors, p.spec.priors, rec.meta)
     except PriorsError as exc:
@@ -363,6 +385,7 @@ def upload_record(
                     band_edges=[cast(Any, enc(float(x))) for x in p.band_edges],
                     points=[float(x) for x in p.points],
                     dt=float(dt),
+                    through_controller=p.spec.estimate_through_controller,
                 ).model_dump(mode="json", exclude={"kind"})
                 job = Job(
                     kind=KIND_ESTIMATE,

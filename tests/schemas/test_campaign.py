@@ -37,6 +37,10 @@ def test_minimal_form_and_defaults():
     assert c.strategy == "park" and c.scaling == "none" and not c.allow_statistical
     assert c.certify_level == c.reject_level == 0.2
     assert [e.id for e in c.controller_entries()] == ["a", "b"]
+    assert not c.estimate_through_controller
+    assert parse_campaign(
+        dict(MINIMAL, estimate_through_controller=True)
+    ).estimate_through_controller
     c2 = parse_campaign(dict(MINIMAL, scaling="none", strategy="ccert", delta_alpha=0.05))
     assert c2.certify_level == pytest.approx(0.15) and c2.reject_level == pytest.approx(0.25)
 
@@ -163,6 +167,16 @@ BAD = [
     ),
     (dict(MINIMAL, scaling={"W_i": [1.0], "W_o": [-1.0]}), "positive"),
     (dict(MINIMAL, plant={"type": "tf", "num": [1], "den": [1, 0.5], "dt": -1}), "dt"),
+    (
+        dict(
+            MINIMAL,
+            plant={"type": "tf", "num": [1], "den": [1, 0.5], "dt": None},
+            controllers=[{"type": "tf", "num": [0.2], "den": [1.0], "dt": None}],
+            estimate_through_controller=True,
+        ),
+        "estimate_through_controller: the plant is continuous-time",
+    ),
+    (dict(MINIMAL, estimate_through_controller="maybe"), "estimate_through_controller"),
 ]
 
 

@@ -163,8 +163,14 @@ def lab_run(
     return p
 
 
-def expected_record(design: Any, periods: int, plant: Path = EX / "park_siso_plant_true.json"):  # type: ignore[no-untyped-def]
-    """The record of the lab's simulation cut to ``periods``: (body arrays, sha256)."""
+def expected_record(  # type: ignore[no-untyped-def]
+    design: Any,
+    periods: int,
+    plant: Path = EX / "park_siso_plant_true.json",
+    experiments: int | None = None,
+):
+    """The record of the lab's simulation cut to ``periods`` of the first ``experiments``
+    (default all): (body arrays, sha256)."""
     P = load_system(plant)
     out = simulate(
         P,
@@ -175,7 +181,8 @@ def expected_record(design: Any, periods: int, plant: Path = EX / "park_siso_pla
         noise_kind="uniform",
         u_bar=max(design.u_max),
     )
-    cut = dataclasses.replace(design, periods=periods)
+    e = design.n_experiments if experiments is None else experiments
+    cut = dataclasses.replace(design, periods=periods, Q=design.Q[:, :e])
     meta = RecordMeta(
         dt=1.0,
         controller_id=TESTED,
@@ -186,8 +193,15 @@ def expected_record(design: Any, periods: int, plant: Path = EX / "park_siso_pla
         notes=f"live test on the simulated rig: noise uniform {NOISE:g}, seed {SEED}",
     )
     L = periods * design.n_period  # per experiment
-    rec = make_record(meta, out.injected[:, :L], out.measured[:, :L, :1], out.measured[:, :L, 1:])
+    w, z = out.injected[:e, :L], out.measured[:e, :L]
+    rec = make_record(meta, w, z[:, :, :1], z[:, :, 1:])
     return rec, hashlib.sha256(record_bytes(canonical_record(rec))).hexdigest()
+
+
+def _ok(p: Any) -> Any:
+    """A finished ``ccert lab run``, asserted to have succeeded."""
+    assert p.returncode == 0, p.stderr
+    return p
 
 
 def wait_test(ctx: dict[str, Any], test_id: str) -> dict[str, Any]:
@@ -275,7 +289,7 @@ def test_a_standard_design_is_streamed_experiment_after_experiment(
     assert out["bound"]["periods"] == d.periods
     assert out["bound"]["b_lower"] == pytest.approx(t["b_lower"], rel=1e-9)
     zippered = wait_test(
-        served, json.loads(lab_run(served, "--stream-id", "clean-1").stdout)["test"]["test_id"]
+        served, json.loads(_ok(lab_run(served, "--stream-id", "clean-1")).stdout)["test"]["test_id"]
     )
     assert t["b_lower"] > 5 * zippered["b_lower"]
     row, _ = stream_rows(served, "standard-1")
@@ -672,6 +686,80 @@ def test_a_decided_stop_saves_test_time_and_gives_the_full_record_s_decisions(
         batch_dec = wait_until(lambda: settled(batch_cid), 120, "the batch campaign's decisions")
     assert live_dec == batch_dec
     assert list(live_dec.values()) == ["certified", "certified"]  # sound: both b ≫ 0.05
+
+
+def test_through_the_controller_a_standard_test_stops_in_its_first_experiment(
+    served: dict[str, Any],
+) -> None:
+    """A campaign with estimate_through_controller: T = X·[C, I] needs m = 1 of the standard
+    design's 2 experiments, so the decided stop comes within experiment 1.  The stored
+    record is those periods of experiment 1 (the hand-made cut's sha256); uploaded by hand
+    to a twin campaign it gives the same decisions, and a campaign without the option
+    refuses it (one experiment cannot separate T there)."""
+    srv: Served = served["srv"]
+    d = served["standard"]
+    pair = spec(alpha=0.05, estimate_through_controller=True)
+    keep = {TESTED, "rho=(-0.125,0.25)"}
+    pair["controllers"] = [c for c in pair["controllers"] if c["id"] in keep]
+    with srv.client() as c:
+        ids = []
+        for doc in (pair, pair, {**pair, "estimate_through_controller": False}):
+            r = c.post("/campaigns", json=doc)
+            assert r.status_code == 201, r.text
+            ids.append(r.json()["id"])
+        for cid in ids:
+            wait_until(
+                lambda cid=cid: c.get(f"/campaigns/{cid}").json()["status"] == "ready",
+                120,
+                "ready",
+            )
+    live_cid, batch_cid, plain_cid = ids
+    p = lab_run(
+        {**served, "cid": live_cid}, "--stream-id", "through-1", design="standard.json", stops=True
+    )
+    assert p.returncode == 0, p.stderr
+    out = json.loads(p.stdout)
+    assert out["stop"]["rule"] == "decided", out
+    assert "of 1 experiments" in out["stop"]["reason"]
+    planned = out["planned_samples"]
+    assert out["stored_samples"] <= d.n_record < planned  # within the first experiment
+    k = out["test"]["samples"] // N
+    assert 1 <= k <= d.periods and out["test"]["samples"] == k * N
+    rec, sha = expected_record(d, k, experiments=1)
+    assert out["test"]["sha256"] == sha
+    done = wait_test({**served, "cid": live_cid}, out["test"]["test_id"])
+    assert done["status"] == "done" and done["b_lower"] > 0.05
+    from ccert.schemas.record_upload import make_upload
+
+    body = make_upload(rec.meta, rec.injected, rec.y, rec.u, PRIORS)
+    with srv.client() as c:
+        r = c.post(f"/campaigns/{plain_cid}/tests", json=body)
+        assert r.status_code == 422 and "estimate_through_controller" in r.text, r.text
+        assert c.get(f"/campaigns/{plain_cid}/tests").json()["tests"] == []
+        r = c.post(f"/campaigns/{batch_cid}/tests", json=body)
+        assert r.status_code == 202, r.text
+        batch = wait_test({**served, "cid": batch_cid}, r.json()["test_id"])
+        assert (batch["b_lower"], batch["b_upper"]) == (done["b_lower"], done["b_upper"])
+
+        def settled(cid: int) -> dict[str, Any] | None:
+            dec = c.get(f"/campaigns/{cid}/decisions").json()
+            got = {d["controller"]: d["outcome"] for d in dec["controllers"]}
+            return None if None in got.values() else got
+
+        live_dec = wait_until(lambda: settled(live_cid), 120, "the live campaign's decisions")
+        batch_dec = wait_until(lambda: settled(batch_cid), 120, "the batch campaign's decisions")
+        cert = c.get(f"/campaigns/{live_cid}/certificate").json()
+    assert live_dec == batch_dec == {TESTED: "certified", "rho=(-0.125,0.25)": "certified"}
+    # the certificate says the record was estimated through C, and verify re-derives it so
+    from ccert.service.certificate import digest, verify_certificate
+
+    src = cert["tests"][0]["derived_from"]
+    assert src["through_controller"] is True and "ran exactly the tested" in src["assumes"]
+    assert verify_certificate(cert).ok
+    bad = json.loads(json.dumps(cert))
+    del bad["tests"][0]["derived_from"]["through_controller"]
+    bad["digest"] = digest(bad)
+    assert not verify_certificate(bad).ok  # Park (4.18) cannot estimate one experiment
 
 
 def test_a_margin_floor_above_the_loop_s_margin_stops_the_test_as_unsafe(

@@ -19,6 +19,8 @@ from ccert.schemas.record_upload import EstimatePriors, decode_record, record_by
 
 from ..error_bounds import Priors, priors_from_model
 from ..etfe import ComplexArray
+from ..excitation import ExcitationDesign
+from ..lti import freqresp
 from ..margin import diag_scaling, scale_controller, scale_plant
 from ..margin_from_data import MarginEstimate
 from ..record_facts import FactNumbers, Status, estimate_record, trivial_numbers
@@ -109,10 +111,44 @@ def run_estimate_job(job: EstimateJob) -> EstimateOutcome:
         band_edges=edges,
         points=points,
         actuator_limit=rec.meta.actuator_limit,
+        controller_bins=controller_at_bins(job.controller, design)
+        if job.through_controller
+        else None,
     )
     return _outcome(
         r.numbers, r.status, r.reason, r.warnings, r.growth_ratio, r.frf, r.estimate, priors
     )
+
+
+def controller_at_bins(controller: SystemDoc, design: ExcitationDesign) -> ComplexArray:
+    """C(e^{jθ_l}) at a standard design's bins, (n_bins, m, p): what a record is estimated
+    through (:func:`~ccert.workers.etfe.estimate_through_controller`), unscaled like the
+    record.
+
+    Parameters
+    ----------
+    controller : SystemDoc
+        The tested controller, discrete on the design's sample time.
+    design : ExcitationDesign
+        The record's design.
+
+    Returns
+    -------
+    ComplexArray
+        The controller's frequency response at ω_l = 2πl/(N·dt).
+
+    Raises
+    ------
+    ValueError
+        If the controller is not discrete on the design's sample time.
+    """
+    C = parse_system(controller, "controller")
+    if C.dt is None or abs(C.dt - design.dt) > 1e-12 * design.dt:
+        raise ValueError(
+            f"an estimate through the controller needs C discrete at the record's dt = "
+            f"{design.dt:g} s, C has dt = {C.dt}"
+        )
+    return freqresp(C, design.omega(np.asarray(design.bins[0])))
 
 
 def _finite(x: float) -> float | None:
