@@ -1,6 +1,7 @@
 """Live tests against the batch flow on whole campaigns (issue 16).
 
 Run:  python benchmarks/bench_live_campaigns.py [--speed 50] [--periods 8] [--quick]
+          [--through-controller]
 
 Starts ``python -m ccert serve`` (SQLite, the embedded router, one worker process) and runs
 each campaign to the end twice through its API (tests/live_flow.py): the batch flow (every
@@ -12,8 +13,10 @@ Campaigns: Park's SISO campaign at α = 0.3 (N = 256) and the sampled Regan 2×2
 ``--quick``: Park's only.  Prints per flow the tests, recorded samples (the test time: what
 the lab ran, pre-experiments excluded), decisions, unsound decisions against the truth and
 wall time, then the ratio live/batch of the recorded samples in the same run.  A stop saves
-at most (K − 1)/(E·K) of a test of E experiments, since a bound needs every experiment;
-the ceiling is printed beside the ratio.
+at most (K − 1)/(E·K) of a test of E experiments when a bound needs every experiment, and
+1 − ((m − 1)·K + 1)/(E·K) with ``--through-controller`` (the campaigns'
+estimate_through_controller: m of the p + m experiments bound b(P, C)); the ceiling is
+printed beside the ratio.
 """
 
 from __future__ import annotations
@@ -52,6 +55,12 @@ def main() -> None:
     ap.add_argument("--speed", type=float, default=50.0)
     ap.add_argument("--periods", type=int, default=8, help="K of the lab's design")
     ap.add_argument("--quick", action="store_true", help="Park's SISO campaign only")
+    ap.add_argument(
+        "--through-controller",
+        action="store_true",
+        help="create the campaigns with estimate_through_controller (both flows)",
+    )
+    ap.add_argument("--only-2x2", action="store_true", help="the 2×2 campaign only")
     args = ap.parse_args()
     K = args.periods
     park = json.loads((EX / "park_siso_campaign.json").read_text())
@@ -73,6 +82,10 @@ def main() -> None:
                 standard_design(dt=0.01, n_inputs=4, n_period=2048, periods=K, n_pre=2048),
             )
         )
+    if args.only_2x2:
+        cases = cases[1:]
+    for _name, spec, _truth, _d in cases:
+        spec["estimate_through_controller"] = bool(args.through_controller)
     with tempfile.TemporaryDirectory() as tmp:
         srv = Served(Path(tmp), deployment="benchlive")
         srv.start()
@@ -97,7 +110,9 @@ def main() -> None:
                     )
                     print("  " + summary(got[mode], spec, truth), flush=True)
                 live, batch = got["live"], got["batch"]
-                ceiling = (K - 1) / (d.n_experiments * K)
+                E = d.n_experiments
+                m = E // 2 if args.through_controller else E  # p = m here: E = p + m
+                ceiling = 1 - ((m - 1) * K + 1) / (E * K)
                 print(
                     f"  live/batch recorded samples {live.recorded / batch.recorded:.3f} "
                     f"(saving {1 - live.recorded / batch.recorded:.1%}, ceiling "

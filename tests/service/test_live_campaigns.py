@@ -3,12 +3,14 @@ at α = 0.3 and the sampled Regan 2×2, run to the end through ``ccert serve``, 
 streamed by ``ccert lab run --simulate-plant … --speed 50`` and stopped where the
 coordinator says, against the same campaign with every planned record uploaded whole.
 
-What must hold: the same decisions, no decision the truth contradicts, and less recorded
-test time.  On Park's plant, with Park's standard design (two experiments streamed back to
-back, N = 256, K = 8), every test that a period of the second experiment settles stops
-there: ≥ 30 % less.  The 2×2 loop needs four experiments (N = 2048, K = 4), and a bound
-needs all of them, so a stop can save at most (K − 1)/(4K) of a test (18.75 %); the test
-checks that the saving is real and within that ceiling (docs/live-tests.md, "Limits").
+What must hold: the same decisions, no decision the truth contradicts, and ≥ 30 % less
+recorded test time.  On Park's plant, with Park's standard design (two experiments streamed
+back to back, N = 256, K = 8), every test that a period of the second experiment settles
+stops there.  The 2×2 loop's standard design has four experiments (N = 2048, K = 4); with a
+bound only on all four, a stop could save at most (K − 1)/(4K) = 18.75 %, so its campaign
+is run with ``estimate_through_controller``: T = X·[C, I] (Park (2.4)), its first two
+experiments bound b(P, C), and a stop can save up to 1 − (K + 1)/(4K) = 68.75 %
+(docs/live-tests.md, docs/estimation.md).
 """
 
 from __future__ import annotations
@@ -72,10 +74,11 @@ def test_park_siso_at_alpha_0_3_live_tests_decide_the_same_with_30_percent_less_
     assert any(t.stop and t.stop["rule"] == "decided" for t in live.tests)
 
 
-def test_a_sampled_2x2_campaign_live_tests_decide_the_same_with_less_test_time(
+def test_a_sampled_2x2_campaign_through_the_controller_decides_the_same_with_30_percent_less_test_time(
     srv: Served,
 ) -> None:
     spec = json.loads((EX / "regan_2x2_sampled.json").read_text())
+    spec["estimate_through_controller"] = True
     truth = EX / "regan_2x2_sampled.truth.json"
     K = 4
     d = standard_design(dt=0.01, n_inputs=4, n_period=2048, periods=K, n_pre=2048)
@@ -85,7 +88,7 @@ def test_a_sampled_2x2_campaign_live_tests_decide_the_same_with_less_test_time(
     assert sum(v == "rejected" for v in live.decisions.values()) >= 10
     assert unsound(live, spec, truth) == [] and unsound(batch, spec, truth) == []
     saving = 1 - live.recorded / batch.recorded
-    ceiling = (K - 1) / (4 * K)  # a bound needs all four experiments
-    assert 0.1 < saving <= ceiling + 1e-9, saving
+    ceiling = 1 - ((2 - 1) * K + 1) / (4 * K)  # a bound from the first period of the 2nd
+    assert 0.30 <= saving <= ceiling + 1e-9, saving
     assert any(t.stop and t.stop["rule"] == "decided" for t in live.tests)
     assert all(t.stop is None or t.stop["rule"] in ("decided", "useless") for t in live.tests)
