@@ -452,6 +452,7 @@ def _serve(args: argparse.Namespace, pending: list[int], holder: dict[str, Any])
     import uvicorn
 
     from ccert.service.api import create_app
+    from ccert.service.api.server import GRACEFUL_SECONDS
     from ccert.service.memory import limit_arenas
 
     limit_arenas()  # before the server's and Zenoh's threads exist (service/memory.py)
@@ -528,7 +529,9 @@ def _serve(args: argparse.Namespace, pending: list[int], holder: dict[str, Any])
             return out
         app = create_app(settings)
         server = holder["server"] = _make_server(
-            uvicorn.Config(app, log_level="warning", lifespan="on")
+            uvicorn.Config(
+                app, log_level="warning", lifespan="on", timeout_graceful_shutdown=GRACEFUL_SECONDS
+            )
         )
         if pending:
             server.should_exit = True  # uvicorn then starts up and shuts down at once

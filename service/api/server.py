@@ -14,16 +14,28 @@ from typing import Any
 
 import uvicorn
 
+# uvicorn waits for every open response before it stops; Server-Sent Events (the dashboard's
+# live view) never end, so without a limit a coordinator watched by a browser would not stop.
+GRACEFUL_SECONDS = 10  # uvicorn takes whole seconds
+
 
 class ThreadedServer:
-    def __init__(self, app: Any, *, name: str = "ccert-api") -> None:
+    def __init__(
+        self, app: Any, *, name: str = "ccert-api", graceful_seconds: int = GRACEFUL_SECONDS
+    ) -> None:
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
         self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         self._sock.bind(("127.0.0.1", 0))
         self.port = int(self._sock.getsockname()[1])
         self.url = f"http://127.0.0.1:{self.port}"
         self.server = uvicorn.Server(
-            uvicorn.Config(app, log_level="warning", lifespan="on", log_config=None)
+            uvicorn.Config(
+                app,
+                log_level="warning",
+                lifespan="on",
+                log_config=None,
+                timeout_graceful_shutdown=graceful_seconds,
+            )
         )
         self.thread = threading.Thread(target=self._run, name=name, daemon=True)
 

@@ -182,7 +182,7 @@ class LiveStreams:
         self._guard = threading.Lock()
         # the live view: a version per campaign, bumped at every change of one of its
         # streams; watchers wait on the condition
-        self._changed = threading.Condition()
+        self._versions_lock = threading.Lock()
         self._versions: dict[int, int] = {}
 
     def _lock(self, stream_id: str) -> threading.Lock:
@@ -224,18 +224,13 @@ class LiveStreams:
     # ------------------------------------------------------------------ the live view
 
     def _bump(self, campaign_id: int) -> None:
-        with self._changed:
+        with self._versions_lock:
             self._versions[campaign_id] = self._versions.get(campaign_id, 0) + 1
-            self._changed.notify_all()
 
     def version(self, campaign_id: int) -> int:
-        with self._changed:
-            return self._versions.get(campaign_id, 0)
-
-    def wait(self, campaign_id: int, seen: int, timeout: float) -> int:
-        """The campaign's view version once it is past ``seen`` (or after ``timeout`` s)."""
-        with self._changed:
-            self._changed.wait_for(lambda: self._versions.get(campaign_id, 0) > seen, timeout)
+        """The campaign's view version: it grows at every change of one of its streams (the
+        Server-Sent Events poll it without a thread, so that a watcher holds none)."""
+        with self._versions_lock:
             return self._versions.get(campaign_id, 0)
 
     def view(self, campaign_id: int) -> LiveView:

@@ -110,6 +110,60 @@ def test_api_still_needs_token(live: Live) -> None:
     assert httpx.get(live.base + "/healthz").status_code == 200
 
 
+# --------------------------------------------------------------------------- live events
+
+
+def _watch(base: str, cid: int, token: str) -> socket.socket:
+    """A raw Server-Sent Events watcher of ``/campaigns/{cid}/live``, its first event read."""
+    u = urlparse(base)
+    # 5 s: with a thread per waiting watcher, the 41st would wait 15 s for one
+    sock = socket.create_connection((u.hostname, u.port), timeout=5)
+    sock.sendall(
+        f"GET {API}/campaigns/{cid}/live HTTP/1.1\r\nHost: {u.netloc}\r\n"
+        f"Authorization: Bearer {token}\r\nAccept: text/event-stream\r\n\r\n".encode()
+    )
+    got = b""
+    while b"event: live" not in got:
+        chunk = sock.recv(65536)
+        assert chunk, got
+        got += chunk
+    assert got.startswith(b"HTTP/1.1 200"), got[:200]
+    return sock
+
+
+def test_live_watchers_hold_no_thread_and_do_not_keep_the_server_from_stopping(
+    tmp_path: Path,
+) -> None:
+    """More open live views than the server's thread pool (40) leave the API answering, and
+    the server stops with watchers still connected (within its graceful-shutdown limit):
+    the events poll the view's version on the event loop instead of a thread waiting."""
+    url = migrated_url("sqlite", tmp_path, None)
+    app = create_app(Settings(database_url=url, admin_token=ADMIN))
+    srv = ThreadedServer(app, graceful_seconds=1)
+    assert srv.start(30)
+    watchers: list[socket.socket] = []
+    try:
+        with httpx.Client(
+            base_url=srv.url + API, headers={"Authorization": f"Bearer {ADMIN}"}, timeout=60
+        ) as c:
+            token = c.post("/tokens", json={"role": "team", "label": "w"}).json()["token"]
+            spec = park_spec()
+            spec["controllers"] = spec["controllers"][:3]
+            r = c.post("/campaigns", json=spec, headers={"Authorization": f"Bearer {token}"})
+            assert r.status_code == 201, r.text
+            cid = r.json()["id"]
+            c.headers["Authorization"] = f"Bearer {token}"
+            assert wait_ready(c, cid)["status"] == "ready"
+            watchers = [_watch(srv.url, cid, token) for _ in range(48)]
+            assert c.get(f"/campaigns/{cid}", timeout=5).status_code == 200
+        srv.stop()
+        assert not srv.thread.is_alive()
+    finally:
+        for w in watchers:
+            w.close()
+        srv.stop()
+
+
 # --------------------------------------------------------------------------- browser
 
 

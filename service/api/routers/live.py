@@ -5,6 +5,7 @@ finish), and a comment every 15 s so that proxies keep the connection."""
 
 from __future__ import annotations
 
+import asyncio
 from collections.abc import AsyncIterator
 
 from fastapi import APIRouter, Request, Response
@@ -19,6 +20,10 @@ from .errors import AUTH, responses
 router = APIRouter(tags=["live tests"])
 
 KEEPALIVE_SECONDS = 15.0
+# The event loop polls the view's version rather than a worker thread waiting on it: a
+# waiting thread per watcher would exhaust the thread pool (40 threads) and hold a
+# disconnected watcher, and the server's shutdown, up to KEEPALIVE_SECONDS.
+POLL_SECONDS = 0.2
 
 
 @router.get(
@@ -39,16 +44,15 @@ async def get_live(
         view = first
         while True:
             yield f"event: live\nid: {view.version}\ndata: {view.model_dump_json()}\n\n"
-            seen = view.version
-            while True:
+            seen, quiet = view.version, 0.0
+            while service.live.version(campaign_id) <= seen:
                 if await request.is_disconnected():
                     return
-                now = await run_in_threadpool(
-                    service.live.wait, campaign_id, seen, KEEPALIVE_SECONDS
-                )
-                if now > seen:
-                    break
-                yield ": keep-alive\n\n"
+                await asyncio.sleep(POLL_SECONDS)
+                quiet += POLL_SECONDS
+                if quiet >= KEEPALIVE_SECONDS:
+                    yield ": keep-alive\n\n"
+                    quiet = 0.0
             view = await run_in_threadpool(service.live.view, campaign_id)
 
     return StreamingResponse(
