@@ -462,6 +462,7 @@ def test_refused_requests_exit_2_and_store_nothing(
 # --------------------------------------------------------------------------- k-cells
 
 
+@pytest.mark.in_child  # waits on processes: overlaps the main run
 def test_a_kcell_campaign_through_ccert_serve_gives_the_cells_of_ccert_certify(
     tmp_path: Path, cli: Cli
 ) -> None:

@@ -487,6 +487,7 @@ def test_heartbeats_extend_a_fenced_lease_and_tell_a_stale_holder(
     token.undeclare()
 
 
+@pytest.mark.in_child  # waits on processes: overlaps the main run
 def test_a_job_longer_than_its_lease_is_kept_by_heartbeats(tmp_path: Path) -> None:
     """A 5 s job under a 1.5 s lease: the heartbeats (every 0.5 s) keep it with its worker,
     although a second, idle worker would take any expired lease at once."""
@@ -581,6 +582,7 @@ def _children(pid: int) -> list[int]:
     return out
 
 
+@pytest.mark.in_child  # waits on processes: overlaps the main run
 def test_ccert_worker_with_concurrency_runs_jobs_at_once_in_spawned_processes(
     coord: Coordinator,
 ) -> None:
