@@ -57,7 +57,9 @@ from .record_upload import EstimatePriors, RecordDoc
 
 # 4: a MIMO layout names its pivot and the margin jobs return its bounds (25 Dec 2026)
 # 5: estimate jobs may estimate through the controller (through_controller, 25 Dec 2026)
-PROTOCOL_VERSION = 5
+# 6: an estimate job's priors may carry a confidence instead of a noise bound (a statistical
+#    fact with V̄ from the record, 25 Dec 2026)
+PROTOCOL_VERSION = 6
 
 # one key-expression chunk: no '/', no wildcards or '$' / '?' / '#'
 _CHUNK = r"[A-Za-z0-9][A-Za-z0-9_.\-]{0,127}"
@@ -704,7 +706,9 @@ class EstimateOutcome(_Model):
     kind: Literal["campaign.estimate"] = "campaign.estimate"
     b_lower: Unit
     b_upper: Unit
-    bound_kind: Literal["deterministic"]
+    bound_kind: Literal["deterministic", "statistical"]
+    # a statistical fact's confidence (V̄ estimated from the record, EstimatePriors.confidence)
+    confidence: float | None = Field(default=None, gt=0, lt=1)
     stable: bool
     band_lower: list[Unit]
     points: list[FiniteFloat]

@@ -29,7 +29,10 @@ Priors (Park Thm 4.2.2 / 4.3.1; what the deterministic bound needs beyond the da
   below the recorded amplitude);
 * the noise: ``noise_bound`` V̄ ≥ σ̄(𝕍^l) of the K·N-record noise DFT matrix, or
   ``noise_amplitude`` v with |v_i(t)| ≤ v on every measured channel (then
-  V̄ = √(channels·experiments)·√(K·N)·v, ``noise_bound_from_amplitude``).
+  V̄ = √(channels·experiments)·√(K·N)·v, ``noise_bound_from_amplitude``); or, in a campaign
+  with ``allow_statistical``, ``noise_from_data`` c: V̄ estimated from the record's
+  noise-only bins at confidence c (``noise_bound_from_data``), and the fact is
+  *statistical*.
 
 Fields missing from the upload are taken from the campaign's ``priors``; a prior that is
 still missing refuses the upload (:func:`ccert.service.record_priors.resolve_priors`).
@@ -141,6 +144,15 @@ class UploadPriors(BaseModel):
     noise_amplitude: float | None = Field(
         default=None, ge=0, description="|v_i(t)| ≤ this on every measured channel"
     )
+    noise_from_data: float | None = Field(
+        default=None,
+        gt=0,
+        lt=1,
+        description="estimate V̄ from the record's noise-only bins at this confidence "
+        "instead of a noise prior: the bound is then statistical (white noise, Regan §2.2; "
+        "needs two periods or null bins), accepted only where the campaign allows "
+        "statistical bounds",
+    )
 
     @model_validator(mode="after")
     def _consistent(self) -> UploadPriors:
@@ -148,8 +160,13 @@ class UploadPriors(BaseModel):
             raise ValueError("give M and rho together")
         if self.M is not None and self.from_model_safety is not None:
             raise ValueError("give either M and rho or from_model_safety, not both")
-        if self.noise_bound is not None and self.noise_amplitude is not None:
-            raise ValueError("give either noise_bound or noise_amplitude, not both")
+        given = [
+            n
+            for n in ("noise_bound", "noise_amplitude", "noise_from_data")
+            if getattr(self, n) is not None
+        ]
+        if len(given) > 1:
+            raise ValueError(f"give one of noise_bound, noise_amplitude, noise_from_data: {given}")
         return self
 
 
@@ -190,12 +207,17 @@ class EstimatePriors(BaseModel):
     safety: float | None = Field(default=None, ge=1)
     u_max: float = Field(gt=0)
     u_bar: float = Field(ge=0)
-    noise_bound: float = Field(ge=0)
+    noise_bound: float | None = Field(default=None, ge=0)
     noise_amplitude: float | None = Field(default=None, ge=0)
+    # set instead of noise_bound: V̄ is estimated from the record at this confidence, and the
+    # fact is statistical (UploadPriors.noise_from_data)
+    confidence: float | None = Field(default=None, gt=0, lt=1)
     sources: dict[str, str] = Field(default_factory=dict)
 
     @model_validator(mode="after")
     def _envelope(self) -> EstimatePriors:
+        if (self.noise_bound is None) == (self.confidence is None):
+            raise ValueError("give noise_bound, or confidence for a V̄ estimated from the data")
         if self.envelope == "explicit" and (self.M is None or self.rho is None):
             raise ValueError("an explicit envelope needs M and rho")
         if self.envelope == "model" and self.safety is None:

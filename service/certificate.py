@@ -215,6 +215,13 @@ def record_derivation(job_payload: dict[str, Any], record: dict[str, Any]) -> di
         "assumes": "the priors hold for the tested (sampled) loop: σ̄(H(n)) ≤ M̃ρ̃ⁿ, "
         "|s(t)| ≤ u_max (ū before the pre-experiment), σ̄(𝕍) ≤ V̄",
     }
+    conf = (job_payload["priors"] or {}).get("confidence")
+    if conf is not None:  # V̄ estimated from the record: a statistical fact
+        out["assumes"] = out["assumes"].replace(
+            "σ̄(𝕍) ≤ V̄",
+            f"the noise is white, so that V̄ estimated from the record's noise-only bins "
+            f"bounds σ̄(𝕍) with probability ≥ {conf:g} (statistical)",
+        )
     if job_payload.get("through_controller"):
         out["through_controller"] = True
         out["assumes"] += "; the rig ran exactly the tested controller (T = X·[C, I])"

@@ -21,10 +21,15 @@ class PriorsError(ValueError):
 
 
 def resolve_priors(
-    upload: UploadPriors, campaign: CampaignPriors | None, meta: RecordMeta
+    upload: UploadPriors,
+    campaign: CampaignPriors | None,
+    meta: RecordMeta,
+    *,
+    allow_statistical: bool = False,
 ) -> EstimatePriors:
     """The upload's priors, completed from the campaign's; :class:`PriorsError` if one is
-    still missing (module docstring)."""
+    still missing, or if the upload asks for a V̄ from the data (a statistical fact) where
+    the campaign does not allow statistical bounds (module docstring)."""
     c = campaign or CampaignPriors()
     src: dict[str, str] = {}
     M: float | None = None
@@ -62,8 +67,18 @@ def resolve_priors(
         u_max, src["u_max"] = max(meta.design.u_max), "design"
     d = meta.design
     amp: float | None = None
-    V: float
-    if upload.noise_bound is not None:
+    V: float | None
+    confidence: float | None = None
+    if upload.noise_from_data is not None:
+        if not allow_statistical:
+            raise PriorsError(
+                "priors.noise_from_data: a V̄ estimated from the data gives a statistical "
+                "bound, and this campaign does not allow statistical bounds "
+                "(allow_statistical: false); give noise_bound or noise_amplitude"
+            )
+        V, confidence = None, upload.noise_from_data
+        src["noise_bound"] = f"estimated from the record at confidence {confidence:g}"
+    elif upload.noise_bound is not None:
         V, src["noise_bound"] = upload.noise_bound, "upload"
     elif upload.noise_amplitude is not None or c.noise_amplitude is not None:
         amp = upload.noise_amplitude if upload.noise_amplitude is not None else c.noise_amplitude
@@ -92,5 +107,6 @@ def resolve_priors(
         u_bar=u_bar,
         noise_bound=V,
         noise_amplitude=amp,
+        confidence=confidence,
         sources=src,
     )

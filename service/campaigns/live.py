@@ -642,7 +642,9 @@ class LiveStreams:
         from ..record_priors import PriorsError, resolve_priors
 
         try:
-            pr = resolve_priors(req.priors, p.spec.priors, req.meta)
+            pr = resolve_priors(
+                req.priors, p.spec.priors, req.meta, allow_statistical=p.spec.allow_statistical
+            )
         except PriorsError as exc:
             raise BadInput(f"lab stream: {exc}") from None
         with self.svc._sf() as s:

@@ -310,7 +310,9 @@ def upload_record(
             )
     _check_experiments(rec.meta.design.to_design(), nu, p.spec.estimate_through_controller)
     try:
-        priors = resolve_priors(body.priors, p.spec.priors, rec.meta)
+        priors = resolve_priors(
+            body.priors, p.spec.priors, rec.meta, allow_statistical=p.spec.allow_statistical
+        )
     except PriorsError as exc:
         raise BadInput(f"test record: {exc}") from None
     amp = recorded_amplitude(rec.injected, meta.design.to_design())
@@ -542,7 +544,7 @@ def commit_estimate(
         b_lower=out.b_lower,
         b_upper=out.b_upper,
         bound_kind=out.bound_kind,
-        confidence=None,
+        confidence=out.confidence,
         job_id=job_id,
         detail={
             "test_id": tid,

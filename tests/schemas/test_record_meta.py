@@ -115,3 +115,28 @@ def test_nothing_half_stored_on_failure(tmp_path: Path) -> None:
         save_record(make_record(meta, w, y[:, :10], u), target)
     assert not target.exists()
     assert list(tmp_path.iterdir()) == []
+
+
+def test_upload_priors_take_one_noise_prior_and_the_job_s_priors_one_of_v_bar_or_confidence() -> (
+    None
+):
+    from pydantic import ValidationError
+
+    from ccert.schemas.record_upload import EstimatePriors, UploadPriors
+
+    assert UploadPriors(noise_from_data=0.95).noise_from_data == 0.95
+    for bad in (
+        {"noise_from_data": 0.95, "noise_amplitude": 1e-4},
+        {"noise_from_data": 0.95, "noise_bound": 1.0},
+        {"noise_bound": 1.0, "noise_amplitude": 1e-4},
+    ):
+        with pytest.raises(ValidationError, match="give one of"):
+            UploadPriors.model_validate(bad)
+    for c in (0.0, 1.0, 1.5):
+        with pytest.raises(ValidationError, match="noise_from_data"):
+            UploadPriors(noise_from_data=c)
+    base = {"envelope": "explicit", "M": 2.0, "rho": 0.9, "u_max": 1.0, "u_bar": 0.0}
+    assert EstimatePriors.model_validate({**base, "confidence": 0.9}).noise_bound is None
+    for bad in ({}, {"noise_bound": 1.0, "confidence": 0.9}):
+        with pytest.raises(ValidationError, match="noise_bound, or confidence"):
+            EstimatePriors.model_validate({**base, **bad})

@@ -12,6 +12,7 @@ for the same records, and the decisions those of the offline ``run_campaign`` wi
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 from pathlib import Path
@@ -126,7 +127,8 @@ def offline() -> dict[str, Any]:
 class RigTeam:
     """The test team with the simulated rig: one record per proposed test, as RigLab."""
 
-    def __init__(self, st: dict[str, Any]) -> None:
+    def __init__(self, st: dict[str, Any], cfg: RigConfig = CFG) -> None:
+        self.cfg = cfg
         camp = parse_campaign(small_spec(), "campaign")
         sc = st["scaling"]
         W_i = None if sc["W_i"] is None else np.diag(sc["W_i"])
@@ -141,10 +143,10 @@ class RigTeam:
         self.count = 0
 
     def record(self, name: str) -> dict[str, Any]:
-        seed = int(np.random.SeedSequence([CFG.seed, self.count]).generate_state(1)[0])
+        seed = int(np.random.SeedSequence([self.cfg.seed, self.count]).generate_state(1)[0])
         self.count += 1
         C = self.ctrls[name]
-        recipe, why = make_recipe(CFG, self.truth, C, self.points, self.model, seed)
+        recipe, why = make_recipe(self.cfg, self.truth, C, self.points, self.model, seed)
         assert recipe is not None, why
         design, out = simulate_recipe(recipe, self.truth, C)
         p = self.truth.n_outputs
@@ -759,3 +761,51 @@ def test_uploads_that_cannot_do_their_job_say_so(live: Live) -> None:
     assert any(
         "record too short to certify" in w and "ccert excite --plan" in w for w in t["warnings"]
     ), t["warnings"]
+
+
+def test_a_noise_bound_from_the_data_gives_a_statistical_fact_where_the_campaign_allows_it(
+    live: Live,
+) -> None:
+    """``priors.noise_from_data`` (V̄ estimated from the record's noise-only bins): refused,
+    storing nothing, by a campaign without ``allow_statistical``; where it is allowed the
+    fact is statistical at that confidence and brackets the true margin, the certificate
+    says so and ``verify`` re-derives it (an altered confidence fails)."""
+    spec = small_spec()
+    with live.client(ADMIN) as c:
+        cids = []
+        for allow in (False, True):
+            r = c.post("/campaigns", json={**spec, "allow_statistical": allow})
+            assert r.status_code == 201, r.text
+            cids.append(r.json()["id"])
+        default_cid, stat_cid = cids
+        st = wait_ready(c, stat_cid, timeout=90)
+        assert st["status"] == "ready" and wait_ready(c, default_cid)["status"] == "ready"
+        name = c.get(f"/campaigns/{stat_cid}/next").json()["controller"]
+        body = RigTeam(st, dataclasses.replace(CFG, periods=2)).record(name)
+        assert body["record"]["meta"]["design"]["periods"] == 2  # noise-only bins exist
+        priors = {k: v for k, v in PRIORS.items() if k != "noise_amplitude"}
+        body = {**body, "priors": {**priors, "noise_from_data": 0.95}}
+        before = row_counts(live.db_url)
+        r = c.post(f"/campaigns/{default_cid}/tests", json=body)
+        assert r.status_code == 422, r.text
+        assert "noise_from_data" in r.text and "allow_statistical" in r.text
+        assert row_counts(live.db_url) == before
+        r = c.post(f"/campaigns/{stat_cid}/tests", json=body)
+        assert r.status_code == 202, r.text
+        t = wait_test(c, stat_cid, r.json()["test_id"])
+        assert t["status"] == "done", t
+        assert t["kind"] == "statistical" and t["confidence"] == 0.95, t
+        assert 0 < t["b_lower"] <= TRUE_B[name] <= t["b_upper"], (t, TRUE_B[name])
+        cert = c.get(f"/campaigns/{stat_cid}/certificate").json()
+    one = next(x for x in cert["tests"] if x["test_id"] == t["test_id"])
+    src = one["derived_from"]
+    assert src["priors"]["confidence"] == 0.95 and src["priors"]["noise_bound"] is None
+    assert "statistical" in src["assumes"] and one["kind"] == "statistical"
+    rep = verify_certificate(cert)
+    assert rep.ok, rep.failures[:3]
+    bad = json.loads(json.dumps(cert))
+    next(x for x in bad["tests"] if x["test_id"] == t["test_id"])["derived_from"]["priors"][
+        "confidence"
+    ] = 0.5
+    bad["digest"] = digest(bad)
+    assert not verify_certificate(bad).ok

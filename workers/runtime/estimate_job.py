@@ -110,6 +110,8 @@ def run_estimate_job(job: EstimateJob) -> EstimateOutcome:
         priors=priors,
         band_edges=edges,
         points=points,
+        statistical=job.priors.confidence is not None,
+        confidence=job.priors.confidence or 0.95,
         actuator_limit=rec.meta.actuator_limit,
         controller_bins=controller_at_bins(job.controller, design)
         if job.through_controller
@@ -171,7 +173,8 @@ def _outcome(
     return EstimateOutcome(
         b_lower=n.b_lower,
         b_upper=n.b_upper,
-        bound_kind="deterministic",
+        bound_kind=n.kind,
+        confidence=n.confidence,
         stable=n.stable,
         band_lower=[float(x) for x in n.band_lower],
         points=[float(x) for x in n.points],
@@ -237,6 +240,8 @@ def verify_record_fact(
         msgs.append(f"{tid}: stable {stored['stable']} vs {again.stable} re-run")
     if "kind" in stored and stored["kind"] != again.bound_kind:
         msgs.append(f"{tid}: kind {stored['kind']!r} vs {again.bound_kind!r} re-run")
+    if "confidence" in stored and stored["confidence"] != again.confidence:
+        msgs.append(f"{tid}: confidence {stored['confidence']!r} vs {again.confidence!r} re-run")
     for name in ("b_lower", "b_upper"):
         x = stored.get(name)
         y = float(getattr(again, name))
