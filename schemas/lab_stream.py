@@ -154,6 +154,14 @@ class StopState(_Model):
     rule: StopRule
     reason: str
     samples: int = Field(description="the samples stored when the rule was decided")
+    confidence: float | None = Field(
+        default=None,
+        gt=0,
+        lt=1,
+        description="a statistical decided stop (campaigns with allow_statistical): the "
+        "confidence of its bound at this look, V̄ estimated from the data; the record is "
+        "estimated the same way and its fact is statistical",
+    )
 
 
 class LabTest(_Model):

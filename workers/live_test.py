@@ -310,6 +310,41 @@ class LiveTest:
             return PeriodBound(k, None, str(exc), growth, e, end)
         return PeriodBound(k, est, None, growth, e, end)
 
+    def look_confidence(self, confidence: float) -> float:
+        """The confidence of one look that keeps ``confidence`` over the whole test.
+
+        A statistical bound checked at each of the test's L cuts, the test stopped at the
+        first one that settles, covers with probability ≥ 1 − L·(1 − c_look) = confidence
+        (Bonferroni over the looks).  A bound checked again and again at the level itself
+        would not: stopping where it happens to settle selects its lucky draws."""
+        return 1.0 - (1.0 - confidence) / len(self.cuts)
+
+    def statistical_bound(self, bound: PeriodBound, confidence: float) -> MarginEstimate | None:
+        """The bound on the same cut as ``bound`` with V̄ estimated from the record's
+        noise-only bins at ``confidence`` (white noise;
+        :func:`~ccert.workers.error_bounds.noise_bound_from_data`, as a record uploaded
+        with ``noise_from_data`` is estimated), the other priors as given.  Statistical;
+        None without priors, without noise-only bins (one period of a design without null
+        bins) or where the estimate fails."""
+        if self.priors is None:
+            return None
+        e, k = bound.experiments, bound.periods
+        w, z = self.record(k, e)
+        priors = dataclasses.replace(self.priors, noise_bound=None, noise_amplitude=None)
+        try:
+            return estimate_margin(
+                w,
+                z,
+                self.cut_design(e, k),
+                n_outputs=self.n_outputs,
+                priors=priors,
+                confidence=confidence,
+                kappa=False,
+                controller_bins=self.controller_bins,
+            )
+        except (EstimationError, ValueError):  # ValueError: no noise-only bins
+            return None
+
     def priors_for(self, periods: int, experiments: int | None = None) -> Priors | None:
         """The priors of the bound on the first ``periods`` periods (of the first
         ``experiments``, default all): with an amplitude prior |v(t)| ≤ v,

@@ -77,6 +77,8 @@ __all__ = ["IDLE_SECONDS", "LiveStreams"]
 # An open stream's estimator (all its samples) is dropped from memory after this long
 # without a request; its next batch rebuilds it from the stored batches, as after a restart.
 IDLE_SECONDS = 900.0
+# The coverage a statistical decided stop keeps over all the looks of one test (Bonferroni).
+STATISTICAL_CONFIDENCE = 0.95
 
 
 @dataclass
@@ -88,6 +90,7 @@ class _Running:
     floor: float | None  # the stricter of the lab's and the campaign's margin floor
     certify_level: float  # the campaign's a_c and a_r (the useless rule)
     reject_level: float
+    allow_statistical: bool = False  # the campaign's: a statistical decided stop is offered
     fed: int = 0
     used: float = 0.0  # time.monotonic() of the last request (idle ones are dropped)
     planned_end: int = 0  # the stream sample of the last cut the stop rules looked at
@@ -161,7 +164,10 @@ def _stored_stop(row: LabStream) -> StopState | None:
     if row.stop_rule is None:
         return None
     return StopState(
-        rule=row.stop_rule, reason=row.stop_reason or "", samples=int(row.stop_samples or 0)
+        rule=row.stop_rule,
+        reason=row.stop_reason or "",
+        samples=int(row.stop_samples or 0),
+        confidence=row.stop_confidence,
     )
 
 
@@ -431,6 +437,7 @@ class LiveStreams:
             cid, stream_pk = row.campaign_id, row.id
             doc = dict(row.request)
             cut = self._cut(row)
+            stop_confidence = row.stop_confidence if row.stop_rule == "decided" else None
             data = self._samples(s, row.id)
         meta = RecordMeta.model_validate(doc["meta"])
         N, K, _E = _geometry(doc["meta"]["design"])
@@ -461,12 +468,17 @@ class LiveStreams:
         # experiment i is rows [i·K·N, (i+1)·K·N) of the stream; the record keeps k periods
         # of the first e
         x = np.stack([data[i * K * N : i * K * N + k * N] for i in range(e)])
+        priors = dict(doc["priors"])
+        if stop_confidence is not None:  # stopped on a statistical bound: estimated so
+            for name in ("noise_bound", "noise_amplitude"):
+                priors.pop(name, None)
+            priors["noise_from_data"] = stop_confidence
         body = make_upload(
             RecordMeta.model_validate(short.model_dump()),
             x[:, :, :ch],
             x[:, :, ch : ch + p],
             x[:, :, ch + p :],
-            doc["priors"],
+            priors,
         )
         out, new = records.upload_record(
             self.svc, cid, body, actor, idempotency_key=f"lab-stream:{req.stream_id}"
@@ -528,6 +540,7 @@ class LiveStreams:
                     max(floors) if floors else None,
                     float(p.spec.certify_level),
                     float(p.spec.reject_level),
+                    allow_statistical=bool(p.spec.allow_statistical),
                 )
                 with self._guard:
                     self._running[stream_pk] = run
@@ -550,8 +563,10 @@ class LiveStreams:
             if status.bound.growth_ratio <= GROWTH_RATIO:
                 # a record cut here that the estimate job flags for growth would be a
                 # "not stable" fact, not the one the what-if plans assume: no planned stop
-                run.planned_stop = self._decided(cid, run, status.bound) or self._useless(
-                    run, status.bound
+                run.planned_stop = (
+                    self._decided(cid, run, status.bound)
+                    or self._decided_statistical(cid, run, status.bound)
+                    or self._useless(run, status.bound)
                 )
         if status.bound is not None:
             run.planned_end = max(run.planned_end, status.bound.end)
@@ -566,14 +581,19 @@ class LiveStreams:
                 row.bounds = [b.model_dump() for b in self._bounds(run)]
                 if supersedes and stop is not None:
                     row.stop_rule, row.stop_reason = stop.rule, stop.reason
-                    row.stop_samples = stop.samples
+                    row.stop_samples, row.stop_confidence = stop.samples, stop.confidence
                     audit(
                         s,
                         actor="coordinator",
                         action="lab_stream.stop",
                         entity="lab_stream",
                         entity_id=row.id,
-                        after={"rule": stop.rule, "reason": stop.reason, "samples": stop.samples},
+                        after={
+                            "rule": stop.rule,
+                            "reason": stop.reason,
+                            "samples": stop.samples,
+                            "confidence": stop.confidence,
+                        },
                     )
         with self.svc._sf() as s:
             return self._reply(self._row(s, stream_id, who))
@@ -602,16 +622,7 @@ class LiveStreams:
         if est is None or est.bound.kind != "deterministic":
             return None
         lo, hi = float(est.bound.b_lower), float(est.bound.b_upper)
-        loaded = precompute.load(self.svc, campaign_id)
-        ctrls = loaded.prepared.controllers  # scaled, as the exact-gap jobs scale them
-
-        def exact_gap(i: int, j: int) -> tuple[float, bool]:
-            from ccert.workers.nugap import nugap
-
-            r = nugap(ctrls[i], ctrls[j])
-            return float(r.nugap_upper), bool(r.wnc.holds)
-
-        settled = longer_record_changes_nothing(loaded.facts(), run.index, lo, hi, exact_gap)
+        settled = self._settled(campaign_id, run, lo, hi)
         if settled is None:
             return None
         return StopState(
@@ -621,12 +632,58 @@ class LiveStreams:
             samples=bound.end,
         )
 
+    def _decided_statistical(self, campaign_id: int, run: _Running, bound: Any) -> StopState | None:
+        """In a campaign that allows statistical bounds: ``decided`` when the statistical
+        bound of the same cut (V̄ from the data, :meth:`LiveTest.statistical_bound`) settles
+        what a longer record could, at the per-look confidence that keeps
+        :data:`STATISTICAL_CONFIDENCE` over all the test's looks.  The stop carries that
+        confidence and the record is estimated at it (``noise_from_data``)."""
+        if not run.allow_statistical or run.test.priors is None:
+            return None
+        if run.test.priors.noise_bound is None:
+            return None  # the stream's own bounds are statistical already
+        conf = run.test.look_confidence(STATISTICAL_CONFIDENCE)
+        est = run.test.statistical_bound(bound, conf)
+        if est is None or est.bound.b_lower > est.bound.b_upper:
+            return None
+        lo, hi = float(est.bound.b_lower), float(est.bound.b_upper)
+        settled = self._settled(campaign_id, run, lo, hi)
+        if settled is None:
+            return None
+        return StopState(
+            rule="decided",
+            reason=f"after {bound.where()} the statistical bound (V̄ from the data, "
+            f"confidence {conf:.4g} at this look, ≥ {STATISTICAL_CONFIDENCE:g} over the "
+            f"test's {len(run.test.cuts)} looks) b⁻ = {lo:.4g}, b⁺ = {hi:.4g}: a longer "
+            f"record cannot change the campaign's decisions ({settled} decided with it)",
+            samples=bound.end,
+            confidence=conf,
+        )
+
+    def _settled(self, campaign_id: int, run: _Running, lo: float, hi: float) -> int | None:
+        """How many decisions a fact b ∈ [lo, hi] of the tested controller settles for
+        good (:func:`longer_record_changes_nothing`), or None."""
+        loaded = precompute.load(self.svc, campaign_id)
+        ctrls = loaded.prepared.controllers  # scaled, as the exact-gap jobs scale them
+
+        def exact_gap(i: int, j: int) -> tuple[float, bool]:
+            from ccert.workers.nugap import nugap
+
+            r = nugap(ctrls[i], ctrls[j])
+            return float(r.nugap_upper), bool(r.wnc.holds)
+
+        return longer_record_changes_nothing(loaded.facts(), run.index, lo, hi, exact_gap)
+
     @staticmethod
     def _useless(run: _Running, bound: Any) -> StopState | None:
         """``useless`` when the planned length is predicted to settle nothing
         (:func:`~ccert.workers.live_test.useless_rule`)."""
         from ccert.workers.live_test import useless_rule
 
+        if run.allow_statistical and run.test.priors is not None:
+            # the prediction is of the deterministic bound; a later period's statistical
+            # bound (not predicted) may still settle: no useless stop here
+            return None
         rule = useless_rule(
             run.test, bound, certify_level=run.certify_level, reject_level=run.reject_level
         )

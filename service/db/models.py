@@ -331,6 +331,8 @@ class LabStream(Base):
     stop_rule: Mapped[str | None] = mapped_column(String(16))  # decided | unsafe | useless
     stop_reason: Mapped[str | None] = mapped_column(Text)
     stop_samples: Mapped[int | None] = mapped_column(Integer)
+    # a statistical decided stop: the confidence its record is estimated at
+    stop_confidence: Mapped[float | None] = mapped_column(Float)
     # the deterministic bound at every completed period: [{periods, b_lower, b_upper, kind}]
     bounds: Mapped[list[dict[str, Any]]] = mapped_column(JSONType, default=list)
     test_record_id: Mapped[int | None] = mapped_column(

@@ -831,6 +831,64 @@ def test_a_test_too_noisy_to_settle_anything_is_stopped_as_useless(
     assert t["status"] == "done" and t["b_lower"] < 0.2 and t["b_upper"] >= 0.2, t
 
 
+def test_where_statistical_bounds_are_allowed_a_noisy_test_stops_decided_on_one(
+    served: dict[str, Any],
+) -> None:
+    """The noisy test above (|v| ≤ 0.06, standard design) in a campaign of the tested
+    controller alone with ``allow_statistical``: its deterministic bound never reaches
+    α = 0.2 (b⁻ ≈ 0.14), but the statistical bound of a cut (V̄ from the data, at
+    1 − 0.05/L for the test's L looks; b⁻ ≈ 0.23 at two periods) certifies it, so the
+    coordinator stops ``decided`` with that confidence.  The stored test is statistical
+    at it, brackets the sampled loop's b, and its certificate verifies."""
+    from ccert.service.certificate import verify_certificate
+    from ccert.workers.hinf import hinf_norm
+    from ccert.workers.rig import true_loop
+
+    srv: Served = served["srv"]
+    root: Path = served["root"]
+    (root / "noisy-priors.json").write_text(json.dumps({**PRIORS, "noise_amplitude": 0.06}))
+    with srv.client() as c:
+        alone = spec(allow_statistical=True)
+        alone["controllers"] = [x for x in alone["controllers"] if x["id"] == TESTED]
+        r = c.post("/campaigns", json=alone)
+        assert r.status_code == 201, r.text
+        cid = r.json()["id"]
+        wait_until(lambda: c.get(f"/campaigns/{cid}").json()["status"] == "ready", 120, "ready")
+    p = lab_run(
+        {**served, "cid": cid},
+        "--stream-id",
+        "statistical-1",
+        "--noise",
+        "0.06",
+        "--priors",
+        str(root / "noisy-priors.json"),
+        design="standard.json",
+        stops=True,
+    )
+    assert p.returncode == 0, p.stderr
+    out = json.loads(p.stdout)
+    d = served["standard"]
+    looks = d.periods  # the bounds come at the periods of the last experiment
+    conf = 1 - 0.05 / looks
+    stop = out["stop"]
+    assert stop["rule"] == "decided" and "statistical" in stop["reason"], out
+    assert stop["confidence"] == pytest.approx(conf, rel=1e-12)
+    assert out["stored_samples"] < out["planned_samples"]
+    row, _ = stream_rows(served, "statistical-1")
+    assert row.stop_rule == "decided" and row.stop_confidence == stop["confidence"]
+    t = wait_test({**served, "cid": cid}, out["test"]["test_id"])
+    assert t["status"] == "done" and t["kind"] == "statistical", t
+    assert t["confidence"] == stop["confidence"]
+    assert t["b_lower"] > 0.2  # certifies what the deterministic bound could not
+    h = hinf_norm(true_loop(load_system(EX / "park_siso_plant_true.json"), controller(TESTED), 1.0))
+    assert t["b_lower"] <= 1 / h.value and t["b_upper"] >= 1 / h.upper, (t, h)
+    with srv.client() as c:
+        cert = c.get(f"/campaigns/{cid}/certificate").json()
+    one = next(x for x in cert["tests"] if x["test_id"] == t["test_id"])
+    assert one["derived_from"]["priors"]["confidence"] == stop["confidence"]
+    assert verify_certificate(cert).ok
+
+
 def test_a_campaign_s_margin_floor_stops_live_tests_as_unsafe(served: dict[str, Any]) -> None:
     """margin_floor in the campaign (no --margin-floor from the lab): the first bound of the
     standard design has b⁺ ≈ 0.93 < 0.95, so the test stops as unsafe.  A floor out of

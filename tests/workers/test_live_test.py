@@ -350,3 +350,39 @@ def test_a_controller_whose_first_experiments_cannot_separate_the_inputs_is_refu
     # Q's first column is [1, 1]: C = −1 cancels the injection, v = C·r + d = 0
     with pytest.raises(ValueError, match="do not separate"):
         LiveTest(d, n_outputs=1, priors=None, controller_bins=-np.ones((nb, 1, 1)))
+
+
+def test_the_statistical_bound_of_a_cut_estimates_v_bar_from_the_data_at_the_look_level() -> None:
+    """A standard design (4 looks: the periods of its second experiment): each look is at
+    1 − 0.05/4 (Bonferroni over the looks); the statistical bound of a one-period cut is
+    None (no noise-only bins), of a longer cut the batch estimate with V̄ from the data,
+    tighter than the amplitude prior's deterministic bound and still bracketing b."""
+    C = park_controller(-0.125, 0.5)
+    d = standard_design(dt=1.0, n_inputs=2, n_period=256, periods=4, n_pre=256)
+    rec = simulate(P, C, d, rng=np.random.default_rng(4), noise=0.02, noise_kind="uniform")
+    pr = priors_from_model(
+        true_loop(P, C, 1.0), safety=3.0, u_max=1.0, u_bar=0.0, noise_amplitude=0.02
+    )
+    live = LiveTest(d, n_outputs=1, priors=pr)
+    got = feed(live, rec.injected.reshape(-1, 2), rec.measured.reshape(-1, 2), 64)
+    assert len(live.cuts) == 4 and live.look_confidence(0.95) == pytest.approx(1 - 0.05 / 4)
+    c = live.look_confidence(0.95)
+    assert live.statistical_bound(got[0], c) is None
+    b_true = b_margin(P, C).b
+    for b in got[1:]:
+        st = live.statistical_bound(b, c)
+        assert st is not None and st.bound.kind == "statistical" and st.bound.confidence == c
+        k = b.periods
+        ref = estimate_margin(
+            rec.injected[:, : k * 256],
+            rec.measured[:, : k * 256],
+            replace(d, periods=k),
+            n_outputs=1,
+            priors=replace(pr, noise_bound=None, noise_amplitude=None),
+            confidence=c,
+            kappa=False,
+        )
+        assert (st.bound.b_lower, st.bound.b_upper) == (ref.bound.b_lower, ref.bound.b_upper)
+        det = b.estimate.bound  # type: ignore[union-attr]
+        assert st.bound.b_lower > det.b_lower and st.bound.b_upper <= det.b_upper
+        assert st.bound.b_lower <= b_true <= st.bound.b_upper
