@@ -621,16 +621,7 @@ class LiveStreams:
         est = bound.estimate
         if est is None or est.bound.kind != "deterministic":
             return None
-        lo, hi = float(est.bound.b_lower), float(est.bound.b_upper)
-        settled = self._settled(campaign_id, run, lo, hi)
-        if settled is None:
-            return None
-        return StopState(
-            rule="decided",
-            reason=f"after {bound.where()} b⁻ = {lo:.4g}, b⁺ = {hi:.4g}: a longer "
-            f"record cannot change the campaign's decisions ({settled} decided with it)",
-            samples=bound.end,
-        )
+        return self._decided_on(campaign_id, run, bound, est.bound, "", None)
 
     def _decided_statistical(self, campaign_id: int, run: _Running, bound: Any) -> StopState | None:
         """In a campaign that allows statistical bounds: ``decided`` when the statistical
@@ -646,18 +637,32 @@ class LiveStreams:
         est = run.test.statistical_bound(bound, conf)
         if est is None or est.bound.b_lower > est.bound.b_upper:
             return None
-        lo, hi = float(est.bound.b_lower), float(est.bound.b_upper)
+        what = (
+            f" the statistical bound (V̄ from the data, confidence {conf:.4g} at this look, "
+            f"≥ {STATISTICAL_CONFIDENCE:g} over the test's {len(run.test.cuts)} looks)"
+        )
+        return self._decided_on(campaign_id, run, bound, est.bound, what, conf)
+
+    def _decided_on(
+        self,
+        campaign_id: int,
+        run: _Running,
+        bound: Any,
+        b: Any,
+        what: str,
+        confidence: float | None,
+    ) -> StopState | None:
+        """``decided`` on the bound ``b`` (b⁻, b⁺) of the cut ``bound``, or None."""
+        lo, hi = float(b.b_lower), float(b.b_upper)
         settled = self._settled(campaign_id, run, lo, hi)
         if settled is None:
             return None
         return StopState(
             rule="decided",
-            reason=f"after {bound.where()} the statistical bound (V̄ from the data, "
-            f"confidence {conf:.4g} at this look, ≥ {STATISTICAL_CONFIDENCE:g} over the "
-            f"test's {len(run.test.cuts)} looks) b⁻ = {lo:.4g}, b⁺ = {hi:.4g}: a longer "
+            reason=f"after {bound.where()}{what} b⁻ = {lo:.4g}, b⁺ = {hi:.4g}: a longer "
             f"record cannot change the campaign's decisions ({settled} decided with it)",
             samples=bound.end,
-            confidence=conf,
+            confidence=confidence,
         )
 
     def _settled(self, campaign_id: int, run: _Running, lo: float, hi: float) -> int | None:

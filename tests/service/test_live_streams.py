@@ -625,6 +625,23 @@ def test_the_live_view_follows_a_stream_in_the_terminal_and_in_chromium(
     assert view["alpha"] == 0.2 and one["test_id"] == out["test"]["test_id"]
 
 
+def created(srv: Served, *docs: dict[str, Any]) -> list[int]:
+    """The ids of new campaigns of these documents, once each is ready."""
+    with srv.client() as c:
+        ids = []
+        for doc in docs:
+            r = c.post("/campaigns", json=doc)
+            assert r.status_code == 201, r.text
+            ids.append(int(r.json()["id"]))
+        for cid in ids:
+            wait_until(
+                lambda cid=cid: c.get(f"/campaigns/{cid}").json()["status"] == "ready",
+                120,
+                "ready",
+            )
+    return ids
+
+
 def test_a_decided_stop_saves_test_time_and_gives_the_full_record_s_decisions(
     served: dict[str, Any],
 ) -> None:
@@ -639,19 +656,7 @@ def test_a_decided_stop_saves_test_time_and_gives_the_full_record_s_decisions(
     pair = spec(alpha=0.05)
     keep = {TESTED, "rho=(-0.125,0.25)"}  # δν = 0.08 apart
     pair["controllers"] = [c for c in pair["controllers"] if c["id"] in keep]
-    with srv.client() as c:
-        ids = []
-        for _ in range(2):
-            r = c.post("/campaigns", json=pair)
-            assert r.status_code == 201, r.text
-            ids.append(r.json()["id"])
-        for cid in ids:
-            wait_until(
-                lambda cid=cid: c.get(f"/campaigns/{cid}").json()["status"] == "ready",
-                120,
-                "ready",
-            )
-    live_cid, batch_cid = ids
+    live_cid, batch_cid = created(srv, pair, pair)
     p = lab_run(
         {**served, "cid": live_cid}, "--stream-id", "decided-1", design="standard.json", stops=True
     )
@@ -701,19 +706,9 @@ def test_through_the_controller_a_standard_test_stops_in_its_first_experiment(
     pair = spec(alpha=0.05, estimate_through_controller=True)
     keep = {TESTED, "rho=(-0.125,0.25)"}
     pair["controllers"] = [c for c in pair["controllers"] if c["id"] in keep]
-    with srv.client() as c:
-        ids = []
-        for doc in (pair, pair, {**pair, "estimate_through_controller": False}):
-            r = c.post("/campaigns", json=doc)
-            assert r.status_code == 201, r.text
-            ids.append(r.json()["id"])
-        for cid in ids:
-            wait_until(
-                lambda cid=cid: c.get(f"/campaigns/{cid}").json()["status"] == "ready",
-                120,
-                "ready",
-            )
-    live_cid, batch_cid, plain_cid = ids
+    live_cid, batch_cid, plain_cid = created(
+        srv, pair, pair, {**pair, "estimate_through_controller": False}
+    )
     p = lab_run(
         {**served, "cid": live_cid}, "--stream-id", "through-1", design="standard.json", stops=True
     )
@@ -789,6 +784,22 @@ def test_a_margin_floor_above_the_loop_s_margin_stops_the_test_as_unsafe(
     assert row.stop_rule == "unsafe" and row.request["margin_floor"] == 0.95
 
 
+def noisy_run(ctx: dict[str, Any], stream_id: str) -> dict[str, Any]:
+    """``ccert lab run`` of the standard design with |v| ≤ 0.06 (and that prior), obeying
+    the coordinator's stops; its JSON output."""
+    root: Path = ctx["root"]
+    (root / "noisy-priors.json").write_text(json.dumps({**PRIORS, "noise_amplitude": 0.06}))
+    p = lab_run(
+        ctx,
+        *("--stream-id", stream_id, "--noise", "0.06"),
+        *("--priors", str(root / "noisy-priors.json")),
+        design="standard.json",
+        stops=True,
+    )
+    assert p.returncode == 0, p.stderr
+    return json.loads(p.stdout)  # type: ignore[no-any-return]
+
+
 def test_a_test_too_noisy_to_settle_anything_is_stopped_as_useless(
     served: dict[str, Any],
 ) -> None:
@@ -796,21 +807,7 @@ def test_a_test_too_noisy_to_settle_anything_is_stopped_as_useless(
     the whole record is predicted to give b⁻ < a_c = 0.2 and b⁺ = 1, so the coordinator
     stops the test as useless and says what noise would certify; the stop is stored, and
     the record cut there is estimated like any other (its bound certifies nothing)."""
-    root: Path = served["root"]
-    (root / "noisy-priors.json").write_text(json.dumps({**PRIORS, "noise_amplitude": 0.06}))
-    p = lab_run(
-        served,
-        "--stream-id",
-        "useless-1",
-        "--noise",
-        "0.06",
-        "--priors",
-        str(root / "noisy-priors.json"),
-        design="standard.json",
-        stops=True,
-    )
-    assert p.returncode == 0, p.stderr
-    out = json.loads(p.stdout)
+    out = noisy_run(served, "useless-1")
     assert out["stop"]["rule"] == "useless", out
     assert (
         "a noise amplitude under" in out["stop"]["reason"] and "(now 0.06)" in out["stop"]["reason"]
@@ -845,28 +842,10 @@ def test_where_statistical_bounds_are_allowed_a_noisy_test_stops_decided_on_one(
     from ccert.workers.rig import true_loop
 
     srv: Served = served["srv"]
-    root: Path = served["root"]
-    (root / "noisy-priors.json").write_text(json.dumps({**PRIORS, "noise_amplitude": 0.06}))
-    with srv.client() as c:
-        alone = spec(allow_statistical=True)
-        alone["controllers"] = [x for x in alone["controllers"] if x["id"] == TESTED]
-        r = c.post("/campaigns", json=alone)
-        assert r.status_code == 201, r.text
-        cid = r.json()["id"]
-        wait_until(lambda: c.get(f"/campaigns/{cid}").json()["status"] == "ready", 120, "ready")
-    p = lab_run(
-        {**served, "cid": cid},
-        "--stream-id",
-        "statistical-1",
-        "--noise",
-        "0.06",
-        "--priors",
-        str(root / "noisy-priors.json"),
-        design="standard.json",
-        stops=True,
-    )
-    assert p.returncode == 0, p.stderr
-    out = json.loads(p.stdout)
+    alone = spec(allow_statistical=True)
+    alone["controllers"] = [x for x in alone["controllers"] if x["id"] == TESTED]
+    (cid,) = created(srv, alone)
+    out = noisy_run({**served, "cid": cid}, "statistical-1")
     d = served["standard"]
     looks = d.periods  # the bounds come at the periods of the last experiment
     conf = 1 - 0.05 / looks
