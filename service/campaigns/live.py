@@ -24,6 +24,11 @@ every completed period) and each reply carries the stop rule:
   (as the jobs would); when no fact is missing and the three give the same decisions, the
   test stops.  (The what-if facts are scalar: the record's band-wise facts, computed by
   the estimate job, can settle more than they; they never settle less than what is stored.)
+  In a campaign with ``allow_statistical`` the same test runs on the cut's statistical
+  bound (V̄ from the data) where the deterministic one does not settle, each look at
+  1 − (1 − 0.95)/L for the test's L looks (Bonferroni); such a stop keeps its confidence
+  and the record is estimated at it (``noise_from_data``), a statistical fact.  There the
+  useless rule, which predicts only the deterministic bound, is not applied.
 
 The first stop is stored with its reason and sample count (audited ``lab_stream.stop``); a
 lab that keeps sending is still acknowledged.  :meth:`LiveStreams.finish` cuts the stored
@@ -187,7 +192,7 @@ class LiveStreams:
         self._locks: dict[str, threading.Lock] = {}
         self._guard = threading.Lock()
         # the live view: a version per campaign, bumped at every change of one of its
-        # streams; watchers wait on the condition
+        # streams; watchers poll it
         self._versions_lock = threading.Lock()
         self._versions: dict[int, int] = {}
 
