@@ -148,10 +148,10 @@ class UploadPriors(BaseModel):
         default=None,
         gt=0,
         lt=1,
-        description="estimate V̄ from the record's noise-only bins at this confidence "
-        "instead of a noise prior: the bound is then statistical (white noise, Regan §2.2; "
-        "needs two periods or null bins), accepted only where the campaign allows "
-        "statistical bounds",
+        description="estimate V̄ from the record's noise-only bins near each excited bin "
+        "at this confidence instead of a noise prior: the bound is then statistical "
+        "(Regan §2.2; needs two periods or null bins), accepted only where the campaign "
+        "allows statistical bounds",
     )
 
     @model_validator(mode="after")

@@ -219,8 +219,9 @@ def record_derivation(job_payload: dict[str, Any], record: dict[str, Any]) -> di
     if conf is not None:  # V̄ estimated from the record: a statistical fact
         out["assumes"] = out["assumes"].replace(
             "σ̄(𝕍) ≤ V̄",
-            f"the noise is white, so that V̄ estimated from the record's noise-only bins "
-            f"bounds σ̄(𝕍) with probability ≥ {conf:g} (statistical)",
+            "the noise spectrum is smooth near each excited bin, so that V̄ estimated from "
+            f"the nearby noise-only bins bounds σ̄(𝕍) with probability ≥ {conf:g} "
+            "(statistical)",
         )
     if job_payload.get("through_controller"):
         out["through_controller"] = True

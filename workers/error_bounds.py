@@ -794,16 +794,26 @@ def statistical_bound(
     )
 
 
+# noise-only bins on each side of an excited bin that estimate its noise level
+LOCAL_NOISE_BINS = 16
+
+
 def noise_bound_from_data(
     measured: FloatArray, e: Etfe, null_bins: tuple[int, ...], confidence: float, n_exp: int
 ) -> tuple[float, str]:
     """A V̄ (bound on σ̄(𝕍^l), K·N-record DFT) at ``confidence``, from non-excited bins.
 
     Non-excited bins of the K·N record (bins that are not multiples of K, and the
-    design's null bins) carry only noise and transients (Regan §2.2).  Per output
-    channel the mean |Z|² over those bins estimates E|V|²; σ̄(𝕍) ≤ ‖𝕍‖_F and
-    ‖𝕍‖_F² ≤ σ²_max χ²_{2·p·q}/2 with Bonferroni over the excited bins and an
-    upper confidence limit on σ²_max.  Transient energy only inflates it.
+    design's null bins) carry only noise and transients (Regan §2.2).  The noise level at
+    an excited bin is estimated *locally*: from the :data:`LOCAL_NOISE_BINS` nearest
+    noise-only bins on each side, the larger of the two sides, per output channel (so a
+    coloured noise spectrum is followed, and on a slope the higher side is taken; near DC
+    or Nyquist, where a side is short, also the 2·LOCAL_NOISE_BINS nearest; one
+    average over all bins under-estimates coloured noise where it is strong: 100 % misses
+    at AR(1) 0.8 on Park's loop).  Then σ̄(𝕍^l) ≤ ‖𝕍^l‖_F and ‖𝕍^l‖_F² ≤ σ²_l χ²_{2·p·q}/2
+    with an upper confidence limit on σ²_l; Bonferroni over the excited bins, the two sides
+    and the channels.  Transient energy only inflates it.  Statistical: it assumes the
+    noise spectrum is smooth over the window (Gaussian-like noise DFTs).
 
     Parameters
     ----------
@@ -821,7 +831,7 @@ def noise_bound_from_data(
     Returns
     -------
     V : float
-        V̄.
+        V̄ (the largest over the excited bins).
     source : str
         "null_bins" when the design has null bins, else "period_null_bins".
 
@@ -852,12 +862,26 @@ def noise_bound_from_data(
             "no null bins in the record (one period, no null bins): "
             "give a noise bound or record more periods"
         )
-    sel = idx[mask]
-    p2 = np.abs(Zf[:, sel, :]) ** 2  # (e, nsel, nout)
-    var = p2.mean(axis=(0, 1))  # per channel E|V|²
-    nu = 2 * p2.shape[0] * p2.shape[1]
+    sel = idx[mask]  # increasing
+    power = (np.abs(Zf[:, sel, :]) ** 2).sum(axis=0)  # (nsel, nout), 2q dof per entry
+    cum = np.vstack([np.zeros((1, nout)), np.cumsum(power, axis=0)])
     nb = e.bins.size
-    alpha = (1 - confidence) / (2 * nb)
-    v_up = float(var.max()) * nu / float(st.chi2.ppf(alpha, nu))
-    V = math.sqrt(v_up * float(st.chi2.ppf(1 - alpha, 2 * nout * n_exp)) / 2)
+    a_var = (1 - confidence) / (2 * nb * 2 * nout)  # per bin, window (≤ 2) and channel
+    a_norm = (1 - confidence) / (2 * nb)
+    q_norm = float(st.chi2.ppf(1 - a_norm, 2 * nout * n_exp))
+    w = LOCAL_NOISE_BINS
+    v_up = 0.0
+    for b in np.asarray(e.bins, dtype=int) * K:
+        pos = int(np.searchsorted(sel, b))
+        windows = [(s0, s0 + w) for s0 in (pos - w, pos) if 0 <= s0 and s0 + w <= sel.size]
+        if len(windows) < 2:  # near DC or Nyquist: also the 2w nearest, shifted to fit
+            m = min(2 * w, sel.size)
+            s0 = min(max(pos - w, 0), sel.size - m)
+            windows.append((s0, s0 + m))
+        for s0, s1 in windows:
+            n = s1 - s0
+            nu = 2 * n_exp * n
+            mean = (cum[s1] - cum[s0]) / (n * n_exp)  # per channel E|V|²
+            v_up = max(v_up, float(mean.max()) * nu / float(st.chi2.ppf(a_var, nu)))
+    V = math.sqrt(v_up * q_norm / 2)
     return V, source

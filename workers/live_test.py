@@ -321,8 +321,8 @@ class LiveTest:
 
     def statistical_bound(self, bound: PeriodBound, confidence: float) -> MarginEstimate | None:
         """The bound on the same cut as ``bound`` with V̄ estimated from the record's
-        noise-only bins at ``confidence`` (white noise;
-        :func:`~ccert.workers.error_bounds.noise_bound_from_data`, as a record uploaded
+        noise-only bins near each excited bin at ``confidence``
+        (:func:`~ccert.workers.error_bounds.noise_bound_from_data`, as a record uploaded
         with ``noise_from_data`` is estimated), the other priors as given.  Statistical;
         None without priors, without noise-only bins (one period of a design without null
         bins) or where the estimate fails."""

@@ -305,6 +305,41 @@ def test_noise_bound_from_null_bins_is_labelled_statistical() -> None:
     assert est.bound.b_lower <= lo and est.bound.b_upper >= hi
 
 
+def _v_bar_misses(n_seeds: int, color: float, K: int, confidence: float) -> int:
+    """How often V̄ from the data is under the realized max_l σ̄(𝕍^l) of the noise."""
+    from ccert.service.rig_lab import realized_noise_bound
+    from ccert.workers.error_bounds import noise_bound_from_data
+
+    P = load_system(EX / "park_siso_plant_true.json")
+    C = park_controller(-0.125, 0.5)
+    d = standard_design(dt=1.0, n_inputs=2, n_period=256, periods=K, n_pre=256)
+    misses = 0
+    for seed in range(n_seeds):
+        out = simulate(P, C, d, rng=np.random.default_rng(seed), noise=0.02, noise_color=color)
+        e = estimate(out.injected, out.measured, d)
+        V, _ = noise_bound_from_data(out.measured, e, d.null_bins, confidence, d.n_experiments)
+        misses += realized_noise_bound(out.noise, d) > V
+    return misses
+
+
+@pytest.mark.parametrize("color", [0.0, 0.8, 0.95])
+def test_noise_bound_from_the_data_covers_white_and_coloured_noise(color: float) -> None:
+    """V̄ from the noise-only bins bounds every excited bin's σ̄(𝕍^l) at the stated rate,
+    also under AR(1) noise strong at low frequency (a single average over all bins missed
+    every time at 0.8: 200 of 200), so a statistical fact means what it says."""
+    n, level = 100, 0.95
+    misses = _v_bar_misses(n, color, 2, level)
+    assert misses <= n * (1 - level) + 3 * math.sqrt(n * level * (1 - level)), misses
+
+
+@pytest.mark.slow
+def test_noise_bound_from_the_data_covers_coloured_noise_over_600_seeded_records() -> None:
+    for color in (0.0, 0.8, 0.95):
+        for K in (2, 4):
+            misses = _v_bar_misses(100, color, K, 0.95)
+            assert misses <= 5 + 3 * math.sqrt(100 * 0.95 * 0.05), (color, K, misses)
+
+
 # --------------------------------------------------------------------------- Park §4.5.3
 
 
