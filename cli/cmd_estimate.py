@@ -338,10 +338,11 @@ def print_simulate(out: dict[str, Any]) -> None:
     )
 
 
-def _load_priors(path: str, design: Any, n_channels: int) -> Any:
+def _load_priors(path: str, design: Any, n_channels: int) -> tuple[Any, float | None]:
     """The priors file in the one priors schema (``UploadPriors``, as the upload API takes
     it): M and rho, u_bar, u_max (default: the design's), noise_bound V̄ or noise_amplitude v
-    (neither: V̄ estimated from the data, a statistical bound)."""
+    (neither, or noise_from_data c: V̄ estimated from the data, a statistical bound);
+    returns the priors and c (None if not given)."""
     from pydantic import ValidationError
 
     from ccert.schemas.record_upload import UploadPriors
@@ -382,7 +383,7 @@ def _load_priors(path: str, design: Any, n_channels: int) -> Any:
             u_max=u_max,
             noise_bound=V,
             noise_amplitude=up.noise_amplitude,
-        )
+        ), up.noise_from_data
     except ValueError as exc:
         raise SchemaError(f"{path}: {exc}") from None
 
@@ -402,10 +403,12 @@ def cmd_estimate(args: argparse.Namespace) -> dict[str, Any]:
     d = rec.meta.design.to_design()
     p = len(rec.meta.output_names)
     priors = None
+    confidence = args.confidence
     if args.priors:
-        priors = _load_priors(
+        priors, from_data = _load_priors(
             args.priors, d, len(rec.meta.output_names) + len(rec.meta.input_names)
         )
+        confidence = from_data if from_data is not None else confidence
     elif args.priors_from_model:
         if not args.controller:
             raise SchemaError("--priors-from-model needs --controller (the tested controller)")
@@ -428,7 +431,7 @@ def cmd_estimate(args: argparse.Namespace) -> dict[str, Any]:
             )
         except ValueError as exc:
             raise SchemaError(f"priors from model: {exc}") from None
-    if not 0 < args.confidence < 1:
+    if not 0 < confidence < 1:
         raise SchemaError("--confidence: must be in (0, 1)")
     mode = "none" if args.json and args.progress == "auto" else args.progress
     note(mode, "estimate", f"estimating b from {rec.injected.shape[1]} samples per experiment")
@@ -439,7 +442,7 @@ def cmd_estimate(args: argparse.Namespace) -> dict[str, Any]:
             d,
             n_outputs=p,
             priors=priors,
-            confidence=args.confidence,
+            confidence=confidence,
             actuator_limit=rec.meta.actuator_limit,
         )
     except (EstimationError, ValueError) as exc:

@@ -239,7 +239,7 @@ def test_estimate_priors_file_is_the_upload_schema(tmp_path: Path) -> None:
         (
             "both.json",
             {"M": 3.0, "rho": 0.95, "u_bar": 0.0, "noise_bound": 1.0, "noise_amplitude": 1e-4},
-            "not both",
+            "give one of noise_bound, noise_amplitude, noise_from_data",
         ),
         ("extra.json", {"M": 3.0, "rho": 0.95, "u_bar": 0.0, "V": 1}, "V"),
         ("nobar.json", {"M": 3.0, "rho": 0.95}, "u_bar"),
@@ -251,6 +251,12 @@ def test_estimate_priors_file_is_the_upload_schema(tmp_path: Path) -> None:
             assert float(out["b_lower"]) > 0.3  # type: ignore[arg-type]
         else:
             _refused("estimate", rec, "--priors", str(tmp_path / name), says=says)
+    # noise_from_data c: V̄ from the record's noise-only bins, a statistical bound at c
+    (tmp_path / "data.json").write_text(
+        json.dumps({"M": 3.0, "rho": 0.95, "u_bar": 0.0, "noise_from_data": 0.9})
+    )
+    out = _ok("estimate", rec, "--priors", str(tmp_path / "data.json"))
+    assert out["bound"] == "statistical" and out["confidence"] == 0.9, out
 
 
 def _assert_same_document(got: object, want: object, where: str = "") -> None:
