@@ -834,7 +834,7 @@ def test_where_statistical_bounds_are_allowed_a_noisy_test_stops_decided_on_one(
     """The noisy test above (|v| ≤ 0.06, standard design) in a campaign of the tested
     controller alone with ``allow_statistical``: its deterministic bound never reaches
     α = 0.2 (b⁻ ≈ 0.14), but the statistical bound of a cut (V̄ from the data, at
-    1 − 0.05/L for the test's L looks; b⁻ ≈ 0.23 at two periods) certifies it, so the
+    1 − 0.05/L for the test's L looks; b⁻ ≈ 0.22 at three periods) certifies it, so the
     coordinator stops ``decided`` with that confidence.  The stored test is statistical
     at it, brackets the sampled loop's b, and its certificate verifies."""
     from ccert.service.certificate import verify_certificate
