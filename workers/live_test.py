@@ -661,12 +661,60 @@ def predict_full_length(test: LiveTest, bound: PeriodBound) -> LengthPrediction 
     )
 
 
+def predict_full_length_statistical(
+    test: LiveTest, bound: PeriodBound, confidence: float
+) -> LengthPrediction | None:
+    """The statistical bound a record of the planned length is predicted to give: the cut's
+    V̄ from the data (:meth:`LiveTest.statistical_bound`; the noise level per bin of a
+    normalized DFT does not change with the record's length) with a K-period record's
+    error terms, as :func:`predict_full_length` predicts the deterministic one.
+
+    Parameters
+    ----------
+    test : LiveTest
+        The running test (its design gives K).
+    bound : PeriodBound
+        A completed period's cut.
+    confidence : float
+        The look's confidence (:meth:`LiveTest.look_confidence`).
+
+    Returns
+    -------
+    LengthPrediction or None
+        None where the cut has no statistical bound (one period without null bins).
+    """
+    st = test.statistical_bound(bound, confidence)
+    if st is None or test.priors is None:
+        return None
+    e = st.etfe
+    K, k = test.design.periods, bound.periods
+    grow = math.sqrt(K / k)
+    eK = dataclasses.replace(
+        e,
+        s_min_U=e.s_min_U * grow,
+        s_max_U=e.s_max_U * grow,
+        periods=K,
+        n_record=e.n_record // k * K,
+    )
+    pr = dataclasses.replace(
+        test.priors, noise_bound=float(st.bound.details["noise_bound"]), noise_amplitude=None
+    )
+    mb = deterministic_bound(eK, pr, q_sigma_max(test.cut_design(bound.experiments, K)))
+    return LengthPrediction(
+        periods=K,
+        b_lower=float(mb.b_lower),
+        b_upper=float(mb.b_upper),
+        sigma_peak=float(np.max(st.bound.sigma_hat)),
+    )
+
+
 def useless_rule(
     test: LiveTest,
     bound: PeriodBound,
     *,
     certify_level: float,
     reject_level: float,
+    statistical_confidence: float | None = None,
 ) -> StopDecision | None:
     """``useless`` when the whole planned record is predicted to settle nothing.
 
@@ -686,6 +734,11 @@ def useless_rule(
         The latest completed period's bound.
     certify_level, reject_level : float
         The campaign's a_c and a_r.
+    statistical_confidence : float or None
+        Where the campaign allows statistical bounds: the looks' confidence.  The test is
+        then useless only if the statistical bound of the planned length
+        (:func:`predict_full_length_statistical`) is predicted to settle nothing too, and
+        not before a cut has a statistical bound (default ``None``: deterministic only).
 
     Returns
     -------
@@ -700,6 +753,10 @@ def useless_rule(
     pred = predict_full_length(test, bound)
     if pred is None or pred.b_lower > certify_level or pred.b_upper < reject_level:
         return None
+    if statistical_confidence is not None:
+        sp = predict_full_length_statistical(test, bound, statistical_confidence)
+        if sp is None or sp.b_lower > certify_level or sp.b_upper < reject_level:
+            return None
     assert bound.estimate is not None
     K = pred.periods
     head = (

@@ -27,8 +27,9 @@ every completed period) and each reply carries the stop rule:
   In a campaign with ``allow_statistical`` the same test runs on the cut's statistical
   bound (V̄ from the data) where the deterministic one does not settle, each look at
   1 − (1 − 0.95)/L for the test's L looks (Bonferroni); such a stop keeps its confidence
-  and the record is estimated at it (``noise_from_data``), a statistical fact.  There the
-  useless rule, which predicts only the deterministic bound, is not applied.
+  and the record is estimated at it (``noise_from_data``), a statistical fact.  There a
+  test is useless only if the statistical bound of the planned length is predicted to
+  settle nothing too.
 
 The first stop is stored with its reason and sample count (audited ``lab_stream.stop``); a
 lab that keeps sending is still acknowledged.  :meth:`LiveStreams.finish` cuts the stored
@@ -690,12 +691,14 @@ class LiveStreams:
         (:func:`~ccert.workers.live_test.useless_rule`)."""
         from ccert.workers.live_test import useless_rule
 
-        if run.allow_statistical and run.test.priors is not None:
-            # the prediction is of the deterministic bound; a later period's statistical
-            # bound (not predicted) may still settle: no useless stop here
-            return None
         rule = useless_rule(
-            run.test, bound, certify_level=run.certify_level, reject_level=run.reject_level
+            run.test,
+            bound,
+            certify_level=run.certify_level,
+            reject_level=run.reject_level,
+            statistical_confidence=run.test.look_confidence(STATISTICAL_CONFIDENCE)
+            if run.allow_statistical
+            else None,
         )
         if rule is None:
             return None

@@ -386,3 +386,42 @@ def test_the_statistical_bound_of_a_cut_estimates_v_bar_from_the_data_at_the_loo
         det = b.estimate.bound  # type: ignore[union-attr]
         assert st.bound.b_lower > det.b_lower and st.bound.b_upper <= det.b_upper
         assert st.bound.b_lower <= b_true <= st.bound.b_upper
+
+
+def test_where_statistical_bounds_are_allowed_useless_needs_the_statistical_prediction_too() -> (
+    None
+):
+    """|v| ≤ 0.06 on Park's standard design (N = 128, K = 4) at a_c = 0.2: the deterministic
+    prediction says useless, the statistical one (the cut's V̄ from the data with the full
+    length's error terms) says a whole record certifies, so with statistical bounds allowed
+    the test goes on, and the statistical bound of the whole record does certify.  At
+    |v| ≤ 0.5 both predictions settle nothing: useless either way.  Before a cut has a
+    statistical bound (one period, no null bins) nothing is called useless."""
+    from ccert.workers.live_test import predict_full_length_statistical
+
+    C = park_controller(-0.125, 0.5)
+    d = standard_design(dt=1.0, n_inputs=2, n_period=128, periods=4, n_pre=128)
+    model = load_system(EX / "park_siso_plant_model.json")
+    outcomes = {}
+    for v in (0.06, 0.5):
+        rec = simulate(P, C, d, rng=np.random.default_rng(5), noise=v, noise_kind="uniform")
+        pr = priors_from_model(
+            true_loop(model, C, 1.0), safety=3.0, u_max=1.0, u_bar=0.0, noise_amplitude=v
+        )
+        live = LiveTest(d, n_outputs=1, priors=pr)
+        got = feed(live, rec.injected.reshape(-1, 2), rec.measured.reshape(-1, 2), 64)
+        c = live.look_confidence(0.95)
+        kw = {"certify_level": 0.2, "reject_level": 0.0}
+        first, second = got[0], got[1]
+        assert useless_rule(live, first, **kw) is not None  # deterministic: useless at once
+        assert useless_rule(live, first, **kw, statistical_confidence=c) is None
+        det = useless_rule(live, second, **kw)
+        stat = useless_rule(live, second, **kw, statistical_confidence=c)
+        pred = predict_full_length_statistical(live, second, c)
+        assert det is not None and pred is not None
+        outcomes[v] = (stat is None, pred.b_lower, live.statistical_bound(got[-1], c))
+    goes_on, b_pred, whole = outcomes[0.06]
+    assert goes_on and b_pred > 0.2
+    assert whole is not None and whole.bound.b_lower > 0.2  # and it does certify
+    goes_on, b_pred, _ = outcomes[0.5]
+    assert not goes_on and b_pred <= 0.2
