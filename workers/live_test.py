@@ -35,7 +35,7 @@ from typing import Any, Literal
 import numpy as np
 
 from .error_bounds import Priors, deterministic_bound, noise_bound_from_amplitude
-from .etfe import ComplexArray, EstimationError
+from .etfe import ComplexArray, EstimationError, Etfe
 from .excitation import ExcitationDesign
 from .lti import FloatArray
 from .margin_from_data import (
@@ -606,19 +606,24 @@ class LengthPrediction:
     sigma_peak: float  # max_l σ̄(T̂(ω_l)) now
 
 
-def _bound_at_length(test: LiveTest, est: MarginEstimate, k: int, noise_scale: float) -> Any:
-    """The deterministic bound of the current estimate with a K-period record's error terms
-    and the noise prior scaled by ``noise_scale`` (``LengthPrediction``)."""
-    K = test.design.periods
-    e = est.etfe
+def _etfe_at_length(e: Etfe, k: int, K: int) -> Etfe:
+    """The estimate of a k-period record with a K-period record's error terms: σ(𝕌) of
+    the K·N DFT grows like √(K/k) (the predictions of ``LengthPrediction``)."""
     grow = math.sqrt(K / k)
-    eK = dataclasses.replace(
+    return dataclasses.replace(
         e,
         s_min_U=e.s_min_U * grow,
         s_max_U=e.s_max_U * grow,
         periods=K,
         n_record=e.n_record // k * K,
     )
+
+
+def _bound_at_length(test: LiveTest, est: MarginEstimate, k: int, noise_scale: float) -> Any:
+    """The deterministic bound of the current estimate with a K-period record's error terms
+    and the noise prior scaled by ``noise_scale`` (``LengthPrediction``)."""
+    K = test.design.periods
+    eK = _etfe_at_length(est.etfe, k, K)
     pr = test.priors_for(K)
     assert pr is not None and pr.noise_bound is not None
     pr = dataclasses.replace(
@@ -686,16 +691,8 @@ def predict_full_length_statistical(
     st = test.statistical_bound(bound, confidence)
     if st is None or test.priors is None:
         return None
-    e = st.etfe
-    K, k = test.design.periods, bound.periods
-    grow = math.sqrt(K / k)
-    eK = dataclasses.replace(
-        e,
-        s_min_U=e.s_min_U * grow,
-        s_max_U=e.s_max_U * grow,
-        periods=K,
-        n_record=e.n_record // k * K,
-    )
+    K = test.design.periods
+    eK = _etfe_at_length(st.etfe, bound.periods, K)
     pr = dataclasses.replace(
         test.priors, noise_bound=float(st.bound.details["noise_bound"]), noise_amplitude=None
     )
