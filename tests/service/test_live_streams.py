@@ -60,6 +60,9 @@ N, K, BATCH = 128, 6, 32
 PRIORS = {"from_model_safety": 3.0, "u_bar": 0.0, "noise_amplitude": 1e-4}
 NOISE, SEED = 1e-4, 5
 
+# ``ccert serve`` and ``ccert lab run`` processes do the work: the background child pytest
+pytestmark = pytest.mark.in_child
+
 
 def spec(**over: Any) -> dict[str, Any]:
     d = json.loads((EX / "park_siso_campaign.json").read_text())
