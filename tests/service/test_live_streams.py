@@ -628,6 +628,13 @@ def test_the_live_view_follows_a_stream_in_the_terminal_and_in_chromium(
     assert view["alpha"] == 0.2 and one["test_id"] == out["test"]["test_id"]
 
 
+def settled(c: Any, cid: int) -> dict[str, Any] | None:
+    """The campaign's outcomes once every controller is decided, else None."""
+    dec = c.get(f"/campaigns/{cid}/decisions").json()
+    got = {d["controller"]: d["outcome"] for d in dec["controllers"]}
+    return None if None in got.values() else got
+
+
 def created(srv: Served, *docs: dict[str, Any]) -> list[int]:
     """The ids of new campaigns of these documents, once each is ready."""
     with srv.client() as c:
@@ -683,15 +690,8 @@ def test_a_decided_stop_saves_test_time_and_gives_the_full_record_s_decisions(
             json=make_upload(rec.meta, rec.injected, rec.y, rec.u, PRIORS),
         )
         assert r.status_code == 202, r.text
-
-        def settled(cid: int) -> dict[str, Any] | None:
-            """The outcomes once every controller is decided (here each is certifiable)."""
-            dec = c.get(f"/campaigns/{cid}/decisions").json()
-            got = {d["controller"]: d["outcome"] for d in dec["controllers"]}
-            return None if None in got.values() else got
-
-        live_dec = wait_until(lambda: settled(live_cid), 120, "the live campaign's decisions")
-        batch_dec = wait_until(lambda: settled(batch_cid), 120, "the batch campaign's decisions")
+        live_dec = wait_until(lambda: settled(c, live_cid), 120, "the live campaign's decisions")
+        batch_dec = wait_until(lambda: settled(c, batch_cid), 120, "the batch campaign's decisions")
     assert live_dec == batch_dec
     assert list(live_dec.values()) == ["certified", "certified"]  # sound: both b ≫ 0.05
 
@@ -738,14 +738,8 @@ def test_through_the_controller_a_standard_test_stops_in_its_first_experiment(
         assert r.status_code == 202, r.text
         batch = wait_test({**served, "cid": batch_cid}, r.json()["test_id"])
         assert (batch["b_lower"], batch["b_upper"]) == (done["b_lower"], done["b_upper"])
-
-        def settled(cid: int) -> dict[str, Any] | None:
-            dec = c.get(f"/campaigns/{cid}/decisions").json()
-            got = {d["controller"]: d["outcome"] for d in dec["controllers"]}
-            return None if None in got.values() else got
-
-        live_dec = wait_until(lambda: settled(live_cid), 120, "the live campaign's decisions")
-        batch_dec = wait_until(lambda: settled(batch_cid), 120, "the batch campaign's decisions")
+        live_dec = wait_until(lambda: settled(c, live_cid), 120, "the live campaign's decisions")
+        batch_dec = wait_until(lambda: settled(c, batch_cid), 120, "the batch campaign's decisions")
         cert = c.get(f"/campaigns/{live_cid}/certificate").json()
     assert live_dec == batch_dec == {TESTED: "certified", "rho=(-0.125,0.25)": "certified"}
     # the certificate says the record was estimated through C, and verify re-derives it so
