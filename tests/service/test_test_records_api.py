@@ -592,6 +592,24 @@ def test_cli_upload_record_and_tests(live: Live, embedded: dict[str, Any], tmp_p
         timeout=120,
     )
     assert p.returncode == 2 and "rho" in p.stderr and "Traceback" not in p.stderr
+    # a V̄ from the data (noise_from_data) where the campaign does not allow statistical
+    # bounds: refused, one line, nothing stored
+    stat = {k: v for k, v in PRIORS.items() if k != "noise_amplitude"}
+    (tmp_path / "stat.json").write_text(json.dumps({**stat, "noise_from_data": 0.95}))
+    before = row_counts(live.db_url)
+    p = subprocess.run(
+        [
+            *(sys.executable, "-m", "ccert", "campaign", "upload-record", str(cid)),
+            *(str(tmp_path / "rec.npz"), "--priors", str(tmp_path / "stat.json")),
+            *conn,
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert p.returncode != 0 and "Traceback" not in p.stderr, p.stderr
+    assert "noise_from_data" in p.stderr and "allow_statistical" in p.stderr, p.stderr
+    assert row_counts(live.db_url) == before
 
 
 def test_failed_estimate_is_shown_and_requeued_by_a_repeat(
