@@ -48,10 +48,15 @@ def test_partitioned_worker_loses_the_job_and_its_late_result_is_refused(
     cluster.worker(2, "wb")
     srv.wait_ready()
     wait_until(lambda: {"wa", "wb"} <= db.alive(), 60, "wa and wb present")
-    # B cut off for a moment, so that the job is certainly A's (a claim B sent meanwhile
-    # arrives after the heal and finds no job)
+    # B cut off for a moment, so that the job is certainly A's (a claim B sends meanwhile
+    # arrives after the heal and finds no job).  A claim B sent just before the cut may
+    # still be queued at the coordinator: on a loaded machine it was served after the
+    # enqueue and took the job under token 1, its reply lost.  So the job is enqueued only
+    # once the coordinator has served A's claims for a while after the cut (wait_served
+    # waits for a claim served after now; last_seen is refreshed every 5 s).
     cluster.net.partition(2)
     try:
+        db.wait_served(["wa"])
         jid = db.queue.enqueue("sleep", SleepJob(seconds=JOB_SECONDS).model_dump(mode="json"))
         wait_until(
             lambda: f"job {jid} (sleep) attempt 1: start" in cluster.worker_log("wa"),
@@ -60,7 +65,8 @@ def test_partitioned_worker_loses_the_job_and_its_late_result_is_refused(
         )
     finally:
         cluster.net.heal(2)
-    assert db.job(jid).lease_owner == "wa"
+    held = db.job(jid)
+    assert (held.lease_owner, held.fencing_token, held.lease_losses) == ("wa", 1, 0)
 
     cluster.net.partition(1)
     t_fault = time.monotonic()

@@ -535,8 +535,10 @@ class Worker:
                 wait_futures([fut], timeout=0.05)
                 if fut.done():
                     break
-                hb = self.heartbeat(job, timeout=min(self.query_timeout, max(0.5, interval)))
+                # the next beat is due one interval after this one was sent, not after its
+                # reply: a slow reply must not stretch the gap between beats toward the lease
                 next_beat = time.monotonic() + interval
+                hb = self.heartbeat(job, timeout=min(self.query_timeout, max(0.5, interval)))
                 if hb is not None and hb.status == "stale":
                     log.warning(
                         "job %d: lease lost (%s); abandoned without submitting",
