@@ -338,11 +338,12 @@ def print_simulate(out: dict[str, Any]) -> None:
     )
 
 
-def _load_priors(path: str, design: Any, n_channels: int) -> tuple[Any, float | None]:
+def _load_priors(path: str, design: Any, n_channels: int) -> tuple[Any, float | None, int]:
     """The priors file in the one priors schema (``UploadPriors``, as the upload API takes
     it): M and rho, u_bar, u_max (default: the design's), noise_bound V̄ or noise_amplitude v
-    (neither, or noise_from_data c: V̄ estimated from the data, a statistical bound);
-    returns the priors and c (None if not given)."""
+    (neither, or noise_from_data c: V̄ estimated from the data, a statistical bound, with
+    noise_from_data_looks L for a record a live test's stop chose); returns the priors, c
+    (None if not given) and L (1 if not given)."""
     from pydantic import ValidationError
 
     from ccert.schemas.record_upload import UploadPriors
@@ -376,14 +377,18 @@ def _load_priors(path: str, design: Any, n_channels: int) -> tuple[Any, float | 
             up.noise_amplitude, design.n_record, n_channels, design.n_experiments
         )
     try:
-        return Priors(
-            M=up.M,
-            rho=up.rho,
-            u_bar=up.u_bar,
-            u_max=u_max,
-            noise_bound=V,
-            noise_amplitude=up.noise_amplitude,
-        ), up.noise_from_data
+        return (
+            Priors(
+                M=up.M,
+                rho=up.rho,
+                u_bar=up.u_bar,
+                u_max=u_max,
+                noise_bound=V,
+                noise_amplitude=up.noise_amplitude,
+            ),
+            up.noise_from_data,
+            up.noise_from_data_looks or 1,
+        )
     except ValueError as exc:
         raise SchemaError(f"{path}: {exc}") from None
 
@@ -394,7 +399,11 @@ def _clean(x: float | None) -> float | None:
 
 def cmd_estimate(args: argparse.Namespace) -> dict[str, Any]:
     from ccert.schemas.record_io import load_record
-    from ccert.workers.error_bounds import noise_bound_from_amplitude, priors_from_model
+    from ccert.workers.error_bounds import (
+        look_level,
+        noise_bound_from_amplitude,
+        priors_from_model,
+    )
     from ccert.workers.etfe import EstimationError
     from ccert.workers.margin_from_data import estimate_margin
     from ccert.workers.rig import true_loop
@@ -404,8 +413,9 @@ def cmd_estimate(args: argparse.Namespace) -> dict[str, Any]:
     p = len(rec.meta.output_names)
     priors = None
     confidence = args.confidence
+    looks = 1
     if args.priors:
-        priors, from_data = _load_priors(
+        priors, from_data, looks = _load_priors(
             args.priors, d, len(rec.meta.output_names) + len(rec.meta.input_names)
         )
         confidence = from_data if from_data is not None else confidence
@@ -442,7 +452,8 @@ def cmd_estimate(args: argparse.Namespace) -> dict[str, Any]:
             d,
             n_outputs=p,
             priors=priors,
-            confidence=confidence,
+            # a record a sequential stop chose among L looks: each look at 1 − (1 − c)/L
+            confidence=look_level(confidence, looks),
             actuator_limit=rec.meta.actuator_limit,
         )
     except (EstimationError, ValueError) as exc:
@@ -454,7 +465,7 @@ def cmd_estimate(args: argparse.Namespace) -> dict[str, Any]:
         "b_upper": b.b_upper,
         "b_nominal": b.b_nominal,
         "bound": b.kind,
-        "confidence": b.confidence,
+        "confidence": None if b.confidence is None else confidence,
         "omega_peak": b.omega_peak,
         "warnings": list(est.warnings),
         "noise_source": b.noise_source,
@@ -467,6 +478,8 @@ def cmd_estimate(args: argparse.Namespace) -> dict[str, Any]:
             "b_upper": b.b_upper_bins.tolist(),
         },
     }
+    if looks > 1:
+        out["looks"] = looks
     if est.priors is not None:
         pr = est.priors
         out["priors"] = {
@@ -543,6 +556,8 @@ def _plot(b: Any, path: str) -> None:
 
 def print_estimate(out: dict[str, Any]) -> None:
     conf = f", confidence {out['confidence']:g}" if out.get("confidence") else ""
+    if out.get("looks"):
+        conf += f" over {out['looks']} looks"
     print(f"b(P,C) ∈ [{out['b_lower']:.6f}, {out['b_upper']:.6f}]  ({out['bound']}{conf})")
     print(f"nominal b = {out['b_nominal']:.6f}; peak of σ̄(T̂) at ω = {out['omega_peak']:.6g} rad/s")
     if "statistical" in out:

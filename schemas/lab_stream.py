@@ -160,7 +160,8 @@ class StopState(_Model):
         lt=1,
         description="a statistical decided stop (campaigns with allow_statistical): the "
         "confidence of its bound at this look, V̄ estimated from the data; the record is "
-        "estimated the same way and its fact is statistical",
+        "estimated the same way and its fact is statistical, labelled with the confidence "
+        "over all the test's looks (noise_from_data_looks)",
     )
 
 

@@ -59,7 +59,9 @@ from .record_upload import EstimatePriors, RecordDoc
 # 5: estimate jobs may estimate through the controller (through_controller, 25 Dec 2026)
 # 6: an estimate job's priors may carry a confidence instead of a noise bound (a statistical
 #    fact with V̄ from the record, 25 Dec 2026)
-PROTOCOL_VERSION = 6
+# 7: an estimate job's priors carry the looks a sequential stop chose the record from
+#    (EstimatePriors.looks: V̄ at 1 − (1 − confidence)/looks, 25 Dec 2026)
+PROTOCOL_VERSION = 7
 
 # one key-expression chunk: no '/', no wildcards or '$' / '?' / '#'
 _CHUNK = r"[A-Za-z0-9][A-Za-z0-9_.\-]{0,127}"

@@ -32,7 +32,10 @@ Priors (Park Thm 4.2.2 / 4.3.1; what the deterministic bound needs beyond the da
   V̄ = √(channels·experiments)·√(K·N)·v, ``noise_bound_from_amplitude``); or, in a campaign
   with ``allow_statistical``, ``noise_from_data`` c: V̄ estimated from the record's
   noise-only bins at confidence c (``noise_bound_from_data``), and the fact is
-  *statistical*.
+  *statistical*.  ``noise_from_data_looks`` L (default 1): the record was chosen by a
+  sequential stop among L looks at the data (a live test, ccert.schemas.lab_stream); V̄
+  is then estimated at 1 − (1 − c)/L, so that c still holds for the look that stopped
+  (Bonferroni over the looks).
 
 Fields missing from the upload are taken from the campaign's ``priors``; a prior that is
 still missing refuses the upload (:func:`ccert.service.record_priors.resolve_priors`).
@@ -153,9 +156,18 @@ class UploadPriors(BaseModel):
         "(Regan §2.2; needs two periods or null bins), accepted only where the campaign "
         "allows statistical bounds",
     )
+    noise_from_data_looks: int | None = Field(
+        default=None,
+        ge=1,
+        description="with noise_from_data c: the record was chosen by a sequential stop "
+        "among this many looks at the data (a live test); V̄ is estimated at "
+        "1 − (1 − c)/looks so that c holds for the look that stopped (Bonferroni)",
+    )
 
     @model_validator(mode="after")
     def _consistent(self) -> UploadPriors:
+        if self.noise_from_data_looks is not None and self.noise_from_data is None:
+            raise ValueError("noise_from_data_looks needs noise_from_data")
         if (self.M is None) != (self.rho is None):
             raise ValueError("give M and rho together")
         if self.M is not None and self.from_model_safety is not None:
@@ -209,15 +221,20 @@ class EstimatePriors(BaseModel):
     u_bar: float = Field(ge=0)
     noise_bound: float | None = Field(default=None, ge=0)
     noise_amplitude: float | None = Field(default=None, ge=0)
-    # set instead of noise_bound: V̄ is estimated from the record at this confidence, and the
-    # fact is statistical (UploadPriors.noise_from_data)
+    # set instead of noise_bound: V̄ is estimated from the record, and the fact is
+    # statistical at this confidence (UploadPriors.noise_from_data) ...
     confidence: float | None = Field(default=None, gt=0, lt=1)
+    # ... over this many looks at the data (UploadPriors.noise_from_data_looks): V̄ is
+    # estimated at look_level(confidence, looks)
+    looks: int = Field(default=1, ge=1)
     sources: dict[str, str] = Field(default_factory=dict)
 
     @model_validator(mode="after")
     def _envelope(self) -> EstimatePriors:
         if (self.noise_bound is None) == (self.confidence is None):
             raise ValueError("give noise_bound, or confidence for a V̄ estimated from the data")
+        if self.looks != 1 and self.confidence is None:
+            raise ValueError("looks: only for a V̄ estimated from the data (confidence)")
         if self.envelope == "explicit" and (self.M is None or self.rho is None):
             raise ValueError("an explicit envelope needs M and rho")
         if self.envelope == "model" and self.safety is None:

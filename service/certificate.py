@@ -216,11 +216,18 @@ def record_derivation(job_payload: dict[str, Any], record: dict[str, Any]) -> di
         "|s(t)| ≤ u_max (ū before the pre-experiment), σ̄(𝕍) ≤ V̄",
     }
     conf = (job_payload["priors"] or {}).get("confidence")
+    looks = int((job_payload["priors"] or {}).get("looks", 1))
     if conf is not None:  # V̄ estimated from the record: a statistical fact
+        chosen = (
+            f", for the record a sequential stop chose among {looks} looks (each at "
+            f"1 − (1 − {conf:g})/{looks}, Bonferroni)"
+            if looks > 1
+            else ""
+        )
         out["assumes"] = out["assumes"].replace(
             "σ̄(𝕍) ≤ V̄",
             "the noise spectrum is smooth near each excited bin, so that V̄ estimated from "
-            f"the nearby noise-only bins bounds σ̄(𝕍) with probability ≥ {conf:g} "
+            f"the nearby noise-only bins bounds σ̄(𝕍) with probability ≥ {conf:g}{chosen} "
             "(statistical)",
         )
     if job_payload.get("through_controller"):

@@ -69,6 +69,7 @@ def resolve_priors(
     amp: float | None = None
     V: float | None
     confidence: float | None = None
+    looks = 1
     if upload.noise_from_data is not None:
         if not allow_statistical:
             raise PriorsError(
@@ -77,7 +78,10 @@ def resolve_priors(
                 "(allow_statistical: false); give noise_bound or noise_amplitude"
             )
         V, confidence = None, upload.noise_from_data
-        src["noise_bound"] = f"estimated from the record at confidence {confidence:g}"
+        looks = upload.noise_from_data_looks or 1
+        src["noise_bound"] = f"estimated from the record at confidence {confidence:g}" + (
+            f" over {looks} looks (a sequential stop)" if looks > 1 else ""
+        )
     elif upload.noise_bound is not None:
         V, src["noise_bound"] = upload.noise_bound, "upload"
     elif upload.noise_amplitude is not None or c.noise_amplitude is not None:
@@ -108,5 +112,6 @@ def resolve_priors(
         noise_bound=V,
         noise_amplitude=amp,
         confidence=confidence,
+        looks=looks,
         sources=src,
     )

@@ -798,6 +798,32 @@ def statistical_bound(
 LOCAL_NOISE_BINS = 16
 
 
+def look_level(confidence: float, looks: int) -> float:
+    """The level of each of ``looks`` looks at the data that keeps ``confidence`` for the
+    one a sequential stop picks: 1 − (1 − confidence)/looks.
+
+    A statistical bound checked at each of L cuts of a running test, the test stopped at
+    the first that settles, covers with probability ≥ 1 − L·(1 − level) = ``confidence``
+    (Bonferroni over the looks).  Checked at ``confidence`` itself it would not: stopping
+    where it happens to settle selects its lucky draws.
+
+    Parameters
+    ----------
+    confidence : float
+        The confidence the chosen look's bound is claimed at, in (0, 1).
+    looks : int
+        L ≥ 1, the looks the stop could have chosen from.
+
+    Returns
+    -------
+    float
+        The level each look's bound is computed at.
+    """
+    if not 0.0 < confidence < 1.0 or looks < 1:
+        raise ValueError(f"need 0 < confidence < 1 and looks ≥ 1: {confidence}, {looks}")
+    return 1.0 - (1.0 - confidence) / looks
+
+
 def noise_bound_from_data(
     measured: FloatArray, e: Etfe, null_bins: tuple[int, ...], confidence: float, n_exp: int
 ) -> tuple[float, str]:

@@ -34,7 +34,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from .error_bounds import Priors, deterministic_bound, noise_bound_from_amplitude
+from .error_bounds import Priors, deterministic_bound, look_level, noise_bound_from_amplitude
 from .etfe import ComplexArray, EstimationError, Etfe
 from .excitation import ExcitationDesign
 from .lti import FloatArray
@@ -132,6 +132,28 @@ def experiments_needed(design: ExcitationDesign, n_outputs: int, through_control
     return min(E, design.n_inputs - n_outputs)
 
 
+def look_count(design: ExcitationDesign, n_outputs: int, through_controller: bool) -> int:
+    """L, the cuts of a live test at which a bound is computed (and a stop rule looks):
+    every period of every experiment from the first one the bound needs on.
+
+    Parameters
+    ----------
+    design : ExcitationDesign
+        The streamed design.
+    n_outputs : int
+        p, the plant outputs.
+    through_controller : bool
+        Whether records are estimated through the known controller.
+
+    Returns
+    -------
+    int
+        (E − e₀ + 1)·K with e₀ = :func:`experiments_needed`.
+    """
+    needed = experiments_needed(design, n_outputs, through_controller)
+    return (design.n_experiments - needed + 1) * design.periods
+
+
 def cut_end(design: ExcitationDesign, experiments: int, periods: int) -> int:
     """The stream's samples at the end of period ``periods`` of experiment ``experiments``.
 
@@ -180,6 +202,11 @@ class LiveTest:
         p, the plant outputs (z = [y (p); u (m)]).
     priors : Priors or None
         The priors of the deterministic bound (None: statistical only, from 2 periods).
+        With ``noise_bound=None`` and ``noise_amplitude=None`` (V̄ estimated from the data)
+        ``confidence`` is needed.
+    confidence : float or None
+        Priors with V̄ from the data: the confidence c the stream's bounds are claimed at
+        over all its looks; each cut's bound is computed at :meth:`look_confidence` (c).
     lags : int
         Noise autocorrelation lags of the recursive covariance (Holzel–Morelli's s).
     controller_bins : ComplexArray or None
@@ -197,8 +224,15 @@ class LiveTest:
         priors: Priors | None,
         lags: int = DEFAULT_LAGS,
         controller_bins: ComplexArray | None = None,
+        confidence: float | None = None,
     ) -> None:
         self.design, self.n_outputs, self.priors = design, n_outputs, priors
+        from_data = (
+            priors is not None and priors.noise_bound is None and priors.noise_amplitude is None
+        )
+        if from_data != (confidence is not None):
+            raise ValueError("a confidence goes with priors whose V̄ comes from the data")
+        self.confidence = confidence
         self.controller_bins = controller_bins
         E = design.n_experiments
         self.needed = experiments_needed(design, n_outputs, controller_bins is not None)
@@ -207,6 +241,7 @@ class LiveTest:
             _check_first_experiments(design, controller_bins, n_outputs, self.needed)
         K = design.periods
         self.cuts = [(e, k) for e in range(self.needed, E + 1) for k in range(1, K + 1)]
+        assert len(self.cuts) == look_count(design, n_outputs, controller_bins is not None)
         self.bins = np.array(design.excited_bins())
         self._frf: RecursiveFRF | None = None
         self.channel: np.ndarray | None = None
@@ -303,6 +338,7 @@ class LiveTest:
                 self.cut_design(e, k),
                 n_outputs=self.n_outputs,
                 priors=self.priors_for(k, e),
+                confidence=0.95 if self.confidence is None else self.look_confidence(),
                 kappa=False,
                 controller_bins=self.controller_bins,
             )
@@ -310,14 +346,14 @@ class LiveTest:
             return PeriodBound(k, None, str(exc), growth, e, end)
         return PeriodBound(k, est, None, growth, e, end)
 
-    def look_confidence(self, confidence: float) -> float:
-        """The confidence of one look that keeps ``confidence`` over the whole test.
-
-        A statistical bound checked at each of the test's L cuts, the test stopped at the
-        first one that settles, covers with probability ≥ 1 − L·(1 − c_look) = confidence
-        (Bonferroni over the looks).  A bound checked again and again at the level itself
-        would not: stopping where it happens to settle selects its lucky draws."""
-        return 1.0 - (1.0 - confidence) / len(self.cuts)
+    def look_confidence(self, confidence: float | None = None) -> float:
+        """The level of one look that keeps ``confidence`` (default: the stream's own) over
+        the test's L cuts: 1 − (1 − c)/L
+        (:func:`~ccert.workers.error_bounds.look_level`, Bonferroni over the looks)."""
+        c = self.confidence if confidence is None else confidence
+        if c is None:
+            raise ValueError("no confidence: the stream's bounds are deterministic")
+        return look_level(c, len(self.cuts))
 
     def statistical_bound(self, bound: PeriodBound, confidence: float) -> MarginEstimate | None:
         """The bound on the same cut as ``bound`` with V̄ estimated from the record's

@@ -248,7 +248,12 @@ def estimate_margin(
         if priors.noise_bound is not None:
             bound = deterministic_bound(e, priors, qs, periodic=periodic)
         else:
-            V, src = noise_bound_from_data(z, e, design.null_bins, confidence, design.n_experiments)
+            try:
+                V, src = noise_bound_from_data(
+                    z, e, design.null_bins, confidence, design.n_experiments
+                )
+            except ValueError as exc:  # no noise-only bins: this record cannot tell V̄
+                raise EstimationError(f"V̄ from the data: {exc}") from None
             bound = deterministic_bound(
                 e,
                 priors,

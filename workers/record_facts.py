@@ -48,12 +48,12 @@ from __future__ import annotations
 
 import itertools
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Literal
 
 import numpy as np
 
-from .error_bounds import MarginBound, Priors
+from .error_bounds import MarginBound, Priors, look_level
 from .etfe import ComplexArray, EstimationError, FloatArray
 from .excitation import ExcitationDesign
 from .margin_from_data import MarginEstimate, estimate_margin
@@ -437,13 +437,16 @@ def estimate_record(
     points: FloatArray,
     statistical: bool = False,
     confidence: float = 0.95,
+    looks: int = 1,
     actuator_limit: float | None = None,
     controller_bins: ComplexArray | None = None,
 ) -> RecordEstimate:
     """ETFE, Park's bound and the fact numbers of one record (module docstring).
 
     ``statistical``: label the fact "statistical" at ``confidence`` (V̄ estimated from the
-    data: ``priors.noise_bound`` is None).
+    data: ``priors.noise_bound`` is None).  A record a sequential stop chose among
+    ``looks`` looks is estimated at :func:`~ccert.workers.error_bounds.look_level` and its
+    fact still labelled ``confidence`` (Bonferroni over the looks).
 
     Parameters
     ----------
@@ -465,6 +468,8 @@ def estimate_record(
         Label the fact "statistical" (default ``False``).
     confidence : float, optional
         The confidence level of statistical parts (default 0.95).
+    looks : int, optional
+        The looks at the data a sequential stop chose this record from (default 1).
     actuator_limit : float or None, optional
         The actuator limit, to detect saturation (default ``None``).
     controller_bins : ComplexArray or None, optional
@@ -489,7 +494,7 @@ def estimate_record(
             design,
             n_outputs=n_outputs,
             priors=priors,
-            confidence=confidence,
+            confidence=look_level(confidence, looks) if statistical else confidence,
             actuator_limit=actuator_limit,
             kappa=False,
             controller_bins=controller_bins,
@@ -523,5 +528,7 @@ def estimate_record(
     if status != "ok":
         return RecordEstimate(trivial, status, reason, warnings, growth, ratio, None, est)
     numbers = numbers_from_bound(b, priors, growth, band_edges, points, kind)
+    if statistical:  # computed at the looks' level, claimed at the overall confidence
+        numbers = replace(numbers, confidence=confidence)
     frf = plant_frf(est.etfe.T, b.omega, design.dt, points, n_outputs)
     return RecordEstimate(numbers, "ok", None, warnings, growth, ratio, frf, est)

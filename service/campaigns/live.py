@@ -26,10 +26,13 @@ every completed period) and each reply carries the stop rule:
   the estimate job, can settle more than they; they never settle less than what is stored.)
   In a campaign with ``allow_statistical`` the same test runs on the cut's statistical
   bound (V̄ from the data) where the deterministic one does not settle, each look at
-  1 − (1 − 0.95)/L for the test's L looks (Bonferroni); such a stop keeps its confidence
-  and the record is estimated at it (``noise_from_data``), a statistical fact.  There a
-  test is useless only if the statistical bound of the planned length is predicted to
-  settle nothing too.
+  1 − (1 − 0.95)/L for the test's L looks (Bonferroni); such a stop keeps the look's
+  level, and the record is uploaded with ``noise_from_data`` 0.95 over the L looks
+  (``noise_from_data_looks``): estimated at that level, a statistical fact labelled 0.95.
+  A stream whose own priors give ``noise_from_data`` c has statistical bounds at every
+  cut, each at 1 − (1 − c)/L, and stops decided on them; its record is uploaded at c over
+  the L looks too.  There a test is useless only if the statistical bound of the planned
+  length is predicted to settle nothing too.
 
 The first stop is stored with its reason and sample count (audited ``lab_stream.stop``); a
 lab that keeps sending is still acknowledged.  :meth:`LiveStreams.finish` cuts the stored
@@ -338,6 +341,11 @@ class LiveStreams:
                 f"lab stream: the record has {len(req.meta.output_names)} outputs and "
                 f"{len(req.meta.input_names)} inputs, the campaign's plant {ny} and {nu}"
             )
+        if req.priors.noise_from_data_looks is not None:
+            raise BadInput(
+                "lab stream: priors.noise_from_data_looks: the coordinator counts a live "
+                "test's looks itself; give noise_from_data alone"
+            )
         self._estimator(req, p, idx)  # refuses a design that cannot be estimated live
         doc = {
             "meta": req.meta.model_dump(mode="json"),
@@ -475,10 +483,13 @@ class LiveStreams:
         # of the first e
         x = np.stack([data[i * K * N : i * K * N + k * N] for i in range(e)])
         priors = dict(doc["priors"])
-        if stop_confidence is not None:  # stopped on a statistical bound: estimated so
+        if stop_confidence is not None and "noise_from_data" not in priors:
+            # stopped on a statistical bound of a deterministic stream: estimated so
             for name in ("noise_bound", "noise_amplitude"):
                 priors.pop(name, None)
-            priors["noise_from_data"] = stop_confidence
+            priors["noise_from_data"] = STATISTICAL_CONFIDENCE
+        if "noise_from_data" in priors:  # its bounds were looked at L times
+            priors["noise_from_data_looks"] = self._looks(cid, meta)
         body = make_upload(
             RecordMeta.model_validate(short.model_dump()),
             x[:, :, :ch],
@@ -623,22 +634,34 @@ class LiveStreams:
         return out
 
     def _decided(self, campaign_id: int, run: _Running, bound: Any) -> StopState | None:
-        """``decided`` when a longer record cannot change the plan (module docstring)."""
+        """``decided`` when a longer record cannot change the plan (module docstring).  A
+        stream whose priors estimate V̄ from the data (``noise_from_data`` c) has
+        statistical bounds at every cut, each at 1 − (1 − c)/L."""
         est = bound.estimate
-        if est is None or est.bound.kind != "deterministic":
+        if est is None:
             return None
-        return self._decided_on(campaign_id, run, bound, est.bound, "", None)
+        if est.bound.kind == "deterministic":
+            return self._decided_on(campaign_id, run, bound, est.bound, "", None)
+        c = run.test.confidence
+        if c is None:
+            return None
+        conf = run.test.look_confidence()
+        what = (
+            f" the statistical bound (V̄ from the data, confidence {conf:.4g} at this look, "
+            f"≥ {c:g} over the test's {len(run.test.cuts)} looks)"
+        )
+        return self._decided_on(campaign_id, run, bound, est.bound, what, conf)
 
     def _decided_statistical(self, campaign_id: int, run: _Running, bound: Any) -> StopState | None:
         """In a campaign that allows statistical bounds: ``decided`` when the statistical
         bound of the same cut (V̄ from the data, :meth:`LiveTest.statistical_bound`) settles
         what a longer record could, at the per-look confidence that keeps
         :data:`STATISTICAL_CONFIDENCE` over all the test's looks.  The stop carries that
-        confidence and the record is estimated at it (``noise_from_data``)."""
+        level; the record is uploaded with ``noise_from_data`` over the looks (finish)."""
         if not run.allow_statistical or run.test.priors is None:
             return None
-        if run.test.priors.noise_bound is None:
-            return None  # the stream's own bounds are statistical already
+        if run.test.confidence is not None:
+            return None  # the stream's own bounds are statistical already (_decided)
         conf = run.test.look_confidence(STATISTICAL_CONFIDENCE)
         est = run.test.statistical_bound(bound, conf)
         if est is None or est.bound.b_lower > est.bound.b_upper:
@@ -697,7 +720,7 @@ class LiveStreams:
             certify_level=run.certify_level,
             reject_level=run.reject_level,
             statistical_confidence=run.test.look_confidence(STATISTICAL_CONFIDENCE)
-            if run.allow_statistical
+            if run.allow_statistical and run.test.confidence is None
             else None,
         )
         if rule is None:
@@ -734,6 +757,7 @@ class LiveStreams:
                 n_outputs=len(req.meta.output_names),
                 priors=priors,
                 controller_bins=through,
+                confidence=pr.confidence,
             )
         except ValueError as exc:
             raise BadInput(f"lab stream: {exc}") from None
@@ -788,6 +812,14 @@ class LiveStreams:
         cut_at = row.stop_samples if row.stop_rule == "unsafe" else None
         last = row.samples if cut_at is None else min(cut_at, row.samples)
         return record_cut(design, needed, last)
+
+    def _looks(self, campaign_id: int, meta: RecordMeta) -> int:
+        """L, the cuts at which the stream's stop rules looked at a bound
+        (:func:`~ccert.workers.live_test.look_count`)."""
+        from ccert.workers.live_test import look_count
+
+        through = precompute.prepare(self.svc, campaign_id).spec.estimate_through_controller
+        return look_count(meta.design.to_design(), len(meta.output_names), through)
 
     @staticmethod
     def _reply(row: LabStream) -> LabReply:

@@ -257,6 +257,17 @@ def test_estimate_priors_file_is_the_upload_schema(tmp_path: Path) -> None:
     )
     out = _ok("estimate", rec, "--priors", str(tmp_path / "data.json"))
     assert out["bound"] == "statistical" and out["confidence"] == 0.9, out
+    assert "looks" not in out
+    # ... over the L looks of a live test's stop: estimated at 1 − 0.1/L, labelled 0.9,
+    # the same numbers as the record estimated at that level directly
+    looks = {"M": 3.0, "rho": 0.95, "u_bar": 0.0, "noise_from_data": 0.9}
+    (tmp_path / "looks.json").write_text(json.dumps({**looks, "noise_from_data_looks": 4}))
+    (tmp_path / "level.json").write_text(json.dumps({**looks, "noise_from_data": 0.975}))
+    chosen = _ok("estimate", rec, "--priors", str(tmp_path / "looks.json"))
+    level = _ok("estimate", rec, "--priors", str(tmp_path / "level.json"))
+    assert (chosen["confidence"], chosen["looks"]) == (0.9, 4), chosen
+    assert (chosen["b_lower"], chosen["b_upper"]) == (level["b_lower"], level["b_upper"])
+    assert chosen["b_lower"] < out["b_lower"]  # the looks' Bonferroni price
 
 
 def _assert_same_document(got: object, want: object, where: str = "") -> None:

@@ -140,3 +140,14 @@ def test_upload_priors_take_one_noise_prior_and_the_job_s_priors_one_of_v_bar_or
     for bad in ({}, {"noise_bound": 1.0, "confidence": 0.9}):
         with pytest.raises(ValidationError, match="noise_bound, or confidence"):
             EstimatePriors.model_validate({**base, **bad})
+    # the looks of a sequential stop go with a V̄ from the data only, and are ≥ 1
+    up = UploadPriors(noise_from_data=0.95, noise_from_data_looks=4)
+    assert (up.noise_from_data, up.noise_from_data_looks) == (0.95, 4)
+    with pytest.raises(ValidationError, match="noise_from_data_looks needs noise_from_data"):
+        UploadPriors(noise_bound=1.0, noise_from_data_looks=4)
+    with pytest.raises(ValidationError, match="noise_from_data_looks"):
+        UploadPriors(noise_from_data=0.95, noise_from_data_looks=0)
+    assert EstimatePriors.model_validate({**base, "confidence": 0.9, "looks": 4}).looks == 4
+    assert EstimatePriors.model_validate({**base, "noise_bound": 1.0}).looks == 1
+    with pytest.raises(ValidationError, match="looks: only for a V̄ estimated from the data"):
+        EstimatePriors.model_validate({**base, "noise_bound": 1.0, "looks": 4})

@@ -40,6 +40,7 @@ from ccert.schemas.record_io import make_record, save_design
 from ccert.schemas.record_meta import RecordMeta
 from ccert.schemas.record_upload import canonical_record, record_bytes
 from ccert.service.campaigns.live import longer_record_changes_nothing
+from ccert.service.certificate import digest
 from ccert.service.db import AuditLog, LabStream, LabStreamBatch
 from ccert.service.engine import Facts, TestFact
 from ccert.service.projects import create_project
@@ -216,6 +217,11 @@ def wait_test(ctx: dict[str, Any], test_id: str) -> dict[str, Any]:
             return t if t["status"] != "estimating" else None
 
         return wait_until(got, 60, f"the estimate of {test_id}")  # type: ignore[no-any-return]
+
+
+def stream_count(ctx: dict[str, Any]) -> int:
+    with ctx["srv"].sessions()() as s:
+        return int(s.scalar(select(func.count()).select_from(LabStream)) or 0)
 
 
 def stream_rows(ctx: dict[str, Any], stream_id: str) -> tuple[LabStream, list[LabStreamBatch]]:
@@ -743,7 +749,7 @@ def test_through_the_controller_a_standard_test_stops_in_its_first_experiment(
         cert = c.get(f"/campaigns/{live_cid}/certificate").json()
     assert live_dec == batch_dec == {TESTED: "certified", "rho=(-0.125,0.25)": "certified"}
     # the certificate says the record was estimated through C, and verify re-derives it so
-    from ccert.service.certificate import digest, verify_certificate
+    from ccert.service.certificate import verify_certificate
 
     src = cert["tests"][0]["derived_from"]
     assert src["through_controller"] is True and "ran exactly the tested" in src["assumes"]
@@ -781,18 +787,29 @@ def test_a_margin_floor_above_the_loop_s_margin_stops_the_test_as_unsafe(
     assert row.stop_rule == "unsafe" and row.request["margin_floor"] == 0.95
 
 
-def noisy_run(ctx: dict[str, Any], stream_id: str) -> dict[str, Any]:
-    """``ccert lab run`` of the standard design with |v| ≤ 0.06 (and that prior), obeying
-    the coordinator's stops; its JSON output."""
+def noisy_lab_run(
+    ctx: dict[str, Any], stream_id: str, noise_prior: dict[str, float] | None = None
+) -> Any:
+    """``ccert lab run`` of the standard design with |v| ≤ 0.06 (and that prior, or
+    ``noise_prior``), obeying the coordinator's stops; the finished process."""
     root: Path = ctx["root"]
-    (root / "noisy-priors.json").write_text(json.dumps({**PRIORS, "noise_amplitude": 0.06}))
-    p = lab_run(
+    priors = {k: v for k, v in PRIORS.items() if k != "noise_amplitude"}
+    priors.update(noise_prior or {"noise_amplitude": 0.06})
+    (root / f"{stream_id}-priors.json").write_text(json.dumps(priors))
+    return lab_run(
         ctx,
         *("--stream-id", stream_id, "--noise", "0.06"),
-        *("--priors", str(root / "noisy-priors.json")),
+        *("--priors", str(root / f"{stream_id}-priors.json")),
         design="standard.json",
         stops=True,
     )
+
+
+def noisy_run(
+    ctx: dict[str, Any], stream_id: str, noise_prior: dict[str, float] | None = None
+) -> dict[str, Any]:
+    """:func:`noisy_lab_run`'s JSON output (it must succeed)."""
+    p = noisy_lab_run(ctx, stream_id, noise_prior)
     assert p.returncode == 0, p.stderr
     return json.loads(p.stdout)  # type: ignore[no-any-return]
 
@@ -832,8 +849,16 @@ def test_where_statistical_bounds_are_allowed_a_noisy_test_stops_decided_on_one(
     controller alone with ``allow_statistical``: its deterministic bound never reaches
     α = 0.2 (b⁻ ≈ 0.14), but the statistical bound of a cut (V̄ from the data, at
     1 − 0.05/L for the test's L looks; b⁻ ≈ 0.22 at three periods) certifies it, so the
-    coordinator stops ``decided`` with that confidence.  The stored test is statistical
-    at it, brackets the sampled loop's b, and its certificate verifies."""
+    coordinator stops ``decided`` at that look.  The record is uploaded with
+    ``noise_from_data`` 0.95 over the L looks, so the stored test is estimated at the
+    look's level and labelled 0.95 (what the Bonferroni argument proves for the look the
+    stop chose, not the look's own level); it brackets the sampled loop's b, and its
+    certificate says so and verifies (with the looks altered, it does not).
+
+    A stream whose own priors estimate V̄ from the data (``noise_from_data`` 0.95 in
+    ``ccert lab run --priors``) has that bound at every cut: it stops at the same look with
+    the same confidence, and its record gives the same fact.  A campaign without
+    ``allow_statistical`` refuses such a stream at open, storing nothing."""
     from ccert.service.certificate import verify_certificate
     from ccert.workers.hinf import hinf_norm
     from ccert.workers.rig import true_loop
@@ -854,15 +879,43 @@ def test_where_statistical_bounds_are_allowed_a_noisy_test_stops_decided_on_one(
     assert row.stop_rule == "decided" and row.stop_confidence == stop["confidence"]
     t = wait_test({**served, "cid": cid}, out["test"]["test_id"])
     assert t["status"] == "done" and t["kind"] == "statistical", t
-    assert t["confidence"] == stop["confidence"]
+    assert t["confidence"] == 0.95
     assert t["b_lower"] > 0.2  # certifies what the deterministic bound could not
     h = hinf_norm(true_loop(load_system(EX / "park_siso_plant_true.json"), controller(TESTED), 1.0))
     assert t["b_lower"] <= 1 / h.value and t["b_upper"] >= 1 / h.upper, (t, h)
     with srv.client() as c:
         cert = c.get(f"/campaigns/{cid}/certificate").json()
     one = next(x for x in cert["tests"] if x["test_id"] == t["test_id"])
-    assert one["derived_from"]["priors"]["confidence"] == stop["confidence"]
+    priors = one["derived_from"]["priors"]
+    assert (priors["confidence"], priors["looks"]) == (0.95, looks)
+    assert f"among {looks} looks" in one["derived_from"]["assumes"]
     assert verify_certificate(cert).ok
+    bad = json.loads(json.dumps(cert))
+    next(x for x in bad["tests"] if x["test_id"] == t["test_id"])["derived_from"]["priors"][
+        "looks"
+    ] = 1
+    bad["digest"] = digest(bad)
+    assert not verify_certificate(bad).ok  # re-derived at 0.95 itself: a narrower bound
+
+    (cid2,) = created(srv, alone)  # a fresh campaign: the first test settled this one
+    own = noisy_run({**served, "cid": cid2}, "statistical-own", {"noise_from_data": 0.95})
+    assert own["stop"]["rule"] == "decided" and "statistical" in own["stop"]["reason"], own
+    assert (own["stop"]["samples"], own["stop"]["confidence"]) == (
+        stop["samples"],
+        stop["confidence"],
+    )
+    t2 = wait_test({**served, "cid": cid2}, own["test"]["test_id"])
+    assert (t2["kind"], t2["confidence"]) == ("statistical", 0.95), t2
+    assert (t2["b_lower"], t2["b_upper"]) == pytest.approx((t["b_lower"], t["b_upper"]), rel=1e-9)
+
+    default = served["cid"]  # the subset campaign, without allow_statistical
+    before = stream_count(served)
+    refused = noisy_lab_run(
+        {**served, "cid": default}, "statistical-refused", {"noise_from_data": 0.95}
+    )
+    assert refused.returncode != 0 and "Traceback" not in refused.stderr
+    assert "noise_from_data" in refused.stderr and "allow_statistical" in refused.stderr
+    assert stream_count(served) == before
 
 
 def test_a_campaign_s_margin_floor_stops_live_tests_as_unsafe(served: dict[str, Any]) -> None:

@@ -388,6 +388,44 @@ def test_the_statistical_bound_of_a_cut_estimates_v_bar_from_the_data_at_the_loo
         assert st.bound.b_lower <= b_true <= st.bound.b_upper
 
 
+def test_a_stream_whose_v_bar_comes_from_the_data_has_statistical_bounds_at_the_look_level() -> (
+    None
+):
+    """Priors without a noise bound and ``confidence`` 0.95: every cut's bound is the
+    statistical bound of that cut at 1 − 0.05/L (the same numbers as
+    :meth:`LiveTest.statistical_bound` of a stream with a noise prior), none at one period
+    (no noise-only bins, the reason says so).  A confidence without such priors, or such
+    priors without a confidence, is refused."""
+    C = park_controller(-0.125, 0.5)
+    d = standard_design(dt=1.0, n_inputs=2, n_period=256, periods=3, n_pre=256)
+    rec = simulate(P, C, d, rng=np.random.default_rng(5), noise=0.02, noise_kind="uniform")
+    pr = priors_from_model(
+        true_loop(P, C, 1.0), safety=3.0, u_max=1.0, u_bar=0.0, noise_amplitude=0.02
+    )
+    from_data = replace(pr, noise_bound=None, noise_amplitude=None)
+    w, z = rec.injected.reshape(-1, 2), rec.measured.reshape(-1, 2)
+    own = LiveTest(d, n_outputs=1, priors=from_data, confidence=0.95)
+    ref = LiveTest(d, n_outputs=1, priors=pr)
+    got, det = feed(own, w, z, 96), feed(ref, w, z, 96)
+    c = own.look_confidence()
+    assert c == ref.look_confidence(0.95) == pytest.approx(1 - 0.05 / 3)
+    assert got[0].estimate is None and "null bins" in str(got[0].error)
+    for b, b_ref in zip(got[1:], det[1:], strict=True):
+        st = ref.statistical_bound(b_ref, c)
+        assert b.estimate is not None and st is not None
+        assert (b.estimate.bound.kind, b.estimate.bound.confidence) == ("statistical", c)
+        assert (b.estimate.bound.b_lower, b.estimate.bound.b_upper) == (
+            st.bound.b_lower,
+            st.bound.b_upper,
+        )
+    with pytest.raises(ValueError, match="confidence"):
+        LiveTest(d, n_outputs=1, priors=pr, confidence=0.95)
+    with pytest.raises(ValueError, match="confidence"):
+        LiveTest(d, n_outputs=1, priors=from_data)
+    with pytest.raises(ValueError, match="deterministic"):
+        ref.look_confidence()
+
+
 def test_where_statistical_bounds_are_allowed_useless_needs_the_statistical_prediction_too() -> (
     None
 ):

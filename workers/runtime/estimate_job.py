@@ -112,6 +112,7 @@ def run_estimate_job(job: EstimateJob) -> EstimateOutcome:
         points=points,
         statistical=job.priors.confidence is not None,
         confidence=job.priors.confidence or 0.95,
+        looks=job.priors.looks,
         actuator_limit=rec.meta.actuator_limit,
         controller_bins=controller_at_bins(job.controller, design)
         if job.through_controller
