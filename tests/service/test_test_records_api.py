@@ -787,7 +787,9 @@ def test_a_noise_bound_from_the_data_gives_a_statistical_fact_where_the_campaign
     """``priors.noise_from_data`` (V̄ estimated from the record's noise-only bins): refused,
     storing nothing, by a campaign without ``allow_statistical``; where it is allowed the
     fact is statistical at that confidence and brackets the true margin, the certificate
-    says so and ``verify`` re-derives it (an altered confidence fails)."""
+    says so and ``verify`` re-derives it (an altered confidence fails).  With
+    ``noise_from_data_looks`` 4 (a record a sequential stop chose) the fact is the record
+    estimated at 1 − 0.05/4, labelled 0.95, and the certificate names the looks."""
     spec = small_spec()
     with live.client(ADMIN) as c:
         cids = []
@@ -799,7 +801,8 @@ def test_a_noise_bound_from_the_data_gives_a_statistical_fact_where_the_campaign
         st = wait_ready(c, stat_cid, timeout=90)
         assert st["status"] == "ready" and wait_ready(c, default_cid)["status"] == "ready"
         name = c.get(f"/campaigns/{stat_cid}/next").json()["controller"]
-        body = RigTeam(st, dataclasses.replace(CFG, periods=2)).record(name)
+        team = RigTeam(st, dataclasses.replace(CFG, periods=2))
+        body = team.record(name)
         assert body["record"]["meta"]["design"]["periods"] == 2  # noise-only bins exist
         priors = {k: v for k, v in PRIORS.items() if k != "noise_amplitude"}
         body = {**body, "priors": {**priors, "noise_from_data": 0.95}}
@@ -814,7 +817,26 @@ def test_a_noise_bound_from_the_data_gives_a_statistical_fact_where_the_campaign
         assert t["status"] == "done", t
         assert t["kind"] == "statistical" and t["confidence"] == 0.95, t
         assert 0 < t["b_lower"] <= TRUE_B[name] <= t["b_upper"], (t, TRUE_B[name])
+        chosen = {
+            **team.record(name),  # another record (seed) of the same controller
+            "priors": {**priors, "noise_from_data": 0.95, "noise_from_data_looks": 4},
+        }
+        r = c.post(f"/campaigns/{stat_cid}/tests", json=chosen)
+        assert r.status_code == 202, r.text
+        t4 = wait_test(c, stat_cid, r.json()["test_id"])
+        assert (t4["status"], t4["kind"], t4["confidence"]) == ("done", "statistical", 0.95), t4
+        assert 0 < t4["b_lower"] <= TRUE_B[name] <= t4["b_upper"], (t4, TRUE_B[name])
         cert = c.get(f"/campaigns/{stat_cid}/certificate").json()
+    job = next(j for j in estimate_jobs(live.db_url, stat_cid) if j.id == r.json()["job_id"])
+    assert (job.payload["priors"]["confidence"], job.payload["priors"]["looks"]) == (0.95, 4)
+    at_level = {**job.payload["priors"], "confidence": 1 - 0.05 / 4, "looks": 1}
+    direct = run_estimate_job(
+        EstimateJob.model_validate({**job.payload, "priors": at_level, "kind": job.kind})
+    )
+    assert (direct.b_lower, direct.b_upper) == (t4["b_lower"], t4["b_upper"])
+    assert direct.confidence == 1 - 0.05 / 4
+    four = next(x for x in cert["tests"] if x["test_id"] == t4["test_id"])
+    assert "among 4 looks" in four["derived_from"]["assumes"]
     one = next(x for x in cert["tests"] if x["test_id"] == t["test_id"])
     src = one["derived_from"]
     assert src["priors"]["confidence"] == 0.95 and src["priors"]["noise_bound"] is None
