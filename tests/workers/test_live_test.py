@@ -4,6 +4,7 @@ deterministic bound that reaches the target stops it as decided."""
 
 from __future__ import annotations
 
+import math
 import re
 from dataclasses import replace
 from pathlib import Path
@@ -463,3 +464,35 @@ def test_where_statistical_bounds_are_allowed_useless_needs_the_statistical_pred
     assert whole is not None and whole.bound.b_lower > 0.2  # and it does certify
     goes_on, b_pred, _ = outcomes[0.5]
     assert not goes_on and b_pred <= 0.2
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("color", [0.0, 0.8])
+def test_a_statistical_stream_s_looks_all_hold_at_the_stated_rate(color: float) -> None:
+    """The claim behind a statistical stop: with V̄ from the data at 1 − 0.05/L at each of
+    the stream's L looks, *every* look's V̄ bounds the noise its cut realized in ≥ 95 % of
+    streams (± 3σ of sampling error), so whichever look a stop picks, its fact holds at
+    0.95 (Bonferroni over the looks).  Park's loop, standard design (L = 4 looks), white
+    and AR(1) 0.8 noise, 200 seeded streams each."""
+    from ccert.service.rig_lab import realized_noise_bound
+
+    C = park_controller(-0.125, 0.5)
+    d = standard_design(dt=1.0, n_inputs=2, n_period=256, periods=4, n_pre=256)
+    pr = priors_from_model(true_loop(P, C, 1.0), safety=3.0, u_max=1.0, u_bar=0.0)
+    from_data = replace(pr, noise_bound=None, noise_amplitude=None)
+    n, confidence, failed = 200, 0.95, 0
+    for seed in range(n):
+        rec = simulate(P, C, d, rng=np.random.default_rng(seed), noise=0.02, noise_color=color)
+        live = LiveTest(d, n_outputs=1, priors=from_data, confidence=confidence)
+        assert len(live.cuts) == 4
+        bounds = feed(live, rec.injected.reshape(-1, 2), rec.measured.reshape(-1, 2), 256)
+        any_miss = False
+        for b in bounds:
+            if b.estimate is None:  # one period of the last experiment: no noise-only bins
+                continue
+            V = float(b.estimate.bound.details["noise_bound"])
+            k = b.periods
+            realized = realized_noise_bound(rec.noise[:, : k * 256], live.cut_design(2, k))
+            any_miss |= realized > V
+        failed += any_miss
+    assert failed <= n * (1 - confidence) + 3 * math.sqrt(n * confidence * (1 - confidence)), failed
