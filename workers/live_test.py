@@ -655,12 +655,27 @@ def _etfe_at_length(e: Etfe, k: int, K: int) -> Etfe:
     )
 
 
+def _noise_prior_at_length(test: LiveTest, est: MarginEstimate) -> Priors | None:
+    """The priors of the whole planned record for a length prediction: the noise prior's
+    (``priors_for(K)``), or for a stream whose V̄ comes from the data the cut's V̄ (the
+    noise level per bin of a normalized DFT does not change with the record's length,
+    as in :func:`predict_full_length_statistical`).  None if there is neither."""
+    pr = test.priors_for(test.design.periods)
+    if pr is None:
+        return None
+    if pr.noise_bound is not None:
+        return pr
+    if test.confidence is None or est.bound.kind != "statistical":
+        return None
+    return dataclasses.replace(pr, noise_bound=float(est.bound.details["noise_bound"]))
+
+
 def _bound_at_length(test: LiveTest, est: MarginEstimate, k: int, noise_scale: float) -> Any:
-    """The deterministic bound of the current estimate with a K-period record's error terms
-    and the noise prior scaled by ``noise_scale`` (``LengthPrediction``)."""
+    """The bound of the current estimate with a K-period record's error terms and the noise
+    bound (:func:`_noise_prior_at_length`) scaled by ``noise_scale`` (``LengthPrediction``)."""
     K = test.design.periods
     eK = _etfe_at_length(est.etfe, k, K)
-    pr = test.priors_for(K)
+    pr = _noise_prior_at_length(test, est)
     assert pr is not None and pr.noise_bound is not None
     pr = dataclasses.replace(
         pr,
@@ -684,14 +699,18 @@ def predict_full_length(test: LiveTest, bound: PeriodBound) -> LengthPrediction 
     Returns
     -------
     LengthPrediction or None
-        None when there is nothing to predict from: no estimate, or a bound that is not
-        deterministic from the priors (a noise bound estimated from the data).
+        None when there is nothing to predict from: no estimate, or a bound that is neither
+        deterministic from the noise prior nor, for a stream whose V̄ comes from the data
+        (``LiveTest.confidence``), statistical (then the cut's V̄ is kept: the prediction
+        is statistical at the look's level).
     """
     est = bound.estimate
-    if est is None or est.bound.kind != "deterministic" or est.bound.noise_source != "prior":
+    if est is None:
         return None
-    pr = test.priors_for(test.design.periods)
-    if pr is None or pr.noise_bound is None:
+    prior = est.bound.kind == "deterministic" and est.bound.noise_source == "prior"
+    if not prior and not (test.confidence is not None and est.bound.kind == "statistical"):
+        return None
+    if _noise_prior_at_length(test, est) is None:
         return None
     mb = _bound_at_length(test, est, bound.periods, 1.0)
     return LengthPrediction(
@@ -757,7 +776,9 @@ def useless_rule(
     (:func:`predict_full_length`) has b⁻ ≤ a_c and b⁺ ≥ a_r, the rest of the test is
     useless.  The reason says what test would certify: the largest noise amplitude (or V̄)
     at which a record of this design is predicted to, or that none is (the estimate σ̄(T̂)
-    is over 1/a_c, or the transient and interpolation terms alone are too large).
+    is over 1/a_c, or the transient and interpolation terms alone are too large).  A
+    stream whose V̄ comes from the data (``LiveTest.confidence``) is predicted with its
+    cut's V̄, a statistical prediction at the look's level.
 
     Parameters
     ----------

@@ -30,8 +30,9 @@ every completed period) and each reply carries the stop rule:
   level, and the record is uploaded with ``noise_from_data`` 0.95 over the L looks
   (``noise_from_data_looks``): estimated at that level, a statistical fact labelled 0.95.
   A stream whose own priors give ``noise_from_data`` c has statistical bounds at every
-  cut, each at 1 − (1 − c)/L, and stops decided on them; its record is uploaded at c over
-  the L looks too.  There a test is useless only if the statistical bound of the planned
+  cut, each at 1 − (1 − c)/L, stops decided on them, and is useless when the planned
+  length predicted with the cut's V̄ settles nothing; its record is uploaded at c over the
+  L looks too.  There a test is useless only if the statistical bound of the planned
   length is predicted to settle nothing too.
 
 The first stop is stored with its reason and sample count (audited ``lab_stream.stop``); a

@@ -466,6 +466,43 @@ def test_where_statistical_bounds_are_allowed_useless_needs_the_statistical_pred
     assert not goes_on and b_pred <= 0.2
 
 
+def test_a_stream_whose_v_bar_comes_from_the_data_is_useless_on_its_own_prediction() -> None:
+    """The records above with priors whose V̄ comes from the data (confidence 0.95): no
+    bound (so nothing to predict) at one period; from the second cut the whole record is
+    predicted with that cut's V̄ — at |v| ≤ 0.06 it certifies (the test goes on, and the
+    whole record's bound does certify), at |v| ≤ 0.5 it settles nothing: useless, with
+    the V̄ that would certify.  The prediction equals the statistical one of the same cut
+    on a stream with a noise prior."""
+    from ccert.workers.live_test import predict_full_length, predict_full_length_statistical
+
+    C = park_controller(-0.125, 0.5)
+    d = standard_design(dt=1.0, n_inputs=2, n_period=128, periods=4, n_pre=128)
+    model = load_system(EX / "park_siso_plant_model.json")
+    kw = {"certify_level": 0.2, "reject_level": 0.0}
+    for v, useless in ((0.06, False), (0.5, True)):
+        rec = simulate(P, C, d, rng=np.random.default_rng(5), noise=v, noise_kind="uniform")
+        pr = priors_from_model(
+            true_loop(model, C, 1.0), safety=3.0, u_max=1.0, u_bar=0.0, noise_amplitude=v
+        )
+        from_data = replace(pr, noise_bound=None, noise_amplitude=None)
+        w, z = rec.injected.reshape(-1, 2), rec.measured.reshape(-1, 2)
+        live = LiveTest(d, n_outputs=1, priors=from_data, confidence=0.95)
+        ref = LiveTest(d, n_outputs=1, priors=pr)
+        got, det = feed(live, w, z, 64), feed(ref, w, z, 64)
+        assert got[0].estimate is None and useless_rule(live, got[0], **kw) is None
+        pred = predict_full_length(live, got[1])
+        twin = predict_full_length_statistical(ref, det[1], live.look_confidence())
+        assert pred is not None and twin is not None
+        assert (pred.b_lower, pred.b_upper) == pytest.approx((twin.b_lower, twin.b_upper))
+        rule = useless_rule(live, got[1], **kw)
+        assert (rule is not None) == useless, (v, pred)
+        if rule is not None:
+            assert rule.rule == "useless" and "V̄" in rule.reason and "smaller" in rule.reason
+        else:
+            whole = got[-1].estimate
+            assert whole is not None and whole.bound.b_lower > 0.2
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("color", [0.0, 0.8])
 def test_a_statistical_stream_s_looks_all_hold_at_the_stated_rate(color: float) -> None:
