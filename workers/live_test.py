@@ -378,7 +378,7 @@ class LiveTest:
                 kappa=False,
                 controller_bins=self.controller_bins,
             )
-        except (EstimationError, ValueError):  # ValueError: no noise-only bins
+        except EstimationError:  # also a record without noise-only bins (estimate_margin)
             return None
 
     def priors_for(self, periods: int, experiments: int | None = None) -> Priors | None:
